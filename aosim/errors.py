@@ -1,0 +1,37 @@
+"""The project's own error types: every expected failure raises one of these."""
+
+
+class AosimError(Exception):
+    """Base class of every error aosim raises on purpose."""
+
+
+class FrameError(AosimError):
+    """A frame on the bus is malformed: bad header, wrong size, unknown dtype."""
+
+
+class ManifestError(AosimError):
+    """A compose manifest is invalid; the message names the file, the key and what was expected."""
+
+    def __init__(self, file: str, key: str, expected: str):
+        self.file, self.key, self.expected = str(file), key, expected
+        super().__init__(f"{file}: {key}: {expected}")
+
+
+class ParamError(AosimError):
+    """A stage parameter has the wrong type, range or units."""
+
+
+class SequenceError(AosimError):
+    """A frame was lost, duplicated or arrived out of order in lockstep."""
+
+
+class BusError(AosimError):
+    """The bus could not be opened or a transfer failed."""
+
+
+class StaleSlotError(AosimError):
+    """A zero-copy slot was overwritten before the reader finished with it."""
+
+
+class ServiceFailed(AosimError):
+    """A service raised or died; the message names the service and its error."""

@@ -1,0 +1,186 @@
+"""Geometric (ray) propagation through turbulent layers: the OPD seen by a pupil along a direction.
+
+Conventions
+-----------
+* Each layer is a float32 OPD window (metres) of shape (M, M), row = y, column = x, sampled at
+  ``pixel_scale_m`` (m/pixel), the same pixel scale as the output pupil.
+* The telescope axis crosses each layer at the window centre c = (M − 1)/2 plus the layer's
+  fractional offset o = (ox, oy) ∈ [0, 1)² pixels published with the window by the atmosphere.
+* A source at sky direction θ = (θx, θy) (radians) and altitude H (m; ``inf`` for a star):
+  output pixel p (0 … n_out−1 along x, same along y) reads layer ℓ at the pixel coordinate
+
+      c + o + h·θ/pixel_scale_m + s·(p − (n_out − 1)/2),   s = 1 − h/H (s = 1 for H = inf),
+
+  bilinearly interpolated; the output is the sum over layers (float32, metres).
+* For H = inf the shift is uniform over the footprint, so each layer is a weighted sum of four
+  integer-shifted slices (weights (1−fx)(1−fy), fx(1−fy), (1−fx)fy, fx·fy, added in that fixed
+  order, zero weights skipped): deterministic and, for integer shifts, an exact slice copy.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+
+from aosim.errors import ParamError
+
+
+class FootprintError(ParamError, ValueError):
+    """A pupil footprint leaves its layer's window (a ValueError and an aosim ParamError)."""
+
+
+_scratch = threading.local()
+
+
+def _scratch_buffer(shape: tuple[int, int]) -> np.ndarray:
+    """A float32 scratch array of ``shape``, allocated once per thread and shape."""
+    store = getattr(_scratch, "buffers", None)
+    if store is None:
+        store = _scratch.buffers = {}
+    buf = store.get(shape)
+    if buf is None:
+        buf = store[shape] = np.empty(shape, dtype=np.float32)
+    return buf
+
+
+def _split(coord: float) -> tuple[int, float]:
+    """Integer part (floor) and fraction in [0, 1) of a pixel coordinate."""
+    i = math.floor(coord)
+    return int(i), float(coord - i)
+
+
+def path_opd(
+    layers: np.ndarray,
+    heights_m,
+    offsets_px,
+    pixel_scale_m: float,
+    direction_rad,
+    n_out: int,
+    out: np.ndarray | None = None,
+    source_altitude_m: float = math.inf,
+) -> np.ndarray:
+    """Sum of the layers' OPD along one line of sight, float32 (n_out, n_out), metres.
+
+    Parameters
+    ----------
+    layers : float32 (L, M, M) OPD windows in metres (row = y, column = x); a single (M, M)
+        window is accepted as L = 1.
+    heights_m : (L,) layer altitudes h (m) above the pupil.
+    offsets_px : (L, 2) fractional offsets [ox, oy] in pixels, in [0, 1), of each window.
+    pixel_scale_m : layer and pupil pixel scale (m/pixel).
+    direction_rad : (2,) source direction [θx, θy] on sky (radians).
+    n_out : pupil size in pixels; the output is (n_out, n_out).
+    out : optional float32 C-contiguous (n_out, n_out) array to write into; with it, a
+        star (H = inf) allocates nothing per call (a per-thread scratch array is reused).
+    source_altitude_m : source altitude H (m); ``inf`` (default) for a star. A finite H
+        (laser guide star, cone effect) shrinks each footprint by s = 1 − h/H about the
+        line of sight; that path uses gathered indices and allocates temporaries.
+
+    Returns ``out`` (or a new array). Raises :class:`FootprintError` (a ``ValueError``)
+    naming the layer if any interpolation support pixel falls outside the window, and
+    ``ValueError`` for inconsistent shapes or h ≥ H.
+    """
+    layers = np.asarray(layers)
+    if layers.ndim == 2:
+        layers = layers[None]
+    if layers.ndim != 3 or layers.shape[1] != layers.shape[2]:
+        raise ValueError(f"layers must be (L, M, M), got shape {layers.shape}")
+    if layers.dtype != np.float32:
+        raise ValueError(f"layers must be float32, got {layers.dtype}")
+    n_layers, m = layers.shape[0], layers.shape[1]
+    heights = np.asarray(heights_m, dtype=np.float64).reshape(-1)
+    offsets = np.asarray(offsets_px, dtype=np.float64).reshape(-1, 2)
+    if heights.shape[0] != n_layers or offsets.shape[0] != n_layers:
+        raise ValueError(
+            f"heights_m ({heights.shape[0]}) and offsets_px ({offsets.shape[0]}) must have "
+            f"one entry per layer ({n_layers})"
+        )
+    theta = np.asarray(direction_rad, dtype=np.float64).reshape(2)
+    n_out = int(n_out)
+    if n_out < 1:
+        raise ValueError(f"n_out must be ≥ 1, got {n_out}")
+    if out is None:
+        out = np.empty((n_out, n_out), dtype=np.float32)
+    elif out.shape != (n_out, n_out) or out.dtype != np.float32:
+        raise ValueError(f"out must be float32 ({n_out}, {n_out}), got {out.dtype} {out.shape}")
+    H = float(source_altitude_m)
+    if not H > 0:
+        raise ValueError(f"source_altitude_m must be > 0, got {H}")
+
+    out[...] = 0.0
+    tmp = None
+    half_out = (n_out - 1) / 2.0
+    centre = (m - 1) / 2.0
+    for ell in range(n_layers):
+        h = float(heights[ell])
+        scale = 1.0 if math.isinf(H) else 1.0 - h / H
+        if scale <= 0.0:
+            raise ValueError(f"layer {ell} at h = {h} m is not below the source at H = {H} m")
+        # line-of-sight crossing point of this layer, in window pixel coordinates
+        ax = centre + offsets[ell, 0] + h * theta[0] / pixel_scale_m
+        ay = centre + offsets[ell, 1] + h * theta[1] / pixel_scale_m
+        layer = layers[ell]
+        if scale == 1.0:
+            if tmp is None:
+                tmp = _scratch_buffer((n_out, n_out))
+            _add_shifted(layer, ax - half_out, ay - half_out, n_out, out, tmp, ell, h)
+        else:
+            _add_scaled(layer, ax, ay, scale, n_out, out, ell, h)
+    return out
+
+
+def _check(lo: int, hi: int, m: int, ell: int, h: float, axis: str, coord: float) -> None:
+    if lo < 0 or hi > m - 1:
+        raise FootprintError(
+            f"layer {ell} (h = {h:g} m): footprint needs window pixels {lo}…{hi} along {axis} "
+            f"(first-pixel coordinate {coord:.4f}) but the window has 0…{m - 1}"
+        )
+
+
+def _add_shifted(layer, sx, sy, n, out, tmp, ell, h):
+    """out += bilinear(layer at (sx + p, sy + q)), uniform shift, four-slice weighted sum."""
+    m = layer.shape[0]
+    ix, fx = _split(sx)
+    iy, fy = _split(sy)
+    _check(ix, ix + n - 1 + (fx > 0), m, ell, h, "x", sx)
+    _check(iy, iy + n - 1 + (fy > 0), m, ell, h, "y", sy)
+    terms = (
+        ((1.0 - fx) * (1.0 - fy), 0, 0),
+        (fx * (1.0 - fy), 1, 0),
+        ((1.0 - fx) * fy, 0, 1),
+        (fx * fy, 1, 1),
+    )
+    for w, dx, dy in terms:
+        if w == 0.0:
+            continue
+        block = layer[iy + dy : iy + dy + n, ix + dx : ix + dx + n]
+        if w == 1.0:
+            out += block
+        else:
+            np.multiply(block, np.float32(w), out=tmp)
+            out += tmp
+
+
+def _add_scaled(layer, ax, ay, scale, n, out, ell, h):
+    """out += bilinear(layer at (ax + s(p − c), ay + s(q − c))): cone-effect footprint."""
+    m = layer.shape[0]
+    p = (np.arange(n, dtype=np.float64) - (n - 1) / 2.0) * scale
+    cx = ax + p
+    cy = ay + p
+    ix = np.floor(cx).astype(np.intp)
+    iy = np.floor(cy).astype(np.intp)
+    fx = (cx - ix).astype(np.float32)
+    fy = (cy - iy).astype(np.float32)
+    _check(int(ix[0]), int(ix[-1]) + int(fx[-1] > 0), m, ell, h, "x", float(cx[0]))
+    _check(int(iy[0]), int(iy[-1]) + int(fy[-1] > 0), m, ell, h, "y", float(cy[0]))
+    ix1 = np.minimum(ix + 1, m - 1)
+    iy1 = np.minimum(iy + 1, m - 1)
+    rows0 = layer[iy]
+    rows1 = layer[iy1]
+    gx = fx[None, :]
+    top = rows0[:, ix] * (1 - gx) + rows0[:, ix1] * gx
+    bot = rows1[:, ix] * (1 - gx) + rows1[:, ix1] * gx
+    gy = fy[:, None]
+    out += top * (1 - gy) + bot * gy

@@ -1,0 +1,143 @@
+"""The Zenoh bus: peer sessions, reliable blocking publishers, SHM puts, liveliness.
+
+Key layout (all under ``aosim/<run_id>/``):
+  data/<service>/<port>   inline frames (bytes, or Zenoh SHM buffers between local processes)
+  lane/<service>/<port>   descriptors of frames in the runtime's zero-copy lane
+  view/<service>/<port>   decimated outputs for viewers (not part of lockstep)
+  progress/<service>      {k, step_ms} after each step: lockstep credits and progress display
+  event/<process>         {type: error|final|done, ...}
+  stop                    a request to stop the run
+  ready/<process>, alive/<process>   liveliness tokens
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+from typing import Callable
+
+import msgpack
+import zenoh
+
+from aosim.errors import BusError
+
+
+def key(run_id: str, *parts: str) -> str:
+    return "/".join(("aosim", run_id) + parts)
+
+
+def zenoh_config(listen: list[str], connect: list[str], shm: bool, lease_ms: int = 10000) -> zenoh.Config:
+    """Peer-mode config with explicit endpoints and no scouting (nothing is found on loopback and
+    scouting would send packets out of real interfaces)."""
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps(listen))
+    c.insert_json5("connect/endpoints", json.dumps(connect))
+    c.insert_json5("transport/shared_memory/enabled", "true" if shm else "false")
+    c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    c.insert_json5("transport/link/tx/keep_alive", "4")
+    return c
+
+
+def free_ports(n: int, address: str = "127.0.0.1") -> list[int]:
+    """``n`` currently free TCP ports on ``address`` (for single-host runs)."""
+    socks, ports = [], []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind((address, 0))
+            socks.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
+class Bus:
+    """One Zenoh peer session of a process, with the helpers the runtime needs."""
+
+    def __init__(self, run_id: str, listen: list[str], connect: list[str], shm: bool = True,
+                 shm_pool_bytes: int = 64 << 20, lease_ms: int = 10000):
+        self.run_id = run_id
+        self.shm = shm
+        try:
+            self.session = zenoh.open(zenoh_config(listen, connect, shm, lease_ms))
+        except Exception as exc:
+            raise BusError(f"could not open a Zenoh peer listening on {listen}: {exc}") from None
+        self._provider = None
+        self._pool = int(shm_pool_bytes)
+        self._closers: list = []
+        self._lock = threading.Lock()
+
+    def key(self, *parts: str) -> str:
+        return key(self.run_id, *parts)
+
+    def publisher(self, *parts: str):
+        """Reliable publisher whose congestion control blocks rather than drops."""
+        pub = self.session.declare_publisher(self.key(*parts), congestion_control=zenoh.CongestionControl.BLOCK,
+                                             reliability=zenoh.Reliability.RELIABLE)
+        self._closers.append(pub)
+        return pub
+
+    def put(self, pub, data: bytes, use_shm: bool) -> None:
+        """Publish ``data``; through a Zenoh SHM buffer when ``use_shm`` (local consumers)."""
+        if use_shm and self.shm:
+            if self._provider is None:
+                self._provider = zenoh.shm.ShmProvider.default_backend(self._pool)
+            buf = self._provider.alloc(len(data), policy=zenoh.shm.BlockOn(zenoh.shm.GarbageCollect()))
+            buf[:] = data
+            pub.put(buf)
+        else:
+            pub.put(data)
+
+    def subscribe(self, callback: Callable[[bytes], None], *parts: str):
+        """Call ``callback(payload_bytes)`` for every sample on the key (in Zenoh's thread)."""
+        def on_sample(sample):
+            callback(sample.payload.to_bytes())
+        sub = self.session.declare_subscriber(self.key(*parts), on_sample)
+        self._closers.append(sub)
+        return sub
+
+    def publish_msg(self, pub, message: dict) -> None:
+        pub.put(msgpack.packb(message, use_bin_type=True))
+
+    def token(self, *parts: str):
+        tok = self.session.liveliness().declare_token(self.key(*parts))
+        self._closers.append(tok)
+        return tok
+
+    def watch_liveliness(self, callback: Callable[[str, bool], None], *parts: str):
+        """``callback(key, alive)`` for each token under the key expression (history included)."""
+        def on_sample(sample):
+            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        sub = self.session.liveliness().declare_subscriber(self.key(*parts), on_sample, history=True)
+        self._closers.append(sub)
+        return sub
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (a live callback subscriber otherwise hangs exit)."""
+        with self._lock:
+            for c in reversed(self._closers):
+                try:
+                    c.undeclare()
+                except Exception:
+                    pass
+            self._closers.clear()
+            try:
+                self.session.close()
+            except Exception:
+                pass
+
+
+def unpack_msg(data: bytes) -> dict | None:
+    """Decode a small control message; None if it is not a msgpack map (counted by the caller)."""
+    try:
+        msg = msgpack.unpackb(data, raw=False, max_bin_len=1 << 20, max_str_len=1 << 20,
+                              max_array_len=1 << 16, max_map_len=1 << 12)
+    except Exception:
+        return None
+    return msg if isinstance(msg, dict) else None

@@ -1,0 +1,137 @@
+"""The service graph: wiring checks, cycles, execution order and output specs.
+
+Lockstep rule: iteration k of a stage runs once every input of iteration k − delay exists.
+A cycle whose edges all have delay 0 can never run and is a manifest error.
+"""
+
+from __future__ import annotations
+
+from aosim.errors import ManifestError, ParamError
+from aosim.runtime.stage import PortSpec, RunInfo
+
+
+def check_graph(manifest, file: str) -> None:
+    """Validate wiring and placement; raise ManifestError naming the offending key."""
+    by_name = {s.name: s for s in manifest.services}
+    hosts_of_process: dict[str, str] = {}
+    for s in manifest.services:
+        host = hosts_of_process.setdefault(s.process, s.host)
+        if host != s.host:
+            raise ManifestError(file, f"services.{s.name}.host",
+                                f"host {host!r}: process group {s.process!r} is already placed there")
+        for port, edges in s.inputs.items():
+            for j, e in enumerate(edges):
+                key = f"services.{s.name}.inputs.{port}"
+                if e.source not in by_name:
+                    raise ManifestError(file, key, f"a source published by a service; no service {e.source!r}")
+                src_cls = by_name[e.source].cls
+                out = src_cls.outputs.get(e.port)
+                if out is None:
+                    raise ManifestError(file, key, f"an output of {e.source} ({src_cls.__name__}): "
+                                                   f"one of {sorted(src_cls.outputs) or 'none'}; nothing publishes {e}")
+                if out.every != 1:
+                    raise ManifestError(file, key, f"an output published every iteration; {e} is decimated "
+                                                   f"(every={out.every}) and only for viewers")
+    order = execution_order(manifest, file)
+    manifest.order = order
+    manifest.specs = compute_specs(manifest, file)
+
+
+def execution_order(manifest, file: str) -> list[str]:
+    """Topological order of services over delay-0 edges (Kahn, stable in manifest order)."""
+    names = [s.name for s in manifest.services]
+    deps = {n: set() for n in names}
+    for s in manifest.services:
+        for edges in s.inputs.values():
+            for e in edges:
+                if e.delay == 0:
+                    deps[s.name].add(e.source)
+    order: list[str] = []
+    remaining = list(names)
+    while remaining:
+        ready = [n for n in remaining if deps[n] <= set(order)]
+        if not ready:
+            cycle = _find_cycle({n: deps[n] - set(order) for n in remaining})
+            raise ManifestError(file, f"services.{cycle[0]}.inputs",
+                                "a delay >= 1 on a feedback edge; cycle without delay: " + " -> ".join(cycle))
+        order.append(ready[0])
+        remaining.remove(ready[0])
+    return order
+
+
+def _find_cycle(deps: dict[str, set]) -> list[str]:
+    start = next(iter(deps))
+    path, node = [], start
+    while node not in path:
+        path.append(node)
+        node = sorted(deps[node])[0]
+    cycle = path[path.index(node):] + [node]
+    return list(reversed(cycle))
+
+
+def run_info(manifest, run_id: str | None = None) -> RunInfo:
+    r = manifest.run
+    return RunInfo(name=r.name, run_id=run_id or r.name, seed=r.seed, dt_s=r.dt_s, iterations=r.iterations)
+
+
+def input_specs_for(manifest, service, specs: dict) -> dict:
+    """Input port -> PortSpec (or list for ``many`` inputs; None where not yet known)."""
+    out = {}
+    for port, edges in service.inputs.items():
+        got = [specs.get(e.source, {}).get(e.port) for e in edges]
+        out[port] = got if service.cls.inputs[port].many else (got[0] if got else None)
+    return out
+
+
+def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
+    """Output specs of every service, in execution order. Physics errors become ManifestErrors."""
+    info = run_info(manifest)
+    specs: dict[str, dict[str, PortSpec]] = {}
+    by_name = {s.name: s for s in manifest.services}
+    for name in manifest.order:
+        s = by_name[name]
+        try:
+            got = s.cls.output_specs(s.params, info, input_specs_for(manifest, s, specs))
+        except ParamError as exc:
+            raise ManifestError(file, f"services.{name}.params", str(exc)) from None
+        missing = set(s.cls.outputs) - set(got)
+        if missing:
+            raise ManifestError(file, f"services.{name}.impl",
+                                f"an implementation whose output_specs covers {sorted(missing)}")
+        specs[name] = got
+    return specs
+
+
+def consumers(manifest) -> dict[tuple[str, str], list[tuple[str, str, int]]]:
+    """(source service, port) -> [(consumer service, input port, delay)]."""
+    out: dict[tuple[str, str], list] = {}
+    for s in manifest.services:
+        for port, edges in s.inputs.items():
+            for e in edges:
+                out.setdefault((e.source, e.port), []).append((s.name, port, e.delay))
+    return out
+
+
+def describe(manifest) -> str:
+    """Human-readable graph and placement (for `aosim check`)."""
+    lines = [f"run {manifest.run.name}: {manifest.run.iterations} iterations of {manifest.run.dt_s * 1e3:g} ms, "
+             f"seed {manifest.run.seed}", "", "services (execution order):"]
+    by_name = {s.name: s for s in manifest.services}
+    for name in manifest.order:
+        s = by_name[name]
+        lines.append(f"  {name:<12} {s.impl}")
+        for port, edges in s.inputs.items():
+            if edges:
+                lines.append(f"      in  {port:<10} <- {', '.join(str(e) for e in edges)}")
+        for port, spec in manifest.specs[name].items():
+            lines.append(f"      out {port:<10} {spec.dtype}{list(spec.shape)} [{spec.units}] "
+                         f"{spec.nbytes / 2**20:.2f} MiB")
+    lines += ["", "placement:"]
+    for host in manifest.hosts.values():
+        groups = {p: svcs for p, svcs in manifest.processes.items() if manifest.process_host(p) == host.name}
+        if not groups:
+            continue
+        lines.append(f"  host {host.name} ({host.address})")
+        for p, svcs in groups.items():
+            lines.append(f"    process {p}: {', '.join(svcs)}")
+    return "\n".join(lines)

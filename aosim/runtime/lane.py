@@ -1,0 +1,157 @@
+"""Zero-copy lane for large frames between processes on one host.
+
+Zenoh's Python payloads have no buffer protocol, so every array received through Zenoh costs a copy
+(~6 ms at 16 MiB). For large frames the producer instead writes the payload once into a ring of slots
+in a shared-memory segment that the runtime owns (/dev/shm), and Zenoh carries only a small
+descriptor frame (segment, slot, sequence). The reader maps the segment once and hands the stage a
+read-only numpy view: no copy on the receiving side.
+
+Each slot starts with a 64-byte header whose first word is a sequence number used as a seqlock:
+odd while the producer writes, ``2·(n+1)`` once frame n is complete. A reader checks the sequence
+when it takes the view and again when it releases it; a slot that was reused in between (a slow or
+late reader) raises StaleSlotError instead of being misread. Lockstep credits (see scheduler) keep
+producers from lapping their readers, so in a correct run this never fires.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import re
+
+import numpy as np
+
+from aosim.errors import FrameError, StaleSlotError
+
+SHM_DIR = "/dev/shm"
+_SLOT_HEADER = 64
+_PAGE = 4096
+
+
+def segment_name(run_id: str, service: str, port: str) -> str:
+    """Name of the segment of one output port (only [A-Za-z0-9._-])."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", f"aosim-{run_id}-{service}-{port}")
+
+
+def slot_bytes(nbytes: int) -> int:
+    return -(-(_SLOT_HEADER + nbytes) // _PAGE) * _PAGE
+
+
+class LaneWriter:
+    """Producer side: ``slots`` slots of ``nbytes`` payload each, in /dev/shm/<name>."""
+
+    def __init__(self, name: str, nbytes: int, slots: int):
+        self.name, self.nbytes, self.slots = name, int(nbytes), int(slots)
+        self.stride = slot_bytes(self.nbytes)
+        self.path = os.path.join(SHM_DIR, name)
+        fd = os.open(self.path, os.O_CREAT | os.O_RDWR | os.O_TRUNC, 0o600)
+        try:
+            os.ftruncate(fd, self.stride * self.slots)
+            self._map = mmap.mmap(fd, self.stride * self.slots)
+        finally:
+            os.close(fd)
+        self._seq = np.ndarray((self.slots,), dtype=np.uint64, buffer=self._map, offset=0,
+                               strides=(self.stride,))
+        self._count = 0
+
+    def write(self, array: np.ndarray) -> tuple[int, int, int]:
+        """Copy ``array`` (C-contiguous, nbytes bytes) into the next slot.
+
+        Returns (slot, seq, offset) for the descriptor; offset is the payload's byte offset.
+        """
+        if array.nbytes != self.nbytes:
+            raise FrameError(f"lane {self.name}: array of {array.nbytes} bytes, slots hold {self.nbytes}")
+        slot = self._count % self.slots
+        seq = 2 * (self._count + 1)
+        offset = slot * self.stride + _SLOT_HEADER
+        self._seq[slot] = seq - 1  # odd: being written
+        dst = np.ndarray(array.shape, dtype=array.dtype, buffer=self._map, offset=offset)
+        np.copyto(dst, array, casting="no")
+        self._seq[slot] = seq
+        self._count += 1
+        return slot, seq, offset
+
+    def close(self, unlink: bool = True) -> None:
+        self._seq = None
+        try:
+            self._map.close()
+        except BufferError:
+            pass  # a view is still alive; the mapping goes with the process
+        if unlink:
+            try:
+                os.unlink(self.path)
+            except FileNotFoundError:
+                pass
+
+
+class LaneReader:
+    """Consumer side of one segment: read-only views with seqlock checks."""
+
+    def __init__(self, name: str, nbytes: int, slots: int):
+        self.name, self.nbytes, self.slots = name, int(nbytes), int(slots)
+        self.stride = slot_bytes(self.nbytes)
+        self._map = None
+
+    def _open(self):
+        fd = os.open(os.path.join(SHM_DIR, self.name), os.O_RDONLY)
+        try:
+            size = os.fstat(fd).st_size
+            if size != self.stride * self.slots:
+                raise FrameError(f"lane {self.name}: segment is {size} bytes, expected {self.stride * self.slots}")
+            self._map = mmap.mmap(fd, size, prot=mmap.PROT_READ)
+        finally:
+            os.close(fd)
+        self._seq = np.ndarray((self.slots,), dtype=np.uint64, buffer=self._map, offset=0,
+                               strides=(self.stride,))
+
+    def view(self, header) -> np.ndarray:
+        """Read-only array for a descriptor header (validated against this lane)."""
+        lane = header.lane
+        if lane["segment"] != self.name:
+            raise FrameError(f"descriptor names segment {lane['segment']!r}, expected {self.name!r}")
+        slot, seq, offset = lane["slot"], lane["seq"], lane["offset"]
+        if not (0 <= slot < self.slots) or offset != slot * self.stride + _SLOT_HEADER:
+            raise FrameError(f"descriptor slot {slot} / offset {offset} outside lane {self.name}")
+        if header.nbytes != self.nbytes or lane["nbytes"] != self.nbytes:
+            raise FrameError(f"descriptor of {header.nbytes} bytes, lane {self.name} carries {self.nbytes}")
+        if seq % 2:
+            raise FrameError(f"descriptor sequence {seq} is odd (a slot being written)")
+        if self._map is None:
+            self._open()
+        self.check(slot, seq)
+        arr = np.ndarray(header.shape, dtype=header.dtype, buffer=self._map, offset=offset)
+        return arr
+
+    def check(self, slot: int, seq: int) -> None:
+        """Raise StaleSlotError if ``slot`` no longer holds frame ``seq``."""
+        now = int(self._seq[slot])
+        if now != seq:
+            raise StaleSlotError(f"lane {self.name} slot {slot}: holds sequence {now}, reader expected {seq} "
+                                 "(the producer reused the slot before this reader released it)")
+
+    def close(self) -> None:
+        if self._map is not None:
+            self._seq = None
+            try:
+                self._map.close()
+            except BufferError:
+                pass
+            self._map = None
+
+
+def remove_segments(run_id: str) -> int:
+    """Unlink every lane segment of a run (after a crash); returns how many were removed."""
+    prefix = segment_name(run_id, "", "")[:-2]
+    removed = 0
+    try:
+        names = os.listdir(SHM_DIR)
+    except FileNotFoundError:
+        return 0
+    for n in names:
+        if n.startswith(prefix + "-"):
+            try:
+                os.unlink(os.path.join(SHM_DIR, n))
+                removed += 1
+            except OSError:
+                pass
+    return removed

@@ -1,0 +1,230 @@
+"""`aosim up`: start every process of this host, watch them, collect the summary.
+
+Ctrl-C (SIGINT) asks every process to stop at the next iteration boundary; each writes its outputs
+and reports; stragglers are terminated after a grace period. A service that fails stops the run
+within seconds with a message naming it. No process outlives the launcher.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from aosim.errors import AosimError, ServiceFailed
+from aosim.runtime.lane import remove_segments
+from aosim.runtime.manifest import load_manifest
+from aosim.runtime.member import Member
+from aosim.runtime.progress import Progress
+from aosim.runtime.scheduler import ProcessRunner
+from aosim.runtime.session_plan import plan, this_host, used_hosts
+from aosim.runtime.summary import build_summary, write_json_atomic
+
+GRACE_S = 10.0
+
+
+@dataclasses.dataclass
+class RunResult:
+    status: str          # completed | stopped | failed
+    summary: dict
+    out_dir: Path
+    error: str | None = None
+
+
+def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process=False, host=None,
+           run_id=None, progress=True, log=None) -> RunResult:
+    """Run a manifest; returns when the run has completed, stopped or failed."""
+    overrides = list(overrides)
+    if iterations is not None:
+        overrides.append(f"run.iterations={int(iterations)}")
+    manifest = load_manifest(manifest_path, overrides)
+    run_id = run_id or manifest.run.name
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    if single_process:
+        return _run_single(manifest, run_id, out_dir, progress, log)
+    return _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log)
+
+
+class _Interrupt:
+    """SIGINT/SIGTERM handler that sets an event (restored afterwards)."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self._old = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, lambda *_: self.event.set())
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
+    runner = ProcessRunner(manifest, [s.name for s in manifest.services], run_id, out_dir, log=log)
+    bar = Progress(manifest.run.name, manifest.run.iterations, enabled=progress)
+    stamps: list[float] = []
+    t_start = time.perf_counter()
+    status, error, results = "completed", None, {}
+    with _Interrupt() as intr:
+        def on_iteration(k):
+            stamps.append(time.perf_counter())
+            bar.update(k + 1)
+            if intr.event.is_set():
+                runner.request_stop()
+        try:
+            runner.setup()
+            stamps.append(time.perf_counter())
+            results = runner.run(on_iteration=on_iteration)
+            status = next(iter(results.values()))["status"] if results else "completed"
+        except AosimError as exc:
+            status, error = "failed", str(exc)
+            log(f"run failed: {error}")
+            try:
+                results = runner.finish("failed")
+            except Exception as fexc:
+                log(f"could not write partial outputs: {fexc}")
+        finally:
+            runner.close()
+            bar.close()
+    iteration_ms = [(b - a) * 1e3 for a, b in zip(stamps, stamps[1:])]
+    summary = build_summary(manifest, run_id, results, iteration_ms, status, "single-process",
+                            time.perf_counter() - t_start, error)
+    write_json_atomic(out_dir / "summary.json", summary)
+    return RunResult(status, summary, out_dir, error)
+
+
+def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log) -> RunResult:
+    host = this_host(manifest, host)
+    participants = plan(manifest)
+    me = f"launcher-{host}"
+    primary = used_hosts(manifest)[0] == host
+    expected_services = [s.name for s in manifest.services]
+    local_processes = [p for p in manifest.processes if manifest.process_host(p) == host]
+    all_processes = list(manifest.processes)
+    results: dict = {}
+    errors: list[str] = []
+    done: set[str] = set()
+    progress_k: dict[str, int] = {}
+    completion: dict[int, float] = {}
+    finished_at: dict[int, float] = {}   # k -> latest wall time (s) at which a service finished k
+    lock = threading.Lock()
+    n = manifest.run.iterations
+    stop_reason = {"reason": None}
+
+    def on_event(msg):
+        with lock:
+            if msg.get("type") in ("final", "error"):
+                results.update(msg.get("results") or {})
+            if msg.get("type") == "error":
+                errors.append(f"{msg.get('process')}: {msg.get('message')}")
+            if msg.get("type") == "done":
+                done.add(msg.get("process"))
+
+    def on_progress(data):
+        from aosim.runtime.bus import unpack_msg
+        msg = unpack_msg(data) or {}
+        s, k = msg.get("service"), msg.get("k")
+        if not isinstance(s, str) or not isinstance(k, int):
+            return
+        t = msg.get("t")
+        with lock:
+            progress_k[s] = max(k, progress_k.get(s, -1))
+            if isinstance(t, float):
+                finished_at[k] = max(t, finished_at.get(k, 0.0))
+            if all(progress_k.get(x, -1) >= k for x in expected_services) and k not in completion:
+                completion[k] = finished_at.get(k, time.time())
+
+    def on_lost(name):
+        with lock:
+            if name not in done:
+                errors.append(f"{name}: vanished from the bus before finishing (crashed or cut off)")
+
+    member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
+                    on_stop=lambda reason: stop_reason.__setitem__("reason", reason))
+    member.bus.subscribe(on_progress, "progress", "*")
+    children: dict[str, subprocess.Popen] = {}
+    t_start = time.perf_counter()
+    bar = Progress(manifest.run.name, n, enabled=progress)
+    status = "completed"
+    env = dict(os.environ)
+    env.setdefault("MALLOC_ARENA_MAX", "2")
+    try:
+        for p in local_processes:
+            cfg = {"manifest": str(manifest_path), "overrides": overrides, "process": p, "run_id": run_id,
+                   "out_dir": str(out_dir), "participants": [dataclasses.asdict(x) for x in participants]}
+            # own session: a terminal Ctrl-C reaches the launcher only, which stops everyone in order
+            children[p] = subprocess.Popen([sys.executable, "-m", "aosim.runtime.worker", json.dumps(cfg)],
+                                           start_new_session=True, env=env)
+        member.announce_ready()
+        with _Interrupt() as intr:
+            stopping_since = None
+            while True:
+                time.sleep(0.05)
+                with lock:
+                    k_min = min([progress_k.get(s, -1) for s in expected_services])
+                    finished = set(all_processes) <= done
+                    failed = bool(errors)
+                bar.update(k_min + 1)
+                for p, child in children.items():
+                    rc = child.poll()
+                    if rc is not None and rc != 0 and p not in done:
+                        with lock:
+                            if not any(e.startswith(f"{p}:") for e in errors):
+                                errors.append(f"{p}: process exited with {'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
+                                              f" (services {', '.join(manifest.processes[p])})")
+                if finished and all(c.poll() is not None for c in children.values()):
+                    break
+                if (failed or intr.event.is_set() or stop_reason["reason"]) and stopping_since is None:
+                    stopping_since = time.monotonic()
+                    status = "failed" if failed else "stopped"
+                    member.request_stop("failure" if failed else "interrupted")
+                    for child in children.values():
+                        if child.poll() is None:
+                            child.send_signal(signal.SIGTERM)
+                if stopping_since is not None:
+                    if all(c.poll() is not None for c in children.values()) and (
+                            finished or time.monotonic() - stopping_since > 2.0):
+                        break
+                    if time.monotonic() - stopping_since > GRACE_S:
+                        for child in children.values():
+                            if child.poll() is None:
+                                child.kill()
+                        break
+    finally:
+        bar.close()
+        for child in children.values():
+            if child.poll() is None:
+                child.kill()
+            child.wait()
+        member.close()
+        remove_segments(run_id)
+    if errors:
+        status = "failed"
+    error = "; ".join(errors) if errors else None
+    if error:
+        log(f"run failed: {error}")
+    stamps = [completion[k] for k in sorted(completion)]
+    iteration_ms = [(b - a) * 1e3 for a, b in zip(stamps, stamps[1:])]
+    placement = "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
+    summary = build_summary(manifest, run_id, results, iteration_ms, status, placement,
+                            time.perf_counter() - t_start, error)
+    if primary:
+        write_json_atomic(out_dir / "summary.json", summary)
+    return RunResult(status, summary, out_dir, error)
+
+
+def raise_for_status(result: RunResult) -> None:
+    if result.status == "failed":
+        raise ServiceFailed(result.error or "run failed")

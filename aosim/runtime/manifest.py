@@ -1,0 +1,342 @@
+"""Compose manifests (TOML): run settings, bus, hosts, shared parameters and a service list.
+
+Everything is validated before any process starts; every error is a ManifestError naming the file,
+the dotted key and what was expected. See the README for the format.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+import sys
+import re
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from aosim.errors import ManifestError, ParamError
+from aosim.runtime.params import build_params
+from aosim.runtime.stage import Stage
+
+_NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}$")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSettings:
+    name: str
+    seed: int = 0
+    dt_s: float = 0.002
+    iterations: int = 100
+    checkpoint_every: int = 0   # iterations between checkpoint() calls; 0: only at the end
+
+
+@dataclasses.dataclass(frozen=True)
+class BusSettings:
+    shm: bool = True                 # Zenoh shared-memory transport between local processes
+    shm_pool_mib: int = 64           # Zenoh SHM pool per publishing process
+    lane: bool = True                # runtime-owned zero-copy lane for large local frames
+    lane_threshold_bytes: int = 65536
+    lane_slots: int = 8
+    window: int = 4                  # how many iterations a producer may run ahead of its consumers
+    port_base: int = 0               # 0: free ports picked at launch (one host only)
+    listen_address: str = "127.0.0.1"
+    lease_ms: int = 10000
+
+
+@dataclasses.dataclass(frozen=True)
+class HostSettings:
+    name: str
+    address: str = "127.0.0.1"
+
+
+@dataclasses.dataclass(frozen=True)
+class Edge:
+    """A wire from ``source``'s output ``port`` to an input; ``delay`` in iterations."""
+
+    source: str
+    port: str
+    delay: int = 0
+
+    def __str__(self) -> str:
+        return f"{self.source}.{self.port}" + (f"@{self.delay}" if self.delay else "")
+
+
+@dataclasses.dataclass
+class ServiceSpec:
+    name: str
+    impl: str
+    cls: type
+    params: Any
+    inputs: dict[str, list[Edge]]
+    process: str
+    host: str
+
+
+@dataclasses.dataclass
+class Manifest:
+    path: Path
+    run: RunSettings
+    bus: BusSettings
+    hosts: dict[str, HostSettings]
+    services: list[ServiceSpec]
+    raw: dict
+
+    def service(self, name: str) -> ServiceSpec:
+        for s in self.services:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    @property
+    def processes(self) -> dict[str, list[str]]:
+        """Process group -> service names, in manifest order."""
+        groups: dict[str, list[str]] = {}
+        for s in self.services:
+            groups.setdefault(s.process, []).append(s.name)
+        return groups
+
+    def process_host(self, process: str) -> str:
+        return next(s.host for s in self.services if s.process == process)
+
+
+_TOP_KEYS = {"run", "bus", "hosts", "shared", "services"}
+_SERVICE_KEYS = {"name", "impl", "params", "inputs", "process", "host"}
+
+
+def _settings(cls, raw, file, section):
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ManifestError(file, section, "a table")
+    try:
+        return build_params(cls, raw, section)
+    except ParamError as exc:
+        key, _, expected = str(exc).partition(": ")
+        raise ManifestError(file, key, expected) from None
+
+
+def parse_edge(text: Any, file, key) -> Edge:
+    """Parse "service.port" or "service.port@delay" (or a table {from=..., delay=...})."""
+    delay = 0
+    if isinstance(text, dict):
+        extra = set(text) - {"from", "delay"}
+        if extra or "from" not in text:
+            raise ManifestError(file, key, 'a source "service.port" or a table {from = "service.port", delay = N}')
+        delay = text.get("delay", 0)
+        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+            raise ManifestError(file, f"{key}.delay", "an integer number of iterations >= 0")
+        text = text["from"]
+    if not isinstance(text, str):
+        raise ManifestError(file, key, 'a source string "service.port[@delay]"')
+    m = re.fullmatch(r"([A-Za-z][\w-]*)\.([A-Za-z_]\w*)(?:@(\d+))?", text.strip())
+    if not m:
+        raise ManifestError(file, key, f'a source "service.port[@delay]", got {text!r}')
+    return Edge(m.group(1), m.group(2), int(m.group(3)) if m.group(3) else delay)
+
+
+def import_impl(impl: str, file, key) -> type:
+    """Import "package.module:Class" and check it is a Stage."""
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())  # a user's own implementation next to their manifest, as `python -m` would
+    if not isinstance(impl, str) or ":" not in impl:
+        raise ManifestError(file, key, f'an implementation "module:Class", got {impl!r}')
+    module_name, _, attr = impl.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # any import failure of user code is a manifest error
+        raise ManifestError(file, key, f"an importable module; importing {module_name!r} failed: "
+                                       f"{type(exc).__name__}: {exc}") from None
+    cls = getattr(module, attr, None)
+    if cls is None:
+        raise ManifestError(file, key, f"a class {attr!r} in module {module_name!r}; it has none")
+    if not (isinstance(cls, type) and issubclass(cls, Stage)):
+        raise ManifestError(file, key, f"a subclass of aosim.runtime.stage.Stage; {impl} is not")
+    return cls
+
+
+def _parse_value(text: str):
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
+    """Apply ``--set key=value`` overrides to the raw manifest mapping (in place; returned).
+
+    Keys: ``run.x``, ``bus.x``, ``shared.x``, ``hosts.h.x``, or ``SERVICE.param[.sub|.index...]``,
+    ``SERVICE.impl|process|host``, ``SERVICE.inputs.port``. Values are TOML values ("0.1", "[1,2]",
+    "true"); anything else is taken as a string.
+    """
+    for item in overrides:
+        if "=" not in item:
+            raise ManifestError(file, item, "an override of the form key=value")
+        key, _, text = item.partition("=")
+        key = key.strip()
+        parts = [p for p in key.split(".") if p]
+        if len(parts) < 2:
+            raise ManifestError(file, key, "a dotted path such as run.iterations or atmos.r0_m")
+        value = _parse_value(text.strip())
+        if parts[0] in ("run", "bus", "shared", "hosts"):
+            target = raw.setdefault(parts[0], {})
+            path = parts[1:]
+        else:
+            services = raw.get("services", [])
+            svc = next((s for s in services if isinstance(s, dict) and s.get("name") == parts[0]), None)
+            if svc is None:
+                raise ManifestError(file, key, f"run/bus/shared/hosts or a service name; no service {parts[0]!r}")
+            if parts[1] in _SERVICE_KEYS - {"params"} and len(parts) == 2:
+                svc[parts[1]] = value
+                continue
+            if parts[1] == "params":
+                parts = parts[1:]
+            target = svc.setdefault("params", {})
+            if parts[1] == "inputs":
+                target = svc.setdefault("inputs", {})
+                path = parts[2:]
+            else:
+                path = parts[1:]
+        _set_path(target, path, value, file, key)
+    return raw
+
+
+def _set_path(target, path, value, file, key):
+    for i, part in enumerate(path):
+        last = i == len(path) - 1
+        if isinstance(target, list):
+            if not part.isdigit() or int(part) >= len(target):
+                raise ManifestError(file, key, f"an index below {len(target)} at {part!r}")
+            if last:
+                target[int(part)] = value
+            else:
+                target = target[int(part)]
+        elif isinstance(target, dict):
+            if last:
+                target[part] = value
+            else:
+                target = target.setdefault(part, {})
+        else:
+            raise ManifestError(file, key, f"a table or list at {part!r}")
+
+
+def load_manifest(path: str | Path, overrides: list[str] | None = None) -> Manifest:
+    """Read, override and validate a manifest; raise ManifestError on the first problem."""
+    path = Path(path)
+    file = str(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ManifestError(file, "-", "an existing manifest file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ManifestError(file, "-", f"valid TOML ({exc})") from None
+    apply_overrides(raw, overrides or [], file)
+    return validate_manifest(raw, file, path)
+
+
+def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifest:
+    unknown = sorted(set(raw) - _TOP_KEYS)
+    if unknown:
+        raise ManifestError(file, unknown[0], f"one of the sections {sorted(_TOP_KEYS)}")
+    if "run" not in raw:
+        raise ManifestError(file, "run", "a [run] table with at least name")
+    run = _settings(RunSettings, raw.get("run"), file, "run")
+    if not _NAME_RE.match(run.name):
+        raise ManifestError(file, "run.name", "a name of letters, digits, '-' or '_' (≤ 64)")
+    if run.dt_s <= 0:
+        raise ManifestError(file, "run.dt_s", "a time step > 0 s")
+    if run.iterations < 0:
+        raise ManifestError(file, "run.iterations", "an iteration count >= 0")
+    if run.checkpoint_every < 0:
+        raise ManifestError(file, "run.checkpoint_every", "an iteration count >= 0")
+    bus = _settings(BusSettings, raw.get("bus"), file, "bus")
+    if bus.window < 1:
+        raise ManifestError(file, "bus.window", "a run-ahead window >= 1 iteration")
+    if bus.lane_slots < bus.window + 2:
+        raise ManifestError(file, "bus.lane_slots", f"at least bus.window + 2 = {bus.window + 2} slots")
+    if bus.shm_pool_mib < 1:
+        raise ManifestError(file, "bus.shm_pool_mib", "a pool size >= 1 MiB")
+    hosts_raw = raw.get("hosts", {"local": {}})
+    if not isinstance(hosts_raw, dict) or not hosts_raw:
+        raise ManifestError(file, "hosts", "a table of hosts, e.g. [hosts.local] address = \"127.0.0.1\"")
+    hosts = {}
+    for hname, hraw in hosts_raw.items():
+        if not _NAME_RE.match(hname):
+            raise ManifestError(file, f"hosts.{hname}", "a host name of letters, digits, '-' or '_'")
+        h = _settings(HostSettings, {"name": hname, **(hraw or {})}, file, f"hosts.{hname}")
+        hosts[hname] = h
+    shared = raw.get("shared", {})
+    if not isinstance(shared, dict):
+        raise ManifestError(file, "shared", "a table of parameters shared by every service")
+    services_raw = raw.get("services")
+    if not isinstance(services_raw, list) or not services_raw:
+        raise ManifestError(file, "services", "a non-empty list of [[services]] tables")
+    services: list[ServiceSpec] = []
+    seen = set()
+    for i, sraw in enumerate(services_raw):
+        where = f"services[{i}]"
+        if not isinstance(sraw, dict):
+            raise ManifestError(file, where, "a table")
+        extra = sorted(set(sraw) - _SERVICE_KEYS)
+        if extra:
+            raise ManifestError(file, f"{where}.{extra[0]}", f"one of {sorted(_SERVICE_KEYS)}")
+        name = sraw.get("name")
+        if not isinstance(name, str) or not _NAME_RE.match(name):
+            raise ManifestError(file, f"{where}.name", "a service name of letters, digits, '-' or '_'")
+        if name in seen:
+            raise ManifestError(file, f"{where}.name", f"a unique service name; {name!r} is used twice")
+        if name in ("run", "bus", "shared", "hosts"):
+            raise ManifestError(file, f"{where}.name", "a name that is not a section name")
+        seen.add(name)
+        where = f"services.{name}"
+        if "impl" not in sraw:
+            raise ManifestError(file, f"{where}.impl", 'an implementation "module:Class"')
+        cls = import_impl(sraw["impl"], file, f"{where}.impl")
+        params_raw = sraw.get("params", {})
+        if not isinstance(params_raw, dict):
+            raise ManifestError(file, f"{where}.params", "a table of parameters")
+        field_names = {f.name for f in dataclasses.fields(cls.Params)}
+        merged = {k: v for k, v in shared.items() if k in field_names}
+        merged.update(params_raw)
+        try:
+            params = build_params(cls.Params, merged, f"{where}.params")
+        except ParamError as exc:
+            key, _, expected = str(exc).partition(": ")
+            raise ManifestError(file, key, expected) from None
+        inputs_raw = sraw.get("inputs", {})
+        if not isinstance(inputs_raw, dict):
+            raise ManifestError(file, f"{where}.inputs", "a table mapping input ports to sources")
+        for port in inputs_raw:
+            if port not in cls.inputs:
+                raise ManifestError(file, f"{where}.inputs.{port}",
+                                    f"an input of {cls.__name__}: one of {sorted(cls.inputs) or 'none'}")
+        inputs: dict[str, list[Edge]] = {}
+        for port, spec in cls.inputs.items():
+            src = inputs_raw.get(port, spec.default)
+            key = f"{where}.inputs.{port}"
+            if src is None or src == [] or src == ():
+                if not spec.optional:
+                    raise ManifestError(file, key, "a source for this required input")
+                inputs[port] = []
+                continue
+            if isinstance(src, (list, tuple)):
+                if not spec.many:
+                    raise ManifestError(file, key, "a single source (this input takes one)")
+                inputs[port] = [parse_edge(s, file, f"{key}[{j}]") for j, s in enumerate(src)]
+            else:
+                inputs[port] = [parse_edge(src, file, key)]
+        process = sraw.get("process", name)
+        if not isinstance(process, str) or not _NAME_RE.match(process):
+            raise ManifestError(file, f"{where}.process", "a process group name")
+        host = sraw.get("host", next(iter(hosts)))
+        if host not in hosts:
+            raise ManifestError(file, f"{where}.host", f"one of the hosts {sorted(hosts)}")
+        services.append(ServiceSpec(name, sraw["impl"], cls, params, inputs, process, host))
+    manifest = Manifest(path or Path(file), run, bus, hosts, services, raw)
+    from aosim.runtime.graph import check_graph  # graph checks need the services list
+    check_graph(manifest, file)
+    if len(hosts) > 1 and bus.port_base == 0:
+        used = {s.host for s in services}
+        if len(used) > 1:
+            raise ManifestError(file, "bus.port_base", "a fixed port base (> 0) when services span several hosts")
+    return manifest

@@ -1,0 +1,356 @@
+"""Lockstep execution of the stages of one process.
+
+Iteration k of a stage runs when every input of iteration k − delay is there (k − delay < 0 gives
+None: the feedback has not produced anything yet). Stages of the process run in the graph's order;
+frames from stages in other processes arrive over the bus and are checked for sequence: a lost,
+repeated or reordered frame stops the run with a SequenceError, never a silent skip. A producer
+waits before iteration k until every remote consumer has finished k − window (credits), which bounds
+memory and keeps zero-copy slots from being reused while a reader still holds them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import threading
+import time
+import traceback
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from aosim.errors import AosimError, FrameError, SequenceError, ServiceFailed, StaleSlotError
+from aosim.runtime import frames
+from aosim.runtime.bus import Bus, unpack_msg
+from aosim.runtime.graph import consumers, input_specs_for, run_info
+from aosim.runtime.lane import LaneReader, LaneWriter, segment_name
+from aosim.runtime.placement import channel_for, channels, lane_slots
+from aosim.runtime.seeding import stage_rng
+from aosim.runtime.stage import InputFrame, Output, StageContext
+
+
+class StopRun(Exception):
+    """Raised inside the loop when a stop was requested (not an error)."""
+
+
+@dataclasses.dataclass
+class _Held:
+    frame: InputFrame
+    lane: tuple | None = None  # (reader, slot, seq) for zero-copy frames
+
+
+class ProcessRunner:
+    """Runs ``services`` (names, all in this process) of a manifest in lockstep."""
+
+    def __init__(self, manifest, services: list[str], run_id: str, out_dir: Path, log=print):
+        self.m = manifest
+        self.run_id = run_id
+        self.out_dir = Path(out_dir)
+        self.log = log
+        self.local = [n for n in manifest.order if n in set(services)]
+        self.local_set = set(self.local)
+        self.process = manifest.service(self.local[0]).process if self.local else "-"
+        self.info = run_info(manifest, run_id)
+        self.stop_event = threading.Event()
+        self.fatal: BaseException | None = None
+        self.cond = threading.Condition()
+        self.stages = {}
+        self.step_ms: dict[str, list[float]] = defaultdict(list)
+        self.iterations_done = 0
+        self.rejected_frames = 0
+        self.progress: dict[str, int] = defaultdict(lambda: -1)
+        self.bus: Bus | None = None
+        self._held: dict[tuple[str, str], dict[int, _Held]] = defaultdict(dict)
+        self._next_iter: dict[tuple[str, str], int] = {}
+        self._history: dict[tuple[str, str], dict[int, InputFrame]] = defaultdict(dict)
+        self._pubs = {}
+        self._lanes: dict[tuple[str, str], LaneWriter] = {}
+        self._readers: dict[tuple[str, str], LaneReader] = {}
+        self._progress_pub = None
+        cons = consumers(manifest)
+        self._remote_consumers = {
+            n: sorted({c for port in manifest.service(n).cls.outputs for c, _, _ in cons.get((n, port), [])
+                       if c not in self.local_set}) for n in self.local}
+        # how long a local history entry is needed: the largest delay among local consumers
+        self._keep = defaultdict(int)
+        for (src, port), lst in cons.items():
+            for c, _, d in lst:
+                if c in self.local_set:
+                    self._keep[(src, port)] = max(self._keep[(src, port)], d)
+
+    # ----------------------------------------------------------------- setup
+    def setup(self) -> None:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        for name in self.local:
+            s = self.m.service(name)
+            stage = s.cls(name, s.params, self.info)
+            ctx = StageContext(name=name, run=self.info, rng=stage_rng(self.m.run.seed, name),
+                               input_specs=input_specs_for(self.m, s, self.m.specs), out_dir=self.out_dir,
+                               log=self.log)
+            try:
+                stage.setup(ctx)
+            except AosimError:
+                raise
+            except Exception as exc:
+                raise ServiceFailed(f"service {name} failed in setup: {type(exc).__name__}: {exc}") from exc
+            self.stages[name] = stage
+
+    def attach(self, bus: Bus) -> None:
+        """Declare publishers and subscribers; call before the start barrier."""
+        self.bus = bus
+        slots = lane_slots(self.m)
+        for name in self.local:
+            for port in self.m.service(name).cls.outputs:
+                chans = channels(self.m, name, port)
+                if "shm" in chans or "tcp" in chans:
+                    self._pubs[(name, port, "data")] = bus.publisher("data", name, port)
+                if "lane" in chans:
+                    self._pubs[(name, port, "lane")] = bus.publisher("lane", name, port)
+                    spec = self.m.specs[name][port]
+                    self._lanes[(name, port)] = LaneWriter(segment_name(self.run_id, name, port), spec.nbytes, slots)
+        for name in self.local:
+            for port, edges in self.m.service(name).inputs.items():
+                for e in edges:
+                    src = (e.source, e.port)
+                    if e.source in self.local_set or src in self._next_iter:
+                        continue
+                    self._next_iter[src] = 0
+                    mode = channel_for(self.m, e.source, e.port, self.process)
+                    if mode == "lane":
+                        spec = self.m.specs[e.source][e.port]
+                        self._readers[src] = LaneReader(segment_name(self.run_id, e.source, e.port),
+                                                        spec.nbytes, slots)
+                        bus.subscribe(lambda data, src=src: self._on_frame(src, data, lane=True),
+                                      "lane", e.source, e.port)
+                    else:
+                        bus.subscribe(lambda data, src=src: self._on_frame(src, data, lane=False),
+                                      "data", e.source, e.port)
+        self._progress_pubs = {n: bus.publisher("progress", n) for n in self.local}
+        bus.subscribe(self._on_progress, "progress", "*")
+
+    # ------------------------------------------------------------ bus input
+    def _reject(self, why: str) -> None:
+        self.rejected_frames += 1
+        if self.rejected_frames <= 10 or self.rejected_frames % 1000 == 0:
+            self.log(f"[{self.process}] rejected frame #{self.rejected_frames}: {why}")
+
+    def _on_frame(self, src: tuple[str, str], data: bytes, lane: bool) -> None:
+        try:
+            header, arr = frames.decode_frame(data)
+            spec = self.m.specs[src[0]][src[1]]
+            if (header.run, header.producer, header.port) != (self.run_id, src[0], src[1]):
+                raise FrameError(f"frame of {header.run}/{header.producer}.{header.port} on {src[0]}.{src[1]}")
+            if header.dtype != spec.dtype or tuple(header.shape) != tuple(spec.shape):
+                raise FrameError(f"{src[0]}.{src[1]}: {header.dtype}{list(header.shape)}, "
+                                 f"expected {spec.dtype}{list(spec.shape)}")
+            held_lane = None
+            if lane:
+                if header.lane is None:
+                    raise FrameError(f"{src[0]}.{src[1]}: inline frame on the lane key")
+                reader = self._readers[src]
+                arr = reader.view(header)
+                held_lane = (reader, header.lane["slot"], header.lane["seq"])
+            elif header.lane is not None:
+                raise FrameError(f"{src[0]}.{src[1]}: lane descriptor on the inline key")
+        except FrameError as exc:
+            self._reject(str(exc))
+            return
+        except Exception as exc:  # a frame must never take the service down
+            self._reject(f"{type(exc).__name__}: {exc}")
+            return
+        frame = InputFrame(array=arr, iteration=header.iteration, time_s=header.time_s, units=header.units,
+                           meta={**spec.meta, **header.meta}, producer=src[0], port=src[1])
+        with self.cond:
+            expected = self._next_iter[src]
+            if header.iteration != expected:
+                self._fail(SequenceError(f"{self.process}: frame {header.iteration} of {src[0]}.{src[1]} arrived, "
+                                         f"expected {expected}: a frame was lost, repeated or reordered"))
+                return
+            self._next_iter[src] = expected + 1
+            self._held[src][header.iteration] = _Held(frame, held_lane)
+            self.cond.notify_all()
+
+    def _on_progress(self, data: bytes) -> None:
+        msg = unpack_msg(data)
+        if not msg or not isinstance(msg.get("service"), str) or not isinstance(msg.get("k"), int):
+            return
+        with self.cond:
+            if msg["k"] > self.progress[msg["service"]]:
+                self.progress[msg["service"]] = msg["k"]
+                self.cond.notify_all()
+
+    def _fail(self, exc: BaseException) -> None:
+        with self.cond:
+            if self.fatal is None:
+                self.fatal = exc
+            self.stop_event.set()
+            self.cond.notify_all()
+
+    def request_stop(self) -> None:
+        with self.cond:
+            self.stop_event.set()
+            self.cond.notify_all()
+
+    # ------------------------------------------------------------- the loop
+    def _wait(self, ready, what: str) -> None:
+        with self.cond:
+            while not ready():
+                if self.fatal is not None:
+                    raise self.fatal
+                if self.stop_event.is_set():
+                    raise StopRun()
+                self.cond.wait(0.2)
+
+    def _input(self, e, k: int):
+        j = k - e.delay
+        if j < 0:
+            return None
+        src = (e.source, e.port)
+        if e.source in self.local_set:
+            return self._history[src][j]
+        held = self._held[src]
+        self._wait(lambda: j in held, f"{src} {j}")
+        h = held[j]
+        if h.lane is not None:
+            reader, slot, seq = h.lane
+            reader.check(slot, seq)
+        return h.frame
+
+    def _release(self, k: int) -> None:
+        """Drop frames no local consumer needs after iteration k (checking zero-copy slots)."""
+        for s in self.local:
+            for edges in self.m.service(s).inputs.values():
+                for e in edges:
+                    src = (e.source, e.port)
+                    if e.source in self.local_set:
+                        continue
+                    held = self._held[src]
+                    with self.cond:
+                        old = [j for j in held if j <= k - self._max_delay_of(src)]
+                        for j in old:
+                            h = held.pop(j)
+                            if h.lane is not None:
+                                reader, slot, seq = h.lane
+                                reader.check(slot, seq)
+        for src, hist in self._history.items():
+            for j in [j for j in hist if j < k - self._keep[src]]:
+                del hist[j]
+
+    def _max_delay_of(self, src) -> int:
+        return max(e.delay for s in self.local for edges in self.m.service(s).inputs.values() for e in edges
+                   if (e.source, e.port) == src)
+
+    def _publish(self, name: str, port: str, k: int, arr: np.ndarray, meta: dict) -> None:
+        spec = self.m.specs[name][port]
+        t = k * self.info.dt_s
+        lane = self._lanes.get((name, port))
+        if lane is not None:
+            slot, seq, offset = lane.write(arr)
+            header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta=meta,
+                                        lane={"segment": lane.name, "slot": slot, "seq": seq, "offset": offset,
+                                              "nbytes": arr.nbytes})
+            self.bus.put(self._pubs[(name, port, "lane")], frames.encode_frame(header, None), use_shm=False)
+        pub = self._pubs.get((name, port, "data"))
+        if pub is not None:
+            header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta=meta)
+            chans = channels(self.m, name, port)
+            self.bus.put(pub, frames.encode_frame(header, arr), use_shm="shm" in chans)
+
+    def _step_stage(self, name: str, k: int) -> None:
+        s = self.m.service(name)
+        stage = self.stages[name]
+        remote = self._remote_consumers[name]
+        if remote:
+            window = self.m.bus.window
+            self._wait(lambda: all(self.progress[c] >= k - window for c in remote), "credits")
+        kwargs = {}
+        for port, edges in s.inputs.items():
+            got = [self._input(e, k) for e in edges]
+            kwargs[port] = got if s.cls.inputs[port].many else (got[0] if got else None)
+        t0 = time.perf_counter()
+        try:
+            outs = stage.step(k, **kwargs)
+        except AosimError as exc:
+            raise ServiceFailed(f"service {name} failed at iteration {k}: {exc}") from exc
+        except Exception as exc:
+            raise ServiceFailed(f"service {name} failed at iteration {k}: {type(exc).__name__}: {exc}\n"
+                                + traceback.format_exc(limit=8)) from exc
+        self.step_ms[name].append((time.perf_counter() - t0) * 1e3)
+        outs = outs or {}
+        t = k * self.info.dt_s
+        for port, out in self.m.service(name).cls.outputs.items():
+            if port not in outs:
+                if out.every > 1 and k % out.every:
+                    continue
+                raise ServiceFailed(f"service {name} returned no {port!r} at iteration {k}")
+            value = outs[port]
+            arr, meta = (value.array, value.meta) if isinstance(value, Output) else (value, {})
+            spec = self.m.specs[name][port]
+            arr = np.ascontiguousarray(arr)
+            if arr.dtype != np.dtype(spec.dtype) or arr.shape != tuple(spec.shape):
+                raise ServiceFailed(f"service {name} output {port!r} is {arr.dtype}{list(arr.shape)}, "
+                                    f"declared {spec.dtype}{list(spec.shape)}")
+            if (name, port) in self._keep:
+                # a delayed local consumer reads it after the producer's next step: keep a copy
+                keep = arr.copy() if self._keep[(name, port)] > 0 else arr
+                self._history[(name, port)][k] = InputFrame(keep, k, t, spec.units, {**spec.meta, **meta},
+                                                            name, port)
+            if self.bus is not None and ((name, port, "data") in self._pubs or (name, port) in self._lanes):
+                self._publish(name, port, k, arr, meta)
+        if self.bus is not None:
+            self.bus.publish_msg(self._progress_pubs[name], {"service": name, "k": k, "t": time.time(),
+                                                             "ms": self.step_ms[name][-1]})
+        with self.cond:
+            self.progress[name] = k
+
+    def run(self, iterations: int | None = None, on_iteration=None) -> dict:
+        """Run the loop; returns {service: {"sections": ..., "timing": ...}}. Stops cleanly on request."""
+        n = self.m.run.iterations if iterations is None else iterations
+        every = self.m.run.checkpoint_every
+        status = "completed"
+        try:
+            for k in range(n):
+                if self.stop_event.is_set():
+                    raise StopRun()
+                for name in self.local:
+                    self._step_stage(name, k)
+                self._release(k)
+                self.iterations_done = k + 1
+                if every and (k + 1) % every == 0:
+                    for stage in self.stages.values():
+                        stage.checkpoint()
+                if on_iteration is not None:
+                    on_iteration(k)
+            self._drain(n)
+        except StopRun:
+            status = "stopped"
+        if self.fatal is not None:
+            raise self.fatal
+        return self.finish(status)
+
+    def _drain(self, n: int) -> None:
+        """Wait until remote consumers have used the last frames (so nothing is in flight at exit)."""
+        remote = sorted({c for lst in self._remote_consumers.values() for c in lst})
+        if remote:
+            self._wait(lambda: all(self.progress[c] >= n - 1 for c in remote), "drain")
+
+    def finish(self, status: str) -> dict:
+        results = {}
+        for name, stage in self.stages.items():
+            sections = stage.finish() or {}
+            ms = self.step_ms.get(name, [])
+            results[name] = {"sections": sections, "status": status, "iterations": self.iterations_done,
+                             "timing": {"step_ms_median": statistics.median(ms) if ms else None,
+                                        "step_ms_mean": statistics.fmean(ms) if ms else None}}
+        if self.rejected_frames:
+            for r in results.values():
+                r["rejected_frames"] = self.rejected_frames
+        return results
+
+    def close(self) -> None:
+        for lane in self._lanes.values():
+            lane.close()
+        for reader in self._readers.values():
+            reader.close()
+        self._held.clear()

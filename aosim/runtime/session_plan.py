@@ -1,0 +1,62 @@
+"""Who joins the bus and where: participants (launchers and worker processes) and endpoints.
+
+Every participant listens on its own endpoint and connects to the participants listed before it,
+so the peers form a full mesh with one link per pair and no router.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from aosim.errors import ManifestError
+from aosim.runtime.bus import free_ports
+
+
+@dataclasses.dataclass(frozen=True)
+class Participant:
+    name: str        # "launcher-<host>" or a process group name
+    host: str
+    endpoint: str    # tcp/<address>:<port>
+
+
+def used_hosts(manifest) -> list[str]:
+    used = {s.host for s in manifest.services}
+    return [h for h in manifest.hosts if h in used]
+
+
+def plan(manifest, ports: list[int] | None = None) -> list[Participant]:
+    """Participants in connection order: launchers first, then worker processes."""
+    hosts = used_hosts(manifest)
+    names = [(f"launcher-{h}", h) for h in hosts]
+    names += [(p, manifest.process_host(p)) for p in manifest.processes]
+    if ports is None:
+        if manifest.bus.port_base:
+            ports = [manifest.bus.port_base + i for i in range(len(names))]
+        else:
+            ports = free_ports(len(names), manifest.bus.listen_address)
+    out = []
+    for (name, host), port in zip(names, ports):
+        address = manifest.hosts[host].address if len(hosts) > 1 else manifest.bus.listen_address
+        out.append(Participant(name, host, f"tcp/{address}:{port}"))
+    return out
+
+
+def this_host(manifest, host: str | None) -> str:
+    hosts = used_hosts(manifest)
+    if host is None:
+        if len(hosts) > 1:
+            raise ManifestError(str(manifest.path), "hosts",
+                                f"one host per `aosim up`: services span {hosts}; say which this is with --host")
+        return hosts[0]
+    if host not in hosts:
+        raise ManifestError(str(manifest.path), "hosts", f"--host to be one of {hosts}, got {host!r}")
+    return host
+
+
+def connects(participants: list[Participant], me: str) -> list[str]:
+    idx = [p.name for p in participants].index(me)
+    return [p.endpoint for p in participants[:idx]]
+
+
+def endpoint_of(participants: list[Participant], me: str) -> str:
+    return next(p.endpoint for p in participants if p.name == me)

@@ -1,0 +1,141 @@
+"""The stage contract: typed inputs and outputs, params, ``setup`` and ``step(k, ...)``.
+
+A stage is a class; the runtime instantiates it once per service, calls ``setup(ctx)`` once and
+``step(k, **inputs)`` for every iteration k, then ``finish()``. It never sees the bus: inputs arrive
+as :class:`InputFrame` objects, outputs are returned as arrays (or :class:`Output`), and the runtime
+moves them between processes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from aosim.runtime.params import NoParams
+
+
+@dataclasses.dataclass(frozen=True)
+class In:
+    """An input port.
+
+    ``many``: the input takes a list of sources (e.g. atmosphere layers and DM surfaces) and
+    ``step`` receives a list of frames, one per source in manifest order.
+    ``optional``: the manifest may leave the input unwired; ``step`` then receives None (or []).
+    ``default``: source used when the manifest does not wire the input ("service.port[@delay]").
+    """
+
+    many: bool = False
+    optional: bool = False
+    default: str | tuple[str, ...] | None = None
+    doc: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Out:
+    """An output port. ``every`` > 1 publishes only every n-th iteration (for viewers, not lockstep)."""
+
+    units: str = ""
+    every: int = 1
+    doc: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class PortSpec:
+    """What an output carries, known before the run: shape, dtype, units and static metadata."""
+
+    shape: tuple[int, ...]
+    dtype: str
+    units: str = ""
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
+
+
+@dataclasses.dataclass(frozen=True)
+class InputFrame:
+    """One frame handed to ``step``: the array (read-only, valid during this step only), its
+    iteration, simulation time (s), units and metadata (static spec metadata merged with the
+    frame's own)."""
+
+    array: np.ndarray
+    iteration: int
+    time_s: float
+    units: str
+    meta: dict
+    producer: str
+    port: str
+
+
+@dataclasses.dataclass
+class Output:
+    """A returned output with per-frame metadata (e.g. the sub-pixel offsets of the layers)."""
+
+    array: np.ndarray
+    meta: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunInfo:
+    """Run-wide settings every stage may read: seconds per iteration, iteration count, seed."""
+
+    name: str
+    run_id: str
+    seed: int
+    dt_s: float
+    iterations: int
+
+
+@dataclasses.dataclass
+class StageContext:
+    """What ``setup`` receives.
+
+    ``rng``: this stage's own generator, from SeedSequence(run seed) spawned by service name, so a
+    service's draws do not change when another service changes.
+    ``input_specs``: for each input port, the PortSpec (or list of PortSpecs if ``many``) of its
+    sources, so a stage can allocate everything before the first frame.
+    ``out_dir``: where this stage writes its files (FITS...).
+    """
+
+    name: str
+    run: RunInfo
+    rng: np.random.Generator
+    input_specs: dict[str, Any]
+    out_dir: Path
+    log: Any = None
+
+
+class Stage:
+    """Base class of every stage. Subclasses set ``inputs``, ``outputs``, ``Params``."""
+
+    inputs: ClassVar[dict[str, In]] = {}
+    outputs: ClassVar[dict[str, Out]] = {}
+    Params: ClassVar[type] = NoParams
+
+    def __init__(self, name: str, params: Any, run: RunInfo):
+        self.name = name
+        self.params = params
+        self.run = run
+
+    @classmethod
+    def output_specs(cls, params: Any, run: RunInfo, input_specs: dict[str, Any]) -> dict[str, PortSpec]:
+        """PortSpec of every output, from params and the specs of the inputs (pure, cheap)."""
+        raise NotImplementedError(f"{cls.__name__} must declare output_specs")
+
+    def setup(self, ctx: StageContext) -> None:
+        """Plan FFTs, precompute, allocate once."""
+
+    def step(self, k: int, **inputs) -> dict[str, np.ndarray | Output]:
+        """Iteration k: inputs -> {output port: array or Output}."""
+        raise NotImplementedError
+
+    def checkpoint(self) -> None:
+        """Write what has been accumulated so far (valid files even if the run is interrupted)."""
+
+    def finish(self) -> dict:
+        """Write the final files; return summary sections to merge into summary.json."""
+        return {}

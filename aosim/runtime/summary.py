@@ -1,0 +1,67 @@
+"""summary.json: the figures of a run, merged from every service's finish()."""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+import aosim
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+def build_summary(manifest, run_id: str, results: dict, iteration_ms: list[float], status: str,
+                  placement: str, wall_s: float, error: str | None = None) -> dict:
+    """Merge per-service results ({service: {"sections", "timing", ...}}) into one summary."""
+    summary: dict = {
+        "run": {"name": manifest.run.name, "run_id": run_id, "manifest": str(manifest.path),
+                "seed": manifest.run.seed, "dt_s": manifest.run.dt_s,
+                "iterations_requested": manifest.run.iterations,
+                "iterations_done": min([r.get("iterations", 0) for r in results.values()] or [0]),
+                "status": status, "placement": placement, "wall_s": wall_s, "aosim_version": aosim.__version__},
+        "timing": {"iteration_ms_median": statistics.median(iteration_ms) if iteration_ms else None,
+                   "iteration_ms_mean": statistics.fmean(iteration_ms) if iteration_ms else None,
+                   "stages": {}},
+        "services": {},
+    }
+    if error:
+        summary["run"]["error"] = error
+    for name in manifest.order:
+        r = results.get(name)
+        if r is None:
+            summary["services"][name] = {"status": "missing"}
+            continue
+        summary["timing"]["stages"][name] = r["timing"]
+        summary["services"][name] = {k: v for k, v in r.items() if k not in ("sections", "timing")}
+        for section, content in (r.get("sections") or {}).items():
+            if isinstance(content, dict):
+                summary.setdefault(section, {}).update(content)
+            else:
+                summary[section] = content
+    return _plain(summary)
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write via a temporary file and rename, so an interrupted write never leaves a torn file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=False)
+        f.write("\n")
+    os.replace(tmp, path)

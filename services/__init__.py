@@ -1,0 +1,1 @@
+"""aosim service packages: one package per optical-path stage."""

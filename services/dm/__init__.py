@@ -1,0 +1,1 @@
+"""services/dm: arrives with a later issue (see the README's roadmap); nothing here yet."""

@@ -1,0 +1,157 @@
+"""Science-camera imaging: monochromatic Fraunhofer PSF of a pupil with an OPD map.
+
+The PSF is |FFT(P · e^{i 2π OPD/λ})|², zero-padded to N × N, sampled at
+``pixel_scale_rad = λ / (N · dx)`` (dx the pupil pixel scale), normalised to unit sum and
+centred with the zero spatial frequency at pixel (N//2, N//2) (row = y, column = x).
+
+Sign convention: an OPD gradient dOPD/dx = α (m/m) moves the PSF by +α radians along +x
+(increasing column index); same for y and rows.
+
+Hot path (``psf``/``accumulate``): phase = k·OPD + centring ramp (float32), cos and sin into
+preallocated buffers, written straight into the real/imaginary parts of the FFT input's
+pupil corner (the rest of the padded input stays zero, and the FFT skips its zero rows), one
+deterministic FFTW transform (:class:`aosim.optics.fft.FFT2`), |·|² into the destination. The centring is a phase ramp exp(2πi (N//2)(x + y)/N) folded into the phase,
+which shifts the zero frequency to N//2 without an fftshift copy. Normalisation uses
+Parseval (Σ|FFT|² = N² Σ|P|², whatever the phase), so no per-call reduction is needed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from aosim.optics.fft import FFT2
+
+RAD_TO_ARCSEC = 180.0 / np.pi * 3600.0
+
+
+class PSFImager:
+    """Monochromatic PSF generator with a fixed pupil, wavelength and sampling.
+
+    Parameters
+    ----------
+    pupil : (n, n) pupil transmission (float32 amplitude, usually binary 0/1).
+    pupil_pixel_scale_m : pupil pixel scale dx (m/pixel).
+    wavelength_m : wavelength λ (m).
+    samples_per_lambda_over_d : requested PSF pixels per λ/D with D = n·dx (2 = Nyquist).
+    fft_size : FFT size N (pixels); default ``round(samples_per_lambda_over_d · n)``; must be ≥ n.
+    threads : FFTW threads (1 by default; the result is deterministic either way).
+
+    Attributes
+    ----------
+    n, fft_size : pupil and PSF sizes (pixels).
+    pixel_scale_rad : actual PSF pixel scale λ/(N·dx) (radians), after rounding N.
+    pixel_scale_arcsec : the same in arcseconds.
+    samples_per_lambda_over_d : actual N/n.
+    diffraction_psf : float32 (N, N) PSF for zero OPD, same sampling and normalisation.
+    """
+
+    def __init__(
+        self,
+        pupil: np.ndarray,
+        pupil_pixel_scale_m: float,
+        wavelength_m: float,
+        samples_per_lambda_over_d: float = 2.0,
+        fft_size: int | None = None,
+        threads: int = 1,
+    ):
+        pupil = np.ascontiguousarray(pupil, dtype=np.float32)
+        if pupil.ndim != 2 or pupil.shape[0] != pupil.shape[1]:
+            raise ValueError(f"pupil must be square (n, n), got {pupil.shape}")
+        if not (pupil_pixel_scale_m > 0 and wavelength_m > 0):
+            raise ValueError("pupil_pixel_scale_m and wavelength_m must be > 0")
+        n = pupil.shape[0]
+        if fft_size is None:
+            if not samples_per_lambda_over_d > 0:
+                raise ValueError("samples_per_lambda_over_d must be > 0")
+            fft_size = int(round(samples_per_lambda_over_d * n))
+        fft_size = int(fft_size)
+        if fft_size < n:
+            raise ValueError(f"fft_size ({fft_size}) must be ≥ the pupil size ({n})")
+        energy = float(np.sum(pupil.astype(np.float64) ** 2))
+        if energy <= 0:
+            raise ValueError("pupil has no transmitting pixel")
+        self.n = n
+        self.fft_size = N = fft_size
+        self.wavelength_m = float(wavelength_m)
+        self.pupil_pixel_scale_m = float(pupil_pixel_scale_m)
+        self.samples_per_lambda_over_d = N / n
+        self.pixel_scale_rad = self.wavelength_m / (N * self.pupil_pixel_scale_m)
+        self.pixel_scale_arcsec = self.pixel_scale_rad * RAD_TO_ARCSEC
+        self.pupil = pupil
+        self._pupil_t = np.ascontiguousarray(pupil.T)
+
+        # The input holds the field transposed (row = x) and the plan returns the transposed
+        # DFT, so the output is in the normal orientation (row = y) with no extra copy.
+        self._plan = FFT2((N, N), "forward", nonzero_rows=n, transposed_output=True, threads=threads)
+        self._sub = self._plan.input_array[:n, :n]  # pupil corner of the zero-padded input
+        self._sub_re = self._sub.real
+        self._sub_im = self._sub.imag
+        self._k = np.float32(2.0 * np.pi / self.wavelength_m)
+        k0 = N // 2
+        idx = np.arange(n, dtype=np.int64)
+        # centring ramp 2π k0 (x + y)/N, reduced exactly modulo 2π in integers first
+        ramp_int = (k0 * (idx[None, :] + idx[:, None])) % N
+        self._ramp = (2.0 * np.pi * ramp_int / N).astype(np.float32)
+        self._phase = np.empty((n, n), dtype=np.float32)
+        self._trig = np.empty((n, n), dtype=np.float32)
+        self._tmp = np.empty((N, N), dtype=np.float32)
+        self._tmp2 = np.empty((N, N), dtype=np.float32)
+        self._norm = np.float32(1.0 / (float(N) * float(N) * energy))
+        self.diffraction_psf = self.psf(np.zeros((n, n), dtype=np.float32))
+        self.diffraction_peak = float(self.diffraction_psf.max())
+
+    # -- hot path ---------------------------------------------------------------------------
+    def _field_spectrum(self, opd_m: np.ndarray) -> np.ndarray:
+        """FFT of the centred pupil field for ``opd_m`` (n, n) metres; returns the plan output."""
+        if opd_m.shape != (self.n, self.n):
+            raise ValueError(f"opd_m must be ({self.n}, {self.n}), got {opd_m.shape}")
+        ph = self._phase
+        np.multiply(opd_m.T, self._k, out=ph, casting="unsafe")
+        ph += self._ramp
+        np.cos(ph, out=self._trig)
+        np.multiply(self._trig, self._pupil_t, out=self._sub_re)
+        np.sin(ph, out=self._trig)
+        np.multiply(self._trig, self._pupil_t, out=self._sub_im)
+        return self._plan()
+
+    def psf(self, opd_m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """PSF for the pupil OPD ``opd_m`` (float32 (n, n), metres): float32 (N, N), sum 1.
+
+        Writes into ``out`` (float32 C-contiguous (N, N)) if given, else into a new array.
+        """
+        self._field_spectrum(opd_m)
+        if out is None:
+            out = np.empty((self.fft_size, self.fft_size), dtype=np.float32)
+        self._intensity_into(out)
+        out *= self._norm
+        return out
+
+    def _intensity_into(self, dst: np.ndarray) -> np.ndarray:
+        """dst = |plan output|² (unnormalised), using the second scratch buffer."""
+        spec = self._plan.output_array
+        np.square(spec.real, out=dst)
+        np.square(spec.imag, out=self._tmp2)
+        dst += self._tmp2
+        return dst
+
+    def accumulate(self, opd_m: np.ndarray, acc: np.ndarray, weight: float = 1.0) -> np.ndarray:
+        """``acc += weight · psf(opd_m)`` in place (acc float32 or float64 (N, N)); returns acc.
+
+        For long exposures: the mean PSF of K frames is the accumulation with weight 1/K.
+        Allocates nothing.
+        """
+        self._field_spectrum(opd_m)
+        tmp = self._intensity_into(self._tmp)
+        tmp *= np.float32(float(weight) * float(self._norm))
+        acc += tmp
+        return acc
+
+    def strehl(self, opd_m: np.ndarray) -> float:
+        """Peak Strehl ratio for ``opd_m``: max(PSF)/max(diffraction PSF), same sampling."""
+        self._field_spectrum(opd_m)
+        tmp = self._intensity_into(self._tmp)
+        return float(tmp.max()) * float(self._norm) / self.diffraction_peak
+
+    def field_of_view_rad(self) -> float:
+        """Full field of view of the PSF array, N · pixel_scale_rad = λ/dx (radians)."""
+        return self.fft_size * self.pixel_scale_rad

@@ -1,0 +1,285 @@
+"""Science-camera image metrics: Strehl, residual phase variance, FWHM, encircled energy.
+
+Conventions: PSF arrays are (Ny, Nx), row = y, column = x, point-sampled (not pixel-integrated)
+and Nyquist-sampled or finer, as :class:`services.science.imaging.PSFImager` makes them. Pixel
+coordinates: pixel (i, j) is at x = j, y = i. ``pixel_scale`` is any angular unit per pixel
+(rad, arcsec, λ/D); lengths returned are in that unit.
+
+Sub-pixel accuracy comes from band-limited (Fourier) interpolation: a PSF of a pupil of n
+pixels, sampled on an N ≥ 2n − 1 grid by an FFT, is exactly the trigonometric polynomial
+
+    I(x, y) = Re (1/(Nx Ny)) Σ_k OTF[k] e^{2πi (fx x + fy y)},  OTF = DFT(psf), f = k/N (cyc/px),
+
+so evaluating that sum off the grid (a matrix Fourier transform, MFT) reproduces the continuous
+PSF with no interpolation error. For a real detector image (not band-limited) it is the usual
+sinc interpolation.
+
+Definitions
+-----------
+* FWHM (``fwhm``): the continuous peak (x0, y0, I0) is found on the interpolant; along 360
+  azimuths the first radius r(φ) where I drops to I0/2 is found (MFT-zoomed grid at 1/8 pixel,
+  cubic spline, then root bracketing at 1/32 of a zoom step). Default ``method="area"``:
+  FWHM = 2 √⟨r²⟩_φ, the diameter of the circle with the same area as the (star-shaped,
+  connected) half-maximum region around the peak; ``method="mean"``: FWHM = 2 ⟨r⟩_φ.
+  Both equal the 1-D FWHM for a circularly symmetric PSF.
+* Encircled energy (``encircled_energy``/``encircled_energy_radius``): exact for the
+  band-limited continuous PSF over a disc of radius R (pixels) about the centre c,
+  EE(R) = [Σ_k OTF[k] e^{2πi f·c} R J1(2π|f|R)/|f|] / (Nx Ny Σ psf), the f = 0 term being
+  πR² OTF[0] (∫_disc e^{2πi f·u} d²u = R J1(2π|f|R)/|f|), i.e. the fraction of the total
+  energy of the (periodic) PSF inside the disc, for R ≤ min(Nx, Ny)/2. Centre: the intensity
+  centroid by default, or the continuous peak, or a given (x, y).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.ndimage
+import scipy.optimize
+import scipy.special
+
+__all__ = [
+    "BandLimitedPSF",
+    "centroid",
+    "encircled_energy",
+    "encircled_energy_radius",
+    "fwhm",
+    "peak_position",
+    "radial_profile",
+    "residual_phase_variance",
+    "strehl_from_peak",
+]
+
+
+def strehl_from_peak(psf: np.ndarray, diffraction_psf: np.ndarray) -> float:
+    """Strehl ratio max(psf)/max(diffraction_psf) (dimensionless).
+
+    Both (N, N), same sampling and same normalisation (e.g. unit sum, as PSFImager makes them).
+    """
+    if psf.shape != diffraction_psf.shape:
+        raise ValueError(f"shapes differ: {psf.shape} vs {diffraction_psf.shape}")
+    return float(np.max(psf)) / float(np.max(diffraction_psf))
+
+
+def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: float) -> float:
+    """Piston-removed phase variance over the pupil, rad² at ``wavelength_m`` (m).
+
+    ``opd_m``: (n, n) OPD in metres; ``pupil``: (n, n) transmission used as weight (usually 0/1).
+    σ² = Σ w (φ − φ̄)² / Σ w with φ = 2π OPD/λ and φ̄ the weighted mean (float64 sums).
+    """
+    w = np.asarray(pupil, dtype=np.float64)
+    phi = np.asarray(opd_m, dtype=np.float64) * (2.0 * np.pi / wavelength_m)
+    sw = w.sum()
+    mean = (w * phi).sum() / sw
+    return float((w * (phi - mean) ** 2).sum() / sw)
+
+
+def centroid(psf: np.ndarray) -> tuple[float, float]:
+    """Intensity centroid (x, y) in pixels (x = column, y = row), float64 sums."""
+    p = np.asarray(psf, dtype=np.float64)
+    s = p.sum()
+    y = np.arange(p.shape[0], dtype=np.float64)
+    x = np.arange(p.shape[1], dtype=np.float64)
+    return float((p.sum(axis=0) * x).sum() / s), float((p.sum(axis=1) * y).sum() / s)
+
+
+class BandLimitedPSF:
+    """Band-limited (trigonometric) interpolant of a sampled PSF (Ny, Nx); see module docstring.
+
+    ``grid(xs, ys)`` → (len(ys), len(xs)) values at pixel coordinates (an MFT: two small
+    matrix products); ``at(x, y)`` → one value; ``total`` = Σ psf.
+    """
+
+    def __init__(self, psf: np.ndarray):
+        p = np.asarray(psf, dtype=np.float64)
+        if p.ndim != 2:
+            raise ValueError(f"psf must be 2-D, got shape {p.shape}")
+        self.shape = p.shape
+        self.otf = np.fft.fft2(p)
+        self.fy = np.fft.fftfreq(p.shape[0])  # cycles per pixel
+        self.fx = np.fft.fftfreq(p.shape[1])
+        self.total = float(p.sum())
+        self._norm = 1.0 / (p.shape[0] * p.shape[1])
+
+    def grid(self, xs, ys) -> np.ndarray:
+        xs = np.asarray(xs, dtype=np.float64)
+        ys = np.asarray(ys, dtype=np.float64)
+        ey = np.exp(2j * np.pi * ys[:, None] * self.fy[None, :])
+        ex = np.exp(2j * np.pi * self.fx[:, None] * xs[None, :])
+        return ((ey @ self.otf) @ ex).real * self._norm
+
+    def at(self, x: float, y: float) -> float:
+        return float(self.grid(np.array([x]), np.array([y]))[0, 0])
+
+
+def peak_position(psf: np.ndarray, interp: BandLimitedPSF | None = None) -> tuple[float, float, float]:
+    """Continuous peak of the band-limited PSF: (x, y, value), pixels and PSF units."""
+    interp = interp or BandLimitedPSF(psf)
+    iy, ix = np.unravel_index(int(np.argmax(psf)), psf.shape)
+    xs = ix + np.linspace(-1.0, 1.0, 41)
+    ys = iy + np.linspace(-1.0, 1.0, 41)
+    g = interp.grid(xs, ys)
+    jy, jx = np.unravel_index(int(np.argmax(g)), g.shape)
+    res = scipy.optimize.minimize(
+        lambda v: -interp.at(v[0], v[1]),
+        x0=np.array([xs[jx], ys[jy]]),
+        method="Nelder-Mead",
+        options=dict(xatol=1e-6, fatol=1e-14 * max(abs(g.max()), 1e-300), maxiter=400),
+    )
+    x0, y0 = float(res.x[0]), float(res.x[1])
+    return x0, y0, -float(res.fun)
+
+
+def _zoom(interp, x0, y0, half_width, step):
+    m = int(np.ceil(half_width / step))
+    offs = np.arange(-m, m + 1) * step
+    g = interp.grid(x0 + offs, y0 + offs)
+    return scipy.ndimage.spline_filter(g, order=3, mode="mirror"), m
+
+
+def _ray_values(coeffs, m, step, radii, phis):
+    """Cubic-spline values on rays from the zoom centre: (len(phis), len(radii))."""
+    xx = m + (radii[None, :] * np.cos(phis)[:, None]) / step
+    yy = m + (radii[None, :] * np.sin(phis)[:, None]) / step
+    v = scipy.ndimage.map_coordinates(
+        coeffs, [yy.ravel(), xx.ravel()], order=3, mode="mirror", prefilter=False
+    )
+    return v.reshape(xx.shape)
+
+
+def half_max_radii(psf: np.ndarray, n_azimuths: int = 360, zoom_step_px: float = 0.125):
+    """Half-maximum crossing radii r(φ) (pixels) of the PSF core, (n_azimuths,) float64.
+
+    r(φ) is the first radius, going out from the continuous peak, where the band-limited PSF
+    falls to half its peak value. Returns (radii, (x0, y0, peak)).
+    """
+    interp = BandLimitedPSF(psf)
+    x0, y0, pk = peak_position(psf, interp)
+    half = 0.5 * pk
+    r_est = max(1.0, np.sqrt(np.count_nonzero(psf >= half) / np.pi))
+    half_width = 1.6 * r_est + 2.0
+    step = max(zoom_step_px, 2 * half_width / 800.0)
+    coeffs, m = _zoom(interp, x0, y0, half_width, step)
+    phis = np.arange(n_azimuths) * (2 * np.pi / n_azimuths)
+    dr = step / 32.0
+    radii = np.arange(0.0, m * step, dr)
+    v = _ray_values(coeffs, m, step, radii, phis)
+    below = v < half
+    if not np.all(below.any(axis=1)):
+        raise ValueError("half maximum not reached inside the zoom window")
+    j = np.argmax(below, axis=1)  # first sample below half max, ≥ 1
+    rows = np.arange(n_azimuths)
+    v1, v0 = v[rows, j], v[rows, j - 1]
+    r = radii[j - 1] + dr * (v0 - half) / (v0 - v1)
+    return r, (x0, y0, pk)
+
+
+def fwhm(psf: np.ndarray, pixel_scale: float = 1.0, method: str = "area") -> float:
+    """Full width at half maximum of a 2-D PSF, in the unit of ``pixel_scale``.
+
+    ``method="area"`` (default): diameter of the circle with the area of the half-maximum
+    region, 2 √⟨r(φ)²⟩; ``"mean"``: 2 ⟨r(φ)⟩, r(φ) from :func:`half_max_radii`.
+    Accuracy on a Nyquist-sampled Airy pattern: better than 1e-4 relative.
+    """
+    r, _ = half_max_radii(psf)
+    if method == "area":
+        d = 2.0 * np.sqrt(np.mean(r**2))
+    elif method == "mean":
+        d = 2.0 * np.mean(r)
+    else:
+        raise ValueError(f"method must be 'area' or 'mean', got {method!r}")
+    return float(d * pixel_scale)
+
+
+def _centre(psf, centre, interp):
+    if isinstance(centre, str):
+        if centre == "centroid":
+            return centroid(psf)
+        if centre == "peak":
+            x0, y0, _ = peak_position(psf, interp)
+            return x0, y0
+        raise ValueError(f"centre must be 'centroid', 'peak' or (x, y), got {centre!r}")
+    x0, y0 = centre
+    return float(x0), float(y0)
+
+
+def radial_profile(
+    psf: np.ndarray,
+    pixel_scale: float = 1.0,
+    r_max: float | None = None,
+    step: float | None = None,
+    centre="peak",
+    n_azimuths: int = 360,
+):
+    """Azimuthally averaged band-limited profile: (r, profile), r in ``pixel_scale`` units.
+
+    ``r_max`` and ``step`` in ``pixel_scale`` units (defaults: 8 pixels, 1/64 pixel); the
+    profile is in PSF units (same normalisation as ``psf``). Centre as in
+    :func:`encircled_energy` (default the continuous peak).
+    """
+    interp = BandLimitedPSF(psf)
+    x0, y0 = _centre(psf, centre, interp)
+    r_max_px = 8.0 if r_max is None else r_max / pixel_scale
+    dr_px = 1.0 / 64 if step is None else step / pixel_scale
+    zstep = 0.125
+    coeffs, m = _zoom(interp, x0, y0, r_max_px + 1.0, zstep)
+    radii = np.arange(0.0, r_max_px + 0.5 * dr_px, dr_px)
+    phis = np.arange(n_azimuths) * (2 * np.pi / n_azimuths)
+    prof = _ray_values(coeffs, m, zstep, radii, phis).mean(axis=0)
+    return radii * pixel_scale, prof
+
+
+class _EE:
+    def __init__(self, psf, centre):
+        interp = BandLimitedPSF(psf)
+        x0, y0 = _centre(psf, centre, interp)
+        self.centre = (x0, y0)
+        fy, fx = np.meshgrid(interp.fy, interp.fx, indexing="ij")
+        self.f = np.hypot(fx, fy)
+        self.coef = (interp.otf * np.exp(2j * np.pi * (fx * x0 + fy * y0))).real * interp._norm
+        self.f[0, 0] = 1.0  # placeholder; the f = 0 term is πR² exactly
+        self.total = interp.otf[0, 0].real
+        self.r_lim = 0.5 * min(psf.shape)
+
+    def __call__(self, r):
+        if r <= 0:
+            return 0.0
+        k = r * scipy.special.j1(2 * np.pi * self.f * r) / self.f
+        k[0, 0] = np.pi * r * r
+        return float((self.coef * k).sum() / self.total)
+
+
+def encircled_energy(psf: np.ndarray, radii, pixel_scale: float = 1.0, centre="centroid") -> np.ndarray:
+    """Fraction of Σ psf inside discs of ``radii`` (``pixel_scale`` units), float64 like radii.
+
+    Exact for the band-limited continuous PSF (see module docstring). ``centre``: "centroid"
+    (default, intensity centroid), "peak" (continuous peak) or (x, y) pixels. Radii up to
+    min(N)/2 pixels.
+    """
+    ee = _EE(psf, centre)
+    r = np.atleast_1d(np.asarray(radii, dtype=np.float64)) / pixel_scale
+    if np.any(r > ee.r_lim):
+        raise ValueError(f"radius beyond half the array ({ee.r_lim} pixels)")
+    out = np.array([ee(v) for v in r.ravel()]).reshape(r.shape)
+    return out if np.ndim(radii) else out[0]
+
+
+def encircled_energy_radius(psf: np.ndarray, pixel_scale: float = 1.0, fraction: float = 0.5,
+                            centre="centroid") -> float:
+    """Radius (``pixel_scale`` units) of the disc holding ``fraction`` of Σ psf (0 < f < 1).
+
+    EE(R) as in :func:`encircled_energy` (exact band-limited), solved by Brent's method to
+    1e-6 pixel. Raises ValueError if the fraction is not reached within min(N)/2 pixels.
+    """
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"fraction must be in (0, 1), got {fraction}")
+    ee = _EE(psf, centre)
+    # bracket on a coarse geometric grid, then Brent (EE is monotonic for a PSF that is
+    # |field|², whose band-limited interpolant is non-negative everywhere)
+    grid = np.geomspace(0.05, ee.r_lim, 24)
+    vals = [ee(r) for r in grid]
+    idx = next((i for i, v in enumerate(vals) if v >= fraction), None)
+    if idx is None:
+        raise ValueError(f"encircled energy {fraction} not reached within {ee.r_lim} pixels")
+    lo = 0.0 if idx == 0 else grid[idx - 1]
+    r = scipy.optimize.brentq(lambda v: ee(v) - fraction, lo, grid[idx], xtol=1e-6)
+    return float(r * pixel_scale)

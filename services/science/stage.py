@@ -1,0 +1,191 @@
+"""Science camera service: PSFs of one or more targets through every layer (atmosphere, DMs).
+
+For each target at field position θ: path OPD = Σ layers (shift h·θ, bilinear sub-pixel), pupil,
+PSF by zero-padded FFT (Nyquist at the target wavelength by default); long exposure accumulated from
+iteration ``exposure_start`` on. ``finish`` writes ``science_<target>.fits`` and returns the
+``science`` section of summary.json (Strehl from the PSF peak and from the residual phase variance,
+FWHM, EE50/EE80 radii, residual rms).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from aosim.errors import ParamError
+from aosim.optics.propagation import path_opd
+from aosim.optics.pupil import make_pupil
+from aosim.runtime.params import param
+from aosim.runtime.stage import In, Out, PortSpec, Stage
+from services.science import metrics
+from services.science.fits_output import write_psf_fits
+from services.science.imaging import PSFImager
+
+ARCSEC = math.pi / 180 / 3600
+
+
+@dataclasses.dataclass
+class TargetParams:
+    name: str = param(doc="target name (FITS file science_<name>.fits)")
+    wavelength_m: float = param(units="m", gt=0.0)
+    position_arcsec: list[float] = param(default_factory=lambda: [0.0, 0.0], units="arcsec",
+                                         min_len=2, max_len=2, doc="[x, y] field position")
+
+
+@dataclasses.dataclass
+class ScienceParams:
+    telescope_diameter_m: float = param(units="m", gt=0.0)
+    pupil_pixels: int = param(units="px", gt=1)
+    obstruction_ratio: float = param(0.0, units="", ge=0.0, lt=1.0, doc="central obstruction diameter / D")
+    n_spiders: int = param(0, units="", ge=0, le=16)
+    spider_width_m: float = param(0.0, units="m", ge=0.0)
+    spider_angle_deg: float = param(0.0, units="deg")
+    targets: list[TargetParams] = param(default_factory=list, min_len=1, max_len=256)
+    samples_per_lambda_over_d: float = param(2.0, units="px per λ/D", gt=0.5, doc="2 = Nyquist")
+    fft_size: int = param(0, units="px", ge=0, doc="0: samples_per_lambda_over_d × pupil_pixels")
+    exposure_start: int = param(0, units="iterations", ge=0, doc="iterations left out of the long exposure")
+
+    def validate(self):
+        names = [t.name for t in self.targets]
+        if len(set(names)) != len(names):
+            raise ParamError(f"targets: names must be unique, got {names}")
+        for t in self.targets:
+            if not t.name.replace("_", "").replace("-", "").isalnum():
+                raise ParamError(f"targets: name {t.name!r} must be letters, digits, '-' or '_'")
+
+    def fft_pixels(self) -> int:
+        return self.fft_size or int(round(self.samples_per_lambda_over_d * self.pupil_pixels))
+
+
+class ScienceCamera(Stage):
+    """Imaging of point sources through all layers; long-exposure PSF metrics per target."""
+
+    inputs = {"layers": In(many=True, default=("atmos.layers",),
+                           doc="layer stacks (atmosphere, DM surfaces), summed along each line of sight")}
+    outputs = {"psf": Out(units="", doc="(T, N, N) instantaneous PSFs, each of sum 1"),
+               "strehl": Out(units="", doc="(T,) instantaneous Strehl (PSF peak)")}
+    Params = ScienceParams
+
+    @classmethod
+    def output_specs(cls, params, run, input_specs):
+        pixel = params.telescope_diameter_m / params.pupil_pixels
+        for spec in input_specs.get("layers") or []:
+            if spec is None:
+                continue
+            got = spec.meta.get("pixel_scale_m")
+            if got is not None and abs(got - pixel) > 1e-9 * pixel:
+                raise ParamError(f"layers are sampled at {got:.6g} m, the pupil at {pixel:.6g} m "
+                                 "(telescope_diameter_m / pupil_pixels must match the atmosphere)")
+            M = spec.shape[-1]
+            for t in params.targets:
+                for h in spec.meta.get("heights_m", []):
+                    shift = max(abs(v) for v in t.position_arcsec) * ARCSEC * h / pixel
+                    if (params.pupil_pixels - 1) / 2 + shift + 2 > (M - 1) / 2:
+                        raise ParamError(f"target {t.name} at {t.position_arcsec}\" leaves the {M}-px layer window "
+                                         f"at {h:g} m: raise the atmosphere's field_radius_arcsec")
+        N = params.fft_pixels()
+        if N < params.pupil_pixels:
+            raise ParamError(f"fft_size {N} is smaller than the pupil ({params.pupil_pixels} px)")
+        T = len(params.targets)
+        return {"psf": PortSpec((T, N, N), "float32", ""), "strehl": PortSpec((T,), "float32", "")}
+
+    def setup(self, ctx):
+        p = self.params
+        self.out_dir = Path(ctx.out_dir)
+        self.pixel_m = p.telescope_diameter_m / p.pupil_pixels
+        self.pupil = make_pupil(p.pupil_pixels, p.telescope_diameter_m, p.obstruction_ratio, p.n_spiders,
+                                p.spider_width_m, p.spider_angle_deg)
+        N = p.fft_pixels()
+        self.imagers = [PSFImager(self.pupil, self.pixel_m, t.wavelength_m, fft_size=N) for t in p.targets]
+        self.directions = [np.array(t.position_arcsec, dtype=float) * ARCSEC for t in p.targets]
+        T = len(p.targets)
+        self.opd = np.zeros((p.pupil_pixels, p.pupil_pixels), dtype=np.float32)
+        self.layer_opd = np.zeros_like(self.opd)
+        self.psf = np.zeros((T, N, N), dtype=np.float32)
+        self.strehl = np.zeros(T, dtype=np.float32)
+        self.long_exposure = np.zeros((T, N, N), dtype=np.float64)
+        self.variance_sum = np.zeros(T)          # Σ residual phase variance (rad²) over the exposure
+        self.opd_variance_sum = np.zeros(T)      # Σ residual OPD variance (m²)
+        self.frames = 0
+        self.iterations = 0
+
+    def _path(self, i: int, layers) -> np.ndarray:
+        self.opd[...] = 0.0
+        for frame in layers:
+            if frame is None:
+                continue  # a delayed DM surface before its first frame
+            meta = frame.meta
+            path_opd(frame.array, meta["heights_m"], meta.get("offsets_px") or [[0.0, 0.0]] * len(meta["heights_m"]),
+                     self.pixel_m, self.directions[i], self.params.pupil_pixels, out=self.layer_opd)
+            self.opd += self.layer_opd
+        return self.opd
+
+    def step(self, k, layers):
+        in_exposure = k >= self.params.exposure_start
+        for i, imager in enumerate(self.imagers):
+            opd = self._path(i, layers)
+            imager.psf(opd, out=self.psf[i])
+            self.strehl[i] = self.psf[i].max() / imager.diffraction_peak
+            if in_exposure:
+                self.long_exposure[i] += self.psf[i]
+                var_rad = metrics.residual_phase_variance(opd, self.pupil, imager.wavelength_m)
+                self.variance_sum[i] += var_rad
+                self.opd_variance_sum[i] += var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
+        if in_exposure:
+            self.frames += 1
+        self.iterations = k + 1
+        return {"psf": self.psf, "strehl": self.strehl}
+
+    def _results(self) -> dict:
+        out = {}
+        for i, (t, imager) in enumerate(zip(self.params.targets, self.imagers)):
+            le = self.long_exposure[i] / max(self.frames, 1)
+            scale = imager.pixel_scale_arcsec
+            if self.frames:
+                mean_var = self.variance_sum[i] / self.frames
+                res = {"strehl": metrics.strehl_from_peak(le, imager.diffraction_psf),
+                       "strehl_phase": float(np.exp(-mean_var)),
+                       "fwhm_arcsec": metrics.fwhm(le, scale),
+                       "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5),
+                       "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8),
+                       "residual_rms_nm": float(np.sqrt(self.opd_variance_sum[i] / self.frames) * 1e9)}
+            else:
+                res = {k: None for k in ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec",
+                                         "residual_rms_nm")}
+            out[t.name] = {"position_arcsec": [float(v) for v in t.position_arcsec],
+                           "wavelength_m": float(t.wavelength_m), **res,
+                           "pixel_scale_arcsec": float(scale), "exposure_frames": int(self.frames),
+                           "fits": f"science_{t.name}.fits"}
+        return out
+
+    def _write(self, results: dict) -> None:
+        for i, t in enumerate(self.params.targets):
+            r = results[t.name]
+            le = (self.long_exposure[i] / max(self.frames, 1)).astype(np.float32)
+            cards = {"WAVELEN": (t.wavelength_m, "wavelength [m]"),
+                     "PIXSCALE": (r["pixel_scale_arcsec"], "arcsec per pixel"),
+                     "TARGET": (t.name, "science target"),
+                     "POSX": (float(t.position_arcsec[0]), "field position x [arcsec]"),
+                     "POSY": (float(t.position_arcsec[1]), "field position y [arcsec]"),
+                     "STREHL": (r["strehl"] if r["strehl"] is not None else -1.0, "long-exposure Strehl (PSF peak)"),
+                     "STREHLPH": (r["strehl_phase"] if r["strehl_phase"] is not None else -1.0,
+                                  "exp(-mean residual phase variance)"),
+                     "FWHM": (r["fwhm_arcsec"] if r["fwhm_arcsec"] is not None else -1.0, "FWHM [arcsec]"),
+                     "NITER": (int(self.iterations), "iterations run"),
+                     "NEXP": (int(self.frames), "frames in the long exposure"),
+                     "EXPSTART": (int(self.params.exposure_start), "first iteration in the exposure"),
+                     "TELDIAM": (self.params.telescope_diameter_m, "telescope diameter [m]"),
+                     "BUNIT": ("", "PSF normalised to sum 1")}
+            write_psf_fits(self.out_dir / f"science_{t.name}.fits", le, self.imagers[i].diffraction_psf,
+                           self.psf[i], cards)
+
+    def checkpoint(self):
+        self._write(self._results())
+
+    def finish(self):
+        results = self._results()
+        self._write(results)
+        return {"science": results}

@@ -1,0 +1,1 @@
+"""services/wfs: arrives with a later issue (see the README's roadmap); nothing here yet."""

@@ -1,0 +1,119 @@
+"""Small stages for testing the runtime without physics (importable by worker processes)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import zlib
+
+import numpy as np
+
+from aosim.runtime.params import param
+from aosim.runtime.stage import In, Out, Output, PortSpec, Stage
+
+
+@dataclasses.dataclass
+class SourceParams:
+    size: int = param(4, gt=0, doc="elements per frame")
+    sleep_s: float = param(0.0, ge=0.0)
+    fail_at: int = param(-1, doc="raise at this iteration (-1: never)")
+
+
+class Source(Stage):
+    """Frame k = k + a seeded random vector (float32, ``size`` elements)."""
+
+    outputs = {"out": Out(units="m")}
+    Params = SourceParams
+
+    @classmethod
+    def output_specs(cls, params, run, input_specs):
+        return {"out": PortSpec((params.size,), "float32", "m", {"kind": "test"})}
+
+    def setup(self, ctx):
+        self.rng = ctx.rng
+        self.buf = np.empty(self.params.size, dtype=np.float32)
+
+    def step(self, k):
+        if k == self.params.fail_at:
+            raise RuntimeError(f"deliberate failure at {k}")
+        if self.params.sleep_s:
+            time.sleep(self.params.sleep_s)
+        self.buf[...] = k + self.rng.standard_normal(self.params.size)
+        return {"out": Output(self.buf, {"k": k})}
+
+
+@dataclasses.dataclass
+class MixParams:
+    gain: float = param(0.5)
+    sleep_s: float = param(0.0, ge=0.0)
+
+
+class Mix(Stage):
+    """out_k = in_k + gain * feedback_{k-d} (feedback optional): a loop with a delayed edge."""
+
+    inputs = {"x": In(), "feedback": In(optional=True)}
+    outputs = {"out": Out(units="m")}
+    Params = MixParams
+
+    @classmethod
+    def output_specs(cls, params, run, input_specs):
+        x = input_specs["x"]
+        return {"out": PortSpec(x.shape, "float32", "m")}
+
+    def setup(self, ctx):
+        self.buf = np.empty(ctx.input_specs["x"].shape, dtype=np.float32)
+
+    def step(self, k, x, feedback):
+        if self.params.sleep_s:
+            time.sleep(self.params.sleep_s)
+        assert x.iteration == k
+        self.buf[...] = x.array
+        if feedback is not None:
+            self.buf += np.float32(self.params.gain) * feedback.array
+        return {"out": self.buf}
+
+
+@dataclasses.dataclass
+class SinkParams:
+    pass
+
+
+class Sink(Stage):
+    """Records a checksum of every frame it receives; writes sink_<name>.json."""
+
+    inputs = {"x": In(many=True)}
+    outputs = {}
+    Params = SinkParams
+
+    @classmethod
+    def output_specs(cls, params, run, input_specs):
+        return {}
+
+    def setup(self, ctx):
+        self.out_dir = ctx.out_dir
+        self.crc = 0
+        self.total = 0.0
+        self.count = 0
+        self.iterations_seen = []
+
+    def step(self, k, x):
+        for f in x:
+            if f is None:
+                continue
+            self.crc = zlib.crc32(f.array.tobytes(), self.crc)
+            self.total += float(f.array.astype(np.float64).sum())
+            self.iterations_seen.append(f.iteration)
+        self.count += 1
+        return {}
+
+    def _result(self):
+        return {"crc": self.crc, "total": self.total, "count": self.count,
+                "in_order": self.iterations_seen == sorted(self.iterations_seen)}
+
+    def checkpoint(self):
+        (self.out_dir / f"sink_{self.name}.json").write_text(json.dumps(self._result()))
+
+    def finish(self):
+        self.checkpoint()
+        return {"sinks": {self.name: self._result()}}
