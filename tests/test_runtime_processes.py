@@ -1,0 +1,171 @@
+"""The runtime across real processes on a real Zenoh bus: placement, failures, Ctrl-C, bad frames."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from aosim.runtime import frames
+from aosim.runtime.bus import free_ports, zenoh_config
+from tests.conftest import MANIFESTS, ROOT, run_cli
+
+LOOP = MANIFESTS / "loop.toml"
+pytestmark = pytest.mark.timeout(180)
+
+
+def sinks(out_dir):
+    return json.loads((out_dir / "summary.json").read_text())["sinks"]
+
+
+def worker_pids(run_id: str) -> list[int]:
+    """Worker processes of a run still alive (orphans if the launcher has returned)."""
+    out = subprocess.run(["pgrep", "-f", f"aosim.runtime.worker.*\"run_id\": \"{run_id}\""], capture_output=True,
+                         text=True)
+    return [int(p) for p in out.stdout.split()]
+
+
+def test_results_do_not_depend_on_placement(tmp_path):
+    """(a) one process, (b) one process per service, (c) two groups: identical frames reach the sinks."""
+    a = run_cli("up", LOOP, "--out", tmp_path / "a", "--single-process", "--quiet", check=True)
+    b = run_cli("up", LOOP, "--out", tmp_path / "b", "--quiet", "--run-id", "rt-b", check=True)
+    c = run_cli("up", LOOP, "--out", tmp_path / "c", "--quiet", "--run-id", "rt-c",
+                "--set", "src.process=g1", "--set", "mix.process=g1", "--set", "sink.process=g2",
+                "--set", "big.process=g2", "--set", "bigsink.process=g1", check=True)
+    ref = sinks(tmp_path / "a")
+    assert ref["sink"]["count"] == 50 and ref["bigsink"]["count"] == 50
+    assert sinks(tmp_path / "b") == ref
+    assert sinks(tmp_path / "c") == ref
+    for proc in (a, b, c):
+        assert "completed after 50 iterations" in proc.stdout
+
+
+def test_failing_service_stops_the_run_and_names_itself(tmp_path):
+    t0 = time.monotonic()
+    proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", "rt-fail",
+                   "--set", "src.fail_at=10", "--set", "mix.sleep_s=0.01", timeout=60)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 1, proc.stderr
+    assert "service src failed at iteration 10" in proc.stderr and "deliberate failure" in proc.stderr
+    assert elapsed < 30
+    assert worker_pids("rt-fail") == []
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["run"]["status"] == "failed" and "src" in summary["run"]["error"]
+
+
+def test_killed_worker_is_reported(tmp_path):
+    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path),
+                                 "--quiet", "--run-id", "rt-kill", "--set", "run.iterations=100000",
+                                 "--set", "mix.sleep_s=0.01"], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        victim = None
+        while time.monotonic() < deadline and victim is None:
+            out = subprocess.run(["pgrep", "-f", 'aosim.runtime.worker.*"process": "mix"'], capture_output=True,
+                                 text=True).stdout.split()
+            victim = int(out[0]) if out else None
+            time.sleep(0.2)
+        assert victim, "mix worker never started"
+        time.sleep(2.0)
+        os.kill(victim, signal.SIGKILL)
+        stdout, stderr = launcher.communicate(timeout=40)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 1
+    assert "mix" in stderr and ("signal 9" in stderr or "vanished" in stderr), stderr
+    assert worker_pids("rt-kill") == []
+
+
+def test_ctrl_c_leaves_valid_outputs(tmp_path):
+    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path),
+                                 "--run-id", "rt-int", "--set", "run.iterations=100000", "--set", "mix.sleep_s=0.005"],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(6.0)
+        launcher.send_signal(signal.SIGINT)
+        stdout, stderr = launcher.communicate(timeout=40)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 130, stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["run"]["status"] == "stopped"
+    assert 0 < summary["run"]["iterations_done"] < 100000
+    for name in ("sink", "bigsink"):
+        part = json.loads((tmp_path / f"sink_{name}.json").read_text())
+        assert part["count"] > 0 and part["in_order"]
+    assert worker_pids("rt-int") == []
+
+
+def _inject(run_id, ports, stop, payloads):
+    """Join the run's bus as an outsider and publish ``payloads`` on src.out until ``stop``."""
+    import zenoh
+    session = zenoh.open(zenoh_config([], [f"tcp/127.0.0.1:{p}" for p in ports], shm=False))
+    try:
+        pub = session.declare_publisher(f"aosim/{run_id}/data/src/out")
+        lane_pub = session.declare_publisher(f"aosim/{run_id}/lane/big/out")
+        while not stop.is_set():
+            for kind, data in payloads:
+                (lane_pub if kind == "lane" else pub).put(data)
+            time.sleep(0.05)
+    finally:
+        session.close()
+
+
+def test_malformed_frames_are_rejected_and_counted(tmp_path):
+    base = free_ports(1)[0] + 1000
+    ports = list(range(base, base + 6))
+    junk_header = frames.make_header("rt-junk", "src", "out", 0, 0.0, np.zeros(4, np.float32))
+    bad_lane = frames.make_header("rt-junk", "big", "out", 0, 0.0, (np.dtype("float32"), (262144,)),
+                                  lane={"segment": "aosim-other", "slot": 0, "seq": 2, "offset": 64,
+                                        "nbytes": 262144 * 4})
+    payloads = [("data", b"garbage"), ("data", frames.encode_frame(junk_header, np.zeros(4, np.float32))[:-3]),
+                ("data", msgpack.packb({"iteration": 1})), ("lane", frames.encode_frame(bad_lane, None))]
+    stop = threading.Event()
+    injector = threading.Thread(target=_inject, args=("rt-junk", ports, stop, payloads), daemon=True)
+    injector.start()
+    try:
+        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", "rt-junk", "--set",
+                       f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "run.iterations=100",
+                       timeout=120)
+    finally:
+        stop.set()
+        injector.join(10)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["services"]["mix"].get("rejected_frames", 0) > 0, proc.stderr
+    assert summary["services"]["bigsink"].get("rejected_frames", 0) > 0, proc.stderr
+    assert "rejected frame" in proc.stderr
+    clean = run_cli("up", LOOP, "--out", tmp_path / "clean", "--single-process", "--quiet",
+                    "--set", "run.iterations=100", check=True)
+    assert clean.returncode == 0
+    assert summary["sinks"] == sinks(tmp_path / "clean")
+
+
+def test_a_lost_or_repeated_frame_is_a_loud_error(tmp_path):
+    base = free_ports(1)[0] + 1100
+    ports = list(range(base, base + 6))
+    arr = np.zeros(4, np.float32)
+    replay = frames.encode_frame(frames.make_header("rt-seq", "src", "out", 3, 0.003, arr), arr)
+    stop = threading.Event()
+    injector = threading.Thread(target=_inject, args=("rt-seq", ports, stop, [("data", replay)]), daemon=True)
+    injector.start()
+    try:
+        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", "rt-seq", "--set",
+                       f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "run.iterations=300",
+                       timeout=120)
+    finally:
+        stop.set()
+        injector.join(10)
+    assert proc.returncode == 1
+    assert "a frame was lost, repeated or reordered" in proc.stderr
