@@ -91,7 +91,7 @@ DTYPES: dict[str, np.dtype] = {
 
 #: Segment names end up as shared-memory object names: a conservative charset, and
 #: no leading "." so ".", ".." and hidden names are impossible.
-_SEGMENT_RE = re.compile(r"[A-Za-z0-9._-]{1,255}")
+_SEGMENT_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,254}")
 _LANE_KEYS = ("segment", "slot", "seq", "offset", "nbytes")
 
 

@@ -208,7 +208,10 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             if child.poll() is None:
                 child.kill()
             child.wait()
-        member.close()
+        try:
+            member.event("done")   # so other hosts' launchers do not take our leaving for a crash
+        finally:
+            member.close()
         remove_segments(run_id)
     if errors:
         status = "failed"

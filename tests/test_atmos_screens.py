@@ -1,0 +1,298 @@
+"""Statistical and bookkeeping tests of services.atmos.screens.InfinitePhaseScreen.
+
+Set-up: D = 8 m window (64 px × 0.125 m), r0 = 0.15 m at 500 nm, L0 = 25 m, default stencil.
+
+How tolerances are derived (statistical tests): an estimate (structure function at a lag,
+piston-removed variance, tilt variance) is formed per independent screen (its own seed), each
+screen averaging many snapshots; the standard error of the grand mean is the sample standard
+deviation across the K screens divided by √K (this accounts for any correlation between the
+snapshots of one screen, including the L0-scale correlation of successive windows). The test
+passes when |estimate/theory − 1| ≤ 4·SE/theory + MODEL, where MODEL is a stated allowance for
+the stencil approximation of the AR recursion (a 9000-snapshot study, K = 150 screens, found
+biases below 0.5 % for the structure function and below 1 % for tilt and piston-removed
+variance with the default stencil: MODEL_SF = 1 %, MODEL_LOW = 2 %).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from aosim.optics.turbulence import (
+    piston_removed_variance,
+    r0_at_wavelength,
+    von_karman_covariance,
+    von_karman_structure_function,
+)
+from services.atmos.screens import InfinitePhaseScreen
+
+N_PX, PIX, R0, L0, LAM = 64, 0.125, 0.15, 25.0, 500e-9
+LAGS = np.array([1, 2, 4, 8, 16, 32, 63])
+MODEL_SF = 0.01
+MODEL_LOW = 0.02
+N_SIGMA = 4.0
+
+_xs = np.arange(N_PX) - (N_PX - 1) / 2
+PUPIL = (_xs[None, :] ** 2 + _xs[:, None] ** 2) <= (N_PX / 2) ** 2
+D_EFF = np.sqrt(4 * PUPIL.sum() / np.pi) * PIX  # diameter of the disc with the pupil's area
+_A_TILT = _xs / np.sum(_xs**2)  # least-squares slope weights (rad per pixel)
+_U = np.full(N_PX, 1.0 / N_PX)
+
+
+def _screen(seed, **kw):
+    return InfinitePhaseScreen(N_PX, PIX, R0, L0, np.random.default_rng(seed), r0_wavelength_m=LAM, **kw)
+
+
+def _phase(window, lam=LAM):
+    return window.astype(np.float64) * (2 * np.pi / lam)
+
+
+def _tilt_theory():
+    """Variance of the LS x-slope over the square window: Σ_lags Ca(δx) Cu(δy) B(δx, δy)."""
+    ca, cu = np.correlate(_A_TILT, _A_TILT, "full"), np.correlate(_U, _U, "full")
+    d = np.arange(-(N_PX - 1), N_PX)
+    B = von_karman_covariance(PIX * np.hypot(d[:, None], d[None, :]), R0, L0)  # [δy, δx]
+    return float(cu @ B @ ca)
+
+
+def _stats(ph):
+    """Per-snapshot statistics of a phase window (rad): SF along x and y, tilt², piston-removed var."""
+    sfx = np.array([np.mean((ph[:, k:] - ph[:, :-k]) ** 2) for k in LAGS])
+    sfy = np.array([np.mean((ph[k:, :] - ph[:-k, :]) ** 2) for k in LAGS])
+    tilt2 = 0.5 * ((_U @ ph @ _A_TILT) ** 2 + (_A_TILT @ ph @ _U) ** 2)
+    return {"sfx": sfx, "sfy": sfy, "tilt": tilt2, "pr": np.var(ph[PUPIL])}
+
+
+def _theory():
+    sf = von_karman_structure_function(LAGS * PIX, R0, L0)
+    return {"sfx": sf, "sfy": sf, "tilt": _tilt_theory(), "pr": piston_removed_variance(D_EFF, R0, L0)}
+
+
+def _check(per_screen, theory, keys, report):
+    """Assert each statistic against theory with the 4·SE + MODEL rule (see module docstring)."""
+    K = len(per_screen)
+    for key in keys:
+        vals = np.array([p[key] for p in per_screen])
+        ratio = vals.mean(0) / theory[key]
+        se = vals.std(0, ddof=1) / np.sqrt(K) / theory[key]
+        model = MODEL_SF if key.startswith("sf") else MODEL_LOW
+        tol = N_SIGMA * se + model
+        report.append((key, np.round(ratio, 4), np.round(tol, 4)))
+        assert np.all(np.abs(ratio - 1) <= tol), (key, ratio, tol)
+
+
+def _run(seed, direction, step_px, burn_widths, n_snap, **kw):
+    s = _screen(seed, **kw)
+    d = np.asarray(direction, float) / np.hypot(*direction) * step_px * PIX
+    steps = int(np.ceil(N_PX / step_px))  # steps per window width
+    for _ in range(burn_widths * steps):
+        s.advance(d)
+    acc = []
+    for _ in range(n_snap):
+        for _ in range(steps):
+            s.advance(d)
+        acc.append(_stats(_phase(s.window)))
+    return {k: np.mean([a[k] for a in acc], axis=0) for k in acc[0]}
+
+
+def test_pupil_discretisation_small():
+    # Model term for the pupil test: exact piston-removed variance of the 64-px pixel set
+    # (½ mean of D over all pixel pairs) vs the continuous-disc theory at D_EFF.
+    # Pair counts per lag (δx, δy) = autocorrelation of the pupil mask (zero-padded FFT).
+    f = np.fft.rfft2(PUPIL.astype(float), s=(2 * N_PX, 2 * N_PX))
+    counts = np.fft.fftshift(np.fft.irfft2(np.abs(f) ** 2, s=(2 * N_PX, 2 * N_PX)))
+    lag = np.arange(-N_PX, N_PX)
+    dd = PIX * np.hypot(lag[:, None], lag[None, :])
+    npix = PUPIL.sum()
+    discrete = float(np.sum(np.round(counts) * von_karman_structure_function(dd, R0, L0))) / (2 * npix**2)
+    assert discrete == pytest.approx(piston_removed_variance(D_EFF, R0, L0), rel=1e-3)
+
+
+def test_initial_window_statistics():
+    # K independent initial windows (no motion): the exact first columns plus the AR build.
+    theory = _theory()
+    per = [_stats(_phase(_screen(1000 + k).window)) for k in range(64)]
+    report = []
+    _check(per, theory, ["sfx", "sfy", "pr", "tilt"], report)
+
+
+@pytest.mark.parametrize(
+    "direction, step_px",
+    [((1.0, 0.0), 1.0), ((0.0, 1.0), 1.0), ((np.cos(np.pi / 6), np.sin(np.pi / 6)), 1.0),
+     ((-1.0, -0.6), 2.7)],
+    ids=["+x", "+y", "30deg", "-x-y_multipx"],
+)
+def test_statistics_after_ten_widths(direction, step_px):
+    # 10 window widths of burn-in, then 20 snapshots one width apart, on 10 independent screens.
+    theory = _theory()
+    per = [_run(2000 + k, direction, step_px, burn_widths=10, n_snap=20) for k in range(10)]
+    report = []
+    _check(per, theory, ["sfx", "sfy", "pr", "tilt"], report)
+
+
+def test_no_drift_long_run():
+    # One screen blown 150 widths at 45° in sub-pixel steps (0.6 px per axis per step);
+    # statistics of widths 100-150 only, SE from 5 batches of 10 snapshots (batch means; a batch
+    # spans 10 widths = 80 m ≫ L0, so batches are nearly independent).
+    s = _screen(77)
+    d = np.array([0.6, 0.6]) * PIX
+    steps = int(np.ceil(N_PX / 0.6))
+    for _ in range(100 * steps):
+        s.advance(d)
+    snaps, means = [], []
+    for _ in range(50):
+        for _ in range(steps):
+            s.advance(d)
+        ph = _phase(s.window)
+        snaps.append(_stats(ph))
+        means.append(float(_U @ ph @ _U))
+    per = [{k: np.mean([a[k] for a in snaps[i:i + 10]], axis=0) for k in snaps[0]} for i in range(0, 50, 10)]
+    _check(per, _theory(), ["sfx", "sfy", "pr", "tilt"], [])
+    # No secular drift of the window mean (piston): every late snapshot within 5 σ of zero,
+    # σ² = Σ_lags Cu(δx) Cu(δy) B(δ) the exact variance of the window mean (P(fail) ~ 1e-5).
+    cu = np.correlate(_U, _U, "full")
+    lag = np.arange(-(N_PX - 1), N_PX)
+    var_mean = float(cu @ von_karman_covariance(PIX * np.hypot(lag[:, None], lag[None, :]), R0, L0) @ cu)
+    assert np.max(np.abs(means)) < 5 * np.sqrt(var_mean)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("direction", [(1.0, 0.0), (np.cos(np.pi / 6), np.sin(np.pi / 6))], ids=["x", "30deg"])
+def test_statistics_high_precision(direction):
+    # 60 screens × 60 snapshots after 10 widths; MODEL terms halved (tighter check of the stencil).
+    global MODEL_SF, MODEL_LOW
+    old = MODEL_SF, MODEL_LOW
+    MODEL_SF, MODEL_LOW = 0.005, 0.01
+    try:
+        per = [_run(5000 + k, direction, 1.0, burn_widths=10, n_snap=60) for k in range(60)]
+        _check(per, _theory(), ["sfx", "sfy", "pr", "tilt"], [])
+    finally:
+        MODEL_SF, MODEL_LOW = old
+
+
+# ---------------------------------------------------------------------------- bookkeeping
+
+
+def test_api_shapes_and_types():
+    s = _screen(1)
+    w = s.window
+    assert w.shape == (N_PX, N_PX) and w.dtype == np.float32
+    assert not w.flags.writeable
+    o = s.offset_px
+    assert o.shape == (2,) and o.dtype == np.float64 and np.all(o == 0)
+    # OPD in metres: rms phase ~ sqrt(B(0)) rad at 500 nm → OPD ~ 1e-6..1e-5 m
+    assert 1e-8 < float(np.std(w)) < 1e-4
+
+
+@pytest.mark.parametrize("shift_px", [(3, 0), (-2, 0), (0, 4), (0, -5), (2, -3), (-7, 6), (130, 0)])
+def test_integer_shift_is_exact_frozen_flow(shift_px):
+    # φ_new(u) = φ_old(u − d): with zero offset, window_new[r, c] = window_old[r − dy, c − dx].
+    s = _screen(5)
+    s.advance((0.25 * PIX, -0.4 * PIX))  # start from a non-zero sub-pixel offset
+    off = s.offset_px
+    old = np.array(s.window)
+    dx, dy = shift_px
+    s.advance((dx * PIX, dy * PIX))
+    new = s.window
+    np.testing.assert_allclose(s.offset_px, off, atol=1e-12)
+    n = N_PX
+    if abs(dx) >= n or abs(dy) >= n:
+        return
+    rs_new = slice(max(dy, 0), n + min(dy, 0))
+    cs_new = slice(max(dx, 0), n + min(dx, 0))
+    rs_old = slice(max(-dy, 0), n + min(-dy, 0))
+    cs_old = slice(max(-dx, 0), n + min(-dx, 0))
+    assert np.array_equal(new[rs_new, cs_new], old[rs_old, cs_old])  # bit-identical overlap
+
+
+def _bilinear(w, u, v):
+    """Bilinear sample of window w at continuous pixel coordinates (u along x, v along y)."""
+    i0, j0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - i0, v - j0
+    w = w.astype(np.float64)
+    return ((1 - fu) * (1 - fv) * w[j0, i0] + fu * (1 - fv) * w[j0, i0 + 1]
+            + (1 - fu) * fv * w[j0 + 1, i0] + fu * fv * w[j0 + 1, i0 + 1])
+
+
+def test_subpixel_offset_bookkeeping():
+    # Random sub- and multi-pixel moves in all directions. (1) offset = frac(offset0 − P/pixel)
+    # with P the accumulated shift; (2) the bilinear value at a point fixed to the turbulence
+    # (window coordinate u = q + P/pixel) never changes while it stays in the window.
+    rng = np.random.default_rng(3)
+    s = _screen(9)
+    P = np.zeros(2)
+    q = np.array([[20.3, 31.7], [40.9, 25.2], [33.0, 33.0]])  # (u, v) window coords at t = 0
+    ref = _bilinear(s.window, q[:, 0] + s.offset_px[0], q[:, 1] + s.offset_px[1])
+    rms = float(np.std(s.window))
+    for _ in range(200):
+        d = rng.uniform(-0.9, 0.9, size=2) * (3.0 if rng.random() < 0.1 else 0.3)
+        if np.any(np.abs(P + d)[None, :] + np.abs(q - 32).max() > 28):
+            d = -np.sign(P) * np.abs(d)  # keep the tracked points inside the window
+        s.advance(d * PIX)
+        P += d
+        o = s.offset_px
+        expect = np.mod(-P, 1.0)
+        assert np.all((o >= 0) & (o < 1))
+        np.testing.assert_allclose(np.minimum(np.abs(o - expect), 1 - np.abs(o - expect)), 0, atol=1e-9)
+        u = q + P
+        val = _bilinear(s.window, u[:, 0] + o[0], u[:, 1] + o[1])
+        # identical pixels, weights differ only by float64 round-off of the offsets
+        np.testing.assert_allclose(val, ref, rtol=0, atol=1e-6 * rms)
+
+
+def test_opd_independent_of_wavelength():
+    # The same turbulence specified at 500 nm or at 2.2 µm (r0 ∝ λ^(6/5)) gives the same OPD.
+    lam2 = 2.2e-6
+    r0_2 = r0_at_wavelength(R0, LAM, lam2)
+    a = _screen(11)
+    b = InfinitePhaseScreen(N_PX, PIX, r0_2, L0, np.random.default_rng(11), r0_wavelength_m=lam2)
+    for _ in range(3):
+        rms = float(np.std(a.window))
+        np.testing.assert_allclose(b.window, a.window, rtol=0, atol=1e-5 * rms)
+        a.advance((1.7 * PIX, 0.4 * PIX))
+        b.advance((1.7 * PIX, 0.4 * PIX))
+
+
+def test_phase_structure_function_scales_as_lambda_minus_two():
+    # Phase at λ = OPD · 2π/λ: D_φ(λ) (rad²) must match theory with r0(λ) = r0 (λ/λ0)^(6/5), i.e.
+    # scale as λ^(-2). 32 independent initial windows; tolerance 4·SE + MODEL_SF as above.
+    lam2 = 2.2e-6
+    r0_2 = r0_at_wavelength(R0, LAM, lam2)
+    th1 = von_karman_structure_function(LAGS * PIX, R0, L0)
+    th2 = von_karman_structure_function(LAGS * PIX, r0_2, L0)
+    np.testing.assert_allclose(th2 / th1, (LAM / lam2) ** 2, rtol=1e-10)
+    per = []
+    for k in range(32):
+        w = _screen(3000 + k).window
+        per.append({"sfx": _stats(_phase(w, lam2))["sfx"], "sfy": _stats(_phase(w, lam2))["sfy"]})
+    _check(per, {"sfx": th2, "sfy": th2}, ["sfx", "sfy"], [])
+
+
+def test_determinism():
+    def history(seed):
+        s = _screen(seed)
+        rng = np.random.default_rng(0)
+        for _ in range(150):
+            s.advance(rng.uniform(-2.5, 2.5, size=2) * PIX)
+        return np.array(s.window), s.offset_px
+
+    w1, o1 = history(42)
+    w2, o2 = history(42)
+    w3, _ = history(43)
+    assert np.array_equal(w1, w2) and np.array_equal(o1, o2)
+    assert not np.array_equal(w1, w3)
+
+
+def test_advance_cost_small():
+    # Advance of ≤ 1 px per axis must stay well under 1 ms at n_px = 256 (loose 2 ms bound
+    # here against CI noise; the measured figure is ~0.1-0.2 ms).
+    s = InfinitePhaseScreen(256, 8.0 / 128, R0, L0, np.random.default_rng(0))
+    d = (0.8 * s.pixel_scale_m, -0.6 * s.pixel_scale_m)
+    for _ in range(20):
+        s.advance(d)
+    t = time.perf_counter()
+    for _ in range(300):
+        s.advance(d)
+    assert (time.perf_counter() - t) / 300 < 2e-3

@@ -1,0 +1,92 @@
+"""The default run gives bit-identical PSFs and summaries wherever its services are placed:
+(a) all stages in one process, (b) one process per service, (c) split between two network
+namespaces ("hosts") joined by a veth pair, TCP between them and shared memory off."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from tests import netns
+from tests.conftest import COMPOSE, ROOT, run_cli
+
+SEEING = COMPOSE / "seeing-8m.toml"
+SHORT = ["--iterations", "12", "--set", "run.checkpoint_every=0"]
+pytestmark = pytest.mark.timeout(400)
+
+
+def physics(out_dir):
+    """Everything a run computes, without wall-clock timings and placement labels."""
+    s = json.loads((out_dir / "summary.json").read_text())
+    psfs = {}
+    for name in s["science"]:
+        with fits.open(out_dir / f"science_{name}.fits") as hdus:
+            psfs[name] = [h.data.copy() for h in hdus]
+    return s["science"], s["run"]["iterations_done"], psfs
+
+
+def fits_dir_physics(summary_dir, fits_dir):
+    s = json.loads((summary_dir / "summary.json").read_text())
+    psfs = {}
+    for name in s["science"]:
+        with fits.open(fits_dir / f"science_{name}.fits") as hdus:
+            psfs[name] = [h.data.copy() for h in hdus]
+    return s["science"], s["run"]["iterations_done"], psfs
+
+
+def assert_same(a, b):
+    sci_a, n_a, psf_a = a
+    sci_b, n_b, psf_b = b
+    assert n_a == n_b == 12
+    assert sci_a == sci_b
+    for name in psf_a:
+        for x, y in zip(psf_a[name], psf_b[name]):
+            assert x.dtype == y.dtype and np.array_equal(x, y), name
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory):
+    out = tmp_path_factory.mktemp("single")
+    run_cli("up", SEEING, "--out", out, "--single-process", "--quiet", *SHORT, check=True, timeout=300)
+    return physics(out)
+
+
+def test_one_process_per_service_is_identical(single, tmp_path):
+    run_cli("up", SEEING, "--out", tmp_path, "--quiet", "--run-id", "seeing-mp", *SHORT, check=True, timeout=300)
+    assert_same(single, physics(tmp_path))
+
+
+@pytest.mark.netns
+def test_two_hosts_over_tcp_is_identical(single, tmp_path):
+    why = netns.available()
+    if why:
+        pytest.skip(f"two-host test skipped: {why}")
+    with netns.two_hosts() as ((ns_a, addr_a), (ns_b, addr_b)):
+        common = ["--set", f"hosts.a.address={addr_a}", "--set", f"hosts.b.address={addr_b}",
+                  "--set", "atmos.host=a", "--set", "science.host=b", "--set", "bus.port_base=7611",
+                  "--set", "bus.shm=false", "--run-id", "seeing-2h", "--quiet", *SHORT]
+        procs = {}
+        for ns, host in ((ns_a, "a"), (ns_b, "b")):
+            out = tmp_path / host
+            procs[host] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "aosim.cli", "up",
+                                            str(SEEING), "--out", str(out), "--host", host, *common],
+                                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        logs = {}
+        try:
+            for host, p in procs.items():
+                logs[host] = p.communicate(timeout=300)
+        finally:
+            for p in procs.values():
+                if p.poll() is None:
+                    p.kill()
+        for host, p in procs.items():
+            assert p.returncode == 0, f"host {host}: {logs[host]}"
+    # summary.json is written by the first host's launcher, the science FITS where science ran
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert "atmos@a" in summary["run"]["placement"] and "science@b" in summary["run"]["placement"]
+    assert_same(single, fits_dir_physics(tmp_path / "a", tmp_path / "b"))
