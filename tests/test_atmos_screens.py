@@ -8,9 +8,11 @@ screen averaging many snapshots; the standard error of the grand mean is the sam
 deviation across the K screens divided by √K (this accounts for any correlation between the
 snapshots of one screen, including the L0-scale correlation of successive windows). The test
 passes when |estimate/theory − 1| ≤ 4·SE/theory + MODEL, where MODEL is a stated allowance for
-the stencil approximation of the AR recursion (a 9000-snapshot study, K = 150 screens, found
-biases below 0.5 % for the structure function and below 1 % for tilt and piston-removed
-variance with the default stencil: MODEL_SF = 1 %, MODEL_LOW = 2 %).
+the stencil approximation of the AR recursion. Studies with the default stencil (K = 100-150
+screens × 60 widths each, wind along x, y and 30°) found no bias resolved beyond ~2 σ, with
+1 σ ≈ 0.1-0.3 % (lags ≤ 4 px), ≈ 1.2 % (lag 63 px), ≈ 1.3 % (tilt), ≈ 0.8 % (piston-removed);
+the largest deviations seen were −2.8 % (structure function, 48 px, wind along y) and −1.6 %
+(tilt): MODEL_SF = 1 %, MODEL_LOW = 2 %.
 """
 
 from __future__ import annotations
@@ -83,7 +85,9 @@ def _check(per_screen, theory, keys, report):
         assert np.all(np.abs(ratio - 1) <= tol), (key, ratio, tol)
 
 
-def _run(seed, direction, step_px, burn_widths, n_snap, **kw):
+def _run(seed, direction, step_px, burn_widths, n_snap, per_width=4, **kw):
+    """Blow one screen ``burn_widths`` widths, then take ``n_snap`` snapshots every 1/per_width
+    of a width; returns the per-screen mean of each statistic."""
     s = _screen(seed, **kw)
     d = np.asarray(direction, float) / np.hypot(*direction) * step_px * PIX
     steps = int(np.ceil(N_PX / step_px))  # steps per window width
@@ -91,7 +95,7 @@ def _run(seed, direction, step_px, burn_widths, n_snap, **kw):
         s.advance(d)
     acc = []
     for _ in range(n_snap):
-        for _ in range(steps):
+        for _ in range(steps // per_width):
             s.advance(d)
         acc.append(_stats(_phase(s.window)))
     return {k: np.mean([a[k] for a in acc], axis=0) for k in acc[0]}
@@ -113,21 +117,23 @@ def test_pupil_discretisation_small():
 def test_initial_window_statistics():
     # K independent initial windows (no motion): the exact first columns plus the AR build.
     theory = _theory()
-    per = [_stats(_phase(_screen(1000 + k).window)) for k in range(64)]
+    per = [_stats(_phase(_screen(1000 + k).window)) for k in range(256)]
     report = []
     _check(per, theory, ["sfx", "sfy", "pr", "tilt"], report)
 
 
 @pytest.mark.parametrize(
-    "direction, step_px",
-    [((1.0, 0.0), 1.0), ((0.0, 1.0), 1.0), ((np.cos(np.pi / 6), np.sin(np.pi / 6)), 1.0),
-     ((-1.0, -0.6), 2.7)],
+    "direction, step_px, seed0",
+    [((1.0, 0.0), 1.0, 2000), ((0.0, 1.0), 1.0, 2100), ((np.cos(np.pi / 6), np.sin(np.pi / 6)), 1.0, 2200),
+     ((-1.0, -0.6), 2.7, 2300)],
     ids=["+x", "+y", "30deg", "-x-y_multipx"],
 )
-def test_statistics_after_ten_widths(direction, step_px):
-    # 10 window widths of burn-in, then 20 snapshots one width apart, on 10 independent screens.
+def test_statistics_after_ten_widths(direction, step_px, seed0):
+    # 10 window widths of burn-in, then 80 snapshots a quarter width apart (20 more widths), on
+    # 24 independent screens (seeds distinct per direction: with equal seeds the +x and +y runs
+    # would be exact transposes of each other once the initial window is forgotten).
     theory = _theory()
-    per = [_run(2000 + k, direction, step_px, burn_widths=10, n_snap=20) for k in range(10)]
+    per = [_run(seed0 + k, direction, step_px, burn_widths=10, n_snap=80) for k in range(24)]
     report = []
     _check(per, theory, ["sfx", "sfy", "pr", "tilt"], report)
 
@@ -161,12 +167,13 @@ def test_no_drift_long_run():
 @pytest.mark.slow
 @pytest.mark.parametrize("direction", [(1.0, 0.0), (np.cos(np.pi / 6), np.sin(np.pi / 6))], ids=["x", "30deg"])
 def test_statistics_high_precision(direction):
-    # 60 screens × 60 snapshots after 10 widths; MODEL terms halved (tighter check of the stencil).
+    # 60 screens × 60 widths (240 snapshots) after 10 widths; MODEL terms halved.
     global MODEL_SF, MODEL_LOW
     old = MODEL_SF, MODEL_LOW
     MODEL_SF, MODEL_LOW = 0.005, 0.01
     try:
-        per = [_run(5000 + k, direction, 1.0, burn_widths=10, n_snap=60) for k in range(60)]
+        per = [_run(5000 + 100 * int(direction[1] > 0) + k, direction, 1.0, burn_widths=10, n_snap=240)
+               for k in range(60)]
         _check(per, _theory(), ["sfx", "sfy", "pr", "tilt"], [])
     finally:
         MODEL_SF, MODEL_LOW = old

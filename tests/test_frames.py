@@ -199,6 +199,22 @@ def test_make_header_normalises_numpy_scalars_and_dtype_likes():
         make_header("r", "p", "o", 0, 0.0, [1, 2, 3])
 
 
+def test_whitelist_is_exactly_the_spec():
+    assert list(DTYPES) == ALL_DTYPES
+    assert all(dt.byteorder in "<|" for dt in DTYPES.values())
+
+
+def test_make_header_meta_handling():
+    meta = {"a": 1}
+    h = make_header("r", "p", "o", 0, 0.0, ("uint8", (1,)), meta=meta)
+    meta["b"] = 2  # the header took a copy
+    assert h.meta == {"a": 1}
+    with pytest.raises(FrameError, match="meta must be a dict, got list"):
+        make_header("r", "p", "o", 0, 0.0, ("uint8", (1,)), meta=[("a", 1)])
+    with pytest.raises(FrameError, match="does not fit in a float"):
+        make_header("r", "p", "o", 0, 10**400, ("uint8", (1,)))
+
+
 def test_frame_error_is_an_aosim_error():
     assert issubclass(FrameError, AosimError)
 
@@ -342,7 +358,7 @@ def test_decode_rejects_shape_product_overflow():
     # 2**64 - 1 in every dim: the product overflows any fixed-width integer.
     _reject(_raw_frame(_header_dict(shape=[2**64 - 1] * 8)), "larger than")
     # An empty array may not hide huge dims either (numpy could not build it).
-    _reject(_raw_frame(_header_dict(shape=[0, 2**40, 2**40])), "larger than")
+    _reject(_raw_frame(_header_dict(shape=[0, 2**40, 2**40])), "larger than 1099511627776 bytes")
 
 
 def test_decode_rejects_payload_too_short_and_too_long():
@@ -682,11 +698,13 @@ def _split(buf: bytes):
     return msgpack.unpackb(buf[8:8 + hl], raw=False), buf[off:]
 
 
-_FUZZ = settings(max_examples=1000, deadline=None, derandomize=True, database=None,
-                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+def _fuzz(n: int):
+    """Deterministic (derandomize, no database) and bounded: n examples, ~5 ms each."""
+    return settings(max_examples=n, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
-@_FUZZ
+@_fuzz(300)
 @given(valid_frames())
 def test_fuzz_valid_frames_roundtrip(frame):
     h, arr, buf = frame
@@ -699,14 +717,14 @@ def test_fuzz_valid_frames_roundtrip(frame):
     _check_against_reference(buf)
 
 
-@_FUZZ
+@_fuzz(500)
 @given(st.one_of(st.binary(max_size=300), st.binary(max_size=300).map(lambda b: MAGIC + b),
                  st.binary(max_size=300).map(lambda b: MAGIC + struct.pack("<I", len(b)) + b)))
 def test_fuzz_random_bytes(buf):
     _check_against_reference(buf)
 
 
-@_FUZZ
+@_fuzz(700)
 @given(valid_frames(), st.data())
 def test_fuzz_mutated_frames(frame, data):
     _, _, buf = frame

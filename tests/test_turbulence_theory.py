@@ -66,10 +66,12 @@ def test_structure_function_matches_psd_hankel_transform():
         def g(f):
             return 4 * np.pi * f * von_karman_psd(f, r0, L0) * (1 - j0(2 * np.pi * f * r))
         edges = np.concatenate([[0.0], np.geomspace(1e-4, 1e3, 36)])
-        val = sum(quad(g, a, b, epsabs=0.0, epsrel=1e-10, limit=500)[0] for a, b in zip(edges[:-1], edges[1:]))
+        ref = von_karman_structure_function(r, r0, L0)
+        val = sum(quad(g, a, b, epsabs=1e-8 * ref / len(edges), epsrel=1e-8, limit=500)[0]
+                  for a, b in zip(edges[:-1], edges[1:]))
         val += 4 * np.pi * 0.022896 * r0 ** (-5 / 3) * 0.3 * (1e6 + L0**-2) ** (-5 / 6)  # tail f > 1e3
         # 0.022896 is a 5-digit constant: agreement to 2e-5 relative expected, allow 1e-4.
-        assert von_karman_structure_function(r, r0, L0) == pytest.approx(val, rel=1e-4)
+        assert ref == pytest.approx(val, rel=1e-4)
 
 
 def test_covariance_and_structure_function_consistent():

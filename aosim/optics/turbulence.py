@@ -86,7 +86,7 @@ def piston_removed_variance(D_m: float, r0_m: float, L0_m: float = np.inf) -> fl
         f = x / (np.pi * D_m)
         return scale * f * (f * f + inv_L0_sq) ** (-11 / 6) * float(_one_minus_airy_sq(x))
 
-    head, _ = quad(lambda t: g(t**3) * 3 * t * t, 0.0, 1.0, epsabs=0.0, epsrel=1e-11, limit=200)
+    head, _ = quad(lambda t: g(t**3) * 3 * t * t, 0.0, 1.0, epsabs=0.0, epsrel=1e-10, limit=200)
     edges = np.concatenate([np.geomspace(1.0, 100.0, 9), np.geomspace(100.0, 1e4, 5)[1:]])
     body = 0.0
     for lo, hi in zip(edges[:-1], edges[1:]):

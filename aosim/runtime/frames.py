@@ -48,6 +48,7 @@ __all__ = [
     "encode_frame_into",
     "decode_frame",
     "decode_header",
+    "FrameError",
 ]
 
 MAGIC = b"AOF1"
@@ -354,14 +355,21 @@ def make_header(
         if dt.byteorder == ">":
             raise FrameError(f"dtype {dt.str} is big-endian; frames are little-endian")
         name = dt.name if dt.fields is None else str(dt)
-        if isinstance(iteration, np.integer):
-            iteration = int(iteration)
-        if isinstance(time_s, (int, np.integer, np.floating)) and not isinstance(time_s, bool):
-            time_s = float(time_s)
     except FrameError:
         raise
     except (TypeError, ValueError, OverflowError) as e:
         raise FrameError(f"make_header: bad array spec {_brief(array_or_spec)}: {e}") from e
+    if isinstance(iteration, np.integer):
+        iteration = int(iteration)
+    if isinstance(time_s, (int, np.integer, np.floating)) and not isinstance(time_s, bool):
+        try:
+            time_s = float(time_s)
+        except OverflowError as e:  # an int too large for a float
+            raise FrameError(f"time_s {_brief(time_s)} does not fit in a float") from e
+    if type(meta) is dict:
+        meta = dict(meta)  # shallow copy: the caller may keep mutating theirs
+    elif meta is None:
+        meta = {}
     return FrameHeader(
         schema=SCHEMA_VERSION,
         run=run,
@@ -372,7 +380,7 @@ def make_header(
         dtype=name,
         shape=shape,
         units=units,
-        meta={} if meta is None else dict(meta),
+        meta=meta,
         lane=lane,
     )
 
@@ -461,7 +469,10 @@ def encode_frame_into(header: FrameHeader, array: np.ndarray | None, out: Any) -
     if mv.readonly or not mv.c_contiguous:
         raise FrameError("out must be a writable C-contiguous buffer")
     if mv.format != "B" or mv.ndim != 1:
-        mv = mv.cast("B")
+        try:
+            mv = mv.cast("B")
+        except (TypeError, ValueError) as e:
+            raise FrameError(f"out cannot be viewed as bytes: {e}") from e
     hl = len(packed)
     offset = _align(_PREFIX_LEN + hl)
     total = offset + header.inline_nbytes
@@ -489,7 +500,10 @@ def _as_bytes_view(buf: Any) -> memoryview:
     if not mv.c_contiguous:
         raise FrameError("frame buffer is not contiguous")
     if mv.format != "B" or mv.ndim != 1:
-        mv = mv.cast("B")
+        try:
+            mv = mv.cast("B")
+        except (TypeError, ValueError) as e:
+            raise FrameError(f"frame buffer cannot be viewed as bytes: {e}") from e
     # Read-only so the array view handed out cannot write into the caller's buffer.
     return mv.toreadonly()
 

@@ -9,13 +9,16 @@ with the covariances C from :func:`aosim.optics.turbulence.von_karman_covariance
 B serve all four edges: the von Kármán covariance is isotropic, so mirroring the stencil (adding
 on the other side) or transposing it (adding a row instead of a column) leaves A and B unchanged.
 
-Stencil (see :class:`StencilSpec`): the ``n_full`` columns nearest to the new one in full, plus
-sparse columns at geometrically growing distances d = 2 n_full, 4 n_full, 8 n_full, … and the
-far edge of the window d = n_px, each sampled every ``max(1, floor(sparse_step · d))`` rows
+Stencil (see :class:`StencilSpec`): the ``n_full`` = 2 columns nearest to the new one in full,
+plus sparse columns at geometrically growing distances d = 4, 6, 8, 11, 16, 23, 32, 45, … (ratio
+√2) up to the far edge of the window d = n_px, each sampled every ``max(1, floor(d/2))`` rows
 (and always at the last row). The sparse far columns are what keeps the large scales (tilt,
-low orders, the window mean) right: with only the nearest columns the AR recursion forgets the
-far side of the window and the low-order power drifts low as the screen moves (Assémat et al.
-2006, §3). The stencil size is m ≈ n_px (n_full + 2 sparse_step⁻¹ · ½) ≈ 3 n_px by default.
+piston-removed variance, the structure function near the window size) right: with only the
+nearest columns the AR recursion forgets the far side of the window and the low-order power
+is lost as the screen moves (Assémat et al. 2006). Measured at n_px = 64, D = 8 m, r0 = 0.15 m,
+L0 = 25 m over 9000 windows after ≥ 10 widths of travel: 2 columns only → structure function
+at 63 px −9.5 %, tilt variance −6 %; sparse columns with ratio 2 → −2 % / −3 %; ratio √2
+(default) → all within 0.5 % (1 σ ≈ 1 %). The stencil size is m ≈ 3.8 n_px for any n_px.
 
 Units: pixel scale, r0, L0 in metres; the published window is optical path difference (OPD) in
 metres, float32, so its statistics do not depend on the science wavelength. Internally the
@@ -53,9 +56,10 @@ class StencilSpec:
     @classmethod
     def build(cls, n_px: int, n_full: int = 2, sparse_step: float = 0.5,
               far_edge: bool = True, sparse: bool = True,
-              growth: float = 2.0) -> "StencilSpec":
-        """Default stencil: ``n_full`` full columns, then sparse columns at d = 2^j · n_full < n_px
-        (and d = n_px if ``far_edge``) sampled every max(1, floor(sparse_step · d)) rows.
+              growth: float = 2 ** 0.5) -> "StencilSpec":
+        """Default stencil: ``n_full`` full columns, then sparse columns at d = 2 n_full, and
+        each next d = round(growth · d) while d < n_px (and d = n_px if ``far_edge``), sampled
+        every max(1, floor(sparse_step · d)) rows plus the last row.
         ``sparse=False`` keeps only the full columns (the plain few-column stencil, for studies)."""
         if n_px < 2:
             raise ValueError("n_px must be at least 2")

@@ -18,7 +18,8 @@ Definitions
 -----------
 * FWHM (``fwhm``): the continuous peak (x0, y0, I0) is found on the interpolant; along 360
   azimuths the first radius r(φ) where I drops to I0/2 is found (MFT-zoomed grid at 1/8 pixel,
-  cubic spline, then root bracketing at 1/32 of a zoom step). Default ``method="area"``:
+  cubic spline, samples every 1/32 pixel along the ray, then 32 sub-steps in the bracket and
+  linear interpolation: discretisation error < 1e-5 relative at Nyquist). Default ``method="area"``:
   FWHM = 2 √⟨r²⟩_φ, the diameter of the circle with the same area as the (star-shaped,
   connected) half-maximum region around the peak; ``method="mean"``: FWHM = 2 ⟨r⟩_φ.
   Both equal the 1-D FWHM for a circularly symmetric PSF.
@@ -157,19 +158,36 @@ def half_max_radii(psf: np.ndarray, n_azimuths: int = 360, zoom_step_px: float =
     half = 0.5 * pk
     r_est = max(1.0, np.sqrt(np.count_nonzero(psf >= half) / np.pi))
     half_width = 1.6 * r_est + 2.0
-    step = max(zoom_step_px, 2 * half_width / 800.0)
-    coeffs, m = _zoom(interp, x0, y0, half_width, step)
     phis = np.arange(n_azimuths) * (2 * np.pi / n_azimuths)
-    dr = step / 32.0
-    radii = np.arange(0.0, m * step, dr)
-    v = _ray_values(coeffs, m, step, radii, phis)
-    below = v < half
-    if not np.all(below.any(axis=1)):
-        raise ValueError("half maximum not reached inside the zoom window")
+    limit = 0.5 * min(psf.shape)
+    while True:
+        step = max(zoom_step_px, 2 * half_width / 800.0)
+        coeffs, m = _zoom(interp, x0, y0, half_width, step)
+        dr = step / 4.0
+        radii = np.arange(0.0, m * step, dr)
+        v = _ray_values(coeffs, m, step, radii, phis)
+        below = v < half
+        if np.all(below.any(axis=1)):
+            break
+        if half_width >= limit:
+            raise ValueError("half maximum not reached within half the array around the peak")
+        half_width = min(2.0 * half_width, limit)
     j = np.argmax(below, axis=1)  # first sample below half max, ≥ 1
+    # refine inside each ray's bracket [r_{j−1}, r_j] on 33 points, then linear interpolation
+    t = np.linspace(0.0, 1.0, 33)
+    r_fine = radii[j - 1][:, None] + dr * t[None, :]  # (n_azimuths, 33)
+    xx = m + r_fine * np.cos(phis)[:, None] / step
+    yy = m + r_fine * np.sin(phis)[:, None] / step
+    vf = scipy.ndimage.map_coordinates(
+        coeffs, [yy.ravel(), xx.ravel()], order=3, mode="mirror", prefilter=False
+    ).reshape(r_fine.shape)
+    vf[:, -1] = np.minimum(vf[:, -1], half - 1e-300)  # the bracket's end is below half max
+    k = np.argmax(vf < half, axis=1)
+    k = np.maximum(k, 1)
     rows = np.arange(n_azimuths)
-    v1, v0 = v[rows, j], v[rows, j - 1]
-    r = radii[j - 1] + dr * (v0 - half) / (v0 - v1)
+    v1, v0 = vf[rows, k], vf[rows, k - 1]
+    frac = np.where(v0 != v1, (v0 - half) / (v0 - v1), 0.5)
+    r = r_fine[rows, k - 1] + (dr / 32.0) * frac
     return r, (x0, y0, pk)
 
 
