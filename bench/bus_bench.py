@@ -19,6 +19,11 @@ over the whole array (each frame carries different values there, so a stale or l
 For the lane the slot's seqlock is re-checked after the read. Both processes are on one host, so
 ``CLOCK_MONOTONIC`` is shared and ``t_ready - t0`` is a true cross-process latency.
 
+Columns: "sender" = t1 - t0, split into "prep" (make_header + encode_frame for inline frames; lane
+write + make_header + encode of the descriptor for the lane) and "put" (``Bus.put``: the copy into a
+Zenoh SHM buffer and the publication); "after put" = t_ready - t1; "receiver" = t_ready - t_cb
+(to_bytes + decode + verify, or descriptor decode + LaneReader.view + verify + seqlock check).
+
 Latency: lockstep ping-pong (the receiver acks each frame on a reply key; the next frame is sent
 only after the ack), warm-up frames dropped. Throughput: the sender streams back to back with at
 most ``--window`` frames un-acked; MB/s = 1e6 bytes/s from the first publication to the last ack.
@@ -47,7 +52,7 @@ KEY_ACK = ("bench", "ack")
 KEY_CTL = ("bench", "ctl")
 N_PROBE = 16  # elements read and verified per frame
 
-SIZES_DEFAULT = "4K,16K,32K,64K,128K,256K,1M,16M,64M"
+SIZES_DEFAULT = "4K,16K,32K,64K,128K,256K,512K,1M,16M,64M"
 SIZES_QUICK = "4K,64K,256K,1M,16M,64M"
 PATHS = ("shm", "tcp", "lane")
 
@@ -259,6 +264,7 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
             a = wait_ack(seq)
             if seq >= n_warm:
                 lat.append({"e2e": a["t_ready"] - t0, "send": t1 - t0, "encode": t_enc - t0,
+                            "deliver": a["t_ready"] - t1,
                             "put": t1 - t_enc, "recv": a["t_ready"] - a["t_cb"], "cb": a["t_cb"] - t0,
                             "shm": a["shm"]})
         # ---- throughput, streaming with a window
@@ -285,6 +291,7 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
             "send_med_ms": q("send", 0.5), "send_p90_ms": q("send", 0.9),
             "encode_med_ms": q("encode", 0.5), "put_med_ms": q("put", 0.5),
             "recv_med_ms": q("recv", 0.5), "cb_med_ms": q("cb", 0.5),
+            "deliver_med_ms": q("deliver", 0.5), "deliver_p90_ms": q("deliver", 0.9),
             "shm_frac": sum(1 for x in lat if x["shm"]) / len(lat),
             "tp_MBps": nbytes * n_tp / ((t_end - t_start) / 1e9) / 1e6,
             "tp_fps": n_tp / ((t_end - t_start) / 1e9),
@@ -309,7 +316,7 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
 
 # ------------------------------------------------------------------------------------- orchestrator
 def frame_counts(nbytes: int, quick: bool) -> tuple[int, int, int]:
-    """(n_lat, n_warm, n_tp) sized so each (path, size) takes ~1 s or less even over TCP."""
+    """(n_lat, n_tp) sized so each (path, size) takes ~1 s or less even over TCP."""
     if nbytes <= (256 << 10):
         n_lat, n_tp = 400, 1500
     elif nbytes <= (1 << 20):
@@ -320,7 +327,7 @@ def frame_counts(nbytes: int, quick: bool) -> tuple[int, int, int]:
         n_lat, n_tp = 20, 12
     if quick:
         n_lat, n_tp = max(10, n_lat // 4), max(8, n_tp // 4)
-    return n_lat, max(3, n_lat // 10), n_tp
+    return n_lat, n_tp
 
 
 def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: float) -> dict:
@@ -328,7 +335,9 @@ def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: f
     port = free_ports(1)[0]
     endpoint = f"tcp/127.0.0.1:{port}"
     run_id = f"bench{os.getpid()}{path}{nbytes}"
-    n_lat, n_warm, n_tp = frame_counts(nbytes, quick)
+    n_lat, n_tp = frame_counts(nbytes, quick)
+    # warm-up: at least one full lap of the lane ring (first writes fault fresh /dev/shm pages)
+    n_warm = max(window + 4, n_lat // 10)
     q = ctx.Queue()
     rx = ctx.Process(target=receiver_main, args=(path, endpoint, run_id, q), daemon=True)
     rx.start()
@@ -370,17 +379,18 @@ def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: f
 
 
 def print_table(results: list[dict], file=sys.stdout) -> None:
-    hdr = ("| path | size | e2e median ms | e2e p90 ms | sender ms (encode+put / write+put) | receiver ms "
-           "| via Zenoh SHM | stream MB/s | stream frames/s | peak RSS tx / rx MiB |")
+    hdr = ("| path | size | e2e median ms | e2e p90 ms | sender ms (prep + put) | after put ms (med / p90) "
+           "| receiver ms | via Zenoh SHM | stream MB/s | stream frames/s | peak RSS tx / rx MiB |")
     print(hdr, file=file)
-    print("|" + "---|" * hdr.count("|")[:-1] if False else "|---|---|---|---|---|---|---|---|---|---|", file=file)
+    print("|---" * (hdr.count("|") - 1) + "|", file=file)
     for r in results:
         if "failed" in r:
-            print(f"| {r['path']} | {fmt_size(r['nbytes'])} | FAILED: {r['failed'][:200]!r} |||||||", file=file)
+            print(f"| {r['path']} | {fmt_size(r['nbytes'])} | FAILED: {r['failed'][:200]!r} ||||||||", file=file)
             continue
         bad = "" if not r["errors"] and r["tp_complete"] else " (ERRORS: " + "; ".join(r["errors"]) + ")"
         print(f"| {r['path']} | {fmt_size(r['nbytes'])} | {r['e2e_med_ms']:.3f} | {r['e2e_p90_ms']:.3f} | "
-              f"{r['send_med_ms']:.3f} ({r['encode_med_ms']:.3f}+{r['put_med_ms']:.3f}) | {r['recv_med_ms']:.3f} | "
+              f"{r['send_med_ms']:.3f} ({r['encode_med_ms']:.3f}+{r['put_med_ms']:.3f}) | "
+              f"{r['deliver_med_ms']:.3f} / {r['deliver_p90_ms']:.3f} | {r['recv_med_ms']:.3f} | "
               f"{r['shm_frac'] * 100:.0f} % | {r['tp_MBps']:.0f} | {r['tp_fps']:.0f} | "
               f"{r['sender_rss_mib']:.0f} / {r['receiver_rss_mib']:.0f}{bad} |", file=file)
 

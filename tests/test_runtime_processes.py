@@ -136,7 +136,8 @@ def test_malformed_frames_are_rejected_and_counted(tmp_path):
     injector.start()
     try:
         proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", "rt-junk", "--set",
-                       f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "run.iterations=100",
+                       f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "big.sleep_s=0.02",
+                       "--set", "run.iterations=100",
                        timeout=120)
     finally:
         stop.set()

@@ -255,3 +255,29 @@ def tokovinin_fwhm_arcsec(wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500
     if arg <= 0:
         raise ValueError("Tokovinin's formula is not valid for r0/L0 this large")
     return kolmogorov_fwhm_arcsec(wavelength_m, r0_m, r0_wavelength_m) * math.sqrt(arg)
+
+
+def sampled_long_exposure_psf(pupil, pupil_pixel_scale_m, wavelength_m, r0_m, L0_m,
+                              fft_size: int, r0_wavelength_m: float = 500e-9) -> np.ndarray:
+    """Expected long-exposure PSF of the *sampled* model, float64 (N, N), unit sum.
+
+    What an FFT imager (:class:`services.science.imaging.PSFImager` geometry: pupil (n, n)
+    at ``pupil_pixel_scale_m`` m/pixel, FFT size N ≥ 2n − 1, zero frequency at (N//2, N//2))
+    averages to over infinitely many exact von Kármán screens sampled at the pupil pixels:
+    E|F|² = DFT of [pupil autocorrelation(lag) · exp(−D_φ(|lag|·dx)/2)]. Its difference from
+    the continuous theory is the discretisation (pupil pixels, periodic PSF) error of the
+    simulation, separate from the statistical one.
+    """
+    P = np.asarray(pupil, dtype=np.float64)
+    n = P.shape[0]
+    N = int(fft_size)
+    if N < 2 * n - 1:
+        raise ValueError("fft_size must be ≥ 2n − 1 for an alias-free autocorrelation")
+    F = np.fft.fft2(P, s=(N, N))
+    acf = np.fft.ifft2(np.abs(F) ** 2).real  # circular = linear autocorrelation here
+    lag = np.fft.fftfreq(N) * N * pupil_pixel_scale_m
+    r = np.hypot(lag[:, None], lag[None, :])
+    r0 = r0_at_wavelength(r0_m, r0_wavelength_m, wavelength_m)
+    otf = acf * np.exp(-0.5 * von_karman_structure_function(r, r0, L0_m))
+    psf = np.fft.fftshift(np.fft.fft2(otf).real)  # zero frequency at (N//2, N//2)
+    return psf / psf.sum()

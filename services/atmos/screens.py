@@ -10,15 +10,18 @@ B serve all four edges: the von Kármán covariance is isotropic, so mirroring t
 on the other side) or transposing it (adding a row instead of a column) leaves A and B unchanged.
 
 Stencil (see :class:`StencilSpec`): the ``n_full`` = 2 columns nearest to the new one in full,
-plus sparse columns at geometrically growing distances d = 4, 6, 8, 11, 16, 23, 32, 45, … (ratio
-√2) up to the far edge of the window d = n_px, each sampled every ``max(1, floor(d/2))`` rows
+plus sparse columns at geometrically growing distances d = 4, 6, 8, 11, 16, 23, 33, 47, … (ratio
+√2) and the far edge of the window d = n_px, each sampled every ``max(1, floor(d/2))`` rows
 (and always at the last row). The sparse far columns are what keeps the large scales (tilt,
 piston-removed variance, the structure function near the window size) right: with only the
 nearest columns the AR recursion forgets the far side of the window and the low-order power
 is lost as the screen moves (Assémat et al. 2006). Measured at n_px = 64, D = 8 m, r0 = 0.15 m,
-L0 = 25 m over 9000 windows after ≥ 10 widths of travel: 2 columns only → structure function
-at 63 px −9.5 %, tilt variance −6 %; sparse columns with ratio 2 → −2 % / −3 %; ratio √2
-(default) → all within 0.5 % (1 σ ≈ 1 %). The stencil size is m ≈ 3.8 n_px for any n_px.
+L0 = 25 m, wind along x, 9000 windows after ≥ 10 widths of travel (1 σ ≈ 1.2 % at 63 px, 1.2 %
+on tilt, 0.7 % on piston-removed variance): 2 full columns only (m = 128) → structure function
+at 63 px −9.5 %, tilt variance −6 %, piston-removed −2.7 %; sparse ratio 2 (m = 195) → −2 %,
+−3 %, −1.7 %; ratio √2 (default, m = 242) → −0.2 %, +0.1 %, −0.4 %. With wind along y and at
+30° (6000 windows each) the largest deviations were −2.8 % and +2.4 % at lags ≥ 48 px (≈ 2 σ).
+The stencil size is m ≈ 3.75 n_px for any n_px (growth=2 → 3 n_px; plus sparse_step=1 → 2.5 n_px).
 
 Units: pixel scale, r0, L0 in metres; the published window is optical path difference (OPD) in
 metres, float32, so its statistics do not depend on the science wavelength. Internally the
@@ -210,7 +213,8 @@ class InfinitePhaseScreen:
         ``n_full`` (int, default 2): nearest columns used in full; ``sparse_step`` (float,
         default 0.5): row step of a sparse stencil column at distance d is floor(sparse_step·d);
         ``far_edge`` (bool, default True): include the far window edge d = n_px;
-        ``sparse`` (bool, default True): False keeps only the ``n_full`` nearest columns.
+        ``sparse`` (bool, default True): False keeps only the ``n_full`` nearest columns;
+        ``growth`` (float, default √2): ratio between successive sparse column distances.
         See :class:`StencilSpec`.
 
     Semantics

@@ -1,0 +1,156 @@
+"""Geometric propagation through layers (aosim.optics.propagation.path_opd)."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from aosim.optics.propagation import FootprintError, path_opd
+
+PS = 0.25  # m / pixel
+
+
+def _ramp(m, a=3.0, b=5.0, c=7.0):
+    """Linear ramp a·x + b·y + c on an (m, m) grid (row = y), small integers: exact in float32."""
+    y, x = np.mgrid[0:m, 0:m]
+    return (a * x + b * y + c).astype(np.float32)
+
+
+def test_integer_shift_is_exact_slicing():
+    rng = np.random.default_rng(1)
+    m, n = 48, 20
+    layers = rng.standard_normal((2, m, m)).astype(np.float32)
+    heights = np.array([0.0, 1000.0])
+    # h·θ/ps = (+3, −2) pixels on the upper layer, 0 on the ground layer
+    theta = np.array([3.0, -2.0]) * PS / 1000.0
+    out = path_opd(layers, heights, np.zeros((2, 2)), PS, theta, n)
+    c0 = (m - n) // 2  # window centre minus output half-size, both layers (same parity)
+    expect = np.float32(0) + layers[0, c0:c0 + n, c0:c0 + n]
+    expect = expect + layers[1, c0 - 2:c0 - 2 + n, c0 + 3:c0 + 3 + n]
+    np.testing.assert_array_equal(out, expect)  # bit-exact: the same float32 additions
+    one = path_opd(layers[1:], heights[1:], np.zeros((1, 2)), PS, theta, n)
+    np.testing.assert_array_equal(one, layers[1, c0 - 2:c0 - 2 + n, c0 + 3:c0 + 3 + n])
+
+
+@pytest.mark.parametrize("ox, oy", [(0.25, 0.5), (0.75, 0.125), (0.5, 0.0)])
+def test_subpixel_shift_of_ramp_is_exact_dyadic(ox, oy):
+    # Dyadic fractions and small-integer ramp values: every product and sum is exact in
+    # float32, and bilinear interpolation of a linear function is exact, so equality holds.
+    m, n = 32, 16
+    layer = _ramp(m)
+    out = path_opd(layer[None], [0.0], [[ox, oy]], PS, [0.0, 0.0], n)
+    p = np.arange(n) - (n - 1) / 2
+    x = (m - 1) / 2 + ox + p
+    y = (m - 1) / 2 + oy + p
+    expect = (3.0 * x[None, :] + 5.0 * y[:, None] + 7.0).astype(np.float32)
+    np.testing.assert_array_equal(out, expect)
+
+
+def test_subpixel_shift_of_ramp_random_fraction():
+    # Arbitrary fractions: exact up to float32 rounding. Each of the 4 weighted terms and the
+    # 4 additions rounds to ≤ ½ ulp of a value ≤ max|ramp|, so |error| ≤ 8 · ½ · ε32 · max|ramp|;
+    # the float32 weights add ≤ 4 · ε32 · max|ramp|  →  bound 8 ε32 max|ramp|.
+    rng = np.random.default_rng(2)
+    m, n = 40, 24
+    layer = _ramp(m, 1.5, -2.25, 100.0)
+    for _ in range(20):
+        o = rng.random(2)
+        th = rng.uniform(-1, 1, 2) * 3 * PS / 500.0
+        out = path_opd(layer[None], [500.0], o[None], PS, th, n)
+        p = np.arange(n) - (n - 1) / 2
+        x = (m - 1) / 2 + o[0] + 500.0 * th[0] / PS + p
+        y = (m - 1) / 2 + o[1] + 500.0 * th[1] / PS + p
+        expect = 1.5 * x[None, :] - 2.25 * y[:, None] + 100.0
+        tol = 8 * np.finfo(np.float32).eps * np.abs(layer).max()
+        assert np.max(np.abs(out - expect)) <= tol
+
+
+def test_offaxis_shift_equals_h_theta():
+    # A delta at window pixel (iy, ix) appears in the output where the read coordinate
+    # c + (p − (n−1)/2) + h θ/ps hits it; h θ/ps = (4, −6) px exactly here.
+    m, n, h = 64, 32, 8000.0
+    layer = np.zeros((m, m), np.float32)
+    iy, ix = 30, 37
+    layer[iy, ix] = 1.0
+    theta = np.array([4.0, -6.0]) * PS / h
+    out = path_opd(layer[None], [h], [[0.0, 0.0]], PS, theta, n)
+    py, px = np.unravel_index(np.argmax(out), out.shape)
+    c, half = (m - 1) / 2, (n - 1) / 2
+    assert (px, py) == (ix - c - 4.0 + half, iy - c + 6.0 + half)
+    assert out.sum() == 1.0
+    # fractional h θ: equal to the on-axis ground layer read with the same sub-pixel offset
+    rng = np.random.default_rng(3)
+    layer = rng.standard_normal((m, m)).astype(np.float32)
+    shift = np.array([2.375, -1.625])  # px, dyadic so h θ/ps is exact
+    off = path_opd(layer[None], [h], [[0.0, 0.0]], PS, shift * PS / h, n)
+    ref = path_opd(layer[None], [0.0], [[0.375, 0.375]], PS, [0.0, 0.0], n)  # 2.375 = 2 + .375
+    ref2 = path_opd(np.roll(layer, (-(-2), -2), axis=(0, 1))[None], [0.0], [[0.375, 0.375]],
+                    PS, [0.0, 0.0], n)
+    # −1.625 = −2 + 0.375: roll the layer by +2 rows (reads row − 2) and −2 columns (col + 2)
+    np.testing.assert_array_equal(off, ref2)
+    assert not np.array_equal(off, ref)
+
+
+def test_out_of_window_raises_and_names_layer():
+    m, n = 32, 24
+    layers = np.zeros((3, m, m), np.float32)
+    heights = [0.0, 5000.0, 10000.0]
+    zero = np.zeros((3, 2))
+    # margin: (m − n)/2 = 4 px each side; layer 2 at 10 km reads 10000 θ/ps px off axis
+    ok = np.array([4.0, 0.0]) * PS / 10000.0  # layer 2 touches the last column exactly
+    path_opd(layers, heights, zero, PS, ok, n)
+    with pytest.raises(ValueError, match="layer 2"):
+        path_opd(layers, heights, zero, PS, ok * 1.01, n)  # now needs one pixel more
+    with pytest.raises(FootprintError, match="layer 2"):
+        path_opd(layers, heights, zero, PS, -ok * 1.26, n)  # 5.04 px the other way
+    off = zero.copy()
+    off[2] = [0.5, 0.0]  # the fraction needs the pixel after the last one
+    with pytest.raises(ValueError, match="layer 2"):
+        path_opd(layers, heights, off, PS, ok, n)
+    with pytest.raises(ValueError):
+        path_opd(layers, heights[:2], zero, PS, ok, n)
+
+
+def test_no_allocation_with_out_and_deterministic():
+    rng = np.random.default_rng(4)
+    m, n = 160, 128
+    layers = rng.standard_normal((4, m, m)).astype(np.float32)
+    heights = np.array([0.0, 2000.0, 6000.0, 12000.0])
+    offs = rng.random((4, 2))
+    theta = np.array([1.3e-5, -0.7e-5])
+    out = np.empty((n, n), np.float32)
+    path_opd(layers, heights, offs, PS, theta, n, out=out)  # warm-up: per-thread scratch
+    first = out.copy()
+    tracemalloc.start()
+    for _ in range(5):
+        path_opd(layers, heights, offs, PS, theta, n, out=out)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < n * n * 4 / 8  # far below one (n, n) float32 array: only small objects
+    np.testing.assert_array_equal(out, first)
+
+
+def test_cone_effect_ramp():
+    # A finite source: the footprint at height h shrinks by s = 1 − h/H about the line of
+    # sight; for a ramp the bilinear read is exact up to float32 rounding (8 ε32 max|ramp|).
+    m, n, h, H = 64, 32, 9000.0, 90000.0
+    layer = _ramp(m, 2.0, -1.0, 200.0)
+    theta = np.array([10.0, 5.0]) * PS / h
+    o = np.array([0.3, 0.6])
+    out = path_opd(layer[None], [h], o[None], PS, theta, n, source_altitude_m=H)
+    s = 1 - h / H
+    p = (np.arange(n) - (n - 1) / 2) * s
+    x = (m - 1) / 2 + o[0] + h * theta[0] / PS + p
+    y = (m - 1) / 2 + o[1] + h * theta[1] / PS + p
+    expect = 2.0 * x[None, :] - 1.0 * y[:, None] + 200.0
+    assert np.max(np.abs(out - expect)) <= 8 * np.finfo(np.float32).eps * np.abs(layer).max()
+    # ground layer: no cone effect, identical to the star path
+    rng = np.random.default_rng(5)
+    lay = rng.standard_normal((1, m, m)).astype(np.float32)
+    a = path_opd(lay, [0.0], [[0.2, 0.7]], PS, theta, n, source_altitude_m=H)
+    b = path_opd(lay, [0.0], [[0.2, 0.7]], PS, theta, n)
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError):
+        path_opd(lay, [H], [[0.0, 0.0]], PS, [0.0, 0.0], n, source_altitude_m=H)
