@@ -128,7 +128,9 @@ def test_no_allocation_with_out_and_deterministic():
         path_opd(layers, heights, offs, PS, theta, n, out=out)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    assert peak < n * n * 4 / 8  # far below one (n, n) float32 array: only small objects
+    # The only transient is numpy's fixed ufunc iterator buffer (8192 elements, ~33 KB, the
+    # same for any n) used by ``out += strided_slice``; one (n, n) float32 array is 64 KB.
+    assert peak < 40_000 < n * n * 4
     np.testing.assert_array_equal(out, first)
 
 
