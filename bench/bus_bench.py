@@ -21,7 +21,10 @@ For the lane the slot's seqlock is re-checked after the read. Both processes are
 
 Columns: "sender" = t1 - t0, split into "prep" (make_header + encode_frame for inline frames; lane
 write + make_header + encode of the descriptor for the lane) and "put" (``Bus.put``: the copy into a
-Zenoh SHM buffer and the publication); "after put" = t_ready - t1; "receiver" = t_ready - t_cb
+Zenoh SHM buffer and the publication); "after prep" = t_ready - t_prep (from the moment the
+encoded frame, or for the lane the descriptor of the already written slot, is handed to Bus.put:
+publication proper); "after put" = t_ready - t1 (negative when put returns after the receiver is
+done: on 2 cores the sending thread is often descheduled inside put); "receiver" = t_ready - t_cb
 (to_bytes + decode + verify, or descriptor decode + LaneReader.view + verify + seqlock check).
 
 Latency: lockstep ping-pong (the receiver acks each frame on a reply key; the next frame is sent
@@ -264,7 +267,7 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
             a = wait_ack(seq)
             if seq >= n_warm:
                 lat.append({"e2e": a["t_ready"] - t0, "send": t1 - t0, "encode": t_enc - t0,
-                            "deliver": a["t_ready"] - t1,
+                            "deliver": a["t_ready"] - t1, "handoff": a["t_ready"] - t_enc,
                             "put": t1 - t_enc, "recv": a["t_ready"] - a["t_cb"], "cb": a["t_cb"] - t0,
                             "shm": a["shm"]})
         # ---- throughput, streaming with a window
@@ -292,6 +295,7 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
             "encode_med_ms": q("encode", 0.5), "put_med_ms": q("put", 0.5),
             "recv_med_ms": q("recv", 0.5), "cb_med_ms": q("cb", 0.5),
             "deliver_med_ms": q("deliver", 0.5), "deliver_p90_ms": q("deliver", 0.9),
+            "handoff_med_ms": q("handoff", 0.5), "handoff_p90_ms": q("handoff", 0.9),
             "shm_frac": sum(1 for x in lat if x["shm"]) / len(lat),
             "tp_MBps": nbytes * n_tp / ((t_end - t_start) / 1e9) / 1e6,
             "tp_fps": n_tp / ((t_end - t_start) / 1e9),
@@ -379,17 +383,18 @@ def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: f
 
 
 def print_table(results: list[dict], file=sys.stdout) -> None:
-    hdr = ("| path | size | e2e median ms | e2e p90 ms | sender ms (prep + put) | after put ms (med / p90) "
+    hdr = ("| path | size | e2e median ms | e2e p90 ms | sender ms (prep + put) | after prep ms (med / p90) | after put ms (med / p90) "
            "| receiver ms | via Zenoh SHM | stream MB/s | stream frames/s | peak RSS tx / rx MiB |")
     print(hdr, file=file)
     print("|---" * (hdr.count("|") - 1) + "|", file=file)
     for r in results:
         if "failed" in r:
-            print(f"| {r['path']} | {fmt_size(r['nbytes'])} | FAILED: {r['failed'][:200]!r} ||||||||", file=file)
+            print(f"| {r['path']} | {fmt_size(r['nbytes'])} | FAILED: {r['failed'][:200]!r} |||||||||", file=file)
             continue
         bad = "" if not r["errors"] and r["tp_complete"] else " (ERRORS: " + "; ".join(r["errors"]) + ")"
         print(f"| {r['path']} | {fmt_size(r['nbytes'])} | {r['e2e_med_ms']:.3f} | {r['e2e_p90_ms']:.3f} | "
               f"{r['send_med_ms']:.3f} ({r['encode_med_ms']:.3f}+{r['put_med_ms']:.3f}) | "
+              f"{r['handoff_med_ms']:.3f} / {r['handoff_p90_ms']:.3f} | "
               f"{r['deliver_med_ms']:.3f} / {r['deliver_p90_ms']:.3f} | {r['recv_med_ms']:.3f} | "
               f"{r['shm_frac'] * 100:.0f} % | {r['tp_MBps']:.0f} | {r['tp_fps']:.0f} | "
               f"{r['sender_rss_mib']:.0f} / {r['receiver_rss_mib']:.0f}{bad} |", file=file)
@@ -441,6 +446,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("MALLOC_ARENA_MAX", "2")
     ctx = mp.get_context("spawn")
     results = []
+    load0 = os.getloadavg()
     t_all = time.monotonic()
     for n in sorted(sizes):
         for p in paths:
@@ -452,7 +458,8 @@ def main(argv=None) -> int:
             print(f"  {p:4s} {fmt_size(n):>8s}: {state}  [{time.monotonic() - t:.1f} s]", file=sys.stderr,
                   flush=True)
     print(f"\nbus_bench: {len(results)} pairs in {time.monotonic() - t_all:.1f} s, window {args.window}, "
-          f"MALLOC_ARENA_MAX={os.environ.get('MALLOC_ARENA_MAX')}\n")
+          f"MALLOC_ARENA_MAX={os.environ.get('MALLOC_ARENA_MAX')}, nproc {os.cpu_count()}, "
+          f"load average before {load0[0]:.2f} / after {os.getloadavg()[0]:.2f}\n")
     print_table(results)
     if "shm" in paths and "lane" in paths:
         print("\ncrossover (e2e median, lane vs inline SHM):\n  " + crossover(results))

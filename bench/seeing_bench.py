@@ -177,6 +177,7 @@ def main(argv=None) -> int:
         child(args.child, n, args.out)
         return 0
     results = []
+    load0 = os.getloadavg()
     modes = [m.strip() for m in args.modes.split(",")]
     for mode in modes:
         if mode not in ("single", "multi"):
@@ -189,7 +190,8 @@ def main(argv=None) -> int:
             results.append(r)
     setup = run_mode("setup", n, args.timeout, None)
     print(f"\nseeing_bench: {MANIFEST.relative_to(ROOT)}, {n} iterations, nproc {os.cpu_count()}, "
-          f"MALLOC_ARENA_MAX={os.environ.get('MALLOC_ARENA_MAX', 'unset')} (workers: launcher default 2)\n")
+          f"MALLOC_ARENA_MAX={os.environ.get('MALLOC_ARENA_MAX', 'unset')} (workers: launcher default 2), "
+          f"load average before {load0[0]:.2f} / after {os.getloadavg()[0]:.2f}\n")
     print(report(results))
     if setup.get("status") == "completed":
         print("\nstage set-up alone (ProcessRunner.setup of one service, fresh process): "

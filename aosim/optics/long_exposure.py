@@ -39,7 +39,7 @@ AIRY_SECOND_ZERO = 2.2331305943       # second dark ring radius (j_{1,2}/π)
 AIRY_FIRST_MAX = 1.6347               # first bright ring radius
 AIRY_EE50 = 0.5348321477              # radius holding 50 % of the energy
 AIRY_EE80 = 0.8969421026              # radius holding 80 % of the energy
-AIRY_EE_FIRST_ZERO = 0.8377850436     # energy inside the first dark ring
+AIRY_EE_FIRST_ZERO = 0.8377848692     # energy inside the first dark ring
 #: Kolmogorov long-exposure FWHM for an infinite telescope, in units of λ/r0
 KOLMOGOROV_FWHM = 0.975863
 
