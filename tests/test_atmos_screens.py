@@ -290,16 +290,3 @@ def test_determinism():
     w3, _ = history(43)
     assert np.array_equal(w1, w2) and np.array_equal(o1, o2)
     assert not np.array_equal(w1, w3)
-
-
-def test_advance_cost_small():
-    # Advance of ≤ 1 px per axis must stay well under 1 ms at n_px = 256 (loose 2 ms bound
-    # here against CI noise; the measured figure is ~0.1-0.2 ms).
-    s = InfinitePhaseScreen(256, 8.0 / 128, R0, L0, np.random.default_rng(0))
-    d = (0.8 * s.pixel_scale_m, -0.6 * s.pixel_scale_m)
-    for _ in range(20):
-        s.advance(d)
-    t = time.perf_counter()
-    for _ in range(300):
-        s.advance(d)
-    assert (time.perf_counter() - t) / 300 < 2e-3

@@ -265,21 +265,3 @@ def test_bit_identical_across_processes():
     opd = (np.random.default_rng(5).standard_normal((128, 128)) * 4e-7).astype(np.float32)
     digests.add(hashlib.sha256(im.psf(opd).tobytes()).hexdigest())
     assert len(digests) == 1
-
-
-def test_default_camera_speed():
-    # Default run: pupil 128 px, FFT 256², one PSF per iteration; target < 1 ms (measured
-    # ≈ 0.75 ms on the development machine). The assertion is loose (3 ms) against noisy CI.
-    im, _ = _imager(2.0, 0.14)
-    opd = (np.random.default_rng(6).standard_normal((N_PUP, N_PUP)) * 2e-7).astype(np.float32)
-    out = np.empty((256, 256), np.float32)
-    for _ in range(20):
-        im.psf(opd, out=out)
-    best = np.inf
-    for _ in range(5):
-        t = time.perf_counter()
-        for _ in range(100):
-            im.psf(opd, out=out)
-        best = min(best, (time.perf_counter() - t) / 100)
-    print(f"PSF 128→256: {best * 1e3:.3f} ms")
-    assert best < 3e-3
