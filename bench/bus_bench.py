@@ -44,7 +44,6 @@ import multiprocessing as mp
 import os
 import queue
 import resource
-import statistics
 import sys
 import threading
 import time
@@ -93,7 +92,6 @@ def expected_values(seq: int, nidx: int):
 # --------------------------------------------------------------------------------------- receiver
 def receiver_main(path: str, endpoint: str, run_id: str, ready_q) -> None:
     import numpy as np
-    import zenoh
     from aosim.runtime import frames
     from aosim.runtime.bus import Bus
     from aosim.runtime.lane import LaneReader
