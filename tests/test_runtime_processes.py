@@ -46,6 +46,8 @@ def test_results_do_not_depend_on_placement(tmp_path):
     assert sinks(tmp_path / "c") == ref
     for proc in (a, b, c):
         assert "completed after 50 iterations" in proc.stdout
+    # the launcher removes the zero-copy segments of its run
+    assert not [n for n in os.listdir("/dev/shm") if n.startswith(("aosim-rt-b-", "aosim-rt-c-"))]
 
 
 def test_failing_service_stops_the_run_and_names_itself(tmp_path):

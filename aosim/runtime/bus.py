@@ -85,7 +85,9 @@ class Bus:
 
     def put(self, pub, data: bytes, use_shm: bool) -> None:
         """Publish ``data``; through a Zenoh SHM buffer when ``use_shm`` (local consumers)."""
-        if use_shm and self.shm:
+        # a buffer larger than a quarter of the pool would block forever (or starve the others):
+        # such frames belong on the zero-copy lane; if they come here anyway they go as bytes
+        if use_shm and self.shm and len(data) <= self._pool // 4:
             if self._provider is None:
                 self._provider = zenoh.shm.ShmProvider.default_backend(self._pool)
             buf = self._provider.alloc(len(data), policy=zenoh.shm.BlockOn(zenoh.shm.GarbageCollect()))

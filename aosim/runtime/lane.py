@@ -139,19 +139,13 @@ class LaneReader:
             self._map = None
 
 
-def remove_segments(run_id: str) -> int:
-    """Unlink every lane segment of a run (after a crash); returns how many were removed."""
-    prefix = segment_name(run_id, "", "")[:-2]
+def remove_segments(names) -> int:
+    """Unlink the named segments if they exist (after a crash); returns how many were removed."""
     removed = 0
-    try:
-        names = os.listdir(SHM_DIR)
-    except FileNotFoundError:
-        return 0
     for n in names:
-        if n.startswith(prefix + "-"):
-            try:
-                os.unlink(os.path.join(SHM_DIR, n))
-                removed += 1
-            except OSError:
-                pass
+        try:
+            os.unlink(os.path.join(SHM_DIR, n))
+            removed += 1
+        except OSError:
+            pass
     return removed

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import secrets
 import os
 import signal
 import subprocess
@@ -18,7 +19,7 @@ import time
 from pathlib import Path
 
 from aosim.errors import AosimError, ServiceFailed
-from aosim.runtime.lane import remove_segments
+from aosim.runtime.lane import remove_segments, segment_name
 from aosim.runtime.manifest import load_manifest
 from aosim.runtime.member import Member
 from aosim.runtime.progress import Progress
@@ -44,13 +45,21 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
     if iterations is not None:
         overrides.append(f"run.iterations={int(iterations)}")
     manifest = load_manifest(manifest_path, overrides)
-    run_id = run_id or manifest.run.name
+    run_id = run_id or default_run_id(manifest)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     if single_process:
         return _run_single(manifest, run_id, out_dir, progress, log)
     return _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log)
+
+
+def default_run_id(manifest) -> str:
+    """``name-xxxxxx`` on one host, so two runs of one manifest never share bus keys or segments;
+    the bare name when services span hosts (every host's launcher must derive the same id)."""
+    if len(used_hosts(manifest)) > 1:
+        return manifest.run.name
+    return f"{manifest.run.name}-{secrets.token_hex(3)}"
 
 
 class _Interrupt:
@@ -212,7 +221,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             member.event("done")   # so other hosts' launchers do not take our leaving for a crash
         finally:
             member.close()
-        remove_segments(run_id)
+        remove_segments(lane_segments(manifest, run_id))
     if errors:
         status = "failed"
     error = "; ".join(errors) if errors else None
@@ -226,6 +235,11 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     if primary:
         write_json_atomic(out_dir / "summary.json", summary)
     return RunResult(status, summary, out_dir, error)
+
+
+def lane_segments(manifest, run_id: str) -> list[str]:
+    """Names of every zero-copy segment this run may create (to clean up after a crash)."""
+    return [segment_name(run_id, s.name, port) for s in manifest.services for port in s.cls.outputs]
 
 
 def raise_for_status(result: RunResult) -> None:

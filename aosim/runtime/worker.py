@@ -45,7 +45,12 @@ def main(argv: list[str]) -> int:
         runner.setup()
         runner.attach(member.bus)
         member.announce_ready()
-        member.wait_all_ready(cfg.get("start_timeout_s", 120), abort=runner.stop_event.is_set)
+        try:
+            member.wait_all_ready(cfg.get("start_timeout_s", 120), abort=runner.stop_event.is_set)
+        except AosimError:
+            if runner.fatal is not None:
+                raise runner.fatal from None  # the reason we aborted (e.g. an out-of-sequence frame)
+            raise
         results = runner.run()
         member.event("final", results=results)
         member.event("done")

@@ -139,7 +139,8 @@ class ScienceCamera(Stage):
         self.iterations = k + 1
         return {"psf": self.psf, "strehl": self.strehl}
 
-    def _results(self) -> dict:
+    def _results(self, full: bool = True) -> dict:
+        """Per-target figures; ``full=False`` skips FWHM and EE (slow), for checkpoints."""
         out = {}
         for i, (t, imager) in enumerate(zip(self.params.targets, self.imagers)):
             le = self.long_exposure[i] / max(self.frames, 1)
@@ -148,9 +149,9 @@ class ScienceCamera(Stage):
                 mean_var = self.variance_sum[i] / self.frames
                 res = {"strehl": metrics.strehl_from_peak(le, imager.diffraction_psf),
                        "strehl_phase": float(np.exp(-mean_var)),
-                       "fwhm_arcsec": metrics.fwhm(le, scale),
-                       "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5),
-                       "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8),
+                       "fwhm_arcsec": metrics.fwhm(le, scale) if full else None,
+                       "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
+                       "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8) if full else None,
                        "residual_rms_nm": float(np.sqrt(self.opd_variance_sum[i] / self.frames) * 1e9)}
             else:
                 res = {k: None for k in ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec",
@@ -183,7 +184,8 @@ class ScienceCamera(Stage):
                            self.psf[i], cards)
 
     def checkpoint(self):
-        self._write(self._results())
+        # Strehl only: FWHM and EE cost ~0.5 s and would stall the lockstep pipeline
+        self._write(self._results(full=False))
 
     def finish(self):
         results = self._results()
