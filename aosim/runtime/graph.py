@@ -71,7 +71,8 @@ def _find_cycle(deps: dict[str, set]) -> list[str]:
 
 def run_info(manifest, run_id: str | None = None) -> RunInfo:
     r = manifest.run
-    return RunInfo(name=r.name, run_id=run_id or r.name, seed=r.seed, dt_s=r.dt_s, iterations=r.iterations)
+    return RunInfo(name=r.name, run_id=run_id or r.name, seed=r.seed, dt_s=r.dt_s, iterations=r.iterations,
+                   calibration_iterations=getattr(manifest, "calibration", 0))
 
 
 def input_specs_for(manifest, service, specs: dict) -> dict:
@@ -84,21 +85,51 @@ def input_specs_for(manifest, service, specs: dict) -> dict:
 
 
 def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
-    """Output specs of every service, in execution order. Physics errors become ManifestErrors."""
+    """Output specs of every service. A stage is asked once the specs of every input it needs are
+    known (inputs with ``needs_spec=False`` do not count), so loops resolve. Physics errors raised
+    by ``output_specs`` become ManifestErrors naming the service."""
     info = run_info(manifest)
     specs: dict[str, dict[str, PortSpec]] = {}
     by_name = {s.name: s for s in manifest.services}
+    pending = list(manifest.order)
+    relaxed = False   # when stuck, a stage may go ahead without the specs of its delayed inputs
+    while pending:
+        progressed = False
+        for name in list(pending):
+            s = by_name[name]
+            needed = [e.source for port, edges in s.inputs.items() if s.cls.inputs[port].needs_spec
+                      for e in edges if not (relaxed and e.delay > 0)]
+            if any(src not in specs for src in needed):
+                continue
+            try:
+                got = s.cls.output_specs(s.params, info, input_specs_for(manifest, s, specs))
+            except ParamError as exc:
+                raise ManifestError(file, f"services.{name}.params", str(exc)) from None
+            missing = set(s.cls.outputs) - set(got)
+            if missing:
+                raise ManifestError(file, f"services.{name}.impl",
+                                    f"an implementation whose output_specs covers {sorted(missing)}")
+            specs[name] = got
+            pending.remove(name)
+            progressed = True
+        if progressed:
+            relaxed = False
+            continue
+        if not relaxed:
+            relaxed = True
+            continue
+        if not progressed:
+            raise ManifestError(file, f"services.{pending[0]}.inputs",
+                                f"inputs whose specs can be resolved; {', '.join(pending)} wait on each other "
+                                "(mark an input needs_spec=False in the stage)")
+    calib = 0
     for name in manifest.order:
         s = by_name[name]
         try:
-            got = s.cls.output_specs(s.params, info, input_specs_for(manifest, s, specs))
+            calib = max(calib, int(s.cls.calibration_iterations(s.params, info, input_specs_for(manifest, s, specs))))
         except ParamError as exc:
             raise ManifestError(file, f"services.{name}.params", str(exc)) from None
-        missing = set(s.cls.outputs) - set(got)
-        if missing:
-            raise ManifestError(file, f"services.{name}.impl",
-                                f"an implementation whose output_specs covers {sorted(missing)}")
-        specs[name] = got
+    manifest.calibration = calib
     return specs
 
 

@@ -82,7 +82,7 @@ class _Interrupt:
 
 def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
     runner = ProcessRunner(manifest, [s.name for s in manifest.services], run_id, out_dir, log=log)
-    bar = Progress(manifest.run.name, manifest.run.iterations, enabled=progress)
+    bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress)
     stamps: list[float] = []
     t_start = time.perf_counter()
     status, error, results = "completed", None, {}
@@ -107,7 +107,8 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
         finally:
             runner.close()
             bar.close()
-    iteration_ms = [(b - a) * 1e3 for a, b in zip(stamps, stamps[1:])]
+    loop = stamps[manifest.calibration:]   # timing of the loop, not of the calibration phase
+    iteration_ms = [(b - a) * 1e3 for a, b in zip(loop, loop[1:])]
     summary = build_summary(manifest, run_id, results, iteration_ms, status, "single-process",
                             time.perf_counter() - t_start, error)
     write_json_atomic(out_dir / "summary.json", summary)
@@ -129,7 +130,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     completion: dict[int, float] = {}
     finished_at: dict[int, float] = {}   # k -> latest wall time (s) at which a service finished k
     lock = threading.Lock()
-    n = manifest.run.iterations
+    n = manifest.run.iterations + manifest.calibration
     stop_reason = {"reason": None}
 
     def on_event(msg):
@@ -172,7 +173,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     try:
         for p in local_processes:
             cfg = {"manifest": str(manifest_path), "overrides": overrides, "process": p, "run_id": run_id,
-                   "out_dir": str(out_dir), "participants": [dataclasses.asdict(x) for x in participants]}
+                   "out_dir": str(out_dir), "calibration": manifest.calibration, "participants": [dataclasses.asdict(x) for x in participants]}
             # own session: a terminal Ctrl-C reaches the launcher only, which stops everyone in order
             children[p] = subprocess.Popen([sys.executable, "-m", "aosim.runtime.worker", json.dumps(cfg)],
                                            start_new_session=True, env=env)
@@ -227,7 +228,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     error = "; ".join(errors) if errors else None
     if error:
         log(f"run failed: {error}")
-    stamps = [completion[k] for k in sorted(completion)]
+    stamps = [completion[k] for k in sorted(completion) if k >= manifest.calibration - 1]
     iteration_ms = [(b - a) * 1e3 for a, b in zip(stamps, stamps[1:])]
     placement = "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
     summary = build_summary(manifest, run_id, results, iteration_ms, status, placement,

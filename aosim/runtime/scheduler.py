@@ -306,7 +306,7 @@ class ProcessRunner:
 
     def run(self, iterations: int | None = None, on_iteration=None) -> dict:
         """Run the loop; returns {service: {"sections": ..., "timing": ...}}. Stops cleanly on request."""
-        n = self.m.run.iterations if iterations is None else iterations
+        n = self.info.total_iterations if iterations is None else iterations
         every = self.m.run.checkpoint_every
         status = "completed"
         try:

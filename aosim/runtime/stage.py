@@ -24,6 +24,8 @@ class In:
     ``many``: the input takes a list of sources (e.g. atmosphere layers and DM surfaces) and
     ``step`` receives a list of frames, one per source in manifest order.
     ``optional``: the manifest may leave the input unwired; ``step`` then receives None (or []).
+    ``needs_spec``: whether ``output_specs`` needs the source's PortSpec; a DM, whose surface does
+    not depend on the size of its command input, says False and so breaks the spec cycle of a loop.
     ``default``: source used when the manifest does not wire the input ("service.port[@delay]").
     """
 
@@ -31,6 +33,7 @@ class In:
     optional: bool = False
     default: str | tuple[str, ...] | None = None
     doc: str = ""
+    needs_spec: bool = True   # False: output_specs does not need this input's spec (breaks spec cycles)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +91,15 @@ class RunInfo:
     seed: int
     dt_s: float
     iterations: int
+    calibration_iterations: int = 0   # iterations 0 … C−1 calibrate (e.g. interaction matrix); the loop follows
+
+    def loop_index(self, k: int) -> int:
+        """Index of iteration k in the simulated loop (negative during calibration)."""
+        return k - self.calibration_iterations
+
+    @property
+    def total_iterations(self) -> int:
+        return self.calibration_iterations + self.iterations
 
 
 @dataclasses.dataclass
@@ -120,6 +132,15 @@ class Stage:
         self.name = name
         self.params = params
         self.run = run
+
+    @classmethod
+    def calibration_iterations(cls, params: Any, run: RunInfo, input_specs: dict[str, Any]) -> int:
+        """Iterations this stage needs before the loop (e.g. push-pull of every actuator); 0 if none.
+
+        The run's calibration phase lasts the maximum over stages; every stage sees it in
+        ``run.calibration_iterations`` and knows k < C is calibration (atmosphere off, noise off).
+        """
+        return 0
 
     @classmethod
     def output_specs(cls, params: Any, run: RunInfo, input_specs: dict[str, Any]) -> dict[str, PortSpec]:

@@ -32,7 +32,9 @@ def build_summary(manifest, run_id: str, results: dict, iteration_ms: list[float
         "run": {"name": manifest.run.name, "run_id": run_id, "manifest": str(manifest.path),
                 "seed": manifest.run.seed, "dt_s": manifest.run.dt_s,
                 "iterations_requested": manifest.run.iterations,
-                "iterations_done": min([r.get("iterations", 0) for r in results.values()] or [0]),
+                "calibration_iterations": getattr(manifest, "calibration", 0),
+                "iterations_done": max(0, min([r.get("iterations", 0) for r in results.values()] or [0])
+                                       - getattr(manifest, "calibration", 0)),
                 "status": status, "placement": placement, "wall_s": wall_s, "aosim_version": aosim.__version__},
         "timing": {"iteration_ms_median": statistics.median(iteration_ms) if iteration_ms else None,
                    "iteration_ms_mean": statistics.fmean(iteration_ms) if iteration_ms else None,

@@ -22,6 +22,8 @@ from aosim.runtime.session_plan import Participant
 def main(argv: list[str]) -> int:
     cfg = json.loads(argv[0])
     manifest = load_manifest(cfg["manifest"], cfg["overrides"])
+    # the launcher decided the calibration length (it may depend on a cache): every process agrees
+    manifest.calibration = int(cfg.get("calibration", manifest.calibration))
     me = cfg["process"]
     participants = [Participant(**p) for p in cfg["participants"]]
     services = manifest.processes[me]
