@@ -184,3 +184,57 @@ def _add_scaled(layer, ax, ay, scale, n, out, ell, h):
     bot = rows1[:, ix] * (1 - gx) + rows1[:, ix1] * gx
     gy = fy[:, None]
     out += top * (1 - gy) + bot * gy
+
+
+def sum_stacks(stacks, pixel_scale_m: float, direction_rad, n_out: int, out: np.ndarray, scratch: np.ndarray,
+               source_altitude_m: float = math.inf) -> np.ndarray:
+    """OPD (m) along one line of sight through several layer stacks (atmosphere, DM surfaces).
+
+    stacks : iterable of (layers (L, M, M) float32, heights_m (L,), offsets_px (L, 2) or None);
+        None entries are skipped (e.g. a delayed DM surface before its first frame).
+    out, scratch : float32 (n_out, n_out) destination and work array (allocated by the caller once).
+    Returns ``out`` = Σ over stacks of :func:`path_opd`.
+    """
+    out[...] = 0.0
+    for stack in stacks:
+        if stack is None:
+            continue
+        layers, heights, offsets = stack
+        if offsets is None:
+            offsets = [[0.0, 0.0]] * len(heights)
+        path_opd(layers, heights, offsets, pixel_scale_m, direction_rad, n_out, out=scratch,
+                 source_altitude_m=source_altitude_m)
+        out += scratch
+    return out
+
+
+def stack_of(frame):
+    """(layers, heights, offsets) of a runtime layer frame (array + meta), or None."""
+    if frame is None:
+        return None
+    meta = frame.meta
+    return frame.array, meta["heights_m"], meta.get("offsets_px")
+
+
+def check_footprint(layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: float, what: str,
+                    source_altitude_m: float = math.inf) -> None:
+    """Raise ParamError if a line of sight at ``position_arcsec`` ([x, y]) leaves any layer window.
+
+    layer_specs : PortSpec-like objects with ``shape`` (..., M, M) and ``meta`` holding
+    ``heights_m`` and ``pixel_scale_m``; ``what`` names the path in the message.
+    """
+    arcsec = math.pi / 180 / 3600
+    for spec in layer_specs or []:
+        if spec is None:
+            continue
+        got = spec.meta.get("pixel_scale_m")
+        if got is not None and abs(got - pixel_scale_m) > 1e-9 * pixel_scale_m:
+            raise ParamError(f"layers are sampled at {got:.6g} m, the pupil at {pixel_scale_m:.6g} m "
+                             "(telescope_diameter_m / pupil_pixels must match the atmosphere)")
+        M = spec.shape[-1]
+        for h in spec.meta.get("heights_m", []):
+            scale = 1.0 - h / source_altitude_m if math.isfinite(source_altitude_m) else 1.0
+            shift = max(abs(v) for v in position_arcsec) * arcsec * h / pixel_scale_m
+            if scale * (n_pupil - 1) / 2 + shift + 2 > (M - 1) / 2:
+                raise ParamError(f"{what} at {list(position_arcsec)}\" leaves the {M}-px layer window at {h:g} m "
+                                 "(outside the simulated field): raise the atmosphere's field_radius_arcsec")

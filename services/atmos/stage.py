@@ -4,7 +4,8 @@ Output ``layers``: float32 (L, M, M) OPD in metres, one window per layer (row = 
 with static metadata ``heights_m``, ``pixel_scale_m``, ``kind`` and per-frame ``offsets_px`` (L × [ox, oy]),
 the fractional position of the frozen-flow screens (see services.atmos.screens). The window size M
 covers the pupil plus every off-axis footprint up to ``field_radius_arcsec`` at the highest layer.
-Frame k is the atmosphere at time k·dt; the wind moves each layer by v·dt between frames.
+Loop frame j is the atmosphere at time j·dt; the wind moves each layer by v·dt between frames.
+During a calibration phase (iterations before the loop) the layers are zero and do not move.
 """
 
 from __future__ import annotations
@@ -92,8 +93,14 @@ class Atmosphere(Stage):
         self.offsets = np.zeros((len(p.layers), 2))
 
     def step(self, k):
+        j = self.run.loop_index(k)
+        if j < 0:
+            # calibration (e.g. the interaction matrix): the atmosphere is off and does not move
+            self.out[...] = 0.0
+            self.offsets[...] = 0.0
+            return {"layers": Output(self.out, {"offsets_px": self.offsets.tolist()})}
         for i, screen in enumerate(self.screens):
-            if k > 0:
+            if j > 0:
                 screen.advance(self.shifts[i])
             self.out[i] = screen.window
             self.offsets[i] = screen.offset_px

@@ -1,1 +1,5 @@
-"""services/dm: arrives with a later issue (see the README's roadmap); nothing here yet."""
+"""services/dm: deformable mirrors — zonal (Fried geometry), modal (Zernike), tip-tilt (stage: DeformableMirror)."""
+
+from services.dm.stage import DeformableMirror, DMParams
+
+__all__ = ["DeformableMirror", "DMParams"]

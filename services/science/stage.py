@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import ParamError
-from aosim.optics.propagation import path_opd
+from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
 from aosim.optics.pupil import make_pupil
 from aosim.runtime.params import param
 from aosim.runtime.stage import In, Out, PortSpec, Stage
@@ -46,7 +46,8 @@ class ScienceParams:
     targets: list[TargetParams] = param(default_factory=list, min_len=1, max_len=256)
     samples_per_lambda_over_d: float = param(2.0, units="px per λ/D", gt=0.5, doc="2 = Nyquist")
     fft_size: int = param(0, units="px", ge=0, doc="0: samples_per_lambda_over_d × pupil_pixels")
-    exposure_start: int = param(0, units="iterations", ge=0, doc="iterations left out of the long exposure")
+    exposure_start: int = param(0, units="iterations", ge=0,
+                                doc="loop iterations left out of the long exposure (after any calibration)")
 
     def validate(self):
         names = [t.name for t in self.targets]
@@ -72,20 +73,9 @@ class ScienceCamera(Stage):
     @classmethod
     def output_specs(cls, params, run, input_specs):
         pixel = params.telescope_diameter_m / params.pupil_pixels
-        for spec in input_specs.get("layers") or []:
-            if spec is None:
-                continue
-            got = spec.meta.get("pixel_scale_m")
-            if got is not None and abs(got - pixel) > 1e-9 * pixel:
-                raise ParamError(f"layers are sampled at {got:.6g} m, the pupil at {pixel:.6g} m "
-                                 "(telescope_diameter_m / pupil_pixels must match the atmosphere)")
-            M = spec.shape[-1]
-            for t in params.targets:
-                for h in spec.meta.get("heights_m", []):
-                    shift = max(abs(v) for v in t.position_arcsec) * ARCSEC * h / pixel
-                    if (params.pupil_pixels - 1) / 2 + shift + 2 > (M - 1) / 2:
-                        raise ParamError(f"target {t.name} at {t.position_arcsec}\" leaves the {M}-px layer window "
-                                         f"at {h:g} m: raise the atmosphere's field_radius_arcsec")
+        for t in params.targets:
+            check_footprint(input_specs.get("layers"), t.position_arcsec, params.pupil_pixels, pixel,
+                            f"target {t.name}")
         N = params.fft_pixels()
         if N < params.pupil_pixels:
             raise ParamError(f"fft_size {N} is smaller than the pupil ({params.pupil_pixels} px)")
@@ -113,18 +103,11 @@ class ScienceCamera(Stage):
         self.iterations = 0
 
     def _path(self, i: int, layers) -> np.ndarray:
-        self.opd[...] = 0.0
-        for frame in layers:
-            if frame is None:
-                continue  # a delayed DM surface before its first frame
-            meta = frame.meta
-            path_opd(frame.array, meta["heights_m"], meta.get("offsets_px") or [[0.0, 0.0]] * len(meta["heights_m"]),
-                     self.pixel_m, self.directions[i], self.params.pupil_pixels, out=self.layer_opd)
-            self.opd += self.layer_opd
-        return self.opd
+        return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.directions[i], self.params.pupil_pixels,
+                          self.opd, self.layer_opd)
 
     def step(self, k, layers):
-        in_exposure = k >= self.params.exposure_start
+        in_exposure = self.run.loop_index(k) >= self.params.exposure_start
         for i, imager in enumerate(self.imagers):
             opd = self._path(i, layers)
             imager.psf(opd, out=self.psf[i])
@@ -136,7 +119,7 @@ class ScienceCamera(Stage):
                 self.opd_variance_sum[i] += var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
         if in_exposure:
             self.frames += 1
-        self.iterations = k + 1
+        self.iterations = max(self.run.loop_index(k) + 1, 0)
         return {"psf": self.psf, "strehl": self.strehl}
 
     def _results(self, full: bool = True) -> dict:

@@ -1,1 +1,5 @@
-"""services/wfs: arrives with a later issue (see the README's roadmap); nothing here yet."""
+"""services/wfs: Shack-Hartmann wavefront sensor (stage: ShackHartmannWFS)."""
+
+from services.wfs.stage import ShackHartmannParams, ShackHartmannWFS
+
+__all__ = ["ShackHartmannParams", "ShackHartmannWFS"]

@@ -1,0 +1,131 @@
+"""Deformable-mirror service: commands -> surface, published as a layer at the conjugate altitude.
+
+Input ``commands``: the reconstructor's command vector (metres of OPD per actuator, Zernike
+coefficients in metres rms, or tip/tilt in radians); each DM takes its own slice, named in the
+frame's ``slices`` metadata. Outputs ``surface``: float32 (1, M, M) OPD in metres with ``heights_m``
+= [altitude], traced by the WFS and science paths like an atmospheric layer; ``state``: the commands
+actually applied (after stroke clipping), with the DM geometry in its metadata.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+
+import numpy as np
+
+from aosim.errors import ParamError
+from aosim.optics.pupil import make_pupil
+from aosim.runtime.params import param, to_plain
+from aosim.runtime.stage import In, Out, Output, PortSpec, Stage
+from services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
+from services.wfs.shack_hartmann import valid_subapertures
+
+ARCSEC = math.pi / 180 / 3600
+
+
+@dataclasses.dataclass
+class DMParams:
+    telescope_diameter_m: float = param(units="m", gt=0.0)
+    pupil_pixels: int = param(units="px", gt=1)
+    kind: str = param("zonal", choices=("zonal", "modal", "tiptilt"))
+    altitude_m: float = param(0.0, units="m", ge=0.0, doc="conjugate altitude")
+    n_actuators: int = param(17, gt=1, doc="zonal: actuators across (Fried: sub-apertures + 1)")
+    coupling: float = param(0.15, gt=0.0, lt=1.0, doc="zonal: influence at the neighbouring actuator")
+    active: str = param("valid_subaps", choices=("valid_subaps", "pupil", "all"),
+                        doc="zonal: corners of valid sub-apertures, of cells touching the pupil, or all")
+    valid_threshold: float = param(0.5, gt=0.0, le=1.0, doc="zonal: as the WFS's, for 'valid_subaps'")
+    n_modes: int = param(54, gt=0, doc="modal: Zernike modes")
+    first_mode: int = param(2, ge=1, doc="modal: first Noll index (2: skip piston)")
+    stroke_m: float = param(math.inf, gt=0.0, units="m (rad for tiptilt)", doc="command limit ±stroke")
+    field_radius_arcsec: float = param(0.0, units="arcsec", ge=0.0, doc="field the surface must cover at altitude")
+
+    def validate(self):
+        if self.kind == "zonal" and self.pupil_pixels % (self.n_actuators - 1) and self.active == "valid_subaps":
+            raise ParamError(f"n_actuators: {self.n_actuators - 1} sub-apertures (Fried geometry) do not tile "
+                             f"the {self.pupil_pixels}-px pupil")
+
+    def window_pixels(self) -> int:
+        pixel = self.telescope_diameter_m / self.pupil_pixels
+        shift = self.altitude_m * self.field_radius_arcsec * ARCSEC / pixel
+        return int(self.pupil_pixels + 2 * math.ceil(shift) + 4)
+
+
+def _build(p: DMParams):
+    pixel = p.telescope_diameter_m / p.pupil_pixels
+    M = p.window_pixels()
+    if p.kind == "zonal":
+        pitch = p.telescope_diameter_m / (p.n_actuators - 1)
+        kwargs = {}
+        if p.active == "valid_subaps":
+            pupil = make_pupil(p.pupil_pixels, p.telescope_diameter_m)
+            kwargs["valid_subapertures"], _ = valid_subapertures(pupil, p.n_actuators - 1, p.valid_threshold)
+        elif p.active == "pupil":
+            kwargs["pupil_diameter_m"] = p.telescope_diameter_m
+        return ZonalDM(p.n_actuators, pitch, p.coupling, grid_px=M, pixel_scale_m=pixel, stroke_m=p.stroke_m, **kwargs)
+    if p.kind == "modal":
+        return ModalDM(p.n_modes, M, pixel, p.telescope_diameter_m, first_mode=p.first_mode, stroke_m=p.stroke_m)
+    return TipTiltMirror(M, pixel, p.telescope_diameter_m, stroke_rad=p.stroke_m)
+
+
+class DeformableMirror(Stage):
+    """Zonal (Fried geometry, Gaussian influence functions), modal (Zernike) or tip-tilt mirror."""
+
+    inputs = {"commands": In(optional=True, default="recon.commands", needs_spec=False)}
+    outputs = {"surface": Out(units="m"), "state": Out(units="m")}
+    Params = DMParams
+
+    @classmethod
+    def output_specs(cls, params, run, input_specs):
+        dm = _build(params)
+        M = params.window_pixels()
+        key = hashlib.sha256(json.dumps([f"{cls.__module__}.{cls.__qualname__}", to_plain(params)],
+                                        sort_keys=True, default=str).encode()).hexdigest()[:16]
+        state_meta = {"kind": "dm_state", "dm_kind": params.kind, "n_commands": dm.n_commands,
+                      "altitude_m": params.altitude_m, "calibration_key": key}
+        if params.kind == "zonal":
+            state_meta.update(n_actuators=params.n_actuators, pitch_m=dm.pitch_m,
+                              active=dm.active.astype(int).tolist())
+        surface_meta = {"kind": "dm", "heights_m": [params.altitude_m],
+                        "pixel_scale_m": params.telescope_diameter_m / params.pupil_pixels}
+        return {"surface": PortSpec((1, M, M), "float32", "m", surface_meta),
+                "state": PortSpec((dm.n_commands,), "float32", "m", state_meta)}
+
+    def setup(self, ctx):
+        self.dm = _build(self.params)
+        M = self.params.window_pixels()
+        self.surface = np.zeros((1, M, M), np.float32)
+        self.applied = np.zeros(self.dm.n_commands, np.float32)
+        self.slice = None
+        spec = ctx.input_specs.get("commands")
+        if spec is not None:
+            self.slice = self._my_slice(spec.meta, spec.shape)
+
+    def _my_slice(self, meta, shape):
+        slices = meta.get("slices") or {}
+        if self.name in slices:
+            a, b = slices[self.name]
+        elif len(slices) <= 1 and shape[0] == self.dm.n_commands:
+            a, b = 0, shape[0]
+        else:
+            raise ParamError(f"dm {self.name}: the command frame has no slice for it ({sorted(slices)})")
+        if b - a != self.dm.n_commands:
+            raise ParamError(f"dm {self.name}: {b - a} commands sent, the mirror has {self.dm.n_commands}")
+        return slice(a, b)
+
+    def step(self, k, commands):
+        if commands is None:
+            self.applied[...] = 0.0
+        else:
+            if self.slice is None:
+                self.slice = self._my_slice(commands.meta, commands.array.shape)
+            # the state reports what the mirror can do; surface() clips (and counts) once itself
+            np.clip(commands.array[self.slice], -self.params.stroke_m, self.params.stroke_m, out=self.applied)
+        self.dm.surface(self.applied, out=self.surface[0])
+        return {"surface": Output(self.surface), "state": self.applied}
+
+    def finish(self):
+        return {"dms": {self.name: {"kind": self.params.kind, "n_commands": int(self.dm.n_commands),
+                                    "saturations": int(self.dm.total_saturations)}}}

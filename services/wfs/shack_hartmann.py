@@ -1,0 +1,374 @@
+"""Shack-Hartmann wavefront sensor physics: diffraction spots, exact detector pixels, slopes.
+
+Geometry
+--------
+Pupil (n, n) at pixel scale dx (m), row = y, column = x; ``n_subaps`` across, p = n/n_subaps
+phase pixels per sub-aperture, sub-aperture (i, j) = rows i·p … (i+1)·p − 1, columns
+j·p … (j+1)·p − 1, pitch d = p·dx. Valid: mean pupil transmission over the sub-aperture
+≥ ``valid_threshold``. Valid sub-apertures are numbered in row-major (i, then j) order; the
+slope vector is [sx of every valid sub-aperture …, sy of every valid sub-aperture …], shape
+(2·n_valid,), radians of spot displacement on sky (= mean OPD gradient, PSFImager sign: an
+OPD slope dOPD/dx = α moves the spot by +α towards higher column index).
+
+Spot model and exact detector sampling ("trigonometric interpolation + exact pixel integral")
+-------------------------------------------------------------------------------------------
+The field of sub-aperture b is a_b[r, c] = A·exp(i 2π OPD/λ) at its p′ × p′ phase samples
+(p′ = u·p with the optional phase oversampling u, sample spacing dx′ = dx/u). Its far field
+E(θ) = Σ a e^{−2πi θ·x/λ} gives an intensity I(θ) = |E(θ)|² that is a 2-D trigonometric
+polynomial with spatial frequencies m·dx′/λ, |m| ≤ p′ − 1 (the autocorrelation lags of a),
+periodic with period Λ = λ/dx′ (the replica spacing of the sampled pupil). Hence:
+
+1. one zero-padded FFT of size N = 2p′ (≥ 2p′ − 1 samples per period: no aliasing of I)
+   gives I exactly at θ_j = j·Λ/N (batched, deterministic pyFFTW plans, two 1-D passes that
+   skip the zero-padded rows);
+2. the trigonometric interpolation kernel L(φ) = (1/N)[1 + 2 Σ_{m=1}^{p′−1} cos(2π m φ/Λ)]
+   reconstructs I(θ) = Σ_j I_j L(θ − θ_j) exactly (separably in x and y), so the integral of
+   I over detector pixel c, [θ_c − s/2, θ_c + s/2] with θ_c = (c − (P − 1)/2)·s, is the
+   closed form W[c, j] = ∫ L(θ − θ_j) dθ, and the pixel image is  W · I_b · Wᵀ  (two real
+   matrix products, batched over sub-apertures as single GEMMs).
+
+So the detector pixel scale s is arbitrary and exact (no rounding of λ/(N dx) onto the
+pixel grid, no sub-pixel quadrature): the only error is float32 rounding (relative ~1e-6 of
+the peak pixel; checked in the tests against a brute-force float64 integration).
+
+Aliasing / field stop: the sampled-pupil intensity repeats every Λ = λ/dx′. The pixel
+integrals are restricted to one period, |θ| ≤ Λ/2 (a field stop of width Λ), so no light is
+counted twice; when the detector field P·s exceeds Λ the outer edge of the edge pixels sees
+nothing and spot light beyond ±Λ/2 re-enters from the opposite side (the usual periodic
+aliasing of FFT Shack-Hartmann models). ``alias_free`` says whether P·s ≤ Λ. With
+``phase_oversampling`` u > 1 the OPD is bilinearly interpolated onto u × u samples per phase
+pixel (amplitude replicated; the OPD must then be meaningful just outside the pupil, as
+path_opd's is), Λ grows u times (u = 2 gives Λ ≥ 2 × FoV for the scao-8m case)
+at u² more cost. Light falling outside the detector is lost (not sent to neighbours).
+
+Flux: a sub-aperture of collected-light fraction f = mean(pupil²) (= the illuminated fraction
+for a binary pupil) receives f·flux photons over one period; the detector records the part
+inside its field (all of it for a compact spot). Spot images are clipped at ≥ 0 (float32
+rounding can make far-wing pixels −1e-7 of the peak).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyfftw
+
+from services.wfs.centroiding import Centroider
+
+RAD_TO_ARCSEC = 180.0 / np.pi * 3600.0
+_FLAGS = ("FFTW_ESTIMATE",)
+
+
+def valid_subapertures(pupil: np.ndarray, n_subaps: int, valid_threshold: float = 0.5):
+    """Valid-sub-aperture mask and illuminated fractions.
+
+    pupil : (n, n) transmission, n a multiple of n_subaps. Returns (valid bool (n_subaps,
+    n_subaps), fraction float64 (n_subaps, n_subaps) = mean transmission per sub-aperture).
+    """
+    n = pupil.shape[0]
+    p = n // n_subaps
+    frac = np.asarray(pupil, dtype=np.float64).reshape(n_subaps, p, n_subaps, p).mean(axis=(1, 3))
+    return frac >= valid_threshold - 1e-12, frac
+
+
+def pixel_integration_matrix(P: int, pixel_scale_rad: float, period_rad: float, p_samples: int) -> np.ndarray:
+    """W float64 (P, N = 2·p_samples): ∫ over detector pixel c (clipped to |θ| ≤ Λ/2) of the
+    trigonometric interpolation kernel L(θ − θ_j), divided by Λ (so Σ over a period = 1/N).
+
+    P pixels of ``pixel_scale_rad`` (rad), centred on θ = 0; Λ = ``period_rad`` = λ/dx′;
+    θ_j = j·Λ/N (FFT order, j = 0 … N − 1, periodic). Dimensionless.
+    """
+    N = 2 * p_samples
+    lam = float(period_rad)
+    s = float(pixel_scale_rad)
+    tc = (np.arange(P) - (P - 1) / 2.0) * s
+    a = np.maximum(tc - s / 2.0, -lam / 2.0)[:, None]
+    b = np.minimum(tc + s / 2.0, lam / 2.0)[:, None]
+    tj = (np.arange(N) * lam / N)[None, :]
+    W = np.maximum(b - a, 0.0) * np.ones((1, N))
+    for m in range(1, p_samples):
+        w = 2.0 * np.pi * m / lam
+        W += (np.sin(w * (b - tj)) - np.sin(w * (a - tj))) / (np.pi * m / lam)
+    W[(b <= a)[:, 0]] = 0.0
+    return W / (N * lam)
+
+
+class _BatchedFFT2:
+    """Forward 2-D DFT of a stack (B, N, N) complex64 whose rows ≥ m and columns ≥ m are zero.
+
+    Same determinism rules as aosim.optics.fft.FFT2: FFTW_ESTIMATE, no wisdom, aligned
+    buffers made once, threads fixed. Pass 1 transforms the m nonzero rows along x, pass 2
+    all columns along y. Write the data into ``corner`` (B, m, m); read ``output_array``.
+    """
+
+    def __init__(self, B: int, N: int, m: int, threads: int = 1):
+        def buf(s):
+            a = pyfftw.empty_aligned(s, dtype=np.complex64)
+            a[...] = 0
+            return a
+
+        self.input_array = buf((B, N, N))
+        self._mid = buf((B, N, N))
+        self.output_array = buf((B, N, N))
+        self.corner = self.input_array[:, :m, :m]
+        kw = dict(direction="FFTW_FORWARD", flags=_FLAGS, threads=int(threads))
+        self._p1 = pyfftw.FFTW(self.input_array[:, :m, :], self._mid[:, :m, :], axes=(2,), **kw)
+        self._p2 = pyfftw.FFTW(self._mid, self.output_array, axes=(1,), **kw)
+
+    def __call__(self) -> np.ndarray:
+        self._p1.execute()
+        self._p2.execute()
+        return self.output_array
+
+
+class ShackHartmann:
+    """Shack-Hartmann WFS: diffraction spots on an exact detector grid, centroids, slopes.
+
+    Parameters
+    ----------
+    pupil : (n, n) pupil transmission (float, usually binary), row = y, column = x.
+    pupil_pixel_scale_m : dx (m/pixel).
+    n_subaps : sub-apertures across; n must be a multiple of it.
+    wavelength_m : WFS wavelength λ (m).
+    pixel_scale_rad : detector pixel scale s (rad/pixel), any value (exact sampling).
+    pixels_per_subap : P, detector pixels per sub-aperture side (field of view P·s).
+    valid_threshold : minimum illuminated fraction of a valid sub-aperture (default 0.5).
+    centroider : "cog", "tcog" (thresholded CoG) or "wcog" (Gaussian-weighted CoG).
+    threshold : "tcog" level: fraction of each spot's max (threshold_mode "relative",
+        default) or e⁻ (threshold_mode "absolute"); subtracted, then clipped at 0.
+    threshold_mode : "relative" or "absolute".
+    weights_fwhm_px : "wcog" Gaussian FWHM (detector pixels), centred on the reference spots.
+    flux : photons per frame collected by a fully illuminated sub-aperture (default 1.0);
+        overridable per call.
+    phase_oversampling : u ≥ 1, phase samples per pupil pixel side (see module doc).
+    threads : FFTW threads (1 by default).
+
+    Attributes
+    ----------
+    n, p, n_subaps, P, subap_pitch_m (d, m), pixel_scale_rad, pixel_scale_arcsec,
+    wavelength_m, field_of_view_rad (P·s), alias_period_rad (Λ = λ/dx′), alias_free (P·s ≤ Λ),
+    fft_size (N = 2·u·p), phase_oversampling.
+    valid : bool (n_subaps, n_subaps) mask; valid_index : int (n_valid, 2) [i, j] row-major;
+    n_valid; illuminated_fraction : float64 (n_valid,); flux_fraction : float64 (n_valid,)
+    mean(pupil²); subap_area_m2 : float64 (n_valid,) d²·illuminated_fraction.
+    reference : float32 (2·n_valid,) slopes (rad) of a flat wavefront, subtracted from every
+    measurement; reference_px : float64 (n_valid, 2) reference spot centroids [cx, cy] (px).
+    last_spots : float32 (n_valid, P, P) last noiseless spots (photons), overwritten per call.
+    last_frame : float32 (n_valid, P, P) last centroided frame (e⁻; = last_spots if noiseless).
+    last_centroids_px : float32 (n_valid, 2) last raw centroids [cx, cy] (pixels).
+    last_slopes : float32 (2·n_valid,) last slopes (rad).
+    """
+
+    def __init__(self, pupil, pupil_pixel_scale_m: float, n_subaps: int, wavelength_m: float,
+                 pixel_scale_rad: float, pixels_per_subap: int, valid_threshold: float = 0.5,
+                 centroider: str = "cog", threshold: float = 0.0, weights_fwhm_px: float | None = None,
+                 threshold_mode: str = "relative", flux: float = 1.0, phase_oversampling: int = 1,
+                 threads: int = 1):
+        pupil = np.ascontiguousarray(pupil, dtype=np.float32)
+        if pupil.ndim != 2 or pupil.shape[0] != pupil.shape[1]:
+            raise ValueError(f"pupil must be square (n, n), got {pupil.shape}")
+        n = pupil.shape[0]
+        n_subaps = int(n_subaps)
+        if n_subaps < 1 or n % n_subaps:
+            raise ValueError(f"pupil size {n} must be a multiple of n_subaps ({n_subaps})")
+        if not (pupil_pixel_scale_m > 0 and wavelength_m > 0 and pixel_scale_rad > 0):
+            raise ValueError("pupil_pixel_scale_m, wavelength_m and pixel_scale_rad must be > 0")
+        u = int(phase_oversampling)
+        P = int(pixels_per_subap)
+        if u < 1 or P < 1:
+            raise ValueError("phase_oversampling and pixels_per_subap must be ≥ 1")
+        self.n, self.n_subaps, self.p, self.P = n, n_subaps, n // n_subaps, P
+        self.phase_oversampling = u
+        self.pupil = pupil
+        self.pupil_pixel_scale_m = float(pupil_pixel_scale_m)
+        self.subap_pitch_m = self.p * self.pupil_pixel_scale_m
+        self.wavelength_m = float(wavelength_m)
+        self.pixel_scale_rad = float(pixel_scale_rad)
+        self.pixel_scale_arcsec = self.pixel_scale_rad * RAD_TO_ARCSEC
+        self.field_of_view_rad = P * self.pixel_scale_rad
+        pu = self.p * u
+        self.fft_size = N = 2 * pu
+        self.alias_period_rad = self.wavelength_m * u / self.pupil_pixel_scale_m
+        self.alias_free = self.field_of_view_rad <= self.alias_period_rad * (1 + 1e-12)
+        self.flux = float(flux)
+
+        valid, frac = valid_subapertures(pupil, n_subaps, valid_threshold)
+        self.valid = valid
+        self.valid_index = np.argwhere(valid).astype(np.int64)  # row-major
+        self.n_valid = B = int(self.valid_index.shape[0])
+        if B == 0:
+            raise ValueError("no valid sub-aperture")
+        iv, jv = self.valid_index[:, 0], self.valid_index[:, 1]
+        self.illuminated_fraction = frac[iv, jv]
+        p2 = (pupil.astype(np.float64) ** 2).reshape(n_subaps, self.p, n_subaps, self.p).mean(axis=(1, 3))
+        self.flux_fraction = p2[iv, jv]
+        self.subap_area_m2 = self.subap_pitch_m ** 2 * self.illuminated_fraction
+
+        # gather indices of each valid sub-aperture's p′ × p′ samples in the (n·u)² grid
+        nu = n * u
+        r = np.arange(pu)
+        rows = iv[:, None] * pu + r[None, :]
+        cols = jv[:, None] * pu + r[None, :]
+        self._gather = (rows[:, :, None] * nu + cols[:, None, :]).astype(np.intp)
+        amp_full = np.repeat(np.repeat(pupil, u, axis=0), u, axis=1) if u > 1 else pupil
+        self._amp = np.ascontiguousarray(amp_full.ravel()[self._gather], dtype=np.float32)
+        if u > 1:
+            self._setup_oversampling(n, u)
+
+        self._k = np.float32(2.0 * np.pi / self.wavelength_m)
+        self._phase = np.empty((B, pu, pu), dtype=np.float32)
+        self._trig = np.empty((B, pu, pu), dtype=np.float32)
+        self._fft = _BatchedFFT2(B, N, pu, threads)
+        self._re = self._fft.corner.real
+        self._im = self._fft.corner.imag
+        self._I = np.empty((B, N, N), dtype=np.float32)
+        self._I2 = np.empty((B, N, N), dtype=np.float32)
+
+        # pixel-integration matrices, normalised so that Σ(image) over a period = flux_fraction
+        W = pixel_integration_matrix(P, self.pixel_scale_rad, self.alias_period_rad, pu) / pu
+        # separable pixel integration: image_b = W · I_b · Wᵀ as two GEMMs over all sub-apertures
+        self._WT = np.ascontiguousarray(W.T, dtype=np.float32)  # (N, P)
+        self._U = np.empty((B * N, P), dtype=np.float32)
+        self._Ut = np.empty((B, P, N), dtype=np.float32)
+        self._V = np.empty((B * P, P), dtype=np.float32)
+
+        self.last_spots = np.zeros((B, P, P), dtype=np.float32)
+        self.last_frame = self.last_spots
+        self._frame = np.empty((B, P, P), dtype=np.float32)
+        self.last_slopes = np.zeros(2 * B, dtype=np.float32)
+        self.last_centroids_px = np.zeros((B, 2), dtype=np.float32)
+        self.centroider = Centroider(B, P, centroider, threshold, threshold_mode, weights_fwhm_px)
+        self.reference = np.zeros(2 * B, dtype=np.float32)
+        self.reference_px = np.zeros((B, 2))
+        self.calibrate_reference()
+
+    # -- set-up helpers -----------------------------------------------------------------------
+    def _setup_oversampling(self, n: int, u: int) -> None:
+        """Bilinear interpolation indices/weights onto u samples per pixel; the outermost
+        half-pixel of the grid is linearly extrapolated from the last two pixels (so a tilt
+        stays an exact tilt)."""
+        if n < 2:
+            raise ValueError("phase_oversampling needs a pupil of at least 2 pixels")
+        m = np.arange(n * u)
+        pos = m // u + ((m % u) + 0.5) / u - 0.5  # sample position in pupil pixels
+        lo = np.clip(np.floor(pos).astype(np.intp), 0, n - 2)
+        self._os_lo = lo
+        self._os_hi = lo + 1
+        self._os_w = (pos - lo).astype(np.float32)
+        self._os_a = np.empty((n, n * u), dtype=np.float32)
+        self._os_b = np.empty((n, n * u), dtype=np.float32)
+        self._os_c = np.empty((n * u, n * u), dtype=np.float32)
+        self._os_out = np.empty((n * u, n * u), dtype=np.float32)
+
+    def _oversample(self, opd: np.ndarray) -> np.ndarray:
+        """Bilinear OPD on the (n·u, n·u) grid (float32, metres), written to a scratch buffer."""
+        w, lo, hi = self._os_w, self._os_lo, self._os_hi
+        a, b = self._os_a, self._os_b
+        np.take(opd, lo, axis=1, out=a)
+        np.take(opd, hi, axis=1, out=b)
+        b -= a
+        b *= w[None, :]
+        a += b  # (n, n·u): interpolated along x
+        out, c = self._os_out, self._os_c
+        np.take(a, lo, axis=0, out=out)
+        np.take(a, hi, axis=0, out=c)
+        c -= out
+        c *= w[:, None]
+        out += c
+        return out
+
+    # -- hot path -----------------------------------------------------------------------------
+    def spots(self, opd_m: np.ndarray, flux: float | None = None, out: np.ndarray | None = None) -> np.ndarray:
+        """Noiseless spot images float32 (n_valid, P, P), photons per pixel, for the pupil OPD
+        ``opd_m`` float32 (n, n) metres. ``flux``: photons of a full sub-aperture (default
+        self.flux). Writes into ``out`` if given, else into ``last_spots`` (overwritten by the
+        next call) and returns it."""
+        opd = np.asarray(opd_m, dtype=np.float32)
+        if opd.shape != (self.n, self.n):
+            raise ValueError(f"opd_m must be ({self.n}, {self.n}), got {opd.shape}")
+        if self.phase_oversampling > 1:
+            opd = self._oversample(opd)
+        elif not opd.flags.c_contiguous:
+            opd = np.ascontiguousarray(opd)
+        ph, tr = self._phase, self._trig
+        np.take(opd.reshape(-1), self._gather, out=ph)
+        ph *= self._k
+        np.cos(ph, out=tr)
+        np.multiply(tr, self._amp, out=self._re)
+        np.sin(ph, out=tr)
+        np.multiply(tr, self._amp, out=self._im)
+        spec = self._fft()
+        I = self._I
+        np.square(spec.real, out=I)
+        np.square(spec.imag, out=self._I2)
+        I += self._I2
+        dst = self.last_spots if out is None else out
+        B, N, P = self.n_valid, self.fft_size, self.P
+        np.matmul(I.reshape(B * N, N), self._WT, out=self._U)  # (b, ny, jx): x integrated
+        np.copyto(self._Ut, self._U.reshape(B, N, P).transpose(0, 2, 1))  # (b, jx, ny)
+        np.matmul(self._Ut.reshape(B * P, N), self._WT, out=self._V)  # (b, jx, jy): y integrated
+        np.copyto(dst, self._V.reshape(B, P, P).transpose(0, 2, 1))
+        f = self.flux if flux is None else float(flux)
+        dst *= np.float32(f)
+        np.maximum(dst, np.float32(0.0), out=dst)
+        return dst
+
+    def centroids(self, images: np.ndarray) -> np.ndarray:
+        """Raw centroids float32 (n_valid, 2) [cx, cy] (pixels from the detector centre) of
+        ``images`` float32 (n_valid, P, P) with the configured centroider (overwritten per call)."""
+        return self.centroider(images)
+
+    def slopes_from_images(self, images: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Slopes float32 (2·n_valid,) rad = centroid·s − reference, [sx…, sy…]."""
+        c = self.centroider(images)
+        self.last_centroids_px[...] = c
+        B = self.n_valid
+        if out is None:
+            out = self.last_slopes
+        s = np.float32(self.pixel_scale_rad)
+        np.multiply(c[:, 0], s, out=out[:B])
+        np.multiply(c[:, 1], s, out=out[B:])
+        out -= self.reference
+        return out
+
+    def measure(self, opd_m: np.ndarray, detector=None, rng: np.random.Generator | None = None,
+                flux: float | None = None, noise: bool = True) -> np.ndarray:
+        """Slopes float32 (2·n_valid,) rad for pupil OPD ``opd_m`` (n, n) metres.
+
+        detector : optional services.wfs.detector.Detector (noise model, e⁻); None → noiseless.
+        rng : numpy Generator for the detector's draws. flux : photons per full sub-aperture.
+        noise : False → the detector's expected image (no draws).
+        Returns ``last_slopes`` (overwritten by the next call); ``last_spots``, ``last_frame``,
+        ``last_centroids_px`` are updated.
+        """
+        spots = self.spots(opd_m, flux=flux)
+        if detector is None:
+            frame = spots
+        else:
+            frame = detector.expose(spots, rng, noise=noise, fraction=self.illuminated_fraction, out=self._frame)
+        self.last_frame = frame
+        return self.slopes_from_images(frame)
+
+    # -- calibration / viewers ----------------------------------------------------------------
+    def calibrate_reference(self) -> np.ndarray:
+        """Measure the reference on a flat wavefront (noiseless, configured flux): CoG gives
+        ``reference_px`` (where "wcog" weights are centred), then the configured centroider
+        gives ``reference`` (rad, (2·n_valid,)). Returns ``reference``."""
+        flat = np.zeros((self.n, self.n), dtype=np.float32)
+        flux = self.flux if self.flux > 0 else 1.0
+        img = self.spots(flat, flux=flux)
+        self.reference_px = Centroider(self.n_valid, self.P, "cog")(img).astype(np.float64)
+        self.centroider.set_centres(self.reference_px)
+        self.reference = np.zeros(2 * self.n_valid, dtype=np.float32)
+        ref = self.slopes_from_images(img).copy()
+        self.reference = ref
+        self.last_slopes[...] = 0
+        return self.reference
+
+    def mosaic(self, images: np.ndarray | None = None) -> np.ndarray:
+        """Detector mosaic float32 (n_subaps·P, n_subaps·P) of ``images`` (n_valid, P, P)
+        (default ``last_frame``), invalid sub-apertures zero, row = y (for viewers)."""
+        images = self.last_frame if images is None else images
+        S, P = self.n_subaps, self.P
+        full = np.zeros((S * S, P, P), dtype=np.float32)
+        full[self.valid_index[:, 0] * S + self.valid_index[:, 1]] = images
+        return full.reshape(S, S, P, P).transpose(0, 2, 1, 3).reshape(S * P, S * P)
