@@ -93,6 +93,10 @@ def test_fried_operator_exact_on_planes_and_quadratics_and_sees_no_waffle():
     assert int(np.sum(sv > 1e-10 * sv[0])) == n_act - 2
     # Waffle lies in span{piston, waffle}: projecting the null space out removes it entirely.
     assert np.abs(remove_null_space(w, labels, n_null)).max() < 1e-15
+    # Corner vector ↔ grid round trip (inactive corners get the fill value).
+    g = corners_to_grid(w, valid, fill=np.nan)
+    assert np.array_equal(grid_to_corners(g, valid), w) and np.isnan(g[~active_corner_mask(valid)]).all()
+    assert np.array_equal(fried_slopes(g, valid, d), G @ w)      # NaN at inactive corners is never used
 
 
 def test_null_space_islands_of_a_ragged_pupil():

@@ -109,6 +109,8 @@ def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
             if missing:
                 raise ManifestError(file, f"services.{name}.impl",
                                     f"an implementation whose output_specs covers {sorted(missing)}")
+            for spec in got.values():
+                spec.meta.setdefault("producer", name)   # consumers learn which service a spec is from
             specs[name] = got
             pending.remove(name)
             progressed = True

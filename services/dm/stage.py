@@ -86,7 +86,7 @@ class DeformableMirror(Stage):
         state_meta = {"kind": "dm_state", "dm_kind": params.kind, "n_commands": dm.n_commands,
                       "altitude_m": params.altitude_m, "calibration_key": key}
         if params.kind == "zonal":
-            state_meta.update(n_actuators=params.n_actuators, pitch_m=dm.pitch_m,
+            state_meta.update(n_actuators=params.n_actuators, pitch_m=dm.pitch_m, coupling=params.coupling,
                               active=dm.active.astype(int).tolist())
         surface_meta = {"kind": "dm", "heights_m": [params.altitude_m],
                         "pixel_scale_m": params.telescope_diameter_m / params.pupil_pixels}

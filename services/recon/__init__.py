@@ -1,1 +1,5 @@
-"""services/recon: arrives with a later issue (see the README's roadmap); nothing here yet."""
+"""services/recon: reconstructors and controllers (stage: Reconstructor — MVM by TSVD/Tikhonov, SOR, sparse LS)."""
+
+from services.recon.stage import Reconstructor, ReconParams
+
+__all__ = ["Reconstructor", "ReconParams"]

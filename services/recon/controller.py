@@ -17,7 +17,10 @@ Timing convention (frame k = the k-th call of :meth:`Integrator.step`):
   D = 0 e_k = (1 − g)^k e_0 (stable for 0 < g < 2), for D = 1 stable for 0 < g < 1, and the
   steady-state error of a leaky loop on a constant φ is leak·φ / (leak + gain).
   If the DM's OPD subtracts from the wavefront, use a measured interaction matrix (whose inverse
-  carries the sign) or negate the gain.
+  carries the sign) or negate the error. In aosim the WFS *sums* the DM surface layers with the
+  atmosphere along the line of sight (services/wfs/stage.py), so residual = φ + surface(c): this
+  convention, and a Fried reconstructor's output φ̂ (SOR, sparse-LS, pinv(G)) is Δ directly. (Only
+  the ``fit`` helpers of services.dm.mirrors use "corrected = φ − surface(fit(φ))".)
 
 Saturation: after each update the *state* is clipped to ±stroke (so the integrator cannot wind up
 beyond the stroke), or a custom ``saturate(c) -> None`` hook modifies c in place.

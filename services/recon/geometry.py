@@ -99,8 +99,8 @@ def fried_gradient_operator(valid, d: float) -> sp.csr_matrix:
 def fried_slopes(phi_grid, valid, d: float, out=None) -> np.ndarray:
     """Fried slopes straight from a corner-phase grid (no matrix), vectorised.
 
-    ``phi_grid``: (n_sub_y + 1, n_sub_x + 1) corner OPD in m (values at inactive corners are ignored
-    only if they are finite — set them to 0); ``valid``: bool (n_sub_y, n_sub_x); ``d``: pitch in m.
+    ``phi_grid``: (n_sub_y + 1, n_sub_x + 1) corner OPD in m (inactive corners never enter a valid
+    sub-aperture, so their values, even NaN, are ignored); ``valid``: bool (n_sub_y, n_sub_x); ``d``: pitch in m.
     Returns (2·n_valid,) slopes in rad, [sx..., sy...]; written into ``out`` if given.
     """
     v = _valid(valid)

@@ -82,6 +82,8 @@ class SORReconstructor:
         ``check_every`` sweeps, costs ≈ one sweep). Ignored when ``n_iter`` is set.
     max_iter : cap on sweeps in tolerance mode; default 20·n_sub + 200.
     warm_start : start each call from the previous solution (True) or from zero.
+    warm_scale : the previous solution is multiplied by this before use (1: open loop; 1 − gain in a
+        closed loop with few sweeps per frame — see the module docstring).
 
     ``reconstruct(s)`` maps slopes (2·n_valid,) in rad to corner OPD (n_act,) in m (active corners,
     row-major), null space removed. After a call ``last_iterations`` holds the sweeps done and

@@ -25,9 +25,11 @@ Both penalties damp the weakly seen near-waffle modes (most of the noise) at the
 
 Solvers: ``method="splu"`` (default) factorises A once (SuperLU, symmetric mode, minimum-degree
 ordering on AᵀA+A) and each frame is one pair of triangular solves: for a fixed geometry this is the
-fastest per frame by a large factor (tens of ms at 256 × 256 against seconds for CG) and exact to
-rounding; the factor costs O(n_act^1.5)-ish memory (tens of MB at 256 × 256, reported as
-``factor_nnz`` / ``factor_bytes``). ``method="cg"`` keeps only A (no factor), warm-starts from the
+fastest per frame by a large factor and exact to rounding. Measured on 2 cores (circular pupil,
+15 %/28 % obscuration): 16 × 16 factor 4 ms, solve 0.07 ms; 40 × 40 factor 7 ms, solve 0.17 ms (faster
+than the dense 1324 × 2464 control-matrix product, 0.86 ms); 256 × 256 (48 096 actuators) factor
+0.29 s, solve 8.7 ms, L+U 2.2 M non-zeros = 25 MiB (``factor_nnz`` / ``factor_bytes``), against
+≈ 250 ms for a warm-started CG to 1e-6 (≈ 420 iterations). ``method="cg"`` keeps only A (no factor), warm-starts from the
 previous solution and stops at ``tol`` (relative residual); an optional Jacobi preconditioner is
 offered but the diagonal of A is nearly constant, so it helps little. CG works on the singular A
 directly (the right-hand side Gᵀs is always orthogonal to the null space) and the null space is
@@ -149,9 +151,7 @@ class SparseLSReconstructor:
         self._M = None
         if method == "splu":
             # Ground the first corner of every component: row/column replaced by the identity.
-            first = np.full(self.n_null, -1)
-            order = np.arange(self.n_act)[::-1]
-            first[self.labels[order]] = order            # smallest index per component
+            _, first = np.unique(self.labels, return_index=True)   # first corner of each component
             self._ground = first
             keep = np.ones(self.n_act)
             keep[first] = 0.0

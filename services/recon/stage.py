@@ -1,0 +1,276 @@
+"""Reconstructor / controller service: slopes of any number of WFSs -> commands of any number of DMs.
+
+Methods
+- ``mvm``: an interaction matrix D (slopes per unit command, all WFSs × all DMs) measured by push-pull
+  **through the running services** in a calibration phase before the loop (atmosphere off, noise off,
+  the same WFS implementation the loop uses), cached on disk under a key of every parameter that affects
+  it; control matrix by truncated SVD or Tikhonov.
+- ``sor``: successive over-relaxation for the Fried-geometry phase (the paper's ELT reconstructor; no
+  interaction matrix), warm-started; one WFS and one zonal Fried DM.
+- ``sparse_ls``: sparse least squares on the Fried gradient operator (factorised once, or CG); scales to
+  256 × 256 sub-apertures without a dense matrix.
+
+Control law: leaky integrator c_k = (1 − leak) c_{k−1} − gain · Δ_k with Δ_k = R s_k (+ ``delay_frames``
+of pure delay). Loop timing: the slopes measured at frame k give the commands of frame k, which the DM
+publishes at frame k; the WFS and the science camera see that surface at frame k + 1 (their DM inputs
+carry delay 1): one frame of loop delay in all, plus ``delay_frames``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from aosim.errors import ParamError
+from aosim.runtime.params import param
+from aosim.runtime.stage import In, Out, Output, PortSpec, Stage
+from services.recon.controller import Integrator
+from services.recon.geometry import active_corner_mask
+from services.recon.matrices import control_matrix_tikhonov, control_matrix_tsvd
+from services.recon.sor import SORReconstructor
+from services.recon.sparse_ls import SparseLSReconstructor
+
+
+@dataclasses.dataclass
+class ReconParams:
+    method: str = param("mvm", choices=("mvm", "sor", "sparse_ls"))
+    inversion: str = param("tsvd", choices=("tsvd", "tikhonov"), doc="mvm: control matrix")
+    rcond: float = param(1e-2, gt=0.0, lt=1.0, doc="tsvd: drop singular values below rcond × s_max")
+    tikhonov_alpha: float = param(1e-2, gt=0.0, doc="tikhonov: α relative to s_max")
+    gain: float = param(0.5, gt=0.0, lt=2.0)
+    leak: float = param(0.0, ge=0.0, lt=1.0)
+    delay_frames: int = param(0, ge=0, le=100, doc="extra pure delay on top of the loop's one frame")
+    poke_amplitude: float = param(5e-8, gt=0.0, units="command units (m; rad for tip-tilt)")
+    poke_spacing: int = param(0, ge=0, doc="zonal: 0 pokes one actuator at a time; N >= 4 pokes every N-th "
+                                           "actuator at once and keeps slopes within N/2 sub-apertures")
+    imat_cache: bool = param(True, doc="reuse a measured interaction matrix when nothing that affects it changed")
+    cache_dir: str = param("", doc="default $AOSIM_CACHE or ~/.cache/aosim")
+    sor_iterations: int = param(10, gt=0, doc="sor: sweeps per frame (warm-started)")
+    sor_omega: float = param(0.0, ge=0.0, lt=2.0, doc="sor: 0 = automatic")
+    sparse_penalty: str = param("none", choices=("none", "waffle", "laplacian"))
+    sparse_eps: float = param(0.0, ge=0.0)
+
+    def validate(self):
+        if self.poke_spacing and self.poke_spacing < 4:
+            raise ParamError(f"poke_spacing: {self.poke_spacing} would mix neighbouring responses; use 0 or >= 4")
+
+
+def cache_dir(p: ReconParams) -> Path:
+    return Path(p.cache_dir or os.environ.get("AOSIM_CACHE") or Path.home() / ".cache" / "aosim")
+
+
+def calibration_key(p: ReconParams, slope_specs, dm_specs) -> str:
+    parts = [[s.meta.get("calibration_key"), list(s.shape)] for s in slope_specs]
+    parts += [[s.meta.get("calibration_key"), list(s.shape)] for s in dm_specs]
+    parts.append([p.poke_amplitude, p.poke_spacing, "push-pull-v1"])
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def poke_patterns(p: ReconParams, dm_specs) -> list[np.ndarray]:
+    """Lists of command indices poked together (over the concatenated command vector)."""
+    patterns, offset = [], 0
+    for spec in dm_specs:
+        meta, n = spec.meta, spec.shape[0]
+        if p.poke_spacing and meta.get("dm_kind") == "zonal":
+            active = np.array(meta["active"], dtype=bool)
+            rows, cols = np.nonzero(active)
+            s = p.poke_spacing
+            for a in range(s):
+                for b in range(s):
+                    sel = np.flatnonzero((rows % s == a) & (cols % s == b))
+                    if sel.size:
+                        patterns.append(offset + sel)
+        else:
+            patterns += [np.array([offset + i]) for i in range(n)]
+        offset += n
+    return patterns
+
+
+class Reconstructor(Stage):
+    """Interaction-matrix (TSVD/Tikhonov), SOR or sparse least-squares reconstruction + integrator."""
+
+    inputs = {"slopes": In(many=True, default=("wfs.slopes",)),
+              "dm_state": In(many=True, default=("dm.state@1",), doc="geometry of the driven DMs")}
+    outputs = {"commands": Out(units="m")}
+    Params = ReconParams
+
+    @classmethod
+    def _specs(cls, input_specs):
+        slopes = input_specs.get("slopes") or []
+        dms = input_specs.get("dm_state") or []
+        if not slopes or any(s is None for s in slopes):
+            raise ParamError("slopes: at least one WFS slope input is needed")
+        if not dms or any(s is None for s in dms):
+            raise ParamError("dm_state: the state output of every driven DM is needed (e.g. dm.state@1)")
+        return slopes, dms
+
+    @classmethod
+    def output_specs(cls, params, run, input_specs):
+        slopes, dms = cls._specs(input_specs)
+        slices, offset = {}, 0
+        for s in dms:
+            slices[s.meta["producer"]] = [offset, offset + s.shape[0]]
+            offset += s.shape[0]
+        if params.method in ("sor", "sparse_ls"):
+            if len(slopes) != 1 or len(dms) != 1 or dms[0].meta.get("dm_kind") != "zonal":
+                raise ParamError(f"method: {params.method} reconstructs one WFS onto one zonal Fried DM")
+            valid = np.array(slopes[0].meta["valid"], dtype=bool)
+            corners = active_corner_mask(valid)
+            active = np.array(dms[0].meta["active"], dtype=bool)
+            if corners.shape != active.shape or not np.array_equal(corners, active):
+                raise ParamError(f"method: {params.method} needs the DM's active actuators at the corners of the "
+                                 "valid sub-apertures (DM active = 'valid_subaps', same n_subaps + 1 and threshold)")
+        return {"commands": PortSpec((offset,), "float32", "m", {"kind": "commands", "slices": slices})}
+
+    @classmethod
+    def calibration_iterations(cls, params, run, input_specs):
+        if params.method != "mvm":
+            return 0
+        slopes, dms = cls._specs(input_specs)
+        key = calibration_key(params, slopes, dms)
+        if params.imat_cache and (cache_dir(params) / f"imat-{key}.npz").exists():
+            return 0
+        return 2 * len(poke_patterns(params, dms)) + 1
+
+    def setup(self, ctx):
+        p = self.params
+        self.slope_specs, self.dm_specs = self._specs(ctx.input_specs)
+        self.n_slopes = sum(s.shape[0] for s in self.slope_specs)
+        self.n_commands = sum(s.shape[0] for s in self.dm_specs)
+        self.slopes = np.zeros(self.n_slopes, np.float64)
+        self.commands = np.zeros(self.n_commands, np.float32)
+        self.C = self.run.calibration_iterations
+        self.key = calibration_key(p, self.slope_specs, self.dm_specs)
+        self.cache_file = cache_dir(p) / f"imat-{self.key}.npz"
+        self.report = {"method": p.method, "n_slopes": self.n_slopes, "n_commands": self.n_commands}
+        self.R = None
+        self.solver = None
+        if p.method == "mvm":
+            self.patterns = poke_patterns(p, self.dm_specs)
+            if self.C == 0:
+                with np.load(self.cache_file) as f:
+                    self._set_imat(f["D"])
+                self.report["interaction_matrix"] = "cache"
+            else:
+                self.D = np.zeros((self.n_slopes, self.n_commands))
+                self.push = np.zeros(self.n_slopes)
+                self._windows = self._slope_windows() if p.poke_spacing else None
+                self.report["interaction_matrix"] = f"measured in {self.C} iterations ({len(self.patterns)} patterns)"
+        else:
+            valid = np.array(self.slope_specs[0].meta["valid"], dtype=bool)
+            d = self.slope_specs[0].meta["subap_pitch_m"]
+            if p.method == "sor":
+                self.solver = SORReconstructor(valid, d, omega=p.sor_omega or None, n_iter=p.sor_iterations)
+            else:
+                self.solver = SparseLSReconstructor(valid, d, penalty=None if p.sparse_penalty == "none" else p.sparse_penalty,
+                                                    eps=p.sparse_eps)
+            # Gaussian influence functions on the Fried lattice: a flat command c gives a surface
+            # c · (Σ_i coupling^(i²))² at the actuators; divide so the loop gain is what was asked
+            coupling = self.dm_specs[0].meta.get("coupling", 0.15)
+            lattice = sum(coupling ** (i * i) for i in range(-4, 5)) ** 2
+            self.phase_to_command = 1.0 / lattice
+        self.integrator = Integrator(self.n_commands, p.gain, p.leak, p.delay_frames)
+
+    def _slope_windows(self):
+        """For simultaneous pokes: which slopes belong to which actuator (nearby sub-apertures only)."""
+        radius = self.params.poke_spacing / 2
+        owner = []
+        offset_s = 0
+        for s in self.slope_specs:
+            valid = np.array(s.meta["valid"], dtype=bool)
+            vi = np.argwhere(valid)                                   # (n_valid, 2) [i, j]
+            centres = vi + 0.5                                         # in sub-aperture units
+            owner.append((offset_s, centres))
+            offset_s += s.shape[0]
+        return owner
+
+    def _actuator_position(self, index):
+        offset = 0
+        for spec in self.dm_specs:
+            n = spec.shape[0]
+            if index < offset + n:
+                active = np.array(spec.meta["active"], dtype=bool)
+                a, b = np.argwhere(active)[index - offset]
+                return np.array([a, b], dtype=float)                  # corner (a, b) in sub-aperture units
+            offset += n
+        raise IndexError(index)
+
+    def _record(self, pattern_index, slopes):
+        pattern = self.patterns[pattern_index // 2]
+        if pattern_index % 2 == 0:
+            self.push[...] = slopes
+            return
+        response = (self.push - slopes) / (2 * self.params.poke_amplitude)
+        if len(pattern) == 1:
+            self.D[:, pattern[0]] = response
+            return
+        radius = self.params.poke_spacing / 2
+        for act in pattern:
+            pos = self._actuator_position(act)
+            for offset_s, centres in self._windows:
+                n = centres.shape[0]
+                near = np.max(np.abs(centres - pos), axis=1) <= radius
+                self.D[offset_s:offset_s + n, act] = np.where(near, response[offset_s:offset_s + n], 0.0)
+                self.D[offset_s + n:offset_s + 2 * n, act] = np.where(near, response[offset_s + n:offset_s + 2 * n], 0.0)
+
+    def _set_imat(self, D):
+        p = self.params
+        self.D = D
+        if p.inversion == "tsvd":
+            self.R, kept = control_matrix_tsvd(D, rcond=p.rcond)
+            self.report["modes_kept"] = int(kept)
+        else:
+            self.R = control_matrix_tikhonov(D, p.tikhonov_alpha)
+        sv = np.linalg.svd(D, compute_uv=False)
+        self.report["singular_values_max_min"] = [float(sv[0]), float(sv[-1])]
+        self.R = np.ascontiguousarray(self.R, dtype=np.float32)
+
+    def _save_imat(self):
+        if not self.params.imat_cache:
+            return
+        self.cache_file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.cache_file.parent, suffix=".npz")
+        os.close(fd)
+        np.savez(tmp, D=self.D, key=self.key)
+        os.replace(tmp, self.cache_file)
+
+    def _gather(self, slopes):
+        offset = 0
+        for frame in slopes:
+            n = frame.array.shape[0]
+            self.slopes[offset:offset + n] = frame.array
+            offset += n
+        return self.slopes
+
+    def _out(self):
+        return {"commands": Output(self.commands)}
+
+    def step(self, k, slopes, dm_state):
+        s = self._gather(slopes)
+        if k < self.C:   # calibration: push-pull pattern k, slopes of pattern k − 1
+            if k >= 1:
+                self._record(k - 1, s)
+            self.commands[...] = 0.0
+            if k < 2 * len(self.patterns):
+                sign = 1.0 if k % 2 == 0 else -1.0
+                self.commands[self.patterns[k // 2]] = sign * self.params.poke_amplitude
+            if k == self.C - 1:
+                self._set_imat(self.D)
+                self._save_imat()
+            return self._out()
+        if self.R is not None:
+            delta = self.R @ s.astype(np.float32)
+        else:
+            delta = self.solver.reconstruct(s) * self.phase_to_command
+        self.commands[...] = self.integrator.step(delta)
+        return self._out()
+
+    def finish(self):
+        return {"recon": {self.name: {**self.report, "calibration_iterations": int(self.C),
+                                      "cache_key": self.key}}}
