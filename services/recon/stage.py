@@ -41,7 +41,8 @@ from services.recon.sparse_ls import SparseLSReconstructor
 class ReconParams:
     method: str = param("mvm", choices=("mvm", "sor", "sparse_ls"))
     inversion: str = param("tsvd", choices=("tsvd", "tikhonov"), doc="mvm: control matrix")
-    rcond: float = param(1e-2, gt=0.0, lt=1.0, doc="tsvd: drop singular values below rcond × s_max")
+    rcond: float = param(0.05, gt=0.0, lt=1.0, doc="tsvd: drop singular values below rcond × s_max "
+                                                     "(0.05 drops piston and the waffle-like modes a Fried SH hardly sees)")
     tikhonov_alpha: float = param(1e-2, gt=0.0, doc="tikhonov: α relative to s_max")
     gain: float = param(0.5, gt=0.0, lt=2.0)
     leak: float = param(0.0, ge=0.0, lt=1.0)
@@ -166,7 +167,10 @@ class Reconstructor(Stage):
             valid = np.array(self.slope_specs[0].meta["valid"], dtype=bool)
             d = self.slope_specs[0].meta["subap_pitch_m"]
             if p.method == "sor":
-                self.solver = SORReconstructor(valid, d, omega=p.sor_omega or None, n_iter=p.sor_iterations)
+                # warm start scaled by (1 − gain): the next error is what the integrator left
+                # (stable from one sweep; derived for no extra delay, plain warm start otherwise)
+                self.solver = SORReconstructor(valid, d, omega=p.sor_omega or None, n_iter=p.sor_iterations,
+                                               warm_scale=(1.0 - p.gain) if p.delay_frames == 0 else 1.0)
             else:
                 self.solver = SparseLSReconstructor(valid, d, penalty=None if p.sparse_penalty == "none" else p.sparse_penalty,
                                                     eps=p.sparse_eps)
