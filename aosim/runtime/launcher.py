@@ -20,7 +20,10 @@ from pathlib import Path
 
 from aosim.errors import AosimError, ServiceFailed
 from aosim.runtime.lane import remove_segments, segment_name
+from aosim.runtime.bus import Bus, free_ports
+from aosim.runtime.control import attach_control
 from aosim.runtime.manifest import load_manifest
+from aosim.runtime.registry import register, unregister
 from aosim.runtime.member import Member
 from aosim.runtime.progress import Progress
 from aosim.runtime.scheduler import ProcessRunner
@@ -82,6 +85,10 @@ class _Interrupt:
 
 def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
     runner = ProcessRunner(manifest, [s.name for s in manifest.services], run_id, out_dir, log=log)
+    endpoint = f"tcp/{manifest.bus.listen_address}:{free_ports(1, manifest.bus.listen_address)[0]}"
+    bus = Bus(run_id, [endpoint], [], shm=manifest.bus.shm, shm_pool_bytes=manifest.bus.shm_pool_mib << 20,
+              lease_ms=manifest.bus.lease_ms)
+    register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process"})
     bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress)
     stamps: list[float] = []
     t_start = time.perf_counter()
@@ -94,6 +101,8 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
                 runner.request_stop()
         try:
             runner.setup()
+            runner.attach(bus)
+            control = attach_control(runner, bus, manifest, out_dir, log)
             stamps.append(time.perf_counter())
             results = runner.run(on_iteration=on_iteration)
             status = next(iter(results.values()))["status"] if results else "completed"
@@ -107,6 +116,8 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
         finally:
             runner.close()
             bar.close()
+            bus.close()
+            unregister(run_id)
     loop = stamps[manifest.calibration:]   # timing of the loop, not of the calibration phase
     iteration_ms = [(b - a) * 1e3 for a, b in zip(loop, loop[1:])]
     summary = build_summary(manifest, run_id, results, iteration_ms, status, "single-process",
@@ -164,6 +175,9 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
                     on_stop=lambda reason: stop_reason.__setitem__("reason", reason))
     member.bus.subscribe(on_progress, "progress", "*")
+    if primary:
+        register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
+                 {"placement": "distributed"})
     children: dict[str, subprocess.Popen] = {}
     t_start = time.perf_counter()
     bar = Progress(manifest.run.name, n, enabled=progress)
@@ -222,6 +236,8 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             member.event("done")   # so other hosts' launchers do not take our leaving for a crash
         finally:
             member.close()
+            if primary:
+                unregister(run_id)
         remove_segments(lane_segments(manifest, run_id))
     if errors:
         status = "failed"

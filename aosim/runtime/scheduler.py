@@ -127,6 +127,12 @@ class ProcessRunner:
                         bus.subscribe(lambda data, src=src: self._on_frame(src, data, lane=False),
                                       "data", e.source, e.port)
         self._progress_pubs = {n: bus.publisher("progress", n) for n in self.local}
+        # late-joining viewers: every output on view/<svc>/<port>, small ones each iteration, large
+        # ones at most every view_interval_s, and only while someone listens
+        self._view_pubs = {(n, port): bus.publisher("view", n, port)
+                           for n in self.local for port in self.m.service(n).cls.outputs}
+        self._view_last: dict = {}
+        self._view_matched: dict = {}
         bus.subscribe(self._on_progress, "progress", "*")
 
     # ------------------------------------------------------------ bus input
@@ -257,6 +263,33 @@ class ProcessRunner:
             chans = channels(self.m, name, port)
             self.bus.put(pub, frames.encode_frame(header, arr), use_shm="shm" in chans)
 
+    def _viewers(self, key) -> bool:
+        """Whether a viewer subscribes to this output (cached for 0.5 s: the check costs a call)."""
+        now = time.monotonic()
+        seen = self._view_matched.get(key)
+        if seen is None or now - seen[1] > 0.5:
+            try:
+                matched = bool(self._view_pubs[key].matching_status.matching)
+            except Exception:
+                matched = True
+            self._view_matched[key] = seen = (matched, now)
+        return seen[0]
+
+    def _publish_view(self, name: str, port: str, k: int, arr: np.ndarray, meta: dict) -> None:
+        key = (name, port)
+        if not self._viewers(key):
+            return
+        now = time.monotonic()
+        if arr.nbytes > 4096 and now - self._view_last.get(key, -1e9) < self.m.bus.view_interval_s:
+            return
+        self._view_last[key] = now
+        spec = self.m.specs[name][port]
+        small = {k2: v for k2, v in spec.meta.items() if isinstance(v, (str, int, float, bool))
+                 or (isinstance(v, list) and len(v) <= 64 and all(isinstance(x, (str, int, float)) for x in v))}
+        header = frames.make_header(self.run_id, name, port, k, max(self.info.loop_index(k), 0) * self.info.dt_s,
+                                    arr, units=spec.units, meta={**small, **meta})
+        self.bus.put(self._view_pubs[key], frames.encode_frame(header, arr), use_shm=False)
+
     def _step_stage(self, name: str, k: int) -> None:
         s = self.m.service(name)
         stage = self.stages[name]
@@ -298,6 +331,8 @@ class ProcessRunner:
                                                             name, port)
             if self.bus is not None and ((name, port, "data") in self._pubs or (name, port) in self._lanes):
                 self._publish(name, port, k, arr, meta)
+            if self.bus is not None:
+                self._publish_view(name, port, k, arr, meta)
         if self.bus is not None:
             self.bus.publish_msg(self._progress_pubs[name], {"service": name, "k": k, "t": time.time(),
                                                              "ms": self.step_ms[name][-1]})

@@ -11,8 +11,9 @@ from astropy.io import fits
 
 
 def write_psf_fits(path: Path, long_exposure: np.ndarray, diffraction: np.ndarray, last: np.ndarray,
-                   cards: dict) -> None:
-    """Primary HDU: long-exposure PSF (sum 1); extensions DIFFRACTION and INSTANT (last frame)."""
+                   cards: dict, strehl_series: np.ndarray | None = None) -> None:
+    """Primary HDU: long-exposure PSF (sum 1); extensions DIFFRACTION, INSTANT (last frame) and
+    STREHLTS (instantaneous Strehl of every loop iteration, float32 (n_iterations,))."""
     primary = fits.PrimaryHDU(np.asarray(long_exposure, dtype=np.float32))
     for key, (value, comment) in cards.items():
         primary.header[key] = (value, comment)
@@ -22,6 +23,10 @@ def write_psf_fits(path: Path, long_exposure: np.ndarray, diffraction: np.ndarra
     for h in hdus[1:]:
         h.header["PIXSCALE"] = primary.header["PIXSCALE"], "arcsec per pixel"
         h.header["WAVELEN"] = primary.header["WAVELEN"], "wavelength [m]"
+    if strehl_series is not None:
+        ts = fits.ImageHDU(np.asarray(strehl_series, dtype=np.float32), name="STREHLTS")
+        ts.header["COMMENT"] = "instantaneous Strehl (PSF peak) of loop iterations 0, 1, ..."
+        hdus.append(ts)
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".fits")
     os.close(fd)

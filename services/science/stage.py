@@ -80,7 +80,9 @@ class ScienceCamera(Stage):
         if N < params.pupil_pixels:
             raise ParamError(f"fft_size {N} is smaller than the pupil ({params.pupil_pixels} px)")
         T = len(params.targets)
-        return {"psf": PortSpec((T, N, N), "float32", ""), "strehl": PortSpec((T,), "float32", "")}
+        names = [t.name for t in params.targets]
+        return {"psf": PortSpec((T, N, N), "float32", "", {"kind": "psf", "targets": names}),
+                "strehl": PortSpec((T,), "float32", "", {"kind": "strehl", "targets": names})}
 
     def setup(self, ctx):
         p = self.params
@@ -101,6 +103,7 @@ class ScienceCamera(Stage):
         self.opd_variance_sum = np.zeros(T)      # Σ residual OPD variance (m²)
         self.frames = 0
         self.iterations = 0
+        self.strehl_series: list[np.ndarray] = []   # instantaneous Strehl per loop iteration (T,)
 
     def _path(self, i: int, layers) -> np.ndarray:
         return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.directions[i], self.params.pupil_pixels,
@@ -119,6 +122,8 @@ class ScienceCamera(Stage):
                 self.opd_variance_sum[i] += var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
         if in_exposure:
             self.frames += 1
+        if self.run.loop_index(k) >= 0:
+            self.strehl_series.append(self.strehl.copy())
         self.iterations = max(self.run.loop_index(k) + 1, 0)
         return {"psf": self.psf, "strehl": self.strehl}
 
@@ -163,8 +168,9 @@ class ScienceCamera(Stage):
                      "EXPSTART": (int(self.params.exposure_start), "first iteration in the exposure"),
                      "TELDIAM": (self.params.telescope_diameter_m, "telescope diameter [m]"),
                      "BUNIT": ("", "PSF normalised to sum 1")}
+            series = np.array([v[i] for v in self.strehl_series], dtype=np.float32)
             write_psf_fits(self.out_dir / f"science_{t.name}.fits", le, self.imagers[i].diffraction_psf,
-                           self.psf[i], cards)
+                           self.psf[i], cards, strehl_series=series)
 
     def checkpoint(self):
         # Strehl only: FWHM and EE cost ~0.5 s and would stall the lockstep pipeline
