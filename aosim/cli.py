@@ -33,6 +33,9 @@ def _cmd_up(args) -> int:
                            if v.get("step_ms_median") is not None)
         print(f"iteration {t['iteration_ms_median']:.3f} ms median; per stage (ms): {stages}")
     for name, sci in (s.get("science") or {}).items():
+        if sci.get("strehl") is None:
+            print(f"  {name:<10} no frame in the long exposure (exposure_start >= iterations)")
+            continue
         print(f"  {name:<10} λ={sci['wavelength_m'] * 1e6:.3f} µm at {sci['position_arcsec']}\"  "
               f"Strehl {sci['strehl']:.4f} (phase {sci['strehl_phase']:.4f})  FWHM {sci['fwhm_arcsec']:.4f}\"  "
               f"EE50 {sci['ee50_arcsec']:.4f}\"  EE80 {sci['ee80_arcsec']:.4f}\"  residual {sci['residual_rms_nm']:.0f} nm")

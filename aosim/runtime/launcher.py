@@ -101,7 +101,7 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
                 runner.request_stop()
         try:
             runner.setup()
-            runner.attach(bus)
+            runner.attach(bus, progress=False)
             control = attach_control(runner, bus, manifest, out_dir, log)
             stamps.append(time.perf_counter())
             results = runner.run(on_iteration=on_iteration)

@@ -61,6 +61,8 @@ class ProcessRunner:
         self.rejected_frames = 0
         self.progress: dict[str, int] = defaultdict(lambda: -1)
         self.bus: Bus | None = None
+        self.control = None              # ControlServer, when the control plane is attached
+        self.last_outputs: dict = {}     # (service, port) -> latest InputFrame (for snapshots)
         self._held: dict[tuple[str, str], dict[int, _Held]] = defaultdict(dict)
         self._next_iter: dict[tuple[str, str], int] = {}
         self._history: dict[tuple[str, str], dict[int, InputFrame]] = defaultdict(dict)
@@ -96,12 +98,17 @@ class ProcessRunner:
                 raise ServiceFailed(f"service {name} failed in setup: {type(exc).__name__}: {exc}") from exc
             self.stages[name] = stage
 
-    def attach(self, bus: Bus) -> None:
-        """Declare publishers and subscribers; call before the start barrier."""
+    def attach(self, bus: Bus, progress: bool = True) -> None:
+        """Declare publishers and subscribers; call before the start barrier. ``progress=False``
+        (all stages in one process): no progress messages, nobody needs credits."""
         self.bus = bus
+        self._send_progress = progress
         slots = lane_slots(self.m)
+        cons = consumers(self.m)
         for name in self.local:
             for port in self.m.service(name).cls.outputs:
+                if all(c in self.local_set for c, _, _ in cons.get((name, port), [])):
+                    continue   # every consumer runs in this process: nothing goes on the bus
                 chans = channels(self.m, name, port)
                 if "shm" in chans or "tcp" in chans:
                     self._pubs[(name, port, "data")] = bus.publisher("data", name, port)
@@ -333,7 +340,9 @@ class ProcessRunner:
                 self._publish(name, port, k, arr, meta)
             if self.bus is not None:
                 self._publish_view(name, port, k, arr, meta)
-        if self.bus is not None:
+            if self.control is not None:
+                self.last_outputs[(name, port)] = InputFrame(arr, k, t, spec.units, {**spec.meta, **meta}, name, port)
+        if self.bus is not None and self._send_progress:
             self.bus.publish_msg(self._progress_pubs[name], {"service": name, "k": k, "t": time.time(),
                                                              "ms": self.step_ms[name][-1]})
         with self.cond:
@@ -346,6 +355,8 @@ class ProcessRunner:
         status = "completed"
         try:
             for k in range(n):
+                if self.control is not None:
+                    self.control.between(k)
                 if self.stop_event.is_set():
                     raise StopRun()
                 for name in self.local:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from aosim.errors import AosimError
 from aosim.runtime.manifest import load_manifest
+from aosim.runtime.control import attach_control
 from aosim.runtime.member import Member
 from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.session_plan import Participant
@@ -46,6 +47,7 @@ def main(argv: list[str]) -> int:
                         on_stop=lambda reason: runner.request_stop(), on_lost=on_lost)
         runner.setup()
         runner.attach(member.bus)
+        attach_control(runner, member.bus, manifest, Path(cfg["out_dir"]), log)
         member.announce_ready()
         try:
             member.wait_all_ready(cfg.get("start_timeout_s", 120), abort=runner.stop_event.is_set)

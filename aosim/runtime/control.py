@@ -1,0 +1,344 @@
+"""Control plane: queryables per service and per process, on the run's bus.
+
+Keys: ``aosim/<run>/ctl/<service>`` (status, params, get, set, snapshot, exec) and
+``aosim/<run>/ctl/_run/<process>`` (status, pause, hold, resume, stop). Requests and replies are msgpack
+maps; arrays travel as aosim frames (bytes) inside them. Everything that reads or changes a stage is
+done by the loop thread **between iterations**, so a change takes effect at a well-defined iteration,
+which is recorded with it in ``audit-<process>.jsonl`` in the run's output directory.
+
+Pause is two-phase so every process holds at the same iteration: ``pause`` makes each process hold
+before its next iteration and reply with it; the client then sends ``hold H`` with H the largest of
+those, and the processes that are behind run up to H. ``step N`` is ``hold H + N``; ``resume`` clears it.
+
+``exec`` (arbitrary Python in the simulation) exists only when the run was started with exec enabled
+and a secret (AOSIM_EXEC_SECRET): each request carries HMAC-SHA256(secret, request fields, nonce,
+timestamp); missing, wrong, stale (> 30 s) or replayed authenticators are refused and logged.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import hmac
+import io
+import json
+import queue
+import threading
+import time
+import traceback
+import typing
+
+import msgpack
+import numpy as np
+
+from aosim.errors import AosimError, ParamError
+from aosim.runtime import frames
+from aosim.runtime.params import coerce, describe_params, to_plain
+
+EXEC_WINDOW_S = 30.0
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True, default=_default)
+
+
+def _default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return {"__frame__": array_frame(obj)}
+    raise TypeError(f"cannot send {type(obj).__name__}")
+
+
+def array_frame(arr: np.ndarray, run="ctl", producer="ctl", port="value", iteration=0) -> bytes:
+    arr = np.ascontiguousarray(arr)
+    return frames.encode_frame(frames.make_header(run, producer, port, iteration, 0.0, arr), arr)
+
+
+def unpack(data: bytes):
+    def hook(obj):
+        if isinstance(obj, dict) and set(obj) == {"__frame__"}:
+            return frames.decode_frame(obj["__frame__"])[1]
+        return obj
+    return msgpack.unpackb(data, raw=False, object_hook=hook, max_bin_len=1 << 31, max_str_len=1 << 24)
+
+
+def mac(secret: bytes, fields: list) -> str:
+    return hmac.new(secret, msgpack.packb(fields, use_bin_type=True), hashlib.sha256).hexdigest()
+
+
+def exec_fields(run_id: str, service: str, code: str, nonce: str, ts: float) -> list:
+    return [run_id, service, "exec", code, nonce, round(float(ts), 6)]
+
+
+def _get_path(obj, path: list[str]):
+    for part in path:
+        if isinstance(obj, (list, tuple)):
+            obj = obj[int(part)]
+        elif isinstance(obj, dict):
+            obj = obj[part]
+        else:
+            obj = getattr(obj, part)
+    return obj
+
+
+def _field_type(params, path: list[str]):
+    """(type, metadata) of a dotted parameter path (list indices allowed)."""
+    obj, tp, meta = params, type(params), {}
+    for part in path:
+        if dataclasses.is_dataclass(obj):
+            hints = typing.get_type_hints(type(obj))
+            fields = {f.name: f for f in dataclasses.fields(obj)}
+            if part not in fields:
+                raise ParamError(f"{part}: unknown parameter; expected one of {sorted(fields)}")
+            tp, meta = hints[part], dict(fields[part].metadata)
+            obj = getattr(obj, part)
+        elif isinstance(obj, list):
+            tp = typing.get_args(tp)[0] if typing.get_args(tp) else typing.Any
+            obj = obj[int(part)]
+        else:
+            raise ParamError(f"{part}: not a parameter path")
+    return tp, meta
+
+
+class ControlServer:
+    """Serves the control plane of the stages in one process (see the module docstring)."""
+
+    def __init__(self, runner, bus, manifest, out_dir, log=print, exec_secret: bytes | None = None):
+        self.runner, self.bus, self.m, self.log = runner, bus, manifest, log
+        self.process = runner.process if len(runner.local) < len(manifest.services) else "all"
+        self.exec_secret = exec_secret
+        self.requests: queue.Queue = queue.Queue()
+        self.hold_at: int | None = None
+        self.next_k = 0
+        self.t_start = time.monotonic()
+        self.nonces: dict[str, float] = {}
+        self.audit_path = out_dir / f"audit-{self.process}.jsonl"
+        self.lock = threading.Lock()
+        for name in runner.local:
+            bus.session.declare_queryable(bus.key("ctl", name), lambda q, n=name: self._on_query(q, n))
+        bus.session.declare_queryable(bus.key("ctl", "_run", self.process), lambda q: self._on_query(q, None))
+        runner.control = self
+
+    # ------------------------------------------------------------- queries
+    def _on_query(self, query, service: str | None) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            req = unpack(payload) if payload else {}
+            if not isinstance(req, dict) or not isinstance(req.get("verb"), str):
+                raise AosimError("a request is a map with a 'verb'")
+            result = self._handle(req, service)
+            query.reply(query.key_expr, pack({"ok": True, "result": result}))
+        except Exception as exc:  # every failure is a reply, never a dead queryable
+            msg = str(exc) if isinstance(exc, AosimError) else f"{type(exc).__name__}: {exc}"
+            try:
+                query.reply(query.key_expr, pack({"ok": False, "error": msg}))
+            except Exception:
+                pass
+
+    def _handle(self, req: dict, service: str | None):
+        verb = req["verb"]
+        if service is None:
+            return self._run_verb(verb, req)
+        if verb == "status":
+            return self._status(service)
+        if verb == "exec":
+            self._authorise(req, service)
+        return self._in_loop(lambda: self._service_verb(service, verb, req), req.get("timeout_s", 10.0))
+
+    def _in_loop(self, fn, timeout_s: float):
+        """Run ``fn`` in the loop thread between iterations; wait for its result."""
+        box: dict = {}
+        done = threading.Event()
+        self.requests.put((fn, box, done))
+        if not done.wait(timeout_s):
+            raise AosimError(f"the simulation did not reach an iteration boundary within {timeout_s:.0f} s")
+        if "error" in box:
+            raise box["error"]
+        return box["result"]
+
+    def _run_verb(self, verb: str, req: dict):
+        with self.runner.cond:
+            if verb == "status":
+                return self._process_status()
+            if verb == "pause":
+                if self.hold_at is None or self.hold_at > self.next_k:
+                    self.hold_at = self.next_k
+                self.runner.cond.notify_all()
+                return {"held_at": self.hold_at}
+            if verb == "hold":
+                self.hold_at = int(req["at"])
+                self.runner.cond.notify_all()
+                return {"hold_at": self.hold_at}
+            if verb == "resume":
+                self.hold_at = None
+                self.runner.cond.notify_all()
+                return {"resumed_at": self.next_k}
+        if verb == "stop":
+            self.runner.request_stop()
+            return {"stopping_at": self.next_k}
+        raise AosimError(f"unknown verb {verb!r}: expected status, pause, hold, resume, stop")
+
+    def _process_status(self):
+        elapsed = time.monotonic() - self.t_start
+        return {"process": self.process, "services": list(self.runner.local), "iteration": self.next_k,
+                "loop_iteration": self.runner.info.loop_index(self.next_k),
+                "iterations": self.runner.info.total_iterations, "held": self.hold_at is not None and
+                self.next_k >= self.hold_at, "hold_at": self.hold_at,
+                "rate_hz": self.next_k / elapsed if elapsed > 0 else 0.0}
+
+    def _status(self, service: str):
+        st = self._process_status()
+        ms = self.runner.step_ms.get(service) or [0.0]
+        return {**st, "service": service, "impl": self.m.service(service).impl, "step_ms_last": ms[-1],
+                "outputs": sorted(self.m.service(service).cls.outputs)}
+
+    # --------------------------------------------------------- in the loop
+    def between(self, k: int) -> None:
+        """Called by the loop before iteration k: apply queued requests; hold while paused."""
+        self.next_k = k
+        while True:
+            self._drain()
+            with self.runner.cond:
+                held = self.hold_at is not None and k >= self.hold_at
+                if not held or self.runner.stop_event.is_set():
+                    return
+                self.runner.cond.wait(0.05)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                fn, box, done = self.requests.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                box["result"] = fn()
+            except Exception as exc:
+                box["error"] = exc if isinstance(exc, AosimError) else AosimError(f"{type(exc).__name__}: {exc}")
+            done.set()
+
+    def _audit(self, service: str, verb: str, path: str, value, client: str) -> dict:
+        entry = {"iteration": self.next_k, "loop_iteration": self.runner.info.loop_index(self.next_k),
+                 "service": service, "verb": verb, "path": path, "value": value, "client": client,
+                 "time": time.time()}
+        with self.lock, open(self.audit_path, "a") as f:
+            f.write(json.dumps(entry, default=lambda o: repr(o)) + "\n")
+        return entry
+
+    def _service_verb(self, service: str, verb: str, req: dict):
+        stage = self.runner.stages[service]
+        client = str(req.get("client", "?"))
+        if verb == "params":
+            live = set(getattr(stage, "live_params", ()))
+            return [{**d, "live": d["name"] in live} for d in describe_params(stage.params)]
+        if verb == "get":
+            path = str(req["path"])
+            arrays = stage.control_arrays() if hasattr(stage, "control_arrays") else {}
+            if path in arrays:
+                return np.array(arrays[path])
+            return to_plain(_get_path(stage.params, path.split(".")))
+        if verb == "set":
+            return self._set(stage, service, str(req["path"]), req.get("value"), req.get("units"), client)
+        if verb == "snapshot":
+            port = str(req["port"])
+            frame = self.runner.last_outputs.get((service, port))
+            if frame is None:
+                raise AosimError(f"{service}.{port}: no frame yet (outputs: {sorted(stage.outputs)})")
+            return {"iteration": frame.iteration, "units": frame.units, "array": np.array(frame.array),
+                    "meta": {k: v for k, v in frame.meta.items() if isinstance(v, (str, int, float, bool, list))}}
+        if verb == "exec":
+            return self._exec(service, str(req["code"]), client)
+        raise AosimError(f"unknown verb {verb!r}: expected status, params, get, set, snapshot, exec")
+
+    def _set(self, stage, service, path, value, units, client):
+        arrays = stage.control_arrays() if hasattr(stage, "control_arrays") else {}
+        if path in arrays:
+            target = arrays[path]
+            new = np.asarray(value)
+            if new.shape != target.shape:
+                raise ParamError(f"{service}.{path}: expected an array of shape {list(target.shape)}, "
+                                 f"got {list(new.shape)}")
+            if not np.all(np.isfinite(new)):
+                raise ParamError(f"{service}.{path}: values must be finite")
+            target[...] = new.astype(target.dtype)
+            entry = self._audit(service, "set", path, f"array{list(new.shape)} sha256:"
+                                f"{hashlib.sha256(new.tobytes()).hexdigest()[:16]}", client)
+            return {"applied_at": entry["iteration"]}
+        live = set(getattr(stage, "live_params", ()))
+        head = path.split(".")[0]
+        if head not in live and path not in live:
+            raise ParamError(f"{service}.{path}: not settable while running (live: {sorted(live) or 'none'}; "
+                             f"arrays: {sorted(arrays) or 'none'})")
+        parts = path.split(".")
+        tp, meta = _field_type(stage.params, parts)
+        if units is not None and units != meta.get("units", ""):
+            raise ParamError(f"{service}.{path}: expected units {meta.get('units', '')!r}, got {units!r}")
+        new = coerce(tp, value, f"{service}.{path}", meta)
+        parent = _get_path(stage.params, parts[:-1])
+        old = to_plain(_get_path(stage.params, parts))
+        if isinstance(parent, list):
+            parent[int(parts[-1])] = new
+        else:
+            setattr(parent, parts[-1], new)
+        try:
+            if hasattr(stage, "params_changed"):
+                stage.params_changed(path)
+        except Exception:
+            if isinstance(parent, list):
+                parent[int(parts[-1])] = old
+            else:
+                setattr(parent, parts[-1], old)
+            raise
+        entry = self._audit(service, "set", path, to_plain(new), client)
+        return {"applied_at": entry["iteration"], "old": old, "new": to_plain(new)}
+
+    def _authorise(self, req: dict, service: str) -> None:
+        who = str(req.get("client", "?"))
+        def refuse(why):
+            self.log(f"[control] refused exec on {service} from {who}: {why}")
+            self._audit(service, "exec-refused", "", why, who)
+            raise AosimError(f"exec refused: {why}")
+        if self.exec_secret is None:
+            refuse("exec is not enabled for this run (start it with --enable-exec and AOSIM_EXEC_SECRET)")
+        code, nonce, ts, tag = req.get("code"), req.get("nonce"), req.get("ts"), req.get("mac")
+        if not tag or not isinstance(nonce, str) or not isinstance(ts, (int, float)) or not isinstance(code, str):
+            refuse("no authenticator (mac, nonce, ts)")
+        expected = mac(self.exec_secret, exec_fields(self.runner.run_id, service, code, nonce, ts))
+        if not hmac.compare_digest(str(tag), expected):
+            refuse("wrong authenticator")
+        now = time.time()
+        if abs(now - float(ts)) > EXEC_WINDOW_S:
+            refuse(f"stale request ({now - float(ts):.0f} s old)")
+        with self.lock:
+            for n, t in list(self.nonces.items()):
+                if now - t > 2 * EXEC_WINDOW_S:
+                    del self.nonces[n]
+            if nonce in self.nonces:
+                refuse("replayed request (nonce already used)")
+            self.nonces[nonce] = now
+
+    def _exec(self, service: str, code: str, client: str):
+        namespace = {"np": np, "stage": self.runner.stages[service], "stages": self.runner.stages,
+                     "k": self.next_k, "result": None}
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            try:
+                exec(compile(code, f"<exec {service}>", "exec"), namespace)  # noqa: S102 - authenticated expert verb
+            except Exception:
+                raise AosimError("exec raised:\n" + traceback.format_exc(limit=4)) from None
+        self._audit(service, "exec", "", code, client)
+        result = namespace.get("result")
+        try:
+            pack(result)
+        except Exception:
+            result = repr(result)
+        return {"stdout": out.getvalue(), "result": result}
+
+
+def attach_control(runner, bus, manifest, out_dir, log=print):
+    import os
+    secret = os.environ.get("AOSIM_EXEC_SECRET") if os.environ.get("AOSIM_ENABLE_EXEC") == "1" else None
+    if secret is not None and len(secret) < 16:
+        raise AosimError("AOSIM_EXEC_SECRET must be at least 16 characters to enable exec")
+    return ControlServer(runner, bus, manifest, out_dir, log, secret.encode() if secret else None)
