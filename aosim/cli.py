@@ -21,6 +21,13 @@ def _cmd_check(args) -> int:
 
 def _cmd_up(args) -> int:
     from aosim.runtime.launcher import launch
+    if args.enable_exec:
+        if len(os.environ.get("AOSIM_EXEC_SECRET", "")) < 16:
+            print("aosim: error: --enable-exec needs AOSIM_EXEC_SECRET (>= 16 characters)", file=sys.stderr)
+            return 2
+        os.environ["AOSIM_ENABLE_EXEC"] = "1"
+    else:
+        os.environ.pop("AOSIM_ENABLE_EXEC", None)
     result = launch(args.manifest, args.out, overrides=args.set, iterations=args.iterations,
                     single_process=args.single_process, host=args.host, run_id=args.run_id,
                     progress=not args.quiet)
@@ -45,6 +52,79 @@ def _cmd_up(args) -> int:
     return {"completed": 0, "stopped": 130, "failed": 1}[result.status]
 
 
+def _cmd_ps(args) -> int:
+    from aosim.client import Simulation
+    from aosim.runtime.registry import runs
+    rows = [("RUN", "SERVICE", "ALIVE", "ITERATION", "RATE_HZ", "HELD")]
+    for info in runs():
+        try:
+            with Simulation(info["run_id"], info["endpoints"], timeout_s=args.timeout) as sim:
+                services = sim.services
+        except Exception as exc:  # a run that does not answer is shown, not hidden
+            rows.append((info["run_id"], "-", f"no reply ({exc})"[:40], "-", "-", "-"))
+            continue
+        rows.append((info["run_id"], f"({info['name']})", "yes", "", "", ""))
+        for name, st in services.items():
+            rows.append(("", name, "yes", str(st["loop_iteration"]), f"{st['rate_hz']:.1f}", "yes" if st["held"] else "no"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
+    return 0
+
+
+def _cmd_ctl(args) -> int:
+    from aosim.client import connect
+    from aosim.runtime.manifest import _parse_value
+    with connect(args.run, endpoints=args.endpoint or None) as sim:
+        verb, rest = args.verb, args.args
+        if verb == "status":
+            result = sim.status()
+        elif verb == "pause":
+            result = {"held_at": sim.pause()}
+        elif verb == "resume":
+            sim.resume()
+            result = "resumed"
+        elif verb == "step":
+            result = {"hold_at": sim.step(int(rest[0]) if rest else 1)}
+        elif verb == "stop":
+            sim.stop()
+            result = "stopping"
+        elif verb in ("get", "set", "snapshot", "exec", "params"):
+            if not rest and verb != "params":
+                raise SystemExit(f"aosim ctl {verb} needs an argument")
+            if verb == "exec":
+                service, code = (rest[0], " ".join(rest[1:])) if len(rest) > 1 else (rest[0].split(".")[0], "")
+                result = sim[service].exec(code)
+            elif verb == "params":
+                result = sim.request(rest[0], "params")
+            else:
+                service, _, path = rest[0].partition(".")
+                if verb == "get":
+                    result = sim[service].get(path)
+                elif verb == "set":
+                    result = sim[service].set(path, _parse_value(" ".join(rest[1:])))
+                else:
+                    snap = sim[service].snapshot(path)
+                    arr = snap["array"]
+                    result = {"iteration": snap["iteration"], "shape": list(arr.shape), "dtype": str(arr.dtype),
+                              "min": float(arr.min()), "max": float(arr.max()), "units": snap["units"]}
+                    if args.save:
+                        import numpy as np
+                        np.save(args.save, arr)
+                        result["saved"] = args.save
+        else:
+            raise SystemExit(f"unknown verb {verb}")
+    print(json.dumps(result, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else repr(o)))
+    return 0
+
+
+def _cmd_view(args) -> int:
+    from aosim.viewer.rerun_bridge import run_viewer
+    mode = "save" if args.save else "connect" if args.connect else "serve-web" if args.serve_web else "spawn"
+    return run_viewer(args.run, mode, target=args.save or args.connect, duration_s=args.duration,
+                      endpoints=args.endpoint or None)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="aosim", description="End-to-end adaptive optics simulation on a Zenoh bus.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -62,7 +142,31 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--run-id", default=None, help="bus name of the run (default: run.name)")
     u.add_argument("--quiet", action="store_true", help="no progress line")
     u.add_argument("--json", action="store_true", help="print summary.json too")
+    u.add_argument("--enable-exec", action="store_true",
+                   help="allow authenticated `exec` requests (needs AOSIM_EXEC_SECRET, >= 16 characters)")
     u.set_defaults(func=_cmd_up)
+    ps = sub.add_parser("ps", help="running simulations on this host and their services")
+    ps.add_argument("--timeout", type=float, default=3.0)
+    ps.set_defaults(func=_cmd_ps)
+    ctl = sub.add_parser("ctl", help="control a running simulation")
+    ctl.add_argument("run", help="run name or id")
+    ctl.add_argument("verb", choices=["status", "pause", "resume", "step", "get", "set", "snapshot", "exec", "params",
+                                      "stop"])
+    ctl.add_argument("args", nargs="*", help="step N | get SVC.PATH | set SVC.PATH VALUE | snapshot SVC.PORT | "
+                                             "exec SVC CODE | params SVC")
+    ctl.add_argument("--endpoint", action="append", default=[], help="bus endpoint of a run on another host")
+    ctl.add_argument("--save", default=None, help="snapshot: save the array to this .npy file")
+    ctl.set_defaults(func=_cmd_ctl)
+    v = sub.add_parser("view", help="live Rerun viewer of a running simulation (late join)")
+    v.add_argument("run")
+    g = v.add_mutually_exclusive_group()
+    g.add_argument("--spawn", action="store_true", help="start the native Rerun viewer (default)")
+    g.add_argument("--connect", default=None, metavar="URL", help="send to a running Rerun viewer (gRPC URL)")
+    g.add_argument("--serve-web", action="store_true", help="serve the web viewer on loopback")
+    g.add_argument("--save", default=None, metavar="FILE.rrd", help="record to an .rrd file")
+    v.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    v.add_argument("--endpoint", action="append", default=[], help="bus endpoint of a run on another host")
+    v.set_defaults(func=_cmd_view)
     return p
 
 

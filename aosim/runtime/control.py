@@ -112,28 +112,32 @@ class ControlServer:
         self.requests: queue.Queue = queue.Queue()
         self.hold_at: int | None = None
         self.next_k = 0
+        self.waiting = False      # True while the loop sits in between() (no iteration running)
         self.t_start = time.monotonic()
         self.nonces: dict[str, float] = {}
         self.audit_path = out_dir / f"audit-{self.process}.jsonl"
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()   # _authorise holds it when a refusal is audited
+        # replies carry each queryable's own key: replies to a wildcard query are consolidated by key
         for name in runner.local:
-            bus.session.declare_queryable(bus.key("ctl", name), lambda q, n=name: self._on_query(q, n))
-        bus.session.declare_queryable(bus.key("ctl", "_run", self.process), lambda q: self._on_query(q, None))
+            key = bus.key("ctl", name)
+            bus.session.declare_queryable(key, lambda q, n=name, k=key: self._on_query(q, n, k))
+        key = bus.key("ctl", "_run", self.process)
+        bus.session.declare_queryable(key, lambda q, k=key: self._on_query(q, None, k))
         runner.control = self
 
     # ------------------------------------------------------------- queries
-    def _on_query(self, query, service: str | None) -> None:
+    def _on_query(self, query, service: str | None, key: str) -> None:
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             req = unpack(payload) if payload else {}
             if not isinstance(req, dict) or not isinstance(req.get("verb"), str):
                 raise AosimError("a request is a map with a 'verb'")
             result = self._handle(req, service)
-            query.reply(query.key_expr, pack({"ok": True, "result": result}))
+            query.reply(key, pack({"ok": True, "result": result}))
         except Exception as exc:  # every failure is a reply, never a dead queryable
             msg = str(exc) if isinstance(exc, AosimError) else f"{type(exc).__name__}: {exc}"
             try:
-                query.reply(query.key_expr, pack({"ok": False, "error": msg}))
+                query.reply(key, pack({"ok": False, "error": msg}))
             except Exception:
                 pass
 
@@ -163,8 +167,10 @@ class ControlServer:
             if verb == "status":
                 return self._process_status()
             if verb == "pause":
-                if self.hold_at is None or self.hold_at > self.next_k:
-                    self.hold_at = self.next_k
+                # the next boundary: this one if the loop waits here, else the end of the running iteration
+                nxt = self.next_k if self.waiting else self.next_k + 1
+                if self.hold_at is None or self.hold_at > nxt:
+                    self.hold_at = nxt
                 self.runner.cond.notify_all()
                 return {"held_at": self.hold_at}
             if verb == "hold":
@@ -197,14 +203,20 @@ class ControlServer:
     # --------------------------------------------------------- in the loop
     def between(self, k: int) -> None:
         """Called by the loop before iteration k: apply queued requests; hold while paused."""
-        self.next_k = k
-        while True:
-            self._drain()
+        with self.runner.cond:
+            self.next_k = k
+            self.waiting = True
+        try:
+            while True:
+                self._drain()
+                with self.runner.cond:
+                    held = self.hold_at is not None and k >= self.hold_at
+                    if not held or self.runner.stop_event.is_set():
+                        return
+                    self.runner.cond.wait(0.05)
+        finally:
             with self.runner.cond:
-                held = self.hold_at is not None and k >= self.hold_at
-                if not held or self.runner.stop_event.is_set():
-                    return
-                self.runner.cond.wait(0.05)
+                self.waiting = False
 
     def _drain(self) -> None:
         while True:

@@ -241,6 +241,8 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
         remove_segments(lane_segments(manifest, run_id))
     if errors:
         status = "failed"
+    elif status == "completed" and any(r.get("status") == "stopped" for r in results.values()):
+        status = "stopped"   # stopped through the control plane
     error = "; ".join(errors) if errors else None
     if error:
         log(f"run failed: {error}")

@@ -92,6 +92,16 @@ class Atmosphere(Stage):
         self.out = np.empty((len(p.layers), M, M), dtype=np.float32)
         self.offsets = np.zeros((len(p.layers), 2))
 
+    live_params = ("layers",)
+
+    def params_changed(self, path: str) -> None:
+        if not any(path.endswith(f) for f in ("wind_speed_ms", "wind_direction_deg")):
+            raise ParamError(f"{path}: only wind speed and direction change while running")
+        dt = self.run.dt_s
+        self.shifts = [(layer.wind_speed_ms * dt * math.cos(math.radians(layer.wind_direction_deg)),
+                        layer.wind_speed_ms * dt * math.sin(math.radians(layer.wind_direction_deg)))
+                       for layer in self.params.layers]
+
     def step(self, k):
         j = self.run.loop_index(k)
         if j < 0:

@@ -98,6 +98,7 @@ class DeformableMirror(Stage):
         M = self.params.window_pixels()
         self.surface = np.zeros((1, M, M), np.float32)
         self.applied = np.zeros(self.dm.n_commands, np.float32)
+        self.offset = np.zeros(self.dm.n_commands, np.float32)   # added to the commands (live-settable)
         self.slice = None
         spec = ctx.input_specs.get("commands")
         if spec is not None:
@@ -122,9 +123,13 @@ class DeformableMirror(Stage):
             if self.slice is None:
                 self.slice = self._my_slice(commands.meta, commands.array.shape)
             # the state reports what the mirror can do; surface() clips (and counts) once itself
-            np.clip(commands.array[self.slice], -self.params.stroke_m, self.params.stroke_m, out=self.applied)
+            np.add(commands.array[self.slice], self.offset, out=self.applied)
+            np.clip(self.applied, -self.params.stroke_m, self.params.stroke_m, out=self.applied)
         self.dm.surface(self.applied, out=self.surface[0])
         return {"surface": Output(self.surface), "state": self.applied}
+
+    def control_arrays(self) -> dict:
+        return {"offset": self.offset, "applied": self.applied}
 
     def finish(self):
         return {"dms": {self.name: {"kind": self.params.kind, "n_commands": int(self.dm.n_commands),

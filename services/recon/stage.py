@@ -275,6 +275,20 @@ class Reconstructor(Stage):
         self.commands[...] = self.integrator.step(delta)
         return self._out()
 
+    live_params = ("gain", "leak")
+
+    def control_arrays(self) -> dict:
+        """Arrays a control client may read and replace between iterations."""
+        out = {"commands": self.commands}
+        if self.R is not None:
+            out["control_matrix"] = self.R
+        return out
+
+    def params_changed(self, path: str) -> None:
+        self.integrator.gain = np.asarray(self.params.gain, dtype=float)
+        self.integrator.leak = np.asarray(self.params.leak, dtype=float)
+        self.integrator._keep = 1.0 - self.integrator.leak
+
     def finish(self):
         return {"recon": {self.name: {**self.report, "calibration_iterations": int(self.C),
                                       "cache_key": self.key}}}

@@ -116,6 +116,18 @@ class ShackHartmannWFS(Stage):
         self.scratch = np.zeros_like(self.opd)
         self.slopes = np.zeros(2 * self.sensor.n_valid, np.float32)
 
+    live_params = ("noise", "magnitude", "read_noise_e", "throughput")
+
+    def control_arrays(self) -> dict:
+        return {"reference": self.sensor.reference}
+
+    def params_changed(self, path: str) -> None:
+        p = self.params
+        t = p.integration_time_s or self.run.dt_s
+        self.flux = star_photons(p.magnitude, p.zero_point_ph_s_m2, t, (p.telescope_diameter_m / p.n_subaps) ** 2,
+                                 p.throughput)
+        self.detector.read_noise_e = p.read_noise_e
+
     def step(self, k, layers):
         p = self.params
         opd = sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.direction, p.pupil_pixels,

@@ -1,0 +1,193 @@
+"""Python client for a running simulation (IPython, Jupyter, scripts).
+
+    import aosim
+    sim = aosim.connect("scao-8m")        # a run name or id on this host, or endpoints=[...] elsewhere
+    sim.services                          # what is alive
+    sim.pause(); sim.step(10); sim.resume()
+    sim["recon"].params.gain = 0.3        # validated, applied between iterations, audited
+    sim["science.h"].psf                  # the latest PSF of target h (numpy array)
+    sim["wfs"].get("reference")           # an array of a stage
+    sim.close()
+
+Every request is a Zenoh query; disconnecting never disturbs the run. Several clients may attach at
+once, from other hosts too (pass ``endpoints``).
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import socket
+import time
+
+import zenoh
+
+from aosim.errors import AosimError
+from aosim.runtime.bus import zenoh_config
+from aosim.runtime.control import exec_fields, mac, pack, unpack
+from aosim.runtime.registry import find
+
+
+class Simulation:
+    """A connection to one running simulation."""
+
+    def __init__(self, run_id: str, endpoints: list[str], timeout_s: float = 10.0):
+        self.run_id = run_id
+        self.timeout_s = timeout_s
+        self.client = f"{socket.gethostname()}:{os.getpid()}"
+        self.session = zenoh.open(zenoh_config([], endpoints, shm=False))
+        self._wait_for_peers(endpoints)
+
+    def _wait_for_peers(self, endpoints):
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            if len(list(self.session.info.peers_zid())) >= len(endpoints):
+                return
+            time.sleep(0.05)
+
+    # ------------------------------------------------------------ plumbing
+    def _query(self, key: str, request: dict, expect_one: bool = True):
+        request = {**request, "client": self.client}
+        replies = []
+        for reply in self.session.get(f"aosim/{self.run_id}/ctl/{key}", payload=pack(request),
+                                      timeout=self.timeout_s,
+                                      consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)):
+            if reply.ok is None:
+                continue
+            data = unpack(reply.ok.payload.to_bytes())
+            replies.append(data)
+        if not replies:
+            raise AosimError(f"no reply from {self.run_id}/{key}: not running, or no such service")
+        for r in replies:
+            if not r.get("ok"):
+                raise AosimError(r.get("error", "request failed"))
+        return replies[0]["result"] if expect_one else [r["result"] for r in replies]
+
+    def request(self, service: str, verb: str, **args):
+        return self._query(service, {"verb": verb, **args})
+
+    def _processes(self, verb: str, **args) -> list:
+        return self._query("_run/*", {"verb": verb, **args}, expect_one=False)
+
+    # ------------------------------------------------------------ run level
+    @property
+    def services(self) -> dict:
+        """{service: status} of every live service."""
+        out = {}
+        for st in self._processes("status"):
+            for name in st["services"]:
+                out[name] = {k: v for k, v in st.items() if k != "services"}
+        return out
+
+    def status(self) -> list[dict]:
+        return self._processes("status")
+
+    def pause(self) -> int:
+        """Hold every process at one iteration boundary; returns that iteration."""
+        held = [r["held_at"] for r in self._processes("pause")]
+        at = max(held)
+        self._processes("hold", at=at)
+        return at
+
+    def step(self, n: int = 1) -> int:
+        """Advance ``n`` iterations from the pause point and hold again (pauses first if running)."""
+        at = self.pause() + int(n)
+        self._processes("hold", at=at)
+        return at
+
+    def resume(self) -> None:
+        self._processes("resume")
+
+    def stop(self) -> None:
+        self._processes("stop")
+
+    def wait_held(self, timeout_s: float = 30.0) -> int:
+        """Block until every process holds; returns the iteration they hold at."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            st = self.status()
+            if all(s["held"] for s in st):
+                return st[0]["iteration"]
+            time.sleep(0.05)
+        raise AosimError("the simulation did not reach the hold point in time")
+
+    def __getitem__(self, name: str) -> "ServiceProxy":
+        service, _, sub = name.partition(".")
+        return ServiceProxy(self, service, sub or None)
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class ParamsProxy:
+    """``sim["recon"].params.gain = 0.3``; reading gives the current value."""
+
+    def __init__(self, svc: "ServiceProxy"):
+        object.__setattr__(self, "_svc", svc)
+
+    def __getattr__(self, name):
+        return self._svc.get(name)
+
+    def __setattr__(self, name, value):
+        self._svc.set(name, value)
+
+    def __repr__(self):
+        rows = self._svc.sim.request(self._svc.name, "params")
+        return "\n".join(f"{r['name']} = {r['value']!r} [{r['units']}]{' (live)' if r['live'] else ''}" for r in rows)
+
+
+class ServiceProxy:
+    def __init__(self, sim: Simulation, name: str, sub: str | None):
+        self.sim, self.name, self.sub = sim, name, sub
+
+    @property
+    def params(self) -> ParamsProxy:
+        return ParamsProxy(self)
+
+    def status(self) -> dict:
+        return self.sim.request(self.name, "status")
+
+    def get(self, path: str):
+        return self.sim.request(self.name, "get", path=path)
+
+    def set(self, path: str, value, units: str | None = None) -> dict:
+        return self.sim.request(self.name, "set", path=path, value=value, units=units)
+
+    def snapshot(self, port: str) -> dict:
+        return self.sim.request(self.name, "snapshot", port=port)
+
+    def exec(self, code: str, secret: str | None = None):
+        """Run Python inside the stage's process (only if the run enabled exec; needs its secret)."""
+        secret = secret or os.environ.get("AOSIM_EXEC_SECRET")
+        req = {"code": code}
+        if secret:
+            nonce, ts = secrets.token_hex(16), time.time()
+            req.update(nonce=nonce, ts=ts, mac=mac(secret.encode(), exec_fields(self.sim.run_id, self.name, code,
+                                                                                  nonce, ts)))
+        return self.sim.request(self.name, "exec", **req)
+
+    def __getattr__(self, port: str):
+        if port.startswith("_"):
+            raise AttributeError(port)
+        snap = self.snapshot(port)
+        arr = snap["array"]
+        if self.sub is not None:
+            names = snap["meta"].get("targets") or []
+            if self.sub not in names:
+                raise AosimError(f"{self.name}.{port} has no entry {self.sub!r} (has {names})")
+            arr = arr[names.index(self.sub)]
+        return arr
+
+
+def connect(run: str, endpoints: list[str] | None = None, timeout_s: float = 10.0) -> Simulation:
+    """Attach to a running simulation by name or run id (this host), or at ``endpoints``."""
+    if endpoints is None:
+        info = find(run)
+        run, endpoints = info["run_id"], info["endpoints"]
+    return Simulation(run, endpoints, timeout_s)

@@ -1,0 +1,685 @@
+"""Bridge from a running simulation's bus to Rerun: ``aosim view RUN``.
+
+A viewer is a separate process and its own Zenoh peer: it connects to every endpoint of the run (from
+the registry, or given), subscribes to ``aosim/<run_id>/view/**`` and logs what arrives to a Rerun
+recording on two timelines, ``iteration`` (sequence, counts calibration iterations too) and
+``sim_time`` (duration, the simulated loop time; 0 during calibration). Several viewers may attach at
+once and at any time (the runtime only publishes large outputs while someone listens).
+
+Entities (``<svc>``/``<port>`` are the producer's service and port names, so several WFSs/DMs work):
+
+=================================  ==============================================================
+``<svc>/<port>/<i>``               atmosphere layers (kind "atmosphere"), OPD in nm, one image per
+                                   layer (``i`` = layer index; static label gives its height)
+``<svc>/<port>``                   DM surface (kind "dm", (1, M, M)), OPD in nm; ``/<i>`` if several
+``<svc>/<port>/<target>``          PSF (kind "psf"): log10(max(psf, 1e-12)), per target
+``<svc>/<port>/<target>``          Strehl (kind "strehl"): scalar every iteration, per target
+``<svc>/<port>``                   WFS spot mosaic (kind "image"), e⁻
+``<svc>/<port>``                   slopes (kind "slopes"): 2-D arrows on the sub-aperture grid
+``<svc>/<port>_x``, ``_y``         slopes maps over the sub-aperture grid, mas (NaN outside)
+``<svc>/<port>_rms``               residual: rms of the slopes (x and y together), mas, every iteration
+``<svc>/<port>``                   DM state / commands: actuator map (nm) or bar chart
+other kinds                        2-D/3-D arrays as images, ≤ 16 values as scalars, else bar charts
+=================================  ==============================================================
+
+Images are colour-mapped ``DepthImage``s (the archetype with a colormap and a value range).
+
+Cost control: an image entity is logged at most ``image_hz`` times per second of wall time; frames
+that come faster are skipped before they are even copied out of Zenoh ("decimated"), and an image
+still waiting when a newer one arrives is replaced ("dropped": the viewer is behind). Series frames
+(Strehl, slopes) are never dropped: they are queued (bounded; overflow is counted) and their scalars
+are sent in columns (``send_columns``) every 0.5 s. The Zenoh callback only copies bytes; decoding and
+logging happen in the main thread, so a slow viewer never holds the bus (whose view publishers block
+when a subscriber's socket is full). A malformed frame is counted and skipped.
+
+Servers bind to loopback: ``serve-web`` and ``spawn`` start the wheel's own ``rerun`` binary with
+``--bind 127.0.0.1`` (the SDK's ``serve_web_viewer`` always binds 0.0.0.0), on ports checked free
+first (a taken gRPC port only logs an error in Rerun and data would be silently lost).
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.parse
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from aosim.errors import AosimError
+from aosim.runtime import frames
+
+MODES = ("spawn", "connect", "serve-web", "save")
+SMALL_BYTES = 4096                 # the runtime sends outputs up to this size every iteration
+SCALAR_FLUSH_S = 0.5               # scalar columns are sent this often
+MAX_SERIES_QUEUE = 200_000         # series frames waiting to be decoded (~2 KiB each at most)
+PSF_FLOOR = 1e-12                  # PSFs are logged as log10(max(psf, PSF_FLOOR))
+SERIES_KINDS = {"strehl", "slopes"}
+OPD_KINDS = {"atmosphere", "dm", "opd", "phase", "path", "path_opd", "residual", "residual_opd"}
+DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+RAD_TO_MAS = 180.0 / np.pi * 3600e3
+
+
+def _import_rerun():
+    try:
+        import rerun as rr
+    except ImportError as exc:  # the optional extra
+        raise AosimError("aosim view needs rerun-sdk (pip install 'aosim[viewer]')") from exc
+    return rr
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` binary shipped in the rerun-sdk wheel (or on PATH)."""
+    try:
+        import rerun_cli
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    exe = shutil.which("rerun", path=os.path.dirname(sys.executable)) or shutil.which("rerun")
+    if not exe:
+        raise AosimError("the rerun binary (from rerun-sdk) is not installed")
+    return exe
+
+
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    s = socket.socket()
+    try:
+        s.bind((host, int(port)))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    s = socket.socket()
+    try:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+    finally:
+        s.close()
+
+
+def _wait_listening(port: int, host: str, proc: subprocess.Popen | None, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise AosimError(f"the rerun server exited ({proc.returncode}) before listening on {host}:{port}")
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise AosimError(f"nothing listens on {host}:{port} after {timeout_s:.0f} s")
+
+
+def web_viewer_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str:
+    return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+
+
+def _entity_part(s) -> str:
+    """A safe entity-path part (names come from manifests: keep them readable)."""
+    out = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(s))
+    return out or "_"
+
+
+class _Stats:
+    def __init__(self):
+        self.received = 0
+        self.malformed = 0
+        self.logged: collections.Counter = collections.Counter()      # entity -> frames/values logged
+        self.decimated: collections.Counter = collections.Counter()   # key -> skipped by image_hz
+        self.dropped: collections.Counter = collections.Counter()     # key -> replaced while waiting
+        self.series_overflow = 0
+        self.errors: collections.Counter = collections.Counter()      # logging errors by type
+        self.first_error: str | None = None
+
+    def report(self) -> str:
+        lines = [f"frames received {self.received}, malformed {self.malformed}, images dropped (behind) "
+                 f"{sum(self.dropped.values())}, decimated (image_hz) {sum(self.decimated.values())}, "
+                 f"series overflow {self.series_overflow}"]
+        if self.errors:
+            lines.append(f"logging errors {dict(self.errors)} (first: {self.first_error})")
+        for ent in sorted(self.logged):
+            lines.append(f"  {ent}: {self.logged[ent]}")
+        if self.dropped:
+            lines.append("  dropped: " + ", ".join(f"{k} {v}" for k, v in sorted(self.dropped.items())))
+        return "\n".join(lines)
+
+
+class _Intake:
+    """Runs in Zenoh's thread: copy bytes out, decimate images, never decode more than a header once."""
+
+    def __init__(self, prefix: str, image_hz: float, stats: _Stats):
+        self.prefix = prefix
+        self.period = 1.0 / image_hz if image_hz > 0 else float("inf")
+        self.stats = stats
+        self.lock = threading.Lock()
+        self.series: collections.deque = collections.deque()
+        self.slots: dict[str, bytes] = {}
+        self.last: dict[str, float] = {}
+        self.classes: dict[str, str] = {}
+
+    def _classify(self, data: bytes) -> str:
+        header, _ = frames.decode_header(data)
+        kind = header.meta.get("kind")
+        n = 1
+        for d in header.shape:
+            n *= d
+        return "series" if kind in SERIES_KINDS or n <= 16 else "image"
+
+    def __call__(self, sample) -> None:
+        try:
+            rel = str(sample.key_expr)[len(self.prefix):]
+            payload = sample.payload
+            cls = self.classes.get(rel)
+            if cls is None:
+                data = payload.to_bytes()
+                try:
+                    cls = self._classify(data)
+                except frames.FrameError:
+                    with self.lock:
+                        self.stats.received += 1
+                        self.stats.malformed += 1
+                    return
+                self.classes[rel] = cls
+            else:
+                data = None
+            now = time.monotonic()
+            with self.lock:
+                self.stats.received += 1
+                if cls == "series":
+                    if len(self.series) >= MAX_SERIES_QUEUE:
+                        self.stats.series_overflow += 1
+                        return
+                    self.series.append((rel, data if data is not None else payload.to_bytes()))
+                    return
+                if now - self.last.get(rel, -1e18) < self.period:
+                    self.stats.decimated[rel] += 1
+                    return
+                self.last[rel] = now
+                if rel in self.slots:
+                    self.stats.dropped[rel] += 1
+                self.slots[rel] = data if data is not None else payload.to_bytes()
+        except Exception:  # never raise into Zenoh
+            with self.lock:
+                self.stats.malformed += 1
+
+    def take(self) -> tuple[list, dict]:
+        with self.lock:
+            series = list(self.series)
+            self.series.clear()
+            slots, self.slots = self.slots, {}
+        return series, slots
+
+
+class _Logger:
+    """Turns decoded frames into Rerun entities (main thread only)."""
+
+    def __init__(self, rr, rec, stats: _Stats, image_hz: float):
+        self.rr = rr
+        self.rec = rec
+        self.stats = stats
+        self.period = 1.0 / image_hz if image_hz > 0 else float("inf")
+        self.columns: dict[str, tuple[list, list, list]] = {}
+        self.last_image: dict[str, float] = {}
+        self.static_done: set[str] = set()
+        self.valid: dict[str, np.ndarray] = {}       # wfs service -> (n_subaps, n_subaps) bool
+        self.arrow_scale: dict[str, float] = {}
+        self.slopes_shape: dict[str, tuple] = {}     # wfs service -> (n_subaps, n_valid)
+        self.pending_series: dict[str, tuple] = {}   # latest series frame whose image part is due
+        self.layout: dict[str, str] = {}             # entity -> "psf" | "image" | "bars" (blueprint)
+        self.series_kind: dict[str, str | None] = {}
+        self.first_image_t: float | None = None
+        self.blueprint_sent: tuple | None = None
+        self.blueprint_final = False
+
+    # ---------------------------------------------------------------- layout
+    def maybe_blueprint(self) -> None:
+        """A default layout (PSFs and Strehl first), sent once the entities are known and again
+        while new ones appear during the first 10 s (not later: it would undo the user's changes)."""
+        if self.blueprint_final or self.first_image_t is None:
+            return
+        age = time.monotonic() - self.first_image_t
+        if age < 1.0:
+            return
+        key = (tuple(sorted(self.layout.items())), tuple(sorted(self.series_kind.items(), key=str)))
+        if age > 10.0:
+            self.blueprint_final = True
+        if key == self.blueprint_sent:
+            return
+        self.blueprint_sent = key
+        self.rec.send_blueprint(self._blueprint(), make_active=True, make_default=True)
+
+    def _blueprint(self):
+        import rerun.blueprint as rrb
+        psfs = [rrb.Spatial2DView(origin=p, name=f"PSF {p.rsplit('/', 1)[-1]} (log10)")
+                for p, c in sorted(self.layout.items()) if c == "psf"]
+        strehl_groups = sorted({p.rsplit("/", 1)[0] for p, k in self.series_kind.items() if k == "strehl"})
+        series = [rrb.TimeSeriesView(origin=g, name="Strehl") for g in strehl_groups]
+        series += [rrb.TimeSeriesView(origin=p, name=f"{p} (mas)") for p, k in sorted(self.series_kind.items())
+                   if k == "slopes"]
+        others = [p for p in sorted(self.series_kind) if self.series_kind[p] not in ("strehl", "slopes")]
+        if others:
+            series.append(rrb.TimeSeriesView(origin="/", contents=[f"+ {p}" for p in others], name="other scalars"))
+        images = [rrb.Spatial2DView(origin=p, name=p) for p, c in sorted(self.layout.items()) if c == "image"]
+        images += [rrb.BarChartView(origin=p, name=p) for p, c in sorted(self.layout.items()) if c == "bars"]
+        left = [rrb.Grid(*psfs) if len(psfs) > 1 else psfs[0]] if psfs else []
+        left += series
+        parts = []
+        if left:
+            parts.append(rrb.Vertical(*left, row_shares=[3] + [1] * (len(left) - 1)) if len(left) > 1 else left[0])
+        if images:
+            parts.append(rrb.Grid(*images))
+        root = rrb.Horizontal(*parts, column_shares=[2, 3]) if len(parts) == 2 else parts[0]
+        return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+
+    # ---------------------------------------------------------------- helpers
+    def _time(self, header) -> None:
+        self.rec.set_time("iteration", sequence=int(header.iteration))
+        self.rec.set_time("sim_time", duration=float(header.time_s))
+
+    def _log(self, path: str, archetype) -> None:
+        self.rec.log(path, archetype)
+        self.stats.logged[path] += 1
+
+    def _scalar(self, path: str, header, value: float) -> None:
+        if path not in self.columns:
+            self.series_kind[path] = header.meta.get("kind")
+        its, ts, vals = self.columns.setdefault(path, ([], [], []))
+        its.append(int(header.iteration))
+        ts.append(float(header.time_s))
+        vals.append(float(value))
+
+    def _image(self, path: str, img: np.ndarray, colormap: str, lo: float | None = None,
+               hi: float | None = None) -> None:
+        img = np.ascontiguousarray(img, dtype=np.float32)
+        finite = img[np.isfinite(img)]
+        if lo is None or hi is None:
+            lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+        if not hi > lo:
+            hi = lo + (abs(lo) * 1e-6 or 1e-12)
+        self._log(path, self.rr.DepthImage(img, colormap=colormap, depth_range=(lo, hi)))
+        self.layout.setdefault(path, "image")
+        if self.first_image_t is None:
+            self.first_image_t = time.monotonic()
+
+    def _static_label(self, path: str, text: str) -> None:
+        if path not in self.static_done:
+            self.static_done.add(path)
+            self.rec.log(path, self.rr.TextDocument(text), static=True)
+
+    def flush_scalars(self) -> None:
+        rr = self.rr
+        for path, (its, ts, vals) in self.columns.items():
+            if not its:
+                continue
+            self.rec.send_columns(path, indexes=[rr.TimeColumn("iteration", sequence=its),
+                                                 rr.TimeColumn("sim_time", duration=ts)],
+                                  columns=rr.Scalars.columns(scalars=np.asarray(vals, dtype=np.float64)))
+            self.stats.logged[path] += len(its)
+        self.columns = {path: ([], [], []) for path in self.columns}
+
+    def _due(self, path: str) -> bool:
+        now = time.monotonic()
+        if now - self.last_image.get(path, -1e18) < self.period:
+            return False
+        self.last_image[path] = now
+        return True
+
+    # ---------------------------------------------------------------- frames
+    def series(self, rel: str, data: bytes) -> None:
+        header, arr = frames.decode_frame(data)
+        if arr is None:
+            raise frames.FrameError("lane frame on a view key")
+        base = f"{_entity_part(header.producer)}/{_entity_part(header.port)}"
+        kind = header.meta.get("kind")
+        if kind == "strehl":
+            names = header.meta.get("targets") or []
+            for i, v in enumerate(arr.reshape(-1)):
+                name = names[i] if i < len(names) else i
+                self._scalar(f"{base}/{_entity_part(name)}", header, v)
+        elif kind == "slopes":
+            s = arr.reshape(-1).astype(np.float64)
+            self.slopes_shape[_entity_part(header.producer)] = (header.meta.get("n_subaps"), arr.size // 2)
+            self._scalar(f"{base}_rms", header, float(np.sqrt(np.mean(s * s))) * RAD_TO_MAS if s.size else 0.0)
+            self.pending_series[base] = (header, arr)
+        else:
+            flat = arr.reshape(-1)
+            if flat.size == 1:
+                self._scalar(base, header, flat[0].real)
+            else:
+                for i, v in enumerate(flat):
+                    self._scalar(f"{base}/{i}", header, v.real)
+
+    def log_pending_series(self) -> None:
+        for base, (header, arr) in list(self.pending_series.items()):
+            if header.meta.get("kind") == "slopes" and self._due(base):
+                del self.pending_series[base]
+                self._time(header)
+                self._slopes(base, header, arr)
+
+    def _slopes(self, base: str, header, arr: np.ndarray) -> None:
+        meta = header.meta
+        S = meta.get("n_subaps")
+        n_valid = arr.size // 2
+        valid = None
+        if isinstance(meta.get("valid"), list):
+            valid = np.asarray(meta["valid"], dtype=bool).reshape(S, S) if S else None
+        elif isinstance(S, int) and S * S == n_valid:
+            valid = np.ones((S, S), dtype=bool)
+        else:
+            valid = self.valid.get(_entity_part(header.producer))
+        if valid is None or int(valid.sum()) != n_valid:
+            # grid not known (yet): the raw values, x then y, mas
+            self._log(f"{base}_values", self.rr.BarChart(arr.astype(np.float32) * RAD_TO_MAS))
+            self.layout[f"{base}_values"] = "bars"
+            return
+        idx = np.argwhere(valid)                      # row-major, as the WFS orders its slopes
+        sx = arr[:n_valid].astype(np.float64) * RAD_TO_MAS
+        sy = arr[n_valid:].astype(np.float64) * RAD_TO_MAS
+        scale = self.arrow_scale.get(base)
+        if scale is None:
+            rms = float(np.sqrt(np.mean(sx * sx + sy * sy)))
+            if rms > 0:
+                scale = self.arrow_scale[base] = 0.5 / (3.0 * rms)   # 3 rms = half a sub-aperture
+        origins = np.stack([idx[:, 1] + 0.5, idx[:, 0] + 0.5], axis=1).astype(np.float32)  # x = column
+        vectors = (np.stack([sx, sy], axis=1) * (scale or 0.0)).astype(np.float32)
+        self._log(base, self.rr.Arrows2D(origins=origins, vectors=vectors))
+        self.layout[base] = "image"
+        for comp, v in (("x", sx), ("y", sy)):
+            grid = np.full(valid.shape, np.nan, dtype=np.float32)
+            grid[idx[:, 0], idx[:, 1]] = v
+            self._image(f"{base}_{comp}", grid, "spectral")
+
+    def image(self, rel: str, data: bytes) -> None:
+        header, arr = frames.decode_frame(data)
+        if arr is None:
+            raise frames.FrameError("lane frame on a view key")
+        kind = header.meta.get("kind")
+        svc, port = _entity_part(header.producer), _entity_part(header.port)
+        base = f"{svc}/{port}"
+        self._time(header)
+        if kind == "psf":
+            names = header.meta.get("targets") or []
+            cube = arr.reshape((-1,) + arr.shape[-2:])
+            for i in range(cube.shape[0]):
+                name = _entity_part(names[i] if i < len(names) else i)
+                img = np.log10(np.maximum(cube[i], np.float32(PSF_FLOOR)))
+                hi = float(img.max())
+                self.layout[f"{base}/{name}"] = "psf"
+                self._image(f"{base}/{name}", img, "inferno", max(hi - 6.0, np.log10(PSF_FLOOR)), hi)
+        elif kind in OPD_KINDS and arr.ndim in (2, 3):
+            cube = arr.reshape((-1,) + arr.shape[-2:])
+            heights = header.meta.get("heights_m") or []
+            if kind != "atmosphere" and cube.shape[0] == 1:
+                self._image(base, cube[0] * 1e9, "viridis")
+            else:
+                for i in range(cube.shape[0]):
+                    path = f"{base}/{i}"
+                    if i < len(heights):
+                        self._static_label(f"{path}/info", f"layer {i} at {heights[i]} m, OPD in nm")
+                    self._image(path, cube[i] * 1e9, "viridis")
+        elif kind == "image" and arr.ndim == 2:
+            self._image(base, arr, "inferno")
+            if port == "spots":
+                self._learn_valid(svc, arr)
+        elif kind in ("dm_state", "commands") and arr.ndim == 1:
+            n_act = header.meta.get("n_actuators")
+            if isinstance(n_act, int) and n_act * n_act == arr.size:
+                self._image(base, arr.reshape(n_act, n_act) * 1e9, "viridis")
+            else:
+                self._log(base, self.rr.BarChart(arr.astype(np.float32)))
+        elif arr.ndim == 2 and np.isrealobj(arr):
+            self._image(base, arr, "viridis")
+        elif arr.ndim == 3 and np.isrealobj(arr):
+            for i in range(arr.shape[0]):
+                self._image(f"{base}/{i}", arr[i], "viridis")
+        elif arr.ndim == 1 and np.isrealobj(arr):
+            self._log(base, self.rr.BarChart(arr.astype(np.float32)))
+            self.layout[base] = "bars"
+        elif np.iscomplexobj(arr) and arr.ndim in (2, 3):
+            cube = np.abs(arr).reshape((-1,) + arr.shape[-2:])
+            for i in range(cube.shape[0]):
+                self._image(f"{base}/{i}" if cube.shape[0] > 1 else base, cube[i], "viridis")
+        else:
+            self.stats.errors[f"unsupported {header.dtype}{list(header.shape)}"] += 1
+
+    def _learn_valid(self, svc: str, mosaic: np.ndarray) -> None:
+        """The mosaic has zeros outside valid sub-apertures: learn the slopes' grid from it (the view
+        frames' meta carries ``n_subaps`` and ``n_valid`` but not the ``valid`` list)."""
+        if svc in self.valid or svc not in self.slopes_shape:
+            return
+        S, n_valid = self.slopes_shape[svc]
+        if not isinstance(S, int) or S <= 0 or mosaic.shape[0] % S or mosaic.shape[0] != mosaic.shape[1]:
+            return
+        P = mosaic.shape[0] // S
+        flux = np.abs(mosaic.astype(np.float64)).reshape(S, P, S, P).sum(axis=(1, 3))
+        if int((flux > 0).sum()) != n_valid:
+            return          # e.g. calibration frames, noise: try again with the next mosaic
+        self.valid[svc] = flux > 0
+
+
+class _Guard:
+    """SIGINT/SIGTERM set an event while the viewer runs (main thread only); restored after."""
+
+    def __init__(self, event: threading.Event):
+        self.event = event
+        self.old: dict = {}
+        self.signalled = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        self.signalled = signum
+        self.event.set()
+
+    def __exit__(self, *exc):
+        for sig, old in self.old.items():
+            signal.signal(sig, old)
+
+
+def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
+    env = dict(os.environ)
+    env.setdefault("RERUN_ANALYTICS", "false")
+    cmd = [rerun_executable(), *args]
+    log(f"aosim view: starting {' '.join(cmd)}")
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True, env=env)
+
+
+def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float | None = None,
+               image_hz: float = 10.0, endpoints: list[str] | None = None, *, bind: str = "127.0.0.1",
+               grpc_port: int | None = None, web_port: int | None = None, memory_limit: str = "1GiB",
+               keep_serving: bool | None = None, connect_timeout_s: float = 20.0, log=None) -> int:
+    """Subscribe to a running simulation's view keys and log them to Rerun until stopped.
+
+    run: run id or name (registry), or the run id on another host when ``endpoints`` are given.
+    mode: "spawn" (start the native viewer on ``bind``:``grpc_port``, default a free port; it stays open
+        after this process ends), "connect" (``target`` = gRPC URL of a running viewer or server,
+        default rerun+http://127.0.0.1:9876/proxy), "serve-web" (a gRPC server and the web viewer, both
+        on ``bind``, ports ``grpc_port``/``web_port`` or free ones; prints the URL to open), "save"
+        (``target`` = the .rrd file).
+    duration_s: stop after this many seconds of wall time; otherwise on SIGINT/SIGTERM, or when the run
+        has ended (every peer gone for 2 s; serve-web keeps serving until stopped unless keep_serving
+        is False).
+    image_hz: at most this many images per entity per second (scalars are never decimated).
+    memory_limit: the Rerun server's buffer (serve-web) / the native viewer's memory limit (spawn).
+
+    Prints to stderr what it connected to and, at the end, the counts (frames logged per entity,
+    dropped, malformed). Returns 0 (also after Ctrl-C: a clean stop); raises AosimError on bad input.
+    """
+    import zenoh
+
+    from aosim.runtime.bus import zenoh_config
+    from aosim.runtime.registry import find
+
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    if mode not in MODES:
+        raise AosimError(f"view mode {mode!r}: expected one of {', '.join(MODES)}")
+    if mode == "save" and not target:
+        raise AosimError("view --save needs a file name (FILE.rrd)")
+    if duration_s is not None and not duration_s > 0:
+        raise AosimError(f"duration {duration_s}: expected > 0 s")
+    if endpoints:
+        run_id, name = run, run
+        try:
+            info = find(run)
+            run_id, name = info["run_id"], info["name"]
+        except AosimError:
+            pass
+    else:
+        info = find(run)
+        run_id, name, endpoints = info["run_id"], info["name"], list(info["endpoints"])
+    if keep_serving is None:
+        keep_serving = mode == "serve-web"
+
+    rr = _import_rerun()
+    stats = _Stats()
+    stop = threading.Event()
+    server: subprocess.Popen | None = None
+    session = None
+    rec = rr.RecordingStream("aosim", recording_id=str(uuid.uuid4()))
+    t0 = time.monotonic()
+    with _Guard(stop) as guard:
+        try:
+            # ---------------------------------------------------------------- the Rerun sink
+            if mode == "save":
+                path = Path(target)
+                if not path.parent.exists():
+                    raise AosimError(f"cannot save to {path}: {path.parent} does not exist")
+                rec.save(str(path))
+                where = f"saving to {path}"
+            elif mode == "connect":
+                url = target or DEFAULT_CONNECT_URL
+                rec.connect_grpc(url)
+                where = f"sending to the Rerun viewer at {url}"
+            else:
+                gport = int(grpc_port) if grpc_port else free_port(bind)
+                if not port_free(gport, bind):
+                    raise AosimError(f"gRPC port {bind}:{gport} is taken (Rerun would only log an error)")
+                if mode == "serve-web":
+                    wport = int(web_port) if web_port else free_port(bind)
+                    if wport == gport or not port_free(wport, bind):
+                        raise AosimError(f"web port {bind}:{wport} is taken")
+                    server = _start_rerun_server(["--serve-web", "--bind", bind, "--port", str(gport),
+                                                  "--web-viewer-port", str(wport),
+                                                  "--server-memory-limit", memory_limit], log)
+                    _wait_listening(gport, bind if bind not in ("0.0.0.0", "::") else "127.0.0.1", server)
+                    _wait_listening(wport, bind if bind not in ("0.0.0.0", "::") else "127.0.0.1", server)
+                    url = f"rerun+http://{'127.0.0.1' if bind in ('0.0.0.0', '::') else bind}:{gport}/proxy"
+                    rec.connect_grpc(url)
+                    where = (f"serving the web viewer: open {web_viewer_url(wport, url, '127.0.0.1' if bind in ('0.0.0.0', '::') else bind)}"
+                             f" (gRPC {url})")
+                else:  # spawn: the native viewer, detached, keeps the data after we exit
+                    proc = _start_rerun_server(["--bind", bind, "--port", str(gport), "--memory-limit",
+                                                memory_limit, "--expect-data-soon"], log)
+                    _wait_listening(gport, "127.0.0.1" if bind in ("0.0.0.0", "::") else bind, proc)
+                    url = f"rerun+http://{'127.0.0.1' if bind in ('0.0.0.0', '::') else bind}:{gport}/proxy"
+                    rec.connect_grpc(url)
+                    where = f"spawned the native Rerun viewer (pid {proc.pid}, {url})"
+            rec.send_recording_name(f"{name} ({run_id})")
+            rec.log("run", rr.TextDocument(f"run {run_id} ({name}), bus {', '.join(endpoints)}"), static=True)
+
+            # ---------------------------------------------------------------- the bus
+            prefix = f"aosim/{run_id}/view/"
+            intake = _Intake(prefix, image_hz, stats)
+            logger = _Logger(rr, rec, stats, image_hz)
+            session = zenoh.open(zenoh_config(listen=[], connect=list(endpoints), shm=False))
+            session.declare_subscriber(prefix + "**", intake)
+            log(f"aosim view: run {run_id} ({name}) on {', '.join(endpoints)}; {where}")
+
+            # ---------------------------------------------------------------- the loop
+            last_flush = time.monotonic()
+            last_peer_check = 0.0
+            had_peers, gone_since, ended = False, None, False
+            while not stop.is_set():
+                now = time.monotonic()
+                if duration_s is not None and now - t0 >= duration_s:
+                    break
+                stop.wait(0.02)
+                series, slots = intake.take()
+                for rel, data in series:
+                    _guarded(stats, logger.series, rel, data)
+                for rel, data in slots.items():
+                    _guarded(stats, logger.image, rel, data)
+                _guarded(stats, logger.log_pending_series)
+                _guarded(stats, logger.maybe_blueprint)
+                now = time.monotonic()
+                if now - last_flush >= SCALAR_FLUSH_S:
+                    _guarded(stats, logger.flush_scalars)
+                    last_flush = now
+                if now - last_peer_check >= 0.5 and not ended:
+                    last_peer_check = now
+                    n_peers = len(list(session.info.peers_zid()))
+                    if n_peers:
+                        had_peers, gone_since = True, None
+                    elif had_peers:
+                        gone_since = gone_since or now
+                        if now - gone_since > 2.0:
+                            ended = True
+                            log(f"aosim view: run {run_id} has ended")
+                            if not keep_serving:
+                                break
+                            log("aosim view: still serving what was logged; Ctrl-C to stop")
+                    elif now - t0 > connect_timeout_s:
+                        raise AosimError(f"no participant of run {run_id} reachable at {', '.join(endpoints)} "
+                                         f"after {connect_timeout_s:.0f} s")
+            # drain what already arrived, then flush everything to the sink
+            series, slots = intake.take()
+            for rel, data in series:
+                _guarded(stats, logger.series, rel, data)
+            for rel, data in slots.items():
+                _guarded(stats, logger.image, rel, data)
+            _guarded(stats, logger.flush_scalars)
+        finally:
+            if session is not None:
+                try:
+                    session.close()
+                except Exception:
+                    pass
+            try:
+                rec.flush(timeout_sec=10.0)
+            except Exception:
+                pass
+            try:
+                rec.disconnect()
+            except Exception:
+                pass
+            if server is not None:
+                server.terminate()
+                try:
+                    server.wait(5)
+                except subprocess.TimeoutExpired:
+                    server.kill()
+                    server.wait()
+        why = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}.get(guard.signalled, "")
+        log(f"aosim view: stopped{' on ' + why if why else ''} after {time.monotonic() - t0:.1f} s\n"
+            + stats.report())
+    return 0
+
+
+def _guarded(stats: _Stats, fn, *args) -> None:
+    try:
+        fn(*args)
+    except frames.FrameError:
+        stats.malformed += 1
+    except Exception as exc:   # a bad frame must never stop the viewer
+        stats.errors[type(exc).__name__] += 1
+        if stats.first_error is None:
+            stats.first_error = f"{type(exc).__name__}: {exc}"

@@ -1,0 +1,154 @@
+"""Live control on the bus: status, pause/step/resume, validated sets with an audit log, snapshots,
+several clients, authenticated exec — against real runs (one process, and one process per service)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import aosim
+from aosim.errors import AosimError
+from aosim.runtime.control import exec_fields, mac
+from tests.conftest import MANIFESTS, ROOT, run_cli
+
+CTL = MANIFESTS / "ctl.toml"
+SECRET = "correct horse battery staple 42"
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(params=["single", "multi"])
+def live_run(request, tmp_path):
+    run_id = f"ctl-{request.param}-{os.getpid()}"
+    env = {**os.environ, "AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "aosim.cli", "up", str(CTL), "--out", str(tmp_path / "out"), "--quiet",
+           "--run-id", run_id, "--enable-exec"] + (["--single-process"] if request.param == "single" else [])
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = None
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                sim = aosim.connect(run_id, timeout_s=5)
+                if len(sim.services) == 5:
+                    break
+                sim.close()
+                sim = None
+            except AosimError:
+                pass
+            time.sleep(0.3)
+        assert sim is not None, proc.stderr.read() if proc.poll() is not None else "run never answered"
+        yield sim, proc, tmp_path / "out", run_id
+    finally:
+        if sim is not None:
+            sim.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def test_pause_step_set_snapshot_resume_stop(live_run):
+    sim, proc, out, run_id = live_run
+    assert sorted(sim.services) == ["atmos", "dm", "recon", "science", "wfs"]
+    at = sim.pause()
+    held = sim.wait_held()
+    assert held == at and all(s["iteration"] == at for s in sim.status())   # every process at one boundary
+    time.sleep(0.3)
+    assert all(s["iteration"] == at for s in sim.status())                   # and it stays there
+    assert sim.step(5) == at + 5
+    assert sim.wait_held() == at + 5
+    # a validated change, applied between iterations, recorded with its iteration
+    sim["recon"].params.gain = 0.3
+    assert sim["recon"].params.gain == 0.3
+    for bad, match in ((lambda: sim["recon"].set("gain", 5.0), "< 2.0"), (lambda: sim["recon"].set("gain", "x"), "number"),
+                       (lambda: sim["recon"].set("nosuch", 1), "not settable"),
+                       (lambda: sim["wfs"].set("n_subaps", 4), "not settable"),
+                       (lambda: sim["recon"].set("gain", 0.2, units="m"), "units")):
+        with pytest.raises(AosimError, match=match):
+            bad()
+    offset = np.zeros_like(sim["dm"].get("offset"))
+    offset[0] = 1e-8
+    sim["dm"].set("offset", offset)
+    with pytest.raises(AosimError, match="shape"):
+        sim["dm"].set("offset", np.zeros(3))
+    psf = sim["science.h"].psf
+    assert psf.ndim == 2 and abs(float(psf.sum()) - 1) < 1e-3
+    assert sim["science"].psf.shape == (1,) + psf.shape
+    # a second client sees the same thing; closing it does not disturb the first
+    with aosim.connect(run_id) as other:
+        assert other["recon"].params.gain == 0.3
+    sim.resume()
+    time.sleep(0.5)
+    assert all(s["iteration"] > at + 5 for s in sim.status())
+    sim.stop()
+    proc.wait(60)
+    assert proc.returncode == 130
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["status"] == "stopped"
+    audit = [json.loads(line) for f in sorted(out.glob("audit-*.jsonl")) for line in f.read_text().splitlines()]
+    gain = [a for a in audit if a["path"] == "gain" and a["verb"] == "set"]
+    assert gain and gain[0]["iteration"] == at + 5 and gain[0]["value"] == 0.3
+    assert any(a["path"] == "offset" for a in audit)
+
+
+def test_exec_needs_a_fresh_authenticator(live_run):
+    sim, proc, out, run_id = live_run
+    ok = sim["recon"].exec("result = float(stage.params.gain) * 2", secret=SECRET)
+    assert ok["result"] == 1.0
+    with pytest.raises(AosimError, match="no authenticator"):
+        sim.request("recon", "exec", code="result = 1")
+    with pytest.raises(AosimError, match="wrong authenticator"):
+        sim["recon"].exec("result = 1", secret="not the secret at all!!")
+    nonce, ts = "n-replay-1", time.time()
+    tag = mac(SECRET.encode(), exec_fields(run_id, "recon", "result = 2", nonce, ts))
+    assert sim.request("recon", "exec", code="result = 2", nonce=nonce, ts=ts, mac=tag)["result"] == 2
+    with pytest.raises(AosimError, match="replayed"):
+        sim.request("recon", "exec", code="result = 2", nonce=nonce, ts=ts, mac=tag)
+    old = time.time() - 3600
+    with pytest.raises(AosimError, match="stale"):
+        sim.request("recon", "exec", code="result = 3", nonce="n-old", ts=old,
+                    mac=mac(SECRET.encode(), exec_fields(run_id, "recon", "result = 3", "n-old", old)))
+    # a request signed for another service does not work here
+    with pytest.raises(AosimError, match="wrong authenticator"):
+        sim.request("dm", "exec", code="result = 2", nonce="n-x", ts=ts, mac=tag)
+    sim.stop()
+    proc.wait(60)
+    audit = [json.loads(line) for f in sorted(out.glob("audit-*.jsonl")) for line in f.read_text().splitlines()]
+    refused = [a["value"] for a in audit if a["verb"] == "exec-refused"]
+    assert len(refused) >= 5
+    assert "exec refused" in proc.stderr.read() or refused
+
+
+def test_exec_is_off_unless_enabled(tmp_path):
+    run_id = f"ctl-noexec-{os.getpid()}"
+    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(CTL), "--out", str(tmp_path), "--quiet",
+                             "--single-process", "--run-id", run_id], cwd=ROOT,
+                            env={**os.environ, "AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "c")},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(100):
+            try:
+                sim = aosim.connect(run_id, timeout_s=5)
+                break
+            except AosimError:
+                time.sleep(0.3)
+        with sim:
+            with pytest.raises(AosimError, match="not enabled"):
+                sim["recon"].exec("result = 1", secret=SECRET)
+            ps = run_cli("ps", check=True).stdout.splitlines()
+            assert ps[0].split()[:3] == ["RUN", "SERVICE", "ALIVE"]
+            assert any(line.startswith(run_id) for line in ps[1:])
+            sim.stop()
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()

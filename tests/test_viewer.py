@@ -1,0 +1,468 @@
+"""`aosim view`: the Rerun bridge against real runs on a real bus (late join, .rrd read back, web viewer
+in headless Chromium, several viewers at once).
+
+Needs rerun-sdk (the ``viewer`` extra; skipped with the reason printed if it is not installed) and, for
+the browser test, Debian's ``chromium`` (skipped with the reason printed if absent).
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import io
+import json
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import COMPOSE, ROOT
+
+rr = pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
+
+
+# ------------------------------------------------------------------------------------------ helpers
+def _skip(reason: str):
+    print(f"SKIP: {reason}", file=sys.stderr)
+    pytest.skip(reason)
+
+
+@pytest.fixture
+def env(tmp_path):
+    """A private registry and calibration cache: the run calibrates (non-zero calibration_iterations)."""
+    e = dict(os.environ)
+    e["AOSIM_RUNTIME_DIR"] = str(tmp_path / "runs")
+    e["AOSIM_CACHE"] = str(tmp_path / "cache")
+    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+    return e
+
+
+def _registered(env, run_id: str) -> dict | None:
+    f = Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json"
+    try:
+        return json.loads(f.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+@contextlib.contextmanager
+def live_run(env, out: Path, manifest: str = "scao-8m.toml", iterations: int = 20000):
+    """A background `aosim up` run; yields (run_id, proc); SIGINT + wait afterwards (killed if stuck)."""
+    run_id = f"viewtest-{uuid.uuid4().hex[:6]}"
+    log = open(out.parent / f"{run_id}.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(COMPOSE / manifest), "--out", str(out),
+                             "--single-process", "--quiet", "--iterations", str(iterations), "--run-id", run_id],
+                            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        while _registered(env, run_id) is None:
+            assert proc.poll() is None, f"the run exited early ({proc.returncode}): {_tail(log.name)}"
+            assert time.monotonic() < deadline, "the run never registered"
+            time.sleep(0.1)
+        yield run_id, proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        log.close()
+
+
+def stop_run(proc) -> int:
+    proc.send_signal(signal.SIGINT)
+    return proc.wait(60)
+
+
+def _tail(path, n=3000) -> str:
+    try:
+        return Path(path).read_text()[-n:]
+    except OSError:
+        return ""
+
+
+def viewer_proc(env, run_id: str, mode: str, target: str | None = None, duration_s: float = 6.0, **kw):
+    args = ", ".join(f"{k}={v!r}" for k, v in kw.items())
+    code = ("import sys; from aosim.viewer.rerun_bridge import run_viewer; "
+            f"sys.exit(run_viewer({run_id!r}, {mode!r}, target={target!r}, duration_s={duration_s!r}"
+            f"{', ' + args if args else ''}))")
+    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc, timeout=90) -> tuple[int, str]:
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+        raise AssertionError(f"the viewer did not stop in time:\n{err}")
+    return proc.returncode, err
+
+
+def read_rrd(path: Path) -> dict[str, list]:
+    """{entity path: [record batches]} of an .rrd file (rerun.chunk, pyarrow)."""
+    from rerun.chunk import RrdReader
+    out: dict[str, list] = {}
+    for chunk in RrdReader(str(path)).stream().collect().stream():
+        out.setdefault(str(chunk.entity_path), []).append(chunk.to_record_batch())
+    return out
+
+
+def scalars(batches) -> dict[int, float]:
+    """{iteration: value} of a Scalars entity."""
+    got: dict[int, float] = {}
+    for rb in batches:
+        if "Scalars:scalars" not in rb.schema.names:
+            continue
+        its = rb.column("iteration").to_pylist()
+        vals = rb.column("Scalars:scalars").to_pylist()
+        for k, v in zip(its, vals):
+            assert k not in got, f"iteration {k} logged twice"
+            got[k] = v[0]
+    return got
+
+
+def depth_images(batches) -> list[tuple[int, np.ndarray]]:
+    """[(iteration, float32 image)] of a DepthImage entity (we log float32 only)."""
+    out = []
+    for rb in batches:
+        if "DepthImage:buffer" not in rb.schema.names:
+            continue
+        its = rb.column("iteration").to_pylist()
+        bufs = rb.column("DepthImage:buffer").to_pylist()
+        fmts = rb.column("DepthImage:format").to_pylist()
+        for k, b, f in zip(its, bufs, fmts):
+            f = f[0]
+            img = np.frombuffer(bytes(b[0]), dtype=np.float32).reshape(f["height"], f["width"])
+            out.append((k, img))
+    return sorted(out, key=lambda x: x[0])
+
+
+# ------------------------------------------------------------------------------------- 1. save + read
+def test_saved_rrd_matches_the_run(env, tmp_path):
+    out = tmp_path / "out"
+    rrd = tmp_path / "view.rrd"
+    with live_run(env, out) as (run_id, proc):
+        time.sleep(3.0)                       # late join: the run is well under way
+        assert proc.poll() is None
+        v = viewer_proc(env, run_id, "save", str(rrd), duration_s=6.0)
+        rc, err = finish(v)
+        print(err, file=sys.stderr)
+        assert rc == 0, err
+        assert stop_run(proc) == 130, _tail(out.parent / f"{run_id}.log")
+    assert "malformed 0" in err and f"run {run_id}" in err
+
+    from astropy.io import fits
+    summary = json.loads((out / "summary.json").read_text())
+    cal = summary["run"]["calibration_iterations"]
+    assert cal > 0, "a fresh cache should make the run calibrate"
+    with fits.open(out / "science_h.fits") as h:
+        strehl_ts = np.asarray(h["STREHLTS"].data, dtype=np.float32)
+        diffraction_peak = float(np.asarray(h["DIFFRACTION"].data, dtype=np.float64).max())
+        n_psf = h["DIFFRACTION"].data.shape[0]
+
+    ents = read_rrd(rrd)
+    for e in ("/science/psf/h", "/science/strehl/h", "/wfs/spots", "/wfs/slopes", "/wfs/slopes_rms",
+              "/dm/surface", "/atmos/layers/0"):
+        assert e in ents, f"{e} missing from the .rrd (has {sorted(ents)})"
+
+    # Strehl: every iteration from the first one received on (scalars are never dropped), each equal to
+    # the run's own time series (float32 exactly), shifted by the calibration iterations
+    s = scalars(ents["/science/strehl/h"])
+    its = sorted(s)
+    assert len(its) > 200, f"only {len(its)} Strehl values logged"
+    assert its == list(range(its[0], its[-1] + 1)), "Strehl iterations are not consecutive: a scalar was lost"
+    loop = [k for k in its if k >= cal]
+    assert len(loop) > 200
+    assert loop[-1] - cal < len(strehl_ts)
+    want = strehl_ts[np.array(loop) - cal]
+    got = np.array([s[k] for k in loop], dtype=np.float64)
+    assert np.array_equal(got.astype(np.float32), want), "logged Strehl differs from STREHLTS"
+    assert np.array_equal(got, want.astype(np.float64)), "a Strehl value was altered on the way"
+
+    # sim_time is the loop time
+    rb = ents["/science/strehl/h"][0]
+    k0 = rb.column("iteration")[0].as_py()
+    t0 = rb.column("sim_time")[0].value / 1e9
+    assert t0 == pytest.approx(max(k0 - cal, 0) * summary["run"]["dt_s"], abs=1e-9)
+
+    # PSF: log10 of the instantaneous PSF (sum 1), whose peak over the diffraction peak is that
+    # iteration's Strehl
+    psfs = depth_images(ents["/science/psf/h"])
+    assert len(psfs) >= 5
+    for k, img in psfs:
+        assert img.shape == (n_psf, n_psf)
+        assert np.isfinite(img).all() and img.max() < 0.0
+        lin = 10.0 ** img.astype(np.float64)
+        assert lin.sum() == pytest.approx(1.0, rel=1e-3)
+        if k >= cal:
+            assert 10.0 ** float(img.max()) / diffraction_peak == pytest.approx(s[k], rel=1e-4)
+
+    # images are decimated to <= image_hz (10 Hz) per entity over the ~6 s the viewer ran
+    assert len(psfs) <= 6.0 * 10 + 3
+    layers = depth_images(ents["/atmos/layers/0"])
+    assert layers and all(np.isfinite(img).all() for _, img in layers)
+
+
+# ------------------------------------------------------------------------------ 3. several at once
+def test_two_viewers_at_once(env, tmp_path):
+    out = tmp_path / "out"
+    with live_run(env, out) as (run_id, proc):
+        time.sleep(2.0)
+        a = viewer_proc(env, run_id, "save", str(tmp_path / "a.rrd"), duration_s=5.0)
+        b = viewer_proc(env, run_id, "save", str(tmp_path / "b.rrd"), duration_s=5.0)
+        (ra, ea), (rb_, eb) = finish(a), finish(b)
+        assert ra == 0 and rb_ == 0, ea + eb
+        assert proc.poll() is None, "the run died while two viewers were attached"
+        assert stop_run(proc) == 130
+    ea_, eb_ = read_rrd(tmp_path / "a.rrd"), read_rrd(tmp_path / "b.rrd")
+    sa, sb = scalars(ea_["/science/strehl/h"]), scalars(eb_["/science/strehl/h"])
+    assert len(sa) > 100 and len(sb) > 100
+    common = sorted(set(sa) & set(sb))
+    assert len(common) > 100, "the two viewers did not receive the same iterations"
+    assert all(sa[k] == sb[k] for k in common)
+    for ents in (ea_, eb_):
+        assert depth_images(ents["/science/psf/h"]), "a viewer got no PSF"
+        assert depth_images(ents["/wfs/spots"])
+
+
+def test_viewer_survives_malformed_frames(env, tmp_path):
+    """Garbage on the view keys is counted and skipped; real frames keep being logged."""
+    import zenoh
+
+    from aosim.runtime.bus import zenoh_config
+    out = tmp_path / "out"
+    with live_run(env, out) as (run_id, proc):
+        info = _registered(env, run_id)
+        v = viewer_proc(env, run_id, "save", str(tmp_path / "m.rrd"), duration_s=5.0)
+        s = zenoh.open(zenoh_config(listen=[], connect=info["endpoints"], shm=False))
+        try:
+            time.sleep(2.0)
+            for junk in (b"", b"AOF1", b"AOF1\xff\xff\xff\xff", os.urandom(5000), b"x" * 100):
+                for port in ("science/strehl", "wfs/spots", "bogus/port"):
+                    s.put(f"aosim/{run_id}/view/{port}", junk)
+            time.sleep(0.5)
+        finally:
+            s.close()
+        rc, err = finish(v)
+        assert rc == 0, err
+    line = next(ln for ln in err.splitlines() if "malformed" in ln)
+    n_bad = int(line.split("malformed ")[1].split(",")[0])
+    assert n_bad > 0, err
+    assert len(scalars(read_rrd(tmp_path / "m.rrd")["/science/strehl/h"])) > 100
+
+
+def test_loopback_servers_and_taken_port(env, tmp_path):
+    """serve-web binds 127.0.0.1 only; a taken gRPC port is refused up front (Rerun would only log)."""
+    from aosim.errors import AosimError
+    from aosim.viewer import rerun_bridge as rb
+
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    port = busy.getsockname()[1]
+    out = tmp_path / "out"
+    try:
+        with live_run(env, out) as (run_id, proc):
+            v = viewer_proc(env, run_id, "serve-web", None, duration_s=5.0, grpc_port=port)
+            rc, err = finish(v)
+            assert rc != 0 and "taken" in err, err
+            with pytest.raises(AosimError):
+                rb.run_viewer("no-such-run-anywhere", "save", target=str(tmp_path / "x.rrd"))
+    finally:
+        busy.close()
+
+
+# ------------------------------------------------------------------------------- 2. web in Chromium
+class DevTools:
+    """Just enough of the Chrome DevTools protocol over a standard-library websocket client."""
+
+    def __init__(self, ws_url: str, timeout_s: float = 30.0):
+        from urllib.parse import urlparse
+        u = urlparse(ws_url)
+        self.sock = socket.create_connection((u.hostname, u.port), timeout=timeout_s)
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall((f"GET {u.path} HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\nUpgrade: websocket\r\n"
+                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                           "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        resp = b""
+        while b"\r\n\r\n" not in resp:
+            chunk = self.sock.recv(4096)
+            if not chunk:
+                raise ConnectionError("DevTools closed the websocket handshake")
+            resp += chunk
+        head, self.buf = resp.split(b"\r\n\r\n", 1)
+        if b" 101 " not in head.split(b"\r\n")[0]:
+            raise ConnectionError(head.decode(errors="replace"))
+        self.next_id = 0
+
+    def _recv_exact(self, n: int) -> bytes:
+        while len(self.buf) < n:
+            chunk = self.sock.recv(1 << 20)
+            if not chunk:
+                raise ConnectionError("DevTools websocket closed")
+            self.buf += chunk
+        out, self.buf = self.buf[:n], self.buf[n:]
+        return out
+
+    def _recv_message(self) -> str:
+        parts = []
+        while True:
+            b0, b1 = self._recv_exact(2)
+            n = b1 & 0x7F
+            if n == 126:
+                n = struct.unpack(">H", self._recv_exact(2))[0]
+            elif n == 127:
+                n = struct.unpack(">Q", self._recv_exact(8))[0]
+            mask = self._recv_exact(4) if b1 & 0x80 else None
+            data = self._recv_exact(n)
+            if mask:
+                data = bytes(c ^ mask[i % 4] for i, c in enumerate(data))
+            op = b0 & 0x0F
+            if op == 8:
+                raise ConnectionError("DevTools closed the websocket")
+            if op in (9, 10):       # ping/pong: ignore
+                continue
+            parts.append(data)
+            if b0 & 0x80:
+                return b"".join(parts).decode()
+
+    def call(self, method: str, **params):
+        self.next_id += 1
+        msg = json.dumps({"id": self.next_id, "method": method, "params": params}).encode()
+        mask = os.urandom(4)
+        n = len(msg)
+        head = bytes([0x81]) + (bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack(">H", n)
+                                if n < 65536 else bytes([0x80 | 127]) + struct.pack(">Q", n))
+        self.sock.sendall(head + mask + bytes(c ^ mask[i % 4] for i, c in enumerate(msg)))
+        while True:
+            reply = json.loads(self._recv_message())
+            if reply.get("id") == self.next_id:
+                if "error" in reply:
+                    raise RuntimeError(f"{method}: {reply['error']}")
+                return reply.get("result", {})
+
+    def close(self):
+        self.sock.close()
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def _listening_addresses(port: int) -> set[str]:
+    out = subprocess.run(["ss", "-ltnH", f"sport = :{port}"], capture_output=True, text=True).stdout
+    return {line.split()[3].rsplit(":", 1)[0] for line in out.splitlines() if line.strip()}
+
+
+@pytest.mark.slow
+def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        _skip("chromium is not installed (Debian: apt-get install -y chromium)")
+    try:
+        from PIL import Image
+    except ImportError:
+        Image = None
+    out = tmp_path / "out"
+    gport, wport, dport = _free_port(), _free_port(), _free_port()
+    with live_run(env, out) as (run_id, proc):
+        time.sleep(1.0)
+        v = viewer_proc(env, run_id, "serve-web", None, duration_s=70.0, grpc_port=gport, web_port=wport)
+        browser = None
+        try:
+            deadline = time.monotonic() + 40
+            while True:
+                try:
+                    with socket.create_connection(("127.0.0.1", wport), timeout=0.5):
+                        break
+                except OSError:
+                    assert v.poll() is None, v.communicate()[1]
+                    assert time.monotonic() < deadline, "the web viewer never listened"
+                    time.sleep(0.2)
+            # loopback only, both servers
+            if shutil.which("ss"):
+                for p in (gport, wport):
+                    addrs = _listening_addresses(p)
+                    assert addrs and addrs <= {"127.0.0.1"}, f"port {p} listens on {addrs}"
+            from urllib.parse import quote
+            url = f"http://127.0.0.1:{wport}/?url={quote(f'rerun+http://127.0.0.1:{gport}/proxy', safe='')}"
+            profile = tempfile.mkdtemp(dir=tmp_path)
+            browser = subprocess.Popen(
+                [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader",
+                 "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", f"--user-data-dir={profile}",
+                 f"--remote-debugging-port={dport}", "--remote-allow-origins=*", "--window-size=1600,1000", url],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            ws = None
+            deadline = time.monotonic() + 30
+            while ws is None:
+                try:
+                    targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{dport}/json/list",
+                                                                timeout=2).read())
+                    ws = next((t["webSocketDebuggerUrl"] for t in targets if t.get("type") == "page"), None)
+                except OSError:
+                    pass
+                assert browser.poll() is None, "chromium exited"
+                assert time.monotonic() < deadline, "no DevTools page target"
+                if ws is None:
+                    time.sleep(0.3)
+            dev = DevTools(ws, timeout_s=60)
+            try:
+                time.sleep(25.0)             # the wasm app loads, connects and renders in real time
+                title = dev.call("Runtime.evaluate", expression="document.title")["result"].get("value", "")
+                html = dev.call("Runtime.evaluate",
+                                expression="document.documentElement.outerHTML")["result"].get("value", "")
+                png = base64.b64decode(dev.call("Page.captureScreenshot", format="png")["data"])
+            finally:
+                dev.close()
+            (tmp_path / "web.png").write_bytes(png)
+            shot = Path(os.environ.get("AOSIM_VIEWER_SCREENSHOT", tmp_path / "web.png"))
+            shot.write_bytes(png)
+            assert v.poll() is None, "the viewer stopped early"
+            assert proc.poll() is None, "the run stopped while the web viewer was attached"
+        finally:
+            if browser is not None:
+                browser.terminate()
+                try:
+                    browser.wait(10)
+                except subprocess.TimeoutExpired:
+                    browser.kill()
+                    browser.wait()
+            if v.poll() is None:
+                v.send_signal(signal.SIGINT)
+            rc, err = finish(v, timeout=60)
+        print(err, file=sys.stderr)
+        assert rc == 0, err
+    assert "rerun" in (title + html).lower(), title
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    if Image is None:
+        _skip("Pillow is not installed: the screenshot was taken but not analysed")
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float64)
+    assert img.shape[0] >= 500 and img.shape[1] >= 800
+    assert img.std() > 10.0, "the screenshot is (nearly) uniform"
+    colours = np.unique(img.reshape(-1, 3).astype(np.uint8), axis=0)
+    assert len(colours) > 200, f"only {len(colours)} colours: no image rendered"
+    # the PSF view: the inferno colormap's bright yellow-white core and orange-red halo are present
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    warm = (r > 180) & (g > 60) & (g < 200) & (b < 120)
+    assert warm.sum() > 50, "no inferno-coloured (PSF) pixels in the screenshot"
+    assert "science/psf/h:" in err, err
