@@ -248,20 +248,25 @@ def test_viewer_survives_malformed_frames(env, tmp_path):
     out = tmp_path / "out"
     with live_run(env, out) as (run_id, proc):
         info = _registered(env, run_id)
-        v = viewer_proc(env, run_id, "save", str(tmp_path / "m.rrd"), duration_s=5.0)
-        s = zenoh.open(zenoh_config(listen=[], connect=info["endpoints"], shm=False))
+        # peers here do not route for others: the viewer connects to the junk publisher too
+        junk_ep = f"tcp/127.0.0.1:{_free_port()}"
+        s = zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False))
         try:
-            time.sleep(2.0)
+            v = viewer_proc(env, run_id, "save", str(tmp_path / "m.rrd"), duration_s=5.0,
+                            endpoints=info["endpoints"] + [junk_ep])
+            time.sleep(2.5)
             for junk in (b"", b"AOF1", b"AOF1\xff\xff\xff\xff", os.urandom(5000), b"x" * 100):
                 for port in ("science/strehl", "wfs/spots", "bogus/port"):
                     s.put(f"aosim/{run_id}/view/{port}", junk)
+                time.sleep(0.2)
             time.sleep(0.5)
         finally:
             s.close()
         rc, err = finish(v)
         assert rc == 0, err
-    line = next(ln for ln in err.splitlines() if "malformed" in ln)
-    n_bad = int(line.split("malformed ")[1].split(",")[0])
+    import re
+    print(err, file=sys.stderr)
+    n_bad = int(re.search(r"malformed (\d+)", err).group(1))
     assert n_bad > 0, err
     assert len(scalars(read_rrd(tmp_path / "m.rrd")["/science/strehl/h"])) > 100
 
@@ -373,7 +378,6 @@ def _listening_addresses(port: int) -> set[str]:
     return {line.split()[3].rsplit(":", 1)[0] for line in out.splitlines() if line.strip()}
 
 
-@pytest.mark.slow
 def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
@@ -386,7 +390,10 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
     gport, wport, dport = _free_port(), _free_port(), _free_port()
     with live_run(env, out) as (run_id, proc):
         time.sleep(1.0)
-        v = viewer_proc(env, run_id, "serve-web", None, duration_s=70.0, grpc_port=gport, web_port=wport)
+        t_start = time.monotonic()
+        # 2 images/s per entity: a software-rendered browser on a small machine keeps up with that
+        v = viewer_proc(env, run_id, "serve-web", None, duration_s=90.0, grpc_port=gport, web_port=wport,
+                        image_hz=2.0)
         browser = None
         try:
             deadline = time.monotonic() + 40
@@ -410,7 +417,7 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
                 [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader",
                  "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", f"--user-data-dir={profile}",
-                 f"--remote-debugging-port={dport}", "--remote-allow-origins=*", "--window-size=1600,1000", url],
+                 f"--remote-debugging-port={dport}", "--remote-allow-origins=*", "--window-size=1280,800", url],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             ws = None
             deadline = time.monotonic() + 30
@@ -427,11 +434,14 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
                     time.sleep(0.3)
             dev = DevTools(ws, timeout_s=60)
             try:
+                print(f"browser up after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
                 time.sleep(25.0)             # the wasm app loads, connects and renders in real time
                 title = dev.call("Runtime.evaluate", expression="document.title")["result"].get("value", "")
-                html = dev.call("Runtime.evaluate",
-                                expression="document.documentElement.outerHTML")["result"].get("value", "")
+                html = dev.call("Runtime.evaluate", expression="document.body ? document.body.innerHTML"
+                                ".slice(0, 20000) : ''")["result"].get("value", "")
+                print(f"page evaluated after {time.monotonic() - t_start:.1f} s: title {title!r}", file=sys.stderr)
                 png = base64.b64decode(dev.call("Page.captureScreenshot", format="png")["data"])
+                print(f"screenshot after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
             finally:
                 dev.close()
             (tmp_path / "web.png").write_bytes(png)

@@ -10,7 +10,7 @@ from aosim.runtime.bus import Bus, unpack_msg
 from aosim.runtime.session_plan import connects, endpoint_of
 
 
-LOST_GRACE_S = 1.0
+LOST_GRACE_S = 3.0   # generous: on a loaded 2-core machine the done event can trail the token
 
 
 class Member:

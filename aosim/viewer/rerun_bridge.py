@@ -60,6 +60,7 @@ from aosim.runtime import frames
 MODES = ("spawn", "connect", "serve-web", "save")
 SMALL_BYTES = 4096                 # the runtime sends outputs up to this size every iteration
 SCALAR_FLUSH_S = 0.5               # scalar columns are sent this often
+DISCOVERY_S = 1.0                  # keys seen within this long of the last new one are the run's outputs
 MAX_SERIES_QUEUE = 200_000         # series frames waiting to be decoded (~2 KiB each at most)
 PSF_FLOOR = 1e-12                  # PSFs are logged as log10(max(psf, PSF_FLOOR))
 SERIES_KINDS = {"strehl", "slopes"}
@@ -169,7 +170,8 @@ class _Intake:
         self.series: collections.deque = collections.deque()
         self.slots: dict[str, bytes] = {}
         self.last: dict[str, float] = {}
-        self.classes: dict[str, str] = {}
+        self.classes: dict[str, str] = {}           # key -> "series" | "small" | "image"
+        self.discovered_t: float | None = None       # when the last new key was seen
 
     def _classify(self, data: bytes) -> str:
         header, _ = frames.decode_header(data)
@@ -177,7 +179,9 @@ class _Intake:
         n = 1
         for d in header.shape:
             n *= d
-        return "series" if kind in SERIES_KINDS or n <= 16 else "image"
+        if kind in SERIES_KINDS or n <= 16:
+            return "series"
+        return "small" if header.nbytes <= SMALL_BYTES else "image"
 
     def __call__(self, sample) -> None:
         try:
@@ -194,6 +198,7 @@ class _Intake:
                         self.stats.malformed += 1
                     return
                 self.classes[rel] = cls
+                self.discovered_t = time.monotonic()
             else:
                 data = None
             now = time.monotonic()
@@ -237,6 +242,7 @@ class _Logger:
         self.static_done: set[str] = set()
         self.valid: dict[str, np.ndarray] = {}       # wfs service -> (n_subaps, n_subaps) bool
         self.arrow_scale: dict[str, float] = {}
+        self.last_series: dict[str, int] = {}
         self.slopes_shape: dict[str, tuple] = {}     # wfs service -> (n_subaps, n_valid)
         self.pending_series: dict[str, tuple] = {}   # latest series frame whose image part is due
         self.layout: dict[str, str] = {}             # entity -> "psf" | "image" | "bars" (blueprint)
@@ -343,6 +349,9 @@ class _Logger:
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
+        if header.iteration <= self.last_series.get(rel, -1):
+            return          # a duplicate (two subscriptions overlap while narrowing)
+        self.last_series[rel] = header.iteration
         base = f"{_entity_part(header.producer)}/{_entity_part(header.port)}"
         kind = header.meta.get("kind")
         if kind == "strehl":
@@ -398,6 +407,7 @@ class _Logger:
         vectors = (np.stack([sx, sy], axis=1) * (scale or 0.0)).astype(np.float32)
         self._log(base, self.rr.Arrows2D(origins=origins, vectors=vectors))
         self.layout[base] = "image"
+        self.layout.pop(f"{base}_values", None)
         for comp, v in (("x", sx), ("y", sy)):
             grid = np.full(valid.shape, np.nan, dtype=np.float32)
             grid[idx[:, 0], idx[:, 1]] = v
@@ -506,7 +516,7 @@ def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
 def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float | None = None,
                image_hz: float = 10.0, endpoints: list[str] | None = None, *, bind: str = "127.0.0.1",
                grpc_port: int | None = None, web_port: int | None = None, memory_limit: str = "1GiB",
-               keep_serving: bool | None = None, connect_timeout_s: float = 20.0, log=None) -> int:
+               keep_serving: bool | None = None, all_outputs: bool = False, connect_timeout_s: float = 20.0, log=None) -> int:
     """Subscribe to a running simulation's view keys and log them to Rerun until stopped.
 
     run: run id or name (registry), or the run id on another host when ``endpoints`` are given.
@@ -519,6 +529,9 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         has ended (every peer gone for 2 s; serve-web keeps serving until stopped unless keep_serving
         is False).
     image_hz: at most this many images per entity per second (scalars are never decimated).
+    all_outputs: keep following every output; by default, once the outputs are known (1 s after the
+        last new one), small vectors published every iteration that are not time series (DM state,
+        reconstructor commands) are dropped from the subscription, so the run stops sending them.
     memory_limit: the Rerun server's buffer (serve-web) / the native viewer's memory limit (spawn).
 
     Prints to stderr what it connected to and, at the end, the counts (frames logged per entity,
@@ -555,7 +568,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
     server: subprocess.Popen | None = None
     session = None
     rec = rr.RecordingStream("aosim", recording_id=str(uuid.uuid4()))
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), time.process_time()
     with _Guard(stop) as guard:
         try:
             # ---------------------------------------------------------------- the Rerun sink
@@ -601,7 +614,8 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
             intake = _Intake(prefix, image_hz, stats)
             logger = _Logger(rr, rec, stats, image_hz)
             session = zenoh.open(zenoh_config(listen=[], connect=list(endpoints), shm=False))
-            session.declare_subscriber(prefix + "**", intake)
+            wildcard = session.declare_subscriber(prefix + "**", intake)
+            narrowed = all_outputs
             log(f"aosim view: run {run_id} ({name}) on {', '.join(endpoints)}; {where}")
 
             # ---------------------------------------------------------------- the loop
@@ -620,6 +634,20 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                     _guarded(stats, logger.image, rel, data)
                 _guarded(stats, logger.log_pending_series)
                 _guarded(stats, logger.maybe_blueprint)
+                if not narrowed and intake.discovered_t is not None and now - intake.discovered_t > DISCOVERY_S:
+                    # small vectors sent every iteration that nothing here plots as a time series (DM
+                    # state, commands) would cost the run an encode and a send per iteration per viewer:
+                    # follow the other keys one by one instead of the wildcard
+                    narrowed = True
+                    with intake.lock:
+                        classes = dict(intake.classes)
+                    skip = sorted(rel for rel, c in classes.items() if c == "small")
+                    if skip:
+                        for rel in sorted(rel for rel, c in classes.items() if c != "small"):
+                            session.declare_subscriber(prefix + rel, intake)
+                        wildcard.undeclare()
+                        log(f"aosim view: not following {', '.join(skip)} (per-iteration vectors; "
+                            "all_outputs=True shows them); outputs that appear later are not seen")
                 now = time.monotonic()
                 if now - last_flush >= SCALAR_FLUSH_S:
                     _guarded(stats, logger.flush_scalars)
@@ -669,8 +697,9 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                     server.kill()
                     server.wait()
         why = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}.get(guard.signalled, "")
-        log(f"aosim view: stopped{' on ' + why if why else ''} after {time.monotonic() - t0:.1f} s\n"
-            + stats.report())
+        cpu = time.process_time() - cpu0
+        log(f"aosim view: stopped{' on ' + why if why else ''} after {time.monotonic() - t0:.1f} s "
+            f"(viewer CPU {cpu:.1f} s)\n" + stats.report())
     return 0
 
 
