@@ -22,15 +22,11 @@ pytestmark = pytest.mark.timeout(400)
 
 def physics(out_dir):
     """Everything a run computes, without wall-clock timings and placement labels."""
-    s = json.loads((out_dir / "summary.json").read_text())
-    psfs = {}
-    for name in s["science"]:
-        with fits.open(out_dir / f"science_{name}.fits") as hdus:
-            psfs[name] = [h.data.copy() for h in hdus]
-    return s["science"], s["run"]["iterations_done"], psfs
+    return fits_dir_physics(out_dir, out_dir)
 
 
 def fits_dir_physics(summary_dir, fits_dir):
+    """Science summary, iterations and every PSF HDU (summary and FITS may sit on different hosts)."""
     s = json.loads((summary_dir / "summary.json").read_text())
     psfs = {}
     for name in s["science"]:
