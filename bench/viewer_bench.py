@@ -48,11 +48,15 @@ def _pollers(run_id, env, n, stop, counts):
     def poll(i):
         os.environ["AOSIM_RUNTIME_DIR"] = env["AOSIM_RUNTIME_DIR"]
         from aosim.client import connect
+        from aosim.errors import AosimError
         with connect(run_id) as sim:
             while not stop.is_set():
                 t = time.monotonic()
-                sim.status()
-                counts[i] += 1
+                try:
+                    sim.status()
+                    counts[i] += 1
+                except AosimError:      # the control plane comes up after the run's setup
+                    pass
                 stop.wait(max(0.0, 0.1 - (time.monotonic() - t)))
     threads = [threading.Thread(target=poll, args=(i,), daemon=True) for i in range(n)]
     for t in threads:
