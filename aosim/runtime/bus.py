@@ -77,9 +77,17 @@ class Bus:
         return key(self.run_id, *parts)
 
     def publisher(self, *parts: str):
-        """Reliable publisher whose congestion control blocks rather than drops."""
+        """Reliable publisher whose congestion control blocks rather than drops (simulation data)."""
         pub = self.session.declare_publisher(self.key(*parts), congestion_control=zenoh.CongestionControl.BLOCK,
                                              reliability=zenoh.Reliability.RELIABLE)
+        self._closers.append(pub)
+        return pub
+
+    def best_effort_publisher(self, *parts: str):
+        """Publisher for observers (viewers): drops rather than blocks, at low priority, so a slow or
+        frozen viewer can never stall the simulation."""
+        pub = self.session.declare_publisher(self.key(*parts), congestion_control=zenoh.CongestionControl.DROP,
+                                             priority=zenoh.Priority.BACKGROUND)
         self._closers.append(pub)
         return pub
 

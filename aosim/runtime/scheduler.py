@@ -136,10 +136,11 @@ class ProcessRunner:
         self._progress_pubs = {n: bus.publisher("progress", n) for n in self.local}
         # late-joining viewers: every output on view/<svc>/<port>, small ones each iteration, large
         # ones at most every view_interval_s, and only while someone listens
-        self._view_pubs = {(n, port): bus.publisher("view", n, port)
+        self._view_pubs = {(n, port): bus.best_effort_publisher("view", n, port)
                            for n in self.local for port in self.m.service(n).cls.outputs}
         self._view_last: dict = {}
         self._view_matched: dict = {}
+        self._view_batch: dict = {}
         bus.subscribe(self._on_progress, "progress", "*")
 
     # ------------------------------------------------------------ bus input
@@ -282,19 +283,38 @@ class ProcessRunner:
             self._view_matched[key] = seen = (matched, now)
         return seen[0]
 
-    def _publish_view(self, name: str, port: str, k: int, arr: np.ndarray, meta: dict) -> None:
+    def _publish_view(self, name: str, port: str, k: int, arr: np.ndarray, meta: dict, flush: bool = False) -> None:
+        """Outputs for viewers. Large ones: the latest frame at most every view_interval_s. Small ones
+        (≤ 4 KiB: Strehl, slopes, commands): every iteration, sent in batches every view_interval_s
+        as one frame of shape (n, *shape) with meta ``batch_iterations`` and ``batch_time_s``, so a
+        viewer costs a few messages per second, not one per iteration per output."""
         key = (name, port)
-        if not self._viewers(key):
+        if not flush and not self._viewers(key):
+            self._view_batch.pop(key, None)
             return
         now = time.monotonic()
-        if arr.nbytes > 4096 and now - self._view_last.get(key, -1e9) < self.m.bus.view_interval_s:
-            return
-        self._view_last[key] = now
         spec = self.m.specs[name][port]
+        due = now - self._view_last.get(key, -1e9) >= self.m.bus.view_interval_s
+        if spec.nbytes <= 4096:
+            batch = self._view_batch.setdefault(key, [])
+            if arr is not None:
+                batch.append((k, max(self.info.loop_index(k), 0) * self.info.dt_s, arr.copy()))
+            if not batch or not (due or flush):
+                return
+            iterations = [b[0] for b in batch]
+            times = [b[1] for b in batch]
+            arr = np.stack([b[2] for b in batch])
+            k, t = iterations[-1], times[-1]
+            meta = {**meta, "batch_iterations": iterations, "batch_time_s": times}
+            self._view_batch[key] = []
+        else:
+            if flush or not due:
+                return
+            t = max(self.info.loop_index(k), 0) * self.info.dt_s
+        self._view_last[key] = now
         small = {k2: v for k2, v in spec.meta.items() if isinstance(v, (str, int, float, bool))
                  or (isinstance(v, list) and len(v) <= 64 and all(isinstance(x, (str, int, float)) for x in v))}
-        header = frames.make_header(self.run_id, name, port, k, max(self.info.loop_index(k), 0) * self.info.dt_s,
-                                    arr, units=spec.units, meta={**small, **meta})
+        header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta={**small, **meta})
         self.bus.put(self._view_pubs[key], frames.encode_frame(header, arr), use_shm=False)
 
     def _step_stage(self, name: str, k: int) -> None:
@@ -382,6 +402,11 @@ class ProcessRunner:
             self._wait(lambda: all(self.progress[c] >= n - 1 for c in remote), "drain")
 
     def finish(self, status: str) -> dict:
+        for (name, port) in list(getattr(self, "_view_batch", {})):
+            try:
+                self._publish_view(name, port, -1, None, {}, flush=True)   # the last partial batch
+            except Exception:
+                pass
         results = {}
         for name, stage in self.stages.items():
             sections = stage.finish() or {}

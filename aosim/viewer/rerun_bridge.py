@@ -229,6 +229,14 @@ class _Intake:
         return series, slots
 
 
+class _Row:
+    """One iteration of a batched frame: the frame header with its own iteration and time."""
+
+    def __init__(self, header, iteration: int, time_s: float):
+        self.producer, self.port, self.meta = header.producer, header.port, header.meta
+        self.iteration, self.time_s = iteration, time_s
+
+
 class _Logger:
     """Turns decoded frames into Rerun entities (main thread only)."""
 
@@ -349,6 +357,17 @@ class _Logger:
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
+        iterations = header.meta.get("batch_iterations")
+        if iterations is not None:   # the runtime batches small outputs: one row per iteration
+            times = header.meta.get("batch_time_s") or [header.time_s] * len(iterations)
+            if len(iterations) != arr.shape[0] or len(times) != arr.shape[0]:
+                raise frames.FrameError(f"batch of {arr.shape[0]} rows with {len(iterations)} iterations")
+            for i, (it, t) in enumerate(zip(iterations, times)):
+                self._series_row(rel, _Row(header, int(it), float(t)), arr[i])
+            return
+        self._series_row(rel, header, arr)
+
+    def _series_row(self, rel: str, header, arr: np.ndarray) -> None:
         if header.iteration <= self.last_series.get(rel, -1):
             return          # a duplicate (two subscriptions overlap while narrowing)
         self.last_series[rel] = header.iteration
