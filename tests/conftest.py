@@ -28,3 +28,40 @@ def run_cli(*args, timeout=180, cwd=ROOT, env=None, check=False):
 @pytest.fixture
 def cli():
     return run_cli
+
+
+def stop_process(proc, timeout_s: float = 60.0):
+    """Ask a running `aosim up` to stop like Ctrl-C does; kill it if it does not; returns its code."""
+    import signal
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = 60.0):
+    """A client of ``run_id`` once all its ``n_services`` answer (the registry entry appears before
+    the control plane does)."""
+    import time
+
+    import aosim
+    from aosim.errors import AosimError
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"the run exited early ({proc.returncode}): {proc.stderr.read() if proc.stderr else ''}")
+        sim = None
+        try:
+            sim = aosim.connect(run_id, timeout_s=5)
+            if len(sim.services) == n_services:
+                return sim
+        except AosimError:
+            pass
+        if sim is not None:
+            sim.close()
+        time.sleep(0.3)
+    raise AssertionError(f"run {run_id} never answered with {n_services} services")

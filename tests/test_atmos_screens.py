@@ -17,7 +17,6 @@ the largest deviations seen were −2.8 % (structure function, 48 px, wind along
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest

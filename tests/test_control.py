@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -16,7 +15,7 @@ import pytest
 import aosim
 from aosim.errors import AosimError
 from aosim.runtime.control import exec_fields, mac
-from tests.conftest import MANIFESTS, ROOT, run_cli
+from tests.conftest import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
 
 CTL = MANIFESTS / "ctl.toml"
 SECRET = "correct horse battery staple 42"
@@ -32,28 +31,12 @@ def live_run(request, tmp_path):
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sim = None
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                sim = aosim.connect(run_id, timeout_s=5)
-                if len(sim.services) == 5:
-                    break
-                sim.close()
-                sim = None
-            except AosimError:
-                pass
-            time.sleep(0.3)
-        assert sim is not None, proc.stderr.read() if proc.poll() is not None else "run never answered"
+        sim = connect_when_up(run_id, proc, 5)
         yield sim, proc, tmp_path / "out", run_id
     finally:
         if sim is not None:
             sim.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_process(proc)
 
 
 def test_pause_step_set_snapshot_resume_stop(live_run):
@@ -135,13 +118,7 @@ def test_exec_is_off_unless_enabled(tmp_path):
                             env={**os.environ, "AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "c")},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        for _ in range(100):
-            try:
-                sim = aosim.connect(run_id, timeout_s=5)
-                break
-            except AosimError:
-                time.sleep(0.3)
-        with sim:
+        with connect_when_up(run_id, proc, 5) as sim:
             with pytest.raises(AosimError, match="not enabled"):
                 sim["recon"].exec("result = 1", secret=SECRET)
             ps = run_cli("ps", check=True).stdout.splitlines()
@@ -150,5 +127,4 @@ def test_exec_is_off_unless_enabled(tmp_path):
             sim.stop()
         proc.wait(60)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        stop_process(proc)

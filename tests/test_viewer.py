@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import COMPOSE, ROOT
+from tests.conftest import COMPOSE, ROOT, stop_process
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
 
@@ -72,13 +72,7 @@ def live_run(env, out: Path, manifest: str = "scao-8m.toml", iterations: int = 2
             time.sleep(0.1)
         yield run_id, proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc)
         log.close()
 
 

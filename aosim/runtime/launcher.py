@@ -102,7 +102,7 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
         try:
             runner.setup()
             runner.attach(bus, progress=False)
-            control = attach_control(runner, bus, manifest, out_dir, log)
+            attach_control(runner, bus, manifest, out_dir, log)   # the runner keeps it (runner.control)
             stamps.append(time.perf_counter())
             results = runner.run(on_iteration=on_iteration)
             status = next(iter(results.values()))["status"] if results else "completed"

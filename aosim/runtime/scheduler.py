@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aosim.errors import AosimError, FrameError, SequenceError, ServiceFailed, StaleSlotError
+from aosim.errors import AosimError, FrameError, SequenceError, ServiceFailed
 from aosim.runtime import frames
 from aosim.runtime.bus import Bus, unpack_msg
 from aosim.runtime.graph import consumers, input_specs_for, run_info

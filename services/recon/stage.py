@@ -182,8 +182,7 @@ class Reconstructor(Stage):
         self.integrator = Integrator(self.n_commands, p.gain, p.leak, p.delay_frames)
 
     def _slope_windows(self):
-        """For simultaneous pokes: which slopes belong to which actuator (nearby sub-apertures only)."""
-        radius = self.params.poke_spacing / 2
+        """Sub-aperture centres of every WFS (sub-aperture units), to give each poked actuator its slopes."""
         owner = []
         offset_s = 0
         for s in self.slope_specs:
