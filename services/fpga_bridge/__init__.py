@@ -1,1 +1,6 @@
-"""services/fpga_bridge: arrives with a later issue (see the README's roadmap); nothing here yet."""
+"""services/fpga_bridge: Shack-Hartmann WFS with centroiding on a (emulated) fixed-point FPGA device
+in its own process, over the versioned protocol of PROTOCOL.md (stage: FPGABridgeWFS)."""
+
+from services.fpga_bridge.stage import FPGABridgeParams, FPGABridgeWFS
+
+__all__ = ["FPGABridgeParams", "FPGABridgeWFS"]

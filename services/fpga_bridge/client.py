@@ -1,0 +1,190 @@
+"""Bridge side of the device protocol: spawn the device process, handshake, configure, frames.
+
+Every reply is awaited at most ``timeout_s``; a device that stops answering, closes the
+connection or answers ERROR raises :class:`DeviceError` (an AosimError naming the device).
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import weakref
+from pathlib import Path
+
+import numpy as np
+
+from aosim.errors import AosimError
+from services.fpga_bridge import protocol as pr
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+class DeviceError(AosimError):
+    """The FPGA device refused, failed or stopped answering; the message names the device."""
+
+
+def _kill(proc: subprocess.Popen, sock: socket.socket | None, tmpdir: str | None) -> None:
+    """Finalizer: close the connection and end the device process (never leaves an orphan)."""
+    try:
+        if sock is not None:
+            sock.close()
+    except OSError:
+        pass
+    if proc.poll() is None:
+        try:
+            os.kill(proc.pid, signal.SIGCONT)   # a stopped process cannot act on SIGTERM
+        except OSError:
+            pass
+        proc.terminate()
+        try:
+            proc.wait(2.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(2.0)
+    for f in (proc.stdout, proc.stderr):
+        try:
+            if f:
+                f.close()
+        except OSError:
+            pass
+    if tmpdir:
+        for p in Path(tmpdir).glob("*"):
+            try:
+                p.unlink()
+            except OSError:
+                pass
+        try:
+            os.rmdir(tmpdir)
+        except OSError:
+            pass
+
+
+class DeviceClient:
+    """A connection to one device process that this client spawned.
+
+    kind: "emulated" (services.fpga_bridge.device). transport: "unix" or "tcp".
+    device_args: extra command-line arguments for the device (tests).
+    """
+
+    def __init__(self, kind: str = "emulated", timeout_s: float = 5.0, transport: str = "unix",
+                 device_args: tuple[str, ...] = ()):
+        if kind != "emulated":
+            raise DeviceError(f"FPGA device {kind!r}: only the 'emulated' device exists (the 'gpu' one is not built)")
+        self.kind, self.timeout_s = kind, float(timeout_s)
+        self.seq = 0
+        self.tmpdir = None
+        if transport == "unix":
+            self.tmpdir = tempfile.mkdtemp(prefix="aosim-fpga-")
+            addr_args = ["--socket", os.path.join(self.tmpdir, "device.sock")]
+        else:
+            addr_args = ["--port", "0"]
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(REPO_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.proc = subprocess.Popen([sys.executable, "-m", "services.fpga_bridge.device", *addr_args, *device_args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=str(REPO_ROOT), env=env)
+        self.sock = None
+        self._finalizer = weakref.finalize(self, _kill, self.proc, None, self.tmpdir)
+        self.name = f"{kind} FPGA device (pid {self.proc.pid})"
+        addr = self._wait_ready()
+        if transport == "unix":
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(self.timeout_s)
+            s.connect(addr)
+        else:
+            host, port = addr.rsplit(":", 1)
+            s = socket.create_connection((host, int(port)), timeout=self.timeout_s)
+        s.settimeout(self.timeout_s)
+        self.sock = s
+        self._finalizer.detach()
+        self._finalizer = weakref.finalize(self, _kill, self.proc, self.sock, self.tmpdir)
+        self.address = addr
+        self.info: dict = {}
+
+    def _wait_ready(self) -> str:
+        deadline = time.monotonic() + max(self.timeout_s, 10.0)   # interpreter start-up can take a while
+        line = b""
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.1)
+            if r:
+                line += os.read(self.proc.stdout.fileno(), 4096)
+                if b"\n" in line:
+                    text = line.split(b"\n", 1)[0].decode()
+                    if text.startswith("READY "):
+                        return text[6:].strip()
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read().decode(errors="replace")[-2000:]
+                self.close()
+                raise DeviceError(f"{self.name} exited with status {self.proc.returncode} before it was ready:\n{err}")
+        self.close()
+        raise DeviceError(f"{self.name} did not become ready within {max(self.timeout_s, 10.0)} s")
+
+    # -- request / reply ----------------------------------------------------------------------
+    def request(self, msg: dict, expect: str) -> dict:
+        if self.sock is None:
+            raise DeviceError(f"{self.name}: connection is closed")
+        self.seq += 1
+        msg = {**msg, "seq": self.seq}
+        what = f"{msg['type']} seq {self.seq}"
+        try:
+            pr.send(self.sock, msg)
+            reply = pr.recv(self.sock)
+        except socket.timeout:
+            self.close()
+            raise DeviceError(f"{self.name} did not answer {what} within timeout_s = {self.timeout_s} s "
+                              "(device hung or stopped); the loop is aborted") from None
+        except (OSError, pr.ProtocolError) as e:
+            rc = self.proc.poll()
+            self.close()
+            raise DeviceError(f"{self.name} failed during {what}: {e}"
+                              + (f" (device exited with status {rc})" if rc is not None else "")) from None
+        if reply.get("type") == "ERROR":
+            raise DeviceError(f"{self.name} refused {what}: {reply.get('code')}: {reply.get('message')}")
+        if reply.get("type") != expect or reply.get("seq") != self.seq:
+            self.close()
+            raise DeviceError(f"{self.name}: expected {expect} seq {self.seq}, got {reply.get('type')} "
+                              f"seq {reply.get('seq')}")
+        return reply
+
+    def hello(self, versions=pr.SUPPORTED_VERSIONS) -> dict:
+        r = self.request({"type": "HELLO", "versions": list(versions), "client": "aosim-fpga-bridge"}, "HELLO")
+        if r.get("version") not in versions:
+            raise DeviceError(f"{self.name} chose protocol version {r.get('version')}, not one of {list(versions)}")
+        self.info = r
+        self.name = f"{self.kind} FPGA device {r.get('device')!r} (pid {self.proc.pid})"
+        return r
+
+    def configure(self, **design) -> dict:
+        msg = {"type": "CONFIGURE", **{k: v for k, v in design.items() if k != "reference_q"}}
+        if design.get("reference_q") is not None:
+            msg["reference_q"] = pr.pack_array(np.asarray(design["reference_q"]), "int64")
+        return self.request(msg, "STATUS")
+
+    def frame(self, images: np.ndarray) -> tuple[np.ndarray, float, int]:
+        """Send spot images float32 (B, P, P) → (slope words int32 (2B,), LSB in pixels, flags)."""
+        r = self.request({"type": "FRAME", "images": pr.pack_array(images, "float32")}, "SLOPES")
+        return pr.unpack_array(r["slopes"], "int32"), float(r["lsb_px"]), int(r["flags"])
+
+    def close(self) -> None:
+        """Say BYE if the device still answers (briefly), then end the process."""
+        if self.sock is not None and self.proc.poll() is None:
+            try:
+                self.sock.settimeout(min(self.timeout_s, 0.5))
+                self.seq += 1
+                pr.send(self.sock, {"type": "BYE", "seq": self.seq})
+                pr.recv(self.sock)
+            except Exception:
+                pass
+        self._finalizer()
+        self.sock = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,131 @@
+"""Emulated FPGA centroiding device: its own process, speaking PROTOCOL.md version 1.
+
+    python -m services.fpga_bridge.device --socket PATH      (Unix domain socket)
+    python -m services.fpga_bridge.device --port N          (TCP on 127.0.0.1; 0 = any, printed)
+
+Serves one connection, then exits (also on EOF: the bridge's death never leaves it running).
+Prints ``READY <address>`` on stdout once listening.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import sys
+
+import numpy as np
+
+from services.fpga_bridge import fixedpoint as fx
+from services.fpga_bridge import protocol as pr
+
+DEVICE_NAME = "aosim-emulated-fpga"
+CAPABILITIES = {
+    "inputs": ["images_f32"],        # spot images (photons / e⁻) only; phase input is not accepted
+    "centroiders": ["cog", "tcog"],
+    "max_pixel_bits": fx.MAX_PIXEL_BITS, "max_acc_bits": fx.MAX_ACC_BITS, "max_out_bits": fx.MAX_OUT_BITS,
+    "max_frac_bits": fx.MAX_FRAC_BITS, "max_P": fx.MAX_P, "max_n_valid": 65535,
+    "reference_subtraction": "device",
+}
+
+
+def error(seq, code, message):
+    return {"type": "ERROR", "seq": seq, "code": code, "message": message}
+
+
+def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
+    design = None
+    version = None
+    frames = 0
+    while True:
+        try:
+            msg = pr.recv(conn)
+        except pr.ProtocolError:
+            return
+        t, seq = msg["type"], msg["seq"]
+        if t == "HELLO":
+            common = sorted(set(int(v) for v in msg.get("versions", [])) & set(argv_versions))
+            if not common:
+                pr.send(conn, error(seq, "VERSION", f"no common protocol version: client offers "
+                                    f"{msg.get('versions')}, device supports {list(argv_versions)}"))
+                return
+            version = common[-1]
+            pr.send(conn, {"type": "HELLO", "seq": seq, "version": version, "device": DEVICE_NAME,
+                           "pid": os.getpid(), "capabilities": CAPABILITIES})
+        elif version is None:
+            pr.send(conn, error(seq, "STATE", f"{t} before HELLO"))
+        elif t == "CONFIGURE":
+            try:
+                ref = msg.get("reference_q")
+                d = fx.Design(n_valid=int(msg["n_valid"]), P=int(msg["P"]), pixel_bits=int(msg["pixel_bits"]),
+                              pixel_gain=float(msg["pixel_gain"]), acc_bits=int(msg["acc_bits"]),
+                              frac_bits=int(msg["frac_bits"]), out_bits=int(msg["out_bits"]),
+                              centroider=str(msg.get("centroider", "cog")),
+                              threshold_q16=int(msg.get("threshold_q16", 0)),
+                              reference_q=None if ref is None else pr.unpack_array(ref, "int64"))
+                d.check()
+            except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
+                pr.send(conn, error(seq, "CONFIG", str(e)))
+                continue
+            design = d
+            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured", "frames": frames,
+                           "lsb_px": 2.0 ** -d.frac_bits})
+        elif t == "FRAME":
+            if design is None:
+                pr.send(conn, error(seq, "STATE", "FRAME before CONFIGURE"))
+                continue
+            try:
+                img = pr.unpack_array(msg["images"], "float32")
+                if img.shape != (design.n_valid, design.P, design.P):
+                    raise ValueError(f"images shape {img.shape}, configured ({design.n_valid}, {design.P}, {design.P})")
+            except (KeyError, ValueError, pr.ProtocolError) as e:
+                pr.send(conn, error(seq, "FRAME", str(e)))
+                continue
+            words, flags, diag = fx.pipeline(img, design)
+            frames += 1
+            pr.send(conn, {"type": "SLOPES", "seq": seq, "slopes": pr.pack_array(words, "int32"),
+                           "lsb_px": 2.0 ** -design.frac_bits, "flags": int(flags), **diag})
+        elif t == "STATUS":
+            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured" if design else "idle",
+                           "frames": frames})
+        elif t == "BYE":
+            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "closed", "frames": frames})
+            return
+        else:
+            pr.send(conn, error(seq, "TYPE", f"unknown message type {t!r}"))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--socket", help="Unix domain socket path")
+    g.add_argument("--port", type=int, help="TCP port on 127.0.0.1 (0: any)")
+    ap.add_argument("--versions", default=",".join(map(str, pr.SUPPORTED_VERSIONS)),
+                    help="protocol versions this device speaks (tests use it to provoke a mismatch)")
+    a = ap.parse_args(argv)
+    versions = tuple(int(v) for v in a.versions.split(","))
+    if a.socket:
+        srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        if os.path.exists(a.socket):
+            os.unlink(a.socket)
+        srv.bind(a.socket)
+        addr = a.socket
+    else:
+        srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        srv.bind(("127.0.0.1", a.port))
+        addr = f"127.0.0.1:{srv.getsockname()[1]}"
+    srv.listen(1)
+    print(f"READY {addr}", flush=True)
+    conn, _ = srv.accept()
+    srv.close()
+    try:
+        serve(conn, versions)
+    finally:
+        conn.close()
+        if a.socket and os.path.exists(a.socket):
+            os.unlink(a.socket)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
