@@ -29,12 +29,7 @@ def sensor():
 
 
 def design_for(sensor, pixel_bits=16, frac_bits=10, acc_bits=48, out_bits=24, flux=FLUX):
-    s = sensor.pixel_scale_rad
-    ref_px = sensor.reference.astype(np.float64) / s
-    return dict(n_valid=sensor.n_valid, P=sensor.P, pixel_scale_rad=float(s), pixel_bits=pixel_bits,
-                pixel_gain=((1 << pixel_bits) - 1) / flux, acc_bits=acc_bits, frac_bits=frac_bits,
-                out_bits=out_bits, centroider="cog", threshold_q16=0,
-                reference_q=np.floor(ref_px * 2.0 ** frac_bits + 0.5).astype(np.int64))
+    return fx.design_for_sensor(sensor, pixel_bits, frac_bits, acc_bits, out_bits, flux=flux)
 
 
 def turbulent_opd(n=128, seed=1, rms_m=4e-7):

@@ -158,3 +158,19 @@ def pixel_bound_px(images: np.ndarray, d: Design, centroids_px: np.ndarray) -> n
     bx = (np.abs(x[None, :] - centroids_px[:, 0:1]).sum(axis=1) * d.P) / (2 * s0)
     by = (np.abs(x[None, :] - centroids_px[:, 1:2]).sum(axis=1) * d.P) / (2 * s0)
     return np.concatenate([bx, by])
+
+
+def design_for_sensor(sensor, pixel_bits: int = 16, frac_bits: int = 10, acc_bits: int = 48, out_bits: int = 24,
+                      flux: float = 1.0, pixel_gain: float = 0.0, centroider: str = "cog",
+                      threshold: float = 0.0) -> dict:
+    """CONFIGURE fields for a ShackHartmann ``sensor``: geometry, word widths, the pixel gain that maps
+    ``flux`` photons (a full sub-aperture) to full scale unless ``pixel_gain`` is given, and the
+    reference centroids rounded to Q(frac_bits) pixels (PROTOCOL.md §4)."""
+    s = sensor.pixel_scale_rad
+    gain = pixel_gain or ((1 << pixel_bits) - 1) / max(flux, 1e-30)
+    ref_px = sensor.reference.astype(np.float64) / s
+    return dict(n_valid=sensor.n_valid, P=sensor.P, pixel_scale_rad=float(s), pixel_bits=pixel_bits,
+                pixel_gain=float(gain), acc_bits=acc_bits, frac_bits=frac_bits, out_bits=out_bits,
+                centroider=centroider,
+                threshold_q16=int(np.floor(threshold * 65536 + 0.5)) if centroider == "tcog" else 0,
+                reference_q=np.floor(ref_px * 2.0 ** frac_bits + 0.5).astype(np.int64))

@@ -50,15 +50,9 @@ class FPGABridgeWFS(ShackHartmannWFS):
         super().setup(ctx)
         p = self.params
         self.client = None
-        B = self.sensor.n_valid
-        gain = p.pixel_gain or ((1 << p.pixel_bits) - 1) / max(self.flux, 1e-30)
-        s = self.sensor.pixel_scale_rad
-        ref_px = self.sensor.reference.astype(np.float64) / s
-        self.design = dict(n_valid=B, P=self.sensor.P, pixel_scale_rad=float(s), pixel_bits=p.pixel_bits,
-                           pixel_gain=float(gain), acc_bits=p.acc_bits, frac_bits=p.frac_bits, out_bits=p.out_bits,
-                           centroider=p.centroider,
-                           threshold_q16=int(np.floor(p.threshold * 65536 + 0.5)) if p.centroider == "tcog" else 0,
-                           reference_q=np.floor(ref_px * 2.0 ** p.frac_bits + 0.5).astype(np.int64))
+        self.design = fx.design_for_sensor(self.sensor, p.pixel_bits, p.frac_bits, p.acc_bits, p.out_bits,
+                                           flux=self.flux, pixel_gain=p.pixel_gain, centroider=p.centroider,
+                                           threshold=p.threshold)
         self.client = DeviceClient(p.device, timeout_s=p.timeout_s)
         self.client.hello()
         self.client.configure(**self.design)
