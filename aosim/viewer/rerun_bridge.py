@@ -646,11 +646,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                 if duration_s is not None and now - t0 >= duration_s:
                     break
                 stop.wait(0.02)
-                series, slots = intake.take()
-                for rel, data in series:
-                    _guarded(stats, logger.series, rel, data)
-                for rel, data in slots.items():
-                    _guarded(stats, logger.image, rel, data)
+                _log_arrivals(intake, logger, stats)
                 _guarded(stats, logger.log_pending_series)
                 _guarded(stats, logger.maybe_blueprint)
                 if not narrowed and intake.discovered_t is not None and now - intake.discovered_t > DISCOVERY_S:
@@ -688,11 +684,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                         raise AosimError(f"no participant of run {run_id} reachable at {', '.join(endpoints)} "
                                          f"after {connect_timeout_s:.0f} s")
             # drain what already arrived, then flush everything to the sink
-            series, slots = intake.take()
-            for rel, data in series:
-                _guarded(stats, logger.series, rel, data)
-            for rel, data in slots.items():
-                _guarded(stats, logger.image, rel, data)
+            _log_arrivals(intake, logger, stats)
             _guarded(stats, logger.flush_scalars)
         finally:
             if session is not None:
@@ -720,6 +712,15 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         log(f"aosim view: stopped{' on ' + why if why else ''} after {time.monotonic() - t0:.1f} s "
             f"(viewer CPU {cpu:.1f} s)\n" + stats.report())
     return 0
+
+
+def _log_arrivals(intake, logger, stats: _Stats) -> None:
+    """Log what the Zenoh thread queued: every scalar frame, the latest of each image."""
+    series, slots = intake.take()
+    for rel, data in series:
+        _guarded(stats, logger.series, rel, data)
+    for rel, data in slots.items():
+        _guarded(stats, logger.image, rel, data)
 
 
 def _guarded(stats: _Stats, fn, *args) -> None:
