@@ -128,3 +128,49 @@ def test_exec_is_off_unless_enabled(tmp_path):
         proc.wait(60)
     finally:
         stop_process(proc)
+
+
+@pytest.mark.netns
+def test_client_on_another_host(tmp_path):
+    """A run on host a (a network namespace), controlled by a client on host b over TCP."""
+    from tests import netns
+    why = netns.available()
+    if why:
+        pytest.skip(f"two-host control test skipped: {why}")
+    run_id = f"ctl-2h-{os.getpid()}"
+    env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "c"), "AOSIM_RUNTIME_DIR": str(tmp_path / "runs")}
+    with netns.two_hosts("10.213.79") as ((ns_a, addr_a), (ns_b, addr_b)):
+        proc = subprocess.Popen(["ip", "netns", "exec", ns_a, sys.executable, "-m", "aosim.cli", "up", str(CTL),
+                                 "--out", str(tmp_path / "out"), "--quiet", "--single-process", "--run-id", run_id,
+                                 "--set", f"bus.listen_address={addr_a}"], cwd=ROOT, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 60
+            reg = tmp_path / "runs" / f"{run_id}.json"
+            while not reg.exists():
+                assert proc.poll() is None and time.monotonic() < deadline, "the run never registered"
+                time.sleep(0.2)
+            endpoints = json.loads(reg.read_text())["endpoints"]
+            assert all(addr_a in e for e in endpoints)
+            script = ("import aosim, json, time\n"
+                      "for _ in range(100):\n"
+                      "    try:\n"
+                      f"        sim = aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=5)\n"
+                      "        if len(sim.services) == 5: break\n"
+                      "        sim.close()\n"
+                      "    except Exception: pass\n"
+                      "    time.sleep(0.3)\n"
+                      "at = sim.pause(); held = sim.wait_held()\n"
+                      "sim['recon'].params.gain = 0.25\n"
+                      "print(json.dumps({'at': at, 'held': held, 'gain': sim['recon'].params.gain,\n"
+                      "                  'psf': list(sim['science.h'].psf.shape)}))\n"
+                      "sim.stop(); sim.close()\n")
+            client = subprocess.run(["ip", "netns", "exec", ns_b, sys.executable, "-c", script], cwd=ROOT,
+                                    env=env, capture_output=True, text=True, timeout=120)
+            assert client.returncode == 0, client.stderr
+            got = json.loads(client.stdout.strip().splitlines()[-1])
+            assert got["at"] == got["held"] and got["gain"] == 0.25 and len(got["psf"]) == 2
+            proc.wait(60)
+            assert proc.returncode == 130
+        finally:
+            stop_process(proc)
