@@ -68,6 +68,7 @@ class ProcessRunner:
         self._history: dict[tuple[str, str], dict[int, InputFrame]] = defaultdict(dict)
         self._pubs = {}
         self._lanes: dict[tuple[str, str], LaneWriter] = {}
+        self._use_shm: dict[tuple[str, str], bool] = {}
         self._readers: dict[tuple[str, str], LaneReader] = {}
         self._progress_pub = None
         cons = consumers(manifest)
@@ -80,6 +81,8 @@ class ProcessRunner:
             for c, _, d in lst:
                 if c in self.local_set:
                     self._keep[(src, port)] = max(self._keep[(src, port)], d)
+        # frames from other processes are released once the most delayed local consumer used them
+        self._remote_delay = {key: d for key, d in self._keep.items() if key[0] not in self.local_set}
 
     # ----------------------------------------------------------------- setup
     def setup(self) -> None:
@@ -110,6 +113,7 @@ class ProcessRunner:
                 if all(c in self.local_set for c, _, _ in cons.get((name, port), [])):
                     continue   # every consumer runs in this process: nothing goes on the bus
                 chans = channels(self.m, name, port)
+                self._use_shm[(name, port)] = "shm" in chans   # decided once: the placement is fixed
                 if "shm" in chans or "tcp" in chans:
                     self._pubs[(name, port, "data")] = bus.publisher("data", name, port)
                 if "lane" in chans:
@@ -241,7 +245,7 @@ class ProcessRunner:
                         continue
                     held = self._held[src]
                     with self.cond:
-                        old = [j for j in held if j <= k - self._max_delay_of(src)]
+                        old = [j for j in held if j <= k - self._remote_delay[src]]
                         for j in old:
                             h = held.pop(j)
                             if h.lane is not None:
@@ -251,9 +255,6 @@ class ProcessRunner:
             for j in [j for j in hist if j < k - self._keep[src]]:
                 del hist[j]
 
-    def _max_delay_of(self, src) -> int:
-        return max(e.delay for s in self.local for edges in self.m.service(s).inputs.values() for e in edges
-                   if (e.source, e.port) == src)
 
     def _publish(self, name: str, port: str, k: int, arr: np.ndarray, meta: dict) -> None:
         spec = self.m.specs[name][port]
@@ -268,8 +269,7 @@ class ProcessRunner:
         pub = self._pubs.get((name, port, "data"))
         if pub is not None:
             header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta=meta)
-            chans = channels(self.m, name, port)
-            self.bus.put(pub, frames.encode_frame(header, arr), use_shm="shm" in chans)
+            self.bus.put(pub, frames.encode_frame(header, arr), use_shm=self._use_shm[(name, port)])
 
     def _viewers(self, key) -> bool:
         """Whether a viewer subscribes to this output (cached for 0.5 s: the check costs a call)."""
