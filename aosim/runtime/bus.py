@@ -43,17 +43,26 @@ def zenoh_config(listen: list[str], connect: list[str], shm: bool, lease_ms: int
 
 
 def free_ports(n: int, address: str = "127.0.0.1") -> list[int]:
-    """``n`` currently free TCP ports on ``address`` (for single-host runs)."""
-    socks, ports = [], []
-    try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind((address, 0))
-            socks.append(s)
-            ports.append(s.getsockname()[1])
-    finally:
-        for s in socks:
+    """``n`` distinct TCP ports free on ``address`` now (for single-host runs).
+
+    Drawn below Linux's ephemeral range (32768+): a port the kernel hands out for outgoing
+    connections could otherwise be taken by another peer's connection before our listener binds it.
+    """
+    import random
+    rng = random.Random()
+    ports: list[int] = []
+    while len(ports) < n:
+        port = rng.randrange(20000, 32000)
+        if port in ports:
+            continue
+        s = socket.socket()
+        try:
+            s.bind((address, port))
+        except OSError:
+            continue
+        finally:
             s.close()
+        ports.append(port)
     return ports
 
 
