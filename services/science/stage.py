@@ -103,7 +103,10 @@ class ScienceCamera(Stage):
         self.opd_variance_sum = np.zeros(T)      # Σ residual OPD variance (m²)
         self.frames = 0
         self.iterations = 0
-        self.strehl_series: list[np.ndarray] = []   # instantaneous Strehl per loop iteration (T,)
+        # instantaneous Strehl per loop iteration: one float32 row per iteration in an array that
+        # doubles when full (a list of small arrays would cost ~100 bytes per iteration on long runs)
+        self.strehl_series = np.zeros((1024, T), dtype=np.float32)
+        self.n_series = 0
 
     def _path(self, i: int, layers) -> np.ndarray:
         return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.directions[i], self.params.pupil_pixels,
@@ -123,7 +126,10 @@ class ScienceCamera(Stage):
         if in_exposure:
             self.frames += 1
         if self.run.loop_index(k) >= 0:
-            self.strehl_series.append(self.strehl.copy())
+            if self.n_series == self.strehl_series.shape[0]:
+                self.strehl_series = np.concatenate([self.strehl_series, np.zeros_like(self.strehl_series)])
+            self.strehl_series[self.n_series] = self.strehl
+            self.n_series += 1
         self.iterations = max(self.run.loop_index(k) + 1, 0)
         return {"psf": self.psf, "strehl": self.strehl}
 
@@ -168,7 +174,7 @@ class ScienceCamera(Stage):
                      "EXPSTART": (int(self.params.exposure_start), "first iteration in the exposure"),
                      "TELDIAM": (self.params.telescope_diameter_m, "telescope diameter [m]"),
                      "BUNIT": ("", "PSF normalised to sum 1")}
-            series = np.array([v[i] for v in self.strehl_series], dtype=np.float32)
+            series = self.strehl_series[:self.n_series, i].copy()
             write_psf_fits(self.out_dir / f"science_{t.name}.fits", le, self.imagers[i].diffraction_psf,
                            self.psf[i], cards, strehl_series=series)
 
