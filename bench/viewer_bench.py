@@ -1,14 +1,18 @@
-"""Cost of live viewers on the simulation: iteration rate of scao-8m (single process) with no viewer,
-with two Rerun viewers attached (saving .rrd files), and with two viewers plus two control clients
-polling ``status()`` at 10 Hz (skipped if ``aosim.client`` cannot be imported).
+"""Cost of live viewers and control clients on the simulation: iteration rate of scao-8m (one process)
+with nothing attached, with two Rerun viewers attached (saving .rrd files) and with two viewers plus
+two control clients polling ``status()`` at 10 Hz.
 
-    .venv/bin/python bench/viewer_bench.py [--window 10] [--repeats 2] [--image-hz 10]
+    .venv/bin/python bench/viewer_bench.py [--window 8] [--repeats 4] [--image-hz 10] [--nice 10]
 
-Each case is its own run. The rate is the number of iterations done over ``window`` seconds once the
-attachments have settled, read through a control-client probe (two queries per case, in every case);
-without aosim.client it falls back to the summary's mean iteration time over the whole run. The summary's
-median iteration time is printed too. Cases are interleaved and repeated: machines are noisy. On a
-machine with few cores the viewers' own CPU competes with the run: the viewer CPU seconds are printed.
+Method. Run-to-run differences on a shared machine (±10–20 % between two runs of the same manifest)
+are larger than the effect measured, so every case is measured inside **one** long run, in
+alternating phases: each repeat goes through the cases (in rotated order), attaching what the case
+needs, waiting ``settle`` seconds (viewer start-up: Rerun import, Zenoh connection), counting the
+iterations done in ``window`` seconds through a control-client probe (two queries a phase, in every
+case), then detaching. A case's slowdown is computed against the no-attachment phase of the *same*
+repeat (paired), and the median and range of those paired figures are printed. The run's CPU time per
+iteration in each phase (all its threads, from /proc) separates what the run itself spends on viewers
+(publishing) from the slowdown caused by the other processes' load on the machine.
 """
 
 from __future__ import annotations
@@ -28,34 +32,34 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-
-def _registered(env, run_id):
-    try:
-        return json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())
-    except (OSError, ValueError):
-        return None
+CASES = ("none", "viewers", "viewers+clients")
 
 
-def _viewer(env, run_id, rrd, duration, image_hz):
-    code = ("import sys; from aosim.viewer.rerun_bridge import run_viewer; "
-            f"sys.exit(run_viewer({run_id!r}, 'save', target={str(rrd)!r}, duration_s={duration!r}, "
-            f"image_hz={image_hz!r}))")
-    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (all threads), from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _pollers(run_id, env, n, stop, counts):
+def _viewer(env, run_id, rrd, duration, image_hz, nice):
+    return subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(rrd),
+                             "--duration", str(duration), "--image-hz", str(image_hz), "--nice", str(nice)],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _pollers(run_id, n, stop, counts):
+    from aosim.client import connect
+    from aosim.errors import AosimError
+
     def poll(i):
-        os.environ["AOSIM_RUNTIME_DIR"] = env["AOSIM_RUNTIME_DIR"]
-        from aosim.client import connect
-        from aosim.errors import AosimError
         with connect(run_id) as sim:
             while not stop.is_set():
                 t = time.monotonic()
                 try:
                     sim.status()
                     counts[i] += 1
-                except AosimError:      # the control plane comes up after the run's setup
+                except AosimError:
                     pass
                 stop.wait(max(0.0, 0.1 - (time.monotonic() - t)))
     threads = [threading.Thread(target=poll, args=(i,), daemon=True) for i in range(n)]
@@ -64,113 +68,99 @@ def _pollers(run_id, env, n, stop, counts):
     return threads
 
 
-def _progress_probe(env, run_id):
-    """A function returning the run's current iteration (through the control client), or None."""
-    try:
-        os.environ["AOSIM_RUNTIME_DIR"] = env["AOSIM_RUNTIME_DIR"]
-        from aosim.client import connect
-        sim = connect(run_id)
-    except Exception:
-        return None, None
-    return (lambda: max(s["iteration"] for s in sim.status())), sim
-
-
-def one_case(case: str, window: float, image_hz: float, tmp: Path, settle: float = 4.0) -> dict:
-    env = dict(os.environ)
-    env["AOSIM_RUNTIME_DIR"] = str(tmp / "runs")
-    env["AOSIM_CACHE"] = str(tmp / "cache")          # shared across cases: calibrate once
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    run_id = f"vbench-{case.replace('+', '-')}-{os.urandom(2).hex()}"
-    out = tmp / run_id
-    run = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / "scao-8m.toml"),
-                            "--out", str(out), "--single-process", "--quiet", "--iterations", "1000000",
-                            "--run-id", run_id], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
-    viewers, stop, counts, probe_sim = [], threading.Event(), [0, 0], None
-    try:
-        while _registered(env, run_id) is None:
-            if run.poll() is not None:
-                raise RuntimeError(f"run exited {run.returncode}")
-            time.sleep(0.1)
-        if case in ("viewers", "viewers+clients"):
-            viewers = [_viewer(env, run_id, out.parent / f"{run_id}-{i}.rrd", settle + window + 5, image_hz)
-                       for i in range(2)]
-        if case == "viewers+clients":
-            try:
-                import aosim.client  # noqa: F401
-                _pollers(run_id, env, 2, stop, counts)
-            except ImportError as exc:
-                print(f"  (no control client: {exc}; clients skipped)", file=sys.stderr)
-        time.sleep(settle)
-        probe, probe_sim = _progress_probe(env, run_id)
-        rate = None
-        if probe is not None:
-            k0, t0 = probe(), time.monotonic()
-            time.sleep(window)
-            k1, t1 = probe(), time.monotonic()
-            rate = (k1 - k0) / (t1 - t0)
-        else:
-            time.sleep(window)
-    finally:
-        stop.set()
-        if probe_sim is not None:
-            probe_sim.close()
-        if run.poll() is None:
-            run.send_signal(signal.SIGINT)
-        try:
-            run.wait(60)
-        except subprocess.TimeoutExpired:
-            run.kill()
-            run.wait()
-        errs = []
-        for v in viewers:
-            try:
-                _, e = v.communicate(timeout=60)
-            except subprocess.TimeoutExpired:
-                v.kill()
-                _, e = v.communicate()
-            errs.append(e)
-    summary = json.loads((out / "summary.json").read_text())
-    mean_ms = summary["timing"]["iteration_ms_mean"]
-    median_ms = summary["timing"]["iteration_ms_median"]
-    return {"case": case, "rate_hz": rate if rate is not None else 1e3 / mean_ms, "median_ms": median_ms,
-            "mean_ms": mean_ms, "polls": sum(counts),
-            "viewer_counts": [next((ln.split("(")[-1].rstrip(")") for ln in e.splitlines()
-                                    if "viewer CPU" in ln), "?") for e in errs]}
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--window", type=float, default=10.0, help="seconds measured per case")
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--window", type=float, default=8.0, help="seconds measured per phase")
+    ap.add_argument("--settle", type=float, default=4.0, help="seconds between attaching and measuring")
+    ap.add_argument("--repeats", type=int, default=4)
     ap.add_argument("--image-hz", type=float, default=10.0)
+    ap.add_argument("--nice", type=int, default=10, help="viewer niceness (aosim view --nice)")
     args = ap.parse_args()
-    cases = ["none", "viewers"]
-    try:
-        import aosim.client  # noqa: F401
-        cases.append("viewers+clients")
-    except ImportError as exc:
-        print(f"aosim.client not importable ({exc}): the control-client case is skipped", file=sys.stderr)
-    results: dict[str, list[dict]] = {c: [] for c in cases}
+
     with tempfile.TemporaryDirectory(prefix="aosim-viewer-bench-") as d:
         tmp = Path(d)
-        one_case("none", 1.0, args.image_hz, tmp, settle=1.0)      # warm-up: calibrates and caches
-        for r in range(args.repeats):
-            for c in cases:
-                res = one_case(c, args.window, args.image_hz, tmp)
-                results[c].append(res)
-                print(f"[{r + 1}/{args.repeats}] {c:16s} {res['rate_hz']:7.1f} it/s  (run median "
-                      f"{res['median_ms']:.3f} ms, mean {res['mean_ms']:.3f} ms; polls {res['polls']}) "
-                      f"{' | '.join(res['viewer_counts'])}", flush=True)
-    base = statistics.median(r["rate_hz"] for r in results["none"])
-    base_med = statistics.median(r["median_ms"] for r in results["none"])
-    print(f"\nscao-8m single process, {os.cpu_count()} CPUs, image_hz {args.image_hz}, window {args.window} s, "
-          f"{args.repeats} repeats (medians):")
-    for c in cases:
-        rate = statistics.median(r["rate_hz"] for r in results[c])
-        med = statistics.median(r["median_ms"] for r in results[c])
-        print(f"  {c:16s} {rate:7.1f} it/s  slowdown {100 * (1 - rate / base):+5.1f} %   "
-              f"(median iteration {med:.3f} ms, {100 * (med / base_med - 1):+5.1f} %)")
+        env = dict(os.environ)
+        env["AOSIM_RUNTIME_DIR"] = str(tmp / "runs")
+        env["AOSIM_CACHE"] = str(tmp / "cache")
+        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        os.environ["AOSIM_RUNTIME_DIR"] = env["AOSIM_RUNTIME_DIR"]
+        from aosim.client import connect
+
+        run_id = f"vbench-{os.urandom(3).hex()}"
+        run = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / "scao-8m.toml"),
+                                "--out", str(tmp / "out"), "--single-process", "--quiet",
+                                "--iterations", "100000000", "--run-id", run_id],
+                               cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        rows: list[dict] = []
+        try:
+            deadline = time.monotonic() + 120
+            probe = None
+            while probe is None:
+                if run.poll() is not None:
+                    raise RuntimeError(f"run exited {run.returncode}")
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the run did not come up within 120 s")
+                try:
+                    probe = connect(run_id)
+                    probe.status()
+                except Exception:
+                    probe = None
+                    time.sleep(0.5)
+            iteration = lambda: max(s["iteration"] for s in probe.status())  # noqa: E731
+            time.sleep(3.0)                          # past calibration and the first-iteration costs
+            for r in range(args.repeats):
+                order = CASES[r % len(CASES):] + CASES[:r % len(CASES)]
+                for case in order:
+                    viewers, stop, counts = [], threading.Event(), [0, 0]
+                    if case != "none":
+                        viewers = [_viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", args.settle + args.window + 1,
+                                           args.image_hz, args.nice) for i in range(2)]
+                    if case == "viewers+clients":
+                        _pollers(run_id, 2, stop, counts)
+                    time.sleep(args.settle)
+                    k0, c0, v0, t0 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
+                    time.sleep(args.window)
+                    k1, c1, v1, t1 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
+                    stop.set()
+                    for v in viewers:
+                        try:
+                            v.communicate(timeout=60)
+                        except subprocess.TimeoutExpired:
+                            v.kill()
+                            v.communicate()
+                    row = {"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
+                           "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
+                           "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
+                           "polls_per_s": sum(counts) / (t1 - t0 + args.settle)}
+                    rows.append(row)
+                    print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
+                          f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
+                          f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct']) or '-'}   "
+                          f"polls {row['polls_per_s']:.1f}/s", flush=True)
+                    time.sleep(1.0)
+            probe.close()
+        finally:
+            if run.poll() is None:
+                run.send_signal(signal.SIGINT)
+            try:
+                run.wait(60)
+            except subprocess.TimeoutExpired:
+                run.kill()
+                run.wait()
+
+    print(f"\nscao-8m one process, {os.cpu_count()} CPUs, image_hz {args.image_hz}, viewer nice {args.nice}, "
+          f"{args.repeats} repeats of {args.window:.0f} s phases in one run:")
+    base = {row["repeat"]: row for row in rows if row["case"] == "none"}
+    for case in CASES:
+        mine = [row for row in rows if row["case"] == case]
+        rate = statistics.median(row["rate_hz"] for row in mine)
+        cpu = statistics.median(row["run_cpu_ms_per_it"] for row in mine)
+        slow = sorted(100 * (1 - row["rate_hz"] / base[row["repeat"]]["rate_hz"]) for row in mine)
+        vcpu = [p for row in mine for p in row["viewer_cpu_pct"]]
+        print(f"  {case:16s} {rate:7.1f} it/s  paired slowdown median {statistics.median(slow):+5.1f} % "
+              f"(range {slow[0]:+.1f} … {slow[-1]:+.1f})   run CPU {cpu:.3f} ms/it"
+              + (f"   viewer CPU {statistics.median(vcpu):.1f} % each" if vcpu else ""))
+    print(json.dumps({"rows": rows}))
     return 0
 
 

@@ -135,7 +135,7 @@ def test_stopped_device_raises_within_timeout(sensor):
     proc = dev.proc
     os.kill(proc.pid, signal.SIGSTOP)
     t0 = time.monotonic()
-    with pytest.raises(DeviceError, match=r"emulated FPGA device .*pid \d+.* did not answer FRAME .*timeout_s = 1.0"):
+    with pytest.raises(DeviceError, match=r"emulated device .*pid \d+.* did not answer FRAME .*timeout_s = 1.0"):
         dev.frame(spots)
     assert time.monotonic() - t0 < 1.0 + 1.0
     assert proc.wait(5) is not None   # killed, not orphaned

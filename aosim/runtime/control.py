@@ -254,11 +254,14 @@ class ControlServer:
             return self._set(stage, service, str(req["path"]), req.get("value"), req.get("units"), client)
         if verb == "snapshot":
             port = str(req["port"])
-            frame = self.runner.last_outputs.get((service, port))
-            if frame is None:
+            last = self.runner.last_outputs.get((service, port))
+            if last is None:
                 raise AosimError(f"{service}.{port}: no frame yet (outputs: {sorted(stage.outputs)})")
-            return {"iteration": frame.iteration, "units": frame.units, "array": np.array(frame.array),
-                    "meta": {k: v for k, v in frame.meta.items() if isinstance(v, (str, int, float, bool, list))}}
+            arr, iteration, meta = last
+            spec = self.runner.m.specs[service][port]
+            meta = {**spec.meta, **meta}
+            return {"iteration": iteration, "units": spec.units, "array": np.array(arr),
+                    "meta": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool, list))}}
         if verb == "exec":
             return self._exec(service, str(req["code"]), client)
         raise AosimError(f"unknown verb {verb!r}: expected status, params, get, set, snapshot, exec")

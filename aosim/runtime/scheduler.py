@@ -62,7 +62,7 @@ class ProcessRunner:
         self.progress: dict[str, int] = defaultdict(lambda: -1)
         self.bus: Bus | None = None
         self.control = None              # ControlServer, when the control plane is attached
-        self.last_outputs: dict = {}     # (service, port) -> latest InputFrame (for snapshots)
+        self.last_outputs: dict = {}     # (service, port) -> (latest array, iteration, meta) for snapshots
         self._held: dict[tuple[str, str], dict[int, _Held]] = defaultdict(dict)
         self._next_iter: dict[tuple[str, str], int] = {}
         self._history: dict[tuple[str, str], dict[int, InputFrame]] = defaultdict(dict)
@@ -71,6 +71,11 @@ class ProcessRunner:
         self._use_shm: dict[tuple[str, str], bool] = {}
         self._readers: dict[tuple[str, str], LaneReader] = {}
         self._progress_pub = None
+        self._svc = {sv.name: sv for sv in manifest.services}   # looked up on the hot path
+        # per local stage: (port, every, spec, dtype, shape) of each output, checked every iteration
+        self._out_plan = {n: [(port, out.every, manifest.specs[n][port], np.dtype(manifest.specs[n][port].dtype),
+                               tuple(manifest.specs[n][port].shape))
+                              for port, out in self._svc[n].cls.outputs.items()] for n in self.local}
         cons = consumers(manifest)
         self._remote_consumers = {
             n: sorted({c for port in manifest.service(n).cls.outputs for c, _, _ in cons.get((n, port), [])
@@ -83,6 +88,9 @@ class ProcessRunner:
                     self._keep[(src, port)] = max(self._keep[(src, port)], d)
         # frames from other processes are released once the most delayed local consumer used them
         self._remote_delay = {key: d for key, d in self._keep.items() if key[0] not in self.local_set}
+        self._remote_sources = sorted({(e.source, e.port) for n in self.local
+                                       for edges in self._svc[n].inputs.values() for e in edges
+                                       if e.source not in self.local_set})
 
     # ----------------------------------------------------------------- setup
     def setup(self) -> None:
@@ -145,6 +153,14 @@ class ProcessRunner:
         self._view_last: dict = {}
         self._view_matched: dict = {}
         self._view_batch: dict = {}
+        # decided once per output: batched (small) or decimated (large), and the static metadata
+        # a viewer gets (long lists such as a WFS valid mask stay off the view frames)
+        self._view_static = {}
+        for key in self._view_pubs:
+            spec = self.m.specs[key[0]][key[1]]
+            small = {k2: v for k2, v in spec.meta.items() if isinstance(v, (str, int, float, bool))
+                     or (isinstance(v, list) and len(v) <= 64 and all(isinstance(x, (str, int, float)) for x in v))}
+            self._view_static[key] = (spec.nbytes <= 4096, spec.units, small)
         bus.subscribe(self._on_progress, "progress", "*")
 
     # ------------------------------------------------------------ bus input
@@ -237,24 +253,18 @@ class ProcessRunner:
 
     def _release(self, k: int) -> None:
         """Drop frames no local consumer needs after iteration k (checking zero-copy slots)."""
-        for s in self.local:
-            for edges in self.m.service(s).inputs.values():
-                for e in edges:
-                    src = (e.source, e.port)
-                    if e.source in self.local_set:
-                        continue
-                    held = self._held[src]
-                    with self.cond:
-                        old = [j for j in held if j <= k - self._remote_delay[src]]
-                        for j in old:
-                            h = held.pop(j)
-                            if h.lane is not None:
-                                reader, slot, seq = h.lane
-                                reader.check(slot, seq)
+        for src in self._remote_sources:
+            held = self._held[src]
+            with self.cond:
+                old = [j for j in held if j <= k - self._remote_delay[src]]
+                for j in old:
+                    h = held.pop(j)
+                    if h.lane is not None:
+                        reader, slot, seq = h.lane
+                        reader.check(slot, seq)
         for src, hist in self._history.items():
             for j in [j for j in hist if j < k - self._keep[src]]:
                 del hist[j]
-
 
     def _publish(self, name: str, port: str, k: int, arr: np.ndarray, meta: dict) -> None:
         spec = self.m.specs[name][port]
@@ -293,9 +303,9 @@ class ProcessRunner:
             self._view_batch.pop(key, None)
             return
         now = time.monotonic()
-        spec = self.m.specs[name][port]
+        batched, units, static_meta = self._view_static[key]
         due = now - self._view_last.get(key, -1e9) >= self.m.bus.view_interval_s
-        if spec.nbytes <= 4096:
+        if batched:
             batch = self._view_batch.setdefault(key, [])
             if arr is not None:
                 batch.append((k, max(self.info.loop_index(k), 0) * self.info.dt_s, arr.copy()))
@@ -312,13 +322,11 @@ class ProcessRunner:
                 return
             t = max(self.info.loop_index(k), 0) * self.info.dt_s
         self._view_last[key] = now
-        small = {k2: v for k2, v in spec.meta.items() if isinstance(v, (str, int, float, bool))
-                 or (isinstance(v, list) and len(v) <= 64 and all(isinstance(x, (str, int, float)) for x in v))}
-        header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta={**small, **meta})
+        header = frames.make_header(self.run_id, name, port, k, t, arr, units=units, meta={**static_meta, **meta})
         self.bus.put(self._view_pubs[key], frames.encode_frame(header, arr), use_shm=False)
 
     def _step_stage(self, name: str, k: int) -> None:
-        s = self.m.service(name)
+        s = self._svc[name]
         stage = self.stages[name]
         remote = self._remote_consumers[name]
         if remote:
@@ -339,29 +347,30 @@ class ProcessRunner:
         self.step_ms[name].append((time.perf_counter() - t0) * 1e3)
         outs = outs or {}
         t = k * self.info.dt_s
-        for port, out in self.m.service(name).cls.outputs.items():
+        for port, every, spec, dtype, shape in self._out_plan[name]:
             if port not in outs:
-                if out.every > 1 and k % out.every:
+                if every > 1 and k % every:
                     continue
                 raise ServiceFailed(f"service {name} returned no {port!r} at iteration {k}")
             value = outs[port]
             arr, meta = (value.array, value.meta) if isinstance(value, Output) else (value, {})
-            spec = self.m.specs[name][port]
             arr = np.ascontiguousarray(arr)
-            if arr.dtype != np.dtype(spec.dtype) or arr.shape != tuple(spec.shape):
+            if arr.dtype != dtype or arr.shape != shape:
                 raise ServiceFailed(f"service {name} output {port!r} is {arr.dtype}{list(arr.shape)}, "
                                     f"declared {spec.dtype}{list(spec.shape)}")
-            if (name, port) in self._keep:
+            key = (name, port)
+            if key in self._keep:
                 # a delayed local consumer reads it after the producer's next step: keep a copy
-                keep = arr.copy() if self._keep[(name, port)] > 0 else arr
-                self._history[(name, port)][k] = InputFrame(keep, k, t, spec.units, {**spec.meta, **meta},
-                                                            name, port)
-            if self.bus is not None and ((name, port, "data") in self._pubs or (name, port) in self._lanes):
-                self._publish(name, port, k, arr, meta)
+                keep = arr.copy() if self._keep[key] > 0 else arr
+                self._history[key][k] = InputFrame(keep, k, t, spec.units, {**spec.meta, **meta} if meta
+                                                   else spec.meta, name, port)
             if self.bus is not None:
+                if (name, port, "data") in self._pubs or key in self._lanes:
+                    self._publish(name, port, k, arr, meta)
                 self._publish_view(name, port, k, arr, meta)
             if self.control is not None:
-                self.last_outputs[(name, port)] = InputFrame(arr, k, t, spec.units, {**spec.meta, **meta}, name, port)
+                # (array, iteration, meta): a snapshot, answered between iterations, builds the frame
+                self.last_outputs[key] = (arr, k, meta)
         if self.bus is not None and self._send_progress:
             self.bus.publish_msg(self._progress_pubs[name], {"service": name, "k": k, "t": time.time(),
                                                              "ms": self.step_ms[name][-1]})

@@ -535,7 +535,8 @@ def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
 def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float | None = None,
                image_hz: float = 10.0, endpoints: list[str] | None = None, *, bind: str = "127.0.0.1",
                grpc_port: int | None = None, web_port: int | None = None, memory_limit: str = "1GiB",
-               keep_serving: bool | None = None, all_outputs: bool = False, connect_timeout_s: float = 20.0, log=None) -> int:
+               keep_serving: bool | None = None, all_outputs: bool = False, connect_timeout_s: float = 20.0,
+               nice: int = 10, log=None) -> int:
     """Subscribe to a running simulation's view keys and log them to Rerun until stopped.
 
     run: run id or name (registry), or the run id on another host when ``endpoints`` are given.
@@ -547,11 +548,13 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
     duration_s: stop after this many seconds of wall time; otherwise on SIGINT/SIGTERM, or when the run
         has ended (every peer gone for 2 s; serve-web keeps serving until stopped unless keep_serving
         is False).
-    image_hz: at most this many images per entity per second (scalars are never decimated).
+    image_hz: at most this many images per entity per second (0: none; scalars are never decimated).
     all_outputs: keep following every output; by default, once the outputs are known (1 s after the
         last new one), small vectors published every iteration that are not time series (DM state,
         reconstructor commands) are dropped from the subscription, so the run stops sending them.
     memory_limit: the Rerun server's buffer (serve-web) / the native viewer's memory limit (spawn).
+    nice: added to this process's scheduling niceness (0: unchanged). A viewer yields the CPU to the
+        simulation when both want it; it only falls behind (and drops images) on a saturated machine.
 
     Prints to stderr what it connected to and, at the end, the counts (frames logged per entity,
     dropped, malformed). Returns 0 (also after Ctrl-C: a clean stop); raises AosimError on bad input.
@@ -568,6 +571,13 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         raise AosimError("view --save needs a file name (FILE.rrd)")
     if duration_s is not None and not duration_s > 0:
         raise AosimError(f"duration {duration_s}: expected > 0 s")
+    if not image_hz >= 0:
+        raise AosimError(f"image rate {image_hz}: expected ≥ 0 Hz (0: no images)")
+    if nice:
+        try:
+            os.nice(int(nice))
+        except OSError as exc:      # not fatal: the viewer works at the default priority
+            log(f"aosim view: could not lower priority by {nice}: {exc}")
     if endpoints:
         run_id, name = run, run
         try:

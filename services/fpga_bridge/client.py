@@ -65,17 +65,28 @@ def _kill(proc: subprocess.Popen, sock: socket.socket | None, tmpdir: str | None
             pass
 
 
+#: device kind -> (module run as the device process, its arguments)
+DEVICE_PROGRAMS = {
+    "emulated": ("services.fpga_bridge.device", ()),                         # fixed-point FPGA model
+    "gpu": ("services.fpga_bridge.gpu_device", ("--backend", "cupy")),       # float32 on a CUDA GPU
+    "array-cpu": ("services.fpga_bridge.gpu_device", ("--backend", "numpy")),  # the GPU program on the CPU
+}
+
+
 class DeviceClient:
     """A connection to one device process that this client spawned.
 
-    kind: "emulated" (services.fpga_bridge.device). transport: "unix" or "tcp".
-    device_args: extra command-line arguments for the device (tests).
+    kind: "emulated" (services.fpga_bridge.device, spot images in, fixed-point slopes out), "gpu"
+    (services.fpga_bridge.gpu_device with CuPy: OPD in, centroids out) or "array-cpu" (the same
+    GPU program with NumPy). transport: "unix" or "tcp". device_args: extra command-line
+    arguments for the device (tests).
     """
 
     def __init__(self, kind: str = "emulated", timeout_s: float = 5.0, transport: str = "unix",
                  device_args: tuple[str, ...] = ()):
-        if kind != "emulated":
-            raise DeviceError(f"FPGA device {kind!r}: only the 'emulated' device exists (the 'gpu' one is not built)")
+        if kind not in DEVICE_PROGRAMS:
+            raise DeviceError(f"device {kind!r}: expected one of {', '.join(DEVICE_PROGRAMS)}")
+        module, program_args = DEVICE_PROGRAMS[kind]
         self.kind, self.timeout_s = kind, float(timeout_s)
         self.seq = 0
         self.tmpdir = None
@@ -86,11 +97,11 @@ class DeviceClient:
             addr_args = ["--port", "0"]
         env = dict(os.environ)
         env["PYTHONPATH"] = str(REPO_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self.proc = subprocess.Popen([sys.executable, "-m", "services.fpga_bridge.device", *addr_args, *device_args],
+        self.proc = subprocess.Popen([sys.executable, "-m", module, *addr_args, *program_args, *device_args],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=str(REPO_ROOT), env=env)
         self.sock = None
         self._finalizer = weakref.finalize(self, _kill, self.proc, None, self.tmpdir)
-        self.name = f"{kind} FPGA device (pid {self.proc.pid})"
+        self.name = f"{kind} device (pid {self.proc.pid})"
         addr = self._wait_ready()
         if transport == "unix":
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -156,7 +167,7 @@ class DeviceClient:
         if r.get("version") not in versions:
             raise DeviceError(f"{self.name} chose protocol version {r.get('version')}, not one of {list(versions)}")
         self.info = r
-        self.name = f"{self.kind} FPGA device {r.get('device')!r} (pid {self.proc.pid})"
+        self.name = f"{self.kind} device {r.get('device')!r} (pid {self.proc.pid})"
         return r
 
     def configure(self, **design) -> dict:
@@ -169,6 +180,23 @@ class DeviceClient:
         """Send spot images float32 (B, P, P) → (slope words int32 (2B,), LSB in pixels, flags)."""
         r = self.request({"type": "FRAME", "images": pr.pack_array(images, "float32")}, "SLOPES")
         return pr.unpack_array(r["slopes"], "int32"), float(r["lsb_px"]), int(r["flags"])
+
+    def configure_phase(self, tables: dict, seed: int) -> dict:
+        """CONFIGURE a phase-input device (PROTOCOL.md §6) with ``tables`` from
+        phase_pipeline.tables_from_sensor; ``seed`` starts its noise generator."""
+        msg = {"type": "CONFIGURE", "input": "phase_f32", "seed": int(seed)}
+        for k, v in tables.items():
+            msg[k] = pr.pack_array(v, str(v.dtype)) if isinstance(v, np.ndarray) else v
+        return self.request(msg, "STATUS")
+
+    def frame_phase(self, opd: np.ndarray, flux: float, noise: bool,
+                    want_images: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """Send a pupil OPD float32 (n, n) m → (centroids float32 (B, 2) px, images float32
+        (B, P, P) e⁻ or None)."""
+        r = self.request({"type": "FRAME", "opd": pr.pack_array(opd, "float32"), "flux": float(flux),
+                          "noise": bool(noise), "want_images": bool(want_images)}, "SLOPES")
+        images = pr.unpack_array(r["images"], "float32") if "images" in r else None
+        return pr.unpack_array(r["centroids"], "float32"), images
 
     def close(self) -> None:
         """Say BYE if the device still answers (briefly), then end the process."""

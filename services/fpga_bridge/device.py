@@ -104,26 +104,32 @@ def main(argv=None) -> int:
                     help="protocol versions this device speaks (tests use it to provoke a mismatch)")
     a = ap.parse_args(argv)
     versions = tuple(int(v) for v in a.versions.split(","))
-    if a.socket:
+    return listen(a.socket, a.port, lambda conn: serve(conn, versions))
+
+
+def listen(socket_path: str | None, port: int | None, serve_one) -> int:
+    """Listen on a Unix socket (``socket_path``) or TCP 127.0.0.1:``port``, print ``READY <address>``,
+    serve exactly one connection with ``serve_one(conn)``, clean up; returns the exit status 0."""
+    if socket_path:
         srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        if os.path.exists(a.socket):
-            os.unlink(a.socket)
-        srv.bind(a.socket)
-        addr = a.socket
+        if os.path.exists(socket_path):
+            os.unlink(socket_path)
+        srv.bind(socket_path)
+        addr = socket_path
     else:
         srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        srv.bind(("127.0.0.1", a.port))
+        srv.bind(("127.0.0.1", port))
         addr = f"127.0.0.1:{srv.getsockname()[1]}"
     srv.listen(1)
     print(f"READY {addr}", flush=True)
     conn, _ = srv.accept()
     srv.close()
     try:
-        serve(conn, versions)
+        serve_one(conn)
     finally:
         conn.close()
-        if a.socket and os.path.exists(a.socket):
-            os.unlink(a.socket)
+        if socket_path and os.path.exists(socket_path):
+            os.unlink(socket_path)
     return 0
 
 

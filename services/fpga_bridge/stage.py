@@ -1,11 +1,18 @@
-"""FPGABridgeWFS: the Shack-Hartmann WFS with centroiding offloaded to a (emulated) FPGA device.
+"""FPGABridgeWFS: the Shack-Hartmann WFS with its work handed to an accelerator device process.
 
 Same ports, parameters and image model as services.wfs.ShackHartmannWFS (swap its ``impl`` line
-alone); image creation (spots, detector noise) stays in software with the very same
-ShackHartmann object; the spot images go to the device process as FRAME messages and the
-device's fixed-point SLOPES (centroid − reference, in Q(frac_bits) pixels; the reference is
-subtracted ON THE DEVICE from the CONFIGURE table) come back and are scaled to radians here.
-See PROTOCOL.md.
+alone). The device (parameter ``device``, PROTOCOL.md):
+
+* "emulated": the fixed-point FPGA centroider. Image creation (spots, detector noise) stays in
+  software with the very same ShackHartmann object; the spot images go to the device as FRAME
+  messages and its fixed-point SLOPES (centroid − reference in Q(frac_bits) pixels; the reference
+  is subtracted ON THE DEVICE from the CONFIGURE table) come back and are scaled to radians here.
+* "gpu": the whole sensor on a CUDA GPU with CuPy (phase in, centroids out, float32): batched
+  sub-aperture FFTs, pixel integration, detector noise and centroiding. The reference is
+  subtracted here, so a live change of the ``reference`` array works as in the software WFS.
+* "array-cpu": the GPU program run with NumPy on the CPU (tests; machines without a GPU).
+* "auto" (default): "gpu" where CuPy sees a GPU, else "emulated". The choice is logged and
+  written to summary.json (``wfs_device``).
 """
 
 from __future__ import annotations
@@ -19,12 +26,14 @@ from aosim.optics.propagation import stack_of, sum_stacks
 from aosim.runtime.params import param
 from services.fpga_bridge import fixedpoint as fx
 from services.fpga_bridge.client import DeviceClient
+from services.fpga_bridge.phase_pipeline import gpu_available, tables_from_sensor
 from services.wfs.stage import ShackHartmannParams, ShackHartmannWFS
 
 
 @dataclasses.dataclass
 class FPGABridgeParams(ShackHartmannParams):
-    device: str = param("emulated", choices=("emulated", "gpu"), doc="'gpu' is not built yet")
+    device: str = param("auto", choices=("auto", "emulated", "gpu", "array-cpu"),
+                        doc="auto: 'gpu' where CuPy sees a GPU, else 'emulated' (fixed-point FPGA)")
     pixel_bits: int = param(16, ge=1, le=fx.MAX_PIXEL_BITS, doc="unsigned pixel word width")
     pixel_gain: float = param(0.0, ge=0.0, units="LSB/e-",
                               doc="0: auto = (2^pixel_bits − 1) / photons of a full sub-aperture")
@@ -35,8 +44,9 @@ class FPGABridgeParams(ShackHartmannParams):
 
     def validate(self):
         super().validate()
-        if self.centroider == "wcog":
-            raise ParamError("centroider: the FPGA device implements 'cog' and 'tcog' only, not 'wcog'")
+        if self.centroider == "wcog" and self.device == "emulated":
+            raise ParamError("centroider: the emulated FPGA device implements 'cog' and 'tcog' only, not 'wcog' "
+                             "(the 'gpu' and 'array-cpu' devices do all three)")
 
 
 class FPGABridgeWFS(ShackHartmannWFS):
@@ -50,17 +60,32 @@ class FPGABridgeWFS(ShackHartmannWFS):
         super().setup(ctx)
         p = self.params
         self.client = None
-        self.design = fx.design_for_sensor(self.sensor, p.pixel_bits, p.frac_bits, p.acc_bits, p.out_bits,
-                                           flux=self.flux, pixel_gain=p.pixel_gain, centroider=p.centroider,
-                                           threshold=p.threshold)
-        self.client = DeviceClient(p.device, timeout_s=p.timeout_s)
+        self.kind = p.device
+        if self.kind == "auto":
+            ok, why = gpu_available()
+            self.kind = "gpu" if ok else "emulated"
+            (ctx.log or print)(f"[{self.name}] device auto → {self.kind} ({why})")
+        if self.kind == "emulated" and p.centroider == "wcog":
+            raise ParamError(f"{self.name}.centroider: 'wcog' needs the 'gpu' or 'array-cpu' device; "
+                             "the emulated FPGA (chosen by device = 'auto' here: no GPU) does cog and tcog only")
+        self.client = DeviceClient(self.kind, timeout_s=p.timeout_s)
         self.client.hello()
-        self.client.configure(**self.design)
+        if self.kind == "emulated":
+            self.design = fx.design_for_sensor(self.sensor, p.pixel_bits, p.frac_bits, p.acc_bits, p.out_bits,
+                                               flux=self.flux, pixel_gain=p.pixel_gain, centroider=p.centroider,
+                                               threshold=p.threshold)
+            self.client.configure(**self.design)
+        else:
+            self.device_seed = int(self.rng.integers(2 ** 32))   # the device draws the noise (RandomState seed range)
+            self.client.configure_phase(tables_from_sensor(self.sensor, self.detector), self.device_seed)
         self.flags_seen = 0
         self.frames = 0
 
     def params_changed(self, path: str) -> None:
-        super().params_changed(path)   # flux changes; the device's pixel gain stays as configured
+        super().params_changed(path)   # flux (sent with every frame) and the detector model
+        if self.kind != "emulated" and self.client is not None and path.split(".")[0] == "read_noise_e":
+            self.client.configure_phase(tables_from_sensor(self.sensor, self.detector), self.device_seed)
+        # emulated: the device's pixel gain stays as configured
 
     def step(self, k, layers):
         p = self.params
@@ -68,24 +93,37 @@ class FPGABridgeWFS(ShackHartmannWFS):
                          self.opd, self.scratch, p.source_altitude_m)
         noisy = p.noise and self.run.loop_index(k) >= 0
         sensor = self.sensor
-        spots = sensor.spots(opd, flux=self.flux)
-        frame = self.detector.expose(spots, self.rng, noise=True, fraction=sensor.illuminated_fraction,
-                                     out=sensor._frame) if noisy else spots
-        sensor.last_frame = frame
-        words, lsb_px, flags = self.client.frame(frame)
-        self.flags_seen |= flags
+        want_spots = k % self.outputs["spots"].every == 0
+        if self.kind == "emulated":
+            spots = sensor.spots(opd, flux=self.flux)
+            frame = self.detector.expose(spots, self.rng, noise=True, fraction=sensor.illuminated_fraction,
+                                         out=sensor._frame) if noisy else spots
+            sensor.last_frame = frame
+            words, lsb_px, flags = self.client.frame(frame)
+            self.flags_seen |= flags
+            np.multiply(words, np.float32(sensor.pixel_scale_rad * lsb_px), out=self.slopes, casting="unsafe")
+        else:
+            cents, images = self.client.frame_phase(opd, self.flux, noisy, want_images=want_spots)
+            if images is not None:
+                sensor.last_frame = images
+            B, s = sensor.n_valid, np.float32(sensor.pixel_scale_rad)
+            np.multiply(cents[:, 0], s, out=self.slopes[:B])      # as ShackHartmann.slopes_from_images
+            np.multiply(cents[:, 1], s, out=self.slopes[B:])
+            self.slopes -= sensor.reference
         self.frames += 1
-        np.multiply(words, np.float32(sensor.pixel_scale_rad * lsb_px), out=self.slopes, casting="unsafe")
         out = {"slopes": self.slopes}
-        if k % self.outputs["spots"].every == 0:
+        if want_spots:
             out["spots"] = sensor.mosaic(sensor.last_frame)
         return out
 
     def finish(self) -> dict:
+        info = {}
         if getattr(self, "client", None) is not None:
+            info = {"wfs_device": {self.name: {"kind": self.kind, "device": self.client.name,
+                                               "frames": self.frames, "flags": self.flags_seen}}}
             self.client.close()
             self.client = None
-        return {}
+        return info
 
     def close(self) -> None:
         self.finish()

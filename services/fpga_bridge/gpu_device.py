@@ -1,0 +1,136 @@
+"""GPU wavefront-sensing device: its own process, speaking PROTOCOL.md version 1 (§6, phase input).
+
+    python -m services.fpga_bridge.gpu_device --socket PATH [--backend cupy|numpy]
+    python -m services.fpga_bridge.gpu_device --port N      [--backend cupy|numpy]
+
+Takes pupil OPD frames, makes the Shack-Hartmann spot images (batched FFTs, exact pixel
+integration, detector noise) and centroids them on the GPU with CuPy (``--backend cupy``, the
+default), in float32 (services.fpga_bridge.phase_pipeline). ``--backend numpy`` runs the same
+program on the CPU (the "array-cpu" device: tests and machines without a GPU). With the cupy
+backend and no usable GPU the process exits with status 3 and the reason on stderr before it
+prints READY, so the bridge reports it instead of waiting.
+
+Serves one connection, then exits (also on EOF). Prints ``READY <address>`` once listening.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import sys
+
+import numpy as np
+
+from services.fpga_bridge import protocol as pr
+from services.fpga_bridge.device import error, listen
+from services.fpga_bridge.phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARRAYS, PhasePipeline, gpu_available
+
+
+def capabilities(backend: str, description: str) -> dict:
+    return {"inputs": ["phase_f32"], "centroiders": ["cog", "tcog", "wcog"], "arithmetic": "float32",
+            "noise": ["photon", "read", "background", "dark", "adc"], "reference_subtraction": "host",
+            "backend": backend, "accelerator": description}
+
+
+def _tables(msg: dict) -> dict:
+    t = {k: v for k, v in msg.items() if k not in ("type", "seq", "seed", *TABLE_ARRAYS, *OPTIONAL_ARRAYS)}
+    for name in TABLE_ARRAYS:
+        if name not in msg:
+            raise KeyError(f"CONFIGURE: missing table {name!r}")
+        t[name] = pr.unpack_array(msg[name])
+    for name in OPTIONAL_ARRAYS:
+        if msg.get(name) is not None:
+            t[name] = pr.unpack_array(msg[name])
+    return t
+
+
+def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
+    pipeline = None
+    version = None
+    frames = 0
+    while True:
+        try:
+            msg = pr.recv(conn)
+        except pr.ProtocolError:
+            return
+        t, seq = msg["type"], msg["seq"]
+        if t == "HELLO":
+            common = sorted(set(int(v) for v in msg.get("versions", [])) & set(pr.SUPPORTED_VERSIONS))
+            if not common:
+                pr.send(conn, error(seq, "VERSION", f"no common protocol version: client offers "
+                                    f"{msg.get('versions')}, device supports {list(pr.SUPPORTED_VERSIONS)}"))
+                return
+            version = common[-1]
+            pr.send(conn, {"type": "HELLO", "seq": seq, "version": version, "device": f"aosim-gpu-wfs ({backend})",
+                           "pid": os.getpid(), "capabilities": capabilities(backend, description)})
+        elif version is None:
+            pr.send(conn, error(seq, "STATE", f"{t} before HELLO"))
+        elif t == "CONFIGURE":
+            if msg.get("input") != "phase_f32":
+                pr.send(conn, error(seq, "CONFIG", f"input {msg.get('input')!r}: this device takes 'phase_f32'"))
+                continue
+            try:
+                seed = int(msg.get("seed", 0))
+                new = PhasePipeline(xp, _tables(msg), seed)
+                if pipeline is not None and pipeline.seed == seed:
+                    new.random = pipeline.random        # a reconfiguration continues the noise stream
+                pipeline = new
+            except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
+                pr.send(conn, error(seq, "CONFIG", str(e)))
+                continue
+            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured", "frames": frames})
+        elif t == "FRAME":
+            if pipeline is None:
+                pr.send(conn, error(seq, "STATE", "FRAME before CONFIGURE"))
+                continue
+            try:
+                opd = pr.unpack_array(msg["opd"], "float32")
+                if opd.shape != (pipeline.n, pipeline.n):
+                    raise ValueError(f"opd shape {opd.shape}, configured ({pipeline.n}, {pipeline.n})")
+                flux = float(msg["flux"])
+                if not np.isfinite(flux) or flux < 0:
+                    raise ValueError(f"flux {flux}: expected a finite value ≥ 0")
+            except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
+                pr.send(conn, error(seq, "FRAME", str(e)))
+                continue
+            cents, images = pipeline.frame(opd, flux, bool(msg.get("noise", False)))
+            reply = {"type": "SLOPES", "seq": seq, "centroids": pr.pack_array(_host(xp, cents), "float32")}
+            if msg.get("want_images"):
+                reply["images"] = pr.pack_array(_host(xp, images), "float32")
+            frames += 1
+            pr.send(conn, reply)
+        elif t == "STATUS":
+            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured" if pipeline else "idle",
+                           "frames": frames})
+        elif t == "BYE":
+            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "closed", "frames": frames})
+            return
+        else:
+            pr.send(conn, error(seq, "TYPE", f"unknown message type {t!r}"))
+
+
+def _host(xp, a) -> np.ndarray:
+    return a.get() if hasattr(a, "get") and xp is not np else np.asarray(a)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--socket", help="Unix domain socket path")
+    g.add_argument("--port", type=int, help="TCP port on 127.0.0.1 (0: any)")
+    ap.add_argument("--backend", choices=("cupy", "numpy"), default="cupy")
+    a = ap.parse_args(argv)
+    if a.backend == "cupy":
+        ok, description = gpu_available()
+        if not ok:
+            print(f"gpu device: no GPU: {description}", file=sys.stderr, flush=True)
+            return 3
+        import cupy as xp
+    else:
+        xp, description = np, "CPU (NumPy; the GPU program without a GPU)"
+    return listen(a.socket, a.port, lambda conn: serve(conn, xp, a.backend, description))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
