@@ -70,11 +70,13 @@ def _pollers(run_id, n, stop, counts):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--window", type=float, default=8.0, help="seconds measured per phase")
-    ap.add_argument("--settle", type=float, default=4.0, help="seconds between attaching and measuring")
-    ap.add_argument("--repeats", type=int, default=4)
+    ap.add_argument("--window", type=float, default=6.0, help="seconds measured per phase")
+    ap.add_argument("--settle", type=float, default=3.0, help="seconds between attaching and measuring")
+    ap.add_argument("--repeats", type=int, default=8)
     ap.add_argument("--image-hz", type=float, default=10.0)
     ap.add_argument("--nice", type=int, default=10, help="viewer niceness (aosim view --nice)")
+    ap.add_argument("--view-interval", type=float, default=None,
+                    help="bus.view_interval_s of the run (default: the manifest's, 0.2 s)")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="aosim-viewer-bench-") as d:
@@ -89,7 +91,8 @@ def main() -> int:
         run_id = f"vbench-{os.urandom(3).hex()}"
         run = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / "scao-8m.toml"),
                                 "--out", str(tmp / "out"), "--single-process", "--quiet",
-                                "--iterations", "100000000", "--run-id", run_id],
+                                "--iterations", "100000000", "--run-id", run_id,
+                                *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])],
                                cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         rows: list[dict] = []
         try:
@@ -149,6 +152,7 @@ def main() -> int:
                 run.wait()
 
     print(f"\nscao-8m one process, {os.cpu_count()} CPUs, image_hz {args.image_hz}, viewer nice {args.nice}, "
+          f"view_interval_s {args.view_interval or 'default'}, "
           f"{args.repeats} repeats of {args.window:.0f} s phases in one run:")
     base = {row["repeat"]: row for row in rows if row["case"] == "none"}
     for case in CASES:

@@ -42,7 +42,7 @@ class BusSettings:
     port_base: int = 0               # 0: free ports picked at launch (one host only)
     listen_address: str = "127.0.0.1"
     lease_ms: int = 10000
-    view_interval_s: float = 0.1     # large outputs reach viewers at most this often (small ones every iteration)
+    view_interval_s: float = 0.2     # large outputs reach viewers at most this often (5 Hz); small ones are batched this often
 
 
 @dataclasses.dataclass(frozen=True)

@@ -65,6 +65,8 @@ def _kill(proc: subprocess.Popen, sock: socket.socket | None, tmpdir: str | None
             pass
 
 
+CONFIGURE_TIMEOUT_S = 120.0   # longest wait for a phase device's CONFIGURE (kernel compilation)
+
 #: device kind -> (module run as the device process, its arguments)
 DEVICE_PROGRAMS = {
     "emulated": ("services.fpga_bridge.device", ()),                         # fixed-point FPGA model
@@ -136,18 +138,22 @@ class DeviceClient:
         raise DeviceError(f"{self.name} did not become ready within {max(self.timeout_s, 10.0)} s")
 
     # -- request / reply ----------------------------------------------------------------------
-    def request(self, msg: dict, expect: str) -> dict:
+    def request(self, msg: dict, expect: str, timeout_s: float | None = None) -> dict:
+        """Send ``msg``, wait for the reply of type ``expect`` (at most ``timeout_s``, default the
+        client's); raise DeviceError on ERROR, timeout, a closed connection or a wrong reply."""
         if self.sock is None:
             raise DeviceError(f"{self.name}: connection is closed")
         self.seq += 1
         msg = {**msg, "seq": self.seq}
         what = f"{msg['type']} seq {self.seq}"
+        wait = self.timeout_s if timeout_s is None else float(timeout_s)
         try:
+            self.sock.settimeout(wait)
             pr.send(self.sock, msg)
             reply = pr.recv(self.sock)
         except socket.timeout:
             self.close()
-            raise DeviceError(f"{self.name} did not answer {what} within timeout_s = {self.timeout_s} s "
+            raise DeviceError(f"{self.name} did not answer {what} within timeout_s = {wait} s "
                               "(device hung or stopped); the loop is aborted") from None
         except (OSError, pr.ProtocolError) as e:
             rc = self.proc.poll()
@@ -187,7 +193,8 @@ class DeviceClient:
         msg = {"type": "CONFIGURE", "input": "phase_f32", "seed": int(seed)}
         for k, v in tables.items():
             msg[k] = pr.pack_array(v, str(v.dtype)) if isinstance(v, np.ndarray) else v
-        return self.request(msg, "STATUS")
+        # the device compiles its kernels and plans the FFTs here: allow more than a frame's timeout
+        return self.request(msg, "STATUS", timeout_s=max(self.timeout_s, CONFIGURE_TIMEOUT_S))
 
     def frame_phase(self, opd: np.ndarray, flux: float, noise: bool,
                     want_images: bool = False) -> tuple[np.ndarray, np.ndarray | None]:

@@ -45,6 +45,19 @@ def _tables(msg: dict) -> dict:
     return t
 
 
+def warm_up(pipeline: PhasePipeline, xp) -> None:
+    """Run one frame with and one without noise (from a throw-away generator), so kernel
+    compilation and FFT plans happen during CONFIGURE, not in the loop's first FRAME."""
+    own = pipeline.random
+    pipeline.random = xp.random.RandomState(0)
+    try:
+        zeros = xp.zeros((pipeline.n, pipeline.n), dtype=xp.float32)
+        for noise in (False, True):
+            pipeline.frame(zeros, 1.0, noise)
+    finally:
+        pipeline.random = own
+
+
 def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
     pipeline = None
     version = None
@@ -73,6 +86,7 @@ def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
             try:
                 seed = int(msg.get("seed", 0))
                 new = PhasePipeline(xp, _tables(msg), seed)
+                warm_up(new, xp)
                 if pipeline is not None and pipeline.seed == seed:
                     new.random = pipeline.random        # a reconfiguration continues the noise stream
                 pipeline = new
