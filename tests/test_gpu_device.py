@@ -83,7 +83,15 @@ def test_handshake_and_refusals(kind):
         bad["pixel_matrix_t"] = bad["pixel_matrix_t"][:, :5]
         with pytest.raises(DeviceError, match="CONFIG.*do not match"):
             dev.configure_phase(bad, 1)
+        bad = tables_from_sensor(sensor)
+        bad["gather"] = bad["gather"] + sensor.n ** 2      # CuPy would wrap these silently
+        with pytest.raises(DeviceError, match="CONFIG.*gather indices"):
+            dev.configure_phase(bad, 1)
         dev.configure_phase(tables_from_sensor(sensor), 1)
+        nan = np.zeros((sensor.n, sensor.n), np.float32)
+        nan[3, 4] = np.nan
+        with pytest.raises(DeviceError, match="FRAME.*non-finite"):
+            dev.frame_phase(nan, FLUX, True)
         with pytest.raises(DeviceError, match="FRAME.*opd shape"):
             dev.frame_phase(np.zeros((8, 8), np.float32), FLUX, False)
         with pytest.raises(DeviceError, match="FRAME.*flux"):

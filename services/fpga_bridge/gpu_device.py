@@ -93,6 +93,9 @@ def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
             except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
                 pr.send(conn, error(seq, "CONFIG", str(e)))
                 continue
+            except Exception as e:   # the accelerator failed (out of memory, a CUDA library): say so
+                pr.send(conn, error(seq, "CONFIG", f"device failure: {type(e).__name__}: {e}"))
+                continue
             pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured", "frames": frames})
         elif t == "FRAME":
             if pipeline is None:
@@ -102,13 +105,19 @@ def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
                 opd = pr.unpack_array(msg["opd"], "float32")
                 if opd.shape != (pipeline.n, pipeline.n):
                     raise ValueError(f"opd shape {opd.shape}, configured ({pipeline.n}, {pipeline.n})")
+                if not np.isfinite(opd).all():
+                    raise ValueError("opd has non-finite values")   # CuPy's Poisson would give 0, not fail
                 flux = float(msg["flux"])
                 if not np.isfinite(flux) or flux < 0:
                     raise ValueError(f"flux {flux}: expected a finite value ≥ 0")
             except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
                 pr.send(conn, error(seq, "FRAME", str(e)))
                 continue
-            cents, images = pipeline.frame(opd, flux, bool(msg.get("noise", False)))
+            try:
+                cents, images = pipeline.frame(opd, flux, bool(msg.get("noise", False)))
+            except Exception as e:   # a device failure answers ERROR; the bridge stops the loop by name
+                pr.send(conn, error(seq, "FRAME", f"device failure: {type(e).__name__}: {e}"))
+                continue
             reply = {"type": "SLOPES", "seq": seq, "centroids": pr.pack_array(_host(xp, cents), "float32")}
             if msg.get("want_images"):
                 reply["images"] = pr.pack_array(_host(xp, images), "float32")

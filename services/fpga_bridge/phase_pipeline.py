@@ -30,19 +30,25 @@ OPTIONAL_ARRAYS = ("os_lo", "os_hi", "os_w", "weights")
 
 
 def gpu_available() -> tuple[bool, str]:
-    """(True, device description) when CuPy is installed and sees a CUDA device, else (False, why)."""
+    """(True, device description) when CuPy is installed and can run this pipeline's operations on a
+    CUDA device (FFT, GEMM, random draws, a copy back: the pip wheels also need the CUDA libraries),
+    else (False, why)."""
     try:
         import cupy
     except Exception as exc:  # ImportError, or a broken CUDA install raising at import
         return False, f"CuPy is not importable ({type(exc).__name__}: {exc}); install aosim[gpu] on a GPU machine"
     try:
         n = cupy.cuda.runtime.getDeviceCount()
-    except Exception as exc:
-        return False, f"CuPy sees no CUDA device ({type(exc).__name__}: {exc})"
-    if n < 1:
-        return False, "CuPy sees no CUDA device"
-    props = cupy.cuda.runtime.getDeviceProperties(0)
-    name = props["name"].decode() if isinstance(props.get("name"), bytes) else str(props.get("name"))
+        if n < 1:
+            return False, "CuPy sees no CUDA device"
+        props = cupy.cuda.runtime.getDeviceProperties(0)
+        name = props["name"].decode() if isinstance(props.get("name"), bytes) else str(props.get("name"))
+        x = cupy.ones((2, 4, 4), dtype=cupy.complex64)
+        probe = cupy.fft.fft2(x, s=(8, 8), axes=(1, 2)).real.reshape(16, 8) @ cupy.ones((8, 2), cupy.float32)
+        probe = probe + cupy.random.RandomState(1).poisson(cupy.ones(4, cupy.float32)).sum()
+        probe.get()
+    except Exception as exc:   # no driver, missing cuFFT/cuBLAS/cuRAND/NVRTC, out of memory …
+        return False, f"CuPy cannot run on the GPU ({type(exc).__name__}: {exc})"
     return True, f"{name} (CUDA device 0 of {n})"
 
 
@@ -82,6 +88,12 @@ def tables_from_sensor(sensor, detector=None) -> dict:
     return t
 
 
+def _check_indices(name: str, idx, size: int) -> None:
+    idx = np.asarray(idx)
+    if idx.size and (idx.min() < 0 or idx.max() >= size):
+        raise ValueError(f"tables: {name} indices span {idx.min()} … {idx.max()}, outside 0 … {size - 1}")
+
+
 class PhasePipeline:
     """OPD → spot images → centroids on the array module ``xp`` (tables from :func:`tables_from_sensor`).
 
@@ -100,6 +112,12 @@ class PhasePipeline:
                              f"{np.shape(t['pixel_matrix_t'])} do not match B={B}, p'={pu}, N={N}, P={P}")
         if N < pu:
             raise ValueError(f"tables: FFT size N={N} is smaller than the sub-aperture's {pu} samples")
+        # CuPy's take wraps out-of-range indices silently (NumPy raises): check them here, on the host
+        nu = self.n * self.u
+        _check_indices("gather", t["gather"], nu * nu)
+        if self.u > 1:
+            _check_indices("os_lo", t["os_lo"], self.n)
+            _check_indices("os_hi", t["os_hi"], self.n)
         self.gather = xp.asarray(t["gather"], dtype=xp.int64)
         self.amp = xp.asarray(t["amplitude"], dtype=f32)
         self.k = np.float32(t["wavenumber"])
@@ -121,7 +139,8 @@ class PhasePipeline:
         self.seed = int(seed)
         if not 0 <= self.seed < 2 ** 32:
             raise ValueError(f"seed {seed}: expected 0 ≤ seed < 2**32")
-        self.random = xp.random.RandomState(self.seed)
+        # CuPy seeds element i with seed + i: seeds 2³² apart keep two sensors' streams from overlapping
+        self.random = xp.random.RandomState(self.seed if xp is np else self.seed << 32)
 
     def _oversampled(self, opd):
         xp, w = self.xp, self.os_w
