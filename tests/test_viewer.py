@@ -176,7 +176,7 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
 
     # Strehl: each logged value equal to the run's own time series (float32 exactly), shifted by the
     # calibration iterations. View publishers are best effort (a viewer must never slow the run), so on
-    # a saturated machine a whole 0.1 s batch may be dropped by the bus: require that almost every
+    # a saturated machine a whole view interval's batch may be dropped by the bus: require that almost every
     # iteration since the first one received arrived, not all of them.
     s = scalars(ents["/science/strehl/h"])
     its = sorted(s)
@@ -206,8 +206,14 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
         assert np.isfinite(img).all() and img.max() < 0.0
         lin = 10.0 ** img.astype(np.float64)
         assert lin.sum() == pytest.approx(1.0, rel=1e-3)
-        if k >= cal:
-            assert 10.0 ** float(img.max()) / diffraction_peak == pytest.approx(s[k], rel=1e-4)
+    # the Strehl batch holding a PSF's iteration goes out up to one view interval after the PSF (each
+    # output keeps its own clock), so the viewer may stop between the two, or lose that batch (best
+    # effort, as above): most PSFs must have their Strehl, and each one that has must match it
+    loop_psfs = [(k, img) for k, img in psfs if k >= cal]
+    matched = [(k, img) for k, img in loop_psfs if k in s]
+    assert matched and len(matched) >= int(0.8 * len(loop_psfs)) - 1, (len(matched), len(loop_psfs))
+    for k, img in matched:
+        assert 10.0 ** float(img.max()) / diffraction_peak == pytest.approx(s[k], rel=1e-4)
 
     # images are decimated to <= image_hz (10 Hz) per entity over the ~6 s the viewer ran
     assert len(psfs) <= 6.0 * 10 + 3
