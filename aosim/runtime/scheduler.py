@@ -40,6 +40,33 @@ class _Held:
     lane: tuple | None = None  # (reader, slot, seq) for zero-copy frames
 
 
+class _ViewBatch:
+    """Small outputs of one port waiting for the next view batch: rows of a preallocated array that
+    doubles when full (one copy per iteration, no allocation), with their iterations and times."""
+
+    def __init__(self, spec, capacity: int = 64):
+        self.rows = np.empty((capacity, *spec.shape), dtype=np.dtype(spec.dtype))
+        self.n = 0
+        self.iterations: list[int] = []
+        self.times: list[float] = []
+
+    def add(self, arr: np.ndarray, k: int, t: float) -> None:
+        if self.n == len(self.rows):
+            grown = np.empty((2 * len(self.rows), *self.rows.shape[1:]), dtype=self.rows.dtype)
+            grown[:self.n] = self.rows
+            self.rows = grown
+        self.rows[self.n] = arr
+        self.n += 1
+        self.iterations.append(k)
+        self.times.append(t)
+
+    def take(self):
+        """(rows (n, *shape) — valid until the next add —, iterations, times); empties the batch."""
+        out = (self.rows[:self.n], self.iterations, self.times)
+        self.n, self.iterations, self.times = 0, [], []
+        return out
+
+
 class ProcessRunner:
     """Runs ``services`` (names, all in this process) of a manifest in lockstep."""
 
@@ -306,17 +333,16 @@ class ProcessRunner:
         batched, units, static_meta = self._view_static[key]
         due = now - self._view_last.get(key, -1e9) >= self.m.bus.view_interval_s
         if batched:
-            batch = self._view_batch.setdefault(key, [])
+            batch = self._view_batch.get(key)
+            if batch is None:
+                self._view_batch[key] = batch = _ViewBatch(self.m.specs[name][port])
             if arr is not None:
-                batch.append((k, max(self.info.loop_index(k), 0) * self.info.dt_s, arr.copy()))
-            if not batch or not (due or flush):
+                batch.add(arr, k, max(self.info.loop_index(k), 0) * self.info.dt_s)
+            if not batch.n or not (due or flush):
                 return
-            iterations = [b[0] for b in batch]
-            times = [b[1] for b in batch]
-            arr = np.stack([b[2] for b in batch])
+            arr, iterations, times = batch.take()
             k, t = iterations[-1], times[-1]
             meta = {**meta, "batch_iterations": iterations, "batch_time_s": times}
-            self._view_batch[key] = []
         else:
             if flush or not due:
                 return
