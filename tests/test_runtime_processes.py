@@ -172,3 +172,37 @@ def test_a_lost_or_repeated_frame_is_a_loud_error(tmp_path):
         injector.join(10)
     assert proc.returncode == 1
     assert "a frame was lost, repeated or reordered" in proc.stderr
+
+
+def test_start_barrier_counts_a_participant_that_already_finished():
+    """A stage that needs nothing from the others may pass the barrier, run and leave before a slower
+    participant looks: its ready token and its link are gone, its done event is what counts."""
+    from aosim.runtime.manifest import BusSettings
+    from aosim.runtime.member import Member
+    from aosim.runtime.session_plan import Participant
+    pa, pb = free_ports(2)
+    parts = [Participant("a", "local", f"tcp/127.0.0.1:{pa}"), Participant("b", "local", f"tcp/127.0.0.1:{pb}")]
+    a = Member("t-barrier", "a", parts, BusSettings())
+    b = Member("t-barrier", "b", parts, BusSettings())
+    try:
+        a.announce_ready()
+        b.announce_ready()
+        b.wait_all_ready(20)
+        b_zid = str(b.bus.session.info.zid())
+        deadline = time.monotonic() + 10
+        while "b" not in a.ready and time.monotonic() < deadline:
+            time.sleep(0.05)
+        b.event("done")
+        while "b" not in a.done and time.monotonic() < deadline:
+            time.sleep(0.05)
+        b.close()
+        while b_zid in {str(z) for z in a.bus.session.info.peers_zid()} and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert b_zid not in {str(z) for z in a.bus.session.info.peers_zid()}, "b's link did not go away"
+        assert "b" in a.done and "b" in a.ready
+        assert a._missing() == []          # ready once, linked no more, but done
+        t0 = time.monotonic()
+        a.wait_all_ready(5)
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        a.close()
