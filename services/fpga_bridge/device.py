@@ -14,8 +14,6 @@ import os
 import socket
 import sys
 
-import numpy as np
-
 from services.fpga_bridge import fixedpoint as fx
 from services.fpga_bridge import protocol as pr
 
@@ -33,10 +31,20 @@ def error(seq, code, message):
     return {"type": "ERROR", "seq": seq, "code": code, "message": message}
 
 
-def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
-    design = None
-    version = None
-    frames = 0
+class Refusal(Exception):
+    """A request the device refuses: answered as ERROR ``code`` with the message; the session goes on."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+def run_session(conn: socket.socket, versions, hello: dict, configure, frame) -> None:
+    """The message loop every device program shares (PROTOCOL.md §3): HELLO and version negotiation,
+    state checks, STATUS, BYE and unknown types. ``hello``: the device's HELLO fields (device,
+    capabilities). ``configure(msg)`` → extra STATUS fields, ``frame(msg)`` → SLOPES fields; either
+    raises Refusal (or KeyError/ValueError/TypeError/ProtocolError: CONFIG or FRAME errors)."""
+    version, configured, frames = None, False, 0
     while True:
         try:
             msg = pr.recv(conn)
@@ -44,55 +52,69 @@ def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
             return
         t, seq = msg["type"], msg["seq"]
         if t == "HELLO":
-            common = sorted(set(int(v) for v in msg.get("versions", [])) & set(argv_versions))
+            common = sorted(set(int(v) for v in msg.get("versions", [])) & set(versions))
             if not common:
                 pr.send(conn, error(seq, "VERSION", f"no common protocol version: client offers "
-                                    f"{msg.get('versions')}, device supports {list(argv_versions)}"))
+                                    f"{msg.get('versions')}, device supports {list(versions)}"))
                 return
             version = common[-1]
-            pr.send(conn, {"type": "HELLO", "seq": seq, "version": version, "device": DEVICE_NAME,
-                           "pid": os.getpid(), "capabilities": CAPABILITIES})
+            pr.send(conn, {"type": "HELLO", "seq": seq, "version": version, "pid": os.getpid(), **hello})
         elif version is None:
             pr.send(conn, error(seq, "STATE", f"{t} before HELLO"))
-        elif t == "CONFIGURE":
-            try:
-                ref = msg.get("reference_q")
-                d = fx.Design(n_valid=int(msg["n_valid"]), P=int(msg["P"]), pixel_bits=int(msg["pixel_bits"]),
-                              pixel_gain=float(msg["pixel_gain"]), acc_bits=int(msg["acc_bits"]),
-                              frac_bits=int(msg["frac_bits"]), out_bits=int(msg["out_bits"]),
-                              centroider=str(msg.get("centroider", "cog")),
-                              threshold_q16=int(msg.get("threshold_q16", 0)),
-                              reference_q=None if ref is None else pr.unpack_array(ref, "int64"))
-                d.check()
-            except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
-                pr.send(conn, error(seq, "CONFIG", str(e)))
-                continue
-            design = d
-            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured", "frames": frames,
-                           "lsb_px": 2.0 ** -d.frac_bits})
-        elif t == "FRAME":
-            if design is None:
+        elif t in ("CONFIGURE", "FRAME"):
+            if t == "FRAME" and not configured:
                 pr.send(conn, error(seq, "STATE", "FRAME before CONFIGURE"))
                 continue
             try:
-                img = pr.unpack_array(msg["images"], "float32")
-                if img.shape != (design.n_valid, design.P, design.P):
-                    raise ValueError(f"images shape {img.shape}, configured ({design.n_valid}, {design.P}, {design.P})")
-            except (KeyError, ValueError, pr.ProtocolError) as e:
-                pr.send(conn, error(seq, "FRAME", str(e)))
+                fields = configure(msg) if t == "CONFIGURE" else frame(msg)
+            except Refusal as e:
+                pr.send(conn, error(seq, e.code, str(e)))
                 continue
-            words, flags, diag = fx.pipeline(img, design)
-            frames += 1
-            pr.send(conn, {"type": "SLOPES", "seq": seq, "slopes": pr.pack_array(words, "int32"),
-                           "lsb_px": 2.0 ** -design.frac_bits, "flags": int(flags), **diag})
+            except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
+                pr.send(conn, error(seq, "CONFIG" if t == "CONFIGURE" else "FRAME", str(e)))
+                continue
+            if t == "CONFIGURE":
+                configured = True
+                pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured", "frames": frames, **fields})
+            else:
+                frames += 1
+                pr.send(conn, {"type": "SLOPES", "seq": seq, **fields})
         elif t == "STATUS":
-            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured" if design else "idle",
+            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured" if configured else "idle",
                            "frames": frames})
         elif t == "BYE":
             pr.send(conn, {"type": "STATUS", "seq": seq, "state": "closed", "frames": frames})
             return
         else:
             pr.send(conn, error(seq, "TYPE", f"unknown message type {t!r}"))
+
+
+def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
+    """The emulated fixed-point device's handlers (PROTOCOL.md §3–§4) on the shared session loop."""
+    state = {"design": None}
+
+    def configure(msg):
+        ref = msg.get("reference_q")
+        d = fx.Design(n_valid=int(msg["n_valid"]), P=int(msg["P"]), pixel_bits=int(msg["pixel_bits"]),
+                      pixel_gain=float(msg["pixel_gain"]), acc_bits=int(msg["acc_bits"]),
+                      frac_bits=int(msg["frac_bits"]), out_bits=int(msg["out_bits"]),
+                      centroider=str(msg.get("centroider", "cog")),
+                      threshold_q16=int(msg.get("threshold_q16", 0)),
+                      reference_q=None if ref is None else pr.unpack_array(ref, "int64"))
+        d.check()
+        state["design"] = d
+        return {"lsb_px": 2.0 ** -d.frac_bits}
+
+    def frame(msg):
+        design = state["design"]
+        img = pr.unpack_array(msg["images"], "float32")
+        if img.shape != (design.n_valid, design.P, design.P):
+            raise ValueError(f"images shape {img.shape}, configured ({design.n_valid}, {design.P}, {design.P})")
+        words, flags, diag = fx.pipeline(img, design)
+        return {"slopes": pr.pack_array(words, "int32"), "lsb_px": 2.0 ** -design.frac_bits,
+                "flags": int(flags), **diag}
+
+    run_session(conn, argv_versions, {"device": DEVICE_NAME, "capabilities": CAPABILITIES}, configure, frame)
 
 
 def main(argv=None) -> int:

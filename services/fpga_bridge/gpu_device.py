@@ -16,14 +16,13 @@ Serves one connection, then exits (also on EOF). Prints ``READY <address>`` once
 from __future__ import annotations
 
 import argparse
-import os
 import socket
 import sys
 
 import numpy as np
 
 from services.fpga_bridge import protocol as pr
-from services.fpga_bridge.device import error, listen
+from services.fpga_bridge.device import Refusal, listen, run_session
 from services.fpga_bridge.phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARRAYS, PhasePipeline, gpu_available
 
 
@@ -59,78 +58,47 @@ def warm_up(pipeline: PhasePipeline, xp) -> None:
 
 
 def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
-    pipeline = None
-    version = None
-    frames = 0
-    while True:
+    """The phase device's handlers (PROTOCOL.md §6) on the shared session loop."""
+    state = {"pipeline": None}
+
+    def configure(msg):
+        if msg.get("input") != "phase_f32":
+            raise Refusal("CONFIG", f"input {msg.get('input')!r}: this device takes 'phase_f32'")
+        seed = int(msg.get("seed", 0))
+        old = state["pipeline"]
         try:
-            msg = pr.recv(conn)
-        except pr.ProtocolError:
-            return
-        t, seq = msg["type"], msg["seq"]
-        if t == "HELLO":
-            common = sorted(set(int(v) for v in msg.get("versions", [])) & set(pr.SUPPORTED_VERSIONS))
-            if not common:
-                pr.send(conn, error(seq, "VERSION", f"no common protocol version: client offers "
-                                    f"{msg.get('versions')}, device supports {list(pr.SUPPORTED_VERSIONS)}"))
-                return
-            version = common[-1]
-            pr.send(conn, {"type": "HELLO", "seq": seq, "version": version, "device": f"aosim-gpu-wfs ({backend})",
-                           "pid": os.getpid(), "capabilities": capabilities(backend, description)})
-        elif version is None:
-            pr.send(conn, error(seq, "STATE", f"{t} before HELLO"))
-        elif t == "CONFIGURE":
-            if msg.get("input") != "phase_f32":
-                pr.send(conn, error(seq, "CONFIG", f"input {msg.get('input')!r}: this device takes 'phase_f32'"))
-                continue
-            try:
-                seed = int(msg.get("seed", 0))
-                new = PhasePipeline(xp, _tables(msg), seed)
-                warm_up(new, xp)
-                if pipeline is not None and pipeline.seed == seed:
-                    new.random = pipeline.random        # a reconfiguration continues the noise stream
-                pipeline = new
-            except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
-                pr.send(conn, error(seq, "CONFIG", str(e)))
-                continue
-            except Exception as e:   # the accelerator failed (out of memory, a CUDA library): say so
-                pr.send(conn, error(seq, "CONFIG", f"device failure: {type(e).__name__}: {e}"))
-                continue
-            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured", "frames": frames})
-        elif t == "FRAME":
-            if pipeline is None:
-                pr.send(conn, error(seq, "STATE", "FRAME before CONFIGURE"))
-                continue
-            try:
-                opd = pr.unpack_array(msg["opd"], "float32")
-                if opd.shape != (pipeline.n, pipeline.n):
-                    raise ValueError(f"opd shape {opd.shape}, configured ({pipeline.n}, {pipeline.n})")
-                if not np.isfinite(opd).all():
-                    raise ValueError("opd has non-finite values")   # CuPy's Poisson would give 0, not fail
-                flux = float(msg["flux"])
-                if not np.isfinite(flux) or flux < 0:
-                    raise ValueError(f"flux {flux}: expected a finite value ≥ 0")
-            except (KeyError, ValueError, TypeError, pr.ProtocolError) as e:
-                pr.send(conn, error(seq, "FRAME", str(e)))
-                continue
-            try:
-                cents, images = pipeline.frame(opd, flux, bool(msg.get("noise", False)))
-            except Exception as e:   # a device failure answers ERROR; the bridge stops the loop by name
-                pr.send(conn, error(seq, "FRAME", f"device failure: {type(e).__name__}: {e}"))
-                continue
-            reply = {"type": "SLOPES", "seq": seq, "centroids": pr.pack_array(_host(xp, cents), "float32")}
-            if msg.get("want_images"):
-                reply["images"] = pr.pack_array(_host(xp, images), "float32")
-            frames += 1
-            pr.send(conn, reply)
-        elif t == "STATUS":
-            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured" if pipeline else "idle",
-                           "frames": frames})
-        elif t == "BYE":
-            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "closed", "frames": frames})
-            return
-        else:
-            pr.send(conn, error(seq, "TYPE", f"unknown message type {t!r}"))
+            new = PhasePipeline(xp, _tables(msg), seed)
+            warm_up(new, xp)
+        except (KeyError, ValueError, TypeError, pr.ProtocolError):
+            raise                    # a bad request: ERROR CONFIG with its message
+        except Exception as e:   # the accelerator failed (out of memory, a CUDA library): say so
+            raise Refusal("CONFIG", f"device failure: {type(e).__name__}: {e}") from None
+        if old is not None and old.seed == seed:
+            new.random = old.random        # a reconfiguration continues the noise stream
+        state["pipeline"] = new
+        return {}
+
+    def frame(msg):
+        pipeline = state["pipeline"]
+        opd = pr.unpack_array(msg["opd"], "float32")
+        if opd.shape != (pipeline.n, pipeline.n):
+            raise ValueError(f"opd shape {opd.shape}, configured ({pipeline.n}, {pipeline.n})")
+        if not np.isfinite(opd).all():
+            raise ValueError("opd has non-finite values")   # CuPy's Poisson would give 0, not fail
+        flux = float(msg["flux"])
+        if not np.isfinite(flux) or flux < 0:
+            raise ValueError(f"flux {flux}: expected a finite value ≥ 0")
+        try:
+            cents, images = pipeline.frame(opd, flux, bool(msg.get("noise", False)))
+        except Exception as e:   # a device failure answers ERROR; the bridge stops the loop by name
+            raise Refusal("FRAME", f"device failure: {type(e).__name__}: {e}") from None
+        reply = {"centroids": pr.pack_array(_host(xp, cents), "float32")}
+        if msg.get("want_images"):
+            reply["images"] = pr.pack_array(_host(xp, images), "float32")
+        return reply
+
+    hello = {"device": f"aosim-gpu-wfs ({backend})", "capabilities": capabilities(backend, description)}
+    run_session(conn, pr.SUPPORTED_VERSIONS, hello, configure, frame)
 
 
 def _host(xp, a) -> np.ndarray:
