@@ -23,16 +23,19 @@ software WFS's but not the same draws (a GPU generator is not NumPy's).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 TABLE_ARRAYS = ("gather", "amplitude", "pixel_matrix_t", "moments", "fraction")
 OPTIONAL_ARRAYS = ("os_lo", "os_hi", "os_w", "weights")
 
 
+@functools.lru_cache(maxsize=1)
 def gpu_available() -> tuple[bool, str]:
     """(True, device description) when CuPy is installed and can run this pipeline's operations on a
     CUDA device (FFT, GEMM, random draws, a copy back: the pip wheels also need the CUDA libraries),
-    else (False, why)."""
+    else (False, why). Probed once per process."""
     try:
         import cupy
     except Exception as exc:  # ImportError, or a broken CUDA install raising at import

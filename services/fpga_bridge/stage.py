@@ -18,6 +18,7 @@ alone). The device (parameter ``device``, PROTOCOL.md):
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 
 import numpy as np
 
@@ -28,6 +29,13 @@ from services.fpga_bridge import fixedpoint as fx
 from services.fpga_bridge.client import DeviceClient
 from services.fpga_bridge.phase_pipeline import gpu_available, tables_from_sensor
 from services.wfs.stage import ShackHartmannParams, ShackHartmannWFS
+
+
+def resolve_device(device: str) -> str:
+    """The device kind "auto" stands for here: "gpu" where CuPy can run on a GPU, else "emulated"."""
+    if device != "auto":
+        return device
+    return "gpu" if gpu_available()[0] else "emulated"
 
 
 @dataclasses.dataclass
@@ -56,15 +64,23 @@ class FPGABridgeWFS(ShackHartmannWFS):
     outputs = ShackHartmannWFS.outputs
     Params = FPGABridgeParams
 
+    @classmethod
+    def output_specs(cls, params, run, input_specs):
+        specs = super().output_specs(params, run, input_specs)
+        if params.device == "auto":
+            # the interaction-matrix cache must not mix the devices "auto" may pick on different machines
+            meta = specs["slopes"].meta
+            meta["calibration_key"] = hashlib.sha256(
+                f"{meta['calibration_key']}/{resolve_device(params.device)}".encode()).hexdigest()[:16]
+        return specs
+
     def setup(self, ctx):
         super().setup(ctx)
         p = self.params
         self.client = None
-        self.kind = p.device
-        if self.kind == "auto":
-            ok, why = gpu_available()
-            self.kind = "gpu" if ok else "emulated"
-            (ctx.log or print)(f"[{self.name}] device auto → {self.kind} ({why})")
+        self.kind = resolve_device(p.device)
+        if p.device == "auto":
+            (ctx.log or print)(f"[{self.name}] device auto → {self.kind} ({gpu_available()[1]})")
         if self.kind == "emulated" and p.centroider == "wcog":
             raise ParamError(f"{self.name}.centroider: 'wcog' needs the 'gpu' or 'array-cpu' device; "
                              "the emulated FPGA (chosen by device = 'auto' here: no GPU) does cog and tcog only")
