@@ -23,9 +23,12 @@ software WFS's but not the same draws (a GPU generator is not NumPy's).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
+
+from services.wfs.centroiding import moment_matrix
 
 TABLE_ARRAYS = ("gather", "amplitude", "pixel_matrix_t", "moments", "fraction")
 OPTIONAL_ARRAYS = ("os_lo", "os_hi", "os_w", "weights")
@@ -67,27 +70,22 @@ def tables_from_sensor(sensor, detector=None) -> dict:
     illuminated ``fraction`` float32 (B,) and the detector model (e⁻).
     """
     c = sensor.centroider
+    img = sensor.image_tables()
     t = {
         "n": sensor.n, "u": sensor.phase_oversampling, "B": sensor.n_valid, "pu": sensor.p * sensor.phase_oversampling,
-        "N": sensor.fft_size, "P": sensor.P, "wavenumber": float(sensor._k),
-        "gather": sensor._gather.astype(np.int32), "amplitude": np.ascontiguousarray(sensor._amp, np.float32),
-        "pixel_matrix_t": np.ascontiguousarray(sensor._WT, np.float32),
-        "moments": np.ascontiguousarray(c._M, np.float32),
+        "N": sensor.fft_size, "P": sensor.P, "wavenumber": img["wavenumber"],
+        "gather": img["gather"].astype(np.int32), "amplitude": np.ascontiguousarray(img["amplitude"], np.float32),
+        "pixel_matrix_t": np.ascontiguousarray(img["pixel_matrix_t"], np.float32),
+        "moments": moment_matrix(sensor.P, np.float32),
         "fraction": np.asarray(sensor.illuminated_fraction, np.float32),
         "centroider": c.method, "threshold": c.threshold, "threshold_mode": c.threshold_mode,
     }
     if sensor.phase_oversampling > 1:
-        t.update(os_lo=sensor._os_lo.astype(np.int32), os_hi=sensor._os_hi.astype(np.int32),
-                 os_w=np.asarray(sensor._os_w, np.float32))
+        t.update(os_lo=img["os_lo"].astype(np.int32), os_hi=img["os_hi"].astype(np.int32),
+                 os_w=np.asarray(img["os_w"], np.float32))
     if c.method == "wcog":
         t["weights"] = np.ascontiguousarray(c.weights, np.float32)
-    d = detector
-    t["detector"] = None if d is None else {
-        "read_noise_e": float(d.read_noise_e), "background_e_per_px": float(d.background_e_per_px),
-        "dark_e_per_px": float(d.dark_e_per_px), "photon_noise": bool(d.photon_noise),
-        "gain_e_per_adu": None if d.gain_e_per_adu is None else float(d.gain_e_per_adu),
-        "bits": None if d.bits is None else int(d.bits), "bias_adu": float(d.bias_adu),
-        "subtract_background": bool(d.subtract_background)}
+    t["detector"] = None if detector is None else dataclasses.asdict(detector)
     return t
 
 

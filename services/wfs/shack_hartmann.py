@@ -348,6 +348,18 @@ class ShackHartmann:
         self.last_frame = frame
         return self.slopes_from_images(frame)
 
+    def image_tables(self) -> dict:
+        """The tables that define this sensor's image formation, for another implementation of it
+        (services.fpga_bridge.phase_pipeline): ``gather`` int (B, p′, p′) flat indices into the
+        (n·u)² OPD grid, ``amplitude`` float32 (B, p′, p′), ``wavenumber`` 2π/λ (rad/m),
+        ``pixel_matrix_t`` float32 (N, P) = Wᵀ (normalised: Σ image = flux fraction), and with
+        phase oversampling u > 1 ``os_lo``/``os_hi`` int and ``os_w`` float32 (n·u,) (bilinear)."""
+        t = {"gather": self._gather, "amplitude": self._amp, "wavenumber": float(self._k),
+             "pixel_matrix_t": self._WT}
+        if self.phase_oversampling > 1:
+            t.update(os_lo=self._os_lo, os_hi=self._os_hi, os_w=self._os_w)
+        return t
+
     # -- calibration / viewers ----------------------------------------------------------------
     def calibrate_reference(self) -> np.ndarray:
         """Measure the reference on a flat wavefront (noiseless, configured flux): CoG gives
