@@ -122,7 +122,7 @@ def _cmd_view(args) -> int:
     from aosim.viewer.rerun_bridge import run_viewer
     mode = "save" if args.save else "connect" if args.connect else "serve-web" if args.serve_web else "spawn"
     return run_viewer(args.run, mode, target=args.save or args.connect, duration_s=args.duration,
-                      endpoints=args.endpoint or None, image_hz=args.image_hz, nice=args.nice)
+                      endpoints=args.endpoint or None, image_hz=args.image_hz, priority=args.priority)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,7 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     v.add_argument("--endpoint", action="append", default=[], help="bus endpoint of a run on another host")
     v.add_argument("--image-hz", type=float, default=10.0, help="at most this many images per entity per second")
-    v.add_argument("--nice", type=int, default=10, help="niceness added to the viewer process (0: none)")
+    v.add_argument("--priority", choices=["idle", "low", "normal"], default="idle",
+                   help="CPU scheduling of the viewer: idle (SCHED_IDLE: only CPU time the run leaves free; "
+                        "default), low (niceness +10) or normal")
     v.set_defaults(func=_cmd_view)
     return p
 

@@ -2,14 +2,17 @@
 with nothing attached, with two Rerun viewers attached (saving .rrd files) and with two viewers plus
 two control clients polling ``status()`` at 10 Hz.
 
-    .venv/bin/python bench/viewer_bench.py [--window 8] [--repeats 4] [--image-hz 10] [--nice 10]
+    .venv/bin/python bench/viewer_bench.py [--window 6] [--repeats 8] [--image-hz 10] [--priority idle]
+                                           [--compare-priority low,normal]
 
 Method. Run-to-run differences on a shared machine (±10–20 % between two runs of the same manifest)
 are larger than the effect measured, so every case is measured inside **one** long run, in
 alternating phases: each repeat goes through the cases (in rotated order), attaching what the case
 needs, waiting ``settle`` seconds (viewer start-up: Rerun import, Zenoh connection), counting the
 iterations done in ``window`` seconds through a control-client probe (two queries a phase, in every
-case), then detaching. A case's slowdown is computed against the no-attachment phase of the *same*
+case), then detaching. ``--compare-priority`` adds a "viewers@P" case per listed priority: two viewers at
+that scheduling priority, in the same rotation; ``--null`` a "null" case: two Zenoh peers that take
+every view frame and discard it (what publishing costs the run, without a viewer's work). A case's slowdown is computed against the no-attachment phase of the *same*
 repeat (paired), and the median and range of those paired figures are printed. The run's CPU time per
 iteration in each phase (all its threads, from /proc) separates what the run itself spends on viewers
 (publishing) from the slowdown caused by the other processes' load on the machine.
@@ -32,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-CASES = ("none", "viewers", "viewers+clients")
+BASE_CASES = ("none", "viewers", "viewers+clients")
 
 
 def _cpu_s(pid: int) -> float:
@@ -42,10 +45,27 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _viewer(env, run_id, rrd, duration, image_hz, nice):
+def _viewer(env, run_id, rrd, duration, image_hz, priority):
     return subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(rrd),
-                             "--duration", str(duration), "--image-hz", str(image_hz), "--nice", str(nice)],
+                             "--duration", str(duration), "--image-hz", str(image_hz), "--priority", priority],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+_NULL_SUBSCRIBER = """
+import sys, time, zenoh
+from aosim.runtime.bus import zenoh_config
+from aosim.runtime.registry import find
+run_id, seconds = sys.argv[1], float(sys.argv[2])
+with zenoh.open(zenoh_config(listen=[], connect=list(find(run_id)["endpoints"]), shm=False)) as session:
+    session.declare_subscriber(f"aosim/{run_id}/view/**", lambda sample: sample.payload.to_bytes())
+    time.sleep(seconds)
+"""
+
+
+def _null_subscriber(env, run_id, duration):
+    """A Zenoh peer that receives every view frame and discards it: the publishing side's cost alone."""
+    return subprocess.Popen([sys.executable, "-c", _NULL_SUBSCRIBER, run_id, str(duration)], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
 def _pollers(run_id, n, stop, counts):
@@ -74,10 +94,15 @@ def main() -> int:
     ap.add_argument("--settle", type=float, default=3.0, help="seconds between attaching and measuring")
     ap.add_argument("--repeats", type=int, default=8)
     ap.add_argument("--image-hz", type=float, default=10.0)
-    ap.add_argument("--nice", type=int, default=10, help="viewer niceness (aosim view --nice)")
+    ap.add_argument("--priority", default="idle", help="viewer scheduling (aosim view --priority)")
+    ap.add_argument("--null", action="store_true",
+                    help="add a 'null' case: two Zenoh peers that receive every view frame and discard it")
+    ap.add_argument("--compare-priority", default="",
+                    help="comma-separated priorities, each an extra 'viewers@P' case (e.g. low,normal)")
     ap.add_argument("--view-interval", type=float, default=None,
                     help="bus.view_interval_s of the run (default: the manifest's, 0.2 s)")
     args = ap.parse_args()
+    cases = BASE_CASES + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
 
     with tempfile.TemporaryDirectory(prefix="aosim-viewer-bench-") as d:
         tmp = Path(d)
@@ -112,12 +137,15 @@ def main() -> int:
             iteration = lambda: max(s["iteration"] for s in probe.status())  # noqa: E731
             time.sleep(3.0)                          # past calibration and the first-iteration costs
             for r in range(args.repeats):
-                order = CASES[r % len(CASES):] + CASES[:r % len(CASES)]
+                order = cases[r % len(cases):] + cases[:r % len(cases)]
                 for case in order:
                     viewers, stop, counts = [], threading.Event(), [0, 0]
-                    if case != "none":
+                    if case == "null":
+                        viewers = [_null_subscriber(env, run_id, args.settle + args.window + 1) for _ in range(2)]
+                    elif case != "none":
+                        priority = case.partition("@")[2] or args.priority
                         viewers = [_viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", args.settle + args.window + 1,
-                                           args.image_hz, args.nice) for i in range(2)]
+                                           args.image_hz, priority) for i in range(2)]
                     if case == "viewers+clients":
                         _pollers(run_id, 2, stop, counts)
                     time.sleep(args.settle)
@@ -151,11 +179,11 @@ def main() -> int:
                 run.kill()
                 run.wait()
 
-    print(f"\nscao-8m one process, {os.cpu_count()} CPUs, image_hz {args.image_hz}, viewer nice {args.nice}, "
+    print(f"\nscao-8m one process, {os.cpu_count()} CPUs, image_hz {args.image_hz}, viewer priority {args.priority}, "
           f"view_interval_s {args.view_interval or 'default'}, "
           f"{args.repeats} repeats of {args.window:.0f} s phases in one run:")
     base = {row["repeat"]: row for row in rows if row["case"] == "none"}
-    for case in CASES:
+    for case in cases:
         mine = [row for row in rows if row["case"] == case]
         rate = statistics.median(row["rate_hz"] for row in mine)
         cpu = statistics.median(row["run_cpu_ms_per_it"] for row in mine)

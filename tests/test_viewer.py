@@ -295,6 +295,36 @@ def test_loopback_servers_and_taken_port(env, tmp_path):
         busy.close()
 
 
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux only")
+def test_viewer_priority_reaches_every_thread():
+    """``idle`` puts the process's existing threads and the ones it starts later (Zenoh's, Rerun's) in
+    SCHED_IDLE; ``low`` adds 10 to the niceness; an unknown priority is refused by name."""
+    code = (
+        "import os, threading\n"
+        "from aosim.viewer.rerun_bridge import lower_priority\n"
+        "early = []\n"
+        "ev = threading.Event()\n"
+        "t0 = threading.Thread(target=lambda: (ev.wait(), early.append(os.sched_getscheduler(0))))\n"
+        "t0.start()\n"
+        "n0 = os.nice(0)\n"
+        "got = lower_priority({p!r})\n"
+        "ev.set(); t0.join()\n"
+        "late = []\n"
+        "t1 = threading.Thread(target=lambda: late.append(os.sched_getscheduler(0))); t1.start(); t1.join()\n"
+        "print(got, os.sched_getscheduler(0), early[0], late[0], os.nice(0) - n0)\n")
+    for priority, expect in (("idle", f"idle {os.SCHED_IDLE} {os.SCHED_IDLE} {os.SCHED_IDLE} 0"),
+                             ("low", f"low {os.SCHED_OTHER} {os.SCHED_OTHER} {os.SCHED_OTHER} 10"),
+                             ("normal", f"normal {os.SCHED_OTHER} {os.SCHED_OTHER} {os.SCHED_OTHER} 0")):
+        out = subprocess.run([sys.executable, "-c", code.format(p=priority)], cwd=ROOT, capture_output=True,
+                             text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.split() == expect.split(), (priority, out.stdout)
+    from aosim.errors import AosimError
+    from aosim.viewer import rerun_bridge as rb
+    with pytest.raises(AosimError, match="priority 'urgent'"):
+        rb.run_viewer("any-run", "save", target="x.rrd", priority="urgent")
+
+
 # ------------------------------------------------------------------------------- 2. web in Chromium
 class DevTools:
     """Just enough of the Chrome DevTools protocol over a standard-library websocket client."""

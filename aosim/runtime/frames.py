@@ -161,6 +161,12 @@ def _check_meta_value(path: str, v: Any, depth: int) -> None:
             raise FrameError(f"meta{path} is nested deeper than {MAX_META_DEPTH} levels")
         if t is list:
             for i, item in enumerate(v):
+                # long lists of plain numbers (a batch's iterations and times) are checked inline;
+                # containers, big ints and bad items take the full path, which names the item
+                ti = type(item)
+                if ti is float or ti is str or ti is bool or ti is bytes or item is None or (
+                        ti is int and -(1 << 63) <= item <= _MAX_UINT64):
+                    continue
                 _check_meta_value(f"{path}[{i}]", item, depth + 1)
         else:
             for k, item in v.items():

@@ -28,6 +28,7 @@ from aosim.runtime.lane import LaneReader, LaneWriter, segment_name
 from aosim.runtime.placement import channel_for, channels, lane_slots
 from aosim.runtime.seeding import stage_rng
 from aosim.runtime.stage import InputFrame, Output, StageContext
+from aosim.runtime.views import ViewPublisher
 
 
 class StopRun(Exception):
@@ -38,33 +39,6 @@ class StopRun(Exception):
 class _Held:
     frame: InputFrame
     lane: tuple | None = None  # (reader, slot, seq) for zero-copy frames
-
-
-class _ViewBatch:
-    """Small outputs of one port waiting for the next view batch: rows of a preallocated array that
-    doubles when full (one copy per iteration, no allocation), with their iterations and times."""
-
-    def __init__(self, spec, capacity: int = 64):
-        self.rows = np.empty((capacity, *spec.shape), dtype=np.dtype(spec.dtype))
-        self.n = 0
-        self.iterations: list[int] = []
-        self.times: list[float] = []
-
-    def add(self, arr: np.ndarray, k: int, t: float) -> None:
-        if self.n == len(self.rows):
-            grown = np.empty((2 * len(self.rows), *self.rows.shape[1:]), dtype=self.rows.dtype)
-            grown[:self.n] = self.rows
-            self.rows = grown
-        self.rows[self.n] = arr
-        self.n += 1
-        self.iterations.append(k)
-        self.times.append(t)
-
-    def take(self):
-        """(rows (n, *shape) — valid until the next add —, iterations, times); empties the batch."""
-        out = (self.rows[:self.n], self.iterations, self.times)
-        self.n, self.iterations, self.times = 0, [], []
-        return out
 
 
 class ProcessRunner:
@@ -88,6 +62,7 @@ class ProcessRunner:
         self.rejected_frames = 0
         self.progress: dict[str, int] = defaultdict(lambda: -1)
         self.bus: Bus | None = None
+        self._views: ViewPublisher | None = None   # view frames for live viewers, once attached
         self.control = None              # ControlServer, when the control plane is attached
         self.last_outputs: dict = {}     # (service, port) -> (latest array, iteration, meta) for snapshots
         self._held: dict[tuple[str, str], dict[int, _Held]] = defaultdict(dict)
@@ -173,21 +148,10 @@ class ProcessRunner:
                         bus.subscribe(lambda data, src=src: self._on_frame(src, data, lane=False),
                                       "data", e.source, e.port)
         self._progress_pubs = {n: bus.publisher("progress", n) for n in self.local}
-        # late-joining viewers: every output on view/<svc>/<port>, small ones each iteration, large
-        # ones at most every view_interval_s, and only while someone listens
-        self._view_pubs = {(n, port): bus.best_effort_publisher("view", n, port)
-                           for n in self.local for port in self.m.service(n).cls.outputs}
-        self._view_last: dict = {}
-        self._view_matched: dict = {}
-        self._view_batch: dict = {}
-        # decided once per output: batched (small) or decimated (large), and the static metadata
-        # a viewer gets (long lists such as a WFS valid mask stay off the view frames)
-        self._view_static = {}
-        for key in self._view_pubs:
-            spec = self.m.specs[key[0]][key[1]]
-            small = {k2: v for k2, v in spec.meta.items() if isinstance(v, (str, int, float, bool))
-                     or (isinstance(v, list) and len(v) <= 64 and all(isinstance(x, (str, int, float)) for x in v))}
-            self._view_static[key] = (spec.nbytes <= 4096, spec.units, small)
+        # late-joining viewers: every output on view/<svc>/<port>, only while someone listens
+        self._views = ViewPublisher(bus, self.run_id, {(n, port): self.m.specs[n][port] for n in self.local
+                                                       for port in self.m.service(n).cls.outputs},
+                                    self.m.bus.view_interval_s, log=self.log)
         bus.subscribe(self._on_progress, "progress", "*")
 
     # ------------------------------------------------------------ bus input
@@ -308,49 +272,6 @@ class ProcessRunner:
             header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta=meta)
             self.bus.put(pub, frames.encode_frame(header, arr), use_shm=self._use_shm[(name, port)])
 
-    def _viewers(self, key) -> bool:
-        """Whether a viewer subscribes to this output (cached for 0.5 s: the check costs a call)."""
-        now = time.monotonic()
-        seen = self._view_matched.get(key)
-        if seen is None or now - seen[1] > 0.5:
-            try:
-                matched = bool(self._view_pubs[key].matching_status.matching)
-            except Exception:
-                matched = True
-            self._view_matched[key] = seen = (matched, now)
-        return seen[0]
-
-    def _publish_view(self, name: str, port: str, k: int, arr: np.ndarray, meta: dict, flush: bool = False) -> None:
-        """Outputs for viewers. Large ones: the latest frame at most every view_interval_s. Small ones
-        (≤ 4 KiB: Strehl, slopes, commands): every iteration, sent in batches every view_interval_s
-        as one frame of shape (n, *shape) with meta ``batch_iterations`` and ``batch_time_s``, so a
-        viewer costs a few messages per second, not one per iteration per output."""
-        key = (name, port)
-        if not flush and not self._viewers(key):
-            self._view_batch.pop(key, None)
-            return
-        now = time.monotonic()
-        batched, units, static_meta = self._view_static[key]
-        due = now - self._view_last.get(key, -1e9) >= self.m.bus.view_interval_s
-        if batched:
-            batch = self._view_batch.get(key)
-            if batch is None:
-                self._view_batch[key] = batch = _ViewBatch(self.m.specs[name][port])
-            if arr is not None:
-                batch.add(arr, k, max(self.info.loop_index(k), 0) * self.info.dt_s)
-            if not batch.n or not (due or flush):
-                return
-            arr, iterations, times = batch.take()
-            k, t = iterations[-1], times[-1]
-            meta = {**meta, "batch_iterations": iterations, "batch_time_s": times}
-        else:
-            if flush or not due:
-                return
-            t = max(self.info.loop_index(k), 0) * self.info.dt_s
-        self._view_last[key] = now
-        header = frames.make_header(self.run_id, name, port, k, t, arr, units=units, meta={**static_meta, **meta})
-        self.bus.put(self._view_pubs[key], frames.encode_frame(header, arr), use_shm=False)
-
     def _step_stage(self, name: str, k: int) -> None:
         s = self._svc[name]
         stage = self.stages[name]
@@ -373,6 +294,11 @@ class ProcessRunner:
         self.step_ms[name].append((time.perf_counter() - t0) * 1e3)
         outs = outs or {}
         t = k * self.info.dt_s
+        views = self._views
+        if views is not None:
+            now = time.monotonic()
+            views.refresh(now)
+            t_view = max(self.info.loop_index(k), 0) * self.info.dt_s
         for port, every, spec, dtype, shape in self._out_plan[name]:
             if port not in outs:
                 if every > 1 and k % every:
@@ -393,7 +319,8 @@ class ProcessRunner:
             if self.bus is not None:
                 if (name, port, "data") in self._pubs or key in self._lanes:
                     self._publish(name, port, k, arr, meta)
-                self._publish_view(name, port, k, arr, meta)
+            if views is not None:
+                views.offer(key, k, t_view, arr, meta, now)
             if self.control is not None:
                 # (array, iteration, meta): a snapshot, answered between iterations, builds the frame
                 self.last_outputs[key] = (arr, k, meta)
@@ -437,11 +364,7 @@ class ProcessRunner:
             self._wait(lambda: all(self.progress[c] >= n - 1 for c in remote), "drain")
 
     def finish(self, status: str) -> dict:
-        for (name, port) in list(getattr(self, "_view_batch", {})):
-            try:
-                self._publish_view(name, port, -1, None, {}, flush=True)   # the last partial batch
-            except Exception:
-                pass
+        self._close_views()
         results = {}
         for name, stage in self.stages.items():
             sections = stage.finish() or {}
@@ -454,7 +377,16 @@ class ProcessRunner:
                 r["rejected_frames"] = self.rejected_frames
         return results
 
+    def _close_views(self) -> None:
+        """The last partial view batches go out; the sender thread stops before the bus closes."""
+        if self._views is not None:
+            self._views.close()
+            if self._views.dropped or self._views.failed:
+                self.log(f"[{self.process}] view frames: {self._views.dropped} dropped (sender behind), "
+                         f"{self._views.failed} not sent")
+
     def close(self) -> None:
+        self._close_views()
         for lane in self._lanes.values():
             lane.close()
         for reader in self._readers.values():

@@ -56,10 +56,11 @@ import numpy as np
 
 from aosim.errors import AosimError
 from aosim.runtime import frames
+from aosim.runtime.views import SMALL_BYTES   # outputs up to this size come every iteration, batched
 
 MODES = ("spawn", "connect", "serve-web", "save")
-SMALL_BYTES = 4096                 # the runtime sends outputs up to this size every iteration
 SCALAR_FLUSH_S = 0.5               # scalar columns are sent this often
+LOOP_S = 0.05                      # the main loop's period: logs what arrived, at most 20 times a second
 DISCOVERY_S = 1.0                  # keys seen within this long of the last new one are the run's outputs
 MAX_SERIES_QUEUE = 200_000         # series frames waiting to be decoded (~2 KiB each at most)
 PSF_FLOOR = 1e-12                  # PSFs are logged as log10(max(psf, PSF_FLOOR))
@@ -308,13 +309,14 @@ class _Logger:
         self.rec.log(path, archetype)
         self.stats.logged[path] += 1
 
-    def _scalar(self, path: str, header, value: float) -> None:
+    def _scalars(self, path: str, kind, its: np.ndarray, ts: np.ndarray, values: np.ndarray) -> None:
+        """Queue values (n,) at iterations (n,) and simulated times (n,) s for the next column send."""
         if path not in self.columns:
-            self.series_kind[path] = header.meta.get("kind")
-        its, ts, vals = self.columns.setdefault(path, ([], [], []))
-        its.append(int(header.iteration))
-        ts.append(float(header.time_s))
-        vals.append(float(value))
+            self.series_kind[path] = kind
+        chunks = self.columns.setdefault(path, ([], [], []))
+        chunks[0].append(its)
+        chunks[1].append(ts)
+        chunks[2].append(np.asarray(values, dtype=np.float64))
 
     def _image(self, path: str, img: np.ndarray, colormap: str, lo: float | None = None,
                hi: float | None = None) -> None:
@@ -339,9 +341,10 @@ class _Logger:
         for path, (its, ts, vals) in self.columns.items():
             if not its:
                 continue
+            its = np.concatenate(its)
             self.rec.send_columns(path, indexes=[rr.TimeColumn("iteration", sequence=its),
-                                                 rr.TimeColumn("sim_time", duration=ts)],
-                                  columns=rr.Scalars.columns(scalars=np.asarray(vals, dtype=np.float64)))
+                                                 rr.TimeColumn("sim_time", duration=np.concatenate(ts))],
+                                  columns=rr.Scalars.columns(scalars=np.concatenate(vals)))
             self.stats.logged[path] += len(its)
         self.columns = {path: ([], [], []) for path in self.columns}
 
@@ -354,42 +357,48 @@ class _Logger:
 
     # ---------------------------------------------------------------- frames
     def series(self, rel: str, data: bytes) -> None:
+        """A time-series frame: one iteration, or a batch of rows (meta ``batch_iterations`` and
+        ``batch_time_s``) handled as whole arrays — a viewer does no Python work per iteration."""
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
         iterations = header.meta.get("batch_iterations")
-        if iterations is not None:   # the runtime batches small outputs: one row per iteration
+        if iterations is None:
+            its = np.array([header.iteration], dtype=np.int64)
+            ts = np.array([header.time_s], dtype=np.float64)
+            rows = arr.reshape(1, -1)
+        else:   # the runtime batches small outputs: one row per iteration
             times = header.meta.get("batch_time_s") or [header.time_s] * len(iterations)
-            if len(iterations) != arr.shape[0] or len(times) != arr.shape[0]:
-                raise frames.FrameError(f"batch of {arr.shape[0]} rows with {len(iterations)} iterations")
-            for i, (it, t) in enumerate(zip(iterations, times)):
-                self._series_row(rel, _Row(header, int(it), float(t)), arr[i])
+            if arr.ndim < 1 or len(iterations) != arr.shape[0] or len(times) != arr.shape[0]:
+                raise frames.FrameError(f"batch of {arr.shape[0] if arr.ndim else 0} rows with "
+                                        f"{len(iterations)} iterations and {len(times)} times")
+            its = np.asarray(iterations, dtype=np.int64)
+            ts = np.asarray(times, dtype=np.float64)
+            rows = arr.reshape(arr.shape[0], -1)
+        fresh = its > self.last_series.get(rel, -1)   # duplicates: two subscriptions overlap while narrowing
+        if not fresh.all():
+            its, ts, rows = its[fresh], ts[fresh], rows[fresh]
+        if not its.size:
             return
-        self._series_row(rel, header, arr)
-
-    def _series_row(self, rel: str, header, arr: np.ndarray) -> None:
-        if header.iteration <= self.last_series.get(rel, -1):
-            return          # a duplicate (two subscriptions overlap while narrowing)
-        self.last_series[rel] = header.iteration
+        self.last_series[rel] = int(its.max())
         base = f"{_entity_part(header.producer)}/{_entity_part(header.port)}"
         kind = header.meta.get("kind")
         if kind == "strehl":
             names = header.meta.get("targets") or []
-            for i, v in enumerate(arr.reshape(-1)):
+            for i in range(rows.shape[1]):
                 name = names[i] if i < len(names) else i
-                self._scalar(f"{base}/{_entity_part(name)}", header, v)
+                self._scalars(f"{base}/{_entity_part(name)}", kind, its, ts, rows[:, i])
         elif kind == "slopes":
-            s = arr.reshape(-1).astype(np.float64)
-            self.slopes_shape[_entity_part(header.producer)] = (header.meta.get("n_subaps"), arr.size // 2)
-            self._scalar(f"{base}_rms", header, float(np.sqrt(np.mean(s * s))) * RAD_TO_MAS if s.size else 0.0)
-            self.pending_series[base] = (header, arr)
+            s = rows.astype(np.float64)
+            rms = np.sqrt(np.mean(s * s, axis=1)) * RAD_TO_MAS if s.shape[1] else np.zeros(len(its))
+            self.slopes_shape[_entity_part(header.producer)] = (header.meta.get("n_subaps"), rows.shape[1] // 2)
+            self._scalars(f"{base}_rms", kind, its, ts, rms)
+            self.pending_series[base] = (_Row(header, int(its[-1]), float(ts[-1])), rows[-1])
+        elif rows.shape[1] == 1:
+            self._scalars(base, kind, its, ts, rows[:, 0].real)
         else:
-            flat = arr.reshape(-1)
-            if flat.size == 1:
-                self._scalar(base, header, flat[0].real)
-            else:
-                for i, v in enumerate(flat):
-                    self._scalar(f"{base}/{i}", header, v.real)
+            for i in range(rows.shape[1]):
+                self._scalars(f"{base}/{i}", kind, its, ts, rows[:, i].real)
 
     def log_pending_series(self) -> None:
         for base, (header, arr) in list(self.pending_series.items()):
@@ -523,6 +532,37 @@ class _Guard:
             signal.signal(sig, old)
 
 
+PRIORITIES = ("idle", "low", "normal")
+LOW_NICENESS = 10
+
+
+def lower_priority(priority: str) -> str:
+    """Lower this process's CPU scheduling priority, for every thread it has and will create (the
+    Rerun and Zenoh threads, and the Rerun server a viewer starts, inherit it).
+
+    priority: "idle" — Linux SCHED_IDLE, a class below every niceness: the scheduler gives the process
+        a CPU only when no normal task wants it, and a waking idle task never preempts one; "low" —
+        niceness +10 (about a tenth of a normal task's share of a contested CPU); "normal" — unchanged.
+    Returns the priority now in effect: "idle" falls back to "low" where SCHED_IDLE is not available
+    (not Linux), "low" to "normal" where the niceness cannot be changed.
+    """
+    if priority == "idle" and hasattr(os, "SCHED_IDLE"):
+        try:
+            # a policy is per thread on Linux: set it on every thread that exists already
+            for tid in (int(t) for t in os.listdir("/proc/self/task")):
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+            return "idle"
+        except (OSError, ValueError):
+            pass
+    if priority in ("idle", "low"):
+        try:
+            os.nice(LOW_NICENESS)
+            return "low"
+        except OSError:
+            pass
+    return "normal"
+
+
 def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
     env = dict(os.environ)
     env.setdefault("RERUN_ANALYTICS", "false")
@@ -536,7 +576,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                image_hz: float = 10.0, endpoints: list[str] | None = None, *, bind: str = "127.0.0.1",
                grpc_port: int | None = None, web_port: int | None = None, memory_limit: str = "1GiB",
                keep_serving: bool | None = None, all_outputs: bool = False, connect_timeout_s: float = 20.0,
-               nice: int = 10, log=None) -> int:
+               priority: str = "idle", log=None) -> int:
     """Subscribe to a running simulation's view keys and log them to Rerun until stopped.
 
     run: run id or name (registry), or the run id on another host when ``endpoints`` are given.
@@ -553,8 +593,10 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         last new one), small vectors published every iteration that are not time series (DM state,
         reconstructor commands) are dropped from the subscription, so the run stops sending them.
     memory_limit: the Rerun server's buffer (serve-web) / the native viewer's memory limit (spawn).
-    nice: added to this process's scheduling niceness (0: unchanged). A viewer yields the CPU to the
-        simulation when both want it; it only falls behind (and drops images) on a saturated machine.
+    priority: the viewer's CPU scheduling class (see ``lower_priority``): "idle" (default: Linux
+        SCHED_IDLE, it runs only on CPU time the simulation leaves free, so it never slows it; on a
+        saturated machine it falls behind and drops images), "low" (niceness +10: it shares a busy
+        CPU at about a tenth of the simulation's weight) or "normal".
 
     Prints to stderr what it connected to and, at the end, the counts (frames logged per entity,
     dropped, malformed). Returns 0 (also after Ctrl-C: a clean stop); raises AosimError on bad input.
@@ -573,11 +615,11 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         raise AosimError(f"duration {duration_s}: expected > 0 s")
     if not image_hz >= 0:
         raise AosimError(f"image rate {image_hz}: expected ≥ 0 Hz (0: no images)")
-    if nice:
-        try:
-            os.nice(int(nice))
-        except OSError as exc:      # not fatal: the viewer works at the default priority
-            log(f"aosim view: could not lower priority by {nice}: {exc}")
+    if priority not in PRIORITIES:
+        raise AosimError(f"viewer priority {priority!r}: expected one of {', '.join(PRIORITIES)}")
+    got = lower_priority(priority)
+    if got != priority:     # not fatal: the viewer works, only at a higher priority than asked
+        log(f"aosim view: could not set priority {priority!r}; running at {got!r}")
     if endpoints:
         run_id, name = run, run
         try:
@@ -655,7 +697,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                 now = time.monotonic()
                 if duration_s is not None and now - t0 >= duration_s:
                     break
-                stop.wait(0.02)
+                stop.wait(LOOP_S)
                 _log_arrivals(intake, logger, stats)
                 _guarded(stats, logger.log_pending_series)
                 _guarded(stats, logger.maybe_blueprint)

@@ -1,0 +1,173 @@
+"""Outputs for live viewers: what a process publishes on ``view/<svc>/<port>`` while someone listens.
+
+Small outputs (≤ SMALL_BYTES: Strehl, slopes, commands) are kept for every iteration and sent in
+batches every ``interval_s``, one frame of shape (n, *shape) with meta ``batch_iterations`` and
+``batch_time_s``; large ones (screens, spots, DM surfaces, PSFs) as the latest frame at most every
+``interval_s``. A viewer thus costs a few messages per second, not one per iteration per output.
+
+The loop's thread only copies: a batch row per iteration, a large frame when one is due. Building
+the frames and handing them to Zenoh happens on a sender thread, behind a bounded queue that drops
+(and counts) rather than blocks, so a slow or absent viewer never holds up an iteration. Whether an
+output has subscribers is asked of Zenoh once every MATCH_REFRESH_S for all outputs, not per output
+per iteration; an output nobody follows costs one dict lookup.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+
+import numpy as np
+
+from aosim.runtime import frames
+
+SMALL_BYTES = 4096          # outputs up to this size are batched (every iteration), larger ones decimated
+MATCH_REFRESH_S = 0.5       # how often the subscribers of every view key are looked up
+MAX_PENDING = 64            # frames waiting for the sender thread before new ones are dropped
+STATIC_LIST_MAX = 64        # longer lists in a port's static metadata (a WFS valid mask) stay off views
+
+
+class ViewBatch:
+    """Small outputs of one port waiting for the next view batch: rows of a preallocated array that
+    doubles when full (one row copy per iteration, no allocation), with their iterations and times."""
+
+    def __init__(self, shape: tuple[int, ...], dtype, capacity: int = 64):
+        self.shape, self.dtype = tuple(shape), np.dtype(dtype)
+        self.rows = np.empty((capacity, *self.shape), dtype=self.dtype)
+        self.n = 0
+        self.iterations: list[int] = []
+        self.times: list[float] = []
+
+    def add(self, arr: np.ndarray, k: int, t: float) -> None:
+        """Append one iteration's output (shape ``shape``) at iteration ``k``, simulated time ``t`` s."""
+        if self.n == len(self.rows):
+            grown = np.empty((2 * len(self.rows), *self.shape), dtype=self.dtype)
+            grown[:self.n] = self.rows
+            self.rows = grown
+        self.rows[self.n] = arr
+        self.n += 1
+        self.iterations.append(k)
+        self.times.append(t)
+
+    def take(self) -> tuple[np.ndarray, list[int], list[float]]:
+        """(rows (n, *shape), iterations, times s) — the caller owns them —, and empty the batch."""
+        out = (self.rows[:self.n], self.iterations, self.times)
+        self.rows = np.empty_like(self.rows)     # the taken rows go to the sender thread untouched
+        self.n, self.iterations, self.times = 0, [], []
+        return out
+
+
+def _static_meta(meta: dict) -> dict:
+    """The part of a port's declared metadata that goes on every view frame (short values only)."""
+    return {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))
+            or (isinstance(v, list) and len(v) <= STATIC_LIST_MAX and all(isinstance(x, (str, int, float)) for x in v))}
+
+
+class ViewPublisher:
+    """View frames of one process's outputs.
+
+    bus: the process's Bus; run_id: the run's bus name; specs: {(service, port): PortSpec} of the
+    outputs to offer; interval_s: the batch and decimation period, s (bus.view_interval_s).
+    ``offer`` and ``refresh`` run on the loop's thread; ``close`` sends the last partial batches and
+    stops the sender thread.
+    """
+
+    def __init__(self, bus, run_id: str, specs: dict, interval_s: float, log=print):
+        self.run_id = run_id
+        self.interval_s = float(interval_s)
+        self.log = log
+        self._pubs = {key: bus.best_effort_publisher("view", *key) for key in specs}
+        self._small = {key: spec for key, spec in specs.items() if spec.nbytes <= SMALL_BYTES}   # batched
+        self._frame_meta = {key: (spec.units, _static_meta(spec.meta)) for key, spec in specs.items()}
+        self._active: dict = {}                  # key -> True while someone subscribes
+        self._checked = -1e18
+        self._last: dict = {}
+        self._batches: dict = {}
+        self._queue: queue.Queue = queue.Queue(MAX_PENDING)
+        self._sender: threading.Thread | None = None
+        self._closed = False
+        self.dropped = 0                          # frames refused by a full queue
+        self.failed = 0                           # frames that could not be built or sent
+
+    # ------------------------------------------------------------ loop thread
+    def refresh(self, now: float) -> None:
+        """Look up which view keys have subscribers, at most every MATCH_REFRESH_S (``now``: monotonic s)."""
+        if now - self._checked < MATCH_REFRESH_S:
+            return
+        self._checked = now
+        for key, pub in self._pubs.items():
+            try:
+                matched = bool(pub.matching_status.matching)
+            except Exception:          # the status is an optimisation: when in doubt, publish
+                matched = True
+            if matched:
+                self._active[key] = True
+            elif self._active.pop(key, None):
+                self._batches.pop(key, None)
+
+    def offer(self, key: tuple[str, str], k: int, t: float, arr: np.ndarray, meta: dict, now: float) -> None:
+        """One output of iteration ``k`` (simulated time ``t`` s): kept for the next batch, or copied and
+        sent when a large frame is due (``now``: monotonic s). ``arr`` may be reused by its stage after
+        this returns."""
+        if key not in self._active:
+            return
+        due = now - self._last.get(key, -1e18) >= self.interval_s
+        if key in self._small:
+            batch = self._batches.get(key)
+            if batch is None:
+                spec = self._small[key]
+                self._batches[key] = batch = ViewBatch(spec.shape, spec.dtype)
+            batch.add(arr, k, t)
+            if not due:
+                return
+            self._last[key] = now
+            self._send_batch(key, batch, meta)
+        elif due:
+            self._last[key] = now
+            self._enqueue((key, k, t, arr.copy(), meta))
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Send the last partial batches, then stop the sender thread (waits at most ``timeout_s``)."""
+        if self._closed:
+            return
+        self._closed = True
+        for key, batch in list(self._batches.items()):
+            if batch.n:
+                self._send_batch(key, batch, {})
+        if self._sender is not None:
+            try:
+                self._queue.put(None, timeout=timeout_s)
+            except queue.Full:
+                return
+            self._sender.join(timeout_s)
+
+    def _send_batch(self, key, batch: ViewBatch, meta: dict) -> None:
+        rows, iterations, times = batch.take()
+        self._enqueue((key, iterations[-1], times[-1], rows,
+                       {**meta, "batch_iterations": iterations, "batch_time_s": times}))
+
+    def _enqueue(self, item) -> None:
+        if self._sender is None:
+            self._sender = threading.Thread(target=self._send_loop, name="aosim-views", daemon=True)
+            self._sender.start()
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    # ------------------------------------------------------------ sender thread
+    def _send_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            (name, port), k, t, arr, meta = item
+            units, static = self._frame_meta[(name, port)]
+            try:
+                header = frames.make_header(self.run_id, name, port, k, t, arr, units=units,
+                                            meta={**static, **meta} if meta else static)
+                self._pubs[(name, port)].put(frames.encode_frame(header, arr))
+            except Exception as exc:   # a view frame is never worth a failed run
+                self.failed += 1
+                if self.failed <= 3:
+                    self.log(f"view frame {name}.{port} at iteration {k} not sent: {type(exc).__name__}: {exc}")

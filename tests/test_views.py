@@ -1,0 +1,124 @@
+"""View frames for live viewers (aosim.runtime.views): batching, decimation and the sender thread,
+through a real Zenoh bus (one peer publishes, a second peer subscribes like a viewer)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from aosim.runtime import frames
+from aosim.runtime.bus import Bus, free_ports, zenoh_config
+from aosim.runtime.stage import PortSpec
+from aosim.runtime.views import ViewBatch, ViewPublisher
+
+STEP = 2.0 ** -10      # s of the stand-in monotonic clock per iteration
+
+
+def test_batch_grows_and_hands_over_rows_it_no_longer_touches():
+    batch = ViewBatch((3,), "float32", capacity=2)
+    for k in range(5):                                   # past two doublings
+        batch.add(np.full(3, k, np.float32), k, 0.5 * k)
+    rows, its, ts = batch.take()
+    assert rows.shape == (5, 3) and its == [0, 1, 2, 3, 4] and ts == [0.0, 0.5, 1.0, 1.5, 2.0]
+    np.testing.assert_array_equal(rows[:, 0], np.arange(5))
+    for k in range(10, 15):                              # the next batch must not write into the taken rows
+        batch.add(np.full(3, k, np.float32), k, 0.0)
+    np.testing.assert_array_equal(rows[:, 0], np.arange(5))
+    assert batch.take()[1] == [10, 11, 12, 13, 14] and batch.n == 0
+
+
+@pytest.fixture
+def pair():
+    """A publishing Bus and a second Zenoh peer connected to it, on a free loopback port."""
+    port = free_ports(1)[0]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    bus = Bus("views-test", [endpoint], [], shm=False)
+    peer = zenoh.open(zenoh_config(listen=[], connect=[endpoint], shm=False))
+    yield bus, peer
+    peer.close()
+    bus.close()
+
+
+def _collect(peer, run_id):
+    got, lock = [], threading.Lock()
+
+    def on_sample(sample):
+        header, arr = frames.decode_frame(sample.payload.to_bytes())
+        with lock:
+            got.append((header, np.array(arr)))
+    sub = peer.declare_subscriber(f"aosim/{run_id}/view/**", on_sample)
+    return sub, got, lock
+
+
+def _wait_matched(views, now_s):
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        views._checked = -1e18                           # ask Zenoh again now
+        views.refresh(now_s)
+        if len(views._active) == 2:
+            return
+        time.sleep(0.05)
+    raise AssertionError("the subscriber never matched the view publishers")
+
+
+def test_every_small_row_arrives_once_and_large_frames_are_decimated(pair):
+    """2 000 iterations of a small output and a large one, with a stand-in monotonic clock advancing
+    2^-10 s per iteration (exact in binary) and an interval of 100 such steps: the small one arrives as batches holding every iteration
+    exactly once, in order; the large one as 20 frames (one per interval), each with the values of the
+    iteration it was offered at although the stage overwrote its buffer right after (the sender
+    thread works on a copy)."""
+    bus, peer = pair
+    specs = {("wfs", "slopes"): PortSpec((4,), "float32", "rad", {"kind": "slopes", "valid": list(range(100))}),
+             ("science", "psf"): PortSpec((64, 64), "float32", "", {"kind": "psf"})}
+    views = ViewPublisher(bus, "views-test", specs, interval_s=100 * STEP)
+    sub, got, lock = _collect(peer, "views-test")
+    _wait_matched(views, 0.0)
+    small = np.zeros(4, np.float32)
+    large = np.zeros((64, 64), np.float32)
+    n = 2000
+    for k in range(n):
+        now = 1.0 + STEP * k
+        views.refresh(now)
+        small[:] = k                                     # the stage reuses its buffers every iteration
+        large[:] = k
+        views.offer(("wfs", "slopes"), k, 0.002 * k, small, {}, now)
+        views.offer(("science", "psf"), k, 0.002 * k, large, {}, now)
+        small[:] = -1
+        large[:] = -1
+    views.close()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        with lock:
+            rows = sum(h.shape[0] for h, _ in got if h.port == "slopes")
+        if rows >= n:
+            break
+        time.sleep(0.05)
+    sub.undeclare()
+    with lock:
+        slopes = [(h, a) for h, a in got if h.port == "slopes"]
+        psfs = [(h, a) for h, a in got if h.port == "psf"]
+    iterations = [i for h, _ in slopes for i in h.meta["batch_iterations"]]
+    assert iterations == list(range(n))
+    values = np.concatenate([a for _, a in slopes])
+    np.testing.assert_array_equal(values, np.repeat(np.arange(n, dtype=np.float32)[:, None], 4, axis=1))
+    times = [t for h, _ in slopes for t in h.meta["batch_time_s"]]
+    np.testing.assert_allclose(times, 0.002 * np.arange(n))
+    assert all(h.meta["kind"] == "slopes" and "valid" not in h.meta for h, _ in slopes)   # long lists stay off
+    assert len(psfs) == 20
+    for h, a in psfs:
+        assert h.iteration % 100 == 0 and (a == h.iteration).all()
+    assert views.dropped == 0 and views.failed == 0
+
+
+def test_nothing_is_sent_or_kept_without_subscribers(pair):
+    bus, _ = pair
+    views = ViewPublisher(bus, "views-test", {("dm", "state"): PortSpec((3,), "float32")}, interval_s=0.1)
+    for k in range(100):
+        views.refresh(1e-3 * k)
+        views.offer(("dm", "state"), k, 0.0, np.zeros(3, np.float32), {}, 1e-3 * k)
+    assert views._batches == {} and views._sender is None
+    views.close()
