@@ -95,6 +95,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=8)
     ap.add_argument("--image-hz", type=float, default=10.0)
     ap.add_argument("--priority", default="idle", help="viewer scheduling (aosim view --priority)")
+    ap.add_argument("--per-service", action="store_true",
+                    help="run the manifest's placement (one process per service) instead of one process")
     ap.add_argument("--null", action="store_true",
                     help="add a 'null' case: two Zenoh peers that receive every view frame and discard it")
     ap.add_argument("--compare-priority", default="",
@@ -115,7 +117,7 @@ def main() -> int:
 
         run_id = f"vbench-{os.urandom(3).hex()}"
         run = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / "scao-8m.toml"),
-                                "--out", str(tmp / "out"), "--single-process", "--quiet",
+                                "--out", str(tmp / "out"), *([] if args.per_service else ["--single-process"]), "--quiet",
                                 "--iterations", "100000000", "--run-id", run_id,
                                 *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])],
                                cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -179,7 +181,7 @@ def main() -> int:
                 run.kill()
                 run.wait()
 
-    print(f"\nscao-8m one process, {os.cpu_count()} CPUs, image_hz {args.image_hz}, viewer priority {args.priority}, "
+    print(f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, image_hz {args.image_hz}, viewer priority {args.priority}, "
           f"view_interval_s {args.view_interval or 'default'}, "
           f"{args.repeats} repeats of {args.window:.0f} s phases in one run:")
     base = {row["repeat"]: row for row in rows if row["case"] == "none"}
