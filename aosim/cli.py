@@ -119,10 +119,13 @@ def _cmd_ctl(args) -> int:
 
 
 def _cmd_view(args) -> int:
-    from aosim.viewer.rerun_bridge import run_viewer
+    from aosim.viewer.rerun_bridge import lower_priority, run_viewer
     mode = "save" if args.save else "connect" if args.connect else "serve-web" if args.serve_web else "spawn"
+    got = lower_priority(args.priority)   # this whole process is the viewer: it yields the CPU to the run
+    if got != args.priority:              # not fatal: the viewer works, only at a higher priority than asked
+        print(f"aosim view: could not set priority {args.priority!r}; running at {got!r}", file=sys.stderr)
     return run_viewer(args.run, mode, target=args.save or args.connect, duration_s=args.duration,
-                      endpoints=args.endpoint or None, image_hz=args.image_hz, priority=args.priority)
+                      endpoints=args.endpoint or None, image_hz=args.image_hz)
 
 
 def build_parser() -> argparse.ArgumentParser:

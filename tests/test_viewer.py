@@ -298,7 +298,9 @@ def test_loopback_servers_and_taken_port(env, tmp_path):
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux only")
 def test_viewer_priority_reaches_every_thread():
     """``idle`` puts the process's existing threads and the ones it starts later (Zenoh's, Rerun's) in
-    SCHED_IDLE; ``low`` adds 10 to the niceness; an unknown priority is refused by name."""
+    SCHED_IDLE; ``low`` adds 10 to the niceness; an unknown priority is refused by name; only the
+    ``aosim view`` process changes its priority, never a caller of ``run_viewer`` (the test suite would
+    otherwise run on at the lowest priority after the first in-process call)."""
     code = (
         "import os, threading\n"
         "from aosim.viewer.rerun_bridge import lower_priority\n"
@@ -321,8 +323,12 @@ def test_viewer_priority_reaches_every_thread():
         assert out.stdout.split() == expect.split(), (priority, out.stdout)
     from aosim.errors import AosimError
     from aosim.viewer import rerun_bridge as rb
+    before = (os.sched_getscheduler(0), os.nice(0))
     with pytest.raises(AosimError, match="priority 'urgent'"):
-        rb.run_viewer("any-run", "save", target="x.rrd", priority="urgent")
+        rb.lower_priority("urgent")
+    with pytest.raises(AosimError):               # the library call leaves its caller's priority alone
+        rb.run_viewer("no-such-run-anywhere", "save", target="x.rrd")
+    assert (os.sched_getscheduler(0), os.nice(0)) == before
 
 
 # ------------------------------------------------------------------------------- 2. web in Chromium

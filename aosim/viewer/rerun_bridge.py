@@ -538,7 +538,8 @@ LOW_NICENESS = 10
 
 def lower_priority(priority: str) -> str:
     """Lower this process's CPU scheduling priority, for every thread it has and will create (the
-    Rerun and Zenoh threads, and the Rerun server a viewer starts, inherit it).
+    Rerun and Zenoh threads, and the Rerun server a viewer starts, inherit it). ``aosim view`` calls
+    it before ``run_viewer``; the library function itself leaves its caller's priority alone.
 
     priority: "idle" — Linux SCHED_IDLE, a class below every niceness: the scheduler gives the process
         a CPU only when no normal task wants it, and a waking idle task never preempts one; "low" —
@@ -546,6 +547,8 @@ def lower_priority(priority: str) -> str:
     Returns the priority now in effect: "idle" falls back to "low" where SCHED_IDLE is not available
     (not Linux), "low" to "normal" where the niceness cannot be changed.
     """
+    if priority not in PRIORITIES:
+        raise AosimError(f"viewer priority {priority!r}: expected one of {', '.join(PRIORITIES)}")
     if priority == "idle" and hasattr(os, "SCHED_IDLE"):
         try:
             # a policy is per thread on Linux: set it on every thread that exists already
@@ -576,7 +579,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                image_hz: float = 10.0, endpoints: list[str] | None = None, *, bind: str = "127.0.0.1",
                grpc_port: int | None = None, web_port: int | None = None, memory_limit: str = "1GiB",
                keep_serving: bool | None = None, all_outputs: bool = False, connect_timeout_s: float = 20.0,
-               priority: str = "idle", log=None) -> int:
+               log=None) -> int:
     """Subscribe to a running simulation's view keys and log them to Rerun until stopped.
 
     run: run id or name (registry), or the run id on another host when ``endpoints`` are given.
@@ -593,10 +596,6 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         last new one), small vectors published every iteration that are not time series (DM state,
         reconstructor commands) are dropped from the subscription, so the run stops sending them.
     memory_limit: the Rerun server's buffer (serve-web) / the native viewer's memory limit (spawn).
-    priority: the viewer's CPU scheduling class (see ``lower_priority``): "idle" (default: Linux
-        SCHED_IDLE, it runs only on CPU time the simulation leaves free, so it never slows it; on a
-        saturated machine it falls behind and drops images), "low" (niceness +10: it shares a busy
-        CPU at about a tenth of the simulation's weight) or "normal".
 
     Prints to stderr what it connected to and, at the end, the counts (frames logged per entity,
     dropped, malformed). Returns 0 (also after Ctrl-C: a clean stop); raises AosimError on bad input.
@@ -615,11 +614,6 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         raise AosimError(f"duration {duration_s}: expected > 0 s")
     if not image_hz >= 0:
         raise AosimError(f"image rate {image_hz}: expected ≥ 0 Hz (0: no images)")
-    if priority not in PRIORITIES:
-        raise AosimError(f"viewer priority {priority!r}: expected one of {', '.join(PRIORITIES)}")
-    got = lower_priority(priority)
-    if got != priority:     # not fatal: the viewer works, only at a higher priority than asked
-        log(f"aosim view: could not set priority {priority!r}; running at {got!r}")
     if endpoints:
         run_id, name = run, run
         try:
