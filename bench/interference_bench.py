@@ -14,16 +14,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from live_run import live_scao_run  # noqa: E402  (bench/ is the script's directory)
 
 _SPIN = """
 import sys, time
@@ -59,52 +58,23 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=4)
     ap.add_argument("--window", type=float, default=5.0, help="seconds measured per phase")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory(prefix="aosim-interference-") as d:
-        env = dict(os.environ, AOSIM_RUNTIME_DIR=str(Path(d) / "runs"), AOSIM_CACHE=str(Path(d) / "cache"))
-        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-        os.environ["AOSIM_RUNTIME_DIR"] = env["AOSIM_RUNTIME_DIR"]
-        from aosim.client import connect
-        run_id = f"ibench-{os.urandom(3).hex()}"
-        run = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / "scao-8m.toml"),
-                                "--out", str(Path(d) / "out"), "--single-process", "--quiet",
-                                "--iterations", "100000000", "--run-id", run_id],
-                               cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        rates: dict[str, list[float]] = {c: [] for c in CASES}
-        try:
-            deadline, probe = time.monotonic() + 120, None
-            while probe is None:
-                if run.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("the run did not come up")
-                try:
-                    probe = connect(run_id)
-                    probe.status()
-                except Exception:
-                    probe = None
-                    time.sleep(0.5)
-            iteration = lambda: max(s["iteration"] for s in probe.status())  # noqa: E731
-            time.sleep(3.0)
-            for r in range(args.repeats):
-                for case, spec in CASES.items():
-                    neighbour = None if spec is None else subprocess.Popen(
-                        [sys.executable, "-c", spec[0], str(spec[1]), str(spec[2])], env=env)
-                    time.sleep(1.5)
-                    k0, t0 = iteration(), time.monotonic()
-                    time.sleep(args.window)
-                    k1, t1 = iteration(), time.monotonic()
-                    if neighbour is not None:
-                        neighbour.kill()
-                        neighbour.wait()
-                    rates[case].append((k1 - k0) / (t1 - t0))
-                    print(f"[{r + 1}/{args.repeats}] {case:14s} {rates[case][-1]:7.1f} it/s", flush=True)
-                    time.sleep(0.5)
-            probe.close()
-        finally:
-            run.send_signal(signal.SIGINT)
-            try:
-                run.wait(60)
-            except subprocess.TimeoutExpired:
-                run.kill()
-                run.wait()
+    rates: dict[str, list[float]] = {c: [] for c in CASES}
+    with live_scao_run("aosim-interference-", ["--single-process"]) as (_, _, env, _, iteration):
+        for r in range(args.repeats):
+            for case, spec in CASES.items():
+                neighbour = None if spec is None else subprocess.Popen(
+                    [sys.executable, "-c", spec[0], str(spec[1]), str(spec[2])], env=env)
+                time.sleep(1.5)
+                k0, t0 = iteration(), time.monotonic()
+                time.sleep(args.window)
+                k1, t1 = iteration(), time.monotonic()
+                if neighbour is not None:
+                    neighbour.kill()
+                    neighbour.wait()
+                rates[case].append((k1 - k0) / (t1 - t0))
+                print(f"[{r + 1}/{args.repeats}] {case:14s} {rates[case][-1]:7.1f} it/s", flush=True)
+                time.sleep(0.5)
+
     print(f"\nscao-8m one process, {os.cpu_count()} CPUs, {args.repeats} repeats of {args.window:.0f} s phases:")
     for case, got in rates.items():
         slow = sorted(100 * (1 - x / q) for x, q in zip(got, rates["quiet"]))

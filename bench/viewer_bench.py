@@ -23,17 +23,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import statistics
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from live_run import live_scao_run  # noqa: E402  (bench/ is the script's directory)
 
 BASE_CASES = ("none", "viewers", "viewers+clients")
 
@@ -106,80 +105,43 @@ def main() -> int:
     args = ap.parse_args()
     cases = BASE_CASES + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
 
-    with tempfile.TemporaryDirectory(prefix="aosim-viewer-bench-") as d:
-        tmp = Path(d)
-        env = dict(os.environ)
-        env["AOSIM_RUNTIME_DIR"] = str(tmp / "runs")
-        env["AOSIM_CACHE"] = str(tmp / "cache")
-        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-        os.environ["AOSIM_RUNTIME_DIR"] = env["AOSIM_RUNTIME_DIR"]
-        from aosim.client import connect
-
-        run_id = f"vbench-{os.urandom(3).hex()}"
-        run = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / "scao-8m.toml"),
-                                "--out", str(tmp / "out"), *([] if args.per_service else ["--single-process"]), "--quiet",
-                                "--iterations", "100000000", "--run-id", run_id,
-                                *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])],
-                               cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        rows: list[dict] = []
-        try:
-            deadline = time.monotonic() + 120
-            probe = None
-            while probe is None:
-                if run.poll() is not None:
-                    raise RuntimeError(f"run exited {run.returncode}")
-                if time.monotonic() > deadline:
-                    raise RuntimeError("the run did not come up within 120 s")
-                try:
-                    probe = connect(run_id)
-                    probe.status()
-                except Exception:
-                    probe = None
-                    time.sleep(0.5)
-            iteration = lambda: max(s["iteration"] for s in probe.status())  # noqa: E731
-            time.sleep(3.0)                          # past calibration and the first-iteration costs
-            for r in range(args.repeats):
-                order = cases[r % len(cases):] + cases[:r % len(cases)]
-                for case in order:
-                    viewers, stop, counts = [], threading.Event(), [0, 0]
-                    if case == "null":
-                        viewers = [_null_subscriber(env, run_id, args.settle + args.window + 1) for _ in range(2)]
-                    elif case != "none":
-                        priority = case.partition("@")[2] or args.priority
-                        viewers = [_viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", args.settle + args.window + 1,
-                                           args.image_hz, priority) for i in range(2)]
-                    if case == "viewers+clients":
-                        _pollers(run_id, 2, stop, counts)
-                    time.sleep(args.settle)
-                    k0, c0, v0, t0 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
-                    time.sleep(args.window)
-                    k1, c1, v1, t1 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
-                    stop.set()
-                    for v in viewers:
-                        try:
-                            v.communicate(timeout=60)
-                        except subprocess.TimeoutExpired:
-                            v.kill()
-                            v.communicate()
-                    row = {"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
-                           "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
-                           "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
-                           "polls_per_s": sum(counts) / (t1 - t0 + args.settle)}
-                    rows.append(row)
-                    print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
-                          f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
-                          f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct']) or '-'}   "
-                          f"polls {row['polls_per_s']:.1f}/s", flush=True)
-                    time.sleep(1.0)
-            probe.close()
-        finally:
-            if run.poll() is None:
-                run.send_signal(signal.SIGINT)
-            try:
-                run.wait(60)
-            except subprocess.TimeoutExpired:
-                run.kill()
-                run.wait()
+    extra = [*([] if args.per_service else ["--single-process"]),
+             *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])]
+    rows: list[dict] = []
+    with live_scao_run("aosim-viewer-bench-", extra) as (run, run_id, env, tmp, iteration):
+        for r in range(args.repeats):
+            order = cases[r % len(cases):] + cases[:r % len(cases)]
+            for case in order:
+                viewers, stop, counts = [], threading.Event(), [0, 0]
+                if case == "null":
+                    viewers = [_null_subscriber(env, run_id, args.settle + args.window + 1) for _ in range(2)]
+                elif case != "none":
+                    priority = case.partition("@")[2] or args.priority
+                    viewers = [_viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", args.settle + args.window + 1,
+                                       args.image_hz, priority) for i in range(2)]
+                if case == "viewers+clients":
+                    _pollers(run_id, 2, stop, counts)
+                time.sleep(args.settle)
+                k0, c0, v0, t0 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
+                time.sleep(args.window)
+                k1, c1, v1, t1 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
+                stop.set()
+                for v in viewers:
+                    try:
+                        v.communicate(timeout=60)
+                    except subprocess.TimeoutExpired:
+                        v.kill()
+                        v.communicate()
+                row = {"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
+                       "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
+                       "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
+                       "polls_per_s": sum(counts) / (t1 - t0 + args.settle)}
+                rows.append(row)
+                print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
+                      f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
+                      f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct']) or '-'}   "
+                      f"polls {row['polls_per_s']:.1f}/s", flush=True)
+                time.sleep(1.0)
 
     print(f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, image_hz {args.image_hz}, viewer priority {args.priority}, "
           f"view_interval_s {args.view_interval or 'default'}, "
