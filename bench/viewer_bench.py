@@ -12,7 +12,8 @@ needs, waiting ``settle`` seconds (viewer start-up: Rerun import, Zenoh connecti
 iterations done in ``window`` seconds through a control-client probe (two queries a phase, in every
 case), then detaching. ``--compare-priority`` adds a "viewers@P" case per listed priority: two viewers at
 that scheduling priority, in the same rotation; ``--null`` a "null" case: two Zenoh peers that take
-every view frame and discard it (what publishing costs the run, without a viewer's work). A case's slowdown is computed against the no-attachment phase of the *same*
+every view frame and discard it (what publishing costs the run, without a viewer's work); ``--clients``
+a "clients" case: the two pollers alone. A case's slowdown is computed against the no-attachment phase of the *same*
 repeat (paired), and the median and range of those paired figures are printed. The run's CPU time per
 iteration in each phase (all its threads, from /proc) separates what the run itself spends on viewers
 (publishing) from the slowdown caused by the other processes' load on the machine.
@@ -96,6 +97,8 @@ def main() -> int:
     ap.add_argument("--priority", default="idle", help="viewer scheduling (aosim view --priority)")
     ap.add_argument("--per-service", action="store_true",
                     help="run the manifest's placement (one process per service) instead of one process")
+    ap.add_argument("--clients", action="store_true",
+                    help="add a 'clients' case: the two 10 Hz status pollers without viewers")
     ap.add_argument("--null", action="store_true",
                     help="add a 'null' case: two Zenoh peers that receive every view frame and discard it")
     ap.add_argument("--compare-priority", default="",
@@ -103,7 +106,7 @@ def main() -> int:
     ap.add_argument("--view-interval", type=float, default=None,
                     help="bus.view_interval_s of the run (default: the manifest's, 0.2 s)")
     args = ap.parse_args()
-    cases = BASE_CASES + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
+    cases = BASE_CASES + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
 
     extra = [*([] if args.per_service else ["--single-process"]),
              *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])]
@@ -115,11 +118,11 @@ def main() -> int:
                 viewers, stop, counts = [], threading.Event(), [0, 0]
                 if case == "null":
                     viewers = [_null_subscriber(env, run_id, args.settle + args.window + 1) for _ in range(2)]
-                elif case != "none":
+                elif case not in ("none", "clients"):
                     priority = case.partition("@")[2] or args.priority
                     viewers = [_viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", args.settle + args.window + 1,
                                        args.image_hz, priority) for i in range(2)]
-                if case == "viewers+clients":
+                if case in ("viewers+clients", "clients"):
                     _pollers(run_id, 2, stop, counts)
                 time.sleep(args.settle)
                 k0, c0, v0, t0 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
