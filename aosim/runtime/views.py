@@ -124,7 +124,7 @@ class ViewPublisher:
             self._send_batch(key, batch, meta)
         elif due:
             self._last[key] = now
-            self._enqueue((key, k, t, arr.copy(), meta))
+            self._enqueue((key, k, t, arr.copy(), dict(meta) if meta else meta))   # a stage may reuse both
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Send the last partial batches, then stop the sender thread (waits at most ``timeout_s``)."""
