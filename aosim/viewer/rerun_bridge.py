@@ -247,9 +247,6 @@ class _Logger:
         self.stats = stats
         self.period = 1.0 / image_hz if image_hz > 0 else float("inf")
         self.columns: dict[str, tuple[list, list, list]] = {}
-        self.pending_images: dict[str, list] = {}    # entity -> [(iteration, time s, float32 image, colormap, range)]
-        self.formats: dict = {}                      # (height, width) -> ImageFormat
-        self.now = (0, 0.0)                          # iteration, simulated time s of the frame being logged
         self.last_image: dict[str, float] = {}
         self.static_done: set[str] = set()
         self.valid: dict[str, np.ndarray] = {}       # wfs service -> (n_subaps, n_subaps) bool
@@ -305,9 +302,8 @@ class _Logger:
 
     # ---------------------------------------------------------------- helpers
     def _time(self, header) -> None:
-        self.now = (int(header.iteration), float(header.time_s))
-        self.rec.set_time("iteration", sequence=self.now[0])
-        self.rec.set_time("sim_time", duration=self.now[1])
+        self.rec.set_time("iteration", sequence=int(header.iteration))
+        self.rec.set_time("sim_time", duration=float(header.time_s))
 
     def _log(self, path: str, archetype) -> None:
         self.rec.log(path, archetype)
@@ -330,7 +326,7 @@ class _Logger:
             lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
         if not hi > lo:
             hi = lo + (abs(lo) * 1e-6 or 1e-12)
-        self.pending_images.setdefault(path, []).append((*self.now, img, colormap, (lo, hi)))
+        self._log(path, self.rr.DepthImage(img, colormap=colormap, depth_range=(lo, hi)))
         self.layout.setdefault(path, "image")
         if self.first_image_t is None:
             self.first_image_t = time.monotonic()
@@ -339,32 +335,6 @@ class _Logger:
         if path not in self.static_done:
             self.static_done.add(path)
             self.rec.log(path, self.rr.TextDocument(text), static=True)
-
-    def flush(self) -> None:
-        """Send what is queued: scalar columns and images, each entity's as one ``send_columns``."""
-        self.flush_scalars()
-        self.flush_images()
-
-    def flush_images(self) -> None:
-        # one column send per entity for the images of the last SCALAR_FLUSH_S (0.5 ms an image against
-        # 0.8 ms for one log() each); every row carries its format and colormap, so each stands alone
-        rr, pending, self.pending_images = self.rr, self.pending_images, {}
-        for path, rows in pending.items():
-            formats = [self._format(img.shape) for _, _, img, _, _ in rows]
-            self.rec.send_columns(
-                path, indexes=[rr.TimeColumn("iteration", sequence=[r[0] for r in rows]),
-                               rr.TimeColumn("sim_time", duration=[r[1] for r in rows])],
-                columns=rr.DepthImage.columns(buffer=[img.view(np.uint8).reshape(-1) for _, _, img, _, _ in rows],
-                                              format=formats, colormap=[r[3] for r in rows],
-                                              depth_range=[r[4] for r in rows]))
-            self.stats.logged[path] += len(rows)
-
-    def _format(self, shape: tuple[int, int]):
-        fmt = self.formats.get(shape)
-        if fmt is None:
-            from rerun.components import ImageFormat
-            fmt = self.formats[shape] = ImageFormat(width=shape[1], height=shape[0], channel_datatype="F32")
-        return fmt
 
     def flush_scalars(self) -> None:
         rr = self.rr
@@ -741,7 +711,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                             "all_outputs=True shows them); outputs that appear later are not seen")
                 now = time.monotonic()
                 if now - last_flush >= SCALAR_FLUSH_S:
-                    _guarded(stats, logger.flush)
+                    _guarded(stats, logger.flush_scalars)
                     last_flush = now
                 if now - last_peer_check >= 0.5 and not ended:
                     last_peer_check = now
@@ -761,7 +731,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                                          f"after {connect_timeout_s:.0f} s")
             # drain what already arrived, then flush everything to the sink
             _log_arrivals(intake, logger, stats)
-            _guarded(stats, logger.flush)
+            _guarded(stats, logger.flush_scalars)
         finally:
             if session is not None:
                 try:
