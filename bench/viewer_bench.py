@@ -6,17 +6,24 @@ two control clients polling ``status()`` at 10 Hz.
                                            [--compare-priority low,normal]
 
 Method. Run-to-run differences on a shared machine (±10–20 % between two runs of the same manifest)
-are larger than the effect measured, so every case is measured inside **one** long run, in
-alternating phases: each repeat goes through the cases (in rotated order), attaching what the case
-needs, waiting ``settle`` seconds (viewer start-up: Rerun import, Zenoh connection), counting the
+are larger than the effect measured, and this VM also changes speed now and then within a run, so
+every case is measured inside **one** long run, in alternating phases: bare, case, bare, case, ...
+(each repeat goes through the cases in rotated order). A phase attaches what its case needs, waits
+until each viewer is attached (it prints that it follows the run's outputs: Rerun import, Zenoh
+connection and discovery done, which at idle priority on a busy 2-core machine takes ~5 s at ~17 % of
+a core — start-up, not the cost of an attached viewer) and ``settle`` seconds more, counts the
 iterations done in ``window`` seconds through a control-client probe (two queries a phase, in every
-case), then detaching. ``--compare-priority`` adds a "viewers@P" case per listed priority: two viewers at
-that scheduling priority, in the same rotation; ``--null`` a "null" case: two Zenoh peers that take
-every view frame and discard it (what publishing costs the run, without a viewer's work); ``--clients``
-a "clients" case: the two pollers alone. A case's slowdown is computed against the no-attachment phase of the *same*
-repeat (paired), and the median and range of those paired figures are printed. The run's CPU time per
-iteration in each phase (all its threads, from /proc) separates what the run itself spends on viewers
-(publishing) from the slowdown caused by the other processes' load on the machine.
+case), then detaches. A case's slowdown is computed against the mean rate of the two bare phases
+around it, so a slow drift cancels; the median and interquartile range of those figures are printed,
+and "none (A/A)" is the same figure for each bare phase against its two bare neighbours: the noise
+floor of the method on this machine at that time.
+
+Cases: "viewers" (two viewers saving .rrd files), "viewers+clients" (plus two clients polling
+``status()`` at 10 Hz); ``--clients`` adds the two pollers alone; ``--null`` two Zenoh peers that take
+every view frame and discard it (what publishing costs the run, without a viewer's work);
+``--compare-priority`` a "viewers@P" case per listed priority. The run's CPU time per iteration (all
+its processes and threads, from /proc) separates what the run itself spends on viewers (publishing)
+from the slowdown caused by the other processes' load on the machine.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -36,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 from live_run import live_scao_run  # noqa: E402  (bench/ is the script's directory)
 
 BASE_CASES = ("none", "viewers", "viewers+clients")
+ATTACH_TIMEOUT_S = 60.0
 
 
 def _cpu_s(pid: int) -> float:
@@ -45,10 +54,66 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _process_tree(pid: int) -> list[int]:
+    """``pid`` and all its descendants (the run's launcher and its service processes)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    todo += [int(c) for c in f.read().split()]
+        except FileNotFoundError:
+            pass
+    return out
+
+
+def _tree_cpu_s(pids: list[int]) -> float:
+    total = 0.0
+    for p in pids:
+        try:
+            total += _cpu_s(p)
+        except FileNotFoundError:
+            pass
+    return total
+
+
+def _quantile(sorted_values: list[float], q: float) -> float:
+    """Linear-interpolated quantile of an ascending list."""
+    if not sorted_values:
+        return float("nan")
+    x = q * (len(sorted_values) - 1)
+    i = int(x)
+    j = min(i + 1, len(sorted_values) - 1)
+    return sorted_values[i] + (x - i) * (sorted_values[j] - sorted_values[i])
+
+
+def _watch(proc, marker: str) -> threading.Event:
+    """An event set once ``proc`` writes a stderr line containing ``marker`` (its stderr is kept, for
+    ``communicate``, in ``proc.stderr_lines``)."""
+    seen = threading.Event()
+    proc.stderr_lines = []
+
+    def read():
+        for line in proc.stderr:
+            proc.stderr_lines.append(line)
+            if marker in line:
+                seen.set()
+        seen.set()          # ended: nothing to wait for
+    threading.Thread(target=read, daemon=True).start()
+    return seen
+
+
 def _viewer(env, run_id, rrd, duration, image_hz, priority):
-    return subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(rrd),
+    """A viewer saving to ``rrd``, and an event set once it is attached: it has found the run's
+    outputs and follows them ("aosim view: following N outputs"). A viewer at idle priority on a busy
+    machine takes several seconds to import and attach, at ~17 % of a core: that start-up is not what
+    an attached viewer costs, so phases are measured only after it."""
+    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(rrd),
                              "--duration", str(duration), "--image-hz", str(image_hz), "--priority", priority],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return proc, _watch(proc, "aosim view: following")
 
 
 _NULL_SUBSCRIBER = """
@@ -58,14 +123,16 @@ from aosim.runtime.registry import find
 run_id, seconds = sys.argv[1], float(sys.argv[2])
 with zenoh.open(zenoh_config(listen=[], connect=list(find(run_id)["endpoints"]), shm=False)) as session:
     session.declare_subscriber(f"aosim/{run_id}/view/**", lambda sample: sample.payload.to_bytes())
+    print("subscribed", file=sys.stderr, flush=True)
     time.sleep(seconds)
 """
 
 
 def _null_subscriber(env, run_id, duration):
     """A Zenoh peer that receives every view frame and discards it: the publishing side's cost alone."""
-    return subprocess.Popen([sys.executable, "-c", _NULL_SUBSCRIBER, run_id, str(duration)], cwd=ROOT, env=env,
+    proc = subprocess.Popen([sys.executable, "-c", _NULL_SUBSCRIBER, run_id, str(duration)], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return proc, _watch(proc, "subscribed")
 
 
 def _pollers(run_id, n, stop, counts):
@@ -106,59 +173,85 @@ def main() -> int:
     ap.add_argument("--view-interval", type=float, default=None,
                     help="bus.view_interval_s of the run (default: the manifest's, 0.2 s)")
     args = ap.parse_args()
-    cases = BASE_CASES + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
+    cases = BASE_CASES[1:] + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
 
     extra = [*([] if args.per_service else ["--single-process"]),
              *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])]
     rows: list[dict] = []
     with live_scao_run("aosim-viewer-bench-", extra) as (run, run_id, env, tmp, iteration):
-        for r in range(args.repeats):
-            order = cases[r % len(cases):] + cases[:r % len(cases)]
-            for case in order:
-                viewers, stop, counts = [], threading.Event(), [0, 0]
-                if case == "null":
-                    viewers = [_null_subscriber(env, run_id, args.settle + args.window + 1) for _ in range(2)]
-                elif case not in ("none", "clients"):
-                    priority = case.partition("@")[2] or args.priority
-                    viewers = [_viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", args.settle + args.window + 1,
-                                       args.image_hz, priority) for i in range(2)]
-                if case in ("viewers+clients", "clients"):
-                    _pollers(run_id, 2, stop, counts)
-                time.sleep(args.settle)
-                k0, c0, v0, t0 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
-                time.sleep(args.window)
-                k1, c1, v1, t1 = iteration(), _cpu_s(run.pid), [_cpu_s(v.pid) for v in viewers], time.monotonic()
-                stop.set()
-                for v in viewers:
-                    try:
-                        v.communicate(timeout=60)
-                    except subprocess.TimeoutExpired:
-                        v.kill()
-                        v.communicate()
-                row = {"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
-                       "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
-                       "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
-                       "polls_per_s": sum(counts) / (t1 - t0 + args.settle)}
-                rows.append(row)
-                print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
-                      f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
-                      f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct']) or '-'}   "
-                      f"polls {row['polls_per_s']:.1f}/s", flush=True)
-                time.sleep(1.0)
+        tree = _process_tree(run.pid)
 
-    print(f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, image_hz {args.image_hz}, viewer priority {args.priority}, "
-          f"view_interval_s {args.view_interval or 'default'}, "
-          f"{args.repeats} repeats of {args.window:.0f} s phases in one run:")
-    base = {row["repeat"]: row for row in rows if row["case"] == "none"}
-    for case in cases:
+        def phase(r: int, case: str) -> None:
+            viewers, stop, counts = [], threading.Event(), [0, 0]
+            lifetime = args.settle + args.window + ATTACH_TIMEOUT_S   # stopped by SIGINT well before
+            if case == "null":
+                viewers = [_null_subscriber(env, run_id, lifetime) for _ in range(2)]
+            elif case not in ("none", "clients"):
+                priority = case.partition("@")[2] or args.priority
+                viewers = [_viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", lifetime, args.image_hz, priority)
+                           for i in range(2)]
+            if case in ("viewers+clients", "clients"):
+                _pollers(run_id, 2, stop, counts)
+            t_attach = time.monotonic()
+            for _, attached in viewers:
+                attached.wait(ATTACH_TIMEOUT_S)
+            attach_s = time.monotonic() - t_attach
+            time.sleep(args.settle)
+            procs = [v for v, _ in viewers]
+            k0, c0, v0, t0 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic()
+            n0 = sum(counts)
+            time.sleep(args.window)
+            k1, c1, v1, t1 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic()
+            n1 = sum(counts)
+            stop.set()
+            for v in procs:
+                v.send_signal(signal.SIGINT)
+            for v in procs:
+                try:
+                    v.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    v.kill()
+                    v.wait()
+            row = {"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
+                   "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
+                   "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
+                   "polls_per_s": (n1 - n0) / (t1 - t0), "attach_s": attach_s}
+            rows.append(row)
+            print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
+                  f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
+                  f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct']) or '-'}   "
+                  f"polls {row['polls_per_s']:.1f}/s   attached after {attach_s:.1f} s", flush=True)
+            time.sleep(1.0)
+
+        # none, A, none, B, none, ...: every attached phase sits between two bare ones
+        phase(0, "none")
+        for r in range(args.repeats):
+            for case in cases[r % len(cases):] + cases[:r % len(cases)]:
+                phase(r, case)
+                phase(r, "none")
+
+    print(f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, "
+          f"image_hz {args.image_hz}, viewer priority {args.priority}, view_interval_s {args.view_interval or 'default'}, "
+          f"{args.repeats} repeats of {args.window:.0f} s phases in one run (run CPU: all its processes):")
+    slow: dict[str, list[float]] = {case: [] for case in ("none", *cases)}
+    for i, row in enumerate(rows):
+        if row["case"] != "none":   # against the mean of the bare phases just before and after
+            bare = 0.5 * (rows[i - 1]["rate_hz"] + rows[i + 1]["rate_hz"])
+        elif 2 <= i < len(rows) - 2:   # A/A: a bare phase against its bare neighbours, the noise floor
+            bare = 0.5 * (rows[i - 2]["rate_hz"] + rows[i + 2]["rate_hz"])
+        else:
+            continue
+        slow[row["case"]].append(100 * (1 - row["rate_hz"] / bare))
+    for case, figures in slow.items():
         mine = [row for row in rows if row["case"] == case]
         rate = statistics.median(row["rate_hz"] for row in mine)
         cpu = statistics.median(row["run_cpu_ms_per_it"] for row in mine)
-        slow = sorted(100 * (1 - row["rate_hz"] / base[row["repeat"]]["rate_hz"]) for row in mine)
+        figures.sort()
         vcpu = [p for row in mine for p in row["viewer_cpu_pct"]]
-        print(f"  {case:16s} {rate:7.1f} it/s  paired slowdown median {statistics.median(slow):+5.1f} % "
-              f"(range {slow[0]:+.1f} … {slow[-1]:+.1f})   run CPU {cpu:.3f} ms/it"
-              + (f"   viewer CPU {statistics.median(vcpu):.1f} % each" if vcpu else ""))
+        label = "none (A/A)" if case == "none" else case
+        print(f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(figures):+5.1f} % "
+              f"(IQR {_quantile(figures, 0.25):+.1f} … {_quantile(figures, 0.75):+.1f}, n {len(figures)})   "
+              f"run CPU {cpu:.3f} ms/it" + (f"   viewer CPU {statistics.median(vcpu):.1f} % each" if vcpu else ""))
     print(json.dumps({"rows": rows}))
     return 0
 

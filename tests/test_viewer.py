@@ -131,19 +131,23 @@ def scalars(batches) -> dict[int, float]:
 
 
 def depth_images(batches) -> list[tuple[int, np.ndarray]]:
-    """[(iteration, float32 image)] of a DepthImage entity (we log float32 only)."""
-    out = []
+    """[(iteration, float32 image)] of a DepthImage entity (we log float32 only). Only an entity's
+    first row (and one of a new size) carries the format: later rows take it latest-at, as Rerun does."""
+    rows = []
     for rb in batches:
         if "DepthImage:buffer" not in rb.schema.names:
             continue
         its = rb.column("iteration").to_pylist()
         bufs = rb.column("DepthImage:buffer").to_pylist()
-        fmts = rb.column("DepthImage:format").to_pylist()
-        for k, b, f in zip(its, bufs, fmts):
-            f = f[0]
-            img = np.frombuffer(bytes(b[0]), dtype=np.float32).reshape(f["height"], f["width"])
-            out.append((k, img))
-    return sorted(out, key=lambda x: x[0])
+        fmts = (rb.column("DepthImage:format").to_pylist() if "DepthImage:format" in rb.schema.names
+                else [None] * len(its))
+        rows += [(k, b, f) for k, b, f in zip(its, bufs, fmts) if b]
+    out, fmt = [], None
+    for k, b, f in sorted(rows, key=lambda r: r[0]):
+        fmt = f[0] if f else fmt
+        assert fmt is not None, f"image at iteration {k} before any row with a format"
+        out.append((k, np.frombuffer(bytes(b[0]), dtype=np.float32).reshape(fmt["height"], fmt["width"])))
+    return out
 
 
 # ------------------------------------------------------------------------------------- 1. save + read

@@ -22,7 +22,10 @@ Entities (``<svc>``/``<port>`` are the producer's service and port names, so sev
 other kinds                        2-D/3-D arrays as images, ≤ 16 values as scalars, else bar charts
 =================================  ==============================================================
 
-Images are colour-mapped ``DepthImage``s (the archetype with a colormap and a value range).
+Images are colour-mapped ``DepthImage``s (the archetype with a colormap and a value range). An
+entity's first image (and any of a new size) is a whole row; later rows carry only the pixels and the
+value range, and readers take the format and colormap from the latest row that has them (latest-at,
+as Rerun's own viewer does).
 
 Cost control: an image entity is logged at most ``image_hz`` times per second of wall time; frames
 that come faster are skipped before they are even copied out of Zenoh ("decimated"), and an image
@@ -257,6 +260,7 @@ class _Logger:
         self.layout: dict[str, str] = {}             # entity -> "psf" | "image" | "bars" (blueprint)
         self.series_kind: dict[str, str | None] = {}
         self.first_image_t: float | None = None
+        self.image_format: dict[str, tuple] = {}     # entity -> (shape, colormap) of its last whole row
         self.blueprint_sent: tuple | None = None
         self.blueprint_final = False
 
@@ -326,7 +330,15 @@ class _Logger:
             lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
         if not hi > lo:
             hi = lo + (abs(lo) * 1e-6 or 1e-12)
-        self._log(path, self.rr.DepthImage(img, colormap=colormap, depth_range=(lo, hi)))
+        if self.image_format.get(path) != (img.shape, colormap):
+            # the entity's first image, or a new size: a whole, self-describing row
+            self._log(path, self.rr.DepthImage(img, colormap=colormap, depth_range=(lo, hi)))
+            self.image_format[path] = (img.shape, colormap)
+        else:
+            # format and colormap stand (Rerun reads them latest-at): only the pixels and range change,
+            # which halves what a log costs (0.28 against 0.56 ms for 128²) — the viewer's largest cost
+            self._log(path, self.rr.DepthImage.from_fields(buffer=img.view(np.uint8).reshape(-1),
+                                                           depth_range=(lo, hi)))
         self.layout.setdefault(path, "image")
         if self.first_image_t is None:
             self.first_image_t = time.monotonic()
@@ -703,6 +715,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                     with intake.lock:
                         classes = dict(intake.classes)
                     skip = sorted(rel for rel, c in classes.items() if c == "small")
+                    log(f"aosim view: following {len(classes) - len(skip)} outputs")
                     if skip:
                         for rel in sorted(rel for rel, c in classes.items() if c != "small"):
                             session.declare_subscriber(prefix + rel, intake)
