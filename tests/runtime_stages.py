@@ -18,6 +18,7 @@ class SourceParams:
     size: int = param(4, gt=0, doc="elements per frame")
     sleep_s: float = param(0.0, ge=0.0)
     fail_at: int = param(-1, doc="raise at this iteration (-1: never)")
+    stamps: bool = param(False, doc="report the wall time (s) at which each step started")
 
 
 class Source(Stage):
@@ -33,14 +34,20 @@ class Source(Stage):
     def setup(self, ctx):
         self.rng = ctx.rng
         self.buf = np.empty(self.params.size, dtype=np.float32)
+        self.started_s: list[float] = []
 
     def step(self, k):
+        if self.params.stamps:
+            self.started_s.append(time.time())
         if k == self.params.fail_at:
             raise RuntimeError(f"deliberate failure at {k}")
         if self.params.sleep_s:
             time.sleep(self.params.sleep_s)
         self.buf[...] = k + self.rng.standard_normal(self.params.size)
         return {"out": Output(self.buf, {"k": k})}
+
+    def finish(self):
+        return {"sources": {self.name: {"started_s": self.started_s}}} if self.params.stamps else {}
 
 
 @dataclasses.dataclass
@@ -76,7 +83,8 @@ class Mix(Stage):
 
 @dataclasses.dataclass
 class SinkParams:
-    pass
+    sleep_s: float = param(0.0, ge=0.0, doc="time each step takes, s")
+    stamps: bool = param(False, doc="report the wall time (s) at which each step finished")
 
 
 class Sink(Stage):
@@ -96,8 +104,11 @@ class Sink(Stage):
         self.total = 0.0
         self.count = 0
         self.iterations_seen = []
+        self.finished_s: list[float] = []
 
     def step(self, k, x):
+        if self.params.sleep_s:
+            time.sleep(self.params.sleep_s)
         for f in x:
             if f is None:
                 continue
@@ -105,11 +116,13 @@ class Sink(Stage):
             self.total += float(f.array.astype(np.float64).sum())
             self.iterations_seen.append(f.iteration)
         self.count += 1
+        self.finished_s.append(time.time())
         return {}
 
     def _result(self):
         return {"crc": self.crc, "total": self.total, "count": self.count,
-                "in_order": self.iterations_seen == sorted(self.iterations_seen)}
+                "in_order": self.iterations_seen == sorted(self.iterations_seen),
+                **({"finished_s": self.finished_s} if self.params.stamps else {})}
 
     def checkpoint(self):
         (self.out_dir / f"sink_{self.name}.json").write_text(json.dumps(self._result()))

@@ -206,3 +206,47 @@ def test_start_barrier_counts_a_participant_that_already_finished():
         assert time.monotonic() - t0 < 1.0
     finally:
         a.close()
+
+
+def test_credits_hold_a_fast_producer_to_the_window(tmp_path):
+    """A fast source feeding a slow sink in another process may run at most ``bus.window`` iterations
+    ahead: it starts iteration k only after the sink has finished k − window (the sink's progress
+    reports, which only its producers follow). Both record wall-clock stamps on this one host; the
+    comparison has no tolerance beyond clock resolution, because the source waits for the report the
+    sink sends after its step, so src start(k) > sink end(k − window) holds by causality. The run's
+    per-iteration wall time (launcher, from the same reports read in batches) must also reflect the
+    sink's 10 ms steps."""
+    manifest = tmp_path / "credits.toml"
+    manifest.write_text("""
+[run]
+name = "rt-credits"
+seed = 1
+dt_s = 0.001
+iterations = 40
+
+[bus]
+window = 2
+
+[[services]]
+name = "src"
+impl = "tests.runtime_stages:Source"
+params = { size = 4, stamps = true }
+
+[[services]]
+name = "sink"
+impl = "tests.runtime_stages:Sink"
+inputs = { x = ["src.out"] }
+params = { sleep_s = 0.01, stamps = true }
+""")
+    run_cli("up", manifest, "--out", tmp_path / "o", "--quiet", "--run-id", "rt-credits", check=True)
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    started = summary["sources"]["src"]["started_s"]
+    finished = summary["sinks"]["sink"]["finished_s"]
+    assert len(started) == len(finished) == 40
+    window = 2
+    ahead = [k for k in range(window, 40) if started[k] < finished[k - window]]
+    assert not ahead, f"the source started iterations {ahead} before the sink finished k - {window}"
+    # without credits the source would finish all 40 iterations in a few ms; with them it keeps pace
+    assert started[-1] - started[window] > 0.5 * 0.01 * (40 - window)
+    med = summary["timing"]["iteration_ms_median"]
+    assert med is not None and 9.0 <= med <= 60.0, med

@@ -121,6 +121,21 @@ class Bus:
         self._closers.append(sub)
         return sub
 
+    def subscribe_polled(self, capacity: int, *parts: str) -> Callable[[], list[bytes]]:
+        """Keep the key's samples in a ring of ``capacity`` (the oldest dropped when full, so a slow
+        reader never holds the publishers) until the returned ``drain()`` takes them, in arrival order.
+        No Python callback runs and no Python thread wakes per sample: for frequent small messages that
+        only need reading now and then (the launcher's per-iteration progress)."""
+        sub = self.session.declare_subscriber(self.key(*parts), zenoh.handlers.RingChannel(capacity))
+        self._closers.append(sub)
+
+        def drain() -> list[bytes]:
+            out = []
+            while (sample := sub.try_recv()) is not None:
+                out.append(sample.payload.to_bytes())
+            return out
+        return drain
+
     def publish_msg(self, pub, message: dict) -> None:
         pub.put(msgpack.packb(message, use_bin_type=True))
 

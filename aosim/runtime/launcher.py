@@ -7,6 +7,7 @@ within seconds with a message naming it. No process outlives the launcher.
 
 from __future__ import annotations
 
+import array
 import dataclasses
 import json
 import secrets
@@ -31,6 +32,7 @@ from aosim.runtime.session_plan import plan, this_host, used_hosts
 from aosim.runtime.summary import build_summary, write_json_atomic
 
 GRACE_S = 10.0
+PROGRESS_RING = 1 << 16   # progress reports held between two reads (~75 s of scao-8m's five services)
 
 
 @dataclasses.dataclass
@@ -138,8 +140,9 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     errors: list[str] = []
     done: set[str] = set()
     progress_k: dict[str, int] = {}
-    completion: dict[int, float] = {}
-    finished_at: dict[int, float] = {}   # k -> latest wall time (s) at which a service finished k
+    finished_at: dict[int, float] = {}   # k -> latest wall time (s) a service finished k, until k completes
+    completed = {"next": 0, "last": None}   # next iteration to complete; (k, wall s) of the last stamped one
+    iteration_ms = array.array("d")        # wall time between consecutive completed loop iterations
     lock = threading.Lock()
     n = manifest.run.iterations + manifest.calibration
     stop_reason = {"reason": None}
@@ -154,18 +157,28 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                 done.add(msg.get("process"))
 
     def on_progress(data):
+        # called from this (main) thread only, on what the polled subscriber holds
         from aosim.runtime.bus import unpack_msg
         msg = unpack_msg(data) or {}
         s, k = msg.get("service"), msg.get("k")
         if not isinstance(s, str) or not isinstance(k, int):
             return
         t = msg.get("t")
-        with lock:
-            progress_k[s] = max(k, progress_k.get(s, -1))
-            if isinstance(t, float):
-                finished_at[k] = max(t, finished_at.get(k, 0.0))
-            if all(progress_k.get(x, -1) >= k for x in expected_services) and k not in completion:
-                completion[k] = finished_at.get(k, time.time())
+        progress_k[s] = max(k, progress_k.get(s, -1))
+        if isinstance(t, float) and k >= completed["next"]:
+            finished_at[k] = max(t, finished_at.get(k, 0.0))
+        # iterations complete in order (every service has finished them); only the unfinished ones are kept
+        k_min = min(progress_k.get(x, -1) for x in expected_services)
+        while completed["next"] <= k_min:
+            kc = completed["next"]
+            completed["next"] += 1
+            stamp = finished_at.pop(kc, None)
+            if stamp is None or kc < manifest.calibration - 1:
+                continue   # a message the ring dropped, or calibration: no stamp
+            last = completed["last"]
+            if last is not None and last[0] == kc - 1:
+                iteration_ms.append((stamp - last[1]) * 1e3)
+            completed["last"] = (kc, stamp)
 
     def on_lost(name):
         with lock:
@@ -174,7 +187,13 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
 
     member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
                     on_stop=lambda reason: stop_reason.__setitem__("reason", reason))
-    member.bus.subscribe(on_progress, "progress", "*")
+    # every service reports every iteration (credits between processes): read them in batches every
+    # 50 ms instead of a Python callback per message (which cost this process ~12 % of a core)
+    drain_progress = member.bus.subscribe_polled(PROGRESS_RING, "progress", "*")
+
+    def take_progress():
+        for data in drain_progress():
+            on_progress(data)
     if primary:
         register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
                  {"placement": "distributed"})
@@ -196,6 +215,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             stopping_since = None
             while True:
                 time.sleep(0.05)
+                take_progress()
                 with lock:
                     k_min = min([progress_k.get(s, -1) for s in expected_services])
                     finished = set(all_processes) <= done
@@ -233,6 +253,10 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                 child.kill()
             child.wait()
         try:
+            take_progress()      # the last iterations' reports
+        except Exception:
+            pass
+        try:
             member.event("done")   # so other hosts' launchers do not take our leaving for a crash
         finally:
             member.close()
@@ -246,8 +270,6 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     error = "; ".join(errors) if errors else None
     if error:
         log(f"run failed: {error}")
-    stamps = [completion[k] for k in sorted(completion) if k >= manifest.calibration - 1]
-    iteration_ms = [(b - a) * 1e3 for a, b in zip(stamps, stamps[1:])]
     placement = "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
     summary = build_summary(manifest, run_id, results, iteration_ms, status, placement,
                             time.perf_counter() - t_start, error)

@@ -152,7 +152,10 @@ class ProcessRunner:
         self._views = ViewPublisher(bus, self.run_id, {(n, port): self.m.specs[n][port] for n in self.local
                                                        for port in self.m.service(n).cls.outputs},
                                     self.m.bus.view_interval_s, log=self.log)
-        bus.subscribe(self._on_progress, "progress", "*")
+        # credits and the final drain need the progress of this process's remote consumers only: one
+        # key each, not progress/* (every service's report, every iteration, woke every process)
+        for c in sorted({c for lst in self._remote_consumers.values() for c in lst}):
+            bus.subscribe(self._on_progress, "progress", c)
 
     # ------------------------------------------------------------ bus input
     def _reject(self, why: str) -> None:
