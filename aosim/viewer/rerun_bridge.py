@@ -163,6 +163,18 @@ class _Stats:
         return "\n".join(lines)
 
 
+_LOG10_2 = np.float32(np.log10(2.0))
+
+
+def _log10_psf(psf: np.ndarray) -> np.ndarray:
+    """log10(max(psf, PSF_FLOOR)) of a (N, N) float PSF as a new float32 array: through log2, which
+    NumPy vectorises (0.3 ms for 256², against 0.7 ms for log10; relative difference ~1e-7)."""
+    out = np.maximum(psf, np.float32(PSF_FLOOR), dtype=np.float32)
+    np.log2(out, out=out)
+    out *= _LOG10_2
+    return out
+
+
 class _Intake:
     """Runs in Zenoh's thread: copy bytes out, decimate images, never decode more than a header once."""
 
@@ -325,9 +337,11 @@ class _Logger:
     def _image(self, path: str, img: np.ndarray, colormap: str, lo: float | None = None,
                hi: float | None = None) -> None:
         img = np.ascontiguousarray(img, dtype=np.float32)
-        finite = img[np.isfinite(img)]
         if lo is None or hi is None:
-            lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+            lo, hi = float(img.min()), float(img.max())
+            if not (np.isfinite(lo) and np.isfinite(hi)):   # NaN outside a pupil, say: the finite range
+                finite = img[np.isfinite(img)]
+                lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
         if not hi > lo:
             hi = lo + (abs(lo) * 1e-6 or 1e-12)
         if self.image_format.get(path) != (img.shape, colormap):
@@ -466,7 +480,7 @@ class _Logger:
             cube = arr.reshape((-1,) + arr.shape[-2:])
             for i in range(cube.shape[0]):
                 name = _entity_part(names[i] if i < len(names) else i)
-                img = np.log10(np.maximum(cube[i], np.float32(PSF_FLOOR)))
+                img = _log10_psf(cube[i])
                 hi = float(img.max())
                 self.layout[f"{base}/{name}"] = "psf"
                 self._image(f"{base}/{name}", img, "inferno", max(hi - 6.0, np.log10(PSF_FLOOR)), hi)
