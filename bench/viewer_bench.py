@@ -121,7 +121,7 @@ import sys, time, zenoh
 from aosim.runtime.bus import zenoh_config
 from aosim.runtime.registry import find
 run_id, seconds = sys.argv[1], float(sys.argv[2])
-with zenoh.open(zenoh_config(listen=[], connect=list(find(run_id)["endpoints"]), shm=False)) as session:
+with zenoh.open(zenoh_config(listen=[], connect=list(find(run_id)["endpoints"]), shm=True)) as session:
     session.declare_subscriber(f"aosim/{run_id}/view/**", lambda sample: sample.payload.to_bytes())
     print("subscribed", file=sys.stderr, flush=True)
     time.sleep(seconds)

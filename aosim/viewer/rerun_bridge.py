@@ -704,7 +704,10 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
             prefix = f"aosim/{run_id}/view/"
             intake = _Intake(prefix, image_hz, stats)
             logger = _Logger(rr, rec, stats, image_hz)
-            session = zenoh.open(zenoh_config(listen=[], connect=list(endpoints), shm=False))
+            # shared memory with the run's processes on this host (Zenoh falls back to the network for
+            # other hosts): a 256 KiB view frame then costs its publisher ~0.1 ms instead of ~0.25 ms
+            # over loopback TCP, and the viewer no socket reads
+            session = zenoh.open(zenoh_config(listen=[], connect=list(endpoints), shm=True))
             wildcard = session.declare_subscriber(prefix + "**", intake)
             narrowed = all_outputs
             log(f"aosim view: run {run_id} ({name}) on {', '.join(endpoints)}; {where}")
