@@ -43,7 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from live_run import live_scao_run  # noqa: E402  (bench/ is the script's directory)
 
-BASE_CASES = ("none", "viewers", "viewers+clients")
+BASE_CASES = ("viewers", "viewers+clients")   # each measured between two bare ("none") phases
 ATTACH_TIMEOUT_S = 60.0
 
 
@@ -90,14 +90,12 @@ def _quantile(sorted_values: list[float], q: float) -> float:
 
 
 def _watch(proc, marker: str) -> threading.Event:
-    """An event set once ``proc`` writes a stderr line containing ``marker`` (its stderr is kept, for
-    ``communicate``, in ``proc.stderr_lines``)."""
+    """An event set once ``proc`` writes a stderr line containing ``marker``; its stderr is read to the
+    end (so the pipe never fills)."""
     seen = threading.Event()
-    proc.stderr_lines = []
 
     def read():
         for line in proc.stderr:
-            proc.stderr_lines.append(line)
             if marker in line:
                 seen.set()
         seen.set()          # ended: nothing to wait for
@@ -173,7 +171,7 @@ def main() -> int:
     ap.add_argument("--view-interval", type=float, default=None,
                     help="bus.view_interval_s of the run (default: the manifest's, 0.2 s)")
     args = ap.parse_args()
-    cases = BASE_CASES[1:] + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
+    cases = BASE_CASES + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
 
     extra = [*([] if args.per_service else ["--single-process"]),
              *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])]
