@@ -35,6 +35,7 @@ class Simulation:
         self.run_id = run_id
         self.timeout_s = timeout_s
         self.client = f"{socket.gethostname()}:{os.getpid()}"
+        self.hold_target: int | None = None   # the hold point this client set last (wait_held waits for it)
         self.session = zenoh.open(zenoh_config([], endpoints, shm=False))
         self._wait_for_peers(endpoints)
 
@@ -46,67 +47,103 @@ class Simulation:
             time.sleep(0.05)
 
     # ------------------------------------------------------------ plumbing
-    def _query(self, key: str, request: dict, expect_one: bool = True):
+    def _replies(self, key: str, request: dict) -> dict[str, dict]:
+        """{replying key (after ``ctl/``): decoded reply} of one query."""
         request = {**request, "client": self.client}
-        replies = []
-        for reply in self.session.get(f"aosim/{self.run_id}/ctl/{key}", payload=pack(request),
-                                      timeout=self.timeout_s,
+        prefix = f"aosim/{self.run_id}/ctl/"
+        out = {}
+        for reply in self.session.get(prefix + key, payload=pack(request), timeout=self.timeout_s,
                                       consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)):
-            if reply.ok is None:
-                continue
-            data = unpack(reply.ok.payload.to_bytes())
-            replies.append(data)
-        if not replies:
-            raise AosimError(f"no reply from {self.run_id}/{key}: not running, or no such service")
-        for r in replies:
-            if not r.get("ok"):
-                raise AosimError(r.get("error", "request failed"))
-        return replies[0]["result"] if expect_one else [r["result"] for r in replies]
+            if reply.ok is not None:
+                out[str(reply.ok.key_expr).removeprefix(prefix)] = unpack(reply.ok.payload.to_bytes())
+        return out
+
+    @staticmethod
+    def _result(reply: dict):
+        if not reply.get("ok"):
+            raise AosimError(reply.get("error", "request failed"))
+        return reply["result"]
+
+    def _query(self, key: str, request: dict):
+        """The one reply to a request on ``ctl/<key>`` (a service, or ``_status``).
+
+        No reply at all means no queryable matched: the request reached nobody, so it is sent again
+        while the key's owner is alive but not yet known to this session (a client that has just
+        connected learns the queryables a moment after the links), until ``timeout_s``."""
+        deadline = time.monotonic() + self.timeout_s
+        while not (replies := self._replies(key, request)):
+            if time.monotonic() > deadline or (key != "_status" and key not in self.services):
+                raise AosimError(f"no reply from {self.run_id}/{key}: not running, or no such service")
+            time.sleep(0.05)
+        return self._result(next(iter(replies.values())))
 
     def request(self, service: str, verb: str, **args):
         return self._query(service, {"verb": verb, **args})
 
     def _processes(self, verb: str, **args) -> list:
-        return self._query("_run/*", {"verb": verb, **args}, expect_one=False)
+        """The replies of every live process (the run's status lists them) to a run-level verb.
+
+        A client that has just connected may see a process's queryable a moment after its link (Zenoh
+        declarations follow the connection): processes that did not answer are asked again, each on its
+        own key, until ``timeout_s``. Every verb here may be repeated (pause, hold, resume, stop, status)."""
+        request = {"verb": verb, **args}
+        expected = {st["process"] for st in self.status()}
+        got = {k.removeprefix("_run/"): r for k, r in self._replies("_run/*", request).items()}
+        deadline = time.monotonic() + self.timeout_s
+        while missing := sorted(expected - set(got)):
+            if time.monotonic() > deadline:
+                raise AosimError(f"processes {missing} of {self.run_id} did not answer {verb!r}")
+            time.sleep(0.05)
+            for p in missing:
+                got.update({k.removeprefix("_run/"): r for k, r in self._replies(f"_run/{p}", request).items()})
+        return [self._result(r) for r in got.values()]
 
     # ------------------------------------------------------------ run level
     @property
     def services(self) -> dict:
         """{service: status} of every live service."""
         out = {}
-        for st in self._processes("status"):
+        for st in self.status():
             for name in st["services"]:
                 out[name] = {k: v for k, v in st.items() if k != "services"}
         return out
 
     def status(self) -> list[dict]:
-        return self._processes("status")
+        """One dict per live process: process, services, iteration (the next one it starts, or the one
+        it holds at), loop_iteration, iterations, held, hold_at, rate_hz. One reply from the run (its
+        launcher), however many processes it has; it may trail the processes by the bus latency."""
+        return self._query("_status", {"verb": "status"})
 
     def pause(self) -> int:
         """Hold every process at one iteration boundary; returns that iteration."""
         held = [r["held_at"] for r in self._processes("pause")]
         at = max(held)
         self._processes("hold", at=at)
+        self.hold_target = at
         return at
 
     def step(self, n: int = 1) -> int:
         """Advance ``n`` iterations from the pause point and hold again (pauses first if running)."""
         at = self.pause() + int(n)
         self._processes("hold", at=at)
+        self.hold_target = at
         return at
 
     def resume(self) -> None:
         self._processes("resume")
+        self.hold_target = None
 
     def stop(self) -> None:
         self._processes("stop")
 
-    def wait_held(self, timeout_s: float = 30.0) -> int:
-        """Block until every process holds; returns the iteration they hold at."""
+    def wait_held(self, timeout_s: float = 30.0, at: int | None = None) -> int:
+        """Block until every process holds (at iteration ``at``, by default the hold point this client
+        set last with ``pause`` or ``step``); returns the iteration they hold at."""
+        at = self.hold_target if at is None else at
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             st = self.status()
-            if all(s["held"] for s in st):
+            if st and all(s["held"] and (at is None or s["iteration"] == at) for s in st):
                 return st[0]["iteration"]
             time.sleep(0.05)
         raise AosimError("the simulation did not reach the hold point in time")

@@ -42,9 +42,13 @@ def live_run(request, tmp_path):
 def test_pause_step_set_snapshot_resume_stop(live_run):
     sim, proc, out, run_id = live_run
     assert sorted(sim.services) == ["atmos", "dm", "recon", "science", "wfs"]
+    # the run's status is one reply (the launcher's, or the only process's), however many processes
+    assert list(sim._replies("_status", {"verb": "status"})) == ["_status"]
+    assert sorted(st["process"] for st in sim._processes("status")) == sorted(st["process"] for st in sim.status())
     at = sim.pause()
     held = sim.wait_held()
     assert held == at and all(s["iteration"] == at for s in sim.status())   # every process at one boundary
+    assert all(s["held"] and s["hold_at"] == at for s in sim.status())
     time.sleep(0.3)
     assert all(s["iteration"] == at for s in sim.status())                   # and it stays there
     assert sim.step(5) == at + 5
@@ -71,7 +75,7 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
         assert other["recon"].params.gain == 0.3
     sim.resume()
     time.sleep(0.5)
-    assert all(s["iteration"] > at + 5 for s in sim.status())
+    assert all(s["iteration"] > at + 5 and not s["held"] and s["hold_at"] is None for s in sim.status())
     sim.stop()
     proc.wait(60)
     assert proc.returncode == 130

@@ -6,6 +6,7 @@ Key layout (all under ``aosim/<run_id>/``):
   view/<service>/<port>   decimated outputs for viewers (not part of lockstep)
   progress/<service>      {k, step_ms} after each step: lockstep credits and progress display
   event/<process>         {type: error|final|done, ...}
+  ctlstate/<process>      {held, hold_at, iteration} when a process's hold state changes
   stop                    a request to stop the run
   ready/<process>, alive/<process>   liveliness tokens
 """

@@ -1,7 +1,10 @@
 """Control plane: queryables per service and per process, on the run's bus.
 
-Keys: ``aosim/<run>/ctl/<service>`` (status, params, get, set, snapshot, exec) and
-``aosim/<run>/ctl/_run/<process>`` (status, pause, hold, resume, stop). Requests and replies are msgpack
+Keys: ``aosim/<run>/ctl/<service>`` (status, params, get, set, snapshot, exec),
+``aosim/<run>/ctl/_run/<process>`` (status, pause, hold, resume, stop) and ``aosim/<run>/ctl/_status``
+(the status of every process in one reply: answered here in a single-process run, else by the
+launcher from ``progress/*`` and the hold states each process publishes on ``ctlstate/<process>``
+when they change; see ``run_status.py``). Requests and replies are msgpack
 maps; arrays travel as aosim frames (bytes) inside them. Everything that reads or changes a stage is
 done by the loop thread **between iterations**, so a change takes effect at a well-defined iteration,
 which is recorded with it in ``audit-<process>.jsonl`` in the run's output directory.
@@ -105,7 +108,8 @@ def _field_type(params, path: list[str]):
 class ControlServer:
     """Serves the control plane of the stages in one process (see the module docstring)."""
 
-    def __init__(self, runner, bus, manifest, out_dir, log=print, exec_secret: bytes | None = None):
+    def __init__(self, runner, bus, manifest, out_dir, log=print, exec_secret: bytes | None = None,
+                 serve_run_status: bool = False):
         self.runner, self.bus, self.m, self.log = runner, bus, manifest, log
         self.process = runner.process if len(runner.local) < len(manifest.services) else "all"
         self.exec_secret = exec_secret
@@ -113,6 +117,7 @@ class ControlServer:
         self.hold_at: int | None = None
         self.next_k = 0
         self.waiting = False      # True while the loop sits in between() (no iteration running)
+        self.holding = False      # True while between() holds the loop at a hold point
         self.t_start = time.monotonic()
         self.nonces: dict[str, float] = {}
         self.audit_path = out_dir / f"audit-{self.process}.jsonl"
@@ -123,6 +128,10 @@ class ControlServer:
             bus.session.declare_queryable(key, lambda q, n=name, k=key: self._on_query(q, n, k))
         key = bus.key("ctl", "_run", self.process)
         bus.session.declare_queryable(key, lambda q, k=key: self._on_query(q, None, k))
+        if serve_run_status:
+            key = bus.key("ctl", "_status")
+            bus.session.declare_queryable(key, lambda q, k=key: self._on_query(q, "_status", k))
+        self._state_pub = bus.publisher("ctlstate", runner.process)
         runner.control = self
 
     # ------------------------------------------------------------- queries
@@ -145,6 +154,11 @@ class ControlServer:
         verb = req["verb"]
         if service is None:
             return self._run_verb(verb, req)
+        if service == "_status":
+            if verb != "status":
+                raise AosimError(f"unknown verb {verb!r} on _status: expected status")
+            with self.runner.cond:
+                return [self._process_status()]
         if verb == "status":
             return self._status(service)
         if verb == "exec":
@@ -171,20 +185,33 @@ class ControlServer:
                 nxt = self.next_k if self.waiting else self.next_k + 1
                 if self.hold_at is None or self.hold_at > nxt:
                     self.hold_at = nxt
-                self.runner.cond.notify_all()
+                self._hold_changed()
                 return {"held_at": self.hold_at}
             if verb == "hold":
                 self.hold_at = int(req["at"])
-                self.runner.cond.notify_all()
+                self._hold_changed()
                 return {"hold_at": self.hold_at}
             if verb == "resume":
                 self.hold_at = None
-                self.runner.cond.notify_all()
+                self._hold_changed()
                 return {"resumed_at": self.next_k}
         if verb == "stop":
             self.runner.request_stop()
             return {"stopping_at": self.next_k}
         raise AosimError(f"unknown verb {verb!r}: expected status, pause, hold, resume, stop")
+
+    def _hold_changed(self) -> None:
+        """(Holding ``runner.cond``.) Wake the loop and tell the launcher the new hold point."""
+        self.runner.cond.notify_all()
+        self._publish_state()
+
+    def _publish_state(self) -> None:
+        # rare (pause, hold, resume, entering or leaving a hold): the launcher's run status follows it
+        try:
+            self.bus.publish_msg(self._state_pub, {"process": self.runner.process, "held": self.holding,
+                                                   "hold_at": self.hold_at, "iteration": self.next_k})
+        except Exception as exc:
+            self.log(f"[control] could not publish the hold state: {exc}")
 
     def _process_status(self):
         elapsed = time.monotonic() - self.t_start
@@ -213,10 +240,16 @@ class ControlServer:
                     held = self.hold_at is not None and k >= self.hold_at
                     if not held or self.runner.stop_event.is_set():
                         return
+                    if not self.holding:
+                        self.holding = True
+                        self._publish_state()
                     self.runner.cond.wait(0.05)
         finally:
             with self.runner.cond:
                 self.waiting = False
+                if self.holding:
+                    self.holding = False
+                    self._publish_state()
 
     def _drain(self) -> None:
         while True:
@@ -351,9 +384,12 @@ class ControlServer:
         return {"stdout": out.getvalue(), "result": result}
 
 
-def attach_control(runner, bus, manifest, out_dir, log=print):
+def attach_control(runner, bus, manifest, out_dir, log=print, serve_run_status: bool = False):
+    """A control server for the stages of ``runner``; ``serve_run_status`` when no launcher follows the
+    run's progress (one process for the whole run): it then answers ``ctl/_status`` itself."""
     import os
     secret = os.environ.get("AOSIM_EXEC_SECRET") if os.environ.get("AOSIM_ENABLE_EXEC") == "1" else None
     if secret is not None and len(secret) < 16:
         raise AosimError("AOSIM_EXEC_SECRET must be at least 16 characters to enable exec")
-    return ControlServer(runner, bus, manifest, out_dir, log, secret.encode() if secret else None)
+    return ControlServer(runner, bus, manifest, out_dir, log, secret.encode() if secret else None,
+                         serve_run_status)

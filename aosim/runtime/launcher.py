@@ -21,12 +21,13 @@ from pathlib import Path
 
 from aosim.errors import AosimError, ServiceFailed
 from aosim.runtime.lane import remove_segments, segment_name
-from aosim.runtime.bus import Bus, free_ports
-from aosim.runtime.control import attach_control
+from aosim.runtime.bus import Bus, free_ports, unpack_msg
+from aosim.runtime.control import attach_control, pack
 from aosim.runtime.manifest import load_manifest
 from aosim.runtime.registry import register, unregister
 from aosim.runtime.member import Member
 from aosim.runtime.progress import Progress
+from aosim.runtime.run_status import RunStatus
 from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.session_plan import plan, this_host, used_hosts
 from aosim.runtime.summary import build_summary, write_json_atomic
@@ -104,7 +105,7 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
         try:
             runner.setup()
             runner.attach(bus, progress=False)
-            attach_control(runner, bus, manifest, out_dir, log)   # the runner keeps it (runner.control)
+            attach_control(runner, bus, manifest, out_dir, log, serve_run_status=True)   # runner.control
             stamps.append(time.perf_counter())
             results = runner.run(on_iteration=on_iteration)
             status = next(iter(results.values()))["status"] if results else "completed"
@@ -145,6 +146,9 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     iteration_ms = array.array("d")        # wall time between consecutive completed loop iterations
     lock = threading.Lock()
     n = manifest.run.iterations + manifest.calibration
+    run_status = RunStatus(manifest.processes, manifest.calibration, n)
+    lost: set[str] = set()
+    progress_lock = threading.Lock()   # the main thread and status queries both drain the progress ring
     stop_reason = {"reason": None}
 
     def on_event(msg):
@@ -157,13 +161,14 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                 done.add(msg.get("process"))
 
     def on_progress(data):
-        # called from this (main) thread only, on what the polled subscriber holds
-        from aosim.runtime.bus import unpack_msg
+        # called with progress_lock held, on what the polled subscriber holds
         msg = unpack_msg(data) or {}
         s, k = msg.get("service"), msg.get("k")
         if not isinstance(s, str) or not isinstance(k, int):
             return
         t = msg.get("t")
+        if s not in progress_k:
+            run_status.on_progress(s, k)
         progress_k[s] = max(k, progress_k.get(s, -1))
         if isinstance(t, float) and k >= completed["next"]:
             finished_at[k] = max(t, finished_at.get(k, 0.0))
@@ -182,6 +187,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
 
     def on_lost(name):
         with lock:
+            lost.add(name)
             if name not in done:
                 errors.append(f"{name}: vanished from the bus before finishing (crashed or cut off)")
 
@@ -192,9 +198,33 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     drain_progress = member.bus.subscribe_polled(PROGRESS_RING, "progress", "*")
 
     def take_progress():
-        for data in drain_progress():
-            on_progress(data)
+        with progress_lock:
+            for data in drain_progress():
+                on_progress(data)
+
+    def on_status_query(query):
+        # one reply for the whole run, from what this launcher follows anyway (see run_status.py)
+        try:
+            take_progress()
+            with member.lock:
+                ready = set(member.ready)
+            with lock:
+                alive = [p for p in manifest.processes if p in ready and p not in done and p not in lost]
+            with progress_lock:
+                result = run_status.snapshot(alive, progress_k)
+            query.reply(status_key, pack({"ok": True, "result": result}))
+        except Exception as exc:
+            try:
+                query.reply(status_key, pack({"ok": False, "error": f"{type(exc).__name__}: {exc}"}))
+            except Exception:
+                pass
     if primary:
+        def on_state(data):
+            with progress_lock:
+                run_status.on_state(unpack_msg(data) or {})
+        member.bus.subscribe(on_state, "ctlstate", "*")
+        status_key = member.bus.key("ctl", "_status")
+        member.bus.session.declare_queryable(status_key, on_status_query)
         register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
                  {"placement": "distributed"})
     children: dict[str, subprocess.Popen] = {}
@@ -216,8 +246,9 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             while True:
                 time.sleep(0.05)
                 take_progress()
-                with lock:
+                with progress_lock:
                     k_min = min([progress_k.get(s, -1) for s in expected_services])
+                with lock:
                     finished = set(all_processes) <= done
                     failed = bool(errors)
                 bar.update(k_min + 1)
