@@ -242,6 +242,8 @@ class ControlServer:
                         return
                     if not self.holding:
                         self.holding = True
+                        if self.runner.stamps is not None:
+                            self.runner.stamps.flush()   # the launchers see every iteration before the hold
                         self._publish_state()
                     self.runner.cond.wait(0.05)
         finally:

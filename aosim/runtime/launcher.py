@@ -7,7 +7,6 @@ within seconds with a message naming it. No process outlives the launcher.
 
 from __future__ import annotations
 
-import array
 import dataclasses
 import json
 import secrets
@@ -28,12 +27,13 @@ from aosim.runtime.registry import register, unregister
 from aosim.runtime.member import Member
 from aosim.runtime.progress import Progress
 from aosim.runtime.run_status import RunStatus
+from aosim.runtime.stamps import Completion
 from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.session_plan import plan, this_host, used_hosts
 from aosim.runtime.summary import build_summary, write_json_atomic
 
 GRACE_S = 10.0
-PROGRESS_RING = 1 << 16   # progress reports held between two reads (~75 s of scao-8m's five services)
+STAMPS_RING = 1 << 12   # stamp batches held between two reads (~80 s of scao-8m's five processes)
 
 
 @dataclasses.dataclass
@@ -134,21 +134,17 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     participants = plan(manifest)
     me = f"launcher-{host}"
     primary = used_hosts(manifest)[0] == host
-    expected_services = [s.name for s in manifest.services]
     local_processes = [p for p in manifest.processes if manifest.process_host(p) == host]
     all_processes = list(manifest.processes)
     results: dict = {}
     errors: list[str] = []
     done: set[str] = set()
-    progress_k: dict[str, int] = {}
-    finished_at: dict[int, float] = {}   # k -> latest wall time (s) a service finished k, until k completes
-    completed = {"next": 0, "last": None}   # next iteration to complete; (k, wall s) of the last stamped one
-    iteration_ms = array.array("d")        # wall time between consecutive completed loop iterations
+    completion = Completion(all_processes, first_timed=manifest.calibration)
     lock = threading.Lock()
     n = manifest.run.iterations + manifest.calibration
     run_status = RunStatus(manifest.processes, manifest.calibration, n)
     lost: set[str] = set()
-    progress_lock = threading.Lock()   # the main thread and status queries both drain the progress ring
+    progress_lock = threading.Lock()   # the main thread and status queries both drain the stamps ring
     stop_reason = {"reason": None}
 
     def on_event(msg):
@@ -160,31 +156,6 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             if msg.get("type") == "done":
                 done.add(msg.get("process"))
 
-    def on_progress(data):
-        # called with progress_lock held, on what the polled subscriber holds
-        msg = unpack_msg(data) or {}
-        s, k = msg.get("service"), msg.get("k")
-        if not isinstance(s, str) or not isinstance(k, int):
-            return
-        t = msg.get("t")
-        if s not in progress_k:
-            run_status.on_progress(s, k)
-        progress_k[s] = max(k, progress_k.get(s, -1))
-        if isinstance(t, float) and k >= completed["next"]:
-            finished_at[k] = max(t, finished_at.get(k, 0.0))
-        # iterations complete in order (every service has finished them); only the unfinished ones are kept
-        k_min = min(progress_k.get(x, -1) for x in expected_services)
-        while completed["next"] <= k_min:
-            kc = completed["next"]
-            completed["next"] += 1
-            stamp = finished_at.pop(kc, None)
-            if stamp is None or kc < manifest.calibration - 1:
-                continue   # a message the ring dropped, or calibration: no stamp
-            last = completed["last"]
-            if last is not None and last[0] == kc - 1:
-                iteration_ms.append((stamp - last[1]) * 1e3)
-            completed["last"] = (kc, stamp)
-
     def on_lost(name):
         with lock:
             lost.add(name)
@@ -193,14 +164,16 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
 
     member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
                     on_stop=lambda reason: stop_reason.__setitem__("reason", reason))
-    # every service reports every iteration (credits between processes): read them in batches every
-    # 50 ms instead of a Python callback per message (which cost this process ~12 % of a core)
-    drain_progress = member.bus.subscribe_polled(PROGRESS_RING, "progress", "*")
+    # each process sends its iterations' finish times every 0.1 s (stamps.py): read them every 50 ms
+    drain_stamps = member.bus.subscribe_polled(STAMPS_RING, "stamps", "*")
 
     def take_progress():
         with progress_lock:
-            for data in drain_progress():
-                on_progress(data)
+            for data in drain_stamps():
+                msg = unpack_msg(data) or {}
+                p = completion.add(msg)
+                if p is not None and msg["t"]:
+                    run_status.started(p, msg["k0"], msg["t"][0])
 
     def on_status_query(query):
         # one reply for the whole run, from what this launcher follows anyway (see run_status.py)
@@ -211,7 +184,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             with lock:
                 alive = [p for p in manifest.processes if p in ready and p not in done and p not in lost]
             with progress_lock:
-                result = run_status.snapshot(alive, progress_k)
+                result = run_status.snapshot(alive, completion.last_k)
             query.reply(status_key, pack({"ok": True, "result": result}))
         except Exception as exc:
             try:
@@ -247,7 +220,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                 time.sleep(0.05)
                 take_progress()
                 with progress_lock:
-                    k_min = min([progress_k.get(s, -1) for s in expected_services])
+                    k_min = completion.done_through()
                 with lock:
                     finished = set(all_processes) <= done
                     failed = bool(errors)
@@ -302,7 +275,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     if error:
         log(f"run failed: {error}")
     placement = "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
-    summary = build_summary(manifest, run_id, results, iteration_ms, status, placement,
+    summary = build_summary(manifest, run_id, results, completion.iteration_ms, status, placement,
                             time.perf_counter() - t_start, error)
     if primary:
         write_json_atomic(out_dir / "summary.json", summary)

@@ -27,6 +27,7 @@ from aosim.runtime.graph import consumers, input_specs_for, run_info
 from aosim.runtime.lane import LaneReader, LaneWriter, segment_name
 from aosim.runtime.placement import channel_for, channels, lane_slots
 from aosim.runtime.seeding import stage_rng
+from aosim.runtime.stamps import StampBatch
 from aosim.runtime.stage import InputFrame, Output, StageContext
 from aosim.runtime.views import ViewPublisher
 
@@ -73,6 +74,7 @@ class ProcessRunner:
         self._use_shm: dict[tuple[str, str], bool] = {}
         self._readers: dict[tuple[str, str], LaneReader] = {}
         self._progress_pub = None
+        self.stamps: StampBatch | None = None    # finish times for the launchers (distributed runs)
         self._svc = {sv.name: sv for sv in manifest.services}   # looked up on the hot path
         # per local stage: (port, every, spec, dtype, shape) of each output, checked every iteration
         self._out_plan = {n: [(port, out.every, manifest.specs[n][port], np.dtype(manifest.specs[n][port].dtype),
@@ -148,6 +150,9 @@ class ProcessRunner:
                         bus.subscribe(lambda data, src=src: self._on_frame(src, data, lane=False),
                                       "data", e.source, e.port)
         self._progress_pubs = {n: bus.publisher("progress", n) for n in self.local}
+        if progress:
+            stamp_pub = bus.publisher("stamps", self.process)
+            self.stamps = StampBatch(self.process, lambda msg: bus.publish_msg(stamp_pub, msg))
         # late-joining viewers: every output on view/<svc>/<port>, only while someone listens
         self._views = ViewPublisher(bus, self.run_id, {(n, port): self.m.specs[n][port] for n in self.local
                                                        for port in self.m.service(n).cls.outputs},
@@ -328,8 +333,7 @@ class ProcessRunner:
                 # (array, iteration, meta): a snapshot, answered between iterations, builds the frame
                 self.last_outputs[key] = (arr, k, meta)
         if self.bus is not None and self._send_progress:
-            self.bus.publish_msg(self._progress_pubs[name], {"service": name, "k": k, "t": time.time(),
-                                                             "ms": self.step_ms[name][-1]})
+            self.bus.publish_msg(self._progress_pubs[name], {"service": name, "k": k})
         with self.cond:
             self.progress[name] = k
 
@@ -346,6 +350,8 @@ class ProcessRunner:
                     raise StopRun()
                 for name in self.local:
                     self._step_stage(name, k)
+                if self.stamps is not None:
+                    self.stamps.finished()
                 self._release(k)
                 self.iterations_done = k + 1
                 if every and (k + 1) % every == 0:
@@ -367,6 +373,11 @@ class ProcessRunner:
             self._wait(lambda: all(self.progress[c] >= n - 1 for c in remote), "drain")
 
     def finish(self, status: str) -> dict:
+        if self.stamps is not None:
+            try:
+                self.stamps.flush()   # before the final event: the launchers' iteration times end here
+            except Exception as exc:   # the outputs below matter more
+                self.log(f"[{self.process}] could not send the last iteration stamps: {exc}")
         self._close_views()
         results = {}
         for name, stage in self.stages.items():
