@@ -174,7 +174,7 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
         n_psf = h["DIFFRACTION"].data.shape[0]
 
     ents = read_rrd(rrd)
-    for e in ("/science/psf/h", "/science/strehl/h", "/wfs/spots", "/wfs/slopes", "/wfs/slopes_rms",
+    for e in ("/science/psf/h", "/science/strehl/h", "/wfs/spots", "/wfs/slopes", "/wfs/slopes_xy", "/wfs/slopes_rms",
               "/dm/surface", "/atmos/layers/0"):
         assert e in ents, f"{e} missing from the .rrd (has {sorted(ents)})"
 
@@ -223,6 +223,26 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
     assert len(psfs) <= 6.0 * 10 + 3
     layers = depth_images(ents["/atmos/layers/0"])
     assert layers and all(np.isfinite(img).all() for _, img in layers)
+
+    # slopes: the x | y map holds, at the valid sub-apertures (row-major), the same values as the
+    # arrows drawn there, up to one display scale; NaN elsewhere and in the column between x and y
+    arrows = {k: np.asarray(v, dtype=np.float64) for rb in ents["/wfs/slopes"] if "Arrows2D:vectors" in rb.schema.names
+              for k, v in zip(rb.column("iteration").to_pylist(), rb.column("Arrows2D:vectors").to_pylist()) if v}
+    maps = dict(depth_images(ents["/wfs/slopes_xy"]))
+    both = sorted(set(arrows) & set(maps))
+    assert len(both) >= 5, (len(arrows), len(maps))
+    scales = []
+    for k in both:
+        m, vec = maps[k].astype(np.float64), arrows[k]
+        n = (m.shape[1] - 1) // 2
+        assert m.shape[1] == 2 * n + 1 and np.isnan(m[:, n]).all()
+        valid = np.isfinite(m[:, :n])
+        assert (valid == np.isfinite(m[:, n + 1:])).all() and int(valid.sum()) == len(vec)
+        xy = np.stack([m[:, :n][valid], m[:, n + 1:][valid]], axis=1)
+        scale = float(np.sum(vec * xy) / np.sum(xy * xy))
+        assert scale > 0 and np.allclose(vec, scale * xy, rtol=1e-5, atol=1e-6 * float(np.abs(vec).max()))
+        scales.append(scale)
+    assert max(scales) == pytest.approx(min(scales), rel=1e-6)      # one scale for the whole stream
 
 
 # ------------------------------------------------------------------------------ 3. several at once

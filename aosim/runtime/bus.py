@@ -4,7 +4,8 @@ Key layout (all under ``aosim/<run_id>/``):
   data/<service>/<port>   inline frames (bytes, or Zenoh SHM buffers between local processes)
   lane/<service>/<port>   descriptors of frames in the runtime's zero-copy lane
   view/<service>/<port>   decimated outputs for viewers (not part of lockstep)
-  progress/<service>      {k, step_ms} after each step: lockstep credits and progress display
+  progress/<service>      {service, k} after each step: lockstep credits of remote consumers
+  stamps/<process>        {process, k0, t: [wall s]} every 0.1 s: launchers' progress and timing
   event/<process>         {type: error|final|done, ...}
   ctlstate/<process>      {held, hold_at, iteration} when a process's hold state changes
   stop                    a request to stop the run

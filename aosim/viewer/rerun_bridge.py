@@ -266,6 +266,7 @@ class _Logger:
         self.static_done: set[str] = set()
         self.valid: dict[str, np.ndarray] = {}       # wfs service -> (n_subaps, n_subaps) bool
         self.arrow_scale: dict[str, float] = {}
+        self.slope_grid: dict[str, tuple] = {}       # slopes entity -> (valid, arrow origins, map indices)
         self.last_series: dict[str, int] = {}
         self.slopes_shape: dict[str, tuple] = {}     # wfs service -> (n_subaps, n_valid)
         self.pending_series: dict[str, tuple] = {}   # latest series frame whose image part is due
@@ -351,11 +352,19 @@ class _Logger:
         else:
             # format and colormap stand (Rerun reads them latest-at): only the pixels and range change,
             # which halves what a log costs (0.28 against 0.56 ms for 128²) — the viewer's largest cost
-            self._log(path, self.rr.DepthImage.from_fields(buffer=img.view(np.uint8).reshape(-1),
-                                                           depth_range=(lo, hi)))
+            self._log(path, self.rr.DepthImage.from_fields(buffer=self._buffer(img), depth_range=(lo, hi)))
         self.layout.setdefault(path, "image")
         if self.first_image_t is None:
             self.first_image_t = time.monotonic()
+
+    def _buffer(self, img: np.ndarray):
+        """The pixels of a C-contiguous image as Rerun's image-buffer component, wrapping the array's
+        memory: Rerun's own conversion of an ndarray copies it three times (~0.1 ms of 0.37 for 256²)."""
+        import pyarrow as pa
+        n = img.nbytes
+        inner = pa.Array.from_buffers(pa.uint8(), n, [None, pa.py_buffer(img)])
+        batch = self.rr.components.ImageBufferBatch
+        return batch(pa.ListArray.from_arrays(pa.array([0, n], type=pa.int32()), inner, type=batch._ARROW_DATATYPE))
 
     def _static_label(self, path: str, text: str) -> None:
         if path not in self.static_done:
@@ -449,23 +458,28 @@ class _Logger:
             self._log(f"{base}_values", self.rr.BarChart(arr.astype(np.float32) * RAD_TO_MAS))
             self.layout[f"{base}_values"] = "bars"
             return
-        idx = np.argwhere(valid)                      # row-major, as the WFS orders its slopes
-        sx = arr[:n_valid].astype(np.float64) * RAD_TO_MAS
-        sy = arr[n_valid:].astype(np.float64) * RAD_TO_MAS
+        grid = self.slope_grid.get(base)
+        if grid is None or grid[0].shape != valid.shape or not np.array_equal(grid[0], valid):
+            idx = np.argwhere(valid)                  # row-major, as the WFS orders its slopes
+            origins = np.stack([idx[:, 1] + 0.5, idx[:, 0] + 0.5], axis=1).astype(np.float32)  # x = column
+            n = valid.shape[1]
+            # the x map left, the y map right, one NaN column between: one image, one colour scale
+            flat = np.concatenate([idx[:, 0] * (2 * n + 1) + idx[:, 1], idx[:, 0] * (2 * n + 1) + n + 1 + idx[:, 1]])
+            grid = self.slope_grid[base] = (valid.copy(), origins, flat)
+        _, origins, flat = grid
+        s_mas = arr.astype(np.float32) * np.float32(RAD_TO_MAS)    # x then y, (2 n_valid,)
         scale = self.arrow_scale.get(base)
         if scale is None:
-            rms = float(np.sqrt(np.mean(sx * sx + sy * sy)))
+            rms = float(np.sqrt(np.mean(np.square(s_mas, dtype=np.float64))) * np.sqrt(2.0))
             if rms > 0:
                 scale = self.arrow_scale[base] = 0.5 / (3.0 * rms)   # 3 rms = half a sub-aperture
-        origins = np.stack([idx[:, 1] + 0.5, idx[:, 0] + 0.5], axis=1).astype(np.float32)  # x = column
-        vectors = (np.stack([sx, sy], axis=1) * (scale or 0.0)).astype(np.float32)
+        vectors = np.stack([s_mas[:n_valid], s_mas[n_valid:]], axis=1) * np.float32(scale or 0.0)
         self._log(base, self.rr.Arrows2D(origins=origins, vectors=vectors))
         self.layout[base] = "image"
         self.layout.pop(f"{base}_values", None)
-        for comp, v in (("x", sx), ("y", sy)):
-            grid = np.full(valid.shape, np.nan, dtype=np.float32)
-            grid[idx[:, 0], idx[:, 1]] = v
-            self._image(f"{base}_{comp}", grid, "spectral")
+        maps = np.full((valid.shape[0], 2 * valid.shape[1] + 1), np.nan, dtype=np.float32)
+        maps.reshape(-1)[flat] = s_mas
+        self._image(f"{base}_xy", maps, "spectral", float(s_mas.min()), float(s_mas.max()))
 
     def image(self, rel: str, data: bytes) -> None:
         header, arr = frames.decode_frame(data)
