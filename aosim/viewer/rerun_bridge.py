@@ -424,8 +424,9 @@ class _Logger:
                 name = names[i] if i < len(names) else i
                 self._scalars(f"{base}/{_entity_part(name)}", kind, its, ts, rows[:, i])
         elif kind == "slopes":
-            s = rows.astype(np.float64)
-            rms = np.sqrt(np.mean(s * s, axis=1)) * RAD_TO_MAS if s.shape[1] else np.zeros(len(its))
+            # sums of squares accumulated in float64, without a float64 copy of the rows
+            rms = (np.sqrt(np.einsum("ij,ij->i", rows, rows, dtype=np.float64) / rows.shape[1]) * RAD_TO_MAS
+                   if rows.shape[1] else np.zeros(len(its)))
             self.slopes_shape[_entity_part(header.producer)] = (header.meta.get("n_subaps"), rows.shape[1] // 2)
             self._scalars(f"{base}_rms", kind, its, ts, rms)
             self.pending_series[base] = (_Row(header, int(its[-1]), float(ts[-1])), rows[-1])
