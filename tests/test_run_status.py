@@ -67,12 +67,14 @@ def test_batches_cover_every_iteration_once_and_flush_on_demand():
 def test_an_iteration_completes_when_every_process_has_finished_it_at_the_latest_time():
     c = Completion(["a", "b"], first_timed=2)
     c.add({"process": "a", "k0": 0, "t": [10.0, 11.0, 12.0, 13.0, 14.0]})
-    assert c.done_through() == -1 and list(c.iteration_ms) == []       # b has finished nothing
+    assert c.done_through() == -1 and c.iteration_ms.count == 0        # b has finished nothing
     c.add({"process": "b", "k0": 0, "t": [10.5, 11.5, 12.0]})
     assert c.done_through() == 2
-    assert list(c.iteration_ms) == pytest.approx([500.0])              # 1 → 2: 11.5 s → 12.0 s (calibration 0, 1)
+    assert (c.iteration_ms.count, c.iteration_ms.last) == (1, pytest.approx(500.0))   # 1 → 2: 11.5 s → 12.0 s
     c.add({"process": "b", "k0": 3, "t": [13.2, 14.6]})
-    assert c.done_through() == 4 and list(c.iteration_ms) == pytest.approx([500.0, 1200.0, 1400.0])
+    assert c.done_through() == 4 and c.iteration_ms.count == 3
+    assert c.iteration_ms.mean == pytest.approx((500.0 + 1200.0 + 1400.0) / 3)
+    assert c.iteration_ms.median == pytest.approx(1200.0, rel=2.5e-3)
     assert c.finished_at == {}                                         # nothing kept once complete
     assert c.add({"process": "zz", "k0": 0, "t": [1.0]}) is None and c.add({"k0": "x"}) is None
 
@@ -81,4 +83,4 @@ def test_a_lost_batch_leaves_a_gap_not_a_double_interval():
     c = Completion(["a"])
     c.add({"process": "a", "k0": 0, "t": [0.0, 1.0]})
     c.add({"process": "a", "k0": 5, "t": [5.0, 6.0]})                  # 2, 3, 4 were dropped
-    assert c.done_through() == 6 and list(c.iteration_ms) == pytest.approx([1000.0, 1000.0])
+    assert c.done_through() == 6 and c.iteration_ms.count == 2 and c.iteration_ms.mean == pytest.approx(1000.0)

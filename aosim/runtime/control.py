@@ -223,8 +223,9 @@ class ControlServer:
 
     def _status(self, service: str):
         st = self._process_status()
-        ms = self.runner.step_ms.get(service) or [0.0]
-        return {**st, "service": service, "impl": self.m.service(service).impl, "step_ms_last": ms[-1],
+        ms = self.runner.step_ms.get(service)
+        last = ms.last if ms is not None and ms.last is not None else 0.0
+        return {**st, "service": service, "impl": self.m.service(service).impl, "step_ms_last": last,
                 "outputs": sorted(self.m.service(service).cls.outputs)}
 
     # --------------------------------------------------------- in the loop

@@ -28,6 +28,7 @@ from aosim.runtime.member import Member
 from aosim.runtime.progress import Progress
 from aosim.runtime.run_status import RunStatus
 from aosim.runtime.stamps import Completion
+from aosim.runtime.timing import Durations
 from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.session_plan import plan, this_host, used_hosts
 from aosim.runtime.summary import build_summary, write_json_atomic
@@ -93,12 +94,16 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
               lease_ms=manifest.bus.lease_ms)
     register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process"})
     bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress)
-    stamps: list[float] = []
+    iteration_ms = Durations()     # loop iterations (not calibration), wall ms
+    previous = {"t": 0.0}          # when the last iteration ended (or the loop started)
     t_start = time.perf_counter()
     status, error, results = "completed", None, {}
     with _Interrupt() as intr:
         def on_iteration(k):
-            stamps.append(time.perf_counter())
+            t = time.perf_counter()
+            if k >= manifest.calibration:
+                iteration_ms.add((t - previous["t"]) * 1e3)
+            previous["t"] = t
             bar.update(k + 1)
             if intr.event.is_set():
                 runner.request_stop()
@@ -106,7 +111,7 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
             runner.setup()
             runner.attach(bus, progress=False)
             attach_control(runner, bus, manifest, out_dir, log, serve_run_status=True)   # runner.control
-            stamps.append(time.perf_counter())
+            previous["t"] = time.perf_counter()
             results = runner.run(on_iteration=on_iteration)
             status = next(iter(results.values()))["status"] if results else "completed"
         except AosimError as exc:
@@ -121,8 +126,6 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
             bar.close()
             bus.close()
             unregister(run_id)
-    loop = stamps[manifest.calibration:]   # timing of the loop, not of the calibration phase
-    iteration_ms = [(b - a) * 1e3 for a, b in zip(loop, loop[1:])]
     summary = build_summary(manifest, run_id, results, iteration_ms, status, "single-process",
                             time.perf_counter() - t_start, error)
     write_json_atomic(out_dir / "summary.json", summary)

@@ -11,7 +11,6 @@ memory and keeps zero-copy slots from being reused while a reader still holds th
 from __future__ import annotations
 
 import dataclasses
-import statistics
 import threading
 import time
 import traceback
@@ -28,6 +27,7 @@ from aosim.runtime.lane import LaneReader, LaneWriter, segment_name
 from aosim.runtime.placement import channel_for, channels, lane_slots
 from aosim.runtime.seeding import stage_rng
 from aosim.runtime.stamps import StampBatch
+from aosim.runtime.timing import Durations
 from aosim.runtime.stage import InputFrame, Output, StageContext
 from aosim.runtime.views import ViewPublisher
 
@@ -58,7 +58,7 @@ class ProcessRunner:
         self.fatal: BaseException | None = None
         self.cond = threading.Condition()
         self.stages = {}
-        self.step_ms: dict[str, list[float]] = defaultdict(list)
+        self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
         self.iterations_done = 0
         self.rejected_frames = 0
         self.progress: dict[str, int] = defaultdict(lambda: -1)
@@ -299,7 +299,7 @@ class ProcessRunner:
         except Exception as exc:
             raise ServiceFailed(f"service {name} failed at iteration {k}: {type(exc).__name__}: {exc}\n"
                                 + traceback.format_exc(limit=8)) from exc
-        self.step_ms[name].append((time.perf_counter() - t0) * 1e3)
+        self.step_ms[name].add((time.perf_counter() - t0) * 1e3)
         outs = outs or {}
         t = k * self.info.dt_s
         views = self._views
@@ -382,10 +382,9 @@ class ProcessRunner:
         results = {}
         for name, stage in self.stages.items():
             sections = stage.finish() or {}
-            ms = self.step_ms.get(name, [])
+            ms = self.step_ms.get(name) or Durations()
             results[name] = {"sections": sections, "status": status, "iterations": self.iterations_done,
-                             "timing": {"step_ms_median": statistics.median(ms) if ms else None,
-                                        "step_ms_mean": statistics.fmean(ms) if ms else None}}
+                             "timing": {"step_ms_median": ms.median, "step_ms_mean": ms.mean}}
         if self.rejected_frames:
             for r in results.values():
                 r["rejected_frames"] = self.rejected_frames

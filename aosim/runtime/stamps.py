@@ -11,8 +11,9 @@ the credits of remote consumers only.
 
 from __future__ import annotations
 
-import array
 import time
+
+from aosim.runtime.timing import Durations
 
 STAMP_INTERVAL_S = 0.1
 
@@ -47,9 +48,9 @@ class Completion:
     """Launcher side: merges the stamp batches of ``processes``.
 
     ``last_k[p]``: the last iteration process p finished. An iteration is complete when every process
-    has finished it, at the latest of their finish times; ``iteration_ms`` (array of float, ms) holds the
+    has finished it, at the latest of their finish times; ``iteration_ms`` (``Durations``, ms) holds the
     times between consecutive complete iterations from ``first_timed`` on (the loop, not calibration).
-    Only unfinished iterations are kept, so memory does not grow with the run but for ``iteration_ms``.
+    Only unfinished iterations are kept, so memory does not grow with the run.
     """
 
     def __init__(self, processes: list[str], first_timed: int = 0):
@@ -59,7 +60,7 @@ class Completion:
         self.finished_at: dict[int, float] = {}
         self.next = 0                       # next iteration to complete
         self.last: tuple[int, float] | None = None
-        self.iteration_ms = array.array("d")
+        self.iteration_ms = Durations()
 
     def add(self, msg: dict) -> str | None:
         """Merge one batch; returns its process (None if the message is not a valid batch)."""
@@ -88,5 +89,5 @@ class Completion:
             if stamp is None or kc < self.first_timed - 1:
                 continue   # a batch the ring dropped, or calibration: no interval
             if self.last is not None and self.last[0] == kc - 1:
-                self.iteration_ms.append((stamp - self.last[1]) * 1e3)
+                self.iteration_ms.add((stamp - self.last[1]) * 1e3)
             self.last = (kc, stamp)

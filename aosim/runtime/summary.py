@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 import aosim
+from aosim.runtime.timing import Durations
 
 
 def _plain(value):
@@ -25,9 +25,10 @@ def _plain(value):
     return value
 
 
-def build_summary(manifest, run_id: str, results: dict, iteration_ms: list[float], status: str,
+def build_summary(manifest, run_id: str, results: dict, iteration_ms: Durations, status: str,
                   placement: str, wall_s: float, error: str | None = None) -> dict:
-    """Merge per-service results ({service: {"sections", "timing", ...}}) into one summary."""
+    """Merge per-service results ({service: {"sections", "timing", ...}}) into one summary;
+    ``iteration_ms``: the loop's iteration times."""
     summary: dict = {
         "run": {"name": manifest.run.name, "run_id": run_id, "manifest": str(manifest.path),
                 "seed": manifest.run.seed, "dt_s": manifest.run.dt_s,
@@ -36,8 +37,7 @@ def build_summary(manifest, run_id: str, results: dict, iteration_ms: list[float
                 "iterations_done": max(0, min([r.get("iterations", 0) for r in results.values()] or [0])
                                        - getattr(manifest, "calibration", 0)),
                 "status": status, "placement": placement, "wall_s": wall_s, "aosim_version": aosim.__version__},
-        "timing": {"iteration_ms_median": statistics.median(iteration_ms) if iteration_ms else None,
-                   "iteration_ms_mean": statistics.fmean(iteration_ms) if iteration_ms else None,
+        "timing": {"iteration_ms_median": iteration_ms.median, "iteration_ms_mean": iteration_ms.mean,
                    "stages": {}},
         "services": {},
     }

@@ -27,6 +27,15 @@ MAX_PENDING = 64            # frames waiting for the sender thread before new on
 STATIC_LIST_MAX = 64        # longer lists in a port's static metadata (a WFS valid mask) stay off views
 
 
+def _name_os_thread(name: str) -> None:
+    """Name the calling thread for top, /proc and py-spy (Linux; elsewhere nothing happens)."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)   # PR_SET_NAME
+    except Exception:
+        pass
+
+
 class ViewBatch:
     """Small outputs of one port waiting for the next view batch: rows of a preallocated array that
     doubles when full (one row copy per iteration, no allocation), with their iterations and times."""
@@ -157,6 +166,7 @@ class ViewPublisher:
 
     # ------------------------------------------------------------ sender thread
     def _send_loop(self) -> None:
+        _name_os_thread("aosim-views")
         while True:
             item = self._queue.get()
             if item is None:
