@@ -77,6 +77,8 @@ def test_an_iteration_completes_when_every_process_has_finished_it_at_the_latest
     assert c.iteration_ms.median == pytest.approx(1200.0, rel=2.5e-3)
     assert c.finished_at == {}                                         # nothing kept once complete
     assert c.add({"process": "zz", "k0": 0, "t": [1.0]}) is None and c.add({"k0": "x"}) is None
+    assert c.add({"process": "a", "k0": 5, "t": ["x", None]}) == "a"        # malformed times: counted, not timed
+    assert c.done_through() == 4 and c.iteration_ms.count == 3
 
 
 def test_a_lost_batch_leaves_a_gap_not_a_double_interval():

@@ -175,7 +175,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             for data in drain_stamps():
                 msg = unpack_msg(data) or {}
                 p = completion.add(msg)
-                if p is not None and msg["t"]:
+                if p is not None and msg["t"] and isinstance(msg["t"][0], float):
                     run_status.started(p, msg["k0"], msg["t"][0])
 
     def on_status_query(query):
