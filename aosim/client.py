@@ -89,6 +89,8 @@ class Simulation:
         request = {"verb": verb, **args}
         expected = {st["process"] for st in self.status()}
         got = {k.removeprefix("_run/"): r for k, r in self._replies("_run/*", request).items()}
+        if not expected and not got:
+            raise AosimError(f"no reply from {self.run_id}/_run/*: not running")
         deadline = time.monotonic() + self.timeout_s
         while missing := sorted(expected - set(got)):
             if time.monotonic() > deadline:
@@ -111,7 +113,8 @@ class Simulation:
     def status(self) -> list[dict]:
         """One dict per live process: process, services, iteration (the next one it starts, or the one
         it holds at), loop_iteration, iterations, held, hold_at, rate_hz. One reply from the run (its
-        launcher), however many processes it has; it may trail the processes by the bus latency."""
+        launcher), however many processes it has; a running process's iteration may trail by up to
+        one 0.1 s batch of its iteration stamps (a held one's is exact)."""
         return self._query("_status", {"verb": "status"})
 
     def pause(self) -> int:

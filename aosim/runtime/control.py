@@ -3,8 +3,8 @@
 Keys: ``aosim/<run>/ctl/<service>`` (status, params, get, set, snapshot, exec),
 ``aosim/<run>/ctl/_run/<process>`` (status, pause, hold, resume, stop) and ``aosim/<run>/ctl/_status``
 (the status of every process in one reply: answered here in a single-process run, else by the
-launcher from ``progress/*`` and the hold states each process publishes on ``ctlstate/<process>``
-when they change; see ``run_status.py``). Requests and replies are msgpack
+launcher from the ``stamps/*`` batches and the hold states each process publishes on
+``ctlstate/<process>`` when they change; see ``run_status.py``). Requests and replies are msgpack
 maps; arrays travel as aosim frames (bytes) inside them. Everything that reads or changes a stage is
 done by the loop thread **between iterations**, so a change takes effect at a well-defined iteration,
 which is recorded with it in ``audit-<process>.jsonl`` in the run's output directory.
