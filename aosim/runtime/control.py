@@ -59,6 +59,24 @@ def array_frame(arr: np.ndarray, run="ctl", producer="ctl", port="value", iterat
     return frames.encode_frame(frames.make_header(run, producer, port, iteration, 0.0, arr), arr)
 
 
+def answer(query, key: str, handle) -> None:
+    """Reply on ``key`` to a Zenoh query with {ok, result} from ``handle(request map)``, or {ok: False,
+    error}: every failure is a reply, never a dead queryable."""
+    try:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        req = unpack(payload) if payload else {}
+        if not isinstance(req, dict) or not isinstance(req.get("verb"), str):
+            raise AosimError("a request is a map with a 'verb'")
+        result = handle(req)
+        query.reply(key, pack({"ok": True, "result": result}))
+    except Exception as exc:
+        msg = str(exc) if isinstance(exc, AosimError) else f"{type(exc).__name__}: {exc}"
+        try:
+            query.reply(key, pack({"ok": False, "error": msg}))
+        except Exception:
+            pass
+
+
 def unpack(data: bytes):
     def hook(obj):
         if isinstance(obj, dict) and set(obj) == {"__frame__"}:
@@ -136,19 +154,7 @@ class ControlServer:
 
     # ------------------------------------------------------------- queries
     def _on_query(self, query, service: str | None, key: str) -> None:
-        try:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            req = unpack(payload) if payload else {}
-            if not isinstance(req, dict) or not isinstance(req.get("verb"), str):
-                raise AosimError("a request is a map with a 'verb'")
-            result = self._handle(req, service)
-            query.reply(key, pack({"ok": True, "result": result}))
-        except Exception as exc:  # every failure is a reply, never a dead queryable
-            msg = str(exc) if isinstance(exc, AosimError) else f"{type(exc).__name__}: {exc}"
-            try:
-                query.reply(key, pack({"ok": False, "error": msg}))
-            except Exception:
-                pass
+        answer(query, key, lambda req: self._handle(req, service))
 
     def _handle(self, req: dict, service: str | None):
         verb = req["verb"]

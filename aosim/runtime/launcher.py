@@ -21,7 +21,7 @@ from pathlib import Path
 from aosim.errors import AosimError, ServiceFailed
 from aosim.runtime.lane import remove_segments, segment_name
 from aosim.runtime.bus import Bus, free_ports, unpack_msg
-from aosim.runtime.control import attach_control, pack
+from aosim.runtime.control import answer, attach_control
 from aosim.runtime.manifest import load_manifest
 from aosim.runtime.registry import register, unregister
 from aosim.runtime.member import Member
@@ -178,29 +178,24 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                 if p is not None and msg["t"] and isinstance(msg["t"][0], float):
                     run_status.started(p, msg["k0"], msg["t"][0])
 
-    def on_status_query(query):
+    def run_status_reply(req):
         # one reply for the whole run, from what this launcher follows anyway (see run_status.py)
-        try:
-            take_progress()
-            with member.lock:
-                ready = set(member.ready)
-            with lock:
-                alive = [p for p in manifest.processes if p in ready and p not in done and p not in lost]
-            with progress_lock:
-                result = run_status.snapshot(alive, completion.last_k)
-            query.reply(status_key, pack({"ok": True, "result": result}))
-        except Exception as exc:
-            try:
-                query.reply(status_key, pack({"ok": False, "error": f"{type(exc).__name__}: {exc}"}))
-            except Exception:
-                pass
+        if req["verb"] != "status":
+            raise AosimError(f"unknown verb {req['verb']!r} on _status: expected status")
+        take_progress()
+        with member.lock:
+            ready = set(member.ready)
+        with lock:
+            alive = [p for p in manifest.processes if p in ready and p not in done and p not in lost]
+        with progress_lock:
+            return run_status.snapshot(alive, completion.last_k)
     if primary:
         def on_state(data):
             with progress_lock:
                 run_status.on_state(unpack_msg(data) or {})
         member.bus.subscribe(on_state, "ctlstate", "*")
         status_key = member.bus.key("ctl", "_status")
-        member.bus.session.declare_queryable(status_key, on_status_query)
+        member.bus.session.declare_queryable(status_key, lambda q: answer(q, status_key, run_status_reply))
         register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
                  {"placement": "distributed"})
     children: dict[str, subprocess.Popen] = {}
