@@ -251,12 +251,27 @@ def test_two_viewers_at_once(env, tmp_path):
     with live_run(env, out) as (run_id, proc):
         time.sleep(2.0)
         a = viewer_proc(env, run_id, "save", str(tmp_path / "a.rrd"), duration_s=5.0)
-        b = viewer_proc(env, run_id, "save", str(tmp_path / "b.rrd"), duration_s=5.0)
+        b = viewer_proc(env, run_id, "save", str(tmp_path / "b.rrd"), duration_s=5.0, all_outputs=True)
         (ra, ea), (rb_, eb) = finish(a), finish(b)
         assert ra == 0 and rb_ == 0, ea + eb
         assert proc.poll() is None, "the run died while two viewers were attached"
         assert stop_run(proc) == 130
     ea_, eb_ = read_rrd(tmp_path / "a.rrd"), read_rrd(tmp_path / "b.rrd")
+
+    # per-iteration vectors (DM state, commands) come in batches whose length varies: the default
+    # viewer drops both from its subscription whatever the length of the first batch it saw, and
+    # one that follows everything shows each as the latest state (a bar chart of one row), never as
+    # an image of (rows, actuators)
+    import re
+    skipped = re.search(r"not following (.*) \(per-iteration", ea)
+    assert skipped and set(skipped.group(1).split(", ")) == {"dm/state", "recon/commands"}, ea
+    for ent in ("/dm/state", "/recon/commands"):
+        assert ent in eb_, f"{ent} missing with all_outputs (has {sorted(eb_)})"
+        assert not depth_images(eb_[ent]), f"{ent} logged as an image"
+        bars = [v for rb in eb_[ent] if "BarChart:values" in rb.schema.names
+                for v in rb.column("BarChart:values").to_pylist() if v]
+        shapes = {tuple(v[0]["shape"]) for v in bars}
+        assert len(bars) >= 5 and shapes == {(241,)}, (len(bars), shapes)     # scao-8m: 241 valid actuators
     sa, sb = scalars(ea_["/science/strehl/h"]), scalars(eb_["/science/strehl/h"])
     assert len(sa) > 100 and len(sb) > 100
     common = sorted(set(sa) & set(sb))

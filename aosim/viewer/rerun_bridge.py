@@ -16,9 +16,11 @@ Entities (``<svc>``/``<port>`` are the producer's service and port names, so sev
 ``<svc>/<port>/<target>``          Strehl (kind "strehl"): scalar every iteration, per target
 ``<svc>/<port>``                   WFS spot mosaic (kind "image"), e⁻
 ``<svc>/<port>``                   slopes (kind "slopes"): 2-D arrows on the sub-aperture grid
-``<svc>/<port>_x``, ``_y``         slopes maps over the sub-aperture grid, mas (NaN outside)
+``<svc>/<port>_xy``                slopes maps over the sub-aperture grid, x left and y right, mas
+                                   (NaN outside the valid sub-apertures and in the column between)
 ``<svc>/<port>_rms``               residual: rms of the slopes (x and y together), mas, every iteration
-``<svc>/<port>``                   DM state / commands: actuator map (nm) or bar chart
+``<svc>/<port>``                   DM state / commands (only with ``all_outputs``: they come every
+                                   iteration, batched): the latest one, actuator map (nm) or bar chart
 other kinds                        2-D/3-D arrays as images, ≤ 16 values as scalars, else bar charts
 =================================  ==============================================================
 
@@ -195,9 +197,12 @@ class _Intake:
         n = 1
         for d in header.shape:
             n *= d
+        rows = header.meta.get("batch_iterations")
+        if isinstance(rows, list) and rows and header.shape and header.shape[0] == len(rows):
+            n //= len(rows)   # a batch of per-iteration rows: the class is that of one row, whatever the batch's length
         if kind in SERIES_KINDS or n <= 16:
             return "series"
-        return "small" if header.nbytes <= SMALL_BYTES else "image"
+        return "small" if n * np.dtype(header.dtype).itemsize <= SMALL_BYTES else "image"
 
     def __call__(self, sample) -> None:
         try:
@@ -486,6 +491,13 @@ class _Logger:
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
+        iterations = header.meta.get("batch_iterations")
+        if iterations is not None:
+            # small outputs (DM state, commands) come batched, one row per iteration: show the latest
+            if arr.ndim < 1 or not arr.shape[0] or len(iterations) != arr.shape[0]:
+                raise frames.FrameError(f"batch of {arr.shape[0] if arr.ndim else 0} rows with {len(iterations)} iterations")
+            times = header.meta.get("batch_time_s") or [header.time_s] * len(iterations)
+            header, arr = _Row(header, int(iterations[-1]), float(times[-1])), arr[-1]
         kind = header.meta.get("kind")
         svc, port = _entity_part(header.producer), _entity_part(header.port)
         base = f"{svc}/{port}"
@@ -520,6 +532,7 @@ class _Logger:
                 self._image(base, arr.reshape(n_act, n_act) * 1e9, "viridis")
             else:
                 self._log(base, self.rr.BarChart(arr.astype(np.float32)))
+                self.layout[base] = "bars"
         elif arr.ndim == 2 and np.isrealobj(arr):
             self._image(base, arr, "viridis")
         elif arr.ndim == 3 and np.isrealobj(arr):
@@ -533,7 +546,7 @@ class _Logger:
             for i in range(cube.shape[0]):
                 self._image(f"{base}/{i}" if cube.shape[0] > 1 else base, cube[i], "viridis")
         else:
-            self.stats.errors[f"unsupported {header.dtype}{list(header.shape)}"] += 1
+            self.stats.errors[f"unsupported {arr.dtype}{list(arr.shape)}"] += 1
 
     def _learn_valid(self, svc: str, mosaic: np.ndarray) -> None:
         """The mosaic has zeros outside valid sub-apertures: learn the slopes' grid from it (the view
