@@ -228,6 +228,9 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
     # arrows drawn there, up to one display scale; NaN elsewhere and in the column between x and y
     arrows = {k: np.asarray(v, dtype=np.float64) for rb in ents["/wfs/slopes"] if "Arrows2D:vectors" in rb.schema.names
               for k, v in zip(rb.column("iteration").to_pylist(), rb.column("Arrows2D:vectors").to_pylist()) if v}
+    origins = [v for rb in ents["/wfs/slopes"] if "Arrows2D:origins" in rb.schema.names
+               for v in rb.column("Arrows2D:origins").to_pylist() if v]
+    assert origins, "no arrow origins (later rows take them latest-at from the first)"
     maps = dict(depth_images(ents["/wfs/slopes_xy"]))
     both = sorted(set(arrows) & set(maps))
     assert len(both) >= 5, (len(arrows), len(maps))
@@ -241,6 +244,9 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
         xy = np.stack([m[:, :n][valid], m[:, n + 1:][valid]], axis=1)
         scale = float(np.sum(vec * xy) / np.sum(xy * xy))
         assert scale > 0 and np.allclose(vec, scale * xy, rtol=1e-5, atol=1e-6 * float(np.abs(vec).max()))
+        # the origins in force: the centres of the valid sub-apertures, x = column
+        rows, cols = np.nonzero(valid)
+        assert np.array_equal(np.asarray(origins[-1], dtype=np.float64), np.stack([cols + 0.5, rows + 0.5], axis=1))
         scales.append(scale)
     assert max(scales) == pytest.approx(min(scales), rel=1e-6)      # one scale for the whole stream
 

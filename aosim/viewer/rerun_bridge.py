@@ -279,6 +279,8 @@ class _Logger:
         self.series_kind: dict[str, str | None] = {}
         self.first_image_t: float | None = None
         self.image_format: dict[str, tuple] = {}     # entity -> (shape, colormap) of its last whole row
+        self._offsets: dict[int, object] = {}        # image bytes -> Arrow offsets buffer [0, bytes]
+        self.arrow_origins: dict[str, np.ndarray] = {}   # slopes entity -> origins of its last whole row
         self.blueprint_sent: tuple | None = None
         self.blueprint_final = False
 
@@ -364,12 +366,17 @@ class _Logger:
 
     def _buffer(self, img: np.ndarray):
         """The pixels of a C-contiguous image as Rerun's image-buffer component, wrapping the array's
-        memory: Rerun's own conversion of an ndarray copies it three times (~0.1 ms of 0.37 for 256²)."""
+        memory: Rerun's own conversion of an ndarray copies it three times (~0.1 ms of 0.37 for 256²).
+        The list array is built from its buffers (offsets cached per size): a log then costs ~75 µs
+        against ~110 µs with ``ListArray.from_arrays`` (warm, 256²; its Arrow export is slower)."""
         import pyarrow as pa
         n = img.nbytes
-        inner = pa.Array.from_buffers(pa.uint8(), n, [None, pa.py_buffer(img)])
+        offsets = self._offsets.get(n)
+        if offsets is None:
+            offsets = self._offsets[n] = pa.py_buffer(np.array([0, n], dtype=np.int32))
         batch = self.rr.components.ImageBufferBatch
-        return batch(pa.ListArray.from_arrays(pa.array([0, n], type=pa.int32()), inner, type=batch._ARROW_DATATYPE))
+        pixels = pa.Array.from_buffers(pa.uint8(), n, [None, pa.py_buffer(img)])
+        return batch(pa.Array.from_buffers(batch._ARROW_DATATYPE, 1, [None, offsets], children=[pixels]))
 
     def _static_label(self, path: str, text: str) -> None:
         if path not in self.static_done:
@@ -480,7 +487,12 @@ class _Logger:
             if rms > 0:
                 scale = self.arrow_scale[base] = 0.5 / (3.0 * rms)   # 3 rms = half a sub-aperture
         vectors = np.stack([s_mas[:n_valid], s_mas[n_valid:]], axis=1) * np.float32(scale or 0.0)
-        self._log(base, self.rr.Arrows2D(origins=origins, vectors=vectors))
+        if self.arrow_origins.get(base) is origins:
+            # the grid stands (read latest-at, as for image formats): only the vectors (41 against 74 µs)
+            self._log(base, self.rr.Arrows2D.from_fields(vectors=vectors))
+        else:
+            self._log(base, self.rr.Arrows2D(origins=origins, vectors=vectors))
+            self.arrow_origins[base] = origins
         self.layout[base] = "image"
         self.layout.pop(f"{base}_values", None)
         maps = np.full((valid.shape[0], 2 * valid.shape[1] + 1), np.nan, dtype=np.float32)
