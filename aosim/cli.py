@@ -125,7 +125,7 @@ def _cmd_view(args) -> int:
     if got != args.priority:              # not fatal: the viewer works, only at a higher priority than asked
         print(f"aosim view: could not set priority {args.priority!r}; running at {got!r}", file=sys.stderr)
     return run_viewer(args.run, mode, target=args.save or args.connect, duration_s=args.duration,
-                      endpoints=args.endpoint or None, image_hz=args.image_hz)
+                      endpoints=args.endpoint or None, image_hz=args.image_hz, all_outputs=args.all_outputs)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     v.add_argument("--endpoint", action="append", default=[], help="bus endpoint of a run on another host")
     v.add_argument("--image-hz", type=float, default=10.0, help="at most this many images per entity per second")
+    v.add_argument("--all-outputs", action="store_true",
+                   help="also follow the small vectors sent every iteration (DM state, commands): the run "
+                        "then sends them to this viewer too")
     v.add_argument("--priority", choices=["idle", "low", "normal"], default="idle",
                    help="CPU scheduling of the viewer: idle (SCHED_IDLE: only CPU time the run leaves free; "
                         "default), low (niceness +10) or normal")

@@ -19,8 +19,8 @@ and "none (A/A)" is the same figure for each bare phase against its two bare nei
 floor of the method on this machine at that time.
 
 Cases: "viewers" (two viewers saving .rrd files), "viewers+clients" (plus two clients polling
-``status()`` at 10 Hz); ``--clients`` adds the two pollers alone; ``--null`` two Zenoh peers that take
-every view frame and discard it (what publishing costs the run, without a viewer's work);
+``status()`` at 10 Hz); ``--clients`` adds the two pollers alone; ``--null`` two Zenoh peers that follow
+what a viewer follows, take every frame and discard it (what publishing costs the run, without a viewer's work);
 ``--compare-priority`` a "viewers@P" case per listed priority. The run's CPU time per iteration (all
 its processes and threads, from /proc) separates what the run itself spends on viewers (publishing)
 from the slowdown caused by the other processes' load on the machine.
@@ -118,16 +118,26 @@ _NULL_SUBSCRIBER = """
 import sys, time, zenoh
 from aosim.runtime.bus import zenoh_config
 from aosim.runtime.registry import find
+from aosim.viewer.rerun_bridge import DISCOVERY_S, _Intake, _Stats
 run_id, seconds = sys.argv[1], float(sys.argv[2])
+prefix = f"aosim/{run_id}/view/"
+# the outputs a viewer follows, found as a viewer finds them (every key at first, then all but the
+# small per-iteration vectors), so the case costs the run what a viewer's subscriptions cost it
+intake = _Intake(prefix, 0.0, _Stats())
 with zenoh.open(zenoh_config(listen=[], connect=list(find(run_id)["endpoints"]), shm=True)) as session:
-    session.declare_subscriber(f"aosim/{run_id}/view/**", lambda sample: sample.payload.to_bytes())
+    wildcard = session.declare_subscriber(prefix + "**", intake)
+    while intake.discovered_t is None or time.monotonic() - intake.discovered_t < DISCOVERY_S:
+        time.sleep(0.1)
+    subs = [session.declare_subscriber(prefix + rel, lambda sample: sample.payload.to_bytes())
+            for rel, c in sorted(intake.classes.items()) if c != "small"]
+    wildcard.undeclare()
     print("subscribed", file=sys.stderr, flush=True)
     time.sleep(seconds)
 """
 
 
 def _null_subscriber(env, run_id, duration):
-    """A Zenoh peer that receives every view frame and discards it: the publishing side's cost alone."""
+    """A Zenoh peer that receives what a viewer follows and discards it: the publishing side's cost alone."""
     proc = subprocess.Popen([sys.executable, "-c", _NULL_SUBSCRIBER, run_id, str(duration)], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     return proc, _watch(proc, "subscribed")
@@ -165,7 +175,7 @@ def main() -> int:
     ap.add_argument("--clients", action="store_true",
                     help="add a 'clients' case: the two 10 Hz status pollers without viewers")
     ap.add_argument("--null", action="store_true",
-                    help="add a 'null' case: two Zenoh peers that receive every view frame and discard it")
+                    help="add a 'null' case: two Zenoh peers that receive what a viewer follows and discard it")
     ap.add_argument("--compare-priority", default="",
                     help="comma-separated priorities, each an extra 'viewers@P' case (e.g. low,normal)")
     ap.add_argument("--view-interval", type=float, default=None,

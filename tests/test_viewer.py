@@ -257,7 +257,10 @@ def test_two_viewers_at_once(env, tmp_path):
     with live_run(env, out) as (run_id, proc):
         time.sleep(2.0)
         a = viewer_proc(env, run_id, "save", str(tmp_path / "a.rrd"), duration_s=5.0)
-        b = viewer_proc(env, run_id, "save", str(tmp_path / "b.rrd"), duration_s=5.0, all_outputs=True)
+        # the second through the CLI, following every output
+        b = subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(tmp_path / "b.rrd"),
+                              "--duration", "5", "--all-outputs", "--priority", "normal"],
+                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         (ra, ea), (rb_, eb) = finish(a), finish(b)
         assert ra == 0 and rb_ == 0, ea + eb
         assert proc.poll() is None, "the run died while two viewers were attached"
