@@ -81,7 +81,7 @@ def test_every_small_row_arrives_once_and_large_frames_are_decimated(pair):
     large = np.zeros((64, 64), np.float32)
     n = 2000
     for k in range(n):
-        now = 1.0 + STEP * k
+        now = STEP * k            # periods of the view grid begin at multiples of the interval
         views.refresh(now)
         small[:] = k                                     # the stage reuses its buffers every iteration
         large[:] = k
@@ -122,3 +122,51 @@ def test_nothing_is_sent_or_kept_without_subscribers(pair):
         views.offer(("dm", "state"), k, 0.0, np.zeros(3, np.float32), {}, 1e-3 * k)
     assert views._batches == {} and views._sender is None
     views.close()
+
+
+def test_frames_go_out_on_a_grid_every_process_shares(pair):
+    """Two publishers (two processes' outputs) whose iterations fall at different moments send their
+    large frames and their batches in the same periods of the monotonic clock: at the first offer
+    after each multiple of the interval, whatever moment each started at, so a viewer's host wakes
+    for one burst per period rather than once per output."""
+    bus, peer = pair
+    interval = 64 * STEP
+    spec = {("a", "psf"): PortSpec((64, 64), "float32", "", {"kind": "psf"}),   # large: decimated
+            ("b", "strehl"): PortSpec((1,), "float32", "", {"kind": "strehl"})}
+    views = ViewPublisher(bus, "views-test", spec, interval_s=interval)
+    sub, got, lock = _collect(peer, "views-test")
+    _wait_matched(views, 0.0)
+    sent_at: dict[int, float] = {}
+    img, value = np.zeros((64, 64), np.float32), np.zeros(1, np.float32)
+    for k in range(640):
+        now_a = 1.0 + 5 * STEP * k / 3                 # output a: every 5/3 steps, from 1 s
+        now_b = 1.0 + 7 * STEP + STEP * k              # output b: every step, 7 steps later
+        views.refresh(now_a)
+        sent_at[k] = now_a
+        views.offer(("a", "psf"), k, 0.0, img, {}, now_a)
+        views.offer(("b", "strehl"), k, 0.0, value, {}, now_b)
+    views.close()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        with lock:
+            if any(h.port == "strehl" and h.iteration == 639 for h, _ in got):   # the last batch
+                break
+        time.sleep(0.05)
+    sub.undeclare()
+    with lock:
+        psf_periods = [sent_at[h.iteration] // interval for h, _ in got if h.port == "psf"]
+        batch_ends = [h.iteration for h, _ in got if h.port == "strehl"]
+    # one large frame per period, each at the first iteration of a (since 1.0 s) in that period
+    assert psf_periods == sorted(set(psf_periods)) and len(psf_periods) >= 16, psf_periods
+    firsts = {}
+    for k in range(640):
+        firsts.setdefault(sent_at[k] // interval, k)
+    assert [sent_at[h.iteration] // interval for h, _ in got if h.port == "psf"] == psf_periods
+    assert all(firsts[p] == k for p, k in zip(psf_periods, (h.iteration for h, _ in got if h.port == "psf")))
+    # b's batches go out at its first offer of each period (the very first offer sends at once, and
+    # closing sends the rest)
+    inner = batch_ends[1:-1]
+    assert len(inner) >= 8 and batch_ends[0] == 0 and batch_ends[-1] == 639
+    for k in inner:
+        # a batch goes out with the first offer of a new period, which is its last row
+        assert (1.0 + 7 * STEP + STEP * k) // interval != (1.0 + 7 * STEP + STEP * (k - 1)) // interval

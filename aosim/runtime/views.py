@@ -2,8 +2,10 @@
 
 Small outputs (≤ SMALL_BYTES: Strehl, slopes, commands) are kept for every iteration and sent in
 batches every ``interval_s``, one frame of shape (n, *shape) with meta ``batch_iterations`` and
-``batch_time_s``; large ones (screens, spots, DM surfaces, PSFs) as the latest frame at most every
-``interval_s``. A viewer thus costs a few messages per second, not one per iteration per output.
+``batch_time_s``; large ones (screens, spots, DM surfaces, PSFs) as one frame per ``interval_s``. Both
+go out at the first iteration in each period of a grid of the host's monotonic clock (multiples of
+``interval_s``), which every process on the host shares: a viewer receives one burst per period, not
+frames scattered over it, and a viewer costs a few messages per second, not one per iteration per output.
 
 The loop's thread only copies: a batch row per iteration, a large frame when one is due. Building
 the frames and handing them to Zenoh happens on a sender thread, behind a bounded queue that drops
@@ -120,7 +122,12 @@ class ViewPublisher:
         this returns."""
         if key not in self._active:
             return
-        due = now - self._last.get(key, -1e18) >= self.interval_s
+        # due on the first offer in each period of a grid every process shares (the host's monotonic
+        # clock): the frames of all outputs and processes go out together, so a viewer's host wakes a
+        # few times a second for a burst rather than at scattered moments (each wake-up of an idle
+        # vCPU costs the run more than the frame itself, see bench/RESULTS.md §4)
+        tick = now // self.interval_s if self.interval_s > 0 else now
+        due = self._last.get(key) != tick
         if key in self._small:
             batch = self._batches.get(key)
             if batch is None:
@@ -129,10 +136,10 @@ class ViewPublisher:
             batch.add(arr, k, t)
             if not due:
                 return
-            self._last[key] = now
+            self._last[key] = tick
             self._send_batch(key, batch, meta)
         elif due:
-            self._last[key] = now
+            self._last[key] = tick
             self._enqueue((key, k, t, arr.copy(), dict(meta) if meta else meta))   # a stage may reuse both
 
     def close(self, timeout_s: float = 5.0) -> None:

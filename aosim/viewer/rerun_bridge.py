@@ -65,7 +65,9 @@ from aosim.runtime.views import SMALL_BYTES   # outputs up to this size come eve
 
 MODES = ("spawn", "connect", "serve-web", "save")
 SCALAR_FLUSH_S = 0.5               # scalar columns are sent this often
-LOOP_S = 0.05                      # the main loop's period: logs what arrived, at most 20 times a second
+LOOP_S = 0.1                       # the main loop's period: logs what arrived, 10 times a second, ...
+LOOP_PHASE_S = 0.02                # ... this long after each multiple of LOOP_S of the monotonic clock,
+                                   # shortly after the runtime's view bursts (sent on the same grid)
 DISCOVERY_S = 1.0                  # keys seen within this long of the last new one are the run's outputs
 MAX_SERIES_QUEUE = 200_000         # series frames waiting to be decoded (~2 KiB each at most)
 PSF_FLOOR = 1e-12                  # PSFs are logged as log10(max(psf, PSF_FLOOR))
@@ -760,7 +762,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                 now = time.monotonic()
                 if duration_s is not None and now - t0 >= duration_s:
                     break
-                stop.wait(LOOP_S)
+                stop.wait(LOOP_S - (time.monotonic() - LOOP_PHASE_S) % LOOP_S)
                 _log_arrivals(intake, logger, stats)
                 _guarded(stats, logger.log_pending_series)
                 _guarded(stats, logger.maybe_blueprint)
