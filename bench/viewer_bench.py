@@ -45,6 +45,7 @@ from live_run import live_scao_run  # noqa: E402  (bench/ is the script's direct
 
 BASE_CASES = ("viewers", "viewers+clients")   # each measured between two bare ("none") phases
 ATTACH_TIMEOUT_S = 60.0
+NOISY_FLOOR_PCT = 1.0          # an A/A IQR half-width above this (%) is too wide to judge a 5 % target
 
 
 def _cpu_s(pid: int) -> float:
@@ -163,6 +164,37 @@ def _pollers(run_id, n, stop, counts):
     return threads
 
 
+def summarise(rows: list[dict], cases) -> None:
+    """Print each case's median rate, paired slowdown (median, IQR), run CPU and viewer CPU, from the
+    phase ``rows`` in the order they ran, and a note when the A/A floor is too wide to judge."""
+    slow: dict[str, list[float]] = {case: [] for case in ("none", *cases)}
+    for i, row in enumerate(rows):
+        if row["case"] != "none":   # against the mean of the bare phases just before and after
+            bare = 0.5 * (rows[i - 1]["rate_hz"] + rows[i + 1]["rate_hz"])
+        elif 2 <= i < len(rows) - 2:   # A/A: a bare phase against its bare neighbours, the noise floor
+            bare = 0.5 * (rows[i - 2]["rate_hz"] + rows[i + 2]["rate_hz"])
+        else:
+            continue
+        slow[row["case"]].append(100 * (1 - row["rate_hz"] / bare))
+    for case, figures in slow.items():
+        mine = [row for row in rows if row["case"] == case]
+        rate = statistics.median(row["rate_hz"] for row in mine)
+        cpu = statistics.median(row["run_cpu_ms_per_it"] for row in mine)
+        figures.sort()
+        vcpu = [p for row in mine for p in row["viewer_cpu_pct"]]
+        label = "none (A/A)" if case == "none" else case
+        print(f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(figures):+5.1f} % "
+              f"(IQR {_quantile(figures, 0.25):+.1f} … {_quantile(figures, 0.75):+.1f}, n {len(figures)})   "
+              f"run CPU {cpu:.3f} ms/it" + (f"   viewer CPU {statistics.median(vcpu):.1f} % each" if vcpu else ""))
+    floor = slow["none"]
+    if len(floor) >= 4:
+        half_iqr = 0.5 * (_quantile(floor, 0.75) - _quantile(floor, 0.25))
+        if half_iqr > NOISY_FLOOR_PCT:
+            print(f"  NOTE: the A/A floor is ±{half_iqr:.1f} % (IQR half-width): the host's speed varied during this "
+                  f"sitting, which then cannot tell apart slowdowns a few per cent apart; rerun it when the floor is "
+                  f"under ±{NOISY_FLOOR_PCT:.0f} %")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--window", type=float, default=6.0, help="seconds measured per phase")
@@ -241,25 +273,7 @@ def main() -> int:
     print(f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, "
           f"image_hz {args.image_hz}, viewer priority {args.priority}, view_interval_s {args.view_interval or 'default'}, "
           f"{args.repeats} repeats of {args.window:.0f} s phases in one run (run CPU: all its processes):")
-    slow: dict[str, list[float]] = {case: [] for case in ("none", *cases)}
-    for i, row in enumerate(rows):
-        if row["case"] != "none":   # against the mean of the bare phases just before and after
-            bare = 0.5 * (rows[i - 1]["rate_hz"] + rows[i + 1]["rate_hz"])
-        elif 2 <= i < len(rows) - 2:   # A/A: a bare phase against its bare neighbours, the noise floor
-            bare = 0.5 * (rows[i - 2]["rate_hz"] + rows[i + 2]["rate_hz"])
-        else:
-            continue
-        slow[row["case"]].append(100 * (1 - row["rate_hz"] / bare))
-    for case, figures in slow.items():
-        mine = [row for row in rows if row["case"] == case]
-        rate = statistics.median(row["rate_hz"] for row in mine)
-        cpu = statistics.median(row["run_cpu_ms_per_it"] for row in mine)
-        figures.sort()
-        vcpu = [p for row in mine for p in row["viewer_cpu_pct"]]
-        label = "none (A/A)" if case == "none" else case
-        print(f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(figures):+5.1f} % "
-              f"(IQR {_quantile(figures, 0.25):+.1f} … {_quantile(figures, 0.75):+.1f}, n {len(figures)})   "
-              f"run CPU {cpu:.3f} ms/it" + (f"   viewer CPU {statistics.median(vcpu):.1f} % each" if vcpu else ""))
+    summarise(rows, cases)
     print(json.dumps({"rows": rows}))
     return 0
 
