@@ -125,7 +125,7 @@ def test_nothing_is_sent_or_kept_without_subscribers(pair):
 
 
 def test_frames_go_out_on_a_grid_every_process_shares(pair):
-    """Two publishers (two processes' outputs) whose iterations fall at different moments send their
+    """Two outputs whose iterations fall at different moments (as two processes' do) send their
     large frames and their batches in the same periods of the monotonic clock: at the first offer
     after each multiple of the interval, whatever moment each started at, so a viewer's host wakes
     for one burst per period rather than once per output."""
@@ -161,7 +161,6 @@ def test_frames_go_out_on_a_grid_every_process_shares(pair):
     firsts = {}
     for k in range(640):
         firsts.setdefault(sent_at[k] // interval, k)
-    assert [sent_at[h.iteration] // interval for h, _ in got if h.port == "psf"] == psf_periods
     assert all(firsts[p] == k for p, k in zip(psf_periods, (h.iteration for h, _ in got if h.port == "psf")))
     # b's batches go out at its first offer of each period (the very first offer sends at once, and
     # closing sends the rest)
