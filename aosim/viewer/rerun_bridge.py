@@ -252,6 +252,20 @@ class _Intake:
         return series, slots
 
 
+def _batch_index(header, arr: np.ndarray) -> tuple[list, list] | None:
+    """(iterations, simulated times s) of a batched view frame — the runtime batches small outputs,
+    one row of ``arr`` (n, *shape) per iteration, meta ``batch_iterations`` and ``batch_time_s`` —
+    checked against the rows; None for a frame of one iteration. Raises FrameError if they disagree."""
+    iterations = header.meta.get("batch_iterations")
+    if iterations is None:
+        return None
+    times = header.meta.get("batch_time_s") or [header.time_s] * len(iterations)
+    n = arr.shape[0] if arr.ndim else 0
+    if not n or len(iterations) != n or len(times) != n:
+        raise frames.FrameError(f"batch of {n} rows with {len(iterations)} iterations and {len(times)} times")
+    return iterations, times
+
+
 class _Row:
     """One iteration of a batched frame: the frame header with its own iteration and time."""
 
@@ -411,16 +425,13 @@ class _Logger:
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
-        iterations = header.meta.get("batch_iterations")
-        if iterations is None:
+        batch = _batch_index(header, arr)
+        if batch is None:
             its = np.array([header.iteration], dtype=np.int64)
             ts = np.array([header.time_s], dtype=np.float64)
             rows = arr.reshape(1, -1)
-        else:   # the runtime batches small outputs: one row per iteration
-            times = header.meta.get("batch_time_s") or [header.time_s] * len(iterations)
-            if arr.ndim < 1 or len(iterations) != arr.shape[0] or len(times) != arr.shape[0]:
-                raise frames.FrameError(f"batch of {arr.shape[0] if arr.ndim else 0} rows with "
-                                        f"{len(iterations)} iterations and {len(times)} times")
+        else:
+            iterations, times = batch
             its = np.asarray(iterations, dtype=np.int64)
             ts = np.asarray(times, dtype=np.float64)
             rows = arr.reshape(arr.shape[0], -1)
@@ -505,13 +516,9 @@ class _Logger:
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
-        iterations = header.meta.get("batch_iterations")
-        if iterations is not None:
-            # small outputs (DM state, commands) come batched, one row per iteration: show the latest
-            if arr.ndim < 1 or not arr.shape[0] or len(iterations) != arr.shape[0]:
-                raise frames.FrameError(f"batch of {arr.shape[0] if arr.ndim else 0} rows with {len(iterations)} iterations")
-            times = header.meta.get("batch_time_s") or [header.time_s] * len(iterations)
-            header, arr = _Row(header, int(iterations[-1]), float(times[-1])), arr[-1]
+        batch = _batch_index(header, arr)
+        if batch is not None:   # small outputs (DM state, commands) followed all the same: the latest row
+            header, arr = _Row(header, int(batch[0][-1]), float(batch[1][-1])), arr[-1]
         kind = header.meta.get("kind")
         svc, port = _entity_part(header.producer), _entity_part(header.port)
         base = f"{svc}/{port}"
