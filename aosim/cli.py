@@ -160,7 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--endpoint", action="append", default=[], help="bus endpoint of a run on another host")
     ctl.add_argument("--save", default=None, help="snapshot: save the array to this .npy file")
     ctl.set_defaults(func=_cmd_ctl)
-    v = sub.add_parser("view", help="live Rerun viewer of a running simulation (late join)")
+    v = sub.add_parser("view", help="live Rerun viewer of a running simulation (late join)",
+                       epilog="kill -USR1 PID pauses a viewer (it leaves the bus, the run stops sending to it, "
+                              "its recording stays open); kill -USR2 PID resumes it")
     v.add_argument("run")
     g = v.add_mutually_exclusive_group()
     g.add_argument("--spawn", action="store_true", help="start the native Rerun viewer (default)")

@@ -291,6 +291,75 @@ def test_two_viewers_at_once(env, tmp_path):
         assert depth_images(ents["/wfs/spots"])
 
 
+class _StderrLines:
+    """Reads a process's stderr lines in a thread (so its pipe never fills); ``wait_for(marker)``."""
+
+    def __init__(self, proc):
+        import threading
+        self.proc, self.lines, self.cond = proc, [], threading.Condition()
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def _read(self):
+        for line in self.proc.stderr:
+            with self.cond:
+                self.lines.append(line)
+                self.cond.notify_all()
+
+    def wait_for(self, marker: str, timeout_s: float = 60.0) -> None:
+        with self.cond:
+            ok = self.cond.wait_for(lambda: any(marker in line for line in self.lines) or self.proc.poll() is not None,
+                                    timeout_s)
+            assert ok and any(marker in line for line in self.lines), f"no {marker!r} from the viewer:\n{self.text()}"
+
+    def text(self) -> str:
+        return "".join(self.lines)
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGUSR1"), reason="SIGUSR1/SIGUSR2 are POSIX only")
+def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
+    """SIGUSR1 pauses a viewer: nothing the run produces while it is paused reaches it, not even late
+    (the run stops sending to it; no batch of the paused iterations arrives after it resumes), and
+    SIGUSR2 resumes it into the same recording."""
+    monkeypatch.setenv("AOSIM_RUNTIME_DIR", env["AOSIM_RUNTIME_DIR"])
+    from aosim.client import connect
+
+    rrd = tmp_path / "paused.rrd"
+    with live_run(env, tmp_path / "out") as (run_id, proc), connect(run_id) as sim:
+        def iteration() -> int:
+            return max(s["iteration"] for s in sim.status())
+
+        v = viewer_proc(env, run_id, "save", str(rrd), duration_s=60.0)
+        lines = _StderrLines(v)
+        lines.wait_for("aosim view: following")
+        time.sleep(1.0)
+        v.send_signal(signal.SIGUSR1)
+        lines.wait_for("aosim view: paused")
+        # frames already on their way when the viewer left (the run looks up its subscribers every
+        # 0.5 s and sends every 0.2 s) have arrived by now
+        time.sleep(1.0)
+        k_paused = iteration()
+        time.sleep(2.0)
+        k_resumed = iteration()
+        v.send_signal(signal.SIGUSR2)
+        lines.wait_for("aosim view: resumed")
+        time.sleep(2.0)
+        v.send_signal(signal.SIGINT)
+        assert v.wait(60) == 0, lines.text()
+        lines.thread.join(10)
+        assert proc.poll() is None, "the run died"
+    assert k_resumed - k_paused > 100, (k_paused, k_resumed)
+    got = read_rrd(rrd)
+    strehl = sorted(scalars(got["/science/strehl/h"]))
+    inside = [k for k in strehl if k_paused <= k <= k_resumed]
+    assert not inside, f"{len(inside)} Strehl values of the paused iterations {k_paused}..{k_resumed} arrived"
+    assert strehl[0] < k_paused and strehl[-1] > k_resumed, (strehl[0], strehl[-1], k_paused, k_resumed)
+    gaps = [(a, b) for a, b in zip(strehl, strehl[1:]) if b - a > 1]
+    assert len(gaps) == 1, f"the series should have one gap, the pause: {gaps}"   # every iteration otherwise
+    psf = [k for k, _ in depth_images(got["/science/psf/h"])]
+    assert any(k > k_resumed for k in psf) and not any(k_paused <= k <= k_resumed for k in psf), psf
+
+
 def test_viewer_survives_malformed_frames(env, tmp_path):
     """Garbage on the view keys is counted and skipped; real frames keep being logged."""
     import zenoh

@@ -35,7 +35,9 @@ still waiting when a newer one arrives is replaced ("dropped": the viewer is beh
 (Strehl, slopes) are never dropped: they are queued (bounded; overflow is counted) and their scalars
 are sent in columns (``send_columns``) every 0.5 s. The Zenoh callback only copies bytes; decoding and
 logging happen in the main thread, so a slow viewer never holds the bus (whose view publishers block
-when a subscriber's socket is full). A malformed frame is counted and skipped.
+when a subscriber's socket is full). A malformed frame is counted and skipped. ``kill -USR1`` pauses a
+viewer (it leaves the bus, so the run stops sending to it, and keeps its recording), ``kill -USR2``
+resumes it.
 
 Servers bind to loopback: ``serve-web`` and ``spawn`` start the wheel's own ``rerun`` binary with
 ``--bind 127.0.0.1`` (the SDK's ``serve_web_viewer`` always binds 0.0.0.0), on ports checked free
@@ -585,10 +587,11 @@ class _Logger:
 
 
 class _Guard:
-    """SIGINT/SIGTERM set an event while the viewer runs (main thread only); restored after."""
+    """While the viewer runs (main thread only): SIGINT/SIGTERM set ``stop``; SIGUSR1 sets ``pause``
+    and SIGUSR2 clears it (where the platform has them). The old handlers are restored after."""
 
-    def __init__(self, event: threading.Event):
-        self.event = event
+    def __init__(self, stop: threading.Event, pause: threading.Event):
+        self.event, self.pause = stop, pause
         self.old: dict = {}
         self.signalled = None
 
@@ -596,6 +599,10 @@ class _Guard:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self.old[sig] = signal.signal(sig, self._handler)
+            for name, action in (("SIGUSR1", self.pause.set), ("SIGUSR2", self.pause.clear)):
+                if hasattr(signal, name):
+                    self.old[getattr(signal, name)] = signal.signal(getattr(signal, name),
+                                                                    lambda signum, frame, a=action: a())
         return self
 
     def _handler(self, signum, frame):
@@ -665,7 +672,9 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         (``target`` = the .rrd file).
     duration_s: stop after this many seconds of wall time; otherwise on SIGINT/SIGTERM, or when the run
         has ended (every peer gone for 2 s; serve-web keeps serving until stopped unless keep_serving
-        is False).
+        is False). SIGUSR1 pauses the viewer: it leaves the bus (undeclares its subscriptions, so the
+        run stops sending to it) but keeps its recording, server and connection; SIGUSR2 resumes it.
+        What the run published meanwhile is not seen (a gap in the time series).
     image_hz: at most this many images per entity per second (0: none; scalars are never decimated).
     all_outputs: keep following every output; by default, once the outputs are known (1 s after the
         last new one), small vectors published every iteration that are not time series (DM state,
@@ -704,12 +713,12 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
 
     rr = _import_rerun()
     stats = _Stats()
-    stop = threading.Event()
+    stop, pause = threading.Event(), threading.Event()
     server: subprocess.Popen | None = None
     session = None
     rec = rr.RecordingStream("aosim", recording_id=str(uuid.uuid4()))
     t0, cpu0 = time.monotonic(), time.process_time()
-    with _Guard(stop) as guard:
+    with _Guard(stop, pause) as guard:
         try:
             # ---------------------------------------------------------------- the Rerun sink
             if mode == "save":
@@ -757,8 +766,9 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
             # other hosts): a 256 KiB view frame then costs its publisher ~0.1 ms instead of ~0.25 ms
             # over loopback TCP, and the viewer no socket reads
             session = zenoh.open(zenoh_config(listen=[], connect=list(endpoints), shm=True))
-            wildcard = session.declare_subscriber(prefix + "**", intake)
-            narrowed = all_outputs
+            following = ["**"]                 # key expressions under prefix: every output until narrowed
+            subscribers = [session.declare_subscriber(prefix + "**", intake)]
+            narrowed, paused = all_outputs, False
             log(f"aosim view: run {run_id} ({name}) on {', '.join(endpoints)}; {where}")
 
             # ---------------------------------------------------------------- the loop
@@ -783,11 +793,17 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                     skip = sorted(rel for rel, c in classes.items() if c == "small")
                     log(f"aosim view: following {len(classes) - len(skip)} outputs")
                     if skip:
-                        for rel in sorted(rel for rel, c in classes.items() if c != "small"):
-                            session.declare_subscriber(prefix + rel, intake)
-                        wildcard.undeclare()
+                        following = sorted(rel for rel, c in classes.items() if c != "small")
+                        if not paused:
+                            subscribers = _resubscribe(session, intake, prefix, subscribers, following)
                         log(f"aosim view: not following {', '.join(skip)} (per-iteration vectors; "
                             "all_outputs=True shows them); outputs that appear later are not seen")
+                if pause.is_set() != paused:
+                    # SIGUSR1/SIGUSR2: leave the bus or come back without losing the recording; the run
+                    # stops sending within bus.view_interval_s + 0.5 s (its subscriber check)
+                    paused = pause.is_set()
+                    subscribers = _resubscribe(session, intake, prefix, subscribers, [] if paused else following)
+                    log(f"aosim view: {'paused (SIGUSR2 resumes)' if paused else 'resumed'}")
                 now = time.monotonic()
                 if now - last_flush >= SCALAR_FLUSH_S:
                     _guarded(stats, logger.flush_scalars)
@@ -837,6 +853,15 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
         log(f"aosim view: stopped{' on ' + why if why else ''} after {time.monotonic() - t0:.1f} s "
             f"(viewer CPU {cpu:.1f} s)\n" + stats.report())
     return 0
+
+
+def _resubscribe(session, intake, prefix: str, subscribers: list, keys: list[str]) -> list:
+    """Subscribe ``intake`` to ``prefix`` + each of ``keys`` first, then undeclare ``subscribers`` (so no
+    frame of a key kept is missed in between); returns the new subscribers."""
+    new = [session.declare_subscriber(prefix + key, intake) for key in keys]
+    for sub in subscribers:
+        sub.undeclare()
+    return new
 
 
 def _log_arrivals(intake, logger, stats: _Stats) -> None:
