@@ -3,7 +3,8 @@ with nothing attached, with two Rerun viewers attached (saving .rrd files) and w
 two control clients polling ``status()`` at 10 Hz.
 
     .venv/bin/python bench/viewer_bench.py [--window 6] [--repeats 8] [--image-hz 10] [--priority idle]
-                                           [--compare-priority low,normal]
+                                           [--per-service] [--clients] [--null] [--host-probe]
+                                           [--cases viewers,viewers+clients] [--compare-priority low,normal]
 
 Method. Run-to-run differences on a shared machine (±10–20 % between two runs of the same manifest)
 are larger than the effect measured, and this VM also changes speed now and then within a run, so
@@ -17,6 +18,13 @@ case), then detaches. A case's slowdown is computed against the mean rate of the
 around it, so a slow drift cancels; the median and interquartile range of those figures are printed,
 and "none (A/A)" is the same figure for each bare phase against its two bare neighbours: the noise
 floor of the method on this machine at that time.
+
+Verdict. Each case's median comes with a distribution-free 95 % interval (binomial order statistics,
+``median_ci``), and the bench says whether that interval lies under, over or across the 5 % target.
+On a host whose speed drifts (seen 2026-12-16: a fixed FFT loop's 5 s rate varied ±6 %, a per-service
+run's ±12 %) the interval narrows only as 1/sqrt(repeats); ``--host-probe`` then also times a small
+fixed kernel throughout and prints the figures again on rates divided by the host's speed, which takes
+most of that drift out but may take out part of the viewers' effect too, so those are lower bounds.
 
 Cases: "viewers" (two viewers saving .rrd files), "viewers+clients" (plus two clients polling
 ``status()`` at 10 Hz); ``--clients`` adds the two pollers alone; ``--null`` two Zenoh peers that follow
@@ -46,6 +54,7 @@ from live_run import live_scao_run  # noqa: E402  (bench/ is the script's direct
 BASE_CASES = ("viewers", "viewers+clients")   # each measured between two bare ("none") phases
 ATTACH_TIMEOUT_S = 60.0
 NOISY_FLOOR_PCT = 1.0          # an A/A IQR half-width above this (%) is too wide to judge a 5 % target
+TARGET_PCT = 5.0               # the issue's target: under 5 % slowdown
 
 
 def _cpu_s(pid: int) -> float:
@@ -164,35 +173,157 @@ def _pollers(run_id, n, stop, counts):
     return threads
 
 
-def summarise(rows: list[dict], cases) -> None:
-    """Print each case's median rate, paired slowdown (median, IQR), run CPU and viewer CPU, from the
-    phase ``rows`` in the order they ran, and a note when the A/A floor is too wide to judge."""
+def median_ci(figures: list[float], level: float = 0.95) -> tuple[float, float]:
+    """Distribution-free confidence interval (``level``, two-sided) of the median of a case's paired
+    slowdowns (%): the order statistics x_(k) and x_(n+1-k), with k the largest integer for which
+    P(Binomial(n, 1/2) < k) <= (1 - level)/2, since each figure falls below the true median with
+    probability 1/2. Exact for independent figures of any distribution. A case's figures are nearly
+    independent (the phases between them differ; only where the rotated case order puts one case twice
+    in a row do two of them share a bare neighbour); a simulation of this phase layout with white rate
+    noise gave 94–97 % coverage at n = 10–60. NaN below the n (6) at which a 95 % interval exists."""
+    from scipy.stats import binom
+
+    x = sorted(figures)
+    n = len(x)
+    alpha = (1.0 - level) / 2
+    k = int(binom.ppf(alpha, n, 0.5)) if n else 0
+    while k > 0 and binom.cdf(k - 1, n, 0.5) > alpha:
+        k -= 1
+    if k < 1:
+        return float("nan"), float("nan")
+    return x[k - 1], x[n - k]
+
+
+def verdict(lo: float, hi: float, target: float = TARGET_PCT) -> str:
+    """What a confidence interval [lo, hi] (%) of a slowdown says about ``target`` (%)."""
+    if hi < target:
+        return f"under {target:.0f} %"
+    if lo > target:
+        return f"over {target:.0f} %"
+    return "undecided (the interval straddles the target: more repeats or a quieter host)"
+
+
+def paired_slowdowns(rows: list[dict], cases, rates: list[float]) -> dict[str, list[float]]:
+    """Each phase's slowdown (%) against the bare phases around it, by case, from the phases' ``rates``
+    (it/s, in the order the ``rows`` ran): a case phase against the mean of the bare phases just before
+    and after (a slow drift cancels); a bare phase against its two bare neighbours ("none", A/A: the
+    method's noise floor at that time)."""
     slow: dict[str, list[float]] = {case: [] for case in ("none", *cases)}
     for i, row in enumerate(rows):
-        if row["case"] != "none":   # against the mean of the bare phases just before and after
-            bare = 0.5 * (rows[i - 1]["rate_hz"] + rows[i + 1]["rate_hz"])
-        elif 2 <= i < len(rows) - 2:   # A/A: a bare phase against its bare neighbours, the noise floor
-            bare = 0.5 * (rows[i - 2]["rate_hz"] + rows[i + 2]["rate_hz"])
+        if row["case"] != "none":
+            bare = 0.5 * (rates[i - 1] + rates[i + 1])
+        elif 2 <= i < len(rows) - 2:
+            bare = 0.5 * (rates[i - 2] + rates[i + 2])
         else:
             continue
-        slow[row["case"]].append(100 * (1 - row["rate_hz"] / bare))
+        slow[row["case"]].append(100 * (1 - rates[i] / bare))
+    return slow
+
+
+def host_speed_adjusted(rows: list[dict]) -> tuple[list[float], float, float, float] | None:
+    """Rates (it/s) divided by the host's speed in each phase to the power beta, with beta fitted
+    (least squares, log rate against log speed) on the bare phases only; the speed is 1 / the median
+    CPU time of the host probe's fixed kernel during the phase (``probe_ms``). Returns (adjusted rates,
+    beta, spread of the bare phases' rates before and after, % std/mean), or None without probe data.
+
+    On a VM whose speed drifts with the host's load this takes most of the drift out (correlation of
+    0.91 between 5 s rates of a per-service run and the probe, 2026-12-16). It can also take out part
+    of what is measured: whatever the viewers do to the cores' speed (SMT or cache contention, if the
+    two vCPUs share a physical core) slows the probe's kernel too, and is then divided away. So an
+    adjusted slowdown is a lower bound on the true one; the raw figures are the unbiased ones."""
+    import numpy as np
+
+    if not all(row.get("probe_ms") for row in rows):
+        return None
+    rate = np.array([row["rate_hz"] for row in rows])
+    speed = 1.0 / np.array([row["probe_ms"] for row in rows])
+    bare = np.array([row["case"] == "none" for row in rows])
+    if bare.sum() < 3:
+        return None
+    beta = float(np.polyfit(np.log(speed[bare]), np.log(rate[bare]), 1)[0])
+    adjusted = rate * (np.median(speed) / speed) ** beta
+    spread = lambda v: float(100 * v.std() / v.mean())   # noqa: E731
+    return adjusted.tolist(), beta, spread(rate[bare]), spread(adjusted[bare])
+
+
+def _print_slowdowns(rows: list[dict], slow: dict[str, list[float]], cases, lower_bound: bool = False) -> None:
     for case, figures in slow.items():
         mine = [row for row in rows if row["case"] == case]
         rate = statistics.median(row["rate_hz"] for row in mine)
         cpu = statistics.median(row["run_cpu_ms_per_it"] for row in mine)
-        figures.sort()
+        lo, hi = median_ci(figures)
+        ordered = sorted(figures)
         vcpu = [p for row in mine for p in row["viewer_cpu_pct"]]
         label = "none (A/A)" if case == "none" else case
-        print(f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(figures):+5.1f} % "
-              f"(IQR {_quantile(figures, 0.25):+.1f} … {_quantile(figures, 0.75):+.1f}, n {len(figures)})   "
-              f"run CPU {cpu:.3f} ms/it" + (f"   viewer CPU {statistics.median(vcpu):.1f} % each" if vcpu else ""))
-    floor = slow["none"]
+        print(f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(ordered):+5.1f} % "
+              f"(IQR {_quantile(ordered, 0.25):+.1f} … {_quantile(ordered, 0.75):+.1f}, n {len(ordered)}; "
+              f"95 % CI {lo:+.1f} … {hi:+.1f})   run CPU {cpu:.3f} ms/it"
+              + (f"   viewer CPU {statistics.median(vcpu):.1f} % each" if vcpu else ""))
+    for case in cases:
+        lo, hi = median_ci(slow[case])
+        if not lower_bound:
+            print(f"  {case}: {verdict(lo, hi)}")
+        elif lo > TARGET_PCT:   # a lower bound can only show a case over the target
+            print(f"  {case}: over {TARGET_PCT:.0f} % even as a lower bound")
+
+
+def summarise(rows: list[dict], cases) -> None:
+    """Print each case's median rate, paired slowdown (median, IQR, 95 % interval of the median and
+    what it says about the 5 % target), run CPU and viewer CPU, from the phase ``rows`` in the order
+    they ran; a note when the A/A floor is wide; and, where the host probe ran, the same figures on
+    host-speed-adjusted rates (a lower bound). The A/A interval is the method's check of itself: it
+    should hold 0."""
+    slow = paired_slowdowns(rows, cases, [row["rate_hz"] for row in rows])
+    _print_slowdowns(rows, slow, cases)
+    floor = sorted(slow["none"])
     if len(floor) >= 4:
         half_iqr = 0.5 * (_quantile(floor, 0.75) - _quantile(floor, 0.25))
         if half_iqr > NOISY_FLOOR_PCT:
             print(f"  NOTE: the A/A floor is ±{half_iqr:.1f} % (IQR half-width): the host's speed varied during this "
-                  f"sitting, which then cannot tell apart slowdowns a few per cent apart; rerun it when the floor is "
-                  f"under ±{NOISY_FLOOR_PCT:.0f} %")
+                  f"sitting; only the intervals above can decide the target, and they narrow as 1/sqrt(repeats)")
+    adjusted = host_speed_adjusted(rows)
+    if adjusted is not None:
+        rates, beta, before, after = adjusted
+        print(f"\n  host-speed adjusted (rate / speed^{beta:.2f}; bare phases' spread {before:.1f} % → {after:.1f} %): "
+              f"a lower bound, see host_speed_adjusted()")
+        _print_slowdowns(rows, paired_slowdowns(rows, cases, rates), cases, lower_bound=True)
+
+
+_HOST_PROBE = """
+import sys, time, numpy as np
+a = np.random.default_rng(0).standard_normal((64, 64)).astype(np.complex64)
+while True:
+    c0 = time.thread_time()
+    for _ in range(5):
+        np.fft.fft2(a)
+    print(time.monotonic(), time.thread_time() - c0, flush=True)
+    time.sleep(0.1)
+"""
+
+
+class HostProbe:
+    """A process that times a fixed, cache-resident kernel (five 64² FFTs, ~0.45 ms of CPU) every 0.1 s
+    by its own CPU time, which moves with the host's speed but not with waiting for a core: ~0.5 % of a
+    core, the same in every phase. ``median_ms(t0, t1)``: its median kernel time in a window."""
+
+    def __init__(self, env):
+        self.samples: list[tuple[float, float]] = []
+        self.proc = subprocess.Popen([sys.executable, "-c", _HOST_PROBE], env=env, stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, text=True)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            t, c = line.split()
+            self.samples.append((float(t), float(c)))
+
+    def median_ms(self, t0: float, t1: float) -> float | None:
+        inside = [c for t, c in self.samples if t0 <= t < t1]
+        return 1e3 * statistics.median(inside) if inside else None
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
 
 
 def main() -> int:
@@ -210,16 +341,26 @@ def main() -> int:
                     help="add a 'null' case: two Zenoh peers that receive what a viewer follows and discard it")
     ap.add_argument("--compare-priority", default="",
                     help="comma-separated priorities, each an extra 'viewers@P' case (e.g. low,normal)")
+    ap.add_argument("--cases", default=",".join(BASE_CASES),
+                    help=f"comma-separated base cases, each measured between two bare phases (default {','.join(BASE_CASES)})")
+    ap.add_argument("--host-probe", action="store_true",
+                    help="also time a small fixed kernel throughout (~0.5 %% of a core) and print host-speed-adjusted "
+                         "figures beside the raw ones (a lower bound; for hosts whose speed drifts)")
     ap.add_argument("--view-interval", type=float, default=None,
                     help="bus.view_interval_s of the run (default: the manifest's, 0.2 s)")
     args = ap.parse_args()
-    cases = BASE_CASES + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
+    base = tuple(c for c in args.cases.split(",") if c)
+    unknown = [c for c in base if c not in BASE_CASES]
+    if unknown:
+        ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected some of {', '.join(BASE_CASES)}")
+    cases = base + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
 
     extra = [*([] if args.per_service else ["--single-process"]),
              *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])]
     rows: list[dict] = []
     with live_scao_run("aosim-viewer-bench-", extra) as (run, run_id, env, tmp, iteration):
         tree = _process_tree(run.pid)
+        probe = HostProbe(env) if args.host_probe else None
 
         def phase(r: int, case: str) -> None:
             viewers, stop, counts = [], threading.Event(), [0, 0]
@@ -255,20 +396,26 @@ def main() -> int:
             row = {"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
                    "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
                    "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
-                   "polls_per_s": (n1 - n0) / (t1 - t0), "attach_s": attach_s}
+                   "polls_per_s": (n1 - n0) / (t1 - t0), "attach_s": attach_s,
+                   "probe_ms": probe.median_ms(t0, t1) if probe else None}
             rows.append(row)
             print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
                   f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
                   f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct']) or '-'}   "
-                  f"polls {row['polls_per_s']:.1f}/s   attached after {attach_s:.1f} s", flush=True)
+                  f"polls {row['polls_per_s']:.1f}/s   attached after {attach_s:.1f} s"
+                  + (f"   probe {row['probe_ms']:.3f} ms" if row["probe_ms"] else ""), flush=True)
             time.sleep(1.0)
 
         # none, A, none, B, none, ...: every attached phase sits between two bare ones
-        phase(0, "none")
-        for r in range(args.repeats):
-            for case in cases[r % len(cases):] + cases[:r % len(cases)]:
-                phase(r, case)
-                phase(r, "none")
+        try:
+            phase(0, "none")
+            for r in range(args.repeats):
+                for case in cases[r % len(cases):] + cases[:r % len(cases)]:
+                    phase(r, case)
+                    phase(r, "none")
+        finally:
+            if probe:
+                probe.close()
 
     print(f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, "
           f"image_hz {args.image_hz}, viewer priority {args.priority}, view_interval_s {args.view_interval or 'default'}, "
