@@ -4,6 +4,7 @@ two control clients polling ``status()`` at 10 Hz.
 
     .venv/bin/python bench/viewer_bench.py [--window 6] [--repeats 8] [--image-hz 10] [--priority idle]
                                            [--per-service] [--clients] [--null] [--host-probe]
+                                           [--toggle --settle 1 --window 1 --repeats 190]
                                            [--cases viewers,viewers+clients] [--compare-priority low,normal]
 
 Method. Run-to-run differences on a shared machine (±10–20 % between two runs of the same manifest)
@@ -24,7 +25,16 @@ Verdict. Each case's median comes with a distribution-free 95 % interval (binomi
 On a host whose speed drifts (seen 2026-12-16: a fixed FFT loop's 5 s rate varied ±6 %, a per-service
 run's ±12 %) the interval narrows only as 1/sqrt(repeats); ``--host-probe`` then also times a small
 fixed kernel throughout and prints the figures again on rates divided by the host's speed, which takes
-most of that drift out but may take out part of the viewers' effect too, so those are lower bounds.
+most of that drift out but may take out part of the viewers' effect too (biased low, if at all), so
+those never decide "under".
+
+``--toggle`` (fast alternation). That host's speed also wandered at every time scale (the rate of
+0.5 s windows ±15 %, of 5 s windows ±12 %), so the precision of a sitting is set by how many phases it
+has, not how long they are. With ``--toggle`` the two viewers are started once and then paused and
+resumed (SIGUSR1/SIGUSR2: a paused viewer leaves the bus and the run stops sending to it; it costs
+~0 % CPU), and the clients' polling is switched on and off, so a phase is ``--settle 1 --window 1``
+seconds instead of ~12 s: ~5× the phases an hour. The bare phases then have two paused viewers
+present, and the viewers' start-up is never measured (the default method leaves it out too).
 
 Cases: "viewers" (two viewers saving .rrd files), "viewers+clients" (plus two clients polling
 ``status()`` at 10 Hz); ``--clients`` adds the two pollers alone; ``--null`` two Zenoh peers that follow
@@ -153,13 +163,18 @@ def _null_subscriber(env, run_id, duration):
     return proc, _watch(proc, "subscribed")
 
 
-def _pollers(run_id, n, stop, counts):
+def _pollers(run_id, n, stop, counts, active: threading.Event | None = None):
+    """``n`` threads, each a control client polling ``status()`` at 10 Hz until ``stop`` (only while
+    ``active`` is set, if given); ``counts[i]``: polls answered."""
     from aosim.client import connect
     from aosim.errors import AosimError
 
     def poll(i):
         with connect(run_id) as sim:
             while not stop.is_set():
+                if active is not None and not active.is_set():
+                    stop.wait(0.02)
+                    continue
                 t = time.monotonic()
                 try:
                     sim.status()
@@ -196,6 +211,8 @@ def median_ci(figures: list[float], level: float = 0.95) -> tuple[float, float]:
 
 def verdict(lo: float, hi: float, target: float = TARGET_PCT) -> str:
     """What a confidence interval [lo, hi] (%) of a slowdown says about ``target`` (%)."""
+    if lo != lo or hi != hi:   # NaN: too few phases for an interval
+        return "too few phases for a 95 % interval"
     if hi < target:
         return f"under {target:.0f} %"
     if lo > target:
@@ -230,7 +247,8 @@ def host_speed_adjusted(rows: list[dict]) -> tuple[list[float], float, float, fl
     0.91 between 5 s rates of a per-service run and the probe, 2026-12-16). It can also take out part
     of what is measured: whatever the viewers do to the cores' speed (SMT or cache contention, if the
     two vCPUs share a physical core) slows the probe's kernel too, and is then divided away. So an
-    adjusted slowdown is a lower bound on the true one; the raw figures are the unbiased ones."""
+    adjusted slowdown can be biased low (never high), and it is noisier where the fitted beta is
+    small; the raw figures are the unbiased ones and the only ones that can say "under"."""
     import numpy as np
 
     if not all(row.get("probe_ms") for row in rows):
@@ -258,20 +276,20 @@ def _print_slowdowns(rows: list[dict], slow: dict[str, list[float]], cases, lowe
         print(f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(ordered):+5.1f} % "
               f"(IQR {_quantile(ordered, 0.25):+.1f} … {_quantile(ordered, 0.75):+.1f}, n {len(ordered)}; "
               f"95 % CI {lo:+.1f} … {hi:+.1f})   run CPU {cpu:.3f} ms/it"
-              + (f"   viewer CPU {statistics.median(vcpu):.1f} % each" if vcpu else ""))
+              + (f"   viewer CPU {statistics.fmean(vcpu):.1f} % each" if vcpu else ""))
     for case in cases:
         lo, hi = median_ci(slow[case])
         if not lower_bound:
             print(f"  {case}: {verdict(lo, hi)}")
-        elif lo > TARGET_PCT:   # a lower bound can only show a case over the target
-            print(f"  {case}: over {TARGET_PCT:.0f} % even as a lower bound")
+        elif lo > TARGET_PCT:   # figures that can be biased low can only show a case over the target
+            print(f"  {case}: over {TARGET_PCT:.0f} % even so")
 
 
 def summarise(rows: list[dict], cases) -> None:
     """Print each case's median rate, paired slowdown (median, IQR, 95 % interval of the median and
     what it says about the 5 % target), run CPU and viewer CPU, from the phase ``rows`` in the order
     they ran; a note when the A/A floor is wide; and, where the host probe ran, the same figures on
-    host-speed-adjusted rates (a lower bound). The A/A interval is the method's check of itself: it
+    host-speed-adjusted rates (can be biased low). The A/A interval is the method's check of itself: it
     should hold 0."""
     slow = paired_slowdowns(rows, cases, [row["rate_hz"] for row in rows])
     _print_slowdowns(rows, slow, cases)
@@ -285,7 +303,7 @@ def summarise(rows: list[dict], cases) -> None:
     if adjusted is not None:
         rates, beta, before, after = adjusted
         print(f"\n  host-speed adjusted (rate / speed^{beta:.2f}; bare phases' spread {before:.1f} % → {after:.1f} %): "
-              f"a lower bound, see host_speed_adjusted()")
+              f"can be biased low, never says under, see host_speed_adjusted()")
         _print_slowdowns(rows, paired_slowdowns(rows, cases, rates), cases, lower_bound=True)
 
 
@@ -326,6 +344,72 @@ class HostProbe:
         self.proc.wait()
 
 
+TOGGLE_CASES = ("viewers", "viewers+clients", "clients")
+
+
+def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe) -> list[dict]:
+    """The fast-alternation method (``--toggle``): two viewers are started once and then paused and
+    resumed (SIGUSR1/SIGUSR2: they leave the bus and come back; the run sends to a viewer only while it
+    subscribes), and the clients' polling is switched on and off, so a phase needs no start-up and
+    lasts ``settle`` (the run notices a viewer come or go within 0.5 s + bus.view_interval_s) plus
+    ``window`` seconds. On a host whose speed wanders at every time scale (5 s rates ±12 %, 0.5 s
+    rates ±15 %, 2026-12-16) many short phases pin the median down much faster than few long ones.
+    The bare phases have the two viewers present but paused (their idle CPU is printed as the bare
+    case's viewer CPU)."""
+    stop, active, counts = threading.Event(), threading.Event(), [0, 0]
+    viewers = [_viewer(env, run_id, tmp / f"toggle-{i}.rrd", 7 * 86400.0, args.image_hz, args.priority)
+               for i in range(2)]
+    procs = [v for v, _ in viewers]
+    rows: list[dict] = []
+    try:
+        for _, attached in viewers:
+            if not attached.wait(ATTACH_TIMEOUT_S):
+                raise RuntimeError("a viewer did not attach")
+        _pollers(run_id, 2, stop, counts, active)
+        following = True
+
+        def window(r: int, case: str) -> None:
+            nonlocal following
+            want = case in ("viewers", "viewers+clients")
+            if want != following:
+                for v in procs:
+                    v.send_signal(signal.SIGUSR2 if want else signal.SIGUSR1)
+                following = want
+            (active.set if case in ("viewers+clients", "clients") else active.clear)()
+            time.sleep(args.settle)
+            k0, c0, v0, t0, n0 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic(), sum(counts)
+            time.sleep(args.window)
+            k1, c1, v1, t1, n1 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic(), sum(counts)
+            rows.append({"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
+                         "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
+                         "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
+                         "polls_per_s": (n1 - n0) / (t1 - t0), "attach_s": 0.0,
+                         "probe_ms": probe.median_ms(t0, t1) if probe else None})
+            if (len(rows) - 1) % 20 == 0:
+                row = rows[-1]
+                print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
+                      f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
+                      f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct'])}   polls {row['polls_per_s']:.1f}/s",
+                      flush=True)
+
+        window(0, "none")
+        for r in range(args.repeats):
+            for case in cases[r % len(cases):] + cases[:r % len(cases)]:
+                window(r, case)
+                window(r, "none")
+    finally:
+        stop.set()
+        for v in procs:
+            v.send_signal(signal.SIGINT)
+        for v in procs:
+            try:
+                v.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                v.kill()
+                v.wait()
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--window", type=float, default=6.0, help="seconds measured per phase")
@@ -345,7 +429,10 @@ def main() -> int:
                     help=f"comma-separated base cases, each measured between two bare phases (default {','.join(BASE_CASES)})")
     ap.add_argument("--host-probe", action="store_true",
                     help="also time a small fixed kernel throughout (~0.5 %% of a core) and print host-speed-adjusted "
-                         "figures beside the raw ones (a lower bound; for hosts whose speed drifts)")
+                         "figures beside the raw ones (can be biased low; for hosts whose speed drifts)")
+    ap.add_argument("--toggle", action="store_true",
+                    help="fast alternation: two viewers started once, paused and resumed, clients switched on "
+                         "and off (cases viewers, viewers+clients, clients; use a short --settle/--window, e.g. 1 and 1)")
     ap.add_argument("--view-interval", type=float, default=None,
                     help="bus.view_interval_s of the run (default: the manifest's, 0.2 s)")
     args = ap.parse_args()
@@ -355,12 +442,21 @@ def main() -> int:
         ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected some of {', '.join(BASE_CASES)}")
     cases = base + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
 
+    if args.toggle and [c for c in cases if c not in TOGGLE_CASES]:
+        ap.error(f"--toggle measures only {', '.join(TOGGLE_CASES)} (no --null, no --compare-priority)")
     extra = [*([] if args.per_service else ["--single-process"]),
              *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])]
     rows: list[dict] = []
     with live_scao_run("aosim-viewer-bench-", extra) as (run, run_id, env, tmp, iteration):
         tree = _process_tree(run.pid)
         probe = HostProbe(env) if args.host_probe else None
+        if args.toggle:
+            try:
+                rows = toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe)
+            except BaseException:
+                if probe:
+                    probe.close()
+                raise
 
         def phase(r: int, case: str) -> None:
             viewers, stop, counts = [], threading.Event(), [0, 0]
@@ -408,18 +504,20 @@ def main() -> int:
 
         # none, A, none, B, none, ...: every attached phase sits between two bare ones
         try:
-            phase(0, "none")
-            for r in range(args.repeats):
-                for case in cases[r % len(cases):] + cases[:r % len(cases)]:
-                    phase(r, case)
-                    phase(r, "none")
+            if not args.toggle:
+                phase(0, "none")
+                for r in range(args.repeats):
+                    for case in cases[r % len(cases):] + cases[:r % len(cases)]:
+                        phase(r, case)
+                        phase(r, "none")
         finally:
             if probe:
                 probe.close()
 
     print(f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, "
           f"image_hz {args.image_hz}, viewer priority {args.priority}, view_interval_s {args.view_interval or 'default'}, "
-          f"{args.repeats} repeats of {args.window:.0f} s phases in one run (run CPU: all its processes):")
+          f"{args.repeats} repeats of {args.window:g} s phases in one run{' (toggled viewers)' if args.toggle else ''} "
+          f"(run CPU: all its processes):")
     summarise(rows, cases)
     print(json.dumps({"rows": rows}))
     return 0

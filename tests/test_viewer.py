@@ -354,8 +354,9 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
     inside = [k for k in strehl if k_paused <= k <= k_resumed]
     assert not inside, f"{len(inside)} Strehl values of the paused iterations {k_paused}..{k_resumed} arrived"
     assert strehl[0] < k_paused and strehl[-1] > k_resumed, (strehl[0], strehl[-1], k_paused, k_resumed)
-    gaps = [(a, b) for a, b in zip(strehl, strehl[1:]) if b - a > 1]
-    assert len(gaps) == 1, f"the series should have one gap, the pause: {gaps}"   # every iteration otherwise
+    # before and after the pause the series is (nearly: best-effort publishers, see above) complete
+    for part in ([k for k in strehl if k < k_paused], [k for k in strehl if k > k_resumed]):
+        assert len(part) >= 0.8 * (part[-1] - part[0] + 1), f"only {len(part)} of {part[-1] - part[0] + 1} iterations"
     psf = [k for k, _ in depth_images(got["/science/psf/h"])]
     assert any(k > k_resumed for k in psf) and not any(k_paused <= k <= k_resumed for k in psf), psf
 
