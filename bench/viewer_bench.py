@@ -264,7 +264,7 @@ def host_speed_adjusted(rows: list[dict]) -> tuple[list[float], float, float, fl
     return adjusted.tolist(), beta, spread(rate[bare]), spread(adjusted[bare])
 
 
-def _print_slowdowns(rows: list[dict], slow: dict[str, list[float]], cases, lower_bound: bool = False) -> None:
+def _print_slowdowns(rows: list[dict], slow: dict[str, list[float]], cases, biased_low: bool = False) -> None:
     for case, figures in slow.items():
         mine = [row for row in rows if row["case"] == case]
         rate = statistics.median(row["rate_hz"] for row in mine)
@@ -279,7 +279,7 @@ def _print_slowdowns(rows: list[dict], slow: dict[str, list[float]], cases, lowe
               + (f"   viewer CPU {statistics.fmean(vcpu):.1f} % each" if vcpu else ""))
     for case in cases:
         lo, hi = median_ci(slow[case])
-        if not lower_bound:
+        if not biased_low:
             print(f"  {case}: {verdict(lo, hi)}")
         elif lo > TARGET_PCT:   # figures that can be biased low can only show a case over the target
             print(f"  {case}: over {TARGET_PCT:.0f} % even so")
@@ -304,7 +304,7 @@ def summarise(rows: list[dict], cases) -> None:
         rates, beta, before, after = adjusted
         print(f"\n  host-speed adjusted (rate / speed^{beta:.2f}; bare phases' spread {before:.1f} % → {after:.1f} %): "
               f"can be biased low, never says under, see host_speed_adjusted()")
-        _print_slowdowns(rows, paired_slowdowns(rows, cases, rates), cases, lower_bound=True)
+        _print_slowdowns(rows, paired_slowdowns(rows, cases, rates), cases, biased_low=True)
 
 
 _HOST_PROBE = """
