@@ -273,6 +273,9 @@ def _print_slowdowns(rows: list[dict], slow: dict[str, list[float]], cases, bias
         ordered = sorted(figures)
         vcpu = [p for row in mine for p in row["viewer_cpu_pct"]]
         label = "none (A/A)" if case == "none" else case
+        if not ordered:   # a sitting too short for this figure (A/A needs five phases)
+            print(f"  {label:16s} {rate:7.1f} it/s  no paired figure (too few phases)")
+            continue
         print(f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(ordered):+5.1f} % "
               f"(IQR {_quantile(ordered, 0.25):+.1f} … {_quantile(ordered, 0.75):+.1f}, n {len(ordered)}; "
               f"95 % CI {lo:+.1f} … {hi:+.1f})   run CPU {cpu:.3f} ms/it"
@@ -344,6 +347,30 @@ class HostProbe:
         self.proc.wait()
 
 
+def _measure(iteration, tree, procs, counts, probe, window_s: float) -> dict:
+    """Count the run's iterations over ``window_s`` seconds: its rate (it/s), CPU per iteration (ms,
+    all its processes), each of ``procs``' CPU (% of a core), polls answered per second and the host
+    probe's median kernel time (ms, or None)."""
+    k0, c0, v0, t0, n0 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic(), sum(counts)
+    time.sleep(window_s)
+    k1, c1, v1, t1, n1 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic(), sum(counts)
+    return {"rate_hz": (k1 - k0) / (t1 - t0), "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
+            "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
+            "polls_per_s": (n1 - n0) / (t1 - t0), "probe_ms": probe.median_ms(t0, t1) if probe else None}
+
+
+def _stop_all(procs) -> None:
+    """SIGINT each viewer (it flushes its .rrd and exits), then wait; killed after 60 s."""
+    for v in procs:
+        v.send_signal(signal.SIGINT)
+    for v in procs:
+        try:
+            v.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            v.kill()
+            v.wait()
+
+
 TOGGLE_CASES = ("viewers", "viewers+clients", "clients")
 
 
@@ -377,14 +404,8 @@ def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe) -> lis
                 following = want
             (active.set if case in ("viewers+clients", "clients") else active.clear)()
             time.sleep(args.settle)
-            k0, c0, v0, t0, n0 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic(), sum(counts)
-            time.sleep(args.window)
-            k1, c1, v1, t1, n1 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic(), sum(counts)
-            rows.append({"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
-                         "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
-                         "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
-                         "polls_per_s": (n1 - n0) / (t1 - t0), "attach_s": 0.0,
-                         "probe_ms": probe.median_ms(t0, t1) if probe else None})
+            rows.append({"repeat": r, "case": case, "attach_s": 0.0,
+                         **_measure(iteration, tree, procs, counts, probe, args.window)})
             if (len(rows) - 1) % 20 == 0:
                 row = rows[-1]
                 print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
@@ -399,14 +420,7 @@ def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe) -> lis
                 window(r, "none")
     finally:
         stop.set()
-        for v in procs:
-            v.send_signal(signal.SIGINT)
-        for v in procs:
-            try:
-                v.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                v.kill()
-                v.wait()
+        _stop_all(procs)
     return rows
 
 
@@ -475,25 +489,10 @@ def main() -> int:
             attach_s = time.monotonic() - t_attach
             time.sleep(args.settle)
             procs = [v for v, _ in viewers]
-            k0, c0, v0, t0 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic()
-            n0 = sum(counts)
-            time.sleep(args.window)
-            k1, c1, v1, t1 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic()
-            n1 = sum(counts)
+            row = {"repeat": r, "case": case, "attach_s": attach_s,
+                   **_measure(iteration, tree, procs, counts, probe, args.window)}
             stop.set()
-            for v in procs:
-                v.send_signal(signal.SIGINT)
-            for v in procs:
-                try:
-                    v.wait(timeout=60)
-                except subprocess.TimeoutExpired:
-                    v.kill()
-                    v.wait()
-            row = {"repeat": r, "case": case, "rate_hz": (k1 - k0) / (t1 - t0),
-                   "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
-                   "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
-                   "polls_per_s": (n1 - n0) / (t1 - t0), "attach_s": attach_s,
-                   "probe_ms": probe.median_ms(t0, t1) if probe else None}
+            _stop_all(procs)
             rows.append(row)
             print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
                   f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
