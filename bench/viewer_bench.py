@@ -359,6 +359,16 @@ def _measure(iteration, tree, procs, counts, probe, window_s: float) -> dict:
             "polls_per_s": (n1 - n0) / (t1 - t0), "probe_ms": probe.median_ms(t0, t1) if probe else None}
 
 
+def _alternate(cases, repeats: int, run_phase) -> None:
+    """none, A, none, B, none, ...: every case phase sits between two bare ones; each repeat goes
+    through the cases in rotated order. ``run_phase(repeat, case)`` runs one phase."""
+    run_phase(0, "none")
+    for r in range(repeats):
+        for case in cases[r % len(cases):] + cases[:r % len(cases)]:
+            run_phase(r, case)
+            run_phase(r, "none")
+
+
 def _stop_all(procs) -> None:
     """SIGINT each viewer (it flushes its .rrd and exits), then wait; killed after 60 s."""
     for v in procs:
@@ -413,11 +423,7 @@ def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe) -> lis
                       f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct'])}   polls {row['polls_per_s']:.1f}/s",
                       flush=True)
 
-        window(0, "none")
-        for r in range(args.repeats):
-            for case in cases[r % len(cases):] + cases[:r % len(cases)]:
-                window(r, case)
-                window(r, "none")
+        _alternate(cases, args.repeats, window)
     finally:
         stop.set()
         _stop_all(procs)
@@ -501,14 +507,9 @@ def main() -> int:
                   + (f"   probe {row['probe_ms']:.3f} ms" if row["probe_ms"] else ""), flush=True)
             time.sleep(1.0)
 
-        # none, A, none, B, none, ...: every attached phase sits between two bare ones
         try:
             if not args.toggle:
-                phase(0, "none")
-                for r in range(args.repeats):
-                    for case in cases[r % len(cases):] + cases[:r % len(cases)]:
-                        phase(r, case)
-                        phase(r, "none")
+                _alternate(cases, args.repeats, phase)
         finally:
             if probe:
                 probe.close()
