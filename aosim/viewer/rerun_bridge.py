@@ -799,8 +799,9 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
                         log(f"aosim view: not following {', '.join(skip)} (per-iteration vectors; "
                             "all_outputs=True shows them); outputs that appear later are not seen")
                 if pause.is_set() != paused:
-                    # SIGUSR1/SIGUSR2: leave the bus or come back without losing the recording; the run
-                    # stops sending within bus.view_interval_s + 0.5 s (its subscriber check)
+                    # SIGUSR1/SIGUSR2: leave the bus or come back without losing the recording. Zenoh
+                    # stops delivering at once; the run stops building the frames within 0.5 s (its
+                    # subscriber check) and, on resume, sends again within 0.5 s + bus.view_interval_s
                     paused = pause.is_set()
                     subscribers = _resubscribe(session, intake, prefix, subscribers, [] if paused else following)
                     log(f"aosim view: {'paused (SIGUSR2 resumes)' if paused else 'resumed'}")
