@@ -6,6 +6,7 @@ two control clients polling ``status()`` at 10 Hz.
                                            [--per-service] [--clients] [--null] [--host-probe]
                                            [--toggle --settle 1 --window 1 --repeats 190]
                                            [--cases viewers,viewers+clients] [--compare-priority low,normal]
+                                           [--rows PATH] [--summarise PATH ...]
 
 Method. Run-to-run differences on a shared machine (±10–20 % between two runs of the same manifest)
 are larger than the effect measured, and this VM also changes speed now and then within a run, so
@@ -224,15 +225,17 @@ def paired_slowdowns(rows: list[dict], cases, rates: list[float]) -> dict[str, l
     """Each phase's slowdown (%) against the bare phases around it, by case, from the phases' ``rates``
     (it/s, in the order the ``rows`` ran): a case phase against the mean of the bare phases just before
     and after (a slow drift cancels); a bare phase against its two bare neighbours ("none", A/A: the
-    method's noise floor at that time)."""
+    method's noise floor at that time). Rows of several sittings (key "sitting", set by ``--summarise``
+    with more than one file) are paired only within their own sitting; a case phase without a bare
+    phase after it (a sitting stopped early) is left out."""
     slow: dict[str, list[float]] = {case: [] for case in ("none", *cases)}
     for i, row in enumerate(rows):
-        if row["case"] != "none":
-            bare = 0.5 * (rates[i - 1] + rates[i + 1])
-        elif 2 <= i < len(rows) - 2:
-            bare = 0.5 * (rates[i - 2] + rates[i + 2])
-        else:
+        step = 1 if row["case"] != "none" else 2
+        if i - step < 0 or i + step >= len(rows):
             continue
+        if not rows[i - step].get("sitting") == row.get("sitting") == rows[i + step].get("sitting"):
+            continue
+        bare = 0.5 * (rates[i - step] + rates[i + step])
         slow[row["case"]].append(100 * (1 - rates[i] / bare))
     return slow
 
@@ -384,7 +387,34 @@ def _stop_all(procs) -> None:
 TOGGLE_CASES = ("viewers", "viewers+clients", "clients")
 
 
-def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe) -> list[dict]:
+class RowLog(list):
+    """The phase rows of a sitting, in the order they ran; each is also written as one JSON line to
+    ``path`` (if given) as soon as it is measured, so that a sitting stopped early keeps its data
+    (``--summarise PATH`` prints the summary of such a file)."""
+
+    def __init__(self, path: str | None = None):
+        super().__init__()
+        self.file = open(path, "a", encoding="utf-8") if path else None
+
+    def append(self, row: dict) -> None:
+        super().append(row)
+        if self.file is not None:
+            self.file.write(json.dumps(row) + "\n")
+            self.file.flush()
+
+
+def saved_rows(path: str) -> list[dict]:
+    """The rows a ``--rows`` file holds (a partly written last line, from a sitting killed mid-write, is left out)."""
+    rows = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe, rows: list) -> list[dict]:
     """The fast-alternation method (``--toggle``): two viewers are started once and then paused and
     resumed (SIGUSR1/SIGUSR2: they leave the bus and come back; the run sends to a viewer only while it
     subscribes), and the clients' polling is switched on and off, so a phase needs no start-up and
@@ -397,7 +427,6 @@ def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe) -> lis
     viewers = [_viewer(env, run_id, tmp / f"toggle-{i}.rrd", 7 * 86400.0, args.image_hz, args.priority)
                for i in range(2)]
     procs = [v for v, _ in viewers]
-    rows: list[dict] = []
     try:
         for _, attached in viewers:
             if not attached.wait(ATTACH_TIMEOUT_S):
@@ -454,8 +483,19 @@ def main() -> int:
                     help="fast alternation: two viewers started once, paused and resumed, clients switched on "
                          "and off (cases viewers, viewers+clients, clients; use a short --settle/--window, e.g. 1 and 1)")
     ap.add_argument("--view-interval", type=float, default=None,
-                    help="bus.view_interval_s of the run (default: the manifest's, 0.2 s)")
+                    help="bus.view_interval_s of the run (default: the manifest's, 0.5 s)")
+    ap.add_argument("--rows", default=None, metavar="PATH",
+                    help="append each phase's row to PATH as a JSON line as it is measured (kept if the sitting stops early)")
+    ap.add_argument("--summarise", nargs="+", default=None, metavar="PATH",
+                    help="print the summary of the rows saved (by --rows) in PATH, pooled over several files "
+                         "of the same configuration, and exit; measures nothing")
     args = ap.parse_args()
+    if args.summarise:
+        saved = [{**row, "sitting": i} for i, path in enumerate(args.summarise) for row in saved_rows(path)]
+        found = tuple(dict.fromkeys(row["case"] for row in saved if row["case"] != "none"))
+        print(f"{len(saved)} phases saved in {', '.join(args.summarise)} (each paired within its own file):")
+        summarise(saved, found)
+        return 0
     base = tuple(c for c in args.cases.split(",") if c)
     unknown = [c for c in base if c not in BASE_CASES]
     if unknown:
@@ -466,13 +506,13 @@ def main() -> int:
         ap.error(f"--toggle measures only {', '.join(TOGGLE_CASES)} (no --null, no --compare-priority)")
     extra = [*([] if args.per_service else ["--single-process"]),
              *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])]
-    rows: list[dict] = []
+    rows = RowLog(args.rows)
     with live_scao_run("aosim-viewer-bench-", extra) as (run, run_id, env, tmp, iteration):
         tree = _process_tree(run.pid)
         probe = HostProbe(env) if args.host_probe else None
         if args.toggle:
             try:
-                rows = toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe)
+                toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe, rows)
             except BaseException:
                 if probe:
                     probe.close()

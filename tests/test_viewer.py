@@ -336,7 +336,7 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
         v.send_signal(signal.SIGUSR1)
         lines.wait_for("aosim view: paused")
         # frames already on their way when the viewer left (the run looks up its subscribers every
-        # 0.5 s and sends every 0.2 s) have arrived by now
+        # 0.5 s and sends every bus.view_interval_s) have arrived by now
         time.sleep(1.0)
         k_paused = iteration()
         time.sleep(2.0)

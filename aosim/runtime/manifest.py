@@ -42,7 +42,10 @@ class BusSettings:
     port_base: int = 0               # 0: free ports picked at launch (one host only)
     listen_address: str = "127.0.0.1"
     lease_ms: int = 10000
-    view_interval_s: float = 0.2     # large outputs reach viewers at most this often (5 Hz); small ones are batched this often
+    # large outputs reach viewers at most this often (2 Hz), small ones are batched this often; every
+    # image a viewer logs costs the run (bench/RESULTS.md §4): 5 Hz cost two viewers ~5.4 % with one
+    # process per service on 2 cores, 2 Hz ~3.2 %
+    view_interval_s: float = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
