@@ -9,8 +9,10 @@
     sim["wfs"].get("reference")           # an array of a stage
     sim.close()
 
-Every request is a Zenoh query; disconnecting never disturbs the run. Several clients may attach at
-once, from other hosts too (pass ``endpoints``).
+Every request is a Zenoh query, except ``status`` while a client polls it: with one process per
+service the run's launcher pushes the run's status every 0.1 s to the clients that follow it, and
+``status()`` then reads the latest push (see ``Simulation.status``). Disconnecting never disturbs the
+run. Several clients may attach at once, from other hosts too (pass ``endpoints``).
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from aosim.runtime.bus import zenoh_config
 from aosim.runtime.control import exec_fields, mac, pack, unpack
 from aosim.runtime.registry import find
 
+STATUS_FRESH_S = 0.3   # a pushed status that surely arrived less than this long ago (s) answers status()
+
 
 class Simulation:
     """A connection to one running simulation."""
@@ -37,6 +41,13 @@ class Simulation:
         self.client = f"{socket.gethostname()}:{os.getpid()}"
         self.hold_target: int | None = None   # the hold point this client set last (wait_held waits for it)
         self.session = zenoh.open(zenoh_config([], endpoints, shm=False))
+        self._status_sub = None          # the launcher's status pushes: the latest one only, no callback
+        self._status_bytes: bytes | None = None
+        self._status_after = -1e18       # monotonic s: the latest push arrived after this
+        self._status_looked = -1e18      # when this client last looked for a push
+        self._requested = -1e18          # when this client's last request other than status ended
+        self.malformed_pushes = 0        # status pushes that did not decode (rejected, then asked)
+        self.status_queries = 0          # status() calls the run answered to a query (not from a push)
         self._wait_for_peers(endpoints)
 
     def _wait_for_peers(self, endpoints):
@@ -56,6 +67,8 @@ class Simulation:
                                       consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)):
             if reply.ok is not None:
                 out[str(reply.ok.key_expr).removeprefix(prefix)] = unpack(reply.ok.payload.to_bytes())
+        if key != "_status":
+            self._requested = time.monotonic()   # a push from before this may not show its effect
         return out
 
     @staticmethod
@@ -112,10 +125,46 @@ class Simulation:
 
     def status(self) -> list[dict]:
         """One dict per live process: process, services, iteration (the next one it starts, or the one
-        it holds at), loop_iteration, iterations, held, hold_at, rate_hz. One reply from the run (its
-        launcher), however many processes it has; a running process's iteration may trail by up to
-        one 0.1 s batch of its iteration stamps (a held one's is exact)."""
+        it holds at), loop_iteration, iterations, held, hold_at, rate_hz. From the run's launcher,
+        however many processes it has; a running process's iteration may trail by up to one 0.1 s
+        batch of its iteration stamps (a held one's is exact).
+
+        The first call asks the run (one query) and starts following the status the launcher pushes
+        every 0.1 s (with one process per service); later calls return the latest push when it surely
+        arrived less than STATUS_FRESH_S ago and after this client's last other request (so a pause or
+        a step is never answered by a status from before it), and ask the run otherwise. A client
+        polling at 10 Hz thus costs the run one put per 0.1 s shared by all such clients, and wakes
+        no process of the run."""
+        pushed = self._pushed_status()
+        if pushed is not None:
+            return pushed
+        self.status_queries += 1
         return self._query("_status", {"verb": "status"})
+
+    def _pushed_status(self) -> list[dict] | None:
+        now = time.monotonic()
+        if self._status_sub is None:
+            self._status_sub = self.session.declare_subscriber(f"aosim/{self.run_id}/status",
+                                                               zenoh.handlers.RingChannel(1))
+            self._status_looked = now
+            return None
+        sample = self._status_sub.try_recv()
+        if sample is not None:
+            # it arrived after the previous look: that bounds its age without comparing clocks
+            self._status_bytes, self._status_after = sample.payload.to_bytes(), self._status_looked
+        self._status_looked = now
+        if (self._status_bytes is None or now - self._status_after > STATUS_FRESH_S
+                or self._status_after < self._requested):
+            return None
+        try:
+            status = self._result(unpack(self._status_bytes))
+            if isinstance(status, list) and all(isinstance(st, dict) and "process" in st for st in status):
+                return status
+        except Exception:
+            pass
+        self.malformed_pushes += 1        # not from a launcher of ours: ask the run instead
+        self._status_bytes = None
+        return None
 
     def pause(self) -> int:
         """Hold every process at one iteration boundary; returns that iteration."""

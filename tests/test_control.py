@@ -87,6 +87,70 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
     assert any(a["path"] == "offset" for a in audit)
 
 
+def test_polled_status_comes_from_the_launchers_push(live_run, request):
+    """A client polling status() at 10 Hz is answered from the status the launcher pushes every 0.1 s
+    (one process per service), not by a query a poll; never by a push from before its own last request
+    or one it cannot be sure is fresh; and a malformed push is rejected, counted, and answered by a
+    query. With one process there is no launcher: every poll is a query."""
+    import zenoh
+
+    from aosim.client import STATUS_FRESH_S
+    from aosim.runtime.bus import free_ports, zenoh_config
+    from aosim.runtime.registry import find
+
+    sim, proc, out, run_id = live_run
+    multi = "multi" in request.node.callspec.id
+    expected = sorted(st["process"] for st in sim._processes("status"))
+
+    def poll(n: int) -> tuple[int, list[list[dict]]]:
+        q0, got = sim.status_queries, []
+        for _ in range(n):
+            got.append(sim.status())
+            time.sleep(0.1)
+        return sim.status_queries - q0, got
+
+    queries, got = poll(30)
+    assert all(sorted(st["process"] for st in st_list) == expected for st_list in got)
+    its = [max(st["iteration"] for st in st_list) for st_list in got]
+    assert its[-1] > its[0] and len(set(its)) > 10, its       # the run moves on in what the pushes say
+    if not multi:
+        assert queries == 30
+        return
+    # the subscription starts with the first call; pushes follow within ~0.1 s plus Zenoh's discovery
+    assert queries <= 5, f"{queries} of 30 polls were queries"
+    # a pause is never answered by a status from before it: the first call after it asks the run
+    at = sim.pause()
+    q0 = sim.status_queries
+    sim.status()
+    assert sim.status_queries == q0 + 1
+    assert sim.wait_held() == at
+    sim.resume()
+    # a client that stopped polling for longer than STATUS_FRESH_S cannot date the push it finds: it asks
+    poll(5)
+    time.sleep(STATUS_FRESH_S + 0.2)
+    queries, _ = poll(1)
+    assert queries == 1
+    # a malformed push (here from a stranger on the run's status key, which a second client also
+    # links to: peers do not route for each other) is rejected and counted, and a query answers
+    junk_ep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+    with zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False)) as stranger, \
+            aosim.connect(run_id, endpoints=list(find(run_id)["endpoints"]) + [junk_ep]) as other:
+        junk = stranger.declare_publisher(f"aosim/{run_id}/status")
+        for _ in range(10):
+            other.status()
+            time.sleep(0.1)
+        for _ in range(20):
+            junk.put(b"\x93not a status")
+            time.sleep(0.01)
+            assert sorted(st["process"] for st in other.status()) == expected
+        assert other.malformed_pushes >= 1
+        q0 = other.status_queries
+        for _ in range(10):
+            other.status()
+            time.sleep(0.1)
+        assert other.status_queries - q0 <= 3, "pushes serve the client again once the junk stops"
+
+
 def test_exec_needs_a_fresh_authenticator(live_run):
     sim, proc, out, run_id = live_run
     ok = sim["recon"].exec("result = float(stage.params.gain) * 2", secret=SECRET)

@@ -21,7 +21,7 @@ from pathlib import Path
 from aosim.errors import AosimError, ServiceFailed
 from aosim.runtime.lane import remove_segments, segment_name
 from aosim.runtime.bus import Bus, free_ports, unpack_msg
-from aosim.runtime.control import answer, attach_control
+from aosim.runtime.control import answer, attach_control, pack
 from aosim.runtime.manifest import load_manifest
 from aosim.runtime.registry import register, unregister
 from aosim.runtime.member import Member
@@ -35,6 +35,7 @@ from aosim.runtime.summary import build_summary, write_json_atomic
 
 GRACE_S = 10.0
 STAMPS_RING = 1 << 12   # stamp batches held between two reads (~80 s of scao-8m's five processes)
+STATUS_PUSH_S = 0.1     # how often the run's status goes out to the clients that follow it (run_status.py)
 
 
 @dataclasses.dataclass
@@ -178,10 +179,8 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                 if p is not None and msg["t"] and isinstance(msg["t"][0], float):
                     run_status.started(p, msg["k0"], msg["t"][0])
 
-    def run_status_reply(req):
-        # one reply for the whole run, from what this launcher follows anyway (see run_status.py)
-        if req["verb"] != "status":
-            raise AosimError(f"unknown verb {req['verb']!r} on _status: expected status")
+    def current_status() -> list[dict]:
+        # one status for the whole run, from what this launcher follows anyway (see run_status.py)
         take_progress()
         with member.lock:
             ready = set(member.ready)
@@ -189,6 +188,24 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             alive = [p for p in manifest.processes if p in ready and p not in done and p not in lost]
         with progress_lock:
             return run_status.snapshot(alive, completion.last_k)
+
+    def run_status_reply(req):
+        if req["verb"] != "status":
+            raise AosimError(f"unknown verb {req['verb']!r} on _status: expected status")
+        return current_status()
+
+    status_pub, push_failures = None, [0]
+
+    def push_status() -> None:
+        # while a client follows the run's status (Simulation.status polling), one put every
+        # STATUS_PUSH_S serves every such client, and no query wakes this process
+        try:
+            if status_pub.matching_status.matching:
+                status_pub.put(pack({"ok": True, "result": current_status()}))
+        except Exception as exc:   # a client that finds no fresh push asks ctl/_status instead
+            push_failures[0] += 1
+            if push_failures[0] == 1:
+                log(f"status push failed (clients will query instead): {type(exc).__name__}: {exc}")
     if primary:
         def on_state(data):
             with progress_lock:
@@ -196,6 +213,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
         member.bus.subscribe(on_state, "ctlstate", "*")
         status_key = member.bus.key("ctl", "_status")
         member.bus.session.declare_queryable(status_key, lambda q: answer(q, status_key, run_status_reply))
+        status_pub = member.bus.best_effort_publisher("status")
         register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
                  {"placement": "distributed"})
     children: dict[str, subprocess.Popen] = {}
@@ -214,9 +232,13 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
         member.announce_ready()
         with _Interrupt() as intr:
             stopping_since = None
+            next_push = 0.0
             while True:
                 time.sleep(0.05)
                 take_progress()
+                if status_pub is not None and time.monotonic() >= next_push:
+                    next_push = time.monotonic() + STATUS_PUSH_S
+                    push_status()
                 with progress_lock:
                     k_min = completion.done_through()
                 with lock:

@@ -11,6 +11,8 @@ The figures are those of the processes' own control servers (``ctl/_run/<process
 finished the ones before); a held process reports the iteration it holds at. A hold state and the
 stamps travel on their own keys, and stamps every 0.1 s, so a running process's iteration may trail
 by that much; a client that set a hold point waits for ``iteration == hold point`` (``Simulation.wait_held``).
+While clients follow ``aosim/<run>/status``, the launcher also pushes this status there every 0.1 s,
+so that clients polling it wake no process of the run at all (``Simulation.status``).
 """
 
 from __future__ import annotations
