@@ -475,7 +475,7 @@ def main() -> int:
     ap.add_argument("--compare-priority", default="",
                     help="comma-separated priorities, each an extra 'viewers@P' case (e.g. low,normal)")
     ap.add_argument("--cases", default=",".join(BASE_CASES),
-                    help=f"comma-separated base cases, each measured between two bare phases (default {','.join(BASE_CASES)})")
+                    help=f"comma-separated base cases, each measured between two bare phases: {', '.join(BASE_CASES)}, clients (default {','.join(BASE_CASES)})")
     ap.add_argument("--host-probe", action="store_true",
                     help="also time a small fixed kernel throughout (~0.5 %% of a core) and print host-speed-adjusted "
                          "figures beside the raw ones (can be biased low; for hosts whose speed drifts)")
@@ -497,10 +497,11 @@ def main() -> int:
         summarise(saved, found)
         return 0
     base = tuple(c for c in args.cases.split(",") if c)
-    unknown = [c for c in base if c not in BASE_CASES]
+    unknown = [c for c in base if c not in (*BASE_CASES, "clients")]
     if unknown:
-        ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected some of {', '.join(BASE_CASES)}")
-    cases = base + (("clients",) if args.clients else ()) + (("null",) if args.null else ()) + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
+        ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected some of {', '.join(BASE_CASES)}, clients")
+    cases = tuple(dict.fromkeys(base + (("clients",) if args.clients else ()) + (("null",) if args.null else ())
+                                + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)))
 
     if args.toggle and [c for c in cases if c not in TOGGLE_CASES]:
         ap.error(f"--toggle measures only {', '.join(TOGGLE_CASES)} (no --null, no --compare-priority)")
