@@ -414,7 +414,7 @@ def saved_rows(path: str) -> list[dict]:
     return rows
 
 
-def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe, rows: list) -> list[dict]:
+def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe, rows: list) -> None:
     """The fast-alternation method (``--toggle``): two viewers are started once and then paused and
     resumed (SIGUSR1/SIGUSR2: they leave the bus and come back; the run sends to a viewer only while it
     subscribes), and the clients' polling is switched on and off, so a phase needs no start-up and
@@ -422,7 +422,7 @@ def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe, rows: 
     ``window`` seconds. On a host whose speed wanders at every time scale (5 s rates ±12 %, 0.5 s
     rates ±15 %, 2026-12-16) many short phases pin the median down much faster than few long ones.
     The bare phases have the two viewers present but paused (their idle CPU is printed as the bare
-    case's viewer CPU)."""
+    case's viewer CPU). Each phase's row is appended to ``rows`` (a RowLog) as it is measured."""
     stop, active, counts = threading.Event(), threading.Event(), [0, 0]
     viewers = [_viewer(env, run_id, tmp / f"toggle-{i}.rrd", 7 * 86400.0, args.image_hz, args.priority)
                for i in range(2)]
@@ -456,7 +456,6 @@ def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe, rows: 
     finally:
         stop.set()
         _stop_all(procs)
-    return rows
 
 
 def main() -> int:
