@@ -87,7 +87,7 @@ def _check(per_screen, theory, keys, report):
 def _run(seed, direction, step_px, burn_widths, n_snap, per_width=4, **kw):
     """Blow one screen ``burn_widths`` widths, then take ``n_snap`` snapshots every 1/per_width
     of a width; returns the per-screen mean of each statistic."""
-    s = _screen(seed, **kw)
+    s = _screen(seed, wind_direction_deg=np.degrees(np.arctan2(direction[1], direction[0])), **kw)
     d = np.asarray(direction, float) / np.hypot(*direction) * step_px * PIX
     steps = int(np.ceil(N_PX / step_px))  # steps per window width
     for _ in range(burn_widths * steps):
@@ -138,25 +138,28 @@ def test_statistics_after_ten_widths(direction, step_px, seed0):
 
 
 def test_no_drift_long_run():
-    # One screen blown 150 widths at 45° in sub-pixel steps (0.6 px per axis per step);
-    # statistics of widths 100-150 only, SE from 5 batches of 10 snapshots (batch means; a batch
-    # spans 10 widths = 80 m ≫ L0, so batches are nearly independent).
-    s = _screen(77)
+    # Six screens blown 100 widths at 45° in sub-pixel steps (0.6 px per axis per step), then 20
+    # snapshots one width apart each; SE from the six per-screen means (independent screens; a
+    # single screen's batch means scatter far more than their count suggests, since successive
+    # widths share the L0-scale modes).
     d = np.array([0.6, 0.6]) * PIX
     steps = int(np.ceil(N_PX / 0.6))
-    for _ in range(100 * steps):
-        s.advance(d)
-    snaps, means = [], []
-    for _ in range(50):
-        for _ in range(steps):
+    per, means = [], []
+    for seed in range(77, 83):
+        s = _screen(seed, wind_direction_deg=45.0)
+        for _ in range(100 * steps):
             s.advance(d)
-        ph = _phase(s.window)
-        snaps.append(_stats(ph))
-        means.append(float(_U @ ph @ _U))
-    per = [{k: np.mean([a[k] for a in snaps[i:i + 10]], axis=0) for k in snaps[0]} for i in range(0, 50, 10)]
+        snaps = []
+        for _ in range(20):
+            for _ in range(steps):
+                s.advance(d)
+            ph = _phase(s.window)
+            snaps.append(_stats(ph))
+            means.append(float(_U @ ph @ _U))
+        per.append({k: np.mean([a[k] for a in snaps], axis=0) for k in snaps[0]})
     _check(per, _theory(), ["sfx", "sfy", "pr", "tilt"], [])
     # No secular drift of the window mean (piston): every late snapshot within 5 σ of zero,
-    # σ² = Σ_lags Cu(δx) Cu(δy) B(δ) the exact variance of the window mean (P(fail) ~ 1e-5).
+    # σ² = Σ_lags Cu(δx) Cu(δy) B(δ) the exact variance of the window mean (P(fail) ~ 1e-4 for 120).
     cu = np.correlate(_U, _U, "full")
     lag = np.arange(-(N_PX - 1), N_PX)
     var_mean = float(cu @ von_karman_covariance(PIX * np.hypot(lag[:, None], lag[None, :]), R0, L0) @ cu)
@@ -289,3 +292,43 @@ def test_determinism():
     w3, _ = history(43)
     assert np.array_equal(w1, w2) and np.array_equal(o1, o2)
     assert not np.array_equal(w1, w3)
+
+
+# ---------------------------------------------------------------------------- ELT size
+
+
+def test_low_orders_at_elt_size():
+    # The large scales of a 42 m window (420 px × 0.1 m, L0 = 25 m: window ≫ L0, the ELT regime):
+    # 12 independent screens blown 10 widths along x, then 10 snapshots one width apart each.
+    # Checked: tilt of the square window, piston-removed variance over the inscribed disc, and the
+    # structure function from 1 px to the window size, with the module's 4·SE + MODEL rule
+    # (SE from the per-screen means). Pixel scale is coarse on purpose: the low orders do not
+    # depend on it, and the 1 cm case is the benchmark's (bench/atmos_bench.py).
+    n, pix = 420, 0.1
+    lags = np.array([1, 10, 100, 419])
+    xs = np.arange(n) - (n - 1) / 2
+    pupil = (xs[None, :] ** 2 + xs[:, None] ** 2) <= (n / 2) ** 2
+    d_eff = np.sqrt(4 * pupil.sum() / np.pi) * pix
+    a_tilt, u = xs / np.sum(xs**2), np.full(n, 1.0 / n)
+    ca, cu = np.correlate(a_tilt, a_tilt, "full"), np.correlate(u, u, "full")
+    d = np.arange(-(n - 1), n)
+    B = von_karman_covariance(pix * np.hypot(d[:, None], d[None, :]), R0, L0)
+    theory = {"sfx": von_karman_structure_function(lags * pix, R0, L0),
+              "sfy": von_karman_structure_function(lags * pix, R0, L0),
+              "tilt": float(cu @ B @ ca), "pr": piston_removed_variance(d_eff, R0, L0)}
+    per = []
+    for seed in range(12):
+        s = InfinitePhaseScreen(n, pix, R0, L0, np.random.default_rng(9000 + seed), r0_wavelength_m=LAM)
+        for _ in range(10 * n):
+            s.advance((pix, 0.0))
+        snaps = []
+        for _ in range(10):
+            for _ in range(n):
+                s.advance((pix, 0.0))
+            ph = _phase(s.window)
+            snaps.append({"sfx": np.array([np.mean((ph[:, k:] - ph[:, :-k]) ** 2) for k in lags]),
+                          "sfy": np.array([np.mean((ph[k:] - ph[:-k]) ** 2) for k in lags]),
+                          "tilt": 0.5 * ((u @ ph @ a_tilt) ** 2 + (a_tilt @ ph @ u) ** 2),
+                          "pr": np.var(ph[pupil])})
+        per.append({k: np.mean([a[k] for a in snaps], axis=0) for k in snaps[0]})
+    _check(per, theory, ["sfx", "sfy", "pr", "tilt"], [])

@@ -3,7 +3,9 @@
 Conventions
 -----------
 * Each layer is a float32 OPD window (metres) of shape (M, M), row = y, column = x, sampled at
-  ``pixel_scale_m`` (m/pixel), the same pixel scale as the output pupil.
+  ``pixel_scale_m`` (m/pixel), the same pixel scale as the output pupil. Layers of one stack may
+  differ in M (each covers what its own altitude needs); on the bus such a stack travels as one
+  flat float32 array of Σ M_ℓ² values with meta ``sizes_px`` (see :func:`layer_windows`).
 * The telescope axis crosses each layer at the window centre c = (M − 1)/2 plus the layer's
   fractional offset o = (ox, oy) ∈ [0, 1)² pixels published with the window by the atmosphere.
 * A source at sky direction θ = (θx, θy) (radians) and altitude H (m; ``inf`` for a star):
@@ -51,6 +53,21 @@ def _split(coord: float) -> tuple[int, float]:
     return int(i), float(coord - i)
 
 
+def layer_windows(flat: np.ndarray, sizes_px) -> list[np.ndarray]:
+    """Views (M_ℓ, M_ℓ) into a flat stack of square windows stored one after the other.
+
+    flat : (Σ M_ℓ²,) array; sizes_px : the M_ℓ (px). Raises ValueError if the sizes do not add up.
+    """
+    sizes = [int(m) for m in sizes_px]
+    if any(m < 1 for m in sizes) or flat.ndim != 1 or flat.size != sum(m * m for m in sizes):
+        raise ValueError(f"a flat layer stack of {flat.size} values does not hold windows of sizes {sizes}")
+    out, start = [], 0
+    for m in sizes:
+        out.append(flat[start:start + m * m].reshape(m, m))
+        start += m * m
+    return out
+
+
 def path_opd(
     layers: np.ndarray,
     heights_m,
@@ -65,8 +82,8 @@ def path_opd(
 
     Parameters
     ----------
-    layers : float32 (L, M, M) OPD windows in metres (row = y, column = x); a single (M, M)
-        window is accepted as L = 1.
+    layers : float32 (L, M, M) OPD windows in metres (row = y, column = x), or a sequence of L
+        square windows (M_ℓ, M_ℓ) of different sizes; a single (M, M) window is accepted as L = 1.
     heights_m : (L,) layer altitudes h (m) above the pupil.
     offsets_px : (L, 2) fractional offsets [ox, oy] in pixels, in [0, 1), of each window.
     pixel_scale_m : layer and pupil pixel scale (m/pixel).
@@ -82,14 +99,16 @@ def path_opd(
     naming the layer if any interpolation support pixel falls outside the window, and
     ``ValueError`` for inconsistent shapes or h ≥ H.
     """
-    layers = np.asarray(layers)
-    if layers.ndim == 2:
-        layers = layers[None]
-    if layers.ndim != 3 or layers.shape[1] != layers.shape[2]:
-        raise ValueError(f"layers must be (L, M, M), got shape {layers.shape}")
-    if layers.dtype != np.float32:
-        raise ValueError(f"layers must be float32, got {layers.dtype}")
-    n_layers, m = layers.shape[0], layers.shape[1]
+    if isinstance(layers, np.ndarray):
+        layers = layers[None] if layers.ndim == 2 else layers
+        if layers.ndim != 3:
+            raise ValueError(f"layers must be (L, M, M) or a list of (M, M) windows, got shape {layers.shape}")
+    for window in layers:
+        if window.ndim != 2 or window.shape[0] != window.shape[1]:
+            raise ValueError(f"each layer window must be square (M, M), got shape {window.shape}")
+        if window.dtype != np.float32:
+            raise ValueError(f"layers must be float32, got {window.dtype}")
+    n_layers = len(layers)
     heights = np.asarray(heights_m, dtype=np.float64).reshape(-1)
     offsets = np.asarray(offsets_px, dtype=np.float64).reshape(-1, 2)
     if heights.shape[0] != n_layers or offsets.shape[0] != n_layers:
@@ -112,8 +131,8 @@ def path_opd(
     out[...] = 0.0
     tmp = None
     half_out = (n_out - 1) / 2.0
-    centre = (m - 1) / 2.0
     for ell in range(n_layers):
+        centre = (layers[ell].shape[0] - 1) / 2.0
         h = float(heights[ell])
         scale = 1.0 if math.isinf(H) else 1.0 - h / H
         if scale <= 0.0:
@@ -209,19 +228,25 @@ def sum_stacks(stacks, pixel_scale_m: float, direction_rad, n_out: int, out: np.
 
 
 def stack_of(frame):
-    """(layers, heights, offsets) of a runtime layer frame (array + meta), or None."""
+    """(layers, heights, offsets) of a runtime layer frame (array + meta), or None.
+
+    layers is the frame's (L, M, M) array, or the list of its windows when the frame is a flat
+    stack with ``sizes_px`` in its meta (see :func:`layer_windows`)."""
     if frame is None:
         return None
     meta = frame.meta
-    return frame.array, meta["heights_m"], meta.get("offsets_px")
+    sizes = meta.get("sizes_px")
+    layers = layer_windows(frame.array, sizes) if sizes is not None else frame.array
+    return layers, meta["heights_m"], meta.get("offsets_px")
 
 
 def check_footprint(layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: float, what: str,
                     source_altitude_m: float = math.inf) -> None:
     """Raise ParamError if a line of sight at ``position_arcsec`` ([x, y]) leaves any layer window.
 
-    layer_specs : PortSpec-like objects with ``shape`` (..., M, M) and ``meta`` holding
-    ``heights_m`` and ``pixel_scale_m``; ``what`` names the path in the message.
+    layer_specs : PortSpec-like objects with ``shape`` (..., M, M) (or a flat stack with
+    ``sizes_px`` in ``meta``) and ``meta`` holding ``heights_m`` and ``pixel_scale_m``; ``what``
+    names the path in the message.
     """
     arcsec = math.pi / 180 / 3600
     for spec in layer_specs or []:
@@ -231,8 +256,9 @@ def check_footprint(layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: f
         if got is not None and abs(got - pixel_scale_m) > 1e-9 * pixel_scale_m:
             raise ParamError(f"layers are sampled at {got:.6g} m, the pupil at {pixel_scale_m:.6g} m "
                              "(telescope_diameter_m / pupil_pixels must match the atmosphere)")
-        M = spec.shape[-1]
-        for h in spec.meta.get("heights_m", []):
+        heights = spec.meta.get("heights_m", [])
+        sizes = spec.meta.get("sizes_px") or [spec.shape[-1]] * len(heights)
+        for h, M in zip(heights, sizes):
             scale = 1.0 - h / source_altitude_m if math.isfinite(source_altitude_m) else 1.0
             shift = max(abs(v) for v in position_arcsec) * arcsec * h / pixel_scale_m
             if scale * (n_pupil - 1) / 2 + shift + 2 > (M - 1) / 2:

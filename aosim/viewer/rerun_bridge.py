@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import AosimError
+from aosim.optics.propagation import layer_windows
 from aosim.runtime import frames
 from aosim.runtime.views import SMALL_BYTES   # outputs up to this size come every iteration, batched
 
@@ -534,13 +535,14 @@ class _Logger:
                 hi = float(img.max())
                 self.layout[f"{base}/{name}"] = "psf"
                 self._image(f"{base}/{name}", img, "inferno", max(hi - 6.0, np.log10(PSF_FLOOR)), hi)
-        elif kind in OPD_KINDS and arr.ndim in (2, 3):
-            cube = arr.reshape((-1,) + arr.shape[-2:])
+        elif kind in OPD_KINDS and (arr.ndim in (2, 3) or header.meta.get("sizes_px")):
+            sizes = header.meta.get("sizes_px")
+            cube = layer_windows(arr, sizes) if sizes else arr.reshape((-1,) + arr.shape[-2:])
             heights = header.meta.get("heights_m") or []
-            if kind != "atmosphere" and cube.shape[0] == 1:
+            if kind != "atmosphere" and len(cube) == 1:
                 self._image(base, cube[0] * 1e9, "viridis")
             else:
-                for i in range(cube.shape[0]):
+                for i in range(len(cube)):
                     path = f"{base}/{i}"
                     if i < len(heights):
                         self._static_label(f"{path}/info", f"layer {i} at {heights[i]} m, OPD in nm")

@@ -1,195 +1,224 @@
-"""Infinite von Kármán phase screens that extend forever as the wind blows (pure numpy/scipy).
+"""Infinite von Kármán phase screens that scale to ELT size: periodic across the wind, AR along it.
 
-Method: Assémat, Wilson & Gendron (2006), Opt. Express 14, 988. A new column (or row) X of the
-screen is drawn from the stencil Z of already existing pixels as
+Method (a "Fourier-AR strip"; pure numpy/scipy, no I/O)
+-------------------------------------------------------
+The screen is a strip of *lines* (columns of the window when the wind blows mostly along x, rows
+when mostly along y). Across the wind the strip is periodic with a period of P pixels, P ≥ the
+window plus an alias margin (:func:`period_pixels`); along the wind it grows for ever. Expanding
+each line in its P Fourier modes, φ(u, v) = Σ_j a_j(u) exp(2πi j v / P) (u along the wind, v
+across, pixels), turns the screen into independent stationary 1-D processes a_j(u), one per
+mode, because von Kármán turbulence is stationary and isotropic. Their exact autocovariances are
 
-    X = A Z + B ε,   A = C_xz C_zz⁻¹,   B Bᵀ = C_xx − A C_zx,   ε ~ N(0, 1),
+    c_j(s) = (1/P) Σ_{r ∈ ℤ} C(s Δ, r Δ) exp(−2πi j r / P),
 
-with the covariances C from :func:`aosim.optics.turbulence.von_karman_covariance`. The same A and
-B serve all four edges: the von Kármán covariance is isotropic, so mirroring the stencil (adding
-on the other side) or transposing it (adding a row instead of a column) leaves A and B unchanged.
+the covariances of the grid samples of the periodised field (C is the von Kármán phase
+covariance, Δ the pixel scale). A new line is drawn, mode by mode, from its Gaussian conditional
+on the same mode of the existing lines at the stencil distances d ∈ {1, 2, 4, 6, 8, 11, 16, …, n}
+(two nearest lines, then a √2 geometric progression, then the far window edge n):
 
-Stencil (see :class:`StencilSpec`): the ``n_full`` = 2 columns nearest to the new one in full,
-plus sparse columns at geometrically growing distances d = 4, 6, 8, 11, 16, 23, 33, 47, … (ratio
-√2) and the far edge of the window d = n_px, each sampled every ``max(1, floor(d/2))`` rows
-(and always at the last row). The sparse far columns are what keeps the large scales (tilt,
-piston-removed variance, the structure function near the window size) right: with only the
-nearest columns the AR recursion forgets the far side of the window and the low-order power
-is lost as the screen moves (Assémat et al. 2006). Measured at n_px = 64, D = 8 m, r0 = 0.15 m,
-L0 = 25 m, wind along x, 9000 windows after ≥ 10 widths of travel (1 σ ≈ 1.2 % at 63 px, 1.2 %
-on tilt, 0.7 % on piston-removed variance): 2 full columns only (m = 128) → structure function
-at 63 px −9.5 %, tilt variance −6 %, piston-removed −2.7 %; sparse ratio 2 (m = 195) → −2 %,
-−3 %, −1.7 %; ratio √2 (default, m = 242) → −0.2 %, +0.1 %, −0.4 %. With wind along y and at
-30° (6000 windows each) the largest deviations were −2.8 % and +2.4 % at lags ≥ 48 px (≈ 2 σ).
-The stencil size is m ≈ 3.75 n_px for any n_px (growth=2 → 3 n_px; plus sparse_step=1 → 2.5 n_px).
+    a_j(new) = Σ_d α_jd a_j(d) + β_j ξ_j,   α_j = C_zz⁻¹ C_zx,   β_j² = c_j(0) − C_xz α_j,
+
+ξ_j unit complex normal (real for j = 0 and the Nyquist mode). The far lines are what keep the
+large scales (tilt, piston-removed variance, the structure function near the window size) right
+as the screen moves (Assémat, Wilson & Gendron 2006 showed the same for their 2-D stencil); here
+every stencil line is used in full, because in the mode basis a whole line costs one number per
+mode. Wind across the strip is an exact cyclic translation of the periodic strip, so any wind
+direction is exact frozen flow; the strip grows along the axis with the larger wind component.
+
+Costs (n window pixels, P period, H = P/2 + 1 modes, k ≈ 2 log₂ n stencil distances, M = n/8)
+------------------------------------------------------------------------------------------------
+* covariance table: O(k² · P) cubic-spline evaluations of C (the Bessel function is tabulated
+  once on a log grid), O(k² P log P) FFTs;
+* conditionals: one batched k × k eigendecomposition per mode for every truncated stencil used
+  while the first window is built, O(k · H · k³), shared by all layers of the same geometry
+  (cached in-process by (n, P, Δ, L0, stencil));
+* first window: n AR steps in the mode domain, O(n k H), then one batched inverse FFT, O(n P log P);
+* each new line: O(k H) plus one inverse FFT of length P;
+* memory: (n + 2M) × P float32 lines plus (n + 2M) × P/2 complex64 modes: 8.1 P n bytes.
+Nothing is O(n³): measured on this 2-core machine, n = 4204 (42 m at 1 cm, L0 = 25 m, P = 8192):
+see ``bench/atmos_bench.py`` and bench/RESULTS.md.
+
+What it loses
+-------------
+* Across the wind the covariance is periodised, C_P(r) = Σ_m C(r + mP): at lags inside the window
+  the largest alias is C((P − n)Δ), at most ``alias_tolerance`` (default 10⁻⁴) of the variance,
+  unless P hits ``max_period_px`` (default max(4096, 3n); very large L0 at fine sampling), where
+  :attr:`InfinitePhaseScreen.alias_fraction` says what is left. The turbulence across the wind
+  repeats after P pixels of cross-wind travel (exact frozen flow of a periodic strip).
+* Along the wind each line is conditioned on the stencil lines only, not on the whole past.
+  Measured (tests/test_atmos_screens.py, n = 64, D = 8 m, r0 = 0.15 m, L0 = 25 m, 24 screens ×
+  20 widths after ≥ 10 widths of travel): structure function 1 … 63 px, tilt and
+  piston-removed variance within the tests' 4 σ + 1–2 % bands for wind along x, y, at 30° and
+  oblique multi-pixel steps; bench/RESULTS.md has the high-precision study.
 
 Units: pixel scale, r0, L0 in metres; the published window is optical path difference (OPD) in
-metres, float32, so its statistics do not depend on the science wavelength. Internally the
-covariance algebra is float64 and normalised to r0 = 1 m (A does not depend on r0; B scales
-as r0^(-5/6)), so layers that share (n_px, pixel scale, L0, stencil) share the factorisations.
+metres, float32. Internally the covariance algebra is float64 for r0 = 1 m (α does not depend on
+r0; β scales as r0^(−5/6)).
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
+import scipy.fft
+from scipy.interpolate import CubicSpline
 
 from aosim.optics.turbulence import von_karman_covariance
 
-__all__ = ["InfinitePhaseScreen", "StencilSpec"]
+__all__ = ["InfinitePhaseScreen", "period_pixels", "stencil_distances"]
+
+#: Covariance below this fraction of the variance is treated as zero when folding C across the period.
+_NEGLIGIBLE = 1e-10
 
 
-@dataclass(frozen=True)
-class StencilSpec:
-    """Geometry of the AR stencil, in pixels, relative to a new column at distance 0.
+def stencil_distances(n_px: int, n_full: int = 2, growth: float = 2 ** 0.5, far_edge: bool = True) -> tuple[int, ...]:
+    """Line distances d ≥ 1 the AR step conditions on: 1 … ``n_full``, then 2·n_full and each
+    next d = round(growth · d) while d < n_px, then d = n_px if ``far_edge``. Increasing, so the
+    stencil truncated to d ≤ t (used while the first window is built) is a prefix."""
+    if n_px < 2:
+        raise ValueError(f"n_px must be at least 2, got {n_px}")
+    if not growth > 1:
+        raise ValueError(f"growth must be > 1, got {growth}")
+    n_full = max(1, min(int(n_full), n_px))
+    dists = list(range(1, n_full + 1))
+    d = 2 * n_full
+    while d < n_px:
+        dists.append(d)
+        d = max(d + 1, int(round(d * growth)))
+    if far_edge and dists[-1] < n_px:
+        dists.append(n_px)
+    return tuple(dists)
 
-    ``distances``: (k,) int, column distances d ≥ 1 of the stencil columns, increasing.
-    ``rows``: tuple of k int arrays, the row indices (0 … n_px−1) used at each distance.
-    Points are ordered by distance, so the stencil restricted to d ≤ k is a prefix.
+
+def _correlation_radius_m(L0_m: float, fraction: float) -> float:
+    """Smallest separation (m) beyond which the von Kármán covariance is < ``fraction`` of the variance."""
+    c0 = float(von_karman_covariance(0.0, 1.0, L0_m))
+    lo, hi = 0.0, L0_m
+    while float(von_karman_covariance(hi, 1.0, L0_m)) > fraction * c0:
+        lo, hi = hi, 2 * hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if float(von_karman_covariance(mid, 1.0, L0_m)) > fraction * c0:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def period_pixels(n_px: int, pixel_scale_m: float, L0_m: float, alias_tolerance: float = 1e-4,
+                  max_period_px: int | None = None) -> int:
+    """Period P (pixels) across the wind: the smallest FFT-friendly P with C((P − n)Δ) ≤
+    ``alias_tolerance`` · C(0), capped at ``max_period_px`` (default max(4096, 3 n))."""
+    margin_m = _correlation_radius_m(L0_m, alias_tolerance)
+    need = n_px + max(1, math.ceil(margin_m / pixel_scale_m))
+    cap = max(4096, 3 * n_px) if max_period_px is None else int(max_period_px)
+    if cap <= n_px:
+        raise ValueError(f"max_period_px ({cap}) must exceed the window ({n_px} px)")
+    P = scipy.fft.next_fast_len(min(need, cap), real=True)
+    return int(P)
+
+
+def _covariance_spline(rho_max_px: float, pixel_scale_m: float, L0_m: float) -> CubicSpline:
+    """Cubic spline of C(ρ) (rad², r0 = 1 m) in ln ρ for ρ ∈ [1, ρ_max] pixels.
+
+    Why a table: scipy's Bessel K costs ~1 µs per value, and the folds need ~10⁷ values at ELT
+    size. Knot spacing 2.5·10⁻⁴ in ln ρ gives a relative error ~10⁻¹⁴ (h⁴ rule; C is smooth for ρ > 0).
     """
-
-    n_px: int
-    distances: tuple[int, ...]
-    rows: tuple[tuple[int, ...], ...]
-
-    @classmethod
-    def build(cls, n_px: int, n_full: int = 2, sparse_step: float = 0.5,
-              far_edge: bool = True, sparse: bool = True,
-              growth: float = 2 ** 0.5) -> "StencilSpec":
-        """Default stencil: ``n_full`` full columns, then sparse columns at d = 2 n_full, and
-        each next d = round(growth · d) while d < n_px (and d = n_px if ``far_edge``), sampled
-        every max(1, floor(sparse_step · d)) rows plus the last row.
-        ``sparse=False`` keeps only the full columns (the plain few-column stencil, for studies)."""
-        if n_px < 2:
-            raise ValueError("n_px must be at least 2")
-        n_full = max(1, min(int(n_full), n_px))
-        dists = list(range(1, n_full + 1))
-        d = 2 * n_full
-        while sparse and d < n_px:
-            dists.append(d)
-            d = max(d + 1, int(round(d * growth)))
-        if sparse and far_edge and dists[-1] < n_px:
-            dists.append(n_px)
-        rows = []
-        for d in dists:
-            if d <= n_full:
-                r = np.arange(n_px)
-            else:
-                step = max(1, int(math.floor(sparse_step * d)))
-                r = np.unique(np.append(np.arange(0, n_px, step), n_px - 1))
-            rows.append(tuple(int(v) for v in r))
-        return cls(n_px=n_px, distances=tuple(dists), rows=tuple(rows))
-
-    def points(self) -> tuple[np.ndarray, np.ndarray]:
-        """(D, R): two (m,) int arrays, column distance and row index of every stencil point."""
-        D = np.concatenate([np.full(len(r), d, dtype=np.int64) for d, r in zip(self.distances, self.rows)])
-        R = np.concatenate([np.asarray(r, dtype=np.int64) for r in self.rows])
-        return D, R
-
-    @property
-    def size(self) -> int:
-        """Number m of stencil points."""
-        return sum(len(r) for r in self.rows)
+    n_knots = max(64, int(math.ceil(math.log(max(rho_max_px, 2.0)) / 2.5e-4)) + 1)
+    log_rho = np.linspace(0.0, math.log(max(rho_max_px, 2.0)), n_knots)
+    values = von_karman_covariance(pixel_scale_m * np.exp(log_rho), 1.0, L0_m)
+    return CubicSpline(log_rho, values)
 
 
-def _psd_sqrt(C: np.ndarray) -> np.ndarray:
-    """A matrix S with S Sᵀ = C for a symmetric, possibly near-singular PSD matrix C (float64).
+def _mode_covariances(lags: np.ndarray, P: int, pixel_scale_m: float, L0_m: float) -> np.ndarray:
+    """c_j(s) for the line lags s = ``lags`` (pixels, ≥ 0): float64 (len(lags), P//2 + 1), rad², r0 = 1 m.
 
-    Cholesky when C is numerically positive definite; otherwise (round-off of a near-singular
-    conditional covariance) a symmetric eigendecomposition with negative eigenvalues clipped to 0.
+    C(sΔ, rΔ) is summed over all r ∈ ℤ with |r| ≤ R, R the reach beyond which C < 10⁻¹⁰ C(0)
+    (the neglected tail shifts any c_j by < 10⁻⁶ of the smallest c_j at the sampling limit),
+    folded into one period, then Fourier transformed across it; the result is real because C is even in r.
     """
-    C = 0.5 * (C + C.T)
-    try:
-        return scipy.linalg.cholesky(C, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
-        w, V = scipy.linalg.eigh(C, check_finite=False)
-        return V * np.sqrt(np.clip(w, 0.0, None))
-
-
-def _lag_cov(T: np.ndarray, D1, R1, D2, R2) -> np.ndarray:
-    """Covariance matrix between point sets (D1, R1) and (D2, R2) (integer pixel coordinates:
-    column distance, row) from the lag table T[|Δd|, |Δr|]; built per column block so the
-    temporaries stay O(block²)."""
-    out = np.empty((len(D1), len(D2)))
-    b1 = np.flatnonzero(np.diff(D1, prepend=D1[0] - 1)).tolist() + [len(D1)]
-    b2 = np.flatnonzero(np.diff(D2, prepend=D2[0] - 1)).tolist() + [len(D2)]
-    for i0, i1 in zip(b1[:-1], b1[1:]):
-        for j0, j1 in zip(b2[:-1], b2[1:]):
-            row = T[abs(int(D1[i0]) - int(D2[j0]))]
-            out[i0:i1, j0:j1] = row[np.abs(R1[i0:i1, None] - R2[None, j0:j1])]
+    reach = int(math.ceil(_correlation_radius_m(L0_m, _NEGLIGIBLE) / pixel_scale_m))
+    r = np.arange(reach + 1, dtype=np.float64)
+    spline = _covariance_spline(math.hypot(float(lags.max()), reach) + 1.0, pixel_scale_m, L0_m)
+    c0 = float(von_karman_covariance(0.0, 1.0, L0_m))
+    fold_index = np.concatenate([np.arange(reach + 1), -np.arange(1, reach + 1)]) % P
+    out = np.empty((len(lags), P // 2 + 1))
+    for i, s in enumerate(lags):
+        rho = np.hypot(float(s), r)
+        half = np.empty_like(rho)
+        if s == 0:
+            half[0] = c0
+            half[1:] = spline(np.log(rho[1:]))
+        else:
+            half[:] = spline(np.log(rho))
+        folded = np.bincount(fold_index, weights=np.concatenate([half, half[1:]]), minlength=P)
+        out[i] = scipy.fft.rfft(folded).real / P
     return out
 
 
-@functools.lru_cache(maxsize=16)
-def _ar_model(n_px: int, pixel_scale_m: float, L0_m: float, spec: StencilSpec):
-    """Precomputed AR matrices for r0 = 1 m (phase in rad): see module docstring.
+def _conditionals(cov: np.ndarray, lag_pos: dict[int, int], dists: tuple[int, ...], prefixes):
+    """Per-mode Gaussian conditionals of a new line given the lines at ``dists[:k]``, k in ``prefixes``.
 
-    Returns (steady, init, first_sqrt, n_full):
-      steady = (A (n×m), B (n×n)) for the full stencil;
-      init = {k_points: (A_k, B_k)} for the stencil truncated to its first k_points points
-      (used while the initial window is built, when the far columns do not exist yet);
-      first_sqrt = S ((n·n_full)×(n·n_full)) with S Sᵀ = exact covariance of the first n_full
-      columns, flattened column by column (column 0 rows 0…n−1, then column 1, …);
-      n_full = number of leading full stencil columns (distances 1 … n_full).
+    cov : (n_lags, H) c_j at the lags listed in ``lag_pos`` (lag → row).
+    Returns {k: (alpha (k, H) float64, beta (H,) float64)} (rad, r0 = 1 m) with
+    a_new = Σ_d alpha[d] a_d + beta ξ.
 
-    Cost: one Cholesky of C_zz (m³/3) serves every truncated stencil, because the stencil
-    truncated to d ≤ k is a prefix of the point list and the Cholesky factor of a leading
-    block is the leading block of the factor: with L Lᵀ = C_zz and Y = L⁻¹ C_zx,
-    A_k = (L_k⁻ᵀ Y_k)ᵀ and C_xx − A_k C_zx,k = C_xx − Y_kᵀ Y_k. Nothing is O(n⁴).
+    One Cholesky factor per mode serves every prefix: the stencil is ordered by distance, so a
+    truncated stencil is a leading block, whose factor is the leading block L_k of L. With
+    Y = L⁻¹ C_zx: alpha_k = L_kᵀ⁻¹ Y_k and beta_k² = c(0) − |Y_k|². The correlation matrices of the
+    smoothest (lowest) modes are nearly singular; a diagonal load of 10⁻¹² (raised ×10 until the
+    factorisation succeeds) regularises them, i.e. conditions on the stencil known to 10⁻⁶ of its rms.
     """
-    n = n_px
-    D, R = spec.points()
-    max_dx = max(spec.distances)
-    # Covariance lookup table on the integer lag grid: T[|Δx|, |Δy|] in rad² (r0 = 1 m).
-    lx = np.arange(max_dx + 1, dtype=float)
-    ly = np.arange(n, dtype=float)
-    T = von_karman_covariance(pixel_scale_m * np.hypot(lx[:, None], ly[None, :]), 1.0, L0_m)
-
-    Xd = np.zeros(n, dtype=np.int64)
-    Xr = np.arange(n, dtype=np.int64)
-    Czz = _lag_cov(T, D, R, D, R)
-    Czx = _lag_cov(T, D, R, Xd, Xr)
-    Cxx = _lag_cov(T, Xd, Xr, Xd, Xr)
-    m = len(D)
-    jitter = 0.0
+    d = np.asarray(dists)
+    k = len(d)
+    c0 = cov[lag_pos[0]]
+    safe = np.where(c0 > 0, c0, 1.0)
+    czz = cov[[[lag_pos[abs(int(a) - int(b))] for b in d] for a in d]]  # (k, k, H)
+    czz = np.moveaxis(czz, -1, 0) / safe[:, None, None]  # (H, k, k) correlations
+    czx = cov[[lag_pos[int(a)] for a in d]].T / safe[:, None]  # (H, k)
+    load = 1e-12
     while True:
         try:
-            L = scipy.linalg.cholesky(Czz + jitter * np.eye(m), lower=True, check_finite=False)
+            L = np.linalg.cholesky(czz + load * np.eye(k))
             break
-        except np.linalg.LinAlgError:  # numerically singular stencil: regularise minimally
-            jitter = max(10 * jitter, 1e-13 * float(np.trace(Czz)) / m)
-    Y = scipy.linalg.solve_triangular(L, Czx, lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            if load > 1e-6:
+                raise
+            load *= 10
+    Y = np.linalg.solve(L, czx[..., None])[..., 0]  # (H, k)
+    innovation = np.clip(1.0 - np.cumsum(Y**2, axis=1), 0.0, None)  # β² for every prefix
+    out = {}
+    for kk in prefixes:
+        Lt = np.swapaxes(L[:, :kk, :kk], 1, 2)
+        alpha = np.linalg.solve(Lt, Y[:, :kk, None])[..., 0]
+        out[kk] = (np.ascontiguousarray(alpha.T), np.sqrt(innovation[:, kk - 1] * c0))
+    return out
 
-    def ar(k):
-        Yk = Y[:k]
-        A = scipy.linalg.solve_triangular(L[:k, :k], Yk, lower=True, trans="T",
-                                          check_finite=False).T
-        Bsq = _psd_sqrt(Cxx - Yk.T @ Yk)
-        A.setflags(write=False)
-        Bsq.setflags(write=False)
-        return np.ascontiguousarray(A), Bsq
 
-    steady = ar(m)
-    n_full = 0  # leading full columns at distances 1, 2, …
-    for d, r in zip(spec.distances, spec.rows):
-        if len(r) == n and d == n_full + 1:
-            n_full += 1
-        else:
-            break
+@functools.lru_cache(maxsize=8)
+def _mode_model(n_px: int, P: int, pixel_scale_m: float, L0_m: float, dists: tuple[int, ...]):
+    """(steady, init, sigma0): the conditionals of the full stencil, of every truncated stencil
+    {d ≤ t} used while the first window is built (keyed by the number of distances), and the
+    per-mode standard deviation c_j(0)^½ of the first line. rad, r0 = 1 m; arrays read-only.
+    Conditionals are (alpha (k, 2H) float32, beta (2H,) float64), each mode's value repeated for
+    its real and imaginary part."""
+    lags = sorted({0} | set(dists) | {abs(a - b) for a in dists for b in dists})
+    lag_pos = {s: i for i, s in enumerate(lags)}
+    cov = _mode_covariances(np.asarray(lags, dtype=np.int64), P, pixel_scale_m, L0_m)
+    prefixes = sorted({int(np.searchsorted(dists, t, side="right")) for t in range(1, n_px)} | {len(dists)})
     init = {}
-    for k_col in range(n_full, n):  # building column k_col: existing distances 1 … k_col
-        k_pts = int(np.count_nonzero(D <= k_col))
-        if k_pts not in init:
-            init[k_pts] = steady if k_pts == m else ar(k_pts)
-    Fd = np.repeat(np.arange(n_full, dtype=np.int64), n)
-    Fr = np.tile(np.arange(n, dtype=np.int64), n_full)
-    first_sqrt = _psd_sqrt(_lag_cov(T, Fd, Fr, Fd, Fr))
-    first_sqrt.setflags(write=False)
-    return steady, init, first_sqrt, n_full
+    for k, (alpha, beta) in _conditionals(cov, lag_pos, dists, prefixes).items():
+        # interleaved (re, im) float32, to act on the float32 view of the complex64 modes
+        alpha2 = np.repeat(alpha, 2, axis=1).astype(np.float32)
+        beta2 = np.repeat(beta, 2)
+        alpha2.setflags(write=False)
+        beta2.setflags(write=False)
+        init[k] = (alpha2, beta2)
+    sigma0 = np.sqrt(np.clip(cov[lag_pos[0]], 0.0, None))
+    sigma0.setflags(write=False)
+    return init[len(dists)], init, sigma0
 
 
 class InfinitePhaseScreen:
@@ -209,13 +238,14 @@ class InfinitePhaseScreen:
         The only source of randomness (same seed → bit-identical windows).
     r0_wavelength_m : float
         Wavelength (m) at which ``r0_m`` is given; phase φ there is converted to OPD = φ λ/(2π).
-    **stencil_options
-        ``n_full`` (int, default 2): nearest columns used in full; ``sparse_step`` (float,
-        default 0.5): row step of a sparse stencil column at distance d is floor(sparse_step·d);
-        ``far_edge`` (bool, default True): include the far window edge d = n_px;
-        ``sparse`` (bool, default True): False keeps only the ``n_full`` nearest columns;
-        ``growth`` (float, default √2): ratio between successive sparse column distances.
-        See :class:`StencilSpec`.
+    wind_direction_deg : float
+        Direction the wind blows towards (degrees from +x towards +y). It only chooses the axis
+        the strip grows along (the one with the larger wind component); any later motion, in
+        any direction, is exact frozen flow.
+    **options
+        ``n_full`` (int, default 2) and ``growth`` (float, default √2), ``far_edge`` (bool,
+        default True): the stencil, see :func:`stencil_distances`; ``alias_tolerance`` (default
+        10⁻⁴) and ``max_period_px`` (default max(4096, 3 n)): the period, see :func:`period_pixels`.
 
     Semantics
     ---------
@@ -226,138 +256,175 @@ class InfinitePhaseScreen:
     therefore brings new turbulence in at column 0 (the column at index n_px−1 is dropped).
     """
 
+    _OPTIONS = {"n_full", "growth", "far_edge", "alias_tolerance", "max_period_px"}
+
     def __init__(self, n_px: int, pixel_scale_m: float, r0_m: float, L0_m: float,
-                 rng: np.random.Generator, r0_wavelength_m: float = 500e-9, **stencil_options):
+                 rng: np.random.Generator, r0_wavelength_m: float = 500e-9,
+                 wind_direction_deg: float = 0.0, **options):
         if not np.isfinite(L0_m) or L0_m <= 0:
             raise ValueError("L0_m must be finite and positive")
-        unknown = set(stencil_options) - {"n_full", "sparse_step", "far_edge", "sparse", "growth"}
+        unknown = set(options) - self._OPTIONS
         if unknown:
-            raise TypeError(f"unknown stencil options: {sorted(unknown)}")
+            raise TypeError(f"unknown screen options: {sorted(unknown)}")
         self.n_px = n = int(n_px)
         self.pixel_scale_m = float(pixel_scale_m)
         self.r0_m = float(r0_m)
         self.L0_m = float(L0_m)
         self.r0_wavelength_m = float(r0_wavelength_m)
-        self._rng = rng
-        self.stencil = StencilSpec.build(n, **stencil_options)
-        (A, B), init, first_sqrt, n_full = _ar_model(n, self.pixel_scale_m, self.L0_m, self.stencil)
+        self.rng = rng
+        theta = math.radians(float(wind_direction_deg))
+        #: "x": lines are window columns (strip grows along x); "y": lines are rows.
+        self.grows_along = "x" if abs(math.cos(theta)) >= abs(math.sin(theta)) else "y"
+        self.distances = stencil_distances(n, options.get("n_full", 2), options.get("growth", 2 ** 0.5),
+                                           options.get("far_edge", True))
+        self.period_px = P = period_pixels(n, self.pixel_scale_m, self.L0_m,
+                                           options.get("alias_tolerance", 1e-4), options.get("max_period_px"))
+        (self._alpha2, self._beta), init, sigma0 = _mode_model(n, P, self.pixel_scale_m, self.L0_m,
+                                                              self.distances)
+        c0 = float(von_karman_covariance(0.0, 1.0, self.L0_m))
+        #: Alias of the periodised covariance at the largest lag in the window, fraction of the variance.
+        self.alias_fraction = float(von_karman_covariance((P - n) * self.pixel_scale_m, 1.0, self.L0_m)) / c0
         # OPD (m) per unit-r0 phase (rad): r0^(-5/6) · λ / 2π
         self._noise_scale = self.r0_m ** (-5 / 6) * self.r0_wavelength_m / (2 * np.pi)
-        self._A = A
-        self._B = B * self._noise_scale  # float64, (n, n)
+        self._H = P // 2 + 1
+        self._dist = np.asarray(self.distances, dtype=np.intp)
 
-        # Buffer with margins: window = buf[r0:r0+n, c0:c0+n]; new lines are written into the
-        # margins and the window is re-centred (one O(n²) copy) only when a margin is used up.
+        # Line buffers with margins: the window's lines are c … c+n−1; new lines go into the
+        # margins and both buffers are re-centred (one O(nP) copy) when a margin is used up.
         self._margin = M = max(8, n // 8)
-        self._wb = Wb = n + 2 * M
-        self._buf = np.zeros((Wb, Wb), dtype=np.float32)
-        self._flat = self._buf.reshape(-1)
-        self._r = M
+        self._n_lines = W = n + 2 * M
+        # Spatial lines, laid out so that the published window is a plain slice (rows contiguous).
+        self._buf = np.zeros((P, W) if self.grows_along == "x" else (W, P), dtype=np.float32)
+        self._lines = self._buf.T if self.grows_along == "x" else self._buf  # (W, P) view
+        self._modes = np.zeros((W, self._H), dtype=np.complex64)  # a_j of every line, OPD units
+        self._modes_f = self._modes.view(np.float32)  # (W, 2H): (re, im) pairs
         self._c = M
-        self._off = np.zeros(2, dtype=np.float64)  # [ox, oy] in [0, 1)
+        self._r = 0  # first window row/column across the wind, in [0, P)
+        self._off = np.zeros(2, dtype=np.float64)  # [along, across] sub-pixel offsets in [0, 1)
+        self._wrap = None  # (n, n) float32, allocated the first time the window straddles the period
 
-        D, R = self.stencil.points()
-        self._base = {  # flat index of stencil points relative to the new line's anchor
-            "left": R * Wb + D,    # new column at c0-1, stencil at columns c0-1+d
-            "right": R * Wb - D,   # new column at c0+n, stencil at c0+n-d
-            "top": D * Wb + R,     # new row at r0-1, stencil at rows r0-1+d
-            "bottom": -D * Wb + R,  # new row at r0+n, stencil at r0+n-d
-        }
-
-        # Initial window: first n_full columns exact, the rest with the (truncated) AR step.
-        first = (first_sqrt @ rng.standard_normal(first_sqrt.shape[1])) * self._noise_scale
-        M0 = self._c
-        self._buf[self._r:self._r + n, M0:M0 + n_full] = first.reshape(n_full, n).T
-        for k in range(n_full, n):
-            k_pts = int(np.count_nonzero(D <= k))
-            Ak, Bk = init[k_pts]
-            anchor = self._r * Wb + (M0 + k)
-            z = self._flat[anchor + self._base["right"][:k_pts]].astype(np.float64)
-            x = Ak @ z + (Bk @ rng.standard_normal(n)) * self._noise_scale
-            self._buf[self._r:self._r + n, M0 + k] = x
+        # First window: line 0 from its marginal, line t from the stencil truncated to d ≤ t; the
+        # noise is drawn in blocks of lines (the same stream as line by line).
+        scale = self._noise_scale
+        k_of_t = np.searchsorted(self._dist, np.arange(n), side="right")
+        block = 256
+        for t0 in range(0, n, block):
+            xi = self._unit_noise(min(block, n - t0))
+            for i in range(xi.shape[0]):
+                t = t0 + i
+                if t == 0:
+                    self._modes[M] = (sigma0 * scale) * xi[0].astype(np.float64).view(np.complex128)
+                    continue
+                alpha2, beta2 = init[int(k_of_t[t])]
+                self._predict(M + t, M + t - self._dist[: alpha2.shape[0]], alpha2, (beta2 * scale).astype(np.float32), xi[i])
+        for a in range(M, M + n, block):  # batched inverse FFT, bounded temporaries
+            b = min(a + block, M + n)
+            self._lines[a:b] = scipy.fft.irfft(self._modes[a:b], n=P, axis=1, norm="forward")
+        self._beta2_scaled = (self._beta * scale).astype(np.float32)
 
     # ------------------------------------------------------------------ public API
     @property
     def window(self) -> np.ndarray:
-        """(n_px, n_px) float32 OPD in metres, row = y, column = x; read-only view valid until
-        the next :meth:`advance`."""
-        w = self._buf[self._r:self._r + self.n_px, self._c:self._c + self.n_px]
+        """(n_px, n_px) float32 OPD in metres, row = y, column = x; read-only, valid until the
+        next :meth:`advance` (a view, or a copy when the window straddles the period)."""
+        n, P, r, c = self.n_px, self.period_px, self._r, self._c
+        if r + n <= P:
+            w = self._buf[r:r + n, c:c + n] if self.grows_along == "x" else self._buf[c:c + n, r:r + n]
+        else:
+            if self._wrap is None:
+                self._wrap = np.empty((n, n), dtype=np.float32)
+            w = self.copy_window(self._wrap)
         w = w.view()
         w.flags.writeable = False
         return w
 
+    def copy_window(self, out: np.ndarray) -> np.ndarray:
+        """Write the window into ``out`` (float32 (n_px, n_px)) without a temporary; returns ``out``."""
+        n, P, r, c = self.n_px, self.period_px, self._r, self._c
+        first = min(n, P - r)
+        if self.grows_along == "x":
+            out[:first] = self._buf[r:r + first, c:c + n]
+            out[first:] = self._buf[: n - first, c:c + n]
+        else:
+            out[:, :first] = self._buf[c:c + n, r:r + first]
+            out[:, first:] = self._buf[c:c + n, : n - first]
+        return out
+
     @property
     def offset_px(self) -> np.ndarray:
         """(2,) float64 [ox, oy], each in [0, 1): sub-pixel offset, read window at index + offset."""
-        return self._off.copy()
+        along, across = self._off
+        return np.array([along, across] if self.grows_along == "x" else [across, along])
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the line buffers (spatial float32 and modal complex64)."""
+        return int(self._buf.nbytes + self._modes.nbytes + (0 if self._wrap is None else self._wrap.nbytes))
 
     def advance(self, shift_m) -> None:
         """Move the turbulence by ``shift_m`` = (dx, dy) metres (frozen flow, any direction/size).
 
-        φ_new(x) = φ_old(x − d). The offset decreases by d / pixel_scale (mod 1); each pixel
-        boundary crossed adds one AR column (x) or row (y) on the upwind side.
+        φ_new(x) = φ_old(x − d). The offset decreases by d / pixel_scale (mod 1). Along the axis
+        the strip grows, each pixel boundary crossed adds one AR line on the upwind side; across
+        it the periodic strip is translated (an index shift, exact).
         """
         dx, dy = (float(v) for v in np.asarray(shift_m, dtype=float).reshape(2))
-        steps = []
-        for axis, d in ((0, dx), (1, dy)):
-            o = self._off[axis] - d / self.pixel_scale_m
-            k = math.floor(o)
-            o -= k
-            if o >= 1.0:  # round-off guard
-                o -= 1.0
-                k += 1
-            self._off[axis] = o
-            steps.append(int(k))
-        kx, ky = steps
-        # Interleave column and row additions so that oblique multi-pixel moves stay balanced.
-        while kx or ky:
-            if kx:
-                if kx < 0:
-                    self._add("left")
-                    kx += 1
-                else:
-                    self._add("right")
-                    kx -= 1
-            if ky:
-                if ky < 0:
-                    self._add("top")
-                    ky += 1
-                else:
-                    self._add("bottom")
-                    ky -= 1
+        along, across = (dx, dy) if self.grows_along == "x" else (dy, dx)
+        k_along = self._move_offset(0, along)
+        self._r = (self._r + self._move_offset(1, across)) % self.period_px
+        while k_along < 0:
+            self._add_line(before=True)
+            k_along += 1
+        while k_along > 0:
+            self._add_line(before=False)
+            k_along -= 1
 
     # ------------------------------------------------------------------ internals
-    def _recentre(self) -> None:
-        n, M = self.n_px, self._margin
-        w = self._buf[self._r:self._r + n, self._c:self._c + n].copy()
-        self._buf[M:M + n, M:M + n] = w
-        self._r = self._c = M
+    def _move_offset(self, axis: int, shift_m: float) -> int:
+        """Apply a shift (m) to one sub-pixel offset; returns the whole pixels crossed (signed)."""
+        o = self._off[axis] - shift_m / self.pixel_scale_m
+        k = math.floor(o)
+        o -= k
+        if o >= 1.0:  # round-off guard
+            o -= 1.0
+            k += 1
+        self._off[axis] = o
+        return int(k)
 
-    def _add(self, side: str) -> None:
-        n, Wb = self.n_px, self._wb
-        if ((side == "left" and self._c == 0) or (side == "right" and self._c + n == Wb)
-                or (side == "top" and self._r == 0) or (side == "bottom" and self._r + n == Wb)):
+    def _unit_noise(self, count: int) -> np.ndarray:
+        """(count, 2H) float32: ξ_j of ``count`` lines as (re, im) pairs, E|ξ_j|² = 1, real for
+        j = 0 (and the Nyquist mode when P is even); P normal draws per line, line after line."""
+        P, H = self.period_px, self._H
+        g = self.rng.standard_normal((count, P), dtype=np.float32)
+        xi = np.zeros((count, 2 * H), dtype=np.float32)
+        n_complex = H - 2 if P % 2 == 0 else H - 1  # modes with an imaginary part
+        xi[:, 0::2] = g[:, :H]
+        xi[:, 3:2 + 2 * n_complex:2] = g[:, H:]
+        xi[:, 2:2 + 2 * n_complex] *= np.float32(2 ** -0.5)
+        return xi
+
+    def _predict(self, pos: int, sources: np.ndarray, alpha2: np.ndarray, beta2_scaled: np.ndarray,
+                 xi: np.ndarray) -> None:
+        """Modes of the new line ``pos`` from the lines at buffer indices ``sources`` (k,):
+        Σ_d alpha[d] a_d + beta ξ, evaluated on (re, im) float32 pairs (alpha2 (k, 2H))."""
+        modes = self._modes_f
+        a = beta2_scaled * xi
+        for i, src in enumerate(sources):  # no gathered copy of the k source lines
+            a += alpha2[i] * modes[src]
+        modes[pos] = a
+
+    def _recentre(self) -> None:
+        n, M, c = self.n_px, self._margin, self._c
+        self._lines[M:M + n] = self._lines[c:c + n].copy()
+        self._modes[M:M + n] = self._modes[c:c + n].copy()
+        self._c = M
+
+    def _add_line(self, before: bool) -> None:
+        n, W = self.n_px, self._n_lines
+        if (before and self._c == 0) or (not before and self._c + n == W):
             self._recentre()
-        r, c = self._r, self._c
-        if side == "left":
-            anchor = r * Wb + (c - 1)
-        elif side == "right":
-            anchor = r * Wb + (c + n)
-        elif side == "top":
-            anchor = (r - 1) * Wb + c
-        else:
-            anchor = (r + n) * Wb + c
-        z = self._flat[anchor + self._base[side]].astype(np.float64)
-        x = self._A @ z + self._B @ self._rng.standard_normal(n)
-        if side == "left":
-            self._buf[r:r + n, c - 1] = x
-            self._c = c - 1
-        elif side == "right":
-            self._buf[r:r + n, c + n] = x
-            self._c = c + 1
-        elif side == "top":
-            self._buf[r - 1, c:c + n] = x
-            self._r = r - 1
-        else:
-            self._buf[r + n, c:c + n] = x
-            self._r = r + 1
+        c = self._c
+        pos, sources = (c - 1, c - 1 + self._dist) if before else (c + n, c + n - self._dist)
+        self._predict(pos, sources, self._alpha2, self._beta2_scaled, self._unit_noise(1)[0])
+        self._lines[pos] = scipy.fft.irfft(self._modes[pos], n=self.period_px, norm="forward")
+        self._c = c - 1 if before else c + 1

@@ -1,11 +1,14 @@
 """Atmosphere service: several von Kármán layers blown by the wind, published as one layer stack.
 
-Output ``layers``: float32 (L, M, M) OPD in metres, one window per layer (row = y, column = x),
-with static metadata ``heights_m``, ``pixel_scale_m``, ``kind`` and per-frame ``offsets_px`` (L × [ox, oy]),
-the fractional position of the frozen-flow screens (see services.atmos.screens). The window size M
-covers the pupil plus every off-axis footprint up to ``field_radius_arcsec`` at the highest layer.
-Loop frame j is the atmosphere at time j·dt; the wind moves each layer by v·dt between frames.
-During a calibration phase (iterations before the loop) the layers are zero and do not move.
+Output ``layers``: float32 (Σ_ℓ M_ℓ²,) OPD in metres: the layers' square windows (row = y,
+column = x) one after the other, with static metadata ``sizes_px`` (the M_ℓ), ``heights_m``,
+``pixel_scale_m``, ``kind`` and per-frame ``offsets_px`` (L × [ox, oy]), the fractional position of
+the frozen-flow screens (see services.atmos.screens); :func:`aosim.optics.propagation.stack_of`
+splits a frame into its windows. Each window covers what its own altitude needs: the pupil plus
+every off-axis footprint up to ``field_radius_arcsec`` at that layer's height (a ground layer is
+little more than the pupil). Loop frame j is the atmosphere at time j·dt; the wind moves each layer
+by v·dt between frames. During a calibration phase (iterations before the loop) the layers are
+zero and do not move.
 """
 
 from __future__ import annotations
@@ -16,9 +19,11 @@ import math
 import numpy as np
 
 from aosim.errors import ParamError
+from aosim.optics.propagation import layer_windows
 from aosim.runtime.params import param
 from aosim.runtime.stage import Out, Output, PortSpec, Stage
 from services.atmos.screens import InfinitePhaseScreen
+from services.atmos.stencil_screen import StencilPhaseScreen
 
 ARCSEC = math.pi / 180 / 3600
 
@@ -43,6 +48,9 @@ class AtmosphereParams:
     field_radius_arcsec: float = param(60.0, units="arcsec", ge=0.0,
                                        doc="largest off-axis angle a path may look at")
     layers: list[LayerParams] = param(default_factory=lambda: [LayerParams()], min_len=1, max_len=64)
+    screen_method: str = param("fourier_ar", choices=("fourier_ar", "stencil"),
+                               doc="infinite-screen method: fourier_ar (scales to ELT size, "
+                                   "services.atmos.screens) or stencil (the dense 2-D AR reference, small windows)")
 
     def validate(self) -> None:
         total = sum(layer.cn2_fraction for layer in self.layers)
@@ -53,44 +61,54 @@ class AtmosphereParams:
     def pixel_scale_m(self) -> float:
         return self.telescope_diameter_m / self.pupil_pixels
 
-    def window_pixels(self) -> int:
-        """M: pupil plus the largest off-axis shift on both sides plus interpolation margin."""
-        h = max(layer.height_m for layer in self.layers)
+    def window_pixels(self, height_m: float | None = None) -> int:
+        """M (px): pupil plus the largest off-axis shift at ``height_m`` (default: the highest
+        layer) on both sides plus interpolation margin."""
+        h = max(layer.height_m for layer in self.layers) if height_m is None else height_m
         shift = h * self.field_radius_arcsec * ARCSEC / self.pixel_scale_m
         return int(self.pupil_pixels + 2 * math.ceil(shift) + 4)
 
+    def window_sizes(self) -> list[int]:
+        """M_ℓ (px) of every layer, in layer order."""
+        return [self.window_pixels(layer.height_m) for layer in self.layers]
+
 
 class Atmosphere(Stage):
-    """Frozen-flow multi-layer von Kármán atmosphere (infinite screens, Assémat et al. 2006)."""
+    """Frozen-flow multi-layer von Kármán atmosphere (infinite screens: services.atmos.screens)."""
 
     inputs = {}
-    outputs = {"layers": Out(units="m", doc="(L, M, M) OPD windows")}
+    outputs = {"layers": Out(units="m", doc="(Σ M_ℓ²,) OPD windows, one per layer (meta sizes_px)")}
     Params = AtmosphereParams
 
     @classmethod
     def output_specs(cls, params, run, input_specs):
-        M = params.window_pixels()
-        L = len(params.layers)
+        sizes = params.window_sizes()
         meta = {"kind": "atmosphere", "heights_m": [lay.height_m for lay in params.layers],
-                "pixel_scale_m": params.pixel_scale_m}
-        return {"layers": PortSpec((L, M, M), "float32", "m", meta)}
+                "sizes_px": sizes, "pixel_scale_m": params.pixel_scale_m}
+        return {"layers": PortSpec((sum(m * m for m in sizes),), "float32", "m", meta)}
 
     def setup(self, ctx):
         p = self.params
-        M = p.window_pixels()
+        sizes = p.window_sizes()
         seeds = ctx.rng.bit_generator.seed_seq.spawn(len(p.layers))
-        self.screens = []
-        for layer, seed in zip(p.layers, seeds):
-            r0_layer = p.r0_m * layer.cn2_fraction ** (-3 / 5)
-            self.screens.append(InfinitePhaseScreen(M, p.pixel_scale_m, r0_layer, p.L0_m,
-                                                    np.random.Generator(np.random.PCG64(seed)),
-                                                    r0_wavelength_m=p.r0_wavelength_m))
+        self.out = np.empty(sum(m * m for m in sizes), dtype=np.float32)
+        self.windows = layer_windows(self.out, sizes)
+        self.screens = [self._screen(layer, M, seed) for layer, M, seed in zip(p.layers, sizes, seeds)]
         dt = self.run.dt_s
         self.shifts = [(layer.wind_speed_ms * dt * math.cos(math.radians(layer.wind_direction_deg)),
                         layer.wind_speed_ms * dt * math.sin(math.radians(layer.wind_direction_deg)))
                        for layer in p.layers]
-        self.out = np.empty((len(p.layers), M, M), dtype=np.float32)
         self.offsets = np.zeros((len(p.layers), 2))
+
+    def _screen(self, layer: LayerParams, n_px: int, seed):
+        """One layer's infinite screen, n_px across, drawn from its own seed sequence."""
+        p = self.params
+        r0_layer = p.r0_m * layer.cn2_fraction ** (-3 / 5)
+        rng = np.random.Generator(np.random.PCG64(seed))
+        if p.screen_method == "stencil":
+            return StencilPhaseScreen(n_px, p.pixel_scale_m, r0_layer, p.L0_m, rng, r0_wavelength_m=p.r0_wavelength_m)
+        return InfinitePhaseScreen(n_px, p.pixel_scale_m, r0_layer, p.L0_m, rng, r0_wavelength_m=p.r0_wavelength_m,
+                                   wind_direction_deg=layer.wind_direction_deg)
 
     live_params = ("layers",)
 
@@ -101,6 +119,17 @@ class Atmosphere(Stage):
         self.shifts = [(layer.wind_speed_ms * dt * math.cos(math.radians(layer.wind_direction_deg)),
                         layer.wind_speed_ms * dt * math.sin(math.radians(layer.wind_direction_deg)))
                        for layer in self.params.layers]
+        # A Fourier-AR strip grows along one axis and is periodic across it: when the wind turns
+        # past 45° the turbulence would start to repeat, so that layer is drawn anew (continuing
+        # its random stream; the layer's turbulence changes discontinuously at this iteration).
+        for i, (layer, screen) in enumerate(zip(self.params.layers, self.screens)):
+            if isinstance(screen, InfinitePhaseScreen):
+                theta = math.radians(layer.wind_direction_deg)
+                axis = "x" if abs(math.cos(theta)) >= abs(math.sin(theta)) else "y"
+                if axis != screen.grows_along:
+                    self.screens[i] = InfinitePhaseScreen(
+                        screen.n_px, screen.pixel_scale_m, screen.r0_m, screen.L0_m, screen.rng,
+                        r0_wavelength_m=screen.r0_wavelength_m, wind_direction_deg=layer.wind_direction_deg)
 
     def step(self, k):
         j = self.run.loop_index(k)
@@ -112,6 +141,6 @@ class Atmosphere(Stage):
         for i, screen in enumerate(self.screens):
             if j > 0:
                 screen.advance(self.shifts[i])
-            self.out[i] = screen.window
+            screen.copy_window(self.windows[i])
             self.offsets[i] = screen.offset_px
         return {"layers": Output(self.out, {"offsets_px": self.offsets.tolist()})}
