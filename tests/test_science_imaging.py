@@ -264,3 +264,25 @@ def test_bit_identical_across_processes():
     opd = (np.random.default_rng(5).standard_normal((128, 128)) * 4e-7).astype(np.float32)
     digests.add(hashlib.sha256(im.psf(opd).tobytes()).hexdigest())
     assert len(digests) == 1
+
+
+def test_blocked_fft_matches_the_full_transform(monkeypatch):
+    # The ELT-size path (PaddedIntensityFFT: pass 1 in place, pass 2 in row blocks) computes the
+    # same DFT as FFT2; both are FFTW_ESTIMATE float32 transforms of the same rows and columns,
+    # so they agree to float32 round-off (seen: bit-identical): tolerance 1e-6 of the peak.
+    import services.science.imaging as imaging
+    from aosim.optics.pupil import make_pupil
+
+    n, N = 96, 250   # N not a multiple of the default block: the block is a divisor of N
+    pupil = make_pupil(n, 8.0, 0.14, 4, 0.05, 10.0)
+    opd = (np.random.default_rng(4).standard_normal((n, n)) * 8e-8).astype(np.float32)
+    full = imaging.PSFImager(pupil, 8.0 / n, 1.65e-6, fft_size=N)
+    monkeypatch.setattr(imaging, "BLOCKED_FFT_ABOVE", 0)
+    blocked = imaging.PSFImager(pupil, 8.0 / n, 1.65e-6, fft_size=N)
+    assert blocked._blocked is not None and full._blocked is None
+    a, b = full.psf(opd), blocked.psf(opd)
+    np.testing.assert_allclose(b, a, rtol=0, atol=1e-6 * float(a.max()))
+    assert blocked.diffraction_peak == pytest.approx(full.diffraction_peak, rel=1e-6)
+    acc = np.zeros((N, N))
+    blocked.accumulate(opd, acc, 0.5)
+    np.testing.assert_allclose(acc, 0.5 * a, rtol=0, atol=1e-6 * float(a.max()))

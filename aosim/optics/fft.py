@@ -96,3 +96,51 @@ class FFT2:
         if self._scale is not None:
             self.output_array *= self._scale
         return self.output_array
+
+
+class PaddedIntensityFFT:
+    """Scaled intensity s·|X|² of the DFT of an (n, n) complex64 field zero-padded to (N, N), in blocks.
+
+    For PSFs too large for :class:`FFT2`'s four (N, N) buffers (an ELT's 4096² pupil padded to
+    8192²: 2.1 GB): pass 1 transforms the n non-zero rows in place in one (n, N) buffer; pass 2
+    transforms ``block`` output rows at a time, each from a transposed slice of pass 1, and writes
+    their intensity straight into the caller's (N, N) float32 array. Memory: 8 n N + 8 b N bytes
+    (0.28 GB at n = 4096, N = 8192), against 32 N² for FFT2. Deterministic (FFTW_ESTIMATE, fixed
+    batch shapes), unnormalised forward transform as in :class:`FFT2`.
+
+    Usage: write the field, **transposed** (row = x), into ``input_array`` (complex64 (n, n)); call
+    with ``out`` (float32 C-contiguous (N, N)) and the scale s; ``out[ky, kx] = s |X[kx, ky]ᵀ|²``,
+    i.e. the intensity in the normal orientation (row = y), as ``FFT2(..., transposed_output=True)``.
+    """
+
+    def __init__(self, n: int, N: int, block: int = 256, threads: int = 1):
+        if not 1 <= n <= N:
+            raise ValueError(f"need 1 ≤ n ≤ N, got n = {n}, N = {N}")
+        b = max(d for d in range(1, min(block, N) + 1) if N % d == 0)  # fixed batch shape
+        self.n, self.N, self.block = n, N, b
+        kw = dict(direction="FFTW_FORWARD", flags=_FLAGS, threads=int(threads))
+        self._rows = pyfftw.empty_aligned((n, N), dtype=np.complex64)
+        self._rows[...] = 0
+        self.input_array = self._rows[:, :n]
+        self._p1 = pyfftw.FFTW(self._rows, self._rows, axes=(1,), **kw)
+        self._cols = pyfftw.empty_aligned((b, N), dtype=np.complex64)
+        self._cols[...] = 0
+        self._p2 = pyfftw.FFTW(self._cols, self._cols, axes=(1,), **kw)
+        self._square = np.empty((b, N), dtype=np.float32)
+
+    def __call__(self, out: np.ndarray, scale) -> np.ndarray:
+        """out = scale · |DFT(padded input)|² (float32 (N, N), row = y); returns ``out``."""
+        n, N, b = self.n, self.N, self.block
+        self._rows[:, n:] = 0  # pass 1 ran in place: the padding holds last call's spectrum
+        self._p1.execute()
+        cols = self._cols
+        for j0 in range(0, N, b):
+            np.copyto(cols[:, :n], self._rows[:, j0:j0 + b].T)
+            cols[:, n:] = 0
+            self._p2.execute()
+            dst = out[j0:j0 + b]
+            np.square(cols.real, out=dst)
+            np.square(cols.imag, out=self._square)
+            dst += self._square
+            dst *= np.float32(scale)
+        return out

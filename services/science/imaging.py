@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from aosim.optics.fft import FFT2
+from aosim.optics.fft import FFT2, PaddedIntensityFFT
 
 RAD_TO_ARCSEC = 180.0 / np.pi * 3600.0
+#: FFT sizes above this use the blocked transform (PaddedIntensityFFT): ~0.3 GB instead of 32 N² bytes.
+BLOCKED_FFT_ABOVE = 4096
 
 
 class PSFImager:
@@ -82,8 +84,16 @@ class PSFImager:
 
         # The input holds the field transposed (row = x) and the plan returns the transposed
         # DFT, so the output is in the normal orientation (row = y) with no extra copy.
-        self._plan = FFT2((N, N), "forward", nonzero_rows=n, transposed_output=True, threads=threads)
-        self._sub = self._plan.input_array[:n, :n]  # pupil corner of the zero-padded input
+        # The input holds the field transposed (row = x) and the plan returns the transposed
+        # DFT, so the output is in the normal orientation (row = y) with no extra copy.
+        if N > BLOCKED_FFT_ABOVE:
+            self._plan = None
+            self._blocked = PaddedIntensityFFT(n, N, threads=threads)
+            self._sub = self._blocked.input_array
+        else:
+            self._plan = FFT2((N, N), "forward", nonzero_rows=n, transposed_output=True, threads=threads)
+            self._blocked = None
+            self._sub = self._plan.input_array[:n, :n]  # pupil corner of the zero-padded input
         self._sub_re = self._sub.real
         self._sub_im = self._sub.imag
         self._k = np.float32(2.0 * np.pi / self.wavelength_m)
@@ -94,15 +104,17 @@ class PSFImager:
         self._ramp = (2.0 * np.pi * ramp_int / N).astype(np.float32)
         self._phase = np.empty((n, n), dtype=np.float32)
         self._trig = np.empty((n, n), dtype=np.float32)
-        self._tmp = np.empty((N, N), dtype=np.float32)
-        self._tmp2 = np.empty((N, N), dtype=np.float32)
+        # scratch (N, N) float32: the blocked transform needs none, so accumulate/strehl make theirs on first use
+        self._tmp = None if self._blocked is not None else np.empty((N, N), dtype=np.float32)
+        self._tmp2 = None if self._blocked is not None else np.empty((N, N), dtype=np.float32)
         self._norm = np.float32(1.0 / (float(N) * float(N) * energy))
         self.diffraction_psf = self.psf(np.zeros((n, n), dtype=np.float32))
         self.diffraction_peak = float(self.diffraction_psf.max())
 
     # -- hot path ---------------------------------------------------------------------------
-    def _field_spectrum(self, opd_m: np.ndarray) -> np.ndarray:
-        """FFT of the centred pupil field for ``opd_m`` (n, n) metres; returns the plan output."""
+    def _field_spectrum(self, opd_m: np.ndarray) -> np.ndarray | None:
+        """FFT of the centred pupil field for ``opd_m`` (n, n) metres; returns the plan output
+        (None for the blocked transform, which runs in :meth:`_intensity_into`)."""
         if opd_m.shape != (self.n, self.n):
             raise ValueError(f"opd_m must be ({self.n}, {self.n}), got {opd_m.shape}")
         ph = self._phase
@@ -112,7 +124,7 @@ class PSFImager:
         np.multiply(self._trig, self._pupil_t, out=self._sub_re)
         np.sin(ph, out=self._trig)
         np.multiply(self._trig, self._pupil_t, out=self._sub_im)
-        return self._plan()
+        return None if self._plan is None else self._plan()
 
     def psf(self, opd_m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """PSF for the pupil OPD ``opd_m`` (float32 (n, n), metres): float32 (N, N), sum 1.
@@ -122,17 +134,26 @@ class PSFImager:
         self._field_spectrum(opd_m)
         if out is None:
             out = np.empty((self.fft_size, self.fft_size), dtype=np.float32)
+        if self._blocked is not None:
+            return self._blocked(out, self._norm)
         self._intensity_into(out)
         out *= self._norm
         return out
 
     def _intensity_into(self, dst: np.ndarray) -> np.ndarray:
         """dst = |plan output|² (unnormalised), using the second scratch buffer."""
+        if self._blocked is not None:
+            return self._blocked(dst, 1.0)
         spec = self._plan.output_array
         np.square(spec.real, out=dst)
         np.square(spec.imag, out=self._tmp2)
         dst += self._tmp2
         return dst
+
+    def _scratch(self) -> np.ndarray:
+        if self._tmp is None:
+            self._tmp = np.empty((self.fft_size, self.fft_size), dtype=np.float32)
+        return self._tmp
 
     def accumulate(self, opd_m: np.ndarray, acc: np.ndarray, weight: float = 1.0) -> np.ndarray:
         """``acc += weight · psf(opd_m)`` in place (acc float32 or float64 (N, N)); returns acc.
@@ -141,7 +162,7 @@ class PSFImager:
         Allocates nothing.
         """
         self._field_spectrum(opd_m)
-        tmp = self._intensity_into(self._tmp)
+        tmp = self._intensity_into(self._scratch())
         tmp *= np.float32(float(weight) * float(self._norm))
         acc += tmp
         return acc
@@ -149,7 +170,7 @@ class PSFImager:
     def strehl(self, opd_m: np.ndarray) -> float:
         """Peak Strehl ratio for ``opd_m``: max(PSF)/max(diffraction PSF), same sampling."""
         self._field_spectrum(opd_m)
-        tmp = self._intensity_into(self._tmp)
+        tmp = self._intensity_into(self._scratch())
         return float(tmp.max()) * float(self._norm) / self.diffraction_peak
 
     def field_of_view_rad(self) -> float:

@@ -1,0 +1,87 @@
+"""The paper's ELT systems on this machine: set-up, ms per iteration and per stage, peak memory.
+
+Runs each manifest with ``aosim up --single-process`` for a few iterations, reads the run's
+``summary.json`` (per-stage step times) and prints them beside the paper's table (Basden et al.,
+"The Durham ELT adaptive optics simulation platform": 70 s per 5 ms iteration on five Cray XD1
+nodes with FPGAs), with the time of one 8192² complex64 FFT measured in the same run as the floor
+of the science step. Set-up is the run's wall time less its iterations; peak memory is the run
+process's maximum resident set size.
+
+    .venv/bin/python bench/elt_bench.py                       # both manifests (~10 min)
+    .venv/bin/python bench/elt_bench.py --only elt-42m-scao --iterations 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The paper's Table "time spent in each algorithm of the ELT simulation", seconds per iteration.
+PAPER_S = {"science": 70.0, "pupil phase": 6.1, "dm": 2.8, "wfs": 0.6, "recon (SOR)": 2.0, "atmos (per layer)": 2.9}
+CASES = {"elt-42m": 4, "elt-42m-scao": 60}
+
+
+def fft_floor_s(n: int = 8192) -> float:
+    """Seconds for one n² complex64 FFT with pyFFTW (1 thread, FFTW_ESTIMATE, in place), best of 2."""
+    import pyfftw
+
+    a = pyfftw.empty_aligned((n, n), dtype=np.complex64)
+    a[...] = 0
+    a[: n // 2, : n // 2] = 1.0
+    plan = pyfftw.FFTW(a, a, axes=(0, 1), flags=("FFTW_ESTIMATE",), threads=1)
+    best = np.inf
+    for _ in range(2):
+        t = time.perf_counter()
+        plan()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def run_case(name: str, iterations: int) -> dict:
+    """One single-process run of compose/<name>.toml; returns its figures."""
+    out = Path(tempfile.mkdtemp(prefix=f"{name}-"))
+    cmd = [sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / f"{name}.toml"), "--out", str(out),
+           "--iterations", str(iterations), "--single-process", "--quiet", "--set", "science.exposure_start=1"]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"{name}: aosim up failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    summary = json.loads((out / "summary.json").read_text())
+    timing = summary["timing"]
+    loop_s = timing["iteration_ms_mean"] * iterations / 1e3
+    return {"wall_s": wall, "setup_s": summary["run"]["wall_s"] - loop_s,
+            "iteration_ms": timing["iteration_ms_median"],
+            "stages_ms": {k: v["step_ms_median"] for k, v in timing["stages"].items()},
+            "peak_gb": max(peak_kb, before) / 1e6, "science": summary.get("science", {})}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", choices=sorted(CASES), help="one manifest only")
+    ap.add_argument("--iterations", type=int, help="iterations per run (default: 4 for elt-42m, 60 for elt-42m-scao)")
+    a = ap.parse_args()
+    print(f"8192² complex64 FFT (pyFFTW, 1 thread): {fft_floor_s():.2f} s  — the floor of an elt-42m science step")
+    print("paper (Cray XD1 + FPGAs, s per iteration): " + ", ".join(f"{k} {v:g}" for k, v in PAPER_S.items()))
+    for name in [a.only] if a.only else list(CASES):
+        r = run_case(name, a.iterations or CASES[name])
+        stages = ", ".join(f"{k} {v:.0f}" for k, v in r["stages_ms"].items())
+        print(f"{name}: set-up {r['setup_s']:.1f} s, {r['iteration_ms']:.0f} ms per iteration (median), "
+              f"peak RSS {r['peak_gb']:.2f} GB; per stage (ms): {stages}")
+        for target, s in r["science"].items():
+            print(f"    {target}: Strehl {s.get('strehl')}, residual {s.get('residual_rms_nm')} nm")
+
+
+if __name__ == "__main__":
+    main()
