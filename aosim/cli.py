@@ -43,9 +43,13 @@ def _cmd_up(args) -> int:
         if sci.get("strehl") is None:
             print(f"  {name:<10} no frame in the long exposure (exposure_start >= iterations)")
             continue
+        def fig(key, spec):  # figures a manifest did not ask for (science.shape_metrics = false) are None
+            return "—" if sci.get(key) is None else format(sci[key], spec)
+
         print(f"  {name:<10} λ={sci['wavelength_m'] * 1e6:.3f} µm at {sci['position_arcsec']}\"  "
-              f"Strehl {sci['strehl']:.4f} (phase {sci['strehl_phase']:.4f})  FWHM {sci['fwhm_arcsec']:.4f}\"  "
-              f"EE50 {sci['ee50_arcsec']:.4f}\"  EE80 {sci['ee80_arcsec']:.4f}\"  residual {sci['residual_rms_nm']:.0f} nm")
+              f"Strehl {sci['strehl']:.4f} (phase {fig('strehl_phase', '.4f')})  FWHM {fig('fwhm_arcsec', '.4f')}\"  "
+              f"EE50 {fig('ee50_arcsec', '.4f')}\"  EE80 {fig('ee80_arcsec', '.4f')}\"  "
+              f"residual {fig('residual_rms_nm', '.0f')} nm")
     print(f"outputs in {result.out_dir}/ (summary.json, FITS)")
     if args.json:
         print(json.dumps(s, indent=2))

@@ -31,19 +31,38 @@ CASES = {"elt-42m": 4, "elt-42m-scao": 60}
 
 
 def fft_floor_s(n: int = 8192) -> float:
-    """Seconds for one n² complex64 FFT with pyFFTW (1 thread, FFTW_ESTIMATE, in place), best of 2."""
-    import pyfftw
+    """Seconds for one n² complex64 FFT (aosim.optics.fft.FFT2: deterministic row-column pyFFTW,
+    1 thread; a plain 2-D FFTW_ESTIMATE plan is several times slower here), best of 2."""
+    from aosim.optics.fft import FFT2
 
-    a = pyfftw.empty_aligned((n, n), dtype=np.complex64)
-    a[...] = 0
-    a[: n // 2, : n // 2] = 1.0
-    plan = pyfftw.FFTW(a, a, axes=(0, 1), flags=("FFTW_ESTIMATE",), threads=1)
+    plan = FFT2((n, n), "forward")
+    plan.input_array[: n // 2, : n // 2] = 1.0
     best = np.inf
     for _ in range(2):
         t = time.perf_counter()
         plan()
         best = min(best, time.perf_counter() - t)
     return best
+
+
+def science_memory_gb(n: int = 4096, N: int = 8192) -> tuple[float, float]:
+    """(peak RSS GB of the science stage's arrays for one target of elt-42m, s per PSF): the
+    PSFImager, the instantaneous PSF and the float64 long exposure, in a fresh process."""
+    code = f"""
+import resource, time, numpy as np
+from aosim.optics.pupil import make_pupil
+from services.science.imaging import PSFImager
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+pupil = make_pupil({n}, 42.0, 0.0, 0, 0.0, 0.0)
+im = PSFImager(pupil, 42.0 / {n}, 1.65e-6, fft_size={N})
+psf = np.zeros(({N}, {N}), np.float32); le = np.zeros(({N}, {N}))
+opd = np.zeros(({n}, {n}), np.float32)
+t = time.perf_counter(); im.psf(opd, out=psf); le += psf; dt = time.perf_counter() - t
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, dt)
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    gb, dt = (float(v) for v in out.stdout.split())
+    return gb, dt
 
 
 def run_case(name: str, iterations: int) -> dict:
@@ -72,7 +91,9 @@ def main() -> None:
     ap.add_argument("--only", choices=sorted(CASES), help="one manifest only")
     ap.add_argument("--iterations", type=int, help="iterations per run (default: 4 for elt-42m, 60 for elt-42m-scao)")
     a = ap.parse_args()
-    print(f"8192² complex64 FFT (pyFFTW, 1 thread): {fft_floor_s():.2f} s  — the floor of an elt-42m science step")
+    print(f"8192² complex64 FFT (FFT2, 1 thread): {fft_floor_s():.2f} s  — the floor of an elt-42m science step")
+    gb, dt = science_memory_gb()
+    print(f"elt-42m science arrays (4096² pupil, 8192² PSF, long exposure): peak RSS {gb:.2f} GB, {dt:.2f} s per PSF")
     print("paper (Cray XD1 + FPGAs, s per iteration): " + ", ".join(f"{k} {v:g}" for k, v in PAPER_S.items()))
     for name in [a.only] if a.only else list(CASES):
         r = run_case(name, a.iterations or CASES[name])

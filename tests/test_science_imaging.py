@@ -286,3 +286,23 @@ def test_blocked_fft_matches_the_full_transform(monkeypatch):
     acc = np.zeros((N, N))
     blocked.accumulate(opd, acc, 0.5)
     np.testing.assert_allclose(acc, 0.5 * a, rtol=0, atol=1e-6 * float(a.max()))
+
+
+def test_binned_encircled_energy_matches_the_exact_sum():
+    # The ELT-size EE (OTF binned in |f|, first-order in each bin) against the exact sum over the
+    # whole OTF, on an aberrated 5-frame long exposure (256², pupil 128 px). The neglected
+    # second-order term is bounded by ½ (π δ R)², δ = 1/(64 N) the bin width (docstring).
+    n, N = 128, 256
+    pupil = make_pupil(n, 8.0, 0.14, 0, 0.0, 0.0)
+    rng = np.random.default_rng(1)
+    opd = np.cumsum(np.cumsum(rng.standard_normal((n, n)), 0), 1).astype(np.float32)
+    opd *= np.float32(3e-7 / opd.std())
+    im = PSFImager(pupil, 8.0 / n, 1.65e-6, fft_size=N)
+    acc = np.zeros((N, N))
+    for i in range(5):
+        im.accumulate(np.roll(opd, 7 * i, 1), acc, 0.2)
+    delta = 1.0 / (64 * N)
+    for centre in ("centroid", (128.3, 127.9)):
+        exact, binned = metrics._EE(acc, centre), metrics._BinnedEE(acc, centre)
+        for r in (0.5, 2.0, 5.0, 20.0, 60.0, 127.0):
+            assert abs(binned(r) - exact(r)) <= 0.5 * (np.pi * delta * r) ** 2 + 1e-12, (centre, r)

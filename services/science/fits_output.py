@@ -13,7 +13,7 @@ from astropy.io import fits
 def write_psf_fits(path: Path, long_exposure: np.ndarray, diffraction: np.ndarray, last: np.ndarray,
                    cards: dict, strehl_series: np.ndarray | None = None) -> None:
     """Primary HDU: long-exposure PSF (sum 1); extensions DIFFRACTION, INSTANT (last frame) and
-    STREHLTS (instantaneous Strehl of every loop iteration, float32 (n_iterations,))."""
+    STREHLTS (instantaneous Strehl of loop iterations 0, m, 2m, …, float32, m = card METEVERY, 1 by default)."""
     primary = fits.PrimaryHDU(np.asarray(long_exposure, dtype=np.float32))
     for key, (value, comment) in cards.items():
         primary.header[key] = (value, comment)
@@ -25,7 +25,8 @@ def write_psf_fits(path: Path, long_exposure: np.ndarray, diffraction: np.ndarra
         h.header["WAVELEN"] = primary.header["WAVELEN"], "wavelength [m]"
     if strehl_series is not None:
         ts = fits.ImageHDU(np.asarray(strehl_series, dtype=np.float32), name="STREHLTS")
-        ts.header["COMMENT"] = "instantaneous Strehl (PSF peak) of loop iterations 0, 1, ..."
+        every = int(cards.get("METEVERY", (1, ""))[0])
+        ts.header["COMMENT"] = f"instantaneous Strehl (PSF peak) of loop iterations 0, {every}, {2 * every}, ..."
         hdus.append(ts)
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".fits")

@@ -34,6 +34,7 @@ Definitions
 from __future__ import annotations
 
 import numpy as np
+import scipy.fft
 import scipy.ndimage
 import scipy.optimize
 import scipy.special
@@ -247,6 +248,8 @@ def radial_profile(
 
 
 class _EE:
+    """EE(R) of the band-limited PSF about a centre: the exact sum over the whole OTF grid."""
+
     def __init__(self, psf, centre):
         interp = BandLimitedPSF(psf)
         x0, y0 = _centre(psf, centre, interp)
@@ -266,6 +269,69 @@ class _EE:
         return float((self.coef * k).sum() / self.total)
 
 
+class _BinnedEE:
+    """EE(R) of the band-limited PSF from the OTF binned in |f|, for PSFs too large for :class:`_EE`.
+
+    The kernel h(f, R) = R J1(2πfR)/f is expanded to first order about each bin's centre f_b:
+    EE(R) = Σ_b [C_b h(f_b) + C'_b ∂h/∂f(f_b)] / total, C_b = Σ_{k∈b} c_k, C'_b = Σ_{k∈b} c_k (f_k − f_b),
+    with bins of width δ = 1/(64 N) cycles/px: the neglected second-order term is below
+    ½ (π δ R)² ≈ 3·10⁻⁴ even at R = N/2 and ~10⁻⁷ at the radii of interest (R ≲ N/40). One real
+    FFT (N × (N/2+1) complex128) and row-chunked binning: memory ~1.5 N² · 8 bytes, and each EE
+    evaluation costs ~0.7·64 N Bessel values instead of N².
+    """
+
+    def __init__(self, psf, centre):
+        p = np.asarray(psf, dtype=np.float64)
+        ny, nx = p.shape
+        self.centre = _centre(psf, centre, None)
+        otf = scipy.fft.rfft2(p)  # (ny, nx//2 + 1)
+        fy = np.fft.fftfreq(ny)
+        fx = np.fft.rfftfreq(nx)
+        weight = np.full(fx.shape, 2.0)  # Hermitian half: interior columns stand for two
+        weight[0] = 1.0
+        if nx % 2 == 0:
+            weight[-1] = 1.0
+        norm = 1.0 / (nx * ny)
+        self.delta = delta = 1.0 / (64 * max(nx, ny))
+        n_bins = int(np.ceil(np.hypot(0.5, 0.5) / delta)) + 2
+        c0 = np.zeros(n_bins)
+        c1 = np.zeros(n_bins)
+        ramp_x = np.exp(2j * np.pi * fx * self.centre[0])
+        for r0 in range(0, ny, 256):
+            rows = slice(r0, min(r0 + 256, ny))
+            f = np.hypot(fy[rows, None], fx[None, :])
+            coef = (otf[rows] * ramp_x[None, :] * np.exp(2j * np.pi * fy[rows, None] * self.centre[1])).real
+            coef *= weight[None, :] * norm
+            b = np.floor(f / delta).astype(np.intp)
+            c0 += np.bincount(b.ravel(), coef.ravel(), n_bins)
+            c1 += np.bincount(b.ravel(), (coef * (f - (b + 0.5) * delta)).ravel(), n_bins)
+        self.total = float(otf[0, 0].real)
+        # the f = 0 coefficient sits in bin 0 with f − f_b = −δ/2: keep it apart (its kernel is πR²)
+        self.c_dc = float(otf[0, 0].real) * norm
+        c0[0] -= self.c_dc
+        c1[0] += self.c_dc * 0.5 * delta
+        self.fb = (np.arange(n_bins) + 0.5) * delta
+        self.c0, self.c1 = c0, c1
+        self.r_lim = 0.5 * min(ny, nx)
+
+    def __call__(self, r):
+        if r <= 0:
+            return 0.0
+        x = 2 * np.pi * self.fb * r
+        h = r * scipy.special.j1(x) / self.fb
+        # ∂h/∂f = R (2πR J1'(x) f − J1(x)) / f², J1'(x) = J0(x) − J1(x)/x
+        dh = r * (2 * np.pi * r * (scipy.special.j0(x) - scipy.special.j1(x) / x) * self.fb - scipy.special.j1(x)) / self.fb**2
+        return float((np.pi * r * r * self.c_dc + self.c0 @ h + self.c1 @ dh) / self.total)
+
+
+#: PSFs with more pixels than this use the binned EE (the exact sum needs ~5 N² · 8 bytes and N² Bessel values per radius).
+BINNED_EE_ABOVE = 4096 * 4096
+
+
+def _ee_of(psf, centre):
+    return _BinnedEE(psf, centre) if np.size(psf) > BINNED_EE_ABOVE else _EE(psf, centre)
+
+
 def encircled_energy(psf: np.ndarray, radii, pixel_scale: float = 1.0, centre="centroid") -> np.ndarray:
     """Fraction of Σ psf inside discs of ``radii`` (``pixel_scale`` units), float64 like radii.
 
@@ -273,7 +339,7 @@ def encircled_energy(psf: np.ndarray, radii, pixel_scale: float = 1.0, centre="c
     (default, intensity centroid), "peak" (continuous peak) or (x, y) pixels. Radii up to
     min(N)/2 pixels.
     """
-    ee = _EE(psf, centre)
+    ee = _ee_of(psf, centre)
     r = np.atleast_1d(np.asarray(radii, dtype=np.float64)) / pixel_scale
     if np.any(r > ee.r_lim):
         raise ValueError(f"radius beyond half the array ({ee.r_lim} pixels)")
@@ -290,7 +356,7 @@ def encircled_energy_radius(psf: np.ndarray, pixel_scale: float = 1.0, fraction:
     """
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"fraction must be in (0, 1), got {fraction}")
-    ee = _EE(psf, centre)
+    ee = _ee_of(psf, centre)
     # bracket on a coarse geometric grid, then Brent (EE is monotonic for a PSF that is
     # |field|², whose band-limited interpolant is non-negative everywhere)
     grid = np.geomspace(0.05, ee.r_lim, 24)

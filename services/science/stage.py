@@ -48,6 +48,11 @@ class ScienceParams:
     fft_size: int = param(0, units="px", ge=0, doc="0: samples_per_lambda_over_d × pupil_pixels")
     exposure_start: int = param(0, units="iterations", ge=0,
                                 doc="loop iterations left out of the long exposure (after any calibration)")
+    metrics_every: int = param(1, units="iterations", ge=1,
+                               doc="instantaneous Strehl and residual variance every this many loop iterations "
+                                   "(the PSF is accumulated every iteration)")
+    shape_metrics: bool = param(True, doc="FWHM and EE radii of the long exposure at the end (at 8192² "
+                                          "they take minutes and several GB: off for the ELT manifest)")
 
     def validate(self):
         names = [t.name for t in self.targets]
@@ -102,6 +107,7 @@ class ScienceCamera(Stage):
         self.variance_sum = np.zeros(T)          # Σ residual phase variance (rad²) over the exposure
         self.opd_variance_sum = np.zeros(T)      # Σ residual OPD variance (m²)
         self.frames = 0
+        self.measured_frames = 0                 # frames of the exposure whose residual variance was measured
         self.iterations = 0
         # instantaneous Strehl per loop iteration: one float32 row per iteration in an array that
         # doubles when full (a list of small arrays would cost ~100 bytes per iteration on long runs)
@@ -113,24 +119,29 @@ class ScienceCamera(Stage):
                           self.opd, self.layer_opd)
 
     def step(self, k, layers):
-        in_exposure = self.run.loop_index(k) >= self.params.exposure_start
+        j = self.run.loop_index(k)
+        in_exposure = j >= self.params.exposure_start
+        measure = j < 0 or j % self.params.metrics_every == 0
         for i, imager in enumerate(self.imagers):
             opd = self._path(i, layers)
             imager.psf(opd, out=self.psf[i])
-            self.strehl[i] = self.psf[i].max() / imager.diffraction_peak
+            if measure:
+                self.strehl[i] = self.psf[i].max() / imager.diffraction_peak
             if in_exposure:
                 self.long_exposure[i] += self.psf[i]
-                var_rad = metrics.residual_phase_variance(opd, self.pupil, imager.wavelength_m)
-                self.variance_sum[i] += var_rad
-                self.opd_variance_sum[i] += var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
+                if measure:
+                    var_rad = metrics.residual_phase_variance(opd, self.pupil, imager.wavelength_m)
+                    self.variance_sum[i] += var_rad
+                    self.opd_variance_sum[i] += var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
         if in_exposure:
             self.frames += 1
-        if self.run.loop_index(k) >= 0:
+            self.measured_frames += int(measure)
+        if j >= 0 and measure:
             if self.n_series == self.strehl_series.shape[0]:
                 self.strehl_series = np.concatenate([self.strehl_series, np.zeros_like(self.strehl_series)])
             self.strehl_series[self.n_series] = self.strehl
             self.n_series += 1
-        self.iterations = max(self.run.loop_index(k) + 1, 0)
+        self.iterations = max(j + 1, 0)
         return {"psf": self.psf, "strehl": self.strehl}
 
     def _results(self, full: bool = True) -> dict:
@@ -140,13 +151,15 @@ class ScienceCamera(Stage):
             le = self.long_exposure[i] / max(self.frames, 1)
             scale = imager.pixel_scale_arcsec
             if self.frames:
-                mean_var = self.variance_sum[i] / self.frames
+                measured = self.measured_frames > 0
+                mean_var = self.variance_sum[i] / self.measured_frames if measured else None
                 res = {"strehl": metrics.strehl_from_peak(le, imager.diffraction_psf),
-                       "strehl_phase": float(np.exp(-mean_var)),
+                       "strehl_phase": float(np.exp(-mean_var)) if measured else None,
                        "fwhm_arcsec": metrics.fwhm(le, scale) if full else None,
                        "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
                        "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8) if full else None,
-                       "residual_rms_nm": float(np.sqrt(self.opd_variance_sum[i] / self.frames) * 1e9)}
+                       "residual_rms_nm": (float(np.sqrt(self.opd_variance_sum[i] / self.measured_frames) * 1e9)
+                                           if measured else None)}
             else:
                 res = {k: None for k in ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec",
                                          "residual_rms_nm")}
@@ -172,6 +185,7 @@ class ScienceCamera(Stage):
                      "NITER": (int(self.iterations), "iterations run"),
                      "NEXP": (int(self.frames), "frames in the long exposure"),
                      "EXPSTART": (int(self.params.exposure_start), "first iteration in the exposure"),
+                     "METEVERY": (int(self.params.metrics_every), "STREHLTS: every this many iterations"),
                      "TELDIAM": (self.params.telescope_diameter_m, "telescope diameter [m]"),
                      "BUNIT": ("", "PSF normalised to sum 1")}
             series = self.strehl_series[:self.n_series, i].copy()
@@ -183,6 +197,6 @@ class ScienceCamera(Stage):
         self._write(self._results(full=False))
 
     def finish(self):
-        results = self._results()
+        results = self._results(full=self.params.shape_metrics)
         self._write(results)
         return {"science": results}
