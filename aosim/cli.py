@@ -74,7 +74,7 @@ def _cmd_ps(args) -> int:
 
 def _cmd_ctl(args) -> int:
     from aosim.client import connect
-    from aosim.runtime.manifest import _parse_value
+    from aosim.runtime.manifest import parse_value
     with connect(args.run, endpoints=args.endpoint or None) as sim:
         verb, rest = args.verb, args.args
         if verb == "status":
@@ -102,7 +102,7 @@ def _cmd_ctl(args) -> int:
                 if verb == "get":
                     result = sim[service].get(path)
                 elif verb == "set":
-                    result = sim[service].set(path, _parse_value(" ".join(rest[1:])))
+                    result = sim[service].set(path, parse_value(" ".join(rest[1:])))
                 else:
                     snap = sim[service].snapshot(path)
                     arr = snap["array"]

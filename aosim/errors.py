@@ -18,7 +18,22 @@ class ManifestError(AosimError):
 
 
 class ParamError(AosimError):
-    """A stage parameter has the wrong type, range or units."""
+    """A stage parameter has the wrong type, range or units.
+
+    ``key`` is the dotted parameter path and ``expected`` what it should have been; the message is
+    ``"{key}: {expected}"``. Raise it as ``ParamError(key, expected)``; the one-argument form
+    ``ParamError("key: expected ...")`` (a stage's ``validate``) is split once, here, at the first
+    ": " (a message without one is all ``key``, with ``expected`` "").
+    """
+
+    def __init__(self, key: str, expected: str | None = None):
+        if expected is None:
+            message = str(key)
+            key, _, expected = message.partition(": ")
+        else:
+            message = f"{key}: {expected}"
+        self.key, self.expected = str(key), str(expected)
+        super().__init__(message)
 
 
 class SequenceError(AosimError):

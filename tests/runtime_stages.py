@@ -10,7 +10,7 @@ import zlib
 import numpy as np
 
 from aosim.runtime.params import param
-from aosim.runtime.stage import In, Out, Output, PortSpec, Stage
+from aosim import In, Out, Output, PortSpec, Stage
 
 
 @dataclasses.dataclass
@@ -85,6 +85,7 @@ class Mix(Stage):
 class SinkParams:
     sleep_s: float = param(0.0, ge=0.0, doc="time each step takes, s")
     stamps: bool = param(False, doc="report the wall time (s) at which each step finished")
+    close_marker: bool = param(False, doc="close() writes closed_<name>.json (the runtime called it)")
 
 
 class Sink(Stage):
@@ -130,3 +131,7 @@ class Sink(Stage):
     def finish(self):
         self.checkpoint()
         return {"sinks": {self.name: self._result()}}
+
+    def close(self):
+        if self.params.close_marker:
+            (self.out_dir / f"closed_{self.name}.json").write_text(json.dumps({"count": self.count}))

@@ -284,11 +284,11 @@ class ControlServer:
         stage = self.runner.stages[service]
         client = str(req.get("client", "?"))
         if verb == "params":
-            live = set(getattr(stage, "live_params", ()))
+            live = set(stage.live_params)
             return [{**d, "live": d["name"] in live} for d in describe_params(stage.params)]
         if verb == "get":
             path = str(req["path"])
-            arrays = stage.control_arrays() if hasattr(stage, "control_arrays") else {}
+            arrays = stage.control_arrays()
             if path in arrays:
                 return np.array(arrays[path])
             return to_plain(_get_path(stage.params, path.split(".")))
@@ -309,7 +309,7 @@ class ControlServer:
         raise AosimError(f"unknown verb {verb!r}: expected status, params, get, set, snapshot, exec")
 
     def _set(self, stage, service, path, value, units, client):
-        arrays = stage.control_arrays() if hasattr(stage, "control_arrays") else {}
+        arrays = stage.control_arrays()
         if path in arrays:
             target = arrays[path]
             new = np.asarray(value)
@@ -322,7 +322,7 @@ class ControlServer:
             entry = self._audit(service, "set", path, f"array{list(new.shape)} sha256:"
                                 f"{hashlib.sha256(new.tobytes()).hexdigest()[:16]}", client)
             return {"applied_at": entry["iteration"]}
-        live = set(getattr(stage, "live_params", ()))
+        live = set(stage.live_params)
         head = path.split(".")[0]
         if head not in live and path not in live:
             raise ParamError(f"{service}.{path}: not settable while running (live: {sorted(live) or 'none'}; "
@@ -339,8 +339,7 @@ class ControlServer:
         else:
             setattr(parent, parts[-1], new)
         try:
-            if hasattr(stage, "params_changed"):
-                stage.params_changed(path)
+            stage.params_changed(path)
         except Exception:
             if isinstance(parent, list):
                 parent[int(parts[-1])] = old

@@ -7,7 +7,7 @@ A cycle whose edges all have delay 0 can never run and is a manifest error.
 from __future__ import annotations
 
 from aosim.errors import ManifestError, ParamError
-from aosim.runtime.stage import PortSpec, RunInfo
+from aosim.stage import PortSpec, RunInfo
 
 
 def check_graph(manifest, file: str) -> None:

@@ -17,7 +17,7 @@ from typing import Any
 
 from aosim.errors import ManifestError, ParamError
 from aosim.runtime.params import build_params
-from aosim.runtime.stage import Stage
+from aosim.stage import Stage
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}$")
 
@@ -116,8 +116,7 @@ def _settings(cls, raw, file, section):
     try:
         return build_params(cls, raw, section)
     except ParamError as exc:
-        key, _, expected = str(exc).partition(": ")
-        raise ManifestError(file, key, expected) from None
+        raise ManifestError(file, exc.key, exc.expected) from None
 
 
 def parse_edge(text: Any, file, key) -> Edge:
@@ -159,7 +158,9 @@ def import_impl(impl: str, file, key) -> type:
     return cls
 
 
-def _parse_value(text: str):
+def parse_value(text: str):
+    """A command-line value as TOML ("0.1" -> 0.1, "[1, 2]" -> [1, 2], "true" -> True); text that is
+    not a TOML value is taken as a string (``--set name=h`` and ``aosim ctl set`` both use this)."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -181,7 +182,7 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
         parts = [p for p in key.split(".") if p]
         if len(parts) < 2:
             raise ManifestError(file, key, "a dotted path such as run.iterations or atmos.r0_m")
-        value = _parse_value(text.strip())
+        value = parse_value(text.strip())
         if parts[0] in ("run", "bus", "shared", "hosts"):
             target = raw.setdefault(parts[0], {})
             path = parts[1:]
@@ -305,8 +306,7 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
         try:
             params = build_params(cls.Params, merged, f"{where}.params")
         except ParamError as exc:
-            key, _, expected = str(exc).partition(": ")
-            raise ManifestError(file, key, expected) from None
+            raise ManifestError(file, exc.key, exc.expected) from None
         inputs_raw = sraw.get("inputs", {})
         if not isinstance(inputs_raw, dict):
             raise ManifestError(file, f"{where}.inputs", "a table mapping input ports to sources")

@@ -47,10 +47,10 @@ def _check_range(value, meta, key):
                             ("lt", lambda a, b: a < b, "<"), ("le", lambda a, b: a <= b, "<=")):
         limit = meta.get(bound)
         if limit is not None and not op(value, limit):
-            raise ParamError(f"{key}: expected a value {word} {limit}{_units(meta)}, got {value!r}")
+            raise ParamError(key, f"expected a value {word} {limit}{_units(meta)}, got {value!r}")
     choices = meta.get("choices")
     if choices is not None and value not in choices:
-        raise ParamError(f"{key}: expected one of {sorted(choices)}, got {value!r}")
+        raise ParamError(key, f"expected one of {sorted(choices)}, got {value!r}")
 
 
 def _units(meta) -> str:
@@ -72,58 +72,60 @@ def coerce(tp, value, key: str, meta: dict | None = None):
             try:
                 return coerce(arg, value, key, meta)
             except ParamError as exc:
-                errors.append(str(exc))
-        raise ParamError(errors[0] if len(errors) == 1 else f"{key}: expected {_type_name(tp)}, got {value!r}")
+                errors.append(exc)
+        if len(errors) == 1:
+            raise ParamError(errors[0].key, errors[0].expected)
+        raise ParamError(key, f"expected {_type_name(tp)}, got {value!r}")
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
         if not isinstance(value, dict):
-            raise ParamError(f"{key}: expected a table ({tp.__name__}), got {value!r}")
+            raise ParamError(key, f"expected a table ({tp.__name__}), got {value!r}")
         return build_params(tp, value, key)
     if origin in (list, tuple):
         if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
-            raise ParamError(f"{key}: expected a list, got {value!r}")
+            raise ParamError(key, f"expected a list, got {value!r}")
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
-                raise ParamError(f"{key}: expected a list of {len(args)} values, got {len(value)}")
+                raise ParamError(key, f"expected a list of {len(args)} values, got {len(value)}")
             items = [coerce(a, v, f"{key}[{i}]", {}) for i, (a, v) in enumerate(zip(args, value))]
         else:
             item_tp = args[0] if args else Any
             items = [coerce(item_tp, v, f"{key}[{i}]", _item_meta(meta)) for i, v in enumerate(value)]
         if meta.get("min_len") is not None and len(items) < meta["min_len"]:
-            raise ParamError(f"{key}: expected at least {meta['min_len']} entries, got {len(items)}")
+            raise ParamError(key, f"expected at least {meta['min_len']} entries, got {len(items)}")
         if meta.get("max_len") is not None and len(items) > meta["max_len"]:
-            raise ParamError(f"{key}: expected at most {meta['max_len']} entries, got {len(items)}")
+            raise ParamError(key, f"expected at most {meta['max_len']} entries, got {len(items)}")
         return tuple(items) if origin is tuple else items
     if tp is Any:
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            raise ParamError(f"{key}: expected true or false, got {value!r}")
+            raise ParamError(key, f"expected true or false, got {value!r}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ParamError(f"{key}: expected an integer{_units(meta)}, got {value!r}")
+            raise ParamError(key, f"expected an integer{_units(meta)}, got {value!r}")
         _check_range(value, meta, key)
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ParamError(f"{key}: expected a number{_units(meta)}, got {value!r}")
+            raise ParamError(key, f"expected a number{_units(meta)}, got {value!r}")
         value = float(value)
         if math.isnan(value):
-            raise ParamError(f"{key}: expected a number{_units(meta)}, got NaN")
+            raise ParamError(key, f"expected a number{_units(meta)}, got NaN")
         _check_range(value, meta, key)
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ParamError(f"{key}: expected a string, got {value!r}")
+            raise ParamError(key, f"expected a string, got {value!r}")
         _check_range(value, {"choices": meta.get("choices")}, key)
         return value
     if tp is dict or origin is dict:
         if not isinstance(value, dict):
-            raise ParamError(f"{key}: expected a table, got {value!r}")
+            raise ParamError(key, f"expected a table, got {value!r}")
         return dict(value)
-    raise ParamError(f"{key}: unsupported parameter type {_type_name(tp)}")
+    raise ParamError(key, f"unsupported parameter type {_type_name(tp)}")
 
 
 def _item_meta(meta: dict) -> dict:
@@ -141,21 +143,21 @@ def build_params(cls, raw: dict | None, prefix: str = "params"):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(raw) - set(fields))
     if unknown:
-        raise ParamError(f"{prefix}.{unknown[0]}: unknown parameter; expected one of {sorted(fields)}")
+        raise ParamError(f"{prefix}.{unknown[0]}", f"unknown parameter; expected one of {sorted(fields)}")
     kwargs = {}
     for name, field in fields.items():
         key = f"{prefix}.{name}"
         if name in raw:
             kwargs[name] = coerce(hints[name], raw[name], key, dict(field.metadata))
         elif field.default is _MISSING and field.default_factory is _MISSING:
-            raise ParamError(f"{key}: required parameter is missing")
+            raise ParamError(key, "required parameter is missing")
     instance = cls(**kwargs)
     check = getattr(instance, "validate", None)
     if callable(check):
         try:
             check()
         except ParamError as exc:
-            raise ParamError(f"{prefix}: {exc}") from None
+            raise ParamError(prefix, str(exc)) from None
     return instance
 
 

@@ -28,7 +28,7 @@ from aosim.runtime.placement import channel_for, channels, lane_slots
 from aosim.runtime.seeding import stage_rng
 from aosim.runtime.stamps import StampBatch
 from aosim.runtime.timing import Durations
-from aosim.runtime.stage import InputFrame, Output, StageContext
+from aosim.stage import InputFrame, Output, StageContext
 from aosim.runtime.views import ViewPublisher
 
 
@@ -58,6 +58,7 @@ class ProcessRunner:
         self.fatal: BaseException | None = None
         self.cond = threading.Condition()
         self.stages = {}
+        self._to_close: list[str] = []   # stages whose setup completed and that close() has not closed
         self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
         self.iterations_done = 0
         self.rejected_frames = 0
@@ -73,7 +74,6 @@ class ProcessRunner:
         self._lanes: dict[tuple[str, str], LaneWriter] = {}
         self._use_shm: dict[tuple[str, str], bool] = {}
         self._readers: dict[tuple[str, str], LaneReader] = {}
-        self._progress_pub = None
         self.stamps: StampBatch | None = None    # finish times for the launchers (distributed runs)
         self._svc = {sv.name: sv for sv in manifest.services}   # looked up on the hot path
         # per local stage: (port, every, spec, dtype, shape) of each output, checked every iteration
@@ -112,6 +112,7 @@ class ProcessRunner:
             except Exception as exc:
                 raise ServiceFailed(f"service {name} failed in setup: {type(exc).__name__}: {exc}") from exc
             self.stages[name] = stage
+            self._to_close.append(name)
 
     def attach(self, bus: Bus, progress: bool = True) -> None:
         """Declare publishers and subscribers; call before the start barrier. ``progress=False``
@@ -399,6 +400,14 @@ class ProcessRunner:
                          f"{self._views.failed} not sent")
 
     def close(self) -> None:
+        """End of the process: every set-up stage's ``close`` (its errors logged, not raised: the
+        run's own outcome is already decided), then the view sender and the zero-copy lanes."""
+        closing, self._to_close = self._to_close, []   # once, even if close() is called again
+        for name in closing:
+            try:
+                self.stages[name].close()
+            except Exception as exc:
+                self.log(f"[{self.process}] service {name} failed to close: {type(exc).__name__}: {exc}")
         self._close_views()
         for lane in self._lanes.values():
             lane.close()

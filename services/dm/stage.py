@@ -19,7 +19,7 @@ import numpy as np
 from aosim.errors import ParamError
 from aosim.optics.pupil import make_pupil
 from aosim.runtime.params import param, to_plain
-from aosim.runtime.stage import In, Out, Output, PortSpec, Stage
+from aosim.stage import In, Out, Output, PortSpec, Stage
 from services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
 from services.wfs.shack_hartmann import valid_subapertures
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from aosim.errors import ParamError
 from aosim.runtime.params import param
-from aosim.runtime.stage import In, Out, Output, PortSpec, Stage
+from aosim.stage import In, Out, Output, PortSpec, Stage
 from services.recon.controller import Integrator
 from services.recon.geometry import active_corner_mask
 from services.recon.matrices import control_matrix_tikhonov, control_matrix_tsvd

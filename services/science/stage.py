@@ -19,7 +19,7 @@ from aosim.errors import ParamError
 from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
 from aosim.optics.pupil import make_pupil
 from aosim.runtime.params import param
-from aosim.runtime.stage import In, Out, PortSpec, Stage
+from aosim.stage import In, Out, PortSpec, Stage
 from services.science import metrics
 from services.science.fits_output import write_psf_fits
 from services.science.imaging import PSFImager

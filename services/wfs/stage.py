@@ -20,7 +20,7 @@ from aosim.errors import ParamError
 from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
 from aosim.optics.pupil import make_pupil
 from aosim.runtime.params import param, to_plain
-from aosim.runtime.stage import In, Out, PortSpec, Stage
+from aosim.stage import In, Out, PortSpec, Stage
 from services.wfs.detector import Detector, sky_photons_per_pixel, star_photons
 from services.wfs.shack_hartmann import ShackHartmann, valid_subapertures
 
