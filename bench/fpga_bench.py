@@ -24,12 +24,12 @@ import time
 import numpy as np
 
 from aosim.optics.pupil import make_pupil
+from aosim.optics.units import ARCSEC
 from services.fpga_bridge import fixedpoint as fx
 from services.fpga_bridge.client import DeviceClient
 from services.fpga_bridge.phase_pipeline import PhasePipeline, gpu_available, tables_from_sensor
-from services.wfs.shack_hartmann import ShackHartmann
+from aosim.optics.shack_hartmann import ShackHartmann
 
-ARCSEC = math.pi / 180 / 3600
 
 
 def timed(fn, repeat: int) -> float:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import time
@@ -12,13 +11,13 @@ import numpy as np
 import pytest
 
 from aosim.optics.pupil import make_pupil
+from aosim.optics.units import ARCSEC
 from services.fpga_bridge import fixedpoint as fx
 from services.fpga_bridge.client import DeviceClient, DeviceError
-from services.wfs.detector import Detector
-from services.wfs.shack_hartmann import ShackHartmann
+from aosim.optics.detector import Detector
+from aosim.optics.shack_hartmann import ShackHartmann
 
 ROOT = Path(__file__).resolve().parents[1]
-ARCSEC = math.pi / 180 / 3600
 FLUX = 1577.0   # photons per full sub-aperture of the scao-8m guide star (mag 8, 2 ms)
 
 

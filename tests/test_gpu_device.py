@@ -31,13 +31,13 @@ import numpy as np
 import pytest
 
 from aosim.optics.pupil import make_pupil
+from aosim.optics.units import ARCSEC
 from services.fpga_bridge.client import DeviceClient, DeviceError
 from services.fpga_bridge.phase_pipeline import PhasePipeline, gpu_available, tables_from_sensor
-from services.wfs.detector import Detector
-from services.wfs.shack_hartmann import ShackHartmann
+from aosim.optics.detector import Detector
+from aosim.optics.shack_hartmann import ShackHartmann
 
 ROOT = Path(__file__).resolve().parents[1]
-ARCSEC = math.pi / 180 / 3600
 GPU_OK, GPU_WHY = gpu_available()
 KINDS = ["array-cpu", pytest.param("gpu", marks=pytest.mark.skipif(not GPU_OK, reason=f"no GPU device: {GPU_WHY}"))]
 FLUX = 2000.0

@@ -10,7 +10,7 @@ import pytest
 import aosim
 from aosim.errors import ParamError
 from aosim.runtime.params import build_params
-from services.wfs import ShackHartmannParams
+from aosim.optics.shack_hartmann_sensor import ShackHartmannParams
 from tests.conftest import MANIFESTS, run_cli
 
 LOOP = MANIFESTS / "loop.toml"

@@ -1,4 +1,4 @@
-"""Shack-Hartmann WFS physics (services.wfs.shack_hartmann / detector / centroiding).
+"""Shack-Hartmann WFS physics (aosim.optics.shack_hartmann / detector / centroiding).
 
 All noise tests use fixed seeds; every tolerance is derived in the comment next to it.
 """
@@ -12,9 +12,10 @@ import pytest
 from scipy.integrate import quad
 
 from aosim.optics.pupil import make_pupil, pupil_coordinates
-from services.wfs.centroiding import Centroider, cog, thresholded_cog, weighted_cog
-from services.wfs.detector import Detector, sky_photons_per_pixel, star_photons
-from services.wfs.shack_hartmann import RAD_TO_ARCSEC, ShackHartmann
+from aosim.optics.centroiding import Centroider, cog, thresholded_cog, weighted_cog
+from aosim.optics.detector import Detector, sky_photons_per_pixel, star_photons
+from aosim.optics.shack_hartmann import ShackHartmann
+from aosim.optics.units import RAD_TO_ARCSEC
 
 LAM = 600e-9
 D = 8.0

@@ -28,9 +28,9 @@ import scipy.integrate
 import scipy.optimize
 import scipy.special
 
+from aosim.optics.units import RAD_TO_ARCSEC
 from aosim.optics.turbulence import r0_at_wavelength, von_karman_structure_function
 
-RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 
 #: Airy pattern (unobstructed circular pupil), in units of λ/D
 AIRY_FWHM = 1.0289939700              # full width at half maximum

@@ -62,6 +62,8 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import AosimError
+from aosim.optics.units import RAD_TO_MAS
+from aosim.ports import DMStateMeta, ImageMeta, SlopesMeta, StrehlMeta
 from aosim.runtime import frames
 from aosim.runtime.views import SMALL_BYTES   # outputs up to this size come every iteration, batched
 
@@ -76,7 +78,6 @@ PSF_FLOOR = 1e-12                  # PSFs are logged as log10(max(psf, PSF_FLOOR
 SERIES_KINDS = {"strehl", "slopes"}
 OPD_KINDS = {"atmosphere", "dm", "opd", "phase", "path", "path_opd", "residual", "residual_opd"}
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
-RAD_TO_MAS = 180.0 / np.pi * 3600e3
 
 
 def _import_rerun():
@@ -446,7 +447,7 @@ class _Logger:
         base = f"{_entity_part(header.producer)}/{_entity_part(header.port)}"
         kind = header.meta.get("kind")
         if kind == "strehl":
-            names = header.meta.get("targets") or []
+            names = StrehlMeta.from_meta(header.meta).targets
             for i in range(rows.shape[1]):
                 name = names[i] if i < len(names) else i
                 self._scalars(f"{base}/{_entity_part(name)}", kind, its, ts, rows[:, i])
@@ -454,7 +455,8 @@ class _Logger:
             # sums of squares accumulated in float64, without a float64 copy of the rows
             rms = (np.sqrt(np.einsum("ij,ij->i", rows, rows, dtype=np.float64) / rows.shape[1]) * RAD_TO_MAS
                    if rows.shape[1] else np.zeros(len(its)))
-            self.slopes_shape[_entity_part(header.producer)] = (header.meta.get("n_subaps"), rows.shape[1] // 2)
+            self.slopes_shape[_entity_part(header.producer)] = (SlopesMeta.from_meta(header.meta).n_subaps,
+                                                                rows.shape[1] // 2)
             self._scalars(f"{base}_rms", kind, its, ts, rms)
             self.pending_series[base] = (_Row(header, int(its[-1]), float(ts[-1])), rows[-1])
         elif rows.shape[1] == 1:
@@ -471,12 +473,12 @@ class _Logger:
                 self._slopes(base, header, arr)
 
     def _slopes(self, base: str, header, arr: np.ndarray) -> None:
-        meta = header.meta
-        S = meta.get("n_subaps")
+        meta = SlopesMeta.from_meta(header.meta)
+        S = meta.n_subaps
         n_valid = arr.size // 2
         valid = None
-        if isinstance(meta.get("valid"), list):
-            valid = np.asarray(meta["valid"], dtype=bool).reshape(S, S) if S else None
+        if meta.valid is not None:
+            valid = meta.valid.reshape(S, S) if S else None
         elif isinstance(S, int) and S * S == n_valid:
             valid = np.ones((S, S), dtype=bool)
         else:
@@ -526,7 +528,7 @@ class _Logger:
         base = f"{svc}/{port}"
         self._time(header)
         if kind == "psf":
-            names = header.meta.get("targets") or []
+            names = ImageMeta.from_meta(header.meta).targets or ()
             cube = arr.reshape((-1,) + arr.shape[-2:])
             for i in range(cube.shape[0]):
                 name = _entity_part(names[i] if i < len(names) else i)
@@ -550,7 +552,7 @@ class _Logger:
             if port == "spots":
                 self._learn_valid(svc, arr)
         elif kind in ("dm_state", "commands") and arr.ndim == 1:
-            n_act = header.meta.get("n_actuators")
+            n_act = DMStateMeta.from_meta(header.meta).n_actuators if kind == "dm_state" else None
             if isinstance(n_act, int) and n_act * n_act == arr.size:
                 self._image(base, arr.reshape(n_act, n_act) * 1e9, "viridis")
             else:

@@ -230,6 +230,17 @@ class ZonalDM(_Stroke):
         """± stroke limit (m of OPD) on each command."""
         return self._limit
 
+    @property
+    def flat_gain(self) -> float:
+        """OPD at an interior actuator per unit of a uniform command (m per m of command).
+
+        The separable Gaussian gives the actuator at lattice offset (i, j) pitches the weight
+        coupling^(i²)·coupling^(j²), so a flat command c makes c·(Σ_i coupling^(i²))² there; the sum
+        stops at |i| = 4 (the next term, coupling^25, is < 1e-20 for coupling 0.15). A reconstructor
+        that estimates the phase at the actuators divides by it to keep the loop gain it was asked for.
+        """
+        return sum(self.coupling ** (i * i) for i in range(-4, 5)) ** 2
+
     def _row_blocks(self):
         """[(r0, r1, a0, a1)]: output rows r0:r1 need actuator rows a0:a1 only."""
         m, n = self.grid_px, self.n_actuators

@@ -2,28 +2,28 @@
 
 Input ``commands``: the reconstructor's command vector (metres of OPD per actuator, Zernike
 coefficients in metres rms, or tip/tilt in radians); each DM takes its own slice, named in the
-frame's ``slices`` metadata. Outputs ``surface``: float32 (1, M, M) OPD in metres with ``heights_m``
-= [altitude], traced by the WFS and science paths like an atmospheric layer; ``state``: the commands
-actually applied (after stroke clipping), with the DM geometry in its metadata.
+frame's :class:`aosim.ports.CommandsMeta`. Outputs ``surface``: float32 (1, M, M) OPD in metres with
+``heights_m`` = [altitude], traced by the WFS and science paths like an atmospheric layer; ``state``:
+the commands actually applied (after stroke clipping), with the DM geometry and, for a zonal DM, its
+influence description in :class:`aosim.ports.DMStateMeta` (what a reconstructor needs to map phase
+to commands).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 
 import numpy as np
 
 from aosim.errors import ParamError
 from aosim.optics.pupil import make_pupil
+from aosim.optics.subapertures import valid_subapertures
+from aosim.optics.units import ARCSEC
+from aosim.ports import CommandsMeta, DMStateMeta, InfluenceMeta, content_key
 from aosim.runtime.params import param, to_plain
 from aosim.stage import In, Out, Output, PortSpec, Stage
 from services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
-from services.wfs.shack_hartmann import valid_subapertures
-
-ARCSEC = math.pi / 180 / 3600
 
 
 @dataclasses.dataclass
@@ -81,17 +81,17 @@ class DeformableMirror(Stage):
     def output_specs(cls, params, run, input_specs):
         dm = _build(params)
         M = params.window_pixels()
-        key = hashlib.sha256(json.dumps([f"{cls.__module__}.{cls.__qualname__}", to_plain(params)],
-                                        sort_keys=True, default=str).encode()).hexdigest()[:16]
-        state_meta = {"kind": "dm_state", "dm_kind": params.kind, "n_commands": dm.n_commands,
-                      "altitude_m": params.altitude_m, "calibration_key": key}
+        state = DMStateMeta(dm_kind=params.kind, n_commands=dm.n_commands, altitude_m=params.altitude_m,
+                            calibration_key=content_key([f"{cls.__module__}.{cls.__qualname__}", to_plain(params)]))
         if params.kind == "zonal":
-            state_meta.update(n_actuators=params.n_actuators, pitch_m=dm.pitch_m, coupling=params.coupling,
-                              active=dm.active.astype(int).tolist())
+            influence = InfluenceMeta(kind=dm.influence, coupling=dm.coupling, pitch_m=dm.pitch_m,
+                                      flat_gain=dm.flat_gain)
+            state = dataclasses.replace(state, n_actuators=params.n_actuators, pitch_m=dm.pitch_m,
+                                        coupling=params.coupling, active=dm.active, influence=influence)
         surface_meta = {"kind": "dm", "heights_m": [params.altitude_m],
                         "pixel_scale_m": params.telescope_diameter_m / params.pupil_pixels}
         return {"surface": PortSpec((1, M, M), "float32", "m", surface_meta),
-                "state": PortSpec((dm.n_commands,), "float32", "m", state_meta)}
+                "state": PortSpec((dm.n_commands,), "float32", "m", state.to_meta())}
 
     def setup(self, ctx):
         self.dm = _build(self.params)
@@ -105,7 +105,7 @@ class DeformableMirror(Stage):
             self.slice = self._my_slice(spec.meta, spec.shape)
 
     def _my_slice(self, meta, shape):
-        slices = meta.get("slices") or {}
+        slices = CommandsMeta.from_meta(meta).slices
         if self.name in slices:
             a, b = slices[self.name]
         elif len(slices) <= 1 and shape[0] == self.dm.n_commands:

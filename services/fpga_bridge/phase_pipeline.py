@@ -1,8 +1,8 @@
 """The GPU device's wavefront-sensing pipeline, written once for any NumPy-compatible array module.
 
 From a pupil OPD to centroids, in float32, the same arithmetic as the software WFS
-(``services.wfs.shack_hartmann.ShackHartmann.spots``, ``services.wfs.detector.Detector.expose``,
-``services.wfs.centroiding.Centroider``), with every sub-aperture in one batch:
+(``aosim.optics.shack_hartmann.ShackHartmann.spots``, ``aosim.optics.detector.Detector.expose``,
+``aosim.optics.centroiding.Centroider``), with every sub-aperture in one batch:
 
 1. (optional) bilinear oversampling of the OPD onto u × u samples per pupil pixel;
 2. gather of each valid sub-aperture's p′ × p′ samples, field a = A·exp(i·2π·OPD/λ);
@@ -28,7 +28,7 @@ import functools
 
 import numpy as np
 
-from services.wfs.centroiding import moment_matrix
+from aosim.optics.centroiding import moment_matrix
 
 TABLE_ARRAYS = ("gather", "amplitude", "pixel_matrix_t", "moments", "fraction")
 OPTIONAL_ARRAYS = ("os_lo", "os_hi", "os_w", "weights")
@@ -171,7 +171,7 @@ class PhasePipeline:
         return xp.maximum(img, np.float32(0.0))
 
     def expose(self, spots):
-        """Detector frame float32 (B, P, P) e⁻: the model of services.wfs.detector.Detector.expose."""
+        """Detector frame float32 (B, P, P) e⁻: the model of aosim.optics.detector.Detector.expose."""
         xp, d = self.xp, self.detector
         if d is None:
             return spots
@@ -192,7 +192,7 @@ class PhasePipeline:
         return out
 
     def centroids(self, images):
-        """Centroids float32 (B, 2) [cx, cy] pixels: the model of services.wfs.centroiding.Centroider."""
+        """Centroids float32 (B, 2) [cx, cy] pixels: the model of aosim.optics.centroiding.Centroider."""
         xp = self.xp
         B, P = self.B, self.P
         if self.method == "tcog":

@@ -1,10 +1,12 @@
 """FPGABridgeWFS: the Shack-Hartmann WFS with its work handed to an accelerator device process.
 
 Same ports, parameters and image model as services.wfs.ShackHartmannWFS (swap its ``impl`` line
-alone). The device (parameter ``device``, PROTOCOL.md):
+alone): both stages are built from the same parts of :mod:`aosim.optics.shack_hartmann_sensor`
+(line of sight → spots → detector → centroider); this one replaces parts by a device
+(parameter ``device``, PROTOCOL.md):
 
 * "emulated": the fixed-point FPGA centroider. Image creation (spots, detector noise) stays in
-  software with the very same ShackHartmann object; the spot images go to the device as FRAME
+  software with the very same ShackHartmann parts; the spot images go to the device as FRAME
   messages and its fixed-point SLOPES (centroid − reference in Q(frac_bits) pixels; the reference
   is subtracted ON THE DEVICE from the CONFIGURE table) come back and are scaled to radians here.
 * "gpu": the whole sensor on a CUDA GPU with CuPy (phase in, centroids out, float32): batched
@@ -18,17 +20,17 @@ alone). The device (parameter ``device``, PROTOCOL.md):
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 
 import numpy as np
 
 from aosim.errors import ParamError
-from aosim.optics.propagation import stack_of, sum_stacks
+from aosim.optics import shack_hartmann_sensor as sh
+from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
 from aosim.runtime.params import param
+from aosim.stage import Stage
 from services.fpga_bridge import fixedpoint as fx
 from services.fpga_bridge.client import DeviceClient
 from services.fpga_bridge.phase_pipeline import gpu_available, tables_from_sensor
-from services.wfs.stage import ShackHartmannParams, ShackHartmannWFS
 
 
 def resolve_device(device: str) -> str:
@@ -57,27 +59,26 @@ class FPGABridgeParams(ShackHartmannParams):
                              "(the 'gpu' and 'array-cpu' devices do all three)")
 
 
-class FPGABridgeWFS(ShackHartmannWFS):
+class FPGABridgeWFS(Stage):
     """Shack-Hartmann WFS whose centroids come from a fixed-point device over PROTOCOL.md v1."""
 
-    inputs = ShackHartmannWFS.inputs
-    outputs = ShackHartmannWFS.outputs
+    inputs = sh.INPUTS
+    outputs = sh.OUTPUTS
     Params = FPGABridgeParams
+    live_params = sh.LIVE_PARAMS
 
     @classmethod
     def output_specs(cls, params, run, input_specs):
-        specs = super().output_specs(params, run, input_specs)
-        if params.device == "auto":
-            # the interaction-matrix cache must not mix the devices "auto" may pick on different machines
-            meta = specs["slopes"].meta
-            meta["calibration_key"] = hashlib.sha256(
-                f"{meta['calibration_key']}/{resolve_device(params.device)}".encode()).hexdigest()[:16]
-        return specs
+        # "auto": the interaction-matrix cache must not mix the devices it may pick on different machines
+        variant = resolve_device(params.device) if params.device == "auto" else None
+        return sh.port_specs(params, input_specs, f"{cls.__module__}.{cls.__qualname__}", key_variant=variant)
 
     def setup(self, ctx):
-        super().setup(ctx)
         p = self.params
         self.client = None
+        self.parts = ShackHartmannParts(p, self.run.dt_s)
+        self.sensor = self.parts.sensor
+        self.rng = ctx.rng
         self.kind = resolve_device(p.device)
         if p.device == "auto":
             (ctx.log or print)(f"[{self.name}] device auto → {self.kind} ({gpu_available()[1]})")
@@ -88,46 +89,45 @@ class FPGABridgeWFS(ShackHartmannWFS):
         self.client.hello()
         if self.kind == "emulated":
             self.design = fx.design_for_sensor(self.sensor, p.pixel_bits, p.frac_bits, p.acc_bits, p.out_bits,
-                                               flux=self.flux, pixel_gain=p.pixel_gain, centroider=p.centroider,
+                                               flux=self.parts.flux, pixel_gain=p.pixel_gain, centroider=p.centroider,
                                                threshold=p.threshold)
             self.client.configure(**self.design)
         else:
             self.device_seed = int(self.rng.integers(2 ** 32))   # the device draws the noise (RandomState seed range)
-            self.client.configure_phase(tables_from_sensor(self.sensor, self.detector), self.device_seed)
+            self.client.configure_phase(tables_from_sensor(self.sensor, self.parts.detector), self.device_seed)
         self.flags_seen = 0
         self.frames = 0
 
+    def control_arrays(self) -> dict:
+        return {"reference": self.sensor.reference}
+
     def params_changed(self, path: str) -> None:
-        super().params_changed(path)   # flux (sent with every frame) and the detector model
+        self.parts.noise_changed()   # flux (sent with every frame) and the detector model
         if self.kind != "emulated" and self.client is not None and path.split(".")[0] == "read_noise_e":
-            self.client.configure_phase(tables_from_sensor(self.sensor, self.detector), self.device_seed)
+            self.client.configure_phase(tables_from_sensor(self.sensor, self.parts.detector), self.device_seed)
         # emulated: the device's pixel gain stays as configured
 
     def step(self, k, layers):
-        p = self.params
-        opd = sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.direction, p.pupil_pixels,
-                         self.opd, self.scratch, p.source_altitude_m)
-        noisy = p.noise and self.run.loop_index(k) >= 0
-        sensor = self.sensor
+        parts, sensor = self.parts, self.sensor
+        opd = parts.path_opd(layers)
+        noisy = self.params.noise and self.run.loop_index(k) >= 0
         want_spots = k % self.outputs["spots"].every == 0
         if self.kind == "emulated":
-            spots = sensor.spots(opd, flux=self.flux)
-            frame = self.detector.expose(spots, self.rng, noise=True, fraction=sensor.illuminated_fraction,
-                                         out=sensor._frame) if noisy else spots
+            # spots and detector in software, centroider on the device
+            spots = sensor.spots(opd, flux=parts.flux)
+            frame = sensor.expose(spots, parts.detector, self.rng, noise=True) if noisy else spots
             sensor.last_frame = frame
             words, lsb_px, flags = self.client.frame(frame)
             self.flags_seen |= flags
-            np.multiply(words, np.float32(sensor.pixel_scale_rad * lsb_px), out=self.slopes, casting="unsafe")
+            np.multiply(words, np.float32(sensor.pixel_scale_rad * lsb_px), out=parts.slopes, casting="unsafe")
         else:
-            cents, images = self.client.frame_phase(opd, self.flux, noisy, want_images=want_spots)
+            # the whole chain on the device; the reference is subtracted here
+            cents, images = self.client.frame_phase(opd, parts.flux, noisy, want_images=want_spots)
             if images is not None:
                 sensor.last_frame = images
-            B, s = sensor.n_valid, np.float32(sensor.pixel_scale_rad)
-            np.multiply(cents[:, 0], s, out=self.slopes[:B])      # as ShackHartmann.slopes_from_images
-            np.multiply(cents[:, 1], s, out=self.slopes[B:])
-            self.slopes -= sensor.reference
+            sensor.slopes_from_centroids(cents, out=parts.slopes)
         self.frames += 1
-        out = {"slopes": self.slopes}
+        out = {"slopes": parts.slopes}
         if want_spots:
             out["spots"] = sensor.mosaic(sensor.last_frame)
         return out

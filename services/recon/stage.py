@@ -19,8 +19,6 @@ carry delay 1): one frame of loop delay in all, plus ``delay_frames``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import os
 import tempfile
 from pathlib import Path
@@ -28,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import ParamError
+from aosim.ports import CommandsMeta, DMStateMeta, SlopesMeta, content_key
 from aosim.runtime.params import param
 from aosim.stage import In, Out, Output, PortSpec, Stage
 from services.recon.controller import Integrator
@@ -67,20 +66,19 @@ def cache_dir(p: ReconParams) -> Path:
 
 
 def calibration_key(p: ReconParams, slope_specs, dm_specs) -> str:
-    parts = [[s.meta.get("calibration_key"), list(s.shape)] for s in slope_specs]
-    parts += [[s.meta.get("calibration_key"), list(s.shape)] for s in dm_specs]
+    parts = [[SlopesMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in slope_specs]
+    parts += [[DMStateMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in dm_specs]
     parts.append([p.poke_amplitude, p.poke_spacing, "push-pull-v1"])
-    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:24]
+    return content_key(parts, length=24)
 
 
 def poke_patterns(p: ReconParams, dm_specs) -> list[np.ndarray]:
     """Lists of command indices poked together (over the concatenated command vector)."""
     patterns, offset = [], 0
     for spec in dm_specs:
-        meta, n = spec.meta, spec.shape[0]
-        if p.poke_spacing and meta.get("dm_kind") == "zonal":
-            active = np.array(meta["active"], dtype=bool)
-            rows, cols = np.nonzero(active)
+        dm, n = DMStateMeta.from_meta(spec.meta), spec.shape[0]
+        if p.poke_spacing and dm.dm_kind == "zonal":
+            rows, cols = np.nonzero(dm.active)
             s = p.poke_spacing
             for a in range(s):
                 for b in range(s):
@@ -116,18 +114,17 @@ class Reconstructor(Stage):
         slopes, dms = cls._specs(input_specs)
         slices, offset = {}, 0
         for s in dms:
-            slices[s.meta["producer"]] = [offset, offset + s.shape[0]]
+            slices[DMStateMeta.from_meta(s.meta).producer] = (offset, offset + s.shape[0])
             offset += s.shape[0]
         if params.method in ("sor", "sparse_ls"):
-            if len(slopes) != 1 or len(dms) != 1 or dms[0].meta.get("dm_kind") != "zonal":
+            if len(slopes) != 1 or len(dms) != 1 or DMStateMeta.from_meta(dms[0].meta).dm_kind != "zonal":
                 raise ParamError(f"method: {params.method} reconstructs one WFS onto one zonal Fried DM")
-            valid = np.array(slopes[0].meta["valid"], dtype=bool)
-            corners = active_corner_mask(valid)
-            active = np.array(dms[0].meta["active"], dtype=bool)
+            corners = active_corner_mask(SlopesMeta.from_meta(slopes[0].meta).valid)
+            active = DMStateMeta.from_meta(dms[0].meta).active
             if corners.shape != active.shape or not np.array_equal(corners, active):
                 raise ParamError(f"method: {params.method} needs the DM's active actuators at the corners of the "
                                  "valid sub-apertures (DM active = 'valid_subaps', same n_subaps + 1 and threshold)")
-        return {"commands": PortSpec((offset,), "float32", "m", {"kind": "commands", "slices": slices})}
+        return {"commands": PortSpec((offset,), "float32", "m", CommandsMeta(slices).to_meta())}
 
     @classmethod
     def calibration_iterations(cls, params, run, input_specs):
@@ -164,8 +161,8 @@ class Reconstructor(Stage):
                 self._windows = self._slope_windows() if p.poke_spacing else None
                 self.report["interaction_matrix"] = f"measured in {self.C} iterations ({len(self.patterns)} patterns)"
         else:
-            valid = np.array(self.slope_specs[0].meta["valid"], dtype=bool)
-            d = self.slope_specs[0].meta["subap_pitch_m"]
+            wfs = SlopesMeta.from_meta(self.slope_specs[0].meta)
+            valid, d = wfs.valid, wfs.subap_pitch_m
             if p.method == "sor":
                 # warm start scaled by (1 − gain): the next error is what the integrator left
                 # (stable from one sweep; derived for no extra delay, plain warm start otherwise)
@@ -174,11 +171,9 @@ class Reconstructor(Stage):
             else:
                 self.solver = SparseLSReconstructor(valid, d, penalty=None if p.sparse_penalty == "none" else p.sparse_penalty,
                                                     eps=p.sparse_eps)
-            # Gaussian influence functions on the Fried lattice: a flat command c gives a surface
-            # c · (Σ_i coupling^(i²))² at the actuators; divide so the loop gain is what was asked
-            coupling = self.dm_specs[0].meta.get("coupling", 0.15)
-            lattice = sum(coupling ** (i * i) for i in range(-4, 5)) ** 2
-            self.phase_to_command = 1.0 / lattice
+            # the solver estimates the phase at the actuators; a flat command c makes flat_gain · c
+            # there (the DM's own influence description): divide so the loop gain is what was asked
+            self.phase_to_command = 1.0 / DMStateMeta.from_meta(self.dm_specs[0].meta).influence.flat_gain
         self.integrator = Integrator(self.n_commands, p.gain, p.leak, p.delay_frames)
 
     def _slope_windows(self):
@@ -186,8 +181,7 @@ class Reconstructor(Stage):
         owner = []
         offset_s = 0
         for s in self.slope_specs:
-            valid = np.array(s.meta["valid"], dtype=bool)
-            vi = np.argwhere(valid)                                   # (n_valid, 2) [i, j]
+            vi = np.argwhere(SlopesMeta.from_meta(s.meta).valid)      # (n_valid, 2) [i, j]
             centres = vi + 0.5                                         # in sub-aperture units
             owner.append((offset_s, centres))
             offset_s += s.shape[0]
@@ -198,8 +192,7 @@ class Reconstructor(Stage):
         for spec in self.dm_specs:
             n = spec.shape[0]
             if index < offset + n:
-                active = np.array(spec.meta["active"], dtype=bool)
-                a, b = np.argwhere(active)[index - offset]
+                a, b = np.argwhere(DMStateMeta.from_meta(spec.meta).active)[index - offset]
                 return np.array([a, b], dtype=float)                  # corner (a, b) in sub-aperture units
             offset += n
         raise IndexError(index)

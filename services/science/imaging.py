@@ -20,8 +20,8 @@ from __future__ import annotations
 import numpy as np
 
 from aosim.optics.fft import FFT2
+from aosim.optics.units import RAD_TO_ARCSEC
 
-RAD_TO_ARCSEC = 180.0 / np.pi * 3600.0
 
 
 class PSFImager:

@@ -10,7 +10,6 @@ FWHM, EE50/EE80 radii, residual rms).
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np
@@ -18,13 +17,14 @@ import numpy as np
 from aosim.errors import ParamError
 from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
 from aosim.optics.pupil import make_pupil
+from aosim.optics.units import ARCSEC
+from aosim.ports import ImageMeta, StrehlMeta
 from aosim.runtime.params import param
 from aosim.stage import In, Out, PortSpec, Stage
 from services.science import metrics
 from services.science.fits_output import write_psf_fits
 from services.science.imaging import PSFImager
 
-ARCSEC = math.pi / 180 / 3600
 
 
 @dataclasses.dataclass
@@ -80,9 +80,9 @@ class ScienceCamera(Stage):
         if N < params.pupil_pixels:
             raise ParamError(f"fft_size {N} is smaller than the pupil ({params.pupil_pixels} px)")
         T = len(params.targets)
-        names = [t.name for t in params.targets]
-        return {"psf": PortSpec((T, N, N), "float32", "", {"kind": "psf", "targets": names}),
-                "strehl": PortSpec((T,), "float32", "", {"kind": "strehl", "targets": names})}
+        names = tuple(t.name for t in params.targets)
+        return {"psf": PortSpec((T, N, N), "float32", "", ImageMeta("psf", names).to_meta()),
+                "strehl": PortSpec((T,), "float32", "", StrehlMeta(names).to_meta())}
 
     def setup(self, ctx):
         p = self.params

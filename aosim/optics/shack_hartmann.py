@@ -52,22 +52,10 @@ from __future__ import annotations
 import numpy as np
 import pyfftw
 
-from services.wfs.centroiding import Centroider
-
-RAD_TO_ARCSEC = 180.0 / np.pi * 3600.0
+from aosim.optics.centroiding import Centroider
+from aosim.optics.subapertures import valid_subapertures
+from aosim.optics.units import RAD_TO_ARCSEC
 _FLAGS = ("FFTW_ESTIMATE",)
-
-
-def valid_subapertures(pupil: np.ndarray, n_subaps: int, valid_threshold: float = 0.5):
-    """Valid-sub-aperture mask and illuminated fractions.
-
-    pupil : (n, n) transmission, n a multiple of n_subaps. Returns (valid bool (n_subaps,
-    n_subaps), fraction float64 (n_subaps, n_subaps) = mean transmission per sub-aperture).
-    """
-    n = pupil.shape[0]
-    p = n // n_subaps
-    frac = np.asarray(pupil, dtype=np.float64).reshape(n_subaps, p, n_subaps, p).mean(axis=(1, 3))
-    return frac >= valid_threshold - 1e-12, frac
 
 
 def pixel_integration_matrix(P: int, pixel_scale_rad: float, period_rad: float, p_samples: int) -> np.ndarray:
@@ -318,23 +306,40 @@ class ShackHartmann:
         return self.centroider(images)
 
     def slopes_from_images(self, images: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Slopes float32 (2·n_valid,) rad = centroid·s − reference, [sx…, sy…]."""
+        """Slopes float32 (2·n_valid,) rad = centroid·s − reference, [sx…, sy…], of ``images``
+        float32 (n_valid, P, P) with the configured centroider (``last_centroids_px`` updated)."""
         c = self.centroider(images)
         self.last_centroids_px[...] = c
+        return self.slopes_from_centroids(c, out)
+
+    def slopes_from_centroids(self, centroids_px: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Slopes float32 (2·n_valid,) rad = centroid·s − reference, [sx…, sy…], of raw centroids
+        float32 (n_valid, 2) [cx, cy] in pixels, whoever measured them (this sensor's centroider or
+        another implementation of it). Written into ``out`` if given, else into ``last_slopes``."""
         B = self.n_valid
         if out is None:
             out = self.last_slopes
         s = np.float32(self.pixel_scale_rad)
-        np.multiply(c[:, 0], s, out=out[:B])
-        np.multiply(c[:, 1], s, out=out[B:])
+        np.multiply(centroids_px[:, 0], s, out=out[:B])
+        np.multiply(centroids_px[:, 1], s, out=out[B:])
         out -= self.reference
         return out
+
+    def expose(self, spots: np.ndarray, detector, rng: np.random.Generator | None = None,
+               noise: bool = True) -> np.ndarray:
+        """Detector frame float32 (n_valid, P, P) e⁻ of noiseless ``spots`` (photons) through
+        ``detector`` (an :class:`aosim.optics.detector.Detector`), each sub-aperture's sky scaled by
+        its illuminated fraction; ``noise`` False gives the expected frame (no draws from ``rng``).
+        Written into an internal buffer (overwritten by the next call) and kept as ``last_frame``."""
+        frame = detector.expose(spots, rng, noise=noise, fraction=self.illuminated_fraction, out=self._frame)
+        self.last_frame = frame
+        return frame
 
     def measure(self, opd_m: np.ndarray, detector=None, rng: np.random.Generator | None = None,
                 flux: float | None = None, noise: bool = True) -> np.ndarray:
         """Slopes float32 (2·n_valid,) rad for pupil OPD ``opd_m`` (n, n) metres.
 
-        detector : optional services.wfs.detector.Detector (noise model, e⁻); None → noiseless.
+        detector : optional aosim.optics.detector.Detector (noise model, e⁻); None → noiseless.
         rng : numpy Generator for the detector's draws. flux : photons per full sub-aperture.
         noise : False → the detector's expected image (no draws).
         Returns ``last_slopes`` (overwritten by the next call); ``last_spots``, ``last_frame``,
@@ -342,10 +347,9 @@ class ShackHartmann:
         """
         spots = self.spots(opd_m, flux=flux)
         if detector is None:
-            frame = spots
+            self.last_frame = frame = spots
         else:
-            frame = detector.expose(spots, rng, noise=noise, fraction=self.illuminated_fraction, out=self._frame)
-        self.last_frame = frame
+            frame = self.expose(spots, detector, rng, noise=noise)
         return self.slopes_from_images(frame)
 
     def image_tables(self) -> dict:

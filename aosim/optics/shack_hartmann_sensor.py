@@ -1,0 +1,195 @@
+"""A Shack-Hartmann sensor as parameters and composable parts, for every stage that is one.
+
+The parts, in the order light meets them:
+
+1. the line of sight: path OPD (m) towards the guide star through every layer stack
+   (:func:`aosim.optics.propagation.sum_stacks`);
+2. the spots: :class:`aosim.optics.shack_hartmann.ShackHartmann` (lenslets and exact detector
+   sampling, noiseless photons);
+3. the detector: :class:`aosim.optics.detector.Detector` (photon, read and sky noise, ADC);
+4. the centroider: the sensor's own (``ShackHartmann.slopes_from_images``) or another
+   implementation of it (an accelerator), whose centroids ``ShackHartmann.slopes_from_centroids``
+   turns into slopes.
+
+:class:`ShackHartmannParams` are the parameters of the software WFS stage (``services.wfs``) and of
+any stage that replaces one of these parts (``services.fpga_bridge`` swaps the centroider, or the
+whole chain, for a device); :class:`ShackHartmannParts` builds the parts from them once;
+:data:`INPUTS`, :data:`OUTPUTS`, :data:`LIVE_PARAMS` and :func:`port_specs` are the ports every such
+stage has, with the slope contract (:class:`aosim.ports.SlopesMeta`, :func:`slopes_meta`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from aosim.errors import ParamError
+from aosim.optics.detector import Detector, sky_photons_per_pixel, star_photons
+from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
+from aosim.optics.pupil import make_pupil
+from aosim.optics.shack_hartmann import ShackHartmann
+from aosim.optics.subapertures import valid_subapertures
+from aosim.optics.units import ARCSEC
+from aosim.ports import ImageMeta, SlopesMeta, content_key
+from aosim.runtime.params import param, to_plain
+from aosim.stage import In, Out, PortSpec
+
+#: parameters that change the detector noise only, not the noiseless response (not in the calibration key)
+NOISE_ONLY = {"magnitude", "zero_point_ph_s_m2", "throughput", "integration_time_s", "read_noise_e",
+              "sky_ph_s_m2_arcsec2", "noise", "gain_e_per_adu", "bits"}
+
+
+@dataclasses.dataclass
+class ShackHartmannParams:
+    """Parameters of a Shack-Hartmann WFS stage: pupil, lenslets, detector sampling, centroider,
+    guide star and photometry (the units of each are in its field's metadata)."""
+
+    telescope_diameter_m: float = param(units="m", gt=0.0)
+    pupil_pixels: int = param(units="px", gt=1)
+    obstruction_ratio: float = param(0.0, ge=0.0, lt=1.0)
+    n_subaps: int = param(16, units="", gt=0, doc="sub-apertures across the pupil")
+    pixels_per_subap: int = param(8, units="px", gt=1)
+    pixel_scale_arcsec: float = param(0.25, units="arcsec", gt=0.0)
+    wavelength_m: float = param(600e-9, units="m", gt=0.0)
+    valid_threshold: float = param(0.5, gt=0.0, le=1.0, doc="illuminated fraction for a valid sub-aperture")
+    centroider: str = param("cog", choices=("cog", "tcog", "wcog"))
+    threshold: float = param(0.0, ge=0.0, doc="tcog: fraction of each spot's maximum")
+    weights_fwhm_px: float = param(0.0, units="px", ge=0.0, doc="wcog: Gaussian weight FWHM")
+    phase_oversampling: int = param(1, ge=1, le=4, doc="> 1 pushes the spot aliasing period out")
+    position_arcsec: list[float] = param(default_factory=lambda: [0.0, 0.0], units="arcsec", min_len=2, max_len=2)
+    lgs_altitude_m: float = param(0.0, units="m", ge=0.0, doc="0: natural guide star at infinity")
+    magnitude: float = param(8.0, units="mag")
+    zero_point_ph_s_m2: float = param(1e10, units="photons/s/m²", gt=0.0, doc="mag-0 flux over the band")
+    throughput: float = param(0.5, gt=0.0, le=1.0, doc="optics and detector QE")
+    integration_time_s: float = param(0.0, units="s", ge=0.0, doc="0: the run's time step")
+    read_noise_e: float = param(0.0, units="e-", ge=0.0)
+    sky_ph_s_m2_arcsec2: float = param(0.0, units="photons/s/m²/arcsec²", ge=0.0)
+    gain_e_per_adu: float = param(0.0, units="e-/ADU", ge=0.0, doc="0: no quantisation")
+    bits: int = param(0, ge=0, le=32)
+    noise: bool = param(False, doc="photon, read and sky noise (never during calibration)")
+
+    def validate(self):
+        if self.pupil_pixels % self.n_subaps:
+            raise ParamError(f"n_subaps: {self.n_subaps} sub-apertures do not tile the {self.pupil_pixels}-px pupil "
+                             "(pupil_pixels must be a multiple of n_subaps)")
+
+    @property
+    def source_altitude_m(self) -> float:
+        return self.lgs_altitude_m if self.lgs_altitude_m > 0 else math.inf
+
+    def pupil(self) -> np.ndarray:
+        return make_pupil(self.pupil_pixels, self.telescope_diameter_m, self.obstruction_ratio)
+
+    def integration_time(self, dt_s: float) -> float:
+        """Exposure of one frame (s): ``integration_time_s``, or the run's step ``dt_s`` if 0."""
+        return self.integration_time_s or dt_s
+
+    def star_flux(self, dt_s: float) -> float:
+        """Photons per frame collected by a fully illuminated sub-aperture (see :func:`star_photons`)."""
+        area = (self.telescope_diameter_m / self.n_subaps) ** 2
+        return star_photons(self.magnitude, self.zero_point_ph_s_m2, self.integration_time(dt_s), area,
+                            self.throughput)
+
+
+def slopes_meta(params: ShackHartmannParams, owner: str) -> SlopesMeta:
+    """The slope contract of a sensor with ``params``; ``owner`` (the stage class's dotted name)
+    enters the calibration key, so two implementations never share an interaction matrix.
+    Raises ParamError when no sub-aperture is lit enough."""
+    valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise ParamError("valid_threshold: no sub-aperture is lit enough")
+    key_params = {k: v for k, v in to_plain(params).items() if k not in NOISE_ONLY}
+    return SlopesMeta(n_subaps=params.n_subaps, subap_pitch_m=params.telescope_diameter_m / params.n_subaps,
+                      n_valid=n_valid, valid=valid, calibration_key=content_key([owner, key_params]))
+
+
+#: the ports of every Shack-Hartmann stage: layer stacks in; slopes, and the spot mosaic for viewers, out
+INPUTS = {"layers": In(many=True, default=("atmos.layers", "dm.surface@1"))}
+OUTPUTS = {"slopes": Out(units="rad"), "spots": Out(units="e-", every=10)}
+#: parameters a control client may change while the loop runs (photometry and noise only)
+LIVE_PARAMS = ("noise", "magnitude", "read_noise_e", "throughput")
+
+
+def port_specs(params: ShackHartmannParams, input_specs: dict, owner: str,
+               key_variant: str | None = None) -> dict[str, PortSpec]:
+    """PortSpecs of :data:`OUTPUTS`: ``slopes`` float32 (2·n_valid,) rad with :class:`SlopesMeta`,
+    ``spots`` float32 (n_subaps·P, n_subaps·P) e⁻ with :class:`ImageMeta`.
+
+    Checks that the line of sight stays inside every layer window of ``input_specs["layers"]``.
+    ``owner`` is the stage class's dotted name; ``key_variant`` (e.g. the device an "auto" choice
+    resolved to) refines the calibration key, so interaction matrices of variants are not mixed.
+    """
+    pixel = params.telescope_diameter_m / params.pupil_pixels
+    check_footprint(input_specs.get("layers"), params.position_arcsec, params.pupil_pixels, pixel,
+                    "guide star", params.source_altitude_m)
+    slopes = slopes_meta(params, owner)
+    if key_variant is not None:
+        slopes = dataclasses.replace(slopes, calibration_key=content_key(f"{slopes.calibration_key}/{key_variant}"))
+    side = params.n_subaps * params.pixels_per_subap
+    return {"slopes": PortSpec((2 * slopes.n_valid,), "float32", "rad", slopes.to_meta()),
+            "spots": PortSpec((side, side), "float32", "e-", ImageMeta().to_meta())}
+
+
+class ShackHartmannParts:
+    """The parts of one sensor built from its parameters, with the buffers of its line of sight.
+
+    Parameters
+    ----------
+    params : ShackHartmannParams
+    dt_s : float
+        The run's time step (s): the exposure when ``integration_time_s`` is 0.
+
+    Attributes
+    ----------
+    pixel_m : float
+        Pupil pixel scale (m).
+    pupil : ndarray, shape (pupil_pixels, pupil_pixels)
+        Transmission.
+    sensor : ShackHartmann
+        Lenslets and spots (and the software centroider).
+    detector : Detector
+        Noise model (e⁻).
+    flux : float
+        Photons per frame of a full sub-aperture.
+    direction : ndarray, shape (2,)
+        Guide-star direction [x, y] (rad).
+    slopes : ndarray of float32, shape (2·n_valid,)
+        The stage's output buffer.
+    """
+
+    def __init__(self, params: ShackHartmannParams, dt_s: float):
+        p = params
+        self.params, self.dt_s = p, dt_s
+        self.pixel_m = p.telescope_diameter_m / p.pupil_pixels
+        self.pupil = p.pupil()
+        self.sensor = ShackHartmann(self.pupil, self.pixel_m, p.n_subaps, p.wavelength_m,
+                                    p.pixel_scale_arcsec * ARCSEC, p.pixels_per_subap, p.valid_threshold,
+                                    centroider=p.centroider, threshold=p.threshold,
+                                    weights_fwhm_px=p.weights_fwhm_px or None, phase_oversampling=p.phase_oversampling)
+        t = p.integration_time(dt_s)
+        area = (p.telescope_diameter_m / p.n_subaps) ** 2
+        self.flux = p.star_flux(dt_s)
+        sky = sky_photons_per_pixel(p.pixel_scale_arcsec, t, area, p.throughput,
+                                    sky_ph_s_m2_arcsec2=p.sky_ph_s_m2_arcsec2) if p.sky_ph_s_m2_arcsec2 else 0.0
+        self.detector = Detector(read_noise_e=p.read_noise_e, background_e_per_px=sky,
+                                 gain_e_per_adu=p.gain_e_per_adu or None, bits=p.bits or None,
+                                 bias_adu=100.0 if p.gain_e_per_adu else 0.0)
+        self.direction = np.array(p.position_arcsec, dtype=float) * ARCSEC
+        self._opd = np.zeros((p.pupil_pixels, p.pupil_pixels), np.float32)
+        self._scratch = np.zeros_like(self._opd)
+        self.slopes = np.zeros(2 * self.sensor.n_valid, np.float32)
+
+    def path_opd(self, layers) -> np.ndarray:
+        """Pupil OPD float32 (pupil_pixels, pupil_pixels), metres, towards the guide star through
+        the layer frames ``layers`` (atmosphere, DM surfaces); a buffer overwritten by the next call."""
+        p = self.params
+        return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.direction, p.pupil_pixels,
+                          self._opd, self._scratch, p.source_altitude_m)
+
+    def noise_changed(self) -> None:
+        """After a live change of a noise parameter: the flux and the detector's read noise follow."""
+        self.flux = self.params.star_flux(self.dt_s)
+        self.detector.read_noise_e = self.params.read_noise_e

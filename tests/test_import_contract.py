@@ -1,0 +1,77 @@
+"""The import contract, checked on the source (every file's AST, no import executed):
+
+* a service package (``services/X``) never imports another (``services/Y``): what two services share
+  lives in ``aosim`` (``aosim.optics`` physics, ``aosim.ports`` contracts, ``aosim.Stage``);
+* ``aosim`` never imports ``services``: the runtime loads stages by the name a manifest gives
+  (``importlib``), not by import statements.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def package_of(path: Path) -> str:
+    """Dotted package a file's relative imports start from."""
+    module = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+    return module if path.name == "__init__.py" else module.rpartition(".")[0]
+
+
+def imported_modules(source: str, package: str) -> list[tuple[int, str]]:
+    """(line, absolute module name) of every import statement in ``source``, a file of ``package``
+    (relative imports resolved against it)."""
+    tree = ast.parse(source)
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, alias.name) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            found.append((node.lineno, name))
+            # "from services import wfs" imports the package services.wfs
+            if name in ("services", "aosim"):
+                found += [(node.lineno, f"{name}.{alias.name}") for alias in node.names]
+    return found
+
+
+def service_of(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[1] if parts[0] == "services" and len(parts) > 1 else None
+
+
+def python_files(folder: str) -> list[Path]:
+    return sorted((ROOT / folder).rglob("*.py"))
+
+
+def test_the_checker_sees_every_kind_of_import():
+    """The checker itself: absolute, from-, relative and package imports are all found."""
+    source = ("import services.wfs.stage\nfrom services.recon import stage\nfrom ..science import x\n"
+              "from services import atmos\nfrom . import mirrors\ndef f():\n    import services.dm.stage\n")
+    names = {m for _, m in imported_modules(source, "services.dm")}
+    assert {"services.wfs.stage", "services.recon", "services.science", "services.atmos", "services.dm",
+            "services.dm.stage"} <= names
+    assert [service_of(m) for m in sorted(names)] == [None, "atmos", "dm", "dm", "recon", "science", "wfs"]
+
+
+@pytest.mark.parametrize("path", python_files("services"), ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_service_imports_another(path):
+    own = path.relative_to(ROOT).parts[1] if len(path.relative_to(ROOT).parts) > 2 else None
+    bad = [(line, m) for line, m in imported_modules(path.read_text(), package_of(path)) if service_of(m) not in (None, own)]
+    assert not bad, (f"{path.relative_to(ROOT)} imports another service: "
+                     + ", ".join(f"{m} (line {line})" for line, m in bad)
+                     + "; move what they share to aosim (optics, ports)")
+
+
+@pytest.mark.parametrize("path", python_files("aosim"), ids=lambda p: str(p.relative_to(ROOT)))
+def test_aosim_never_imports_services(path):
+    bad = [(line, m) for line, m in imported_modules(path.read_text(), package_of(path)) if m == "services" or m.startswith("services.")]
+    assert not bad, f"{path.relative_to(ROOT)} imports {bad}: aosim loads stages by name, never imports them"
