@@ -51,6 +51,22 @@ def content_key(content: Any, length: int = 16) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:length]
 
 
+def _mask_to_wire(mask) -> list:
+    """A bool mask as nested lists of 0/1 (how masks travel)."""
+    return np.asarray(mask).astype(int).tolist()
+
+
+def _mask_from_wire(value) -> np.ndarray | None:
+    """A mask from the wire (nested lists) as a bool array; None when absent."""
+    return np.array(value, dtype=bool) if isinstance(value, list) else None
+
+
+def _put_optional(meta: dict, **values) -> dict:
+    """Add the values that are not None, in the order given."""
+    meta.update({k: v for k, v in values.items() if v is not None})
+    return meta
+
+
 def _expect_kind(meta: dict, kind: str, what: str) -> None:
     if meta.get("kind") != kind:
         raise AosimError(f"{what}: expected port metadata of kind {kind!r}, got {meta.get('kind')!r}")
@@ -93,21 +109,15 @@ class SlopesMeta:
     def to_meta(self) -> dict:
         """The wire dict (keys in the order consumers have always seen)."""
         meta: dict = {"kind": self.KIND, "n_subaps": int(self.n_subaps), "subap_pitch_m": float(self.subap_pitch_m)}
-        if self.valid is not None:
-            meta["valid"] = np.asarray(self.valid).astype(int).tolist()
+        _put_optional(meta, valid=None if self.valid is None else _mask_to_wire(self.valid))
         meta["n_valid"] = int(self.n_valid)
-        if self.calibration_key is not None:
-            meta["calibration_key"] = self.calibration_key
-        if self.producer is not None:
-            meta["producer"] = self.producer
-        return meta
+        return _put_optional(meta, calibration_key=self.calibration_key, producer=self.producer)
 
     @classmethod
     def from_meta(cls, meta: dict) -> SlopesMeta:
         """Read a wire dict (``valid`` optional; ``n_valid`` taken from it when absent)."""
         _expect_kind(meta, cls.KIND, "slopes")
-        valid = meta.get("valid")
-        valid = np.array(valid, dtype=bool) if isinstance(valid, list) else None
+        valid = _mask_from_wire(meta.get("valid"))
         n_valid = meta.get("n_valid")
         if n_valid is None and valid is not None:
             n_valid = int(valid.sum())
@@ -193,26 +203,21 @@ class DMStateMeta:
     def to_meta(self) -> dict:
         meta: dict = {"kind": self.KIND, "dm_kind": self.dm_kind, "n_commands": int(self.n_commands),
                       "altitude_m": self.altitude_m}
-        if self.calibration_key is not None:
-            meta["calibration_key"] = self.calibration_key
+        _put_optional(meta, calibration_key=self.calibration_key)
         if self.dm_kind == "zonal":
             meta.update(n_actuators=self.n_actuators, pitch_m=self.pitch_m, coupling=self.coupling,
-                        active=np.asarray(self.active).astype(int).tolist())
-        if self.influence is not None:
-            meta["influence"] = self.influence.to_meta()
-        if self.producer is not None:
-            meta["producer"] = self.producer
-        return meta
+                        active=_mask_to_wire(self.active))
+        return _put_optional(meta, influence=None if self.influence is None else self.influence.to_meta(),
+                             producer=self.producer)
 
     @classmethod
     def from_meta(cls, meta: dict) -> DMStateMeta:
         _expect_kind(meta, cls.KIND, "dm_state")
-        active = meta.get("active")
         influence = meta.get("influence")
         return cls(dm_kind=meta.get("dm_kind"), n_commands=meta.get("n_commands"), altitude_m=meta.get("altitude_m"),
                    calibration_key=meta.get("calibration_key"), n_actuators=meta.get("n_actuators"),
                    pitch_m=meta.get("pitch_m"), coupling=meta.get("coupling"),
-                   active=np.array(active, dtype=bool) if isinstance(active, list) else None,
+                   active=_mask_from_wire(meta.get("active")),
                    influence=InfluenceMeta.from_meta(influence) if isinstance(influence, dict) else None,
                    producer=meta.get("producer"))
 
