@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import scipy.special
 
 from aosim.optics import long_exposure as le
 from aosim.optics.pupil import make_pupil
+from aosim.optics.units import RAD_TO_ARCSEC
 from services.science import metrics
 from services.science.imaging import PSFImager
 
@@ -17,7 +16,6 @@ from services.science.imaging import PSFImager
 D, LAM, R0, L0 = 8.0, 1.25e-6, 0.17, 25.0  # m, m, m at 500 nm, m
 N_PUP = 128
 DX = D / N_PUP
-ARCSEC = 180 / math.pi * 3600
 
 
 # ----------------------------------------------------------------------------- theory
@@ -47,7 +45,7 @@ def test_telescope_otf():
 def test_diffraction_limit():
     # r0 → ∞ (1e4 m at 500 nm, L0 = ∞): D_φ(D) ~ 1e-6 rad², so Airy to ~1e-6
     for eps in (0.0, 0.3):
-        f = le.long_exposure_fwhm_arcsec(D, eps, LAM, 1e4, np.inf) / (LAM / D * ARCSEC)
+        f = le.long_exposure_fwhm_arcsec(D, eps, LAM, 1e4, np.inf) / (LAM / D * RAD_TO_ARCSEC)
         assert f == pytest.approx(le.obstructed_airy_fwhm(eps), rel=1e-5)
         assert le.long_exposure_strehl(D, eps, LAM, 1e4, np.inf) == pytest.approx(1.0, abs=1e-5)
 
@@ -57,7 +55,7 @@ def test_kolmogorov_infinite_telescope():
     for lam in (0.5e-6, 2.2e-6):
         f = le.long_exposure_fwhm_arcsec(np.inf, 0.0, lam, 0.1, np.inf)
         assert f == pytest.approx(le.kolmogorov_fwhm_arcsec(lam, 0.1), rel=1e-5)
-        assert f == pytest.approx(0.9759 * lam / le.r0_at_wavelength(0.1, 0.5e-6, lam) * ARCSEC,
+        assert f == pytest.approx(0.9759 * lam / le.r0_at_wavelength(0.1, 0.5e-6, lam) * RAD_TO_ARCSEC,
                                   rel=1e-4)
 
 
