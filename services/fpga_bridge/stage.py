@@ -66,6 +66,7 @@ class FPGABridgeWFS(Stage):
     outputs = sh.OUTPUTS
     Params = FPGABridgeParams
     live_params = sh.LIVE_PARAMS
+    client: DeviceClient | None = None   # the device connection, from setup until finish/close
 
     @classmethod
     def output_specs(cls, params, run, input_specs):
@@ -134,7 +135,7 @@ class FPGABridgeWFS(Stage):
 
     def finish(self) -> dict:
         info = {}
-        if getattr(self, "client", None) is not None:
+        if self.client is not None:
             info = {"wfs_device": {self.name: {"kind": self.kind, "device": self.client.name,
                                                "frames": self.frames, "flags": self.flags_seen}}}
             self.client.close()
