@@ -27,6 +27,7 @@ import threading
 import numpy as np
 
 from aosim.errors import ParamError
+from aosim.optics.units import ARCSEC
 
 
 class FootprintError(ParamError, ValueError):
@@ -248,7 +249,6 @@ def check_footprint(layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: f
     ``sizes_px`` in ``meta``) and ``meta`` holding ``heights_m`` and ``pixel_scale_m``; ``what``
     names the path in the message.
     """
-    arcsec = math.pi / 180 / 3600
     for spec in layer_specs or []:
         if spec is None:
             continue
@@ -260,7 +260,7 @@ def check_footprint(layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: f
         sizes = spec.meta.get("sizes_px") or [spec.shape[-1]] * len(heights)
         for h, M in zip(heights, sizes):
             scale = 1.0 - h / source_altitude_m if math.isfinite(source_altitude_m) else 1.0
-            shift = max(abs(v) for v in position_arcsec) * arcsec * h / pixel_scale_m
+            shift = max(abs(v) for v in position_arcsec) * ARCSEC * h / pixel_scale_m
             if scale * (n_pupil - 1) / 2 + shift + 2 > (M - 1) / 2:
                 raise ParamError(f"{what} at {list(position_arcsec)}\" leaves the {M}-px layer window at {h:g} m "
                                  "(outside the simulated field): raise the atmosphere's field_radius_arcsec")

@@ -21,11 +21,11 @@ import numpy as np
 from aosim.errors import ParamError
 from aosim.optics.propagation import layer_windows
 from aosim.runtime.params import param
-from aosim.runtime.stage import Out, Output, PortSpec, Stage
+from aosim.optics.units import ARCSEC
+from aosim.stage import Out, Output, PortSpec, Stage
 from services.atmos.screens import InfinitePhaseScreen
 from services.atmos.stencil_screen import StencilPhaseScreen
 
-ARCSEC = math.pi / 180 / 3600
 
 
 @dataclasses.dataclass
