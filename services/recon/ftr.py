@@ -224,6 +224,7 @@ class FTRReconstructor:
         self._acc = np.zeros(self.n_act)
         self._res = np.zeros(2 * self.n_valid)
         self._grid = np.zeros((ny + 1, nx + 1))
+        self._mflat = np.flatnonzero(self.mask)             # active corners in the (n+1)² grid
         self.nbytes = int(sum(a.nbytes for a in vars(self).values() if isinstance(a, np.ndarray))
                           + sum(a.nbytes for a in self._fx + self._fy))
         self.build_seconds = time.perf_counter() - t0
@@ -294,7 +295,7 @@ class FTRReconstructor:
             s = np.asarray(slopes, dtype=float)
             g = self._grid
             for _ in range(self.n_refine):
-                g.reshape(-1)[np.flatnonzero(self.mask)] = o
+                g.reshape(-1)[self._mflat] = o
                 fried_slopes(g, self.valid, self.d, out=self._res)
                 np.subtract(s, self._res, out=self._res)
                 self._once(self._res, self._acc)

@@ -9,6 +9,8 @@ Methods
   interaction matrix), warm-started; one WFS and one zonal Fried DM.
 - ``sparse_ls``: sparse least squares on the Fried gradient operator (factorised once, or CG); scales to
   256 × 256 sub-apertures without a dense matrix.
+- ``ftr``: Fourier-transform reconstructor (Poyneer et al. 2002) with slope extension, one WFS onto one
+  zonal Fried DM, O(N² log N) per frame (services/recon/ftr.py).
 
 Control law: leaky integrator c_k = (1 − leak) c_{k−1} − gain · Δ_k with Δ_k = R s_k (+ ``delay_frames``
 of pure delay). Loop timing: the slopes measured at frame k give the commands of frame k, which the DM
@@ -31,6 +33,7 @@ from aosim.errors import ParamError
 from aosim.runtime.params import param
 from aosim.runtime.stage import In, Out, Output, PortSpec, Stage
 from services.recon.controller import Integrator
+from services.recon.ftr import FTRReconstructor
 from services.recon.geometry import active_corner_mask
 from services.recon.matrices import control_matrix_tikhonov, control_matrix_tsvd
 from services.recon.sor import SORReconstructor
@@ -39,7 +42,7 @@ from services.recon.sparse_ls import SparseLSReconstructor
 
 @dataclasses.dataclass
 class ReconParams:
-    method: str = param("mvm", choices=("mvm", "sor", "sparse_ls"))
+    method: str = param("mvm", choices=("mvm", "sor", "sparse_ls", "ftr"))
     inversion: str = param("tsvd", choices=("tsvd", "tikhonov"), doc="mvm: control matrix")
     rcond: float = param(0.05, gt=0.0, lt=1.0, doc="tsvd: drop singular values below rcond × s_max "
                                                      "(0.05 drops piston and the waffle-like modes a Fried SH hardly sees)")
@@ -56,6 +59,7 @@ class ReconParams:
     sor_omega: float = param(0.0, ge=0.0, lt=2.0, doc="sor: 0 = automatic")
     sparse_penalty: str = param("none", choices=("none", "waffle", "laplacian"))
     sparse_eps: float = param(0.0, ge=0.0)
+    ftr_refine: int = param(0, ge=0, le=50, doc="ftr: refinement steps φ += FTR(s − Gφ) per frame (0: plain Fourier filter)")
 
     def validate(self):
         if self.poke_spacing and self.poke_spacing < 4:
@@ -118,7 +122,7 @@ class Reconstructor(Stage):
         for s in dms:
             slices[s.meta["producer"]] = [offset, offset + s.shape[0]]
             offset += s.shape[0]
-        if params.method in ("sor", "sparse_ls"):
+        if params.method in ("sor", "sparse_ls", "ftr"):
             if len(slopes) != 1 or len(dms) != 1 or dms[0].meta.get("dm_kind") != "zonal":
                 raise ParamError(f"method: {params.method} reconstructs one WFS onto one zonal Fried DM")
             valid = np.array(slopes[0].meta["valid"], dtype=bool)
@@ -171,6 +175,8 @@ class Reconstructor(Stage):
                 # (stable from one sweep; derived for no extra delay, plain warm start otherwise)
                 self.solver = SORReconstructor(valid, d, omega=p.sor_omega or None, n_iter=p.sor_iterations,
                                                warm_scale=(1.0 - p.gain) if p.delay_frames == 0 else 1.0)
+            elif p.method == "ftr":
+                self.solver = FTRReconstructor(valid, d, n_refine=p.ftr_refine)
             else:
                 self.solver = SparseLSReconstructor(valid, d, penalty=None if p.sparse_penalty == "none" else p.sparse_penalty,
                                                     eps=p.sparse_eps)
