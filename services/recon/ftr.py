@@ -43,7 +43,10 @@ squares; the differences are in the transient and in noise propagation.
 
 Optional refinement (``n_refine = m``): φ ← φ + FTR(s − G φ) on the valid slopes, m times (each
 costs one more extension + FFT pair + one Fried slope evaluation). It is a stationary iteration
-towards the least-squares solution with FTR as the approximate inverse.
+with FTR as the approximate inverse: its error on noise-free slopes is (I − RG)^(m+1) φ, and the
+spectral radius of I − RG on range(Gᵀ) is ≈ 0.84 ('fast' padding) or ≈ 0.60 ('double'), measured
+at 8–32 sub-apertures, so each step removes a fixed fraction of the boundary error. On noisy
+slopes its fixed point is (RG)⁻¹R s, which equals least squares only on consistent slopes.
 
 Padding: the periodic grid must hold the (n + 1) corners plus at least one column/row of slopes for
 loop closure, N ≥ n + 1. ``pad="fast"`` (default) takes the smallest even 2^a 3^b 5^c 7^d ≥ n + 2
