@@ -115,12 +115,17 @@ def fried_filter(ny: int, nx: int, d: float):
     return hx, hy
 
 
-def _line_fill(valid_lines: np.ndarray):
-    """Periodic linear interpolation along axis 1 of a boolean (m, N) array of 'known' cells.
+def _line_fill(valid_lines: np.ndarray, n_box: int, gaps: str = "linear"):
+    """Extension weights along axis 1 of a boolean (m, N) array of measured ('known') cells.
 
-    For each unknown cell of a line that has ≥ 1 known cell: (flat target, flat previous known,
-    flat next known, weight of previous). Lines with no known cell are returned separately (their
-    index), to be filled by loop closure.
+    Along each line that has known cells (all inside the box [0, n_box)): cells of the box before
+    the first known cell copy it, cells after the last known copy that (Poyneer's extension: the
+    slope is constant outside the pupil along the line); the padding cells [n_box, N) blend
+    linearly from the last known value to the first known value (the periodic seam, no jump);
+    unknown cells between two known ones (a central obscuration) are interpolated linearly
+    (``gaps="linear"``) or copy the nearer known cell (``gaps="copy"``).
+    Returns (flat target, flat cell a, flat cell b, weight of a) for every unknown cell of a line
+    with known cells, and the indices of the lines without any (filled by loop closure).
     """
     m, N = valid_lines.shape
     tgt, prv, nxt, wts = [], [], [], []
@@ -130,23 +135,119 @@ def _line_fill(valid_lines: np.ndarray):
         if known.size == 0:
             empty.append(r)
             continue
-        unknown = np.flatnonzero(~valid_lines[r])
-        if unknown.size == 0:
+        u = np.flatnonzero(~valid_lines[r])
+        if u.size == 0:
             continue
-        # previous known (periodic) and next known (periodic) of each unknown cell
-        pos = np.searchsorted(known, unknown)            # index of the next known in `known`
-        nk = known[pos % known.size]
-        pk = known[(pos - 1) % known.size]
-        gap = (nk - pk) % N
-        gap[gap == 0] = N                                 # a single known cell: the gap is the whole line
-        t = ((unknown - pk) % N) / gap                    # 0 at prev, 1 at next
-        tgt.append(r * N + unknown)
-        prv.append(r * N + pk)
-        nxt.append(r * N + nk)
-        wts.append(1.0 - t)
-    cat = (lambda a, dt: np.concatenate(a).astype(dt) if a else np.zeros(0, dt))
+        first, last = known[0], known[-1]
+        pos = np.searchsorted(known, u)
+        a = np.empty(u.size, np.int64)
+        b = np.empty(u.size, np.int64)
+        w = np.ones(u.size)
+        before, after = u < first, (u > last) & (u < n_box)
+        seam = u >= n_box
+        inner = ~(before | after | seam)
+        a[before] = b[before] = first
+        a[after] = b[after] = last
+        # seam: from `last` (value held to the box edge n_box − 1) to `first` (at N + first... held from N)
+        t = (u[seam] - (n_box - 1)) / (N - n_box + 1.0)
+        a[seam], b[seam], w[seam] = last, first, 1.0 - t
+        pk, nk = known[pos[inner] - 1], known[pos[inner]]
+        tt = (u[inner] - pk) / (nk - pk)
+        a[inner], b[inner] = pk, nk
+        w[inner] = 1.0 - tt if gaps == "linear" else (tt <= 0.5).astype(float)
+        tgt.append(r * N + u)
+        prv.append(r * N + a)
+        nxt.append(r * N + b)
+        wts.append(w)
+    cat = (lambda x, dt: np.concatenate(x).astype(dt) if x else np.zeros(0, dt))  # noqa: E731
     return (cat(tgt, np.int64), cat(prv, np.int64), cat(nxt, np.int64), cat(wts, float),
             np.array(empty, dtype=np.int64))
+
+
+def _gaps(valid_lines: np.ndarray):
+    """Gaps along axis 1: (line, first known before, first known after) for every run of unknown cells
+    between two known cells of the same line (a central obscuration, a ragged edge)."""
+    out = []
+    for r in range(valid_lines.shape[0]):
+        known = np.flatnonzero(valid_lines[r])
+        for a, b in zip(known[:-1], known[1:]):
+            if b > a + 1:
+                out.append((r, int(a), int(b)))
+    return out
+
+
+class _CurlFreeGaps:
+    """Fill the gaps (central obscuration) of the extended slopes with a curl-free field.
+
+    Inside the gaps the mixed derivative h = ∂sx/∂y = ∂sy/∂x is modelled as α(x) + β(y), with α on
+    the sub-aperture columns (A_j at x = j + ½) and β on the rows (B_i at y = i + ½), linear between
+    them. Every vertical gap of x-slopes (column j, from the known cell t to the known cell b) must
+    integrate to the measured difference, Σ_{i=t+1..b} [A_j + (B_{i−1} + B_i)/2] = sx[b, j] − sx[t, j],
+    and every horizontal gap of y-slopes likewise with the roles swapped. The minimum-norm solution
+    of those (n_gaps) equations (a precomputed pseudo-inverse, n_gaps × (n_x + n_y), ~150 × 512 at
+    256 × 256 with a 28 % obscuration) gives x-slopes sx[t] + Σ h and y-slopes sy[l] + Σ h that
+    match both ends of every gap and have the same mixed derivative: the fill is (to discretisation)
+    the gradient of a smooth phase in the hole, so it adds no curl, where a linear interpolation
+    along each chord separately has curl mean_v(h) − mean_h(h) (a dipole for a cubic phase: 2.5 % of
+    coma with a 28 % obscuration; 20 % of a turbulent phase at 84–256 sub-apertures).
+    """
+
+    def __init__(self, V: np.ndarray, ny: int, nx: int):
+        Ny, Nx = V.shape
+        cg = _gaps(V.T)                                   # (column j, t, b) of x-slopes
+        rg = _gaps(V)                                     # (row i, l, r) of y-slopes
+        self.n = len(cg) + len(rg)
+        M = np.zeros((self.n, nx + ny))                   # unknowns [A_0..A_{nx−1}, B_0..B_{ny−1}]
+        for g, (j, t, b) in enumerate(cg):
+            M[g, j] = b - t
+            M[g, nx + t] += 0.5
+            M[g, nx + t + 1:nx + b] += 1.0
+            M[g, nx + b] += 0.5
+        for g, (i, l, r) in enumerate(rg):
+            g += len(cg)
+            M[g, nx + i] = r - l
+            M[g, l] += 0.5
+            M[g, l + 1:r] += 1.0
+            M[g, r] += 0.5
+        self.P = np.linalg.pinv(M) if self.n else np.zeros((nx + ny, 0))
+        self.nx, self.ny = nx, ny
+        flat_x = lambda i, j: i * Nx + j                  # noqa: E731
+        # ends of each gap (flat indices in the (Ny, Nx) grids)
+        self.lo = np.array([flat_x(t, j) for j, t, b in cg] + [flat_x(i, l) for i, l, r in rg], np.int64)
+        self.hi = np.array([flat_x(b, j) for j, t, b in cg] + [flat_x(i, r) for i, l, r in rg], np.int64)
+        self.ncg = len(cg)
+        # hole cells: x-slopes (i, j) with the gap's start t: sx = sx[t] + (i − t) A_j + CB[i] − CB[t]
+        xi, xj, xt = [], [], []
+        for j, t, b in cg:
+            for i in range(t + 1, b):
+                xi.append(i), xj.append(j), xt.append(t)
+        yi, yk, yl = [], [], []
+        for i, l, r in rg:
+            for k in range(l + 1, r):
+                yi.append(i), yk.append(k), yl.append(l)
+        self.xi, self.xj, self.xt = (np.array(a, np.int64) for a in (xi, xj, xt))
+        self.yi, self.yk, self.yl = (np.array(a, np.int64) for a in (yi, yk, yl))
+        self.xtgt = self.xi * Nx + self.xj
+        self.xsrc = self.xt * Nx + self.xj
+        self.ytgt = self.yi * Nx + self.yk
+        self.ysrc = self.yi * Nx + self.yl
+        self._delta = np.zeros(self.n)
+        self._cb = np.zeros(ny)
+        self._ca = np.zeros(nx)
+
+    def apply(self, gx: np.ndarray, gy: np.ndarray) -> None:
+        """Overwrite the gap cells of the flat (Ny·Nx) x- and y-slope grids in place."""
+        if not self.n:
+            return
+        c = self.ncg
+        np.subtract(gx[self.hi[:c]], gx[self.lo[:c]], out=self._delta[:c])
+        np.subtract(gy[self.hi[c:]], gy[self.lo[c:]], out=self._delta[c:])
+        ab = self.P @ self._delta
+        A, B = ab[:self.nx], ab[self.nx:]
+        np.cumsum(0.5 * (B[:-1] + B[1:]), out=self._cb[1:])     # CB[i] = Σ_{i'=1..i} (B_{i'−1} + B_{i'})/2
+        np.cumsum(0.5 * (A[:-1] + A[1:]), out=self._ca[1:])
+        gx[self.xtgt] = gx[self.xsrc] + (self.xi - self.xt) * A[self.xj] + self._cb[self.xi] - self._cb[self.xt]
+        gy[self.ytgt] = gy[self.ysrc] + (self.yk - self.yl) * B[self.yi] + self._ca[self.yk] - self._ca[self.yl]
 
 
 class FTRReconstructor:
@@ -169,7 +270,7 @@ class FTRReconstructor:
     All buffers and FFT plans are made here, once.
     """
 
-    def __init__(self, valid, d: float, pad="fast", n_refine: int = 0, wisdom=None):
+    def __init__(self, valid, d: float, pad="fast", n_refine: int = 0, gaps: str = "curlfree", wisdom=None):
         t0 = time.perf_counter()
         v = _valid(valid)
         if not d > 0:
@@ -194,12 +295,15 @@ class FTRReconstructor:
         V[:ny, :nx] = v
         self._vflat = np.flatnonzero(V)                     # row-major = the slope vector's order
         # x-slopes: fill along columns (work on the transpose: lines = columns); y-slopes along rows.
-        tx, px, qx, wx, self._empty_cols = _line_fill(V.T)
+        tx, px, qx, wx, self._empty_cols = _line_fill(V.T, ny, gaps)
         # transpose flat indices back: (col c, row r) -> r*Nx + c
         tr = lambda f: (f % Ny) * Nx + f // Ny              # noqa: E731
         self._fx = (tr(tx), tr(px), tr(qx), wx, 1.0 - wx)
-        ty, py, qy, wy, self._empty_rows = _line_fill(V)
+        ty, py, qy, wy, self._empty_rows = _line_fill(V, nx, gaps)
         self._fy = (ty, py, qy, wy, 1.0 - wy)
+        if gaps not in ("curlfree", "linear", "copy"):
+            raise ValueError("gaps must be 'curlfree', 'linear' or 'copy'")
+        self._holes = _CurlFreeGaps(V, ny, nx) if gaps == "curlfree" else None
         if self._empty_cols.size == 0 or self._empty_rows.size == 0:
             raise ValueError("the periodic grid needs at least one empty column and row for loop closure")
 
@@ -258,6 +362,8 @@ class FTRReconstructor:
             g.fill(0.0)
             g[self._vflat] = sl
             g[t] = wp * g[p] + wq * g[q]                  # p, q are valid cells: read before any write
+        if self._holes is not None:
+            self._holes.apply(S[0].reshape(-1), S[1].reshape(-1))
         Sx, Sy = S[0], S[1]
         np.sum(Sx, axis=1, out=self._rsum)
         self._rsum /= -self._empty_cols.size
