@@ -111,17 +111,18 @@ def test_separable_phases_are_reconstructed_exactly(n, obscuration):
 
 
 def test_non_separable_error_is_the_exact_linear_error_and_refinement_converges(case16):
-    """A non-separable phase has curl in its extension (along the pupil edge, in the obscuration
-    and across the padding seam); the periodic LS fit spreads it as a smooth error, largest at the
-    edge. Being linear, FTR's error on φ is exactly (I − R G) φ with R the reconstructor's matrix:
-    the implementation must give that to rounding (1e-10). Refinement φ ← φ + R(s − Gφ) makes the
-    error (I − RG)^(k+1) φ, which tends to 0 iff the spectral radius ρ of (I − RG) on range(Gᵀ) is
-    < 1: computed here (0.84 at 16 × 16, 'fast' padding). Expected plain errors: the extension's curl
-    scales with the phase, not with the sampling, so the relative error tends to a constant as n
-    grows (continuum limit). Measured at n = 16, 32, 64, 128, 256 (0 and 15 % obscuration): 45°
-    astigmatism 3.2 → 1.3 %, coma and trefoil 4.9–6.1 %, xy(x² − y²) 10.4 → 5.8 %, von Kármán screens
-    (3 seeds) 1.1–8.1 %. Bounds: 1.5 × the largest of those, i.e. 5 %, 9 %, 15 % and 12 %. After k = 8 refinements the error must be exactly
-    −(I − RG)⁹ φ (to 1e-10) and, as ρ⁹ ≈ 0.2, below 0.3 × the plain error.
+    """Outside the pupil the copied slopes are locally curl-free and match the measured ones at the
+    edge, and the obscuration fill is curl-free for any mixed derivative α(x) + β(y) (which holds for
+    every polynomial up to degree 3 and for xy(x² − y²)); what is left is the one-cell staircase of
+    the pupil edge, so for a smooth phase the relative error is O(1/n) (checked in the next test).
+    Measured at 16 × 16 (15 % obscuration): 45° astigmatism 1.4 %, coma 2.7 %, trefoil 2.9 %,
+    xy(x² − y²) 2.4 %, von Kármán screens (3 seeds; d = 0.5 m ≈ 3 r0, so rough at the pixel scale)
+    2.8–6.7 %. Bounds 1.5 × those: 2 %, 4.5 %, 4.5 %, 4 %, 10 %.
+    Being linear, FTR's error on φ is exactly (I − R G) φ with R the reconstructor's matrix: the
+    implementation must give that to rounding (1e-10). Refinement φ ← φ + R(s − Gφ) makes the error
+    (I − RG)^(k+1) φ, which tends to 0 iff the spectral radius ρ of (I − RG) on range(Gᵀ) is < 1:
+    computed here (0.84 at 16 × 16, 'fast' padding). After k = 8 refinements the error must be
+    exactly −(I − RG)⁹ φ (to 1e-10) and, as ρ⁹ ≈ 0.2, below 0.3 × the plain error.
     """
     valid, d, G, Gd, f, R, P = (case16[k] for k in ("valid", "d", "G", "Gd", "f", "R", "P"))
     E = P @ (np.eye(f.n_act) - R @ Gd) @ P
@@ -129,12 +130,8 @@ def test_non_separable_error_is_the_exact_linear_error_and_refinement_converges(
     print(f"\nFTR 16x16: spectral radius of (I - RG) on range(G^T) = {rho:.3f}")
     assert rho < 0.9
     E9 = np.linalg.matrix_power(E, 9)
-    cases = [("astig45", lambda x, y: x * y, 0.05),
-             ("coma", lambda x, y: (3 * (x * x + y * y) - 2) * x, 0.09),
-             ("trefoil", lambda x, y: x ** 3 - 3 * x * y * y, 0.09),
-             ("xy(x2-y2)", lambda x, y: x * y * (x * x - y * y), 0.15)]
-    phases = [(name, _modes(valid, expr), bound) for name, expr, bound in cases]
-    phases += [(f"vk{seed}", _von_karman_corners(valid, d, seed=seed), 0.12) for seed in (11, 12, 13)]
+    phases = [(name, _modes(valid, expr), bound) for name, expr, bound in SMOOTH]
+    phases += [(f"vk{seed}", _von_karman_corners(valid, d, seed=seed), 0.10) for seed in (11, 12, 13)]
     refined = FTRReconstructor(valid, d, n_refine=8)
     for name, phi, bound in phases:
         got = f.reconstruct(G @ phi)
@@ -146,6 +143,37 @@ def test_non_separable_error_is_the_exact_linear_error_and_refinement_converges(
         assert np.linalg.norm(got8 - phi - (-E9 @ phi)) < 1e-10 * np.linalg.norm(phi), name
         assert err8 < 0.3 * err, (name, err, err8)
         print(f"  {name:10s} plain {err:.4f}  8 refinements {err8:.5f}")
+
+
+SMOOTH = [("astig45", lambda x, y: x * y, 0.02),
+          ("coma", lambda x, y: (3 * (x * x + y * y) - 2) * x, 0.045),
+          ("trefoil", lambda x, y: x ** 3 - 3 * x * y * y, 0.045),
+          ("xy(x2-y2)", lambda x, y: x * y * (x * x - y * y), 0.04)]
+
+
+def test_smooth_phase_error_falls_like_one_over_n_also_with_a_large_obscuration():
+    """The O(1/n) law of the previous test: err(32) ≤ 0.6 err(16) (theory 0.5; measured 0.38–0.47)
+    and, on an ELT-like annulus (84 sub-apertures, 28 % obscuration), err(84) ≤ 1.5 × the 16 × 16
+    bound scaled by 16/84 (measured 0.17–0.39 %): the central hole adds no error of its own. The
+    plain linear interpolation across the hole (``gaps="linear"``), whose curl is a dipole for a
+    cubic phase, gives ≥ 2 % on coma and trefoil there (measured 2.6 %): the curl-free fill matters.
+    """
+    errs = {}
+    for n, obs in ((16, 0.15), (32, 0.15), (84, 0.28)):
+        valid = circular_valid_mask(n, obscuration=obs)
+        d = 8.0 / n
+        G = fried_gradient_operator(valid, d)
+        f = FTRReconstructor(valid, d)
+        lin = FTRReconstructor(valid, d, gaps="linear") if n == 84 else None
+        for name, expr, bound in SMOOTH:
+            z = _modes(valid, expr)
+            errs[n, name] = _rel(f.reconstruct(G @ z), z)
+            if lin is not None and name in ("coma", "trefoil"):
+                assert _rel(lin.reconstruct(G @ z), z) > 0.02
+    print("\n" + ", ".join(f"{k[1]}@{k[0]} {v:.4f}" for k, v in errs.items()))
+    for name, expr, bound in SMOOTH:
+        assert errs[32, name] <= 0.6 * errs[16, name], name
+        assert errs[84, name] <= 1.5 * bound * 16 / 84, name
 
 
 # ----------------------------------------------------------------------------- 2. agreement
@@ -199,7 +227,7 @@ def test_noise_propagation_against_least_squares_and_the_periodic_filter():
     c_LS = mean diag((GᵀG)⁺) (d = 1) and c_FTR = mean diag(R Rᵀ)/d² are exact; a Monte-Carlo of
     K = 300 frames through FTR must match c_FTR within 4 standard deviations of the estimator
     (sqrt(2 tr(C²)/K)/tr(C) for Gaussian noise, C = σ² R Rᵀ). Stated factor: c_FTR / c_LS within
-    [1/1.5, 1.5] at 8, 16 and 32 sub-apertures (measured 0.68, 0.78, 0.84: the extension shares the
+    [1/1.5, 1.5] at 8, 16 and 32 sub-apertures (measured 0.70, 0.79, 0.86: the extension shares the
     edge slopes outwards, which damps the weakly seen edge modes that carry most of LS's noise).
     The periodic filter alone (no pupil) has c = (1/N²) Σ_k 1/(|Gx|² + |Gy|²) (d = 1), which grows
     like (1/π) ln N = 0.22 log₂ N — Poyneer et al. (2002)'s "≈ 0.2 log N": the increment per doubling
@@ -239,7 +267,7 @@ def test_closed_loop_ftr_within_10_percent_of_sparse_least_squares(tmp_path):
 
     The loop's fixed point is where the measured slopes vanish, the same for any reconstructor of
     full rank on range(G); FTR differs only in the transient error it leaves each frame, damped by
-    the integrator. Required: residual variance within 10 % of LS's (measured +2 %: 0.2196 against
+    the integrator. Required: residual variance within 10 % of LS's (measured +2.5 %: 0.2207 against
     0.2154 rad² at 1.65 µm). Runtime ≈ 10–20 s.
     """
     from tests.test_closed_loop import SCAO, residual_rad2
