@@ -223,7 +223,14 @@ class _CurlFreeGaps:
             M[g, l] += 0.5
             M[g, l + 1:r] += 1.0
             M[g, r] += 0.5
-        self.P = np.linalg.pinv(M) if self.n else np.zeros((nx + ny, 0))
+        # Minimum-norm solution Mᵀ (M Mᵀ)⁺ Δ: only the small n_gaps × n_gaps Gram matrix is decomposed
+        # (a full SVD of M is 50× slower when other processes load the BLAS threads).
+        if self.n:
+            w, U = np.linalg.eigh(M @ M.T)
+            keep = w > 1e-10 * w.max()
+            self.P = (M.T @ (U[:, keep] / w[keep])) @ U[:, keep].T
+        else:
+            self.P = np.zeros((nx + ny, 0))
         self.nx, self.ny = nx, ny
         flat_x = lambda i, j: i * Nx + j                  # noqa: E731
         # ends of each gap (flat indices in the (Ny, Nx) grids)
