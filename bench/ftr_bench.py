@@ -32,22 +32,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.physics_bench import best_ms  # noqa: E402  (10 warm-up calls, then best of `repeat` batches)
 from services.recon.ftr import FTRReconstructor  # noqa: E402
 from services.recon.geometry import circular_valid_mask, fried_gradient_operator  # noqa: E402
 from services.recon.sor import SORReconstructor  # noqa: E402
 from services.recon.sparse_ls import SparseLSReconstructor  # noqa: E402
 from tests.test_recon_physics import _von_karman_corners  # noqa: E402
-
-
-def best_ms(fn, repeat: int, number: int) -> float:
-    fn()                                                   # warm (first call touches the buffers)
-    best = np.inf
-    for _ in range(repeat):
-        t = time.perf_counter()
-        for _ in range(number):
-            fn()
-        best = min(best, (time.perf_counter() - t) / number)
-    return best * 1e3
 
 
 def timed(build):
