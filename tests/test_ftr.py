@@ -237,7 +237,9 @@ def test_noise_propagation_against_least_squares_and_the_periodic_filter():
     for n in (8, 16, 32):
         valid = circular_valid_mask(n)
         G1 = fried_gradient_operator(valid, 1.0).toarray()
-        c_ls = float(np.mean(np.sum(np.linalg.pinv(G1) ** 2, axis=1)))
+        lam = np.linalg.eigvalsh(G1.T @ G1)               # mean diag((GᵀG)⁺) = Σ 1/λ over the range / n_act
+        n_null = null_space_labels(valid)[1]
+        c_ls = float(np.sum(1.0 / lam[n_null:])) / lam.size
         f = FTRReconstructor(valid, d)
         R = _dense(f)
         c_ftr = float(np.mean(np.sum(R ** 2, axis=1))) / d ** 2
