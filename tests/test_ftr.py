@@ -282,3 +282,23 @@ def test_closed_loop_ftr_within_10_percent_of_sparse_least_squares(tmp_path):
         res[m] = residual_rad2(r.summary)
     print(f"\nclosed loop residual (rad^2 at 1.65 um): {res}")
     assert abs(res["ftr"] / res["sparse_ls"] - 1) <= 0.10, res
+
+
+@pytest.mark.slow
+def test_closed_loop_ftr_within_10_percent_of_sparse_least_squares_at_40x40(tmp_path):
+    """The same comparison on scao-20m-40x40 (40 × 40 sub-apertures, 300 iterations, seed 1), where the
+    pupil edge (FTR's error) is a smaller share of the sub-apertures than at 16 × 16 but the loop
+    sees more, finer modes. Measured +4.1 % (0.2581 against 0.2479 rad²). Runtime 40–80 s on the
+    shared 2-core machine (measured 80 s at load ≈ 5), hence slow.
+    """
+    from tests.conftest import COMPOSE
+    from aosim.runtime.launcher import launch
+    res = {}
+    for m in ("sparse_ls", "ftr"):
+        r = launch(COMPOSE / "scao-20m-40x40.toml", tmp_path / m, overrides=[f"recon.method={m}", "run.seed=1"],
+                   iterations=300, single_process=True, progress=False)
+        assert r.status == "completed", r.error
+        h = next(iter(r.summary["science"].values()))
+        res[m] = (2 * math.pi * h["residual_rms_nm"] * 1e-9 / h["wavelength_m"]) ** 2
+    print(f"\n40x40 closed loop residual (rad^2): {res}")
+    assert abs(res["ftr"] / res["sparse_ls"] - 1) <= 0.10, res
