@@ -252,7 +252,14 @@ class _CurlFreeGaps:
         self.xsrc = self.xt * Nx + self.xj
         self.ytgt = self.yi * Nx + self.yk
         self.ysrc = self.yi * Nx + self.yl
+        self.xdi = (self.xi - self.xt).astype(float)
+        self.ydk = (self.yk - self.yl).astype(float)
         self._delta = np.zeros(self.n)
+        self._ab = np.zeros(nx + ny)
+        self._bx = np.zeros(self.xtgt.size)
+        self._tx = np.zeros(self.xtgt.size)
+        self._by = np.zeros(self.ytgt.size)
+        self._ty = np.zeros(self.ytgt.size)
         self._cb = np.zeros(ny)
         self._ca = np.zeros(nx)
 
@@ -263,12 +270,25 @@ class _CurlFreeGaps:
         c = self.ncg
         np.subtract(gx[self.hi[:c]], gx[self.lo[:c]], out=self._delta[:c])
         np.subtract(gy[self.hi[c:]], gy[self.lo[c:]], out=self._delta[c:])
-        ab = self.P @ self._delta
+        ab = np.dot(self.P, self._delta, out=self._ab)
         A, B = ab[:self.nx], ab[self.nx:]
-        np.cumsum(0.5 * (B[:-1] + B[1:]), out=self._cb[1:])     # CB[i] = Σ_{i'=1..i} (B_{i'−1} + B_{i'})/2
-        np.cumsum(0.5 * (A[:-1] + A[1:]), out=self._ca[1:])
-        gx[self.xtgt] = gx[self.xsrc] + (self.xi - self.xt) * A[self.xj] + self._cb[self.xi] - self._cb[self.xt]
-        gy[self.ytgt] = gy[self.ysrc] + (self.yk - self.yl) * B[self.yi] + self._ca[self.yk] - self._ca[self.yl]
+        for v, c in ((B, self._cb), (A, self._ca)):            # CB[i] = Σ_{i'=1..i} (B_{i'−1} + B_{i'})/2
+            np.add(v[:-1], v[1:], out=c[1:])
+            c[1:] *= 0.5
+            np.cumsum(c[1:], out=c[1:])
+        for g, tgt, src, dist, lin, cum, at, pos, t0, b, t in (
+                (gx, self.xtgt, self.xsrc, self.xdi, A, self._cb, self.xj, self.xi, self.xt, self._bx, self._tx),
+                (gy, self.ytgt, self.ysrc, self.ydk, B, self._ca, self.yi, self.yk, self.yl, self._by, self._ty)):
+            # value = start + (distance from the start) × own-line term + (cum[pos] − cum[start]) cross term
+            np.take(lin, at, out=b)
+            b *= dist
+            np.take(g, src, out=t)
+            b += t
+            np.take(cum, pos, out=t)
+            b += t
+            np.take(cum, t0, out=t)
+            b -= t
+            g[tgt] = b
 
 
 class FTRReconstructor:
