@@ -9,8 +9,6 @@ Methods
   interaction matrix), warm-started; one WFS and one zonal Fried DM.
 - ``sparse_ls``: sparse least squares on the Fried gradient operator (factorised once, or CG); scales to
   256 × 256 sub-apertures without a dense matrix.
-- ``ftr``: Fourier-transform reconstructor (Poyneer et al. 2002) with slope extension, one WFS onto one
-  zonal Fried DM, O(N² log N) per frame (services/recon/ftr.py).
 
 Control law: leaky integrator c_k = (1 − leak) c_{k−1} − gain · Δ_k with Δ_k = R s_k (+ ``delay_frames``
 of pure delay). Loop timing: the slopes measured at frame k give the commands of frame k, which the DM
