@@ -94,11 +94,13 @@ def test_filter_is_exact_least_squares_on_a_periodic_grid_with_this_codes_fried_
 # ----------------------------------------------------------------------------- 1. phase in the pupil
 @pytest.mark.parametrize("n, obscuration", [(16, 0.15), (40, 0.28)])
 def test_separable_phases_are_reconstructed_exactly(n, obscuration):
-    """Slope extension (x-slopes along columns, y-slopes along rows, linear across gaps, loop closure
-    in the empty rows/columns) is exactly the slope field of a periodic phase when the phase is
-    separable, f(x) + g(y): its x-slopes do not vary along y nor its y-slopes along x. So tilt,
-    defocus, 0° astigmatism and any f(x) + g(y) are reconstructed to rounding (bound 1e-12), with
-    a central obscuration too (the hole is bridged linearly, which is exact for a constant).
+    """Slope extension (x-slopes along columns, y-slopes along rows, held constant outside the pupil,
+    blended across the padding, loop closure in the empty rows/columns) is exactly the slope field
+    of a periodic phase when the phase is separable, f(x) + g(y): its x-slopes do not vary along y
+    nor its y-slopes along x. The zero-curl hole fill is exact for any phase. So tilt, defocus, 0°
+    astigmatism and any f(x) + g(y) are reconstructed to rounding, with a central obscuration too.
+    Bound 1e-10: rounding (1e-15) plus the hole fill's regularisation ε = 1e-12 (relative), which
+    leaves ≈ 3e-12 at 16 × 16.
     """
     d = 8.0 / n
     valid = circular_valid_mask(n, obscuration=obscuration)
@@ -107,7 +109,7 @@ def test_separable_phases_are_reconstructed_exactly(n, obscuration):
     for expr in (lambda x, y: x - 0.5 * y, lambda x, y: x * x + y * y, lambda x, y: x * x - y * y,
                  lambda x, y: x ** 3 - 2 * x + np.cos(3 * y) + y ** 4):
         z = _modes(valid, expr)
-        assert _rel(f.reconstruct(G @ z), z) < 1e-12
+        assert _rel(f.reconstruct(G @ z), z) < 1e-10
 
 
 def test_non_separable_error_is_the_exact_linear_error_and_refinement_converges(case16):
@@ -117,7 +119,8 @@ def test_non_separable_error_is_the_exact_linear_error_and_refinement_converges(
     the pupil edge, so for a smooth phase the relative error is O(1/n) (checked in the next test).
     Measured at 16 × 16 (15 % obscuration): 45° astigmatism 1.4 %, coma 2.7 %, trefoil 2.9 %,
     xy(x² − y²) 2.4 %, von Kármán screens (3 seeds; d = 0.5 m ≈ 3 r0, so rough at the pixel scale)
-    2.8–6.7 %. Bounds 1.5 × those: 2 %, 4.5 %, 4.5 %, 4 %, 10 %.
+    2.6–5.2 % (2.8–6.7 % with the earlier α(x) + β(y) hole fill). Bounds 1.5 × those: 2 %, 4.5 %,
+    4.5 %, 4 %, 10 %.
     Being linear, FTR's error on φ is exactly (I − R G) φ with R the reconstructor's matrix: the
     implementation must give that to rounding (1e-10). Refinement φ ← φ + R(s − Gφ) makes the error
     (I − RG)^(k+1) φ, which tends to 0 iff the spectral radius ρ of (I − RG) on range(Gᵀ) is < 1:
@@ -154,7 +157,7 @@ SMOOTH = [("astig45", lambda x, y: x * y, 0.02),
 def test_smooth_phase_error_falls_like_one_over_n_also_with_a_large_obscuration():
     """The O(1/n) law of the previous test: err(32) ≤ 0.6 err(16) (theory 0.5; measured 0.38–0.47)
     and, on an ELT-like annulus (84 sub-apertures, 28 % obscuration), err(84) ≤ 1.5 × the 16 × 16
-    bound scaled by 16/84 (measured 0.17–0.39 %): the central hole adds no error of its own. The
+    bound scaled by 16/84 (measured 0.17–0.41 %): the central hole adds no error of its own. The
     plain linear interpolation across the hole (``gaps="linear"``), whose curl is a dipole for a
     cubic phase, gives ≥ 2 % on coma and trefoil there (measured 2.6 %): the curl-free fill matters.
     """
