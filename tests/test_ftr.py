@@ -114,9 +114,8 @@ def test_separable_phases_are_reconstructed_exactly(n, obscuration):
 
 def test_non_separable_error_is_the_exact_linear_error_and_refinement_converges(case16):
     """Outside the pupil the copied slopes are locally curl-free and match the measured ones at the
-    edge, and the obscuration fill is curl-free for any mixed derivative α(x) + β(y) (which holds for
-    every polynomial up to degree 3 and for xy(x² − y²)); what is left is the one-cell staircase of
-    the pupil edge, so for a smooth phase the relative error is O(1/n) (checked in the next test).
+    edge, and the obscuration fill has zero Fried curl by construction; what is left is the one-cell
+    staircase of the outer pupil edge, so for a smooth phase the relative error is O(1/n) (checked in the next test).
     Measured at 16 × 16 (15 % obscuration): 45° astigmatism 1.4 %, coma 2.7 %, trefoil 2.9 %,
     xy(x² − y²) 2.4 %, von Kármán screens (3 seeds; d = 0.5 m ≈ 3 r0, so rough at the pixel scale)
     2.6–5.2 % (2.8–6.7 % with the earlier α(x) + β(y) hole fill). Bounds 1.5 × those: 2 %, 4.5 %,
@@ -159,7 +158,7 @@ def test_smooth_phase_error_falls_like_one_over_n_also_with_a_large_obscuration(
     and, on an ELT-like annulus (84 sub-apertures, 28 % obscuration), err(84) ≤ 1.5 × the 16 × 16
     bound scaled by 16/84 (measured 0.17–0.41 %): the central hole adds no error of its own. The
     plain linear interpolation across the hole (``gaps="linear"``), whose curl is a dipole for a
-    cubic phase, gives ≥ 2 % on coma and trefoil there (measured 2.6 %): the curl-free fill matters.
+    cubic phase, gives ≥ 2 % on coma and trefoil there (measured 2.6 %): the zero-curl fill matters.
     """
     errs = {}
     for n, obs in ((16, 0.15), (32, 0.15), (84, 0.28)):
