@@ -230,14 +230,16 @@ def test_noise_propagation_against_least_squares_and_the_periodic_filter():
     K = 300 frames through FTR must match c_FTR within 4 standard deviations of the estimator
     (sqrt(2 tr(C²)/K)/tr(C) for Gaussian noise, C = σ² R Rᵀ). Stated factor: c_FTR / c_LS within
     [1/1.5, 1.5] at 8, 16 and 32 sub-apertures (measured 0.70, 0.79, 0.86: the extension shares the
-    edge slopes outwards, which damps the weakly seen edge modes that carry most of LS's noise).
+    edge slopes outwards, which damps the weakly seen edge modes that carry most of LS's noise) and
+    at 32 with a 28 % obscuration (measured 0.96: the zero-curl hole fill carries the ring's noise
+    into the hole; 0.86 with the linear fill).
     The periodic filter alone (no pupil) has c = (1/N²) Σ_k 1/(|Gx|² + |Gy|²) (d = 1), which grows
     like (1/π) ln N = 0.22 log₂ N — Poyneer et al. (2002)'s "≈ 0.2 log N": the increment per doubling
     must tend to ln 2/π (within 1 % from N = 256).
     """
     d, sigma, K = 0.5, 1e-6, 300
-    for n in (8, 16, 32):
-        valid = circular_valid_mask(n)
+    for n, obs in ((8, 0.0), (16, 0.0), (32, 0.0), (32, 0.28)):
+        valid = circular_valid_mask(n, obscuration=obs)
         G1 = fried_gradient_operator(valid, 1.0).toarray()
         lam = np.linalg.eigvalsh(G1.T @ G1)               # mean diag((GᵀG)⁺) = Σ 1/λ over the range / n_act
         n_null = null_space_labels(valid)[1]
@@ -245,9 +247,9 @@ def test_noise_propagation_against_least_squares_and_the_periodic_filter():
         f = FTRReconstructor(valid, d)
         R = _dense(f)
         c_ftr = float(np.mean(np.sum(R ** 2, axis=1))) / d ** 2
-        print(f"\nn={n}: c_LS {c_ls:.4f} c_FTR {c_ftr:.4f} ratio {c_ftr / c_ls:.3f}")
+        print(f"\nn={n}, obscuration {obs}: c_LS {c_ls:.4f} c_FTR {c_ftr:.4f} ratio {c_ftr / c_ls:.3f}")
         assert 1 / 1.5 < c_ftr / c_ls < 1.5
-        if n == 16:
+        if n == 16 and obs == 0.0:
             rng = np.random.default_rng(2025)
             C = sigma ** 2 * (R @ R.T)
             rel_sd = float(np.sqrt(2 * np.sum(C * C) / K) / np.trace(C))

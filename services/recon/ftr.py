@@ -51,8 +51,8 @@ with or without a 28 % obscuration), and on a von Kármán screen (r0 = 0.15 m, 
 (``tests/test_ftr.py``, ``bench/ftr_bench.py``). The error is largest at the pupil edge. The
 reconstruction is a linear map of the slopes, so in a closed loop its fixed point (zero measured
 slopes) is the same as least squares'; the differences are in the transient and in noise
-propagation (per-actuator noise 0.70–0.86 × least squares' at 8–32 sub-apertures: the copied edge
-slopes damp the weakly seen edge modes).
+propagation (per-actuator noise 0.70–0.86 × least squares' at 8–32 sub-apertures, 0.96 at 32 with
+a 28 % obscuration: the copied edge slopes damp the weakly seen edge modes).
 
 Optional refinement (``n_refine = m``): φ ← φ + FTR(s − G φ) on the valid slopes, m times (each
 costs one more extension + FFT pair + one Fried slope evaluation). It is a stationary iteration
