@@ -166,7 +166,7 @@ def _line_fill(valid_lines: np.ndarray, n_box: int):
         inner = ~(before | after | seam)
         a[before] = b[before] = first
         a[after] = b[after] = last
-        # seam: from `last` (value held to the box edge n_box − 1) to `first` (at N + first... held from N)
+        # seam: linear from `last` (its value held up to the box edge, n_box − 1) to `first` (held from N ≡ 0)
         t = (u[seam] - (n_box - 1)) / (N - n_box + 1.0)
         a[seam], b[seam], w[seam] = last, first, 1.0 - t
         pk, nk = known[pos[inner] - 1], known[pos[inner]]
