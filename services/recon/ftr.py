@@ -46,8 +46,8 @@ The pupil's n_y × n_x box sits in the top-left corner of the N_y × N_x grid.
 What it costs in accuracy: exact (to rounding) for every separable phase f(x) + g(y) (tilt,
 defocus, 0° astigmatism); otherwise the one-cell staircase of the outer pupil edge leaves an O(1/n)
 relative error on a smooth phase (coma 2.7 % at 16 × 16, 1.3 % at 32, 0.4 % at 84, 0.1 % at 256,
-with or without a 28 % obscuration), and on a von Kármán screen (r0 = 0.15 m, 42 m) 1.1–1.4 % at
-256 × 256 and 2.3–2.7 % at 84 × 84 (the same with a 28 % obscuration), 2.5–5 % at 16 × 16
+with or without a 28 % obscuration), and on a von Kármán screen (r0 = 0.15 m, 42 m, three seeds)
+1.1–1.6 % at 256 × 256 and 2.3–3.1 % at 84 × 84 (the same with a 28 % obscuration), 2.5–5 % at 16 × 16
 (``tests/test_ftr.py``, ``bench/ftr_bench.py``). The error is largest at the pupil edge. The
 reconstruction is a linear map of the slopes, so in a closed loop its fixed point (zero measured
 slopes) is the same as least squares'; the differences are in the transient and in noise
@@ -75,7 +75,7 @@ with two weights each, the hole fill, row/column sums), and O(n_act) for the cor
 null-space projection. Memory: the slope grids 2N² × 8 B, three half spectra N(N/2 + 1) × 16 B, the
 extension indices ≈ 2N² × 24 B, the hole's LU (≈ 1.5 MB at 256²): ≈ 12 MB at N = 270 (``nbytes``
 counts all but the sparse matrices). Set-up: O(N²) index building (Python loops over the N lines) and the hole's
-sparse LU, no factorisation of the whole pupil (0.3–0.9 s at 256² on the shared machine).
+sparse LU, no factorisation of the whole pupil (0.2–0.3 s at 256² on the shared machine).
 Measured figures: ``bench/ftr_bench.py`` and ``bench/RESULTS.md`` ("FTR reconstructor").
 
 Units: slopes in rad (mean OPD gradient over the sub-aperture, dOPD/dx), in the shared ordering
