@@ -30,6 +30,7 @@ from aosim.ports import CommandsMeta, DMStateMeta, SlopesMeta, content_key
 from aosim.runtime.params import param
 from aosim.stage import In, Out, Output, PortSpec, Stage
 from services.recon.controller import Integrator
+from services.recon.ftr import FTRReconstructor
 from services.recon.geometry import active_corner_mask
 from services.recon.matrices import control_matrix_tikhonov, control_matrix_tsvd
 from services.recon.sor import SORReconstructor
@@ -38,7 +39,7 @@ from services.recon.sparse_ls import SparseLSReconstructor
 
 @dataclasses.dataclass
 class ReconParams:
-    method: str = param("mvm", choices=("mvm", "sor", "sparse_ls"))
+    method: str = param("mvm", choices=("mvm", "sor", "sparse_ls", "ftr"))
     inversion: str = param("tsvd", choices=("tsvd", "tikhonov"), doc="mvm: control matrix")
     rcond: float = param(0.05, gt=0.0, lt=1.0, doc="tsvd: drop singular values below rcond × s_max "
                                                      "(0.05 drops piston and the waffle-like modes a Fried SH hardly sees)")
@@ -55,6 +56,7 @@ class ReconParams:
     sor_omega: float = param(0.0, ge=0.0, lt=2.0, doc="sor: 0 = automatic")
     sparse_penalty: str = param("none", choices=("none", "waffle", "laplacian"))
     sparse_eps: float = param(0.0, ge=0.0)
+    ftr_refine: int = param(0, ge=0, le=50, doc="ftr: refinement steps φ += FTR(s − Gφ) per frame (0: plain Fourier filter)")
 
     def validate(self):
         if self.poke_spacing and self.poke_spacing < 4:
@@ -116,7 +118,7 @@ class Reconstructor(Stage):
         for s in dms:
             slices[DMStateMeta.from_meta(s.meta).producer] = (offset, offset + s.shape[0])
             offset += s.shape[0]
-        if params.method in ("sor", "sparse_ls"):
+        if params.method in ("sor", "sparse_ls", "ftr"):
             if len(slopes) != 1 or len(dms) != 1 or DMStateMeta.from_meta(dms[0].meta).dm_kind != "zonal":
                 raise ParamError(f"method: {params.method} reconstructs one WFS onto one zonal Fried DM")
             corners = active_corner_mask(SlopesMeta.from_meta(slopes[0].meta).valid)
@@ -168,6 +170,8 @@ class Reconstructor(Stage):
                 # (stable from one sweep; derived for no extra delay, plain warm start otherwise)
                 self.solver = SORReconstructor(valid, d, omega=p.sor_omega or None, n_iter=p.sor_iterations,
                                                warm_scale=(1.0 - p.gain) if p.delay_frames == 0 else 1.0)
+            elif p.method == "ftr":
+                self.solver = FTRReconstructor(valid, d, n_refine=p.ftr_refine)
             else:
                 self.solver = SparseLSReconstructor(valid, d, penalty=None if p.sparse_penalty == "none" else p.sparse_penalty,
                                                     eps=p.sparse_eps)
