@@ -90,9 +90,14 @@ def test_sor_and_sparse_reach_the_matrix_strehl(tmp_path, cache):
 
 
 def test_closing_the_loop_never_makes_strehl_worse(tmp_path, cache):
-    """Every shipped manifest with a reconstructor: closed loop ≥ open loop (gain ~0)."""
+    """Every shipped manifest with a reconstructor: closed loop ≥ open loop (gain ~0).
+
+    The ELT manifests (elt-*) are left to bench/elt_bench.py: 150 iterations of them take minutes
+    (elt-42m-scao) to hours (elt-42m) on this machine."""
     checked = 0
     for path in sorted(COMPOSE.glob("*.toml")):
+        if path.name.startswith("elt-"):
+            continue
         m = load_manifest(path)
         recons = [s.name for s in m.services if s.cls.__name__ == "Reconstructor"]
         if not recons:
