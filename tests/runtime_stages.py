@@ -130,3 +130,51 @@ class Sink(Stage):
     def finish(self):
         self.checkpoint()
         return {"sinks": {self.name: self._result()}}
+
+
+@dataclasses.dataclass
+class SlowSetupParams:
+    size: int = param(4, gt=0, doc="elements per frame")
+    setup_s: float = param(0.0, ge=0.0, doc="set-up sleeps this long, reporting its progress", units="s")
+    hold_file: str = param("", doc="then holds the set-up until this file exists ('' : no hold)")
+    hold_max_s: float = param(120.0, gt=0.0, doc="never holds longer than this", units="s")
+    pid_file: str = param("", doc="write the process id here when set-up starts ('' : don't)")
+    die_in_setup: bool = param(False, doc="SIGKILL its own process after the sleep (a crash in set-up)")
+
+
+class SlowSetup(Stage):
+    """A Source-like stage (frame k = k everywhere) whose set-up takes a while and says so through
+    report_setup: "sleeping 3/10", then "held 4.2 s" while it waits for ``hold_file``."""
+
+    outputs = {"out": Out(units="m")}
+    Params = SlowSetupParams
+
+    @classmethod
+    def output_specs(cls, params, run, input_specs):
+        return {"out": PortSpec((params.size,), "float32", "m")}
+
+    def setup(self, ctx):
+        import os
+        import signal
+        from pathlib import Path
+
+        from aosim.runtime.progress import report_setup
+        p = self.params
+        if p.pid_file:
+            Path(p.pid_file).write_text(str(os.getpid()))
+        steps = int(round(p.setup_s / 0.1))
+        for i in range(steps):
+            report_setup(f"sleeping {i + 1}/{steps}")
+            time.sleep(0.1)
+        if p.die_in_setup:
+            report_setup("about to die")
+            os.kill(os.getpid(), signal.SIGKILL)
+        t0 = time.monotonic()
+        while p.hold_file and not Path(p.hold_file).exists() and time.monotonic() - t0 < p.hold_max_s:
+            report_setup(f"held {time.monotonic() - t0:.1f} s")
+            time.sleep(0.1)
+        self.buf = np.zeros(p.size, dtype=np.float32)
+
+    def step(self, k):
+        self.buf[...] = k
+        return {"out": self.buf}

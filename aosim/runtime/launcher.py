@@ -163,8 +163,21 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     def on_lost(name):
         with lock:
             lost.add(name)
-            if name not in done:
+            if name not in done and not any(e.startswith(f"{name}:") for e in errors):
                 errors.append(f"{name}: vanished from the bus before finishing (crashed or cut off)")
+
+    def setup_errors(elapsed_s: float) -> None:
+        # start-up: a participant still setting up is an error only when gone or silent (member.py),
+        # or when the manifest bounds the wait (run.start_timeout_s)
+        found = member.setup_problems(manifest.run.setup_silence_s)
+        limit = manifest.run.start_timeout_s
+        with lock:
+            for name, what in found:
+                if not any(e.startswith(f"{name}:") for e in errors):
+                    errors.append(f"{name}: {what}")
+            if limit is not None and elapsed_s >= limit and not any(e.startswith("start-up:") for e in errors):
+                errors.append(f"start-up: not finished within run.start_timeout_s = {limit:g} s "
+                              f"({manifest.path}); still setting up: {member.waiting_summary()}")
 
     member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
                     on_stop=lambda reason: stop_reason.__setitem__("reason", reason))
@@ -225,7 +238,9 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     try:
         for p in local_processes:
             cfg = {"manifest": str(manifest_path), "overrides": overrides, "process": p, "run_id": run_id,
-                   "out_dir": str(out_dir), "calibration": manifest.calibration, "participants": [dataclasses.asdict(x) for x in participants]}
+                   "out_dir": str(out_dir), "calibration": manifest.calibration, "participants": [dataclasses.asdict(x) for x in participants],
+                   # so the worker joins the bus (and heartbeats) before it loads the manifest
+                   "bus": dataclasses.asdict(manifest.bus), "setup_silence_s": manifest.run.setup_silence_s}
             # own session: a terminal Ctrl-C reaches the launcher only, which stops everyone in order
             children[p] = subprocess.Popen([sys.executable, "-m", "aosim.runtime.worker", json.dumps(cfg)],
                                            start_new_session=True, env=env)
@@ -233,6 +248,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
         with _Interrupt() as intr:
             stopping_since = None
             next_push = 0.0
+            starting = True      # until every participant is ready (or done)
             while True:
                 time.sleep(0.05)
                 take_progress()
@@ -244,13 +260,24 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                 with lock:
                     finished = set(all_processes) <= done
                     failed = bool(errors)
-                bar.update(k_min + 1)
+                if starting and stopping_since is None:
+                    waiting = member.setting_up()
+                    if waiting:
+                        setup_errors(time.perf_counter() - t_start)
+                        bar.setup([(w, member.last_phase(w)) for w in waiting],
+                                  len(participants) - len(waiting), len(participants))
+                    else:
+                        starting = False
+                        bar.setup_done(len(participants))
+                if not starting:
+                    bar.update(k_min + 1)
                 for p, child in children.items():
                     rc = child.poll()
                     if rc is not None and rc != 0 and p not in done:
+                        during = f"gone during set-up ({member.last_phase(p)}): " if p in member.setting_up() else ""
                         with lock:
                             if not any(e.startswith(f"{p}:") for e in errors):
-                                errors.append(f"{p}: process exited with {'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
+                                errors.append(f"{p}: {during}process exited with {'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
                                               f" (services {', '.join(manifest.processes[p])})")
                 if finished and all(c.poll() is not None for c in children.values()):
                     break

@@ -29,6 +29,8 @@ class RunSettings:
     dt_s: float = 0.002
     iterations: int = 100
     checkpoint_every: int = 0   # iterations between checkpoint() calls; 0: only at the end
+    start_timeout_s: float | None = None   # bound on the start-up wait; unset: as long as all are alive (docs/startup.md)
+    setup_silence_s: float = 60.0          # a participant silent this long while setting up is an error
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,6 +255,11 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
         raise ManifestError(file, "run.iterations", "an iteration count >= 0")
     if run.checkpoint_every < 0:
         raise ManifestError(file, "run.checkpoint_every", "an iteration count >= 0")
+    for key, value in (("start_timeout_s", run.start_timeout_s), ("setup_silence_s", run.setup_silence_s)):
+        if value is not None and not (0 < value < float("inf")):   # NaN fails both comparisons
+            raise ManifestError(file, f"run.{key}", f"a finite number of seconds > 0, got {value!r}"
+                                + (" (leave start_timeout_s out to wait as long as participants are alive)"
+                                   if key == "start_timeout_s" else ""))
     bus = _settings(BusSettings, raw.get("bus"), file, "bus")
     if bus.window < 1:
         raise ManifestError(file, "bus.window", "a run-ahead window >= 1 iteration")

@@ -1,7 +1,25 @@
-"""Membership of one participant in a run: liveliness, readiness barrier, events and stop."""
+"""Membership of one participant in a run: liveliness, readiness barrier, set-up heartbeats, events
+and stop.
+
+Start-up (docs/startup.md). While a worker sets up it publishes a heartbeat on ``setup/<process>``
+every :func:`heartbeat_period` (0.5 s by default): ``{process, seq, phase, period_s}``, ``phase`` being
+what it is doing ("setting up recon (1/1): measuring interaction matrix 120/400"). The barrier waits
+for every participant with no fixed limit; one that is not ready yet is an error only when it is
+
+* **gone**: its ``alive`` liveliness token vanished (its process died, or the link was cut and the
+  Zenoh lease ran out) before it was done; decided LOST_GRACE_S after the token went, or
+* **silent**: no heartbeat for ``run.setup_silence_s`` (60 s by default: 120 heartbeats missed in a
+  row). Silence is counted only over time this participant itself was awake to hear (each check adds
+  at most QUIET_TICK_CAP_S), so a watcher that was starved for a minute does not then call everyone
+  silent. One never heard from at all gets max(silence, JOIN_GRACE_S): starting Python and opening
+  the bus on a loaded host, or a second host's launcher started by hand, takes a while.
+
+``run.start_timeout_s``, when set, bounds the whole wait.
+"""
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 
@@ -11,6 +29,15 @@ from aosim.runtime.session_plan import connects, endpoint_of
 
 
 LOST_GRACE_S = 3.0   # generous: on a loaded 2-core machine the done event can trail the token
+JOIN_GRACE_S = 120.0     # silence allowed to a participant never heard from (see the module doc)
+QUIET_TICK_CAP_S = 1.0   # the most one check adds to a participant's silence
+
+
+def heartbeat_period(silence_s: float) -> float:
+    """Seconds between set-up heartbeats: a tenth of the silence interval, 0.05 ... 0.5 s. Measured
+    here with 4 CPU hogs on 2 cores and the GIL busy in the main thread: gaps of at most 0.53 s at a
+    0.5 s period, so 60 s of silence is ~100 times what load alone produced."""
+    return min(0.5, max(0.05, silence_s / 10))
 
 
 class Member:
@@ -33,10 +60,17 @@ class Member:
         self.lock = threading.Condition()
         self.on_event, self.on_stop, self.on_lost = on_event, on_stop, on_lost
         self._closed = False
+        self.phase: dict[str, tuple[str, float]] = {}   # participant -> (latest set-up phase, when heard)
+        self.gone: set[str] = set()                      # left the bus before it was done
+        self._quiet: dict[str, float] = {n: 0.0 for n in self.names if n != me}   # s without a heartbeat
+        self._last_tick = time.monotonic()
+        self._beat_stop: threading.Event | None = None
+        self._beat_thread: threading.Thread | None = None
         self._event_pub = self.bus.publisher("event", me)
         self._stop_pub = self.bus.publisher("stop")
         self.bus.subscribe(self._event, "event", "*")
         self.bus.subscribe(self._stop, "stop")
+        self.bus.subscribe(self._heartbeat, "setup", "*")
         self.bus.watch_liveliness(self._ready, "ready", "*", "*")
         self.bus.watch_liveliness(self._alive, "alive", "*")
         self.bus.token("alive", me)
@@ -51,6 +85,14 @@ class Member:
                 self.lock.notify_all()
         if self.on_event:
             self.on_event(msg)
+
+    def _heartbeat(self, data: bytes) -> None:
+        msg = unpack_msg(data) or {}
+        name, phase = msg.get("process"), msg.get("phase")
+        if name in self._quiet and isinstance(phase, str):
+            with self.lock:
+                self.phase[name] = (phase[:200], time.monotonic())
+                self._quiet[name] = 0.0
 
     def _stop(self, data: bytes) -> None:
         msg = unpack_msg(data) or {}
@@ -79,6 +121,10 @@ class Member:
     def _check_lost(self, name: str) -> None:
         with self.lock:
             gone_early = name in self.names and name not in self.done and name != self.me
+        if gone_early:
+            with self.lock:
+                self.gone.add(name)
+                self.lock.notify_all()
         if gone_early and self.on_lost and not self._closed:
             self.on_lost(name)
 
@@ -93,25 +139,102 @@ class Member:
             return sorted(n for n in self.names if n not in self.done and (
                 n not in self.ready or (n != self.me and self.ready_zid.get(n) not in linked)))
 
-    def wait_all_ready(self, timeout_s: float, abort=lambda: False) -> None:
+    def setting_up(self) -> list[str]:
+        """Participants (not this one) that are neither ready nor done, in participant order."""
+        with self.lock:
+            return [n for n in self.names if n != self.me and n not in self.ready and n not in self.done]
+
+    def last_phase(self, name: str) -> str:
+        """What ``name`` last said it was doing, and how long ago ("no word yet" before its first heartbeat)."""
+        with self.lock:
+            heard = self.phase.get(name)
+        if heard is None:
+            return "no word yet"
+        return f"{heard[0]} ({time.monotonic() - heard[1]:.0f} s ago)"
+
+    def setup_problems(self, silence_s: float) -> list[tuple[str, str]]:
+        """[(participant, what is wrong)] for those still setting up that are gone or silent (see the
+        module doc); also advances their silence by the time since the last call (capped)."""
+        now = time.monotonic()
+        with self.lock:
+            tick, self._last_tick = min(now - self._last_tick, QUIET_TICK_CAP_S), now
+            for n in self._quiet:
+                self._quiet[n] += tick
+            quiet, heard, gone = dict(self._quiet), set(self.phase), set(self.gone)
+        problems = []
+        for n in self.setting_up():
+            if n in gone:
+                problems.append((n, f"gone during set-up: it left the bus (its process died or its link was "
+                                    f"cut); last phase: {self.last_phase(n)}"))
+            elif n in heard and quiet[n] >= silence_s:
+                problems.append((n, f"silent during set-up: no heartbeat for {quiet[n]:.0f} s (run.setup_silence_s"
+                                    f" = {silence_s:g}; alive but stopped, hung or starved); "
+                                    f"last phase: {self.last_phase(n)}"))
+            elif n not in heard and quiet[n] >= max(silence_s, JOIN_GRACE_S):
+                problems.append((n, f"never joined: no word from it for {quiet[n]:.0f} s (not started, or "
+                                    f"started where it cannot reach this participant)"))
+        return problems
+
+    def waiting_summary(self) -> str:
+        return ", ".join(f"{n} ({self.last_phase(n)})" for n in self.setting_up()) or "none"
+
+    def wait_all_ready(self, timeout_s: float | None = None, abort=lambda: False,
+                       silence_s: float = 60.0, since: float | None = None) -> None:
         """Start barrier: every participant has declared its subscribers and is ready, and this
         session has its own link to each of them. Zenoh may relay a token through a third peer
         before the direct link exists; a participant that started on relayed tokens alone could run
         to completion while others, which never saw it, waited for ever. Participants that are
-        already done count as ready (their frames went out after they saw our subscriptions)."""
-        deadline = time.monotonic() + timeout_s
+        already done count as ready (their frames went out after they saw our subscriptions).
+
+        No limit by default: it waits as long as the others are alive and heartbeating, and raises
+        BusError naming a participant that is gone or silent (``setup_problems``); ``timeout_s``
+        (run.start_timeout_s), when given, bounds the wait, counted from ``since`` (a
+        time.monotonic(); default now), e.g. when this process started."""
+        deadline = None if timeout_s is None else (time.monotonic() if since is None else since) + timeout_s
         while True:
             missing = self._missing()
             if not missing:
                 return
             if abort():
                 raise BusError(f"{self.me}: start aborted while waiting for {missing}")
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise BusError(f"{self.me}: participants {missing} did not join the bus (or could not be "
-                               f"reached directly) within {timeout_s:.0f} s")
+            problems = self.setup_problems(silence_s)
+            if problems:
+                raise BusError(f"{self.me}: " + "; ".join(f"participant {n} {what}" for n, what in problems))
+            if deadline is not None and time.monotonic() >= deadline:
+                raise BusError(f"{self.me}: start-up not finished within run.start_timeout_s = {timeout_s:g} s; "
+                               f"waiting for {missing}; still setting up: {self.waiting_summary()}")
             with self.lock:
-                self.lock.wait(min(left, 0.1))
+                self.lock.wait(0.1)
+
+    def start_heartbeat(self, phase, period_s: float) -> None:
+        """Publish ``phase()`` on setup/<me> every ``period_s`` from a background thread, until
+        :meth:`stop_heartbeat` (the barrier passed) or :meth:`close`. Best effort (dropped rather
+        than blocking when the link is congested): the next one follows within a period."""
+        pub = self.bus.best_effort_publisher("setup", self.me)
+        stop = self._beat_stop = threading.Event()
+
+        def beat():
+            seq = 0
+            while not self._closed:
+                try:
+                    text = phase()
+                    self.bus.publish_msg(pub, {"process": self.me, "seq": seq, "phase": text, "period_s": period_s})
+                except Exception as exc:   # never let a heartbeat take the process down
+                    if seq == 0:
+                        print(f"[{self.me}] set-up heartbeat failed: {type(exc).__name__}: {exc}", file=sys.stderr,
+                              flush=True)
+                seq += 1
+                if stop.wait(period_s):
+                    return
+        self._beat_thread = threading.Thread(target=beat, name=f"{self.me}-setup-heartbeat", daemon=True)
+        self._beat_thread.start()
+
+    def stop_heartbeat(self) -> None:
+        if self._beat_stop is not None:
+            self._beat_stop.set()
+        if self._beat_thread is not None:
+            self._beat_thread.join(5.0)
+            self._beat_thread = None
 
     def event(self, type_: str, **fields) -> None:
         self.bus.publish_msg(self._event_pub, {"type": type_, "process": self.me, **fields})
@@ -120,5 +243,6 @@ class Member:
         self.bus.publish_msg(self._stop_pub, {"reason": reason, "by": self.me})
 
     def close(self) -> None:
+        self.stop_heartbeat()
         self._closed = True
         self.bus.close()

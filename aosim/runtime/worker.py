@@ -2,6 +2,8 @@
 
 Started by the launcher as ``python -m aosim.runtime.worker CONFIG_JSON``; reports errors and
 its final summary as events, so the launcher (possibly on another host) never has to guess.
+It joins the bus first and, until the start barrier passes, publishes a set-up heartbeat saying
+what it is doing (member.py, docs/startup.md): a set-up of minutes is waited for, not timed out.
 """
 
 from __future__ import annotations
@@ -9,52 +11,110 @@ from __future__ import annotations
 import json
 import signal
 import sys
+import time
 import traceback
 from pathlib import Path
 
 from aosim.errors import AosimError
-from aosim.runtime.manifest import load_manifest
-from aosim.runtime.control import attach_control
-from aosim.runtime.member import Member
-from aosim.runtime.scheduler import ProcessRunner
+from aosim.runtime.manifest import BusSettings, load_manifest
+from aosim.runtime.member import Member, heartbeat_period
+from aosim.runtime.progress import set_setup_reporter
 from aosim.runtime.session_plan import Participant
 
 
+class SetupPhase:
+    """What this process is doing before the barrier, as the heartbeat says it.
+
+    ``step`` is the runtime's own phase; while the stages set up, the service setting up now is the
+    first of ``runner.local`` that ``runner.stages`` does not hold yet (ProcessRunner.setup adds each
+    stage once its setup returned), and a stage's own :func:`~aosim.runtime.progress.report_setup`
+    text is shown while that same service is the one setting up."""
+
+    def __init__(self):
+        self.step = "starting"
+        self.runner = None
+        self._stage = (None, "")     # (service, text) of the latest report_setup
+
+    def current_service(self) -> str | None:
+        r = self.runner
+        if r is None or self.step != "setup":
+            return None
+        return next((n for n in r.local if n not in r.stages), None)
+
+    def report(self, text: str) -> None:
+        self._stage = (self.current_service(), text)
+
+    def __call__(self) -> str:
+        svc = self.current_service()
+        if svc is None:
+            return self.step
+        r = self.runner
+        text = f"setting up {svc} ({r.local.index(svc) + 1}/{len(r.local)})"
+        reported_by, said = self._stage
+        return f"{text}: {said}" if reported_by == svc and said else text
+
+
 def main(argv: list[str]) -> int:
+    t_start = time.monotonic()
     cfg = json.loads(argv[0])
-    manifest = load_manifest(cfg["manifest"], cfg["overrides"])
-    # the launcher decided the calibration length (it may depend on a cache): every process agrees
-    manifest.calibration = int(cfg.get("calibration", manifest.calibration))
     me = cfg["process"]
     participants = [Participant(**p) for p in cfg["participants"]]
-    services = manifest.processes[me]
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
-    runner = ProcessRunner(manifest, services, cfg["run_id"], Path(cfg["out_dir"]), log=log)
-    member = None
-    current = {"service": services[0]}
+    manifest = runner = member = None
+    pending: list = []           # stop requests / failures that came before the runner existed
+    phase = SetupPhase()
+
+    def stop(exc=None):
+        if runner is None:
+            pending.append(exc)
+        elif exc is None:
+            runner.request_stop()
+        else:
+            runner._fail(exc)
 
     def on_lost(name):
-        runner._fail(AosimError(f"participant {name} vanished from the bus before finishing (crashed or cut off)"))
+        stop(AosimError(f"participant {name} vanished from the bus before finishing (crashed or cut off)"))
 
     def on_event(msg):
         if msg.get("type") == "error" and msg.get("process") != me:
-            runner.request_stop()
+            stop()
 
-    signal.signal(signal.SIGTERM, lambda *_: runner.request_stop())
-    signal.signal(signal.SIGINT, lambda *_: runner.request_stop())
+    signal.signal(signal.SIGTERM, lambda *_: stop())
+    signal.signal(signal.SIGINT, lambda *_: stop())
     try:
-        member = Member(cfg["run_id"], me, participants, manifest.bus, on_event=on_event,
-                        on_stop=lambda reason: runner.request_stop(), on_lost=on_lost)
+        if "bus" not in cfg:   # a launcher that sends no bus settings: they come from the manifest
+            manifest = load_manifest(cfg["manifest"], cfg["overrides"])
+        bus = BusSettings(**cfg["bus"]) if "bus" in cfg else manifest.bus
+        member = Member(cfg["run_id"], me, participants, bus, on_event=on_event,
+                        on_stop=lambda reason: stop(), on_lost=on_lost)
+        phase.step = "loading the manifest (importing service code)"
+        member.start_heartbeat(phase, heartbeat_period(cfg.get("setup_silence_s", 60.0)))
+        if manifest is None:
+            manifest = load_manifest(cfg["manifest"], cfg["overrides"])
+        # the launcher decided the calibration length (it may depend on a cache): every process agrees
+        manifest.calibration = int(cfg.get("calibration", manifest.calibration))
+        from aosim.runtime.control import attach_control      # after the heartbeat: heavy imports
+        from aosim.runtime.scheduler import ProcessRunner
+        runner = ProcessRunner(manifest, manifest.processes[me], cfg["run_id"], Path(cfg["out_dir"]), log=log)
+        for exc in pending:
+            stop(exc)
+        phase.runner, phase.step = runner, "setup"
+        set_setup_reporter(phase.report)
         runner.setup()
+        set_setup_reporter(None)
+        phase.step = "attaching to the bus"
         runner.attach(member.bus)
         attach_control(runner, member.bus, manifest, Path(cfg["out_dir"]), log)
         member.announce_ready()
+        phase.step = "ready; waiting for the others"
         try:
-            member.wait_all_ready(cfg.get("start_timeout_s", 120), abort=runner.stop_event.is_set)
+            member.wait_all_ready(manifest.run.start_timeout_s, abort=runner.stop_event.is_set,
+                                  silence_s=manifest.run.setup_silence_s, since=t_start)
         except AosimError:
             if runner.fatal is not None:
                 raise runner.fatal from None  # the reason we aborted (e.g. an out-of-sequence frame)
             raise
+        member.stop_heartbeat()
         results = runner.run()
         member.event("final", results=results)
         member.event("done")
@@ -65,19 +125,23 @@ def main(argv: list[str]) -> int:
             message += "\n" + traceback.format_exc(limit=8)
         log(f"[{me}] error: {message}")
         partial = {}
-        try:
-            partial = runner.finish("failed")
-        except Exception as fexc:
-            log(f"[{me}] could not write partial outputs: {fexc}")
+        if runner is not None:
+            try:
+                partial = runner.finish("failed")
+            except Exception as fexc:
+                log(f"[{me}] could not write partial outputs: {fexc}")
         if member is not None:
             try:
-                member.event("error", service=current["service"], message=message, results=partial)
+                service = phase.current_service() or (manifest.processes[me][0] if manifest else me)
+                member.event("error", service=service, message=message, results=partial)
                 member.event("done")
             except Exception:
                 pass
         return 1
     finally:
-        runner.close()
+        set_setup_reporter(None)
+        if runner is not None:
+            runner.close()
         if member is not None:
             member.close()
 
