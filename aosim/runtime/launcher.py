@@ -171,13 +171,14 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
         # or when the manifest bounds the wait (run.start_timeout_s)
         found = member.setup_problems(manifest.run.setup_silence_s)
         limit = manifest.run.start_timeout_s
+        if limit is not None and elapsed_s >= limit:
+            found.append(("start-up", f"not finished within run.start_timeout_s = {limit:g} s ({manifest.path}); "
+                                      f"still setting up: {member.waiting_summary()}"))
         with lock:
-            for name, what in found:
-                if not any(e.startswith(f"{name}:") for e in errors):
-                    errors.append(f"{name}: {what}")
-            if limit is not None and elapsed_s >= limit and not any(e.startswith("start-up:") for e in errors):
-                errors.append(f"start-up: not finished within run.start_timeout_s = {limit:g} s "
-                              f"({manifest.path}); still setting up: {member.waiting_summary()}")
+            new = [f"{name}: {what}" for name, what in found if not any(e.startswith(f"{name}:") for e in errors)]
+            errors.extend(new)
+        for e in new:   # now, not only in the final line: the run takes a while to stop
+            log(f"start-up failed: {e}")
 
     member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
                     on_stop=lambda reason: stop_reason.__setitem__("reason", reason))
@@ -274,11 +275,13 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                 for p, child in children.items():
                     rc = child.poll()
                     if rc is not None and rc != 0 and p not in done:
-                        during = f"gone during set-up ({member.last_phase(p)}): " if p in member.setting_up() else ""
+                        in_setup = p in member.setting_up()
                         with lock:
                             if not any(e.startswith(f"{p}:") for e in errors):
-                                errors.append(f"{p}: {during}process exited with {'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
-                                              f" (services {', '.join(manifest.processes[p])})")
+                                errors.append(f"{p}: {'gone during set-up: ' if in_setup else ''}process exited with "
+                                              f"{'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
+                                              f" (services {', '.join(manifest.processes[p])})"
+                                              + (f"; last phase: {member.last_phase(p)}" if in_setup else ""))
                 if finished and all(c.poll() is not None for c in children.values()):
                     break
                 if (failed or intr.event.is_set() or stop_reason["reason"]) and stopping_since is None:

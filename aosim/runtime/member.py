@@ -167,7 +167,7 @@ class Member:
                 problems.append((n, f"gone during set-up: it left the bus (its process died or its link was "
                                     f"cut); last phase: {self.last_phase(n)}"))
             elif n in heard and quiet[n] >= silence_s:
-                problems.append((n, f"silent during set-up: no heartbeat for {quiet[n]:.0f} s (run.setup_silence_s"
+                problems.append((n, f"silent during set-up: no heartbeat for {quiet[n]:.1f} s (run.setup_silence_s"
                                     f" = {silence_s:g}; alive but stopped, hung or starved); "
                                     f"last phase: {self.last_phase(n)}"))
             elif n not in heard and quiet[n] >= max(silence_s, JOIN_GRACE_S):
