@@ -116,7 +116,11 @@ class Member:
             return
         # the "done" event and the token's end travel on different subscriptions: give the event
         # a moment to arrive before calling a vanished participant lost
-        threading.Timer(LOST_GRACE_S, self._check_lost, args=(name,)).start()
+        # a daemon: a process that is done does not wait out the grace before it exits (after
+        # close() the check does nothing anyway)
+        timer = threading.Timer(LOST_GRACE_S, self._check_lost, args=(name,))
+        timer.daemon = True
+        timer.start()
 
     def _check_lost(self, name: str) -> None:
         with self.lock:
