@@ -89,7 +89,7 @@ class Progress:
                 line = line[:max(40, _columns() - 1)]
                 self.stream.write("\r" + line.ljust(self._setup_width))
                 self.stream.flush()
-                self._setup_width, self._setup_print = len(line), now
+                self._setup_width, self._setup_print = max(len(line), self._setup_width), now
         elif self._setup_print is None and now - self._setup_t0 >= 1.0 or (
                 self._setup_print is not None and now - self._setup_print >= self.SETUP_PLAIN_EVERY_S):
             self.stream.write(line + "\n")
