@@ -208,3 +208,23 @@ def test_start_timeout_is_unset_by_default_and_report_setup_needs_no_worker(tmp_
     m = load_manifest(write_manifest(tmp_path, ""))
     assert m.run.start_timeout_s is None and m.run.setup_silence_s == SILENCE_S
     report_setup("outside any worker: nothing listens, nothing happens")
+
+
+def test_ctrl_c_during_setup_stops_the_run_cleanly(tmp_path):
+    """Ctrl-C while a participant still sets up: every process stops before the start, the run is
+    "stopped" (not failed), and the outputs of those that had set up are written and valid."""
+    release = tmp_path / "release"
+    manifest = write_manifest(tmp_path, f'hold_file = "{release}"')
+    up = Up(manifest, tmp_path / "o", "rt-start-int")
+    try:
+        up.wait_for(lambda line: HELD.search(line) is not None)
+        up.proc.send_signal(signal.SIGINT)
+        release.touch()     # the held set-up ends, then sees the stop
+        rc = up.finish()
+    finally:
+        up.kill()
+    assert rc == 130, up.text
+    summary = summary_of(tmp_path / "o")
+    assert summary["run"]["status"] == "stopped" and not summary["run"].get("error"), summary["run"]
+    assert json.loads((tmp_path / "o" / "sink_sink.json").read_text())["count"] == 0
+    assert worker_pids("rt-start-int") == []

@@ -125,8 +125,7 @@ class Member:
     def _check_lost(self, name: str) -> None:
         with self.lock:
             gone_early = name in self.names and name not in self.done and name != self.me
-        if gone_early:
-            with self.lock:
+            if gone_early:
                 self.gone.add(name)
                 self.lock.notify_all()
         if gone_early and self.on_lost and not self._closed:

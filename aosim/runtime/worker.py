@@ -113,9 +113,14 @@ def main(argv: list[str]) -> int:
         except AosimError:
             if runner.fatal is not None:
                 raise runner.fatal from None  # the reason we aborted (e.g. an out-of-sequence frame)
-            raise
-        member.stop_heartbeat()
-        results = runner.run()
+            if not runner.stop_event.is_set():
+                raise                         # a participant gone or silent, or run.start_timeout_s
+            # asked to stop before the start (Ctrl-C, or another participant failed and says why):
+            # stopped, like a stop between two iterations, not one more error
+            results = runner.finish("stopped")
+        else:
+            member.stop_heartbeat()
+            results = runner.run()
         member.event("final", results=results)
         member.event("done")
         return 0
