@@ -228,3 +228,34 @@ def test_ctrl_c_during_setup_stops_the_run_cleanly(tmp_path):
     assert summary["run"]["status"] == "stopped" and not summary["run"].get("error"), summary["run"]
     assert json.loads((tmp_path / "o" / "sink_sink.json").read_text())["count"] == 0
     assert worker_pids("rt-start-int") == []
+
+
+def test_silence_counts_only_time_the_watcher_was_awake():
+    """A watcher that was itself starved (here: did not look for 3 s) adds at most QUIET_TICK_CAP_S
+    per look, so it does not call a participant silent the moment it wakes; it does once the silence
+    goes on while it watches. One never heard from gets the longer join grace."""
+    import time
+
+    from aosim.runtime.bus import free_ports
+    from aosim.runtime.manifest import BusSettings
+    from aosim.runtime.member import JOIN_GRACE_S, QUIET_TICK_CAP_S, Member
+    from aosim.runtime.session_plan import Participant
+    silence = 1.5
+    assert QUIET_TICK_CAP_S < silence < JOIN_GRACE_S
+    parts = [Participant(n, "local", f"tcp/127.0.0.1:{p}") for n, p in zip("abc", free_ports(3))]
+    a = Member("t-silence", "a", parts, BusSettings())
+    b = Member("t-silence", "b", parts, BusSettings())
+    try:
+        b.start_heartbeat(lambda: "building layer 1 of 1", 0.05)
+        while "b" not in a.phase:      # a hears b (no look at silence meanwhile)
+            time.sleep(0.05)
+        b.stop_heartbeat()             # b is still on the bus, but says nothing more
+        time.sleep(3.0)                # a sleeps through twice the silence interval
+        assert a.setup_problems(silence) == []     # one look after waking: at most 1 s counted
+        while not (problems := a.setup_problems(silence)):
+            time.sleep(0.1)
+        assert [n for n, _ in problems] == ["b"], problems      # c, never heard, has JOIN_GRACE_S
+        assert problems[0][1].startswith("silent during set-up") and "building layer 1 of 1" in problems[0][1]
+    finally:
+        b.close()
+        a.close()
