@@ -116,6 +116,8 @@ class StageContext:
     ``input_specs``: for each input port, the PortSpec (or list of PortSpecs if ``many``) of its
     sources, so a stage can allocate everything before the first frame.
     ``out_dir``: where this stage writes its files (FITS...).
+    ``report_setup(phase)``: say what a long set-up is doing now ("building layer 2/3"); the
+    worker's start-up heartbeat carries it to the launcher (docs/startup.md). Cheap, no I/O.
     """
 
     name: str
@@ -124,6 +126,11 @@ class StageContext:
     input_specs: dict[str, Any]
     out_dir: Path
     log: Any = None
+
+    def report_setup(self, phase: str) -> None:
+        from aosim.runtime.progress import report_setup  # the runtime's hook; imported late: stage.py is the public layer
+
+        report_setup(phase)
 
 
 class Stage:

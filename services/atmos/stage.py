@@ -93,7 +93,10 @@ class Atmosphere(Stage):
         seeds = ctx.rng.bit_generator.seed_seq.spawn(len(p.layers))
         self.out = np.empty(sum(m * m for m in sizes), dtype=np.float32)
         self.windows = layer_windows(self.out, sizes)
-        self.screens = [self._screen(layer, M, seed) for layer, M, seed in zip(p.layers, sizes, seeds)]
+        self.screens = []
+        for i, (layer, M, seed) in enumerate(zip(p.layers, sizes, seeds)):
+            ctx.report_setup(f"building layer {i + 1}/{len(sizes)} ({M} px)")
+            self.screens.append(self._screen(layer, M, seed))
         dt = self.run.dt_s
         self.shifts = [(layer.wind_speed_ms * dt * math.cos(math.radians(layer.wind_direction_deg)),
                         layer.wind_speed_ms * dt * math.sin(math.radians(layer.wind_direction_deg)))
