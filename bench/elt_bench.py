@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -49,41 +48,46 @@ def science_memory_gb(n: int = 4096, N: int = 8192) -> tuple[float, float]:
     """(peak RSS GB of the science stage's arrays for one target of elt-42m, s per PSF): the
     PSFImager, the instantaneous PSF and the float64 long exposure, in a fresh process."""
     code = f"""
-import resource, time, numpy as np
+import time, numpy as np
 from aosim.optics.pupil import make_pupil
 from services.science.imaging import PSFImager
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 pupil = make_pupil({n}, 42.0, 0.0, 0, 0.0, 0.0)
 im = PSFImager(pupil, 42.0 / {n}, 1.65e-6, fft_size={N})
 psf = np.zeros(({N}, {N}), np.float32); le = np.zeros(({N}, {N}))
 opd = np.zeros(({n}, {n}), np.float32)
 t = time.perf_counter(); im.psf(opd, out=psf); le += psf; dt = time.perf_counter() - t
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, dt)
+# VmHWM: this process's own peak (ru_maxrss would start from the parent's RSS at fork)
+hwm_kb = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
+print(hwm_kb / 1e6, dt)
 """
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     gb, dt = (float(v) for v in out.stdout.split())
     return gb, dt
 
 
-def run_case(name: str, iterations: int) -> dict:
-    """One single-process run of compose/<name>.toml; returns its figures."""
+def run_case(name: str, iterations: int, exposure_start: int = 1) -> dict:
+    """One single-process run of compose/<name>.toml; returns its figures. ``setup_s`` is the run's
+    wall time less its iterations: with exposure_start ≥ iterations (no long exposure, so no
+    end-of-run metrics) that is the set-up, imports and manifest included."""
     out = Path(tempfile.mkdtemp(prefix=f"{name}-"))
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / f"{name}.toml"), "--out", str(out),
-           "--iterations", str(iterations), "--single-process", "--quiet", "--set", "science.exposure_start=1"]
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    rss_file = out / "max_rss_kb"
+    # GNU time reports the run's own peak RSS (getrusage of this process's children would start
+    # from this process's RSS at fork, and keeps the largest child's)
+    cmd = ["/usr/bin/time", "-f", "%M", "-o", str(rss_file), sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / f"{name}.toml"), "--out", str(out),
+           "--iterations", str(iterations), "--single-process", "--quiet", "--set", f"science.exposure_start={exposure_start}"]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{name}: aosim up failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
-    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    peak_kb = int(rss_file.read_text().split()[-1])
     summary = json.loads((out / "summary.json").read_text())
     timing = summary["timing"]
     loop_s = timing["iteration_ms_mean"] * iterations / 1e3
     return {"wall_s": wall, "setup_s": summary["run"]["wall_s"] - loop_s,
             "iteration_ms": timing["iteration_ms_median"],
             "stages_ms": {k: v["step_ms_median"] for k, v in timing["stages"].items()},
-            "peak_gb": max(peak_kb, before) / 1e6, "science": summary.get("science", {})}
+            "peak_gb": peak_kb / 1e6, "science": summary.get("science", {})}
 
 
 def main() -> None:
@@ -96,7 +100,9 @@ def main() -> None:
     print(f"elt-42m science arrays (4096² pupil, 8192² PSF, long exposure): peak RSS {gb:.2f} GB, {dt:.2f} s per PSF")
     print("paper (Cray XD1 + FPGAs, s per iteration): " + ", ".join(f"{k} {v:g}" for k, v in PAPER_S.items()))
     for name in [a.only] if a.only else list(CASES):
+        setup_s = run_case(name, 1, exposure_start=10)["setup_s"]
         r = run_case(name, a.iterations or CASES[name])
+        r["setup_s"] = setup_s
         stages = ", ".join(f"{k} {v:.0f}" for k, v in r["stages_ms"].items())
         print(f"{name}: set-up {r['setup_s']:.1f} s, {r['iteration_ms']:.0f} ms per iteration (median), "
               f"peak RSS {r['peak_gb']:.2f} GB; per stage (ms): {stages}")

@@ -332,3 +332,24 @@ def test_low_orders_at_elt_size():
                           "pr": np.var(ph[pupil])})
         per.append({k: np.mean([a[k] for a in snaps], axis=0) for k in snaps[0]})
     _check(per, theory, ["sfx", "sfy", "pr", "tilt"], [])
+
+
+def test_stencil_reference_still_matches_theory():
+    # screen_method = "stencil": the dense 2-D AR reference (services.atmos.stencil_screen), wind
+    # along x, 10 widths of burn-in then 20 widths of snapshots, 16 screens; same 4·SE + MODEL rule.
+    from services.atmos.stencil_screen import StencilPhaseScreen
+
+    per = []
+    for k in range(16):
+        s = StencilPhaseScreen(N_PX, PIX, R0, L0, np.random.default_rng(8000 + k), r0_wavelength_m=LAM)
+        for _ in range(10 * N_PX):
+            s.advance((PIX, 0.0))
+        snaps = []
+        for _ in range(80):
+            for _ in range(N_PX // 4):
+                s.advance((PIX, 0.0))
+            snaps.append(_stats(_phase(s.window)))
+        per.append({key: np.mean([a[key] for a in snaps], axis=0) for key in snaps[0]})
+    _check(per, _theory(), ["sfx", "sfy", "pr", "tilt"], [])
+    out = np.empty((N_PX, N_PX), dtype=np.float32)
+    assert np.array_equal(s.copy_window(out), s.window)

@@ -9,6 +9,7 @@ checks are then held to those exact figures. Timings belong in bench/ftr_bench.p
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -306,3 +307,26 @@ def test_closed_loop_ftr_within_10_percent_of_sparse_least_squares_at_40x40(tmp_
         res[m] = (2 * math.pi * h["residual_rms_nm"] * 1e-9 / h["wavelength_m"]) ** 2
     print(f"\n40x40 closed loop residual (rad^2): {res}")
     assert abs(res["ftr"] / res["sparse_ls"] - 1) <= 0.10, res
+
+
+@pytest.mark.slow
+def test_elt_scao_closed_loop_ftr_sor_sparse_agree(tmp_path):
+    """elt-42m-scao (84 × 84, three layers, 500 Hz), 200 iterations with the last 100 in the long
+    exposure: FTR, SOR and sparse least squares close the same loop to residuals within 10 % of
+    the sparse-LS one (the issue's bar), and each lies in the fitting + aliasing + servo band:
+    0.2–0.4 (d/r0)^(5/3) rad² at 500 nm (d = 0.5 m, r0 = 0.15 m: 97–137 nm) plus a servo-lag term
+    ≤ (τ/τ0)^(5/3) with τ ≤ 3 frames, τ0 = 0.314 r0 / v̄ (v̄ ≈ 13 m/s: ≤ 122 nm), i.e. 97–183 nm.
+    ~3 × 1 min here."""
+    from aosim.runtime.launcher import launch
+
+    manifest = Path(__file__).resolve().parents[1] / "compose" / "elt-42m-scao.toml"
+    residual = {}
+    for method in ("sparse_ls", "sor", "ftr"):
+        res = launch(manifest, tmp_path / method, overrides=[f"recon.method={method}", "science.exposure_start=100"],
+                     iterations=200, single_process=True, progress=False)
+        assert res.status == "completed", res.error
+        residual[method] = res.summary["science"]["k"]["residual_rms_nm"]
+    for method in ("sor", "ftr"):
+        assert abs(residual[method] / residual["sparse_ls"] - 1) <= 0.10, residual
+    for method, r in residual.items():
+        assert 97.0 <= r <= 183.0, (method, r)

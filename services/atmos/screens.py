@@ -46,10 +46,14 @@ What it loses
   :attr:`InfinitePhaseScreen.alias_fraction` says what is left. The turbulence across the wind
   repeats after P pixels of cross-wind travel (exact frozen flow of a periodic strip).
 * Along the wind each line is conditioned on the stencil lines only, not on the whole past.
-  Measured (tests/test_atmos_screens.py, n = 64, D = 8 m, r0 = 0.15 m, L0 = 25 m, 24 screens ×
-  20 widths after ≥ 10 widths of travel): structure function 1 … 63 px, tilt and
-  piston-removed variance within the tests' 4 σ + 1–2 % bands for wind along x, y, at 30° and
-  oblique multi-pixel steps; bench/RESULTS.md has the high-precision study.
+  Measured at n = 64 (D = 8 m, r0 = 0.15 m, L0 = 25 m), 60 screens × 60 widths after 10 widths of
+  travel, deviation from theory ± 1 standard error: wind along x — structure function −0.2 ± 0.2 %
+  (1 px) … −0.6 ± 1.7 % (63 px) along the wind, −0.3 ± 0.2 % … −1.4 ± 1.1 % across it, tilt
+  −0.7 ± 1.6 %, piston-removed variance −0.6 ± 1.0 %; wind at 30° — structure function within
+  −1.4 ± 1.4 %, tilt −2.3 ± 1.5 %, piston-removed −1.0 ± 0.9 % (wind along y is the exact transpose
+  of x). No deviation is resolved beyond ~1.6 σ. The default tests (tests/test_atmos_screens.py)
+  check fresh windows, ≥ 10 widths of travel in four directions, 100 widths at 45° and the low
+  orders of a 42 m window, with 4 σ + 1–2 % bands.
 
 Units: pixel scale, r0, L0 in metres; the published window is optical path difference (OPD) in
 metres, float32. Internally the covariance algebra is float64 for r0 = 1 m (α does not depend on
@@ -67,7 +71,7 @@ from scipy.interpolate import CubicSpline
 
 from aosim.optics.turbulence import von_karman_covariance
 
-__all__ = ["InfinitePhaseScreen", "period_pixels", "stencil_distances"]
+__all__ = ["InfinitePhaseScreen", "move_offset", "period_pixels", "stencil_distances"]
 
 #: Covariance below this fraction of the variance is treated as zero when folding C across the period.
 _NEGLIGIBLE = 1e-10
@@ -90,6 +94,18 @@ def stencil_distances(n_px: int, n_full: int = 2, growth: float = 2 ** 0.5, far_
     if far_edge and dists[-1] < n_px:
         dists.append(n_px)
     return tuple(dists)
+
+
+def move_offset(offset_px: float, shift_px: float) -> tuple[float, int]:
+    """Frozen-flow bookkeeping of one axis: (new offset in [0, 1), signed whole pixels crossed) after
+    the turbulence moves ``shift_px`` pixels (φ_new(x) = φ_old(x − d): the offset decreases)."""
+    o = offset_px - shift_px
+    k = math.floor(o)
+    o -= k
+    if o >= 1.0:  # round-off guard
+        o -= 1.0
+        k += 1
+    return o, int(k)
 
 
 def _correlation_radius_m(L0_m: float, fraction: float) -> float:
@@ -382,14 +398,8 @@ class InfinitePhaseScreen:
     # ------------------------------------------------------------------ internals
     def _move_offset(self, axis: int, shift_m: float) -> int:
         """Apply a shift (m) to one sub-pixel offset; returns the whole pixels crossed (signed)."""
-        o = self._off[axis] - shift_m / self.pixel_scale_m
-        k = math.floor(o)
-        o -= k
-        if o >= 1.0:  # round-off guard
-            o -= 1.0
-            k += 1
-        self._off[axis] = o
-        return int(k)
+        self._off[axis], k = move_offset(self._off[axis], shift_m / self.pixel_scale_m)
+        return k
 
     def _unit_noise(self, count: int) -> np.ndarray:
         """(count, 2H) float32: ξ_j of ``count`` lines as (re, im) pairs, E|ξ_j|² = 1, real for

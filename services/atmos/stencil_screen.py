@@ -43,6 +43,7 @@ import numpy as np
 import scipy.linalg
 
 from aosim.optics.turbulence import von_karman_covariance
+from services.atmos.screens import move_offset
 
 __all__ = ["StencilPhaseScreen", "StencilSpec"]
 
@@ -197,37 +198,14 @@ def _ar_model(n_px: int, pixel_scale_m: float, L0_m: float, spec: StencilSpec):
 
 
 class StencilPhaseScreen:
-    """One turbulent layer: a square window of OPD (metres, float32) that moves with the wind.
-
-    Parameters
-    ----------
-    n_px : int
-        Window size in pixels; the window is (n_px, n_px), row index = y, column index = x.
-    pixel_scale_m : float
-        Pixel pitch of the screen in metres.
-    r0_m : float
-        Fried parameter in metres at ``r0_wavelength_m``.
-    L0_m : float
-        Von Kármán outer scale in metres (finite).
-    rng : numpy.random.Generator
-        The only source of randomness (same seed → bit-identical windows).
-    r0_wavelength_m : float
-        Wavelength (m) at which ``r0_m`` is given; phase φ there is converted to OPD = φ λ/(2π).
-    **stencil_options
-        ``n_full`` (int, default 2): nearest columns used in full; ``sparse_step`` (float,
-        default 0.5): row step of a sparse stencil column at distance d is floor(sparse_step·d);
-        ``far_edge`` (bool, default True): include the far window edge d = n_px;
-        ``sparse`` (bool, default True): False keeps only the ``n_full`` nearest columns;
-        ``growth`` (float, default √2): ratio between successive sparse column distances.
-        See :class:`StencilSpec`.
-
-    Semantics
-    ---------
-    The continuous screen is φ(x, y). The value seen at continuous window coordinate (u, v)
-    [pixels; u along columns = x, v along rows = y] is ``window`` sampled at (u + ox, v + oy)
-    with bilinear interpolation, (ox, oy) = ``offset_px``. ``advance((dx, dy))`` moves the
-    turbulence by (dx, dy) metres (frozen flow): φ_new(x) = φ_old(x − d). Wind towards +x
-    therefore brings new turbulence in at column 0 (the column at index n_px−1 is dropped).
+    """One turbulent layer by the dense 2-D stencil: the same constructor arguments, window,
+    offsets and frozen-flow semantics as :class:`services.atmos.screens.InfinitePhaseScreen`
+    (see there), without ``wind_direction_deg``; its options are the stencil's:
+    ``n_full`` (int, default 2): nearest columns used in full; ``sparse_step`` (float, default
+    0.5): row step of a sparse stencil column at distance d is floor(sparse_step·d); ``far_edge``
+    (bool, default True): include the far window edge d = n_px; ``sparse`` (bool, default True):
+    False keeps only the ``n_full`` nearest columns; ``growth`` (float, default √2): ratio between
+    successive sparse column distances. See :class:`StencilSpec`.
     """
 
     def __init__(self, n_px: int, pixel_scale_m: float, r0_m: float, L0_m: float,
@@ -309,14 +287,8 @@ class StencilPhaseScreen:
         dx, dy = (float(v) for v in np.asarray(shift_m, dtype=float).reshape(2))
         steps = []
         for axis, d in ((0, dx), (1, dy)):
-            o = self._off[axis] - d / self.pixel_scale_m
-            k = math.floor(o)
-            o -= k
-            if o >= 1.0:  # round-off guard
-                o -= 1.0
-                k += 1
-            self._off[axis] = o
-            steps.append(int(k))
+            self._off[axis], k = move_offset(self._off[axis], d / self.pixel_scale_m)
+            steps.append(k)
         kx, ky = steps
         # Interleave column and row additions so that oblique multi-pixel moves stay balanced.
         while kx or ky:
