@@ -66,9 +66,10 @@ print(hwm_kb / 1e6, dt)
 
 
 def run_case(name: str, iterations: int, exposure_start: int = 1) -> dict:
-    """One single-process run of compose/<name>.toml; returns its figures. ``setup_s`` is the run's
-    wall time less its iterations: with exposure_start ≥ iterations (no long exposure, so no
-    end-of-run metrics) that is the set-up, imports and manifest included."""
+    """One single-process run of compose/<name>.toml; returns its figures. ``setup_s`` is the
+    process's wall time less its iterations: with exposure_start ≥ iterations (no long exposure, so
+    no end-of-run metrics) that is the time to the first iteration, interpreter, imports and
+    manifest validation included (plus writing the outputs)."""
     out = Path(tempfile.mkdtemp(prefix=f"{name}-"))
     rss_file = out / "max_rss_kb"
     # GNU time reports the run's own peak RSS (getrusage of this process's children would start
@@ -84,7 +85,8 @@ def run_case(name: str, iterations: int, exposure_start: int = 1) -> dict:
     summary = json.loads((out / "summary.json").read_text())
     timing = summary["timing"]
     loop_s = timing["iteration_ms_mean"] * iterations / 1e3
-    return {"wall_s": wall, "setup_s": summary["run"]["wall_s"] - loop_s,
+    # the process's whole wall time (interpreter, imports, manifest validation included) less its loop
+    return {"wall_s": wall, "setup_s": wall - loop_s,
             "iteration_ms": timing["iteration_ms_median"],
             "stages_ms": {k: v["step_ms_median"] for k, v in timing["stages"].items()},
             "peak_gb": peak_kb / 1e6, "science": summary.get("science", {})}

@@ -322,7 +322,7 @@ def test_elt_scao_closed_loop_ftr_sor_sparse_agree(tmp_path):
     manifest = Path(__file__).resolve().parents[1] / "compose" / "elt-42m-scao.toml"
     residual = {}
     for method in ("sparse_ls", "sor", "ftr"):
-        res = launch(manifest, tmp_path / method, overrides=[f"recon.method={method}", "science.exposure_start=100"],
+        res = launch(manifest, tmp_path / method, overrides=[f"recon.method={method}", "science.exposure_start=100", "science.metrics_every=1"],
                      iterations=200, single_process=True, progress=False)
         assert res.status == "completed", res.error
         residual[method] = res.summary["science"]["k"]["residual_rms_nm"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 import subprocess
 import sys
 
@@ -306,3 +307,26 @@ def test_binned_encircled_energy_matches_the_exact_sum():
         exact, binned = metrics._EE(acc, centre), metrics._BinnedEE(acc, centre)
         for r in (0.5, 2.0, 5.0, 20.0, 60.0, 127.0):
             assert abs(binned(r) - exact(r)) <= 0.5 * (np.pi * delta * r) ** 2 + 1e-12, (centre, r)
+
+
+def test_metrics_every_samples_figures_but_accumulates_every_psf(tmp_path):
+    # seeing-8m, 12 iterations in one process: with metrics_every = 3 the long-exposure PSF is the
+    # same array as with 1 (every PSF accumulated), and STREHLTS holds iterations 0, 3, 6, 9 of
+    # the every-iteration series, exactly.
+    from astropy.io import fits
+
+    from aosim.runtime.launcher import launch
+
+    manifest = Path(__file__).resolve().parents[1] / "compose" / "seeing-8m.toml"
+    out = {}
+    for every in (1, 3):
+        res = launch(manifest, tmp_path / str(every), overrides=[f"science.metrics_every={every}",
+                                                                 "science.exposure_start=0"],
+                     iterations=12, single_process=True, progress=False)
+        assert res.status == "completed", res.error
+        fits_name = next(iter(res.summary["science"].values()))["fits"]
+        with fits.open(tmp_path / str(every) / fits_name) as hdus:
+            out[every] = (hdus[0].data.copy(), hdus["STREHLTS"].data.copy(), hdus[0].header["METEVERY"])
+    assert np.array_equal(out[1][0], out[3][0])
+    assert out[3][2] == 3 and out[1][2] == 1
+    np.testing.assert_array_equal(out[3][1], out[1][1][::3])

@@ -95,6 +95,7 @@ class ScienceCamera(Stage):
         self.pixel_m = p.telescope_diameter_m / p.pupil_pixels
         self.pupil = make_pupil(p.pupil_pixels, p.telescope_diameter_m, p.obstruction_ratio, p.n_spiders,
                                 p.spider_width_m, p.spider_angle_deg)
+        self.pupil_weights = self.pupil.astype(np.float64)  # cast once: the variance sums in float64
         N = p.fft_pixels()
         self.imagers = [PSFImager(self.pupil, self.pixel_m, t.wavelength_m, fft_size=N) for t in p.targets]
         self.directions = [np.array(t.position_arcsec, dtype=float) * ARCSEC for t in p.targets]
@@ -130,7 +131,7 @@ class ScienceCamera(Stage):
             if in_exposure:
                 self.long_exposure[i] += self.psf[i]
                 if measure:
-                    var_rad = metrics.residual_phase_variance(opd, self.pupil, imager.wavelength_m)
+                    var_rad = metrics.residual_phase_variance(opd, self.pupil_weights, imager.wavelength_m)
                     self.variance_sum[i] += var_rad
                     self.opd_variance_sum[i] += var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
         if in_exposure:
