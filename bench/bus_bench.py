@@ -345,7 +345,6 @@ def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: f
     rx.start()
     # wait until the receiver listens (the sender's connect would retry anyway)
     deadline = time.monotonic() + 60
-    msgs = []
     while True:
         try:
             m = q.get(timeout=max(0.1, deadline - time.monotonic()))

@@ -145,8 +145,13 @@ def test_frames_go_out_on_a_grid_every_process_shares(pair):
         sent_at[k] = now_a
         views.offer(("a", "psf"), k, 0.0, img, {}, now_a)
         views.offer(("b", "strehl"), k, 0.0, value, {}, now_b)
+        # the clock here is synthetic: let the sender thread keep up (on a loaded machine its
+        # bounded queue would otherwise drop frames, which is its job, but not this test's subject)
+        while not views._queue.empty():
+            time.sleep(0.001)
+    assert views.dropped == 0
     views.close()
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         with lock:
             if any(h.port == "strehl" and h.iteration == 639 for h, _ in got):   # the last batch

@@ -514,7 +514,7 @@ def _as_bytes_view(buf: Any) -> memoryview:
     return mv.toreadonly()
 
 
-def _parse(mv: memoryview) -> tuple[FrameHeader, int]:
+def _parse(mv: memoryview) -> tuple[FrameHeader, int]:  # noqa: C901 (known: issue #18 item 5 breaks it up)
     """Validate the whole frame in ``mv``; return the header and the payload offset."""
     size = mv.nbytes
     if size < _PREFIX_LEN:

@@ -133,7 +133,7 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
     return RunResult(status, summary, out_dir, error)
 
 
-def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log) -> RunResult:
+def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log) -> RunResult:  # noqa: C901 (known: issue #18 item 5 breaks it up)
     host = this_host(manifest, host)
     participants = plan(manifest)
     me = f"launcher-{host}"

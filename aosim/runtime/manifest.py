@@ -241,7 +241,7 @@ def load_manifest(path: str | Path, overrides: list[str] | None = None) -> Manif
     return validate_manifest(raw, file, path)
 
 
-def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifest:
+def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifest:  # noqa: C901 (known: issue #18 item 5 breaks it up)
     unknown = sorted(set(raw) - _TOP_KEYS)
     if unknown:
         raise ManifestError(file, unknown[0], f"one of the sections {sorted(_TOP_KEYS)}")

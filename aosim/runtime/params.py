@@ -57,7 +57,7 @@ def _units(meta) -> str:
     return f" {meta['units']}" if meta.get("units") else ""
 
 
-def coerce(tp, value, key: str, meta: dict | None = None):
+def coerce(tp, value, key: str, meta: dict | None = None):  # noqa: C901 (known: issue #18 item 5 breaks it up)
     """Convert a TOML value to the annotated type ``tp``; raise ParamError naming ``key``."""
     meta = meta or {}
     origin = typing.get_origin(tp)

@@ -281,7 +281,7 @@ class ProcessRunner:
             header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta=meta)
             self.bus.put(pub, frames.encode_frame(header, arr), use_shm=self._use_shm[(name, port)])
 
-    def _step_stage(self, name: str, k: int) -> None:
+    def _step_stage(self, name: str, k: int) -> None:  # noqa: C901 (known: issue #18 item 5 breaks it up)
         s = self._svc[name]
         stage = self.stages[name]
         remote = self._remote_consumers[name]

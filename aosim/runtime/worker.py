@@ -54,7 +54,7 @@ class SetupPhase:
         return f"{text}: {said}" if reported_by == svc and said else text
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str]) -> int:  # noqa: C901 (known: issue #18 item 5 breaks it up)
     t_start = time.monotonic()
     cfg = json.loads(argv[0])
     me = cfg["process"]

@@ -517,7 +517,7 @@ class _Logger:
         maps.reshape(-1)[flat] = s_mas
         self._image(f"{base}_xy", maps, "spectral", float(s_mas.min()), float(s_mas.max()))
 
-    def image(self, rel: str, data: bytes) -> None:
+    def image(self, rel: str, data: bytes) -> None:  # noqa: C901 (known: issue #18 item 5 breaks it up)
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
@@ -661,7 +661,7 @@ def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
                             start_new_session=True, env=env)
 
 
-def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float | None = None,
+def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float | None = None,  # noqa: C901 (#18 item 5)
                image_hz: float = 10.0, endpoints: list[str] | None = None, *, bind: str = "127.0.0.1",
                grpc_port: int | None = None, web_port: int | None = None, memory_limit: str = "1GiB",
                keep_serving: bool | None = None, all_outputs: bool = False, connect_timeout_s: float = 20.0,
