@@ -84,20 +84,27 @@ def _check(per_screen, theory, keys, report):
         assert np.all(np.abs(ratio - 1) <= tol), (key, ratio, tol)
 
 
+def _snapshot_means(screen, shift_m, burn_steps, n_snap, steps_between, stats=None):
+    """Blow ``screen`` ``burn_steps`` steps of ``shift_m`` (m), then take ``n_snap`` snapshots
+    ``steps_between`` steps apart; returns the mean of each statistic (``stats``: default _stats)."""
+    stats = stats or _stats
+    for _ in range(burn_steps):
+        screen.advance(shift_m)
+    acc = []
+    for _ in range(n_snap):
+        for _ in range(steps_between):
+            screen.advance(shift_m)
+        acc.append(stats(_phase(screen.window)))
+    return {k: np.mean([a[k] for a in acc], axis=0) for k in acc[0]}
+
+
 def _run(seed, direction, step_px, burn_widths, n_snap, per_width=4, **kw):
     """Blow one screen ``burn_widths`` widths, then take ``n_snap`` snapshots every 1/per_width
     of a width; returns the per-screen mean of each statistic."""
     s = _screen(seed, wind_direction_deg=np.degrees(np.arctan2(direction[1], direction[0])), **kw)
     d = np.asarray(direction, float) / np.hypot(*direction) * step_px * PIX
     steps = int(np.ceil(N_PX / step_px))  # steps per window width
-    for _ in range(burn_widths * steps):
-        s.advance(d)
-    acc = []
-    for _ in range(n_snap):
-        for _ in range(steps // per_width):
-            s.advance(d)
-        acc.append(_stats(_phase(s.window)))
-    return {k: np.mean([a[k] for a in acc], axis=0) for k in acc[0]}
+    return _snapshot_means(s, d, burn_widths * steps, n_snap, steps // per_width)
 
 
 def test_pupil_discretisation_small():
@@ -316,21 +323,14 @@ def test_low_orders_at_elt_size():
     theory = {"sfx": von_karman_structure_function(lags * pix, R0, L0),
               "sfy": von_karman_structure_function(lags * pix, R0, L0),
               "tilt": float(cu @ B @ ca), "pr": piston_removed_variance(d_eff, R0, L0)}
-    per = []
-    for seed in range(12):
-        s = InfinitePhaseScreen(n, pix, R0, L0, np.random.default_rng(9000 + seed), r0_wavelength_m=LAM)
-        for _ in range(10 * n):
-            s.advance((pix, 0.0))
-        snaps = []
-        for _ in range(10):
-            for _ in range(n):
-                s.advance((pix, 0.0))
-            ph = _phase(s.window)
-            snaps.append({"sfx": np.array([np.mean((ph[:, k:] - ph[:, :-k]) ** 2) for k in lags]),
-                          "sfy": np.array([np.mean((ph[k:] - ph[:-k]) ** 2) for k in lags]),
-                          "tilt": 0.5 * ((u @ ph @ a_tilt) ** 2 + (a_tilt @ ph @ u) ** 2),
-                          "pr": np.var(ph[pupil])})
-        per.append({k: np.mean([a[k] for a in snaps], axis=0) for k in snaps[0]})
+    def stats(ph):
+        return {"sfx": np.array([np.mean((ph[:, k:] - ph[:, :-k]) ** 2) for k in lags]),
+                "sfy": np.array([np.mean((ph[k:] - ph[:-k]) ** 2) for k in lags]),
+                "tilt": 0.5 * ((u @ ph @ a_tilt) ** 2 + (a_tilt @ ph @ u) ** 2),
+                "pr": np.var(ph[pupil])}
+
+    per = [_snapshot_means(InfinitePhaseScreen(n, pix, R0, L0, np.random.default_rng(9000 + seed), r0_wavelength_m=LAM),
+                           (pix, 0.0), 10 * n, 10, n, stats) for seed in range(12)]
     _check(per, theory, ["sfx", "sfy", "pr", "tilt"], [])
 
 
@@ -342,14 +342,7 @@ def test_stencil_reference_still_matches_theory():
     per = []
     for k in range(16):
         s = StencilPhaseScreen(N_PX, PIX, R0, L0, np.random.default_rng(8000 + k), r0_wavelength_m=LAM)
-        for _ in range(10 * N_PX):
-            s.advance((PIX, 0.0))
-        snaps = []
-        for _ in range(80):
-            for _ in range(N_PX // 4):
-                s.advance((PIX, 0.0))
-            snaps.append(_stats(_phase(s.window)))
-        per.append({key: np.mean([a[key] for a in snaps], axis=0) for key in snaps[0]})
+        per.append(_snapshot_means(s, (PIX, 0.0), 10 * N_PX, 80, N_PX // 4))
     _check(per, _theory(), ["sfx", "sfy", "pr", "tilt"], [])
     out = np.empty((N_PX, N_PX), dtype=np.float32)
     assert np.array_equal(s.copy_window(out), s.window)
