@@ -323,6 +323,7 @@ class InfinitePhaseScreen:
         # noise is drawn in blocks of lines (the same stream as line by line).
         scale = self._noise_scale
         k_of_t = np.searchsorted(self._dist, np.arange(n), side="right")
+        beta_scaled = {k: (b * scale).astype(np.float32) for k, (_, b) in init.items()}  # once per stencil, not per line
         block = 256
         for t0 in range(0, n, block):
             xi = self._unit_noise(min(block, n - t0))
@@ -331,8 +332,9 @@ class InfinitePhaseScreen:
                 if t == 0:
                     self._modes[M] = (sigma0 * scale) * xi[0].astype(np.float64).view(np.complex128)
                     continue
-                alpha2, beta2 = init[int(k_of_t[t])]
-                self._predict(M + t, M + t - self._dist[: alpha2.shape[0]], alpha2, (beta2 * scale).astype(np.float32), xi[i])
+                k = int(k_of_t[t])
+                alpha2 = init[k][0]
+                self._predict(M + t, M + t - self._dist[: alpha2.shape[0]], alpha2, beta_scaled[k], xi[i])
         for a in range(M, M + n, block):  # batched inverse FFT, bounded temporaries
             b = min(a + block, M + n)
             self._lines[a:b] = scipy.fft.irfft(self._modes[a:b], n=P, axis=1, norm="forward")
