@@ -21,6 +21,6 @@ def __getattr__(name: str):
 
 
 def connect(run: str, endpoints=None, timeout_s: float = 10.0):
-    """Attach to a running simulation: see :mod:`aosim.client`."""
-    from aosim.client import connect as _connect
+    """Attach to a running simulation: see :mod:`aosim.control.client`."""
+    from aosim.control.client import connect as _connect
     return _connect(run, endpoints, timeout_s)

@@ -11,8 +11,8 @@ from aosim.errors import AosimError
 
 
 def _cmd_check(args) -> int:
-    from aosim.runtime.graph import describe
-    from aosim.runtime.manifest import load_manifest
+    from aosim.compose.graph import describe
+    from aosim.compose.manifest import load_manifest
     manifest = load_manifest(args.manifest, args.set)
     print(describe(manifest))
     print("\nmanifest OK")
@@ -57,8 +57,8 @@ def _cmd_up(args) -> int:
 
 
 def _cmd_ps(args) -> int:
-    from aosim.client import Simulation
-    from aosim.runtime.registry import runs
+    from aosim.control.client import Simulation
+    from aosim.control.registry import runs
     rows = [("RUN", "SERVICE", "ALIVE", "ITERATION", "RATE_HZ", "HELD")]
     for info in runs():
         try:
@@ -77,8 +77,8 @@ def _cmd_ps(args) -> int:
 
 
 def _cmd_ctl(args) -> int:
-    from aosim.client import connect
-    from aosim.runtime.manifest import parse_value
+    from aosim.control.client import connect
+    from aosim.compose.manifest import parse_value
     with connect(args.run, endpoints=args.endpoint or None) as sim:
         verb, rest = args.verb, args.args
         if verb == "status":

@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from aosim.runtime.params import NoParams
+from aosim.compose.params import NoParams
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +143,7 @@ class Stage:
     outputs : dict[str, Out]
         Output ports by name; ``step`` returns an array (or :class:`Output`) for each.
     Params : type
-        Dataclass of the stage's parameters (fields made with :func:`aosim.runtime.params.param`).
+        Dataclass of the stage's parameters (fields made with :func:`aosim.compose.params.param`).
     live_params : tuple[str, ...]
         Names of the parameters a control client may change while the run goes on (default: none).
         After a change the runtime calls :meth:`params_changed` between two iterations.

@@ -1,7 +1,7 @@
 """Bus benchmark: inline Zenoh SHM vs inline TCP (no SHM) vs the runtime's zero-copy lane.
 
 Two real processes (multiprocessing, spawn) per (path, size): a sender and a receiver, each with
-its own ``aosim.runtime.bus.Bus`` (a Zenoh peer), linked peer-to-peer over an explicit
+its own ``aosim.transport.bus.Bus`` (a Zenoh peer), linked peer-to-peer over an explicit
 ``tcp/127.0.0.1:<port>`` endpoint with scouting off (``zenoh_config``).
 
 Paths
@@ -92,9 +92,9 @@ def expected_values(seq: int, nidx: int):
 # --------------------------------------------------------------------------------------- receiver
 def receiver_main(path: str, endpoint: str, run_id: str, ready_q) -> None:
     import numpy as np
-    from aosim.runtime import frames
-    from aosim.runtime.bus import Bus
-    from aosim.runtime.lane import LaneReader
+    from aosim.transport import frames
+    from aosim.transport.bus import Bus
+    from aosim.transport.lane import LaneReader
 
     bus = None
     sub = None
@@ -173,9 +173,9 @@ def receiver_main(path: str, endpoint: str, run_id: str, ready_q) -> None:
 def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, n_warm: int, n_tp: int,
                 window: int, result_q) -> None:
     import numpy as np
-    from aosim.runtime import frames
-    from aosim.runtime.bus import Bus
-    from aosim.runtime.lane import LaneWriter
+    from aosim.transport import frames
+    from aosim.transport.bus import Bus
+    from aosim.transport.lane import LaneWriter
 
     bus = None
     lane = None
@@ -333,7 +333,7 @@ def frame_counts(nbytes: int, quick: bool) -> tuple[int, int, int]:
 
 
 def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: float) -> dict:
-    from aosim.runtime.bus import free_ports
+    from aosim.transport.bus import free_ports
     port = free_ports(1)[0]
     endpoint = f"tcp/127.0.0.1:{port}"
     run_id = f"bench{os.getpid()}{path}{nbytes}"

@@ -26,7 +26,7 @@ def live_scao_run(prefix: str, extra_args: list[str] = (), settle_s: float = 3.0
         env = dict(os.environ, AOSIM_RUNTIME_DIR=str(tmp / "runs"), AOSIM_CACHE=str(tmp / "cache"))
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         os.environ["AOSIM_RUNTIME_DIR"] = env["AOSIM_RUNTIME_DIR"]
-        from aosim.client import connect
+        from aosim.control.client import connect
 
         run_id = f"{prefix.strip('-')}-{os.urandom(3).hex()}"
         run = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / "scao-8m.toml"),

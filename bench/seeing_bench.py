@@ -90,7 +90,7 @@ def child(mode: str, iterations: int, out_dir: str) -> None:
 
 def child_setup(out_dir: str) -> None:
     """Time each service's stage set-up alone (what a worker does before the start barrier)."""
-    from aosim.runtime.manifest import load_manifest
+    from aosim.compose.manifest import load_manifest
     from aosim.runtime.scheduler import ProcessRunner
 
     t = time.perf_counter()

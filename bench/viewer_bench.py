@@ -137,8 +137,8 @@ def _viewer(env, run_id, rrd, duration, image_hz, priority):
 
 _NULL_SUBSCRIBER = """
 import sys, time, zenoh
-from aosim.runtime.bus import zenoh_config
-from aosim.runtime.registry import find
+from aosim.transport.bus import zenoh_config
+from aosim.control.registry import find
 from aosim.viewer.rerun_bridge import DISCOVERY_S, _Intake, _Stats
 run_id, seconds = sys.argv[1], float(sys.argv[2])
 prefix = f"aosim/{run_id}/view/"
@@ -167,7 +167,7 @@ def _null_subscriber(env, run_id, duration):
 def _pollers(run_id, n, stop, counts, active: threading.Event | None = None):
     """``n`` threads, each a control client polling ``status()`` at 10 Hz until ``stop`` (only while
     ``active`` is set, if given); ``counts[i]``: polls answered."""
-    from aosim.client import connect
+    from aosim.control.client import connect
     from aosim.errors import AosimError
 
     def poll(i):

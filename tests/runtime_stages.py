@@ -9,7 +9,7 @@ import zlib
 
 import numpy as np
 
-from aosim.runtime.params import param
+from aosim.compose.params import param
 from aosim import In, Out, Output, PortSpec, Stage
 
 

@@ -15,7 +15,7 @@ import pytest
 from astropy.io import fits
 
 from aosim.runtime.launcher import launch
-from aosim.runtime.manifest import load_manifest
+from aosim.compose.manifest import load_manifest
 from tests.conftest import COMPOSE, run_cli
 
 SCAO = COMPOSE / "scao-8m.toml"

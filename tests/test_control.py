@@ -14,7 +14,7 @@ import pytest
 
 import aosim
 from aosim.errors import AosimError
-from aosim.runtime.control import exec_fields, mac
+from aosim.control.queryables import exec_fields, mac
 from tests.conftest import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
 
 CTL = MANIFESTS / "ctl.toml"
@@ -94,9 +94,9 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
     query. With one process there is no launcher: every poll is a query."""
     import zenoh
 
-    from aosim.client import STATUS_FRESH_S
-    from aosim.runtime.bus import free_ports, zenoh_config
-    from aosim.runtime.registry import find
+    from aosim.control.client import STATUS_FRESH_S
+    from aosim.transport.bus import free_ports, zenoh_config
+    from aosim.control.registry import find
 
     sim, proc, out, run_id = live_run
     multi = "multi" in request.node.callspec.id

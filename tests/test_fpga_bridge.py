@@ -141,7 +141,7 @@ def test_stopped_device_raises_within_timeout(sensor):
 
 
 def test_bridge_stage_raises_and_cleans_up(tmp_path):
-    from aosim.runtime.stage import RunInfo, StageContext
+    from aosim.stage import RunInfo, StageContext
     from services.fpga_bridge import FPGABridgeWFS
     P = FPGABridgeWFS.Params(telescope_diameter_m=8.0, pupil_pixels=128, timeout_s=1.0)
     run = RunInfo(name="t", run_id="t", seed=1, dt_s=0.002, iterations=5)

@@ -1,4 +1,4 @@
-"""Tests for the frame codec (aosim.runtime.frames).
+"""Tests for the frame codec (aosim.transport.frames).
 
 Three parts: round-trips, specific rejections (each with the message checked), and a
 differential fuzz test that compares decode_frame against a small, independent
@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from aosim.errors import AosimError, FrameError
-from aosim.runtime.frames import (
+from aosim.transport.frames import (
     DTYPES,
     MAGIC,
     MAX_HEADER_BYTES,

@@ -181,7 +181,7 @@ def test_gpu_device_without_gpu_says_why():
 
 
 def test_auto_picks_what_the_machine_has(tmp_path):
-    from aosim.runtime.stage import RunInfo, StageContext
+    from aosim.stage import RunInfo, StageContext
     from services.fpga_bridge import FPGABridgeWFS
     params = FPGABridgeWFS.Params(telescope_diameter_m=8.0, pupil_pixels=96, n_subaps=12)
     assert params.device == "auto"

@@ -3,7 +3,9 @@
 * a service package (``services/X``) never imports another (``services/Y``): what two services share
   lives in ``aosim`` (``aosim.optics`` physics, ``aosim.ports`` contracts, ``aosim.Stage``);
 * ``aosim`` never imports ``services``: the runtime loads stages by the name a manifest gives
-  (``importlib``), not by import statements.
+  (``importlib``), not by import statements;
+* the runtime's layers import only the layers before them in ``LAYERS`` (compose → transport →
+  control → runtime → viewer), and only ``aosim.transport`` imports ``zenoh``.
 """
 
 from __future__ import annotations
@@ -75,3 +77,35 @@ def test_no_service_imports_another(path):
 def test_aosim_never_imports_services(path):
     bad = [(line, m) for line, m in imported_modules(path.read_text(), package_of(path)) if m == "services" or m.startswith("services.")]
     assert not bad, f"{path.relative_to(ROOT)} imports {bad}: aosim loads stages by name, never imports them"
+
+
+# Each layer may import itself and the layers listed before it, never one after it.
+LAYERS = ["compose", "transport", "control", "runtime", "viewer"]
+ZENOH_ALLOWED = ("aosim.transport",)
+# Still opening their own Zenoh sessions; to move behind aosim.transport (#18 item 4).
+ZENOH_NOT_YET = ("aosim/control/client.py", "aosim/viewer/rerun_bridge.py")
+
+
+def layer_of(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[1] if parts[0] == "aosim" and len(parts) > 1 and parts[1] in LAYERS else None
+
+
+def test_the_layer_checker_knows_the_layers():
+    assert [layer_of(m) for m in ("aosim.compose.manifest", "aosim.transport", "aosim.optics.fft", "numpy")] == [
+        "compose", "transport", None, None]
+
+
+@pytest.mark.parametrize("path", [p for layer in LAYERS for p in python_files(f"aosim/{layer}")],
+                         ids=lambda p: str(p.relative_to(ROOT)))
+def test_layers_import_only_the_layers_before_them(path):
+    own = path.relative_to(ROOT).parts[1]
+    allowed = set(LAYERS[: LAYERS.index(own) + 1])
+    imports = imported_modules(path.read_text(), package_of(path))
+    bad = [(line, m) for line, m in imports if layer_of(m) not in (None, *allowed)]
+    assert not bad, (f"{path.relative_to(ROOT)} (layer {own}) imports a later layer: "
+                     + ", ".join(f"{m} (line {line})" for line, m in bad) + f"; allowed: {sorted(allowed)}")
+    rel = str(path.relative_to(ROOT))
+    if not package_of(path).startswith(ZENOH_ALLOWED) and rel not in ZENOH_NOT_YET:
+        zenoh = [(line, m) for line, m in imports if m == "zenoh" or m.startswith("zenoh.")]
+        assert not zenoh, f"{path.relative_to(ROOT)} imports zenoh (line {zenoh[0][0]}): only aosim.transport may"

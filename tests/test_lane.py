@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from aosim.errors import FrameError, StaleSlotError
-from aosim.runtime import frames
-from aosim.runtime.lane import SHM_DIR, LaneReader, LaneWriter, remove_segments
+from aosim.transport import frames
+from aosim.transport.lane import SHM_DIR, LaneReader, LaneWriter, remove_segments
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ import textwrap
 import pytest
 
 from aosim.errors import ManifestError
-from aosim.runtime.manifest import load_manifest
+from aosim.compose.manifest import load_manifest
 from tests.conftest import COMPOSE, MANIFESTS
 
 BASE = """
@@ -115,7 +115,7 @@ def test_unknown_implementation(tmp_path):
     expect_error(write(tmp_path, BASE.replace("services.science:ScienceCamera", "services.science:Camera")),
                  "services.science.impl", "a class 'Camera'")
     expect_error(write(tmp_path, BASE.replace("services.science:ScienceCamera", "services.science:metrics")),
-                 "services.science.impl", "subclass of aosim.runtime.stage.Stage")
+                 "services.science.impl", "subclass of aosim.stage.Stage")
 
 
 def test_footprint_outside_window_is_refused(tmp_path):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from aosim.ports import CommandsMeta, DMStateMeta, ImageMeta, InfluenceMeta, SlopesMeta, StrehlMeta, content_key
-from aosim.runtime.manifest import load_manifest
+from aosim.compose.manifest import load_manifest
 from services.dm.mirrors import ZonalDM
 from tests.conftest import COMPOSE
 

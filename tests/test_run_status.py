@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from aosim.runtime.run_status import RunStatus
+from aosim.control.run_status import RunStatus
 from aosim.runtime.stamps import Completion, StampBatch
 
 PROCESSES = {"loop": ["wfs", "recon"], "science": ["science"]}

@@ -14,8 +14,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from aosim.runtime import frames
-from aosim.runtime.bus import free_ports, zenoh_config
+from aosim.transport import frames
+from aosim.transport.bus import free_ports, zenoh_config
 from tests.conftest import MANIFESTS, ROOT, run_cli
 
 LOOP = MANIFESTS / "loop.toml"
@@ -177,9 +177,9 @@ def test_a_lost_or_repeated_frame_is_a_loud_error(tmp_path):
 def test_start_barrier_counts_a_participant_that_already_finished():
     """A stage that needs nothing from the others may pass the barrier, run and leave before a slower
     participant looks: its ready token and its link are gone, its done event is what counts."""
-    from aosim.runtime.manifest import BusSettings
-    from aosim.runtime.member import Member
-    from aosim.runtime.session_plan import Participant
+    from aosim.compose.manifest import BusSettings
+    from aosim.transport.member import Member
+    from aosim.transport.session_plan import Participant
     pa, pb = free_ports(2)
     parts = [Participant("a", "local", f"tcp/127.0.0.1:{pa}"), Participant("b", "local", f"tcp/127.0.0.1:{pb}")]
     a = Member("t-barrier", "a", parts, BusSettings())

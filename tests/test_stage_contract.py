@@ -9,7 +9,7 @@ import pytest
 
 import aosim
 from aosim.errors import ParamError
-from aosim.runtime.params import build_params
+from aosim.compose.params import build_params
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams
 from tests.conftest import MANIFESTS, run_cli
 

@@ -19,7 +19,7 @@ import threading
 import pytest
 
 from aosim.errors import ManifestError
-from aosim.runtime.manifest import load_manifest
+from aosim.compose.manifest import load_manifest
 from aosim.runtime.progress import report_setup
 from tests.conftest import ROOT
 from tests.test_runtime_processes import worker_pids
@@ -236,10 +236,10 @@ def test_silence_counts_only_time_the_watcher_was_awake():
     goes on while it watches. One never heard from gets the longer join grace."""
     import time
 
-    from aosim.runtime.bus import free_ports
-    from aosim.runtime.manifest import BusSettings
-    from aosim.runtime.member import JOIN_GRACE_S, QUIET_TICK_CAP_S, Member
-    from aosim.runtime.session_plan import Participant
+    from aosim.transport.bus import free_ports
+    from aosim.compose.manifest import BusSettings
+    from aosim.transport.member import JOIN_GRACE_S, QUIET_TICK_CAP_S, Member
+    from aosim.transport.session_plan import Participant
     silence = 1.5
     assert QUIET_TICK_CAP_S < silence < JOIN_GRACE_S
     parts = [Participant(n, "local", f"tcp/127.0.0.1:{p}") for n, p in zip("abc", free_ports(3))]

@@ -322,7 +322,7 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
     (the run stops sending to it; no batch of the paused iterations arrives after it resumes), and
     SIGUSR2 resumes it into the same recording."""
     monkeypatch.setenv("AOSIM_RUNTIME_DIR", env["AOSIM_RUNTIME_DIR"])
-    from aosim.client import connect
+    from aosim.control.client import connect
 
     rrd = tmp_path / "paused.rrd"
     with live_run(env, tmp_path / "out") as (run_id, proc), connect(run_id) as sim:
@@ -365,7 +365,7 @@ def test_viewer_survives_malformed_frames(env, tmp_path):
     """Garbage on the view keys is counted and skipped; real frames keep being logged."""
     import zenoh
 
-    from aosim.runtime.bus import zenoh_config
+    from aosim.transport.bus import zenoh_config
     out = tmp_path / "out"
     with live_run(env, out) as (run_id, proc):
         info = _registered(env, run_id)

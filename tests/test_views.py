@@ -1,4 +1,4 @@
-"""View frames for live viewers (aosim.runtime.views): batching, decimation and the sender thread,
+"""View frames for live viewers (aosim.transport.views): batching, decimation and the sender thread,
 through a real Zenoh bus (one peer publishes, a second peer subscribes like a viewer)."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from aosim.runtime import frames
-from aosim.runtime.bus import Bus, free_ports, zenoh_config
-from aosim.runtime.stage import PortSpec
-from aosim.runtime.views import ViewBatch, ViewPublisher
+from aosim.transport import frames
+from aosim.transport.bus import Bus, free_ports, zenoh_config
+from aosim.stage import PortSpec
+from aosim.transport.views import ViewBatch, ViewPublisher
 
 STEP = 2.0 ** -10      # s of the stand-in monotonic clock per iteration
 

@@ -33,7 +33,7 @@ from aosim.optics.shack_hartmann import ShackHartmann
 from aosim.optics.subapertures import valid_subapertures
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, SlopesMeta, content_key
-from aosim.runtime.params import param, to_plain
+from aosim.compose.params import param, to_plain
 from aosim.stage import In, Out, PortSpec
 
 #: parameters that change the detector noise only, not the noiseless response (not in the calibration key)

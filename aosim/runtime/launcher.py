@@ -19,19 +19,20 @@ import time
 from pathlib import Path
 
 from aosim.errors import AosimError, ServiceFailed
-from aosim.runtime.lane import remove_segments, segment_name
-from aosim.runtime.bus import Bus, free_ports, unpack_msg
-from aosim.runtime.control import answer, attach_control, pack
-from aosim.runtime.manifest import load_manifest
-from aosim.runtime.registry import register, unregister
-from aosim.runtime.member import Member
+from aosim.transport.lane import remove_segments, segment_name
+from aosim.transport.bus import Bus, free_ports, unpack_msg
+from aosim.control.queryables import answer, attach_control, pack
+from aosim.compose.manifest import load_manifest
+from aosim.control.registry import register, unregister
+from aosim.transport.member import Member
 from aosim.runtime.progress import Progress
-from aosim.runtime.run_status import RunStatus
+from aosim.control.run_status import RunStatus
 from aosim.runtime.stamps import Completion
 from aosim.runtime.timing import Durations
 from aosim.runtime.scheduler import ProcessRunner
-from aosim.runtime.session_plan import plan, this_host, used_hosts
-from aosim.runtime.summary import build_summary, write_json_atomic
+from aosim.transport.session_plan import plan, this_host, used_hosts
+from aosim.atomic_files import write_json_atomic
+from aosim.runtime.summary import build_summary
 
 GRACE_S = 10.0
 STAMPS_RING = 1 << 12   # stamp batches held between two reads (~80 s of scao-8m's five processes)

@@ -20,16 +20,16 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import AosimError, FrameError, SequenceError, ServiceFailed
-from aosim.runtime import frames
-from aosim.runtime.bus import Bus, unpack_msg
-from aosim.runtime.graph import consumers, input_specs_for, run_info
-from aosim.runtime.lane import LaneReader, LaneWriter, segment_name
-from aosim.runtime.placement import channel_for, channels, lane_slots
+from aosim.transport import frames
+from aosim.transport.bus import Bus, unpack_msg
+from aosim.compose.graph import consumers, input_specs_for, run_info
+from aosim.transport.lane import LaneReader, LaneWriter, segment_name
+from aosim.compose.placement import channel_for, channels, lane_slots
 from aosim.runtime.seeding import stage_rng
 from aosim.runtime.stamps import StampBatch
 from aosim.runtime.timing import Durations
 from aosim.stage import InputFrame, Output, StageContext
-from aosim.runtime.views import ViewPublisher
+from aosim.transport.views import ViewPublisher
 
 
 class StopRun(Exception):

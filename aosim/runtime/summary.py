@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
@@ -56,14 +52,3 @@ def build_summary(manifest, run_id: str, results: dict, iteration_ms: Durations,
             else:
                 summary[section] = content
     return _plain(summary)
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write via a temporary file and rename, so an interrupted write never leaves a torn file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=False)
-        f.write("\n")
-    os.replace(tmp, path)

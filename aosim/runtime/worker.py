@@ -16,10 +16,10 @@ import traceback
 from pathlib import Path
 
 from aosim.errors import AosimError
-from aosim.runtime.manifest import BusSettings, load_manifest
-from aosim.runtime.member import Member, heartbeat_period
+from aosim.compose.manifest import BusSettings, load_manifest
+from aosim.transport.member import Member, heartbeat_period
 from aosim.runtime.progress import set_setup_reporter
-from aosim.runtime.session_plan import Participant
+from aosim.transport.session_plan import Participant
 
 
 class SetupPhase:
@@ -93,7 +93,7 @@ def main(argv: list[str]) -> int:  # noqa: C901 (known: issue #18 item 5 breaks 
             manifest = load_manifest(cfg["manifest"], cfg["overrides"])
         # the launcher decided the calibration length (it may depend on a cache): every process agrees
         manifest.calibration = int(cfg.get("calibration", manifest.calibration))
-        from aosim.runtime.control import attach_control      # after the heartbeat: heavy imports
+        from aosim.control.queryables import attach_control      # after the heartbeat: heavy imports
         from aosim.runtime.scheduler import ProcessRunner
         runner = ProcessRunner(manifest, manifest.processes[me], cfg["run_id"], Path(cfg["out_dir"]), log=log)
         for exc in pending:

@@ -65,8 +65,8 @@ from aosim.errors import AosimError
 from aosim.optics.propagation import layer_windows
 from aosim.optics.units import RAD_TO_MAS
 from aosim.ports import DMStateMeta, ImageMeta, SlopesMeta, StrehlMeta
-from aosim.runtime import frames
-from aosim.runtime.views import SMALL_BYTES   # outputs up to this size come every iteration, batched
+from aosim.transport import frames
+from aosim.transport.views import SMALL_BYTES   # outputs up to this size come every iteration, batched
 
 MODES = ("spawn", "connect", "serve-web", "save")
 SCALAR_FLUSH_S = 0.5               # scalar columns are sent this often
@@ -690,8 +690,8 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
     """
     import zenoh
 
-    from aosim.runtime.bus import zenoh_config
-    from aosim.runtime.registry import find
+    from aosim.transport.bus import zenoh_config
+    from aosim.control.registry import find
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     if mode not in MODES:

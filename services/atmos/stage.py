@@ -20,7 +20,7 @@ import numpy as np
 
 from aosim.errors import ParamError
 from aosim.optics.propagation import layer_windows
-from aosim.runtime.params import param
+from aosim.compose.params import param
 from aosim.optics.units import ARCSEC
 from aosim.stage import Out, Output, PortSpec, Stage
 from services.atmos.screens import InfinitePhaseScreen

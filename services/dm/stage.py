@@ -21,7 +21,7 @@ from aosim.optics.pupil import make_pupil
 from aosim.optics.subapertures import valid_subapertures
 from aosim.optics.units import ARCSEC
 from aosim.ports import CommandsMeta, DMStateMeta, InfluenceMeta, content_key
-from aosim.runtime.params import param, to_plain
+from aosim.compose.params import param, to_plain
 from aosim.stage import In, Out, Output, PortSpec, Stage
 from services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
 

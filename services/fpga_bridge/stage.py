@@ -26,7 +26,7 @@ import numpy as np
 from aosim.errors import ParamError
 from aosim.optics import shack_hartmann_sensor as sh
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
-from aosim.runtime.params import param
+from aosim.compose.params import param
 from aosim.stage import Stage
 from services.fpga_bridge import fixedpoint as fx
 from services.fpga_bridge.client import DeviceClient

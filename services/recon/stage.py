@@ -27,7 +27,7 @@ import numpy as np
 
 from aosim.errors import ParamError
 from aosim.ports import CommandsMeta, DMStateMeta, SlopesMeta, content_key
-from aosim.runtime.params import param
+from aosim.compose.params import param
 from aosim.stage import In, Out, Output, PortSpec, Stage
 from services.recon.controller import Integrator
 from services.recon.ftr import FTRReconstructor

@@ -19,7 +19,7 @@ from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
 from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, StrehlMeta
-from aosim.runtime.params import param
+from aosim.compose.params import param
 from aosim.stage import In, Out, PortSpec, Stage
 from services.science import metrics
 from services.science.fits_output import write_psf_fits

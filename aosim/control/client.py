@@ -25,9 +25,9 @@ import time
 import zenoh
 
 from aosim.errors import AosimError
-from aosim.runtime.bus import zenoh_config
-from aosim.runtime.control import exec_fields, mac, pack, unpack
-from aosim.runtime.registry import find
+from aosim.transport.bus import zenoh_config
+from aosim.control.queryables import exec_fields, mac, pack, unpack
+from aosim.control.registry import find
 
 STATUS_FRESH_S = 0.3   # a pushed status that surely arrived less than this long ago (s) answers status()
 

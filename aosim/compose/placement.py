@@ -6,7 +6,7 @@ consumers agree on the channel without negotiating.
 
 from __future__ import annotations
 
-from aosim.runtime.graph import consumers
+from aosim.compose.graph import consumers
 
 
 def channels(manifest, service: str, port: str) -> dict[str, set[str]]:

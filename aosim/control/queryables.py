@@ -36,8 +36,8 @@ import msgpack
 import numpy as np
 
 from aosim.errors import AosimError, ParamError
-from aosim.runtime import frames
-from aosim.runtime.params import coerce, describe_params, to_plain
+from aosim.transport import frames
+from aosim.compose.params import coerce, describe_params, to_plain
 
 EXEC_WINDOW_S = 30.0
 

@@ -12,7 +12,7 @@ import os
 import time
 from pathlib import Path
 
-from aosim.runtime.summary import write_json_atomic
+from aosim.atomic_files import write_json_atomic
 
 
 def runtime_dir() -> Path:

@@ -24,8 +24,8 @@ import threading
 import time
 
 from aosim.errors import BusError
-from aosim.runtime.bus import Bus, unpack_msg
-from aosim.runtime.session_plan import connects, endpoint_of
+from aosim.transport.bus import Bus, unpack_msg
+from aosim.transport.session_plan import connects, endpoint_of
 
 
 LOST_GRACE_S = 3.0   # generous: on a loaded 2-core machine the done event can trail the token

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from aosim.errors import ManifestError, ParamError
-from aosim.runtime.params import build_params
+from aosim.compose.params import build_params
 from aosim.stage import Stage
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}$")
@@ -156,7 +156,7 @@ def import_impl(impl: str, file, key) -> type:
     if cls is None:
         raise ManifestError(file, key, f"a class {attr!r} in module {module_name!r}; it has none")
     if not (isinstance(cls, type) and issubclass(cls, Stage)):
-        raise ManifestError(file, key, f"a subclass of aosim.runtime.stage.Stage; {impl} is not")
+        raise ManifestError(file, key, f"a subclass of aosim.stage.Stage; {impl} is not")
     return cls
 
 
@@ -344,7 +344,7 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
             raise ManifestError(file, f"{where}.host", f"one of the hosts {sorted(hosts)}")
         services.append(ServiceSpec(name, sraw["impl"], cls, params, inputs, process, host))
     manifest = Manifest(path or Path(file), run, bus, hosts, services, raw)
-    from aosim.runtime.graph import check_graph  # graph checks need the services list
+    from aosim.compose.graph import check_graph  # graph checks need the services list
     check_graph(manifest, file)
     if len(hosts) > 1 and bus.port_base == 0:
         used = {s.host for s in services}

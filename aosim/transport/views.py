@@ -21,7 +21,7 @@ import threading
 
 import numpy as np
 
-from aosim.runtime import frames
+from aosim.transport import frames
 
 SMALL_BYTES = 4096          # outputs up to this size are batched (every iteration), larger ones decimated
 MATCH_REFRESH_S = 0.5       # how often the subscribers of every view key are looked up

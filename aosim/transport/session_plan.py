@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 from aosim.errors import ManifestError
-from aosim.runtime.bus import free_ports
+from aosim.transport.bus import free_ports
 
 
 @dataclasses.dataclass(frozen=True)
