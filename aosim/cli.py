@@ -132,15 +132,28 @@ def _cmd_view(args) -> int:
                       endpoints=args.endpoint or None, image_hz=args.image_hz, all_outputs=args.all_outputs)
 
 
+def _cmd_list(args) -> int:
+    from aosim.compose.catalogue import shipped_manifests, summary_line
+    shipped = shipped_manifests()
+    width = max(map(len, shipped), default=0)
+    for name, path in shipped.items():
+        print(f"{name:<{width}}  {summary_line(path)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
+    import aosim
     p = argparse.ArgumentParser(prog="aosim", description="End-to-end adaptive optics simulation on a Zenoh bus.")
+    p.add_argument("--version", action="version", version=f"aosim {aosim.__version__}")
     sub = p.add_subparsers(dest="command", required=True)
+    ls = sub.add_parser("list", help="the shipped manifests, one line each (run one by name: aosim up NAME)")
+    ls.set_defaults(func=_cmd_list)
     c = sub.add_parser("check", help="validate a manifest; print the graph and the placement")
-    c.add_argument("manifest")
+    c.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value by dotted path")
     c.set_defaults(func=_cmd_check)
     u = sub.add_parser("up", help="launch every process of this host and run the simulation")
-    u.add_argument("manifest")
+    u.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
     u.add_argument("--out", required=True, help="output directory (summary.json, FITS)")
     u.add_argument("--iterations", type=int, default=None)
     u.add_argument("--single-process", action="store_true", help="all stages in this one process (same results)")

@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from services.atmos.screens import InfinitePhaseScreen
-from services.atmos.stencil_screen import StencilPhaseScreen
+from aosim.services.atmos.screens import InfinitePhaseScreen
+from aosim.services.atmos.stencil_screen import StencilPhaseScreen
 
 #: (height m, Cn² fraction, wind m/s, direction deg): the elt-42m manifest's layers
 ELT_LAYERS = [(0.0, 0.5, 10.0, 0.0), (2000.0, 0.3, 15.0, 60.0), (10000.0, 0.2, 20.0, 135.0)]

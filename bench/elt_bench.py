@@ -50,7 +50,7 @@ def science_memory_gb(n: int = 4096, N: int = 8192) -> tuple[float, float]:
     code = f"""
 import time, numpy as np
 from aosim.optics.pupil import make_pupil
-from services.science.imaging import PSFImager
+from aosim.services.science.imaging import PSFImager
 pupil = make_pupil({n}, 42.0, 0.0, 0, 0.0, 0.0)
 im = PSFImager(pupil, 42.0 / {n}, 1.65e-6, fft_size={N})
 psf = np.zeros(({N}, {N}), np.float32); le = np.zeros(({N}, {N}))

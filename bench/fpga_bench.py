@@ -25,9 +25,9 @@ import numpy as np
 
 from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
-from services.fpga_bridge import fixedpoint as fx
-from services.fpga_bridge.client import DeviceClient
-from services.fpga_bridge.phase_pipeline import PhasePipeline, gpu_available, tables_from_sensor
+from aosim.services.fpga_bridge import fixedpoint as fx
+from aosim.services.fpga_bridge.client import DeviceClient
+from aosim.services.fpga_bridge.phase_pipeline import PhasePipeline, gpu_available, tables_from_sensor
 from aosim.optics.shack_hartmann import ShackHartmann
 
 

@@ -33,10 +33,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.physics_bench import best_ms  # noqa: E402  (10 warm-up calls, then best of `repeat` batches)
-from services.recon.ftr import FTRReconstructor  # noqa: E402
-from services.recon.geometry import circular_valid_mask, fried_gradient_operator  # noqa: E402
-from services.recon.sor import SORReconstructor  # noqa: E402
-from services.recon.sparse_ls import SparseLSReconstructor  # noqa: E402
+from aosim.services.recon.ftr import FTRReconstructor  # noqa: E402
+from aosim.services.recon.geometry import circular_valid_mask, fried_gradient_operator  # noqa: E402
+from aosim.services.recon.sor import SORReconstructor  # noqa: E402
+from aosim.services.recon.sparse_ls import SparseLSReconstructor  # noqa: E402
 from tests.test_recon_physics import _von_karman_corners  # noqa: E402
 
 

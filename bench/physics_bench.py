@@ -11,8 +11,8 @@ import numpy as np
 
 from aosim.optics.propagation import path_opd
 from aosim.optics.pupil import make_pupil
-from services.atmos.screens import InfinitePhaseScreen
-from services.science.imaging import PSFImager
+from aosim.services.atmos.screens import InfinitePhaseScreen
+from aosim.services.science.imaging import PSFImager
 
 
 def best_ms(fn, repeat=5, number=100):

@@ -27,7 +27,7 @@ from aosim.optics.turbulence import (
     von_karman_covariance,
     von_karman_structure_function,
 )
-from services.atmos.screens import InfinitePhaseScreen
+from aosim.services.atmos.screens import InfinitePhaseScreen
 
 N_PX, PIX, R0, L0, LAM = 64, 0.125, 0.15, 25.0, 500e-9
 LAGS = np.array([1, 2, 4, 8, 16, 32, 63])
@@ -337,7 +337,7 @@ def test_low_orders_at_elt_size():
 def test_stencil_reference_still_matches_theory():
     # screen_method = "stencil": the dense 2-D AR reference (services.atmos.stencil_screen), wind
     # along x, 10 widths of burn-in then 20 widths of snapshots, 16 screens; same 4·SE + MODEL rule.
-    from services.atmos.stencil_screen import StencilPhaseScreen
+    from aosim.services.atmos.stencil_screen import StencilPhaseScreen
 
     per = []
     for k in range(16):

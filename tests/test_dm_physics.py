@@ -10,8 +10,8 @@ import pytest
 from aosim.optics import zernike as zk
 from aosim.optics.pupil import make_pupil, pupil_coordinates
 from aosim.optics.turbulence import von_karman_structure_function
-from services.atmos.screens import InfinitePhaseScreen
-from services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
+from aosim.services.atmos.screens import InfinitePhaseScreen
+from aosim.services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
 
 LAM_R0 = 500e-9                      # wavelength of r0 and of the screens' phase (m)
 RAD_PER_M = 2 * math.pi / LAM_R0     # OPD (m) → phase (rad) at LAM_R0

@@ -12,8 +12,8 @@ import pytest
 
 from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
-from services.fpga_bridge import fixedpoint as fx
-from services.fpga_bridge.client import DeviceClient, DeviceError
+from aosim.services.fpga_bridge import fixedpoint as fx
+from aosim.services.fpga_bridge.client import DeviceClient, DeviceError
 from aosim.optics.detector import Detector
 from aosim.optics.shack_hartmann import ShackHartmann
 
@@ -142,7 +142,7 @@ def test_stopped_device_raises_within_timeout(sensor):
 
 def test_bridge_stage_raises_and_cleans_up(tmp_path):
     from aosim.stage import RunInfo, StageContext
-    from services.fpga_bridge import FPGABridgeWFS
+    from aosim.services.fpga_bridge import FPGABridgeWFS
     P = FPGABridgeWFS.Params(telescope_diameter_m=8.0, pupil_pixels=128, timeout_s=1.0)
     run = RunInfo(name="t", run_id="t", seed=1, dt_s=0.002, iterations=5)
     st = FPGABridgeWFS("wfs", P, run)

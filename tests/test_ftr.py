@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.recon.ftr import FTRReconstructor, fast_size, fried_filter
-from services.recon.geometry import (
+from aosim.services.recon.ftr import FTRReconstructor, fast_size, fried_filter
+from aosim.services.recon.geometry import (
     circular_valid_mask, fried_gradient_operator, fried_slopes, grid_to_corners, null_space_basis,
     null_space_labels, remove_null_space,
 )
-from services.recon.sor import SORReconstructor
-from services.recon.sparse_ls import SparseLSReconstructor
+from aosim.services.recon.sor import SORReconstructor
+from aosim.services.recon.sparse_ls import SparseLSReconstructor
 from tests.test_recon_physics import _rel, _von_karman_corners
 
 

@@ -32,8 +32,8 @@ import pytest
 
 from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
-from services.fpga_bridge.client import DeviceClient, DeviceError
-from services.fpga_bridge.phase_pipeline import PhasePipeline, gpu_available, tables_from_sensor
+from aosim.services.fpga_bridge.client import DeviceClient, DeviceError
+from aosim.services.fpga_bridge.phase_pipeline import PhasePipeline, gpu_available, tables_from_sensor
 from aosim.optics.detector import Detector
 from aosim.optics.shack_hartmann import ShackHartmann
 
@@ -182,7 +182,7 @@ def test_gpu_device_without_gpu_says_why():
 
 def test_auto_picks_what_the_machine_has(tmp_path):
     from aosim.stage import RunInfo, StageContext
-    from services.fpga_bridge import FPGABridgeWFS
+    from aosim.services.fpga_bridge import FPGABridgeWFS
     params = FPGABridgeWFS.Params(telescope_diameter_m=8.0, pupil_pixels=96, n_subaps=12)
     assert params.device == "auto"
     run = RunInfo(name="t", run_id="t", seed=1, dt_s=0.002, iterations=5)

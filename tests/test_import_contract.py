@@ -40,14 +40,22 @@ def imported_modules(source: str, package: str) -> list[tuple[int, str]]:
                 name = node.module or ""
             found.append((node.lineno, name))
             # "from services import wfs" imports the package services.wfs
-            if name in ("services", "aosim"):
+            if name in ("services", "aosim", "aosim.services"):
                 found += [(node.lineno, f"{name}.{alias.name}") for alias in node.names]
     return found
 
 
 def service_of(module: str) -> str | None:
+    """The service a module belongs to: ``aosim.services.X...`` (as installed) or ``services.X...``
+    (the folder's own name, as a relative import resolves)."""
     parts = module.split(".")
+    if parts[:2] == ["aosim", "services"]:
+        parts = parts[1:]
     return parts[1] if parts[0] == "services" and len(parts) > 1 else None
+
+
+def is_services(module: str) -> bool:
+    return module.split(".")[0] == "services" or module.split(".")[:2] == ["aosim", "services"]
 
 
 def python_files(folder: str) -> list[Path]:
@@ -57,11 +65,13 @@ def python_files(folder: str) -> list[Path]:
 def test_the_checker_sees_every_kind_of_import():
     """The checker itself: absolute, from-, relative and package imports are all found."""
     source = ("import services.wfs.stage\nfrom services.recon import stage\nfrom ..science import x\n"
-              "from services import atmos\nfrom . import mirrors\ndef f():\n    import services.dm.stage\n")
+              "from services import atmos\nfrom . import mirrors\ndef f():\n    import services.dm.stage\n"
+              "import aosim.services.fpga_bridge.client\n")
     names = {m for _, m in imported_modules(source, "services.dm")}
     assert {"services.wfs.stage", "services.recon", "services.science", "services.atmos", "services.dm",
             "services.dm.stage"} <= names
-    assert [service_of(m) for m in sorted(names)] == [None, "atmos", "dm", "dm", "recon", "science", "wfs"]
+    assert [service_of(m) for m in sorted(names)] == ["fpga_bridge", None, "atmos", "dm", "dm", "recon", "science",
+                                                      "wfs"]
 
 
 @pytest.mark.parametrize("path", python_files("services"), ids=lambda p: str(p.relative_to(ROOT)))
@@ -75,7 +85,7 @@ def test_no_service_imports_another(path):
 
 @pytest.mark.parametrize("path", python_files("aosim"), ids=lambda p: str(p.relative_to(ROOT)))
 def test_aosim_never_imports_services(path):
-    bad = [(line, m) for line, m in imported_modules(path.read_text(), package_of(path)) if m == "services" or m.startswith("services.")]
+    bad = [(line, m) for line, m in imported_modules(path.read_text(), package_of(path)) if is_services(m)]
     assert not bad, f"{path.relative_to(ROOT)} imports {bad}: aosim loads stages by name, never imports them"
 
 
@@ -109,3 +119,17 @@ def test_layers_import_only_the_layers_before_them(path):
     if not package_of(path).startswith(ZENOH_ALLOWED) and rel not in ZENOH_NOT_YET:
         zenoh = [(line, m) for line, m in imports if m == "zenoh" or m.startswith("zenoh.")]
         assert not zenoh, f"{path.relative_to(ROOT)} imports zenoh (line {zenoh[0][0]}): only aosim.transport may"
+
+
+@pytest.mark.parametrize("path", python_files("aosim") + python_files("services") + python_files("tests")
+                         + python_files("bench"), ids=lambda p: str(p.relative_to(ROOT)))
+def test_stages_are_imported_by_their_installed_name(path):
+    """``services/`` is installed as ``aosim.services``: importing it as ``services`` would load a second
+    copy of every module (or a user's own folder of that name)."""
+    if path.parent == ROOT / "tests" and path.name == "test_import_contract.py":
+        return   # its checker test parses such imports in a string
+    tree = ast.parse(path.read_text())
+    bad = [node.lineno for node in ast.walk(tree)
+           if (isinstance(node, ast.Import) and any(a.name.split(".")[0] == "services" for a in node.names))
+           or (isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").split(".")[0] == "services")]
+    assert not bad, f"{path.relative_to(ROOT)} line {bad[0]}: import aosim.services..., not services..."

@@ -9,8 +9,8 @@ import scipy.special
 from aosim.optics import long_exposure as le
 from aosim.optics.pupil import make_pupil
 from aosim.optics.units import RAD_TO_ARCSEC
-from services.science import metrics
-from services.science.imaging import PSFImager
+from aosim.services.science import metrics
+from aosim.services.science.imaging import PSFImager
 
 # The project's default run
 D, LAM, R0, L0 = 8.0, 1.25e-6, 0.17, 25.0  # m, m, m at 500 nm, m
@@ -104,7 +104,7 @@ def _simulate(n_frames, n_batches, seed):
 
     Each frame uses its own seed, so frames are independent; returns (imager, batch means
     (B, N, N) float64)."""
-    from services.atmos.screens import InfinitePhaseScreen
+    from aosim.services.atmos.screens import InfinitePhaseScreen
 
     pupil = make_pupil(N_PUP, D)
     im = PSFImager(pupil, DX, LAM)

@@ -141,7 +141,7 @@ def test_overrides_by_dotted_path(tmp_path):
 def test_user_implementation_swaps_in(tmp_path, monkeypatch):
     """Any importable module:Class is accepted, without touching aosim."""
     (tmp_path / "my_camera.py").write_text(textwrap.dedent("""
-        from services.science import ScienceCamera
+        from aosim.services.science import ScienceCamera
         class MyCamera(ScienceCamera):
             pass
     """))

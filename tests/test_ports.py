@@ -8,7 +8,7 @@ import pytest
 
 from aosim.ports import CommandsMeta, DMStateMeta, ImageMeta, InfluenceMeta, SlopesMeta, StrehlMeta, content_key
 from aosim.compose.manifest import load_manifest
-from services.dm.mirrors import ZonalDM
+from aosim.services.dm.mirrors import ZonalDM
 from tests.conftest import COMPOSE
 
 

@@ -13,16 +13,16 @@ import time
 import numpy as np
 import pytest
 
-from services.recon.controller import Integrator
-from services.recon.geometry import (
+from aosim.services.recon.controller import Integrator
+from aosim.services.recon.geometry import (
     active_corner_index, active_corner_mask, circular_valid_mask, corners_to_grid, fried_gradient_operator, fried_slopes,
     grid_to_corners, null_space_basis, null_space_labels, remove_null_space, waffle_mode,
 )
-from services.recon.matrices import (
+from aosim.services.recon.matrices import (
     control_matrix_tikhonov, control_matrix_tsvd, interaction_matrix_report, svd_interaction_matrix,
 )
-from services.recon.sor import SORReconstructor, default_omega
-from services.recon.sparse_ls import SparseLSReconstructor, penalty_operator
+from aosim.services.recon.sor import SORReconstructor, default_omega
+from aosim.services.recon.sparse_ls import SparseLSReconstructor, penalty_operator
 
 
 # ----------------------------------------------------------------------------- helpers

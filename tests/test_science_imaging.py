@@ -12,8 +12,8 @@ import pytest
 
 from aosim.optics import long_exposure as le
 from aosim.optics.pupil import make_pupil, pupil_coordinates
-from services.science import metrics
-from services.science.imaging import PSFImager
+from aosim.services.science import metrics
+from aosim.services.science.imaging import PSFImager
 
 D = 8.0
 LAM = 1.25e-6
@@ -214,7 +214,7 @@ def test_marechal_turbulent_screen(sigma):
     # A von Kármán screen (the project's generator) with tip/tilt removed and scaled to σ:
     # near-Gaussian phase, so exp(−σ²) holds to ≪ 2 % (deviation (κ − 3)σ⁴/12 with |κ − 3|
     # ≲ 1 for one realisation: ≤ 0.07 %). Required tolerance 2 %.
-    from services.atmos.screens import InfinitePhaseScreen
+    from aosim.services.atmos.screens import InfinitePhaseScreen
 
     im, pupil = _imager(2.0)
     m = pupil > 0
@@ -248,7 +248,7 @@ def test_residual_phase_variance_removes_piston():
 _DET_SCRIPT = """
 import hashlib, numpy as np
 from aosim.optics.pupil import make_pupil
-from services.science.imaging import PSFImager
+from aosim.services.science.imaging import PSFImager
 im = PSFImager(make_pupil(128, 8.0, 0.14), 8.0 / 128, 1.25e-6)
 opd = (np.random.default_rng(5).standard_normal((128, 128)) * 4e-7).astype(np.float32)
 print(hashlib.sha256(im.psf(opd).tobytes()).hexdigest())
@@ -271,7 +271,7 @@ def test_blocked_fft_matches_the_full_transform(monkeypatch):
     # The ELT-size path (PaddedIntensityFFT: pass 1 in place, pass 2 in row blocks) computes the
     # same DFT as FFT2; both are FFTW_ESTIMATE float32 transforms of the same rows and columns,
     # so they agree to float32 round-off (seen: bit-identical): tolerance 1e-6 of the peak.
-    import services.science.imaging as imaging
+    import aosim.services.science.imaging as imaging
     from aosim.optics.pupil import make_pupil
 
     n, N = 96, 250   # N not a multiple of the default block: the block is a divisor of N

@@ -347,7 +347,7 @@ def test_sign_convention_matches_psf_imager(pupil):
     # PSFImager: dOPD/dx = α moves the PSF by +α towards higher column index. The SH spots
     # move the same way: the spot mean column and the slope follow +α (1 px tilt in x, and
     # −1 px in y → towards lower row index).
-    from services.science.imaging import PSFImager
+    from aosim.services.science.imaging import PSFImager
 
     sh = scao8m(pupil)
     B = sh.n_valid

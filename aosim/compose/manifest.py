@@ -140,6 +140,17 @@ def parse_edge(text: Any, file, key) -> Edge:
     return Edge(m.group(1), m.group(2), int(m.group(3)) if m.group(3) else delay)
 
 
+SHIPPED_STAGES = "services"   # "services.wfs:ShackHartmannWFS" names a stage shipped as aosim.services.wfs
+
+
+def impl_module(module_name: str) -> str:
+    """The module to import for the module part of an ``impl``: the shipped stages' short names
+    (``services.X``) are ``aosim.services.X``, never a folder ``services/`` beside the manifest."""
+    if module_name == SHIPPED_STAGES or module_name.startswith(SHIPPED_STAGES + "."):
+        return "aosim." + module_name
+    return module_name
+
+
 def import_impl(impl: str, file, key) -> type:
     """Import "package.module:Class" and check it is a Stage."""
     if os.getcwd() not in sys.path and "" not in sys.path:
@@ -148,7 +159,7 @@ def import_impl(impl: str, file, key) -> type:
         raise ManifestError(file, key, f'an implementation "module:Class", got {impl!r}')
     module_name, _, attr = impl.partition(":")
     try:
-        module = importlib.import_module(module_name)
+        module = importlib.import_module(impl_module(module_name))
     except Exception as exc:  # any import failure of user code is a manifest error
         raise ManifestError(file, key, f"an importable module; importing {module_name!r} failed: "
                                        f"{type(exc).__name__}: {exc}") from None
@@ -228,8 +239,10 @@ def _set_path(target, path, value, file, key):
 
 
 def load_manifest(path: str | Path, overrides: list[str] | None = None) -> Manifest:
-    """Read, override and validate a manifest; raise ManifestError on the first problem."""
-    path = Path(path)
+    """Read, override and validate a manifest (a file, or the name of a shipped one: see
+    :mod:`aosim.compose.catalogue`); raise ManifestError on the first problem."""
+    from aosim.compose.catalogue import resolve_manifest
+    path = resolve_manifest(path)
     file = str(path)
     try:
         raw = tomllib.loads(path.read_text())

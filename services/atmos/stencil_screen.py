@@ -43,7 +43,7 @@ import numpy as np
 import scipy.linalg
 
 from aosim.optics.turbulence import von_karman_covariance
-from services.atmos.screens import move_offset
+from aosim.services.atmos.screens import move_offset
 
 __all__ = ["StencilPhaseScreen", "StencilSpec"]
 

@@ -23,7 +23,7 @@ from aosim.optics.units import ARCSEC
 from aosim.ports import CommandsMeta, DMStateMeta, InfluenceMeta, content_key
 from aosim.compose.params import param, to_plain
 from aosim.stage import In, Out, Output, PortSpec, Stage
-from services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
+from aosim.services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
 
 
 @dataclasses.dataclass

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import AosimError
-from services.fpga_bridge import protocol as pr
+from aosim.services.fpga_bridge import protocol as pr
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -69,9 +69,9 @@ CONFIGURE_TIMEOUT_S = 120.0   # longest wait for a phase device's CONFIGURE (ker
 
 #: device kind -> (module run as the device process, its arguments)
 DEVICE_PROGRAMS = {
-    "emulated": ("services.fpga_bridge.device", ()),                         # fixed-point FPGA model
-    "gpu": ("services.fpga_bridge.gpu_device", ("--backend", "cupy")),       # float32 on a CUDA GPU
-    "array-cpu": ("services.fpga_bridge.gpu_device", ("--backend", "numpy")),  # the GPU program on the CPU
+    "emulated": ("aosim.services.fpga_bridge.device", ()),                         # fixed-point FPGA model
+    "gpu": ("aosim.services.fpga_bridge.gpu_device", ("--backend", "cupy")),       # float32 on a CUDA GPU
+    "array-cpu": ("aosim.services.fpga_bridge.gpu_device", ("--backend", "numpy")),  # the GPU program on the CPU
 }
 
 

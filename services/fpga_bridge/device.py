@@ -14,8 +14,8 @@ import os
 import socket
 import sys
 
-from services.fpga_bridge import fixedpoint as fx
-from services.fpga_bridge import protocol as pr
+from aosim.services.fpga_bridge import fixedpoint as fx
+from aosim.services.fpga_bridge import protocol as pr
 
 DEVICE_NAME = "aosim-emulated-fpga"
 CAPABILITIES = {

@@ -21,9 +21,9 @@ import sys
 
 import numpy as np
 
-from services.fpga_bridge import protocol as pr
-from services.fpga_bridge.device import Refusal, listen, run_session
-from services.fpga_bridge.phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARRAYS, PhasePipeline, gpu_available
+from aosim.services.fpga_bridge import protocol as pr
+from aosim.services.fpga_bridge.device import Refusal, listen, run_session
+from aosim.services.fpga_bridge.phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARRAYS, PhasePipeline, gpu_available
 
 
 def capabilities(backend: str, description: str) -> dict:

@@ -28,9 +28,9 @@ from aosim.optics import shack_hartmann_sensor as sh
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
 from aosim.compose.params import param
 from aosim.stage import Stage
-from services.fpga_bridge import fixedpoint as fx
-from services.fpga_bridge.client import DeviceClient
-from services.fpga_bridge.phase_pipeline import gpu_available, tables_from_sensor
+from aosim.services.fpga_bridge import fixedpoint as fx
+from aosim.services.fpga_bridge.client import DeviceClient
+from aosim.services.fpga_bridge.phase_pipeline import gpu_available, tables_from_sensor
 
 
 def resolve_device(device: str) -> str:

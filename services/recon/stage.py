@@ -29,12 +29,12 @@ from aosim.errors import ParamError
 from aosim.ports import CommandsMeta, DMStateMeta, SlopesMeta, content_key
 from aosim.compose.params import param
 from aosim.stage import In, Out, Output, PortSpec, Stage
-from services.recon.controller import Integrator
-from services.recon.ftr import FTRReconstructor
-from services.recon.geometry import active_corner_mask
-from services.recon.matrices import control_matrix_tikhonov, control_matrix_tsvd
-from services.recon.sor import SORReconstructor
-from services.recon.sparse_ls import SparseLSReconstructor
+from aosim.services.recon.controller import Integrator
+from aosim.services.recon.ftr import FTRReconstructor
+from aosim.services.recon.geometry import active_corner_mask
+from aosim.services.recon.matrices import control_matrix_tikhonov, control_matrix_tsvd
+from aosim.services.recon.sor import SORReconstructor
+from aosim.services.recon.sparse_ls import SparseLSReconstructor
 
 
 @dataclasses.dataclass

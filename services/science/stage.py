@@ -21,9 +21,9 @@ from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, StrehlMeta
 from aosim.compose.params import param
 from aosim.stage import In, Out, PortSpec, Stage
-from services.science import metrics
-from services.science.fits_output import write_psf_fits
-from services.science.imaging import PSFImager
+from aosim.services.science import metrics
+from aosim.services.science.fits_output import write_psf_fits
+from aosim.services.science.imaging import PSFImager
 
 
 
