@@ -14,6 +14,14 @@ MANIFESTS = ROOT / "tests" / "manifests"
 COMPOSE = ROOT / "compose"
 
 
+def pytest_configure(config):
+    """One run registry per test session (unless the caller chose one): suites running side by side
+    on one machine must not find each other's runs by name."""
+    if "AOSIM_RUNTIME_DIR" not in os.environ:
+        import tempfile
+        os.environ["AOSIM_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="aosim-test-runs-")
+
+
 def run_cli(*args, timeout=180, cwd=ROOT, env=None, check=False):
     """Run `python -m aosim.cli ...` in a subprocess; returns CompletedProcess (text)."""
     full_env = dict(os.environ)

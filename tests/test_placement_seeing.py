@@ -5,6 +5,7 @@ namespaces ("hosts") joined by a veth pair, TCP between them and shared memory o
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -53,7 +54,7 @@ def single(tmp_path_factory):
 
 
 def test_one_process_per_service_is_identical(single, tmp_path):
-    run_cli("up", SEEING, "--out", tmp_path, "--quiet", "--run-id", "seeing-mp", *SHORT, check=True, timeout=300)
+    run_cli("up", SEEING, "--out", tmp_path, "--quiet", "--run-id", f"seeing-mp-{os.getpid()}", *SHORT, check=True, timeout=300)
     assert_same(single, physics(tmp_path))
 
 
@@ -65,7 +66,7 @@ def test_two_hosts_over_tcp_is_identical(single, tmp_path):
     with netns.two_hosts() as ((ns_a, addr_a), (ns_b, addr_b)):
         common = ["--set", f"hosts.a.address={addr_a}", "--set", f"hosts.b.address={addr_b}",
                   "--set", "atmos.host=a", "--set", "science.host=b", "--set", "bus.port_base=7611",
-                  "--set", "bus.shm=false", "--run-id", "seeing-2h", "--quiet", *SHORT]
+                  "--set", "bus.shm=false", "--run-id", f"seeing-2h-{os.getpid()}", "--quiet", *SHORT]
         procs = {}
         for ns, host in ((ns_a, "a"), (ns_b, "b")):
             out = tmp_path / host

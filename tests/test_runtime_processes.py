@@ -26,6 +26,12 @@ def sinks(out_dir):
     return json.loads((out_dir / "summary.json").read_text())["sinks"]
 
 
+def rid(name: str) -> str:
+    """A run id of this test session: suites running side by side (CI shares its machine) must not
+    see or kill each other's workers."""
+    return f"{name}-{os.getpid()}"
+
+
 def worker_pids(run_id: str) -> list[int]:
     """Worker processes of a run still alive (orphans if the launcher has returned)."""
     out = subprocess.run(["pgrep", "-f", f"aosim.runtime.worker.*\"run_id\": \"{run_id}\""], capture_output=True,
@@ -36,8 +42,8 @@ def worker_pids(run_id: str) -> list[int]:
 def test_results_do_not_depend_on_placement(tmp_path):
     """(a) one process, (b) one process per service, (c) two groups: identical frames reach the sinks."""
     a = run_cli("up", LOOP, "--out", tmp_path / "a", "--single-process", "--quiet", check=True)
-    b = run_cli("up", LOOP, "--out", tmp_path / "b", "--quiet", "--run-id", "rt-b", check=True)
-    c = run_cli("up", LOOP, "--out", tmp_path / "c", "--quiet", "--run-id", "rt-c",
+    b = run_cli("up", LOOP, "--out", tmp_path / "b", "--quiet", "--run-id", rid("rt-b"), check=True)
+    c = run_cli("up", LOOP, "--out", tmp_path / "c", "--quiet", "--run-id", rid("rt-c"),
                 "--set", "src.process=g1", "--set", "mix.process=g1", "--set", "sink.process=g2",
                 "--set", "big.process=g2", "--set", "bigsink.process=g1", check=True)
     ref = sinks(tmp_path / "a")
@@ -47,32 +53,32 @@ def test_results_do_not_depend_on_placement(tmp_path):
     for proc in (a, b, c):
         assert "completed after 50 iterations" in proc.stdout
     # the launcher removes the zero-copy segments of its run
-    assert not [n for n in os.listdir("/dev/shm") if n.startswith(("aosim-rt-b-", "aosim-rt-c-"))]
+    assert not [n for n in os.listdir("/dev/shm") if n.startswith((f"aosim-{rid('rt-b')}-", f"aosim-{rid('rt-c')}-"))]
 
 
 def test_failing_service_stops_the_run_and_names_itself(tmp_path):
     t0 = time.monotonic()
-    proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", "rt-fail",
+    proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-fail"),
                    "--set", "src.fail_at=10", "--set", "mix.sleep_s=0.01", timeout=60)
     elapsed = time.monotonic() - t0
     assert proc.returncode == 1, proc.stderr
     assert "service src failed at iteration 10" in proc.stderr and "deliberate failure" in proc.stderr
     assert elapsed < 30
-    assert worker_pids("rt-fail") == []
+    assert worker_pids(rid("rt-fail")) == []
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["run"]["status"] == "failed" and "src" in summary["run"]["error"]
 
 
 def test_killed_worker_is_reported(tmp_path):
     launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path),
-                                 "--quiet", "--run-id", "rt-kill", "--set", "run.iterations=100000",
+                                 "--quiet", "--run-id", rid("rt-kill"), "--set", "run.iterations=100000",
                                  "--set", "mix.sleep_s=0.01"], cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30
         victim = None
         while time.monotonic() < deadline and victim is None:
-            out = subprocess.run(["pgrep", "-f", 'aosim.runtime.worker.*"process": "mix"'], capture_output=True,
+            out = subprocess.run(["pgrep", "-f", f'aosim.runtime.worker.*"process": "mix".*"run_id": "{rid("rt-kill")}"'], capture_output=True,
                                  text=True).stdout.split()
             victim = int(out[0]) if out else None
             time.sleep(0.2)
@@ -85,12 +91,12 @@ def test_killed_worker_is_reported(tmp_path):
             launcher.kill()
     assert launcher.returncode == 1
     assert "mix" in stderr and ("signal 9" in stderr or "vanished" in stderr), stderr
-    assert worker_pids("rt-kill") == []
+    assert worker_pids(rid("rt-kill")) == []
 
 
 def test_ctrl_c_leaves_valid_outputs(tmp_path):
     launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path),
-                                 "--run-id", "rt-int", "--set", "run.iterations=100000", "--set", "mix.sleep_s=0.005"],
+                                 "--run-id", rid("rt-int"), "--set", "run.iterations=100000", "--set", "mix.sleep_s=0.005"],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(6.0)
@@ -106,7 +112,7 @@ def test_ctrl_c_leaves_valid_outputs(tmp_path):
     for name in ("sink", "bigsink"):
         part = json.loads((tmp_path / f"sink_{name}.json").read_text())
         assert part["count"] > 0 and part["in_order"]
-    assert worker_pids("rt-int") == []
+    assert worker_pids(rid("rt-int")) == []
 
 
 def _inject(run_id, ports, stop, payloads):
@@ -127,17 +133,17 @@ def _inject(run_id, ports, stop, payloads):
 def test_malformed_frames_are_rejected_and_counted(tmp_path):
     base = free_ports(1)[0] + 1000
     ports = list(range(base, base + 6))
-    junk_header = frames.make_header("rt-junk", "src", "out", 0, 0.0, np.zeros(4, np.float32))
-    bad_lane = frames.make_header("rt-junk", "big", "out", 0, 0.0, (np.dtype("float32"), (262144,)),
+    junk_header = frames.make_header(rid("rt-junk"), "src", "out", 0, 0.0, np.zeros(4, np.float32))
+    bad_lane = frames.make_header(rid("rt-junk"), "big", "out", 0, 0.0, (np.dtype("float32"), (262144,)),
                                   lane={"segment": "aosim-other", "slot": 0, "seq": 2, "offset": 64,
                                         "nbytes": 262144 * 4})
     payloads = [("data", b"garbage"), ("data", frames.encode_frame(junk_header, np.zeros(4, np.float32))[:-3]),
                 ("data", msgpack.packb({"iteration": 1})), ("lane", frames.encode_frame(bad_lane, None))]
     stop = threading.Event()
-    injector = threading.Thread(target=_inject, args=("rt-junk", ports, stop, payloads), daemon=True)
+    injector = threading.Thread(target=_inject, args=(rid("rt-junk"), ports, stop, payloads), daemon=True)
     injector.start()
     try:
-        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", "rt-junk", "--set",
+        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-junk"), "--set",
                        f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "big.sleep_s=0.02",
                        "--set", "run.iterations=100",
                        timeout=120)
@@ -159,12 +165,12 @@ def test_a_lost_or_repeated_frame_is_a_loud_error(tmp_path):
     base = free_ports(1)[0] + 1100
     ports = list(range(base, base + 6))
     arr = np.zeros(4, np.float32)
-    replay = frames.encode_frame(frames.make_header("rt-seq", "src", "out", 3, 0.003, arr), arr)
+    replay = frames.encode_frame(frames.make_header(rid("rt-seq"), "src", "out", 3, 0.003, arr), arr)
     stop = threading.Event()
-    injector = threading.Thread(target=_inject, args=("rt-seq", ports, stop, [("data", replay)]), daemon=True)
+    injector = threading.Thread(target=_inject, args=(rid("rt-seq"), ports, stop, [("data", replay)]), daemon=True)
     injector.start()
     try:
-        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", "rt-seq", "--set",
+        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-seq"), "--set",
                        f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "run.iterations=300",
                        timeout=120)
     finally:
@@ -238,7 +244,7 @@ impl = "tests.runtime_stages:Sink"
 inputs = { x = ["src.out"] }
 params = { sleep_s = 0.01, stamps = true }
 """)
-    run_cli("up", manifest, "--out", tmp_path / "o", "--quiet", "--run-id", "rt-credits", check=True)
+    run_cli("up", manifest, "--out", tmp_path / "o", "--quiet", "--run-id", rid("rt-credits"), check=True)
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     started = summary["sources"]["src"]["started_s"]
     finished = summary["sinks"]["sink"]["finished_s"]
