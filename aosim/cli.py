@@ -30,7 +30,7 @@ def _cmd_up(args) -> int:
         os.environ.pop("AOSIM_ENABLE_EXEC", None)
     result = launch(args.manifest, args.out, overrides=args.set, iterations=args.iterations,
                     single_process=args.single_process, host=args.host, run_id=args.run_id,
-                    progress=not args.quiet)
+                    progress=not args.quiet, credential=args.credential)
     s = result.summary
     print(f"\nrun {s['run']['name']}: {s['run']['status']} after {s['run']['iterations_done']} iterations "
           f"({s['run']['placement']})")
@@ -76,11 +76,44 @@ def _cmd_ps(args) -> int:
     return 0
 
 
+def _cmd_credential(args) -> int:
+    from pathlib import Path
+
+    from aosim.transport.trust import Credential, save_credential
+    path = Path(args.file)
+    if path.exists():
+        raise AosimError(f"{path}: exists already; a credential file is never overwritten")
+    save_credential(path, Credential.new())
+    print(f"new run credential in {path} (owner-only); give it to `aosim up --credential` on every host "
+          f"and to remote clients (AOSIM_CREDENTIAL)")
+    return 0
+
+
+def _step_count(rest: list[str]) -> int:
+    """``step N``: N a whole number >= 1 (one line otherwise, before anything is sent)."""
+    if not rest:
+        return 1
+    if len(rest) > 1:
+        raise AosimError(f"aosim ctl step takes one count, got {' '.join(rest)!r}")
+    try:
+        n = int(rest[0])
+    except ValueError:
+        raise AosimError(f"aosim ctl step N: N a whole number of iterations >= 1, got {rest[0]!r}") from None
+    if n < 1:
+        raise AosimError(f"aosim ctl step N: N a whole number of iterations >= 1, got {n}")
+    return n
+
+
 def _cmd_ctl(args) -> int:
     from aosim.control.client import connect
     from aosim.compose.manifest import parse_value
-    with connect(args.run, endpoints=args.endpoint or None) as sim:
-        verb, rest = args.verb, args.args
+    verb, rest = args.verb, args.args
+    steps = _step_count(rest) if verb == "step" else None   # bad arguments fail before connecting
+    if verb in ("get", "set", "snapshot", "exec", "params") and not rest and verb != "params":
+        raise AosimError(f"aosim ctl {verb} needs an argument")
+    if verb == "set" and len(rest) < 2:
+        raise AosimError("aosim ctl set SERVICE.PATH VALUE")
+    with connect(args.run, endpoints=args.endpoint or None, credential=args.credential) as sim:
         if verb == "status":
             result = sim.status()
         elif verb == "pause":
@@ -89,17 +122,17 @@ def _cmd_ctl(args) -> int:
             sim.resume()
             result = "resumed"
         elif verb == "step":
-            result = {"hold_at": sim.step(int(rest[0]) if rest else 1)}
+            result = {"hold_at": sim.step(steps)}
         elif verb == "stop":
             sim.stop()
             result = "stopping"
         elif verb in ("get", "set", "snapshot", "exec", "params"):
-            if not rest and verb != "params":
-                raise SystemExit(f"aosim ctl {verb} needs an argument")
             if verb == "exec":
                 service, code = (rest[0], " ".join(rest[1:])) if len(rest) > 1 else (rest[0].split(".")[0], "")
                 result = sim[service].exec(code)
             elif verb == "params":
+                if not rest:
+                    raise AosimError("aosim ctl params SERVICE")
                 result = sim.request(rest[0], "params")
             else:
                 service, _, path = rest[0].partition(".")
@@ -162,6 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--run-id", default=None, help="bus name of the run (default: run.name)")
     u.add_argument("--quiet", action="store_true", help="no progress line")
     u.add_argument("--json", action="store_true", help="print summary.json too")
+    u.add_argument("--credential", default=None, metavar="FILE",
+                   help="the run's bus credential (made with `aosim credential FILE`; default: a new one, kept "
+                        "in the run registry; needed when services span hosts)")
     u.add_argument("--enable-exec", action="store_true",
                    help="allow authenticated `exec` requests (needs AOSIM_EXEC_SECRET, >= 16 characters)")
     u.set_defaults(func=_cmd_up)
@@ -176,7 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
                                              "exec SVC CODE | params SVC")
     ctl.add_argument("--endpoint", action="append", default=[], help="bus endpoint of a run on another host")
     ctl.add_argument("--save", default=None, help="snapshot: save the array to this .npy file")
+    ctl.add_argument("--credential", default=None, metavar="FILE",
+                     help="the run's credential file (default $AOSIM_CREDENTIAL, else the run's registry entry)")
     ctl.set_defaults(func=_cmd_ctl)
+    cr = sub.add_parser("credential", help="make a new run credential file (owner-only) for `aosim up --credential`")
+    cr.add_argument("file")
+    cr.set_defaults(func=_cmd_credential)
     v = sub.add_parser("view", help="live Rerun viewer of a running simulation (late join)",
                        epilog="kill -USR1 PID pauses a viewer (it leaves the bus, the run stops sending to it, "
                               "its recording stays open); kill -USR2 PID resumes it")

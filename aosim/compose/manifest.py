@@ -48,6 +48,14 @@ class BusSettings:
     # image a viewer logs costs the run (bench/RESULTS.md §4): 5 Hz cost two viewers ~5.4 % with one
     # process per service on 2 cores, 2 Hz ~3.2 %
     view_interval_s: float = 0.5
+    # who may join the run's bus (docs/security.md): Zenoh user/password authentication with a
+    # per-run credential and access control; TLS with certificates checked both ways ("{host}" in a
+    # path is replaced by the manifest's host name; relative paths are relative to the manifest)
+    auth: bool = True
+    tls: bool = False
+    tls_ca: str = ""
+    tls_certificate: str = ""
+    tls_private_key: str = ""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -27,7 +27,7 @@ import zenoh
 from aosim.errors import AosimError
 from aosim.transport.bus import zenoh_config
 from aosim.control.queryables import exec_fields, mac, pack, unpack
-from aosim.control.registry import find
+from aosim.control.registry import client_session_trust, find
 
 STATUS_FRESH_S = 0.3   # a pushed status that surely arrived less than this long ago (s) answers status()
 
@@ -35,12 +35,13 @@ STATUS_FRESH_S = 0.3   # a pushed status that surely arrived less than this long
 class Simulation:
     """A connection to one running simulation."""
 
-    def __init__(self, run_id: str, endpoints: list[str], timeout_s: float = 10.0):
+    def __init__(self, run_id: str, endpoints: list[str], timeout_s: float = 10.0, trust=None):
         self.run_id = run_id
         self.timeout_s = timeout_s
         self.client = f"{socket.gethostname()}:{os.getpid()}"
         self.hold_target: int | None = None   # the hold point this client set last (wait_held waits for it)
-        self.session = zenoh.open(zenoh_config([], endpoints, shm=False))
+        self.session = zenoh.open(zenoh_config([], endpoints, shm=False, trust=trust))
+        self.authenticated = trust is not None
         self._status_sub = None          # the launcher's status pushes: the latest one only, no callback
         self._status_bytes: bytes | None = None
         self._status_after = -1e18       # monotonic s: the latest push arrived after this
@@ -56,6 +57,11 @@ class Simulation:
             if len(list(self.session.info.peers_zid())) >= len(endpoints):
                 return
             time.sleep(0.05)
+        if not list(self.session.info.peers_zid()):
+            self.session.close()
+            raise AosimError(f"could not open a session with {self.run_id} at {', '.join(endpoints)} within "
+                             f"{self.timeout_s:g} s: not running, unreachable, or the credential is "
+                             f"{'wrong' if self.authenticated else 'missing (the run authenticates its clients)'}")
 
     # ------------------------------------------------------------ plumbing
     def _replies(self, key: str, request: dict) -> dict[str, dict]:
@@ -274,9 +280,20 @@ class ServiceProxy:
         return arr
 
 
-def connect(run: str, endpoints: list[str] | None = None, timeout_s: float = 10.0) -> Simulation:
-    """Attach to a running simulation by name or run id (this host), or at ``endpoints``."""
+def connect(run: str, endpoints: list[str] | None = None, timeout_s: float = 10.0,
+            credential: str | None = None) -> Simulation:
+    """Attach to a running simulation by name or run id (this host), or at ``endpoints``.
+
+    ``credential``: the run's credential file (a client needs its client password; default
+    ``$AOSIM_CREDENTIAL``, else the one the run registered on this host, readable by its owner only).
+    """
+    info = None
     if endpoints is None:
         info = find(run)
         run, endpoints = info["run_id"], info["endpoints"]
-    return Simulation(run, endpoints, timeout_s)
+    elif credential is None and not os.environ.get("AOSIM_CREDENTIAL"):
+        try:
+            info = find(run)
+        except AosimError:
+            info = None
+    return Simulation(run, endpoints, timeout_s, trust=client_session_trust(run, info, credential))

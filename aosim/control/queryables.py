@@ -61,7 +61,22 @@ def array_frame(arr: np.ndarray, run="ctl", producer="ctl", port="value", iterat
 
 def answer(query, key: str, handle) -> None:
     """Reply on ``key`` to a Zenoh query with {ok, result} from ``handle(request map)``, or {ok: False,
-    error}: every failure is a reply, never a dead queryable."""
+    error}: every failure is a reply, never a dead queryable.
+
+    The query is dropped as soon as it is answered: Zenoh tells the client that no more replies
+    follow only when the query object goes away, and an exception's traceback holds it in a
+    reference cycle until Python's cycle collector runs (in a quiet worker process: after the
+    client's whole 10 s timeout, so an error took 10 s to come back where a success took 1 ms)."""
+    try:
+        _answer(query, key, handle)
+    finally:
+        try:
+            query.drop()
+        except Exception:
+            pass
+
+
+def _answer(query, key: str, handle) -> None:
     try:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         req = unpack(payload) if payload else {}
@@ -112,11 +127,13 @@ def _field_type(params, path: list[str]):
             hints = typing.get_type_hints(type(obj))
             fields = {f.name: f for f in dataclasses.fields(obj)}
             if part not in fields:
-                raise ParamError(f"{part}: unknown parameter; expected one of {sorted(fields)}")
+                raise ParamError(f"{'.'.join(path)}: unknown parameter {part!r}; valid: {', '.join(sorted(fields))}")
             tp, meta = hints[part], dict(fields[part].metadata)
             obj = getattr(obj, part)
         elif isinstance(obj, list):
             tp = typing.get_args(tp)[0] if typing.get_args(tp) else typing.Any
+            if not part.isdigit() or int(part) >= len(obj):
+                raise ParamError(f"{'.'.join(path)}: {part!r} is not an index below {len(obj)}")
             obj = obj[int(part)]
         else:
             raise ParamError(f"{part}: not a parameter path")
@@ -139,6 +156,10 @@ class ControlServer:
         self.t_start = time.monotonic()
         self.nonces: dict[str, float] = {}
         self.audit_path = out_dir / f"audit-{self.process}.jsonl"
+        # who could have sent a request, as Zenoh established it (docs/security.md): with an
+        # authenticated bus only a session that presented the run's client (or participant) password
+        # reaches these queryables; ``client`` in an entry is the name the client gave itself
+        self.identity = session_identity(getattr(bus, "trust", None))
         self.lock = threading.RLock()   # _authorise holds it when a refusal is audited
         # replies carry each queryable's own key: replies to a wildcard query are consolidated by key
         for name in runner.local:
@@ -274,8 +295,8 @@ class ControlServer:
 
     def _audit(self, service: str, verb: str, path: str, value, client: str) -> dict:
         entry = {"iteration": self.next_k, "loop_iteration": self.runner.info.loop_index(self.next_k),
-                 "service": service, "verb": verb, "path": path, "value": value, "client": client,
-                 "time": time.time()}
+                 "service": service, "verb": verb, "path": path, "value": value, "identity": self.identity,
+                 "client": client, "time": time.time()}
         with self.lock, open(self.audit_path, "a") as f:
             f.write(json.dumps(entry, default=lambda o: repr(o)) + "\n")
         return entry
@@ -291,6 +312,10 @@ class ControlServer:
             arrays = stage.control_arrays()
             if path in arrays:
                 return np.array(arrays[path])
+            try:
+                _field_type(stage.params, path.split("."))
+            except ParamError as exc:
+                raise ParamError(f"{service}.{exc}" + (f" (arrays: {', '.join(sorted(arrays))})" if arrays else "")) from None
             return to_plain(_get_path(stage.params, path.split(".")))
         if verb == "set":
             return self._set(stage, service, str(req["path"]), req.get("value"), req.get("units"), client)
@@ -324,6 +349,10 @@ class ControlServer:
             return {"applied_at": entry["iteration"]}
         live = set(stage.live_params)
         head = path.split(".")[0]
+        try:
+            _field_type(stage.params, path.split("."))
+        except ParamError as exc:
+            raise ParamError(f"{service}.{exc}" + (f" (arrays: {', '.join(sorted(arrays))})" if arrays else "")) from None
         if head not in live and path not in live:
             raise ParamError(f"{service}.{path}: not settable while running (live: {sorted(live) or 'none'}; "
                              f"arrays: {sorted(arrays) or 'none'})")
@@ -390,6 +419,14 @@ class ControlServer:
         except Exception:
             result = repr(result)
         return {"stdout": out.getvalue(), "result": result}
+
+
+def session_identity(trust) -> str:
+    """What Zenoh authenticated about whoever can reach this process's queryables."""
+    if trust is None:
+        return "unauthenticated (bus.auth = false)"
+    how = "Zenoh user/password" + (" over mutual TLS (certificate signed by the run's CA)" if trust.tls else "")
+    return f"holder of the run's credential ({how})"
 
 
 def attach_control(runner, bus, manifest, out_dir, log=print, serve_run_status: bool = False):

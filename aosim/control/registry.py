@@ -3,6 +3,11 @@
 ``$AOSIM_RUNTIME_DIR`` (default ``~/.cache/aosim/runs``)/<run_id>.json holds the run name, its bus
 endpoints (every participant listens on one), the launcher's pid and the start time. `aosim ps`,
 `aosim view` and `aosim.connect` read it; a client on another host passes the endpoints itself.
+
+Beside it, owner-only (0600) and per host: ``<run_id>.<host>.participant.json`` (the run's credential: both passwords),
+``<run_id>.<host>.client.json`` (the client password only: what ``aosim ctl``, ``aosim.connect`` and viewers
+read) and ``<run_id>.<host>.users`` (the Zenoh user/password dictionary every participant checks links
+against); see aosim/transport/trust.py and docs/security.md. They go when the run unregisters.
 """
 
 from __future__ import annotations
@@ -13,6 +18,9 @@ import time
 from pathlib import Path
 
 from aosim.atomic_files import write_json_atomic
+from aosim.errors import AosimError
+from aosim.transport.trust import (Credential, Trust, client_trust, load_credential, participant_trust,
+                                   save_credential, tls_from_env, write_dictionary)
 
 
 def runtime_dir() -> Path:
@@ -27,10 +35,55 @@ def register(run_id: str, name: str, endpoints: list[str], out_dir, extra: dict 
 
 
 def unregister(run_id: str) -> None:
-    try:
-        (runtime_dir() / f"{run_id}.json").unlink()
-    except FileNotFoundError:
-        pass
+    (runtime_dir() / f"{run_id}.json").unlink(missing_ok=True)
+    for suffix in TRUST_FILES:
+        for f in runtime_dir().glob(f"{run_id}.*{suffix}"):
+            f.unlink(missing_ok=True)
+
+
+def remove_trust(run_id: str, host: str) -> None:
+    """Remove one host's credential files of a run (a launcher that does not register the run)."""
+    for suffix in TRUST_FILES:
+        (runtime_dir() / f"{run_id}.{host}{suffix}").unlink(missing_ok=True)
+
+
+TRUST_FILES = (".participant.json", ".client.json", ".users")
+
+
+def create_trust(run_id: str, host: str, given: str | Path | None = None) -> dict[str, str]:
+    """The run's credential files on this host (module doc): from ``given`` (a credential file the
+    user made, e.g. with ``aosim credential``, needed when a run spans hosts) or new. Returns
+    {participant, client, users: path}."""
+    cred = load_credential(given) if given else Credential.new()
+    d = runtime_dir()
+    paths = {k: str(d / f"{run_id}.{host}{s}") for k, s in zip(("participant", "client", "users"), TRUST_FILES)}
+    save_credential(Path(paths["participant"]), cred)
+    save_credential(Path(paths["client"]), cred.client_only())
+    write_dictionary(Path(paths["users"]), cred)
+    return paths
+
+
+def participant_session_trust(files: dict | None, tls=None) -> Trust | None:
+    """A participant's Trust from the files of :func:`create_trust` (None: an unauthenticated bus)."""
+    if not files:
+        return None
+    return participant_trust(load_credential(files["participant"]), files["users"], tls)
+
+
+def client_session_trust(run: str, info: dict | None = None, credential: str | Path | None = None) -> Trust | None:
+    """A client's Trust: ``credential`` (a file), else ``$AOSIM_CREDENTIAL``, else the credential of
+    the registered run ``info``; None if there is none (the run's bus is then expected to be open).
+    TLS files for the client come from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``."""
+    path = credential or os.environ.get("AOSIM_CREDENTIAL")
+    if not path and info is not None:
+        if info.get("auth") is False:
+            return None
+        path = info.get("client_credential")
+        if not path:
+            raise AosimError(f"run {run!r} registered no credential: it cannot be reached here")
+    if not path:
+        return None
+    return client_trust(load_credential(path), tls_from_env())
 
 
 def _alive(pid: int) -> bool:
@@ -50,26 +103,31 @@ def runs() -> list[dict]:
     if not d.exists():
         return out
     for f in sorted(d.glob("*.json")):
+        if f.name.endswith(TRUST_FILES):
+            continue
         try:
             info = json.loads(f.read_text())
         except (OSError, ValueError):
             continue
         if not _alive(int(info.get("pid", -1))):
-            f.unlink(missing_ok=True)
+            unregister(f.name.removesuffix(".json"))
             continue
         out.append(info)
     return out
 
 
 def find(run: str) -> dict:
-    """The run whose id is ``run``, or the only live run named ``run`` (newest if several)."""
-    from aosim.errors import AosimError
+    """The run whose id is ``run``, or the only live run named ``run``; several live runs of that
+    name are refused, listing their ids (a control verb must not pick one silently)."""
     live = runs()
     for info in live:
         if info["run_id"] == run:
             return info
     named = sorted([i for i in live if i["name"] == run], key=lambda i: i["started"])
+    if len(named) == 1:
+        return named[0]
     if named:
-        return named[-1]
+        raise AosimError(f"run name {run!r} is ambiguous: {len(named)} runs of that name are running "
+                         f"({', '.join(i['run_id'] for i in named)}); give one of these run ids")
     raise AosimError(f"no running simulation {run!r} on this host (running: "
                      f"{', '.join(i['run_id'] for i in live) or 'none'}); pass endpoints to connect elsewhere")

@@ -23,14 +23,15 @@ from aosim.transport.lane import remove_segments, segment_name
 from aosim.transport.bus import Bus, free_ports, unpack_msg
 from aosim.control.queryables import answer, attach_control, pack
 from aosim.compose.manifest import load_manifest
-from aosim.control.registry import register, unregister
+from aosim.control.registry import (create_trust, participant_session_trust, register, remove_trust,
+                                    unregister)
 from aosim.transport.member import Member
 from aosim.runtime.progress import Progress
 from aosim.control.run_status import RunStatus
 from aosim.runtime.stamps import Completion
 from aosim.runtime.timing import Durations
 from aosim.runtime.scheduler import ProcessRunner
-from aosim.transport.session_plan import plan, this_host, used_hosts
+from aosim.transport.session_plan import host_tls, plan, this_host, used_hosts
 from aosim.atomic_files import write_json_atomic
 from aosim.runtime.summary import build_summary
 
@@ -48,8 +49,9 @@ class RunResult:
 
 
 def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process=False, host=None,
-           run_id=None, progress=True, log=None) -> RunResult:
-    """Run a manifest; returns when the run has completed, stopped or failed."""
+           run_id=None, progress=True, log=None, credential=None) -> RunResult:
+    """Run a manifest; returns when the run has completed, stopped or failed. ``credential``: a
+    credential file for the run's bus (docs/security.md; a new one is made when None)."""
     overrides = list(overrides)
     if iterations is not None:
         overrides.append(f"run.iterations={int(iterations)}")
@@ -58,9 +60,21 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    if manifest.bus.auth and credential is None and len(used_hosts(manifest)) > 1 and not single_process:
+        raise AosimError(f"{manifest.path}: bus.auth: services span hosts, so every host's launcher needs the "
+                         f"same credential: pass --credential FILE (make one with `aosim credential FILE`)")
     if single_process:
-        return _run_single(manifest, run_id, out_dir, progress, log)
-    return _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log)
+        return _run_single(manifest, run_id, out_dir, progress, log, credential)
+    return _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log, credential)
+
+
+def _trust_files(manifest, run_id, host, credential) -> dict | None:
+    """This host's credential files of the run (registry.create_trust), None with ``bus.auth = false``."""
+    return create_trust(run_id, host, credential) if manifest.bus.auth else None
+
+
+def _trust_registration(files: dict | None) -> dict:
+    return {"auth": files is not None, "client_credential": files["client"] if files else None}
 
 
 def default_run_id(manifest) -> str:
@@ -89,12 +103,20 @@ class _Interrupt:
             signal.signal(sig, old)
 
 
-def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
+def _run_single(manifest, run_id, out_dir, progress, log, credential=None) -> RunResult:
     runner = ProcessRunner(manifest, [s.name for s in manifest.services], run_id, out_dir, log=log)
-    endpoint = f"tcp/{manifest.bus.listen_address}:{free_ports(1, manifest.bus.listen_address)[0]}"
-    bus = Bus(run_id, [endpoint], [], shm=manifest.bus.shm, shm_pool_bytes=manifest.bus.shm_pool_mib << 20,
-              lease_ms=manifest.bus.lease_ms)
-    register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process"})
+    host = used_hosts(manifest)[0]
+    endpoint = (f"{'tls' if manifest.bus.tls else 'tcp'}/{manifest.bus.listen_address}:"
+                f"{free_ports(1, manifest.bus.listen_address)[0]}")
+    files = _trust_files(manifest, run_id, host, credential)
+    try:
+        bus = Bus(run_id, [endpoint], [], shm=manifest.bus.shm, shm_pool_bytes=manifest.bus.shm_pool_mib << 20,
+                  lease_ms=manifest.bus.lease_ms, trust=participant_session_trust(files, host_tls(manifest, host)))
+    except BaseException:
+        unregister(run_id)
+        raise
+    register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process",
+                                                              **_trust_registration(files)})
     bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress)
     iteration_ms = Durations()     # loop iterations (not calibration), wall ms
     previous = {"t": 0.0}          # when the last iteration ended (or the loop started)
@@ -134,7 +156,8 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
     return RunResult(status, summary, out_dir, error)
 
 
-def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log) -> RunResult:  # noqa: C901 (known: issue #18 item 5 breaks it up)
+def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log,  # noqa: C901 (known: issue #18 item 5 breaks it up)
+                     credential=None) -> RunResult:  # noqa: C901 (known: issue #18 item 5 breaks it up)
     host = this_host(manifest, host)
     participants = plan(manifest)
     me = f"launcher-{host}"
@@ -181,8 +204,15 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
         for e in new:   # now, not only in the final line: the run takes a while to stop
             log(f"start-up failed: {e}")
 
-    member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
-                    on_stop=lambda reason: stop_reason.__setitem__("reason", reason))
+    trust_files = _trust_files(manifest, run_id, host, credential)
+    tls = host_tls(manifest, host)
+    try:
+        member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
+                        on_stop=lambda reason: stop_reason.__setitem__("reason", reason),
+                        trust=participant_session_trust(trust_files, tls))
+    except BaseException:
+        unregister(run_id) if primary else remove_trust(run_id, host)
+        raise
     # each process sends its iterations' finish times every 0.1 s (stamps.py): read them every 50 ms
     drain_stamps = member.bus.subscribe_polled(STAMPS_RING, "stamps", "*")
 
@@ -230,7 +260,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
         member.bus.session.declare_queryable(status_key, lambda q: answer(q, status_key, run_status_reply))
         status_pub = member.bus.best_effort_publisher("status")
         register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
-                 {"placement": "distributed"})
+                 {"placement": "distributed", **_trust_registration(trust_files)})
     children: dict[str, subprocess.Popen] = {}
     t_start = time.perf_counter()
     bar = Progress(manifest.run.name, n, enabled=progress)
@@ -242,7 +272,9 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             cfg = {"manifest": str(manifest_path), "overrides": overrides, "process": p, "run_id": run_id,
                    "out_dir": str(out_dir), "calibration": manifest.calibration, "participants": [dataclasses.asdict(x) for x in participants],
                    # so the worker joins the bus (and heartbeats) before it loads the manifest
-                   "bus": dataclasses.asdict(manifest.bus), "setup_silence_s": manifest.run.setup_silence_s}
+                   "bus": dataclasses.asdict(manifest.bus), "setup_silence_s": manifest.run.setup_silence_s,
+                   # paths of owner-only files, never the passwords themselves (argv is public)
+                   "trust": trust_files, "tls": dataclasses.asdict(tls) if tls else None}
             # own session: a terminal Ctrl-C reaches the launcher only, which stops everyone in order
             children[p] = subprocess.Popen([sys.executable, "-m", "aosim.runtime.worker", json.dumps(cfg)],
                                            start_new_session=True, env=env)
@@ -317,6 +349,8 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             member.close()
             if primary:
                 unregister(run_id)
+            else:
+                remove_trust(run_id, host)
         remove_segments(lane_segments(manifest, run_id))
     if errors:
         status = "failed"

@@ -18,6 +18,8 @@ from pathlib import Path
 from aosim.errors import AosimError
 from aosim.compose.manifest import BusSettings, load_manifest
 from aosim.transport.member import Member, heartbeat_period
+from aosim.transport.trust import Tls
+from aosim.control.registry import participant_session_trust
 from aosim.runtime.progress import set_setup_reporter
 from aosim.transport.session_plan import Participant
 
@@ -85,8 +87,10 @@ def main(argv: list[str]) -> int:  # noqa: C901 (known: issue #18 item 5 breaks 
         if "bus" not in cfg:   # a launcher that sends no bus settings: they come from the manifest
             manifest = load_manifest(cfg["manifest"], cfg["overrides"])
         bus = BusSettings(**cfg["bus"]) if "bus" in cfg else manifest.bus
+        tls = Tls(**cfg["tls"]) if cfg.get("tls") else None
         member = Member(cfg["run_id"], me, participants, bus, on_event=on_event,
-                        on_stop=lambda reason: stop(), on_lost=on_lost)
+                        on_stop=lambda reason: stop(), on_lost=on_lost,
+                        trust=participant_session_trust(cfg.get("trust"), tls))
         phase.step = "loading the manifest (importing service code)"
         member.start_heartbeat(phase, heartbeat_period(cfg.get("setup_silence_s", 60.0)))
         if manifest is None:

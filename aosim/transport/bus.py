@@ -23,15 +23,18 @@ import msgpack
 import zenoh
 
 from aosim.errors import BusError
+from aosim.transport.trust import Trust, apply as apply_trust
 
 
 def key(run_id: str, *parts: str) -> str:
     return "/".join(("aosim", run_id) + parts)
 
 
-def zenoh_config(listen: list[str], connect: list[str], shm: bool, lease_ms: int = 10000) -> zenoh.Config:
+def zenoh_config(listen: list[str], connect: list[str], shm: bool, lease_ms: int = 10000,
+                 trust: Trust | None = None) -> zenoh.Config:
     """Peer-mode config with explicit endpoints and no scouting (nothing is found on loopback and
-    scouting would send packets out of real interfaces)."""
+    scouting would send packets out of real interfaces); ``trust``: the session's authentication and
+    access control (trust.py; None: an open bus)."""
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -41,6 +44,7 @@ def zenoh_config(listen: list[str], connect: list[str], shm: bool, lease_ms: int
     c.insert_json5("transport/shared_memory/enabled", "true" if shm else "false")
     c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     c.insert_json5("transport/link/tx/keep_alive", "4")
+    apply_trust(c, trust)
     return c
 
 
@@ -72,11 +76,12 @@ class Bus:
     """One Zenoh peer session of a process, with the helpers the runtime needs."""
 
     def __init__(self, run_id: str, listen: list[str], connect: list[str], shm: bool = True,
-                 shm_pool_bytes: int = 64 << 20, lease_ms: int = 10000):
+                 shm_pool_bytes: int = 64 << 20, lease_ms: int = 10000, trust: Trust | None = None):
         self.run_id = run_id
         self.shm = shm
+        self.trust = trust
         try:
-            self.session = zenoh.open(zenoh_config(listen, connect, shm, lease_ms))
+            self.session = zenoh.open(zenoh_config(listen, connect, shm, lease_ms, trust))
         except Exception as exc:
             raise BusError(f"could not open a Zenoh peer listening on {listen}: {exc}") from None
         self._provider = None

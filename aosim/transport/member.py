@@ -48,12 +48,12 @@ class Member:
     """
 
     def __init__(self, run_id: str, me: str, participants, bus_settings, on_event=None, on_stop=None,
-                 on_lost=None):
+                 on_lost=None, trust=None):
         self.me = me
         self.names = [p.name for p in participants]
         b = bus_settings
         self.bus = Bus(run_id, [endpoint_of(participants, me)], connects(participants, me), shm=b.shm,
-                       shm_pool_bytes=b.shm_pool_mib << 20, lease_ms=b.lease_ms)
+                       shm_pool_bytes=b.shm_pool_mib << 20, lease_ms=b.lease_ms, trust=trust)
         self.ready: set[str] = set()               # participants whose ready token was ever seen
         self.ready_zid: dict[str, str] = {}        # participant -> its Zenoh session id
         self.done: set[str] = set()

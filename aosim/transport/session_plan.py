@@ -7,9 +7,11 @@ so the peers form a full mesh with one link per pair and no router.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 from aosim.errors import ManifestError
 from aosim.transport.bus import free_ports
+from aosim.transport.trust import Tls
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,10 +37,25 @@ def plan(manifest, ports: list[int] | None = None) -> list[Participant]:
         else:
             ports = free_ports(len(names), manifest.bus.listen_address)
     out = []
+    scheme = "tls" if manifest.bus.tls else "tcp"
     for (name, host), port in zip(names, ports):
         address = manifest.hosts[host].address if len(hosts) > 1 else manifest.bus.listen_address
-        out.append(Participant(name, host, f"tcp/{address}:{port}"))
+        out.append(Participant(name, host, f"{scheme}/{address}:{port}"))
     return out
+
+
+def host_tls(manifest, host: str) -> Tls | None:
+    """This host's certificate files when ``[bus] tls`` is on ("{host}" replaced, relative to the
+    manifest's folder)."""
+    b = manifest.bus
+    if not b.tls:
+        return None
+    base = Path(manifest.path).resolve().parent
+
+    def resolve(value: str) -> str:
+        p = Path(value.replace("{host}", host))
+        return str(p if p.is_absolute() else base / p)
+    return Tls(resolve(b.tls_ca), resolve(b.tls_certificate), resolve(b.tls_private_key))
 
 
 def this_host(manifest, host: str | None) -> str:

@@ -691,7 +691,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
     import zenoh
 
     from aosim.transport.bus import zenoh_config
-    from aosim.control.registry import find
+    from aosim.control.registry import client_session_trust, find
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     if mode not in MODES:
@@ -703,7 +703,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
     if not image_hz >= 0:
         raise AosimError(f"image rate {image_hz}: expected ≥ 0 Hz (0: no images)")
     if endpoints:
-        run_id, name = run, run
+        run_id, name, info = run, run, None
         try:
             info = find(run)
             run_id, name = info["run_id"], info["name"]
@@ -712,6 +712,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
     else:
         info = find(run)
         run_id, name, endpoints = info["run_id"], info["name"], list(info["endpoints"])
+    trust = client_session_trust(run_id, info)   # the run's client credential (docs/security.md)
     if keep_serving is None:
         keep_serving = mode == "serve-web"
 
@@ -769,7 +770,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
             # shared memory with the run's processes on this host (Zenoh falls back to the network for
             # other hosts): a 256 KiB view frame then costs its publisher ~0.1 ms instead of ~0.25 ms
             # over loopback TCP, and the viewer no socket reads
-            session = zenoh.open(zenoh_config(listen=[], connect=list(endpoints), shm=True))
+            session = zenoh.open(zenoh_config(listen=[], connect=list(endpoints), shm=True, trust=trust))
             following = ["**"]                 # key expressions under prefix: every output until narrowed
             subscribers = [session.declare_subscriber(prefix + "**", intake)]
             narrowed, paused = all_outputs, False

@@ -1,0 +1,186 @@
+"""Who may join a run's bus and what they may put on it: Zenoh's own authentication and access control.
+
+A run has a **credential**: two passwords, one for its participants (the launchers and worker
+processes, Zenoh user ``aosim-run``) and one for its clients (``aosim ctl``, ``aosim.connect``,
+viewers: Zenoh user ``aosim-client``). Every participant listens with a Zenoh user/password
+dictionary holding both, so a peer without one of the two passwords cannot open a session with it
+(Zenoh ``transport/auth/usrpwd``, checked when the link is established). Zenoh access control
+(``access_control``) then lets no ``aosim-client`` session put, delete, declare a queryable or a
+liveliness token, or send a reply, on any key: only participants write the run's data, lane, event,
+stop, stamps, progress, status, set-up and hold-state keys; clients query ``ctl/**`` and subscribe.
+
+Zenoh's user/password authentication is one-way: the side that accepts a link learns the other's
+user name, the side that opens it does not. That is why access control here denies the client user
+(always the opening side: clients never listen) rather than allowing participants by name (a
+participant that opened a link could not tell the acceptor's name, and a default-deny policy would
+drop everything on that link).
+
+Between hosts, ``[bus] tls = true`` replaces TCP by TLS with certificates checked both ways (Zenoh
+``transport/link/tls``, ``enable_mtls``): a host without a certificate signed by the run's CA cannot
+open or accept a link, and the traffic is encrypted. User/password authentication applies on top.
+
+See docs/security.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import secrets
+from pathlib import Path
+
+from aosim.errors import AosimError
+
+PARTICIPANT_USER = "aosim-run"
+CLIENT_USER = "aosim-client"
+# what a client session may never send towards a participant (every key): the run's own keys are
+# written by participants only; queries (ctl/**) and subscriptions stay allowed
+CLIENT_DENIED = ["put", "delete", "declare_queryable", "liveliness_token", "reply"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Tls:
+    """Certificate files of one host (PEM): the CA that signed every host's certificate, this host's
+    certificate and its private key."""
+
+    ca: str
+    certificate: str
+    private_key: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Credential:
+    """The passwords of one run (see the module docstring)."""
+
+    participant_password: str
+    client_password: str
+
+    @staticmethod
+    def new() -> "Credential":
+        """Two fresh random passwords (192 bits each)."""
+        return Credential(secrets.token_urlsafe(24), secrets.token_urlsafe(24))
+
+    def client_only(self) -> "Credential":
+        """The same credential without the participant password (what a client needs)."""
+        return Credential("", self.client_password)
+
+    def to_json(self) -> dict:
+        return {"participant_password": self.participant_password, "client_password": self.client_password}
+
+
+def write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` readable and writable by its owner only (0600), whatever the umask;
+    through a temporary file and a rename, so a reader never sees half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def save_credential(path: Path, cred: Credential) -> None:
+    """Write a credential file (JSON, 0600)."""
+    write_private(path, json.dumps(cred.to_json(), indent=2) + "\n")
+
+
+def load_credential(path: str | Path) -> Credential:
+    """Read a credential file; one-line AosimError naming the file and what is wrong."""
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text())
+    except PermissionError:
+        raise AosimError(f"{path}: cannot read the run's credential (permission denied: it belongs to the "
+                         f"user who started the run)") from None
+    except FileNotFoundError:
+        raise AosimError(f"{path}: no such credential file") from None
+    except (OSError, ValueError) as exc:
+        raise AosimError(f"{path}: a JSON credential file, got: {exc}") from None
+    if not isinstance(raw, dict):
+        raise AosimError(f"{path}: a JSON object with client_password (and participant_password)")
+    fields = {}
+    for key in ("participant_password", "client_password"):
+        value = raw.get(key, "")
+        if not isinstance(value, str) or (value and len(value) < 16) or ":" in value or "\n" in value:
+            raise AosimError(f"{path}: {key}: a string of >= 16 characters without ':' or newlines")
+        fields[key] = value
+    if not fields["client_password"]:
+        raise AosimError(f"{path}: client_password: a string of >= 16 characters")
+    if mode_too_open(path):
+        raise AosimError(f"{path}: readable by other users (mode {path.stat().st_mode & 0o777:o}); "
+                         f"chmod 600 it")
+    return Credential(**fields)
+
+
+def mode_too_open(path: Path) -> bool:
+    return bool(path.stat().st_mode & 0o077)
+
+
+def write_dictionary(path: Path, cred: Credential) -> None:
+    """Zenoh's user/password dictionary (``user:password`` per line, 0600) of a participant."""
+    write_private(path, f"{PARTICIPANT_USER}:{cred.participant_password}\n{CLIENT_USER}:{cred.client_password}\n")
+
+
+@dataclasses.dataclass(frozen=True)
+class Trust:
+    """What one Zenoh session presents and checks (see :func:`apply`)."""
+
+    user: str
+    password: str
+    dictionary_file: str | None = None    # participants: the users they accept
+    access_control: bool = False          # participants: deny the client user any write
+    tls: Tls | None = None
+
+
+def participant_trust(cred: Credential, dictionary_file: str | Path, tls: Tls | None = None) -> Trust:
+    if not cred.participant_password:
+        raise AosimError("this credential has no participant_password: only clients can use it")
+    return Trust(PARTICIPANT_USER, cred.participant_password, str(dictionary_file), True, tls)
+
+
+def client_trust(cred: Credential, tls: Tls | None = None) -> Trust:
+    return Trust(CLIENT_USER, cred.client_password, None, False, tls)
+
+
+def access_control_config() -> dict:
+    """Zenoh ``access_control``: default allow, and deny every write of the client user (ingress)."""
+    return {"enabled": True, "default_permission": "allow",
+            "rules": [{"id": "clients-never-write", "permission": "deny", "flows": ["ingress"],
+                       "messages": CLIENT_DENIED, "key_exprs": ["**"]}],
+            "subjects": [{"id": "clients", "usernames": [CLIENT_USER]}],
+            "policies": [{"rules": ["clients-never-write"], "subjects": ["clients"]}]}
+
+
+def apply(config, trust: Trust | None) -> None:
+    """Insert ``trust`` into a ``zenoh.Config`` (nothing when None: an open bus)."""
+    if trust is None:
+        return
+    usrpwd = {"user": trust.user, "password": trust.password}
+    if trust.dictionary_file:
+        usrpwd["dictionary_file"] = trust.dictionary_file
+    config.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    if trust.access_control:
+        config.insert_json5("access_control", json.dumps(access_control_config()))
+    if trust.tls is not None:
+        t = trust.tls
+        config.insert_json5("transport/link/tls", json.dumps({
+            "root_ca_certificate": t.ca, "listen_private_key": t.private_key, "listen_certificate": t.certificate,
+            "enable_mtls": True, "connect_private_key": t.private_key, "connect_certificate": t.certificate,
+            "verify_name_on_connect": True}))
+
+
+def tls_from_env() -> Tls | None:
+    """A client's TLS files from ``AOSIM_TLS_CA``, ``AOSIM_TLS_CERT``, ``AOSIM_TLS_KEY`` (all or none)."""
+    names = ("AOSIM_TLS_CA", "AOSIM_TLS_CERT", "AOSIM_TLS_KEY")
+    values = [os.environ.get(n) for n in names]
+    if not any(values):
+        return None
+    if not all(values):
+        raise AosimError(f"TLS for a client needs all of {', '.join(names)}")
+    return Tls(*values)
