@@ -59,14 +59,23 @@ def test_one_process_per_service_is_identical(single, tmp_path):
 
 
 @pytest.mark.netns
-def test_two_hosts_over_tcp_is_identical(single, tmp_path):
-    why = netns.available()
+def test_two_hosts_over_tls_is_identical(single, tmp_path):
+    """Two hosts (network namespaces) over mutual TLS, with the run's credential given to both
+    launchers (docs/security.md): the same physics as one process."""
+    from aosim.transport.trust import Credential, save_credential
+    from tests import pki
+    why = netns.available() or pki.available()
     if why:
         pytest.skip(f"two-host test skipped: {why}")
     with netns.two_hosts() as ((ns_a, addr_a), (ns_b, addr_b)):
+        certs = pki.make_pki(tmp_path / "pki", {"a": addr_a, "b": addr_b})
+        save_credential(tmp_path / "credential.json", Credential.new())
         common = ["--set", f"hosts.a.address={addr_a}", "--set", f"hosts.b.address={addr_b}",
                   "--set", "atmos.host=a", "--set", "science.host=b", "--set", "bus.port_base=7611",
-                  "--set", "bus.shm=false", "--run-id", f"seeing-2h-{os.getpid()}", "--quiet", *SHORT]
+                  "--set", "bus.shm=false", "--run-id", f"seeing-2h-{os.getpid()}", "--quiet", *SHORT,
+                  "--credential", str(tmp_path / "credential.json"), "--set", "bus.tls=true",
+                  "--set", f"bus.tls_ca={certs}/ca.pem", "--set", f"bus.tls_certificate={certs}/{{host}}.pem",
+                  "--set", f"bus.tls_private_key={certs}/{{host}}.key"]
         procs = {}
         for ns, host in ((ns_a, "a"), (ns_b, "b")):
             out = tmp_path / host

@@ -115,10 +115,23 @@ def test_ctrl_c_leaves_valid_outputs(tmp_path):
     assert worker_pids(rid("rt-int")) == []
 
 
-def _inject(run_id, ports, stop, payloads):
-    """Join the run's bus as an outsider and publish ``payloads`` on src.out until ``stop``."""
+def _insider_credential(tmp_path):
+    """A credential file for the run (``aosim up --credential``) that the injector also holds: the bus
+    admits no one without it (docs/security.md), so these tests inject as a participant gone wrong."""
+    from aosim.transport.trust import Credential, save_credential
+    path = tmp_path / "credential.json"
+    save_credential(path, Credential.new())
+    return path
+
+
+def _inject(run_id, ports, stop, payloads, credential):
+    """Join the run's bus as a participant (it holds the run's participant password) and publish
+    ``payloads`` on src.out until ``stop``."""
     import zenoh
-    session = zenoh.open(zenoh_config([], [f"tcp/127.0.0.1:{p}" for p in ports], shm=False))
+
+    from aosim.transport.trust import PARTICIPANT_USER, Trust, load_credential
+    trust = Trust(PARTICIPANT_USER, load_credential(credential).participant_password)
+    session = zenoh.open(zenoh_config([], [f"tcp/127.0.0.1:{p}" for p in ports], shm=False, trust=trust))
     try:
         pub = session.declare_publisher(f"aosim/{run_id}/data/src/out")
         lane_pub = session.declare_publisher(f"aosim/{run_id}/lane/big/out")
@@ -140,10 +153,12 @@ def test_malformed_frames_are_rejected_and_counted(tmp_path):
     payloads = [("data", b"garbage"), ("data", frames.encode_frame(junk_header, np.zeros(4, np.float32))[:-3]),
                 ("data", msgpack.packb({"iteration": 1})), ("lane", frames.encode_frame(bad_lane, None))]
     stop = threading.Event()
-    injector = threading.Thread(target=_inject, args=(rid("rt-junk"), ports, stop, payloads), daemon=True)
+    cred = _insider_credential(tmp_path)
+    injector = threading.Thread(target=_inject, args=(rid("rt-junk"), ports, stop, payloads, cred), daemon=True)
     injector.start()
     try:
-        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-junk"), "--set",
+        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-junk"), "--credential", cred,
+                       "--set",
                        f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "big.sleep_s=0.02",
                        "--set", "run.iterations=100",
                        timeout=120)
@@ -167,10 +182,12 @@ def test_a_lost_or_repeated_frame_is_a_loud_error(tmp_path):
     arr = np.zeros(4, np.float32)
     replay = frames.encode_frame(frames.make_header(rid("rt-seq"), "src", "out", 3, 0.003, arr), arr)
     stop = threading.Event()
-    injector = threading.Thread(target=_inject, args=(rid("rt-seq"), ports, stop, [("data", replay)]), daemon=True)
+    cred = _insider_credential(tmp_path)
+    injector = threading.Thread(target=_inject, args=(rid("rt-seq"), ports, stop, [("data", replay)], cred), daemon=True)
     injector.start()
     try:
-        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-seq"), "--set",
+        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-seq"), "--credential", cred,
+                       "--set",
                        f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "run.iterations=300",
                        timeout=120)
     finally:
