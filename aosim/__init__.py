@@ -20,7 +20,7 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'aosim' has no attribute {name!r}")
 
 
-def connect(run: str, endpoints=None, timeout_s: float = 10.0):
+def connect(run: str, endpoints=None, timeout_s: float = 10.0, credential: str | None = None):
     """Attach to a running simulation: see :mod:`aosim.control.client`."""
     from aosim.control.client import connect as _connect
-    return _connect(run, endpoints, timeout_s)
+    return _connect(run, endpoints, timeout_s, credential)

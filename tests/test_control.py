@@ -200,7 +200,8 @@ def test_exec_is_off_unless_enabled(tmp_path):
 
 @pytest.mark.netns
 def test_client_on_another_host(tmp_path):
-    """A run on host a (a network namespace), controlled by a client on host b over TCP."""
+    """A run on host a (a network namespace), controlled by a client on host b over TCP with the run's
+    credential (read from the registry, shared here); a stranger on host b without it cannot connect."""
     from tests import netns
     why = netns.available()
     if why:
@@ -233,6 +234,20 @@ def test_client_on_another_host(tmp_path):
                       "print(json.dumps({'at': at, 'held': held, 'gain': sim['recon'].params.gain,\n"
                       "                  'psf': list(sim['science.h'].psf.shape)}))\n"
                       "sim.stop(); sim.close()\n")
+            # a stranger on host b without the credential (its own, empty registry) reaches no one:
+            # it can neither stop nor forge; the run goes on and the client below still drives it
+            stranger_env = {**env, "AOSIM_RUNTIME_DIR": str(tmp_path / "stranger-runs")}
+            stranger = ("import sys\nfrom tests.test_trust import _attacker, _forgeries\n"
+                        "import aosim\n"
+                        f"print(_attacker({run_id!r}, {endpoints!r}, None, _forgeries({run_id!r})))\n"
+                        "try:\n"
+                        f"    aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=3).stop()\n"
+                        "except aosim.errors.AosimError as exc:\n"
+                        "    print('refused:', exc)\n")
+            r = subprocess.run(["ip", "netns", "exec", ns_b, sys.executable, "-c", stranger], cwd=ROOT,
+                               env=stranger_env, capture_output=True, text=True, timeout=120)
+            assert r.returncode == 0, r.stderr
+            assert r.stdout.splitlines()[0] == "0" and "refused: could not open a session" in r.stdout, r.stdout
             client = subprocess.run(["ip", "netns", "exec", ns_b, sys.executable, "-c", script], cwd=ROOT,
                                     env=env, capture_output=True, text=True, timeout=120)
             assert client.returncode == 0, client.stderr

@@ -60,6 +60,18 @@ def live_multi(tmp_path, shared_runtime_dir):
         os.environ.pop("AOSIM_RUNTIME_DIR", None)
 
 
+def _as_nobody(code: str, env: dict) -> subprocess.CompletedProcess:
+    """Run ``code`` as uid/gid 65534: the interpreter starts as this user (Python itself may live
+    where nobody can read), imports what it needs, then drops to the other user before it touches any
+    of the run's files or the bus."""
+    prelude = ("import json, os, sys\nimport zenoh, aosim.cli, aosim.control.client, aosim.control.registry\n"
+               "import aosim.compose.manifest, aosim.transport.bus\nfrom tests.test_trust import _attacker, _forgeries\n"
+               f"os.setgroups([]); os.setgid({NOBODY}); os.setuid({NOBODY})\n"
+               "assert os.getuid() != 0\n")
+    return subprocess.run([sys.executable, "-c", prelude + code], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=120)
+
+
 def _iteration(sim) -> int:
     return min(st["iteration"] for st in sim.status())
 
@@ -129,16 +141,12 @@ def test_another_unix_user_cannot_drive_the_run(live_multi):
     sim, proc, out, run_id, env = live_multi
     k0 = _iteration(sim)
     for verb in (["stop"], ["pause"], ["set", "recon.gain", "1.9"]):
-        r = subprocess.run([sys.executable, "-m", "aosim.cli", "ctl", run_id, *verb], cwd=ROOT, env=env,
-                           capture_output=True, text=True, timeout=120, user=NOBODY, group=NOBODY, extra_groups=[])
+        r = _as_nobody(f"sys.exit(aosim.cli.main(['ctl', {run_id!r}, *{verb!r}]))", env)
         assert r.returncode == 2, r.stderr
         assert "permission denied" in r.stderr and "Traceback" not in r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
-    script = ("import json, sys\nfrom tests.test_trust import _attacker, _forgeries\n"
-              f"info = json.load(open({str(Path(env['AOSIM_RUNTIME_DIR']) / (run_id + '.json'))!r}))\n"
-              f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r})))\n")
-    r = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True,
-                       timeout=120, user=NOBODY, group=NOBODY, extra_groups=[])
+    r = _as_nobody(f"info = json.load(open({str(Path(env['AOSIM_RUNTIME_DIR']) / (run_id + '.json'))!r}))\n"
+                   f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r})))\n", env)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "0"          # no participant accepted the session
     _advances(sim, k0)
