@@ -12,11 +12,26 @@ from aosim.errors import AosimError
 
 def _cmd_check(args) -> int:
     from aosim.compose.graph import describe
-    from aosim.compose.manifest import load_manifest
-    manifest = load_manifest(args.manifest, args.set)
-    print(describe(manifest))
+    try:
+        manifest = check_manifest(args.manifest, args.set, args.allow_implausible)
+        text = describe(manifest)
+    except AosimError:
+        raise
+    except Exception as exc:   # never a traceback from `aosim check` (tests/test_plausibility.py fuzzes it)
+        raise AosimError(f"{args.manifest}: could not be checked ({type(exc).__name__}: {exc}); "
+                         f"this is a bug in aosim, please report it") from None
+    print(text)
     print("\nmanifest OK")
     return 0
+
+
+def check_manifest(path, overrides, allow_implausible: bool = False, out_dir=None):
+    """Load and validate a manifest and refuse what cannot run (aosim/compose/plausibility.py)."""
+    from aosim.compose.manifest import load_manifest
+    from aosim.compose.plausibility import check_run
+    manifest = load_manifest(path, overrides)
+    check_run(manifest, allow_implausible, out_dir)
+    return manifest
 
 
 def _cmd_up(args) -> int:
@@ -30,7 +45,8 @@ def _cmd_up(args) -> int:
         os.environ.pop("AOSIM_ENABLE_EXEC", None)
     result = launch(args.manifest, args.out, overrides=args.set, iterations=args.iterations,
                     single_process=args.single_process, host=args.host, run_id=args.run_id,
-                    progress=not args.quiet, credential=args.credential)
+                    progress=not args.quiet, credential=args.credential,
+                    allow_implausible=args.allow_implausible)
     s = result.summary
     print(f"\nrun {s['run']['name']}: {s['run']['status']} after {s['run']['iterations_done']} iterations "
           f"({s['run']['placement']})")
@@ -174,6 +190,10 @@ def _cmd_list(args) -> int:
     return 0
 
 
+IMPLAUSIBLE_HELP = ("run values outside the physically plausible ranges (wavelengths 0.1-30 µm, r0 1 cm-1 m at "
+                    "500 nm, telescope 5 cm-100 m, phase pixels larger than r0)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     import aosim
     p = argparse.ArgumentParser(prog="aosim", description="End-to-end adaptive optics simulation on a Zenoh bus.")
@@ -184,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", help="validate a manifest; print the graph and the placement")
     c.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value by dotted path")
+    c.add_argument("--allow-implausible", action="store_true", help=IMPLAUSIBLE_HELP)
     c.set_defaults(func=_cmd_check)
     u = sub.add_parser("up", help="launch every process of this host and run the simulation")
     u.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
@@ -195,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--run-id", default=None, help="bus name of the run (default: run.name)")
     u.add_argument("--quiet", action="store_true", help="no progress line")
     u.add_argument("--json", action="store_true", help="print summary.json too")
+    u.add_argument("--allow-implausible", action="store_true", help=IMPLAUSIBLE_HELP)
     u.add_argument("--credential", default=None, metavar="FILE",
                    help="the run's bus credential (made with `aosim credential FILE`; default: a new one, kept "
                         "in the run registry; needed when services span hosts)")

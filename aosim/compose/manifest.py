@@ -365,6 +365,8 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
             raise ManifestError(file, f"{where}.host", f"one of the hosts {sorted(hosts)}")
         services.append(ServiceSpec(name, sraw["impl"], cls, params, inputs, process, host))
     manifest = Manifest(path or Path(file), run, bus, hosts, services, raw)
+    from aosim.compose.plausibility import check_sizes   # before any stage computes (and allocates) its shapes
+    check_sizes(manifest, file)
     from aosim.compose.graph import check_graph  # graph checks need the services list
     check_graph(manifest, file)
     if len(hosts) > 1 and bus.port_base == 0:

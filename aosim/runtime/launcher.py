@@ -23,6 +23,7 @@ from aosim.transport.lane import remove_segments, segment_name
 from aosim.transport.bus import Bus, free_ports, unpack_msg
 from aosim.control.queryables import answer, attach_control, pack
 from aosim.compose.manifest import load_manifest
+from aosim.compose.plausibility import check_run
 from aosim.control.registry import (create_trust, participant_session_trust, register, remove_trust,
                                     unregister)
 from aosim.transport.member import Member
@@ -49,13 +50,14 @@ class RunResult:
 
 
 def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process=False, host=None,
-           run_id=None, progress=True, log=None, credential=None) -> RunResult:
+           run_id=None, progress=True, log=None, credential=None, allow_implausible=False) -> RunResult:
     """Run a manifest; returns when the run has completed, stopped or failed. ``credential``: a
     credential file for the run's bus (docs/security.md; a new one is made when None)."""
     overrides = list(overrides)
     if iterations is not None:
         overrides.append(f"run.iterations={int(iterations)}")
     manifest = load_manifest(manifest_path, overrides)
+    check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
     run_id = run_id or default_run_id(manifest)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
