@@ -86,3 +86,17 @@ def test_a_lost_batch_leaves_a_gap_not_a_double_interval():
     c.add({"process": "a", "k0": 0, "t": [0.0, 1.0]})
     c.add({"process": "a", "k0": 5, "t": [5.0, 6.0]})                  # 2, 3, 4 were dropped
     assert c.done_through() == 6 and c.iteration_ms.count == 2 and c.iteration_ms.mean == pytest.approx(1000.0)
+
+
+def test_a_batch_out_of_the_runs_bounds_is_refused_and_counted():
+    """Values from the bus are bounded (#17 item 2): five stamps at k0 = 10**8 once froze the
+    launcher completing 10**8 iterations; now such a batch is refused, counted, and changes nothing."""
+    c = Completion(["a", "b"], total=100)
+    c.add({"process": "a", "k0": 0, "t": [0.0, 1.0]})
+    for p in ("a", "b"):
+        assert c.add({"process": p, "k0": 10**8, "t": [1.0] * 5}) is None
+    assert c.add({"process": "b", "k0": -3, "t": [1.0]}) is None
+    assert c.add({"process": "b", "k0": 98, "t": [1.0, 2.0, 3.0]}) is None      # would end past 100
+    assert c.rejected == 4 and c.last_k == {"a": 1} and c.done_through() == -1
+    c.add({"process": "b", "k0": 0, "t": [0.5, 1.5]})
+    assert c.done_through() == 1

@@ -169,9 +169,9 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
     results: dict = {}
     errors: list[str] = []
     done: set[str] = set()
-    completion = Completion(all_processes, first_timed=manifest.calibration)
-    lock = threading.Lock()
     n = manifest.run.iterations + manifest.calibration
+    completion = Completion(all_processes, first_timed=manifest.calibration, total=n)
+    lock = threading.Lock()
     run_status = RunStatus(manifest.processes, manifest.calibration, n)
     lost: set[str] = set()
     progress_lock = threading.Lock()   # the main thread and status queries both drain the stamps ring

@@ -53,9 +53,11 @@ class Completion:
     Only unfinished iterations are kept, so memory does not grow with the run.
     """
 
-    def __init__(self, processes: list[str], first_timed: int = 0):
+    def __init__(self, processes: list[str], first_timed: int = 0, total: int | None = None):
         self.processes = list(processes)
         self.first_timed = int(first_timed)
+        self.total = total                  # iterations of the run: no batch may reach beyond them
+        self.rejected = 0                   # batches refused for values out of bounds
         self.last_k: dict[str, int] = {}
         self.finished_at: dict[int, float] = {}
         self.next = 0                       # next iteration to complete
@@ -66,6 +68,10 @@ class Completion:
         """Merge one batch; returns its process (None if the message is not a valid batch)."""
         p, k0, times = msg.get("process"), msg.get("k0"), msg.get("t")
         if p not in self.processes or not isinstance(k0, int) or not isinstance(times, list):
+            return None
+        if k0 < 0 or (self.total is not None and k0 + len(times) > self.total):
+            # never trusted: one forged batch at k0 = 10**8 once froze the launcher for ~25 s
+            self.rejected += 1
             return None
         for i, t in enumerate(times):
             k = k0 + i

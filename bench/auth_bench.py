@@ -1,0 +1,78 @@
+"""The cost of the authenticated bus on scao-8m's ms per iteration (issue #17, Measure).
+
+Zenoh user/password authentication is checked once per link, when it is opened; access control is
+checked on every message a participant receives from a client session and on declarations (its
+permission cache makes later messages on a key cheap), so a run pays for it mostly at start-up. This
+measures it: scao-8m with ``bus.auth = true`` (the default) and ``bus.auth = false``, one process per
+service (where every frame crosses the bus) and in one process, alternating the two in one sitting
+(A B A B ...) so that the machine's load drifts over both alike; the interaction matrix is measured
+once beforehand (warm cache). Prints every run and the median of each configuration.
+
+Run: .venv/bin/python bench/auth_bench.py [--rounds 4] [--iterations 500] [--modes multi,single]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SCAO = ROOT / "compose" / "scao-8m.toml"
+
+
+def run(mode: str, auth: bool, iterations: int, cache: str) -> dict:
+    out = tempfile.mkdtemp(prefix="auth-bench-")
+    cmd = [sys.executable, "-m", "aosim.cli", "up", str(SCAO), "--out", out, "--iterations", str(iterations),
+           "--quiet", "--set", f"recon.cache_dir={cache}", "--set", f"bus.auth={'true' if auth else 'false'}"]
+    if mode == "single":
+        cmd.append("--single-process")
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env={**os.environ})
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"scao-8m {mode} auth={auth} failed:\n{proc.stderr[-2000:]}")
+    s = json.loads((Path(out) / "summary.json").read_text())
+    return {"mode": mode, "auth": auth, "iteration_ms": s["timing"]["iteration_ms_median"], "wall_s": wall,
+            "strehl": s["science"]["h"]["strehl"]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--iterations", type=int, default=500)
+    ap.add_argument("--modes", default="multi,single")
+    args = ap.parse_args()
+    cache = tempfile.mkdtemp(prefix="auth-bench-imat-")
+    run("single", True, 101, cache)      # measure the interaction matrix once
+    results = []
+    for r in range(args.rounds):
+        for mode in args.modes.split(","):
+            for auth in ((True, False) if r % 2 == 0 else (False, True)):
+                res = run(mode, auth, args.iterations, cache)
+                results.append(res)
+                print(f"round {r} {mode:6s} auth={str(auth):5s} {res['iteration_ms']:.3f} ms/iteration "
+                      f"(wall {res['wall_s']:.1f} s, Strehl {res['strehl']:.4f})", flush=True)
+    print("\n| placement | bus.auth | runs | ms/iteration (median of runs) | min–max | wall s (median) |")
+    print("|---|---|---|---|---|---|")
+    for mode in args.modes.split(","):
+        med = {}
+        for auth in (False, True):
+            ms = [x["iteration_ms"] for x in results if x["mode"] == mode and x["auth"] == auth]
+            wall = [x["wall_s"] for x in results if x["mode"] == mode and x["auth"] == auth]
+            med[auth] = statistics.median(ms)
+            print(f"| {mode} | {str(auth).lower()} | {len(ms)} | {med[auth]:.3f} | {min(ms):.3f}–{max(ms):.3f} | "
+                  f"{statistics.median(wall):.1f} |")
+        print(f"| {mode} | cost | | {med[True] - med[False]:+.3f} ms ({(med[True] / med[False] - 1) * 100:+.1f} %) | | |")
+    print(f"\nload average at the end: {os.getloadavg()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
