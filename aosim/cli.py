@@ -74,11 +74,12 @@ def _cmd_up(args) -> int:
 
 def _cmd_ps(args) -> int:
     from aosim.control.client import Simulation
-    from aosim.control.registry import runs
+    from aosim.control.registry import client_session_trust, runs
     rows = [("RUN", "SERVICE", "ALIVE", "ITERATION", "RATE_HZ", "HELD")]
     for info in runs():
         try:
-            with Simulation(info["run_id"], info["endpoints"], timeout_s=args.timeout) as sim:
+            with Simulation(info["run_id"], info["endpoints"], timeout_s=args.timeout,
+                            trust=client_session_trust(info["run_id"], info)) as sim:
                 services = sim.services
         except Exception as exc:  # a run that does not answer is shown, not hidden
             rows.append((info["run_id"], "-", f"no reply ({exc})"[:40], "-", "-", "-"))

@@ -138,14 +138,16 @@ def _viewer(env, run_id, rrd, duration, image_hz, priority):
 _NULL_SUBSCRIBER = """
 import sys, time, zenoh
 from aosim.transport.bus import zenoh_config
-from aosim.control.registry import find
+from aosim.control.registry import client_session_trust, find
 from aosim.viewer.rerun_bridge import DISCOVERY_S, _Intake, _Stats
 run_id, seconds = sys.argv[1], float(sys.argv[2])
 prefix = f"aosim/{run_id}/view/"
 # the outputs a viewer follows, found as a viewer finds them (every key at first, then all but the
 # small per-iteration vectors), so the case costs the run what a viewer's subscriptions cost it
 intake = _Intake(prefix, 0.0, _Stats())
-with zenoh.open(zenoh_config(listen=[], connect=list(find(run_id)["endpoints"]), shm=True)) as session:
+info = find(run_id)
+with zenoh.open(zenoh_config(listen=[], connect=list(info["endpoints"]), shm=True,
+                             trust=client_session_trust(run_id, info))) as session:
     wildcard = session.declare_subscriber(prefix + "**", intake)
     while intake.discovered_t is None or time.monotonic() - intake.discovered_t < DISCOVERY_S:
         time.sleep(0.1)
