@@ -76,8 +76,8 @@ def client_session_trust(run: str, info: dict | None = None, credential: str | P
     TLS files for the client come from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``."""
     path = credential or os.environ.get("AOSIM_CREDENTIAL")
     if not path and info is not None:
-        if info.get("auth") is False:
-            return None
+        if not info.get("auth"):
+            return None          # bus.auth = false, or a run from before authenticated buses
         path = info.get("client_credential")
         if not path:
             raise AosimError(f"run {run!r} registered no credential: it cannot be reached here")

@@ -159,7 +159,7 @@ def _run_single(manifest, run_id, out_dir, progress, log, credential=None) -> Ru
 
 
 def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log,  # noqa: C901 (known: issue #18 item 5 breaks it up)
-                     credential=None) -> RunResult:  # noqa: C901 (known: issue #18 item 5 breaks it up)
+                     credential=None) -> RunResult:
     host = this_host(manifest, host)
     participants = plan(manifest)
     me = f"launcher-{host}"
