@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import stat
 import subprocess
 import sys
@@ -43,8 +44,9 @@ def shared_runtime_dir():
 
 @pytest.fixture
 def live_multi(tmp_path, shared_runtime_dir):
-    run_id = f"trust-{os.getpid()}"
+    run_id = f"trust-{os.getpid()}-{secrets.token_hex(2)}"
     env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "cache"), "AOSIM_RUNTIME_DIR": str(shared_runtime_dir)}
+    saved = os.environ.get("AOSIM_RUNTIME_DIR")
     os.environ["AOSIM_RUNTIME_DIR"] = str(shared_runtime_dir)
     proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(CTL), "--out", str(tmp_path / "out"),
                              "--quiet", "--run-id", run_id], cwd=ROOT, env=env, stdout=subprocess.PIPE,
@@ -57,7 +59,10 @@ def live_multi(tmp_path, shared_runtime_dir):
         if sim is not None:
             sim.close()
         stop_process(proc)
-        os.environ.pop("AOSIM_RUNTIME_DIR", None)
+        if saved is None:
+            os.environ.pop("AOSIM_RUNTIME_DIR", None)
+        else:
+            os.environ["AOSIM_RUNTIME_DIR"] = saved
 
 
 def _as_nobody(code: str, env: dict) -> subprocess.CompletedProcess:
