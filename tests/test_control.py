@@ -130,10 +130,13 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
     time.sleep(STATUS_FRESH_S + 0.2)
     queries, _ = poll(1)
     assert queries == 1
-    # a malformed push (here from a stranger on the run's status key, which a second client also
-    # links to: peers do not route for each other) is rejected and counted, and a query answers
+    # a malformed push (here from a peer holding the client password, on the run's status key, which
+    # a second client also links to: peers do not route for each other) is rejected and counted, and a
+    # query answers
     junk_ep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
-    with zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False)) as stranger, \
+    from tests.test_trust import junk_peer_trust
+    junk_trust = junk_peer_trust(find(run_id), out)
+    with zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False, trust=junk_trust)) as stranger, \
             aosim.connect(run_id, endpoints=list(find(run_id)["endpoints"]) + [junk_ep]) as other:
         junk = stranger.declare_publisher(f"aosim/{run_id}/status")
         for _ in range(10):

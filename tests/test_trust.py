@@ -77,6 +77,18 @@ def _as_nobody(code: str, env: dict) -> subprocess.CompletedProcess:
                           text=True, timeout=120)
 
 
+def junk_peer_trust(info: dict, folder: Path):
+    """Trust for a test peer that *listens* and sends junk to clients that connect to it: it holds
+    the run's client password (a client gone wrong; nothing links without a credential) and accepts
+    clients with its own user/password dictionary. Clients run no access control, so its junk reaches
+    them, to be rejected and counted there."""
+    from aosim.transport.trust import CLIENT_USER, Trust, load_credential, write_private
+    cred = load_credential(info["client_credential"])
+    users = folder / "junk-peer.users"
+    write_private(users, f"{CLIENT_USER}:{cred.client_password}\n")
+    return Trust(CLIENT_USER, cred.client_password, str(users))
+
+
 def _iteration(sim) -> int:
     return min(st["iteration"] for st in sim.status())
 

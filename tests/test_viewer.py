@@ -371,16 +371,20 @@ def test_viewer_survives_malformed_frames(env, tmp_path):
         info = _registered(env, run_id)
         # peers here do not route for others: the viewer connects to the junk publisher too
         junk_ep = f"tcp/127.0.0.1:{_free_port()}"
-        s = zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False))
+        from tests.test_trust import junk_peer_trust
+        s = zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False, trust=junk_peer_trust(info, tmp_path)))
         try:
             v = viewer_proc(env, run_id, "save", str(tmp_path / "m.rrd"), duration_s=5.0,
                             endpoints=info["endpoints"] + [junk_ep])
-            time.sleep(2.5)
-            for junk in (b"", b"AOF1", b"AOF1\xff\xff\xff\xff", os.urandom(5000), b"x" * 100):
-                for port in ("science/strehl", "wfs/spots", "bogus/port"):
-                    s.put(f"aosim/{run_id}/view/{port}", junk)
-                time.sleep(0.2)
-            time.sleep(0.5)
+            # on observed progress, not fixed times: once the viewer has linked to the junk peer (its
+            # subscriptions follow the link), junk goes out until the viewer ends
+            while not list(s.info.peers_zid()) and v.poll() is None:
+                time.sleep(0.05)
+            while v.poll() is None:
+                for junk in (b"", b"AOF1", b"AOF1\xff\xff\xff\xff", os.urandom(5000), b"x" * 100):
+                    for port in ("science/strehl", "wfs/spots", "bogus/port"):
+                        s.put(f"aosim/{run_id}/view/{port}", junk)
+                    time.sleep(0.2)
         finally:
             s.close()
         rc, err = finish(v)
