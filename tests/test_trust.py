@@ -244,3 +244,28 @@ def test_an_ambiguous_run_name_is_refused(tmp_path):
     r = run_cli("ctl", "dup", "stop", env={"AOSIM_RUNTIME_DIR": str(reg)}, timeout=60)
     assert r.returncode == 2 and "ambiguous" in r.stderr
     assert "dup-aaaaaa" in r.stderr and "dup-bbbbbb" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_credential_files_are_made_owner_only_and_loose_ones_refused(tmp_path):
+    """`aosim credential FILE` makes a 0600 file (never overwriting one); a credential file others can
+    read, or a malformed one, is refused in one line."""
+    from aosim.transport.trust import load_credential
+    path = tmp_path / "cred.json"
+    old = os.umask(0o022)
+    try:
+        r = run_cli("credential", path, timeout=60)
+    finally:
+        os.umask(old)
+    assert r.returncode == 0 and stat.S_IMODE(path.stat().st_mode) == 0o600
+    cred = load_credential(path)
+    assert len(cred.participant_password) >= 16 and len(cred.client_password) >= 16
+    r = run_cli("credential", path, timeout=60)
+    assert r.returncode == 2 and "never overwritten" in r.stderr
+    path.chmod(0o644)
+    with pytest.raises(AosimError, match="readable by other users"):
+        load_credential(path)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"client_password": "short"}))
+    bad.chmod(0o600)
+    with pytest.raises(AosimError, match="client_password: a string of >= 16 characters"):
+        load_credential(bad)
