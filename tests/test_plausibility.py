@@ -81,6 +81,16 @@ def test_up_refuses_an_output_folder_without_room(tmp_path):
         subprocess.run(["umount", str(small)])
 
 
+def test_tls_needs_its_files(tmp_path):
+    with pytest.raises(ManifestError, match="bus.tls_ca: a PEM file"):
+        check_manifest(SCAO, ["bus.tls=true"])
+    (tmp_path / "ca.pem").write_text("x")
+    (tmp_path / "local.pem").write_text("x")
+    with pytest.raises(ManifestError, match=r"bus.tls_private_key: an existing PEM file for host 'local'"):
+        check_manifest(SCAO, ["bus.tls=true", f"bus.tls_ca={tmp_path}/ca.pem",
+                              f"bus.tls_certificate={tmp_path}/{{host}}.pem", f"bus.tls_private_key={tmp_path}/k.key"])
+
+
 # ------------------------------------------------------------------------------------- the fuzz
 JUNK_VALUES = [-5, -1, 0, 1, 2, 3, 1e-30, 1e-9, 1.65, 16, 1e30, 10**20, 100000, math.inf, -math.inf, math.nan,
                "abc", "", [], [1, 2], {}, {"x": 1}, True, False, 0.5, 1e6]

@@ -182,8 +182,28 @@ def check_run(manifest, allow_implausible: bool = False, out_dir: str | Path | N
             raise ManifestError(file, _where(s.name, "exposure_start"),
                                 f"an exposure start below run.iterations = {run.iterations} (got {start}: "
                                 f"no frame would reach the long exposure)")
+    _check_tls(file, manifest)
     if out_dir is not None:
         _check_disk(file, manifest, Path(out_dir))
+
+
+def _check_tls(file, manifest) -> None:
+    """With ``bus.tls``, the three PEM files of every host that runs services exist (docs/security.md)."""
+    b = manifest.bus
+    if not b.tls:
+        return
+    base = Path(manifest.path).resolve().parent
+    hosts = sorted({s.host for s in manifest.services})
+    for key in ("tls_ca", "tls_certificate", "tls_private_key"):
+        value = getattr(b, key)
+        if not value:
+            raise ManifestError(file, f"bus.{key}", "a PEM file (bus.tls = true needs tls_ca, tls_certificate and "
+                                                    "tls_private_key; \"{host}\" is replaced by the host name)")
+        for host in hosts:
+            p = Path(value.replace("{host}", host))
+            p = p if p.is_absolute() else base / p
+            if not p.is_file():
+                raise ManifestError(file, f"bus.{key}", f"an existing PEM file for host {host!r}, got {str(p)!r}")
 
 
 def _check_wavelength(file, key, v, allow):
