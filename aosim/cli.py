@@ -192,7 +192,7 @@ def _cmd_list(args) -> int:
 
 
 IMPLAUSIBLE_HELP = ("run values outside the physically plausible ranges (wavelengths 0.1-30 µm, r0 1 cm-1 m at "
-                    "500 nm, telescope 5 cm-100 m, phase pixels larger than r0)")
+                    "500 nm, telescope 5 cm-100 m, phase pixels larger than r0, exposure_start >= iterations)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -76,6 +76,8 @@ def run_case(name: str, iterations: int, exposure_start: int = 1) -> dict:
     # from this process's RSS at fork, and keeps the largest child's)
     cmd = ["/usr/bin/time", "-f", "%M", "-o", str(rss_file), sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / f"{name}.toml"), "--out", str(out),
            "--iterations", str(iterations), "--single-process", "--quiet", "--set", f"science.exposure_start={exposure_start}"]
+    if exposure_start >= iterations:
+        cmd.append("--allow-implausible")   # no long exposure on purpose (aosim/compose/plausibility.py)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0

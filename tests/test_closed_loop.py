@@ -118,14 +118,14 @@ def test_closing_the_loop_never_makes_strehl_worse(tmp_path, cache):
 
 
 def test_interaction_matrix_is_cached_and_reused(tmp_path, cache):
-    first = run(tmp_path, cache, "recon.poke_amplitude=4e-8", iterations=50, tag="c1")
-    second = run(tmp_path, cache, "recon.poke_amplitude=4e-8", iterations=50, tag="c2")
+    first = run(tmp_path, cache, "recon.poke_amplitude=4e-8", iterations=50, exposure_start=0, tag="c1")
+    second = run(tmp_path, cache, "recon.poke_amplitude=4e-8", iterations=50, exposure_start=0, tag="c2")
     assert first["run"]["calibration_iterations"] > 0
     assert second["run"]["calibration_iterations"] == 0
     assert second["recon"]["recon"]["interaction_matrix"] == "cache"
     assert first["science"] == second["science"]
     # anything that changes the response changes the key
-    third = run(tmp_path, cache, "recon.poke_amplitude=4e-8", "wfs.pixel_scale_arcsec=0.3", iterations=5, tag="c3")
+    third = run(tmp_path, cache, "recon.poke_amplitude=4e-8", "wfs.pixel_scale_arcsec=0.3", iterations=5, exposure_start=0, tag="c3")
     assert third["run"]["calibration_iterations"] > 0
 
 

@@ -101,6 +101,7 @@ def test_built_wheel_runs_a_shipped_manifest_by_name(tmp_path):
     listed = _run([str(venv / "bin" / "aosim"), "list"], work, env)
     assert listed.returncode == 0 and "scao-8m" in listed.stdout, listed.stderr
     ran = _run([str(venv / "bin" / "aosim"), "up", "scao-8m", "--single-process", "--iterations", "3", "--quiet",
+                "--set", "science.exposure_start=0",
                 "--out", str(work / "out")], work, env)
     assert ran.returncode == 0, ran.stdout + ran.stderr
     assert (work / "out" / "summary.json").is_file()

@@ -49,6 +49,7 @@ def test_the_issues_inputs_are_refused_before_start(override, key, words):
 
 def test_implausible_values_run_when_allowed_but_impossible_ones_never():
     check_manifest(SCAO, ["atmos.r0_m=16"], allow_implausible=True)
+    check_manifest(SCAO, ["run.iterations=3"], allow_implausible=True)      # no long exposure: on purpose
     check_manifest(SCAO, ["shared.telescope_diameter_m=0.04", "shared.pupil_pixels=128",
                           "wfs.pixel_scale_arcsec=10"], allow_implausible=True)
     for override in ("science.targets.0.wavelength_m=1e-30", "shared.telescope_diameter_m=1e-9",

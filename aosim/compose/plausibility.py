@@ -7,9 +7,9 @@ Two passes, both raising :class:`ManifestError` (one line: file, key, what was e
   iteration counts are bounded, and the memory estimate of every stage fits in the RAM available.
 * :func:`check_run`, from ``aosim check`` and ``aosim up`` once the manifest is valid: derived
   quantities (phase pixel size, wind per step, sampling), physical plausibility (wavelengths outside
-  0.1–30 µm, r0 outside 1 cm–1 m at 500 nm, telescope diameters outside 5 cm–100 m: refused unless
-  ``--allow-implausible``), ``iterations > exposure_start`` and, for ``aosim up``, free disk space for
-  the outputs.
+  0.1–30 µm, r0 outside 1 cm–1 m at 500 nm, telescope diameters outside 5 cm–100 m, and
+  ``exposure_start >= iterations`` (no long exposure): refused unless ``--allow-implausible``) and, for
+  ``aosim up``, free disk space for the outputs.
 
 The rules read parameters by their names and units (``wavelength_m``, ``r0_m``, ``pupil_pixels``...),
 not by stage class, so a new stage with the same parameter names is checked the same way. The memory
@@ -179,9 +179,10 @@ def check_run(manifest, allow_implausible: bool = False, out_dir: str | Path | N
         _check_geometry(file, s, run, allow_implausible)
         start = _get(p, "exposure_start")
         if isinstance(start, int) and start >= run.iterations:
-            raise ManifestError(file, _where(s.name, "exposure_start"),
-                                f"an exposure start below run.iterations = {run.iterations} (got {start}: "
-                                f"no frame would reach the long exposure)")
+            # a run with no long exposure is a mistake but for timing set-up (bench/elt_bench.py)
+            _refuse(file, _where(s.name, "exposure_start"),
+                    f"an exposure start below run.iterations = {run.iterations} (got {start}: no frame would "
+                    f"reach the long exposure)", True, allow_implausible)
     _check_tls(file, manifest)
     if out_dir is not None:
         _check_disk(file, manifest, Path(out_dir))
