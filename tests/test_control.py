@@ -57,7 +57,7 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
     sim["recon"].params.gain = 0.3
     assert sim["recon"].params.gain == 0.3
     for bad, match in ((lambda: sim["recon"].set("gain", 5.0), "< 2.0"), (lambda: sim["recon"].set("gain", "x"), "number"),
-                       (lambda: sim["recon"].set("nosuch", 1), "not settable"),
+                       (lambda: sim["recon"].set("nosuch", 1), "unknown parameter .nosuch.; valid: "),
                        (lambda: sim["wfs"].set("n_subaps", 4), "not settable"),
                        (lambda: sim["recon"].set("gain", 0.2, units="m"), "units")):
         with pytest.raises(AosimError, match=match):
