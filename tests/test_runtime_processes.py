@@ -95,11 +95,16 @@ def test_killed_worker_is_reported(tmp_path):
 
 
 def test_ctrl_c_leaves_valid_outputs(tmp_path):
-    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path),
+    from tests.conftest import connect_when_up
+    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path), "--quiet",
                                  "--run-id", rid("rt-int"), "--set", "run.iterations=100000", "--set", "mix.sleep_s=0.005"],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(6.0)
+        # on observed progress (a loaded machine may take longer than any fixed wait to start):
+        # Ctrl-C once every process has finished an iteration
+        with connect_when_up(rid("rt-int"), launcher, 5, timeout_s=600) as sim:
+            while min(st["iteration"] for st in sim.status()) < 2:
+                time.sleep(0.05)
         launcher.send_signal(signal.SIGINT)
         stdout, stderr = launcher.communicate(timeout=40)
     finally:
