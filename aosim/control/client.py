@@ -284,16 +284,16 @@ def connect(run: str, endpoints: list[str] | None = None, timeout_s: float = 10.
             credential: str | None = None) -> Simulation:
     """Attach to a running simulation by name or run id (this host), or at ``endpoints``.
 
-    ``credential``: the run's credential file (a client needs its client password; default
-    ``$AOSIM_CREDENTIAL``, else the one the run registered on this host, readable by its owner only).
+    ``credential``: the run's credential file (a client needs its client password; default: the one
+    the run registered on this host, readable by its owner only, else ``$AOSIM_CREDENTIAL``).
     """
     info = None
     if endpoints is None:
         info = find(run)
         run, endpoints = info["run_id"], info["endpoints"]
-    elif credential is None and not os.environ.get("AOSIM_CREDENTIAL"):
+    elif credential is None:
         try:
-            info = find(run)
+            info = find(run)      # a run of this host named by its endpoints: its own credential
         except AosimError:
             info = None
     return Simulation(run, endpoints, timeout_s, trust=client_session_trust(run, info, credential))

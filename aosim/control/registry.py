@@ -71,16 +71,17 @@ def participant_session_trust(files: dict | None, tls=None) -> Trust | None:
 
 
 def client_session_trust(run: str, info: dict | None = None, credential: str | Path | None = None) -> Trust | None:
-    """A client's Trust: ``credential`` (a file), else ``$AOSIM_CREDENTIAL``, else the credential of
-    the registered run ``info``; None if there is none (the run's bus is then expected to be open).
+    """A client's Trust: ``credential`` (a file), else the credential of the registered run ``info``,
+    else ``$AOSIM_CREDENTIAL``; None if there is none (the run's bus is then expected to be open).
     TLS files for the client come from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``."""
-    path = credential or os.environ.get("AOSIM_CREDENTIAL")
+    path = credential
     if not path and info is not None:
         if not info.get("auth"):
             return None          # bus.auth = false, or a run from before authenticated buses
         path = info.get("client_credential")
         if not path:
             raise AosimError(f"run {run!r} registered no credential: it cannot be reached here")
+    path = path or os.environ.get("AOSIM_CREDENTIAL")
     if not path:
         return None
     return client_trust(load_credential(path), tls_from_env())
