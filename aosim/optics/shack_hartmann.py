@@ -45,6 +45,21 @@ Flux: a sub-aperture of collected-light fraction f = mean(pupil²) (= the illumi
 for a binary pupil) receives f·flux photons over one period; the detector records the part
 inside its field (all of it for a compact spot). Spot images are clipped at ≥ 0 (float32
 rounding can make far-wing pixels −1e-7 of the peak).
+
+Laser guide stars
+-----------------
+``elongation`` (an :class:`aosim.optics.lgs.SodiumColumn`) convolves each sub-aperture's intensity with
+the line image of the sodium column seen from its centre (:mod:`aosim.optics.lgs`), exactly, in the
+Fourier domain of the periodic spot grid: I_b ← IDFT(DFT(I_b) · K̂_b) with the kernels K̂_b made once at
+set-up (one real FFT pair of (n_valid, N, N) per frame). The line must stay clear of the period:
+max |Δθ| + λ/d ≤ Λ − min(P·s, Λ)/2 (over the profile samples above 1 % of the peak weight), so no
+light wraps onto the detector; otherwise a ValueError asks for a larger ``phase_oversampling``. The
+reference is calibrated with the elongated spots (it absorbs the mean line offset). Without
+``elongation`` (or a thin layer) nothing changes: the NGS path is bit-identical.
+
+``remove_tip_tilt``: after the reference is subtracted, the mean x slope and the mean y slope over the
+valid sub-apertures are subtracted (the LGS tip-tilt indetermination: the laser's uplink jitter makes
+the LGS position on sky unknown, so its tip-tilt is not used). Unweighted mean, in float32.
 """
 
 from __future__ import annotations
@@ -53,6 +68,7 @@ import numpy as np
 import pyfftw
 
 from aosim.optics.centroiding import Centroider
+from aosim.optics.lgs import elongation_kernels
 from aosim.optics.subapertures import valid_subapertures
 from aosim.optics.units import RAD_TO_ARCSEC
 _FLAGS = ("FFTW_ESTIMATE",)
@@ -129,6 +145,9 @@ class ShackHartmann:
         overridable per call.
     phase_oversampling : u ≥ 1, phase samples per pupil pixel side (see module doc).
     threads : FFTW threads (1 by default).
+    elongation : optional :class:`aosim.optics.lgs.SodiumColumn` (laser guide star: sodium profile and
+        launch position); None or a thin layer: no elongation (see module doc).
+    remove_tip_tilt : subtract the mean x and y slopes over the valid sub-apertures (default False).
 
     Attributes
     ----------
@@ -144,13 +163,16 @@ class ShackHartmann:
     last_frame : float32 (n_valid, P, P) last centroided frame (e⁻; = last_spots if noiseless).
     last_centroids_px : float32 (n_valid, 2) last raw centroids [cx, cy] (pixels).
     last_slopes : float32 (2·n_valid,) last slopes (rad).
+    subap_centres_m : float64 (n_valid, 2) [x, y] centres of the valid sub-apertures (m, from the
+    pupil centre). elongated : bool. line_offsets_rad : float64 (n_valid, K, 2) [x, y] line-image
+    samples (rad) and line_weights (K,) when elongated, else None.
     """
 
     def __init__(self, pupil, pupil_pixel_scale_m: float, n_subaps: int, wavelength_m: float,
                  pixel_scale_rad: float, pixels_per_subap: int, valid_threshold: float = 0.5,
                  centroider: str = "cog", threshold: float = 0.0, weights_fwhm_px: float | None = None,
                  threshold_mode: str = "relative", flux: float = 1.0, phase_oversampling: int = 1,
-                 threads: int = 1):
+                 threads: int = 1, elongation=None, remove_tip_tilt: bool = False):
         pupil = np.ascontiguousarray(pupil, dtype=np.float32)
         if pupil.ndim != 2 or pupil.shape[0] != pupil.shape[1]:
             raise ValueError(f"pupil must be square (n, n), got {pupil.shape}")
@@ -190,6 +212,9 @@ class ShackHartmann:
         p2 = (pupil.astype(np.float64) ** 2).reshape(n_subaps, self.p, n_subaps, self.p).mean(axis=(1, 3))
         self.flux_fraction = p2[iv, jv]
         self.subap_area_m2 = self.subap_pitch_m ** 2 * self.illuminated_fraction
+        self.subap_centres_m = (self.valid_index[:, ::-1] + 0.5 - n_subaps / 2.0) * self.subap_pitch_m
+        self.remove_tip_tilt = bool(remove_tip_tilt)
+        self._tt_off = False
 
         # gather indices of each valid sub-aperture's p′ × p′ samples in the (n·u)² grid
         nu = n * u
@@ -210,6 +235,10 @@ class ShackHartmann:
         self._im = self._fft.corner.imag
         self._I = np.empty((B, N, N), dtype=np.float32)
         self._I2 = np.empty((B, N, N), dtype=np.float32)
+        self.elongated = elongation is not None and elongation.elongated
+        self.line_offsets_rad = self.line_weights = None
+        if self.elongated:
+            self._setup_elongation(elongation, threads)
 
         # pixel-integration matrices, normalised so that Σ(image) over a period = flux_fraction
         W = pixel_integration_matrix(P, self.pixel_scale_rad, self.alias_period_rad, pu) / pu
@@ -230,6 +259,38 @@ class ShackHartmann:
         self.calibrate_reference()
 
     # -- set-up helpers -----------------------------------------------------------------------
+    def _setup_elongation(self, column, threads: int) -> None:
+        """Line images of every valid sub-aperture, their Fourier kernels (1/N² folded in) and the
+        real-FFT plans of the (B, N, N) intensity (aligned buffers, made once)."""
+        B, N, lam = self.n_valid, self.fft_size, self.alias_period_rad
+        # angular step of the sampled profile ≤ λ/(4d): its replicas stay clear of the spot's band |f| < √2 d/λ
+        off, w = column.offsets(self.subap_centres_m, self.wavelength_m / (4.0 * self.subap_pitch_m))
+        self.line_offsets_rad, self.line_weights = off, w
+        seen = w >= 0.01 * w.max()
+        reach = float(np.abs(off[:, seen, :]).max()) + self.wavelength_m / self.subap_pitch_m
+        room = lam - min(self.field_of_view_rad, lam) / 2.0
+        if reach > room:
+            need = int(np.ceil(self.phase_oversampling * (reach + self.field_of_view_rad / 2.0) / lam))
+            raise ValueError(
+                f"phase_oversampling: the sodium line image reaches {reach * RAD_TO_ARCSEC:.2f}\" from the spot "
+                f"centre, beyond the {room * RAD_TO_ARCSEC:.2f}\" the spot period λu/dx = "
+                f"{lam * RAD_TO_ARCSEC:.2f}\" leaves clear; expected phase_oversampling ≥ {need} "
+                "(or a finer pupil)")
+        self._kernel = elongation_kernels(off, w, N, lam)
+        self._kernel *= np.float32(1.0 / (N * N))
+        self._rin = pyfftw.empty_aligned((B, N, N), dtype=np.float32)
+        self._rspec = pyfftw.empty_aligned((B, N, N // 2 + 1), dtype=np.complex64)
+        kw = dict(axes=(1, 2), flags=_FLAGS, threads=int(threads))
+        self._rfwd = pyfftw.FFTW(self._rin, self._rspec, direction="FFTW_FORWARD", **kw)
+        self._rbwd = pyfftw.FFTW(self._rspec, self._I, direction="FFTW_BACKWARD", **kw)
+
+    def _elongate(self) -> None:
+        """self._I ← its circular convolution with each sub-aperture's line image (exact, see module doc)."""
+        np.copyto(self._rin, self._I)
+        self._rfwd.execute()
+        self._rspec *= self._kernel
+        self._rbwd.execute()
+
     def _setup_oversampling(self, n: int, u: int) -> None:
         """Bilinear interpolation indices/weights onto u samples per pixel; the outermost
         half-pixel of the grid is linearly extrapolated from the last two pixels (so a tilt
@@ -289,6 +350,8 @@ class ShackHartmann:
         np.square(spec.real, out=I)
         np.square(spec.imag, out=self._I2)
         I += self._I2
+        if self.elongated:
+            self._elongate()
         dst = self.last_spots if out is None else out
         B, N, P = self.n_valid, self.fft_size, self.P
         np.matmul(I.reshape(B * N, N), self._WT, out=self._U)  # (b, ny, jx): x integrated
@@ -323,6 +386,9 @@ class ShackHartmann:
         np.multiply(centroids_px[:, 0], s, out=out[:B])
         np.multiply(centroids_px[:, 1], s, out=out[B:])
         out -= self.reference
+        if self.remove_tip_tilt and not self._tt_off:
+            out[:B] -= out[:B].mean(dtype=np.float64).astype(np.float32)
+            out[B:] -= out[B:].mean(dtype=np.float64).astype(np.float32)
         return out
 
     def expose(self, spots: np.ndarray, detector, rng: np.random.Generator | None = None,
@@ -375,7 +441,11 @@ class ShackHartmann:
         self.reference_px = Centroider(self.n_valid, self.P, "cog")(img).astype(np.float64)
         self.centroider.set_centres(self.reference_px)
         self.reference = np.zeros(2 * self.n_valid, dtype=np.float32)
-        ref = self.slopes_from_images(img).copy()
+        self._tt_off = True  # the reference keeps its tip-tilt: a flat wavefront then measures 0
+        try:
+            ref = self.slopes_from_images(img).copy()
+        finally:
+            self._tt_off = False
         self.reference = ref
         self.last_slopes[...] = 0
         return self.reference

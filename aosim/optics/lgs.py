@@ -1,0 +1,156 @@
+"""Laser-guide-star geometry: the sodium column seen from each sub-aperture (no I/O, no draws).
+
+Geometry
+--------
+The laser is launched from ``launch_m`` = r_L = [x, y] (m, in the pupil plane, from the pupil centre,
+the axes of :mod:`aosim.optics.pupil`) towards the guide star; the sodium layer scatters light from
+heights h (m above the telescope) with relative weights w(h). The WFS is focused at the mean altitude
+H (``lgs_altitude_m``: the cone effect of :mod:`aosim.optics.propagation` is computed for a point
+source at H). A sub-aperture centred at r_s sees the point of the beam at height h in the direction
+(r_L − r_s)/h (+ the guide-star direction, the same for every h), so relative to the point at H its
+image is displaced by
+
+    Δθ(h) = (r_L − r_s) · (1/h − 1/H)          (rad, on sky, the slope sign convention)
+
+(≈ (r_s − r_L)(h − H)/H²: a line pointing along the baseline b = r_s − r_L, of length ∝ |b|·Δh/H²;
+a lower scatterer appears displaced towards the launch point). The spot of the sub-aperture is its
+diffraction / turbulence spot convolved with this line image Σ_h w(h) δ(θ − Δθ(h)); for a Gaussian
+profile of rms σ_h the line's rms length is |b| σ_h / H² to first order in σ_h/H.
+
+Neglected: the defocus of the sub-aperture on scatterers at h ≠ H (a blur ≈ d·|1/h − 1/H|, d the
+sub-aperture size: smaller than the elongation by d/|b|), the upward path of the laser (uplink
+turbulence, the spot size on the sodium layer) and the intensity fall-off 1/h² across the layer
+(put it in the weights if wanted).
+
+Fourier kernels (:func:`elongation_kernels`): on the periodic spot grid of
+:class:`aosim.optics.shack_hartmann.ShackHartmann` (N samples over the period Λ, an intensity that is a
+trigonometric polynomial of degree < N/2), convolving with the line image is exact in the Fourier domain:
+the DFT coefficient of frequency m/Λ is multiplied by K̂(m/Λ) = Σ_h w(h) exp(−2πi m·Δθ(h)/Λ).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: a Gaussian profile is sampled over ±GAUSS_HALF_WIDTH_SIGMA σ_h (variance lost: 0.1 %)
+GAUSS_HALF_WIDTH_SIGMA = 4.0
+FWHM_TO_SIGMA = 1.0 / (2.0 * np.sqrt(2.0 * np.log(2.0)))
+
+
+def sodium_profile(altitude_m: float, thickness_m: float = 0.0, heights_m=None, weights=None,
+                   n_samples: int = 0, max_angle_step_rad: float | None = None,
+                   max_baseline_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Sodium profile as discrete scatterers: heights float64 (K,) m and weights float64 (K,), Σ = 1.
+
+    Parameters
+    ----------
+    altitude_m : mean altitude H (m) of a Gaussian profile (ignored when ``heights_m`` is given).
+    thickness_m : FWHM (m) of a Gaussian profile centred on H; 0 with no ``heights_m``: one
+        scatterer at H (no elongation).
+    heights_m, weights : an explicit profile, (K,) heights (m, all > 0) and (K,) weights (≥ 0, not all
+        0; normalised here). Weights default to equal.
+    n_samples : samples of the Gaussian over ±4 σ_h; 0 chooses them so that the angular step of the
+        longest line, max_baseline_m · δh / H², is at most ``max_angle_step_rad`` (rad), and at least 21.
+    max_angle_step_rad, max_baseline_m : see ``n_samples`` (rad, m).
+    """
+    if heights_m is not None and len(heights_m):
+        h = np.asarray(heights_m, dtype=np.float64).ravel()
+        w = np.ones_like(h) if weights is None or not len(weights) else np.asarray(weights, dtype=np.float64).ravel()
+        if w.shape != h.shape:
+            raise ValueError(f"sodium_weights: expected {h.size} weights (one per height), got {w.size}")
+        if np.any(h <= 0) or np.any(w < 0) or w.sum() <= 0:
+            raise ValueError("sodium_heights_m must be > 0 and sodium_weights ≥ 0, not all 0")
+        return h, w / w.sum()
+    H = float(altitude_m)
+    if not H > 0:
+        raise ValueError(f"lgs_altitude_m: a sodium profile needs a mean altitude > 0, got {H}")
+    if not thickness_m > 0:
+        return np.array([H]), np.array([1.0])
+    sig = float(thickness_m) * FWHM_TO_SIGMA
+    if not sig * GAUSS_HALF_WIDTH_SIGMA < H:
+        raise ValueError(f"sodium_thickness_m: {thickness_m} m reaches the ground at ±4σ (H = {H} m)")
+    K = int(n_samples)
+    if K <= 0:
+        K = 21
+        if max_angle_step_rad and max_baseline_m > 0:
+            step_h = max_angle_step_rad * H * H / max_baseline_m
+            K = max(K, int(np.ceil(2 * GAUSS_HALF_WIDTH_SIGMA * sig / step_h)) + 1)
+        K += 1 - K % 2  # odd: one sample at H
+    z = np.linspace(-GAUSS_HALF_WIDTH_SIGMA, GAUSS_HALF_WIDTH_SIGMA, K)
+    w = np.exp(-0.5 * z * z)
+    return H + sig * z, w / w.sum()
+
+
+def line_image_offsets(subap_centres_m: np.ndarray, launch_m, heights_m: np.ndarray,
+                       altitude_m: float) -> np.ndarray:
+    """Δθ(h) = (r_L − r_s)(1/h − 1/H): float64 (B, K, 2) [x, y] rad, for sub-aperture centres
+    ``subap_centres_m`` (B, 2) [x, y] m, launch position ``launch_m`` (2,) m, heights (K,) m, H m."""
+    rs = np.asarray(subap_centres_m, dtype=np.float64).reshape(-1, 2)
+    base = np.asarray(launch_m, dtype=np.float64).reshape(1, 2) - rs          # r_L − r_s, (B, 2)
+    g = 1.0 / np.asarray(heights_m, dtype=np.float64) - 1.0 / float(altitude_m)  # (K,) 1/m
+    return base[:, None, :] * g[None, :, None]
+
+
+def line_image_moments(offsets_rad: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean float64 (B, 2) rad and covariance float64 (B, 2, 2) rad² of line images
+    ``offsets_rad`` (B, K, 2) with ``weights`` (K,) (Σ = 1)."""
+    w = np.asarray(weights, dtype=np.float64)
+    mean = np.einsum("k,bki->bi", w, offsets_rad)
+    d = offsets_rad - mean[:, None, :]
+    return mean, np.einsum("k,bki,bkj->bij", w, d, d)
+
+
+def elongation_kernels(offsets_rad: np.ndarray, weights: np.ndarray, N: int, period_rad: float) -> np.ndarray:
+    """Fourier kernels complex64 (B, N, N//2 + 1) of the line images on the real-FFT grid of an
+    (N, N) periodic spot (rows y, columns x; period ``period_rad`` Λ in both axes):
+    K̂_b[my, mx] = Σ_k w_k exp(−2πi (my·Δθy + mx·Δθx)/Λ), my the signed FFT index, mx ≥ 0.
+    ``offsets_rad`` (B, K, 2) [x, y] rad, ``weights`` (K,) with Σ = 1. Computed as one batched
+    product of the separable factors (B, N, K) @ (B, K, N//2 + 1)."""
+    N = int(N)
+    my = np.fft.fftfreq(N) * N
+    mx = np.fft.rfftfreq(N) * N
+    a = -2j * np.pi / float(period_rad)
+    ey = np.exp(a * offsets_rad[:, :, 1][:, None, :] * my[None, :, None])          # (B, N, K)
+    ex = np.exp(a * offsets_rad[:, :, 0][:, :, None] * mx[None, None, :])          # (B, K, Nx)
+    ex *= np.asarray(weights, dtype=np.float64)[None, :, None]
+    return (ey @ ex).astype(np.complex64)
+
+
+class SodiumColumn:
+    """A laser guide star's sodium column and launch point, the elongation input of a Shack-Hartmann.
+
+    Parameters
+    ----------
+    altitude_m : mean altitude H (m) where the WFS is focused (and the cone effect is computed).
+    thickness_m : FWHM (m) of a Gaussian profile centred on H (0: thin; ignored with ``heights_m``).
+    heights_m, weights : explicit profile, (K,) heights (m) and (K,) relative weights.
+    launch_m : launch position [x, y] (m) in the pupil, from its centre ([0, 0]: central launch).
+
+    ``elongated`` is False for a thin layer at H (then a sensor skips the convolution entirely).
+    """
+
+    def __init__(self, altitude_m: float, thickness_m: float = 0.0, heights_m=None, weights=None,
+                 launch_m=(0.0, 0.0)):
+        self.altitude_m = float(altitude_m)
+        if not self.altitude_m > 0:
+            raise ValueError(f"lgs_altitude_m: spot elongation needs a laser guide star altitude > 0, got {altitude_m}")
+        self.thickness_m = float(thickness_m)
+        self.heights_m = None if heights_m is None or not len(heights_m) else np.asarray(heights_m, np.float64)
+        self.weights = None if weights is None or not len(weights) else np.asarray(weights, np.float64)
+        self.launch_m = np.asarray(launch_m, dtype=np.float64).reshape(2)
+        sodium_profile(self.altitude_m, self.thickness_m, self.heights_m, self.weights)  # checks
+        self.elongated = self.thickness_m > 0 or (
+            self.heights_m is not None and not np.all(self.heights_m == self.altitude_m))
+
+    def profile(self, max_angle_step_rad: float | None = None, max_baseline_m: float = 0.0):
+        """(heights (K,) m, weights (K,)) sampled as :func:`sodium_profile` does."""
+        return sodium_profile(self.altitude_m, self.thickness_m, self.heights_m, self.weights,
+                              max_angle_step_rad=max_angle_step_rad, max_baseline_m=max_baseline_m)
+
+    def offsets(self, subap_centres_m: np.ndarray, max_angle_step_rad: float | None = None):
+        """Line images of sub-apertures at ``subap_centres_m`` (B, 2) m: offsets float64 (B, K, 2) rad
+        and weights (K,) (see :func:`line_image_offsets`); the Gaussian is sampled with an angular step
+        ≤ ``max_angle_step_rad`` (rad) on the longest baseline."""
+        base = np.hypot(*(np.asarray(subap_centres_m, np.float64).reshape(-1, 2) - self.launch_m).T).max()
+        h, w = self.profile(max_angle_step_rad, float(base))
+        return line_image_offsets(subap_centres_m, self.launch_m, h, self.altitude_m), w
