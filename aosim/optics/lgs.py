@@ -116,6 +116,28 @@ def elongation_kernels(offsets_rad: np.ndarray, weights: np.ndarray, N: int, per
     return (ey @ ex).astype(np.complex64)
 
 
+def period_problem(offsets_rad: np.ndarray, weights: np.ndarray, wavelength_m: float, subap_pitch_m: float,
+                   field_of_view_rad: float, period_rad: float, phase_oversampling: int) -> str | None:
+    """Why line images ``offsets_rad`` (B, K, 2) rad would wrap onto the detector, or None.
+
+    The periodic spot model (period Λ = ``period_rad``, detector field P·s = ``field_of_view_rad``) needs
+    max |Δθ| + λ/d ≤ Λ − min(P·s, Λ)/2 over the profile samples of weight ≥ 1 % of the largest, so light
+    pushed past the field stop never re-enters the detector from the other side. The message names
+    ``phase_oversampling`` and the value that would do (Λ grows with it).
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    seen = w >= 0.01 * w.max()
+    reach = float(np.abs(offsets_rad[:, seen, :]).max()) + wavelength_m / subap_pitch_m
+    room = period_rad - min(field_of_view_rad, period_rad) / 2.0
+    if reach <= room:
+        return None
+    need = int(np.ceil(phase_oversampling * (reach + field_of_view_rad / 2.0) / period_rad))
+    arcsec = 180.0 / np.pi * 3600.0
+    return (f"phase_oversampling: the sodium line image reaches {reach * arcsec:.2f}\" from the spot centre, beyond "
+            f"the {room * arcsec:.2f}\" that the spot period λu/dx = {period_rad * arcsec:.2f}\" leaves clear; "
+            f"expected phase_oversampling ≥ {need} (or a finer pupil, or a thinner profile)")
+
+
 class SodiumColumn:
     """A laser guide star's sodium column and launch point, the elongation input of a Shack-Hartmann.
 

@@ -68,7 +68,7 @@ import numpy as np
 import pyfftw
 
 from aosim.optics.centroiding import Centroider
-from aosim.optics.lgs import elongation_kernels
+from aosim.optics.lgs import elongation_kernels, period_problem
 from aosim.optics.subapertures import valid_subapertures
 from aosim.optics.units import RAD_TO_ARCSEC
 _FLAGS = ("FFTW_ESTIMATE",)
@@ -266,16 +266,10 @@ class ShackHartmann:
         # angular step of the sampled profile ≤ λ/(4d): its replicas stay clear of the spot's band |f| < √2 d/λ
         off, w = column.offsets(self.subap_centres_m, self.wavelength_m / (4.0 * self.subap_pitch_m))
         self.line_offsets_rad, self.line_weights = off, w
-        seen = w >= 0.01 * w.max()
-        reach = float(np.abs(off[:, seen, :]).max()) + self.wavelength_m / self.subap_pitch_m
-        room = lam - min(self.field_of_view_rad, lam) / 2.0
-        if reach > room:
-            need = int(np.ceil(self.phase_oversampling * (reach + self.field_of_view_rad / 2.0) / lam))
-            raise ValueError(
-                f"phase_oversampling: the sodium line image reaches {reach * RAD_TO_ARCSEC:.2f}\" from the spot "
-                f"centre, beyond the {room * RAD_TO_ARCSEC:.2f}\" the spot period λu/dx = "
-                f"{lam * RAD_TO_ARCSEC:.2f}\" leaves clear; expected phase_oversampling ≥ {need} "
-                "(or a finer pupil)")
+        problem = period_problem(off, w, self.wavelength_m, self.subap_pitch_m, self.field_of_view_rad, lam,
+                                 self.phase_oversampling)
+        if problem:
+            raise ValueError(problem)
         self._kernel = elongation_kernels(off, w, N, lam)
         self._kernel *= np.float32(1.0 / (N * N))
         self._rin = pyfftw.empty_aligned((B, N, N), dtype=np.float32)

@@ -27,6 +27,7 @@ import numpy as np
 
 from aosim.errors import ParamError
 from aosim.optics.detector import Detector, sky_photons_per_pixel, star_photons
+from aosim.optics.lgs import SodiumColumn, period_problem
 from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
 from aosim.optics.pupil import make_pupil
 from aosim.optics.shack_hartmann import ShackHartmann
@@ -38,7 +39,11 @@ from aosim.stage import In, Out, PortSpec
 
 #: parameters that change the detector noise only, not the noiseless response (not in the calibration key)
 NOISE_ONLY = {"magnitude", "zero_point_ph_s_m2", "throughput", "integration_time_s", "read_noise_e",
-              "sky_ph_s_m2_arcsec2", "noise", "gain_e_per_adu", "bits"}
+              "sky_ph_s_m2_arcsec2", "noise", "gain_e_per_adu", "bits", "return_flux_ph_s_m2"}
+#: the laser-guide-star parameters, with the defaults under which a sensor is what it was before them:
+#: at these values they stay out of the calibration key, so existing keys (and cached matrices) hold
+LGS_DEFAULTS = {"sodium_thickness_m": 0.0, "sodium_heights_m": [], "sodium_weights": [],
+                "launch_position_m": [0.0, 0.0], "remove_tip_tilt": False}
 
 
 @dataclasses.dataclass
@@ -69,11 +74,43 @@ class ShackHartmannParams:
     gain_e_per_adu: float = param(0.0, units="e-/ADU", ge=0.0, doc="0: no quantisation")
     bits: int = param(0, ge=0, le=32)
     noise: bool = param(False, doc="photon, read and sky noise (never during calibration)")
+    return_flux_ph_s_m2: float = param(0.0, units="photons/s/m²", ge=0.0,
+                                       doc="laser guide star return flux at the entrance pupil (before throughput); "
+                                           "0: the flux of a star of `magnitude`")
+    sodium_thickness_m: float = param(0.0, units="m", ge=0.0,
+                                      doc="FWHM of a Gaussian sodium profile centred on lgs_altitude_m "
+                                          "(spot elongation); 0: a thin layer, no elongation")
+    sodium_heights_m: list[float] = param(default_factory=list, units="m", max_len=4096,
+                                          doc="explicit sodium profile: heights above the telescope "
+                                              "(replaces sodium_thickness_m)")
+    sodium_weights: list[float] = param(default_factory=list, units="", max_len=4096,
+                                        doc="relative weights of sodium_heights_m (default equal)")
+    launch_position_m: list[float] = param(default_factory=lambda: [0.0, 0.0], units="m", min_len=2, max_len=2,
+                                           doc="laser launch position [x, y] in the pupil from its centre "
+                                               "(elongation points away from it)")
+    remove_tip_tilt: bool = param(False, doc="subtract the mean x and y slopes over the valid sub-apertures "
+                                             "(LGS tip-tilt indetermination; take tip-tilt from an NGS sensor). "
+                                             "False: the LGS measures tip-tilt (ideal case)")
 
     def validate(self):
         if self.pupil_pixels % self.n_subaps:
             raise ParamError(f"n_subaps: {self.n_subaps} sub-apertures do not tile the {self.pupil_pixels}-px pupil "
                              "(pupil_pixels must be a multiple of n_subaps)")
+        elongating = self.sodium_thickness_m > 0 or len(self.sodium_heights_m) > 0
+        if elongating and not self.lgs_altitude_m > 0:
+            raise ParamError("lgs_altitude_m", "expected the sodium mean altitude > 0 (m) when sodium_thickness_m or "
+                             f"sodium_heights_m is set, got {self.lgs_altitude_m}")
+        if self.sodium_weights and len(self.sodium_weights) != len(self.sodium_heights_m):
+            raise ParamError("sodium_weights", f"expected one weight per height ({len(self.sodium_heights_m)}), "
+                             f"got {len(self.sodium_weights)}")
+        if any(not h > 0 for h in self.sodium_heights_m):
+            raise ParamError("sodium_heights_m", f"expected heights > 0 (m), got {self.sodium_heights_m}")
+        if self.sodium_weights and (any(w < 0 for w in self.sodium_weights) or not sum(self.sodium_weights) > 0):
+            raise ParamError("sodium_weights", f"expected weights ≥ 0, not all 0, got {self.sodium_weights}")
+        if self.sodium_thickness_m > 0 and not self.sodium_heights_m \
+                and not 4.0 * self.sodium_thickness_m / 2.3548 < self.lgs_altitude_m:
+            raise ParamError("sodium_thickness_m", f"expected a profile that stays above the ground at ±4σ "
+                             f"(< {self.lgs_altitude_m * 2.3548 / 4:.0f} m FWHM), got {self.sodium_thickness_m}")
 
     @property
     def source_altitude_m(self) -> float:
@@ -87,10 +124,21 @@ class ShackHartmannParams:
         return self.integration_time_s or dt_s
 
     def star_flux(self, dt_s: float) -> float:
-        """Photons per frame collected by a fully illuminated sub-aperture (see :func:`star_photons`)."""
+        """Photons per frame collected by a fully illuminated sub-aperture: ``return_flux_ph_s_m2`` · τ · t · d²
+        when a return flux is given (a laser guide star), else :func:`star_photons` of ``magnitude``."""
         area = (self.telescope_diameter_m / self.n_subaps) ** 2
+        if self.return_flux_ph_s_m2 > 0:
+            return float(self.return_flux_ph_s_m2) * self.throughput * self.integration_time(dt_s) * area
         return star_photons(self.magnitude, self.zero_point_ph_s_m2, self.integration_time(dt_s), area,
                             self.throughput)
+
+    def sodium_column(self) -> SodiumColumn | None:
+        """The :class:`aosim.optics.lgs.SodiumColumn` of a laser guide star with a thick or explicit sodium
+        profile (spot elongation), else None."""
+        if not (self.sodium_thickness_m > 0 or self.sodium_heights_m):
+            return None
+        return SodiumColumn(self.lgs_altitude_m, self.sodium_thickness_m, self.sodium_heights_m,
+                            self.sodium_weights, self.launch_position_m)
 
 
 def slopes_meta(params: ShackHartmannParams, owner: str) -> SlopesMeta:
@@ -101,7 +149,8 @@ def slopes_meta(params: ShackHartmannParams, owner: str) -> SlopesMeta:
     n_valid = int(valid.sum())
     if n_valid == 0:
         raise ParamError("valid_threshold: no sub-aperture is lit enough")
-    key_params = {k: v for k, v in to_plain(params).items() if k not in NOISE_ONLY}
+    key_params = {k: v for k, v in to_plain(params).items()
+                  if k not in NOISE_ONLY and not (k in LGS_DEFAULTS and v == LGS_DEFAULTS[k])}
     return SlopesMeta(n_subaps=params.n_subaps, subap_pitch_m=params.telescope_diameter_m / params.n_subaps,
                       n_valid=n_valid, valid=valid, calibration_key=content_key([owner, key_params]))
 
@@ -125,12 +174,31 @@ def port_specs(params: ShackHartmannParams, input_specs: dict, owner: str,
     pixel = params.telescope_diameter_m / params.pupil_pixels
     check_footprint(input_specs.get("layers"), params.position_arcsec, params.pupil_pixels, pixel,
                     "guide star", params.source_altitude_m)
+    column = params.sodium_column()
+    if column is not None:
+        check_elongation(params, column)
     slopes = slopes_meta(params, owner)
     if key_variant is not None:
         slopes = dataclasses.replace(slopes, calibration_key=content_key(f"{slopes.calibration_key}/{key_variant}"))
     side = params.n_subaps * params.pixels_per_subap
     return {"slopes": PortSpec((2 * slopes.n_valid,), "float32", "rad", slopes.to_meta()),
             "spots": PortSpec((side, side), "float32", "e-", ImageMeta().to_meta())}
+
+
+def check_elongation(params: ShackHartmannParams, column: SodiumColumn) -> None:
+    """Raise ParamError (naming ``phase_oversampling``) when the sodium line images of ``params``' valid
+    sub-apertures would wrap round the periodic spot field (:func:`aosim.optics.lgs.period_problem`);
+    cheap (geometry only), so a manifest fails before any process starts."""
+    valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
+    d = params.telescope_diameter_m / params.n_subaps
+    centres = (np.argwhere(valid)[:, ::-1] + 0.5 - params.n_subaps / 2.0) * d
+    off, w = column.offsets(centres, params.wavelength_m / (4.0 * d))
+    pixel = params.telescope_diameter_m / params.pupil_pixels
+    u = params.phase_oversampling
+    problem = period_problem(off, w, params.wavelength_m, d, params.pixels_per_subap * params.pixel_scale_arcsec * ARCSEC,
+                             params.wavelength_m * u / pixel, u)
+    if problem:
+        raise ParamError(problem)
 
 
 class ShackHartmannParts:
@@ -168,7 +236,8 @@ class ShackHartmannParts:
         self.sensor = ShackHartmann(self.pupil, self.pixel_m, p.n_subaps, p.wavelength_m,
                                     p.pixel_scale_arcsec * ARCSEC, p.pixels_per_subap, p.valid_threshold,
                                     centroider=p.centroider, threshold=p.threshold,
-                                    weights_fwhm_px=p.weights_fwhm_px or None, phase_oversampling=p.phase_oversampling)
+                                    weights_fwhm_px=p.weights_fwhm_px or None, phase_oversampling=p.phase_oversampling,
+                                    elongation=p.sodium_column(), remove_tip_tilt=p.remove_tip_tilt)
         t = p.integration_time(dt_s)
         area = (p.telescope_diameter_m / p.n_subaps) ** 2
         self.flux = p.star_flux(dt_s)

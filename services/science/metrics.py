@@ -49,6 +49,7 @@ __all__ = [
     "radial_profile",
     "residual_phase_variance",
     "strehl_from_peak",
+    "TipTilt",
 ]
 
 
@@ -73,6 +74,40 @@ def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: 
     sw = w.sum()
     mean = (w * phi).sum() / sw
     return float((w * (phi - mean) ** 2).sum() / sw)
+
+
+class TipTilt:
+    """Tip-tilt part of the piston-removed OPD variance over a pupil (least-squares plane), cheaply.
+
+    ``pupil``: (n, n) transmission w (weights). For an OPD φ (m) the best-fitting plane a·x + b·y + c
+    (w-weighted least squares, x = column, y = row in pixels) explains the variance
+    σ²_TT = sᵀ C⁻¹ s (m²), s = [cov_w(x, φ), cov_w(y, φ)], C the w-weighted covariance of (x, y); the
+    tip-tilt-removed variance is the piston-removed variance minus σ²_TT. Cost per call: one float32
+    product w·φ and its row and column sums (float64); memory O(n).
+    """
+
+    def __init__(self, pupil: np.ndarray):
+        w = np.asarray(pupil, dtype=np.float64)
+        n = w.shape[0]
+        self.w32 = w.astype(np.float32)
+        self.c = np.arange(n, dtype=np.float64)
+        self.sw = w.sum()
+        wx, wy = w.sum(axis=0), w.sum(axis=1)  # column and row sums
+        self.xm, self.ym = wx @ self.c / self.sw, wy @ self.c / self.sw
+        cxx = wx @ (self.c - self.xm) ** 2 / self.sw
+        cyy = wy @ (self.c - self.ym) ** 2 / self.sw
+        cxy = (self.c - self.ym) @ w @ (self.c - self.xm) / self.sw
+        self.cinv = np.linalg.inv(np.array([[cxx, cxy], [cxy, cyy]]))
+        self._u = np.empty((n, n), dtype=np.float32)
+
+    def variance(self, opd_m: np.ndarray) -> float:
+        """σ²_TT (m²) of ``opd_m`` (n, n) float32 m over the pupil (see class doc), ≥ 0."""
+        np.multiply(opd_m, self.w32, out=self._u)
+        col = self._u.sum(axis=0, dtype=np.float64)
+        row = self._u.sum(axis=1, dtype=np.float64)
+        s0 = col.sum()
+        s = np.array([col @ self.c - self.xm * s0, row @ self.c - self.ym * s0]) / self.sw
+        return float(max(s @ self.cinv @ s, 0.0))
 
 
 def centroid(psf: np.ndarray) -> tuple[float, float]:

@@ -4,7 +4,8 @@ For each target at field position θ: path OPD = Σ layers (shift h·θ, bilinea
 PSF by zero-padded FFT (Nyquist at the target wavelength by default); long exposure accumulated from
 iteration ``exposure_start`` on. ``finish`` writes ``science_<target>.fits`` and returns the
 ``science`` section of summary.json (Strehl from the PSF peak and from the residual phase variance,
-FWHM, EE50/EE80 radii, residual rms).
+FWHM, EE50/EE80 radii, residual OPD rms piston-removed and tip-tilt-removed: ``residual_rms_nm``,
+``residual_tt_removed_rms_nm``, FITS cards RESRMS and RESTTRMS).
 """
 
 from __future__ import annotations
@@ -107,6 +108,8 @@ class ScienceCamera(Stage):
         self.long_exposure = np.zeros((T, N, N), dtype=np.float64)
         self.variance_sum = np.zeros(T)          # Σ residual phase variance (rad²) over the exposure
         self.opd_variance_sum = np.zeros(T)      # Σ residual OPD variance (m²)
+        self.opd_tt_variance_sum = np.zeros(T)   # Σ tip-tilt-removed residual OPD variance (m²)
+        self.tip_tilt = metrics.TipTilt(self.pupil)
         self.frames = 0
         self.measured_frames = 0                 # frames of the exposure whose residual variance was measured
         self.iterations = 0
@@ -133,7 +136,9 @@ class ScienceCamera(Stage):
                 if measure:
                     var_rad = metrics.residual_phase_variance(opd, self.pupil_weights, imager.wavelength_m)
                     self.variance_sum[i] += var_rad
-                    self.opd_variance_sum[i] += var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
+                    var_opd = var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
+                    self.opd_variance_sum[i] += var_opd
+                    self.opd_tt_variance_sum[i] += max(var_opd - self.tip_tilt.variance(opd), 0.0)
         if in_exposure:
             self.frames += 1
             self.measured_frames += int(measure)
@@ -160,10 +165,13 @@ class ScienceCamera(Stage):
                        "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
                        "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8) if full else None,
                        "residual_rms_nm": (float(np.sqrt(self.opd_variance_sum[i] / self.measured_frames) * 1e9)
-                                           if measured else None)}
+                                           if measured else None),
+                       "residual_tt_removed_rms_nm": (
+                           float(np.sqrt(self.opd_tt_variance_sum[i] / self.measured_frames) * 1e9)
+                           if measured else None)}
             else:
                 res = {k: None for k in ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec",
-                                         "residual_rms_nm")}
+                                         "residual_rms_nm", "residual_tt_removed_rms_nm")}
             out[t.name] = {"position_arcsec": [float(v) for v in t.position_arcsec],
                            "wavelength_m": float(t.wavelength_m), **res,
                            "pixel_scale_arcsec": float(scale), "exposure_frames": int(self.frames),
@@ -183,6 +191,10 @@ class ScienceCamera(Stage):
                      "STREHLPH": (r["strehl_phase"] if r["strehl_phase"] is not None else -1.0,
                                   "exp(-mean residual phase variance)"),
                      "FWHM": (r["fwhm_arcsec"] if r["fwhm_arcsec"] is not None else -1.0, "FWHM [arcsec]"),
+                     "RESRMS": (r["residual_rms_nm"] if r["residual_rms_nm"] is not None else -1.0,
+                                "residual OPD rms, piston removed [nm]"),
+                     "RESTTRMS": (r["residual_tt_removed_rms_nm"] if r["residual_tt_removed_rms_nm"] is not None
+                                  else -1.0, "residual OPD rms, tip-tilt removed [nm]"),
                      "NITER": (int(self.iterations), "iterations run"),
                      "NEXP": (int(self.frames), "frames in the long exposure"),
                      "EXPSTART": (int(self.params.exposure_start), "first iteration in the exposure"),
