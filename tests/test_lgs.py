@@ -268,3 +268,39 @@ def test_tip_tilt_removed_residual():
     plane_free = opd.copy()
     plane_free[m] = (opd[m] - A @ coef).astype(np.float32)
     assert tt.variance(plane_free) < 1e-6 * residual_phase_variance(plane_free, pupil, 2 * np.pi)
+
+
+# --- the loop: tip-tilt from an NGS sensor -----------------------------------------------------
+@pytest.mark.timeout(600)
+def test_ngs_tip_tilt_sensor_replaces_the_lgs_tip_tilt(tmp_path):
+    # One ground layer (no cone effect), an elongated LGS 10 × 10 (80 valid) with its tip-tilt removed and a 2 × 2
+    # NGS on axis, least squares over both onto 20 Zernike modes. Same seed, same atmosphere in each
+    # run, so the comparisons are systematic, not statistical (measured: NGS tip-tilt 377 nm against
+    # ideal LGS 376 nm; without any tip-tilt sensor 575 nm, tip-tilt-removed 374 nm in all three).
+    from aosim.runtime.launcher import launch
+    from astropy.io import fits
+    from tests.conftest import MANIFESTS
+
+    def run(tag, *sets):
+        res = launch(MANIFESTS / "lgs-ngs-tt.toml", tmp_path / tag, single_process=True, progress=False,
+                     overrides=[f"recon.cache_dir={tmp_path / 'cache'}", "run.iterations=150", *sets])
+        assert res.status == "completed", res.error
+        return res.summary
+
+    ngs = run("ngs")
+    ideal = run("ideal", "lgs.remove_tip_tilt=false")
+    blind = run("blind", "ngs.remove_tip_tilt=true")
+    assert ngs["recon"]["recon"]["n_slopes"] == 2 * 80 + 2 * 4
+    j = {k: s["science"]["j"] for k, s in (("ngs", ngs), ("ideal", ideal), ("blind", blind))}
+    for r in j.values():
+        assert r["residual_tt_removed_rms_nm"] <= r["residual_rms_nm"]
+    # the NGS sensor gives the tip-tilt the LGS cannot: as good as an LGS that measured it
+    assert j["ngs"]["residual_rms_nm"] == pytest.approx(j["ideal"]["residual_rms_nm"], rel=0.1)
+    # with no sensor seeing tip-tilt, the TSVD drops the two unseen modes; tip-tilt stays uncorrected
+    # while the higher orders are corrected as well as before
+    assert blind["recon"]["recon"]["modes_kept"] == 18 and ngs["recon"]["recon"]["modes_kept"] == 20
+    assert j["blind"]["residual_rms_nm"] > 1.3 * j["ngs"]["residual_rms_nm"]
+    assert j["blind"]["residual_tt_removed_rms_nm"] == pytest.approx(j["ngs"]["residual_tt_removed_rms_nm"], rel=0.05)
+    with fits.open(tmp_path / "ngs" / "science_j.fits") as f:
+        assert f[0].header["RESRMS"] == pytest.approx(j["ngs"]["residual_rms_nm"])
+        assert f[0].header["RESTTRMS"] == pytest.approx(j["ngs"]["residual_tt_removed_rms_nm"])
