@@ -418,6 +418,9 @@ class ShackHartmann:
         (n·u)² OPD grid, ``amplitude`` float32 (B, p′, p′), ``wavenumber`` 2π/λ (rad/m),
         ``pixel_matrix_t`` float32 (N, P) = Wᵀ (normalised: Σ image = flux fraction), and with
         phase oversampling u > 1 ``os_lo``/``os_hi`` int and ``os_w`` float32 (n·u,) (bilinear)."""
+        if self.elongated:
+            raise ValueError("elongation: the image tables do not carry the sodium elongation kernels; "
+                             "another implementation would form unelongated spots (expected no sodium profile)")
         t = {"gather": self._gather, "amplitude": self._amp, "wavenumber": float(self._k),
              "pixel_matrix_t": self._WT}
         if self.phase_oversampling > 1:

@@ -2,7 +2,9 @@
 
 Inputs ``layers``: layer stacks (atmosphere, DM surfaces at delay 1) summed along the guide-star
 direction (natural guide star at infinity, or a laser guide star at ``lgs_altitude_m`` with the cone
-effect). Outputs ``slopes``: float32 (2·n_valid,) radians of spot motion on sky ([sx…, sy…], valid
+effect; a sodium profile ``sodium_thickness_m`` or ``sodium_heights_m``/``sodium_weights`` seen from
+``launch_position_m`` elongates the spots, ``remove_tip_tilt`` drops the LGS tip-tilt, ``return_flux_ph_s_m2``
+sets its photometry: docs/physics.md, "Laser guide stars"). Outputs ``slopes``: float32 (2·n_valid,) radians of spot motion on sky ([sx…, sy…], valid
 sub-apertures in row-major order, flat-wavefront reference subtracted; metadata
 :class:`aosim.ports.SlopesMeta`); ``spots``: the detector mosaic (e⁻) every 10th iteration, for
 viewers (:class:`aosim.ports.ImageMeta`). Noise is off during calibration.
