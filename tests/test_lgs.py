@@ -121,6 +121,9 @@ def test_reference_absorbs_elongation_and_tilt_is_measured(gaussian_pupil):
     sl = sh.measure(opd)
     np.testing.assert_allclose(sl[:sh.n_valid], a, rtol=0.02)
     assert np.abs(sl[sh.n_valid:]).max() < 0.02 * a
+    # deterministic: a second sensor built the same way gives the same bits (fixed FFTW plans)
+    again = sensor(gaussian_pupil, elongation=SodiumColumn(H, 5e3))
+    assert np.array_equal(again.measure(opd), sl) and np.array_equal(again.last_spots, sh.last_spots)
 
 
 def test_thin_layer_and_defaults_change_nothing():

@@ -272,15 +272,14 @@ class ShackHartmann:
             raise ValueError(problem)
         self._kernel = elongation_kernels(off, w, N, lam)
         self._kernel *= np.float32(1.0 / (N * N))
-        self._rin = pyfftw.empty_aligned((B, N, N), dtype=np.float32)
+        self._I = pyfftw.empty_aligned((B, N, N), dtype=np.float32)  # transformed in place of a copy
         self._rspec = pyfftw.empty_aligned((B, N, N // 2 + 1), dtype=np.complex64)
         kw = dict(axes=(1, 2), flags=_FLAGS, threads=int(threads))
-        self._rfwd = pyfftw.FFTW(self._rin, self._rspec, direction="FFTW_FORWARD", **kw)
+        self._rfwd = pyfftw.FFTW(self._I, self._rspec, direction="FFTW_FORWARD", **kw)
         self._rbwd = pyfftw.FFTW(self._rspec, self._I, direction="FFTW_BACKWARD", **kw)
 
     def _elongate(self) -> None:
         """self._I ← its circular convolution with each sub-aperture's line image (exact, see module doc)."""
-        np.copyto(self._rin, self._I)
         self._rfwd.execute()
         self._rspec *= self._kernel
         self._rbwd.execute()
