@@ -16,10 +16,12 @@ from pathlib import Path
 from typing import Any
 
 from aosim.errors import ManifestError, ParamError
+from aosim.compose.arrays import ARRAY_KEYS, expand_param_lists, expand_services, prune_disabled
 from aosim.compose.params import build_params
 from aosim.stage import Stage
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}$")
+_MEMBER_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}(\.\d{1,4})?$")   # a name, or an array member NAME.i
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +89,8 @@ class Manifest:
     hosts: dict[str, HostSettings]
     services: list[ServiceSpec]
     raw: dict
+    arrays: dict[str, list[str]] = dataclasses.field(default_factory=dict)   # array name -> member names
+    removed: dict[str, str] = dataclasses.field(default_factory=dict)        # service left out -> why
 
     def service(self, name: str) -> ServiceSpec:
         for s in self.services:
@@ -107,7 +111,7 @@ class Manifest:
 
 
 _TOP_KEYS = {"run", "bus", "hosts", "shared", "services"}
-_SERVICE_KEYS = {"name", "impl", "params", "inputs", "process", "host"}
+_SERVICE_KEYS = {"name", "impl", "params", "inputs", "process", "host", "array", "enabled"}
 
 
 def _settings(cls, raw, file, section):
@@ -134,7 +138,7 @@ def parse_edge(text: Any, file, key) -> Edge:
         text = text["from"]
     if not isinstance(text, str):
         raise ManifestError(file, key, 'a source string "service.port[@delay]"')
-    m = re.fullmatch(r"([A-Za-z][\w-]*)\.([A-Za-z_]\w*)(?:@(\d+))?", text.strip())
+    m = re.fullmatch(r"([A-Za-z][\w-]*(?:\.\d+)?)\.([A-Za-z_]\w*)(?:@(\d+))?", text.strip())
     if not m:
         raise ManifestError(file, key, f'a source "service.port[@delay]", got {text!r}')
     return Edge(m.group(1), m.group(2), int(m.group(3)) if m.group(3) else delay)
@@ -204,9 +208,19 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
             svc = next((s for s in services if isinstance(s, dict) and s.get("name") == parts[0]), None)
             if svc is None:
                 raise ManifestError(file, key, f"run/bus/shared/hosts or a service name; no service {parts[0]!r}")
-            if parts[1] in _SERVICE_KEYS - {"params"} and len(parts) == 2:
+            if parts[1] in _SERVICE_KEYS - {"params", "array"} and len(parts) == 2:
                 svc[parts[1]] = value
                 continue
+            if "array" in svc and (parts[1] == "array" or parts[1] in ARRAY_KEYS):
+                # lgs.ring_radius_arcsec=250 or lgs.array.count=3: the array's layout, for every member
+                if not isinstance(svc["array"], dict):
+                    raise ManifestError(file, key, f"services.{parts[0]}.array to be a table")
+                _set_path(svc["array"], parts[2:] if parts[1] == "array" else parts[1:], value, file, key)
+                continue
+            if "array" in svc and parts[1].isdigit():
+                raise ManifestError(file, key, f"a key of the whole array {parts[0]!r} (its members "
+                                               f"{parts[0]}.0, ... are made from one table): {parts[0]}.PARAM, "
+                                               f"{parts[0]}.ring_radius_arcsec or {parts[0]}.array.KEY")
             if parts[1] == "params":
                 parts = parts[1:]
             target = svc.setdefault("params", {})
@@ -254,10 +268,35 @@ def load_manifest(path: str | Path, overrides: list[str] | None = None) -> Manif
     return validate_manifest(raw, file, path)
 
 
-def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifest:  # noqa: C901 (known: issue #18 item 5 breaks it up)
+def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifest:
+    """Validate a raw manifest mapping (after ``--set``) and compile it into a :class:`Manifest`.
+
+    In order: the sections, ``[run]``, ``[bus]``, ``[hosts]``, the service list (arrays expanded into
+    members, disabled services left out, then every service's implementation, parameters, inputs and
+    placement), the graph (wiring, cycles, output specs). The first problem raises ManifestError.
+    """
     unknown = sorted(set(raw) - _TOP_KEYS)
     if unknown:
         raise ManifestError(file, unknown[0], f"one of the sections {sorted(_TOP_KEYS)}")
+    run = _validate_run(raw, file)
+    bus = _validate_bus(raw, file)
+    hosts = _validate_hosts(raw, file)
+    shared = raw.get("shared", {})
+    if not isinstance(shared, dict):
+        raise ManifestError(file, "shared", "a table of parameters shared by every service")
+    tables, arrays, removed = _service_tables(raw, file)
+    services = [_validate_service(sraw, shared, hosts, file) for sraw in tables]
+    manifest = Manifest(path or Path(file), run, bus, hosts, services, raw, arrays, removed)
+    from aosim.compose.graph import check_graph  # graph checks need the services list
+    check_graph(manifest, file)
+    if len(hosts) > 1 and bus.port_base == 0:
+        used = {s.host for s in services}
+        if len(used) > 1:
+            raise ManifestError(file, "bus.port_base", "a fixed port base (> 0) when services span several hosts")
+    return manifest
+
+
+def _validate_run(raw: dict, file: str) -> RunSettings:
     if "run" not in raw:
         raise ManifestError(file, "run", "a [run] table with at least name")
     run = _settings(RunSettings, raw.get("run"), file, "run")
@@ -274,6 +313,10 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
             raise ManifestError(file, f"run.{key}", f"a finite number of seconds > 0, got {value!r}"
                                 + (" (leave start_timeout_s out to wait as long as participants are alive)"
                                    if key == "start_timeout_s" else ""))
+    return run
+
+
+def _validate_bus(raw: dict, file: str) -> BusSettings:
     bus = _settings(BusSettings, raw.get("bus"), file, "bus")
     if bus.window < 1:
         raise ManifestError(file, "bus.window", "a run-ahead window >= 1 iteration")
@@ -281,6 +324,10 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
         raise ManifestError(file, "bus.lane_slots", f"at least bus.window + 2 = {bus.window + 2} slots")
     if bus.shm_pool_mib < 1:
         raise ManifestError(file, "bus.shm_pool_mib", "a pool size >= 1 MiB")
+    return bus
+
+
+def _validate_hosts(raw: dict, file: str) -> dict[str, HostSettings]:
     hosts_raw = raw.get("hosts", {"local": {}})
     if not isinstance(hosts_raw, dict) or not hosts_raw:
         raise ManifestError(file, "hosts", "a table of hosts, e.g. [hosts.local] address = \"127.0.0.1\"")
@@ -288,79 +335,98 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
     for hname, hraw in hosts_raw.items():
         if not _NAME_RE.match(hname):
             raise ManifestError(file, f"hosts.{hname}", "a host name of letters, digits, '-' or '_'")
-        h = _settings(HostSettings, {"name": hname, **(hraw or {})}, file, f"hosts.{hname}")
-        hosts[hname] = h
-    shared = raw.get("shared", {})
-    if not isinstance(shared, dict):
-        raise ManifestError(file, "shared", "a table of parameters shared by every service")
+        hosts[hname] = _settings(HostSettings, {"name": hname, **(hraw or {})}, file, f"hosts.{hname}")
+    return hosts
+
+
+def _service_tables(raw: dict, file: str) -> tuple[list[dict], dict[str, list[str]], dict[str, str]]:
+    """The service tables as they will run: names checked, arrays expanded, disabled ones left out."""
     services_raw = raw.get("services")
     if not isinstance(services_raw, list) or not services_raw:
         raise ManifestError(file, "services", "a non-empty list of [[services]] tables")
-    services: list[ServiceSpec] = []
-    seen = set()
+    seen: set[str] = set()
     for i, sraw in enumerate(services_raw):
-        where = f"services[{i}]"
-        if not isinstance(sraw, dict):
-            raise ManifestError(file, where, "a table")
-        extra = sorted(set(sraw) - _SERVICE_KEYS)
-        if extra:
-            raise ManifestError(file, f"{where}.{extra[0]}", f"one of {sorted(_SERVICE_KEYS)}")
-        name = sraw.get("name")
-        if not isinstance(name, str) or not _NAME_RE.match(name):
-            raise ManifestError(file, f"{where}.name", "a service name of letters, digits, '-' or '_'")
-        if name in seen:
-            raise ManifestError(file, f"{where}.name", f"a unique service name; {name!r} is used twice")
-        if name in ("run", "bus", "shared", "hosts"):
-            raise ManifestError(file, f"{where}.name", "a name that is not a section name")
-        seen.add(name)
-        where = f"services.{name}"
-        if "impl" not in sraw:
-            raise ManifestError(file, f"{where}.impl", 'an implementation "module:Class"')
-        cls = import_impl(sraw["impl"], file, f"{where}.impl")
-        params_raw = sraw.get("params", {})
-        if not isinstance(params_raw, dict):
-            raise ManifestError(file, f"{where}.params", "a table of parameters")
-        field_names = {f.name for f in dataclasses.fields(cls.Params)}
-        merged = {k: v for k, v in shared.items() if k in field_names}
-        merged.update(params_raw)
-        try:
-            params = build_params(cls.Params, merged, f"{where}.params")
-        except ParamError as exc:
-            raise ManifestError(file, exc.key, exc.expected) from None
-        inputs_raw = sraw.get("inputs", {})
-        if not isinstance(inputs_raw, dict):
-            raise ManifestError(file, f"{where}.inputs", "a table mapping input ports to sources")
-        for port in inputs_raw:
-            if port not in cls.inputs:
-                raise ManifestError(file, f"{where}.inputs.{port}",
-                                    f"an input of {cls.__name__}: one of {sorted(cls.inputs) or 'none'}")
-        inputs: dict[str, list[Edge]] = {}
-        for port, spec in cls.inputs.items():
-            src = inputs_raw.get(port, spec.default)
-            key = f"{where}.inputs.{port}"
-            if src is None or src == [] or src == ():
-                if not spec.optional:
-                    raise ManifestError(file, key, "a source for this required input")
-                inputs[port] = []
-                continue
-            if isinstance(src, (list, tuple)):
-                if not spec.many:
-                    raise ManifestError(file, key, "a single source (this input takes one)")
-                inputs[port] = [parse_edge(s, file, f"{key}[{j}]") for j, s in enumerate(src)]
-            else:
-                inputs[port] = [parse_edge(src, file, key)]
-        process = sraw.get("process", name)
-        if not isinstance(process, str) or not _NAME_RE.match(process):
-            raise ManifestError(file, f"{where}.process", "a process group name")
-        host = sraw.get("host", next(iter(hosts)))
-        if host not in hosts:
-            raise ManifestError(file, f"{where}.host", f"one of the hosts {sorted(hosts)}")
-        services.append(ServiceSpec(name, sraw["impl"], cls, params, inputs, process, host))
-    manifest = Manifest(path or Path(file), run, bus, hosts, services, raw)
-    from aosim.compose.graph import check_graph  # graph checks need the services list
-    check_graph(manifest, file)
-    if len(hosts) > 1 and bus.port_base == 0:
-        used = {s.host for s in services}
-        if len(used) > 1:
-            raise ManifestError(file, "bus.port_base", "a fixed port base (> 0) when services span several hosts")
-    return manifest
+        _check_service_table(sraw, i, seen, file)
+    tables, arrays = expand_services(services_raw, file)
+    for sraw in tables:
+        sraw["_cls"] = import_impl(sraw["impl"], file, f"services.{sraw['name']}.impl")
+
+    def ports(sraw):
+        return {p: (spec.optional, spec.default) for p, spec in sraw["_cls"].inputs.items()}
+
+    tables, removed = prune_disabled(tables, ports, file)
+    return tables, arrays, removed
+
+
+def _check_service_table(sraw, i: int, seen: set, file: str) -> None:
+    where = f"services[{i}]"
+    if not isinstance(sraw, dict):
+        raise ManifestError(file, where, "a table")
+    extra = sorted(set(sraw) - _SERVICE_KEYS)
+    if extra:
+        raise ManifestError(file, f"{where}.{extra[0]}", f"one of {sorted(_SERVICE_KEYS)}")
+    name = sraw.get("name")
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise ManifestError(file, f"{where}.name", "a service name of letters, digits, '-' or '_'")
+    if name in seen:
+        raise ManifestError(file, f"{where}.name", f"a unique service name; {name!r} is used twice")
+    if name in ("run", "bus", "shared", "hosts"):
+        raise ManifestError(file, f"{where}.name", "a name that is not a section name")
+    seen.add(name)
+    if "impl" not in sraw:
+        raise ManifestError(file, f"services.{name}.impl", 'an implementation "module:Class"')
+
+
+def _validate_service(sraw: dict, shared: dict, hosts: dict, file: str) -> ServiceSpec:
+    """One (expanded) service table -> ServiceSpec; errors name ``services.NAME`` (a member: NAME.i)."""
+    name = sraw["name"]
+    where = f"services.{name}"
+    cls = sraw["_cls"]
+    params = _service_params(cls, sraw, shared, file, where)
+    inputs = _service_inputs(cls, sraw.get("inputs", {}), file, where)
+    process = sraw.get("process", name)
+    if not isinstance(process, str) or not _MEMBER_RE.match(process):
+        raise ManifestError(file, f"{where}.process", "a process group name")
+    host = sraw.get("host", next(iter(hosts)))
+    if host not in hosts:
+        raise ManifestError(file, f"{where}.host", f"one of the hosts {sorted(hosts)}")
+    return ServiceSpec(name, sraw["impl"], cls, params, inputs, process, host)
+
+
+def _service_params(cls, sraw: dict, shared: dict, file: str, where: str):
+    params_raw = sraw.get("params", {})
+    if not isinstance(params_raw, dict):
+        raise ManifestError(file, f"{where}.params", "a table of parameters")
+    field_names = {f.name for f in dataclasses.fields(cls.Params)}
+    merged = {k: v for k, v in shared.items() if k in field_names}
+    merged.update(expand_param_lists(params_raw, file, f"{where}.params"))
+    try:
+        return build_params(cls.Params, merged, f"{where}.params")
+    except ParamError as exc:
+        raise ManifestError(file, exc.key, exc.expected) from None
+
+
+def _service_inputs(cls, inputs_raw, file: str, where: str) -> dict[str, list[Edge]]:
+    if not isinstance(inputs_raw, dict):
+        raise ManifestError(file, f"{where}.inputs", "a table mapping input ports to sources")
+    for port in inputs_raw:
+        if port not in cls.inputs:
+            raise ManifestError(file, f"{where}.inputs.{port}",
+                                f"an input of {cls.__name__}: one of {sorted(cls.inputs) or 'none'}")
+    inputs: dict[str, list[Edge]] = {}
+    for port, spec in cls.inputs.items():
+        src = inputs_raw.get(port, spec.default)
+        key = f"{where}.inputs.{port}"
+        if src is None or src == [] or src == ():
+            if not spec.optional:
+                raise ManifestError(file, key, "a source for this required input")
+            inputs[port] = []
+            continue
+        if isinstance(src, (list, tuple)):
+            if not spec.many and len(src) != 1:
+                raise ManifestError(file, key, f"a single source (this input takes one), got {len(src)}: "
+                                               f"{', '.join(map(str, src))}")
+            inputs[port] = [parse_edge(s, file, f"{key}[{j}]" if spec.many else key) for j, s in enumerate(src)]
+        else:
+            inputs[port] = [parse_edge(src, file, key)]
+    return inputs

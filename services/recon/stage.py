@@ -41,10 +41,12 @@ from aosim.services.recon.sparse_ls import SparseLSReconstructor
 class ReconParams:
     method: str = param("mvm", choices=("mvm", "sor", "sparse_ls", "ftr"))
     inversion: str = param("tsvd", choices=("tsvd", "tikhonov"), doc="mvm: control matrix")
-    rcond: float = param(0.05, gt=0.0, lt=1.0, doc="tsvd: drop singular values below rcond × s_max "
-                                                     "(0.05 drops piston and the waffle-like modes a Fried SH hardly sees)")
+    rcond: float = param(0.05, ge=0.0, lt=1.0, doc="tsvd: drop singular values below rcond × s_max "
+                                                     "(0.05 drops piston and the waffle-like modes a Fried SH hardly "
+                                                     "sees); 0: plain least squares (the pseudo-inverse, only the "
+                                                     "numerically null singular values dropped, as numpy.linalg.pinv)")
     tikhonov_alpha: float = param(1e-2, gt=0.0, doc="tikhonov: α relative to s_max")
-    gain: float = param(0.5, gt=0.0, lt=2.0)
+    gain: float = param(0.5, ge=0.0, lt=2.0, doc="integrator gain; 0: open loop (commands stay 0)")
     leak: float = param(0.0, ge=0.0, lt=1.0)
     delay_frames: int = param(0, ge=0, le=100, doc="extra pure delay on top of the loop's one frame")
     poke_amplitude: float = param(5e-8, gt=0.0, units="command units (m; rad for tip-tilt)")
@@ -223,7 +225,7 @@ class Reconstructor(Stage):
         p = self.params
         self.D = D
         if p.inversion == "tsvd":
-            self.R, kept = control_matrix_tsvd(D, rcond=p.rcond)
+            self.R, kept = control_matrix_tsvd(D, rcond=p.rcond or None)
             self.report["modes_kept"] = int(kept)
         else:
             self.R = control_matrix_tikhonov(D, p.tikhonov_alpha)
