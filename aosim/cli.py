@@ -14,7 +14,13 @@ def _cmd_check(args) -> int:
     from aosim.compose.graph import describe
     from aosim.compose.manifest import load_manifest
     manifest = load_manifest(args.manifest, args.set)
+    if args.expanded:
+        from aosim.compose.expanded import expanded_toml
+        print(expanded_toml(manifest, load_manifest(args.manifest) if args.set else None), end="")
+        return 0
     print(describe(manifest))
+    for name, why in manifest.removed.items():
+        print(f"  left out: {name} ({why})")
     print("\nmanifest OK")
     return 0
 
@@ -151,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", help="validate a manifest; print the graph and the placement")
     c.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value by dotted path")
+    c.add_argument("--expanded", action="store_true",
+                   help="print the expanded manifest (array members, every effective value, what --set changed)")
     c.set_defaults(func=_cmd_check)
     u = sub.add_parser("up", help="launch every process of this host and run the simulation")
     u.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
