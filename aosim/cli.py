@@ -1,4 +1,4 @@
-"""Command line: `aosim check MANIFEST`, `aosim up MANIFEST --out DIR ...`."""
+"""Command line: `aosim check MANIFEST`, `aosim up MANIFEST --out DIR ...`, `aosim sweep`, `aosim plot`."""
 
 from __future__ import annotations
 
@@ -60,6 +60,27 @@ def _cmd_up(args) -> int:
     if args.json:
         print(json.dumps(s, indent=2))
     return {"completed": 0, "stopped": 130, "failed": 1}[result.status]
+
+
+def _cmd_sweep(args) -> int:
+    from aosim.study.sweep import parse_over, sweep
+    if not args.over:
+        print("aosim: error: aosim sweep needs at least one --over KEY=V1,V2,...", file=sys.stderr)
+        return 2
+    doc = sweep(args.manifest, parse_over(args.over, args.manifest), args.seeds, args.out, jobs=args.jobs,
+                sets=args.set, iterations=args.iterations, scheduler=args.scheduler, progress=not args.quiet)
+    failed = [r for r in doc["runs"] if r["status"] != "completed"]
+    print(f"sweep: {doc['n_completed']}/{doc['n_runs']} runs completed; results in {args.out}/sweep.csv, sweep.json")
+    for r in failed:
+        print(f"  {r['status']}: {r['values']} seed {r['seed']} ({r['dir']}): {r['error']}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _cmd_plot(args) -> int:
+    from aosim.study.plots import plot
+    for path in plot(args.dir, args.out):
+        print(path)
+    return 0
 
 
 def _cmd_ps(args) -> int:
@@ -173,6 +194,23 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--enable-exec", action="store_true",
                    help="allow authenticated `exec` requests (needs AOSIM_EXEC_SECRET, >= 16 characters)")
     u.set_defaults(func=_cmd_up)
+    sw = sub.add_parser("sweep", help="run a manifest over parameter values and seeds (resumable)")
+    sw.add_argument("manifest")
+    sw.add_argument("--over", action="append", default=[], metavar="KEY=V1,V2,...",
+                    help="a swept key and its values (TOML); several --over: every combination")
+    sw.add_argument("--seeds", type=int, default=1, help="runs per point, seeds run.seed + 0 … N-1")
+    sw.add_argument("--jobs", type=int, default=1, help="runs in parallel on this machine")
+    sw.add_argument("--out", required=True, help="sweep directory (runs/, sweep.csv, sweep.json)")
+    sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every run")
+    sw.add_argument("--iterations", type=int, default=None)
+    sw.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="run on a Dask distributed cluster (tcp://host:8786; needs aosim[dask])")
+    sw.add_argument("--quiet", action="store_true", help="no progress line")
+    sw.set_defaults(func=_cmd_sweep)
+    pl = sub.add_parser("plot", help="figures (PNG) of a run directory or a sweep directory")
+    pl.add_argument("dir", help="a run's --out (summary.json) or a sweep's --out (sweep.json)")
+    pl.add_argument("--out", default=None, help="where the PNGs go (default: DIR)")
+    pl.set_defaults(func=_cmd_plot)
     ps = sub.add_parser("ps", help="running simulations on this host and their services")
     ps.add_argument("--timeout", type=float, default=3.0)
     ps.set_defaults(func=_cmd_ps)

@@ -5,7 +5,7 @@
 * ``aosim`` never imports ``services``: the runtime loads stages by the name a manifest gives
   (``importlib``), not by import statements;
 * the runtime's layers import only the layers before them in ``LAYERS`` (compose → transport →
-  control → runtime → viewer), and only ``aosim.transport`` imports ``zenoh``.
+  control → runtime → viewer → study), and only ``aosim.transport`` imports ``zenoh``.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def test_aosim_never_imports_services(path):
 
 
 # Each layer may import itself and the layers listed before it, never one after it.
-LAYERS = ["compose", "transport", "control", "runtime", "viewer"]
+LAYERS = ["compose", "transport", "control", "runtime", "viewer", "study"]
 ZENOH_ALLOWED = ("aosim.transport",)
 # Still opening their own Zenoh sessions; to move behind aosim.transport (#18 item 4).
 ZENOH_NOT_YET = ("aosim/control/client.py", "aosim/viewer/rerun_bridge.py")

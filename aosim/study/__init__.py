@@ -1,0 +1,1 @@
+"""Studies: sweeps of a manifest over parameters and seeds (``sweep``), and their figures (``plots``)."""

@@ -1,0 +1,316 @@
+"""``aosim sweep``: one manifest over a grid of parameter values and seeds, each point × seed a run.
+
+Every run is an ordinary single-process run (:func:`aosim.runtime.launcher.launch`) in its own
+directory ``DIR/runs/<key>/`` (``summary.json``, FITS, ``manifest.toml``, ``point.json``, ``log.txt``);
+``<key>`` is a hash of the manifest text, the run's overrides and its iteration count, so re-running the
+same command finds finished runs (``summary.json`` with status ``completed``) and skips them, and a
+changed command never mistakes an old run for one of its own.
+
+Runs go to a local process pool (``jobs`` processes, each one run at a time) or, with ``scheduler``,
+to a Dask distributed cluster (``pip install 'aosim[dask]'``): the run's function and its arguments are
+sent to a worker, which must see ``DIR`` at the same path (a shared file system) and have aosim
+installed. Seeds: seed index ``s`` runs with ``run.seed = <manifest seed> + s``, the same for every point,
+so points are compared on the same turbulence (common random numbers) and differ only in what is swept.
+
+Results: ``sweep.json`` (the command, every run with its status and summary, and per point and target
+the mean, standard error of the mean over seeds and the values of each figure) and ``sweep.csv`` (one
+row per point and target: the swept values, the target, its field position and angle, then
+``FIGURE_mean``, ``FIGURE_sem`` for each figure). The standard error is the sample standard deviation
+over the seeds (ddof = 1) over √n; with one seed it is empty.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+from aosim.atomic_files import write_json_atomic
+from aosim.compose.manifest import load_manifest, parse_value
+from aosim.errors import AosimError, ManifestError
+
+#: figures of each science target that are averaged over seeds
+FIGURES = ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec", "residual_rms_nm")
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """One run of a sweep: the point (swept values), the seed index and where it writes."""
+
+    key: str
+    point: int
+    values: dict
+    seed_index: int
+    seed: int
+    overrides: tuple[str, ...]
+    iterations: int | None
+    dir: str
+    manifest_text: str
+
+
+def split_values(text: str) -> list[str]:
+    """Split ``"1,2,[3,4]"`` at the commas outside brackets and quotes -> ``["1", "2", "[3,4]"]``."""
+    out, depth, quote, cur = [], 0, None, ""
+    for ch in text:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append(cur.strip())
+            cur = ""
+            continue
+        cur += ch
+    out.append(cur.strip())
+    return [v for v in out if v != ""]
+
+
+def parse_over(items: list[str], file: str) -> dict[str, list]:
+    """``["lgs.ring_radius_arcsec=250,450"]`` -> ``{"lgs.ring_radius_arcsec": [250, 450]}`` (TOML values)."""
+    over: dict[str, list] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ManifestError(file, item, "--over KEY=V1,V2,... (a dotted key and comma-separated values)")
+        if key in over:
+            raise ManifestError(file, key, "each key in one --over only")
+        values = [parse_value(v) for v in split_values(text)]
+        if not values:
+            raise ManifestError(file, key, "at least one value after '='")
+        over[key] = values
+    return over
+
+
+def _toml(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return json.dumps(str(v))
+
+
+def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=None, out_dir="sweep") -> list[Task]:
+    """Every point × seed of the sweep, each validated (a bad value fails here, before any run).
+
+    Parameters
+    ----------
+    manifest_path : path of the manifest.
+    over : swept key -> values (:func:`parse_over`); points are their Cartesian product, the first key
+        slowest.
+    seeds : number of seeds per point (>= 1).
+    sets : ``--set KEY=VALUE`` overrides common to every run.
+    iterations : run length (overrides ``run.iterations``), or None.
+    out_dir : the sweep's directory.
+    """
+    file = str(manifest_path)
+    if seeds < 1:
+        raise ManifestError(file, "--seeds", f"a number of seeds >= 1, got {seeds}")
+    base = load_manifest(manifest_path, list(sets))
+    text = Path(manifest_path).read_text()
+    keys = list(over)
+    tasks = []
+    for p, combo in enumerate(itertools.product(*(over[k] for k in keys))):
+        values = dict(zip(keys, combo))
+        point_sets = [*sets, *(f"{k}={_toml(v)}" for k, v in values.items())]
+        for s in range(seeds):
+            seed = base.run.seed + s
+            overrides = tuple([*point_sets, f"run.seed={seed}"])
+            if s == 0:
+                load_manifest(manifest_path, list(overrides) +
+                              ([f"run.iterations={int(iterations)}"] if iterations is not None else []))
+            h = hashlib.sha256(json.dumps([text, overrides, iterations]).encode()).hexdigest()[:12]
+            tasks.append(Task(h, p, values, s, seed, overrides, iterations,
+                              str(Path(out_dir) / "runs" / h), text))
+    return tasks
+
+
+def finished(task: Task) -> dict | None:
+    """The summary of a task's completed run, or None."""
+    try:
+        summary = json.loads((Path(task.dir) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return summary if summary.get("run", {}).get("status") == "completed" else None
+
+
+def run_task(task: Task) -> dict:
+    """Run one task (in a pool or Dask worker); returns {key, status, error, summary}."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    from aosim.runtime.launcher import launch
+    out = Path(task.dir)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = out / "manifest.toml"
+    manifest.write_text(task.manifest_text)
+    write_json_atomic(out / "point.json", {"values": task.values, "seed": task.seed, "seed_index": task.seed_index,
+                                           "overrides": list(task.overrides), "iterations": task.iterations})
+    with open(out / "log.txt", "a") as log:
+        try:
+            res = launch(manifest, out, overrides=list(task.overrides), iterations=task.iterations,
+                         single_process=True, progress=False, log=lambda m: print(m, file=log, flush=True))
+            return {"key": task.key, "status": res.status, "error": res.error, "summary": res.summary}
+        except AosimError as exc:
+            print(f"error: {exc}", file=log)
+            return {"key": task.key, "status": "failed", "error": str(exc), "summary": None}
+
+
+class SweepProgress:
+    """One line for the whole sweep: runs done, running, failed, elapsed and ETA (from the mean run time
+    of this invocation's finished runs and the number of parallel slots)."""
+
+    def __init__(self, total: int, skipped: int, jobs: int, stream=sys.stderr, enabled: bool = True):
+        self.total, self.skipped, self.jobs, self.stream, self.enabled = total, skipped, jobs, stream, enabled
+        self.done = self.failed = 0
+        self.t0 = time.monotonic()
+        self.tty = getattr(stream, "isatty", lambda: False)()
+
+    def line(self) -> str:
+        elapsed = time.monotonic() - self.t0
+        todo = self.total - self.skipped - self.done - self.failed
+        ran = self.done + self.failed
+        eta = "?" if ran == 0 else _hms(elapsed / ran * todo)
+        return (f"[sweep] {self.skipped + self.done}/{self.total} runs done ({self.skipped} skipped, "
+                f"{self.failed} failed), {min(todo, self.jobs)} running, {_hms(elapsed)} elapsed, ETA {eta}")
+
+    def update(self, status: str | None = None) -> None:
+        if status == "completed":
+            self.done += 1
+        elif status is not None:
+            self.failed += 1
+        if self.enabled:
+            self.stream.write(("\r" if self.tty else "") + self.line() + ("" if self.tty else "\n"))
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _hms(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}h{s // 60 % 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def _execute_local(tasks: list[Task], jobs: int, on_result: Callable[[dict], None]) -> None:
+    if jobs == 1:
+        for t in tasks:
+            on_result(run_task(t))
+        return
+    import concurrent.futures as cf
+    import multiprocessing
+    # spawn: every run starts in a fresh interpreter (no inherited Zenoh session or threads)
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(run_task, t) for t in tasks]
+        for f in cf.as_completed(futures):
+            on_result(f.result())
+
+
+def _execute_dask(tasks: list[Task], scheduler: str, on_result: Callable[[dict], None]) -> None:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise AosimError("--scheduler needs Dask distributed: pip install 'aosim[dask]'") from None
+    with Client(scheduler) as client:
+        futures = client.map(run_task, tasks, pure=False, key=[f"aosim-run-{t.key}" for t in tasks])
+        for f in as_completed(futures):
+            on_result(f.result())
+
+
+def sweep(manifest_path, over: dict[str, list], seeds: int, out_dir, jobs: int = 1, sets=(), iterations=None,
+          scheduler: str | None = None, progress: bool = True) -> dict:
+    """Run (or resume) a sweep; writes and returns the ``sweep.json`` document."""
+    out_dir = Path(out_dir)
+    tasks = plan(manifest_path, over, seeds, sets, iterations, out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = {t.key: {"key": t.key, "status": "completed", "error": None, "summary": s, "skipped": True}
+               for t in tasks if (s := finished(t)) is not None}
+    todo = [t for t in tasks if t.key not in results]
+    bar = SweepProgress(len(tasks), len(results), 1 if scheduler is None and jobs < 1 else jobs, enabled=progress)
+    bar.update()
+
+    def on_result(r):
+        results[r["key"]] = r
+        bar.update(r["status"])
+
+    try:
+        if scheduler:
+            _execute_dask(todo, scheduler, on_result)
+        else:
+            _execute_local(todo, max(1, jobs), on_result)
+    finally:
+        bar.close()
+        doc = collect(manifest_path, over, seeds, sets, iterations, tasks, results)
+        write_outputs(out_dir, doc)
+    return doc
+
+
+def _stats(values: list) -> dict:
+    vals = [float(v) for v in values if v is not None]
+    n = len(vals)
+    mean = sum(vals) / n if n else None
+    sem = (math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) / math.sqrt(n)) if n > 1 else None
+    return {"mean": mean, "sem": sem, "n": n, "values": vals}
+
+
+def collect(manifest_path, over, seeds, sets, iterations, tasks: list[Task], results: dict) -> dict:
+    """The sweep.json document from the tasks and whatever results exist."""
+    runs, points = [], {}
+    for t in tasks:
+        r = results.get(t.key, {"status": "not run", "error": None, "summary": None})
+        runs.append({"point": t.point, "values": t.values, "seed": t.seed, "seed_index": t.seed_index,
+                     "dir": os.path.relpath(t.dir, Path(t.dir).parent.parent), "status": r["status"],
+                     "error": r.get("error"), "skipped": bool(r.get("skipped")), "summary": r["summary"]})
+        points.setdefault(t.point, {"point": t.point, "values": t.values, "runs": []})["runs"].append(runs[-1])
+    for p in points.values():
+        done = [r["summary"] for r in p.pop("runs") if r["status"] == "completed" and r["summary"]]
+        p["n_seeds"] = len(done)
+        science = {}
+        for name in (done[0].get("science") or {}) if done else ():
+            first = done[0]["science"][name]
+            entry = {"position_arcsec": first["position_arcsec"], "wavelength_m": first["wavelength_m"],
+                     "field_angle_arcsec": math.hypot(*first["position_arcsec"])}
+            for fig in FIGURES:
+                entry[fig] = _stats([s["science"][name].get(fig) for s in done if name in s.get("science", {})])
+            science[name] = entry
+        p["science"] = science
+        p["iteration_ms_median"] = _stats([s["timing"].get("iteration_ms_median") for s in done])
+    return {"manifest": str(manifest_path), "over": over, "seeds": seeds, "set": list(sets), "iterations": iterations,
+            "n_runs": len(tasks), "n_completed": sum(r["status"] == "completed" for r in runs),
+            "points": list(points.values()), "runs": runs}
+
+
+def write_outputs(out_dir: Path, doc: dict) -> None:
+    """``sweep.json`` and ``sweep.csv`` (atomically: write, then rename)."""
+    write_json_atomic(out_dir / "sweep.json", doc)
+    keys = list(doc["over"])
+    header = [*keys, "target", "x_arcsec", "y_arcsec", "field_angle_arcsec", "wavelength_m", "n_seeds"]
+    header += [f"{f}_{s}" for f in FIGURES for s in ("mean", "sem")]
+    tmp = out_dir / ".sweep.csv.tmp"
+    with open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for p in doc["points"]:
+            for name, t in p["science"].items():
+                row = [_toml(p["values"][k]) if isinstance(p["values"][k], list) else p["values"][k] for k in keys]
+                row += [name, *t["position_arcsec"], t["field_angle_arcsec"], t["wavelength_m"], p["n_seeds"]]
+                row += [("" if t[f][s] is None else t[f][s]) for f in FIGURES for s in ("mean", "sem")]
+                w.writerow(row)
+    os.replace(tmp, out_dir / "sweep.csv")
