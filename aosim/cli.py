@@ -64,9 +64,6 @@ def _cmd_up(args) -> int:
 
 def _cmd_sweep(args) -> int:
     from aosim.study.sweep import parse_over, sweep
-    if not args.over:
-        print("aosim: error: aosim sweep needs at least one --over KEY=V1,V2,...", file=sys.stderr)
-        return 2
     doc = sweep(args.manifest, parse_over(args.over, args.manifest), args.seeds, args.out, jobs=args.jobs,
                 sets=args.set, iterations=args.iterations, scheduler=args.scheduler, progress=not args.quiet)
     failed = [r for r in doc["runs"] if r["status"] != "completed"]

@@ -1,0 +1,84 @@
+"""compose/glao-8m.toml uncorrected (``dm.enabled=false``) against the exact long-exposure von Kármán PSF.
+
+The uncorrected seeing of the paper's GLAO case (8 m, r0 = 0.17 m at 500 nm, L0 = 25 m, four layers):
+at 1.25 µm the exact long-exposure theory (aosim.optics.long_exposure, Hankel transform of
+T(u)·exp(−D_φ(u)/2)) gives Strehl 0.712 % and FWHM 0.344″; the paper quotes "about 0.75 %" and 0.35″.
+
+Statistics: each seed is one exposure of frozen-flow layers, so its frames are strongly correlated and a
+single exposure of a few seconds is sharper than the long-exposure limit (the image wander is not
+averaged out). The expected PSF of any exposure is the long-exposure PSF (linearity), so the test averages
+the PSFs of the seeds (independent exposures) and computes the figures of that mean; their standard
+errors are the delete-one-seed jackknife (as tests/test_long_exposure_theory.py does with batches).
+Tolerance: 3σ (jackknife) plus the discretisation term (the sampled model's exact expectation,
+aosim.optics.long_exposure.sampled_long_exposure_psf, against the continuum: 0.03 % in FWHM and 0.09 %
+in Strehl at 80 pupil pixels and a 160-pixel FFT). The 100 Hz frame rate (``run.dt_s = 0.01``) samples
+the same exposure as 500 Hz would at a fifth of the cost: consecutive frames 10 ms apart are nearly
+identical (the fastest layer moves 0.18 m, 1.8 phase pixels).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+import aosim.optics.long_exposure as le
+from aosim.optics.pupil import make_pupil
+from aosim.study.sweep import sweep
+from services.science import metrics
+from tests.conftest import COMPOSE
+
+pytestmark = pytest.mark.timeout(1800)
+
+D, R0, L0, LAM, N_PUP, FFT = 8.0, 0.17, 25.0, 1.25e-6, 80, 160
+UNCORRECTED = ["dm.enabled=false", "run.dt_s=0.01", "science.exposure_start=0",
+               "atmos.field_radius_arcsec=0",            # on axis only: the uncorrected PSF is isoplanatic
+               'science.targets=[{ name = "on", wavelength_m = 1.25e-6 }]']
+
+
+def _exposures(tmp_path, seeds, iterations):
+    doc = sweep(COMPOSE / "glao-8m.toml", {}, seeds, tmp_path / "sw", jobs=2, sets=UNCORRECTED,
+                iterations=iterations, progress=False)
+    assert doc["n_completed"] == seeds
+    psfs, diff, scale = [], None, None
+    for r in doc["runs"]:
+        with fits.open(tmp_path / "sw" / r["dir"] / "science_on.fits") as h:
+            assert h[0].header["NEXP"] == iterations
+            psfs.append(h[0].data.astype(np.float64))
+            diff, scale = h["DIFFRACTION"].data.astype(np.float64), h[0].header["PIXSCALE"]
+    return np.array(psfs), diff, scale
+
+
+def _check(tmp_path, seeds, iterations, max_three_sigma):
+    psfs, diff, scale = _exposures(tmp_path, seeds, iterations)
+
+    def figures(p):
+        return np.array([metrics.fwhm(p, scale), metrics.strehl_from_peak(p, diff)])
+
+    B = len(psfs)
+    total = psfs.mean(axis=0)
+    full = figures(total)
+    loo = np.array([figures((B * total - psfs[b]) / (B - 1)) for b in range(B)])
+    se = np.sqrt((B - 1) / B * ((loo - loo.mean(axis=0)) ** 2).sum(axis=0))
+    theory = np.array([le.long_exposure_fwhm_arcsec(D, 0.0, LAM, R0, L0), le.long_exposure_strehl(D, 0.0, LAM, R0, L0)])
+    sampled = figures(le.sampled_long_exposure_psf(make_pupil(N_PUP, D), D / N_PUP, LAM, R0, L0, FFT))
+    disc = np.abs(sampled / theory - 1)
+    print(f"{B} seeds × {iterations * 0.01:g} s: FWHM {full[0]:.4f} ± {se[0]:.4f}\" (theory {theory[0]:.4f}), "
+          f"Strehl {full[1] * 100:.4f} ± {se[1] * 100:.4f} % (theory {theory[1] * 100:.4f})")
+    for i, name in enumerate(("fwhm", "strehl")):
+        rel_se = se[i] / full[i]
+        assert 3 * rel_se <= max_three_sigma, (name, rel_se)
+        assert abs(full[i] / theory[i] - 1) <= 3 * rel_se + disc[i], (name, full[i], theory[i], rel_se)
+    return full, se
+
+
+def test_uncorrected_glao_matches_long_exposure_theory(tmp_path):
+    # 6 seeds × 4 s: measured FWHM 0.3247 ± 0.0199" (σ 6.1 %), Strehl 0.790 ± 0.069 % (σ 8.8 %), so 3σ is
+    # 18 % and 26 %; the bound 40 % on 3σ only catches statistics far worse than that (seeds that repeat)
+    _check(tmp_path, seeds=6, iterations=400, max_three_sigma=0.40)
+
+
+@pytest.mark.slow
+def test_uncorrected_glao_converged_exposures(tmp_path):
+    # 10 seeds × 10 s (8 × 10 s measured: FWHM 0.3371 ± 0.0088", Strehl 0.758 ± 0.027 %): 3σ ≈ 8-11 %
+    _check(tmp_path, seeds=10, iterations=1000, max_three_sigma=0.12)
