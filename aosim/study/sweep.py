@@ -17,6 +17,9 @@ the mean, standard error of the mean over seeds and the values of each figure) a
 row per point and target: the swept values, the target, its field position and angle, then
 ``FIGURE_mean``, ``FIGURE_sem`` for each figure). The standard error is the sample standard deviation
 over the seeds (ddof = 1) over √n; with one seed it is empty.
+
+From a script, call :func:`sweep` under ``if __name__ == "__main__":``: the local pool starts its
+workers with ``spawn``, which imports the script again in each.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ from aosim.compose.manifest import load_manifest, parse_value
 from aosim.errors import AosimError, ManifestError
 
 #: figures of each science target that are averaged over seeds
-FIGURES = ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec", "residual_rms_nm")
+FIGURES = ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec", "residual_rms_nm",
+           "residual_tt_removed_rms_nm")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,8 +176,8 @@ def run_task(task: Task) -> dict:
 
 
 class SweepProgress:
-    """One line for the whole sweep: runs done, running, failed, elapsed and ETA (from the mean run time
-    of this invocation's finished runs and the number of parallel slots)."""
+    """One line for the whole sweep: runs done, running, failed, elapsed and ETA (the remaining runs at
+    the rate this invocation's runs have finished, ``jobs`` at a time)."""
 
     def __init__(self, total: int, skipped: int, jobs: int, stream=sys.stderr, enabled: bool = True):
         self.total, self.skipped, self.jobs, self.stream, self.enabled = total, skipped, jobs, stream, enabled
@@ -185,7 +189,9 @@ class SweepProgress:
         elapsed = time.monotonic() - self.t0
         todo = self.total - self.skipped - self.done - self.failed
         ran = self.done + self.failed
-        eta = "?" if ran == 0 else _hms(elapsed / ran * todo)
+        # the first results of a pool arrive together: until `jobs` runs are back, each took ~elapsed
+        per_slot = elapsed / ran * min(ran, self.jobs) if ran else None
+        eta = "?" if per_slot is None else _hms(per_slot * todo / self.jobs)
         return (f"[sweep] {self.skipped + self.done}/{self.total} runs done ({self.skipped} skipped, "
                 f"{self.failed} failed), {min(todo, self.jobs)} running, {_hms(elapsed)} elapsed, ETA {eta}")
 

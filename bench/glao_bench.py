@@ -1,0 +1,97 @@
+"""GLAO speed (issue #16 item 6): compose/glao-8m.toml, ms per iteration and set-up time.
+
+Cases (each a fresh `aosim up` child process): one process (`single`), the default placement, one
+process per service (`multi`), and the uncorrected variant (`dm.enabled=false`) in one process.
+Set-up = wall time of the child − iterations × median iteration; FWHM/EE at the end are switched off
+(`science.shape_metrics=false`) so they do not count as set-up; the interaction matrix is measured
+(cold cache, 109 calibration iterations) unless --warm-cache. Targets (#16): ≤ 10 ms single process,
+≤ 15 ms default placement, set-up ≤ 10 s. The load average is printed: the machine is shared, and a
+figure taken under load is not the code's.
+
+--profile N: cProfile of a single-process run of N iterations in this process (set-up included, the
+exposure from iteration 0), the top functions by own time.
+
+Run: .venv/bin/python bench/glao_bench.py [--iterations 500] [--cases single,multi,uncorrected]
+     [--warm-cache] [--profile 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+MANIFEST = ROOT / "compose" / "glao-8m.toml"
+
+
+def run_case(mode: str, iterations: int, cache: str) -> dict:
+    out = tempfile.mkdtemp(prefix="glao-bench-")
+    cmd = [sys.executable, "-m", "aosim.cli", "up", str(MANIFEST), "--out", out, "--iterations", str(iterations),
+           "--quiet", "--set", f"recon.cache_dir={cache}", "--set", "science.shape_metrics=false"]
+    if mode in ("single", "uncorrected"):
+        cmd.append("--single-process")
+    if mode == "uncorrected":
+        cmd += ["--set", "dm.enabled=false"]
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"glao-8m {mode} failed:\n{proc.stderr[-2000:]}")
+    s = json.loads((Path(out) / "summary.json").read_text())
+    t = s["timing"]
+    return {"case": f"glao-8m ({mode})", "iteration_ms": t["iteration_ms_median"], "wall_s": wall,
+            "setup_s": wall - t["iteration_ms_median"] * iterations / 1e3,
+            "calibration_iterations": s["run"]["calibration_iterations"],
+            "stages": {k: v["step_ms_median"] for k, v in t["stages"].items()},
+            "load_before": load, "load_after": os.getloadavg()[0]}
+
+
+def profile(iterations: int, top: int = 25) -> None:
+    """cProfile of the stages stepped in order in this process (no bus): where the loop's time goes."""
+    import cProfile
+    import pstats
+    from aosim.runtime.launcher import launch
+    out = tempfile.mkdtemp(prefix="glao-prof-")
+    prof = cProfile.Profile()
+    prof.enable()
+    launch(MANIFEST, out, overrides=["science.shape_metrics=false", f"recon.cache_dir={out}/cache",
+                                     "science.exposure_start=0"],
+           iterations=iterations, single_process=True, progress=False)
+    prof.disable()
+    s = json.loads((Path(out) / "summary.json").read_text())["timing"]
+    print(f"\nprofile of {iterations} iterations in one process (includes set-up): median iteration "
+          f"{s['iteration_ms_median']:.2f} ms; per stage (ms): "
+          + ", ".join(f"{k} {v['step_ms_median']:.2f}" for k, v in s["stages"].items()))
+    pstats.Stats(prof).sort_stats("tottime").print_stats(top)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--iterations", type=int, default=500)
+    ap.add_argument("--cases", default="single,multi,uncorrected")
+    ap.add_argument("--warm-cache", action="store_true", help="reuse one cache (set-up without calibration)")
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="also profile N iterations")
+    args = ap.parse_args()
+    shared = tempfile.mkdtemp(prefix="imat-")
+    rows = []
+    for mode in args.cases.split(","):
+        rows.append(run_case(mode, args.iterations, shared if args.warm_cache else tempfile.mkdtemp(prefix="imat-")))
+    print(f"{'case':<24} {'ms/it':>7} {'set-up s':>9} {'calib it':>9} {'load':>9}  per stage (ms)")
+    for r in rows:
+        stages = " ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())
+        print(f"{r['case']:<24} {r['iteration_ms']:7.2f} {r['setup_s']:9.2f} {r['calibration_iterations']:9d} "
+              f"{r['load_before']:4.1f}-{r['load_after']:<4.1f}  {stages}")
+    print(f"(targets: ≤ 10 ms single process, ≤ 15 ms default placement, set-up ≤ 10 s; {os.cpu_count()} cores)")
+    if args.profile:
+        profile(args.profile)
+
+
+if __name__ == "__main__":
+    main()
