@@ -82,3 +82,40 @@ def test_uncorrected_glao_matches_long_exposure_theory(tmp_path):
 def test_uncorrected_glao_converged_exposures(tmp_path):
     # 10 seeds × 10 s (8 × 10 s measured: FWHM 0.3371 ± 0.0088", Strehl 0.758 ± 0.027 %): 3σ ≈ 8-11 %
     _check(tmp_path, seeds=10, iterations=1000, max_three_sigma=0.12)
+
+
+def _paired(values):
+    n = len(values)
+    mean = sum(values) / n
+    return mean, (sum((v - mean) ** 2 for v in values) / (n - 1) / n) ** 0.5
+
+
+@pytest.mark.slow
+def test_glao_corrects_inside_the_ring_and_falls_off_beyond(tmp_path):
+    # The paper's trends, closed loop, ring radii 250" and 700", 3 seeds × 2 s (1000 iterations, the
+    # first 100 out of the exposure); the seeds are the same turbulence for both radii, so statistics
+    # are taken seed by seed (standard error of the mean of the seeds' values, ddof = 1).
+    # Measured (this configuration is part of the 4-radius study in docs/studies.md):
+    # on-axis Strehl 1.878 ± 0.012 % (R = 250") and 1.945 ± 0.248 % (R = 700") against 0.712 %
+    # uncorrected; Strehl of the inner three targets (0-300") minus the outer three (1050-1350"),
+    # averaged over both radii, +0.41 ± 0.09 % (z = 4.5). A smaller ring correcting better on axis
+    # (−0.07 ± 0.25 %) and falling off faster (−0.10 ± 0.23 %) is NOT resolved at this length and is
+    # not asserted: docs/studies.md reports it with its error bars.
+    doc = sweep(COMPOSE / "glao-8m.toml", {"lgs.ring_radius_arcsec": [250.0, 700.0]}, 3, tmp_path / "sw", jobs=2,
+                sets=[f"recon.cache_dir={tmp_path / 'cache'}"], iterations=1000, progress=False)
+    assert doc["n_completed"] == 6
+    runs = {}
+    for r in doc["runs"]:
+        runs.setdefault(r["values"]["lgs.ring_radius_arcsec"], {})[r["seed"]] = r["summary"]["science"]
+    seeds = sorted(runs[250.0])
+    uncorrected = le.long_exposure_strehl(D, 0.0, LAM, R0, L0)
+    for radius, by_seed in runs.items():
+        m, se = _paired([by_seed[s]["f0"]["strehl"] - uncorrected for s in seeds])
+        assert m > 3 * se, (radius, m, se)
+
+    def inner_minus_outer(sci):
+        return (sum(sci[f"f{i}"]["strehl"] for i in range(3)) - sum(sci[f"f{i}"]["strehl"] for i in range(7, 10))) / 3
+
+    m, se = _paired([(inner_minus_outer(runs[250.0][s]) + inner_minus_outer(runs[700.0][s])) / 2 for s in seeds])
+    print(f"inner − outer Strehl {m * 100:+.3f} ± {se * 100:.3f} %")
+    assert m > 3 * se, (m, se)
