@@ -196,7 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--over", action="append", default=[], metavar="KEY=V1,V2,...",
                     help="a swept key and its values (TOML); several --over: every combination")
     sw.add_argument("--seeds", type=int, default=1, help="runs per point, seeds run.seed + 0 … N-1")
-    sw.add_argument("--jobs", type=int, default=1, help="runs in parallel on this machine")
+    sw.add_argument("--jobs", type=int, default=1,
+                    help="runs in parallel on this machine (with --scheduler: how many the cluster runs at once, "
+                         "for the ETA)")
     sw.add_argument("--out", required=True, help="sweep directory (runs/, sweep.csv, sweep.json)")
     sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every run")
     sw.add_argument("--iterations", type=int, default=None)

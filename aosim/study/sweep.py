@@ -249,7 +249,7 @@ def sweep(manifest_path, over: dict[str, list], seeds: int, out_dir, jobs: int =
     results = {t.key: {"key": t.key, "status": "completed", "error": None, "summary": s, "skipped": True}
                for t in tasks if (s := finished(t)) is not None}
     todo = [t for t in tasks if t.key not in results]
-    bar = SweepProgress(len(tasks), len(results), 1 if scheduler is None and jobs < 1 else jobs, enabled=progress)
+    bar = SweepProgress(len(tasks), len(results), max(1, jobs), enabled=progress)
     bar.update()
 
     def on_result(r):
