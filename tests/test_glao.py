@@ -80,7 +80,8 @@ def test_uncorrected_glao_matches_long_exposure_theory(tmp_path):
 
 @pytest.mark.slow
 def test_uncorrected_glao_converged_exposures(tmp_path):
-    # 10 seeds × 10 s (8 × 10 s measured: FWHM 0.3371 ± 0.0088", Strehl 0.758 ± 0.027 %): 3σ ≈ 8-11 %
+    # 10 seeds × 10 s: measured FWHM 0.3376 ± 0.0067" (−1.8 %, 0.9σ), Strehl 0.760 ± 0.018 % (+6.7 %, 2.7σ):
+    # 3σ ≈ 6-7 %; the Strehl passes only just (docs/studies.md discusses the sign they share)
     _check(tmp_path, seeds=10, iterations=1000, max_three_sigma=0.12)
 
 
