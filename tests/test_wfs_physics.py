@@ -365,27 +365,3 @@ def test_sign_convention_matches_psf_imager(pupil):
     cols = spots.sum(axis=1) @ (np.arange(8) - 3.5)
     rows = spots.sum(axis=2) @ (np.arange(8) - 3.5)
     assert np.all(cols > 0) and np.all(rows < 0)
-
-
-def test_remove_tip_tilt_subtracts_the_mean_slopes(pupil):
-    # exact algebra: the published slopes are the measured ones less their mean along each axis (to
-    # float32 rounding), so what is left has no mean x or y slope: the tip-tilt an LGS cannot measure
-    from aosim.compose.params import build_params
-    from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts, slopes_meta
-    base = {"telescope_diameter_m": D, "pupil_pixels": N_PUP, "n_subaps": 16, "pixels_per_subap": 8,
-            "pixel_scale_arcsec": 0.25, "wavelength_m": LAM}
-    plain = ShackHartmannParts(build_params(ShackHartmannParams, base), 0.002)
-    lgs = ShackHartmannParts(build_params(ShackHartmannParams, {**base, "remove_tip_tilt": True}), 0.002)
-    x, y = pupil_coordinates(N_PUP, DX)
-    a = 0.2 * AS
-    opd = (40e-9 * (2 * (x ** 2 + y ** 2) / (D / 2) ** 2 - 1) + a * x - 0.5 * a * y).astype(np.float32)
-    full = plain.finish_slopes(plain.sensor.measure(opd).copy())     # remove_tip_tilt false: unchanged
-    np.testing.assert_array_equal(full, plain.sensor.measure(opd))
-    tt_free = lgs.finish_slopes(lgs.sensor.measure(opd).copy())
-    B = plain.sensor.n_valid
-    assert abs(full[:B].mean()) > 0.5 * a                               # the tilt was seen ...
-    for axis in (slice(0, B), slice(B, 2 * B)):
-        assert abs(tt_free[axis].mean()) < 1e-6 * a                     # ... and is gone
-        np.testing.assert_allclose(tt_free[axis], full[axis] - full[axis].mean(dtype=np.float64), atol=1e-6 * a)
-    # an interaction matrix of one is never reused for the other
-    assert slopes_meta(plain.params, "x").calibration_key != slopes_meta(lgs.params, "x").calibration_key

@@ -69,9 +69,6 @@ class ShackHartmannParams:
     gain_e_per_adu: float = param(0.0, units="e-/ADU", ge=0.0, doc="0: no quantisation")
     bits: int = param(0, ge=0, le=32)
     noise: bool = param(False, doc="photon, read and sky noise (never during calibration)")
-    remove_tip_tilt: bool = param(False, doc="subtract the mean x and the mean y slope: a laser guide star's "
-                                             "tip-tilt is indeterminate (up and down the same atmosphere), so "
-                                             "take it from a natural-star sensor; false: the ideal LGS")
 
     def validate(self):
         if self.pupil_pixels % self.n_subaps:
@@ -191,21 +188,6 @@ class ShackHartmannParts:
         p = self.params
         return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.direction, p.pupil_pixels,
                           self._opd, self._scratch, p.source_altitude_m)
-
-    def finish_slopes(self, slopes: np.ndarray) -> np.ndarray:
-        """The sensor's slopes as published: with ``remove_tip_tilt``, the mean x slope and the mean y
-        slope over the valid sub-apertures (the spot motion of tip and tilt, rad) subtracted, in place.
-
-        Parameters
-        ----------
-        slopes : ndarray of float32, shape (2·n_valid,)
-            ``[sx…, sy…]`` in radians, changed in place and returned.
-        """
-        if self.params.remove_tip_tilt:
-            n = slopes.size // 2
-            slopes[:n] -= slopes[:n].mean(dtype=np.float64)
-            slopes[n:] -= slopes[n:].mean(dtype=np.float64)
-        return slopes
 
     def noise_changed(self) -> None:
         """After a live change of a noise parameter: the flux and the detector's read noise follow."""

@@ -127,7 +127,6 @@ class FPGABridgeWFS(Stage):
             if images is not None:
                 sensor.last_frame = images
             sensor.slopes_from_centroids(cents, out=parts.slopes)
-        parts.finish_slopes(parts.slopes)
         self.frames += 1
         out = {"slopes": parts.slopes}
         if want_spots:

@@ -49,7 +49,6 @@ class ShackHartmannWFS(Stage):
         noisy = self.params.noise and self.run.loop_index(k) >= 0
         parts.slopes[...] = self.sensor.measure(opd, detector=parts.detector if noisy else None,
                                                 rng=self.rng if noisy else None, flux=parts.flux, noise=noisy)
-        parts.finish_slopes(parts.slopes)
         out = {"slopes": parts.slopes}
         if k % self.outputs["spots"].every == 0:
             out["spots"] = self.sensor.mosaic(self.sensor.last_frame)
