@@ -330,24 +330,3 @@ def test_metrics_every_samples_figures_but_accumulates_every_psf(tmp_path):
     assert np.array_equal(out[1][0], out[3][0])
     assert out[3][2] == 3 and out[1][2] == 1
     np.testing.assert_array_equal(out[3][1], out[1][1][::3])
-
-
-@pytest.mark.parametrize("obstruction", [0.0, 0.3])
-def test_tip_tilt_removed_variance_is_the_least_squares_residual(obstruction):
-    # exact algebra, no statistics: the residual of the weighted least-squares fit by a + b x + c y,
-    # computed with numpy.lstsq over the pupil pixels, to rounding
-    n, lam = 64, 1.25e-6
-    pupil = make_pupil(n, 8.0, obstruction)
-    rng = np.random.default_rng(16)
-    yy, xx = np.mgrid[0:n, 0:n].astype(float)
-    opd = rng.normal(0, 50e-9, (n, n)) + 3e-7 * xx - 2e-7 * yy + 1e-6
-    on = pupil > 0
-    phi = opd[on] * 2 * np.pi / lam
-    A = np.column_stack([np.ones(on.sum()), xx[on], yy[on]])
-    resid = phi - A @ np.linalg.lstsq(A, phi, rcond=None)[0]
-    tt = metrics.TipTiltRemoved(pupil)
-    assert tt.variance(opd, lam) == pytest.approx(np.mean(resid ** 2), rel=1e-9)
-    piston = metrics.residual_phase_variance(opd, pupil, lam)
-    assert tt.variance(opd, lam, piston) == pytest.approx(np.mean(resid ** 2), rel=1e-9)
-    # a pure tip, tilt and piston leave nothing
-    assert tt.variance(3e-7 * xx - 2e-7 * yy + 1e-6, lam) == pytest.approx(0.0, abs=1e-9 * piston)

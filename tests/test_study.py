@@ -10,7 +10,6 @@ import math
 
 import numpy as np
 import pytest
-from astropy.io import fits
 
 from aosim.errors import ManifestError
 from aosim.study.plots import plot
@@ -65,11 +64,6 @@ def test_sweep_runs_every_point_and_seed_with_mean_and_standard_error(swept):
         s = json.loads((out / r["dir"] / "summary.json").read_text())
         assert s["run"]["seed"] == r["seed"] and s["run"]["iterations_done"] == 20
         assert r["summary"]["science"] == s["science"]
-        for name, t in s["science"].items():   # the tip-tilt-removed residual: in the summary and the FITS
-            assert 0 < t["residual_tt_removed_rms_nm"] < t["residual_rms_nm"]
-            head = fits.getheader(out / r["dir"] / f"science_{name}.fits")
-            assert (head["RESIDTT"], head["RESIDP"]) == pytest.approx(
-                (t["residual_tt_removed_rms_nm"], t["residual_rms_nm"]), rel=1e-6)
     # the two seeds differ, the two radii differ
     by = {(r["values"]["wfs.ring_radius_arcsec"], r["seed"]): r["summary"]["science"]["f0"]["strehl"] for r in runs}
     assert by[(5.0, 11)] != by[(5.0, 12)] and by[(5.0, 11)] != by[(20.0, 11)]

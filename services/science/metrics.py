@@ -75,42 +75,6 @@ def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: 
     return float((w * (phi - mean) ** 2).sum() / sw)
 
 
-class TipTiltRemoved:
-    """Piston- and tip-tilt-removed phase variance over a pupil, rad² (the tip-tilt-removed residual).
-
-    The OPD's weighted least-squares fit by a + b·x + c·y over the pupil is removed; the basis
-    {1, x, y} is orthonormalised once under the pupil weights (Gram-Schmidt in float64), so each call
-    costs three weighted sums: σ²_TT = σ²_piston − ⟨φ, e_x⟩² − ⟨φ, e_y⟩², ⟨f, g⟩ = Σ w f g / Σ w.
-
-    Parameters
-    ----------
-    pupil : (n, n) array, transmission used as weight (usually 0/1).
-    """
-
-    def __init__(self, pupil: np.ndarray):
-        w = np.asarray(pupil, dtype=np.float64)
-        self.w = w / w.sum()
-        n = w.shape[0]
-        c = np.arange(n, dtype=np.float64) - (n - 1) / 2
-        basis = []
-        for f in (np.ones((n, n)), np.broadcast_to(c[None, :], (n, n)), np.broadcast_to(c[:, None], (n, n))):
-            g = np.array(f, dtype=np.float64)
-            for b in basis:
-                g = g - (self.w * g * b).sum() * b
-            basis.append(g / np.sqrt((self.w * g * g).sum()))
-        self.tip, self.tilt = basis[1] * self.w, basis[2] * self.w
-
-    def variance(self, opd_m: np.ndarray, wavelength_m: float, piston_removed_variance: float | None = None) -> float:
-        """σ²_TT in rad² at ``wavelength_m`` (m) of ``opd_m`` ((n, n), m); ``piston_removed_variance``
-        (rad², from :func:`residual_phase_variance`) saves recomputing it."""
-        phi = np.asarray(opd_m, dtype=np.float64) * (2.0 * np.pi / wavelength_m)
-        if piston_removed_variance is None:
-            mean = (self.w * phi).sum()
-            piston_removed_variance = float((self.w * (phi - mean) ** 2).sum())
-        a, b = float((self.tip * phi).sum()), float((self.tilt * phi).sum())
-        return max(piston_removed_variance - a * a - b * b, 0.0)
-
-
 def centroid(psf: np.ndarray) -> tuple[float, float]:
     """Intensity centroid (x, y) in pixels (x = column, y = row), float64 sums."""
     p = np.asarray(psf, dtype=np.float64)

@@ -96,7 +96,6 @@ class ScienceCamera(Stage):
         self.pupil = make_pupil(p.pupil_pixels, p.telescope_diameter_m, p.obstruction_ratio, p.n_spiders,
                                 p.spider_width_m, p.spider_angle_deg)
         self.pupil_weights = self.pupil.astype(np.float64)  # cast once: the variance sums in float64
-        self.tip_tilt = metrics.TipTiltRemoved(self.pupil_weights)
         N = p.fft_pixels()
         self.imagers = [PSFImager(self.pupil, self.pixel_m, t.wavelength_m, fft_size=N) for t in p.targets]
         self.directions = [np.array(t.position_arcsec, dtype=float) * ARCSEC for t in p.targets]
@@ -108,7 +107,6 @@ class ScienceCamera(Stage):
         self.long_exposure = np.zeros((T, N, N), dtype=np.float64)
         self.variance_sum = np.zeros(T)          # Σ residual phase variance (rad²) over the exposure
         self.opd_variance_sum = np.zeros(T)      # Σ residual OPD variance (m²)
-        self.tt_variance_sum = np.zeros(T)       # Σ tip-tilt-removed residual phase variance (rad²)
         self.frames = 0
         self.measured_frames = 0                 # frames of the exposure whose residual variance was measured
         self.iterations = 0
@@ -136,7 +134,6 @@ class ScienceCamera(Stage):
                     var_rad = metrics.residual_phase_variance(opd, self.pupil_weights, imager.wavelength_m)
                     self.variance_sum[i] += var_rad
                     self.opd_variance_sum[i] += var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
-                    self.tt_variance_sum[i] += self.tip_tilt.variance(opd, imager.wavelength_m, var_rad)
         if in_exposure:
             self.frames += 1
             self.measured_frames += int(measure)
@@ -163,13 +160,10 @@ class ScienceCamera(Stage):
                        "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
                        "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8) if full else None,
                        "residual_rms_nm": (float(np.sqrt(self.opd_variance_sum[i] / self.measured_frames) * 1e9)
-                                           if measured else None),
-                       "residual_tt_removed_rms_nm": (
-                           float(np.sqrt(self.tt_variance_sum[i] / self.measured_frames)
-                                 * imager.wavelength_m / (2 * np.pi) * 1e9) if measured else None)}
+                                           if measured else None)}
             else:
                 res = {k: None for k in ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec",
-                                         "residual_rms_nm", "residual_tt_removed_rms_nm")}
+                                         "residual_rms_nm")}
             out[t.name] = {"position_arcsec": [float(v) for v in t.position_arcsec],
                            "wavelength_m": float(t.wavelength_m), **res,
                            "pixel_scale_arcsec": float(scale), "exposure_frames": int(self.frames),
@@ -189,10 +183,6 @@ class ScienceCamera(Stage):
                      "STREHLPH": (r["strehl_phase"] if r["strehl_phase"] is not None else -1.0,
                                   "exp(-mean residual phase variance)"),
                      "FWHM": (r["fwhm_arcsec"] if r["fwhm_arcsec"] is not None else -1.0, "FWHM [arcsec]"),
-                     "RESIDP": (r["residual_rms_nm"] if r["residual_rms_nm"] is not None else -1.0,
-                                "residual rms, piston removed [nm]"),
-                     "RESIDTT": (r["residual_tt_removed_rms_nm"] if r["residual_tt_removed_rms_nm"] is not None
-                                 else -1.0, "residual rms, tip-tilt removed [nm]"),
                      "NITER": (int(self.iterations), "iterations run"),
                      "NEXP": (int(self.frames), "frames in the long exposure"),
                      "EXPSTART": (int(self.params.exposure_start), "first iteration in the exposure"),
