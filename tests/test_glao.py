@@ -25,7 +25,7 @@ from astropy.io import fits
 import aosim.optics.long_exposure as le
 from aosim.optics.pupil import make_pupil
 from aosim.study.sweep import sweep
-from services.science import metrics
+from aosim.services.science import metrics
 from tests.conftest import COMPOSE
 
 pytestmark = pytest.mark.timeout(1800)

@@ -115,7 +115,7 @@ def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=N
 
     Parameters
     ----------
-    manifest_path : path of the manifest.
+    manifest_path : path of the manifest, or the name of a shipped one (``glao-8m``).
     over : swept key -> values (:func:`parse_over`); points are their Cartesian product, the first key
         slowest.
     seeds : number of seeds per point (>= 1).
@@ -126,6 +126,8 @@ def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=N
     file = str(manifest_path)
     if seeds < 1:
         raise ManifestError(file, "--seeds", f"a number of seeds >= 1, got {seeds}")
+    from aosim.compose.catalogue import resolve_manifest
+    manifest_path = resolve_manifest(manifest_path)      # a file, or the name of a shipped manifest
     base = load_manifest(manifest_path, list(sets))
     text = Path(manifest_path).read_text()
     keys = list(over)
