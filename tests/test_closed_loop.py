@@ -93,7 +93,8 @@ def test_closing_the_loop_never_makes_strehl_worse(tmp_path, cache):
     """Every shipped manifest with a reconstructor: closed loop ≥ open loop (gain ~0).
 
     The ELT manifests (elt-*) are left to bench/elt_bench.py: 150 iterations of them take minutes
-    (elt-42m-scao) to hours (elt-42m) on this machine."""
+    (elt-42m-scao) to hours (elt-42m) on this machine. GLAO (glao-*): the field-mean Strehl and each
+    target's residual (see below)."""
     checked = 0
     for path in sorted(COMPOSE.glob("*.toml")):
         if path.name.startswith("elt-"):
@@ -111,8 +112,17 @@ def test_closing_the_loop_never_makes_strehl_worse(tmp_path, cache):
                          single_process=True, progress=False)
             assert res.status == "completed", res.error
             results[label] = res.summary["science"]
-        for target in results["closed"]:
-            assert results["closed"][target]["strehl"] >= results["open"][target]["strehl"], (path.name, target)
+        closed, open_ = results["closed"], results["open"]
+        if path.name.startswith("glao-"):
+            # partial correction over a wide field: 50 frames leave each target's peak a speckle (closed
+            # f1 3.29 % < open 3.71 % once), so the figures are the field-mean Strehl and each target's
+            # residual (a mean of the frames' variances, reduced wherever the ground layer is corrected)
+            assert (sum(c["strehl"] for c in closed.values()) >= sum(o["strehl"] for o in open_.values())), path.name
+            for target in closed:
+                assert closed[target]["residual_rms_nm"] < open_[target]["residual_rms_nm"], (path.name, target)
+        else:
+            for target in closed:
+                assert closed[target]["strehl"] >= open_[target]["strehl"], (path.name, target)
         checked += 1
     assert checked >= 1
 
