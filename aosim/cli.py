@@ -83,6 +83,9 @@ def _cmd_ctl(args) -> int:
         verb, rest = args.verb, args.args
         if verb == "status":
             result = sim.status()
+            if not args.json:
+                print(status_table(result))
+                return 0
         elif verb == "pause":
             result = {"held_at": sim.pause()}
         elif verb == "resume":
@@ -132,6 +135,33 @@ def _cmd_view(args) -> int:
                       endpoints=args.endpoint or None, image_hz=args.image_hz, all_outputs=args.all_outputs)
 
 
+def _cmd_params(args) -> int:
+    from aosim.compose.param_docs import stage_params
+    listing = stage_params(args.impl)
+    if args.json:
+        print(json.dumps([p.to_dict() for p in listing], indent=2, default=repr))
+    else:
+        print(listing)
+    return 0
+
+
+def status_table(status: list[dict]) -> str:
+    """``aosim ctl RUN status`` as a table: one row per process of the run."""
+    rows = [("PROCESS", "SERVICES", "PHASE", "ITERATION", "RATE_HZ", "HELD", "HOLD_AT")]
+    for st in status:
+        total, it, loop = st.get("iterations", 0), st.get("iteration", 0), st.get("loop_iteration", 0)
+        calibration = total and it - loop
+        if loop < 0:
+            phase, at = "calibration", f"{it}/{calibration}"
+        else:
+            phase, at = ("done" if it >= total else "loop"), f"{loop}/{total - calibration}"
+        rows.append((str(st.get("process", "?")), "+".join(st.get("services") or []), phase, at,
+                     f"{st.get('rate_hz', 0.0):.1f}", "yes" if st.get("held") else "no",
+                     "-" if st.get("hold_at") is None else str(st["hold_at"])))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
+
+
 def _cmd_list(args) -> int:
     from aosim.compose.catalogue import shipped_manifests, summary_line
     shipped = shipped_manifests()
@@ -148,6 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     ls = sub.add_parser("list", help="the shipped manifests, one line each (run one by name: aosim up NAME)")
     ls.set_defaults(func=_cmd_list)
+    pa = sub.add_parser("params", help="a stage's parameters: units, defaults, ranges, docs (offline)")
+    pa.add_argument("impl", help='an implementation "module:Class", e.g. services.wfs:ShackHartmannWFS')
+    pa.add_argument("--json", action="store_true", help="JSON instead of a table")
+    pa.set_defaults(func=_cmd_params)
     c = sub.add_parser("check", help="validate a manifest; print the graph and the placement")
     c.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value by dotted path")
@@ -176,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
                                              "exec SVC CODE | params SVC")
     ctl.add_argument("--endpoint", action="append", default=[], help="bus endpoint of a run on another host")
     ctl.add_argument("--save", default=None, help="snapshot: save the array to this .npy file")
+    ctl.add_argument("--json", action="store_true", help="status: JSON instead of a table (other verbs print JSON)")
     ctl.set_defaults(func=_cmd_ctl)
     v = sub.add_parser("view", help="live Rerun viewer of a running simulation (late join)",
                        epilog="kill -USR1 PID pauses a viewer (it leaves the bus, the run stops sending to it, "

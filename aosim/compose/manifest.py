@@ -184,7 +184,8 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
     """Apply ``--set key=value`` overrides to the raw manifest mapping (in place; returned).
 
     Keys: ``run.x``, ``bus.x``, ``shared.x``, ``hosts.h.x``, or ``SERVICE.param[.sub|.index...]``,
-    ``SERVICE.impl|process|host``, ``SERVICE.inputs.port``. Values are TOML values ("0.1", "[1,2]",
+    ``SERVICE.impl|process|host``, ``SERVICE.inputs.port``, or any path an error prints
+    (``services.SERVICE.params.param[0].sub``: see :func:`override_parts`). Values are TOML values ("0.1", "[1,2]",
     "true"); anything else is taken as a string.
     """
     for item in overrides:
@@ -192,7 +193,7 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
             raise ManifestError(file, item, "an override of the form key=value")
         key, _, text = item.partition("=")
         key = key.strip()
-        parts = [p for p in key.split(".") if p]
+        parts = override_parts(raw, key)
         if len(parts) < 2:
             raise ManifestError(file, key, "a dotted path such as run.iterations or atmos.r0_m")
         value = parse_value(text.strip())
@@ -209,6 +210,8 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
                 continue
             if parts[1] == "params":
                 parts = parts[1:]
+                if len(parts) < 2:
+                    raise ManifestError(file, key, f"a parameter name after 'params', e.g. {svc['name']}.params.NAME")
             target = svc.setdefault("params", {})
             if parts[1] == "inputs":
                 target = svc.setdefault("inputs", {})
@@ -217,6 +220,23 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
                 path = parts[1:]
         _set_path(target, path, value, file, key)
     return raw
+
+
+def override_parts(raw: dict, key: str) -> list[str]:
+    """The parts of an override path, in the short form ``apply_overrides`` takes, from either form:
+    the short one (``atmos.r0_m``, ``atmos.layers.0.wind_speed_ms``) or the one errors print
+    (``services.atmos.params.r0_m``, ``services.atmos.params.layers[0].wind_speed_ms``,
+    ``services[0].impl``): ``[N]`` is ``.N``, and a leading ``services.NAME`` or ``services[I]``
+    (when it names a service of the manifest) is the service itself."""
+    parts = [p for p in re.sub(r"\[(\d+)\]", r".\1", key).split(".") if p]
+    if len(parts) >= 3 and parts[0] == "services":
+        services = [s for s in raw.get("services", []) if isinstance(s, dict)]
+        names = [s.get("name") for s in services]
+        if parts[1].isdigit() and int(parts[1]) < len(services) and isinstance(names[int(parts[1])], str):
+            return [names[int(parts[1])], *parts[2:]]
+        if parts[1] in names:
+            return parts[1:]
+    return parts
 
 
 def _set_path(target, path, value, file, key):

@@ -95,7 +95,8 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
     bus = Bus(run_id, [endpoint], [], shm=manifest.bus.shm, shm_pool_bytes=manifest.bus.shm_pool_mib << 20,
               lease_ms=manifest.bus.lease_ms)
     register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process"})
-    bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress)
+    bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress,
+                   calibration=manifest.calibration)
     iteration_ms = Durations()     # loop iterations (not calibration), wall ms
     previous = {"t": 0.0}          # when the last iteration ended (or the loop started)
     t_start = time.perf_counter()
@@ -233,7 +234,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                  {"placement": "distributed"})
     children: dict[str, subprocess.Popen] = {}
     t_start = time.perf_counter()
-    bar = Progress(manifest.run.name, n, enabled=progress)
+    bar = Progress(manifest.run.name, n, enabled=progress, calibration=manifest.calibration)
     status = "completed"
     env = dict(os.environ)
     env.setdefault("MALLOC_ARENA_MAX", "2")

@@ -43,45 +43,83 @@ def set_setup_reporter(fn) -> None:
 
 
 class Progress:
+    """The progress line of a run: the start-up display (:meth:`setup`), then the iterations, with
+    the calibration iterations (if any) as their own phase before the loop's.
+
+    ``total``: every iteration, calibration included; ``calibration``: how many of them come first.
+    :meth:`update` takes the count of iterations finished so far (calibration included) and shows
+    ``calibration 120/482`` then ``40/500`` loop iterations, each phase with its own rate and ETA
+    (``-- it/s`` until the phase has a rate). A terminal gets one line rewritten in place; other
+    output (a log, CI) a line when a phase starts, every PLAIN_EVERY_S while it runs, and at the end.
+    """
+
     # when output is not a terminal, a start-up line at most this often (and at least as often)
     SETUP_PLAIN_EVERY_S = 5.0
+    # ... and an iteration line at most this often (and at least as often, while iterations finish)
+    PLAIN_EVERY_S = 5.0
 
-    def __init__(self, label: str, total: int, stream=sys.stderr, enabled: bool = True):
-        self.label, self.total, self.stream, self.enabled = label, total, stream, enabled
-        self.t0 = time.monotonic()
-        self.last_print = 0.0
+    def __init__(self, label: str, total: int, stream=sys.stderr, enabled: bool = True, calibration: int = 0,
+                 clock=time.monotonic):
+        self.label, self.total, self.stream, self.enabled = label, int(total), stream, enabled
+        self.calibration = max(0, min(int(calibration), self.total))
+        self.clock = clock
+        self.t0 = clock()
         self.tty = getattr(stream, "isatty", lambda: False)()
-        self._last_decile = -1
+        self._mark = (self.t0, 0)     # (time, iterations done) of the current phase's first report
+        self._phase = None            # "calibration" | "loop" of the last update
+        self._printed = None          # (phase, done, time) of the last line written
+        self._width = 0
         self._setup_t0 = self.t0
         self._setup_print = None    # when the last start-up line was written (None: none yet)
         self._setup_width = 0
 
+    def phase_of(self, done: int) -> str:
+        return "calibration" if done < self.calibration else "loop"
+
+    def line(self, done: int, now: float) -> str:
+        """The progress text for ``done`` iterations finished at ``now`` (no I/O)."""
+        phase = self.phase_of(done)
+        if phase == "calibration":
+            shown, of, what = done, self.calibration, "calibration "
+        else:
+            shown, of, what = done - self.calibration, self.total - self.calibration, ""
+        t_mark, k_mark = self._mark
+        rate = (done - k_mark) / (now - t_mark) if done > k_mark and now > t_mark else None
+        if rate is None:
+            figures = "     -- it/s  ETA     -- s" if shown < of else ""
+        else:
+            figures = f"{rate:7.1f} it/s  ETA {(of - shown) / rate:6.1f} s"
+        return f"[{self.label}] {what}{shown}/{of}  {figures}".rstrip()
+
     def update(self, done: int) -> None:
+        """``done`` iterations (calibration included) have finished."""
         if not self.enabled or self.total <= 0:
             return
-        now = time.monotonic()
-        elapsed = now - self.t0
-        rate = done / elapsed if elapsed > 0 else 0.0
-        eta = (self.total - done) / rate if rate > 0 else float("inf")
-        line = f"[{self.label}] {done}/{self.total}  {rate:7.1f} it/s  ETA {eta:6.1f} s"
+        now = self.clock()
+        done = max(0, min(int(done), self.total))
+        phase = self.phase_of(done)
+        if phase != self._phase:      # a phase's rate runs from its first report
+            self._phase, self._mark = phase, (now, done)
+        line = self.line(done, now)
+        last = self._printed
         if self.tty:
-            if now - self.last_print > 0.1 or done == self.total:
-                self.stream.write("\r" + line)
+            if last is None or now - last[2] > 0.1 or done == self.total or phase != last[0]:
+                self.stream.write("\r" + line.ljust(self._width))
                 self.stream.flush()
-                self.last_print = now
-        else:
-            decile = done * 10 // self.total
-            if decile != self._last_decile:
-                self._last_decile = decile
-                self.stream.write(line + "\n")
-                self.stream.flush()
+                self._width = max(self._width, len(line))
+                self._printed = (phase, done, now)
+        elif done > 0 and (last is None or phase != last[0] or (done == self.total and last[1] != done)
+                           or (done != last[1] and now - last[2] >= self.PLAIN_EVERY_S)):
+            self.stream.write(line + "\n")
+            self.stream.flush()
+            self._printed = (phase, done, now)
 
     def setup(self, waiting: list[tuple[str, str]], ready: int, total: int) -> None:
         """While the run starts: ``waiting`` = [(participant, latest phase)] of those not ready yet.
         A terminal gets one line rewritten in place; a log a line every SETUP_PLAIN_EVERY_S."""
         if not self.enabled:
             return
-        now = time.monotonic()
+        now = self.clock()
         who = "; ".join(f"{name}: {phase}" for name, phase in waiting) or "-"
         line = f"[{self.label}] starting {now - self._setup_t0:5.0f} s, {ready}/{total} ready; setting up: {who}"
         if self.tty:
@@ -98,7 +136,7 @@ class Progress:
 
     def setup_done(self, total: int) -> None:
         """Every participant is ready: say how long start-up took; the iteration clock starts now."""
-        now = time.monotonic()
+        now = self.clock()
         if self.enabled:
             end = "\r" + " " * self._setup_width + "\r" if self.tty and self._setup_width else ""
             self.stream.write(f"{end}[{self.label}] all {total} participants ready after "
@@ -107,7 +145,7 @@ class Progress:
         self.t0 = now
 
     def close(self) -> None:
-        if self.enabled and self.tty:
+        if self.enabled and self.tty and (self._printed is not None or self._setup_width):
             self.stream.write("\n")
             self.stream.flush()
 
