@@ -205,13 +205,11 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
             svc = next((s for s in services if isinstance(s, dict) and s.get("name") == parts[0]), None)
             if svc is None:
                 raise ManifestError(file, key, f"run/bus/shared/hosts or a service name; no service {parts[0]!r}")
-            if parts[1] in _SERVICE_KEYS - {"params"} and len(parts) == 2:
+            if parts[1] in _SERVICE_KEYS and len(parts) == 2:   # a whole key of the service (params too)
                 svc[parts[1]] = value
                 continue
             if parts[1] == "params":
                 parts = parts[1:]
-                if len(parts) < 2:
-                    raise ManifestError(file, key, f"a parameter name after 'params', e.g. {svc['name']}.params.NAME")
             target = svc.setdefault("params", {})
             if parts[1] == "inputs":
                 target = svc.setdefault("inputs", {})

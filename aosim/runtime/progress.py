@@ -97,6 +97,8 @@ class Progress:
             return
         now = self.clock()
         done = max(0, min(int(done), self.total))
+        if done == 0:                 # nothing finished yet (set-up, or the first iteration running)
+            return
         phase = self.phase_of(done)
         if phase != self._phase:      # a phase's rate runs from its first report
             self._phase, self._mark = phase, (now, done)
@@ -108,7 +110,7 @@ class Progress:
                 self.stream.flush()
                 self._width = max(self._width, len(line))
                 self._printed = (phase, done, now)
-        elif done > 0 and (last is None or phase != last[0] or (done == self.total and last[1] != done)
+        elif (last is None or phase != last[0] or (done == self.total and last[1] != done)
                            or (done != last[1] and now - last[2] >= self.PLAIN_EVERY_S)):
             self.stream.write(line + "\n")
             self.stream.flush()
