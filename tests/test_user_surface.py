@@ -88,9 +88,11 @@ def test_progress_phases_rates_and_lines_off_a_terminal():
         bar.update(done)
     lines = out.getvalue().splitlines()
     assert lines[0] == "[run] calibration 1/10       -- it/s  ETA     -- s"    # a phase's first line
-    assert lines[1].startswith("[run] 0/100 ")                                  # the loop starts
+    assert lines[1] == "[run] calibration 10/10      4.0 it/s  done"           # its closing line
+    assert lines[2].startswith("[run] 0/100 ")                                  # the loop starts
     assert lines[-1].startswith("[run] 100/100 ") and "4.0 it/s" in lines[-1]
     assert "inf" not in out.getvalue() and "0.0 it/s" not in out.getvalue()
+    assert len(lines) == 2 + 1 + 25 / Progress.PLAIN_EVERY_S                    # calibration took 2.5 s
     loop = [ln for ln in lines if "calibration" not in ln]
     # the loop takes 25 s: its first line, one every 5 s while it runs, and the last
     assert len(loop) == 1 + 25 / Progress.PLAIN_EVERY_S
@@ -119,7 +121,8 @@ def test_up_shows_calibration_then_loop_when_not_a_terminal(tmp_path):
     assert calibration > 0
     assert lines[0].startswith("[rt-ctl] calibration 1/") and lines[0].endswith("-- it/s  ETA     -- s")
     assert "[rt-ctl] 0/8       -- it/s  ETA     -- s" in lines      # the loop starts when calibration ends
-    assert not any(ln.startswith(f"[rt-ctl] calibration {calibration}/") for ln in lines)
+    assert any(ln.startswith(f"[rt-ctl] calibration {calibration}/{calibration} ") and ln.endswith("done")
+               for ln in lines)
     assert lines[-1].startswith("[rt-ctl] 8/8 ")
     assert "inf" not in done.stderr
 

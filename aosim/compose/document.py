@@ -172,6 +172,7 @@ class Services:
 
     def __getitem__(self, key):
         s = self._find(key)
+        s.setdefault("params", {})     # so that m.services.dm.params.x = ... works when the file has none
         return Table(s, f"services.{s.get('name', key)}")
 
     def __getattr__(self, key):
@@ -313,7 +314,7 @@ class ManifestDocument:
             node = self.services._find(parts[0])
             where, rest = [f"services.{parts[0]}"], parts[1:]
             if rest and rest[0] not in ("params", "impl", "process", "host", "inputs", "name"):
-                node, rest = node.get("params", {}), rest
+                node = node.get("params", {})       # the short form: SERVICE.PARAM
                 where.append("params")
             elif rest and rest[0] == "params":
                 node, rest = node.get("params", {}), rest[1:]

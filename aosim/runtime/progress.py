@@ -101,6 +101,8 @@ class Progress:
             return
         phase = self.phase_of(done)
         if phase != self._phase:      # a phase's rate runs from its first report
+            if self._phase == "calibration":
+                self._calibration_done(now)
             self._phase, self._mark = phase, (now, done)
         line = self.line(done, now)
         last = self._printed
@@ -115,6 +117,16 @@ class Progress:
             self.stream.write(line + "\n")
             self.stream.flush()
             self._printed = (phase, done, now)
+
+    def _calibration_done(self, now: float) -> None:
+        """The calibration's closing line (it stays on a terminal): ``calibration N/N  R it/s  done``."""
+        t_mark, k_mark = self._mark
+        rate = (self.calibration - k_mark) / (now - t_mark) if self.calibration > k_mark and now > t_mark else None
+        line = (f"[{self.label}] calibration {self.calibration}/{self.calibration}  "
+                + (f"{rate:7.1f} it/s  " if rate is not None else "") + "done")
+        self.stream.write(("\r" + line.ljust(self._width) if self.tty else line) + "\n")
+        self.stream.flush()
+        self._width = 0
 
     def setup(self, waiting: list[tuple[str, str]], ready: int, total: int) -> None:
         """While the run starts: ``waiting`` = [(participant, latest phase)] of those not ready yet.
