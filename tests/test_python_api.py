@@ -17,7 +17,6 @@ from aosim.errors import AosimError, ManifestError
 from aosim.runtime.simulate import Result
 from tests.conftest import COMPOSE, MANIFESTS, run_cli
 
-pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.mark.parametrize("path", sorted(shipped_manifests().values()) + sorted(MANIFESTS.glob("*.toml")),

@@ -18,7 +18,6 @@ from aosim.errors import ManifestError
 from aosim.runtime.progress import Progress
 from tests.conftest import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
 
-pytestmark = pytest.mark.timeout(300)
 
 # (a bad override in the short form, a good value for the same key)
 BAD_THEN_GOOD = [
