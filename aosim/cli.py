@@ -146,9 +146,44 @@ def _step_count(rest: list[str]) -> int:
     return n
 
 
+def _split_target(sim, text: str) -> tuple[str, str]:
+    """``SERVICE.PATH`` -> (service, path); a service name may itself hold dots (array members such
+    as ``lgs.0``), so the longest live service name that prefixes the text wins."""
+    for name in sorted(sim.services, key=len, reverse=True):
+        if text == name or text.startswith(name + "."):
+            return name, text[len(name) + 1:]
+    service, _, path = text.partition(".")
+    return service, path
+
+
+def _service_verb(sim, verb: str, rest: list[str], save: str | None):
+    """get / set / snapshot / exec / params of one service; the result to print."""
+    from aosim.compose.manifest import parse_value
+    if verb == "exec":
+        service, code = (rest[0], " ".join(rest[1:])) if len(rest) > 1 else (_split_target(sim, rest[0])[0], "")
+        return sim[service].exec(code)
+    if verb == "params":
+        if not rest:
+            raise AosimError("aosim ctl params SERVICE")
+        return sim.request(rest[0], "params")
+    service, path = _split_target(sim, rest[0])
+    if verb == "get":
+        return sim[service].get(path)
+    if verb == "set":
+        return sim[service].set(path, parse_value(" ".join(rest[1:])))
+    snap = sim[service].snapshot(path)
+    arr = snap["array"]
+    result = {"iteration": snap["iteration"], "shape": list(arr.shape), "dtype": str(arr.dtype),
+              "min": float(arr.min()), "max": float(arr.max()), "units": snap["units"]}
+    if save:
+        import numpy as np
+        np.save(save, arr)
+        result["saved"] = save
+    return result
+
+
 def _cmd_ctl(args) -> int:
     from aosim.control.client import connect
-    from aosim.compose.manifest import parse_value
     verb, rest = args.verb, args.args
     steps = _step_count(rest) if verb == "step" else None   # bad arguments fail before connecting
     if verb in ("get", "set", "snapshot", "exec", "params") and not rest and verb != "params":
@@ -158,6 +193,9 @@ def _cmd_ctl(args) -> int:
     with connect(args.run, endpoints=args.endpoint or None, credential=args.credential) as sim:
         if verb == "status":
             result = sim.status()
+            if not args.json:
+                print(status_table(result))
+                return 0
         elif verb == "pause":
             result = {"held_at": sim.pause()}
         elif verb == "resume":
@@ -169,28 +207,7 @@ def _cmd_ctl(args) -> int:
             sim.stop()
             result = "stopping"
         elif verb in ("get", "set", "snapshot", "exec", "params"):
-            if verb == "exec":
-                service, code = (rest[0], " ".join(rest[1:])) if len(rest) > 1 else (rest[0].split(".")[0], "")
-                result = sim[service].exec(code)
-            elif verb == "params":
-                if not rest:
-                    raise AosimError("aosim ctl params SERVICE")
-                result = sim.request(rest[0], "params")
-            else:
-                service, _, path = rest[0].partition(".")
-                if verb == "get":
-                    result = sim[service].get(path)
-                elif verb == "set":
-                    result = sim[service].set(path, parse_value(" ".join(rest[1:])))
-                else:
-                    snap = sim[service].snapshot(path)
-                    arr = snap["array"]
-                    result = {"iteration": snap["iteration"], "shape": list(arr.shape), "dtype": str(arr.dtype),
-                              "min": float(arr.min()), "max": float(arr.max()), "units": snap["units"]}
-                    if args.save:
-                        import numpy as np
-                        np.save(args.save, arr)
-                        result["saved"] = args.save
+            result = _service_verb(sim, verb, rest, args.save)
         else:
             raise SystemExit(f"unknown verb {verb}")
     print(json.dumps(result, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else repr(o)))
@@ -205,6 +222,33 @@ def _cmd_view(args) -> int:
         print(f"aosim view: could not set priority {args.priority!r}; running at {got!r}", file=sys.stderr)
     return run_viewer(args.run, mode, target=args.save or args.connect, duration_s=args.duration,
                       endpoints=args.endpoint or None, image_hz=args.image_hz, all_outputs=args.all_outputs)
+
+
+def _cmd_params(args) -> int:
+    from aosim.compose.param_docs import stage_params
+    listing = stage_params(args.impl)
+    if args.json:
+        print(json.dumps([p.to_dict() for p in listing], indent=2, default=repr))
+    else:
+        print(listing)
+    return 0
+
+
+def status_table(status: list[dict]) -> str:
+    """``aosim ctl RUN status`` as a table: one row per process of the run."""
+    rows = [("PROCESS", "SERVICES", "PHASE", "ITERATION", "RATE_HZ", "HELD", "HOLD_AT")]
+    for st in status:
+        total, it, loop = st.get("iterations", 0), st.get("iteration", 0), st.get("loop_iteration", 0)
+        calibration = total and it - loop
+        if loop < 0:
+            phase, at = "calibration", f"{it}/{calibration}"
+        else:
+            phase, at = ("done" if it >= total else "loop"), f"{loop}/{total - calibration}"
+        rows.append((str(st.get("process", "?")), "+".join(st.get("services") or []), phase, at,
+                     f"{st.get('rate_hz', 0.0):.1f}", "yes" if st.get("held") else "no",
+                     "-" if st.get("hold_at") is None else str(st["hold_at"])))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 
 
 def _cmd_list(args) -> int:
@@ -227,6 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     ls = sub.add_parser("list", help="the shipped manifests, one line each (run one by name: aosim up NAME)")
     ls.set_defaults(func=_cmd_list)
+    pa = sub.add_parser("params", help="a stage's parameters: units, defaults, ranges, docs (offline)")
+    pa.add_argument("impl", help='an implementation "module:Class", e.g. services.wfs:ShackHartmannWFS')
+    pa.add_argument("--json", action="store_true", help="JSON instead of a table")
+    pa.set_defaults(func=_cmd_params)
     c = sub.add_parser("check", help="validate a manifest; print the graph and the placement")
     c.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value by dotted path")
@@ -283,6 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--save", default=None, help="snapshot: save the array to this .npy file")
     ctl.add_argument("--credential", default=None, metavar="FILE",
                      help="the run's credential file (default $AOSIM_CREDENTIAL, else the run's registry entry)")
+    ctl.add_argument("--json", action="store_true", help="status: JSON instead of a table (other verbs print JSON)")
     ctl.set_defaults(func=_cmd_ctl)
     cr = sub.add_parser("credential", help="make a new run credential file (owner-only) for `aosim up --credential`")
     cr.add_argument("file")

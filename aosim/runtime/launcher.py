@@ -119,7 +119,8 @@ def _run_single(manifest, run_id, out_dir, progress, log, credential=None) -> Ru
         raise
     register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process",
                                                               **_trust_registration(files)})
-    bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress)
+    bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress,
+                   calibration=manifest.calibration)
     iteration_ms = Durations()     # loop iterations (not calibration), wall ms
     previous = {"t": 0.0}          # when the last iteration ended (or the loop started)
     t_start = time.perf_counter()
@@ -265,7 +266,7 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
                  {"placement": "distributed", **_trust_registration(trust_files)})
     children: dict[str, subprocess.Popen] = {}
     t_start = time.perf_counter()
-    bar = Progress(manifest.run.name, n, enabled=progress)
+    bar = Progress(manifest.run.name, n, enabled=progress, calibration=manifest.calibration)
     status = "completed"
     env = dict(os.environ)
     env.setdefault("MALLOC_ARENA_MAX", "2")
