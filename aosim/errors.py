@@ -49,4 +49,9 @@ class StaleSlotError(AosimError):
 
 
 class ServiceFailed(AosimError):
-    """A service raised or died; the message names the service and its error."""
+    """A service raised or died; the message names the service and its error, ``service`` the
+    service (None when not known)."""
+
+    def __init__(self, message: str, service: str | None = None):
+        self.service = service
+        super().__init__(message)

@@ -32,8 +32,9 @@ def check_graph(manifest, file: str) -> None:
                 if out.every != 1:
                     raise ManifestError(file, key, f"an output published every iteration; {e} is decimated "
                                                    f"(every={out.every}) and only for viewers")
-    order = execution_order(manifest, file)
-    manifest.order = order
+    # the validated graph, set once while the manifest is built (load_manifest): what a run needs
+    # beyond it (calibration, channels) is compiled into an immutable plan (aosim.compose.plan)
+    manifest.order = execution_order(manifest, file)
     manifest.specs = compute_specs(manifest, file)
 
 
@@ -70,9 +71,10 @@ def _find_cycle(deps: dict[str, set]) -> list[str]:
 
 
 def run_info(manifest, run_id: str | None = None) -> RunInfo:
+    """The RunInfo stages see before the run is planned (``output_specs``, ``calibration_iterations``):
+    no calibration iterations yet. At run time stages get ``Plan.run_info``."""
     r = manifest.run
-    return RunInfo(name=r.name, run_id=run_id or r.name, seed=r.seed, dt_s=r.dt_s, iterations=r.iterations,
-                   calibration_iterations=getattr(manifest, "calibration", 0))
+    return RunInfo(name=r.name, run_id=run_id or r.name, seed=r.seed, dt_s=r.dt_s, iterations=r.iterations)
 
 
 def input_specs_for(manifest, service, specs: dict) -> dict:
@@ -124,14 +126,6 @@ def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
             raise ManifestError(file, f"services.{pending[0]}.inputs",
                                 f"inputs whose specs can be resolved; {', '.join(pending)} wait on each other "
                                 "(mark an input needs_spec=False in the stage)")
-    calib = 0
-    for name in manifest.order:
-        s = by_name[name]
-        try:
-            calib = max(calib, int(s.cls.calibration_iterations(s.params, info, input_specs_for(manifest, s, specs))))
-        except ParamError as exc:
-            raise ManifestError(file, f"services.{name}.params", str(exc)) from None
-    manifest.calibration = calib
     return specs
 
 

@@ -22,12 +22,11 @@ import secrets
 import socket
 import time
 
-import zenoh
-
-from aosim.errors import AosimError
-from aosim.transport.bus import zenoh_config
 from aosim.control.queryables import exec_fields, mac, pack, unpack
 from aosim.control.registry import find
+from aosim.errors import AosimError
+from aosim.transport import keys
+from aosim.transport.attach import Attachment
 
 STATUS_FRESH_S = 0.3   # a pushed status that surely arrived less than this long ago (s) answers status()
 
@@ -40,34 +39,24 @@ class Simulation:
         self.timeout_s = timeout_s
         self.client = f"{socket.gethostname()}:{os.getpid()}"
         self.hold_target: int | None = None   # the hold point this client set last (wait_held waits for it)
-        self.session = zenoh.open(zenoh_config([], endpoints, shm=False))
-        self._status_sub = None          # the launcher's status pushes: the latest one only, no callback
+        self.bus = Attachment(run_id, endpoints, shm=False)
+        self._status_take = None         # the launcher's status pushes: the latest one only, no callback
         self._status_bytes: bytes | None = None
         self._status_after = -1e18       # monotonic s: the latest push arrived after this
         self._status_looked = -1e18      # when this client last looked for a push
         self._requested = -1e18          # when this client's last request other than status ended
         self.malformed_pushes = 0        # status pushes that did not decode (rejected, then asked)
         self.status_queries = 0          # status() calls the run answered to a query (not from a push)
-        self._wait_for_peers(endpoints)
-
-    def _wait_for_peers(self, endpoints):
-        deadline = time.monotonic() + self.timeout_s
-        while time.monotonic() < deadline:
-            if len(list(self.session.info.peers_zid())) >= len(endpoints):
-                return
-            time.sleep(0.05)
+        self.bus.wait_for_peers(len(endpoints), self.timeout_s)
 
     # ------------------------------------------------------------ plumbing
     def _replies(self, key: str, request: dict) -> dict[str, dict]:
         """{replying key (after ``ctl/``): decoded reply} of one query."""
         request = {**request, "client": self.client}
-        prefix = f"aosim/{self.run_id}/ctl/"
         out = {}
-        for reply in self.session.get(prefix + key, payload=pack(request), timeout=self.timeout_s,
-                                      consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)):
-            if reply.ok is not None:
-                out[str(reply.ok.key_expr).removeprefix(prefix)] = unpack(reply.ok.payload.to_bytes())
-        if key != "_status":
+        for replied, payload in self.bus.query(keys.ctl(key), pack(request), self.timeout_s):
+            out[replied.removeprefix(keys.ctl_prefix())] = unpack(payload)
+        if key != keys.STATUS_TARGET:
             self._requested = time.monotonic()   # a push from before this may not show its effect
         return out
 
@@ -85,7 +74,7 @@ class Simulation:
         connected learns the queryables a moment after the links), until ``timeout_s``."""
         deadline = time.monotonic() + self.timeout_s
         while not (replies := self._replies(key, request)):
-            if time.monotonic() > deadline or (key != "_status" and key not in self.services):
+            if time.monotonic() > deadline or (key != keys.STATUS_TARGET and key not in self.services):
                 raise AosimError(f"no reply from {self.run_id}/{key}: not running, or no such service")
             time.sleep(0.05)
         return self._result(next(iter(replies.values())))
@@ -101,16 +90,17 @@ class Simulation:
         own key, until ``timeout_s``. Every verb here may be repeated (pause, hold, resume, stop, status)."""
         request = {"verb": verb, **args}
         expected = {st["process"] for st in self.status()}
-        got = {k.removeprefix("_run/"): r for k, r in self._replies("_run/*", request).items()}
+        runs = keys.run_target("")
+        got = {k.removeprefix(runs): r for k, r in self._replies(keys.run_target(keys.ANY), request).items()}
         if not expected and not got:
-            raise AosimError(f"no reply from {self.run_id}/_run/*: not running")
+            raise AosimError(f"no reply from {self.run_id}/{keys.run_target(keys.ANY)}: not running")
         deadline = time.monotonic() + self.timeout_s
         while missing := sorted(expected - set(got)):
             if time.monotonic() > deadline:
                 raise AosimError(f"processes {missing} of {self.run_id} did not answer {verb!r}")
             time.sleep(0.05)
             for p in missing:
-                got.update({k.removeprefix("_run/"): r for k, r in self._replies(f"_run/{p}", request).items()})
+                got.update({k.removeprefix(runs): r for k, r in self._replies(keys.run_target(p), request).items()})
         return [self._result(r) for r in got.values()]
 
     # ------------------------------------------------------------ run level
@@ -139,19 +129,18 @@ class Simulation:
         if pushed is not None:
             return pushed
         self.status_queries += 1
-        return self._query("_status", {"verb": "status"})
+        return self._query(keys.STATUS_TARGET, {"verb": "status"})
 
     def _pushed_status(self) -> list[dict] | None:
         now = time.monotonic()
-        if self._status_sub is None:
-            self._status_sub = self.session.declare_subscriber(f"aosim/{self.run_id}/status",
-                                                               zenoh.handlers.RingChannel(1))
+        if self._status_take is None:
+            self._status_take = self.bus.latest(keys.status())
             self._status_looked = now
             return None
-        sample = self._status_sub.try_recv()
-        if sample is not None:
+        pushed = self._status_take()
+        if pushed is not None:
             # it arrived after the previous look: that bounds its age without comparing clocks
-            self._status_bytes, self._status_after = sample.payload.to_bytes(), self._status_looked
+            self._status_bytes, self._status_after = pushed, self._status_looked
         self._status_looked = now
         if (self._status_bytes is None or now - self._status_after > STATUS_FRESH_S
                 or self._status_after < self._requested):
@@ -205,7 +194,7 @@ class Simulation:
         return ServiceProxy(self, service, sub or None)
 
     def close(self) -> None:
-        self.session.close()
+        self.bus.close()
 
     def __enter__(self):
         return self

@@ -36,7 +36,7 @@ import msgpack
 import numpy as np
 
 from aosim.errors import AosimError, ParamError
-from aosim.transport import frames
+from aosim.transport import frames, keys
 from aosim.compose.params import coerce, describe_params, to_plain
 
 EXEC_WINDOW_S = 30.0
@@ -59,22 +59,17 @@ def array_frame(arr: np.ndarray, run="ctl", producer="ctl", port="value", iterat
     return frames.encode_frame(frames.make_header(run, producer, port, iteration, 0.0, arr), arr)
 
 
-def answer(query, key: str, handle) -> None:
-    """Reply on ``key`` to a Zenoh query with {ok, result} from ``handle(request map)``, or {ok: False,
-    error}: every failure is a reply, never a dead queryable."""
+def answer(payload: bytes, handle) -> bytes:
+    """The reply to a request (msgpack map with a ``verb``): {ok, result} from ``handle(request map)``,
+    or {ok: False, error}: every failure is a reply, never a dead queryable (``Bus.queryable``)."""
     try:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
         req = unpack(payload) if payload else {}
         if not isinstance(req, dict) or not isinstance(req.get("verb"), str):
             raise AosimError("a request is a map with a 'verb'")
-        result = handle(req)
-        query.reply(key, pack({"ok": True, "result": result}))
+        return pack({"ok": True, "result": handle(req)})
     except Exception as exc:
         msg = str(exc) if isinstance(exc, AosimError) else f"{type(exc).__name__}: {exc}"
-        try:
-            query.reply(key, pack({"ok": False, "error": msg}))
-        except Exception:
-            pass
+        return pack({"ok": False, "error": msg})
 
 
 def unpack(data: bytes):
@@ -123,12 +118,38 @@ def _field_type(params, path: list[str]):
     return tp, meta
 
 
-class ControlServer:
-    """Serves the control plane of the stages in one process (see the module docstring)."""
+class ControlledLoop(typing.Protocol):
+    """What the control server needs of the loop it serves (``aosim.runtime.scheduler.ProcessRunner``).
 
-    def __init__(self, runner, bus, manifest, out_dir, log=print, exec_secret: bytes | None = None,
+    ``cond`` is the loop's condition: the server changes its hold state under it and notifies it; the
+    loop waits on it. Everything else is read, or called, only from the loop's own thread between two
+    iterations (``before_iteration``), except ``request_stop`` and ``stopping``."""
+
+    process: str                 # this process's name
+    local: list[str]             # its services, in execution order
+    run_id: str
+    info: typing.Any             # aosim.stage.RunInfo
+    cond: threading.Condition
+    stages: dict                 # service -> its Stage (the exec namespace)
+
+    def stopping(self) -> bool: ...
+    def request_stop(self) -> None: ...
+    def stage(self, name: str): ...
+    def spec(self, name: str, port: str): ...
+    def step_ms_last(self, name: str) -> float: ...
+    def flush_stamps(self) -> None: ...
+    def add_observer(self, observer) -> None: ...
+
+
+class ControlServer:
+    """Serves the control plane of the stages in one process (see the module docstring); an observer
+    of the loop (``before_iteration``: apply requests, hold; ``outputs``: keep the latest for
+    snapshots)."""
+
+    def __init__(self, runner: ControlledLoop, bus, manifest, out_dir, log=print, exec_secret: bytes | None = None,
                  serve_run_status: bool = False):
         self.runner, self.bus, self.m, self.log = runner, bus, manifest, log
+        self.last_outputs: dict = {}     # (service, port) -> (latest array, iteration, meta) for snapshots
         self.process = runner.process if len(runner.local) < len(manifest.services) else "all"
         self.exec_secret = exec_secret
         self.requests: queue.Queue = queue.Queue()
@@ -142,25 +163,22 @@ class ControlServer:
         self.lock = threading.RLock()   # _authorise holds it when a refusal is audited
         # replies carry each queryable's own key: replies to a wildcard query are consolidated by key
         for name in runner.local:
-            key = bus.key("ctl", name)
-            bus.session.declare_queryable(key, lambda q, n=name, k=key: self._on_query(q, n, k))
-        key = bus.key("ctl", "_run", self.process)
-        bus.session.declare_queryable(key, lambda q, k=key: self._on_query(q, None, k))
+            bus.queryable(lambda data, n=name: self._on_query(data, n), keys.ctl(name))
+        bus.queryable(lambda data: self._on_query(data, None), keys.ctl_run(self.process))
         if serve_run_status:
-            key = bus.key("ctl", "_status")
-            bus.session.declare_queryable(key, lambda q, k=key: self._on_query(q, "_status", k))
-        self._state_pub = bus.publisher("ctlstate", runner.process)
-        runner.control = self
+            bus.queryable(lambda data: self._on_query(data, keys.STATUS_TARGET), keys.ctl_status())
+        self._state_pub = bus.publisher(keys.ctlstate(runner.process))
+        runner.add_observer(self)
 
     # ------------------------------------------------------------- queries
-    def _on_query(self, query, service: str | None, key: str) -> None:
-        answer(query, key, lambda req: self._handle(req, service))
+    def _on_query(self, data: bytes, service: str | None) -> bytes:
+        return answer(data, lambda req: self._handle(req, service))
 
     def _handle(self, req: dict, service: str | None):
         verb = req["verb"]
         if service is None:
             return self._run_verb(verb, req)
-        if service == "_status":
+        if service == keys.STATUS_TARGET:
             if verb != "status":
                 raise AosimError(f"unknown verb {verb!r} on _status: expected status")
             with self.runner.cond:
@@ -229,12 +247,21 @@ class ControlServer:
 
     def _status(self, service: str):
         st = self._process_status()
-        ms = self.runner.step_ms.get(service)
-        last = ms.last if ms is not None and ms.last is not None else 0.0
+        last = self.runner.step_ms_last(service)
         return {**st, "service": service, "impl": self.m.service(service).impl, "step_ms_last": last,
                 "outputs": sorted(self.m.service(service).cls.outputs)}
 
     # --------------------------------------------------------- in the loop
+    def outputs(self, name: str, k: int, values: list) -> None:
+        """(Observer.) A snapshot, answered between iterations, builds its frame from these."""
+        last = self.last_outputs
+        for port, arr, meta in values:
+            last[(name, port)] = (arr, k, meta)
+
+    def before_iteration(self, k: int) -> None:
+        """(Observer.) Before iteration k: apply queued requests; hold while paused."""
+        self.between(k)
+
     def between(self, k: int) -> None:
         """Called by the loop before iteration k: apply queued requests; hold while paused."""
         with self.runner.cond:
@@ -245,12 +272,11 @@ class ControlServer:
                 self._drain()
                 with self.runner.cond:
                     held = self.hold_at is not None and k >= self.hold_at
-                    if not held or self.runner.stop_event.is_set():
+                    if not held or self.runner.stopping():
                         return
                     if not self.holding:
                         self.holding = True
-                        if self.runner.stamps is not None:
-                            self.runner.stamps.flush()   # the launchers see every iteration before the hold
+                        self.runner.flush_stamps()   # the launchers see every iteration before the hold
                         self._publish_state()
                     self.runner.cond.wait(0.05)
         finally:
@@ -281,7 +307,7 @@ class ControlServer:
         return entry
 
     def _service_verb(self, service: str, verb: str, req: dict):
-        stage = self.runner.stages[service]
+        stage = self.runner.stage(service)
         client = str(req.get("client", "?"))
         if verb == "params":
             live = set(stage.live_params)
@@ -296,11 +322,11 @@ class ControlServer:
             return self._set(stage, service, str(req["path"]), req.get("value"), req.get("units"), client)
         if verb == "snapshot":
             port = str(req["port"])
-            last = self.runner.last_outputs.get((service, port))
+            last = self.last_outputs.get((service, port))
             if last is None:
                 raise AosimError(f"{service}.{port}: no frame yet (outputs: {sorted(stage.outputs)})")
             arr, iteration, meta = last
-            spec = self.runner.m.specs[service][port]
+            spec = self.runner.spec(service, port)
             meta = {**spec.meta, **meta}
             return {"iteration": iteration, "units": spec.units, "array": np.array(arr),
                     "meta": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool, list))}}
@@ -375,7 +401,7 @@ class ControlServer:
             self.nonces[nonce] = now
 
     def _exec(self, service: str, code: str, client: str):
-        namespace = {"np": np, "stage": self.runner.stages[service], "stages": self.runner.stages,
+        namespace = {"np": np, "stage": self.runner.stage(service), "stages": self.runner.stages,
                      "k": self.next_k, "result": None}
         out = io.StringIO()
         with contextlib.redirect_stdout(out):

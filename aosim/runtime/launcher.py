@@ -3,40 +3,52 @@
 Ctrl-C (SIGINT) asks every process to stop at the next iteration boundary; each writes its outputs
 and reports; stragglers are terminated after a grace period. A service that fails stops the run
 within seconds with a message naming it. No process outlives the launcher.
+
+The manifest is compiled once, here, into the run's plan (``aosim.compose.plan``), which every
+worker process receives. A distributed run is watched by parts with one job each: a
+:class:`RunWatcher` (what the processes said: events, errors, who is done or lost), a
+:class:`RunProgress` (their iteration stamps: progress line, iteration times, run status), a
+:class:`StatusServer` (the primary launcher answers the run's status and pushes it to clients that
+follow it) and :class:`Workers` (the processes of this host: started, polled, stopped).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import secrets
 import os
+import secrets
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
-from aosim.errors import AosimError, ServiceFailed
-from aosim.transport.lane import remove_segments, segment_name
-from aosim.transport.bus import Bus, free_ports, unpack_msg
-from aosim.control.queryables import answer, attach_control, pack
-from aosim.compose.manifest import load_manifest
-from aosim.control.registry import register, unregister
-from aosim.transport.member import Member
-from aosim.runtime.progress import Progress
-from aosim.control.run_status import RunStatus
-from aosim.runtime.stamps import Completion
-from aosim.runtime.timing import Durations
-from aosim.runtime.scheduler import ProcessRunner
-from aosim.transport.session_plan import plan, this_host, used_hosts
 from aosim.atomic_files import write_json_atomic
+from aosim.compose.manifest import load_manifest
+from aosim.compose.plan import Plan, compile_plan
+from aosim.control.queryables import answer, attach_control, pack
+from aosim.control.registry import register, unregister
+from aosim.control.run_status import RunStatus
+from aosim.errors import AosimError
+from aosim.runtime.progress import Progress
+from aosim.runtime.scheduler import ProcessRunner
+from aosim.runtime.stamps import Completion
 from aosim.runtime.summary import build_summary
+from aosim.runtime.timing import Durations
+from aosim.transport import keys
+from aosim.transport.bus import Bus, free_ports, unpack_msg
+from aosim.transport.lane import remove_segments, segment_name
+from aosim.transport.member import Member
+from aosim.transport.session_plan import plan as session_plan, this_host, used_hosts
 
 GRACE_S = 10.0
 STAMPS_RING = 1 << 12   # stamp batches held between two reads (~80 s of scao-8m's five processes)
 STATUS_PUSH_S = 0.1     # how often the run's status goes out to the clients that follow it (run_status.py)
+WATCH_S = 0.05          # the launcher's watch loop period
 
 
 @dataclasses.dataclass
@@ -48,19 +60,26 @@ class RunResult:
 
 
 def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process=False, host=None,
-           run_id=None, progress=True, log=None) -> RunResult:
-    """Run a manifest; returns when the run has completed, stopped or failed."""
+           run_id=None, progress=True, log=None, *, attach: bool = True) -> RunResult:
+    """Run a manifest; returns when the run has completed, stopped or failed.
+
+    ``attach=False`` (single process only): no bus at all, so nothing can attach (no control
+    client, no viewer, not in the registry); the stages run as they would otherwise.
+    """
     overrides = list(overrides)
     if iterations is not None:
         overrides.append(f"run.iterations={int(iterations)}")
     manifest = load_manifest(manifest_path, overrides)
+    plan = compile_plan(manifest)
     run_id = run_id or default_run_id(manifest)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     if single_process:
-        return _run_single(manifest, run_id, out_dir, progress, log)
-    return _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log)
+        return _run_single(manifest, plan, run_id, out_dir, progress, log, attach)
+    if not attach:
+        raise AosimError("attach=False needs single_process=True: processes meet on the bus")
+    return _run_distributed(manifest, plan, manifest_path, overrides, run_id, out_dir, host, progress, log)
 
 
 def default_run_id(manifest) -> str:
@@ -89,32 +108,49 @@ class _Interrupt:
             signal.signal(sig, old)
 
 
-def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
-    runner = ProcessRunner(manifest, [s.name for s in manifest.services], run_id, out_dir, log=log)
-    endpoint = f"tcp/{manifest.bus.listen_address}:{free_ports(1, manifest.bus.listen_address)[0]}"
-    bus = Bus(run_id, [endpoint], [], shm=manifest.bus.shm, shm_pool_bytes=manifest.bus.shm_pool_mib << 20,
-              lease_ms=manifest.bus.lease_ms)
-    register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process"})
-    bar = Progress(manifest.run.name, manifest.run.iterations + manifest.calibration, enabled=progress)
-    iteration_ms = Durations()     # loop iterations (not calibration), wall ms
-    previous = {"t": 0.0}          # when the last iteration ended (or the loop started)
+# ------------------------------------------------------------------ one process
+class _LoopTimes:
+    """Wall time of every loop iteration (not calibration) of a single-process run, and the progress
+    line; ``on_iteration`` is the runner's callback."""
+
+    def __init__(self, runner, plan: Plan, bar: Progress, interrupt: threading.Event):
+        self.runner, self.calibration, self.bar, self.interrupt = runner, plan.calibration, bar, interrupt
+        self.iteration_ms = Durations()
+        self.previous = time.perf_counter()   # when the last iteration ended (or the loop started)
+
+    def start(self) -> None:
+        self.previous = time.perf_counter()
+
+    def on_iteration(self, k: int) -> None:
+        t = time.perf_counter()
+        if k >= self.calibration:
+            self.iteration_ms.add((t - self.previous) * 1e3)
+        self.previous = t
+        self.bar.update(k + 1)
+        if self.interrupt.is_set():
+            self.runner.request_stop()
+
+
+def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bool = True) -> RunResult:
+    runner = ProcessRunner(manifest, [s.name for s in manifest.services], run_id, out_dir, log=log, plan=plan)
+    bus = None
+    if attach:
+        endpoint = f"tcp/{manifest.bus.listen_address}:{free_ports(1, manifest.bus.listen_address)[0]}"
+        bus = Bus(run_id, [endpoint], [], shm=manifest.bus.shm, shm_pool_bytes=manifest.bus.shm_pool_mib << 20,
+                  lease_ms=manifest.bus.lease_ms)
+        register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process"})
+    bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress)
     t_start = time.perf_counter()
     status, error, results = "completed", None, {}
     with _Interrupt() as intr:
-        def on_iteration(k):
-            t = time.perf_counter()
-            if k >= manifest.calibration:
-                iteration_ms.add((t - previous["t"]) * 1e3)
-            previous["t"] = t
-            bar.update(k + 1)
-            if intr.event.is_set():
-                runner.request_stop()
+        times = _LoopTimes(runner, plan, bar, intr.event)
         try:
             runner.setup()
-            runner.attach(bus, progress=False)
-            attach_control(runner, bus, manifest, out_dir, log, serve_run_status=True)   # runner.control
-            previous["t"] = time.perf_counter()
-            results = runner.run(on_iteration=on_iteration)
+            if bus is not None:
+                runner.attach(bus, progress=False)
+                attach_control(runner, bus, manifest, out_dir, log, serve_run_status=True)
+            times.start()
+            results = runner.run(on_iteration=times.on_iteration)
             status = next(iter(results.values()))["status"] if results else "completed"
         except AosimError as exc:
             status, error = "failed", str(exc)
@@ -126,189 +162,308 @@ def _run_single(manifest, run_id, out_dir, progress, log) -> RunResult:
         finally:
             runner.close()
             bar.close()
-            bus.close()
-            unregister(run_id)
-    summary = build_summary(manifest, run_id, results, iteration_ms, status, "single-process",
+            if bus is not None:
+                bus.close()
+                unregister(run_id)
+    summary = build_summary(manifest, plan, run_id, results, times.iteration_ms, status, "single-process",
                             time.perf_counter() - t_start, error)
     write_json_atomic(out_dir / "summary.json", summary)
     return RunResult(status, summary, out_dir, error)
 
 
-def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, progress, log) -> RunResult:  # noqa: C901 (known: issue #18 item 5 breaks it up)
-    host = this_host(manifest, host)
-    participants = plan(manifest)
-    me = f"launcher-{host}"
-    primary = used_hosts(manifest)[0] == host
-    local_processes = [p for p in manifest.processes if manifest.process_host(p) == host]
-    all_processes = list(manifest.processes)
-    results: dict = {}
-    errors: list[str] = []
-    done: set[str] = set()
-    completion = Completion(all_processes, first_timed=manifest.calibration)
-    lock = threading.Lock()
-    n = manifest.run.iterations + manifest.calibration
-    run_status = RunStatus(manifest.processes, manifest.calibration, n)
-    lost: set[str] = set()
-    progress_lock = threading.Lock()   # the main thread and status queries both drain the stamps ring
-    stop_reason = {"reason": None}
+# ------------------------------------------------------------ several processes
+class RunWatcher:
+    """What the run's processes said (events on the bus, vanished tokens, exits seen here): their
+    results, the errors (the first one per participant), who is done or lost, a stop request. Fed from
+    Zenoh's threads and the watch loop; every method takes the lock."""
 
-    def on_event(msg):
-        with lock:
+    def __init__(self, processes):
+        self.processes = list(processes)
+        self.results: dict = {}
+        self.errors: list[str] = []
+        self.done: set[str] = set()
+        self.lost: set[str] = set()
+        self.stop_reason: str | None = None
+        self.lock = threading.Lock()
+
+    def on_event(self, msg: dict) -> None:
+        with self.lock:
             if msg.get("type") in ("final", "error"):
-                results.update(msg.get("results") or {})
+                self.results.update(msg.get("results") or {})
             if msg.get("type") == "error":
-                errors.append(f"{msg.get('process')}: {msg.get('message')}")
+                self.errors.append(f"{msg.get('process')}: {msg.get('message')}")
             if msg.get("type") == "done":
-                done.add(msg.get("process"))
+                self.done.add(msg.get("process"))
 
-    def on_lost(name):
-        with lock:
-            lost.add(name)
-            if name not in done and not any(e.startswith(f"{name}:") for e in errors):
-                errors.append(f"{name}: vanished from the bus before finishing (crashed or cut off)")
+    def on_lost(self, name: str) -> None:
+        with self.lock:
+            self.lost.add(name)
+            if name not in self.done and not self._has_error(name):
+                self.errors.append(f"{name}: vanished from the bus before finishing (crashed or cut off)")
 
-    def setup_errors(elapsed_s: float) -> None:
-        # start-up: a participant still setting up is an error only when gone or silent (member.py),
-        # or when the manifest bounds the wait (run.start_timeout_s)
-        found = member.setup_problems(manifest.run.setup_silence_s)
-        limit = manifest.run.start_timeout_s
-        if limit is not None and elapsed_s >= limit:
-            found.append(("start-up", f"not finished within run.start_timeout_s = {limit:g} s ({manifest.path}); "
-                                      f"still setting up: {member.waiting_summary()}"))
-        with lock:
-            new = [f"{name}: {what}" for name, what in found if not any(e.startswith(f"{name}:") for e in errors)]
-            errors.extend(new)
-        for e in new:   # now, not only in the final line: the run takes a while to stop
-            log(f"start-up failed: {e}")
+    def on_stop(self, reason: str) -> None:
+        self.stop_reason = reason
 
-    member = Member(run_id, me, participants, manifest.bus, on_event=on_event, on_lost=on_lost,
-                    on_stop=lambda reason: stop_reason.__setitem__("reason", reason))
-    # each process sends its iterations' finish times every 0.1 s (stamps.py): read them every 50 ms
-    drain_stamps = member.bus.subscribe_polled(STAMPS_RING, "stamps", "*")
+    def _has_error(self, name: str) -> bool:
+        return any(e.startswith(f"{name}:") for e in self.errors)
 
-    def take_progress():
-        with progress_lock:
-            for data in drain_stamps():
+    def add_errors(self, found: list[tuple[str, str]]) -> list[str]:
+        """Record [(participant, what)] but for participants with an error already; returns the new ones."""
+        with self.lock:
+            new = [f"{name}: {what}" for name, what in found if not self._has_error(name)]
+            self.errors.extend(new)
+        return new
+
+    def is_done(self, name: str) -> bool:
+        with self.lock:
+            return name in self.done
+
+    def finished(self) -> bool:
+        """Every process said it is done."""
+        with self.lock:
+            return set(self.processes) <= self.done
+
+    def failed(self) -> bool:
+        with self.lock:
+            return bool(self.errors)
+
+    def alive(self, ready: set[str]) -> list[str]:
+        """Processes ready and neither done nor lost."""
+        with self.lock:
+            return [p for p in self.processes if p in ready and p not in self.done and p not in self.lost]
+
+    def outcome(self, status: str) -> tuple[str, str | None]:
+        """(final status, error message) given what the watch loop decided."""
+        with self.lock:
+            errors = list(self.errors)
+            stopped = any(r.get("status") == "stopped" for r in self.results.values())
+        if errors:
+            return "failed", "; ".join(errors)
+        if status == "completed" and stopped:
+            return "stopped", None   # stopped through the control plane
+        return status, None
+
+
+class RunProgress:
+    """The processes' iteration stamps (``stamps/<process>``, read from a polled ring) and hold states:
+    which iterations are complete (the progress line, the summary's iteration times) and the run's
+    status (``run_status.py``). Read by the watch loop and by status queries, under one lock."""
+
+    def __init__(self, manifest, plan: Plan, member: Member, watcher: RunWatcher):
+        self.member, self.watcher = member, watcher
+        self.completion = Completion(list(manifest.processes), first_timed=plan.calibration)
+        self.run_status = RunStatus(manifest.processes, plan.calibration, plan.total_iterations)
+        self.lock = threading.Lock()
+        # each process sends its iterations' finish times every 0.1 s (stamps.py): read them every 50 ms
+        self._drain = member.bus.subscribe_polled(STAMPS_RING, keys.stamps(keys.ANY))
+
+    def take(self) -> None:
+        """Fold in the stamps that arrived."""
+        with self.lock:
+            for data in self._drain():
                 msg = unpack_msg(data) or {}
-                p = completion.add(msg)
+                p = self.completion.add(msg)
                 if p is not None and msg["t"] and isinstance(msg["t"][0], float):
-                    run_status.started(p, msg["k0"], msg["t"][0])
+                    self.run_status.started(p, msg["k0"], msg["t"][0])
 
-    def current_status() -> list[dict]:
-        # one status for the whole run, from what this launcher follows anyway (see run_status.py)
-        take_progress()
-        with member.lock:
-            ready = set(member.ready)
-        with lock:
-            alive = [p for p in manifest.processes if p in ready and p not in done and p not in lost]
-        with progress_lock:
-            return run_status.snapshot(alive, completion.last_k)
+    def done_through(self) -> int:
+        """The last iteration every process has finished (−1: none)."""
+        with self.lock:
+            return self.completion.done_through()
 
-    def run_status_reply(req):
+    def on_state(self, data: bytes) -> None:
+        """A process's hold state (``ctlstate/<process>``)."""
+        with self.lock:
+            self.run_status.on_state(unpack_msg(data) or {})
+
+    def status(self) -> list[dict]:
+        """One status for the whole run, from what this launcher follows anyway (see run_status.py)."""
+        self.take()
+        with self.member.lock:
+            ready = set(self.member.ready)
+        alive = self.watcher.alive(ready)
+        with self.lock:
+            return self.run_status.snapshot(alive, self.completion.last_k)
+
+
+class StatusServer:
+    """On the primary host: answers ``ctl/_status`` and, while a client follows the run's status
+    (``Simulation.status`` polling), pushes it every STATUS_PUSH_S: one put serves every such client,
+    and no query wakes a process of the run."""
+
+    def __init__(self, bus: Bus, progress: RunProgress, log):
+        self.progress, self.log = progress, log
+        bus.subscribe(progress.on_state, keys.ctlstate(keys.ANY))
+        bus.queryable(lambda data: answer(data, self._reply), keys.ctl_status())
+        self._pub = bus.best_effort_publisher(keys.status())
+        self._bus = bus
+        self._next = 0.0
+        self.failures = 0
+
+    def _reply(self, req: dict) -> list[dict]:
         if req["verb"] != "status":
-            raise AosimError(f"unknown verb {req['verb']!r} on _status: expected status")
-        return current_status()
+            raise AosimError(f"unknown verb {req['verb']!r} on {keys.STATUS_TARGET}: expected status")
+        return self.progress.status()
 
-    status_pub, push_failures = None, [0]
-
-    def push_status() -> None:
-        # while a client follows the run's status (Simulation.status polling), one put every
-        # STATUS_PUSH_S serves every such client, and no query wakes this process
+    def push_if_due(self) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + STATUS_PUSH_S
         try:
-            if status_pub.matching_status.matching:
-                status_pub.put(pack({"ok": True, "result": current_status()}))
+            if self._bus.matched(self._pub):
+                self._pub.put(pack({"ok": True, "result": self.progress.status()}))
         except Exception as exc:   # a client that finds no fresh push asks ctl/_status instead
-            push_failures[0] += 1
-            if push_failures[0] == 1:
-                log(f"status push failed (clients will query instead): {type(exc).__name__}: {exc}")
-    if primary:
-        def on_state(data):
-            with progress_lock:
-                run_status.on_state(unpack_msg(data) or {})
-        member.bus.subscribe(on_state, "ctlstate", "*")
-        status_key = member.bus.key("ctl", "_status")
-        member.bus.session.declare_queryable(status_key, lambda q: answer(q, status_key, run_status_reply))
-        status_pub = member.bus.best_effort_publisher("status")
-        register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
-                 {"placement": "distributed"})
-    children: dict[str, subprocess.Popen] = {}
-    t_start = time.perf_counter()
-    bar = Progress(manifest.run.name, n, enabled=progress)
-    status = "completed"
-    env = dict(os.environ)
-    env.setdefault("MALLOC_ARENA_MAX", "2")
-    try:
-        for p in local_processes:
-            cfg = {"manifest": str(manifest_path), "overrides": overrides, "process": p, "run_id": run_id,
-                   "out_dir": str(out_dir), "calibration": manifest.calibration, "participants": [dataclasses.asdict(x) for x in participants],
-                   # so the worker joins the bus (and heartbeats) before it loads the manifest
-                   "bus": dataclasses.asdict(manifest.bus), "setup_silence_s": manifest.run.setup_silence_s}
+            self.failures += 1
+            if self.failures == 1:
+                self.log(f"status push failed (clients will query instead): {type(exc).__name__}: {exc}")
+
+
+class Workers:
+    """The worker processes of this host: started with the plan, polled for exits, stopped."""
+
+    def __init__(self, manifest, watcher: RunWatcher, member: Member):
+        self.manifest, self.watcher, self.member = manifest, watcher, member
+        self.children: dict[str, subprocess.Popen] = {}
+
+    def start(self, processes: list[str], cfg: dict) -> None:
+        """``cfg``: what every worker gets (``worker.main``); each adds its own ``process``."""
+        env = dict(os.environ)
+        env.setdefault("MALLOC_ARENA_MAX", "2")
+        for p in processes:
             # own session: a terminal Ctrl-C reaches the launcher only, which stops everyone in order
-            children[p] = subprocess.Popen([sys.executable, "-m", "aosim.runtime.worker", json.dumps(cfg)],
-                                           start_new_session=True, env=env)
-        member.announce_ready()
-        with _Interrupt() as intr:
-            stopping_since = None
-            next_push = 0.0
-            starting = True      # until every participant is ready (or done)
-            while True:
-                time.sleep(0.05)
-                take_progress()
-                if status_pub is not None and time.monotonic() >= next_push:
-                    next_push = time.monotonic() + STATUS_PUSH_S
-                    push_status()
-                with progress_lock:
-                    k_min = completion.done_through()
-                with lock:
-                    finished = set(all_processes) <= done
-                    failed = bool(errors)
-                if starting and stopping_since is None:
-                    waiting = member.setting_up()
-                    if waiting:
-                        setup_errors(time.perf_counter() - t_start)
-                        bar.setup([(w, member.last_phase(w)) for w in waiting],
-                                  len(participants) - len(waiting), len(participants))
-                    else:
-                        starting = False
-                        bar.setup_done(len(participants))
-                if not starting:
-                    bar.update(k_min + 1)
-                for p, child in children.items():
-                    rc = child.poll()
-                    if rc is not None and rc != 0 and p not in done:
-                        in_setup = p in member.setting_up()
-                        with lock:
-                            if not any(e.startswith(f"{p}:") for e in errors):
-                                errors.append(f"{p}: {'gone during set-up: ' if in_setup else ''}process exited with "
-                                              f"{'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
-                                              f" (services {', '.join(manifest.processes[p])})"
-                                              + (f"; last phase: {member.last_phase(p)}" if in_setup else ""))
-                if finished and all(c.poll() is not None for c in children.values()):
-                    break
-                if (failed or intr.event.is_set() or stop_reason["reason"]) and stopping_since is None:
-                    stopping_since = time.monotonic()
-                    status = "failed" if failed else "stopped"
-                    member.request_stop("failure" if failed else "interrupted")
-                    for child in children.values():
-                        if child.poll() is None:
-                            child.send_signal(signal.SIGTERM)
-                if stopping_since is not None:
-                    if all(c.poll() is not None for c in children.values()) and (
-                            finished or time.monotonic() - stopping_since > 2.0):
-                        break
-                    if time.monotonic() - stopping_since > GRACE_S:
-                        for child in children.values():
-                            if child.poll() is None:
-                                child.kill()
-                        break
-    finally:
-        bar.close()
-        for child in children.values():
+            self.children[p] = subprocess.Popen(
+                [sys.executable, "-m", "aosim.runtime.worker", json.dumps({**cfg, "process": p})],
+                start_new_session=True, env=env)
+
+    def check_exits(self) -> None:
+        """A worker that exited with an error before saying it was done is an error of its own."""
+        for p, child in self.children.items():
+            rc = child.poll()
+            if rc is None or rc == 0 or self.watcher.is_done(p):
+                continue
+            in_setup = p in self.member.setting_up()
+            self.watcher.add_errors([(p, f"{'gone during set-up: ' if in_setup else ''}process exited with "
+                                         f"{'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
+                                         f" (services {', '.join(self.manifest.processes[p])})"
+                                         + (f"; last phase: {self.member.last_phase(p)}" if in_setup else ""))])
+
+    def all_exited(self) -> bool:
+        return all(c.poll() is not None for c in self.children.values())
+
+    def terminate(self) -> None:
+        for child in self.children.values():
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        for child in self.children.values():
             if child.poll() is None:
                 child.kill()
+
+    def reap(self) -> None:
+        self.kill()
+        for child in self.children.values():
             child.wait()
+
+
+class _StartUp:
+    """The start-up phase of the watch loop: the progress line says who is setting up, and a
+    participant still setting up is an error only when gone or silent (member.py), or when the
+    manifest bounds the wait (run.start_timeout_s)."""
+
+    def __init__(self, manifest, member: Member, watcher: RunWatcher, bar: Progress, n_participants: int,
+                 t_start: float, log):
+        self.manifest, self.member, self.watcher, self.bar, self.log = manifest, member, watcher, bar, log
+        self.n = n_participants
+        self.t_start = t_start    # time.perf_counter() when the launcher started the run
+        self.starting = True      # until every participant is ready (or done)
+
+    def check(self) -> None:
+        waiting = self.member.setting_up()
+        if not waiting:
+            self.starting = False
+            self.bar.setup_done(self.n)
+            return
+        found = self.member.setup_problems(self.manifest.run.setup_silence_s)
+        limit = self.manifest.run.start_timeout_s
+        if limit is not None and time.perf_counter() - self.t_start >= limit:
+            found.append(("start-up", f"not finished within run.start_timeout_s = {limit:g} s "
+                                      f"({self.manifest.path}); still setting up: {self.member.waiting_summary()}"))
+        for e in self.watcher.add_errors(found):   # now, not only in the final line: the run takes a while to stop
+            self.log(f"start-up failed: {e}")
+        self.bar.setup([(w, self.member.last_phase(w)) for w in waiting], self.n - len(waiting), self.n)
+
+
+def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_server: StatusServer | None,
+           startup: _StartUp, member: Member, bar: Progress) -> str:
+    """Until every process has finished, or the run was stopped or failed and its processes have
+    exited (terminated after GRACE_S): "completed", "stopped" or "failed"."""
+    status, stopping_since = "completed", None
+    with _Interrupt() as intr:
+        while True:
+            time.sleep(WATCH_S)
+            progress.take()
+            if status_server is not None:
+                status_server.push_if_due()
+            k_min = progress.done_through()
+            finished, failed = watcher.finished(), watcher.failed()
+            if startup.starting and stopping_since is None:
+                startup.check()
+            if not startup.starting:
+                bar.update(k_min + 1)
+            workers.check_exits()
+            if finished and workers.all_exited():
+                return status
+            if (failed or intr.event.is_set() or watcher.stop_reason) and stopping_since is None:
+                stopping_since = time.monotonic()
+                status = "failed" if failed else "stopped"
+                member.request_stop("failure" if failed else "interrupted")
+                workers.terminate()
+            if stopping_since is not None:
+                if workers.all_exited() and (finished or time.monotonic() - stopping_since > 2.0):
+                    return status
+                if time.monotonic() - stopping_since > GRACE_S:
+                    workers.kill()
+                    return status
+
+
+def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out_dir, host, progress,
+                     log) -> RunResult:
+    host = this_host(manifest, host)
+    participants = session_plan(manifest)
+    primary = used_hosts(manifest)[0] == host
+    watcher = RunWatcher(manifest.processes)
+    member = Member(run_id, f"launcher-{host}", participants, manifest.bus, on_event=watcher.on_event,
+                    on_lost=watcher.on_lost, on_stop=watcher.on_stop)
+    run_progress = RunProgress(manifest, plan, member, watcher)
+    status_server = None
+    if primary:
+        status_server = StatusServer(member.bus, run_progress, log)
+        register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
+                 {"placement": "distributed"})
+    t_start = time.perf_counter()
+    bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress)
+    workers = Workers(manifest, watcher, member)
+    plan_dir = Path(tempfile.mkdtemp(prefix=f"aosim-plan-{run_id}-"))   # mode 0700
+    status = "failed"
+    try:
+        plan_file = plan_dir / "plan.bin"
+        plan_file.write_bytes(plan.to_bytes())
+        workers.start([p for p in manifest.processes if manifest.process_host(p) == host], {
+            "manifest": str(manifest_path), "overrides": overrides, "run_id": run_id, "out_dir": str(out_dir),
+            "plan": str(plan_file), "participants": [dataclasses.asdict(x) for x in participants],
+            # so the worker joins the bus (and heartbeats) before it loads the manifest
+            "bus": dataclasses.asdict(manifest.bus), "setup_silence_s": manifest.run.setup_silence_s})
+        member.announce_ready()
+        status = _watch(workers, watcher, run_progress, status_server,
+                        _StartUp(manifest, member, watcher, bar, len(participants), t_start, log), member, bar)
+    finally:
+        bar.close()
+        workers.reap()
+        shutil.rmtree(plan_dir, ignore_errors=True)
         try:
-            take_progress()      # the last iterations' reports
+            run_progress.take()      # the last iterations' reports
         except Exception:
             pass
         try:
@@ -318,16 +473,12 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
             if primary:
                 unregister(run_id)
         remove_segments(lane_segments(manifest, run_id))
-    if errors:
-        status = "failed"
-    elif status == "completed" and any(r.get("status") == "stopped" for r in results.values()):
-        status = "stopped"   # stopped through the control plane
-    error = "; ".join(errors) if errors else None
+    status, error = watcher.outcome(status)
     if error:
         log(f"run failed: {error}")
     placement = "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
-    summary = build_summary(manifest, run_id, results, completion.iteration_ms, status, placement,
-                            time.perf_counter() - t_start, error)
+    summary = build_summary(manifest, plan, run_id, watcher.results, run_progress.completion.iteration_ms, status,
+                            placement, time.perf_counter() - t_start, error)
     if primary:
         write_json_atomic(out_dir / "summary.json", summary)
     return RunResult(status, summary, out_dir, error)
@@ -336,8 +487,3 @@ def _run_distributed(manifest, manifest_path, overrides, run_id, out_dir, host, 
 def lane_segments(manifest, run_id: str) -> list[str]:
     """Names of every zero-copy segment this run may create (to clean up after a crash)."""
     return [segment_name(run_id, s.name, port) for s in manifest.services for port in s.cls.outputs]
-
-
-def raise_for_status(result: RunResult) -> None:
-    if result.status == "failed":
-        raise ServiceFailed(result.error or "run failed")

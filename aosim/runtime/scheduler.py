@@ -1,16 +1,22 @@
 """Lockstep execution of the stages of one process.
 
 Iteration k of a stage runs when every input of iteration k − delay is there (k − delay < 0 gives
-None: the feedback has not produced anything yet). Stages of the process run in the graph's order;
+None: the feedback has not produced anything yet). Stages of the process run in the plan's order;
 frames from stages in other processes arrive over the bus and are checked for sequence: a lost,
 repeated or reordered frame stops the run with a SequenceError, never a silent skip. A producer
 waits before iteration k until every remote consumer has finished k − window (credits), which bounds
 memory and keeps zero-copy slots from being reused while a reader still holds them.
+
+The parts: :class:`~aosim.runtime.lockstep.Lockstep` (the rules: order, history, delays, credits; no
+I/O), :class:`~aosim.runtime.inbox.Inbox` (frames from other processes: checks, sequence, holding),
+:class:`~aosim.runtime.outbox.Outbox` (publishers, lanes, progress, stamps) and observers (live
+views, the control server) told of every iteration and output. :class:`ProcessRunner` steps the
+stages and waits; with no bus attached (one process, nothing to attach) it does no I/O but its
+stages' own.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 import traceback
@@ -19,16 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-from aosim.errors import AosimError, FrameError, SequenceError, ServiceFailed
-from aosim.transport import frames
-from aosim.transport.bus import Bus, unpack_msg
-from aosim.compose.graph import consumers, input_specs_for, run_info
-from aosim.transport.lane import LaneReader, LaneWriter, segment_name
-from aosim.compose.placement import channel_for, channels, lane_slots
+from aosim.compose.graph import input_specs_for
+from aosim.compose.plan import Plan, compile_plan
+from aosim.errors import AosimError, ServiceFailed
+from aosim.runtime.inbox import Inbox
+from aosim.runtime.lockstep import Lockstep
+from aosim.runtime.outbox import Outbox
 from aosim.runtime.seeding import stage_rng
-from aosim.runtime.stamps import StampBatch
 from aosim.runtime.timing import Durations
 from aosim.stage import InputFrame, Output, StageContext
+from aosim.transport import keys
+from aosim.transport.bus import unpack_msg
 from aosim.transport.views import ViewPublisher
 
 
@@ -36,24 +43,65 @@ class StopRun(Exception):
     """Raised inside the loop when a stop was requested (not an error)."""
 
 
-@dataclasses.dataclass
-class _Held:
-    frame: InputFrame
-    lane: tuple | None = None  # (reader, slot, seq) for zero-copy frames
+class Observer:
+    """What watches the loop without taking part in lockstep (live views, the control server).
+    Both hooks run on the loop's thread and must be quick."""
+
+    def before_iteration(self, k: int) -> None:
+        """Before iteration ``k`` starts (between two iterations: the stages are idle)."""
+
+    def outputs(self, name: str, k: int, values: list) -> None:
+        """Service ``name`` finished iteration ``k``: ``values`` is [(port, array, meta)], arrays the
+        stage may reuse after this returns."""
+
+
+class ViewObserver(Observer):
+    """Hands every output to the live-view publisher (``aosim.transport.views``)."""
+
+    def __init__(self, views: ViewPublisher, info):
+        self.views, self.info = views, info
+
+    def outputs(self, name: str, k: int, values: list) -> None:
+        views = self.views
+        now = time.monotonic()
+        views.refresh(now)
+        t_view = max(self.info.loop_index(k), 0) * self.info.dt_s
+        for port, arr, meta in values:
+            views.offer((name, port), k, t_view, arr, meta, now)
 
 
 class ProcessRunner:
-    """Runs ``services`` (names, all in this process) of a manifest in lockstep."""
+    """Runs ``services`` (names, all in this process) of a manifest in lockstep.
 
-    def __init__(self, manifest, services: list[str], run_id: str, out_dir: Path, log=print):
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest (stage classes and parameters).
+    services : list of str
+        The services of this process.
+    run_id : str
+        The run's bus name.
+    out_dir : Path
+        Where stages write their files.
+    log : callable
+        ``log(text)``.
+    plan : aosim.compose.plan.Plan, optional
+        The run's plan, as the launcher compiled it (compiled here if not given).
+    """
+
+    def __init__(self, manifest, services: list[str], run_id: str, out_dir: Path, log=print,
+                 plan: Plan | None = None):
         self.m = manifest
+        self.plan = plan = plan if plan is not None else compile_plan(manifest)
         self.run_id = run_id
         self.out_dir = Path(out_dir)
         self.log = log
-        self.local = [n for n in manifest.order if n in set(services)]
-        self.local_set = set(self.local)
-        self.process = manifest.service(self.local[0]).process if self.local else "-"
-        self.info = run_info(manifest, run_id)
+        self._svc = {sv.name: sv for sv in manifest.services}   # looked up on the hot path
+        self.lockstep = Lockstep(plan.order, services, {n: s.inputs for n, s in self._svc.items()},
+                                 plan.consumers, manifest.bus.window)
+        self.local = self.lockstep.local
+        self.process = self._svc[self.local[0]].process if self.local else "-"
+        self.info = plan.run_info(run_id)
         self.stop_event = threading.Event()
         self.fatal: BaseException | None = None
         self.cond = threading.Condition()
@@ -61,157 +109,70 @@ class ProcessRunner:
         self._to_close: list[str] = []   # stages whose setup completed and that close() has not closed
         self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
         self.iterations_done = 0
-        self.rejected_frames = 0
-        self.progress: dict[str, int] = defaultdict(lambda: -1)
-        self.bus: Bus | None = None
-        self._views: ViewPublisher | None = None   # view frames for live viewers, once attached
-        self.control = None              # ControlServer, when the control plane is attached
-        self.last_outputs: dict = {}     # (service, port) -> (latest array, iteration, meta) for snapshots
-        self._held: dict[tuple[str, str], dict[int, _Held]] = defaultdict(dict)
-        self._next_iter: dict[tuple[str, str], int] = {}
-        self._history: dict[tuple[str, str], dict[int, InputFrame]] = defaultdict(dict)
-        self._pubs = {}
-        self._lanes: dict[tuple[str, str], LaneWriter] = {}
-        self._use_shm: dict[tuple[str, str], bool] = {}
-        self._readers: dict[tuple[str, str], LaneReader] = {}
-        self.stamps: StampBatch | None = None    # finish times for the launchers (distributed runs)
-        self._svc = {sv.name: sv for sv in manifest.services}   # looked up on the hot path
+        self.bus = None
+        self.inbox = Inbox(run_id, self.process, plan, self.lockstep.remote_sources, self.cond, self._fail, log)
+        self.outbox: Outbox | None = None     # once attached to a bus
+        self._views: ViewPublisher | None = None
+        self.observers: list[Observer] = []
         # per local stage: (port, every, spec, dtype, shape) of each output, checked every iteration
-        self._out_plan = {n: [(port, out.every, manifest.specs[n][port], np.dtype(manifest.specs[n][port].dtype),
-                               tuple(manifest.specs[n][port].shape))
+        self._out_plan = {n: [(port, out.every, plan.specs[n][port], np.dtype(plan.specs[n][port].dtype),
+                               tuple(plan.specs[n][port].shape))
                               for port, out in self._svc[n].cls.outputs.items()] for n in self.local}
-        cons = consumers(manifest)
-        self._remote_consumers = {
-            n: sorted({c for port in manifest.service(n).cls.outputs for c, _, _ in cons.get((n, port), [])
-                       if c not in self.local_set}) for n in self.local}
-        # how long a local history entry is needed: the largest delay among local consumers
-        self._keep = defaultdict(int)
-        for (src, port), lst in cons.items():
-            for c, _, d in lst:
-                if c in self.local_set:
-                    self._keep[(src, port)] = max(self._keep[(src, port)], d)
-        # frames from other processes are released once the most delayed local consumer used them
-        self._remote_delay = {key: d for key, d in self._keep.items() if key[0] not in self.local_set}
-        self._remote_sources = sorted({(e.source, e.port) for n in self.local
-                                       for edges in self._svc[n].inputs.values() for e in edges
-                                       if e.source not in self.local_set})
+
+    @property
+    def rejected_frames(self) -> int:
+        return self.inbox.rejected_frames
+
+    @property
+    def stamps(self):
+        return self.outbox.stamps if self.outbox is not None else None
 
     # ----------------------------------------------------------------- setup
     def setup(self) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         for name in self.local:
-            s = self.m.service(name)
+            s = self._svc[name]
             stage = s.cls(name, s.params, self.info)
             ctx = StageContext(name=name, run=self.info, rng=stage_rng(self.m.run.seed, name),
-                               input_specs=input_specs_for(self.m, s, self.m.specs), out_dir=self.out_dir,
+                               input_specs=input_specs_for(self.m, s, self.plan.specs), out_dir=self.out_dir,
                                log=self.log)
             try:
                 stage.setup(ctx)
             except AosimError:
                 raise
             except Exception as exc:
-                raise ServiceFailed(f"service {name} failed in setup: {type(exc).__name__}: {exc}") from exc
+                raise ServiceFailed(f"service {name} failed in setup: {type(exc).__name__}: {exc}",
+                                    service=name) from exc
             self.stages[name] = stage
             self._to_close.append(name)
 
-    def attach(self, bus: Bus, progress: bool = True) -> None:
+    def attach(self, bus, progress: bool = True) -> None:
         """Declare publishers and subscribers; call before the start barrier. ``progress=False``
         (all stages in one process): no progress messages, nobody needs credits."""
         self.bus = bus
-        self._send_progress = progress
-        slots = lane_slots(self.m)
-        cons = consumers(self.m)
-        for name in self.local:
-            for port in self.m.service(name).cls.outputs:
-                if all(c in self.local_set for c, _, _ in cons.get((name, port), [])):
-                    continue   # every consumer runs in this process: nothing goes on the bus
-                chans = channels(self.m, name, port)
-                self._use_shm[(name, port)] = "shm" in chans   # decided once: the placement is fixed
-                if "shm" in chans or "tcp" in chans:
-                    self._pubs[(name, port, "data")] = bus.publisher("data", name, port)
-                if "lane" in chans:
-                    self._pubs[(name, port, "lane")] = bus.publisher("lane", name, port)
-                    spec = self.m.specs[name][port]
-                    self._lanes[(name, port)] = LaneWriter(segment_name(self.run_id, name, port), spec.nbytes, slots)
-        for name in self.local:
-            for port, edges in self.m.service(name).inputs.items():
-                for e in edges:
-                    src = (e.source, e.port)
-                    if e.source in self.local_set or src in self._next_iter:
-                        continue
-                    self._next_iter[src] = 0
-                    mode = channel_for(self.m, e.source, e.port, self.process)
-                    if mode == "lane":
-                        spec = self.m.specs[e.source][e.port]
-                        self._readers[src] = LaneReader(segment_name(self.run_id, e.source, e.port),
-                                                        spec.nbytes, slots)
-                        bus.subscribe(lambda data, src=src: self._on_frame(src, data, lane=True),
-                                      "lane", e.source, e.port)
-                    else:
-                        bus.subscribe(lambda data, src=src: self._on_frame(src, data, lane=False),
-                                      "data", e.source, e.port)
-        self._progress_pubs = {n: bus.publisher("progress", n) for n in self.local}
-        if progress:
-            stamp_pub = bus.publisher("stamps", self.process)
-            self.stamps = StampBatch(self.process, lambda msg: bus.publish_msg(stamp_pub, msg))
+        self.outbox = Outbox(bus, self.run_id, self.process, self.plan,
+                             {n: tuple(self._svc[n].cls.outputs) for n in self.local}, progress)
+        self.inbox.subscribe(bus)
         # late-joining viewers: every output on view/<svc>/<port>, only while someone listens
-        self._views = ViewPublisher(bus, self.run_id, {(n, port): self.m.specs[n][port] for n in self.local
-                                                       for port in self.m.service(n).cls.outputs},
+        self._views = ViewPublisher(bus, self.run_id, {(n, port): self.plan.specs[n][port] for n in self.local
+                                                       for port in self._svc[n].cls.outputs},
                                     self.m.bus.view_interval_s, log=self.log)
+        self.observers.insert(0, ViewObserver(self._views, self.info))
         # credits and the final drain need the progress of this process's remote consumers only: one
         # key each, not progress/* (every service's report, every iteration, woke every process)
-        for c in sorted({c for lst in self._remote_consumers.values() for c in lst}):
-            bus.subscribe(self._on_progress, "progress", c)
+        for c in self.lockstep.all_remote_consumers:
+            bus.subscribe(self._on_progress, keys.progress(c))
+
+    def add_observer(self, observer: Observer) -> None:
+        self.observers.append(observer)
 
     # ------------------------------------------------------------ bus input
-    def _reject(self, why: str) -> None:
-        self.rejected_frames += 1
-        if self.rejected_frames <= 10 or self.rejected_frames % 1000 == 0:
-            self.log(f"[{self.process}] rejected frame #{self.rejected_frames}: {why}")
-
-    def _on_frame(self, src: tuple[str, str], data: bytes, lane: bool) -> None:
-        try:
-            header, arr = frames.decode_frame(data)
-            spec = self.m.specs[src[0]][src[1]]
-            if (header.run, header.producer, header.port) != (self.run_id, src[0], src[1]):
-                raise FrameError(f"frame of {header.run}/{header.producer}.{header.port} on {src[0]}.{src[1]}")
-            if header.dtype != spec.dtype or tuple(header.shape) != tuple(spec.shape):
-                raise FrameError(f"{src[0]}.{src[1]}: {header.dtype}{list(header.shape)}, "
-                                 f"expected {spec.dtype}{list(spec.shape)}")
-            held_lane = None
-            if lane:
-                if header.lane is None:
-                    raise FrameError(f"{src[0]}.{src[1]}: inline frame on the lane key")
-                reader = self._readers[src]
-                arr = reader.view(header)
-                held_lane = (reader, header.lane["slot"], header.lane["seq"])
-            elif header.lane is not None:
-                raise FrameError(f"{src[0]}.{src[1]}: lane descriptor on the inline key")
-        except FrameError as exc:
-            self._reject(str(exc))
-            return
-        except Exception as exc:  # a frame must never take the service down
-            self._reject(f"{type(exc).__name__}: {exc}")
-            return
-        frame = InputFrame(array=arr, iteration=header.iteration, time_s=header.time_s, units=header.units,
-                           meta={**spec.meta, **header.meta}, producer=src[0], port=src[1])
-        with self.cond:
-            expected = self._next_iter[src]
-            if header.iteration != expected:
-                self._fail(SequenceError(f"{self.process}: frame {header.iteration} of {src[0]}.{src[1]} arrived, "
-                                         f"expected {expected}: a frame was lost, repeated or reordered"))
-                return
-            self._next_iter[src] = expected + 1
-            self._held[src][header.iteration] = _Held(frame, held_lane)
-            self.cond.notify_all()
-
     def _on_progress(self, data: bytes) -> None:
         msg = unpack_msg(data)
         if not msg or not isinstance(msg.get("service"), str) or not isinstance(msg.get("k"), int):
             return
         with self.cond:
-            if msg["k"] > self.progress[msg["service"]]:
-                self.progress[msg["service"]] = msg["k"]
+            if self.lockstep.note_progress(msg["service"], msg["k"]):
                 self.cond.notify_all()
 
     def _fail(self, exc: BaseException) -> None:
@@ -221,13 +182,33 @@ class ProcessRunner:
             self.stop_event.set()
             self.cond.notify_all()
 
+    fail = _fail
+
     def request_stop(self) -> None:
         with self.cond:
             self.stop_event.set()
             self.cond.notify_all()
 
+    # ------------------------------------------- what the control server uses
+    def stopping(self) -> bool:
+        return self.stop_event.is_set()
+
+    def stage(self, name: str):
+        return self.stages[name]
+
+    def spec(self, name: str, port: str):
+        return self.plan.specs[name][port]
+
+    def step_ms_last(self, name: str) -> float:
+        ms = self.step_ms.get(name)
+        return ms.last if ms is not None and ms.last is not None else 0.0
+
+    def flush_stamps(self) -> None:
+        if self.stamps is not None:
+            self.stamps.flush()
+
     # ------------------------------------------------------------- the loop
-    def _wait(self, ready, what: str) -> None:
+    def _wait(self, ready) -> None:
         with self.cond:
             while not ready():
                 if self.fatal is not None:
@@ -241,102 +222,81 @@ class ProcessRunner:
         if j < 0:
             return None
         src = (e.source, e.port)
-        if e.source in self.local_set:
-            return self._history[src][j]
-        held = self._held[src]
-        self._wait(lambda: j in held, f"{src} {j}")
-        h = held[j]
-        if h.lane is not None:
-            reader, slot, seq = h.lane
-            reader.check(slot, seq)
-        return h.frame
+        if self.lockstep.is_local(e.source):
+            return self.lockstep.history(src, j)
+        held = self.inbox.held[src]
+        self._wait(lambda: j in held)
+        return self.inbox.take(src, j)
 
     def _release(self, k: int) -> None:
         """Drop frames no local consumer needs after iteration k (checking zero-copy slots)."""
-        for src in self._remote_sources:
-            held = self._held[src]
-            with self.cond:
-                old = [j for j in held if j <= k - self._remote_delay[src]]
-                for j in old:
-                    h = held.pop(j)
-                    if h.lane is not None:
-                        reader, slot, seq = h.lane
-                        reader.check(slot, seq)
-        for src, hist in self._history.items():
-            for j in [j for j in hist if j < k - self._keep[src]]:
-                del hist[j]
+        for src in self.lockstep.remote_sources:
+            self.inbox.release(src, self.lockstep.release_through(src, k))
+        self.lockstep.forget(k)
 
-    def _publish(self, name: str, port: str, k: int, arr: np.ndarray, meta: dict) -> None:
-        spec = self.m.specs[name][port]
-        t = k * self.info.dt_s
-        lane = self._lanes.get((name, port))
-        if lane is not None:
-            slot, seq, offset = lane.write(arr)
-            header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta=meta,
-                                        lane={"segment": lane.name, "slot": slot, "seq": seq, "offset": offset,
-                                              "nbytes": arr.nbytes})
-            self.bus.put(self._pubs[(name, port, "lane")], frames.encode_frame(header, None), use_shm=False)
-        pub = self._pubs.get((name, port, "data"))
-        if pub is not None:
-            header = frames.make_header(self.run_id, name, port, k, t, arr, units=spec.units, meta=meta)
-            self.bus.put(pub, frames.encode_frame(header, arr), use_shm=self._use_shm[(name, port)])
-
-    def _step_stage(self, name: str, k: int) -> None:  # noqa: C901 (known: issue #18 item 5 breaks it up)
-        s = self._svc[name]
-        stage = self.stages[name]
-        remote = self._remote_consumers[name]
-        if remote:
-            window = self.m.bus.window
-            self._wait(lambda: all(self.progress[c] >= k - window for c in remote), "credits")
+    def _gather(self, name: str, k: int) -> dict:
+        """The inputs of ``name`` at iteration ``k``, waiting for credits and remote frames."""
+        lockstep = self.lockstep
+        if lockstep.remote_consumers[name]:
+            self._wait(lambda: lockstep.may_start(name, k))
         kwargs = {}
-        for port, edges in s.inputs.items():
+        inputs = self._svc[name].cls.inputs
+        for port, edges in lockstep.inputs[name].items():
             got = [self._input(e, k) for e in edges]
-            kwargs[port] = got if s.cls.inputs[port].many else (got[0] if got else None)
+            kwargs[port] = got if inputs[port].many else (got[0] if got else None)
+        return kwargs
+
+    def _call_step(self, name: str, k: int, kwargs: dict) -> dict:
         t0 = time.perf_counter()
         try:
-            outs = stage.step(k, **kwargs)
+            outs = self.stages[name].step(k, **kwargs)
         except AosimError as exc:
-            raise ServiceFailed(f"service {name} failed at iteration {k}: {exc}") from exc
+            raise ServiceFailed(f"service {name} failed at iteration {k}: {exc}", service=name) from exc
         except Exception as exc:
             raise ServiceFailed(f"service {name} failed at iteration {k}: {type(exc).__name__}: {exc}\n"
-                                + traceback.format_exc(limit=8)) from exc
+                                + traceback.format_exc(limit=8), service=name) from exc
         self.step_ms[name].add((time.perf_counter() - t0) * 1e3)
-        outs = outs or {}
-        t = k * self.info.dt_s
-        views = self._views
-        if views is not None:
-            now = time.monotonic()
-            views.refresh(now)
-            t_view = max(self.info.loop_index(k), 0) * self.info.dt_s
+        return outs or {}
+
+    def _checked(self, name: str, k: int, outs: dict) -> list:
+        """[(port, spec, array, meta)] of a step's outputs, checked against their specs."""
+        values = []
         for port, every, spec, dtype, shape in self._out_plan[name]:
             if port not in outs:
                 if every > 1 and k % every:
                     continue
-                raise ServiceFailed(f"service {name} returned no {port!r} at iteration {k}")
+                raise ServiceFailed(f"service {name} returned no {port!r} at iteration {k}", service=name)
             value = outs[port]
             arr, meta = (value.array, value.meta) if isinstance(value, Output) else (value, {})
             arr = np.ascontiguousarray(arr)
             if arr.dtype != dtype or arr.shape != shape:
                 raise ServiceFailed(f"service {name} output {port!r} is {arr.dtype}{list(arr.shape)}, "
-                                    f"declared {spec.dtype}{list(spec.shape)}")
+                                    f"declared {spec.dtype}{list(spec.shape)}", service=name)
+            values.append((port, spec, arr, meta))
+        return values
+
+    def _step_stage(self, name: str, k: int) -> None:
+        outs = self._call_step(name, k, self._gather(name, k))
+        t = k * self.info.dt_s
+        lockstep, outbox = self.lockstep, self.outbox
+        values = self._checked(name, k, outs)
+        for port, spec, arr, meta in values:
             key = (name, port)
-            if key in self._keep:
+            if lockstep.keeps(key):
                 # a delayed local consumer reads it after the producer's next step: keep a copy
-                keep = arr.copy() if self._keep[key] > 0 else arr
-                self._history[key][k] = InputFrame(keep, k, t, spec.units, {**spec.meta, **meta} if meta
-                                                   else spec.meta, name, port)
-            if self.bus is not None:
-                if (name, port, "data") in self._pubs or key in self._lanes:
-                    self._publish(name, port, k, arr, meta)
-            if views is not None:
-                views.offer(key, k, t_view, arr, meta, now)
-            if self.control is not None:
-                # (array, iteration, meta): a snapshot, answered between iterations, builds the frame
-                self.last_outputs[key] = (arr, k, meta)
-        if self.bus is not None and self._send_progress:
-            self.bus.publish_msg(self._progress_pubs[name], {"service": name, "k": k})
+                keep = arr.copy() if lockstep.needs_copy(key) else arr
+                lockstep.record(key, k, InputFrame(keep, k, t, spec.units, {**spec.meta, **meta} if meta
+                                                   else spec.meta, name, port))
+            if outbox is not None and key in outbox.sends:
+                outbox.publish(name, port, k, t, arr, meta, spec.units)
+        if self.observers:
+            shown = [(port, arr, meta) for port, _spec, arr, meta in values]
+            for observer in self.observers:
+                observer.outputs(name, k, shown)
+        if outbox is not None:
+            outbox.report(name, k)
         with self.cond:
-            self.progress[name] = k
+            lockstep.progress[name] = k
 
     def run(self, iterations: int | None = None, on_iteration=None) -> dict:
         """Run the loop; returns {service: {"sections": ..., "timing": ...}}. Stops cleanly on request."""
@@ -345,14 +305,14 @@ class ProcessRunner:
         status = "completed"
         try:
             for k in range(n):
-                if self.control is not None:
-                    self.control.between(k)
+                for observer in self.observers:
+                    observer.before_iteration(k)
                 if self.stop_event.is_set():
                     raise StopRun()
                 for name in self.local:
                     self._step_stage(name, k)
-                if self.stamps is not None:
-                    self.stamps.finished()
+                if self.outbox is not None:
+                    self.outbox.finished_iteration()
                 self._release(k)
                 self.iterations_done = k + 1
                 if every and (k + 1) % every == 0:
@@ -369,9 +329,8 @@ class ProcessRunner:
 
     def _drain(self, n: int) -> None:
         """Wait until remote consumers have used the last frames (so nothing is in flight at exit)."""
-        remote = sorted({c for lst in self._remote_consumers.values() for c in lst})
-        if remote:
-            self._wait(lambda: all(self.progress[c] >= n - 1 for c in remote), "drain")
+        if self.lockstep.all_remote_consumers:
+            self._wait(lambda: self.lockstep.drained(n))
 
     def finish(self, status: str) -> dict:
         if self.stamps is not None:
@@ -409,8 +368,6 @@ class ProcessRunner:
             except Exception as exc:
                 self.log(f"[{self.process}] service {name} failed to close: {type(exc).__name__}: {exc}")
         self._close_views()
-        for lane in self._lanes.values():
-            lane.close()
-        for reader in self._readers.values():
-            reader.close()
-        self._held.clear()
+        if self.outbox is not None:
+            self.outbox.close()
+        self.inbox.close()

@@ -70,7 +70,7 @@ def main(argv: list[str]) -> int:  # noqa: C901 (known: issue #18 item 5 breaks 
         elif exc is None:
             runner.request_stop()
         else:
-            runner._fail(exc)
+            runner.fail(exc)
 
     def on_lost(name):
         stop(AosimError(f"participant {name} vanished from the bus before finishing (crashed or cut off)"))
@@ -91,11 +91,14 @@ def main(argv: list[str]) -> int:  # noqa: C901 (known: issue #18 item 5 breaks 
         member.start_heartbeat(phase, heartbeat_period(cfg.get("setup_silence_s", 60.0)))
         if manifest is None:
             manifest = load_manifest(cfg["manifest"], cfg["overrides"])
-        # the launcher decided the calibration length (it may depend on a cache): every process agrees
-        manifest.calibration = int(cfg.get("calibration", manifest.calibration))
+        # the launcher compiled the plan (the calibration length may depend on a cache): every process
+        # runs the same one
+        from aosim.compose.plan import Plan, compile_plan
+        plan = Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg else compile_plan(manifest)
         from aosim.control.queryables import attach_control      # after the heartbeat: heavy imports
         from aosim.runtime.scheduler import ProcessRunner
-        runner = ProcessRunner(manifest, manifest.processes[me], cfg["run_id"], Path(cfg["out_dir"]), log=log)
+        runner = ProcessRunner(manifest, manifest.processes[me], cfg["run_id"], Path(cfg["out_dir"]), log=log,
+                               plan=plan)
         for exc in pending:
             stop(exc)
         phase.runner, phase.step = runner, "setup"
@@ -137,7 +140,9 @@ def main(argv: list[str]) -> int:  # noqa: C901 (known: issue #18 item 5 breaks 
                 log(f"[{me}] could not write partial outputs: {fexc}")
         if member is not None:
             try:
-                service = phase.current_service() or (manifest.processes[me][0] if manifest else me)
+                # the service that failed: named by the error, or the one setting up; None when the
+                # failure is not one service's (the bus, a lost frame, a participant gone)
+                service = getattr(exc, "service", None) or phase.current_service()
                 member.event("error", service=service, message=message, results=partial)
                 member.event("done")
             except Exception:

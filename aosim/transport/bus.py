@@ -1,15 +1,7 @@
-"""The Zenoh bus: peer sessions, reliable blocking publishers, SHM puts, liveliness.
+"""The Zenoh bus: peer sessions, reliable blocking publishers, SHM puts, liveliness, queryables.
 
-Key layout (all under ``aosim/<run_id>/``):
-  data/<service>/<port>   inline frames (bytes, or Zenoh SHM buffers between local processes)
-  lane/<service>/<port>   descriptors of frames in the runtime's zero-copy lane
-  view/<service>/<port>   decimated outputs for viewers (not part of lockstep)
-  progress/<service>      {service, k} after each step: lockstep credits of remote consumers
-  stamps/<process>        {process, k0, t: [wall s]} every 0.1 s: launchers' progress and timing
-  event/<process>         {type: error|final|done, ...}
-  ctlstate/<process>      {held, hold_at, iteration} when a process's hold state changes
-  stop                    a request to stop the run
-  ready/<process>, alive/<process>   liveliness tokens
+Keys are relative to the run (``aosim/<run_id>/``) and built by :mod:`aosim.transport.keys`, which
+lists them all; a method's ``*parts`` are joined with "/" under the run.
 """
 
 from __future__ import annotations
@@ -23,10 +15,12 @@ import msgpack
 import zenoh
 
 from aosim.errors import BusError
+from aosim.transport import keys
 
 
 def key(run_id: str, *parts: str) -> str:
-    return "/".join(("aosim", run_id) + parts)
+    """The absolute key of ``parts`` (relative keys from :mod:`aosim.transport.keys`) in run ``run_id``."""
+    return keys.under(run_id, "/".join(parts))
 
 
 def zenoh_config(listen: list[str], connect: list[str], shm: bool, lease_ms: int = 10000) -> zenoh.Config:
@@ -137,6 +131,36 @@ class Bus:
                 out.append(sample.payload.to_bytes())
             return out
         return drain
+
+    def queryable(self, handler: Callable[[bytes], bytes], *parts: str) -> str:
+        """Answer queries on the key: ``handler(request payload) -> reply payload`` (in Zenoh's thread;
+        it must not raise), replied on the key itself so that the replies to a wildcard query are told
+        apart by key. Returns the absolute key."""
+        full = self.key(*parts)
+
+        def on_query(query):
+            try:
+                query.reply(full, handler(query.payload.to_bytes() if query.payload is not None else b""))
+            except Exception:
+                pass   # the querier times out; a queryable never dies of one request
+        self._closers.append(self.session.declare_queryable(full, on_query))
+        return full
+
+    def zid(self) -> str:
+        """This session's Zenoh id."""
+        return str(self.session.info.zid())
+
+    def peer_zids(self) -> set[str]:
+        """Zenoh ids of the peers this session is linked to directly now."""
+        return {str(z) for z in self.session.info.peers_zid()}
+
+    @staticmethod
+    def matched(pub) -> bool:
+        """Whether a publisher of this bus has a subscriber now (True when Zenoh cannot tell)."""
+        try:
+            return bool(pub.matching_status.matching)
+        except Exception:
+            return True
 
     def publish_msg(self, pub, message: dict) -> None:
         pub.put(msgpack.packb(message, use_bin_type=True))

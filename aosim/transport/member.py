@@ -24,6 +24,7 @@ import threading
 import time
 
 from aosim.errors import BusError
+from aosim.transport import keys
 from aosim.transport.bus import Bus, unpack_msg
 from aosim.transport.session_plan import connects, endpoint_of
 
@@ -66,14 +67,14 @@ class Member:
         self._last_tick = time.monotonic()
         self._beat_stop: threading.Event | None = None
         self._beat_thread: threading.Thread | None = None
-        self._event_pub = self.bus.publisher("event", me)
-        self._stop_pub = self.bus.publisher("stop")
-        self.bus.subscribe(self._event, "event", "*")
-        self.bus.subscribe(self._stop, "stop")
-        self.bus.subscribe(self._heartbeat, "setup", "*")
-        self.bus.watch_liveliness(self._ready, "ready", "*", "*")
-        self.bus.watch_liveliness(self._alive, "alive", "*")
-        self.bus.token("alive", me)
+        self._event_pub = self.bus.publisher(keys.event(me))
+        self._stop_pub = self.bus.publisher(keys.stop())
+        self.bus.subscribe(self._event, keys.event(keys.ANY))
+        self.bus.subscribe(self._stop, keys.stop())
+        self.bus.subscribe(self._heartbeat, keys.setup(keys.ANY))
+        self.bus.watch_liveliness(self._ready, keys.ready(keys.ANY, keys.ANY))
+        self.bus.watch_liveliness(self._alive, keys.alive(keys.ANY))
+        self.bus.token(keys.alive(me))
 
     def _event(self, data: bytes) -> None:
         msg = unpack_msg(data)
@@ -102,7 +103,7 @@ class Member:
     def _ready(self, key: str, alive: bool) -> None:
         # ready/<name>/<zid>. A token that goes away again is not un-ready: a quick participant may
         # pass the barrier, run and exit before a slower one has looked (its leaving is on_lost's job)
-        name, zid = key.rsplit("/", 2)[-2:]
+        name, zid = keys.ready_parts(key)
         if not alive:
             return
         with self.lock:
@@ -111,7 +112,7 @@ class Member:
             self.lock.notify_all()
 
     def _alive(self, key: str, alive: bool) -> None:
-        name = key.rsplit("/", 1)[-1]
+        name = keys.last_part(key)
         if alive:
             return
         # the "done" event and the token's end travel on different subscriptions: give the event
@@ -132,12 +133,12 @@ class Member:
             self.on_lost(name)
 
     def announce_ready(self) -> None:
-        self.bus.token("ready", self.me, str(self.bus.session.info.zid()))
+        self.bus.token(keys.ready(self.me, self.bus.zid()))
 
     def _missing(self) -> list[str]:
         """Participants not yet ready, or ready but not yet linked to this session directly; one
         that already said it is done counts (a stage that needs nothing from us may finish first)."""
-        linked = {str(z) for z in self.bus.session.info.peers_zid()}
+        linked = self.bus.peer_zids()
         with self.lock:
             return sorted(n for n in self.names if n not in self.done and (
                 n not in self.ready or (n != self.me and self.ready_zid.get(n) not in linked)))
@@ -213,7 +214,7 @@ class Member:
         """Publish ``phase()`` on setup/<me> every ``period_s`` from a background thread, until
         :meth:`stop_heartbeat` (the barrier passed) or :meth:`close`. Best effort (dropped rather
         than blocking when the link is congested): the next one follows within a period."""
-        pub = self.bus.best_effort_publisher("setup", self.me)
+        pub = self.bus.best_effort_publisher(keys.setup(self.me))
         stop = self._beat_stop = threading.Event()
 
         def beat():

@@ -21,7 +21,7 @@ import threading
 
 import numpy as np
 
-from aosim.transport import frames
+from aosim.transport import frames, keys
 
 SMALL_BYTES = 4096          # outputs up to this size are batched (every iteration), larger ones decimated
 MATCH_REFRESH_S = 0.5       # how often the subscribers of every view key are looked up
@@ -87,7 +87,7 @@ class ViewPublisher:
         self.run_id = run_id
         self.interval_s = float(interval_s)
         self.log = log
-        self._pubs = {key: bus.best_effort_publisher("view", *key) for key in specs}
+        self._pubs = {key: bus.best_effort_publisher(keys.view(*key)) for key in specs}
         self._small = {key: spec for key, spec in specs.items() if spec.nbytes <= SMALL_BYTES}   # batched
         self._frame_meta = {key: (spec.units, _static_meta(spec.meta)) for key, spec in specs.items()}
         self._active: dict = {}                  # key -> True while someone subscribes

@@ -1,0 +1,119 @@
+"""The lockstep rules of one process's stages: pure bookkeeping, no I/O, no threads, no clock.
+
+Iteration k of a stage reads, on an input wired with delay d, the frame of iteration k − d (none
+while k − d < 0: a feedback that has not produced anything yet). Stages of the process run in the
+plan's order. A producer with consumers in other processes may start iteration k only when each of
+them has finished k − window (credits), which bounds memory and keeps a zero-copy slot from being
+reused while a reader holds it. What a local consumer reads later (a delayed edge) stays in the
+history exactly as long as its largest delay needs it; a frame from another process is released once
+the most delayed local consumer has used it.
+
+:class:`Lockstep` decides; the runner (``scheduler.ProcessRunner``) waits, steps the stages and
+moves frames. Unit-tested without a process or a bus (``tests/test_lockstep.py``).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Mapping
+
+Port = tuple[str, str]   # (service, output port)
+
+
+class Lockstep:
+    """Order, delays, history and credits of the ``services`` of one process.
+
+    Parameters
+    ----------
+    order : sequence of str
+        Every service of the run in execution order (``Plan.order``).
+    services : iterable of str
+        The services of this process.
+    inputs : mapping
+        service -> input port -> sequence of edges (``.source``, ``.port``, ``.delay`` iterations),
+        at least for the services of this process.
+    consumers : mapping
+        (service, port) -> sequence of (consumer, input port, delay) (``Plan.consumers``).
+    window : int
+        Credits: iterations a producer may run ahead of its slowest remote consumer (``bus.window``).
+    """
+
+    def __init__(self, order, services, inputs: Mapping, consumers: Mapping, window: int):
+        mine = set(services)
+        self.local: list[str] = [n for n in order if n in mine]
+        self.local_set = frozenset(self.local)
+        self.window = int(window)
+        self.inputs = {n: {port: tuple(edges) for port, edges in inputs[n].items()} for n in self.local}
+        # per local service: the consumers of its outputs that run elsewhere (credits come from them)
+        remote: dict[str, set] = {n: set() for n in self.local}
+        # how long a local output is needed here: the largest delay among local consumers
+        self.keep: dict[Port, int] = {}
+        for (src, port), lst in consumers.items():
+            for c, _inp, d in lst:
+                if src in remote and c not in self.local_set:
+                    remote[src].add(c)
+                if c in self.local_set:
+                    self.keep[(src, port)] = max(self.keep.get((src, port), 0), int(d))
+        self.remote_consumers = {n: tuple(sorted(cs)) for n, cs in remote.items()}
+        self.all_remote_consumers = tuple(sorted({c for cs in remote.values() for c in cs}))
+        # frames from other processes, released once the most delayed local consumer used them
+        self.remote_delay = {key: d for key, d in self.keep.items() if key[0] not in self.local_set}
+        self.remote_sources: list[Port] = sorted({(e.source, e.port) for n in self.local
+                                                  for edges in self.inputs[n].values() for e in edges
+                                                  if e.source not in self.local_set})
+        self.progress: dict[str, int] = defaultdict(lambda: -1)   # service -> last finished iteration
+        self._history: dict[Port, dict[int, object]] = defaultdict(dict)
+
+    # ------------------------------------------------------------ inputs
+    @staticmethod
+    def source_iteration(edge, k: int) -> int | None:
+        """The iteration of ``edge``'s source that iteration ``k`` reads; None before the first."""
+        j = k - edge.delay
+        return j if j >= 0 else None
+
+    def is_local(self, service: str) -> bool:
+        return service in self.local_set
+
+    def record(self, key: Port, k: int, frame) -> None:
+        """Keep output ``key`` of iteration ``k`` for local consumers (only if one reads it)."""
+        self._history[key][k] = frame
+
+    def history(self, key: Port, j: int):
+        """The recorded frame of ``key`` at iteration ``j`` (KeyError: not recorded or forgotten)."""
+        return self._history[key][j]
+
+    def keeps(self, key: Port) -> bool:
+        """Whether a local consumer reads output ``key``."""
+        return key in self.keep
+
+    def needs_copy(self, key: Port) -> bool:
+        """Whether output ``key`` is read after its producer's next step (a delayed local edge): the
+        stage may reuse its array by then, so the history holds a copy."""
+        return self.keep.get(key, 0) > 0
+
+    def forget(self, k: int) -> None:
+        """After iteration ``k``: drop the history no local consumer reads any more."""
+        for key, hist in self._history.items():
+            for j in [j for j in hist if j < k - self.keep[key]]:
+                del hist[j]
+
+    def release_through(self, src: Port, k: int) -> int:
+        """After iteration ``k``: frames of remote ``src`` up to this iteration may be released."""
+        return k - self.remote_delay[src]
+
+    # ------------------------------------------------------------ credits
+    def note_progress(self, service: str, k: int) -> bool:
+        """``service`` finished iteration ``k``; True if that is news (later than known)."""
+        if k > self.progress[service]:
+            self.progress[service] = k
+            return True
+        return False
+
+    def may_start(self, service: str, k: int) -> bool:
+        """Whether local ``service`` has the credits for iteration ``k``."""
+        floor = k - self.window
+        return all(self.progress[c] >= floor for c in self.remote_consumers[service])
+
+    def drained(self, n: int) -> bool:
+        """Whether every remote consumer has finished the last of ``n`` iterations (nothing in flight)."""
+        return all(self.progress[c] >= n - 1 for c in self.all_remote_consumers)
