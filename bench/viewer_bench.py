@@ -136,24 +136,25 @@ def _viewer(env, run_id, rrd, duration, image_hz, priority):
 
 
 _NULL_SUBSCRIBER = """
-import sys, time, zenoh
-from aosim.transport.bus import zenoh_config
+import sys, time
 from aosim.control.registry import find
-from aosim.viewer.rerun_bridge import DISCOVERY_S, _Intake, _Stats
+from aosim.transport import keys
+from aosim.transport.attach import Attachment
+from aosim.viewer.intake import DISCOVERY_S, Intake, Stats
 run_id, seconds = sys.argv[1], float(sys.argv[2])
-prefix = f"aosim/{run_id}/view/"
 # the outputs a viewer follows, found as a viewer finds them (every key at first, then all but the
 # small per-iteration vectors), so the case costs the run what a viewer's subscriptions cost it
-intake = _Intake(prefix, 0.0, _Stats())
-with zenoh.open(zenoh_config(listen=[], connect=list(find(run_id)["endpoints"]), shm=True)) as session:
-    wildcard = session.declare_subscriber(prefix + "**", intake)
-    while intake.discovered_t is None or time.monotonic() - intake.discovered_t < DISCOVERY_S:
-        time.sleep(0.1)
-    subs = [session.declare_subscriber(prefix + rel, lambda sample: sample.payload.to_bytes())
-            for rel, c in sorted(intake.classes.items()) if c != "small"]
-    wildcard.undeclare()
-    print("subscribed", file=sys.stderr, flush=True)
-    time.sleep(seconds)
+intake = Intake(keys.view_prefix(), 0.0, Stats())
+bus = Attachment(run_id, list(find(run_id)["endpoints"]), shm=True)
+wildcard = bus.subscribe(keys.views(), intake)
+while intake.discovered_t is None or time.monotonic() - intake.discovered_t < DISCOVERY_S:
+    time.sleep(0.1)
+subs = [bus.subscribe(keys.view(*rel.split("/", 1)), lambda key, payload: payload.to_bytes())
+        for rel, c in sorted(intake.classes.items()) if c != "small"]
+wildcard.undeclare()
+print("subscribed", file=sys.stderr, flush=True)
+time.sleep(seconds)
+bus.close()
 """
 
 

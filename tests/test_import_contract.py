@@ -82,8 +82,6 @@ def test_aosim_never_imports_services(path):
 # Each layer may import itself and the layers listed before it, never one after it.
 LAYERS = ["compose", "transport", "control", "runtime", "viewer"]
 ZENOH_ALLOWED = ("aosim.transport",)
-# Still opening their own Zenoh sessions; to move behind aosim.transport (#18 item 4).
-ZENOH_NOT_YET = ("aosim/control/client.py", "aosim/viewer/rerun_bridge.py")
 
 
 def layer_of(module: str) -> str | None:
@@ -105,7 +103,6 @@ def test_layers_import_only_the_layers_before_them(path):
     bad = [(line, m) for line, m in imports if layer_of(m) not in (None, *allowed)]
     assert not bad, (f"{path.relative_to(ROOT)} (layer {own}) imports a later layer: "
                      + ", ".join(f"{m} (line {line})" for line, m in bad) + f"; allowed: {sorted(allowed)}")
-    rel = str(path.relative_to(ROOT))
-    if not package_of(path).startswith(ZENOH_ALLOWED) and rel not in ZENOH_NOT_YET:
+    if not package_of(path).startswith(ZENOH_ALLOWED):
         zenoh = [(line, m) for line, m in imports if m == "zenoh" or m.startswith("zenoh.")]
         assert not zenoh, f"{path.relative_to(ROOT)} imports zenoh (line {zenoh[0][0]}): only aosim.transport may"

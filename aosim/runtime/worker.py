@@ -54,65 +54,83 @@ class SetupPhase:
         return f"{text}: {said}" if reported_by == svc and said else text
 
 
-def main(argv: list[str]) -> int:  # noqa: C901 (known: issue #18 item 5 breaks it up)
-    t_start = time.monotonic()
-    cfg = json.loads(argv[0])
-    me = cfg["process"]
-    participants = [Participant(**p) for p in cfg["participants"]]
-    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
-    manifest = runner = member = None
-    pending: list = []           # stop requests / failures that came before the runner existed
-    phase = SetupPhase()
+class _Worker:
+    """One worker process: joins the bus, builds its runner from the launcher's plan, waits at the
+    start barrier, runs, and reports its results or its failure as events."""
 
-    def stop(exc=None):
-        if runner is None:
-            pending.append(exc)
+    def __init__(self, cfg: dict):
+        self.t_start = time.monotonic()
+        self.cfg = cfg
+        self.me = cfg["process"]
+        self.participants = [Participant(**p) for p in cfg["participants"]]
+        self.manifest = self.runner = self.member = None
+        self.pending: list = []      # stop requests / failures that came before the runner existed
+        self.phase = SetupPhase()
+
+    @staticmethod
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    # ------------------------------------------------------- stop requests
+    def stop(self, exc=None) -> None:
+        if self.runner is None:
+            self.pending.append(exc)
         elif exc is None:
-            runner.request_stop()
+            self.runner.request_stop()
         else:
-            runner.fail(exc)
+            self.runner.fail(exc)
 
-    def on_lost(name):
-        stop(AosimError(f"participant {name} vanished from the bus before finishing (crashed or cut off)"))
+    def on_lost(self, name: str) -> None:
+        self.stop(AosimError(f"participant {name} vanished from the bus before finishing (crashed or cut off)"))
 
-    def on_event(msg):
-        if msg.get("type") == "error" and msg.get("process") != me:
-            stop()
+    def on_event(self, msg: dict) -> None:
+        if msg.get("type") == "error" and msg.get("process") != self.me:
+            self.stop()
 
-    signal.signal(signal.SIGTERM, lambda *_: stop())
-    signal.signal(signal.SIGINT, lambda *_: stop())
-    try:
+    # ------------------------------------------------------------- phases
+    def join(self) -> None:
+        """Join the bus and heartbeat before the heavy imports (the launcher sees us set up)."""
+        cfg = self.cfg
         if "bus" not in cfg:   # a launcher that sends no bus settings: they come from the manifest
-            manifest = load_manifest(cfg["manifest"], cfg["overrides"])
-        bus = BusSettings(**cfg["bus"]) if "bus" in cfg else manifest.bus
-        member = Member(cfg["run_id"], me, participants, bus, on_event=on_event,
-                        on_stop=lambda reason: stop(), on_lost=on_lost)
-        phase.step = "loading the manifest (importing service code)"
-        member.start_heartbeat(phase, heartbeat_period(cfg.get("setup_silence_s", 60.0)))
-        if manifest is None:
-            manifest = load_manifest(cfg["manifest"], cfg["overrides"])
+            self.manifest = load_manifest(cfg["manifest"], cfg["overrides"])
+        bus = BusSettings(**cfg["bus"]) if "bus" in cfg else self.manifest.bus
+        self.member = Member(cfg["run_id"], self.me, self.participants, bus, on_event=self.on_event,
+                             on_stop=lambda reason: self.stop(), on_lost=self.on_lost)
+        self.phase.step = "loading the manifest (importing service code)"
+        self.member.start_heartbeat(self.phase, heartbeat_period(cfg.get("setup_silence_s", 60.0)))
+
+    def build(self):
+        """The runner of this process's services, set up and attached to the bus."""
+        cfg = self.cfg
+        if self.manifest is None:
+            self.manifest = load_manifest(cfg["manifest"], cfg["overrides"])
         # the launcher compiled the plan (the calibration length may depend on a cache): every process
         # runs the same one
         from aosim.compose.plan import Plan, compile_plan
-        plan = Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg else compile_plan(manifest)
+        plan = Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg else compile_plan(self.manifest)
         from aosim.control.queryables import attach_control      # after the heartbeat: heavy imports
         from aosim.runtime.scheduler import ProcessRunner
-        runner = ProcessRunner(manifest, manifest.processes[me], cfg["run_id"], Path(cfg["out_dir"]), log=log,
-                               plan=plan)
-        for exc in pending:
-            stop(exc)
-        phase.runner, phase.step = runner, "setup"
-        set_setup_reporter(phase.report)
+        runner = self.runner = ProcessRunner(self.manifest, self.manifest.processes[self.me], cfg["run_id"],
+                                             Path(cfg["out_dir"]), log=self.log, plan=plan)
+        for exc in self.pending:
+            self.stop(exc)
+        self.phase.runner, self.phase.step = runner, "setup"
+        set_setup_reporter(self.phase.report)
         runner.setup()
         set_setup_reporter(None)
-        phase.step = "attaching to the bus"
-        runner.attach(member.bus)
-        attach_control(runner, member.bus, manifest, Path(cfg["out_dir"]), log)
+        self.phase.step = "attaching to the bus"
+        runner.attach(self.member.bus)
+        attach_control(runner, self.member.bus, self.manifest, Path(cfg["out_dir"]), self.log)
+        return runner
+
+    def run(self) -> dict:
+        """Pass the start barrier and run; the results (``stopped`` if asked to stop before the start)."""
+        runner, member = self.runner, self.member
         member.announce_ready()
-        phase.step = "ready; waiting for the others"
+        self.phase.step = "ready; waiting for the others"
         try:
-            member.wait_all_ready(manifest.run.start_timeout_s, abort=runner.stop_event.is_set,
-                                  silence_s=manifest.run.setup_silence_s, since=t_start)
+            member.wait_all_ready(self.manifest.run.start_timeout_s, abort=runner.stop_event.is_set,
+                                  silence_s=self.manifest.run.setup_silence_s, since=self.t_start)
         except AosimError:
             if runner.fatal is not None:
                 raise runner.fatal from None  # the reason we aborted (e.g. an out-of-sequence frame)
@@ -120,40 +138,56 @@ def main(argv: list[str]) -> int:  # noqa: C901 (known: issue #18 item 5 breaks 
                 raise                         # a participant gone or silent, or run.start_timeout_s
             # asked to stop before the start (Ctrl-C, or another participant failed and says why):
             # stopped, like a stop between two iterations, not one more error
-            results = runner.finish("stopped")
-        else:
-            member.stop_heartbeat()
-            results = runner.run()
-        member.event("final", results=results)
-        member.event("done")
-        return 0
-    except BaseException as exc:  # report every failure, with the service it happened in
+            return runner.finish("stopped")
+        member.stop_heartbeat()
+        return runner.run()
+
+    def report_failure(self, exc: BaseException) -> None:
+        """Log the failure and send it as an error event naming the service it happened in."""
         message = str(exc) if isinstance(exc, AosimError) else f"{type(exc).__name__}: {exc}"
         if not isinstance(exc, AosimError):
             message += "\n" + traceback.format_exc(limit=8)
-        log(f"[{me}] error: {message}")
+        self.log(f"[{self.me}] error: {message}")
         partial = {}
-        if runner is not None:
+        if self.runner is not None:
             try:
-                partial = runner.finish("failed")
+                partial = self.runner.finish("failed")
             except Exception as fexc:
-                log(f"[{me}] could not write partial outputs: {fexc}")
-        if member is not None:
+                self.log(f"[{self.me}] could not write partial outputs: {fexc}")
+        if self.member is not None:
             try:
                 # the service that failed: named by the error, or the one setting up; None when the
                 # failure is not one service's (the bus, a lost frame, a participant gone)
-                service = getattr(exc, "service", None) or phase.current_service()
-                member.event("error", service=service, message=message, results=partial)
-                member.event("done")
+                service = getattr(exc, "service", None) or self.phase.current_service()
+                self.member.event("error", service=service, message=message, results=partial)
+                self.member.event("done")
             except Exception:
                 pass
+
+    def close(self) -> None:
+        set_setup_reporter(None)
+        if self.runner is not None:
+            self.runner.close()
+        if self.member is not None:
+            self.member.close()
+
+
+def main(argv: list[str]) -> int:
+    worker = _Worker(json.loads(argv[0]))
+    signal.signal(signal.SIGTERM, lambda *_: worker.stop())
+    signal.signal(signal.SIGINT, lambda *_: worker.stop())
+    try:
+        worker.join()
+        worker.build()
+        results = worker.run()
+        worker.member.event("final", results=results)
+        worker.member.event("done")
+        return 0
+    except BaseException as exc:  # report every failure, with the service it happened in
+        worker.report_failure(exc)
         return 1
     finally:
-        set_setup_reporter(None)
-        if runner is not None:
-            runner.close()
-        if member is not None:
-            member.close()
+        worker.close()
 
 
 if __name__ == "__main__":

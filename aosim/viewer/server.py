@@ -1,0 +1,148 @@
+"""The Rerun end of a viewer: the ``rerun`` binary, its ports, and the sink a recording goes to.
+
+Servers bind to loopback by default: ``serve-web`` and ``spawn`` start the wheel's own ``rerun``
+binary with ``--bind 127.0.0.1`` (the SDK's ``serve_web_viewer`` always binds 0.0.0.0), on ports
+checked free first (a taken gRPC port only logs an error in Rerun and data would be silently lost).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+from pathlib import Path
+
+from aosim.errors import AosimError
+
+MODES = ("spawn", "connect", "serve-web", "save")
+DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+
+def import_rerun():
+    try:
+        import rerun as rr
+    except ImportError as exc:  # the optional extra
+        raise AosimError("aosim view needs rerun-sdk (pip install 'aosim[viewer]')") from exc
+    return rr
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` binary shipped in the rerun-sdk wheel (or on PATH)."""
+    try:
+        import rerun_cli
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    exe = shutil.which("rerun", path=os.path.dirname(sys.executable)) or shutil.which("rerun")
+    if not exe:
+        raise AosimError("the rerun binary (from rerun-sdk) is not installed")
+    return exe
+
+
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    s = socket.socket()
+    try:
+        s.bind((host, int(port)))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    s = socket.socket()
+    try:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+    finally:
+        s.close()
+
+
+def _wait_listening(port: int, host: str, proc: subprocess.Popen | None, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise AosimError(f"the rerun server exited ({proc.returncode}) before listening on {host}:{port}")
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise AosimError(f"nothing listens on {host}:{port} after {timeout_s:.0f} s")
+
+
+def web_viewer_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str:
+    return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+
+
+def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
+    env = dict(os.environ)
+    env.setdefault("RERUN_ANALYTICS", "false")
+    cmd = [rerun_executable(), *args]
+    log(f"aosim view: starting {' '.join(cmd)}")
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True, env=env)
+
+
+def _local(bind: str) -> str:
+    """Where this host reaches a server bound to ``bind``."""
+    return "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
+
+
+def open_sink(rec, mode: str, target: str | None, bind: str, grpc_port: int | None, web_port: int | None,
+              memory_limit: str, log) -> tuple[str, subprocess.Popen | None]:
+    """Point the recording ``rec`` at its sink; returns (what it goes to, in words; the server this
+    viewer owns and stops at the end, if any).
+
+    mode: "save" (``target`` = the .rrd file), "connect" (``target`` = gRPC URL, default
+    DEFAULT_CONNECT_URL), "serve-web" (a gRPC server and the web viewer on ``bind``, ports
+    ``grpc_port``/``web_port`` or free ones) or "spawn" (the native viewer on ``bind``:``grpc_port``,
+    detached: it stays open after the viewer ends)."""
+    if mode == "save":
+        path = Path(target)
+        if not path.parent.exists():
+            raise AosimError(f"cannot save to {path}: {path.parent} does not exist")
+        rec.save(str(path))
+        return f"saving to {path}", None
+    if mode == "connect":
+        url = target or DEFAULT_CONNECT_URL
+        rec.connect_grpc(url)
+        return f"sending to the Rerun viewer at {url}", None
+    gport = int(grpc_port) if grpc_port else free_port(bind)
+    if not port_free(gport, bind):
+        raise AosimError(f"gRPC port {bind}:{gport} is taken (Rerun would only log an error)")
+    url = f"rerun+http://{_local(bind)}:{gport}/proxy"
+    if mode == "serve-web":
+        wport = int(web_port) if web_port else free_port(bind)
+        if wport == gport or not port_free(wport, bind):
+            raise AosimError(f"web port {bind}:{wport} is taken")
+        server = _start_rerun_server(["--serve-web", "--bind", bind, "--port", str(gport),
+                                      "--web-viewer-port", str(wport), "--server-memory-limit", memory_limit], log)
+        _wait_listening(gport, _local(bind), server)
+        _wait_listening(wport, _local(bind), server)
+        rec.connect_grpc(url)
+        return f"serving the web viewer: open {web_viewer_url(wport, url, _local(bind))} (gRPC {url})", server
+    # spawn: the native viewer, detached, keeps the data after we exit
+    proc = _start_rerun_server(["--bind", bind, "--port", str(gport), "--memory-limit", memory_limit,
+                                "--expect-data-soon"], log)
+    _wait_listening(gport, _local(bind), proc)
+    rec.connect_grpc(url)
+    return f"spawned the native Rerun viewer (pid {proc.pid}, {url})", None
+
+
+def stop_server(server: subprocess.Popen | None) -> None:
+    if server is None:
+        return
+    server.terminate()
+    try:
+        server.wait(5)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        server.wait()
