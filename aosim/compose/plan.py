@@ -89,7 +89,7 @@ class Plan:
     @classmethod
     def from_bytes(cls, data: bytes) -> "Plan":
         """The plan :meth:`to_bytes` wrote (trusted input: written by this run's launcher)."""
-        got = pickle.loads(data)  # noqa: S301 - the launcher's own file, mode 0600
+        got = pickle.loads(data)  # noqa: S301 - the launcher's own file, in its private (0700) directory
         if not isinstance(got, dict) or got.get("schema") != PLAN_SCHEMA:
             raise ValueError("not a plan written by this version of aosim")
         return _frozen(**got["plan"])
