@@ -93,3 +93,11 @@ def test_two_processes_in_lockstep_never_run_further_apart_than_the_window():
         lead = max(lead, k_prod - k_cons)
     assert read == [f"frame{k}" for k in range(n)]
     assert lead <= window + 1 and prod.drained(n) and not inbox
+
+
+def test_only_outputs_read_in_another_process_go_on_the_bus():
+    everything = core(ORDER)
+    assert not any(everything.read_elsewhere(k) for k in CONSUMERS)   # one process: nothing leaves it
+    split = core(["src", "mix"])
+    assert split.read_elsewhere(("src", "out")) and split.read_elsewhere(("mix", "out"))
+    assert not split.read_elsewhere(("big", "out"))

@@ -109,3 +109,28 @@ def test_a_failing_stage_names_itself_in_process(tmp_path):
     finally:
         runner.close()
     assert err.value.service == "src" and "service src failed at iteration 5" in str(err.value)
+
+
+def test_one_process_sends_nothing_on_its_bus(tmp_path):
+    """All stages in one process with a bus (for control and viewers): the manifest's process groups
+    have channels between them, but no frame goes on the bus and no zero-copy lane is made."""
+    import os
+
+    from aosim.runtime.scheduler import ProcessRunner
+    from aosim.transport.bus import Bus, free_ports
+    from aosim.transport.lane import SHM_DIR, segment_name
+
+    m = load_manifest(LOOP)
+    assert compile_plan(m).channels          # one process per service in the manifest
+    run_id = f"rt-onebus-{os.getpid()}"
+    runner = ProcessRunner(m, [s.name for s in m.services], run_id, tmp_path, log=lambda *_: None)
+    bus = Bus(run_id, [f"tcp/127.0.0.1:{free_ports(1)[0]}"], [], shm=False)
+    try:
+        runner.setup()
+        runner.attach(bus, progress=False)
+        assert runner.outbox.sends == frozenset()
+        assert not os.path.exists(os.path.join(SHM_DIR, segment_name(run_id, "big", "out")))
+        runner.run(iterations=3)
+    finally:
+        runner.close()
+        bus.close()

@@ -55,6 +55,9 @@ class Lockstep:
                 if c in self.local_set:
                     self.keep[(src, port)] = max(self.keep.get((src, port), 0), int(d))
         self.remote_consumers = {n: tuple(sorted(cs)) for n, cs in remote.items()}
+        # local outputs with a consumer elsewhere: they go on the bus
+        self._sent = frozenset((src, port) for (src, port), lst in consumers.items()
+                               if src in self.local_set and any(c not in self.local_set for c, _i, _d in lst))
         self.all_remote_consumers = tuple(sorted({c for cs in remote.values() for c in cs}))
         # frames from other processes, released once the most delayed local consumer used them
         self.remote_delay = {key: d for key, d in self.keep.items() if key[0] not in self.local_set}
@@ -81,6 +84,10 @@ class Lockstep:
     def history(self, key: Port, j: int):
         """The recorded frame of ``key`` at iteration ``j`` (KeyError: not recorded or forgotten)."""
         return self._history[key][j]
+
+    def read_elsewhere(self, key: Port) -> bool:
+        """Whether a consumer of local output ``key`` runs in another process."""
+        return key in self._sent
 
     def keeps(self, key: Port) -> bool:
         """Whether a local consumer reads output ``key``."""

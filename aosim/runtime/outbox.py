@@ -29,12 +29,15 @@ class Outbox:
         Specs, consumers and channels.
     outputs : mapping
         local service -> its output port names.
+    remote : callable
+        ``remote((service, port))``: whether a consumer of that output runs in another process (the
+        plan's channels follow the manifest's process groups; a single-process run has none remote).
     progress : bool
         Whether to send progress reports and stamps (False when every stage runs in this process:
         nobody needs credits and no launcher follows).
     """
 
-    def __init__(self, bus, run_id: str, process: str, plan, outputs, progress: bool = True):
+    def __init__(self, bus, run_id: str, process: str, plan, outputs, remote, progress: bool = True):
         self.bus, self.run_id = bus, run_id
         self._pubs: dict = {}
         self._lanes: dict[tuple[str, str], LaneWriter] = {}
@@ -42,7 +45,7 @@ class Outbox:
         for name, ports in outputs.items():
             for port in ports:
                 chans = plan.channels.get((name, port))
-                if not chans:
+                if not chans or not remote((name, port)):
                     continue   # every consumer runs in this process: nothing goes on the bus
                 self._use_shm[(name, port)] = "shm" in chans   # decided once: the placement is fixed
                 if "shm" in chans or "tcp" in chans:

@@ -151,7 +151,8 @@ class ProcessRunner:
         (all stages in one process): no progress messages, nobody needs credits."""
         self.bus = bus
         self.outbox = Outbox(bus, self.run_id, self.process, self.plan,
-                             {n: tuple(self._svc[n].cls.outputs) for n in self.local}, progress)
+                             {n: tuple(self._svc[n].cls.outputs) for n in self.local}, self.lockstep.read_elsewhere,
+                             progress)
         self.inbox.subscribe(bus)
         # late-joining viewers: every output on view/<svc>/<port>, only while someone listens
         self._views = ViewPublisher(bus, self.run_id, {(n, port): self.plan.specs[n][port] for n in self.local
