@@ -327,14 +327,15 @@ class Workers:
         self.children: dict[str, subprocess.Popen] = {}
 
     def start(self, processes: list[str], cfg: dict) -> None:
-        """``cfg``: what every worker gets (``worker.main``); each adds its own ``process``."""
+        """``cfg``: what every worker gets (``worker.main``) but its own ``process``, which goes right
+        after ``overrides`` (tools find a run's workers by ``"process": ...`` then ``"run_id": ...``)."""
         env = dict(os.environ)
         env.setdefault("MALLOC_ARENA_MAX", "2")
         for p in processes:
+            mine = {"manifest": cfg["manifest"], "overrides": cfg["overrides"], "process": p, **cfg}
             # own session: a terminal Ctrl-C reaches the launcher only, which stops everyone in order
-            self.children[p] = subprocess.Popen(
-                [sys.executable, "-m", "aosim.runtime.worker", json.dumps({**cfg, "process": p})],
-                start_new_session=True, env=env)
+            self.children[p] = subprocess.Popen([sys.executable, "-m", "aosim.runtime.worker", json.dumps(mine)],
+                                                start_new_session=True, env=env)
 
     def check_exits(self) -> None:
         """A worker that exited with an error before saying it was done is an error of its own."""
