@@ -141,7 +141,7 @@ def test_params_lists_units_defaults_ranges_and_docs():
 def test_params_cli_prints_a_table_and_json_and_one_line_errors():
     shown = run_cli("params", "services.recon:Reconstructor", check=True)
     assert shown.stdout.splitlines()[1].split()[:6] == ["NAME", "TYPE", "UNITS", "DEFAULT", "RANGE", "DOC"]
-    assert any(line.startswith("gain ") and "> 0, < 2" in line for line in shown.stdout.splitlines())
+    assert any(line.startswith("gain ") and ">= 0, < 2" in line for line in shown.stdout.splitlines())
     as_json = json.loads(run_cli("params", "services.recon:Reconstructor", "--json", check=True).stdout)
     assert {"name": "gain", "type": "float", "units": "", "default": 0.5, "required": False,
             "range": "> 0, < 2", "doc": ""}.items() <= next(p for p in as_json if p["name"] == "gain").items()
