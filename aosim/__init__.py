@@ -6,9 +6,9 @@ The public stage contract is :mod:`aosim.stage` (``aosim.Stage``, ``aosim.In``, 
 """
 
 __version__ = "0.1.0"
-__all__ = ["In", "Out", "Output", "PortSpec", "Stage", "connect"]
+__all__ = ["In", "Out", "Output", "PortSpec", "ShardInfo", "Stage", "connect"]
 
-_STAGE_NAMES = {"In", "Out", "Output", "PortSpec", "Stage"}
+_STAGE_NAMES = {"In", "Out", "Output", "PortSpec", "ShardInfo", "Stage"}
 
 
 def __getattr__(name: str):

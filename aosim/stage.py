@@ -107,6 +107,26 @@ class RunInfo:
         return self.calibration_iterations + self.iterations
 
 
+@dataclasses.dataclass(frozen=True)
+class ShardInfo:
+    """Which part of a sharded service one member computes (manifest ``shards = N``).
+
+    Attributes
+    ----------
+    parent : str
+        The service's name in the manifest (``wfs``); the member is ``wfs.<index>``, and its random
+        stream is the parent's, so a shard draws exactly what the unsharded stage draws for its part.
+    index : int
+        This member's part, 0 … count − 1.
+    count : int
+        How many members the service is split into.
+    """
+
+    parent: str
+    index: int
+    count: int
+
+
 @dataclasses.dataclass
 class StageContext:
     """What ``setup`` receives.
@@ -161,6 +181,8 @@ class Stage:
     outputs: ClassVar[dict[str, Out]] = {}
     Params: ClassVar[type] = NoParams
     live_params: ClassVar[tuple[str, ...]] = ()
+    #: the part of a sharded service this instance computes; None for a whole (unsharded) stage
+    shard: ShardInfo | None = None
 
     def __init__(self, name: str, params: Any, run: RunInfo):
         self.name = name
@@ -194,6 +216,34 @@ class Stage:
     def finish(self) -> dict:
         """Write the final files; return summary sections to merge into summary.json."""
         return {}
+
+    # -- sharding: one stage over several processes (manifest ``shards = N``) ---------------
+    @classmethod
+    def shard_parts(cls, params: Any) -> int:
+        """How many parts at most this stage's work splits into (a WFS: its rows of sub-apertures
+        with a valid one); 0, the default, means it cannot be sharded, and a manifest asking for
+        ``shards`` > 1 is an error naming the key.
+
+        A shardable stage also writes :meth:`shard_output_specs` and :meth:`gather`, and its
+        ``setup``/``step`` compute only the part ``self.shard`` (a :class:`ShardInfo`) when it is set.
+        The runtime gives a shard the random stream of its parent service, and a gather member,
+        named like the service, publishes the whole outputs with the unsharded stage's specs, so
+        consumers never know. Only outputs published every iteration are gathered; decimated ones
+        (viewer images) are published by each member under its own name.
+        """
+        return 0
+
+    @classmethod
+    def shard_output_specs(cls, params: Any, run: RunInfo, input_specs: dict[str, Any],
+                           shard: ShardInfo) -> dict[str, PortSpec]:
+        """PortSpec of every output of one shard: its part of each output (pure, cheap)."""
+        raise NotImplementedError(f"{cls.__name__} declares shard_parts but no shard_output_specs")
+
+    @classmethod
+    def gather(cls, params: Any, port: str, parts: list[InputFrame]) -> np.ndarray | Output:
+        """The whole output ``port`` of iteration k from its parts, one frame per shard in shard
+        order; must equal, bit for bit, what the unsharded stage returns."""
+        raise NotImplementedError(f"{cls.__name__} declares shard_parts but no gather")
 
     # -- control hooks (called by the loop thread between iterations) -------------------------
     def control_arrays(self) -> dict[str, np.ndarray]:

@@ -77,6 +77,7 @@ class ServiceSpec:
     inputs: dict[str, list[Edge]]
     process: str
     host: str
+    seed_name: str | None = None   # whose random stream it draws (a shard: its service's); None: its own name
 
 
 @dataclasses.dataclass
@@ -250,8 +251,10 @@ def load_manifest(path: str | Path, overrides: list[str] | None = None) -> Manif
         raise ManifestError(file, "-", "an existing manifest file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ManifestError(file, "-", f"valid TOML ({exc})") from None
-    apply_overrides(raw, overrides or [], file)
-    return validate_manifest(raw, file, path)
+    from aosim.compose.shards import expand_shards, take_shard_overrides, take_shards
+    apply_overrides(raw, take_shard_overrides(raw, overrides or [], file), file)
+    requests = take_shards(raw, file)   # `shards = N`: validated whole, then expanded into members
+    return expand_shards(validate_manifest(raw, file, path), requests, file)
 
 
 def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifest:  # noqa: C901 (known: issue #18 item 5 breaks it up)

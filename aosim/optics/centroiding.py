@@ -106,6 +106,11 @@ class Centroider:
     weights_fwhm_px : for "wcog": FWHM of the Gaussian weight (pixels).
     centres_px : (B, 2) weight centres [cx, cy] (pixels from the image centre); default 0.
         :meth:`set_centres` changes them (the WFS puts the reference spot positions there).
+    blocks : optional [(start, stop), …] ranges of spots covering 0 … B, summed by one product each
+        instead of one for the whole stack. A float32 GEMM's result for a row depends on the
+        matrix's height (the BLAS picks its kernels by size), so a sensor passes its rows of
+        sub-apertures here: a sensor holding only some of those rows (a shard) then computes their
+        centroids bit for bit as the whole sensor does.
 
     ``__call__(images)`` returns float32 (B, 2) centroids in pixels, overwritten each call;
     the sums are accumulated in float32 by a single (B, P²) @ (P², 3) product.
@@ -113,7 +118,7 @@ class Centroider:
 
     def __init__(self, n_spots: int, P: int, method: str = "cog", threshold: float = 0.0,
                  threshold_mode: str = "relative", weights_fwhm_px: float | None = None,
-                 centres_px: np.ndarray | None = None):
+                 centres_px: np.ndarray | None = None, blocks: list[tuple[int, int]] | None = None):
         if method not in ("cog", "tcog", "wcog"):
             raise ValueError(f"centroider must be 'cog', 'tcog' or 'wcog', got {method!r}")
         if threshold_mode not in ("relative", "absolute"):
@@ -131,6 +136,9 @@ class Centroider:
         self._max = np.empty((B, 1, 1), dtype=np.float32)
         self._sums = np.empty((B, 3), dtype=np.float32)
         self._out = np.empty((B, 2), dtype=np.float32)
+        self.blocks = [(0, B)] if blocks is None else [(int(a), int(b)) for a, b in blocks]
+        if sum(b - a for a, b in self.blocks) != B or any(b <= a for a, b in self.blocks):
+            raise ValueError(f"blocks must be non-empty ranges covering the {B} spots, got {blocks}")
         self.weights = None
         self.set_centres(np.zeros((B, 2)) if centres_px is None else centres_px)
 
@@ -157,5 +165,7 @@ class Centroider:
         else:
             src = self._work
             np.multiply(images, self.weights, out=src)
-        np.matmul(src.reshape(B, P * P), self._M, out=self._sums)
+        flat = src.reshape(B, P * P)
+        for a, b in self.blocks:
+            np.matmul(flat[a:b], self._M, out=self._sums[a:b])
         return _ratio(self._sums, self._out)

@@ -129,6 +129,10 @@ class ShackHartmann:
         overridable per call.
     phase_oversampling : u ≥ 1, phase samples per pupil pixel side (see module doc).
     threads : FFTW threads (1 by default).
+    rows : optional (r0, r1): model only the valid sub-apertures of rows r0 … r1 − 1 (a shard of
+        a sensor, :func:`aosim.optics.subapertures.row_shards`); their spots, frames, centroids
+        and slopes are bit for bit those of the whole sensor (spots and centroids are computed
+        row block by row block of sub-apertures: ``row_blocks``).
 
     Attributes
     ----------
@@ -150,7 +154,7 @@ class ShackHartmann:
                  pixel_scale_rad: float, pixels_per_subap: int, valid_threshold: float = 0.5,
                  centroider: str = "cog", threshold: float = 0.0, weights_fwhm_px: float | None = None,
                  threshold_mode: str = "relative", flux: float = 1.0, phase_oversampling: int = 1,
-                 threads: int = 1):
+                 threads: int = 1, rows: tuple[int, int] | None = None):
         pupil = np.ascontiguousarray(pupil, dtype=np.float32)
         if pupil.ndim != 2 or pupil.shape[0] != pupil.shape[1]:
             raise ValueError(f"pupil must be square (n, n), got {pupil.shape}")
@@ -180,12 +184,20 @@ class ShackHartmann:
         self.flux = float(flux)
 
         valid, frac = valid_subapertures(pupil, n_subaps, valid_threshold)
+        self.rows = (0, n_subaps) if rows is None else (int(rows[0]), int(rows[1]))
+        if rows is not None:
+            valid = valid.copy()
+            valid[: self.rows[0]] = False
+            valid[self.rows[1]:] = False
         self.valid = valid
         self.valid_index = np.argwhere(valid).astype(np.int64)  # row-major
         self.n_valid = B = int(self.valid_index.shape[0])
         if B == 0:
             raise ValueError("no valid sub-aperture")
         iv, jv = self.valid_index[:, 0], self.valid_index[:, 1]
+        # (row, start, stop): the valid sub-apertures of each row of sub-apertures, in slope order
+        self.row_blocks = [(int(r), int(np.searchsorted(iv, r)), int(np.searchsorted(iv, r, side="right")))
+                           for r in np.unique(iv)]
         self.illuminated_fraction = frac[iv, jv]
         p2 = (pupil.astype(np.float64) ** 2).reshape(n_subaps, self.p, n_subaps, self.p).mean(axis=(1, 3))
         self.flux_fraction = p2[iv, jv]
@@ -224,7 +236,8 @@ class ShackHartmann:
         self._frame = np.empty((B, P, P), dtype=np.float32)
         self.last_slopes = np.zeros(2 * B, dtype=np.float32)
         self.last_centroids_px = np.zeros((B, 2), dtype=np.float32)
-        self.centroider = Centroider(B, P, centroider, threshold, threshold_mode, weights_fwhm_px)
+        self.centroider = Centroider(B, P, centroider, threshold, threshold_mode, weights_fwhm_px,
+                                     blocks=[(a, b) for _, a, b in self.row_blocks])
         self.reference = np.zeros(2 * B, dtype=np.float32)
         self.reference_px = np.zeros((B, 2))
         self.calibrate_reference()
@@ -330,8 +343,15 @@ class ShackHartmann:
         """Detector frame float32 (n_valid, P, P) e⁻ of noiseless ``spots`` (photons) through
         ``detector`` (an :class:`aosim.optics.detector.Detector`), each sub-aperture's sky scaled by
         its illuminated fraction; ``noise`` False gives the expected frame (no draws from ``rng``).
+        ``rng`` may be a list of Generators, one per entry of ``row_blocks``: each row of
+        sub-apertures then draws its noise from its own, so a shard draws what the whole sensor does.
         Written into an internal buffer (overwritten by the next call) and kept as ``last_frame``."""
-        frame = detector.expose(spots, rng, noise=noise, fraction=self.illuminated_fraction, out=self._frame)
+        if isinstance(rng, (list, tuple)):   # one generator per row of sub-apertures: row_blocks
+            frac, frame = self.illuminated_fraction, self._frame
+            for (_, a, b), g in zip(self.row_blocks, rng, strict=True):
+                detector.expose(spots[a:b], g, noise=noise, fraction=frac[a:b], out=frame[a:b])
+        else:
+            frame = detector.expose(spots, rng, noise=noise, fraction=self.illuminated_fraction, out=self._frame)
         self.last_frame = frame
         return frame
 
@@ -372,7 +392,7 @@ class ShackHartmann:
         flat = np.zeros((self.n, self.n), dtype=np.float32)
         flux = self.flux if self.flux > 0 else 1.0
         img = self.spots(flat, flux=flux)
-        self.reference_px = Centroider(self.n_valid, self.P, "cog")(img).astype(np.float64)
+        self.reference_px = Centroider(self.n_valid, self.P, "cog", blocks=self.centroider.blocks)(img).astype(np.float64)
         self.centroider.set_centres(self.reference_px)
         self.reference = np.zeros(2 * self.n_valid, dtype=np.float32)
         ref = self.slopes_from_images(img).copy()
@@ -382,9 +402,12 @@ class ShackHartmann:
 
     def mosaic(self, images: np.ndarray | None = None) -> np.ndarray:
         """Detector mosaic float32 (n_subaps·P, n_subaps·P) of ``images`` (n_valid, P, P)
-        (default ``last_frame``), invalid sub-apertures zero, row = y (for viewers)."""
+        (default ``last_frame``), invalid sub-apertures zero, row = y (for viewers); a sensor of
+        ``rows`` (r0, r1) gives its band, ((r1 − r0)·P, n_subaps·P)."""
         images = self.last_frame if images is None else images
         S, P = self.n_subaps, self.P
         full = np.zeros((S * S, P, P), dtype=np.float32)
         full[self.valid_index[:, 0] * S + self.valid_index[:, 1]] = images
-        return full.reshape(S, S, P, P).transpose(0, 2, 1, 3).reshape(S * P, S * P)
+        full = full.reshape(S, S, P, P).transpose(0, 2, 1, 3).reshape(S * P, S * P)
+        r0, r1 = self.rows
+        return full if (r0, r1) == (0, S) else full[r0 * P:r1 * P]

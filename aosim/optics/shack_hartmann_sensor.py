@@ -30,7 +30,7 @@ from aosim.optics.detector import Detector, sky_photons_per_pixel, star_photons
 from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
 from aosim.optics.pupil import make_pupil
 from aosim.optics.shack_hartmann import ShackHartmann
-from aosim.optics.subapertures import valid_subapertures
+from aosim.optics.subapertures import row_shards, valid_subapertures
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, SlopesMeta, content_key
 from aosim.compose.params import param, to_plain
@@ -133,6 +133,19 @@ def port_specs(params: ShackHartmannParams, input_specs: dict, owner: str,
             "spots": PortSpec((side, side), "float32", "e-", ImageMeta().to_meta())}
 
 
+def shard_rows(params: ShackHartmannParams, count: int) -> list[tuple[int, int]]:
+    """The rows of sub-apertures of each of ``count`` shards of a sensor with ``params``: contiguous
+    bands of about equal numbers of valid sub-apertures (:func:`aosim.optics.subapertures.row_shards`)."""
+    valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
+    return row_shards(valid, count)
+
+
+def lit_rows(params: ShackHartmannParams) -> int:
+    """How many rows of sub-apertures hold a valid one: the most shards a sensor splits into."""
+    valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
+    return int(valid.any(axis=1).sum())
+
+
 class ShackHartmannParts:
     """The parts of one sensor built from its parameters, with the buffers of its line of sight.
 
@@ -141,6 +154,9 @@ class ShackHartmannParts:
     params : ShackHartmannParams
     dt_s : float
         The run's time step (s): the exposure when ``integration_time_s`` is 0.
+    rows : (int, int), optional
+        Model only the sub-apertures of rows r0 … r1 − 1 (a shard of the sensor, see
+        :func:`shard_rows`); ``slopes`` then holds their part, bit for bit that of the whole sensor.
 
     Attributes
     ----------
@@ -160,7 +176,7 @@ class ShackHartmannParts:
         The stage's output buffer.
     """
 
-    def __init__(self, params: ShackHartmannParams, dt_s: float):
+    def __init__(self, params: ShackHartmannParams, dt_s: float, rows: tuple[int, int] | None = None):
         p = params
         self.params, self.dt_s = p, dt_s
         self.pixel_m = p.telescope_diameter_m / p.pupil_pixels
@@ -168,7 +184,8 @@ class ShackHartmannParts:
         self.sensor = ShackHartmann(self.pupil, self.pixel_m, p.n_subaps, p.wavelength_m,
                                     p.pixel_scale_arcsec * ARCSEC, p.pixels_per_subap, p.valid_threshold,
                                     centroider=p.centroider, threshold=p.threshold,
-                                    weights_fwhm_px=p.weights_fwhm_px or None, phase_oversampling=p.phase_oversampling)
+                                    weights_fwhm_px=p.weights_fwhm_px or None, phase_oversampling=p.phase_oversampling,
+                                    rows=rows)
         t = p.integration_time(dt_s)
         area = (p.telescope_diameter_m / p.n_subaps) ** 2
         self.flux = p.star_flux(dt_s)

@@ -102,7 +102,7 @@ class ProcessRunner:
         for name in self.local:
             s = self.m.service(name)
             stage = s.cls(name, s.params, self.info)
-            ctx = StageContext(name=name, run=self.info, rng=stage_rng(self.m.run.seed, name),
+            ctx = StageContext(name=name, run=self.info, rng=stage_rng(self.m.run.seed, s.seed_name or name),
                                input_specs=input_specs_for(self.m, s, self.m.specs), out_dir=self.out_dir,
                                log=self.log)
             try:

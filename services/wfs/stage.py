@@ -9,13 +9,24 @@ viewers (:class:`aosim.ports.ImageMeta`). Noise is off during calibration.
 
 The physics is :mod:`aosim.optics.shack_hartmann_sensor` (parts: line of sight → spots → detector →
 centroider); this module is the stage around it.
+
+Noise: each row of sub-apertures draws from its own stream (spawned, in row order, from the stage's
+generator), so the draws of a row never depend on which other rows a process holds.
+
+Sharding (manifest ``shards = N``, :mod:`aosim.compose.shards`): by rows of sub-apertures, in bands
+of about equal numbers of valid sub-apertures (:func:`aosim.optics.shack_hartmann_sensor.shard_rows`);
+a shard's ``slopes`` are [sx…, sy…] of its band, the gather interleaves them back into the whole
+vector, bit for bit the unsharded one. Each shard publishes the ``spots`` band of its rows.
 """
 
 from __future__ import annotations
 
+import numpy as np
+
 from aosim.optics import shack_hartmann_sensor as sh
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
-from aosim.stage import Stage
+from aosim.ports import ImageMeta
+from aosim.stage import PortSpec, Stage
 
 __all__ = ["ShackHartmannParams", "ShackHartmannWFS"]
 
@@ -32,10 +43,30 @@ class ShackHartmannWFS(Stage):
     def output_specs(cls, params, run, input_specs):
         return sh.port_specs(params, input_specs, f"{cls.__module__}.{cls.__qualname__}")
 
+    @classmethod
+    def shard_parts(cls, params):
+        return sh.lit_rows(params)
+
+    @classmethod
+    def shard_output_specs(cls, params, run, input_specs, shard):
+        whole = cls.output_specs(params, run, input_specs)   # the footprint is checked as for the whole
+        r0, r1 = sh.shard_rows(params, shard.count)[shard.index]
+        n_valid = int(sh.slopes_meta(params, "").valid[r0:r1].sum())
+        P, S = params.pixels_per_subap, params.n_subaps
+        return {"slopes": PortSpec((2 * n_valid,), "float32", "rad", {"rows": [r0, r1], "n_valid": n_valid}),
+                "spots": PortSpec(((r1 - r0) * P, S * P), "float32", whole["spots"].units, ImageMeta().to_meta())}
+
+    @classmethod
+    def gather(cls, params, port, parts):
+        halves = [f.array.reshape(2, -1) for f in parts]   # each part is [sx…, sy…] of its rows
+        return np.concatenate([h[0] for h in halves] + [h[1] for h in halves])
+
     def setup(self, ctx):
-        self.parts = ShackHartmannParts(self.params, self.run.dt_s)
+        rows = None if self.shard is None else sh.shard_rows(self.params, self.shard.count)[self.shard.index]
+        self.parts = ShackHartmannParts(self.params, self.run.dt_s, rows=rows)
         self.sensor = self.parts.sensor
-        self.rng = ctx.rng
+        streams = ctx.rng.bit_generator.seed_seq.spawn(self.params.n_subaps)   # one per row, in row order
+        self.rng = [np.random.Generator(np.random.PCG64(streams[r])) for r, _, _ in self.sensor.row_blocks]
 
     def control_arrays(self) -> dict:
         return {"reference": self.sensor.reference}
