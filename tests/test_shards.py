@@ -22,7 +22,7 @@ from aosim.optics.pupil import make_pupil
 from aosim.optics.shack_hartmann import ShackHartmann
 from aosim.optics.subapertures import row_shards, valid_subapertures
 from tests import netns
-from tests.conftest import COMPOSE, ROOT, run_cli
+from tests.conftest import COMPOSE, MANIFESTS, ROOT, run_cli
 
 PAPER = COMPOSE / "paper-scaling.toml"
 SMALL = ["--set", "shared.pupil_pixels=128", "--set", "dm.n_actuators=17", "--set", "run.checkpoint_every=0",
@@ -215,3 +215,31 @@ def test_shards_on_two_hosts_are_identical(unsharded, tmp_path, cache):
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert "wfs1.0@a" in summary["run"]["placement"] and "wfs1.1@b" in summary["run"]["placement"]
     assert_same(unsharded, physics(tmp_path / "a", tmp_path / "b"))
+
+
+# ------------------------------------------------------------------ atmosphere by layers, science by targets
+GLAO = MANIFESTS / "glao-2wfs.toml"
+GLAO_SHORT = ["--iterations", "8", "--set", "science.exposure_start=0", "--set", "run.checkpoint_every=0"]
+
+
+@pytest.fixture(scope="module")
+def glao_unsharded(tmp_path_factory, cache):
+    out = tmp_path_factory.mktemp("glao-unsharded")
+    run_cli("up", GLAO, "--out", out, "--single-process", "--quiet", *GLAO_SHORT, check=True, timeout=500, env=cache)
+    return physics(out)
+
+
+@pytest.mark.parametrize("single", [True, False], ids=["one-process", "process-per-member"])
+def test_atmosphere_by_layers_and_science_by_targets_are_identical(glao_unsharded, tmp_path, cache, single):
+    """Two layers on two members, two targets on two members (each writing its own FITS and summary
+    entry), and a WFS in two bands: the PSFs and the science summary are those of the whole run."""
+    run_cli("up", GLAO, "--out", tmp_path, "--quiet", *GLAO_SHORT, "--set", "atmos.shards=2",
+            "--set", "science.shards=2", "--set", "wfs1.shards=2", *(["--single-process"] if single else
+                                                                    ["--run-id", "shards-glao"]),
+            check=True, timeout=500, env=cache)
+    m = load_manifest(GLAO, ["atmos.shards=2", "science.shards=2"])
+    assert [s.name for s in m.services if s.name.startswith(("atmos", "science"))] == [
+        "atmos.0", "atmos.1", "atmos", "science.0", "science.1", "science"]
+    assert m.specs["atmos.0"]["layers"].meta["heights_m"] == [0.0]
+    assert m.specs["science.1"]["psf"].meta["targets"] == ["off"]
+    assert_same(glao_unsharded, physics(tmp_path))

@@ -9,6 +9,10 @@ every off-axis footprint up to ``field_radius_arcsec`` at that layer's height (a
 little more than the pupil). Loop frame j is the atmosphere at time j·dt; the wind moves each layer
 by v·dt between frames. During a calibration phase (iterations before the loop) the layers are
 zero and do not move.
+
+Sharding (manifest ``shards = N``): by layers, contiguous groups; each layer draws from its own
+seed (spawned in layer order from the stage's generator) whichever member holds it, and the gather
+puts the windows and their ``offsets_px`` back in layer order.
 """
 
 from __future__ import annotations
@@ -73,6 +77,11 @@ class AtmosphereParams:
         return [self.window_pixels(layer.height_m) for layer in self.layers]
 
 
+def _layer_range(n_layers: int, shard) -> tuple[int, int]:
+    """Layers a … b − 1 of one shard: contiguous, as equal in number as they divide."""
+    return shard.index * n_layers // shard.count, (shard.index + 1) * n_layers // shard.count
+
+
 class Atmosphere(Stage):
     """Frozen-flow multi-layer von Kármán atmosphere (infinite screens: services.atmos.screens)."""
 
@@ -87,10 +96,29 @@ class Atmosphere(Stage):
                 "sizes_px": sizes, "pixel_scale_m": params.pixel_scale_m}
         return {"layers": PortSpec((sum(m * m for m in sizes),), "float32", "m", meta)}
 
+    # -- sharding by layers (manifest shards = N): each member blows its own layers -------------
+    @classmethod
+    def shard_parts(cls, params):
+        return len(params.layers)
+
+    @classmethod
+    def shard_output_specs(cls, params, run, input_specs, shard):
+        a, b = _layer_range(len(params.layers), shard)
+        return cls.output_specs(dataclasses.replace(params, layers=params.layers[a:b]), run, input_specs)
+
+    @classmethod
+    def gather(cls, params, port, parts):
+        return Output(np.concatenate([f.array for f in parts]),
+                      {"offsets_px": [o for f in parts for o in f.meta["offsets_px"]]})
+
     def setup(self, ctx):
+        seeds = ctx.rng.bit_generator.seed_seq.spawn(len(self.params.layers))   # one per layer of the whole
+        if self.shard is not None:   # this member's layers only, each from its own seed as when whole
+            a, b = _layer_range(len(self.params.layers), self.shard)
+            self.params = dataclasses.replace(self.params, layers=self.params.layers[a:b])
+            seeds = seeds[a:b]
         p = self.params
         sizes = p.window_sizes()
-        seeds = ctx.rng.bit_generator.seed_seq.spawn(len(p.layers))
         self.out = np.empty(sum(m * m for m in sizes), dtype=np.float32)
         self.windows = layer_windows(self.out, sizes)
         self.screens = []

@@ -5,6 +5,10 @@ PSF by zero-padded FFT (Nyquist at the target wavelength by default); long expos
 iteration ``exposure_start`` on. ``finish`` writes ``science_<target>.fits`` and returns the
 ``science`` section of summary.json (Strehl from the PSF peak and from the residual phase variance,
 FWHM, EE50/EE80 radii, residual rms).
+
+Sharding (manifest ``shards = N``): by targets, contiguous groups of about equal size; each member
+images, writes and summarises its own targets, and the gather stacks their PSFs and Strehls back in
+target order (every target's PSF is computed alone, so the bits do not change).
 """
 
 from __future__ import annotations
@@ -66,6 +70,12 @@ class ScienceParams:
         return self.fft_size or int(round(self.samples_per_lambda_over_d * self.pupil_pixels))
 
 
+def _targets_of(params: ScienceParams, shard) -> ScienceParams:
+    """The parameters of one shard: contiguous targets, as equal in number as they divide."""
+    T, n, i = len(params.targets), shard.count, shard.index
+    return dataclasses.replace(params, targets=params.targets[i * T // n:(i + 1) * T // n])
+
+
 class ScienceCamera(Stage):
     """Imaging of point sources through all layers; long-exposure PSF metrics per target."""
 
@@ -89,7 +99,23 @@ class ScienceCamera(Stage):
         return {"psf": PortSpec((T, N, N), "float32", "", ImageMeta("psf", names).to_meta()),
                 "strehl": PortSpec((T,), "float32", "", StrehlMeta(names).to_meta())}
 
+    # -- sharding by targets (manifest shards = N): each member images its own targets ---------
+    @classmethod
+    def shard_parts(cls, params):
+        return len(params.targets)
+
+    @classmethod
+    def shard_output_specs(cls, params, run, input_specs, shard):
+        cls.output_specs(params, run, input_specs)   # every footprint checked as for the whole
+        return cls.output_specs(_targets_of(params, shard), run, {})
+
+    @classmethod
+    def gather(cls, params, port, parts):
+        return np.concatenate([f.array for f in parts])   # (T, N, N) PSFs and (T,) Strehls, target order
+
     def setup(self, ctx):
+        if self.shard is not None:   # this member's targets only: its PSFs, FITS files and summary entries
+            self.params = _targets_of(self.params, self.shard)
         p = self.params
         self.out_dir = Path(ctx.out_dir)
         self.pixel_m = p.telescope_diameter_m / p.pupil_pixels
