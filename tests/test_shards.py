@@ -71,7 +71,7 @@ def test_placement_in_the_manifest_table(tmp_path):
 
 
 @pytest.mark.parametrize("overrides, key, expected", [
-    (["atmos.shards=2"], "services.atmos.shards", "Atmosphere cannot be split"),
+    (["recon.shards=2"], "services.recon.shards", "Reconstructor cannot be split"),
     (["wfs1.shards=33"], "services.wfs1.shards", "at most 32"),
     (["wfs1.shards=0"], "services.wfs1.shards", "from 1 to 1024"),
     (["wfs1.shards=two"], "services.wfs1.shards", "from 1 to 1024"),
@@ -114,6 +114,18 @@ def test_a_band_of_rows_computes_its_slopes_and_noise_bit_for_bit(n, S, P, u, ce
             sel = (full.valid_index[:, 0] >= r0) & (full.valid_index[:, 0] < r1)
             assert np.array_equal(np.concatenate([whole[:B][sel], whole[B:][sel]]), got), (count, r0, r1)
             assert np.array_equal(full.reference.reshape(2, -1)[:, sel].ravel(), part.reference)
+
+
+@pytest.mark.parametrize("source_altitude_m", [np.inf, 90e3])
+def test_the_opd_of_a_band_of_rows_is_that_of_the_whole_pupil(source_altitude_m):
+    from aosim.optics.propagation import path_opd
+    rng = np.random.default_rng(3)
+    layers = [rng.standard_normal((150, 150)).astype(np.float32), rng.standard_normal((170, 170)).astype(np.float32)]
+    args = (layers, [0.0, 5e3], [[0.25, 0.5], [0.75, 0.1]], 0.05, [2e-5, -1e-5], 128)
+    whole = path_opd(*args, source_altitude_m=source_altitude_m)
+    for a, b in ((0, 9), (31, 77), (120, 128)):
+        band = path_opd(*args, source_altitude_m=source_altitude_m, rows=(a, b))
+        assert np.array_equal(band[a:b], whole[a:b]) and not band[:a].any() and not band[b:].any()
 
 
 def test_row_bands_cover_every_row_with_balanced_work():

@@ -124,11 +124,11 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
         where = f"services.{s.name}"
         parts = int(s.cls.shard_parts(s.params))
         if parts <= 0:
-            raise ManifestError(file, f"{where}.shards", f"1: {s.cls.__name__} cannot be split over processes "
-                                                         "(its stage declares no shard_parts)")
+            raise ManifestError(file, f"{where}.shards", f"no shards (or shards = 1): {s.cls.__name__} cannot be split "
+                                                         "over processes (its stage declares no shard_parts)")
         if req.count > parts:
-            raise ManifestError(file, f"{where}.shards", f"at most {parts}: {s.cls.__name__} with these parameters "
-                                                         f"splits into {parts} parts, got {req.count}")
+            raise ManifestError(file, f"{where}.shards", f"at most {parts} ({s.cls.__name__} with these parameters "
+                                                         f"splits into {parts} parts), got {req.count}")
         for index in range(req.count):
             place = req.placement.get(index, {})
             host = place.get("host", s.host)

@@ -78,6 +78,7 @@ def path_opd(
     n_out: int,
     out: np.ndarray | None = None,
     source_altitude_m: float = math.inf,
+    rows: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Sum of the layers' OPD along one line of sight, float32 (n_out, n_out), metres.
 
@@ -95,6 +96,9 @@ def path_opd(
     source_altitude_m : source altitude H (m); ``inf`` (default) for a star. A finite H
         (laser guide star, cone effect) shrinks each footprint by s = 1 − h/H about the
         line of sight; that path uses gathered indices and allocates temporaries.
+    rows : optional (a, b): compute only output rows a … b − 1 (the others are 0), bit for bit
+        as in the whole (every output pixel is interpolated on its own); the footprint is checked
+        for the whole pupil. A shard of a WFS needs only the rows of its sub-apertures.
 
     Returns ``out`` (or a new array). Raises :class:`FootprintError` (a ``ValueError``)
     naming the layer if any interpolation support pixel falls outside the window, and
@@ -132,6 +136,7 @@ def path_opd(
     out[...] = 0.0
     tmp = None
     half_out = (n_out - 1) / 2.0
+    a, b = (0, n_out) if rows is None else (max(0, int(rows[0])), min(n_out, int(rows[1])))
     for ell in range(n_layers):
         centre = (layers[ell].shape[0] - 1) / 2.0
         h = float(heights[ell])
@@ -145,9 +150,9 @@ def path_opd(
         if scale == 1.0:
             if tmp is None:
                 tmp = _scratch_buffer((n_out, n_out))
-            _add_shifted(layer, ax - half_out, ay - half_out, n_out, out, tmp, ell, h)
+            _add_shifted(layer, ax - half_out, ay - half_out, n_out, out, tmp, ell, h, a, b)
         else:
-            _add_scaled(layer, ax, ay, scale, n_out, out, ell, h)
+            _add_scaled(layer, ax, ay, scale, n_out, out, ell, h, a, b)
     return out
 
 
@@ -159,8 +164,9 @@ def _check(lo: int, hi: int, m: int, ell: int, h: float, axis: str, coord: float
         )
 
 
-def _add_shifted(layer, sx, sy, n, out, tmp, ell, h):
-    """out += bilinear(layer at (sx + p, sy + q)), uniform shift, four-slice weighted sum."""
+def _add_shifted(layer, sx, sy, n, out, tmp, ell, h, a=0, b=None):
+    """out[a:b] += bilinear(layer at (sx + p, sy + q)), uniform shift, four-slice weighted sum."""
+    b = n if b is None else b
     m = layer.shape[0]
     ix, fx = _split(sx)
     iy, fy = _split(sy)
@@ -175,16 +181,17 @@ def _add_shifted(layer, sx, sy, n, out, tmp, ell, h):
     for w, dx, dy in terms:
         if w == 0.0:
             continue
-        block = layer[iy + dy : iy + dy + n, ix + dx : ix + dx + n]
+        block = layer[iy + dy + a : iy + dy + b, ix + dx : ix + dx + n]
         if w == 1.0:
-            out += block
+            out[a:b] += block
         else:
-            np.multiply(block, np.float32(w), out=tmp)
-            out += tmp
+            np.multiply(block, np.float32(w), out=tmp[a:b])
+            out[a:b] += tmp[a:b]
 
 
-def _add_scaled(layer, ax, ay, scale, n, out, ell, h):
-    """out += bilinear(layer at (ax + s(p − c), ay + s(q − c))): cone-effect footprint."""
+def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None):
+    """out[a:b] += bilinear(layer at (ax + s(p − c), ay + s(q − c))): cone-effect footprint."""
+    b = n if b is None else b
     m = layer.shape[0]
     p = (np.arange(n, dtype=np.float64) - (n - 1) / 2.0) * scale
     cx = ax + p
@@ -197,22 +204,23 @@ def _add_scaled(layer, ax, ay, scale, n, out, ell, h):
     _check(int(iy[0]), int(iy[-1]) + int(fy[-1] > 0), m, ell, h, "y", float(cy[0]))
     ix1 = np.minimum(ix + 1, m - 1)
     iy1 = np.minimum(iy + 1, m - 1)
-    rows0 = layer[iy]
-    rows1 = layer[iy1]
+    rows0 = layer[iy[a:b]]
+    rows1 = layer[iy1[a:b]]
     gx = fx[None, :]
     top = rows0[:, ix] * (1 - gx) + rows0[:, ix1] * gx
     bot = rows1[:, ix] * (1 - gx) + rows1[:, ix1] * gx
-    gy = fy[:, None]
-    out += top * (1 - gy) + bot * gy
+    gy = fy[a:b, None]
+    out[a:b] += top * (1 - gy) + bot * gy
 
 
 def sum_stacks(stacks, pixel_scale_m: float, direction_rad, n_out: int, out: np.ndarray, scratch: np.ndarray,
-               source_altitude_m: float = math.inf) -> np.ndarray:
+               source_altitude_m: float = math.inf, rows: tuple[int, int] | None = None) -> np.ndarray:
     """OPD (m) along one line of sight through several layer stacks (atmosphere, DM surfaces).
 
     stacks : iterable of (layers (L, M, M) float32, heights_m (L,), offsets_px (L, 2) or None);
         None entries are skipped (e.g. a delayed DM surface before its first frame).
     out, scratch : float32 (n_out, n_out) destination and work array (allocated by the caller once).
+    rows : optional (a, b): only output rows a … b − 1 (see :func:`path_opd`).
     Returns ``out`` = Σ over stacks of :func:`path_opd`.
     """
     out[...] = 0.0
@@ -223,7 +231,7 @@ def sum_stacks(stacks, pixel_scale_m: float, direction_rad, n_out: int, out: np.
         if offsets is None:
             offsets = [[0.0, 0.0]] * len(heights)
         path_opd(layers, heights, offsets, pixel_scale_m, direction_rad, n_out, out=scratch,
-                 source_altitude_m=source_altitude_m)
+                 source_altitude_m=source_altitude_m, rows=rows)
         out += scratch
     return out
 

@@ -198,13 +198,17 @@ class ShackHartmannParts:
         self._opd = np.zeros((p.pupil_pixels, p.pupil_pixels), np.float32)
         self._scratch = np.zeros_like(self._opd)
         self.slopes = np.zeros(2 * self.sensor.n_valid, np.float32)
+        # a band of rows needs the OPD of its pupil rows only (± 1 for the oversampling's interpolation)
+        per = p.pupil_pixels // p.n_subaps
+        self._opd_rows = None if rows is None else (rows[0] * per - 1, rows[1] * per + 1)
 
     def path_opd(self, layers) -> np.ndarray:
         """Pupil OPD float32 (pupil_pixels, pupil_pixels), metres, towards the guide star through
-        the layer frames ``layers`` (atmosphere, DM surfaces); a buffer overwritten by the next call."""
+        the layer frames ``layers`` (atmosphere, DM surfaces); a buffer overwritten by the next call.
+        A band of ``rows`` computes only its pupil rows (± 1), the others stay 0."""
         p = self.params
         return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.direction, p.pupil_pixels,
-                          self._opd, self._scratch, p.source_altitude_m)
+                          self._opd, self._scratch, p.source_altitude_m, rows=self._opd_rows)
 
     def noise_changed(self) -> None:
         """After a live change of a noise parameter: the flux and the detector's read noise follow."""
