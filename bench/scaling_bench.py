@@ -19,7 +19,9 @@ heaviest process's summed stage costs (ms, from the P = 1 run), so on a machine 
 P the measured rate shows the overheads while the model shows what the placement can give.
 
 Run: .venv/bin/python bench/scaling_bench.py [--iterations 60] [--processes 1,2,3,4,5,6]
-     [--modes objects,sharded] [--shards 4] [--json out.json]
+     [--modes objects,sharded] [--shards 4] [--repeat 2] [--json out.json]
+``--repeat R`` runs every placement R times, interleaved (all placements, then again), and keeps
+the fastest: on a machine shared with other work the slow runs are the ones someone else disturbed.
 Defaults use P = 1 … 6 as the paper did, and up to the cores of this machine beyond that
 (``--processes`` overrides). The interaction matrix is measured once into a fresh cache and reused.
 """
@@ -139,6 +141,7 @@ def main(argv=None) -> int:
     ap.add_argument("--processes", default="", help="comma-separated process counts (default 1…max(6, cores))")
     ap.add_argument("--modes", default="objects,sharded")
     ap.add_argument("--shards", type=int, default=4, help="members per WFS in the sharded mode (the paper: 4)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of every placement, the fastest kept (default 1)")
     ap.add_argument("--json", default="", help="also write every figure to this file")
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -149,30 +152,39 @@ def main(argv=None) -> int:
     cache = tempfile.mkdtemp(prefix="scaling-bench-cache-")
     print(f"paper-scaling: {args.iterations} iterations per run, {n_cores} cores here, "
           f"process counts {counts}, WFS shards {args.shards}")
-    base = run([], args.iterations, cache, single=True)   # also measures the interaction matrix into the cache
-    base = run([], args.iterations, cache, single=True)   # the baseline, with a warm cache
+    run([], 5, cache, single=True)   # measures the interaction matrix into the cache
+    base = max((run([], args.iterations, cache, single=True) for _ in range(args.repeat)), key=lambda r: r["rate_hz"])
     cost = base["stage_ms"]
     print("stage costs in one process (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in cost.items())
           + f"; iteration {base['iteration_ms']:.1f} ms = {base['rate_hz']:.2f} it/s")
     rows = []
-    print(f"\n{'mode':<8} {'P':>3} {'it/s':>7} {'ms/it':>7} {'speed-up':>8} {'effic.':>7} {'model it/s':>10}  placement")
+    plans = []
     for mode in modes:
         shards = args.shards if mode == "sharded" else 1
         for P in counts:
-            groups = object_groups(P) if mode == "objects" else sharded_groups(P, shards, cost)
             if mode == "objects" and P > len(SERVICES):
                 continue
+            plans.append((mode, P, shards, object_groups(P) if mode == "objects" else sharded_groups(P, shards, cost)))
+    best: dict[int, dict] = {}
+    for rep in range(args.repeat):
+        for i, (mode, P, shards, groups) in enumerate(plans):
             r = run(overrides_for(groups, shards), args.iterations, cache)
-            speedup = r["rate_hz"] / base["rate_hz"]
-            row = {"mode": mode, "processes": len(groups), "requested": P, "shards": shards, **r,
-                   "speedup": speedup, "efficiency": speedup / len(groups),
-                   "model_rate_hz": model_rate(groups, cost, shards), "groups": [list(g) for g in groups],
-                   "oversubscribed": len(groups) > n_cores}
-            rows.append(row)
-            place = " | ".join("+".join(g) for g in groups)
-            flag = " (more processes than cores)" if row["oversubscribed"] else ""
-            print(f"{mode:<8} {len(groups):>3} {r['rate_hz']:>7.2f} {r['iteration_ms']:>7.1f} {speedup:>8.2f} "
-                  f"{row['efficiency']:>7.2f} {row['model_rate_hz']:>10.2f}  {place}{flag}", flush=True)
+            if i not in best or r["rate_hz"] > best[i]["rate_hz"]:
+                best[i] = r
+            print(f"  run {rep + 1}/{args.repeat}: {mode} P={P}: {r['rate_hz']:.2f} it/s", flush=True)
+    print(f"\n{'mode':<8} {'P':>3} {'it/s':>7} {'ms/it':>7} {'speed-up':>8} {'effic.':>7} {'model it/s':>10}  placement")
+    for i, (mode, P, shards, groups) in enumerate(plans):
+        r = best[i]
+        speedup = r["rate_hz"] / base["rate_hz"]
+        row = {"mode": mode, "processes": len(groups), "requested": P, "shards": shards, **r,
+               "speedup": speedup, "efficiency": speedup / len(groups),
+               "model_rate_hz": model_rate(groups, cost, shards), "groups": [list(g) for g in groups],
+               "oversubscribed": len(groups) > n_cores}
+        rows.append(row)
+        place = " | ".join("+".join(g) for g in groups)
+        flag = " (more processes than cores)" if row["oversubscribed"] else ""
+        print(f"{mode:<8} {len(groups):>3} {r['rate_hz']:>7.2f} {r['iteration_ms']:>7.1f} {speedup:>8.2f} "
+              f"{row['efficiency']:>7.2f} {row['model_rate_hz']:>10.2f}  {place}{flag}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"cores": n_cores, "iterations": args.iterations, "baseline": base,
                                                "runs": rows}, indent=1))
