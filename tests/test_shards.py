@@ -9,6 +9,7 @@ DM) with detector noise on in every WFS, so the noise streams are checked as wel
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -183,7 +184,7 @@ def test_sharded_in_one_process_is_identical(unsharded, tmp_path, cache):
 def test_sharded_one_process_per_member_is_identical(unsharded, tmp_path, cache):
     """wfs1 over four processes of its own, its gather with the reconstructor; wfs2's members
     grouped with other services; wfs3 whole."""
-    run_cli("up", PAPER, "--out", tmp_path, "--quiet", "--run-id", "shards-mp", *SHORT,
+    run_cli("up", PAPER, "--out", tmp_path, "--quiet", "--run-id", f"shards-mp-{os.getpid()}", *SHORT,
             "--set", "wfs1.shards=4", "--set", "wfs1.process=recon",
             "--set", "wfs2.shards=2", "--set", "wfs2.0.process=atmos", "--set", "wfs2.1.process=science",
             check=True, timeout=500, env=cache)
@@ -203,7 +204,7 @@ def test_shards_on_two_hosts_are_identical(unsharded, tmp_path, cache):
         pytest.skip(f"two-host test skipped: {why}")
     with netns.two_hosts(subnet="10.213.78") as ((ns_a, addr_a), (ns_b, addr_b)):
         common = ["--set", f"hosts.a.address={addr_a}", "--set", f"hosts.b.address={addr_b}",
-                  "--set", "bus.port_base=7631", "--set", "bus.shm=false", "--run-id", "shards-2h", "--quiet",
+                  "--set", "bus.port_base=7631", "--set", "bus.shm=false", "--run-id", f"shards-2h-{os.getpid()}", "--quiet",
                   *SHORT, "--set", "wfs1.shards=3", "--set", "wfs1.1.host=b", "--set", "wfs1.2.host=b",
                   "--set", "wfs1.2.process=wfs3", "--set", "wfs3.host=b", "--set", "science.host=b"]
         for svc in ("atmos", "wfs1", "wfs2", "recon", "dm"):
@@ -213,7 +214,7 @@ def test_shards_on_two_hosts_are_identical(unsharded, tmp_path, cache):
             procs[host] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "aosim.cli", "up",
                                             str(PAPER), "--out", str(tmp_path / host), "--host", host, *common],
                                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                           env={**__import__("os").environ, **cache})
+                                           env={**os.environ, **cache})
         logs = {}
         try:
             for host, p in procs.items():
@@ -247,7 +248,7 @@ def test_atmosphere_by_layers_and_science_by_targets_are_identical(glao_unsharde
     entry), and a WFS in two bands: the PSFs and the science summary are those of the whole run."""
     run_cli("up", GLAO, "--out", tmp_path, "--quiet", *GLAO_SHORT, "--set", "atmos.shards=2",
             "--set", "science.shards=2", "--set", "wfs1.shards=2", *(["--single-process"] if single else
-                                                                    ["--run-id", "shards-glao"]),
+                                                                    ["--run-id", f"shards-glao-{os.getpid()}"]),
             check=True, timeout=500, env=cache)
     m = load_manifest(GLAO, ["atmos.shards=2", "science.shards=2"])
     assert [s.name for s in m.services if s.name.startswith(("atmos", "science"))] == [
