@@ -115,6 +115,15 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
     from aosim.compose.manifest import Edge, ServiceSpec
 
     whole_specs = manifest.specs
+    names = {s.name for s in manifest.services}
+    arrays = getattr(manifest, "arrays", {}) or {}   # a service array's members NAME.i shard alike
+    for name in list(requests):
+        if name not in names:
+            members = [m for m in arrays.get(name, []) if m in names]
+            if not members:
+                raise ManifestError(file, f"services.{name}.shards", "a service that runs (it was left out)")
+            req = requests.pop(name)
+            requests.update({m: dataclasses.replace(req, service=m) for m in members})
     services = []
     for s in manifest.services:
         req = requests.get(s.name)
