@@ -103,16 +103,44 @@ def overrides_for(groups: list[tuple[str, ...]], shards: int) -> list[str]:
     return sets
 
 
-def model_rate(groups, cost_ms: dict[str, float], shards: int) -> float:
+HOP_MS = 0.3   # one small frame between processes (bench/RESULTS.md §1: ~0.25-0.35 ms per hop)
+
+
+def model_rate(groups, cost_ms: dict[str, float], shards: int, iterations: int = 60) -> float:
+    """Iterations per second of a placement with one free core per process: the lockstep schedule
+    played out with the measured stage costs (ms).
+
+    Each process runs its stages in graph order, iteration after iteration; a stage starts when its
+    process is free and every input of iteration k − delay has finished (+ HOP_MS from another
+    process). A member costs its share of its WFS's valid sub-apertures, a gather nothing. So the
+    closed loop's own path (WFS → reconstructor → DM → WFS of the next iteration) and the order
+    within a process bound the rate as they do in a run; credits (bus.window) are left out.
+    """
+    from aosim.compose.manifest import load_manifest
+    m = load_manifest(MANIFEST, overrides_for(groups, shards))
     frac = shard_weights(shards) if shards > 1 else {}
 
     def cost(name):
         if name in cost_ms:
-            return 0.0 if (shards > 1 and name in WFS) else cost_ms[name]   # a gather is ~free
+            return 0.05 if (shards > 1 and name in WFS) else cost_ms[name]
         parent, _, i = name.rpartition(".")
         return cost_ms[parent] * frac[int(i)]
 
-    return 1000.0 / max(sum(cost(n) for n in g) for g in groups)
+    proc = {s.name: s.process for s in m.services}
+    c = {name: cost(name) for name in m.order}
+    free = dict.fromkeys(proc.values(), 0.0)
+    done: dict[tuple[str, int], float] = {}
+    for k in range(iterations):
+        for name in m.order:
+            start = free[proc[name]]
+            for edges in m.service(name).inputs.values():
+                for e in edges:
+                    if k - e.delay >= 0:
+                        start = max(start, done[(e.source, k - e.delay)] + (HOP_MS if proc[e.source] != proc[name] else 0.0))
+            done[(name, k)] = free[proc[name]] = start + c[name]
+    last = max(done[(n, iterations - 1)] for n in m.order)
+    mid = max(done[(n, iterations // 2 - 1)] for n in m.order)
+    return 1000.0 * (iterations - iterations // 2) / (last - mid)
 
 
 def run(sets: list[str], iterations: int, cache: str, single: bool = False) -> dict:
@@ -172,19 +200,23 @@ def main(argv=None) -> int:
             if i not in best or r["rate_hz"] > best[i]["rate_hz"]:
                 best[i] = r
             print(f"  run {rep + 1}/{args.repeat}: {mode} P={P}: {r['rate_hz']:.2f} it/s", flush=True)
-    print(f"\n{'mode':<8} {'P':>3} {'it/s':>7} {'ms/it':>7} {'speed-up':>8} {'effic.':>7} {'model it/s':>10}  placement")
+    model_one = model_rate([SERVICES], cost, 1)
+    print(f"\n{'mode':<8} {'P':>3} {'it/s':>7} {'ms/it':>7} {'speed-up':>8} {'effic.':>7} {'model it/s':>10} "
+          f"{'model eff.':>10}  placement")
     for i, (mode, P, shards, groups) in enumerate(plans):
         r = best[i]
         speedup = r["rate_hz"] / base["rate_hz"]
         row = {"mode": mode, "processes": len(groups), "requested": P, "shards": shards, **r,
                "speedup": speedup, "efficiency": speedup / len(groups),
                "model_rate_hz": model_rate(groups, cost, shards), "groups": [list(g) for g in groups],
+               "model_efficiency": model_rate(groups, cost, shards) / model_one / len(groups),
                "oversubscribed": len(groups) > n_cores}
         rows.append(row)
         place = " | ".join("+".join(g) for g in groups)
         flag = " (more processes than cores)" if row["oversubscribed"] else ""
         print(f"{mode:<8} {len(groups):>3} {r['rate_hz']:>7.2f} {r['iteration_ms']:>7.1f} {speedup:>8.2f} "
-              f"{row['efficiency']:>7.2f} {row['model_rate_hz']:>10.2f}  {place}{flag}", flush=True)
+              f"{row['efficiency']:>7.2f} {row['model_rate_hz']:>10.2f} {row['model_efficiency']:>10.2f}  {place}{flag}",
+              flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"cores": n_cores, "iterations": args.iterations, "baseline": base,
                                                "runs": rows}, indent=1))
