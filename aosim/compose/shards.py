@@ -139,6 +139,9 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
             raise ManifestError(file, f"{where}.shards", f"at most {parts} ({s.cls.__name__} with these parameters "
                                                          f"splits into {parts} parts), got {req.count}")
         for index in range(req.count):
+            if f"{s.name}.{index}" in names:
+                raise ManifestError(file, f"{where}.shards", f"member names that are free; a service "
+                                                             f"{s.name}.{index} exists already")
             place = req.placement.get(index, {})
             host = place.get("host", s.host)
             if host not in manifest.hosts:
