@@ -10,9 +10,9 @@ The public stage contract is :mod:`aosim.stage` (``aosim.Stage``, ``aosim.In``, 
 """
 
 __version__ = "0.1.0"
-__all__ = ["In", "Out", "Output", "PortSpec", "Stage", "connect", "load", "params", "simulate"]
+__all__ = ["In", "Out", "Output", "PortSpec", "ShardInfo", "Stage", "connect", "load", "params", "simulate"]
 
-_STAGE_NAMES = {"In", "Out", "Output", "PortSpec", "Stage"}
+_STAGE_NAMES = {"In", "Out", "Output", "PortSpec", "ShardInfo", "Stage"}
 
 
 def __getattr__(name: str):

@@ -31,7 +31,7 @@ from aosim.optics.lgs import SodiumColumn, period_problem
 from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
 from aosim.optics.pupil import make_pupil
 from aosim.optics.shack_hartmann import ShackHartmann
-from aosim.optics.subapertures import valid_subapertures
+from aosim.optics.subapertures import row_shards, valid_subapertures
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, SlopesMeta, content_key
 from aosim.compose.params import param, to_plain
@@ -201,6 +201,19 @@ def check_elongation(params: ShackHartmannParams, column: SodiumColumn) -> None:
         raise ParamError(problem)
 
 
+def shard_rows(params: ShackHartmannParams, count: int) -> list[tuple[int, int]]:
+    """The rows of sub-apertures of each of ``count`` shards of a sensor with ``params``: contiguous
+    bands of about equal numbers of valid sub-apertures (:func:`aosim.optics.subapertures.row_shards`)."""
+    valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
+    return row_shards(valid, count)
+
+
+def lit_rows(params: ShackHartmannParams) -> int:
+    """How many rows of sub-apertures hold a valid one: the most shards a sensor splits into."""
+    valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
+    return int(valid.any(axis=1).sum())
+
+
 class ShackHartmannParts:
     """The parts of one sensor built from its parameters, with the buffers of its line of sight.
 
@@ -209,6 +222,9 @@ class ShackHartmannParts:
     params : ShackHartmannParams
     dt_s : float
         The run's time step (s): the exposure when ``integration_time_s`` is 0.
+    rows : (int, int), optional
+        Model only the sub-apertures of rows r0 … r1 − 1 (a shard of the sensor, see
+        :func:`shard_rows`); ``slopes`` then holds their part, bit for bit that of the whole sensor.
 
     Attributes
     ----------
@@ -228,7 +244,7 @@ class ShackHartmannParts:
         The stage's output buffer.
     """
 
-    def __init__(self, params: ShackHartmannParams, dt_s: float):
+    def __init__(self, params: ShackHartmannParams, dt_s: float, rows: tuple[int, int] | None = None):
         p = params
         self.params, self.dt_s = p, dt_s
         self.pixel_m = p.telescope_diameter_m / p.pupil_pixels
@@ -237,7 +253,8 @@ class ShackHartmannParts:
                                     p.pixel_scale_arcsec * ARCSEC, p.pixels_per_subap, p.valid_threshold,
                                     centroider=p.centroider, threshold=p.threshold,
                                     weights_fwhm_px=p.weights_fwhm_px or None, phase_oversampling=p.phase_oversampling,
-                                    elongation=p.sodium_column(), remove_tip_tilt=p.remove_tip_tilt)
+                                    elongation=p.sodium_column(), remove_tip_tilt=p.remove_tip_tilt,
+                                    rows=rows)
         t = p.integration_time(dt_s)
         area = (p.telescope_diameter_m / p.n_subaps) ** 2
         self.flux = p.star_flux(dt_s)
@@ -250,13 +267,17 @@ class ShackHartmannParts:
         self._opd = np.zeros((p.pupil_pixels, p.pupil_pixels), np.float32)
         self._scratch = np.zeros_like(self._opd)
         self.slopes = np.zeros(2 * self.sensor.n_valid, np.float32)
+        # a band of rows needs the OPD of its pupil rows only (± 1 for the oversampling's interpolation)
+        per = p.pupil_pixels // p.n_subaps
+        self._opd_rows = None if rows is None else (rows[0] * per - 1, rows[1] * per + 1)
 
     def path_opd(self, layers) -> np.ndarray:
         """Pupil OPD float32 (pupil_pixels, pupil_pixels), metres, towards the guide star through
-        the layer frames ``layers`` (atmosphere, DM surfaces); a buffer overwritten by the next call."""
+        the layer frames ``layers`` (atmosphere, DM surfaces); a buffer overwritten by the next call.
+        A band of ``rows`` computes only its pupil rows (± 1), the others stay 0."""
         p = self.params
         return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.direction, p.pupil_pixels,
-                          self._opd, self._scratch, p.source_altitude_m)
+                          self._opd, self._scratch, p.source_altitude_m, rows=self._opd_rows)
 
     def noise_changed(self) -> None:
         """After a live change of a noise parameter: the flux and the detector's read noise follow."""
