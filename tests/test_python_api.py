@@ -144,7 +144,7 @@ def test_params_cli_prints_a_table_and_json_and_one_line_errors():
     assert any(line.startswith("gain ") and ">= 0, < 2" in line for line in shown.stdout.splitlines())
     as_json = json.loads(run_cli("params", "services.recon:Reconstructor", "--json", check=True).stdout)
     assert {"name": "gain", "type": "float", "units": "", "default": 0.5, "required": False,
-            "range": "> 0, < 2", "doc": ""}.items() <= next(p for p in as_json if p["name"] == "gain").items()
+            "range": ">= 0, < 2", "doc": "integrator gain; 0: open loop (commands stay 0)"}.items() <= next(p for p in as_json if p["name"] == "gain").items()
     bad = run_cli("params", "services.wfs:Nope")
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0
     assert "services.wfs:Nope" in bad.stderr and "class 'Nope'" in bad.stderr

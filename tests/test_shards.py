@@ -198,12 +198,14 @@ def test_sharded_one_process_per_member_is_identical(unsharded, tmp_path, cache)
 @pytest.mark.netns
 def test_shards_on_two_hosts_are_identical(unsharded, tmp_path, cache):
     """The members of wfs1 on two "hosts" (network namespaces over TCP, shared memory off), its
-    gather on the first."""
+    gather on the first; both hosts' launchers given the run's credential (an authenticated bus)."""
+    from aosim.transport.trust import Credential, save_credential
     why = netns.available()
     if why:
         pytest.skip(f"two-host test skipped: {why}")
+    save_credential(tmp_path / "credential.json", Credential.new())
     with netns.two_hosts(subnet="10.213.78") as ((ns_a, addr_a), (ns_b, addr_b)):
-        common = ["--set", f"hosts.a.address={addr_a}", "--set", f"hosts.b.address={addr_b}",
+        common = ["--credential", str(tmp_path / "credential.json"), "--set", f"hosts.a.address={addr_a}", "--set", f"hosts.b.address={addr_b}",
                   "--set", "bus.port_base=7631", "--set", "bus.shm=false", "--run-id", f"shards-2h-{os.getpid()}", "--quiet",
                   *SHORT, "--set", "wfs1.shards=3", "--set", "wfs1.1.host=b", "--set", "wfs1.2.host=b",
                   "--set", "wfs1.2.process=wfs3", "--set", "wfs3.host=b", "--set", "science.host=b"]

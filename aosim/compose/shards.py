@@ -52,7 +52,9 @@ def take_shard_overrides(raw: dict, overrides: list[str], file: str) -> list[str
     from aosim.compose.manifest import parse_value
 
     rest = []
-    tables = {s.get("name"): s for s in raw.get("services", []) if isinstance(s, dict)}
+    listed = raw.get("services")
+    tables = {s["name"]: s for s in (listed if isinstance(listed, list) else [])
+              if isinstance(s, dict) and isinstance(s.get("name"), str)}   # the rest: validation's errors
     for item in overrides:
         key, _, text = item.partition("=")
         parts = [p for p in key.strip().split(".") if p]
