@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -76,22 +74,7 @@ def test_two_hosts_over_tls_is_identical(single, tmp_path):
                   "--credential", str(tmp_path / "credential.json"), "--set", "bus.tls=true",
                   "--set", f"bus.tls_ca={certs}/ca.pem", "--set", f"bus.tls_certificate={certs}/{{host}}.pem",
                   "--set", f"bus.tls_private_key={certs}/{{host}}.key"]
-        procs = {}
-        for ns, host in ((ns_a, "a"), (ns_b, "b")):
-            out = tmp_path / host
-            procs[host] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "aosim.cli", "up",
-                                            str(SEEING), "--out", str(out), "--host", host, *common],
-                                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        logs = {}
-        try:
-            for host, p in procs.items():
-                logs[host] = p.communicate(timeout=300)
-        finally:
-            for p in procs.values():
-                if p.poll() is None:
-                    p.kill()
-        for host, p in procs.items():
-            assert p.returncode == 0, f"host {host}: {logs[host]}"
+        netns.launch_on_hosts({"a": ns_a, "b": ns_b}, SEEING, tmp_path, common, ROOT, timeout_s=300)
     # summary.json is written by the first host's launcher, the science FITS where science ran
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert "atmos@a" in summary["run"]["placement"] and "science@b" in summary["run"]["placement"]

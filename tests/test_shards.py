@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -211,22 +209,7 @@ def test_shards_on_two_hosts_are_identical(unsharded, tmp_path, cache):
                   "--set", "wfs1.2.process=wfs3", "--set", "wfs3.host=b", "--set", "science.host=b"]
         for svc in ("atmos", "wfs1", "wfs2", "recon", "dm"):
             common += ["--set", f"{svc}.host=a"]
-        procs = {}
-        for ns, host in ((ns_a, "a"), (ns_b, "b")):
-            procs[host] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "aosim.cli", "up",
-                                            str(PAPER), "--out", str(tmp_path / host), "--host", host, *common],
-                                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                           env={**os.environ, **cache})
-        logs = {}
-        try:
-            for host, p in procs.items():
-                logs[host] = p.communicate(timeout=500)
-        finally:
-            for p in procs.values():
-                if p.poll() is None:
-                    p.kill()
-        for host, p in procs.items():
-            assert p.returncode == 0, f"host {host}: {logs[host]}"
+        netns.launch_on_hosts({"a": ns_a, "b": ns_b}, PAPER, tmp_path, common, ROOT, env=cache)
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert "wfs1.0@a" in summary["run"]["placement"] and "wfs1.1@b" in summary["run"]["placement"]
     assert_same(unsharded, physics(tmp_path / "a", tmp_path / "b"))
