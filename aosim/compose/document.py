@@ -49,7 +49,21 @@ def _wrap(value, where: str):
     return value
 
 
-class Table:
+class _KeysAsAttributes:
+    """``obj.key`` reads ``obj[key]`` (private names excepted), an AttributeError when there is none."""
+
+    __slots__ = ()
+
+    def __getattr__(self, key):
+        if key.startswith("_"):
+            raise AttributeError(key)
+        try:
+            return self[key]
+        except KeyError as exc:
+            raise AttributeError(exc.args[0]) from None
+
+
+class Table(_KeysAsAttributes):
     """A table of the manifest, by attribute (``t.r0_m``) or key (``t["r0_m"]``); changes go to the
     document it came from."""
 
@@ -73,14 +87,6 @@ class Table:
 
     def __delitem__(self, key):
         del self._data[key]
-
-    def __getattr__(self, key):
-        if key.startswith("_"):
-            raise AttributeError(key)
-        try:
-            return self[key]
-        except KeyError as exc:
-            raise AttributeError(exc.args[0]) from None
 
     def __setattr__(self, key, value):
         self[key] = value
@@ -149,7 +155,7 @@ class TableList:
         return f"{self._where}: {self._data!r}"
 
 
-class Services:
+class Services(_KeysAsAttributes):
     """The ``[[services]]`` of a manifest, by name (``m.services.atmos``, ``m.services["atmos"]``) or
     position (``m.services[0]``); iterating gives the service tables in manifest order."""
 
@@ -174,14 +180,6 @@ class Services:
         s = self._find(key)
         s.setdefault("params", {})     # so that m.services.dm.params.x = ... works when the file has none
         return Table(s, f"services.{s.get('name', key)}")
-
-    def __getattr__(self, key):
-        if key.startswith("_"):
-            raise AttributeError(key)
-        try:
-            return self[key]
-        except KeyError as exc:
-            raise AttributeError(exc.args[0]) from None
 
     def __contains__(self, key):
         return key in self.names
