@@ -9,9 +9,9 @@ import os
 
 import numpy as np
 import pytest
-from astropy.io import fits
 
 from tests import netns
+from tests.run_outputs import science_outputs
 from tests.conftest import COMPOSE, ROOT, run_cli
 
 SEEING = COMPOSE / "seeing-8m.toml"
@@ -21,17 +21,10 @@ pytestmark = pytest.mark.timeout(400)
 
 def physics(out_dir):
     """Everything a run computes, without wall-clock timings and placement labels."""
-    return fits_dir_physics(out_dir, out_dir)
+    return science_outputs(out_dir, out_dir)
 
 
-def fits_dir_physics(summary_dir, fits_dir):
-    """Science summary, iterations and every PSF HDU (summary and FITS may sit on different hosts)."""
-    s = json.loads((summary_dir / "summary.json").read_text())
-    psfs = {}
-    for name in s["science"]:
-        with fits.open(fits_dir / f"science_{name}.fits") as hdus:
-            psfs[name] = [h.data.copy() for h in hdus]
-    return s["science"], s["run"]["iterations_done"], psfs
+
 
 
 def assert_same(a, b):
@@ -78,4 +71,4 @@ def test_two_hosts_over_tls_is_identical(single, tmp_path):
     # summary.json is written by the first host's launcher, the science FITS where science ran
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert "atmos@a" in summary["run"]["placement"] and "science@b" in summary["run"]["placement"]
-    assert_same(single, fits_dir_physics(tmp_path / "a", tmp_path / "b"))
+    assert_same(single, science_outputs(tmp_path / "a", tmp_path / "b"))

@@ -13,7 +13,7 @@ import os
 
 import numpy as np
 import pytest
-from astropy.io import fits
+
 
 from aosim.compose.manifest import load_manifest
 from aosim.errors import ManifestError
@@ -21,6 +21,7 @@ from aosim.optics.pupil import make_pupil
 from aosim.optics.shack_hartmann import ShackHartmann
 from aosim.optics.subapertures import row_shards, valid_subapertures
 from tests import netns
+from tests.run_outputs import science_outputs
 from tests.conftest import COMPOSE, MANIFESTS, ROOT, run_cli
 
 PAPER = COMPOSE / "paper-scaling.toml"
@@ -139,14 +140,7 @@ def test_row_bands_cover_every_row_with_balanced_work():
 
 
 # ------------------------------------------------------------------ runs, bit-identical
-def physics(summary_dir, fits_dir=None):
-    """Science summary, reconstructor section, iterations done and every PSF HDU."""
-    s = json.loads((summary_dir / "summary.json").read_text())
-    psfs = {}
-    for name in s["science"]:
-        with fits.open((fits_dir or summary_dir) / f"science_{name}.fits") as hdus:
-            psfs[name] = [h.data.copy() for h in hdus]
-    return s["science"], s["run"]["iterations_done"], psfs
+
 
 
 def assert_same(a, b):
@@ -170,13 +164,13 @@ def cache(tmp_path_factory):
 def unsharded(tmp_path_factory, cache):
     out = tmp_path_factory.mktemp("unsharded")
     run_cli("up", PAPER, "--out", out, "--single-process", "--quiet", *SHORT, check=True, timeout=500, env=cache)
-    return physics(out)
+    return science_outputs(out)
 
 
 def test_sharded_in_one_process_is_identical(unsharded, tmp_path, cache):
     run_cli("up", PAPER, "--out", tmp_path, "--single-process", "--quiet", *SHORT, "--set", "wfs1.shards=3",
             "--set", "wfs2.shards=2", "--set", "wfs3.shards=16", check=True, timeout=500, env=cache)
-    assert_same(unsharded, physics(tmp_path))
+    assert_same(unsharded, science_outputs(tmp_path))
 
 
 def test_sharded_one_process_per_member_is_identical(unsharded, tmp_path, cache):
@@ -190,7 +184,7 @@ def test_sharded_one_process_per_member_is_identical(unsharded, tmp_path, cache)
     placement = summary["run"]["placement"]
     assert all(f"wfs1.{i}@local: wfs1.{i}" in placement for i in range(4)), placement
     assert "recon@local: wfs1+recon" in placement and "atmos@local: atmos+wfs2.0" in placement, placement
-    assert_same(unsharded, physics(tmp_path))
+    assert_same(unsharded, science_outputs(tmp_path))
 
 
 @pytest.mark.netns
@@ -212,7 +206,7 @@ def test_shards_on_two_hosts_are_identical(unsharded, tmp_path, cache):
         netns.launch_on_hosts({"a": ns_a, "b": ns_b}, PAPER, tmp_path, common, ROOT, env=cache)
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert "wfs1.0@a" in summary["run"]["placement"] and "wfs1.1@b" in summary["run"]["placement"]
-    assert_same(unsharded, physics(tmp_path / "a", tmp_path / "b"))
+    assert_same(unsharded, science_outputs(tmp_path / "a", tmp_path / "b"))
 
 
 # ------------------------------------------------------------------ atmosphere by layers, science by targets
@@ -224,7 +218,7 @@ GLAO_SHORT = ["--iterations", "8", "--set", "science.exposure_start=0", "--set",
 def glao_unsharded(tmp_path_factory, cache):
     out = tmp_path_factory.mktemp("glao-unsharded")
     run_cli("up", GLAO, "--out", out, "--single-process", "--quiet", *GLAO_SHORT, check=True, timeout=500, env=cache)
-    return physics(out)
+    return science_outputs(out)
 
 
 @pytest.mark.parametrize("single", [True, False], ids=["one-process", "process-per-member"])
@@ -240,4 +234,4 @@ def test_atmosphere_by_layers_and_science_by_targets_are_identical(glao_unsharde
         "atmos.0", "atmos.1", "atmos", "science.0", "science.1", "science"]
     assert m.specs["atmos.0"]["layers"].meta["heights_m"] == [0.0]
     assert m.specs["science.1"]["psf"].meta["targets"] == ["off"]
-    assert_same(glao_unsharded, physics(tmp_path))
+    assert_same(glao_unsharded, science_outputs(tmp_path))
