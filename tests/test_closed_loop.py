@@ -89,42 +89,57 @@ def test_sor_and_sparse_reach_the_matrix_strehl(tmp_path, cache):
     assert abs(strehl["sparse_ls"] - strehl["mvm"]) <= 0.03, strehl
 
 
-def test_closing_the_loop_never_makes_strehl_worse(tmp_path, cache):
-    """Every shipped manifest with a reconstructor: closed loop ≥ open loop (gain ~0).
+# 150 iterations of these take minutes on 2 cores (256² and 320² pupils, three or one 32–40² sensors):
+# they run with -m slow; every other shipped manifest with a reconstructor runs by default
+SLOW_MANIFESTS = {"paper-scaling.toml", "scao-20m-40x40.toml"}
 
-    The ELT manifests (elt-*) are left to bench/elt_bench.py: 150 iterations of them take minutes
-    (elt-42m-scao) to hours (elt-42m) on this machine. GLAO (glao-*): the field-mean Strehl and each
-    target's residual (see below)."""
-    checked = 0
+
+def _manifests_with_a_reconstructor():
+    """(path, reconstructor names) of every shipped manifest with a reconstructor, elt-* left out.
+
+    The ELT manifests are left to bench/elt_bench.py: 150 iterations of them take minutes
+    (elt-42m-scao) to hours (elt-42m) on this machine."""
+    found = []
     for path in sorted(COMPOSE.glob("*.toml")):
         if path.name.startswith("elt-"):
             continue
-        m = load_manifest(path)
-        recons = [s.name for s in m.services if s.cls.__name__ == "Reconstructor"]
-        if not recons:
-            continue
-        results = {}
-        for label, gain in (("closed", None), ("open", 1e-6)):
-            sets = [f"{r}.cache_dir={cache}" for r in recons]
-            if gain is not None:
-                sets += [f"{r}.gain={gain}" for r in recons]
-            res = launch(path, tmp_path / f"{path.stem}-{label}", overrides=sets, iterations=150,
-                         single_process=True, progress=False)
-            assert res.status == "completed", res.error
-            results[label] = res.summary["science"]
-        closed, open_ = results["closed"], results["open"]
-        if path.name.startswith("glao-"):
-            # partial correction over a wide field: 50 frames leave each target's peak a speckle (closed
-            # f1 3.29 % < open 3.71 % once), so the figures are the field-mean Strehl and each target's
-            # residual (a mean of the frames' variances, reduced wherever the ground layer is corrected)
-            assert (sum(c["strehl"] for c in closed.values()) >= sum(o["strehl"] for o in open_.values())), path.name
-            for target in closed:
-                assert closed[target]["residual_rms_nm"] < open_[target]["residual_rms_nm"], (path.name, target)
-        else:
-            for target in closed:
-                assert closed[target]["strehl"] >= open_[target]["strehl"], (path.name, target)
-        checked += 1
-    assert checked >= 1
+        recons = [s.name for s in load_manifest(path).services if s.cls.__name__ == "Reconstructor"]
+        if recons:
+            found.append(pytest.param(path, recons, id=path.stem,
+                                      marks=[pytest.mark.slow] if path.name in SLOW_MANIFESTS else []))
+    return found
+
+
+def test_the_slow_list_names_shipped_manifests():
+    """A renamed manifest must not silently drop out of the closed-loop check."""
+    assert SLOW_MANIFESTS <= {p.name for p in COMPOSE.glob("*.toml")}
+
+
+@pytest.mark.parametrize("path, recons", _manifests_with_a_reconstructor())
+def test_closing_the_loop_never_makes_strehl_worse(tmp_path, cache, path, recons):
+    """Each shipped manifest with a reconstructor: closed loop ≥ open loop (gain ~0).
+
+    GLAO (glao-*): the field-mean Strehl and each target's residual (see below)."""
+    results = {}
+    for label, gain in (("closed", None), ("open", 1e-6)):
+        sets = [f"{r}.cache_dir={cache}" for r in recons]
+        if gain is not None:
+            sets += [f"{r}.gain={gain}" for r in recons]
+        res = launch(path, tmp_path / f"{path.stem}-{label}", overrides=sets, iterations=150,
+                     single_process=True, progress=False)
+        assert res.status == "completed", res.error
+        results[label] = res.summary["science"]
+    closed, open_ = results["closed"], results["open"]
+    if path.name.startswith("glao-"):
+        # partial correction over a wide field: 50 frames leave each target's peak a speckle (closed
+        # f1 3.29 % < open 3.71 % once), so the figures are the field-mean Strehl and each target's
+        # residual (a mean of the frames' variances, reduced wherever the ground layer is corrected)
+        assert (sum(c["strehl"] for c in closed.values()) >= sum(o["strehl"] for o in open_.values())), path.name
+        for target in closed:
+            assert closed[target]["residual_rms_nm"] < open_[target]["residual_rms_nm"], (path.name, target)
+    else:
+        for target in closed:
+            assert closed[target]["strehl"] >= open_[target]["strehl"], (path.name, target)
 
 
 def test_interaction_matrix_is_cached_and_reused(tmp_path, cache):
