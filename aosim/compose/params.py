@@ -57,75 +57,112 @@ def _units(meta) -> str:
     return f" {meta['units']}" if meta.get("units") else ""
 
 
-def coerce(tp, value, key: str, meta: dict | None = None):  # noqa: C901 (known: issue #18 item 5 breaks it up)
-    """Convert a TOML value to the annotated type ``tp``; raise ParamError naming ``key``."""
+def coerce(tp, value, key: str, meta: dict | None = None):
+    """Convert a TOML value to the annotated type ``tp``; raise ParamError naming ``key``.
+
+    One branch per kind of annotation (union, dataclass, list/tuple, Any, scalar, table), in this order.
+    """
     meta = meta or {}
     origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return coerce(arg, value, key, meta)
-            except ParamError as exc:
-                errors.append(exc)
-        if len(errors) == 1:
-            raise ParamError(errors[0].key, errors[0].expected)
-        raise ParamError(key, f"expected {_type_name(tp)}, got {value!r}")
-    if dataclasses.is_dataclass(tp):
-        if isinstance(value, tp):
-            return value
-        if not isinstance(value, dict):
-            raise ParamError(key, f"expected a table ({tp.__name__}), got {value!r}")
-        return build_params(tp, value, key)
+        return _coerce_union(tp, value, key, meta)
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        return _coerce_dataclass(tp, value, key)
     if origin in (list, tuple):
-        if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
-            raise ParamError(key, f"expected a list, got {value!r}")
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise ParamError(key, f"expected a list of {len(args)} values, got {len(value)}")
-            items = [coerce(a, v, f"{key}[{i}]", {}) for i, (a, v) in enumerate(zip(args, value))]
-        else:
-            item_tp = args[0] if args else Any
-            items = [coerce(item_tp, v, f"{key}[{i}]", _item_meta(meta)) for i, v in enumerate(value)]
-        if meta.get("min_len") is not None and len(items) < meta["min_len"]:
-            raise ParamError(key, f"expected at least {meta['min_len']} entries, got {len(items)}")
-        if meta.get("max_len") is not None and len(items) > meta["max_len"]:
-            raise ParamError(key, f"expected at most {meta['max_len']} entries, got {len(items)}")
-        return tuple(items) if origin is tuple else items
+        return _coerce_sequence(tp, value, key, meta)
     if tp is Any:
         return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ParamError(key, f"expected true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ParamError(key, f"expected an integer{_units(meta)}, got {value!r}")
-        _check_range(value, meta, key)
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ParamError(key, f"expected a number{_units(meta)}, got {value!r}")
-        value = float(value)
-        if math.isnan(value):
-            raise ParamError(key, f"expected a number{_units(meta)}, got NaN")
-        _check_range(value, meta, key)
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ParamError(key, f"expected a string, got {value!r}")
-        _check_range(value, {"choices": meta.get("choices")}, key)
-        return value
+    for scalar_tp, coerce_scalar in _SCALARS:
+        if tp is scalar_tp:
+            return coerce_scalar(value, key, meta)
     if tp is dict or origin is dict:
         if not isinstance(value, dict):
             raise ParamError(key, f"expected a table, got {value!r}")
         return dict(value)
     raise ParamError(key, f"unsupported parameter type {_type_name(tp)}")
+
+
+def _coerce_union(tp, value, key: str, meta: dict):
+    """The first member of the union ``tp`` that accepts ``value``; None where ``tp`` is optional."""
+    args = typing.get_args(tp)
+    if value is None and type(None) in args:
+        return None
+    errors = []
+    for arg in args:
+        if arg is type(None):
+            continue
+        try:
+            return coerce(arg, value, key, meta)
+        except ParamError as exc:
+            errors.append(exc)
+    if len(errors) == 1:   # an optional X: X's own error says more than "expected X | None"
+        raise ParamError(errors[0].key, errors[0].expected)
+    raise ParamError(key, f"expected {_type_name(tp)}, got {value!r}")
+
+
+def _coerce_dataclass(tp: type, value, key: str):
+    """A nested parameter table: an instance of ``tp`` as it is, a dict built into one."""
+    if isinstance(value, tp):
+        return value
+    if not isinstance(value, dict):
+        raise ParamError(key, f"expected a table ({tp.__name__}), got {value!r}")
+    return build_params(tp, value, key)
+
+
+def _coerce_sequence(tp, value, key: str, meta: dict):
+    """A list (or tuple) parameter: each item coerced (fixed-length tuples item by item), then its length
+    checked against ``min_len`` / ``max_len``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+        raise ParamError(key, f"expected a list, got {value!r}")
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        if len(value) != len(args):
+            raise ParamError(key, f"expected a list of {len(args)} values, got {len(value)}")
+        items = [coerce(a, v, f"{key}[{i}]", {}) for i, (a, v) in enumerate(zip(args, value))]
+    else:
+        item_tp = args[0] if args else Any
+        items = [coerce(item_tp, v, f"{key}[{i}]", _item_meta(meta)) for i, v in enumerate(value)]
+    if meta.get("min_len") is not None and len(items) < meta["min_len"]:
+        raise ParamError(key, f"expected at least {meta['min_len']} entries, got {len(items)}")
+    if meta.get("max_len") is not None and len(items) > meta["max_len"]:
+        raise ParamError(key, f"expected at most {meta['max_len']} entries, got {len(items)}")
+    return tuple(items) if origin is tuple else items
+
+
+def _coerce_bool(value, key: str, meta: dict) -> bool:
+    if not isinstance(value, bool):
+        raise ParamError(key, f"expected true or false, got {value!r}")
+    return value
+
+
+def _coerce_int(value, key: str, meta: dict) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):   # bool is an int subclass: refuse it
+        raise ParamError(key, f"expected an integer{_units(meta)}, got {value!r}")
+    _check_range(value, meta, key)
+    return value
+
+
+def _coerce_float(value, key: str, meta: dict) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ParamError(key, f"expected a number{_units(meta)}, got {value!r}")
+    value = float(value)
+    if math.isnan(value):
+        raise ParamError(key, f"expected a number{_units(meta)}, got NaN")
+    _check_range(value, meta, key)
+    return value
+
+
+def _coerce_str(value, key: str, meta: dict) -> str:
+    if not isinstance(value, str):
+        raise ParamError(key, f"expected a string, got {value!r}")
+    _check_range(value, {"choices": meta.get("choices")}, key)   # strings have choices, no bounds
+    return value
+
+
+# matched by identity, in this order, as the annotation itself (``tp is int``)
+_SCALARS: tuple[tuple[type, typing.Callable[[Any, str, dict], Any]], ...] = (
+    (bool, _coerce_bool), (int, _coerce_int), (float, _coerce_float), (str, _coerce_str))
 
 
 def _item_meta(meta: dict) -> dict:
