@@ -488,8 +488,9 @@ def encode_frame_into(header: FrameHeader, array: np.ndarray | None, out: Any) -
     mv[_PREFIX_LEN : _PREFIX_LEN + hl] = packed
     mv[_PREFIX_LEN + hl : offset] = bytes(offset - _PREFIX_LEN - hl)
     if array is not None and array.size:
-        # reshape(-1) of a C-contiguous array is a view; the assignment is the one copy.
-        mv[offset:total] = array.reshape(-1).view(np.uint8)
+        # reshape(-1) of a C-contiguous array is a view; the assignment is the one copy. (The ignore:
+        # numpy's stubs declare ndarray.__buffer__ only for Python >= 3.12, so mypy sees no buffer.)
+        mv[offset:total] = array.reshape(-1).view(np.uint8)  # type: ignore[call-overload]
     return total
 
 
@@ -514,8 +515,17 @@ def _as_bytes_view(buf: Any) -> memoryview:
     return mv.toreadonly()
 
 
-def _parse(mv: memoryview) -> tuple[FrameHeader, int]:  # noqa: C901 (known: issue #18 item 5 breaks it up)
-    """Validate the whole frame in ``mv``; return the header and the payload offset."""
+def _parse(mv: memoryview) -> tuple[FrameHeader, int]:
+    """Validate the whole frame in ``mv``; return the header and the payload offset (bytes).
+
+    The checks run in the frame's own order: prefix, msgpack header, header fields, padding and payload."""
+    hl = _header_length(mv)
+    header = _header_from_map(_unpack_header(mv, hl))
+    return header, _payload_offset(mv, hl, header)
+
+
+def _header_length(mv: memoryview) -> int:
+    """Check the fixed prefix (magic, header length) of the frame in ``mv``; return the header length (bytes)."""
     size = mv.nbytes
     if size < _PREFIX_LEN:
         raise FrameError(f"frame is {size} bytes, shorter than the {_PREFIX_LEN}-byte prefix")
@@ -528,6 +538,11 @@ def _parse(mv: memoryview) -> tuple[FrameHeader, int]:  # noqa: C901 (known: iss
         raise FrameError(f"header_len is {hl} but only {size - _PREFIX_LEN} bytes follow the prefix")
     if hl == 0:
         raise FrameError("header_len is 0")
+    return hl
+
+
+def _unpack_header(mv: memoryview, hl: int) -> dict:
+    """The msgpack map of ``hl`` bytes after the prefix, every allocation bounded by ``hl``."""
     try:
         # Every max_*_len is bounded by hl: an n-element container needs >= n bytes,
         # so honest headers always fit and hostile ones cannot ask for more.
@@ -553,6 +568,11 @@ def _parse(mv: memoryview) -> tuple[FrameHeader, int]:  # noqa: C901 (known: iss
         raise FrameError(f"header is not valid msgpack: {type(e).__name__}: {e!s:.200}") from e
     if type(d) is not dict:
         raise FrameError(f"header must be a msgpack map, got {type(d).__name__}")
+    return d
+
+
+def _header_from_map(d: dict) -> FrameHeader:
+    """A FrameHeader from the decoded map ``d`` (its ``shape`` list becomes a tuple in place)."""
     # Schema first: a future schema may have other keys, and this message is the useful one.
     if "schema" in d and d["schema"] != SCHEMA_VERSION:
         s = d["schema"]
@@ -569,11 +589,16 @@ def _parse(mv: memoryview) -> tuple[FrameHeader, int]:  # noqa: C901 (known: iss
         raise FrameError(f"shape has {len(shape)} dims, at most {MAX_NDIM} allowed")
     d["shape"] = tuple(shape)
     try:
-        header = FrameHeader(**d)  # __post_init__ validates every field
+        return FrameHeader(**d)  # __post_init__ validates every field
     except FrameError:
         raise
     except (TypeError, ValueError, OverflowError, RecursionError) as e:  # defensive
         raise FrameError(f"header invalid: {type(e).__name__}: {e!s:.200}") from e
+
+
+def _payload_offset(mv: memoryview, hl: int, header: FrameHeader) -> int:
+    """Check the zero padding after the header and the payload's length; return the payload offset (bytes)."""
+    size = mv.nbytes
     offset = _align(_PREFIX_LEN + hl)
     if size < offset:
         raise FrameError(f"frame is {size} bytes, truncated inside the padding (payload at {offset})")
@@ -590,7 +615,7 @@ def _parse(mv: memoryview) -> tuple[FrameHeader, int]:  # noqa: C901 (known: iss
         raise FrameError(
             f"payload is {got} bytes, header says {header.dtype} {header.shape} = {want} bytes"
         )
-    return header, offset
+    return offset
 
 
 def decode_header(buf: Any) -> tuple[FrameHeader, int]:
