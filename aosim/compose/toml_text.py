@@ -67,29 +67,44 @@ def _string(text: str) -> str:
     return json.dumps(text, ensure_ascii=False).replace("\x7f", "\\u007f")
 
 
-def _value(value, where: str) -> str:  # noqa: C901 (one branch per TOML type)
-    if hasattr(value, "item") and not isinstance(value, (list, tuple, dict, str)):
-        try:
-            value = value.item()     # numpy scalar (or 0-d array) -> Python value
-        except (TypeError, ValueError):
-            pass
+def _value(value, where: str) -> str:
+    """The TOML text of ``value`` (one branch per TOML type); ``where`` names it in the error."""
+    value = _python_scalar(value)
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):
         return str(value)
     if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)          # shortest text that reads back to the same float
+        return _float(value)
     if isinstance(value, str):
         return _string(value)
     if isinstance(value, dict):
-        items = [f"{_key(k)} = {_value(v, f'{where}.{k}')}" for k, v in value.items() if v is not None]
-        return "{ " + ", ".join(items) + " }" if items else "{}"
+        return _inline_table(value, where)
     if isinstance(value, (list, tuple)) or (hasattr(value, "tolist") and not isinstance(value, str)):
         seq = value.tolist() if hasattr(value, "tolist") else value
         return "[" + ", ".join(_value(v, f"{where}[{i}]") for i, v in enumerate(seq)) + "]"
     raise AosimError(f"{where}: expected a TOML value (table, list, string, boolean, integer or float), "
                      f"got {type(value).__name__} {value!r}")
+
+
+def _python_scalar(value):
+    """A numpy scalar (or 0-d array) as the Python value it holds; anything else as it is."""
+    if hasattr(value, "item") and not isinstance(value, (list, tuple, dict, str)):
+        try:
+            return value.item()
+        except (TypeError, ValueError):
+            pass
+    return value
+
+
+def _float(value: float) -> str:
+    if math.isnan(value):
+        return "nan"
+    if math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    return repr(value)          # shortest text that reads back to the same float
+
+
+def _inline_table(value: dict, where: str) -> str:
+    items = [f"{_key(k)} = {_value(v, f'{where}.{k}')}" for k, v in value.items() if v is not None]
+    return "{ " + ", ".join(items) + " }" if items else "{}"
