@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -121,8 +121,11 @@ class SlopesMeta:
         n_valid = meta.get("n_valid")
         if n_valid is None and valid is not None:
             n_valid = int(valid.sum())
-        return cls(n_subaps=meta.get("n_subaps"), subap_pitch_m=meta.get("subap_pitch_m"), n_valid=n_valid,
-                   valid=valid, calibration_key=meta.get("calibration_key"), producer=meta.get("producer"))
+        # to_meta always writes the required keys; a partial dict (the viewer reads frames as they come)
+        # is not refused here but read as None, which the viewer checks for: hence the casts
+        return cls(n_subaps=cast(int, meta.get("n_subaps")), subap_pitch_m=cast(float, meta.get("subap_pitch_m")),
+                   n_valid=cast(int, n_valid), valid=valid, calibration_key=meta.get("calibration_key"),
+                   producer=meta.get("producer"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,7 +217,9 @@ class DMStateMeta:
     def from_meta(cls, meta: dict) -> DMStateMeta:
         _expect_kind(meta, cls.KIND, "dm_state")
         influence = meta.get("influence")
-        return cls(dm_kind=meta.get("dm_kind"), n_commands=meta.get("n_commands"), altitude_m=meta.get("altitude_m"),
+        # required keys read as in SlopesMeta.from_meta: None where a partial dict lacks them
+        return cls(dm_kind=cast(str, meta.get("dm_kind")), n_commands=cast(int, meta.get("n_commands")),
+                   altitude_m=cast(float, meta.get("altitude_m")),
                    calibration_key=meta.get("calibration_key"), n_actuators=meta.get("n_actuators"),
                    pitch_m=meta.get("pitch_m"), coupling=meta.get("coupling"),
                    active=_mask_from_wire(meta.get("active")),

@@ -207,7 +207,8 @@ def expand_services(services_raw: list, file: str) -> tuple[list, dict[str, list
             if "process" in sraw:
                 member["process"] = f"{sraw['process']}.{m}" if isinstance(sraw["process"], str) else sraw["process"]
             members.append(member)
-        arrays[name] = [mm["name"] for mm in members]
+        if isinstance(name, str):   # always: the manifest checks every service name before expanding
+            arrays[name] = [mm["name"] for mm in members]
         out += members
     if arrays:
         out = [_widen_inputs(s, arrays, file) for s in out]
@@ -232,9 +233,8 @@ def _widen_inputs(sraw, arrays: dict[str, list[str]], file: str):
                     widened.append({**s, "from": edge} if isinstance(s, dict) else edge)
             else:
                 widened.append(s)
-        if changed and not isinstance(src, list) and len(widened) == 1:
-            widened = widened[0]
-        inputs[port] = widened
+        single = changed and not isinstance(src, list) and len(widened) == 1
+        inputs[port] = widened[0] if single else widened
     return {**sraw, "inputs": inputs}
 
 
@@ -318,7 +318,7 @@ def _needs_removed(ports: dict[str, list], removed: dict, specs: dict) -> str | 
     for port, srcs in ports.items():
         optional = specs.get(port, (True, None))[0]
         if srcs and not optional and all(_edge_source(e) in removed for e in srcs):
-            return f"its required input {port} came only from {', '.join(sorted({_edge_source(e) for e in srcs}))}"
+            return f"its required input {port} came only from {', '.join(sorted({str(_edge_source(e)) for e in srcs}))}"
     return None
 
 

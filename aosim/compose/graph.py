@@ -41,7 +41,7 @@ def check_graph(manifest, file: str) -> None:
 def execution_order(manifest, file: str) -> list[str]:
     """Topological order of services over delay-0 edges (Kahn, stable in manifest order)."""
     names = [s.name for s in manifest.services]
-    deps = {n: set() for n in names}
+    deps: dict[str, set[str]] = {n: set() for n in names}
     for s in manifest.services:
         for edges in s.inputs.values():
             for e in edges:

@@ -99,7 +99,7 @@ def _alive(pid: int) -> bool:
 
 def runs() -> list[dict]:
     """Registered runs whose launcher is still alive (stale entries are removed)."""
-    out = []
+    out: list[dict] = []
     d = runtime_dir()
     if not d.exists():
         return out

@@ -108,8 +108,10 @@ class Detector:
             if need_rng and rng is None:
                 raise ValueError("Detector.expose with noise needs a numpy Generator (rng)")
             if self.photon_noise:
+                assert rng is not None   # refused above
                 out[...] = rng.poisson(np.maximum(out, 0.0))
             if self.read_noise_e > 0:
+                assert rng is not None
                 out += np.float32(self.read_noise_e) * rng.standard_normal(out.shape, dtype=np.float32)
             if self.gain_e_per_adu is not None:
                 g = np.float32(self.gain_e_per_adu)

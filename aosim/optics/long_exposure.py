@@ -104,8 +104,9 @@ def obstructed_airy_fwhm(obstruction_ratio: float = 0.0) -> float:
     )
 
 
-def obstructed_airy_encircled_energy(theta_ld, obstruction_ratio: float = 0.0) -> np.ndarray:
-    """Encircled energy fraction of the annular Airy pattern within radius θ (λ/D), any shape.
+def obstructed_airy_encircled_energy(theta_ld, obstruction_ratio: float = 0.0) -> np.ndarray | float:
+    """Encircled energy fraction of the annular Airy pattern within radius θ (λ/D): the shape of
+    ``theta_ld`` (any), a float for a scalar θ.
 
     Mahajan's formula: EE = [1 − J0²(x) − J1²(x) + ε²(1 − J0²(εx) − J1²(εx))
     − 4ε ∫_0^x J1(t) J1(εt)/t dt] / (1 − ε²), x = π θ D/λ.

@@ -232,9 +232,9 @@ class ShackHartmann:
         # gather indices of each valid sub-aperture's p′ × p′ samples in the (n·u)² grid
         nu = n * u
         r = np.arange(pu)
-        rows = iv[:, None] * pu + r[None, :]
+        sample_rows = iv[:, None] * pu + r[None, :]   # (not ``rows``: that is the band of sub-aperture rows)
         cols = jv[:, None] * pu + r[None, :]
-        self._gather = (rows[:, :, None] * nu + cols[:, None, :]).astype(np.intp)
+        self._gather = (sample_rows[:, :, None] * nu + cols[:, None, :]).astype(np.intp)
         amp_full = np.repeat(np.repeat(pupil, u, axis=0), u, axis=1) if u > 1 else pupil
         self._amp = np.ascontiguousarray(amp_full.ravel()[self._gather], dtype=np.float32)
         if u > 1:
@@ -473,8 +473,8 @@ class ShackHartmann:
         ``rows`` (r0, r1) gives its band, ((r1 − r0)·P, n_subaps·P)."""
         images = self.last_frame if images is None else images
         S, P = self.n_subaps, self.P
-        full = np.zeros((S * S, P, P), dtype=np.float32)
-        full[self.valid_index[:, 0] * S + self.valid_index[:, 1]] = images
-        full = full.reshape(S, S, P, P).transpose(0, 2, 1, 3).reshape(S * P, S * P)
+        stack = np.zeros((S * S, P, P), dtype=np.float32)
+        stack[self.valid_index[:, 0] * S + self.valid_index[:, 1]] = images
+        full = stack.reshape(S, S, P, P).transpose(0, 2, 1, 3).reshape(S * P, S * P)
         r0, r1 = self.rows
         return full if (r0, r1) == (0, S) else full[r0 * P:r1 * P]

@@ -60,7 +60,7 @@ def row_shards(valid: np.ndarray, count: int) -> list[tuple[int, int]]:
     if not 1 <= count <= len(lit):
         raise ValueError(f"{count} bands of {len(lit)} rows holding a valid sub-aperture")
     cum = np.cumsum(counts[lit])
-    ends = []   # band j ends after lit row ends[j] − 1 (an index into lit)
+    ends: list[int] = []   # band j ends after lit row ends[j] − 1 (an index into lit)
     for j in range(1, count):
         target = cum[-1] * j / count
         k = int(np.searchsorted(cum, target))

@@ -66,8 +66,8 @@ class Progress:
         self.t0 = clock()
         self.tty = getattr(stream, "isatty", lambda: False)()
         self._mark = (self.t0, 0)     # (time, iterations done) of the current phase's first report
-        self._phase = None            # "calibration" | "loop" of the last update
-        self._printed = None          # (phase, done, time) of the last line written
+        self._phase: str | None = None   # "calibration" | "loop" of the last update
+        self._printed: tuple[str, int, float] | None = None   # (phase, done, time) of the last line written
         self._width = 0
         self._setup_t0 = self.t0
         self._setup_print = None    # when the last start-up line was written (None: none yet)

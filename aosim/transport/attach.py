@@ -61,9 +61,9 @@ class Attachment:
         (replying key relative to the run, reply payload), none consolidated; waits at most ``timeout_s``."""
         out = []
         for reply in self.session.get(self.key(relative), payload=payload, timeout=timeout_s,
-                                      consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)):
+                                      consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
-                out.append((keys.relative_to(self.run_id, reply.ok.key_expr), reply.ok.payload.to_bytes()))
+                out.append((keys.relative_to(self.run_id, str(reply.ok.key_expr)), reply.ok.payload.to_bytes()))
         return out
 
     def latest(self, relative: str) -> Callable[[], bytes | None]:

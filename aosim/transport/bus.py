@@ -78,7 +78,7 @@ class Bus:
             self.session = zenoh.open(zenoh_config(listen, connect, shm, lease_ms, trust))
         except Exception as exc:
             raise BusError(f"could not open a Zenoh peer listening on {listen}: {exc}") from None
-        self._provider = None
+        self._provider: zenoh.shm.ShmProvider | None = None
         self._pool = int(shm_pool_bytes)
         self._closers: list = []
         self._lock = threading.Lock()

@@ -50,8 +50,9 @@ class LaneWriter:
             self._map = mmap.mmap(fd, self.stride * self.slots)
         finally:
             os.close(fd)
-        self._seq = np.ndarray((self.slots,), dtype=np.uint64, buffer=self._map, offset=0,
-                               strides=(self.stride,))
+        # the slots' sequence words; None once closed (the view must go before the mapping can close)
+        self._seq: np.ndarray | None = np.ndarray((self.slots,), dtype=np.uint64, buffer=self._map, offset=0,
+                                                  strides=(self.stride,))
         self._count = 0
 
     def write(self, array: np.ndarray) -> tuple[int, int, int]:
@@ -61,13 +62,15 @@ class LaneWriter:
         """
         if array.nbytes != self.nbytes:
             raise FrameError(f"lane {self.name}: array of {array.nbytes} bytes, slots hold {self.nbytes}")
+        seqs = self._seq
+        assert seqs is not None, f"lane {self.name}: written after it was closed"
         slot = self._count % self.slots
         seq = 2 * (self._count + 1)
         offset = slot * self.stride + _SLOT_HEADER
-        self._seq[slot] = seq - 1  # odd: being written
+        seqs[slot] = seq - 1  # odd: being written
         dst = np.ndarray(array.shape, dtype=array.dtype, buffer=self._map, offset=offset)
         np.copyto(dst, array, casting="no")
-        self._seq[slot] = seq
+        seqs[slot] = seq
         self._count += 1
         return slot, seq, offset
 
@@ -90,7 +93,7 @@ class LaneReader:
     def __init__(self, name: str, nbytes: int, slots: int):
         self.name, self.nbytes, self.slots = name, int(nbytes), int(slots)
         self.stride = slot_bytes(self.nbytes)
-        self._map = None
+        self._map: mmap.mmap | None = None   # mapped on the first view
 
     def _open(self):
         fd = os.open(os.path.join(SHM_DIR, self.name), os.O_RDONLY)
@@ -101,8 +104,8 @@ class LaneReader:
             self._map = mmap.mmap(fd, size, prot=mmap.PROT_READ)
         finally:
             os.close(fd)
-        self._seq = np.ndarray((self.slots,), dtype=np.uint64, buffer=self._map, offset=0,
-                               strides=(self.stride,))
+        self._seq: np.ndarray | None = np.ndarray((self.slots,), dtype=np.uint64, buffer=self._map, offset=0,
+                                                  strides=(self.stride,))
 
     def view(self, header) -> np.ndarray:
         """Read-only array for a descriptor header (validated against this lane)."""
@@ -124,6 +127,7 @@ class LaneReader:
 
     def check(self, slot: int, seq: int) -> None:
         """Raise StaleSlotError if ``slot`` no longer holds frame ``seq``."""
+        assert self._seq is not None, f"lane {self.name}: checked after it was closed"
         now = int(self._seq[slot])
         if now != seq:
             raise StaleSlotError(f"lane {self.name} slot {slot}: holds sequence {now}, reader expected {seq} "

@@ -82,7 +82,9 @@ class Member:
             return
         if msg.get("type") == "done":
             with self.lock:
-                self.done.add(msg.get("process"))
+                process = msg.get("process")
+                if isinstance(process, str):   # names are strings: a malformed event matches no one
+                    self.done.add(process)
                 self.lock.notify_all()
         if self.on_event:
             self.on_event(msg)

@@ -178,9 +178,9 @@ def apply(config, trust: Trust | None) -> None:
 def tls_from_env() -> Tls | None:
     """A client's TLS files from ``AOSIM_TLS_CA``, ``AOSIM_TLS_CERT``, ``AOSIM_TLS_KEY`` (all or none)."""
     names = ("AOSIM_TLS_CA", "AOSIM_TLS_CERT", "AOSIM_TLS_KEY")
-    values = [os.environ.get(n) for n in names]
-    if not any(values):
+    ca, cert, key = (os.environ.get(n) for n in names)
+    if not (ca or cert or key):
         return None
-    if not all(values):
+    if not (ca and cert and key):
         raise AosimError(f"TLS for a client needs all of {', '.join(names)}")
-    return Tls(*values)
+    return Tls(ca, cert, key)

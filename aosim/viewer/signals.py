@@ -9,6 +9,8 @@ from __future__ import annotations
 import os
 import signal
 import threading
+from collections.abc import Callable
+from types import FrameType
 
 from aosim.errors import AosimError
 
@@ -28,8 +30,7 @@ class Guard:
                 self.old[sig] = signal.signal(sig, self._handler)
             for name, action in (("SIGUSR1", self.pause.set), ("SIGUSR2", self.pause.clear)):
                 if hasattr(signal, name):
-                    self.old[getattr(signal, name)] = signal.signal(getattr(signal, name),
-                                                                    lambda signum, frame, a=action: a())
+                    self.old[getattr(signal, name)] = signal.signal(getattr(signal, name), _calling(action))
         return self
 
     def _handler(self, signum, frame):
@@ -39,6 +40,13 @@ class Guard:
     def __exit__(self, *exc):
         for sig, old in self.old.items():
             signal.signal(sig, old)
+
+
+def _calling(action: Callable[[], object]) -> Callable[[int, FrameType | None], None]:
+    """A signal handler that calls ``action()`` (a pause event's set or clear)."""
+    def handler(signum: int, frame: FrameType | None) -> None:
+        action()
+    return handler
 
 
 PRIORITIES = ("idle", "low", "normal")
