@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import html
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from aosim.compose.toml_text import dumps, _value
 
@@ -53,6 +54,9 @@ class _KeysAsAttributes:
     """``obj.key`` reads ``obj[key]`` (private names excepted), an AttributeError when there is none."""
 
     __slots__ = ()
+
+    if TYPE_CHECKING:   # every subclass defines it
+        def __getitem__(self, key) -> Any: ...
 
     def __getattr__(self, key):
         if key.startswith("_"):
@@ -174,7 +178,8 @@ class Services(_KeysAsAttributes):
 
     @property
     def names(self) -> list[str]:
-        return [s.get("name") for s in self._list if isinstance(s, dict)]
+        # (a table without a string name, which validation refuses, has no name to list)
+        return [s["name"] for s in self._list if isinstance(s, dict) and isinstance(s.get("name"), str)]
 
     def __getitem__(self, key):
         s = self._find(key)

@@ -118,12 +118,12 @@ def describe_class(cls, prefix: str = "") -> list[ParamInfo]:
     for f in dataclasses.fields(cls):
         meta = dict(f.metadata)
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        if required:
-            default = None
-        elif f.default is not dataclasses.MISSING:
+        if f.default is not dataclasses.MISSING:
             default = to_plain(f.default)
-        else:
+        elif f.default_factory is not dataclasses.MISSING:
             default = to_plain(f.default_factory())
+        else:   # required
+            default = None
         name = f"{prefix}{f.name}"
         out.append(ParamInfo(name, type_text(hints[f.name]), meta.get("units", ""), default, required,
                              range_text(meta), meta.get("doc", "") or ""))

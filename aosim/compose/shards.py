@@ -79,7 +79,7 @@ def take_shard_overrides(raw: dict, overrides: list[str], file: str) -> list[str
 def take_shards(raw: dict, file: str) -> dict[str, ShardRequest]:
     """Take ``shards`` and ``shard`` out of every service table of ``raw`` (in place), checking them;
     return the requests by service name (only services asking for more than one member)."""
-    requests = {}
+    requests: dict[str, ShardRequest] = {}
     for i, sraw in enumerate(raw.get("services", []) or []):
         if not isinstance(sraw, dict) or not any(k in sraw for k in SHARD_KEYS):
             continue
@@ -103,7 +103,7 @@ def take_shards(raw: dict, file: str) -> dict[str, ShardRequest]:
                     raise ManifestError(file, f"{key}.{k}", "a process group name" if k == "process"
                                         else "a host name")
             placement[int(index)] = dict(table)
-        if count > 1:
+        if count > 1 and isinstance(name, str):   # (a name that is not a string is refused with the names)
             requests[name] = ShardRequest(name, count, placement)
     return requests
 
@@ -124,8 +124,8 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
             members = [m for m in arrays.get(name, []) if m in names]
             if not members:
                 raise ManifestError(file, f"services.{name}.shards", "a service that runs (it was left out)")
-            req = requests.pop(name)
-            requests.update({m: dataclasses.replace(req, service=m) for m in members})
+            array_req = requests.pop(name)
+            requests.update({m: dataclasses.replace(array_req, service=m) for m in members})
     services = []
     for s in manifest.services:
         req = requests.get(s.name)

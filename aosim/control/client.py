@@ -21,6 +21,8 @@ import os
 import secrets
 import socket
 import time
+from collections.abc import Callable
+from typing import Any
 
 from aosim.control.queryables import exec_fields, mac, pack, unpack
 from aosim.control.registry import client_session_trust, find
@@ -41,7 +43,7 @@ class Simulation:
         self.hold_target: int | None = None   # the hold point this client set last (wait_held waits for it)
         self.bus = Attachment(run_id, endpoints, shm=False, trust=trust)
         self.authenticated = trust is not None
-        self._status_take = None         # the launcher's status pushes: the latest one only, no callback
+        self._status_take: Callable[[], bytes | None] | None = None   # the launcher's status pushes: the latest one only, no callback
         self._status_bytes: bytes | None = None
         self._status_after = -1e18       # monotonic s: the latest push arrived after this
         self._status_looked = -1e18      # when this client last looked for a push
@@ -248,7 +250,7 @@ class ServiceProxy:
     def exec(self, code: str, secret: str | None = None):
         """Run Python inside the stage's process (only if the run enabled exec; needs its secret)."""
         secret = secret or os.environ.get("AOSIM_EXEC_SECRET")
-        req = {"code": code}
+        req: dict[str, Any] = {"code": code}
         if secret:
             nonce, ts = secrets.token_hex(16), time.time()
             req.update(nonce=nonce, ts=ts, mac=mac(secret.encode(), exec_fields(self.sim.run_id, self.name, code,

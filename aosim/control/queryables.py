@@ -31,6 +31,7 @@ import threading
 import time
 import traceback
 import typing
+from typing import NoReturn
 
 import msgpack
 import numpy as np
@@ -118,6 +119,11 @@ def _field_type(params, path: list[str]):
         else:
             raise ParamError(f"{part}: not a parameter path")
     return tp, meta
+
+
+def _arrays_note(arrays) -> str:
+    """`` (arrays: a, b)`` after a parameter error, naming the control arrays a path may also be."""
+    return f" (arrays: {', '.join(sorted(arrays))})" if arrays else ""
 
 
 class ControlledLoop(typing.Protocol):
@@ -326,7 +332,7 @@ class ControlServer:
             try:
                 _field_type(stage.params, path.split("."))
             except ParamError as exc:
-                raise ParamError(f"{service}.{exc}" + (f" (arrays: {', '.join(sorted(arrays))})" if arrays else "")) from None
+                raise ParamError(f"{service}.{exc.key}", exc.expected + _arrays_note(arrays)) from None
             return to_plain(_get_path(stage.params, path.split(".")))
         if verb == "set":
             return self._set(stage, service, str(req["path"]), req.get("value"), req.get("units"), client)
@@ -363,7 +369,7 @@ class ControlServer:
         try:
             _field_type(stage.params, path.split("."))
         except ParamError as exc:
-            raise ParamError(f"{service}.{exc}" + (f" (arrays: {', '.join(sorted(arrays))})" if arrays else "")) from None
+            raise ParamError(f"{service}.{exc.key}", exc.expected + _arrays_note(arrays)) from None
         if head not in live and path not in live:
             raise ParamError(f"{service}.{path}: not settable while running (live: {sorted(live) or 'none'}; "
                              f"arrays: {sorted(arrays) or 'none'})")
@@ -391,7 +397,7 @@ class ControlServer:
 
     def _authorise(self, req: dict, service: str) -> None:
         who = str(req.get("client", "?"))
-        def refuse(why):
+        def refuse(why: str) -> NoReturn:
             self.log(f"[control] refused exec on {service} from {who}: {why}")
             self._audit(service, "exec-refused", "", why, who)
             raise AosimError(f"exec refused: {why}")

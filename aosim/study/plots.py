@@ -146,7 +146,7 @@ def _plot_psfs(d, out, summary, targets) -> Path:
     cols = min(n, 5)
     rows = math.ceil(n / cols)
     fig = _figure((3.0 * cols + 1.0, 3.0 * rows + 0.6))
-    axes = []
+    axes: list[tuple] = []   # (matplotlib Axes, curves), as _save takes them
     for i, (name, t) in enumerate(targets):
         data = fits.getdata(d / t.get("fits", f"science_{name}.fits")).astype(float)
         scale = t["pixel_scale_arcsec"]

@@ -274,13 +274,15 @@ def _stats(values: list) -> dict:
     vals = [float(v) for v in values if v is not None]
     n = len(vals)
     mean = sum(vals) / n if n else None
-    sem = (math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) / math.sqrt(n)) if n > 1 else None
+    sem = (math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) / math.sqrt(n)
+           if n > 1 and mean is not None else None)   # (mean is a number whenever n > 1)
     return {"mean": mean, "sem": sem, "n": n, "values": vals}
 
 
 def collect(manifest_path, over, seeds, sets, iterations, tasks: list[Task], results: dict) -> dict:
     """The sweep.json document from the tasks and whatever results exist."""
-    runs, points = [], {}
+    runs: list[dict] = []
+    points: dict[int, dict] = {}
     for t in tasks:
         r = results.get(t.key, {"status": "not run", "error": None, "summary": None})
         runs.append({"point": t.point, "values": t.values, "seed": t.seed, "seed_index": t.seed_index,

@@ -136,9 +136,10 @@ class Drawing:
         others = [p for p in sorted(self.series_kind) if self.series_kind[p] not in ("strehl", "slopes")]
         if others:
             series.append(rrb.TimeSeriesView(origin="/", contents=[f"+ {p}" for p in others], name="other scalars"))
-        images = [rrb.Spatial2DView(origin=p, name=p) for p, c in sorted(self.layout.items()) if c == "image"]
+        images: list[rrb.View] = [rrb.Spatial2DView(origin=p, name=p) for p, c in sorted(self.layout.items())
+                                  if c == "image"]
         images += [rrb.BarChartView(origin=p, name=p) for p, c in sorted(self.layout.items()) if c == "bars"]
-        left = [rrb.Grid(*psfs) if len(psfs) > 1 else psfs[0]] if psfs else []
+        left: list[rrb.View | rrb.Container] = [rrb.Grid(*psfs) if len(psfs) > 1 else psfs[0]] if psfs else []
         left += series
         parts = []
         if left:
@@ -212,11 +213,11 @@ class Drawing:
         for path, (its, ts, vals) in self.columns.items():
             if not its:
                 continue
-            its = np.concatenate(its)
-            self.rec.send_columns(path, indexes=[rr.TimeColumn("iteration", sequence=its),
+            iterations = np.concatenate(its)
+            self.rec.send_columns(path, indexes=[rr.TimeColumn("iteration", sequence=iterations),
                                                  rr.TimeColumn("sim_time", duration=np.concatenate(ts))],
                                   columns=rr.Scalars.columns(scalars=np.concatenate(vals)))
-            self.stats.logged[path] += len(its)
+            self.stats.logged[path] += len(iterations)
         self.columns = {path: ([], [], []) for path in self.columns}
 
     def _due(self, path: str) -> bool:
@@ -319,6 +320,7 @@ class Drawing:
 
     def image(self, rel: str, data: bytes) -> None:
         """The latest frame of an image-like output, drawn by its kind."""
+        header: frames.FrameHeader | _Row   # a batched frame's latest row stands for the whole
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")

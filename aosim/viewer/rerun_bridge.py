@@ -83,6 +83,7 @@ class _RunEnd:
 
     def __init__(self, bus: Attachment, run_id: str, connect_timeout_s: float, t0: float, log):
         self.bus, self.run_id, self.timeout_s, self.t0, self.log = bus, run_id, connect_timeout_s, t0, log
+        self.gone_since: float | None   # when the last peer left (None: peers are there, or never were)
         self.last_check, self.had_peers, self.gone_since, self.ended = 0.0, False, None, False
 
     def check(self, now: float) -> bool:
