@@ -1,4 +1,5 @@
-# pre-commit install   — runs the same lint as .ci/run before each commit (local hook: no download)
+# pre-commit install   — runs before each commit what .ci/run checks (local hooks on the project's .venv,
+# so nothing is downloaded and the tool versions are the ones pinned in pyproject.toml's `test` extra)
 repos:
   - repo: local
     hooks:
@@ -7,3 +8,15 @@ repos:
         entry: .venv/bin/ruff check
         language: system
         types: [python]
+      - id: ruff-format
+        name: ruff format --check
+        entry: .venv/bin/ruff format --check
+        language: system
+        types: [python]
+      - id: mypy
+        name: mypy (aosim/)
+        # the whole package every time ([tool.mypy] files): one changed file can break its importers
+        entry: .venv/bin/mypy
+        language: system
+        types: [python]
+        pass_filenames: false

@@ -6,6 +6,8 @@ A cycle whose edges all have delay 0 can never run and is a manifest error.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 from aosim.errors import ManifestError, ParamError
 from aosim.stage import PortSpec, RunInfo
 
@@ -77,7 +79,7 @@ def run_info(manifest, run_id: str | None = None) -> RunInfo:
     return RunInfo(name=r.name, run_id=run_id or r.name, seed=r.seed, dt_s=r.dt_s, iterations=r.iterations)
 
 
-def input_specs_for(manifest, service, specs: dict) -> dict:
+def input_specs_for(manifest, service, specs: Mapping) -> dict:
     """Input port -> PortSpec (or list for ``many`` inputs; None where not yet known)."""
     out = {}
     for port, edges in service.inputs.items():

@@ -164,7 +164,7 @@ def impl_module(module_name: str) -> str:
     return module_name
 
 
-def import_impl(impl: str, file, key) -> type:
+def import_impl(impl: str, file, key) -> type[Stage]:
     """Import "package.module:Class" and check it is a Stage."""
     if os.getcwd() not in sys.path and "" not in sys.path:
         sys.path.insert(0, os.getcwd())  # a user's own implementation next to their manifest, as `python -m` would
@@ -253,8 +253,9 @@ def override_parts(raw: dict, key: str) -> list[str]:
     if len(parts) >= 3 and parts[0] == "services":
         services = [s for s in raw.get("services", []) if isinstance(s, dict)]
         names = [s.get("name") for s in services]
-        if parts[1].isdigit() and int(parts[1]) < len(services) and isinstance(names[int(parts[1])], str):
-            return [names[int(parts[1])], *parts[2:]]
+        name = names[int(parts[1])] if parts[1].isdigit() and int(parts[1]) < len(services) else None
+        if isinstance(name, str):
+            return [name, *parts[2:]]
         if parts[1] in names:
             return parts[1:]
     return parts

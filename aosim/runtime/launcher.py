@@ -221,8 +221,8 @@ class RunWatcher:
                 self.results.update(msg.get("results") or {})
             if msg.get("type") == "error":
                 self.errors.append(f"{msg.get('process')}: {msg.get('message')}")
-            if msg.get("type") == "done":
-                self.done.add(msg.get("process"))
+            if msg.get("type") == "done" and isinstance(msg.get("process"), str):   # (names are strings)
+                self.done.add(msg["process"])
 
     def on_lost(self, name: str) -> None:
         with self.lock:

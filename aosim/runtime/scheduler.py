@@ -33,7 +33,7 @@ from aosim.runtime.lockstep import Lockstep
 from aosim.runtime.outbox import Outbox
 from aosim.runtime.seeding import stage_rng
 from aosim.runtime.timing import Durations
-from aosim.stage import InputFrame, Output, StageContext
+from aosim.stage import InputFrame, Output, Stage, StageContext
 from aosim.transport import keys
 from aosim.transport.bus import unpack_msg
 from aosim.transport.views import ViewPublisher
@@ -105,7 +105,7 @@ class ProcessRunner:
         self.stop_event = threading.Event()
         self.fatal: BaseException | None = None
         self.cond = threading.Condition()
-        self.stages = {}
+        self.stages: dict[str, Stage] = {}
         self._to_close: list[str] = []   # stages whose setup completed and that close() has not closed
         self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
         self.iterations_done = 0

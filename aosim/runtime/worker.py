@@ -14,6 +14,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from aosim.errors import AosimError
 from aosim.compose.manifest import BusSettings, load_manifest
@@ -22,6 +23,10 @@ from aosim.runtime.progress import set_setup_reporter
 from aosim.transport.session_plan import Participant
 from aosim.transport.trust import Tls
 from aosim.control.registry import participant_session_trust
+
+if TYPE_CHECKING:   # imported where they are used, after the heartbeat started (heavy imports)
+    from aosim.compose.manifest import Manifest
+    from aosim.runtime.scheduler import ProcessRunner
 
 
 class SetupPhase:
@@ -34,8 +39,8 @@ class SetupPhase:
 
     def __init__(self):
         self.step = "starting"
-        self.runner = None
-        self._stage = (None, "")     # (service, text) of the latest report_setup
+        self.runner: ProcessRunner | None = None
+        self._stage: tuple[str | None, str] = (None, "")     # (service, text) of the latest report_setup
 
     def current_service(self) -> str | None:
         r = self.runner
@@ -51,6 +56,7 @@ class SetupPhase:
         if svc is None:
             return self.step
         r = self.runner
+        assert r is not None   # a service sets up only in a runner
         text = f"setting up {svc} ({r.local.index(svc) + 1}/{len(r.local)})"
         reported_by, said = self._stage
         return f"{text}: {said}" if reported_by == svc and said else text
@@ -65,7 +71,9 @@ class _Worker:
         self.cfg = cfg
         self.me = cfg["process"]
         self.participants = [Participant(**p) for p in cfg["participants"]]
-        self.manifest = self.runner = self.member = None
+        self.manifest: Manifest | None = None
+        self.runner: ProcessRunner | None = None
+        self.member: Member | None = None
         self.pending: list = []      # stop requests / failures that came before the runner existed
         self.phase = SetupPhase()
 
@@ -93,9 +101,11 @@ class _Worker:
     def join(self) -> None:
         """Join the bus and heartbeat before the heavy imports (the launcher sees us set up)."""
         cfg = self.cfg
-        if "bus" not in cfg:   # a launcher that sends no bus settings: they come from the manifest
+        if "bus" in cfg:
+            bus = BusSettings(**cfg["bus"])
+        else:   # a launcher that sends no bus settings: they come from the manifest
             self.manifest = load_manifest(cfg["manifest"], cfg["overrides"])
-        bus = BusSettings(**cfg["bus"]) if "bus" in cfg else self.manifest.bus
+            bus = self.manifest.bus
         tls = Tls(**cfg["tls"]) if cfg.get("tls") else None
         self.member = Member(cfg["run_id"], self.me, self.participants, bus, on_event=self.on_event,
                              on_stop=lambda reason: self.stop(), on_lost=self.on_lost,
@@ -123,18 +133,20 @@ class _Worker:
         runner.setup()
         set_setup_reporter(None)
         self.phase.step = "attaching to the bus"
+        assert self.member is not None   # join() came first
         runner.attach(self.member.bus)
         attach_control(runner, self.member.bus, self.manifest, Path(cfg["out_dir"]), self.log)
         return runner
 
     def run(self) -> dict:
         """Pass the start barrier and run; the results (``stopped`` if asked to stop before the start)."""
-        runner, member = self.runner, self.member
+        runner, member, manifest = self.runner, self.member, self.manifest
+        assert runner is not None and member is not None and manifest is not None   # join() and build() came first
         member.announce_ready()
         self.phase.step = "ready; waiting for the others"
         try:
-            member.wait_all_ready(self.manifest.run.start_timeout_s, abort=runner.stop_event.is_set,
-                                  silence_s=self.manifest.run.setup_silence_s, since=self.t_start)
+            member.wait_all_ready(manifest.run.start_timeout_s, abort=runner.stop_event.is_set,
+                                  silence_s=manifest.run.setup_silence_s, since=self.t_start)
         except AosimError:
             if runner.fatal is not None:
                 raise runner.fatal from None  # the reason we aborted (e.g. an out-of-sequence frame)
@@ -152,7 +164,7 @@ class _Worker:
         if not isinstance(exc, AosimError):
             message += "\n" + traceback.format_exc(limit=8)
         self.log(f"[{self.me}] error: {message}")
-        partial = {}
+        partial: dict = {}
         if self.runner is not None:
             try:
                 partial = self.runner.finish("failed")
@@ -184,6 +196,7 @@ def main(argv: list[str]) -> int:
         worker.join()
         worker.build()
         results = worker.run()
+        assert worker.member is not None   # run() needed it
         worker.member.event("final", results=results)
         worker.member.event("done")
         return 0

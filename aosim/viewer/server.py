@@ -34,9 +34,9 @@ def rerun_executable() -> str:
     """The ``rerun`` binary shipped in the rerun-sdk wheel (or on PATH)."""
     try:
         import rerun_cli
-        exe = Path(rerun_cli.__file__).parent / "rerun"
-        if exe.exists():
-            return str(exe)
+        shipped = Path(rerun_cli.__file__).parent / "rerun"
+        if shipped.exists():
+            return str(shipped)
     except ImportError:
         pass
     exe = shutil.which("rerun", path=os.path.dirname(sys.executable)) or shutil.which("rerun")
@@ -106,6 +106,7 @@ def open_sink(rec, mode: str, target: str | None, bind: str, grpc_port: int | No
     ``grpc_port``/``web_port`` or free ones) or "spawn" (the native viewer on ``bind``:``grpc_port``,
     detached: it stays open after the viewer ends)."""
     if mode == "save":
+        assert target is not None   # run_viewer's argument check refuses "save" without a file
         path = Path(target)
         if not path.parent.exists():
             raise AosimError(f"cannot save to {path}: {path.parent} does not exist")
