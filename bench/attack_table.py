@@ -148,7 +148,7 @@ def ambiguous() -> None:
 
 def inputs() -> None:
     from aosim.cli import check_manifest
-    from aosim.errors import AosimError
+    from aosim.errors import AosimError, ManifestError
     scao = ROOT / "compose" / "scao-8m.toml"
     for override in ("shared.telescope_diameter_m=1e-9", "science.targets.0.wavelength_m=1e-30", "run.seed=-5",
                      "atmos.L0_m=inf", "shared.pupil_pixels=100000", "science.targets.0.wavelength_m=1.65",
@@ -157,7 +157,8 @@ def inputs() -> None:
             check_manifest(scao, [override])
             row(f"`--set {override}`", "FAILED", "accepted")
         except AosimError as exc:
-            row(f"`--set {override}`", "refused", str(exc).split("scao-8m.toml: ", 1)[-1][:160])
+            why = f"{exc.key}: {exc.expected}" if isinstance(exc, ManifestError) else str(exc)
+            row(f"`--set {override}`", "refused", why[:160])
 
 
 def main() -> int:

@@ -108,16 +108,16 @@ def _field_type(params, path: list[str]):
             hints = typing.get_type_hints(type(obj))
             fields = {f.name: f for f in dataclasses.fields(obj)}
             if part not in fields:
-                raise ParamError(f"{'.'.join(path)}: unknown parameter {part!r}; valid: {', '.join(sorted(fields))}")
+                raise ParamError('.'.join(path), f"unknown parameter {part!r}; valid: {', '.join(sorted(fields))}")
             tp, meta = hints[part], dict(fields[part].metadata)
             obj = getattr(obj, part)
         elif isinstance(obj, list):
             tp = typing.get_args(tp)[0] if typing.get_args(tp) else typing.Any
             if not part.isdigit() or int(part) >= len(obj):
-                raise ParamError(f"{'.'.join(path)}: {part!r} is not an index below {len(obj)}")
+                raise ParamError('.'.join(path), f"{part!r} is not an index below {len(obj)}")
             obj = obj[int(part)]
         else:
-            raise ParamError(f"{part}: not a parameter path")
+            raise ParamError(part, "not a parameter path")
     return tp, meta
 
 
@@ -356,10 +356,10 @@ class ControlServer:
             target = arrays[path]
             new = np.asarray(value)
             if new.shape != target.shape:
-                raise ParamError(f"{service}.{path}: expected an array of shape {list(target.shape)}, "
-                                 f"got {list(new.shape)}")
+                raise ParamError(f"{service}.{path}", f"expected an array of shape {list(target.shape)}, "
+                                                      f"got {list(new.shape)}")
             if not np.all(np.isfinite(new)):
-                raise ParamError(f"{service}.{path}: values must be finite")
+                raise ParamError(f"{service}.{path}", "values must be finite")
             target[...] = new.astype(target.dtype)
             entry = self._audit(service, "set", path, f"array{list(new.shape)} sha256:"
                                 f"{hashlib.sha256(new.tobytes()).hexdigest()[:16]}", client)
@@ -371,12 +371,12 @@ class ControlServer:
         except ParamError as exc:
             raise ParamError(f"{service}.{exc.key}", exc.expected + _arrays_note(arrays)) from None
         if head not in live and path not in live:
-            raise ParamError(f"{service}.{path}: not settable while running (live: {sorted(live) or 'none'}; "
-                             f"arrays: {sorted(arrays) or 'none'})")
+            raise ParamError(f"{service}.{path}", f"not settable while running (live: {sorted(live) or 'none'}; "
+                                                  f"arrays: {sorted(arrays) or 'none'})")
         parts = path.split(".")
         tp, meta = _field_type(stage.params, parts)
         if units is not None and units != meta.get("units", ""):
-            raise ParamError(f"{service}.{path}: expected units {meta.get('units', '')!r}, got {units!r}")
+            raise ParamError(f"{service}.{path}", f"expected units {meta.get('units', '')!r}, got {units!r}")
         new = coerce(tp, value, f"{service}.{path}", meta)
         parent = _get_path(stage.params, parts[:-1])
         old = to_plain(_get_path(stage.params, parts))

@@ -186,8 +186,6 @@ class ZonalDM(_Stroke):
         self.method = ("banded" if n > 48 else "dense") if method == "auto" else method
 
         pos = (np.arange(n, dtype=np.float64) - (n - 1) / 2.0) * self.pitch_m  # actuator x_b = y_a
-        self._act_pos = pos
-        ya, xb = np.meshgrid(pos, pos, indexing="ij")
         if active is not None:
             act = np.asarray(active, dtype=bool)
             if act.shape != (n, n):
