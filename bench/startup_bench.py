@@ -11,6 +11,13 @@ changed: the launcher's progress display is replaced by a recorder of what it is
 
     .venv/bin/python bench/startup_bench.py                  # scao-8m, 1 iteration
     .venv/bin/python bench/startup_bench.py --manifest seeing-8m --repeats 3
+
+Two source trees side by side (before/after a change), alternately, each run a fresh Python process
+started the way `aosim up` starts (``import aosim.cli``, then the launcher): the time from spawning
+that process to the first finished iteration, to every participant ready, and to the end, for the
+default placement and for ``--single-process``; the load average before each run:
+
+    .venv/bin/python bench/startup_bench.py --trees /tmp/before . --repeats 3
 """
 
 from __future__ import annotations
@@ -130,11 +137,69 @@ def single(manifest: str, out: Path) -> float:
     return time.monotonic() - t
 
 
+def child(manifest: str, mode: str, out: Path, t_spawn: float) -> None:
+    """One run in this (fresh) process, as `aosim up` would run it; prints one JSON line of times
+    (s since ``t_spawn``, the parent's wall clock when it spawned this process)."""
+    import json
+    t_python = time.time() - t_spawn
+    import aosim.cli  # noqa: F401 - what `aosim up` imports before it launches
+    from aosim.runtime import launcher
+    events: list = []
+    t0 = time.monotonic()
+    launcher.Progress = recorder(events, t0)
+    result = launcher.launch(manifest, out, iterations=1, progress=True, single_process=mode == "single",
+                             allow_implausible=True,   # 1 iteration: no frame reaches the long exposure
+                             log=lambda msg: print(msg, file=sys.stderr))
+    assert result.status == "completed", result.error
+    offset = time.time() - time.monotonic() - t_spawn   # monotonic -> seconds since spawn
+    first = {kind: t + t0 + offset for t, kind, _ in events if kind in ("first iteration", "all ready")}
+    print(json.dumps({"python_s": t_python, "first_s": first.get("first iteration"),
+                      "ready_s": first.get("all ready"), "end_s": time.time() - t_spawn}))
+
+
+def compare_trees(trees: list[Path], manifest: str, repeats: int) -> None:
+    """Each tree's start-up, alternately (A B A B ...), each placement in a fresh process."""
+    import json
+    import statistics
+    rows: dict = collections.defaultdict(list)
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeats):
+            for mode in ("multi", "single"):
+                for tree in trees:
+                    load = os.getloadavg()[0]
+                    env = {**os.environ, "PYTHONPATH": str(tree.resolve())}
+                    t = time.time()
+                    proc = subprocess.run([sys.executable, __file__, "--child", mode, "--manifest", manifest,
+                                           "--out", f"{tmp}/{r}-{mode}-{len(rows)}", "--t-spawn", repr(t)],
+                                          env=env, cwd=tmp, capture_output=True, text=True)
+                    if proc.returncode:
+                        sys.exit(f"{tree} {mode}: failed\n{proc.stderr[-3000:]}")
+                    got = json.loads(proc.stdout.strip().splitlines()[-1])
+                    got["load"] = load
+                    rows[(str(tree), mode)].append(got)
+                    print(f"repeat {r + 1} {mode:<6} {str(tree)[-30:]:>30}: first iteration {got['first_s']:5.2f} s, "
+                          f"all ready {got['ready_s'] or 0:5.2f} s, end {got['end_s']:5.2f} s "
+                          f"(Python up {got['python_s']:.2f} s; load {load:.1f})", flush=True)
+    print("\nfirst iteration, s since `aosim up` was spawned: median [min-max] (load averages)")
+    for (tree, mode), got in rows.items():
+        firsts = [g["first_s"] for g in got]
+        print(f"  {mode:<6} {tree[-30:]:>30}: {statistics.median(firsts):5.2f} [{min(firsts):.2f}-{max(firsts):.2f}]"
+              f"  (load {min(g['load'] for g in got):.1f}-{max(g['load'] for g in got):.1f})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--manifest", default="scao-8m")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--trees", nargs="+", type=Path, help="source trees to compare (PYTHONPATH of each run)")
+    ap.add_argument("--child", choices=["multi", "single"], help=argparse.SUPPRESS)
+    ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--t-spawn", type=float, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.child:
+        return child(args.manifest, args.child, args.out, args.t_spawn)
+    if args.trees:   # as a user's `aosim up` runs: the environment as it is
+        return compare_trees(args.trees, args.manifest, args.repeats)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     (runtime_s, load_s, again_s), lone = lone_imports(args.manifest)

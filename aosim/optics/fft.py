@@ -20,7 +20,6 @@ e^{−2πi (k0 n0/N0 + k1 n1/N1)}, and normalised by 1/(N0·N1) in the backward 
 from __future__ import annotations
 
 import numpy as np
-import pyfftw
 
 _FLAGS = ("FFTW_ESTIMATE",)
 
@@ -66,6 +65,7 @@ class FFT2:
         fdir = "FFTW_FORWARD" if direction == "forward" else "FFTW_BACKWARD"
         kw = dict(direction=fdir, flags=_FLAGS, threads=int(threads))
 
+        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
         def buf(s):
             a = pyfftw.empty_aligned(s, dtype=np.complex64)
             a[...] = 0
@@ -119,6 +119,7 @@ class PaddedIntensityFFT:
         b = max(d for d in range(1, min(block, N) + 1) if N % d == 0)  # fixed batch shape
         self.n, self.N, self.block = n, N, b
         kw = dict(direction="FFTW_FORWARD", flags=_FLAGS, threads=int(threads))
+        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
         self._rows = pyfftw.empty_aligned((n, N), dtype=np.complex64)
         self._rows[...] = 0
         self.input_array = self._rows[:, :n]

@@ -65,7 +65,6 @@ the LGS position on sky unknown, so its tip-tilt is not used). Unweighted mean, 
 from __future__ import annotations
 
 import numpy as np
-import pyfftw
 
 from aosim.optics.centroiding import Centroider
 from aosim.optics.lgs import elongation_kernels, period_problem
@@ -105,6 +104,7 @@ class _BatchedFFT2:
     """
 
     def __init__(self, B: int, N: int, m: int, threads: int = 1):
+        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
         def buf(s):
             a = pyfftw.empty_aligned(s, dtype=np.complex64)
             a[...] = 0
@@ -286,6 +286,7 @@ class ShackHartmann:
             raise ValueError(problem)
         self._kernel = elongation_kernels(off, w, N, lam)
         self._kernel *= np.float32(1.0 / (N * N))
+        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
         self._I = pyfftw.empty_aligned((B, N, N), dtype=np.float32)  # transformed in place of a copy
         self._rspec = pyfftw.empty_aligned((B, N, N // 2 + 1), dtype=np.complex64)
         kw = dict(axes=(1, 2), flags=_FLAGS, threads=int(threads))

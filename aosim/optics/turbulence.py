@@ -7,13 +7,21 @@ r0 scales with wavelength as λ^(6/5); optical path difference (OPD, metres) doe
 
 from __future__ import annotations
 
-import numpy as np
-from scipy.special import gamma, kv
+import functools
 
-#: 2^(1/6) Γ(11/6) / π^(8/3) · (24/5 Γ(6/5))^(5/6): prefactor of the von Kármán structure function.
-_VK_PREFACTOR = 2 ** (1 / 6) * gamma(11 / 6) / np.pi ** (8 / 3) * (24 / 5 * gamma(6 / 5)) ** (5 / 6)
-#: lim x→0 of x^(5/6) K_{5/6}(x) = 2^(-1/6) Γ(5/6)
-_XK0 = 2 ** (-1 / 6) * gamma(5 / 6)
+import numpy as np
+
+# scipy.special is imported when first used, not with this module: validating a manifest imports the
+# stages' modules, which import this one, and needs none of scipy (docs/startup.md)
+
+
+@functools.cache
+def _vk_constants() -> tuple[float, float]:
+    """(prefactor of the von Kármán structure function, 2^(1/6) Γ(11/6) / π^(8/3) · (24/5 Γ(6/5))^(5/6);
+    lim x→0 of x^(5/6) K_{5/6}(x) = 2^(-1/6) Γ(5/6)), dimensionless."""
+    from scipy.special import gamma
+    return (2 ** (1 / 6) * gamma(11 / 6) / np.pi ** (8 / 3) * (24 / 5 * gamma(6 / 5)) ** (5 / 6),
+            2 ** (-1 / 6) * gamma(5 / 6))
 
 
 def r0_at_wavelength(r0_m: float, r0_wavelength_m: float, wavelength_m: float) -> float:
@@ -23,6 +31,8 @@ def r0_at_wavelength(r0_m: float, r0_wavelength_m: float, wavelength_m: float) -
 
 def von_karman_covariance(r_m, r0_m: float, L0_m: float):
     """Phase covariance B(r) in rad² for separations ``r_m`` (m, any shape); finite L0 only."""
+    from scipy.special import kv
+    _VK_PREFACTOR, _XK0 = _vk_constants()
     r = np.asarray(r_m, dtype=float)
     x = 2 * np.pi * np.abs(r) / L0_m
     scale = 0.5 * _VK_PREFACTOR * (L0_m / r0_m) ** (5 / 3)
@@ -39,6 +49,8 @@ def von_karman_structure_function(r_m, r0_m: float, L0_m: float = np.inf):
     r = np.abs(np.asarray(r_m, dtype=float))
     if not np.isfinite(L0_m):
         return 6.883877 * (r / r0_m) ** (5 / 3)
+    from scipy.special import kv
+    _VK_PREFACTOR, _XK0 = _vk_constants()
     x = 2 * np.pi * r / L0_m
     with np.errstate(invalid="ignore"):
         xk = np.where(x > 0, x ** (5 / 6) * kv(5 / 6, np.where(x > 0, x, 1.0)), _XK0)

@@ -40,7 +40,6 @@ import functools
 import math
 
 import numpy as np
-from scipy.special import eval_jacobi, gammaln, jv
 
 from aosim.optics.turbulence import piston_removed_variance, von_karman_psd
 
@@ -102,6 +101,7 @@ def nm_to_noll(n: int, m: int) -> int:
 # ----------------------------------------------------------------------------- evaluation
 def _radial(n: int, am: int, rho: np.ndarray) -> np.ndarray:
     """R_n^|m|(ρ) via the Jacobi form (−1)^k ρ^|m| P_k^(|m|,0)(1 − 2ρ²), k = (n−|m|)/2 (stable)."""
+    from scipy.special import eval_jacobi   # here: importing this module needs none of scipy
     k = (n - am) // 2
     return (-1.0) ** k * rho**am * eval_jacobi(k, am, 0.0, 1.0 - 2.0 * rho * rho)
 
@@ -178,6 +178,7 @@ def zernike_variance(j) -> np.ndarray | float:
 
     Closed form of the module docstring (depends on the radial order n only).
     """
+    from scipy.special import gammaln
     ja = np.atleast_1d(np.asarray(j, dtype=np.int64))
     n = np.array([noll_to_nm(int(v))[0] for v in ja.ravel()], dtype=np.float64).reshape(ja.shape)
     with np.errstate(invalid="ignore"):
@@ -229,6 +230,7 @@ def von_karman_zernike_variance(j: int, diameter_m: float, r0_m: float, L0_m: fl
     :func:`zernike_variance` · (D/r0)^(5/3) to ≲ 1e-8 relative.
     """
     from scipy.integrate import quad
+    from scipy.special import jv
 
     n, _ = noll_to_nm(j)
     if n < 1:

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from aosim.atomic_files import write_json_atomic
+from aosim.compose.handoff import write_parts
 from aosim.compose.manifest import load_manifest
 from aosim.compose.plan import Plan, compile_plan
 from aosim.control.queryables import answer, attach_control, pack
@@ -488,9 +489,12 @@ def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out
     try:
         plan_file = plan_dir / "plan.bin"
         plan_file.write_bytes(plan.to_bytes())
-        workers.start([p for p in manifest.processes if manifest.process_host(p) == host], {
+        mine = [p for p in manifest.processes if manifest.process_host(p) == host]
+        write_parts(manifest, mine, plan_dir)   # a worker imports its own stages' code only (handoff.py)
+        workers.start(mine, {
             "manifest": str(manifest_path), "overrides": overrides, "run_id": run_id, "out_dir": str(out_dir),
-            "plan": str(plan_file), "participants": [dataclasses.asdict(x) for x in participants],
+            "plan": str(plan_file), "parts": str(plan_dir),
+            "participants": [dataclasses.asdict(x) for x in participants],
             # so the worker joins the bus (and heartbeats) before it loads the manifest
             "bus": dataclasses.asdict(manifest.bus), "setup_silence_s": manifest.run.setup_silence_s,
             # paths of owner-only files, never the passwords themselves (argv is public)

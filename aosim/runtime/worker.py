@@ -16,6 +16,7 @@ import traceback
 from pathlib import Path
 
 from aosim.errors import AosimError
+from aosim.compose.handoff import part_file, read_part
 from aosim.compose.manifest import BusSettings, load_manifest
 from aosim.transport.member import Member, heartbeat_period
 from aosim.runtime.progress import set_setup_reporter
@@ -106,8 +107,9 @@ class _Worker:
     def build(self):
         """The runner of this process's services, set up and attached to the bus."""
         cfg = self.cfg
-        if self.manifest is None:
-            self.manifest = load_manifest(cfg["manifest"], cfg["overrides"])
+        if self.manifest is None:   # the launcher's validated manifest, this process's stages only
+            self.manifest = (read_part(part_file(cfg["parts"], self.me)) if "parts" in cfg
+                             else load_manifest(cfg["manifest"], cfg["overrides"]))
         # the launcher compiled the plan (the calibration length may depend on a cache): every process
         # runs the same one
         from aosim.compose.plan import Plan, compile_plan

@@ -65,11 +65,17 @@ from __future__ import annotations
 import functools
 import math
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.fft
-from scipy.interpolate import CubicSpline
 
 from aosim.optics.turbulence import von_karman_covariance
+
+if TYPE_CHECKING:
+    from scipy.interpolate import CubicSpline
+
+# scipy is imported where it is used, not here: validating a manifest imports this module (through
+# the stage) and needs none of it (docs/startup.md, "What a process imports")
 
 __all__ = ["InfinitePhaseScreen", "move_offset", "period_pixels", "stencil_distances"]
 
@@ -132,6 +138,7 @@ def period_pixels(n_px: int, pixel_scale_m: float, L0_m: float, alias_tolerance:
     cap = max(4096, 3 * n_px) if max_period_px is None else int(max_period_px)
     if cap <= n_px:
         raise ValueError(f"max_period_px ({cap}) must exceed the window ({n_px} px)")
+    import scipy.fft
     P = scipy.fft.next_fast_len(min(need, cap), real=True)
     return int(P)
 
@@ -145,6 +152,7 @@ def _covariance_spline(rho_max_px: float, pixel_scale_m: float, L0_m: float) -> 
     n_knots = max(64, int(math.ceil(math.log(max(rho_max_px, 2.0)) / 2.5e-4)) + 1)
     log_rho = np.linspace(0.0, math.log(max(rho_max_px, 2.0)), n_knots)
     values = von_karman_covariance(pixel_scale_m * np.exp(log_rho), 1.0, L0_m)
+    from scipy.interpolate import CubicSpline
     return CubicSpline(log_rho, values)
 
 
@@ -155,6 +163,7 @@ def _mode_covariances(lags: np.ndarray, P: int, pixel_scale_m: float, L0_m: floa
     (the neglected tail shifts any c_j by < 10⁻⁶ of the smallest c_j at the sampling limit),
     folded into one period, then Fourier transformed across it; the result is real because C is even in r.
     """
+    import scipy.fft
     reach = int(math.ceil(_correlation_radius_m(L0_m, _NEGLIGIBLE) / pixel_scale_m))
     r = np.arange(reach + 1, dtype=np.float64)
     spline = _covariance_spline(math.hypot(float(lags.max()), reach) + 1.0, pixel_scale_m, L0_m)
@@ -335,6 +344,7 @@ class InfinitePhaseScreen:
                 k = int(k_of_t[t])
                 alpha2 = init[k][0]
                 self._predict(M + t, M + t - self._dist[: alpha2.shape[0]], alpha2, beta_scaled[k], xi[i])
+        import scipy.fft
         for a in range(M, M + n, block):  # batched inverse FFT, bounded temporaries
             b = min(a + block, M + n)
             self._lines[a:b] = scipy.fft.irfft(self._modes[a:b], n=P, axis=1, norm="forward")
@@ -432,6 +442,7 @@ class InfinitePhaseScreen:
         self._c = M
 
     def _add_line(self, before: bool) -> None:
+        import scipy.fft   # in sys.modules since __init__: a dictionary look-up
         n, W = self.n_px, self._n_lines
         if (before and self._c == 0) or (not before and self._c + n == W):
             self._recentre()

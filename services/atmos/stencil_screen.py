@@ -40,7 +40,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from aosim.optics.turbulence import von_karman_covariance
 from aosim.services.atmos.screens import move_offset
@@ -107,6 +106,7 @@ def _psd_sqrt(C: np.ndarray) -> np.ndarray:
     Cholesky when C is numerically positive definite; otherwise (round-off of a near-singular
     conditional covariance) a symmetric eigendecomposition with negative eigenvalues clipped to 0.
     """
+    import scipy.linalg   # here, not at the top: validating a manifest needs none of scipy
     C = 0.5 * (C + C.T)
     try:
         return scipy.linalg.cholesky(C, lower=True, check_finite=False)
@@ -147,6 +147,7 @@ def _ar_model(n_px: int, pixel_scale_m: float, L0_m: float, spec: StencilSpec):
     A_k = (L_k⁻ᵀ Y_k)ᵀ and C_xx − A_k C_zx,k = C_xx − Y_kᵀ Y_k. Nothing is O(n⁴).
     """
     n = n_px
+    import scipy.linalg
     D, R = spec.points()
     max_dx = max(spec.distances)
     # Covariance lookup table on the integer lag grid: T[|Δx|, |Δy|] in rad² (r0 = 1 m).

@@ -26,10 +26,14 @@ from __future__ import annotations
 
 import math
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse
 
 from aosim.optics.zernike import zernike_polynomial
+
+if TYPE_CHECKING:
+    import scipy.sparse   # imported where used: validating a manifest needs none of scipy
 
 __all__ = ["ZonalDM", "ModalDM", "TipTiltMirror"]
 
@@ -308,6 +312,7 @@ class ZonalDM(_Stroke):
         (pixel index i_row·M + i_col), truncated like :meth:`surface`. H @ cmd = surface(cmd)
         (flattened, stroke ignored). Memory ≈ 8·n_commands·(support)² bytes (support ≈ 7 d / px
         pixels for coupling 0.15): fine for ≲ 100 × 100 actuators on ≲ 500 px, not for 257² on 4200²."""
+        import scipy.sparse
         m = self.grid_px
         rows_l, cols_l, vals_l = [], [], []
         for i, (a, b) in enumerate(self.actuator_indices):

@@ -89,7 +89,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pyfftw
 
 from .geometry import _valid, active_corner_mask, fried_slopes, null_space_labels, remove_null_space
 
@@ -317,6 +316,7 @@ class FTRReconstructor:
         if self._empty_cols.size == 0 or self._empty_rows.size == 0:
             raise ValueError("the periodic grid needs at least one empty column and row for loop closure")
 
+        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
         # Buffers and plans (real-to-complex of both slope grids at once, complex-to-real back).
         if wisdom is not None:
             pyfftw.import_wisdom(wisdom)

@@ -28,9 +28,12 @@ small islands, each with its own unseen offset.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+
+if TYPE_CHECKING:   # scipy is imported where used: validating a manifest needs none of it
+    import scipy.sparse as sp
 
 __all__ = [
     "active_corner_mask", "active_corner_index", "fried_gradient_operator", "fried_slopes",
@@ -82,6 +85,7 @@ def fried_gradient_operator(valid, d: float) -> sp.csr_matrix:
     bilinear over each cell, in particular planes and quadratics x², y², xy (the mean gradient of a
     quadratic over a square equals its central difference).
     """
+    import scipy.sparse as sp
     if not d > 0:
         raise ValueError("pitch d must be > 0 (m)")
     tl, tr, bl, br = _cell_corners(valid)
@@ -134,6 +138,8 @@ def null_space_labels(valid):
     when φ is constant on every component. For a connected pupil n_components = 2 (the even and odd
     sub-lattices: piston and waffle).
     """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
     tail, head = diagonal_edges(valid)
     n_act = int(active_corner_mask(valid).sum())
     adj = sp.coo_matrix((np.ones(tail.size), (tail, head)), shape=(n_act, n_act)).tocsr()

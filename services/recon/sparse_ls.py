@@ -38,10 +38,12 @@ projected out of every output.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
-from scipy.sparse.csgraph import connected_components
+
+if TYPE_CHECKING:   # scipy is imported where used: validating a manifest needs none of it
+    import scipy.sparse as sp
 
 from .geometry import (_cell_corners, _valid, active_corner_index, active_corner_mask,
                        fried_gradient_operator, null_space_labels, remove_null_space)
@@ -55,6 +57,7 @@ def penalty_operator(valid, d: float, kind: str) -> sp.csr_matrix:
     ``kind="waffle"``: (n_valid, n_act), row = (φ_tl − φ_tr − φ_bl + φ_br)/(2d) per valid cell.
     ``kind="laplacian"``: (n_interior, n_act), row = (Σ₄ φ_nb − 4 φ_c)/d per active corner with 4 active neighbours.
     """
+    import scipy.sparse as sp
     v = _valid(valid)
     n_act = int(active_corner_mask(v).sum())
     if kind == "waffle":
@@ -101,6 +104,9 @@ class SparseLSReconstructor:
     def __init__(self, valid, d: float, penalty: str | None = None, eps: float = 0.0,
                  method: str = "splu", tol: float = 1e-8, maxiter: int | None = None,
                  warm_start: bool = True, preconditioner: str | None = None):
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+        from scipy.sparse.csgraph import connected_components
         import time
         t0 = time.perf_counter()
         v = _valid(valid)
@@ -179,6 +185,7 @@ class SparseLSReconstructor:
         Returns ``out`` if given; else a new array for 2-D input, an internal buffer (overwritten next
         call) for 1-D input.
         """
+        import scipy.sparse.linalg as spla
         s = np.asarray(slopes, dtype=float)
         if s.shape[0] != 2 * self.n_valid or s.ndim > 2:
             raise ValueError(f"slopes must have shape ({2 * self.n_valid},) or ({2 * self.n_valid}, k), got {s.shape}")

@@ -34,10 +34,9 @@ Definitions
 from __future__ import annotations
 
 import numpy as np
-import scipy.fft
-import scipy.ndimage
-import scipy.optimize
-import scipy.special
+
+# scipy's modules are imported where used: validating a manifest imports this module (through the
+# science stage) and needs none of them (docs/startup.md)
 
 __all__ = [
     "BandLimitedPSF",
@@ -156,6 +155,7 @@ def peak_position(psf: np.ndarray, interp: BandLimitedPSF | None = None) -> tupl
     ys = iy + np.linspace(-1.0, 1.0, 41)
     g = interp.grid(xs, ys)
     jy, jx = np.unravel_index(int(np.argmax(g)), g.shape)
+    import scipy.optimize
     res = scipy.optimize.minimize(
         lambda v: -interp.at(v[0], v[1]),
         x0=np.array([xs[jx], ys[jy]]),
@@ -170,6 +170,7 @@ def _zoom(interp, x0, y0, half_width, step):
     m = int(np.ceil(half_width / step))
     offs = np.arange(-m, m + 1) * step
     g = interp.grid(x0 + offs, y0 + offs)
+    import scipy.ndimage
     return scipy.ndimage.spline_filter(g, order=3, mode="mirror"), m
 
 
@@ -177,6 +178,7 @@ def _ray_values(coeffs, m, step, radii, phis):
     """Cubic-spline values on rays from the zoom centre: (len(phis), len(radii))."""
     xx = m + (radii[None, :] * np.cos(phis)[:, None]) / step
     yy = m + (radii[None, :] * np.sin(phis)[:, None]) / step
+    import scipy.ndimage
     v = scipy.ndimage.map_coordinates(
         coeffs, [yy.ravel(), xx.ravel()], order=3, mode="mirror", prefilter=False
     )
@@ -214,6 +216,7 @@ def half_max_radii(psf: np.ndarray, n_azimuths: int = 360, zoom_step_px: float =
     r_fine = radii[j - 1][:, None] + dr * t[None, :]  # (n_azimuths, 33)
     xx = m + r_fine * np.cos(phis)[:, None] / step
     yy = m + r_fine * np.sin(phis)[:, None] / step
+    import scipy.ndimage
     vf = scipy.ndimage.map_coordinates(
         coeffs, [yy.ravel(), xx.ravel()], order=3, mode="mirror", prefilter=False
     ).reshape(r_fine.shape)
@@ -299,6 +302,7 @@ class _EE:
     def __call__(self, r):
         if r <= 0:
             return 0.0
+        import scipy.special
         k = r * scipy.special.j1(2 * np.pi * self.f * r) / self.f
         k[0, 0] = np.pi * r * r
         return float((self.coef * k).sum() / self.total)
@@ -319,6 +323,7 @@ class _BinnedEE:
         p = np.asarray(psf, dtype=np.float64)
         ny, nx = p.shape
         self.centre = _centre(psf, centre, None)
+        import scipy.fft
         otf = scipy.fft.rfft2(p)  # (ny, nx//2 + 1)
         fy = np.fft.fftfreq(ny)
         fx = np.fft.rfftfreq(nx)
@@ -353,6 +358,7 @@ class _BinnedEE:
         if r <= 0:
             return 0.0
         x = 2 * np.pi * self.fb * r
+        import scipy.special
         h = r * scipy.special.j1(x) / self.fb
         # ∂h/∂f = R (2πR J1'(x) f − J1(x)) / f², J1'(x) = J0(x) − J1(x)/x
         dh = r * (2 * np.pi * r * (scipy.special.j0(x) - scipy.special.j1(x) / x) * self.fb - scipy.special.j1(x)) / self.fb**2
@@ -400,5 +406,6 @@ def encircled_energy_radius(psf: np.ndarray, pixel_scale: float = 1.0, fraction:
     if idx is None:
         raise ValueError(f"encircled energy {fraction} not reached within {ee.r_lim} pixels")
     lo = 0.0 if idx == 0 else grid[idx - 1]
+    import scipy.optimize
     r = scipy.optimize.brentq(lambda v: ee(v) - fraction, lo, grid[idx], xtol=1e-6)
     return float(r * pixel_scale)

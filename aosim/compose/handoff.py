@@ -1,0 +1,69 @@
+"""What the launcher hands a worker: its process's part of the validated manifest.
+
+Validating a manifest imports every stage's code (its parameters, ports and output specs are the
+stage classes'), and a worker that validated the whole manifest again imported every stage's code
+too: with one process per service that was most of the start-up (bench/RESULTS.md §9). The launcher
+has validated the manifest and compiled the plan already, so it writes, for each of its processes,
+the manifest with only that process's stages: the other services keep their name, placement, inputs
+and random stream (what the lockstep and the plan need of them) but not their class or parameters,
+so unpickling the part imports the process's own stages only.
+
+A part is trusted input: written by this run's launcher into its private (0700) plan directory, for
+a worker of the same installation (like :meth:`aosim.compose.plan.Plan.to_bytes`).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import pickle
+from pathlib import Path
+
+PART_SCHEMA = 1
+
+
+def process_part(manifest, process: str):
+    """The manifest as process ``process`` needs it.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The validated manifest (``load_manifest``).
+    process : str
+        A process group of the manifest.
+
+    Returns
+    -------
+    Manifest
+        A copy whose services outside ``process`` have ``cls = None`` and ``params = None``; its
+        ``raw`` is empty (the part is built from the validated manifest, never re-validated).
+    """
+    if process not in manifest.processes:
+        raise KeyError(process)
+    part = copy.copy(manifest)   # keeps ``order`` and ``specs``, set on the instance by check_graph
+    part.services = [s if s.process == process else dataclasses.replace(s, cls=None, params=None)
+                     for s in manifest.services]
+    part.raw = {}
+    return part
+
+
+def part_file(directory: Path, process: str) -> Path:
+    """Where the part of ``process`` is written in the launcher's plan directory (process names are
+    letters, digits, ``-``, ``_`` and ``.``: manifest.py's ``_MEMBER_RE``)."""
+    return Path(directory) / f"part-{process}.bin"
+
+
+def write_parts(manifest, processes: list[str], directory: Path) -> None:
+    """Write the part of every process in ``processes`` into ``directory`` (:func:`part_file`)."""
+    for p in processes:
+        part_file(directory, p).write_bytes(
+            pickle.dumps({"schema": PART_SCHEMA, "part": process_part(manifest, p)},
+                         protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def read_part(path: Path):
+    """The part :func:`write_parts` wrote; imports the code of that process's stages only."""
+    got = pickle.loads(Path(path).read_bytes())  # noqa: S301 - the launcher's own file, see above
+    if not isinstance(got, dict) or got.get("schema") != PART_SCHEMA:
+        raise ValueError(f"{path}: not a manifest part written by this version of aosim")
+    return got["part"]
