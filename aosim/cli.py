@@ -220,8 +220,25 @@ def _cmd_view(args) -> int:
     got = lower_priority(args.priority)   # this whole process is the viewer: it yields the CPU to the run
     if got != args.priority:              # not fatal: the viewer works, only at a higher priority than asked
         print(f"aosim view: could not set priority {args.priority!r}; running at {got!r}", file=sys.stderr)
+    if args.web_port is not None and mode != "serve-web":
+        raise SystemExit("aosim view: --web-port is the web viewer's port: it needs --serve-web")
+    if args.grpc_port is not None and mode not in ("serve-web", "spawn"):
+        raise SystemExit("aosim view: --grpc-port is the port of the Rerun server this viewer starts: it needs "
+                         "--serve-web or --spawn (with --connect the URL names the port)")
     return run_viewer(args.run, mode, target=args.save or args.connect, duration_s=args.duration,
-                      endpoints=args.endpoint or None, image_hz=args.image_hz, all_outputs=args.all_outputs)
+                      endpoints=args.endpoint or None, image_hz=args.image_hz, all_outputs=args.all_outputs,
+                      grpc_port=args.grpc_port, web_port=args.web_port)
+
+
+def _port(text: str) -> int:
+    """A TCP port number from the command line (1-65535)."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = 0
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port 1-65535, got {text!r}")
+    return port
 
 
 def _cmd_params(args) -> int:
@@ -345,6 +362,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--connect", default=None, metavar="URL", help="send to a running Rerun viewer (gRPC URL)")
     g.add_argument("--serve-web", action="store_true", help="serve the web viewer on loopback")
     g.add_argument("--save", default=None, metavar="FILE.rrd", help="record to an .rrd file")
+    v.add_argument("--grpc-port", type=_port, default=None, metavar="PORT",
+                   help="port of the Rerun gRPC server (--serve-web, --spawn); default: a free one")
+    v.add_argument("--web-port", type=_port, default=None, metavar="PORT",
+                   help="HTTP port of the web viewer (--serve-web); default: a free one. Fixed ports make an "
+                        "SSH tunnel simple: ssh -L PORT:127.0.0.1:PORT for both")
     v.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     v.add_argument("--endpoint", action="append", default=[], help="bus endpoint of a run on another host")
     v.add_argument("--image-hz", type=float, default=10.0, help="at most this many images per entity per second")

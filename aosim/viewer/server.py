@@ -8,10 +8,12 @@ checked free first (a taken gRPC port only logs an error in Rerun and data would
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.parse
 from pathlib import Path
@@ -65,11 +67,49 @@ def free_port(host: str = "127.0.0.1") -> int:
         s.close()
 
 
+# a spawned native viewer listens first and opens its window after: on a machine without a display it
+# exits a moment after it listened (measured: ~1 ms), so a spawn waits this long for it to stay up
+SPAWN_SETTLE_S = 1.0
+NO_DISPLAY_HINT = ("without a display, use `aosim view RUN --serve-web` (the web viewer, in a browser; "
+                   "over SSH give --web-port and --grpc-port and tunnel both: docs/control-and-viewers.md) "
+                   "or `aosim view RUN --save FILE.rrd` (open it later with `rerun FILE.rrd`)")
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def server_reason(proc: subprocess.Popen, limit: int = 800) -> str:
+    """What the ``rerun`` process ``proc`` said before it exited (its stderr, as
+    :func:`_start_rerun_server` keeps it): its error lines, else its last lines; "" if none."""
+    f = getattr(proc, "aosim_stderr", None)
+    if f is None:
+        return ""
+    try:
+        f.seek(0)
+        text = _ANSI.sub("", f.read().decode("utf-8", "replace"))
+    except (OSError, ValueError):
+        return ""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("Error") or " ERROR " in f" {ln} " or "error:" in ln]
+    said = " | ".join(errors or lines[-3:])
+    return said[-limit:]
+
+
+def server_exited(proc: subprocess.Popen, what: str) -> AosimError:
+    """The error for a ``rerun`` process that exited ``what`` (e.g. "before listening on H:P"):
+    Rerun's own reason, and where the reason is a missing display, what to use instead."""
+    reason = server_reason(proc)
+    msg = f"the rerun server exited ({proc.returncode}) {what}" + (f": {reason}" if reason else "")
+    headless = sys.platform.startswith("linux") and not any(
+        os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+    if headless or "DISPLAY" in reason:
+        msg += f"; {NO_DISPLAY_HINT}"
+    return AosimError(msg)
+
+
 def _wait_listening(port: int, host: str, proc: subprocess.Popen | None, timeout_s: float = 20.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
-            raise AosimError(f"the rerun server exited ({proc.returncode}) before listening on {host}:{port}")
+            raise server_exited(proc, f"before listening on {host}:{port}")
         try:
             with socket.create_connection((host, port), timeout=0.5):
                 return
@@ -87,8 +127,13 @@ def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
     env.setdefault("RERUN_ANALYTICS", "false")
     cmd = [rerun_executable(), *args]
     log(f"aosim view: starting {' '.join(cmd)}")
-    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    # its stderr goes to an unnamed file (never a pipe: nobody reads a long-lived server's pipe, and a
+    # full one would block it), so that a server that exits can say why (server_reason)
+    err = tempfile.TemporaryFile()
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
                             start_new_session=True, env=env)
+    proc.aosim_stderr = err   # type: ignore[attr-defined]
+    return proc
 
 
 def _local(bind: str) -> str:
@@ -133,6 +178,11 @@ def open_sink(rec, mode: str, target: str | None, bind: str, grpc_port: int | No
     proc = _start_rerun_server(["--bind", bind, "--port", str(gport), "--memory-limit", memory_limit,
                                 "--expect-data-soon"], log)
     _wait_listening(gport, _local(bind), proc)
+    try:   # listening is not enough: without a display it exits right after (SPAWN_SETTLE_S)
+        proc.wait(SPAWN_SETTLE_S)
+        raise server_exited(proc, "after it started (it could not open its window)")
+    except subprocess.TimeoutExpired:
+        pass
     rec.connect_grpc(url)
     return f"spawned the native Rerun viewer (pid {proc.pid}, {url})", None
 
@@ -146,3 +196,6 @@ def stop_server(server: subprocess.Popen | None) -> None:
     except subprocess.TimeoutExpired:
         server.kill()
         server.wait()
+    err = getattr(server, "aosim_stderr", None)
+    if err is not None:
+        err.close()
