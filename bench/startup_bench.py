@@ -85,7 +85,7 @@ def distributed(manifest: str, out: Path) -> tuple[float, list, dict, int]:
     try:
         with open(log, "w") as f:
             os.dup2(f.fileno(), 2)
-            result = launcher.launch(manifest, out / "run", iterations=1, progress=True,
+            result = launcher.launch(manifest, out / "run", iterations=1, progress=True, allow_implausible=True,
                                      log=lambda msg: print(msg, file=sys.stdout))
     finally:
         os.dup2(saved, 2)
@@ -121,7 +121,8 @@ def lone_imports(manifest: str) -> tuple[float, dict]:
     code = ("import time; t = time.perf_counter(); import aosim.runtime.worker, aosim.control.queryables, "
             "aosim.runtime.scheduler; from aosim.compose.manifest import load_manifest, validate_manifest; "
             f"t1 = time.perf_counter(); m = load_manifest({manifest!r}); t2 = time.perf_counter(); "
-            "validate_manifest(m.raw, 'again'); t3 = time.perf_counter(); "
+            "validate_manifest({**m.raw, 'services': [{k: v for k, v in s.items() if k != '_cls'} "
+            "for s in m.raw['services']]}, 'again'); t3 = time.perf_counter(); "
             "print(t1 - t, t2 - t1, t3 - t2)")
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-X", "importtime", "-c", code], capture_output=True, text=True,
@@ -133,7 +134,7 @@ def lone_imports(manifest: str) -> tuple[float, dict]:
 def single(manifest: str, out: Path) -> float:
     t = time.monotonic()
     subprocess.run([sys.executable, "-m", "aosim.cli", "up", manifest, "--single-process", "--quiet",
-                    "--iterations", "1", "--out", str(out)], check=True, capture_output=True, cwd=ROOT)
+                    "--iterations", "1", "--allow-implausible", "--out", str(out)], check=True, capture_output=True, cwd=ROOT)
     return time.monotonic() - t
 
 
@@ -142,6 +143,8 @@ def child(manifest: str, mode: str, out: Path, t_spawn: float) -> None:
     (s since ``t_spawn``, the parent's wall clock when it spawned this process)."""
     import json
     t_python = time.time() - t_spawn
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")   # as aosim.cli.main does before numpy loads (workers inherit it)
     import aosim.cli  # noqa: F401 - what `aosim up` imports before it launches
     from aosim.runtime import launcher
     events: list = []
@@ -198,7 +201,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.child:
         return child(args.manifest, args.child, args.out, args.t_spawn)
-    if args.trees:   # as a user's `aosim up` runs: the environment as it is
+    if args.trees:
         return compare_trees(args.trees, args.manifest, args.repeats)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
