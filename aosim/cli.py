@@ -217,14 +217,14 @@ def _cmd_ctl(args) -> int:
 def _cmd_view(args) -> int:
     from aosim.viewer.rerun_bridge import lower_priority, run_viewer
     mode = "save" if args.save else "connect" if args.connect else "serve-web" if args.serve_web else "spawn"
-    got = lower_priority(args.priority)   # this whole process is the viewer: it yields the CPU to the run
-    if got != args.priority:              # not fatal: the viewer works, only at a higher priority than asked
-        print(f"aosim view: could not set priority {args.priority!r}; running at {got!r}", file=sys.stderr)
     if args.web_port is not None and mode != "serve-web":
         raise SystemExit("aosim view: --web-port is the web viewer's port: it needs --serve-web")
     if args.grpc_port is not None and mode not in ("serve-web", "spawn"):
         raise SystemExit("aosim view: --grpc-port is the port of the Rerun server this viewer starts: it needs "
                          "--serve-web or --spawn (with --connect the URL names the port)")
+    got = lower_priority(args.priority)   # this whole process is the viewer: it yields the CPU to the run
+    if got != args.priority:              # not fatal: the viewer works, only at a higher priority than asked
+        print(f"aosim view: could not set priority {args.priority!r}; running at {got!r}", file=sys.stderr)
     return run_viewer(args.run, mode, target=args.save or args.connect, duration_s=args.duration,
                       endpoints=args.endpoint or None, image_hz=args.image_hz, all_outputs=args.all_outputs,
                       grpc_port=args.grpc_port, web_port=args.web_port)

@@ -71,3 +71,18 @@ def test_a_part_read_back_is_the_part_written(tmp_path):
     part_file(tmp_path, "bad").write_bytes(b"\x80\x05N.")    # a pickle, but not a part
     with pytest.raises(ValueError, match="not a manifest part"):
         read_part(part_file(tmp_path, "bad"))
+
+
+def test_the_classes_made_for_shards_travel_in_a_part(tmp_path):
+    """A sharded service's members and gather have classes made at validation (aosim.compose.shards),
+    in no module's namespace: a part pickles them as the calls that make them again."""
+    m = load_manifest("compose/paper-scaling.toml", ["wfs1.shards=2", "wfs1.1.process=other"])
+    write_parts(m, list(m.processes), tmp_path)
+    member, gather = m.service("wfs1.1"), m.service("wfs1")
+    got = fresh(f"import json; from aosim.compose.handoff import read_part, part_file; "
+                f"a = read_part(part_file({str(tmp_path)!r}, 'other')).service('wfs1.1'); "
+                f"g = read_part(part_file({str(tmp_path)!r}, {gather.process!r})).service('wfs1'); "
+                "print(json.dumps([a.cls.__qualname__, a.cls.parent.__name__, a.cls.shard.index, "
+                "g.cls.__qualname__, sorted(g.cls.whole_specs), a.params == a.params]))")
+    assert got == [member.cls.__qualname__, member.cls.parent.__name__, member.cls.shard.index,
+                   gather.cls.__qualname__, sorted(gather.cls.whole_specs), True]

@@ -53,12 +53,26 @@ def part_file(directory: Path, process: str) -> Path:
     return Path(directory) / f"part-{process}.bin"
 
 
+class _PartPickler(pickle.Pickler):
+    """Pickles the classes :mod:`aosim.compose.shards` makes at validation (a shard member's class, a
+    gather's) as the call that makes them again, since they are in no module's namespace."""
+
+    def reducer_override(self, obj):
+        from aosim.compose import shards
+        if isinstance(obj, type) and obj.__module__ == shards.__name__:
+            if issubclass(obj, shards.Gather) and obj is not shards.Gather:
+                return shards.gather_class, (obj.parent, obj.whole_specs)
+            if "shard" in obj.__dict__ and "parent" in obj.__dict__:
+                return shards.shard_class, (obj.parent, obj.shard)
+        return NotImplemented
+
+
 def write_parts(manifest, processes: list[str], directory: Path) -> None:
     """Write the part of every process in ``processes`` into ``directory`` (:func:`part_file`)."""
     for p in processes:
-        part_file(directory, p).write_bytes(
-            pickle.dumps({"schema": PART_SCHEMA, "part": process_part(manifest, p)},
-                         protocol=pickle.HIGHEST_PROTOCOL))
+        with open(part_file(directory, p), "wb") as f:
+            _PartPickler(f, protocol=pickle.HIGHEST_PROTOCOL).dump(
+                {"schema": PART_SCHEMA, "part": process_part(manifest, p)})
 
 
 def read_part(path: Path):
