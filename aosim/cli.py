@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 from aosim.errors import AosimError
 
@@ -50,10 +51,15 @@ def _cmd_up(args) -> int:
         os.environ["AOSIM_ENABLE_EXEC"] = "1"
     else:
         os.environ.pop("AOSIM_ENABLE_EXEC", None)
-    result = launch(args.manifest, args.out, overrides=args.set, iterations=args.iterations,
+    if args.resume is not None and args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
+        raise AosimError(f"--resume {args.resume} continues the run in that directory: --out {args.out} differs")
+    out = args.out if args.resume is None else args.resume
+    if out is None or (args.manifest is None and args.resume is None):
+        raise AosimError("aosim up MANIFEST --out DIR (or aosim up [MANIFEST] --resume DIR)")
+    result = launch(args.manifest, out, overrides=args.set, iterations=args.iterations,
                     single_process=args.single_process, host=args.host, run_id=args.run_id,
                     progress=not args.quiet, credential=args.credential,
-                    allow_implausible=args.allow_implausible)
+                    allow_implausible=args.allow_implausible, resume=args.resume is not None)
     s = result.summary
     print(f"\nrun {s['run']['name']}: {s['run']['status']} after {s['run']['iterations_done']} iterations "
           f"({s['run']['placement']})")
@@ -283,8 +289,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print the expanded manifest (array members, every effective value, what --set changed)")
     c.set_defaults(func=_cmd_check)
     u = sub.add_parser("up", help="launch every process of this host and run the simulation")
-    u.add_argument("manifest", help="a manifest file or the name of a shipped one (aosim list)")
-    u.add_argument("--out", required=True, help="output directory (summary.json, FITS)")
+    u.add_argument("manifest", nargs="?", default=None,
+                   help="a manifest file or the name of a shipped one (aosim list); with --resume: optional")
+    u.add_argument("--out", default=None, help="output directory (summary.json, FITS)")
+    u.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the run in DIR from its newest complete checkpoint (run.checkpoint_every)")
     u.add_argument("--iterations", type=int, default=None)
     u.add_argument("--single-process", action="store_true", help="all stages in this one process (same results)")
     u.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value by dotted path")

@@ -172,7 +172,8 @@ class Stage:
     ----------
     ``calibration_iterations`` and ``output_specs`` (class methods, before any process starts);
     then in the stage's process ``__init__``, ``setup``, ``step`` for k = 0, 1, …, with
-    ``checkpoint`` every ``run.checkpoint_every`` iterations and the control hooks
+    ``checkpoint`` and ``state`` every ``run.checkpoint_every`` iterations (``restore`` instead,
+    right after ``setup``, when a run resumes from a checkpoint) and the control hooks
     (``control_arrays``, ``params_changed``) between iterations, ``finish`` at the end of the run
     and ``close`` last, also after a failure.
     """
@@ -216,6 +217,26 @@ class Stage:
     def finish(self) -> dict:
         """Write the final files; return summary sections to merge into summary.json."""
         return {}
+
+    # -- checkpoint and resume (run.checkpoint_every, ``aosim up --resume``; docs/checkpoint.md) --
+    def state(self) -> dict | None:
+        """Everything this stage needs to continue from here as if never stopped, or None: it
+        cannot be checkpointed (the default; then the run writes no checkpoints and says why).
+
+        Called between iterations, after ``step(K − 1)``; the runtime writes the values before the
+        next ``step``, so they may be the stage's own arrays (no copies needed). Values: numpy
+        arrays, Python scalars, strings, None, and lists and str-keyed dicts of these (a numpy
+        Generator's ``bit_generator.state`` is such a dict). What ``setup`` rebuilds identically
+        from the parameters need not be saved. A stage with nothing that changes returns ``{}``.
+        """
+        return None
+
+    def restore(self, state: dict) -> None:
+        """Put back what :meth:`state` returned, right after ``setup`` in a resumed run; the next
+        call is ``step(K)``, which must then compute bit for bit what the uninterrupted run did.
+        Arrays arrive as new arrays (write them into the stage's own buffers, or keep them)."""
+        if state:
+            raise NotImplementedError(f"{type(self).__name__} saves a state() but has no restore()")
 
     # -- sharding: one stage over several processes (manifest ``shards = N``) ---------------
     @classmethod

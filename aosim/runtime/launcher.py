@@ -36,6 +36,7 @@ from aosim.control.registry import (create_trust, participant_session_trust, reg
                                     unregister)
 from aosim.control.run_status import RunStatus
 from aosim.errors import AosimError
+from aosim.runtime import checkpoint
 from aosim.runtime.progress import Progress
 from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.stamps import Completion
@@ -63,7 +64,7 @@ class RunResult:
 
 def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process=False, host=None,
            run_id=None, progress=True, log=None, credential=None, allow_implausible=False, *,
-           attach: bool = True) -> RunResult:
+           attach: bool = True, resume: bool = False) -> RunResult:
     """Run a manifest; returns when the run has completed, stopped or failed.
 
     ``credential``: a credential file for the run's bus (docs/security.md; a new one is made when
@@ -71,13 +72,30 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
 
     ``attach=False`` (single process only): no bus at all, so nothing can attach (no control
     client, no viewer, not in the registry); the stages run as they would otherwise.
+
+    ``resume=True``: continue the run whose outputs are in ``out_dir`` from its newest complete
+    checkpoint (``aosim.runtime.checkpoint``); ``manifest_path`` None takes the run's manifest and
+    overrides from its record, else they must give the same manifest content.
     """
     overrides = list(overrides)
     if iterations is not None:
         overrides.append(f"run.iterations={int(iterations)}")
+    record = point = None
+    if resume:
+        record = checkpoint.read_record(out_dir)
+        if manifest_path is None:
+            manifest_path, overrides = record["manifest"], list(record["overrides"])
     manifest = load_manifest(manifest_path, overrides)
     check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
-    plan = compile_plan(manifest)
+    if record is not None:
+        point = checkpoint.find_resume(out_dir, manifest, record)
+        # the calibration length of the run as it started (a cache written since would shorten it)
+        plan = compile_plan(manifest, calibration=point.calibration)
+    else:
+        plan = compile_plan(manifest)
+        if manifest.run.checkpoint_every:
+            checkpoint.start_record(out_dir, manifest, manifest_path, overrides, plan,
+                                    "single-process" if single_process else "distributed")
     run_id = run_id or default_run_id(manifest)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -86,11 +104,11 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
         raise AosimError(f"{manifest.path}: bus.auth: services span hosts, so every host's launcher needs the "
                          f"same credential: pass --credential FILE (make one with `aosim credential FILE`)")
     if single_process:
-        return _run_single(manifest, plan, run_id, out_dir, progress, log, attach, credential)
+        return _run_single(manifest, plan, run_id, out_dir, progress, log, attach, credential, point)
     if not attach:
         raise AosimError("attach=False needs single_process=True: processes meet on the bus")
     return _run_distributed(manifest, plan, manifest_path, overrides, run_id, out_dir, host, progress, log,
-                            credential)
+                            credential, point)
 
 
 def _trust_files(manifest, run_id, host, credential) -> dict | None:
@@ -152,7 +170,7 @@ class _LoopTimes:
 
 
 def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bool = True,
-                credential=None) -> RunResult:
+                credential=None, point: checkpoint.ResumePoint | None = None) -> RunResult:
     runner = ProcessRunner(manifest, [s.name for s in manifest.services], run_id, out_dir, log=log, plan=plan)
     bus = None
     if attach:
@@ -175,6 +193,8 @@ def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bo
         times = _LoopTimes(runner, plan, bar, intr.event)
         try:
             runner.setup()
+            if point is not None:
+                checkpoint.restore_runner(runner, point.path, point.iteration)
             if bus is not None:
                 runner.attach(bus, progress=False)
                 attach_control(runner, bus, manifest, out_dir, log, serve_run_status=True)
@@ -196,6 +216,8 @@ def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bo
                 unregister(run_id)
     summary = build_summary(manifest, plan, run_id, results, times.iteration_ms, status, "single-process",
                             time.perf_counter() - t_start, error)
+    if point is not None:
+        summary["run"]["resumed_from_iteration"] = point.iteration
     write_json_atomic(out_dir / "summary.json", summary)
     return RunResult(status, summary, out_dir, error)
 
@@ -460,7 +482,7 @@ def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_
 
 
 def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out_dir, host, progress,
-                     log, credential=None) -> RunResult:
+                     log, credential=None, point: checkpoint.ResumePoint | None = None) -> RunResult:
     host = this_host(manifest, host)
     participants = session_plan(manifest)
     primary = used_hosts(manifest)[0] == host
@@ -494,7 +516,8 @@ def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out
             # so the worker joins the bus (and heartbeats) before it loads the manifest
             "bus": dataclasses.asdict(manifest.bus), "setup_silence_s": manifest.run.setup_silence_s,
             # paths of owner-only files, never the passwords themselves (argv is public)
-            "trust": trust_files, "tls": dataclasses.asdict(tls) if tls else None})
+            "trust": trust_files, "tls": dataclasses.asdict(tls) if tls else None,
+            "resume": {"dir": str(point.path), "iteration": point.iteration} if point else None})
         member.announce_ready()
         status = _watch(workers, watcher, run_progress, status_server,
                         _StartUp(manifest, member, watcher, bar, len(participants), t_start, log), member, bar)
@@ -521,6 +544,8 @@ def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out
     placement = "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
     summary = build_summary(manifest, plan, run_id, watcher.results, run_progress.completion.iteration_ms, status,
                             placement, time.perf_counter() - t_start, error)
+    if point is not None:
+        summary["run"]["resumed_from_iteration"] = point.iteration
     if primary:
         write_json_atomic(out_dir / "summary.json", summary)
     return RunResult(status, summary, out_dir, error)

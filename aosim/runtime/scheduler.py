@@ -109,6 +109,8 @@ class ProcessRunner:
         self._to_close: list[str] = []   # stages whose setup completed and that close() has not closed
         self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
         self.iterations_done = 0
+        self.start_iteration = 0   # > 0 when resumed from a checkpoint (aosim.runtime.checkpoint.restore_runner)
+        self.checkpoints = None    # the CheckpointWriter, made by run() when run.checkpoint_every > 0
         self.bus = None
         self.inbox = Inbox(run_id, self.process, plan, self.lockstep.remote_sources, self.cond, self._fail, log)
         self.outbox: Outbox | None = None     # once attached to a bus
@@ -303,9 +305,14 @@ class ProcessRunner:
         """Run the loop; returns {service: {"sections": ..., "timing": ...}}. Stops cleanly on request."""
         n = self.info.total_iterations if iterations is None else iterations
         every = self.m.run.checkpoint_every
+        if every and self.checkpoints is None:
+            from aosim.runtime.checkpoint import CheckpointWriter
+            self.checkpoints = CheckpointWriter(self)
+        if self.stamps is not None:
+            self.stamps.k0 = self.start_iteration   # stamps count iterations from where the loop starts
         status = "completed"
         try:
-            for k in range(n):
+            for k in range(self.start_iteration, n):
                 for observer in self.observers:
                     observer.before_iteration(k)
                 if self.stop_event.is_set():
@@ -319,6 +326,8 @@ class ProcessRunner:
                 if every and (k + 1) % every == 0:
                     for stage in self.stages.values():
                         stage.checkpoint()
+                    if k + 1 < n:
+                        self.checkpoints.save(k + 1)   # the complete state, to resume at k + 1
                 if on_iteration is not None:
                     on_iteration(k)
             self._drain(n)

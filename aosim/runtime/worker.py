@@ -121,6 +121,10 @@ class _Worker:
         self.phase.runner, self.phase.step = runner, "setup"
         set_setup_reporter(self.phase.report)
         runner.setup()
+        if cfg.get("resume"):   # continue a run from its checkpoint (aosim.runtime.checkpoint)
+            from aosim.runtime.checkpoint import restore_runner
+            self.phase.step = "restoring the checkpoint"
+            restore_runner(runner, Path(cfg["resume"]["dir"]), int(cfg["resume"]["iteration"]))
         set_setup_reporter(None)
         self.phase.step = "attaching to the bus"
         runner.attach(self.member.bus)

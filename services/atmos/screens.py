@@ -440,3 +440,22 @@ class InfinitePhaseScreen:
         self._predict(pos, sources, self._alpha2, self._beta2_scaled, self._unit_noise(1)[0])
         self._lines[pos] = scipy.fft.irfft(self._modes[pos], n=self.period_px, norm="forward")
         self._c = c - 1 if before else c + 1
+
+    # ------------------------------------------------------------------ checkpoint
+    def state(self) -> dict:
+        """What changes as the screen moves: the line buffers (float32 (P, W) or (W, P) OPD in
+        metres, complex64 (W, P/2 + 1) modes), the window position, the sub-pixel offsets and the
+        generator's state. The buffers are the screen's own (written before the next advance)."""
+        return {"grows_along": self.grows_along, "buf": self._buf, "modes": self._modes, "c": int(self._c),
+                "r": int(self._r), "off": self._off, "rng": self.rng.bit_generator.state}
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`state` of a screen built with the same arguments (bit-identical)."""
+        if state["grows_along"] != self.grows_along or state["buf"].shape != self._buf.shape:
+            raise ValueError(f"screen state grows along {state['grows_along']} with buffer {state['buf'].shape}, "
+                             f"this screen along {self.grows_along} with {self._buf.shape}")
+        self._buf[...] = state["buf"]        # in place: _lines is a view of it
+        self._modes[...] = state["modes"]    # in place: _modes_f is a view of it
+        self._c, self._r = int(state["c"]), int(state["r"])
+        self._off[...] = state["off"]
+        self.rng.bit_generator.state = state["rng"]

@@ -175,3 +175,15 @@ class Atmosphere(Stage):
             screen.copy_window(self.windows[i])
             self.offsets[i] = screen.offset_px
         return {"layers": Output(self.out, {"offsets_px": self.offsets.tolist()})}
+
+    # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
+    def state(self) -> dict:
+        """Every layer's screen (buffers, position, offsets, generator) and the offsets published."""
+        return {"screens": [screen.state() for screen in self.screens], "offsets": self.offsets}
+
+    def restore(self, state: dict) -> None:
+        if len(state["screens"]) != len(self.screens):
+            raise ValueError(f"{len(state['screens'])} saved layers, this atmosphere has {len(self.screens)}")
+        for screen, saved in zip(self.screens, state["screens"]):
+            screen.restore(saved)
+        self.offsets[...] = state["offsets"]

@@ -342,3 +342,19 @@ class StencilPhaseScreen:
         else:
             self._buf[r + n, c:c + n] = x
             self._r = r + 1
+
+    # ------------------------------------------------------------------ checkpoint
+    def state(self) -> dict:
+        """What changes as the screen moves: the buffer (float32 (W, W) OPD in metres, the screen's
+        own), the window position, the sub-pixel offsets and the generator's state."""
+        return {"buf": self._buf, "r": int(self._r), "c": int(self._c), "off": self._off,
+                "rng": self._rng.bit_generator.state}
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`state` of a screen built with the same arguments (bit-identical)."""
+        if state["buf"].shape != self._buf.shape:
+            raise ValueError(f"screen state buffer {state['buf'].shape}, this screen {self._buf.shape}")
+        self._buf[...] = state["buf"]        # in place: _flat is a view of it
+        self._r, self._c = int(state["r"]), int(state["c"])
+        self._off[...] = state["off"]
+        self._rng.bit_generator.state = state["rng"]

@@ -134,3 +134,18 @@ class DeformableMirror(Stage):
     def finish(self):
         return {"dms": {self.name: {"kind": self.params.kind, "n_commands": int(self.dm.n_commands),
                                     "saturations": int(self.dm.total_saturations)}}}
+
+    # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
+    def state(self) -> dict:
+        """Applied commands, the live offset, the surface (m) and the saturation counters."""
+        return {"applied": self.applied, "offset": self.offset, "surface": self.surface,
+                "total_saturations": int(self.dm.total_saturations), "n_saturated": int(self.dm.n_saturated),
+                "saturated": self.dm.saturated}
+
+    def restore(self, state: dict) -> None:
+        self.applied[...] = state["applied"]
+        self.offset[...] = state["offset"]
+        self.surface[...] = state["surface"]
+        self.dm.total_saturations = int(state["total_saturations"])
+        self.dm.n_saturated = int(state["n_saturated"])
+        self.dm.saturated[...] = state["saturated"]

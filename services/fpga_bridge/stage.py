@@ -23,7 +23,7 @@ import dataclasses
 
 import numpy as np
 
-from aosim.errors import ParamError
+from aosim.errors import AosimError, ParamError
 from aosim.optics import shack_hartmann_sensor as sh
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
 from aosim.compose.params import param
@@ -144,3 +144,21 @@ class FPGABridgeWFS(Stage):
 
     def close(self) -> None:
         self.finish()
+
+    # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
+    def state(self) -> dict:
+        """Emulated device: the noise generator (the image and its noise are made here; the
+        fixed-point centroider keeps nothing between frames), the reference, the counters. The
+        "gpu" and "array-cpu" devices draw the noise in the device process, whose generator
+        PROTOCOL.md v1 cannot read back: with noise on they cannot be checkpointed (an error)."""
+        if self.kind != "emulated" and self.params.noise:
+            raise AosimError(f"{self.name}: device {self.kind!r} with noise on cannot be checkpointed (its noise "
+                             f"generator lives in the device process); use run.checkpoint_every = 0, or "
+                             f"device = 'emulated'")
+        return {"rng": self.rng.bit_generator.state, "reference": self.sensor.reference,
+                "frames": int(self.frames), "flags_seen": int(self.flags_seen)}
+
+    def restore(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        self.sensor.reference[...] = state["reference"]
+        self.frames, self.flags_seen = int(state["frames"]), int(state["flags_seen"])

@@ -290,3 +290,50 @@ class Reconstructor(Stage):
     def finish(self):
         return {"recon": {self.name: {**self.report, "calibration_iterations": int(self.C),
                                       "cache_key": self.key}}}
+
+    # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
+    def state(self) -> dict:
+        """The commands (m), the integrator (commands, delay line, counters), the calibration as
+        far as it went (interaction matrix D, the last push's slopes, the control matrix R once
+        made, and what the summary reports of it) and a warm-started solver's last solution. The
+        calibration is restored, not measured again: a resume after it skips the SVD."""
+        ig = self.integrator
+        out = {"commands": self.commands, "report": dict(self.report),
+               "integrator": {"c": ig._c, "fifo": ig._fifo, "head": int(ig._head),
+                              "n_saturated": int(ig.n_saturated), "frame": int(ig.frame)}}
+        if self.params.method == "mvm":
+            out["D"] = self.D
+            if self.C:
+                out["push"] = self.push
+            if self.R is not None:
+                out["R"] = self.R
+        warm = self._solver_warm_state()
+        if warm is not None:
+            out["solver"] = warm
+        return out
+
+    def _solver_warm_state(self):
+        """The array a warm-started solver carries from frame to frame (SOR: its padded phase
+        grid; sparse least squares: its last solution), or None (FTR, MVM: nothing carried)."""
+        for attr in ("_P", "_x"):
+            if self.solver is not None and isinstance(getattr(self.solver, attr, None), np.ndarray):
+                return getattr(self.solver, attr)
+        return None
+
+    def restore(self, state: dict) -> None:
+        ig = self.integrator
+        self.commands[...] = state["commands"]
+        self.report = dict(state["report"])
+        saved = state["integrator"]
+        ig._c[...] = saved["c"]                # in place: the integrator's read-only view stays valid
+        ig._fifo[...] = saved["fifo"]
+        ig._head, ig.n_saturated, ig.frame = int(saved["head"]), int(saved["n_saturated"]), int(saved["frame"])
+        if self.params.method == "mvm":
+            self.D = np.array(state["D"], dtype=np.float64)
+            if "push" in state:
+                self.push[...] = state["push"]
+            if "R" in state:
+                self.R = np.ascontiguousarray(state["R"], dtype=np.float32)
+        warm = self._solver_warm_state()
+        if warm is not None:
+            warm[...] = state["solver"]

@@ -239,3 +239,29 @@ class ScienceCamera(Stage):
         results = self._results(full=self.params.shape_metrics)
         self._write(results)
         return {"science": results}
+
+    # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
+    def state(self) -> dict:
+        """The long-exposure sums (float64 (T, N, N) PSF sum; residual variances in rad² and m²),
+        frame counters, the Strehl series so far and the last instantaneous PSFs and Strehls."""
+        return {"long_exposure": self.long_exposure, "variance_sum": self.variance_sum,
+                "opd_variance_sum": self.opd_variance_sum, "opd_tt_variance_sum": self.opd_tt_variance_sum,
+                "frames": int(self.frames), "measured_frames": int(self.measured_frames),
+                "iterations": int(self.iterations), "strehl_series": self.strehl_series[:self.n_series],
+                "psf": self.psf, "strehl": self.strehl}
+
+    def restore(self, state: dict) -> None:
+        if state["long_exposure"].shape != self.long_exposure.shape:
+            raise ValueError(f"saved long exposure {state['long_exposure'].shape}, "
+                             f"this camera {self.long_exposure.shape}")
+        for name in ("long_exposure", "variance_sum", "opd_variance_sum", "opd_tt_variance_sum", "psf", "strehl"):
+            getattr(self, name)[...] = state[name]
+        self.frames, self.measured_frames = int(state["frames"]), int(state["measured_frames"])
+        self.iterations = int(state["iterations"])
+        series = state["strehl_series"]
+        self.n_series = series.shape[0]
+        capacity = self.strehl_series.shape[0]
+        while capacity < self.n_series:       # the capacity doubles as in step()
+            capacity *= 2
+        self.strehl_series = np.zeros((capacity, self.strehl.shape[0]), dtype=np.float32)
+        self.strehl_series[:self.n_series] = series

@@ -87,3 +87,17 @@ class ShackHartmannWFS(Stage):
         if k % self.outputs["spots"].every == 0:
             out["spots"] = self.sensor.mosaic(self.sensor.last_frame)
         return out
+
+    # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
+    def state(self) -> dict:
+        """The noise generators (one per row of sub-apertures) and the slope reference (rad, a
+        control client may have changed it); the optics, LGS elongation included, are rebuilt
+        identically by ``setup``, and every other buffer is rewritten by each ``step``."""
+        return {"rng": [g.bit_generator.state for g in self.rng], "reference": self.sensor.reference}
+
+    def restore(self, state: dict) -> None:
+        if len(state["rng"]) != len(self.rng):
+            raise ValueError(f"{len(state['rng'])} saved noise streams, this sensor has {len(self.rng)}")
+        for g, saved in zip(self.rng, state["rng"]):
+            g.bit_generator.state = saved
+        self.sensor.reference[...] = state["reference"]

@@ -1,0 +1,401 @@
+"""Checkpoint and resume: the complete state of a run, saved every ``run.checkpoint_every`` iterations.
+
+After iteration K − 1 (K a multiple of ``run.checkpoint_every``) every process writes, into
+``<out>/checkpoints/<K:09d>/``, one ``<process>.npz`` (the arrays) and then one ``<process>.json``
+(everything else, and the marker that the process's checkpoint is complete), each to a temporary
+name and renamed, so a kill at any moment leaves either the whole file or none. What a process
+saves:
+
+* every local stage's :meth:`aosim.Stage.state` (phase screens and their generators, integrator,
+  DM, calibration, long-exposure sums, noise generators: whatever the stage needs to continue);
+* the runtime's in-flight frames: for every source a local stage reads with a delay d ≥ 1, the
+  frames of iterations K − d … K − 1 (a local stage's history, or frames from another process,
+  which the checkpoint waits for: they are of iterations every process can finish without us).
+
+The launcher writes ``checkpoints/run.json`` (the manifest, its overrides, a key of its content,
+the code's key, the calibration length) when the run starts. ``aosim up --resume
+DIR`` (:func:`find_resume`) picks the newest K for which every process of the run wrote its file,
+refuses (one line, exit 2) if the manifest or the code changed or no complete checkpoint exists,
+and every process sets up as usual, then :func:`restore_runner` puts back its stages' state and
+the frames in flight, and the loop continues at iteration K. The stages' own ``step`` then computes
+exactly what an uninterrupted run computes, so the outputs are bit-identical. The frames are keyed
+by source, not by process, so a checkpoint of one placement resumes in another.
+
+Formats: ``.npz`` (``numpy.savez``, no pickles: loaded with ``allow_pickle=False``) and JSON
+(floats round-trip exactly through Python's ``repr``; numpy generator states are plain dicts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import inspect
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import aosim
+from aosim.errors import AosimError
+from aosim.stage import InputFrame
+
+SCHEMA = 1
+FOLDER = "checkpoints"
+RECORD = "run.json"
+
+
+# ------------------------------------------------------------------ identity
+def manifest_key(manifest) -> str:
+    """Key (hex) of a loaded manifest's content after overrides (``Manifest.raw``)."""
+    text = json.dumps(manifest.raw, sort_keys=True, default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def _package_files(manifest) -> list[Path]:
+    """The source files of aosim and of every stage class the manifest uses (their packages)."""
+    roots = {Path(aosim.__file__).parent}
+    for s in manifest.services:
+        src = inspect.getsourcefile(s.cls)
+        if src:
+            roots.add(Path(src).parent)
+    files: set[Path] = set()
+    for root in roots:
+        files.update(p for p in root.rglob("*.py") if "__pycache__" not in p.parts)
+    return sorted(files)
+
+
+_CODE_KEYS: dict[tuple, str] = {}
+
+
+def code_key(manifest) -> str:
+    """Key (hex) of the code that runs ``manifest``: aosim's version and the content of the source
+    files of aosim and of the stages' packages (a changed line of physics changes it)."""
+    files = _package_files(manifest)
+    memo = tuple(files)
+    if memo not in _CODE_KEYS:
+        h = hashlib.sha256(aosim.__version__.encode())
+        for p in files:
+            h.update(str(p.name).encode())
+            h.update(p.read_bytes())
+        _CODE_KEYS[memo] = h.hexdigest()[:32]
+    return _CODE_KEYS[memo]
+
+
+# ------------------------------------------------------------------ state trees
+def encode(tree, arrays: dict[str, np.ndarray], prefix: str):
+    """A JSON-able copy of ``tree`` (dicts with str keys, lists, scalars, numpy arrays), each array
+    replaced by ``{"$array": name}`` and stored in ``arrays[name]``."""
+    if isinstance(tree, np.ndarray):
+        name = f"{prefix}#{len(arrays)}"
+        arrays[name] = tree
+        return {"$array": name}
+    if isinstance(tree, dict):
+        out = {}
+        for k, v in tree.items():
+            if not isinstance(k, str):
+                raise TypeError(f"state key {k!r} under {prefix!r}: keys must be str")
+            out[k] = encode(v, arrays, prefix)
+        return out
+    if isinstance(tree, (list, tuple)):
+        return [encode(v, arrays, prefix) for v in tree]
+    if isinstance(tree, np.generic):
+        return tree.item()
+    if tree is None or isinstance(tree, (bool, int, float, str)):
+        return tree
+    raise TypeError(f"state under {prefix!r}: {type(tree).__name__} is not an array, scalar, list or dict")
+
+
+def decode(tree, arrays):
+    """The tree :func:`encode` made, its arrays read from ``arrays`` (a mapping name -> array)."""
+    if isinstance(tree, dict):
+        if set(tree) == {"$array"}:
+            return np.asarray(arrays[tree["$array"]])
+        return {k: decode(v, arrays) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [decode(v, arrays) for v in tree]
+    return tree
+
+
+def _plain_meta(value):
+    """Per-frame metadata as JSON (numpy values become lists and scalars, as on the bus)."""
+    if isinstance(value, dict):
+        return {str(k): _plain_meta(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain_meta(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _write_atomic(path: Path, write) -> None:
+    """``write(f)`` into a temporary file beside ``path``, flushed to disk, then renamed."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        mask = os.umask(0)
+        os.umask(mask)
+        os.fchmod(fd, 0o666 & ~mask)   # as a plain open() would make it, not mkstemp's 0600
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def folder(out_dir: Path) -> Path:
+    return Path(out_dir) / FOLDER
+
+
+def iteration_dir(out_dir: Path, k: int) -> Path:
+    return folder(out_dir) / f"{int(k):09d}"
+
+
+# ------------------------------------------------------------------ the run's record
+def start_record(out_dir: Path, manifest, manifest_path, overrides, plan, placement: str) -> None:
+    """A fresh run (not a resume): remove any earlier run's checkpoints from ``out_dir`` and write
+    ``checkpoints/run.json``, what :func:`find_resume` checks a resume against."""
+    top = folder(out_dir)
+    shutil.rmtree(top, ignore_errors=True)
+    top.mkdir(parents=True, exist_ok=True)
+    record = {"schema": SCHEMA, "aosim_version": aosim.__version__, "manifest": str(Path(manifest_path).resolve())
+              if Path(str(manifest_path)).exists() else str(manifest_path),
+              "overrides": list(overrides), "manifest_key": manifest_key(manifest), "code_key": code_key(manifest),
+              "calibration": int(plan.calibration), "total_iterations": int(plan.total_iterations),
+              "checkpoint_every": int(manifest.run.checkpoint_every), "placement": placement}
+    _write_atomic(top / RECORD, lambda f: f.write((json.dumps(record, indent=2) + "\n").encode()))
+
+
+def read_record(out_dir: Path) -> dict:
+    """``checkpoints/run.json`` of ``out_dir``; AosimError (one line) if there is none or it is unreadable."""
+    path = folder(out_dir) / RECORD
+    try:
+        record = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise AosimError(f"{out_dir}: no checkpoint record ({path} is missing): nothing to resume "
+                         f"(was the run started with run.checkpoint_every > 0?)") from None
+    except (OSError, ValueError) as exc:
+        raise AosimError(f"{path}: unreadable checkpoint record ({exc})") from None
+    if not isinstance(record, dict) or record.get("schema") != SCHEMA:
+        raise AosimError(f"{path}: checkpoint record of another format (schema {record.get('schema')!r}, "
+                         f"this aosim reads {SCHEMA})")
+    return record
+
+
+@dataclasses.dataclass(frozen=True)
+class ResumePoint:
+    """Where a resumed run continues: iteration ``iteration`` from the files in ``path``."""
+
+    path: Path
+    iteration: int
+    calibration: int
+
+
+def find_resume(out_dir: Path, manifest, record: dict) -> ResumePoint:
+    """The newest checkpoint of ``out_dir`` that every process of the run completed, checked
+    against ``manifest`` (as loaded for the resume). AosimError (one line) when the manifest or
+    the code differ from the run's or no complete checkpoint exists."""
+    where = folder(out_dir) / RECORD
+    if record["manifest_key"] != manifest_key(manifest):
+        raise AosimError(f"{where}: the manifest differs from the checkpointed run's (content after overrides); "
+                         f"resume with the same manifest and --set values (recorded: {record['manifest']} "
+                         f"{' '.join('--set ' + o for o in record['overrides'])})".rstrip())
+    if record["code_key"] != code_key(manifest):
+        raise AosimError(f"{where}: the code differs from the one that wrote the checkpoints (aosim "
+                         f"{record['aosim_version']}, now {aosim.__version__}, or a changed source file): "
+                         f"a resumed run would not be the same run")
+    found = sorted((int(p.name) for p in folder(out_dir).iterdir() if p.is_dir() and p.name.isdigit()),
+                   reverse=True)
+    for k in found:
+        d = iteration_dir(out_dir, k)
+        for js in sorted(d.glob("*.json")):
+            try:
+                processes = json.loads(js.read_text())["processes"]
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+            # complete: every process of the placement that wrote it has its two files there
+            if all((d / f"{p}.json").is_file() and (d / f"{p}.npz").is_file() for p in processes):
+                return ResumePoint(d, k, int(record["calibration"]))
+            break
+    raise AosimError(f"{folder(out_dir)}: no complete checkpoint (one where every process of the run "
+                     f"wrote its file); nothing to resume")
+
+
+# ------------------------------------------------------------------ writing
+class CheckpointWriter:
+    """Writes one process's checkpoints (:meth:`save` after iteration K − 1) and removes its old ones.
+
+    A stage whose :meth:`aosim.Stage.state` returns None cannot be checkpointed: then this process
+    writes none (logged once), so the run cannot be resumed, and nothing else changes.
+    """
+
+    def __init__(self, runner):
+        self.runner = runner
+        m = runner.m
+        self.every = int(m.run.checkpoint_every)
+        self.keys = {"manifest_key": manifest_key(m), "code_key": code_key(m)}
+        # every process of this placement (one when all stages run here): a checkpoint is complete
+        # when each of them wrote its file
+        whole = set(runner.local) == {s.name for s in m.services}
+        self.processes = [runner.process] if whole else list(m.processes)
+        # processes may be apart by up to a window per hop: keep enough of ours that each of the
+        # others still has one in common with us
+        self.keep = 2 + math.ceil(m.bus.window * len(self.processes) / self.every)
+        self.written: list[int] = []
+        self.disabled = False
+        self.last_seconds = 0.0
+        self.last_bytes = 0
+
+    def save(self, K: int) -> None:
+        """Iteration K − 1 is done here: write this process's checkpoint K."""
+        if self.disabled:
+            return
+        t0 = time.perf_counter()
+        r = self.runner
+        states = {}
+        for name in r.local:
+            st = r.stages[name].state()
+            if st is None:
+                self.disabled = True
+                r.log(f"[{r.process}] service {name} ({type(r.stages[name]).__name__}) has no state(): "
+                      f"no checkpoints are written, the run cannot be resumed")
+                return
+            states[name] = st
+        arrays: dict[str, np.ndarray] = {}
+        doc = {"schema": SCHEMA, **self.keys, "run_id": r.run_id, "process": r.process, "iteration": int(K),
+               "processes": self.processes, "services": list(r.local),
+               "stages": {n: encode(st, arrays, f"stage/{n}") for n, st in states.items()},
+               "frames": self._frames(K, arrays)}
+        d = iteration_dir(r.out_dir, K)
+        d.mkdir(parents=True, exist_ok=True)
+        _write_atomic(d / f"{r.process}.npz", lambda f: np.savez(f, **arrays))
+        # the JSON goes last: its presence says the process's checkpoint K is whole
+        _write_atomic(d / f"{r.process}.json", lambda f: f.write(json.dumps(doc).encode()))
+        self.last_bytes = (d / f"{r.process}.npz").stat().st_size + (d / f"{r.process}.json").stat().st_size
+        self.written.append(K)
+        while len(self.written) > self.keep:
+            self._remove(self.written.pop(0))
+        self.last_seconds = time.perf_counter() - t0
+
+    def _frames(self, K: int, arrays: dict) -> list[dict]:
+        """The frames of iterations K − d … K − 1 that local stages read later (delay d ≥ 1)."""
+        r = self.runner
+        lockstep, out = r.lockstep, []
+        need: dict[tuple[str, str], int] = {}
+        for name in r.local:
+            for edges in lockstep.inputs[name].values():
+                for e in edges:
+                    if e.delay > 0:
+                        key = (e.source, e.port)
+                        need[key] = max(need.get(key, 0), int(e.delay))
+        for key, d in sorted(need.items()):
+            wanted = [j for j in range(K - d, K) if j >= 0]
+            if not wanted:
+                continue
+            if lockstep.is_local(key[0]):
+                frames = [lockstep.history(key, j) for j in wanted]
+            else:
+                held = r.inbox.held[key]
+                # frames of iterations < K: their producers can finish them without us
+                r._wait(lambda: all(j in held for j in wanted))
+                frames = [r.inbox.take(key, j) for j in wanted]
+            spec_meta = r.plan.specs[key[0]][key[1]].meta
+            for f in frames:
+                own = {k: v for k, v in f.meta.items() if k not in spec_meta or spec_meta[k] is not v}
+                name = f"frame/{key[0]}.{key[1]}/{f.iteration}"
+                arrays[name] = np.array(f.array, copy=True)
+                out.append({"source": key[0], "port": key[1], "iteration": int(f.iteration),
+                            "time_s": float(f.time_s), "units": f.units, "meta": _plain_meta(own), "array": name})
+        return out
+
+    def _remove(self, k: int) -> None:
+        d = iteration_dir(self.runner.out_dir, k)
+        for suffix in (".json", ".npz"):   # the marker first: a half-removed checkpoint is incomplete
+            (d / f"{self.runner.process}{suffix}").unlink(missing_ok=True)
+        try:
+            d.rmdir()
+        except OSError:
+            pass   # another process's files are still there
+
+
+# ------------------------------------------------------------------ restoring
+class Snapshot:
+    """Checkpoint K of a run as one whole: the stage states and frames of every process's file."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.docs, self.arrays = [], {}
+        for js in sorted(self.path.glob("*.json")):
+            doc = json.loads(js.read_text())
+            with np.load(js.with_suffix(".npz"), allow_pickle=False) as z:
+                arrays = {name: z[name] for name in z.files}
+            self.docs.append(doc)
+            self.arrays.update(arrays)
+        if not self.docs:
+            raise AosimError(f"{self.path}: no checkpoint files")
+        self.iteration = int(self.docs[0]["iteration"])
+        self.stages = {n: st for doc in self.docs for n, st in doc["stages"].items()}
+        self.frames: dict[tuple[str, str], dict[int, dict]] = {}
+        for doc in self.docs:
+            for f in doc["frames"]:
+                self.frames.setdefault((f["source"], f["port"]), {})[int(f["iteration"])] = f
+
+    def stage_state(self, name: str) -> dict:
+        if name not in self.stages:
+            raise AosimError(f"{self.path}: no saved state of service {name}")
+        return decode(self.stages[name], self.arrays)
+
+    def frame(self, key: tuple[str, str], j: int, spec) -> InputFrame:
+        try:
+            f = self.frames[key][j]
+        except KeyError:
+            raise AosimError(f"{self.path}: frame {j} of {key[0]}.{key[1]} was not saved") from None
+        return InputFrame(array=np.asarray(self.arrays[f["array"]]), iteration=j, time_s=f["time_s"],
+                          units=f["units"], meta={**spec.meta, **f["meta"]} if f["meta"] else spec.meta,
+                          producer=key[0], port=key[1])
+
+
+def restore_runner(runner, path: Path, iteration: int) -> None:
+    """After ``runner.setup()`` (and before ``attach``): the state of checkpoint ``iteration``
+    (folder ``path``) back into the runner's stages, lockstep and inbox; its loop starts there."""
+    snap = Snapshot(path)
+    K = int(iteration)
+    if snap.iteration != K:
+        raise AosimError(f"{path}: holds iteration {snap.iteration}, expected {K}")
+    for name in runner.local:
+        try:
+            runner.stages[name].restore(snap.stage_state(name))
+        except AosimError:
+            raise
+        except Exception as exc:
+            raise AosimError(f"service {name}: could not restore its state from {path}: "
+                             f"{type(exc).__name__}: {exc}") from exc
+    lockstep = runner.lockstep
+    need: dict[tuple[str, str], int] = {}
+    for name in runner.local:
+        for edges in lockstep.inputs[name].values():
+            for e in edges:
+                if e.delay > 0:
+                    need[(e.source, e.port)] = max(need.get((e.source, e.port), 0), int(e.delay))
+    from aosim.runtime.inbox import Held
+    for key, d in need.items():
+        spec = runner.plan.specs[key[0]][key[1]]
+        for j in range(max(K - d, 0), K):
+            frame = snap.frame(key, j, spec)
+            if lockstep.is_local(key[0]):
+                lockstep.record(key, j, frame)
+            else:
+                runner.inbox.held[key][j] = Held(frame)
+    for src in runner.inbox.sources:
+        runner.inbox._next_iter[src] = K   # the producers publish from K on
+    for c in (*runner.local, *lockstep.all_remote_consumers):
+        lockstep.progress[c] = K - 1       # every process finished K − 1 before the checkpoint
+    runner.start_iteration = runner.iterations_done = K
