@@ -229,6 +229,14 @@ def find_resume(out_dir: Path, manifest, record: dict) -> ResumePoint:
                      f"wrote its file); nothing to resume")
 
 
+def discard_after(out_dir: Path, k: int) -> None:
+    """Remove the checkpoints after iteration ``k`` (an interrupted attempt's, incomplete): the
+    resumed run writes its own."""
+    for d in folder(out_dir).iterdir():
+        if d.is_dir() and d.name.isdigit() and int(d.name) > k:
+            shutil.rmtree(d, ignore_errors=True)
+
+
 # ------------------------------------------------------------------ writing
 class CheckpointWriter:
     """Writes one process's checkpoints (:meth:`save` after iteration K − 1) and removes its old ones.

@@ -89,6 +89,7 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
     check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
     if record is not None:
         point = checkpoint.find_resume(out_dir, manifest, record)
+        checkpoint.discard_after(out_dir, point.iteration)
         # the calibration length of the run as it started (a cache written since would shorten it)
         plan = compile_plan(manifest, calibration=point.calibration)
     else:
