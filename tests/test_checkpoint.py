@@ -28,7 +28,9 @@ import pytest
 
 from aosim.compose.manifest import load_manifest
 from aosim.compose.plan import compile_plan
+from aosim.errors import AosimError
 from aosim.runtime import checkpoint
+from aosim.runtime.launcher import launch
 from aosim.runtime.scheduler import ProcessRunner
 from tests.conftest import COMPOSE, ROOT, run_cli
 from tests.run_outputs import science_outputs
@@ -203,7 +205,8 @@ def test_default_placement_launcher_killed_then_resumed_is_bit_identical(referen
 def checkpointed(tmp_path_factory):
     """A short completed one-process run with checkpoints (copied before a test changes it)."""
     out = tmp_path_factory.mktemp("ck") / "run"
-    run_cli(*up_args(out, iterations=10, every=20, extra=["--single-process"]), check=True, timeout=GUARD_S)
+    run_cli(*up_args(out, iterations=10, every=20, extra=["--single-process", "--set", "science.shape_metrics=false"]),
+            check=True, timeout=GUARD_S)
     return out
 
 
@@ -221,14 +224,26 @@ def one_line_refusal(r, *words):
         assert w in lines[0], lines[0]
 
 
+def relaunch(out: Path, overrides=None):
+    """``aosim up [MANIFEST --set ...] --resume OUT --single-process`` in this process (no bus)."""
+    return launch(None if overrides is None else SCAO, out, overrides=sets_plain(overrides), single_process=True,
+                  progress=False, attach=False, resume=True, log=lambda m: None)
+
+
+def sets_plain(overrides):
+    return [] if overrides is None else list(overrides)
+
+
 def test_resume_refuses_another_manifest(checkpointed, tmp_path):
     out = copy_of(checkpointed, tmp_path)
-    r = run_cli("up", SCAO, "--resume", out, "--quiet", "--single-process", "--iterations", 10,
-                *sets([*SMALL, "run.checkpoint_every=20", "recon.gain=0.4"]), timeout=GUARD_S)
+    same = [*SMALL, "run.checkpoint_every=20", "science.shape_metrics=false", "run.iterations=10"]
+    # as a user meets it: one line, exit 2
+    r = run_cli("up", SCAO, "--resume", out, "--quiet", "--single-process",
+                *sets([*same, "recon.gain=0.4"]), timeout=GUARD_S)
     one_line_refusal(r, "manifest differs")
-    r = run_cli("up", SCAO, "--resume", out, "--quiet", "--single-process", "--iterations", 10,
-                *sets([*SMALL, "run.checkpoint_every=20"]), timeout=GUARD_S)
-    assert r.returncode == 0, r.stderr      # the same manifest and --set values: accepted
+    with pytest.raises(AosimError, match="manifest differs"):
+        relaunch(out, [*same[:-1], "run.iterations=11"])
+    assert relaunch(out, same).status == "completed"   # the same manifest and --set values: accepted
 
 
 def test_resume_refuses_other_code_and_nothing_complete(checkpointed, tmp_path):
@@ -236,24 +251,28 @@ def test_resume_refuses_other_code_and_nothing_complete(checkpointed, tmp_path):
     rec = checkpoint.folder(out) / checkpoint.RECORD
     data = json.loads(rec.read_text())
     rec.write_text(json.dumps({**data, "code_key": "0" * 32}))
-    one_line_refusal(resume(out, "--single-process"), "code differs")
+    with pytest.raises(AosimError, match="code differs"):
+        relaunch(out)
     rec.write_text(json.dumps(data))
     # a checkpoint with a process's file missing is incomplete; none left: nothing to resume
     for d in checkpoint.folder(out).iterdir():
         if d.is_dir():
             for f in d.glob("*.json"):
                 f.unlink()
-    one_line_refusal(resume(out, "--single-process"), "no complete checkpoint")
+    with pytest.raises(AosimError, match="no complete checkpoint"):
+        relaunch(out)
     shutil.rmtree(checkpoint.folder(out))
-    one_line_refusal(resume(out, "--single-process"), "no checkpoint record")
+    with pytest.raises(AosimError, match="no checkpoint record"):
+        relaunch(out)
 
 
 def test_a_fresh_run_clears_an_earlier_runs_checkpoints(checkpointed, tmp_path):
     out = copy_of(checkpointed, tmp_path)
     stale = checkpoint.iteration_dir(out, 999999)
     stale.mkdir()
-    run_cli(*up_args(out, iterations=2, every=20, extra=["--single-process"]), check=True, timeout=GUARD_S)
-    assert not stale.exists()
+    launch(SCAO, out, overrides=[*SMALL, "run.checkpoint_every=20"], iterations=2, single_process=True,
+           progress=False, attach=False, log=lambda m: None)
+    assert not stale.exists() and checkpoint.read_record(out)["total_iterations"] == CALIBRATION + 2
 
 
 # ------------------------------------------------------------------ every stage, in one process
@@ -290,7 +309,11 @@ def _plain_state(stage):
     return tree, arrays
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
+DEFAULT_VARIANTS = ("mvm-fourier_ar", "sor")   # the others: -m slow (each costs 10-30 s on a loaded machine)
+
+
+@pytest.mark.parametrize("variant", [v if v in DEFAULT_VARIANTS else pytest.param(v, marks=pytest.mark.slow)
+                                     for v in VARIANTS])
 def test_every_stage_resumes_bit_identically_in_one_process(variant, tmp_path):
     # FWHM and EE at the end are functions of the long exposure, compared below array by array
     overrides = [*SMALL, *VARIANTS[variant], "run.iterations=12", "run.checkpoint_every=5", "science.shape_metrics=false"]
@@ -317,6 +340,7 @@ def test_every_stage_resumes_bit_identically_in_one_process(variant, tmp_path):
                                                                                equal_nan=True), (k, name, key)
 
 
+@pytest.mark.slow
 def test_fpga_bridge_emulated_resumes_bit_identically(tmp_path):
     overrides = [*SMALL, "wfs.device=emulated", "run.iterations=8", "run.checkpoint_every=4", "science.shape_metrics=false"]
     manifest = load_manifest(COMPOSE / "scao-8m-fpga.toml", overrides)
