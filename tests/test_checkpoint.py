@@ -273,6 +273,10 @@ def test_a_fresh_run_clears_an_earlier_runs_checkpoints(checkpointed, tmp_path):
     launch(SCAO, out, overrides=[*SMALL, "run.checkpoint_every=20"], iterations=2, single_process=True,
            progress=False, attach=False, log=lambda m: None)
     assert not stale.exists() and checkpoint.read_record(out)["total_iterations"] == CALIBRATION + 2
+    stale.mkdir(parents=True)
+    launch(SCAO, out, overrides=[*SMALL], iterations=2, single_process=True, progress=False, attach=False,
+           log=lambda m: None)   # no checkpoints asked for: none left from before
+    assert not checkpoint.folder(out).exists()
 
 
 # ------------------------------------------------------------------ every stage, in one process

@@ -160,11 +160,15 @@ def iteration_dir(out_dir: Path, k: int) -> Path:
 
 
 # ------------------------------------------------------------------ the run's record
+def clear(out_dir: Path) -> None:
+    """A fresh run (not a resume) in ``out_dir``: an earlier run's checkpoints there are removed."""
+    shutil.rmtree(folder(out_dir), ignore_errors=True)
+
+
 def start_record(out_dir: Path, manifest, manifest_path, overrides, plan, placement: str) -> None:
-    """A fresh run (not a resume): remove any earlier run's checkpoints from ``out_dir`` and write
-    ``checkpoints/run.json``, what :func:`find_resume` checks a resume against."""
+    """A fresh run with checkpoints: write ``checkpoints/run.json``, what :func:`find_resume`
+    checks a resume against."""
     top = folder(out_dir)
-    shutil.rmtree(top, ignore_errors=True)
     top.mkdir(parents=True, exist_ok=True)
     record = {"schema": SCHEMA, "aosim_version": aosim.__version__, "manifest": str(Path(manifest_path).resolve())
               if Path(str(manifest_path)).exists() else str(manifest_path),

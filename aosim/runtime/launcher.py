@@ -94,6 +94,7 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
         plan = compile_plan(manifest, calibration=point.calibration)
     else:
         plan = compile_plan(manifest)
+        checkpoint.clear(out_dir)   # an earlier run's checkpoints in this folder are not this run's
         if manifest.run.checkpoint_every:
             checkpoint.start_record(out_dir, manifest, manifest_path, overrides, plan,
                                     "single-process" if single_process else "distributed")
