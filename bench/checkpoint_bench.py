@@ -1,9 +1,10 @@
 """What checkpoints cost on scao-8m: size and write time of one, and the cost per iteration.
 
 Part 1 (in this process, all stages in one ProcessRunner, no bus): runs scao-8m with
-``run.checkpoint_every = E`` and times every checkpoint's state write (``CheckpointWriter.save``:
-the stages' ``state()``, the npz and JSON files, fsync and rename), prints its size per process
-file and per stage, and its time (median and max over the checkpoints of the run).
+``run.checkpoint_every`` = 0 and = E alternately, times every checkpoint's state write
+(``CheckpointWriter.save``: the stages' ``state()``, the npz and JSON files, fsync and rename) and
+every science FITS rewrite (``Stage.checkpoint``), prints the size of a checkpoint (and per stage),
+the write time, that time per iteration (/ E), and the mean loop time per iteration of both.
 
 Part 2 (``aosim up`` children, one process and one process per service): the same manifest with
 ``run.checkpoint_every`` = 0 and = E, alternately (A B A B ...) so that load from elsewhere hits
@@ -32,7 +33,9 @@ HERE = Path(__file__).resolve().parent.parent
 SCAO = HERE / "compose" / "scao-8m.toml"
 
 
-def part1(every: int, iterations: int) -> None:
+def _run_in_process(every: int, iterations: int) -> dict:
+    """One in-process run of scao-8m (all stages, no bus): loop wall time, and the time of every
+    state write and of every ``Stage.checkpoint`` (the science FITS), sizes, per-stage sizes."""
     from aosim.compose.manifest import load_manifest
     from aosim.compose.plan import compile_plan
     from aosim.runtime import checkpoint
@@ -42,32 +45,60 @@ def part1(every: int, iterations: int) -> None:
     out = Path(tempfile.mkdtemp(prefix="ck-bench-"))
     runner = ProcessRunner(manifest, [s.name for s in manifest.services], "ck-bench", out, log=lambda m: None,
                            plan=compile_plan(manifest))
-    times, sizes = [], []
+    got: dict = {"save_s": [], "bytes": [], "fits_s": []}
     try:
         runner.setup()
-        runner.checkpoints = writer = checkpoint.CheckpointWriter(runner)
-        save = writer.save
+        if every:
+            runner.checkpoints = writer = checkpoint.CheckpointWriter(runner)
+            save = writer.save
 
-        def timed(K):
-            t0 = time.perf_counter()
-            save(K)
-            times.append(time.perf_counter() - t0)
-            sizes.append(writer.last_bytes)
-        writer.save = timed
-        runner.run()
-        per_stage = {}
+            def timed(K):
+                t0 = time.perf_counter()
+                save(K)
+                got["save_s"].append(time.perf_counter() - t0)
+                got["bytes"].append(writer.last_bytes)
+            writer.save = timed
+            science = runner.stages["science"]
+            fits = science.checkpoint
+
+            def timed_fits():
+                t0 = time.perf_counter()
+                fits()
+                got["fits_s"].append(time.perf_counter() - t0)
+            science.checkpoint = timed_fits
+        marks = []
+        runner.run(on_iteration=lambda k: marks.append(time.perf_counter()))
+        got["loop_ms"] = (marks[-1] - marks[0]) / (len(marks) - 1) * 1e3   # mean, iterations 1 … n−1
+        got["per_stage"] = {}
         for name, stage in runner.stages.items():
             arrays: dict = {}
             tree = checkpoint.encode(stage.state(), arrays, name)
-            per_stage[name] = sum(a.nbytes for a in arrays.values()) + len(json.dumps(tree))
+            got["per_stage"][name] = sum(a.nbytes for a in arrays.values()) + len(json.dumps(tree))
     finally:
         runner.close()
-    print(f"scao-8m, one process, run.checkpoint_every = {every}, {iterations} iterations: "
-          f"{len(times)} checkpoints")
-    print(f"  size of one checkpoint: {statistics.median(sizes) / 1e6:.2f} MB "
-          f"({', '.join(f'{n} {b / 1e6:.2f}' for n, b in per_stage.items())} MB)")
-    print(f"  time to write one (state, npz + JSON, fsync, rename): median {statistics.median(times) * 1e3:.1f} ms, "
-          f"max {max(times) * 1e3:.1f} ms")
+    return got
+
+
+def part1(every: int, iterations: int, repeat: int) -> None:
+    runs = {0: [], every: []}
+    for _ in range(repeat):      # A B A B ...: load from elsewhere hits both alike
+        for e in (0, every):
+            runs[e].append(_run_in_process(e, iterations))
+    ck = runs[every]
+    saves = [t for r in ck for t in r["save_s"]]
+    fits = [t for r in ck for t in r["fits_s"]]
+    print(f"scao-8m, one process, no bus, {iterations} iterations, run.checkpoint_every = {every}: "
+          f"{len(ck[0]['save_s'])} checkpoints a run, {repeat} runs")
+    print(f"  size of one checkpoint: {statistics.median(ck[0]['bytes']) / 1e6:.2f} MB "
+          f"({', '.join(f'{n} {b / 1e6:.2f}' for n, b in ck[0]['per_stage'].items())} MB)")
+    print(f"  time to write the state (state(), npz + JSON, fsync, rename): median {statistics.median(saves) * 1e3:.1f} ms, "
+          f"max {max(saves) * 1e3:.1f} ms; the science FITS (Stage.checkpoint): median "
+          f"{statistics.median(fits) * 1e3:.1f} ms")
+    print(f"  state writes per iteration: {statistics.median(saves) * 1e3 / every:.3f} ms (median write / {every})")
+    m0 = [r["loop_ms"] for r in runs[0]]
+    m1 = [r["loop_ms"] for r in ck]
+    print(f"  mean ms per iteration: every=0 {statistics.median(m0):.3f} [{' '.join(f'{x:.2f}' for x in m0)}], "
+          f"every={every} {statistics.median(m1):.3f} [{' '.join(f'{x:.2f}' for x in m1)}]")
 
 
 def run_up(every: int, mode: str, iterations: int, cache: str) -> dict:
@@ -111,7 +142,7 @@ def main():
     cache = tempfile.mkdtemp(prefix="imat-")
     run_up(0, "single", 101, cache)   # warm the interaction-matrix cache (not timed; exposure_start = 100)
     os.environ["AOSIM_CACHE"] = cache
-    part1(args.every, args.iterations)
+    part1(args.every, args.iterations, args.repeat)
     if not args.skip_up:
         part2(args.every, args.iterations, args.repeat, args.modes.split(","), cache)
     print(f"load average after: {os.getloadavg()[0]:.1f} (1 min)")
