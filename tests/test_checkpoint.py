@@ -243,6 +243,8 @@ def test_resume_refuses_another_manifest(checkpointed, tmp_path):
     one_line_refusal(r, "manifest differs")
     with pytest.raises(AosimError, match="manifest differs"):
         relaunch(out, [*same[:-1], "run.iterations=11"])
+    with pytest.raises(AosimError, match="manifest differs"):   # the recorded manifest, extended by 1 iteration
+        launch(None, out, iterations=11, single_process=True, progress=False, attach=False, resume=True)
     assert relaunch(out, same).status == "completed"   # the same manifest and --set values: accepted
 
 

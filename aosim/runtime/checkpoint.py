@@ -42,6 +42,7 @@ import numpy as np
 
 import aosim
 from aosim.errors import AosimError
+from aosim.runtime.inbox import Held
 from aosim.stage import InputFrame
 
 SCHEMA = 1
@@ -241,6 +242,18 @@ def discard_after(out_dir: Path, k: int) -> None:
             shutil.rmtree(d, ignore_errors=True)
 
 
+def delayed_sources(lockstep) -> dict[tuple[str, str], int]:
+    """(service, port) -> the largest delay d ≥ 1 with which a stage of this process reads it: at
+    checkpoint K, its frames K − d … K − 1 are still to be read."""
+    need: dict[tuple[str, str], int] = {}
+    for name in lockstep.local:
+        for edges in lockstep.inputs[name].values():
+            for e in edges:
+                if e.delay > 0:
+                    need[(e.source, e.port)] = max(need.get((e.source, e.port), 0), int(e.delay))
+    return need
+
+
 # ------------------------------------------------------------------ writing
 class CheckpointWriter:
     """Writes one process's checkpoints (:meth:`save` after iteration K − 1) and removes its old ones.
@@ -301,14 +314,7 @@ class CheckpointWriter:
         """The frames of iterations K − d … K − 1 that local stages read later (delay d ≥ 1)."""
         r = self.runner
         lockstep, out = r.lockstep, []
-        need: dict[tuple[str, str], int] = {}
-        for name in r.local:
-            for edges in lockstep.inputs[name].values():
-                for e in edges:
-                    if e.delay > 0:
-                        key = (e.source, e.port)
-                        need[key] = max(need.get(key, 0), int(e.delay))
-        for key, d in sorted(need.items()):
+        for key, d in sorted(delayed_sources(lockstep).items()):
             wanted = [j for j in range(K - d, K) if j >= 0]
             if not wanted:
                 continue
@@ -344,13 +350,15 @@ class Snapshot:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self.docs, self.arrays = [], {}
+        self.docs: list[dict] = []
+        self._files: list = []                 # open npz files; an array is read when asked for
+        self._where: dict[str, int] = {}       # array name -> index in _files
         for js in sorted(self.path.glob("*.json")):
-            doc = json.loads(js.read_text())
-            with np.load(js.with_suffix(".npz"), allow_pickle=False) as z:
-                arrays = {name: z[name] for name in z.files}
-            self.docs.append(doc)
-            self.arrays.update(arrays)
+            self.docs.append(json.loads(js.read_text()))
+            z = np.load(js.with_suffix(".npz"), allow_pickle=False)
+            self._files.append(z)
+            self._where.update((name, len(self._files) - 1) for name in z.files)
+        self.arrays = self   # decode() reads arrays by name from here
         if not self.docs:
             raise AosimError(f"{self.path}: no checkpoint files")
         self.iteration = int(self.docs[0]["iteration"])
@@ -359,6 +367,14 @@ class Snapshot:
         for doc in self.docs:
             for f in doc["frames"]:
                 self.frames.setdefault((f["source"], f["port"]), {})[int(f["iteration"])] = f
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._files[self._where[name]][name]
+
+    def close(self) -> None:
+        for z in self._files:
+            z.close()
+        self._files = []
 
     def stage_state(self, name: str) -> dict:
         if name not in self.stages:
@@ -370,7 +386,7 @@ class Snapshot:
             f = self.frames[key][j]
         except KeyError:
             raise AosimError(f"{self.path}: frame {j} of {key[0]}.{key[1]} was not saved") from None
-        return InputFrame(array=np.asarray(self.arrays[f["array"]]), iteration=j, time_s=f["time_s"],
+        return InputFrame(array=self[f["array"]], iteration=j, time_s=f["time_s"],
                           units=f["units"], meta={**spec.meta, **f["meta"]} if f["meta"] else spec.meta,
                           producer=key[0], port=key[1])
 
@@ -379,7 +395,13 @@ def restore_runner(runner, path: Path, iteration: int) -> None:
     """After ``runner.setup()`` (and before ``attach``): the state of checkpoint ``iteration``
     (folder ``path``) back into the runner's stages, lockstep and inbox; its loop starts there."""
     snap = Snapshot(path)
-    K = int(iteration)
+    try:
+        _restore(runner, snap, path, int(iteration))
+    finally:
+        snap.close()
+
+
+def _restore(runner, snap: Snapshot, path: Path, K: int) -> None:
     if snap.iteration != K:
         raise AosimError(f"{path}: holds iteration {snap.iteration}, expected {K}")
     for name in runner.local:
@@ -391,14 +413,7 @@ def restore_runner(runner, path: Path, iteration: int) -> None:
             raise AosimError(f"service {name}: could not restore its state from {path}: "
                              f"{type(exc).__name__}: {exc}") from exc
     lockstep = runner.lockstep
-    need: dict[tuple[str, str], int] = {}
-    for name in runner.local:
-        for edges in lockstep.inputs[name].values():
-            for e in edges:
-                if e.delay > 0:
-                    need[(e.source, e.port)] = max(need.get((e.source, e.port), 0), int(e.delay))
-    from aosim.runtime.inbox import Held
-    for key, d in need.items():
+    for key, d in delayed_sources(lockstep).items():
         spec = runner.plan.specs[key[0]][key[1]]
         for j in range(max(K - d, 0), K):
             frame = snap.frame(key, j, spec)

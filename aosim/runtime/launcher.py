@@ -83,8 +83,8 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
     record = point = None
     if resume:
         record = checkpoint.read_record(out_dir)
-        if manifest_path is None:
-            manifest_path, overrides = record["manifest"], list(record["overrides"])
+        if manifest_path is None:   # the run's own; anything given on top makes another manifest (refused)
+            manifest_path, overrides = record["manifest"], [*record["overrides"], *overrides]
     manifest = load_manifest(manifest_path, overrides)
     check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
     if record is not None:
