@@ -315,7 +315,7 @@ def _plain_state(stage):
     return tree, arrays
 
 
-DEFAULT_VARIANTS = ("mvm-fourier_ar", "sor")   # the others: -m slow (each costs 10-30 s on a loaded machine)
+DEFAULT_VARIANTS = ("mvm-fourier_ar", "sor", "ftr-delay")   # the others: -m slow (2-20 s each on a loaded machine)
 
 
 @pytest.mark.parametrize("variant", [v if v in DEFAULT_VARIANTS else pytest.param(v, marks=pytest.mark.slow)
