@@ -60,10 +60,11 @@ class _PartPickler(pickle.Pickler):
     def reducer_override(self, obj):
         from aosim.compose import shards
         if isinstance(obj, type) and obj.__module__ == shards.__name__:
+            made = vars(obj)   # the attributes shards.gather_class / shard_class set on the class
             if issubclass(obj, shards.Gather) and obj is not shards.Gather:
-                return shards.gather_class, (obj.parent, obj.whole_specs)
-            if "shard" in obj.__dict__ and "parent" in obj.__dict__:
-                return shards.shard_class, (obj.parent, obj.shard)
+                return shards.gather_class, (getattr(obj, "parent"), getattr(obj, "whole_specs"))
+            if "shard" in made and "parent" in made:
+                return shards.shard_class, (made["parent"], made["shard"])
         return NotImplemented
 
 

@@ -301,7 +301,7 @@ class CheckpointWriter:
                "frames": self._frames(K, arrays)}
         d = iteration_dir(r.out_dir, K)
         d.mkdir(parents=True, exist_ok=True)
-        _write_atomic(d / f"{r.process}.npz", lambda f: np.savez(f, **arrays))
+        _write_atomic(d / f"{r.process}.npz", lambda f: np.savez(f, **arrays))  # type: ignore[arg-type]  # numpy's stub: **kwds may fill allow_pickle
         # the JSON goes last: its presence says the process's checkpoint K is whole
         _write_atomic(d / f"{r.process}.json", lambda f: f.write(json.dumps(doc).encode()))
         self.last_bytes = (d / f"{r.process}.npz").stat().st_size + (d / f"{r.process}.json").stat().st_size

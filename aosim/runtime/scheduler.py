@@ -22,6 +22,7 @@ import time
 import traceback
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,6 +38,9 @@ from aosim.stage import InputFrame, Output, Stage, StageContext
 from aosim.transport import keys
 from aosim.transport.bus import unpack_msg
 from aosim.transport.views import ViewPublisher
+
+if TYPE_CHECKING:
+    from aosim.runtime.checkpoint import CheckpointWriter
 
 
 class StopRun(Exception):
@@ -110,7 +114,7 @@ class ProcessRunner:
         self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
         self.iterations_done = 0
         self.start_iteration = 0   # > 0 when resumed from a checkpoint (aosim.runtime.checkpoint.restore_runner)
-        self.checkpoints = None    # the CheckpointWriter, made by run() when run.checkpoint_every > 0
+        self.checkpoints: CheckpointWriter | None = None    # the CheckpointWriter, made by run() when run.checkpoint_every > 0
         self.bus = None
         self.inbox = Inbox(run_id, self.process, plan, self.lockstep.remote_sources, self.cond, self._fail, log)
         self.outbox: Outbox | None = None     # once attached to a bus
@@ -326,7 +330,7 @@ class ProcessRunner:
                 if every and (k + 1) % every == 0:
                     for stage in self.stages.values():
                         stage.checkpoint()
-                    if k + 1 < n:
+                    if k + 1 < n and self.checkpoints is not None:
                         self.checkpoints.save(k + 1)   # the complete state, to resume at k + 1
                 if on_iteration is not None:
                     on_iteration(k)
