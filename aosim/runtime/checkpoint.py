@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import inspect
+import importlib.util
 import json
 import math
 import os
@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 import aosim
+from aosim.compose.manifest import impl_module
 from aosim.errors import AosimError
 from aosim.runtime.inbox import Held
 from aosim.stage import InputFrame
@@ -61,9 +62,11 @@ def _package_files(manifest) -> list[Path]:
     """The source files of aosim and of every stage class the manifest uses (their packages)."""
     roots = {Path(aosim.__file__).parent}
     for s in manifest.services:
-        src = inspect.getsourcefile(s.cls)
-        if src:
-            roots.add(Path(src).parent)
+        # by the impl string, not s.cls: a worker holds only its own stage classes (handoff.py), and a
+        # shard's class is made in aosim.compose.shards; find_spec imports the parent packages only
+        spec = importlib.util.find_spec(impl_module(s.impl.partition(":")[0]))
+        if spec is not None and spec.origin:
+            roots.add(Path(spec.origin).parent)
     files: set[Path] = set()
     for root in roots:
         files.update(p for p in root.rglob("*.py") if "__pycache__" not in p.parts)
