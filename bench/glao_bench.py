@@ -8,8 +8,9 @@ Set-up = wall time of the child − iterations × median iteration; FWHM/EE at t
 ≤ 15 ms default placement, set-up ≤ 10 s. The load average is printed: the machine is shared, and a
 figure taken under load is not the code's.
 
---profile N: cProfile of a single-process run of N iterations in this process (set-up included, the
-exposure from iteration 0), the top functions by own time.
+--profile N: cProfile (CPU time of the process, so a loaded machine inflates it less than the wall
+clock) of a single-process run of N iterations in this process (set-up included, the exposure from
+iteration 0), the top functions by own time.
 
 Run: .venv/bin/python bench/glao_bench.py [--iterations 500] [--cases single,multi,uncorrected]
      [--warm-cache] [--profile 200]
@@ -59,7 +60,8 @@ def profile(iterations: int, top: int = 25) -> None:
     import pstats
     from aosim.runtime.launcher import launch
     out = tempfile.mkdtemp(prefix="glao-prof-")
-    prof = cProfile.Profile()
+    # CPU time of this process, not wall: on a shared machine the wall clock counts the others' work too
+    prof = cProfile.Profile(time.process_time)
     prof.enable()
     launch(MANIFEST, out, overrides=["science.shape_metrics=false", f"recon.cache_dir={out}/cache",
                                      "science.exposure_start=0"],

@@ -327,6 +327,63 @@ def test_metrics_every_samples_figures_but_accumulates_every_psf(tmp_path):
         fits_name = next(iter(res.summary["science"].values()))["fits"]
         with fits.open(tmp_path / str(every) / fits_name) as hdus:
             out[every] = (hdus[0].data.copy(), hdus["STREHLTS"].data.copy(), hdus[0].header["METEVERY"])
+            # the summary's long-exposure Strehl is the on-axis one, the peak beside it (float32 FITS: rel 1e-6)
+            le_psf, diff = hdus[0].data.astype(np.float64), hdus["DIFFRACTION"].data.astype(np.float64)
+            fig = next(iter(res.summary["science"].values()))
+            assert fig["strehl"] == pytest.approx(metrics.strehl_on_axis(le_psf, diff), rel=1e-5)
+            assert fig["strehl_peak"] == pytest.approx(metrics.strehl_from_peak(le_psf, diff), rel=1e-5)
+            assert hdus[0].header["STREHL"] == pytest.approx(fig["strehl"], rel=1e-6)
     assert np.array_equal(out[1][0], out[3][0])
     assert out[3][2] == 3 and out[1][2] == 1
     np.testing.assert_array_equal(out[3][1], out[1][1][::3])
+
+
+# ----------------------------------------------------------------------------- Strehl estimators
+def test_on_axis_strehl_of_a_shifted_psf_is_the_diffraction_psf_at_the_offset():
+    # a tilt of exactly 3 PSF pixels (3 λ/(N dx)) moves the PSF by 3 pixels, exactly (a pure phase
+    # ramp with integer cycles over N): the peak Strehl stays 1, the on-axis one is the diffraction
+    # PSF 3 pixels from its centre over its centre, which is what the long exposure of such frames holds
+    im, pupil = _imager(n=64)
+    n, N = 64, im.fft_size
+    x = (np.arange(n) - (n - 1) / 2) * (D / n)
+    opd = np.broadcast_to(3 * LAM / (N * D / n) * x[None, :], (n, n)).astype(np.float32)
+    psf = im.psf(opd)
+    c = N // 2
+    assert metrics.strehl_from_peak(psf, im.diffraction_psf) == pytest.approx(1.0, abs=1e-5)
+    want = im.diffraction_psf[c, c - 3] / im.diffraction_psf[c, c]
+    assert metrics.strehl_on_axis(psf, im.diffraction_psf) == pytest.approx(want, rel=1e-4)
+
+
+def test_on_axis_strehl_of_finite_exposures_is_unbiased_and_the_peak_is_not():
+    # Synthetic exposures where the expected long-exposure Strehl is known exactly: each frame an
+    # independent periodic Gaussian phase screen φ = Re Σ_f c_f e^{2πi f·x} on a 64² grid (c_f complex
+    # normal, E|c_f|² = 2 W_f, W a von Kármán-like spectrum), so cov φ(Δ) = Σ_f W_f cos 2πf·Δ exactly and
+    # E[I(0)] / I_diff(0) = Σ_Δ ACF_P(Δ) e^{−D_φ(Δ)/2} / Σ_Δ ACF_P(Δ) (Gaussian phase: E e^{iX} = e^{−var X/2}),
+    # ~0.54 % here, the uncorrected glao-8m regime. M = 100 exposures of K = 10 frames: the mean of the
+    # on-axis estimator lies within 3 standard errors (spread over the M exposures / √M) of the exact
+    # value; the mean of the peak estimator is measured +8.5 % (4.4 s.e.) above it: it must be > 2.5 s.e.
+    # above (its bias is what the estimator change removes).
+    n, G, K, M = 32, 64, 10, 100
+    pupil = make_pupil(n, D)
+    im = PSFImager(pupil, D / n, LAM, fft_size=G)
+    f = np.fft.fftfreq(G)
+    W = 1e-4 * (f[:, None] ** 2 + f[None, :] ** 2 + G ** -2.0) ** (-11 / 12)
+    W[0, 0] = 0.0
+    cov = np.fft.ifft2(W).real * G * G                      # Σ_f W_f cos(2π f·Δ) on lags mod G
+    acf = np.fft.ifft2(np.abs(np.fft.fft2(pupil.astype(np.float64), s=(G, G))) ** 2).real
+    exact = float((acf * np.exp(-(cov[0, 0] - cov))).sum() / acf.sum())
+    rng = np.random.default_rng(7)
+    axis, peak = [], []
+    for _ in range(M):
+        acc = np.zeros((G, G))
+        for _ in range(K):
+            c = (rng.standard_normal((G, G)) + 1j * rng.standard_normal((G, G))) * np.sqrt(W)
+            phi = np.fft.ifft2(c).real * G * G
+            acc += im.psf((phi[:n, :n] * LAM / (2 * np.pi)).astype(np.float32))
+        acc /= K
+        axis.append(metrics.strehl_on_axis(acc, im.diffraction_psf))
+        peak.append(metrics.strehl_from_peak(acc, im.diffraction_psf))
+    axis, peak = np.array(axis), np.array(peak)
+    se_axis, se_peak = axis.std(ddof=1) / np.sqrt(M), peak.std(ddof=1) / np.sqrt(M)
+    assert abs(axis.mean() - exact) <= 3 * se_axis, (axis.mean(), exact, se_axis)
+    assert peak.mean() - exact > 2.5 * se_peak, (peak.mean(), exact, se_peak)

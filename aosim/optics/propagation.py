@@ -37,14 +37,14 @@ class FootprintError(ParamError, ValueError):
 _scratch = threading.local()
 
 
-def _scratch_buffer(shape: tuple[int, int]) -> np.ndarray:
-    """A float32 scratch array of ``shape``, allocated once per thread and shape."""
+def _scratch_buffer(shape: tuple[int, int], name: str = "") -> np.ndarray:
+    """A float32 scratch array of ``shape``, allocated once per thread, ``name`` and shape."""
     store = getattr(_scratch, "buffers", None)
     if store is None:
         store = _scratch.buffers = {}
-    buf = store.get(shape)
+    buf = store.get((name, shape))
     if buf is None:
-        buf = store[shape] = np.empty(shape, dtype=np.float32)
+        buf = store[(name, shape)] = np.empty(shape, dtype=np.float32)
     return buf
 
 
@@ -79,6 +79,7 @@ def path_opd(
     out: np.ndarray | None = None,
     source_altitude_m: float = math.inf,
     rows: tuple[int, int] | None = None,
+    accumulate: bool = False,
 ) -> np.ndarray:
     """Sum of the layers' OPD along one line of sight, float32 (n_out, n_out), metres.
 
@@ -99,20 +100,15 @@ def path_opd(
     rows : optional (a, b): compute only output rows a … b − 1 (the others are 0), bit for bit
         as in the whole (every output pixel is interpolated on its own); the footprint is checked
         for the whole pupil. A shard of a WFS needs only the rows of its sub-apertures.
+    accumulate : if True, add to what ``out`` holds instead of starting from 0 (the layers are added
+        in the same order, so ``out`` holding the sum of layers 0 … k − 1 and ``layers[k:]`` given
+        here is bit for bit the sum of all of them).
 
     Returns ``out`` (or a new array). Raises :class:`FootprintError` (a ``ValueError``)
     naming the layer if any interpolation support pixel falls outside the window, and
     ``ValueError`` for inconsistent shapes or h ≥ H.
     """
-    if isinstance(layers, np.ndarray):
-        layers = layers[None] if layers.ndim == 2 else layers
-        if layers.ndim != 3:
-            raise ValueError(f"layers must be (L, M, M) or a list of (M, M) windows, got shape {layers.shape}")
-    for window in layers:
-        if window.ndim != 2 or window.shape[0] != window.shape[1]:
-            raise ValueError(f"each layer window must be square (M, M), got shape {window.shape}")
-        if window.dtype != np.float32:
-            raise ValueError(f"layers must be float32, got {window.dtype}")
+    layers = _checked_layers(layers)
     n_layers = len(layers)
     heights = np.asarray(heights_m, dtype=np.float64).reshape(-1)
     offsets = np.asarray(offsets_px, dtype=np.float64).reshape(-1, 2)
@@ -133,7 +129,8 @@ def path_opd(
     if not H > 0:
         raise ValueError(f"source_altitude_m must be > 0, got {H}")
 
-    out[...] = 0.0
+    if not accumulate:
+        out[...] = 0.0
     tmp = None
     half_out = (n_out - 1) / 2.0
     a, b = (0, n_out) if rows is None else (max(0, int(rows[0])), min(n_out, int(rows[1])))
@@ -154,6 +151,20 @@ def path_opd(
         else:
             _add_scaled(layer, ax, ay, scale, n_out, out, ell, h, a, b)
     return out
+
+
+def _checked_layers(layers):
+    """(L, M, M) array or list of square float32 windows; a single (M, M) window becomes L = 1."""
+    if isinstance(layers, np.ndarray):
+        layers = layers[None] if layers.ndim == 2 else layers
+        if layers.ndim != 3:
+            raise ValueError(f"layers must be (L, M, M) or a list of (M, M) windows, got shape {layers.shape}")
+    for window in layers:
+        if window.ndim != 2 or window.shape[0] != window.shape[1]:
+            raise ValueError(f"each layer window must be square (M, M), got shape {window.shape}")
+        if window.dtype != np.float32:
+            raise ValueError(f"layers must be float32, got {window.dtype}")
+    return layers
 
 
 def _check(lo: int, hi: int, m: int, ell: int, h: float, axis: str, coord: float) -> None:
@@ -190,10 +201,16 @@ def _add_shifted(layer, sx, sy, n, out, tmp, ell, h, a=0, b=None):
 
 
 def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None):
-    """out[a:b] += bilinear(layer at (ax + s(p − c), ay + s(q − c))): cone-effect footprint."""
+    """out[a:b] += bilinear(layer at (ax + s(p − c), ay + s(q − c))): cone-effect footprint.
+
+    Separable: the x interpolation is done once for each window row the footprint touches (about
+    s·n + 2 rows, gathered from a view of those rows only, not the window's full width), then each
+    output row combines its two interpolated rows. Every output value is the same float32 expression
+    (x pass then y pass, same operands, same order) as interpolating each pixel on its own.
+    """
     b = n if b is None else b
     m = layer.shape[0]
-    p = (np.arange(n, dtype=np.float64) - (n - 1) / 2.0) * scale
+    p = _cone_offsets(n, scale)
     cx = ax + p
     cy = ay + p
     ix = np.floor(cx).astype(np.intp)
@@ -202,15 +219,39 @@ def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None):
     fy = (cy - iy).astype(np.float32)
     _check(int(ix[0]), int(ix[-1]) + int(fx[-1] > 0), m, ell, h, "x", float(cx[0]))
     _check(int(iy[0]), int(iy[-1]) + int(fy[-1] > 0), m, ell, h, "y", float(cy[0]))
+    if b <= a:
+        return
     ix1 = np.minimum(ix + 1, m - 1)
     iy1 = np.minimum(iy + 1, m - 1)
-    rows0 = layer[iy[a:b]]
-    rows1 = layer[iy1[a:b]]
-    gx = fx[None, :]
-    top = rows0[:, ix] * (1 - gx) + rows0[:, ix1] * gx
-    bot = rows1[:, ix] * (1 - gx) + rows1[:, ix1] * gx
+    y0, y1 = int(iy[a]), int(iy1[b - 1]) + 1          # window rows touched by output rows a … b − 1
+    band = layer[y0:y1]
+    rows_x = band[:, ix]                               # fancy indexing: faster than np.take(out=) here
+    rows_x *= 1 - fx                                   # (1 − fx) · layer[y, ix] …
+    tmp = band[:, ix1]
+    tmp *= fx                                          # … + fx · layer[y, ix + 1]
+    rows_x += tmp
     gy = fy[a:b, None]
-    out[a:b] += top * (1 - gy) + bot * gy
+    top = rows_x[iy[a:b] - y0]
+    top *= 1 - gy
+    bot = rows_x[iy1[a:b] - y0]
+    bot *= gy
+    top += bot
+    out[a:b] += top
+
+
+_cone_cache: dict = {}
+
+
+def _cone_offsets(n: int, scale: float) -> np.ndarray:
+    """(n,) float64 footprint offsets s·(p − (n − 1)/2) in window pixels, made once per (n, s)."""
+    key = (n, scale)
+    p = _cone_cache.get(key)
+    if p is None:
+        if len(_cone_cache) > 256:
+            _cone_cache.clear()
+        p = _cone_cache[key] = (np.arange(n, dtype=np.float64) - (n - 1) / 2.0) * scale
+        p.setflags(write=False)
+    return p
 
 
 def sum_stacks(stacks, pixel_scale_m: float, direction_rad, n_out: int, out: np.ndarray, scratch: np.ndarray,
@@ -233,6 +274,56 @@ def sum_stacks(stacks, pixel_scale_m: float, direction_rad, n_out: int, out: np.
         path_opd(layers, heights, offsets, pixel_scale_m, direction_rad, n_out, out=scratch,
                  source_altitude_m=source_altitude_m, rows=rows)
         out += scratch
+    return out
+
+
+def sum_stacks_many(stacks, pixel_scale_m: float, directions, n_out: int, out: np.ndarray,
+                    source_altitude_m: float = math.inf, rows: tuple[int, int] | None = None) -> np.ndarray:
+    """OPDs (m) along several lines of sight through the same layer stacks, float32 (K, n_out, n_out).
+
+    ``out[d]`` is bit for bit ``sum_stacks(stacks, pixel_scale_m, directions[d], n_out, ...)``; what does
+    not depend on the direction is done once: a stack's leading layers at h = 0 (no shift and, for a
+    guide star at any altitude, no cone scaling), e.g. the ground layer and a ground-conjugate DM.
+
+    stacks : as :func:`sum_stacks`; directions : K source directions [θx, θy] (radians);
+    out : float32 C-contiguous (K, n_out, n_out); rows : optional (a, b), see :func:`path_opd`.
+    Returns ``out``.
+    """
+    K = len(directions)
+    if out.shape != (K, n_out, n_out) or out.dtype != np.float32:
+        raise ValueError(f"out must be float32 ({K}, {n_out}, {n_out}), got {out.dtype} {out.shape}")
+    out[...] = 0.0
+    scratch = _scratch_buffer((n_out, n_out), "many")   # not path_opd's own scratch
+    for stack in stacks:
+        if stack is None:
+            continue
+        layers, heights, offsets = stack
+        if offsets is None:
+            offsets = [[0.0, 0.0]] * len(heights)
+        if isinstance(layers, np.ndarray) and layers.ndim == 2:
+            layers = layers[None]
+        h = np.asarray(heights, dtype=np.float64).reshape(-1)
+        offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
+        k = 0
+        while k < len(h) and h[k] == 0.0:
+            k += 1
+        base = None
+        if k:   # the same for every direction: path_opd of the leading h = 0 layers, once
+            base = path_opd(layers[:k], h[:k], offsets[:k], pixel_scale_m, [0.0, 0.0], n_out,
+                            out=_scratch_buffer((n_out, n_out), "many-base"), source_altitude_m=source_altitude_m,
+                            rows=rows)
+        for d in range(K):
+            if base is None:
+                path_opd(layers, h, offsets, pixel_scale_m, directions[d], n_out, out=scratch,
+                         source_altitude_m=source_altitude_m, rows=rows)
+                out[d] += scratch
+            elif k == len(h):
+                out[d] += base
+            else:
+                np.copyto(scratch, base)
+                path_opd(layers[k:], h[k:], offsets[k:], pixel_scale_m, directions[d], n_out, out=scratch,
+                         source_altitude_m=source_altitude_m, rows=rows, accumulate=True)
+                out[d] += scratch
     return out
 
 

@@ -41,7 +41,7 @@ from aosim.compose.manifest import load_manifest, parse_value
 from aosim.errors import AosimError, ManifestError
 
 #: figures of each science target that are averaged over seeds
-FIGURES = ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec", "residual_rms_nm",
+FIGURES = ("strehl", "strehl_peak", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec", "residual_rms_nm",
            "residual_tt_removed_rms_nm")
 
 

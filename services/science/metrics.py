@@ -49,18 +49,39 @@ __all__ = [
     "radial_profile",
     "residual_phase_variance",
     "strehl_from_peak",
+    "strehl_on_axis",
+    "PhaseVariance",
     "TipTilt",
 ]
 
 
 def strehl_from_peak(psf: np.ndarray, diffraction_psf: np.ndarray) -> float:
-    """Strehl ratio max(psf)/max(diffraction_psf) (dimensionless).
+    """Strehl ratio max(psf)/max(diffraction_psf) (dimensionless): the *peak* Strehl.
 
     Both (N, N), same sampling and same normalisation (e.g. unit sum, as PSFImager makes them).
+    The right figure for one short exposure (its peak wherever the image wandered); for a long
+    exposure it is biased high: the largest pixel of a finite sum of frames picks the upward
+    fluctuations of speckle and image wander (use :func:`strehl_on_axis`).
     """
     if psf.shape != diffraction_psf.shape:
         raise ValueError(f"shapes differ: {psf.shape} vs {diffraction_psf.shape}")
     return float(np.max(psf)) / float(np.max(diffraction_psf))
+
+
+def strehl_on_axis(psf: np.ndarray, diffraction_psf: np.ndarray) -> float:
+    """Strehl ratio psf(0)/diffraction_psf(0) at the optical axis (dimensionless).
+
+    Both (N, N), same sampling and normalisation, the axis (zero spatial frequency) at pixel
+    (N//2, N//2) as PSFImager makes them. psf(0) = Σ OTF / N² is linear in the frames, so the value
+    of a long exposure of K frames is an unbiased estimate of the long-exposure Strehl
+    ∫ OTF_LE / ∫ OTF_tel (the theory's definition, :mod:`aosim.optics.long_exposure`) for any K,
+    where the peak (:func:`strehl_from_peak`) is biased high by the exposure's residual
+    fluctuations (+19 % for single 10 s uncorrected glao-8m exposures, docs/studies.md).
+    """
+    if psf.shape != diffraction_psf.shape:
+        raise ValueError(f"shapes differ: {psf.shape} vs {diffraction_psf.shape}")
+    cy, cx = psf.shape[0] // 2, psf.shape[1] // 2
+    return float(psf[cy, cx]) / float(diffraction_psf[cy, cx])
 
 
 def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: float) -> float:
@@ -74,6 +95,30 @@ def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: 
     sw = w.sum()
     mean = (w * phi).sum() / sw
     return float((w * (phi - mean) ** 2).sum() / sw)
+
+
+class PhaseVariance:
+    """:func:`residual_phase_variance` for a fixed pupil, bit for bit, with its float64 work arrays made once.
+
+    ``pupil``: (n, n) weights w. Call with ``opd_m`` (n, n) metres and ``wavelength_m`` (m): rad².
+    """
+
+    def __init__(self, pupil: np.ndarray):
+        self.w = np.array(pupil, dtype=np.float64)
+        self.sw = self.w.sum()
+        self._phi = np.empty_like(self.w)
+        self._tmp = np.empty_like(self.w)
+
+    def __call__(self, opd_m: np.ndarray, wavelength_m: float) -> float:
+        phi, tmp = self._phi, self._tmp
+        phi[...] = opd_m                                   # float32 → float64, exact
+        phi *= 2.0 * np.pi / wavelength_m
+        np.multiply(self.w, phi, out=tmp)
+        mean = tmp.sum() / self.sw
+        phi -= mean
+        np.square(phi, out=phi)
+        np.multiply(self.w, phi, out=tmp)
+        return float(tmp.sum() / self.sw)
 
 
 class TipTilt:

@@ -3,7 +3,9 @@
 For each target at field position θ: path OPD = Σ layers (shift h·θ, bilinear sub-pixel), pupil,
 PSF by zero-padded FFT (Nyquist at the target wavelength by default); long exposure accumulated from
 iteration ``exposure_start`` on. ``finish`` writes ``science_<target>.fits`` and returns the
-``science`` section of summary.json (Strehl from the PSF peak and from the residual phase variance,
+``science`` section of summary.json (``strehl``: the long exposure at the optical axis over the
+diffraction PSF there, unbiased for any exposure length; ``strehl_peak``: its largest pixel, the
+``strehl`` of earlier versions, biased high for finite exposures; ``strehl_phase`` from the residual phase variance;
 FWHM, EE50/EE80 radii, residual OPD rms piston-removed and tip-tilt-removed: ``residual_rms_nm``,
 ``residual_tt_removed_rms_nm``, FITS cards RESRMS and RESTTRMS).
 
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import ParamError
-from aosim.optics.propagation import check_footprint, stack_of, sum_stacks
+from aosim.optics.propagation import check_footprint, stack_of, sum_stacks_many
 from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, StrehlMeta
@@ -127,8 +129,10 @@ class ScienceCamera(Stage):
         self.imagers = [PSFImager(self.pupil, self.pixel_m, t.wavelength_m, fft_size=N) for t in p.targets]
         self.directions = [np.array(t.position_arcsec, dtype=float) * ARCSEC for t in p.targets]
         T = len(p.targets)
-        self.opd = np.zeros((p.pupil_pixels, p.pupil_pixels), dtype=np.float32)
-        self.layer_opd = np.zeros_like(self.opd)
+        # every target's path OPD (m) of the current step, made in one call: the ground layer and a
+        # ground-conjugate DM are the same for every direction and are interpolated once
+        self.opds = np.zeros((T, p.pupil_pixels, p.pupil_pixels), dtype=np.float32)
+        self.variance = metrics.PhaseVariance(self.pupil_weights)
         self.psf = np.zeros((T, N, N), dtype=np.float32)
         self.strehl = np.zeros(T, dtype=np.float32)
         self.long_exposure = np.zeros((T, N, N), dtype=np.float64)
@@ -144,23 +148,24 @@ class ScienceCamera(Stage):
         self.strehl_series = np.zeros((1024, T), dtype=np.float32)
         self.n_series = 0
 
-    def _path(self, i: int, layers) -> np.ndarray:
-        return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.directions[i], self.params.pupil_pixels,
-                          self.opd, self.layer_opd)
+    def _paths(self, layers) -> np.ndarray:
+        return sum_stacks_many([stack_of(f) for f in layers], self.pixel_m, self.directions, self.params.pupil_pixels,
+                               self.opds)
 
     def step(self, k, layers):
         j = self.run.loop_index(k)
         in_exposure = j >= self.params.exposure_start
         measure = j < 0 or j % self.params.metrics_every == 0
+        opds = self._paths(layers)
         for i, imager in enumerate(self.imagers):
-            opd = self._path(i, layers)
+            opd = opds[i]
             imager.psf(opd, out=self.psf[i])
             if measure:
                 self.strehl[i] = self.psf[i].max() / imager.diffraction_peak
             if in_exposure:
                 self.long_exposure[i] += self.psf[i]
                 if measure:
-                    var_rad = metrics.residual_phase_variance(opd, self.pupil_weights, imager.wavelength_m)
+                    var_rad = self.variance(opd, imager.wavelength_m)
                     self.variance_sum[i] += var_rad
                     var_opd = var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
                     self.opd_variance_sum[i] += var_opd
@@ -185,7 +190,8 @@ class ScienceCamera(Stage):
             if self.frames:
                 measured = self.measured_frames > 0
                 mean_var = self.variance_sum[i] / self.measured_frames if measured else None
-                res = {"strehl": metrics.strehl_from_peak(le, imager.diffraction_psf),
+                res = {"strehl": metrics.strehl_on_axis(le, imager.diffraction_psf),
+                       "strehl_peak": metrics.strehl_from_peak(le, imager.diffraction_psf),
                        "strehl_phase": float(np.exp(-mean_var)) if measured else None,
                        "fwhm_arcsec": metrics.fwhm(le, scale) if full else None,
                        "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
@@ -196,7 +202,7 @@ class ScienceCamera(Stage):
                            float(np.sqrt(self.opd_tt_variance_sum[i] / self.measured_frames) * 1e9)
                            if measured else None)}
             else:
-                res = {k: None for k in ("strehl", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec",
+                res = {k: None for k in ("strehl", "strehl_peak", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec",
                                          "residual_rms_nm", "residual_tt_removed_rms_nm")}
             out[t.name] = {"position_arcsec": [float(v) for v in t.position_arcsec],
                            "wavelength_m": float(t.wavelength_m), **res,
@@ -213,7 +219,9 @@ class ScienceCamera(Stage):
                      "TARGET": (t.name, "science target"),
                      "POSX": (float(t.position_arcsec[0]), "field position x [arcsec]"),
                      "POSY": (float(t.position_arcsec[1]), "field position y [arcsec]"),
-                     "STREHL": (r["strehl"] if r["strehl"] is not None else -1.0, "long-exposure Strehl (PSF peak)"),
+                     "STREHL": (r["strehl"] if r["strehl"] is not None else -1.0, "long-exposure Strehl (on axis)"),
+                     "STREHLPK": (r["strehl_peak"] if r["strehl_peak"] is not None else -1.0,
+                                  "long-exposure Strehl (PSF peak, biased high)"),
                      "STREHLPH": (r["strehl_phase"] if r["strehl_phase"] is not None else -1.0,
                                   "exp(-mean residual phase variance)"),
                      "FWHM": (r["fwhm_arcsec"] if r["fwhm_arcsec"] is not None else -1.0, "FWHM [arcsec]"),
