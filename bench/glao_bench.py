@@ -12,8 +12,11 @@ figure taken under load is not the code's.
 clock) of a single-process run of N iterations in this process (set-up included, the exposure from
 iteration 0), the top functions by own time.
 
+--cpu N1,N2: CPU ms per iteration in one process, from in-process runs of N1 and N2 iterations (set-up
+cancels in the difference); CPU time is what a loaded machine disturbs least. With --cases '' only that.
+
 Run: .venv/bin/python bench/glao_bench.py [--iterations 500] [--cases single,multi,uncorrected]
-     [--warm-cache] [--profile 200]
+     [--warm-cache] [--profile 200] [--cpu 100,400]
 """
 
 from __future__ import annotations
@@ -74,16 +77,46 @@ def profile(iterations: int, top: int = 25) -> None:
     pstats.Stats(prof).sort_stats("tottime").print_stats(top)
 
 
+def cpu_per_iteration(n1: int, n2: int) -> dict:
+    """CPU ms per iteration of a single-process run, from two in-process runs of n1 and n2 iterations
+    with a warm interaction-matrix cache: (CPU(n2) − CPU(n1)) / (n2 − n1), so set-up cancels. CPU time
+    of this process (one thread: BLAS and FFTW use one), much less disturbed than the wall clock by
+    other work on a shared machine (it still counts cache and memory-bandwidth contention)."""
+    from aosim.runtime.launcher import launch
+    cache = tempfile.mkdtemp(prefix="glao-cpu-cache-")
+    over = ["science.shape_metrics=false", f"recon.cache_dir={cache}", "science.exposure_start=0"]
+    launch(MANIFEST, tempfile.mkdtemp(prefix="glao-cpu-"), overrides=over, iterations=20, single_process=True,
+           progress=False)   # fills the cache: both timed runs then skip calibration
+    cpu = {}
+    for n in (n1, n2):
+        t0 = time.process_time()
+        launch(MANIFEST, tempfile.mkdtemp(prefix="glao-cpu-"), overrides=over, iterations=n, single_process=True,
+               progress=False)
+        cpu[n] = time.process_time() - t0
+    return {"cpu_ms_per_iteration": (cpu[n2] - cpu[n1]) / (n2 - n1) * 1e3, "cpu_s": cpu}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--iterations", type=int, default=500)
     ap.add_argument("--cases", default="single,multi,uncorrected")
     ap.add_argument("--warm-cache", action="store_true", help="reuse one cache (set-up without calibration)")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="also profile N iterations")
+    ap.add_argument("--cpu", default="", metavar="N1,N2",
+                    help="also CPU ms per iteration in one process from runs of N1 and N2 iterations")
     args = ap.parse_args()
+    if args.cpu:
+        n1, n2 = (int(v) for v in args.cpu.split(","))
+        la = os.getloadavg()[0]
+        r = cpu_per_iteration(n1, n2)
+        print(f"CPU per iteration, one process: {r['cpu_ms_per_iteration']:.2f} ms "
+              f"(runs of {n1} and {n2} iterations: {r['cpu_s'][n1]:.1f} s and {r['cpu_s'][n2]:.1f} s CPU; "
+              f"load {la:.1f}-{os.getloadavg()[0]:.1f})")
+        if not args.cases:
+            return
     shared = tempfile.mkdtemp(prefix="imat-")
     rows = []
-    for mode in args.cases.split(","):
+    for mode in [c for c in args.cases.split(",") if c]:
         rows.append(run_case(mode, args.iterations, shared if args.warm_cache else tempfile.mkdtemp(prefix="imat-")))
     print(f"{'case':<24} {'ms/it':>7} {'set-up s':>9} {'calib it':>9} {'load':>9}  per stage (ms)")
     for r in rows:

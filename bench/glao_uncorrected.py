@@ -7,7 +7,16 @@ for N seeds × I iterations, and compares with aosim.optics.long_exposure (Streh
 * ``peak``: max pixel of the mean PSF / max of the diffraction PSF (the estimator before this change);
 * ``axis``: the mean PSF at the optical axis, pixel (N//2, N//2), / the diffraction PSF there (unbiased:
   linear in the frames, and the expectation of each frame's axis value is the theory's);
-* the per-seed summaries' ``strehl`` (whatever the science stage reports), mean ± s.e.m. over seeds.
+* the per-seed summaries' ``strehl`` (whatever the science stage reports), mean ± s.e.m. over seeds;
+
+and the expected Strehl of the simulator's own model, exactly: the layers are sampled on the pupil grid
+(aosim.optics.long_exposure.sampled_long_exposure_psf) *and* read with bilinear interpolation at each
+frame's sub-pixel offsets (ox, oy) of frozen flow (aosim.optics.propagation), which smooths the phase at
+the pixel scale. For a layer read at offsets f the interpolated field is Σ_k w_k(f) φ(x + k) (w the four
+bilinear weights), so its structure function is D_f(Δ) = Σ_kl w_k w_l [D(Δ + k − l) − D(k − l)]; with
+Gaussian phase the frame's expected on-axis Strehl is Σ_Δ ACF_P(Δ) exp(−½ Σ_ℓ c_ℓ D_fℓ(Δ)) / Σ_Δ ACF_P(Δ)
+(c_ℓ the Cn² fractions), averaged over the frames' actual offsets (the atmosphere's screens advanced
+by the manifest's winds at the run's dt).
 
 Run: .venv/bin/python bench/glao_uncorrected.py [--seeds 10] [--iterations 1000] [--jobs 1] [--out DIR]
 """
@@ -45,6 +54,50 @@ def jackknife(psfs: np.ndarray, fn) -> tuple[np.ndarray, np.ndarray]:
     return full, np.sqrt((B - 1) / B * ((loo - loo.mean(axis=0)) ** 2).sum(axis=0))
 
 
+def interpolated_model_strehl(frames: int, dt_s: float) -> float:
+    """Expected on-axis Strehl of glao-8m's sampled, bilinearly interpolated layers (see module doc)."""
+    import tomllib
+    from aosim.optics.turbulence import r0_at_wavelength, von_karman_structure_function
+    from aosim.services.atmos.screens import InfinitePhaseScreen
+    doc = tomllib.loads((ROOT / "compose" / "glao-8m.toml").read_text())
+    layers = next(s for s in doc["services"] if s["name"] == "atmos")["params"]["layers"]
+    dx = D / N_PUP
+    pupil = make_pupil(N_PUP, D).astype(np.float64)
+    acf = np.fft.ifft2(np.abs(np.fft.fft2(pupil, s=(FFT, FFT))) ** 2).real
+    lag = np.fft.fftfreq(FFT) * FFT
+    LX, LY = np.meshgrid(lag, lag)                       # lags in pixels, x along columns
+    r0 = r0_at_wavelength(R0, 500e-9, LAM)
+
+    def vk(ax, ay):
+        return von_karman_structure_function(np.hypot(ax, ay) * dx, r0, L0)
+
+    shifted = {(a, b): vk(LX + a, LY + b) for a in (-1, 0, 1) for b in (-1, 0, 1)}
+
+    def d_interp(fx, fy):
+        w = {(0, 0): (1 - fx) * (1 - fy), (1, 0): fx * (1 - fy), (0, 1): (1 - fx) * fy, (1, 1): fx * fy}
+        out, c = np.zeros((FFT, FFT)), 0.0
+        for k, wk in w.items():
+            for m, wm in w.items():
+                d = (k[0] - m[0], k[1] - m[1])
+                out += wk * wm * shifted[d]
+                c += wk * wm * float(vk(*d))
+        return out - c
+
+    screens, vel = [], []
+    for lay in layers:
+        a = math.radians(lay["wind_direction_deg"])
+        screens.append(InfinitePhaseScreen(90, dx, R0, L0, np.random.default_rng(0), wind_direction_deg=
+                                           lay["wind_direction_deg"]))
+        vel.append((lay["wind_speed_ms"] * math.cos(a) * dt_s, lay["wind_speed_ms"] * math.sin(a) * dt_s))
+    total = 0.0
+    for _ in range(frames):
+        dphi = sum(lay["cn2_fraction"] * d_interp(*s.offset_px) for lay, s in zip(layers, screens))
+        total += float((acf * np.exp(-0.5 * dphi)).sum() / acf.sum())
+        for s, v in zip(screens, vel):
+            s.advance(v)
+    return total / frames
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=10)
@@ -71,6 +124,9 @@ def main():
           f"{time.perf_counter() - t0:.0f} s wall, load {load[0]:.1f} → {os.getloadavg()[0]:.1f}; out {out}")
     print(f"theory: Strehl {th_s * 100:.4f} %, FWHM {th_f:.4f}″; sampled model: axis Strehl "
           f"{sampled[c, c] / diff[c, c] * 100:.4f} %, peak Strehl {sampled.max() / diff.max() * 100:.4f} %")
+    interp = interpolated_model_strehl(args.iterations, 0.01)
+    print(f"sampled model with the frames' bilinear interpolation: axis Strehl {interp * 100:.4f} % "
+          f"({(interp / th_s - 1) * 100:+.1f} % vs theory)")
     rows = {"peak (max pixel of the mean)": lambda p: p.max() / diff.max(),
             "axis (pixel N//2, N//2 of the mean)": lambda p: p[c, c] / diff[c, c],
             "FWHM (″)": lambda p: metrics.fwhm(p, scale)}
@@ -80,14 +136,16 @@ def main():
         ref = th_f if name.startswith("FWHM") else th_s
         res[name] = (float(v), float(se))
         unit, k = ("″", 1.0) if name.startswith("FWHM") else ("%", 100.0)
+        extra = "" if name.startswith("FWHM") else f"; {(v - interp) / se:+.1f}σ from the interpolated model"
         print(f"  {name:<38} {v * k:.4f} ± {se * k:.4f} {unit}  ({(v / ref - 1) * 100:+.1f} %, "
-              f"{(v - ref) / se:+.1f}σ)")
+              f"{(v - ref) / se:+.1f}σ from theory{extra})")
     m = float(np.mean(summ))
     sem = float(np.std(summ, ddof=1) / math.sqrt(len(summ))) if len(summ) > 1 else float("nan")
     print(f"  summaries' strehl, mean ± s.e.m.       {m * 100:.4f} ± {sem * 100:.4f} %  "
           f"({(m / th_s - 1) * 100:+.1f} %, {(m - th_s) / sem:+.1f}σ)")
     (out / "uncorrected.json").write_text(json.dumps({"seeds": args.seeds, "iterations": args.iterations,
-                                                      "estimators": res, "summary_strehl": [m, sem]}, indent=1))
+                                                      "estimators": res, "summary_strehl": [m, sem],
+                                                      "interpolated_model_strehl": interp}, indent=1))
 
 
 if __name__ == "__main__":

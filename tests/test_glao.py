@@ -52,20 +52,22 @@ def _exposures(tmp_path, seeds, iterations):
 def _check(tmp_path, seeds, iterations, max_three_sigma):
     psfs, diff, scale = _exposures(tmp_path, seeds, iterations)
 
-    def figures(p):
-        return np.array([metrics.fwhm(p, scale), metrics.strehl_from_peak(p, diff)])
+    def figures(p):   # FWHM, peak Strehl of the mean PSF, and its on-axis Strehl (what summaries report)
+        return np.array([metrics.fwhm(p, scale), metrics.strehl_from_peak(p, diff), metrics.strehl_on_axis(p, diff)])
 
     B = len(psfs)
     total = psfs.mean(axis=0)
     full = figures(total)
     loo = np.array([figures((B * total - psfs[b]) / (B - 1)) for b in range(B)])
     se = np.sqrt((B - 1) / B * ((loo - loo.mean(axis=0)) ** 2).sum(axis=0))
-    theory = np.array([le.long_exposure_fwhm_arcsec(D, 0.0, LAM, R0, L0), le.long_exposure_strehl(D, 0.0, LAM, R0, L0)])
+    th_strehl = le.long_exposure_strehl(D, 0.0, LAM, R0, L0)
+    theory = np.array([le.long_exposure_fwhm_arcsec(D, 0.0, LAM, R0, L0), th_strehl, th_strehl])
     sampled = figures(le.sampled_long_exposure_psf(make_pupil(N_PUP, D), D / N_PUP, LAM, R0, L0, FFT))
     disc = np.abs(sampled / theory - 1)
     print(f"{B} seeds × {iterations * 0.01:g} s: FWHM {full[0]:.4f} ± {se[0]:.4f}\" (theory {theory[0]:.4f}), "
-          f"Strehl {full[1] * 100:.4f} ± {se[1] * 100:.4f} % (theory {theory[1] * 100:.4f})")
-    for i, name in enumerate(("fwhm", "strehl")):
+          f"Strehl {full[1] * 100:.4f} ± {se[1] * 100:.4f} % peak, {full[2] * 100:.4f} ± {se[2] * 100:.4f} % on axis "
+          f"(theory {theory[1] * 100:.4f})")
+    for i, name in enumerate(("fwhm", "strehl", "strehl_on_axis")):
         rel_se = se[i] / full[i]
         assert 3 * rel_se <= max_three_sigma, (name, rel_se)
         assert abs(full[i] / theory[i] - 1) <= 3 * rel_se + disc[i], (name, full[i], theory[i], rel_se)
