@@ -76,7 +76,7 @@ def strehl_on_axis(psf: np.ndarray, diffraction_psf: np.ndarray) -> float:
     of a long exposure of K frames is an unbiased estimate of the long-exposure Strehl
     ∫ OTF_LE / ∫ OTF_tel (the theory's definition, :mod:`aosim.optics.long_exposure`) for any K,
     where the peak (:func:`strehl_from_peak`) is biased high by the exposure's residual
-    fluctuations (+19 % for single 10 s uncorrected glao-8m exposures, docs/studies.md).
+    fluctuations (+20 % for single 10 s uncorrected glao-8m exposures, docs/studies.md).
     """
     if psf.shape != diffraction_psf.shape:
         raise ValueError(f"shapes differ: {psf.shape} vs {diffraction_psf.shape}")
