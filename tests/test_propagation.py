@@ -7,7 +7,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from aosim.optics.propagation import FootprintError, path_opd
+from aosim.optics.propagation import FootprintError, path_opd, sum_stacks, sum_stacks_many
 
 PS = 0.25  # m / pixel
 
@@ -156,3 +156,56 @@ def test_cone_effect_ramp():
     np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError):
         path_opd(lay, [H], [[0.0, 0.0]], PS, [0.0, 0.0], n, source_altitude_m=H)
+
+
+def _cone_reference(layer, ax, ay, s, n):
+    """The cone footprint pixel by pixel: float32 bilinear weights, x pass then y pass, as documented."""
+    out = np.zeros((n, n), dtype=np.float32)
+    p = (np.arange(n, dtype=np.float64) - (n - 1) / 2.0) * s
+    for q in range(n):
+        cy = ay + p[q]
+        iy = int(np.floor(cy))
+        fy = np.float32(cy - iy)
+        for r in range(n):
+            cx = ax + p[r]
+            ix = int(np.floor(cx))
+            fx = np.float32(cx - ix)
+            top = layer[iy, ix] * (np.float32(1) - fx) + layer[iy, ix + 1] * fx
+            bot = layer[iy + 1, ix] * (np.float32(1) - fx) + layer[iy + 1, ix + 1] * fx
+            out[q, r] = top * (np.float32(1) - fy) + bot * fy
+    return out
+
+
+def test_cone_footprint_is_every_pixel_interpolated_on_its_own():
+    # the separable implementation (x pass once per window row, then rows combined) gives, bit for bit,
+    # each pixel's own bilinear interpolation (same float32 operations in the same order)
+    rng = np.random.default_rng(11)
+    m, n, H = 300, 24, 90e3
+    layer = rng.standard_normal((m, m)).astype(np.float32)
+    for h, o, th in ((10000.0, (0.37, 0.81), (40.0, -25.0)), (2000.0, (0.0, 0.5), (0.0, 0.0))):
+        theta = np.array(th) * PS / h
+        got = path_opd(layer[None], [h], [o], PS, theta, n, source_altitude_m=H)
+        ax = (m - 1) / 2 + o[0] + h * theta[0] / PS
+        ay = (m - 1) / 2 + o[1] + h * theta[1] / PS
+        np.testing.assert_array_equal(got, _cone_reference(layer, ax, ay, 1 - h / H, n))
+        rows = path_opd(layer[None], [h], [o], PS, theta, n, source_altitude_m=H, rows=(5, 13))
+        np.testing.assert_array_equal(rows[5:13], got[5:13])
+        assert not rows[:5].any() and not rows[13:].any()
+
+
+@pytest.mark.parametrize("H", [np.inf, 90e3])
+def test_many_directions_equal_one_at_a_time(H):
+    # sum_stacks_many shares the h = 0 layers between directions; every direction's OPD is bit for bit
+    # sum_stacks for it alone (atmosphere with a ground layer, an absent stack, a ground-conjugate DM)
+    rng = np.random.default_rng(3)
+    sizes, heights = [40, 60, 90], [0.0, 500.0, 4000.0]
+    atmos = [rng.standard_normal((s, s)).astype(np.float32) for s in sizes]
+    dm = rng.standard_normal((1, 32, 32)).astype(np.float32)
+    n = 24
+    stacks = [(atmos, heights, rng.random((3, 2))), None, (dm, [0.0], None)]
+    dirs = [np.array(d) * 1e-4 for d in ((0, 0), (3.0, -1.5), (-2.2, 2.9))]
+    out = sum_stacks_many(stacks, PS, dirs, n, np.empty((3, n, n), np.float32), source_altitude_m=H)
+    for d, theta in enumerate(dirs):
+        one = sum_stacks(stacks, PS, theta, n, np.empty((n, n), np.float32), np.empty((n, n), np.float32),
+                         source_altitude_m=H)
+        np.testing.assert_array_equal(out[d].view(np.uint32), one.view(np.uint32))
