@@ -14,6 +14,9 @@ aosim.optics.long_exposure.sampled_long_exposure_psf, against the continuum: 0.0
 in Strehl at 80 pupil pixels and a 160-pixel FFT). The 100 Hz frame rate (``run.dt_s = 0.01``) samples
 the same exposure as 500 Hz would at a fifth of the cost: consecutive frames 10 ms apart are nearly
 identical (the fastest layer moves 0.18 m, 1.8 phase pixels).
+Figures: FWHM, the peak Strehl of the mean PSF and its on-axis Strehl (the summaries' ``strehl``). The
+bilinear interpolation of the layers at sub-pixel offsets raises the expected Strehl by +4.4 % over the
+theory (docs/studies.md, bench/glao_uncorrected.py); that is inside the 3σ tolerance at these lengths.
 """
 
 from __future__ import annotations
