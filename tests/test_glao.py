@@ -107,9 +107,11 @@ def test_glao_corrects_inside_the_ring_and_falls_off_beyond(tmp_path):
     # averaged over both radii, +0.19 ± 0.08 % (z = 2.6; R = 250" alone +0.30 ± 0.08, R = 700" +0.08 ± 0.09).
     # Until the Strehl was taken at the optical axis this test ran 3 × 1.8 s and asserted the fall-off at
     # 3σ (+0.41 ± 0.09 %, z = 4.5): that was the peak estimator's bias (the on-axis value of those runs
-    # is +0.12 ± 0.12 %). At 10 s the fall-off is asserted at 2σ, the on-axis correction at 3σ. A smaller
-    # ring correcting better on axis (+0.13 ± 0.11 %) and falling off faster (+0.16 ± 0.08 %) is not
-    # asserted: docs/studies.md reports it with its error bars.
+    # is +0.12 ± 0.12 %). Asserted at 3σ: the on-axis correction for both radii, and the fall-off for the
+    # 250" ring, whose outer targets are 4-5 ring radii out. For the 700" ring they are 1.5-1.9 radii out,
+    # where the ground-layer correction is only partly lost, and 3 seeds do not resolve a fall-off there
+    # (+0.08 ± 0.09 %); neither do they resolve a smaller ring correcting better on axis (+0.13 ± 0.11 %)
+    # or falling off faster (+0.16 ± 0.08 %): docs/studies.md reports these with their error bars.
     doc = sweep(COMPOSE / "glao-8m.toml", {"lgs.ring_radius_arcsec": [250.0, 700.0]}, 3, tmp_path / "sw", jobs=2,
                 sets=[f"recon.cache_dir={tmp_path / 'cache'}"], iterations=5000, progress=False)
     assert doc["n_completed"] == 6
@@ -125,6 +127,6 @@ def test_glao_corrects_inside_the_ring_and_falls_off_beyond(tmp_path):
     def inner_minus_outer(sci):
         return (sum(sci[f"f{i}"]["strehl"] for i in range(3)) - sum(sci[f"f{i}"]["strehl"] for i in range(7, 10))) / 3
 
-    m, se = _paired([(inner_minus_outer(runs[250.0][s]) + inner_minus_outer(runs[700.0][s])) / 2 for s in seeds])
-    print(f"inner − outer Strehl {m * 100:+.3f} ± {se * 100:.3f} %")
-    assert m > 2 * se, (m, se)
+    m, se = _paired([inner_minus_outer(runs[250.0][s]) for s in seeds])
+    print(f"R = 250\": inner − outer Strehl {m * 100:+.3f} ± {se * 100:.3f} %")
+    assert m > 3 * se, (m, se)
