@@ -33,6 +33,7 @@ class RunSettings:
     checkpoint_every: int = 0   # iterations between checkpoint() calls; 0: only at the end
     start_timeout_s: float | None = None   # bound on the start-up wait; unset: as long as all are alive (docs/startup.md)
     setup_silence_s: float = 60.0          # a participant silent this long while setting up is an error
+    preload: bool = True                   # local workers forked from a process that imported once (zygote.py)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -37,7 +37,7 @@ from aosim.control.registry import (create_trust, participant_session_trust, reg
                                     unregister)
 from aosim.control.run_status import RunStatus
 from aosim.errors import AosimError
-from aosim.runtime import checkpoint
+from aosim.runtime import checkpoint, zygote
 from aosim.runtime.progress import Progress
 from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.stamps import Completion
@@ -379,18 +379,23 @@ class Workers:
 
     def __init__(self, manifest, watcher: RunWatcher, member: Member):
         self.manifest, self.watcher, self.member = manifest, watcher, member
-        self.children: dict[str, subprocess.Popen] = {}
+        self.children: dict[str, subprocess.Popen | zygote.ZygoteChild] = {}
+        self.zygote: zygote.Zygote | None = None
 
     def start(self, processes: list[str], cfg: dict) -> None:
         """``cfg``: what every worker gets (``worker.main``) but its own ``process``, which goes right
         after ``overrides`` (tools find a run's workers by ``"process": ...`` then ``"run_id": ...``)."""
         env = dict(os.environ)
         env.setdefault("MALLOC_ARENA_MAX", "2")
-        for p in processes:
-            mine = {"manifest": cfg["manifest"], "overrides": cfg["overrides"], "process": p, **cfg}
+        argvs = {p: [sys.executable, "-m", "aosim.runtime.worker",
+                     json.dumps({"manifest": cfg["manifest"], "overrides": cfg["overrides"], "process": p, **cfg})]
+                 for p in processes}
+        if processes and zygote.enabled(self.manifest):   # imports paid once, then forked (zygote.py)
+            self.zygote = zygote.Zygote(zygote.modules_for(self.manifest, processes), list(argvs.values()), env)
+        for p, argv in argvs.items():
             # own session: a terminal Ctrl-C reaches the launcher only, which stops everyone in order
-            self.children[p] = subprocess.Popen([sys.executable, "-m", "aosim.runtime.worker", json.dumps(mine)],
-                                                start_new_session=True, env=env)
+            self.children[p] = (self.zygote.spawn(p, argv) if self.zygote is not None
+                                else subprocess.Popen(argv, start_new_session=True, env=env))
 
     def check_exits(self) -> None:
         """A worker that exited with an error before saying it was done is an error of its own."""
@@ -421,6 +426,8 @@ class Workers:
         self.kill()
         for child in self.children.values():
             child.wait()
+        if self.zygote is not None:
+            self.zygote.close()
 
 
 class _StartUp:

@@ -1,0 +1,290 @@
+"""A fork server for the local workers: their imports paid once (issue #19 item 4, docs/startup.md).
+
+Started by the launcher (``Workers.start``) as ``python -m aosim.runtime.zygote CMD_FD STATUS_FD
+MODULES PAD``, it imports numpy, the scipy and pyfftw modules the stages set up with, the runtime
+(and through it Zenoh's extension) and the shipped stage modules of this host's processes, then
+forks one child per worker the launcher asks for. Each child takes its own session, as a worker
+started with ``Popen(start_new_session=True)`` does, rewrites its command line to the one that worker
+would have (``python -m aosim.runtime.worker CONFIG``, so tools that find workers by it still do) and
+runs :func:`aosim.runtime.worker.main` with that config: the same code path, in a process that had
+nothing to import.
+
+Why it is safe to fork: the zygote never opens a bus session, starts no thread and holds no lock
+(importing the Zenoh extension starts none: checked on Linux, zenoh 1.10). It counts its threads after
+importing; should it find more than one (a BLAS library started a pool because no
+``OPENBLAS_NUM_THREADS`` was set, say), each child ``exec``\\ s the plain ``python -m
+aosim.runtime.worker`` instead: slower, never wrong.
+
+The launcher talks to it through two pipes, one JSON line per message: ``{"op": "fork", "name", "argv"}``
+and ``{"op": "signal", "name", "sig"}`` to it; ``{"name", "pid"}`` and ``{"name", "rc"}`` (the exit
+status as ``Popen.returncode`` gives it) back. The zygote reaps its children itself and signals only
+children it has not reaped, so a pid is never signalled after it could be reused. It exits when the
+launcher has closed its pipe and every child has exited. The workers' stdout and stderr are the
+launcher's, as before.
+
+Off with ``run.preload = false`` in the manifest or ``AOSIM_PRELOAD=0`` in the environment, and on a
+platform with no ``fork``: the launcher then starts each worker with ``Popen`` as before.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+
+# imported before any fork (most of the start-up of a worker otherwise; bench/RESULTS.md §9c); not
+# astropy (the science camera imports it when it writes its FITS file, after the last iteration:
+# preloading it would put it before the first) nor scipy.ndimage (the end-of-run metrics)
+PRELOAD = ["numpy", "scipy.fft", "scipy.linalg", "scipy.special", "scipy.interpolate", "pyfftw",
+           "msgpack", "aosim.runtime.worker", "aosim.runtime.scheduler", "aosim.control.queryables",
+           "aosim.compose.plan"]
+POLL_S = 0.05      # how often the zygote looks for exited children when the launcher says nothing
+
+
+def enabled(manifest) -> bool:
+    """Whether this host's workers start from a zygote: ``run.preload`` (default true), unless
+    ``AOSIM_PRELOAD`` is ``0``/``false``/``no``/``off``, and only where the platform can fork."""
+    if os.environ.get("AOSIM_PRELOAD", "").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    return bool(getattr(manifest.run, "preload", True)) and hasattr(os, "fork") and sys.platform != "win32"
+
+
+def modules_for(manifest, processes: list[str]) -> list[str]:
+    """What the zygote imports: :data:`PRELOAD` and the modules of the shipped stages (``aosim.*``)
+    of ``processes``; a user's own stage module is imported by its worker only, after the fork."""
+    local = {s for p in processes for s in manifest.processes[p]}
+    stages = sorted({s.cls.__module__ for s in manifest.services
+                     if s.name in local and s.cls.__module__.startswith("aosim.")})
+    return PRELOAD + [m for m in stages if m not in PRELOAD]
+
+
+# ------------------------------------------------------------------ the launcher's side
+class Zygote:
+    """The launcher's handle on a zygote process: forks workers and tracks their exits."""
+
+    def __init__(self, modules: list[str], argvs: list[list[str]], env: dict):
+        """``argvs``: the command lines of the workers it will fork (each child's command line is
+        rewritten to its own, so the zygote's is padded to the longest)."""
+        cmd_r, cmd_w = os.pipe()
+        st_r, st_w = os.pipe()
+        base = [sys.executable, "-m", __name__, str(cmd_r), str(st_w), json.dumps(modules)]
+        need = max((len(_cmdline(a)) for a in argvs), default=0) - len(_cmdline(base)) - 1
+        self.proc = subprocess.Popen(base + ["#" * max(need, 1)], pass_fds=(cmd_r, st_w),
+                                     start_new_session=True, env=env)
+        os.close(cmd_r)
+        os.close(st_w)
+        self._cmd = os.fdopen(cmd_w, "w", buffering=1)
+        self._cond = threading.Condition()
+        self.pids: dict[str, int] = {}
+        self.codes: dict[str, int] = {}
+        self.gone = False            # the zygote's status pipe closed: it exited
+        threading.Thread(target=self._read, args=(os.fdopen(st_r, "r"),), daemon=True,
+                         name="aosim-zygote-status").start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            msg = json.loads(line)
+            with self._cond:
+                if "pid" in msg:
+                    self.pids[msg["name"]] = msg["pid"]
+                if "rc" in msg:
+                    self.codes[msg["name"]] = msg["rc"]
+                self._cond.notify_all()
+        with self._cond:
+            self.gone = True
+            self._cond.notify_all()
+
+    def _send(self, msg: dict) -> bool:
+        try:
+            self._cmd.write(json.dumps(msg) + "\n")
+            return True
+        except (BrokenPipeError, ValueError):   # the zygote exited; ValueError: we closed the pipe
+            return False
+
+    def spawn(self, name: str, argv: list[str]) -> ZygoteChild:
+        self._send({"op": "fork", "name": name, "argv": argv})
+        return ZygoteChild(self, name)
+
+    def close(self) -> None:
+        """No more requests: the zygote exits once its children have; waited for."""
+        try:
+            self._cmd.close()
+        except BrokenPipeError:
+            pass
+        self.proc.wait()
+
+
+class ZygoteChild:
+    """A worker forked by a :class:`Zygote`, with the part of ``subprocess.Popen`` the launcher uses
+    (``poll``, ``wait``, ``send_signal``, ``kill``, ``pid``, ``returncode``)."""
+
+    LOST = 255    # the zygote died (killed) before it could say how a child ended
+
+    def __init__(self, zygote: Zygote, name: str):
+        self.zygote, self.name = zygote, name
+
+    @property
+    def pid(self) -> int | None:
+        return self.zygote.pids.get(self.name)
+
+    @property
+    def returncode(self) -> int | None:
+        return self.poll()
+
+    def poll(self) -> int | None:
+        z = self.zygote
+        with z._cond:
+            if self.name in z.codes:
+                return z.codes[self.name]
+            if not z.gone:
+                return None
+        pid = self.pid   # the zygote is gone: the child (if it was forked) is an orphan now
+        if pid is not None and _running(pid):
+            return None
+        z.codes.setdefault(self.name, self.LOST)
+        return z.codes[self.name]
+
+    def wait(self, timeout: float | None = None) -> int:
+        z = self.zygote
+        with z._cond:
+            if not z._cond.wait_for(lambda: self.name in z.codes or z.gone, timeout):
+                raise subprocess.TimeoutExpired(self.name, timeout or 0.0)
+        while (rc := self.poll()) is None:   # an orphan after the zygote died: poll until it is gone
+            threading.Event().wait(POLL_S)
+        return rc
+
+    def send_signal(self, sig: int) -> None:
+        z = self.zygote
+        if not z.gone:
+            z._send({"op": "signal", "name": self.name, "sig": int(sig)})
+        elif (pid := self.pid) is not None and _running(pid):
+            os.kill(pid, sig)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rpartition(")")[2].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _cmdline(argv: list[str]) -> bytes:
+    return b"\0".join(os.fsencode(a) for a in argv) + b"\0"
+
+
+# ------------------------------------------------------------------- the zygote's side
+def preload(modules: list[str]) -> None:
+    """Import ``modules``; one that fails is left for its worker to import (and report) itself."""
+    for m in modules:
+        try:
+            importlib.import_module(m)
+        except Exception:   # e.g. pyfftw not installed: the worker's own import says so, as before
+            pass
+
+
+def _threads() -> int:
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:
+        return threading.active_count()
+
+
+def serve(cmd_fd: int, st_fd: int) -> list[str] | None:
+    """Fork a child per request until the launcher closes the pipe and every child has exited.
+    Returns, in a child only, the worker's command line; ``None`` in the zygote when it is done."""
+    children: dict[int, str] = {}      # pid -> name, until reaped
+    buf, eof = b"", False
+
+    def say(msg: dict) -> None:
+        try:
+            os.write(st_fd, (json.dumps(msg) + "\n").encode())
+        except OSError:   # the launcher is gone: its children go on, as workers started by Popen would
+            pass
+
+    while True:
+        if not eof:
+            ready, _, _ = select.select([cmd_fd], [], [], POLL_S)
+            if ready:
+                data = os.read(cmd_fd, 65536)
+                eof, buf = not data, buf + data
+        else:
+            select.select([], [], [], POLL_S)
+        while b"\n" in buf:
+            line, buf = buf.split(b"\n", 1)
+            msg = json.loads(line)
+            if msg["op"] == "fork":
+                pid = os.fork()
+                if pid == 0:
+                    _become_child(cmd_fd, st_fd)
+                    return list(msg["argv"])
+                children[pid] = msg["name"]
+                say({"name": msg["name"], "pid": pid})
+            elif msg["op"] == "signal":
+                for pid, name in children.items():   # not reaped yet: the pid is still this child's
+                    if name == msg["name"]:
+                        os.kill(pid, msg["sig"])
+        while children:
+            try:
+                pid, status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                break
+            if pid == 0:
+                break
+            say({"name": children.pop(pid), "rc": os.waitstatus_to_exitcode(status)})
+        if eof and not children:
+            return None
+
+
+def _become_child(cmd_fd: int, st_fd: int) -> None:
+    os.close(cmd_fd)
+    os.close(st_fd)
+    os.setsid()    # its own session and process group, as Popen(start_new_session=True) gave
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+
+
+def _set_cmdline(argv: list[str]) -> None:
+    """Rewrite this process's command line (``/proc/PID/cmdline``, what ``ps`` and ``pgrep -f``
+    show) in the memory the kernel reads it from; Linux only, a no-op elsewhere or if it does not fit."""
+    import ctypes
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rpartition(")")[2].split()
+        start, end = int(fields[45]), int(fields[46])   # arg_start, arg_end: stat fields 48 and 49
+    except (OSError, IndexError, ValueError):
+        return
+    new = _cmdline(argv)
+    if len(new) <= end - start:
+        ctypes.memmove(start, new.ljust(end - start, b"\0"), end - start)
+
+
+def main(argv: list[str]) -> int:
+    cmd_fd, st_fd, modules = int(argv[0]), int(argv[1]), json.loads(argv[2])
+    preload(modules)
+    safe = _threads() == 1
+    worker_argv = serve(cmd_fd, st_fd)
+    if worker_argv is None:
+        return 0
+    if not safe:   # something started a thread in the zygote: forking may have copied a held lock
+        os.execv(worker_argv[0], worker_argv)
+    _set_cmdline(worker_argv)
+    from aosim.runtime import worker
+    sys.argv = [worker.__file__, *worker_argv[3:]]
+    return worker.main(worker_argv[3:])
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
