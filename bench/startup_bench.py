@@ -18,6 +18,7 @@ that process to the first finished iteration, to every participant ready, and to
 default placement and for ``--single-process``; the load average before each run:
 
     .venv/bin/python bench/startup_bench.py --trees /tmp/before . --repeats 3
+    .venv/bin/python bench/startup_bench.py --trees . --preload both --repeats 5   # zygote on/off
 """
 
 from __future__ import annotations
@@ -160,33 +161,42 @@ def child(manifest: str, mode: str, out: Path, t_spawn: float) -> None:
                       "ready_s": first.get("all ready"), "end_s": time.time() - t_spawn}))
 
 
-def compare_trees(trees: list[Path], manifest: str, repeats: int) -> None:
-    """Each tree's start-up, alternately (A B A B ...), each placement in a fresh process."""
+def compare_trees(trees: list[Path], manifest: str, repeats: int, preload: str = "tree") -> None:
+    """Each tree's start-up, alternately (A B A B ...), each placement in a fresh process.
+    ``preload``: ``tree`` (as the tree does by default), ``on``, ``off`` or ``both`` (the default
+    placement twice per tree, ``AOSIM_PRELOAD=1`` then ``0``: the local workers forked from a zygote
+    or each started by ``Popen``; aosim/runtime/zygote.py)."""
     import json
     import statistics
     rows: dict = collections.defaultdict(list)
+    settings = {"tree": [None], "on": ["1"], "off": ["0"], "both": ["1", "0"]}[preload]
+    runs = [(mode, tree, pre) for mode in ("multi", "single") for tree in trees
+            for pre in (settings if mode == "multi" else [settings[0]])]
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
-            for mode in ("multi", "single"):
-                for tree in trees:
-                    load = os.getloadavg()[0]
-                    env = {**os.environ, "PYTHONPATH": str(tree.resolve())}
-                    t = time.time()
-                    proc = subprocess.run([sys.executable, __file__, "--child", mode, "--manifest", manifest,
-                                           "--out", f"{tmp}/{r}-{mode}-{len(rows)}", "--t-spawn", repr(t)],
-                                          env=env, cwd=tmp, capture_output=True, text=True)
-                    if proc.returncode:
-                        sys.exit(f"{tree} {mode}: failed\n{proc.stderr[-3000:]}")
-                    got = json.loads(proc.stdout.strip().splitlines()[-1])
-                    got["load"] = load
-                    rows[(str(tree), mode)].append(got)
-                    print(f"repeat {r + 1} {mode:<6} {str(tree)[-30:]:>30}: first iteration {got['first_s']:5.2f} s, "
-                          f"all ready {got['ready_s'] or 0:5.2f} s, end {got['end_s']:5.2f} s "
-                          f"(Python up {got['python_s']:.2f} s; load {load:.1f})", flush=True)
+            for n_run, (mode, tree, pre) in enumerate(runs):
+                load = os.getloadavg()[0]
+                env = {**os.environ, "PYTHONPATH": str(tree.resolve())}
+                if pre is not None:
+                    env["AOSIM_PRELOAD"] = pre
+                label = str(tree)[-30:] + ("" if pre is None or mode == "single" else
+                                           f" preload {'on' if pre == '1' else 'off'}")
+                t = time.time()
+                proc = subprocess.run([sys.executable, __file__, "--child", mode, "--manifest", manifest,
+                                       "--out", f"{tmp}/{r}-{n_run}", "--t-spawn", repr(t)],
+                                      env=env, cwd=tmp, capture_output=True, text=True)
+                if proc.returncode:
+                    sys.exit(f"{tree} {mode}: failed\n{proc.stderr[-3000:]}")
+                got = json.loads(proc.stdout.strip().splitlines()[-1])
+                got["load"] = load
+                rows[(label, mode)].append(got)
+                print(f"repeat {r + 1} {mode:<6} {label:>42}: first iteration {got['first_s']:5.2f} s, "
+                      f"all ready {got['ready_s'] or 0:5.2f} s, end {got['end_s']:5.2f} s "
+                      f"(Python up {got['python_s']:.2f} s; load {load:.1f})", flush=True)
     print("\nfirst iteration, s since `aosim up` was spawned: median [min-max] (load averages)")
     for (tree, mode), got in rows.items():
         firsts = [g["first_s"] for g in got]
-        print(f"  {mode:<6} {tree[-30:]:>30}: {statistics.median(firsts):5.2f} [{min(firsts):.2f}-{max(firsts):.2f}]"
+        print(f"  {mode:<6} {tree:>42}: {statistics.median(firsts):5.2f} [{min(firsts):.2f}-{max(firsts):.2f}]"
               f"  (load {min(g['load'] for g in got):.1f}-{max(g['load'] for g in got):.1f})")
 
 
@@ -195,6 +205,9 @@ def main() -> None:
     ap.add_argument("--manifest", default="scao-8m")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--trees", nargs="+", type=Path, help="source trees to compare (PYTHONPATH of each run)")
+    ap.add_argument("--preload", choices=["tree", "on", "off", "both"], default="tree",
+                    help="with --trees: the default placement with its local workers forked from a zygote "
+                         "(on), each started by Popen (off), both alternately, or as the tree does (tree)")
     ap.add_argument("--child", choices=["multi", "single"], help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--t-spawn", type=float, help=argparse.SUPPRESS)
@@ -202,7 +215,7 @@ def main() -> None:
     if args.child:
         return child(args.manifest, args.child, args.out, args.t_spawn)
     if args.trees:
-        return compare_trees(args.trees, args.manifest, args.repeats)
+        return compare_trees(args.trees, args.manifest, args.repeats, args.preload)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     (runtime_s, load_s, again_s), lone = lone_imports(args.manifest)

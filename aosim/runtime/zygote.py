@@ -214,37 +214,41 @@ def serve(cmd_fd: int, st_fd: int) -> list[str] | None:
             pass
 
     while True:
-        if not eof:
-            ready, _, _ = select.select([cmd_fd], [], [], POLL_S)
-            if ready:
-                data = os.read(cmd_fd, 65536)
-                eof, buf = not data, buf + data
-        else:
-            select.select([], [], [], POLL_S)
+        ready, _, _ = select.select([] if eof else [cmd_fd], [], [], POLL_S)
+        if ready:
+            data = os.read(cmd_fd, 65536)
+            eof, buf = not data, buf + data
         while b"\n" in buf:
             line, buf = buf.split(b"\n", 1)
             msg = json.loads(line)
-            if msg["op"] == "fork":
-                pid = os.fork()
-                if pid == 0:
-                    _become_child(cmd_fd, st_fd)
-                    return list(msg["argv"])
-                children[pid] = msg["name"]
-                say({"name": msg["name"], "pid": pid})
-            elif msg["op"] == "signal":
-                for pid, name in children.items():   # not reaped yet: the pid is still this child's
-                    if name == msg["name"]:
-                        os.kill(pid, msg["sig"])
-        while children:
-            try:
-                pid, status = os.waitpid(-1, os.WNOHANG)
-            except ChildProcessError:
-                break
+            if msg["op"] == "signal":
+                for pid in [pid for pid, name in children.items() if name == msg["name"]]:
+                    os.kill(pid, msg["sig"])   # not reaped yet: the pid is still this child's
+                continue
+            pid = os.fork()
             if pid == 0:
-                break
-            say({"name": children.pop(pid), "rc": os.waitstatus_to_exitcode(status)})
+                _become_child(cmd_fd, st_fd)
+                return list(msg["argv"])
+            children[pid] = msg["name"]
+            say({"name": msg["name"], "pid": pid})
+        for pid, rc in _reap(children):
+            say({"name": children.pop(pid), "rc": rc})
         if eof and not children:
             return None
+
+
+def _reap(children: dict[int, str]) -> list[tuple[int, int]]:
+    """(pid, exit status as ``Popen.returncode``) of every child that has exited, reaped."""
+    done = []
+    while children:
+        try:
+            pid, status = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            break
+        if pid == 0:
+            break
+        done.append((pid, os.waitstatus_to_exitcode(status)))
+    return done
 
 
 def _become_child(cmd_fd: int, st_fd: int) -> None:
