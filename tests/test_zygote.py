@@ -70,11 +70,14 @@ def test_default_placement_preloaded_is_identical(tmp_path):
     got = compare(tmp_path / "on", tmp_path / "off")
     assert got.returncode == 0, got.stdout
     assert "IDENTICAL" in got.stdout
-    placements = [json.loads((tmp_path / d / "summary.json").read_text())["run"]["placement"] for d in ("on", "one")]
-    assert placements[0] != placements[1]
+    # against one process: the FITS identical, summary.json too but for the placement label
     got = compare(tmp_path / "on", tmp_path / "one")
-    # the placement label is the one field that must differ between one and several processes
-    assert got.returncode == 0 or got.stdout.count("DIFFERENT") == 1, got.stdout
+    assert got.stdout.count("DIFFERENT") == 1 and "summary.json" in got.stdout.split("DIFFERENT")[0].splitlines()[-1]
+    sys.path.insert(0, str(ROOT / "bench"))
+    from compare_runs import _strip
+    on, one = (_strip(json.loads((tmp_path / d / "summary.json").read_text())) for d in ("on", "one"))
+    assert on["run"].pop("placement") != one["run"].pop("placement") == "single-process"
+    assert on == one
 
 
 def test_workers_are_forked_with_their_own_command_line(tmp_path):
