@@ -176,3 +176,16 @@ def test_preload_key_and_switch(tmp_path):
     assert not zygote.enabled(load_manifest(LOOP, ["run.preload=false"]))
     proc = run_cli("up", LOOP, "--out", tmp_path, "--set", "run.preload=maybe")
     assert proc.returncode == 2 and "run.preload" in proc.stderr, proc.stderr
+
+
+def test_a_zygote_with_threads_execs_plain_workers(tmp_path):
+    """Two BLAS threads asked for: numpy's pool starts in the zygote, so it must not fork workers that
+    run Python on: it says so and each child execs a plain worker; the run completes, same frames."""
+    env = {"OPENBLAS_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
+    on = run_cli("up", LOOP, "--out", tmp_path / "on", "--quiet", "--run-id", rid("z-thr"), env={**env, **ON},
+                 check=True)
+    assert "each worker starts as a fresh `python -m aosim.runtime.worker` instead" in on.stderr, on.stderr
+    run_cli("up", LOOP, "--out", tmp_path / "off", "--quiet", "--run-id", rid("z-thr-off"), env={**env, **OFF},
+            check=True)
+    sinks = [json.loads((tmp_path / d / "summary.json").read_text())["sinks"] for d in ("on", "off")]
+    assert sinks[0] == sinks[1] and sinks[0]["sink"]["count"] == 50

@@ -278,11 +278,14 @@ def _set_cmdline(argv: list[str]) -> None:
 def main(argv: list[str]) -> int:
     cmd_fd, st_fd, modules = int(argv[0]), int(argv[1]), json.loads(argv[2])
     preload(modules)
-    safe = _threads() == 1
+    threads = _threads()
+    if threads != 1:
+        print(f"aosim zygote: {threads} threads after its imports (a BLAS pool? set OPENBLAS_NUM_THREADS=1); "
+              "each worker starts as a fresh `python -m aosim.runtime.worker` instead", file=sys.stderr, flush=True)
     worker_argv = serve(cmd_fd, st_fd)
     if worker_argv is None:
         return 0
-    if not safe:   # something started a thread in the zygote: forking may have copied a held lock
+    if threads != 1:   # something started a thread in the zygote: forking may have copied a held lock
         os.execv(worker_argv[0], worker_argv)
     _set_cmdline(worker_argv)
     from aosim.runtime import worker
