@@ -101,7 +101,8 @@ def test_workers_are_forked_with_their_own_command_line(tmp_path):
         assert parent_of(zyg) == launcher.pid
         for p in pids:
             args = cmdline(p)
-            assert args[1:3] == ["-m", "aosim.runtime.worker"] and json.loads(args[3])["run_id"] == rid("z-cmd")
+            assert len(args) == 4 and args[1:3] == ["-m", "aosim.runtime.worker"]
+            assert json.loads(args[3])["run_id"] == rid("z-cmd")
             assert os.getsid(p) == p and os.getpgid(p) == p   # its own session, as start_new_session gave
         launcher.send_signal(signal.SIGTERM)
         launcher.communicate(timeout=120)

@@ -271,8 +271,9 @@ def _set_cmdline(argv: list[str]) -> None:
     except (OSError, IndexError, ValueError):
         return
     new = _cmdline(argv)
-    if len(new) <= end - start:
-        ctypes.memmove(start, new.ljust(end - start, b"\0"), end - start)
+    if len(new) <= end - start:   # the rest as spaces at the end of the last argument (JSON: ignored)
+        new = new[:-1] + b" " * (end - start - len(new)) + b"\0"
+        ctypes.memmove(start, new, end - start)
 
 
 def main(argv: list[str]) -> int:
