@@ -36,6 +36,7 @@ from aosim.control.registry import (create_trust, participant_session_trust, reg
                                     unregister)
 from aosim.control.run_status import RunStatus
 from aosim.errors import AosimError
+from aosim.runtime.interrupt import Interrupt, Interrupted, with_unfinished_setups
 from aosim.runtime.progress import Progress
 from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.stamps import Completion
@@ -75,9 +76,21 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
     overrides = list(overrides)
     if iterations is not None:
         overrides.append(f"run.iterations={int(iterations)}")
-    manifest = load_manifest(manifest_path, overrides)
-    check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
-    plan = compile_plan(manifest)
+    # SIGINT/SIGTERM from here on stop the run cleanly (interrupt.py), whatever phase it is in
+    with Interrupt() as intr:
+        try:
+            with intr.raising():
+                manifest = load_manifest(manifest_path, overrides)
+                check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
+                plan = compile_plan(manifest)
+        except Interrupted:
+            raise KeyboardInterrupt from None   # nothing started, nothing to write: `aosim up` exits 130
+        return _launch(manifest, plan, manifest_path, out_dir, overrides, single_process, host, run_id, progress,
+                       log, credential, attach)
+
+
+def _launch(manifest, plan, manifest_path, out_dir, overrides, single_process, host, run_id, progress, log,
+            credential, attach) -> RunResult:
     run_id = run_id or default_run_id(manifest)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -110,25 +123,11 @@ def default_run_id(manifest) -> str:
     return f"{manifest.run.name}-{secrets.token_hex(3)}"
 
 
-class _Interrupt:
-    """SIGINT/SIGTERM handler that sets an event (restored afterwards)."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, lambda *_: self.event.set())
-        return self
-
-    def __exit__(self, *exc):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
 # ------------------------------------------------------------------ one process
+class _StopBeforeLoop(Exception):
+    """Set-up was interrupted: the run stops before its first iteration."""
+
+
 class _LoopTimes:
     """Wall time of every loop iteration (not calibration) of a single-process run, and the progress
     line; ``on_iteration`` is the runner's callback."""
@@ -171,16 +170,22 @@ def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bo
     bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress, calibration=plan.calibration)
     t_start = time.perf_counter()
     status, error, results = "completed", None, {}
-    with _Interrupt() as intr:
+    with Interrupt() as intr:
         times = _LoopTimes(runner, plan, bar, intr.event)
         try:
-            runner.setup()
+            try:
+                with intr.raising():    # a stage's long set-up is cut short by Ctrl-C/SIGTERM
+                    runner.setup()
+            except Interrupted:
+                raise _StopBeforeLoop() from None
             if bus is not None:
                 runner.attach(bus, progress=False)
                 attach_control(runner, bus, manifest, out_dir, log, serve_run_status=True)
             times.start()
             results = runner.run(on_iteration=times.on_iteration)
             status = next(iter(results.values()))["status"] if results else "completed"
+        except _StopBeforeLoop:
+            status, results = "stopped", with_unfinished_setups(runner.local, runner.finish("stopped"))
         except AosimError as exc:
             status, error = "failed", str(exc)
             log(f"run failed: {error}")
@@ -355,6 +360,7 @@ class Workers:
     def __init__(self, manifest, watcher: RunWatcher, member: Member):
         self.manifest, self.watcher, self.member = manifest, watcher, member
         self.children: dict[str, subprocess.Popen] = {}
+        self.stopping = False   # we asked them to stop (SIGTERM): an exit by that signal is no error
 
     def start(self, processes: list[str], cfg: dict) -> None:
         """``cfg``: what every worker gets (``worker.main``) but its own ``process``, which goes right
@@ -373,6 +379,8 @@ class Workers:
             rc = child.poll()
             if rc is None or rc == 0 or self.watcher.is_done(p):
                 continue
+            if self.stopping and rc in (-signal.SIGTERM, -signal.SIGKILL):
+                continue   # e.g. still starting Python when the stop came: it had nothing to write
             in_setup = p in self.member.setting_up()
             self.watcher.add_errors([(p, f"{'gone during set-up: ' if in_setup else ''}process exited with "
                                          f"{'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
@@ -383,11 +391,13 @@ class Workers:
         return all(c.poll() is not None for c in self.children.values())
 
     def terminate(self) -> None:
+        self.stopping = True
         for child in self.children.values():
             if child.poll() is None:
                 child.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
+        self.stopping = True
         for child in self.children.values():
             if child.poll() is None:
                 child.kill()
@@ -431,7 +441,7 @@ def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_
     """Until every process has finished, or the run was stopped or failed and its processes have
     exited (terminated after GRACE_S): "completed", "stopped" or "failed"."""
     status, stopping_since = "completed", None
-    with _Interrupt() as intr:
+    with Interrupt() as intr:
         while True:
             time.sleep(WATCH_S)
             progress.take()

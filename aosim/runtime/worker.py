@@ -9,7 +9,6 @@ what it is doing (member.py, docs/startup.md): a set-up of minutes is waited for
 from __future__ import annotations
 
 import json
-import signal
 import sys
 import time
 import traceback
@@ -18,6 +17,7 @@ from pathlib import Path
 from aosim.errors import AosimError
 from aosim.compose.manifest import BusSettings, load_manifest
 from aosim.transport.member import Member, heartbeat_period
+from aosim.runtime.interrupt import Interrupt, Interrupted, with_unfinished_setups
 from aosim.runtime.progress import set_setup_reporter
 from aosim.transport.session_plan import Participant
 from aosim.transport.trust import Tls
@@ -68,6 +68,7 @@ class _Worker:
         self.manifest = self.runner = self.member = None
         self.pending: list = []      # stop requests / failures that came before the runner existed
         self.phase = SetupPhase()
+        self.interrupt = Interrupt(on_signal=self.stop)
 
     @staticmethod
     def log(msg: str) -> None:
@@ -120,7 +121,8 @@ class _Worker:
             self.stop(exc)
         self.phase.runner, self.phase.step = runner, "setup"
         set_setup_reporter(self.phase.report)
-        runner.setup()
+        with self.interrupt.raising():   # SIGTERM/SIGINT cut a long set-up short (interrupt.py)
+            runner.setup()
         set_setup_reporter(None)
         self.phase.step = "attaching to the bus"
         runner.attach(self.member.bus)
@@ -178,20 +180,25 @@ class _Worker:
 
 def main(argv: list[str]) -> int:
     worker = _Worker(json.loads(argv[0]))
-    signal.signal(signal.SIGTERM, lambda *_: worker.stop())
-    signal.signal(signal.SIGINT, lambda *_: worker.stop())
-    try:
-        worker.join()
-        worker.build()
-        results = worker.run()
-        worker.member.event("final", results=results)
-        worker.member.event("done")
-        return 0
-    except BaseException as exc:  # report every failure, with the service it happened in
-        worker.report_failure(exc)
-        return 1
-    finally:
-        worker.close()
+    with worker.interrupt:     # SIGTERM/SIGINT: stop (at the next iteration, or now if setting up)
+        try:
+            worker.join()
+            try:
+                worker.build()
+            except Interrupted:   # stopped during set-up: what was set up writes what it has
+                set_setup_reporter(None)
+                runner = worker.runner
+                results = with_unfinished_setups(runner.local, runner.finish("stopped")) if runner is not None else {}
+            else:
+                results = worker.run()
+            worker.member.event("final", results=results)
+            worker.member.event("done")
+            return 0
+        except BaseException as exc:  # report every failure, with the service it happened in
+            worker.report_failure(exc)
+            return 1
+        finally:
+            worker.close()
 
 
 if __name__ == "__main__":
