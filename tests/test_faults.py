@@ -11,15 +11,20 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
 
-from tests.test_runtime_processes import rid, worker_pids
+from aosim.control.registry import runtime_dir
+from tests.conftest import ROOT, connect_when_up
+from tests.test_runtime_processes import LOOP, rid, worker_pids
 from tests.test_startup import Up, summary_of, write_manifest
 
 pytestmark = pytest.mark.timeout(300)
 
+LOOP_SERVICES = 5  # tests/manifests/loop.toml, one process each by default
 GUARD_S = 120.0   # a hang guard, not an expectation: each wait below ends on an observed event
 
 
@@ -71,3 +76,41 @@ def test_a_signal_during_a_long_setup_stops_at_once(tmp_path, placement, sig):
     if placement == "default":
         assert json.loads((tmp_path / "o" / "sink_sink.json").read_text())["count"] == 0
     assert worker_pids(run_id) == []
+
+
+def test_the_launcher_killed_leaves_outputs_a_partial_summary_and_no_registration(tmp_path):
+    """kill -9 of the launcher of a run with one process per service: every worker notices its
+    launcher's token is gone, stops, writes its outputs and its results; the last one leaves a
+    summary of them all ("interrupted") and the run's registration is removed."""
+    run_id, out = rid("flt-orphan"), tmp_path / "o"
+    log = open(tmp_path / "launcher.log", "w")   # a file, not a pipe: the workers outlive the launcher
+    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(out), "--quiet",
+                                 "--run-id", run_id, "--set", "run.iterations=100000", "--set", "mix.sleep_s=0.005"],
+                                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        with connect_when_up(run_id, launcher, LOOP_SERVICES, timeout_s=GUARD_S) as sim:
+            wait_until(lambda: min(st["iteration"] for st in sim.status()) >= 2, "iterations in every process")
+        workers = worker_pids(run_id)
+        assert len(workers) == LOOP_SERVICES
+        assert list(runtime_dir().glob(f"{run_id}*")), "the run registered itself"
+        launcher.kill()
+        launcher.wait()
+        wait_until(lambda: not any(pid_alive(p) for p in workers), "every worker exited after the launcher")
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+        for p in worker_pids(run_id):
+            os.kill(p, signal.SIGKILL)
+        log.close()
+    text = (tmp_path / "launcher.log").read_text()
+    summary = summary_of(out)
+    assert summary["run"]["status"] == "interrupted", summary["run"]
+    assert "the launcher (launcher-local) vanished" in summary["run"]["error"], summary["run"]
+    assert sorted(summary["run"]["reported_by"]) == sorted(["src", "mix", "sink", "bigsink", "big"]), text
+    assert 0 < summary["run"]["iterations_done"] < 100000
+    for name in ("sink", "bigsink"):
+        assert summary["services"][name]["status"] == "stopped"
+        part = json.loads((out / f"sink_{name}.json").read_text())
+        assert part["count"] > 0 and part["in_order"]
+        assert summary["sinks"][name] == part      # the summary holds what the sink wrote
+    assert not list(runtime_dir().glob(f"{run_id}*")), "registration and credential files removed"

@@ -9,6 +9,8 @@ what it is doing (member.py, docs/startup.md): a set-up of minutes is waited for
 from __future__ import annotations
 
 import json
+import os
+import signal
 import sys
 import time
 import traceback
@@ -17,6 +19,7 @@ from pathlib import Path
 from aosim.errors import AosimError
 from aosim.compose.manifest import BusSettings, load_manifest
 from aosim.transport.member import Member, heartbeat_period
+from aosim.runtime import orphan
 from aosim.runtime.interrupt import Interrupt, Interrupted, with_unfinished_setups
 from aosim.runtime.progress import set_setup_reporter
 from aosim.transport.session_plan import Participant
@@ -69,6 +72,11 @@ class _Worker:
         self.pending: list = []      # stop requests / failures that came before the runner existed
         self.phase = SetupPhase()
         self.interrupt = Interrupt(on_signal=self.stop)
+        self.plan = None
+        # the launcher of this host: if it vanishes, this worker stops and writes what it has (orphan.py)
+        self.host = next(p.host for p in self.participants if p.name == self.me)
+        self.launcher = orphan.launcher_name(self.host)
+        self.orphaned = False
 
     @staticmethod
     def log(msg: str) -> None:
@@ -84,7 +92,24 @@ class _Worker:
             self.runner.fail(exc)
 
     def on_lost(self, name: str) -> None:
-        self.stop(AosimError(f"participant {name} vanished from the bus before finishing (crashed or cut off)"))
+        if name == self.launcher:
+            self.orphaned = True
+            self.log(f"[{self.me}] the launcher ({name}) is gone: stopping, writing outputs and the partial summary")
+            os.kill(os.getpid(), signal.SIGTERM)   # a stop like Ctrl-C's: at once if still setting up
+            return
+        self.stop(AosimError(f"participant {name} left the bus before finishing (its process died, stopped "
+                             f"responding for longer than bus.lease_ms, or its link was cut)"))
+
+    def record_orphan(self, results: dict, error: str | None = None) -> None:
+        """With the launcher gone: this process's results and the partial summary (orphan.py)."""
+        if self.manifest is None or self.plan is None:
+            return                         # nothing was set up: nothing to write
+        try:
+            path = orphan.record(self.manifest, self.plan, self.cfg["run_id"], Path(self.cfg["out_dir"]), self.me,
+                                 self.host, results, time.monotonic() - self.t_start, error)
+            self.log(f"[{self.me}] wrote its outputs" + (f" and {path}" if path else ""))
+        except Exception as exc:
+            self.log(f"[{self.me}] could not write the partial summary: {type(exc).__name__}: {exc}")
 
     def on_event(self, msg: dict) -> None:
         if msg.get("type") == "error" and msg.get("process") != self.me:
@@ -112,7 +137,8 @@ class _Worker:
         # the launcher compiled the plan (the calibration length may depend on a cache): every process
         # runs the same one
         from aosim.compose.plan import Plan, compile_plan
-        plan = Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg else compile_plan(self.manifest)
+        plan = self.plan = (Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg
+                            else compile_plan(self.manifest))
         from aosim.control.queryables import attach_control      # after the heartbeat: heavy imports
         from aosim.runtime.scheduler import ProcessRunner
         runner = self.runner = ProcessRunner(self.manifest, self.manifest.processes[self.me], cfg["run_id"],
@@ -160,6 +186,8 @@ class _Worker:
                 partial = self.runner.finish("failed")
             except Exception as fexc:
                 self.log(f"[{self.me}] could not write partial outputs: {fexc}")
+        if self.orphaned:
+            self.record_orphan(partial, message)
         if self.member is not None:
             try:
                 # the service that failed: named by the error, or the one setting up; None when the
@@ -191,6 +219,8 @@ def main(argv: list[str]) -> int:
                 results = with_unfinished_setups(runner.local, runner.finish("stopped")) if runner is not None else {}
             else:
                 results = worker.run()
+            if worker.orphaned:
+                worker.record_orphan(results)
             worker.member.event("final", results=results)
             worker.member.event("done")
             return 0
