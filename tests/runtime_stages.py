@@ -19,6 +19,8 @@ class SourceParams:
     sleep_s: float = param(0.0, ge=0.0)
     fail_at: int = param(-1, doc="raise at this iteration (-1: never)")
     stamps: bool = param(False, doc="report the wall time (s) at which each step started")
+    hang_at: int = param(-1, doc="at this iteration, step() sleeps hang_s (-1: never): a stage that hangs")
+    hang_s: float = param(600.0, ge=0.0, doc="how long a hung step sleeps", units="s")
 
 
 class Source(Stage):
@@ -41,6 +43,8 @@ class Source(Stage):
             self.started_s.append(time.time())
         if k == self.params.fail_at:
             raise RuntimeError(f"deliberate failure at {k}")
+        if k == self.params.hang_at:
+            time.sleep(self.params.hang_s)
         if self.params.sleep_s:
             time.sleep(self.params.sleep_s)
         self.buf[...] = k + self.rng.standard_normal(self.params.size)

@@ -114,3 +114,91 @@ def test_the_launcher_killed_leaves_outputs_a_partial_summary_and_no_registratio
         assert part["count"] > 0 and part["in_order"]
         assert summary["sinks"][name] == part      # the summary holds what the sink wrote
     assert not list(runtime_dir().glob(f"{run_id}*")), "registration and credential files removed"
+
+
+def _process_pid(run_id: str, process: str) -> int:
+    out = subprocess.run(["pgrep", "-f", f'aosim.runtime.worker.*"process": "{process}".*"run_id": "{run_id}"'],
+                         capture_output=True, text=True).stdout.split()
+    assert len(out) == 1, out
+    return int(out[0])
+
+
+def _stalled_run(tmp_path, run_id, *sets):
+    """A loop.toml run of 100000 iterations, one process per service; returns (launcher, client
+    context) once every process has finished iterations."""
+    args = [a for s in ("run.iterations=100000", "mix.sleep_s=0.005", *sets) for a in ("--set", s)]
+    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path / "o"),
+                                 "--quiet", "--run-id", run_id, *args], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    with connect_when_up(run_id, launcher, LOOP_SERVICES, timeout_s=GUARD_S) as sim:
+        wait_until(lambda: min(st["iteration"] for st in sim.status()) >= 2, "iterations in every process")
+    return launcher
+
+
+def _finish(launcher, stopped_pid=None):
+    try:
+        _, stderr = launcher.communicate(timeout=GUARD_S)
+    finally:
+        if stopped_pid is not None and pid_alive(stopped_pid):
+            os.kill(stopped_pid, signal.SIGCONT)
+        if launcher.poll() is None:
+            launcher.kill()
+    return stderr
+
+
+def test_a_stopped_worker_is_named_not_responding_by_the_stall_watchdog(tmp_path):
+    """SIGSTOP of one worker, its bus lease longer than the stall timeout (so its token stays):
+    the watchdog names it "not responding", says its token is still there and that its process is
+    stopped, and lists who waits on it; no "crashed" guess."""
+    run_id = rid("flt-stall")
+    launcher = _stalled_run(tmp_path, run_id, "run.stall_timeout_s=10", "bus.lease_ms=600000")
+    victim = _process_pid(run_id, "mix")
+    os.kill(victim, signal.SIGSTOP)
+    stderr = _finish(launcher, victim)
+    assert launcher.returncode == 1, stderr
+    error = summary_of(tmp_path / "o")["run"]["error"]
+    assert "mix: not responding: no iteration finished for" in error, error
+    assert "run.stall_timeout_s = 10 s" in error and "its bus token is still there" in error, error
+    assert f"its process {victim} is stopped (SIGSTOP)" in error, error
+    assert "waiting on it: " in error and "crashed" not in error, error
+    assert worker_pids(run_id) == []
+
+
+def test_a_stopped_worker_whose_lease_ran_out_is_not_responding_not_crashed(tmp_path):
+    """The same with the default watchdog (300 s) and a short lease: the token goes when the lease
+    runs out, and the launcher, which sees the process still there, says "not responding"."""
+    run_id = rid("flt-lease")
+    launcher = _stalled_run(tmp_path, run_id, "bus.lease_ms=2000")
+    victim = _process_pid(run_id, "mix")
+    os.kill(victim, signal.SIGSTOP)
+    stderr = _finish(launcher, victim)
+    assert launcher.returncode == 1, stderr
+    error = summary_of(tmp_path / "o")["run"]["error"]
+    assert "mix: not responding: its bus link timed out (no keep-alive within bus.lease_ms = 2000 ms)" in error, error
+    assert f"while its process {victim} is stopped (SIGSTOP)" in error, error
+    assert "crashed" not in error, error
+
+
+def test_a_step_that_never_returns_is_named_by_the_stall_watchdog(tmp_path):
+    """A stage whose step() hangs (its process still heartbeats): named as stuck in its step."""
+    run_id = rid("flt-hang")
+    launcher = _stalled_run(tmp_path, run_id, "run.stall_timeout_s=10", "src.hang_at=400")
+    stderr = _finish(launcher)
+    assert launcher.returncode == 1, stderr
+    error = summary_of(tmp_path / "o")["run"]["error"]
+    assert "src: stuck in a step: no iteration finished for" in error, error
+    assert "in src.step()" in error and "iteration 400" in error, error
+    # the sinks, waiting on it, stopped and wrote their outputs
+    assert json.loads((tmp_path / "o" / "sink_sink.json").read_text())["count"] >= 2
+    assert worker_pids(run_id) == []
+
+
+@pytest.mark.parametrize("value", ["-1", "inf", "nan", '"soon"'])
+def test_stall_timeout_is_validated(tmp_path, value):
+    from aosim.compose.manifest import load_manifest
+    from aosim.errors import ManifestError
+    with pytest.raises(ManifestError) as err:
+        load_manifest(LOOP, [f"run.stall_timeout_s={value}"])
+    assert str(err.value).startswith(f"{LOOP}: run.stall_timeout_s: "), err.value
+    assert load_manifest(LOOP).run.stall_timeout_s == 300.0
+    assert load_manifest(LOOP, ["run.stall_timeout_s=0"]).run.stall_timeout_s == 0

@@ -33,6 +33,10 @@ class RunSettings:
     checkpoint_every: int = 0   # iterations between checkpoint() calls; 0: only at the end
     start_timeout_s: float | None = None   # bound on the start-up wait; unset: as long as all are alive (docs/startup.md)
     setup_silence_s: float = 60.0          # a participant silent this long while setting up is an error
+    # a process that finishes no iteration for this long (not held, not done) stops the run, named
+    # "not responding" or "gone" (runtime/watchdog.py); 0: off. 300 s is 50 times the slowest
+    # iteration shipped (elt-42m, ~6 s on 2 cores), so load alone does not reach it
+    stall_timeout_s: float = 300.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -344,6 +348,9 @@ def _validate_run(raw: dict, file: str) -> RunSettings:
             raise ManifestError(file, f"run.{key}", f"a finite number of seconds > 0, got {value!r}"
                                 + (" (leave start_timeout_s out to wait as long as participants are alive)"
                                    if key == "start_timeout_s" else ""))
+    if not (run.stall_timeout_s == 0 or 0 < run.stall_timeout_s < float("inf")):
+        raise ManifestError(file, "run.stall_timeout_s", f"a finite number of seconds > 0, or 0 for no stall "
+                                                         f"watchdog, got {run.stall_timeout_s!r}")
     return run
 
 

@@ -42,6 +42,7 @@ from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.stamps import Completion
 from aosim.runtime.summary import build_summary
 from aosim.runtime.timing import Durations
+from aosim.runtime.watchdog import StallWatchdog, lost_message
 from aosim.transport import keys
 from aosim.transport.bus import Bus, free_ports, unpack_msg
 from aosim.transport.lane import remove_segments, segment_name
@@ -219,6 +220,9 @@ class RunWatcher:
         self.lost: set[str] = set()
         self.stop_reason: str | None = None
         self.lock = threading.Lock()
+        # why a participant left the bus before it was done (the launcher sets one that looks at its
+        # own children: "not responding" or "gone", watchdog.lost_message)
+        self.describe_lost = lambda name: "vanished from the bus before finishing (crashed or cut off)"
 
     def on_event(self, msg: dict) -> None:
         with self.lock:
@@ -230,10 +234,11 @@ class RunWatcher:
                 self.done.add(msg.get("process"))
 
     def on_lost(self, name: str) -> None:
+        what = self.describe_lost(name)
         with self.lock:
             self.lost.add(name)
             if name not in self.done and not self._has_error(name):
-                self.errors.append(f"{name}: vanished from the bus before finishing (crashed or cut off)")
+                self.errors.append(f"{name}: {what}")
 
     def on_stop(self, reason: str) -> None:
         self.stop_reason = reason
@@ -441,6 +446,7 @@ def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_
     """Until every process has finished, or the run was stopped or failed and its processes have
     exited (terminated after GRACE_S): "completed", "stopped" or "failed"."""
     status, stopping_since = "completed", None
+    watchdog = StallWatchdog(startup.manifest, member, watcher, progress, workers.children)
     with Interrupt() as intr:
         while True:
             time.sleep(WATCH_S)
@@ -453,6 +459,9 @@ def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_
                 startup.check()
             if not startup.starting:
                 bar.update(k_min + 1)
+                if stopping_since is None:
+                    for e in watcher.add_errors(watchdog.check()):
+                        startup.log(f"stalled: {e}")
             workers.check_exits()
             if finished and workers.all_exited():
                 return status
@@ -493,6 +502,7 @@ def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out
     t_start = time.perf_counter()
     bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress, calibration=plan.calibration)
     workers = Workers(manifest, watcher, member)
+    watcher.describe_lost = lambda name: lost_message(name, workers.children.get(name), manifest.bus.lease_ms)
     plan_dir = Path(tempfile.mkdtemp(prefix=f"aosim-plan-{run_id}-"))   # mode 0700
     status = "failed"
     try:

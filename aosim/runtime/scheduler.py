@@ -109,6 +109,9 @@ class ProcessRunner:
         self._to_close: list[str] = []   # stages whose setup completed and that close() has not closed
         self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
         self.iterations_done = 0
+        # what the loop is doing now, for the stall watchdog (watchdog.describe): ("step", service, k),
+        # ("frame", source, port, k) or ("credits", service, k); a tuple assigned, nothing formatted
+        self.activity: tuple | None = None
         self.bus = None
         self.inbox = Inbox(run_id, self.process, plan, self.lockstep.remote_sources, self.cond, self._fail, log)
         self.outbox: Outbox | None = None     # once attached to a bus
@@ -226,6 +229,7 @@ class ProcessRunner:
         if self.lockstep.is_local(e.source):
             return self.lockstep.history(src, j)
         held = self.inbox.held[src]
+        self.activity = ("frame", e.source, e.port, j)
         self._wait(lambda: j in held)
         return self.inbox.take(src, j)
 
@@ -239,6 +243,7 @@ class ProcessRunner:
         """The inputs of ``name`` at iteration ``k``, waiting for credits and remote frames."""
         lockstep = self.lockstep
         if lockstep.remote_consumers[name]:
+            self.activity = ("credits", name, k)
             self._wait(lambda: lockstep.may_start(name, k))
         kwargs = {}
         inputs = self._svc[name].cls.inputs
@@ -248,6 +253,7 @@ class ProcessRunner:
         return kwargs
 
     def _call_step(self, name: str, k: int, kwargs: dict) -> dict:
+        self.activity = ("step", name, k)
         t0 = time.perf_counter()
         try:
             outs = self.stages[name].step(k, **kwargs)

@@ -22,6 +22,7 @@ from aosim.transport.member import Member, heartbeat_period
 from aosim.runtime import orphan
 from aosim.runtime.interrupt import Interrupt, Interrupted, with_unfinished_setups
 from aosim.runtime.progress import set_setup_reporter
+from aosim.runtime.watchdog import describe
 from aosim.transport.session_plan import Participant
 from aosim.transport.trust import Tls
 from aosim.control.registry import participant_session_trust
@@ -50,6 +51,8 @@ class SetupPhase:
         self._stage = (self.current_service(), text)
 
     def __call__(self) -> str:
+        if self.step == "running":      # after the barrier the heartbeat feeds the stall watchdog
+            return describe(self.runner.activity)
         svc = self.current_service()
         if svc is None:
             return self.step
@@ -171,7 +174,7 @@ class _Worker:
             # asked to stop before the start (Ctrl-C, or another participant failed and says why):
             # stopped, like a stop between two iterations, not one more error
             return runner.finish("stopped")
-        member.stop_heartbeat()
+        self.phase.step = "running"     # the heartbeat goes on, saying what the loop does (watchdog.py)
         return runner.run()
 
     def report_failure(self, exc: BaseException) -> None:
