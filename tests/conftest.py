@@ -51,9 +51,10 @@ def stop_process(proc, timeout_s: float = 60.0):
     return proc.returncode
 
 
-def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = 60.0):
+def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = 600.0):
     """A client of ``run_id`` once all its ``n_services`` answer (the registry entry appears before
-    the control plane does)."""
+    the control plane does). ``timeout_s`` is a hang guard, not an expected start-up time: the wait
+    also ends, failing, as soon as the run exits."""
     import time
 
     import aosim

@@ -74,7 +74,10 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
     with aosim.connect(run_id) as other:
         assert other["recon"].params.gain == 0.3
     sim.resume()
-    time.sleep(0.5)
+    # on observed progress: the run moves on past the hold (a guard, not an expected time)
+    deadline = time.monotonic() + 120
+    while not all(s["iteration"] > at + 5 for s in sim.status()) and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert all(s["iteration"] > at + 5 and not s["held"] and s["hold_at"] is None for s in sim.status())
     sim.stop()
     proc.wait(60)
@@ -217,7 +220,7 @@ def test_client_on_another_host(tmp_path):
                                  "--set", f"bus.listen_address={addr_a}"], cwd=ROOT, env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + 600   # a hang guard: the wait ends when the run registers
             reg = tmp_path / "runs" / f"{run_id}.json"
             while not reg.exists():
                 assert proc.poll() is None and time.monotonic() < deadline, "the run never registered"

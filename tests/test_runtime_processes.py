@@ -19,7 +19,8 @@ from aosim.transport.bus import free_ports, zenoh_config
 from tests.conftest import MANIFESTS, ROOT, run_cli
 
 LOOP = MANIFESTS / "loop.toml"
-pytestmark = pytest.mark.timeout(180)
+pytestmark = pytest.mark.timeout(300)
+GUARD_S = 120.0   # hang guards only: every wait here ends on something observed
 
 
 def sinks(out_dir):
@@ -57,13 +58,12 @@ def test_results_do_not_depend_on_placement(tmp_path):
 
 
 def test_failing_service_stops_the_run_and_names_itself(tmp_path):
-    t0 = time.monotonic()
-    proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-fail"),
-                   "--set", "src.fail_at=10", "--set", "mix.sleep_s=0.01", timeout=60)
-    elapsed = time.monotonic() - t0
+    # 100000 iterations (~17 min of mix's sleeps alone): the run ending at all shows the failure
+    # stopped it, without a bound in seconds that a loaded machine could exceed
+    proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-fail"), "--set", "run.iterations=100000",
+                   "--set", "src.fail_at=10", "--set", "mix.sleep_s=0.01", timeout=240)
     assert proc.returncode == 1, proc.stderr
     assert "service src failed at iteration 10" in proc.stderr and "deliberate failure" in proc.stderr
-    assert elapsed < 30
     assert worker_pids(rid("rt-fail")) == []
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["run"]["status"] == "failed" and "src" in summary["run"]["error"]
@@ -74,18 +74,18 @@ def test_killed_worker_is_reported(tmp_path):
                                  "--quiet", "--run-id", rid("rt-kill"), "--set", "run.iterations=100000",
                                  "--set", "mix.sleep_s=0.01"], cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
+    from tests.conftest import connect_when_up
     try:
-        deadline = time.monotonic() + 30
-        victim = None
-        while time.monotonic() < deadline and victim is None:
-            out = subprocess.run(["pgrep", "-f", f'aosim.runtime.worker.*"process": "mix".*"run_id": "{rid("rt-kill")}"'], capture_output=True,
-                                 text=True).stdout.split()
-            victim = int(out[0]) if out else None
-            time.sleep(0.2)
-        assert victim, "mix worker never started"
-        time.sleep(2.0)
+        # on observed progress: kill mix once every process has finished iterations
+        with connect_when_up(rid("rt-kill"), launcher, 5, timeout_s=600) as sim:
+            while min(st["iteration"] for st in sim.status()) < 2:
+                time.sleep(0.05)
+        out = subprocess.run(["pgrep", "-f", f'aosim.runtime.worker.*"process": "mix".*"run_id": "{rid("rt-kill")}"'],
+                             capture_output=True, text=True).stdout.split()
+        victim = int(out[0]) if out else None
+        assert victim, "mix worker not found"
         os.kill(victim, signal.SIGKILL)
-        stdout, stderr = launcher.communicate(timeout=40)
+        stdout, stderr = launcher.communicate(timeout=GUARD_S)
     finally:
         if launcher.poll() is None:
             launcher.kill()
@@ -106,7 +106,7 @@ def test_ctrl_c_leaves_valid_outputs(tmp_path):
             while min(st["iteration"] for st in sim.status()) < 2:
                 time.sleep(0.05)
         launcher.send_signal(signal.SIGINT)
-        stdout, stderr = launcher.communicate(timeout=40)
+        stdout, stderr = launcher.communicate(timeout=GUARD_S)
     finally:
         if launcher.poll() is None:
             launcher.kill()
@@ -217,7 +217,7 @@ def test_start_barrier_counts_a_participant_that_already_finished():
         b.announce_ready()
         b.wait_all_ready(20)
         b_zid = str(b.bus.session.info.zid())
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + GUARD_S   # each wait ends on what it waits for; this only guards
         while "b" not in a.ready and time.monotonic() < deadline:
             time.sleep(0.05)
         b.event("done")

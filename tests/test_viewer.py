@@ -65,7 +65,7 @@ def live_run(env, out: Path, manifest: str = "scao-8m.toml", iterations: int = 2
                              "--single-process", "--quiet", "--iterations", str(iterations), "--run-id", run_id],
                             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + GUARD_S   # a hang guard: the wait ends when the run registers
         while _registered(env, run_id) is None:
             assert proc.poll() is None, f"the run exited early ({proc.returncode}): {_tail(log.name)}"
             assert time.monotonic() < deadline, "the run never registered"
@@ -74,6 +74,23 @@ def live_run(env, out: Path, manifest: str = "scao-8m.toml", iterations: int = 2
     finally:
         stop_process(proc)
         log.close()
+
+
+GUARD_S = 600.0   # hang guards only: waits here end on observed progress
+
+
+def wait_loop_iterations(env, run_id: str, proc, n: int) -> int:
+    """Wait (on the run's status, no fixed time) until the run has finished ``n`` loop iterations
+    after its calibration; returns the iteration (calibration included) it reports then."""
+    from aosim.control.client import connect
+    info = _registered(env, run_id)
+    deadline = time.monotonic() + GUARD_S
+    with connect(run_id, endpoints=info["endpoints"], credential=info.get("client_credential")) as sim:
+        while (st := min(sim.status(), key=lambda s: s["iteration"]))["loop_iteration"] < n:
+            assert proc.poll() is None, f"the run exited early ({proc.returncode})"
+            assert time.monotonic() < deadline, f"the run never reached loop iteration {n}"
+            time.sleep(0.05)
+    return st["iteration"]
 
 
 def stop_run(proc) -> int:
@@ -155,7 +172,7 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
     out = tmp_path / "out"
     rrd = tmp_path / "view.rrd"
     with live_run(env, out) as (run_id, proc):
-        time.sleep(3.0)                       # late join: the run is well under way
+        wait_loop_iterations(env, run_id, proc, 100)   # late join: the run is well under way
         assert proc.poll() is None
         v = viewer_proc(env, run_id, "save", str(rrd), duration_s=6.0)
         rc, err = finish(v)
@@ -255,7 +272,7 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
 def test_two_viewers_at_once(env, tmp_path):
     out = tmp_path / "out"
     with live_run(env, out) as (run_id, proc):
-        time.sleep(2.0)
+        wait_loop_iterations(env, run_id, proc, 50)
         a = viewer_proc(env, run_id, "save", str(tmp_path / "a.rrd"), duration_s=5.0)
         # the second through the CLI, following every output
         b = subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(tmp_path / "b.rrd"),
@@ -329,21 +346,30 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
         def iteration() -> int:
             return max(s["iteration"] for s in sim.status())
 
+        def advance(n: int) -> int:
+            """Wait (on observed progress) until the run is ``n`` iterations further."""
+            k0, deadline = iteration(), time.monotonic() + GUARD_S
+            while (k := iteration()) < k0 + n:
+                assert proc.poll() is None and time.monotonic() < deadline, "the run stopped moving"
+                time.sleep(0.05)
+            return k
+
         v = viewer_proc(env, run_id, "save", str(rrd), duration_s=60.0)
         lines = _StderrLines(v)
         lines.wait_for("aosim view: following")
-        time.sleep(1.0)
+        advance(200)                  # the viewer records a while before it pauses
         v.send_signal(signal.SIGUSR1)
         lines.wait_for("aosim view: paused")
         # frames already on their way when the viewer left (the run looks up its subscribers every
-        # 0.5 s and sends every bus.view_interval_s) have arrived by now
+        # 0.5 s and sends every bus.view_interval_s) have arrived by now: at least that long, and
+        # the run has moved on (so its sender thread had the CPU too)
         time.sleep(1.0)
+        advance(100)
         k_paused = iteration()
-        time.sleep(2.0)
-        k_resumed = iteration()
+        k_resumed = advance(300)
         v.send_signal(signal.SIGUSR2)
         lines.wait_for("aosim view: resumed")
-        time.sleep(2.0)
+        advance(300)                  # long enough for PSF frames after the pause (2 Hz) to come
         v.send_signal(signal.SIGINT)
         assert v.wait(60) == 0, lines.text()
         lines.thread.join(10)
@@ -374,17 +400,22 @@ def test_viewer_survives_malformed_frames(env, tmp_path):
         from tests.test_trust import junk_peer_trust
         s = zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False, trust=junk_peer_trust(info, tmp_path)))
         try:
-            v = viewer_proc(env, run_id, "save", str(tmp_path / "m.rrd"), duration_s=5.0,
+            v = viewer_proc(env, run_id, "save", str(tmp_path / "m.rrd"), duration_s=GUARD_S,
                             endpoints=info["endpoints"] + [junk_ep])
-            # on observed progress, not fixed times: once the viewer has linked to the junk peer (its
-            # subscriptions follow the link), junk goes out until the viewer ends
-            while not list(s.info.peers_zid()) and v.poll() is None:
+            # on observed progress, not fixed times: once the viewer's subscription has reached the
+            # junk peer (its publisher matches), ten rounds of junk go out; then the viewer is stopped
+            pubs = {port: s.declare_publisher(f"aosim/{run_id}/view/{port}")
+                    for port in ("science/strehl", "wfs/spots", "bogus/port")}
+            deadline = time.monotonic() + GUARD_S
+            while not pubs["science/strehl"].matching_status.matching:
+                assert v.poll() is None and time.monotonic() < deadline, "the viewer never subscribed"
                 time.sleep(0.05)
-            while v.poll() is None:
+            for _ in range(10):
                 for junk in (b"", b"AOF1", b"AOF1\xff\xff\xff\xff", os.urandom(5000), b"x" * 100):
-                    for port in ("science/strehl", "wfs/spots", "bogus/port"):
-                        s.put(f"aosim/{run_id}/view/{port}", junk)
+                    for pub in pubs.values():
+                        pub.put(junk)
                     time.sleep(0.2)
+            v.send_signal(signal.SIGINT)
         finally:
             s.close()
         rc, err = finish(v)
@@ -539,6 +570,14 @@ def _listening_addresses(port: int) -> set[str]:
     return {line.split()[3].rsplit(":", 1)[0] for line in out.splitlines() if line.strip()}
 
 
+def _shows_psf(Image, png: bytes) -> bool:
+    """The screenshot's PSF view has rendered (the same criteria the test asserts)."""
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float64)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    warm = (r > 180) & (g > 60) & (g < 200) & (b < 120)
+    return img.std() > 10.0 and len(np.unique(img.reshape(-1, 3).astype(np.uint8), axis=0)) > 200 and warm.sum() > 50
+
+
 def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
@@ -550,14 +589,14 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
     out = tmp_path / "out"
     gport, wport, dport = _free_port(), _free_port(), _free_port()
     with live_run(env, out) as (run_id, proc):
-        time.sleep(1.0)
+        wait_loop_iterations(env, run_id, proc, 50)
         t_start = time.monotonic()
         # 2 images/s per entity: a software-rendered browser on a small machine keeps up with that
-        v = viewer_proc(env, run_id, "serve-web", None, duration_s=90.0, grpc_port=gport, web_port=wport,
+        v = viewer_proc(env, run_id, "serve-web", None, duration_s=GUARD_S, grpc_port=gport, web_port=wport,
                         image_hz=2.0)
         browser = None
         try:
-            deadline = time.monotonic() + 40
+            deadline = time.monotonic() + GUARD_S   # hang guards: each wait ends on what it waits for
             while True:
                 try:
                     with socket.create_connection(("127.0.0.1", wport), timeout=0.5):
@@ -581,7 +620,7 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
                  f"--remote-debugging-port={dport}", "--remote-allow-origins=*", "--window-size=1280,800", url],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             ws = None
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + GUARD_S
             while ws is None:
                 try:
                     targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{dport}/json/list",
@@ -596,13 +635,19 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
             dev = DevTools(ws, timeout_s=60)
             try:
                 print(f"browser up after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
-                time.sleep(25.0)             # the wasm app loads, connects and renders in real time
+                # the wasm app loads, connects and renders in its own time: screenshots until one
+                # shows the PSF (observed), or after 25 s when Pillow cannot tell
+                deadline = time.monotonic() + (GUARD_S if Image is not None else 25.0)
+                while True:
+                    time.sleep(2.0)
+                    png = base64.b64decode(dev.call("Page.captureScreenshot", format="png")["data"])
+                    if (Image is not None and _shows_psf(Image, png)) or time.monotonic() > deadline:
+                        break
+                    assert v.poll() is None and proc.poll() is None, "the viewer or the run stopped"
+                print(f"screenshot after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
                 title = dev.call("Runtime.evaluate", expression="document.title")["result"].get("value", "")
                 html = dev.call("Runtime.evaluate", expression="document.body ? document.body.innerHTML"
                                 ".slice(0, 20000) : ''")["result"].get("value", "")
-                print(f"page evaluated after {time.monotonic() - t_start:.1f} s: title {title!r}", file=sys.stderr)
-                png = base64.b64decode(dev.call("Page.captureScreenshot", format="png")["data"])
-                print(f"screenshot after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
             finally:
                 dev.close()
             (tmp_path / "web.png").write_bytes(png)

@@ -23,6 +23,7 @@ from aosim.errors import AosimError
 from aosim.services.fpga_bridge import protocol as pr
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+READY_GUARD_S = 120.0   # the longest a starting device may take to say READY (s): a hang guard
 
 
 class DeviceError(AosimError):
@@ -120,7 +121,9 @@ class DeviceClient:
         self.info: dict = {}
 
     def _wait_ready(self) -> str:
-        deadline = time.monotonic() + max(self.timeout_s, 10.0)   # interpreter start-up can take a while
+        # a guard, not an expectation: the device says READY once its interpreter has started, which
+        # on a loaded host takes what it takes; a device that exits first is reported at once below
+        deadline = time.monotonic() + max(self.timeout_s, READY_GUARD_S)
         line = b""
         while time.monotonic() < deadline:
             r, _, _ = select.select([self.proc.stdout], [], [], 0.1)
@@ -135,7 +138,7 @@ class DeviceClient:
                 self.close()
                 raise DeviceError(f"{self.name} exited with status {self.proc.returncode} before it was ready:\n{err}")
         self.close()
-        raise DeviceError(f"{self.name} did not become ready within {max(self.timeout_s, 10.0)} s")
+        raise DeviceError(f"{self.name} did not become ready within {max(self.timeout_s, READY_GUARD_S)} s")
 
     # -- request / reply ----------------------------------------------------------------------
     def request(self, msg: dict, expect: str, timeout_s: float | None = None) -> dict:
