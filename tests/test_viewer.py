@@ -93,6 +93,19 @@ def wait_loop_iterations(env, run_id: str, proc, n: int) -> int:
     return st["iteration"]
 
 
+def wait_advance(env, run_id: str, proc, n: int) -> None:
+    """Wait (on the run's status, no fixed time) until every process is ``n`` iterations further."""
+    from aosim.control.client import connect
+    info = _registered(env, run_id)
+    deadline = time.monotonic() + GUARD_S
+    with connect(run_id, endpoints=info["endpoints"], credential=info.get("client_credential")) as sim:
+        k0 = min(s["iteration"] for s in sim.status())
+        while min(s["iteration"] for s in sim.status()) < k0 + n:
+            assert proc.poll() is None, f"the run exited early ({proc.returncode})"
+            assert time.monotonic() < deadline, f"the run never moved {n} iterations on"
+            time.sleep(0.05)
+
+
 def stop_run(proc) -> int:
     proc.send_signal(signal.SIGINT)
     return proc.wait(60)
@@ -273,12 +286,23 @@ def test_two_viewers_at_once(env, tmp_path):
     out = tmp_path / "out"
     with live_run(env, out) as (run_id, proc):
         wait_loop_iterations(env, run_id, proc, 50)
-        a = viewer_proc(env, run_id, "save", str(tmp_path / "a.rrd"), duration_s=5.0)
+        a = viewer_proc(env, run_id, "save", str(tmp_path / "a.rrd"), duration_s=GUARD_S)
         # the second through the CLI, following every output
         b = subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(tmp_path / "b.rrd"),
-                              "--duration", "5", "--all-outputs", "--priority", "normal"],
+                              "--duration", str(GUARD_S), "--all-outputs", "--priority", "normal"],
                              cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        (ra, ea), (rb_, eb) = finish(a), finish(b)
+        # on observed progress, not a fixed recording time: both follow, then the run does 400
+        # iterations more (each has > 100 Strehl values then, even with best-effort drops), then stop
+        la, lb = _StderrLines(a), _StderrLines(b)
+        la.wait_for("aosim view: following")
+        lb.wait_for("aosim view: following")
+        wait_advance(env, run_id, proc, 400)
+        for v in (a, b):
+            v.send_signal(signal.SIGINT)
+        ra, rb_ = a.wait(GUARD_S), b.wait(GUARD_S)
+        la.thread.join(GUARD_S)
+        lb.thread.join(GUARD_S)
+        ea, eb = la.text(), lb.text()
         assert ra == 0 and rb_ == 0, ea + eb
         assert proc.poll() is None, "the run died while two viewers were attached"
         assert stop_run(proc) == 130
@@ -323,7 +347,7 @@ class _StderrLines:
                 self.lines.append(line)
                 self.cond.notify_all()
 
-    def wait_for(self, marker: str, timeout_s: float = 60.0) -> None:
+    def wait_for(self, marker: str, timeout_s: float = GUARD_S) -> None:   # a hang guard
         with self.cond:
             ok = self.cond.wait_for(lambda: any(marker in line for line in self.lines) or self.proc.poll() is not None,
                                     timeout_s)
@@ -632,14 +656,14 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
                 assert time.monotonic() < deadline, "no DevTools page target"
                 if ws is None:
                     time.sleep(0.3)
-            dev = DevTools(ws, timeout_s=60)
+            dev = DevTools(ws, timeout_s=GUARD_S)   # a software-rendered page on a loaded host is slow
             try:
                 print(f"browser up after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
                 # the wasm app loads, connects and renders in its own time: screenshots until one
                 # shows the PSF (observed), or after 25 s when Pillow cannot tell
                 deadline = time.monotonic() + (GUARD_S if Image is not None else 25.0)
                 while True:
-                    time.sleep(2.0)
+                    time.sleep(5.0)             # each screenshot costs the software renderer too
                     png = base64.b64decode(dev.call("Page.captureScreenshot", format="png")["data"])
                     if (Image is not None and _shows_psf(Image, png)) or time.monotonic() > deadline:
                         break
