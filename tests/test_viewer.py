@@ -295,7 +295,7 @@ def test_two_viewers_at_once(env, tmp_path):
         # iterations more (each has > 100 Strehl values then, even with best-effort drops), then stop
         la, lb = _StderrLines(a), _StderrLines(b)
         la.wait_for("aosim view: following")
-        lb.wait_for("aosim view: following")
+        lb.wait_for(f"aosim view: run {run_id}")   # all outputs: subscribed from the start, never narrows
         wait_advance(env, run_id, proc, 400)
         for v in (a, b):
             v.send_signal(signal.SIGINT)
