@@ -65,7 +65,6 @@ the LGS position on sky unknown, so its tip-tilt is not used). Unweighted mean, 
 from __future__ import annotations
 
 import numpy as np
-import pyfftw
 
 from aosim.optics.centroiding import Centroider
 from aosim.optics.lgs import elongation_kernels, period_problem
@@ -105,6 +104,7 @@ class _BatchedFFT2:
     """
 
     def __init__(self, B: int, N: int, m: int, threads: int = 1):
+        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
         def buf(s):
             a = pyfftw.empty_aligned(s, dtype=np.complex64)
             a[...] = 0
@@ -232,9 +232,9 @@ class ShackHartmann:
         # gather indices of each valid sub-aperture's p′ × p′ samples in the (n·u)² grid
         nu = n * u
         r = np.arange(pu)
-        rows = iv[:, None] * pu + r[None, :]
+        sample_rows = iv[:, None] * pu + r[None, :]   # (not ``rows``: that is the band of sub-aperture rows)
         cols = jv[:, None] * pu + r[None, :]
-        self._gather = (rows[:, :, None] * nu + cols[:, None, :]).astype(np.intp)
+        self._gather = (sample_rows[:, :, None] * nu + cols[:, None, :]).astype(np.intp)
         amp_full = np.repeat(np.repeat(pupil, u, axis=0), u, axis=1) if u > 1 else pupil
         self._amp = np.ascontiguousarray(amp_full.ravel()[self._gather], dtype=np.float32)
         if u > 1:
@@ -286,6 +286,7 @@ class ShackHartmann:
             raise ValueError(problem)
         self._kernel = elongation_kernels(off, w, N, lam)
         self._kernel *= np.float32(1.0 / (N * N))
+        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
         self._I = pyfftw.empty_aligned((B, N, N), dtype=np.float32)  # transformed in place of a copy
         self._rspec = pyfftw.empty_aligned((B, N, N // 2 + 1), dtype=np.complex64)
         kw = dict(axes=(1, 2), flags=_FLAGS, threads=int(threads))
@@ -473,8 +474,8 @@ class ShackHartmann:
         ``rows`` (r0, r1) gives its band, ((r1 − r0)·P, n_subaps·P)."""
         images = self.last_frame if images is None else images
         S, P = self.n_subaps, self.P
-        full = np.zeros((S * S, P, P), dtype=np.float32)
-        full[self.valid_index[:, 0] * S + self.valid_index[:, 1]] = images
-        full = full.reshape(S, S, P, P).transpose(0, 2, 1, 3).reshape(S * P, S * P)
+        stack = np.zeros((S * S, P, P), dtype=np.float32)
+        stack[self.valid_index[:, 0] * S + self.valid_index[:, 1]] = images
+        full = stack.reshape(S, S, P, P).transpose(0, 2, 1, 3).reshape(S * P, S * P)
         r0, r1 = self.rows
         return full if (r0, r1) == (0, S) else full[r0 * P:r1 * P]

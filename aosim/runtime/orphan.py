@@ -32,6 +32,13 @@ PARTIAL_DIR = ".partial"
 STATUS = "interrupted"
 
 
+def clear(out_dir: Path) -> None:
+    """Remove an earlier launcher-less ending's results from ``out_dir`` (a new or resumed run's
+    launcher is there again and writes the summary itself)."""
+    import shutil
+    shutil.rmtree(Path(out_dir) / PARTIAL_DIR, ignore_errors=True)
+
+
 def launcher_name(host: str) -> str:
     """The participant name of ``host``'s launcher (session_plan.plan)."""
     return f"launcher-{host}"
@@ -63,7 +70,10 @@ def record(manifest, plan, run_id: str, out_dir: Path, process: str, host: str, 
     summary_path = out_dir / "summary.json"
     with open(parts / "lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)       # one merge at a time; released when closed
-        merged, reported, errors, wall = {}, [], [], wall_s
+        merged: dict = {}
+        reported: list = []
+        errors: list[str] = []
+        wall = wall_s
         for f in sorted(parts.glob("*.json")):
             try:
                 part = json.loads(f.read_text())

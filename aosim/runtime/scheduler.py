@@ -22,6 +22,7 @@ import time
 import traceback
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,10 +34,13 @@ from aosim.runtime.lockstep import Lockstep
 from aosim.runtime.outbox import Outbox
 from aosim.runtime.seeding import stage_rng
 from aosim.runtime.timing import Durations
-from aosim.stage import InputFrame, Output, StageContext
+from aosim.stage import InputFrame, Output, Stage, StageContext
 from aosim.transport import keys
 from aosim.transport.bus import unpack_msg
 from aosim.transport.views import ViewPublisher
+
+if TYPE_CHECKING:
+    from aosim.runtime.checkpoint import CheckpointWriter
 
 
 class StopRun(Exception):
@@ -105,10 +109,12 @@ class ProcessRunner:
         self.stop_event = threading.Event()
         self.fatal: BaseException | None = None
         self.cond = threading.Condition()
-        self.stages = {}
+        self.stages: dict[str, Stage] = {}
         self._to_close: list[str] = []   # stages whose setup completed and that close() has not closed
         self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
         self.iterations_done = 0
+        self.start_iteration = 0   # > 0 when resumed from a checkpoint (aosim.runtime.checkpoint.restore_runner)
+        self.checkpoints: CheckpointWriter | None = None    # the CheckpointWriter, made by run() when run.checkpoint_every > 0
         # what the loop is doing now, for the stall watchdog (watchdog.describe): ("step", service, k),
         # ("frame", source, port, k) or ("credits", service, k); a tuple assigned, nothing formatted
         self.activity: tuple | None = None
@@ -309,9 +315,14 @@ class ProcessRunner:
         """Run the loop; returns {service: {"sections": ..., "timing": ...}}. Stops cleanly on request."""
         n = self.info.total_iterations if iterations is None else iterations
         every = self.m.run.checkpoint_every
+        if every and self.checkpoints is None:
+            from aosim.runtime.checkpoint import CheckpointWriter
+            self.checkpoints = CheckpointWriter(self)
+        if self.stamps is not None:
+            self.stamps.k0 = self.start_iteration   # stamps count iterations from where the loop starts
         status = "completed"
         try:
-            for k in range(n):
+            for k in range(self.start_iteration, n):
                 for observer in self.observers:
                     observer.before_iteration(k)
                 if self.stop_event.is_set():
@@ -325,6 +336,8 @@ class ProcessRunner:
                 if every and (k + 1) % every == 0:
                     for stage in self.stages.values():
                         stage.checkpoint()
+                    if k + 1 < n and self.checkpoints is not None:
+                        self.checkpoints.save(k + 1)   # the complete state, to resume at k + 1
                 if on_iteration is not None:
                     on_iteration(k)
             self._drain(n)

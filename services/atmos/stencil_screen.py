@@ -40,7 +40,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from aosim.optics.turbulence import von_karman_covariance
 from aosim.services.atmos.screens import move_offset
@@ -107,6 +106,7 @@ def _psd_sqrt(C: np.ndarray) -> np.ndarray:
     Cholesky when C is numerically positive definite; otherwise (round-off of a near-singular
     conditional covariance) a symmetric eigendecomposition with negative eigenvalues clipped to 0.
     """
+    import scipy.linalg   # here, not at the top: validating a manifest needs none of scipy
     C = 0.5 * (C + C.T)
     try:
         return scipy.linalg.cholesky(C, lower=True, check_finite=False)
@@ -147,6 +147,7 @@ def _ar_model(n_px: int, pixel_scale_m: float, L0_m: float, spec: StencilSpec):
     A_k = (L_k⁻ᵀ Y_k)ᵀ and C_xx − A_k C_zx,k = C_xx − Y_kᵀ Y_k. Nothing is O(n⁴).
     """
     n = n_px
+    import scipy.linalg
     D, R = spec.points()
     max_dx = max(spec.distances)
     # Covariance lookup table on the integer lag grid: T[|Δx|, |Δy|] in rad² (r0 = 1 m).
@@ -342,3 +343,19 @@ class StencilPhaseScreen:
         else:
             self._buf[r + n, c:c + n] = x
             self._r = r + 1
+
+    # ------------------------------------------------------------------ checkpoint
+    def state(self) -> dict:
+        """What changes as the screen moves: the buffer (float32 (W, W) OPD in metres, the screen's
+        own), the window position, the sub-pixel offsets and the generator's state."""
+        return {"buf": self._buf, "r": int(self._r), "c": int(self._c), "off": self._off,
+                "rng": self._rng.bit_generator.state}
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`state` of a screen built with the same arguments (bit-identical)."""
+        if state["buf"].shape != self._buf.shape:
+            raise ValueError(f"screen state buffer {state['buf'].shape}, this screen {self._buf.shape}")
+        self._buf[...] = state["buf"]        # in place: _flat is a view of it
+        self._r, self._c = int(state["r"]), int(state["c"])
+        self._off[...] = state["off"]
+        self._rng.bit_generator.state = state["rng"]
