@@ -217,7 +217,9 @@ def test_ctrl_c_during_setup_stops_the_run_cleanly(tmp_path):
     manifest = write_manifest(tmp_path, f'hold_file = "{release}"')
     up = Up(manifest, tmp_path / "o", "rt-start-int")
     try:
-        up.wait_for(lambda line: HELD.search(line) is not None)
+        # the sink has set up (it is ready: a signal during its own set-up would cut that short and
+        # leave it nothing to write) and slow holds
+        up.wait_for(lambda line: HELD.search(line) is not None and "2/3 ready" in line)
         up.proc.send_signal(signal.SIGINT)
         release.touch()     # the held set-up ends, then sees the stop
         rc = up.finish()
