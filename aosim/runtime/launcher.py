@@ -37,12 +37,14 @@ from aosim.control.registry import (create_trust, participant_session_trust, reg
                                     unregister)
 from aosim.control.run_status import RunStatus
 from aosim.errors import AosimError
-from aosim.runtime import checkpoint, zygote
+from aosim.runtime import checkpoint, orphan, zygote
+from aosim.runtime.interrupt import Interrupt, Interrupted, with_unfinished_setups
 from aosim.runtime.progress import Progress
 from aosim.runtime.scheduler import ProcessRunner
 from aosim.runtime.stamps import Completion
 from aosim.runtime.summary import build_summary
 from aosim.runtime.timing import Durations
+from aosim.runtime.watchdog import StallWatchdog, lost_message
 from aosim.transport import keys
 from aosim.transport.bus import Bus, free_ports, unpack_msg
 from aosim.transport.lane import remove_segments, segment_name
@@ -81,27 +83,40 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
     overrides = list(overrides)
     if iterations is not None:
         overrides.append(f"run.iterations={int(iterations)}")
-    record = point = None
-    if resume:
-        record = checkpoint.read_record(out_dir)
-        if manifest_path is None:   # the run's own; anything given on top makes another manifest (refused)
-            manifest_path, overrides = record["manifest"], [*record["overrides"], *overrides]
-    manifest = load_manifest(manifest_path, overrides)
-    check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
-    if record is not None:
-        point = checkpoint.find_resume(out_dir, manifest, record)
-        checkpoint.discard_after(out_dir, point.iteration)
-        # the calibration length of the run as it started (a cache written since would shorten it)
-        plan = compile_plan(manifest, calibration=point.calibration)
-    else:
-        plan = compile_plan(manifest)
-        checkpoint.clear(out_dir)   # an earlier run's checkpoints in this folder are not this run's
-        if manifest.run.checkpoint_every:
-            checkpoint.start_record(out_dir, manifest, manifest_path, overrides, plan,
-                                    "single-process" if single_process else "distributed")
+    # SIGINT/SIGTERM from here on stop the run cleanly (interrupt.py), whatever phase it is in
+    with Interrupt() as intr:
+        try:
+            with intr.raising():
+                record = point = None
+                if resume:
+                    record = checkpoint.read_record(out_dir)
+                    if manifest_path is None:   # the run's own; anything given on top makes another manifest (refused)
+                        manifest_path, overrides = record["manifest"], [*record["overrides"], *overrides]
+                manifest = load_manifest(manifest_path, overrides)
+                check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
+                if record is not None:
+                    point = checkpoint.find_resume(out_dir, manifest, record)
+                    checkpoint.discard_after(out_dir, point.iteration)
+                    # the calibration length of the run as it started (a cache written since would shorten it)
+                    plan = compile_plan(manifest, calibration=point.calibration)
+                else:
+                    plan = compile_plan(manifest)
+                    checkpoint.clear(out_dir)   # an earlier run's checkpoints in this folder are not this run's
+                    if manifest.run.checkpoint_every:
+                        checkpoint.start_record(out_dir, manifest, manifest_path, overrides, plan,
+                                                "single-process" if single_process else "distributed")
+        except Interrupted:
+            raise KeyboardInterrupt from None   # nothing started, nothing to write: `aosim up` exits 130
+        return _launch(manifest, plan, manifest_path, out_dir, overrides, single_process, host, run_id, progress,
+                       log, credential, attach, point)
+
+
+def _launch(manifest, plan, manifest_path, out_dir, overrides, single_process, host, run_id, progress, log,
+            credential, attach, point) -> RunResult:
     run_id = run_id or default_run_id(manifest)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    orphan.clear(out_dir)   # results of workers whose launcher died here before (orphan.py)
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     if manifest.bus.auth and credential is None and len(used_hosts(manifest)) > 1 and not single_process:
         raise AosimError(f"{manifest.path}: bus.auth: services span hosts, so every host's launcher needs the "
@@ -131,25 +146,11 @@ def default_run_id(manifest) -> str:
     return f"{manifest.run.name}-{secrets.token_hex(3)}"
 
 
-class _Interrupt:
-    """SIGINT/SIGTERM handler that sets an event (restored afterwards)."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, lambda *_: self.event.set())
-        return self
-
-    def __exit__(self, *exc):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
 # ------------------------------------------------------------------ one process
+class _StopBeforeLoop(Exception):
+    """Set-up was interrupted: the run stops before its first iteration."""
+
+
 class _LoopTimes:
     """Wall time of every loop iteration (not calibration) of a single-process run, and the progress
     line; ``on_iteration`` is the runner's callback."""
@@ -192,10 +193,14 @@ def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bo
     bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress, calibration=plan.calibration)
     t_start = time.perf_counter()
     status, error, results = "completed", None, {}
-    with _Interrupt() as intr:
+    with Interrupt() as intr:
         times = _LoopTimes(runner, plan, bar, intr.event)
         try:
-            runner.setup()
+            try:
+                with intr.raising():    # a stage's long set-up is cut short by Ctrl-C/SIGTERM
+                    runner.setup()
+            except Interrupted:
+                raise _StopBeforeLoop() from None
             if point is not None:
                 checkpoint.restore_runner(runner, point.path, point.iteration)
             if bus is not None:
@@ -204,6 +209,8 @@ def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bo
             times.start()
             results = runner.run(on_iteration=times.on_iteration)
             status = next(iter(results.values()))["status"] if results else "completed"
+        except _StopBeforeLoop:
+            status, results = "stopped", with_unfinished_setups(runner.local, runner.finish("stopped"))
         except AosimError as exc:
             status, error = "failed", str(exc)
             log(f"run failed: {error}")
@@ -239,6 +246,9 @@ class RunWatcher:
         self.lost: set[str] = set()
         self.stop_reason: str | None = None
         self.lock = threading.Lock()
+        # why a participant left the bus before it was done (the launcher sets one that looks at its
+        # own children: "not responding" or "gone", watchdog.lost_message)
+        self.describe_lost = lambda name: "vanished from the bus before finishing (crashed or cut off)"
 
     def on_event(self, msg: dict) -> None:
         with self.lock:
@@ -250,10 +260,11 @@ class RunWatcher:
                 self.done.add(msg["process"])
 
     def on_lost(self, name: str) -> None:
+        what = self.describe_lost(name)
         with self.lock:
             self.lost.add(name)
             if name not in self.done and not self._has_error(name):
-                self.errors.append(f"{name}: vanished from the bus before finishing (crashed or cut off)")
+                self.errors.append(f"{name}: {what}")
 
     def on_stop(self, reason: str) -> None:
         self.stop_reason = reason
@@ -381,6 +392,7 @@ class Workers:
         self.manifest, self.watcher, self.member = manifest, watcher, member
         self.children: dict[str, subprocess.Popen | zygote.ZygoteChild] = {}
         self.zygote: zygote.Zygote | None = None
+        self.stopping = False   # we asked them to stop (SIGTERM): an exit by that signal is no error
 
     def start(self, processes: list[str], cfg: dict) -> None:
         """``cfg``: what every worker gets (``worker.main``) but its own ``process``, which goes right
@@ -403,6 +415,8 @@ class Workers:
             rc = child.poll()
             if rc is None or rc == 0 or self.watcher.is_done(p):
                 continue
+            if self.stopping and rc in (-signal.SIGTERM, -signal.SIGKILL):
+                continue   # e.g. still starting Python when the stop came: it had nothing to write
             in_setup = p in self.member.setting_up()
             self.watcher.add_errors([(p, f"{'gone during set-up: ' if in_setup else ''}process exited with "
                                          f"{'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
@@ -413,11 +427,13 @@ class Workers:
         return all(c.poll() is not None for c in self.children.values())
 
     def terminate(self) -> None:
+        self.stopping = True
         for child in self.children.values():
             if child.poll() is None:
                 child.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
+        self.stopping = True
         for child in self.children.values():
             if child.poll() is None:
                 child.kill()
@@ -463,7 +479,8 @@ def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_
     """Until every process has finished, or the run was stopped or failed and its processes have
     exited (terminated after GRACE_S): "completed", "stopped" or "failed"."""
     status, stopping_since = "completed", None
-    with _Interrupt() as intr:
+    watchdog = StallWatchdog(startup.manifest, member, watcher, progress, workers.children)
+    with Interrupt() as intr:
         while True:
             time.sleep(WATCH_S)
             progress.take()
@@ -475,6 +492,9 @@ def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_
                 startup.check()
             if not startup.starting:
                 bar.update(k_min + 1)
+                if stopping_since is None:
+                    for e in watcher.add_errors(watchdog.check()):
+                        startup.log(f"stalled: {e}")
             workers.check_exits()
             if finished and workers.all_exited():
                 return status
@@ -515,6 +535,7 @@ def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out
     t_start = time.perf_counter()
     bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress, calibration=plan.calibration)
     workers = Workers(manifest, watcher, member)
+    watcher.describe_lost = lambda name: lost_message(name, workers.children.get(name), manifest.bus.lease_ms)
     plan_dir = Path(tempfile.mkdtemp(prefix=f"aosim-plan-{run_id}-"))   # mode 0700
     status = "failed"
     try:

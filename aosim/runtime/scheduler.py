@@ -115,6 +115,9 @@ class ProcessRunner:
         self.iterations_done = 0
         self.start_iteration = 0   # > 0 when resumed from a checkpoint (aosim.runtime.checkpoint.restore_runner)
         self.checkpoints: CheckpointWriter | None = None    # the CheckpointWriter, made by run() when run.checkpoint_every > 0
+        # what the loop is doing now, for the stall watchdog (watchdog.describe): ("step", service, k),
+        # ("frame", source, port, k) or ("credits", service, k); a tuple assigned, nothing formatted
+        self.activity: tuple | None = None
         self.bus = None
         self.inbox = Inbox(run_id, self.process, plan, self.lockstep.remote_sources, self.cond, self._fail, log)
         self.outbox: Outbox | None = None     # once attached to a bus
@@ -232,6 +235,7 @@ class ProcessRunner:
         if self.lockstep.is_local(e.source):
             return self.lockstep.history(src, j)
         held = self.inbox.held[src]
+        self.activity = ("frame", e.source, e.port, j)
         self._wait(lambda: j in held)
         return self.inbox.take(src, j)
 
@@ -245,6 +249,7 @@ class ProcessRunner:
         """The inputs of ``name`` at iteration ``k``, waiting for credits and remote frames."""
         lockstep = self.lockstep
         if lockstep.remote_consumers[name]:
+            self.activity = ("credits", name, k)
             self._wait(lambda: lockstep.may_start(name, k))
         kwargs = {}
         inputs = self._svc[name].cls.inputs
@@ -254,6 +259,7 @@ class ProcessRunner:
         return kwargs
 
     def _call_step(self, name: str, k: int, kwargs: dict) -> dict:
+        self.activity = ("step", name, k)
         t0 = time.perf_counter()
         try:
             outs = self.stages[name].step(k, **kwargs)

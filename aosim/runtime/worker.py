@@ -9,6 +9,7 @@ what it is doing (member.py, docs/startup.md): a set-up of minutes is waited for
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import time
@@ -20,13 +21,17 @@ from aosim.errors import AosimError
 from aosim.compose.handoff import part_file, read_part
 from aosim.compose.manifest import BusSettings, load_manifest
 from aosim.transport.member import Member, heartbeat_period
+from aosim.runtime import orphan
+from aosim.runtime.interrupt import Interrupt, Interrupted, with_unfinished_setups
 from aosim.runtime.progress import set_setup_reporter
+from aosim.runtime.watchdog import describe
 from aosim.transport.session_plan import Participant
 from aosim.transport.trust import Tls
 from aosim.control.registry import participant_session_trust
 
 if TYPE_CHECKING:   # imported where they are used, after the heartbeat started (heavy imports)
     from aosim.compose.manifest import Manifest
+    from aosim.compose.plan import Plan
     from aosim.runtime.scheduler import ProcessRunner
 
 
@@ -53,6 +58,8 @@ class SetupPhase:
         self._stage = (self.current_service(), text)
 
     def __call__(self) -> str:
+        if self.step == "running":      # after the barrier the heartbeat feeds the stall watchdog
+            return describe(self.runner.activity if self.runner is not None else None)
         svc = self.current_service()
         if svc is None:
             return self.step
@@ -77,6 +84,12 @@ class _Worker:
         self.member: Member | None = None
         self.pending: list = []      # stop requests / failures that came before the runner existed
         self.phase = SetupPhase()
+        self.interrupt = Interrupt(on_signal=self.stop)
+        self.plan: Plan | None = None
+        # the launcher of this host: if it vanishes, this worker stops and writes what it has (orphan.py)
+        self.host = next(p.host for p in self.participants if p.name == self.me)
+        self.launcher = orphan.launcher_name(self.host)
+        self.orphaned = False
 
     @staticmethod
     def log(msg: str) -> None:
@@ -92,7 +105,24 @@ class _Worker:
             self.runner.fail(exc)
 
     def on_lost(self, name: str) -> None:
-        self.stop(AosimError(f"participant {name} vanished from the bus before finishing (crashed or cut off)"))
+        if name == self.launcher:
+            self.orphaned = True
+            self.log(f"[{self.me}] the launcher ({name}) is gone: stopping, writing outputs and the partial summary")
+            os.kill(os.getpid(), signal.SIGTERM)   # a stop like Ctrl-C's: at once if still setting up
+            return
+        self.stop(AosimError(f"participant {name} left the bus before finishing (its process died, stopped "
+                             f"responding for longer than bus.lease_ms, or its link was cut)"))
+
+    def record_orphan(self, results: dict, error: str | None = None) -> None:
+        """With the launcher gone: this process's results and the partial summary (orphan.py)."""
+        if self.manifest is None or self.plan is None:
+            return                         # nothing was set up: nothing to write
+        try:
+            path = orphan.record(self.manifest, self.plan, self.cfg["run_id"], Path(self.cfg["out_dir"]), self.me,
+                                 self.host, results, time.monotonic() - self.t_start, error)
+            self.log(f"[{self.me}] wrote its outputs" + (f" and {path}" if path else ""))
+        except Exception as exc:
+            self.log(f"[{self.me}] could not write the partial summary: {type(exc).__name__}: {exc}")
 
     def on_event(self, msg: dict) -> None:
         if msg.get("type") == "error" and msg.get("process") != self.me:
@@ -123,7 +153,8 @@ class _Worker:
         # the launcher compiled the plan (the calibration length may depend on a cache): every process
         # runs the same one
         from aosim.compose.plan import Plan, compile_plan
-        plan = Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg else compile_plan(self.manifest)
+        plan = self.plan = (Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg
+                            else compile_plan(self.manifest))
         from aosim.control.queryables import attach_control      # after the heartbeat: heavy imports
         from aosim.runtime.scheduler import ProcessRunner
         runner = self.runner = ProcessRunner(self.manifest, self.manifest.processes[self.me], cfg["run_id"],
@@ -132,7 +163,8 @@ class _Worker:
             self.stop(exc)
         self.phase.runner, self.phase.step = runner, "setup"
         set_setup_reporter(self.phase.report)
-        runner.setup()
+        with self.interrupt.raising():   # SIGTERM/SIGINT cut a long set-up short (interrupt.py)
+            runner.setup()
         if cfg.get("resume"):   # continue a run from its checkpoint (aosim.runtime.checkpoint)
             from aosim.runtime.checkpoint import restore_runner
             self.phase.step = "restoring the checkpoint"
@@ -161,7 +193,7 @@ class _Worker:
             # asked to stop before the start (Ctrl-C, or another participant failed and says why):
             # stopped, like a stop between two iterations, not one more error
             return runner.finish("stopped")
-        member.stop_heartbeat()
+        self.phase.step = "running"     # the heartbeat goes on, saying what the loop does (watchdog.py)
         return runner.run()
 
     def report_failure(self, exc: BaseException) -> None:
@@ -176,6 +208,8 @@ class _Worker:
                 partial = self.runner.finish("failed")
             except Exception as fexc:
                 self.log(f"[{self.me}] could not write partial outputs: {fexc}")
+        if self.orphaned:
+            self.record_orphan(partial, message)
         if self.member is not None:
             try:
                 # the service that failed: named by the error, or the one setting up; None when the
@@ -196,21 +230,28 @@ class _Worker:
 
 def main(argv: list[str]) -> int:
     worker = _Worker(json.loads(argv[0]))
-    signal.signal(signal.SIGTERM, lambda *_: worker.stop())
-    signal.signal(signal.SIGINT, lambda *_: worker.stop())
-    try:
-        worker.join()
-        worker.build()
-        results = worker.run()
-        assert worker.member is not None   # run() needed it
-        worker.member.event("final", results=results)
-        worker.member.event("done")
-        return 0
-    except BaseException as exc:  # report every failure, with the service it happened in
-        worker.report_failure(exc)
-        return 1
-    finally:
-        worker.close()
+    with worker.interrupt:     # SIGTERM/SIGINT: stop (at the next iteration, or now if setting up)
+        try:
+            worker.join()
+            try:
+                worker.build()
+            except Interrupted:   # stopped during set-up: what was set up writes what it has
+                set_setup_reporter(None)
+                runner = worker.runner
+                results = with_unfinished_setups(runner.local, runner.finish("stopped")) if runner is not None else {}
+            else:
+                results = worker.run()
+            if worker.orphaned:
+                worker.record_orphan(results)
+            assert worker.member is not None   # join() made it
+            worker.member.event("final", results=results)
+            worker.member.event("done")
+            return 0
+        except BaseException as exc:  # report every failure, with the service it happened in
+            worker.report_failure(exc)
+            return 1
+        finally:
+            worker.close()
 
 
 if __name__ == "__main__":
