@@ -23,7 +23,7 @@ def _cmd_check(args) -> int:
         text = describe(manifest)
     except AosimError:
         raise
-    except Exception as exc:   # never a traceback from `aosim check` (tests/test_plausibility.py fuzzes it)
+    except Exception as exc:   # never a traceback from `aosim check` (tests/compose/test_plausibility.py fuzzes it)
         raise AosimError(f"{args.manifest}: could not be checked ({type(exc).__name__}: {exc}); "
                          f"this is a bug in aosim, please report it") from None
     print(text)

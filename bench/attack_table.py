@@ -27,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tests.test_trust import _advances, _as_nobody, _attacker, _forgeries, _iteration  # noqa: E402
+from tests.transport.test_trust import _advances, _as_nobody, _attacker, _forgeries, _iteration  # noqa: E402
 
 CTL = ROOT / "tests" / "manifests" / "ctl.toml"
 rows: list[tuple[str, str, str]] = []
@@ -66,7 +66,7 @@ def attacks(sim, proc, out, run_id, env) -> None:
             "hold state, ready token", "refused" if ok and proc.poll() is None else "FAILED",
             f"linked to {r.stdout.strip() or '?'} of {len(endpoints)} participants; run went on")
     else:
-        row("another Unix user", "not run", "needs root to switch users (tests/test_trust.py does it)")
+        row("another Unix user", "not run", "needs root to switch users (tests/transport/test_trust.py does it)")
     k0 = _iteration(sim)
     n = _attacker(run_id, endpoints, None, _forgeries(run_id))
     _advances(sim, k0)
@@ -162,7 +162,7 @@ def inputs() -> None:
 
 
 def main() -> int:
-    from tests.conftest import connect_when_up, stop_process
+    from tests.helpers import connect_when_up, stop_process
     reg = Path(tempfile.mkdtemp(prefix="aosim-attack-runs-"))
     reg.chmod(0o755)
     out = Path(tempfile.mkdtemp(prefix="aosim-attack-out-"))

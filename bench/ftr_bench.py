@@ -2,7 +2,7 @@
 
 Geometry: circular pupil of n × n Fried sub-apertures with a 28 % central obscuration (an ELT-like
 annulus), pitch 42 m / n; slopes of a von Kármán screen (r0 = 0.15 m at 500 nm, L0 = 25 m) from
-tests/test_recon_physics.py. For every reconstructor: set-up time (one construction), then the best
+tests/services/test_recon_physics.py. For every reconstructor: set-up time (one construction), then the best
 of ``--repeat`` batches of ``--number`` calls on the same slopes (ms per call), and the relative
 difference from the exact least-squares phase (sparse LS, splu), piston and waffle removed.
 
@@ -37,7 +37,7 @@ from aosim.services.recon.ftr import FTRReconstructor  # noqa: E402
 from aosim.services.recon.geometry import circular_valid_mask, fried_gradient_operator  # noqa: E402
 from aosim.services.recon.sor import SORReconstructor  # noqa: E402
 from aosim.services.recon.sparse_ls import SparseLSReconstructor  # noqa: E402
-from tests.test_recon_physics import _von_karman_corners  # noqa: E402
+from tests.services.test_recon_physics import _von_karman_corners  # noqa: E402
 
 
 def timed(build):

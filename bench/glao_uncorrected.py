@@ -1,6 +1,6 @@
 """Uncorrected glao-8m against the exact long-exposure von Kármán theory: which Strehl estimator (issue #16).
 
-Runs compose/glao-8m.toml uncorrected on axis (``dm.enabled=false``, 100 Hz frames, as tests/test_glao.py)
+Runs compose/glao-8m.toml uncorrected on axis (``dm.enabled=false``, 100 Hz frames, as tests/study/test_glao.py)
 for N seeds × I iterations, and compares with aosim.optics.long_exposure (Strehl 0.712 %, FWHM 0.344″ at
 1.25 µm) three Strehl estimators of the mean PSF over seeds, each with its delete-one-seed jackknife error:
 

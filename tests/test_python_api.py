@@ -15,7 +15,7 @@ from aosim.compose.document import ManifestDocument
 from aosim.compose.toml_text import dumps
 from aosim.errors import AosimError, ManifestError
 from aosim.runtime.simulate import Result
-from tests.conftest import COMPOSE, MANIFESTS, run_cli
+from tests.helpers import COMPOSE, MANIFESTS, run_cli
 
 
 

@@ -16,7 +16,7 @@ import pytest
 from aosim.compose.manifest import load_manifest, override_parts
 from aosim.errors import ManifestError
 from aosim.runtime.progress import Progress
-from tests.conftest import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
+from tests.helpers import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
 
 
 # (a bad override in the short form, a good value for the same key)

@@ -18,7 +18,7 @@ so its output specs are those of the unsharded stage), then the service is repla
 The stage class says whether and how it shards (``Stage.shard_parts``, ``shard_output_specs``,
 ``gather``); asking to shard a stage that cannot be, or into more parts than it has, is a manifest
 error naming ``services.NAME.shards``. The runtime knows nothing of this: it runs the members and the
-gather as ordinary services. Results are bit-identical to the unsharded run (tests/test_shards.py).
+gather as ordinary services. Results are bit-identical to the unsharded run (tests/runtime/test_shards.py).
 """
 
 from __future__ import annotations

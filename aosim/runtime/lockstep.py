@@ -9,7 +9,7 @@ history exactly as long as its largest delay needs it; a frame from another proc
 the most delayed local consumer has used it.
 
 :class:`Lockstep` decides; the runner (``scheduler.ProcessRunner``) waits, steps the stages and
-moves frames. Unit-tested without a process or a bus (``tests/test_lockstep.py``).
+moves frames. Unit-tested without a process or a bus (``tests/runtime/test_lockstep.py``).
 """
 
 from __future__ import annotations

@@ -51,7 +51,7 @@ What it loses
   (1 px) … −0.6 ± 1.7 % (63 px) along the wind, −0.3 ± 0.2 % … −1.4 ± 1.1 % across it, tilt
   −0.7 ± 1.6 %, piston-removed variance −0.6 ± 1.0 %; wind at 30° — structure function within
   −1.4 ± 1.4 %, tilt −2.3 ± 1.5 %, piston-removed −1.0 ± 0.9 % (wind along y is the exact transpose
-  of x). No deviation is resolved beyond ~1.6 σ. The default tests (tests/test_atmos_screens.py)
+  of x). No deviation is resolved beyond ~1.6 σ. The default tests (tests/services/test_atmos_screens.py)
   check fresh windows, ≥ 10 widths of travel in four directions, 100 widths at 45° and the low
   orders of a 42 m window, with 4 σ + 1–2 % bands.
 
