@@ -20,6 +20,7 @@ def __getattr__(name: str):
     # load in the order they always have, which float32 results of some runs depend on to the last bit
     if name in _STAGE_NAMES:
         from aosim import stage
+
         return getattr(stage, name)
     raise AttributeError(f"module 'aosim' has no attribute {name!r}")
 
@@ -27,6 +28,7 @@ def __getattr__(name: str):
 def connect(run: str, endpoints=None, timeout_s: float = 10.0, credential: str | None = None):
     """Attach to a running simulation: see :mod:`aosim.control.client`."""
     from aosim.control.client import connect as _connect
+
     return _connect(run, endpoints, timeout_s, credential)
 
 
@@ -37,6 +39,7 @@ def load(manifest):
     or key (``m.services.atmos.params.r0_m = 0.12``), ``m.set("atmos.r0_m", 0.12)`` by the paths of
     ``--set``; validated by ``m.check()`` and when simulated."""
     from aosim.compose.document import ManifestDocument
+
     return ManifestDocument.load(manifest)
 
 
@@ -46,14 +49,17 @@ def simulate(manifest, iterations=None, set=None, seed=None, out_dir=None, progr
     :func:`aosim.runtime.simulate.simulate` for the parameters."""
     _one_blas_thread()
     from aosim.runtime.simulate import simulate as _simulate
-    return _simulate(manifest, iterations=iterations, set=set, seed=seed, out_dir=out_dir, progress=progress,
-                     run_id=run_id)
+
+    return _simulate(
+        manifest, iterations=iterations, set=set, seed=seed, out_dir=out_dir, progress=progress, run_id=run_id
+    )
 
 
 def params(impl):
     """The parameters of a stage (``"services.wfs:ShackHartmannWFS"`` or a Stage class): name, type,
     units, default, range and doc of each, offline; a list of ParamInfo printed as a table."""
     from aosim.compose.param_docs import stage_params
+
     return stage_params(impl)
 
 
@@ -62,6 +68,7 @@ def _one_blas_thread() -> None:
     # those of `aosim up`; a process that loaded numpy already keeps the threads it has
     import os
     import sys
+
     if "numpy" not in sys.modules:
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")

@@ -1,4 +1,5 @@
 """Files that an interrupted run never leaves torn: written beside their target, then renamed."""
+
 from __future__ import annotations
 
 import json

@@ -123,9 +123,14 @@ class SlopesMeta:
             n_valid = int(valid.sum())
         # to_meta always writes the required keys; a partial dict (the viewer reads frames as they come)
         # is not refused here but read as None, which the viewer checks for: hence the casts
-        return cls(n_subaps=cast(int, meta.get("n_subaps")), subap_pitch_m=cast(float, meta.get("subap_pitch_m")),
-                   n_valid=cast(int, n_valid), valid=valid, calibration_key=meta.get("calibration_key"),
-                   producer=meta.get("producer"))
+        return cls(
+            n_subaps=cast(int, meta.get("n_subaps")),
+            subap_pitch_m=cast(float, meta.get("subap_pitch_m")),
+            n_valid=cast(int, n_valid),
+            valid=valid,
+            calibration_key=meta.get("calibration_key"),
+            producer=meta.get("producer"),
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,27 +209,41 @@ class DMStateMeta:
     producer: str | None = None
 
     def to_meta(self) -> dict:
-        meta: dict = {"kind": self.KIND, "dm_kind": self.dm_kind, "n_commands": int(self.n_commands),
-                      "altitude_m": self.altitude_m}
+        meta: dict = {
+            "kind": self.KIND,
+            "dm_kind": self.dm_kind,
+            "n_commands": int(self.n_commands),
+            "altitude_m": self.altitude_m,
+        }
         _put_optional(meta, calibration_key=self.calibration_key)
         if self.dm_kind == "zonal":
-            meta.update(n_actuators=self.n_actuators, pitch_m=self.pitch_m, coupling=self.coupling,
-                        active=_mask_to_wire(self.active))
-        return _put_optional(meta, influence=None if self.influence is None else self.influence.to_meta(),
-                             producer=self.producer)
+            meta.update(
+                n_actuators=self.n_actuators,
+                pitch_m=self.pitch_m,
+                coupling=self.coupling,
+                active=_mask_to_wire(self.active),
+            )
+        return _put_optional(
+            meta, influence=None if self.influence is None else self.influence.to_meta(), producer=self.producer
+        )
 
     @classmethod
     def from_meta(cls, meta: dict) -> DMStateMeta:
         _expect_kind(meta, cls.KIND, "dm_state")
         influence = meta.get("influence")
         # required keys read as in SlopesMeta.from_meta: None where a partial dict lacks them
-        return cls(dm_kind=cast(str, meta.get("dm_kind")), n_commands=cast(int, meta.get("n_commands")),
-                   altitude_m=cast(float, meta.get("altitude_m")),
-                   calibration_key=meta.get("calibration_key"), n_actuators=meta.get("n_actuators"),
-                   pitch_m=meta.get("pitch_m"), coupling=meta.get("coupling"),
-                   active=_mask_from_wire(meta.get("active")),
-                   influence=InfluenceMeta.from_meta(influence) if isinstance(influence, dict) else None,
-                   producer=meta.get("producer"))
+        return cls(
+            dm_kind=cast(str, meta.get("dm_kind")),
+            n_commands=cast(int, meta.get("n_commands")),
+            altitude_m=cast(float, meta.get("altitude_m")),
+            calibration_key=meta.get("calibration_key"),
+            n_actuators=meta.get("n_actuators"),
+            pitch_m=meta.get("pitch_m"),
+            coupling=meta.get("coupling"),
+            active=_mask_from_wire(meta.get("active")),
+            influence=InfluenceMeta.from_meta(influence) if isinstance(influence, dict) else None,
+            producer=meta.get("producer"),
+        )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -38,7 +38,7 @@ class In:
     optional: bool = False
     default: str | tuple[str, ...] | None = None
     doc: str = ""
-    needs_spec: bool = True   # False: output_specs does not need this input's spec (breaks spec cycles)
+    needs_spec: bool = True  # False: output_specs does not need this input's spec (breaks spec cycles)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +96,7 @@ class RunInfo:
     seed: int
     dt_s: float
     iterations: int
-    calibration_iterations: int = 0   # iterations 0 … C−1 calibrate (e.g. interaction matrix); the loop follows
+    calibration_iterations: int = 0  # iterations 0 … C−1 calibrate (e.g. interaction matrix); the loop follows
 
     def loop_index(self, k: int) -> int:
         """Index of iteration k in the simulated loop (negative during calibration)."""
@@ -148,7 +148,9 @@ class StageContext:
     log: Any = None
 
     def report_setup(self, phase: str) -> None:
-        from aosim.runtime.progress import report_setup  # the runtime's hook; imported late: stage.py is the public layer
+        from aosim.runtime.progress import (
+            report_setup,
+        )  # the runtime's hook; imported late: stage.py is the public layer
 
         report_setup(phase)
 
@@ -255,8 +257,9 @@ class Stage:
         return 0
 
     @classmethod
-    def shard_output_specs(cls, params: Any, run: RunInfo, input_specs: dict[str, Any],
-                           shard: ShardInfo) -> dict[str, PortSpec]:
+    def shard_output_specs(
+        cls, params: Any, run: RunInfo, input_specs: dict[str, Any], shard: ShardInfo
+    ) -> dict[str, PortSpec]:
         """PortSpec of every output of one shard: its part of each output (pure, cheap)."""
         raise NotImplementedError(f"{cls.__name__} declares shard_parts but no shard_output_specs")
 

@@ -52,9 +52,14 @@ def bench(cls, n_px: int, pixel_m: float, r0_m: float, L0_m: float, dt_s: float,
         for _ in range(3):
             screen.copy_window(out)
         copy_ms.append((time.perf_counter() - t) / 3 * 1e3)
-    return {"setup_s": setup_s, "advance_ms": advance_ms, "copy_ms": copy_ms, "peak_gb": peak_rss_gb(),
-            "period_px": getattr(screens[0], "period_px", None),
-            "memory_mb": [getattr(s, "memory_bytes", 0) / 1e6 for s in screens]}
+    return {
+        "setup_s": setup_s,
+        "advance_ms": advance_ms,
+        "copy_ms": copy_ms,
+        "peak_gb": peak_rss_gb(),
+        "period_px": getattr(screens[0], "period_px", None),
+        "memory_mb": [getattr(s, "memory_bytes", 0) / 1e6 for s in screens],
+    }
 
 
 def main() -> None:
@@ -74,8 +79,10 @@ def main() -> None:
         r = bench(cls, a.n, pixel, a.r0, a.L0, a.dt, a.steps)
         per_layer = ", ".join(f"{v:.1f}" for v in r["advance_ms"])
         copies = ", ".join(f"{v:.1f}" for v in r["copy_ms"])
-        print(f"{name:>10}: set-up {r['setup_s']:.2f} s for 3 layers, peak RSS {r['peak_gb']:.2f} GB"
-              + (f", P = {r['period_px']} px, buffers {sum(r['memory_mb']):.0f} MB" if r["period_px"] else ""))
+        print(
+            f"{name:>10}: set-up {r['setup_s']:.2f} s for 3 layers, peak RSS {r['peak_gb']:.2f} GB"
+            + (f", P = {r['period_px']} px, buffers {sum(r['memory_mb']):.0f} MB" if r["period_px"] else "")
+        )
         print(f"{'':>10}  extend per 5 ms step: {per_layer} ms per layer; copy window out: {copies} ms")
 
 

@@ -41,37 +41,56 @@ def row(attack: str, outcome: str, how: str) -> None:
 def _cli(*args, env=None, user=False):
     if user:
         return _as_nobody(f"sys.exit(aosim.cli.main({list(map(str, args))!r}))", env)
-    return subprocess.run([sys.executable, "-m", "aosim.cli", *map(str, args)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "aosim.cli", *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def attacks(sim, proc, out, run_id, env) -> None:
     import aosim
     from aosim.errors import AosimError
     from aosim.transport.trust import Credential, client_trust, load_credential, save_credential
+
     reg = Path(env["AOSIM_RUNTIME_DIR"])
     info = json.loads((reg / f"{run_id}.json").read_text())
     endpoints = info["endpoints"]
     if os.geteuid() == 0:
         for verb in (["stop"], ["pause"], ["set", "recon.gain", "1.9"]):
             r = _cli("ctl", run_id, *verb, env=env, user=True)
-            row(f"another Unix user: `aosim ctl RUN {' '.join(verb)}`", "refused" if r.returncode == 2 else "FAILED",
-                r.stderr.strip().splitlines()[-1][:160] if r.stderr.strip() else f"exit {r.returncode}")
-        r = _as_nobody(f"info = json.load(open({str(reg / (run_id + '.json'))!r}))\n"
-                       f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r})))\n", env)
+            row(
+                f"another Unix user: `aosim ctl RUN {' '.join(verb)}`",
+                "refused" if r.returncode == 2 else "FAILED",
+                r.stderr.strip().splitlines()[-1][:160] if r.stderr.strip() else f"exit {r.returncode}",
+            )
+        r = _as_nobody(
+            f"info = json.load(open({str(reg / (run_id + '.json'))!r}))\n"
+            f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r})))\n",
+            env,
+        )
         k0 = _iteration(sim)
         ok = r.stdout.strip() == "0"
         _advances(sim, k0)
-        row("another Unix user: raw Zenoh session, junk stop, forged events, frame, stamps k0=10⁸, status, "
-            "hold state, ready token", "refused" if ok and proc.poll() is None else "FAILED",
-            f"linked to {r.stdout.strip() or '?'} of {len(endpoints)} participants; run went on")
+        row(
+            "another Unix user: raw Zenoh session, junk stop, forged events, frame, stamps k0=10⁸, status, "
+            "hold state, ready token",
+            "refused" if ok and proc.poll() is None else "FAILED",
+            f"linked to {r.stdout.strip() or '?'} of {len(endpoints)} participants; run went on",
+        )
     else:
         row("another Unix user", "not run", "needs root to switch users (tests/transport/test_trust.py does it)")
     k0 = _iteration(sim)
     n = _attacker(run_id, endpoints, None, _forgeries(run_id))
     _advances(sim, k0)
-    row("no password (same user, ports from /proc/net/tcp): the same puts", "refused" if n == 0 else "FAILED",
-        f"linked to {n} participants; the run went on to iteration {_iteration(sim)}")
+    row(
+        "no password (same user, ports from /proc/net/tcp): the same puts",
+        "refused" if n == 0 else "FAILED",
+        f"linked to {n} participants; the run went on to iteration {_iteration(sim)}",
+    )
     wrong = Path(tempfile.mkdtemp()) / "wrong.json"
     save_credential(wrong, Credential.new())
     n = _attacker(run_id, endpoints, client_trust(load_credential(wrong)), _forgeries(run_id))
@@ -80,42 +99,59 @@ def attacks(sim, proc, out, run_id, env) -> None:
         refused = False
     except AosimError as exc:
         refused, why = True, str(exc)
-    row("wrong password: `stop` and the same puts", "refused" if refused and n == 0 else "FAILED",
-        why[:120] if refused else "connected")
+    row(
+        "wrong password: `stop` and the same puts",
+        "refused" if refused and n == 0 else "FAILED",
+        why[:120] if refused else "connected",
+    )
     k0 = _iteration(sim)
-    n = _attacker(run_id, endpoints, client_trust(load_credential(info["client_credential"])), _forgeries(run_id),
-                  admitted=True)
-    sim._processes("status")                    # after the forged puts on the same links
+    n = _attacker(
+        run_id, endpoints, client_trust(load_credential(info["client_credential"])), _forgeries(run_id), admitted=True
+    )
+    sim._processes("status")  # after the forged puts on the same links
     k1 = _advances(sim, k0)
     held = any(st["held"] for st in sim.status())
     big = any(st["iteration"] >= 10**6 for st in sim.status())
-    row("client password (a client gone wrong): junk stop, forged final (Strehl 0.999) and error events, "
+    row(
+        "client password (a client gone wrong): junk stop, forged final (Strehl 0.999) and error events, "
         "slopes frame for iteration 0, 5 stamps at k0=10⁸, status push, hold state, ready token",
         "held" if proc.poll() is None and not held and not big else "FAILED",
         f"Zenoh access control dropped them at every participant ({n} linked); run at {k1}, not held, "
-        f"status iterations < 10⁶")
+        f"status iterations < 10⁶",
+    )
     gain = sim["recon"].params.gain
     sim["recon"].params.gain = 0.3
-    row("client password: set recon.gain 0.3 (a legitimate change)", "allowed", f"gain {gain} → "
-        f"{sim['recon'].params.gain}, audited")
+    row(
+        "client password: set recon.gain 0.3 (a legitimate change)",
+        "allowed",
+        f"gain {gain} → {sim['recon'].params.gain}, audited",
+    )
     control_answers(sim, run_id, env)
     sim.stop()
     proc.wait(120)
     summary = json.loads((out / "summary.json").read_text())
     from astropy.io import fits
+
     strehl = summary["science"]["h"]["strehl"]
     with fits.open(out / "science_h.fits") as f:
         fits_strehl = float(f[0].header["STREHL"])
-    row("forged final event rewrites summary.json", "held" if abs(strehl - fits_strehl) < 1e-6 else "FAILED",
-        f"summary Strehl {strehl:.4f} = FITS STREHL {fits_strehl:.4f}; status {summary['run']['status']}")
+    row(
+        "forged final event rewrites summary.json",
+        "held" if abs(strehl - fits_strehl) < 1e-6 else "FAILED",
+        f"summary Strehl {strehl:.4f} = FITS STREHL {fits_strehl:.4f}; status {summary['run']['status']}",
+    )
     audit = [json.loads(line) for f in sorted(out.glob("audit-*.jsonl")) for line in f.read_text().splitlines()]
     ident = {a.get("identity") for a in audit if a["verb"] == "set"}
-    row("audit under a client name the client chose", "held" if ident and None not in ident else "FAILED",
-        f"entries carry identity {sorted(ident)!r} (plus the claimed client name)")
+    row(
+        "audit under a client name the client chose",
+        "held" if ident and None not in ident else "FAILED",
+        f"entries carry identity {sorted(ident)!r} (plus the claimed client name)",
+    )
 
 
 def control_answers(sim, run_id, env) -> None:
     from aosim.errors import AosimError
+
     times = {"success": [], "error": []}
     for _ in range(20):
         for kind, path in (("success", "gain"), ("error", "gian")):
@@ -126,9 +162,12 @@ def control_answers(sim, run_id, env) -> None:
                 pass
             times[kind].append((time.perf_counter() - t) * 1e3)
     ok, err = statistics.median(times["success"]), statistics.median(times["error"])
-    row("an error reply takes the client's whole 10 s timeout", "fixed",
+    row(
+        "an error reply takes the client's whole 10 s timeout",
+        "fixed",
         f"one process per service: error {err:.1f} ms median vs success {ok:.1f} ms (20 each; max error "
-        f"{max(times['error']):.1f} ms)")
+        f"{max(times['error']):.1f} ms)",
+    )
     for args in (["step", "abc"], ["step", "-5"], ["get", "recon.gian"]):
         r = _cli("ctl", run_id, *args, env=env)
         lines = r.stderr.strip().splitlines()
@@ -139,20 +178,32 @@ def control_answers(sim, run_id, env) -> None:
 def ambiguous() -> None:
     reg = Path(tempfile.mkdtemp())
     for rid in ("dup-aaaaaa", "dup-bbbbbb"):
-        (reg / f"{rid}.json").write_text(json.dumps({"run_id": rid, "name": "dup", "endpoints": [],
-                                                     "pid": os.getpid(), "started": time.time()}))
+        (reg / f"{rid}.json").write_text(
+            json.dumps({"run_id": rid, "name": "dup", "endpoints": [], "pid": os.getpid(), "started": time.time()})
+        )
     r = _cli("ctl", "dup", "stop", env={**os.environ, "AOSIM_RUNTIME_DIR": str(reg)})
-    row("`aosim ctl NAME stop` with two runs of that name", "refused" if r.returncode == 2 else "FAILED",
-        r.stderr.strip()[:160])
+    row(
+        "`aosim ctl NAME stop` with two runs of that name",
+        "refused" if r.returncode == 2 else "FAILED",
+        r.stderr.strip()[:160],
+    )
 
 
 def inputs() -> None:
     from aosim.cli import check_manifest
     from aosim.errors import AosimError, ManifestError
+
     scao = ROOT / "compose" / "scao-8m.toml"
-    for override in ("shared.telescope_diameter_m=1e-9", "science.targets.0.wavelength_m=1e-30", "run.seed=-5",
-                     "atmos.L0_m=inf", "shared.pupil_pixels=100000", "science.targets.0.wavelength_m=1.65",
-                     "atmos.r0_m=16", "run.iterations=50"):
+    for override in (
+        "shared.telescope_diameter_m=1e-9",
+        "science.targets.0.wavelength_m=1e-30",
+        "run.seed=-5",
+        "atmos.L0_m=inf",
+        "shared.pupil_pixels=100000",
+        "science.targets.0.wavelength_m=1.65",
+        "atmos.r0_m=16",
+        "run.iterations=50",
+    ):
         try:
             check_manifest(scao, [override])
             row(f"`--set {override}`", "FAILED", "accepted")
@@ -163,15 +214,34 @@ def inputs() -> None:
 
 def main() -> int:
     from tests.helpers import connect_when_up, stop_process
+
     reg = Path(tempfile.mkdtemp(prefix="aosim-attack-runs-"))
     reg.chmod(0o755)
     out = Path(tempfile.mkdtemp(prefix="aosim-attack-out-"))
     env = {**os.environ, "AOSIM_RUNTIME_DIR": str(reg), "AOSIM_CACHE": str(out / "cache")}
     os.environ["AOSIM_RUNTIME_DIR"] = str(reg)
     run_id = f"attack-{os.getpid()}"
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(CTL), "--out", str(out / "run"),
-                             "--quiet", "--run-id", run_id, "--set", "run.iterations=100000"], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(CTL),
+            "--out",
+            str(out / "run"),
+            "--quiet",
+            "--run-id",
+            run_id,
+            "--set",
+            "run.iterations=100000",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         sim = connect_when_up(run_id, proc, 5, timeout_s=300)
         attacks(sim, proc, out / "run", run_id, env)
@@ -180,13 +250,19 @@ def main() -> int:
         stop_process(proc)
     ambiguous()
     inputs()
-    for what in ("killing the launcher leaves no summary.json and a stale registration",
-                 "a SIGSTOPped worker reported as vanished", "SIGTERM ignored during a long set-up",
-                 "Ctrl-C during start-up ends failed/1, not stopped/130"):
+    for what in (
+        "killing the launcher leaves no summary.json and a stale registration",
+        "a SIGSTOPped worker reported as vanished",
+        "SIGTERM ignored during a long set-up",
+        "Ctrl-C during start-up ends failed/1, not stopped/130",
+    ):
         row(what, "not yet", "item 4: in the runner being refactored (issue #18), left for it")
     row("resume a killed run (`aosim up --resume`)", "not yet", "item 5: left with item 4")
-    row("frames, events, stamps accepted only from the participant that owns the key", "not yet",
-        "item 2: participants share one Zenoh user; see docs/security.md")
+    row(
+        "frames, events, stamps accepted only from the participant that owns the key",
+        "not yet",
+        "item 2: participants share one Zenoh user; see docs/security.md",
+    )
     print("\n| attack or fault | outcome | how |\n|---|---|---|")
     for attack, outcome, how in rows:
         print(f"| {attack} | {outcome} | {how.replace('|', '/')} |")

@@ -34,8 +34,22 @@ SCAO = ROOT / "compose" / "scao-8m.toml"
 
 def run(mode: str, auth: bool, iterations: int, cache: str) -> dict:
     out = tempfile.mkdtemp(prefix="auth-bench-")
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(SCAO), "--out", out, "--iterations", str(iterations),
-           "--quiet", "--set", f"recon.cache_dir={cache}", "--set", f"bus.auth={'true' if auth else 'false'}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aosim.cli",
+        "up",
+        str(SCAO),
+        "--out",
+        out,
+        "--iterations",
+        str(iterations),
+        "--quiet",
+        "--set",
+        f"recon.cache_dir={cache}",
+        "--set",
+        f"bus.auth={'true' if auth else 'false'}",
+    ]
     if mode == "single":
         cmd.append("--single-process")
     t0 = time.perf_counter()
@@ -44,8 +58,13 @@ def run(mode: str, auth: bool, iterations: int, cache: str) -> dict:
     if proc.returncode != 0:
         raise SystemExit(f"scao-8m {mode} auth={auth} failed:\n{proc.stderr[-2000:]}")
     s = json.loads((Path(out) / "summary.json").read_text())
-    return {"mode": mode, "auth": auth, "iteration_ms": s["timing"]["iteration_ms_median"], "wall_s": wall,
-            "strehl": s["science"]["h"]["strehl"]}
+    return {
+        "mode": mode,
+        "auth": auth,
+        "iteration_ms": s["timing"]["iteration_ms_median"],
+        "wall_s": wall,
+        "strehl": s["science"]["h"]["strehl"],
+    }
 
 
 def ping_pong_block(trust, n: int, size: int) -> float:
@@ -56,18 +75,21 @@ def ping_pong_block(trust, n: int, size: int) -> float:
 
     sys.path.insert(0, str(ROOT))
     from aosim.transport.bus import free_ports, zenoh_config
+
     endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     a = zenoh.open(zenoh_config([endpoint], [], shm=False, trust=trust))
     b = zenoh.open(zenoh_config([], [endpoint], shm=False, trust=trust))
     back = threading.Event()
     pong, ping = a.declare_publisher("bench/pong"), b.declare_publisher("bench/ping")
-    subs = [a.declare_subscriber("bench/ping", lambda s: pong.put(s.payload)),
-            b.declare_subscriber("bench/pong", lambda s: back.set())]
+    subs = [
+        a.declare_subscriber("bench/ping", lambda s: pong.put(s.payload)),
+        b.declare_subscriber("bench/pong", lambda s: back.set()),
+    ]
     try:
         while not list(b.info.peers_zid()):
             time.sleep(0.01)
         payload, times = bytes(size), []
-        for i in range(n + 50):        # the first 50: declarations still propagating
+        for i in range(n + 50):  # the first 50: declarations still propagating
             back.clear()
             t0 = time.perf_counter()
             ping.put(payload)
@@ -85,6 +107,7 @@ def ping_pong_block(trust, n: int, size: int) -> float:
 def micro(rounds: int) -> None:
     sys.path.insert(0, str(ROOT))
     from aosim.transport.trust import Credential, participant_trust, write_dictionary
+
     cred = Credential.new()
     users = Path(tempfile.mkdtemp(prefix="auth-bench-")) / "users"
     write_dictionary(users, cred)
@@ -94,11 +117,13 @@ def micro(rounds: int) -> None:
     for size in (1024, 65536):
         res = {True: [], False: []}
         for r in range(rounds):
-            for auth in ((True, False) if r % 2 == 0 else (False, True)):
+            for auth in (True, False) if r % 2 == 0 else (False, True):
                 res[auth].append(ping_pong_block(trust if auth else None, 2000, size))
         for auth in (False, True):
-            print(f"| {size} B | {'user/password + access control' if auth else 'none'} | {rounds} | "
-                  f"{statistics.median(res[auth]):.1f} | {', '.join(f'{x:.0f}' for x in res[auth])} |")
+            print(
+                f"| {size} B | {'user/password + access control' if auth else 'none'} | {rounds} | "
+                f"{statistics.median(res[auth]):.1f} | {', '.join(f'{x:.0f}' for x in res[auth])} |"
+            )
 
 
 def main() -> int:
@@ -113,15 +138,18 @@ def main() -> int:
         print(f"\nload average at the end: {os.getloadavg()}")
         return 0
     cache = tempfile.mkdtemp(prefix="auth-bench-imat-")
-    run("single", True, 101, cache)      # measure the interaction matrix once
+    run("single", True, 101, cache)  # measure the interaction matrix once
     results = []
     for r in range(args.rounds):
         for mode in args.modes.split(","):
-            for auth in ((True, False) if r % 2 == 0 else (False, True)):
+            for auth in (True, False) if r % 2 == 0 else (False, True):
                 res = run(mode, auth, args.iterations, cache)
                 results.append(res)
-                print(f"round {r} {mode:6s} auth={str(auth):5s} {res['iteration_ms']:.3f} ms/iteration "
-                      f"(wall {res['wall_s']:.1f} s, Strehl {res['strehl']:.4f})", flush=True)
+                print(
+                    f"round {r} {mode:6s} auth={str(auth):5s} {res['iteration_ms']:.3f} ms/iteration "
+                    f"(wall {res['wall_s']:.1f} s, Strehl {res['strehl']:.4f})",
+                    flush=True,
+                )
     print("\n| placement | bus.auth | runs | ms/iteration (median of runs) | min–max | wall s (median) |")
     print("|---|---|---|---|---|---|")
     for mode in args.modes.split(","):
@@ -130,9 +158,13 @@ def main() -> int:
             ms = [x["iteration_ms"] for x in results if x["mode"] == mode and x["auth"] == auth]
             wall = [x["wall_s"] for x in results if x["mode"] == mode and x["auth"] == auth]
             med[auth] = statistics.median(ms)
-            print(f"| {mode} | {str(auth).lower()} | {len(ms)} | {med[auth]:.3f} | {min(ms):.3f}–{max(ms):.3f} | "
-                  f"{statistics.median(wall):.1f} |")
-        print(f"| {mode} | cost | | {med[True] - med[False]:+.3f} ms ({(med[True] / med[False] - 1) * 100:+.1f} %) | | |")
+            print(
+                f"| {mode} | {str(auth).lower()} | {len(ms)} | {med[auth]:.3f} | {min(ms):.3f}–{max(ms):.3f} | "
+                f"{statistics.median(wall):.1f} |"
+            )
+        print(
+            f"| {mode} | cost | | {med[True] - med[False]:+.3f} ms ({(med[True] / med[False] - 1) * 100:+.1f} %) | | |"
+        )
     print(f"\nload average at the end: {os.getloadavg()}")
     return 0
 

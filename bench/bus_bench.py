@@ -80,13 +80,15 @@ def maxrss_mib() -> float:
 
 def probe_indices(n_elems: int):
     import numpy as np
+
     return np.unique(np.linspace(0, n_elems - 1, N_PROBE).astype(np.int64))
 
 
 def expected_values(seq: int, nidx: int):
     import numpy as np
+
     # exact in float32 (< 2**24 for any realistic run)
-    return (np.arange(nidx, dtype=np.float32) + np.float32(1 + (seq * 7) % 1_000_000))
+    return np.arange(nidx, dtype=np.float32) + np.float32(1 + (seq * 7) % 1_000_000)
 
 
 # --------------------------------------------------------------------------------------- receiver
@@ -108,7 +110,7 @@ def receiver_main(path: str, endpoint: str, run_id: str, ready_q) -> None:
         def handle(payload) -> None:
             t_cb = time.monotonic_ns()
             shm = payload.as_shm() is not None if hasattr(payload, "as_shm") else False
-            data = payload.to_bytes()          # what Bus.subscribe hands a callback
+            data = payload.to_bytes()  # what Bus.subscribe hands a callback
             header, arr = frames.decode_frame(data)
             seq = header.iteration
             ok = True
@@ -120,30 +122,40 @@ def receiver_main(path: str, endpoint: str, run_id: str, ready_q) -> None:
                     for old in readers.values():
                         old.close()
                     readers.clear()
-                    r = readers[lane["segment"]] = LaneReader(lane["segment"], lane["nbytes"],
-                                                              header.meta["slots"])
+                    r = readers[lane["segment"]] = LaneReader(lane["segment"], lane["nbytes"], header.meta["slots"])
                 arr = r.view(header)
             n = arr.size
             idx = idx_cache.get(n)
             if idx is None:
                 idx = idx_cache[n] = probe_indices(n)
-            got = arr.reshape(-1)[idx]             # touches N_PROBE pages spread over the array
+            got = arr.reshape(-1)[idx]  # touches N_PROBE pages spread over the array
             if not np.array_equal(got, expected_values(seq, idx.size)):
                 ok, err = False, f"content mismatch at frame {seq}"
             if lane is not None:
                 try:
                     r.check(lane["slot"], lane["seq"])
-                except Exception as exc:          # StaleSlotError: the writer lapped us
+                except Exception as exc:  # StaleSlotError: the writer lapped us
                     ok, err = False, str(exc)
             t_ready = time.monotonic_ns()
             del arr, got, data
-            bus.publish_msg(ack_pub, {"seq": seq, "t0": header.meta["t0"], "t_cb": t_cb, "t_ready": t_ready,
-                                      "shm": shm, "ok": ok, "err": err, "rss": maxrss_mib()})
+            bus.publish_msg(
+                ack_pub,
+                {
+                    "seq": seq,
+                    "t0": header.meta["t0"],
+                    "t_cb": t_cb,
+                    "t_ready": t_ready,
+                    "shm": shm,
+                    "ok": ok,
+                    "err": err,
+                    "rss": maxrss_mib(),
+                },
+            )
 
         def on_sample(sample):
             try:
                 handle(sample.payload)
-            except Exception as exc:   # never let an exception vanish inside Zenoh's thread
+            except Exception as exc:  # never let an exception vanish inside Zenoh's thread
                 bus.publish_msg(ack_pub, {"seq": -2, "ok": False, "err": f"{type(exc).__name__}: {exc}"})
 
         def on_ctl(sample):
@@ -155,7 +167,7 @@ def receiver_main(path: str, endpoint: str, run_id: str, ready_q) -> None:
 
         sub = bus.session.declare_subscriber(bus.key(*KEY_DATA), on_sample)
         ctl = bus.session.declare_subscriber(bus.key(*KEY_CTL), on_ctl)
-        bus._closers.extend([sub, ctl])   # Bus.close undeclares them (hang-at-exit otherwise)
+        bus._closers.extend([sub, ctl])  # Bus.close undeclares them (hang-at-exit otherwise)
         ready_q.put(("receiver", "listening"))
         if not done.wait(300):
             raise TimeoutError("receiver: no 'bye' within 300 s")
@@ -170,8 +182,9 @@ def receiver_main(path: str, endpoint: str, run_id: str, ready_q) -> None:
 
 
 # ----------------------------------------------------------------------------------------- sender
-def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, n_warm: int, n_tp: int,
-                window: int, result_q) -> None:
+def sender_main(
+    path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, n_warm: int, n_tp: int, window: int, result_q
+) -> None:
     import numpy as np
     from aosim.transport import frames
     from aosim.transport.bus import Bus
@@ -197,6 +210,7 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
 
         def on_ack(data: bytes) -> None:
             import msgpack
+
             msg = msgpack.unpackb(data, raw=False)
             with cond:
                 if msg["seq"] == -1:
@@ -232,16 +246,23 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
         run_id_ = bus.run_id
 
         def publish(seq: int) -> tuple[int, int, int]:
-            flat[idx] = expected_values(seq, idx.size)     # frame-specific probe values
+            flat[idx] = expected_values(seq, idx.size)  # frame-specific probe values
             t0 = time.monotonic_ns()
             if lane is not None:
                 slot, lseq, off = lane.write(src)
-                h = frames.make_header(run_id_, "bench", "out", seq, 0.0, src, meta={"t0": t0, "slots": slots},
-                                       lane={"segment": lane.name, "slot": slot, "seq": lseq, "offset": off,
-                                             "nbytes": nbytes})
+                h = frames.make_header(
+                    run_id_,
+                    "bench",
+                    "out",
+                    seq,
+                    0.0,
+                    src,
+                    meta={"t0": t0, "slots": slots},
+                    lane={"segment": lane.name, "slot": slot, "seq": lseq, "offset": off, "nbytes": nbytes},
+                )
                 data = frames.encode_frame(h, None)
                 t_enc = time.monotonic_ns()
-                bus.put(pub, data, use_shm=False)          # as scheduler._publish
+                bus.put(pub, data, use_shm=False)  # as scheduler._publish
             else:
                 h = frames.make_header(run_id_, "bench", "out", seq, 0.0, src, meta={"t0": t0})
                 data = frames.encode_frame(h, src)
@@ -264,10 +285,19 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
             t0, t_enc, t1 = publish(seq)
             a = wait_ack(seq)
             if seq >= n_warm:
-                lat.append({"e2e": a["t_ready"] - t0, "send": t1 - t0, "encode": t_enc - t0,
-                            "deliver": a["t_ready"] - t1, "handoff": a["t_ready"] - t_enc,
-                            "put": t1 - t_enc, "recv": a["t_ready"] - a["t_cb"], "cb": a["t_cb"] - t0,
-                            "shm": a["shm"]})
+                lat.append(
+                    {
+                        "e2e": a["t_ready"] - t0,
+                        "send": t1 - t0,
+                        "encode": t_enc - t0,
+                        "deliver": a["t_ready"] - t1,
+                        "handoff": a["t_ready"] - t_enc,
+                        "put": t1 - t_enc,
+                        "recv": a["t_ready"] - a["t_cb"],
+                        "cb": a["t_cb"] - t0,
+                        "shm": a["shm"],
+                    }
+                )
         # ---- throughput, streaming with a window
         base = n_warm + n_lat
         t_start = time.monotonic_ns()
@@ -287,18 +317,30 @@ def sender_main(path: str, endpoint: str, run_id: str, nbytes: int, n_lat: int, 
             return v[min(len(v) - 1, int(round(p * (len(v) - 1))))] / 1e6
 
         result = {
-            "path": path, "nbytes": nbytes, "n_lat": len(lat), "n_tp": n_tp, "window": window,
-            "e2e_med_ms": q("e2e", 0.5), "e2e_p90_ms": q("e2e", 0.9),
-            "send_med_ms": q("send", 0.5), "send_p90_ms": q("send", 0.9),
-            "encode_med_ms": q("encode", 0.5), "put_med_ms": q("put", 0.5),
-            "recv_med_ms": q("recv", 0.5), "cb_med_ms": q("cb", 0.5),
-            "deliver_med_ms": q("deliver", 0.5), "deliver_p90_ms": q("deliver", 0.9),
-            "handoff_med_ms": q("handoff", 0.5), "handoff_p90_ms": q("handoff", 0.9),
+            "path": path,
+            "nbytes": nbytes,
+            "n_lat": len(lat),
+            "n_tp": n_tp,
+            "window": window,
+            "e2e_med_ms": q("e2e", 0.5),
+            "e2e_p90_ms": q("e2e", 0.9),
+            "send_med_ms": q("send", 0.5),
+            "send_p90_ms": q("send", 0.9),
+            "encode_med_ms": q("encode", 0.5),
+            "put_med_ms": q("put", 0.5),
+            "recv_med_ms": q("recv", 0.5),
+            "cb_med_ms": q("cb", 0.5),
+            "deliver_med_ms": q("deliver", 0.5),
+            "deliver_p90_ms": q("deliver", 0.9),
+            "handoff_med_ms": q("handoff", 0.5),
+            "handoff_p90_ms": q("handoff", 0.9),
             "shm_frac": sum(1 for x in lat if x["shm"]) / len(lat),
             "tp_MBps": nbytes * n_tp / ((t_end - t_start) / 1e9) / 1e6,
             "tp_fps": n_tp / ((t_end - t_start) / 1e9),
-            "tp_complete": tp_ok, "errors": errors[:3],
-            "sender_rss_mib": maxrss_mib(), "receiver_rss_mib": recv_rss,
+            "tp_complete": tp_ok,
+            "errors": errors[:3],
+            "sender_rss_mib": maxrss_mib(),
+            "receiver_rss_mib": recv_rss,
         }
         ctl_pub.put(json.dumps({"type": "bye"}))
         time.sleep(0.05)
@@ -334,6 +376,7 @@ def frame_counts(nbytes: int, quick: bool) -> tuple[int, int, int]:
 
 def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: float) -> dict:
     from aosim.transport.bus import free_ports
+
     port = free_ports(1)[0]
     endpoint = f"tcp/127.0.0.1:{port}"
     run_id = f"bench{os.getpid()}{path}{nbytes}"
@@ -354,8 +397,9 @@ def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: f
             break
         if m[0] == "receiver_error":
             raise RuntimeError(m[1])
-    tx = ctx.Process(target=sender_main, args=(path, endpoint, run_id, nbytes, n_lat, n_warm, n_tp, window, q),
-                     daemon=True)
+    tx = ctx.Process(
+        target=sender_main, args=(path, endpoint, run_id, nbytes, n_lat, n_warm, n_tp, window, q), daemon=True
+    )
     tx.start()
     result, errs = None, []
     deadline = time.monotonic() + timeout_s
@@ -380,8 +424,10 @@ def run_pair(ctx, path: str, nbytes: int, quick: bool, window: int, timeout_s: f
 
 
 def print_table(results: list[dict], file=sys.stdout) -> None:
-    hdr = ("| path | size | e2e median ms | e2e p90 ms | sender ms (prep + put) | after prep ms (med / p90) | after put ms (med / p90) "
-           "| receiver ms | via Zenoh SHM | stream MB/s | stream frames/s | peak RSS tx / rx MiB |")
+    hdr = (
+        "| path | size | e2e median ms | e2e p90 ms | sender ms (prep + put) | after prep ms (med / p90) | after put ms (med / p90) "
+        "| receiver ms | via Zenoh SHM | stream MB/s | stream frames/s | peak RSS tx / rx MiB |"
+    )
     print(hdr, file=file)
     print("|---" * (hdr.count("|") - 1) + "|", file=file)
     for r in results:
@@ -389,12 +435,15 @@ def print_table(results: list[dict], file=sys.stdout) -> None:
             print(f"| {r['path']} | {fmt_size(r['nbytes'])} | FAILED: {r['failed'][:200]!r} |||||||||", file=file)
             continue
         bad = "" if not r["errors"] and r["tp_complete"] else " (ERRORS: " + "; ".join(r["errors"]) + ")"
-        print(f"| {r['path']} | {fmt_size(r['nbytes'])} | {r['e2e_med_ms']:.3f} | {r['e2e_p90_ms']:.3f} | "
-              f"{r['send_med_ms']:.3f} ({r['encode_med_ms']:.3f}+{r['put_med_ms']:.3f}) | "
-              f"{r['handoff_med_ms']:.3f} / {r['handoff_p90_ms']:.3f} | "
-              f"{r['deliver_med_ms']:.3f} / {r['deliver_p90_ms']:.3f} | {r['recv_med_ms']:.3f} | "
-              f"{r['shm_frac'] * 100:.0f} % | {r['tp_MBps']:.0f} | {r['tp_fps']:.0f} | "
-              f"{r['sender_rss_mib']:.0f} / {r['receiver_rss_mib']:.0f}{bad} |", file=file)
+        print(
+            f"| {r['path']} | {fmt_size(r['nbytes'])} | {r['e2e_med_ms']:.3f} | {r['e2e_p90_ms']:.3f} | "
+            f"{r['send_med_ms']:.3f} ({r['encode_med_ms']:.3f}+{r['put_med_ms']:.3f}) | "
+            f"{r['handoff_med_ms']:.3f} / {r['handoff_p90_ms']:.3f} | "
+            f"{r['deliver_med_ms']:.3f} / {r['deliver_p90_ms']:.3f} | {r['recv_med_ms']:.3f} | "
+            f"{r['shm_frac'] * 100:.0f} % | {r['tp_MBps']:.0f} | {r['tp_fps']:.0f} | "
+            f"{r['sender_rss_mib']:.0f} / {r['receiver_rss_mib']:.0f}{bad} |",
+            file=file,
+        )
 
 
 def crossover(results: list[dict], a: str = "shm", b: str = "lane", key: str = "e2e_med_ms") -> str:
@@ -450,13 +499,17 @@ def main(argv=None) -> int:
             t = time.monotonic()
             r = run_pair(ctx, p, n, args.quick, args.window, args.timeout)
             results.append(r)
-            state = "FAILED " + r["failed"][:300] if "failed" in r else (
-                f"e2e {r['e2e_med_ms']:.3f} ms, {r['tp_MBps']:.0f} MB/s")
-            print(f"  {p:4s} {fmt_size(n):>8s}: {state}  [{time.monotonic() - t:.1f} s]", file=sys.stderr,
-                  flush=True)
-    print(f"\nbus_bench: {len(results)} pairs in {time.monotonic() - t_all:.1f} s, window {args.window}, "
-          f"MALLOC_ARENA_MAX={os.environ.get('MALLOC_ARENA_MAX')}, nproc {os.cpu_count()}, "
-          f"load average before {load0[0]:.2f} / after {os.getloadavg()[0]:.2f}\n")
+            state = (
+                "FAILED " + r["failed"][:300]
+                if "failed" in r
+                else (f"e2e {r['e2e_med_ms']:.3f} ms, {r['tp_MBps']:.0f} MB/s")
+            )
+            print(f"  {p:4s} {fmt_size(n):>8s}: {state}  [{time.monotonic() - t:.1f} s]", file=sys.stderr, flush=True)
+    print(
+        f"\nbus_bench: {len(results)} pairs in {time.monotonic() - t_all:.1f} s, window {args.window}, "
+        f"MALLOC_ARENA_MAX={os.environ.get('MALLOC_ARENA_MAX')}, nproc {os.cpu_count()}, "
+        f"load average before {load0[0]:.2f} / after {os.getloadavg()[0]:.2f}\n"
+    )
     print_table(results)
     if "shm" in paths and "lane" in paths:
         print("\ncrossover (e2e median, lane vs inline SHM):\n  " + crossover(results))

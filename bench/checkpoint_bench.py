@@ -43,8 +43,9 @@ def _run_in_process(every: int, iterations: int) -> dict:
 
     manifest = load_manifest(SCAO, [f"run.checkpoint_every={every}", f"run.iterations={iterations}"])
     out = Path(tempfile.mkdtemp(prefix="ck-bench-"))
-    runner = ProcessRunner(manifest, [s.name for s in manifest.services], "ck-bench", out, log=lambda m: None,
-                           plan=compile_plan(manifest))
+    runner = ProcessRunner(
+        manifest, [s.name for s in manifest.services], "ck-bench", out, log=lambda m: None, plan=compile_plan(manifest)
+    )
     got: dict = {"save_s": [], "bytes": [], "fits_s": []}
     try:
         runner.setup()
@@ -57,6 +58,7 @@ def _run_in_process(every: int, iterations: int) -> dict:
                 save(K)
                 got["save_s"].append(time.perf_counter() - t0)
                 got["bytes"].append(writer.last_bytes)
+
             writer.save = timed
             science = runner.stages["science"]
             fits = science.checkpoint
@@ -65,10 +67,11 @@ def _run_in_process(every: int, iterations: int) -> dict:
                 t0 = time.perf_counter()
                 fits()
                 got["fits_s"].append(time.perf_counter() - t0)
+
             science.checkpoint = timed_fits
         marks = []
         runner.run(on_iteration=lambda k: marks.append(time.perf_counter()))
-        got["loop_ms"] = (marks[-1] - marks[0]) / (len(marks) - 1) * 1e3   # mean, iterations 1 … n−1
+        got["loop_ms"] = (marks[-1] - marks[0]) / (len(marks) - 1) * 1e3  # mean, iterations 1 … n−1
         got["per_stage"] = {}
         for name, stage in runner.stages.items():
             arrays: dict = {}
@@ -81,30 +84,50 @@ def _run_in_process(every: int, iterations: int) -> dict:
 
 def part1(every: int, iterations: int, repeat: int) -> None:
     runs = {0: [], every: []}
-    for _ in range(repeat):      # A B A B ...: load from elsewhere hits both alike
+    for _ in range(repeat):  # A B A B ...: load from elsewhere hits both alike
         for e in (0, every):
             runs[e].append(_run_in_process(e, iterations))
     ck = runs[every]
     saves = [t for r in ck for t in r["save_s"]]
     fits = [t for r in ck for t in r["fits_s"]]
-    print(f"scao-8m, one process, no bus, {iterations} iterations, run.checkpoint_every = {every}: "
-          f"{len(ck[0]['save_s'])} checkpoints a run, {repeat} runs")
-    print(f"  size of one checkpoint: {statistics.median(ck[0]['bytes']) / 1e6:.2f} MB "
-          f"({', '.join(f'{n} {b / 1e6:.2f}' for n, b in ck[0]['per_stage'].items())} MB)")
-    print(f"  time to write the state (state(), npz + JSON, fsync, rename): median {statistics.median(saves) * 1e3:.1f} ms, "
-          f"max {max(saves) * 1e3:.1f} ms; the science FITS (Stage.checkpoint): median "
-          f"{statistics.median(fits) * 1e3:.1f} ms")
+    print(
+        f"scao-8m, one process, no bus, {iterations} iterations, run.checkpoint_every = {every}: "
+        f"{len(ck[0]['save_s'])} checkpoints a run, {repeat} runs"
+    )
+    print(
+        f"  size of one checkpoint: {statistics.median(ck[0]['bytes']) / 1e6:.2f} MB "
+        f"({', '.join(f'{n} {b / 1e6:.2f}' for n, b in ck[0]['per_stage'].items())} MB)"
+    )
+    print(
+        f"  time to write the state (state(), npz + JSON, fsync, rename): median {statistics.median(saves) * 1e3:.1f} ms, "
+        f"max {max(saves) * 1e3:.1f} ms; the science FITS (Stage.checkpoint): median "
+        f"{statistics.median(fits) * 1e3:.1f} ms"
+    )
     print(f"  state writes per iteration: {statistics.median(saves) * 1e3 / every:.3f} ms (median write / {every})")
     m0 = [r["loop_ms"] for r in runs[0]]
     m1 = [r["loop_ms"] for r in ck]
-    print(f"  mean ms per iteration: every=0 {statistics.median(m0):.3f} [{' '.join(f'{x:.2f}' for x in m0)}], "
-          f"every={every} {statistics.median(m1):.3f} [{' '.join(f'{x:.2f}' for x in m1)}]")
+    print(
+        f"  mean ms per iteration: every=0 {statistics.median(m0):.3f} [{' '.join(f'{x:.2f}' for x in m0)}], "
+        f"every={every} {statistics.median(m1):.3f} [{' '.join(f'{x:.2f}' for x in m1)}]"
+    )
 
 
 def run_up(every: int, mode: str, iterations: int, cache: str) -> dict:
     out = tempfile.mkdtemp(prefix="ck-bench-up-")
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(SCAO), "--out", out, "--iterations", str(iterations),
-           "--quiet", "--set", f"run.checkpoint_every={every}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aosim.cli",
+        "up",
+        str(SCAO),
+        "--out",
+        out,
+        "--iterations",
+        str(iterations),
+        "--quiet",
+        "--set",
+        f"run.checkpoint_every={every}",
+    ]
     if mode == "single":
         cmd.append("--single-process")
     proc = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True, env={**os.environ, "AOSIM_CACHE": cache})
@@ -119,14 +142,23 @@ def part2(every: int, iterations: int, repeat: int, modes: list[str], cache: str
         for mode in modes:
             for e in (0, every):
                 got.setdefault((mode, e), []).append(run_up(e, mode, iterations, cache))
-    print(f"scao-8m through `aosim up`, {iterations} iterations, median of {repeat} runs "
-          f"(ms per iteration: mean / median)")
+    print(
+        f"scao-8m through `aosim up`, {iterations} iterations, median of {repeat} runs "
+        f"(ms per iteration: mean / median)"
+    )
     for mode in modes:
-        row = {e: (statistics.median(t["iteration_ms_mean"] for t in got[(mode, e)]),
-                   statistics.median(t["iteration_ms_median"] for t in got[(mode, e)])) for e in (0, every)}
+        row = {
+            e: (
+                statistics.median(t["iteration_ms_mean"] for t in got[(mode, e)]),
+                statistics.median(t["iteration_ms_median"] for t in got[(mode, e)]),
+            )
+            for e in (0, every)
+        }
         (m0, d0), (m1, d1) = row[0], row[every]
-        print(f"  {mode:<7} every=0: {m0:.3f} / {d0:.3f}   every={every}: {m1:.3f} / {d1:.3f}   "
-              f"cost {m1 - m0:+.3f} ms per iteration ({(m1 - m0) / m0 * 100:+.1f} %)")
+        print(
+            f"  {mode:<7} every=0: {m0:.3f} / {d0:.3f}   every={every}: {m1:.3f} / {d1:.3f}   "
+            f"cost {m1 - m0:+.3f} ms per iteration ({(m1 - m0) / m0 * 100:+.1f} %)"
+        )
 
 
 def main():
@@ -140,7 +172,7 @@ def main():
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     print(f"load average before: {os.getloadavg()[0]:.1f} (1 min), {os.cpu_count()} CPUs")
     cache = tempfile.mkdtemp(prefix="imat-")
-    run_up(0, "single", 101, cache)   # warm the interaction-matrix cache (not timed; exposure_start = 100)
+    run_up(0, "single", 101, cache)  # warm the interaction-matrix cache (not timed; exposure_start = 100)
     os.environ["AOSIM_CACHE"] = cache
     part1(args.every, args.iterations, args.repeat)
     if not args.skip_up:

@@ -46,12 +46,18 @@ def compare(a: Path, b: Path) -> bool:
                 continue
             for i, (ha, hb) in enumerate(zip(fa, fb)):
                 data = (ha.data is None and hb.data is None) or (
-                    ha.data is not None and hb.data is not None and ha.data.dtype == hb.data.dtype
-                    and ha.data.shape == hb.data.shape and ha.data.tobytes() == hb.data.tobytes())
+                    ha.data is not None
+                    and hb.data is not None
+                    and ha.data.dtype == hb.data.dtype
+                    and ha.data.shape == hb.data.shape
+                    and ha.data.tobytes() == hb.data.tobytes()
+                )
                 header = _header(ha) == _header(hb)
                 shape = None if ha.data is None else np.shape(ha.data)
-                print(f"{name}[{i}] data {'IDENTICAL' if data else 'DIFFERENT'} {shape}, "
-                      f"header {'same' if header else 'DIFFERENT'}")
+                print(
+                    f"{name}[{i}] data {'IDENTICAL' if data else 'DIFFERENT'} {shape}, "
+                    f"header {'same' if header else 'DIFFERENT'}"
+                )
                 same &= data and header
     return same
 

@@ -74,10 +74,28 @@ def run_case(name: str, iterations: int, exposure_start: int = 1) -> dict:
     rss_file = out / "max_rss_kb"
     # GNU time reports the run's own peak RSS (getrusage of this process's children would start
     # from this process's RSS at fork, and keeps the largest child's)
-    cmd = ["/usr/bin/time", "-f", "%M", "-o", str(rss_file), sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / f"{name}.toml"), "--out", str(out),
-           "--iterations", str(iterations), "--single-process", "--quiet", "--set", f"science.exposure_start={exposure_start}"]
+    cmd = [
+        "/usr/bin/time",
+        "-f",
+        "%M",
+        "-o",
+        str(rss_file),
+        sys.executable,
+        "-m",
+        "aosim.cli",
+        "up",
+        str(ROOT / "compose" / f"{name}.toml"),
+        "--out",
+        str(out),
+        "--iterations",
+        str(iterations),
+        "--single-process",
+        "--quiet",
+        "--set",
+        f"science.exposure_start={exposure_start}",
+    ]
     if exposure_start >= iterations:
-        cmd.append("--allow-implausible")   # no long exposure on purpose (aosim/compose/plausibility.py)
+        cmd.append("--allow-implausible")  # no long exposure on purpose (aosim/compose/plausibility.py)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -88,10 +106,14 @@ def run_case(name: str, iterations: int, exposure_start: int = 1) -> dict:
     timing = summary["timing"]
     loop_s = timing["iteration_ms_mean"] * iterations / 1e3
     # the process's whole wall time (interpreter, imports, manifest validation included) less its loop
-    return {"wall_s": wall, "setup_s": wall - loop_s,
-            "iteration_ms": timing["iteration_ms_median"],
-            "stages_ms": {k: v["step_ms_median"] for k, v in timing["stages"].items()},
-            "peak_gb": peak_kb / 1e6, "science": summary.get("science", {})}
+    return {
+        "wall_s": wall,
+        "setup_s": wall - loop_s,
+        "iteration_ms": timing["iteration_ms_median"],
+        "stages_ms": {k: v["step_ms_median"] for k, v in timing["stages"].items()},
+        "peak_gb": peak_kb / 1e6,
+        "science": summary.get("science", {}),
+    }
 
 
 def main() -> None:
@@ -108,8 +130,10 @@ def main() -> None:
         r = run_case(name, a.iterations or CASES[name])
         r["setup_s"] = setup_s
         stages = ", ".join(f"{k} {v:.0f}" for k, v in r["stages_ms"].items())
-        print(f"{name}: set-up {r['setup_s']:.1f} s, {r['iteration_ms']:.0f} ms per iteration (median), "
-              f"peak RSS {r['peak_gb']:.2f} GB; per stage (ms): {stages}")
+        print(
+            f"{name}: set-up {r['setup_s']:.1f} s, {r['iteration_ms']:.0f} ms per iteration (median), "
+            f"peak RSS {r['peak_gb']:.2f} GB; per stage (ms): {stages}"
+        )
         for target, s in r["science"].items():
             print(f"    {target}: Strehl {s.get('strehl')}, residual {s.get('residual_rms_nm')} nm")
 

@@ -31,7 +31,6 @@ from aosim.services.fpga_bridge.phase_pipeline import PhasePipeline, gpu_availab
 from aosim.optics.shack_hartmann import ShackHartmann
 
 
-
 def timed(fn, repeat: int) -> float:
     fn()
     best = math.inf
@@ -52,18 +51,24 @@ def phase_device(kind, sensor, opd, flux, repeat):
     t_alone = None
     if kind == "gpu":
         import cupy
+
         pipe = PhasePipeline(cupy, tables_from_sensor(sensor), seed=1)
         d_opd = cupy.asarray(opd)
 
         def run():
             pipe.frame(d_opd, flux, False)
             cupy.cuda.Device().synchronize()
+
         t_alone = timed(run, repeat)
-    print(f"  {kind + ' device via the bridge':31s} {t_rt * 1e3:9.2f} ms   {B / t_rt:12.0f} sub-apertures/s "
-          "(images + CoG)")
+    print(
+        f"  {kind + ' device via the bridge':31s} {t_rt * 1e3:9.2f} ms   {B / t_rt:12.0f} sub-apertures/s "
+        "(images + CoG)"
+    )
     if t_alone is not None:
-        print(f"  {kind + ' pipeline alone':31s} {t_alone * 1e3:9.2f} ms   {B / t_alone:12.0f} sub-apertures/s; "
-              f"bridge overhead {(t_rt - t_alone) * 1e3:.2f} ms/frame")
+        print(
+            f"  {kind + ' pipeline alone':31s} {t_alone * 1e3:9.2f} ms   {B / t_alone:12.0f} sub-apertures/s; "
+            f"bridge overhead {(t_rt - t_alone) * 1e3:.2f} ms/frame"
+        )
     return t_rt, t_alone
 
 
@@ -90,7 +95,9 @@ def case(label, n_px, diameter, n_sub, P, repeat, array_cpu=True):
     print(f"  image creation alone            {t_img * 1e3:9.2f} ms")
     print(f"  emulated device, pipeline only  {t_fx * 1e3:9.2f} ms   {B / t_fx:12.0f} sub-apertures/s")
     print(f"  emulated device via the bridge  {t_rt * 1e3:9.2f} ms   {B / t_rt:12.0f} sub-apertures/s (centroiding)")
-    print(f"  bridge overhead per frame       {(t_rt - t_fx) * 1e3:9.2f} ms   ({mb / max(t_rt - t_fx, 1e-9):.0f} MiB/s)")
+    print(
+        f"  bridge overhead per frame       {(t_rt - t_fx) * 1e3:9.2f} ms   ({mb / max(t_rt - t_fx, 1e-9):.0f} MiB/s)"
+    )
     ok, why = gpu_available()
     if ok:
         phase_device("gpu", sensor, opd, flux, repeat)

@@ -69,15 +69,40 @@ def bench(n: int, repeat: int, number: int):
     for name, build, num in specs:
         r, t_set = timed(build)
         ms = best_ms(lambda: r.reconstruct(s), repeat, num)
-        rows.append(dict(method=name, n=n, setup_ms=t_set, ms=ms, rel_diff_ls=rel(r.reconstruct(s), ref),
-                         grid=list(getattr(r, "shape", ())), nbytes=int(getattr(r, "nbytes", 0))))
+        rows.append(
+            dict(
+                method=name,
+                n=n,
+                setup_ms=t_set,
+                ms=ms,
+                rel_diff_ls=rel(r.reconstruct(s), ref),
+                grid=list(getattr(r, "shape", ())),
+                nbytes=int(getattr(r, "nbytes", 0)),
+            )
+        )
     sor, t_set = timed(lambda: SORReconstructor(valid, d, tol=1e-4, warm_start=False))
     t = time.perf_counter()
     x = sor.reconstruct(s)
-    rows.append(dict(method="sor cold 1e-4", n=n, setup_ms=t_set, ms=(time.perf_counter() - t) * 1e3,
-                     rel_diff_ls=rel(x, ref), sweeps=sor.last_iterations))
-    rows.append(dict(method="sparse LS", n=n, setup_ms=t_ls, ms=best_ms(lambda: lsq.reconstruct(s), repeat, number),
-                     rel_diff_ls=0.0, nbytes=lsq.factor_bytes))
+    rows.append(
+        dict(
+            method="sor cold 1e-4",
+            n=n,
+            setup_ms=t_set,
+            ms=(time.perf_counter() - t) * 1e3,
+            rel_diff_ls=rel(x, ref),
+            sweeps=sor.last_iterations,
+        )
+    )
+    rows.append(
+        dict(
+            method="sparse LS",
+            n=n,
+            setup_ms=t_ls,
+            ms=best_ms(lambda: lsq.reconstruct(s), repeat, number),
+            rel_diff_ls=0.0,
+            nbytes=lsq.factor_bytes,
+        )
+    )
     return rows, int(valid.sum()), lsq.n_act
 
 
@@ -88,8 +113,10 @@ def main(argv=None):
     ap.add_argument("--number", type=int, default=20)
     ap.add_argument("--json", default="")
     a = ap.parse_args(argv)
-    print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f}, nproc {os.cpu_count()}, "
-          f"numpy {np.__version__}")
+    print(
+        f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f}, nproc {os.cpu_count()}, "
+        f"numpy {np.__version__}"
+    )
     out = []
     for n in (int(x) for x in a.sizes.split(",")):
         rows, nv, na = bench(n, a.repeat, a.number)
@@ -103,7 +130,9 @@ def main(argv=None):
                 note.append(f"{r['nbytes'] / 2**20:.1f} MiB")
             if "sweeps" in r:
                 note.append(f"{r['sweeps']} sweeps")
-            print(f"  {r['method']:16s} {r['setup_ms']:10.1f} {r['ms']:9.2f} {r['rel_diff_ls']:8.4f}  {', '.join(note)}")
+            print(
+                f"  {r['method']:16s} {r['setup_ms']:10.1f} {r['ms']:9.2f} {r['rel_diff_ls']:8.4f}  {', '.join(note)}"
+            )
         out += rows
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
     if a.json:

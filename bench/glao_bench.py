@@ -36,8 +36,22 @@ MANIFEST = ROOT / "compose" / "glao-8m.toml"
 
 def run_case(mode: str, iterations: int, cache: str) -> dict:
     out = tempfile.mkdtemp(prefix="glao-bench-")
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(MANIFEST), "--out", out, "--iterations", str(iterations),
-           "--quiet", "--set", f"recon.cache_dir={cache}", "--set", "science.shape_metrics=false"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aosim.cli",
+        "up",
+        str(MANIFEST),
+        "--out",
+        out,
+        "--iterations",
+        str(iterations),
+        "--quiet",
+        "--set",
+        f"recon.cache_dir={cache}",
+        "--set",
+        "science.shape_metrics=false",
+    ]
     if mode in ("single", "uncorrected"):
         cmd.append("--single-process")
     if mode == "uncorrected":
@@ -50,11 +64,16 @@ def run_case(mode: str, iterations: int, cache: str) -> dict:
         raise SystemExit(f"glao-8m {mode} failed:\n{proc.stderr[-2000:]}")
     s = json.loads((Path(out) / "summary.json").read_text())
     t = s["timing"]
-    return {"case": f"glao-8m ({mode})", "iteration_ms": t["iteration_ms_median"], "wall_s": wall,
-            "setup_s": wall - t["iteration_ms_median"] * iterations / 1e3,
-            "calibration_iterations": s["run"]["calibration_iterations"],
-            "stages": {k: v["step_ms_median"] for k, v in t["stages"].items()},
-            "load_before": load, "load_after": os.getloadavg()[0]}
+    return {
+        "case": f"glao-8m ({mode})",
+        "iteration_ms": t["iteration_ms_median"],
+        "wall_s": wall,
+        "setup_s": wall - t["iteration_ms_median"] * iterations / 1e3,
+        "calibration_iterations": s["run"]["calibration_iterations"],
+        "stages": {k: v["step_ms_median"] for k, v in t["stages"].items()},
+        "load_before": load,
+        "load_after": os.getloadavg()[0],
+    }
 
 
 def profile(iterations: int, top: int = 25) -> None:
@@ -62,18 +81,26 @@ def profile(iterations: int, top: int = 25) -> None:
     import cProfile
     import pstats
     from aosim.runtime.launcher import launch
+
     out = tempfile.mkdtemp(prefix="glao-prof-")
     # CPU time of this process, not wall: on a shared machine the wall clock counts the others' work too
     prof = cProfile.Profile(time.process_time)
     prof.enable()
-    launch(MANIFEST, out, overrides=["science.shape_metrics=false", f"recon.cache_dir={out}/cache",
-                                     "science.exposure_start=0"],
-           iterations=iterations, single_process=True, progress=False)
+    launch(
+        MANIFEST,
+        out,
+        overrides=["science.shape_metrics=false", f"recon.cache_dir={out}/cache", "science.exposure_start=0"],
+        iterations=iterations,
+        single_process=True,
+        progress=False,
+    )
     prof.disable()
     s = json.loads((Path(out) / "summary.json").read_text())["timing"]
-    print(f"\nprofile of {iterations} iterations in one process (includes set-up): median iteration "
-          f"{s['iteration_ms_median']:.2f} ms; per stage (ms): "
-          + ", ".join(f"{k} {v['step_ms_median']:.2f}" for k, v in s["stages"].items()))
+    print(
+        f"\nprofile of {iterations} iterations in one process (includes set-up): median iteration "
+        f"{s['iteration_ms_median']:.2f} ms; per stage (ms): "
+        + ", ".join(f"{k} {v['step_ms_median']:.2f}" for k, v in s["stages"].items())
+    )
     pstats.Stats(prof).sort_stats("tottime").print_stats(top)
 
 
@@ -83,15 +110,28 @@ def cpu_per_iteration(n1: int, n2: int) -> dict:
     of this process (one thread: BLAS and FFTW use one), much less disturbed than the wall clock by
     other work on a shared machine (it still counts cache and memory-bandwidth contention)."""
     from aosim.runtime.launcher import launch
+
     cache = tempfile.mkdtemp(prefix="glao-cpu-cache-")
     over = ["science.shape_metrics=false", f"recon.cache_dir={cache}", "science.exposure_start=0"]
-    launch(MANIFEST, tempfile.mkdtemp(prefix="glao-cpu-"), overrides=over, iterations=20, single_process=True,
-           progress=False)   # fills the cache: both timed runs then skip calibration
+    launch(
+        MANIFEST,
+        tempfile.mkdtemp(prefix="glao-cpu-"),
+        overrides=over,
+        iterations=20,
+        single_process=True,
+        progress=False,
+    )  # fills the cache: both timed runs then skip calibration
     cpu = {}
     for n in (n1, n2):
         t0 = time.process_time()
-        launch(MANIFEST, tempfile.mkdtemp(prefix="glao-cpu-"), overrides=over, iterations=n, single_process=True,
-               progress=False)
+        launch(
+            MANIFEST,
+            tempfile.mkdtemp(prefix="glao-cpu-"),
+            overrides=over,
+            iterations=n,
+            single_process=True,
+            progress=False,
+        )
         cpu[n] = time.process_time() - t0
     return {"cpu_ms_per_iteration": (cpu[n2] - cpu[n1]) / (n2 - n1) * 1e3, "cpu_s": cpu}
 
@@ -102,16 +142,22 @@ def main():
     ap.add_argument("--cases", default="single,multi,uncorrected")
     ap.add_argument("--warm-cache", action="store_true", help="reuse one cache (set-up without calibration)")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="also profile N iterations")
-    ap.add_argument("--cpu", default="", metavar="N1,N2",
-                    help="also CPU ms per iteration in one process from runs of N1 and N2 iterations")
+    ap.add_argument(
+        "--cpu",
+        default="",
+        metavar="N1,N2",
+        help="also CPU ms per iteration in one process from runs of N1 and N2 iterations",
+    )
     args = ap.parse_args()
     if args.cpu:
         n1, n2 = (int(v) for v in args.cpu.split(","))
         la = os.getloadavg()[0]
         r = cpu_per_iteration(n1, n2)
-        print(f"CPU per iteration, one process: {r['cpu_ms_per_iteration']:.2f} ms "
-              f"(runs of {n1} and {n2} iterations: {r['cpu_s'][n1]:.1f} s and {r['cpu_s'][n2]:.1f} s CPU; "
-              f"load {la:.1f}-{os.getloadavg()[0]:.1f})")
+        print(
+            f"CPU per iteration, one process: {r['cpu_ms_per_iteration']:.2f} ms "
+            f"(runs of {n1} and {n2} iterations: {r['cpu_s'][n1]:.1f} s and {r['cpu_s'][n2]:.1f} s CPU; "
+            f"load {la:.1f}-{os.getloadavg()[0]:.1f})"
+        )
         if not args.cases:
             return
     shared = tempfile.mkdtemp(prefix="imat-")
@@ -121,8 +167,10 @@ def main():
     print(f"{'case':<24} {'ms/it':>7} {'set-up s':>9} {'calib it':>9} {'load':>9}  per stage (ms)")
     for r in rows:
         stages = " ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())
-        print(f"{r['case']:<24} {r['iteration_ms']:7.2f} {r['setup_s']:9.2f} {r['calibration_iterations']:9d} "
-              f"{r['load_before']:4.1f}-{r['load_after']:<4.1f}  {stages}")
+        print(
+            f"{r['case']:<24} {r['iteration_ms']:7.2f} {r['setup_s']:9.2f} {r['calibration_iterations']:9d} "
+            f"{r['load_before']:4.1f}-{r['load_after']:<4.1f}  {stages}"
+        )
     print(f"(targets: ≤ 10 ms single process, ≤ 15 ms default placement, set-up ≤ 10 s; {os.cpu_count()} cores)")
     if args.profile:
         profile(args.profile)

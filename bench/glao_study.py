@@ -22,7 +22,7 @@ import math
 import sys
 from pathlib import Path
 
-UNCORRECTED_STREHL = 0.0071171   # aosim.optics.long_exposure.long_exposure_strehl(8, 0, 1.25e-6, 0.17, 25)
+UNCORRECTED_STREHL = 0.0071171  # aosim.optics.long_exposure.long_exposure_strehl(8, 0, 1.25e-6, 0.17, 25)
 
 
 def per_seed(doc: dict) -> dict[float, dict[int, dict[str, dict]]]:
@@ -52,27 +52,39 @@ def trends(doc: dict) -> dict:
     inside = stats([v - UNCORRECTED_STREHL for v in s[lo][on]])
     near = stats([a - b for a, b in zip(s[lo][on], s[hi][on])])
     fall = stats([(a0 - a1) - (b0 - b1) for a0, a1, b0, b1 in zip(s[lo][on], s[lo][edge], s[hi][on], s[hi][edge])])
-    return {"radii": radii, "seeds": seeds, "targets": names, "inside_ring": inside, "smaller_ring_on_axis": near,
-            "smaller_ring_falls_faster": fall}
+    return {
+        "radii": radii,
+        "seeds": seeds,
+        "targets": names,
+        "inside_ring": inside,
+        "smaller_ring_on_axis": near,
+        "smaller_ring_falls_faster": fall,
+    }
 
 
 def main():
     d = Path(sys.argv[1])
     doc = json.loads((d / "sweep.json").read_text())
-    print(f"{doc['manifest']}: {doc['n_completed']}/{doc['n_runs']} runs, {doc['iterations']} iterations, "
-          f"seeds {doc['seeds']}, --set {doc['set']}")
+    print(
+        f"{doc['manifest']}: {doc['n_completed']}/{doc['n_runs']} runs, {doc['iterations']} iterations, "
+        f"seeds {doc['seeds']}, --set {doc['set']}"
+    )
     for p in doc["points"]:
         ts = sorted(p["science"].values(), key=lambda t: t["field_angle_arcsec"])
         print(f"\nR = {p['values']['lgs.ring_radius_arcsec']}″ ({p['n_seeds']} seeds)")
         print("  angle″   Strehl %          FWHM ″")
         for t in ts:
-            print(f"  {t['field_angle_arcsec']:6.0f}   {t['strehl']['mean'] * 100:6.3f} ± {t['strehl']['sem'] * 100:5.3f}   "
-                  f"{t['fwhm_arcsec']['mean']:6.4f} ± {t['fwhm_arcsec']['sem']:6.4f}")
+            print(
+                f"  {t['field_angle_arcsec']:6.0f}   {t['strehl']['mean'] * 100:6.3f} ± {t['strehl']['sem'] * 100:5.3f}   "
+                f"{t['fwhm_arcsec']['mean']:6.4f} ± {t['fwhm_arcsec']['sem']:6.4f}"
+            )
     t = trends(doc)
     print(f"\npaired over seeds {t['seeds']}, smallest R {t['radii'][0]}″ vs largest {t['radii'][-1]}″:")
-    for key, label in (("inside_ring", "S(0″, smallest R) − uncorrected theory"),
-                       ("smaller_ring_on_axis", "S(0″) smallest R − largest R"),
-                       ("smaller_ring_falls_faster", "[S(0″) − S(edge)] smallest R − largest R")):
+    for key, label in (
+        ("inside_ring", "S(0″, smallest R) − uncorrected theory"),
+        ("smaller_ring_on_axis", "S(0″) smallest R − largest R"),
+        ("smaller_ring_falls_faster", "[S(0″) − S(edge)] smallest R − largest R"),
+    ):
         m, sem = t[key]
         print(f"  {label:<45} {m * 100:+7.3f} ± {sem * 100:5.3f} %   z = {m / sem:+5.1f}")
 

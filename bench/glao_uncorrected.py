@@ -41,8 +41,13 @@ from aosim.study.sweep import sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 D, R0, L0, LAM, N_PUP, FFT = 8.0, 0.17, 25.0, 1.25e-6, 80, 160
-UNCORRECTED = ["dm.enabled=false", "run.dt_s=0.01", "science.exposure_start=0", "atmos.field_radius_arcsec=0",
-               'science.targets=[{ name = "on", wavelength_m = 1.25e-6 }]']
+UNCORRECTED = [
+    "dm.enabled=false",
+    "run.dt_s=0.01",
+    "science.exposure_start=0",
+    "atmos.field_radius_arcsec=0",
+    'science.targets=[{ name = "on", wavelength_m = 1.25e-6 }]',
+]
 
 
 def jackknife(psfs: np.ndarray, fn) -> tuple[np.ndarray, np.ndarray]:
@@ -59,13 +64,14 @@ def interpolated_model_strehl(frames: int, dt_s: float) -> float:
     import tomllib
     from aosim.optics.turbulence import r0_at_wavelength, von_karman_structure_function
     from aosim.services.atmos.screens import InfinitePhaseScreen
+
     doc = tomllib.loads((ROOT / "compose" / "glao-8m.toml").read_text())
     layers = next(s for s in doc["services"] if s["name"] == "atmos")["params"]["layers"]
     dx = D / N_PUP
     pupil = make_pupil(N_PUP, D).astype(np.float64)
     acf = np.fft.ifft2(np.abs(np.fft.fft2(pupil, s=(FFT, FFT))) ** 2).real
     lag = np.fft.fftfreq(FFT) * FFT
-    LX, LY = np.meshgrid(lag, lag)                       # lags in pixels, x along columns
+    LX, LY = np.meshgrid(lag, lag)  # lags in pixels, x along columns
     r0 = r0_at_wavelength(R0, 500e-9, LAM)
 
     def vk(ax, ay):
@@ -86,8 +92,9 @@ def interpolated_model_strehl(frames: int, dt_s: float) -> float:
     screens, vel = [], []
     for lay in layers:
         a = math.radians(lay["wind_direction_deg"])
-        screens.append(InfinitePhaseScreen(90, dx, R0, L0, np.random.default_rng(0), wind_direction_deg=
-                                           lay["wind_direction_deg"]))
+        screens.append(
+            InfinitePhaseScreen(90, dx, R0, L0, np.random.default_rng(0), wind_direction_deg=lay["wind_direction_deg"])
+        )
         vel.append((lay["wind_speed_ms"] * math.cos(a) * dt_s, lay["wind_speed_ms"] * math.sin(a) * dt_s))
     total = 0.0
     for _ in range(frames):
@@ -107,8 +114,16 @@ def main():
     args = ap.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix="glao-unc-"))
     t0, load = time.perf_counter(), os.getloadavg()
-    doc = sweep(ROOT / "compose" / "glao-8m.toml", {}, args.seeds, out, jobs=args.jobs, sets=UNCORRECTED,
-                iterations=args.iterations, progress=False)
+    doc = sweep(
+        ROOT / "compose" / "glao-8m.toml",
+        {},
+        args.seeds,
+        out,
+        jobs=args.jobs,
+        sets=UNCORRECTED,
+        iterations=args.iterations,
+        progress=False,
+    )
     psfs, diff, scale, summ = [], None, None, []
     for r in doc["runs"]:
         with fits.open(out / r["dir"] / "science_on.fits") as h:
@@ -120,16 +135,24 @@ def main():
     th_s = le.long_exposure_strehl(D, 0.0, LAM, R0, L0)
     th_f = le.long_exposure_fwhm_arcsec(D, 0.0, LAM, R0, L0)
     sampled = le.sampled_long_exposure_psf(make_pupil(N_PUP, D), D / N_PUP, LAM, R0, L0, FFT)
-    print(f"{args.seeds} seeds × {args.iterations} frames at 100 Hz ({args.iterations * 0.01:g} s each), "
-          f"{time.perf_counter() - t0:.0f} s wall, load {load[0]:.1f} → {os.getloadavg()[0]:.1f}; out {out}")
-    print(f"theory: Strehl {th_s * 100:.4f} %, FWHM {th_f:.4f}″; sampled model: axis Strehl "
-          f"{sampled[c, c] / diff[c, c] * 100:.4f} %, peak Strehl {sampled.max() / diff.max() * 100:.4f} %")
+    print(
+        f"{args.seeds} seeds × {args.iterations} frames at 100 Hz ({args.iterations * 0.01:g} s each), "
+        f"{time.perf_counter() - t0:.0f} s wall, load {load[0]:.1f} → {os.getloadavg()[0]:.1f}; out {out}"
+    )
+    print(
+        f"theory: Strehl {th_s * 100:.4f} %, FWHM {th_f:.4f}″; sampled model: axis Strehl "
+        f"{sampled[c, c] / diff[c, c] * 100:.4f} %, peak Strehl {sampled.max() / diff.max() * 100:.4f} %"
+    )
     interp = interpolated_model_strehl(args.iterations, 0.01)
-    print(f"sampled model with the frames' bilinear interpolation: axis Strehl {interp * 100:.4f} % "
-          f"({(interp / th_s - 1) * 100:+.1f} % vs theory)")
-    rows = {"peak (max pixel of the mean)": lambda p: p.max() / diff.max(),
-            "axis (pixel N//2, N//2 of the mean)": lambda p: p[c, c] / diff[c, c],
-            "FWHM (″)": lambda p: metrics.fwhm(p, scale)}
+    print(
+        f"sampled model with the frames' bilinear interpolation: axis Strehl {interp * 100:.4f} % "
+        f"({(interp / th_s - 1) * 100:+.1f} % vs theory)"
+    )
+    rows = {
+        "peak (max pixel of the mean)": lambda p: p.max() / diff.max(),
+        "axis (pixel N//2, N//2 of the mean)": lambda p: p[c, c] / diff[c, c],
+        "FWHM (″)": lambda p: metrics.fwhm(p, scale),
+    }
     res = {}
     for name, fn in rows.items():
         v, se = jackknife(psfs, fn)
@@ -137,15 +160,28 @@ def main():
         res[name] = (float(v), float(se))
         unit, k = ("″", 1.0) if name.startswith("FWHM") else ("%", 100.0)
         extra = "" if name.startswith("FWHM") else f"; {(v - interp) / se:+.1f}σ from the interpolated model"
-        print(f"  {name:<38} {v * k:.4f} ± {se * k:.4f} {unit}  ({(v / ref - 1) * 100:+.1f} %, "
-              f"{(v - ref) / se:+.1f}σ from theory{extra})")
+        print(
+            f"  {name:<38} {v * k:.4f} ± {se * k:.4f} {unit}  ({(v / ref - 1) * 100:+.1f} %, "
+            f"{(v - ref) / se:+.1f}σ from theory{extra})"
+        )
     m = float(np.mean(summ))
     sem = float(np.std(summ, ddof=1) / math.sqrt(len(summ))) if len(summ) > 1 else float("nan")
-    print(f"  summaries' strehl, mean ± s.e.m.       {m * 100:.4f} ± {sem * 100:.4f} %  "
-          f"({(m / th_s - 1) * 100:+.1f} %, {(m - th_s) / sem:+.1f}σ)")
-    (out / "uncorrected.json").write_text(json.dumps({"seeds": args.seeds, "iterations": args.iterations,
-                                                      "estimators": res, "summary_strehl": [m, sem],
-                                                      "interpolated_model_strehl": interp}, indent=1))
+    print(
+        f"  summaries' strehl, mean ± s.e.m.       {m * 100:.4f} ± {sem * 100:.4f} %  "
+        f"({(m / th_s - 1) * 100:+.1f} %, {(m - th_s) / sem:+.1f}σ)"
+    )
+    (out / "uncorrected.json").write_text(
+        json.dumps(
+            {
+                "seeds": args.seeds,
+                "iterations": args.iterations,
+                "estimators": res,
+                "summary_strehl": [m, sem],
+                "interpolated_model_strehl": interp,
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -49,8 +49,13 @@ while True:
         time.sleep(period - busy)
 """
 
-CASES = {"quiet": None, "compute 18 %": (_SPIN, 0.0036, 0.02), "compute 100 %": (_SPIN, 1.0, 1.0),
-         "memory 18 %": (_STREAM, 0.0036, 0.02), "memory 100 %": (_STREAM, 1.0, 1.0)}
+CASES = {
+    "quiet": None,
+    "compute 18 %": (_SPIN, 0.0036, 0.02),
+    "compute 100 %": (_SPIN, 1.0, 1.0),
+    "memory 18 %": (_STREAM, 0.0036, 0.02),
+    "memory 100 %": (_STREAM, 1.0, 1.0),
+}
 
 
 def main() -> int:
@@ -62,8 +67,11 @@ def main() -> int:
     with live_scao_run("aosim-interference-", ["--single-process"]) as (_, _, env, _, iteration):
         for r in range(args.repeats):
             for case, spec in CASES.items():
-                neighbour = None if spec is None else subprocess.Popen(
-                    [sys.executable, "-c", spec[0], str(spec[1]), str(spec[2])], env=env)
+                neighbour = (
+                    None
+                    if spec is None
+                    else subprocess.Popen([sys.executable, "-c", spec[0], str(spec[1]), str(spec[2])], env=env)
+                )
                 time.sleep(1.5)
                 k0, t0 = iteration(), time.monotonic()
                 time.sleep(args.window)
@@ -78,8 +86,10 @@ def main() -> int:
     print(f"\nscao-8m one process, {os.cpu_count()} CPUs, {args.repeats} repeats of {args.window:.0f} s phases:")
     for case, got in rates.items():
         slow = sorted(100 * (1 - x / q) for x, q in zip(got, rates["quiet"]))
-        print(f"  {case:14s} {statistics.median(got):7.1f} it/s  paired slowdown median {statistics.median(slow):+5.1f} %"
-              f" (range {slow[0]:+.1f} … {slow[-1]:+.1f})")
+        print(
+            f"  {case:14s} {statistics.median(got):7.1f} it/s  paired slowdown median {statistics.median(slow):+5.1f} %"
+            f" (range {slow[0]:+.1f} … {slow[-1]:+.1f})"
+        )
     return 0
 
 

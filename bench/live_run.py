@@ -29,10 +29,27 @@ def live_scao_run(prefix: str, extra_args: list[str] = (), settle_s: float = 3.0
         from aosim.control.client import connect
 
         run_id = f"{prefix.strip('-')}-{os.urandom(3).hex()}"
-        run = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / "scao-8m.toml"),
-                                "--out", str(tmp / "out"), "--quiet", "--iterations", "100000000",
-                                "--run-id", run_id, *extra_args],
-                               cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        run = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "aosim.cli",
+                "up",
+                str(ROOT / "compose" / "scao-8m.toml"),
+                "--out",
+                str(tmp / "out"),
+                "--quiet",
+                "--iterations",
+                "100000000",
+                "--run-id",
+                run_id,
+                *extra_args,
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         probe = None
         try:
             deadline = time.monotonic() + 120

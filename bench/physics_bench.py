@@ -33,7 +33,9 @@ def main():
     screen = InfinitePhaseScreen(256, pix, 0.17, 25.0, np.random.default_rng(0))
     setup = time.perf_counter() - t
     d = (0.8 * pix, -0.6 * pix)
-    print(f"InfinitePhaseScreen n=256: set-up {setup:.2f} s, advance (0.8, -0.6) px {best_ms(lambda: screen.advance(d)):.3f} ms")
+    print(
+        f"InfinitePhaseScreen n=256: set-up {setup:.2f} s, advance (0.8, -0.6) px {best_ms(lambda: screen.advance(d)):.3f} ms"
+    )
     layers = np.random.default_rng(1).standard_normal((4, 226, 226)).astype(np.float32) * 1e-6
     out = np.empty((128, 128), np.float32)
     offs = [[0.3, 0.7]] * 4

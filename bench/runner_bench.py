@@ -33,8 +33,18 @@ def run_case(tree: Path, case: str, mode: str, iterations: int, cache: str) -> f
         manifest, sets = HERE / "tests" / "manifests" / "loop.toml", ["big.size=16"]
     else:
         manifest, sets = tree / "compose" / f"{case}.toml", []
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(manifest), "--out", out, "--iterations", str(iterations),
-           "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aosim.cli",
+        "up",
+        str(manifest),
+        "--out",
+        out,
+        "--iterations",
+        str(iterations),
+        "--quiet",
+    ]
     for s in sets:
         cmd += ["--set", s]
     if mode == "single":
@@ -56,7 +66,7 @@ def main():
     args = ap.parse_args()
     cache = tempfile.mkdtemp(prefix="imat-")
     cases = [tuple(c.split(":")) for c in args.cases.split(",")]
-    for case, _mode in cases:   # warm the interaction-matrix cache once (not timed)
+    for case, _mode in cases:  # warm the interaction-matrix cache once (not timed)
         if case != "loop":
             run_case(args.trees[0], case, "single", 1, cache)
     ms: dict = {}
@@ -65,8 +75,10 @@ def main():
             n = args.iterations_loop if case == "loop" else args.iterations_scao
             for tree in args.trees:
                 ms.setdefault((case, mode, tree), []).append(run_case(tree, case, mode, n, cache))
-    print(f"{'case':<18}" + "".join(f"{str(t)[-28:]:>30}" for t in args.trees) + "   (ms per iteration, median of "
-          f"{args.repeat} runs' medians; all runs)")
+    print(
+        f"{'case':<18}" + "".join(f"{str(t)[-28:]:>30}" for t in args.trees) + "   (ms per iteration, median of "
+        f"{args.repeat} runs' medians; all runs)"
+    )
     for case, mode in cases:
         row = f"{case + ' ' + mode:<18}"
         for tree in args.trees:

@@ -57,7 +57,7 @@ PAPER_OBJECTS = {
 def cores() -> int:
     try:
         return len(os.sched_getaffinity(0))
-    except AttributeError:   # not Linux
+    except AttributeError:  # not Linux
         return os.cpu_count() or 1
 
 
@@ -71,6 +71,7 @@ def object_groups(P: int) -> list[tuple[str, ...]]:
 def shard_weights(shards: int) -> dict[int, float]:
     """Fraction of a WFS's valid sub-apertures in each of its members."""
     from aosim.compose.manifest import load_manifest
+
     m = load_manifest(MANIFEST, [f"wfs1.shards={shards}"])
     sizes = [m.specs[f"wfs1.{i}"]["slopes"].shape[0] for i in range(shards)]
     return {i: n / sum(sizes) for i, n in enumerate(sizes)}
@@ -91,7 +92,7 @@ def sharded_groups(P: int, shards: int, cost_ms: dict[str, float]) -> list[tuple
         groups[j].append(name)
     if shards > 1:
         rec = next(g for g in groups if "recon" in g)
-        rec.extend(WFS)   # the gathers, named like the WFSs
+        rec.extend(WFS)  # the gathers, named like the WFSs
     return [tuple(g) for g in groups if g]
 
 
@@ -103,7 +104,7 @@ def overrides_for(groups: list[tuple[str, ...]], shards: int) -> list[str]:
     return sets
 
 
-HOP_MS = 0.3   # one small frame between processes (bench/RESULTS.md §1: ~0.25-0.35 ms per hop)
+HOP_MS = 0.3  # one small frame between processes (bench/RESULTS.md §1: ~0.25-0.35 ms per hop)
 
 
 def model_rate(groups, cost_ms: dict[str, float], shards: int, iterations: int = 60) -> float:
@@ -117,6 +118,7 @@ def model_rate(groups, cost_ms: dict[str, float], shards: int, iterations: int =
     within a process bound the rate as they do in a run; credits (bus.window) are left out.
     """
     from aosim.compose.manifest import load_manifest
+
     m = load_manifest(MANIFEST, overrides_for(groups, shards))
     frac = shard_weights(shards) if shards > 1 else {}
 
@@ -136,7 +138,9 @@ def model_rate(groups, cost_ms: dict[str, float], shards: int, iterations: int =
             for edges in m.service(name).inputs.values():
                 for e in edges:
                     if k - e.delay >= 0:
-                        start = max(start, done[(e.source, k - e.delay)] + (HOP_MS if proc[e.source] != proc[name] else 0.0))
+                        start = max(
+                            start, done[(e.source, k - e.delay)] + (HOP_MS if proc[e.source] != proc[name] else 0.0)
+                        )
             done[(name, k)] = free[proc[name]] = start + c[name]
     last = max(done[(n, iterations - 1)] for n in m.order)
     mid = max(done[(n, iterations // 2 - 1)] for n in m.order)
@@ -145,8 +149,22 @@ def model_rate(groups, cost_ms: dict[str, float], shards: int, iterations: int =
 
 def run(sets: list[str], iterations: int, cache: str, single: bool = False) -> dict:
     out = tempfile.mkdtemp(prefix="scaling-bench-")
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(MANIFEST), "--out", out, "--iterations", str(iterations),
-           "--quiet", "--set", f"recon.cache_dir={cache}", "--set", "science.exposure_start=0"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aosim.cli",
+        "up",
+        str(MANIFEST),
+        "--out",
+        out,
+        "--iterations",
+        str(iterations),
+        "--quiet",
+        "--set",
+        f"recon.cache_dir={cache}",
+        "--set",
+        "science.exposure_start=0",
+    ]
     for s in sets:
         cmd += ["--set", s]
     if single:
@@ -158,9 +176,13 @@ def run(sets: list[str], iterations: int, cache: str, single: bool = False) -> d
         raise SystemExit(f"run failed ({' '.join(sets)}):\n{proc.stdout[-1500:]}\n{proc.stderr[-3000:]}")
     s = json.loads((Path(out) / "summary.json").read_text())
     t = s["timing"]
-    return {"iteration_ms": t["iteration_ms_median"], "rate_hz": 1000.0 / t["iteration_ms_median"], "wall_s": wall,
-            "stage_ms": {k: v["step_ms_median"] for k, v in t["stages"].items()},
-            "strehl": {k: v.get("strehl_peak") for k, v in s.get("science", {}).items()}}
+    return {
+        "iteration_ms": t["iteration_ms_median"],
+        "rate_hz": 1000.0 / t["iteration_ms_median"],
+        "wall_s": wall,
+        "stage_ms": {k: v["step_ms_median"] for k, v in t["stages"].items()},
+        "strehl": {k: v.get("strehl_peak") for k, v in s.get("science", {}).items()},
+    }
 
 
 def main(argv=None) -> int:
@@ -174,17 +196,21 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     n_cores = cores()
-    counts = ([int(x) for x in args.processes.split(",") if x] if args.processes
-              else list(range(1, max(6, n_cores) + 1)))
+    counts = [int(x) for x in args.processes.split(",") if x] if args.processes else list(range(1, max(6, n_cores) + 1))
     modes = [m for m in args.modes.split(",") if m]
     cache = tempfile.mkdtemp(prefix="scaling-bench-cache-")
-    print(f"paper-scaling: {args.iterations} iterations per run, {n_cores} cores here, "
-          f"process counts {counts}, WFS shards {args.shards}")
-    run([], 5, cache, single=True)   # measures the interaction matrix into the cache
+    print(
+        f"paper-scaling: {args.iterations} iterations per run, {n_cores} cores here, "
+        f"process counts {counts}, WFS shards {args.shards}"
+    )
+    run([], 5, cache, single=True)  # measures the interaction matrix into the cache
     base = max((run([], args.iterations, cache, single=True) for _ in range(args.repeat)), key=lambda r: r["rate_hz"])
     cost = base["stage_ms"]
-    print("stage costs in one process (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in cost.items())
-          + f"; iteration {base['iteration_ms']:.1f} ms = {base['rate_hz']:.2f} it/s")
+    print(
+        "stage costs in one process (ms): "
+        + ", ".join(f"{k} {v:.2f}" for k, v in cost.items())
+        + f"; iteration {base['iteration_ms']:.1f} ms = {base['rate_hz']:.2f} it/s"
+    )
     rows = []
     plans = []
     for mode in modes:
@@ -201,25 +227,38 @@ def main(argv=None) -> int:
                 best[i] = r
             print(f"  run {rep + 1}/{args.repeat}: {mode} P={P}: {r['rate_hz']:.2f} it/s", flush=True)
     model_one = model_rate([SERVICES], cost, 1)
-    print(f"\n{'mode':<8} {'P':>3} {'it/s':>7} {'ms/it':>7} {'speed-up':>8} {'effic.':>7} {'model it/s':>10} "
-          f"{'model eff.':>10}  placement")
+    print(
+        f"\n{'mode':<8} {'P':>3} {'it/s':>7} {'ms/it':>7} {'speed-up':>8} {'effic.':>7} {'model it/s':>10} "
+        f"{'model eff.':>10}  placement"
+    )
     for i, (mode, P, shards, groups) in enumerate(plans):
         r = best[i]
         speedup = r["rate_hz"] / base["rate_hz"]
-        row = {"mode": mode, "processes": len(groups), "requested": P, "shards": shards, **r,
-               "speedup": speedup, "efficiency": speedup / len(groups),
-               "model_rate_hz": model_rate(groups, cost, shards), "groups": [list(g) for g in groups],
-               "model_efficiency": model_rate(groups, cost, shards) / model_one / len(groups),
-               "oversubscribed": len(groups) > n_cores}
+        row = {
+            "mode": mode,
+            "processes": len(groups),
+            "requested": P,
+            "shards": shards,
+            **r,
+            "speedup": speedup,
+            "efficiency": speedup / len(groups),
+            "model_rate_hz": model_rate(groups, cost, shards),
+            "groups": [list(g) for g in groups],
+            "model_efficiency": model_rate(groups, cost, shards) / model_one / len(groups),
+            "oversubscribed": len(groups) > n_cores,
+        }
         rows.append(row)
         place = " | ".join("+".join(g) for g in groups)
         flag = " (more processes than cores)" if row["oversubscribed"] else ""
-        print(f"{mode:<8} {len(groups):>3} {r['rate_hz']:>7.2f} {r['iteration_ms']:>7.1f} {speedup:>8.2f} "
-              f"{row['efficiency']:>7.2f} {row['model_rate_hz']:>10.2f} {row['model_efficiency']:>10.2f}  {place}{flag}",
-              flush=True)
+        print(
+            f"{mode:<8} {len(groups):>3} {r['rate_hz']:>7.2f} {r['iteration_ms']:>7.1f} {speedup:>8.2f} "
+            f"{row['efficiency']:>7.2f} {row['model_rate_hz']:>10.2f} {row['model_efficiency']:>10.2f}  {place}{flag}",
+            flush=True,
+        )
     if args.json:
-        Path(args.json).write_text(json.dumps({"cores": n_cores, "iterations": args.iterations, "baseline": base,
-                                               "runs": rows}, indent=1))
+        Path(args.json).write_text(
+            json.dumps({"cores": n_cores, "iterations": args.iterations, "baseline": base, "runs": rows}, indent=1)
+        )
     return 0
 
 

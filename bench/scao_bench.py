@@ -26,8 +26,20 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def run_case(manifest: str, mode: str, iterations: int, cache: str) -> dict:
     out = tempfile.mkdtemp(prefix="scao-bench-")
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(ROOT / "compose" / f"{manifest}.toml"), "--out", out,
-           "--iterations", str(iterations), "--quiet", "--set", f"recon.cache_dir={cache}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aosim.cli",
+        "up",
+        str(ROOT / "compose" / f"{manifest}.toml"),
+        "--out",
+        out,
+        "--iterations",
+        str(iterations),
+        "--quiet",
+        "--set",
+        f"recon.cache_dir={cache}",
+    ]
     if mode == "single":
         cmd.append("--single-process")
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
@@ -40,11 +52,16 @@ def run_case(manifest: str, mode: str, iterations: int, cache: str) -> dict:
     t = s["timing"]
     loop_s = t["iteration_ms_median"] * iterations / 1e3
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return {"case": f"{manifest} ({mode})", "iteration_ms": t["iteration_ms_median"],
-            "stages": {k: v["step_ms_median"] for k, v in t["stages"].items()},
-            "wall_s": wall, "setup_s": wall - loop_s, "calibration_iterations": s["run"]["calibration_iterations"],
-            "strehl": {k: v["strehl"] for k, v in s["science"].items()},
-            "peak_rss_mib_largest_child": max(peak, before) / 1024}
+    return {
+        "case": f"{manifest} ({mode})",
+        "iteration_ms": t["iteration_ms_median"],
+        "stages": {k: v["step_ms_median"] for k, v in t["stages"].items()},
+        "wall_s": wall,
+        "setup_s": wall - loop_s,
+        "calibration_iterations": s["run"]["calibration_iterations"],
+        "strehl": {k: v["strehl"] for k, v in s["science"].items()},
+        "peak_rss_mib_largest_child": max(peak, before) / 1024,
+    }
 
 
 def main():
@@ -63,8 +80,10 @@ def main():
     for r in rows:
         stages = " ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())
         strehl = " ".join(f"{k} {v:.3f}" for k, v in r["strehl"].items())
-        print(f"{r['case']:<28} {r['iteration_ms']:7.2f} {r['setup_s']:9.2f} {r['calibration_iterations']:9d} "
-              f"{r['peak_rss_mib_largest_child']:9.0f}  {stages}  {strehl}")
+        print(
+            f"{r['case']:<28} {r['iteration_ms']:7.2f} {r['setup_s']:9.2f} {r['calibration_iterations']:9d} "
+            f"{r['peak_rss_mib_largest_child']:9.0f}  {stages}  {strehl}"
+        )
 
 
 if __name__ == "__main__":

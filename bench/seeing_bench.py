@@ -72,19 +72,32 @@ def child(mode: str, iterations: int, out_dir: str) -> None:
     mon.start()
     t0 = time.perf_counter()
     try:
-        res = launch(MANIFEST, out_dir, iterations=iterations, single_process=(mode == "single"),
-                     progress=False, run_id=f"seeingbench{os.getpid()}")
+        res = launch(
+            MANIFEST,
+            out_dir,
+            iterations=iterations,
+            single_process=(mode == "single"),
+            progress=False,
+            run_id=f"seeingbench{os.getpid()}",
+        )
     finally:
         stop.set()
         mon.join()
     wall = time.perf_counter() - t0
-    out = {"mode": mode, "status": res.status, "error": res.error, "iterations": iterations,
-           "launch_wall_s": wall, "summary_wall_s": res.summary["run"]["wall_s"],
-           "timing": res.summary["timing"], "placement": res.summary["run"]["placement"],
-           "launcher_maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-           "children_maxrss_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
-           "workers_hwm_mib": workers,
-           "science": {k: v for k, v in (res.summary.get("science") or {}).items() if not isinstance(v, list)}}
+    out = {
+        "mode": mode,
+        "status": res.status,
+        "error": res.error,
+        "iterations": iterations,
+        "launch_wall_s": wall,
+        "summary_wall_s": res.summary["run"]["wall_s"],
+        "timing": res.summary["timing"],
+        "placement": res.summary["run"]["placement"],
+        "launcher_maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "children_maxrss_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+        "workers_hwm_mib": workers,
+        "science": {k: v for k, v in (res.summary.get("science") or {}).items() if not isinstance(v, list)},
+    }
     print("RESULT " + json.dumps(out), flush=True)
 
 
@@ -111,8 +124,14 @@ def run_mode(mode: str, iterations: int, timeout: float, keep: str | None) -> di
     out_dir = keep or tempfile.mkdtemp(prefix=f"seeing-bench-{mode}-")
     env = dict(os.environ)
     t = time.perf_counter()
-    p = subprocess.run([sys.executable, __file__, "--child", mode, "--iterations", str(iterations),
-                        "--out", out_dir], capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+    p = subprocess.run(
+        [sys.executable, __file__, "--child", mode, "--iterations", str(iterations), "--out", out_dir],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=ROOT,
+    )
     elapsed = time.perf_counter() - t
     for line in p.stdout.splitlines():
         if line.startswith("RESULT "):
@@ -120,8 +139,12 @@ def run_mode(mode: str, iterations: int, timeout: float, keep: str | None) -> di
             r["process_wall_s"] = elapsed
             r["out_dir"] = out_dir
             return r
-    return {"mode": mode, "status": "failed", "error": f"rc {p.returncode}: {p.stderr[-2000:]}",
-            "process_wall_s": elapsed}
+    return {
+        "mode": mode,
+        "status": "failed",
+        "error": f"rc {p.returncode}: {p.stderr[-2000:]}",
+        "process_wall_s": elapsed,
+    }
 
 
 def report(results: list[dict]) -> str:
@@ -189,14 +212,18 @@ def main(argv=None) -> int:
             print(f"  {mode}: {r.get('status')} in {r['process_wall_s']:.1f} s", file=sys.stderr, flush=True)
             results.append(r)
     setup = run_mode("setup", n, args.timeout, None)
-    print(f"\nseeing_bench: {MANIFEST.relative_to(ROOT)}, {n} iterations, nproc {os.cpu_count()}, "
-          f"MALLOC_ARENA_MAX={os.environ.get('MALLOC_ARENA_MAX', 'unset')} (workers: launcher default 2), "
-          f"load average before {load0[0]:.2f} / after {os.getloadavg()[0]:.2f}\n")
+    print(
+        f"\nseeing_bench: {MANIFEST.relative_to(ROOT)}, {n} iterations, nproc {os.cpu_count()}, "
+        f"MALLOC_ARENA_MAX={os.environ.get('MALLOC_ARENA_MAX', 'unset')} (workers: launcher default 2), "
+        f"load average before {load0[0]:.2f} / after {os.getloadavg()[0]:.2f}\n"
+    )
     print(report(results))
     if setup.get("status") == "completed":
-        print("\nstage set-up alone (ProcessRunner.setup of one service, fresh process): "
-              + ", ".join(f"{k} {v:.3f} s" for k, v in setup["setup_s"].items())
-              + f"; manifest load {setup['manifest_load_s']:.3f} s")
+        print(
+            "\nstage set-up alone (ProcessRunner.setup of one service, fresh process): "
+            + ", ".join(f"{k} {v:.3f} s" for k, v in setup["setup_s"].items())
+            + f"; manifest load {setup['manifest_load_s']:.3f} s"
+        )
     else:
         print(f"\nstage set-up measurement failed: {setup.get('error')}")
     for r in results:

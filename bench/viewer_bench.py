@@ -62,10 +62,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from live_run import live_scao_run  # noqa: E402  (bench/ is the script's directory)
 
-BASE_CASES = ("viewers", "viewers+clients")   # each measured between two bare ("none") phases
+BASE_CASES = ("viewers", "viewers+clients")  # each measured between two bare ("none") phases
 ATTACH_TIMEOUT_S = 60.0
-NOISY_FLOOR_PCT = 1.0          # an A/A IQR half-width above this (%) is too wide to judge a 5 % target
-TARGET_PCT = 5.0               # the issue's target: under 5 % slowdown
+NOISY_FLOOR_PCT = 1.0  # an A/A IQR half-width above this (%) is too wide to judge a 5 % target
+TARGET_PCT = 5.0  # the issue's target: under 5 % slowdown
 
 
 def _cpu_s(pid: int) -> float:
@@ -119,7 +119,8 @@ def _watch(proc, marker: str) -> threading.Event:
         for line in proc.stderr:
             if marker in line:
                 seen.set()
-        seen.set()          # ended: nothing to wait for
+        seen.set()  # ended: nothing to wait for
+
     threading.Thread(target=read, daemon=True).start()
     return seen
 
@@ -129,9 +130,28 @@ def _viewer(env, run_id, rrd, duration, image_hz, priority):
     outputs and follows them ("aosim view: following N outputs"). A viewer at idle priority on a busy
     machine takes several seconds to import and attach, at ~17 % of a core: that start-up is not what
     an attached viewer costs, so phases are measured only after it."""
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(rrd),
-                             "--duration", str(duration), "--image-hz", str(image_hz), "--priority", priority],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "view",
+            run_id,
+            "--save",
+            str(rrd),
+            "--duration",
+            str(duration),
+            "--image-hz",
+            str(image_hz),
+            "--priority",
+            priority,
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     return proc, _watch(proc, "aosim view: following")
 
 
@@ -161,8 +181,14 @@ bus.close()
 
 def _null_subscriber(env, run_id, duration):
     """A Zenoh peer that receives what a viewer follows and discards it: the publishing side's cost alone."""
-    proc = subprocess.Popen([sys.executable, "-c", _NULL_SUBSCRIBER, run_id, str(duration)], cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _NULL_SUBSCRIBER, run_id, str(duration)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     return proc, _watch(proc, "subscribed")
 
 
@@ -185,6 +211,7 @@ def _pollers(run_id, n, stop, counts, active: threading.Event | None = None):
                 except AosimError:
                     pass
                 stop.wait(max(0.0, 0.1 - (time.monotonic() - t)))
+
     threads = [threading.Thread(target=poll, args=(i,), daemon=True) for i in range(n)]
     for t in threads:
         t.start()
@@ -214,7 +241,7 @@ def median_ci(figures: list[float], level: float = 0.95) -> tuple[float, float]:
 
 def verdict(lo: float, hi: float, target: float = TARGET_PCT) -> str:
     """What a confidence interval [lo, hi] (%) of a slowdown says about ``target`` (%)."""
-    if lo != lo or hi != hi:   # NaN: too few phases for an interval
+    if lo != lo or hi != hi:  # NaN: too few phases for an interval
         return "too few phases for a 95 % interval"
     if hi < target:
         return f"under {target:.0f} %"
@@ -265,7 +292,7 @@ def host_speed_adjusted(rows: list[dict]) -> tuple[list[float], float, float, fl
         return None
     beta = float(np.polyfit(np.log(speed[bare]), np.log(rate[bare]), 1)[0])
     adjusted = rate * (np.median(speed) / speed) ** beta
-    spread = lambda v: float(100 * v.std() / v.mean())   # noqa: E731
+    spread = lambda v: float(100 * v.std() / v.mean())  # noqa: E731
     return adjusted.tolist(), beta, spread(rate[bare]), spread(adjusted[bare])
 
 
@@ -278,18 +305,20 @@ def _print_slowdowns(rows: list[dict], slow: dict[str, list[float]], cases, bias
         ordered = sorted(figures)
         vcpu = [p for row in mine for p in row["viewer_cpu_pct"]]
         label = "none (A/A)" if case == "none" else case
-        if not ordered:   # a sitting too short for this figure (A/A needs five phases)
+        if not ordered:  # a sitting too short for this figure (A/A needs five phases)
             print(f"  {label:16s} {rate:7.1f} it/s  no paired figure (too few phases)")
             continue
-        print(f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(ordered):+5.1f} % "
-              f"(IQR {_quantile(ordered, 0.25):+.1f} … {_quantile(ordered, 0.75):+.1f}, n {len(ordered)}; "
-              f"95 % CI {lo:+.1f} … {hi:+.1f})   run CPU {cpu:.3f} ms/it"
-              + (f"   viewer CPU {statistics.fmean(vcpu):.1f} % each" if vcpu else ""))
+        print(
+            f"  {label:16s} {rate:7.1f} it/s  slowdown median {statistics.median(ordered):+5.1f} % "
+            f"(IQR {_quantile(ordered, 0.25):+.1f} … {_quantile(ordered, 0.75):+.1f}, n {len(ordered)}; "
+            f"95 % CI {lo:+.1f} … {hi:+.1f})   run CPU {cpu:.3f} ms/it"
+            + (f"   viewer CPU {statistics.fmean(vcpu):.1f} % each" if vcpu else "")
+        )
     for case in cases:
         lo, hi = median_ci(slow[case])
         if not biased_low:
             print(f"  {case}: {verdict(lo, hi)}")
-        elif lo > TARGET_PCT:   # figures that can be biased low can only show a case over the target
+        elif lo > TARGET_PCT:  # figures that can be biased low can only show a case over the target
             print(f"  {case}: over {TARGET_PCT:.0f} % even so")
 
 
@@ -305,13 +334,17 @@ def summarise(rows: list[dict], cases) -> None:
     if len(floor) >= 4:
         half_iqr = 0.5 * (_quantile(floor, 0.75) - _quantile(floor, 0.25))
         if half_iqr > NOISY_FLOOR_PCT:
-            print(f"  NOTE: the A/A floor is ±{half_iqr:.1f} % (IQR half-width): the host's speed varied during this "
-                  f"sitting; only the intervals above can decide the target, and they narrow as 1/sqrt(repeats)")
+            print(
+                f"  NOTE: the A/A floor is ±{half_iqr:.1f} % (IQR half-width): the host's speed varied during this "
+                f"sitting; only the intervals above can decide the target, and they narrow as 1/sqrt(repeats)"
+            )
     adjusted = host_speed_adjusted(rows)
     if adjusted is not None:
         rates, beta, before, after = adjusted
-        print(f"\n  host-speed adjusted (rate / speed^{beta:.2f}; bare phases' spread {before:.1f} % → {after:.1f} %): "
-              f"can be biased low, never says under, see host_speed_adjusted()")
+        print(
+            f"\n  host-speed adjusted (rate / speed^{beta:.2f}; bare phases' spread {before:.1f} % → {after:.1f} %): "
+            f"can be biased low, never says under, see host_speed_adjusted()"
+        )
         _print_slowdowns(rows, paired_slowdowns(rows, cases, rates), cases, biased_low=True)
 
 
@@ -334,8 +367,9 @@ class HostProbe:
 
     def __init__(self, env):
         self.samples: list[tuple[float, float]] = []
-        self.proc = subprocess.Popen([sys.executable, "-c", _HOST_PROBE], env=env, stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _HOST_PROBE], env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+        )
         threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self) -> None:
@@ -359,9 +393,13 @@ def _measure(iteration, tree, procs, counts, probe, window_s: float) -> dict:
     k0, c0, v0, t0, n0 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic(), sum(counts)
     time.sleep(window_s)
     k1, c1, v1, t1, n1 = iteration(), _tree_cpu_s(tree), [_cpu_s(v.pid) for v in procs], time.monotonic(), sum(counts)
-    return {"rate_hz": (k1 - k0) / (t1 - t0), "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
-            "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
-            "polls_per_s": (n1 - n0) / (t1 - t0), "probe_ms": probe.median_ms(t0, t1) if probe else None}
+    return {
+        "rate_hz": (k1 - k0) / (t1 - t0),
+        "run_cpu_ms_per_it": 1e3 * (c1 - c0) / max(k1 - k0, 1),
+        "viewer_cpu_pct": [100 * (b - a) / (t1 - t0) for a, b in zip(v0, v1)],
+        "polls_per_s": (n1 - n0) / (t1 - t0),
+        "probe_ms": probe.median_ms(t0, t1) if probe else None,
+    }
 
 
 def _alternate(cases, repeats: int, run_phase) -> None:
@@ -369,7 +407,7 @@ def _alternate(cases, repeats: int, run_phase) -> None:
     through the cases in rotated order. ``run_phase(repeat, case)`` runs one phase."""
     run_phase(0, "none")
     for r in range(repeats):
-        for case in cases[r % len(cases):] + cases[:r % len(cases)]:
+        for case in cases[r % len(cases) :] + cases[: r % len(cases)]:
             run_phase(r, case)
             run_phase(r, "none")
 
@@ -426,8 +464,9 @@ def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe, rows: 
     The bare phases have the two viewers present but paused (their idle CPU is printed as the bare
     case's viewer CPU). Each phase's row is appended to ``rows`` (a RowLog) as it is measured."""
     stop, active, counts = threading.Event(), threading.Event(), [0, 0]
-    viewers = [_viewer(env, run_id, tmp / f"toggle-{i}.rrd", 7 * 86400.0, args.image_hz, args.priority)
-               for i in range(2)]
+    viewers = [
+        _viewer(env, run_id, tmp / f"toggle-{i}.rrd", 7 * 86400.0, args.image_hz, args.priority) for i in range(2)
+    ]
     procs = [v for v, _ in viewers]
     try:
         for _, attached in viewers:
@@ -445,14 +484,22 @@ def toggle_sitting(args, cases, run_id, env, tmp, iteration, tree, probe, rows: 
                 following = want
             (active.set if case in ("viewers+clients", "clients") else active.clear)()
             time.sleep(args.settle)
-            rows.append({"repeat": r, "case": case, "attach_s": 0.0,
-                         **_measure(iteration, tree, procs, counts, probe, args.window)})
+            rows.append(
+                {
+                    "repeat": r,
+                    "case": case,
+                    "attach_s": 0.0,
+                    **_measure(iteration, tree, procs, counts, probe, args.window),
+                }
+            )
             if (len(rows) - 1) % 20 == 0:
                 row = rows[-1]
-                print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
-                      f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
-                      f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct'])}   polls {row['polls_per_s']:.1f}/s",
-                      flush=True)
+                print(
+                    f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
+                    f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
+                    f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct'])}   polls {row['polls_per_s']:.1f}/s",
+                    flush=True,
+                )
 
         _alternate(cases, args.repeats, window)
     finally:
@@ -467,29 +514,61 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=8)
     ap.add_argument("--image-hz", type=float, default=10.0)
     ap.add_argument("--priority", default="idle", help="viewer scheduling (aosim view --priority)")
-    ap.add_argument("--per-service", action="store_true",
-                    help="run the manifest's placement (one process per service) instead of one process")
-    ap.add_argument("--clients", action="store_true",
-                    help="add a 'clients' case: the two 10 Hz status pollers without viewers")
-    ap.add_argument("--null", action="store_true",
-                    help="add a 'null' case: two Zenoh peers that receive what a viewer follows and discard it")
-    ap.add_argument("--compare-priority", default="",
-                    help="comma-separated priorities, each an extra 'viewers@P' case (e.g. low,normal)")
-    ap.add_argument("--cases", default=",".join(BASE_CASES),
-                    help=f"comma-separated base cases, each measured between two bare phases: {', '.join(BASE_CASES)}, clients (default {','.join(BASE_CASES)})")
-    ap.add_argument("--host-probe", action="store_true",
-                    help="also time a small fixed kernel throughout (~0.5 %% of a core) and print host-speed-adjusted "
-                         "figures beside the raw ones (can be biased low; for hosts whose speed drifts)")
-    ap.add_argument("--toggle", action="store_true",
-                    help="fast alternation: two viewers started once, paused and resumed, clients switched on "
-                         "and off (cases viewers, viewers+clients, clients; use a short --settle/--window, e.g. 1 and 1)")
-    ap.add_argument("--view-interval", type=float, default=None,
-                    help="bus.view_interval_s of the run (default: the manifest's, 0.5 s)")
-    ap.add_argument("--rows", default=None, metavar="PATH",
-                    help="append each phase's row to PATH as a JSON line as it is measured (kept if the sitting stops early)")
-    ap.add_argument("--summarise", nargs="+", default=None, metavar="PATH",
-                    help="print the summary of the rows saved (by --rows) in PATH, pooled over several files "
-                         "of the same configuration, and exit; measures nothing")
+    ap.add_argument(
+        "--per-service",
+        action="store_true",
+        help="run the manifest's placement (one process per service) instead of one process",
+    )
+    ap.add_argument(
+        "--clients", action="store_true", help="add a 'clients' case: the two 10 Hz status pollers without viewers"
+    )
+    ap.add_argument(
+        "--null",
+        action="store_true",
+        help="add a 'null' case: two Zenoh peers that receive what a viewer follows and discard it",
+    )
+    ap.add_argument(
+        "--compare-priority",
+        default="",
+        help="comma-separated priorities, each an extra 'viewers@P' case (e.g. low,normal)",
+    )
+    ap.add_argument(
+        "--cases",
+        default=",".join(BASE_CASES),
+        help=f"comma-separated base cases, each measured between two bare phases: {', '.join(BASE_CASES)}, clients (default {','.join(BASE_CASES)})",
+    )
+    ap.add_argument(
+        "--host-probe",
+        action="store_true",
+        help="also time a small fixed kernel throughout (~0.5 %% of a core) and print host-speed-adjusted "
+        "figures beside the raw ones (can be biased low; for hosts whose speed drifts)",
+    )
+    ap.add_argument(
+        "--toggle",
+        action="store_true",
+        help="fast alternation: two viewers started once, paused and resumed, clients switched on "
+        "and off (cases viewers, viewers+clients, clients; use a short --settle/--window, e.g. 1 and 1)",
+    )
+    ap.add_argument(
+        "--view-interval",
+        type=float,
+        default=None,
+        help="bus.view_interval_s of the run (default: the manifest's, 0.5 s)",
+    )
+    ap.add_argument(
+        "--rows",
+        default=None,
+        metavar="PATH",
+        help="append each phase's row to PATH as a JSON line as it is measured (kept if the sitting stops early)",
+    )
+    ap.add_argument(
+        "--summarise",
+        nargs="+",
+        default=None,
+        metavar="PATH",
+        help="print the summary of the rows saved (by --rows) in PATH, pooled over several files "
+        "of the same configuration, and exit; measures nothing",
+    )
     args = ap.parse_args()
     if args.summarise:
         saved = [{**row, "sitting": i} for i, path in enumerate(args.summarise) for row in saved_rows(path)]
@@ -501,13 +580,21 @@ def main() -> int:
     unknown = [c for c in base if c not in (*BASE_CASES, "clients")]
     if unknown:
         ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected some of {', '.join(BASE_CASES)}, clients")
-    cases = tuple(dict.fromkeys(base + (("clients",) if args.clients else ()) + (("null",) if args.null else ())
-                                + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)))
+    cases = tuple(
+        dict.fromkeys(
+            base
+            + (("clients",) if args.clients else ())
+            + (("null",) if args.null else ())
+            + tuple(f"viewers@{p}" for p in args.compare_priority.split(",") if p)
+        )
+    )
 
     if args.toggle and [c for c in cases if c not in TOGGLE_CASES]:
         ap.error(f"--toggle measures only {', '.join(TOGGLE_CASES)} (no --null, no --compare-priority)")
-    extra = [*([] if args.per_service else ["--single-process"]),
-             *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else [])]
+    extra = [
+        *([] if args.per_service else ["--single-process"]),
+        *(["--set", f"bus.view_interval_s={args.view_interval}"] if args.view_interval else []),
+    ]
     rows = RowLog(args.rows)
     with live_scao_run("aosim-viewer-bench-", extra) as (run, run_id, env, tmp, iteration):
         tree = _process_tree(run.pid)
@@ -522,13 +609,15 @@ def main() -> int:
 
         def phase(r: int, case: str) -> None:
             viewers, stop, counts = [], threading.Event(), [0, 0]
-            lifetime = args.settle + args.window + ATTACH_TIMEOUT_S   # stopped by SIGINT well before
+            lifetime = args.settle + args.window + ATTACH_TIMEOUT_S  # stopped by SIGINT well before
             if case == "null":
                 viewers = [_null_subscriber(env, run_id, lifetime) for _ in range(2)]
             elif case not in ("none", "clients"):
                 priority = case.partition("@")[2] or args.priority
-                viewers = [_viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", lifetime, args.image_hz, priority)
-                           for i in range(2)]
+                viewers = [
+                    _viewer(env, run_id, tmp / f"{r}-{case}-{i}.rrd", lifetime, args.image_hz, priority)
+                    for i in range(2)
+                ]
             if case in ("viewers+clients", "clients"):
                 _pollers(run_id, 2, stop, counts)
             t_attach = time.monotonic()
@@ -537,16 +626,23 @@ def main() -> int:
             attach_s = time.monotonic() - t_attach
             time.sleep(args.settle)
             procs = [v for v, _ in viewers]
-            row = {"repeat": r, "case": case, "attach_s": attach_s,
-                   **_measure(iteration, tree, procs, counts, probe, args.window)}
+            row = {
+                "repeat": r,
+                "case": case,
+                "attach_s": attach_s,
+                **_measure(iteration, tree, procs, counts, probe, args.window),
+            }
             stop.set()
             _stop_all(procs)
             rows.append(row)
-            print(f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
-                  f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
-                  f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct']) or '-'}   "
-                  f"polls {row['polls_per_s']:.1f}/s   attached after {attach_s:.1f} s"
-                  + (f"   probe {row['probe_ms']:.3f} ms" if row["probe_ms"] else ""), flush=True)
+            print(
+                f"[{r + 1}/{args.repeats}] {case:16s} {row['rate_hz']:7.1f} it/s   run CPU "
+                f"{row['run_cpu_ms_per_it']:.3f} ms/it   viewers "
+                f"{' '.join(f'{p:4.1f}%' for p in row['viewer_cpu_pct']) or '-'}   "
+                f"polls {row['polls_per_s']:.1f}/s   attached after {attach_s:.1f} s"
+                + (f"   probe {row['probe_ms']:.3f} ms" if row["probe_ms"] else ""),
+                flush=True,
+            )
             time.sleep(1.0)
 
         try:
@@ -556,10 +652,12 @@ def main() -> int:
             if probe:
                 probe.close()
 
-    print(f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, "
-          f"image_hz {args.image_hz}, viewer priority {args.priority}, view_interval_s {args.view_interval or 'default'}, "
-          f"{args.repeats} repeats of {args.window:g} s phases in one run{' (toggled viewers)' if args.toggle else ''} "
-          f"(run CPU: all its processes):")
+    print(
+        f"\nscao-8m {'one process per service' if args.per_service else 'one process'}, {os.cpu_count()} CPUs, "
+        f"image_hz {args.image_hz}, viewer priority {args.priority}, view_interval_s {args.view_interval or 'default'}, "
+        f"{args.repeats} repeats of {args.window:g} s phases in one run{' (toggled viewers)' if args.toggle else ''} "
+        f"(run CPU: all its processes):"
+    )
     summarise(rows, cases)
     print(json.dumps({"rows": rows}))
     return 0

@@ -14,6 +14,7 @@ def pytest_configure(config):
     on one machine must not find each other's runs by name."""
     if "AOSIM_RUNTIME_DIR" not in os.environ:
         import tempfile
+
         os.environ["AOSIM_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="aosim-test-runs-")
 
 

@@ -16,16 +16,25 @@ def run_cli(*args, timeout=180, cwd=ROOT, env=None, check=False):
     """Run `python -m aosim.cli ...` in a subprocess; returns CompletedProcess (text)."""
     full_env = dict(os.environ)
     full_env.update(env or {})
-    proc = subprocess.run([sys.executable, "-m", "aosim.cli", *map(str, args)], cwd=cwd, env=full_env,
-                          capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, "-m", "aosim.cli", *map(str, args)],
+        cwd=cwd,
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     if check and proc.returncode != 0:
-        raise AssertionError(f"aosim {' '.join(map(str, args))} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+        raise AssertionError(
+            f"aosim {' '.join(map(str, args))} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
+        )
     return proc
 
 
 def stop_process(proc, timeout_s: float = 60.0):
     """Ask a running `aosim up` to stop like Ctrl-C does; kill it if it does not; returns its code."""
     import signal
+
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
@@ -44,10 +53,13 @@ def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = 600.0
 
     import aosim
     from aosim.errors import AosimError
+
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise AssertionError(f"the run exited early ({proc.returncode}): {proc.stderr.read() if proc.stderr else ''}")
+            raise AssertionError(
+                f"the run exited early ({proc.returncode}): {proc.stderr.read() if proc.stderr else ''}"
+            )
         sim = None
         try:
             sim = aosim.connect(run_id, timeout_s=5)

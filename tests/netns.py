@@ -52,18 +52,45 @@ def two_hosts(subnet: str = "10.213.77"):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
-def launch_on_hosts(namespaces: dict[str, str], manifest, out_root, args: list[str], cwd,
-                    env: dict | None = None, timeout_s: float = 500.0) -> dict[str, tuple[str, str]]:
+def launch_on_hosts(
+    namespaces: dict[str, str],
+    manifest,
+    out_root,
+    args: list[str],
+    cwd,
+    env: dict | None = None,
+    timeout_s: float = 500.0,
+) -> dict[str, tuple[str, str]]:
     """Run ``aosim up MANIFEST --out OUT_ROOT/HOST --host HOST *args`` in every network namespace
     (``{host: namespace}``) at once, wait for all, and assert each exited 0; returns {host: (stdout,
     stderr)}. ``timeout_s`` is a hang guard, not a speed limit."""
     import sys
+
     procs = {}
     for host, ns in namespaces.items():
-        procs[host] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "aosim.cli", "up",
-                                        str(manifest), "--out", str(out_root / host), "--host", host, *args],
-                                       cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                       env={**os.environ, **(env or {})})
+        procs[host] = subprocess.Popen(
+            [
+                "ip",
+                "netns",
+                "exec",
+                ns,
+                sys.executable,
+                "-m",
+                "aosim.cli",
+                "up",
+                str(manifest),
+                "--out",
+                str(out_root / host),
+                "--host",
+                host,
+                *args,
+            ],
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, **(env or {})},
+        )
     logs = {}
     try:
         for host, p in procs.items():

@@ -1,4 +1,5 @@
 """What two runs are compared on: the science summary, the iterations done and every PSF HDU."""
+
 from __future__ import annotations
 
 import json

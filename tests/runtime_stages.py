@@ -125,9 +125,13 @@ class Sink(Stage):
         return {}
 
     def _result(self):
-        return {"crc": self.crc, "total": self.total, "count": self.count,
-                "in_order": self.iterations_seen == sorted(self.iterations_seen),
-                **({"finished_s": self.finished_s} if self.params.stamps else {})}
+        return {
+            "crc": self.crc,
+            "total": self.total,
+            "count": self.count,
+            "in_order": self.iterations_seen == sorted(self.iterations_seen),
+            **({"finished_s": self.finished_s} if self.params.stamps else {}),
+        }
 
     def checkpoint(self):
         (self.out_dir / f"sink_{self.name}.json").write_text(json.dumps(self._result()))
@@ -168,6 +172,7 @@ class SlowSetup(Stage):
         from pathlib import Path
 
         from aosim.runtime.progress import report_setup
+
         p = self.params
         if p.pid_file:
             Path(p.pid_file).write_text(str(os.getpid()))

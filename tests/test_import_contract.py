@@ -64,23 +64,45 @@ def python_files(folder: str) -> list[Path]:
 
 def test_the_checker_sees_every_kind_of_import():
     """The checker itself: absolute, from-, relative and package imports are all found."""
-    source = ("import services.wfs.stage\nfrom services.recon import stage\nfrom ..science import x\n"
-              "from services import atmos\nfrom . import mirrors\ndef f():\n    import services.dm.stage\n"
-              "import aosim.services.fpga_bridge.client\n")
+    source = (
+        "import services.wfs.stage\nfrom services.recon import stage\nfrom ..science import x\n"
+        "from services import atmos\nfrom . import mirrors\ndef f():\n    import services.dm.stage\n"
+        "import aosim.services.fpga_bridge.client\n"
+    )
     names = {m for _, m in imported_modules(source, "services.dm")}
-    assert {"services.wfs.stage", "services.recon", "services.science", "services.atmos", "services.dm",
-            "services.dm.stage"} <= names
-    assert [service_of(m) for m in sorted(names)] == ["fpga_bridge", None, "atmos", "dm", "dm", "recon", "science",
-                                                      "wfs"]
+    assert {
+        "services.wfs.stage",
+        "services.recon",
+        "services.science",
+        "services.atmos",
+        "services.dm",
+        "services.dm.stage",
+    } <= names
+    assert [service_of(m) for m in sorted(names)] == [
+        "fpga_bridge",
+        None,
+        "atmos",
+        "dm",
+        "dm",
+        "recon",
+        "science",
+        "wfs",
+    ]
 
 
 @pytest.mark.parametrize("path", python_files("services"), ids=lambda p: str(p.relative_to(ROOT)))
 def test_no_service_imports_another(path):
     own = path.relative_to(ROOT).parts[1] if len(path.relative_to(ROOT).parts) > 2 else None
-    bad = [(line, m) for line, m in imported_modules(path.read_text(), package_of(path)) if service_of(m) not in (None, own)]
-    assert not bad, (f"{path.relative_to(ROOT)} imports another service: "
-                     + ", ".join(f"{m} (line {line})" for line, m in bad)
-                     + "; move what they share to aosim (optics, ports)")
+    bad = [
+        (line, m)
+        for line, m in imported_modules(path.read_text(), package_of(path))
+        if service_of(m) not in (None, own)
+    ]
+    assert not bad, (
+        f"{path.relative_to(ROOT)} imports another service: "
+        + ", ".join(f"{m} (line {line})" for line, m in bad)
+        + "; move what they share to aosim (optics, ports)"
+    )
 
 
 @pytest.mark.parametrize("path", python_files("aosim"), ids=lambda p: str(p.relative_to(ROOT)))
@@ -101,32 +123,46 @@ def layer_of(module: str) -> str | None:
 
 def test_the_layer_checker_knows_the_layers():
     assert [layer_of(m) for m in ("aosim.compose.manifest", "aosim.transport", "aosim.optics.fft", "numpy")] == [
-        "compose", "transport", None, None]
+        "compose",
+        "transport",
+        None,
+        None,
+    ]
 
 
-@pytest.mark.parametrize("path", [p for layer in LAYERS for p in python_files(f"aosim/{layer}")],
-                         ids=lambda p: str(p.relative_to(ROOT)))
+@pytest.mark.parametrize(
+    "path", [p for layer in LAYERS for p in python_files(f"aosim/{layer}")], ids=lambda p: str(p.relative_to(ROOT))
+)
 def test_layers_import_only_the_layers_before_them(path):
     own = path.relative_to(ROOT).parts[1]
     allowed = set(LAYERS[: LAYERS.index(own) + 1])
     imports = imported_modules(path.read_text(), package_of(path))
     bad = [(line, m) for line, m in imports if layer_of(m) not in (None, *allowed)]
-    assert not bad, (f"{path.relative_to(ROOT)} (layer {own}) imports a later layer: "
-                     + ", ".join(f"{m} (line {line})" for line, m in bad) + f"; allowed: {sorted(allowed)}")
+    assert not bad, (
+        f"{path.relative_to(ROOT)} (layer {own}) imports a later layer: "
+        + ", ".join(f"{m} (line {line})" for line, m in bad)
+        + f"; allowed: {sorted(allowed)}"
+    )
     if not package_of(path).startswith(ZENOH_ALLOWED):
         zenoh = [(line, m) for line, m in imports if m == "zenoh" or m.startswith("zenoh.")]
         assert not zenoh, f"{path.relative_to(ROOT)} imports zenoh (line {zenoh[0][0]}): only aosim.transport may"
 
 
-@pytest.mark.parametrize("path", python_files("aosim") + python_files("services") + python_files("tests")
-                         + python_files("bench"), ids=lambda p: str(p.relative_to(ROOT)))
+@pytest.mark.parametrize(
+    "path",
+    python_files("aosim") + python_files("services") + python_files("tests") + python_files("bench"),
+    ids=lambda p: str(p.relative_to(ROOT)),
+)
 def test_stages_are_imported_by_their_installed_name(path):
     """``services/`` is installed as ``aosim.services``: importing it as ``services`` would load a second
     copy of every module (or a user's own folder of that name)."""
     if path.parent == ROOT / "tests" and path.name == "test_import_contract.py":
-        return   # its checker test parses such imports in a string
+        return  # its checker test parses such imports in a string
     tree = ast.parse(path.read_text())
-    bad = [node.lineno for node in ast.walk(tree)
-           if (isinstance(node, ast.Import) and any(a.name.split(".")[0] == "services" for a in node.names))
-           or (isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").split(".")[0] == "services")]
+    bad = [
+        node.lineno
+        for node in ast.walk(tree)
+        if (isinstance(node, ast.Import) and any(a.name.split(".")[0] == "services" for a in node.names))
+        or (isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").split(".")[0] == "services")
+    ]
     assert not bad, f"{path.relative_to(ROOT)} line {bad[0]}: import aosim.services..., not services..."

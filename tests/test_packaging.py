@@ -7,6 +7,7 @@ brings setuptools and wheel), installs it without dependencies into a fresh virt
 only other path is this environment's site-packages as a plain path (a ``.pth`` line: the editable
 install's finder there is not activated), and runs ``aosim up scao-8m`` there.
 """
+
 from __future__ import annotations
 
 import os
@@ -76,32 +77,64 @@ def test_built_wheel_runs_a_shipped_manifest_by_name(tmp_path):
         if (ROOT / rel).is_file():
             (src / rel).parent.mkdir(parents=True, exist_ok=True)
             (src / rel).write_bytes((ROOT / rel).read_bytes())
-    built = _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                  "-w", str(tmp_path / "dist"), str(src)], tmp_path)
+    built = _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path / "dist"),
+            str(src),
+        ],
+        tmp_path,
+    )
     assert built.returncode == 0, built.stderr
-    wheel, = (tmp_path / "dist").glob("aosim-*.whl")
+    (wheel,) = (tmp_path / "dist").glob("aosim-*.whl")
 
     venv = tmp_path / "venv"
     assert _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], tmp_path).returncode == 0
     python = venv / "bin" / "python"
-    venv_site = Path(_run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                          tmp_path).stdout.strip())
+    venv_site = Path(
+        _run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp_path).stdout.strip()
+    )
     (venv_site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    installed = _run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps",
-                      str(wheel)], tmp_path)
+    installed = _run(
+        [sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps", str(wheel)], tmp_path
+    )
     assert installed.returncode == 0, installed.stderr
 
     work = tmp_path / "work"
     _shadowing_services(work)
     env = {**os.environ, "AOSIM_RUNTIME_DIR": str(tmp_path / "registry")}
-    where = _run([str(python), "-c", "import aosim, aosim.services.atmos as a; print(aosim.__file__); print(a.__file__)"],
-                 work, env)
+    where = _run(
+        [str(python), "-c", "import aosim, aosim.services.atmos as a; print(aosim.__file__); print(a.__file__)"],
+        work,
+        env,
+    )
     assert where.returncode == 0, where.stderr
     assert all(line.startswith(str(venv)) for line in where.stdout.split()), where.stdout
     listed = _run([str(venv / "bin" / "aosim"), "list"], work, env)
     assert listed.returncode == 0 and "scao-8m" in listed.stdout, listed.stderr
-    ran = _run([str(venv / "bin" / "aosim"), "up", "scao-8m", "--single-process", "--iterations", "3", "--quiet",
-                "--set", "science.exposure_start=0",
-                "--out", str(work / "out")], work, env)
+    ran = _run(
+        [
+            str(venv / "bin" / "aosim"),
+            "up",
+            "scao-8m",
+            "--single-process",
+            "--iterations",
+            "3",
+            "--quiet",
+            "--set",
+            "science.exposure_start=0",
+            "--out",
+            str(work / "out"),
+        ],
+        work,
+        env,
+    )
     assert ran.returncode == 0, ran.stdout + ran.stderr
     assert (work / "out" / "summary.json").is_file()

@@ -18,17 +18,27 @@ from aosim.runtime.simulate import Result
 from tests.helpers import COMPOSE, MANIFESTS, run_cli
 
 
-
-@pytest.mark.parametrize("path", sorted(shipped_manifests().values()) + sorted(MANIFESTS.glob("*.toml")),
-                         ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path", sorted(shipped_manifests().values()) + sorted(MANIFESTS.glob("*.toml")), ids=lambda p: p.name
+)
 def test_toml_text_reads_back_to_the_same_manifest(path):
     raw = tomllib.loads(path.read_text())
     assert tomllib.loads(dumps(raw)) == raw
 
 
 def test_toml_text_values():
-    raw = {"run": {"name": "a", "x": float("inf"), "tiny": 1e-300, "s": 'q"\\\n\x7fé', "np": np.float32(0.1),
-                   "i": np.int64(3), "arr": np.arange(3), "none": None}}
+    raw = {
+        "run": {
+            "name": "a",
+            "x": float("inf"),
+            "tiny": 1e-300,
+            "s": 'q"\\\n\x7fé',
+            "np": np.float32(0.1),
+            "i": np.int64(3),
+            "arr": np.arange(3),
+            "none": None,
+        }
+    }
     back = tomllib.loads(dumps(raw))["run"]
     assert back["x"] == float("inf") and back["tiny"] == 1e-300 and back["s"] == 'q"\\\n\x7fé'
     assert back["np"] == float(np.float32(0.1)) and back["i"] == 3 and back["arr"] == [0, 1, 2]
@@ -95,9 +105,26 @@ def test_simulate_is_bit_identical_to_up_single_process(tmp_path):
     path an error prints: PSFs, diffraction PSFs, Strehl series and the science figures are equal."""
     cache = tmp_path / "cache"
     sets = {"recon.cache_dir": str(cache), "science.exposure_start": 5}
-    run_cli("up", "scao-8m", "--single-process", "--quiet", "--out", tmp_path / "cli", "--iterations", 30,
-            "--set", f"recon.cache_dir={cache}", "--set", "science.exposure_start=5",
-            "--set", "services.atmos.params.r0_m=0.12", "--set", "run.seed=4", check=True, timeout=300)
+    run_cli(
+        "up",
+        "scao-8m",
+        "--single-process",
+        "--quiet",
+        "--out",
+        tmp_path / "cli",
+        "--iterations",
+        30,
+        "--set",
+        f"recon.cache_dir={cache}",
+        "--set",
+        "science.exposure_start=5",
+        "--set",
+        "services.atmos.params.r0_m=0.12",
+        "--set",
+        "run.seed=4",
+        check=True,
+        timeout=300,
+    )
     m = aosim.load("scao-8m")
     m.services.atmos.params.r0_m = 0.12
     result = aosim.simulate(m, iterations=30, set=sets, seed=4, out_dir=tmp_path / "api")
@@ -135,6 +162,7 @@ def test_params_lists_units_defaults_ranges_and_docs():
     assert science["targets[].wavelength_m"].units == "m" and science["targets"].type == "list[TargetParams]"
     assert "NAME" in repr(listing) and "<table>" in listing._repr_html_()
     from aosim.services.dm import DeformableMirror
+
     assert aosim.params(DeformableMirror).names() == aosim.params("services.dm:DeformableMirror").names()
 
 
@@ -143,8 +171,15 @@ def test_params_cli_prints_a_table_and_json_and_one_line_errors():
     assert shown.stdout.splitlines()[1].split()[:6] == ["NAME", "TYPE", "UNITS", "DEFAULT", "RANGE", "DOC"]
     assert any(line.startswith("gain ") and ">= 0, < 2" in line for line in shown.stdout.splitlines())
     as_json = json.loads(run_cli("params", "services.recon:Reconstructor", "--json", check=True).stdout)
-    assert {"name": "gain", "type": "float", "units": "", "default": 0.5, "required": False,
-            "range": ">= 0, < 2", "doc": "integrator gain; 0: open loop (commands stay 0)"}.items() <= next(p for p in as_json if p["name"] == "gain").items()
+    assert {
+        "name": "gain",
+        "type": "float",
+        "units": "",
+        "default": 0.5,
+        "required": False,
+        "range": ">= 0, < 2",
+        "doc": "integrator gain; 0: open loop (commands stay 0)",
+    }.items() <= next(p for p in as_json if p["name"] == "gain").items()
     bad = run_cli("params", "services.wfs:Nope")
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0
     assert "services.wfs:Nope" in bad.stderr and "class 'Nope'" in bad.stderr

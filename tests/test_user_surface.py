@@ -25,14 +25,14 @@ BAD_THEN_GOOD = [
     ("atmos.layers.0.wind_speed_ms=-1", "5.0"),
     ("science.targets.0.wavelength_m=0", "2.2e-6"),
     ("science.targets.0.position_arcsec=[1]", "[1.0, 0.0]"),
-    ("wfs.n_subaps=\"x\"", "8"),
+    ('wfs.n_subaps="x"', "8"),
     ("run.dt_s=0", "0.001"),
     ("bus.window=0", "3"),
     ("hosts.local.address=3", '"127.0.0.1"'),
-    ("atmos.impl=\"services.atmos:Nope\"", '"services.atmos:Atmosphere"'),
-    ("science.inputs.layers=[\"nope.layers\"]", '["atmos.layers", "dm.surface@1"]'),
-    ("wfs.inputs.layers=[\"atmos.layers\", \"dm.surface\"]", '{ layers = ["atmos.layers", "dm.surface@1"] }'),
-    ("dm.process=\"a b\"", '"mirror"'),
+    ('atmos.impl="services.atmos:Nope"', '"services.atmos:Atmosphere"'),
+    ('science.inputs.layers=["nope.layers"]', '["atmos.layers", "dm.surface@1"]'),
+    ('wfs.inputs.layers=["atmos.layers", "dm.surface"]', '{ layers = ["atmos.layers", "dm.surface@1"] }'),
+    ('dm.process="a b"', '"mirror"'),
 ]
 
 
@@ -41,7 +41,7 @@ def test_set_accepts_the_path_the_error_printed(bad, good):
     with pytest.raises(ManifestError) as err:
         load_manifest("scao-8m", [bad])
     key = err.value.key
-    m = load_manifest("scao-8m", [f"{key}={good}"])        # the printed path, as printed
+    m = load_manifest("scao-8m", [f"{key}={good}"])  # the printed path, as printed
     assert m.raw == load_manifest("scao-8m", [f"{short_form(key)}={good}"]).raw
 
 
@@ -56,11 +56,16 @@ def short_form(key: str) -> str:
 
 def test_override_paths_in_both_forms():
     raw = load_manifest("scao-8m").raw
-    assert override_parts(raw, "services.atmos.params.layers[0].height_m") == ["atmos", "params", "layers", "0",
-                                                                               "height_m"]
+    assert override_parts(raw, "services.atmos.params.layers[0].height_m") == [
+        "atmos",
+        "params",
+        "layers",
+        "0",
+        "height_m",
+    ]
     assert override_parts(raw, "services[1].params.n_subaps") == ["wfs", "params", "n_subaps"]
     assert override_parts(raw, "atmos.layers.0.height_m") == ["atmos", "layers", "0", "height_m"]
-    assert override_parts(raw, "services.nosuch.x") == ["services", "nosuch", "x"]   # left for the error
+    assert override_parts(raw, "services.nosuch.x") == ["services", "nosuch", "x"]  # left for the error
     m = load_manifest("scao-8m", ["services[1].params.n_subaps=8", "services.atmos.params={ r0_m = 0.2 }"])
     assert m.service("wfs").params.n_subaps == 8 and m.service("atmos").params.r0_m == 0.2
 
@@ -82,46 +87,59 @@ class Clock:
 def test_progress_phases_rates_and_lines_off_a_terminal():
     clock, out = Clock(), io.StringIO()
     bar = Progress("run", 110, stream=out, calibration=10, clock=clock)
-    for done in range(1, 111):        # one iteration every 0.25 s
+    for done in range(1, 111):  # one iteration every 0.25 s
         clock.t += 0.25
         bar.update(done)
     lines = out.getvalue().splitlines()
-    assert lines[0] == "[run] calibration 1/10       -- it/s  ETA     -- s"    # a phase's first line
-    assert lines[1] == "[run] calibration 10/10      4.0 it/s  done"           # its closing line
-    assert lines[2].startswith("[run] 0/100 ")                                  # the loop starts
+    assert lines[0] == "[run] calibration 1/10       -- it/s  ETA     -- s"  # a phase's first line
+    assert lines[1] == "[run] calibration 10/10      4.0 it/s  done"  # its closing line
+    assert lines[2].startswith("[run] 0/100 ")  # the loop starts
     assert lines[-1].startswith("[run] 100/100 ") and "4.0 it/s" in lines[-1]
     assert "inf" not in out.getvalue() and "0.0 it/s" not in out.getvalue()
-    assert len(lines) == 2 + 1 + 25 / Progress.PLAIN_EVERY_S                    # calibration took 2.5 s
+    assert len(lines) == 2 + 1 + 25 / Progress.PLAIN_EVERY_S  # calibration took 2.5 s
     loop = [ln for ln in lines if "calibration" not in ln]
     # the loop takes 25 s: its first line, one every 5 s while it runs, and the last
     assert len(loop) == 1 + 25 / Progress.PLAIN_EVERY_S
-    assert "ETA   20.0 s" in loop[1]           # 20 of 100 at 4 it/s
+    assert "ETA   20.0 s" in loop[1]  # 20 of 100 at 4 it/s
 
 
 def test_progress_prints_nothing_new_without_iterations():
     clock, out = Clock(), io.StringIO()
     bar = Progress("run", 50, stream=out, clock=clock)
-    for _ in range(100):                  # a run that has not finished an iteration yet (distributed)
+    for _ in range(100):  # a run that has not finished an iteration yet (distributed)
         clock.t += 1.0
         bar.update(0)
     assert out.getvalue() == ""
     bar.update(1)
     clock.t += 1.0
-    bar.update(1)                         # nothing new: no line
+    bar.update(1)  # nothing new: no line
     assert out.getvalue().splitlines() == ["[run] 1/50       -- it/s  ETA     -- s"]
 
 
 def test_up_shows_calibration_then_loop_when_not_a_terminal(tmp_path):
-    done = run_cli("up", MANIFESTS / "ctl.toml", "--single-process", "--out", tmp_path / "out", "--iterations", 8,
-                   "--set", "recon.method=mvm", "--set", f"recon.cache_dir={tmp_path / 'cache'}", check=True)
+    done = run_cli(
+        "up",
+        MANIFESTS / "ctl.toml",
+        "--single-process",
+        "--out",
+        tmp_path / "out",
+        "--iterations",
+        8,
+        "--set",
+        "recon.method=mvm",
+        "--set",
+        f"recon.cache_dir={tmp_path / 'cache'}",
+        check=True,
+    )
     lines = [ln for ln in done.stderr.splitlines() if ln.startswith("[rt-ctl]")]
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     calibration = summary["run"]["calibration_iterations"]
     assert calibration > 0
     assert lines[0].startswith("[rt-ctl] calibration 1/") and lines[0].endswith("-- it/s  ETA     -- s")
-    assert "[rt-ctl] 0/8       -- it/s  ETA     -- s" in lines      # the loop starts when calibration ends
-    assert any(ln.startswith(f"[rt-ctl] calibration {calibration}/{calibration} ") and ln.endswith("done")
-               for ln in lines)
+    assert "[rt-ctl] 0/8       -- it/s  ETA     -- s" in lines  # the loop starts when calibration ends
+    assert any(
+        ln.startswith(f"[rt-ctl] calibration {calibration}/{calibration} ") and ln.endswith("done") for ln in lines
+    )
     assert lines[-1].startswith("[rt-ctl] 8/8 ")
     assert "inf" not in done.stderr
 
@@ -129,9 +147,26 @@ def test_up_shows_calibration_then_loop_when_not_a_terminal(tmp_path):
 def test_ctl_status_prints_a_table_and_json(tmp_path):
     run_id = f"surface-status-{os.getpid()}"
     env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "cache")}
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(MANIFESTS / "ctl.toml"), "--out",
-                             str(tmp_path / "out"), "--quiet", "--single-process", "--run-id", run_id], cwd=ROOT,
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(MANIFESTS / "ctl.toml"),
+            "--out",
+            str(tmp_path / "out"),
+            "--quiet",
+            "--single-process",
+            "--run-id",
+            run_id,
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     sim = None
     try:
         sim = connect_when_up(run_id, proc, 5)

@@ -34,9 +34,19 @@ from typing import Any
 
 from aosim.errors import ManifestError
 
-ARRAY_KEYS = ("layout", "count", "ring_radius_arcsec", "start_azimuth_deg", "line_start_arcsec",
-              "line_end_arcsec", "grid_shape", "grid_spacing_arcsec", "grid_centre_arcsec", "positions_arcsec",
-              "position_param")
+ARRAY_KEYS = (
+    "layout",
+    "count",
+    "ring_radius_arcsec",
+    "start_azimuth_deg",
+    "line_start_arcsec",
+    "line_end_arcsec",
+    "grid_shape",
+    "grid_spacing_arcsec",
+    "grid_centre_arcsec",
+    "positions_arcsec",
+    "position_param",
+)
 LAYOUTS = ("ring", "line", "grid", "list")
 _EDGE_RE = re.compile(r"\s*([A-Za-z][\w-]*)\.([A-Za-z_]\w*)(@\d+)?\s*")
 
@@ -70,8 +80,10 @@ def _ring(spec, file, where):
     if r < 0:
         raise ManifestError(file, f"{where}.ring_radius_arcsec", f"a radius >= 0 arcsec, got {r!r}")
     a0 = math.radians(_number(spec.get("start_azimuth_deg", 0.0), file, f"{where}.start_azimuth_deg"))
-    return [(_clean(r * math.cos(a0 + 2 * math.pi * i / n)), _clean(r * math.sin(a0 + 2 * math.pi * i / n)))
-            for i in range(n)]
+    return [
+        (_clean(r * math.cos(a0 + 2 * math.pi * i / n)), _clean(r * math.sin(a0 + 2 * math.pi * i / n)))
+        for i in range(n)
+    ]
 
 
 def _line(spec, file, where):
@@ -86,14 +98,20 @@ def _line(spec, file, where):
 
 def _grid(spec, file, where):
     shape = spec.get("grid_shape")
-    if (not isinstance(shape, (list, tuple)) or len(shape) != 2
-            or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in shape)):
+    if (
+        not isinstance(shape, (list, tuple))
+        or len(shape) != 2
+        or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in shape)
+    ):
         raise ManifestError(file, f"{where}.grid_shape", f"[nx, ny] with nx, ny >= 1, got {shape!r}")
     step = _number(spec.get("grid_spacing_arcsec"), file, f"{where}.grid_spacing_arcsec", positive=True)
     cx, cy = _pair(spec.get("grid_centre_arcsec", [0.0, 0.0]), file, f"{where}.grid_centre_arcsec")
     nx, ny = shape
-    return [(_clean(cx + (i - (nx - 1) / 2) * step), _clean(cy + (j - (ny - 1) / 2) * step))
-            for j in range(ny) for i in range(nx)]
+    return [
+        (_clean(cx + (i - (nx - 1) / 2) * step), _clean(cy + (j - (ny - 1) / 2) * step))
+        for j in range(ny)
+        for i in range(nx)
+    ]
 
 
 def _list(spec, file, where):
@@ -132,8 +150,9 @@ def field_points(spec: Any, file: str, where: str) -> list[tuple[float, float]]:
         raise ManifestError(file, f"{where}.layout", f"one of {list(LAYOUTS)}, got {layout!r}")
     points = {"ring": _ring, "line": _line, "grid": _grid, "list": _list}[layout](spec, file, where)
     if "count" in spec and layout in ("grid", "list") and spec["count"] != len(points):
-        raise ManifestError(file, f"{where}.count", f"{len(points)} (the {layout} has {len(points)} points), "
-                                                    f"got {spec['count']!r}")
+        raise ManifestError(
+            file, f"{where}.count", f"{len(points)} (the {layout} has {len(points)} points), got {spec['count']!r}"
+        )
     return points
 
 
@@ -207,7 +226,7 @@ def expand_services(services_raw: list, file: str) -> tuple[list, dict[str, list
             if "process" in sraw:
                 member["process"] = f"{sraw['process']}.{m}" if isinstance(sraw["process"], str) else sraw["process"]
             members.append(member)
-        if isinstance(name, str):   # always: the manifest checks every service name before expanding
+        if isinstance(name, str):  # always: the manifest checks every service name before expanding
             arrays[name] = [mm["name"] for mm in members]
         out += members
     if arrays:
@@ -286,8 +305,9 @@ def prune_disabled(services: list, input_ports, file: str) -> tuple[list, dict[s
         if name in removed:
             continue
         s = _drop_enabled_key(s)
-        s["inputs"] = {port: [e for e in srcs if _edge_source(e) not in removed]
-                       for port, srcs in sources[name].items()}
+        s["inputs"] = {
+            port: [e for e in srcs if _edge_source(e) not in removed] for port, srcs in sources[name].items()
+        }
         kept.append(s)
     return kept, removed
 
@@ -298,7 +318,11 @@ def _drop_enabled_key(s):
 
 def _edge_source(e) -> str | None:
     text = e.get("from") if isinstance(e, dict) else e
-    m = re.fullmatch(r"\s*([A-Za-z][\w-]*(?:\.\d+)?)\.[A-Za-z_]\w*(?:@\d+)?\s*", text) if isinstance(text, str) else None
+    m = (
+        re.fullmatch(r"\s*([A-Za-z][\w-]*(?:\.\d+)?)\.[A-Za-z_]\w*(?:@\d+)?\s*", text)
+        if isinstance(text, str)
+        else None
+    )
     return m.group(1) if m else None
 
 
@@ -308,7 +332,7 @@ def _sources(s: dict, ports: dict) -> dict[str, list]:
     for port, (_optional, default) in ports.items():
         src = raw.get(port, list(default) if isinstance(default, (list, tuple)) else default)
         out[port] = [] if src is None else list(src) if isinstance(src, (list, tuple)) else [src]
-    for port, src in raw.items():   # unknown ports stay, for validation to name
+    for port, src in raw.items():  # unknown ports stay, for validation to name
         if port not in out:
             out[port] = list(src) if isinstance(src, (list, tuple)) else [src]
     return out
@@ -323,8 +347,13 @@ def _needs_removed(ports: dict[str, list], removed: dict, specs: dict) -> str | 
 
 
 def _feeds_only_removed(name: str, sources: dict, removed: dict) -> str | None:
-    consumers = {c for c, ports in sources.items() for srcs in ports.values()
-                 for e in srcs if _edge_source(e) == name and c != name}
+    consumers = {
+        c
+        for c, ports in sources.items()
+        for srcs in ports.values()
+        for e in srcs
+        if _edge_source(e) == name and c != name
+    }
     if consumers and consumers <= set(removed):
         return f"it fed only {', '.join(sorted(consumers))}"
     return None

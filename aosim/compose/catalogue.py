@@ -4,6 +4,7 @@ The top-level folder ``compose/`` of the repository is installed as the package 
 its ``*.toml`` files are package data, so a wheel carries them and an editable install reads them
 from the checkout.
 """
+
 from __future__ import annotations
 
 from importlib import resources
@@ -17,8 +18,7 @@ PACKAGE = "aosim.manifests"
 def shipped_manifests() -> dict[str, Path]:
     """{name (file stem): path} of every shipped manifest, sorted by name."""
     folder = resources.files(PACKAGE)
-    found = {Path(str(entry)).stem: Path(str(entry)) for entry in folder.iterdir()
-             if entry.name.endswith(".toml")}
+    found = {Path(str(entry)).stem: Path(str(entry)) for entry in folder.iterdir() if entry.name.endswith(".toml")}
     return dict(sorted(found.items()))
 
 
@@ -44,5 +44,10 @@ def resolve_manifest(name_or_path: str | Path) -> Path:
     name = path.stem if path.suffix == ".toml" and len(path.parts) == 1 else str(path)
     if name in shipped:
         return shipped[name]
-    raise ManifestError(str(path), "-", "an existing manifest file or the name of a shipped manifest ("
-                        + ", ".join(shipped) + "; `aosim list` describes them)")
+    raise ManifestError(
+        str(path),
+        "-",
+        "an existing manifest file or the name of a shipped manifest ("
+        + ", ".join(shipped)
+        + "; `aosim list` describes them)",
+    )

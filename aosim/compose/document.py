@@ -38,7 +38,7 @@ def _plain(value):
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]
     if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):
-        return _plain(value.tolist())   # numpy scalar or array
+        return _plain(value.tolist())  # numpy scalar or array
     return value
 
 
@@ -55,7 +55,8 @@ class _KeysAsAttributes:
 
     __slots__ = ()
 
-    if TYPE_CHECKING:   # every subclass defines it
+    if TYPE_CHECKING:  # every subclass defines it
+
         def __getitem__(self, key) -> Any: ...
 
     def __getattr__(self, key):
@@ -79,8 +80,10 @@ class Table(_KeysAsAttributes):
 
     def __getitem__(self, key):
         if key not in self._data:
-            raise KeyError(f"{self._where}.{key}: not in the manifest (has: {', '.join(self._data) or 'nothing'}); "
-                           "a parameter left out takes its default, listed by aosim.params(impl)")
+            raise KeyError(
+                f"{self._where}.{key}: not in the manifest (has: {', '.join(self._data) or 'nothing'}); "
+                "a parameter left out takes its default, listed by aosim.params(impl)"
+            )
         return _wrap(self._data[key], f"{self._where}.{key}")
 
     def __setitem__(self, key, value):
@@ -183,7 +186,7 @@ class Services(_KeysAsAttributes):
 
     def __getitem__(self, key):
         s = self._find(key)
-        s.setdefault("params", {})     # so that m.services.dm.params.x = ... works when the file has none
+        s.setdefault("params", {})  # so that m.services.dm.params.x = ... works when the file has none
         return Table(s, f"services.{s.get('name', key)}")
 
     def __contains__(self, key):
@@ -223,6 +226,7 @@ class ManifestDocument:
 
         from aosim.compose.catalogue import resolve_manifest
         from aosim.errors import ManifestError
+
         path = resolve_manifest(name_or_path)
         try:
             raw = tomllib.loads(path.read_text())
@@ -237,6 +241,7 @@ class ManifestDocument:
     def save(self, path) -> Path:
         """Write :meth:`to_toml` to ``path`` (its folder must exist); returns the path."""
         from aosim.atomic_files import write_text_atomic
+
         path = Path(path)
         write_text_atomic(path, self.to_toml())
         return path
@@ -293,9 +298,11 @@ class ManifestDocument:
         dicts). Returns the document, so calls chain."""
         from aosim.compose.manifest import apply_overrides
         from aosim.errors import ManifestError
+
         if value is None:
-            raise ManifestError(self.file, path, "a value (None cannot be set by path; "
-                                                 "use del on the table to remove a key)")
+            raise ManifestError(
+                self.file, path, "a value (None cannot be set by path; use del on the table to remove a key)"
+            )
         apply_overrides(self.raw, [f"{path}={_value(_plain(value), path)}"], self.file)
         return self
 
@@ -309,6 +316,7 @@ class ManifestDocument:
         """The value at a dotted path as written in the manifest (KeyError naming the path when it is
         not written there)."""
         from aosim.compose.manifest import override_parts
+
         parts = override_parts(self.raw, path)
         if parts and parts[0] in ("run", "bus", "shared", "hosts"):
             node, where = self.raw.get(parts[0], {}), parts[:1]
@@ -317,7 +325,7 @@ class ManifestDocument:
             node = self.services._find(parts[0])
             where, rest = [f"services.{parts[0]}"], parts[1:]
             if rest and rest[0] not in ("params", "impl", "process", "host", "inputs", "name"):
-                node = node.get("params", {})       # the short form: SERVICE.PARAM
+                node = node.get("params", {})  # the short form: SERVICE.PARAM
                 where.append("params")
             elif rest and rest[0] == "params":
                 node, rest = node.get("params", {}), rest[1:]
@@ -330,8 +338,10 @@ class ManifestDocument:
             elif isinstance(node, dict) and part in node:
                 node = node[part]
             else:
-                raise KeyError(f"{'.'.join(where + [part])}: not in the manifest "
-                               "(a parameter left out takes its default: aosim.params(impl))")
+                raise KeyError(
+                    f"{'.'.join(where + [part])}: not in the manifest "
+                    "(a parameter left out takes its default: aosim.params(impl))"
+                )
             where.append(part)
         return _wrap(node, ".".join(where))
 
@@ -340,11 +350,13 @@ class ManifestDocument:
         """Validate as ``aosim check`` does; returns the compiled manifest, raises ManifestError naming
         the file, the key and what was expected."""
         from aosim.compose.manifest import validate_manifest
+
         return validate_manifest(copy.deepcopy(self.raw), self.file, self.source)
 
     def describe(self) -> str:
         """The graph and placement ``aosim check`` prints (validates first)."""
         from aosim.compose.graph import describe
+
         return describe(self.check())
 
     # --- display ------------------------------------------------------------------------------
@@ -356,8 +368,10 @@ class ManifestDocument:
 
     def __repr__(self) -> str:
         run = self.raw.get("run") or {}
-        head = (f"Manifest {run.get('name', '?')!r} ({self.file}): "
-                f"{run.get('iterations', '?')} iterations, dt {run.get('dt_s', '?')} s, seed {run.get('seed', '?')}")
+        head = (
+            f"Manifest {run.get('name', '?')!r} ({self.file}): "
+            f"{run.get('iterations', '?')} iterations, dt {run.get('dt_s', '?')} s, seed {run.get('seed', '?')}"
+        )
         lines = [head]
         if self.raw.get("shared"):
             lines.append("  shared: " + ", ".join(f"{k}={v!r}" for k, v in self.raw["shared"].items()))
@@ -372,13 +386,18 @@ class ManifestDocument:
         rows = "".join(
             f"<tr><td><b>{e(str(name))}</b></td><td><code>{e(str(impl))}</code></td>"
             f"<td>{e(', '.join(f'{k} = {_short(v)}' for k, v in params.items()))}</td></tr>"
-            for name, impl, params in self._service_rows())
+            for name, impl, params in self._service_rows()
+        )
         shared = ", ".join(f"{k} = {v!r}" for k, v in (self.raw.get("shared") or {}).items())
-        return (f"<div><b>Manifest {e(str(run.get('name', '?')))}</b> <small>({e(self.file)})</small><br>"
-                f"{e(str(run.get('iterations', '?')))} iterations of {e(str(run.get('dt_s', '?')))} s, "
-                f"seed {e(str(run.get('seed', '?')))}" + (f"; shared: {e(shared)}" if shared else "")
-                + "<table><tr><th>service</th><th>impl</th><th>params (as written)</th></tr>"
-                + rows + "</table></div>")
+        return (
+            f"<div><b>Manifest {e(str(run.get('name', '?')))}</b> <small>({e(self.file)})</small><br>"
+            f"{e(str(run.get('iterations', '?')))} iterations of {e(str(run.get('dt_s', '?')))} s, "
+            f"seed {e(str(run.get('seed', '?')))}"
+            + (f"; shared: {e(shared)}" if shared else "")
+            + "<table><tr><th>service</th><th>impl</th><th>params (as written)</th></tr>"
+            + rows
+            + "</table></div>"
+        )
 
 
 def _short(value, limit: int = 60) -> str:

@@ -48,9 +48,13 @@ def effective_values(manifest) -> dict[str, dict]:
         out[f"hosts.{name}"] = {k: v for k, v in to_plain(h).items() if k != "name"}
     for s in manifest.services:
         out[f"services.{s.name}"] = {
-            "name": s.name, "impl": s.impl, "process": s.process, "host": s.host,
+            "name": s.name,
+            "impl": s.impl,
+            "process": s.process,
+            "host": s.host,
             "inputs": {port: [str(e) for e in edges] for port, edges in s.inputs.items()},
-            "params": to_plain(s.params) if dataclasses.is_dataclass(s.params) else {}}
+            "params": to_plain(s.params) if dataclasses.is_dataclass(s.params) else {},
+        }
     return out
 
 
@@ -90,7 +94,7 @@ def expanded_toml(manifest, base=None) -> str:
 
 
 def _line(k, v, old, had_old: bool) -> str:
-    if isinstance(v, (list, tuple)) and v and all(isinstance(x, dict) for x in v):   # a list of tables: one a line
+    if isinstance(v, (list, tuple)) and v and all(isinstance(x, dict) for x in v):  # a list of tables: one a line
         text = f"{_key(k)} = [\n  " + ",\n  ".join(_value(x) for x in v) + "]"
     else:
         text = f"# {k} = (unset)" if v is None else f"{_key(k)} = {_value(v)}"

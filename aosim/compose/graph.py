@@ -19,8 +19,9 @@ def check_graph(manifest, file: str) -> None:
     for s in manifest.services:
         host = hosts_of_process.setdefault(s.process, s.host)
         if host != s.host:
-            raise ManifestError(file, f"services.{s.name}.host",
-                                f"host {host!r}: process group {s.process!r} is already placed there")
+            raise ManifestError(
+                file, f"services.{s.name}.host", f"host {host!r}: process group {s.process!r} is already placed there"
+            )
         for port, edges in s.inputs.items():
             for j, e in enumerate(edges):
                 key = f"services.{s.name}.inputs.{port}"
@@ -29,11 +30,19 @@ def check_graph(manifest, file: str) -> None:
                 src_cls = by_name[e.source].cls
                 out = src_cls.outputs.get(e.port)
                 if out is None:
-                    raise ManifestError(file, key, f"an output of {e.source} ({src_cls.__name__}): "
-                                                   f"one of {sorted(src_cls.outputs) or 'none'}; nothing publishes {e}")
+                    raise ManifestError(
+                        file,
+                        key,
+                        f"an output of {e.source} ({src_cls.__name__}): "
+                        f"one of {sorted(src_cls.outputs) or 'none'}; nothing publishes {e}",
+                    )
                 if out.every != 1:
-                    raise ManifestError(file, key, f"an output published every iteration; {e} is decimated "
-                                                   f"(every={out.every}) and only for viewers")
+                    raise ManifestError(
+                        file,
+                        key,
+                        f"an output published every iteration; {e} is decimated "
+                        f"(every={out.every}) and only for viewers",
+                    )
     # the validated graph, set once while the manifest is built (load_manifest): what a run needs
     # beyond it (calibration, channels) is compiled into an immutable plan (aosim.compose.plan)
     manifest.order = execution_order(manifest, file)
@@ -55,8 +64,11 @@ def execution_order(manifest, file: str) -> list[str]:
         ready = [n for n in remaining if deps[n] <= set(order)]
         if not ready:
             cycle = _find_cycle({n: deps[n] - set(order) for n in remaining})
-            raise ManifestError(file, f"services.{cycle[0]}.inputs",
-                                "a delay >= 1 on a feedback edge; cycle without delay: " + " -> ".join(cycle))
+            raise ManifestError(
+                file,
+                f"services.{cycle[0]}.inputs",
+                "a delay >= 1 on a feedback edge; cycle without delay: " + " -> ".join(cycle),
+            )
         order.append(ready[0])
         remaining.remove(ready[0])
     return order
@@ -68,7 +80,7 @@ def _find_cycle(deps: dict[str, set]) -> list[str]:
     while node not in path:
         path.append(node)
         node = sorted(deps[node])[0]
-    cycle = path[path.index(node):] + [node]
+    cycle = path[path.index(node) :] + [node]
     return list(reversed(cycle))
 
 
@@ -96,13 +108,18 @@ def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
     specs: dict[str, dict[str, PortSpec]] = {}
     by_name = {s.name: s for s in manifest.services}
     pending = list(manifest.order)
-    relaxed = False   # when stuck, a stage may go ahead without the specs of its delayed inputs
+    relaxed = False  # when stuck, a stage may go ahead without the specs of its delayed inputs
     while pending:
         progressed = False
         for name in list(pending):
             s = by_name[name]
-            needed = [e.source for port, edges in s.inputs.items() if s.cls.inputs[port].needs_spec
-                      for e in edges if not (relaxed and e.delay > 0)]
+            needed = [
+                e.source
+                for port, edges in s.inputs.items()
+                if s.cls.inputs[port].needs_spec
+                for e in edges
+                if not (relaxed and e.delay > 0)
+            ]
             if any(src not in specs for src in needed):
                 continue
             try:
@@ -111,10 +128,11 @@ def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
                 raise ManifestError(file, f"services.{name}.params", str(exc)) from None
             missing = set(s.cls.outputs) - set(got)
             if missing:
-                raise ManifestError(file, f"services.{name}.impl",
-                                    f"an implementation whose output_specs covers {sorted(missing)}")
+                raise ManifestError(
+                    file, f"services.{name}.impl", f"an implementation whose output_specs covers {sorted(missing)}"
+                )
             for spec in got.values():
-                spec.meta.setdefault("producer", name)   # consumers learn which service a spec is from
+                spec.meta.setdefault("producer", name)  # consumers learn which service a spec is from
             specs[name] = got
             pending.remove(name)
             progressed = True
@@ -125,9 +143,12 @@ def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
             relaxed = True
             continue
         if not progressed:
-            raise ManifestError(file, f"services.{pending[0]}.inputs",
-                                f"inputs whose specs can be resolved; {', '.join(pending)} wait on each other "
-                                "(mark an input needs_spec=False in the stage)")
+            raise ManifestError(
+                file,
+                f"services.{pending[0]}.inputs",
+                f"inputs whose specs can be resolved; {', '.join(pending)} wait on each other "
+                "(mark an input needs_spec=False in the stage)",
+            )
     return specs
 
 
@@ -143,8 +164,12 @@ def consumers(manifest) -> dict[tuple[str, str], list[tuple[str, str, int]]]:
 
 def describe(manifest) -> str:
     """Human-readable graph and placement (for `aosim check`)."""
-    lines = [f"run {manifest.run.name}: {manifest.run.iterations} iterations of {manifest.run.dt_s * 1e3:g} ms, "
-             f"seed {manifest.run.seed}", "", "services (execution order):"]
+    lines = [
+        f"run {manifest.run.name}: {manifest.run.iterations} iterations of {manifest.run.dt_s * 1e3:g} ms, "
+        f"seed {manifest.run.seed}",
+        "",
+        "services (execution order):",
+    ]
     by_name = {s.name: s for s in manifest.services}
     for name in manifest.order:
         s = by_name[name]
@@ -153,8 +178,9 @@ def describe(manifest) -> str:
             if edges:
                 lines.append(f"      in  {port:<10} <- {', '.join(str(e) for e in edges)}")
         for port, spec in manifest.specs[name].items():
-            lines.append(f"      out {port:<10} {spec.dtype}{list(spec.shape)} [{spec.units}] "
-                         f"{spec.nbytes / 2**20:.2f} MiB")
+            lines.append(
+                f"      out {port:<10} {spec.dtype}{list(spec.shape)} [{spec.units}] {spec.nbytes / 2**20:.2f} MiB"
+            )
     lines += ["", "placement:"]
     for host in manifest.hosts.values():
         groups = {p: svcs for p, svcs in manifest.processes.items() if manifest.process_host(p) == host.name}

@@ -40,9 +40,10 @@ def process_part(manifest, process: str):
     """
     if process not in manifest.processes:
         raise KeyError(process)
-    part = copy.copy(manifest)   # keeps ``order`` and ``specs``, set on the instance by check_graph
-    part.services = [s if s.process == process else dataclasses.replace(s, cls=None, params=None)
-                     for s in manifest.services]
+    part = copy.copy(manifest)  # keeps ``order`` and ``specs``, set on the instance by check_graph
+    part.services = [
+        s if s.process == process else dataclasses.replace(s, cls=None, params=None) for s in manifest.services
+    ]
     part.raw = {}
     return part
 
@@ -59,8 +60,9 @@ class _PartPickler(pickle.Pickler):
 
     def reducer_override(self, obj):
         from aosim.compose import shards
+
         if isinstance(obj, type) and obj.__module__ == shards.__name__:
-            made = vars(obj)   # the attributes shards.gather_class / shard_class set on the class
+            made = vars(obj)  # the attributes shards.gather_class / shard_class set on the class
             if issubclass(obj, shards.Gather) and obj is not shards.Gather:
                 return shards.gather_class, (getattr(obj, "parent"), getattr(obj, "whole_specs"))
             if "shard" in made and "parent" in made:
@@ -73,7 +75,8 @@ def write_parts(manifest, processes: list[str], directory: Path) -> None:
     for p in processes:
         with open(part_file(directory, p), "wb") as f:
             _PartPickler(f, protocol=pickle.HIGHEST_PROTOCOL).dump(
-                {"schema": PART_SCHEMA, "part": process_part(manifest, p)})
+                {"schema": PART_SCHEMA, "part": process_part(manifest, p)}
+            )
 
 
 def read_part(path: Path):

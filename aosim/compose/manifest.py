@@ -21,7 +21,7 @@ from aosim.compose.params import build_params
 from aosim.stage import Stage
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}$")
-_MEMBER_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}(\.\d{1,4})?$")   # a name, or an array member NAME.i
+_MEMBER_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}(\.\d{1,4})?$")  # a name, or an array member NAME.i
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,10 +30,12 @@ class RunSettings:
     seed: int = 0
     dt_s: float = 0.002
     iterations: int = 100
-    checkpoint_every: int = 0   # iterations between checkpoint() calls; 0: only at the end
-    start_timeout_s: float | None = None   # bound on the start-up wait; unset: as long as all are alive (docs/startup.md)
-    setup_silence_s: float = 60.0          # a participant silent this long while setting up is an error
-    preload: bool = True                   # local workers forked from a process that imported once (zygote.py)
+    checkpoint_every: int = 0  # iterations between checkpoint() calls; 0: only at the end
+    start_timeout_s: float | None = (
+        None  # bound on the start-up wait; unset: as long as all are alive (docs/startup.md)
+    )
+    setup_silence_s: float = 60.0  # a participant silent this long while setting up is an error
+    preload: bool = True  # local workers forked from a process that imported once (zygote.py)
     # a process that finishes no iteration for this long (not held, not done) stops the run, named
     # "not responding" or "gone" (runtime/watchdog.py); 0: off. 300 s is 50 times the slowest
     # iteration shipped (elt-42m, ~6 s on 2 cores), so load alone does not reach it
@@ -42,13 +44,13 @@ class RunSettings:
 
 @dataclasses.dataclass(frozen=True)
 class BusSettings:
-    shm: bool = True                 # Zenoh shared-memory transport between local processes
-    shm_pool_mib: int = 64           # Zenoh SHM pool per publishing process
-    lane: bool = True                # runtime-owned zero-copy lane for large local frames
+    shm: bool = True  # Zenoh shared-memory transport between local processes
+    shm_pool_mib: int = 64  # Zenoh SHM pool per publishing process
+    lane: bool = True  # runtime-owned zero-copy lane for large local frames
     lane_threshold_bytes: int = 65536
     lane_slots: int = 8
-    window: int = 4                  # how many iterations a producer may run ahead of its consumers
-    port_base: int = 0               # 0: free ports picked at launch (one host only)
+    window: int = 4  # how many iterations a producer may run ahead of its consumers
+    port_base: int = 0  # 0: free ports picked at launch (one host only)
     listen_address: str = "127.0.0.1"
     lease_ms: int = 10000
     # large outputs reach viewers at most this often (2 Hz), small ones are batched this often; every
@@ -92,7 +94,7 @@ class ServiceSpec:
     inputs: dict[str, list[Edge]]
     process: str
     host: str
-    seed_name: str | None = None   # whose random stream it draws (a shard: its service's); None: its own name
+    seed_name: str | None = None  # whose random stream it draws (a shard: its service's); None: its own name
 
 
 @dataclasses.dataclass
@@ -103,8 +105,8 @@ class Manifest:
     hosts: dict[str, HostSettings]
     services: list[ServiceSpec]
     raw: dict
-    arrays: dict[str, list[str]] = dataclasses.field(default_factory=dict)   # array name -> member names
-    removed: dict[str, str] = dataclasses.field(default_factory=dict)        # service left out -> why
+    arrays: dict[str, list[str]] = dataclasses.field(default_factory=dict)  # array name -> member names
+    removed: dict[str, str] = dataclasses.field(default_factory=dict)  # service left out -> why
 
     def service(self, name: str) -> ServiceSpec:
         for s in self.services:
@@ -158,7 +160,7 @@ def parse_edge(text: Any, file, key) -> Edge:
     return Edge(m.group(1), m.group(2), int(m.group(3)) if m.group(3) else delay)
 
 
-SHIPPED_STAGES = "services"   # "services.wfs:ShackHartmannWFS" names a stage shipped as aosim.services.wfs
+SHIPPED_STAGES = "services"  # "services.wfs:ShackHartmannWFS" names a stage shipped as aosim.services.wfs
 
 
 def impl_module(module_name: str) -> str:
@@ -179,8 +181,9 @@ def import_impl(impl: str, file, key) -> type[Stage]:
     try:
         module = importlib.import_module(impl_module(module_name))
     except Exception as exc:  # any import failure of user code is a manifest error
-        raise ManifestError(file, key, f"an importable module; importing {module_name!r} failed: "
-                                       f"{type(exc).__name__}: {exc}") from None
+        raise ManifestError(
+            file, key, f"an importable module; importing {module_name!r} failed: {type(exc).__name__}: {exc}"
+        ) from None
     cls = getattr(module, attr, None)
     if cls is None:
         raise ManifestError(file, key, f"a class {attr!r} in module {module_name!r}; it has none")
@@ -223,7 +226,7 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
             svc = next((s for s in services if isinstance(s, dict) and s.get("name") == parts[0]), None)
             if svc is None:
                 raise ManifestError(file, key, f"run/bus/shared/hosts or a service name; no service {parts[0]!r}")
-            if parts[1] in _SERVICE_KEYS - {"array"} and len(parts) == 2:   # a whole key of the service (params too)
+            if parts[1] in _SERVICE_KEYS - {"array"} and len(parts) == 2:  # a whole key of the service (params too)
                 svc[parts[1]] = value
                 continue
             if "array" in svc and (parts[1] == "array" or parts[1] in ARRAY_KEYS):
@@ -233,9 +236,13 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
                 _set_path(svc["array"], parts[2:] if parts[1] == "array" else parts[1:], value, file, key)
                 continue
             if "array" in svc and parts[1].isdigit():
-                raise ManifestError(file, key, f"a key of the whole array {parts[0]!r} (its members "
-                                               f"{parts[0]}.0, ... are made from one table): {parts[0]}.PARAM, "
-                                               f"{parts[0]}.ring_radius_arcsec or {parts[0]}.array.KEY")
+                raise ManifestError(
+                    file,
+                    key,
+                    f"a key of the whole array {parts[0]!r} (its members "
+                    f"{parts[0]}.0, ... are made from one table): {parts[0]}.PARAM, "
+                    f"{parts[0]}.ring_radius_arcsec or {parts[0]}.array.KEY",
+                )
             if parts[1] == "params":
                 parts = parts[1:]
             target = svc.setdefault("params", {})
@@ -289,6 +296,7 @@ def load_manifest(path: str | Path, overrides: list[str] | None = None) -> Manif
     """Read, override and validate a manifest (a file, or the name of a shipped one: see
     :mod:`aosim.compose.catalogue`); raise ManifestError on the first problem."""
     from aosim.compose.catalogue import resolve_manifest
+
     path = resolve_manifest(path)
     file = str(path)
     try:
@@ -298,8 +306,9 @@ def load_manifest(path: str | Path, overrides: list[str] | None = None) -> Manif
     except tomllib.TOMLDecodeError as exc:
         raise ManifestError(file, "-", f"valid TOML ({exc})") from None
     from aosim.compose.shards import expand_shards, take_shard_overrides, take_shards
+
     apply_overrides(raw, take_shard_overrides(raw, overrides or [], file), file)
-    requests = take_shards(raw, file)   # `shards = N`: validated whole, then expanded into members
+    requests = take_shards(raw, file)  # `shards = N`: validated whole, then expanded into members
     return expand_shards(validate_manifest(raw, file, path), requests, file)
 
 
@@ -322,9 +331,11 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
     tables, arrays, removed = _service_tables(raw, file)
     services = [_validate_service(sraw, shared, hosts, file) for sraw in tables]
     manifest = Manifest(path or Path(file), run, bus, hosts, services, raw, arrays, removed)
-    from aosim.compose.plausibility import check_sizes   # before any stage computes (and allocates) its shapes
+    from aosim.compose.plausibility import check_sizes  # before any stage computes (and allocates) its shapes
+
     check_sizes(manifest, file)
     from aosim.compose.graph import check_graph  # graph checks need the services list
+
     check_graph(manifest, file)
     if len(hosts) > 1 and bus.port_base == 0:
         used = {s.host for s in services}
@@ -346,13 +357,23 @@ def _validate_run(raw: dict, file: str) -> RunSettings:
     if run.checkpoint_every < 0:
         raise ManifestError(file, "run.checkpoint_every", "an iteration count >= 0")
     for key, value in (("start_timeout_s", run.start_timeout_s), ("setup_silence_s", run.setup_silence_s)):
-        if value is not None and not (0 < value < float("inf")):   # NaN fails both comparisons
-            raise ManifestError(file, f"run.{key}", f"a finite number of seconds > 0, got {value!r}"
-                                + (" (leave start_timeout_s out to wait as long as participants are alive)"
-                                   if key == "start_timeout_s" else ""))
+        if value is not None and not (0 < value < float("inf")):  # NaN fails both comparisons
+            raise ManifestError(
+                file,
+                f"run.{key}",
+                f"a finite number of seconds > 0, got {value!r}"
+                + (
+                    " (leave start_timeout_s out to wait as long as participants are alive)"
+                    if key == "start_timeout_s"
+                    else ""
+                ),
+            )
     if not (run.stall_timeout_s == 0 or 0 < run.stall_timeout_s < float("inf")):
-        raise ManifestError(file, "run.stall_timeout_s", f"a finite number of seconds > 0, or 0 for no stall "
-                                                         f"watchdog, got {run.stall_timeout_s!r}")
+        raise ManifestError(
+            file,
+            "run.stall_timeout_s",
+            f"a finite number of seconds > 0, or 0 for no stall watchdog, got {run.stall_timeout_s!r}",
+        )
     return run
 
 
@@ -370,7 +391,7 @@ def _validate_bus(raw: dict, file: str) -> BusSettings:
 def _validate_hosts(raw: dict, file: str) -> dict[str, HostSettings]:
     hosts_raw = raw.get("hosts", {"local": {}})
     if not isinstance(hosts_raw, dict) or not hosts_raw:
-        raise ManifestError(file, "hosts", "a table of hosts, e.g. [hosts.local] address = \"127.0.0.1\"")
+        raise ManifestError(file, "hosts", 'a table of hosts, e.g. [hosts.local] address = "127.0.0.1"')
     hosts = {}
     for hname, hraw in hosts_raw.items():
         if not _NAME_RE.match(hname):
@@ -451,8 +472,9 @@ def _service_inputs(cls, inputs_raw, file: str, where: str) -> dict[str, list[Ed
         raise ManifestError(file, f"{where}.inputs", "a table mapping input ports to sources")
     for port in inputs_raw:
         if port not in cls.inputs:
-            raise ManifestError(file, f"{where}.inputs.{port}",
-                                f"an input of {cls.__name__}: one of {sorted(cls.inputs) or 'none'}")
+            raise ManifestError(
+                file, f"{where}.inputs.{port}", f"an input of {cls.__name__}: one of {sorted(cls.inputs) or 'none'}"
+            )
     inputs: dict[str, list[Edge]] = {}
     for port, spec in cls.inputs.items():
         src = inputs_raw.get(port, spec.default)
@@ -464,8 +486,9 @@ def _service_inputs(cls, inputs_raw, file: str, where: str) -> dict[str, list[Ed
             continue
         if isinstance(src, (list, tuple)):
             if not spec.many and len(src) != 1:
-                raise ManifestError(file, key, f"a single source (this input takes one), got {len(src)}: "
-                                               f"{', '.join(map(str, src))}")
+                raise ManifestError(
+                    file, key, f"a single source (this input takes one), got {len(src)}: {', '.join(map(str, src))}"
+                )
             inputs[port] = [parse_edge(s, file, f"{key}[{j}]" if spec.many else key) for j, s in enumerate(src)]
         else:
             inputs[port] = [parse_edge(src, file, key)]

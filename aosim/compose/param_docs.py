@@ -51,8 +51,10 @@ class ParamList(list):
         return [p.name for p in self]
 
     def rows(self) -> list[tuple[str, ...]]:
-        return [(p.name, p.type, p.units or "-", "required" if p.required else _text(p.default), p.range or "-",
-                 p.doc) for p in self]
+        return [
+            (p.name, p.type, p.units or "-", "required" if p.required else _text(p.default), p.range or "-", p.doc)
+            for p in self
+        ]
 
     def table(self) -> str:
         """A text table: NAME TYPE UNITS DEFAULT RANGE DOC."""
@@ -77,13 +79,18 @@ def _text(value) -> str:
 
 def range_text(meta: dict) -> str:
     """``> 0``, ``>= 0, < 1``, ``one of [...]``, ``1–256 entries`` from a field's metadata."""
-    parts = [f"{op} {meta[key]:g}" if isinstance(meta.get(key), (int, float)) else f"{op} {meta[key]}"
-             for key, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")) if meta.get(key) is not None]
+    parts = [
+        f"{op} {meta[key]:g}" if isinstance(meta.get(key), (int, float)) else f"{op} {meta[key]}"
+        for key, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+        if meta.get(key) is not None
+    ]
     if meta.get("choices") is not None:
         parts.append(f"one of {sorted(meta['choices'])}")
     lo, hi = meta.get("min_len"), meta.get("max_len")
     if lo is not None or hi is not None:
-        parts.append(f"{lo} entries" if lo == hi else f"{lo if lo is not None else 0}–{hi if hi is not None else '∞'} entries")
+        parts.append(
+            f"{lo} entries" if lo == hi else f"{lo if lo is not None else 0}–{hi if hi is not None else '∞'} entries"
+        )
     return ", ".join(parts)
 
 
@@ -122,11 +129,20 @@ def describe_class(cls, prefix: str = "") -> list[ParamInfo]:
             default = to_plain(f.default)
         elif f.default_factory is not dataclasses.MISSING:
             default = to_plain(f.default_factory())
-        else:   # required
+        else:  # required
             default = None
         name = f"{prefix}{f.name}"
-        out.append(ParamInfo(name, type_text(hints[f.name]), meta.get("units", ""), default, required,
-                             range_text(meta), meta.get("doc", "") or ""))
+        out.append(
+            ParamInfo(
+                name,
+                type_text(hints[f.name]),
+                meta.get("units", ""),
+                default,
+                required,
+                range_text(meta),
+                meta.get("doc", "") or "",
+            )
+        )
         inner, suffix = _table_of(hints[f.name])
         if inner is not None:
             out += describe_class(inner, f"{name}{suffix}.")
@@ -138,6 +154,7 @@ def stage_params(impl) -> ParamList:
     or the class itself; nothing runs and nothing is read but the code."""
     from aosim.compose.manifest import import_impl
     from aosim.stage import Stage
+
     if isinstance(impl, type):
         if not issubclass(impl, Stage):
             raise AosimError(f"{impl.__name__}: expected a subclass of aosim.Stage")

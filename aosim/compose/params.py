@@ -19,12 +19,32 @@ from aosim.errors import ParamError
 _MISSING = dataclasses.MISSING
 
 
-def param(default: Any = _MISSING, *, units: str = "", doc: str = "", gt=None, ge=None, lt=None,
-          le=None, choices=None, min_len: int | None = None, max_len: int | None = None,
-          default_factory: Any = _MISSING) -> Any:
+def param(
+    default: Any = _MISSING,
+    *,
+    units: str = "",
+    doc: str = "",
+    gt=None,
+    ge=None,
+    lt=None,
+    le=None,
+    choices=None,
+    min_len: int | None = None,
+    max_len: int | None = None,
+    default_factory: Any = _MISSING,
+) -> Any:
     """Declare a parameter field with its units ("m", "rad", "arcsec", "s", "" ...) and range."""
-    meta = {"units": units, "doc": doc, "gt": gt, "ge": ge, "lt": lt, "le": le, "choices": choices,
-            "min_len": min_len, "max_len": max_len}
+    meta = {
+        "units": units,
+        "doc": doc,
+        "gt": gt,
+        "ge": ge,
+        "lt": lt,
+        "le": le,
+        "choices": choices,
+        "min_len": min_len,
+        "max_len": max_len,
+    }
     if default_factory is not _MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     if isinstance(default, (list, dict)):
@@ -43,8 +63,12 @@ def _type_name(tp) -> str:
 
 
 def _check_range(value, meta, key):
-    for bound, op, word in (("gt", lambda a, b: a > b, ">"), ("ge", lambda a, b: a >= b, ">="),
-                            ("lt", lambda a, b: a < b, "<"), ("le", lambda a, b: a <= b, "<=")):
+    for bound, op, word in (
+        ("gt", lambda a, b: a > b, ">"),
+        ("ge", lambda a, b: a >= b, ">="),
+        ("lt", lambda a, b: a < b, "<"),
+        ("le", lambda a, b: a <= b, "<="),
+    ):
         limit = meta.get(bound)
         if limit is not None and not op(value, limit):
             raise ParamError(key, f"expected a value {word} {limit}{_units(meta)}, got {value!r}")
@@ -95,7 +119,7 @@ def _coerce_union(tp, value, key: str, meta: dict):
             return coerce(arg, value, key, meta)
         except ParamError as exc:
             errors.append(exc)
-    if len(errors) == 1:   # an optional X: X's own error says more than "expected X | None"
+    if len(errors) == 1:  # an optional X: X's own error says more than "expected X | None"
         raise ParamError(errors[0].key, errors[0].expected)
     raise ParamError(key, f"expected {_type_name(tp)}, got {value!r}")
 
@@ -137,7 +161,7 @@ def _coerce_bool(value, key: str, meta: dict) -> bool:
 
 
 def _coerce_int(value, key: str, meta: dict) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):   # bool is an int subclass: refuse it
+    if isinstance(value, bool) or not isinstance(value, int):  # bool is an int subclass: refuse it
         raise ParamError(key, f"expected an integer{_units(meta)}, got {value!r}")
     _check_range(value, meta, key)
     return value
@@ -156,13 +180,17 @@ def _coerce_float(value, key: str, meta: dict) -> float:
 def _coerce_str(value, key: str, meta: dict) -> str:
     if not isinstance(value, str):
         raise ParamError(key, f"expected a string, got {value!r}")
-    _check_range(value, {"choices": meta.get("choices")}, key)   # strings have choices, no bounds
+    _check_range(value, {"choices": meta.get("choices")}, key)  # strings have choices, no bounds
     return value
 
 
 # matched by identity, in this order, as the annotation itself (``tp is int``)
 _SCALARS: tuple[tuple[type, typing.Callable[[Any, str, dict], Any]], ...] = (
-    (bool, _coerce_bool), (int, _coerce_int), (float, _coerce_float), (str, _coerce_str))
+    (bool, _coerce_bool),
+    (int, _coerce_int),
+    (float, _coerce_float),
+    (str, _coerce_str),
+)
 
 
 def _item_meta(meta: dict) -> dict:
@@ -203,8 +231,15 @@ def describe_params(instance) -> list[dict]:
     hints = typing.get_type_hints(type(instance))
     out = []
     for f in dataclasses.fields(instance):
-        out.append({"name": f.name, "type": _type_name(hints[f.name]), "units": f.metadata.get("units", ""),
-                    "doc": f.metadata.get("doc", ""), "value": to_plain(getattr(instance, f.name))})
+        out.append(
+            {
+                "name": f.name,
+                "type": _type_name(hints[f.name]),
+                "units": f.metadata.get("units", ""),
+                "doc": f.metadata.get("doc", ""),
+                "value": to_plain(getattr(instance, f.name)),
+            }
+        )
     return out
 
 

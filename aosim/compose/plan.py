@@ -22,8 +22,8 @@ from aosim.stage import PortSpec, RunInfo
 
 PLAN_SCHEMA = 1
 
-Port = tuple[str, str]                # (service, port)
-Consumer = tuple[str, str, int]       # (consumer service, its input port, delay in iterations)
+Port = tuple[str, str]  # (service, port)
+Consumer = tuple[str, str, int]  # (consumer service, its input port, delay in iterations)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,11 +67,17 @@ class Plan:
 
     def run_info(self, run_id: str) -> RunInfo:
         """What every stage reads of the run (its constructor's ``run``)."""
-        return RunInfo(name=self.run_name, run_id=run_id, seed=self.seed, dt_s=self.dt_s,
-                       iterations=self.iterations, calibration_iterations=self.calibration)
+        return RunInfo(
+            name=self.run_name,
+            run_id=run_id,
+            seed=self.seed,
+            dt_s=self.dt_s,
+            iterations=self.iterations,
+            calibration_iterations=self.calibration,
+        )
 
     def channel_for(self, service: str, port: str, consumer_process: str) -> str:
-        """"lane", "shm" or "tcp": how (service, port) reaches ``consumer_process``."""
+        """ "lane", "shm" or "tcp": how (service, port) reaches ``consumer_process``."""
         for mode, procs in self.channels.get((service, port), {}).items():
             if consumer_process in procs:
                 return mode
@@ -96,12 +102,15 @@ class Plan:
 
 
 def _frozen(*, specs, consumers, channels, order, **fields) -> Plan:
-    return Plan(order=tuple(order),
-                specs=MappingProxyType({n: MappingProxyType(dict(p)) for n, p in specs.items()}),
-                consumers=MappingProxyType({k: tuple(v) for k, v in consumers.items()}),
-                channels=MappingProxyType({k: MappingProxyType({m: frozenset(p) for m, p in v.items()})
-                                           for k, v in channels.items()}),
-                **fields)
+    return Plan(
+        order=tuple(order),
+        specs=MappingProxyType({n: MappingProxyType(dict(p)) for n, p in specs.items()}),
+        consumers=MappingProxyType({k: tuple(v) for k, v in consumers.items()}),
+        channels=MappingProxyType(
+            {k: MappingProxyType({m: frozenset(p) for m, p in v.items()}) for k, v in channels.items()}
+        ),
+        **fields,
+    )
 
 
 def calibration_iterations(manifest) -> int:
@@ -112,8 +121,9 @@ def calibration_iterations(manifest) -> int:
     for name in manifest.order:
         s = manifest.service(name)
         try:
-            calib = max(calib, int(s.cls.calibration_iterations(s.params, info,
-                                                                input_specs_for(manifest, s, manifest.specs))))
+            calib = max(
+                calib, int(s.cls.calibration_iterations(s.params, info, input_specs_for(manifest, s, manifest.specs)))
+            )
         except ParamError as exc:
             raise ManifestError(str(manifest.path), f"services.{name}.params", str(exc)) from None
     return calib
@@ -130,7 +140,15 @@ def compile_plan(manifest, calibration: int | None = None) -> Plan:
             found = channels(manifest, s.name, port)
             if found:
                 chans[(s.name, port)] = found
-    return _frozen(run_name=r.name, seed=r.seed, dt_s=r.dt_s, iterations=r.iterations,
-                   calibration=calibration_iterations(manifest) if calibration is None else int(calibration),
-                   order=manifest.order, specs=manifest.specs, consumers=cons, channels=chans,
-                   lane_slots=lane_slots(manifest))
+    return _frozen(
+        run_name=r.name,
+        seed=r.seed,
+        dt_s=r.dt_s,
+        iterations=r.iterations,
+        calibration=calibration_iterations(manifest) if calibration is None else int(calibration),
+        order=manifest.order,
+        specs=manifest.specs,
+        consumers=cons,
+        channels=chans,
+        lane_slots=lane_slots(manifest),
+    )

@@ -29,14 +29,14 @@ from aosim.errors import ManifestError
 SEED_MAX = 2**63 - 1
 ITERATIONS_MAX = 10**9
 WAVELENGTH_PLAUSIBLE_M = (0.1e-6, 30e-6)
-WAVELENGTH_POSSIBLE_M = (1e-9, 1e-3)       # outside: refused even with --allow-implausible
-R0_PLAUSIBLE_M = (0.01, 1.0)               # at 500 nm
+WAVELENGTH_POSSIBLE_M = (1e-9, 1e-3)  # outside: refused even with --allow-implausible
+R0_PLAUSIBLE_M = (0.01, 1.0)  # at 500 nm
 DIAMETER_PLAUSIBLE_M = (0.05, 100.0)
-PHASE_PIXEL_MIN_M = 1e-5                   # a phase pixel below 10 µm is never a telescope
+PHASE_PIXEL_MIN_M = 1e-5  # a phase pixel below 10 µm is never a telescope
 # bytes per pixel of a stage's largest square grid (screens, pupil fields, FFT buffers), from the
 # peaks in docs/elt.md (1.1 GB for three 4096² screens, 1.76 GB for an 8192² PSF)
 GRID_BYTES_PER_PIXEL = 32
-MEMORY_HEADROOM = 0.9                      # of MemAvailable
+MEMORY_HEADROOM = 0.9  # of MemAvailable
 
 
 def _where(service: str, path: str) -> str:
@@ -79,7 +79,9 @@ def check_sizes(manifest, file: str) -> None:
     if not (0 <= run.seed <= SEED_MAX):
         raise ManifestError(file, "run.seed", f"a seed from 0 to 2**63 - 1, got {run.seed}")
     if not (1 <= run.iterations <= ITERATIONS_MAX):
-        raise ManifestError(file, "run.iterations", f"an iteration count from 1 to {ITERATIONS_MAX}, got {run.iterations}")
+        raise ManifestError(
+            file, "run.iterations", f"an iteration count from 1 to {ITERATIONS_MAX}, got {run.iterations}"
+        )
     if not (0 < run.dt_s < math.inf):
         raise ManifestError(file, "run.dt_s", f"a finite time step > 0 s, got {run.dt_s}")
     if run.checkpoint_every > ITERATIONS_MAX:
@@ -99,8 +101,12 @@ def check_sizes(manifest, file: str) -> None:
         total = sum(b for _, _, b in need)
         service, key, _ = max(need, key=lambda t: t[2])
         parts = ", ".join(f"{n} {b / 2**30:.1f}" for n, _, b in sorted(need, key=lambda t: -t[2])[:3])
-        raise ManifestError(file, key, f"sizes whose memory fits: the stages need ~{total / 2**30:.1f} GiB "
-                                       f"(largest: {parts} GiB) and {available / 2**30:.1f} GiB is available")
+        raise ManifestError(
+            file,
+            key,
+            f"sizes whose memory fits: the stages need ~{total / 2**30:.1f} GiB "
+            f"(largest: {parts} GiB) and {available / 2**30:.1f} GiB is available",
+        )
 
 
 def available_memory() -> int | None:
@@ -142,17 +148,25 @@ def memory_estimate(manifest) -> list[tuple[str, str, float]]:
                 key = _where(s.name, "fft_size")
         subaps, px = _get(p, "n_subaps"), _get(p, "pixels_per_subap")
         if isinstance(subaps, int) and isinstance(px, int):
-            detector = float(subaps * px) ** 2 * 4      # padded sub-aperture fields
+            detector = float(subaps * px) ** 2 * 4  # padded sub-aperture fields
             if detector > grids:
                 grids, key = detector, _where(s.name, "n_subaps")
         out.append((s.name, key, grids * GRID_BYTES_PER_PIXEL))
     # a dense interaction / control matrix: slopes × actuators
-    slopes = max((2 * _get(s.params, "n_subaps") ** 2 for s in manifest.services
-                  if isinstance(_get(s.params, "n_subaps"), int)), default=0)
+    slopes = max(
+        (2 * _get(s.params, "n_subaps") ** 2 for s in manifest.services if isinstance(_get(s.params, "n_subaps"), int)),
+        default=0,
+    )
     for s in manifest.services:
         if _get(s.params, "method") == "mvm":
-            acts = max((_get(d.params, "n_actuators") ** 2 for d in manifest.services
-                        if isinstance(_get(d.params, "n_actuators"), int)), default=0)
+            acts = max(
+                (
+                    _get(d.params, "n_actuators") ** 2
+                    for d in manifest.services
+                    if isinstance(_get(d.params, "n_actuators"), int)
+                ),
+                default=0,
+            )
             out.append((s.name, _where(s.name, "method"), float(slopes) * acts * 8 * 3))
     return out
 
@@ -180,9 +194,14 @@ def check_run(manifest, allow_implausible: bool = False, out_dir: str | Path | N
         start = _get(p, "exposure_start")
         if isinstance(start, int) and start >= run.iterations:
             # a run with no long exposure is a mistake but for timing set-up (bench/elt_bench.py)
-            _refuse(file, _where(s.name, "exposure_start"),
-                    f"an exposure start below run.iterations = {run.iterations} (got {start}: no frame would "
-                    f"reach the long exposure)", True, allow_implausible)
+            _refuse(
+                file,
+                _where(s.name, "exposure_start"),
+                f"an exposure start below run.iterations = {run.iterations} (got {start}: no frame would "
+                f"reach the long exposure)",
+                True,
+                allow_implausible,
+            )
     _check_tls(file, manifest)
     if out_dir is not None:
         _check_disk(file, manifest, Path(out_dir))
@@ -198,8 +217,12 @@ def _check_tls(file, manifest) -> None:
     for key in ("tls_ca", "tls_certificate", "tls_private_key"):
         value = getattr(b, key)
         if not value:
-            raise ManifestError(file, f"bus.{key}", "a PEM file (bus.tls = true needs tls_ca, tls_certificate and "
-                                                    "tls_private_key; \"{host}\" is replaced by the host name)")
+            raise ManifestError(
+                file,
+                f"bus.{key}",
+                "a PEM file (bus.tls = true needs tls_ca, tls_certificate and "
+                'tls_private_key; "{host}" is replaced by the host name)',
+            )
         for host in hosts:
             p = Path(value.replace("{host}", host))
             p = p if p.is_absolute() else base / p
@@ -214,8 +237,9 @@ def _check_wavelength(file, key, v, allow):
         raise ManifestError(file, key, f"a wavelength in metres from {lo:g} to {hi:g} m, got {v:g}{hint}")
     lo, hi = WAVELENGTH_PLAUSIBLE_M
     if not (lo <= v <= hi):
-        _refuse(file, key, f"a wavelength in metres from 0.1 to 30 µm ({lo:g}-{hi:g} m), got {v:g} m{hint}",
-                True, allow)
+        _refuse(
+            file, key, f"a wavelength in metres from 0.1 to 30 µm ({lo:g}-{hi:g} m), got {v:g} m{hint}", True, allow
+        )
 
 
 def _check_r0(file, s, allow):
@@ -226,8 +250,9 @@ def _check_r0(file, s, allow):
     r0_500 = r0 * (500e-9 / lam) ** 1.2
     lo, hi = R0_PLAUSIBLE_M
     if not (lo <= r0_500 <= hi):
-        _refuse(file, _where(s.name, "r0_m"), f"a Fried parameter from 1 cm to 1 m at 500 nm, got {r0_500:g} m",
-                True, allow)
+        _refuse(
+            file, _where(s.name, "r0_m"), f"a Fried parameter from 1 cm to 1 m at 500 nm, got {r0_500:g} m", True, allow
+        )
 
 
 def _check_geometry(file, s, run, allow):
@@ -237,32 +262,50 @@ def _check_geometry(file, s, run, allow):
         return
     lo, hi = DIAMETER_PLAUSIBLE_M
     if not (lo <= d <= hi):
-        _refuse(file, _where(s.name, "telescope_diameter_m"), f"a telescope diameter from {lo:g} to {hi:g} m, "
-                f"got {d:g} m", True, allow)
+        _refuse(
+            file,
+            _where(s.name, "telescope_diameter_m"),
+            f"a telescope diameter from {lo:g} to {hi:g} m, got {d:g} m",
+            True,
+            allow,
+        )
     dx = d / n
     if dx < PHASE_PIXEL_MIN_M:
-        raise ManifestError(file, _where(s.name, "telescope_diameter_m"),
-                            f"a phase pixel (telescope_diameter_m / pupil_pixels) of at least {PHASE_PIXEL_MIN_M:g} m, "
-                            f"got {dx:g} m")
+        raise ManifestError(
+            file,
+            _where(s.name, "telescope_diameter_m"),
+            f"a phase pixel (telescope_diameter_m / pupil_pixels) of at least {PHASE_PIXEL_MIN_M:g} m, got {dx:g} m",
+        )
     for i, layer in enumerate(_get(p, "layers") or []):
         v = _get(layer, "wind_speed_ms")
         if isinstance(v, (int, float)) and v * run.dt_s > d:
-            raise ManifestError(file, _where(s.name, f"layers.{i}.wind_speed_ms"),
-                                f"wind that moves the screen less than the telescope diameter per step: "
-                                f"{v:g} m/s × run.dt_s {run.dt_s:g} s = {v * run.dt_s:g} m = {v * run.dt_s / dx:.3g} "
-                                f"phase pixels per step, across a {d:g} m pupil")
+            raise ManifestError(
+                file,
+                _where(s.name, f"layers.{i}.wind_speed_ms"),
+                f"wind that moves the screen less than the telescope diameter per step: "
+                f"{v:g} m/s × run.dt_s {run.dt_s:g} s = {v * run.dt_s:g} m = {v * run.dt_s / dx:.3g} "
+                f"phase pixels per step, across a {d:g} m pupil",
+            )
     r0 = _get(p, "r0_m")
     if isinstance(r0, (int, float)) and r0 > 0 and dx > r0:
-        _refuse(file, _where(s.name, "pupil_pixels"), f"phase pixels no larger than r0 = {r0:g} m (got "
-                f"{dx:g} m: the turbulence is not sampled)", True, allow)
+        _refuse(
+            file,
+            _where(s.name, "pupil_pixels"),
+            f"phase pixels no larger than r0 = {r0:g} m (got {dx:g} m: the turbulence is not sampled)",
+            True,
+            allow,
+        )
     subaps, px = _get(p, "n_subaps"), _get(p, "pixels_per_subap")
     lam, scale = _get(p, "wavelength_m"), _get(p, "pixel_scale_arcsec")
     if all(isinstance(x, (int, float)) for x in (subaps, px, lam, scale)) and subaps > 0:
-        spot = lam / (d / subaps) / (math.pi / 180 / 3600)      # λ/d of a sub-aperture, arcsec
+        spot = lam / (d / subaps) / (math.pi / 180 / 3600)  # λ/d of a sub-aperture, arcsec
         if px * scale < spot:
-            raise ManifestError(file, _where(s.name, "pixel_scale_arcsec"),
-                                f"a sub-aperture field (pixels_per_subap × pixel_scale_arcsec = {px * scale:g}\") "
-                                f"at least the spot size λ/d = {spot:.3g}\"")
+            raise ManifestError(
+                file,
+                _where(s.name, "pixel_scale_arcsec"),
+                f'a sub-aperture field (pixels_per_subap × pixel_scale_arcsec = {px * scale:g}") '
+                f'at least the spot size λ/d = {spot:.3g}"',
+            )
 
 
 def _check_disk(file, manifest, out_dir: Path) -> None:
@@ -274,7 +317,7 @@ def _check_disk(file, manifest, out_dir: Path) -> None:
         samples = _get(p, "samples_per_lambda_over_d")
         if isinstance(targets, list) and isinstance(n, int) and isinstance(samples, (int, float)):
             side = _get(p, "fft_size") or samples * n
-            need += len(targets) * float(side) ** 2 * 8 * 3       # long exposure, diffraction, last frame
+            need += len(targets) * float(side) ** 2 * 8 * 3  # long exposure, diffraction, last frame
     probe = out_dir
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
@@ -283,5 +326,9 @@ def _check_disk(file, manifest, out_dir: Path) -> None:
     except OSError:
         return
     if need > free:
-        raise ManifestError(file, "--out", f"an output folder with ~{need / 2**30:.2f} GiB free for the FITS "
-                                           f"files; {probe} has {free / 2**30:.2f} GiB")
+        raise ManifestError(
+            file,
+            "--out",
+            f"an output folder with ~{need / 2**30:.2f} GiB free for the FITS "
+            f"files; {probe} has {free / 2**30:.2f} GiB",
+        )

@@ -53,8 +53,11 @@ def take_shard_overrides(raw: dict, overrides: list[str], file: str) -> list[str
 
     rest = []
     listed = raw.get("services")
-    tables = {s["name"]: s for s in (listed if isinstance(listed, list) else [])
-              if isinstance(s, dict) and isinstance(s.get("name"), str)}   # the rest: validation's errors
+    tables = {
+        s["name"]: s
+        for s in (listed if isinstance(listed, list) else [])
+        if isinstance(s, dict) and isinstance(s.get("name"), str)
+    }  # the rest: validation's errors
     for item in overrides:
         key, _, text = item.partition("=")
         parts = [p for p in key.strip().split(".") if p]
@@ -64,7 +67,7 @@ def take_shard_overrides(raw: dict, overrides: list[str], file: str) -> list[str
         elif parts[1] == "shards" and len(parts) == 2:
             svc["shards"] = parse_value(text.strip())
         elif parts[1].isdigit() and len(parts) == 3 and parts[2] in _MEMBER_KEYS:
-            if "array" in svc:   # an array's members NAME.i are not shards: leave the key to the arrays
+            if "array" in svc:  # an array's members NAME.i are not shards: leave the key to the arrays
                 rest.append(item)
                 continue
             shard = svc.setdefault("shard", {})
@@ -90,20 +93,19 @@ def take_shards(raw: dict, file: str) -> dict[str, ShardRequest]:
         if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 1024:
             raise ManifestError(file, f"{where}.shards", f"an integer number of members from 1 to 1024, got {count!r}")
         if not isinstance(placement_raw, dict):
-            raise ManifestError(file, f"{where}.shard", "a table of member placements, e.g. shard.0.process = \"p\"")
+            raise ManifestError(file, f"{where}.shard", 'a table of member placements, e.g. shard.0.process = "p"')
         placement: dict[int, dict[str, str]] = {}
         for index, table in placement_raw.items():
             key = f"{where}.shard.{index}"
-            if not str(index).isdigit() or int(index) >= count > 1:   # shards = 1: whole, placements unused
+            if not str(index).isdigit() or int(index) >= count > 1:  # shards = 1: whole, placements unused
                 raise ManifestError(file, key, f"a member index from 0 to {count - 1} (shards = {count})")
             if not isinstance(table, dict) or set(table) - _MEMBER_KEYS:
                 raise ManifestError(file, key, f"a table of {sorted(_MEMBER_KEYS)}")
             for k, v in table.items():
                 if not isinstance(v, str) or (k == "process" and not _PROCESS_RE.match(v)):
-                    raise ManifestError(file, f"{key}.{k}", "a process group name" if k == "process"
-                                        else "a host name")
+                    raise ManifestError(file, f"{key}.{k}", "a process group name" if k == "process" else "a host name")
             placement[int(index)] = dict(table)
-        if count > 1 and isinstance(name, str):   # (a name that is not a string is refused with the names)
+        if count > 1 and isinstance(name, str):  # (a name that is not a string is refused with the names)
             requests[name] = ShardRequest(name, count, placement)
     return requests
 
@@ -118,7 +120,7 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
 
     whole_specs = manifest.specs
     names = {s.name for s in manifest.services}
-    arrays = getattr(manifest, "arrays", {}) or {}   # a service array's members NAME.i shard alike
+    arrays = getattr(manifest, "arrays", {}) or {}  # a service array's members NAME.i shard alike
     for name in list(requests):
         if name not in names:
             members = [m for m in arrays.get(name, []) if m in names]
@@ -135,26 +137,52 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
         where = f"services.{s.name}"
         parts = int(s.cls.shard_parts(s.params))
         if parts <= 0:
-            raise ManifestError(file, f"{where}.shards", f"no shards (or shards = 1): {s.cls.__name__} cannot be split "
-                                                         "over processes with these parameters (its stage's shard_parts is 0)")
+            raise ManifestError(
+                file,
+                f"{where}.shards",
+                f"no shards (or shards = 1): {s.cls.__name__} cannot be split "
+                "over processes with these parameters (its stage's shard_parts is 0)",
+            )
         if req.count > parts:
-            raise ManifestError(file, f"{where}.shards", f"at most {parts} ({s.cls.__name__} with these parameters "
-                                                         f"splits into {parts} parts), got {req.count}")
+            raise ManifestError(
+                file,
+                f"{where}.shards",
+                f"at most {parts} ({s.cls.__name__} with these parameters splits into {parts} parts), got {req.count}",
+            )
         for index in range(req.count):
             if f"{s.name}.{index}" in names:
-                raise ManifestError(file, f"{where}.shards", f"member names that are free; a service "
-                                                             f"{s.name}.{index} exists already")
+                raise ManifestError(
+                    file, f"{where}.shards", f"member names that are free; a service {s.name}.{index} exists already"
+                )
             place = req.placement.get(index, {})
             host = place.get("host", s.host)
             if host not in manifest.hosts:
                 raise ManifestError(file, f"{where}.shard.{index}.host", f"one of the hosts {sorted(manifest.hosts)}")
-            services.append(ServiceSpec(f"{s.name}.{index}", s.impl, shard_class(s.cls, ShardInfo(s.name, index, req.count)),
-                                        s.params, {p: list(e) for p, e in s.inputs.items()},
-                                        place.get("process", f"{s.name}.{index}"), host, seed_name=s.name))
+            services.append(
+                ServiceSpec(
+                    f"{s.name}.{index}",
+                    s.impl,
+                    shard_class(s.cls, ShardInfo(s.name, index, req.count)),
+                    s.params,
+                    {p: list(e) for p, e in s.inputs.items()},
+                    place.get("process", f"{s.name}.{index}"),
+                    host,
+                    seed_name=s.name,
+                )
+            )
         gathered = {p: out for p, out in s.cls.outputs.items() if out.every == 1}
         inputs = {p: [Edge(f"{s.name}.{i}", p) for i in range(req.count)] for p in gathered}
-        services.append(ServiceSpec(s.name, s.impl, gather_class(s.cls, {p: whole_specs[s.name][p] for p in gathered}),
-                                    s.params, inputs, s.process, s.host))
+        services.append(
+            ServiceSpec(
+                s.name,
+                s.impl,
+                gather_class(s.cls, {p: whole_specs[s.name][p] for p in gathered}),
+                s.params,
+                inputs,
+                s.process,
+                s.host,
+            )
+        )
     manifest.services = services
     check_graph(manifest, file)
     for req in requests.values():
@@ -169,11 +197,16 @@ def _check_parts(manifest, req: ShardRequest, file: str) -> None:
     gather = manifest.service(req.service)
     for port, whole in manifest.specs[req.service].items():
         parts = [manifest.specs[f"{req.service}.{i}"][port] for i in range(req.count)]
-        if any(p.dtype != whole.dtype for p in parts) or sum(math.prod(p.shape) for p in parts) != math.prod(whole.shape):
-            raise ManifestError(file, f"services.{req.service}.shards",
-                                f"a stage whose shards add up to its output {port!r} ({whole.dtype}{list(whole.shape)}); "
-                                f"{gather.cls.parent.__name__}.shard_output_specs gives "
-                                + ", ".join(f"{p.dtype}{list(p.shape)}" for p in parts))
+        if any(p.dtype != whole.dtype for p in parts) or sum(math.prod(p.shape) for p in parts) != math.prod(
+            whole.shape
+        ):
+            raise ManifestError(
+                file,
+                f"services.{req.service}.shards",
+                f"a stage whose shards add up to its output {port!r} ({whole.dtype}{list(whole.shape)}); "
+                f"{gather.cls.parent.__name__}.shard_output_specs gives "
+                + ", ".join(f"{p.dtype}{list(p.shape)}" for p in parts),
+            )
 
 
 _SHARD_CLASSES: dict[tuple, type] = {}
@@ -186,12 +219,21 @@ def shard_class(parent: type[Stage], shard: ShardInfo) -> type[Stage]:
     key = (parent, shard)
     cls = _SHARD_CLASSES.get(key)
     if cls is None:
+
         def output_specs(c, params, run, input_specs):
             return parent.shard_output_specs(params, run, input_specs, shard)
 
-        cls = type(f"{parent.__name__}Shard{shard.index}", (parent,),
-                   {"__module__": __name__, "__qualname__": f"{parent.__qualname__}[shard {shard.index}/{shard.count}]",
-                    "shard": shard, "output_specs": classmethod(output_specs), "parent": parent})
+        cls = type(
+            f"{parent.__name__}Shard{shard.index}",
+            (parent,),
+            {
+                "__module__": __name__,
+                "__qualname__": f"{parent.__qualname__}[shard {shard.index}/{shard.count}]",
+                "shard": shard,
+                "output_specs": classmethod(output_specs),
+                "parent": parent,
+            },
+        )
         _SHARD_CLASSES[key] = cls
     return cls
 
@@ -218,8 +260,16 @@ class Gather(Stage):
 def gather_class(parent: type[Stage], whole_specs: dict) -> type[Stage]:
     """A gather class of ``parent`` publishing ``whole_specs`` (port -> PortSpec), made anew for each
     manifest (the specs belong to it)."""
-    return type(f"{parent.__name__}Gather", (Gather,),
-                   {"__module__": __name__, "__qualname__": f"Gather[{parent.__qualname__}]", "parent": parent,
-                    "whole_specs": dict(whole_specs), "Params": parent.Params,
-                    "inputs": {p: In(many=True, doc=f"the members' parts of {p}") for p in whole_specs},
-                    "outputs": {p: parent.outputs[p] for p in whole_specs}})
+    return type(
+        f"{parent.__name__}Gather",
+        (Gather,),
+        {
+            "__module__": __name__,
+            "__qualname__": f"Gather[{parent.__qualname__}]",
+            "parent": parent,
+            "whole_specs": dict(whole_specs),
+            "Params": parent.Params,
+            "inputs": {p: In(many=True, doc=f"the members' parts of {p}") for p in whole_specs},
+            "outputs": {p: parent.outputs[p] for p in whole_specs},
+        },
+    )

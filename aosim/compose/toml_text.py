@@ -48,8 +48,9 @@ def dumps(raw: dict) -> str:
                     lines.append(f"{_key(k)} = {_value(v, f'{key}[{i}].{k}')}")
             for k, v in subtables:
                 lines.append(f"[{_key(key)}.{_key(k)}]")
-                lines += [f"{_key(pk)} = {_value(pv, f'{key}[{i}].{k}.{pk}')}" for pk, pv in v.items()
-                          if pv is not None]
+                lines += [
+                    f"{_key(pk)} = {_value(pv, f'{key}[{i}].{k}.{pk}')}" for pk, pv in v.items() if pv is not None
+                ]
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
@@ -83,8 +84,10 @@ def _value(value, where: str) -> str:
     if isinstance(value, (list, tuple)) or (hasattr(value, "tolist") and not isinstance(value, str)):
         seq = value.tolist() if hasattr(value, "tolist") else value
         return "[" + ", ".join(_value(v, f"{where}[{i}]") for i, v in enumerate(seq)) + "]"
-    raise AosimError(f"{where}: expected a TOML value (table, list, string, boolean, integer or float), "
-                     f"got {type(value).__name__} {value!r}")
+    raise AosimError(
+        f"{where}: expected a TOML value (table, list, string, boolean, integer or float), "
+        f"got {type(value).__name__} {value!r}"
+    )
 
 
 def _python_scalar(value):
@@ -102,7 +105,7 @@ def _float(value: float) -> str:
         return "nan"
     if math.isinf(value):
         return "inf" if value > 0 else "-inf"
-    return repr(value)          # shortest text that reads back to the same float
+    return repr(value)  # shortest text that reads back to the same float
 
 
 def _inline_table(value: dict, where: str) -> str:

@@ -30,7 +30,7 @@ from aosim.errors import AosimError
 from aosim.transport import keys
 from aosim.transport.attach import Attachment
 
-STATUS_FRESH_S = 0.3   # a pushed status that surely arrived less than this long ago (s) answers status()
+STATUS_FRESH_S = 0.3  # a pushed status that surely arrived less than this long ago (s) answers status()
 
 
 class Simulation:
@@ -40,21 +40,25 @@ class Simulation:
         self.run_id = run_id
         self.timeout_s = timeout_s
         self.client = f"{socket.gethostname()}:{os.getpid()}"
-        self.hold_target: int | None = None   # the hold point this client set last (wait_held waits for it)
+        self.hold_target: int | None = None  # the hold point this client set last (wait_held waits for it)
         self.bus = Attachment(run_id, endpoints, shm=False, trust=trust)
         self.authenticated = trust is not None
-        self._status_take: Callable[[], bytes | None] | None = None   # the launcher's status pushes: the latest one only, no callback
+        self._status_take: Callable[[], bytes | None] | None = (
+            None  # the launcher's status pushes: the latest one only, no callback
+        )
         self._status_bytes: bytes | None = None
-        self._status_after = -1e18       # monotonic s: the latest push arrived after this
-        self._status_looked = -1e18      # when this client last looked for a push
-        self._requested = -1e18          # when this client's last request other than status ended
-        self.malformed_pushes = 0        # status pushes that did not decode (rejected, then asked)
-        self.status_queries = 0          # status() calls the run answered to a query (not from a push)
+        self._status_after = -1e18  # monotonic s: the latest push arrived after this
+        self._status_looked = -1e18  # when this client last looked for a push
+        self._requested = -1e18  # when this client's last request other than status ended
+        self.malformed_pushes = 0  # status pushes that did not decode (rejected, then asked)
+        self.status_queries = 0  # status() calls the run answered to a query (not from a push)
         if not self.bus.wait_for_peers(len(endpoints), self.timeout_s) and not self.bus.peer_count():
             self.bus.close()
-            raise AosimError(f"could not open a session with {self.run_id} at {', '.join(endpoints)} within "
-                             f"{self.timeout_s:g} s: not running, unreachable, or the credential is "
-                             f"{'wrong' if self.authenticated else 'missing (the run authenticates its clients)'}")
+            raise AosimError(
+                f"could not open a session with {self.run_id} at {', '.join(endpoints)} within "
+                f"{self.timeout_s:g} s: not running, unreachable, or the credential is "
+                f"{'wrong' if self.authenticated else 'missing (the run authenticates its clients)'}"
+            )
 
     # ------------------------------------------------------------ plumbing
     def _replies(self, key: str, request: dict) -> dict[str, dict]:
@@ -64,7 +68,7 @@ class Simulation:
         for replied, payload in self.bus.query(keys.ctl(key), pack(request), self.timeout_s):
             out[replied.removeprefix(keys.ctl_prefix())] = unpack(payload)
         if key != keys.STATUS_TARGET:
-            self._requested = time.monotonic()   # a push from before this may not show its effect
+            self._requested = time.monotonic()  # a push from before this may not show its effect
         return out
 
     @staticmethod
@@ -149,8 +153,11 @@ class Simulation:
             # it arrived after the previous look: that bounds its age without comparing clocks
             self._status_bytes, self._status_after = pushed, self._status_looked
         self._status_looked = now
-        if (self._status_bytes is None or now - self._status_after > STATUS_FRESH_S
-                or self._status_after < self._requested):
+        if (
+            self._status_bytes is None
+            or now - self._status_after > STATUS_FRESH_S
+            or self._status_after < self._requested
+        ):
             return None
         try:
             status = self._result(unpack(self._status_bytes))
@@ -158,7 +165,7 @@ class Simulation:
                 return status
         except Exception:
             pass
-        self.malformed_pushes += 1        # not from a launcher of ours: ask the run instead
+        self.malformed_pushes += 1  # not from a launcher of ours: ask the run instead
         self._status_bytes = None
         return None
 
@@ -253,8 +260,9 @@ class ServiceProxy:
         req: dict[str, Any] = {"code": code}
         if secret:
             nonce, ts = secrets.token_hex(16), time.time()
-            req.update(nonce=nonce, ts=ts, mac=mac(secret.encode(), exec_fields(self.sim.run_id, self.name, code,
-                                                                                  nonce, ts)))
+            req.update(
+                nonce=nonce, ts=ts, mac=mac(secret.encode(), exec_fields(self.sim.run_id, self.name, code, nonce, ts))
+            )
         return self.sim.request(self.name, "exec", **req)
 
     def __getattr__(self, port: str):
@@ -270,8 +278,9 @@ class ServiceProxy:
         return arr
 
 
-def connect(run: str, endpoints: list[str] | None = None, timeout_s: float = 10.0,
-            credential: str | None = None) -> Simulation:
+def connect(
+    run: str, endpoints: list[str] | None = None, timeout_s: float = 10.0, credential: str | None = None
+) -> Simulation:
     """Attach to a running simulation by name or run id (this host), or at ``endpoints``.
 
     ``credential``: the run's credential file (a client needs its client password; default: the one
@@ -283,7 +292,7 @@ def connect(run: str, endpoints: list[str] | None = None, timeout_s: float = 10.
         run, endpoints = info["run_id"], info["endpoints"]
     elif credential is None:
         try:
-            info = find(run)      # a run of this host named by its endpoints: its own credential
+            info = find(run)  # a run of this host named by its endpoints: its own credential
         except AosimError:
             info = None
     return Simulation(run, endpoints, timeout_s, trust=client_session_trust(run, info, credential))

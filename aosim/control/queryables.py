@@ -78,6 +78,7 @@ def unpack(data: bytes):
         if isinstance(obj, dict) and set(obj) == {"__frame__"}:
             return frames.decode_frame(obj["__frame__"])[1]
         return obj
+
     return msgpack.unpackb(data, raw=False, object_hook=hook, max_bin_len=1 << 31, max_str_len=1 << 24)
 
 
@@ -108,13 +109,13 @@ def _field_type(params, path: list[str]):
             hints = typing.get_type_hints(type(obj))
             fields = {f.name: f for f in dataclasses.fields(obj)}
             if part not in fields:
-                raise ParamError('.'.join(path), f"unknown parameter {part!r}; valid: {', '.join(sorted(fields))}")
+                raise ParamError(".".join(path), f"unknown parameter {part!r}; valid: {', '.join(sorted(fields))}")
             tp, meta = hints[part], dict(fields[part].metadata)
             obj = getattr(obj, part)
         elif isinstance(obj, list):
             tp = typing.get_args(tp)[0] if typing.get_args(tp) else typing.Any
             if not part.isdigit() or int(part) >= len(obj):
-                raise ParamError('.'.join(path), f"{part!r} is not an index below {len(obj)}")
+                raise ParamError(".".join(path), f"{part!r} is not an index below {len(obj)}")
             obj = obj[int(part)]
         else:
             raise ParamError(part, "not a parameter path")
@@ -133,12 +134,12 @@ class ControlledLoop(typing.Protocol):
     loop waits on it. Everything else is read, or called, only from the loop's own thread between two
     iterations (``before_iteration``), except ``request_stop`` and ``stopping``."""
 
-    process: str                 # this process's name
-    local: list[str]             # its services, in execution order
+    process: str  # this process's name
+    local: list[str]  # its services, in execution order
     run_id: str
-    info: typing.Any             # aosim.stage.RunInfo
+    info: typing.Any  # aosim.stage.RunInfo
     cond: threading.Condition
-    stages: dict                 # service -> its Stage (the exec namespace)
+    stages: dict  # service -> its Stage (the exec namespace)
 
     def stopping(self) -> bool: ...
     def request_stop(self) -> None: ...
@@ -154,17 +155,25 @@ class ControlServer:
     of the loop (``before_iteration``: apply requests, hold; ``outputs``: keep the latest for
     snapshots)."""
 
-    def __init__(self, runner: ControlledLoop, bus, manifest, out_dir, log=print, exec_secret: bytes | None = None,
-                 serve_run_status: bool = False):
+    def __init__(
+        self,
+        runner: ControlledLoop,
+        bus,
+        manifest,
+        out_dir,
+        log=print,
+        exec_secret: bytes | None = None,
+        serve_run_status: bool = False,
+    ):
         self.runner, self.bus, self.m, self.log = runner, bus, manifest, log
-        self.last_outputs: dict = {}     # (service, port) -> (latest array, iteration, meta) for snapshots
+        self.last_outputs: dict = {}  # (service, port) -> (latest array, iteration, meta) for snapshots
         self.process = runner.process if len(runner.local) < len(manifest.services) else "all"
         self.exec_secret = exec_secret
         self.requests: queue.Queue = queue.Queue()
         self.hold_at: int | None = None
         self.next_k = 0
-        self.waiting = False      # True while the loop sits in between() (no iteration running)
-        self.holding = False      # True while between() holds the loop at a hold point
+        self.waiting = False  # True while the loop sits in between() (no iteration running)
+        self.holding = False  # True while between() holds the loop at a hold point
         self.t_start = time.monotonic()
         self.nonces: dict[str, float] = {}
         self.audit_path = out_dir / f"audit-{self.process}.jsonl"
@@ -172,7 +181,7 @@ class ControlServer:
         # authenticated bus only a session that presented the run's client (or participant) password
         # reaches these queryables; ``client`` in an entry is the name the client gave itself
         self.identity = session_identity(getattr(bus, "trust", None))
-        self.lock = threading.RLock()   # _authorise holds it when a refusal is audited
+        self.lock = threading.RLock()  # _authorise holds it when a refusal is audited
         # replies carry each queryable's own key: replies to a wildcard query are consolidated by key
         for name in runner.local:
             bus.queryable(lambda data, n=name: self._on_query(data, n), keys.ctl(name))
@@ -244,24 +253,41 @@ class ControlServer:
     def _publish_state(self) -> None:
         # rare (pause, hold, resume, entering or leaving a hold): the launcher's run status follows it
         try:
-            self.bus.publish_msg(self._state_pub, {"process": self.runner.process, "held": self.holding,
-                                                   "hold_at": self.hold_at, "iteration": self.next_k})
+            self.bus.publish_msg(
+                self._state_pub,
+                {
+                    "process": self.runner.process,
+                    "held": self.holding,
+                    "hold_at": self.hold_at,
+                    "iteration": self.next_k,
+                },
+            )
         except Exception as exc:
             self.log(f"[control] could not publish the hold state: {exc}")
 
     def _process_status(self):
         elapsed = time.monotonic() - self.t_start
-        return {"process": self.process, "services": list(self.runner.local), "iteration": self.next_k,
-                "loop_iteration": self.runner.info.loop_index(self.next_k),
-                "iterations": self.runner.info.total_iterations, "held": self.hold_at is not None and
-                self.next_k >= self.hold_at, "hold_at": self.hold_at,
-                "rate_hz": self.next_k / elapsed if elapsed > 0 else 0.0}
+        return {
+            "process": self.process,
+            "services": list(self.runner.local),
+            "iteration": self.next_k,
+            "loop_iteration": self.runner.info.loop_index(self.next_k),
+            "iterations": self.runner.info.total_iterations,
+            "held": self.hold_at is not None and self.next_k >= self.hold_at,
+            "hold_at": self.hold_at,
+            "rate_hz": self.next_k / elapsed if elapsed > 0 else 0.0,
+        }
 
     def _status(self, service: str):
         st = self._process_status()
         last = self.runner.step_ms_last(service)
-        return {**st, "service": service, "impl": self.m.service(service).impl, "step_ms_last": last,
-                "outputs": sorted(self.m.service(service).cls.outputs)}
+        return {
+            **st,
+            "service": service,
+            "impl": self.m.service(service).impl,
+            "step_ms_last": last,
+            "outputs": sorted(self.m.service(service).cls.outputs),
+        }
 
     # --------------------------------------------------------- in the loop
     def outputs(self, name: str, k: int, values: list) -> None:
@@ -288,7 +314,7 @@ class ControlServer:
                         return
                     if not self.holding:
                         self.holding = True
-                        self.runner.flush_stamps()   # the launchers see every iteration before the hold
+                        self.runner.flush_stamps()  # the launchers see every iteration before the hold
                         self._publish_state()
                     self.runner.cond.wait(0.05)
         finally:
@@ -311,9 +337,17 @@ class ControlServer:
             done.set()
 
     def _audit(self, service: str, verb: str, path: str, value, client: str) -> dict:
-        entry = {"iteration": self.next_k, "loop_iteration": self.runner.info.loop_index(self.next_k),
-                 "service": service, "verb": verb, "path": path, "value": value, "identity": self.identity,
-                 "client": client, "time": time.time()}
+        entry = {
+            "iteration": self.next_k,
+            "loop_iteration": self.runner.info.loop_index(self.next_k),
+            "service": service,
+            "verb": verb,
+            "path": path,
+            "value": value,
+            "identity": self.identity,
+            "client": client,
+            "time": time.time(),
+        }
         with self.lock, open(self.audit_path, "a") as f:
             f.write(json.dumps(entry, default=lambda o: repr(o)) + "\n")
         return entry
@@ -344,8 +378,12 @@ class ControlServer:
             arr, iteration, meta = last
             spec = self.runner.spec(service, port)
             meta = {**spec.meta, **meta}
-            return {"iteration": iteration, "units": spec.units, "array": np.array(arr),
-                    "meta": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool, list))}}
+            return {
+                "iteration": iteration,
+                "units": spec.units,
+                "array": np.array(arr),
+                "meta": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool, list))},
+            }
         if verb == "exec":
             return self._exec(service, str(req["code"]), client)
         raise AosimError(f"unknown verb {verb!r}: expected status, params, get, set, snapshot, exec")
@@ -356,13 +394,19 @@ class ControlServer:
             target = arrays[path]
             new = np.asarray(value)
             if new.shape != target.shape:
-                raise ParamError(f"{service}.{path}", f"expected an array of shape {list(target.shape)}, "
-                                                      f"got {list(new.shape)}")
+                raise ParamError(
+                    f"{service}.{path}", f"expected an array of shape {list(target.shape)}, got {list(new.shape)}"
+                )
             if not np.all(np.isfinite(new)):
                 raise ParamError(f"{service}.{path}", "values must be finite")
             target[...] = new.astype(target.dtype)
-            entry = self._audit(service, "set", path, f"array{list(new.shape)} sha256:"
-                                f"{hashlib.sha256(new.tobytes()).hexdigest()[:16]}", client)
+            entry = self._audit(
+                service,
+                "set",
+                path,
+                f"array{list(new.shape)} sha256:{hashlib.sha256(new.tobytes()).hexdigest()[:16]}",
+                client,
+            )
             return {"applied_at": entry["iteration"]}
         live = set(stage.live_params)
         head = path.split(".")[0]
@@ -371,8 +415,10 @@ class ControlServer:
         except ParamError as exc:
             raise ParamError(f"{service}.{exc.key}", exc.expected + _arrays_note(arrays)) from None
         if head not in live and path not in live:
-            raise ParamError(f"{service}.{path}", f"not settable while running (live: {sorted(live) or 'none'}; "
-                                                  f"arrays: {sorted(arrays) or 'none'})")
+            raise ParamError(
+                f"{service}.{path}",
+                f"not settable while running (live: {sorted(live) or 'none'}; arrays: {sorted(arrays) or 'none'})",
+            )
         parts = path.split(".")
         tp, meta = _field_type(stage.params, parts)
         if units is not None and units != meta.get("units", ""):
@@ -397,10 +443,12 @@ class ControlServer:
 
     def _authorise(self, req: dict, service: str) -> None:
         who = str(req.get("client", "?"))
+
         def refuse(why: str) -> NoReturn:
             self.log(f"[control] refused exec on {service} from {who}: {why}")
             self._audit(service, "exec-refused", "", why, who)
             raise AosimError(f"exec refused: {why}")
+
         if self.exec_secret is None:
             refuse("exec is not enabled for this run (start it with --enable-exec and AOSIM_EXEC_SECRET)")
         code, nonce, ts, tag = req.get("code"), req.get("nonce"), req.get("ts"), req.get("mac")
@@ -421,8 +469,13 @@ class ControlServer:
             self.nonces[nonce] = now
 
     def _exec(self, service: str, code: str, client: str):
-        namespace = {"np": np, "stage": self.runner.stage(service), "stages": self.runner.stages,
-                     "k": self.next_k, "result": None}
+        namespace = {
+            "np": np,
+            "stage": self.runner.stage(service),
+            "stages": self.runner.stages,
+            "k": self.next_k,
+            "result": None,
+        }
         out = io.StringIO()
         with contextlib.redirect_stdout(out):
             try:
@@ -450,8 +503,8 @@ def attach_control(runner, bus, manifest, out_dir, log=print, serve_run_status: 
     """A control server for the stages of ``runner``; ``serve_run_status`` when no launcher follows the
     run's progress (one process for the whole run): it then answers ``ctl/_status`` itself."""
     import os
+
     secret = os.environ.get("AOSIM_EXEC_SECRET") if os.environ.get("AOSIM_ENABLE_EXEC") == "1" else None
     if secret is not None and len(secret) < 16:
         raise AosimError("AOSIM_EXEC_SECRET must be at least 16 characters to enable exec")
-    return ControlServer(runner, bus, manifest, out_dir, log, secret.encode() if secret else None,
-                         serve_run_status)
+    return ControlServer(runner, bus, manifest, out_dir, log, secret.encode() if secret else None, serve_run_status)

@@ -19,8 +19,16 @@ from pathlib import Path
 
 from aosim.atomic_files import write_json_atomic
 from aosim.errors import AosimError
-from aosim.transport.trust import (Credential, Trust, client_trust, load_credential, participant_trust,
-                                   save_credential, tls_from_env, write_dictionary)
+from aosim.transport.trust import (
+    Credential,
+    Trust,
+    client_trust,
+    load_credential,
+    participant_trust,
+    save_credential,
+    tls_from_env,
+    write_dictionary,
+)
 
 
 def runtime_dir() -> Path:
@@ -29,8 +37,18 @@ def runtime_dir() -> Path:
 
 def register(run_id: str, name: str, endpoints: list[str], out_dir, extra: dict | None = None) -> Path:
     path = runtime_dir() / f"{run_id}.json"
-    write_json_atomic(path, {"run_id": run_id, "name": name, "endpoints": endpoints, "pid": os.getpid(),
-                             "started": time.time(), "out_dir": str(out_dir), **(extra or {})})
+    write_json_atomic(
+        path,
+        {
+            "run_id": run_id,
+            "name": name,
+            "endpoints": endpoints,
+            "pid": os.getpid(),
+            "started": time.time(),
+            "out_dir": str(out_dir),
+            **(extra or {}),
+        },
+    )
     return path
 
 
@@ -77,7 +95,7 @@ def client_session_trust(run: str, info: dict | None = None, credential: str | P
     path = credential
     if not path and info is not None:
         if not info.get("auth"):
-            return None          # bus.auth = false, or a run from before authenticated buses
+            return None  # bus.auth = false, or a run from before authenticated buses
         path = info.get("client_credential")
         if not path:
             raise AosimError(f"run {run!r} registered no credential: it cannot be reached here")
@@ -128,7 +146,11 @@ def find(run: str) -> dict:
     if len(named) == 1:
         return named[0]
     if named:
-        raise AosimError(f"run name {run!r} is ambiguous: {len(named)} runs of that name are running "
-                         f"({', '.join(i['run_id'] for i in named)}); give one of these run ids")
-    raise AosimError(f"no running simulation {run!r} on this host (running: "
-                     f"{', '.join(i['run_id'] for i in live) or 'none'}); pass endpoints to connect elsewhere")
+        raise AosimError(
+            f"run name {run!r} is ambiguous: {len(named)} runs of that name are running "
+            f"({', '.join(i['run_id'] for i in named)}); give one of these run ids"
+        )
+    raise AosimError(
+        f"no running simulation {run!r} on this host (running: "
+        f"{', '.join(i['run_id'] for i in live) or 'none'}); pass endpoints to connect elsewhere"
+    )

@@ -30,16 +30,19 @@ class RunStatus:
     def __init__(self, processes: dict[str, list[str]], calibration: int, total: int):
         self.processes = {p: list(s) for p, s in processes.items()}
         self.calibration, self.total = int(calibration), int(total)
-        self.states: dict[str, dict] = {}            # process -> {held, hold_at, iteration}
-        self.first: dict[str, tuple[int, float]] = {}   # process -> (k, wall s) of its first finished iteration
+        self.states: dict[str, dict] = {}  # process -> {held, hold_at, iteration}
+        self.first: dict[str, tuple[int, float]] = {}  # process -> (k, wall s) of its first finished iteration
 
     def on_state(self, msg: dict) -> None:
         """A hold state published by a process: {process, held, hold_at, iteration}."""
         p = msg.get("process")
         if p in self.processes and isinstance(msg.get("held"), bool) and isinstance(msg.get("iteration"), int):
             hold_at = msg.get("hold_at")
-            self.states[p] = {"held": msg["held"], "iteration": msg["iteration"],
-                              "hold_at": hold_at if isinstance(hold_at, int) else None}
+            self.states[p] = {
+                "held": msg["held"],
+                "iteration": msg["iteration"],
+                "hold_at": hold_at if isinstance(hold_at, int) else None,
+            }
 
     def started(self, process: str, k: int, t_wall: float) -> None:
         """``process`` finished iteration ``k`` at ``t_wall`` (s, its clock): the first starts its rate clock."""
@@ -63,8 +66,16 @@ class RunStatus:
             if held:
                 it = state["iteration"]
             k0, t0 = self.first.get(p, (0, now))
-            out.append({"process": p, "services": self.processes[p], "iteration": it,
-                        "loop_iteration": it - self.calibration, "iterations": self.total, "held": held,
-                        "hold_at": state.get("hold_at"),
-                        "rate_hz": max(last_k.get(p, -1) - k0, 0) / (now - t0) if now > t0 else 0.0})
+            out.append(
+                {
+                    "process": p,
+                    "services": self.processes[p],
+                    "iteration": it,
+                    "loop_iteration": it - self.calibration,
+                    "iterations": self.total,
+                    "held": held,
+                    "hold_at": state.get("hold_at"),
+                    "rate_hz": max(last_k.get(p, -1) - k0, 0) / (now - t0) if now > t0 else 0.0,
+                }
+            )
         return out

@@ -116,9 +116,17 @@ class Centroider:
     the sums are accumulated in float32 by a single (B, P²) @ (P², 3) product.
     """
 
-    def __init__(self, n_spots: int, P: int, method: str = "cog", threshold: float = 0.0,
-                 threshold_mode: str = "relative", weights_fwhm_px: float | None = None,
-                 centres_px: np.ndarray | None = None, blocks: list[tuple[int, int]] | None = None):
+    def __init__(
+        self,
+        n_spots: int,
+        P: int,
+        method: str = "cog",
+        threshold: float = 0.0,
+        threshold_mode: str = "relative",
+        weights_fwhm_px: float | None = None,
+        centres_px: np.ndarray | None = None,
+        blocks: list[tuple[int, int]] | None = None,
+    ):
         if method not in ("cog", "tcog", "wcog"):
             raise ValueError(f"centroider must be 'cog', 'tcog' or 'wcog', got {method!r}")
         if threshold_mode not in ("relative", "absolute"):
@@ -139,14 +147,14 @@ class Centroider:
         self.blocks = [(0, B)] if blocks is None else [(int(a), int(b)) for a, b in blocks]
         if sum(b - a for a, b in self.blocks) != B or any(b <= a for a, b in self.blocks):
             raise ValueError(f"blocks must be non-empty ranges covering the {B} spots, got {blocks}")
-        self.weights: np.ndarray | None = None   # (B, P, P) for "wcog", set by set_centres
+        self.weights: np.ndarray | None = None  # (B, P, P) for "wcog", set by set_centres
         self.set_centres(np.zeros((B, 2)) if centres_px is None else centres_px)
 
     def set_centres(self, centres_px: np.ndarray) -> None:
         """Centre the "wcog" weights on ``centres_px`` (B, 2) [cx, cy] pixels."""
         self.centres_px = np.array(centres_px, dtype=np.float64).reshape(self.n_spots, 2)
         if self.method == "wcog":
-            assert self.weights_fwhm_px is not None   # __init__ refuses "wcog" without it
+            assert self.weights_fwhm_px is not None  # __init__ refuses "wcog" without it
             self.weights = gaussian_weights(self.P, self.weights_fwhm_px, self.centres_px)
 
     def __call__(self, images: np.ndarray) -> np.ndarray:
@@ -165,7 +173,7 @@ class Centroider:
             np.maximum(src, np.float32(0.0), out=src)
         else:
             src = self._work
-            assert self.weights is not None   # "wcog": set by set_centres
+            assert self.weights is not None  # "wcog": set by set_centres
             np.multiply(images, self.weights, out=src)
         flat = src.reshape(B, P * P)
         for a, b in self.blocks:

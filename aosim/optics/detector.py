@@ -32,18 +32,29 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def star_photons(magnitude: float, zero_point_ph_s_m2: float, integration_time_s: float,
-                 area_m2: float, throughput: float = 1.0) -> float:
+def star_photons(
+    magnitude: float, zero_point_ph_s_m2: float, integration_time_s: float, area_m2: float, throughput: float = 1.0
+) -> float:
     """Detected photons per frame from a star: Z·10^(−0.4 m)·τ·t·A (see module doc; units:
     Z photons s⁻¹ m⁻² for mag 0 in the band, t s, A m², τ dimensionless)."""
-    return float(zero_point_ph_s_m2) * 10.0 ** (-0.4 * float(magnitude)) * float(throughput) \
-        * float(integration_time_s) * float(area_m2)
+    return (
+        float(zero_point_ph_s_m2)
+        * 10.0 ** (-0.4 * float(magnitude))
+        * float(throughput)
+        * float(integration_time_s)
+        * float(area_m2)
+    )
 
 
-def sky_photons_per_pixel(pixel_scale_arcsec: float, integration_time_s: float, area_m2: float,
-                          throughput: float = 1.0, sky_mag_arcsec2: float | None = None,
-                          zero_point_ph_s_m2: float | None = None,
-                          sky_ph_s_m2_arcsec2: float | None = None) -> float:
+def sky_photons_per_pixel(
+    pixel_scale_arcsec: float,
+    integration_time_s: float,
+    area_m2: float,
+    throughput: float = 1.0,
+    sky_mag_arcsec2: float | None = None,
+    zero_point_ph_s_m2: float | None = None,
+    sky_ph_s_m2_arcsec2: float | None = None,
+) -> float:
     """Detected sky photons per pixel per frame (see module doc).
 
     Give either ``sky_ph_s_m2_arcsec2`` (photons s⁻¹ m⁻² arcsec⁻²) or ``sky_mag_arcsec2``
@@ -54,8 +65,13 @@ def sky_photons_per_pixel(pixel_scale_arcsec: float, integration_time_s: float, 
         if sky_mag_arcsec2 is None or zero_point_ph_s_m2 is None:
             raise ValueError("give sky_ph_s_m2_arcsec2, or sky_mag_arcsec2 with zero_point_ph_s_m2")
         sky_ph_s_m2_arcsec2 = float(zero_point_ph_s_m2) * 10.0 ** (-0.4 * float(sky_mag_arcsec2))
-    return float(sky_ph_s_m2_arcsec2) * float(throughput) * float(integration_time_s) \
-        * float(area_m2) * float(pixel_scale_arcsec) ** 2
+    return (
+        float(sky_ph_s_m2_arcsec2)
+        * float(throughput)
+        * float(integration_time_s)
+        * float(area_m2)
+        * float(pixel_scale_arcsec) ** 2
+    )
 
 
 @dataclass
@@ -89,8 +105,14 @@ class Detector:
         f = np.asarray(fraction, dtype=np.float32).reshape(-1, 1, 1)
         return (np.float32(self.background_e_per_px) * f + np.float32(self.dark_e_per_px)).astype(np.float32)
 
-    def expose(self, spots: np.ndarray, rng: np.random.Generator | None = None, noise: bool = True,
-               fraction: np.ndarray | float = 1.0, out: np.ndarray | None = None) -> np.ndarray:
+    def expose(
+        self,
+        spots: np.ndarray,
+        rng: np.random.Generator | None = None,
+        noise: bool = True,
+        fraction: np.ndarray | float = 1.0,
+        out: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Detector frame float32 (B, P, P) in e⁻ from noiseless ``spots`` (B, P, P) in photons.
 
         rng : numpy Generator for every draw (required when ``noise`` and any noise is on).
@@ -108,7 +130,7 @@ class Detector:
             if need_rng and rng is None:
                 raise ValueError("Detector.expose with noise needs a numpy Generator (rng)")
             if self.photon_noise:
-                assert rng is not None   # refused above
+                assert rng is not None  # refused above
                 out[...] = rng.poisson(np.maximum(out, 0.0))
             if self.read_noise_e > 0:
                 assert rng is not None

@@ -65,7 +65,8 @@ class FFT2:
         fdir = "FFTW_FORWARD" if direction == "forward" else "FFTW_BACKWARD"
         kw = dict(direction=fdir, flags=_FLAGS, threads=int(threads))
 
-        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+        import pyfftw  # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+
         def buf(s):
             a = pyfftw.empty_aligned(s, dtype=np.complex64)
             a[...] = 0
@@ -119,7 +120,8 @@ class PaddedIntensityFFT:
         b = max(d for d in range(1, min(block, N) + 1) if N % d == 0)  # fixed batch shape
         self.n, self.N, self.block = n, N, b
         kw = dict(direction="FFTW_FORWARD", flags=_FLAGS, threads=int(threads))
-        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+        import pyfftw  # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+
         self._rows = pyfftw.empty_aligned((n, N), dtype=np.complex64)
         self._rows[...] = 0
         self.input_array = self._rows[:, :n]
@@ -136,10 +138,10 @@ class PaddedIntensityFFT:
         self._p1.execute()
         cols = self._cols
         for j0 in range(0, N, b):
-            np.copyto(cols[:, :n], self._rows[:, j0:j0 + b].T)
+            np.copyto(cols[:, :n], self._rows[:, j0 : j0 + b].T)
             cols[:, n:] = 0
             self._p2.execute()
-            dst = out[j0:j0 + b]
+            dst = out[j0 : j0 + b]
             np.square(cols.real, out=dst)
             np.square(cols.imag, out=self._square)
             dst += self._square

@@ -37,9 +37,15 @@ GAUSS_HALF_WIDTH_SIGMA = 4.0
 FWHM_TO_SIGMA = 1.0 / (2.0 * np.sqrt(2.0 * np.log(2.0)))
 
 
-def sodium_profile(altitude_m: float, thickness_m: float = 0.0, heights_m=None, weights=None,
-                   n_samples: int = 0, max_angle_step_rad: float | None = None,
-                   max_baseline_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def sodium_profile(
+    altitude_m: float,
+    thickness_m: float = 0.0,
+    heights_m=None,
+    weights=None,
+    n_samples: int = 0,
+    max_angle_step_rad: float | None = None,
+    max_baseline_m: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Sodium profile as discrete scatterers: heights float64 (K,) m and weights float64 (K,), Σ = 1.
 
     Parameters
@@ -81,12 +87,11 @@ def sodium_profile(altitude_m: float, thickness_m: float = 0.0, heights_m=None, 
     return H + sig * z, w / w.sum()
 
 
-def line_image_offsets(subap_centres_m: np.ndarray, launch_m, heights_m: np.ndarray,
-                       altitude_m: float) -> np.ndarray:
+def line_image_offsets(subap_centres_m: np.ndarray, launch_m, heights_m: np.ndarray, altitude_m: float) -> np.ndarray:
     """Δθ(h) = (r_L − r_s)(1/h − 1/H): float64 (B, K, 2) [x, y] rad, for sub-aperture centres
     ``subap_centres_m`` (B, 2) [x, y] m, launch position ``launch_m`` (2,) m, heights (K,) m, H m."""
     rs = np.asarray(subap_centres_m, dtype=np.float64).reshape(-1, 2)
-    base = np.asarray(launch_m, dtype=np.float64).reshape(1, 2) - rs          # r_L − r_s, (B, 2)
+    base = np.asarray(launch_m, dtype=np.float64).reshape(1, 2) - rs  # r_L − r_s, (B, 2)
     g = 1.0 / np.asarray(heights_m, dtype=np.float64) - 1.0 / float(altitude_m)  # (K,) 1/m
     return base[:, None, :] * g[None, :, None]
 
@@ -110,14 +115,21 @@ def elongation_kernels(offsets_rad: np.ndarray, weights: np.ndarray, N: int, per
     my = np.fft.fftfreq(N) * N
     mx = np.fft.rfftfreq(N) * N
     a = -2j * np.pi / float(period_rad)
-    ey = np.exp(a * offsets_rad[:, :, 1][:, None, :] * my[None, :, None])          # (B, N, K)
-    ex = np.exp(a * offsets_rad[:, :, 0][:, :, None] * mx[None, None, :])          # (B, K, Nx)
+    ey = np.exp(a * offsets_rad[:, :, 1][:, None, :] * my[None, :, None])  # (B, N, K)
+    ex = np.exp(a * offsets_rad[:, :, 0][:, :, None] * mx[None, None, :])  # (B, K, Nx)
     ex *= np.asarray(weights, dtype=np.float64)[None, :, None]
     return (ey @ ex).astype(np.complex64)
 
 
-def period_problem(offsets_rad: np.ndarray, weights: np.ndarray, wavelength_m: float, subap_pitch_m: float,
-                   field_of_view_rad: float, period_rad: float, phase_oversampling: int) -> str | None:
+def period_problem(
+    offsets_rad: np.ndarray,
+    weights: np.ndarray,
+    wavelength_m: float,
+    subap_pitch_m: float,
+    field_of_view_rad: float,
+    period_rad: float,
+    phase_oversampling: int,
+) -> str | None:
     """Why line images ``offsets_rad`` (B, K, 2) rad would wrap onto the detector, or None.
 
     The periodic spot model (period Λ = ``period_rad``, detector field P·s = ``field_of_view_rad``) needs
@@ -133,9 +145,11 @@ def period_problem(offsets_rad: np.ndarray, weights: np.ndarray, wavelength_m: f
         return None
     need = int(np.ceil(phase_oversampling * (reach + field_of_view_rad / 2.0) / period_rad))
     arcsec = 180.0 / np.pi * 3600.0
-    return (f"phase_oversampling: the sodium line image reaches {reach * arcsec:.2f}\" from the spot centre, beyond "
-            f"the {room * arcsec:.2f}\" that the spot period λu/dx = {period_rad * arcsec:.2f}\" leaves clear; "
-            f"expected phase_oversampling ≥ {need} (or a finer pupil, or a thinner profile)")
+    return (
+        f'phase_oversampling: the sodium line image reaches {reach * arcsec:.2f}" from the spot centre, beyond '
+        f'the {room * arcsec:.2f}" that the spot period λu/dx = {period_rad * arcsec:.2f}" leaves clear; '
+        f"expected phase_oversampling ≥ {need} (or a finer pupil, or a thinner profile)"
+    )
 
 
 class SodiumColumn:
@@ -151,8 +165,7 @@ class SodiumColumn:
     ``elongated`` is False for a thin layer at H (then a sensor skips the convolution entirely).
     """
 
-    def __init__(self, altitude_m: float, thickness_m: float = 0.0, heights_m=None, weights=None,
-                 launch_m=(0.0, 0.0)):
+    def __init__(self, altitude_m: float, thickness_m: float = 0.0, heights_m=None, weights=None, launch_m=(0.0, 0.0)):
         self.altitude_m = float(altitude_m)
         if not self.altitude_m > 0:
             raise ValueError(f"lgs_altitude_m: spot elongation needs a laser guide star altitude > 0, got {altitude_m}")
@@ -162,12 +175,19 @@ class SodiumColumn:
         self.launch_m = np.asarray(launch_m, dtype=np.float64).reshape(2)
         sodium_profile(self.altitude_m, self.thickness_m, self.heights_m, self.weights)  # checks
         self.elongated = self.thickness_m > 0 or (
-            self.heights_m is not None and not np.all(self.heights_m == self.altitude_m))
+            self.heights_m is not None and not np.all(self.heights_m == self.altitude_m)
+        )
 
     def profile(self, max_angle_step_rad: float | None = None, max_baseline_m: float = 0.0):
         """(heights (K,) m, weights (K,)) sampled as :func:`sodium_profile` does."""
-        return sodium_profile(self.altitude_m, self.thickness_m, self.heights_m, self.weights,
-                              max_angle_step_rad=max_angle_step_rad, max_baseline_m=max_baseline_m)
+        return sodium_profile(
+            self.altitude_m,
+            self.thickness_m,
+            self.heights_m,
+            self.weights,
+            max_angle_step_rad=max_angle_step_rad,
+            max_baseline_m=max_baseline_m,
+        )
 
     def offsets(self, subap_centres_m: np.ndarray, max_angle_step_rad: float | None = None):
         """Line images of sub-apertures at ``subap_centres_m`` (B, 2) m: offsets float64 (B, K, 2) rad

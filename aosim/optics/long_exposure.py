@@ -33,13 +33,13 @@ from aosim.optics.turbulence import r0_at_wavelength, von_karman_structure_funct
 
 
 #: Airy pattern (unobstructed circular pupil), in units of λ/D
-AIRY_FWHM = 1.0289939700              # full width at half maximum
-AIRY_FIRST_ZERO = 1.2196698912        # first dark ring radius (j_{1,1}/π)
-AIRY_SECOND_ZERO = 2.2331305943       # second dark ring radius (j_{1,2}/π)
-AIRY_FIRST_MAX = 1.6347               # first bright ring radius
-AIRY_EE50 = 0.5348321477              # radius holding 50 % of the energy
-AIRY_EE80 = 0.8969421026              # radius holding 80 % of the energy
-AIRY_EE_FIRST_ZERO = 0.8377848692     # energy inside the first dark ring
+AIRY_FWHM = 1.0289939700  # full width at half maximum
+AIRY_FIRST_ZERO = 1.2196698912  # first dark ring radius (j_{1,1}/π)
+AIRY_SECOND_ZERO = 2.2331305943  # second dark ring radius (j_{1,2}/π)
+AIRY_FIRST_MAX = 1.6347  # first bright ring radius
+AIRY_EE50 = 0.5348321477  # radius holding 50 % of the energy
+AIRY_EE80 = 0.8969421026  # radius holding 80 % of the energy
+AIRY_EE_FIRST_ZERO = 0.8377848692  # energy inside the first dark ring
 #: Kolmogorov long-exposure FWHM for an infinite telescope, in units of λ/r0
 KOLMOGOROV_FWHM = 0.975863
 
@@ -99,9 +99,7 @@ def obstructed_airy(theta_ld, obstruction_ratio: float = 0.0) -> np.ndarray:
 
 def obstructed_airy_fwhm(obstruction_ratio: float = 0.0) -> float:
     """FWHM (λ/D) of the annular-pupil diffraction PSF (1.029 for ε = 0)."""
-    return 2.0 * scipy.optimize.brentq(
-        lambda t: obstructed_airy(t, obstruction_ratio) - 0.5, 0.1, 1.0, xtol=1e-13
-    )
+    return 2.0 * scipy.optimize.brentq(lambda t: obstructed_airy(t, obstruction_ratio) - 0.5, 0.1, 1.0, xtol=1e-13)
 
 
 def obstructed_airy_encircled_energy(theta_ld, obstruction_ratio: float = 0.0) -> np.ndarray | float:
@@ -119,9 +117,7 @@ def obstructed_airy_encircled_energy(theta_ld, obstruction_ratio: float = 0.0) -
         v = 1 - j0(x) ** 2 - j1(x) ** 2
         if e > 0:
             v += e * e * (1 - j0(e * x) ** 2 - j1(e * x) ** 2)
-            integral = scipy.integrate.quad(
-                lambda t: j1(t) * j1(e * t) / t if t > 0 else 0.0, 0, x, limit=400
-            )[0]
+            integral = scipy.integrate.quad(lambda t: j1(t) * j1(e * t) / t if t > 0 else 0.0, 0, x, limit=400)[0]
             v -= 4 * e * integral
         out.ravel()[i] = v / (1 - e * e)
     return out if np.ndim(theta_ld) else float(out[0])
@@ -143,8 +139,10 @@ class _LongExposure:
         sat = math.inf if math.isinf(self.L0) else self._sf(1e4 * self.L0) / 2
         target = min(60.0, sat - 1.0)
         if math.isinf(self.D) and target < 25.0:
-            raise ValueError("infinite D with weak turbulence (σ² < 26 rad²): the PSF has a "
-                             "coherent delta core; use a finite diameter")
+            raise ValueError(
+                "infinite D with weak turbulence (σ² < 26 rad²): the PSF has a "
+                "coherent delta core; use a finite diameter"
+            )
         u = min(self.r0, self.D)
         while u < self.D and self._sf(u) / 2 < target:
             u *= 1.25
@@ -166,17 +164,13 @@ class _LongExposure:
         half = 0.5 * (edges[1:] - edges[:-1])
         u = (mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()
         w = (half[:, None] * _GL_W[None, :]).ravel()
-        otf = telescope_otf(u, self.D, self.eps) * np.exp(
-            -0.5 * von_karman_structure_function(u, self.r0, self.L0)
-        )
+        otf = telescope_otf(u, self.D, self.eps) * np.exp(-0.5 * von_karman_structure_function(u, self.r0, self.L0))
         return u, w * otf * u
 
     def psf(self, theta_rad):
         th = np.atleast_1d(np.asarray(theta_rad, dtype=np.float64))
         u, wu = self.nodes(float(np.max(np.abs(th))))
-        out = np.array(
-            [np.dot(wu, scipy.special.j0(2 * np.pi * u * t / self.lam)) for t in th.ravel()]
-        )
+        out = np.array([np.dot(wu, scipy.special.j0(2 * np.pi * u * t / self.lam)) for t in th.ravel()])
         return (2 * np.pi / self.lam**2) * out.reshape(th.shape)
 
     def peak(self):
@@ -199,8 +193,9 @@ class _LongExposure:
         )
 
 
-def long_exposure_psf(theta_rad, diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m,
-                      r0_wavelength_m: float = 500e-9) -> np.ndarray:
+def long_exposure_psf(
+    theta_rad, diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9
+) -> np.ndarray:
     """Exact von Kármán long-exposure PSF at angles ``theta_rad`` (rad, any shape), in sr⁻¹.
 
     Normalised to unit integral over the sky (∫ PSF dΩ = 1). ``r0_m`` at ``r0_wavelength_m``;
@@ -210,8 +205,9 @@ def long_exposure_psf(theta_rad, diameter_m, obstruction_ratio, wavelength_m, r0
     return le.psf(theta_rad)
 
 
-def long_exposure_otf(u_m, diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m,
-                      r0_wavelength_m: float = 500e-9) -> np.ndarray:
+def long_exposure_otf(
+    u_m, diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9
+) -> np.ndarray:
     """OTF_LE(u) = T(u) exp(−D_φ(u)/2) at baselines ``u_m`` = λ f (m, any shape); OTF(0) = 1."""
     r0 = r0_at_wavelength(r0_m, r0_wavelength_m, wavelength_m)
     return telescope_otf(u_m, diameter_m, obstruction_ratio) * np.exp(
@@ -219,15 +215,17 @@ def long_exposure_otf(u_m, diameter_m, obstruction_ratio, wavelength_m, r0_m, L0
     )
 
 
-def long_exposure_fwhm_arcsec(diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m,
-                              r0_wavelength_m: float = 500e-9) -> float:
+def long_exposure_fwhm_arcsec(
+    diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9
+) -> float:
     """FWHM (arcsec) of the exact von Kármán long-exposure PSF (see module docstring)."""
     le = _LongExposure(diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m)
     return le.fwhm_rad() * RAD_TO_ARCSEC
 
 
-def long_exposure_strehl(diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m,
-                         r0_wavelength_m: float = 500e-9) -> float:
+def long_exposure_strehl(
+    diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9
+) -> float:
     """Peak Strehl of the long-exposure PSF: PSF_LE(0)/PSF_diffraction(0) (dimensionless).
 
     = ∫ T e^{−D_φ/2} u du / ∫ T u du; ≈ (r0/D)² for D ≫ r0 and L0 = inf. Finite D only.
@@ -258,8 +256,9 @@ def tokovinin_fwhm_arcsec(wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500
     return kolmogorov_fwhm_arcsec(wavelength_m, r0_m, r0_wavelength_m) * math.sqrt(arg)
 
 
-def sampled_long_exposure_psf(pupil, pupil_pixel_scale_m, wavelength_m, r0_m, L0_m,
-                              fft_size: int, r0_wavelength_m: float = 500e-9) -> np.ndarray:
+def sampled_long_exposure_psf(
+    pupil, pupil_pixel_scale_m, wavelength_m, r0_m, L0_m, fft_size: int, r0_wavelength_m: float = 500e-9
+) -> np.ndarray:
     """Expected long-exposure PSF of the *sampled* model, float64 (N, N), unit sum.
 
     What an FFT imager (:class:`services.science.imaging.PSFImager` geometry: pupil (n, n)

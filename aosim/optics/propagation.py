@@ -64,7 +64,7 @@ def layer_windows(flat: np.ndarray, sizes_px) -> list[np.ndarray]:
         raise ValueError(f"a flat layer stack of {flat.size} values does not hold windows of sizes {sizes}")
     out, start = [], 0
     for m in sizes:
-        out.append(flat[start:start + m * m].reshape(m, m))
+        out.append(flat[start : start + m * m].reshape(m, m))
         start += m * m
     return out
 
@@ -223,12 +223,12 @@ def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None):
         return
     ix1 = np.minimum(ix + 1, m - 1)
     iy1 = np.minimum(iy + 1, m - 1)
-    y0, y1 = int(iy[a]), int(iy1[b - 1]) + 1          # window rows touched by output rows a … b − 1
+    y0, y1 = int(iy[a]), int(iy1[b - 1]) + 1  # window rows touched by output rows a … b − 1
     band = layer[y0:y1]
-    rows_x = band[:, ix]                               # fancy indexing: faster than np.take(out=) here
-    rows_x *= 1 - fx                                   # (1 − fx) · layer[y, ix] …
+    rows_x = band[:, ix]  # fancy indexing: faster than np.take(out=) here
+    rows_x *= 1 - fx  # (1 − fx) · layer[y, ix] …
     tmp = band[:, ix1]
-    tmp *= fx                                          # … + fx · layer[y, ix + 1]
+    tmp *= fx  # … + fx · layer[y, ix + 1]
     rows_x += tmp
     gy = fy[a:b, None]
     top = rows_x[iy[a:b] - y0]
@@ -254,8 +254,16 @@ def _cone_offsets(n: int, scale: float) -> np.ndarray:
     return p
 
 
-def sum_stacks(stacks, pixel_scale_m: float, direction_rad, n_out: int, out: np.ndarray, scratch: np.ndarray,
-               source_altitude_m: float = math.inf, rows: tuple[int, int] | None = None) -> np.ndarray:
+def sum_stacks(
+    stacks,
+    pixel_scale_m: float,
+    direction_rad,
+    n_out: int,
+    out: np.ndarray,
+    scratch: np.ndarray,
+    source_altitude_m: float = math.inf,
+    rows: tuple[int, int] | None = None,
+) -> np.ndarray:
     """OPD (m) along one line of sight through several layer stacks (atmosphere, DM surfaces).
 
     stacks : iterable of (layers (L, M, M) float32, heights_m (L,), offsets_px (L, 2) or None);
@@ -271,14 +279,30 @@ def sum_stacks(stacks, pixel_scale_m: float, direction_rad, n_out: int, out: np.
         layers, heights, offsets = stack
         if offsets is None:
             offsets = [[0.0, 0.0]] * len(heights)
-        path_opd(layers, heights, offsets, pixel_scale_m, direction_rad, n_out, out=scratch,
-                 source_altitude_m=source_altitude_m, rows=rows)
+        path_opd(
+            layers,
+            heights,
+            offsets,
+            pixel_scale_m,
+            direction_rad,
+            n_out,
+            out=scratch,
+            source_altitude_m=source_altitude_m,
+            rows=rows,
+        )
         out += scratch
     return out
 
 
-def sum_stacks_many(stacks, pixel_scale_m: float, directions, n_out: int, out: np.ndarray,
-                    source_altitude_m: float = math.inf, rows: tuple[int, int] | None = None) -> np.ndarray:
+def sum_stacks_many(
+    stacks,
+    pixel_scale_m: float,
+    directions,
+    n_out: int,
+    out: np.ndarray,
+    source_altitude_m: float = math.inf,
+    rows: tuple[int, int] | None = None,
+) -> np.ndarray:
     """OPDs (m) along several lines of sight through the same layer stacks, float32 (K, n_out, n_out).
 
     ``out[d]`` is bit for bit ``sum_stacks(stacks, pixel_scale_m, directions[d], n_out, ...)``; what does
@@ -293,7 +317,7 @@ def sum_stacks_many(stacks, pixel_scale_m: float, directions, n_out: int, out: n
     if out.shape != (K, n_out, n_out) or out.dtype != np.float32:
         raise ValueError(f"out must be float32 ({K}, {n_out}, {n_out}), got {out.dtype} {out.shape}")
     out[...] = 0.0
-    scratch = _scratch_buffer((n_out, n_out), "many")   # not path_opd's own scratch
+    scratch = _scratch_buffer((n_out, n_out), "many")  # not path_opd's own scratch
     for stack in stacks:
         if stack is None:
             continue
@@ -308,21 +332,48 @@ def sum_stacks_many(stacks, pixel_scale_m: float, directions, n_out: int, out: n
         while k < len(h) and h[k] == 0.0:
             k += 1
         base = None
-        if k:   # the same for every direction: path_opd of the leading h = 0 layers, once
-            base = path_opd(layers[:k], h[:k], offsets[:k], pixel_scale_m, [0.0, 0.0], n_out,
-                            out=_scratch_buffer((n_out, n_out), "many-base"), source_altitude_m=source_altitude_m,
-                            rows=rows)
+        if k:  # the same for every direction: path_opd of the leading h = 0 layers, once
+            base = path_opd(
+                layers[:k],
+                h[:k],
+                offsets[:k],
+                pixel_scale_m,
+                [0.0, 0.0],
+                n_out,
+                out=_scratch_buffer((n_out, n_out), "many-base"),
+                source_altitude_m=source_altitude_m,
+                rows=rows,
+            )
         for d in range(K):
             if base is None:
-                path_opd(layers, h, offsets, pixel_scale_m, directions[d], n_out, out=scratch,
-                         source_altitude_m=source_altitude_m, rows=rows)
+                path_opd(
+                    layers,
+                    h,
+                    offsets,
+                    pixel_scale_m,
+                    directions[d],
+                    n_out,
+                    out=scratch,
+                    source_altitude_m=source_altitude_m,
+                    rows=rows,
+                )
                 out[d] += scratch
             elif k == len(h):
                 out[d] += base
             else:
                 np.copyto(scratch, base)
-                path_opd(layers[k:], h[k:], offsets[k:], pixel_scale_m, directions[d], n_out, out=scratch,
-                         source_altitude_m=source_altitude_m, rows=rows, accumulate=True)
+                path_opd(
+                    layers[k:],
+                    h[k:],
+                    offsets[k:],
+                    pixel_scale_m,
+                    directions[d],
+                    n_out,
+                    out=scratch,
+                    source_altitude_m=source_altitude_m,
+                    rows=rows,
+                    accumulate=True,
+                )
                 out[d] += scratch
     return out
 
@@ -340,8 +391,9 @@ def stack_of(frame):
     return layers, meta["heights_m"], meta.get("offsets_px")
 
 
-def check_footprint(layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: float, what: str,
-                    source_altitude_m: float = math.inf) -> None:
+def check_footprint(
+    layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: float, what: str, source_altitude_m: float = math.inf
+) -> None:
     """Raise ParamError if a line of sight at ``position_arcsec`` ([x, y]) leaves any layer window.
 
     layer_specs : PortSpec-like objects with ``shape`` (..., M, M) (or a flat stack with
@@ -353,13 +405,17 @@ def check_footprint(layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: f
             continue
         got = spec.meta.get("pixel_scale_m")
         if got is not None and abs(got - pixel_scale_m) > 1e-9 * pixel_scale_m:
-            raise ParamError(f"layers are sampled at {got:.6g} m, the pupil at {pixel_scale_m:.6g} m "
-                             "(telescope_diameter_m / pupil_pixels must match the atmosphere)")
+            raise ParamError(
+                f"layers are sampled at {got:.6g} m, the pupil at {pixel_scale_m:.6g} m "
+                "(telescope_diameter_m / pupil_pixels must match the atmosphere)"
+            )
         heights = spec.meta.get("heights_m", [])
         sizes = spec.meta.get("sizes_px") or [spec.shape[-1]] * len(heights)
         for h, M in zip(heights, sizes):
             scale = 1.0 - h / source_altitude_m if math.isfinite(source_altitude_m) else 1.0
             shift = max(abs(v) for v in position_arcsec) * ARCSEC * h / pixel_scale_m
             if scale * (n_pupil - 1) / 2 + shift + 2 > (M - 1) / 2:
-                raise ParamError(f"{what} at {list(position_arcsec)}\" leaves the {M}-px layer window at {h:g} m "
-                                 "(outside the simulated field): raise the atmosphere's field_radius_arcsec")
+                raise ParamError(
+                    f'{what} at {list(position_arcsec)}" leaves the {M}-px layer window at {h:g} m '
+                    "(outside the simulated field): raise the atmosphere's field_radius_arcsec"
+                )

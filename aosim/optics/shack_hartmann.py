@@ -70,6 +70,7 @@ from aosim.optics.centroiding import Centroider
 from aosim.optics.lgs import elongation_kernels, period_problem
 from aosim.optics.subapertures import valid_subapertures
 from aosim.optics.units import RAD_TO_ARCSEC
+
 _FLAGS = ("FFTW_ESTIMATE",)
 
 
@@ -104,7 +105,8 @@ class _BatchedFFT2:
     """
 
     def __init__(self, B: int, N: int, m: int, threads: int = 1):
-        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+        import pyfftw  # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+
         def buf(s):
             a = pyfftw.empty_aligned(s, dtype=np.complex64)
             a[...] = 0
@@ -172,12 +174,26 @@ class ShackHartmann:
     samples (rad) and line_weights (K,) when elongated, else None.
     """
 
-    def __init__(self, pupil, pupil_pixel_scale_m: float, n_subaps: int, wavelength_m: float,
-                 pixel_scale_rad: float, pixels_per_subap: int, valid_threshold: float = 0.5,
-                 centroider: str = "cog", threshold: float = 0.0, weights_fwhm_px: float | None = None,
-                 threshold_mode: str = "relative", flux: float = 1.0, phase_oversampling: int = 1,
-                 threads: int = 1, elongation=None, remove_tip_tilt: bool = False,
-                 rows: tuple[int, int] | None = None):
+    def __init__(
+        self,
+        pupil,
+        pupil_pixel_scale_m: float,
+        n_subaps: int,
+        wavelength_m: float,
+        pixel_scale_rad: float,
+        pixels_per_subap: int,
+        valid_threshold: float = 0.5,
+        centroider: str = "cog",
+        threshold: float = 0.0,
+        weights_fwhm_px: float | None = None,
+        threshold_mode: str = "relative",
+        flux: float = 1.0,
+        phase_oversampling: int = 1,
+        threads: int = 1,
+        elongation=None,
+        remove_tip_tilt: bool = False,
+        rows: tuple[int, int] | None = None,
+    ):
         pupil = np.ascontiguousarray(pupil, dtype=np.float32)
         if pupil.ndim != 2 or pupil.shape[0] != pupil.shape[1]:
             raise ValueError(f"pupil must be square (n, n), got {pupil.shape}")
@@ -211,7 +227,7 @@ class ShackHartmann:
         if rows is not None:
             valid = valid.copy()
             valid[: self.rows[0]] = False
-            valid[self.rows[1]:] = False
+            valid[self.rows[1] :] = False
         self.valid = valid
         self.valid_index = np.argwhere(valid).astype(np.int64)  # row-major
         self.n_valid = B = int(self.valid_index.shape[0])
@@ -219,12 +235,13 @@ class ShackHartmann:
             raise ValueError("no valid sub-aperture")
         iv, jv = self.valid_index[:, 0], self.valid_index[:, 1]
         # (row, start, stop): the valid sub-apertures of each row of sub-apertures, in slope order
-        self.row_blocks = [(int(r), int(np.searchsorted(iv, r)), int(np.searchsorted(iv, r, side="right")))
-                           for r in np.unique(iv)]
+        self.row_blocks = [
+            (int(r), int(np.searchsorted(iv, r)), int(np.searchsorted(iv, r, side="right"))) for r in np.unique(iv)
+        ]
         self.illuminated_fraction = frac[iv, jv]
         p2 = (pupil.astype(np.float64) ** 2).reshape(n_subaps, self.p, n_subaps, self.p).mean(axis=(1, 3))
         self.flux_fraction = p2[iv, jv]
-        self.subap_area_m2 = self.subap_pitch_m ** 2 * self.illuminated_fraction
+        self.subap_area_m2 = self.subap_pitch_m**2 * self.illuminated_fraction
         self.subap_centres_m = (self.valid_index[:, ::-1] + 0.5 - n_subaps / 2.0) * self.subap_pitch_m
         self.remove_tip_tilt = bool(remove_tip_tilt)
         self._tt_off = False
@@ -232,7 +249,7 @@ class ShackHartmann:
         # gather indices of each valid sub-aperture's p′ × p′ samples in the (n·u)² grid
         nu = n * u
         r = np.arange(pu)
-        sample_rows = iv[:, None] * pu + r[None, :]   # (not ``rows``: that is the band of sub-aperture rows)
+        sample_rows = iv[:, None] * pu + r[None, :]  # (not ``rows``: that is the band of sub-aperture rows)
         cols = jv[:, None] * pu + r[None, :]
         self._gather = (sample_rows[:, :, None] * nu + cols[:, None, :]).astype(np.intp)
         amp_full = np.repeat(np.repeat(pupil, u, axis=0), u, axis=1) if u > 1 else pupil
@@ -266,8 +283,9 @@ class ShackHartmann:
         self._frame = np.empty((B, P, P), dtype=np.float32)
         self.last_slopes = np.zeros(2 * B, dtype=np.float32)
         self.last_centroids_px = np.zeros((B, 2), dtype=np.float32)
-        self.centroider = Centroider(B, P, centroider, threshold, threshold_mode, weights_fwhm_px,
-                                     blocks=[(a, b) for _, a, b in self.row_blocks])
+        self.centroider = Centroider(
+            B, P, centroider, threshold, threshold_mode, weights_fwhm_px, blocks=[(a, b) for _, a, b in self.row_blocks]
+        )
         self.reference = np.zeros(2 * B, dtype=np.float32)
         self.reference_px = np.zeros((B, 2))
         self.calibrate_reference()
@@ -280,13 +298,15 @@ class ShackHartmann:
         # angular step of the sampled profile ≤ λ/(4d): its replicas stay clear of the spot's band |f| < √2 d/λ
         off, w = column.offsets(self.subap_centres_m, self.wavelength_m / (4.0 * self.subap_pitch_m))
         self.line_offsets_rad, self.line_weights = off, w
-        problem = period_problem(off, w, self.wavelength_m, self.subap_pitch_m, self.field_of_view_rad, lam,
-                                 self.phase_oversampling)
+        problem = period_problem(
+            off, w, self.wavelength_m, self.subap_pitch_m, self.field_of_view_rad, lam, self.phase_oversampling
+        )
         if problem:
             raise ValueError(problem)
         self._kernel = elongation_kernels(off, w, N, lam)
         self._kernel *= np.float32(1.0 / (N * N))
-        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+        import pyfftw  # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+
         self._I = pyfftw.empty_aligned((B, N, N), dtype=np.float32)  # transformed in place of a copy
         self._rspec = pyfftw.empty_aligned((B, N, N // 2 + 1), dtype=np.complex64)
         kw = dict(axes=(1, 2), flags=_FLAGS, threads=int(threads))
@@ -399,15 +419,16 @@ class ShackHartmann:
             out[B:] -= out[B:].mean(dtype=np.float64).astype(np.float32)
         return out
 
-    def expose(self, spots: np.ndarray, detector, rng: np.random.Generator | None = None,
-               noise: bool = True) -> np.ndarray:
+    def expose(
+        self, spots: np.ndarray, detector, rng: np.random.Generator | None = None, noise: bool = True
+    ) -> np.ndarray:
         """Detector frame float32 (n_valid, P, P) e⁻ of noiseless ``spots`` (photons) through
         ``detector`` (an :class:`aosim.optics.detector.Detector`), each sub-aperture's sky scaled by
         its illuminated fraction; ``noise`` False gives the expected frame (no draws from ``rng``).
         ``rng`` may be a list of Generators, one per entry of ``row_blocks``: each row of
         sub-apertures then draws its noise from its own, so a shard draws what the whole sensor does.
         Written into an internal buffer (overwritten by the next call) and kept as ``last_frame``."""
-        if isinstance(rng, (list, tuple)):   # one generator per row of sub-apertures: row_blocks
+        if isinstance(rng, (list, tuple)):  # one generator per row of sub-apertures: row_blocks
             frac, frame = self.illuminated_fraction, self._frame
             for (_, a, b), g in zip(self.row_blocks, rng, strict=True):
                 detector.expose(spots[a:b], g, noise=noise, fraction=frac[a:b], out=frame[a:b])
@@ -416,8 +437,14 @@ class ShackHartmann:
         self.last_frame = frame
         return frame
 
-    def measure(self, opd_m: np.ndarray, detector=None, rng: np.random.Generator | None = None,
-                flux: float | None = None, noise: bool = True) -> np.ndarray:
+    def measure(
+        self,
+        opd_m: np.ndarray,
+        detector=None,
+        rng: np.random.Generator | None = None,
+        flux: float | None = None,
+        noise: bool = True,
+    ) -> np.ndarray:
         """Slopes float32 (2·n_valid,) rad for pupil OPD ``opd_m`` (n, n) metres.
 
         detector : optional aosim.optics.detector.Detector (noise model, e⁻); None → noiseless.
@@ -440,10 +467,11 @@ class ShackHartmann:
         ``pixel_matrix_t`` float32 (N, P) = Wᵀ (normalised: Σ image = flux fraction), and with
         phase oversampling u > 1 ``os_lo``/``os_hi`` int and ``os_w`` float32 (n·u,) (bilinear)."""
         if self.elongated:
-            raise ValueError("elongation: the image tables do not carry the sodium elongation kernels; "
-                             "another implementation would form unelongated spots (expected no sodium profile)")
-        t = {"gather": self._gather, "amplitude": self._amp, "wavenumber": float(self._k),
-             "pixel_matrix_t": self._WT}
+            raise ValueError(
+                "elongation: the image tables do not carry the sodium elongation kernels; "
+                "another implementation would form unelongated spots (expected no sodium profile)"
+            )
+        t = {"gather": self._gather, "amplitude": self._amp, "wavenumber": float(self._k), "pixel_matrix_t": self._WT}
         if self.phase_oversampling > 1:
             t.update(os_lo=self._os_lo, os_hi=self._os_hi, os_w=self._os_w)
         return t
@@ -456,7 +484,9 @@ class ShackHartmann:
         flat = np.zeros((self.n, self.n), dtype=np.float32)
         flux = self.flux if self.flux > 0 else 1.0
         img = self.spots(flat, flux=flux)
-        self.reference_px = Centroider(self.n_valid, self.P, "cog", blocks=self.centroider.blocks)(img).astype(np.float64)
+        self.reference_px = Centroider(self.n_valid, self.P, "cog", blocks=self.centroider.blocks)(img).astype(
+            np.float64
+        )
         self.centroider.set_centres(self.reference_px)
         self.reference = np.zeros(2 * self.n_valid, dtype=np.float32)
         self._tt_off = True  # the reference keeps its tip-tilt: a flat wavefront then measures 0
@@ -478,4 +508,4 @@ class ShackHartmann:
         stack[self.valid_index[:, 0] * S + self.valid_index[:, 1]] = images
         full = stack.reshape(S, S, P, P).transpose(0, 2, 1, 3).reshape(S * P, S * P)
         r0, r1 = self.rows
-        return full if (r0, r1) == (0, S) else full[r0 * P:r1 * P]
+        return full if (r0, r1) == (0, S) else full[r0 * P : r1 * P]

@@ -38,12 +38,27 @@ from aosim.compose.params import param, to_plain
 from aosim.stage import In, Out, PortSpec
 
 #: parameters that change the detector noise only, not the noiseless response (not in the calibration key)
-NOISE_ONLY = {"magnitude", "zero_point_ph_s_m2", "throughput", "integration_time_s", "read_noise_e",
-              "sky_ph_s_m2_arcsec2", "noise", "gain_e_per_adu", "bits", "return_flux_ph_s_m2"}
+NOISE_ONLY = {
+    "magnitude",
+    "zero_point_ph_s_m2",
+    "throughput",
+    "integration_time_s",
+    "read_noise_e",
+    "sky_ph_s_m2_arcsec2",
+    "noise",
+    "gain_e_per_adu",
+    "bits",
+    "return_flux_ph_s_m2",
+}
 #: the laser-guide-star parameters, with the defaults under which a sensor is what it was before them:
 #: at these values they stay out of the calibration key, so existing keys (and cached matrices) hold
-LGS_DEFAULTS = {"sodium_thickness_m": 0.0, "sodium_heights_m": [], "sodium_weights": [],
-                "launch_position_m": [0.0, 0.0], "remove_tip_tilt": False}
+LGS_DEFAULTS = {
+    "sodium_thickness_m": 0.0,
+    "sodium_heights_m": [],
+    "sodium_weights": [],
+    "launch_position_m": [0.0, 0.0],
+    "remove_tip_tilt": False,
+}
 
 
 @dataclasses.dataclass
@@ -74,43 +89,75 @@ class ShackHartmannParams:
     gain_e_per_adu: float = param(0.0, units="e-/ADU", ge=0.0, doc="0: no quantisation")
     bits: int = param(0, ge=0, le=32)
     noise: bool = param(False, doc="photon, read and sky noise (never during calibration)")
-    return_flux_ph_s_m2: float = param(0.0, units="photons/s/m²", ge=0.0,
-                                       doc="laser guide star return flux at the entrance pupil (before throughput); "
-                                           "0: the flux of a star of `magnitude`")
-    sodium_thickness_m: float = param(0.0, units="m", ge=0.0,
-                                      doc="FWHM of a Gaussian sodium profile centred on lgs_altitude_m "
-                                          "(spot elongation); 0: a thin layer, no elongation")
-    sodium_heights_m: list[float] = param(default_factory=list, units="m", max_len=4096,
-                                          doc="explicit sodium profile: heights above the telescope "
-                                              "(replaces sodium_thickness_m)")
-    sodium_weights: list[float] = param(default_factory=list, units="", max_len=4096,
-                                        doc="relative weights of sodium_heights_m (default equal)")
-    launch_position_m: list[float] = param(default_factory=lambda: [0.0, 0.0], units="m", min_len=2, max_len=2,
-                                           doc="laser launch position [x, y] in the pupil from its centre "
-                                               "(elongation points away from it)")
-    remove_tip_tilt: bool = param(False, doc="subtract the mean x and y slopes over the valid sub-apertures "
-                                             "(LGS tip-tilt indetermination; take tip-tilt from an NGS sensor). "
-                                             "False: the LGS measures tip-tilt (ideal case)")
+    return_flux_ph_s_m2: float = param(
+        0.0,
+        units="photons/s/m²",
+        ge=0.0,
+        doc="laser guide star return flux at the entrance pupil (before throughput); "
+        "0: the flux of a star of `magnitude`",
+    )
+    sodium_thickness_m: float = param(
+        0.0,
+        units="m",
+        ge=0.0,
+        doc="FWHM of a Gaussian sodium profile centred on lgs_altitude_m "
+        "(spot elongation); 0: a thin layer, no elongation",
+    )
+    sodium_heights_m: list[float] = param(
+        default_factory=list,
+        units="m",
+        max_len=4096,
+        doc="explicit sodium profile: heights above the telescope (replaces sodium_thickness_m)",
+    )
+    sodium_weights: list[float] = param(
+        default_factory=list, units="", max_len=4096, doc="relative weights of sodium_heights_m (default equal)"
+    )
+    launch_position_m: list[float] = param(
+        default_factory=lambda: [0.0, 0.0],
+        units="m",
+        min_len=2,
+        max_len=2,
+        doc="laser launch position [x, y] in the pupil from its centre (elongation points away from it)",
+    )
+    remove_tip_tilt: bool = param(
+        False,
+        doc="subtract the mean x and y slopes over the valid sub-apertures "
+        "(LGS tip-tilt indetermination; take tip-tilt from an NGS sensor). "
+        "False: the LGS measures tip-tilt (ideal case)",
+    )
 
     def validate(self):
         if self.pupil_pixels % self.n_subaps:
-            raise ParamError(f"n_subaps: {self.n_subaps} sub-apertures do not tile the {self.pupil_pixels}-px pupil "
-                             "(pupil_pixels must be a multiple of n_subaps)")
+            raise ParamError(
+                f"n_subaps: {self.n_subaps} sub-apertures do not tile the {self.pupil_pixels}-px pupil "
+                "(pupil_pixels must be a multiple of n_subaps)"
+            )
         elongating = self.sodium_thickness_m > 0 or len(self.sodium_heights_m) > 0
         if elongating and not self.lgs_altitude_m > 0:
-            raise ParamError("lgs_altitude_m", "expected the sodium mean altitude > 0 (m) when sodium_thickness_m or "
-                             f"sodium_heights_m is set, got {self.lgs_altitude_m}")
+            raise ParamError(
+                "lgs_altitude_m",
+                "expected the sodium mean altitude > 0 (m) when sodium_thickness_m or "
+                f"sodium_heights_m is set, got {self.lgs_altitude_m}",
+            )
         if self.sodium_weights and len(self.sodium_weights) != len(self.sodium_heights_m):
-            raise ParamError("sodium_weights", f"expected one weight per height ({len(self.sodium_heights_m)}), "
-                             f"got {len(self.sodium_weights)}")
+            raise ParamError(
+                "sodium_weights",
+                f"expected one weight per height ({len(self.sodium_heights_m)}), got {len(self.sodium_weights)}",
+            )
         if any(not h > 0 for h in self.sodium_heights_m):
             raise ParamError("sodium_heights_m", f"expected heights > 0 (m), got {self.sodium_heights_m}")
         if self.sodium_weights and (any(w < 0 for w in self.sodium_weights) or not sum(self.sodium_weights) > 0):
             raise ParamError("sodium_weights", f"expected weights ≥ 0, not all 0, got {self.sodium_weights}")
-        if self.sodium_thickness_m > 0 and not self.sodium_heights_m \
-                and not 4.0 * self.sodium_thickness_m / 2.3548 < self.lgs_altitude_m:
-            raise ParamError("sodium_thickness_m", f"expected a profile that stays above the ground at ±4σ "
-                             f"(< {self.lgs_altitude_m * 2.3548 / 4:.0f} m FWHM), got {self.sodium_thickness_m}")
+        if (
+            self.sodium_thickness_m > 0
+            and not self.sodium_heights_m
+            and not 4.0 * self.sodium_thickness_m / 2.3548 < self.lgs_altitude_m
+        ):
+            raise ParamError(
+                "sodium_thickness_m",
+                f"expected a profile that stays above the ground at ±4σ "
+                f"(< {self.lgs_altitude_m * 2.3548 / 4:.0f} m FWHM), got {self.sodium_thickness_m}",
+            )
 
     @property
     def source_altitude_m(self) -> float:
@@ -129,16 +176,20 @@ class ShackHartmannParams:
         area = (self.telescope_diameter_m / self.n_subaps) ** 2
         if self.return_flux_ph_s_m2 > 0:
             return float(self.return_flux_ph_s_m2) * self.throughput * self.integration_time(dt_s) * area
-        return star_photons(self.magnitude, self.zero_point_ph_s_m2, self.integration_time(dt_s), area,
-                            self.throughput)
+        return star_photons(self.magnitude, self.zero_point_ph_s_m2, self.integration_time(dt_s), area, self.throughput)
 
     def sodium_column(self) -> SodiumColumn | None:
         """The :class:`aosim.optics.lgs.SodiumColumn` of a laser guide star with a thick or explicit sodium
         profile (spot elongation), else None."""
         if not (self.sodium_thickness_m > 0 or self.sodium_heights_m):
             return None
-        return SodiumColumn(self.lgs_altitude_m, self.sodium_thickness_m, self.sodium_heights_m,
-                            self.sodium_weights, self.launch_position_m)
+        return SodiumColumn(
+            self.lgs_altitude_m,
+            self.sodium_thickness_m,
+            self.sodium_heights_m,
+            self.sodium_weights,
+            self.launch_position_m,
+        )
 
 
 def slopes_meta(params: ShackHartmannParams, owner: str) -> SlopesMeta:
@@ -149,10 +200,18 @@ def slopes_meta(params: ShackHartmannParams, owner: str) -> SlopesMeta:
     n_valid = int(valid.sum())
     if n_valid == 0:
         raise ParamError("valid_threshold: no sub-aperture is lit enough")
-    key_params = {k: v for k, v in to_plain(params).items()
-                  if k not in NOISE_ONLY and not (k in LGS_DEFAULTS and v == LGS_DEFAULTS[k])}
-    return SlopesMeta(n_subaps=params.n_subaps, subap_pitch_m=params.telescope_diameter_m / params.n_subaps,
-                      n_valid=n_valid, valid=valid, calibration_key=content_key([owner, key_params]))
+    key_params = {
+        k: v
+        for k, v in to_plain(params).items()
+        if k not in NOISE_ONLY and not (k in LGS_DEFAULTS and v == LGS_DEFAULTS[k])
+    }
+    return SlopesMeta(
+        n_subaps=params.n_subaps,
+        subap_pitch_m=params.telescope_diameter_m / params.n_subaps,
+        n_valid=n_valid,
+        valid=valid,
+        calibration_key=content_key([owner, key_params]),
+    )
 
 
 #: the ports of every Shack-Hartmann stage: layer stacks in; slopes, and the spot mosaic for viewers, out
@@ -162,8 +221,9 @@ OUTPUTS = {"slopes": Out(units="rad"), "spots": Out(units="e-", every=10)}
 LIVE_PARAMS = ("noise", "magnitude", "read_noise_e", "throughput")
 
 
-def port_specs(params: ShackHartmannParams, input_specs: dict, owner: str,
-               key_variant: str | None = None) -> dict[str, PortSpec]:
+def port_specs(
+    params: ShackHartmannParams, input_specs: dict, owner: str, key_variant: str | None = None
+) -> dict[str, PortSpec]:
     """PortSpecs of :data:`OUTPUTS`: ``slopes`` float32 (2·n_valid,) rad with :class:`SlopesMeta`,
     ``spots`` float32 (n_subaps·P, n_subaps·P) e⁻ with :class:`ImageMeta`.
 
@@ -172,8 +232,14 @@ def port_specs(params: ShackHartmannParams, input_specs: dict, owner: str,
     resolved to) refines the calibration key, so interaction matrices of variants are not mixed.
     """
     pixel = params.telescope_diameter_m / params.pupil_pixels
-    check_footprint(input_specs.get("layers"), params.position_arcsec, params.pupil_pixels, pixel,
-                    "guide star", params.source_altitude_m)
+    check_footprint(
+        input_specs.get("layers"),
+        params.position_arcsec,
+        params.pupil_pixels,
+        pixel,
+        "guide star",
+        params.source_altitude_m,
+    )
     column = params.sodium_column()
     if column is not None:
         check_elongation(params, column)
@@ -181,8 +247,10 @@ def port_specs(params: ShackHartmannParams, input_specs: dict, owner: str,
     if key_variant is not None:
         slopes = dataclasses.replace(slopes, calibration_key=content_key(f"{slopes.calibration_key}/{key_variant}"))
     side = params.n_subaps * params.pixels_per_subap
-    return {"slopes": PortSpec((2 * slopes.n_valid,), "float32", "rad", slopes.to_meta()),
-            "spots": PortSpec((side, side), "float32", "e-", ImageMeta().to_meta())}
+    return {
+        "slopes": PortSpec((2 * slopes.n_valid,), "float32", "rad", slopes.to_meta()),
+        "spots": PortSpec((side, side), "float32", "e-", ImageMeta().to_meta()),
+    }
 
 
 def check_elongation(params: ShackHartmannParams, column: SodiumColumn) -> None:
@@ -195,8 +263,15 @@ def check_elongation(params: ShackHartmannParams, column: SodiumColumn) -> None:
     off, w = column.offsets(centres, params.wavelength_m / (4.0 * d))
     pixel = params.telescope_diameter_m / params.pupil_pixels
     u = params.phase_oversampling
-    problem = period_problem(off, w, params.wavelength_m, d, params.pixels_per_subap * params.pixel_scale_arcsec * ARCSEC,
-                             params.wavelength_m * u / pixel, u)
+    problem = period_problem(
+        off,
+        w,
+        params.wavelength_m,
+        d,
+        params.pixels_per_subap * params.pixel_scale_arcsec * ARCSEC,
+        params.wavelength_m * u / pixel,
+        u,
+    )
     if problem:
         raise ParamError(problem)
 
@@ -249,20 +324,39 @@ class ShackHartmannParts:
         self.params, self.dt_s = p, dt_s
         self.pixel_m = p.telescope_diameter_m / p.pupil_pixels
         self.pupil = p.pupil()
-        self.sensor = ShackHartmann(self.pupil, self.pixel_m, p.n_subaps, p.wavelength_m,
-                                    p.pixel_scale_arcsec * ARCSEC, p.pixels_per_subap, p.valid_threshold,
-                                    centroider=p.centroider, threshold=p.threshold,
-                                    weights_fwhm_px=p.weights_fwhm_px or None, phase_oversampling=p.phase_oversampling,
-                                    elongation=p.sodium_column(), remove_tip_tilt=p.remove_tip_tilt,
-                                    rows=rows)
+        self.sensor = ShackHartmann(
+            self.pupil,
+            self.pixel_m,
+            p.n_subaps,
+            p.wavelength_m,
+            p.pixel_scale_arcsec * ARCSEC,
+            p.pixels_per_subap,
+            p.valid_threshold,
+            centroider=p.centroider,
+            threshold=p.threshold,
+            weights_fwhm_px=p.weights_fwhm_px or None,
+            phase_oversampling=p.phase_oversampling,
+            elongation=p.sodium_column(),
+            remove_tip_tilt=p.remove_tip_tilt,
+            rows=rows,
+        )
         t = p.integration_time(dt_s)
         area = (p.telescope_diameter_m / p.n_subaps) ** 2
         self.flux = p.star_flux(dt_s)
-        sky = sky_photons_per_pixel(p.pixel_scale_arcsec, t, area, p.throughput,
-                                    sky_ph_s_m2_arcsec2=p.sky_ph_s_m2_arcsec2) if p.sky_ph_s_m2_arcsec2 else 0.0
-        self.detector = Detector(read_noise_e=p.read_noise_e, background_e_per_px=sky,
-                                 gain_e_per_adu=p.gain_e_per_adu or None, bits=p.bits or None,
-                                 bias_adu=100.0 if p.gain_e_per_adu else 0.0)
+        sky = (
+            sky_photons_per_pixel(
+                p.pixel_scale_arcsec, t, area, p.throughput, sky_ph_s_m2_arcsec2=p.sky_ph_s_m2_arcsec2
+            )
+            if p.sky_ph_s_m2_arcsec2
+            else 0.0
+        )
+        self.detector = Detector(
+            read_noise_e=p.read_noise_e,
+            background_e_per_px=sky,
+            gain_e_per_adu=p.gain_e_per_adu or None,
+            bits=p.bits or None,
+            bias_adu=100.0 if p.gain_e_per_adu else 0.0,
+        )
         self.direction = np.array(p.position_arcsec, dtype=float) * ARCSEC
         self._opd = np.zeros((p.pupil_pixels, p.pupil_pixels), np.float32)
         self._scratch = np.zeros_like(self._opd)
@@ -276,8 +370,16 @@ class ShackHartmannParts:
         the layer frames ``layers`` (atmosphere, DM surfaces); a buffer overwritten by the next call.
         A band of ``rows`` computes only its pupil rows (± 1), the others stay 0."""
         p = self.params
-        return sum_stacks([stack_of(f) for f in layers], self.pixel_m, self.direction, p.pupil_pixels,
-                          self._opd, self._scratch, p.source_altitude_m, rows=self._opd_rows)
+        return sum_stacks(
+            [stack_of(f) for f in layers],
+            self.pixel_m,
+            self.direction,
+            p.pupil_pixels,
+            self._opd,
+            self._scratch,
+            p.source_altitude_m,
+            rows=self._opd_rows,
+        )
 
     def noise_changed(self) -> None:
         """After a live change of a noise parameter: the flux and the detector's read noise follow."""

@@ -60,7 +60,7 @@ def row_shards(valid: np.ndarray, count: int) -> list[tuple[int, int]]:
     if not 1 <= count <= len(lit):
         raise ValueError(f"{count} bands of {len(lit)} rows holding a valid sub-aperture")
     cum = np.cumsum(counts[lit])
-    ends: list[int] = []   # band j ends after lit row ends[j] − 1 (an index into lit)
+    ends: list[int] = []  # band j ends after lit row ends[j] − 1 (an index into lit)
     for j in range(1, count):
         target = cum[-1] * j / count
         k = int(np.searchsorted(cum, target))
@@ -70,5 +70,7 @@ def row_shards(valid: np.ndarray, count: int) -> list[tuple[int, int]]:
         ends.append(end)
     starts = [0] + ends
     n_rows = valid.shape[0]
-    return [(0 if j == 0 else int(lit[starts[j]]), n_rows if j == count - 1 else int(lit[starts[j + 1]]))
-            for j in range(count)]
+    return [
+        (0 if j == 0 else int(lit[starts[j]]), n_rows if j == count - 1 else int(lit[starts[j + 1]]))
+        for j in range(count)
+    ]

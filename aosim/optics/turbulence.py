@@ -20,8 +20,11 @@ def _vk_constants() -> tuple[float, float]:
     """(prefactor of the von Kármán structure function, 2^(1/6) Γ(11/6) / π^(8/3) · (24/5 Γ(6/5))^(5/6);
     lim x→0 of x^(5/6) K_{5/6}(x) = 2^(-1/6) Γ(5/6)), dimensionless."""
     from scipy.special import gamma
-    return (2 ** (1 / 6) * gamma(11 / 6) / np.pi ** (8 / 3) * (24 / 5 * gamma(6 / 5)) ** (5 / 6),
-            2 ** (-1 / 6) * gamma(5 / 6))
+
+    return (
+        2 ** (1 / 6) * gamma(11 / 6) / np.pi ** (8 / 3) * (24 / 5 * gamma(6 / 5)) ** (5 / 6),
+        2 ** (-1 / 6) * gamma(5 / 6),
+    )
 
 
 def r0_at_wavelength(r0_m: float, r0_wavelength_m: float, wavelength_m: float) -> float:
@@ -32,6 +35,7 @@ def r0_at_wavelength(r0_m: float, r0_wavelength_m: float, wavelength_m: float) -
 def von_karman_covariance(r_m, r0_m: float, L0_m: float):
     """Phase covariance B(r) in rad² for separations ``r_m`` (m, any shape); finite L0 only."""
     from scipy.special import kv
+
     _VK_PREFACTOR, _XK0 = _vk_constants()
     r = np.asarray(r_m, dtype=float)
     x = 2 * np.pi * np.abs(r) / L0_m
@@ -50,6 +54,7 @@ def von_karman_structure_function(r_m, r0_m: float, L0_m: float = np.inf):
     if not np.isfinite(L0_m):
         return 6.883877 * (r / r0_m) ** (5 / 3)
     from scipy.special import kv
+
     _VK_PREFACTOR, _XK0 = _vk_constants()
     x = 2 * np.pi * r / L0_m
     with np.errstate(invalid="ignore"):

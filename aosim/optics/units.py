@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
-ARCSEC = math.pi / 180 / 3600          # rad per arcsec
-RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0   # arcsec per rad
-RAD_TO_MAS = 180.0 / math.pi * 3600e3      # milliarcsec per rad
+ARCSEC = math.pi / 180 / 3600  # rad per arcsec
+RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0  # arcsec per rad
+RAD_TO_MAS = 180.0 / math.pi * 3600e3  # milliarcsec per rad
 
 __all__ = ["ARCSEC", "RAD_TO_ARCSEC", "RAD_TO_MAS"]

@@ -59,8 +59,27 @@ __all__ = [
 #: Noll (1976) Table IV: residual variance Δ_J after removing the first J modes, in
 #: (D/r0)^(5/3) rad², J = 1 … 21 (index 0 ↔ J = 1).
 NOLL_TABLE_IV = (
-    1.0299, 0.582, 0.134, 0.111, 0.0880, 0.0648, 0.0587, 0.0525, 0.0463, 0.0401,
-    0.0377, 0.0352, 0.0328, 0.0304, 0.0279, 0.0267, 0.0255, 0.0243, 0.0232, 0.0220, 0.0208,
+    1.0299,
+    0.582,
+    0.134,
+    0.111,
+    0.0880,
+    0.0648,
+    0.0587,
+    0.0525,
+    0.0463,
+    0.0401,
+    0.0377,
+    0.0352,
+    0.0328,
+    0.0304,
+    0.0279,
+    0.0267,
+    0.0255,
+    0.0243,
+    0.0232,
+    0.0220,
+    0.0208,
 )
 
 #: c of the module docstring: ⟨a_j²⟩ prefactor consistent with the 0.022896 phase PSD.
@@ -101,7 +120,8 @@ def nm_to_noll(n: int, m: int) -> int:
 # ----------------------------------------------------------------------------- evaluation
 def _radial(n: int, am: int, rho: np.ndarray) -> np.ndarray:
     """R_n^|m|(ρ) via the Jacobi form (−1)^k ρ^|m| P_k^(|m|,0)(1 − 2ρ²), k = (n−|m|)/2 (stable)."""
-    from scipy.special import eval_jacobi   # here: importing this module needs none of scipy
+    from scipy.special import eval_jacobi  # here: importing this module needs none of scipy
+
     k = (n - am) // 2
     return (-1.0) ** k * rho**am * eval_jacobi(k, am, 0.0, 1.0 - 2.0 * rho * rho)
 
@@ -179,13 +199,13 @@ def zernike_variance(j) -> np.ndarray | float:
     Closed form of the module docstring (depends on the radial order n only).
     """
     from scipy.special import gammaln
+
     ja = np.atleast_1d(np.asarray(j, dtype=np.int64))
     n = np.array([noll_to_nm(int(v))[0] for v in ja.ravel()], dtype=np.float64).reshape(ja.shape)
     with np.errstate(invalid="ignore"):
         v = np.where(
             n >= 1,
-            _NOLL_C * (n + 1) * np.exp(gammaln(np.maximum(n, 1) - 5 / 6) - 2 * gammaln(17 / 6)
-                                        - gammaln(n + 23 / 6)),
+            _NOLL_C * (n + 1) * np.exp(gammaln(np.maximum(n, 1) - 5 / 6) - 2 * gammaln(17 / 6) - gammaln(n + 23 / 6)),
             np.inf,
         )
     return float(v[0]) if np.ndim(j) == 0 else v
@@ -248,7 +268,17 @@ def von_karman_zernike_variance(j: int, diameter_m: float, r0_m: float, L0_m: fl
     # tail x > X: ⟨J²(x)⟩ → 1/(πx), so the integrand ≈ Φ · 4(n+1)/(π x³) · 2πf/(πD); Kolmogorov
     # part integrated in closed form (outer scale irrelevant at these frequencies).
     X = edges[-1]
-    coef = 0.022896 * r0_m ** (-5 / 3) * (math.pi * D) ** (11 / 3) * 4 * (n + 1) / math.pi * 2 * math.pi / (math.pi * D) ** 2
+    coef = (
+        0.022896
+        * r0_m ** (-5 / 3)
+        * (math.pi * D) ** (11 / 3)
+        * 4
+        * (n + 1)
+        / math.pi
+        * 2
+        * math.pi
+        / (math.pi * D) ** 2
+    )
     tail = coef * X ** (-14 / 3) / (14 / 3)  # ∫_X^∞ x^(-11/3) x^(-3) x dx = X^(-14/3)/(14/3)
     return float(head + body + tail)
 
@@ -271,4 +301,3 @@ def von_karman_residual(J: int, diameter_m: float, r0_m: float, L0_m: float = np
             per_order[n] = von_karman_zernike_variance(j, diameter_m, r0_m, L0_m)
         total -= per_order[n]
     return float(total)
-

@@ -144,7 +144,7 @@ def _write_atomic(path: Path, write) -> None:
     try:
         mask = os.umask(0)
         os.umask(mask)
-        os.fchmod(fd, 0o666 & ~mask)   # as a plain open() would make it, not mkstemp's 0600
+        os.fchmod(fd, 0o666 & ~mask)  # as a plain open() would make it, not mkstemp's 0600
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -174,11 +174,18 @@ def start_record(out_dir: Path, manifest, manifest_path, overrides, plan, placem
     checks a resume against."""
     top = folder(out_dir)
     top.mkdir(parents=True, exist_ok=True)
-    record = {"schema": SCHEMA, "aosim_version": aosim.__version__, "manifest": str(Path(manifest_path).resolve())
-              if Path(str(manifest_path)).exists() else str(manifest_path),
-              "overrides": list(overrides), "manifest_key": manifest_key(manifest), "code_key": code_key(manifest),
-              "calibration": int(plan.calibration), "total_iterations": int(plan.total_iterations),
-              "checkpoint_every": int(manifest.run.checkpoint_every), "placement": placement}
+    record = {
+        "schema": SCHEMA,
+        "aosim_version": aosim.__version__,
+        "manifest": str(Path(manifest_path).resolve()) if Path(str(manifest_path)).exists() else str(manifest_path),
+        "overrides": list(overrides),
+        "manifest_key": manifest_key(manifest),
+        "code_key": code_key(manifest),
+        "calibration": int(plan.calibration),
+        "total_iterations": int(plan.total_iterations),
+        "checkpoint_every": int(manifest.run.checkpoint_every),
+        "placement": placement,
+    }
     _write_atomic(top / RECORD, lambda f: f.write((json.dumps(record, indent=2) + "\n").encode()))
 
 
@@ -188,13 +195,16 @@ def read_record(out_dir: Path) -> dict:
     try:
         record = json.loads(path.read_text())
     except FileNotFoundError:
-        raise AosimError(f"{out_dir}: no checkpoint record ({path} is missing): nothing to resume "
-                         f"(was the run started with run.checkpoint_every > 0?)") from None
+        raise AosimError(
+            f"{out_dir}: no checkpoint record ({path} is missing): nothing to resume "
+            f"(was the run started with run.checkpoint_every > 0?)"
+        ) from None
     except (OSError, ValueError) as exc:
         raise AosimError(f"{path}: unreadable checkpoint record ({exc})") from None
     if not isinstance(record, dict) or record.get("schema") != SCHEMA:
-        raise AosimError(f"{path}: checkpoint record of another format (schema {record.get('schema')!r}, "
-                         f"this aosim reads {SCHEMA})")
+        raise AosimError(
+            f"{path}: checkpoint record of another format (schema {record.get('schema')!r}, this aosim reads {SCHEMA})"
+        )
     return record
 
 
@@ -213,15 +223,18 @@ def find_resume(out_dir: Path, manifest, record: dict) -> ResumePoint:
     the code differ from the run's or no complete checkpoint exists."""
     where = folder(out_dir) / RECORD
     if record["manifest_key"] != manifest_key(manifest):
-        raise AosimError(f"{where}: the manifest differs from the checkpointed run's (content after overrides); "
-                         f"resume with the same manifest and --set values (recorded: {record['manifest']} "
-                         f"{' '.join('--set ' + o for o in record['overrides'])})".rstrip())
+        raise AosimError(
+            f"{where}: the manifest differs from the checkpointed run's (content after overrides); "
+            f"resume with the same manifest and --set values (recorded: {record['manifest']} "
+            f"{' '.join('--set ' + o for o in record['overrides'])})".rstrip()
+        )
     if record["code_key"] != code_key(manifest):
-        raise AosimError(f"{where}: the code differs from the one that wrote the checkpoints (aosim "
-                         f"{record['aosim_version']}, now {aosim.__version__}, or a changed source file): "
-                         f"a resumed run would not be the same run")
-    found = sorted((int(p.name) for p in folder(out_dir).iterdir() if p.is_dir() and p.name.isdigit()),
-                   reverse=True)
+        raise AosimError(
+            f"{where}: the code differs from the one that wrote the checkpoints (aosim "
+            f"{record['aosim_version']}, now {aosim.__version__}, or a changed source file): "
+            f"a resumed run would not be the same run"
+        )
+    found = sorted((int(p.name) for p in folder(out_dir).iterdir() if p.is_dir() and p.name.isdigit()), reverse=True)
     for k in found:
         d = iteration_dir(out_dir, k)
         for js in sorted(d.glob("*.json")):
@@ -233,8 +246,10 @@ def find_resume(out_dir: Path, manifest, record: dict) -> ResumePoint:
             if all((d / f"{p}.json").is_file() and (d / f"{p}.npz").is_file() for p in processes):
                 return ResumePoint(d, k, int(record["calibration"]))
             break
-    raise AosimError(f"{folder(out_dir)}: no complete checkpoint (one where every process of the run "
-                     f"wrote its file); nothing to resume")
+    raise AosimError(
+        f"{folder(out_dir)}: no complete checkpoint (one where every process of the run "
+        f"wrote its file); nothing to resume"
+    )
 
 
 def discard_after(out_dir: Path, k: int) -> None:
@@ -293,15 +308,24 @@ class CheckpointWriter:
             st = r.stages[name].state()
             if st is None:
                 self.disabled = True
-                r.log(f"[{r.process}] service {name} ({type(r.stages[name]).__name__}) has no state(): "
-                      f"no checkpoints are written, the run cannot be resumed")
+                r.log(
+                    f"[{r.process}] service {name} ({type(r.stages[name]).__name__}) has no state(): "
+                    f"no checkpoints are written, the run cannot be resumed"
+                )
                 return
             states[name] = st
         arrays: dict[str, np.ndarray] = {}
-        doc = {"schema": SCHEMA, **self.keys, "run_id": r.run_id, "process": r.process, "iteration": int(K),
-               "processes": self.processes, "services": list(r.local),
-               "stages": {n: encode(st, arrays, f"stage/{n}") for n, st in states.items()},
-               "frames": self._frames(K, arrays)}
+        doc = {
+            "schema": SCHEMA,
+            **self.keys,
+            "run_id": r.run_id,
+            "process": r.process,
+            "iteration": int(K),
+            "processes": self.processes,
+            "services": list(r.local),
+            "stages": {n: encode(st, arrays, f"stage/{n}") for n, st in states.items()},
+            "frames": self._frames(K, arrays),
+        }
         d = iteration_dir(r.out_dir, K)
         d.mkdir(parents=True, exist_ok=True)
         _write_atomic(d / f"{r.process}.npz", lambda f: np.savez(f, **arrays))  # type: ignore[arg-type]  # numpy's stub: **kwds may fill allow_pickle
@@ -333,18 +357,27 @@ class CheckpointWriter:
                 own = {k: v for k, v in f.meta.items() if k not in spec_meta or spec_meta[k] is not v}
                 name = f"frame/{key[0]}.{key[1]}/{f.iteration}"
                 arrays[name] = np.array(f.array, copy=True)
-                out.append({"source": key[0], "port": key[1], "iteration": int(f.iteration),
-                            "time_s": float(f.time_s), "units": f.units, "meta": _plain_meta(own), "array": name})
+                out.append(
+                    {
+                        "source": key[0],
+                        "port": key[1],
+                        "iteration": int(f.iteration),
+                        "time_s": float(f.time_s),
+                        "units": f.units,
+                        "meta": _plain_meta(own),
+                        "array": name,
+                    }
+                )
         return out
 
     def _remove(self, k: int) -> None:
         d = iteration_dir(self.runner.out_dir, k)
-        for suffix in (".json", ".npz"):   # the marker first: a half-removed checkpoint is incomplete
+        for suffix in (".json", ".npz"):  # the marker first: a half-removed checkpoint is incomplete
             (d / f"{self.runner.process}{suffix}").unlink(missing_ok=True)
         try:
             d.rmdir()
         except OSError:
-            pass   # another process's files are still there
+            pass  # another process's files are still there
 
 
 # ------------------------------------------------------------------ restoring
@@ -354,14 +387,14 @@ class Snapshot:
     def __init__(self, path: Path):
         self.path = Path(path)
         self.docs: list[dict] = []
-        self._files: list = []                 # open npz files; an array is read when asked for
-        self._where: dict[str, int] = {}       # array name -> index in _files
+        self._files: list = []  # open npz files; an array is read when asked for
+        self._where: dict[str, int] = {}  # array name -> index in _files
         for js in sorted(self.path.glob("*.json")):
             self.docs.append(json.loads(js.read_text()))
             z = np.load(js.with_suffix(".npz"), allow_pickle=False)
             self._files.append(z)
             self._where.update((name, len(self._files) - 1) for name in z.files)
-        self.arrays = self   # decode() reads arrays by name from here
+        self.arrays = self  # decode() reads arrays by name from here
         if not self.docs:
             raise AosimError(f"{self.path}: no checkpoint files")
         self.iteration = int(self.docs[0]["iteration"])
@@ -389,9 +422,15 @@ class Snapshot:
             f = self.frames[key][j]
         except KeyError:
             raise AosimError(f"{self.path}: frame {j} of {key[0]}.{key[1]} was not saved") from None
-        return InputFrame(array=self[f["array"]], iteration=j, time_s=f["time_s"],
-                          units=f["units"], meta={**spec.meta, **f["meta"]} if f["meta"] else spec.meta,
-                          producer=key[0], port=key[1])
+        return InputFrame(
+            array=self[f["array"]],
+            iteration=j,
+            time_s=f["time_s"],
+            units=f["units"],
+            meta={**spec.meta, **f["meta"]} if f["meta"] else spec.meta,
+            producer=key[0],
+            port=key[1],
+        )
 
 
 def restore_runner(runner, path: Path, iteration: int) -> None:
@@ -413,8 +452,9 @@ def _restore(runner, snap: Snapshot, path: Path, K: int) -> None:
         except AosimError:
             raise
         except Exception as exc:
-            raise AosimError(f"service {name}: could not restore its state from {path}: "
-                             f"{type(exc).__name__}: {exc}") from exc
+            raise AosimError(
+                f"service {name}: could not restore its state from {path}: {type(exc).__name__}: {exc}"
+            ) from exc
     lockstep = runner.lockstep
     for key, d in delayed_sources(lockstep).items():
         spec = runner.plan.specs[key[0]][key[1]]
@@ -425,7 +465,7 @@ def _restore(runner, snap: Snapshot, path: Path, K: int) -> None:
             else:
                 runner.inbox.held[key][j] = Held(frame)
     for src in runner.inbox.sources:
-        runner.inbox._next_iter[src] = K   # the producers publish from K on
+        runner.inbox._next_iter[src] = K  # the producers publish from K on
     for c in (*runner.local, *lockstep.all_remote_consumers):
-        lockstep.progress[c] = K - 1       # every process finished K − 1 before the checkpoint
+        lockstep.progress[c] = K - 1  # every process finished K − 1 before the checkpoint
     runner.start_iteration = runner.iterations_done = K

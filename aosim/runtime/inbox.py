@@ -75,8 +75,9 @@ class Inbox:
         if (header.run, header.producer, header.port) != (self.run_id, src[0], src[1]):
             raise FrameError(f"frame of {header.run}/{header.producer}.{header.port} on {src[0]}.{src[1]}")
         if header.dtype != spec.dtype or tuple(header.shape) != tuple(spec.shape):
-            raise FrameError(f"{src[0]}.{src[1]}: {header.dtype}{list(header.shape)}, "
-                             f"expected {spec.dtype}{list(spec.shape)}")
+            raise FrameError(
+                f"{src[0]}.{src[1]}: {header.dtype}{list(header.shape)}, expected {spec.dtype}{list(spec.shape)}"
+            )
         held_lane = None
         if lane:
             if header.lane is None:
@@ -99,13 +100,24 @@ class Inbox:
             self._reject(f"{type(exc).__name__}: {exc}")
             return
         spec = self.plan.specs[src[0]][src[1]]
-        frame = InputFrame(array=arr, iteration=header.iteration, time_s=header.time_s, units=header.units,
-                           meta={**spec.meta, **header.meta}, producer=src[0], port=src[1])
+        frame = InputFrame(
+            array=arr,
+            iteration=header.iteration,
+            time_s=header.time_s,
+            units=header.units,
+            meta={**spec.meta, **header.meta},
+            producer=src[0],
+            port=src[1],
+        )
         with self.cond:
             expected = self._next_iter[src]
             if header.iteration != expected:
-                self.fail(SequenceError(f"{self.process}: frame {header.iteration} of {src[0]}.{src[1]} arrived, "
-                                        f"expected {expected}: a frame was lost, repeated or reordered"))
+                self.fail(
+                    SequenceError(
+                        f"{self.process}: frame {header.iteration} of {src[0]}.{src[1]} arrived, "
+                        f"expected {expected}: a frame was lost, repeated or reordered"
+                    )
+                )
                 return
             self._next_iter[src] = expected + 1
             self.held[src][header.iteration] = Held(frame, held_lane)

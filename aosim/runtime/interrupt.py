@@ -50,7 +50,7 @@ class Interrupt:
         outer = Interrupt._current
         if outer is not None:
             self._outer = outer
-            self.event = outer.event           # one stop request per process
+            self.event = outer.event  # one stop request per process
             return self
         if threading.current_thread() is threading.main_thread():
             for sig in SIGNALS:
@@ -72,7 +72,7 @@ class Interrupt:
         if self.on_signal is not None:
             self.on_signal()
         if self._raise:
-            self._raise = False                # once: the clean-up after it must not be cut short too
+            self._raise = False  # once: the clean-up after it must not be cut short too
             raise Interrupted(signum)
 
     @contextlib.contextmanager
@@ -95,6 +95,14 @@ def with_unfinished_setups(services: list[str], results: dict) -> dict:
     happened to it rather than "missing")."""
     out = dict(results)
     for name in services:
-        out.setdefault(name, {"sections": {}, "status": "stopped", "iterations": 0, "setup": "interrupted",
-                              "timing": {"step_ms_median": None, "step_ms_mean": None}})
+        out.setdefault(
+            name,
+            {
+                "sections": {},
+                "status": "stopped",
+                "iterations": 0,
+                "setup": "interrupted",
+                "timing": {"step_ms_median": None, "step_ms_mean": None},
+            },
+        )
     return out

@@ -33,8 +33,7 @@ from aosim.compose.manifest import load_manifest
 from aosim.compose.plan import Plan, compile_plan
 from aosim.control.queryables import answer, attach_control, pack
 from aosim.compose.plausibility import check_run
-from aosim.control.registry import (create_trust, participant_session_trust, register, remove_trust,
-                                    unregister)
+from aosim.control.registry import create_trust, participant_session_trust, register, remove_trust, unregister
 from aosim.control.run_status import RunStatus
 from aosim.errors import AosimError
 from aosim.runtime import checkpoint, orphan, zygote
@@ -52,22 +51,35 @@ from aosim.transport.member import Member
 from aosim.transport.session_plan import host_tls, plan as session_plan, this_host, used_hosts
 
 GRACE_S = 10.0
-STAMPS_RING = 1 << 12   # stamp batches held between two reads (~80 s of scao-8m's five processes)
-STATUS_PUSH_S = 0.1     # how often the run's status goes out to the clients that follow it (run_status.py)
-WATCH_S = 0.05          # the launcher's watch loop period
+STAMPS_RING = 1 << 12  # stamp batches held between two reads (~80 s of scao-8m's five processes)
+STATUS_PUSH_S = 0.1  # how often the run's status goes out to the clients that follow it (run_status.py)
+WATCH_S = 0.05  # the launcher's watch loop period
 
 
 @dataclasses.dataclass
 class RunResult:
-    status: str          # completed | stopped | failed
+    status: str  # completed | stopped | failed
     summary: dict
     out_dir: Path
     error: str | None = None
 
 
-def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process=False, host=None,
-           run_id=None, progress=True, log=None, credential=None, allow_implausible=False, *,
-           attach: bool = True, resume: bool = False) -> RunResult:
+def launch(
+    manifest_path,
+    out_dir,
+    overrides=(),
+    iterations=None,
+    single_process=False,
+    host=None,
+    run_id=None,
+    progress=True,
+    log=None,
+    credential=None,
+    allow_implausible=False,
+    *,
+    attach: bool = True,
+    resume: bool = False,
+) -> RunResult:
     """Run a manifest; returns when the run has completed, stopped or failed.
 
     ``credential``: a credential file for the run's bus (docs/security.md; a new one is made when
@@ -90,10 +102,10 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
                 record = point = None
                 if resume:
                     record = checkpoint.read_record(out_dir)
-                    if manifest_path is None:   # the run's own; anything given on top makes another manifest (refused)
+                    if manifest_path is None:  # the run's own; anything given on top makes another manifest (refused)
                         manifest_path, overrides = record["manifest"], [*record["overrides"], *overrides]
                 manifest = load_manifest(manifest_path, overrides)
-                check_run(manifest, allow_implausible, out_dir)   # refused before anything starts (plausibility.py)
+                check_run(manifest, allow_implausible, out_dir)  # refused before anything starts (plausibility.py)
                 if record is not None:
                     point = checkpoint.find_resume(out_dir, manifest, record)
                     checkpoint.discard_after(out_dir, point.iteration)
@@ -101,32 +113,67 @@ def launch(manifest_path, out_dir, overrides=(), iterations=None, single_process
                     plan = compile_plan(manifest, calibration=point.calibration)
                 else:
                     plan = compile_plan(manifest)
-                    checkpoint.clear(out_dir)   # an earlier run's checkpoints in this folder are not this run's
+                    checkpoint.clear(out_dir)  # an earlier run's checkpoints in this folder are not this run's
                     if manifest.run.checkpoint_every:
-                        checkpoint.start_record(out_dir, manifest, manifest_path, overrides, plan,
-                                                "single-process" if single_process else "distributed")
+                        checkpoint.start_record(
+                            out_dir,
+                            manifest,
+                            manifest_path,
+                            overrides,
+                            plan,
+                            "single-process" if single_process else "distributed",
+                        )
         except Interrupted:
-            raise KeyboardInterrupt from None   # nothing started, nothing to write: `aosim up` exits 130
-        return _launch(manifest, plan, manifest_path, out_dir, overrides, single_process, host, run_id, progress,
-                       log, credential, attach, point)
+            raise KeyboardInterrupt from None  # nothing started, nothing to write: `aosim up` exits 130
+        return _launch(
+            manifest,
+            plan,
+            manifest_path,
+            out_dir,
+            overrides,
+            single_process,
+            host,
+            run_id,
+            progress,
+            log,
+            credential,
+            attach,
+            point,
+        )
 
 
-def _launch(manifest, plan, manifest_path, out_dir, overrides, single_process, host, run_id, progress, log,
-            credential, attach, point) -> RunResult:
+def _launch(
+    manifest,
+    plan,
+    manifest_path,
+    out_dir,
+    overrides,
+    single_process,
+    host,
+    run_id,
+    progress,
+    log,
+    credential,
+    attach,
+    point,
+) -> RunResult:
     run_id = run_id or default_run_id(manifest)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    orphan.clear(out_dir)   # results of workers whose launcher died here before (orphan.py)
+    orphan.clear(out_dir)  # results of workers whose launcher died here before (orphan.py)
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     if manifest.bus.auth and credential is None and len(used_hosts(manifest)) > 1 and not single_process:
-        raise AosimError(f"{manifest.path}: bus.auth: services span hosts, so every host's launcher needs the "
-                         f"same credential: pass --credential FILE (make one with `aosim credential FILE`)")
+        raise AosimError(
+            f"{manifest.path}: bus.auth: services span hosts, so every host's launcher needs the "
+            f"same credential: pass --credential FILE (make one with `aosim credential FILE`)"
+        )
     if single_process:
         return _run_single(manifest, plan, run_id, out_dir, progress, log, attach, credential, point)
     if not attach:
         raise AosimError("attach=False needs single_process=True: processes meet on the bus")
-    return _run_distributed(manifest, plan, manifest_path, overrides, run_id, out_dir, host, progress, log,
-                            credential, point)
+    return _run_distributed(
+        manifest, plan, manifest_path, overrides, run_id, out_dir, host, progress, log, credential, point
+    )
 
 
 def _trust_files(manifest, run_id, host, credential) -> dict | None:
@@ -158,7 +205,7 @@ class _LoopTimes:
     def __init__(self, runner, plan: Plan, bar: Progress, interrupt: threading.Event):
         self.runner, self.calibration, self.bar, self.interrupt = runner, plan.calibration, bar, interrupt
         self.iteration_ms = Durations()
-        self.previous = time.perf_counter()   # when the last iteration ended (or the loop started)
+        self.previous = time.perf_counter()  # when the last iteration ended (or the loop started)
 
     def start(self) -> None:
         self.previous = time.perf_counter()
@@ -173,23 +220,46 @@ class _LoopTimes:
             self.runner.request_stop()
 
 
-def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bool = True,
-                credential=None, point: checkpoint.ResumePoint | None = None) -> RunResult:
+def _run_single(
+    manifest,
+    plan: Plan,
+    run_id,
+    out_dir,
+    progress,
+    log,
+    attach: bool = True,
+    credential=None,
+    point: checkpoint.ResumePoint | None = None,
+) -> RunResult:
     runner = ProcessRunner(manifest, [s.name for s in manifest.services], run_id, out_dir, log=log, plan=plan)
     bus = None
     if attach:
         host = used_hosts(manifest)[0]
-        endpoint = (f"{'tls' if manifest.bus.tls else 'tcp'}/{manifest.bus.listen_address}:"
-                    f"{free_ports(1, manifest.bus.listen_address)[0]}")
+        endpoint = (
+            f"{'tls' if manifest.bus.tls else 'tcp'}/{manifest.bus.listen_address}:"
+            f"{free_ports(1, manifest.bus.listen_address)[0]}"
+        )
         files = _trust_files(manifest, run_id, host, credential)
         try:
-            bus = Bus(run_id, [endpoint], [], shm=manifest.bus.shm, shm_pool_bytes=manifest.bus.shm_pool_mib << 20,
-                      lease_ms=manifest.bus.lease_ms, trust=participant_session_trust(files, host_tls(manifest, host)))
+            bus = Bus(
+                run_id,
+                [endpoint],
+                [],
+                shm=manifest.bus.shm,
+                shm_pool_bytes=manifest.bus.shm_pool_mib << 20,
+                lease_ms=manifest.bus.lease_ms,
+                trust=participant_session_trust(files, host_tls(manifest, host)),
+            )
         except BaseException:
             unregister(run_id)
             raise
-        register(run_id, manifest.run.name, [endpoint], out_dir, {"placement": "single-process",
-                                                                  **_trust_registration(files)})
+        register(
+            run_id,
+            manifest.run.name,
+            [endpoint],
+            out_dir,
+            {"placement": "single-process", **_trust_registration(files)},
+        )
     bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress, calibration=plan.calibration)
     t_start = time.perf_counter()
     status, error, results = "completed", None, {}
@@ -197,7 +267,7 @@ def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bo
         times = _LoopTimes(runner, plan, bar, intr.event)
         try:
             try:
-                with intr.raising():    # a stage's long set-up is cut short by Ctrl-C/SIGTERM
+                with intr.raising():  # a stage's long set-up is cut short by Ctrl-C/SIGTERM
                     runner.setup()
             except Interrupted:
                 raise _StopBeforeLoop() from None
@@ -224,8 +294,17 @@ def _run_single(manifest, plan: Plan, run_id, out_dir, progress, log, attach: bo
             if bus is not None:
                 bus.close()
                 unregister(run_id)
-    summary = build_summary(manifest, plan, run_id, results, times.iteration_ms, status, "single-process",
-                            time.perf_counter() - t_start, error)
+    summary = build_summary(
+        manifest,
+        plan,
+        run_id,
+        results,
+        times.iteration_ms,
+        status,
+        "single-process",
+        time.perf_counter() - t_start,
+        error,
+    )
     if point is not None:
         summary["run"]["resumed_from_iteration"] = point.iteration
     write_json_atomic(out_dir / "summary.json", summary)
@@ -256,7 +335,7 @@ class RunWatcher:
                 self.results.update(msg.get("results") or {})
             if msg.get("type") == "error":
                 self.errors.append(f"{msg.get('process')}: {msg.get('message')}")
-            if msg.get("type") == "done" and isinstance(msg.get("process"), str):   # (names are strings)
+            if msg.get("type") == "done" and isinstance(msg.get("process"), str):  # (names are strings)
                 self.done.add(msg["process"])
 
     def on_lost(self, name: str) -> None:
@@ -305,7 +384,7 @@ class RunWatcher:
         if errors:
             return "failed", "; ".join(errors)
         if status == "completed" and stopped:
-            return "stopped", None   # stopped through the control plane
+            return "stopped", None  # stopped through the control plane
         return status, None
 
 
@@ -316,8 +395,9 @@ class RunProgress:
 
     def __init__(self, manifest, plan: Plan, member: Member, watcher: RunWatcher):
         self.member, self.watcher = member, watcher
-        self.completion = Completion(list(manifest.processes), first_timed=plan.calibration,
-                                     total=plan.total_iterations)
+        self.completion = Completion(
+            list(manifest.processes), first_timed=plan.calibration, total=plan.total_iterations
+        )
         self.run_status = RunStatus(manifest.processes, plan.calibration, plan.total_iterations)
         self.lock = threading.Lock()
         # each process sends its iterations' finish times every 0.1 s (stamps.py): read them every 50 ms
@@ -379,7 +459,7 @@ class StatusServer:
         try:
             if self._bus.matched(self._pub):
                 self._pub.put(pack({"ok": True, "result": self.progress.status()}))
-        except Exception as exc:   # a client that finds no fresh push asks ctl/_status instead
+        except Exception as exc:  # a client that finds no fresh push asks ctl/_status instead
             self.failures += 1
             if self.failures == 1:
                 self.log(f"status push failed (clients will query instead): {type(exc).__name__}: {exc}")
@@ -392,22 +472,31 @@ class Workers:
         self.manifest, self.watcher, self.member = manifest, watcher, member
         self.children: dict[str, subprocess.Popen | zygote.ZygoteChild] = {}
         self.zygote: zygote.Zygote | None = None
-        self.stopping = False   # we asked them to stop (SIGTERM): an exit by that signal is no error
+        self.stopping = False  # we asked them to stop (SIGTERM): an exit by that signal is no error
 
     def start(self, processes: list[str], cfg: dict) -> None:
         """``cfg``: what every worker gets (``worker.main``) but its own ``process``, which goes right
         after ``overrides`` (tools find a run's workers by ``"process": ...`` then ``"run_id": ...``)."""
         env = dict(os.environ)
         env.setdefault("MALLOC_ARENA_MAX", "2")
-        argvs = {p: [sys.executable, "-m", "aosim.runtime.worker",
-                     json.dumps({"manifest": cfg["manifest"], "overrides": cfg["overrides"], "process": p, **cfg})]
-                 for p in processes}
-        if processes and zygote.enabled(self.manifest):   # imports paid once, then forked (zygote.py)
+        argvs = {
+            p: [
+                sys.executable,
+                "-m",
+                "aosim.runtime.worker",
+                json.dumps({"manifest": cfg["manifest"], "overrides": cfg["overrides"], "process": p, **cfg}),
+            ]
+            for p in processes
+        }
+        if processes and zygote.enabled(self.manifest):  # imports paid once, then forked (zygote.py)
             self.zygote = zygote.Zygote(zygote.modules_for(self.manifest, processes), list(argvs.values()), env)
         for p, argv in argvs.items():
             # own session: a terminal Ctrl-C reaches the launcher only, which stops everyone in order
-            self.children[p] = (self.zygote.spawn(p, argv) if self.zygote is not None
-                                else subprocess.Popen(argv, start_new_session=True, env=env))
+            self.children[p] = (
+                self.zygote.spawn(p, argv)
+                if self.zygote is not None
+                else subprocess.Popen(argv, start_new_session=True, env=env)
+            )
 
     def check_exits(self) -> None:
         """A worker that exited with an error before saying it was done is an error of its own."""
@@ -416,12 +505,19 @@ class Workers:
             if rc is None or rc == 0 or self.watcher.is_done(p):
                 continue
             if self.stopping and rc in (-signal.SIGTERM, -signal.SIGKILL):
-                continue   # e.g. still starting Python when the stop came: it had nothing to write
+                continue  # e.g. still starting Python when the stop came: it had nothing to write
             in_setup = p in self.member.setting_up()
-            self.watcher.add_errors([(p, f"{'gone during set-up: ' if in_setup else ''}process exited with "
-                                         f"{'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
-                                         f" (services {', '.join(self.manifest.processes[p])})"
-                                         + (f"; last phase: {self.member.last_phase(p)}" if in_setup else ""))])
+            self.watcher.add_errors(
+                [
+                    (
+                        p,
+                        f"{'gone during set-up: ' if in_setup else ''}process exited with "
+                        f"{'signal ' + str(-rc) if rc < 0 else 'code ' + str(rc)}"
+                        f" (services {', '.join(self.manifest.processes[p])})"
+                        + (f"; last phase: {self.member.last_phase(p)}" if in_setup else ""),
+                    )
+                ]
+            )
 
     def all_exited(self) -> bool:
         return all(c.poll() is not None for c in self.children.values())
@@ -451,12 +547,13 @@ class _StartUp:
     participant still setting up is an error only when gone or silent (member.py), or when the
     manifest bounds the wait (run.start_timeout_s)."""
 
-    def __init__(self, manifest, member: Member, watcher: RunWatcher, bar: Progress, n_participants: int,
-                 t_start: float, log):
+    def __init__(
+        self, manifest, member: Member, watcher: RunWatcher, bar: Progress, n_participants: int, t_start: float, log
+    ):
         self.manifest, self.member, self.watcher, self.bar, self.log = manifest, member, watcher, bar, log
         self.n = n_participants
-        self.t_start = t_start    # time.perf_counter() when the launcher started the run
-        self.starting = True      # until every participant is ready (or done)
+        self.t_start = t_start  # time.perf_counter() when the launcher started the run
+        self.starting = True  # until every participant is ready (or done)
 
     def check(self) -> None:
         waiting = self.member.setting_up()
@@ -467,15 +564,27 @@ class _StartUp:
         found = self.member.setup_problems(self.manifest.run.setup_silence_s)
         limit = self.manifest.run.start_timeout_s
         if limit is not None and time.perf_counter() - self.t_start >= limit:
-            found.append(("start-up", f"not finished within run.start_timeout_s = {limit:g} s "
-                                      f"({self.manifest.path}); still setting up: {self.member.waiting_summary()}"))
-        for e in self.watcher.add_errors(found):   # now, not only in the final line: the run takes a while to stop
+            found.append(
+                (
+                    "start-up",
+                    f"not finished within run.start_timeout_s = {limit:g} s "
+                    f"({self.manifest.path}); still setting up: {self.member.waiting_summary()}",
+                )
+            )
+        for e in self.watcher.add_errors(found):  # now, not only in the final line: the run takes a while to stop
             self.log(f"start-up failed: {e}")
         self.bar.setup([(w, self.member.last_phase(w)) for w in waiting], self.n - len(waiting), self.n)
 
 
-def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_server: StatusServer | None,
-           startup: _StartUp, member: Member, bar: Progress) -> str:
+def _watch(
+    workers: Workers,
+    watcher: RunWatcher,
+    progress: RunProgress,
+    status_server: StatusServer | None,
+    startup: _StartUp,
+    member: Member,
+    bar: Progress,
+) -> str:
     """Until every process has finished, or the run was stopped or failed and its processes have
     exited (terminated after GRACE_S): "completed", "stopped" or "failed"."""
     status, stopping_since = "completed", None
@@ -511,8 +620,19 @@ def _watch(workers: Workers, watcher: RunWatcher, progress: RunProgress, status_
                     return status
 
 
-def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out_dir, host, progress,
-                     log, credential=None, point: checkpoint.ResumePoint | None = None) -> RunResult:
+def _run_distributed(
+    manifest,
+    plan: Plan,
+    manifest_path,
+    overrides,
+    run_id,
+    out_dir,
+    host,
+    progress,
+    log,
+    credential=None,
+    point: checkpoint.ResumePoint | None = None,
+) -> RunResult:
     host = this_host(manifest, host)
     participants = session_plan(manifest)
     primary = used_hosts(manifest)[0] == host
@@ -520,9 +640,16 @@ def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out
     trust_files = _trust_files(manifest, run_id, host, credential)
     tls = host_tls(manifest, host)
     try:
-        member = Member(run_id, f"launcher-{host}", participants, manifest.bus, on_event=watcher.on_event,
-                        on_lost=watcher.on_lost, on_stop=watcher.on_stop,
-                        trust=participant_session_trust(trust_files, tls))
+        member = Member(
+            run_id,
+            f"launcher-{host}",
+            participants,
+            manifest.bus,
+            on_event=watcher.on_event,
+            on_lost=watcher.on_lost,
+            on_stop=watcher.on_stop,
+            trust=participant_session_trust(trust_files, tls),
+        )
     except BaseException:
         unregister(run_id) if primary else remove_trust(run_id, host)
         raise
@@ -530,41 +657,63 @@ def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out
     status_server = None
     if primary:
         status_server = StatusServer(member.bus, run_progress, log)
-        register(run_id, manifest.run.name, [p.endpoint for p in participants], out_dir,
-                 {"placement": "distributed", **_trust_registration(trust_files)})
+        register(
+            run_id,
+            manifest.run.name,
+            [p.endpoint for p in participants],
+            out_dir,
+            {"placement": "distributed", **_trust_registration(trust_files)},
+        )
     t_start = time.perf_counter()
     bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress, calibration=plan.calibration)
     workers = Workers(manifest, watcher, member)
     watcher.describe_lost = lambda name: lost_message(name, workers.children.get(name), manifest.bus.lease_ms)
-    plan_dir = Path(tempfile.mkdtemp(prefix=f"aosim-plan-{run_id}-"))   # mode 0700
+    plan_dir = Path(tempfile.mkdtemp(prefix=f"aosim-plan-{run_id}-"))  # mode 0700
     status = "failed"
     try:
         plan_file = plan_dir / "plan.bin"
         plan_file.write_bytes(plan.to_bytes())
         mine = [p for p in manifest.processes if manifest.process_host(p) == host]
-        write_parts(manifest, mine, plan_dir)   # a worker imports its own stages' code only (handoff.py)
-        workers.start(mine, {
-            "manifest": str(manifest_path), "overrides": overrides, "run_id": run_id, "out_dir": str(out_dir),
-            "plan": str(plan_file), "parts": str(plan_dir),
-            "participants": [dataclasses.asdict(x) for x in participants],
-            # so the worker joins the bus (and heartbeats) before it loads the manifest
-            "bus": dataclasses.asdict(manifest.bus), "setup_silence_s": manifest.run.setup_silence_s,
-            # paths of owner-only files, never the passwords themselves (argv is public)
-            "trust": trust_files, "tls": dataclasses.asdict(tls) if tls else None,
-            "resume": {"dir": str(point.path), "iteration": point.iteration} if point else None})
+        write_parts(manifest, mine, plan_dir)  # a worker imports its own stages' code only (handoff.py)
+        workers.start(
+            mine,
+            {
+                "manifest": str(manifest_path),
+                "overrides": overrides,
+                "run_id": run_id,
+                "out_dir": str(out_dir),
+                "plan": str(plan_file),
+                "parts": str(plan_dir),
+                "participants": [dataclasses.asdict(x) for x in participants],
+                # so the worker joins the bus (and heartbeats) before it loads the manifest
+                "bus": dataclasses.asdict(manifest.bus),
+                "setup_silence_s": manifest.run.setup_silence_s,
+                # paths of owner-only files, never the passwords themselves (argv is public)
+                "trust": trust_files,
+                "tls": dataclasses.asdict(tls) if tls else None,
+                "resume": {"dir": str(point.path), "iteration": point.iteration} if point else None,
+            },
+        )
         member.announce_ready()
-        status = _watch(workers, watcher, run_progress, status_server,
-                        _StartUp(manifest, member, watcher, bar, len(participants), t_start, log), member, bar)
+        status = _watch(
+            workers,
+            watcher,
+            run_progress,
+            status_server,
+            _StartUp(manifest, member, watcher, bar, len(participants), t_start, log),
+            member,
+            bar,
+        )
     finally:
         bar.close()
         workers.reap()
         shutil.rmtree(plan_dir, ignore_errors=True)
         try:
-            run_progress.take()      # the last iterations' reports
+            run_progress.take()  # the last iterations' reports
         except Exception:
             pass
         try:
-            member.event("done")   # so other hosts' launchers do not take our leaving for a crash
+            member.event("done")  # so other hosts' launchers do not take our leaving for a crash
         finally:
             member.close()
             if primary:
@@ -576,8 +725,17 @@ def _run_distributed(manifest, plan: Plan, manifest_path, overrides, run_id, out
     if error:
         log(f"run failed: {error}")
     placement = "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
-    summary = build_summary(manifest, plan, run_id, watcher.results, run_progress.completion.iteration_ms, status,
-                            placement, time.perf_counter() - t_start, error)
+    summary = build_summary(
+        manifest,
+        plan,
+        run_id,
+        watcher.results,
+        run_progress.completion.iteration_ms,
+        status,
+        placement,
+        time.perf_counter() - t_start,
+        error,
+    )
     if point is not None:
         summary["run"]["resumed_from_iteration"] = point.iteration
     if primary:

@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections import defaultdict
 from typing import Mapping
 
-Port = tuple[str, str]   # (service, output port)
+Port = tuple[str, str]  # (service, output port)
 
 
 class Lockstep:
@@ -56,15 +56,24 @@ class Lockstep:
                     self.keep[(src, port)] = max(self.keep.get((src, port), 0), int(d))
         self.remote_consumers = {n: tuple(sorted(cs)) for n, cs in remote.items()}
         # local outputs with a consumer elsewhere: they go on the bus
-        self._sent = frozenset((src, port) for (src, port), lst in consumers.items()
-                               if src in self.local_set and any(c not in self.local_set for c, _i, _d in lst))
+        self._sent = frozenset(
+            (src, port)
+            for (src, port), lst in consumers.items()
+            if src in self.local_set and any(c not in self.local_set for c, _i, _d in lst)
+        )
         self.all_remote_consumers = tuple(sorted({c for cs in remote.values() for c in cs}))
         # frames from other processes, released once the most delayed local consumer used them
         self.remote_delay = {key: d for key, d in self.keep.items() if key[0] not in self.local_set}
-        self.remote_sources: list[Port] = sorted({(e.source, e.port) for n in self.local
-                                                  for edges in self.inputs[n].values() for e in edges
-                                                  if e.source not in self.local_set})
-        self.progress: dict[str, int] = defaultdict(lambda: -1)   # service -> last finished iteration
+        self.remote_sources: list[Port] = sorted(
+            {
+                (e.source, e.port)
+                for n in self.local
+                for edges in self.inputs[n].values()
+                for e in edges
+                if e.source not in self.local_set
+            }
+        )
+        self.progress: dict[str, int] = defaultdict(lambda: -1)  # service -> last finished iteration
         self._history: dict[Port, dict[int, object]] = defaultdict(dict)
 
     # ------------------------------------------------------------ inputs

@@ -36,6 +36,7 @@ def clear(out_dir: Path) -> None:
     """Remove an earlier launcher-less ending's results from ``out_dir`` (a new or resumed run's
     launcher is there again and writes the summary itself)."""
     import shutil
+
     shutil.rmtree(Path(out_dir) / PARTIAL_DIR, ignore_errors=True)
 
 
@@ -49,8 +50,17 @@ def placement(manifest) -> str:
     return "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
 
 
-def record(manifest, plan, run_id: str, out_dir: Path, process: str, host: str, results: dict,
-           wall_s: float, error: str | None = None) -> Path | None:
+def record(
+    manifest,
+    plan,
+    run_id: str,
+    out_dir: Path,
+    process: str,
+    host: str,
+    results: dict,
+    wall_s: float,
+    error: str | None = None,
+) -> Path | None:
     """Write this process's ``results`` (``ProcessRunner.finish``) beside the outputs and, on the
     primary host, the partial summary of every process that wrote its results so far; then remove
     the run's registration (primary host) or this host's credential files. Returns the summary's
@@ -58,18 +68,21 @@ def record(manifest, plan, run_id: str, out_dir: Path, process: str, host: str, 
 
     ``wall_s``: seconds since this worker started (the launcher's start time died with it);
     ``error``: this process's own failure, if it failed while stopping."""
-    from aosim.runtime.summary import _plain, build_summary   # numpy: not on the worker's start-up path
+    from aosim.runtime.summary import _plain, build_summary  # numpy: not on the worker's start-up path
     from aosim.runtime.timing import Durations
+
     out_dir = Path(out_dir)
     parts = out_dir / PARTIAL_DIR
-    write_json_atomic(parts / f"{process}.json", {"process": process, "results": _plain(results), "error": error,
-                                                  "written": time.time(), "wall_s": wall_s})
+    write_json_atomic(
+        parts / f"{process}.json",
+        {"process": process, "results": _plain(results), "error": error, "written": time.time(), "wall_s": wall_s},
+    )
     if used_hosts(manifest)[0] != host:
         remove_trust(run_id, host)
         return None
     summary_path = out_dir / "summary.json"
     with open(parts / "lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)       # one merge at a time; released when closed
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one merge at a time; released when closed
         merged: dict = {}
         reported: list = []
         errors: list[str] = []
@@ -85,9 +98,12 @@ def record(manifest, plan, run_id: str, out_dir: Path, process: str, host: str, 
             if part.get("error"):
                 errors.append(f"{part.get('process')}: {part['error']}")
         missing = [p for p in manifest.processes if p not in reported]
-        text = (f"the launcher ({launcher_name(host)}) vanished before the run ended; outputs written by "
-                f"{', '.join(reported)}" + (f"; not heard from: {', '.join(missing)}" if missing else "")
-                + "".join(f"; {e}" for e in errors))
+        text = (
+            f"the launcher ({launcher_name(host)}) vanished before the run ended; outputs written by "
+            f"{', '.join(reported)}"
+            + (f"; not heard from: {', '.join(missing)}" if missing else "")
+            + "".join(f"; {e}" for e in errors)
+        )
         summary = build_summary(manifest, plan, run_id, merged, Durations(), STATUS, placement(manifest), wall, text)
         summary["run"]["reported_by"] = reported
         write_json_atomic(summary_path, summary)

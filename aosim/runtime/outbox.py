@@ -46,14 +46,15 @@ class Outbox:
             for port in ports:
                 chans = plan.channels.get((name, port))
                 if not chans or not remote((name, port)):
-                    continue   # every consumer runs in this process: nothing goes on the bus
-                self._use_shm[(name, port)] = "shm" in chans   # decided once: the placement is fixed
+                    continue  # every consumer runs in this process: nothing goes on the bus
+                self._use_shm[(name, port)] = "shm" in chans  # decided once: the placement is fixed
                 if "shm" in chans or "tcp" in chans:
                     self._pubs[(name, port, "data")] = bus.publisher(keys.data(name, port))
                 if "lane" in chans:
                     self._pubs[(name, port, "lane")] = bus.publisher(keys.lane(name, port))
-                    self._lanes[(name, port)] = LaneWriter(segment_name(run_id, name, port),
-                                                           plan.specs[name][port].nbytes, plan.lane_slots)
+                    self._lanes[(name, port)] = LaneWriter(
+                        segment_name(run_id, name, port), plan.specs[name][port].nbytes, plan.lane_slots
+                    )
         self.sends = frozenset({(n, p) for n, p, _ in self._pubs})
         self.progress = progress
         self._progress_pubs = {n: bus.publisher(keys.progress(n)) for n in outputs}
@@ -67,9 +68,17 @@ class Outbox:
         lane = self._lanes.get((name, port))
         if lane is not None:
             slot, seq, offset = lane.write(arr)
-            header = frames.make_header(self.run_id, name, port, k, t, arr, units=units, meta=meta,
-                                        lane={"segment": lane.name, "slot": slot, "seq": seq, "offset": offset,
-                                              "nbytes": arr.nbytes})
+            header = frames.make_header(
+                self.run_id,
+                name,
+                port,
+                k,
+                t,
+                arr,
+                units=units,
+                meta=meta,
+                lane={"segment": lane.name, "slot": slot, "seq": seq, "offset": offset, "nbytes": arr.nbytes},
+            )
             self.bus.put(self._pubs[(name, port, "lane")], frames.encode_frame(header, None), use_shm=False)
         pub = self._pubs.get((name, port, "data"))
         if pub is not None:

@@ -22,7 +22,7 @@ import sys
 import threading
 import time
 
-_reporter = None            # set by the worker process (worker.py) while its stages set up
+_reporter = None  # set by the worker process (worker.py) while its stages set up
 _reporter_lock = threading.Lock()
 
 
@@ -58,19 +58,26 @@ class Progress:
     # ... and an iteration line at most this often (and at least as often, while iterations finish)
     PLAIN_EVERY_S = 5.0
 
-    def __init__(self, label: str, total: int, stream=sys.stderr, enabled: bool = True, calibration: int = 0,
-                 clock=time.monotonic):
+    def __init__(
+        self,
+        label: str,
+        total: int,
+        stream=sys.stderr,
+        enabled: bool = True,
+        calibration: int = 0,
+        clock=time.monotonic,
+    ):
         self.label, self.total, self.stream, self.enabled = label, int(total), stream, enabled
         self.calibration = max(0, min(int(calibration), self.total))
         self.clock = clock
         self.t0 = clock()
         self.tty = getattr(stream, "isatty", lambda: False)()
-        self._mark = (self.t0, 0)     # (time, iterations done) of the current phase's first report
-        self._phase: str | None = None   # "calibration" | "loop" of the last update
-        self._printed: tuple[str, int, float] | None = None   # (phase, done, time) of the last line written
+        self._mark = (self.t0, 0)  # (time, iterations done) of the current phase's first report
+        self._phase: str | None = None  # "calibration" | "loop" of the last update
+        self._printed: tuple[str, int, float] | None = None  # (phase, done, time) of the last line written
         self._width = 0
         self._setup_t0 = self.t0
-        self._setup_print = None    # when the last start-up line was written (None: none yet)
+        self._setup_print = None  # when the last start-up line was written (None: none yet)
         self._setup_width = 0
 
     def phase_of(self, done: int) -> str:
@@ -97,10 +104,10 @@ class Progress:
             return
         now = self.clock()
         done = max(0, min(int(done), self.total))
-        if done == 0:                 # nothing finished yet (set-up, or the first iteration running)
+        if done == 0:  # nothing finished yet (set-up, or the first iteration running)
             return
         phase = self.phase_of(done)
-        if phase != self._phase:      # a phase's rate runs from its first report
+        if phase != self._phase:  # a phase's rate runs from its first report
             if self._phase == "calibration":
                 self._calibration_done(now)
             self._phase, self._mark = phase, (now, done)
@@ -112,8 +119,12 @@ class Progress:
                 self.stream.flush()
                 self._width = max(self._width, len(line))
                 self._printed = (phase, done, now)
-        elif (last is None or phase != last[0] or (done == self.total and last[1] != done)
-                           or (done != last[1] and now - last[2] >= self.PLAIN_EVERY_S)):
+        elif (
+            last is None
+            or phase != last[0]
+            or (done == self.total and last[1] != done)
+            or (done != last[1] and now - last[2] >= self.PLAIN_EVERY_S)
+        ):
             self.stream.write(line + "\n")
             self.stream.flush()
             self._printed = (phase, done, now)
@@ -122,8 +133,11 @@ class Progress:
         """The calibration's closing line (it stays on a terminal): ``calibration N/N  R it/s  done``."""
         t_mark, k_mark = self._mark
         rate = (self.calibration - k_mark) / (now - t_mark) if self.calibration > k_mark and now > t_mark else None
-        line = (f"[{self.label}] calibration {self.calibration}/{self.calibration}  "
-                + (f"{rate:7.1f} it/s  " if rate is not None else "") + "done")
+        line = (
+            f"[{self.label}] calibration {self.calibration}/{self.calibration}  "
+            + (f"{rate:7.1f} it/s  " if rate is not None else "")
+            + "done"
+        )
         self.stream.write(("\r" + line.ljust(self._width) if self.tty else line) + "\n")
         self.stream.flush()
         self._width = 0
@@ -138,12 +152,15 @@ class Progress:
         line = f"[{self.label}] starting {now - self._setup_t0:5.0f} s, {ready}/{total} ready; setting up: {who}"
         if self.tty:
             if self._setup_print is None or now - self._setup_print >= 0.2:
-                line = line[:max(40, _columns() - 1)]
+                line = line[: max(40, _columns() - 1)]
                 self.stream.write("\r" + line.ljust(self._setup_width))
                 self.stream.flush()
                 self._setup_width, self._setup_print = max(len(line), self._setup_width), now
-        elif self._setup_print is None and now - self._setup_t0 >= 1.0 or (
-                self._setup_print is not None and now - self._setup_print >= self.SETUP_PLAIN_EVERY_S):
+        elif (
+            self._setup_print is None
+            and now - self._setup_t0 >= 1.0
+            or (self._setup_print is not None and now - self._setup_print >= self.SETUP_PLAIN_EVERY_S)
+        ):
             self.stream.write(line + "\n")
             self.stream.flush()
             self._setup_print = now
@@ -153,8 +170,9 @@ class Progress:
         now = self.clock()
         if self.enabled:
             end = "\r" + " " * self._setup_width + "\r" if self.tty and self._setup_width else ""
-            self.stream.write(f"{end}[{self.label}] all {total} participants ready after "
-                              f"{now - self._setup_t0:.1f} s\n")
+            self.stream.write(
+                f"{end}[{self.label}] all {total} participants ready after {now - self._setup_t0:.1f} s\n"
+            )
             self.stream.flush()
         self.t0 = now
 
@@ -166,4 +184,5 @@ class Progress:
 
 def _columns() -> int:
     import shutil
+
     return shutil.get_terminal_size((120, 24)).columns

@@ -93,16 +93,16 @@ class ProcessRunner:
         The run's plan, as the launcher compiled it (compiled here if not given).
     """
 
-    def __init__(self, manifest, services: list[str], run_id: str, out_dir: Path, log=print,
-                 plan: Plan | None = None):
+    def __init__(self, manifest, services: list[str], run_id: str, out_dir: Path, log=print, plan: Plan | None = None):
         self.m = manifest
         self.plan = plan = plan if plan is not None else compile_plan(manifest)
         self.run_id = run_id
         self.out_dir = Path(out_dir)
         self.log = log
-        self._svc = {sv.name: sv for sv in manifest.services}   # looked up on the hot path
-        self.lockstep = Lockstep(plan.order, services, {n: s.inputs for n, s in self._svc.items()},
-                                 plan.consumers, manifest.bus.window)
+        self._svc = {sv.name: sv for sv in manifest.services}  # looked up on the hot path
+        self.lockstep = Lockstep(
+            plan.order, services, {n: s.inputs for n, s in self._svc.items()}, plan.consumers, manifest.bus.window
+        )
         self.local = self.lockstep.local
         self.process = self._svc[self.local[0]].process if self.local else "-"
         self.info = plan.run_info(run_id)
@@ -110,23 +110,35 @@ class ProcessRunner:
         self.fatal: BaseException | None = None
         self.cond = threading.Condition()
         self.stages: dict[str, Stage] = {}
-        self._to_close: list[str] = []   # stages whose setup completed and that close() has not closed
-        self.step_ms: dict[str, Durations] = defaultdict(Durations)   # per service, ms
+        self._to_close: list[str] = []  # stages whose setup completed and that close() has not closed
+        self.step_ms: dict[str, Durations] = defaultdict(Durations)  # per service, ms
         self.iterations_done = 0
-        self.start_iteration = 0   # > 0 when resumed from a checkpoint (aosim.runtime.checkpoint.restore_runner)
-        self.checkpoints: CheckpointWriter | None = None    # the CheckpointWriter, made by run() when run.checkpoint_every > 0
+        self.start_iteration = 0  # > 0 when resumed from a checkpoint (aosim.runtime.checkpoint.restore_runner)
+        self.checkpoints: CheckpointWriter | None = (
+            None  # the CheckpointWriter, made by run() when run.checkpoint_every > 0
+        )
         # what the loop is doing now, for the stall watchdog (watchdog.describe): ("step", service, k),
         # ("frame", source, port, k) or ("credits", service, k); a tuple assigned, nothing formatted
         self.activity: tuple | None = None
         self.bus = None
         self.inbox = Inbox(run_id, self.process, plan, self.lockstep.remote_sources, self.cond, self._fail, log)
-        self.outbox: Outbox | None = None     # once attached to a bus
+        self.outbox: Outbox | None = None  # once attached to a bus
         self._views: ViewPublisher | None = None
         self.observers: list[Observer] = []
         # per local stage: (port, every, spec, dtype, shape) of each output, checked every iteration
-        self._out_plan = {n: [(port, out.every, plan.specs[n][port], np.dtype(plan.specs[n][port].dtype),
-                               tuple(plan.specs[n][port].shape))
-                              for port, out in self._svc[n].cls.outputs.items()] for n in self.local}
+        self._out_plan = {
+            n: [
+                (
+                    port,
+                    out.every,
+                    plan.specs[n][port],
+                    np.dtype(plan.specs[n][port].dtype),
+                    tuple(plan.specs[n][port].shape),
+                )
+                for port, out in self._svc[n].cls.outputs.items()
+            ]
+            for n in self.local
+        }
 
     @property
     def rejected_frames(self) -> int:
@@ -142,16 +154,22 @@ class ProcessRunner:
         for name in self.local:
             s = self._svc[name]
             stage = s.cls(name, s.params, self.info)
-            ctx = StageContext(name=name, run=self.info, rng=stage_rng(self.m.run.seed, s.seed_name or name),
-                               input_specs=input_specs_for(self.m, s, self.plan.specs), out_dir=self.out_dir,
-                               log=self.log)
+            ctx = StageContext(
+                name=name,
+                run=self.info,
+                rng=stage_rng(self.m.run.seed, s.seed_name or name),
+                input_specs=input_specs_for(self.m, s, self.plan.specs),
+                out_dir=self.out_dir,
+                log=self.log,
+            )
             try:
                 stage.setup(ctx)
             except AosimError:
                 raise
             except Exception as exc:
-                raise ServiceFailed(f"service {name} failed in setup: {type(exc).__name__}: {exc}",
-                                    service=name) from exc
+                raise ServiceFailed(
+                    f"service {name} failed in setup: {type(exc).__name__}: {exc}", service=name
+                ) from exc
             self.stages[name] = stage
             self._to_close.append(name)
 
@@ -159,14 +177,24 @@ class ProcessRunner:
         """Declare publishers and subscribers; call before the start barrier. ``progress=False``
         (all stages in one process): no progress messages, nobody needs credits."""
         self.bus = bus
-        self.outbox = Outbox(bus, self.run_id, self.process, self.plan,
-                             {n: tuple(self._svc[n].cls.outputs) for n in self.local}, self.lockstep.read_elsewhere,
-                             progress)
+        self.outbox = Outbox(
+            bus,
+            self.run_id,
+            self.process,
+            self.plan,
+            {n: tuple(self._svc[n].cls.outputs) for n in self.local},
+            self.lockstep.read_elsewhere,
+            progress,
+        )
         self.inbox.subscribe(bus)
         # late-joining viewers: every output on view/<svc>/<port>, only while someone listens
-        self._views = ViewPublisher(bus, self.run_id, {(n, port): self.plan.specs[n][port] for n in self.local
-                                                       for port in self._svc[n].cls.outputs},
-                                    self.m.bus.view_interval_s, log=self.log)
+        self._views = ViewPublisher(
+            bus,
+            self.run_id,
+            {(n, port): self.plan.specs[n][port] for n in self.local for port in self._svc[n].cls.outputs},
+            self.m.bus.view_interval_s,
+            log=self.log,
+        )
         self.observers.insert(0, ViewObserver(self._views, self.info))
         # credits and the final drain need the progress of this process's remote consumers only: one
         # key each, not progress/* (every service's report, every iteration, woke every process)
@@ -266,8 +294,11 @@ class ProcessRunner:
         except AosimError as exc:
             raise ServiceFailed(f"service {name} failed at iteration {k}: {exc}", service=name) from exc
         except Exception as exc:
-            raise ServiceFailed(f"service {name} failed at iteration {k}: {type(exc).__name__}: {exc}\n"
-                                + traceback.format_exc(limit=8), service=name) from exc
+            raise ServiceFailed(
+                f"service {name} failed at iteration {k}: {type(exc).__name__}: {exc}\n"
+                + traceback.format_exc(limit=8),
+                service=name,
+            ) from exc
         self.step_ms[name].add((time.perf_counter() - t0) * 1e3)
         return outs or {}
 
@@ -283,8 +314,11 @@ class ProcessRunner:
             arr, meta = (value.array, value.meta) if isinstance(value, Output) else (value, {})
             arr = np.ascontiguousarray(arr)
             if arr.dtype != dtype or arr.shape != shape:
-                raise ServiceFailed(f"service {name} output {port!r} is {arr.dtype}{list(arr.shape)}, "
-                                    f"declared {spec.dtype}{list(spec.shape)}", service=name)
+                raise ServiceFailed(
+                    f"service {name} output {port!r} is {arr.dtype}{list(arr.shape)}, "
+                    f"declared {spec.dtype}{list(spec.shape)}",
+                    service=name,
+                )
             values.append((port, spec, arr, meta))
         return values
 
@@ -298,8 +332,9 @@ class ProcessRunner:
             if lockstep.keeps(key):
                 # a delayed local consumer reads it after the producer's next step: keep a copy
                 keep = arr.copy() if lockstep.needs_copy(key) else arr
-                lockstep.record(key, k, InputFrame(keep, k, t, spec.units, {**spec.meta, **meta} if meta
-                                                   else spec.meta, name, port))
+                lockstep.record(
+                    key, k, InputFrame(keep, k, t, spec.units, {**spec.meta, **meta} if meta else spec.meta, name, port)
+                )
             if outbox is not None and key in outbox.sends:
                 outbox.publish(name, port, k, t, arr, meta, spec.units)
         if self.observers:
@@ -317,9 +352,10 @@ class ProcessRunner:
         every = self.m.run.checkpoint_every
         if every and self.checkpoints is None:
             from aosim.runtime.checkpoint import CheckpointWriter
+
             self.checkpoints = CheckpointWriter(self)
         if self.stamps is not None:
-            self.stamps.k0 = self.start_iteration   # stamps count iterations from where the loop starts
+            self.stamps.k0 = self.start_iteration  # stamps count iterations from where the loop starts
         status = "completed"
         try:
             for k in range(self.start_iteration, n):
@@ -337,7 +373,7 @@ class ProcessRunner:
                     for stage in self.stages.values():
                         stage.checkpoint()
                     if k + 1 < n and self.checkpoints is not None:
-                        self.checkpoints.save(k + 1)   # the complete state, to resume at k + 1
+                        self.checkpoints.save(k + 1)  # the complete state, to resume at k + 1
                 if on_iteration is not None:
                     on_iteration(k)
             self._drain(n)
@@ -355,16 +391,20 @@ class ProcessRunner:
     def finish(self, status: str) -> dict:
         if self.stamps is not None:
             try:
-                self.stamps.flush()   # before the final event: the launchers' iteration times end here
-            except Exception as exc:   # the outputs below matter more
+                self.stamps.flush()  # before the final event: the launchers' iteration times end here
+            except Exception as exc:  # the outputs below matter more
                 self.log(f"[{self.process}] could not send the last iteration stamps: {exc}")
         self._close_views()
         results = {}
         for name, stage in self.stages.items():
             sections = stage.finish() or {}
             ms = self.step_ms.get(name) or Durations()
-            results[name] = {"sections": sections, "status": status, "iterations": self.iterations_done,
-                             "timing": {"step_ms_median": ms.median, "step_ms_mean": ms.mean}}
+            results[name] = {
+                "sections": sections,
+                "status": status,
+                "iterations": self.iterations_done,
+                "timing": {"step_ms_median": ms.median, "step_ms_mean": ms.mean},
+            }
         if self.rejected_frames:
             for r in results.values():
                 r["rejected_frames"] = self.rejected_frames
@@ -375,13 +415,15 @@ class ProcessRunner:
         if self._views is not None:
             self._views.close()
             if self._views.dropped or self._views.failed:
-                self.log(f"[{self.process}] view frames: {self._views.dropped} dropped (sender behind), "
-                         f"{self._views.failed} not sent")
+                self.log(
+                    f"[{self.process}] view frames: {self._views.dropped} dropped (sender behind), "
+                    f"{self._views.failed} not sent"
+                )
 
     def close(self) -> None:
         """End of the process: every set-up stage's ``close`` (its errors logged, not raised: the
         run's own outcome is already decided), then the view sender and the zero-copy lanes."""
-        closing, self._to_close = self._to_close, []   # once, even if close() is called again
+        closing, self._to_close = self._to_close, []  # once, even if close() is called again
         for name in closing:
             try:
                 self.stages[name].close()

@@ -81,13 +81,14 @@ class Result:
         import json
 
         from astropy.io import fits
+
         out_dir = Path(out_dir)
         if summary is None:
             summary = json.loads((out_dir / "summary.json").read_text())
         psf, diffraction, series, iters, scale = {}, {}, {}, {}, {}
-        for target in (summary.get("science") or {}):
+        for target in summary.get("science") or {}:
             path = out_dir / f"science_{target}.fits"
-            if not path.exists():      # written where its science service ran (another host)
+            if not path.exists():  # written where its science service ran (another host)
                 continue
             with fits.open(path, memmap=False) as hdus:
                 # native-endian float32 (FITS stores big-endian): the same values
@@ -102,34 +103,52 @@ class Result:
 
     def _rows(self):
         for t, s in (self.summary.get("science") or {}).items():
+
             def fig(key, spec):
                 return "—" if s.get(key) is None else format(s[key], spec)
-            yield (t, f"{s.get('wavelength_m', float('nan')) * 1e6:.3f}", fig("strehl", ".4f"),
-                   fig("strehl_phase", ".4f"), fig("fwhm_arcsec", ".4f"), fig("residual_rms_nm", ".0f"))
+
+            yield (
+                t,
+                f"{s.get('wavelength_m', float('nan')) * 1e6:.3f}",
+                fig("strehl", ".4f"),
+                fig("strehl_phase", ".4f"),
+                fig("fwhm_arcsec", ".4f"),
+                fig("residual_rms_nm", ".0f"),
+            )
 
     def _head(self) -> str:
         run, t = self.summary["run"], self.summary.get("timing") or {}
         ms = t.get("iteration_ms_median")
-        return (f"Result of {run['name']!r}: {run['status']} after {run['iterations_done']} iterations"
-                + (f", {ms:.3f} ms/iteration median" if ms is not None else "")
-                + f"; outputs {'in ' + str(self.out_dir) if self.out_dir else 'in memory'}")
+        return (
+            f"Result of {run['name']!r}: {run['status']} after {run['iterations_done']} iterations"
+            + (f", {ms:.3f} ms/iteration median" if ms is not None else "")
+            + f"; outputs {'in ' + str(self.out_dir) if self.out_dir else 'in memory'}"
+        )
 
     def __repr__(self) -> str:
         lines = [self._head()]
         for t, lam, st, stp, fwhm, res in self._rows():
-            lines.append(f"  {t:<10} λ={lam} µm  Strehl {st} (phase {stp})  FWHM {fwhm}\"  residual {res} nm")
+            lines.append(f'  {t:<10} λ={lam} µm  Strehl {st} (phase {stp})  FWHM {fwhm}"  residual {res} nm')
         return "\n".join(lines)
 
     def _repr_html_(self) -> str:
         e = html.escape
-        head = "".join(f"<th>{h}</th>" for h in ("target", "λ (µm)", "Strehl", "Strehl (phase)", "FWHM (\")",
-                                                 "residual (nm)"))
+        head = "".join(
+            f"<th>{h}</th>" for h in ("target", "λ (µm)", "Strehl", "Strehl (phase)", 'FWHM (")', "residual (nm)")
+        )
         body = "".join("<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>" for r in self._rows())
         return f"<div>{e(self._head())}<table><tr>{head}</tr>{body}</table></div>"
 
 
-def simulate(manifest, iterations: int | None = None, set: dict | None = None, seed: int | None = None,
-             out_dir=None, progress: bool = False, run_id: str | None = None) -> Result:
+def simulate(
+    manifest,
+    iterations: int | None = None,
+    set: dict | None = None,
+    seed: int | None = None,
+    out_dir=None,
+    progress: bool = False,
+    run_id: str | None = None,
+) -> Result:
     """Run a manifest in this process (all stages in one process, as ``aosim up --single-process``).
 
     Parameters
@@ -165,13 +184,14 @@ def simulate(manifest, iterations: int | None = None, set: dict | None = None, s
         When a service fails during the run.
     """
     from aosim.runtime.launcher import launch
+
     doc = manifest.copy() if isinstance(manifest, ManifestDocument) else ManifestDocument.load(manifest)
     doc.update(set or {})
     if iterations is not None:
         doc.set("run.iterations", int(iterations))
     if seed is not None:
         doc.set("run.seed", int(seed))
-    doc.check()        # every error before a folder or a process exists
+    doc.check()  # every error before a folder or a process exists
     temporary = out_dir is None
     folder = Path(tempfile.mkdtemp(prefix=f"aosim-{doc.name or 'run'}-")) if temporary else Path(out_dir)
     try:
@@ -180,6 +200,7 @@ def simulate(manifest, iterations: int | None = None, set: dict | None = None, s
         # one BLAS thread, as `aosim up` has (cli.main): float32 results of some manifests (GLAO)
         # depend on it to the last bit, and this process may have loaded numpy with more
         from threadpoolctl import threadpool_limits
+
         with threadpool_limits(limits=1, user_api="blas"):
             ran = launch(path, folder, single_process=True, progress=progress, run_id=run_id)
         if ran.status == "failed":

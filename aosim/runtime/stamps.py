@@ -56,11 +56,11 @@ class Completion:
     def __init__(self, processes: list[str], first_timed: int = 0, total: int | None = None):
         self.processes = list(processes)
         self.first_timed = int(first_timed)
-        self.total = total                  # iterations of the run: no batch may reach beyond them
-        self.rejected = 0                   # batches refused for values out of bounds
+        self.total = total  # iterations of the run: no batch may reach beyond them
+        self.rejected = 0  # batches refused for values out of bounds
         self.last_k: dict[str, int] = {}
         self.finished_at: dict[int, float] = {}
-        self.next = 0                       # next iteration to complete
+        self.next = 0  # next iteration to complete
         self.last: tuple[int, float] | None = None
         self.iteration_ms = Durations()
 
@@ -93,7 +93,7 @@ class Completion:
             self.next += 1
             stamp = self.finished_at.pop(kc, None)
             if stamp is None or kc < self.first_timed - 1:
-                continue   # a batch the ring dropped, or calibration: no interval
+                continue  # a batch the ring dropped, or calibration: no interval
             if self.last is not None and self.last[0] == kc - 1:
                 self.iteration_ms.add((stamp - self.last[1]) * 1e3)
             self.last = (kc, stamp)

@@ -21,20 +21,37 @@ def _plain(value):
     return value
 
 
-def build_summary(manifest, plan, run_id: str, results: dict, iteration_ms: Durations, status: str,
-                  placement: str, wall_s: float, error: str | None = None) -> dict:
+def build_summary(
+    manifest,
+    plan,
+    run_id: str,
+    results: dict,
+    iteration_ms: Durations,
+    status: str,
+    placement: str,
+    wall_s: float,
+    error: str | None = None,
+) -> dict:
     """Merge per-service results ({service: {"sections", "timing", ...}}) into one summary;
     ``plan``: the run's ``aosim.compose.plan.Plan``; ``iteration_ms``: the loop's iteration times."""
     summary: dict = {
-        "run": {"name": manifest.run.name, "run_id": run_id, "manifest": str(manifest.path),
-                "seed": manifest.run.seed, "dt_s": manifest.run.dt_s,
-                "iterations_requested": manifest.run.iterations,
-                "calibration_iterations": plan.calibration,
-                "iterations_done": max(0, min([r.get("iterations", 0) for r in results.values()] or [0])
-                                       - plan.calibration),
-                "status": status, "placement": placement, "wall_s": wall_s, "aosim_version": aosim.__version__},
-        "timing": {"iteration_ms_median": iteration_ms.median, "iteration_ms_mean": iteration_ms.mean,
-                   "stages": {}},
+        "run": {
+            "name": manifest.run.name,
+            "run_id": run_id,
+            "manifest": str(manifest.path),
+            "seed": manifest.run.seed,
+            "dt_s": manifest.run.dt_s,
+            "iterations_requested": manifest.run.iterations,
+            "calibration_iterations": plan.calibration,
+            "iterations_done": max(
+                0, min([r.get("iterations", 0) for r in results.values()] or [0]) - plan.calibration
+            ),
+            "status": status,
+            "placement": placement,
+            "wall_s": wall_s,
+            "aosim_version": aosim.__version__,
+        },
+        "timing": {"iteration_ms_median": iteration_ms.median, "iteration_ms_mean": iteration_ms.mean, "stages": {}},
         "services": {},
     }
     if error:

@@ -12,9 +12,9 @@ import math
 
 import numpy as np
 
-_LO_MS = 1e-6            # 1 ns
-_HI_MS = 1e9             # 10⁶ s
-_RATIO = 1.005           # bin width: 0.5 %
+_LO_MS = 1e-6  # 1 ns
+_HI_MS = 1e9  # 10⁶ s
+_RATIO = 1.005  # bin width: 0.5 %
 _LOG_RATIO = math.log(_RATIO)
 _N_BINS = int(math.ceil(math.log(_HI_MS / _LO_MS) / _LOG_RATIO)) + 1
 
@@ -26,7 +26,7 @@ class Durations:
         self.count = 0
         self.total = 0.0
         self.last: float | None = None
-        self._bins = np.zeros(_N_BINS, dtype=np.int64)   # ~37 KB
+        self._bins = np.zeros(_N_BINS, dtype=np.int64)  # ~37 KB
 
     def add(self, ms: float) -> None:
         self.count += 1
@@ -49,6 +49,6 @@ class Durations:
         if not self.count:
             return None
         cum = np.cumsum(self._bins)
-        mids = [(self.count - 1) // 2, self.count // 2]          # 0-based ranks of the middle values
+        mids = [(self.count - 1) // 2, self.count // 2]  # 0-based ranks of the middle values
         vals = [_LO_MS * _RATIO ** (int(np.searchsorted(cum, r, side="right")) + 0.5) for r in mids]
         return 0.5 * (vals[0] + vals[1])

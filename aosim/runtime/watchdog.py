@@ -24,10 +24,17 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-HEARTBEAT_SILENT_S = 5.0   # ten heartbeat periods at the default 0.5 s (member.heartbeat_period), or
-                           # half the stall timeout if that is shorter
-_STATES = {"R": "running", "S": "sleeping", "D": "in uninterruptible I/O", "T": "stopped (SIGSTOP)",
-           "t": "stopped by a tracer", "Z": "a zombie", "X": "dead"}
+HEARTBEAT_SILENT_S = 5.0  # ten heartbeat periods at the default 0.5 s (member.heartbeat_period), or
+# half the stall timeout if that is shorter
+_STATES = {
+    "R": "running",
+    "S": "sleeping",
+    "D": "in uninterruptible I/O",
+    "T": "stopped (SIGSTOP)",
+    "t": "stopped by a tracer",
+    "Z": "a zombie",
+    "X": "dead",
+}
 
 
 def describe(activity: tuple | None) -> str:
@@ -50,7 +57,7 @@ def process_state(pid: int) -> str | None:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
-    code = stat.rsplit(")", 1)[1].split()[0]     # the command name may hold spaces and parentheses
+    code = stat.rsplit(")", 1)[1].split()[0]  # the command name may hold spaces and parentheses
     return _STATES.get(code, f"state {code}")
 
 
@@ -62,14 +69,18 @@ def lost_message(name: str, child, lease_ms: int) -> str:
     """Why participant ``name`` left the bus before it was done; ``child``: its ``subprocess.Popen``
     when it runs on this host (None elsewhere)."""
     if child is None:
-        return (f"gone: it left the bus before finishing (its process died, stopped responding for longer than "
-                f"bus.lease_ms = {lease_ms} ms, or its link was cut)")
+        return (
+            f"gone: it left the bus before finishing (its process died, stopped responding for longer than "
+            f"bus.lease_ms = {lease_ms} ms, or its link was cut)"
+        )
     rc = child.poll()
     if rc is not None:
         return f"gone: its process exited with {_exit_text(rc)} before finishing"
     state = process_state(child.pid) or "still there"
-    return (f"not responding: its bus link timed out (no keep-alive within bus.lease_ms = {lease_ms} ms) "
-            f"while its process {child.pid} is {state}")
+    return (
+        f"not responding: its bus link timed out (no keep-alive within bus.lease_ms = {lease_ms} ms) "
+        f"while its process {child.pid} is {state}"
+    )
 
 
 class StallWatchdog:
@@ -82,7 +93,7 @@ class StallWatchdog:
         self.processes = list(manifest.processes)
         self.member, self.watcher, self.progress, self.children = member, watcher, progress, children
         self.total = progress.completion.total
-        self.seen: dict[str, tuple[int, float]] = {}   # process -> (last iteration, when it changed)
+        self.seen: dict[str, tuple[int, float]] = {}  # process -> (last iteration, when it changed)
         self.fired = False
 
     def _snapshot(self) -> tuple[dict, bool]:
@@ -101,8 +112,13 @@ class StallWatchdog:
             k = last_k.get(p, -1)
             seen = self.seen.get(p)
             # held by the control plane (hold, step), finished or done: no clock runs
-            if (seen is None or seen[0] != k or held or self.watcher.is_done(p)
-                    or (self.total is not None and k >= self.total - 1)):
+            if (
+                seen is None
+                or seen[0] != k
+                or held
+                or self.watcher.is_done(p)
+                or (self.total is not None and k >= self.total - 1)
+            ):
                 self.seen[p] = (k, now)
             elif now - seen[1] >= self.timeout_s:
                 stalled.append(p)
@@ -133,7 +149,7 @@ class StallWatchdog:
                 kinds[p] = "not responding"
             elif ".step()" in text:
                 kinds[p] = "stuck in a step"
-        culprits = [p for p in stalled if p in kinds] or stalled    # nobody to blame: a deadlock
+        culprits = [p for p in stalled if p in kinds] or stalled  # nobody to blame: a deadlock
         waiting = [p for p in stalled if p not in culprits]
         found = []
         for p in culprits:
@@ -142,8 +158,11 @@ class StallWatchdog:
             idle = now - self.seen[p][1]
             detail = [f"no iteration finished for {idle:.0f} s ({self.where})"]
             if kind == "gone":
-                detail.append(f"its process exited with {_exit_text(child.returncode)}" if child is not None
-                              else "it left the bus")
+                detail.append(
+                    f"its process exited with {_exit_text(child.returncode)}"
+                    if child is not None
+                    else "it left the bus"
+                )
             elif kind == "not responding":
                 detail.append(f"no heartbeat either; its bus token is {'gone' if p in gone else 'still there'}")
                 if child is not None and (state := process_state(child.pid)):

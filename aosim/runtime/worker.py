@@ -29,7 +29,7 @@ from aosim.transport.session_plan import Participant
 from aosim.transport.trust import Tls
 from aosim.control.registry import participant_session_trust
 
-if TYPE_CHECKING:   # imported where they are used, after the heartbeat started (heavy imports)
+if TYPE_CHECKING:  # imported where they are used, after the heartbeat started (heavy imports)
     from aosim.compose.manifest import Manifest
     from aosim.compose.plan import Plan
     from aosim.runtime.scheduler import ProcessRunner
@@ -46,7 +46,7 @@ class SetupPhase:
     def __init__(self):
         self.step = "starting"
         self.runner: ProcessRunner | None = None
-        self._stage: tuple[str | None, str] = (None, "")     # (service, text) of the latest report_setup
+        self._stage: tuple[str | None, str] = (None, "")  # (service, text) of the latest report_setup
 
     def current_service(self) -> str | None:
         r = self.runner
@@ -58,13 +58,13 @@ class SetupPhase:
         self._stage = (self.current_service(), text)
 
     def __call__(self) -> str:
-        if self.step == "running":      # after the barrier the heartbeat feeds the stall watchdog
+        if self.step == "running":  # after the barrier the heartbeat feeds the stall watchdog
             return describe(self.runner.activity if self.runner is not None else None)
         svc = self.current_service()
         if svc is None:
             return self.step
         r = self.runner
-        assert r is not None   # a service sets up only in a runner
+        assert r is not None  # a service sets up only in a runner
         text = f"setting up {svc} ({r.local.index(svc) + 1}/{len(r.local)})"
         reported_by, said = self._stage
         return f"{text}: {said}" if reported_by == svc and said else text
@@ -82,7 +82,7 @@ class _Worker:
         self.manifest: Manifest | None = None
         self.runner: ProcessRunner | None = None
         self.member: Member | None = None
-        self.pending: list = []      # stop requests / failures that came before the runner existed
+        self.pending: list = []  # stop requests / failures that came before the runner existed
         self.phase = SetupPhase()
         self.interrupt = Interrupt(on_signal=self.stop)
         self.plan: Plan | None = None
@@ -108,18 +108,31 @@ class _Worker:
         if name == self.launcher:
             self.orphaned = True
             self.log(f"[{self.me}] the launcher ({name}) is gone: stopping, writing outputs and the partial summary")
-            os.kill(os.getpid(), signal.SIGTERM)   # a stop like Ctrl-C's: at once if still setting up
+            os.kill(os.getpid(), signal.SIGTERM)  # a stop like Ctrl-C's: at once if still setting up
             return
-        self.stop(AosimError(f"participant {name} left the bus before finishing (its process died, stopped "
-                             f"responding for longer than bus.lease_ms, or its link was cut)"))
+        self.stop(
+            AosimError(
+                f"participant {name} left the bus before finishing (its process died, stopped "
+                f"responding for longer than bus.lease_ms, or its link was cut)"
+            )
+        )
 
     def record_orphan(self, results: dict, error: str | None = None) -> None:
         """With the launcher gone: this process's results and the partial summary (orphan.py)."""
         if self.manifest is None or self.plan is None:
-            return                         # nothing was set up: nothing to write
+            return  # nothing was set up: nothing to write
         try:
-            path = orphan.record(self.manifest, self.plan, self.cfg["run_id"], Path(self.cfg["out_dir"]), self.me,
-                                 self.host, results, time.monotonic() - self.t_start, error)
+            path = orphan.record(
+                self.manifest,
+                self.plan,
+                self.cfg["run_id"],
+                Path(self.cfg["out_dir"]),
+                self.me,
+                self.host,
+                results,
+                time.monotonic() - self.t_start,
+                error,
+            )
             self.log(f"[{self.me}] wrote its outputs" + (f" and {path}" if path else ""))
         except Exception as exc:
             self.log(f"[{self.me}] could not write the partial summary: {type(exc).__name__}: {exc}")
@@ -134,44 +147,64 @@ class _Worker:
         cfg = self.cfg
         if "bus" in cfg:
             bus = BusSettings(**cfg["bus"])
-        else:   # a launcher that sends no bus settings: they come from the manifest
+        else:  # a launcher that sends no bus settings: they come from the manifest
             self.manifest = load_manifest(cfg["manifest"], cfg["overrides"])
             bus = self.manifest.bus
         tls = Tls(**cfg["tls"]) if cfg.get("tls") else None
-        self.member = Member(cfg["run_id"], self.me, self.participants, bus, on_event=self.on_event,
-                             on_stop=lambda reason: self.stop(), on_lost=self.on_lost,
-                             trust=participant_session_trust(cfg.get("trust"), tls))
+        self.member = Member(
+            cfg["run_id"],
+            self.me,
+            self.participants,
+            bus,
+            on_event=self.on_event,
+            on_stop=lambda reason: self.stop(),
+            on_lost=self.on_lost,
+            trust=participant_session_trust(cfg.get("trust"), tls),
+        )
         self.phase.step = "loading the manifest (importing service code)"
         self.member.start_heartbeat(self.phase, heartbeat_period(cfg.get("setup_silence_s", 60.0)))
 
     def build(self):
         """The runner of this process's services, set up and attached to the bus."""
         cfg = self.cfg
-        if self.manifest is None:   # the launcher's validated manifest, this process's stages only
-            self.manifest = (read_part(part_file(cfg["parts"], self.me)) if "parts" in cfg
-                             else load_manifest(cfg["manifest"], cfg["overrides"]))
+        if self.manifest is None:  # the launcher's validated manifest, this process's stages only
+            self.manifest = (
+                read_part(part_file(cfg["parts"], self.me))
+                if "parts" in cfg
+                else load_manifest(cfg["manifest"], cfg["overrides"])
+            )
         # the launcher compiled the plan (the calibration length may depend on a cache): every process
         # runs the same one
         from aosim.compose.plan import Plan, compile_plan
-        plan = self.plan = (Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg
-                            else compile_plan(self.manifest))
-        from aosim.control.queryables import attach_control      # after the heartbeat: heavy imports
+
+        plan = self.plan = (
+            Plan.from_bytes(Path(cfg["plan"]).read_bytes()) if "plan" in cfg else compile_plan(self.manifest)
+        )
+        from aosim.control.queryables import attach_control  # after the heartbeat: heavy imports
         from aosim.runtime.scheduler import ProcessRunner
-        runner = self.runner = ProcessRunner(self.manifest, self.manifest.processes[self.me], cfg["run_id"],
-                                             Path(cfg["out_dir"]), log=self.log, plan=plan)
+
+        runner = self.runner = ProcessRunner(
+            self.manifest,
+            self.manifest.processes[self.me],
+            cfg["run_id"],
+            Path(cfg["out_dir"]),
+            log=self.log,
+            plan=plan,
+        )
         for exc in self.pending:
             self.stop(exc)
         self.phase.runner, self.phase.step = runner, "setup"
         set_setup_reporter(self.phase.report)
-        with self.interrupt.raising():   # SIGTERM/SIGINT cut a long set-up short (interrupt.py)
+        with self.interrupt.raising():  # SIGTERM/SIGINT cut a long set-up short (interrupt.py)
             runner.setup()
-        if cfg.get("resume"):   # continue a run from its checkpoint (aosim.runtime.checkpoint)
+        if cfg.get("resume"):  # continue a run from its checkpoint (aosim.runtime.checkpoint)
             from aosim.runtime.checkpoint import restore_runner
+
             self.phase.step = "restoring the checkpoint"
             restore_runner(runner, Path(cfg["resume"]["dir"]), int(cfg["resume"]["iteration"]))
         set_setup_reporter(None)
         self.phase.step = "attaching to the bus"
-        assert self.member is not None   # join() came first
+        assert self.member is not None  # join() came first
         runner.attach(self.member.bus)
         attach_control(runner, self.member.bus, self.manifest, Path(cfg["out_dir"]), self.log)
         return runner
@@ -179,21 +212,25 @@ class _Worker:
     def run(self) -> dict:
         """Pass the start barrier and run; the results (``stopped`` if asked to stop before the start)."""
         runner, member, manifest = self.runner, self.member, self.manifest
-        assert runner is not None and member is not None and manifest is not None   # join() and build() came first
+        assert runner is not None and member is not None and manifest is not None  # join() and build() came first
         member.announce_ready()
         self.phase.step = "ready; waiting for the others"
         try:
-            member.wait_all_ready(manifest.run.start_timeout_s, abort=runner.stop_event.is_set,
-                                  silence_s=manifest.run.setup_silence_s, since=self.t_start)
+            member.wait_all_ready(
+                manifest.run.start_timeout_s,
+                abort=runner.stop_event.is_set,
+                silence_s=manifest.run.setup_silence_s,
+                since=self.t_start,
+            )
         except AosimError:
             if runner.fatal is not None:
                 raise runner.fatal from None  # the reason we aborted (e.g. an out-of-sequence frame)
             if not runner.stop_event.is_set():
-                raise                         # a participant gone or silent, or run.start_timeout_s
+                raise  # a participant gone or silent, or run.start_timeout_s
             # asked to stop before the start (Ctrl-C, or another participant failed and says why):
             # stopped, like a stop between two iterations, not one more error
             return runner.finish("stopped")
-        self.phase.step = "running"     # the heartbeat goes on, saying what the loop does (watchdog.py)
+        self.phase.step = "running"  # the heartbeat goes on, saying what the loop does (watchdog.py)
         return runner.run()
 
     def report_failure(self, exc: BaseException) -> None:
@@ -230,12 +267,12 @@ class _Worker:
 
 def main(argv: list[str]) -> int:
     worker = _Worker(json.loads(argv[0]))
-    with worker.interrupt:     # SIGTERM/SIGINT: stop (at the next iteration, or now if setting up)
+    with worker.interrupt:  # SIGTERM/SIGINT: stop (at the next iteration, or now if setting up)
         try:
             worker.join()
             try:
                 worker.build()
-            except Interrupted:   # stopped during set-up: what was set up writes what it has
+            except Interrupted:  # stopped during set-up: what was set up writes what it has
                 set_setup_reporter(None)
                 runner = worker.runner
                 results = with_unfinished_setups(runner.local, runner.finish("stopped")) if runner is not None else {}
@@ -243,7 +280,7 @@ def main(argv: list[str]) -> int:
                 results = worker.run()
             if worker.orphaned:
                 worker.record_orphan(results)
-            assert worker.member is not None   # join() made it
+            assert worker.member is not None  # join() made it
             worker.member.event("final", results=results)
             worker.member.event("done")
             return 0

@@ -40,10 +40,20 @@ import threading
 # imported before any fork (most of the start-up of a worker otherwise; bench/RESULTS.md §9c); not
 # astropy (the science camera imports it when it writes its FITS file, after the last iteration:
 # preloading it would put it before the first) nor scipy.ndimage (the end-of-run metrics)
-PRELOAD = ["numpy", "scipy.fft", "scipy.linalg", "scipy.special", "scipy.interpolate", "pyfftw",
-           "msgpack", "aosim.runtime.worker", "aosim.runtime.scheduler", "aosim.control.queryables",
-           "aosim.compose.plan"]
-POLL_S = 0.05      # how often the zygote looks for exited children when the launcher says nothing
+PRELOAD = [
+    "numpy",
+    "scipy.fft",
+    "scipy.linalg",
+    "scipy.special",
+    "scipy.interpolate",
+    "pyfftw",
+    "msgpack",
+    "aosim.runtime.worker",
+    "aosim.runtime.scheduler",
+    "aosim.control.queryables",
+    "aosim.compose.plan",
+]
+POLL_S = 0.05  # how often the zygote looks for exited children when the launcher says nothing
 
 
 def enabled(manifest) -> bool:
@@ -58,8 +68,9 @@ def modules_for(manifest, processes: list[str]) -> list[str]:
     """What the zygote imports: :data:`PRELOAD` and the modules of the shipped stages (``aosim.*``)
     of ``processes``; a user's own stage module is imported by its worker only, after the fork."""
     local = {s for p in processes for s in manifest.processes[p]}
-    stages = sorted({s.cls.__module__ for s in manifest.services
-                     if s.name in local and s.cls.__module__.startswith("aosim.")})
+    stages = sorted(
+        {s.cls.__module__ for s in manifest.services if s.name in local and s.cls.__module__.startswith("aosim.")}
+    )
     return PRELOAD + [m for m in stages if m not in PRELOAD]
 
 
@@ -74,17 +85,19 @@ class Zygote:
         st_r, st_w = os.pipe()
         base = [sys.executable, "-m", __name__, str(cmd_r), str(st_w), json.dumps(modules)]
         need = max((len(_cmdline(a)) for a in argvs), default=0) - len(_cmdline(base)) - 1
-        self.proc = subprocess.Popen(base + ["#" * max(need, 1)], pass_fds=(cmd_r, st_w),
-                                     start_new_session=True, env=env)
+        self.proc = subprocess.Popen(
+            base + ["#" * max(need, 1)], pass_fds=(cmd_r, st_w), start_new_session=True, env=env
+        )
         os.close(cmd_r)
         os.close(st_w)
         self._cmd = os.fdopen(cmd_w, "w", buffering=1)
         self._cond = threading.Condition()
         self.pids: dict[str, int] = {}
         self.codes: dict[str, int] = {}
-        self.gone = False            # the zygote's status pipe closed: it exited
-        threading.Thread(target=self._read, args=(os.fdopen(st_r, "r"),), daemon=True,
-                         name="aosim-zygote-status").start()
+        self.gone = False  # the zygote's status pipe closed: it exited
+        threading.Thread(
+            target=self._read, args=(os.fdopen(st_r, "r"),), daemon=True, name="aosim-zygote-status"
+        ).start()
 
     def _read(self, stream) -> None:
         for line in stream:
@@ -103,7 +116,7 @@ class Zygote:
         try:
             self._cmd.write(json.dumps(msg) + "\n")
             return True
-        except (BrokenPipeError, ValueError):   # the zygote exited; ValueError: we closed the pipe
+        except (BrokenPipeError, ValueError):  # the zygote exited; ValueError: we closed the pipe
             return False
 
     def spawn(self, name: str, argv: list[str]) -> ZygoteChild:
@@ -123,7 +136,7 @@ class ZygoteChild:
     """A worker forked by a :class:`Zygote`, with the part of ``subprocess.Popen`` the launcher uses
     (``poll``, ``wait``, ``send_signal``, ``kill``, ``pid``, ``returncode``)."""
 
-    LOST = 255    # the zygote died (killed) before it could say how a child ended
+    LOST = 255  # the zygote died (killed) before it could say how a child ended
 
     def __init__(self, zygote: Zygote, name: str):
         self.zygote, self.name = zygote, name
@@ -143,7 +156,7 @@ class ZygoteChild:
                 return z.codes[self.name]
             if not z.gone:
                 return None
-        pid = self.pid   # the zygote is gone: the child (if it was forked) is an orphan now
+        pid = self.pid  # the zygote is gone: the child (if it was forked) is an orphan now
         if pid is not None and _running(pid):
             return None
         z.codes.setdefault(self.name, self.LOST)
@@ -154,7 +167,7 @@ class ZygoteChild:
         with z._cond:
             if not z._cond.wait_for(lambda: self.name in z.codes or z.gone, timeout):
                 raise subprocess.TimeoutExpired(self.name, timeout or 0.0)
-        while (rc := self.poll()) is None:   # an orphan after the zygote died: poll until it is gone
+        while (rc := self.poll()) is None:  # an orphan after the zygote died: poll until it is gone
             threading.Event().wait(POLL_S)
         return rc
 
@@ -190,7 +203,7 @@ def preload(modules: list[str]) -> None:
     for m in modules:
         try:
             importlib.import_module(m)
-        except Exception:   # e.g. pyfftw not installed: the worker's own import says so, as before
+        except Exception:  # e.g. pyfftw not installed: the worker's own import says so, as before
             pass
 
 
@@ -204,13 +217,13 @@ def _threads() -> int:
 def serve(cmd_fd: int, st_fd: int) -> list[str] | None:
     """Fork a child per request until the launcher closes the pipe and every child has exited.
     Returns, in a child only, the worker's command line; ``None`` in the zygote when it is done."""
-    children: dict[int, str] = {}      # pid -> name, until reaped
+    children: dict[int, str] = {}  # pid -> name, until reaped
     buf, eof = b"", False
 
     def say(msg: dict) -> None:
         try:
             os.write(st_fd, (json.dumps(msg) + "\n").encode())
-        except OSError:   # the launcher is gone: its children go on, as workers started by Popen would
+        except OSError:  # the launcher is gone: its children go on, as workers started by Popen would
             pass
 
     while True:
@@ -223,7 +236,7 @@ def serve(cmd_fd: int, st_fd: int) -> list[str] | None:
             msg = json.loads(line)
             if msg["op"] == "signal":
                 for pid in [pid for pid, name in children.items() if name == msg["name"]]:
-                    os.kill(pid, msg["sig"])   # not reaped yet: the pid is still this child's
+                    os.kill(pid, msg["sig"])  # not reaped yet: the pid is still this child's
                 continue
             pid = os.fork()
             if pid == 0:
@@ -254,7 +267,7 @@ def _reap(children: dict[int, str]) -> list[tuple[int, int]]:
 def _become_child(cmd_fd: int, st_fd: int) -> None:
     os.close(cmd_fd)
     os.close(st_fd)
-    os.setsid()    # its own session and process group, as Popen(start_new_session=True) gave
+    os.setsid()  # its own session and process group, as Popen(start_new_session=True) gave
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
@@ -264,14 +277,15 @@ def _set_cmdline(argv: list[str]) -> None:
     """Rewrite this process's command line (``/proc/PID/cmdline``, what ``ps`` and ``pgrep -f``
     show) in the memory the kernel reads it from; Linux only, a no-op elsewhere or if it does not fit."""
     import ctypes
+
     try:
         with open("/proc/self/stat") as f:
             fields = f.read().rpartition(")")[2].split()
-        start, end = int(fields[45]), int(fields[46])   # arg_start, arg_end: stat fields 48 and 49
+        start, end = int(fields[45]), int(fields[46])  # arg_start, arg_end: stat fields 48 and 49
     except (OSError, IndexError, ValueError):
         return
     new = _cmdline(argv)
-    if len(new) <= end - start:   # the rest as spaces at the end of the last argument (JSON: ignored)
+    if len(new) <= end - start:  # the rest as spaces at the end of the last argument (JSON: ignored)
         new = new[:-1] + b" " * (end - start - len(new)) + b"\0"
         ctypes.memmove(start, new, end - start)
 
@@ -281,15 +295,20 @@ def main(argv: list[str]) -> int:
     preload(modules)
     threads = _threads()
     if threads != 1:
-        print(f"aosim zygote: {threads} threads after its imports (a BLAS pool? set OPENBLAS_NUM_THREADS=1); "
-              "each worker starts as a fresh `python -m aosim.runtime.worker` instead", file=sys.stderr, flush=True)
+        print(
+            f"aosim zygote: {threads} threads after its imports (a BLAS pool? set OPENBLAS_NUM_THREADS=1); "
+            "each worker starts as a fresh `python -m aosim.runtime.worker` instead",
+            file=sys.stderr,
+            flush=True,
+        )
     worker_argv = serve(cmd_fd, st_fd)
     if worker_argv is None:
         return 0
-    if threads != 1:   # something started a thread in the zygote: forking may have copied a held lock
+    if threads != 1:  # something started a thread in the zygote: forking may have copied a held lock
         os.execv(worker_argv[0], worker_argv)
     _set_cmdline(worker_argv)
     from aosim.runtime import worker
+
     sys.argv = [worker.__file__, *worker_argv[3:]]
     return worker.main(worker_argv[3:])
 

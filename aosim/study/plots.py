@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 DPI = 100
-SIZE_IN = (8.0, 5.0)     # curve figures: 800 × 500 px
+SIZE_IN = (8.0, 5.0)  # curve figures: 800 × 500 px
 
 
 def plot(directory, out=None) -> list[Path]:
@@ -36,6 +36,7 @@ def plot(directory, out=None) -> list[Path]:
     out : where the PNGs go (default: ``directory``).
     """
     from aosim.errors import AosimError
+
     d = Path(directory)
     out = Path(out) if out else d
     out.mkdir(parents=True, exist_ok=True)
@@ -48,14 +49,17 @@ def plot(directory, out=None) -> list[Path]:
 
 def _figure(figsize=SIZE_IN):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt.figure(figsize=figsize, dpi=DPI)
 
 
 def _save(fig, path: Path, axes_curves: list[tuple]) -> Path:
     """Save at DPI (no tight bbox, so data → pixel transforms hold) with the JSON of every curve."""
     import matplotlib.pyplot as plt
+
     fig.canvas.draw()
     width, height = fig.canvas.get_width_height()
     doc = {"png": path.name, "width": width, "height": height, "axes": []}
@@ -65,8 +69,12 @@ def _save(fig, path: Path, axes_curves: list[tuple]) -> Path:
             xy = np.column_stack([c["x"], c["y"]]).astype(float)
             ok = np.all(np.isfinite(xy), axis=1)
             px = ax.transData.transform(xy[ok]) if ok.any() else np.zeros((0, 2))
-            entry["curves"].append({**{k: v for k, v in c.items() if k != "line"},
-                                    "pixels": [[float(a), float(height - b)] for a, b in px]})
+            entry["curves"].append(
+                {
+                    **{k: v for k, v in c.items() if k != "line"},
+                    "pixels": [[float(a), float(height - b)] for a, b in px],
+                }
+            )
         doc["axes"].append(entry)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
@@ -83,8 +91,8 @@ def _curve(ax, x, y, yerr=None, label="", marker="o"):
     else:
         line = ax.plot(x, y, marker=marker, markersize=6, label=label)[0]
     import matplotlib.colors as mc
-    return {"label": label, "color": list(mc.to_rgb(line.get_color())), "x": x, "y": y,
-            "yerr": err, "line": line}
+
+    return {"label": label, "color": list(mc.to_rgb(line.get_color())), "x": x, "y": y, "yerr": err, "line": line}
 
 
 # ----------------------------------------------------------------------------- sweeps
@@ -96,8 +104,10 @@ def plot_sweep(doc: dict, out: Path) -> list[Path]:
     """``sweep_strehl.png`` and ``sweep_fwhm.png`` from a sweep.json document."""
     written = []
     n = doc.get("seeds", 1)
-    for fig_name, key, ylabel, scale in (("sweep_strehl", "strehl", "long-exposure Strehl ratio (%)", 100.0),
-                                         ("sweep_fwhm", "fwhm_arcsec", "FWHM (arcsec)", 1.0)):
+    for fig_name, key, ylabel, scale in (
+        ("sweep_strehl", "strehl", "long-exposure Strehl ratio (%)", 100.0),
+        ("sweep_fwhm", "fwhm_arcsec", "FWHM (arcsec)", 1.0),
+    ):
         fig = _figure()
         ax = fig.add_subplot(1, 1, 1)
         curves = []
@@ -114,8 +124,10 @@ def plot_sweep(doc: dict, out: Path) -> list[Path]:
         lam = {t["wavelength_m"] for p in doc["points"] for t in p["science"].values()}
         ax.set_xlabel("field angle from the axis (arcsec)")
         ax.set_ylabel(ylabel)
-        ax.set_title(f"{Path(doc['manifest']).stem}: {ylabel.split(' (')[0]} at "
-                     f"{', '.join(f'{v * 1e6:g} µm' for v in sorted(lam))}; mean ± s.e.m. of {n} seed(s)")
+        ax.set_title(
+            f"{Path(doc['manifest']).stem}: {ylabel.split(' (')[0]} at "
+            f"{', '.join(f'{v * 1e6:g} µm' for v in sorted(lam))}; mean ± s.e.m. of {n} seed(s)"
+        )
         ax.grid(True, alpha=0.3)
         if curves:
             ax.legend(fontsize=8)
@@ -135,25 +147,35 @@ def plot_run(d: Path, out: Path) -> list[Path]:
     targets = _targets(summary)
     if not targets:
         from aosim.errors import AosimError
+
         raise AosimError(f"{d}/summary.json: no science targets to plot")
-    return [_plot_psfs(d, out, summary, targets), _plot_series(d, out, summary, targets),
-            _plot_field(out, summary, targets)]
+    return [
+        _plot_psfs(d, out, summary, targets),
+        _plot_series(d, out, summary, targets),
+        _plot_field(out, summary, targets),
+    ]
 
 
 def _plot_psfs(d, out, summary, targets) -> Path:
     from astropy.io import fits
+
     n = len(targets)
     cols = min(n, 5)
     rows = math.ceil(n / cols)
     fig = _figure((3.0 * cols + 1.0, 3.0 * rows + 0.6))
-    axes: list[tuple] = []   # (matplotlib Axes, curves), as _save takes them
+    axes: list[tuple] = []  # (matplotlib Axes, curves), as _save takes them
     for i, (name, t) in enumerate(targets):
         data = fits.getdata(d / t.get("fits", f"science_{name}.fits")).astype(float)
         scale = t["pixel_scale_arcsec"]
         half = data.shape[0] / 2 * scale
         ax = fig.add_subplot(rows, cols, i + 1)
-        im = ax.imshow(np.log10(np.maximum(data, 1e-12)), origin="lower", cmap="inferno",
-                       extent=(-half, half, -half, half), vmin=np.log10(max(data.max(), 1e-12)) - 5)
+        im = ax.imshow(
+            np.log10(np.maximum(data, 1e-12)),
+            origin="lower",
+            cmap="inferno",
+            extent=(-half, half, -half, half),
+            vmin=np.log10(max(data.max(), 1e-12)) - 5,
+        )
         ax.set_title(f"{name} at {t['position_arcsec']}″", fontsize=9)
         ax.set_xlabel("x (arcsec)", fontsize=8)
         ax.set_ylabel("y (arcsec)", fontsize=8)
@@ -166,6 +188,7 @@ def _plot_psfs(d, out, summary, targets) -> Path:
 
 def _plot_series(d, out, summary, targets) -> Path:
     from astropy.io import fits
+
     fig = _figure()
     ax = fig.add_subplot(1, 1, 1)
     curves = []
@@ -178,8 +201,18 @@ def _plot_series(d, out, summary, targets) -> Path:
         x = np.arange(series.size) * every
         line = ax.plot(x, series, lw=0.8, label=name)[0]
         import matplotlib.colors as mc
-        curves.append({"label": name, "color": list(mc.to_rgb(line.get_color())), "x": [], "y": [], "yerr": None,
-                       "n": int(series.size), "mean": float(series.mean()) if series.size else None})
+
+        curves.append(
+            {
+                "label": name,
+                "color": list(mc.to_rgb(line.get_color())),
+                "x": [],
+                "y": [],
+                "yerr": None,
+                "n": int(series.size),
+                "mean": float(series.mean()) if series.size else None,
+            }
+        )
     ax.set_xlabel("loop iteration")
     ax.set_ylabel("instantaneous Strehl ratio")
     ax.set_title(f"{summary['run']['name']}: instantaneous Strehl (PSF peak)")
@@ -194,16 +227,31 @@ def _plot_field(out, summary, targets) -> Path:
     x = [math.hypot(*t["position_arcsec"]) for _, t in targets]
     panels = []
     ax = fig.add_subplot(3, 1, 1)
-    panels.append((ax, [_curve(ax, x, [t["strehl"] * 100 if t["strehl"] is not None else None for _, t in targets],
-                               label="Strehl")]))
+    panels.append(
+        (
+            ax,
+            [
+                _curve(
+                    ax, x, [t["strehl"] * 100 if t["strehl"] is not None else None for _, t in targets], label="Strehl"
+                )
+            ],
+        )
+    )
     ax.set_ylabel("long-exposure Strehl (%)")
     ax.set_title(f"{summary['run']['name']}: figures against field angle")
     ax = fig.add_subplot(3, 1, 2)
     panels.append((ax, [_curve(ax, x, [t["fwhm_arcsec"] for _, t in targets], label="FWHM")]))
     ax.set_ylabel("FWHM (arcsec)")
     ax = fig.add_subplot(3, 1, 3)
-    panels.append((ax, [_curve(ax, x, [t["ee50_arcsec"] for _, t in targets], label="EE50 radius"),
-                        _curve(ax, x, [t["ee80_arcsec"] for _, t in targets], label="EE80 radius", marker="s")]))
+    panels.append(
+        (
+            ax,
+            [
+                _curve(ax, x, [t["ee50_arcsec"] for _, t in targets], label="EE50 radius"),
+                _curve(ax, x, [t["ee80_arcsec"] for _, t in targets], label="EE80 radius", marker="s"),
+            ],
+        )
+    )
     ax.set_ylabel("encircled-energy radius (arcsec)")
     ax.legend(fontsize=8)
     for a, _ in panels:

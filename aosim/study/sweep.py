@@ -41,8 +41,16 @@ from aosim.compose.manifest import load_manifest, parse_value
 from aosim.errors import AosimError, ManifestError
 
 #: figures of each science target that are averaged over seeds
-FIGURES = ("strehl", "strehl_peak", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec", "residual_rms_nm",
-           "residual_tt_removed_rms_nm")
+FIGURES = (
+    "strehl",
+    "strehl_peak",
+    "strehl_phase",
+    "fwhm_arcsec",
+    "ee50_arcsec",
+    "ee80_arcsec",
+    "residual_rms_nm",
+    "residual_tt_removed_rms_nm",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +135,8 @@ def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=N
     if seeds < 1:
         raise ManifestError(file, "--seeds", f"a number of seeds >= 1, got {seeds}")
     from aosim.compose.catalogue import resolve_manifest
-    manifest_path = resolve_manifest(manifest_path)      # a file, or the name of a shipped manifest
+
+    manifest_path = resolve_manifest(manifest_path)  # a file, or the name of a shipped manifest
     base = load_manifest(manifest_path, list(sets))
     text = Path(manifest_path).read_text()
     keys = list(over)
@@ -139,11 +148,12 @@ def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=N
             seed = base.run.seed + s
             overrides = tuple([*point_sets, f"run.seed={seed}"])
             if s == 0:
-                load_manifest(manifest_path, list(overrides) +
-                              ([f"run.iterations={int(iterations)}"] if iterations is not None else []))
+                load_manifest(
+                    manifest_path,
+                    list(overrides) + ([f"run.iterations={int(iterations)}"] if iterations is not None else []),
+                )
             h = hashlib.sha256(json.dumps([text, overrides, iterations]).encode()).hexdigest()[:12]
-            tasks.append(Task(h, p, values, s, seed, overrides, iterations,
-                              str(Path(out_dir) / "runs" / h), text))
+            tasks.append(Task(h, p, values, s, seed, overrides, iterations, str(Path(out_dir) / "runs" / h), text))
     return tasks
 
 
@@ -161,16 +171,32 @@ def run_task(task: Task) -> dict:
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from aosim.runtime.launcher import launch
+
     out = Path(task.dir)
     out.mkdir(parents=True, exist_ok=True)
     manifest = out / "manifest.toml"
     manifest.write_text(task.manifest_text)
-    write_json_atomic(out / "point.json", {"values": task.values, "seed": task.seed, "seed_index": task.seed_index,
-                                           "overrides": list(task.overrides), "iterations": task.iterations})
+    write_json_atomic(
+        out / "point.json",
+        {
+            "values": task.values,
+            "seed": task.seed,
+            "seed_index": task.seed_index,
+            "overrides": list(task.overrides),
+            "iterations": task.iterations,
+        },
+    )
     with open(out / "log.txt", "a") as log:
         try:
-            res = launch(manifest, out, overrides=list(task.overrides), iterations=task.iterations,
-                         single_process=True, progress=False, log=lambda m: print(m, file=log, flush=True))
+            res = launch(
+                manifest,
+                out,
+                overrides=list(task.overrides),
+                iterations=task.iterations,
+                single_process=True,
+                progress=False,
+                log=lambda m: print(m, file=log, flush=True),
+            )
             return {"key": task.key, "status": res.status, "error": res.error, "summary": res.summary}
         except AosimError as exc:
             print(f"error: {exc}", file=log)
@@ -194,8 +220,10 @@ class SweepProgress:
         # the first results of a pool arrive together: until `jobs` runs are back, each took ~elapsed
         per_slot = elapsed / ran * min(ran, self.jobs) if ran else None
         eta = "?" if per_slot is None else _hms(per_slot * todo / self.jobs)
-        return (f"[sweep] {self.skipped + self.done}/{self.total} runs done ({self.skipped} skipped, "
-                f"{self.failed} failed), {min(todo, self.jobs)} running, {_hms(elapsed)} elapsed, ETA {eta}")
+        return (
+            f"[sweep] {self.skipped + self.done}/{self.total} runs done ({self.skipped} skipped, "
+            f"{self.failed} failed), {min(todo, self.jobs)} running, {_hms(elapsed)} elapsed, ETA {eta}"
+        )
 
     def update(self, status: str | None = None) -> None:
         if status == "completed":
@@ -224,6 +252,7 @@ def _execute_local(tasks: list[Task], jobs: int, on_result: Callable[[dict], Non
         return
     import concurrent.futures as cf
     import multiprocessing
+
     # spawn: every run starts in a fresh interpreter (no inherited Zenoh session or threads)
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(run_task, t) for t in tasks]
@@ -242,14 +271,26 @@ def _execute_dask(tasks: list[Task], scheduler: str, on_result: Callable[[dict],
             on_result(f.result())
 
 
-def sweep(manifest_path, over: dict[str, list], seeds: int, out_dir, jobs: int = 1, sets=(), iterations=None,
-          scheduler: str | None = None, progress: bool = True) -> dict:
+def sweep(
+    manifest_path,
+    over: dict[str, list],
+    seeds: int,
+    out_dir,
+    jobs: int = 1,
+    sets=(),
+    iterations=None,
+    scheduler: str | None = None,
+    progress: bool = True,
+) -> dict:
     """Run (or resume) a sweep; writes and returns the ``sweep.json`` document."""
     out_dir = Path(out_dir)
     tasks = plan(manifest_path, over, seeds, sets, iterations, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    results = {t.key: {"key": t.key, "status": "completed", "error": None, "summary": s, "skipped": True}
-               for t in tasks if (s := finished(t)) is not None}
+    results = {
+        t.key: {"key": t.key, "status": "completed", "error": None, "summary": s, "skipped": True}
+        for t in tasks
+        if (s := finished(t)) is not None
+    }
     todo = [t for t in tasks if t.key not in results]
     bar = SweepProgress(len(tasks), len(results), max(1, jobs), enabled=progress)
     bar.update()
@@ -274,8 +315,9 @@ def _stats(values: list) -> dict:
     vals = [float(v) for v in values if v is not None]
     n = len(vals)
     mean = sum(vals) / n if n else None
-    sem = (math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) / math.sqrt(n)
-           if n > 1 and mean is not None else None)   # (mean is a number whenever n > 1)
+    sem = (
+        math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) / math.sqrt(n) if n > 1 and mean is not None else None
+    )  # (mean is a number whenever n > 1)
     return {"mean": mean, "sem": sem, "n": n, "values": vals}
 
 
@@ -285,9 +327,19 @@ def collect(manifest_path, over, seeds, sets, iterations, tasks: list[Task], res
     points: dict[int, dict] = {}
     for t in tasks:
         r = results.get(t.key, {"status": "not run", "error": None, "summary": None})
-        runs.append({"point": t.point, "values": t.values, "seed": t.seed, "seed_index": t.seed_index,
-                     "dir": os.path.relpath(t.dir, Path(t.dir).parent.parent), "status": r["status"],
-                     "error": r.get("error"), "skipped": bool(r.get("skipped")), "summary": r["summary"]})
+        runs.append(
+            {
+                "point": t.point,
+                "values": t.values,
+                "seed": t.seed,
+                "seed_index": t.seed_index,
+                "dir": os.path.relpath(t.dir, Path(t.dir).parent.parent),
+                "status": r["status"],
+                "error": r.get("error"),
+                "skipped": bool(r.get("skipped")),
+                "summary": r["summary"],
+            }
+        )
         points.setdefault(t.point, {"point": t.point, "values": t.values, "runs": []})["runs"].append(runs[-1])
     for p in points.values():
         done = [r["summary"] for r in p.pop("runs") if r["status"] == "completed" and r["summary"]]
@@ -295,16 +347,27 @@ def collect(manifest_path, over, seeds, sets, iterations, tasks: list[Task], res
         science = {}
         for name in (done[0].get("science") or {}) if done else ():
             first = done[0]["science"][name]
-            entry = {"position_arcsec": first["position_arcsec"], "wavelength_m": first["wavelength_m"],
-                     "field_angle_arcsec": math.hypot(*first["position_arcsec"])}
+            entry = {
+                "position_arcsec": first["position_arcsec"],
+                "wavelength_m": first["wavelength_m"],
+                "field_angle_arcsec": math.hypot(*first["position_arcsec"]),
+            }
             for fig in FIGURES:
                 entry[fig] = _stats([s["science"][name].get(fig) for s in done if name in s.get("science", {})])
             science[name] = entry
         p["science"] = science
         p["iteration_ms_median"] = _stats([s["timing"].get("iteration_ms_median") for s in done])
-    return {"manifest": str(manifest_path), "over": over, "seeds": seeds, "set": list(sets), "iterations": iterations,
-            "n_runs": len(tasks), "n_completed": sum(r["status"] == "completed" for r in runs),
-            "points": list(points.values()), "runs": runs}
+    return {
+        "manifest": str(manifest_path),
+        "over": over,
+        "seeds": seeds,
+        "set": list(sets),
+        "iterations": iterations,
+        "n_runs": len(tasks),
+        "n_completed": sum(r["status"] == "completed" for r in runs),
+        "points": list(points.values()),
+        "runs": runs,
+    }
 
 
 def write_outputs(out_dir: Path, doc: dict) -> None:

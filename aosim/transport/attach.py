@@ -60,8 +60,9 @@ class Attachment:
         """Every reply to one query on ``relative`` (a key expression: ``*`` matches a name), as
         (replying key relative to the run, reply payload), none consolidated; waits at most ``timeout_s``."""
         out = []
-        for reply in self.session.get(self.key(relative), payload=payload, timeout=timeout_s,
-                                      consolidation=zenoh.ConsolidationMode.NONE):
+        for reply in self.session.get(
+            self.key(relative), payload=payload, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
+        ):
             if reply.ok is not None:
                 out.append((keys.relative_to(self.run_id, str(reply.ok.key_expr)), reply.ok.payload.to_bytes()))
         return out
@@ -74,6 +75,7 @@ class Attachment:
         def take() -> bytes | None:
             sample = sub.try_recv()
             return None if sample is None else sample.payload.to_bytes()
+
         return take
 
     def subscribe(self, relative: str, callback: Callable[[str, object], None]):
@@ -84,6 +86,7 @@ class Attachment:
 
         def on_sample(sample):
             callback(keys.relative_to(run_id, sample.key_expr), sample.payload)
+
         return self.session.declare_subscriber(self.key(relative), on_sample)
 
     def close(self) -> None:

@@ -24,8 +24,9 @@ def key(run_id: str, *parts: str) -> str:
     return keys.under(run_id, "/".join(parts))
 
 
-def zenoh_config(listen: list[str], connect: list[str], shm: bool, lease_ms: int = 10000,
-                 trust: Trust | None = None) -> zenoh.Config:
+def zenoh_config(
+    listen: list[str], connect: list[str], shm: bool, lease_ms: int = 10000, trust: Trust | None = None
+) -> zenoh.Config:
     """Peer-mode config with explicit endpoints and no scouting (nothing is found on loopback and
     scouting would send packets out of real interfaces); ``trust``: the session's authentication and
     access control (trust.py; None: an open bus)."""
@@ -49,6 +50,7 @@ def free_ports(n: int, address: str = "127.0.0.1") -> list[int]:
     connections could otherwise be taken by another peer's connection before our listener binds it.
     """
     import random
+
     rng = random.Random()
     ports: list[int] = []
     while len(ports) < n:
@@ -69,8 +71,16 @@ def free_ports(n: int, address: str = "127.0.0.1") -> list[int]:
 class Bus:
     """One Zenoh peer session of a process, with the helpers the runtime needs."""
 
-    def __init__(self, run_id: str, listen: list[str], connect: list[str], shm: bool = True,
-                 shm_pool_bytes: int = 64 << 20, lease_ms: int = 10000, trust: Trust | None = None):
+    def __init__(
+        self,
+        run_id: str,
+        listen: list[str],
+        connect: list[str],
+        shm: bool = True,
+        shm_pool_bytes: int = 64 << 20,
+        lease_ms: int = 10000,
+        trust: Trust | None = None,
+    ):
         self.run_id = run_id
         self.shm = shm
         self.trust = trust
@@ -88,16 +98,18 @@ class Bus:
 
     def publisher(self, *parts: str):
         """Reliable publisher whose congestion control blocks rather than drops (simulation data)."""
-        pub = self.session.declare_publisher(self.key(*parts), congestion_control=zenoh.CongestionControl.BLOCK,
-                                             reliability=zenoh.Reliability.RELIABLE)
+        pub = self.session.declare_publisher(
+            self.key(*parts), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+        )
         self._closers.append(pub)
         return pub
 
     def best_effort_publisher(self, *parts: str):
         """Publisher for observers (viewers): drops rather than blocks, at low priority, so a slow or
         frozen viewer can never stall the simulation."""
-        pub = self.session.declare_publisher(self.key(*parts), congestion_control=zenoh.CongestionControl.DROP,
-                                             priority=zenoh.Priority.BACKGROUND)
+        pub = self.session.declare_publisher(
+            self.key(*parts), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.BACKGROUND
+        )
         self._closers.append(pub)
         return pub
 
@@ -116,8 +128,10 @@ class Bus:
 
     def subscribe(self, callback: Callable[[bytes], None], *parts: str):
         """Call ``callback(payload_bytes)`` for every sample on the key (in Zenoh's thread)."""
+
         def on_sample(sample):
             callback(sample.payload.to_bytes())
+
         sub = self.session.declare_subscriber(self.key(*parts), on_sample)
         self._closers.append(sub)
         return sub
@@ -135,6 +149,7 @@ class Bus:
             while (sample := sub.try_recv()) is not None:
                 out.append(sample.payload.to_bytes())
             return out
+
         return drain
 
     def queryable(self, handler: Callable[[bytes], bytes], *parts: str) -> str:
@@ -147,7 +162,7 @@ class Bus:
             try:
                 query.reply(full, handler(query.payload.to_bytes() if query.payload is not None else b""))
             except Exception:
-                pass   # the querier times out; a queryable never dies of one request
+                pass  # the querier times out; a queryable never dies of one request
             finally:
                 # Zenoh tells the querier that no more replies follow only when the query object goes
                 # away; a traceback cycle holding it would delay that until the cycle collector runs
@@ -156,6 +171,7 @@ class Bus:
                     query.drop()
                 except Exception:
                     pass
+
         self._closers.append(self.session.declare_queryable(full, on_query))
         return full
 
@@ -185,8 +201,10 @@ class Bus:
 
     def watch_liveliness(self, callback: Callable[[str, bool], None], *parts: str):
         """``callback(key, alive)`` for each token under the key expression (history included)."""
+
         def on_sample(sample):
             callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
         sub = self.session.liveliness().declare_subscriber(self.key(*parts), on_sample, history=True)
         self._closers.append(sub)
         return sub
@@ -209,8 +227,9 @@ class Bus:
 def unpack_msg(data: bytes) -> dict | None:
     """Decode a small control message; None if it is not a msgpack map (counted by the caller)."""
     try:
-        msg = msgpack.unpackb(data, raw=False, max_bin_len=1 << 20, max_str_len=1 << 20,
-                              max_array_len=1 << 16, max_map_len=1 << 12)
+        msg = msgpack.unpackb(
+            data, raw=False, max_bin_len=1 << 20, max_str_len=1 << 20, max_array_len=1 << 16, max_map_len=1 << 12
+        )
     except Exception:
         return None
     return msg if isinstance(msg, dict) else None

@@ -164,8 +164,14 @@ def _check_meta_value(path: str, v: Any, depth: int) -> None:
                 # long lists of plain numbers (a batch's iterations and times) are checked inline;
                 # containers, big ints and bad items take the full path, which names the item
                 ti = type(item)
-                if ti is float or ti is str or ti is bool or ti is bytes or item is None or (
-                        ti is int and -(1 << 63) <= item <= _MAX_UINT64):
+                if (
+                    ti is float
+                    or ti is str
+                    or ti is bool
+                    or ti is bytes
+                    or item is None
+                    or (ti is int and -(1 << 63) <= item <= _MAX_UINT64)
+                ):
                     continue
                 _check_meta_value(f"{path}[{i}]", item, depth + 1)
         else:
@@ -175,8 +181,7 @@ def _check_meta_value(path: str, v: Any, depth: int) -> None:
                 _check_meta_value(f"{path}[{_brief(k)}]", item, depth + 1)
         return
     raise FrameError(
-        f"meta{path} has unsupported type {t.__name__} "
-        "(allowed: None, bool, int, float, str, bytes, list, dict)"
+        f"meta{path} has unsupported type {t.__name__} (allowed: None, bool, int, float, str, bytes, list, dict)"
     )
 
 
@@ -247,9 +252,7 @@ class FrameHeader:
         if not _is_int(self.schema):
             raise FrameError(f"schema must be an int, got {type(self.schema).__name__}")
         if self.schema != SCHEMA_VERSION:
-            raise FrameError(
-                f"schema {self.schema} is not supported (this codec speaks {SCHEMA_VERSION})"
-            )
+            raise FrameError(f"schema {self.schema} is not supported (this codec speaks {SCHEMA_VERSION})")
         _check_str("run", self.run)
         _check_str("producer", self.producer)
         _check_str("port", self.port)
@@ -260,9 +263,7 @@ class FrameHeader:
         if not math.isfinite(t) or t < 0.0:
             raise FrameError(f"time_s must be finite and >= 0, got {t!r}")
         if type(self.dtype) is not str or self.dtype not in DTYPES:
-            raise FrameError(
-                f"dtype {_brief(self.dtype)} is not allowed (allowed: {', '.join(DTYPES)})"
-            )
+            raise FrameError(f"dtype {_brief(self.dtype)} is not allowed (allowed: {', '.join(DTYPES)})")
         self._validate_shape()
         _check_str("units", self.units)
         if type(self.meta) is not dict:
@@ -309,8 +310,7 @@ class FrameHeader:
         seg = lane["segment"]
         if type(seg) is not str or not _SEGMENT_RE.fullmatch(seg):
             raise FrameError(
-                f"lane segment {_brief(seg)} must be a str of 1-255 chars from "
-                "[A-Za-z0-9._-], not starting with '.'"
+                f"lane segment {_brief(seg)} must be a str of 1-255 chars from [A-Za-z0-9._-], not starting with '.'"
             )
         _check_uint("lane slot", lane["slot"])
         _check_uint("lane seq", lane["seq"])
@@ -319,10 +319,7 @@ class FrameHeader:
             raise FrameError(f"lane offset {off} is not a multiple of {PAYLOAD_ALIGN}")
         nb = _check_uint("lane nbytes", lane["nbytes"])
         if nb != self.nbytes:
-            raise FrameError(
-                f"lane nbytes is {nb}, header says {self.dtype} {self.shape} = "
-                f"{self.nbytes} bytes"
-            )
+            raise FrameError(f"lane nbytes is {nb}, header says {self.dtype} {self.shape} = {self.nbytes} bytes")
 
 
 _FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(FrameHeader))
@@ -355,8 +352,7 @@ def make_header(
             shape = tuple(int(n) if isinstance(n, np.integer) else n for n in array_or_spec[1])
         else:
             raise FrameError(
-                "make_header needs an ndarray or a (dtype, shape) tuple, got "
-                f"{type(array_or_spec).__name__}"
+                f"make_header needs an ndarray or a (dtype, shape) tuple, got {type(array_or_spec).__name__}"
             )
         if dt.byteorder == ">":
             raise FrameError(f"dtype {dt.str} is big-endian; frames are little-endian")
@@ -411,9 +407,7 @@ def _check_array(header: FrameHeader, array: Any) -> None:
     """Check that ``array`` is exactly what ``header`` describes (None for lane frames)."""
     if header.lane is not None:
         if array is not None:
-            raise FrameError(
-                "header has a lane descriptor, so the inline payload must be empty: pass array=None"
-            )
+            raise FrameError("header has a lane descriptor, so the inline payload must be empty: pass array=None")
         return
     if array is None:
         raise FrameError(f"no array given for an inline frame of {header.dtype} {header.shape}")
@@ -562,8 +556,7 @@ def _unpack_header(mv: memoryview, hl: int) -> dict:
         )
     except FrameError:
         raise
-    except (msgpack.UnpackException, ValueError, TypeError, OverflowError, RecursionError,
-            MemoryError) as e:
+    except (msgpack.UnpackException, ValueError, TypeError, OverflowError, RecursionError, MemoryError) as e:
         # ExtraData (trailing bytes), StackError, FormatError, UnicodeDecodeError, ...
         raise FrameError(f"header is not valid msgpack: {type(e).__name__}: {e!s:.200}") from e
     if type(d) is not dict:
@@ -609,12 +602,8 @@ def _payload_offset(mv: memoryview, hl: int, header: FrameHeader) -> int:
     got = size - offset
     if got != want:
         if header.lane is not None:
-            raise FrameError(
-                f"payload is {got} bytes, but a lane frame's inline payload must be empty"
-            )
-        raise FrameError(
-            f"payload is {got} bytes, header says {header.dtype} {header.shape} = {want} bytes"
-        )
+            raise FrameError(f"payload is {got} bytes, but a lane frame's inline payload must be empty")
+        raise FrameError(f"payload is {got} bytes, header says {header.dtype} {header.shape} = {want} bytes")
     return offset
 
 
@@ -643,8 +632,9 @@ def decode_frame(buf: Any) -> tuple[FrameHeader, np.ndarray | None]:
     try:
         # frombuffer on a read-only memoryview gives an array whose WRITEABLE flag
         # cannot be switched back on (np.ndarray(buffer=...) would allow it).
-        arr = np.frombuffer(mv, dtype=DTYPES[header.dtype], count=math.prod(header.shape),
-                            offset=offset).reshape(header.shape)
+        arr = np.frombuffer(mv, dtype=DTYPES[header.dtype], count=math.prod(header.shape), offset=offset).reshape(
+            header.shape
+        )
     except (ValueError, TypeError, MemoryError) as e:  # defensive: sizes are checked above
         raise FrameError(f"cannot view payload as {header.dtype} {header.shape}: {e}") from e
     return header, arr

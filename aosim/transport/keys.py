@@ -107,7 +107,7 @@ def ctl(target: str) -> str:
     return f"ctl/{target}"
 
 
-STATUS_TARGET = "_status"   # the control target answering the run's status
+STATUS_TARGET = "_status"  # the control target answering the run's status
 
 
 def run_target(process: str) -> str:

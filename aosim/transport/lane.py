@@ -51,8 +51,9 @@ class LaneWriter:
         finally:
             os.close(fd)
         # the slots' sequence words; None once closed (the view must go before the mapping can close)
-        self._seq: np.ndarray | None = np.ndarray((self.slots,), dtype=np.uint64, buffer=self._map, offset=0,
-                                                  strides=(self.stride,))
+        self._seq: np.ndarray | None = np.ndarray(
+            (self.slots,), dtype=np.uint64, buffer=self._map, offset=0, strides=(self.stride,)
+        )
         self._count = 0
 
     def write(self, array: np.ndarray) -> tuple[int, int, int]:
@@ -93,7 +94,7 @@ class LaneReader:
     def __init__(self, name: str, nbytes: int, slots: int):
         self.name, self.nbytes, self.slots = name, int(nbytes), int(slots)
         self.stride = slot_bytes(self.nbytes)
-        self._map: mmap.mmap | None = None   # mapped on the first view
+        self._map: mmap.mmap | None = None  # mapped on the first view
 
     def _open(self):
         fd = os.open(os.path.join(SHM_DIR, self.name), os.O_RDONLY)
@@ -104,8 +105,9 @@ class LaneReader:
             self._map = mmap.mmap(fd, size, prot=mmap.PROT_READ)
         finally:
             os.close(fd)
-        self._seq: np.ndarray | None = np.ndarray((self.slots,), dtype=np.uint64, buffer=self._map, offset=0,
-                                                  strides=(self.stride,))
+        self._seq: np.ndarray | None = np.ndarray(
+            (self.slots,), dtype=np.uint64, buffer=self._map, offset=0, strides=(self.stride,)
+        )
 
     def view(self, header) -> np.ndarray:
         """Read-only array for a descriptor header (validated against this lane)."""
@@ -130,8 +132,10 @@ class LaneReader:
         assert self._seq is not None, f"lane {self.name}: checked after it was closed"
         now = int(self._seq[slot])
         if now != seq:
-            raise StaleSlotError(f"lane {self.name} slot {slot}: holds sequence {now}, reader expected {seq} "
-                                 "(the producer reused the slot before this reader released it)")
+            raise StaleSlotError(
+                f"lane {self.name} slot {slot}: holds sequence {now}, reader expected {seq} "
+                "(the producer reused the slot before this reader released it)"
+            )
 
     def close(self) -> None:
         if self._map is not None:

@@ -29,9 +29,9 @@ from aosim.transport.bus import Bus, unpack_msg
 from aosim.transport.session_plan import connects, endpoint_of
 
 
-LOST_GRACE_S = 3.0   # generous: on a loaded 2-core machine the done event can trail the token
-JOIN_GRACE_S = 120.0     # silence allowed to a participant never heard from (see the module doc)
-QUIET_TICK_CAP_S = 1.0   # the most one check adds to a participant's silence
+LOST_GRACE_S = 3.0  # generous: on a loaded 2-core machine the done event can trail the token
+JOIN_GRACE_S = 120.0  # silence allowed to a participant never heard from (see the module doc)
+QUIET_TICK_CAP_S = 1.0  # the most one check adds to a participant's silence
 
 
 def heartbeat_period(silence_s: float) -> float:
@@ -48,22 +48,30 @@ class Member:
     a participant whose liveliness vanished before it said it was done (a crash or a cut link).
     """
 
-    def __init__(self, run_id: str, me: str, participants, bus_settings, on_event=None, on_stop=None,
-                 on_lost=None, trust=None):
+    def __init__(
+        self, run_id: str, me: str, participants, bus_settings, on_event=None, on_stop=None, on_lost=None, trust=None
+    ):
         self.me = me
         self.names = [p.name for p in participants]
         b = bus_settings
-        self.bus = Bus(run_id, [endpoint_of(participants, me)], connects(participants, me), shm=b.shm,
-                       shm_pool_bytes=b.shm_pool_mib << 20, lease_ms=b.lease_ms, trust=trust)
-        self.ready: set[str] = set()               # participants whose ready token was ever seen
-        self.ready_zid: dict[str, str] = {}        # participant -> its Zenoh session id
+        self.bus = Bus(
+            run_id,
+            [endpoint_of(participants, me)],
+            connects(participants, me),
+            shm=b.shm,
+            shm_pool_bytes=b.shm_pool_mib << 20,
+            lease_ms=b.lease_ms,
+            trust=trust,
+        )
+        self.ready: set[str] = set()  # participants whose ready token was ever seen
+        self.ready_zid: dict[str, str] = {}  # participant -> its Zenoh session id
         self.done: set[str] = set()
         self.lock = threading.Condition()
         self.on_event, self.on_stop, self.on_lost = on_event, on_stop, on_lost
         self._closed = False
-        self.phase: dict[str, tuple[str, float]] = {}   # participant -> (latest set-up phase, when heard)
-        self.gone: set[str] = set()                      # left the bus before it was done
-        self._quiet: dict[str, float] = {n: 0.0 for n in self.names if n != me}   # s without a heartbeat
+        self.phase: dict[str, tuple[str, float]] = {}  # participant -> (latest set-up phase, when heard)
+        self.gone: set[str] = set()  # left the bus before it was done
+        self._quiet: dict[str, float] = {n: 0.0 for n in self.names if n != me}  # s without a heartbeat
         self._last_tick = time.monotonic()
         self._beat_stop: threading.Event | None = None
         self._beat_thread: threading.Thread | None = None
@@ -83,7 +91,7 @@ class Member:
         if msg.get("type") == "done":
             with self.lock:
                 process = msg.get("process")
-                if isinstance(process, str):   # names are strings: a malformed event matches no one
+                if isinstance(process, str):  # names are strings: a malformed event matches no one
                     self.done.add(process)
                 self.lock.notify_all()
         if self.on_event:
@@ -142,8 +150,12 @@ class Member:
         that already said it is done counts (a stage that needs nothing from us may finish first)."""
         linked = self.bus.peer_zids()
         with self.lock:
-            return sorted(n for n in self.names if n not in self.done and (
-                n not in self.ready or (n != self.me and self.ready_zid.get(n) not in linked)))
+            return sorted(
+                n
+                for n in self.names
+                if n not in self.done
+                and (n not in self.ready or (n != self.me and self.ready_zid.get(n) not in linked))
+            )
 
     def setting_up(self) -> list[str]:
         """Participants (not this one) that are neither ready nor done, in participant order."""
@@ -170,22 +182,38 @@ class Member:
         problems = []
         for n in self.setting_up():
             if n in gone:
-                problems.append((n, f"gone during set-up: it left the bus (its process died or its link was "
-                                    f"cut); last phase: {self.last_phase(n)}"))
+                problems.append(
+                    (
+                        n,
+                        f"gone during set-up: it left the bus (its process died or its link was "
+                        f"cut); last phase: {self.last_phase(n)}",
+                    )
+                )
             elif n in heard and quiet[n] >= silence_s:
-                problems.append((n, f"silent during set-up: no heartbeat for {quiet[n]:.1f} s (run.setup_silence_s"
-                                    f" = {silence_s:g}; alive but stopped, hung or starved); "
-                                    f"last phase: {self.last_phase(n)}"))
+                problems.append(
+                    (
+                        n,
+                        f"silent during set-up: no heartbeat for {quiet[n]:.1f} s (run.setup_silence_s"
+                        f" = {silence_s:g}; alive but stopped, hung or starved); "
+                        f"last phase: {self.last_phase(n)}",
+                    )
+                )
             elif n not in heard and quiet[n] >= max(silence_s, JOIN_GRACE_S):
-                problems.append((n, f"never joined: no word from it for {quiet[n]:.0f} s (not started, or "
-                                    f"started where it cannot reach this participant)"))
+                problems.append(
+                    (
+                        n,
+                        f"never joined: no word from it for {quiet[n]:.0f} s (not started, or "
+                        f"started where it cannot reach this participant)",
+                    )
+                )
         return problems
 
     def waiting_summary(self) -> str:
         return ", ".join(f"{n} ({self.last_phase(n)})" for n in self.setting_up()) or "none"
 
-    def wait_all_ready(self, timeout_s: float | None = None, abort=lambda: False,
-                       silence_s: float = 60.0, since: float | None = None) -> None:
+    def wait_all_ready(
+        self, timeout_s: float | None = None, abort=lambda: False, silence_s: float = 60.0, since: float | None = None
+    ) -> None:
         """Start barrier: every participant has declared its subscribers and is ready, and this
         session has its own link to each of them. Zenoh may relay a token through a third peer
         before the direct link exists; a participant that started on relayed tokens alone could run
@@ -207,8 +235,10 @@ class Member:
             if problems:
                 raise BusError(f"{self.me}: " + "; ".join(f"participant {n} {what}" for n, what in problems))
             if deadline is not None and time.monotonic() >= deadline:
-                raise BusError(f"{self.me}: start-up not finished within run.start_timeout_s = {timeout_s:g} s; "
-                               f"waiting for {missing}; still setting up: {self.waiting_summary()}")
+                raise BusError(
+                    f"{self.me}: start-up not finished within run.start_timeout_s = {timeout_s:g} s; "
+                    f"waiting for {missing}; still setting up: {self.waiting_summary()}"
+                )
             with self.lock:
                 self.lock.wait(0.1)
 
@@ -225,13 +255,17 @@ class Member:
                 try:
                     text = phase()
                     self.bus.publish_msg(pub, {"process": self.me, "seq": seq, "phase": text, "period_s": period_s})
-                except Exception as exc:   # never let a heartbeat take the process down
+                except Exception as exc:  # never let a heartbeat take the process down
                     if seq == 0:
-                        print(f"[{self.me}] set-up heartbeat failed: {type(exc).__name__}: {exc}", file=sys.stderr,
-                              flush=True)
+                        print(
+                            f"[{self.me}] set-up heartbeat failed: {type(exc).__name__}: {exc}",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                 seq += 1
                 if stop.wait(period_s):
                     return
+
         self._beat_thread = threading.Thread(target=beat, name=f"{self.me}-setup-heartbeat", daemon=True)
         self._beat_thread.start()
 

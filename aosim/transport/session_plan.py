@@ -16,9 +16,9 @@ from aosim.transport.trust import Tls
 
 @dataclasses.dataclass(frozen=True)
 class Participant:
-    name: str        # "launcher-<host>" or a process group name
+    name: str  # "launcher-<host>" or a process group name
     host: str
-    endpoint: str    # tcp/<address>:<port>
+    endpoint: str  # tcp/<address>:<port>
 
 
 def used_hosts(manifest) -> list[str]:
@@ -55,6 +55,7 @@ def host_tls(manifest, host: str) -> Tls | None:
     def resolve(value: str) -> str:
         p = Path(value.replace("{host}", host))
         return str(p if p.is_absolute() else base / p)
+
     return Tls(resolve(b.tls_ca), resolve(b.tls_certificate), resolve(b.tls_private_key))
 
 
@@ -62,8 +63,11 @@ def this_host(manifest, host: str | None) -> str:
     hosts = used_hosts(manifest)
     if host is None:
         if len(hosts) > 1:
-            raise ManifestError(str(manifest.path), "hosts",
-                                f"one host per `aosim up`: services span {hosts}; say which this is with --host")
+            raise ManifestError(
+                str(manifest.path),
+                "hosts",
+                f"one host per `aosim up`: services span {hosts}; say which this is with --host",
+            )
         return hosts[0]
     if host not in hosts:
         raise ManifestError(str(manifest.path), "hosts", f"--host to be one of {hosts}, got {host!r}")

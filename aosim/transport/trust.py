@@ -96,8 +96,9 @@ def load_credential(path: str | Path) -> Credential:
     try:
         raw = json.loads(path.read_text())
     except PermissionError:
-        raise AosimError(f"{path}: cannot read the run's credential (permission denied: it belongs to the "
-                         f"user who started the run)") from None
+        raise AosimError(
+            f"{path}: cannot read the run's credential (permission denied: it belongs to the user who started the run)"
+        ) from None
     except FileNotFoundError:
         raise AosimError(f"{path}: no such credential file") from None
     except (OSError, ValueError) as exc:
@@ -113,8 +114,7 @@ def load_credential(path: str | Path) -> Credential:
     if not fields["client_password"]:
         raise AosimError(f"{path}: client_password: a string of >= 16 characters")
     if mode_too_open(path):
-        raise AosimError(f"{path}: readable by other users (mode {path.stat().st_mode & 0o777:o}); "
-                         f"chmod 600 it")
+        raise AosimError(f"{path}: readable by other users (mode {path.stat().st_mode & 0o777:o}); chmod 600 it")
     return Credential(**fields)
 
 
@@ -133,8 +133,8 @@ class Trust:
 
     user: str
     password: str
-    dictionary_file: str | None = None    # participants: the users they accept
-    access_control: bool = False          # participants: deny the client user any write
+    dictionary_file: str | None = None  # participants: the users they accept
+    access_control: bool = False  # participants: deny the client user any write
     tls: Tls | None = None
 
 
@@ -150,11 +150,21 @@ def client_trust(cred: Credential, tls: Tls | None = None) -> Trust:
 
 def access_control_config() -> dict:
     """Zenoh ``access_control``: default allow, and deny every write of the client user (ingress)."""
-    return {"enabled": True, "default_permission": "allow",
-            "rules": [{"id": "clients-never-write", "permission": "deny", "flows": ["ingress"],
-                       "messages": CLIENT_DENIED, "key_exprs": ["**"]}],
-            "subjects": [{"id": "clients", "usernames": [CLIENT_USER]}],
-            "policies": [{"rules": ["clients-never-write"], "subjects": ["clients"]}]}
+    return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [
+            {
+                "id": "clients-never-write",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": CLIENT_DENIED,
+                "key_exprs": ["**"],
+            }
+        ],
+        "subjects": [{"id": "clients", "usernames": [CLIENT_USER]}],
+        "policies": [{"rules": ["clients-never-write"], "subjects": ["clients"]}],
+    }
 
 
 def apply(config, trust: Trust | None) -> None:
@@ -169,10 +179,20 @@ def apply(config, trust: Trust | None) -> None:
         config.insert_json5("access_control", json.dumps(access_control_config()))
     if trust.tls is not None:
         t = trust.tls
-        config.insert_json5("transport/link/tls", json.dumps({
-            "root_ca_certificate": t.ca, "listen_private_key": t.private_key, "listen_certificate": t.certificate,
-            "enable_mtls": True, "connect_private_key": t.private_key, "connect_certificate": t.certificate,
-            "verify_name_on_connect": True}))
+        config.insert_json5(
+            "transport/link/tls",
+            json.dumps(
+                {
+                    "root_ca_certificate": t.ca,
+                    "listen_private_key": t.private_key,
+                    "listen_certificate": t.certificate,
+                    "enable_mtls": True,
+                    "connect_private_key": t.private_key,
+                    "connect_certificate": t.certificate,
+                    "verify_name_on_connect": True,
+                }
+            ),
+        )
 
 
 def tls_from_env() -> Tls | None:

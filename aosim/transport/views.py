@@ -23,17 +23,18 @@ import numpy as np
 
 from aosim.transport import frames, keys
 
-SMALL_BYTES = 4096          # outputs up to this size are batched (every iteration), larger ones decimated
-MATCH_REFRESH_S = 0.5       # how often the subscribers of every view key are looked up
-MAX_PENDING = 64            # frames waiting for the sender thread before new ones are dropped
-STATIC_LIST_MAX = 64        # longer lists in a port's static metadata (a WFS valid mask) stay off views
+SMALL_BYTES = 4096  # outputs up to this size are batched (every iteration), larger ones decimated
+MATCH_REFRESH_S = 0.5  # how often the subscribers of every view key are looked up
+MAX_PENDING = 64  # frames waiting for the sender thread before new ones are dropped
+STATIC_LIST_MAX = 64  # longer lists in a port's static metadata (a WFS valid mask) stay off views
 
 
 def _name_os_thread(name: str) -> None:
     """Name the calling thread for top, /proc and py-spy (Linux; elsewhere nothing happens)."""
     try:
         import ctypes
-        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)   # PR_SET_NAME
+
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
     except Exception:
         pass
 
@@ -53,7 +54,7 @@ class ViewBatch:
         """Append one iteration's output (shape ``shape``) at iteration ``k``, simulated time ``t`` s."""
         if self.n == len(self.rows):
             grown = np.empty((2 * len(self.rows), *self.shape), dtype=self.dtype)
-            grown[:self.n] = self.rows
+            grown[: self.n] = self.rows
             self.rows = grown
         self.rows[self.n] = arr
         self.n += 1
@@ -62,16 +63,20 @@ class ViewBatch:
 
     def take(self) -> tuple[np.ndarray, list[int], list[float]]:
         """(rows (n, *shape), iterations, times s) — the caller owns them —, and empty the batch."""
-        out = (self.rows[:self.n], self.iterations, self.times)
-        self.rows = np.empty_like(self.rows)     # the taken rows go to the sender thread untouched
+        out = (self.rows[: self.n], self.iterations, self.times)
+        self.rows = np.empty_like(self.rows)  # the taken rows go to the sender thread untouched
         self.n, self.iterations, self.times = 0, [], []
         return out
 
 
 def _static_meta(meta: dict) -> dict:
     """The part of a port's declared metadata that goes on every view frame (short values only)."""
-    return {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))
-            or (isinstance(v, list) and len(v) <= STATIC_LIST_MAX and all(isinstance(x, (str, int, float)) for x in v))}
+    return {
+        k: v
+        for k, v in meta.items()
+        if isinstance(v, (str, int, float, bool))
+        or (isinstance(v, list) and len(v) <= STATIC_LIST_MAX and all(isinstance(x, (str, int, float)) for x in v))
+    }
 
 
 class ViewPublisher:
@@ -88,17 +93,17 @@ class ViewPublisher:
         self.interval_s = float(interval_s)
         self.log = log
         self._pubs = {key: bus.best_effort_publisher(keys.view(*key)) for key in specs}
-        self._small = {key: spec for key, spec in specs.items() if spec.nbytes <= SMALL_BYTES}   # batched
+        self._small = {key: spec for key, spec in specs.items() if spec.nbytes <= SMALL_BYTES}  # batched
         self._frame_meta = {key: (spec.units, _static_meta(spec.meta)) for key, spec in specs.items()}
-        self._active: dict = {}                  # key -> True while someone subscribes
+        self._active: dict = {}  # key -> True while someone subscribes
         self._checked = -1e18
         self._last: dict = {}
         self._batches: dict = {}
         self._queue: queue.Queue = queue.Queue(MAX_PENDING)
         self._sender: threading.Thread | None = None
         self._closed = False
-        self.dropped = 0                          # frames refused by a full queue
-        self.failed = 0                           # frames that could not be built or sent
+        self.dropped = 0  # frames refused by a full queue
+        self.failed = 0  # frames that could not be built or sent
 
     # ------------------------------------------------------------ loop thread
     def refresh(self, now: float) -> None:
@@ -109,7 +114,7 @@ class ViewPublisher:
         for key, pub in self._pubs.items():
             try:
                 matched = bool(pub.matching_status.matching)
-            except Exception:          # the status is an optimisation: when in doubt, publish
+            except Exception:  # the status is an optimisation: when in doubt, publish
                 matched = True
             if matched:
                 self._active[key] = True
@@ -140,7 +145,7 @@ class ViewPublisher:
             self._send_batch(key, batch, meta)
         elif due:
             self._last[key] = tick
-            self._enqueue((key, k, t, arr.copy(), dict(meta) if meta else meta))   # a stage may reuse both
+            self._enqueue((key, k, t, arr.copy(), dict(meta) if meta else meta))  # a stage may reuse both
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Send the last partial batches, then stop the sender thread (waits at most ``timeout_s``)."""
@@ -159,8 +164,9 @@ class ViewPublisher:
 
     def _send_batch(self, key, batch: ViewBatch, meta: dict) -> None:
         rows, iterations, times = batch.take()
-        self._enqueue((key, iterations[-1], times[-1], rows,
-                       {**meta, "batch_iterations": iterations, "batch_time_s": times}))
+        self._enqueue(
+            (key, iterations[-1], times[-1], rows, {**meta, "batch_iterations": iterations, "batch_time_s": times})
+        )
 
     def _enqueue(self, item) -> None:
         if self._sender is None:
@@ -181,10 +187,11 @@ class ViewPublisher:
             (name, port), k, t, arr, meta = item
             units, static = self._frame_meta[(name, port)]
             try:
-                header = frames.make_header(self.run_id, name, port, k, t, arr, units=units,
-                                            meta={**static, **meta} if meta else static)
+                header = frames.make_header(
+                    self.run_id, name, port, k, t, arr, units=units, meta={**static, **meta} if meta else static
+                )
                 self._pubs[(name, port)].put(frames.encode_frame(header, arr))
-            except Exception as exc:   # a view frame is never worth a failed run
+            except Exception as exc:  # a view frame is never worth a failed run
                 self.failed += 1
                 if self.failed <= 3:
                     self.log(f"view frame {name}.{port} at iteration {k} not sent: {type(exc).__name__}: {exc}")

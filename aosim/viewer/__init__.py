@@ -11,6 +11,7 @@ from __future__ import annotations
 def run_viewer(*args, **kwargs) -> int:
     """See :func:`aosim.viewer.rerun_bridge.run_viewer`."""
     from aosim.viewer.rerun_bridge import run_viewer as _run_viewer
+
     return _run_viewer(*args, **kwargs)
 
 

@@ -36,7 +36,7 @@ class Following:
 
     def __init__(self, bus, intake, all_outputs: bool, log):
         self.bus, self.intake, self.log = bus, intake, log
-        self.keys = [keys.views()]          # every output until narrowed
+        self.keys = [keys.views()]  # every output until narrowed
         self.subscribers = [bus.subscribe(keys.views(), intake)]
         self.narrowed = all_outputs
         self.paused = False
@@ -55,8 +55,10 @@ class Following:
         self.keys = [keys.view(*rel.split("/", 1)) for rel, c in sorted(classes.items()) if c != "small"]
         if not self.paused:
             self._resubscribe(self.keys)
-        self.log(f"aosim view: not following {', '.join(skip)} (per-iteration vectors; "
-                 "all_outputs=True shows them); outputs that appear later are not seen")
+        self.log(
+            f"aosim view: not following {', '.join(skip)} (per-iteration vectors; "
+            "all_outputs=True shows them); outputs that appear later are not seen"
+        )
 
     def pause(self, paused: bool) -> None:
         """Leave the bus (``paused``) or come back, keeping the recording. Zenoh stops delivering at

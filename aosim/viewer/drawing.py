@@ -38,8 +38,8 @@ from aosim.transport import frames
 from aosim.viewer.decimation import RateGate
 from aosim.viewer.intake import Stats
 
-SCALAR_FLUSH_S = 0.5               # scalar columns are sent this often
-PSF_FLOOR = 1e-12                  # PSFs are logged as log10(max(psf, PSF_FLOOR))
+SCALAR_FLUSH_S = 0.5  # scalar columns are sent this often
+PSF_FLOOR = 1e-12  # PSFs are logged as log10(max(psf, PSF_FLOOR))
 OPD_KINDS = {"atmosphere", "dm", "opd", "phase", "path", "path_opd", "residual", "residual_opd"}
 
 
@@ -93,18 +93,18 @@ class Drawing:
         self.gate = RateGate(image_hz)
         self.columns: dict[str, tuple[list, list, list]] = {}
         self.static_done: set[str] = set()
-        self.valid: dict[str, np.ndarray] = {}       # wfs service -> (n_subaps, n_subaps) bool
+        self.valid: dict[str, np.ndarray] = {}  # wfs service -> (n_subaps, n_subaps) bool
         self.arrow_scale: dict[str, float] = {}
-        self.slope_grid: dict[str, tuple] = {}       # slopes entity -> (valid, arrow origins, map indices)
+        self.slope_grid: dict[str, tuple] = {}  # slopes entity -> (valid, arrow origins, map indices)
         self.last_series: dict[str, int] = {}
-        self.slopes_shape: dict[str, tuple] = {}     # wfs service -> (n_subaps, n_valid)
-        self.pending_series: dict[str, tuple] = {}   # latest series frame whose image part is due
-        self.layout: dict[str, str] = {}             # entity -> "psf" | "image" | "bars" (blueprint)
+        self.slopes_shape: dict[str, tuple] = {}  # wfs service -> (n_subaps, n_valid)
+        self.pending_series: dict[str, tuple] = {}  # latest series frame whose image part is due
+        self.layout: dict[str, str] = {}  # entity -> "psf" | "image" | "bars" (blueprint)
         self.series_kind: dict[str, str | None] = {}
         self.first_image_t: float | None = None
-        self.image_format: dict[str, tuple] = {}     # entity -> (shape, colormap) of its last whole row
-        self._offsets: dict[int, object] = {}        # image bytes -> Arrow offsets buffer [0, bytes]
-        self.arrow_origins: dict[str, np.ndarray] = {}   # slopes entity -> origins of its last whole row
+        self.image_format: dict[str, tuple] = {}  # entity -> (shape, colormap) of its last whole row
+        self._offsets: dict[int, object] = {}  # image bytes -> Arrow offsets buffer [0, bytes]
+        self.arrow_origins: dict[str, np.ndarray] = {}  # slopes entity -> origins of its last whole row
         self.blueprint_sent: tuple | None = None
         self.blueprint_final = False
 
@@ -127,17 +127,25 @@ class Drawing:
 
     def _blueprint(self):
         import rerun.blueprint as rrb
-        psfs = [rrb.Spatial2DView(origin=p, name=f"PSF {p.rsplit('/', 1)[-1]} (log10)")
-                for p, c in sorted(self.layout.items()) if c == "psf"]
+
+        psfs = [
+            rrb.Spatial2DView(origin=p, name=f"PSF {p.rsplit('/', 1)[-1]} (log10)")
+            for p, c in sorted(self.layout.items())
+            if c == "psf"
+        ]
         strehl_groups = sorted({p.rsplit("/", 1)[0] for p, k in self.series_kind.items() if k == "strehl"})
         series = [rrb.TimeSeriesView(origin=g, name="Strehl") for g in strehl_groups]
-        series += [rrb.TimeSeriesView(origin=p, name=f"{p} (mas)") for p, k in sorted(self.series_kind.items())
-                   if k == "slopes"]
+        series += [
+            rrb.TimeSeriesView(origin=p, name=f"{p} (mas)")
+            for p, k in sorted(self.series_kind.items())
+            if k == "slopes"
+        ]
         others = [p for p in sorted(self.series_kind) if self.series_kind[p] not in ("strehl", "slopes")]
         if others:
             series.append(rrb.TimeSeriesView(origin="/", contents=[f"+ {p}" for p in others], name="other scalars"))
-        images: list[rrb.View] = [rrb.Spatial2DView(origin=p, name=p) for p, c in sorted(self.layout.items())
-                                  if c == "image"]
+        images: list[rrb.View] = [
+            rrb.Spatial2DView(origin=p, name=p) for p, c in sorted(self.layout.items()) if c == "image"
+        ]
         images += [rrb.BarChartView(origin=p, name=p) for p, c in sorted(self.layout.items()) if c == "bars"]
         left: list[rrb.View | rrb.Container] = [rrb.Grid(*psfs) if len(psfs) > 1 else psfs[0]] if psfs else []
         left += series
@@ -167,12 +175,13 @@ class Drawing:
         chunks[1].append(ts)
         chunks[2].append(np.asarray(values, dtype=np.float64))
 
-    def _image(self, path: str, img: np.ndarray, colormap: str, lo: float | None = None,
-               hi: float | None = None) -> None:
+    def _image(
+        self, path: str, img: np.ndarray, colormap: str, lo: float | None = None, hi: float | None = None
+    ) -> None:
         img = np.ascontiguousarray(img, dtype=np.float32)
         if lo is None or hi is None:
             lo, hi = float(img.min()), float(img.max())
-            if not (np.isfinite(lo) and np.isfinite(hi)):   # NaN outside a pupil, say: the finite range
+            if not (np.isfinite(lo) and np.isfinite(hi)):  # NaN outside a pupil, say: the finite range
                 finite = img[np.isfinite(img)]
                 lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
         if not hi > lo:
@@ -195,6 +204,7 @@ class Drawing:
         The list array is built from its buffers (offsets cached per size): a log then costs ~75 µs
         against ~110 µs with ``ListArray.from_arrays`` (warm, 256²; its Arrow export is slower)."""
         import pyarrow as pa
+
         n = img.nbytes
         offsets = self._offsets.get(n)
         if offsets is None:
@@ -214,9 +224,14 @@ class Drawing:
             if not its:
                 continue
             iterations = np.concatenate(its)
-            self.rec.send_columns(path, indexes=[rr.TimeColumn("iteration", sequence=iterations),
-                                                 rr.TimeColumn("sim_time", duration=np.concatenate(ts))],
-                                  columns=rr.Scalars.columns(scalars=np.concatenate(vals)))
+            self.rec.send_columns(
+                path,
+                indexes=[
+                    rr.TimeColumn("iteration", sequence=iterations),
+                    rr.TimeColumn("sim_time", duration=np.concatenate(ts)),
+                ],
+                columns=rr.Scalars.columns(scalars=np.concatenate(vals)),
+            )
             self.stats.logged[path] += len(iterations)
         self.columns = {path: ([], [], []) for path in self.columns}
 
@@ -240,7 +255,7 @@ class Drawing:
             its = np.asarray(iterations, dtype=np.int64)
             ts = np.asarray(times, dtype=np.float64)
             rows = arr.reshape(arr.shape[0], -1)
-        fresh = its > self.last_series.get(rel, -1)   # duplicates: two subscriptions overlap while narrowing
+        fresh = its > self.last_series.get(rel, -1)  # duplicates: two subscriptions overlap while narrowing
         if not fresh.all():
             its, ts, rows = its[fresh], ts[fresh], rows[fresh]
         if not its.size:
@@ -255,10 +270,15 @@ class Drawing:
                 self._scalars(f"{base}/{_entity_part(name)}", kind, its, ts, rows[:, i])
         elif kind == "slopes":
             # sums of squares accumulated in float64, without a float64 copy of the rows
-            rms = (np.sqrt(np.einsum("ij,ij->i", rows, rows, dtype=np.float64) / rows.shape[1]) * RAD_TO_MAS
-                   if rows.shape[1] else np.zeros(len(its)))
-            self.slopes_shape[_entity_part(header.producer)] = (SlopesMeta.from_meta(header.meta).n_subaps,
-                                                                rows.shape[1] // 2)
+            rms = (
+                np.sqrt(np.einsum("ij,ij->i", rows, rows, dtype=np.float64) / rows.shape[1]) * RAD_TO_MAS
+                if rows.shape[1]
+                else np.zeros(len(its))
+            )
+            self.slopes_shape[_entity_part(header.producer)] = (
+                SlopesMeta.from_meta(header.meta).n_subaps,
+                rows.shape[1] // 2,
+            )
             self._scalars(f"{base}_rms", kind, its, ts, rms)
             self.pending_series[base] = (_Row(header, int(its[-1]), float(ts[-1])), rows[-1])
         elif rows.shape[1] == 1:
@@ -292,19 +312,19 @@ class Drawing:
             return
         grid = self.slope_grid.get(base)
         if grid is None or grid[0].shape != valid.shape or not np.array_equal(grid[0], valid):
-            idx = np.argwhere(valid)                  # row-major, as the WFS orders its slopes
+            idx = np.argwhere(valid)  # row-major, as the WFS orders its slopes
             origins = np.stack([idx[:, 1] + 0.5, idx[:, 0] + 0.5], axis=1).astype(np.float32)  # x = column
             n = valid.shape[1]
             # the x map left, the y map right, one NaN column between: one image, one colour scale
             flat = np.concatenate([idx[:, 0] * (2 * n + 1) + idx[:, 1], idx[:, 0] * (2 * n + 1) + n + 1 + idx[:, 1]])
             grid = self.slope_grid[base] = (valid.copy(), origins, flat)
         _, origins, flat = grid
-        s_mas = arr.astype(np.float32) * np.float32(RAD_TO_MAS)    # x then y, (2 n_valid,)
+        s_mas = arr.astype(np.float32) * np.float32(RAD_TO_MAS)  # x then y, (2 n_valid,)
         scale = self.arrow_scale.get(base)
         if scale is None:
             rms = float(np.sqrt(np.mean(np.square(s_mas, dtype=np.float64))) * np.sqrt(2.0))
             if rms > 0:
-                scale = self.arrow_scale[base] = 0.5 / (3.0 * rms)   # 3 rms = half a sub-aperture
+                scale = self.arrow_scale[base] = 0.5 / (3.0 * rms)  # 3 rms = half a sub-aperture
         vectors = np.stack([s_mas[:n_valid], s_mas[n_valid:]], axis=1) * np.float32(scale or 0.0)
         if self.arrow_origins.get(base) is origins:
             # the grid stands (read latest-at, as for image formats): only the vectors (41 against 74 µs)
@@ -320,12 +340,12 @@ class Drawing:
 
     def image(self, rel: str, data: bytes) -> None:
         """The latest frame of an image-like output, drawn by its kind."""
-        header: frames.FrameHeader | _Row   # a batched frame's latest row stands for the whole
+        header: frames.FrameHeader | _Row  # a batched frame's latest row stands for the whole
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
         batch = _batch_index(header, arr)
-        if batch is not None:   # small outputs (DM state, commands) followed all the same: the latest row
+        if batch is not None:  # small outputs (DM state, commands) followed all the same: the latest row
             header, arr = _Row(header, int(batch[0][-1]), float(batch[1][-1])), arr[-1]
         kind = header.meta.get("kind")
         svc, port = _entity_part(header.producer), _entity_part(header.port)
@@ -406,5 +426,5 @@ class Drawing:
         P = mosaic.shape[0] // S
         flux = np.abs(mosaic.astype(np.float64)).reshape(S, P, S, P).sum(axis=(1, 3))
         if int((flux > 0).sum()) != n_valid:
-            return          # e.g. calibration frames, noise: try again with the next mosaic
+            return  # e.g. calibration frames, noise: try again with the next mosaic
         self.valid[svc] = flux > 0

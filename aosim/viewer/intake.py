@@ -15,11 +15,11 @@ import time
 import numpy as np
 
 from aosim.transport import frames
-from aosim.transport.views import SMALL_BYTES   # outputs up to this size come every iteration, batched
+from aosim.transport.views import SMALL_BYTES  # outputs up to this size come every iteration, batched
 from aosim.viewer.decimation import RateGate
 
-DISCOVERY_S = 1.0                  # keys seen within this long of the last new one are the run's outputs
-MAX_SERIES_QUEUE = 200_000         # series frames waiting to be decoded (~2 KiB each at most)
+DISCOVERY_S = 1.0  # keys seen within this long of the last new one are the run's outputs
+MAX_SERIES_QUEUE = 200_000  # series frames waiting to be decoded (~2 KiB each at most)
 SERIES_KINDS = {"strehl", "slopes"}
 
 
@@ -29,17 +29,19 @@ class Stats:
     def __init__(self):
         self.received = 0
         self.malformed = 0
-        self.logged: collections.Counter = collections.Counter()      # entity -> frames/values logged
-        self.decimated: collections.Counter = collections.Counter()   # key -> skipped by image_hz
-        self.dropped: collections.Counter = collections.Counter()     # key -> replaced while waiting
+        self.logged: collections.Counter = collections.Counter()  # entity -> frames/values logged
+        self.decimated: collections.Counter = collections.Counter()  # key -> skipped by image_hz
+        self.dropped: collections.Counter = collections.Counter()  # key -> replaced while waiting
         self.series_overflow = 0
-        self.errors: collections.Counter = collections.Counter()      # logging errors by type
+        self.errors: collections.Counter = collections.Counter()  # logging errors by type
         self.first_error: str | None = None
 
     def report(self) -> str:
-        lines = [f"frames received {self.received}, malformed {self.malformed}, images dropped (behind) "
-                 f"{sum(self.dropped.values())}, decimated (image_hz) {sum(self.decimated.values())}, "
-                 f"series overflow {self.series_overflow}"]
+        lines = [
+            f"frames received {self.received}, malformed {self.malformed}, images dropped (behind) "
+            f"{sum(self.dropped.values())}, decimated (image_hz) {sum(self.decimated.values())}, "
+            f"series overflow {self.series_overflow}"
+        ]
         if self.errors:
             lines.append(f"logging errors {dict(self.errors)} (first: {self.first_error})")
         for ent in sorted(self.logged):
@@ -64,8 +66,8 @@ class Intake:
         self.lock = threading.Lock()
         self.series: collections.deque = collections.deque()
         self.slots: dict[str, bytes] = {}
-        self.classes: dict[str, str] = {}           # key -> "series" | "small" | "image"
-        self.discovered_t: float | None = None       # when the last new key was seen
+        self.classes: dict[str, str] = {}  # key -> "series" | "small" | "image"
+        self.discovered_t: float | None = None  # when the last new key was seen
 
     def _classify(self, data: bytes) -> str:
         header, _ = frames.decode_header(data)
@@ -75,7 +77,7 @@ class Intake:
             n *= d
         rows = header.meta.get("batch_iterations")
         if isinstance(rows, list) and rows and header.shape and header.shape[0] == len(rows):
-            n //= len(rows)   # a batch of per-iteration rows: the class is that of one row, whatever the batch's length
+            n //= len(rows)  # a batch of per-iteration rows: the class is that of one row, whatever the batch's length
         if kind in SERIES_KINDS or n <= 16:
             return "series"
         return "small" if n * np.dtype(header.dtype).itemsize <= SMALL_BYTES else "image"

@@ -46,11 +46,11 @@ from aosim.viewer.signals import Guard, lower_priority
 
 __all__ = ["run_viewer", "lower_priority", "DISCOVERY_S", "Intake", "Stats"]
 
-LOOP_S = 0.1                       # the main loop's period: logs what arrived, 10 times a second, ...
-LOOP_PHASE_S = 0.02                # ... this long after each multiple of LOOP_S of the monotonic clock,
-                                   # shortly after the runtime's view bursts (sent on the same grid)
-PEER_CHECK_S = 0.5                 # how often the viewer looks whether the run is still there
-ENDED_AFTER_S = 2.0                # every peer gone this long: the run has ended
+LOOP_S = 0.1  # the main loop's period: logs what arrived, 10 times a second, ...
+LOOP_PHASE_S = 0.02  # ... this long after each multiple of LOOP_S of the monotonic clock,
+# shortly after the runtime's view bursts (sent on the same grid)
+PEER_CHECK_S = 0.5  # how often the viewer looks whether the run is still there
+ENDED_AFTER_S = 2.0  # every peer gone this long: the run has ended
 
 
 def _check_args(mode: str, target, duration_s, image_hz) -> None:
@@ -83,7 +83,7 @@ class _RunEnd:
 
     def __init__(self, bus: Attachment, run_id: str, connect_timeout_s: float, t0: float, log):
         self.bus, self.run_id, self.timeout_s, self.t0, self.log = bus, run_id, connect_timeout_s, t0, log
-        self.gone_since: float | None   # when the last peer left (None: peers are there, or never were)
+        self.gone_since: float | None  # when the last peer left (None: peers are there, or never were)
         self.last_check, self.had_peers, self.gone_since, self.ended = 0.0, False, None, False
 
     def check(self, now: float) -> bool:
@@ -100,13 +100,26 @@ class _RunEnd:
                 self.log(f"aosim view: run {self.run_id} has ended")
                 return True
         elif now - self.t0 > self.timeout_s:
-            raise AosimError(f"no participant of run {self.run_id} reachable at {', '.join(self.bus.endpoints)} "
-                             f"after {self.timeout_s:.0f} s")
+            raise AosimError(
+                f"no participant of run {self.run_id} reachable at {', '.join(self.bus.endpoints)} "
+                f"after {self.timeout_s:.0f} s"
+            )
         return False
 
 
-def _follow(intake: Intake, drawing: Drawing, following: Following, run_end: _RunEnd, stop: threading.Event,
-            pause: threading.Event, stats: Stats, t0: float, duration_s, keep_serving: bool, log) -> None:
+def _follow(
+    intake: Intake,
+    drawing: Drawing,
+    following: Following,
+    run_end: _RunEnd,
+    stop: threading.Event,
+    pause: threading.Event,
+    stats: Stats,
+    t0: float,
+    duration_s,
+    keep_serving: bool,
+    log,
+) -> None:
     """The main loop: log what arrived every LOOP_S until stopped, ``duration_s`` passed or the run
     ended (unless ``keep_serving``)."""
     last_flush = time.monotonic()
@@ -130,11 +143,23 @@ def _follow(intake: Intake, drawing: Drawing, following: Following, run_end: _Ru
             log("aosim view: still serving what was logged; Ctrl-C to stop")
 
 
-def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float | None = None,
-               image_hz: float = 10.0, endpoints: list[str] | None = None, *, bind: str = "127.0.0.1",
-               grpc_port: int | None = None, web_port: int | None = None, memory_limit: str = "1GiB",
-               keep_serving: bool | None = None, all_outputs: bool = False, connect_timeout_s: float = 20.0,
-               log=None) -> int:
+def run_viewer(
+    run: str,
+    mode: str,
+    target: str | None = None,
+    duration_s: float | None = None,
+    image_hz: float = 10.0,
+    endpoints: list[str] | None = None,
+    *,
+    bind: str = "127.0.0.1",
+    grpc_port: int | None = None,
+    web_port: int | None = None,
+    memory_limit: str = "1GiB",
+    keep_serving: bool | None = None,
+    all_outputs: bool = False,
+    connect_timeout_s: float = 20.0,
+    log=None,
+) -> int:
     """Subscribe to a running simulation's view keys and log them to Rerun until stopped.
 
     run: run id or name (registry), or the run id on another host when ``endpoints`` are given.
@@ -160,7 +185,7 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     _check_args(mode, target, duration_s, image_hz)
     run_id, name, endpoints, info = _resolve(run, endpoints)
-    trust = client_session_trust(run_id, info)   # the run's client credential (docs/security.md)
+    trust = client_session_trust(run_id, info)  # the run's client credential (docs/security.md)
     if keep_serving is None:
         keep_serving = mode == "serve-web"
     rr = import_rerun()
@@ -182,8 +207,19 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
             bus = Attachment(run_id, endpoints, shm=True, trust=trust)
             following = Following(bus, intake, all_outputs, log)
             log(f"aosim view: run {run_id} ({name}) on {', '.join(endpoints)}; {where}")
-            _follow(intake, drawing, following, _RunEnd(bus, run_id, connect_timeout_s, t0, log), stop, pause,
-                    stats, t0, duration_s, keep_serving, log)
+            _follow(
+                intake,
+                drawing,
+                following,
+                _RunEnd(bus, run_id, connect_timeout_s, t0, log),
+                stop,
+                pause,
+                stats,
+                t0,
+                duration_s,
+                keep_serving,
+                log,
+            )
             # drain what already arrived, then flush everything to the sink
             _log_arrivals(intake, drawing, stats)
             _guarded(stats, drawing.flush_scalars)
@@ -194,8 +230,10 @@ def run_viewer(run: str, mode: str, target: str | None = None, duration_s: float
             stop_server(server)
         why = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}.get(guard.signalled, "")
         cpu = time.process_time() - cpu0
-        log(f"aosim view: stopped{' on ' + why if why else ''} after {time.monotonic() - t0:.1f} s "
-            f"(viewer CPU {cpu:.1f} s)\n" + stats.report())
+        log(
+            f"aosim view: stopped{' on ' + why if why else ''} after {time.monotonic() - t0:.1f} s "
+            f"(viewer CPU {cpu:.1f} s)\n" + stats.report()
+        )
     return 0
 
 
@@ -224,7 +262,7 @@ def _guarded(stats: Stats, fn, *args) -> None:
         fn(*args)
     except frames.FrameError:
         stats.malformed += 1
-    except Exception as exc:   # a bad frame must never stop the viewer
+    except Exception as exc:  # a bad frame must never stop the viewer
         stats.errors[type(exc).__name__] += 1
         if stats.first_error is None:
             stats.first_error = f"{type(exc).__name__}: {exc}"

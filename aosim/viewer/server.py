@@ -36,6 +36,7 @@ def rerun_executable() -> str:
     """The ``rerun`` binary shipped in the rerun-sdk wheel (or on PATH)."""
     try:
         import rerun_cli
+
         shipped = Path(rerun_cli.__file__).parent / "rerun"
         if shipped.exists():
             return str(shipped)
@@ -70,9 +71,11 @@ def free_port(host: str = "127.0.0.1") -> int:
 # a spawned native viewer listens first and opens its window after: on a machine without a display it
 # exits a moment after it listened (measured: ~1 ms), so a spawn waits this long for it to stay up
 SPAWN_SETTLE_S = 1.0
-NO_DISPLAY_HINT = ("without a display, use `aosim view RUN --serve-web` (the web viewer, in a browser; "
-                   "over SSH give --web-port and --grpc-port and tunnel both: docs/control-and-viewers.md) "
-                   "or `aosim view RUN --save FILE.rrd` (open it later with `rerun FILE.rrd`)")
+NO_DISPLAY_HINT = (
+    "without a display, use `aosim view RUN --serve-web` (the web viewer, in a browser; "
+    "over SSH give --web-port and --grpc-port and tunnel both: docs/control-and-viewers.md) "
+    "or `aosim view RUN --save FILE.rrd` (open it later with `rerun FILE.rrd`)"
+)
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 
@@ -99,7 +102,8 @@ def server_exited(proc: subprocess.Popen, what: str) -> AosimError:
     reason = server_reason(proc)
     msg = f"the rerun server exited ({proc.returncode}) {what}" + (f": {reason}" if reason else "")
     headless = sys.platform.startswith("linux") and not any(
-        os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+        os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")
+    )
     if headless or "DISPLAY" in reason:
         msg += f"; {NO_DISPLAY_HINT}"
     return AosimError(msg)
@@ -130,9 +134,10 @@ def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
     # its stderr goes to an unnamed file (never a pipe: nobody reads a long-lived server's pipe, and a
     # full one would block it), so that a server that exits can say why (server_reason)
     err = tempfile.TemporaryFile()
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
-                            start_new_session=True, env=env)
-    proc.aosim_stderr = err   # type: ignore[attr-defined]
+    proc = subprocess.Popen(
+        cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True, env=env
+    )
+    proc.aosim_stderr = err  # type: ignore[attr-defined]
     return proc
 
 
@@ -141,8 +146,9 @@ def _local(bind: str) -> str:
     return "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
 
 
-def open_sink(rec, mode: str, target: str | None, bind: str, grpc_port: int | None, web_port: int | None,
-              memory_limit: str, log) -> tuple[str, subprocess.Popen | None]:
+def open_sink(
+    rec, mode: str, target: str | None, bind: str, grpc_port: int | None, web_port: int | None, memory_limit: str, log
+) -> tuple[str, subprocess.Popen | None]:
     """Point the recording ``rec`` at its sink; returns (what it goes to, in words; the server this
     viewer owns and stops at the end, if any).
 
@@ -151,7 +157,7 @@ def open_sink(rec, mode: str, target: str | None, bind: str, grpc_port: int | No
     ``grpc_port``/``web_port`` or free ones) or "spawn" (the native viewer on ``bind``:``grpc_port``,
     detached: it stays open after the viewer ends)."""
     if mode == "save":
-        assert target is not None   # run_viewer's argument check refuses "save" without a file
+        assert target is not None  # run_viewer's argument check refuses "save" without a file
         path = Path(target)
         if not path.parent.exists():
             raise AosimError(f"cannot save to {path}: {path.parent} does not exist")
@@ -169,17 +175,30 @@ def open_sink(rec, mode: str, target: str | None, bind: str, grpc_port: int | No
         wport = int(web_port) if web_port else free_port(bind)
         if wport == gport or not port_free(wport, bind):
             raise AosimError(f"web port {bind}:{wport} is taken")
-        server = _start_rerun_server(["--serve-web", "--bind", bind, "--port", str(gport),
-                                      "--web-viewer-port", str(wport), "--server-memory-limit", memory_limit], log)
+        server = _start_rerun_server(
+            [
+                "--serve-web",
+                "--bind",
+                bind,
+                "--port",
+                str(gport),
+                "--web-viewer-port",
+                str(wport),
+                "--server-memory-limit",
+                memory_limit,
+            ],
+            log,
+        )
         _wait_listening(gport, _local(bind), server)
         _wait_listening(wport, _local(bind), server)
         rec.connect_grpc(url)
         return f"serving the web viewer: open {web_viewer_url(wport, url, _local(bind))} (gRPC {url})", server
     # spawn: the native viewer, detached, keeps the data after we exit
-    proc = _start_rerun_server(["--bind", bind, "--port", str(gport), "--memory-limit", memory_limit,
-                                "--expect-data-soon"], log)
+    proc = _start_rerun_server(
+        ["--bind", bind, "--port", str(gport), "--memory-limit", memory_limit, "--expect-data-soon"], log
+    )
     _wait_listening(gport, _local(bind), proc)
-    try:   # listening is not enough: without a display it exits right after (SPAWN_SETTLE_S)
+    try:  # listening is not enough: without a display it exits right after (SPAWN_SETTLE_S)
         proc.wait(SPAWN_SETTLE_S)
         raise server_exited(proc, "after it started (it could not open its window)")
     except subprocess.TimeoutExpired:

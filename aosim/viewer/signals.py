@@ -44,8 +44,10 @@ class Guard:
 
 def _calling(action: Callable[[], object]) -> Callable[[int, FrameType | None], None]:
     """A signal handler that calls ``action()`` (a pause event's set or clear)."""
+
     def handler(signum: int, frame: FrameType | None) -> None:
         action()
+
     return handler
 
 

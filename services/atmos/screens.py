@@ -83,7 +83,7 @@ __all__ = ["InfinitePhaseScreen", "move_offset", "period_pixels", "stencil_dista
 _NEGLIGIBLE = 1e-10
 
 
-def stencil_distances(n_px: int, n_full: int = 2, growth: float = 2 ** 0.5, far_edge: bool = True) -> tuple[int, ...]:
+def stencil_distances(n_px: int, n_full: int = 2, growth: float = 2**0.5, far_edge: bool = True) -> tuple[int, ...]:
     """Line distances d ≥ 1 the AR step conditions on: 1 … ``n_full``, then 2·n_full and each
     next d = round(growth · d) while d < n_px, then d = n_px if ``far_edge``. Increasing, so the
     stencil truncated to d ≤ t (used while the first window is built) is a prefix."""
@@ -129,8 +129,9 @@ def _correlation_radius_m(L0_m: float, fraction: float) -> float:
     return hi
 
 
-def period_pixels(n_px: int, pixel_scale_m: float, L0_m: float, alias_tolerance: float = 1e-4,
-                  max_period_px: int | None = None) -> int:
+def period_pixels(
+    n_px: int, pixel_scale_m: float, L0_m: float, alias_tolerance: float = 1e-4, max_period_px: int | None = None
+) -> int:
     """Period P (pixels) across the wind: the smallest FFT-friendly P with C((P − n)Δ) ≤
     ``alias_tolerance`` · C(0), capped at ``max_period_px`` (default max(4096, 3 n))."""
     margin_m = _correlation_radius_m(L0_m, alias_tolerance)
@@ -139,6 +140,7 @@ def period_pixels(n_px: int, pixel_scale_m: float, L0_m: float, alias_tolerance:
     if cap <= n_px:
         raise ValueError(f"max_period_px ({cap}) must exceed the window ({n_px} px)")
     import scipy.fft
+
     P = scipy.fft.next_fast_len(min(need, cap), real=True)
     return int(P)
 
@@ -153,6 +155,7 @@ def _covariance_spline(rho_max_px: float, pixel_scale_m: float, L0_m: float) -> 
     log_rho = np.linspace(0.0, math.log(max(rho_max_px, 2.0)), n_knots)
     values = von_karman_covariance(pixel_scale_m * np.exp(log_rho), 1.0, L0_m)
     from scipy.interpolate import CubicSpline
+
     return CubicSpline(log_rho, values)
 
 
@@ -164,6 +167,7 @@ def _mode_covariances(lags: np.ndarray, P: int, pixel_scale_m: float, L0_m: floa
     folded into one period, then Fourier transformed across it; the result is real because C is even in r.
     """
     import scipy.fft
+
     reach = int(math.ceil(_correlation_radius_m(L0_m, _NEGLIGIBLE) / pixel_scale_m))
     r = np.arange(reach + 1, dtype=np.float64)
     spline = _covariance_spline(math.hypot(float(lags.max()), reach) + 1.0, pixel_scale_m, L0_m)
@@ -283,9 +287,17 @@ class InfinitePhaseScreen:
 
     _OPTIONS = {"n_full", "growth", "far_edge", "alias_tolerance", "max_period_px"}
 
-    def __init__(self, n_px: int, pixel_scale_m: float, r0_m: float, L0_m: float,
-                 rng: np.random.Generator, r0_wavelength_m: float = 500e-9,
-                 wind_direction_deg: float = 0.0, **options):
+    def __init__(
+        self,
+        n_px: int,
+        pixel_scale_m: float,
+        r0_m: float,
+        L0_m: float,
+        rng: np.random.Generator,
+        r0_wavelength_m: float = 500e-9,
+        wind_direction_deg: float = 0.0,
+        **options,
+    ):
         if not np.isfinite(L0_m) or L0_m <= 0:
             raise ValueError("L0_m must be finite and positive")
         unknown = set(options) - self._OPTIONS
@@ -300,12 +312,13 @@ class InfinitePhaseScreen:
         theta = math.radians(float(wind_direction_deg))
         #: "x": lines are window columns (strip grows along x); "y": lines are rows.
         self.grows_along = "x" if abs(math.cos(theta)) >= abs(math.sin(theta)) else "y"
-        self.distances = stencil_distances(n, options.get("n_full", 2), options.get("growth", 2 ** 0.5),
-                                           options.get("far_edge", True))
-        self.period_px = P = period_pixels(n, self.pixel_scale_m, self.L0_m,
-                                           options.get("alias_tolerance", 1e-4), options.get("max_period_px"))
-        (self._alpha2, self._beta), init, sigma0 = _mode_model(n, P, self.pixel_scale_m, self.L0_m,
-                                                              self.distances)
+        self.distances = stencil_distances(
+            n, options.get("n_full", 2), options.get("growth", 2**0.5), options.get("far_edge", True)
+        )
+        self.period_px = P = period_pixels(
+            n, self.pixel_scale_m, self.L0_m, options.get("alias_tolerance", 1e-4), options.get("max_period_px")
+        )
+        (self._alpha2, self._beta), init, sigma0 = _mode_model(n, P, self.pixel_scale_m, self.L0_m, self.distances)
         c0 = float(von_karman_covariance(0.0, 1.0, self.L0_m))
         #: Alias of the periodised covariance at the largest lag in the window, fraction of the variance.
         self.alias_fraction = float(von_karman_covariance((P - n) * self.pixel_scale_m, 1.0, self.L0_m)) / c0
@@ -332,7 +345,9 @@ class InfinitePhaseScreen:
         # noise is drawn in blocks of lines (the same stream as line by line).
         scale = self._noise_scale
         k_of_t = np.searchsorted(self._dist, np.arange(n), side="right")
-        beta_scaled = {k: (b * scale).astype(np.float32) for k, (_, b) in init.items()}  # once per stencil, not per line
+        beta_scaled = {
+            k: (b * scale).astype(np.float32) for k, (_, b) in init.items()
+        }  # once per stencil, not per line
         block = 256
         for t0 in range(0, n, block):
             xi = self._unit_noise(min(block, n - t0))
@@ -345,6 +360,7 @@ class InfinitePhaseScreen:
                 alpha2 = init[k][0]
                 self._predict(M + t, M + t - self._dist[: alpha2.shape[0]], alpha2, beta_scaled[k], xi[i])
         import scipy.fft
+
         for a in range(M, M + n, block):  # batched inverse FFT, bounded temporaries
             b = min(a + block, M + n)
             self._lines[a:b] = scipy.fft.irfft(self._modes[a:b], n=P, axis=1, norm="forward")
@@ -357,7 +373,7 @@ class InfinitePhaseScreen:
         next :meth:`advance` (a view, or a copy when the window straddles the period)."""
         n, P, r, c = self.n_px, self.period_px, self._r, self._c
         if r + n <= P:
-            w = self._buf[r:r + n, c:c + n] if self.grows_along == "x" else self._buf[c:c + n, r:r + n]
+            w = self._buf[r : r + n, c : c + n] if self.grows_along == "x" else self._buf[c : c + n, r : r + n]
         else:
             if self._wrap is None:
                 self._wrap = np.empty((n, n), dtype=np.float32)
@@ -371,11 +387,11 @@ class InfinitePhaseScreen:
         n, P, r, c = self.n_px, self.period_px, self._r, self._c
         first = min(n, P - r)
         if self.grows_along == "x":
-            out[:first] = self._buf[r:r + first, c:c + n]
-            out[first:] = self._buf[: n - first, c:c + n]
+            out[:first] = self._buf[r : r + first, c : c + n]
+            out[first:] = self._buf[: n - first, c : c + n]
         else:
-            out[:, :first] = self._buf[c:c + n, r:r + first]
-            out[:, first:] = self._buf[c:c + n, : n - first]
+            out[:, :first] = self._buf[c : c + n, r : r + first]
+            out[:, first:] = self._buf[c : c + n, : n - first]
         return out
 
     @property
@@ -421,12 +437,13 @@ class InfinitePhaseScreen:
         xi = np.zeros((count, 2 * H), dtype=np.float32)
         n_complex = H - 2 if P % 2 == 0 else H - 1  # modes with an imaginary part
         xi[:, 0::2] = g[:, :H]
-        xi[:, 3:2 + 2 * n_complex:2] = g[:, H:]
-        xi[:, 2:2 + 2 * n_complex] *= np.float32(2 ** -0.5)
+        xi[:, 3 : 2 + 2 * n_complex : 2] = g[:, H:]
+        xi[:, 2 : 2 + 2 * n_complex] *= np.float32(2**-0.5)
         return xi
 
-    def _predict(self, pos: int, sources: np.ndarray, alpha2: np.ndarray, beta2_scaled: np.ndarray,
-                 xi: np.ndarray) -> None:
+    def _predict(
+        self, pos: int, sources: np.ndarray, alpha2: np.ndarray, beta2_scaled: np.ndarray, xi: np.ndarray
+    ) -> None:
         """Modes of the new line ``pos`` from the lines at buffer indices ``sources`` (k,):
         Σ_d alpha[d] a_d + beta ξ, evaluated on (re, im) float32 pairs (alpha2 (k, 2H))."""
         modes = self._modes_f
@@ -437,12 +454,13 @@ class InfinitePhaseScreen:
 
     def _recentre(self) -> None:
         n, M, c = self.n_px, self._margin, self._c
-        self._lines[M:M + n] = self._lines[c:c + n].copy()
-        self._modes[M:M + n] = self._modes[c:c + n].copy()
+        self._lines[M : M + n] = self._lines[c : c + n].copy()
+        self._modes[M : M + n] = self._modes[c : c + n].copy()
         self._c = M
 
     def _add_line(self, before: bool) -> None:
-        import scipy.fft   # in sys.modules since __init__: a dictionary look-up
+        import scipy.fft  # in sys.modules since __init__: a dictionary look-up
+
         n, W = self.n_px, self._n_lines
         if (before and self._c == 0) or (not before and self._c + n == W):
             self._recentre()
@@ -457,16 +475,25 @@ class InfinitePhaseScreen:
         """What changes as the screen moves: the line buffers (float32 (P, W) or (W, P) OPD in
         metres, complex64 (W, P/2 + 1) modes), the window position, the sub-pixel offsets and the
         generator's state. The buffers are the screen's own (written before the next advance)."""
-        return {"grows_along": self.grows_along, "buf": self._buf, "modes": self._modes, "c": int(self._c),
-                "r": int(self._r), "off": self._off, "rng": self.rng.bit_generator.state}
+        return {
+            "grows_along": self.grows_along,
+            "buf": self._buf,
+            "modes": self._modes,
+            "c": int(self._c),
+            "r": int(self._r),
+            "off": self._off,
+            "rng": self.rng.bit_generator.state,
+        }
 
     def restore(self, state: dict) -> None:
         """Continue from :meth:`state` of a screen built with the same arguments (bit-identical)."""
         if state["grows_along"] != self.grows_along or state["buf"].shape != self._buf.shape:
-            raise ValueError(f"screen state grows along {state['grows_along']} with buffer {state['buf'].shape}, "
-                             f"this screen along {self.grows_along} with {self._buf.shape}")
-        self._buf[...] = state["buf"]        # in place: _lines is a view of it
-        self._modes[...] = state["modes"]    # in place: _modes_f is a view of it
+            raise ValueError(
+                f"screen state grows along {state['grows_along']} with buffer {state['buf'].shape}, "
+                f"this screen along {self.grows_along} with {self._buf.shape}"
+            )
+        self._buf[...] = state["buf"]  # in place: _lines is a view of it
+        self._modes[...] = state["modes"]  # in place: _modes_f is a view of it
         self._c, self._r = int(state["c"]), int(state["r"])
         self._off[...] = state["off"]
         self.rng.bit_generator.state = state["rng"]

@@ -31,7 +31,6 @@ from aosim.services.atmos.screens import InfinitePhaseScreen
 from aosim.services.atmos.stencil_screen import StencilPhaseScreen
 
 
-
 @dataclasses.dataclass
 class LayerParams:
     """One turbulent layer. Wind direction: where the wind blows towards, degrees from +x towards +y."""
@@ -49,12 +48,14 @@ class AtmosphereParams:
     r0_m: float = param(0.17, units="m", gt=0.0, doc="Fried parameter at r0_wavelength_m, whole atmosphere")
     r0_wavelength_m: float = param(500e-9, units="m", gt=0.0)
     L0_m: float = param(25.0, units="m", gt=0.0, doc="von Kármán outer scale")
-    field_radius_arcsec: float = param(60.0, units="arcsec", ge=0.0,
-                                       doc="largest off-axis angle a path may look at")
+    field_radius_arcsec: float = param(60.0, units="arcsec", ge=0.0, doc="largest off-axis angle a path may look at")
     layers: list[LayerParams] = param(default_factory=lambda: [LayerParams()], min_len=1, max_len=64)
-    screen_method: str = param("fourier_ar", choices=("fourier_ar", "stencil"),
-                               doc="infinite-screen method: fourier_ar (scales to ELT size, "
-                                   "services.atmos.screens) or stencil (the dense 2-D AR reference, small windows)")
+    screen_method: str = param(
+        "fourier_ar",
+        choices=("fourier_ar", "stencil"),
+        doc="infinite-screen method: fourier_ar (scales to ELT size, "
+        "services.atmos.screens) or stencil (the dense 2-D AR reference, small windows)",
+    )
 
     def validate(self) -> None:
         total = sum(layer.cn2_fraction for layer in self.layers)
@@ -92,8 +93,12 @@ class Atmosphere(Stage):
     @classmethod
     def output_specs(cls, params, run, input_specs):
         sizes = params.window_sizes()
-        meta = {"kind": "atmosphere", "heights_m": [lay.height_m for lay in params.layers],
-                "sizes_px": sizes, "pixel_scale_m": params.pixel_scale_m}
+        meta = {
+            "kind": "atmosphere",
+            "heights_m": [lay.height_m for lay in params.layers],
+            "sizes_px": sizes,
+            "pixel_scale_m": params.pixel_scale_m,
+        }
         return {"layers": PortSpec((sum(m * m for m in sizes),), "float32", "m", meta)}
 
     # -- sharding by layers (manifest shards = N): each member blows its own layers -------------
@@ -108,12 +113,13 @@ class Atmosphere(Stage):
 
     @classmethod
     def gather(cls, params, port, parts):
-        return Output(np.concatenate([f.array for f in parts]),
-                      {"offsets_px": [o for f in parts for o in f.meta["offsets_px"]]})
+        return Output(
+            np.concatenate([f.array for f in parts]), {"offsets_px": [o for f in parts for o in f.meta["offsets_px"]]}
+        )
 
     def setup(self, ctx):
-        seeds = ctx.rng.bit_generator.seed_seq.spawn(len(self.params.layers))   # one per layer of the whole
-        if self.shard is not None:   # this member's layers only, each from its own seed as when whole
+        seeds = ctx.rng.bit_generator.seed_seq.spawn(len(self.params.layers))  # one per layer of the whole
+        if self.shard is not None:  # this member's layers only, each from its own seed as when whole
             a, b = _layer_range(len(self.params.layers), self.shard)
             self.params = dataclasses.replace(self.params, layers=self.params.layers[a:b])
             seeds = seeds[a:b]
@@ -126,9 +132,13 @@ class Atmosphere(Stage):
             ctx.report_setup(f"building layer {i + 1}/{len(sizes)} ({M} px)")
             self.screens.append(self._screen(layer, M, seed))
         dt = self.run.dt_s
-        self.shifts = [(layer.wind_speed_ms * dt * math.cos(math.radians(layer.wind_direction_deg)),
-                        layer.wind_speed_ms * dt * math.sin(math.radians(layer.wind_direction_deg)))
-                       for layer in p.layers]
+        self.shifts = [
+            (
+                layer.wind_speed_ms * dt * math.cos(math.radians(layer.wind_direction_deg)),
+                layer.wind_speed_ms * dt * math.sin(math.radians(layer.wind_direction_deg)),
+            )
+            for layer in p.layers
+        ]
         self.offsets = np.zeros((len(p.layers), 2))
 
     def _screen(self, layer: LayerParams, n_px: int, seed):
@@ -138,8 +148,15 @@ class Atmosphere(Stage):
         rng = np.random.Generator(np.random.PCG64(seed))
         if p.screen_method == "stencil":
             return StencilPhaseScreen(n_px, p.pixel_scale_m, r0_layer, p.L0_m, rng, r0_wavelength_m=p.r0_wavelength_m)
-        return InfinitePhaseScreen(n_px, p.pixel_scale_m, r0_layer, p.L0_m, rng, r0_wavelength_m=p.r0_wavelength_m,
-                                   wind_direction_deg=layer.wind_direction_deg)
+        return InfinitePhaseScreen(
+            n_px,
+            p.pixel_scale_m,
+            r0_layer,
+            p.L0_m,
+            rng,
+            r0_wavelength_m=p.r0_wavelength_m,
+            wind_direction_deg=layer.wind_direction_deg,
+        )
 
     live_params = ("layers",)
 
@@ -147,9 +164,13 @@ class Atmosphere(Stage):
         if not any(path.endswith(f) for f in ("wind_speed_ms", "wind_direction_deg")):
             raise ParamError(f"{path}: only wind speed and direction change while running")
         dt = self.run.dt_s
-        self.shifts = [(layer.wind_speed_ms * dt * math.cos(math.radians(layer.wind_direction_deg)),
-                        layer.wind_speed_ms * dt * math.sin(math.radians(layer.wind_direction_deg)))
-                       for layer in self.params.layers]
+        self.shifts = [
+            (
+                layer.wind_speed_ms * dt * math.cos(math.radians(layer.wind_direction_deg)),
+                layer.wind_speed_ms * dt * math.sin(math.radians(layer.wind_direction_deg)),
+            )
+            for layer in self.params.layers
+        ]
         # A Fourier-AR strip grows along one axis and is periodic across it: when the wind turns
         # past 45° the turbulence would start to repeat, so that layer is drawn anew (continuing
         # its random stream; the layer's turbulence changes discontinuously at this iteration).
@@ -159,8 +180,14 @@ class Atmosphere(Stage):
                 axis = "x" if abs(math.cos(theta)) >= abs(math.sin(theta)) else "y"
                 if axis != screen.grows_along:
                     self.screens[i] = InfinitePhaseScreen(
-                        screen.n_px, screen.pixel_scale_m, screen.r0_m, screen.L0_m, screen.rng,
-                        r0_wavelength_m=screen.r0_wavelength_m, wind_direction_deg=layer.wind_direction_deg)
+                        screen.n_px,
+                        screen.pixel_scale_m,
+                        screen.r0_m,
+                        screen.L0_m,
+                        screen.rng,
+                        r0_wavelength_m=screen.r0_wavelength_m,
+                        wind_direction_deg=layer.wind_direction_deg,
+                    )
 
     def step(self, k):
         j = self.run.loop_index(k)

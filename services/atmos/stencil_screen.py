@@ -61,9 +61,15 @@ class StencilSpec:
     rows: tuple[tuple[int, ...], ...]
 
     @classmethod
-    def build(cls, n_px: int, n_full: int = 2, sparse_step: float = 0.5,
-              far_edge: bool = True, sparse: bool = True,
-              growth: float = 2 ** 0.5) -> "StencilSpec":
+    def build(
+        cls,
+        n_px: int,
+        n_full: int = 2,
+        sparse_step: float = 0.5,
+        far_edge: bool = True,
+        sparse: bool = True,
+        growth: float = 2**0.5,
+    ) -> "StencilSpec":
         """Default stencil: ``n_full`` full columns, then sparse columns at d = 2 n_full, and
         each next d = round(growth · d) while d < n_px (and d = n_px if ``far_edge``), sampled
         every max(1, floor(sparse_step · d)) rows plus the last row.
@@ -106,7 +112,8 @@ def _psd_sqrt(C: np.ndarray) -> np.ndarray:
     Cholesky when C is numerically positive definite; otherwise (round-off of a near-singular
     conditional covariance) a symmetric eigendecomposition with negative eigenvalues clipped to 0.
     """
-    import scipy.linalg   # here, not at the top: validating a manifest needs none of scipy
+    import scipy.linalg  # here, not at the top: validating a manifest needs none of scipy
+
     C = 0.5 * (C + C.T)
     try:
         return scipy.linalg.cholesky(C, lower=True, check_finite=False)
@@ -148,6 +155,7 @@ def _ar_model(n_px: int, pixel_scale_m: float, L0_m: float, spec: StencilSpec):
     """
     n = n_px
     import scipy.linalg
+
     D, R = spec.points()
     max_dx = max(spec.distances)
     # Covariance lookup table on the integer lag grid: T[|Δx|, |Δy|] in rad² (r0 = 1 m).
@@ -172,8 +180,7 @@ def _ar_model(n_px: int, pixel_scale_m: float, L0_m: float, spec: StencilSpec):
 
     def ar(k):
         Yk = Y[:k]
-        A = scipy.linalg.solve_triangular(L[:k, :k], Yk, lower=True, trans="T",
-                                          check_finite=False).T
+        A = scipy.linalg.solve_triangular(L[:k, :k], Yk, lower=True, trans="T", check_finite=False).T
         Bsq = _psd_sqrt(Cxx - Yk.T @ Yk)
         A.setflags(write=False)
         Bsq.setflags(write=False)
@@ -209,8 +216,16 @@ class StencilPhaseScreen:
     successive sparse column distances. See :class:`StencilSpec`.
     """
 
-    def __init__(self, n_px: int, pixel_scale_m: float, r0_m: float, L0_m: float,
-                 rng: np.random.Generator, r0_wavelength_m: float = 500e-9, **stencil_options):
+    def __init__(
+        self,
+        n_px: int,
+        pixel_scale_m: float,
+        r0_m: float,
+        L0_m: float,
+        rng: np.random.Generator,
+        r0_wavelength_m: float = 500e-9,
+        **stencil_options,
+    ):
         if not np.isfinite(L0_m) or L0_m <= 0:
             raise ValueError("L0_m must be finite and positive")
         unknown = set(stencil_options) - {"n_full", "sparse_step", "far_edge", "sparse", "growth"}
@@ -241,30 +256,30 @@ class StencilPhaseScreen:
 
         D, R = self.stencil.points()
         self._base = {  # flat index of stencil points relative to the new line's anchor
-            "left": R * Wb + D,    # new column at c0-1, stencil at columns c0-1+d
-            "right": R * Wb - D,   # new column at c0+n, stencil at c0+n-d
-            "top": D * Wb + R,     # new row at r0-1, stencil at rows r0-1+d
+            "left": R * Wb + D,  # new column at c0-1, stencil at columns c0-1+d
+            "right": R * Wb - D,  # new column at c0+n, stencil at c0+n-d
+            "top": D * Wb + R,  # new row at r0-1, stencil at rows r0-1+d
             "bottom": -D * Wb + R,  # new row at r0+n, stencil at r0+n-d
         }
 
         # Initial window: first n_full columns exact, the rest with the (truncated) AR step.
         first = (first_sqrt @ rng.standard_normal(first_sqrt.shape[1])) * self._noise_scale
         M0 = self._c
-        self._buf[self._r:self._r + n, M0:M0 + n_full] = first.reshape(n_full, n).T
+        self._buf[self._r : self._r + n, M0 : M0 + n_full] = first.reshape(n_full, n).T
         for k in range(n_full, n):
             k_pts = int(np.count_nonzero(D <= k))
             Ak, Bk = init[k_pts]
             anchor = self._r * Wb + (M0 + k)
             z = self._flat[anchor + self._base["right"][:k_pts]].astype(np.float64)
             x = Ak @ z + (Bk @ rng.standard_normal(n)) * self._noise_scale
-            self._buf[self._r:self._r + n, M0 + k] = x
+            self._buf[self._r : self._r + n, M0 + k] = x
 
     # ------------------------------------------------------------------ public API
     @property
     def window(self) -> np.ndarray:
         """(n_px, n_px) float32 OPD in metres, row = y, column = x; read-only view valid until
         the next :meth:`advance`."""
-        w = self._buf[self._r:self._r + self.n_px, self._c:self._c + self.n_px]
+        w = self._buf[self._r : self._r + self.n_px, self._c : self._c + self.n_px]
         w = w.view()
         w.flags.writeable = False
         return w
@@ -311,14 +326,18 @@ class StencilPhaseScreen:
     # ------------------------------------------------------------------ internals
     def _recentre(self) -> None:
         n, M = self.n_px, self._margin
-        w = self._buf[self._r:self._r + n, self._c:self._c + n].copy()
-        self._buf[M:M + n, M:M + n] = w
+        w = self._buf[self._r : self._r + n, self._c : self._c + n].copy()
+        self._buf[M : M + n, M : M + n] = w
         self._r = self._c = M
 
     def _add(self, side: str) -> None:
         n, Wb = self.n_px, self._wb
-        if ((side == "left" and self._c == 0) or (side == "right" and self._c + n == Wb)
-                or (side == "top" and self._r == 0) or (side == "bottom" and self._r + n == Wb)):
+        if (
+            (side == "left" and self._c == 0)
+            or (side == "right" and self._c + n == Wb)
+            or (side == "top" and self._r == 0)
+            or (side == "bottom" and self._r + n == Wb)
+        ):
             self._recentre()
         r, c = self._r, self._c
         if side == "left":
@@ -332,30 +351,35 @@ class StencilPhaseScreen:
         z = self._flat[anchor + self._base[side]].astype(np.float64)
         x = self._A @ z + self._B @ self._rng.standard_normal(n)
         if side == "left":
-            self._buf[r:r + n, c - 1] = x
+            self._buf[r : r + n, c - 1] = x
             self._c = c - 1
         elif side == "right":
-            self._buf[r:r + n, c + n] = x
+            self._buf[r : r + n, c + n] = x
             self._c = c + 1
         elif side == "top":
-            self._buf[r - 1, c:c + n] = x
+            self._buf[r - 1, c : c + n] = x
             self._r = r - 1
         else:
-            self._buf[r + n, c:c + n] = x
+            self._buf[r + n, c : c + n] = x
             self._r = r + 1
 
     # ------------------------------------------------------------------ checkpoint
     def state(self) -> dict:
         """What changes as the screen moves: the buffer (float32 (W, W) OPD in metres, the screen's
         own), the window position, the sub-pixel offsets and the generator's state."""
-        return {"buf": self._buf, "r": int(self._r), "c": int(self._c), "off": self._off,
-                "rng": self._rng.bit_generator.state}
+        return {
+            "buf": self._buf,
+            "r": int(self._r),
+            "c": int(self._c),
+            "off": self._off,
+            "rng": self._rng.bit_generator.state,
+        }
 
     def restore(self, state: dict) -> None:
         """Continue from :meth:`state` of a screen built with the same arguments (bit-identical)."""
         if state["buf"].shape != self._buf.shape:
             raise ValueError(f"screen state buffer {state['buf'].shape}, this screen {self._buf.shape}")
-        self._buf[...] = state["buf"]        # in place: _flat is a view of it
+        self._buf[...] = state["buf"]  # in place: _flat is a view of it
         self._r, self._c = int(state["r"]), int(state["c"])
         self._off[...] = state["off"]
         self._rng.bit_generator.state = state["rng"]

@@ -33,7 +33,7 @@ import numpy as np
 from aosim.optics.zernike import zernike_polynomial
 
 if TYPE_CHECKING:
-    import scipy.sparse   # imported where used: validating a manifest needs none of scipy
+    import scipy.sparse  # imported where used: validating a manifest needs none of scipy
 
 __all__ = ["ZonalDM", "ModalDM", "TipTiltMirror"]
 
@@ -99,7 +99,7 @@ def _fried_corners(cells: np.ndarray) -> np.ndarray:
     act = np.zeros((k + 1, k + 1), dtype=bool)
     for da in (0, 1):
         for db in (0, 1):
-            act[da:da + k, db:db + k] |= cells
+            act[da : da + k, db : db + k] |= cells
     return act
 
 
@@ -165,11 +165,23 @@ class ZonalDM(_Stroke):
     truncation (float), method ("auto" | "dense" | "banded").
     """
 
-    def __init__(self, n_actuators: int, pitch_m: float, coupling: float = 0.15, *,
-                 grid_px: int, pixel_scale_m: float, active=None, valid_subapertures=None,
-                 pupil_diameter_m: float | None = None, obstruction: float = 0.0,
-                 stroke_m: float = math.inf, influence: str = "gaussian",
-                 truncation: float = 1e-10, method: str = "auto"):
+    def __init__(
+        self,
+        n_actuators: int,
+        pitch_m: float,
+        coupling: float = 0.15,
+        *,
+        grid_px: int,
+        pixel_scale_m: float,
+        active=None,
+        valid_subapertures=None,
+        pupil_diameter_m: float | None = None,
+        obstruction: float = 0.0,
+        stroke_m: float = math.inf,
+        influence: str = "gaussian",
+        truncation: float = 1e-10,
+        method: str = "auto",
+    ):
         n = self.n_actuators = int(n_actuators)
         if n < 1:
             raise ValueError("n_actuators must be ≥ 1")
@@ -219,10 +231,10 @@ class ZonalDM(_Stroke):
         u = _window_coords(m, self.pixel_scale_m)
         g = np.exp(self._k * (u[:, None] - pos[None, :]) ** 2)  # (M, N), same along x and y
         g[g < self.truncation] = 0.0
-        self._B = np.ascontiguousarray(g, dtype=np.float32)   # B_y = B_x (square geometry)
-        self._BT = np.ascontiguousarray(self._B.T)             # (N, M)
-        self._C = np.zeros((n, n), dtype=np.float32)            # command grid
-        self._T = np.empty((n, m), dtype=np.float32)            # C · B_xᵀ
+        self._B = np.ascontiguousarray(g, dtype=np.float32)  # B_y = B_x (square geometry)
+        self._BT = np.ascontiguousarray(self._B.T)  # (N, M)
+        self._C = np.zeros((n, n), dtype=np.float32)  # command grid
+        self._T = np.empty((n, m), dtype=np.float32)  # C · B_xᵀ
         self._blocks = self._row_blocks() if self.method == "banded" else None
         self._init_stroke(self.n_commands, stroke_m)
         self._fit_cache = None
@@ -279,7 +291,7 @@ class ZonalDM(_Stroke):
         self._C.reshape(-1)[self._flat_active] = c
         np.matmul(self._C, self._BT, out=self._T)  # T = C · B_xᵀ  (N × M)
         if self._blocks is None:
-            np.matmul(self._B, self._T, out=out)   # S = B_y · T
+            np.matmul(self._B, self._T, out=out)  # S = B_y · T
         else:
             B, T = self._B, self._T
             for r0, r1, a0, a1 in self._blocks:
@@ -311,6 +323,7 @@ class ZonalDM(_Stroke):
         (flattened, stroke ignored). Memory ≈ 8·n_commands·(support)² bytes (support ≈ 7 d / px
         pixels for coupling 0.15): fine for ≲ 100 × 100 actuators on ≲ 500 px, not for 257² on 4200²."""
         import scipy.sparse
+
         m = self.grid_px
         rows_l, cols_l, vals_l = [], [], []
         for i, (a, b) in enumerate(self.actuator_indices):
@@ -322,7 +335,8 @@ class ZonalDM(_Stroke):
             vals_l.append(block.ravel())
         H = scipy.sparse.csc_matrix(
             (np.concatenate(vals_l).astype(dtype), (np.concatenate(rows_l), np.concatenate(cols_l))),
-            shape=(m * m, self.n_commands))
+            shape=(m * m, self.n_commands),
+        )
         return H.tocsr()
 
     # ------------------------------------------------------------------ fitting
@@ -371,8 +385,17 @@ class ModalDM(_Stroke):
     (n_modes·N_p float32 values: e.g. 100 modes on a 4200-px pupil would need 5.5 GB).
     """
 
-    def __init__(self, n_modes: int, grid_px: int, pixel_scale_m: float, diameter_m: float,
-                 first_mode: int = 1, *, obstruction: float = 0.0, stroke_m: float = math.inf):
+    def __init__(
+        self,
+        n_modes: int,
+        grid_px: int,
+        pixel_scale_m: float,
+        diameter_m: float,
+        first_mode: int = 1,
+        *,
+        obstruction: float = 0.0,
+        stroke_m: float = math.inf,
+    ):
         self.n_modes = self.n_commands = int(n_modes)
         if self.n_modes < 1:
             raise ValueError("n_modes must be ≥ 1")
@@ -434,7 +457,7 @@ class ModalDM(_Stroke):
             raise ValueError(f"pupil must be ({self.grid_px}, {self.grid_px}), got {mask.shape}")
         key = mask.tobytes()
         if self._proj_cache is None or self._proj_cache[0] != key:
-            sel = mask.ravel()[self._idx]                       # pupil ∧ disc, on disc pixels
+            sel = mask.ravel()[self._idx]  # pupil ∧ disc, on disc pixels
             A = np.zeros((int(np.count_nonzero(mask)), self.n_modes))
             pos = np.searchsorted(np.flatnonzero(mask.ravel()), self._idx[sel])
             A[pos] = self._Z[:, sel].T
@@ -456,8 +479,7 @@ class TipTiltMirror(_Stroke):
 
     n_commands = 2
 
-    def __init__(self, grid_px: int, pixel_scale_m: float, diameter_m: float, *,
-                 stroke_rad: float = math.inf):
+    def __init__(self, grid_px: int, pixel_scale_m: float, diameter_m: float, *, stroke_rad: float = math.inf):
         self.grid_px = int(grid_px)
         self.pixel_scale_m = float(pixel_scale_m)
         self.diameter_m = float(diameter_m)

@@ -34,8 +34,11 @@ class DMParams:
     altitude_m: float = param(0.0, units="m", ge=0.0, doc="conjugate altitude")
     n_actuators: int = param(17, gt=1, doc="zonal: actuators across (Fried: sub-apertures + 1)")
     coupling: float = param(0.15, gt=0.0, lt=1.0, doc="zonal: influence at the neighbouring actuator")
-    active: str = param("valid_subaps", choices=("valid_subaps", "pupil", "all"),
-                        doc="zonal: corners of valid sub-apertures, of cells touching the pupil, or all")
+    active: str = param(
+        "valid_subaps",
+        choices=("valid_subaps", "pupil", "all"),
+        doc="zonal: corners of valid sub-apertures, of cells touching the pupil, or all",
+    )
     valid_threshold: float = param(0.5, gt=0.0, le=1.0, doc="zonal: as the WFS's, for 'valid_subaps'")
     n_modes: int = param(54, gt=0, doc="modal: Zernike modes")
     first_mode: int = param(2, ge=1, doc="modal: first Noll index (2: skip piston)")
@@ -44,8 +47,10 @@ class DMParams:
 
     def validate(self):
         if self.kind == "zonal" and self.pupil_pixels % (self.n_actuators - 1) and self.active == "valid_subaps":
-            raise ParamError(f"n_actuators: {self.n_actuators - 1} sub-apertures (Fried geometry) do not tile "
-                             f"the {self.pupil_pixels}-px pupil")
+            raise ParamError(
+                f"n_actuators: {self.n_actuators - 1} sub-apertures (Fried geometry) do not tile "
+                f"the {self.pupil_pixels}-px pupil"
+            )
 
     def window_pixels(self) -> int:
         pixel = self.telescope_diameter_m / self.pupil_pixels
@@ -81,24 +86,40 @@ class DeformableMirror(Stage):
     def output_specs(cls, params, run, input_specs):
         dm = _build(params)
         M = params.window_pixels()
-        state = DMStateMeta(dm_kind=params.kind, n_commands=dm.n_commands, altitude_m=params.altitude_m,
-                            calibration_key=content_key([f"{cls.__module__}.{cls.__qualname__}", to_plain(params)]))
+        state = DMStateMeta(
+            dm_kind=params.kind,
+            n_commands=dm.n_commands,
+            altitude_m=params.altitude_m,
+            calibration_key=content_key([f"{cls.__module__}.{cls.__qualname__}", to_plain(params)]),
+        )
         if params.kind == "zonal":
-            influence = InfluenceMeta(kind=dm.influence, coupling=dm.coupling, pitch_m=dm.pitch_m,
-                                      flat_gain=dm.flat_gain)
-            state = dataclasses.replace(state, n_actuators=params.n_actuators, pitch_m=dm.pitch_m,
-                                        coupling=params.coupling, active=dm.active, influence=influence)
-        surface_meta = {"kind": "dm", "heights_m": [params.altitude_m],
-                        "pixel_scale_m": params.telescope_diameter_m / params.pupil_pixels}
-        return {"surface": PortSpec((1, M, M), "float32", "m", surface_meta),
-                "state": PortSpec((dm.n_commands,), "float32", "m", state.to_meta())}
+            influence = InfluenceMeta(
+                kind=dm.influence, coupling=dm.coupling, pitch_m=dm.pitch_m, flat_gain=dm.flat_gain
+            )
+            state = dataclasses.replace(
+                state,
+                n_actuators=params.n_actuators,
+                pitch_m=dm.pitch_m,
+                coupling=params.coupling,
+                active=dm.active,
+                influence=influence,
+            )
+        surface_meta = {
+            "kind": "dm",
+            "heights_m": [params.altitude_m],
+            "pixel_scale_m": params.telescope_diameter_m / params.pupil_pixels,
+        }
+        return {
+            "surface": PortSpec((1, M, M), "float32", "m", surface_meta),
+            "state": PortSpec((dm.n_commands,), "float32", "m", state.to_meta()),
+        }
 
     def setup(self, ctx):
         self.dm = _build(self.params)
         M = self.params.window_pixels()
         self.surface = np.zeros((1, M, M), np.float32)
         self.applied = np.zeros(self.dm.n_commands, np.float32)
-        self.offset = np.zeros(self.dm.n_commands, np.float32)   # added to the commands (live-settable)
+        self.offset = np.zeros(self.dm.n_commands, np.float32)  # added to the commands (live-settable)
         self.slice = None
         spec = ctx.input_specs.get("commands")
         if spec is not None:
@@ -132,15 +153,27 @@ class DeformableMirror(Stage):
         return {"offset": self.offset, "applied": self.applied}
 
     def finish(self):
-        return {"dms": {self.name: {"kind": self.params.kind, "n_commands": int(self.dm.n_commands),
-                                    "saturations": int(self.dm.total_saturations)}}}
+        return {
+            "dms": {
+                self.name: {
+                    "kind": self.params.kind,
+                    "n_commands": int(self.dm.n_commands),
+                    "saturations": int(self.dm.total_saturations),
+                }
+            }
+        }
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
         """Applied commands, the live offset, the surface (m) and the saturation counters."""
-        return {"applied": self.applied, "offset": self.offset, "surface": self.surface,
-                "total_saturations": int(self.dm.total_saturations), "n_saturated": int(self.dm.n_saturated),
-                "saturated": self.dm.saturated}
+        return {
+            "applied": self.applied,
+            "offset": self.offset,
+            "surface": self.surface,
+            "total_saturations": int(self.dm.total_saturations),
+            "n_saturated": int(self.dm.n_saturated),
+            "saturated": self.dm.saturated,
+        }
 
     def restore(self, state: dict) -> None:
         self.applied[...] = state["applied"]

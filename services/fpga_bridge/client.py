@@ -23,7 +23,7 @@ from aosim.errors import AosimError
 from aosim.services.fpga_bridge import protocol as pr
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-READY_GUARD_S = 120.0   # the longest a starting device may take to say READY (s): a hang guard
+READY_GUARD_S = 120.0  # the longest a starting device may take to say READY (s): a hang guard
 
 
 class DeviceError(AosimError):
@@ -39,7 +39,7 @@ def _kill(proc: subprocess.Popen, sock: socket.socket | None, tmpdir: str | None
         pass
     if proc.poll() is None:
         try:
-            os.kill(proc.pid, signal.SIGCONT)   # a stopped process cannot act on SIGTERM
+            os.kill(proc.pid, signal.SIGCONT)  # a stopped process cannot act on SIGTERM
         except OSError:
             pass
         proc.terminate()
@@ -66,12 +66,12 @@ def _kill(proc: subprocess.Popen, sock: socket.socket | None, tmpdir: str | None
             pass
 
 
-CONFIGURE_TIMEOUT_S = 120.0   # longest wait for a phase device's CONFIGURE (kernel compilation)
+CONFIGURE_TIMEOUT_S = 120.0  # longest wait for a phase device's CONFIGURE (kernel compilation)
 
 #: device kind -> (module run as the device process, its arguments)
 DEVICE_PROGRAMS = {
-    "emulated": ("aosim.services.fpga_bridge.device", ()),                         # fixed-point FPGA model
-    "gpu": ("aosim.services.fpga_bridge.gpu_device", ("--backend", "cupy")),       # float32 on a CUDA GPU
+    "emulated": ("aosim.services.fpga_bridge.device", ()),  # fixed-point FPGA model
+    "gpu": ("aosim.services.fpga_bridge.gpu_device", ("--backend", "cupy")),  # float32 on a CUDA GPU
     "array-cpu": ("aosim.services.fpga_bridge.gpu_device", ("--backend", "numpy")),  # the GPU program on the CPU
 }
 
@@ -85,8 +85,9 @@ class DeviceClient:
     arguments for the device (tests).
     """
 
-    def __init__(self, kind: str = "emulated", timeout_s: float = 5.0, transport: str = "unix",
-                 device_args: tuple[str, ...] = ()):
+    def __init__(
+        self, kind: str = "emulated", timeout_s: float = 5.0, transport: str = "unix", device_args: tuple[str, ...] = ()
+    ):
         if kind not in DEVICE_PROGRAMS:
             raise DeviceError(f"device {kind!r}: expected one of {', '.join(DEVICE_PROGRAMS)}")
         module, program_args = DEVICE_PROGRAMS[kind]
@@ -100,8 +101,13 @@ class DeviceClient:
             addr_args = ["--port", "0"]
         env = dict(os.environ)
         env["PYTHONPATH"] = str(REPO_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self.proc = subprocess.Popen([sys.executable, "-m", module, *addr_args, *program_args, *device_args],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=str(REPO_ROOT), env=env)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", module, *addr_args, *program_args, *device_args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            cwd=str(REPO_ROOT),
+            env=env,
+        )
         self.sock = None
         self._finalizer = weakref.finalize(self, _kill, self.proc, None, self.tmpdir)
         self.name = f"{kind} device (pid {self.proc.pid})"
@@ -156,19 +162,24 @@ class DeviceClient:
             reply = pr.recv(self.sock)
         except socket.timeout:
             self.close()
-            raise DeviceError(f"{self.name} did not answer {what} within timeout_s = {wait} s "
-                              "(device hung or stopped); the loop is aborted") from None
+            raise DeviceError(
+                f"{self.name} did not answer {what} within timeout_s = {wait} s "
+                "(device hung or stopped); the loop is aborted"
+            ) from None
         except (OSError, pr.ProtocolError) as e:
             rc = self.proc.poll()
             self.close()
-            raise DeviceError(f"{self.name} failed during {what}: {e}"
-                              + (f" (device exited with status {rc})" if rc is not None else "")) from None
+            raise DeviceError(
+                f"{self.name} failed during {what}: {e}"
+                + (f" (device exited with status {rc})" if rc is not None else "")
+            ) from None
         if reply.get("type") == "ERROR":
             raise DeviceError(f"{self.name} refused {what}: {reply.get('code')}: {reply.get('message')}")
         if reply.get("type") != expect or reply.get("seq") != self.seq:
             self.close()
-            raise DeviceError(f"{self.name}: expected {expect} seq {self.seq}, got {reply.get('type')} "
-                              f"seq {reply.get('seq')}")
+            raise DeviceError(
+                f"{self.name}: expected {expect} seq {self.seq}, got {reply.get('type')} seq {reply.get('seq')}"
+            )
         return reply
 
     def hello(self, versions=pr.SUPPORTED_VERSIONS) -> dict:
@@ -199,12 +210,21 @@ class DeviceClient:
         # the device compiles its kernels and plans the FFTs here: allow more than a frame's timeout
         return self.request(msg, "STATUS", timeout_s=max(self.timeout_s, CONFIGURE_TIMEOUT_S))
 
-    def frame_phase(self, opd: np.ndarray, flux: float, noise: bool,
-                    want_images: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    def frame_phase(
+        self, opd: np.ndarray, flux: float, noise: bool, want_images: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """Send a pupil OPD float32 (n, n) m → (centroids float32 (B, 2) px, images float32
         (B, P, P) e⁻ or None)."""
-        r = self.request({"type": "FRAME", "opd": pr.pack_array(opd, "float32"), "flux": float(flux),
-                          "noise": bool(noise), "want_images": bool(want_images)}, "SLOPES")
+        r = self.request(
+            {
+                "type": "FRAME",
+                "opd": pr.pack_array(opd, "float32"),
+                "flux": float(flux),
+                "noise": bool(noise),
+                "want_images": bool(want_images),
+            },
+            "SLOPES",
+        )
         images = pr.unpack_array(r["images"], "float32") if "images" in r else None
         return pr.unpack_array(r["centroids"], "float32"), images
 

@@ -19,10 +19,14 @@ from aosim.services.fpga_bridge import protocol as pr
 
 DEVICE_NAME = "aosim-emulated-fpga"
 CAPABILITIES = {
-    "inputs": ["images_f32"],        # spot images (photons / e⁻) only; phase input is not accepted
+    "inputs": ["images_f32"],  # spot images (photons / e⁻) only; phase input is not accepted
     "centroiders": ["cog", "tcog"],
-    "max_pixel_bits": fx.MAX_PIXEL_BITS, "max_acc_bits": fx.MAX_ACC_BITS, "max_out_bits": fx.MAX_OUT_BITS,
-    "max_frac_bits": fx.MAX_FRAC_BITS, "max_P": fx.MAX_P, "max_n_valid": 65535,
+    "max_pixel_bits": fx.MAX_PIXEL_BITS,
+    "max_acc_bits": fx.MAX_ACC_BITS,
+    "max_out_bits": fx.MAX_OUT_BITS,
+    "max_frac_bits": fx.MAX_FRAC_BITS,
+    "max_P": fx.MAX_P,
+    "max_n_valid": 65535,
     "reference_subtraction": "device",
 }
 
@@ -54,8 +58,15 @@ def run_session(conn: socket.socket, versions, hello: dict, configure, frame) ->
         if t == "HELLO":
             common = sorted(set(int(v) for v in msg.get("versions", [])) & set(versions))
             if not common:
-                pr.send(conn, error(seq, "VERSION", f"no common protocol version: client offers "
-                                    f"{msg.get('versions')}, device supports {list(versions)}"))
+                pr.send(
+                    conn,
+                    error(
+                        seq,
+                        "VERSION",
+                        f"no common protocol version: client offers "
+                        f"{msg.get('versions')}, device supports {list(versions)}",
+                    ),
+                )
                 return
             version = common[-1]
             pr.send(conn, {"type": "HELLO", "seq": seq, "version": version, "pid": os.getpid(), **hello})
@@ -80,8 +91,9 @@ def run_session(conn: socket.socket, versions, hello: dict, configure, frame) ->
                 frames += 1
                 pr.send(conn, {"type": "SLOPES", "seq": seq, **fields})
         elif t == "STATUS":
-            pr.send(conn, {"type": "STATUS", "seq": seq, "state": "configured" if configured else "idle",
-                           "frames": frames})
+            pr.send(
+                conn, {"type": "STATUS", "seq": seq, "state": "configured" if configured else "idle", "frames": frames}
+            )
         elif t == "BYE":
             pr.send(conn, {"type": "STATUS", "seq": seq, "state": "closed", "frames": frames})
             return
@@ -95,15 +107,21 @@ def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
 
     def configure(msg):
         ref = msg.get("reference_q")
-        d = fx.Design(n_valid=int(msg["n_valid"]), P=int(msg["P"]), pixel_bits=int(msg["pixel_bits"]),
-                      pixel_gain=float(msg["pixel_gain"]), acc_bits=int(msg["acc_bits"]),
-                      frac_bits=int(msg["frac_bits"]), out_bits=int(msg["out_bits"]),
-                      centroider=str(msg.get("centroider", "cog")),
-                      threshold_q16=int(msg.get("threshold_q16", 0)),
-                      reference_q=None if ref is None else pr.unpack_array(ref, "int64"))
+        d = fx.Design(
+            n_valid=int(msg["n_valid"]),
+            P=int(msg["P"]),
+            pixel_bits=int(msg["pixel_bits"]),
+            pixel_gain=float(msg["pixel_gain"]),
+            acc_bits=int(msg["acc_bits"]),
+            frac_bits=int(msg["frac_bits"]),
+            out_bits=int(msg["out_bits"]),
+            centroider=str(msg.get("centroider", "cog")),
+            threshold_q16=int(msg.get("threshold_q16", 0)),
+            reference_q=None if ref is None else pr.unpack_array(ref, "int64"),
+        )
         d.check()
         state["design"] = d
-        return {"lsb_px": 2.0 ** -d.frac_bits}
+        return {"lsb_px": 2.0**-d.frac_bits}
 
     def frame(msg):
         design = state["design"]
@@ -111,8 +129,7 @@ def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
         if img.shape != (design.n_valid, design.P, design.P):
             raise ValueError(f"images shape {img.shape}, configured ({design.n_valid}, {design.P}, {design.P})")
         words, flags, diag = fx.pipeline(img, design)
-        return {"slopes": pr.pack_array(words, "int32"), "lsb_px": 2.0 ** -design.frac_bits,
-                "flags": int(flags), **diag}
+        return {"slopes": pr.pack_array(words, "int32"), "lsb_px": 2.0**-design.frac_bits, "flags": int(flags), **diag}
 
     run_session(conn, argv_versions, {"device": DEVICE_NAME, "capabilities": CAPABILITIES}, configure, frame)
 
@@ -122,8 +139,11 @@ def main(argv=None) -> int:
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--socket", help="Unix domain socket path")
     g.add_argument("--port", type=int, help="TCP port on 127.0.0.1 (0: any)")
-    ap.add_argument("--versions", default=",".join(map(str, pr.SUPPORTED_VERSIONS)),
-                    help="protocol versions this device speaks (tests use it to provoke a mismatch)")
+    ap.add_argument(
+        "--versions",
+        default=",".join(map(str, pr.SUPPORTED_VERSIONS)),
+        help="protocol versions this device speaks (tests use it to provoke a mismatch)",
+    )
     a = ap.parse_args(argv)
     versions = tuple(int(v) for v in a.versions.split(","))
     return listen(a.socket, a.port, lambda conn: serve(conn, versions))

@@ -12,11 +12,11 @@ import dataclasses
 import numpy as np
 
 # status flags (PROTOCOL.md §3, SLOPES.flags)
-PIX_SAT = 1      # a pixel hit 2^pixel_bits − 1
-PIX_NEG = 2      # a negative input pixel was clipped to 0
-ACC_SAT = 4      # an accumulator saturated
-OUT_SAT = 8      # a centroid or slope word saturated to out_bits
-ZERO_FLUX = 16   # a spot's Σ I was 0 (its centroid is 0)
+PIX_SAT = 1  # a pixel hit 2^pixel_bits − 1
+PIX_NEG = 2  # a negative input pixel was clipped to 0
+ACC_SAT = 4  # an accumulator saturated
+OUT_SAT = 8  # a centroid or slope word saturated to out_bits
+ZERO_FLUX = 16  # a spot's Σ I was 0 (its centroid is 0)
 FLAG_NAMES = {PIX_SAT: "PIX_SAT", PIX_NEG: "PIX_NEG", ACC_SAT: "ACC_SAT", OUT_SAT: "OUT_SAT", ZERO_FLUX: "ZERO_FLUX"}
 
 MAX_PIXEL_BITS, MAX_ACC_BITS, MAX_OUT_BITS, MAX_FRAC_BITS, MAX_P = 32, 62, 32, 24, 64
@@ -29,13 +29,13 @@ class Design:
     n_valid: int
     P: int
     pixel_bits: int = 16
-    pixel_gain: float = 1.0          # LSB per photon (e⁻) of the input images
+    pixel_gain: float = 1.0  # LSB per photon (e⁻) of the input images
     acc_bits: int = 48
     frac_bits: int = 10
     out_bits: int = 24
-    centroider: str = "cog"          # "cog" or "tcog"
-    threshold_q16: int = 0           # tcog: threshold fraction of the spot maximum, unsigned Q0.16
-    reference_q: np.ndarray | None = None   # int (2·n_valid,) [rx…, ry…] in Q(frac_bits) pixels
+    centroider: str = "cog"  # "cog" or "tcog"
+    threshold_q16: int = 0  # tcog: threshold fraction of the spot maximum, unsigned Q0.16
+    reference_q: np.ndarray | None = None  # int (2·n_valid,) [rx…, ry…] in Q(frac_bits) pixels
 
     def check(self) -> None:
         if not (1 <= self.pixel_bits <= MAX_PIXEL_BITS):
@@ -160,17 +160,33 @@ def pixel_bound_px(images: np.ndarray, d: Design, centroids_px: np.ndarray) -> n
     return np.concatenate([bx, by])
 
 
-def design_for_sensor(sensor, pixel_bits: int = 16, frac_bits: int = 10, acc_bits: int = 48, out_bits: int = 24,
-                      flux: float = 1.0, pixel_gain: float = 0.0, centroider: str = "cog",
-                      threshold: float = 0.0) -> dict:
+def design_for_sensor(
+    sensor,
+    pixel_bits: int = 16,
+    frac_bits: int = 10,
+    acc_bits: int = 48,
+    out_bits: int = 24,
+    flux: float = 1.0,
+    pixel_gain: float = 0.0,
+    centroider: str = "cog",
+    threshold: float = 0.0,
+) -> dict:
     """CONFIGURE fields for a ShackHartmann ``sensor``: geometry, word widths, the pixel gain that maps
     ``flux`` photons (a full sub-aperture) to full scale unless ``pixel_gain`` is given, and the
     reference centroids rounded to Q(frac_bits) pixels (PROTOCOL.md §4)."""
     s = sensor.pixel_scale_rad
     gain = pixel_gain or ((1 << pixel_bits) - 1) / max(flux, 1e-30)
     ref_px = sensor.reference.astype(np.float64) / s
-    return dict(n_valid=sensor.n_valid, P=sensor.P, pixel_scale_rad=float(s), pixel_bits=pixel_bits,
-                pixel_gain=float(gain), acc_bits=acc_bits, frac_bits=frac_bits, out_bits=out_bits,
-                centroider=centroider,
-                threshold_q16=int(np.floor(threshold * 65536 + 0.5)) if centroider == "tcog" else 0,
-                reference_q=np.floor(ref_px * 2.0 ** frac_bits + 0.5).astype(np.int64))
+    return dict(
+        n_valid=sensor.n_valid,
+        P=sensor.P,
+        pixel_scale_rad=float(s),
+        pixel_bits=pixel_bits,
+        pixel_gain=float(gain),
+        acc_bits=acc_bits,
+        frac_bits=frac_bits,
+        out_bits=out_bits,
+        centroider=centroider,
+        threshold_q16=int(np.floor(threshold * 65536 + 0.5)) if centroider == "tcog" else 0,
+        reference_q=np.floor(ref_px * 2.0**frac_bits + 0.5).astype(np.int64),
+    )

@@ -27,9 +27,15 @@ from aosim.services.fpga_bridge.phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARR
 
 
 def capabilities(backend: str, description: str) -> dict:
-    return {"inputs": ["phase_f32"], "centroiders": ["cog", "tcog", "wcog"], "arithmetic": "float32",
-            "noise": ["photon", "read", "background", "dark", "adc"], "reference_subtraction": "host",
-            "backend": backend, "accelerator": description}
+    return {
+        "inputs": ["phase_f32"],
+        "centroiders": ["cog", "tcog", "wcog"],
+        "arithmetic": "float32",
+        "noise": ["photon", "read", "background", "dark", "adc"],
+        "reference_subtraction": "host",
+        "backend": backend,
+        "accelerator": description,
+    }
 
 
 def _tables(msg: dict) -> dict:
@@ -70,11 +76,11 @@ def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
             new = PhasePipeline(xp, _tables(msg), seed)
             warm_up(new, xp)
         except (KeyError, ValueError, TypeError, pr.ProtocolError):
-            raise                    # a bad request: ERROR CONFIG with its message
-        except Exception as e:   # the accelerator failed (out of memory, a CUDA library): say so
+            raise  # a bad request: ERROR CONFIG with its message
+        except Exception as e:  # the accelerator failed (out of memory, a CUDA library): say so
             raise Refusal("CONFIG", f"device failure: {type(e).__name__}: {e}") from None
         if old is not None and old.seed == seed:
-            new.random = old.random        # a reconfiguration continues the noise stream
+            new.random = old.random  # a reconfiguration continues the noise stream
         state["pipeline"] = new
         return {}
 
@@ -84,13 +90,13 @@ def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
         if opd.shape != (pipeline.n, pipeline.n):
             raise ValueError(f"opd shape {opd.shape}, configured ({pipeline.n}, {pipeline.n})")
         if not np.isfinite(opd).all():
-            raise ValueError("opd has non-finite values")   # CuPy's Poisson would give 0, not fail
+            raise ValueError("opd has non-finite values")  # CuPy's Poisson would give 0, not fail
         flux = float(msg["flux"])
         if not np.isfinite(flux) or flux < 0:
             raise ValueError(f"flux {flux}: expected a finite value ≥ 0")
         try:
             cents, images = pipeline.frame(opd, flux, bool(msg.get("noise", False)))
-        except Exception as e:   # a device failure answers ERROR; the bridge stops the loop by name
+        except Exception as e:  # a device failure answers ERROR; the bridge stops the loop by name
             raise Refusal("FRAME", f"device failure: {type(e).__name__}: {e}") from None
         reply = {"centroids": pr.pack_array(_host(xp, cents), "float32")}
         if msg.get("want_images"):

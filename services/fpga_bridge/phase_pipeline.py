@@ -53,7 +53,7 @@ def gpu_available() -> tuple[bool, str]:
         probe = cupy.fft.fft2(x, s=(8, 8), axes=(1, 2)).real.reshape(16, 8) @ cupy.ones((8, 2), cupy.float32)
         probe = probe + cupy.random.RandomState(1).poisson(cupy.ones(4, cupy.float32)).sum()
         probe.get()
-    except Exception as exc:   # no driver, missing cuFFT/cuBLAS/cuRAND/NVRTC, out of memory …
+    except Exception as exc:  # no driver, missing cuFFT/cuBLAS/cuRAND/NVRTC, out of memory …
         return False, f"CuPy cannot run on the GPU ({type(exc).__name__}: {exc})"
     return True, f"{name} (CUDA device 0 of {n})"
 
@@ -72,17 +72,28 @@ def tables_from_sensor(sensor, detector=None) -> dict:
     c = sensor.centroider
     img = sensor.image_tables()
     t = {
-        "n": sensor.n, "u": sensor.phase_oversampling, "B": sensor.n_valid, "pu": sensor.p * sensor.phase_oversampling,
-        "N": sensor.fft_size, "P": sensor.P, "wavenumber": img["wavenumber"],
-        "gather": img["gather"].astype(np.int32), "amplitude": np.ascontiguousarray(img["amplitude"], np.float32),
+        "n": sensor.n,
+        "u": sensor.phase_oversampling,
+        "B": sensor.n_valid,
+        "pu": sensor.p * sensor.phase_oversampling,
+        "N": sensor.fft_size,
+        "P": sensor.P,
+        "wavenumber": img["wavenumber"],
+        "gather": img["gather"].astype(np.int32),
+        "amplitude": np.ascontiguousarray(img["amplitude"], np.float32),
         "pixel_matrix_t": np.ascontiguousarray(img["pixel_matrix_t"], np.float32),
         "moments": moment_matrix(sensor.P, np.float32),
         "fraction": np.asarray(sensor.illuminated_fraction, np.float32),
-        "centroider": c.method, "threshold": c.threshold, "threshold_mode": c.threshold_mode,
+        "centroider": c.method,
+        "threshold": c.threshold,
+        "threshold_mode": c.threshold_mode,
     }
     if sensor.phase_oversampling > 1:
-        t.update(os_lo=img["os_lo"].astype(np.int32), os_hi=img["os_hi"].astype(np.int32),
-                 os_w=np.asarray(img["os_w"], np.float32))
+        t.update(
+            os_lo=img["os_lo"].astype(np.int32),
+            os_hi=img["os_hi"].astype(np.int32),
+            os_w=np.asarray(img["os_w"], np.float32),
+        )
     if c.method == "wcog":
         t["weights"] = np.ascontiguousarray(c.weights, np.float32)
     t["detector"] = None if detector is None else dataclasses.asdict(detector)
@@ -109,8 +120,10 @@ class PhasePipeline:
         self.n, self.u, self.B, self.pu, self.N, self.P = (int(t[k]) for k in ("n", "u", "B", "pu", "N", "P"))
         B, pu, N, P = self.B, self.pu, self.N, self.P
         if tuple(np.shape(t["gather"])) != (B, pu, pu) or tuple(np.shape(t["pixel_matrix_t"])) != (N, P):
-            raise ValueError(f"tables: gather {np.shape(t['gather'])} / pixel_matrix_t "
-                             f"{np.shape(t['pixel_matrix_t'])} do not match B={B}, p'={pu}, N={N}, P={P}")
+            raise ValueError(
+                f"tables: gather {np.shape(t['gather'])} / pixel_matrix_t "
+                f"{np.shape(t['pixel_matrix_t'])} do not match B={B}, p'={pu}, N={N}, P={P}"
+            )
         if N < pu:
             raise ValueError(f"tables: FFT size N={N} is smaller than the sub-aperture's {pu} samples")
         # CuPy's take wraps out-of-range indices silently (NumPy raises): check them here, on the host
@@ -138,7 +151,7 @@ class PhasePipeline:
         self.weights = xp.asarray(t["weights"], dtype=f32) if self.method == "wcog" else None
         self.detector = t.get("detector")
         self.seed = int(seed)
-        if not 0 <= self.seed < 2 ** 32:
+        if not 0 <= self.seed < 2**32:
             raise ValueError(f"seed {seed}: expected 0 ≤ seed < 2**32")
         # CuPy seeds element i with seed + i: seeds 2³² apart keep two sensors' streams from overlapping
         self.random = xp.random.RandomState(self.seed if xp is np else self.seed << 32)
@@ -162,11 +175,11 @@ class PhasePipeline:
         ph = xp.take(opd.reshape(-1), self.gather) * self.k
         field = (xp.cos(ph) * self.amp).astype(xp.complex64)
         field += (xp.sin(ph) * self.amp) * np.complex64(1j)
-        spec = xp.fft.fft2(field, s=(N, N), axes=(1, 2))          # zero-padded at the high end
+        spec = xp.fft.fft2(field, s=(N, N), axes=(1, 2))  # zero-padded at the high end
         intensity = (spec.real * spec.real + spec.imag * spec.imag).astype(xp.float32, copy=False)
-        u = xp.matmul(intensity.reshape(B * N, N), self.WT)        # (b, ny, jx): x integrated
+        u = xp.matmul(intensity.reshape(B * N, N), self.WT)  # (b, ny, jx): x integrated
         ut = xp.ascontiguousarray(u.reshape(B, N, P).transpose(0, 2, 1))
-        v = xp.matmul(ut.reshape(B * P, N), self.WT)               # (b, jx, jy): y integrated
+        v = xp.matmul(ut.reshape(B * P, N), self.WT)  # (b, jx, jy): y integrated
         img = xp.ascontiguousarray(v.reshape(B, P, P).transpose(0, 2, 1)) * np.float32(flux)
         return xp.maximum(img, np.float32(0.0))
 

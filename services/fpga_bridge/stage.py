@@ -42,11 +42,15 @@ def resolve_device(device: str) -> str:
 
 @dataclasses.dataclass
 class FPGABridgeParams(ShackHartmannParams):
-    device: str = param("auto", choices=("auto", "emulated", "gpu", "array-cpu"),
-                        doc="auto: 'gpu' where CuPy sees a GPU, else 'emulated' (fixed-point FPGA)")
+    device: str = param(
+        "auto",
+        choices=("auto", "emulated", "gpu", "array-cpu"),
+        doc="auto: 'gpu' where CuPy sees a GPU, else 'emulated' (fixed-point FPGA)",
+    )
     pixel_bits: int = param(16, ge=1, le=fx.MAX_PIXEL_BITS, doc="unsigned pixel word width")
-    pixel_gain: float = param(0.0, ge=0.0, units="LSB/e-",
-                              doc="0: auto = (2^pixel_bits − 1) / photons of a full sub-aperture")
+    pixel_gain: float = param(
+        0.0, ge=0.0, units="LSB/e-", doc="0: auto = (2^pixel_bits − 1) / photons of a full sub-aperture"
+    )
     acc_bits: int = param(48, ge=2, le=fx.MAX_ACC_BITS, doc="accumulator width (Σ I unsigned, Σ x·I signed)")
     frac_bits: int = param(10, ge=0, le=fx.MAX_FRAC_BITS, doc="fractional bits of the centroid output")
     out_bits: int = param(24, ge=2, le=fx.MAX_OUT_BITS, doc="signed centroid / slope word width")
@@ -55,8 +59,10 @@ class FPGABridgeParams(ShackHartmannParams):
     def validate(self):
         super().validate()
         if self.centroider == "wcog" and self.device == "emulated":
-            raise ParamError("centroider: the emulated FPGA device implements 'cog' and 'tcog' only, not 'wcog' "
-                             "(the 'gpu' and 'array-cpu' devices do all three)")
+            raise ParamError(
+                "centroider: the emulated FPGA device implements 'cog' and 'tcog' only, not 'wcog' "
+                "(the 'gpu' and 'array-cpu' devices do all three)"
+            )
 
 
 class FPGABridgeWFS(Stage):
@@ -66,7 +72,7 @@ class FPGABridgeWFS(Stage):
     outputs = sh.OUTPUTS
     Params = FPGABridgeParams
     live_params = sh.LIVE_PARAMS
-    client: DeviceClient | None = None   # the device connection, from setup until finish/close
+    client: DeviceClient | None = None  # the device connection, from setup until finish/close
 
     @classmethod
     def output_specs(cls, params, run, input_specs):
@@ -84,17 +90,27 @@ class FPGABridgeWFS(Stage):
         if p.device == "auto":
             (ctx.log or print)(f"[{self.name}] device auto → {self.kind} ({gpu_available()[1]})")
         if self.kind == "emulated" and p.centroider == "wcog":
-            raise ParamError(f"{self.name}.centroider: 'wcog' needs the 'gpu' or 'array-cpu' device; "
-                             "the emulated FPGA (chosen by device = 'auto' here: no GPU) does cog and tcog only")
+            raise ParamError(
+                f"{self.name}.centroider: 'wcog' needs the 'gpu' or 'array-cpu' device; "
+                "the emulated FPGA (chosen by device = 'auto' here: no GPU) does cog and tcog only"
+            )
         self.client = DeviceClient(self.kind, timeout_s=p.timeout_s)
         self.client.hello()
         if self.kind == "emulated":
-            self.design = fx.design_for_sensor(self.sensor, p.pixel_bits, p.frac_bits, p.acc_bits, p.out_bits,
-                                               flux=self.parts.flux, pixel_gain=p.pixel_gain, centroider=p.centroider,
-                                               threshold=p.threshold)
+            self.design = fx.design_for_sensor(
+                self.sensor,
+                p.pixel_bits,
+                p.frac_bits,
+                p.acc_bits,
+                p.out_bits,
+                flux=self.parts.flux,
+                pixel_gain=p.pixel_gain,
+                centroider=p.centroider,
+                threshold=p.threshold,
+            )
             self.client.configure(**self.design)
         else:
-            self.device_seed = int(self.rng.integers(2 ** 32))   # the device draws the noise (RandomState seed range)
+            self.device_seed = int(self.rng.integers(2**32))  # the device draws the noise (RandomState seed range)
             self.client.configure_phase(tables_from_sensor(self.sensor, self.parts.detector), self.device_seed)
         self.flags_seen = 0
         self.frames = 0
@@ -103,7 +119,7 @@ class FPGABridgeWFS(Stage):
         return {"reference": self.sensor.reference}
 
     def params_changed(self, path: str) -> None:
-        self.parts.noise_changed()   # flux (sent with every frame) and the detector model
+        self.parts.noise_changed()  # flux (sent with every frame) and the detector model
         if self.kind != "emulated" and self.client is not None and path.split(".")[0] == "read_noise_e":
             self.client.configure_phase(tables_from_sensor(self.sensor, self.parts.detector), self.device_seed)
         # emulated: the device's pixel gain stays as configured
@@ -136,8 +152,16 @@ class FPGABridgeWFS(Stage):
     def finish(self) -> dict:
         info = {}
         if self.client is not None:
-            info = {"wfs_device": {self.name: {"kind": self.kind, "device": self.client.name,
-                                               "frames": self.frames, "flags": self.flags_seen}}}
+            info = {
+                "wfs_device": {
+                    self.name: {
+                        "kind": self.kind,
+                        "device": self.client.name,
+                        "frames": self.frames,
+                        "flags": self.flags_seen,
+                    }
+                }
+            }
             self.client.close()
             self.client = None
         return info
@@ -152,11 +176,17 @@ class FPGABridgeWFS(Stage):
         "gpu" and "array-cpu" devices draw the noise in the device process, whose generator
         PROTOCOL.md v1 cannot read back: with noise on they cannot be checkpointed (an error)."""
         if self.kind != "emulated" and self.params.noise:
-            raise AosimError(f"{self.name}: device {self.kind!r} with noise on cannot be checkpointed (its noise "
-                             f"generator lives in the device process); use run.checkpoint_every = 0, or "
-                             f"device = 'emulated'")
-        return {"rng": self.rng.bit_generator.state, "reference": self.sensor.reference,
-                "frames": int(self.frames), "flags_seen": int(self.flags_seen)}
+            raise AosimError(
+                f"{self.name}: device {self.kind!r} with noise on cannot be checkpointed (its noise "
+                f"generator lives in the device process); use run.checkpoint_every = 0, or "
+                f"device = 'emulated'"
+            )
+        return {
+            "rng": self.rng.bit_generator.state,
+            "reference": self.sensor.reference,
+            "frames": int(self.frames),
+            "flags_seen": int(self.flags_seen),
+        }
 
     def restore(self, state: dict) -> None:
         self.rng.bit_generator.state = state["rng"]

@@ -57,8 +57,16 @@ class Integrator:
     clipped at the last step.
     """
 
-    def __init__(self, n_commands: int, gain, leak=0.0, delay_frames: int = 0, stroke=None,
-                 saturate: Callable[[np.ndarray], None] | None = None, reconstructor=None):
+    def __init__(
+        self,
+        n_commands: int,
+        gain,
+        leak=0.0,
+        delay_frames: int = 0,
+        stroke=None,
+        saturate: Callable[[np.ndarray], None] | None = None,
+        reconstructor=None,
+    ):
         self.n_commands = int(n_commands)
         self.gain = self._param(gain, "gain")
         self.leak = self._param(leak, "leak")
@@ -110,8 +118,8 @@ class Integrator:
             raise ValueError(f"error must have shape ({self.n_commands},), got {e.shape}")
         if self.delay_frames:
             slot = self._fifo[self._head]
-            self._tmp[:] = slot                      # Δ_{k−D}
-            slot[:] = e                              # Δ_k waits D frames
+            self._tmp[:] = slot  # Δ_{k−D}
+            slot[:] = e  # Δ_k waits D frames
             self._head = (self._head + 1) % self.delay_frames
             use = self._tmp
         else:

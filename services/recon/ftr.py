@@ -176,9 +176,14 @@ def _line_fill(valid_lines: np.ndarray, n_box: int):
         prv.append(r * N + a)
         nxt.append(r * N + b)
         wts.append(w)
-    cat = (lambda x, dt: np.concatenate(x).astype(dt) if x else np.zeros(0, dt))  # noqa: E731
-    return (cat(tgt, np.int64), cat(prv, np.int64), cat(nxt, np.int64), cat(wts, float),
-            np.array(empty, dtype=np.int64))
+    cat = lambda x, dt: np.concatenate(x).astype(dt) if x else np.zeros(0, dt)  # noqa: E731
+    return (
+        cat(tgt, np.int64),
+        cat(prv, np.int64),
+        cat(nxt, np.int64),
+        cat(wts, float),
+        np.array(empty, dtype=np.int64),
+    )
 
 
 class _ZeroCurlHoles:
@@ -200,6 +205,7 @@ class _ZeroCurlHoles:
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
         from scipy import ndimage
+
         Ny, Nx = V.shape
         box = V[:ny, :nx]
         lab, n_lab = ndimage.label(~box)
@@ -215,12 +221,21 @@ class _ZeroCurlHoles:
         nm = int(box.sum())
         # blocks (top-left cell (i, j)) that contain a hole cell and no cell outside pupil ∪ hole
         known = box | hole
-        blk = (hole[:-1, :-1] | hole[1:, :-1] | hole[:-1, 1:] | hole[1:, 1:]) & \
-              (known[:-1, :-1] & known[1:, :-1] & known[:-1, 1:] & known[1:, 1:])
+        blk = (hole[:-1, :-1] | hole[1:, :-1] | hole[:-1, 1:] | hole[1:, 1:]) & (
+            known[:-1, :-1] & known[1:, :-1] & known[:-1, 1:] & known[1:, 1:]
+        )
         bi, bj = np.nonzero(blk)
         rows_h, cols_h, vals_h, rows_m, cols_m, vals_m = [], [], [], [], [], []
-        terms = [(1, 0, 0, 1.0), (1, 1, 0, 1.0), (0, 0, 0, -1.0), (0, 1, 0, -1.0),      # sx
-                 (0, 1, 1, -1.0), (1, 1, 1, -1.0), (0, 0, 1, 1.0), (1, 0, 1, 1.0)]      # sy
+        terms = [
+            (1, 0, 0, 1.0),
+            (1, 1, 0, 1.0),
+            (0, 0, 0, -1.0),
+            (0, 1, 0, -1.0),  # sx
+            (0, 1, 1, -1.0),
+            (1, 1, 1, -1.0),
+            (0, 0, 1, 1.0),
+            (1, 0, 1, 1.0),
+        ]  # sy
         r = np.arange(bi.size)
         for di, dj, comp, w in terms:
             ci, cj = bi + di, bj + dj
@@ -238,11 +253,15 @@ class _ZeroCurlHoles:
         # block instead of two per hole cell (the curl equations of a hole are ≈ half its slopes)
         A = (Ch @ self._ChT).tocsc()
         eps = 1e-12 * float(A.diagonal().max())
-        self._lu = spla.splu((A + eps * sp.identity(A.shape[0], format="csc")).tocsc(),
-                             permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
-        hi, hj = np.nonzero(hole)                             # row-major = hidx order
+        self._lu = spla.splu(
+            (A + eps * sp.identity(A.shape[0], format="csc")).tocsc(),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options=dict(SymmetricMode=True),
+        )
+        hi, hj = np.nonzero(hole)  # row-major = hidx order
         self._tgt = hi * Nx + hj
-        self._vflat = np.flatnonzero(V)                       # measured cells, slope-vector order
+        self._vflat = np.flatnonzero(V)  # measured cells, slope-vector order
         self.nm = nm
         self._sm = np.zeros(2 * nm)
 
@@ -250,11 +269,11 @@ class _ZeroCurlHoles:
         """Overwrite the hole cells of the flat (Ny·Nx) x- and y-slope grids in place."""
         if not self.n_hole:
             return
-        np.take(gx, self._vflat, out=self._sm[:self.nm])
-        np.take(gy, self._vflat, out=self._sm[self.nm:])
+        np.take(gx, self._vflat, out=self._sm[: self.nm])
+        np.take(gy, self._vflat, out=self._sm[self.nm :])
         h = self._ChT @ self._lu.solve(-(self._Cm @ self._sm))
-        gx[self._tgt] = h[:self.n_hole]
-        gy[self._tgt] = h[self.n_hole:]
+        gx[self._tgt] = h[: self.n_hole]
+        gy[self._tgt] = h[self.n_hole :]
 
 
 class FTRReconstructor:
@@ -304,11 +323,11 @@ class FTRReconstructor:
         # Valid cells embedded in the periodic grid (top-left block).
         V = np.zeros((Ny, Nx), dtype=bool)
         V[:ny, :nx] = v
-        self._vflat = np.flatnonzero(V)                     # row-major = the slope vector's order
+        self._vflat = np.flatnonzero(V)  # row-major = the slope vector's order
         # x-slopes: fill along columns (work on the transpose: lines = columns); y-slopes along rows.
         tx, px, qx, wx, self._empty_cols = _line_fill(V.T, ny)
         # transpose flat indices back: (col c, row r) -> r*Nx + c
-        tr = lambda f: (f % Ny) * Nx + f // Ny              # noqa: E731
+        tr = lambda f: (f % Ny) * Nx + f // Ny  # noqa: E731
         self._fx = (tr(tx), tr(px), tr(qx), wx, 1.0 - wx)
         ty, py, qy, wy, self._empty_rows = _line_fill(V, nx)
         self._fy = (ty, py, qy, wy, 1.0 - wy)
@@ -316,7 +335,8 @@ class FTRReconstructor:
         if self._empty_cols.size == 0 or self._empty_rows.size == 0:
             raise ValueError("the periodic grid needs at least one empty column and row for loop closure")
 
-        import pyfftw   # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+        import pyfftw  # here, not at the top: it imports scipy.fft, which validating a manifest needs not
+
         # Buffers and plans (real-to-complex of both slope grids at once, complex-to-real back).
         if wisdom is not None:
             pyfftw.import_wisdom(wisdom)
@@ -326,8 +346,7 @@ class FTRReconstructor:
         self._phi = pyfftw.empty_aligned((Ny, Nx), dtype="float64")
         flags = ("FFTW_ESTIMATE", "FFTW_DESTROY_INPUT")
         self._fwd = pyfftw.FFTW(self._S, self._F, axes=(1, 2), direction="FFTW_FORWARD", flags=flags, threads=1)
-        self._inv = pyfftw.FFTW(self._P, self._phi, axes=(0, 1), direction="FFTW_BACKWARD", flags=flags,
-                                threads=1)
+        self._inv = pyfftw.FFTW(self._P, self._phi, axes=(0, 1), direction="FFTW_BACKWARD", flags=flags, threads=1)
         hx, hy = fried_filter(Ny, Nx, self.d)
         # FFTW's backward transform is unnormalised: fold 1/(Ny·Nx) into the filter
         self._H = np.stack([hx, hy]) / (Ny * Nx)
@@ -337,17 +356,22 @@ class FTRReconstructor:
         self._rsum = np.empty(Ny)
         self._csum = np.empty(Nx)
         pad_mask = np.zeros((Ny, Nx), dtype=bool)
-        pad_mask[:ny + 1, :nx + 1] = self.mask
-        self._cflat = np.flatnonzero(pad_mask)              # active corners in the periodic grid
+        pad_mask[: ny + 1, : nx + 1] = self.mask
+        self._cflat = np.flatnonzero(pad_mask)  # active corners in the periodic grid
         self._out = np.zeros(self.n_act)
         self._acc = np.zeros(self.n_act)
         self._res = np.zeros(2 * self.n_valid)
         self._grid = np.zeros((ny + 1, nx + 1))
-        self._mflat = np.flatnonzero(self.mask)             # active corners in the (n+1)² grid
-        self.nbytes = int(sum(a.nbytes for a in vars(self).values() if isinstance(a, np.ndarray))
-                          + sum(a.nbytes for a in self._fx + self._fy)
-                          + (sum(a.nbytes for a in vars(self._holes).values() if isinstance(a, np.ndarray))
-                             if self._holes is not None else 0))
+        self._mflat = np.flatnonzero(self.mask)  # active corners in the (n+1)² grid
+        self.nbytes = int(
+            sum(a.nbytes for a in vars(self).values() if isinstance(a, np.ndarray))
+            + sum(a.nbytes for a in self._fx + self._fy)
+            + (
+                sum(a.nbytes for a in vars(self._holes).values() if isinstance(a, np.ndarray))
+                if self._holes is not None
+                else 0
+            )
+        )
         self.build_seconds = time.perf_counter() - t0
 
     @staticmethod
@@ -376,7 +400,7 @@ class FTRReconstructor:
             g.fill(0.0)
             g[self._vflat] = sl
             a, b = self._ea[c], self._eb[c]
-            np.take(g, p, out=a)                          # p, q are measured cells: read before any write
+            np.take(g, p, out=a)  # p, q are measured cells: read before any write
             a *= wp
             np.take(g, q, out=b)
             b *= wq
@@ -399,7 +423,7 @@ class FTRReconstructor:
         np.multiply(self._F[0], self._H[0], out=self._P)
         np.multiply(self._F[1], self._H[1], out=self._tmp)
         self._P += self._tmp
-        self._inv.execute()                                  # unnormalised (the 1/N² is in _H)
+        self._inv.execute()  # unnormalised (the 1/N² is in _H)
         return self._phi
 
     def periodic_reconstruct(self, sx, sy) -> np.ndarray:

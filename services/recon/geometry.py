@@ -32,13 +32,22 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:   # scipy is imported where used: validating a manifest needs none of it
+if TYPE_CHECKING:  # scipy is imported where used: validating a manifest needs none of it
     import scipy.sparse as sp
 
 __all__ = [
-    "active_corner_mask", "active_corner_index", "fried_gradient_operator", "fried_slopes",
-    "waffle_mode", "null_space_labels", "null_space_basis", "remove_null_space",
-    "corners_to_grid", "grid_to_corners", "circular_valid_mask", "diagonal_edges",
+    "active_corner_mask",
+    "active_corner_index",
+    "fried_gradient_operator",
+    "fried_slopes",
+    "waffle_mode",
+    "null_space_labels",
+    "null_space_basis",
+    "remove_null_space",
+    "corners_to_grid",
+    "grid_to_corners",
+    "circular_valid_mask",
+    "diagonal_edges",
 ]
 
 
@@ -72,7 +81,7 @@ def _cell_corners(valid):
     """(tl, tr, bl, br) corner-vector indices, each (n_valid,) int64, of the valid sub-apertures in row-major order."""
     v = _valid(valid)
     idx = active_corner_index(v)
-    ii, jj = np.nonzero(v)                       # row-major order, as the slope vector
+    ii, jj = np.nonzero(v)  # row-major order, as the slope vector
     return idx[ii, jj], idx[ii, jj + 1], idx[ii + 1, jj], idx[ii + 1, jj + 1]
 
 
@@ -86,6 +95,7 @@ def fried_gradient_operator(valid, d: float) -> sp.csr_matrix:
     quadratic over a square equals its central difference).
     """
     import scipy.sparse as sp
+
     if not d > 0:
         raise ValueError("pitch d must be > 0 (m)")
     tl, tr, bl, br = _cell_corners(valid)
@@ -140,6 +150,7 @@ def null_space_labels(valid):
     """
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
+
     tail, head = diagonal_edges(valid)
     n_act = int(active_corner_mask(valid).sum())
     adj = sp.coo_matrix((np.ones(tail.size), (tail, head)), shape=(n_act, n_act)).tocsr()
@@ -204,8 +215,7 @@ def grid_to_corners(grid, valid) -> np.ndarray:
     return np.asarray(grid)[active_corner_mask(valid)]
 
 
-def circular_valid_mask(n_sub: int, obscuration: float = 0.0, min_fill: float = 0.5,
-                        oversample: int = 8) -> np.ndarray:
+def circular_valid_mask(n_sub: int, obscuration: float = 0.0, min_fill: float = 0.5, oversample: int = 8) -> np.ndarray:
     """Valid sub-apertures of a circular (annular) pupil inscribed in n_sub × n_sub sub-apertures.
 
     A sub-aperture is valid when the fraction of its area inside the annulus obscuration·R ≤ r ≤ R

@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["svd_interaction_matrix", "control_matrix_tsvd", "control_matrix_tikhonov",
-           "interaction_matrix_report"]
+__all__ = ["svd_interaction_matrix", "control_matrix_tsvd", "control_matrix_tikhonov", "interaction_matrix_report"]
 
 
 def svd_interaction_matrix(D):
@@ -52,7 +51,7 @@ def control_matrix_tsvd(D, n_truncate: int | None = None, rcond: float | None = 
     if n_truncate is not None:
         if not 0 <= n_truncate <= k:
             raise ValueError(f"n_truncate must be in [0, {k}]")
-        keep[k - n_truncate:] = False
+        keep[k - n_truncate :] = False
     keep &= sv > 0
     n_kept = int(keep.sum())
     inv = np.zeros(k)
@@ -72,13 +71,12 @@ def control_matrix_tikhonov(D, alpha: float, svd=None) -> np.ndarray:
         raise ValueError("alpha must be ≥ 0")
     U, sv, Vt = _svd(D, svd)
     lam2 = (alpha * (sv[0] if sv.size else 0.0)) ** 2
-    den = sv ** 2 + lam2
+    den = sv**2 + lam2
     filt = np.divide(sv, den, out=np.zeros_like(sv), where=den > 0)
     return (Vt.T * filt) @ U.T
 
 
-def interaction_matrix_report(D, rconds=(1e-1, 1e-2, 1e-3, 1e-4, 1e-6), svd=None,
-                              weak_column=1e-3) -> dict:
+def interaction_matrix_report(D, rconds=(1e-1, 1e-2, 1e-3, 1e-4, 1e-6), svd=None, weak_column=1e-3) -> dict:
     """Cheap quality report of an interaction matrix D (n_slopes, n_commands).
 
     Returns a dict: ``shape``; ``singular_values`` (k,) descending (D's units); ``s_max``, ``s_min``;

@@ -91,9 +91,18 @@ class SORReconstructor:
     All work arrays are allocated once here.
     """
 
-    def __init__(self, valid, d: float, omega: float | None = None, n_iter: int | None = None,
-                 tol: float = 1e-6, max_iter: int | None = None, check_every: int = 10,
-                 warm_start: bool = True, warm_scale: float = 1.0):
+    def __init__(
+        self,
+        valid,
+        d: float,
+        omega: float | None = None,
+        n_iter: int | None = None,
+        tol: float = 1e-6,
+        max_iter: int | None = None,
+        check_every: int = 10,
+        warm_start: bool = True,
+        warm_scale: float = 1.0,
+    ):
         v = _valid(valid)
         if not d > 0:
             raise ValueError("pitch d must be > 0 (m)")
@@ -117,10 +126,10 @@ class SORReconstructor:
         # Edge weights (float 0/1) of the four diagonal neighbours, on the (ny+1, nx+1) corner grid.
         V = np.zeros((ny + 2, nx + 2))
         V[1:-1, 1:-1] = v
-        self._w_se = np.ascontiguousarray(V[1:, 1:])      # cell (a, b): tl=(a,b) -> br=(a+1,b+1)
-        self._w_nw = np.ascontiguousarray(V[:-1, :-1])    # cell (a-1, b-1)
-        self._w_ne = np.ascontiguousarray(V[:-1, 1:])     # cell (a-1, b): bl=(a,b) -> tr=(a-1,b+1)
-        self._w_sw = np.ascontiguousarray(V[1:, :-1])     # cell (a, b-1): tr=(a,b) -> bl=(a+1,b-1)
+        self._w_se = np.ascontiguousarray(V[1:, 1:])  # cell (a, b): tl=(a,b) -> br=(a+1,b+1)
+        self._w_nw = np.ascontiguousarray(V[:-1, :-1])  # cell (a-1, b-1)
+        self._w_ne = np.ascontiguousarray(V[:-1, 1:])  # cell (a-1, b): bl=(a,b) -> tr=(a-1,b+1)
+        self._w_sw = np.ascontiguousarray(V[1:, :-1])  # cell (a, b-1): tr=(a,b) -> bl=(a+1,b-1)
         self._deg = self._w_se + self._w_nw + self._w_ne + self._w_sw
         with np.errstate(divide="ignore"):
             self._inv_deg = np.where(self._deg > 0, 1.0 / np.maximum(self._deg, 1.0), 0.0)
@@ -132,22 +141,30 @@ class SORReconstructor:
         self._sy = np.zeros((ny, nx))
         self._u = np.zeros((ny, nx))
         self._w = np.zeros((ny, nx))
-        self._R = np.zeros((ny + 1, nx + 1))              # residual work grids
+        self._R = np.zeros((ny + 1, nx + 1))  # residual work grids
         self._R2 = np.zeros((ny + 1, nx + 1))
-        self._flat = np.flatnonzero(np.pad(self.mask, 1)[:, :])   # active corners in P, flat
+        self._flat = np.flatnonzero(np.pad(self.mask, 1)[:, :])  # active corners in P, flat
         self._out = np.zeros(self.n_act)
         # Per-colour views and scratch (rows a ≡ c mod 2).
         self._colour = []
         for c in (0, 1):
             rows = slice(c, ny + 1, 2)
             nr = len(range(c, ny + 1, 2))
-            self._colour.append(dict(
-                centre=self._P[c + 1:ny + 2:2, 1:-1],
-                south=self._P[c + 2:ny + 3:2], north=self._P[c:ny + 1:2],
-                w_se=self._w_se[rows], w_sw=self._w_sw[rows], w_ne=self._w_ne[rows], w_nw=self._w_nw[rows],
-                inv_deg=self._inv_deg[rows], b=self._B[rows],
-                acc=np.zeros((nr, nx + 1)), tmp=np.zeros((nr, nx + 1)),
-            ))
+            self._colour.append(
+                dict(
+                    centre=self._P[c + 1 : ny + 2 : 2, 1:-1],
+                    south=self._P[c + 2 : ny + 3 : 2],
+                    north=self._P[c : ny + 1 : 2],
+                    w_se=self._w_se[rows],
+                    w_sw=self._w_sw[rows],
+                    w_ne=self._w_ne[rows],
+                    w_nw=self._w_nw[rows],
+                    inv_deg=self._inv_deg[rows],
+                    b=self._B[rows],
+                    acc=np.zeros((nr, nx + 1)),
+                    tmp=np.zeros((nr, nx + 1)),
+                )
+            )
         self.last_iterations = 0
         self.last_residual = float("nan")
 
@@ -215,8 +232,9 @@ class SORReconstructor:
         nb = float(np.linalg.norm(self._B))
         return float(np.linalg.norm(R)) / nb if nb > 0 else 0.0
 
-    def reconstruct(self, slopes, n_iter: int | None = None, tol: float | None = None,
-                    warm_start: bool | None = None, out=None) -> np.ndarray:
+    def reconstruct(
+        self, slopes, n_iter: int | None = None, tol: float | None = None, warm_start: bool | None = None, out=None
+    ) -> np.ndarray:
         """Least-squares Fried phase from slopes.
 
         ``slopes``: (2·n_valid,) rad, [sx..., sy...]. ``n_iter``/``tol``/``warm_start`` override the
@@ -233,7 +251,7 @@ class SORReconstructor:
             self._P *= self.warm_scale
         B = self.rhs(slopes)
         om = self.omega
-        if not B.any():                          # zero slopes: the LS solution is exactly 0
+        if not B.any():  # zero slopes: the LS solution is exactly 0
             self._P.fill(0.0)
             n_iter, tol = 0, np.inf
         if n_iter is not None:
@@ -256,5 +274,5 @@ class SORReconstructor:
         Pf = self._P.ravel()
         np.take(Pf, self._flat, out=o)
         remove_null_space(o, self.labels, self.n_null, out=o)
-        Pf[self._flat] = o                       # keep the projected solution as warm start
+        Pf[self._flat] = o  # keep the projected solution as warm start
         return o

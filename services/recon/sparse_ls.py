@@ -42,11 +42,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:   # scipy is imported where used: validating a manifest needs none of it
+if TYPE_CHECKING:  # scipy is imported where used: validating a manifest needs none of it
     import scipy.sparse as sp
 
-from .geometry import (_cell_corners, _valid, active_corner_index, active_corner_mask,
-                       fried_gradient_operator, null_space_labels, remove_null_space)
+from .geometry import (
+    _cell_corners,
+    _valid,
+    active_corner_index,
+    active_corner_mask,
+    fried_gradient_operator,
+    null_space_labels,
+    remove_null_space,
+)
 
 __all__ = ["SparseLSReconstructor", "penalty_operator"]
 
@@ -58,6 +65,7 @@ def penalty_operator(valid, d: float, kind: str) -> sp.csr_matrix:
     ``kind="laplacian"``: (n_interior, n_act), row = (Σ₄ φ_nb − 4 φ_c)/d per active corner with 4 active neighbours.
     """
     import scipy.sparse as sp
+
     v = _valid(valid)
     n_act = int(active_corner_mask(v).sum())
     if kind == "waffle":
@@ -101,13 +109,23 @@ class SparseLSReconstructor:
     (splu), ``last_iterations`` (CG), ``build_seconds``.
     """
 
-    def __init__(self, valid, d: float, penalty: str | None = None, eps: float = 0.0,
-                 method: str = "splu", tol: float = 1e-8, maxiter: int | None = None,
-                 warm_start: bool = True, preconditioner: str | None = None):
+    def __init__(
+        self,
+        valid,
+        d: float,
+        penalty: str | None = None,
+        eps: float = 0.0,
+        method: str = "splu",
+        tol: float = 1e-8,
+        maxiter: int | None = None,
+        warm_start: bool = True,
+        preconditioner: str | None = None,
+    ):
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
         from scipy.sparse.csgraph import connected_components
         import time
+
         t0 = time.perf_counter()
         v = _valid(valid)
         if not d > 0:
@@ -121,7 +139,7 @@ class SparseLSReconstructor:
         self.GT = self.G.T.tocsr()
         self.n_valid = int(v.sum())
         self.n_act = self.G.shape[1]
-        A = (self.GT @ self.G)
+        A = self.GT @ self.G
         if self.penalty is not None:
             L = penalty_operator(v, d, self.penalty)
             A = A + self.eps * (L.T @ L)
@@ -142,13 +160,15 @@ class SparseLSReconstructor:
             ev = np.linalg.eigvalsh(M / np.sqrt(np.outer(sz, sz)))
             k = int(np.sum(ev <= 1e-10 * max(ev.max(), 1e-300)))
             if k != self.n_null:
-                raise ValueError(f"penalty {self.penalty!r} leaves {k} unseen modes but A has {self.n_null} "
-                                 "components on this pupil; use penalty=None")
+                raise ValueError(
+                    f"penalty {self.penalty!r} leaves {k} unseen modes but A has {self.n_null} "
+                    "components on this pupil; use penalty=None"
+                )
 
         self.tol = float(tol)
         self.maxiter = int(10 * self.n_act) if maxiter is None else int(maxiter)
         self.warm_start = bool(warm_start)
-        self._x = np.zeros(self.n_act)               # warm start (CG) / grounded solution
+        self._x = np.zeros(self.n_act)  # warm start (CG) / grounded solution
         self._rhs = np.zeros(self.n_act)
         self._out = np.zeros(self.n_act)
         self.last_iterations = 0
@@ -157,14 +177,15 @@ class SparseLSReconstructor:
         self._M = None
         if method == "splu":
             # Ground the first corner of every component: row/column replaced by the identity.
-            _, first = np.unique(self.labels, return_index=True)   # first corner of each component
+            _, first = np.unique(self.labels, return_index=True)  # first corner of each component
             self._ground = first
             keep = np.ones(self.n_act)
             keep[first] = 0.0
             Kd = sp.diags(keep)
             Ag = (Kd @ self.A @ Kd + sp.diags(1.0 - keep)).tocsc()
-            self._lu = spla.splu(Ag, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                                 options=dict(SymmetricMode=True))
+            self._lu = spla.splu(
+                Ag, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True)
+            )
             self.factor_nnz = int(self._lu.L.nnz + self._lu.U.nnz)
             self.factor_bytes = int(self.factor_nnz * (8 + 4))
         elif preconditioner == "jacobi":
@@ -186,6 +207,7 @@ class SparseLSReconstructor:
         call) for 1-D input.
         """
         import scipy.sparse.linalg as spla
+
         s = np.asarray(slopes, dtype=float)
         if s.shape[0] != 2 * self.n_valid or s.ndim > 2:
             raise ValueError(f"slopes must have shape ({2 * self.n_valid},) or ({2 * self.n_valid}, k), got {s.shape}")
@@ -209,12 +231,12 @@ class SparseLSReconstructor:
 
             def cb(_):
                 count[0] += 1
-            x, info = spla.cg(self.A, rhs, x0=x0, rtol=self.tol, atol=0.0, maxiter=self.maxiter,
-                              M=self._M, callback=cb)
+
+            x, info = spla.cg(self.A, rhs, x0=x0, rtol=self.tol, atol=0.0, maxiter=self.maxiter, M=self._M, callback=cb)
             self._x[:] = x
             self.last_iterations = count[0]
         o = self._out if out is None else out
         remove_null_space(self._x, self.labels, self.n_null, out=o)
         if self.method == "cg":
-            self._x[:] = o                              # warm start from the projected solution
+            self._x[:] = o  # warm start from the projected solution
         return o

@@ -41,24 +41,35 @@ from aosim.services.recon.sparse_ls import SparseLSReconstructor
 class ReconParams:
     method: str = param("mvm", choices=("mvm", "sor", "sparse_ls", "ftr"))
     inversion: str = param("tsvd", choices=("tsvd", "tikhonov"), doc="mvm: control matrix")
-    rcond: float = param(0.05, ge=0.0, lt=1.0, doc="tsvd: drop singular values below rcond × s_max "
-                                                     "(0.05 drops piston and the waffle-like modes a Fried SH hardly "
-                                                     "sees); 0: plain least squares (the pseudo-inverse, only the "
-                                                     "numerically null singular values dropped, as numpy.linalg.pinv)")
+    rcond: float = param(
+        0.05,
+        ge=0.0,
+        lt=1.0,
+        doc="tsvd: drop singular values below rcond × s_max "
+        "(0.05 drops piston and the waffle-like modes a Fried SH hardly "
+        "sees); 0: plain least squares (the pseudo-inverse, only the "
+        "numerically null singular values dropped, as numpy.linalg.pinv)",
+    )
     tikhonov_alpha: float = param(1e-2, gt=0.0, doc="tikhonov: α relative to s_max")
     gain: float = param(0.5, ge=0.0, lt=2.0, doc="integrator gain; 0: open loop (commands stay 0)")
     leak: float = param(0.0, ge=0.0, lt=1.0)
     delay_frames: int = param(0, ge=0, le=100, doc="extra pure delay on top of the loop's one frame")
     poke_amplitude: float = param(5e-8, gt=0.0, units="command units (m; rad for tip-tilt)")
-    poke_spacing: int = param(0, ge=0, doc="zonal: 0 pokes one actuator at a time; N >= 4 pokes every N-th "
-                                           "actuator at once and keeps slopes within N/2 sub-apertures")
+    poke_spacing: int = param(
+        0,
+        ge=0,
+        doc="zonal: 0 pokes one actuator at a time; N >= 4 pokes every N-th "
+        "actuator at once and keeps slopes within N/2 sub-apertures",
+    )
     imat_cache: bool = param(True, doc="reuse a measured interaction matrix when nothing that affects it changed")
     cache_dir: str = param("", doc="default $AOSIM_CACHE or ~/.cache/aosim")
     sor_iterations: int = param(10, gt=0, doc="sor: sweeps per frame (warm-started)")
     sor_omega: float = param(0.0, ge=0.0, lt=2.0, doc="sor: 0 = automatic")
     sparse_penalty: str = param("none", choices=("none", "waffle", "laplacian"))
     sparse_eps: float = param(0.0, ge=0.0)
-    ftr_refine: int = param(0, ge=0, le=50, doc="ftr: refinement steps φ += FTR(s − Gφ) per frame (0: plain Fourier filter)")
+    ftr_refine: int = param(
+        0, ge=0, le=50, doc="ftr: refinement steps φ += FTR(s − Gφ) per frame (0: plain Fourier filter)"
+    )
 
     def validate(self):
         if self.poke_spacing and self.poke_spacing < 4:
@@ -98,8 +109,10 @@ def poke_patterns(p: ReconParams, dm_specs) -> list[np.ndarray]:
 class Reconstructor(Stage):
     """Interaction-matrix (TSVD/Tikhonov), SOR or sparse least-squares reconstruction + integrator."""
 
-    inputs = {"slopes": In(many=True, default=("wfs.slopes",)),
-              "dm_state": In(many=True, default=("dm.state@1",), doc="geometry of the driven DMs")}
+    inputs = {
+        "slopes": In(many=True, default=("wfs.slopes",)),
+        "dm_state": In(many=True, default=("dm.state@1",), doc="geometry of the driven DMs"),
+    }
     outputs = {"commands": Out(units="m")}
     Params = ReconParams
 
@@ -126,8 +139,10 @@ class Reconstructor(Stage):
             corners = active_corner_mask(SlopesMeta.from_meta(slopes[0].meta).valid)
             active = DMStateMeta.from_meta(dms[0].meta).active
             if corners.shape != active.shape or not np.array_equal(corners, active):
-                raise ParamError(f"method: {params.method} needs the DM's active actuators at the corners of the "
-                                 "valid sub-apertures (DM active = 'valid_subaps', same n_subaps + 1 and threshold)")
+                raise ParamError(
+                    f"method: {params.method} needs the DM's active actuators at the corners of the "
+                    "valid sub-apertures (DM active = 'valid_subaps', same n_subaps + 1 and threshold)"
+                )
         return {"commands": PortSpec((offset,), "float32", "m", CommandsMeta(slices).to_meta())}
 
     @classmethod
@@ -170,13 +185,19 @@ class Reconstructor(Stage):
             if p.method == "sor":
                 # warm start scaled by (1 − gain): the next error is what the integrator left
                 # (stable from one sweep; derived for no extra delay, plain warm start otherwise)
-                self.solver = SORReconstructor(valid, d, omega=p.sor_omega or None, n_iter=p.sor_iterations,
-                                               warm_scale=(1.0 - p.gain) if p.delay_frames == 0 else 1.0)
+                self.solver = SORReconstructor(
+                    valid,
+                    d,
+                    omega=p.sor_omega or None,
+                    n_iter=p.sor_iterations,
+                    warm_scale=(1.0 - p.gain) if p.delay_frames == 0 else 1.0,
+                )
             elif p.method == "ftr":
                 self.solver = FTRReconstructor(valid, d, n_refine=p.ftr_refine)
             else:
-                self.solver = SparseLSReconstructor(valid, d, penalty=None if p.sparse_penalty == "none" else p.sparse_penalty,
-                                                    eps=p.sparse_eps)
+                self.solver = SparseLSReconstructor(
+                    valid, d, penalty=None if p.sparse_penalty == "none" else p.sparse_penalty, eps=p.sparse_eps
+                )
             # the solver estimates the phase at the actuators; a flat command c makes flat_gain · c
             # there (the DM's own influence description): divide so the loop gain is what was asked
             self.phase_to_command = 1.0 / DMStateMeta.from_meta(self.dm_specs[0].meta).influence.flat_gain
@@ -187,8 +208,8 @@ class Reconstructor(Stage):
         owner = []
         offset_s = 0
         for s in self.slope_specs:
-            vi = np.argwhere(SlopesMeta.from_meta(s.meta).valid)      # (n_valid, 2) [i, j]
-            centres = vi + 0.5                                         # in sub-aperture units
+            vi = np.argwhere(SlopesMeta.from_meta(s.meta).valid)  # (n_valid, 2) [i, j]
+            centres = vi + 0.5  # in sub-aperture units
             owner.append((offset_s, centres))
             offset_s += s.shape[0]
         return owner
@@ -199,7 +220,7 @@ class Reconstructor(Stage):
             n = spec.shape[0]
             if index < offset + n:
                 a, b = np.argwhere(DMStateMeta.from_meta(spec.meta).active)[index - offset]
-                return np.array([a, b], dtype=float)                  # corner (a, b) in sub-aperture units
+                return np.array([a, b], dtype=float)  # corner (a, b) in sub-aperture units
             offset += n
         raise IndexError(index)
 
@@ -218,8 +239,10 @@ class Reconstructor(Stage):
             for offset_s, centres in self._windows:
                 n = centres.shape[0]
                 near = np.max(np.abs(centres - pos), axis=1) <= radius
-                self.D[offset_s:offset_s + n, act] = np.where(near, response[offset_s:offset_s + n], 0.0)
-                self.D[offset_s + n:offset_s + 2 * n, act] = np.where(near, response[offset_s + n:offset_s + 2 * n], 0.0)
+                self.D[offset_s : offset_s + n, act] = np.where(near, response[offset_s : offset_s + n], 0.0)
+                self.D[offset_s + n : offset_s + 2 * n, act] = np.where(
+                    near, response[offset_s + n : offset_s + 2 * n], 0.0
+                )
 
     def _set_imat(self, D):
         p = self.params
@@ -246,7 +269,7 @@ class Reconstructor(Stage):
         offset = 0
         for frame in slopes:
             n = frame.array.shape[0]
-            self.slopes[offset:offset + n] = frame.array
+            self.slopes[offset : offset + n] = frame.array
             offset += n
         return self.slopes
 
@@ -255,7 +278,7 @@ class Reconstructor(Stage):
 
     def step(self, k, slopes, dm_state):
         s = self._gather(slopes)
-        if k < self.C:   # calibration: push-pull pattern k, slopes of pattern k − 1
+        if k < self.C:  # calibration: push-pull pattern k, slopes of pattern k − 1
             if k >= 1:
                 self._record(k - 1, s)
             self.commands[...] = 0.0
@@ -288,8 +311,7 @@ class Reconstructor(Stage):
         self.integrator._keep = 1.0 - self.integrator.leak
 
     def finish(self):
-        return {"recon": {self.name: {**self.report, "calibration_iterations": int(self.C),
-                                      "cache_key": self.key}}}
+        return {"recon": {self.name: {**self.report, "calibration_iterations": int(self.C), "cache_key": self.key}}}
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
@@ -298,9 +320,17 @@ class Reconstructor(Stage):
         made, and what the summary reports of it) and a warm-started solver's last solution. The
         calibration is restored, not measured again: a resume after it skips the SVD."""
         ig = self.integrator
-        out = {"commands": self.commands, "report": dict(self.report),
-               "integrator": {"c": ig._c, "fifo": ig._fifo, "head": int(ig._head),
-                              "n_saturated": int(ig.n_saturated), "frame": int(ig.frame)}}
+        out = {
+            "commands": self.commands,
+            "report": dict(self.report),
+            "integrator": {
+                "c": ig._c,
+                "fifo": ig._fifo,
+                "head": int(ig._head),
+                "n_saturated": int(ig.n_saturated),
+                "frame": int(ig.frame),
+            },
+        }
         if self.params.method == "mvm":
             out["D"] = self.D
             if self.C:
@@ -325,7 +355,7 @@ class Reconstructor(Stage):
         self.commands[...] = state["commands"]
         self.report = dict(state["report"])
         saved = state["integrator"]
-        ig._c[...] = saved["c"]                # in place: the integrator's read-only view stays valid
+        ig._c[...] = saved["c"]  # in place: the integrator's read-only view stays valid
         ig._fifo[...] = saved["fifo"]
         ig._head, ig.n_saturated, ig.frame = int(saved["head"]), int(saved["n_saturated"]), int(saved["frame"])
         if self.params.method == "mvm":

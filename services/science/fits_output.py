@@ -9,17 +9,28 @@ from pathlib import Path
 import numpy as np
 
 
-def write_psf_fits(path: Path, long_exposure: np.ndarray, diffraction: np.ndarray, last: np.ndarray,
-                   cards: dict, strehl_series: np.ndarray | None = None) -> None:
+def write_psf_fits(
+    path: Path,
+    long_exposure: np.ndarray,
+    diffraction: np.ndarray,
+    last: np.ndarray,
+    cards: dict,
+    strehl_series: np.ndarray | None = None,
+) -> None:
     """Primary HDU: long-exposure PSF (sum 1); extensions DIFFRACTION, INSTANT (last frame) and
     STREHLTS (instantaneous Strehl of loop iterations 0, m, 2m, …, float32, m = card METEVERY, 1 by default)."""
-    from astropy.io import fits   # here: astropy only when a file is written (docs/startup.md)
+    from astropy.io import fits  # here: astropy only when a file is written (docs/startup.md)
+
     primary = fits.PrimaryHDU(np.asarray(long_exposure, dtype=np.float32))
     for key, (value, comment) in cards.items():
         primary.header[key] = (value, comment)
-    hdus = fits.HDUList([primary,
-                         fits.ImageHDU(np.asarray(diffraction, dtype=np.float32), name="DIFFRACTION"),
-                         fits.ImageHDU(np.asarray(last, dtype=np.float32), name="INSTANT")])
+    hdus = fits.HDUList(
+        [
+            primary,
+            fits.ImageHDU(np.asarray(diffraction, dtype=np.float32), name="DIFFRACTION"),
+            fits.ImageHDU(np.asarray(last, dtype=np.float32), name="INSTANT"),
+        ]
+    )
     for h in hdus[1:]:
         h.header["PIXSCALE"] = primary.header["PIXSCALE"], "arcsec per pixel"
         h.header["WAVELEN"] = primary.header["WAVELEN"], "wavelength [m]"

@@ -110,7 +110,7 @@ class PhaseVariance:
 
     def __call__(self, opd_m: np.ndarray, wavelength_m: float) -> float:
         phi, tmp = self._phi, self._tmp
-        phi[...] = opd_m                                   # float32 → float64, exact
+        phi[...] = opd_m  # float32 → float64, exact
         phi *= 2.0 * np.pi / wavelength_m
         np.multiply(self.w, phi, out=tmp)
         mean = tmp.sum() / self.sw
@@ -201,6 +201,7 @@ def peak_position(psf: np.ndarray, interp: BandLimitedPSF | None = None) -> tupl
     g = interp.grid(xs, ys)
     jy, jx = np.unravel_index(int(np.argmax(g)), g.shape)
     import scipy.optimize
+
     res = scipy.optimize.minimize(
         lambda v: -interp.at(v[0], v[1]),
         x0=np.array([xs[jx], ys[jy]]),
@@ -216,6 +217,7 @@ def _zoom(interp, x0, y0, half_width, step):
     offs = np.arange(-m, m + 1) * step
     g = interp.grid(x0 + offs, y0 + offs)
     import scipy.ndimage
+
     return scipy.ndimage.spline_filter(g, order=3, mode="mirror"), m
 
 
@@ -224,9 +226,8 @@ def _ray_values(coeffs, m, step, radii, phis):
     xx = m + (radii[None, :] * np.cos(phis)[:, None]) / step
     yy = m + (radii[None, :] * np.sin(phis)[:, None]) / step
     import scipy.ndimage
-    v = scipy.ndimage.map_coordinates(
-        coeffs, [yy.ravel(), xx.ravel()], order=3, mode="mirror", prefilter=False
-    )
+
+    v = scipy.ndimage.map_coordinates(coeffs, [yy.ravel(), xx.ravel()], order=3, mode="mirror", prefilter=False)
     return v.reshape(xx.shape)
 
 
@@ -262,6 +263,7 @@ def half_max_radii(psf: np.ndarray, n_azimuths: int = 360, zoom_step_px: float =
     xx = m + r_fine * np.cos(phis)[:, None] / step
     yy = m + r_fine * np.sin(phis)[:, None] / step
     import scipy.ndimage
+
     vf = scipy.ndimage.map_coordinates(
         coeffs, [yy.ravel(), xx.ravel()], order=3, mode="mirror", prefilter=False
     ).reshape(r_fine.shape)
@@ -348,6 +350,7 @@ class _EE:
         if r <= 0:
             return 0.0
         import scipy.special
+
         k = r * scipy.special.j1(2 * np.pi * self.f * r) / self.f
         k[0, 0] = np.pi * r * r
         return float((self.coef * k).sum() / self.total)
@@ -369,6 +372,7 @@ class _BinnedEE:
         ny, nx = p.shape
         self.centre = _centre(psf, centre, None)
         import scipy.fft
+
         otf = scipy.fft.rfft2(p)  # (ny, nx//2 + 1)
         fy = np.fft.fftfreq(ny)
         fx = np.fft.rfftfreq(nx)
@@ -404,9 +408,14 @@ class _BinnedEE:
             return 0.0
         x = 2 * np.pi * self.fb * r
         import scipy.special
+
         h = r * scipy.special.j1(x) / self.fb
         # ∂h/∂f = R (2πR J1'(x) f − J1(x)) / f², J1'(x) = J0(x) − J1(x)/x
-        dh = r * (2 * np.pi * r * (scipy.special.j0(x) - scipy.special.j1(x) / x) * self.fb - scipy.special.j1(x)) / self.fb**2
+        dh = (
+            r
+            * (2 * np.pi * r * (scipy.special.j0(x) - scipy.special.j1(x) / x) * self.fb - scipy.special.j1(x))
+            / self.fb**2
+        )
         return float((np.pi * r * r * self.c_dc + self.c0 @ h + self.c1 @ dh) / self.total)
 
 
@@ -433,8 +442,9 @@ def encircled_energy(psf: np.ndarray, radii, pixel_scale: float = 1.0, centre="c
     return out if np.ndim(radii) else out[0]
 
 
-def encircled_energy_radius(psf: np.ndarray, pixel_scale: float = 1.0, fraction: float = 0.5,
-                            centre="centroid") -> float:
+def encircled_energy_radius(
+    psf: np.ndarray, pixel_scale: float = 1.0, fraction: float = 0.5, centre="centroid"
+) -> float:
     """Radius (``pixel_scale`` units) of the disc holding ``fraction`` of Σ psf (0 < f < 1).
 
     EE(R) as in :func:`encircled_energy` (exact band-limited), solved by Brent's method to
@@ -452,5 +462,6 @@ def encircled_energy_radius(psf: np.ndarray, pixel_scale: float = 1.0, fraction:
         raise ValueError(f"encircled energy {fraction} not reached within {ee.r_lim} pixels")
     lo = 0.0 if idx == 0 else grid[idx - 1]
     import scipy.optimize
+
     r = scipy.optimize.brentq(lambda v: ee(v) - fraction, lo, grid[idx], xtol=1e-6)
     return float(r * pixel_scale)

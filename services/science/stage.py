@@ -33,13 +33,13 @@ from aosim.services.science.fits_output import write_psf_fits
 from aosim.services.science.imaging import PSFImager
 
 
-
 @dataclasses.dataclass
 class TargetParams:
     name: str = param(doc="target name (FITS file science_<name>.fits)")
     wavelength_m: float = param(units="m", gt=0.0)
-    position_arcsec: list[float] = param(default_factory=lambda: [0.0, 0.0], units="arcsec",
-                                         min_len=2, max_len=2, doc="[x, y] field position")
+    position_arcsec: list[float] = param(
+        default_factory=lambda: [0.0, 0.0], units="arcsec", min_len=2, max_len=2, doc="[x, y] field position"
+    )
 
 
 @dataclasses.dataclass
@@ -53,13 +53,21 @@ class ScienceParams:
     targets: list[TargetParams] = param(default_factory=list, min_len=1, max_len=256)
     samples_per_lambda_over_d: float = param(2.0, units="px per λ/D", gt=0.5, doc="2 = Nyquist")
     fft_size: int = param(0, units="px", ge=0, doc="0: samples_per_lambda_over_d × pupil_pixels")
-    exposure_start: int = param(0, units="iterations", ge=0,
-                                doc="loop iterations left out of the long exposure (after any calibration)")
-    metrics_every: int = param(1, units="iterations", ge=1,
-                               doc="instantaneous Strehl and residual variance every this many loop iterations "
-                                   "(the PSF is accumulated every iteration)")
-    shape_metrics: bool = param(True, doc="FWHM and EE radii of the long exposure at the end (at 8192² "
-                                          "they take minutes and several GB: off for the ELT manifest)")
+    exposure_start: int = param(
+        0, units="iterations", ge=0, doc="loop iterations left out of the long exposure (after any calibration)"
+    )
+    metrics_every: int = param(
+        1,
+        units="iterations",
+        ge=1,
+        doc="instantaneous Strehl and residual variance every this many loop iterations "
+        "(the PSF is accumulated every iteration)",
+    )
+    shape_metrics: bool = param(
+        True,
+        doc="FWHM and EE radii of the long exposure at the end (at 8192² "
+        "they take minutes and several GB: off for the ELT manifest)",
+    )
 
     def validate(self):
         names = [t.name for t in self.targets]
@@ -76,31 +84,41 @@ class ScienceParams:
 def _targets_of(params: ScienceParams, shard) -> ScienceParams:
     """The parameters of one shard: contiguous targets, as equal in number as they divide."""
     T, n, i = len(params.targets), shard.count, shard.index
-    return dataclasses.replace(params, targets=params.targets[i * T // n:(i + 1) * T // n])
+    return dataclasses.replace(params, targets=params.targets[i * T // n : (i + 1) * T // n])
 
 
 class ScienceCamera(Stage):
     """Imaging of point sources through all layers; long-exposure PSF metrics per target."""
 
-    inputs = {"layers": In(many=True, default=("atmos.layers",),
-                           doc="layer stacks (atmosphere, DM surfaces), summed along each line of sight")}
-    outputs = {"psf": Out(units="", doc="(T, N, N) instantaneous PSFs, each of sum 1"),
-               "strehl": Out(units="", doc="(T,) instantaneous Strehl (PSF peak)")}
+    inputs = {
+        "layers": In(
+            many=True,
+            default=("atmos.layers",),
+            doc="layer stacks (atmosphere, DM surfaces), summed along each line of sight",
+        )
+    }
+    outputs = {
+        "psf": Out(units="", doc="(T, N, N) instantaneous PSFs, each of sum 1"),
+        "strehl": Out(units="", doc="(T,) instantaneous Strehl (PSF peak)"),
+    }
     Params = ScienceParams
 
     @classmethod
     def output_specs(cls, params, run, input_specs):
         pixel = params.telescope_diameter_m / params.pupil_pixels
         for t in params.targets:
-            check_footprint(input_specs.get("layers"), t.position_arcsec, params.pupil_pixels, pixel,
-                            f"target {t.name}")
+            check_footprint(
+                input_specs.get("layers"), t.position_arcsec, params.pupil_pixels, pixel, f"target {t.name}"
+            )
         N = params.fft_pixels()
         if N < params.pupil_pixels:
             raise ParamError(f"fft_size {N} is smaller than the pupil ({params.pupil_pixels} px)")
         T = len(params.targets)
         names = tuple(t.name for t in params.targets)
-        return {"psf": PortSpec((T, N, N), "float32", "", ImageMeta("psf", names).to_meta()),
-                "strehl": PortSpec((T,), "float32", "", StrehlMeta(names).to_meta())}
+        return {
+            "psf": PortSpec((T, N, N), "float32", "", ImageMeta("psf", names).to_meta()),
+            "strehl": PortSpec((T,), "float32", "", StrehlMeta(names).to_meta()),
+        }
 
     # -- sharding by targets (manifest shards = N): each member images its own targets ---------
     @classmethod
@@ -109,21 +127,27 @@ class ScienceCamera(Stage):
 
     @classmethod
     def shard_output_specs(cls, params, run, input_specs, shard):
-        cls.output_specs(params, run, input_specs)   # every footprint checked as for the whole
+        cls.output_specs(params, run, input_specs)  # every footprint checked as for the whole
         return cls.output_specs(_targets_of(params, shard), run, {})
 
     @classmethod
     def gather(cls, params, port, parts):
-        return np.concatenate([f.array for f in parts])   # (T, N, N) PSFs and (T,) Strehls, target order
+        return np.concatenate([f.array for f in parts])  # (T, N, N) PSFs and (T,) Strehls, target order
 
     def setup(self, ctx):
-        if self.shard is not None:   # this member's targets only: its PSFs, FITS files and summary entries
+        if self.shard is not None:  # this member's targets only: its PSFs, FITS files and summary entries
             self.params = _targets_of(self.params, self.shard)
         p = self.params
         self.out_dir = Path(ctx.out_dir)
         self.pixel_m = p.telescope_diameter_m / p.pupil_pixels
-        self.pupil = make_pupil(p.pupil_pixels, p.telescope_diameter_m, p.obstruction_ratio, p.n_spiders,
-                                p.spider_width_m, p.spider_angle_deg)
+        self.pupil = make_pupil(
+            p.pupil_pixels,
+            p.telescope_diameter_m,
+            p.obstruction_ratio,
+            p.n_spiders,
+            p.spider_width_m,
+            p.spider_angle_deg,
+        )
         self.pupil_weights = self.pupil.astype(np.float64)  # cast once: the variance sums in float64
         N = p.fft_pixels()
         self.imagers = [PSFImager(self.pupil, self.pixel_m, t.wavelength_m, fft_size=N) for t in p.targets]
@@ -136,12 +160,12 @@ class ScienceCamera(Stage):
         self.psf = np.zeros((T, N, N), dtype=np.float32)
         self.strehl = np.zeros(T, dtype=np.float32)
         self.long_exposure = np.zeros((T, N, N), dtype=np.float64)
-        self.variance_sum = np.zeros(T)          # Σ residual phase variance (rad²) over the exposure
-        self.opd_variance_sum = np.zeros(T)      # Σ residual OPD variance (m²)
-        self.opd_tt_variance_sum = np.zeros(T)   # Σ tip-tilt-removed residual OPD variance (m²)
+        self.variance_sum = np.zeros(T)  # Σ residual phase variance (rad²) over the exposure
+        self.opd_variance_sum = np.zeros(T)  # Σ residual OPD variance (m²)
+        self.opd_tt_variance_sum = np.zeros(T)  # Σ tip-tilt-removed residual OPD variance (m²)
         self.tip_tilt = metrics.TipTilt(self.pupil)
         self.frames = 0
-        self.measured_frames = 0                 # frames of the exposure whose residual variance was measured
+        self.measured_frames = 0  # frames of the exposure whose residual variance was measured
         self.iterations = 0
         # instantaneous Strehl per loop iteration: one float32 row per iteration in an array that
         # doubles when full (a list of small arrays would cost ~100 bytes per iteration on long runs)
@@ -149,8 +173,9 @@ class ScienceCamera(Stage):
         self.n_series = 0
 
     def _paths(self, layers) -> np.ndarray:
-        return sum_stacks_many([stack_of(f) for f in layers], self.pixel_m, self.directions, self.params.pupil_pixels,
-                               self.opds)
+        return sum_stacks_many(
+            [stack_of(f) for f in layers], self.pixel_m, self.directions, self.params.pupil_pixels, self.opds
+        )
 
     def step(self, k, layers):
         j = self.run.loop_index(k)
@@ -190,54 +215,88 @@ class ScienceCamera(Stage):
             if self.frames:
                 measured = self.measured_frames > 0
                 mean_var = self.variance_sum[i] / self.measured_frames if measured else None
-                res = {"strehl": metrics.strehl_on_axis(le, imager.diffraction_psf),
-                       "strehl_peak": metrics.strehl_from_peak(le, imager.diffraction_psf),
-                       "strehl_phase": float(np.exp(-mean_var)) if measured else None,
-                       "fwhm_arcsec": metrics.fwhm(le, scale) if full else None,
-                       "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
-                       "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8) if full else None,
-                       "residual_rms_nm": (float(np.sqrt(self.opd_variance_sum[i] / self.measured_frames) * 1e9)
-                                           if measured else None),
-                       "residual_tt_removed_rms_nm": (
-                           float(np.sqrt(self.opd_tt_variance_sum[i] / self.measured_frames) * 1e9)
-                           if measured else None)}
+                res = {
+                    "strehl": metrics.strehl_on_axis(le, imager.diffraction_psf),
+                    "strehl_peak": metrics.strehl_from_peak(le, imager.diffraction_psf),
+                    "strehl_phase": float(np.exp(-mean_var)) if measured else None,
+                    "fwhm_arcsec": metrics.fwhm(le, scale) if full else None,
+                    "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
+                    "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8) if full else None,
+                    "residual_rms_nm": (
+                        float(np.sqrt(self.opd_variance_sum[i] / self.measured_frames) * 1e9) if measured else None
+                    ),
+                    "residual_tt_removed_rms_nm": (
+                        float(np.sqrt(self.opd_tt_variance_sum[i] / self.measured_frames) * 1e9) if measured else None
+                    ),
+                }
             else:
-                res = {k: None for k in ("strehl", "strehl_peak", "strehl_phase", "fwhm_arcsec", "ee50_arcsec", "ee80_arcsec",
-                                         "residual_rms_nm", "residual_tt_removed_rms_nm")}
-            out[t.name] = {"position_arcsec": [float(v) for v in t.position_arcsec],
-                           "wavelength_m": float(t.wavelength_m), **res,
-                           "pixel_scale_arcsec": float(scale), "exposure_frames": int(self.frames),
-                           "fits": f"science_{t.name}.fits"}
+                res = {
+                    k: None
+                    for k in (
+                        "strehl",
+                        "strehl_peak",
+                        "strehl_phase",
+                        "fwhm_arcsec",
+                        "ee50_arcsec",
+                        "ee80_arcsec",
+                        "residual_rms_nm",
+                        "residual_tt_removed_rms_nm",
+                    )
+                }
+            out[t.name] = {
+                "position_arcsec": [float(v) for v in t.position_arcsec],
+                "wavelength_m": float(t.wavelength_m),
+                **res,
+                "pixel_scale_arcsec": float(scale),
+                "exposure_frames": int(self.frames),
+                "fits": f"science_{t.name}.fits",
+            }
         return out
 
     def _write(self, results: dict) -> None:
         for i, t in enumerate(self.params.targets):
             r = results[t.name]
             le = (self.long_exposure[i] / max(self.frames, 1)).astype(np.float32)
-            cards = {"WAVELEN": (t.wavelength_m, "wavelength [m]"),
-                     "PIXSCALE": (r["pixel_scale_arcsec"], "arcsec per pixel"),
-                     "TARGET": (t.name, "science target"),
-                     "POSX": (float(t.position_arcsec[0]), "field position x [arcsec]"),
-                     "POSY": (float(t.position_arcsec[1]), "field position y [arcsec]"),
-                     "STREHL": (r["strehl"] if r["strehl"] is not None else -1.0, "long-exposure Strehl (on axis)"),
-                     "STREHLPK": (r["strehl_peak"] if r["strehl_peak"] is not None else -1.0,
-                                  "long-exposure Strehl (PSF peak, biased high)"),
-                     "STREHLPH": (r["strehl_phase"] if r["strehl_phase"] is not None else -1.0,
-                                  "exp(-mean residual phase variance)"),
-                     "FWHM": (r["fwhm_arcsec"] if r["fwhm_arcsec"] is not None else -1.0, "FWHM [arcsec]"),
-                     "RESRMS": (r["residual_rms_nm"] if r["residual_rms_nm"] is not None else -1.0,
-                                "residual OPD rms, piston removed [nm]"),
-                     "RESTTRMS": (r["residual_tt_removed_rms_nm"] if r["residual_tt_removed_rms_nm"] is not None
-                                  else -1.0, "residual OPD rms, tip-tilt removed [nm]"),
-                     "NITER": (int(self.iterations), "iterations run"),
-                     "NEXP": (int(self.frames), "frames in the long exposure"),
-                     "EXPSTART": (int(self.params.exposure_start), "first iteration in the exposure"),
-                     "METEVERY": (int(self.params.metrics_every), "STREHLTS: every this many iterations"),
-                     "TELDIAM": (self.params.telescope_diameter_m, "telescope diameter [m]"),
-                     "BUNIT": ("", "PSF normalised to sum 1")}
-            series = self.strehl_series[:self.n_series, i].copy()
-            write_psf_fits(self.out_dir / f"science_{t.name}.fits", le, self.imagers[i].diffraction_psf,
-                           self.psf[i], cards, strehl_series=series)
+            cards = {
+                "WAVELEN": (t.wavelength_m, "wavelength [m]"),
+                "PIXSCALE": (r["pixel_scale_arcsec"], "arcsec per pixel"),
+                "TARGET": (t.name, "science target"),
+                "POSX": (float(t.position_arcsec[0]), "field position x [arcsec]"),
+                "POSY": (float(t.position_arcsec[1]), "field position y [arcsec]"),
+                "STREHL": (r["strehl"] if r["strehl"] is not None else -1.0, "long-exposure Strehl (on axis)"),
+                "STREHLPK": (
+                    r["strehl_peak"] if r["strehl_peak"] is not None else -1.0,
+                    "long-exposure Strehl (PSF peak, biased high)",
+                ),
+                "STREHLPH": (
+                    r["strehl_phase"] if r["strehl_phase"] is not None else -1.0,
+                    "exp(-mean residual phase variance)",
+                ),
+                "FWHM": (r["fwhm_arcsec"] if r["fwhm_arcsec"] is not None else -1.0, "FWHM [arcsec]"),
+                "RESRMS": (
+                    r["residual_rms_nm"] if r["residual_rms_nm"] is not None else -1.0,
+                    "residual OPD rms, piston removed [nm]",
+                ),
+                "RESTTRMS": (
+                    r["residual_tt_removed_rms_nm"] if r["residual_tt_removed_rms_nm"] is not None else -1.0,
+                    "residual OPD rms, tip-tilt removed [nm]",
+                ),
+                "NITER": (int(self.iterations), "iterations run"),
+                "NEXP": (int(self.frames), "frames in the long exposure"),
+                "EXPSTART": (int(self.params.exposure_start), "first iteration in the exposure"),
+                "METEVERY": (int(self.params.metrics_every), "STREHLTS: every this many iterations"),
+                "TELDIAM": (self.params.telescope_diameter_m, "telescope diameter [m]"),
+                "BUNIT": ("", "PSF normalised to sum 1"),
+            }
+            series = self.strehl_series[: self.n_series, i].copy()
+            write_psf_fits(
+                self.out_dir / f"science_{t.name}.fits",
+                le,
+                self.imagers[i].diffraction_psf,
+                self.psf[i],
+                cards,
+                strehl_series=series,
+            )
 
     def checkpoint(self):
         # Strehl only: FWHM and EE cost ~0.5 s and would stall the lockstep pipeline
@@ -252,16 +311,24 @@ class ScienceCamera(Stage):
     def state(self) -> dict:
         """The long-exposure sums (float64 (T, N, N) PSF sum; residual variances in rad² and m²),
         frame counters, the Strehl series so far and the last instantaneous PSFs and Strehls."""
-        return {"long_exposure": self.long_exposure, "variance_sum": self.variance_sum,
-                "opd_variance_sum": self.opd_variance_sum, "opd_tt_variance_sum": self.opd_tt_variance_sum,
-                "frames": int(self.frames), "measured_frames": int(self.measured_frames),
-                "iterations": int(self.iterations), "strehl_series": self.strehl_series[:self.n_series],
-                "psf": self.psf, "strehl": self.strehl}
+        return {
+            "long_exposure": self.long_exposure,
+            "variance_sum": self.variance_sum,
+            "opd_variance_sum": self.opd_variance_sum,
+            "opd_tt_variance_sum": self.opd_tt_variance_sum,
+            "frames": int(self.frames),
+            "measured_frames": int(self.measured_frames),
+            "iterations": int(self.iterations),
+            "strehl_series": self.strehl_series[: self.n_series],
+            "psf": self.psf,
+            "strehl": self.strehl,
+        }
 
     def restore(self, state: dict) -> None:
         if state["long_exposure"].shape != self.long_exposure.shape:
-            raise ValueError(f"saved long exposure {state['long_exposure'].shape}, "
-                             f"this camera {self.long_exposure.shape}")
+            raise ValueError(
+                f"saved long exposure {state['long_exposure'].shape}, this camera {self.long_exposure.shape}"
+            )
         for name in ("long_exposure", "variance_sum", "opd_variance_sum", "opd_tt_variance_sum", "psf", "strehl"):
             getattr(self, name)[...] = state[name]
         self.frames, self.measured_frames = int(state["frames"]), int(state["measured_frames"])
@@ -269,7 +336,7 @@ class ScienceCamera(Stage):
         series = state["strehl_series"]
         self.n_series = series.shape[0]
         capacity = self.strehl_series.shape[0]
-        while capacity < self.n_series:       # the capacity doubles as in step()
+        while capacity < self.n_series:  # the capacity doubles as in step()
             capacity *= 2
         self.strehl_series = np.zeros((capacity, self.strehl.shape[0]), dtype=np.float32)
-        self.strehl_series[:self.n_series] = series
+        self.strehl_series[: self.n_series] = series

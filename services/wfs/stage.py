@@ -52,23 +52,25 @@ class ShackHartmannWFS(Stage):
 
     @classmethod
     def shard_output_specs(cls, params, run, input_specs, shard):
-        whole = cls.output_specs(params, run, input_specs)   # the footprint is checked as for the whole
+        whole = cls.output_specs(params, run, input_specs)  # the footprint is checked as for the whole
         r0, r1 = sh.shard_rows(params, shard.count)[shard.index]
         n_valid = int(sh.slopes_meta(params, "").valid[r0:r1].sum())
         P, S = params.pixels_per_subap, params.n_subaps
-        return {"slopes": PortSpec((2 * n_valid,), "float32", "rad", {"rows": [r0, r1], "n_valid": n_valid}),
-                "spots": PortSpec(((r1 - r0) * P, S * P), "float32", whole["spots"].units, ImageMeta().to_meta())}
+        return {
+            "slopes": PortSpec((2 * n_valid,), "float32", "rad", {"rows": [r0, r1], "n_valid": n_valid}),
+            "spots": PortSpec(((r1 - r0) * P, S * P), "float32", whole["spots"].units, ImageMeta().to_meta()),
+        }
 
     @classmethod
     def gather(cls, params, port, parts):
-        halves = [f.array.reshape(2, -1) for f in parts]   # each part is [sx…, sy…] of its rows
+        halves = [f.array.reshape(2, -1) for f in parts]  # each part is [sx…, sy…] of its rows
         return np.concatenate([h[0] for h in halves] + [h[1] for h in halves])
 
     def setup(self, ctx):
         rows = None if self.shard is None else sh.shard_rows(self.params, self.shard.count)[self.shard.index]
         self.parts = ShackHartmannParts(self.params, self.run.dt_s, rows=rows)
         self.sensor = self.parts.sensor
-        streams = ctx.rng.bit_generator.seed_seq.spawn(self.params.n_subaps)   # one per row, in row order
+        streams = ctx.rng.bit_generator.seed_seq.spawn(self.params.n_subaps)  # one per row, in row order
         self.rng = [np.random.Generator(np.random.PCG64(streams[r])) for r, _, _ in self.sensor.row_blocks]
 
     def control_arrays(self) -> dict:
@@ -81,8 +83,13 @@ class ShackHartmannWFS(Stage):
         parts = self.parts
         opd = parts.path_opd(layers)
         noisy = self.params.noise and self.run.loop_index(k) >= 0
-        parts.slopes[...] = self.sensor.measure(opd, detector=parts.detector if noisy else None,
-                                                rng=self.rng if noisy else None, flux=parts.flux, noise=noisy)
+        parts.slopes[...] = self.sensor.measure(
+            opd,
+            detector=parts.detector if noisy else None,
+            rng=self.rng if noisy else None,
+            flux=parts.flux,
+            noise=noisy,
+        )
         out = {"slopes": parts.slopes}
         if k % self.outputs["spots"].every == 0:
             out["spots"] = self.sensor.mosaic(self.sensor.last_frame)

@@ -37,15 +37,17 @@ def test_a_part_keeps_its_own_stages_and_only_the_wiring_of_the_others():
         else:
             assert s.cls is None and s.params is None
     assert part.order == m.order and part.specs == m.specs and part.run == m.run and part.bus == m.bus
-    assert m.service("atmos").cls is not None     # the launcher's manifest is not changed
+    assert m.service("atmos").cls is not None  # the launcher's manifest is not changed
     with pytest.raises(KeyError):
         process_part(m, "nobody")
 
 
 def test_validating_a_shipped_manifest_imports_no_heavy_library():
-    got = fresh("import sys; from aosim.compose.manifest import load_manifest; from aosim.compose.plan import "
-                "compile_plan; import aosim.runtime.launcher, aosim.runtime.worker; compile_plan(load_manifest('scao-8m')); "
-                f"import json; print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))")
+    got = fresh(
+        "import sys; from aosim.compose.manifest import load_manifest; from aosim.compose.plan import "
+        "compile_plan; import aosim.runtime.launcher, aosim.runtime.worker; compile_plan(load_manifest('scao-8m')); "
+        f"import json; print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))"
+    )
     assert got == []
 
 
@@ -53,10 +55,12 @@ def test_validating_a_shipped_manifest_imports_no_heavy_library():
 def test_a_worker_imports_only_its_own_stage(tmp_path, process, stage, heavy):
     m = load_manifest("scao-8m")
     write_parts(m, list(m.processes), tmp_path)
-    got = fresh(f"import sys, json; from aosim.compose.handoff import read_part, part_file; "
-                f"p = read_part(part_file({str(tmp_path)!r}, {process!r})); "
-                "print(json.dumps([sorted({k.split('.')[2] for k in sys.modules if k.startswith('aosim.services.')}), "
-                f"[m for m in {HEAVY!r} if m in sys.modules], p.service({stage!r}).cls.__name__]))")
+    got = fresh(
+        f"import sys, json; from aosim.compose.handoff import read_part, part_file; "
+        f"p = read_part(part_file({str(tmp_path)!r}, {process!r})); "
+        "print(json.dumps([sorted({k.split('.')[2] for k in sys.modules if k.startswith('aosim.services.')}), "
+        f"[m for m in {HEAVY!r} if m in sys.modules], p.service({stage!r}).cls.__name__]))"
+    )
     assert got[0] == [stage]
     assert got[1] == heavy
     assert got[2] == m.service(stage).cls.__name__
@@ -68,7 +72,7 @@ def test_a_part_read_back_is_the_part_written(tmp_path):
     back = read_part(part_file(tmp_path, "wfs"))
     assert back.service("wfs").params == m.service("wfs").params
     assert back.service("dm").cls is None
-    part_file(tmp_path, "bad").write_bytes(b"\x80\x05N.")    # a pickle, but not a part
+    part_file(tmp_path, "bad").write_bytes(b"\x80\x05N.")  # a pickle, but not a part
     with pytest.raises(ValueError, match="not a manifest part"):
         read_part(part_file(tmp_path, "bad"))
 
@@ -79,10 +83,18 @@ def test_the_classes_made_for_shards_travel_in_a_part(tmp_path):
     m = load_manifest("compose/paper-scaling.toml", ["wfs1.shards=2", "wfs1.1.process=other"])
     write_parts(m, list(m.processes), tmp_path)
     member, gather = m.service("wfs1.1"), m.service("wfs1")
-    got = fresh(f"import json; from aosim.compose.handoff import read_part, part_file; "
-                f"a = read_part(part_file({str(tmp_path)!r}, 'other')).service('wfs1.1'); "
-                f"g = read_part(part_file({str(tmp_path)!r}, {gather.process!r})).service('wfs1'); "
-                "print(json.dumps([a.cls.__qualname__, a.cls.parent.__name__, a.cls.shard.index, "
-                "g.cls.__qualname__, sorted(g.cls.whole_specs), a.params == a.params]))")
-    assert got == [member.cls.__qualname__, member.cls.parent.__name__, member.cls.shard.index,
-                   gather.cls.__qualname__, sorted(gather.cls.whole_specs), True]
+    got = fresh(
+        f"import json; from aosim.compose.handoff import read_part, part_file; "
+        f"a = read_part(part_file({str(tmp_path)!r}, 'other')).service('wfs1.1'); "
+        f"g = read_part(part_file({str(tmp_path)!r}, {gather.process!r})).service('wfs1'); "
+        "print(json.dumps([a.cls.__qualname__, a.cls.parent.__name__, a.cls.shard.index, "
+        "g.cls.__qualname__, sorted(g.cls.whole_specs), a.params == a.params]))"
+    )
+    assert got == [
+        member.cls.__qualname__,
+        member.cls.parent.__name__,
+        member.cls.shard.index,
+        gather.cls.__qualname__,
+        sorted(gather.cls.whole_specs),
+        True,
+    ]

@@ -61,7 +61,7 @@ def test_shipped_manifests_validate():
 def test_base_is_valid(tmp_path):
     m = load_manifest(write(tmp_path, BASE))
     assert m.order == ["atmos", "science"]
-    assert m.service("science").params.pupil_pixels == 32   # from [shared]
+    assert m.service("science").params.pupil_pixels == 32  # from [shared]
 
 
 def test_unknown_top_level_key(tmp_path):
@@ -69,18 +69,25 @@ def test_unknown_top_level_key(tmp_path):
 
 
 def test_unknown_service_key(tmp_path):
-    expect_error(write(tmp_path, BASE.replace('name = "science"', 'name = "science"\nplace = "x"')),
-                 "services[1].place", "one of")
+    expect_error(
+        write(tmp_path, BASE.replace('name = "science"', 'name = "science"\nplace = "x"')),
+        "services[1].place",
+        "one of",
+    )
 
 
 def test_unknown_parameter(tmp_path):
-    expect_error(write(tmp_path, BASE.replace("r0_m = 0.15", "r0_m = 0.15\nr00 = 1")), "services.atmos.params.r00",
-                 "unknown parameter")
+    expect_error(
+        write(tmp_path, BASE.replace("r0_m = 0.15", "r0_m = 0.15\nr00 = 1")),
+        "services.atmos.params.r00",
+        "unknown parameter",
+    )
 
 
 def test_wrong_type(tmp_path):
-    expect_error(write(tmp_path, BASE.replace("r0_m = 0.15", 'r0_m = "big"')), "services.atmos.params.r0_m",
-                 "expected a number")
+    expect_error(
+        write(tmp_path, BASE.replace("r0_m = 0.15", 'r0_m = "big"')), "services.atmos.params.r0_m", "expected a number"
+    )
 
 
 def test_nonpositive_r0(tmp_path):
@@ -88,13 +95,17 @@ def test_nonpositive_r0(tmp_path):
 
 
 def test_negative_diameter(tmp_path):
-    expect_error(write(tmp_path, BASE.replace("telescope_diameter_m = 8.0", "telescope_diameter_m = -8.0")),
-                 "telescope_diameter_m", "> 0")
+    expect_error(
+        write(tmp_path, BASE.replace("telescope_diameter_m = 8.0", "telescope_diameter_m = -8.0")),
+        "telescope_diameter_m",
+        "> 0",
+    )
 
 
 def test_fractions_must_sum_to_one(tmp_path):
-    expect_error(write(tmp_path, BASE.replace("cn2_fraction = 1.0", "cn2_fraction = 0.5")),
-                 "services.atmos.params", "sum to 1")
+    expect_error(
+        write(tmp_path, BASE.replace("cn2_fraction = 1.0", "cn2_fraction = 0.5")), "services.atmos.params", "sum to 1"
+    )
 
 
 def test_input_nothing_publishes(tmp_path):
@@ -110,25 +121,42 @@ def test_cycle_without_delay(tmp_path):
 
 
 def test_unknown_implementation(tmp_path):
-    expect_error(write(tmp_path, BASE.replace("services.science:ScienceCamera", "services.nope:Camera")),
-                 "services.science.impl", "importing 'services.nope' failed")
-    expect_error(write(tmp_path, BASE.replace("services.science:ScienceCamera", "services.science:Camera")),
-                 "services.science.impl", "a class 'Camera'")
-    expect_error(write(tmp_path, BASE.replace("services.science:ScienceCamera", "services.science:metrics")),
-                 "services.science.impl", "subclass of aosim.stage.Stage")
+    expect_error(
+        write(tmp_path, BASE.replace("services.science:ScienceCamera", "services.nope:Camera")),
+        "services.science.impl",
+        "importing 'services.nope' failed",
+    )
+    expect_error(
+        write(tmp_path, BASE.replace("services.science:ScienceCamera", "services.science:Camera")),
+        "services.science.impl",
+        "a class 'Camera'",
+    )
+    expect_error(
+        write(tmp_path, BASE.replace("services.science:ScienceCamera", "services.science:metrics")),
+        "services.science.impl",
+        "subclass of aosim.stage.Stage",
+    )
 
 
 def test_footprint_outside_window_is_refused(tmp_path):
-    text = BASE.replace('wavelength_m = 1.65e-6 }', 'wavelength_m = 1.65e-6, position_arcsec = [60.0, 0.0] }')
+    text = BASE.replace("wavelength_m = 1.65e-6 }", "wavelength_m = 1.65e-6, position_arcsec = [60.0, 0.0] }")
     text = text.replace("height_m = 0.0", "height_m = 10000.0")
     expect_error(write(tmp_path, text), "services.science.params", "field_radius_arcsec")
 
 
 def test_overrides_by_dotted_path(tmp_path):
     path = write(tmp_path, BASE)
-    m = load_manifest(path, ["run.iterations=7", "atmos.r0_m=0.2", "atmos.layers.0.wind_speed_ms=3.5",
-                             "shared.pupil_pixels=64", "science.targets.0.wavelength_m=2.2e-6",
-                             "science.process=camera"])
+    m = load_manifest(
+        path,
+        [
+            "run.iterations=7",
+            "atmos.r0_m=0.2",
+            "atmos.layers.0.wind_speed_ms=3.5",
+            "shared.pupil_pixels=64",
+            "science.targets.0.wavelength_m=2.2e-6",
+            "science.process=camera",
+        ],
+    )
     assert m.run.iterations == 7
     a = m.service("atmos").params
     assert a.r0_m == 0.2 and a.layers[0].wind_speed_ms == 3.5 and a.pupil_pixels == 64
@@ -140,11 +168,13 @@ def test_overrides_by_dotted_path(tmp_path):
 
 def test_user_implementation_swaps_in(tmp_path, monkeypatch):
     """Any importable module:Class is accepted, without touching aosim."""
-    (tmp_path / "my_camera.py").write_text(textwrap.dedent("""
+    (tmp_path / "my_camera.py").write_text(
+        textwrap.dedent("""
         from aosim.services.science import ScienceCamera
         class MyCamera(ScienceCamera):
             pass
-    """))
+    """)
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     m = load_manifest(write(tmp_path, BASE.replace("services.science:ScienceCamera", "my_camera:MyCamera")))
     assert m.service("science").cls.__name__ == "MyCamera"

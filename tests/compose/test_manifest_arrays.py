@@ -32,8 +32,8 @@ def test_ring_array_expands_to_named_members_wired_as_a_list():
         assert math.degrees(math.atan2(y, x)) % 360 == pytest.approx((90 + 72 * i) % 360, abs=1e-6)
     recon = m.service("recon")
     assert [str(e) for e in recon.inputs["slopes"]] == [f"lgs.{i}.slopes" for i in range(5)]
-    assert m.processes["lgs.3"] == ["lgs.3"]          # each member is its own process by default
-    assert all(s.params.lgs_altitude_m == 90e3 for s in m.services if s.name in pos)   # shared table
+    assert m.processes["lgs.3"] == ["lgs.3"]  # each member is its own process by default
+    assert all(s.params.lgs_altitude_m == 90e3 for s in m.services if s.name in pos)  # shared table
 
 
 def test_one_override_moves_every_member():
@@ -42,7 +42,7 @@ def test_one_override_moves_every_member():
     assert list(pos) == ["lgs.0", "lgs.1", "lgs.2"]
     assert all(math.hypot(x, y) == pytest.approx(700.0, abs=1e-6) for x, y in pos.values())
     assert len(m.service("recon").inputs["slopes"]) == 3
-    assert load_manifest(GLAO, ["lgs.noise=true"]).service("lgs.4").params.noise is True   # a parameter: all
+    assert load_manifest(GLAO, ["lgs.noise=true"]).service("lgs.4").params.noise is True  # a parameter: all
 
 
 def test_science_targets_from_line_grid_and_list():
@@ -51,30 +51,47 @@ def test_science_targets_from_line_grid_and_list():
     assert [t.name for t in targets] == [f"f{i}" for i in range(10)]
     assert [t.position_arcsec for t in targets] == [[150.0 * i, 0.0] for i in range(10)]
     assert all(t.wavelength_m == 1.25e-6 for t in targets)
-    m = load_manifest(GLAO, ['science.targets=[{name = "g", wavelength_m = 1.25e-6, array = '
-                             '{layout = "grid", grid_shape = [3, 2], grid_spacing_arcsec = 100}}, '
-                             '{name = "p", wavelength_m = 2.2e-6, array = {layout = "list", '
-                             'positions_arcsec = [[1, 2], [3, 4]]}}, {name = "on", wavelength_m = 1.65e-6}]'])
+    m = load_manifest(
+        GLAO,
+        [
+            'science.targets=[{name = "g", wavelength_m = 1.25e-6, array = '
+            '{layout = "grid", grid_shape = [3, 2], grid_spacing_arcsec = 100}}, '
+            '{name = "p", wavelength_m = 2.2e-6, array = {layout = "list", '
+            'positions_arcsec = [[1, 2], [3, 4]]}}, {name = "on", wavelength_m = 1.65e-6}]'
+        ],
+    )
     targets = m.service("science").params.targets
     assert [t.name for t in targets] == ["g0", "g1", "g2", "g3", "g4", "g5", "p0", "p1", "on"]
-    assert [t.position_arcsec for t in targets[:6]] == [[-100.0, -50.0], [0.0, -50.0], [100.0, -50.0],
-                                                        [-100.0, 50.0], [0.0, 50.0], [100.0, 50.0]]
+    assert [t.position_arcsec for t in targets[:6]] == [
+        [-100.0, -50.0],
+        [0.0, -50.0],
+        [100.0, -50.0],
+        [-100.0, 50.0],
+        [0.0, 50.0],
+        [100.0, 50.0],
+    ]
     assert [t.position_arcsec for t in targets[6:8]] == [[1.0, 2.0], [3.0, 4.0]]
 
 
-@pytest.mark.parametrize("override, key, expected", [
-    # a member whose footprint leaves the atmosphere's field: the error names the member
-    (["lgs.ring_radius_arcsec=1400"], "services.lgs.0.params", "outside"),
-    (["lgs.array.layout=spiral"], "services.lgs.array.layout", "one of ['ring', 'line', 'grid', 'list']"),
-    (["lgs.array.count=0"], "services.lgs.array.count", "a member count >= 1"),
-    (["lgs.array.bogus=1"], "services.lgs.array.bogus", "one of the array keys"),
-    (["lgs.ring_radius_arcsec=-1"], "services.lgs.array.ring_radius_arcsec", "a radius >= 0 arcsec"),
-    (["lgs.0.noise=true"], "lgs.0.noise", "a key of the whole array 'lgs'"),
-    (["lgs.n_subaps=0"], "services.lgs.0.params.n_subaps", "expected a value > 0"),
-    (["science.targets.0.array.layout=ring"], "services.science.params.targets[0].array.ring_radius_arcsec",
-     "the ring radius"),
-    (["dm.enabled=2"], "services.dm.enabled", "true or false"),
-])
+@pytest.mark.parametrize(
+    "override, key, expected",
+    [
+        # a member whose footprint leaves the atmosphere's field: the error names the member
+        (["lgs.ring_radius_arcsec=1400"], "services.lgs.0.params", "outside"),
+        (["lgs.array.layout=spiral"], "services.lgs.array.layout", "one of ['ring', 'line', 'grid', 'list']"),
+        (["lgs.array.count=0"], "services.lgs.array.count", "a member count >= 1"),
+        (["lgs.array.bogus=1"], "services.lgs.array.bogus", "one of the array keys"),
+        (["lgs.ring_radius_arcsec=-1"], "services.lgs.array.ring_radius_arcsec", "a radius >= 0 arcsec"),
+        (["lgs.0.noise=true"], "lgs.0.noise", "a key of the whole array 'lgs'"),
+        (["lgs.n_subaps=0"], "services.lgs.0.params.n_subaps", "expected a value > 0"),
+        (
+            ["science.targets.0.array.layout=ring"],
+            "services.science.params.targets[0].array.ring_radius_arcsec",
+            "the ring radius",
+        ),
+        (["dm.enabled=2"], "services.dm.enabled", "true or false"),
+    ],
+)
 def test_errors_in_arrays_name_the_member_or_key(override, key, expected):
     with pytest.raises(ManifestError) as err:
         load_manifest(GLAO, override)
@@ -107,19 +124,20 @@ def test_plain_least_squares_and_open_loop_are_expressible():
 
 
 def test_check_expanded_prints_every_effective_value_and_what_set_changed():
-    proc = run_cli("check", GLAO, "--expanded", "--set", "lgs.ring_radius_arcsec=700", "--set", "run.seed=5",
-                   check=True)
-    doc = tomllib.loads(proc.stdout)          # valid TOML
+    proc = run_cli(
+        "check", GLAO, "--expanded", "--set", "lgs.ring_radius_arcsec=700", "--set", "run.seed=5", check=True
+    )
+    doc = tomllib.loads(proc.stdout)  # valid TOML
     services = {s["name"]: s for s in doc["services"]}
     assert list(services) == ["atmos", "lgs.0", "lgs.1", "lgs.2", "lgs.3", "lgs.4", "recon", "dm", "science"]
     assert services["lgs.0"]["params"]["position_arcsec"] == pytest.approx([0.0, 700.0])
-    assert services["lgs.0"]["params"]["centroider"] == "cog"        # a default, printed
+    assert services["lgs.0"]["params"]["centroider"] == "cog"  # a default, printed
     assert services["lgs.0"]["params"]["telescope_diameter_m"] == 8.0  # from [shared]
     assert services["recon"]["inputs"]["slopes"] == [f"lgs.{i}.slopes" for i in range(5)]
     assert doc["run"]["seed"] == 5
     lines = proc.stdout.splitlines()
     assert "seed = 5   # --set (was 2007)" in lines
-    assert sum("--set" in line for line in lines) == 1 + 5     # the seed and five positions, nothing else
+    assert sum("--set" in line for line in lines) == 1 + 5  # the seed and five positions, nothing else
 
 
 def test_array_manifest_runs_as_the_hand_written_one_in_any_placement(tmp_path):
@@ -128,10 +146,12 @@ def test_array_manifest_runs_as_the_hand_written_one_in_any_placement(tmp_path):
     # again with one process per service (processes "wfs.0", "wfs.1") over the Zenoh bus.
     sets = [f"recon.cache_dir={tmp_path / 'cache'}", "run.iterations=40", "science.exposure_start=10"]
     runs = {}
-    for tag, name, single in (("hand", "glao-2wfs", True), ("array", "glao-2wfs-array", True),
-                              ("array-procs", "glao-2wfs-array", False)):
-        res = launch(MANIFESTS / f"{name}.toml", tmp_path / tag, overrides=sets, single_process=single,
-                     progress=False)
+    for tag, name, single in (
+        ("hand", "glao-2wfs", True),
+        ("array", "glao-2wfs-array", True),
+        ("array-procs", "glao-2wfs-array", False),
+    ):
+        res = launch(MANIFESTS / f"{name}.toml", tmp_path / tag, overrides=sets, single_process=single, progress=False)
         assert res.status == "completed", res.error
         runs[tag] = res
     assert runs["array"].summary["run"]["placement"] != runs["array-procs"].summary["run"]["placement"]

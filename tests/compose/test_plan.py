@@ -30,7 +30,7 @@ def test_the_plan_of_a_manifest():
     assert plan.channel_for("big", "out", "bigsink") == "lane"
     info = plan.run_info("rt-loop-1")
     assert (info.run_id, info.seed, info.calibration_iterations, info.total_iterations) == ("rt-loop-1", 7, 0, 50)
-    assert not hasattr(m, "calibration")   # the manifest is not changed by compiling it
+    assert not hasattr(m, "calibration")  # the manifest is not changed by compiling it
 
 
 def test_the_plan_cannot_be_changed():
@@ -59,7 +59,7 @@ def test_the_plan_travels_to_another_process_unchanged():
             a, b = dict(a), dict(b)
         assert a == b, f.name
     with pytest.raises(ValueError):
-        Plan.from_bytes(b"\x80\x05N.")   # pickled None: not a plan
+        Plan.from_bytes(b"\x80\x05N.")  # pickled None: not a plan
 
 
 def test_every_key_of_a_run_comes_from_one_scheme():
@@ -85,9 +85,9 @@ def test_one_process_runs_without_a_bus(tmp_path, monkeypatch):
 
     def no_session(*args, **kwargs):
         raise AssertionError("a run with attach=False opened a Zenoh session")
+
     monkeypatch.setattr(zenoh, "open", no_session)
-    alone = launch(LOOP, tmp_path / "alone", single_process=True, progress=False, run_id="rt-nobus-b",
-                   attach=False)
+    alone = launch(LOOP, tmp_path / "alone", single_process=True, progress=False, run_id="rt-nobus-b", attach=False)
     assert alone.status == "completed", alone.error
     for name in ("sink", "bigsink"):
         a = json.loads((tmp_path / "bus" / f"sink_{name}.json").read_text())
@@ -121,7 +121,7 @@ def test_one_process_sends_nothing_on_its_bus(tmp_path):
     from aosim.transport.lane import SHM_DIR, segment_name
 
     m = load_manifest(LOOP)
-    assert compile_plan(m).channels          # one process per service in the manifest
+    assert compile_plan(m).channels  # one process per service in the manifest
     run_id = f"rt-onebus-{os.getpid()}"
     runner = ProcessRunner(m, [s.name for s in m.services], run_id, tmp_path, log=lambda *_: None)
     bus = Bus(run_id, [f"tcp/127.0.0.1:{free_ports(1)[0]}"], [], shm=False)

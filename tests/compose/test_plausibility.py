@@ -31,8 +31,8 @@ ISSUE_CASES = [
     ("atmos.r0_m=16", "r0_m", "Fried parameter from 1 cm to 1 m at 500 nm"),
     ("run.iterations=100", "exposure_start", "exposure start below run.iterations"),
     ("run.iterations=0", "run.iterations", "iteration count from 1"),
-    ("atmos.layers.0.wind_speed_ms=150", "wind_speed_ms", None),   # allowed: 0.3 m per step
-    ("atmos.r0_m=0.05", "pupil_pixels", "phase pixels no larger than r0"),   # 6.25 cm pixels
+    ("atmos.layers.0.wind_speed_ms=150", "wind_speed_ms", None),  # allowed: 0.3 m per step
+    ("atmos.r0_m=0.05", "pupil_pixels", "phase pixels no larger than r0"),  # 6.25 cm pixels
 ]
 
 
@@ -49,11 +49,18 @@ def test_the_issues_inputs_are_refused_before_start(override, key, words):
 
 def test_implausible_values_run_when_allowed_but_impossible_ones_never():
     check_manifest(SCAO, ["atmos.r0_m=16"], allow_implausible=True)
-    check_manifest(SCAO, ["run.iterations=3"], allow_implausible=True)      # no long exposure: on purpose
-    check_manifest(SCAO, ["shared.telescope_diameter_m=0.04", "shared.pupil_pixels=128",
-                          "wfs.pixel_scale_arcsec=10"], allow_implausible=True)
-    for override in ("science.targets.0.wavelength_m=1e-30", "shared.telescope_diameter_m=1e-9",
-                     "run.seed=-5", "shared.pupil_pixels=100000"):
+    check_manifest(SCAO, ["run.iterations=3"], allow_implausible=True)  # no long exposure: on purpose
+    check_manifest(
+        SCAO,
+        ["shared.telescope_diameter_m=0.04", "shared.pupil_pixels=128", "wfs.pixel_scale_arcsec=10"],
+        allow_implausible=True,
+    )
+    for override in (
+        "science.targets.0.wavelength_m=1e-30",
+        "shared.telescope_diameter_m=1e-9",
+        "run.seed=-5",
+        "shared.pupil_pixels=100000",
+    ):
         with pytest.raises(ManifestError):
             check_manifest(SCAO, [override], allow_implausible=True)
 
@@ -63,12 +70,13 @@ def test_check_and_up_refuse_with_exit_2_and_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     r = run_cli("up", SCAO, "--out", tmp_path / "o", "--set", "atmos.r0_m=16", "--quiet", timeout=120)
     assert r.returncode == 2 and "--allow-implausible" in r.stderr and "Traceback" not in r.stderr, r.stderr
-    assert not (tmp_path / "o").exists()          # refused before the output folder was made
+    assert not (tmp_path / "o").exists()  # refused before the output folder was made
 
 
 def test_up_refuses_an_output_folder_without_room(tmp_path):
     """A 1 MiB tmpfs cannot hold scao-8m's FITS files at a 4096² PSF: refused before start."""
     import os
+
     if os.geteuid() != 0:
         pytest.skip("needs root to mount a small tmpfs")
     small = tmp_path / "small"
@@ -88,15 +96,67 @@ def test_tls_needs_its_files(tmp_path):
     (tmp_path / "ca.pem").write_text("x")
     (tmp_path / "local.pem").write_text("x")
     with pytest.raises(ManifestError, match=r"bus.tls_private_key: an existing PEM file for host 'local'"):
-        check_manifest(SCAO, ["bus.tls=true", f"bus.tls_ca={tmp_path}/ca.pem",
-                              f"bus.tls_certificate={tmp_path}/{{host}}.pem", f"bus.tls_private_key={tmp_path}/k.key"])
+        check_manifest(
+            SCAO,
+            [
+                "bus.tls=true",
+                f"bus.tls_ca={tmp_path}/ca.pem",
+                f"bus.tls_certificate={tmp_path}/{{host}}.pem",
+                f"bus.tls_private_key={tmp_path}/k.key",
+            ],
+        )
 
 
 # ------------------------------------------------------------------------------------- the fuzz
-JUNK_VALUES = [-5, -1, 0, 1, 2, 3, 1e-30, 1e-9, 1.65, 16, 1e30, 10**20, 100000, math.inf, -math.inf, math.nan,
-               "abc", "", [], [1, 2], {}, {"x": 1}, True, False, 0.5, 1e6]
-JUNK_TEXT = ["abc", "-5", "1e400", "[1,2", "{", "nan", "inf", "-inf", "0x10", "", "1e-30", "100000", "true",
-             "[[]]", "{a=1}", "\"x\"", "1.65", "-0", "99999999999999999999999"]
+JUNK_VALUES = [
+    -5,
+    -1,
+    0,
+    1,
+    2,
+    3,
+    1e-30,
+    1e-9,
+    1.65,
+    16,
+    1e30,
+    10**20,
+    100000,
+    math.inf,
+    -math.inf,
+    math.nan,
+    "abc",
+    "",
+    [],
+    [1, 2],
+    {},
+    {"x": 1},
+    True,
+    False,
+    0.5,
+    1e6,
+]
+JUNK_TEXT = [
+    "abc",
+    "-5",
+    "1e400",
+    "[1,2",
+    "{",
+    "nan",
+    "inf",
+    "-inf",
+    "0x10",
+    "",
+    "1e-30",
+    "100000",
+    "true",
+    "[[]]",
+    "{a=1}",
+    '"x"',
+    "1.65",
+    "-0",
+    "99999999999999999999999",
+]
 
 
 def _leaves(obj, path=()):
@@ -130,6 +190,7 @@ def _mutate(raw: dict, rng: random.Random) -> dict:
 def _write_toml(raw: dict, path) -> bool:
     """Write ``raw`` as TOML (our own small writer: nested tables as inline tables); False if a value
     cannot be written in TOML (None)."""
+
     def value(v):
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -144,6 +205,7 @@ def _write_toml(raw: dict, path) -> bool:
         if isinstance(v, dict):
             return "{" + ", ".join(f'"{k}" = {value(x)}' for k, x in v.items()) + "}"
         raise TypeError(type(v))
+
     lines = []
     for k, v in raw.items():
         lines.append(f'"{k}" = {value(v)}')
@@ -198,9 +260,21 @@ def test_aosim_check_cli_never_prints_a_traceback(tmp_path):
     for i in range(6):
         path = tmp_path / f"c{i}.toml"
         _write_toml(_mutate(raw, rng), path)
-        r = subprocess.run([sys.executable, "-m", "aosim.cli", "check", str(path), "--set",
-                            rng.choice(["run.seed=-1", "atmos.r0_m=abc", "shared.pupil_pixels=1e9", "x=1"])],
-                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "aosim.cli",
+                "check",
+                str(path),
+                "--set",
+                rng.choice(["run.seed=-1", "atmos.r0_m=abc", "shared.pupil_pixels=1e9", "x=1"]),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode in (0, 2) and "Traceback" not in r.stderr, r.stderr
         if r.returncode == 2:
             assert len(r.stderr.strip().splitlines()) == 1, r.stderr

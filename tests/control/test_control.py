@@ -26,8 +26,19 @@ pytestmark = pytest.mark.timeout(300)
 def live_run(request, tmp_path):
     run_id = f"ctl-{request.param}-{os.getpid()}"
     env = {**os.environ, "AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "cache")}
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(CTL), "--out", str(tmp_path / "out"), "--quiet",
-           "--run-id", run_id, "--enable-exec"] + (["--single-process"] if request.param == "single" else [])
+    cmd = [
+        sys.executable,
+        "-m",
+        "aosim.cli",
+        "up",
+        str(CTL),
+        "--out",
+        str(tmp_path / "out"),
+        "--quiet",
+        "--run-id",
+        run_id,
+        "--enable-exec",
+    ] + (["--single-process"] if request.param == "single" else [])
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sim = None
     try:
@@ -47,19 +58,22 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
     assert sorted(st["process"] for st in sim._processes("status")) == sorted(st["process"] for st in sim.status())
     at = sim.pause()
     held = sim.wait_held()
-    assert held == at and all(s["iteration"] == at for s in sim.status())   # every process at one boundary
+    assert held == at and all(s["iteration"] == at for s in sim.status())  # every process at one boundary
     assert all(s["held"] and s["hold_at"] == at for s in sim.status())
     time.sleep(0.3)
-    assert all(s["iteration"] == at for s in sim.status())                   # and it stays there
+    assert all(s["iteration"] == at for s in sim.status())  # and it stays there
     assert sim.step(5) == at + 5
     assert sim.wait_held() == at + 5
     # a validated change, applied between iterations, recorded with its iteration
     sim["recon"].params.gain = 0.3
     assert sim["recon"].params.gain == 0.3
-    for bad, match in ((lambda: sim["recon"].set("gain", 5.0), "< 2.0"), (lambda: sim["recon"].set("gain", "x"), "number"),
-                       (lambda: sim["recon"].set("nosuch", 1), "unknown parameter .nosuch.; valid: "),
-                       (lambda: sim["wfs"].set("n_subaps", 4), "not settable"),
-                       (lambda: sim["recon"].set("gain", 0.2, units="m"), "units")):
+    for bad, match in (
+        (lambda: sim["recon"].set("gain", 5.0), "< 2.0"),
+        (lambda: sim["recon"].set("gain", "x"), "number"),
+        (lambda: sim["recon"].set("nosuch", 1), "unknown parameter .nosuch.; valid: "),
+        (lambda: sim["wfs"].set("n_subaps", 4), "not settable"),
+        (lambda: sim["recon"].set("gain", 0.2, units="m"), "units"),
+    ):
         with pytest.raises(AosimError, match=match):
             bad()
     offset = np.zeros_like(sim["dm"].get("offset"))
@@ -115,7 +129,7 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
     queries, got = poll(30)
     assert all(sorted(st["process"] for st in st_list) == expected for st_list in got)
     its = [max(st["iteration"] for st in st_list) for st_list in got]
-    assert its[-1] > its[0] and len(set(its)) > 10, its       # the run moves on in what the pushes say
+    assert its[-1] > its[0] and len(set(its)) > 10, its  # the run moves on in what the pushes say
     if not multi:
         assert queries == 30
         return
@@ -138,9 +152,12 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
     # query answers
     junk_ep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     from tests.transport.test_trust import junk_peer_trust
+
     junk_trust = junk_peer_trust(find(run_id), out)
-    with zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False, trust=junk_trust)) as stranger, \
-            aosim.connect(run_id, endpoints=list(find(run_id)["endpoints"]) + [junk_ep]) as other:
+    with (
+        zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False, trust=junk_trust)) as stranger,
+        aosim.connect(run_id, endpoints=list(find(run_id)["endpoints"]) + [junk_ep]) as other,
+    ):
         junk = stranger.declare_publisher(f"aosim/{run_id}/status")
         for _ in range(10):
             other.status()
@@ -172,8 +189,14 @@ def test_exec_needs_a_fresh_authenticator(live_run):
         sim.request("recon", "exec", code="result = 2", nonce=nonce, ts=ts, mac=tag)
     old = time.time() - 3600
     with pytest.raises(AosimError, match="stale"):
-        sim.request("recon", "exec", code="result = 3", nonce="n-old", ts=old,
-                    mac=mac(SECRET.encode(), exec_fields(run_id, "recon", "result = 3", "n-old", old)))
+        sim.request(
+            "recon",
+            "exec",
+            code="result = 3",
+            nonce="n-old",
+            ts=old,
+            mac=mac(SECRET.encode(), exec_fields(run_id, "recon", "result = 3", "n-old", old)),
+        )
     # a request signed for another service does not work here
     with pytest.raises(AosimError, match="wrong authenticator"):
         sim.request("dm", "exec", code="result = 2", nonce="n-x", ts=ts, mac=tag)
@@ -187,10 +210,26 @@ def test_exec_needs_a_fresh_authenticator(live_run):
 
 def test_exec_is_off_unless_enabled(tmp_path):
     run_id = f"ctl-noexec-{os.getpid()}"
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(CTL), "--out", str(tmp_path), "--quiet",
-                             "--single-process", "--run-id", run_id], cwd=ROOT,
-                            env={**os.environ, "AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "c")},
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(CTL),
+            "--out",
+            str(tmp_path),
+            "--quiet",
+            "--single-process",
+            "--run-id",
+            run_id,
+        ],
+        cwd=ROOT,
+        env={**os.environ, "AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "c")},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         with connect_when_up(run_id, proc, 5) as sim:
             with pytest.raises(AosimError, match="not enabled"):
@@ -209,53 +248,92 @@ def test_client_on_another_host(tmp_path):
     """A run on host a (a network namespace), controlled by a client on host b over TCP with the run's
     credential (read from the registry, shared here); a stranger on host b without it cannot connect."""
     from tests import netns
+
     why = netns.available()
     if why:
         pytest.skip(f"two-host control test skipped: {why}")
     run_id = f"ctl-2h-{os.getpid()}"
     env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "c"), "AOSIM_RUNTIME_DIR": str(tmp_path / "runs")}
     with netns.two_hosts("10.213.79") as ((ns_a, addr_a), (ns_b, addr_b)):
-        proc = subprocess.Popen(["ip", "netns", "exec", ns_a, sys.executable, "-m", "aosim.cli", "up", str(CTL),
-                                 "--out", str(tmp_path / "out"), "--quiet", "--single-process", "--run-id", run_id,
-                                 "--set", f"bus.listen_address={addr_a}"], cwd=ROOT, env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [
+                "ip",
+                "netns",
+                "exec",
+                ns_a,
+                sys.executable,
+                "-m",
+                "aosim.cli",
+                "up",
+                str(CTL),
+                "--out",
+                str(tmp_path / "out"),
+                "--quiet",
+                "--single-process",
+                "--run-id",
+                run_id,
+                "--set",
+                f"bus.listen_address={addr_a}",
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
-            deadline = time.monotonic() + 600   # a hang guard: the wait ends when the run registers
+            deadline = time.monotonic() + 600  # a hang guard: the wait ends when the run registers
             reg = tmp_path / "runs" / f"{run_id}.json"
             while not reg.exists():
                 assert proc.poll() is None and time.monotonic() < deadline, "the run never registered"
                 time.sleep(0.2)
             endpoints = json.loads(reg.read_text())["endpoints"]
             assert all(addr_a in e for e in endpoints)
-            script = ("import aosim, json, time\n"
-                      "for _ in range(100):\n"
-                      "    try:\n"
-                      f"        sim = aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=5)\n"
-                      "        if len(sim.services) == 5: break\n"
-                      "        sim.close()\n"
-                      "    except Exception: pass\n"
-                      "    time.sleep(0.3)\n"
-                      "at = sim.pause(); held = sim.wait_held()\n"
-                      "sim['recon'].params.gain = 0.25\n"
-                      "print(json.dumps({'at': at, 'held': held, 'gain': sim['recon'].params.gain,\n"
-                      "                  'psf': list(sim['science.h'].psf.shape)}))\n"
-                      "sim.stop(); sim.close()\n")
+            script = (
+                "import aosim, json, time\n"
+                "for _ in range(100):\n"
+                "    try:\n"
+                f"        sim = aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=5)\n"
+                "        if len(sim.services) == 5: break\n"
+                "        sim.close()\n"
+                "    except Exception: pass\n"
+                "    time.sleep(0.3)\n"
+                "at = sim.pause(); held = sim.wait_held()\n"
+                "sim['recon'].params.gain = 0.25\n"
+                "print(json.dumps({'at': at, 'held': held, 'gain': sim['recon'].params.gain,\n"
+                "                  'psf': list(sim['science.h'].psf.shape)}))\n"
+                "sim.stop(); sim.close()\n"
+            )
             # a stranger on host b without the credential (its own, empty registry) reaches no one:
             # it can neither stop nor forge; the run goes on and the client below still drives it
             stranger_env = {**env, "AOSIM_RUNTIME_DIR": str(tmp_path / "stranger-runs")}
-            stranger = ("import sys\nfrom tests.transport.test_trust import _attacker, _forgeries\n"
-                        "import aosim\n"
-                        f"print(_attacker({run_id!r}, {endpoints!r}, None, _forgeries({run_id!r})))\n"
-                        "try:\n"
-                        f"    aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=3).stop()\n"
-                        "except aosim.errors.AosimError as exc:\n"
-                        "    print('refused:', exc)\n")
-            r = subprocess.run(["ip", "netns", "exec", ns_b, sys.executable, "-c", stranger], cwd=ROOT,
-                               env=stranger_env, capture_output=True, text=True, timeout=120)
+            stranger = (
+                "import sys\nfrom tests.transport.test_trust import _attacker, _forgeries\n"
+                "import aosim\n"
+                f"print(_attacker({run_id!r}, {endpoints!r}, None, _forgeries({run_id!r})))\n"
+                "try:\n"
+                f"    aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=3).stop()\n"
+                "except aosim.errors.AosimError as exc:\n"
+                "    print('refused:', exc)\n"
+            )
+            r = subprocess.run(
+                ["ip", "netns", "exec", ns_b, sys.executable, "-c", stranger],
+                cwd=ROOT,
+                env=stranger_env,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
             assert r.returncode == 0, r.stderr
             assert r.stdout.splitlines()[0] == "0" and "refused: could not open a session" in r.stdout, r.stdout
-            client = subprocess.run(["ip", "netns", "exec", ns_b, sys.executable, "-c", script], cwd=ROOT,
-                                    env=env, capture_output=True, text=True, timeout=120)
+            client = subprocess.run(
+                ["ip", "netns", "exec", ns_b, sys.executable, "-c", script],
+                cwd=ROOT,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
             assert client.returncode == 0, client.stderr
             got = json.loads(client.stdout.strip().splitlines()[-1])
             assert got["at"] == got["held"] and got["gain"] == 0.25 and len(got["psf"]) == 2

@@ -55,8 +55,7 @@ def test_kolmogorov_infinite_telescope():
     for lam in (0.5e-6, 2.2e-6):
         f = le.long_exposure_fwhm_arcsec(np.inf, 0.0, lam, 0.1, np.inf)
         assert f == pytest.approx(le.kolmogorov_fwhm_arcsec(lam, 0.1), rel=1e-5)
-        assert f == pytest.approx(0.9759 * lam / le.r0_at_wavelength(0.1, 0.5e-6, lam) * RAD_TO_ARCSEC,
-                                  rel=1e-4)
+        assert f == pytest.approx(0.9759 * lam / le.r0_at_wavelength(0.1, 0.5e-6, lam) * RAD_TO_ARCSEC, rel=1e-4)
 
 
 def test_large_telescope_strehl():
@@ -71,8 +70,7 @@ def test_tokovinin_cross_check():
     # Tokovinin (2002) is a fit, a few % off the exact von Kármán FWHM; infinite telescope:
     # measured ≤ 1.2 % low for L0/r0 ≥ 50 → tolerance 2 %. Default run (D = 8 m adds
     # diffraction, which Tokovinin ignores): measured 3.5 % → tolerance 5 %.
-    for lam, r0, L0_ in ((0.5e-6, 0.2, 10.0), (0.5e-6, 0.1, 25.0), (0.5e-6, 0.1, 100.0),
-                         (1.65e-6, 0.15, 30.0)):
+    for lam, r0, L0_ in ((0.5e-6, 0.2, 10.0), (0.5e-6, 0.1, 25.0), (0.5e-6, 0.1, 100.0), (1.65e-6, 0.15, 30.0)):
         r0l = le.r0_at_wavelength(r0, 0.5e-6, lam)
         if L0_ / r0l < 50:
             continue
@@ -124,8 +122,7 @@ def _jackknife(im, batches):
     total = batches.mean(axis=0)
 
     def both(p):
-        return np.array([metrics.fwhm(p, im.pixel_scale_arcsec),
-                         metrics.strehl_from_peak(p, im.diffraction_psf)])
+        return np.array([metrics.fwhm(p, im.pixel_scale_arcsec), metrics.strehl_from_peak(p, im.diffraction_psf)])
 
     full = both(total)
     loo = np.array([both((B * total - batches[b]) / (B - 1)) for b in range(B)])
@@ -142,10 +139,11 @@ def _check_against_theory(n_frames, n_batches, seed, max_three_sigma):
     exp_psf = le.sampled_long_exposure_psf(im.pupil, DX, LAM, R0, L0, im.fft_size)
     disc_f = abs(metrics.fwhm(exp_psf, im.pixel_scale_arcsec) / th_f - 1)
     disc_s = abs(metrics.strehl_from_peak(exp_psf, im.diffraction_psf) / th_s - 1)
-    rel = dict(fwhm=(fwhm / th_f - 1, se_f / fwhm, disc_f),
-               strehl=(strehl / th_s - 1, se_s / strehl, disc_s))
-    print({k: tuple(round(float(x), 5) for x in v) for k, v in rel.items()},
-          f"fwhm {fwhm:.4f}\" vs {th_f:.4f}\", strehl {strehl:.5f} vs {th_s:.5f}")
+    rel = dict(fwhm=(fwhm / th_f - 1, se_f / fwhm, disc_f), strehl=(strehl / th_s - 1, se_s / strehl, disc_s))
+    print(
+        {k: tuple(round(float(x), 5) for x in v) for k, v in rel.items()},
+        f'fwhm {fwhm:.4f}" vs {th_f:.4f}", strehl {strehl:.5f} vs {th_s:.5f}',
+    )
     for name, (dev, sig, disc) in rel.items():
         # tolerance: 3σ (jackknife) + the computed discretisation term
         assert 3 * sig <= max_three_sigma, (name, sig)

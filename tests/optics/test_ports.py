@@ -20,11 +20,28 @@ def scao():
 def test_wire_keys_and_order_are_unchanged(scao):
     """The keys (in order) each stage put in its static metadata before the types existed."""
     specs = scao.specs
-    assert list(specs["wfs"]["slopes"].meta) == ["kind", "n_subaps", "subap_pitch_m", "valid", "n_valid",
-                                                 "calibration_key", "producer"]
-    assert list(specs["dm"]["state"].meta) == ["kind", "dm_kind", "n_commands", "altitude_m", "calibration_key",
-                                               "n_actuators", "pitch_m", "coupling", "active", "influence",
-                                               "producer"]
+    assert list(specs["wfs"]["slopes"].meta) == [
+        "kind",
+        "n_subaps",
+        "subap_pitch_m",
+        "valid",
+        "n_valid",
+        "calibration_key",
+        "producer",
+    ]
+    assert list(specs["dm"]["state"].meta) == [
+        "kind",
+        "dm_kind",
+        "n_commands",
+        "altitude_m",
+        "calibration_key",
+        "n_actuators",
+        "pitch_m",
+        "coupling",
+        "active",
+        "influence",
+        "producer",
+    ]
     assert list(specs["recon"]["commands"].meta) == ["kind", "slices", "producer"]
     assert specs["recon"]["commands"].meta["slices"] == {"dm": [0, 241]}
     assert list(specs["wfs"]["spots"].meta) == ["kind", "producer"]
@@ -66,6 +83,7 @@ def test_the_stated_flat_gain_is_the_surface_of_a_flat_command():
 def test_content_key_is_the_keys_the_stages_always_built():
     import hashlib
     import json
+
     parts = ["services.wfs.stage.ShackHartmannWFS", {"n_subaps": 16, "wavelength_m": 6e-7}]
     assert content_key(parts) == hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
     assert content_key(parts, length=24) == hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:24]

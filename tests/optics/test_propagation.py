@@ -27,11 +27,11 @@ def test_integer_shift_is_exact_slicing():
     theta = np.array([3.0, -2.0]) * PS / 1000.0
     out = path_opd(layers, heights, np.zeros((2, 2)), PS, theta, n)
     c0 = (m - n) // 2  # window centre minus output half-size, both layers (same parity)
-    expect = np.float32(0) + layers[0, c0:c0 + n, c0:c0 + n]
-    expect = expect + layers[1, c0 - 2:c0 - 2 + n, c0 + 3:c0 + 3 + n]
+    expect = np.float32(0) + layers[0, c0 : c0 + n, c0 : c0 + n]
+    expect = expect + layers[1, c0 - 2 : c0 - 2 + n, c0 + 3 : c0 + 3 + n]
     np.testing.assert_array_equal(out, expect)  # bit-exact: the same float32 additions
     one = path_opd(layers[1:], heights[1:], np.zeros((1, 2)), PS, theta, n)
-    np.testing.assert_array_equal(one, layers[1, c0 - 2:c0 - 2 + n, c0 + 3:c0 + 3 + n])
+    np.testing.assert_array_equal(one, layers[1, c0 - 2 : c0 - 2 + n, c0 + 3 : c0 + 3 + n])
 
 
 @pytest.mark.parametrize("ox, oy", [(0.25, 0.5), (0.75, 0.125), (0.5, 0.0)])
@@ -86,8 +86,7 @@ def test_offaxis_shift_equals_h_theta():
     shift = np.array([2.375, -1.625])  # px, dyadic so h θ/ps is exact
     off = path_opd(layer[None], [h], [[0.0, 0.0]], PS, shift * PS / h, n)
     ref = path_opd(layer[None], [0.0], [[0.375, 0.375]], PS, [0.0, 0.0], n)  # 2.375 = 2 + .375
-    ref2 = path_opd(np.roll(layer, (-(-2), -2), axis=(0, 1))[None], [0.0], [[0.375, 0.375]],
-                    PS, [0.0, 0.0], n)
+    ref2 = path_opd(np.roll(layer, (-(-2), -2), axis=(0, 1))[None], [0.0], [[0.375, 0.375]], PS, [0.0, 0.0], n)
     # −1.625 = −2 + 0.375: roll the layer by +2 rows (reads row − 2) and −2 columns (col + 2)
     np.testing.assert_array_equal(off, ref2)
     assert not np.array_equal(off, ref)
@@ -206,6 +205,7 @@ def test_many_directions_equal_one_at_a_time(H):
     dirs = [np.array(d) * 1e-4 for d in ((0, 0), (3.0, -1.5), (-2.2, 2.9))]
     out = sum_stacks_many(stacks, PS, dirs, n, np.empty((3, n, n), np.float32), source_altitude_m=H)
     for d, theta in enumerate(dirs):
-        one = sum_stacks(stacks, PS, theta, n, np.empty((n, n), np.float32), np.empty((n, n), np.float32),
-                         source_altitude_m=H)
+        one = sum_stacks(
+            stacks, PS, theta, n, np.empty((n, n), np.float32), np.empty((n, n), np.float32), source_altitude_m=H
+        )
         np.testing.assert_array_equal(out[d].view(np.uint32), one.view(np.uint32))

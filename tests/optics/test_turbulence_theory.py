@@ -34,18 +34,27 @@ def _disc_pair_pdf(s, D):
 
 def _piston_removed_from_sf(D, r0, L0):
     """σ² = ½ E[D_φ(|r1 − r2|)] for r1, r2 uniform in the pupil (independent of the PSD route)."""
-    return 0.5 * quad(lambda s: von_karman_structure_function(s, r0, L0) * _disc_pair_pdf(s, D),
-                      0.0, D, epsabs=0.0, epsrel=1e-11, limit=200)[0]
+    return (
+        0.5
+        * quad(
+            lambda s: von_karman_structure_function(s, r0, L0) * _disc_pair_pdf(s, D),
+            0.0,
+            D,
+            epsabs=0.0,
+            epsrel=1e-11,
+            limit=200,
+        )[0]
+    )
 
 
 def test_structure_function_kolmogorov_limit():
     r = np.array([0.01, 0.1, 0.5, 1.0, 3.0])
     r0 = 0.12
     # L0 = inf branch: the familiar 6.88 (r/r0)^(5/3); 6.883877 vs 6.88 differ by 5.6e-4.
-    np.testing.assert_allclose(von_karman_structure_function(r, r0, np.inf),
-                               6.88 * (r / r0) ** (5 / 3), rtol=1e-3)
-    np.testing.assert_allclose(von_karman_structure_function(r, r0, np.inf),
-                               KOLMO_6_88 * (r / r0) ** (5 / 3), rtol=1e-6)
+    np.testing.assert_allclose(von_karman_structure_function(r, r0, np.inf), 6.88 * (r / r0) ** (5 / 3), rtol=1e-3)
+    np.testing.assert_allclose(
+        von_karman_structure_function(r, r0, np.inf), KOLMO_6_88 * (r / r0) ** (5 / 3), rtol=1e-6
+    )
     # Finite L0 → ∞: from the series of x^ν K_ν (ν = 5/6, x = 2π r/L0),
     # D_vK / D_Kolmo = 1 − c (r/L0)^(1/3) + O(x²), c = Γ(11/6)/Γ(1/6) · 2^(5/3) · (3/2) · (2π)^(1/3)
     # = 1.485. So the finite-L0 formula must tend to 6.88 (r/r0)^(5/3) with this known approach.
@@ -63,12 +72,16 @@ def test_structure_function_matches_psd_hankel_transform():
     # D(r) = 4π ∫ f Φ(f) [1 − J0(2π f r)] df, an independent route from the PSD constant 0.022896.
     r0, L0 = 0.15, 25.0
     for r in (0.05, 0.5, 2.0, 8.0):
+
         def g(f):
             return 4 * np.pi * f * von_karman_psd(f, r0, L0) * (1 - j0(2 * np.pi * f * r))
+
         edges = np.concatenate([[0.0], np.geomspace(1e-4, 1e3, 36)])
         ref = von_karman_structure_function(r, r0, L0)
-        val = sum(quad(g, a, b, epsabs=1e-8 * ref / len(edges), epsrel=1e-8, limit=500)[0]
-                  for a, b in zip(edges[:-1], edges[1:]))
+        val = sum(
+            quad(g, a, b, epsabs=1e-8 * ref / len(edges), epsrel=1e-8, limit=500)[0]
+            for a, b in zip(edges[:-1], edges[1:])
+        )
         val += 4 * np.pi * 0.022896 * r0 ** (-5 / 3) * 0.3 * (1e6 + L0**-2) ** (-5 / 6)  # tail f > 1e3
         # 0.022896 is a 5-digit constant: agreement to 2e-5 relative expected, allow 1e-4.
         assert ref == pytest.approx(val, rel=1e-4)
@@ -78,8 +91,7 @@ def test_covariance_and_structure_function_consistent():
     r = np.linspace(0.0, 60.0, 121)
     r0, L0 = 0.1, 30.0
     B = von_karman_covariance(r, r0, L0)
-    np.testing.assert_allclose(2 * (B[0] - B), von_karman_structure_function(r, r0, L0),
-                               rtol=1e-10, atol=1e-9 * B[0])
+    np.testing.assert_allclose(2 * (B[0] - B), von_karman_structure_function(r, r0, L0), rtol=1e-10, atol=1e-9 * B[0])
     # B(0) = ∫ Φ 2πf df = 2π · 0.022896 · (3/5) (L0/r0)^(5/3) = 0.08631 (L0/r0)^(5/3), the total
     # phase variance of von Kármán turbulence (closed-form PSD integral; 5-digit constant).
     assert B[0] == pytest.approx(2 * np.pi * 0.022896 * 0.6 * (L0 / r0) ** (5 / 3), rel=1e-4)
@@ -126,6 +138,8 @@ def test_r0_wavelength_scaling():
         r = np.array([0.1, 1.0, 8.0])
         # phase structure function in rad² scales as λ^(-2) at any L0 (r0^(-5/3) ∝ λ^(-2))
         for L0 in (np.inf, 25.0):
-            np.testing.assert_allclose(von_karman_structure_function(r, r0l, L0),
-                                       von_karman_structure_function(r, r0, L0) * (lam0 / lam) ** 2,
-                                       rtol=1e-10)
+            np.testing.assert_allclose(
+                von_karman_structure_function(r, r0l, L0),
+                von_karman_structure_function(r, r0, L0) * (lam0 / lam) ** 2,
+                rtol=1e-10,
+            )

@@ -38,13 +38,21 @@ from tests.run_outputs import science_outputs
 pytestmark = pytest.mark.timeout(900)
 
 SCAO = COMPOSE / "scao-8m.toml"
-SMALL = ["shared.pupil_pixels=64", "wfs.n_subaps=8", "dm.n_actuators=9", "recon.imat_cache=false",
-         "recon.poke_spacing=4", "wfs.noise=true", "wfs.read_noise_e=2.0", "wfs.magnitude=11.0",
-         "science.exposure_start=0"]
-CALIBRATION = 33          # 2 × 16 poke patterns + 1 with these settings (checked in the record)
-LOOP = 300                # loop iterations of the killed runs: far more than what runs between a kill's two polls
+SMALL = [
+    "shared.pupil_pixels=64",
+    "wfs.n_subaps=8",
+    "dm.n_actuators=9",
+    "recon.imat_cache=false",
+    "recon.poke_spacing=4",
+    "wfs.noise=true",
+    "wfs.read_noise_e=2.0",
+    "wfs.magnitude=11.0",
+    "science.exposure_start=0",
+]
+CALIBRATION = 33  # 2 × 16 poke patterns + 1 with these settings (checked in the record)
+LOOP = 300  # loop iterations of the killed runs: far more than what runs between a kill's two polls
 EVERY = 25
-GUARD_S = 300.0           # overall bound of every wait (a loaded machine), never a pace
+GUARD_S = 300.0  # overall bound of every wait (a loaded machine), never a pace
 
 
 def sets(overrides) -> list[str]:
@@ -52,8 +60,17 @@ def sets(overrides) -> list[str]:
 
 
 def up_args(out, iterations=LOOP, every=EVERY, extra=()):
-    return ["up", SCAO, "--out", out, "--iterations", iterations, "--quiet",
-            *sets([*SMALL, f"run.checkpoint_every={every}"]), *extra]
+    return [
+        "up",
+        SCAO,
+        "--out",
+        out,
+        "--iterations",
+        iterations,
+        "--quiet",
+        *sets([*SMALL, f"run.checkpoint_every={every}"]),
+        *extra,
+    ]
 
 
 def wait_for(condition, what: str, proc=None, guard_s: float = GUARD_S):
@@ -77,8 +94,9 @@ def tail(proc) -> str:
 def start(args, out: Path) -> subprocess.Popen:
     log = out.parent / f"{out.name}.log"
     f = open(log, "w")
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", *map(str, args)], cwd=ROOT, stdout=f,
-                            stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aosim.cli", *map(str, args)], cwd=ROOT, stdout=f, stderr=subprocess.STDOUT
+    )
     proc.log_path = log
     return proc
 
@@ -112,8 +130,7 @@ def workers_of(out: Path, process: str | None = None) -> list[int]:
             cmd = (p / "cmdline").read_bytes().decode(errors="replace")
         except OSError:
             continue
-        if "aosim.runtime.worker" in cmd and str(out) in cmd and (
-                process is None or f'"process": "{process}"' in cmd):
+        if "aosim.runtime.worker" in cmd and str(out) in cmd and (process is None or f'"process": "{process}"' in cmd):
             found.append(int(p.name))
     return found
 
@@ -129,7 +146,7 @@ def assert_same_outputs(ref: Path, got: Path):
     sci_a, done_a, psf_a, dms_a, rec_a, _ = outputs(ref)
     sci_b, done_b, psf_b, dms_b, rec_b, run_b = outputs(got)
     assert run_b["status"] == "completed" and done_b == done_a
-    assert sci_b == sci_a              # every figure, exactly (JSON floats round-trip)
+    assert sci_b == sci_a  # every figure, exactly (JSON floats round-trip)
     assert dms_b == dms_a and rec_b == rec_a
     for name, hdus in psf_a.items():
         for i, (a, b) in enumerate(zip(hdus, psf_b[name], strict=True)):
@@ -143,8 +160,19 @@ def assert_same_outputs(ref: Path, got: Path):
 def reference(tmp_path_factory):
     """The uninterrupted run (one process; the placement changes no bit: tests/runtime/test_placement_seeing.py)."""
     out = tmp_path_factory.mktemp("ref") / "run"
-    run_cli("up", SCAO, "--out", out, "--iterations", LOOP, "--quiet", "--single-process", *sets(SMALL),
-            check=True, timeout=GUARD_S)
+    run_cli(
+        "up",
+        SCAO,
+        "--out",
+        out,
+        "--iterations",
+        LOOP,
+        "--quiet",
+        "--single-process",
+        *sets(SMALL),
+        check=True,
+        timeout=GUARD_S,
+    )
     return out
 
 
@@ -159,7 +187,7 @@ def test_single_process_killed_then_resumed_is_bit_identical(reference, tmp_path
     k = wait_for(lambda: complete_loop_checkpoint(out), "a checkpoint in the loop", proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert not (out / "summary.json").exists()     # killed before the end: nothing was finished
+    assert not (out / "summary.json").exists()  # killed before the end: nothing was finished
     record = checkpoint.read_record(out)
     assert record["calibration"] == CALIBRATION
     r = resume(out, "--single-process")
@@ -175,7 +203,7 @@ def test_default_placement_worker_killed_then_resumed_is_bit_identical(reference
     wait_for(lambda: complete_loop_checkpoint(out), "a checkpoint in the loop", proc)
     (pid,) = wait_for(lambda: workers_of(out, "wfs"), "the wfs worker")
     os.kill(pid, signal.SIGKILL)
-    assert proc.wait(GUARD_S) == 1                 # the launcher names the failure and ends the run
+    assert proc.wait(GUARD_S) == 1  # the launcher names the failure and ends the run
     assert "wfs" in tail(proc)
     wait_for(lambda: not workers_of(out), "every worker gone")
     r = resume(out)
@@ -190,10 +218,10 @@ def test_default_placement_launcher_killed_then_resumed_is_bit_identical(referen
     wait_for(lambda: complete_loop_checkpoint(out), "a checkpoint in the loop", proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    try:   # the workers see their launcher gone and stop (or finish) by themselves
+    try:  # the workers see their launcher gone and stop (or finish) by themselves
         wait_for(lambda: not workers_of(out), "the workers to end after their launcher")
     finally:
-        for pid in workers_of(out):   # only if they did not: this test's own processes, by id
+        for pid in workers_of(out):  # only if they did not: this test's own processes, by id
             os.kill(pid, signal.SIGKILL)
     r = resume(out)
     assert r.returncode == 0, r.stderr + r.stdout
@@ -205,8 +233,11 @@ def test_default_placement_launcher_killed_then_resumed_is_bit_identical(referen
 def checkpointed(tmp_path_factory):
     """A short completed one-process run with checkpoints (copied before a test changes it)."""
     out = tmp_path_factory.mktemp("ck") / "run"
-    run_cli(*up_args(out, iterations=10, every=20, extra=["--single-process", "--set", "science.shape_metrics=false"]),
-            check=True, timeout=GUARD_S)
+    run_cli(
+        *up_args(out, iterations=10, every=20, extra=["--single-process", "--set", "science.shape_metrics=false"]),
+        check=True,
+        timeout=GUARD_S,
+    )
     return out
 
 
@@ -226,8 +257,16 @@ def one_line_refusal(r, *words):
 
 def relaunch(out: Path, overrides=None):
     """``aosim up [MANIFEST --set ...] --resume OUT --single-process`` in this process (no bus)."""
-    return launch(None if overrides is None else SCAO, out, overrides=sets_plain(overrides), single_process=True,
-                  progress=False, attach=False, resume=True, log=lambda m: None)
+    return launch(
+        None if overrides is None else SCAO,
+        out,
+        overrides=sets_plain(overrides),
+        single_process=True,
+        progress=False,
+        attach=False,
+        resume=True,
+        log=lambda m: None,
+    )
 
 
 def sets_plain(overrides):
@@ -238,14 +277,15 @@ def test_resume_refuses_another_manifest(checkpointed, tmp_path):
     out = copy_of(checkpointed, tmp_path)
     same = [*SMALL, "run.checkpoint_every=20", "science.shape_metrics=false", "run.iterations=10"]
     # as a user meets it: one line, exit 2
-    r = run_cli("up", SCAO, "--resume", out, "--quiet", "--single-process",
-                *sets([*same, "recon.gain=0.4"]), timeout=GUARD_S)
+    r = run_cli(
+        "up", SCAO, "--resume", out, "--quiet", "--single-process", *sets([*same, "recon.gain=0.4"]), timeout=GUARD_S
+    )
     one_line_refusal(r, "manifest differs")
     with pytest.raises(AosimError, match="manifest differs"):
         relaunch(out, [*same[:-1], "run.iterations=11"])
-    with pytest.raises(AosimError, match="manifest differs"):   # the recorded manifest, extended by 1 iteration
+    with pytest.raises(AosimError, match="manifest differs"):  # the recorded manifest, extended by 1 iteration
         launch(None, out, iterations=11, single_process=True, progress=False, attach=False, resume=True)
-    assert relaunch(out, same).status == "completed"   # the same manifest and --set values: accepted
+    assert relaunch(out, same).status == "completed"  # the same manifest and --set values: accepted
 
 
 def test_resume_refuses_other_code_and_nothing_complete(checkpointed, tmp_path):
@@ -272,12 +312,28 @@ def test_a_fresh_run_clears_an_earlier_runs_checkpoints(checkpointed, tmp_path):
     out = copy_of(checkpointed, tmp_path)
     stale = checkpoint.iteration_dir(out, 999999)
     stale.mkdir()
-    launch(SCAO, out, overrides=[*SMALL, "run.checkpoint_every=20"], iterations=2, single_process=True,
-           progress=False, attach=False, log=lambda m: None)
+    launch(
+        SCAO,
+        out,
+        overrides=[*SMALL, "run.checkpoint_every=20"],
+        iterations=2,
+        single_process=True,
+        progress=False,
+        attach=False,
+        log=lambda m: None,
+    )
     assert not stale.exists() and checkpoint.read_record(out)["total_iterations"] == CALIBRATION + 2
     stale.mkdir(parents=True)
-    launch(SCAO, out, overrides=[*SMALL], iterations=2, single_process=True, progress=False, attach=False,
-           log=lambda m: None)   # no checkpoints asked for: none left from before
+    launch(
+        SCAO,
+        out,
+        overrides=[*SMALL],
+        iterations=2,
+        single_process=True,
+        progress=False,
+        attach=False,
+        log=lambda m: None,
+    )  # no checkpoints asked for: none left from before
     assert not checkpoint.folder(out).exists()
 
 
@@ -290,15 +346,16 @@ VARIANTS = {
     "ftr-delay": ["recon.method=ftr", "recon.delay_frames=2", "recon.leak=0.01"],
     "lgs": ["wfs.lgs_altitude_m=90000.0", "wfs.sodium_thickness_m=1000.0", "wfs.phase_oversampling=3"],
     "modal-dm-stroke": ["dm.kind=modal", "dm.n_modes=20", "dm.stroke_m=2e-7"],
-    "two-layers-wind": ["atmos.layers=[{height_m=0.0, cn2_fraction=0.6, wind_speed_ms=7.0, wind_direction_deg=30.0},"
-                        "{height_m=5000.0, cn2_fraction=0.4, wind_speed_ms=15.0, wind_direction_deg=100.0}]",
-                        "atmos.field_radius_arcsec=2.0"],
+    "two-layers-wind": [
+        "atmos.layers=[{height_m=0.0, cn2_fraction=0.6, wind_speed_ms=7.0, wind_direction_deg=30.0},"
+        "{height_m=5000.0, cn2_fraction=0.4, wind_speed_ms=15.0, wind_direction_deg=100.0}]",
+        "atmos.field_radius_arcsec=2.0",
+    ],
 }
 
 
 def _run_in_process(manifest, plan, out: Path, resume_at: int | None = None):
-    runner = ProcessRunner(manifest, [s.name for s in manifest.services], "ck-test", out, log=lambda m: None,
-                           plan=plan)
+    runner = ProcessRunner(manifest, [s.name for s in manifest.services], "ck-test", out, log=lambda m: None, plan=plan)
     try:
         runner.setup()
         if resume_at is not None:
@@ -315,14 +372,21 @@ def _plain_state(stage):
     return tree, arrays
 
 
-DEFAULT_VARIANTS = ("mvm-fourier_ar", "sor", "ftr-delay")   # the others: -m slow (2-20 s each on a loaded machine)
+DEFAULT_VARIANTS = ("mvm-fourier_ar", "sor", "ftr-delay")  # the others: -m slow (2-20 s each on a loaded machine)
 
 
-@pytest.mark.parametrize("variant", [v if v in DEFAULT_VARIANTS else pytest.param(v, marks=pytest.mark.slow)
-                                     for v in VARIANTS])
+@pytest.mark.parametrize(
+    "variant", [v if v in DEFAULT_VARIANTS else pytest.param(v, marks=pytest.mark.slow) for v in VARIANTS]
+)
 def test_every_stage_resumes_bit_identically_in_one_process(variant, tmp_path):
     # FWHM and EE at the end are functions of the long exposure, compared below array by array
-    overrides = [*SMALL, *VARIANTS[variant], "run.iterations=12", "run.checkpoint_every=5", "science.shape_metrics=false"]
+    overrides = [
+        *SMALL,
+        *VARIANTS[variant],
+        "run.iterations=12",
+        "run.checkpoint_every=5",
+        "science.shape_metrics=false",
+    ]
     if variant == "lgs":
         overrides.remove("wfs.magnitude=11.0")
     manifest = load_manifest(SCAO, overrides)
@@ -331,24 +395,31 @@ def test_every_stage_resumes_bit_identically_in_one_process(variant, tmp_path):
     a, res_a = _run_in_process(manifest, plan, whole)
     ks = sorted(int(d.name) for d in checkpoint.folder(whole).iterdir() if d.name.isdigit())
     assert ks, "no checkpoint written"
-    for k in sorted({ks[0], ks[-1]}):   # the oldest and newest kept (in the calibration, in the loop)
+    for k in sorted({ks[0], ks[-1]}):  # the oldest and newest kept (in the calibration, in the loop)
         shutil.rmtree(cut, ignore_errors=True)
         shutil.copytree(whole, cut)
         b, res_b = _run_in_process(manifest, plan, cut, resume_at=k)
         for name in res_a:
             assert res_b[name]["sections"] == res_a[name]["sections"], (k, name)
-        for name, stage in a.stages.items():   # and the state the two runs end with, array by array
+        for name, stage in a.stages.items():  # and the state the two runs end with, array by array
             tree_a, arr_a = _plain_state(stage)
             tree_b, arr_b = _plain_state(b.stages[name])
             assert tree_a == tree_b, (k, name)
             for key in arr_a:
-                assert arr_a[key].dtype == arr_b[key].dtype and np.array_equal(arr_a[key], arr_b[key],
-                                                                               equal_nan=True), (k, name, key)
+                assert arr_a[key].dtype == arr_b[key].dtype and np.array_equal(
+                    arr_a[key], arr_b[key], equal_nan=True
+                ), (k, name, key)
 
 
 @pytest.mark.slow
 def test_fpga_bridge_emulated_resumes_bit_identically(tmp_path):
-    overrides = [*SMALL, "wfs.device=emulated", "run.iterations=8", "run.checkpoint_every=4", "science.shape_metrics=false"]
+    overrides = [
+        *SMALL,
+        "wfs.device=emulated",
+        "run.iterations=8",
+        "run.checkpoint_every=4",
+        "science.shape_metrics=false",
+    ]
     manifest = load_manifest(COMPOSE / "scao-8m-fpga.toml", overrides)
     plan = compile_plan(manifest)
     whole, cut = tmp_path / "whole", tmp_path / "cut"
@@ -356,7 +427,7 @@ def test_fpga_bridge_emulated_resumes_bit_identically(tmp_path):
     k = max(int(d.name) for d in checkpoint.folder(whole).iterdir() if d.name.isdigit())
     shutil.copytree(whole, cut)
     _, res_b = _run_in_process(manifest, plan, cut, resume_at=k)
-    for r in (res_a, res_b):   # the device process's name (its pid) differs from run to run
+    for r in (res_a, res_b):  # the device process's name (its pid) differs from run to run
         r["wfs"]["sections"]["wfs_device"]["wfs"].pop("device")
     assert {n: r["sections"] for n, r in res_b.items()} == {n: r["sections"] for n, r in res_a.items()}
     assert res_b["wfs"]["sections"]["wfs_device"]["wfs"]["frames"] == plan.total_iterations
@@ -364,8 +435,15 @@ def test_fpga_bridge_emulated_resumes_bit_identically(tmp_path):
 
 def test_state_trees_round_trip_through_the_files(tmp_path):
     rng = np.random.default_rng(3)
-    tree = {"a": rng.standard_normal((3, 4)).astype(np.float32), "n": 5, "x": 0.1 + 1e-17, "none": None,
-            "rng": rng.bit_generator.state, "list": [np.arange(3), {"deep": np.zeros(2, bool)}], "s": "text"}
+    tree = {
+        "a": rng.standard_normal((3, 4)).astype(np.float32),
+        "n": 5,
+        "x": 0.1 + 1e-17,
+        "none": None,
+        "rng": rng.bit_generator.state,
+        "list": [np.arange(3), {"deep": np.zeros(2, bool)}],
+        "s": "text",
+    }
     arrays: dict = {}
     doc = json.loads(json.dumps(checkpoint.encode(tree, arrays, "t")))
     np.savez(tmp_path / "a.npz", **arrays)
@@ -380,8 +458,7 @@ def test_state_trees_round_trip_through_the_files(tmp_path):
 
 
 def test_a_stage_without_state_writes_no_checkpoint_and_says_so(tmp_path):
-    manifest = load_manifest(ROOT / "tests" / "manifests" / "loop.toml", ["run.checkpoint_every=2",
-                                                                          "run.iterations=6"])
+    manifest = load_manifest(ROOT / "tests" / "manifests" / "loop.toml", ["run.checkpoint_every=2", "run.iterations=6"])
     said = []
     runner = ProcessRunner(manifest, [s.name for s in manifest.services], "ck-none", tmp_path, log=said.append)
     try:
@@ -391,4 +468,5 @@ def test_a_stage_without_state_writes_no_checkpoint_and_says_so(tmp_path):
         runner.close()
     assert any("has no state()" in m for m in said)
     assert not checkpoint.folder(tmp_path).exists() or not any(
-        d.is_dir() for d in checkpoint.folder(tmp_path).iterdir())
+        d.is_dir() for d in checkpoint.folder(tmp_path).iterdir()
+    )

@@ -25,7 +25,7 @@ from tests.runtime.test_startup import Up, summary_of, write_manifest
 pytestmark = pytest.mark.timeout(300)
 
 LOOP_SERVICES = 5  # tests/manifests/loop.toml, one process each by default
-GUARD_S = 120.0   # a hang guard, not an expectation: each wait below ends on an observed event
+GUARD_S = 120.0  # a hang guard, not an expectation: each wait below ends on an observed event
 
 
 def wait_until(pred, what: str, guard_s: float = GUARD_S, proc=None):
@@ -54,16 +54,17 @@ def test_a_signal_during_a_long_setup_stops_at_once(tmp_path, placement, sig):
     """The set-up would hold for 10 minutes: the signal ends it now, "stopped", exit 130, outputs
     valid (the sink, which had set up, wrote its file), no process left behind."""
     pid_file = tmp_path / "slow.pid"
-    manifest = write_manifest(tmp_path, f'hold_file = "{tmp_path / "never"}", hold_max_s = 600.0, '
-                                        f'pid_file = "{pid_file}"')
+    manifest = write_manifest(
+        tmp_path, f'hold_file = "{tmp_path / "never"}", hold_max_s = 600.0, pid_file = "{pid_file}"'
+    )
     run_id = rid(f"flt-sig-{placement}-{sig.name}")
     up = Up(manifest, tmp_path / "o", run_id, *(["--single-process"] if placement == "single" else []))
     try:
         wait_until(lambda: pid_file.exists() and pid_file.read_text(), "the slow set-up started", proc=up.proc)
-        if placement == "default":   # the sink's worker is ready too: it has set up, so it has outputs to write
+        if placement == "default":  # the sink's worker is ready too: it has set up, so it has outputs to write
             up.wait_for(lambda line: "2/3 ready" in line)
         up.proc.send_signal(sig)
-        up.proc.wait(GUARD_S)        # fails (TimeoutExpired) if the held set-up is waited for
+        up.proc.wait(GUARD_S)  # fails (TimeoutExpired) if the held set-up is waited for
         rc = up.finish()
     finally:
         up.kill()
@@ -83,10 +84,28 @@ def test_the_launcher_killed_leaves_outputs_a_partial_summary_and_no_registratio
     launcher's token is gone, stops, writes its outputs and its results; the last one leaves a
     summary of them all ("interrupted") and the run's registration is removed."""
     run_id, out = rid("flt-orphan"), tmp_path / "o"
-    log = open(tmp_path / "launcher.log", "w")   # a file, not a pipe: the workers outlive the launcher
-    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(out), "--quiet",
-                                 "--run-id", run_id, "--set", "run.iterations=100000", "--set", "mix.sleep_s=0.005"],
-                                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    log = open(tmp_path / "launcher.log", "w")  # a file, not a pipe: the workers outlive the launcher
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(LOOP),
+            "--out",
+            str(out),
+            "--quiet",
+            "--run-id",
+            run_id,
+            "--set",
+            "run.iterations=100000",
+            "--set",
+            "mix.sleep_s=0.005",
+        ],
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         with connect_when_up(run_id, launcher, LOOP_SERVICES, timeout_s=GUARD_S) as sim:
             wait_until(lambda: min(st["iteration"] for st in sim.status()) >= 2, "iterations in every process")
@@ -112,13 +131,16 @@ def test_the_launcher_killed_leaves_outputs_a_partial_summary_and_no_registratio
         assert summary["services"][name]["status"] == "stopped"
         part = json.loads((out / f"sink_{name}.json").read_text())
         assert part["count"] > 0 and part["in_order"]
-        assert summary["sinks"][name] == part      # the summary holds what the sink wrote
+        assert summary["sinks"][name] == part  # the summary holds what the sink wrote
     assert not list(runtime_dir().glob(f"{run_id}*")), "registration and credential files removed"
 
 
 def _process_pid(run_id: str, process: str) -> int:
-    out = subprocess.run(["pgrep", "-f", f'aosim.runtime.worker.*"process": "{process}".*"run_id": "{run_id}"'],
-                         capture_output=True, text=True).stdout.split()
+    out = subprocess.run(
+        ["pgrep", "-f", f'aosim.runtime.worker.*"process": "{process}".*"run_id": "{run_id}"'],
+        capture_output=True,
+        text=True,
+    ).stdout.split()
     assert len(out) == 1, out
     return int(out[0])
 
@@ -127,9 +149,25 @@ def _stalled_run(tmp_path, run_id, *sets):
     """A loop.toml run of 100000 iterations, one process per service; returns (launcher, client
     context) once every process has finished iterations."""
     args = [a for s in ("run.iterations=100000", "mix.sleep_s=0.005", *sets) for a in ("--set", s)]
-    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path / "o"),
-                                 "--quiet", "--run-id", run_id, *args], cwd=ROOT, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(LOOP),
+            "--out",
+            str(tmp_path / "o"),
+            "--quiet",
+            "--run-id",
+            run_id,
+            *args,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     with connect_when_up(run_id, launcher, LOOP_SERVICES, timeout_s=GUARD_S) as sim:
         wait_until(lambda: min(st["iteration"] for st in sim.status()) >= 2, "iterations in every process")
     return launcher
@@ -197,6 +235,7 @@ def test_a_step_that_never_returns_is_named_by_the_stall_watchdog(tmp_path):
 def test_stall_timeout_is_validated(tmp_path, value):
     from aosim.compose.manifest import load_manifest
     from aosim.errors import ManifestError
+
     with pytest.raises(ManifestError) as err:
         load_manifest(LOOP, [f"run.stall_timeout_s={value}"])
     assert str(err.value).startswith(f"{LOOP}: run.stall_timeout_s: "), err.value

@@ -24,9 +24,6 @@ def physics(out_dir):
     return science_outputs(out_dir, out_dir)
 
 
-
-
-
 def assert_same(a, b):
     sci_a, n_a, psf_a = a
     sci_b, n_b, psf_b = b
@@ -45,7 +42,18 @@ def single(tmp_path_factory):
 
 
 def test_one_process_per_service_is_identical(single, tmp_path):
-    run_cli("up", SEEING, "--out", tmp_path, "--quiet", "--run-id", f"seeing-mp-{os.getpid()}", *SHORT, check=True, timeout=300)
+    run_cli(
+        "up",
+        SEEING,
+        "--out",
+        tmp_path,
+        "--quiet",
+        "--run-id",
+        f"seeing-mp-{os.getpid()}",
+        *SHORT,
+        check=True,
+        timeout=300,
+    )
     assert_same(single, physics(tmp_path))
 
 
@@ -55,18 +63,41 @@ def test_two_hosts_over_tls_is_identical(single, tmp_path):
     launchers (docs/security.md): the same physics as one process."""
     from aosim.transport.trust import Credential, save_credential
     from tests import pki
+
     why = netns.available() or pki.available()
     if why:
         pytest.skip(f"two-host test skipped: {why}")
     with netns.two_hosts() as ((ns_a, addr_a), (ns_b, addr_b)):
         certs = pki.make_pki(tmp_path / "pki", {"a": addr_a, "b": addr_b})
         save_credential(tmp_path / "credential.json", Credential.new())
-        common = ["--set", f"hosts.a.address={addr_a}", "--set", f"hosts.b.address={addr_b}",
-                  "--set", "atmos.host=a", "--set", "science.host=b", "--set", "bus.port_base=7611",
-                  "--set", "bus.shm=false", "--run-id", f"seeing-2h-{os.getpid()}", "--quiet", *SHORT,
-                  "--credential", str(tmp_path / "credential.json"), "--set", "bus.tls=true",
-                  "--set", f"bus.tls_ca={certs}/ca.pem", "--set", f"bus.tls_certificate={certs}/{{host}}.pem",
-                  "--set", f"bus.tls_private_key={certs}/{{host}}.key"]
+        common = [
+            "--set",
+            f"hosts.a.address={addr_a}",
+            "--set",
+            f"hosts.b.address={addr_b}",
+            "--set",
+            "atmos.host=a",
+            "--set",
+            "science.host=b",
+            "--set",
+            "bus.port_base=7611",
+            "--set",
+            "bus.shm=false",
+            "--run-id",
+            f"seeing-2h-{os.getpid()}",
+            "--quiet",
+            *SHORT,
+            "--credential",
+            str(tmp_path / "credential.json"),
+            "--set",
+            "bus.tls=true",
+            "--set",
+            f"bus.tls_ca={certs}/ca.pem",
+            "--set",
+            f"bus.tls_certificate={certs}/{{host}}.pem",
+            "--set",
+            f"bus.tls_private_key={certs}/{{host}}.key",
+        ]
         netns.launch_on_hosts({"a": ns_a, "b": ns_b}, SEEING, tmp_path, common, ROOT, timeout_s=300)
     # summary.json is written by the first host's launcher, the science FITS where science ran
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())

@@ -20,7 +20,7 @@ from tests.helpers import MANIFESTS, ROOT, run_cli
 
 LOOP = MANIFESTS / "loop.toml"
 pytestmark = pytest.mark.timeout(300)
-GUARD_S = 120.0   # hang guards only: every wait here ends on something observed
+GUARD_S = 120.0  # hang guards only: every wait here ends on something observed
 
 
 def sinks(out_dir):
@@ -35,8 +35,7 @@ def rid(name: str) -> str:
 
 def worker_pids(run_id: str) -> list[int]:
     """Worker processes of a run still alive (orphans if the launcher has returned)."""
-    out = subprocess.run(["pgrep", "-f", f"aosim.runtime.worker.*\"run_id\": \"{run_id}\""], capture_output=True,
-                         text=True)
+    out = subprocess.run(["pgrep", "-f", f'aosim.runtime.worker.*"run_id": "{run_id}"'], capture_output=True, text=True)
     return [int(p) for p in out.stdout.split()]
 
 
@@ -44,9 +43,26 @@ def test_results_do_not_depend_on_placement(tmp_path):
     """(a) one process, (b) one process per service, (c) two groups: identical frames reach the sinks."""
     a = run_cli("up", LOOP, "--out", tmp_path / "a", "--single-process", "--quiet", check=True)
     b = run_cli("up", LOOP, "--out", tmp_path / "b", "--quiet", "--run-id", rid("rt-b"), check=True)
-    c = run_cli("up", LOOP, "--out", tmp_path / "c", "--quiet", "--run-id", rid("rt-c"),
-                "--set", "src.process=g1", "--set", "mix.process=g1", "--set", "sink.process=g2",
-                "--set", "big.process=g2", "--set", "bigsink.process=g1", check=True)
+    c = run_cli(
+        "up",
+        LOOP,
+        "--out",
+        tmp_path / "c",
+        "--quiet",
+        "--run-id",
+        rid("rt-c"),
+        "--set",
+        "src.process=g1",
+        "--set",
+        "mix.process=g1",
+        "--set",
+        "sink.process=g2",
+        "--set",
+        "big.process=g2",
+        "--set",
+        "bigsink.process=g1",
+        check=True,
+    )
     ref = sinks(tmp_path / "a")
     assert ref["sink"]["count"] == 50 and ref["bigsink"]["count"] == 50
     assert sinks(tmp_path / "b") == ref
@@ -60,8 +76,22 @@ def test_results_do_not_depend_on_placement(tmp_path):
 def test_failing_service_stops_the_run_and_names_itself(tmp_path):
     # 100000 iterations (~17 min of mix's sleeps alone): the run ending at all shows the failure
     # stopped it, without a bound in seconds that a loaded machine could exceed
-    proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-fail"), "--set", "run.iterations=100000",
-                   "--set", "src.fail_at=10", "--set", "mix.sleep_s=0.01", timeout=240)
+    proc = run_cli(
+        "up",
+        LOOP,
+        "--out",
+        tmp_path,
+        "--quiet",
+        "--run-id",
+        rid("rt-fail"),
+        "--set",
+        "run.iterations=100000",
+        "--set",
+        "src.fail_at=10",
+        "--set",
+        "mix.sleep_s=0.01",
+        timeout=240,
+    )
     assert proc.returncode == 1, proc.stderr
     assert "service src failed at iteration 10" in proc.stderr and "deliberate failure" in proc.stderr
     assert worker_pids(rid("rt-fail")) == []
@@ -70,18 +100,40 @@ def test_failing_service_stops_the_run_and_names_itself(tmp_path):
 
 
 def test_killed_worker_is_reported(tmp_path):
-    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path),
-                                 "--quiet", "--run-id", rid("rt-kill"), "--set", "run.iterations=100000",
-                                 "--set", "mix.sleep_s=0.01"], cwd=ROOT, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(LOOP),
+            "--out",
+            str(tmp_path),
+            "--quiet",
+            "--run-id",
+            rid("rt-kill"),
+            "--set",
+            "run.iterations=100000",
+            "--set",
+            "mix.sleep_s=0.01",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     from tests.helpers import connect_when_up
+
     try:
         # on observed progress: kill mix once every process has finished iterations
         with connect_when_up(rid("rt-kill"), launcher, 5, timeout_s=600) as sim:
             while min(st["iteration"] for st in sim.status()) < 2:
                 time.sleep(0.05)
-        out = subprocess.run(["pgrep", "-f", f'aosim.runtime.worker.*"process": "mix".*"run_id": "{rid("rt-kill")}"'],
-                             capture_output=True, text=True).stdout.split()
+        out = subprocess.run(
+            ["pgrep", "-f", f'aosim.runtime.worker.*"process": "mix".*"run_id": "{rid("rt-kill")}"'],
+            capture_output=True,
+            text=True,
+        ).stdout.split()
         victim = int(out[0]) if out else None
         assert victim, "mix worker not found"
         os.kill(victim, signal.SIGKILL)
@@ -96,9 +148,29 @@ def test_killed_worker_is_reported(tmp_path):
 
 def test_ctrl_c_leaves_valid_outputs(tmp_path):
     from tests.helpers import connect_when_up
-    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path), "--quiet",
-                                 "--run-id", rid("rt-int"), "--set", "run.iterations=100000", "--set", "mix.sleep_s=0.005"],
-                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(LOOP),
+            "--out",
+            str(tmp_path),
+            "--quiet",
+            "--run-id",
+            rid("rt-int"),
+            "--set",
+            "run.iterations=100000",
+            "--set",
+            "mix.sleep_s=0.005",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         # on observed progress (a loaded machine may take longer than any fixed wait to start):
         # Ctrl-C once every process has finished an iteration
@@ -124,6 +196,7 @@ def _insider_credential(tmp_path):
     """A credential file for the run (``aosim up --credential``) that the injector also holds: the bus
     admits no one without it (docs/security.md), so these tests inject as a participant gone wrong."""
     from aosim.transport.trust import Credential, save_credential
+
     path = tmp_path / "credential.json"
     save_credential(path, Credential.new())
     return path
@@ -135,6 +208,7 @@ def _inject(run_id, ports, stop, payloads, credential):
     import zenoh
 
     from aosim.transport.trust import PARTICIPANT_USER, Trust, load_credential
+
     trust = Trust(PARTICIPANT_USER, load_credential(credential).participant_password)
     session = zenoh.open(zenoh_config([], [f"tcp/127.0.0.1:{p}" for p in ports], shm=False, trust=trust))
     try:
@@ -152,21 +226,46 @@ def test_malformed_frames_are_rejected_and_counted(tmp_path):
     base = free_ports(1)[0] + 1000
     ports = list(range(base, base + 6))
     junk_header = frames.make_header(rid("rt-junk"), "src", "out", 0, 0.0, np.zeros(4, np.float32))
-    bad_lane = frames.make_header(rid("rt-junk"), "big", "out", 0, 0.0, (np.dtype("float32"), (262144,)),
-                                  lane={"segment": "aosim-other", "slot": 0, "seq": 2, "offset": 64,
-                                        "nbytes": 262144 * 4})
-    payloads = [("data", b"garbage"), ("data", frames.encode_frame(junk_header, np.zeros(4, np.float32))[:-3]),
-                ("data", msgpack.packb({"iteration": 1})), ("lane", frames.encode_frame(bad_lane, None))]
+    bad_lane = frames.make_header(
+        rid("rt-junk"),
+        "big",
+        "out",
+        0,
+        0.0,
+        (np.dtype("float32"), (262144,)),
+        lane={"segment": "aosim-other", "slot": 0, "seq": 2, "offset": 64, "nbytes": 262144 * 4},
+    )
+    payloads = [
+        ("data", b"garbage"),
+        ("data", frames.encode_frame(junk_header, np.zeros(4, np.float32))[:-3]),
+        ("data", msgpack.packb({"iteration": 1})),
+        ("lane", frames.encode_frame(bad_lane, None)),
+    ]
     stop = threading.Event()
     cred = _insider_credential(tmp_path)
     injector = threading.Thread(target=_inject, args=(rid("rt-junk"), ports, stop, payloads, cred), daemon=True)
     injector.start()
     try:
-        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-junk"), "--credential", cred,
-                       "--set",
-                       f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "big.sleep_s=0.02",
-                       "--set", "run.iterations=100",
-                       timeout=120)
+        proc = run_cli(
+            "up",
+            LOOP,
+            "--out",
+            tmp_path,
+            "--quiet",
+            "--run-id",
+            rid("rt-junk"),
+            "--credential",
+            cred,
+            "--set",
+            f"bus.port_base={base}",
+            "--set",
+            "mix.sleep_s=0.02",
+            "--set",
+            "big.sleep_s=0.02",
+            "--set",
+            "run.iterations=100",
+            timeout=120,
+        )
     finally:
         stop.set()
         injector.join(10)
@@ -175,8 +274,17 @@ def test_malformed_frames_are_rejected_and_counted(tmp_path):
     assert summary["services"]["mix"].get("rejected_frames", 0) > 0, proc.stderr
     assert summary["services"]["bigsink"].get("rejected_frames", 0) > 0, proc.stderr
     assert "rejected frame" in proc.stderr
-    clean = run_cli("up", LOOP, "--out", tmp_path / "clean", "--single-process", "--quiet",
-                    "--set", "run.iterations=100", check=True)
+    clean = run_cli(
+        "up",
+        LOOP,
+        "--out",
+        tmp_path / "clean",
+        "--single-process",
+        "--quiet",
+        "--set",
+        "run.iterations=100",
+        check=True,
+    )
     assert clean.returncode == 0
     assert summary["sinks"] == sinks(tmp_path / "clean")
 
@@ -188,13 +296,29 @@ def test_a_lost_or_repeated_frame_is_a_loud_error(tmp_path):
     replay = frames.encode_frame(frames.make_header(rid("rt-seq"), "src", "out", 3, 0.003, arr), arr)
     stop = threading.Event()
     cred = _insider_credential(tmp_path)
-    injector = threading.Thread(target=_inject, args=(rid("rt-seq"), ports, stop, [("data", replay)], cred), daemon=True)
+    injector = threading.Thread(
+        target=_inject, args=(rid("rt-seq"), ports, stop, [("data", replay)], cred), daemon=True
+    )
     injector.start()
     try:
-        proc = run_cli("up", LOOP, "--out", tmp_path, "--quiet", "--run-id", rid("rt-seq"), "--credential", cred,
-                       "--set",
-                       f"bus.port_base={base}", "--set", "mix.sleep_s=0.02", "--set", "run.iterations=300",
-                       timeout=120)
+        proc = run_cli(
+            "up",
+            LOOP,
+            "--out",
+            tmp_path,
+            "--quiet",
+            "--run-id",
+            rid("rt-seq"),
+            "--credential",
+            cred,
+            "--set",
+            f"bus.port_base={base}",
+            "--set",
+            "mix.sleep_s=0.02",
+            "--set",
+            "run.iterations=300",
+            timeout=120,
+        )
     finally:
         stop.set()
         injector.join(10)
@@ -208,6 +332,7 @@ def test_start_barrier_counts_a_participant_that_already_finished():
     from aosim.compose.manifest import BusSettings
     from aosim.transport.member import Member
     from aosim.transport.session_plan import Participant
+
     pa, pb = free_ports(2)
     parts = [Participant("a", "local", f"tcp/127.0.0.1:{pa}"), Participant("b", "local", f"tcp/127.0.0.1:{pb}")]
     a = Member("t-barrier", "a", parts, BusSettings())
@@ -217,7 +342,7 @@ def test_start_barrier_counts_a_participant_that_already_finished():
         b.announce_ready()
         b.wait_all_ready(20)
         b_zid = str(b.bus.session.info.zid())
-        deadline = time.monotonic() + GUARD_S   # each wait ends on what it waits for; this only guards
+        deadline = time.monotonic() + GUARD_S  # each wait ends on what it waits for; this only guards
         while "b" not in a.ready and time.monotonic() < deadline:
             time.sleep(0.05)
         b.event("done")
@@ -228,7 +353,7 @@ def test_start_barrier_counts_a_participant_that_already_finished():
             time.sleep(0.05)
         assert b_zid not in {str(z) for z in a.bus.session.info.peers_zid()}, "b's link did not go away"
         assert "b" in a.done and "b" in a.ready
-        assert a._missing() == []          # ready once, linked no more, but done
+        assert a._missing() == []  # ready once, linked no more, but done
         t0 = time.monotonic()
         a.wait_all_ready(5)
         assert time.monotonic() - t0 < 1.0

@@ -25,11 +25,27 @@ from tests.run_outputs import science_outputs
 from tests.helpers import COMPOSE, MANIFESTS, ROOT, run_cli
 
 PAPER = COMPOSE / "paper-scaling.toml"
-SMALL = ["--set", "shared.pupil_pixels=128", "--set", "dm.n_actuators=17", "--set", "run.checkpoint_every=0",
-         "--set", "science.exposure_start=0"]
+SMALL = [
+    "--set",
+    "shared.pupil_pixels=128",
+    "--set",
+    "dm.n_actuators=17",
+    "--set",
+    "run.checkpoint_every=0",
+    "--set",
+    "science.exposure_start=0",
+]
 for _w in ("wfs1", "wfs2", "wfs3"):
-    SMALL += ["--set", f"{_w}.n_subaps=16", "--set", f"{_w}.noise=true", "--set", f"{_w}.read_noise_e=2.0",
-              "--set", f"{_w}.magnitude=11.0"]
+    SMALL += [
+        "--set",
+        f"{_w}.n_subaps=16",
+        "--set",
+        f"{_w}.noise=true",
+        "--set",
+        f"{_w}.read_noise_e=2.0",
+        "--set",
+        f"{_w}.magnitude=11.0",
+    ]
 SHORT = ["--iterations", "8", *SMALL]
 pytestmark = pytest.mark.timeout(600)
 
@@ -62,7 +78,9 @@ def test_a_sharded_service_becomes_members_and_a_gather_with_the_whole_spec():
 
 
 def test_placement_in_the_manifest_table(tmp_path):
-    text = PAPER.read_text().replace('name = "wfs2"\n', 'name = "wfs2"\nshards = 2\nshard.1 = { process = "b", host = "local" }\n')
+    text = PAPER.read_text().replace(
+        'name = "wfs2"\n', 'name = "wfs2"\nshards = 2\nshard.1 = { process = "b", host = "local" }\n'
+    )
     p = tmp_path / "m.toml"
     p.write_text(text)
     m = load_manifest(p)
@@ -70,15 +88,18 @@ def test_placement_in_the_manifest_table(tmp_path):
     assert load_manifest(p, ["wfs2.shards=1"]).service("wfs2").cls.__name__ == "ShackHartmannWFS"
 
 
-@pytest.mark.parametrize("overrides, key, expected", [
-    (["recon.shards=2"], "services.recon.shards", "Reconstructor cannot be split"),
-    (["wfs1.shards=33"], "services.wfs1.shards", "at most 32"),
-    (["wfs1.shards=0"], "services.wfs1.shards", "from 1 to 1024"),
-    (["wfs1.shards=two"], "services.wfs1.shards", "from 1 to 1024"),
-    (["wfs1.shards=2", "wfs1.2.process=x"], "services.wfs1.shard.2", "index from 0 to 1"),
-    (["wfs1.shards=2", "wfs1.1.host=elsewhere"], "services.wfs1.shard.1.host", "one of the hosts"),
-    (["wfs1.shards=2", "wfs1.1.process=a b"], "services.wfs1.shard.1.process", "a process group name"),
-])
+@pytest.mark.parametrize(
+    "overrides, key, expected",
+    [
+        (["recon.shards=2"], "services.recon.shards", "Reconstructor cannot be split"),
+        (["wfs1.shards=33"], "services.wfs1.shards", "at most 32"),
+        (["wfs1.shards=0"], "services.wfs1.shards", "from 1 to 1024"),
+        (["wfs1.shards=two"], "services.wfs1.shards", "from 1 to 1024"),
+        (["wfs1.shards=2", "wfs1.2.process=x"], "services.wfs1.shard.2", "index from 0 to 1"),
+        (["wfs1.shards=2", "wfs1.1.host=elsewhere"], "services.wfs1.shard.1.host", "one of the hosts"),
+        (["wfs1.shards=2", "wfs1.1.process=a b"], "services.wfs1.shard.1.process", "a process group name"),
+    ],
+)
 def test_bad_shards_are_manifest_errors_naming_the_key(overrides, key, expected):
     with pytest.raises(ManifestError) as info:
         load_manifest(PAPER, overrides)
@@ -87,16 +108,28 @@ def test_bad_shards_are_manifest_errors_naming_the_key(overrides, key, expected)
 
 
 # ------------------------------------------------------------------ the physics, without a bus
-@pytest.mark.parametrize("n, S, P, u, centroider", [(128, 32, 8, 1, "cog"), (128, 32, 6, 2, "tcog"),
-                                                    (64, 16, 8, 1, "wcog")])
+@pytest.mark.parametrize(
+    "n, S, P, u, centroider", [(128, 32, 8, 1, "cog"), (128, 32, 6, 2, "tcog"), (64, 16, 8, 1, "wcog")]
+)
 def test_a_band_of_rows_computes_its_slopes_and_noise_bit_for_bit(n, S, P, u, centroider):
     """Spots (batched FFT, GEMMs), centroids, reference and per-row noise of a band of rows equal
     the whole sensor's: no FFT plan or BLAS kernel chosen by the batch size changes a bit."""
     from aosim.optics.detector import Detector
 
     def sensor(rows):
-        return ShackHartmann(make_pupil(n, 8.0, 0.1), 8.0 / n, S, 6e-7, 0.25 * 4.848e-6, P, phase_oversampling=u,
-                             centroider=centroider, weights_fwhm_px=3.0, threshold=0.1, rows=rows)
+        return ShackHartmann(
+            make_pupil(n, 8.0, 0.1),
+            8.0 / n,
+            S,
+            6e-7,
+            0.25 * 4.848e-6,
+            P,
+            phase_oversampling=u,
+            centroider=centroider,
+            weights_fwhm_px=3.0,
+            threshold=0.1,
+            rows=rows,
+        )
 
     def streams(s):
         return [np.random.default_rng([7, r]) for r, _, _ in s.row_blocks]
@@ -119,6 +152,7 @@ def test_a_band_of_rows_computes_its_slopes_and_noise_bit_for_bit(n, S, P, u, ce
 @pytest.mark.parametrize("source_altitude_m", [np.inf, 90e3])
 def test_the_opd_of_a_band_of_rows_is_that_of_the_whole_pupil(source_altitude_m):
     from aosim.optics.propagation import path_opd
+
     rng = np.random.default_rng(3)
     layers = [rng.standard_normal((150, 150)).astype(np.float32), rng.standard_normal((170, 170)).astype(np.float32)]
     args = (layers, [0.0, 5e3], [[0.25, 0.5], [0.75, 0.1]], 0.05, [2e-5, -1e-5], 128)
@@ -140,7 +174,6 @@ def test_row_bands_cover_every_row_with_balanced_work():
 
 
 # ------------------------------------------------------------------ runs, bit-identical
-
 
 
 def assert_same(a, b):
@@ -168,18 +201,53 @@ def unsharded(tmp_path_factory, cache):
 
 
 def test_sharded_in_one_process_is_identical(unsharded, tmp_path, cache):
-    run_cli("up", PAPER, "--out", tmp_path, "--single-process", "--quiet", *SHORT, "--set", "wfs1.shards=3",
-            "--set", "wfs2.shards=2", "--set", "wfs3.shards=16", check=True, timeout=500, env=cache)
+    run_cli(
+        "up",
+        PAPER,
+        "--out",
+        tmp_path,
+        "--single-process",
+        "--quiet",
+        *SHORT,
+        "--set",
+        "wfs1.shards=3",
+        "--set",
+        "wfs2.shards=2",
+        "--set",
+        "wfs3.shards=16",
+        check=True,
+        timeout=500,
+        env=cache,
+    )
     assert_same(unsharded, science_outputs(tmp_path))
 
 
 def test_sharded_one_process_per_member_is_identical(unsharded, tmp_path, cache):
     """wfs1 over four processes of its own, its gather with the reconstructor; wfs2's members
     grouped with other services; wfs3 whole."""
-    run_cli("up", PAPER, "--out", tmp_path, "--quiet", "--run-id", f"shards-mp-{os.getpid()}", *SHORT,
-            "--set", "wfs1.shards=4", "--set", "wfs1.process=recon",
-            "--set", "wfs2.shards=2", "--set", "wfs2.0.process=atmos", "--set", "wfs2.1.process=science",
-            check=True, timeout=500, env=cache)
+    run_cli(
+        "up",
+        PAPER,
+        "--out",
+        tmp_path,
+        "--quiet",
+        "--run-id",
+        f"shards-mp-{os.getpid()}",
+        *SHORT,
+        "--set",
+        "wfs1.shards=4",
+        "--set",
+        "wfs1.process=recon",
+        "--set",
+        "wfs2.shards=2",
+        "--set",
+        "wfs2.0.process=atmos",
+        "--set",
+        "wfs2.1.process=science",
+        check=True,
+        timeout=500,
+        env=cache,
+    )
     summary = json.loads((tmp_path / "summary.json").read_text())
     placement = summary["run"]["placement"]
     assert all(f"wfs1.{i}@local: wfs1.{i}" in placement for i in range(4)), placement
@@ -192,15 +260,40 @@ def test_shards_on_two_hosts_are_identical(unsharded, tmp_path, cache):
     """The members of wfs1 on two "hosts" (network namespaces over TCP, shared memory off), its
     gather on the first; both hosts' launchers given the run's credential (an authenticated bus)."""
     from aosim.transport.trust import Credential, save_credential
+
     why = netns.available()
     if why:
         pytest.skip(f"two-host test skipped: {why}")
     save_credential(tmp_path / "credential.json", Credential.new())
     with netns.two_hosts(subnet="10.213.78") as ((ns_a, addr_a), (ns_b, addr_b)):
-        common = ["--credential", str(tmp_path / "credential.json"), "--set", f"hosts.a.address={addr_a}", "--set", f"hosts.b.address={addr_b}",
-                  "--set", "bus.port_base=7631", "--set", "bus.shm=false", "--run-id", f"shards-2h-{os.getpid()}", "--quiet",
-                  *SHORT, "--set", "wfs1.shards=3", "--set", "wfs1.1.host=b", "--set", "wfs1.2.host=b",
-                  "--set", "wfs1.2.process=wfs3", "--set", "wfs3.host=b", "--set", "science.host=b"]
+        common = [
+            "--credential",
+            str(tmp_path / "credential.json"),
+            "--set",
+            f"hosts.a.address={addr_a}",
+            "--set",
+            f"hosts.b.address={addr_b}",
+            "--set",
+            "bus.port_base=7631",
+            "--set",
+            "bus.shm=false",
+            "--run-id",
+            f"shards-2h-{os.getpid()}",
+            "--quiet",
+            *SHORT,
+            "--set",
+            "wfs1.shards=3",
+            "--set",
+            "wfs1.1.host=b",
+            "--set",
+            "wfs1.2.host=b",
+            "--set",
+            "wfs1.2.process=wfs3",
+            "--set",
+            "wfs3.host=b",
+            "--set",
+            "science.host=b",
+        ]
         for svc in ("atmos", "wfs1", "wfs2", "recon", "dm"):
             common += ["--set", f"{svc}.host=a"]
         netns.launch_on_hosts({"a": ns_a, "b": ns_b}, PAPER, tmp_path, common, ROOT, env=cache)
@@ -225,13 +318,33 @@ def glao_unsharded(tmp_path_factory, cache):
 def test_atmosphere_by_layers_and_science_by_targets_are_identical(glao_unsharded, tmp_path, cache, single):
     """Two layers on two members, two targets on two members (each writing its own FITS and summary
     entry), and a WFS in two bands: the PSFs and the science summary are those of the whole run."""
-    run_cli("up", GLAO, "--out", tmp_path, "--quiet", *GLAO_SHORT, "--set", "atmos.shards=2",
-            "--set", "science.shards=2", "--set", "wfs1.shards=2", *(["--single-process"] if single else
-                                                                    ["--run-id", f"shards-glao-{os.getpid()}"]),
-            check=True, timeout=500, env=cache)
+    run_cli(
+        "up",
+        GLAO,
+        "--out",
+        tmp_path,
+        "--quiet",
+        *GLAO_SHORT,
+        "--set",
+        "atmos.shards=2",
+        "--set",
+        "science.shards=2",
+        "--set",
+        "wfs1.shards=2",
+        *(["--single-process"] if single else ["--run-id", f"shards-glao-{os.getpid()}"]),
+        check=True,
+        timeout=500,
+        env=cache,
+    )
     m = load_manifest(GLAO, ["atmos.shards=2", "science.shards=2"])
     assert [s.name for s in m.services if s.name.startswith(("atmos", "science"))] == [
-        "atmos.0", "atmos.1", "atmos", "science.0", "science.1", "science"]
+        "atmos.0",
+        "atmos.1",
+        "atmos",
+        "science.0",
+        "science.1",
+        "science",
+    ]
     assert m.specs["atmos.0"]["layers"].meta["heights_m"] == [0.0]
     assert m.specs["science.1"]["psf"].meta["targets"] == ["off"]
     assert_same(glao_unsharded, science_outputs(tmp_path))

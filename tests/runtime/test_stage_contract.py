@@ -32,8 +32,19 @@ def test_the_stage_contract_is_public_and_complete():
 @pytest.mark.parametrize("placement", ["single", "processes", "failed"])
 def test_the_runtime_closes_every_stage(tmp_path, placement):
     """close() runs when a stage's process ends: one process, one per service, and after a failure."""
-    args = ["up", LOOP, "--out", tmp_path, "--quiet", "--run-id", f"rt-close-{placement}",
-            "--set", "sink.close_marker=true", "--set", "bigsink.close_marker=true"]
+    args = [
+        "up",
+        LOOP,
+        "--out",
+        tmp_path,
+        "--quiet",
+        "--run-id",
+        f"rt-close-{placement}",
+        "--set",
+        "sink.close_marker=true",
+        "--set",
+        "bigsink.close_marker=true",
+    ]
     if placement == "single":
         args.append("--single-process")
     if placement == "failed":

@@ -26,7 +26,7 @@ from tests.runtime.test_runtime_processes import worker_pids
 
 pytestmark = pytest.mark.timeout(180)
 
-SILENCE_S = 1.0   # short, so that a set-up of a few seconds lasts several silence intervals
+SILENCE_S = 1.0  # short, so that a set-up of a few seconds lasts several silence intervals
 HELD = re.compile(r"slow: setting up slow \(1/1\): held ([0-9.]+) s")
 SILENT = re.compile(r"slow:? silent during set-up: no heartbeat for [0-9.]+ s")
 
@@ -60,13 +60,18 @@ class Up:
     """`aosim up` in a subprocess whose output lines are collected as they come."""
 
     def __init__(self, manifest, out_dir, run_id, *extra):
-        self.proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(manifest), "--out", str(out_dir),
-                                      "--run-id", run_id, *extra], cwd=ROOT, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "aosim.cli", "up", str(manifest), "--out", str(out_dir), "--run-id", run_id, *extra],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         self.lines: list[str] = []
         self.cond = threading.Condition()
-        self.readers = [threading.Thread(target=self._read, args=(s,), daemon=True)
-                        for s in (self.proc.stdout, self.proc.stderr)]
+        self.readers = [
+            threading.Thread(target=self._read, args=(s,), daemon=True) for s in (self.proc.stdout, self.proc.stderr)
+        ]
         for r in self.readers:
             r.start()
 
@@ -111,7 +116,7 @@ class Up:
 def resume(pid: int) -> None:
     try:
         os.kill(pid, signal.SIGCONT)
-    except ProcessLookupError:   # the launcher already killed it
+    except ProcessLookupError:  # the launcher already killed it
         pass
 
 
@@ -158,12 +163,12 @@ def test_c_a_participant_alive_but_silent_is_reported_silent(tmp_path):
     up = Up(manifest, tmp_path / "o", "rt-start-silent")
     pid = None
     try:
-        up.wait_for(lambda line: HELD.search(line) is not None)   # the launcher has heard it
+        up.wait_for(lambda line: HELD.search(line) is not None)  # the launcher has heard it
         pid = int(pid_file.read_text())
         os.kill(pid, signal.SIGSTOP)
         up.wait_for(lambda line: SILENT.search(line) is not None)
         release.touch()
-        resume(pid)       # let it go, so it leaves as soon as it sees the stop
+        resume(pid)  # let it go, so it leaves as soon as it sees the stop
         rc = up.finish()
     finally:
         if pid is not None:
@@ -183,7 +188,7 @@ def test_d_start_timeout_bounds_the_wait(tmp_path):
     up = Up(manifest, tmp_path / "o", "rt-start-bound", "--quiet")
     try:
         up.wait_for(lambda line: "start_timeout_s" in line)
-        release.touch()     # the held set-up may end now: the run must still fail
+        release.touch()  # the held set-up may end now: the run must still fail
         rc = up.finish()
     finally:
         up.kill()
@@ -193,9 +198,16 @@ def test_d_start_timeout_bounds_the_wait(tmp_path):
     assert worker_pids("rt-start-bound") == []
 
 
-@pytest.mark.parametrize("key,value", [("start_timeout_s", "0"), ("start_timeout_s", "-5"),
-                                       ("start_timeout_s", '"long"'), ("setup_silence_s", "0"),
-                                       ("setup_silence_s", "inf")])
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("start_timeout_s", "0"),
+        ("start_timeout_s", "-5"),
+        ("start_timeout_s", '"long"'),
+        ("setup_silence_s", "0"),
+        ("setup_silence_s", "inf"),
+    ],
+)
 def test_start_keys_are_validated(tmp_path, key, value):
     manifest = write_manifest(tmp_path, "")
     with pytest.raises(ManifestError) as err:
@@ -221,7 +233,7 @@ def test_ctrl_c_during_setup_stops_the_run_cleanly(tmp_path):
         # leave it nothing to write) and slow holds
         up.wait_for(lambda line: HELD.search(line) is not None and "2/3 ready" in line)
         up.proc.send_signal(signal.SIGINT)
-        release.touch()     # the held set-up ends, then sees the stop
+        release.touch()  # the held set-up ends, then sees the stop
         rc = up.finish()
     finally:
         up.kill()
@@ -242,6 +254,7 @@ def test_silence_counts_only_time_the_watcher_was_awake():
     from aosim.compose.manifest import BusSettings
     from aosim.transport.member import JOIN_GRACE_S, QUIET_TICK_CAP_S, Member
     from aosim.transport.session_plan import Participant
+
     silence = 1.5
     assert QUIET_TICK_CAP_S < silence < JOIN_GRACE_S
     parts = [Participant(n, "local", f"tcp/127.0.0.1:{p}") for n, p in zip("abc", free_ports(3))]
@@ -249,14 +262,14 @@ def test_silence_counts_only_time_the_watcher_was_awake():
     b = Member("t-silence", "b", parts, BusSettings())
     try:
         b.start_heartbeat(lambda: "building layer 1 of 1", 0.05)
-        while "b" not in a.phase:      # a hears b (no look at silence meanwhile)
+        while "b" not in a.phase:  # a hears b (no look at silence meanwhile)
             time.sleep(0.05)
-        b.stop_heartbeat()             # b is still on the bus, but says nothing more
-        time.sleep(3.0)                # a sleeps through twice the silence interval
-        assert a.setup_problems(silence) == []     # one look after waking: at most 1 s counted
+        b.stop_heartbeat()  # b is still on the bus, but says nothing more
+        time.sleep(3.0)  # a sleeps through twice the silence interval
+        assert a.setup_problems(silence) == []  # one look after waking: at most 1 s counted
         while not (problems := a.setup_problems(silence)):
             time.sleep(0.1)
-        assert [n for n, _ in problems] == ["b"], problems      # c, never heard, has JOIN_GRACE_S
+        assert [n for n, _ in problems] == ["b"], problems  # c, never heard, has JOIN_GRACE_S
         assert problems[0][1].startswith("silent during set-up") and "building layer 1 of 1" in problems[0][1]
     finally:
         b.close()

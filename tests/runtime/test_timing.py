@@ -18,7 +18,7 @@ def test_empty_has_no_figures():
 @pytest.mark.parametrize("n", [1, 2, 7, 1000, 20001])
 def test_median_within_a_quarter_percent_of_the_exact_one(n):
     rng = np.random.default_rng(n)
-    values = rng.lognormal(np.log(3.0), 0.4, n)       # iteration times around 3 ms
+    values = rng.lognormal(np.log(3.0), 0.4, n)  # iteration times around 3 ms
     d = Durations()
     for v in values:
         d.add(float(v))

@@ -55,8 +55,12 @@ def cmdline(pid: int) -> list[str]:
 
 
 def compare(a, b) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "bench" / "compare_runs.py"), str(a), str(b)],
-                          capture_output=True, text=True, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "compare_runs.py"), str(a), str(b)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
 
 
 def test_default_placement_preloaded_is_identical(tmp_path):
@@ -75,6 +79,7 @@ def test_default_placement_preloaded_is_identical(tmp_path):
     assert got.stdout.count("DIFFERENT") == 1 and "summary.json" in got.stdout.split("DIFFERENT")[0].splitlines()[-1]
     sys.path.insert(0, str(ROOT / "bench"))
     from compare_runs import _strip
+
     on, one = (_strip(json.loads((tmp_path / d / "summary.json").read_text())) for d in ("on", "one"))
     assert on["run"].pop("placement") != one["run"].pop("placement") == "single-process"
     assert on == one
@@ -83,12 +88,31 @@ def test_default_placement_preloaded_is_identical(tmp_path):
 def test_workers_are_forked_with_their_own_command_line(tmp_path):
     """With preload on, each worker is a child of the zygote (not of the launcher), in its own session,
     with the command line a Popen-started worker has; the zygote is gone when the launcher returns."""
-    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path),
-                                 "--quiet", "--run-id", rid("z-cmd"), "--set", "run.iterations=100000",
-                                 "--set", "mix.sleep_s=0.01"], cwd=ROOT, env={**os.environ, **ON},
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(LOOP),
+            "--out",
+            str(tmp_path),
+            "--quiet",
+            "--run-id",
+            rid("z-cmd"),
+            "--set",
+            "run.iterations=100000",
+            "--set",
+            "mix.sleep_s=0.01",
+        ],
+        cwd=ROOT,
+        env={**os.environ, **ON},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        deadline = time.monotonic() + 300   # a guard, not an expectation: we wait on the workers appearing
+        deadline = time.monotonic() + 300  # a guard, not an expectation: we wait on the workers appearing
         pids: list[int] = []
         while time.monotonic() < deadline and len(pids) < 5:
             pids = worker_pids(rid("z-cmd"))
@@ -103,7 +127,7 @@ def test_workers_are_forked_with_their_own_command_line(tmp_path):
             args = cmdline(p)
             assert len(args) == 4 and args[1:3] == ["-m", "aosim.runtime.worker"]
             assert json.loads(args[3])["run_id"] == rid("z-cmd")
-            assert os.getsid(p) == p and os.getpgid(p) == p   # its own session, as start_new_session gave
+            assert os.getsid(p) == p and os.getpgid(p) == p  # its own session, as start_new_session gave
         launcher.send_signal(signal.SIGTERM)
         launcher.communicate(timeout=120)
     finally:
@@ -120,13 +144,23 @@ def test_failing_worker_reports_as_without_preload(tmp_path, where):
     launcher): the same error and status with preload on as off."""
     if where == "loop":
         manifest, args = LOOP, ["--set", "src.fail_at=10", "--set", "mix.sleep_s=0.01"]
-    else:   # a worker that SIGKILLs itself in its set-up: only its exit status says what happened
+    else:  # a worker that SIGKILLs itself in its set-up: only its exit status says what happened
         manifest, args = tmp_path / "die.toml", []
         manifest.write_text(DIE_IN_SETUP)
     out = {}
     for name, env in (("on", ON), ("off", OFF)):
-        proc = run_cli("up", manifest, "--out", tmp_path / name, "--quiet", "--run-id", rid(f"z-fail-{where}-{name}"),
-                       *args, env=env, timeout=300)
+        proc = run_cli(
+            "up",
+            manifest,
+            "--out",
+            tmp_path / name,
+            "--quiet",
+            "--run-id",
+            rid(f"z-fail-{where}-{name}"),
+            *args,
+            env=env,
+            timeout=300,
+        )
         out[name] = (proc.returncode, proc.stderr, json.loads((tmp_path / name / "summary.json").read_text()))
         assert worker_pids(rid(f"z-fail-{where}-{name}")) == []
     (rc_on, err_on, sum_on), (rc_off, err_off, sum_off) = out["on"], out["off"]
@@ -142,16 +176,36 @@ def test_failing_worker_reports_as_without_preload(tmp_path, where):
 
 def test_ctrl_c_stops_a_preloaded_run_cleanly(tmp_path):
     from tests.helpers import connect_when_up
-    launcher = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(LOOP), "--out", str(tmp_path), "--quiet",
-                                 "--run-id", rid("z-int"), "--set", "run.iterations=100000", "--set", "mix.sleep_s=0.005"],
-                                cwd=ROOT, env={**os.environ, **ON}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
+
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(LOOP),
+            "--out",
+            str(tmp_path),
+            "--quiet",
+            "--run-id",
+            rid("z-int"),
+            "--set",
+            "run.iterations=100000",
+            "--set",
+            "mix.sleep_s=0.005",
+        ],
+        cwd=ROOT,
+        env={**os.environ, **ON},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        with connect_when_up(rid("z-int"), launcher, 5, timeout_s=600) as sim:   # observed progress
+        with connect_when_up(rid("z-int"), launcher, 5, timeout_s=600) as sim:  # observed progress
             while min(st["iteration"] for st in sim.status()) < 2:
                 time.sleep(0.05)
         zygotes = {parent_of(p) for p in worker_pids(rid("z-int"))}
-        assert len(zygotes) == 1 and launcher.pid not in zygotes   # the run is a preloaded one
+        assert len(zygotes) == 1 and launcher.pid not in zygotes  # the run is a preloaded one
         launcher.send_signal(signal.SIGINT)
         stdout, stderr = launcher.communicate(timeout=120)
     finally:
@@ -173,6 +227,7 @@ def test_preload_key_and_switch(tmp_path):
     launcher; a bad value is refused naming the key."""
     from aosim.compose.manifest import load_manifest
     from aosim.runtime import zygote
+
     assert zygote.enabled(load_manifest(LOOP)) == hasattr(os, "fork")
     assert not zygote.enabled(load_manifest(LOOP, ["run.preload=false"]))
     proc = run_cli("up", LOOP, "--out", tmp_path, "--set", "run.preload=maybe")
@@ -183,10 +238,12 @@ def test_a_zygote_with_threads_execs_plain_workers(tmp_path):
     """Two BLAS threads asked for: numpy's pool starts in the zygote, so it must not fork workers that
     run Python on: it says so and each child execs a plain worker; the run completes, same frames."""
     env = {"OPENBLAS_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
-    on = run_cli("up", LOOP, "--out", tmp_path / "on", "--quiet", "--run-id", rid("z-thr"), env={**env, **ON},
-                 check=True)
+    on = run_cli(
+        "up", LOOP, "--out", tmp_path / "on", "--quiet", "--run-id", rid("z-thr"), env={**env, **ON}, check=True
+    )
     assert "each worker starts as a fresh `python -m aosim.runtime.worker` instead" in on.stderr, on.stderr
-    run_cli("up", LOOP, "--out", tmp_path / "off", "--quiet", "--run-id", rid("z-thr-off"), env={**env, **OFF},
-            check=True)
+    run_cli(
+        "up", LOOP, "--out", tmp_path / "off", "--quiet", "--run-id", rid("z-thr-off"), env={**env, **OFF}, check=True
+    )
     sinks = [json.loads((tmp_path / d / "summary.json").read_text())["sinks"] for d in ("on", "off")]
     assert sinks[0] == sinks[1] and sinks[0]["sink"]["count"] == 50

@@ -130,8 +130,12 @@ def test_initial_window_statistics():
 
 @pytest.mark.parametrize(
     "direction, step_px, seed0",
-    [((1.0, 0.0), 1.0, 2000), ((0.0, 1.0), 1.0, 2100), ((np.cos(np.pi / 6), np.sin(np.pi / 6)), 1.0, 2200),
-     ((-1.0, -0.6), 2.7, 2300)],
+    [
+        ((1.0, 0.0), 1.0, 2000),
+        ((0.0, 1.0), 1.0, 2100),
+        ((np.cos(np.pi / 6), np.sin(np.pi / 6)), 1.0, 2200),
+        ((-1.0, -0.6), 2.7, 2300),
+    ],
     ids=["+x", "+y", "30deg", "-x-y_multipx"],
 )
 def test_statistics_after_ten_widths(direction, step_px, seed0):
@@ -181,8 +185,9 @@ def test_statistics_high_precision(direction):
     old = MODEL_SF, MODEL_LOW
     MODEL_SF, MODEL_LOW = 0.005, 0.01
     try:
-        per = [_run(5000 + 100 * int(direction[1] > 0) + k, direction, 1.0, burn_widths=10, n_snap=240)
-               for k in range(60)]
+        per = [
+            _run(5000 + 100 * int(direction[1] > 0) + k, direction, 1.0, burn_widths=10, n_snap=240) for k in range(60)
+        ]
         _check(per, _theory(), ["sfx", "sfy", "pr", "tilt"], [])
     finally:
         MODEL_SF, MODEL_LOW = old
@@ -228,8 +233,12 @@ def _bilinear(w, u, v):
     i0, j0 = np.floor(u).astype(int), np.floor(v).astype(int)
     fu, fv = u - i0, v - j0
     w = w.astype(np.float64)
-    return ((1 - fu) * (1 - fv) * w[j0, i0] + fu * (1 - fv) * w[j0, i0 + 1]
-            + (1 - fu) * fv * w[j0 + 1, i0] + fu * fv * w[j0 + 1, i0 + 1])
+    return (
+        (1 - fu) * (1 - fv) * w[j0, i0]
+        + fu * (1 - fv) * w[j0, i0 + 1]
+        + (1 - fu) * fv * w[j0 + 1, i0]
+        + fu * fv * w[j0 + 1, i0 + 1]
+    )
 
 
 def test_subpixel_offset_bookkeeping():
@@ -320,17 +329,32 @@ def test_low_orders_at_elt_size():
     ca, cu = np.correlate(a_tilt, a_tilt, "full"), np.correlate(u, u, "full")
     d = np.arange(-(n - 1), n)
     B = von_karman_covariance(pix * np.hypot(d[:, None], d[None, :]), R0, L0)
-    theory = {"sfx": von_karman_structure_function(lags * pix, R0, L0),
-              "sfy": von_karman_structure_function(lags * pix, R0, L0),
-              "tilt": float(cu @ B @ ca), "pr": piston_removed_variance(d_eff, R0, L0)}
-    def stats(ph):
-        return {"sfx": np.array([np.mean((ph[:, k:] - ph[:, :-k]) ** 2) for k in lags]),
-                "sfy": np.array([np.mean((ph[k:] - ph[:-k]) ** 2) for k in lags]),
-                "tilt": 0.5 * ((u @ ph @ a_tilt) ** 2 + (a_tilt @ ph @ u) ** 2),
-                "pr": np.var(ph[pupil])}
+    theory = {
+        "sfx": von_karman_structure_function(lags * pix, R0, L0),
+        "sfy": von_karman_structure_function(lags * pix, R0, L0),
+        "tilt": float(cu @ B @ ca),
+        "pr": piston_removed_variance(d_eff, R0, L0),
+    }
 
-    per = [_snapshot_means(InfinitePhaseScreen(n, pix, R0, L0, np.random.default_rng(9000 + seed), r0_wavelength_m=LAM),
-                           (pix, 0.0), 10 * n, 10, n, stats) for seed in range(12)]
+    def stats(ph):
+        return {
+            "sfx": np.array([np.mean((ph[:, k:] - ph[:, :-k]) ** 2) for k in lags]),
+            "sfy": np.array([np.mean((ph[k:] - ph[:-k]) ** 2) for k in lags]),
+            "tilt": 0.5 * ((u @ ph @ a_tilt) ** 2 + (a_tilt @ ph @ u) ** 2),
+            "pr": np.var(ph[pupil]),
+        }
+
+    per = [
+        _snapshot_means(
+            InfinitePhaseScreen(n, pix, R0, L0, np.random.default_rng(9000 + seed), r0_wavelength_m=LAM),
+            (pix, 0.0),
+            10 * n,
+            10,
+            n,
+            stats,
+        )
+        for seed in range(12)
+    ]
     _check(per, theory, ["sfx", "sfy", "pr", "tilt"], [])
 
 

@@ -29,8 +29,14 @@ def cache(tmp_path_factory):
 
 def run(tmp_path, cache, *overrides, iterations=300, exposure_start=100, tag="r"):
     out = tmp_path / tag
-    res = launch(SCAO, out, overrides=[f"recon.cache_dir={cache}", f"science.exposure_start={exposure_start}",
-                                       *overrides], iterations=iterations, single_process=True, progress=False)
+    res = launch(
+        SCAO,
+        out,
+        overrides=[f"recon.cache_dir={cache}", f"science.exposure_start={exposure_start}", *overrides],
+        iterations=iterations,
+        single_process=True,
+        progress=False,
+    )
     assert res.status == "completed", res.error
     return res.summary
 
@@ -71,19 +77,34 @@ def test_temporal_error_grows_with_wind_and_delay(tmp_path, cache):
     (10^(5/3) − 0.5^(5/3)) = 3.2; a single 0.8 s exposure samples the temporal error with ~30 % scatter
     (few independent wind crossings of a sub-aperture pattern), so the ratio must lie in [1.8, 5].
     """
-    var = {w: residual_rad2(run(tmp_path, cache, f"atmos.layers.0.wind_speed_ms={w}", tag=f"w{w}"))
-           for w in (0.5, 10.0, 20.0)}
+    var = {
+        w: residual_rad2(run(tmp_path, cache, f"atmos.layers.0.wind_speed_ms={w}", tag=f"w{w}"))
+        for w in (0.5, 10.0, 20.0)
+    }
     assert var[0.5] < var[10.0] < var[20.0], var
     ratio = (var[20.0] - var[0.5]) / (var[10.0] - var[0.5])
     assert 1.8 <= ratio <= 5.0, (ratio, var)
-    delayed = [residual_rad2(run(tmp_path, cache, "atmos.layers.0.wind_speed_ms=10", f"recon.delay_frames={d}",
-                                 "recon.gain=0.4", tag=f"d{d}")) for d in (0, 1, 2)]
+    delayed = [
+        residual_rad2(
+            run(
+                tmp_path,
+                cache,
+                "atmos.layers.0.wind_speed_ms=10",
+                f"recon.delay_frames={d}",
+                "recon.gain=0.4",
+                tag=f"d{d}",
+            )
+        )
+        for d in (0, 1, 2)
+    ]
     assert delayed[0] < delayed[1] < delayed[2], delayed
 
 
 def test_sor_and_sparse_reach_the_matrix_strehl(tmp_path, cache):
-    strehl = {m: run(tmp_path, cache, f"recon.method={m}", iterations=500, tag=m)["science"]["h"]["strehl"]
-              for m in ("mvm", "sor", "sparse_ls")}
+    strehl = {
+        m: run(tmp_path, cache, f"recon.method={m}", iterations=500, tag=m)["science"]["h"]["strehl"]
+        for m in ("mvm", "sor", "sparse_ls")
+    }
     assert strehl["mvm"] > 0.6, strehl
     assert abs(strehl["sor"] - strehl["mvm"]) <= 0.03, strehl
     assert abs(strehl["sparse_ls"] - strehl["mvm"]) <= 0.03, strehl
@@ -105,8 +126,11 @@ def _manifests_with_a_reconstructor():
             continue
         recons = [s.name for s in load_manifest(path).services if s.cls.__name__ == "Reconstructor"]
         if recons:
-            found.append(pytest.param(path, recons, id=path.stem,
-                                      marks=[pytest.mark.slow] if path.name in SLOW_MANIFESTS else []))
+            found.append(
+                pytest.param(
+                    path, recons, id=path.stem, marks=[pytest.mark.slow] if path.name in SLOW_MANIFESTS else []
+                )
+            )
     return found
 
 
@@ -125,8 +149,9 @@ def test_closing_the_loop_never_makes_strehl_worse(tmp_path, cache, path, recons
         sets = [f"{r}.cache_dir={cache}" for r in recons]
         if gain is not None:
             sets += [f"{r}.gain={gain}" for r in recons]
-        res = launch(path, tmp_path / f"{path.stem}-{label}", overrides=sets, iterations=150,
-                     single_process=True, progress=False)
+        res = launch(
+            path, tmp_path / f"{path.stem}-{label}", overrides=sets, iterations=150, single_process=True, progress=False
+        )
         assert res.status == "completed", res.error
         results[label] = res.summary["science"]
     closed, open_ = results["closed"], results["open"]
@@ -134,7 +159,7 @@ def test_closing_the_loop_never_makes_strehl_worse(tmp_path, cache, path, recons
         # partial correction over a wide field: 50 frames leave each target's peak a speckle (closed
         # f1 3.29 % < open 3.71 % once), so the figures are the field-mean Strehl and each target's
         # residual (a mean of the frames' variances, reduced wherever the ground layer is corrected)
-        assert (sum(c["strehl"] for c in closed.values()) >= sum(o["strehl"] for o in open_.values())), path.name
+        assert sum(c["strehl"] for c in closed.values()) >= sum(o["strehl"] for o in open_.values()), path.name
         for target in closed:
             assert closed[target]["residual_rms_nm"] < open_[target]["residual_rms_nm"], (path.name, target)
     else:
@@ -150,7 +175,15 @@ def test_interaction_matrix_is_cached_and_reused(tmp_path, cache):
     assert second["recon"]["recon"]["interaction_matrix"] == "cache"
     assert first["science"] == second["science"]
     # anything that changes the response changes the key
-    third = run(tmp_path, cache, "recon.poke_amplitude=4e-8", "wfs.pixel_scale_arcsec=0.3", iterations=5, exposure_start=0, tag="c3")
+    third = run(
+        tmp_path,
+        cache,
+        "recon.poke_amplitude=4e-8",
+        "wfs.pixel_scale_arcsec=0.3",
+        iterations=5,
+        exposure_start=0,
+        tag="c3",
+    )
     assert third["run"]["calibration_iterations"] > 0
 
 

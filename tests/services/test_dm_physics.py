@@ -13,18 +13,21 @@ from aosim.optics.turbulence import von_karman_structure_function
 from aosim.services.atmos.screens import InfinitePhaseScreen
 from aosim.services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
 
-LAM_R0 = 500e-9                      # wavelength of r0 and of the screens' phase (m)
-RAD_PER_M = 2 * math.pi / LAM_R0     # OPD (m) → phase (rad) at LAM_R0
-D, R0, L0 = 8.0, 0.5, 1e4            # m; D/r0 = 16; L0 ≫ D (see test_zernike: effect < 1e-4)
+LAM_R0 = 500e-9  # wavelength of r0 and of the screens' phase (m)
+RAD_PER_M = 2 * math.pi / LAM_R0  # OPD (m) → phase (rad) at LAM_R0
+D, R0, L0 = 8.0, 0.5, 1e4  # m; D/r0 = 16; L0 ≫ D (see test_zernike: effect < 1e-4)
 
 
 def _screens(n_px, k, seed0):
     """k independent Kolmogorov-like (L0 = 10⁴ m) phase screens (rad), float64 (k, n_px, n_px),
     one fresh InfinitePhaseScreen per seed (the AR model is cached, so each costs ~n² work)."""
-    return np.stack([
-        InfinitePhaseScreen(n_px, D / n_px, R0, L0, np.random.default_rng(seed0 + i)).window
-        .astype(np.float64) * RAD_PER_M
-        for i in range(k)])
+    return np.stack(
+        [
+            InfinitePhaseScreen(n_px, D / n_px, R0, L0, np.random.default_rng(seed0 + i)).window.astype(np.float64)
+            * RAD_PER_M
+            for i in range(k)
+        ]
+    )
 
 
 # ============================================================================ modal / Zernike
@@ -98,7 +101,7 @@ def test_modal_fit_leaves_noll_residual():
     fit = np.empty((n, n), np.float32)
     for i, ph in enumerate(_screens(n, K, 1000)):
         for J, dm in dms.items():
-            a = dm.project(ph, pup)       # rad rms here (the fit is linear: units pass through)
+            a = dm.project(ph, pup)  # rad rms here (the fit is linear: units pass through)
             dm.surface(a, out=fit)
             r = (ph - fit)[inside]
             res[J][i] = np.mean(r * r) / (D / R0) ** (5 / 3)
@@ -122,7 +125,7 @@ def test_zonal_geometry_and_influence():
     assert dm.n_commands == 81 and dm.method == "dense"
     np.testing.assert_allclose(dm.actuator_pixels[0], [4.0, 4.0])
     np.testing.assert_allclose(dm.actuator_positions_m[1], [-1.2, -1.6])  # (x, y) of (a=0, b=1)
-    i = 4 * 9 + 4                                   # central actuator (4, 4) at pixel (20, 20)
+    i = 4 * 9 + 4  # central actuator (4, 4) at pixel (20, 20)
     poke = np.zeros(dm.n_commands)
     poke[i] = 1e-6
     s = dm.surface(poke) / 1e-6
@@ -158,10 +161,8 @@ def test_separable_matches_explicit_and_sparse():
     float32 precision: |Δ| ≤ 1e-6 · max|S| (≈ 8 float32 ulps; measured 1.6e-7)."""
     rng = np.random.default_rng(11)
     for n_act, m, px in ((17, 136, 8 / 128), (41, 330, 8 / 310)):
-        dense = ZonalDM(n_act, 8.0 / (n_act - 1), grid_px=m, pixel_scale_m=px,
-                        pupil_diameter_m=8.0, method="dense")
-        banded = ZonalDM(n_act, 8.0 / (n_act - 1), grid_px=m, pixel_scale_m=px,
-                         pupil_diameter_m=8.0, method="banded")
+        dense = ZonalDM(n_act, 8.0 / (n_act - 1), grid_px=m, pixel_scale_m=px, pupil_diameter_m=8.0, method="dense")
+        banded = ZonalDM(n_act, 8.0 / (n_act - 1), grid_px=m, pixel_scale_m=px, pupil_diameter_m=8.0, method="banded")
         c = rng.normal(0, 1e-7, dense.n_commands)
         ref = dense.surface_explicit(c)
         tol = 1e-6 * np.abs(ref).max()
@@ -244,7 +245,7 @@ def test_zonal_stroke_clipping():
     s = dm.surface(c)
     assert dm.n_saturated == 2 and dm.total_saturations == 2
     np.testing.assert_array_equal(np.flatnonzero(dm.saturated), [3, 10])
-    np.testing.assert_array_equal(c, keep)          # caller's array untouched
+    np.testing.assert_array_equal(c, keep)  # caller's array untouched
     np.testing.assert_allclose(s, dm.surface_explicit(np.clip(c, -1e-6, 1e-6)), atol=1e-12)
     dm.surface(c * 0.1)
     assert dm.n_saturated == 0 and dm.total_saturations == 2

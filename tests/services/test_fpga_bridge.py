@@ -18,7 +18,7 @@ from aosim.optics.detector import Detector
 from aosim.optics.shack_hartmann import ShackHartmann
 
 ROOT = Path(__file__).resolve().parents[2]
-FLUX = 1577.0   # photons per full sub-aperture of the scao-8m guide star (mag 8, 2 ms)
+FLUX = 1577.0  # photons per full sub-aperture of the scao-8m guide star (mag 8, 2 ms)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ def test_handshake_configure_and_bad_config():
         st = dev.configure(n_valid=4, P=8, pixel_bits=16, pixel_gain=1.0, acc_bits=48, frac_bits=10, out_bits=24)
         assert st["type"] == "STATUS" and st["state"] == "configured"
         proc = dev.proc
-    assert proc.poll() is not None   # the device process ended with the client
+    assert proc.poll() is not None  # the device process ended with the client
 
 
 def test_version_mismatch_refused_both_ways():
@@ -78,9 +78,9 @@ def test_frame_before_configure_refused():
 def test_hand_computed_integer_pipeline():
     d = fx.Design(n_valid=1, P=2, pixel_bits=8, pixel_gain=1.0, frac_bits=2)
     d.check()
-    img = np.array([[[0, 1], [0, 3]]], np.float32)       # cx = 0.5 px, cy = 0.25 px
+    img = np.array([[[0, 1], [0, 3]]], np.float32)  # cx = 0.5 px, cy = 0.25 px
     out, flags, _ = fx.pipeline(img, d)
-    assert out.tolist() == [2, 1] and flags == 0           # Q2: 0.5 → 2, 0.25 → 1
+    assert out.tolist() == [2, 1] and flags == 0  # Q2: 0.5 → 2, 0.25 → 1
     d0 = fx.Design(n_valid=2, P=2, pixel_bits=8, pixel_gain=1.0, frac_bits=0)
     d0.check()
     img = np.array([[[0, 1], [0, 3]], [[3, 1], [0, 0]]], np.float32)  # cx = +0.5, −0.5: round half up
@@ -121,7 +121,7 @@ def test_device_slopes_within_quantisation_bound(sensor, bits, noisy):
             err_px = np.abs(got - want) / s
             assert np.all(err_px <= bound_px), float((err_px - bound_px).max())
             worst = max(worst, float((err_px / bound_px).max()))
-    assert worst > 0.05   # the bound is not vacuous
+    assert worst > 0.05  # the bound is not vacuous
 
 
 # -- timeout / lifetime -------------------------------------------------------------------------
@@ -137,12 +137,13 @@ def test_stopped_device_raises_within_timeout(sensor):
     with pytest.raises(DeviceError, match=r"emulated device .*pid \d+.* did not answer FRAME .*timeout_s = 1.0"):
         dev.frame(spots)
     assert time.monotonic() - t0 < 1.0 + 1.0
-    assert proc.wait(5) is not None   # killed, not orphaned
+    assert proc.wait(5) is not None  # killed, not orphaned
 
 
 def test_bridge_stage_raises_and_cleans_up(tmp_path):
     from aosim.stage import RunInfo, StageContext
     from aosim.services.fpga_bridge import FPGABridgeWFS
+
     P = FPGABridgeWFS.Params(telescope_diameter_m=8.0, pupil_pixels=128, timeout_s=1.0)
     run = RunInfo(name="t", run_id="t", seed=1, dt_s=0.002, iterations=5)
     st = FPGABridgeWFS("wfs", P, run)
@@ -158,8 +159,16 @@ def test_bridge_stage_raises_and_cleans_up(tmp_path):
 # -- closed loop ----------------------------------------------------------------------------------
 def strehl(manifest, tmp_path, *sets, tag=""):
     from aosim.runtime.launcher import launch
-    res = launch(ROOT / "compose" / manifest, tmp_path / f"out{tag}", iterations=300, single_process=True,
-                 progress=False, overrides=[f"recon.cache_dir={tmp_path / 'cache'}", *sets], log=lambda m: None)
+
+    res = launch(
+        ROOT / "compose" / manifest,
+        tmp_path / f"out{tag}",
+        iterations=300,
+        single_process=True,
+        progress=False,
+        overrides=[f"recon.cache_dir={tmp_path / 'cache'}", *sets],
+        log=lambda m: None,
+    )
     return res.summary["science"]["h"]["strehl"]
 
 
@@ -171,7 +180,7 @@ def test_closed_loop_strehl_matches_software_wfs(tmp_path):
 
 
 def test_narrow_words_lower_strehl(tmp_path):
-    poke = "recon.poke_amplitude=4e-7"   # 1/4-px LSB: the default 50 nm poke is below one LSB
+    poke = "recon.poke_amplitude=4e-7"  # 1/4-px LSB: the default 50 nm poke is below one LSB
     full = strehl("scao-8m-fpga.toml", tmp_path, poke, tag="full")
     frac2 = strehl("scao-8m-fpga.toml", tmp_path, poke, "wfs.frac_bits=2", tag="f2")
     pix4 = strehl("scao-8m-fpga.toml", tmp_path, "wfs.pixel_bits=4", tag="p4")

@@ -16,8 +16,13 @@ import pytest
 
 from aosim.services.recon.ftr import FTRReconstructor, fast_size, fried_filter
 from aosim.services.recon.geometry import (
-    circular_valid_mask, fried_gradient_operator, fried_slopes, grid_to_corners, null_space_basis,
-    null_space_labels, remove_null_space,
+    circular_valid_mask,
+    fried_gradient_operator,
+    fried_slopes,
+    grid_to_corners,
+    null_space_basis,
+    null_space_labels,
+    remove_null_space,
 )
 from aosim.services.recon.sor import SORReconstructor
 from aosim.services.recon.sparse_ls import SparseLSReconstructor
@@ -47,17 +52,17 @@ def _modes(valid, expr):
     labels, n_null = null_space_labels(valid)
     x, y = _xy(valid)
     z = grid_to_corners(expr(x, y), valid)
-    return remove_null_space(z, labels, n_null) * 1e-7            # 100 nm-scale OPD
+    return remove_null_space(z, labels, n_null) * 1e-7  # 100 nm-scale OPD
 
 
 @pytest.fixture(scope="module")
 def case16():
-    n, d = 16, 0.5                                   # 8 m, 15 % obscuration (as test_recon_physics)
+    n, d = 16, 0.5  # 8 m, 15 % obscuration (as test_recon_physics)
     valid = circular_valid_mask(n, obscuration=0.15)
     G = fried_gradient_operator(valid, d)
     f = FTRReconstructor(valid, d)
     R = _dense(f)
-    P = np.eye(f.n_act) - null_space_basis(valid) @ null_space_basis(valid).T   # onto range(Gᵀ)
+    P = np.eye(f.n_act) - null_space_basis(valid) @ null_space_basis(valid).T  # onto range(Gᵀ)
     return dict(valid=valid, d=d, G=G, Gd=G.toarray(), f=f, R=R, P=P)
 
 
@@ -70,18 +75,18 @@ def test_filter_is_exact_least_squares_on_a_periodic_grid_with_this_codes_fried_
     Periodic Fried slopes do not see piston and waffle: both are projected out of truth and result.
     Tolerance: rounding of two FFTs of size N² (≈ 1e-15 relative), allowed 1e-12.
     """
-    for N in (16, 18, 30):                          # even sizes (waffle is one Fourier mode)
+    for N in (16, 18, 30):  # even sizes (waffle is one Fourier mode)
         rng = np.random.default_rng(N)
         phi = rng.standard_normal((N, N)) * 1e-7
         wrapped = np.pad(phi, ((0, 1), (0, 1)), mode="wrap")
         full = np.ones((N, N), dtype=bool)
         s = fried_slopes(wrapped, full, 0.3)
-        sx, sy = s[:N * N].reshape(N, N), s[N * N:].reshape(N, N)
+        sx, sy = s[: N * N].reshape(N, N), s[N * N :].reshape(N, N)
         f = FTRReconstructor(np.ones((N - 1, N - 1), dtype=bool), 0.3, pad=N)
         got = f.periodic_reconstruct(sx, sy)
         a = np.indices((N, N)).sum(axis=0) % 2
         w = np.where(a == 0, 1.0, -1.0)
-        proj = lambda g: (g - g.mean()) - w * np.mean((g - g.mean()) * w)   # noqa: E731
+        proj = lambda g: (g - g.mean()) - w * np.mean((g - g.mean()) * w)  # noqa: E731
         assert _rel(proj(got), proj(phi)) < 1e-12
     # The filter's only zeros are piston and waffle; elsewhere |G|² ≥ (4/d²) sin²(π/N) (derivation
     # in the module docstring), so the filter gain is bounded by d/(2 sin(π/N)).
@@ -107,8 +112,12 @@ def test_separable_phases_are_reconstructed_exactly(n, obscuration):
     valid = circular_valid_mask(n, obscuration=obscuration)
     G = fried_gradient_operator(valid, d)
     f = FTRReconstructor(valid, d)
-    for expr in (lambda x, y: x - 0.5 * y, lambda x, y: x * x + y * y, lambda x, y: x * x - y * y,
-                 lambda x, y: x ** 3 - 2 * x + np.cos(3 * y) + y ** 4):
+    for expr in (
+        lambda x, y: x - 0.5 * y,
+        lambda x, y: x * x + y * y,
+        lambda x, y: x * x - y * y,
+        lambda x, y: x**3 - 2 * x + np.cos(3 * y) + y**4,
+    ):
         z = _modes(valid, expr)
         assert _rel(f.reconstruct(G @ z), z) < 1e-10
 
@@ -148,10 +157,12 @@ def test_non_separable_error_is_the_exact_linear_error_and_refinement_converges(
         print(f"  {name:10s} plain {err:.4f}  8 refinements {err8:.5f}")
 
 
-SMOOTH = [("astig45", lambda x, y: x * y, 0.02),
-          ("coma", lambda x, y: (3 * (x * x + y * y) - 2) * x, 0.045),
-          ("trefoil", lambda x, y: x ** 3 - 3 * x * y * y, 0.045),
-          ("xy(x2-y2)", lambda x, y: x * y * (x * x - y * y), 0.04)]
+SMOOTH = [
+    ("astig45", lambda x, y: x * y, 0.02),
+    ("coma", lambda x, y: (3 * (x * x + y * y) - 2) * x, 0.045),
+    ("trefoil", lambda x, y: x**3 - 3 * x * y * y, 0.045),
+    ("xy(x2-y2)", lambda x, y: x * y * (x * x - y * y), 0.04),
+]
 
 
 def test_smooth_phase_error_falls_like_one_over_n_also_with_a_large_obscuration():
@@ -198,7 +209,7 @@ def test_ftr_sor_sparse_ls_on_the_same_frames(case16):
     rng = np.random.default_rng(77)
     phi0 = _von_karman_corners(valid, d, seed=21)
     phi1 = _von_karman_corners(valid, d, seed=22)
-    sigma = 0.05 * float(np.std(G @ phi0))            # 5 % slope noise
+    sigma = 0.05 * float(np.std(G @ phi0))  # 5 % slope noise
     sor = SORReconstructor(valid, d, tol=1e-10)
     lsq = SparseLSReconstructor(valid, d)
     fine = FTRReconstructor(valid, d, n_refine=30)
@@ -212,14 +223,16 @@ def test_ftr_sor_sparse_ls_on_the_same_frames(case16):
         x_sor = sor.reconstruct(s).copy()
         x_ftr = f.reconstruct(s).copy()
         assert _rel(x_sor, x_ls) < 1e-7
-        assert _rel(fine.reconstruct(G @ phi), lsq.reconstruct(G @ phi)) < 1e-2     # noise-free part
+        assert _rel(fine.reconstruct(G @ phi), lsq.reconstruct(G @ phi)) < 1e-2  # noise-free part
         sq += float(np.sum((x_ftr - x_ls) ** 2))
         b = A @ (G @ phi)
-        expect += float(b @ b) + sigma ** 2 * float(np.trace(AtA))
-        var += 4 * sigma ** 2 * float(np.sum((A.T @ b) ** 2)) + 2 * sigma ** 4 * float(np.sum(AtA * AtA))
+        expect += float(b @ b) + sigma**2 * float(np.trace(AtA))
+        var += 4 * sigma**2 * float(np.sum((A.T @ b) ** 2)) + 2 * sigma**4 * float(np.sum(AtA * AtA))
     sd = math.sqrt(var)
-    print(f"\nFTR-LS squared difference over {K} frames: {sq:.3e} expected {expect:.3e} (1 sd {sd:.1e}); "
-          f"rms relative {math.sqrt(sq / K) / np.linalg.norm(phi0):.3f}")
+    print(
+        f"\nFTR-LS squared difference over {K} frames: {sq:.3e} expected {expect:.3e} (1 sd {sd:.1e}); "
+        f"rms relative {math.sqrt(sq / K) / np.linalg.norm(phi0):.3f}"
+    )
     assert abs(sq - expect) < 4 * sd
 
 
@@ -242,28 +255,28 @@ def test_noise_propagation_against_least_squares_and_the_periodic_filter():
     for n, obs in ((8, 0.0), (16, 0.0), (32, 0.0), (32, 0.28)):
         valid = circular_valid_mask(n, obscuration=obs)
         G1 = fried_gradient_operator(valid, 1.0).toarray()
-        lam = np.linalg.eigvalsh(G1.T @ G1)               # mean diag((GᵀG)⁺) = Σ 1/λ over the range / n_act
+        lam = np.linalg.eigvalsh(G1.T @ G1)  # mean diag((GᵀG)⁺) = Σ 1/λ over the range / n_act
         n_null = null_space_labels(valid)[1]
         c_ls = float(np.sum(1.0 / lam[n_null:])) / lam.size
         f = FTRReconstructor(valid, d)
         R = _dense(f)
-        c_ftr = float(np.mean(np.sum(R ** 2, axis=1))) / d ** 2
+        c_ftr = float(np.mean(np.sum(R**2, axis=1))) / d**2
         print(f"\nn={n}, obscuration {obs}: c_LS {c_ls:.4f} c_FTR {c_ftr:.4f} ratio {c_ftr / c_ls:.3f}")
         assert 1 / 1.5 < c_ftr / c_ls < 1.5
         if n == 16 and obs == 0.0:
             rng = np.random.default_rng(2025)
-            C = sigma ** 2 * (R @ R.T)
+            C = sigma**2 * (R @ R.T)
             rel_sd = float(np.sqrt(2 * np.sum(C * C) / K) / np.trace(C))
             est = np.mean([np.mean(f.reconstruct(sigma * rng.standard_normal(R.shape[1])) ** 2) for _ in range(K)])
-            assert abs(est / (c_ftr * sigma ** 2 * d ** 2) - 1) < 4 * rel_sd
+            assert abs(est / (c_ftr * sigma**2 * d**2) - 1) < 4 * rel_sd
     cs = {}
     for N in (128, 256, 512, 1024):
         hx, hy = fried_filter(N, N, 1.0)
-        p = np.abs(hx) ** 2 + np.abs(hy) ** 2               # half spectrum: weight the mirrored columns twice
+        p = np.abs(hx) ** 2 + np.abs(hy) ** 2  # half spectrum: weight the mirrored columns twice
         wt = np.full(p.shape[1], 2.0)
         wt[0] = 1.0
-        wt[-1] = 1.0                                     # N even: the Nyquist column is its own mirror
-        cs[N] = float(np.sum(p * wt[None, :])) / N ** 2
+        wt[-1] = 1.0  # N even: the Nyquist column is its own mirror
+        cs[N] = float(np.sum(p * wt[None, :])) / N**2
     for N in (256, 512, 1024):
         assert abs((cs[N] - cs[N // 2]) / (math.log(2) / math.pi) - 1) < 0.01, cs
 
@@ -279,10 +292,17 @@ def test_closed_loop_ftr_within_10_percent_of_sparse_least_squares(tmp_path):
     """
     from tests.services.test_closed_loop import SCAO, residual_rad2
     from aosim.runtime.launcher import launch
+
     res = {}
     for m in ("sparse_ls", "ftr"):
-        r = launch(SCAO, tmp_path / m, overrides=[f"recon.method={m}", "science.exposure_start=100", "run.seed=1"],
-                   iterations=300, single_process=True, progress=False)
+        r = launch(
+            SCAO,
+            tmp_path / m,
+            overrides=[f"recon.method={m}", "science.exposure_start=100", "run.seed=1"],
+            iterations=300,
+            single_process=True,
+            progress=False,
+        )
         assert r.status == "completed", r.error
         res[m] = residual_rad2(r.summary)
     print(f"\nclosed loop residual (rad^2 at 1.65 um): {res}")
@@ -298,10 +318,17 @@ def test_closed_loop_ftr_within_10_percent_of_sparse_least_squares_at_40x40(tmp_
     """
     from tests.helpers import COMPOSE
     from aosim.runtime.launcher import launch
+
     res = {}
     for m in ("sparse_ls", "ftr"):
-        r = launch(COMPOSE / "scao-20m-40x40.toml", tmp_path / m, overrides=[f"recon.method={m}", "run.seed=1"],
-                   iterations=300, single_process=True, progress=False)
+        r = launch(
+            COMPOSE / "scao-20m-40x40.toml",
+            tmp_path / m,
+            overrides=[f"recon.method={m}", "run.seed=1"],
+            iterations=300,
+            single_process=True,
+            progress=False,
+        )
         assert r.status == "completed", r.error
         h = next(iter(r.summary["science"].values()))
         res[m] = (2 * math.pi * h["residual_rms_nm"] * 1e-9 / h["wavelength_m"]) ** 2
@@ -322,8 +349,14 @@ def test_elt_scao_closed_loop_ftr_sor_sparse_agree(tmp_path):
     manifest = Path(__file__).resolve().parents[2] / "compose" / "elt-42m-scao.toml"
     residual = {}
     for method in ("sparse_ls", "sor", "ftr"):
-        res = launch(manifest, tmp_path / method, overrides=[f"recon.method={method}", "science.exposure_start=100", "science.metrics_every=1"],
-                     iterations=200, single_process=True, progress=False)
+        res = launch(
+            manifest,
+            tmp_path / method,
+            overrides=[f"recon.method={method}", "science.exposure_start=100", "science.metrics_every=1"],
+            iterations=200,
+            single_process=True,
+            progress=False,
+        )
         assert res.status == "completed", res.error
         residual[method] = res.summary["science"]["k"]["residual_rms_nm"]
     for method in ("sor", "ftr"):

@@ -45,8 +45,19 @@ FLUX = 2000.0
 
 def make_sensor(centroider="cog", u=1, n=96, n_subaps=12):
     pupil = make_pupil(n, 8.0, 0.14)
-    return ShackHartmann(pupil, 8.0 / n, n_subaps, 650e-9, 0.3 * ARCSEC, 8, centroider=centroider,
-                         threshold=0.1, weights_fwhm_px=3.0, phase_oversampling=u, flux=FLUX)
+    return ShackHartmann(
+        pupil,
+        8.0 / n,
+        n_subaps,
+        650e-9,
+        0.3 * ARCSEC,
+        8,
+        centroider=centroider,
+        threshold=0.1,
+        weights_fwhm_px=3.0,
+        phase_oversampling=u,
+        flux=FLUX,
+    )
 
 
 def turbulent_opd(n, seed=3, rms_m=3e-7):
@@ -84,7 +95,7 @@ def test_handshake_and_refusals(kind):
         with pytest.raises(DeviceError, match="CONFIG.*do not match"):
             dev.configure_phase(bad, 1)
         bad = tables_from_sensor(sensor)
-        bad["gather"] = bad["gather"] + sensor.n ** 2      # CuPy would wrap these silently
+        bad["gather"] = bad["gather"] + sensor.n**2  # CuPy would wrap these silently
         with pytest.raises(DeviceError, match="CONFIG.*gather indices"):
             dev.configure_phase(bad, 1)
         dev.configure_phase(tables_from_sensor(sensor), 1)
@@ -116,7 +127,7 @@ def test_noiseless_slopes_match_software_wfs(kind, centroider, u):
             slopes = np.concatenate([cents[:, 0], cents[:, 1]]).astype(np.float32) * np.float32(sensor.pixel_scale_rad)
             slopes -= sensor.reference
             assert np.abs(slopes - slopes_cpu).max() < 2e-5 * sensor.pixel_scale_rad
-            assert np.abs(slopes_cpu).max() > 0.1 * sensor.pixel_scale_rad   # a real test: the spots move
+            assert np.abs(slopes_cpu).max() > 0.1 * sensor.pixel_scale_rad  # a real test: the spots move
 
 
 def test_pipeline_in_process_equals_the_device_process():
@@ -137,7 +148,7 @@ def test_noise_statistics_match_software_detector(kind):
     M, B = 150, sensor.n_valid
     rng = np.random.default_rng(11)
     cpu_c, cpu_f, dev_c, dev_f = [], [], [], []
-    flux = 300.0   # faint: photon, read and background noise all matter
+    flux = 300.0  # faint: photon, read and background noise all matter
     with device(kind, sensor, det, seed=7) as dev:
         for _ in range(M):
             sensor.measure(opd, detector=det, rng=rng, flux=flux, noise=True)
@@ -183,13 +194,17 @@ def test_gpu_device_without_gpu_says_why():
 def test_auto_picks_what_the_machine_has(tmp_path):
     from aosim.stage import RunInfo, StageContext
     from aosim.services.fpga_bridge import FPGABridgeWFS
+
     params = FPGABridgeWFS.Params(telescope_diameter_m=8.0, pupil_pixels=96, n_subaps=12)
     assert params.device == "auto"
     run = RunInfo(name="t", run_id="t", seed=1, dt_s=0.002, iterations=5)
     logs = []
     st = FPGABridgeWFS("wfs", params, run)
-    st.setup(StageContext(name="wfs", run=run, rng=np.random.default_rng(0), input_specs={}, out_dir=tmp_path,
-                          log=logs.append))
+    st.setup(
+        StageContext(
+            name="wfs", run=run, rng=np.random.default_rng(0), input_specs={}, out_dir=tmp_path, log=logs.append
+        )
+    )
     try:
         assert st.kind == ("gpu" if GPU_OK else "emulated")
         assert any("device auto → " + st.kind in m for m in logs)
@@ -203,8 +218,15 @@ def test_closed_loop_strehl_matches_software_wfs(kind, tmp_path):
     from aosim.runtime.launcher import launch
 
     def strehl(manifest, *sets, tag):
-        res = launch(ROOT / "compose" / manifest, tmp_path / f"out-{tag}", iterations=300, single_process=True,
-                     progress=False, overrides=[f"recon.cache_dir={tmp_path / 'cache'}", *sets], log=lambda m: None)
+        res = launch(
+            ROOT / "compose" / manifest,
+            tmp_path / f"out-{tag}",
+            iterations=300,
+            single_process=True,
+            progress=False,
+            overrides=[f"recon.cache_dir={tmp_path / 'cache'}", *sets],
+            log=lambda m: None,
+        )
         return res.summary
 
     sw = strehl("scao-8m.toml", tag="sw")["science"]["h"]["strehl"]

@@ -22,12 +22,12 @@ from aosim.ports import content_key
 from aosim.compose.params import to_plain
 from aosim.services.science.metrics import TipTilt, residual_phase_variance
 
-LAM = 589e-9            # sodium D2
+LAM = 589e-9  # sodium D2
 D, N_PUP, S = 8.0, 160, 10
-DX = D / N_PUP           # 5 cm: 16 phase pixels per 0.8 m sub-aperture
-PERIOD = LAM / DX        # Λ = 2.43″: spot period of the sampled pupil
+DX = D / N_PUP  # 5 cm: 16 phase pixels per 0.8 m sub-aperture
+PERIOD = LAM / DX  # Λ = 2.43″: spot period of the sampled pupil
 P = 16
-PIX = PERIOD / P         # detector field = one period exactly: nothing lost, nothing counted twice
+PIX = PERIOD / P  # detector field = one period exactly: nothing lost, nothing counted twice
 H = 90e3
 
 
@@ -36,7 +36,7 @@ def gaussian_pupil():
     """Every sub-aperture a Gaussian amplitude of σ_a = 0.1 m (edge amplitude e^-8): its spot is a
     Gaussian of finite second moments (a square sub-aperture's sinc² has none)."""
     c = (np.arange(N_PUP // S) - (N_PUP // S - 1) / 2) * DX
-    g = np.exp(-c ** 2 / (2 * 0.1 ** 2))
+    g = np.exp(-(c**2) / (2 * 0.1**2))
     return np.tile(np.outer(g, g), (S, S)).astype(np.float32)
 
 
@@ -49,11 +49,11 @@ def second_moments(img):
     img = img.astype(np.float64)
     x = (np.arange(P) - (P - 1) / 2) * PIX
     tot = img.sum(axis=(1, 2))
-    px, py = img.sum(axis=1), img.sum(axis=2)            # (B, x), (B, y)
+    px, py = img.sum(axis=1), img.sum(axis=2)  # (B, x), (B, y)
     mx, my = px @ x / tot, py @ x / tot
     dx, dy = x[None] - mx[:, None], x[None] - my[:, None]
-    cxx = (px * dx ** 2).sum(1) / tot
-    cyy = (py * dy ** 2).sum(1) / tot
+    cxx = (px * dx**2).sum(1) / tot
+    cyy = (py * dy**2).sum(1) / tot
     cxy = np.einsum("byx,by,bx->b", img, dy, dx) / tot
     return np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -1)
 
@@ -119,8 +119,8 @@ def test_reference_absorbs_elongation_and_tilt_is_measured(gaussian_pupil):
     a = 0.1 * PERIOD
     opd = np.broadcast_to(a * x[None, :], (N_PUP, N_PUP)).astype(np.float32)
     sl = sh.measure(opd)
-    np.testing.assert_allclose(sl[:sh.n_valid], a, rtol=0.02)
-    assert np.abs(sl[sh.n_valid:]).max() < 0.02 * a
+    np.testing.assert_allclose(sl[: sh.n_valid], a, rtol=0.02)
+    assert np.abs(sl[sh.n_valid :]).max() < 0.02 * a
     # deterministic: a second sensor built the same way gives the same bits (fixed FFTW plans)
     again = sensor(gaussian_pupil, elongation=SodiumColumn(H, 5e3))
     assert np.array_equal(again.measure(opd), sl) and np.array_equal(again.last_spots, sh.last_spots)
@@ -140,13 +140,21 @@ def test_thin_layer_and_defaults_change_nothing():
     assert p.sodium_column() is None
     old = {k: v for k, v in to_plain(p).items() if k not in shs.NOISE_ONLY and k not in shs.LGS_DEFAULTS}
     assert shs.slopes_meta(p, "o").calibration_key == content_key(["o", old])
-    assert shs.slopes_meta(dataclasses.replace(p, lgs_altitude_m=H, sodium_thickness_m=1e4), "o").calibration_key \
-        != content_key(["o", old])
+    assert shs.slopes_meta(
+        dataclasses.replace(p, lgs_altitude_m=H, sodium_thickness_m=1e4), "o"
+    ).calibration_key != content_key(["o", old])
 
 
 def test_bad_lgs_parameters_name_the_key():
-    p = shs.ShackHartmannParams(telescope_diameter_m=8.0, pupil_pixels=160, n_subaps=10, pixels_per_subap=16,
-                                wavelength_m=LAM, pixel_scale_arcsec=PIX / ARCSEC, valid_threshold=0.5)
+    p = shs.ShackHartmannParams(
+        telescope_diameter_m=8.0,
+        pupil_pixels=160,
+        n_subaps=10,
+        pixels_per_subap=16,
+        wavelength_m=LAM,
+        pixel_scale_arcsec=PIX / ARCSEC,
+        valid_threshold=0.5,
+    )
     with pytest.raises(ParamError) as e:
         dataclasses.replace(p, sodium_thickness_m=1e4).validate()
     assert e.value.key == "lgs_altitude_m"
@@ -173,7 +181,7 @@ def test_sodium_profile_sampling():
     # variance of the ±4σ-truncated sampled Gaussian: 1 − 8φ(4)/(2Φ(4) − 1) = 0.99893 of σ²
     assert np.sqrt(w @ (h - H) ** 2) / sig == pytest.approx(np.sqrt(0.99893), rel=1e-3)
     # angular step of the longest line ≤ the requested one
-    assert 8.0 * np.diff(h).max() / H ** 2 <= LAM / 3.2 * (1 + 1e-12)
+    assert 8.0 * np.diff(h).max() / H**2 <= LAM / 3.2 * (1 + 1e-12)
     hh, ww = sodium_profile(H, heights_m=[80e3, 100e3], weights=[1, 3])
     np.testing.assert_allclose(ww, [0.25, 0.75])
 
@@ -181,8 +189,9 @@ def test_sodium_profile_sampling():
 # --- LGS photometry and noise ------------------------------------------------------------------
 def test_return_flux_photometry():
     # N = F·τ·t·d²: 5e6 ph/s/m² · 0.4 · 2 ms · 0.8² m² = 2560 photons per sub-aperture and frame
-    p = shs.ShackHartmannParams(telescope_diameter_m=8.0, pupil_pixels=160, n_subaps=10, return_flux_ph_s_m2=5e6,
-                                throughput=0.4)
+    p = shs.ShackHartmannParams(
+        telescope_diameter_m=8.0, pupil_pixels=160, n_subaps=10, return_flux_ph_s_m2=5e6, throughput=0.4
+    )
     assert p.star_flux(2e-3) == pytest.approx(2560.0)
     assert dataclasses.replace(p, return_flux_ph_s_m2=0.0).star_flux(2e-3) != pytest.approx(2560.0)
     assert "return_flux_ph_s_m2" in shs.NOISE_ONLY
@@ -197,7 +206,7 @@ def test_elongated_spot_photon_noise_matches_centroid_theory(gaussian_pupil):
     # relative std √(2/12 000) = 1.3 %; 6 % is > 4.5σ (plus ≤ 1 % delta-method bias at N_ph = 2000).
     col = SodiumColumn(H, 3e3, launch_m=(4.5, 0.0))
     sh = sensor(gaussian_pupil, elongation=col)
-    sh.flux = 2000.0 / sh.flux_fraction.mean()     # photons of a full (unapodised) sub-aperture
+    sh.flux = 2000.0 / sh.flux_fraction.mean()  # photons of a full (unapodised) sub-aperture
     B, K, sr = sh.n_valid, 120, 0.5
     clean = sh.measure(flat()).copy()
     lam = sh.last_spots.astype(np.float64)
@@ -207,23 +216,23 @@ def test_elongated_spot_photon_noise_matches_centroid_theory(gaussian_pupil):
     theory = []
     for coord in (x, y):
         m = (lam * coord).sum(axis=(1, 2)) / N
-        theory.append((((lam + sr ** 2) * (coord[None] - m[:, None, None]) ** 2).sum(axis=(1, 2))) / N ** 2)
+        theory.append((((lam + sr**2) * (coord[None] - m[:, None, None]) ** 2).sum(axis=(1, 2))) / N**2)
     det = Detector(read_noise_e=sr)
     rng = np.random.default_rng(16)
     err = np.array([sh.measure(flat(), det, rng).copy() for _ in range(K)]) - clean
     err /= PIX
     for e, v in ((err[:, :B], theory[0]), (err[:, B:], theory[1])):
-        assert np.mean(e ** 2 / v[None, :]) == pytest.approx(1.0, abs=0.06)
+        assert np.mean(e**2 / v[None, :]) == pytest.approx(1.0, abs=0.06)
     # and the width in that formula is the geometric one: the photon term Σλ(x − x̄)²/N² times N_ph
     # is σ²_0 + σ²_line (the thin spot's second moment plus the line's, as in the elongation tests:
     # 0.5 %), so along the launch baseline the noise grows by (σ²_0 + σ²_line)/σ²_0, > 1.5 for the
     # far sub-apertures of the row through the launch point, and the measured noise there follows:
     # 16 sub-apertures × 120 frames pooled, relative std √(2/1920) = 3.2 %, 15 % tolerance
-    photon_x = (lam * (x[None] - ((lam * x).sum(axis=(1, 2)) / N)[:, None, None]) ** 2).sum(axis=(1, 2)) / N ** 2
+    photon_x = (lam * (x[None] - ((lam * x).sum(axis=(1, 2)) / N)[:, None, None]) ** 2).sum(axis=(1, 2)) / N**2
     thin = sensor(gaussian_pupil)
     s0 = second_moments(thin.spots(flat()))[:, 0, 0]
     _, cov = line_image_moments(sh.line_offsets_rad, sh.line_weights)
-    np.testing.assert_allclose(photon_x * N * PIX ** 2, s0 + cov[:, 0, 0], rtol=5e-3)
+    np.testing.assert_allclose(photon_x * N * PIX**2, s0 + cov[:, 0, 0], rtol=5e-3)
     far = (np.abs(sh.subap_centres_m[:, 1]) < 1.0) & (np.abs(sh.subap_centres_m[:, 0] - 4.5) > 4.0)
     assert far.sum() >= 8 and ((s0 + cov[:, 0, 0]) / s0)[far].min() > 1.5
     assert np.mean(err[:, :B][:, far] ** 2 / theory[0][None, far]) == pytest.approx(1.0, abs=0.15)
@@ -232,8 +241,14 @@ def test_elongated_spot_photon_noise_matches_centroid_theory(gaussian_pupil):
 # --- tip-tilt indetermination ------------------------------------------------------------------
 def test_remove_tip_tilt_leaves_zero_mean_slopes():
     pupil = make_pupil(128, 8.0, 0.14)
-    kw = dict(pupil=pupil, pupil_pixel_scale_m=8.0 / 128, n_subaps=16, wavelength_m=600e-9,
-              pixel_scale_rad=0.25 * ARCSEC, pixels_per_subap=8)
+    kw = dict(
+        pupil=pupil,
+        pupil_pixel_scale_m=8.0 / 128,
+        n_subaps=16,
+        wavelength_m=600e-9,
+        pixel_scale_rad=0.25 * ARCSEC,
+        pixels_per_subap=8,
+    )
     full, lgs = ShackHartmann(**kw), ShackHartmann(**kw, remove_tip_tilt=True)
     rng = np.random.default_rng(5)
     x = (np.arange(128) - 63.5) * 8.0 / 128
@@ -242,7 +257,7 @@ def test_remove_tip_tilt_leaves_zero_mean_slopes():
         s_full, s_lgs = full.measure(opd).copy(), lgs.measure(opd).copy()
         B = lgs.n_valid
         for sl in (s_lgs[:B], s_lgs[B:]):
-            assert abs(sl.astype(np.float64).mean()) < 1e-6 * np.abs(sl).max()   # float32 rounding
+            assert abs(sl.astype(np.float64).mean()) < 1e-6 * np.abs(sl).max()  # float32 rounding
         # exactly the full slopes less their means
         np.testing.assert_allclose(s_lgs[:B], s_full[:B] - s_full[:B].mean(), atol=1e-6 * np.abs(s_full).max())
         np.testing.assert_allclose(s_lgs[B:], s_full[B:] - s_full[B:].mean(), atol=1e-6 * np.abs(s_full).max())
@@ -264,7 +279,7 @@ def test_tip_tilt_removed_residual():
         opd = (rng.standard_normal((128, 128)) * 1e-7 + tilt * (xx - 2 * yy)).astype(np.float32)
         coef, *_ = np.linalg.lstsq(A, opd[m].astype(np.float64), rcond=None)
         direct = np.var(opd[m] - A @ coef)
-        piston = residual_phase_variance(opd, pupil, 2 * np.pi)      # λ = 2π m: rad² = m²
+        piston = residual_phase_variance(opd, pupil, 2 * np.pi)  # λ = 2π m: rad² = m²
         removed = piston - tt.variance(opd)
         assert removed == pytest.approx(direct, rel=1e-9)
         assert removed <= piston
@@ -285,8 +300,13 @@ def test_ngs_tip_tilt_sensor_replaces_the_lgs_tip_tilt(tmp_path):
     from tests.helpers import MANIFESTS
 
     def run(tag, *sets):
-        res = launch(MANIFESTS / "lgs-ngs-tt.toml", tmp_path / tag, single_process=True, progress=False,
-                     overrides=[f"recon.cache_dir={tmp_path / 'cache'}", "run.iterations=150", *sets])
+        res = launch(
+            MANIFESTS / "lgs-ngs-tt.toml",
+            tmp_path / tag,
+            single_process=True,
+            progress=False,
+            overrides=[f"recon.cache_dir={tmp_path / 'cache'}", "run.iterations=150", *sets],
+        )
         assert res.status == "completed", res.error
         return res.summary
 

@@ -11,8 +11,13 @@ pytestmark = pytest.mark.timeout(600)
 
 
 def run(tmp_path, name, *sets, tag):
-    res = launch(MANIFESTS / f"{name}.toml", tmp_path / tag, overrides=[f"recon.cache_dir={tmp_path / 'cache'}", *sets],
-                 single_process=True, progress=False)
+    res = launch(
+        MANIFESTS / f"{name}.toml",
+        tmp_path / tag,
+        overrides=[f"recon.cache_dir={tmp_path / 'cache'}", *sets],
+        single_process=True,
+        progress=False,
+    )
     assert res.status == "completed", res.error
     return res.summary
 

@@ -15,11 +15,23 @@ import pytest
 
 from aosim.services.recon.controller import Integrator
 from aosim.services.recon.geometry import (
-    active_corner_index, active_corner_mask, circular_valid_mask, corners_to_grid, fried_gradient_operator, fried_slopes,
-    grid_to_corners, null_space_basis, null_space_labels, remove_null_space, waffle_mode,
+    active_corner_index,
+    active_corner_mask,
+    circular_valid_mask,
+    corners_to_grid,
+    fried_gradient_operator,
+    fried_slopes,
+    grid_to_corners,
+    null_space_basis,
+    null_space_labels,
+    remove_null_space,
+    waffle_mode,
 )
 from aosim.services.recon.matrices import (
-    control_matrix_tikhonov, control_matrix_tsvd, interaction_matrix_report, svd_interaction_matrix,
+    control_matrix_tikhonov,
+    control_matrix_tsvd,
+    interaction_matrix_report,
+    svd_interaction_matrix,
 )
 from aosim.services.recon.sor import SORReconstructor, default_omega
 from aosim.services.recon.sparse_ls import SparseLSReconstructor, penalty_operator
@@ -29,7 +41,7 @@ from aosim.services.recon.sparse_ls import SparseLSReconstructor, penalty_operat
 def _corner_xy(valid, d):
     """x, y (m) of every corner of the (n+1) × (n+1) grid; corner (a, b) at x = b·d, y = a·d."""
     ny, nx = valid.shape
-    y, x = np.mgrid[0:ny + 1, 0:nx + 1].astype(float) * d
+    y, x = np.mgrid[0 : ny + 1, 0 : nx + 1].astype(float) * d
     return x, y
 
 
@@ -44,7 +56,7 @@ def _von_karman_corners(valid, d, seed, r0=0.15, L0=25.0, wavelength=0.5e-6):
     N = 4 * n
     f = np.fft.fftfreq(N, d)
     f2 = f[:, None] ** 2 + f[None, :] ** 2
-    psd = 0.023 * r0 ** (-5 / 3) * (f2 + 1 / L0 ** 2) ** (-11 / 6)
+    psd = 0.023 * r0 ** (-5 / 3) * (f2 + 1 / L0**2) ** (-11 / 6)
     psd[0, 0] = 0.0
     c = (rng.standard_normal((N, N)) + 1j * rng.standard_normal((N, N))) * np.sqrt(psd) / (N * d)
     screen = np.fft.ifft2(c).real * N * N * wavelength / (2 * np.pi)
@@ -67,12 +79,12 @@ def test_fried_operator_exact_on_planes_and_quadratics_and_sees_no_waffle():
     assert G.shape == (2 * nv, n_act) and G.nnz == 8 * nv
     x, y = _corner_xy(valid, d)
     ii, jj = np.nonzero(valid)
-    xc, yc = (jj + 0.5) * d, (ii + 0.5) * d                # sub-aperture centres, row-major
+    xc, yc = (jj + 0.5) * d, (ii + 0.5) * d  # sub-aperture centres, row-major
     # Plane: slopes are its gradient. Quadratic: the mean gradient over a square cell is the
     # gradient at the centre, which Fried's bilinear model reproduces exactly. Tolerance: rounding.
     a0, ax, ay, qxx, qxy, qyy = 1e-6, 2e-7, -3e-7, 4e-8, -5e-8, 6e-8
     plane = a0 + ax * x + ay * y
-    quad = plane + qxx * x ** 2 + qxy * x * y + qyy * y ** 2
+    quad = plane + qxx * x**2 + qxy * x * y + qyy * y**2
     for grid, sx, sy in [
         (plane, np.full(nv, ax), np.full(nv, ay)),
         (quad, ax + 2 * qxx * xc + qxy * yc, ay + 2 * qyy * yc + qxy * xc),
@@ -96,7 +108,7 @@ def test_fried_operator_exact_on_planes_and_quadratics_and_sees_no_waffle():
     # Corner vector ↔ grid round trip (inactive corners get the fill value).
     g = corners_to_grid(w, valid, fill=np.nan)
     assert np.array_equal(grid_to_corners(g, valid), w) and np.isnan(g[~active_corner_mask(valid)]).all()
-    assert np.array_equal(fried_slopes(g, valid, d), G @ w)      # NaN at inactive corners is never used
+    assert np.array_equal(fried_slopes(g, valid, d), G @ w)  # NaN at inactive corners is never used
 
 
 def test_null_space_islands_of_a_ragged_pupil():
@@ -113,7 +125,7 @@ def test_null_space_islands_of_a_ragged_pupil():
 # ----------------------------------------------------------------------------- 2. noiseless reconstruction
 @pytest.fixture(scope="module")
 def small_case():
-    n, d = 16, 0.5                                   # 8 m, 16 × 16, 15 % central obscuration
+    n, d = 16, 0.5  # 8 m, 16 × 16, 15 % central obscuration
     valid = circular_valid_mask(n, obscuration=0.15)
     G = fried_gradient_operator(valid, d)
     phi = _von_karman_corners(valid, d, seed=11)
@@ -122,23 +134,25 @@ def small_case():
 
 def test_sor_and_sparse_ls_reconstruct_a_smooth_phase_and_match_dense_lstsq(small_case):
     valid, d, G, phi, s = (small_case[k] for k in ("valid", "d", "G", "phi", "s"))
-    ref = np.linalg.lstsq(small_case["Gd"], s, rcond=None)[0]     # minimum-norm LS solution
+    ref = np.linalg.lstsq(small_case["Gd"], s, rcond=None)[0]  # minimum-norm LS solution
     # Noiseless: s is in range(G) and φ has no null-space part, so the exact LS solution is φ itself.
     assert _rel(ref, phi) < 1e-10
     sor = SORReconstructor(valid, d, tol=1e-10)
     x_sor = sor.reconstruct(s).copy()
-    lu = SparseLSReconstructor(valid, d)                             # default: splu, no penalty
+    lu = SparseLSReconstructor(valid, d)  # default: splu, no penalty
     x_lu = lu.reconstruct(s).copy()
     cg = SparseLSReconstructor(valid, d, method="cg", tol=1e-10)
     x_cg = cg.reconstruct(s).copy()
-    print(f"\n16x16: SOR omega={sor.omega:.3f} {sor.last_iterations} sweeps res={sor.last_residual:.1e} "
-          f"err={_rel(x_sor, phi):.1e}; splu err={_rel(x_lu, phi):.1e}; CG {cg.last_iterations} it "
-          f"err={_rel(x_cg, phi):.1e}")
+    print(
+        f"\n16x16: SOR omega={sor.omega:.3f} {sor.last_iterations} sweeps res={sor.last_residual:.1e} "
+        f"err={_rel(x_sor, phi):.1e}; splu err={_rel(x_lu, phi):.1e}; CG {cg.last_iterations} it "
+        f"err={_rel(x_cg, phi):.1e}"
+    )
     # Required accuracy 1e-3; the solvers are run much tighter, so they must also agree with the dense
     # lstsq to ~1e-8 (SOR/CG stop at a 1e-10 residual; conditioning of GᵀG at 16 × 16 is ~1e2).
     for x in (x_sor, x_lu, x_cg):
         assert _rel(x, phi) < 1e-3
-    assert _rel(x_lu, ref) < 1e-12                                   # direct solve: rounding only
+    assert _rel(x_lu, ref) < 1e-12  # direct solve: rounding only
     assert _rel(x_sor, ref) < 1e-8
     assert _rel(x_cg, ref) < 1e-8
     # The outputs carry no null-space (piston/waffle) component.
@@ -149,7 +163,7 @@ def test_sor_and_sparse_ls_reconstruct_a_smooth_phase_and_match_dense_lstsq(smal
     # a good reconstruction. Bound 1e-2 at ε = 1e-3 (measured ≈ 5e-3 / 7e-3 on this screen).
     for pen in ("waffle", "laplacian"):
         r = SparseLSReconstructor(valid, d, penalty=pen, eps=1e-3)
-        assert r.n_null == 1                                          # only piston left unseen
+        assert r.n_null == 1  # only piston left unseen
         assert _rel(r.reconstruct(s), phi) < 1e-2
     # Planes are not penalised by either penalty (zero rows on a plane).
     x, y = _corner_xy(valid, d)
@@ -165,7 +179,7 @@ def test_medium_case_defaults_reach_1e3():
     G = fried_gradient_operator(valid, d)
     phi = _von_karman_corners(valid, d, seed=12)
     s = G @ phi
-    sor = SORReconstructor(valid, d, tol=1e-6)   # default omega = 2/(1 + sin(π/41)) ≈ 1.858
+    sor = SORReconstructor(valid, d, tol=1e-6)  # default omega = 2/(1 + sin(π/41)) ≈ 1.858
     assert sor.omega == pytest.approx(2 / (1 + np.sin(np.pi / 41)))
     x = sor.reconstruct(s)
     # Relative residual 1e-6 gives ≈1e-6…1e-7 phase error on a turbulent screen (low modes dominate).
@@ -189,14 +203,14 @@ def test_sor_rhs_is_2d2_GT_s_and_zero_slopes_give_zero(small_case):
 def _noise_coefficient(valid):
     """Exact mean per-corner noise variance / (σ² d²) of the min-norm LS: mean diag((GᵀG)⁺)·(1/d²), d = 1."""
     Gp = np.linalg.pinv(fried_gradient_operator(valid, 1.0).toarray())
-    return float(np.mean(np.sum(Gp ** 2, axis=1))), Gp
+    return float(np.mean(np.sum(Gp**2, axis=1))), Gp
 
 
 def test_noise_propagation_sor_sparse_dense_agree_and_grow_like_log():
     n, d, sigma, K = 16, 0.5, 1e-6, 300
     valid = circular_valid_mask(n)
     c16, Gp = _noise_coefficient(valid)
-    Gp = Gp * d                                       # pinv(G/d) = d·pinv(G) for pitch d
+    Gp = Gp * d  # pinv(G/d) = d·pinv(G) for pitch d
     rng = np.random.default_rng(2024)
     noise = sigma * rng.standard_normal((Gp.shape[1], K))
     x_dense = Gp @ noise
@@ -208,12 +222,12 @@ def test_noise_propagation_sor_sparse_dense_agree_and_grow_like_log():
     assert _rel(x_sor, x_dense) < 1e-7
     # Statistics: mean per-corner variance against the exact σ² d² c. The estimator's standard
     # deviation is exact for Gaussian noise: sqrt(2 tr(C²)/K)/tr(C), C = σ² Gp Gpᵀ; allow 4 of them.
-    C = sigma ** 2 * (Gp @ Gp.T)
+    C = sigma**2 * (Gp @ Gp.T)
     expect = float(np.trace(C)) / C.shape[0]
     rel_sd = float(np.sqrt(2 * np.sum(C * C) / K) / np.trace(C))
-    assert expect == pytest.approx(c16 * sigma ** 2 * d ** 2, rel=1e-12)
+    assert expect == pytest.approx(c16 * sigma**2 * d**2, rel=1e-12)
     for x in (x_dense, x_lu, x_sor):
-        est = float(np.mean(x ** 2))
+        est = float(np.mean(x**2))
         assert abs(est / expect - 1) < 4 * rel_sd, (est / expect, rel_sd)
     # Log-like growth of the coefficient with the number of sub-apertures: c(8) < c(16) < c(32)
     # with increments per doubling far below a power law's (measured 1.459, 1.554, 1.682, then
@@ -221,14 +235,16 @@ def test_noise_propagation_sor_sparse_dense_agree_and_grow_like_log():
     # asymptote, approached slowly because the pupil edge carries extra noise).
     c8, _ = _noise_coefficient(circular_valid_mask(8))
     c32, _ = _noise_coefficient(circular_valid_mask(32))
-    print(f"\nnoise coefficient c = <var>/(sigma^2 d^2): n=8 {c8:.4f}, 16 {c16:.4f}, 32 {c32:.4f}; "
-          f"MC/exact at 16: {np.mean(x_sor ** 2) / expect:.3f} (1 sd {rel_sd:.3f})")
+    print(
+        f"\nnoise coefficient c = <var>/(sigma^2 d^2): n=8 {c8:.4f}, 16 {c16:.4f}, 32 {c32:.4f}; "
+        f"MC/exact at 16: {np.mean(x_sor**2) / expect:.3f} (1 sd {rel_sd:.3f})"
+    )
     assert 1.3 < c8 < c16 < c32 < 1.9
     inc1, inc2 = (c16 - c8) / np.log(2), (c32 - c16) / np.log(2)
     assert 0.05 < inc1 < inc2 < 1 / np.pi + 0.05
     # A waffle penalty damps the weakly seen near-waffle modes: less noise.
     R = SparseLSReconstructor(valid, d, penalty="waffle", eps=1e-2).reconstruct(noise)
-    assert np.mean(R ** 2) < 0.95 * np.mean(x_dense ** 2)
+    assert np.mean(R**2) < 0.95 * np.mean(x_dense**2)
 
 
 # ----------------------------------------------------------------------------- 4a. control matrices
@@ -258,8 +274,8 @@ def test_tsvd_inverts_on_kept_subspace_and_truncates_as_specified(synthetic_D):
     assert rep["weak_actuators"].size == 0 and rep["dead_slopes"].size == 0
     R, n_kept = control_matrix_tsvd(D, svd=svd)
     assert R.shape == (n_act, D.shape[0]) and n_kept == n_act - 2
-    assert _rel(D @ R @ D, D) < 1e-12                      # inverts on the kept subspace
-    P = R @ D                                              # projector onto the kept modes
+    assert _rel(D @ R @ D, D) < 1e-12  # inverts on the kept subspace
+    P = R @ D  # projector onto the kept modes
     assert _rel(P @ P, P) < 1e-12 and _rel(P, P.T) < 1e-12
     assert np.trace(P) == pytest.approx(n_kept, abs=1e-9)
     # Dropping 5 more (the smallest non-zero) modes: rank n_act − 7, D R D = the rank-k truncation of D.
@@ -285,7 +301,7 @@ def test_tikhonov_filter_and_limit(synthetic_D):
     R = control_matrix_tikhonov(D, alpha, svd=svd)
     lam2 = (alpha * s[0]) ** 2
     # Mode by mode: R u_i = v_i s_i/(s_i² + λ²), λ = alpha·s_max (equivalently (DᵀD + λ²I)⁻¹Dᵀ).
-    np.testing.assert_allclose(R @ U, Vt.T * (s / (s ** 2 + lam2)), atol=1e-12 * np.abs(R).max())
+    np.testing.assert_allclose(R @ U, Vt.T * (s / (s**2 + lam2)), atol=1e-12 * np.abs(R).max())
     ref = np.linalg.solve(D.T @ D + lam2 * np.eye(n_act), D.T)
     assert _rel(R, ref) < 1e-8
     # As alpha → 0, Tikhonov tends to the pseudo-inverse on the kept (well-conditioned) subspace:
@@ -343,11 +359,13 @@ def test_integrator_step_response_leak_delay_saturation():
     np.testing.assert_allclose(c, [1e-7, -1e-7, 0.5e-7, 1e-7, 7e-8])
     assert integ.n_saturated == 2
     with pytest.raises(ValueError):
-        c[0] = 1.0                                     # the returned view is read-only
+        c[0] = 1.0  # the returned view is read-only
     # Per-command gain vector; reset; step_slopes with a matrix or a callable.
     gv = np.array([0.0, 0.1, 0.2, 0.3, 0.4])
     integ = Integrator(n, gain=gv, delay_frames=2)
-    integ.step(np.ones(n)); integ.step(np.ones(n)); integ.step(np.ones(n))
+    integ.step(np.ones(n))
+    integ.step(np.ones(n))
+    integ.step(np.ones(n))
     np.testing.assert_allclose(integ.commands, -gv)
     integ.reset()
     assert np.all(integ.commands == 0) and integ.frame == 0
@@ -407,14 +425,16 @@ def test_scaling_256x256_build_and_one_solve():
     err_sor = _rel(x_sor, phi)
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     sor_bytes = sum(a.nbytes for a in vars(sor).values() if isinstance(a, np.ndarray))
-    print(f"\n256x256 ({lu.n_valid} valid, {lu.n_act} actuators): G build {t_g:.2f} s; "
-          f"sparse-LS build+factor {t_build:.2f} s, solve {1e3 * t_solve:.1f} ms, A nnz {lu.A.nnz}, "
-          f"LU nnz {lu.factor_nnz} ({lu.factor_bytes / 2**20:.1f} MiB), err {err_lu:.1e}; "
-          f"SOR build {1e3 * t_sbuild:.1f} ms, cold solve {sor.last_iterations} sweeps "
-          f"(omega {sor.omega:.3f}) {t_ssolve:.2f} s, state {sor_bytes / 2**20:.1f} MiB, err {err_sor:.1e}; "
-          f"peak RSS +{(rss1 - rss0) / 1024:.0f} MiB")
+    print(
+        f"\n256x256 ({lu.n_valid} valid, {lu.n_act} actuators): G build {t_g:.2f} s; "
+        f"sparse-LS build+factor {t_build:.2f} s, solve {1e3 * t_solve:.1f} ms, A nnz {lu.A.nnz}, "
+        f"LU nnz {lu.factor_nnz} ({lu.factor_bytes / 2**20:.1f} MiB), err {err_lu:.1e}; "
+        f"SOR build {1e3 * t_sbuild:.1f} ms, cold solve {sor.last_iterations} sweeps "
+        f"(omega {sor.omega:.3f}) {t_ssolve:.2f} s, state {sor_bytes / 2**20:.1f} MiB, err {err_sor:.1e}; "
+        f"peak RSS +{(rss1 - rss0) / 1024:.0f} MiB"
+    )
     assert lu.n_null == 2
-    assert err_lu < 1e-8                               # direct solve, rounding-limited
+    assert err_lu < 1e-8  # direct solve, rounding-limited
     # SOR cold to a 1e-4 relative residual: measured ≈ 5e-5 phase error at ω ≈ 1.976 (optimum rule).
     assert err_sor < 1e-3
     assert sor.omega == pytest.approx(default_omega(256)) and default_omega(256) > 1.97

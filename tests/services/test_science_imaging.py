@@ -59,7 +59,7 @@ def test_airy_strehl_fwhm_dark_ring(samples):
     r, prof = metrics.radial_profile(psf, ld, r_max=1.6, step=1 / 256)
     sel = np.flatnonzero((r > 1.0) & (r < 1.5))
     j = sel[np.argmin(prof[sel])]
-    y0, y1, y2 = prof[j - 1:j + 2]
+    y0, y1, y2 = prof[j - 1 : j + 2]
     r_zero = r[j] + (r[1] - r[0]) * 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2)
     assert abs(r_zero * k / le.AIRY_FIRST_ZERO - 1) < 1e-3
     assert prof[j] / prof[0] < 1e-4  # it is a (near) zero
@@ -176,8 +176,16 @@ def _low_order_modes(pupil):
     x, y = pupil_coordinates(pupil.shape[0], DX)
     x, y = x / (D / 2), y / (D / 2)
     r2 = x * x + y * y
-    polys = [2 * r2 - 1, x * x - y * y, 2 * x * y, (3 * r2 - 2) * x, (3 * r2 - 2) * y,
-             x**3 - 3 * x * y * y, 3 * x * x * y - y**3, 6 * r2 * r2 - 6 * r2 + 1]
+    polys = [
+        2 * r2 - 1,
+        x * x - y * y,
+        2 * x * y,
+        (3 * r2 - 2) * x,
+        (3 * r2 - 2) * y,
+        x**3 - 3 * x * y * y,
+        3 * x * x * y - y**3,
+        6 * r2 * r2 - 6 * r2 + 1,
+    ]
     m = pupil > 0
     base = np.stack([np.ones(m.sum()), x[m], y[m]], axis=1)
     out = []
@@ -257,8 +265,7 @@ print(hashlib.sha256(im.psf(opd).tobytes()).hexdigest())
 
 def test_bit_identical_across_processes():
     digests = {
-        subprocess.run([sys.executable, "-c", _DET_SCRIPT], capture_output=True, text=True,
-                       check=True).stdout.strip()
+        subprocess.run([sys.executable, "-c", _DET_SCRIPT], capture_output=True, text=True, check=True).stdout.strip()
         for _ in range(2)
     }
     im = PSFImager(make_pupil(128, 8.0, 0.14), 8.0 / 128, 1.25e-6)
@@ -274,7 +281,7 @@ def test_blocked_fft_matches_the_full_transform(monkeypatch):
     import aosim.services.science.imaging as imaging
     from aosim.optics.pupil import make_pupil
 
-    n, N = 96, 250   # N not a multiple of the default block: the block is a divisor of N
+    n, N = 96, 250  # N not a multiple of the default block: the block is a divisor of N
     pupil = make_pupil(n, 8.0, 0.14, 4, 0.05, 10.0)
     opd = (np.random.default_rng(4).standard_normal((n, n)) * 8e-8).astype(np.float32)
     full = imaging.PSFImager(pupil, 8.0 / n, 1.65e-6, fft_size=N)
@@ -320,9 +327,14 @@ def test_metrics_every_samples_figures_but_accumulates_every_psf(tmp_path):
     manifest = Path(__file__).resolve().parents[2] / "compose" / "seeing-8m.toml"
     out = {}
     for every in (1, 3):
-        res = launch(manifest, tmp_path / str(every), overrides=[f"science.metrics_every={every}",
-                                                                 "science.exposure_start=0"],
-                     iterations=12, single_process=True, progress=False)
+        res = launch(
+            manifest,
+            tmp_path / str(every),
+            overrides=[f"science.metrics_every={every}", "science.exposure_start=0"],
+            iterations=12,
+            single_process=True,
+            progress=False,
+        )
         assert res.status == "completed", res.error
         fits_name = next(iter(res.summary["science"].values()))["fits"]
         with fits.open(tmp_path / str(every) / fits_name) as hdus:
@@ -367,9 +379,9 @@ def test_on_axis_strehl_of_finite_exposures_is_unbiased_and_the_peak_is_not():
     pupil = make_pupil(n, D)
     im = PSFImager(pupil, D / n, LAM, fft_size=G)
     f = np.fft.fftfreq(G)
-    W = 1e-4 * (f[:, None] ** 2 + f[None, :] ** 2 + G ** -2.0) ** (-11 / 12)
+    W = 1e-4 * (f[:, None] ** 2 + f[None, :] ** 2 + G**-2.0) ** (-11 / 12)
     W[0, 0] = 0.0
-    cov = np.fft.ifft2(W).real * G * G                      # Σ_f W_f cos(2π f·Δ) on lags mod G
+    cov = np.fft.ifft2(W).real * G * G  # Σ_f W_f cos(2π f·Δ) on lags mod G
     acf = np.fft.ifft2(np.abs(np.fft.fft2(pupil.astype(np.float64), s=(G, G))) ** 2).real
     exact = float((acf * np.exp(-(cov[0, 0] - cov))).sum() / acf.sum())
     rng = np.random.default_rng(7)

@@ -63,7 +63,7 @@ def test_scao8m_valid_count_and_layout(pupil):
     inside = np.hypot(xx - 63.5, yy - 63.5) <= 64.0
     for i in range(16):
         for j in range(16):
-            if inside[8 * i:8 * i + 8, 8 * j:8 * j + 8].sum() >= 32:
+            if inside[8 * i : 8 * i + 8, 8 * j : 8 * j + 8].sum() >= 32:
                 cnt += 1
     assert cnt == 208
     assert sh.n_valid == 208
@@ -95,7 +95,7 @@ def brute_force_spot(field, dx, ps, P, period, K=12):
     p = field.shape[0]
     F = np.exp(-2j * np.pi * np.outer(th, np.arange(p) * dx) / LAM)
     img = np.abs(F @ field @ F.T) ** 2 * np.outer(wt, wt)
-    return img.reshape(P, K, P, K).sum(axis=(1, 3)) / period ** 2 / p ** 2
+    return img.reshape(P, K, P, K).sum(axis=(1, 3)) / period**2 / p**2
 
 
 @pytest.mark.parametrize("ps_arcsec, P, u", [(0.25, 8, 1), (0.2, 8, 1), (0.13, 16, 1), (0.25, 8, 2)])
@@ -114,7 +114,7 @@ def test_spots_match_brute_force_pixel_integration(ps_arcsec, P, u):
     q = sh.p * u
     for b in (0, 7, 60, 111):
         i, j = sh.valid_index[b]
-        sl = np.s_[i * q:(i + 1) * q, j * q:(j + 1) * q]
+        sl = np.s_[i * q : (i + 1) * q, j * q : (j + 1) * q]
         field = amp[sl] * np.exp(2j * np.pi * opd_s[sl].astype(np.float64) / LAM)
         ref = brute_force_spot(field, DX / u, sh.pixel_scale_rad, P, sh.alias_period_rad)
         assert np.abs(img[b] - ref).max() < 2e-6 * ref.max()
@@ -144,8 +144,9 @@ def test_tilt_gives_slope_well_sampled(pupil, shift_px, direction):
     # within 2 % (observed gain 0.999 → 0.988: the finite-field truncation bias, which grows
     # with the shift), the other axis ~0, and the gain agrees with the continuous-aperture
     # truth computed independently by quadrature within 0.5 % (observed ≤ 0.25 %).
-    sh = ShackHartmann(pupil, DX, 16, LAM, WELL_SAMPLED["ps"] * AS, WELL_SAMPLED["P"],
-                       phase_oversampling=WELL_SAMPLED["u"])
+    sh = ShackHartmann(
+        pupil, DX, 16, LAM, WELL_SAMPLED["ps"] * AS, WELL_SAMPLED["P"], phase_oversampling=WELL_SAMPLED["u"]
+    )
     B = sh.n_valid
     a = shift_px * sh.pixel_scale_rad
     ax, ay = {"x": (a, 0.0), "y": (0.0, a), "diag": (a / np.sqrt(2), a / np.sqrt(2))}[direction]
@@ -290,7 +291,7 @@ def _theory_var(sh, spots, sigma_r=0.0, bkg=0.0):
     for coord in (x, y):
         mean = (lam * coord).sum(axis=(1, 2)) / Nph
         d2 = (coord[None] - mean[:, None, None]) ** 2
-        out.append(((lam + bkg * sh.illuminated_fraction[:, None, None] + sigma_r ** 2) * d2).sum(axis=(1, 2)) / Nph ** 2)
+        out.append(((lam + bkg * sh.illuminated_fraction[:, None, None] + sigma_r**2) * d2).sum(axis=(1, 2)) / Nph**2)
     return out
 
 
@@ -314,11 +315,11 @@ def test_noise_variance_matches_theory(pupil, sigma_r, bkg):
         acc[k] = sh.measure(opd, det, rng)
     err = (acc - clean) / sh.pixel_scale_rad  # px
     for e, v in ((err[:, :B], vx), (err[:, B:], vy)):
-        ratio = np.mean(e ** 2 / v[None, :])
+        ratio = np.mean(e**2 / v[None, :])
         assert abs(ratio - 1) < 0.15
         assert abs(ratio - 1) < 0.04, ratio
     # the mean slope is unbiased: |mean| ≤ 5 σ/√(K·B) pooled
-    z = (err[:, :B].mean(axis=0) / np.sqrt(vx / K))
+    z = err[:, :B].mean(axis=0) / np.sqrt(vx / K)
     assert abs(z.mean()) < 5 / np.sqrt(B)
 
 
@@ -326,8 +327,9 @@ def test_detector_photometry_and_expected_image():
     # 10 mag star, Z = 1e10 ph/s/m², τ = 0.5, 1 ms, 0.25 m²: 1e10·1e-4·0.5·1e-3·0.25 = 125
     assert star_photons(10.0, 1e10, 1e-3, 0.25, 0.5) == pytest.approx(125.0)
     # sky 20 mag/arcsec², same band: 1e10·1e-8·0.5·1e-3·0.25·0.25² = 7.8125e-4 per pixel
-    assert sky_photons_per_pixel(0.25, 1e-3, 0.25, 0.5, sky_mag_arcsec2=20.0,
-                                 zero_point_ph_s_m2=1e10) == pytest.approx(7.8125e-4)
+    assert sky_photons_per_pixel(0.25, 1e-3, 0.25, 0.5, sky_mag_arcsec2=20.0, zero_point_ph_s_m2=1e10) == pytest.approx(
+        7.8125e-4
+    )
     assert sky_photons_per_pixel(0.25, 1e-3, 0.25, 0.5, sky_ph_s_m2_arcsec2=100.0) == pytest.approx(7.8125e-4)
     spots = np.random.default_rng(0).random((3, 8, 8)).astype(np.float32)
     det = Detector(read_noise_e=3.0, background_e_per_px=5.0, dark_e_per_px=1.0)

@@ -34,14 +34,26 @@ from tests.helpers import COMPOSE
 pytestmark = pytest.mark.timeout(1800)
 
 D, R0, L0, LAM, N_PUP, FFT = 8.0, 0.17, 25.0, 1.25e-6, 80, 160
-UNCORRECTED = ["dm.enabled=false", "run.dt_s=0.01", "science.exposure_start=0",
-               "atmos.field_radius_arcsec=0",            # on axis only: the uncorrected PSF is isoplanatic
-               'science.targets=[{ name = "on", wavelength_m = 1.25e-6 }]']
+UNCORRECTED = [
+    "dm.enabled=false",
+    "run.dt_s=0.01",
+    "science.exposure_start=0",
+    "atmos.field_radius_arcsec=0",  # on axis only: the uncorrected PSF is isoplanatic
+    'science.targets=[{ name = "on", wavelength_m = 1.25e-6 }]',
+]
 
 
 def _exposures(tmp_path, seeds, iterations):
-    doc = sweep(COMPOSE / "glao-8m.toml", {}, seeds, tmp_path / "sw", jobs=2, sets=UNCORRECTED,
-                iterations=iterations, progress=False)
+    doc = sweep(
+        COMPOSE / "glao-8m.toml",
+        {},
+        seeds,
+        tmp_path / "sw",
+        jobs=2,
+        sets=UNCORRECTED,
+        iterations=iterations,
+        progress=False,
+    )
     assert doc["n_completed"] == seeds
     psfs, diff, scale = [], None, None
     for r in doc["runs"]:
@@ -55,7 +67,7 @@ def _exposures(tmp_path, seeds, iterations):
 def _check(tmp_path, seeds, iterations, max_three_sigma):
     psfs, diff, scale = _exposures(tmp_path, seeds, iterations)
 
-    def figures(p):   # FWHM, peak Strehl of the mean PSF, and its on-axis Strehl (what summaries report)
+    def figures(p):  # FWHM, peak Strehl of the mean PSF, and its on-axis Strehl (what summaries report)
         return np.array([metrics.fwhm(p, scale), metrics.strehl_from_peak(p, diff), metrics.strehl_on_axis(p, diff)])
 
     B = len(psfs)
@@ -67,9 +79,11 @@ def _check(tmp_path, seeds, iterations, max_three_sigma):
     theory = np.array([le.long_exposure_fwhm_arcsec(D, 0.0, LAM, R0, L0), th_strehl, th_strehl])
     sampled = figures(le.sampled_long_exposure_psf(make_pupil(N_PUP, D), D / N_PUP, LAM, R0, L0, FFT))
     disc = np.abs(sampled / theory - 1)
-    print(f"{B} seeds × {iterations * 0.01:g} s: FWHM {full[0]:.4f} ± {se[0]:.4f}\" (theory {theory[0]:.4f}), "
-          f"Strehl {full[1] * 100:.4f} ± {se[1] * 100:.4f} % peak, {full[2] * 100:.4f} ± {se[2] * 100:.4f} % on axis "
-          f"(theory {theory[1] * 100:.4f})")
+    print(
+        f'{B} seeds × {iterations * 0.01:g} s: FWHM {full[0]:.4f} ± {se[0]:.4f}" (theory {theory[0]:.4f}), '
+        f"Strehl {full[1] * 100:.4f} ± {se[1] * 100:.4f} % peak, {full[2] * 100:.4f} ± {se[2] * 100:.4f} % on axis "
+        f"(theory {theory[1] * 100:.4f})"
+    )
     for i, name in enumerate(("fwhm", "strehl", "strehl_on_axis")):
         rel_se = se[i] / full[i]
         assert 3 * rel_se <= max_three_sigma, (name, rel_se)
@@ -112,8 +126,16 @@ def test_glao_corrects_inside_the_ring_and_falls_off_beyond(tmp_path):
     # where the ground-layer correction is only partly lost, and 3 seeds do not resolve a fall-off there
     # (+0.08 ± 0.09 %); neither do they resolve a smaller ring correcting better on axis (+0.13 ± 0.11 %)
     # or falling off faster (+0.16 ± 0.08 %): docs/studies.md reports these with their error bars.
-    doc = sweep(COMPOSE / "glao-8m.toml", {"lgs.ring_radius_arcsec": [250.0, 700.0]}, 3, tmp_path / "sw", jobs=2,
-                sets=[f"recon.cache_dir={tmp_path / 'cache'}"], iterations=5000, progress=False)
+    doc = sweep(
+        COMPOSE / "glao-8m.toml",
+        {"lgs.ring_radius_arcsec": [250.0, 700.0]},
+        3,
+        tmp_path / "sw",
+        jobs=2,
+        sets=[f"recon.cache_dir={tmp_path / 'cache'}"],
+        iterations=5000,
+        progress=False,
+    )
     assert doc["n_completed"] == 6
     runs = {}
     for r in doc["runs"]:
@@ -128,5 +150,5 @@ def test_glao_corrects_inside_the_ring_and_falls_off_beyond(tmp_path):
         return (sum(sci[f"f{i}"]["strehl"] for i in range(3)) - sum(sci[f"f{i}"]["strehl"] for i in range(7, 10))) / 3
 
     m, se = _paired([inner_minus_outer(runs[250.0][s]) for s in seeds])
-    print(f"R = 250\": inner − outer Strehl {m * 100:+.3f} ± {se * 100:.3f} %")
+    print(f'R = 250": inner − outer Strehl {m * 100:+.3f} ± {se * 100:.3f} %')
     assert m > 3 * se, (m, se)

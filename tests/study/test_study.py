@@ -31,8 +31,22 @@ def swept(tmp_path_factory):
     """2 ring radii × 2 seeds of 20 iterations, two at a time through the CLI."""
     tmp = tmp_path_factory.mktemp("sweep")
     out = tmp / "sw"
-    args = ["sweep", TINY, "--over", "wfs.ring_radius_arcsec=5.0,20.0", "--seeds", "2", "--jobs", "2",
-            "--iterations", "20", "--out", out, "--set", f"recon.cache_dir={tmp / 'cache'}"]
+    args = [
+        "sweep",
+        TINY,
+        "--over",
+        "wfs.ring_radius_arcsec=5.0,20.0",
+        "--seeds",
+        "2",
+        "--jobs",
+        "2",
+        "--iterations",
+        "20",
+        "--out",
+        out,
+        "--set",
+        f"recon.cache_dir={tmp / 'cache'}",
+    ]
     first = run_cli(*args, timeout=900, check=True)
     return tmp, out, args, first
 
@@ -59,7 +73,11 @@ def test_sweep_runs_every_point_and_seed_with_mean_and_standard_error(swept):
     assert doc["n_runs"] == 4 and doc["n_completed"] == 4
     runs = doc["runs"]
     assert sorted((r["values"]["wfs.ring_radius_arcsec"], r["seed"]) for r in runs) == [
-        (5.0, 11), (5.0, 12), (20.0, 11), (20.0, 12)]          # seeds run.seed + 0, 1 for every point
+        (5.0, 11),
+        (5.0, 12),
+        (20.0, 11),
+        (20.0, 12),
+    ]  # seeds run.seed + 0, 1 for every point
     for r in runs:
         s = json.loads((out / r["dir"] / "summary.json").read_text())
         assert s["run"]["seed"] == r["seed"] and s["run"]["iterations_done"] == 20
@@ -70,14 +88,15 @@ def test_sweep_runs_every_point_and_seed_with_mean_and_standard_error(swept):
     for p in doc["points"]:
         radius = p["values"]["wfs.ring_radius_arcsec"]
         for name, t in p["science"].items():
-            vals = [r["summary"]["science"][name]["strehl"] for r in runs
-                    if r["values"]["wfs.ring_radius_arcsec"] == radius]
+            vals = [
+                r["summary"]["science"][name]["strehl"] for r in runs if r["values"]["wfs.ring_radius_arcsec"] == radius
+            ]
             assert t["strehl"]["values"] == vals
             assert t["strehl"]["mean"] == pytest.approx(np.mean(vals), rel=1e-12)
             assert t["strehl"]["sem"] == pytest.approx(np.std(vals, ddof=1) / math.sqrt(2), rel=1e-12)
     rows = (out / "sweep.csv").read_text().splitlines()
     assert rows[0].startswith("wfs.ring_radius_arcsec,target,x_arcsec,y_arcsec,field_angle_arcsec")
-    assert len(rows) == 1 + 2 * 3                                  # points × targets
+    assert len(rows) == 1 + 2 * 3  # points × targets
     head = rows[0].split(",")
     row = dict(zip(head, rows[1].split(",")))
     p0 = doc["points"][0]
@@ -99,11 +118,12 @@ def test_rerunning_the_command_skips_finished_runs(swept):
 def test_an_unfinished_run_is_run_again(swept, tmp_path):
     tmp, out, args, _ = swept
     import shutil
+
     copy = tmp_path / "sw"
     shutil.copytree(out, copy)
     victim = sorted(copy.glob("runs/*/summary.json"))[0]
     s = json.loads(victim.read_text())
-    s["run"]["status"] = "stopped"                                # as a Ctrl-C leaves it
+    s["run"]["status"] = "stopped"  # as a Ctrl-C leaves it
     victim.write_text(json.dumps(s))
     again = run_cli(*[copy if a == out else a for a in args], timeout=900, check=True)
     assert "4/4 runs done (3 skipped, 0 failed)" in again.stderr
@@ -114,19 +134,27 @@ def test_dask_cluster_gives_the_same_runs(swept, tmp_path):
     distributed = pytest.importorskip("distributed", reason="Dask distributed is the optional extra aosim[dask]")
     tmp, out, _, _ = swept
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as c:
-        doc = sweep(TINY, {"wfs.ring_radius_arcsec": [5.0]}, 2, tmp_path / "dask", sets=[
-            f"recon.cache_dir={tmp / 'cache'}"], iterations=20, scheduler=c.scheduler_address, progress=False)
+        doc = sweep(
+            TINY,
+            {"wfs.ring_radius_arcsec": [5.0]},
+            2,
+            tmp_path / "dask",
+            sets=[f"recon.cache_dir={tmp / 'cache'}"],
+            iterations=20,
+            scheduler=c.scheduler_address,
+            progress=False,
+        )
     local = json.loads((out / "sweep.json").read_text())
     assert doc["n_completed"] == 2
     ref = {r["seed"]: r["summary"]["science"] for r in local["runs"] if r["values"]["wfs.ring_radius_arcsec"] == 5.0}
     for r in doc["runs"]:
-        assert r["summary"]["science"] == ref[r["seed"]]            # same seed, same bits, wherever it ran
+        assert r["summary"]["science"] == ref[r["seed"]]  # same seed, same bits, wherever it ran
 
 
 def _rgb_at(img, x, y, r=1):
     """RGB colours in the (2r+1)² pixels around (x, y) (pixels from the top-left)."""
     xi, yi = int(round(x)), int(round(y))
-    return img[yi - r:yi + r + 1, xi - r:xi + r + 1, :3].reshape(-1, 3)
+    return img[yi - r : yi + r + 1, xi - r : xi + r + 1, :3].reshape(-1, 3)
 
 
 def _marker_shows(img, px, colours, tol=0.08):
@@ -136,6 +164,7 @@ def _marker_shows(img, px, colours, tol=0.08):
 
 def _check_curves(png, img_doc, expected_curves):
     import matplotlib.image
+
     img = matplotlib.image.imread(png)
     assert img.shape[:2] == (img_doc["height"], img_doc["width"])
     curves = [c for ax in img_doc["axes"] for c in ax["curves"]]
@@ -163,8 +192,9 @@ def test_plot_sweep_draws_the_sweep_numbers(swept, tmp_path):
         expected = []
         for p in doc["points"]:
             ts = sorted(p["science"].values(), key=lambda t: t["field_angle_arcsec"])
-            expected.append((f"ring_radius_arcsec = {p['values']['wfs.ring_radius_arcsec']}",
-                             [t[key]["mean"] * scale for t in ts]))
+            expected.append(
+                (f"ring_radius_arcsec = {p['values']['wfs.ring_radius_arcsec']}", [t[key]["mean"] * scale for t in ts])
+            )
             curve = ax["curves"][len(expected) - 1]
             assert curve["x"] == [t["field_angle_arcsec"] for t in ts]
             assert curve["yerr"] == pytest.approx([t[key]["sem"] * scale for t in ts], rel=1e-9)
@@ -180,13 +210,24 @@ def test_plot_run_shows_psfs_strehl_series_and_field_figures(swept, tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     sci = sorted(summary["science"].values(), key=lambda t: math.hypot(*t["position_arcsec"]))
     side = json.loads((tmp_path / "field.json").read_text())
-    assert [a["ylabel"] for a in side["axes"]] == ["long-exposure Strehl (%)", "FWHM (arcsec)",
-                                                   "encircled-energy radius (arcsec)"]
-    _check_curves(tmp_path / "field.png", side, [
-        ("Strehl", [t["strehl"] * 100 for t in sci]), ("FWHM", [t["fwhm_arcsec"] for t in sci]),
-        ("EE50 radius", [t["ee50_arcsec"] for t in sci]), ("EE80 radius", [t["ee80_arcsec"] for t in sci])])
+    assert [a["ylabel"] for a in side["axes"]] == [
+        "long-exposure Strehl (%)",
+        "FWHM (arcsec)",
+        "encircled-energy radius (arcsec)",
+    ]
+    _check_curves(
+        tmp_path / "field.png",
+        side,
+        [
+            ("Strehl", [t["strehl"] * 100 for t in sci]),
+            ("FWHM", [t["fwhm_arcsec"] for t in sci]),
+            ("EE50 radius", [t["ee50_arcsec"] for t in sci]),
+            ("EE80 radius", [t["ee80_arcsec"] for t in sci]),
+        ],
+    )
     # the PSF panels: one per target, labelled in arcsec, not an empty frame
     import matplotlib.image
+
     side = json.loads((tmp_path / "psf.json").read_text())
     assert [a["title"].split(" at ")[0] for a in side["axes"]] == ["f0", "f1", "f2"]
     assert all(a["xlabel"] == "x (arcsec)" for a in side["axes"])

@@ -33,11 +33,21 @@ from aosim.transport.frames import (
 )
 
 ALL_DTYPES = [
-    "bool", "uint8", "uint16", "uint32", "uint64", "int8", "int16", "int32", "int64",
-    "float32", "float64", "complex64", "complex128",
+    "bool",
+    "uint8",
+    "uint16",
+    "uint32",
+    "uint64",
+    "int8",
+    "int16",
+    "int32",
+    "int64",
+    "float32",
+    "float64",
+    "complex64",
+    "complex128",
 ]
-FIELDS = ["schema", "run", "producer", "port", "iteration", "time_s", "dtype", "shape",
-          "units", "meta", "lane"]
+FIELDS = ["schema", "run", "producer", "port", "iteration", "time_s", "dtype", "shape", "units", "meta", "lane"]
 
 
 # --------------------------------------------------------------------------- helpers
@@ -58,8 +68,19 @@ def _sample(dtype: str, shape: tuple[int, ...], seed: int = 0) -> np.ndarray:
 
 
 def _header_dict(**over):
-    d = dict(schema=1, run="run-1", producer="wfs", port="slopes", iteration=7,
-             time_s=0.25, dtype="float32", shape=[2, 2], units="rad", meta={}, lane=None)
+    d = dict(
+        schema=1,
+        run="run-1",
+        producer="wfs",
+        port="slopes",
+        iteration=7,
+        time_s=0.25,
+        dtype="float32",
+        shape=[2, 2],
+        units="rad",
+        meta={},
+        lane=None,
+    )
     d.update(over)
     return d
 
@@ -80,8 +101,15 @@ def _reject(buf, pattern: str) -> FrameError:
 
 
 def _valid_header(**over) -> FrameHeader:
-    kw = dict(run="run-1", producer="wfs", port="slopes", iteration=7, time_s=0.25,
-              array_or_spec=("float32", (2, 2)), units="rad")
+    kw = dict(
+        run="run-1",
+        producer="wfs",
+        port="slopes",
+        iteration=7,
+        time_s=0.25,
+        array_or_spec=("float32", (2, 2)),
+        units="rad",
+    )
     kw.update(over)
     return make_header(**kw)
 
@@ -113,9 +141,9 @@ def test_header_exposes_nbytes_and_wire_layout():
     buf = encode_frame(h, arr)
     assert buf[:4] == b"AOF1"
     hl = struct.unpack_from("<I", buf, 4)[0]
-    assert msgpack.unpackb(buf[8:8 + hl])["dtype"] == "float32"
+    assert msgpack.unpackb(buf[8 : 8 + hl])["dtype"] == "float32"
     off = -(-(8 + hl) // 64) * 64
-    assert set(buf[8 + hl:off]) <= {0}
+    assert set(buf[8 + hl : off]) <= {0}
     assert buf[off:] == arr.tobytes()
 
 
@@ -128,12 +156,11 @@ def test_decoded_array_is_readonly_view_without_copy():
         a.flags.writeable = True  # cannot be switched back on: the view itself is read-only
     assert np.shares_memory(a, np.frombuffer(buf, np.uint8))
     _, off = decode_header(buf)
-    buf[off:off + 8] = np.float64(42.0).tobytes()  # the view sees the caller's bytes
+    buf[off : off + 8] = np.float64(42.0).tobytes()  # the view sees the caller's bytes
     assert a[0, 0] == 42.0
 
 
-@pytest.mark.parametrize("wrap", [bytes, bytearray, memoryview,
-                                  lambda b: np.frombuffer(b, np.uint8)])
+@pytest.mark.parametrize("wrap", [bytes, bytearray, memoryview, lambda b: np.frombuffer(b, np.uint8)])
 def test_decode_accepts_bytes_like(wrap):
     arr = np.arange(5, dtype=np.int16)
     buf = encode_frame(make_header("r", "p", "o", 1, 2.0, arr), arr)
@@ -145,14 +172,21 @@ def test_decode_memoryview_of_larger_buffer_slice():
     arr = np.arange(5, dtype=np.int16)
     buf = encode_frame(make_header("r", "p", "o", 1, 2.0, arr), arr)
     big = bytearray(b"\xff" * 10 + buf + b"\xff" * 10)
-    _, a = decode_frame(memoryview(big)[10:10 + len(buf)])
+    _, a = decode_frame(memoryview(big)[10 : 10 + len(buf)])
     assert np.array_equal(a, arr)
 
 
 def test_nested_meta_roundtrip():
     meta = {
-        "none": None, "b": True, "i": -(2**63), "u": 2**64 - 1, "f": -1.25e-300,
-        "s": "λ/D", "raw": b"\x00\xff", "empty": {}, "list": [1, "two", [3.0, [None]]],
+        "none": None,
+        "b": True,
+        "i": -(2**63),
+        "u": 2**64 - 1,
+        "f": -1.25e-300,
+        "s": "λ/D",
+        "raw": b"\x00\xff",
+        "empty": {},
+        "list": [1, "two", [3.0, [None]]],
         "deep": [[[[[[[[1]]]]]]]],  # 8 levels: the limit
         "nested": {"a": {"b": {"c": [b"x", {"d": False}]}}},
     }
@@ -237,13 +271,16 @@ def test_encode_rejects_big_endian():
         encode_frame(h, arr)
 
 
-@pytest.mark.parametrize("arr,pattern", [
-    (np.zeros((2, 2), np.float64), "dtype is float64, header says float32"),
-    (np.zeros((2, 3), np.float32), r"shape is \(2, 3\), header says \(2, 2\)"),
-    ([[0.0, 0.0], [0.0, 0.0]], "ndarray"),
-    (None, "no array"),
-    (np.ma.zeros((2, 2), np.float32), "ndarray"),
-])
+@pytest.mark.parametrize(
+    "arr,pattern",
+    [
+        (np.zeros((2, 2), np.float64), "dtype is float64, header says float32"),
+        (np.zeros((2, 3), np.float32), r"shape is \(2, 3\), header says \(2, 2\)"),
+        ([[0.0, 0.0], [0.0, 0.0]], "ndarray"),
+        (None, "no array"),
+        (np.ma.zeros((2, 2), np.float32), "ndarray"),
+    ],
+)
 def test_encode_rejects_mismatched_array(arr, pattern):
     with pytest.raises(FrameError, match=pattern):
         encode_frame(_valid_header(), arr)
@@ -267,38 +304,51 @@ def test_encode_rejects_unencodable_strings_and_huge_header():
     with pytest.raises(FrameError, match="cannot be encoded"):
         encode_frame(_valid_header(run="\udc80"), np.zeros((2, 2), np.float32))
     with pytest.raises(FrameError, match="header is .* bytes, at most"):
-        encode_frame(_valid_header(meta={"big": b"x" * MAX_HEADER_BYTES}),
-                     np.zeros((2, 2), np.float32))
+        encode_frame(_valid_header(meta={"big": b"x" * MAX_HEADER_BYTES}), np.zeros((2, 2), np.float32))
 
 
-@pytest.mark.parametrize("over,pattern", [
-    (dict(schema=2), "schema 2 is not supported"),
-    (dict(schema=True), "schema must be an int"),
-    (dict(iteration=True), "iteration must be an int, got bool"),
-    (dict(iteration=-1), "iteration must be in"),
-    (dict(iteration=2**64), "iteration must be in"),
-    (dict(iteration=10**5000), "int of"),  # must not die formatting a huge int
-    (dict(time_s=math.nan), "time_s must be finite"),
-    (dict(time_s=math.inf), "time_s must be finite"),
-    (dict(time_s=-1.0), "time_s must be finite and >= 0"),
-    (dict(time_s=1), "time_s must be a float"),
-    (dict(dtype="object"), "dtype 'object' is not allowed"),
-    (dict(dtype="<f4"), "is not allowed"),
-    (dict(shape=[2, 2]), "shape must be a tuple"),
-    (dict(shape=(2, -1)), r"shape\[1\] must be >= 0"),
-    (dict(shape=(2, 2.0)), r"shape\[1\] must be an int"),
-    (dict(shape=(1,) * 9), "9 dims"),
-    (dict(shape=(2**20, 2**20, 2**20)), "larger than"),
-    (dict(meta={1: "x"}), "non-str key"),
-    (dict(meta={"t": (1, 2)}), "unsupported type tuple"),
-    (dict(meta={"d": [[[[[[[[[1]]]]]]]]]}), "nested deeper than 8"),
-    (dict(meta={"n": np.float64(1.0)}), "unsupported type float64"),
-    (dict(run=b"r"), "run must be a str"),
-    (dict(lane="seg"), "lane must be a dict"),
-])
+@pytest.mark.parametrize(
+    "over,pattern",
+    [
+        (dict(schema=2), "schema 2 is not supported"),
+        (dict(schema=True), "schema must be an int"),
+        (dict(iteration=True), "iteration must be an int, got bool"),
+        (dict(iteration=-1), "iteration must be in"),
+        (dict(iteration=2**64), "iteration must be in"),
+        (dict(iteration=10**5000), "int of"),  # must not die formatting a huge int
+        (dict(time_s=math.nan), "time_s must be finite"),
+        (dict(time_s=math.inf), "time_s must be finite"),
+        (dict(time_s=-1.0), "time_s must be finite and >= 0"),
+        (dict(time_s=1), "time_s must be a float"),
+        (dict(dtype="object"), "dtype 'object' is not allowed"),
+        (dict(dtype="<f4"), "is not allowed"),
+        (dict(shape=[2, 2]), "shape must be a tuple"),
+        (dict(shape=(2, -1)), r"shape\[1\] must be >= 0"),
+        (dict(shape=(2, 2.0)), r"shape\[1\] must be an int"),
+        (dict(shape=(1,) * 9), "9 dims"),
+        (dict(shape=(2**20, 2**20, 2**20)), "larger than"),
+        (dict(meta={1: "x"}), "non-str key"),
+        (dict(meta={"t": (1, 2)}), "unsupported type tuple"),
+        (dict(meta={"d": [[[[[[[[[1]]]]]]]]]}), "nested deeper than 8"),
+        (dict(meta={"n": np.float64(1.0)}), "unsupported type float64"),
+        (dict(run=b"r"), "run must be a str"),
+        (dict(lane="seg"), "lane must be a dict"),
+    ],
+)
 def test_header_constructor_rejects(over, pattern):
-    kw = dict(schema=1, run="r", producer="p", port="o", iteration=0, time_s=0.0,
-              dtype="float32", shape=(2, 2), units="", meta={}, lane=None)
+    kw = dict(
+        schema=1,
+        run="r",
+        producer="p",
+        port="o",
+        iteration=0,
+        time_s=0.0,
+        dtype="float32",
+        shape=(2, 2),
+        units="",
+        meta={},
+        lane=None,
+    )
     kw.update(over)
     with pytest.raises(FrameError, match=pattern):
         FrameHeader(**kw)
@@ -326,28 +376,31 @@ def test_decode_rejects_missing_key():
     assert "'units'" in str(e)
 
 
-@pytest.mark.parametrize("over,pattern", [
-    (dict(iteration=True), "iteration must be an int, got bool"),
-    (dict(iteration=-1), "iteration must be in"),
-    (dict(iteration=1.0), "iteration must be an int"),
-    (dict(time_s=math.nan), "time_s must be finite"),
-    (dict(time_s=-math.inf), "time_s must be finite"),
-    (dict(time_s=3), "time_s must be a float"),
-    (dict(dtype="object"), "dtype 'object' is not allowed"),
-    (dict(dtype="<U4"), "dtype '<U4' is not allowed"),
-    (dict(dtype=">f4"), "dtype '>f4' is not allowed"),
-    (dict(dtype="float16"), "is not allowed"),
-    (dict(dtype=4), "is not allowed"),
-    (dict(shape=[2, True]), r"shape\[1\] must be an int, got bool"),
-    (dict(shape=[2, -2]), r"shape\[1\] must be >= 0"),
-    (dict(shape="22"), "shape must be a msgpack array"),
-    (dict(shape=[1] * 9), "9 dims"),
-    (dict(run=None), "run must be a str"),
-    (dict(units=b"m"), "units must be a str"),
-    (dict(meta=[]), "meta must be a dict"),
-    (dict(meta={"x": [[[[[[[[[0]]]]]]]]]}), "nested deeper than 8"),
-    (dict(lane=[]), "lane must be a dict"),
-])
+@pytest.mark.parametrize(
+    "over,pattern",
+    [
+        (dict(iteration=True), "iteration must be an int, got bool"),
+        (dict(iteration=-1), "iteration must be in"),
+        (dict(iteration=1.0), "iteration must be an int"),
+        (dict(time_s=math.nan), "time_s must be finite"),
+        (dict(time_s=-math.inf), "time_s must be finite"),
+        (dict(time_s=3), "time_s must be a float"),
+        (dict(dtype="object"), "dtype 'object' is not allowed"),
+        (dict(dtype="<U4"), "dtype '<U4' is not allowed"),
+        (dict(dtype=">f4"), "dtype '>f4' is not allowed"),
+        (dict(dtype="float16"), "is not allowed"),
+        (dict(dtype=4), "is not allowed"),
+        (dict(shape=[2, True]), r"shape\[1\] must be an int, got bool"),
+        (dict(shape=[2, -2]), r"shape\[1\] must be >= 0"),
+        (dict(shape="22"), "shape must be a msgpack array"),
+        (dict(shape=[1] * 9), "9 dims"),
+        (dict(run=None), "run must be a str"),
+        (dict(units=b"m"), "units must be a str"),
+        (dict(meta=[]), "meta must be a dict"),
+        (dict(meta={"x": [[[[[[[[[0]]]]]]]]]}), "nested deeper than 8"),
+        (dict(lane=[]), "lane must be a dict"),
+    ],
+)
 def test_decode_rejects_bad_field(over, pattern):
     _reject(_raw_frame(_header_dict(**over), bytes(16)), pattern)
 
@@ -362,8 +415,10 @@ def test_decode_rejects_shape_product_overflow():
 
 
 def test_decode_rejects_payload_too_short_and_too_long():
-    e = _reject(_raw_frame(_header_dict(shape=[4, 4]), bytes(100)),
-                r"payload is 100 bytes, header says float32 \(4, 4\) = 64 bytes")
+    e = _reject(
+        _raw_frame(_header_dict(shape=[4, 4]), bytes(100)),
+        r"payload is 100 bytes, header says float32 \(4, 4\) = 64 bytes",
+    )
     assert isinstance(e, FrameError)
     _reject(_raw_frame(_header_dict(shape=[4, 4]), bytes(63)), "payload is 63 bytes")
     _reject(_raw_frame(_header_dict(shape=[4, 4]), bytes(65)), "payload is 65 bytes")
@@ -385,12 +440,10 @@ def test_decode_rejects_truncation_inside_padding():
 
 def test_decode_rejects_lane_with_nonempty_payload():
     lane = {"segment": "seg", "slot": 0, "seq": 0, "offset": 0, "nbytes": 16}
-    _reject(_raw_frame(_header_dict(lane=lane), bytes(16)),
-            "lane frame's inline payload must be empty")
+    _reject(_raw_frame(_header_dict(lane=lane), bytes(16)), "lane frame's inline payload must be empty")
 
 
-@pytest.mark.parametrize("segment", ["", "a/b", "../etc", ".hidden", "..", "sp ace", "é",
-                                     "x" * 256, 7, None, b"seg"])
+@pytest.mark.parametrize("segment", ["", "a/b", "../etc", ".hidden", "..", "sp ace", "é", "x" * 256, 7, None, b"seg"])
 def test_decode_rejects_lane_with_bad_segment(segment):
     lane = {"segment": segment, "slot": 0, "seq": 0, "offset": 0, "nbytes": 16}
     _reject(_raw_frame(_header_dict(lane=lane)), "lane segment")
@@ -402,14 +455,17 @@ def test_lane_segment_name_limits():
     decode_frame(_raw_frame(_header_dict(lane=ok)))
 
 
-@pytest.mark.parametrize("lane_over,pattern", [
-    (dict(slot=-1), "lane slot must be in"),
-    (dict(slot=True), "lane slot must be an int"),
-    (dict(seq=1.0), "lane seq must be an int"),
-    (dict(offset=32), "lane offset 32 is not a multiple of 64"),
-    (dict(nbytes=15), "lane nbytes is 15, header says float32 \\(2, 2\\) = 16 bytes"),
-    (dict(extra=1), "lane keys wrong"),
-])
+@pytest.mark.parametrize(
+    "lane_over,pattern",
+    [
+        (dict(slot=-1), "lane slot must be in"),
+        (dict(slot=True), "lane slot must be an int"),
+        (dict(seq=1.0), "lane seq must be an int"),
+        (dict(offset=32), "lane offset 32 is not a multiple of 64"),
+        (dict(nbytes=15), "lane nbytes is 15, header says float32 \\(2, 2\\) = 16 bytes"),
+        (dict(extra=1), "lane keys wrong"),
+    ],
+)
 def test_decode_rejects_bad_lane_fields(lane_over, pattern):
     lane = {"segment": "seg", "slot": 0, "seq": 0, "offset": 0, "nbytes": 16}
     lane.update(lane_over)
@@ -421,20 +477,23 @@ def test_decode_rejects_lane_with_missing_key():
     _reject(_raw_frame(_header_dict(lane=lane)), r"lane keys wrong: missing \['nbytes'\]")
 
 
-@pytest.mark.parametrize("buf,pattern", [
-    (b"", "shorter than the 8-byte prefix"),
-    (b"AOF1\x00\x00", "shorter than the 8-byte prefix"),
-    (b"AOF2" + bytes(60), "bad magic"),
-    (b"AOF1" + struct.pack("<I", 0) + bytes(56), "header_len is 0"),
-    (b"AOF1" + struct.pack("<I", 2**32 - 1) + bytes(56), "at most 1048576"),
-    (b"AOF1" + struct.pack("<I", MAX_HEADER_BYTES) + bytes(56), "only 56 bytes follow"),
-    (b"AOF1" + struct.pack("<I", 1) + b"\xc1", "not valid msgpack"),  # reserved byte
-    (b"AOF1" + struct.pack("<I", 2) + b"\x01\x02", "not valid msgpack"),  # trailing data
-    (b"AOF1" + struct.pack("<I", 1) + b"\x90", "must be a msgpack map"),
-    (b"AOF1" + struct.pack("<I", 3) + b"\xa2\xff\xfe", "not valid msgpack"),  # bad UTF-8
-    ("AOF1 text", "bytes-like"),
-    (12345, "bytes-like"),
-])
+@pytest.mark.parametrize(
+    "buf,pattern",
+    [
+        (b"", "shorter than the 8-byte prefix"),
+        (b"AOF1\x00\x00", "shorter than the 8-byte prefix"),
+        (b"AOF2" + bytes(60), "bad magic"),
+        (b"AOF1" + struct.pack("<I", 0) + bytes(56), "header_len is 0"),
+        (b"AOF1" + struct.pack("<I", 2**32 - 1) + bytes(56), "at most 1048576"),
+        (b"AOF1" + struct.pack("<I", MAX_HEADER_BYTES) + bytes(56), "only 56 bytes follow"),
+        (b"AOF1" + struct.pack("<I", 1) + b"\xc1", "not valid msgpack"),  # reserved byte
+        (b"AOF1" + struct.pack("<I", 2) + b"\x01\x02", "not valid msgpack"),  # trailing data
+        (b"AOF1" + struct.pack("<I", 1) + b"\x90", "must be a msgpack map"),
+        (b"AOF1" + struct.pack("<I", 3) + b"\xa2\xff\xfe", "not valid msgpack"),  # bad UTF-8
+        ("AOF1 text", "bytes-like"),
+        (12345, "bytes-like"),
+    ],
+)
 def test_decode_rejects_garbage(buf, pattern):
     _reject(buf, pattern)
 
@@ -487,9 +546,21 @@ def test_error_message_example():
 
 # --------------------------------------------------------------------------- reference validator
 
-_ITEMSIZE = {"bool": 1, "uint8": 1, "int8": 1, "uint16": 2, "int16": 2, "uint32": 4,
-             "int32": 4, "float32": 4, "uint64": 8, "int64": 8, "float64": 8,
-             "complex64": 8, "complex128": 16}
+_ITEMSIZE = {
+    "bool": 1,
+    "uint8": 1,
+    "int8": 1,
+    "uint16": 2,
+    "int16": 2,
+    "uint32": 4,
+    "int32": 4,
+    "float32": 4,
+    "uint64": 8,
+    "int64": 8,
+    "float64": 8,
+    "complex64": 8,
+    "complex128": 16,
+}
 _SEG = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
 
 
@@ -522,7 +593,7 @@ def _reference_decode(buf: bytes):
     if hl == 0 or hl > 2**20 or 8 + hl > len(buf):
         return None
     try:
-        d = msgpack.unpackb(buf[8:8 + hl], raw=False)
+        d = msgpack.unpackb(buf[8 : 8 + hl], raw=False)
     except Exception:
         return None
     if type(d) is not dict or set(d) != set(FIELDS):
@@ -561,7 +632,7 @@ def _reference_decode(buf: bytes):
         if lane["offset"] % 64 or lane["nbytes"] != nbytes:
             return None
     off = (8 + hl + 63) // 64 * 64
-    if len(buf) < off or any(buf[8 + hl:off]):
+    if len(buf) < off or any(buf[8 + hl : off]):
         return None
     inline = 0 if lane is not None else nbytes
     if len(buf) - off != inline:
@@ -603,8 +674,11 @@ def _check_against_reference(buf: bytes) -> None:
 # --------------------------------------------------------------------------- strategies
 
 _scalars = st.one_of(
-    st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1),
-    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8),
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=8),
     st.binary(max_size=8),
 )
 # Random msgpack values, nested deeper than meta allows sometimes.
@@ -614,13 +688,41 @@ _msgpack_values = st.recursive(
     max_leaves=12,
 )
 # Values that are plausible for some field, so replacements often stay (almost) valid.
-_near_valid = st.sampled_from([
-    0, 1, 2, -1, 2**63, 2**64 - 1, True, False, None, 0.0, 1.5, -0.0, math.nan, math.inf,
-    "", "float32", "uint8", "object", "<f4", ">f4", "complex128", [], [0], [1, 2], [2, 2],
-    [1] * 9, [True], {}, {"a": 1},
-    {"segment": "s", "slot": 0, "seq": 0, "offset": 0, "nbytes": 16},
-    {"segment": "s", "slot": 0, "seq": 0, "offset": 64, "nbytes": 0},
-])
+_near_valid = st.sampled_from(
+    [
+        0,
+        1,
+        2,
+        -1,
+        2**63,
+        2**64 - 1,
+        True,
+        False,
+        None,
+        0.0,
+        1.5,
+        -0.0,
+        math.nan,
+        math.inf,
+        "",
+        "float32",
+        "uint8",
+        "object",
+        "<f4",
+        ">f4",
+        "complex128",
+        [],
+        [0],
+        [1, 2],
+        [2, 2],
+        [1] * 9,
+        [True],
+        {},
+        {"a": 1},
+        {"segment": "s", "slot": 0, "seq": 0, "offset": 0, "nbytes": 16},
+        {"segment": "s", "slot": 0, "seq": 0, "offset": 64, "nbytes": 0},
+    ]
+)
 _replacement = st.one_of(_near_valid, _msgpack_values)
 
 
@@ -652,18 +754,25 @@ _FIELD_VALUES = {
     "port": st.text(max_size=8),
     "iteration": st.one_of(st.integers(-(2**63), 2**64 - 1), st.booleans(), st.floats()),
     "time_s": st.one_of(st.floats(), st.integers(-2, 2)),
-    "dtype": st.one_of(st.sampled_from(ALL_DTYPES), st.sampled_from(
-        ["object", "<U4", ">f4", "<f4", "f4", "float16", "float128", "str", "V8", "M8[ns]"])),
-    "shape": st.lists(st.one_of(st.integers(-1, 4), st.just(2**64 - 1), st.booleans()),
-                      max_size=9),
+    "dtype": st.one_of(
+        st.sampled_from(ALL_DTYPES),
+        st.sampled_from(["object", "<U4", ">f4", "<f4", "f4", "float16", "float128", "str", "V8", "M8[ns]"]),
+    ),
+    "shape": st.lists(st.one_of(st.integers(-1, 4), st.just(2**64 - 1), st.booleans()), max_size=9),
     "units": st.one_of(st.sampled_from(["m", "rad", "arcsec", ""]), st.binary(max_size=2)),
     "meta": st.one_of(_META, _msgpack_values),
-    "lane": st.one_of(st.none(), st.fixed_dictionaries({
-        "segment": st.one_of(_SEGMENTS, st.text(max_size=4)),
-        "slot": st.integers(-1, 3), "seq": st.integers(-1, 3),
-        "offset": st.sampled_from([0, 64, 32, 2**64 - 64, -64]),
-        "nbytes": st.integers(-1, 200),
-    })),
+    "lane": st.one_of(
+        st.none(),
+        st.fixed_dictionaries(
+            {
+                "segment": st.one_of(_SEGMENTS, st.text(max_size=4)),
+                "slot": st.integers(-1, 3),
+                "seq": st.integers(-1, 3),
+                "offset": st.sampled_from([0, 64, 32, 2**64 - 64, -64]),
+                "nbytes": st.integers(-1, 200),
+            }
+        ),
+    ),
 }
 
 
@@ -683,25 +792,38 @@ def valid_frames(draw):
             "offset": 64 * draw(st.integers(0, 2**20)),
             "nbytes": math.prod(shape) * _ITEMSIZE[dtype],
         }
-        h = make_header(draw(_names), draw(_names), draw(_names), iteration, time_s,
-                        (dtype, shape), units=draw(_names), meta=meta, lane=lane)
+        h = make_header(
+            draw(_names),
+            draw(_names),
+            draw(_names),
+            iteration,
+            time_s,
+            (dtype, shape),
+            units=draw(_names),
+            meta=meta,
+            lane=lane,
+        )
         return h, None, encode_frame(h, None)
     arr = _sample(dtype, shape, seed=draw(st.integers(0, 2**16)))
-    h = make_header(draw(_names), draw(_names), draw(_names), iteration, time_s, arr,
-                    units=draw(_names), meta=meta)
+    h = make_header(draw(_names), draw(_names), draw(_names), iteration, time_s, arr, units=draw(_names), meta=meta)
     return h, arr, encode_frame(h, arr)
 
 
 def _split(buf: bytes):
     hl = int.from_bytes(buf[4:8], "little")
     off = (8 + hl + 63) // 64 * 64
-    return msgpack.unpackb(buf[8:8 + hl], raw=False), buf[off:]
+    return msgpack.unpackb(buf[8 : 8 + hl], raw=False), buf[off:]
 
 
 def _fuzz(n: int):
     """Deterministic (derandomize, no database) and bounded: n examples, ~5 ms each."""
-    return settings(max_examples=n, deadline=None, derandomize=True, database=None,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    return settings(
+        max_examples=n,
+        deadline=None,
+        derandomize=True,
+        database=None,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    )
 
 
 @_fuzz(300)
@@ -718,8 +840,13 @@ def test_fuzz_valid_frames_roundtrip(frame):
 
 
 @_fuzz(500)
-@given(st.one_of(st.binary(max_size=300), st.binary(max_size=300).map(lambda b: MAGIC + b),
-                 st.binary(max_size=300).map(lambda b: MAGIC + struct.pack("<I", len(b)) + b)))
+@given(
+    st.one_of(
+        st.binary(max_size=300),
+        st.binary(max_size=300).map(lambda b: MAGIC + b),
+        st.binary(max_size=300).map(lambda b: MAGIC + struct.pack("<I", len(b)) + b),
+    )
+)
 def test_fuzz_random_bytes(buf):
     _check_against_reference(buf)
 
@@ -728,9 +855,22 @@ def test_fuzz_random_bytes(buf):
 @given(valid_frames(), st.data())
 def test_fuzz_mutated_frames(frame, data):
     _, _, buf = frame
-    kind = data.draw(st.sampled_from(
-        ["bitflip", "truncate", "extend", "replace_field", "drop_field", "add_field",
-         "replace_lane_field", "replace_shape_entry", "header_len", "payload_len"]))
+    kind = data.draw(
+        st.sampled_from(
+            [
+                "bitflip",
+                "truncate",
+                "extend",
+                "replace_field",
+                "drop_field",
+                "add_field",
+                "replace_lane_field",
+                "replace_shape_entry",
+                "header_len",
+                "payload_len",
+            ]
+        )
+    )
     b = bytearray(buf)
     if kind == "bitflip":
         hl = int.from_bytes(b[4:8], "little")
@@ -743,7 +883,7 @@ def test_fuzz_mutated_frames(frame, data):
             i = data.draw(st.integers(lo, hi - 1))
             b[i] ^= 1 << data.draw(st.integers(0, 7))
     elif kind == "truncate":
-        del b[data.draw(st.integers(0, len(b) - 1)):]
+        del b[data.draw(st.integers(0, len(b) - 1)) :]
     elif kind == "extend":
         b += data.draw(st.binary(min_size=1, max_size=80))
     elif kind == "header_len":
@@ -761,8 +901,9 @@ def test_fuzz_mutated_frames(frame, data):
             d[data.draw(st.text(max_size=6))] = data.draw(_replacement)
         elif kind == "replace_lane_field":
             lane = d["lane"] if d["lane"] is not None else {}
-            lane[data.draw(st.sampled_from(["segment", "slot", "seq", "offset", "nbytes", "x"]))] = (
-                data.draw(_replacement))
+            lane[data.draw(st.sampled_from(["segment", "slot", "seq", "offset", "nbytes", "x"]))] = data.draw(
+                _replacement
+            )
             d["lane"] = lane
         elif kind == "replace_shape_entry":
             shape = d["shape"] or [1]

@@ -25,8 +25,15 @@ def lane():
 
 def descriptor(w, k, arr):
     slot, seq, offset = w.write(arr)
-    return frames.make_header("t", "p", "x", k, 0.0, arr, lane={"segment": w.name, "slot": slot, "seq": seq,
-                                                                 "offset": offset, "nbytes": arr.nbytes})
+    return frames.make_header(
+        "t",
+        "p",
+        "x",
+        k,
+        0.0,
+        arr,
+        lane={"segment": w.name, "slot": slot, "seq": seq, "offset": offset, "nbytes": arr.nbytes},
+    )
 
 
 def test_view_is_zero_copy_and_read_only(lane):
@@ -42,26 +49,29 @@ def test_reused_slot_is_detected(lane):
     w, r = lane
     first = descriptor(w, 0, np.full(4096, 1, np.float32))
     view = r.view(first)
-    for k in range(1, 4):   # three more writes lap the 3-slot ring: slot 0 is reused
+    for k in range(1, 4):  # three more writes lap the 3-slot ring: slot 0 is reused
         descriptor(w, k, np.full(4096, k + 1, np.float32))
     with pytest.raises(StaleSlotError, match="reused the slot"):
         r.check(first.lane["slot"], first.lane["seq"])
     with pytest.raises(StaleSlotError):
         r.view(first)
-    assert view[0] == 4.0   # what a reader without the check would have misread
+    assert view[0] == 4.0  # what a reader without the check would have misread
 
 
 def test_descriptors_are_validated_against_the_lane(lane):
     w, r = lane
     h = descriptor(w, 0, np.zeros(4096, np.float32))
-    bad = [dict(h.lane, segment="aosim-elsewhere"), dict(h.lane, slot=7), dict(h.lane, offset=h.lane["offset"] + 64),
-           dict(h.lane, seq=h.lane["seq"] + 1)]
+    bad = [
+        dict(h.lane, segment="aosim-elsewhere"),
+        dict(h.lane, slot=7),
+        dict(h.lane, offset=h.lane["offset"] + 64),
+        dict(h.lane, seq=h.lane["seq"] + 1),
+    ]
     for lane_fields in bad:
         hb = frames.make_header("t", "p", "x", 0, 0.0, (np.dtype("float32"), (4096,)), lane=lane_fields)
         with pytest.raises((FrameError, StaleSlotError)):
             r.view(hb)
-    small = frames.make_header("t", "p", "x", 0, 0.0, (np.dtype("float32"), (16,)),
-                               lane=dict(h.lane, nbytes=64))
+    small = frames.make_header("t", "p", "x", 0, 0.0, (np.dtype("float32"), (16,)), lane=dict(h.lane, nbytes=64))
     with pytest.raises(FrameError, match="carries"):
         r.view(small)
 

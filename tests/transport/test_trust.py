@@ -48,9 +48,25 @@ def live_multi(tmp_path, shared_runtime_dir):
     env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "cache"), "AOSIM_RUNTIME_DIR": str(shared_runtime_dir)}
     saved = os.environ.get("AOSIM_RUNTIME_DIR")
     os.environ["AOSIM_RUNTIME_DIR"] = str(shared_runtime_dir)
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(CTL), "--out", str(tmp_path / "out"),
-                             "--quiet", "--run-id", run_id], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(CTL),
+            "--out",
+            str(tmp_path / "out"),
+            "--quiet",
+            "--run-id",
+            run_id,
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     sim = None
     try:
         sim = connect_when_up(run_id, proc, 5)
@@ -69,12 +85,15 @@ def _as_nobody(code: str, env: dict) -> subprocess.CompletedProcess:
     """Run ``code`` as uid/gid 65534: the interpreter starts as this user (Python itself may live
     where nobody can read), imports what it needs, then drops to the other user before it touches any
     of the run's files or the bus."""
-    prelude = ("import json, os, sys\nimport zenoh, aosim.cli, aosim.control.client, aosim.control.registry\n"
-               "import aosim.compose.manifest, aosim.transport.bus\nfrom tests.transport.test_trust import _attacker, _forgeries\n"
-               f"os.setgroups([]); os.setgid({NOBODY}); os.setuid({NOBODY})\n"
-               "assert os.getuid() != 0\n")
-    return subprocess.run([sys.executable, "-c", prelude + code], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=120)
+    prelude = (
+        "import json, os, sys\nimport zenoh, aosim.cli, aosim.control.client, aosim.control.registry\n"
+        "import aosim.compose.manifest, aosim.transport.bus\nfrom tests.transport.test_trust import _attacker, _forgeries\n"
+        f"os.setgroups([]); os.setgid({NOBODY}); os.setuid({NOBODY})\n"
+        "assert os.getuid() != 0\n"
+    )
+    return subprocess.run(
+        [sys.executable, "-c", prelude + code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120
+    )
 
 
 def junk_peer_trust(info: dict, folder: Path):
@@ -83,6 +102,7 @@ def junk_peer_trust(info: dict, folder: Path):
     clients with its own user/password dictionary. Clients run no access control, so its junk reaches
     them, to be rejected and counted there."""
     from aosim.transport.trust import CLIENT_USER, Trust, load_credential, write_private
+
     cred = load_credential(info["client_credential"])
     users = folder / "junk-peer.users"
     write_private(users, f"{CLIENT_USER}:{cred.client_password}\n")
@@ -108,11 +128,11 @@ def _attacker(run_id, endpoints, trust, puts, admitted=False) -> int:
     import zenoh
 
     from aosim.transport.bus import zenoh_config
+
     session = zenoh.open(zenoh_config([], endpoints, shm=False, trust=trust))
     try:
         deadline = time.monotonic() + 5.0
-        while (len(list(session.info.peers_zid())) < len(endpoints) if admitted
-               else time.monotonic() < deadline):
+        while len(list(session.info.peers_zid())) < len(endpoints) if admitted else time.monotonic() < deadline:
             time.sleep(0.05)
         peers = len(list(session.info.peers_zid()))
         tok = session.liveliness().declare_token(f"aosim/{run_id}/ready/intruder/0")
@@ -127,16 +147,19 @@ def _attacker(run_id, endpoints, trust, puts, admitted=False) -> int:
 def _forgeries(run_id) -> list[tuple[str, bytes]]:
     slopes = np.zeros(2 * 52, np.float32)
     frame = frames.encode_frame(frames.make_header(run_id, "wfs", "slopes", 0, 0.0, slopes), slopes)
-    final = {"type": "final", "process": "science", "results": {"science": {"status": "completed",
-                                                                           "strehl": 0.999}}}
-    return [("stop", msgpack.packb({"reason": "intruder"})),
-            ("event/science", msgpack.packb(final)),
-            ("event/recon", msgpack.packb({"type": "error", "process": "recon", "message": "intruder text"})),
-            ("data/wfs/slopes", frame),
-            *[(f"stamps/{p}", msgpack.packb({"process": p, "k0": 10**8, "t": [1.0] * 4}))
-              for p in ("atmos", "wfs", "dm", "recon", "science")],
-            ("status", msgpack.packb({"ok": True, "result": [{"process": "x", "iteration": 10**8}]})),
-            ("ctlstate/recon", msgpack.packb({"process": "recon", "held": True, "hold_at": 0, "iteration": 0}))]
+    final = {"type": "final", "process": "science", "results": {"science": {"status": "completed", "strehl": 0.999}}}
+    return [
+        ("stop", msgpack.packb({"reason": "intruder"})),
+        ("event/science", msgpack.packb(final)),
+        ("event/recon", msgpack.packb({"type": "error", "process": "recon", "message": "intruder text"})),
+        ("data/wfs/slopes", frame),
+        *[
+            (f"stamps/{p}", msgpack.packb({"process": p, "k0": 10**8, "t": [1.0] * 4}))
+            for p in ("atmos", "wfs", "dm", "recon", "science")
+        ],
+        ("status", msgpack.packb({"ok": True, "result": [{"process": "x", "iteration": 10**8}]})),
+        ("ctlstate/recon", msgpack.packb({"process": "recon", "held": True, "hold_at": 0, "iteration": 0})),
+    ]
 
 
 def test_registry_credential_is_owner_only(live_multi):
@@ -162,10 +185,13 @@ def test_another_unix_user_cannot_drive_the_run(live_multi):
         assert r.returncode == 2, r.stderr
         assert "permission denied" in r.stderr and "Traceback" not in r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
-    r = _as_nobody(f"info = json.load(open({str(Path(env['AOSIM_RUNTIME_DIR']) / (run_id + '.json'))!r}))\n"
-                   f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r})))\n", env)
+    r = _as_nobody(
+        f"info = json.load(open({str(Path(env['AOSIM_RUNTIME_DIR']) / (run_id + '.json'))!r}))\n"
+        f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r})))\n",
+        env,
+    )
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "0"          # no participant accepted the session
+    assert r.stdout.strip() == "0"  # no participant accepted the session
     _advances(sim, k0)
     assert proc.poll() is None
     assert not any(st["held"] for st in sim.status())
@@ -175,6 +201,7 @@ def test_another_unix_user_cannot_drive_the_run(live_multi):
 def test_wrong_or_missing_password_cannot_connect(live_multi, tmp_path):
     sim, proc, out, run_id, env = live_multi
     from aosim.transport.trust import Credential, save_credential
+
     wrong = tmp_path / "wrong.json"
     save_credential(wrong, Credential.new())
     endpoints = json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())["endpoints"]
@@ -183,6 +210,7 @@ def test_wrong_or_missing_password_cannot_connect(live_multi, tmp_path):
     r = run_cli("ctl", run_id, "stop", "--credential", wrong, timeout=120)
     assert r.returncode == 2 and "could not open a session" in r.stderr and "Traceback" not in r.stderr
     from aosim.transport.trust import client_trust, load_credential
+
     k0 = _iteration(sim)
     assert _attacker(run_id, endpoints, None, _forgeries(run_id)) == 0
     assert _attacker(run_id, endpoints, client_trust(load_credential(wrong)), _forgeries(run_id)) == 0
@@ -197,6 +225,7 @@ def test_a_client_with_the_credential_controls_but_cannot_forge(live_multi):
     sim, proc, out, run_id, env = live_multi
     info = json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())
     from aosim.transport.trust import client_trust, load_credential
+
     trust = client_trust(load_credential(info["client_credential"]))
     k0 = _iteration(sim)
     assert _attacker(run_id, info["endpoints"], trust, _forgeries(run_id), admitted=True) == len(info["endpoints"])
@@ -225,10 +254,12 @@ def test_control_errors_are_one_line(live_multi):
         sim["recon"].get("gian")
     with pytest.raises(AosimError, match=r"recon\.nosuch: unknown parameter 'nosuch'; valid: .*gain"):
         sim["recon"].set("nosuch", 1)
-    for args, match in ((["step", "abc"], "a whole number of iterations >= 1, got 'abc'"),
-                        (["step", "-5"], "a whole number of iterations >= 1, got -5"),
-                        (["step", "0"], "got 0"),
-                        (["get", "recon.gian"], "unknown parameter 'gian'")):
+    for args, match in (
+        (["step", "abc"], "a whole number of iterations >= 1, got 'abc'"),
+        (["step", "-5"], "a whole number of iterations >= 1, got -5"),
+        (["step", "0"], "got 0"),
+        (["get", "recon.gian"], "unknown parameter 'gian'"),
+    ):
         r = run_cli("ctl", run_id, *args, timeout=120)
         assert r.returncode == 2 and match in r.stderr, r.stderr
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
@@ -239,8 +270,17 @@ def test_an_ambiguous_run_name_is_refused(tmp_path):
     reg = tmp_path / "runs"
     reg.mkdir()
     for rid in ("dup-aaaaaa", "dup-bbbbbb"):
-        (reg / f"{rid}.json").write_text(json.dumps({"run_id": rid, "name": "dup", "endpoints": ["tcp/127.0.0.1:1"],
-                                                     "pid": os.getpid(), "started": time.time()}))
+        (reg / f"{rid}.json").write_text(
+            json.dumps(
+                {
+                    "run_id": rid,
+                    "name": "dup",
+                    "endpoints": ["tcp/127.0.0.1:1"],
+                    "pid": os.getpid(),
+                    "started": time.time(),
+                }
+            )
+        )
     r = run_cli("ctl", "dup", "stop", env={"AOSIM_RUNTIME_DIR": str(reg)}, timeout=60)
     assert r.returncode == 2 and "ambiguous" in r.stderr
     assert "dup-aaaaaa" in r.stderr and "dup-bbbbbb" in r.stderr and "Traceback" not in r.stderr
@@ -250,6 +290,7 @@ def test_credential_files_are_made_owner_only_and_loose_ones_refused(tmp_path):
     """`aosim credential FILE` makes a 0600 file (never overwriting one); a credential file others can
     read, or a malformed one, is refused in one line."""
     from aosim.transport.trust import load_credential
+
     path = tmp_path / "cred.json"
     old = os.umask(0o022)
     try:

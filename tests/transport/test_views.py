@@ -15,17 +15,17 @@ from aosim.transport.bus import Bus, free_ports, zenoh_config
 from aosim.stage import PortSpec
 from aosim.transport.views import ViewBatch, ViewPublisher
 
-STEP = 2.0 ** -10      # s of the stand-in monotonic clock per iteration
+STEP = 2.0**-10  # s of the stand-in monotonic clock per iteration
 
 
 def test_batch_grows_and_hands_over_rows_it_no_longer_touches():
     batch = ViewBatch((3,), "float32", capacity=2)
-    for k in range(5):                                   # past two doublings
+    for k in range(5):  # past two doublings
         batch.add(np.full(3, k, np.float32), k, 0.5 * k)
     rows, its, ts = batch.take()
     assert rows.shape == (5, 3) and its == [0, 1, 2, 3, 4] and ts == [0.0, 0.5, 1.0, 1.5, 2.0]
     np.testing.assert_array_equal(rows[:, 0], np.arange(5))
-    for k in range(10, 15):                              # the next batch must not write into the taken rows
+    for k in range(10, 15):  # the next batch must not write into the taken rows
         batch.add(np.full(3, k, np.float32), k, 0.0)
     np.testing.assert_array_equal(rows[:, 0], np.arange(5))
     assert batch.take()[1] == [10, 11, 12, 13, 14] and batch.n == 0
@@ -50,6 +50,7 @@ def _collect(peer, run_id):
         header, arr = frames.decode_frame(sample.payload.to_bytes())
         with lock:
             got.append((header, np.array(arr)))
+
     sub = peer.declare_subscriber(f"aosim/{run_id}/view/**", on_sample)
     return sub, got, lock
 
@@ -57,7 +58,7 @@ def _collect(peer, run_id):
 def _wait_matched(views, now_s):
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
-        views._checked = -1e18                           # ask Zenoh again now
+        views._checked = -1e18  # ask Zenoh again now
         views.refresh(now_s)
         if len(views._active) == 2:
             return
@@ -72,8 +73,10 @@ def test_every_small_row_arrives_once_and_large_frames_are_decimated(pair):
     iteration it was offered at although the stage overwrote its buffer right after (the sender
     thread works on a copy)."""
     bus, peer = pair
-    specs = {("wfs", "slopes"): PortSpec((4,), "float32", "rad", {"kind": "slopes", "valid": list(range(100))}),
-             ("science", "psf"): PortSpec((64, 64), "float32", "", {"kind": "psf"})}
+    specs = {
+        ("wfs", "slopes"): PortSpec((4,), "float32", "rad", {"kind": "slopes", "valid": list(range(100))}),
+        ("science", "psf"): PortSpec((64, 64), "float32", "", {"kind": "psf"}),
+    }
     views = ViewPublisher(bus, "views-test", specs, interval_s=100 * STEP)
     sub, got, lock = _collect(peer, "views-test")
     _wait_matched(views, 0.0)
@@ -81,9 +84,9 @@ def test_every_small_row_arrives_once_and_large_frames_are_decimated(pair):
     large = np.zeros((64, 64), np.float32)
     n = 2000
     for k in range(n):
-        now = STEP * k            # periods of the view grid begin at multiples of the interval
+        now = STEP * k  # periods of the view grid begin at multiples of the interval
         views.refresh(now)
-        small[:] = k                                     # the stage reuses its buffers every iteration
+        small[:] = k  # the stage reuses its buffers every iteration
         large[:] = k
         views.offer(("wfs", "slopes"), k, 0.002 * k, small, {}, now)
         views.offer(("science", "psf"), k, 0.002 * k, large, {}, now)
@@ -107,7 +110,7 @@ def test_every_small_row_arrives_once_and_large_frames_are_decimated(pair):
     np.testing.assert_array_equal(values, np.repeat(np.arange(n, dtype=np.float32)[:, None], 4, axis=1))
     times = [t for h, _ in slopes for t in h.meta["batch_time_s"]]
     np.testing.assert_allclose(times, 0.002 * np.arange(n))
-    assert all(h.meta["kind"] == "slopes" and "valid" not in h.meta for h, _ in slopes)   # long lists stay off
+    assert all(h.meta["kind"] == "slopes" and "valid" not in h.meta for h, _ in slopes)  # long lists stay off
     assert len(psfs) == 20
     for h, a in psfs:
         assert h.iteration % 100 == 0 and (a == h.iteration).all()
@@ -131,16 +134,18 @@ def test_frames_go_out_on_a_grid_every_process_shares(pair):
     for one burst per period rather than once per output."""
     bus, peer = pair
     interval = 64 * STEP
-    spec = {("a", "psf"): PortSpec((64, 64), "float32", "", {"kind": "psf"}),   # large: decimated
-            ("b", "strehl"): PortSpec((1,), "float32", "", {"kind": "strehl"})}
+    spec = {
+        ("a", "psf"): PortSpec((64, 64), "float32", "", {"kind": "psf"}),  # large: decimated
+        ("b", "strehl"): PortSpec((1,), "float32", "", {"kind": "strehl"}),
+    }
     views = ViewPublisher(bus, "views-test", spec, interval_s=interval)
     sub, got, lock = _collect(peer, "views-test")
     _wait_matched(views, 0.0)
     sent_at: dict[int, float] = {}
     img, value = np.zeros((64, 64), np.float32), np.zeros(1, np.float32)
     for k in range(640):
-        now_a = 1.0 + 5 * STEP * k / 3                 # output a: every 5/3 steps, from 1 s
-        now_b = 1.0 + 7 * STEP + STEP * k              # output b: every step, 7 steps later
+        now_a = 1.0 + 5 * STEP * k / 3  # output a: every 5/3 steps, from 1 s
+        now_b = 1.0 + 7 * STEP + STEP * k  # output b: every step, 7 steps later
         views.refresh(now_a)
         sent_at[k] = now_a
         views.offer(("a", "psf"), k, 0.0, img, {}, now_a)
@@ -154,7 +159,7 @@ def test_frames_go_out_on_a_grid_every_process_shares(pair):
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         with lock:
-            if any(h.port == "strehl" and h.iteration == 639 for h, _ in got):   # the last batch
+            if any(h.port == "strehl" and h.iteration == 639 for h, _ in got):  # the last batch
                 break
         time.sleep(0.05)
     sub.undeclare()

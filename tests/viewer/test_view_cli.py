@@ -25,20 +25,41 @@ from tests.helpers import MANIFESTS, ROOT, run_cli, stop_process
 
 pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
 
-GUARD_S = 180.0   # an overall guard on waiting for what a process says, never a timing expectation
+GUARD_S = 180.0  # an overall guard on waiting for what a process says, never a timing expectation
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """A long `aosim up` of tests/manifests/loop.toml (tiny stages) in one process; yields (env, run_id)."""
     tmp = tmp_path_factory.mktemp("viewcli")
-    env = {**os.environ, "AOSIM_RUNTIME_DIR": str(tmp / "runs"), "AOSIM_CACHE": str(tmp / "cache"),
-           "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env = {
+        **os.environ,
+        "AOSIM_RUNTIME_DIR": str(tmp / "runs"),
+        "AOSIM_CACHE": str(tmp / "cache"),
+        "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+    }
     run_id = f"viewcli-{uuid.uuid4().hex[:6]}"
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(MANIFESTS / "loop.toml"), "--out",
-                             str(tmp / "out"), "--single-process", "--quiet", "--iterations", "100000000",
-                             "--run-id", run_id], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(MANIFESTS / "loop.toml"),
+            "--out",
+            str(tmp / "out"),
+            "--single-process",
+            "--quiet",
+            "--iterations",
+            "100000000",
+            "--run-id",
+            run_id,
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     registered = Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json"
     deadline = time.monotonic() + GUARD_S
     while not registered.exists():
@@ -83,9 +104,29 @@ def test_headless_view_says_why_and_what_to_use_instead(run):
 def test_web_viewer_on_ports_given_on_the_command_line(run):
     env, run_id = run
     web, grpc = free_ports(2)
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--serve-web", "--web-port", str(web),
-                             "--grpc-port", str(grpc), "--duration", str(GUARD_S), "--priority", "normal"], cwd=ROOT, env=headless(env),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "view",
+            run_id,
+            "--serve-web",
+            "--web-port",
+            str(web),
+            "--grpc-port",
+            str(grpc),
+            "--duration",
+            str(GUARD_S),
+            "--priority",
+            "normal",
+        ],
+        cwd=ROOT,
+        env=headless(env),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
     reader.start()
@@ -97,9 +138,9 @@ def test_web_viewer_on_ports_given_on_the_command_line(run):
             time.sleep(0.1)
         said = next(ln for ln in lines if "serving the web viewer" in ln)
         assert f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in said, said
-        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=30) as page:   # the viewer's page
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=30) as page:  # the viewer's page
             assert page.status == 200 and b"<html" in page.read(4096).lower()
-        with socket.create_connection(("127.0.0.1", grpc), timeout=30):                 # the gRPC server
+        with socket.create_connection(("127.0.0.1", grpc), timeout=30):  # the gRPC server
             pass
     finally:
         if proc.poll() is None:
@@ -109,11 +150,14 @@ def test_web_viewer_on_ports_given_on_the_command_line(run):
     assert rc == 0, "".join(lines)
 
 
-@pytest.mark.parametrize("args, expected", [
-    (["--save", "x.rrd", "--web-port", "9090"], "--web-port is the web viewer's port: it needs --serve-web"),
-    (["--connect", "rerun+http://127.0.0.1:9876/proxy", "--grpc-port", "9876"], "--grpc-port is the port"),
-    (["--serve-web", "--web-port", "70000"], "a TCP port 1-65535, got '70000'"),
-])
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--save", "x.rrd", "--web-port", "9090"], "--web-port is the web viewer's port: it needs --serve-web"),
+        (["--connect", "rerun+http://127.0.0.1:9876/proxy", "--grpc-port", "9876"], "--grpc-port is the port"),
+        (["--serve-web", "--web-port", "70000"], "a TCP port 1-65535, got '70000'"),
+    ],
+)
 def test_port_options_are_checked(args, expected):
     got = run_cli("view", "some-run", *args, timeout=GUARD_S)
     assert got.returncode != 0 and expected in got.stderr, got.stderr

@@ -61,11 +61,29 @@ def live_run(env, out: Path, manifest: str = "scao-8m.toml", iterations: int = 2
     """A background `aosim up` run; yields (run_id, proc); SIGINT + wait afterwards (killed if stuck)."""
     run_id = f"viewtest-{uuid.uuid4().hex[:6]}"
     log = open(out.parent / f"{run_id}.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "aosim.cli", "up", str(COMPOSE / manifest), "--out", str(out),
-                             "--single-process", "--quiet", "--iterations", str(iterations), "--run-id", run_id],
-                            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aosim.cli",
+            "up",
+            str(COMPOSE / manifest),
+            "--out",
+            str(out),
+            "--single-process",
+            "--quiet",
+            "--iterations",
+            str(iterations),
+            "--run-id",
+            run_id,
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
-        deadline = time.monotonic() + GUARD_S   # a hang guard: the wait ends when the run registers
+        deadline = time.monotonic() + GUARD_S  # a hang guard: the wait ends when the run registers
         while _registered(env, run_id) is None:
             assert proc.poll() is None, f"the run exited early ({proc.returncode}): {_tail(log.name)}"
             assert time.monotonic() < deadline, "the run never registered"
@@ -76,13 +94,14 @@ def live_run(env, out: Path, manifest: str = "scao-8m.toml", iterations: int = 2
         log.close()
 
 
-GUARD_S = 600.0   # hang guards only: waits here end on observed progress
+GUARD_S = 600.0  # hang guards only: waits here end on observed progress
 
 
 def wait_loop_iterations(env, run_id: str, proc, n: int) -> int:
     """Wait (on the run's status, no fixed time) until the run has finished ``n`` loop iterations
     after its calibration; returns the iteration (calibration included) it reports then."""
     from aosim.control.client import connect
+
     info = _registered(env, run_id)
     deadline = time.monotonic() + GUARD_S
     with connect(run_id, endpoints=info["endpoints"], credential=info.get("client_credential")) as sim:
@@ -96,6 +115,7 @@ def wait_loop_iterations(env, run_id: str, proc, n: int) -> int:
 def wait_advance(env, run_id: str, proc, n: int) -> None:
     """Wait (on the run's status, no fixed time) until every process is ``n`` iterations further."""
     from aosim.control.client import connect
+
     info = _registered(env, run_id)
     deadline = time.monotonic() + GUARD_S
     with connect(run_id, endpoints=info["endpoints"], credential=info.get("client_credential")) as sim:
@@ -120,11 +140,14 @@ def _tail(path, n=3000) -> str:
 
 def viewer_proc(env, run_id: str, mode: str, target: str | None = None, duration_s: float = 6.0, **kw):
     args = ", ".join(f"{k}={v!r}" for k, v in kw.items())
-    code = ("import sys; from aosim.viewer.rerun_bridge import run_viewer; "
-            f"sys.exit(run_viewer({run_id!r}, {mode!r}, target={target!r}, duration_s={duration_s!r}"
-            f"{', ' + args if args else ''}))")
-    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    code = (
+        "import sys; from aosim.viewer.rerun_bridge import run_viewer; "
+        f"sys.exit(run_viewer({run_id!r}, {mode!r}, target={target!r}, duration_s={duration_s!r}"
+        f"{', ' + args if args else ''}))"
+    )
+    return subprocess.Popen(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def finish(proc, timeout=90) -> tuple[int, str]:
@@ -140,6 +163,7 @@ def finish(proc, timeout=90) -> tuple[int, str]:
 def read_rrd(path: Path) -> dict[str, list]:
     """{entity path: [record batches]} of an .rrd file (rerun.chunk, pyarrow)."""
     from rerun.chunk import RrdReader
+
     out: dict[str, list] = {}
     for chunk in RrdReader(str(path)).stream().collect().stream():
         out.setdefault(str(chunk.entity_path), []).append(chunk.to_record_batch())
@@ -169,8 +193,9 @@ def depth_images(batches) -> list[tuple[int, np.ndarray]]:
             continue
         its = rb.column("iteration").to_pylist()
         bufs = rb.column("DepthImage:buffer").to_pylist()
-        fmts = (rb.column("DepthImage:format").to_pylist() if "DepthImage:format" in rb.schema.names
-                else [None] * len(its))
+        fmts = (
+            rb.column("DepthImage:format").to_pylist() if "DepthImage:format" in rb.schema.names else [None] * len(its)
+        )
         rows += [(k, b, f) for k, b, f in zip(its, bufs, fmts) if b]
     out, fmt = [], None
     for k, b, f in sorted(rows, key=lambda r: r[0]):
@@ -185,7 +210,7 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
     out = tmp_path / "out"
     rrd = tmp_path / "view.rrd"
     with live_run(env, out) as (run_id, proc):
-        wait_loop_iterations(env, run_id, proc, 100)   # late join: the run is well under way
+        wait_loop_iterations(env, run_id, proc, 100)  # late join: the run is well under way
         assert proc.poll() is None
         v = viewer_proc(env, run_id, "save", str(rrd), duration_s=6.0)
         rc, err = finish(v)
@@ -195,6 +220,7 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
     assert "malformed 0" in err and f"run {run_id}" in err
 
     from astropy.io import fits
+
     summary = json.loads((out / "summary.json").read_text())
     cal = summary["run"]["calibration_iterations"]
     assert cal > 0, "a fresh cache should make the run calibrate"
@@ -204,8 +230,16 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
         n_psf = h["DIFFRACTION"].data.shape[0]
 
     ents = read_rrd(rrd)
-    for e in ("/science/psf/h", "/science/strehl/h", "/wfs/spots", "/wfs/slopes", "/wfs/slopes_xy", "/wfs/slopes_rms",
-              "/dm/surface", "/atmos/layers/0"):
+    for e in (
+        "/science/psf/h",
+        "/science/strehl/h",
+        "/wfs/spots",
+        "/wfs/slopes",
+        "/wfs/slopes_xy",
+        "/wfs/slopes_rms",
+        "/dm/surface",
+        "/atmos/layers/0",
+    ):
         assert e in ents, f"{e} missing from the .rrd (has {sorted(ents)})"
 
     # Strehl: each logged value equal to the run's own time series (float32 exactly), shifted by the
@@ -256,10 +290,20 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
 
     # slopes: the x | y map holds, at the valid sub-apertures (row-major), the same values as the
     # arrows drawn there, up to one display scale; NaN elsewhere and in the column between x and y
-    arrows = {k: np.asarray(v, dtype=np.float64) for rb in ents["/wfs/slopes"] if "Arrows2D:vectors" in rb.schema.names
-              for k, v in zip(rb.column("iteration").to_pylist(), rb.column("Arrows2D:vectors").to_pylist()) if v}
-    origins = [v for rb in ents["/wfs/slopes"] if "Arrows2D:origins" in rb.schema.names
-               for v in rb.column("Arrows2D:origins").to_pylist() if v]
+    arrows = {
+        k: np.asarray(v, dtype=np.float64)
+        for rb in ents["/wfs/slopes"]
+        if "Arrows2D:vectors" in rb.schema.names
+        for k, v in zip(rb.column("iteration").to_pylist(), rb.column("Arrows2D:vectors").to_pylist())
+        if v
+    }
+    origins = [
+        v
+        for rb in ents["/wfs/slopes"]
+        if "Arrows2D:origins" in rb.schema.names
+        for v in rb.column("Arrows2D:origins").to_pylist()
+        if v
+    ]
     assert origins, "no arrow origins (later rows take them latest-at from the first)"
     maps = dict(depth_images(ents["/wfs/slopes_xy"]))
     both = sorted(set(arrows) & set(maps))
@@ -270,15 +314,15 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
         n = (m.shape[1] - 1) // 2
         assert m.shape[1] == 2 * n + 1 and np.isnan(m[:, n]).all()
         valid = np.isfinite(m[:, :n])
-        assert (valid == np.isfinite(m[:, n + 1:])).all() and int(valid.sum()) == len(vec)
-        xy = np.stack([m[:, :n][valid], m[:, n + 1:][valid]], axis=1)
+        assert (valid == np.isfinite(m[:, n + 1 :])).all() and int(valid.sum()) == len(vec)
+        xy = np.stack([m[:, :n][valid], m[:, n + 1 :][valid]], axis=1)
         scale = float(np.sum(vec * xy) / np.sum(xy * xy))
         assert scale > 0 and np.allclose(vec, scale * xy, rtol=1e-5, atol=1e-6 * float(np.abs(vec).max()))
         # the origins in force: the centres of the valid sub-apertures, x = column
         rows, cols = np.nonzero(valid)
         assert np.array_equal(np.asarray(origins[-1], dtype=np.float64), np.stack([cols + 0.5, rows + 0.5], axis=1))
         scales.append(scale)
-    assert max(scales) == pytest.approx(min(scales), rel=1e-6)      # one scale for the whole stream
+    assert max(scales) == pytest.approx(min(scales), rel=1e-6)  # one scale for the whole stream
 
 
 # ------------------------------------------------------------------------------ 3. several at once
@@ -288,14 +332,32 @@ def test_two_viewers_at_once(env, tmp_path):
         wait_loop_iterations(env, run_id, proc, 50)
         a = viewer_proc(env, run_id, "save", str(tmp_path / "a.rrd"), duration_s=GUARD_S)
         # the second through the CLI, following every output
-        b = subprocess.Popen([sys.executable, "-m", "aosim.cli", "view", run_id, "--save", str(tmp_path / "b.rrd"),
-                              "--duration", str(GUARD_S), "--all-outputs", "--priority", "normal"],
-                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        b = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "aosim.cli",
+                "view",
+                run_id,
+                "--save",
+                str(tmp_path / "b.rrd"),
+                "--duration",
+                str(GUARD_S),
+                "--all-outputs",
+                "--priority",
+                "normal",
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         # on observed progress, not a fixed recording time: both follow, then the run does 400
         # iterations more (each has > 100 Strehl values then, even with best-effort drops), then stop
         la, lb = _StderrLines(a), _StderrLines(b)
         la.wait_for("aosim view: following")
-        lb.wait_for(f"aosim view: run {run_id}")   # all outputs: subscribed from the start, never narrows
+        lb.wait_for(f"aosim view: run {run_id}")  # all outputs: subscribed from the start, never narrows
         wait_advance(env, run_id, proc, 400)
         for v in (a, b):
             v.send_signal(signal.SIGINT)
@@ -313,15 +375,21 @@ def test_two_viewers_at_once(env, tmp_path):
     # one that follows everything shows each as the latest state (a bar chart of one row), never as
     # an image of (rows, actuators)
     import re
+
     skipped = re.search(r"not following (.*) \(per-iteration", ea)
     assert skipped and set(skipped.group(1).split(", ")) == {"dm/state", "recon/commands"}, ea
     for ent in ("/dm/state", "/recon/commands"):
         assert ent in eb_, f"{ent} missing with all_outputs (has {sorted(eb_)})"
         assert not depth_images(eb_[ent]), f"{ent} logged as an image"
-        bars = [v for rb in eb_[ent] if "BarChart:values" in rb.schema.names
-                for v in rb.column("BarChart:values").to_pylist() if v]
+        bars = [
+            v
+            for rb in eb_[ent]
+            if "BarChart:values" in rb.schema.names
+            for v in rb.column("BarChart:values").to_pylist()
+            if v
+        ]
         shapes = {tuple(v[0]["shape"]) for v in bars}
-        assert len(bars) >= 5 and shapes == {(241,)}, (len(bars), shapes)     # scao-8m: 241 valid actuators
+        assert len(bars) >= 5 and shapes == {(241,)}, (len(bars), shapes)  # scao-8m: 241 valid actuators
     sa, sb = scalars(ea_["/science/strehl/h"]), scalars(eb_["/science/strehl/h"])
     assert len(sa) > 100 and len(sb) > 100
     common = sorted(set(sa) & set(sb))
@@ -337,6 +405,7 @@ class _StderrLines:
 
     def __init__(self, proc):
         import threading
+
         self.proc, self.lines, self.cond = proc, [], threading.Condition()
         self.thread = threading.Thread(target=self._read, daemon=True)
         self.thread.start()
@@ -347,10 +416,11 @@ class _StderrLines:
                 self.lines.append(line)
                 self.cond.notify_all()
 
-    def wait_for(self, marker: str, timeout_s: float = GUARD_S) -> None:   # a hang guard
+    def wait_for(self, marker: str, timeout_s: float = GUARD_S) -> None:  # a hang guard
         with self.cond:
-            ok = self.cond.wait_for(lambda: any(marker in line for line in self.lines) or self.proc.poll() is not None,
-                                    timeout_s)
+            ok = self.cond.wait_for(
+                lambda: any(marker in line for line in self.lines) or self.proc.poll() is not None, timeout_s
+            )
             assert ok and any(marker in line for line in self.lines), f"no {marker!r} from the viewer:\n{self.text()}"
 
     def text(self) -> str:
@@ -367,6 +437,7 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
 
     rrd = tmp_path / "paused.rrd"
     with live_run(env, tmp_path / "out") as (run_id, proc), connect(run_id) as sim:
+
         def iteration() -> int:
             return max(s["iteration"] for s in sim.status())
 
@@ -381,7 +452,7 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
         v = viewer_proc(env, run_id, "save", str(rrd), duration_s=60.0)
         lines = _StderrLines(v)
         lines.wait_for("aosim view: following")
-        advance(200)                  # the viewer records a while before it pauses
+        advance(200)  # the viewer records a while before it pauses
         v.send_signal(signal.SIGUSR1)
         lines.wait_for("aosim view: paused")
         # frames already on their way when the viewer left (the run looks up its subscribers every
@@ -393,7 +464,7 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
         k_resumed = advance(300)
         v.send_signal(signal.SIGUSR2)
         lines.wait_for("aosim view: resumed")
-        advance(300)                  # long enough for PSF frames after the pause (2 Hz) to come
+        advance(300)  # long enough for PSF frames after the pause (2 Hz) to come
         v.send_signal(signal.SIGINT)
         assert v.wait(60) == 0, lines.text()
         lines.thread.join(10)
@@ -416,20 +487,30 @@ def test_viewer_survives_malformed_frames(env, tmp_path):
     import zenoh
 
     from aosim.transport.bus import zenoh_config
+
     out = tmp_path / "out"
     with live_run(env, out) as (run_id, proc):
         info = _registered(env, run_id)
         # peers here do not route for others: the viewer connects to the junk publisher too
         junk_ep = f"tcp/127.0.0.1:{_free_port()}"
         from tests.transport.test_trust import junk_peer_trust
+
         s = zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False, trust=junk_peer_trust(info, tmp_path)))
         try:
-            v = viewer_proc(env, run_id, "save", str(tmp_path / "m.rrd"), duration_s=GUARD_S,
-                            endpoints=info["endpoints"] + [junk_ep])
+            v = viewer_proc(
+                env,
+                run_id,
+                "save",
+                str(tmp_path / "m.rrd"),
+                duration_s=GUARD_S,
+                endpoints=info["endpoints"] + [junk_ep],
+            )
             # on observed progress, not fixed times: once the viewer's subscription has reached the
             # junk peer (its publisher matches), ten rounds of junk go out; then the viewer is stopped
-            pubs = {port: s.declare_publisher(f"aosim/{run_id}/view/{port}")
-                    for port in ("science/strehl", "wfs/spots", "bogus/port")}
+            pubs = {
+                port: s.declare_publisher(f"aosim/{run_id}/view/{port}")
+                for port in ("science/strehl", "wfs/spots", "bogus/port")
+            }
             deadline = time.monotonic() + GUARD_S
             while not pubs["science/strehl"].matching_status.matching:
                 assert v.poll() is None and time.monotonic() < deadline, "the viewer never subscribed"
@@ -445,6 +526,7 @@ def test_viewer_survives_malformed_frames(env, tmp_path):
         rc, err = finish(v)
         assert rc == 0, err
     import re
+
     print(err, file=sys.stderr)
     n_bad = int(re.search(r"malformed (\d+)", err).group(1))
     assert n_bad > 0, err
@@ -490,20 +572,25 @@ def test_viewer_priority_reaches_every_thread():
         "ev.set(); t0.join()\n"
         "late = []\n"
         "t1 = threading.Thread(target=lambda: late.append(os.sched_getscheduler(0))); t1.start(); t1.join()\n"
-        "print(got, os.sched_getscheduler(0), early[0], late[0], os.nice(0) - n0)\n")
-    for priority, expect in (("idle", f"idle {os.SCHED_IDLE} {os.SCHED_IDLE} {os.SCHED_IDLE} 0"),
-                             ("low", f"low {os.SCHED_OTHER} {os.SCHED_OTHER} {os.SCHED_OTHER} 10"),
-                             ("normal", f"normal {os.SCHED_OTHER} {os.SCHED_OTHER} {os.SCHED_OTHER} 0")):
-        out = subprocess.run([sys.executable, "-c", code.format(p=priority)], cwd=ROOT, capture_output=True,
-                             text=True, timeout=60)
+        "print(got, os.sched_getscheduler(0), early[0], late[0], os.nice(0) - n0)\n"
+    )
+    for priority, expect in (
+        ("idle", f"idle {os.SCHED_IDLE} {os.SCHED_IDLE} {os.SCHED_IDLE} 0"),
+        ("low", f"low {os.SCHED_OTHER} {os.SCHED_OTHER} {os.SCHED_OTHER} 10"),
+        ("normal", f"normal {os.SCHED_OTHER} {os.SCHED_OTHER} {os.SCHED_OTHER} 0"),
+    ):
+        out = subprocess.run(
+            [sys.executable, "-c", code.format(p=priority)], cwd=ROOT, capture_output=True, text=True, timeout=60
+        )
         assert out.returncode == 0, out.stderr
         assert out.stdout.split() == expect.split(), (priority, out.stdout)
     from aosim.errors import AosimError
     from aosim.viewer import rerun_bridge as rb
+
     before = (os.sched_getscheduler(0), os.nice(0))
     with pytest.raises(AosimError, match="priority 'urgent'"):
         rb.lower_priority("urgent")
-    with pytest.raises(AosimError):               # the library call leaves its caller's priority alone
+    with pytest.raises(AosimError):  # the library call leaves its caller's priority alone
         rb.run_viewer("no-such-run-anywhere", "save", target="x.rrd")
     assert (os.sched_getscheduler(0), os.nice(0)) == before
 
@@ -514,12 +601,17 @@ class DevTools:
 
     def __init__(self, ws_url: str, timeout_s: float = 30.0):
         from urllib.parse import urlparse
+
         u = urlparse(ws_url)
         self.sock = socket.create_connection((u.hostname, u.port), timeout=timeout_s)
         key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET {u.path} HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\nUpgrade: websocket\r\n"
-                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                           "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        self.sock.sendall(
+            (
+                f"GET {u.path} HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
         resp = b""
         while b"\r\n\r\n" not in resp:
             chunk = self.sock.recv(4096)
@@ -556,7 +648,7 @@ class DevTools:
             op = b0 & 0x0F
             if op == 8:
                 raise ConnectionError("DevTools closed the websocket")
-            if op in (9, 10):       # ping/pong: ignore
+            if op in (9, 10):  # ping/pong: ignore
                 continue
             parts.append(data)
             if b0 & 0x80:
@@ -567,8 +659,13 @@ class DevTools:
         msg = json.dumps({"id": self.next_id, "method": method, "params": params}).encode()
         mask = os.urandom(4)
         n = len(msg)
-        head = bytes([0x81]) + (bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack(">H", n)
-                                if n < 65536 else bytes([0x80 | 127]) + struct.pack(">Q", n))
+        head = bytes([0x81]) + (
+            bytes([0x80 | n])
+            if n < 126
+            else bytes([0x80 | 126]) + struct.pack(">H", n)
+            if n < 65536
+            else bytes([0x80 | 127]) + struct.pack(">Q", n)
+        )
         self.sock.sendall(head + mask + bytes(c ^ mask[i % 4] for i, c in enumerate(msg)))
         while True:
             reply = json.loads(self._recv_message())
@@ -616,11 +713,12 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
         wait_loop_iterations(env, run_id, proc, 50)
         t_start = time.monotonic()
         # 2 images/s per entity: a software-rendered browser on a small machine keeps up with that
-        v = viewer_proc(env, run_id, "serve-web", None, duration_s=GUARD_S, grpc_port=gport, web_port=wport,
-                        image_hz=2.0)
+        v = viewer_proc(
+            env, run_id, "serve-web", None, duration_s=GUARD_S, grpc_port=gport, web_port=wport, image_hz=2.0
+        )
         browser = None
         try:
-            deadline = time.monotonic() + GUARD_S   # hang guards: each wait ends on what it waits for
+            deadline = time.monotonic() + GUARD_S  # hang guards: each wait ends on what it waits for
             while True:
                 try:
                     with socket.create_connection(("127.0.0.1", wport), timeout=0.5):
@@ -635,20 +733,37 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
                     addrs = _listening_addresses(p)
                     assert addrs and addrs <= {"127.0.0.1"}, f"port {p} listens on {addrs}"
             from urllib.parse import quote
+
             url = f"http://127.0.0.1:{wport}/?url={quote(f'rerun+http://127.0.0.1:{gport}/proxy', safe='')}"
             profile = tempfile.mkdtemp(dir=tmp_path)
             browser = subprocess.Popen(
-                [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run", "--enable-unsafe-swiftshader",
-                 "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", f"--user-data-dir={profile}",
-                 f"--remote-debugging-port={dport}", "--remote-allow-origins=*", "--window-size=1280,800", url],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                [
+                    chromium,
+                    "--headless",
+                    "--no-sandbox",
+                    "--disable-gpu",
+                    "--disable-background-networking",
+                    "--disable-component-update",
+                    "--disable-sync",
+                    "--no-first-run",
+                    "--enable-unsafe-swiftshader",
+                    "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
+                    f"--user-data-dir={profile}",
+                    f"--remote-debugging-port={dport}",
+                    "--remote-allow-origins=*",
+                    "--window-size=1280,800",
+                    url,
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
             ws = None
             deadline = time.monotonic() + GUARD_S
             while ws is None:
                 try:
-                    targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{dport}/json/list",
-                                                                timeout=2).read())
+                    targets = json.loads(
+                        urllib.request.urlopen(f"http://127.0.0.1:{dport}/json/list", timeout=2).read()
+                    )
                     ws = next((t["webSocketDebuggerUrl"] for t in targets if t.get("type") == "page"), None)
                 except OSError:
                     pass
@@ -656,22 +771,23 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
                 assert time.monotonic() < deadline, "no DevTools page target"
                 if ws is None:
                     time.sleep(0.3)
-            dev = DevTools(ws, timeout_s=GUARD_S)   # a software-rendered page on a loaded host is slow
+            dev = DevTools(ws, timeout_s=GUARD_S)  # a software-rendered page on a loaded host is slow
             try:
                 print(f"browser up after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
                 # the wasm app loads, connects and renders in its own time: screenshots until one
                 # shows the PSF (observed), or after 25 s when Pillow cannot tell
                 deadline = time.monotonic() + (GUARD_S if Image is not None else 25.0)
                 while True:
-                    time.sleep(5.0)             # each screenshot costs the software renderer too
+                    time.sleep(5.0)  # each screenshot costs the software renderer too
                     png = base64.b64decode(dev.call("Page.captureScreenshot", format="png")["data"])
                     if (Image is not None and _shows_psf(Image, png)) or time.monotonic() > deadline:
                         break
                     assert v.poll() is None and proc.poll() is None, "the viewer or the run stopped"
                 print(f"screenshot after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
                 title = dev.call("Runtime.evaluate", expression="document.title")["result"].get("value", "")
-                html = dev.call("Runtime.evaluate", expression="document.body ? document.body.innerHTML"
-                                ".slice(0, 20000) : ''")["result"].get("value", "")
+                html = dev.call(
+                    "Runtime.evaluate", expression="document.body ? document.body.innerHTML.slice(0, 20000) : ''"
+                )["result"].get("value", "")
             finally:
                 dev.close()
             (tmp_path / "web.png").write_bytes(png)
