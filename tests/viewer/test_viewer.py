@@ -212,8 +212,16 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
     with live_run(env, out) as (run_id, proc):
         wait_loop_iterations(env, run_id, proc, 100)  # late join: the run is well under way
         assert proc.poll() is None
-        v = viewer_proc(env, run_id, "save", str(rrd), duration_s=6.0)
-        rc, err = finish(v)
+        v = viewer_proc(env, run_id, "save", str(rrd), duration_s=GUARD_S)
+        # on observed progress, not a fixed recording time: once it follows, the run does 400
+        # iterations more (> 200 Strehl values even with best-effort drops), then the viewer stops
+        lv = _StderrLines(v)
+        lv.wait_for("aosim view: following")
+        wait_advance(env, run_id, proc, 400)
+        v.send_signal(signal.SIGINT)
+        rc = v.wait(GUARD_S)
+        lv.thread.join(GUARD_S)
+        err = lv.text()
         print(err, file=sys.stderr)
         assert rc == 0, err
         assert stop_run(proc) == 130, _tail(out.parent / f"{run_id}.log")
