@@ -23,6 +23,7 @@ gather as ordinary services. Results are bit-identical to the unsharded run (tes
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import re
@@ -163,7 +164,7 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
                     f"{s.name}.{index}",
                     s.impl,
                     shard_class(s.cls, ShardInfo(s.name, index, req.count)),
-                    s.params,
+                    copy.deepcopy(s.params),  # its own: a live change to one member is that member's
                     {p: list(e) for p, e in s.inputs.items()},
                     place.get("process", f"{s.name}.{index}"),
                     host,
@@ -177,7 +178,7 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
                 s.name,
                 s.impl,
                 gather_class(s.cls, {p: whole_specs[s.name][p] for p in gathered}),
-                s.params,
+                copy.deepcopy(s.params),
                 inputs,
                 s.process,
                 s.host,
@@ -269,6 +270,9 @@ def gather_class(parent: type[Stage], whole_specs: dict) -> type[Stage]:
             "parent": parent,
             "whole_specs": dict(whole_specs),
             "Params": parent.Params,
+            # a live change to the service is made on every member and on the gather alike (the
+            # client fans it out), so that `get` on the service reads what the members use
+            "live_params": parent.live_params,
             "inputs": {p: In(many=True, doc=f"the members' parts of {p}") for p in whole_specs},
             "outputs": {p: parent.outputs[p] for p in whole_specs},
         },

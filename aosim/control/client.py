@@ -18,11 +18,14 @@ run. Several clients may attach at once, from other hosts too (pass ``endpoints`
 from __future__ import annotations
 
 import os
+import re
 import secrets
 import socket
 import time
 from collections.abc import Callable
 from typing import Any
+
+import numpy as np
 
 from aosim.control.queryables import exec_fields, mac, pack, unpack
 from aosim.control.registry import client_session_trust, find
@@ -124,6 +127,13 @@ class Simulation:
                 out[name] = {k: v for k, v in st.items() if k != "services"}
         return out
 
+    def shard_members(self, service: str) -> list[str]:
+        """The live members ``service.0 … service.N-1`` of a sharded service, in order (empty if it is
+        not sharded)."""
+        pattern = re.compile(re.escape(service) + r"\.(\d+)")
+        found = [(int(m.group(1)), name) for name in self.services if (m := pattern.fullmatch(name))]
+        return [name for _, name in sorted(found)]
+
     def status(self) -> list[dict]:
         """One dict per live process: process, services, iteration (the next one it starts, or the one
         it holds at), loop_iteration, iterations, held, hold_at, rate_hz. From the run's launcher,
@@ -204,6 +214,8 @@ class Simulation:
         raise AosimError("the simulation did not reach the hold point in time")
 
     def __getitem__(self, name: str) -> "ServiceProxy":
+        if "." in name and name in self.services:  # a member of a sharded service, "wfs.0"
+            return ServiceProxy(self, name, None)
         service, _, sub = name.partition(".")
         return ServiceProxy(self, service, sub or None)
 
@@ -249,7 +261,23 @@ class ServiceProxy:
         return self.sim.request(self.name, "get", path=path)
 
     def set(self, path: str, value, units: str | None = None) -> dict:
-        return self.sim.request(self.name, "set", path=path, value=value, units=units)
+        """Change parameter ``path`` of the service (or replace one of its control arrays) live.
+
+        A sharded service (``shards = N``) is N members and a gather: a parameter is set on every
+        member first (they compute the service's work) and then on the gather, each applying it at its
+        next iteration boundary; the first refusal stops the fan-out before anything changed, since
+        every member validates alike. Pause first for one common boundary. An array is one member's
+        part, so it is set per member (``sim["NAME.i"]``), never on the whole service."""
+        members = self.sim.shard_members(self.name)
+        if members and isinstance(self.sim.request(members[0], "get", path=path), np.ndarray):
+            raise AosimError(
+                f"{self.name} is sharded into {members}: its control array {path!r} is one part per member; "
+                f"set it on each member (e.g. {members[0]}.{path})"
+            )
+        for member in members:
+            self.sim.request(member, "set", path=path, value=value, units=units)
+        reply = self.sim.request(self.name, "set", path=path, value=value, units=units)
+        return {**reply, "members": members} if members else reply
 
     def snapshot(self, port: str) -> dict:
         return self.sim.request(self.name, "snapshot", port=port)
