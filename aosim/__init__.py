@@ -26,27 +26,77 @@ def __getattr__(name: str):
 
 
 def connect(run: str, endpoints=None, timeout_s: float = 10.0, credential: str | None = None):
-    """Attach to a running simulation: see :mod:`aosim.control.client`."""
+    """Attach to a running simulation: see :mod:`aosim.control.client`.
+
+    Parameters
+    ----------
+    run : str
+        The run's name or run id (this host), or its run id when ``endpoints`` is given.
+    endpoints : list of str, optional
+        Zenoh endpoints of the run; by default found from the runs registered on this host.
+    timeout_s : float, default 10.0
+        Timeout of a request to the run, in seconds.
+    credential : str, optional
+        The run's credential file (default: the one the run registered on this host, else
+        ``$AOSIM_CREDENTIAL``).
+
+    Returns
+    -------
+    aosim.control.client.Simulation
+        A handle on the running simulation.
+    """
     from aosim.control.client import connect as _connect
 
     return _connect(run, endpoints, timeout_s, credential)
 
 
 def load(manifest):
-    """An editable manifest: a shipped manifest's name (``"scao-8m"``, see ``aosim list``) or a path.
+    """Load an editable manifest.
 
-    Returns a :class:`aosim.compose.document.ManifestDocument`: sections and services by attribute
-    or key (``m.services.atmos.params.r0_m = 0.12``), ``m.set("atmos.r0_m", 0.12)`` by the paths of
-    ``--set``; validated by ``m.check()`` and when simulated."""
+    Parameters
+    ----------
+    manifest : str or Path
+        A shipped manifest's name (``"scao-8m"``, see ``aosim list``) or a path.
+
+    Returns
+    -------
+    aosim.compose.document.ManifestDocument
+        Sections and services by attribute or key (``m.services.atmos.params.r0_m = 0.12``),
+        ``m.set("atmos.r0_m", 0.12)`` by the paths of ``--set``; validated by ``m.check()`` and
+        when simulated.
+    """
     from aosim.compose.document import ManifestDocument
 
     return ManifestDocument.load(manifest)
 
 
 def simulate(manifest, iterations=None, set=None, seed=None, out_dir=None, progress=False, run_id=None):
-    """Run a manifest in this process, as ``aosim up --single-process`` (same bits); returns a
-    :class:`aosim.runtime.simulate.Result` (``summary``, ``psf``, ``strehl_series``, ...). See
-    :func:`aosim.runtime.simulate.simulate` for the parameters."""
+    """Run a manifest in this process, as ``aosim up --single-process`` (same bits).
+
+    See :func:`aosim.runtime.simulate.simulate` for the parameters in full.
+
+    Parameters
+    ----------
+    manifest : ManifestDocument, str or Path
+        An editable manifest (:func:`load`), a manifest file or a shipped manifest's name.
+    iterations : int, optional
+        Loop iterations (``run.iterations``); calibration iterations come on top.
+    set : dict, optional
+        ``{dotted path: value}``, the paths of ``--set``, with Python values.
+    seed : int, optional
+        ``run.seed``.
+    out_dir : str or Path, optional
+        Where to write the run's files; by default a temporary folder.
+    progress : bool, default False
+        Show the progress line (on stderr).
+    run_id : str, optional
+        Bus name of the run (default ``run.name`` plus a random suffix).
+
+    Returns
+    -------
+    aosim.runtime.simulate.Result
+        ``summary``, ``psf``, ``strehl_series``, ...
+    """
     _one_blas_thread()
     from aosim.runtime.simulate import simulate as _simulate
 
@@ -56,8 +106,19 @@ def simulate(manifest, iterations=None, set=None, seed=None, out_dir=None, progr
 
 
 def params(impl):
-    """The parameters of a stage (``"services.wfs:ShackHartmannWFS"`` or a Stage class): name, type,
-    units, default, range and doc of each, offline; a list of ParamInfo printed as a table."""
+    """List the parameters of a stage, offline.
+
+    Parameters
+    ----------
+    impl : str or type
+        An ``impl`` string (``"services.wfs:ShackHartmannWFS"``) or a Stage class.
+
+    Returns
+    -------
+    aosim.compose.param_docs.ParamList
+        A list of ParamInfo (name, type, units, default, range and doc of each), printed as a
+        table.
+    """
     from aosim.compose.param_docs import stage_params
 
     return stage_params(impl)

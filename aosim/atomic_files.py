@@ -19,6 +19,13 @@ def write_text_atomic(path: Path, text: str) -> None:
 
     The file gets the permissions a plain ``open(path, "w")`` would give (0666 less the umask), not
     the 0600 of :func:`tempfile.mkstemp`.
+
+    Parameters
+    ----------
+    path : Path or str
+        The target file; its folder is created if missing.
+    text : str
+        The whole content of the file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -34,5 +41,13 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
-    """Write ``data`` as indented JSON to ``path`` as :func:`write_text_atomic` writes text."""
+    """Write ``data`` as indented JSON to ``path`` as :func:`write_text_atomic` writes text.
+
+    Parameters
+    ----------
+    path : Path or str
+        The target file; its folder is created if missing.
+    data : dict
+        A JSON-serialisable mapping, written with an indent of 2 and a final newline.
+    """
     write_text_atomic(path, json.dumps(data, indent=2, sort_keys=False) + "\n")

@@ -38,7 +38,29 @@ def _cmd_check(args) -> int:
 
 
 def check_manifest(path, overrides, allow_implausible: bool = False, out_dir=None):
-    """Load and validate a manifest and refuse what cannot run (aosim/compose/plausibility.py)."""
+    """Load and validate a manifest and refuse what cannot run (aosim/compose/plausibility.py).
+
+    Parameters
+    ----------
+    path : str or Path
+        A manifest file or the name of a shipped manifest.
+    overrides : list of str or None
+        ``--set KEY=VALUE`` overrides, applied before validation.
+    allow_implausible : bool, default False
+        Let implausible (but runnable) values through.
+    out_dir : str or Path, optional
+        The output folder, whose free space is checked.
+
+    Returns
+    -------
+    aosim.compose.manifest.Manifest
+        The validated manifest.
+
+    Raises
+    ------
+    ManifestError
+        On the first problem, naming the file, the key and the expected value.
+    """
     from aosim.compose.manifest import load_manifest
     from aosim.compose.plausibility import check_run
 
@@ -195,8 +217,11 @@ def _step_count(rest: list[str]) -> int:
 
 
 def _split_target(sim, text: str) -> tuple[str, str]:
-    """``SERVICE.PATH`` -> (service, path); a service name may itself hold dots (array members such
-    as ``lgs.0``), so the longest live service name that prefixes the text wins."""
+    """Split ``SERVICE.PATH`` into (service, path).
+
+    A service name may itself hold dots (array members such as ``lgs.0``), so the longest live
+    service name that prefixes the text wins.
+    """
     for name in sorted(sim.services, key=len, reverse=True):
         if text == name or text.startswith(name + "."):
             return name, text[len(name) + 1 :]
@@ -205,7 +230,7 @@ def _split_target(sim, text: str) -> tuple[str, str]:
 
 
 def _service_verb(sim, verb: str, rest: list[str], save: str | None):
-    """get / set / snapshot / exec / params of one service; the result to print."""
+    """Run get / set / snapshot / exec / params on one service; return the result to print."""
     from aosim.compose.manifest import parse_value
 
     if verb == "exec":
@@ -299,7 +324,7 @@ def _cmd_view(args) -> int:
 
 
 def _port(text: str) -> int:
-    """A TCP port number from the command line (1-65535)."""
+    """Parse a TCP port number from the command line (1-65535)."""
     try:
         port = int(text)
     except ValueError:
@@ -321,7 +346,19 @@ def _cmd_params(args) -> int:
 
 
 def status_table(status: list[dict]) -> str:
-    """``aosim ctl RUN status`` as a table: one row per process of the run."""
+    """Format ``aosim ctl RUN status`` as a table: one row per process of the run.
+
+    Parameters
+    ----------
+    status : list of dict
+        One status mapping per process (``process``, ``services``, ``iteration``,
+        ``loop_iteration``, ``iterations``, ``rate_hz`` in hertz, ``held``, ``hold_at``).
+
+    Returns
+    -------
+    str
+        The table, a header line then one line per process, columns padded to align.
+    """
     rows = [("PROCESS", "SERVICES", "PHASE", "ITERATION", "RATE_HZ", "HELD", "HOLD_AT")]
     for st in status:
         total, it, loop = st.get("iterations", 0), st.get("iteration", 0), st.get("loop_iteration", 0)
@@ -362,6 +399,13 @@ IMPLAUSIBLE_HELP = (
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """Build the ``aosim`` argument parser, one sub-command each with its handler as ``func``.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The parser of the whole command line.
+    """
     import aosim
 
     p = argparse.ArgumentParser(prog="aosim", description="End-to-end adaptive optics simulation on a Zenoh bus.")
@@ -523,6 +567,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``aosim`` command line.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments after the program name (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit status: the command's own, 2 on an aosim error (printed on stderr), 130 on an
+        interrupt.
+    """
     # one BLAS thread per process: small GEMMs (WFS, reconstructor) are slower with more here, and
     # a fixed thread count keeps results bit-identical across placements; set before numpy loads
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):

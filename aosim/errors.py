@@ -10,7 +10,17 @@ class FrameError(AosimError):
 
 
 class ManifestError(AosimError):
-    """A compose manifest is invalid; the message names the file, the key and what was expected."""
+    """A compose manifest is invalid; the message names the file, the key and what was expected.
+
+    Parameters
+    ----------
+    file : str or Path
+        The manifest file (kept as ``str``).
+    key : str
+        The offending key, as a dotted path.
+    expected : str
+        What the key should have been.
+    """
 
     def __init__(self, file: str, key: str, expected: str):
         self.file, self.key, self.expected = str(file), key, expected
@@ -24,6 +34,14 @@ class ParamError(AosimError):
     ``"{key}: {expected}"``. Raise it as ``ParamError(key, expected)``; the one-argument form
     ``ParamError("key: expected ...")`` (a stage's ``validate``) is split once, here, at the first
     ": " (a message without one is all ``key``, with ``expected`` "").
+
+    Parameters
+    ----------
+    key : str
+        The dotted parameter path, or the whole message ``"key: expected ..."`` when ``expected``
+        is None.
+    expected : str, optional
+        What the parameter should have been.
     """
 
     def __init__(self, key: str, expected: str | None = None):
@@ -49,8 +67,15 @@ class StaleSlotError(AosimError):
 
 
 class ServiceFailed(AosimError):
-    """A service raised or died; the message names the service and its error, ``service`` the
-    service (None when not known)."""
+    """A service raised or died; the message names the service and its error.
+
+    Parameters
+    ----------
+    message : str
+        The error message, naming the service and its error.
+    service : str, optional
+        The service (None when not known); kept as ``service``.
+    """
 
     def __init__(self, message: str, service: str | None = None):
         self.service = service

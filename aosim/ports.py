@@ -40,24 +40,36 @@ from aosim.errors import AosimError
 
 
 def content_key(content: Any, length: int = 16) -> str:
-    """Hex digest (``length`` characters) of SHA-256 over ``content``: a string is hashed as its
-    UTF-8 bytes (a key refined by a suffix, e.g. ``f"{key}/{variant}"``); anything else as its
-    canonical JSON (keys sorted; values JSON cannot write are written with ``str``).
+    """Return the hex digest of SHA-256 over ``content``, cut to ``length`` characters.
 
     Two contents give the same key exactly when they are equal, whatever process or machine
     computes it: use it for every key that names cached or calibrated results.
+
+    Parameters
+    ----------
+    content : Any
+        A string is hashed as its UTF-8 bytes (a key refined by a suffix, e.g.
+        ``f"{key}/{variant}"``); anything else as its canonical JSON (keys sorted; values JSON
+        cannot write are written with ``str``).
+    length : int, default 16
+        Number of hex characters kept.
+
+    Returns
+    -------
+    str
+        The key, ``length`` lowercase hex characters.
     """
     text = content if isinstance(content, str) else json.dumps(content, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:length]
 
 
 def _mask_to_wire(mask) -> list:
-    """A bool mask as nested lists of 0/1 (how masks travel)."""
+    """Write a bool mask as nested lists of 0/1 (how masks travel)."""
     return np.asarray(mask).astype(int).tolist()
 
 
 def _mask_from_wire(value) -> np.ndarray | None:
-    """A mask from the wire (nested lists) as a bool array; None when absent."""
+    """Read a mask from the wire (nested lists) as a bool array; None when absent."""
     return np.array(value, dtype=bool) if isinstance(value, list) else None
 
 
@@ -80,7 +92,7 @@ class SlopesMeta:
     sub-aperture, then sy of every valid sub-aperture], valid sub-apertures in row-major order
     (see :mod:`aosim.optics.subapertures`).
 
-    Attributes
+    Parameters
     ----------
     n_subaps : int
         Sub-apertures across the pupil (the lenslet grid is n_subaps × n_subaps).
@@ -107,7 +119,14 @@ class SlopesMeta:
     producer: str | None = None
 
     def to_meta(self) -> dict:
-        """The wire dict (keys in the order consumers have always seen)."""
+        """Return the wire dict (keys in the order consumers have always seen).
+
+        Returns
+        -------
+        dict
+            ``kind``, ``n_subaps``, ``subap_pitch_m``, ``valid`` (nested lists of 0/1, if set),
+            ``n_valid``, then ``calibration_key`` and ``producer`` if set.
+        """
         meta: dict = {"kind": self.KIND, "n_subaps": int(self.n_subaps), "subap_pitch_m": float(self.subap_pitch_m)}
         _put_optional(meta, valid=None if self.valid is None else _mask_to_wire(self.valid))
         meta["n_valid"] = int(self.n_valid)
@@ -115,7 +134,23 @@ class SlopesMeta:
 
     @classmethod
     def from_meta(cls, meta: dict) -> SlopesMeta:
-        """Read a wire dict (``valid`` optional; ``n_valid`` taken from it when absent)."""
+        """Read a wire dict (``valid`` optional; ``n_valid`` taken from it when absent).
+
+        Parameters
+        ----------
+        meta : dict
+            Port metadata of kind ``"slopes"``; missing required keys are read as None.
+
+        Returns
+        -------
+        SlopesMeta
+            The contract.
+
+        Raises
+        ------
+        AosimError
+            When ``meta["kind"]`` is not ``"slopes"``.
+        """
         _expect_kind(meta, cls.KIND, "slopes")
         valid = _mask_from_wire(meta.get("valid"))
         n_valid = meta.get("n_valid")
@@ -137,7 +172,7 @@ class SlopesMeta:
 class InfluenceMeta:
     """How a zonal DM's commands become its surface, for a reconstructor that maps phase to commands.
 
-    Attributes
+    Parameters
     ----------
     kind : str
         Influence-function model: ``"gaussian"`` (the only one implemented, see
@@ -158,10 +193,29 @@ class InfluenceMeta:
     flat_gain: float
 
     def to_meta(self) -> dict:
+        """Return the wire dict.
+
+        Returns
+        -------
+        dict
+            ``kind``, ``coupling``, ``pitch_m``, ``flat_gain``.
+        """
         return dataclasses.asdict(self)
 
     @classmethod
     def from_meta(cls, meta: dict) -> InfluenceMeta:
+        """Read a wire dict.
+
+        Parameters
+        ----------
+        meta : dict
+            Holds every field (``kind``, ``coupling``, ``pitch_m``, ``flat_gain``).
+
+        Returns
+        -------
+        InfluenceMeta
+            The influence description.
+        """
         return cls(**{f.name: meta[f.name] for f in dataclasses.fields(cls)})
 
 
@@ -172,7 +226,7 @@ class DMStateMeta:
     The state vector is float32 (n_commands,): metres of OPD per active actuator (zonal), metres rms
     per Zernike mode (modal) or radians (tip-tilt), after stroke clipping.
 
-    Attributes
+    Parameters
     ----------
     dm_kind : str
         ``"zonal"``, ``"modal"`` or ``"tiptilt"``.
@@ -209,6 +263,15 @@ class DMStateMeta:
     producer: str | None = None
 
     def to_meta(self) -> dict:
+        """Return the wire dict (keys in the order consumers have always seen).
+
+        Returns
+        -------
+        dict
+            ``kind``, ``dm_kind``, ``n_commands``, ``altitude_m``, ``calibration_key`` if set; for
+            a zonal DM ``n_actuators``, ``pitch_m``, ``coupling``, ``active`` (nested lists of 0/1);
+            then ``influence`` (a dict) and ``producer`` if set.
+        """
         meta: dict = {
             "kind": self.KIND,
             "dm_kind": self.dm_kind,
@@ -229,6 +292,23 @@ class DMStateMeta:
 
     @classmethod
     def from_meta(cls, meta: dict) -> DMStateMeta:
+        """Read a wire dict.
+
+        Parameters
+        ----------
+        meta : dict
+            Port metadata of kind ``"dm_state"``; missing required keys are read as None.
+
+        Returns
+        -------
+        DMStateMeta
+            The contract.
+
+        Raises
+        ------
+        AosimError
+            When ``meta["kind"]`` is not ``"dm_state"``.
+        """
         _expect_kind(meta, cls.KIND, "dm_state")
         influence = meta.get("influence")
         # required keys read as in SlopesMeta.from_meta: None where a partial dict lacks them
@@ -250,7 +330,7 @@ class DMStateMeta:
 class CommandsMeta:
     """Metadata of a reconstructor's command vector (``kind = "commands"``).
 
-    Attributes
+    Parameters
     ----------
     slices : dict[str, tuple[int, int]]
         For each driven DM (service name), the half-open range [start, stop) of its commands in
@@ -261,10 +341,29 @@ class CommandsMeta:
     slices: dict[str, tuple[int, int]]
 
     def to_meta(self) -> dict:
+        """Return the wire dict.
+
+        Returns
+        -------
+        dict
+            ``kind`` and ``slices`` (service name to ``[start, stop]``).
+        """
         return {"kind": self.KIND, "slices": {name: [int(a), int(b)] for name, (a, b) in self.slices.items()}}
 
     @classmethod
     def from_meta(cls, meta: dict) -> CommandsMeta:
+        """Read a wire dict.
+
+        Parameters
+        ----------
+        meta : dict
+            Port metadata; ``slices`` may be absent (no slices).
+
+        Returns
+        -------
+        CommandsMeta
+            The contract.
+        """
         # a source other than a reconstructor (a test, a replay) may send bare commands: no slices
         return cls(slices={name: (int(a), int(b)) for name, (a, b) in (meta.get("slices") or {}).items()})
 
@@ -273,7 +372,7 @@ class CommandsMeta:
 class ImageMeta:
     """Metadata of an image output.
 
-    Attributes
+    Parameters
     ----------
     kind : str
         ``"image"``: a detector frame, float32 (H, W) (the WFS spot mosaic, e⁻, row = y);
@@ -286,6 +385,13 @@ class ImageMeta:
     targets: tuple[str, ...] | None = None
 
     def to_meta(self) -> dict:
+        """Return the wire dict.
+
+        Returns
+        -------
+        dict
+            ``kind``, and ``targets`` (a list) if set.
+        """
         meta: dict = {"kind": self.kind}
         if self.targets is not None:
             meta["targets"] = list(self.targets)
@@ -293,6 +399,18 @@ class ImageMeta:
 
     @classmethod
     def from_meta(cls, meta: dict) -> ImageMeta:
+        """Read a wire dict.
+
+        Parameters
+        ----------
+        meta : dict
+            Port metadata; ``kind`` defaults to ``"image"``, ``targets`` may be absent.
+
+        Returns
+        -------
+        ImageMeta
+            The contract.
+        """
         targets = meta.get("targets")
         return cls(kind=meta.get("kind", "image"), targets=tuple(targets) if isinstance(targets, list) else None)
 
@@ -301,7 +419,7 @@ class ImageMeta:
 class StrehlMeta:
     """Metadata of the instantaneous Strehl ratios, float32 (T,) dimensionless (``kind = "strehl"``).
 
-    Attributes
+    Parameters
     ----------
     targets : tuple[str, ...]
         Target names, in the order of the vector.
@@ -311,8 +429,27 @@ class StrehlMeta:
     targets: tuple[str, ...]
 
     def to_meta(self) -> dict:
+        """Return the wire dict.
+
+        Returns
+        -------
+        dict
+            ``kind`` and ``targets`` (a list).
+        """
         return {"kind": self.KIND, "targets": list(self.targets)}
 
     @classmethod
     def from_meta(cls, meta: dict) -> StrehlMeta:
+        """Read a wire dict.
+
+        Parameters
+        ----------
+        meta : dict
+            Port metadata; ``targets`` may be absent (no targets).
+
+        Returns
+        -------
+        StrehlMeta
+            The contract.
+        """
         return cls(targets=tuple(meta.get("targets") or ()))
