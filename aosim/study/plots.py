@@ -28,12 +28,24 @@ SIZE_IN = (8.0, 5.0)  # curve figures: 800 × 500 px
 
 
 def plot(directory, out=None) -> list[Path]:
-    """Plot a run or a sweep directory; returns the PNG paths written.
+    """Plot a run or a sweep directory.
 
     Parameters
     ----------
-    directory : path holding ``sweep.json`` (a sweep) or ``summary.json`` (a run).
-    out : where the PNGs go (default: ``directory``).
+    directory : str or Path
+        Path holding ``sweep.json`` (a sweep) or ``summary.json`` (a run).
+    out : str or Path, optional
+        Where the PNGs go (default: ``directory``).
+
+    Returns
+    -------
+    list of Path
+        The PNG paths written (each curve figure with its ``NAME.json`` beside it).
+
+    Raises
+    ------
+    AosimError
+        When ``directory`` holds neither file.
     """
     from aosim.errors import AosimError
 
@@ -101,7 +113,20 @@ def _point_label(values: dict) -> str:
 
 
 def plot_sweep(doc: dict, out: Path) -> list[Path]:
-    """``sweep_strehl.png`` and ``sweep_fwhm.png`` from a sweep.json document."""
+    """Plot ``sweep_strehl.png`` and ``sweep_fwhm.png`` from a sweep.json document.
+
+    Parameters
+    ----------
+    doc : dict
+        The ``sweep.json`` document (:func:`aosim.study.sweep.collect`).
+    out : Path
+        Where the PNGs go.
+
+    Returns
+    -------
+    list of Path
+        The two PNG paths.
+    """
     written = []
     n = doc.get("seeds", 1)
     for fig_name, key, ylabel, scale in (
@@ -142,7 +167,25 @@ def _targets(summary: dict) -> list[tuple[str, dict]]:
 
 
 def plot_run(d: Path, out: Path) -> list[Path]:
-    """``psf.png``, ``strehl_vs_iteration.png`` and ``field.png`` of a run directory."""
+    """Plot ``psf.png``, ``strehl_vs_iteration.png`` and ``field.png`` of a run directory.
+
+    Parameters
+    ----------
+    d : Path
+        The run directory (``summary.json`` and FITS).
+    out : Path
+        Where the PNGs go.
+
+    Returns
+    -------
+    list of Path
+        The three PNG paths.
+
+    Raises
+    ------
+    AosimError
+        When the summary has no science targets.
+    """
     summary = json.loads((d / "summary.json").read_text())
     targets = _targets(summary)
     if not targets:

@@ -55,7 +55,30 @@ FIGURES = (
 
 @dataclasses.dataclass(frozen=True)
 class Task:
-    """One run of a sweep: the point (swept values), the seed index and where it writes."""
+    """One run of a sweep: the point (swept values), the seed index and where it writes.
+
+    Parameters
+    ----------
+    key : str
+        12 hex characters of SHA-256 over the manifest text, the overrides and the iterations: the
+        run's directory name.
+    point : int
+        Index of the point in the sweep's Cartesian product.
+    values : dict
+        Swept key to this point's value.
+    seed_index : int
+        Seed index ``s``, 0 … seeds − 1.
+    seed : int
+        The run's seed, the manifest seed plus ``seed_index``.
+    overrides : tuple of str
+        ``KEY=VALUE`` overrides of the run (common sets, swept values, ``run.seed``).
+    iterations : int or None
+        Run length (overrides ``run.iterations``), or None.
+    dir : str
+        The run's directory, ``DIR/runs/<key>``.
+    manifest_text : str
+        The manifest's text, written to the run's ``manifest.toml``.
+    """
 
     key: str
     point: int
@@ -69,7 +92,18 @@ class Task:
 
 
 def split_values(text: str) -> list[str]:
-    """Split ``"1,2,[3,4]"`` at the commas outside brackets and quotes -> ``["1", "2", "[3,4]"]``."""
+    """Split ``"1,2,[3,4]"`` at the commas outside brackets and quotes -> ``["1", "2", "[3,4]"]``.
+
+    Parameters
+    ----------
+    text : str
+        Comma-separated values.
+
+    Returns
+    -------
+    list of str
+        The values, stripped, empty ones dropped.
+    """
     out, depth, quote, cur = [], 0, None, ""
     for ch in text:
         if quote:
@@ -90,7 +124,25 @@ def split_values(text: str) -> list[str]:
 
 
 def parse_over(items: list[str], file: str) -> dict[str, list]:
-    """``["lgs.ring_radius_arcsec=250,450"]`` -> ``{"lgs.ring_radius_arcsec": [250, 450]}`` (TOML values)."""
+    """Parse ``--over`` items: ``["lgs.ring_radius_arcsec=250,450"]`` -> ``{"lgs.ring_radius_arcsec": [250, 450]}``.
+
+    Parameters
+    ----------
+    items : list of str
+        ``KEY=V1,V2,...`` items, values in TOML.
+    file : str
+        The manifest, named in errors.
+
+    Returns
+    -------
+    dict of str to list
+        Swept key to its values, in the order given.
+
+    Raises
+    ------
+    ManifestError
+        For an item without ``=`` or key, a key given twice, or no value.
+    """
     over: dict[str, list] = {}
     for item in items:
         key, sep, text = item.partition("=")
@@ -123,13 +175,29 @@ def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=N
 
     Parameters
     ----------
-    manifest_path : path of the manifest, or the name of a shipped one (``glao-8m``).
-    over : swept key -> values (:func:`parse_over`); points are their Cartesian product, the first key
-        slowest.
-    seeds : number of seeds per point (>= 1).
-    sets : ``--set KEY=VALUE`` overrides common to every run.
-    iterations : run length (overrides ``run.iterations``), or None.
-    out_dir : the sweep's directory.
+    manifest_path : str or Path
+        Path of the manifest, or the name of a shipped one (``glao-8m``).
+    over : dict of str to list
+        Swept key -> values (:func:`parse_over`); points are their Cartesian product, the first
+        key slowest.
+    seeds : int
+        Number of seeds per point (>= 1).
+    sets : sequence of str, default ()
+        ``--set KEY=VALUE`` overrides common to every run.
+    iterations : int, optional
+        Run length (overrides ``run.iterations``), or None.
+    out_dir : str or Path, default "sweep"
+        The sweep's directory.
+
+    Returns
+    -------
+    list of Task
+        One task per point × seed, points in order, seeds within each.
+
+    Raises
+    ------
+    ManifestError
+        For ``seeds`` < 1 or any invalid run, naming the key.
     """
     file = str(manifest_path)
     if seeds < 1:
@@ -158,7 +226,18 @@ def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=N
 
 
 def finished(task: Task) -> dict | None:
-    """The summary of a task's completed run, or None."""
+    """Return the summary of a task's completed run, or None.
+
+    Parameters
+    ----------
+    task : Task
+        The run to look for.
+
+    Returns
+    -------
+    dict or None
+        Its ``summary.json`` when that says status ``completed``; None otherwise (or unreadable).
+    """
     try:
         summary = json.loads((Path(task.dir) / "summary.json").read_text())
     except (OSError, ValueError):
@@ -167,7 +246,18 @@ def finished(task: Task) -> dict | None:
 
 
 def run_task(task: Task) -> dict:
-    """Run one task (in a pool or Dask worker); returns {key, status, error, summary}."""
+    """Run one task (in a pool or Dask worker).
+
+    Parameters
+    ----------
+    task : Task
+        The run; it writes ``manifest.toml``, ``point.json`` and ``log.txt`` into ``task.dir``.
+
+    Returns
+    -------
+    dict
+        ``key``, ``status``, ``error`` (str or None) and ``summary`` (dict or None).
+    """
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from aosim.runtime.launcher import launch
@@ -204,8 +294,24 @@ def run_task(task: Task) -> dict:
 
 
 class SweepProgress:
-    """One line for the whole sweep: runs done, running, failed, elapsed and ETA (the remaining runs at
-    the rate this invocation's runs have finished, ``jobs`` at a time)."""
+    """One progress line for the whole sweep: runs done, running, failed, elapsed and ETA.
+
+    The ETA is the remaining runs at the rate this invocation's runs have finished, ``jobs`` at a
+    time.
+
+    Parameters
+    ----------
+    total : int
+        Runs in the sweep.
+    skipped : int
+        Runs already finished before this invocation.
+    jobs : int
+        Runs at a time.
+    stream : file-like, default sys.stderr
+        Where the line goes; on a terminal it is redrawn in place.
+    enabled : bool, default True
+        Write nothing when False.
+    """
 
     def __init__(self, total: int, skipped: int, jobs: int, stream=sys.stderr, enabled: bool = True):
         self.total, self.skipped, self.jobs, self.stream, self.enabled = total, skipped, jobs, stream, enabled
@@ -214,6 +320,13 @@ class SweepProgress:
         self.tty = getattr(stream, "isatty", lambda: False)()
 
     def line(self) -> str:
+        """Return the progress line.
+
+        Returns
+        -------
+        str
+            Runs done (skipped, failed), running, elapsed and ETA.
+        """
         elapsed = time.monotonic() - self.t0
         todo = self.total - self.skipped - self.done - self.failed
         ran = self.done + self.failed
@@ -226,6 +339,13 @@ class SweepProgress:
         )
 
     def update(self, status: str | None = None) -> None:
+        """Count one finished run and write the line.
+
+        Parameters
+        ----------
+        status : str, optional
+            The run's status (``"completed"`` or a failure); None writes the line only.
+        """
         if status == "completed":
             self.done += 1
         elif status is not None:
@@ -235,6 +355,7 @@ class SweepProgress:
             self.stream.flush()
 
     def close(self) -> None:
+        """End the line on a terminal."""
         if self.enabled and self.tty:
             self.stream.write("\n")
             self.stream.flush()
@@ -282,7 +403,34 @@ def sweep(
     scheduler: str | None = None,
     progress: bool = True,
 ) -> dict:
-    """Run (or resume) a sweep; writes and returns the ``sweep.json`` document."""
+    """Run (or resume) a sweep; write and return the ``sweep.json`` document.
+
+    Parameters
+    ----------
+    manifest_path : str or Path
+        Path of the manifest, or the name of a shipped one.
+    over : dict of str to list
+        Swept key -> values (:func:`parse_over`).
+    seeds : int
+        Number of seeds per point (>= 1).
+    out_dir : str or Path
+        The sweep's directory.
+    jobs : int, default 1
+        Local processes, each one run at a time.
+    sets : sequence of str, default ()
+        ``--set KEY=VALUE`` overrides common to every run.
+    iterations : int, optional
+        Run length (overrides ``run.iterations``), or None.
+    scheduler : str, optional
+        Address of a Dask distributed scheduler; the runs go there instead of a local pool.
+    progress : bool, default True
+        Show the progress line (on stderr).
+
+    Returns
+    -------
+    dict
+        The ``sweep.json`` document (:func:`collect`).
+    """
     out_dir = Path(out_dir)
     tasks = plan(manifest_path, over, seeds, sets, iterations, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -322,7 +470,32 @@ def _stats(values: list) -> dict:
 
 
 def collect(manifest_path, over, seeds, sets, iterations, tasks: list[Task], results: dict) -> dict:
-    """The sweep.json document from the tasks and whatever results exist."""
+    """Build the sweep.json document from the tasks and whatever results exist.
+
+    Parameters
+    ----------
+    manifest_path : str or Path
+        The manifest, as given.
+    over : dict of str to list
+        Swept key -> values.
+    seeds : int
+        Number of seeds per point.
+    sets : sequence of str
+        Overrides common to every run.
+    iterations : int or None
+        Run length, or None.
+    tasks : list of Task
+        Every run of the sweep (:func:`plan`).
+    results : dict
+        Task key to ``run_task``'s result; a task without one is ``"not run"``.
+
+    Returns
+    -------
+    dict
+        The command, every run with its status and summary, and per point and target the mean,
+        standard error of the mean over seeds (ddof = 1, over √n; None with one seed) and values
+        of each figure.
+    """
     runs: list[dict] = []
     points: dict[int, dict] = {}
     for t in tasks:
@@ -371,7 +544,15 @@ def collect(manifest_path, over, seeds, sets, iterations, tasks: list[Task], res
 
 
 def write_outputs(out_dir: Path, doc: dict) -> None:
-    """``sweep.json`` and ``sweep.csv`` (atomically: write, then rename)."""
+    """Write ``sweep.json`` and ``sweep.csv`` (atomically: write, then rename).
+
+    Parameters
+    ----------
+    out_dir : Path
+        The sweep's directory.
+    doc : dict
+        The ``sweep.json`` document (:func:`collect`).
+    """
     write_json_atomic(out_dir / "sweep.json", doc)
     keys = list(doc["over"])
     header = [*keys, "target", "x_arcsec", "y_arcsec", "field_angle_arcsec", "wavelength_m", "n_seeds"]
