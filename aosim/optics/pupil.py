@@ -12,7 +12,22 @@ import numpy as np
 
 
 def pupil_coordinates(n_px: int, pixel_scale_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel-centre coordinates (x, y) in metres, each float64 (n_px, n_px), origin at the centre."""
+    """Return pixel-centre coordinates (x, y) in metres, origin at the centre.
+
+    Parameters
+    ----------
+    n_px : int
+        Pixels across the square grid.
+    pixel_scale_m : float
+        Pixel side (m).
+
+    Returns
+    -------
+    x : ndarray of float64, shape (n_px, n_px)
+        x coordinate of each pixel centre (m), varying along columns.
+    y : ndarray of float64, shape (n_px, n_px)
+        y coordinate of each pixel centre (m), varying along rows.
+    """
     c = (np.arange(n_px, dtype=np.float64) - (n_px - 1) / 2.0) * pixel_scale_m
     y, x = np.meshgrid(c, c, indexing="ij")
     return x, y
@@ -26,20 +41,36 @@ def make_pupil(
     spider_width_m: float = 0.0,
     spider_angle_deg: float = 0.0,
 ) -> np.ndarray:
-    """Binary telescope pupil, float32 (n_px, n_px), 1 inside the clear aperture, 0 elsewhere.
+    """Make a binary telescope pupil, 1 inside the clear aperture, 0 elsewhere.
 
     Parameters
     ----------
-    n_px : pixels across the grid; the pupil pixel scale is ``diameter_m / n_px`` (m).
-    diameter_m : outer diameter D (m); a pixel is clear if its centre lies at radius ≤ D/2.
-    obstruction_ratio : central obstruction diameter / D (dimensionless, 0 ≤ ε < 1); a pixel
-        is blocked if its centre lies at radius < ε·D/2.
-    n_spiders : number of spider arms, each a half-line from the centre; arm k points at
-        angle ``spider_angle_deg + k·360/n_spiders`` (degrees, counter-clockwise from +x).
-        Four arms at 0° make a "+" cross of two full-diameter bars.
-    spider_width_m : full width of each arm (m); a pixel centre closer than half of it to an
-        arm is blocked.
-    spider_angle_deg : angle of the first arm (degrees).
+    n_px : int
+        Pixels across the grid; the pupil pixel scale is ``diameter_m / n_px`` (m).
+    diameter_m : float
+        Outer diameter D (m); a pixel is clear if its centre lies at radius ≤ D/2.
+    obstruction_ratio : float, default 0.0
+        Central obstruction diameter / D (dimensionless, 0 ≤ ε < 1); a pixel is blocked if its
+        centre lies at radius < ε·D/2.
+    n_spiders : int, default 0
+        Number of spider arms, each a half-line from the centre; arm k points at angle
+        ``spider_angle_deg + k·360/n_spiders`` (degrees, counter-clockwise from +x). Four arms at
+        0° make a "+" cross of two full-diameter bars.
+    spider_width_m : float, default 0.0
+        Full width of each arm (m); a pixel centre closer than half of it to an arm is blocked.
+    spider_angle_deg : float, default 0.0
+        Angle of the first arm (degrees).
+
+    Returns
+    -------
+    ndarray of float32, shape (n_px, n_px)
+        The mask, 0 or 1.
+
+    Raises
+    ------
+    ValueError
+        For ``n_px`` < 1, ``diameter_m`` <= 0, ``obstruction_ratio`` outside [0, 1), or a negative
+        spider count or width.
     """
     n_px = int(n_px)
     if n_px < 1:

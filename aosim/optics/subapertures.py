@@ -13,7 +13,7 @@ import numpy as np
 
 
 def valid_subapertures(pupil: np.ndarray, n_subaps: int, valid_threshold: float = 0.5):
-    """Valid-sub-aperture mask and illuminated fractions.
+    """Return the valid-sub-aperture mask and illuminated fractions.
 
     Parameters
     ----------
@@ -21,12 +21,13 @@ def valid_subapertures(pupil: np.ndarray, n_subaps: int, valid_threshold: float 
         Pupil transmission (dimensionless); n a multiple of ``n_subaps``.
     n_subaps : int
         Sub-apertures across the pupil.
-    valid_threshold : float
+    valid_threshold : float, default 0.5
         Minimum mean transmission of a valid sub-aperture (dimensionless, 0 < t <= 1).
 
     Returns
     -------
     valid : ndarray of bool, shape (n_subaps, n_subaps)
+        True where the mean transmission is at least ``valid_threshold``.
     fraction : ndarray of float64, shape (n_subaps, n_subaps)
         Mean transmission of each sub-aperture.
     """
@@ -54,6 +55,11 @@ def row_shards(valid: np.ndarray, count: int) -> list[tuple[int, int]]:
         holds at least one valid sub-aperture, and their valid counts are as equal as whole rows
         allow (cut where the running count is nearest j·n_valid/count). Valid sub-apertures being
         numbered row-major, band j is a contiguous range of the slope vector's sub-apertures.
+
+    Raises
+    ------
+    ValueError
+        When ``count`` is outside 1 … the number of rows holding a valid sub-aperture.
     """
     counts = np.asarray(valid, dtype=bool).sum(axis=1)
     lit = np.flatnonzero(counts)

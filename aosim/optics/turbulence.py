@@ -17,8 +17,11 @@ import numpy as np
 
 @functools.cache
 def _vk_constants() -> tuple[float, float]:
-    """(prefactor of the von Kármán structure function, 2^(1/6) Γ(11/6) / π^(8/3) · (24/5 Γ(6/5))^(5/6);
-    lim x→0 of x^(5/6) K_{5/6}(x) = 2^(-1/6) Γ(5/6)), dimensionless."""
+    """Return the two dimensionless constants of the von Kármán functions.
+
+    (prefactor of the von Kármán structure function, 2^(1/6) Γ(11/6) / π^(8/3) · (24/5 Γ(6/5))^(5/6);
+    lim x→0 of x^(5/6) K_{5/6}(x) = 2^(-1/6) Γ(5/6)), dimensionless.
+    """
     from scipy.special import gamma
 
     return (
@@ -28,12 +31,42 @@ def _vk_constants() -> tuple[float, float]:
 
 
 def r0_at_wavelength(r0_m: float, r0_wavelength_m: float, wavelength_m: float) -> float:
-    """Fried parameter (m) at ``wavelength_m`` given its value ``r0_m`` at ``r0_wavelength_m``."""
+    """Return the Fried parameter at ``wavelength_m`` given its value ``r0_m`` at ``r0_wavelength_m``.
+
+    Parameters
+    ----------
+    r0_m : float
+        Fried parameter (m) at ``r0_wavelength_m``.
+    r0_wavelength_m : float
+        Wavelength of ``r0_m`` (m).
+    wavelength_m : float
+        Wavelength wanted (m).
+
+    Returns
+    -------
+    float
+        Fried parameter (m) at ``wavelength_m``, scaled as λ^(6/5).
+    """
     return float(r0_m * (wavelength_m / r0_wavelength_m) ** (6 / 5))
 
 
 def von_karman_covariance(r_m, r0_m: float, L0_m: float):
-    """Phase covariance B(r) in rad² for separations ``r_m`` (m, any shape); finite L0 only."""
+    """Return the von Kármán phase covariance B(r); finite L0 only.
+
+    Parameters
+    ----------
+    r_m : float or array_like of float
+        Separations (m), any shape.
+    r0_m : float
+        Fried parameter (m) at the wavelength of the phase.
+    L0_m : float
+        Outer scale (m), finite.
+
+    Returns
+    -------
+    ndarray of float64, same shape as ``r_m``
+        B(r) in rad².
+    """
     from scipy.special import kv
 
     _VK_PREFACTOR, _XK0 = _vk_constants()
@@ -46,9 +79,21 @@ def von_karman_covariance(r_m, r0_m: float, L0_m: float):
 
 
 def von_karman_structure_function(r_m, r0_m: float, L0_m: float = np.inf):
-    """Phase structure function D(r) in rad² for separations ``r_m`` (m, any shape).
+    """Return the von Kármán phase structure function D(r).
 
-    L0 = inf gives Kolmogorov's 6.88 (r/r0)^(5/3).
+    Parameters
+    ----------
+    r_m : float or array_like of float
+        Separations (m), any shape.
+    r0_m : float
+        Fried parameter (m) at the wavelength of the phase.
+    L0_m : float, default inf
+        Outer scale (m); inf gives Kolmogorov's 6.88 (r/r0)^(5/3).
+
+    Returns
+    -------
+    ndarray of float64, same shape as ``r_m``
+        D(r) in rad².
     """
     r = np.abs(np.asarray(r_m, dtype=float))
     if not np.isfinite(L0_m):
@@ -63,7 +108,22 @@ def von_karman_structure_function(r_m, r0_m: float, L0_m: float = np.inf):
 
 
 def von_karman_psd(f_per_m, r0_m: float, L0_m: float = np.inf):
-    """Phase power spectral density Φ(f) in rad² m² at spatial frequency ``f_per_m`` (cycles/m)."""
+    """Return the von Kármán phase power spectral density Φ(f).
+
+    Parameters
+    ----------
+    f_per_m : float or array_like of float
+        Spatial frequency (cycles/m), any shape.
+    r0_m : float
+        Fried parameter (m) at the wavelength of the phase.
+    L0_m : float, default inf
+        Outer scale (m); inf gives Kolmogorov.
+
+    Returns
+    -------
+    ndarray of float64, same shape as ``f_per_m``
+        Φ(f) in rad² m².
+    """
     f = np.asarray(f_per_m, dtype=float)
     return 0.022896 * r0_m ** (-5 / 3) * (f**2 + (1.0 / L0_m) ** 2) ** (-11 / 6)
 
@@ -85,14 +145,29 @@ def _one_minus_airy_sq(x):
 
 
 def piston_removed_variance(D_m: float, r0_m: float, L0_m: float = np.inf) -> float:
-    """Piston-removed phase variance (rad²) over a circular pupil of diameter ``D_m`` (m).
+    """Return the piston-removed phase variance over a circular pupil.
 
-    σ² = ∫₀^∞ Φ(f) · (1 − [2 J1(π D f)/(π D f)]²) · 2π f df, with Φ the von Kármán phase PSD
-    of :func:`von_karman_psd` (Fried parameter ``r0_m`` in m at the wavelength of the phase,
-    outer scale ``L0_m`` in m; ``np.inf`` gives Kolmogorov, where σ² → 1.0299 (D/r0)^(5/3),
-    Noll 1976). Evaluated by adaptive quadrature in x = π D f: on [0, 1] with x = t³ (removes the
-    integrable x^(-2/3) singularity of the Kolmogorov case), on [1, X] piecewise, and the tail
-    x > X = 10⁴ in closed form with the filter set to 1 (neglected term < 10⁻¹² relative).
+    Parameters
+    ----------
+    D_m : float
+        Pupil diameter (m).
+    r0_m : float
+        Fried parameter (m) at the wavelength of the phase.
+    L0_m : float, default inf
+        Outer scale (m); ``np.inf`` gives Kolmogorov, where σ² → 1.0299 (D/r0)^(5/3) (Noll 1976).
+
+    Returns
+    -------
+    float
+        σ² in rad².
+
+    Notes
+    -----
+    σ² = ∫₀^∞ Φ(f) · (1 − [2 J1(π D f)/(π D f)]²) · 2π f df, with Φ the von Kármán phase PSD of
+    :func:`von_karman_psd`. Evaluated by adaptive quadrature in x = π D f: on [0, 1] with x = t³
+    (removes the integrable x^(-2/3) singularity of the Kolmogorov case), on [1, X] piecewise,
+    and the tail x > X = 10⁴ in closed form with the filter set to 1 (neglected term < 10⁻¹²
+    relative).
     """
     from scipy.integrate import quad
 
