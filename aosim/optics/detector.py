@@ -35,8 +35,26 @@ import numpy as np
 def star_photons(
     magnitude: float, zero_point_ph_s_m2: float, integration_time_s: float, area_m2: float, throughput: float = 1.0
 ) -> float:
-    """Detected photons per frame from a star: Z·10^(−0.4 m)·τ·t·A (see module doc; units:
-    Z photons s⁻¹ m⁻² for mag 0 in the band, t s, A m², τ dimensionless)."""
+    """Return the detected photons per frame from a star: Z·10^(−0.4 m)·τ·t·A (see module doc).
+
+    Parameters
+    ----------
+    magnitude : float
+        Guide-star magnitude m in the band.
+    zero_point_ph_s_m2 : float
+        Zero point Z: photons s⁻¹ m⁻² of a magnitude-0 star, integrated over the band.
+    integration_time_s : float
+        Integration time t (s).
+    area_m2 : float
+        Collecting area A (m²).
+    throughput : float, default 1.0
+        End-to-end throughput τ, QE included (dimensionless).
+
+    Returns
+    -------
+    float
+        Detected photons (photo-electrons) per frame.
+    """
     return (
         float(zero_point_ph_s_m2)
         * 10.0 ** (-0.4 * float(magnitude))
@@ -55,11 +73,36 @@ def sky_photons_per_pixel(
     zero_point_ph_s_m2: float | None = None,
     sky_ph_s_m2_arcsec2: float | None = None,
 ) -> float:
-    """Detected sky photons per pixel per frame (see module doc).
+    """Return the detected sky photons per pixel per frame (see module doc).
 
-    Give either ``sky_ph_s_m2_arcsec2`` (photons s⁻¹ m⁻² arcsec⁻²) or ``sky_mag_arcsec2``
-    (mag arcsec⁻²) with ``zero_point_ph_s_m2``. pixel_scale_arcsec: arcsec/pixel; t in s;
-    area in m² (full sub-aperture d²); throughput dimensionless.
+    Give either ``sky_ph_s_m2_arcsec2`` or ``sky_mag_arcsec2`` with ``zero_point_ph_s_m2``.
+
+    Parameters
+    ----------
+    pixel_scale_arcsec : float
+        Pixel scale s (arcsec/pixel).
+    integration_time_s : float
+        Integration time t (s).
+    area_m2 : float
+        Collecting area A (m²): a full sub-aperture d².
+    throughput : float, default 1.0
+        End-to-end throughput τ (dimensionless).
+    sky_mag_arcsec2 : float, optional
+        Sky surface brightness μ (mag arcsec⁻²) in the band of ``zero_point_ph_s_m2``.
+    zero_point_ph_s_m2 : float, optional
+        Zero point Z (photons s⁻¹ m⁻² of a magnitude-0 source).
+    sky_ph_s_m2_arcsec2 : float, optional
+        Sky flux S (photons s⁻¹ m⁻² arcsec⁻²); takes precedence over the magnitude.
+
+    Returns
+    -------
+    float
+        Detected sky photons (photo-electrons) per pixel per frame.
+
+    Raises
+    ------
+    ValueError
+        When neither the flux nor the magnitude with a zero point is given.
     """
     if sky_ph_s_m2_arcsec2 is None:
         if sky_mag_arcsec2 is None or zero_point_ph_s_m2 is None:
@@ -78,17 +121,25 @@ def sky_photons_per_pixel(
 class Detector:
     """Per-pixel detector noise model (module doc has the formulas).
 
-    Attributes
+    Parameters
     ----------
-    read_noise_e : Gaussian read noise σ_r, e⁻ rms per pixel per frame.
-    background_e_per_px : sky background b, e⁻ per pixel per frame for a fully illuminated
-        sub-aperture (scaled by each sub-aperture's illuminated fraction f).
-    dark_e_per_px : dark current e⁻ per pixel per frame (not scaled by f).
-    photon_noise : draw Poisson noise on spot + background + dark (default True).
-    gain_e_per_adu : ADU conversion gain g (e⁻/ADU); None → no quantisation.
-    bits : ADC depth (ADU range 0 … 2^bits − 1) when quantising; None → no upper clip.
-    bias_adu : offset added before clipping at 0 (lets negative read noise survive).
-    subtract_background : subtract the known mean level b·f + dark from the output.
+    read_noise_e : float, default 0.0
+        Gaussian read noise σ_r, e⁻ rms per pixel per frame.
+    background_e_per_px : float, default 0.0
+        Sky background b, e⁻ per pixel per frame for a fully illuminated sub-aperture (scaled by
+        each sub-aperture's illuminated fraction f).
+    dark_e_per_px : float, default 0.0
+        Dark current, e⁻ per pixel per frame (not scaled by f).
+    photon_noise : bool, default True
+        Draw Poisson noise on spot + background + dark.
+    gain_e_per_adu : float, optional
+        ADU conversion gain g (e⁻/ADU); None → no quantisation.
+    bits : int, optional
+        ADC depth (ADU range 0 … 2^bits − 1) when quantising; None → no upper clip.
+    bias_adu : float, default 0.0
+        Offset (ADU) added before clipping at 0 (lets negative read noise survive).
+    subtract_background : bool, default True
+        Subtract the known mean level b·f + dark from the output.
     """
 
     read_noise_e: float = 0.0
@@ -101,7 +152,18 @@ class Detector:
     subtract_background: bool = True
 
     def mean_level(self, fraction: np.ndarray | float = 1.0) -> np.ndarray:
-        """Expected background + dark e⁻/pixel, float32 broadcastable to (B, 1, 1)."""
+        """Return the expected background + dark level.
+
+        Parameters
+        ----------
+        fraction : float or ndarray, shape (B,), default 1.0
+            Illuminated fraction f per sub-aperture (dimensionless).
+
+        Returns
+        -------
+        ndarray of float32, shape (B, 1, 1)
+            e⁻ per pixel per frame, b·f + dark; broadcasts against (B, P, P) frames.
+        """
         f = np.asarray(fraction, dtype=np.float32).reshape(-1, 1, 1)
         return (np.float32(self.background_e_per_px) * f + np.float32(self.dark_e_per_px)).astype(np.float32)
 
@@ -113,12 +175,30 @@ class Detector:
         fraction: np.ndarray | float = 1.0,
         out: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Detector frame float32 (B, P, P) in e⁻ from noiseless ``spots`` (B, P, P) in photons.
+        """Expose the detector: noiseless spots in, a detector frame out.
 
-        rng : numpy Generator for every draw (required when ``noise`` and any noise is on).
-        noise : False → the expected image (calibration); no draw, no quantisation.
-        fraction : illuminated fraction f per sub-aperture, scalar or (B,).
-        out : optional float32 (B, P, P) destination.
+        Parameters
+        ----------
+        spots : ndarray of float32, shape (B, P, P)
+            Noiseless spot images in photons (photo-electrons), B sub-apertures of P × P pixels.
+        rng : numpy.random.Generator, optional
+            Generator of every draw (required when ``noise`` and any noise is on).
+        noise : bool, default True
+            False → the expected image (calibration); no draw, no quantisation.
+        fraction : float or ndarray, shape (B,), default 1.0
+            Illuminated fraction f per sub-aperture (dimensionless).
+        out : ndarray of float32, shape (B, P, P), optional
+            Destination; a new array when None.
+
+        Returns
+        -------
+        ndarray of float32, shape (B, P, P)
+            The frame in e⁻ (``out`` when given), less the mean level if ``subtract_background``.
+
+        Raises
+        ------
+        ValueError
+            When noise is on and ``rng`` is None.
         """
         spots = np.asarray(spots, dtype=np.float32)
         if out is None:
