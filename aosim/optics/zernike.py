@@ -88,11 +88,28 @@ _NOLL_C = 0.022896 * 8 * math.pi ** (8 / 3) * math.gamma(14 / 3) / 2 ** (14 / 3)
 
 # ----------------------------------------------------------------------------- indices
 def noll_to_nm(j: int) -> tuple[int, int]:
-    """Radial order n and signed azimuthal order m of Noll index ``j`` (int ≥ 1).
+    """Return the radial order n and signed azimuthal order m of Noll index ``j``.
 
-    m > 0: cos(mθ) term (even j); m < 0: sin(|m|θ) term (odd j); m = 0: rotationally
-    symmetric. Examples: 1 → (0, 0), 2 → (1, 1), 3 → (1, −1), 4 → (2, 0), 5 → (2, −2),
-    6 → (2, 2), 11 → (4, 0).
+    Examples: 1 → (0, 0), 2 → (1, 1), 3 → (1, −1), 4 → (2, 0), 5 → (2, −2), 6 → (2, 2),
+    11 → (4, 0).
+
+    Parameters
+    ----------
+    j : int
+        Noll index, ≥ 1.
+
+    Returns
+    -------
+    n : int
+        Radial order.
+    m : int
+        Signed azimuthal order: m > 0 a cos(mθ) term (even j); m < 0 a sin(|m|θ) term (odd j);
+        m = 0 rotationally symmetric.
+
+    Raises
+    ------
+    ValueError
+        For ``j`` < 1.
     """
     j = int(j)
     if j < 1:
@@ -106,7 +123,25 @@ def noll_to_nm(j: int) -> tuple[int, int]:
 
 
 def nm_to_noll(n: int, m: int) -> int:
-    """Noll index j of radial order ``n`` and signed azimuthal order ``m`` (see :func:`noll_to_nm`)."""
+    """Return the Noll index j of radial order ``n`` and signed azimuthal order ``m``.
+
+    Parameters
+    ----------
+    n : int
+        Radial order, ≥ 0.
+    m : int
+        Signed azimuthal order (see :func:`noll_to_nm`), |m| ≤ n, n − |m| even.
+
+    Returns
+    -------
+    int
+        Noll index j ≥ 1.
+
+    Raises
+    ------
+    ValueError
+        For an invalid (n, m).
+    """
     n, m = int(n), int(m)
     if n < 0 or abs(m) > n or (n - abs(m)) % 2:
         raise ValueError(f"invalid Zernike (n, m) = ({n}, {m})")
@@ -127,9 +162,23 @@ def _radial(n: int, am: int, rho: np.ndarray) -> np.ndarray:
 
 
 def zernike_polynomial(j: int, x, y) -> np.ndarray:
-    """Z_j at normalised coordinates (dimensionless x, y; unit disc ρ ≤ 1), float64, shape of x.
+    """Evaluate Z_j at normalised coordinates.
 
     No masking: values outside the unit disc are the polynomial's continuation.
+
+    Parameters
+    ----------
+    j : int
+        Noll index, ≥ 1.
+    x : float or array_like of float
+        Normalised x (dimensionless; unit disc ρ ≤ 1).
+    y : float or array_like of float
+        Normalised y, same shape as ``x``.
+
+    Returns
+    -------
+    ndarray of float64, shape of ``x``
+        Z_j, dimensionless (unit rms over the unit disc).
     """
     n, m = noll_to_nm(j)
     x = np.asarray(x, dtype=np.float64)
@@ -152,12 +201,40 @@ def zernike_on_grid(
     first: int = 1,
     dtype=np.float32,
 ) -> np.ndarray:
-    """Zernike modes j = first … first + n_modes − 1 on a (grid_px, grid_px) window, (n_modes, M, M).
+    """Sample Zernike modes j = first … first + n_modes − 1 on a square window of M = grid_px pixels.
 
     The disc of diameter ``diameter_m`` (m) is centred at pixel coordinate ((M−1)/2, (M−1)/2);
     pixel (i, k) samples x = (k − (M−1)/2)·pixel_scale_m, y = (i − (M−1)/2)·pixel_scale_m (m);
-    ρ = hypot(x, y)/(D/2). Zero outside ρ ≤ 1 and inside ρ < ``obstruction`` (ratio ε). The
-    values are dimensionless (unit rms over the continuous disc). Memory: n_modes·M² values.
+    ρ = hypot(x, y)/(D/2). Memory: n_modes·M² values.
+
+    Parameters
+    ----------
+    n_modes : int
+        Number of modes, ≥ 0.
+    grid_px : int
+        Pixels M across the window, ≥ 1.
+    pixel_scale_m : float
+        Pixel side (m), > 0.
+    diameter_m : float
+        Disc diameter D (m), > 0.
+    obstruction : float, default 0.0
+        Central obstruction ratio ε, 0 ≤ ε < 1: zero inside ρ < ε.
+    first : int, default 1
+        Noll index of the first mode, ≥ 1.
+    dtype : numpy dtype, default numpy.float32
+        dtype of the result.
+
+    Returns
+    -------
+    ndarray of ``dtype``, shape (n_modes, grid_px, grid_px)
+        The modes, dimensionless (unit rms over the continuous disc); zero outside ρ ≤ 1 and
+        inside ρ < ε.
+
+    Raises
+    ------
+    ValueError
+        For a negative ``n_modes``, ``grid_px`` < 1, ``first`` < 1, a non-positive diameter or
+        pixel scale, or ``obstruction`` outside [0, 1).
     """
     n_modes, grid_px, first = int(n_modes), int(grid_px), int(first)
     if n_modes < 0 or grid_px < 1 or first < 1:
@@ -180,12 +257,26 @@ def zernike_on_grid(
 
 
 def zernike_basis(n_modes: int, n_px: int, obstruction: float = 0.0, first: int = 1) -> np.ndarray:
-    """Zernike modes j = first … first + n_modes − 1 on a pupil of ``n_px`` pixels across, float32
-    (n_modes, n_px, n_px), dimensionless (unit rms over the unit disc), zero outside the disc.
+    """Sample Zernike modes j = first … first + n_modes − 1 on a pupil of ``n_px`` pixels across.
 
     The disc diameter is the full grid (pixel scale D/n_px, as :func:`aosim.optics.pupil.make_pupil`),
-    so ``zernike_basis(k, n)[0] == make_pupil(n, D)`` for any D. ``obstruction``: central
-    obstruction ratio ε (pixels at ρ < ε are 0; modes not re-orthogonalised).
+    so ``zernike_basis(k, n)[0] == make_pupil(n, D)`` for any D.
+
+    Parameters
+    ----------
+    n_modes : int
+        Number of modes.
+    n_px : int
+        Pixels across the pupil grid.
+    obstruction : float, default 0.0
+        Central obstruction ratio ε (pixels at ρ < ε are 0; modes not re-orthogonalised).
+    first : int, default 1
+        Noll index of the first mode.
+
+    Returns
+    -------
+    ndarray of float32, shape (n_modes, n_px, n_px)
+        The modes, dimensionless (unit rms over the unit disc), zero outside the disc.
     """
     n_px = int(n_px)
     return zernike_on_grid(n_modes, n_px, 1.0 / n_px, 1.0, obstruction=obstruction, first=first)
@@ -193,10 +284,19 @@ def zernike_basis(n_modes: int, n_px: int, obstruction: float = 0.0, first: int 
 
 # ----------------------------------------------------------------------------- Kolmogorov statistics
 def zernike_variance(j) -> np.ndarray | float:
-    """Kolmogorov variance ⟨a_j²⟩ of the Noll coefficient j, in (D/r0)^(5/3) rad² (j ≥ 2; j = 1,
-    piston, is infinite for Kolmogorov and returns inf). Scalar or array like ``j``.
+    """Return the Kolmogorov variance ⟨a_j²⟩ of the Noll coefficient j.
 
     Closed form of the module docstring (depends on the radial order n only).
+
+    Parameters
+    ----------
+    j : int or array_like of int
+        Noll index (j ≥ 2; j = 1, piston, is infinite for Kolmogorov and returns inf).
+
+    Returns
+    -------
+    float or ndarray of float64
+        ⟨a_j²⟩ in (D/r0)^(5/3) rad²; a float for a scalar ``j``, else an array of its shape.
     """
     from scipy.special import gammaln
 
@@ -217,15 +317,30 @@ def _kolmogorov_delta1() -> float:
 
 
 def noll_residual(J, method: str = "exact"):
-    """Noll residual variance Δ_J after removing Zernike modes 1 … J from Kolmogorov turbulence,
-    in units of (D/r0)^(5/3) rad² (multiply by (D/r0)^(5/3) for rad² at the wavelength of r0).
+    """Return the Noll residual variance Δ_J after removing Zernike modes 1 … J (Kolmogorov).
 
-    ``method="exact"`` (default): Δ_J = Δ_1 − Σ_{j=2..J} ⟨a_j²⟩ with the exact Δ_1 = 1.03244 from
-    :func:`aosim.optics.turbulence.piston_removed_variance` and ⟨a_j²⟩ from
-    :func:`zernike_variance`; this equals the tail sum Σ_{j>J} ⟨a_j²⟩ (self-consistent, valid
-    for every J). ``method="table"``: Noll 1976 Table IV (Δ_1 = 1.0299) for J ≤ 21 and Noll's
-    asymptotic fit 0.2944 J^(−√3/2) beyond. The table is 0.06–0.5 % below the exact values for
-    J ≤ 21 (it rests on Δ_1 = 1.0299); the fit is within 0.04 % at J = 54. Scalar or array like J.
+    Parameters
+    ----------
+    J : int or array_like of int
+        Number of modes removed, ≥ 1.
+    method : {"exact", "table"}, default "exact"
+        ``"exact"``: Δ_J = Δ_1 − Σ_{j=2..J} ⟨a_j²⟩ with the exact Δ_1 = 1.03244 from
+        :func:`aosim.optics.turbulence.piston_removed_variance` and ⟨a_j²⟩ from
+        :func:`zernike_variance`; this equals the tail sum Σ_{j>J} ⟨a_j²⟩ (self-consistent,
+        valid for every J). ``"table"``: Noll 1976 Table IV (Δ_1 = 1.0299) for J ≤ 21 and Noll's
+        asymptotic fit 0.2944 J^(−√3/2) beyond. The table is 0.06–0.5 % below the exact values
+        for J ≤ 21 (it rests on Δ_1 = 1.0299); the fit is within 0.04 % at J = 54.
+
+    Returns
+    -------
+    float or ndarray of float64
+        Δ_J in units of (D/r0)^(5/3) rad² (multiply by (D/r0)^(5/3) for rad² at the wavelength of
+        r0); a float for a scalar ``J``, else an array of its shape.
+
+    Raises
+    ------
+    ValueError
+        For J < 1 or an unknown ``method``.
     """
     Ja = np.atleast_1d(np.asarray(J, dtype=np.int64))
     if np.any(Ja < 1):
@@ -243,11 +358,34 @@ def noll_residual(J, method: str = "exact"):
 
 
 def von_karman_zernike_variance(j: int, diameter_m: float, r0_m: float, L0_m: float = np.inf) -> float:
-    """Variance ⟨a_j²⟩ (rad², phase at the wavelength of r0) of Noll coefficient j ≥ 2 for von
-    Kármán turbulence of Fried parameter ``r0_m`` (m) and outer scale ``L0_m`` (m) over a pupil of
-    diameter ``diameter_m`` (m): ∫ Φ(f) (n+1) [2 J_{n+1}(πDf)/(πDf)]² 2πf df by quadrature in
-    x = πDf (x = t³ near 0 to tame the tilt's x^(−2/3) singularity). L0 = inf reproduces
-    :func:`zernike_variance` · (D/r0)^(5/3) to ≲ 1e-8 relative.
+    """Return the variance ⟨a_j²⟩ of Noll coefficient j for von Kármán turbulence.
+
+    Parameters
+    ----------
+    j : int
+        Noll index, ≥ 2.
+    diameter_m : float
+        Pupil diameter D (m).
+    r0_m : float
+        Fried parameter (m).
+    L0_m : float, default inf
+        Outer scale (m); inf reproduces :func:`zernike_variance` · (D/r0)^(5/3) to ≲ 1e-8
+        relative.
+
+    Returns
+    -------
+    float
+        ⟨a_j²⟩ in rad² (phase at the wavelength of r0).
+
+    Raises
+    ------
+    ValueError
+        For piston (j = 1).
+
+    Notes
+    -----
+    ∫ Φ(f) (n+1) [2 J_{n+1}(πDf)/(πDf)]² 2πf df by quadrature in x = πDf (x = t³ near 0 to tame
+    the tilt's x^(−2/3) singularity).
     """
     from scipy.integrate import quad
     from scipy.special import jv
@@ -284,11 +422,32 @@ def von_karman_zernike_variance(j: int, diameter_m: float, r0_m: float, L0_m: fl
 
 
 def von_karman_residual(J: int, diameter_m: float, r0_m: float, L0_m: float = np.inf) -> float:
-    """Residual phase variance (rad²) after removing Zernike modes 1 … J (J ≥ 1) of von Kármán
-    turbulence: piston_removed_variance(D, r0, L0) − Σ_{j=2..J} ⟨a_j²⟩(L0). Arguments in metres.
+    """Return the residual phase variance after removing Zernike modes 1 … J of von Kármán turbulence.
 
-    Radial orders share one variance, so the cost is one quadrature per radial order ≤ n(J).
-    For L0 = inf this is noll_residual(J) · (D/r0)^(5/3).
+    piston_removed_variance(D, r0, L0) − Σ_{j=2..J} ⟨a_j²⟩(L0). Radial orders share one variance,
+    so the cost is one quadrature per radial order ≤ n(J). For L0 = inf this is
+    noll_residual(J) · (D/r0)^(5/3).
+
+    Parameters
+    ----------
+    J : int
+        Number of modes removed, ≥ 1.
+    diameter_m : float
+        Pupil diameter D (m).
+    r0_m : float
+        Fried parameter (m).
+    L0_m : float, default inf
+        Outer scale (m).
+
+    Returns
+    -------
+    float
+        Residual variance in rad² (phase at the wavelength of r0).
+
+    Raises
+    ------
+    ValueError
+        For J < 1.
     """
     J = int(J)
     if J < 1:
