@@ -27,19 +27,29 @@ _FLAGS = ("FFTW_ESTIMATE",)
 class FFT2:
     """2-D complex64 DFT of fixed shape (N0, N1), planned once, executed many times.
 
-    Parameters
-    ----------
-    shape : (N0, N1) or N for a square transform (pixels).
-    direction : "forward" (e^{−2πi…}, unnormalised) or "backward" (e^{+2πi…}, × 1/(N0 N1)).
-    nonzero_rows : only rows 0 … nonzero_rows−1 of ``input_array`` are read; the others
-        are treated as zero whatever they hold (default: all N0 rows).
-    transposed_output : if True, ``output_array`` has shape (N1, N0) and holds the
-        transpose of the DFT, output[k1, k0] = X[k0, k1] (saves the final transpose copy);
-        if False (default) ``output_array`` is (N0, N1) with output[k0, k1] = X[k0, k1].
-    threads : FFTW threads (1 by default).
-
     Usage: write into ``input_array`` (complex64 (N0, N1); keep the object, do not rebind it),
     call the plan, read ``output_array``; it is overwritten by the next call.
+
+    Parameters
+    ----------
+    shape : tuple of (int, int) or int
+        (N0, N1), or N for a square transform (pixels).
+    direction : {"forward", "backward"}, default "forward"
+        ``"forward"`` (e^{−2πi…}, unnormalised) or ``"backward"`` (e^{+2πi…}, × 1/(N0 N1)).
+    nonzero_rows : int, optional
+        Only rows 0 … nonzero_rows−1 of ``input_array`` are read; the others are treated as zero
+        whatever they hold (default: all N0 rows).
+    transposed_output : bool, default False
+        If True, ``output_array`` has shape (N1, N0) and holds the transpose of the DFT,
+        output[k1, k0] = X[k0, k1] (saves the final transpose copy); if False ``output_array``
+        is (N0, N1) with output[k0, k1] = X[k0, k1].
+    threads : int, default 1
+        FFTW threads.
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``direction`` or ``nonzero_rows`` outside 1 … N0.
     """
 
     def __init__(
@@ -88,7 +98,13 @@ class FFT2:
         self._scale = np.float32(1.0 / (n0 * n1)) if direction == "backward" else None
 
     def __call__(self) -> np.ndarray:
-        """Transform ``input_array`` into ``output_array`` and return ``output_array``."""
+        """Transform ``input_array`` into ``output_array`` and return ``output_array``.
+
+        Returns
+        -------
+        ndarray of complex64, shape (N0, N1), or (N1, N0) if ``transposed_output``
+            ``output_array``, overwritten by the next call.
+        """
         self._p1.execute()
         np.copyto(self._trans_view, self._pass1_out.T)
         self._p2.execute()
@@ -112,6 +128,22 @@ class PaddedIntensityFFT:
     Usage: write the field, **transposed** (row = x), into ``input_array`` (complex64 (n, n)); call
     with ``out`` (float32 C-contiguous (N, N)) and the scale s; ``out[ky, kx] = s |X[kx, ky]ᵀ|²``,
     i.e. the intensity in the normal orientation (row = y), as ``FFT2(..., transposed_output=True)``.
+
+    Parameters
+    ----------
+    n : int
+        Pixels across the field, 1 ≤ n ≤ N.
+    N : int
+        Pixels across the padded transform.
+    block : int, default 256
+        Output rows per pass-2 batch; the largest divisor of N not above it is used.
+    threads : int, default 1
+        FFTW threads.
+
+    Raises
+    ------
+    ValueError
+        Unless 1 ≤ n ≤ N.
     """
 
     def __init__(self, n: int, N: int, block: int = 256, threads: int = 1):
@@ -132,7 +164,20 @@ class PaddedIntensityFFT:
         self._square = np.empty((b, N), dtype=np.float32)
 
     def __call__(self, out: np.ndarray, scale) -> np.ndarray:
-        """out = scale · |DFT(padded input)|² (float32 (N, N), row = y); returns ``out``."""
+        """Compute out = scale · |DFT(padded input)|² (row = y).
+
+        Parameters
+        ----------
+        out : ndarray of float32, shape (N, N)
+            C-contiguous destination, row = y.
+        scale : float
+            The scale s.
+
+        Returns
+        -------
+        ndarray of float32, shape (N, N)
+            ``out``.
+        """
         n, N, b = self.n, self.N, self.block
         self._rows[:, n:] = 0  # pass 1 ran in place: the padding holds last call's spectrum
         self._p1.execute()
