@@ -32,12 +32,36 @@ FWHM_TO_SIGMA = 1.0 / (2.0 * np.sqrt(2.0 * np.log(2.0)))
 
 
 def pixel_coordinates(P: int) -> np.ndarray:
-    """Pixel-centre coordinates from the image centre: float64 (P,), k − (P − 1)/2 (pixels)."""
+    """Return pixel-centre coordinates from the image centre.
+
+    Parameters
+    ----------
+    P : int
+        Pixels across the image.
+
+    Returns
+    -------
+    ndarray of float64, shape (P,)
+        k − (P − 1)/2 for k = 0 … P − 1 (pixels).
+    """
     return np.arange(P, dtype=np.float64) - (P - 1) / 2.0
 
 
 def moment_matrix(P: int, dtype=np.float32) -> np.ndarray:
-    """(P², 3) matrix whose columns are 1, x, y at each pixel of a flattened (P, P) image."""
+    """Return the matrix whose columns are 1, x, y at each pixel of a flattened (P, P) image.
+
+    Parameters
+    ----------
+    P : int
+        Pixels across the image.
+    dtype : numpy dtype, default numpy.float32
+        dtype of the result.
+
+    Returns
+    -------
+    ndarray of ``dtype``, shape (P², 3)
+        Columns 1, x, y (pixels from the image centre), rows in row-major pixel order.
+    """
     c = pixel_coordinates(P)
     y, x = np.meshgrid(c, c, indexing="ij")
     return np.stack([np.ones(P * P), x.ravel(), y.ravel()], axis=1).astype(dtype)
@@ -52,8 +76,22 @@ def _ratio(sums: np.ndarray, out: np.ndarray) -> np.ndarray:
 
 
 def gaussian_weights(P: int, fwhm_px: float, centres_px: np.ndarray) -> np.ndarray:
-    """Gaussian weights float32 (B, P, P), FWHM ``fwhm_px`` (pixels), peak 1, centred on
-    ``centres_px`` (B, 2) [cx, cy] in pixels from the image centre."""
+    """Return Gaussian weights of peak 1, one per spot.
+
+    Parameters
+    ----------
+    P : int
+        Pixels across each image.
+    fwhm_px : float
+        FWHM of the Gaussian (pixels).
+    centres_px : ndarray of float, shape (B, 2)
+        Centres [cx, cy] in pixels from the image centre.
+
+    Returns
+    -------
+    ndarray of float32, shape (B, P, P)
+        The weights, row = y.
+    """
     c = pixel_coordinates(P)
     centres_px = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
     s2 = 2.0 * (float(fwhm_px) * FWHM_TO_SIGMA) ** 2
@@ -63,7 +101,18 @@ def gaussian_weights(P: int, fwhm_px: float, centres_px: np.ndarray) -> np.ndarr
 
 
 def cog(images: np.ndarray) -> np.ndarray:
-    """Centre of gravity of each spot: float64 (B, 2) [cx, cy] in pixels (see module doc)."""
+    """Return the centre of gravity of each spot (see module doc).
+
+    Parameters
+    ----------
+    images : ndarray, shape (B, P, P)
+        Spot images, any linear unit.
+
+    Returns
+    -------
+    ndarray of float64, shape (B, 2)
+        [cx, cy] in pixels from the image centre; 0 for a spot of total ≤ 0.
+    """
     images = np.asarray(images)
     B, P = images.shape[0], images.shape[-1]
     sums = images.reshape(B, P * P).astype(np.float64) @ moment_matrix(P, np.float64)
@@ -71,16 +120,48 @@ def cog(images: np.ndarray) -> np.ndarray:
 
 
 def thresholded_cog(images: np.ndarray, threshold: float, mode: str = "relative") -> np.ndarray:
-    """Thresholded CoG, float64 (B, 2) pixels: CoG of max(I − t, 0) (t per ``mode``, see
-    module doc: ``"relative"`` → t = threshold·max(I) per spot, ``"absolute"`` → t = threshold
-    in the images' unit). threshold = 0 is the plain CoG."""
+    """Return the thresholded CoG: the CoG of max(I − t, 0), t per ``mode`` (see module doc).
+
+    Parameters
+    ----------
+    images : ndarray, shape (B, P, P)
+        Spot images, any linear unit.
+    threshold : float
+        ``"relative"``: dimensionless fraction of each spot's maximum; ``"absolute"``: a level in
+        the images' unit. threshold = 0 is the plain CoG.
+    mode : {"relative", "absolute"}, default "relative"
+        ``"relative"`` → t = threshold·max(I) per spot, ``"absolute"`` → t = threshold.
+
+    Returns
+    -------
+    ndarray of float64, shape (B, 2)
+        [cx, cy] in pixels from the image centre.
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``mode``.
+    """
     images = np.asarray(images, dtype=np.float64)
     t = _threshold_levels(images, threshold, mode)
     return cog(np.maximum(images - t, 0.0))
 
 
 def weighted_cog(images: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Weighted CoG Σ x W I / Σ W I, float64 (B, 2) pixels; ``weights`` (B, P, P) or (P, P)."""
+    """Return the weighted CoG Σ x W I / Σ W I.
+
+    Parameters
+    ----------
+    images : ndarray, shape (B, P, P)
+        Spot images, any linear unit.
+    weights : ndarray, shape (B, P, P) or (P, P)
+        Weights W (dimensionless).
+
+    Returns
+    -------
+    ndarray of float64, shape (B, 2)
+        [cx, cy] in pixels from the image centre.
+    """
     images = np.asarray(images, dtype=np.float64)
     return cog(images * np.asarray(weights, dtype=np.float64))
 
@@ -96,24 +177,39 @@ def _threshold_levels(images, threshold, mode):
 class Centroider:
     """Preallocated, vectorised centroider for a fixed stack shape (B, P, P), float32 hot path.
 
-    Parameters
-    ----------
-    n_spots : B, number of sub-apertures.
-    P : detector pixels per sub-aperture side.
-    method : "cog", "tcog" (thresholded) or "wcog" (Gaussian-weighted).
-    threshold : for "tcog": dimensionless fraction of each spot's max (``threshold_mode=
-        "relative"``, default) or a level in the images' unit, e⁻ (``"absolute"``).
-    weights_fwhm_px : for "wcog": FWHM of the Gaussian weight (pixels).
-    centres_px : (B, 2) weight centres [cx, cy] (pixels from the image centre); default 0.
-        :meth:`set_centres` changes them (the WFS puts the reference spot positions there).
-    blocks : optional [(start, stop), …] ranges of spots covering 0 … B, summed by one product each
-        instead of one for the whole stack. A float32 GEMM's result for a row depends on the
-        matrix's height (the BLAS picks its kernels by size), so a sensor passes its rows of
-        sub-apertures here: a sensor holding only some of those rows (a shard) then computes their
-        centroids bit for bit as the whole sensor does.
-
     ``__call__(images)`` returns float32 (B, 2) centroids in pixels, overwritten each call;
     the sums are accumulated in float32 by a single (B, P²) @ (P², 3) product.
+
+    Parameters
+    ----------
+    n_spots : int
+        B, number of sub-apertures.
+    P : int
+        Detector pixels per sub-aperture side.
+    method : {"cog", "tcog", "wcog"}, default "cog"
+        ``"cog"``, ``"tcog"`` (thresholded) or ``"wcog"`` (Gaussian-weighted).
+    threshold : float, default 0.0
+        For "tcog": dimensionless fraction of each spot's max (``threshold_mode="relative"``) or
+        a level in the images' unit, e⁻ (``"absolute"``).
+    threshold_mode : {"relative", "absolute"}, default "relative"
+        How ``threshold`` is read.
+    weights_fwhm_px : float, optional
+        For "wcog" (required, > 0): FWHM of the Gaussian weight (pixels).
+    centres_px : ndarray of float, shape (B, 2), optional
+        Weight centres [cx, cy] (pixels from the image centre); default 0. :meth:`set_centres`
+        changes them (the WFS puts the reference spot positions there).
+    blocks : list of (int, int), optional
+        [(start, stop), …] ranges of spots covering 0 … B, summed by one product each instead of
+        one for the whole stack. A float32 GEMM's result for a row depends on the matrix's
+        height (the BLAS picks its kernels by size), so a sensor passes its rows of
+        sub-apertures here: a sensor holding only some of those rows (a shard) then computes
+        their centroids bit for bit as the whole sensor does.
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``method`` or ``threshold_mode``, "wcog" without ``weights_fwhm_px`` > 0,
+        or ``blocks`` that do not cover the B spots.
     """
 
     def __init__(
@@ -151,14 +247,31 @@ class Centroider:
         self.set_centres(np.zeros((B, 2)) if centres_px is None else centres_px)
 
     def set_centres(self, centres_px: np.ndarray) -> None:
-        """Centre the "wcog" weights on ``centres_px`` (B, 2) [cx, cy] pixels."""
+        """Centre the "wcog" weights on ``centres_px``.
+
+        Parameters
+        ----------
+        centres_px : ndarray of float, shape (B, 2)
+            [cx, cy] in pixels from the image centre.
+        """
         self.centres_px = np.array(centres_px, dtype=np.float64).reshape(self.n_spots, 2)
         if self.method == "wcog":
             assert self.weights_fwhm_px is not None  # __init__ refuses "wcog" without it
             self.weights = gaussian_weights(self.P, self.weights_fwhm_px, self.centres_px)
 
     def __call__(self, images: np.ndarray) -> np.ndarray:
-        """Centroids float32 (B, 2) [cx, cy] in pixels of ``images`` float32 (B, P, P)."""
+        """Return the centroids of ``images``.
+
+        Parameters
+        ----------
+        images : ndarray of float32, shape (B, P, P)
+            Spot images, any linear unit.
+
+        Returns
+        -------
+        ndarray of float32, shape (B, 2)
+            [cx, cy] in pixels from the image centre, overwritten by the next call.
+        """
         B, P = self.n_spots, self.P
         if self.method == "cog":
             src = images
