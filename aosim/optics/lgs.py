@@ -46,18 +46,40 @@ def sodium_profile(
     max_angle_step_rad: float | None = None,
     max_baseline_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Sodium profile as discrete scatterers: heights float64 (K,) m and weights float64 (K,), Σ = 1.
+    """Sample the sodium profile as discrete scatterers.
 
     Parameters
     ----------
-    altitude_m : mean altitude H (m) of a Gaussian profile (ignored when ``heights_m`` is given).
-    thickness_m : FWHM (m) of a Gaussian profile centred on H; 0 with no ``heights_m``: one
-        scatterer at H (no elongation).
-    heights_m, weights : an explicit profile, (K,) heights (m, all > 0) and (K,) weights (≥ 0, not all
-        0; normalised here). Weights default to equal.
-    n_samples : samples of the Gaussian over ±4 σ_h; 0 chooses them so that the angular step of the
-        longest line, max_baseline_m · δh / H², is at most ``max_angle_step_rad`` (rad), and at least 21.
-    max_angle_step_rad, max_baseline_m : see ``n_samples`` (rad, m).
+    altitude_m : float
+        Mean altitude H (m) of a Gaussian profile (ignored when ``heights_m`` is given).
+    thickness_m : float, default 0.0
+        FWHM (m) of a Gaussian profile centred on H; 0 with no ``heights_m``: one scatterer at H
+        (no elongation).
+    heights_m : array_like of float, shape (K,), optional
+        An explicit profile's heights (m, all > 0).
+    weights : array_like of float, shape (K,), optional
+        The explicit profile's weights (≥ 0, not all 0; normalised here). Default: equal.
+    n_samples : int, default 0
+        Samples of the Gaussian over ±4 σ_h; 0 chooses them so that the angular step of the
+        longest line, max_baseline_m · δh / H², is at most ``max_angle_step_rad`` (rad), and at
+        least 21 (made odd: one sample at H).
+    max_angle_step_rad : float, optional
+        See ``n_samples`` (rad).
+    max_baseline_m : float, default 0.0
+        See ``n_samples`` (m).
+
+    Returns
+    -------
+    heights : ndarray of float64, shape (K,)
+        Scatterer heights (m above the telescope).
+    weights : ndarray of float64, shape (K,)
+        Relative weights, Σ = 1.
+
+    Raises
+    ------
+    ValueError
+        For mismatched heights and weights, a height ≤ 0, negative or all-zero weights,
+        ``altitude_m`` ≤ 0, or a Gaussian reaching the ground at ±4σ.
     """
     if heights_m is not None and len(heights_m):
         h = np.asarray(heights_m, dtype=np.float64).ravel()
@@ -88,8 +110,24 @@ def sodium_profile(
 
 
 def line_image_offsets(subap_centres_m: np.ndarray, launch_m, heights_m: np.ndarray, altitude_m: float) -> np.ndarray:
-    """Δθ(h) = (r_L − r_s)(1/h − 1/H): float64 (B, K, 2) [x, y] rad, for sub-aperture centres
-    ``subap_centres_m`` (B, 2) [x, y] m, launch position ``launch_m`` (2,) m, heights (K,) m, H m."""
+    """Return the line-image offsets Δθ(h) = (r_L − r_s)(1/h − 1/H) of each sub-aperture.
+
+    Parameters
+    ----------
+    subap_centres_m : ndarray of float, shape (B, 2)
+        Sub-aperture centres r_s, [x, y] (m) in the pupil.
+    launch_m : array_like of float, shape (2,)
+        Launch position r_L, [x, y] (m).
+    heights_m : ndarray of float, shape (K,)
+        Scatterer heights h (m).
+    altitude_m : float
+        Focus altitude H (m).
+
+    Returns
+    -------
+    ndarray of float64, shape (B, K, 2)
+        Δθ as [x, y] (rad, on sky).
+    """
     rs = np.asarray(subap_centres_m, dtype=np.float64).reshape(-1, 2)
     base = np.asarray(launch_m, dtype=np.float64).reshape(1, 2) - rs  # r_L − r_s, (B, 2)
     g = 1.0 / np.asarray(heights_m, dtype=np.float64) - 1.0 / float(altitude_m)  # (K,) 1/m
@@ -97,8 +135,22 @@ def line_image_offsets(subap_centres_m: np.ndarray, launch_m, heights_m: np.ndar
 
 
 def line_image_moments(offsets_rad: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted mean float64 (B, 2) rad and covariance float64 (B, 2, 2) rad² of line images
-    ``offsets_rad`` (B, K, 2) with ``weights`` (K,) (Σ = 1)."""
+    """Return the weighted mean and covariance of line images.
+
+    Parameters
+    ----------
+    offsets_rad : ndarray of float, shape (B, K, 2)
+        Line-image offsets [x, y] (rad).
+    weights : ndarray of float, shape (K,)
+        Weights, Σ = 1.
+
+    Returns
+    -------
+    mean : ndarray of float64, shape (B, 2)
+        Weighted mean offset (rad).
+    covariance : ndarray of float64, shape (B, 2, 2)
+        Weighted covariance (rad²).
+    """
     w = np.asarray(weights, dtype=np.float64)
     mean = np.einsum("k,bki->bi", w, offsets_rad)
     d = offsets_rad - mean[:, None, :]
@@ -106,11 +158,28 @@ def line_image_moments(offsets_rad: np.ndarray, weights: np.ndarray) -> tuple[np
 
 
 def elongation_kernels(offsets_rad: np.ndarray, weights: np.ndarray, N: int, period_rad: float) -> np.ndarray:
-    """Fourier kernels complex64 (B, N, N//2 + 1) of the line images on the real-FFT grid of an
-    (N, N) periodic spot (rows y, columns x; period ``period_rad`` Λ in both axes):
-    K̂_b[my, mx] = Σ_k w_k exp(−2πi (my·Δθy + mx·Δθx)/Λ), my the signed FFT index, mx ≥ 0.
-    ``offsets_rad`` (B, K, 2) [x, y] rad, ``weights`` (K,) with Σ = 1. Computed as one batched
-    product of the separable factors (B, N, K) @ (B, K, N//2 + 1)."""
+    """Return the Fourier kernels of the line images on the real-FFT grid of an (N, N) periodic spot.
+
+    K̂_b[my, mx] = Σ_k w_k exp(−2πi (my·Δθy + mx·Δθx)/Λ), my the signed FFT index, mx ≥ 0 (rows y,
+    columns x). Computed as one batched product of the separable factors
+    (B, N, K) @ (B, K, N//2 + 1).
+
+    Parameters
+    ----------
+    offsets_rad : ndarray of float, shape (B, K, 2)
+        Line-image offsets [x, y] (rad).
+    weights : ndarray of float, shape (K,)
+        Weights, Σ = 1.
+    N : int
+        Samples across the spot grid.
+    period_rad : float
+        Period Λ of the spot in both axes (rad).
+
+    Returns
+    -------
+    ndarray of complex64, shape (B, N, N//2 + 1)
+        K̂_b per sub-aperture.
+    """
     N = int(N)
     my = np.fft.fftfreq(N) * N
     mx = np.fft.rfftfreq(N) * N
@@ -130,12 +199,34 @@ def period_problem(
     period_rad: float,
     phase_oversampling: int,
 ) -> str | None:
-    """Why line images ``offsets_rad`` (B, K, 2) rad would wrap onto the detector, or None.
+    """Say why line images would wrap onto the detector, or return None.
 
     The periodic spot model (period Λ = ``period_rad``, detector field P·s = ``field_of_view_rad``) needs
     max |Δθ| + λ/d ≤ Λ − min(P·s, Λ)/2 over the profile samples of weight ≥ 1 % of the largest, so light
     pushed past the field stop never re-enters the detector from the other side. The message names
     ``phase_oversampling`` and the value that would do (Λ grows with it).
+
+    Parameters
+    ----------
+    offsets_rad : ndarray of float, shape (B, K, 2)
+        Line-image offsets [x, y] (rad).
+    weights : ndarray of float, shape (K,)
+        Profile weights.
+    wavelength_m : float
+        WFS wavelength λ (m).
+    subap_pitch_m : float
+        Sub-aperture side d (m).
+    field_of_view_rad : float
+        Detector field P·s (rad).
+    period_rad : float
+        Spot period Λ (rad).
+    phase_oversampling : int
+        The sensor's phase oversampling, named in the message.
+
+    Returns
+    -------
+    str or None
+        The message, or None when nothing wraps.
     """
     w = np.asarray(weights, dtype=np.float64)
     seen = w >= 0.01 * w.max()
@@ -157,12 +248,26 @@ class SodiumColumn:
 
     Parameters
     ----------
-    altitude_m : mean altitude H (m) where the WFS is focused (and the cone effect is computed).
-    thickness_m : FWHM (m) of a Gaussian profile centred on H (0: thin; ignored with ``heights_m``).
-    heights_m, weights : explicit profile, (K,) heights (m) and (K,) relative weights.
-    launch_m : launch position [x, y] (m) in the pupil, from its centre ([0, 0]: central launch).
+    altitude_m : float
+        Mean altitude H (m) where the WFS is focused (and the cone effect is computed).
+    thickness_m : float, default 0.0
+        FWHM (m) of a Gaussian profile centred on H (0: thin; ignored with ``heights_m``).
+    heights_m : array_like of float, shape (K,), optional
+        Explicit profile heights (m).
+    weights : array_like of float, shape (K,), optional
+        Explicit profile relative weights.
+    launch_m : array_like of float, shape (2,), default (0.0, 0.0)
+        Launch position [x, y] (m) in the pupil, from its centre ([0, 0]: central launch).
 
-    ``elongated`` is False for a thin layer at H (then a sensor skips the convolution entirely).
+    Attributes
+    ----------
+    elongated : bool
+        False for a thin layer at H (then a sensor skips the convolution entirely).
+
+    Raises
+    ------
+    ValueError
+        For ``altitude_m`` ≤ 0 or an invalid profile (see :func:`sodium_profile`).
     """
 
     def __init__(self, altitude_m: float, thickness_m: float = 0.0, heights_m=None, weights=None, launch_m=(0.0, 0.0)):
@@ -179,7 +284,22 @@ class SodiumColumn:
         )
 
     def profile(self, max_angle_step_rad: float | None = None, max_baseline_m: float = 0.0):
-        """(heights (K,) m, weights (K,)) sampled as :func:`sodium_profile` does."""
+        """Sample the profile as :func:`sodium_profile` does.
+
+        Parameters
+        ----------
+        max_angle_step_rad : float, optional
+            Largest angular step of the longest line (rad).
+        max_baseline_m : float, default 0.0
+            Longest baseline (m).
+
+        Returns
+        -------
+        heights : ndarray of float64, shape (K,)
+            Scatterer heights (m).
+        weights : ndarray of float64, shape (K,)
+            Relative weights, Σ = 1.
+        """
         return sodium_profile(
             self.altitude_m,
             self.thickness_m,
@@ -190,9 +310,22 @@ class SodiumColumn:
         )
 
     def offsets(self, subap_centres_m: np.ndarray, max_angle_step_rad: float | None = None):
-        """Line images of sub-apertures at ``subap_centres_m`` (B, 2) m: offsets float64 (B, K, 2) rad
-        and weights (K,) (see :func:`line_image_offsets`); the Gaussian is sampled with an angular step
-        ≤ ``max_angle_step_rad`` (rad) on the longest baseline."""
+        """Return the line images of sub-apertures (see :func:`line_image_offsets`).
+
+        Parameters
+        ----------
+        subap_centres_m : ndarray of float, shape (B, 2)
+            Sub-aperture centres [x, y] (m).
+        max_angle_step_rad : float, optional
+            The Gaussian is sampled with an angular step ≤ this (rad) on the longest baseline.
+
+        Returns
+        -------
+        offsets : ndarray of float64, shape (B, K, 2)
+            Line-image offsets [x, y] (rad).
+        weights : ndarray of float64, shape (K,)
+            Relative weights, Σ = 1.
+        """
         base = np.hypot(*(np.asarray(subap_centres_m, np.float64).reshape(-1, 2) - self.launch_m).T).max()
         h, w = self.profile(max_angle_step_rad, float(base))
         return line_image_offsets(subap_centres_m, self.launch_m, h, self.altitude_m), w
