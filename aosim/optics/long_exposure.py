@@ -65,10 +65,23 @@ def _lens_area(a: float, b: float, d: np.ndarray) -> np.ndarray:
 
 
 def telescope_otf(u_m, diameter_m: float, obstruction_ratio: float = 0.0) -> np.ndarray:
-    """Diffraction OTF T(u) of an annular pupil at baselines ``u_m`` (m, any shape), T(0) = 1.
+    """Return the diffraction OTF T(u) of an annular pupil, T(0) = 1.
 
     Exact geometric autocorrelation of the annulus (outer radius D/2, inner ε D/2).
-    ``diameter_m = inf`` gives T ≡ 1 (no telescope diffraction).
+
+    Parameters
+    ----------
+    u_m : float or array_like of float
+        Baselines (m), any shape.
+    diameter_m : float
+        Outer diameter D (m); inf gives T ≡ 1 (no telescope diffraction).
+    obstruction_ratio : float, default 0.0
+        Central obstruction ε (diameter / D, dimensionless).
+
+    Returns
+    -------
+    ndarray of float64, shape of ``u_m``
+        T(u), dimensionless.
     """
     u = np.abs(np.asarray(u_m, dtype=np.float64))
     if math.isinf(diameter_m):
@@ -81,9 +94,21 @@ def telescope_otf(u_m, diameter_m: float, obstruction_ratio: float = 0.0) -> np.
 
 
 def obstructed_airy(theta_ld, obstruction_ratio: float = 0.0) -> np.ndarray:
-    """Annular-pupil diffraction PSF normalised to 1 at θ = 0; θ in units of λ/D (any shape).
+    """Return the annular-pupil diffraction PSF normalised to 1 at θ = 0.
 
     I(x) = [2J1(x)/x − ε² 2J1(εx)/(εx)]² / (1 − ε²)², x = π θ D/λ.
+
+    Parameters
+    ----------
+    theta_ld : float or array_like of float
+        Angle θ in units of λ/D, any shape.
+    obstruction_ratio : float, default 0.0
+        Central obstruction ε (dimensionless).
+
+    Returns
+    -------
+    ndarray of float64, shape of ``theta_ld``
+        I(θ), dimensionless.
     """
     x = np.pi * np.asarray(theta_ld, dtype=np.float64)
     e = obstruction_ratio
@@ -98,16 +123,38 @@ def obstructed_airy(theta_ld, obstruction_ratio: float = 0.0) -> np.ndarray:
 
 
 def obstructed_airy_fwhm(obstruction_ratio: float = 0.0) -> float:
-    """FWHM (λ/D) of the annular-pupil diffraction PSF (1.029 for ε = 0)."""
+    """Return the FWHM of the annular-pupil diffraction PSF (1.029 λ/D for ε = 0).
+
+    Parameters
+    ----------
+    obstruction_ratio : float, default 0.0
+        Central obstruction ε (dimensionless).
+
+    Returns
+    -------
+    float
+        FWHM in units of λ/D.
+    """
     return 2.0 * scipy.optimize.brentq(lambda t: obstructed_airy(t, obstruction_ratio) - 0.5, 0.1, 1.0, xtol=1e-13)
 
 
 def obstructed_airy_encircled_energy(theta_ld, obstruction_ratio: float = 0.0) -> np.ndarray | float:
-    """Encircled energy fraction of the annular Airy pattern within radius θ (λ/D): the shape of
-    ``theta_ld`` (any), a float for a scalar θ.
+    """Return the encircled energy fraction of the annular Airy pattern within radius θ.
 
     Mahajan's formula: EE = [1 − J0²(x) − J1²(x) + ε²(1 − J0²(εx) − J1²(εx))
     − 4ε ∫_0^x J1(t) J1(εt)/t dt] / (1 − ε²), x = π θ D/λ.
+
+    Parameters
+    ----------
+    theta_ld : float or array_like of float
+        Radius θ in units of λ/D, any shape.
+    obstruction_ratio : float, default 0.0
+        Central obstruction ε (dimensionless).
+
+    Returns
+    -------
+    float or ndarray of float64
+        Energy fraction (0 … 1): the shape of ``theta_ld``, a float for a scalar θ.
     """
     e = obstruction_ratio
     xs = np.pi * np.atleast_1d(np.asarray(theta_ld, dtype=np.float64))
@@ -196,10 +243,34 @@ class _LongExposure:
 def long_exposure_psf(
     theta_rad, diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9
 ) -> np.ndarray:
-    """Exact von Kármán long-exposure PSF at angles ``theta_rad`` (rad, any shape), in sr⁻¹.
+    """Return the exact von Kármán long-exposure PSF, normalised to ∫ PSF dΩ = 1.
 
-    Normalised to unit integral over the sky (∫ PSF dΩ = 1). ``r0_m`` at ``r0_wavelength_m``;
-    ``L0_m`` may be inf (Kolmogorov); ``diameter_m`` may be inf (no telescope diffraction).
+    Parameters
+    ----------
+    theta_rad : float or array_like of float
+        Angles from the axis (rad), any shape.
+    diameter_m : float
+        Telescope diameter D (m); inf gives no telescope diffraction.
+    obstruction_ratio : float
+        Central obstruction ε (diameter / D, dimensionless).
+    wavelength_m : float
+        Wavelength λ of the PSF (m).
+    r0_m : float
+        Fried parameter (m) at ``r0_wavelength_m``.
+    L0_m : float
+        Outer scale (m); inf gives Kolmogorov.
+    r0_wavelength_m : float, default 500e-9
+        Wavelength of ``r0_m`` (m).
+
+    Returns
+    -------
+    ndarray of float64, shape of ``theta_rad``
+        PSF in sr⁻¹.
+
+    Raises
+    ------
+    ValueError
+        For an infinite D with weak turbulence (a coherent delta core).
     """
     le = _LongExposure(diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m)
     return le.psf(theta_rad)
@@ -208,7 +279,30 @@ def long_exposure_psf(
 def long_exposure_otf(
     u_m, diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9
 ) -> np.ndarray:
-    """OTF_LE(u) = T(u) exp(−D_φ(u)/2) at baselines ``u_m`` = λ f (m, any shape); OTF(0) = 1."""
+    """Return the long-exposure OTF_LE(u) = T(u) exp(−D_φ(u)/2); OTF(0) = 1.
+
+    Parameters
+    ----------
+    u_m : float or array_like of float
+        Baselines u = λ f (m), any shape.
+    diameter_m : float
+        Telescope diameter D (m); inf gives no telescope diffraction.
+    obstruction_ratio : float
+        Central obstruction ε (diameter / D, dimensionless).
+    wavelength_m : float
+        Wavelength λ of the PSF (m).
+    r0_m : float
+        Fried parameter (m) at ``r0_wavelength_m``.
+    L0_m : float
+        Outer scale (m); inf gives Kolmogorov.
+    r0_wavelength_m : float, default 500e-9
+        Wavelength of ``r0_m`` (m).
+
+    Returns
+    -------
+    ndarray of float64, shape of ``u_m``
+        OTF_LE(u), dimensionless.
+    """
     r0 = r0_at_wavelength(r0_m, r0_wavelength_m, wavelength_m)
     return telescope_otf(u_m, diameter_m, obstruction_ratio) * np.exp(
         -0.5 * von_karman_structure_function(u_m, r0, L0_m)
@@ -218,7 +312,28 @@ def long_exposure_otf(
 def long_exposure_fwhm_arcsec(
     diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9
 ) -> float:
-    """FWHM (arcsec) of the exact von Kármán long-exposure PSF (see module docstring)."""
+    """Return the FWHM of the exact von Kármán long-exposure PSF (see module docstring).
+
+    Parameters
+    ----------
+    diameter_m : float
+        Telescope diameter D (m); inf gives no telescope diffraction.
+    obstruction_ratio : float
+        Central obstruction ε (diameter / D, dimensionless).
+    wavelength_m : float
+        Wavelength λ of the PSF (m).
+    r0_m : float
+        Fried parameter (m) at ``r0_wavelength_m``.
+    L0_m : float
+        Outer scale (m); inf gives Kolmogorov.
+    r0_wavelength_m : float, default 500e-9
+        Wavelength of ``r0_m`` (m).
+
+    Returns
+    -------
+    float
+        FWHM (arcsec).
+    """
     le = _LongExposure(diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m)
     return le.fwhm_rad() * RAD_TO_ARCSEC
 
@@ -226,9 +341,34 @@ def long_exposure_fwhm_arcsec(
 def long_exposure_strehl(
     diameter_m, obstruction_ratio, wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9
 ) -> float:
-    """Peak Strehl of the long-exposure PSF: PSF_LE(0)/PSF_diffraction(0) (dimensionless).
+    """Return the peak Strehl of the long-exposure PSF: PSF_LE(0)/PSF_diffraction(0).
 
-    = ∫ T e^{−D_φ/2} u du / ∫ T u du; ≈ (r0/D)² for D ≫ r0 and L0 = inf. Finite D only.
+    = ∫ T e^{−D_φ/2} u du / ∫ T u du; ≈ (r0/D)² for D ≫ r0 and L0 = inf.
+
+    Parameters
+    ----------
+    diameter_m : float
+        Telescope diameter D (m), finite.
+    obstruction_ratio : float
+        Central obstruction ε (diameter / D, dimensionless).
+    wavelength_m : float
+        Wavelength λ of the PSF (m).
+    r0_m : float
+        Fried parameter (m) at ``r0_wavelength_m``.
+    L0_m : float
+        Outer scale (m); inf gives Kolmogorov.
+    r0_wavelength_m : float, default 500e-9
+        Wavelength of ``r0_m`` (m).
+
+    Returns
+    -------
+    float
+        Strehl ratio (dimensionless).
+
+    Raises
+    ------
+    ValueError
+        For an infinite diameter.
     """
     if math.isinf(diameter_m):
         raise ValueError("the Strehl ratio needs a finite diameter")
@@ -237,17 +377,53 @@ def long_exposure_strehl(
 
 
 def kolmogorov_fwhm_arcsec(wavelength_m, r0_m, r0_wavelength_m: float = 500e-9) -> float:
-    """Seeing FWHM ε0 = 0.976 λ/r0 (arcsec), infinite telescope, L0 = inf (Fried/Dierickx)."""
+    """Return the seeing FWHM ε0 = 0.976 λ/r0, infinite telescope, L0 = inf (Fried/Dierickx).
+
+    Parameters
+    ----------
+    wavelength_m : float
+        Wavelength λ of the PSF (m).
+    r0_m : float
+        Fried parameter (m) at ``r0_wavelength_m``.
+    r0_wavelength_m : float, default 500e-9
+        Wavelength of ``r0_m`` (m).
+
+    Returns
+    -------
+    float
+        ε0 (arcsec).
+    """
     r0 = r0_at_wavelength(r0_m, r0_wavelength_m, wavelength_m)
     return KOLMOGOROV_FWHM * wavelength_m / r0 * RAD_TO_ARCSEC
 
 
 def tokovinin_fwhm_arcsec(wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500e-9) -> float:
-    """Tokovinin (2002, PASP 114, 1156) approximation of the von Kármán seeing FWHM (arcsec).
+    """Return Tokovinin's (2002, PASP 114, 1156) approximation of the von Kármán seeing FWHM.
 
     ε_vK ≈ ε0 √(1 − 2.183 (r0/L0)^0.356), r0 at λ, infinite telescope. A fit good to a few %
     for L0/r0 ≳ 20; use it as a cross-check only, the exact value is
     :func:`long_exposure_fwhm_arcsec`.
+
+    Parameters
+    ----------
+    wavelength_m : float
+        Wavelength λ of the PSF (m).
+    r0_m : float
+        Fried parameter (m) at ``r0_wavelength_m``.
+    L0_m : float
+        Outer scale (m).
+    r0_wavelength_m : float, default 500e-9
+        Wavelength of ``r0_m`` (m).
+
+    Returns
+    -------
+    float
+        ε_vK (arcsec).
+
+    Raises
+    ------
+    ValueError
+        When r0/L0 is too large for the formula.
     """
     r0 = r0_at_wavelength(r0_m, r0_wavelength_m, wavelength_m)
     arg = 1.0 - 2.183 * (r0 / L0_m) ** 0.356
@@ -259,14 +435,40 @@ def tokovinin_fwhm_arcsec(wavelength_m, r0_m, L0_m, r0_wavelength_m: float = 500
 def sampled_long_exposure_psf(
     pupil, pupil_pixel_scale_m, wavelength_m, r0_m, L0_m, fft_size: int, r0_wavelength_m: float = 500e-9
 ) -> np.ndarray:
-    """Expected long-exposure PSF of the *sampled* model, float64 (N, N), unit sum.
+    """Return the expected long-exposure PSF of the *sampled* model.
 
-    What an FFT imager (:class:`services.science.imaging.PSFImager` geometry: pupil (n, n)
-    at ``pupil_pixel_scale_m`` m/pixel, FFT size N ≥ 2n − 1, zero frequency at (N//2, N//2))
-    averages to over infinitely many exact von Kármán screens sampled at the pupil pixels:
+    What an FFT imager (:class:`services.science.imaging.PSFImager` geometry) averages to over
+    infinitely many exact von Kármán screens sampled at the pupil pixels:
     E|F|² = DFT of [pupil autocorrelation(lag) · exp(−D_φ(|lag|·dx)/2)]. Its difference from
     the continuous theory is the discretisation (pupil pixels, periodic PSF) error of the
     simulation, separate from the statistical one.
+
+    Parameters
+    ----------
+    pupil : ndarray, shape (n, n)
+        Pupil transmission (dimensionless).
+    pupil_pixel_scale_m : float
+        Pupil pixel side dx (m/pixel).
+    wavelength_m : float
+        Wavelength λ of the PSF (m).
+    r0_m : float
+        Fried parameter (m) at ``r0_wavelength_m``.
+    L0_m : float
+        Outer scale (m); inf gives Kolmogorov.
+    fft_size : int
+        FFT size N ≥ 2n − 1.
+    r0_wavelength_m : float, default 500e-9
+        Wavelength of ``r0_m`` (m).
+
+    Returns
+    -------
+    ndarray of float64, shape (N, N)
+        The PSF, unit sum, zero frequency at (N//2, N//2).
+
+    Raises
+    ------
+    ValueError
+        For ``fft_size`` < 2n − 1.
     """
     P = np.asarray(pupil, dtype=np.float64)
     n = P.shape[0]
