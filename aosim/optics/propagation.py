@@ -31,7 +31,16 @@ from aosim.optics.units import ARCSEC
 
 
 class FootprintError(ParamError, ValueError):
-    """A pupil footprint leaves its layer's window (a ValueError and an aosim ParamError)."""
+    """A pupil footprint leaves its layer's window (a ValueError and an aosim ParamError).
+
+    Parameters
+    ----------
+    key : str
+        The message, or the parameter's dotted path when ``expected`` is given (as
+        :class:`aosim.errors.ParamError`).
+    expected : str, optional
+        What the parameter should have been.
+    """
 
 
 _scratch = threading.local()
@@ -55,9 +64,24 @@ def _split(coord: float) -> tuple[int, float]:
 
 
 def layer_windows(flat: np.ndarray, sizes_px) -> list[np.ndarray]:
-    """Views (M_ℓ, M_ℓ) into a flat stack of square windows stored one after the other.
+    """Return views into a flat stack of square windows stored one after the other.
 
-    flat : (Σ M_ℓ²,) array; sizes_px : the M_ℓ (px). Raises ValueError if the sizes do not add up.
+    Parameters
+    ----------
+    flat : ndarray, shape (Σ M_ℓ²,)
+        The windows, each row-major, one after the other.
+    sizes_px : sequence of int
+        The M_ℓ (px), one per window.
+
+    Returns
+    -------
+    list of ndarray, shape (M_ℓ, M_ℓ)
+        One view per window, in order.
+
+    Raises
+    ------
+    ValueError
+        If the sizes do not add up (or one is < 1, or ``flat`` is not 1-D).
     """
     sizes = [int(m) for m in sizes_px]
     if any(m < 1 for m in sizes) or flat.ndim != 1 or flat.size != sum(m * m for m in sizes):
@@ -81,32 +105,51 @@ def path_opd(
     rows: tuple[int, int] | None = None,
     accumulate: bool = False,
 ) -> np.ndarray:
-    """Sum of the layers' OPD along one line of sight, float32 (n_out, n_out), metres.
+    """Sum the layers' OPD along one line of sight.
 
     Parameters
     ----------
-    layers : float32 (L, M, M) OPD windows in metres (row = y, column = x), or a sequence of L
-        square windows (M_ℓ, M_ℓ) of different sizes; a single (M, M) window is accepted as L = 1.
-    heights_m : (L,) layer altitudes h (m) above the pupil.
-    offsets_px : (L, 2) fractional offsets [ox, oy] in pixels, in [0, 1), of each window.
-    pixel_scale_m : layer and pupil pixel scale (m/pixel).
-    direction_rad : (2,) source direction [θx, θy] on sky (radians).
-    n_out : pupil size in pixels; the output is (n_out, n_out).
-    out : optional float32 C-contiguous (n_out, n_out) array to write into; with it, a
-        star (H = inf) allocates nothing per call (a per-thread scratch array is reused).
-    source_altitude_m : source altitude H (m); ``inf`` (default) for a star. A finite H
-        (laser guide star, cone effect) shrinks each footprint by s = 1 − h/H about the
-        line of sight; that path uses gathered indices and allocates temporaries.
-    rows : optional (a, b): compute only output rows a … b − 1 (the others are 0), bit for bit
-        as in the whole (every output pixel is interpolated on its own); the footprint is checked
-        for the whole pupil. A shard of a WFS needs only the rows of its sub-apertures.
-    accumulate : if True, add to what ``out`` holds instead of starting from 0 (the layers are added
-        in the same order, so ``out`` holding the sum of layers 0 … k − 1 and ``layers[k:]`` given
+    layers : ndarray of float32, shape (L, M, M), or sequence of ndarray, shape (M_ℓ, M_ℓ)
+        OPD windows in metres (row = y, column = x), or a sequence of L square windows of
+        different sizes; a single (M, M) window is accepted as L = 1.
+    heights_m : array_like of float, shape (L,)
+        Layer altitudes h (m) above the pupil.
+    offsets_px : array_like of float, shape (L, 2)
+        Fractional offsets [ox, oy] in pixels, in [0, 1), of each window.
+    pixel_scale_m : float
+        Layer and pupil pixel scale (m/pixel).
+    direction_rad : array_like of float, shape (2,)
+        Source direction [θx, θy] on sky (radians).
+    n_out : int
+        Pupil size in pixels; the output is (n_out, n_out).
+    out : ndarray of float32, shape (n_out, n_out), optional
+        C-contiguous array to write into; with it, a star (H = inf) allocates nothing per call
+        (a per-thread scratch array is reused).
+    source_altitude_m : float, default inf
+        Source altitude H (m); ``inf`` for a star. A finite H (laser guide star, cone effect)
+        shrinks each footprint by s = 1 − h/H about the line of sight; that path uses gathered
+        indices and allocates temporaries.
+    rows : tuple of (int, int), optional
+        (a, b): compute only output rows a … b − 1 (the others are 0), bit for bit as in the
+        whole (every output pixel is interpolated on its own); the footprint is checked for the
+        whole pupil. A shard of a WFS needs only the rows of its sub-apertures.
+    accumulate : bool, default False
+        If True, add to what ``out`` holds instead of starting from 0 (the layers are added in
+        the same order, so ``out`` holding the sum of layers 0 … k − 1 and ``layers[k:]`` given
         here is bit for bit the sum of all of them).
 
-    Returns ``out`` (or a new array). Raises :class:`FootprintError` (a ``ValueError``)
-    naming the layer if any interpolation support pixel falls outside the window, and
-    ``ValueError`` for inconsistent shapes or h ≥ H.
+    Returns
+    -------
+    ndarray of float32, shape (n_out, n_out)
+        The OPD in metres: ``out``, or a new array.
+
+    Raises
+    ------
+    FootprintError
+        (a ``ValueError``) naming the layer if any interpolation support pixel falls outside the
+        window.
+    ValueError
+        For inconsistent shapes or h ≥ H.
     """
     layers = _checked_layers(layers)
     n_layers = len(layers)
@@ -264,13 +307,33 @@ def sum_stacks(
     source_altitude_m: float = math.inf,
     rows: tuple[int, int] | None = None,
 ) -> np.ndarray:
-    """OPD (m) along one line of sight through several layer stacks (atmosphere, DM surfaces).
+    """Sum the OPD along one line of sight through several layer stacks (atmosphere, DM surfaces).
 
-    stacks : iterable of (layers (L, M, M) float32, heights_m (L,), offsets_px (L, 2) or None);
-        None entries are skipped (e.g. a delayed DM surface before its first frame).
-    out, scratch : float32 (n_out, n_out) destination and work array (allocated by the caller once).
-    rows : optional (a, b): only output rows a … b − 1 (see :func:`path_opd`).
-    Returns ``out`` = Σ over stacks of :func:`path_opd`.
+    Parameters
+    ----------
+    stacks : iterable of tuple or None
+        (layers (L, M, M) float32, heights_m (L,), offsets_px (L, 2) or None) per stack, as
+        :func:`path_opd` takes them; None entries are skipped (e.g. a delayed DM surface before
+        its first frame).
+    pixel_scale_m : float
+        Layer and pupil pixel scale (m/pixel).
+    direction_rad : array_like of float, shape (2,)
+        Source direction [θx, θy] on sky (radians).
+    n_out : int
+        Pupil size in pixels.
+    out : ndarray of float32, shape (n_out, n_out)
+        Destination (allocated by the caller once).
+    scratch : ndarray of float32, shape (n_out, n_out)
+        Work array (allocated by the caller once).
+    source_altitude_m : float, default inf
+        Source altitude H (m); ``inf`` for a star.
+    rows : tuple of (int, int), optional
+        (a, b): only output rows a … b − 1 (see :func:`path_opd`).
+
+    Returns
+    -------
+    ndarray of float32, shape (n_out, n_out)
+        ``out`` = Σ over stacks of :func:`path_opd`, metres.
     """
     out[...] = 0.0
     for stack in stacks:
@@ -303,15 +366,38 @@ def sum_stacks_many(
     source_altitude_m: float = math.inf,
     rows: tuple[int, int] | None = None,
 ) -> np.ndarray:
-    """OPDs (m) along several lines of sight through the same layer stacks, float32 (K, n_out, n_out).
+    """Sum the OPDs along several lines of sight through the same layer stacks.
 
     ``out[d]`` is bit for bit ``sum_stacks(stacks, pixel_scale_m, directions[d], n_out, ...)``; what does
     not depend on the direction is done once: a stack's leading layers at h = 0 (no shift and, for a
     guide star at any altitude, no cone scaling), e.g. the ground layer and a ground-conjugate DM.
 
-    stacks : as :func:`sum_stacks`; directions : K source directions [θx, θy] (radians);
-    out : float32 C-contiguous (K, n_out, n_out); rows : optional (a, b), see :func:`path_opd`.
-    Returns ``out``.
+    Parameters
+    ----------
+    stacks : iterable of tuple or None
+        As :func:`sum_stacks`.
+    pixel_scale_m : float
+        Layer and pupil pixel scale (m/pixel).
+    directions : sequence of array_like of float, shape (K, 2)
+        K source directions [θx, θy] (radians).
+    n_out : int
+        Pupil size in pixels.
+    out : ndarray of float32, shape (K, n_out, n_out)
+        C-contiguous destination.
+    source_altitude_m : float, default inf
+        Source altitude H (m); ``inf`` for a star.
+    rows : tuple of (int, int), optional
+        (a, b), see :func:`path_opd`.
+
+    Returns
+    -------
+    ndarray of float32, shape (K, n_out, n_out)
+        ``out``, OPDs in metres.
+
+    Raises
+    ------
+    ValueError
+        If ``out`` is not float32 (K, n_out, n_out).
     """
     K = len(directions)
     if out.shape != (K, n_out, n_out) or out.dtype != np.float32:
@@ -379,10 +465,21 @@ def sum_stacks_many(
 
 
 def stack_of(frame):
-    """(layers, heights, offsets) of a runtime layer frame (array + meta), or None.
+    """Return (layers, heights, offsets) of a runtime layer frame (array + meta), or None.
 
-    layers is the frame's (L, M, M) array, or the list of its windows when the frame is a flat
-    stack with ``sizes_px`` in its meta (see :func:`layer_windows`)."""
+    Parameters
+    ----------
+    frame : InputFrame or None
+        A layer frame whose meta holds ``heights_m`` and optionally ``offsets_px`` and
+        ``sizes_px``.
+
+    Returns
+    -------
+    tuple or None
+        (layers, heights_m (L,), offsets_px (L, 2) or None): layers is the frame's (L, M, M)
+        array, or the list of its windows when the frame is a flat stack with ``sizes_px`` in its
+        meta (see :func:`layer_windows`). None for a None frame.
+    """
     if frame is None:
         return None
     meta = frame.meta
@@ -394,11 +491,28 @@ def stack_of(frame):
 def check_footprint(
     layer_specs, position_arcsec, n_pupil: int, pixel_scale_m: float, what: str, source_altitude_m: float = math.inf
 ) -> None:
-    """Raise ParamError if a line of sight at ``position_arcsec`` ([x, y]) leaves any layer window.
+    """Raise ParamError if a line of sight at ``position_arcsec`` leaves any layer window.
 
-    layer_specs : PortSpec-like objects with ``shape`` (..., M, M) (or a flat stack with
-    ``sizes_px`` in ``meta``) and ``meta`` holding ``heights_m`` and ``pixel_scale_m``; ``what``
-    names the path in the message.
+    Parameters
+    ----------
+    layer_specs : iterable of PortSpec or None
+        PortSpec-like objects with ``shape`` (..., M, M) (or a flat stack with ``sizes_px`` in
+        ``meta``) and ``meta`` holding ``heights_m`` and ``pixel_scale_m``; None entries skipped.
+    position_arcsec : sequence of float, shape (2,)
+        Direction [x, y] of the line of sight (arcsec).
+    n_pupil : int
+        Pupil size in pixels.
+    pixel_scale_m : float
+        Pupil pixel scale (m/pixel); the layers must have the same.
+    what : str
+        Names the path in the message.
+    source_altitude_m : float, default inf
+        Source altitude H (m); ``inf`` for a star.
+
+    Raises
+    ------
+    ParamError
+        When the pixel scales differ or the footprint leaves a window.
     """
     for spec in layer_specs or []:
         if spec is None:
