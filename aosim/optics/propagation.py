@@ -47,7 +47,7 @@ _scratch = threading.local()
 
 
 def _scratch_buffer(shape: tuple[int, int], name: str = "") -> np.ndarray:
-    """A float32 scratch array of ``shape``, allocated once per thread, ``name`` and shape."""
+    """Return a float32 scratch array of ``shape``, allocated once per thread, ``name`` and shape."""
     store = getattr(_scratch, "buffers", None)
     if store is None:
         store = _scratch.buffers = {}
