@@ -75,11 +75,27 @@ _FLAGS = ("FFTW_ESTIMATE",)
 
 
 def pixel_integration_matrix(P: int, pixel_scale_rad: float, period_rad: float, p_samples: int) -> np.ndarray:
-    """W float64 (P, N = 2·p_samples): ∫ over detector pixel c (clipped to |θ| ≤ Λ/2) of the
-    trigonometric interpolation kernel L(θ − θ_j), divided by Λ (so Σ over a period = 1/N).
+    """Return the pixel-integration matrix W of the trigonometric interpolation kernel.
 
-    P pixels of ``pixel_scale_rad`` (rad), centred on θ = 0; Λ = ``period_rad`` = λ/dx′;
-    θ_j = j·Λ/N (FFT order, j = 0 … N − 1, periodic). Dimensionless.
+    W[c, j] is the ∫ over detector pixel c (clipped to |θ| ≤ Λ/2) of the trigonometric
+    interpolation kernel L(θ − θ_j), divided by Λ (so Σ over a period = 1/N); θ_j = j·Λ/N (FFT
+    order, j = 0 … N − 1, periodic).
+
+    Parameters
+    ----------
+    P : int
+        Detector pixels, centred on θ = 0.
+    pixel_scale_rad : float
+        Detector pixel scale s (rad/pixel).
+    period_rad : float
+        Period Λ = λ/dx′ of the spot intensity (rad).
+    p_samples : int
+        Phase samples p′ across the sub-aperture; N = 2·p_samples.
+
+    Returns
+    -------
+    ndarray of float64, shape (P, 2·p_samples)
+        W, dimensionless.
     """
     N = 2 * p_samples
     lam = float(period_rad)
@@ -131,47 +147,106 @@ class ShackHartmann:
 
     Parameters
     ----------
-    pupil : (n, n) pupil transmission (float, usually binary), row = y, column = x.
-    pupil_pixel_scale_m : dx (m/pixel).
-    n_subaps : sub-apertures across; n must be a multiple of it.
-    wavelength_m : WFS wavelength λ (m).
-    pixel_scale_rad : detector pixel scale s (rad/pixel), any value (exact sampling).
-    pixels_per_subap : P, detector pixels per sub-aperture side (field of view P·s).
-    valid_threshold : minimum illuminated fraction of a valid sub-aperture (default 0.5).
-    centroider : "cog", "tcog" (thresholded CoG) or "wcog" (Gaussian-weighted CoG).
-    threshold : "tcog" level: fraction of each spot's max (threshold_mode "relative",
-        default) or e⁻ (threshold_mode "absolute"); subtracted, then clipped at 0.
-    threshold_mode : "relative" or "absolute".
-    weights_fwhm_px : "wcog" Gaussian FWHM (detector pixels), centred on the reference spots.
-    flux : photons per frame collected by a fully illuminated sub-aperture (default 1.0);
-        overridable per call.
-    phase_oversampling : u ≥ 1, phase samples per pupil pixel side (see module doc).
-    threads : FFTW threads (1 by default).
-    elongation : optional :class:`aosim.optics.lgs.SodiumColumn` (laser guide star: sodium profile and
-        launch position); None or a thin layer: no elongation (see module doc).
-    remove_tip_tilt : subtract the mean x and y slopes over the valid sub-apertures (default False).
-    rows : optional (r0, r1): model only the valid sub-apertures of rows r0 … r1 − 1 (a shard of
-        a sensor, :func:`aosim.optics.subapertures.row_shards`); their spots, frames, centroids
-        and slopes are bit for bit those of the whole sensor (spots and centroids are computed
-        row block by row block of sub-apertures: ``row_blocks``).
+    pupil : ndarray, shape (n, n)
+        Pupil transmission (float, usually binary), row = y, column = x.
+    pupil_pixel_scale_m : float
+        dx (m/pixel).
+    n_subaps : int
+        Sub-apertures across; n must be a multiple of it.
+    wavelength_m : float
+        WFS wavelength λ (m).
+    pixel_scale_rad : float
+        Detector pixel scale s (rad/pixel), any value (exact sampling).
+    pixels_per_subap : int
+        P, detector pixels per sub-aperture side (field of view P·s).
+    valid_threshold : float, default 0.5
+        Minimum illuminated fraction of a valid sub-aperture.
+    centroider : {"cog", "tcog", "wcog"}, default "cog"
+        ``"cog"``, ``"tcog"`` (thresholded CoG) or ``"wcog"`` (Gaussian-weighted CoG).
+    threshold : float, default 0.0
+        "tcog" level: fraction of each spot's max (threshold_mode "relative") or e⁻
+        (threshold_mode "absolute"); subtracted, then clipped at 0.
+    weights_fwhm_px : float, optional
+        "wcog" Gaussian FWHM (detector pixels), centred on the reference spots.
+    threshold_mode : {"relative", "absolute"}, default "relative"
+        How ``threshold`` is read.
+    flux : float, default 1.0
+        Photons per frame collected by a fully illuminated sub-aperture; overridable per call.
+    phase_oversampling : int, default 1
+        u ≥ 1, phase samples per pupil pixel side (see module doc).
+    threads : int, default 1
+        FFTW threads.
+    elongation : aosim.optics.lgs.SodiumColumn, optional
+        Laser guide star: sodium profile and launch position; None or a thin layer: no
+        elongation (see module doc).
+    remove_tip_tilt : bool, default False
+        Subtract the mean x and y slopes over the valid sub-apertures.
+    rows : tuple of (int, int), optional
+        (r0, r1): model only the valid sub-apertures of rows r0 … r1 − 1 (a shard of a sensor,
+        :func:`aosim.optics.subapertures.row_shards`); their spots, frames, centroids and slopes
+        are bit for bit those of the whole sensor (spots and centroids are computed row block by
+        row block of sub-apertures: ``row_blocks``).
 
     Attributes
     ----------
-    n, p, n_subaps, P, subap_pitch_m (d, m), pixel_scale_rad, pixel_scale_arcsec,
-    wavelength_m, field_of_view_rad (P·s), alias_period_rad (Λ = λ/dx′), alias_free (P·s ≤ Λ),
-    fft_size (N = 2·u·p), phase_oversampling.
-    valid : bool (n_subaps, n_subaps) mask; valid_index : int (n_valid, 2) [i, j] row-major;
-    n_valid; illuminated_fraction : float64 (n_valid,); flux_fraction : float64 (n_valid,)
-    mean(pupil²); subap_area_m2 : float64 (n_valid,) d²·illuminated_fraction.
-    reference : float32 (2·n_valid,) slopes (rad) of a flat wavefront, subtracted from every
-    measurement; reference_px : float64 (n_valid, 2) reference spot centroids [cx, cy] (px).
-    last_spots : float32 (n_valid, P, P) last noiseless spots (photons), overwritten per call.
-    last_frame : float32 (n_valid, P, P) last centroided frame (e⁻; = last_spots if noiseless).
-    last_centroids_px : float32 (n_valid, 2) last raw centroids [cx, cy] (pixels).
-    last_slopes : float32 (2·n_valid,) last slopes (rad).
-    subap_centres_m : float64 (n_valid, 2) [x, y] centres of the valid sub-apertures (m, from the
-    pupil centre). elongated : bool. line_offsets_rad : float64 (n_valid, K, 2) [x, y] line-image
-    samples (rad) and line_weights (K,) when elongated, else None.
+    n, p, n_subaps, P : int
+        Pupil pixels across, phase pixels per sub-aperture side, sub-apertures across, detector
+        pixels per sub-aperture side.
+    subap_pitch_m : float
+        Sub-aperture side d (m).
+    pixel_scale_rad, pixel_scale_arcsec : float
+        Detector pixel scale s (rad/pixel, arcsec/pixel).
+    wavelength_m : float
+        λ (m).
+    field_of_view_rad : float
+        P·s (rad).
+    alias_period_rad : float
+        Λ = λ/dx′ (rad).
+    alias_free : bool
+        P·s ≤ Λ.
+    fft_size : int
+        N = 2·u·p.
+    phase_oversampling : int
+        u.
+    valid : ndarray of bool, shape (n_subaps, n_subaps)
+        Valid-sub-aperture mask.
+    valid_index : ndarray of int, shape (n_valid, 2)
+        [i, j] of each valid sub-aperture, row-major.
+    n_valid : int
+        Number of valid sub-apertures.
+    illuminated_fraction : ndarray of float64, shape (n_valid,)
+        Mean pupil transmission of each valid sub-aperture.
+    flux_fraction : ndarray of float64, shape (n_valid,)
+        mean(pupil²) of each valid sub-aperture.
+    subap_area_m2 : ndarray of float64, shape (n_valid,)
+        d²·illuminated_fraction (m²).
+    reference : ndarray of float32, shape (2·n_valid,)
+        Slopes (rad) of a flat wavefront, subtracted from every measurement.
+    reference_px : ndarray of float64, shape (n_valid, 2)
+        Reference spot centroids [cx, cy] (px).
+    last_spots : ndarray of float32, shape (n_valid, P, P)
+        Last noiseless spots (photons), overwritten per call.
+    last_frame : ndarray of float32, shape (n_valid, P, P)
+        Last centroided frame (e⁻; = last_spots if noiseless).
+    last_centroids_px : ndarray of float32, shape (n_valid, 2)
+        Last raw centroids [cx, cy] (pixels).
+    last_slopes : ndarray of float32, shape (2·n_valid,)
+        Last slopes (rad).
+    subap_centres_m : ndarray of float64, shape (n_valid, 2)
+        [x, y] centres of the valid sub-apertures (m, from the pupil centre).
+    elongated : bool
+        Whether the spots are elongated.
+    line_offsets_rad : ndarray of float64, shape (n_valid, K, 2), or None
+        [x, y] line-image samples (rad) when elongated, else None.
+    line_weights : ndarray of float64, shape (K,), or None
+        Their weights when elongated, else None.
+
+    Raises
+    ------
+    ValueError
+        For a non-square pupil, n not a multiple of ``n_subaps``, non-positive scales or
+        wavelength, ``phase_oversampling`` or ``pixels_per_subap`` < 1, no valid sub-aperture,
+        or a sodium line image that would wrap onto the detector.
     """
 
     def __init__(
@@ -292,8 +367,11 @@ class ShackHartmann:
 
     # -- set-up helpers -----------------------------------------------------------------------
     def _setup_elongation(self, column, threads: int) -> None:
-        """Line images of every valid sub-aperture, their Fourier kernels (1/N² folded in) and the
-        real-FFT plans of the (B, N, N) intensity (aligned buffers, made once)."""
+        """Set up the elongation: line images, Fourier kernels and real-FFT plans.
+
+        Line images of every valid sub-aperture, their Fourier kernels (1/N² folded in) and the
+        real-FFT plans of the (B, N, N) intensity (aligned buffers, made once).
+        """
         B, N, lam = self.n_valid, self.fft_size, self.alias_period_rad
         # angular step of the sampled profile ≤ λ/(4d): its replicas stay clear of the spot's band |f| < √2 d/λ
         off, w = column.offsets(self.subap_centres_m, self.wavelength_m / (4.0 * self.subap_pitch_m))
@@ -320,9 +398,11 @@ class ShackHartmann:
         self._rbwd.execute()
 
     def _setup_oversampling(self, n: int, u: int) -> None:
-        """Bilinear interpolation indices/weights onto u samples per pixel; the outermost
-        half-pixel of the grid is linearly extrapolated from the last two pixels (so a tilt
-        stays an exact tilt)."""
+        """Make the bilinear interpolation indices/weights onto u samples per pixel.
+
+        The outermost half-pixel of the grid is linearly extrapolated from the last two pixels (so
+        a tilt stays an exact tilt).
+        """
         if n < 2:
             raise ValueError("phase_oversampling needs a pupil of at least 2 pixels")
         m = np.arange(n * u)
@@ -355,10 +435,27 @@ class ShackHartmann:
 
     # -- hot path -----------------------------------------------------------------------------
     def spots(self, opd_m: np.ndarray, flux: float | None = None, out: np.ndarray | None = None) -> np.ndarray:
-        """Noiseless spot images float32 (n_valid, P, P), photons per pixel, for the pupil OPD
-        ``opd_m`` float32 (n, n) metres. ``flux``: photons of a full sub-aperture (default
-        self.flux). Writes into ``out`` if given, else into ``last_spots`` (overwritten by the
-        next call) and returns it."""
+        """Form the noiseless spot images of the pupil OPD ``opd_m``.
+
+        Parameters
+        ----------
+        opd_m : ndarray of float32, shape (n, n)
+            Pupil OPD (m).
+        flux : float, optional
+            Photons of a full sub-aperture (default ``self.flux``).
+        out : ndarray of float32, shape (n_valid, P, P), optional
+            Destination; default ``last_spots`` (overwritten by the next call).
+
+        Returns
+        -------
+        ndarray of float32, shape (n_valid, P, P)
+            Photons per pixel: ``out`` or ``last_spots``.
+
+        Raises
+        ------
+        ValueError
+            If ``opd_m`` is not (n, n).
+        """
         opd = np.asarray(opd_m, dtype=np.float32)
         if opd.shape != (self.n, self.n):
             raise ValueError(f"opd_m must be ({self.n}, {self.n}), got {opd.shape}")
@@ -392,21 +489,58 @@ class ShackHartmann:
         return dst
 
     def centroids(self, images: np.ndarray) -> np.ndarray:
-        """Raw centroids float32 (n_valid, 2) [cx, cy] (pixels from the detector centre) of
-        ``images`` float32 (n_valid, P, P) with the configured centroider (overwritten per call)."""
+        """Return the raw centroids of ``images`` with the configured centroider.
+
+        Parameters
+        ----------
+        images : ndarray of float32, shape (n_valid, P, P)
+            Spot images.
+
+        Returns
+        -------
+        ndarray of float32, shape (n_valid, 2)
+            [cx, cy] (pixels from the detector centre), overwritten per call.
+        """
         return self.centroider(images)
 
     def slopes_from_images(self, images: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Slopes float32 (2·n_valid,) rad = centroid·s − reference, [sx…, sy…], of ``images``
-        float32 (n_valid, P, P) with the configured centroider (``last_centroids_px`` updated)."""
+        """Return the slopes centroid·s − reference of ``images`` with the configured centroider.
+
+        ``last_centroids_px`` is updated.
+
+        Parameters
+        ----------
+        images : ndarray of float32, shape (n_valid, P, P)
+            Spot images (a detector frame).
+        out : ndarray of float32, shape (2·n_valid,), optional
+            Destination; default ``last_slopes``.
+
+        Returns
+        -------
+        ndarray of float32, shape (2·n_valid,)
+            [sx…, sy…] (rad).
+        """
         c = self.centroider(images)
         self.last_centroids_px[...] = c
         return self.slopes_from_centroids(c, out)
 
     def slopes_from_centroids(self, centroids_px: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Slopes float32 (2·n_valid,) rad = centroid·s − reference, [sx…, sy…], of raw centroids
-        float32 (n_valid, 2) [cx, cy] in pixels, whoever measured them (this sensor's centroider or
-        another implementation of it). Written into ``out`` if given, else into ``last_slopes``."""
+        """Return the slopes centroid·s − reference of raw centroids, whoever measured them.
+
+        The centroids may come from this sensor's centroider or another implementation of it.
+
+        Parameters
+        ----------
+        centroids_px : ndarray of float32, shape (n_valid, 2)
+            Raw centroids [cx, cy] in pixels.
+        out : ndarray of float32, shape (2·n_valid,), optional
+            Destination; default ``last_slopes``.
+
+        Returns
+        -------
+        ndarray of float32, shape (2·n_valid,)
+            [sx…, sy…] (rad): ``out`` or ``last_slopes``.
+        """
         B = self.n_valid
         if out is None:
             out = self.last_slopes
@@ -422,12 +556,29 @@ class ShackHartmann:
     def expose(
         self, spots: np.ndarray, detector, rng: np.random.Generator | None = None, noise: bool = True
     ) -> np.ndarray:
-        """Detector frame float32 (n_valid, P, P) e⁻ of noiseless ``spots`` (photons) through
-        ``detector`` (an :class:`aosim.optics.detector.Detector`), each sub-aperture's sky scaled by
-        its illuminated fraction; ``noise`` False gives the expected frame (no draws from ``rng``).
-        ``rng`` may be a list of Generators, one per entry of ``row_blocks``: each row of
-        sub-apertures then draws its noise from its own, so a shard draws what the whole sensor does.
-        Written into an internal buffer (overwritten by the next call) and kept as ``last_frame``."""
+        """Expose noiseless ``spots`` through ``detector``.
+
+        Each sub-aperture's sky is scaled by its illuminated fraction.
+
+        Parameters
+        ----------
+        spots : ndarray of float32, shape (n_valid, P, P)
+            Noiseless spots (photons).
+        detector : aosim.optics.detector.Detector
+            The noise model.
+        rng : numpy.random.Generator or list of numpy.random.Generator, optional
+            Generator of the draws; or a list of Generators, one per entry of ``row_blocks``: each
+            row of sub-apertures then draws its noise from its own, so a shard draws what the
+            whole sensor does.
+        noise : bool, default True
+            False gives the expected frame (no draws from ``rng``).
+
+        Returns
+        -------
+        ndarray of float32, shape (n_valid, P, P)
+            The frame (e⁻), in an internal buffer (overwritten by the next call), kept as
+            ``last_frame``.
+        """
         if isinstance(rng, (list, tuple)):  # one generator per row of sub-apertures: row_blocks
             frac, frame = self.illuminated_fraction, self._frame
             for (_, a, b), g in zip(self.row_blocks, rng, strict=True):
@@ -445,13 +596,27 @@ class ShackHartmann:
         flux: float | None = None,
         noise: bool = True,
     ) -> np.ndarray:
-        """Slopes float32 (2·n_valid,) rad for pupil OPD ``opd_m`` (n, n) metres.
+        """Measure the slopes of the pupil OPD ``opd_m``.
 
-        detector : optional aosim.optics.detector.Detector (noise model, e⁻); None → noiseless.
-        rng : numpy Generator for the detector's draws. flux : photons per full sub-aperture.
-        noise : False → the detector's expected image (no draws).
-        Returns ``last_slopes`` (overwritten by the next call); ``last_spots``, ``last_frame``,
-        ``last_centroids_px`` are updated.
+        ``last_spots``, ``last_frame`` and ``last_centroids_px`` are updated.
+
+        Parameters
+        ----------
+        opd_m : ndarray of float32, shape (n, n)
+            Pupil OPD (m).
+        detector : aosim.optics.detector.Detector, optional
+            Noise model (e⁻); None → noiseless.
+        rng : numpy.random.Generator, optional
+            Generator of the detector's draws.
+        flux : float, optional
+            Photons per full sub-aperture (default ``self.flux``).
+        noise : bool, default True
+            False → the detector's expected image (no draws).
+
+        Returns
+        -------
+        ndarray of float32, shape (2·n_valid,)
+            Slopes (rad): ``last_slopes``, overwritten by the next call.
         """
         spots = self.spots(opd_m, flux=flux)
         if detector is None:
@@ -461,11 +626,23 @@ class ShackHartmann:
         return self.slopes_from_images(frame)
 
     def image_tables(self) -> dict:
-        """The tables that define this sensor's image formation, for another implementation of it
-        (services.fpga_bridge.phase_pipeline): ``gather`` int (B, p′, p′) flat indices into the
-        (n·u)² OPD grid, ``amplitude`` float32 (B, p′, p′), ``wavenumber`` 2π/λ (rad/m),
-        ``pixel_matrix_t`` float32 (N, P) = Wᵀ (normalised: Σ image = flux fraction), and with
-        phase oversampling u > 1 ``os_lo``/``os_hi`` int and ``os_w`` float32 (n·u,) (bilinear)."""
+        """Return the tables that define this sensor's image formation, for another implementation of it.
+
+        The other implementation is services.fpga_bridge.phase_pipeline.
+
+        Returns
+        -------
+        dict
+            ``gather`` int (B, p′, p′) flat indices into the (n·u)² OPD grid, ``amplitude``
+            float32 (B, p′, p′), ``wavenumber`` 2π/λ (rad/m), ``pixel_matrix_t`` float32 (N, P) =
+            Wᵀ (normalised: Σ image = flux fraction), and with phase oversampling u > 1
+            ``os_lo``/``os_hi`` int and ``os_w`` float32 (n·u,) (bilinear).
+
+        Raises
+        ------
+        ValueError
+            For an elongated sensor (the tables carry no elongation kernels).
+        """
         if self.elongated:
             raise ValueError(
                 "elongation: the image tables do not carry the sodium elongation kernels; "
@@ -478,9 +655,16 @@ class ShackHartmann:
 
     # -- calibration / viewers ----------------------------------------------------------------
     def calibrate_reference(self) -> np.ndarray:
-        """Measure the reference on a flat wavefront (noiseless, configured flux): CoG gives
-        ``reference_px`` (where "wcog" weights are centred), then the configured centroider
-        gives ``reference`` (rad, (2·n_valid,)). Returns ``reference``."""
+        """Measure the reference on a flat wavefront (noiseless, configured flux).
+
+        CoG gives ``reference_px`` (where "wcog" weights are centred), then the configured
+        centroider gives ``reference``.
+
+        Returns
+        -------
+        ndarray of float32, shape (2·n_valid,)
+            ``reference`` (rad).
+        """
         flat = np.zeros((self.n, self.n), dtype=np.float32)
         flux = self.flux if self.flux > 0 else 1.0
         img = self.spots(flat, flux=flux)
@@ -499,9 +683,19 @@ class ShackHartmann:
         return self.reference
 
     def mosaic(self, images: np.ndarray | None = None) -> np.ndarray:
-        """Detector mosaic float32 (n_subaps·P, n_subaps·P) of ``images`` (n_valid, P, P)
-        (default ``last_frame``), invalid sub-apertures zero, row = y (for viewers); a sensor of
-        ``rows`` (r0, r1) gives its band, ((r1 − r0)·P, n_subaps·P)."""
+        """Tile ``images`` into the detector mosaic (for viewers).
+
+        Parameters
+        ----------
+        images : ndarray of float32, shape (n_valid, P, P), optional
+            The images (default ``last_frame``).
+
+        Returns
+        -------
+        ndarray of float32, shape (n_subaps·P, n_subaps·P)
+            The mosaic, invalid sub-apertures zero, row = y; a sensor of ``rows`` (r0, r1) gives
+            its band, ((r1 − r0)·P, n_subaps·P).
+        """
         images = self.last_frame if images is None else images
         S, P = self.n_subaps, self.P
         stack = np.zeros((S * S, P, P), dtype=np.float32)
