@@ -63,8 +63,77 @@ LGS_DEFAULTS = {
 
 @dataclasses.dataclass
 class ShackHartmannParams:
-    """Parameters of a Shack-Hartmann WFS stage: pupil, lenslets, detector sampling, centroider,
-    guide star and photometry (the units of each are in its field's metadata)."""
+    """Parameters of a Shack-Hartmann WFS stage.
+
+    Pupil, lenslets, detector sampling, centroider, guide star and photometry; the units of each
+    are also in its field's metadata.
+
+    Parameters
+    ----------
+    telescope_diameter_m : float
+        Telescope diameter (m), > 0.
+    pupil_pixels : int
+        Pupil pixels across (px), > 1; a multiple of ``n_subaps``.
+    obstruction_ratio : float, default 0.0
+        Central obstruction diameter / telescope diameter (dimensionless, 0 ≤ ε < 1).
+    n_subaps : int, default 16
+        Sub-apertures across the pupil.
+    pixels_per_subap : int, default 8
+        Detector pixels per sub-aperture side (px), > 1.
+    pixel_scale_arcsec : float, default 0.25
+        Detector pixel scale (arcsec/pixel), > 0.
+    wavelength_m : float, default 600e-9
+        WFS wavelength (m), > 0.
+    valid_threshold : float, default 0.5
+        Illuminated fraction for a valid sub-aperture (0 < t ≤ 1).
+    centroider : {"cog", "tcog", "wcog"}, default "cog"
+        Centroiding method (see :class:`aosim.optics.centroiding.Centroider`).
+    threshold : float, default 0.0
+        tcog: fraction of each spot's maximum (≥ 0).
+    weights_fwhm_px : float, default 0.0
+        wcog: Gaussian weight FWHM (px).
+    phase_oversampling : int, default 1
+        Phase samples per pupil pixel side, 1 … 4; > 1 pushes the spot aliasing period out.
+    position_arcsec : list of float, default [0.0, 0.0]
+        Guide-star direction [x, y] (arcsec).
+    lgs_altitude_m : float, default 0.0
+        Laser guide star altitude (m); 0: natural guide star at infinity.
+    magnitude : float, default 8.0
+        Guide-star magnitude (mag) in the band of ``zero_point_ph_s_m2``.
+    zero_point_ph_s_m2 : float, default 1e10
+        Mag-0 flux over the band (photons/s/m²).
+    throughput : float, default 0.5
+        Optics and detector QE (dimensionless, 0 < τ ≤ 1).
+    integration_time_s : float, default 0.0
+        Exposure of one frame (s); 0: the run's time step.
+    read_noise_e : float, default 0.0
+        Read noise (e⁻ rms per pixel).
+    sky_ph_s_m2_arcsec2 : float, default 0.0
+        Sky flux (photons/s/m²/arcsec²).
+    gain_e_per_adu : float, default 0.0
+        ADC gain (e⁻/ADU); 0: no quantisation.
+    bits : int, default 0
+        ADC depth, 0 … 32; 0: no upper clip.
+    noise : bool, default False
+        Photon, read and sky noise (never during calibration).
+    return_flux_ph_s_m2 : float, default 0.0
+        Laser guide star return flux at the entrance pupil, before throughput (photons/s/m²); 0:
+        the flux of a star of ``magnitude``.
+    sodium_thickness_m : float, default 0.0
+        FWHM of a Gaussian sodium profile centred on ``lgs_altitude_m`` (m, spot elongation); 0: a
+        thin layer, no elongation.
+    sodium_heights_m : list of float, default []
+        Explicit sodium profile: heights above the telescope (m; replaces ``sodium_thickness_m``).
+    sodium_weights : list of float, default []
+        Relative weights of ``sodium_heights_m`` (default equal).
+    launch_position_m : list of float, default [0.0, 0.0]
+        Laser launch position [x, y] in the pupil from its centre (m; elongation points away from
+        it).
+    remove_tip_tilt : bool, default False
+        Subtract the mean x and y slopes over the valid sub-apertures (LGS tip-tilt
+        indetermination; take tip-tilt from an NGS sensor). False: the LGS measures tip-tilt
+        (ideal case).
+    """
 
     telescope_diameter_m: float = param(units="m", gt=0.0)
     pupil_pixels: int = param(units="px", gt=1)
@@ -127,6 +196,15 @@ class ShackHartmannParams:
     )
 
     def validate(self):
+        """Check the parameters together (what a single field's range cannot say).
+
+        Raises
+        ------
+        ParamError
+            When the sub-apertures do not tile the pupil, an elongating profile has no
+            ``lgs_altitude_m`` > 0, the sodium weights do not match the heights or are negative or
+            all 0, a height is ≤ 0, or a Gaussian profile reaches the ground at ±4σ.
+        """
         if self.pupil_pixels % self.n_subaps:
             raise ParamError(
                 f"n_subaps: {self.n_subaps} sub-apertures do not tile the {self.pupil_pixels}-px pupil "
@@ -161,26 +239,63 @@ class ShackHartmannParams:
 
     @property
     def source_altitude_m(self) -> float:
+        """Guide-star altitude in metres: ``lgs_altitude_m``, or inf for a natural guide star."""
         return self.lgs_altitude_m if self.lgs_altitude_m > 0 else math.inf
 
     def pupil(self) -> np.ndarray:
+        """Make the telescope pupil (:func:`aosim.optics.pupil.make_pupil`).
+
+        Returns
+        -------
+        ndarray of float32, shape (pupil_pixels, pupil_pixels)
+            Binary transmission.
+        """
         return make_pupil(self.pupil_pixels, self.telescope_diameter_m, self.obstruction_ratio)
 
     def integration_time(self, dt_s: float) -> float:
-        """Exposure of one frame (s): ``integration_time_s``, or the run's step ``dt_s`` if 0."""
+        """Return the exposure of one frame: ``integration_time_s``, or the run's step ``dt_s`` if 0.
+
+        Parameters
+        ----------
+        dt_s : float
+            The run's time step (s).
+
+        Returns
+        -------
+        float
+            Exposure (s).
+        """
         return self.integration_time_s or dt_s
 
     def star_flux(self, dt_s: float) -> float:
-        """Photons per frame collected by a fully illuminated sub-aperture: ``return_flux_ph_s_m2`` · τ · t · d²
-        when a return flux is given (a laser guide star), else :func:`star_photons` of ``magnitude``."""
+        """Return the photons per frame collected by a fully illuminated sub-aperture.
+
+        ``return_flux_ph_s_m2`` · τ · t · d² when a return flux is given (a laser guide star), else
+        :func:`star_photons` of ``magnitude``.
+
+        Parameters
+        ----------
+        dt_s : float
+            The run's time step (s): the exposure when ``integration_time_s`` is 0.
+
+        Returns
+        -------
+        float
+            Photons (photo-electrons) per frame.
+        """
         area = (self.telescope_diameter_m / self.n_subaps) ** 2
         if self.return_flux_ph_s_m2 > 0:
             return float(self.return_flux_ph_s_m2) * self.throughput * self.integration_time(dt_s) * area
         return star_photons(self.magnitude, self.zero_point_ph_s_m2, self.integration_time(dt_s), area, self.throughput)
 
     def sodium_column(self) -> SodiumColumn | None:
-        """The :class:`aosim.optics.lgs.SodiumColumn` of a laser guide star with a thick or explicit sodium
-        profile (spot elongation), else None."""
+        """Return the sodium column of a laser guide star with a thick or explicit sodium profile.
+
+        Returns
+        -------
+        aosim.optics.lgs.SodiumColumn or None
+            The column (spot elongation), or None without a sodium profile.
+        """
         if not (self.sodium_thickness_m > 0 or self.sodium_heights_m):
             return None
         return SodiumColumn(
@@ -193,9 +308,27 @@ class ShackHartmannParams:
 
 
 def slopes_meta(params: ShackHartmannParams, owner: str) -> SlopesMeta:
-    """The slope contract of a sensor with ``params``; ``owner`` (the stage class's dotted name)
-    enters the calibration key, so two implementations never share an interaction matrix.
-    Raises ParamError when no sub-aperture is lit enough."""
+    """Return the slope contract of a sensor with ``params``.
+
+    Parameters
+    ----------
+    params : ShackHartmannParams
+        The sensor's parameters; all but the noise-only ones (and the LGS ones at their defaults)
+        enter the calibration key.
+    owner : str
+        The stage class's dotted name; it enters the calibration key, so two implementations never
+        share an interaction matrix.
+
+    Returns
+    -------
+    aosim.ports.SlopesMeta
+        n_subaps, sub-aperture pitch (m), n_valid, the valid mask and the calibration key.
+
+    Raises
+    ------
+    ParamError
+        When no sub-aperture is lit enough.
+    """
     valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
     n_valid = int(valid.sum())
     if n_valid == 0:
@@ -224,12 +357,34 @@ LIVE_PARAMS = ("noise", "magnitude", "read_noise_e", "throughput")
 def port_specs(
     params: ShackHartmannParams, input_specs: dict, owner: str, key_variant: str | None = None
 ) -> dict[str, PortSpec]:
-    """PortSpecs of :data:`OUTPUTS`: ``slopes`` float32 (2·n_valid,) rad with :class:`SlopesMeta`,
-    ``spots`` float32 (n_subaps·P, n_subaps·P) e⁻ with :class:`ImageMeta`.
+    """Return the PortSpecs of :data:`OUTPUTS`.
 
-    Checks that the line of sight stays inside every layer window of ``input_specs["layers"]``.
-    ``owner`` is the stage class's dotted name; ``key_variant`` (e.g. the device an "auto" choice
-    resolved to) refines the calibration key, so interaction matrices of variants are not mixed.
+    Checks that the line of sight stays inside every layer window of ``input_specs["layers"]``
+    (and, with a sodium profile, that the line images do not wrap).
+
+    Parameters
+    ----------
+    params : ShackHartmannParams
+        The sensor's parameters.
+    input_specs : dict
+        The stage's input specs; ``"layers"`` holds the layer stacks' PortSpecs.
+    owner : str
+        The stage class's dotted name (enters the calibration key).
+    key_variant : str, optional
+        E.g. the device an "auto" choice resolved to; refines the calibration key, so interaction
+        matrices of variants are not mixed.
+
+    Returns
+    -------
+    dict of str to PortSpec
+        ``slopes`` float32 (2·n_valid,) rad with :class:`SlopesMeta`, ``spots`` float32
+        (n_subaps·P, n_subaps·P) e⁻ with :class:`ImageMeta`.
+
+    Raises
+    ------
+    ParamError
+        When the footprint leaves a layer window, the line images wrap, or no sub-aperture is lit
+        enough.
     """
     pixel = params.telescope_diameter_m / params.pupil_pixels
     check_footprint(
@@ -254,9 +409,24 @@ def port_specs(
 
 
 def check_elongation(params: ShackHartmannParams, column: SodiumColumn) -> None:
-    """Raise ParamError (naming ``phase_oversampling``) when the sodium line images of ``params``' valid
-    sub-apertures would wrap round the periodic spot field (:func:`aosim.optics.lgs.period_problem`);
-    cheap (geometry only), so a manifest fails before any process starts."""
+    """Check that the sodium line images of the valid sub-apertures do not wrap round the spot field.
+
+    Cheap (geometry only), so a manifest fails before any process starts
+    (:func:`aosim.optics.lgs.period_problem`).
+
+    Parameters
+    ----------
+    params : ShackHartmannParams
+        The sensor's parameters.
+    column : aosim.optics.lgs.SodiumColumn
+        Its sodium column.
+
+    Raises
+    ------
+    ParamError
+        Naming ``phase_oversampling``, when the line images would wrap round the periodic spot
+        field.
+    """
     valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
     d = params.telescope_diameter_m / params.n_subaps
     centres = (np.argwhere(valid)[:, ::-1] + 0.5 - params.n_subaps / 2.0) * d
@@ -277,14 +447,38 @@ def check_elongation(params: ShackHartmannParams, column: SodiumColumn) -> None:
 
 
 def shard_rows(params: ShackHartmannParams, count: int) -> list[tuple[int, int]]:
-    """The rows of sub-apertures of each of ``count`` shards of a sensor with ``params``: contiguous
-    bands of about equal numbers of valid sub-apertures (:func:`aosim.optics.subapertures.row_shards`)."""
+    """Return the rows of sub-apertures of each of ``count`` shards of a sensor with ``params``.
+
+    Parameters
+    ----------
+    params : ShackHartmannParams
+        The sensor's parameters.
+    count : int
+        Number of shards, 1 … :func:`lit_rows`.
+
+    Returns
+    -------
+    list of (int, int)
+        (r0, r1) per shard: contiguous bands of about equal numbers of valid sub-apertures
+        (:func:`aosim.optics.subapertures.row_shards`).
+    """
     valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
     return row_shards(valid, count)
 
 
 def lit_rows(params: ShackHartmannParams) -> int:
-    """How many rows of sub-apertures hold a valid one: the most shards a sensor splits into."""
+    """Count the rows of sub-apertures that hold a valid one: the most shards a sensor splits into.
+
+    Parameters
+    ----------
+    params : ShackHartmannParams
+        The sensor's parameters.
+
+    Returns
+    -------
+    int
+        Number of rows holding a valid sub-aperture.
+    """
     valid, _ = valid_subapertures(params.pupil(), params.n_subaps, params.valid_threshold)
     return int(valid.any(axis=1).sum())
 
@@ -295,9 +489,10 @@ class ShackHartmannParts:
     Parameters
     ----------
     params : ShackHartmannParams
+        The sensor's parameters.
     dt_s : float
         The run's time step (s): the exposure when ``integration_time_s`` is 0.
-    rows : (int, int), optional
+    rows : tuple of (int, int), optional
         Model only the sub-apertures of rows r0 … r1 − 1 (a shard of the sensor, see
         :func:`shard_rows`); ``slopes`` then holds their part, bit for bit that of the whole sensor.
 
@@ -366,9 +561,20 @@ class ShackHartmannParts:
         self._opd_rows = None if rows is None else (rows[0] * per - 1, rows[1] * per + 1)
 
     def path_opd(self, layers) -> np.ndarray:
-        """Pupil OPD float32 (pupil_pixels, pupil_pixels), metres, towards the guide star through
-        the layer frames ``layers`` (atmosphere, DM surfaces); a buffer overwritten by the next call.
-        A band of ``rows`` computes only its pupil rows (± 1), the others stay 0."""
+        """Return the pupil OPD towards the guide star through the layer frames ``layers``.
+
+        A band of ``rows`` computes only its pupil rows (± 1), the others stay 0.
+
+        Parameters
+        ----------
+        layers : list of InputFrame or None
+            Layer frames (atmosphere, DM surfaces); None entries are skipped.
+
+        Returns
+        -------
+        ndarray of float32, shape (pupil_pixels, pupil_pixels)
+            OPD (m), a buffer overwritten by the next call.
+        """
         p = self.params
         return sum_stacks(
             [stack_of(f) for f in layers],
