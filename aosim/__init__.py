@@ -35,7 +35,7 @@ def connect(run: str, endpoints=None, timeout_s: float = 10.0, credential: str |
     endpoints : list of str, optional
         Zenoh endpoints of the run; by default found from the runs registered on this host.
     timeout_s : float, default 10.0
-        Timeout of a request to the run, in seconds.
+        How long to wait for the run (s): to connect, and for each request.
     credential : str, optional
         The run's credential file (default: the one the run registered on this host, else
         ``$AOSIM_CREDENTIAL``).

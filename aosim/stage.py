@@ -36,7 +36,7 @@ class In:
     default : str or tuple of str, optional
         Source used when the manifest does not wire the input (``"service.port[@delay]"``).
     doc : str, default ""
-        What the input is, for the parameter and port listings.
+        Free-text description of the input.
     needs_spec : bool, default True
         Whether ``output_specs`` needs the source's PortSpec; a DM, whose surface does not depend
         on the size of its command input, says False and so breaks the spec cycle of a loop.
@@ -60,7 +60,7 @@ class Out:
     every : int, default 1
         Publish every n-th iteration only; > 1 is for viewers, not lockstep.
     doc : str, default ""
-        What the output is, for the port listings.
+        Free-text description of the output (e.g. its shape).
     """
 
     units: str = ""
@@ -229,8 +229,8 @@ class StageContext:
         stage can allocate everything before the first frame.
     out_dir : Path
         Where this stage writes its files (FITS...).
-    log : Any, optional
-        The service's logger.
+    log : callable or None, optional
+        The process's log function, taking one message string (None: none given).
     """
 
     name: str
