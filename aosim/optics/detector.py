@@ -162,7 +162,8 @@ class Detector:
         Returns
         -------
         ndarray of float32, shape (B, 1, 1)
-            e⁻ per pixel per frame, b·f + dark; broadcasts against (B, P, P) frames.
+            e⁻ per pixel per frame, b·f + dark ((1, 1, 1) for a scalar fraction); broadcasts
+            against (B, P, P) frames.
         """
         f = np.asarray(fraction, dtype=np.float32).reshape(-1, 1, 1)
         return (np.float32(self.background_e_per_px) * f + np.float32(self.dark_e_per_px)).astype(np.float32)
