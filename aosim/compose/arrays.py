@@ -127,7 +127,7 @@ def _clean(v: float) -> float:
 
 
 def field_points(spec: Any, file: str, where: str) -> list[tuple[float, float]]:
-    """Field positions (arcsec) of an array table.
+    """Return the field positions (arcsec) of an array table.
 
     Parameters
     ----------
@@ -138,7 +138,14 @@ def field_points(spec: Any, file: str, where: str) -> list[tuple[float, float]]:
 
     Returns
     -------
-    list of (x, y) tuples, arcsec, one per member, in member order.
+    list of tuple of (float, float)
+        The ``(x, y)`` field positions in arcsec, one per member, in member order.
+
+    Raises
+    ------
+    ManifestError
+        If the table is not a table, has an unknown key or layout, or a layout key is missing or
+        out of range (the error names the file and key).
     """
     if not isinstance(spec, dict):
         raise ManifestError(file, where, f"a table with a layout, one of {list(LAYOUTS)}")
@@ -168,7 +175,26 @@ def expand_param_lists(params: dict, file: str, where: str) -> dict:
     """Expand every list entry of ``params`` that is a table with an ``array`` key.
 
     The entry ``{name = "f", array = {...}, ...}`` becomes members ``f0``, ``f1``, … (its own keys,
-    with the position in ``array.position_param``). Returns a new mapping; ``params`` is not changed.
+    with the position in ``array.position_param``).
+
+    Parameters
+    ----------
+    params : dict
+        A service's parameter table; it is not changed.
+    file : str
+        Manifest file, for errors.
+    where : str
+        Dotted key of ``params`` in the manifest, for errors.
+
+    Returns
+    -------
+    dict
+        A new mapping: ``params`` with each array entry replaced by its members (positions in arcsec).
+
+    Raises
+    ------
+    ManifestError
+        If an array entry has no ``name`` or a bad ``array`` table.
     """
     out = {}
     for key, value in params.items():
@@ -200,13 +226,25 @@ def _param_members(item: dict, file: str, where: str) -> list[dict]:
 def expand_services(services_raw: list, file: str) -> tuple[list, dict[str, list[str]]]:
     """Expand service arrays into members.
 
+    Parameters
+    ----------
+    services_raw : list of dict
+        The manifest's ``[[services]]`` tables, as parsed.
+    file : str
+        Manifest file, for errors.
+
     Returns
     -------
     services : list of dict
         The service tables, each array replaced by its members (``name`` ``NAME.i``, the position in
         its parameters, no ``array`` key), with array inputs already widened to member lists.
-    arrays : dict
+    arrays : dict of str to list of str
         Array name -> member names.
+
+    Raises
+    ------
+    ManifestError
+        If an ``array`` table or its ``position_param`` is invalid.
     """
     arrays: dict[str, list[str]] = {}
     out: list = []
@@ -274,8 +312,13 @@ def prune_disabled(services: list, input_ports, file: str) -> tuple[list, dict[s
     -------
     services : list of dict
         The services kept, their inputs without the wires from those left out.
-    removed : dict
+    removed : dict of str to str
         Name -> why it was left out.
+
+    Raises
+    ------
+    ManifestError
+        If a service's ``enabled`` is not a boolean.
     """
     removed: dict[str, str] = {}
     for s in services:

@@ -16,14 +16,31 @@ PACKAGE = "aosim.manifests"
 
 
 def shipped_manifests() -> dict[str, Path]:
-    """{name (file stem): path} of every shipped manifest, sorted by name."""
+    """Return every shipped manifest by name.
+
+    Returns
+    -------
+    dict of str to Path
+        ``{name (file stem): path}`` of every shipped manifest, sorted by name.
+    """
     folder = resources.files(PACKAGE)
     found = {Path(str(entry)).stem: Path(str(entry)) for entry in folder.iterdir() if entry.name.endswith(".toml")}
     return dict(sorted(found.items()))
 
 
 def summary_line(path: Path) -> str:
-    """The first line of the manifest's leading comment: what it simulates, in one line."""
+    """Return the first line of the manifest's leading comment.
+
+    Parameters
+    ----------
+    path : Path
+        The manifest file.
+
+    Returns
+    -------
+    str
+        What it simulates, in one line ("" when the file does not start with a comment).
+    """
     for line in path.read_text().splitlines():
         if line.startswith("#"):
             return line.lstrip("# ").strip()
@@ -33,10 +50,23 @@ def summary_line(path: Path) -> str:
 
 
 def resolve_manifest(name_or_path: str | Path) -> Path:
-    """A manifest file: ``name_or_path`` itself when it exists, else the shipped manifest of that name
-    (``scao-8m`` or ``scao-8m.toml``).
+    """Return a manifest file: the path itself when it exists, else the shipped manifest of that name.
 
-    Raises ManifestError naming the argument and the shipped names when it is neither."""
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A manifest file, or a shipped manifest's name (``scao-8m`` or ``scao-8m.toml``).
+
+    Returns
+    -------
+    Path
+        The manifest file.
+
+    Raises
+    ------
+    ManifestError
+        Naming the argument and the shipped names, when it is neither.
+    """
     path = Path(name_or_path)
     if path.exists():
         return path

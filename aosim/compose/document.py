@@ -1,5 +1,7 @@
-"""An editable manifest for Python (``aosim.load``): the manifest's tables, read and changed by
-attribute or by key, validated when it is checked or simulated.
+"""An editable manifest for Python (``aosim.load``).
+
+The manifest's tables, read and changed by attribute or by key, validated when it is checked or
+simulated.
 
 ::
 
@@ -29,8 +31,11 @@ _SECTIONS = ("run", "bus", "hosts", "shared", "services")
 
 
 def _plain(value):
-    """What a document stores: plain Python values (numpy scalars and arrays become numbers and
-    lists; the document's own tables and lists their contents)."""
+    """Return what a document stores: plain Python values.
+
+    Numpy scalars and arrays become numbers and lists; the document's own tables and lists their
+    contents.
+    """
     if isinstance(value, (Table, TableList)):
         return copy.deepcopy(value._data)
     if isinstance(value, dict):
@@ -69,8 +74,17 @@ class _KeysAsAttributes:
 
 
 class Table(_KeysAsAttributes):
-    """A table of the manifest, by attribute (``t.r0_m``) or key (``t["r0_m"]``); changes go to the
-    document it came from."""
+    """A table of the manifest, by attribute (``t.r0_m``) or key (``t["r0_m"]``).
+
+    Changes go to the document it came from.
+
+    Parameters
+    ----------
+    data : dict
+        The table's mapping inside the document (shared, not copied).
+    where : str
+        Dotted key of the table, named in error messages.
+    """
 
     __slots__ = ("_data", "_where")
 
@@ -108,15 +122,50 @@ class Table(_KeysAsAttributes):
         return len(self._data)
 
     def keys(self):
+        """Return the table's keys as written in the manifest.
+
+        Returns
+        -------
+        KeysView of str
+            A live view of the keys.
+        """
         return self._data.keys()
 
     def items(self):
+        """Return the table's ``(key, value)`` pairs, nested tables and lists wrapped.
+
+        Returns
+        -------
+        list of tuple of (str, Any)
+            One pair per key; a nested table is a :class:`Table`, a list a :class:`TableList`.
+        """
         return [(k, _wrap(v, f"{self._where}.{k}")) for k, v in self._data.items()]
 
     def get(self, key, default=None):
+        """Return the value of ``key``, or ``default`` when the table has no such key.
+
+        Parameters
+        ----------
+        key : str
+            The key.
+        default : Any, optional
+            What to return when ``key`` is not written in the table; default None.
+
+        Returns
+        -------
+        Any
+            The value (a nested table as :class:`Table`, a list as :class:`TableList`) or ``default``.
+        """
         return self[key] if key in self._data else default
 
     def to_dict(self) -> dict:
+        """Return a deep copy of the table as a plain dict.
+
+        Returns
+        -------
+        dict
+            The table's contents; changing it does not change the document.
+        """
         return copy.deepcopy(self._data)
 
     def __eq__(self, other):
@@ -130,7 +179,15 @@ class Table(_KeysAsAttributes):
 
 
 class TableList:
-    """A list of the manifest (``layers``, ``targets``); its tables are :class:`Table` s."""
+    """A list of the manifest (``layers``, ``targets``); its tables are :class:`Table` s.
+
+    Parameters
+    ----------
+    data : list
+        The list inside the document (shared, not copied).
+    where : str
+        Dotted key of the list, named in error messages.
+    """
 
     __slots__ = ("_data", "_where")
 
@@ -150,9 +207,23 @@ class TableList:
         return (self[i] for i in range(len(self._data)))
 
     def append(self, value):
+        """Append ``value`` to the list, stored as plain Python values.
+
+        Parameters
+        ----------
+        value : Any
+            The item (numpy scalars and arrays become numbers and lists).
+        """
         self._data.append(_plain(value))
 
     def to_list(self) -> list:
+        """Return a deep copy of the list as a plain list.
+
+        Returns
+        -------
+        list
+            The list's contents; changing it does not change the document.
+        """
         return copy.deepcopy(self._data)
 
     def __eq__(self, other):
@@ -163,8 +234,16 @@ class TableList:
 
 
 class Services(_KeysAsAttributes):
-    """The ``[[services]]`` of a manifest, by name (``m.services.atmos``, ``m.services["atmos"]``) or
-    position (``m.services[0]``); iterating gives the service tables in manifest order."""
+    """The ``[[services]]`` of a manifest, by name or position.
+
+    By name (``m.services.atmos``, ``m.services["atmos"]``) or position (``m.services[0]``);
+    iterating gives the service tables in manifest order.
+
+    Parameters
+    ----------
+    services : list of dict
+        The document's ``services`` list (shared, not copied).
+    """
 
     __slots__ = ("_list",)
 
@@ -181,6 +260,7 @@ class Services(_KeysAsAttributes):
 
     @property
     def names(self) -> list[str]:
+        """Names of the services, in manifest order."""
         # (a table without a string name, which validation refuses, has no name to list)
         return [s["name"] for s in self._list if isinstance(s, dict) and isinstance(s.get("name"), str)]
 
@@ -206,11 +286,18 @@ class Services(_KeysAsAttributes):
 
 
 class ManifestDocument:
-    """An editable compose manifest: ``run``, ``bus``, ``hosts``, ``shared`` (:class:`Table`) and
-    ``services`` (:class:`Services`), by attribute or key; :meth:`set` takes the dotted paths of
-    ``--set``; :meth:`check` validates; :meth:`to_toml` / :meth:`save` write it back.
+    """An editable compose manifest.
 
-    ``source``: the file it was read from (named in error messages), or None.
+    ``run``, ``bus``, ``hosts``, ``shared`` (:class:`Table`) and ``services`` (:class:`Services`),
+    by attribute or key; :meth:`set` takes the dotted paths of ``--set``; :meth:`check` validates;
+    :meth:`to_toml` / :meth:`save` write it back.
+
+    Parameters
+    ----------
+    raw : dict
+        The manifest's mapping as TOML gives it.
+    source : Path or None, optional
+        The file it was read from (named in error messages), or None (default).
     """
 
     def __init__(self, raw: dict, source: Path | None = None):
@@ -220,8 +307,26 @@ class ManifestDocument:
     # --- reading and writing ------------------------------------------------------------------
     @classmethod
     def load(cls, name_or_path) -> "ManifestDocument":
-        """Read a manifest file or a shipped manifest by name (``scao-8m``); not validated yet (an
-        invalid file is reported by :meth:`check` or when simulated), except that it must be TOML."""
+        """Read a manifest file or a shipped manifest by name (``scao-8m``).
+
+        It is not validated yet (an invalid file is reported by :meth:`check` or when simulated),
+        except that it must be TOML.
+
+        Parameters
+        ----------
+        name_or_path : str or Path
+            A manifest file, or the name of a shipped manifest.
+
+        Returns
+        -------
+        ManifestDocument
+            The document, its ``source`` the file read.
+
+        Raises
+        ------
+        ManifestError
+            If there is no such file or shipped manifest, or the file is not valid TOML.
+        """
         import tomllib
 
         from aosim.compose.catalogue import resolve_manifest
@@ -235,11 +340,28 @@ class ManifestDocument:
         return cls(raw, path)
 
     def to_toml(self) -> str:
-        """The manifest as TOML text (comments of the original are not kept)."""
+        """Return the manifest as TOML text.
+
+        Returns
+        -------
+        str
+            The TOML text (comments of the original are not kept).
+        """
         return dumps(self.raw)
 
     def save(self, path) -> Path:
-        """Write :meth:`to_toml` to ``path`` (its folder must exist); returns the path."""
+        """Write :meth:`to_toml` to ``path`` (atomically; its folder must exist).
+
+        Parameters
+        ----------
+        path : str or Path
+            The file to write.
+
+        Returns
+        -------
+        Path
+            The path written.
+        """
         from aosim.atomic_files import write_text_atomic
 
         path = Path(path)
@@ -247,6 +369,13 @@ class ManifestDocument:
         return path
 
     def copy(self) -> "ManifestDocument":
+        """Return an independent deep copy of the document (same ``source``).
+
+        Returns
+        -------
+        ManifestDocument
+            The copy; changing it does not change this document.
+        """
         return ManifestDocument(copy.deepcopy(self.raw), self.source)
 
     @property
@@ -257,10 +386,12 @@ class ManifestDocument:
     # --- access -------------------------------------------------------------------------------
     @property
     def name(self) -> str | None:
+        """The run's name (``run.name``), or None when the manifest does not write one."""
         return (self.raw.get("run") or {}).get("name")
 
     @property
     def services(self) -> Services:
+        """The ``[[services]]`` tables, by name or position (created empty when missing)."""
         return Services(self.raw.setdefault("services", []))
 
     def _section(self, key):
@@ -280,8 +411,11 @@ class ManifestDocument:
             object.__setattr__(self, key, value)
 
     def __getitem__(self, key: str):
-        """A section (``m["run"]``) or any value by dotted path (``m["atmos.r0_m"]``,
-        ``m["services.atmos.params.layers[0].height_m"]``)."""
+        """Return a section (``m["run"]``) or any value by dotted path.
+
+        Dotted paths as :meth:`get` takes them: ``m["atmos.r0_m"]``,
+        ``m["services.atmos.params.layers[0].height_m"]``.
+        """
         if key in _SECTIONS:
             return self._section(key)
         return self.get(key)
@@ -293,9 +427,25 @@ class ManifestDocument:
             self.set(key, value)
 
     def set(self, path: str, value) -> "ManifestDocument":
-        """Set one value by the dotted path ``--set`` takes (short, ``atmos.r0_m``, or as errors print
-        it, ``services.atmos.params.r0_m``); the value is a Python value (numbers, strings, lists,
-        dicts). Returns the document, so calls chain."""
+        """Set one value by the dotted path ``--set`` takes.
+
+        Parameters
+        ----------
+        path : str
+            The path, short (``atmos.r0_m``) or as errors print it (``services.atmos.params.r0_m``).
+        value : Any
+            A Python value (numbers, strings, lists, dicts), in the units the key names; not None.
+
+        Returns
+        -------
+        ManifestDocument
+            The document, so calls chain.
+
+        Raises
+        ------
+        ManifestError
+            If ``value`` is None or the path names no service or section.
+        """
         from aosim.compose.manifest import apply_overrides
         from aosim.errors import ManifestError
 
@@ -307,14 +457,40 @@ class ManifestDocument:
         return self
 
     def update(self, values: dict) -> "ManifestDocument":
-        """:meth:`set` for each ``{path: value}``."""
+        """Call :meth:`set` for each ``{path: value}``.
+
+        Parameters
+        ----------
+        values : dict of str to Any
+            Dotted paths (as :meth:`set` takes them) and their values; None or empty sets nothing.
+
+        Returns
+        -------
+        ManifestDocument
+            The document, so calls chain.
+        """
         for path, value in (values or {}).items():
             self.set(path, value)
         return self
 
     def get(self, path: str):
-        """The value at a dotted path as written in the manifest (KeyError naming the path when it is
-        not written there)."""
+        """Return the value at a dotted path as written in the manifest.
+
+        Parameters
+        ----------
+        path : str
+            The dotted path, as :meth:`set` takes it.
+
+        Returns
+        -------
+        Any
+            The value; a table as :class:`Table`, a list as :class:`TableList`.
+
+        Raises
+        ------
+        KeyError
+            Naming the path, when it is not written in the manifest.
+        """
         from aosim.compose.manifest import override_parts
 
         parts = override_parts(self.raw, path)
@@ -347,14 +523,30 @@ class ManifestDocument:
 
     # --- validation ---------------------------------------------------------------------------
     def check(self):
-        """Validate as ``aosim check`` does; returns the compiled manifest, raises ManifestError naming
-        the file, the key and what was expected."""
+        """Validate as ``aosim check`` does.
+
+        Returns
+        -------
+        Manifest
+            The compiled manifest (of a copy: the document is not changed).
+
+        Raises
+        ------
+        ManifestError
+            Naming the file, the key and what was expected.
+        """
         from aosim.compose.manifest import validate_manifest
 
         return validate_manifest(copy.deepcopy(self.raw), self.file, self.source)
 
     def describe(self) -> str:
-        """The graph and placement ``aosim check`` prints (validates first)."""
+        """Return the graph and placement ``aosim check`` prints (validates first).
+
+        Returns
+        -------
+        str
+            The multi-line description.
+        """
         from aosim.compose.graph import describe
 
         return describe(self.check())

@@ -42,7 +42,20 @@ def _key(k: str) -> str:
 
 
 def effective_values(manifest) -> dict[str, dict]:
-    """Section name (``run``, ``bus``, ``hosts.NAME``, ``services.NAME``) -> {key: plain value}."""
+    """Return every effective value of a compiled manifest, by section.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The compiled manifest (``load_manifest``).
+
+    Returns
+    -------
+    dict of str to dict
+        Section name (``run``, ``bus``, ``hosts.NAME``, ``services.NAME``) -> ``{key: plain value}``
+        (a service's section holds ``name``, ``impl``, ``process``, ``host``, ``inputs`` and
+        ``params``, parameters with their defaults and ``[shared]`` values).
+    """
     out = {"run": to_plain(manifest.run), "bus": to_plain(manifest.bus)}
     for name, h in manifest.hosts.items():
         out[f"hosts.{name}"] = {k: v for k, v in to_plain(h).items() if k != "name"}
@@ -59,7 +72,7 @@ def effective_values(manifest) -> dict[str, dict]:
 
 
 def expanded_toml(manifest, base=None) -> str:
-    """TOML text of ``manifest`` with every effective value.
+    """Return the TOML text of ``manifest`` with every effective value.
 
     Parameters
     ----------
@@ -67,6 +80,11 @@ def expanded_toml(manifest, base=None) -> str:
         The compiled manifest (overrides applied).
     base : Manifest, optional
         The same file compiled without overrides: values that differ are marked ``# --set``.
+
+    Returns
+    -------
+    str
+        The expanded manifest, as TOML text ending in a newline.
     """
     now = effective_values(manifest)
     before = effective_values(base) if base is not None else now

@@ -13,7 +13,23 @@ from aosim.stage import PortSpec, RunInfo
 
 
 def check_graph(manifest, file: str) -> None:
-    """Validate wiring and placement; raise ManifestError naming the offending key."""
+    """Validate wiring and placement, then set the manifest's ``order`` and ``specs``.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest being built (``load_manifest``); ``order`` (:func:`execution_order`) and
+        ``specs`` (:func:`compute_specs`) are set on it.
+    file : str
+        Manifest file, for errors.
+
+    Raises
+    ------
+    ManifestError
+        Naming the offending key: a process group on two hosts, an input from no service or no
+        output, an input from a decimated output, or what :func:`execution_order` and
+        :func:`compute_specs` raise.
+    """
     by_name = {s.name: s for s in manifest.services}
     hosts_of_process: dict[str, str] = {}
     for s in manifest.services:
@@ -50,7 +66,26 @@ def check_graph(manifest, file: str) -> None:
 
 
 def execution_order(manifest, file: str) -> list[str]:
-    """Topological order of services over delay-0 edges (Kahn, stable in manifest order)."""
+    """Return the topological order of services over delay-0 edges.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest, its services' inputs parsed.
+    file : str
+        Manifest file, for errors.
+
+    Returns
+    -------
+    list of str
+        Every service name, each after the sources of its delay-0 inputs (Kahn's algorithm, stable
+        in manifest order).
+
+    Raises
+    ------
+    ManifestError
+        If a cycle has no delay, naming the cycle.
+    """
     names = [s.name for s in manifest.services]
     deps: dict[str, set[str]] = {n: set() for n in names}
     for s in manifest.services:
@@ -85,14 +120,44 @@ def _find_cycle(deps: dict[str, set]) -> list[str]:
 
 
 def run_info(manifest, run_id: str | None = None) -> RunInfo:
-    """The RunInfo stages see before the run is planned (``output_specs``, ``calibration_iterations``):
-    no calibration iterations yet. At run time stages get ``Plan.run_info``."""
+    """Return the RunInfo stages see before the run is planned.
+
+    That is, in ``output_specs`` and ``calibration_iterations``: no calibration iterations yet. At
+    run time stages get ``Plan.run_info``.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest (its ``run`` settings).
+    run_id : str, optional
+        The run's id; default the run's name.
+
+    Returns
+    -------
+    RunInfo
+        Name, run id, seed, ``dt_s`` (seconds per iteration) and iteration count of the run.
+    """
     r = manifest.run
     return RunInfo(name=r.name, run_id=run_id or r.name, seed=r.seed, dt_s=r.dt_s, iterations=r.iterations)
 
 
 def input_specs_for(manifest, service, specs: Mapping) -> dict:
-    """Input port -> PortSpec (or list for ``many`` inputs; None where not yet known)."""
+    """Return the specs of a service's inputs, from the specs of their sources.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest.
+    service : ServiceSpec
+        The service whose inputs are wanted.
+    specs : Mapping
+        Output specs known so far: service name -> {port: PortSpec}.
+
+    Returns
+    -------
+    dict
+        Input port -> PortSpec (a list of them for ``many`` inputs; None where not yet known).
+    """
     out = {}
     for port, edges in service.inputs.items():
         got = [specs.get(e.source, {}).get(e.port) for e in edges]
@@ -101,9 +166,29 @@ def input_specs_for(manifest, service, specs: Mapping) -> dict:
 
 
 def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
-    """Output specs of every service. A stage is asked once the specs of every input it needs are
-    known (inputs with ``needs_spec=False`` do not count), so loops resolve. Physics errors raised
-    by ``output_specs`` become ManifestErrors naming the service."""
+    """Return the output specs of every service.
+
+    A stage is asked once the specs of every input it needs are known (inputs with
+    ``needs_spec=False`` do not count), so loops resolve.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest, its ``order`` set (:func:`execution_order`).
+    file : str
+        Manifest file, for errors.
+
+    Returns
+    -------
+    dict of str to dict of str to PortSpec
+        Service name -> output port -> spec (shape, dtype, units, metadata with ``producer``).
+
+    Raises
+    ------
+    ManifestError
+        Naming the service: a ParamError raised by ``output_specs`` (physics errors), specs missing
+        an output, or inputs whose specs wait on each other.
+    """
     info = run_info(manifest)
     specs: dict[str, dict[str, PortSpec]] = {}
     by_name = {s.name: s for s in manifest.services}
@@ -153,7 +238,18 @@ def compute_specs(manifest, file: str) -> dict[str, dict[str, PortSpec]]:
 
 
 def consumers(manifest) -> dict[tuple[str, str], list[tuple[str, str, int]]]:
-    """(source service, port) -> [(consumer service, input port, delay)]."""
+    """Return who consumes each output.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest.
+
+    Returns
+    -------
+    dict of tuple of (str, str) to list of tuple of (str, str, int)
+        ``(source service, port)`` -> ``[(consumer service, input port, delay in iterations)]``.
+    """
     out: dict[tuple[str, str], list] = {}
     for s in manifest.services:
         for port, edges in s.inputs.items():
@@ -163,7 +259,19 @@ def consumers(manifest) -> dict[tuple[str, str], list[tuple[str, str, int]]]:
 
 
 def describe(manifest) -> str:
-    """Human-readable graph and placement (for `aosim check`)."""
+    """Return the human-readable graph and placement (for `aosim check`).
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+
+    Returns
+    -------
+    str
+        Services in execution order with their inputs and outputs (dtype, shape, units, MiB), then
+        hosts and process groups.
+    """
     lines = [
         f"run {manifest.run.name}: {manifest.run.iterations} iterations of {manifest.run.dt_s * 1e3:g} ms, "
         f"seed {manifest.run.seed}",

@@ -23,7 +23,7 @@ PART_SCHEMA = 1
 
 
 def process_part(manifest, process: str):
-    """The manifest as process ``process`` needs it.
+    """Return the manifest as process ``process`` needs it.
 
     Parameters
     ----------
@@ -37,6 +37,11 @@ def process_part(manifest, process: str):
     Manifest
         A copy whose services outside ``process`` have ``cls = None`` and ``params = None``; its
         ``raw`` is empty (the part is built from the validated manifest, never re-validated).
+
+    Raises
+    ------
+    KeyError
+        If ``process`` is not a process group of the manifest.
     """
     if process not in manifest.processes:
         raise KeyError(process)
@@ -49,14 +54,29 @@ def process_part(manifest, process: str):
 
 
 def part_file(directory: Path, process: str) -> Path:
-    """Where the part of ``process`` is written in the launcher's plan directory (process names are
-    letters, digits, ``-``, ``_`` and ``.``: manifest.py's ``_MEMBER_RE``)."""
+    """Return where the part of ``process`` is written in the launcher's plan directory.
+
+    Parameters
+    ----------
+    directory : Path
+        The launcher's plan directory.
+    process : str
+        A process group (letters, digits, ``-``, ``_`` and ``.``: manifest.py's ``_MEMBER_RE``).
+
+    Returns
+    -------
+    Path
+        ``directory / "part-{process}.bin"``.
+    """
     return Path(directory) / f"part-{process}.bin"
 
 
 class _PartPickler(pickle.Pickler):
-    """Pickles the classes :mod:`aosim.compose.shards` makes at validation (a shard member's class, a
-    gather's) as the call that makes them again, since they are in no module's namespace."""
+    """Pickle the classes :mod:`aosim.compose.shards` makes at validation as the call that makes them.
+
+    A shard member's class or a gather's is in no module's namespace, so it is pickled as the call
+    that makes it again.
+    """
 
     def reducer_override(self, obj):
         from aosim.compose import shards
@@ -71,7 +91,17 @@ class _PartPickler(pickle.Pickler):
 
 
 def write_parts(manifest, processes: list[str], directory: Path) -> None:
-    """Write the part of every process in ``processes`` into ``directory`` (:func:`part_file`)."""
+    """Write the part of every process in ``processes`` into ``directory`` (:func:`part_file`).
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+    processes : list of str
+        Process groups of the manifest.
+    directory : Path
+        The launcher's private plan directory (it must exist).
+    """
     for p in processes:
         with open(part_file(directory, p), "wb") as f:
             _PartPickler(f, protocol=pickle.HIGHEST_PROTOCOL).dump(
@@ -80,7 +110,23 @@ def write_parts(manifest, processes: list[str], directory: Path) -> None:
 
 
 def read_part(path: Path):
-    """The part :func:`write_parts` wrote; imports the code of that process's stages only."""
+    """Read the part :func:`write_parts` wrote; imports the code of that process's stages only.
+
+    Parameters
+    ----------
+    path : Path
+        A part file (:func:`part_file`).
+
+    Returns
+    -------
+    Manifest
+        The process's part of the manifest (:func:`process_part`).
+
+    Raises
+    ------
+    ValueError
+        If the file is not a part written by this version of aosim.
+    """
     got = pickle.loads(Path(path).read_bytes())  # noqa: S301 - the launcher's own file, see above
     if not isinstance(got, dict) or got.get("schema") != PART_SCHEMA:
         raise ValueError(f"{path}: not a manifest part written by this version of aosim")

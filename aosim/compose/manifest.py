@@ -26,6 +26,31 @@ _MEMBER_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}(\.\d{1,4})?$")  # a name,
 
 @dataclasses.dataclass(frozen=True)
 class RunSettings:
+    """The ``[run]`` table: the run's name, seed, time step, length and start-up/stall limits.
+
+    Parameters
+    ----------
+    name : str
+        The run's name (letters, digits, ``-``, ``_``; at most 64), also the bus name of the run.
+    seed : int, default 0
+        The run's seed; each service draws from its own child stream, spawned by name.
+    dt_s : float, default 0.002
+        Seconds per iteration (> 0).
+    iterations : int, default 100
+        Iterations of the loop (>= 0).
+    checkpoint_every : int, default 0
+        Iterations between ``checkpoint()`` calls; 0: only at the end.
+    start_timeout_s : float or None, default None
+        Bound on the start-up wait, in seconds; None: as long as all are alive (docs/startup.md).
+    setup_silence_s : float, default 60.0
+        Seconds a participant may stay silent while setting up before it is an error.
+    preload : bool, default True
+        Fork local workers from a process that imported once (zygote.py).
+    stall_timeout_s : float, default 300.0
+        Seconds after which a process that finishes no iteration (not held, not done) stops the
+        run, named "not responding" or "gone" (runtime/watchdog.py); 0: off.
+    """
+
     name: str
     seed: int = 0
     dt_s: float = 0.002
@@ -44,6 +69,48 @@ class RunSettings:
 
 @dataclasses.dataclass(frozen=True)
 class BusSettings:
+    """The ``[bus]`` table: transports, flow control, ports and who may join the run's bus.
+
+    Parameters
+    ----------
+    shm : bool, default True
+        Zenoh shared-memory transport between local processes.
+    shm_pool_mib : int, default 64
+        Zenoh SHM pool per publishing process, in MiB (>= 1).
+    lane : bool, default True
+        Runtime-owned zero-copy lane for large local frames.
+    lane_threshold_bytes : int, default 65536
+        Frames of at least this many bytes between local processes take the lane.
+    lane_slots : int, default 8
+        Slots per lane (at least ``window + 2``).
+    window : int, default 4
+        How many iterations a producer may run ahead of its consumers (>= 1).
+    port_base : int, default 0
+        First port of the participants' listeners; 0: free ports picked at launch (one host only).
+    listen_address : str, default "127.0.0.1"
+        Address the participants listen on.
+    lease_ms : int, default 10000
+        Zenoh lease in milliseconds: a peer silent this long loses its link.
+    view_interval_s : float, default 0.5
+        Seconds between frames of a large output to viewers (small ones are batched this often).
+    auth : bool, default True
+        Zenoh user/password authentication with a per-run credential and access control
+        (docs/security.md).
+    tls : bool, default False
+        TLS with certificates checked both ways.
+    tls_ca : str, default ""
+        The CA certificate file.
+    tls_certificate : str, default ""
+        This host's certificate file.
+    tls_private_key : str, default ""
+        This host's private key file.
+
+    Notes
+    -----
+    In the TLS paths ``"{host}"`` is replaced by the manifest's host name; relative paths are
+    relative to the manifest.
+    """
+
     shm: bool = True  # Zenoh shared-memory transport between local processes
     shm_pool_mib: int = 64  # Zenoh SHM pool per publishing process
     lane: bool = True  # runtime-owned zero-copy lane for large local frames
@@ -69,13 +136,33 @@ class BusSettings:
 
 @dataclasses.dataclass(frozen=True)
 class HostSettings:
+    """One ``[hosts.NAME]`` table.
+
+    Parameters
+    ----------
+    name : str
+        The host's name in the manifest.
+    address : str, default "127.0.0.1"
+        The host's network address.
+    """
+
     name: str
     address: str = "127.0.0.1"
 
 
 @dataclasses.dataclass(frozen=True)
 class Edge:
-    """A wire from ``source``'s output ``port`` to an input; ``delay`` in iterations."""
+    """A wire from ``source``'s output ``port`` to an input.
+
+    Parameters
+    ----------
+    source : str
+        The publishing service (an array member: ``NAME.i``).
+    port : str
+        Its output port.
+    delay : int, default 0
+        Delay in iterations (>= 0): iteration k reads the source's iteration k − delay.
+    """
 
     source: str
     port: str
@@ -87,6 +174,28 @@ class Edge:
 
 @dataclasses.dataclass
 class ServiceSpec:
+    """One validated service: its implementation, parameters, inputs and placement.
+
+    Parameters
+    ----------
+    name : str
+        The service's name (an array member: ``NAME.i``).
+    impl : str
+        The implementation as written, ``"module:Class"``.
+    cls : type
+        The Stage subclass ``impl`` names (None in a process part for services of other processes).
+    params : Any
+        The stage's ``Params`` dataclass instance (None in a process part, as ``cls``).
+    inputs : dict of str to list of Edge
+        Input port -> its sources.
+    process : str
+        The process group it runs in.
+    host : str
+        The host it runs on.
+    seed_name : str or None, default None
+        Whose random stream it draws (a shard: its service's); None: its own name.
+    """
+
     name: str
     impl: str
     cls: type
@@ -99,6 +208,31 @@ class ServiceSpec:
 
 @dataclasses.dataclass
 class Manifest:
+    """A validated, compiled manifest (:func:`load_manifest`).
+
+    :func:`aosim.compose.graph.check_graph` also sets ``order`` (the execution order, list of service
+    names) and ``specs`` (service -> output port -> PortSpec) on the instance.
+
+    Parameters
+    ----------
+    path : Path
+        The manifest file.
+    run : RunSettings
+        The ``[run]`` settings.
+    bus : BusSettings
+        The ``[bus]`` settings.
+    hosts : dict of str to HostSettings
+        Host name -> its settings.
+    services : list of ServiceSpec
+        The services, in manifest order (arrays expanded, disabled ones left out).
+    raw : dict
+        The raw mapping validated (after ``--set``).
+    arrays : dict of str to list of str, optional
+        Array name -> member names.
+    removed : dict of str to str, optional
+        Service left out -> why.
+    """
+
     path: Path
     run: RunSettings
     bus: BusSettings
@@ -109,6 +243,23 @@ class Manifest:
     removed: dict[str, str] = dataclasses.field(default_factory=dict)  # service left out -> why
 
     def service(self, name: str) -> ServiceSpec:
+        """Return the service called ``name``.
+
+        Parameters
+        ----------
+        name : str
+            A service name.
+
+        Returns
+        -------
+        ServiceSpec
+            The service.
+
+        Raises
+        ------
+        KeyError
+            If there is no such service.
+        """
         for s in self.services:
             if s.name == name:
                 return s
@@ -123,6 +274,18 @@ class Manifest:
         return groups
 
     def process_host(self, process: str) -> str:
+        """Return the host that process group ``process`` runs on.
+
+        Parameters
+        ----------
+        process : str
+            A process group of the manifest.
+
+        Returns
+        -------
+        str
+            The host's name.
+        """
         return next(s.host for s in self.services if s.process == process)
 
 
@@ -142,7 +305,27 @@ def _settings(cls, raw, file, section):
 
 
 def parse_edge(text: Any, file, key) -> Edge:
-    """Parse "service.port" or "service.port@delay" (or a table {from=..., delay=...})."""
+    """Parse "service.port" or "service.port@delay" (or a table {from=..., delay=...}).
+
+    Parameters
+    ----------
+    text : str or dict
+        The source as written: a string, or a table ``{from = "service.port", delay = N}``.
+    file : str
+        Manifest file, for errors.
+    key : str
+        Dotted key of the source, for errors.
+
+    Returns
+    -------
+    Edge
+        The wire, its delay in iterations (0 when not given).
+
+    Raises
+    ------
+    ManifestError
+        If the source is not of that form or the delay is not an integer >= 0.
+    """
     delay = 0
     if isinstance(text, dict):
         extra = set(text) - {"from", "delay"}
@@ -164,15 +347,49 @@ SHIPPED_STAGES = "services"  # "services.wfs:ShackHartmannWFS" names a stage shi
 
 
 def impl_module(module_name: str) -> str:
-    """The module to import for the module part of an ``impl``: the shipped stages' short names
-    (``services.X``) are ``aosim.services.X``, never a folder ``services/`` beside the manifest."""
+    """Return the module to import for the module part of an ``impl``.
+
+    The shipped stages' short names (``services.X``) are ``aosim.services.X``, never a folder
+    ``services/`` beside the manifest.
+
+    Parameters
+    ----------
+    module_name : str
+        The part of ``impl`` before the colon.
+
+    Returns
+    -------
+    str
+        The module's import name.
+    """
     if module_name == SHIPPED_STAGES or module_name.startswith(SHIPPED_STAGES + "."):
         return "aosim." + module_name
     return module_name
 
 
 def import_impl(impl: str, file, key) -> type[Stage]:
-    """Import "package.module:Class" and check it is a Stage."""
+    """Import "package.module:Class" and check it is a Stage.
+
+    Parameters
+    ----------
+    impl : str
+        The implementation, ``"module:Class"`` (``services.X`` is ``aosim.services.X``).
+    file : str
+        Manifest file, for errors.
+    key : str
+        Dotted key of ``impl``, for errors.
+
+    Returns
+    -------
+    type of Stage
+        The class.
+
+    Raises
+    ------
+    ManifestError
+        If ``impl`` is not ``"module:Class"``, the module fails to import, has no such class, or the
+        class is not a Stage subclass.
+    """
     if os.getcwd() not in sys.path and "" not in sys.path:
         sys.path.insert(0, os.getcwd())  # a user's own implementation next to their manifest, as `python -m` would
     if not isinstance(impl, str) or ":" not in impl:
@@ -193,8 +410,20 @@ def import_impl(impl: str, file, key) -> type[Stage]:
 
 
 def parse_value(text: str):
-    """A command-line value as TOML ("0.1" -> 0.1, "[1, 2]" -> [1, 2], "true" -> True); text that is
-    not a TOML value is taken as a string (``--set name=h`` and ``aosim ctl set`` both use this)."""
+    """Parse a command-line value as TOML ("0.1" -> 0.1, "[1, 2]" -> [1, 2], "true" -> True).
+
+    ``--set name=h`` and ``aosim ctl set`` both use this.
+
+    Parameters
+    ----------
+    text : str
+        The value as typed.
+
+    Returns
+    -------
+    Any
+        The TOML value; text that is not a TOML value is taken as a string.
+    """
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -208,6 +437,26 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
     ``SERVICE.impl|process|host``, ``SERVICE.inputs.port``, or any path an error prints
     (``services.SERVICE.params.param[0].sub``: see :func:`override_parts`). Values are TOML values ("0.1", "[1,2]",
     "true"); anything else is taken as a string.
+
+    Parameters
+    ----------
+    raw : dict
+        The raw manifest mapping, changed in place.
+    overrides : list of str
+        The overrides, each ``"key=value"``.
+    file : str
+        Manifest file, for errors.
+
+    Returns
+    -------
+    dict
+        ``raw``, with the overrides applied.
+
+    Raises
+    ------
+    ManifestError
+        If an override is not ``key=value``, its path names no section or service, or a path step
+        is neither a table nor a list (or an index is out of range).
     """
     for item in overrides:
         if "=" not in item:
@@ -256,11 +505,25 @@ def apply_overrides(raw: dict, overrides: list[str], file) -> dict:
 
 
 def override_parts(raw: dict, key: str) -> list[str]:
-    """The parts of an override path, in the short form ``apply_overrides`` takes, from either form:
-    the short one (``atmos.r0_m``, ``atmos.layers.0.wind_speed_ms``) or the one errors print
-    (``services.atmos.params.r0_m``, ``services.atmos.params.layers[0].wind_speed_ms``,
+    """Return the parts of an override path, in the short form ``apply_overrides`` takes.
+
+    Either form is accepted: the short one (``atmos.r0_m``, ``atmos.layers.0.wind_speed_ms``) or the
+    one errors print (``services.atmos.params.r0_m``, ``services.atmos.params.layers[0].wind_speed_ms``,
     ``services[0].impl``): ``[N]`` is ``.N``, and a leading ``services.NAME`` or ``services[I]``
-    (when it names a service of the manifest) is the service itself."""
+    (when it names a service of the manifest) is the service itself.
+
+    Parameters
+    ----------
+    raw : dict
+        The raw manifest mapping (for its service names).
+    key : str
+        The dotted path.
+
+    Returns
+    -------
+    list of str
+        The path's parts, the first a section or service name.
+    """
     parts = [p for p in re.sub(r"\[(\d+)\]", r".\1", key).split(".") if p]
     if len(parts) >= 3 and parts[0] == "services":
         services = [s for s in raw.get("services", []) if isinstance(s, dict)]
@@ -293,8 +556,25 @@ def _set_path(target, path, value, file, key):
 
 
 def load_manifest(path: str | Path, overrides: list[str] | None = None) -> Manifest:
-    """Read, override and validate a manifest (a file, or the name of a shipped one: see
-    :mod:`aosim.compose.catalogue`); raise ManifestError on the first problem."""
+    """Read, override and validate a manifest.
+
+    Parameters
+    ----------
+    path : str or Path
+        A manifest file, or the name of a shipped one (see :mod:`aosim.compose.catalogue`).
+    overrides : list of str, optional
+        ``--set`` overrides, each ``"key=value"`` (:func:`apply_overrides`; ``SERVICE.shards=N`` too).
+
+    Returns
+    -------
+    Manifest
+        The validated manifest, ``shards = N`` services expanded into members.
+
+    Raises
+    ------
+    ManifestError
+        On the first problem, naming the file, the key and what was expected.
+    """
     from aosim.compose.catalogue import resolve_manifest
 
     path = resolve_manifest(path)
@@ -317,7 +597,26 @@ def validate_manifest(raw: dict, file: str, path: Path | None = None) -> Manifes
 
     In order: the sections, ``[run]``, ``[bus]``, ``[hosts]``, the service list (arrays expanded into
     members, disabled services left out, then every service's implementation, parameters, inputs and
-    placement), the graph (wiring, cycles, output specs). The first problem raises ManifestError.
+    placement), the graph (wiring, cycles, output specs).
+
+    Parameters
+    ----------
+    raw : dict
+        The raw manifest mapping (after ``--set``).
+    file : str
+        Manifest file, for errors.
+    path : Path or None, optional
+        The manifest file the :class:`Manifest` records; default ``Path(file)``.
+
+    Returns
+    -------
+    Manifest
+        The compiled manifest.
+
+    Raises
+    ------
+    ManifestError
+        On the first problem, naming the file, the key and what was expected.
     """
     unknown = sorted(set(raw) - _TOP_KEYS)
     if unknown:
@@ -401,7 +700,7 @@ def _validate_hosts(raw: dict, file: str) -> dict[str, HostSettings]:
 
 
 def _service_tables(raw: dict, file: str) -> tuple[list[dict], dict[str, list[str]], dict[str, str]]:
-    """The service tables as they will run: names checked, arrays expanded, disabled ones left out."""
+    """Return the service tables as they will run: names checked, arrays expanded, disabled left out."""
     services_raw = raw.get("services")
     if not isinstance(services_raw, list) or not services_raw:
         raise ManifestError(file, "services", "a non-empty list of [[services]] tables")

@@ -1,6 +1,7 @@
-"""A stage's parameters listed offline, from its ``Params`` dataclass (``aosim.params(impl)``,
-``aosim params IMPL``): name, type, units, default, range and documentation of each, nested tables
-(a target, a layer) as ``targets[].name``.
+"""A stage's parameters listed offline, from its ``Params`` dataclass.
+
+Used by ``aosim.params(impl)`` and ``aosim params IMPL``: name, type, units, default, range and
+documentation of each, nested tables (a target, a layer) as ``targets[].name``.
 """
 
 from __future__ import annotations
@@ -16,9 +17,25 @@ from aosim.errors import AosimError, ManifestError
 
 @dataclasses.dataclass(frozen=True)
 class ParamInfo:
-    """One parameter: ``name`` (dotted, ``[]`` for each item of a list of tables), ``type``,
-    ``units``, ``default`` (plain value, or None when ``required``), ``range`` (text, "" if none),
-    ``doc``."""
+    """One parameter of a stage, as listed.
+
+    Parameters
+    ----------
+    name : str
+        Dotted name, ``[]`` for each item of a list of tables (``targets[].name``).
+    type : str
+        The annotation as text (:func:`type_text`).
+    units : str
+        The declared units ("m", "rad", "arcsec", "s", "" ...).
+    default : Any
+        The default as a plain value, or None when ``required``.
+    required : bool
+        Whether the manifest must give it.
+    range : str
+        The declared range as text (:func:`range_text`), "" if none.
+    doc : str
+        The declared documentation.
+    """
 
     name: str
     type: str
@@ -29,11 +46,29 @@ class ParamInfo:
     doc: str
 
     def to_dict(self) -> dict:
+        """Return the fields as a dict.
+
+        Returns
+        -------
+        dict
+            ``{name, type, units, default, required, range, doc}``.
+        """
         return dataclasses.asdict(self)
 
 
 class ParamList(list):
-    """The parameters of one stage (a list of :class:`ParamInfo`), printed as a table."""
+    """The parameters of one stage (a list of :class:`ParamInfo`), printed as a table.
+
+    Indexing by a string returns the parameter of that name (KeyError naming the stage's
+    parameters when there is none).
+
+    Parameters
+    ----------
+    impl : str
+        The stage, as ``"module:Class"``.
+    items : iterable of ParamInfo
+        Its parameters.
+    """
 
     def __init__(self, impl: str, items):
         super().__init__(items)
@@ -48,16 +83,37 @@ class ParamList(list):
         return super().__getitem__(key)
 
     def names(self) -> list[str]:
+        """Return the parameters' dotted names.
+
+        Returns
+        -------
+        list of str
+            One name per parameter, in listing order.
+        """
         return [p.name for p in self]
 
     def rows(self) -> list[tuple[str, ...]]:
+        """Return the table's rows as text.
+
+        Returns
+        -------
+        list of tuple of str
+            ``(name, type, units, default, range, doc)`` per parameter; "-" for no units or range,
+            "required" for a required default.
+        """
         return [
             (p.name, p.type, p.units or "-", "required" if p.required else _text(p.default), p.range or "-", p.doc)
             for p in self
         ]
 
     def table(self) -> str:
-        """A text table: NAME TYPE UNITS DEFAULT RANGE DOC."""
+        """Return the parameters as a text table.
+
+        Returns
+        -------
+        str
+            Columns NAME TYPE UNITS DEFAULT RANGE DOC, one line per parameter after the header.
+        """
         rows = [("NAME", "TYPE", "UNITS", "DEFAULT", "RANGE", "DOC"), *self.rows()]
         widths = [max(len(r[i]) for r in rows) for i in range(5)]
         return "\n".join("  ".join(c.ljust(w) for c, w in zip(r[:5], widths)) + "  " + r[5] for r in rows).rstrip()
@@ -78,7 +134,19 @@ def _text(value) -> str:
 
 
 def range_text(meta: dict) -> str:
-    """``> 0``, ``>= 0, < 1``, ``one of [...]``, ``1–256 entries`` from a field's metadata."""
+    """Return a field's declared range as text.
+
+    Parameters
+    ----------
+    meta : dict
+        The field's metadata (:func:`aosim.compose.params.param`: ``gt``, ``ge``, ``lt``, ``le``,
+        ``choices``, ``min_len``, ``max_len``).
+
+    Returns
+    -------
+    str
+        ``> 0``, ``>= 0, < 1``, ``one of [...]``, ``1–256 entries``; "" when nothing is declared.
+    """
     parts = [
         f"{op} {meta[key]:g}" if isinstance(meta.get(key), (int, float)) else f"{op} {meta[key]}"
         for key, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
@@ -95,7 +163,18 @@ def range_text(meta: dict) -> str:
 
 
 def type_text(tp) -> str:
-    """``float``, ``list[float]``, ``list[TargetParams]``, ``float | None``."""
+    """Return a type annotation as short text.
+
+    Parameters
+    ----------
+    tp : type
+        The annotation.
+
+    Returns
+    -------
+    str
+        ``float``, ``list[float]``, ``list[TargetParams]``, ``float | None``.
+    """
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
         return " | ".join("None" if a is type(None) else type_text(a) for a in args)
@@ -105,7 +184,7 @@ def type_text(tp) -> str:
 
 
 def _table_of(tp):
-    """The dataclass a field holds, or the item dataclass of a list/tuple of tables, else None."""
+    """Return the dataclass a field holds, or the item dataclass of a list/tuple of tables, else None."""
     if dataclasses.is_dataclass(tp):
         return tp, ""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
@@ -119,7 +198,22 @@ def _table_of(tp):
 
 
 def describe_class(cls, prefix: str = "") -> list[ParamInfo]:
-    """Every field of the dataclass ``cls``, nested tables flattened (``prefix`` before each name)."""
+    """Describe every field of the dataclass ``cls``, nested tables flattened.
+
+    ``cls`` (the first argument, a type) is a parameter dataclass (a stage's ``Params``). (numpydoc
+    takes a parameter named ``cls`` for the implicit one of a classmethod, so it is described here
+    rather than under Parameters.)
+
+    Parameters
+    ----------
+    prefix : str, optional
+        Put before each name (``"targets[]."`` for the items of a list of tables); default "".
+
+    Returns
+    -------
+    list of ParamInfo
+        One per field, each nested table's fields right after it.
+    """
     hints = typing.get_type_hints(cls)
     out: list[ParamInfo] = []
     for f in dataclasses.fields(cls):
@@ -150,8 +244,23 @@ def describe_class(cls, prefix: str = "") -> list[ParamInfo]:
 
 
 def stage_params(impl) -> ParamList:
-    """The parameters of a stage, given as an ``impl`` string (``"services.wfs:ShackHartmannWFS"``)
-    or the class itself; nothing runs and nothing is read but the code."""
+    """Return the parameters of a stage; nothing runs and nothing is read but the code.
+
+    Parameters
+    ----------
+    impl : str or type
+        An ``impl`` string (``"services.wfs:ShackHartmannWFS"``) or the Stage subclass itself.
+
+    Returns
+    -------
+    ParamList
+        The stage's parameters.
+
+    Raises
+    ------
+    AosimError
+        If ``impl`` is not a Stage subclass or cannot be imported.
+    """
     from aosim.compose.manifest import import_impl
     from aosim.stage import Stage
 

@@ -33,7 +33,30 @@ def param(
     max_len: int | None = None,
     default_factory: Any = _MISSING,
 ) -> Any:
-    """Declare a parameter field with its units ("m", "rad", "arcsec", "s", "" ...) and range."""
+    """Declare a parameter field with its units ("m", "rad", "arcsec", "s", "" ...) and range.
+
+    Parameters
+    ----------
+    default : Any, optional
+        The default value (a list or dict default is copied for each instance); none: required.
+    units : str, optional
+        The units of the value ("m", "rad", "arcsec", "s", "" ...); default "".
+    doc : str, optional
+        One line of documentation; default "".
+    gt, ge, lt, le : float, optional
+        Bounds: the value (each item, for a list) must be >, >=, <, <= the bound, in ``units``.
+    choices : collection, optional
+        The allowed values.
+    min_len, max_len : int, optional
+        Bounds on the number of entries of a list parameter.
+    default_factory : callable, optional
+        Makes the default (instead of ``default``).
+
+    Returns
+    -------
+    dataclasses.Field
+        The field, its metadata holding units, doc and range.
+    """
     meta = {
         "units": units,
         "doc": doc,
@@ -82,9 +105,31 @@ def _units(meta) -> str:
 
 
 def coerce(tp, value, key: str, meta: dict | None = None):
-    """Convert a TOML value to the annotated type ``tp``; raise ParamError naming ``key``.
+    """Convert a TOML value to the annotated type ``tp``.
 
     One branch per kind of annotation (union, dataclass, list/tuple, Any, scalar, table), in this order.
+
+    Parameters
+    ----------
+    tp : type
+        The field's annotation.
+    value : Any
+        The TOML value.
+    key : str
+        Dotted key of the value, for errors.
+    meta : dict, optional
+        The field's metadata (units and range, :func:`param`); default none.
+
+    Returns
+    -------
+    Any
+        The value as ``tp`` (a dataclass built, a tuple for a tuple annotation, an int as float).
+
+    Raises
+    ------
+    ParamError
+        Naming ``key``, when the value has the wrong type, is out of range or NaN, or ``tp`` is not
+        supported.
     """
     meta = meta or {}
     origin = typing.get_origin(tp)
@@ -107,7 +152,7 @@ def coerce(tp, value, key: str, meta: dict | None = None):
 
 
 def _coerce_union(tp, value, key: str, meta: dict):
-    """The first member of the union ``tp`` that accepts ``value``; None where ``tp`` is optional."""
+    """Return ``value`` as the first member of the union ``tp`` that accepts it (None if optional)."""
     args = typing.get_args(tp)
     if value is None and type(None) in args:
         return None
@@ -125,7 +170,7 @@ def _coerce_union(tp, value, key: str, meta: dict):
 
 
 def _coerce_dataclass(tp: type, value, key: str):
-    """A nested parameter table: an instance of ``tp`` as it is, a dict built into one."""
+    """Return a nested parameter table: an instance of ``tp`` as it is, a dict built into one."""
     if isinstance(value, tp):
         return value
     if not isinstance(value, dict):
@@ -134,8 +179,11 @@ def _coerce_dataclass(tp: type, value, key: str):
 
 
 def _coerce_sequence(tp, value, key: str, meta: dict):
-    """A list (or tuple) parameter: each item coerced (fixed-length tuples item by item), then its length
-    checked against ``min_len`` / ``max_len``."""
+    """Return a list (or tuple) parameter, each item coerced, its length checked.
+
+    Fixed-length tuples are coerced item by item; the length is checked against ``min_len`` /
+    ``max_len``.
+    """
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
@@ -201,7 +249,27 @@ def _item_meta(meta: dict) -> dict:
 def build_params(cls, raw: dict | None, prefix: str = "params"):
     """Build a ``cls`` dataclass instance from a raw mapping, validating every field.
 
-    Unknown keys and missing required keys raise ParamError naming ``prefix.key``.
+    ``cls`` (the first argument, a type) is a parameter dataclass, its fields declared with
+    :func:`param`. (numpydoc takes a parameter named ``cls`` for the implicit one of a classmethod,
+    so it is described here rather than under Parameters.)
+
+    Parameters
+    ----------
+    raw : dict or None
+        The raw TOML table; None is an empty one.
+    prefix : str, optional
+        Dotted key of the table, for errors; default "params".
+
+    Returns
+    -------
+    object
+        The ``cls`` instance (its ``validate()`` called, if it has one).
+
+    Raises
+    ------
+    ParamError
+        Naming ``prefix.key``: an unknown key, a missing required key, or a value :func:`coerce`
+        refuses; naming ``prefix``, an error of the instance's ``validate()``.
     """
     raw = dict(raw or {})
     hints = typing.get_type_hints(cls)
@@ -227,7 +295,18 @@ def build_params(cls, raw: dict | None, prefix: str = "params"):
 
 
 def describe_params(instance) -> list[dict]:
-    """List of {name, type, units, doc, value} for every field (for `params` listings)."""
+    """Describe every field of a parameter instance (for `params` listings).
+
+    Parameters
+    ----------
+    instance : object
+        A parameter dataclass instance.
+
+    Returns
+    -------
+    list of dict
+        ``{name, type, units, doc, value}`` per field, ``value`` a plain value (:func:`to_plain`).
+    """
     hints = typing.get_type_hints(type(instance))
     out = []
     for f in dataclasses.fields(instance):
@@ -244,7 +323,18 @@ def describe_params(instance) -> list[dict]:
 
 
 def to_plain(value):
-    """Parameters as plain JSON/msgpack-able values (dataclasses become dicts)."""
+    """Return parameters as plain JSON/msgpack-able values.
+
+    Parameters
+    ----------
+    value : Any
+        A parameter value or instance.
+
+    Returns
+    -------
+    Any
+        The value with dataclasses as dicts and tuples as lists, recursively.
+    """
     if dataclasses.is_dataclass(value):
         return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, (list, tuple)):

@@ -10,7 +10,22 @@ from aosim.compose.graph import consumers
 
 
 def channels(manifest, service: str, port: str) -> dict[str, set[str]]:
-    """{"lane"|"shm"|"tcp": consumer processes} for remote consumers of (service, port)."""
+    """Return the channels that carry (service, port) to consumers in other processes.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest (``specs`` set).
+    service : str
+        The publishing service.
+    port : str
+        Its output port.
+
+    Returns
+    -------
+    dict of str to set of str
+        ``{"lane" | "shm" | "tcp": consumer processes}``; empty when no other process consumes it.
+    """
     src = manifest.service(service)
     spec = manifest.specs[service][port]
     bus = manifest.bus
@@ -33,6 +48,29 @@ def channels(manifest, service: str, port: str) -> dict[str, set[str]]:
 
 
 def channel_for(manifest, service: str, port: str, consumer_process: str) -> str:
+    """Return how (service, port) reaches ``consumer_process``.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+    service : str
+        The publishing service.
+    port : str
+        Its output port.
+    consumer_process : str
+        A consumer's process group.
+
+    Returns
+    -------
+    str
+        "lane", "shm" or "tcp".
+
+    Raises
+    ------
+    KeyError
+        If ``consumer_process`` does not consume (service, port) from another process.
+    """
     for mode, procs in channels(manifest, service, port).items():
         if consumer_process in procs:
             return mode
@@ -40,9 +78,32 @@ def channel_for(manifest, service: str, port: str, consumer_process: str) -> str
 
 
 def max_delay(manifest) -> int:
+    """Return the largest delay of any wire of the manifest.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest.
+
+    Returns
+    -------
+    int
+        The largest delay, in iterations (0 without delayed wires).
+    """
     return max([e.delay for s in manifest.services for edges in s.inputs.values() for e in edges] or [0])
 
 
 def lane_slots(manifest) -> int:
-    """Slots per lane: enough that a producer held to ``window`` never laps a delayed reader."""
+    """Return the slots per lane: enough that a producer held to ``window`` never laps a delayed reader.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest.
+
+    Returns
+    -------
+    int
+        ``max(bus.lane_slots, bus.window + max_delay + 2)``.
+    """
     return max(manifest.bus.lane_slots, manifest.bus.window + max_delay(manifest) + 2)

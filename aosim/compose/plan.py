@@ -30,10 +30,16 @@ Consumer = tuple[str, str, int]  # (consumer service, its input port, delay in i
 class Plan:
     """A compiled manifest (read-only mappings; build with :func:`compile_plan`).
 
-    Attributes
+    Parameters
     ----------
-    run_name, seed, dt_s, iterations
-        From ``[run]``: the run's name, seed, time step (s) and loop iterations.
+    run_name : str
+        From ``[run]``: the run's name.
+    seed : int
+        From ``[run]``: the run's seed.
+    dt_s : float
+        From ``[run]``: the time step, seconds per iteration.
+    iterations : int
+        From ``[run]``: the loop iterations.
     calibration : int
         Iterations 0 … calibration − 1 calibrate; the loop's ``iterations`` follow.
     order : tuple of str
@@ -66,7 +72,18 @@ class Plan:
         return self.calibration + self.iterations
 
     def run_info(self, run_id: str) -> RunInfo:
-        """What every stage reads of the run (its constructor's ``run``)."""
+        """Return what every stage reads of the run (its constructor's ``run``).
+
+        Parameters
+        ----------
+        run_id : str
+            The run's id (its bus name).
+
+        Returns
+        -------
+        RunInfo
+            Name, run id, seed, ``dt_s`` (s), loop iterations and calibration iterations.
+        """
         return RunInfo(
             name=self.run_name,
             run_id=run_id,
@@ -77,7 +94,27 @@ class Plan:
         )
 
     def channel_for(self, service: str, port: str, consumer_process: str) -> str:
-        """ "lane", "shm" or "tcp": how (service, port) reaches ``consumer_process``."""
+        """Return how (service, port) reaches ``consumer_process``.
+
+        Parameters
+        ----------
+        service : str
+            The publishing service.
+        port : str
+            Its output port.
+        consumer_process : str
+            A consumer's process group (in another process than the publisher).
+
+        Returns
+        -------
+        str
+            "lane", "shm" or "tcp".
+
+        Raises
+        ------
+        KeyError
+            If ``consumer_process`` does not consume (service, port) from another process.
+        """
         for mode, procs in self.channels.get((service, port), {}).items():
             if consumer_process in procs:
                 return mode
@@ -85,7 +122,13 @@ class Plan:
 
     # ------------------------------------------------------------ serialised
     def to_bytes(self) -> bytes:
-        """The plan as bytes for :meth:`from_bytes` in another process of the same installation."""
+        """Return the plan as bytes for :meth:`from_bytes` in another process of the same installation.
+
+        Returns
+        -------
+        bytes
+            The pickled plan, with its schema number.
+        """
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         fields["specs"] = {n: dict(ports) for n, ports in self.specs.items()}
         fields["consumers"] = dict(self.consumers)
@@ -94,7 +137,23 @@ class Plan:
 
     @classmethod
     def from_bytes(cls, data: bytes) -> "Plan":
-        """The plan :meth:`to_bytes` wrote (trusted input: written by this run's launcher)."""
+        """Return the plan :meth:`to_bytes` wrote (trusted input: written by this run's launcher).
+
+        Parameters
+        ----------
+        data : bytes
+            What :meth:`to_bytes` returned.
+
+        Returns
+        -------
+        Plan
+            The plan, its mappings read-only.
+
+        Raises
+        ------
+        ValueError
+            If ``data`` is not a plan written by this version of aosim.
+        """
         got = pickle.loads(data)  # noqa: S301 - the launcher's own file, in its private (0700) directory
         if not isinstance(got, dict) or got.get("schema") != PLAN_SCHEMA:
             raise ValueError("not a plan written by this version of aosim")
@@ -114,8 +173,26 @@ def _frozen(*, specs, consumers, channels, order, **fields) -> Plan:
 
 
 def calibration_iterations(manifest) -> int:
-    """The largest ``calibration_iterations`` any stage asks for (0: none calibrates). A stage's
-    answer may depend on files on disk (an interaction-matrix cache), so it is asked once, here."""
+    """Return the largest ``calibration_iterations`` any stage asks for (0: none calibrates).
+
+    A stage's answer may depend on files on disk (an interaction-matrix cache), so it is asked once,
+    here.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest (``order`` and ``specs`` set).
+
+    Returns
+    -------
+    int
+        Calibration iterations, >= 0.
+
+    Raises
+    ------
+    ManifestError
+        Naming ``services.NAME.params``, when a stage raises ParamError.
+    """
     info = run_info(manifest)
     calib = 0
     for name in manifest.order:
@@ -130,8 +207,26 @@ def calibration_iterations(manifest) -> int:
 
 
 def compile_plan(manifest, calibration: int | None = None) -> Plan:
-    """The plan of a validated manifest (``load_manifest``); ``calibration`` overrides what the
-    stages would ask for (tests), else :func:`calibration_iterations`. Raises ManifestError."""
+    """Compile the plan of a validated manifest (``load_manifest``).
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+    calibration : int or None, optional
+        Calibration iterations, overriding what the stages would ask for (tests); None (default):
+        :func:`calibration_iterations`.
+
+    Returns
+    -------
+    Plan
+        The run's plan.
+
+    Raises
+    ------
+    ManifestError
+        As :func:`calibration_iterations`.
+    """
     r = manifest.run
     cons = consumers(manifest)
     chans = {}

@@ -74,7 +74,21 @@ def _numbers(value):
 
 
 def check_sizes(manifest, file: str) -> None:
-    """Refuse what would fail or allocate before anything runs (see the module docstring)."""
+    """Refuse what would fail or allocate before anything runs (see the module docstring).
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest being validated (services' parameters built, no output specs yet).
+    file : str
+        Manifest file, for errors.
+
+    Raises
+    ------
+    ManifestError
+        If the seed, iteration counts or time step are out of range, a parameter is not finite (where
+        its default is) or too large, or the stages' memory estimate exceeds 90 % of MemAvailable.
+    """
     run = manifest.run
     if not (0 <= run.seed <= SEED_MAX):
         raise ManifestError(file, "run.seed", f"a seed from 0 to 2**63 - 1, got {run.seed}")
@@ -110,7 +124,13 @@ def check_sizes(manifest, file: str) -> None:
 
 
 def available_memory() -> int | None:
-    """MemAvailable of /proc/meminfo in bytes (None where there is none)."""
+    """Return MemAvailable of /proc/meminfo.
+
+    Returns
+    -------
+    int or None
+        Available memory in bytes; None where /proc/meminfo has none.
+    """
     try:
         with open("/proc/meminfo") as f:
             for line in f:
@@ -126,7 +146,19 @@ def _get(params, name, default=None):
 
 
 def memory_estimate(manifest) -> list[tuple[str, str, float]]:
-    """[(service, the key that drives it, estimated bytes)] of every stage with a pixel grid."""
+    """Estimate the memory of every stage with a pixel grid.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The manifest (services' parameters built).
+
+    Returns
+    -------
+    list of tuple of (str, str, float)
+        ``(service, the key that drives it, estimated bytes)``; a reconstructor with
+        ``method = "mvm"`` adds its dense matrices.
+    """
     out = []
     for s in manifest.services:
         p = s.params
@@ -179,7 +211,22 @@ def _refuse(file, key, expected, implausible: bool, allow: bool) -> None:
 
 
 def check_run(manifest, allow_implausible: bool = False, out_dir: str | Path | None = None) -> None:
-    """Derived quantities and plausibility (module docstring); ``out_dir``: check its free space."""
+    """Check derived quantities and plausibility (module docstring), and the outputs' disk space.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+    allow_implausible : bool, optional
+        Accept physically implausible values (``--allow-implausible``); default False.
+    out_dir : str or Path or None, optional
+        The output folder whose free space is checked; None (default): not checked.
+
+    Raises
+    ------
+    ManifestError
+        On the first refused value: impossible always, implausible unless ``allow_implausible``.
+    """
     file = str(manifest.path)
     run = manifest.run
     for s in manifest.services:

@@ -40,7 +40,18 @@ _MEMBER_KEYS = {"process", "host"}
 
 @dataclasses.dataclass(frozen=True)
 class ShardRequest:
-    """What a manifest asks of one service: ``count`` members, with optional placements by index."""
+    """What a manifest asks of one service: ``count`` members, with optional placements by index.
+
+    Parameters
+    ----------
+    service : str
+        The service's name.
+    count : int
+        Number of members, 2 … 1024.
+    placement : dict of int to dict of str to str
+        Member index -> ``{"process": ..., "host": ...}`` (either or both), for the members placed
+        explicitly.
+    """
 
     service: str
     count: int
@@ -48,8 +59,29 @@ class ShardRequest:
 
 
 def take_shard_overrides(raw: dict, overrides: list[str], file: str) -> list[str]:
-    """Apply the ``--set`` overrides that shard (``NAME.shards=N``, ``NAME.i.process=P``,
-    ``NAME.i.host=H``) to the raw mapping; return the others, for ``apply_overrides``."""
+    """Apply the ``--set`` overrides that shard to the raw mapping; return the others.
+
+    The overrides that shard are ``NAME.shards=N``, ``NAME.i.process=P`` and ``NAME.i.host=H``.
+
+    Parameters
+    ----------
+    raw : dict
+        The raw manifest mapping, changed in place.
+    overrides : list of str
+        The ``--set`` overrides, each ``"key=value"``.
+    file : str
+        Manifest file, for errors.
+
+    Returns
+    -------
+    list of str
+        The overrides not applied here, in order, for ``apply_overrides``.
+
+    Raises
+    ------
+    ManifestError
+        If a service's ``shard`` is not a table.
+    """
     from aosim.compose.manifest import parse_value
 
     rest = []
@@ -81,8 +113,26 @@ def take_shard_overrides(raw: dict, overrides: list[str], file: str) -> list[str
 
 
 def take_shards(raw: dict, file: str) -> dict[str, ShardRequest]:
-    """Take ``shards`` and ``shard`` out of every service table of ``raw`` (in place), checking them;
-    return the requests by service name (only services asking for more than one member)."""
+    """Take ``shards`` and ``shard`` out of every service table of ``raw`` (in place), checking them.
+
+    Parameters
+    ----------
+    raw : dict
+        The raw manifest mapping, changed in place.
+    file : str
+        Manifest file, for errors.
+
+    Returns
+    -------
+    dict of str to ShardRequest
+        The requests by service name (only services asking for more than one member).
+
+    Raises
+    ------
+    ManifestError
+        If ``shards`` is not an integer from 1 to 1024, or a placement is not a table of ``process``
+        and ``host`` for a member index below ``shards``.
+    """
     requests: dict[str, ShardRequest] = {}
     for i, sraw in enumerate(raw.get("services", []) or []):
         if not isinstance(sraw, dict) or not any(k in sraw for k in SHARD_KEYS):
@@ -112,8 +162,32 @@ def take_shards(raw: dict, file: str) -> dict[str, ShardRequest]:
 
 
 def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
-    """Replace every sharded service of a validated ``manifest`` by its members and its gather,
-    then check the graph again (order, specs); return the manifest (changed in place)."""
+    """Replace every sharded service of a validated manifest by its members and its gather.
+
+    Then the graph is checked again (order, specs).
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest, changed in place.
+    requests : dict of str to ShardRequest
+        The shard requests (:func:`take_shards`); an array's name stands for each of its members.
+    file : str
+        Manifest file, for errors.
+
+    Returns
+    -------
+    Manifest
+        ``manifest``, changed in place.
+
+    Raises
+    ------
+    ManifestError
+        Naming ``services.NAME.shards`` (or ``.shard.i.host``): a service left out, a stage that
+        cannot be split into that many parts, a member name taken, an unknown host, members whose
+        parts do not add up to the whole output, or services on several hosts without
+        ``bus.port_base``.
+    """
     if not requests:
         return manifest
     from aosim.compose.graph import check_graph
@@ -194,7 +268,7 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
 
 
 def _check_parts(manifest, req: ShardRequest, file: str) -> None:
-    """The members' parts of each gathered output add up to the whole (a stage's shard specs are sane)."""
+    """Check that the members' parts of each gathered output add up to the whole."""
     gather = manifest.service(req.service)
     for port, whole in manifest.specs[req.service].items():
         parts = [manifest.specs[f"{req.service}.{i}"][port] for i in range(req.count)]
@@ -214,9 +288,23 @@ _SHARD_CLASSES: dict[tuple, type] = {}
 
 
 def shard_class(parent: type[Stage], shard: ShardInfo) -> type[Stage]:
-    """The class of one member: ``parent`` computing part ``shard`` (the same class for the same
-    arguments, in every process). Its instances have ``shard`` set; its output specs are the
-    parent's ``shard_output_specs``."""
+    """Return the class of one member: ``parent`` computing part ``shard``.
+
+    It is the same class for the same arguments, in every process.
+
+    Parameters
+    ----------
+    parent : type of Stage
+        The sharded stage class.
+    shard : ShardInfo
+        Which part the member computes.
+
+    Returns
+    -------
+    type of Stage
+        A subclass of ``parent`` whose instances have ``shard`` set; its output specs are the
+        parent's ``shard_output_specs``.
+    """
     key = (parent, shard)
     cls = _SHARD_CLASSES.get(key)
     if cls is None:
@@ -245,6 +333,15 @@ class Gather(Stage):
     Subclassed per stage class by :func:`gather_class`: ``parent`` is the sharded stage class,
     ``whole_specs`` the unsharded outputs' specs it publishes; ``step`` hands each port's parts,
     in shard order, to ``parent.gather``.
+
+    Parameters
+    ----------
+    name : str
+        The service's name (the gather member is named like the sharded service).
+    params : Any
+        The sharded stage's parameters.
+    run : RunInfo
+        The run's settings.
     """
 
     parent: type[Stage] = Stage
@@ -259,8 +356,22 @@ class Gather(Stage):
 
 
 def gather_class(parent: type[Stage], whole_specs: dict) -> type[Stage]:
-    """A gather class of ``parent`` publishing ``whole_specs`` (port -> PortSpec), made anew for each
-    manifest (the specs belong to it)."""
+    """Return a gather class of ``parent`` publishing ``whole_specs``.
+
+    It is made anew for each manifest (the specs belong to it).
+
+    Parameters
+    ----------
+    parent : type of Stage
+        The sharded stage class.
+    whole_specs : dict of str to PortSpec
+        Output port -> the unsharded output's spec, for every gathered output.
+
+    Returns
+    -------
+    type of Stage
+        A :class:`Gather` subclass with a ``many`` input and an output per port of ``whole_specs``.
+    """
     return type(
         f"{parent.__name__}Gather",
         (Gather,),

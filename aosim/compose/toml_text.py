@@ -18,9 +18,26 @@ _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
 def dumps(raw: dict) -> str:
-    """TOML text of a manifest mapping: scalar top-level keys first, then one ``[table]`` per
-    top-level table (nested tables inline), then ``[[services]]`` with a ``[services.params]``
-    sub-table each; key order is kept."""
+    """Return the TOML text of a manifest mapping.
+
+    Scalar top-level keys first, then one ``[table]`` per top-level table (nested tables inline),
+    then ``[[services]]`` with a ``[services.params]`` sub-table each; key order is kept.
+
+    Parameters
+    ----------
+    raw : dict
+        The manifest mapping; a value None is left out (not set).
+
+    Returns
+    -------
+    str
+        The TOML text, ending in a newline.
+
+    Raises
+    ------
+    AosimError
+        Naming the key, when a value is not a TOML value.
+    """
     lines: list[str] = []
     tables, arrays = [], []
     for key, value in raw.items():
@@ -69,7 +86,7 @@ def _string(text: str) -> str:
 
 
 def _value(value, where: str) -> str:
-    """The TOML text of ``value`` (one branch per TOML type); ``where`` names it in the error."""
+    """Return the TOML text of ``value`` (one branch per TOML type); ``where`` names it in the error."""
     value = _python_scalar(value)
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -91,7 +108,7 @@ def _value(value, where: str) -> str:
 
 
 def _python_scalar(value):
-    """A numpy scalar (or 0-d array) as the Python value it holds; anything else as it is."""
+    """Return a numpy scalar (or 0-d array) as the Python value it holds; anything else as it is."""
     if hasattr(value, "item") and not isinstance(value, (list, tuple, dict, str)):
         try:
             return value.item()
