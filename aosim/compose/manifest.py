@@ -88,7 +88,8 @@ class BusSettings:
     port_base : int, default 0
         First port of the participants' listeners; 0: free ports picked at launch (one host only).
     listen_address : str, default "127.0.0.1"
-        Address the participants listen on.
+        Address the participants listen on when every service runs on one host (several hosts:
+        each host's ``address``).
     lease_ms : int, default 10000
         Zenoh lease in milliseconds: a peer silent this long loses its link.
     view_interval_s : float, default 0.5

@@ -268,7 +268,7 @@ def expand_shards(manifest, requests: dict[str, ShardRequest], file: str):
 
 
 def _check_parts(manifest, req: ShardRequest, file: str) -> None:
-    """Check that the members' parts of each gathered output add up to the whole."""
+    """Check that the members' parts of each gathered output add up to the whole (shard specs are sane)."""
     gather = manifest.service(req.service)
     for port, whole in manifest.specs[req.service].items():
         parts = [manifest.specs[f"{req.service}.{i}"][port] for i in range(req.count)]

@@ -41,14 +41,45 @@ class Attachment:
             raise BusError(f"could not attach to {', '.join(self.endpoints)}: {exc}") from None
 
     def key(self, relative: str) -> str:
+        """Return the absolute key of ``relative`` in this session's run.
+
+        Parameters
+        ----------
+        relative : str
+            A key (or key expression) of :mod:`aosim.transport.keys`, relative to the run.
+
+        Returns
+        -------
+        str
+            ``aosim/<run_id>/<relative>``.
+        """
         return keys.under(self.run_id, relative)
 
     def peer_count(self) -> int:
-        """How many peers this session is linked to now."""
+        """Return how many peers this session is linked to now.
+
+        Returns
+        -------
+        int
+            The number of linked Zenoh peers.
+        """
         return len(list(self.session.info.peers_zid()))
 
     def wait_for_peers(self, n: int, timeout_s: float) -> bool:
-        """Wait until ``n`` peers are linked, at most ``timeout_s``; whether they are."""
+        """Wait until ``n`` peers are linked, at most ``timeout_s``.
+
+        Parameters
+        ----------
+        n : int
+            Peers wanted.
+        timeout_s : float
+            The longest wait, in seconds.
+
+        Returns
+        -------
+        bool
+            Whether ``n`` peers are linked.
+        """
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.peer_count() >= n:
@@ -57,8 +88,22 @@ class Attachment:
         return False
 
     def query(self, relative: str, payload: bytes, timeout_s: float) -> list[tuple[str, bytes]]:
-        """Every reply to one query on ``relative`` (a key expression: ``*`` matches a name), as
-        (replying key relative to the run, reply payload), none consolidated; waits at most ``timeout_s``."""
+        """Return every reply to one query on ``relative``, none consolidated.
+
+        Parameters
+        ----------
+        relative : str
+            A key expression relative to the run (``*`` matches a name).
+        payload : bytes
+            The query's payload.
+        timeout_s : float
+            The longest wait for replies, in seconds.
+
+        Returns
+        -------
+        list of tuple of (str, bytes)
+            ``(replying key relative to the run, reply payload)`` per successful reply.
+        """
         out = []
         for reply in self.session.get(
             self.key(relative), payload=payload, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
@@ -68,8 +113,19 @@ class Attachment:
         return out
 
     def latest(self, relative: str) -> Callable[[], bytes | None]:
-        """Follow ``relative`` keeping only its latest sample; returns ``take()``: that sample's payload
-        if one arrived since the previous call, else None. No callback runs per sample."""
+        """Follow ``relative`` keeping only its latest sample; no callback runs per sample.
+
+        Parameters
+        ----------
+        relative : str
+            A key expression relative to the run.
+
+        Returns
+        -------
+        callable
+            ``take()``: the latest sample's payload (bytes) if one arrived since the previous call,
+            else None.
+        """
         sub = self.session.declare_subscriber(self.key(relative), zenoh.handlers.RingChannel(1))
 
         def take() -> bytes | None:
@@ -79,9 +135,21 @@ class Attachment:
         return take
 
     def subscribe(self, relative: str, callback: Callable[[str, object], None]):
-        """``callback(key relative to the run, payload)`` for every sample on ``relative`` (a key
-        expression), in Zenoh's thread; ``payload.to_bytes()`` copies the sample out (a callback may
-        skip it). Returns the subscriber (``undeclare()`` ends it)."""
+        """Call ``callback`` for every sample on ``relative``, in Zenoh's thread.
+
+        Parameters
+        ----------
+        relative : str
+            A key expression relative to the run.
+        callback : callable
+            ``callback(key relative to the run, payload)``; ``payload.to_bytes()`` copies the sample
+            out (a callback may skip it).
+
+        Returns
+        -------
+        zenoh.Subscriber
+            The subscriber (``undeclare()`` ends it).
+        """
         run_id = self.run_id
 
         def on_sample(sample):
@@ -90,6 +158,7 @@ class Attachment:
         return self.session.declare_subscriber(self.key(relative), on_sample)
 
     def close(self) -> None:
+        """Close the session (errors while closing are ignored)."""
         try:
             self.session.close()
         except Exception:

@@ -20,16 +20,49 @@ from aosim.transport.trust import Trust, apply as apply_trust
 
 
 def key(run_id: str, *parts: str) -> str:
-    """The absolute key of ``parts`` (relative keys from :mod:`aosim.transport.keys`) in run ``run_id``."""
+    """Return the absolute key of ``parts`` in run ``run_id``.
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus name.
+    *parts : str
+        Parts of a relative key (from :mod:`aosim.transport.keys`), joined with "/".
+
+    Returns
+    -------
+    str
+        ``aosim/<run_id>/<part>/<part>...``.
+    """
     return keys.under(run_id, "/".join(parts))
 
 
 def zenoh_config(
     listen: list[str], connect: list[str], shm: bool, lease_ms: int = 10000, trust: Trust | None = None
 ) -> zenoh.Config:
-    """Peer-mode config with explicit endpoints and no scouting (nothing is found on loopback and
-    scouting would send packets out of real interfaces); ``trust``: the session's authentication and
-    access control (trust.py; None: an open bus)."""
+    """Return a peer-mode Zenoh config with explicit endpoints and no scouting.
+
+    Scouting is off: nothing is found on loopback, and scouting would send packets out of real
+    interfaces.
+
+    Parameters
+    ----------
+    listen : list of str
+        Endpoints to listen on ("tcp/127.0.0.1:23456"); empty: listen nowhere.
+    connect : list of str
+        Endpoints to connect to.
+    shm : bool
+        Enable Zenoh's shared-memory transport.
+    lease_ms : int, optional
+        Link lease in milliseconds (a peer silent this long loses its link); default 10000.
+    trust : Trust or None, optional
+        The session's authentication and access control (trust.py); None (default): an open bus.
+
+    Returns
+    -------
+    zenoh.Config
+        The config, for ``zenoh.open``.
+    """
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -44,10 +77,22 @@ def zenoh_config(
 
 
 def free_ports(n: int, address: str = "127.0.0.1") -> list[int]:
-    """``n`` distinct TCP ports free on ``address`` now (for single-host runs).
+    """Return ``n`` distinct TCP ports free on ``address`` now (for single-host runs).
 
     Drawn below Linux's ephemeral range (32768+): a port the kernel hands out for outgoing
     connections could otherwise be taken by another peer's connection before our listener binds it.
+
+    Parameters
+    ----------
+    n : int
+        Number of ports.
+    address : str, optional
+        The address to bind; default "127.0.0.1".
+
+    Returns
+    -------
+    list of int
+        ``n`` distinct ports in 20000 … 31999 that could be bound just now.
     """
     import random
 
@@ -69,7 +114,30 @@ def free_ports(n: int, address: str = "127.0.0.1") -> list[int]:
 
 
 class Bus:
-    """One Zenoh peer session of a process, with the helpers the runtime needs."""
+    """One Zenoh peer session of a process, with the helpers the runtime needs.
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus name; every key is under ``aosim/<run_id>/``.
+    listen : list of str
+        Endpoints to listen on ("tcp/127.0.0.1:23456").
+    connect : list of str
+        Endpoints to connect to.
+    shm : bool, optional
+        Use Zenoh's shared-memory transport for local consumers; default True.
+    shm_pool_bytes : int, optional
+        Size of this process's Zenoh SHM pool, in bytes; default 64 MiB.
+    lease_ms : int, optional
+        Link lease in milliseconds; default 10000.
+    trust : Trust or None, optional
+        The session's authentication and access control; None (default): an open bus.
+
+    Raises
+    ------
+    BusError
+        If the session cannot be opened.
+    """
 
     def __init__(
         self,
@@ -94,10 +162,35 @@ class Bus:
         self._lock = threading.Lock()
 
     def key(self, *parts: str) -> str:
+        """Return the absolute key of ``parts`` in this bus's run.
+
+        Parameters
+        ----------
+        *parts : str
+            Parts of a relative key, joined with "/".
+
+        Returns
+        -------
+        str
+            The absolute key.
+        """
         return key(self.run_id, *parts)
 
     def publisher(self, *parts: str):
-        """Reliable publisher whose congestion control blocks rather than drops (simulation data)."""
+        """Declare a reliable publisher whose congestion control blocks rather than drops.
+
+        For simulation data.
+
+        Parameters
+        ----------
+        *parts : str
+            Parts of the relative key, joined with "/".
+
+        Returns
+        -------
+        zenoh.Publisher
+            The publisher (undeclared by :meth:`close`).
+        """
         pub = self.session.declare_publisher(
             self.key(*parts), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
         )
@@ -105,8 +198,20 @@ class Bus:
         return pub
 
     def best_effort_publisher(self, *parts: str):
-        """Publisher for observers (viewers): drops rather than blocks, at low priority, so a slow or
-        frozen viewer can never stall the simulation."""
+        """Declare a publisher for observers (viewers) that drops rather than blocks.
+
+        It publishes at low priority, so a slow or frozen viewer can never stall the simulation.
+
+        Parameters
+        ----------
+        *parts : str
+            Parts of the relative key, joined with "/".
+
+        Returns
+        -------
+        zenoh.Publisher
+            The publisher (undeclared by :meth:`close`).
+        """
         pub = self.session.declare_publisher(
             self.key(*parts), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.BACKGROUND
         )
@@ -114,7 +219,18 @@ class Bus:
         return pub
 
     def put(self, pub, data: bytes, use_shm: bool) -> None:
-        """Publish ``data``; through a Zenoh SHM buffer when ``use_shm`` (local consumers)."""
+        """Publish ``data``; through a Zenoh SHM buffer when ``use_shm`` (local consumers).
+
+        Parameters
+        ----------
+        pub : zenoh.Publisher
+            A publisher of this bus.
+        data : bytes
+            The payload (an encoded frame).
+        use_shm : bool
+            Put it in an SHM buffer (when the bus has SHM and the payload is at most a quarter of
+            the pool; otherwise it goes as bytes).
+        """
         # a buffer larger than a quarter of the pool would block forever (or starve the others):
         # such frames belong on the zero-copy lane; if they come here anyway they go as bytes
         if use_shm and self.shm and len(data) <= self._pool // 4:
@@ -127,7 +243,20 @@ class Bus:
             pub.put(data)
 
     def subscribe(self, callback: Callable[[bytes], None], *parts: str):
-        """Call ``callback(payload_bytes)`` for every sample on the key (in Zenoh's thread)."""
+        """Call ``callback(payload_bytes)`` for every sample on the key (in Zenoh's thread).
+
+        Parameters
+        ----------
+        callback : callable
+            ``callback(payload: bytes)``.
+        *parts : str
+            Parts of the relative key (or key expression), joined with "/".
+
+        Returns
+        -------
+        zenoh.Subscriber
+            The subscriber (undeclared by :meth:`close`).
+        """
 
         def on_sample(sample):
             callback(sample.payload.to_bytes())
@@ -137,10 +266,25 @@ class Bus:
         return sub
 
     def subscribe_polled(self, capacity: int, *parts: str) -> Callable[[], list[bytes]]:
-        """Keep the key's samples in a ring of ``capacity`` (the oldest dropped when full, so a slow
-        reader never holds the publishers) until the returned ``drain()`` takes them, in arrival order.
-        No Python callback runs and no Python thread wakes per sample: for frequent small messages that
-        only need reading now and then (the launcher's per-iteration progress)."""
+        """Keep the key's samples in a ring until the returned ``drain()`` takes them.
+
+        The oldest sample is dropped when the ring is full, so a slow reader never holds the
+        publishers. No Python callback runs and no Python thread wakes per sample: for frequent small
+        messages that only need reading now and then (the launcher's per-iteration progress).
+
+        Parameters
+        ----------
+        capacity : int
+            Samples the ring holds.
+        *parts : str
+            Parts of the relative key (or key expression), joined with "/".
+
+        Returns
+        -------
+        callable
+            ``drain()``: the payloads (list of bytes) received since the previous call, in arrival
+            order.
+        """
         sub = self.session.declare_subscriber(self.key(*parts), zenoh.handlers.RingChannel(capacity))
         self._closers.append(sub)
 
@@ -153,9 +297,23 @@ class Bus:
         return drain
 
     def queryable(self, handler: Callable[[bytes], bytes], *parts: str) -> str:
-        """Answer queries on the key: ``handler(request payload) -> reply payload`` (in Zenoh's thread;
-        it must not raise), replied on the key itself so that the replies to a wildcard query are told
-        apart by key. Returns the absolute key."""
+        """Answer queries on the key, replying on the key itself.
+
+        Replies carry the key itself so that the replies to a wildcard query are told apart by key.
+
+        Parameters
+        ----------
+        handler : callable
+            ``handler(request payload: bytes) -> reply payload: bytes``, in Zenoh's thread; it must
+            not raise (a request it raises on gets no reply).
+        *parts : str
+            Parts of the relative key, joined with "/".
+
+        Returns
+        -------
+        str
+            The absolute key.
+        """
         full = self.key(*parts)
 
         def on_query(query):
@@ -176,31 +334,89 @@ class Bus:
         return full
 
     def zid(self) -> str:
-        """This session's Zenoh id."""
+        """Return the Zenoh id of this session.
+
+        Returns
+        -------
+        str
+            The session's Zenoh id.
+        """
         return str(self.session.info.zid())
 
     def peer_zids(self) -> set[str]:
-        """Zenoh ids of the peers this session is linked to directly now."""
+        """Return the Zenoh ids of the peers this session is linked to directly now.
+
+        Returns
+        -------
+        set of str
+            The peers' Zenoh ids.
+        """
         return {str(z) for z in self.session.info.peers_zid()}
 
     @staticmethod
     def matched(pub) -> bool:
-        """Whether a publisher of this bus has a subscriber now (True when Zenoh cannot tell)."""
+        """Return whether a publisher of this bus has a subscriber now.
+
+        Parameters
+        ----------
+        pub : zenoh.Publisher
+            A publisher of this bus.
+
+        Returns
+        -------
+        bool
+            Whether it is matched; True when Zenoh cannot tell.
+        """
         try:
             return bool(pub.matching_status.matching)
         except Exception:
             return True
 
     def publish_msg(self, pub, message: dict) -> None:
+        """Publish ``message`` as msgpack (:func:`unpack_msg` reads it).
+
+        Parameters
+        ----------
+        pub : zenoh.Publisher
+            A publisher of this bus.
+        message : dict
+            A small msgpack-able message.
+        """
         pub.put(msgpack.packb(message, use_bin_type=True))
 
     def token(self, *parts: str):
+        """Declare a liveliness token on the key.
+
+        Parameters
+        ----------
+        *parts : str
+            Parts of the relative key, joined with "/".
+
+        Returns
+        -------
+        zenoh.LivelinessToken
+            The token (undeclared by :meth:`close`).
+        """
         tok = self.session.liveliness().declare_token(self.key(*parts))
         self._closers.append(tok)
         return tok
 
     def watch_liveliness(self, callback: Callable[[str, bool], None], *parts: str):
-        """``callback(key, alive)`` for each token under the key expression (history included)."""
+        """Call ``callback(key, alive)`` for each token under the key expression (history included).
+
+        Parameters
+        ----------
+        callback : callable
+            ``callback(absolute key: str, alive: bool)``, in Zenoh's thread: True when the token
+            appears, False when it goes.
+        *parts : str
+            Parts of the relative key expression, joined with "/".
+
+        Returns
+        -------
+        zenoh.Subscriber
+            The liveliness subscriber (undeclared by :meth:`close`).
+        """
 
         def on_sample(sample):
             callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
@@ -225,7 +441,18 @@ class Bus:
 
 
 def unpack_msg(data: bytes) -> dict | None:
-    """Decode a small control message; None if it is not a msgpack map (counted by the caller)."""
+    """Decode a small control message.
+
+    Parameters
+    ----------
+    data : bytes
+        The payload (strings and binaries up to 1 MiB, arrays up to 65536 items, maps up to 4096).
+
+    Returns
+    -------
+    dict or None
+        The message; None if it is not a msgpack map within those bounds (counted by the caller).
+    """
     try:
         msg = msgpack.unpackb(
             data, raw=False, max_bin_len=1 << 20, max_str_len=1 << 20, max_array_len=1 << 16, max_map_len=1 << 12

@@ -102,7 +102,7 @@ def _align(n: int) -> int:
 
 
 def _brief(v: Any) -> str:
-    """A short description of an untrusted value for error messages.
+    """Return a short description of an untrusted value for error messages.
 
     Never reprs containers (a hostile, deeply nested one would hit RecursionError)
     nor huge ints (str() of a >4300-digit int raises ValueError).
@@ -189,27 +189,44 @@ def _check_meta_value(path: str, v: Any, depth: int) -> None:
 class FrameHeader:
     """Everything a frame says about its array; validated on construction.
 
-    Fields:
-        schema: wire schema version, must equal SCHEMA_VERSION.
-        run: identifier of the simulation run.
-        producer: name of the service that produced the frame.
-        port: name of the producer's output port.
-        iteration: loop iteration counter, int >= 0.
-        time_s: simulated time of the frame, seconds, finite float >= 0.
-        dtype: canonical numpy dtype name from DTYPES ("float32", "complex64", ...);
-            the payload is always little-endian.
-        shape: array shape, tuple of 0..8 ints >= 0, C order.
-        units: physical units of the array values ("m", "rad", "arcsec", "" for none).
-        meta: free-form str-keyed dict of None/bool/int/float/str/bytes/list/dict,
-            lists/dicts nested at most MAX_META_DEPTH deep.
-        lane: None for an inline payload, or a shared-memory lane descriptor
-            ``{"segment": str, "slot": int, "seq": int, "offset": int, "nbytes": int}``;
-            then the inline payload is empty and the array lives at ``offset``
-            (multiple of 64 bytes) in ``segment``.
-
     ``meta`` and ``lane`` are plain dicts and can be mutated after construction;
     encode_frame re-validates the header, so a mutated header cannot reach the wire.
     Because of those dicts a FrameHeader is not hashable.
+
+    Parameters
+    ----------
+    schema : int
+        Wire schema version, must equal SCHEMA_VERSION.
+    run : str
+        Identifier of the simulation run.
+    producer : str
+        Name of the service that produced the frame.
+    port : str
+        Name of the producer's output port.
+    iteration : int
+        Loop iteration counter, >= 0 (at most 2**64 - 1).
+    time_s : float
+        Simulated time of the frame, seconds, finite and >= 0.
+    dtype : str
+        Canonical numpy dtype name from DTYPES ("float32", "complex64", ...); the payload is
+        always little-endian.
+    shape : tuple of int
+        Array shape, 0..8 ints >= 0, C order.
+    units : str, default ""
+        Physical units of the array values ("m", "rad", "arcsec", "" for none).
+    meta : dict of str to Any, optional
+        Free-form str-keyed dict of None/bool/int/float/str/bytes/list/dict, lists/dicts nested
+        at most MAX_META_DEPTH deep; default empty.
+    lane : dict or None, default None
+        None for an inline payload, or a shared-memory lane descriptor
+        ``{"segment": str, "slot": int, "seq": int, "offset": int, "nbytes": int}``; then the
+        inline payload is empty and the array lives at ``offset`` (multiple of 64 bytes) in
+        ``segment``.
+
+    Raises
+    ------
+    FrameError
+        Naming the first field of the wrong type or out of range.
     """
 
     schema: int
@@ -248,7 +265,13 @@ class FrameHeader:
         return DTYPES[self.dtype]
 
     def validate(self) -> None:
-        """Check every field's type and range; raise FrameError naming the first bad one."""
+        """Check every field's type and range.
+
+        Raises
+        ------
+        FrameError
+            Naming the first bad field.
+        """
         if not _is_int(self.schema):
             raise FrameError(f"schema must be an int, got {type(self.schema).__name__}")
         if self.schema != SCHEMA_VERSION:
@@ -342,7 +365,39 @@ def make_header(
     Convenience over the strict constructor: numpy integer ``iteration``, int/numpy
     ``time_s`` (seconds), any numpy dtype-like (``np.float32``, "f4", "<f4") and
     numpy-int shape entries are normalised.  A big-endian dtype is rejected.
-    ``meta`` defaults to an empty dict and is copied (shallowly).
+
+    Parameters
+    ----------
+    run : str
+        Identifier of the simulation run.
+    producer : str
+        Name of the producing service.
+    port : str
+        Its output port.
+    iteration : int
+        Loop iteration, >= 0 (a numpy integer is accepted).
+    time_s : float
+        Simulated time of the frame in seconds, finite and >= 0 (an int or numpy number is
+        accepted).
+    array_or_spec : ndarray or tuple of (dtype-like, tuple of int)
+        The array (its dtype and shape are taken), or ``(dtype, shape)``.
+    units : str, optional
+        Physical units of the values; default "".
+    meta : dict of str to Any or None, optional
+        Free-form metadata; None (default): an empty dict. It is copied (shallowly).
+    lane : dict or None, optional
+        A lane descriptor (see :class:`FrameHeader`); None (default): an inline frame.
+
+    Returns
+    -------
+    FrameHeader
+        The validated header.
+
+    Raises
+    ------
+    FrameError
+        If the spec is not an array or ``(dtype, shape)``, the dtype is big-endian, or a field is
+        invalid.
     """
     try:
         if isinstance(array_or_spec, np.ndarray):
@@ -426,18 +481,50 @@ def _check_array(header: FrameHeader, array: Any) -> None:
 
 
 def frame_size(header: FrameHeader) -> int:
-    """Total size in bytes of the frame ``header`` encodes to (header + padding + payload)."""
+    """Return the total size in bytes of the frame ``header`` encodes to.
+
+    Parameters
+    ----------
+    header : FrameHeader
+        The header (validated again).
+
+    Returns
+    -------
+    int
+        Prefix + msgpack header + padding + inline payload, in bytes.
+
+    Raises
+    ------
+    FrameError
+        If the header is invalid or its encoding exceeds MAX_HEADER_BYTES.
+    """
     packed = _pack_header(header)
     return _align(_PREFIX_LEN + len(packed)) + header.inline_nbytes
 
 
 def encode_frame(header: FrameHeader, array: np.ndarray | None) -> bytes:
-    """Encode ``header`` and ``array`` into one frame; returns immutable bytes.
+    """Encode ``header`` and ``array`` into one frame.
 
-    ``array`` must have exactly ``header.dtype`` (little-endian) and ``header.shape``
-    and be C-contiguous; it must be None when ``header.lane`` is set.  The payload is
-    copied exactly once: ``bytes.join`` sizes the result once and copies each piece
+    The payload is copied exactly once: ``bytes.join`` sizes the result once and copies each piece
     straight from its buffer (a bytearray would need a second copy to become bytes).
+
+    Parameters
+    ----------
+    header : FrameHeader
+        The header (validated again).
+    array : ndarray or None
+        Exactly ``header.dtype`` (little-endian) and ``header.shape``, C-contiguous; None when
+        ``header.lane`` is set.
+
+    Returns
+    -------
+    bytes
+        The frame, immutable.
+
+    Raises
+    ------
+    FrameError
+        If the header is invalid or the array does not match it.
     """
     packed = _pack_header(header)
     _check_array(header, array)
@@ -456,9 +543,28 @@ def encode_frame(header: FrameHeader, array: np.ndarray | None) -> bytes:
 def encode_frame_into(header: FrameHeader, array: np.ndarray | None, out: Any) -> int:
     """Encode a frame into the start of a preallocated writable buffer; return its size.
 
-    ``out`` is any writable C-contiguous buffer (bytearray, shared-memory buffer, ...)
-    of at least ``frame_size(header)`` bytes; bytes beyond the frame are left alone.
     The payload is copied once, by memoryview assignment.
+
+    Parameters
+    ----------
+    header : FrameHeader
+        The header (validated again).
+    array : ndarray or None
+        As for :func:`encode_frame`.
+    out : writable buffer
+        Any writable C-contiguous buffer (bytearray, shared-memory buffer, ...) of at least
+        ``frame_size(header)`` bytes; bytes beyond the frame are left alone.
+
+    Returns
+    -------
+    int
+        The frame's size in bytes.
+
+    Raises
+    ------
+    FrameError
+        If the header is invalid, the array does not match it, or ``out`` is not a writable
+        C-contiguous buffer large enough.
     """
     packed = _pack_header(header)
     _check_array(header, array)
@@ -493,7 +599,7 @@ def _reject_ext(code: int, data: bytes) -> Any:
 
 
 def _as_bytes_view(buf: Any) -> memoryview:
-    """A read-only, 1-D, byte-format view of ``buf`` (bytes, bytearray, memoryview...)."""
+    """Return a read-only, 1-D, byte-format view of ``buf`` (bytes, bytearray, memoryview...)."""
     try:
         mv = memoryview(buf)
     except TypeError as e:
@@ -512,7 +618,8 @@ def _as_bytes_view(buf: Any) -> memoryview:
 def _parse(mv: memoryview) -> tuple[FrameHeader, int]:
     """Validate the whole frame in ``mv``; return the header and the payload offset (bytes).
 
-    The checks run in the frame's own order: prefix, msgpack header, header fields, padding and payload."""
+    The checks run in the frame's own order: prefix, msgpack header, header fields, padding and payload.
+    """
     hl = _header_length(mv)
     header = _header_from_map(_unpack_header(mv, hl))
     return header, _payload_offset(mv, hl, header)
@@ -536,7 +643,7 @@ def _header_length(mv: memoryview) -> int:
 
 
 def _unpack_header(mv: memoryview, hl: int) -> dict:
-    """The msgpack map of ``hl`` bytes after the prefix, every allocation bounded by ``hl``."""
+    """Return the msgpack map of ``hl`` bytes after the prefix, every allocation bounded by ``hl``."""
     try:
         # Every max_*_len is bounded by hl: an n-element container needs >= n bytes,
         # so honest headers always fit and hostile ones cannot ask for more.
@@ -565,7 +672,7 @@ def _unpack_header(mv: memoryview, hl: int) -> dict:
 
 
 def _header_from_map(d: dict) -> FrameHeader:
-    """A FrameHeader from the decoded map ``d`` (its ``shape`` list becomes a tuple in place)."""
+    """Return a FrameHeader from the decoded map ``d`` (its ``shape`` list becomes a tuple in place)."""
     # Schema first: a future schema may have other keys, and this message is the useful one.
     if "schema" in d and d["schema"] != SCHEMA_VERSION:
         s = d["schema"]
@@ -610,9 +717,24 @@ def _payload_offset(mv: memoryview, hl: int, header: FrameHeader) -> int:
 def decode_header(buf: Any) -> tuple[FrameHeader, int]:
     """Validate a whole frame and return ``(header, payload_offset)`` without the array.
 
-    ``buf`` is bytes, bytearray, memoryview or any C-contiguous buffer.  The same
-    checks as decode_frame are made (including payload length and zero padding);
-    ``payload_offset`` is in bytes from the start of ``buf`` and is a multiple of 64.
+    The same checks as decode_frame are made (including payload length and zero padding).
+
+    Parameters
+    ----------
+    buf : bytes-like
+        Bytes, bytearray, memoryview or any C-contiguous buffer holding exactly one frame.
+
+    Returns
+    -------
+    header : FrameHeader
+        The validated header.
+    payload_offset : int
+        Offset of the payload in bytes from the start of ``buf``, a multiple of 64.
+
+    Raises
+    ------
+    FrameError
+        On any malformed input, and nothing else.
     """
     return _parse(_as_bytes_view(buf))
 
@@ -620,10 +742,25 @@ def decode_header(buf: Any) -> tuple[FrameHeader, int]:
 def decode_frame(buf: Any) -> tuple[FrameHeader, np.ndarray | None]:
     """Decode a frame; return ``(header, array)``.
 
-    ``array`` is a read-only numpy view on ``buf`` (no copy) with ``header.dtype``
-    (little-endian) and ``header.shape``, or None for a lane frame (the array then lives
-    in the segment named by ``header.lane``).  The view keeps ``buf`` alive; a
-    bytearray cannot be resized while a view on it exists.
+    Parameters
+    ----------
+    buf : bytes-like
+        Bytes, bytearray, memoryview or any C-contiguous buffer holding exactly one frame.
+
+    Returns
+    -------
+    header : FrameHeader
+        The validated header.
+    array : ndarray or None
+        A read-only numpy view on ``buf`` (no copy) with ``header.dtype`` (little-endian) and
+        ``header.shape``, or None for a lane frame (the array then lives in the segment named by
+        ``header.lane``). The view keeps ``buf`` alive; a bytearray cannot be resized while a view
+        on it exists.
+
+    Raises
+    ------
+    FrameError
+        On any malformed input, and nothing else.
     """
     mv = _as_bytes_view(buf)
     header, offset = _parse(mv)

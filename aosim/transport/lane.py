@@ -29,16 +29,55 @@ _PAGE = 4096
 
 
 def segment_name(run_id: str, service: str, port: str) -> str:
-    """Name of the segment of one output port (only [A-Za-z0-9._-])."""
+    """Return the name of the segment of one output port.
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus name.
+    service : str
+        The publishing service.
+    port : str
+        Its output port.
+
+    Returns
+    -------
+    str
+        ``aosim-<run_id>-<service>-<port>``, every character outside [A-Za-z0-9._-] made ``_``.
+    """
     return re.sub(r"[^A-Za-z0-9._-]", "_", f"aosim-{run_id}-{service}-{port}")
 
 
 def slot_bytes(nbytes: int) -> int:
+    """Return the size of one slot: its 64-byte header and the payload, rounded up to 4096-byte pages.
+
+    Parameters
+    ----------
+    nbytes : int
+        Payload bytes per frame.
+
+    Returns
+    -------
+    int
+        Bytes per slot (the slots' stride in the segment), a multiple of 4096.
+    """
     return -(-(_SLOT_HEADER + nbytes) // _PAGE) * _PAGE
 
 
 class LaneWriter:
-    """Producer side: ``slots`` slots of ``nbytes`` payload each, in /dev/shm/<name>."""
+    """Producer side: ``slots`` slots of ``nbytes`` payload each, in /dev/shm/<name>.
+
+    The segment is created (mode 0600, truncated) on construction.
+
+    Parameters
+    ----------
+    name : str
+        The segment's name (:func:`segment_name`).
+    nbytes : int
+        Payload bytes per frame.
+    slots : int
+        Slots in the ring.
+    """
 
     def __init__(self, name: str, nbytes: int, slots: int):
         self.name, self.nbytes, self.slots = name, int(nbytes), int(slots)
@@ -57,9 +96,26 @@ class LaneWriter:
         self._count = 0
 
     def write(self, array: np.ndarray) -> tuple[int, int, int]:
-        """Copy ``array`` (C-contiguous, nbytes bytes) into the next slot.
+        """Copy ``array`` into the next slot.
 
-        Returns (slot, seq, offset) for the descriptor; offset is the payload's byte offset.
+        Parameters
+        ----------
+        array : ndarray
+            C-contiguous, exactly ``nbytes`` bytes (any dtype and shape).
+
+        Returns
+        -------
+        slot : int
+            The slot written.
+        seq : int
+            Its sequence number, ``2·(n+1)`` for the n-th frame written.
+        offset : int
+            The payload's byte offset in the segment.
+
+        Raises
+        ------
+        FrameError
+            If ``array`` is not ``nbytes`` bytes.
         """
         if array.nbytes != self.nbytes:
             raise FrameError(f"lane {self.name}: array of {array.nbytes} bytes, slots hold {self.nbytes}")
@@ -76,6 +132,13 @@ class LaneWriter:
         return slot, seq, offset
 
     def close(self, unlink: bool = True) -> None:
+        """Unmap the segment (left to the process while a view is alive) and unlink it.
+
+        Parameters
+        ----------
+        unlink : bool, optional
+            Remove the segment from /dev/shm; default True.
+        """
         self._seq = None
         try:
             self._map.close()
@@ -89,7 +152,19 @@ class LaneWriter:
 
 
 class LaneReader:
-    """Consumer side of one segment: read-only views with seqlock checks."""
+    """Consumer side of one segment: read-only views with seqlock checks.
+
+    The segment is mapped on the first view.
+
+    Parameters
+    ----------
+    name : str
+        The segment's name (:func:`segment_name`).
+    nbytes : int
+        Payload bytes per frame.
+    slots : int
+        Slots in the ring.
+    """
 
     def __init__(self, name: str, nbytes: int, slots: int):
         self.name, self.nbytes, self.slots = name, int(nbytes), int(slots)
@@ -110,7 +185,27 @@ class LaneReader:
         )
 
     def view(self, header) -> np.ndarray:
-        """Read-only array for a descriptor header (validated against this lane)."""
+        """Return a read-only array for a descriptor header (validated against this lane).
+
+        Parameters
+        ----------
+        header : FrameHeader
+            A lane frame's header (``header.lane`` set).
+
+        Returns
+        -------
+        ndarray
+            A read-only view into the segment, ``header.dtype`` and ``header.shape``; valid until
+            the producer reuses the slot (:meth:`check` tells).
+
+        Raises
+        ------
+        FrameError
+            If the descriptor names another segment, a slot or offset outside the lane, another
+            size, or an odd sequence; or the segment has the wrong size.
+        StaleSlotError
+            If the slot no longer holds that frame.
+        """
         lane = header.lane
         if lane["segment"] != self.name:
             raise FrameError(f"descriptor names segment {lane['segment']!r}, expected {self.name!r}")
@@ -128,7 +223,20 @@ class LaneReader:
         return arr
 
     def check(self, slot: int, seq: int) -> None:
-        """Raise StaleSlotError if ``slot`` no longer holds frame ``seq``."""
+        """Raise StaleSlotError if ``slot`` no longer holds frame ``seq``.
+
+        Parameters
+        ----------
+        slot : int
+            The slot of the view.
+        seq : int
+            The sequence number its descriptor gave.
+
+        Raises
+        ------
+        StaleSlotError
+            If the producer reused the slot since.
+        """
         assert self._seq is not None, f"lane {self.name}: checked after it was closed"
         now = int(self._seq[slot])
         if now != seq:
@@ -138,6 +246,7 @@ class LaneReader:
             )
 
     def close(self) -> None:
+        """Unmap the segment (left to the process while a view is alive)."""
         if self._map is not None:
             self._seq = None
             try:
@@ -148,7 +257,18 @@ class LaneReader:
 
 
 def remove_segments(names) -> int:
-    """Unlink the named segments if they exist (after a crash); returns how many were removed."""
+    """Unlink the named segments if they exist (after a crash).
+
+    Parameters
+    ----------
+    names : iterable of str
+        Segment names in /dev/shm.
+
+    Returns
+    -------
+    int
+        How many were removed.
+    """
     removed = 0
     for n in names:
         try:

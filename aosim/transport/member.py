@@ -1,5 +1,6 @@
-"""Membership of one participant in a run: liveliness, readiness barrier, set-up heartbeats, events
-and stop.
+"""Membership of one participant in a run.
+
+Liveliness, readiness barrier, set-up heartbeats, events and stop.
 
 Start-up (docs/startup.md). While a worker sets up it publishes a heartbeat on ``setup/<process>``
 every :func:`heartbeat_period` (0.5 s by default): ``{process, seq, phase, period_s}``, ``phase`` being
@@ -35,17 +36,48 @@ QUIET_TICK_CAP_S = 1.0  # the most one check adds to a participant's silence
 
 
 def heartbeat_period(silence_s: float) -> float:
-    """Seconds between set-up heartbeats: a tenth of the silence interval, 0.05 ... 0.5 s. Measured
-    here with 4 CPU hogs on 2 cores and the GIL busy in the main thread: gaps of at most 0.53 s at a
-    0.5 s period, so 60 s of silence is ~100 times what load alone produced."""
+    """Return the seconds between set-up heartbeats: a tenth of the silence interval, 0.05 ... 0.5 s.
+
+    Parameters
+    ----------
+    silence_s : float
+        The silence that makes a participant an error (``run.setup_silence_s``), in seconds.
+
+    Returns
+    -------
+    float
+        The heartbeat period in seconds.
+
+    Notes
+    -----
+    Measured here with 4 CPU hogs on 2 cores and the GIL busy in the main thread: gaps of at most
+    0.53 s at a 0.5 s period, so 60 s of silence is ~100 times what load alone produced.
+    """
     return min(0.5, max(0.05, silence_s / 10))
 
 
 class Member:
     """Joins the run's bus as participant ``me`` and tracks the others.
 
-    ``on_event(msg)`` receives every event; ``on_stop(reason)`` a stop request; ``on_lost(name)``
-    a participant whose liveliness vanished before it said it was done (a crash or a cut link).
+    Parameters
+    ----------
+    run_id : str
+        The run's bus name.
+    me : str
+        This participant's name (a process group, or the launcher).
+    participants : list of Participant
+        Every participant of the run, with its endpoint (:func:`aosim.transport.session_plan.plan`).
+    bus_settings : BusSettings
+        The manifest's ``[bus]`` (SHM, pool size in MiB, lease in ms).
+    on_event : callable, optional
+        ``on_event(msg: dict)`` receives every event, in Zenoh's thread.
+    on_stop : callable, optional
+        ``on_stop(reason: str)`` receives a stop request.
+    on_lost : callable, optional
+        ``on_lost(name: str)``: a participant whose liveliness vanished before it said it was done
+        (a crash or a cut link).
+    trust : Trust or None, optional
+        The session's authentication and access control; None (default): an open bus.
     """
 
     def __init__(
@@ -143,11 +175,14 @@ class Member:
             self.on_lost(name)
 
     def announce_ready(self) -> None:
+        """Declare this participant's ready token (its subscribers are declared)."""
         self.bus.token(keys.ready(self.me, self.bus.zid()))
 
     def _missing(self) -> list[str]:
-        """Participants not yet ready, or ready but not yet linked to this session directly; one
-        that already said it is done counts (a stage that needs nothing from us may finish first)."""
+        """Return the participants not yet ready, or ready but not yet linked to this session directly.
+
+        One that already said it is done counts (a stage that needs nothing from us may finish first).
+        """
         linked = self.bus.peer_zids()
         with self.lock:
             return sorted(
@@ -158,12 +193,29 @@ class Member:
             )
 
     def setting_up(self) -> list[str]:
-        """Participants (not this one) that are neither ready nor done, in participant order."""
+        """Return the participants (not this one) that are neither ready nor done.
+
+        Returns
+        -------
+        list of str
+            Their names, in participant order.
+        """
         with self.lock:
             return [n for n in self.names if n != self.me and n not in self.ready and n not in self.done]
 
     def last_phase(self, name: str) -> str:
-        """What ``name`` last said it was doing, and how long ago ("no word yet" before its first heartbeat)."""
+        """Return what ``name`` last said it was doing, and how long ago.
+
+        Parameters
+        ----------
+        name : str
+            A participant.
+
+        Returns
+        -------
+        str
+            ``"<phase> (<n> s ago)"``, or "no word yet" before its first heartbeat.
+        """
         with self.lock:
             heard = self.phase.get(name)
         if heard is None:
@@ -171,8 +223,22 @@ class Member:
         return f"{heard[0]} ({time.monotonic() - heard[1]:.0f} s ago)"
 
     def setup_problems(self, silence_s: float) -> list[tuple[str, str]]:
-        """[(participant, what is wrong)] for those still setting up that are gone or silent (see the
-        module doc); also advances their silence by the time since the last call (capped)."""
+        """Return those still setting up that are gone or silent (see the module doc).
+
+        Each call also advances their silence by the time since the last call (capped at
+        QUIET_TICK_CAP_S).
+
+        Parameters
+        ----------
+        silence_s : float
+            Seconds without a heartbeat that make a participant silent (``run.setup_silence_s``);
+            one never heard from gets max(silence_s, JOIN_GRACE_S).
+
+        Returns
+        -------
+        list of tuple of (str, str)
+            ``(participant, what is wrong)``.
+        """
         now = time.monotonic()
         with self.lock:
             tick, self._last_tick = min(now - self._last_tick, QUIET_TICK_CAP_S), now
@@ -209,21 +275,46 @@ class Member:
         return problems
 
     def waiting_summary(self) -> str:
+        """Return who is still setting up and their last phase.
+
+        Returns
+        -------
+        str
+            ``"name (phase), ..."``, or "none".
+        """
         return ", ".join(f"{n} ({self.last_phase(n)})" for n in self.setting_up()) or "none"
 
     def wait_all_ready(
         self, timeout_s: float | None = None, abort=lambda: False, silence_s: float = 60.0, since: float | None = None
     ) -> None:
-        """Start barrier: every participant has declared its subscribers and is ready, and this
-        session has its own link to each of them. Zenoh may relay a token through a third peer
-        before the direct link exists; a participant that started on relayed tokens alone could run
-        to completion while others, which never saw it, waited for ever. Participants that are
-        already done count as ready (their frames went out after they saw our subscriptions).
+        """Wait at the start barrier until every participant is ready and directly linked.
 
-        No limit by default: it waits as long as the others are alive and heartbeating, and raises
-        BusError naming a participant that is gone or silent (``setup_problems``); ``timeout_s``
-        (run.start_timeout_s), when given, bounds the wait, counted from ``since`` (a
-        time.monotonic(); default now), e.g. when this process started."""
+        Every participant has declared its subscribers and is ready, and this session has its own
+        link to each of them. Zenoh may relay a token through a third peer before the direct link
+        exists; a participant that started on relayed tokens alone could run to completion while
+        others, which never saw it, waited for ever. Participants that are already done count as
+        ready (their frames went out after they saw our subscriptions).
+
+        No limit by default: it waits as long as the others are alive and heartbeating.
+
+        Parameters
+        ----------
+        timeout_s : float or None, optional
+            Bound on the wait in seconds (``run.start_timeout_s``); None (default): no bound.
+        abort : callable, optional
+            ``abort() -> bool``, polled; True gives up.
+        silence_s : float, optional
+            Seconds of silence that make a participant an error (``setup_problems``); default 60.
+        since : float or None, optional
+            The time.monotonic() the timeout counts from (e.g. when this process started); None
+            (default): now.
+
+        Raises
+        ------
+        BusError
+            Naming a participant that is gone or silent, when ``abort()`` is true, or when
+            ``timeout_s`` passes.
+        """
         deadline = None if timeout_s is None else (time.monotonic() if since is None else since) + timeout_s
         while True:
             missing = self._missing()
@@ -243,9 +334,19 @@ class Member:
                 self.lock.wait(0.1)
 
     def start_heartbeat(self, phase, period_s: float) -> None:
-        """Publish ``phase()`` on setup/<me> every ``period_s`` from a background thread, until
-        :meth:`stop_heartbeat` (the barrier passed) or :meth:`close`. Best effort (dropped rather
-        than blocking when the link is congested): the next one follows within a period."""
+        """Publish ``phase()`` on setup/<me> every ``period_s`` from a background thread.
+
+        It runs until :meth:`stop_heartbeat` (the barrier passed) or :meth:`close`. Best effort
+        (dropped rather than blocking when the link is congested): the next one follows within a
+        period.
+
+        Parameters
+        ----------
+        phase : callable
+            ``phase() -> str``: what this participant is doing now.
+        period_s : float
+            Seconds between heartbeats (:func:`heartbeat_period`).
+        """
         pub = self.bus.best_effort_publisher(keys.setup(self.me))
         stop = self._beat_stop = threading.Event()
 
@@ -270,6 +371,7 @@ class Member:
         self._beat_thread.start()
 
     def stop_heartbeat(self) -> None:
+        """Stop the set-up heartbeat and join its thread (at most 5 s)."""
         if self._beat_stop is not None:
             self._beat_stop.set()
         if self._beat_thread is not None:
@@ -277,12 +379,29 @@ class Member:
             self._beat_thread = None
 
     def event(self, type_: str, **fields) -> None:
+        """Publish an event of this participant on ``event/<me>``.
+
+        Parameters
+        ----------
+        type_ : str
+            The event's type ("error", "final", "done", ...).
+        **fields
+            Further msgpack-able fields of the event.
+        """
         self.bus.publish_msg(self._event_pub, {"type": type_, "process": self.me, **fields})
 
     def request_stop(self, reason: str) -> None:
+        """Ask every participant to stop the run.
+
+        Parameters
+        ----------
+        reason : str
+            Why, passed to each participant's ``on_stop``.
+        """
         self.bus.publish_msg(self._stop_pub, {"reason": reason, "by": self.me})
 
     def close(self) -> None:
+        """Stop the heartbeat and close the bus session."""
         self.stop_heartbeat()
         self._closed = True
         self.bus.close()

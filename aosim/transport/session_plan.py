@@ -16,18 +16,56 @@ from aosim.transport.trust import Tls
 
 @dataclasses.dataclass(frozen=True)
 class Participant:
+    """One participant of a run's bus and the endpoint it listens on.
+
+    Parameters
+    ----------
+    name : str
+        ``"launcher-<host>"`` or a process group name.
+    host : str
+        The manifest host it runs on.
+    endpoint : str
+        ``tcp/<address>:<port>`` (``tls/...`` when ``[bus] tls`` is on).
+    """
+
     name: str  # "launcher-<host>" or a process group name
     host: str
     endpoint: str  # tcp/<address>:<port>
 
 
 def used_hosts(manifest) -> list[str]:
+    """Return the hosts that run at least one service.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+
+    Returns
+    -------
+    list of str
+        Host names, in manifest order.
+    """
     used = {s.host for s in manifest.services}
     return [h for h in manifest.hosts if h in used]
 
 
 def plan(manifest, ports: list[int] | None = None) -> list[Participant]:
-    """Participants in connection order: launchers first, then worker processes."""
+    """Return the participants in connection order: launchers first, then worker processes.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+    ports : list of int or None, optional
+        A port per participant; None (default): ``bus.port_base + i``, or free ports on
+        ``bus.listen_address`` when ``port_base`` is 0.
+
+    Returns
+    -------
+    list of Participant
+        One per used host's launcher and per process group; each connects to those before it.
+    """
     hosts = used_hosts(manifest)
     names = [(f"launcher-{h}", h) for h in hosts]
     names += [(p, manifest.process_host(p)) for p in manifest.processes]
@@ -45,8 +83,21 @@ def plan(manifest, ports: list[int] | None = None) -> list[Participant]:
 
 
 def host_tls(manifest, host: str) -> Tls | None:
-    """This host's certificate files when ``[bus] tls`` is on ("{host}" replaced, relative to the
-    manifest's folder)."""
+    """Return the certificate files of ``host`` when ``[bus] tls`` is on.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+    host : str
+        The manifest host whose files are wanted.
+
+    Returns
+    -------
+    Tls or None
+        Absolute paths ("{host}" replaced, relative paths taken from the manifest's folder); None
+        when TLS is off.
+    """
     b = manifest.bus
     if not b.tls:
         return None
@@ -60,6 +111,25 @@ def host_tls(manifest, host: str) -> Tls | None:
 
 
 def this_host(manifest, host: str | None) -> str:
+    """Return the host this ``aosim up`` runs for.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+    host : str or None
+        ``--host``; None: the only used host.
+
+    Returns
+    -------
+    str
+        The host's name.
+
+    Raises
+    ------
+    ManifestError
+        If ``host`` is None while services span several hosts, or names no used host.
+    """
     hosts = used_hosts(manifest)
     if host is None:
         if len(hosts) > 1:
@@ -75,9 +145,37 @@ def this_host(manifest, host: str | None) -> str:
 
 
 def connects(participants: list[Participant], me: str) -> list[str]:
+    """Return the endpoints participant ``me`` connects to: those of the participants before it.
+
+    Parameters
+    ----------
+    participants : list of Participant
+        The run's participants, in connection order (:func:`plan`).
+    me : str
+        This participant's name.
+
+    Returns
+    -------
+    list of str
+        Endpoints, in participant order.
+    """
     idx = [p.name for p in participants].index(me)
     return [p.endpoint for p in participants[:idx]]
 
 
 def endpoint_of(participants: list[Participant], me: str) -> str:
+    """Return the endpoint participant ``me`` listens on.
+
+    Parameters
+    ----------
+    participants : list of Participant
+        The run's participants.
+    me : str
+        A participant's name.
+
+    Returns
+    -------
+    str
+        Its endpoint.
+    """
     return next(p.endpoint for p in participants if p.name == me)

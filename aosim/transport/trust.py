@@ -41,8 +41,17 @@ CLIENT_DENIED = ["put", "delete", "declare_queryable", "liveliness_token", "repl
 
 @dataclasses.dataclass(frozen=True)
 class Tls:
-    """Certificate files of one host (PEM): the CA that signed every host's certificate, this host's
-    certificate and its private key."""
+    """Certificate files of one host (PEM).
+
+    Parameters
+    ----------
+    ca : str
+        The CA certificate that signed every host's certificate.
+    certificate : str
+        This host's certificate.
+    private_key : str
+        This host's private key.
+    """
 
     ca: str
     certificate: str
@@ -51,27 +60,64 @@ class Tls:
 
 @dataclasses.dataclass(frozen=True)
 class Credential:
-    """The passwords of one run (see the module docstring)."""
+    """The passwords of one run (see the module docstring).
+
+    Parameters
+    ----------
+    participant_password : str
+        The password of Zenoh user ``aosim-run`` (launchers and workers); "" in a client's copy.
+    client_password : str
+        The password of Zenoh user ``aosim-client`` (control clients, viewers).
+    """
 
     participant_password: str
     client_password: str
 
     @staticmethod
     def new() -> "Credential":
-        """Two fresh random passwords (192 bits each)."""
+        """Return a credential with two fresh random passwords (192 bits each).
+
+        Returns
+        -------
+        Credential
+            The new credential.
+        """
         return Credential(secrets.token_urlsafe(24), secrets.token_urlsafe(24))
 
     def client_only(self) -> "Credential":
-        """The same credential without the participant password (what a client needs)."""
+        """Return the same credential without the participant password (what a client needs).
+
+        Returns
+        -------
+        Credential
+            Its ``participant_password`` is "".
+        """
         return Credential("", self.client_password)
 
     def to_json(self) -> dict:
+        """Return the credential as a JSON-able dict.
+
+        Returns
+        -------
+        dict of str to str
+            ``{"participant_password": ..., "client_password": ...}``.
+        """
         return {"participant_password": self.participant_password, "client_password": self.client_password}
 
 
 def write_private(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` readable and writable by its owner only (0600), whatever the umask;
-    through a temporary file and a rename, so a reader never sees half a file."""
+    """Write ``text`` to ``path`` readable and writable by its owner only (0600), whatever the umask.
+
+    It goes through a temporary file and a rename, so a reader never sees half a file. The folder is
+    created if needed.
+
+    Parameters
+    ----------
+    path : Path
+        The file to write.
+    text : str
+        Its contents.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}")
@@ -86,12 +132,37 @@ def write_private(path: Path, text: str) -> None:
 
 
 def save_credential(path: Path, cred: Credential) -> None:
-    """Write a credential file (JSON, 0600)."""
+    """Write a credential file (JSON, 0600).
+
+    Parameters
+    ----------
+    path : Path
+        The file to write.
+    cred : Credential
+        The credential.
+    """
     write_private(path, json.dumps(cred.to_json(), indent=2) + "\n")
 
 
 def load_credential(path: str | Path) -> Credential:
-    """Read a credential file; one-line AosimError naming the file and what is wrong."""
+    """Read a credential file.
+
+    Parameters
+    ----------
+    path : str or Path
+        A file written by :func:`save_credential` (mode 0600).
+
+    Returns
+    -------
+    Credential
+        The credential (``participant_password`` "" in a client's file).
+
+    Raises
+    ------
+    AosimError
+        One line naming the file and what is wrong: unreadable, not JSON, a password shorter than 16
+        characters or holding ':' or a newline, no client password, or readable by other users.
+    """
     path = Path(path)
     try:
         raw = json.loads(path.read_text())
@@ -119,17 +190,51 @@ def load_credential(path: str | Path) -> Credential:
 
 
 def mode_too_open(path: Path) -> bool:
+    """Return whether ``path`` is readable, writable or executable by its group or others.
+
+    Parameters
+    ----------
+    path : Path
+        An existing file.
+
+    Returns
+    -------
+    bool
+        True when any of the mode bits 0o077 is set.
+    """
     return bool(path.stat().st_mode & 0o077)
 
 
 def write_dictionary(path: Path, cred: Credential) -> None:
-    """Zenoh's user/password dictionary (``user:password`` per line, 0600) of a participant."""
+    """Write Zenoh's user/password dictionary of a participant (``user:password`` per line, 0600).
+
+    Parameters
+    ----------
+    path : Path
+        The file to write.
+    cred : Credential
+        The run's credential (both passwords).
+    """
     write_private(path, f"{PARTICIPANT_USER}:{cred.participant_password}\n{CLIENT_USER}:{cred.client_password}\n")
 
 
 @dataclasses.dataclass(frozen=True)
 class Trust:
-    """What one Zenoh session presents and checks (see :func:`apply`)."""
+    """What one Zenoh session presents and checks (see :func:`apply`).
+
+    Parameters
+    ----------
+    user : str
+        The Zenoh user it presents (``aosim-run`` or ``aosim-client``).
+    password : str
+        Its password.
+    dictionary_file : str or None, default None
+        Participants: the user/password dictionary of the users they accept.
+    access_control : bool, default False
+        Participants: deny the client user any write.
+    tls : Tls or None, default None
+        Certificate files for mutual TLS; None: no TLS.
+    """
 
     user: str
     password: str
@@ -139,17 +244,59 @@ class Trust:
 
 
 def participant_trust(cred: Credential, dictionary_file: str | Path, tls: Tls | None = None) -> Trust:
+    """Return the trust of a participant: user ``aosim-run``, the dictionary, access control on.
+
+    Parameters
+    ----------
+    cred : Credential
+        The run's credential (with its participant password).
+    dictionary_file : str or Path
+        The user/password dictionary (:func:`write_dictionary`).
+    tls : Tls or None, optional
+        This host's certificate files; None (default): no TLS.
+
+    Returns
+    -------
+    Trust
+        What the participant's session presents and checks.
+
+    Raises
+    ------
+    AosimError
+        If the credential has no participant password (a client's copy).
+    """
     if not cred.participant_password:
         raise AosimError("this credential has no participant_password: only clients can use it")
     return Trust(PARTICIPANT_USER, cred.participant_password, str(dictionary_file), True, tls)
 
 
 def client_trust(cred: Credential, tls: Tls | None = None) -> Trust:
+    """Return the trust of a client: user ``aosim-client`` and its password.
+
+    Parameters
+    ----------
+    cred : Credential
+        The run's credential (its client password).
+    tls : Tls or None, optional
+        The client's certificate files; None (default): no TLS.
+
+    Returns
+    -------
+    Trust
+        What the client's session presents.
+    """
     return Trust(CLIENT_USER, cred.client_password, None, False, tls)
 
 
 def access_control_config() -> dict:
-    """Zenoh ``access_control``: default allow, and deny every write of the client user (ingress)."""
+    """Return Zenoh's ``access_control``: default allow, and deny every write of the client user.
+
+    Returns
+    -------
+    dict
+        The ``access_control`` section: the client user's put, delete, queryable, liveliness token
+        and reply denied on every key (ingress).
+    """
     return {
         "enabled": True,
         "default_permission": "allow",
@@ -168,7 +315,15 @@ def access_control_config() -> dict:
 
 
 def apply(config, trust: Trust | None) -> None:
-    """Insert ``trust`` into a ``zenoh.Config`` (nothing when None: an open bus)."""
+    """Insert ``trust`` into a ``zenoh.Config`` (nothing when None: an open bus).
+
+    Parameters
+    ----------
+    config : zenoh.Config
+        The config, changed in place.
+    trust : Trust or None
+        User/password (and dictionary), access control and TLS to insert.
+    """
     if trust is None:
         return
     usrpwd = {"user": trust.user, "password": trust.password}
@@ -196,7 +351,18 @@ def apply(config, trust: Trust | None) -> None:
 
 
 def tls_from_env() -> Tls | None:
-    """A client's TLS files from ``AOSIM_TLS_CA``, ``AOSIM_TLS_CERT``, ``AOSIM_TLS_KEY`` (all or none)."""
+    """Return a client's TLS files from ``AOSIM_TLS_CA``, ``AOSIM_TLS_CERT``, ``AOSIM_TLS_KEY``.
+
+    Returns
+    -------
+    Tls or None
+        The files; None when none of the three is set.
+
+    Raises
+    ------
+    AosimError
+        If some but not all of the three are set.
+    """
     names = ("AOSIM_TLS_CA", "AOSIM_TLS_CERT", "AOSIM_TLS_KEY")
     ca, cert, key = (os.environ.get(n) for n in names)
     if not (ca or cert or key):

@@ -40,8 +40,20 @@ def _name_os_thread(name: str) -> None:
 
 
 class ViewBatch:
-    """Small outputs of one port waiting for the next view batch: rows of a preallocated array that
-    doubles when full (one row copy per iteration, no allocation), with their iterations and times."""
+    """Small outputs of one port waiting for the next view batch.
+
+    Rows of a preallocated array that doubles when full (one row copy per iteration, no
+    allocation), with their iterations and times.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        Shape of one iteration's output.
+    dtype : dtype-like
+        Its dtype.
+    capacity : int, optional
+        Rows allocated at first; default 64.
+    """
 
     def __init__(self, shape: tuple[int, ...], dtype, capacity: int = 64):
         self.shape, self.dtype = tuple(shape), np.dtype(dtype)
@@ -51,7 +63,17 @@ class ViewBatch:
         self.times: list[float] = []
 
     def add(self, arr: np.ndarray, k: int, t: float) -> None:
-        """Append one iteration's output (shape ``shape``) at iteration ``k``, simulated time ``t`` s."""
+        """Append one iteration's output.
+
+        Parameters
+        ----------
+        arr : ndarray
+            The output, shape ``shape`` (copied into the next row).
+        k : int
+            Its iteration.
+        t : float
+            Its simulated time, seconds.
+        """
         if self.n == len(self.rows):
             grown = np.empty((2 * len(self.rows), *self.shape), dtype=self.dtype)
             grown[: self.n] = self.rows
@@ -62,7 +84,17 @@ class ViewBatch:
         self.times.append(t)
 
     def take(self) -> tuple[np.ndarray, list[int], list[float]]:
-        """(rows (n, *shape), iterations, times s) — the caller owns them —, and empty the batch."""
+        """Take the batch's rows, iterations and times (the caller owns them), and empty the batch.
+
+        Returns
+        -------
+        rows : ndarray, shape (n, *shape)
+            The n outputs since the last take.
+        iterations : list of int
+            Their iterations, length n.
+        times : list of float
+            Their simulated times in seconds, length n.
+        """
         out = (self.rows[: self.n], self.iterations, self.times)
         self.rows = np.empty_like(self.rows)  # the taken rows go to the sender thread untouched
         self.n, self.iterations, self.times = 0, [], []
@@ -70,7 +102,7 @@ class ViewBatch:
 
 
 def _static_meta(meta: dict) -> dict:
-    """The part of a port's declared metadata that goes on every view frame (short values only)."""
+    """Return the part of a port's declared metadata that goes on every view frame (short values only)."""
     return {
         k: v
         for k, v in meta.items()
@@ -82,10 +114,21 @@ def _static_meta(meta: dict) -> dict:
 class ViewPublisher:
     """View frames of one process's outputs.
 
-    bus: the process's Bus; run_id: the run's bus name; specs: {(service, port): PortSpec} of the
-    outputs to offer; interval_s: the batch and decimation period, s (bus.view_interval_s).
     ``offer`` and ``refresh`` run on the loop's thread; ``close`` sends the last partial batches and
     stops the sender thread.
+
+    Parameters
+    ----------
+    bus : Bus
+        The process's bus.
+    run_id : str
+        The run's bus name.
+    specs : dict of tuple of (str, str) to PortSpec
+        ``{(service, port): PortSpec}`` of the outputs to offer.
+    interval_s : float
+        The batch and decimation period in seconds (``bus.view_interval_s``).
+    log : callable, optional
+        ``log(text)`` for the first few frames that could not be sent; default print.
     """
 
     def __init__(self, bus, run_id: str, specs: dict, interval_s: float, log=print):
@@ -107,7 +150,13 @@ class ViewPublisher:
 
     # ------------------------------------------------------------ loop thread
     def refresh(self, now: float) -> None:
-        """Look up which view keys have subscribers, at most every MATCH_REFRESH_S (``now``: monotonic s)."""
+        """Look up which view keys have subscribers, at most every MATCH_REFRESH_S.
+
+        Parameters
+        ----------
+        now : float
+            The monotonic clock, seconds.
+        """
         if now - self._checked < MATCH_REFRESH_S:
             return
         self._checked = now
@@ -122,9 +171,26 @@ class ViewPublisher:
                 self._batches.pop(key, None)
 
     def offer(self, key: tuple[str, str], k: int, t: float, arr: np.ndarray, meta: dict, now: float) -> None:
-        """One output of iteration ``k`` (simulated time ``t`` s): kept for the next batch, or copied and
-        sent when a large frame is due (``now``: monotonic s). ``arr`` may be reused by its stage after
-        this returns."""
+        """Offer one output of iteration ``k``: kept for the next batch, or copied and sent when due.
+
+        A large output is copied and sent when a frame is due; nothing happens while no one
+        subscribes to it.
+
+        Parameters
+        ----------
+        key : tuple of (str, str)
+            ``(service, port)`` of the output.
+        k : int
+            The iteration.
+        t : float
+            Its simulated time, seconds.
+        arr : ndarray
+            The output, its spec's shape and dtype; its stage may reuse it after this returns.
+        meta : dict
+            The frame's own metadata (copied; the stage may reuse it).
+        now : float
+            The monotonic clock, seconds.
+        """
         if key not in self._active:
             return
         # due on the first offer in each period of a grid every process shares (the host's monotonic
@@ -148,7 +214,13 @@ class ViewPublisher:
             self._enqueue((key, k, t, arr.copy(), dict(meta) if meta else meta))  # a stage may reuse both
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Send the last partial batches, then stop the sender thread (waits at most ``timeout_s``)."""
+        """Send the last partial batches, then stop the sender thread.
+
+        Parameters
+        ----------
+        timeout_s : float, optional
+            The longest wait for the queue and for the thread, in seconds each; default 5.
+        """
         if self._closed:
             return
         self._closed = True
