@@ -53,13 +53,24 @@ RECORD = "run.json"
 
 # ------------------------------------------------------------------ identity
 def manifest_key(manifest) -> str:
-    """Key (hex) of a loaded manifest's content after overrides (``Manifest.raw``)."""
+    """Return the key of a loaded manifest's content after overrides (``Manifest.raw``).
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The loaded manifest.
+
+    Returns
+    -------
+    str
+        32 hex digits (part of a SHA-256).
+    """
     text = json.dumps(manifest.raw, sort_keys=True, default=repr)
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
 def _package_files(manifest) -> list[Path]:
-    """The source files of aosim and of every stage class the manifest uses (their packages)."""
+    """Return the source files of aosim and of every stage class the manifest uses (their packages)."""
     roots = {Path(aosim.__file__).parent}
     for s in manifest.services:
         # by the impl string, not s.cls: a worker holds only its own stage classes (handoff.py), and a
@@ -77,8 +88,21 @@ _CODE_KEYS: dict[tuple, str] = {}
 
 
 def code_key(manifest) -> str:
-    """Key (hex) of the code that runs ``manifest``: aosim's version and the content of the source
-    files of aosim and of the stages' packages (a changed line of physics changes it)."""
+    """Return the key of the code that runs ``manifest``.
+
+    The key covers aosim's version and the content of the source files of aosim and of the
+    stages' packages (a changed line of physics changes it).
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The loaded manifest.
+
+    Returns
+    -------
+    str
+        32 hex digits (part of a SHA-256).
+    """
     files = _package_files(manifest)
     memo = tuple(files)
     if memo not in _CODE_KEYS:
@@ -92,8 +116,27 @@ def code_key(manifest) -> str:
 
 # ------------------------------------------------------------------ state trees
 def encode(tree, arrays: dict[str, np.ndarray], prefix: str):
-    """A JSON-able copy of ``tree`` (dicts with str keys, lists, scalars, numpy arrays), each array
-    replaced by ``{"$array": name}`` and stored in ``arrays[name]``."""
+    """Return a JSON-able copy of a state tree, its arrays stored aside.
+
+    Parameters
+    ----------
+    tree : dict, list, tuple, scalar or ndarray
+        Dicts with str keys, lists, scalars, numpy arrays (any shape and dtype).
+    arrays : dict of str to ndarray
+        Filled in place: each array of ``tree`` under its name.
+    prefix : str
+        Start of the arrays' names (``"<prefix>#<n>"``).
+
+    Returns
+    -------
+    dict, list or scalar
+        The copy, each array replaced by ``{"$array": name}``.
+
+    Raises
+    ------
+    TypeError
+        For a dict key that is not a str, or a value that is not an array, scalar, list or dict.
+    """
     if isinstance(tree, np.ndarray):
         name = f"{prefix}#{len(arrays)}"
         arrays[name] = tree
@@ -115,7 +158,20 @@ def encode(tree, arrays: dict[str, np.ndarray], prefix: str):
 
 
 def decode(tree, arrays):
-    """The tree :func:`encode` made, its arrays read from ``arrays`` (a mapping name -> array)."""
+    """Return the tree :func:`encode` made, its arrays read back.
+
+    Parameters
+    ----------
+    tree : dict, list or scalar
+        What :func:`encode` returned (as read from JSON).
+    arrays : Mapping[str, ndarray]
+        The arrays by name.
+
+    Returns
+    -------
+    dict, list, scalar or ndarray
+        The state tree (tuples come back as lists).
+    """
     if isinstance(tree, dict):
         if set(tree) == {"$array"}:
             return np.asarray(arrays[tree["$array"]])
@@ -126,7 +182,7 @@ def decode(tree, arrays):
 
 
 def _plain_meta(value):
-    """Per-frame metadata as JSON (numpy values become lists and scalars, as on the bus)."""
+    """Return per-frame metadata as JSON (numpy values become lists and scalars, as on the bus)."""
     if isinstance(value, dict):
         return {str(k): _plain_meta(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -139,7 +195,7 @@ def _plain_meta(value):
 
 
 def _write_atomic(path: Path, write) -> None:
-    """``write(f)`` into a temporary file beside ``path``, flushed to disk, then renamed."""
+    """Call ``write(f)`` on a temporary file beside ``path``, flush it to disk, then rename it."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
         mask = os.umask(0)
@@ -156,22 +212,71 @@ def _write_atomic(path: Path, write) -> None:
 
 
 def folder(out_dir: Path) -> Path:
+    """Return the checkpoints folder of a run.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The run's output folder.
+
+    Returns
+    -------
+    pathlib.Path
+        ``<out_dir>/checkpoints``.
+    """
     return Path(out_dir) / FOLDER
 
 
 def iteration_dir(out_dir: Path, k: int) -> Path:
+    """Return the folder of checkpoint ``k``.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The run's output folder.
+    k : int
+        The checkpoint's iteration (the loop continues there).
+
+    Returns
+    -------
+    pathlib.Path
+        ``<out_dir>/checkpoints/<k:09d>``.
+    """
     return folder(out_dir) / f"{int(k):09d}"
 
 
 # ------------------------------------------------------------------ the run's record
 def clear(out_dir: Path) -> None:
-    """A fresh run (not a resume) in ``out_dir``: an earlier run's checkpoints there are removed."""
+    """Remove an earlier run's checkpoints, for a fresh run (not a resume).
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The run's output folder.
+    """
     shutil.rmtree(folder(out_dir), ignore_errors=True)
 
 
 def start_record(out_dir: Path, manifest, manifest_path, overrides, plan, placement: str) -> None:
-    """A fresh run with checkpoints: write ``checkpoints/run.json``, what :func:`find_resume`
-    checks a resume against."""
+    """Write ``checkpoints/run.json`` for a fresh run with checkpoints.
+
+    The record is what :func:`find_resume` checks a resume against.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The run's output folder.
+    manifest : aosim.compose.manifest.Manifest
+        The loaded manifest.
+    manifest_path : str or pathlib.Path
+        Where the manifest came from (recorded resolved when it is a file).
+    overrides : sequence of str
+        The ``key=value`` overrides given.
+    plan : aosim.compose.plan.Plan
+        The run's plan (calibration length, total iterations).
+    placement : str
+        ``"single-process"`` or ``"distributed"``.
+    """
     top = folder(out_dir)
     top.mkdir(parents=True, exist_ok=True)
     record = {
@@ -190,7 +295,23 @@ def start_record(out_dir: Path, manifest, manifest_path, overrides, plan, placem
 
 
 def read_record(out_dir: Path) -> dict:
-    """``checkpoints/run.json`` of ``out_dir``; AosimError (one line) if there is none or it is unreadable."""
+    """Read ``checkpoints/run.json`` of a run.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The run's output folder.
+
+    Returns
+    -------
+    dict
+        The record :func:`start_record` wrote.
+
+    Raises
+    ------
+    AosimError
+        (One line) if there is none, it is unreadable or of another schema.
+    """
     path = folder(out_dir) / RECORD
     try:
         record = json.loads(path.read_text())
@@ -210,7 +331,17 @@ def read_record(out_dir: Path) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class ResumePoint:
-    """Where a resumed run continues: iteration ``iteration`` from the files in ``path``."""
+    """Where a resumed run continues: iteration ``iteration`` from the files in ``path``.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The checkpoint's folder.
+    iteration : int
+        The iteration the loop continues at.
+    calibration : int
+        The calibration length (iterations) of the run as it started.
+    """
 
     path: Path
     iteration: int
@@ -218,9 +349,28 @@ class ResumePoint:
 
 
 def find_resume(out_dir: Path, manifest, record: dict) -> ResumePoint:
-    """The newest checkpoint of ``out_dir`` that every process of the run completed, checked
-    against ``manifest`` (as loaded for the resume). AosimError (one line) when the manifest or
-    the code differ from the run's or no complete checkpoint exists."""
+    """Return the newest checkpoint of ``out_dir`` that every process of the run completed.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The run's output folder.
+    manifest : aosim.compose.manifest.Manifest
+        The manifest as loaded for the resume, checked against the record.
+    record : dict
+        The run's record (:func:`read_record`).
+
+    Returns
+    -------
+    ResumePoint
+        Where the resumed run continues.
+
+    Raises
+    ------
+    AosimError
+        (One line) when the manifest or the code differ from the run's or no complete
+        checkpoint exists.
+    """
     where = folder(out_dir) / RECORD
     if record["manifest_key"] != manifest_key(manifest):
         raise AosimError(
@@ -253,16 +403,36 @@ def find_resume(out_dir: Path, manifest, record: dict) -> ResumePoint:
 
 
 def discard_after(out_dir: Path, k: int) -> None:
-    """Remove the checkpoints after iteration ``k`` (an interrupted attempt's, incomplete): the
-    resumed run writes its own."""
+    """Remove the checkpoints after iteration ``k``.
+
+    They are an interrupted attempt's, incomplete: the resumed run writes its own.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The run's output folder.
+    k : int
+        The iteration of the checkpoint resumed from.
+    """
     for d in folder(out_dir).iterdir():
         if d.is_dir() and d.name.isdigit() and int(d.name) > k:
             shutil.rmtree(d, ignore_errors=True)
 
 
 def delayed_sources(lockstep) -> dict[tuple[str, str], int]:
-    """(service, port) -> the largest delay d ≥ 1 with which a stage of this process reads it: at
-    checkpoint K, its frames K − d … K − 1 are still to be read."""
+    """Return the sources that local stages read with a delay, and the largest such delay.
+
+    Parameters
+    ----------
+    lockstep : aosim.runtime.lockstep.Lockstep
+        This process's lockstep (local stages and their input edges).
+
+    Returns
+    -------
+    dict of tuple of (str, str) to int
+        ``(service, port)`` -> the largest delay d ≥ 1 (iterations) with which a stage of this
+        process reads it: at checkpoint K, its frames K − d … K − 1 are still to be read.
+    """
     need: dict[tuple[str, str], int] = {}
     for name in lockstep.local:
         for edges in lockstep.inputs[name].values():
@@ -274,10 +444,15 @@ def delayed_sources(lockstep) -> dict[tuple[str, str], int]:
 
 # ------------------------------------------------------------------ writing
 class CheckpointWriter:
-    """Writes one process's checkpoints (:meth:`save` after iteration K − 1) and removes its old ones.
+    """Write one process's checkpoints (:meth:`save` after iteration K − 1) and remove its old ones.
 
     A stage whose :meth:`aosim.Stage.state` returns None cannot be checkpointed: then this process
     writes none (logged once), so the run cannot be resumed, and nothing else changes.
+
+    Parameters
+    ----------
+    runner : aosim.runtime.scheduler.ProcessRunner
+        The process's runner (manifest, local stages, lockstep, inbox, output folder).
     """
 
     def __init__(self, runner):
@@ -298,7 +473,13 @@ class CheckpointWriter:
         self.last_bytes = 0
 
     def save(self, K: int) -> None:
-        """Iteration K − 1 is done here: write this process's checkpoint K."""
+        """Write this process's checkpoint K, iteration K − 1 being done here.
+
+        Parameters
+        ----------
+        K : int
+            The checkpoint's iteration (a multiple of ``run.checkpoint_every``).
+        """
         if self.disabled:
             return
         t0 = time.perf_counter()
@@ -338,7 +519,7 @@ class CheckpointWriter:
         self.last_seconds = time.perf_counter() - t0
 
     def _frames(self, K: int, arrays: dict) -> list[dict]:
-        """The frames of iterations K − d … K − 1 that local stages read later (delay d ≥ 1)."""
+        """Return the frames of iterations K − d … K − 1 that local stages read later (delay d ≥ 1)."""
         r = self.runner
         lockstep, out = r.lockstep, []
         for key, d in sorted(delayed_sources(lockstep).items()):
@@ -382,7 +563,18 @@ class CheckpointWriter:
 
 # ------------------------------------------------------------------ restoring
 class Snapshot:
-    """Checkpoint K of a run as one whole: the stage states and frames of every process's file."""
+    """Read checkpoint K of a run as one whole: the stage states and frames of every process's file.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The checkpoint's folder (``<process>.json`` and ``<process>.npz`` files).
+
+    Raises
+    ------
+    AosimError
+        When the folder holds no checkpoint files.
+    """
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -408,16 +600,55 @@ class Snapshot:
         return self._files[self._where[name]][name]
 
     def close(self) -> None:
+        """Close the open ``.npz`` files."""
         for z in self._files:
             z.close()
         self._files = []
 
     def stage_state(self, name: str) -> dict:
+        """Return a service's saved state.
+
+        Parameters
+        ----------
+        name : str
+            The service's name.
+
+        Returns
+        -------
+        dict
+            What its :meth:`aosim.Stage.state` returned, arrays read back.
+
+        Raises
+        ------
+        AosimError
+            When the checkpoint holds no state of that service.
+        """
         if name not in self.stages:
             raise AosimError(f"{self.path}: no saved state of service {name}")
         return decode(self.stages[name], self.arrays)
 
     def frame(self, key: tuple[str, str], j: int, spec) -> InputFrame:
+        """Return a saved in-flight frame.
+
+        Parameters
+        ----------
+        key : tuple of (str, str)
+            The source's ``(service, port)``.
+        j : int
+            The frame's iteration.
+        spec : object
+            The port's spec in the plan; its ``meta`` is the frames' default metadata.
+
+        Returns
+        -------
+        aosim.stage.InputFrame
+            The frame as the reading stage receives it.
+
+        Raises
+        ------
+        AosimError
+            When that frame was not saved.
+        """
         try:
             f = self.frames[key][j]
         except KeyError:
@@ -434,8 +665,26 @@ class Snapshot:
 
 
 def restore_runner(runner, path: Path, iteration: int) -> None:
-    """After ``runner.setup()`` (and before ``attach``): the state of checkpoint ``iteration``
-    (folder ``path``) back into the runner's stages, lockstep and inbox; its loop starts there."""
+    """Put a checkpoint's state back into the runner's stages, lockstep and inbox.
+
+    Call after ``runner.setup()`` and before ``attach``; the runner's loop then starts at
+    ``iteration``.
+
+    Parameters
+    ----------
+    runner : aosim.runtime.scheduler.ProcessRunner
+        The process's runner, set up.
+    path : pathlib.Path
+        The checkpoint's folder.
+    iteration : int
+        The checkpoint's iteration.
+
+    Raises
+    ------
+    AosimError
+        When the checkpoint is of another iteration, lacks a state or frame, or a stage cannot
+        restore its state.
+    """
     snap = Snapshot(path)
     try:
         _restore(runner, snap, path, int(iteration))

@@ -58,6 +58,20 @@ WATCH_S = 0.05  # the launcher's watch loop period
 
 @dataclasses.dataclass
 class RunResult:
+    """Outcome of one run, as `launch` returns it.
+
+    Parameters
+    ----------
+    status : str
+        ``"completed"``, ``"stopped"`` or ``"failed"``.
+    summary : dict
+        The run's summary (what ``summary.json`` holds, ``aosim.runtime.summary.build_summary``).
+    out_dir : pathlib.Path
+        Folder of the run's outputs.
+    error : str or None, default None
+        The error message of a failed run.
+    """
+
     status: str  # completed | stopped | failed
     summary: dict
     out_dir: Path
@@ -80,17 +94,52 @@ def launch(
     attach: bool = True,
     resume: bool = False,
 ) -> RunResult:
-    """Run a manifest; returns when the run has completed, stopped or failed.
+    """Run a manifest; return when the run has completed, stopped or failed.
 
-    ``credential``: a credential file for the run's bus (docs/security.md; a new one is made when
-    None). ``allow_implausible``: run physics that plausibility.py would refuse as implausible.
+    Parameters
+    ----------
+    manifest_path : str or pathlib.Path or None
+        The compose manifest (TOML). None only with ``resume=True``: the run's own manifest.
+    out_dir : str or pathlib.Path
+        Folder of the run's outputs (created if missing).
+    overrides : sequence of str, optional
+        ``key=value`` overrides of manifest entries.
+    iterations : int, optional
+        Shorthand for the override ``run.iterations=N``.
+    single_process : bool, default False
+        Run every stage in this process instead of one worker process per manifest process.
+    host : str, optional
+        This host's name in the manifest (``aosim.transport.session_plan.this_host``).
+    run_id : str, optional
+        The run's bus id; default `default_run_id`.
+    progress : bool, default True
+        Show the progress line.
+    log : callable, optional
+        Takes one message (str); default prints to stderr.
+    credential : str or pathlib.Path, optional
+        A credential file for the run's bus (docs/security.md; a new one is made when None).
+    allow_implausible : bool, default False
+        Run physics that plausibility.py would refuse as implausible.
+    attach : bool, default True
+        False (single process only): no bus at all, so nothing can attach (no control client, no
+        viewer, not in the registry); the stages run as they would otherwise.
+    resume : bool, default False
+        Continue the run whose outputs are in ``out_dir`` from its newest complete checkpoint
+        (``aosim.runtime.checkpoint``); ``manifest_path`` None takes the run's manifest and
+        overrides from its record, else they must give the same manifest content.
 
-    ``attach=False`` (single process only): no bus at all, so nothing can attach (no control
-    client, no viewer, not in the registry); the stages run as they would otherwise.
+    Returns
+    -------
+    RunResult
+        Final status, summary, output folder and error message.
 
-    ``resume=True``: continue the run whose outputs are in ``out_dir`` from its newest complete
-    checkpoint (``aosim.runtime.checkpoint``); ``manifest_path`` None takes the run's manifest and
-    overrides from its record, else they must give the same manifest content.
+    Raises
+    ------
+    AosimError
+        For a bad manifest or override, an implausible run, ``bus.auth`` across hosts without a
+        credential, or ``attach=False`` without ``single_process=True``.
+    KeyboardInterrupt
+        When SIGINT/SIGTERM arrives before anything started (`aosim up` exits 130).
     """
     overrides = list(overrides)
     if iterations is not None:
@@ -177,7 +226,7 @@ def _launch(
 
 
 def _trust_files(manifest, run_id, host, credential) -> dict | None:
-    """This host's credential files of the run (registry.create_trust), None with ``bus.auth = false``."""
+    """Return this host's credential files of the run (registry.create_trust), None with ``bus.auth = false``."""
     return create_trust(run_id, host, credential) if manifest.bus.auth else None
 
 
@@ -186,8 +235,20 @@ def _trust_registration(files: dict | None) -> dict:
 
 
 def default_run_id(manifest) -> str:
-    """``name-xxxxxx`` on one host, so two runs of one manifest never share bus keys or segments;
-    the bare name when services span hosts (every host's launcher must derive the same id)."""
+    """Return the default run id of a manifest.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+
+    Returns
+    -------
+    str
+        ``name-xxxxxx`` on one host, so two runs of one manifest never share bus keys or
+        segments; the bare name when services span hosts (every host's launcher must derive the
+        same id).
+    """
     if len(used_hosts(manifest)) > 1:
         return manifest.run.name
     return f"{manifest.run.name}-{secrets.token_hex(3)}"
@@ -199,8 +260,10 @@ class _StopBeforeLoop(Exception):
 
 
 class _LoopTimes:
-    """Wall time of every loop iteration (not calibration) of a single-process run, and the progress
-    line; ``on_iteration`` is the runner's callback."""
+    """Time every loop iteration (not calibration) of a single-process run and drive the progress line.
+
+    ``on_iteration`` is the runner's callback; wall times in milliseconds.
+    """
 
     def __init__(self, runner, plan: Plan, bar: Progress, interrupt: threading.Event):
         self.runner, self.calibration, self.bar, self.interrupt = runner, plan.calibration, bar, interrupt
@@ -313,9 +376,16 @@ def _run_single(
 
 # ------------------------------------------------------------ several processes
 class RunWatcher:
-    """What the run's processes said (events on the bus, vanished tokens, exits seen here): their
-    results, the errors (the first one per participant), who is done or lost, a stop request. Fed from
-    Zenoh's threads and the watch loop; every method takes the lock."""
+    """Collect what the run's processes said: results, errors, who is done or lost, a stop request.
+
+    Sources are events on the bus, vanished tokens and exits seen here; the errors keep the first
+    one per participant. Fed from Zenoh's threads and the watch loop; every method takes the lock.
+
+    Parameters
+    ----------
+    processes : iterable of str
+        Names of the run's processes (manifest processes).
+    """
 
     def __init__(self, processes):
         self.processes = list(processes)
@@ -330,6 +400,14 @@ class RunWatcher:
         self.describe_lost = lambda name: "vanished from the bus before finishing (crashed or cut off)"
 
     def on_event(self, msg: dict) -> None:
+        """Take one event of a process (``final``, ``error`` or ``done``).
+
+        Parameters
+        ----------
+        msg : dict
+            The unpacked event: ``type``, ``process`` and, for ``final``/``error``, ``results``
+            (and ``message``).
+        """
         with self.lock:
             if msg.get("type") in ("final", "error"):
                 self.results.update(msg.get("results") or {})
@@ -339,6 +417,13 @@ class RunWatcher:
                 self.done.add(msg["process"])
 
     def on_lost(self, name: str) -> None:
+        """Record a participant that left the bus; an error unless it was done or had one already.
+
+        Parameters
+        ----------
+        name : str
+            The participant's name.
+        """
         what = self.describe_lost(name)
         with self.lock:
             self.lost.add(name)
@@ -346,38 +431,106 @@ class RunWatcher:
                 self.errors.append(f"{name}: {what}")
 
     def on_stop(self, reason: str) -> None:
+        """Record a stop request.
+
+        Parameters
+        ----------
+        reason : str
+            Why the run is asked to stop.
+        """
         self.stop_reason = reason
 
     def _has_error(self, name: str) -> bool:
         return any(e.startswith(f"{name}:") for e in self.errors)
 
     def add_errors(self, found: list[tuple[str, str]]) -> list[str]:
-        """Record [(participant, what)] but for participants with an error already; returns the new ones."""
+        """Record errors but for participants with an error already.
+
+        Parameters
+        ----------
+        found : list of tuple of (str, str)
+            ``(participant, what)`` pairs.
+
+        Returns
+        -------
+        list of str
+            The errors recorded now, as ``"participant: what"``.
+        """
         with self.lock:
             new = [f"{name}: {what}" for name, what in found if not self._has_error(name)]
             self.errors.extend(new)
         return new
 
     def is_done(self, name: str) -> bool:
+        """Tell whether a process said it is done.
+
+        Parameters
+        ----------
+        name : str
+            The process's name.
+
+        Returns
+        -------
+        bool
+            True once its ``done`` event arrived.
+        """
         with self.lock:
             return name in self.done
 
     def finished(self) -> bool:
-        """Every process said it is done."""
+        """Tell whether every process said it is done.
+
+        Returns
+        -------
+        bool
+            True when every process sent ``done``.
+        """
         with self.lock:
             return set(self.processes) <= self.done
 
     def failed(self) -> bool:
+        """Tell whether any error was recorded.
+
+        Returns
+        -------
+        bool
+            True when there is at least one error.
+        """
         with self.lock:
             return bool(self.errors)
 
     def alive(self, ready: set[str]) -> list[str]:
-        """Processes ready and neither done nor lost."""
+        """Return the processes ready and neither done nor lost.
+
+        Parameters
+        ----------
+        ready : set of str
+            Participants that announced they are ready.
+
+        Returns
+        -------
+        list of str
+            Those processes, in manifest order.
+        """
         with self.lock:
             return [p for p in self.processes if p in ready and p not in self.done and p not in self.lost]
 
     def outcome(self, status: str) -> tuple[str, str | None]:
-        """(final status, error message) given what the watch loop decided."""
+        """Return the final status and error message given what the watch loop decided.
+
+        Parameters
+        ----------
+        status : str
+            The watch loop's status: ``"completed"``, ``"stopped"`` or ``"failed"``.
+
+        Returns
+        -------
+        status : str
+            ``"failed"`` when any error was recorded, ``"stopped"`` for a completed run whose
+            results say it was stopped (through the control plane), else ``status``.
+        error : str or None
+            The errors joined by ``"; "``, None without errors.
+        """
         with self.lock:
             errors = list(self.errors)
             stopped = any(r.get("status") == "stopped" for r in self.results.values())
@@ -389,9 +542,23 @@ class RunWatcher:
 
 
 class RunProgress:
-    """The processes' iteration stamps (``stamps/<process>``, read from a polled ring) and hold states:
-    which iterations are complete (the progress line, the summary's iteration times) and the run's
-    status (``run_status.py``). Read by the watch loop and by status queries, under one lock."""
+    """Follow the processes' iteration stamps and hold states.
+
+    Stamps (``stamps/<process>``, read from a polled ring) tell which iterations are complete (the
+    progress line, the summary's iteration times); with the hold states they make the run's status
+    (``run_status.py``). Read by the watch loop and by status queries, under one lock.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+    plan : aosim.compose.plan.Plan
+        The run's plan (calibration length, total iterations).
+    member : aosim.transport.member.Member
+        This launcher's bus membership.
+    watcher : RunWatcher
+        What the processes said (who is alive).
+    """
 
     def __init__(self, manifest, plan: Plan, member: Member, watcher: RunWatcher):
         self.member, self.watcher = member, watcher
@@ -413,17 +580,35 @@ class RunProgress:
                     self.run_status.started(p, msg["k0"], msg["t"][0])
 
     def done_through(self) -> int:
-        """The last iteration every process has finished (−1: none)."""
+        """Return the last iteration every process has finished.
+
+        Returns
+        -------
+        int
+            That iteration index; -1 when none.
+        """
         with self.lock:
             return self.completion.done_through()
 
     def on_state(self, data: bytes) -> None:
-        """A process's hold state (``ctlstate/<process>``)."""
+        """Take a process's hold state (``ctlstate/<process>``).
+
+        Parameters
+        ----------
+        data : bytes
+            The packed message.
+        """
         with self.lock:
             self.run_status.on_state(unpack_msg(data) or {})
 
     def status(self) -> list[dict]:
-        """One status for the whole run, from what this launcher follows anyway (see run_status.py)."""
+        """Return one status for the whole run, from what this launcher follows anyway.
+
+        Returns
+        -------
+        list of dict
+            The run's status snapshot (``run_status.RunStatus.snapshot``).
+        """
         self.take()
         with self.member.lock:
             ready = set(self.member.ready)
@@ -433,9 +618,21 @@ class RunProgress:
 
 
 class StatusServer:
-    """On the primary host: answers ``ctl/_status`` and, while a client follows the run's status
-    (``Simulation.status`` polling), pushes it every STATUS_PUSH_S: one put serves every such client,
-    and no query wakes a process of the run."""
+    """Serve the run's status on the primary host.
+
+    Answers ``ctl/_status`` and, while a client follows the run's status (``Simulation.status``
+    polling), pushes it every STATUS_PUSH_S seconds: one put serves every such client, and no
+    query wakes a process of the run.
+
+    Parameters
+    ----------
+    bus : aosim.transport.bus.Bus
+        The launcher's bus session.
+    progress : RunProgress
+        Where the status comes from.
+    log : callable
+        Takes one message (str).
+    """
 
     def __init__(self, bus: Bus, progress: RunProgress, log):
         self.progress, self.log = progress, log
@@ -452,6 +649,7 @@ class StatusServer:
         return self.progress.status()
 
     def push_if_due(self) -> None:
+        """Push the status if STATUS_PUSH_S seconds have passed and a client follows it."""
         now = time.monotonic()
         if now < self._next:
             return
@@ -466,7 +664,17 @@ class StatusServer:
 
 
 class Workers:
-    """The worker processes of this host: started with the plan, polled for exits, stopped."""
+    """Manage the worker processes of this host: started with the plan, polled for exits, stopped.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+    watcher : RunWatcher
+        Where exits with an error are recorded.
+    member : aosim.transport.member.Member
+        This launcher's bus membership (who is still setting up).
+    """
 
     def __init__(self, manifest, watcher: RunWatcher, member: Member):
         self.manifest, self.watcher, self.member = manifest, watcher, member
@@ -475,8 +683,17 @@ class Workers:
         self.stopping = False  # we asked them to stop (SIGTERM): an exit by that signal is no error
 
     def start(self, processes: list[str], cfg: dict) -> None:
-        """``cfg``: what every worker gets (``worker.main``) but its own ``process``, which goes right
-        after ``overrides`` (tools find a run's workers by ``"process": ...`` then ``"run_id": ...``)."""
+        """Start one worker per process, forked from a zygote where enabled.
+
+        Parameters
+        ----------
+        processes : list of str
+            This host's processes.
+        cfg : dict
+            What every worker gets (``worker.main``) but its own ``process``, which goes right
+            after ``overrides`` (tools find a run's workers by ``"process": ...`` then
+            ``"run_id": ...``).
+        """
         env = dict(os.environ)
         env.setdefault("MALLOC_ARENA_MAX", "2")
         argvs = {
@@ -499,7 +716,7 @@ class Workers:
             )
 
     def check_exits(self) -> None:
-        """A worker that exited with an error before saying it was done is an error of its own."""
+        """Record an error for each worker that exited with an error before saying it was done."""
         for p, child in self.children.items():
             rc = child.poll()
             if rc is None or rc == 0 or self.watcher.is_done(p):
@@ -520,21 +737,31 @@ class Workers:
             )
 
     def all_exited(self) -> bool:
+        """Tell whether every worker has exited.
+
+        Returns
+        -------
+        bool
+            True when no worker is running.
+        """
         return all(c.poll() is not None for c in self.children.values())
 
     def terminate(self) -> None:
+        """Send SIGTERM to every worker still running (an exit by that signal is then no error)."""
         self.stopping = True
         for child in self.children.values():
             if child.poll() is None:
                 child.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
+        """Kill every worker still running."""
         self.stopping = True
         for child in self.children.values():
             if child.poll() is None:
                 child.kill()
 
     def reap(self) -> None:
+        """Kill and wait for every worker, then close the zygote."""
         self.kill()
         for child in self.children.values():
             child.wait()
@@ -543,9 +770,11 @@ class Workers:
 
 
 class _StartUp:
-    """The start-up phase of the watch loop: the progress line says who is setting up, and a
-    participant still setting up is an error only when gone or silent (member.py), or when the
-    manifest bounds the wait (run.start_timeout_s)."""
+    """Watch the start-up phase of the watch loop.
+
+    The progress line says who is setting up, and a participant still setting up is an error only
+    when gone or silent (member.py), or when the manifest bounds the wait (run.start_timeout_s).
+    """
 
     def __init__(
         self, manifest, member: Member, watcher: RunWatcher, bar: Progress, n_participants: int, t_start: float, log
@@ -585,8 +814,11 @@ def _watch(
     member: Member,
     bar: Progress,
 ) -> str:
-    """Until every process has finished, or the run was stopped or failed and its processes have
-    exited (terminated after GRACE_S): "completed", "stopped" or "failed"."""
+    """Watch the run until it ends; return "completed", "stopped" or "failed".
+
+    It ends when every process has finished, or the run was stopped or failed and its processes
+    have exited (terminated after GRACE_S seconds).
+    """
     status, stopping_since = "completed", None
     watchdog = StallWatchdog(startup.manifest, member, watcher, progress, workers.children)
     with Interrupt() as intr:
@@ -744,5 +976,18 @@ def _run_distributed(
 
 
 def lane_segments(manifest, run_id: str) -> list[str]:
-    """Names of every zero-copy segment this run may create (to clean up after a crash)."""
+    """Return the names of every zero-copy segment this run may create (to clean up after a crash).
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+    run_id : str
+        The run's bus id.
+
+    Returns
+    -------
+    list of str
+        One segment name per output port of every service.
+    """
     return [segment_name(run_id, s.name, port) for s in manifest.services for port in s.cls.outputs]
