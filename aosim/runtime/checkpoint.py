@@ -636,8 +636,9 @@ class Snapshot:
             The source's ``(service, port)``.
         j : int
             The frame's iteration.
-        spec : object
-            The port's spec in the plan; its ``meta`` is the frames' default metadata.
+        spec : aosim.stage.PortSpec
+            The port's spec in the plan (``Plan.specs``); its ``meta`` is the frames' default
+            metadata.
 
         Returns
         -------

@@ -79,57 +79,200 @@ class Lockstep:
     # ------------------------------------------------------------ inputs
     @staticmethod
     def source_iteration(edge, k: int) -> int | None:
-        """The iteration of ``edge``'s source that iteration ``k`` reads; None before the first."""
+        """Return the iteration of ``edge``'s source that iteration ``k`` reads.
+
+        Parameters
+        ----------
+        edge : aosim.compose.manifest.Edge
+            An input edge (``.delay`` in iterations).
+        k : int
+            The reading stage's iteration.
+
+        Returns
+        -------
+        int or None
+            ``k - edge.delay``; None before the source's first iteration.
+        """
         j = k - edge.delay
         return j if j >= 0 else None
 
     def is_local(self, service: str) -> bool:
+        """Tell whether a service runs in this process.
+
+        Parameters
+        ----------
+        service : str
+            The service's name.
+
+        Returns
+        -------
+        bool
+            True for a service of this process.
+        """
         return service in self.local_set
 
     def record(self, key: Port, k: int, frame) -> None:
-        """Keep output ``key`` of iteration ``k`` for local consumers (only if one reads it)."""
+        """Keep output ``key`` of iteration ``k`` for local consumers (only if one reads it).
+
+        Parameters
+        ----------
+        key : tuple of (str, str)
+            The output's ``(service, port)``.
+        k : int
+            The frame's iteration.
+        frame : object
+            The frame to keep.
+        """
         self._history[key][k] = frame
 
     def history(self, key: Port, j: int):
-        """The recorded frame of ``key`` at iteration ``j`` (KeyError: not recorded or forgotten)."""
+        """Return the recorded frame of ``key`` at iteration ``j``.
+
+        Parameters
+        ----------
+        key : tuple of (str, str)
+            The output's ``(service, port)``.
+        j : int
+            The frame's iteration.
+
+        Returns
+        -------
+        object
+            The frame :meth:`record` kept.
+
+        Raises
+        ------
+        KeyError
+            When it was not recorded or was forgotten.
+        """
         return self._history[key][j]
 
     def read_elsewhere(self, key: Port) -> bool:
-        """Whether a consumer of local output ``key`` runs in another process."""
+        """Tell whether a consumer of local output ``key`` runs in another process.
+
+        Parameters
+        ----------
+        key : tuple of (str, str)
+            The output's ``(service, port)``.
+
+        Returns
+        -------
+        bool
+            True when the output goes on the bus.
+        """
         return key in self._sent
 
     def keeps(self, key: Port) -> bool:
-        """Whether a local consumer reads output ``key``."""
+        """Tell whether a local consumer reads output ``key``.
+
+        Parameters
+        ----------
+        key : tuple of (str, str)
+            The output's ``(service, port)``.
+
+        Returns
+        -------
+        bool
+            True when the history keeps it.
+        """
         return key in self.keep
 
     def needs_copy(self, key: Port) -> bool:
-        """Whether output ``key`` is read after its producer's next step (a delayed local edge): the
-        stage may reuse its array by then, so the history holds a copy."""
+        """Tell whether output ``key`` is read after its producer's next step (a delayed local edge).
+
+        The stage may reuse its array by then, so the history holds a copy.
+
+        Parameters
+        ----------
+        key : tuple of (str, str)
+            The output's ``(service, port)``.
+
+        Returns
+        -------
+        bool
+            True when a local consumer reads it with a delay ≥ 1.
+        """
         return self.keep.get(key, 0) > 0
 
     def forget(self, k: int) -> None:
-        """After iteration ``k``: drop the history no local consumer reads any more."""
+        """Drop the history no local consumer reads any more, after iteration ``k``.
+
+        Parameters
+        ----------
+        k : int
+            The iteration just finished.
+        """
         for key, hist in self._history.items():
             for j in [j for j in hist if j < k - self.keep[key]]:
                 del hist[j]
 
     def release_through(self, src: Port, k: int) -> int:
-        """After iteration ``k``: frames of remote ``src`` up to this iteration may be released."""
+        """Return the last iteration of remote ``src`` whose frames may be released after iteration ``k``.
+
+        Parameters
+        ----------
+        src : tuple of (str, str)
+            The remote source's ``(service, port)``.
+        k : int
+            The iteration just finished.
+
+        Returns
+        -------
+        int
+            Frames of ``src`` up to this iteration may be released.
+        """
         return k - self.remote_delay[src]
 
     # ------------------------------------------------------------ credits
     def note_progress(self, service: str, k: int) -> bool:
-        """``service`` finished iteration ``k``; True if that is news (later than known)."""
+        """Note that ``service`` finished iteration ``k``.
+
+        Parameters
+        ----------
+        service : str
+            The service's name.
+        k : int
+            The iteration it finished.
+
+        Returns
+        -------
+        bool
+            True if that is news (later than known).
+        """
         if k > self.progress[service]:
             self.progress[service] = k
             return True
         return False
 
     def may_start(self, service: str, k: int) -> bool:
-        """Whether local ``service`` has the credits for iteration ``k``."""
+        """Tell whether local ``service`` has the credits for iteration ``k``.
+
+        Parameters
+        ----------
+        service : str
+            A service of this process.
+        k : int
+            The iteration it would start.
+
+        Returns
+        -------
+        bool
+            True when each remote consumer has finished ``k - window``.
+        """
         floor = k - self.window
         return all(self.progress[c] >= floor for c in self.remote_consumers[service])
 
     def drained(self, n: int) -> bool:
-        """Whether every remote consumer has finished the last of ``n`` iterations (nothing in flight)."""
+        """Tell whether every remote consumer has finished the last of ``n`` iterations (nothing in flight).
+
+        Parameters
+        ----------
+        n : int
+            The number of iterations run.
+
+        Returns
+        -------
+        bool
+            True when each remote consumer has finished iteration ``n - 1``.
+        """
         return all(self.progress[c] >= n - 1 for c in self.all_remote_consumers)

@@ -48,19 +48,45 @@ class StopRun(Exception):
 
 
 class Observer:
-    """What watches the loop without taking part in lockstep (live views, the control server).
-    Both hooks run on the loop's thread and must be quick."""
+    """Watch the loop without taking part in lockstep (live views, the control server).
+
+    Both hooks run on the loop's thread and must be quick.
+    """
 
     def before_iteration(self, k: int) -> None:
-        """Before iteration ``k`` starts (between two iterations: the stages are idle)."""
+        """Run before iteration ``k`` starts (between two iterations: the stages are idle).
+
+        Parameters
+        ----------
+        k : int
+            The iteration about to start.
+        """
 
     def outputs(self, name: str, k: int, values: list) -> None:
-        """Service ``name`` finished iteration ``k``: ``values`` is [(port, array, meta)], arrays the
-        stage may reuse after this returns."""
+        """Take the outputs of service ``name`` at iteration ``k``.
+
+        Parameters
+        ----------
+        name : str
+            The service that finished iteration ``k``.
+        k : int
+            The iteration.
+        values : list of tuple of (str, ndarray, dict)
+            ``(port, array, meta)`` per output, arrays of the port's declared shape and dtype,
+            which the stage may reuse after this returns.
+        """
 
 
 class ViewObserver(Observer):
-    """Hands every output to the live-view publisher (``aosim.transport.views``)."""
+    """Hand every output to the live-view publisher (``aosim.transport.views``).
+
+    Parameters
+    ----------
+    views : aosim.transport.views.ViewPublisher
+        The publisher.
+    info : aosim.stage.RunInfo
+        The run's timing (``loop_index``, ``dt_s`` in seconds) for the views' time stamps.
+    """
 
     def __init__(self, views: ViewPublisher, info):
         self.views, self.info = views, info
@@ -75,7 +101,7 @@ class ViewObserver(Observer):
 
 
 class ProcessRunner:
-    """Runs ``services`` (names, all in this process) of a manifest in lockstep.
+    """Run ``services`` (names, all in this process) of a manifest in lockstep.
 
     Parameters
     ----------
@@ -142,14 +168,23 @@ class ProcessRunner:
 
     @property
     def rejected_frames(self) -> int:
+        """Number of frames from other processes the inbox rejected."""
         return self.inbox.rejected_frames
 
     @property
     def stamps(self):
+        """The outbox's iteration-stamp batch (``stamps.StampBatch``); None before `attach`."""
         return self.outbox.stamps if self.outbox is not None else None
 
     # ----------------------------------------------------------------- setup
     def setup(self) -> None:
+        """Make and set up every local stage (the output folder too).
+
+        Raises
+        ------
+        ServiceFailed
+            When a stage's set-up raises anything but an AosimError (which passes as it is).
+        """
         self.out_dir.mkdir(parents=True, exist_ok=True)
         for name in self.local:
             s = self._svc[name]
@@ -174,8 +209,15 @@ class ProcessRunner:
             self._to_close.append(name)
 
     def attach(self, bus, progress: bool = True) -> None:
-        """Declare publishers and subscribers; call before the start barrier. ``progress=False``
-        (all stages in one process): no progress messages, nobody needs credits."""
+        """Declare publishers and subscribers; call before the start barrier.
+
+        Parameters
+        ----------
+        bus : aosim.transport.bus.Bus
+            The process's bus session.
+        progress : bool, default True
+            False (all stages in one process): no progress messages, nobody needs credits.
+        """
         self.bus = bus
         self.outbox = Outbox(
             bus,
@@ -202,6 +244,13 @@ class ProcessRunner:
             bus.subscribe(self._on_progress, keys.progress(c))
 
     def add_observer(self, observer: Observer) -> None:
+        """Add an observer told of every iteration and output.
+
+        Parameters
+        ----------
+        observer : Observer
+            The observer (its hooks run on the loop's thread).
+        """
         self.observers.append(observer)
 
     # ------------------------------------------------------------ bus input
@@ -214,6 +263,13 @@ class ProcessRunner:
                 self.cond.notify_all()
 
     def _fail(self, exc: BaseException) -> None:
+        """Stop the loop with an error; the first one is raised by `run`.
+
+        Parameters
+        ----------
+        exc : BaseException
+            The error.
+        """
         with self.cond:
             if self.fatal is None:
                 self.fatal = exc
@@ -223,25 +279,72 @@ class ProcessRunner:
     fail = _fail
 
     def request_stop(self) -> None:
+        """Ask the loop to stop cleanly before the next iteration or wait."""
         with self.cond:
             self.stop_event.set()
             self.cond.notify_all()
 
     # ------------------------------------------- what the control server uses
     def stopping(self) -> bool:
+        """Tell whether a stop was requested (or the run failed).
+
+        Returns
+        -------
+        bool
+            True once the stop event is set.
+        """
         return self.stop_event.is_set()
 
     def stage(self, name: str):
+        """Return a local stage.
+
+        Parameters
+        ----------
+        name : str
+            The service's name.
+
+        Returns
+        -------
+        aosim.Stage
+            The stage object.
+        """
         return self.stages[name]
 
     def spec(self, name: str, port: str):
+        """Return an output port's spec.
+
+        Parameters
+        ----------
+        name : str
+            The service's name.
+        port : str
+            The output port.
+
+        Returns
+        -------
+        aosim.stage.PortSpec
+            Shape, dtype, units and static meta of the port.
+        """
         return self.plan.specs[name][port]
 
     def step_ms_last(self, name: str) -> float:
+        """Return the duration of a service's last step.
+
+        Parameters
+        ----------
+        name : str
+            The service's name.
+
+        Returns
+        -------
+        float
+            Milliseconds; 0.0 before its first step.
+        """
         ms = self.step_ms.get(name)
         return ms.last if ms is not None and ms.last is not None else 0.0
 
     def flush_stamps(self) -> None:
+        """Send the iteration stamps held so far (nothing without a bus)."""
         if self.stamps is not None:
             self.stamps.flush()
 
@@ -268,13 +371,13 @@ class ProcessRunner:
         return self.inbox.take(src, j)
 
     def _release(self, k: int) -> None:
-        """Drop frames no local consumer needs after iteration k (checking zero-copy slots)."""
+        """Drop the frames no local consumer needs after iteration k (checking zero-copy slots)."""
         for src in self.lockstep.remote_sources:
             self.inbox.release(src, self.lockstep.release_through(src, k))
         self.lockstep.forget(k)
 
     def _gather(self, name: str, k: int) -> dict:
-        """The inputs of ``name`` at iteration ``k``, waiting for credits and remote frames."""
+        """Return the inputs of ``name`` at iteration ``k``, waiting for credits and remote frames."""
         lockstep = self.lockstep
         if lockstep.remote_consumers[name]:
             self.activity = ("credits", name, k)
@@ -303,7 +406,7 @@ class ProcessRunner:
         return outs or {}
 
     def _checked(self, name: str, k: int, outs: dict) -> list:
-        """[(port, spec, array, meta)] of a step's outputs, checked against their specs."""
+        """Return [(port, spec, array, meta)] of a step's outputs, checked against their specs."""
         values = []
         for port, every, spec, dtype, shape in self._out_plan[name]:
             if port not in outs:
@@ -347,7 +450,26 @@ class ProcessRunner:
             lockstep.progress[name] = k
 
     def run(self, iterations: int | None = None, on_iteration=None) -> dict:
-        """Run the loop; returns {service: {"sections": ..., "timing": ...}}. Stops cleanly on request."""
+        """Run the loop; stop cleanly on request.
+
+        Parameters
+        ----------
+        iterations : int, optional
+            Run up to this iteration (exclusive); default the run's total iterations.
+        on_iteration : callable, optional
+            Called with ``k`` (int) after each iteration.
+
+        Returns
+        -------
+        dict
+            ``{service: {"sections": ..., "status": ..., "iterations": ..., "timing": ...}}``
+            (:meth:`finish`).
+
+        Raises
+        ------
+        BaseException
+            The first error of the run (a stage's ``ServiceFailed``, a ``SequenceError``...).
+        """
         n = self.info.total_iterations if iterations is None else iterations
         every = self.m.run.checkpoint_every
         if every and self.checkpoints is None:
@@ -389,6 +511,20 @@ class ProcessRunner:
             self._wait(lambda: self.lockstep.drained(n))
 
     def finish(self, status: str) -> dict:
+        """Flush the stamps, close the views and collect every local stage's results.
+
+        Parameters
+        ----------
+        status : str
+            The run's status: ``"completed"``, ``"stopped"`` or ``"failed"``.
+
+        Returns
+        -------
+        dict
+            Per service: ``sections`` (its ``finish()``), ``status``, ``iterations`` done,
+            ``timing`` (``step_ms_median``, ``step_ms_mean`` in milliseconds) and
+            ``rejected_frames`` when frames were rejected.
+        """
         if self.stamps is not None:
             try:
                 self.stamps.flush()  # before the final event: the launchers' iteration times end here
@@ -411,7 +547,7 @@ class ProcessRunner:
         return results
 
     def _close_views(self) -> None:
-        """The last partial view batches go out; the sender thread stops before the bus closes."""
+        """Send the last partial view batches; the sender thread stops before the bus closes."""
         if self._views is not None:
             self._views.close()
             if self._views.dropped or self._views.failed:
@@ -421,8 +557,10 @@ class ProcessRunner:
                 )
 
     def close(self) -> None:
-        """End of the process: every set-up stage's ``close`` (its errors logged, not raised: the
-        run's own outcome is already decided), then the view sender and the zero-copy lanes."""
+        """Close every set-up stage, then the view sender and the zero-copy lanes (end of the process).
+
+        A stage's ``close`` errors are logged, not raised: the run's own outcome is already decided.
+        """
         closing, self._to_close = self._to_close, []  # once, even if close() is called again
         for name in closing:
             try:
