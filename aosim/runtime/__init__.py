@@ -1,0 +1,1 @@
+"""Runtime: the launcher, worker processes and the lockstep loop that steps the stages."""

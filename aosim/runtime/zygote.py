@@ -1,4 +1,4 @@
-"""A fork server for the local workers: their imports paid once (issue #19 item 4, docs/startup.md).
+r"""A fork server for the local workers: their imports paid once (issue #19 item 4, docs/startup.md).
 
 Started by the launcher (``Workers.start``) as ``python -m aosim.runtime.zygote CMD_FD STATUS_FD
 MODULES PAD``, it imports numpy, the scipy and pyfftw modules the stages set up with, the runtime
@@ -12,7 +12,7 @@ nothing to import.
 Why it is safe to fork: the zygote never opens a bus session, starts no thread and holds no lock
 (importing the Zenoh extension starts none: checked on Linux, zenoh 1.10). It counts its threads after
 importing; should it find more than one (a BLAS library started a pool because no
-``OPENBLAS_NUM_THREADS`` was set, say), each child ``exec``\\ s the plain ``python -m
+``OPENBLAS_NUM_THREADS`` was set, say), each child ``exec``\ s the plain ``python -m
 aosim.runtime.worker`` instead: slower, never wrong.
 
 The launcher talks to it through two pipes, one JSON line per message: ``{"op": "fork", "name", "argv"}``
@@ -57,16 +57,41 @@ POLL_S = 0.05  # how often the zygote looks for exited children when the launche
 
 
 def enabled(manifest) -> bool:
-    """Whether this host's workers start from a zygote: ``run.preload`` (default true), unless
-    ``AOSIM_PRELOAD`` is ``0``/``false``/``no``/``off``, and only where the platform can fork."""
+    """Tell whether this host's workers start from a zygote.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest (``run.preload``).
+
+    Returns
+    -------
+    bool
+        ``run.preload`` (default true), unless ``AOSIM_PRELOAD`` is ``0``/``false``/``no``/``off``,
+        and only where the platform can fork.
+    """
     if os.environ.get("AOSIM_PRELOAD", "").strip().lower() in ("0", "false", "no", "off"):
         return False
     return bool(getattr(manifest.run, "preload", True)) and hasattr(os, "fork") and sys.platform != "win32"
 
 
 def modules_for(manifest, processes: list[str]) -> list[str]:
-    """What the zygote imports: :data:`PRELOAD` and the modules of the shipped stages (``aosim.*``)
-    of ``processes``; a user's own stage module is imported by its worker only, after the fork."""
+    """Return the modules the zygote imports.
+
+    A user's own stage module is imported by its worker only, after the fork.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+    processes : list of str
+        This host's processes.
+
+    Returns
+    -------
+    list of str
+        :data:`PRELOAD` and the modules of the shipped stages (``aosim.*``) of ``processes``.
+    """
     local = {s for p in processes for s in manifest.processes[p]}
     stages = sorted(
         {s.cls.__module__ for s in manifest.services if s.name in local and s.cls.__module__.startswith("aosim.")}
@@ -76,11 +101,20 @@ def modules_for(manifest, processes: list[str]) -> list[str]:
 
 # ------------------------------------------------------------------ the launcher's side
 class Zygote:
-    """The launcher's handle on a zygote process: forks workers and tracks their exits."""
+    """Start a zygote process and hold the launcher's handle on it: forks workers, tracks their exits.
+
+    Parameters
+    ----------
+    modules : list of str
+        What the zygote imports before forking (:func:`modules_for`).
+    argvs : list of list of str
+        The command lines of the workers it will fork (each child's command line is rewritten to
+        its own, so the zygote's is padded to the longest).
+    env : dict
+        The zygote's (and so the workers') environment.
+    """
 
     def __init__(self, modules: list[str], argvs: list[list[str]], env: dict):
-        """``argvs``: the command lines of the workers it will fork (each child's command line is
-        rewritten to its own, so the zygote's is padded to the longest)."""
         cmd_r, cmd_w = os.pipe()
         st_r, st_w = os.pipe()
         base = [sys.executable, "-m", __name__, str(cmd_r), str(st_w), json.dumps(modules)]
@@ -120,11 +154,25 @@ class Zygote:
             return False
 
     def spawn(self, name: str, argv: list[str]) -> ZygoteChild:
+        """Ask the zygote to fork one worker.
+
+        Parameters
+        ----------
+        name : str
+            The worker's process name.
+        argv : list of str
+            The worker's command line (``python -m aosim.runtime.worker CONFIG``).
+
+        Returns
+        -------
+        ZygoteChild
+            The handle on the child.
+        """
         self._send({"op": "fork", "name": name, "argv": argv})
         return ZygoteChild(self, name)
 
     def close(self) -> None:
-        """No more requests: the zygote exits once its children have; waited for."""
+        """Send no more requests and wait for the zygote, which exits once its children have."""
         try:
             self._cmd.close()
         except BrokenPipeError:
@@ -133,8 +181,17 @@ class Zygote:
 
 
 class ZygoteChild:
-    """A worker forked by a :class:`Zygote`, with the part of ``subprocess.Popen`` the launcher uses
-    (``poll``, ``wait``, ``send_signal``, ``kill``, ``pid``, ``returncode``)."""
+    """Handle a worker forked by a :class:`Zygote`, as the part of ``subprocess.Popen`` the launcher uses.
+
+    That part is ``poll``, ``wait``, ``send_signal``, ``kill``, ``pid``, ``returncode``.
+
+    Parameters
+    ----------
+    zygote : Zygote
+        The zygote that forked it.
+    name : str
+        The worker's process name.
+    """
 
     LOST = 255  # the zygote died (killed) before it could say how a child ended
 
@@ -143,13 +200,23 @@ class ZygoteChild:
 
     @property
     def pid(self) -> int | None:
+        """The child's process id; None until the zygote reported the fork."""
         return self.zygote.pids.get(self.name)
 
     @property
     def returncode(self) -> int | None:
+        """The exit status as ``Popen.returncode`` gives it; None while running (see `poll`)."""
         return self.poll()
 
     def poll(self) -> int | None:
+        """Return the exit status if the child has exited.
+
+        Returns
+        -------
+        int or None
+            The exit status as ``Popen.returncode`` gives it (negative: killed by that signal),
+            ``LOST`` (255) when the zygote died before it could say; None while running.
+        """
         z = self.zygote
         with z._cond:
             if self.name in z.codes:
@@ -163,6 +230,23 @@ class ZygoteChild:
         return z.codes[self.name]
 
     def wait(self, timeout: float | None = None) -> int:
+        """Wait for the child to exit.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds to wait at most; None waits as long as it takes.
+
+        Returns
+        -------
+        int
+            The exit status, as `poll` gives it.
+
+        Raises
+        ------
+        subprocess.TimeoutExpired
+            When ``timeout`` passed first.
+        """
         z = self.zygote
         with z._cond:
             if not z._cond.wait_for(lambda: self.name in z.codes or z.gone, timeout):
@@ -172,6 +256,13 @@ class ZygoteChild:
         return rc
 
     def send_signal(self, sig: int) -> None:
+        """Signal the child, through the zygote while it lives (never after the child was reaped).
+
+        Parameters
+        ----------
+        sig : int
+            The signal number.
+        """
         z = self.zygote
         if not z.gone:
             z._send({"op": "signal", "name": self.name, "sig": int(sig)})
@@ -179,9 +270,11 @@ class ZygoteChild:
             os.kill(pid, sig)
 
     def terminate(self) -> None:
+        """Send SIGTERM to the child."""
         self.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
+        """Send SIGKILL to the child."""
         self.send_signal(signal.SIGKILL)
 
 
@@ -199,7 +292,13 @@ def _cmdline(argv: list[str]) -> bytes:
 
 # ------------------------------------------------------------------- the zygote's side
 def preload(modules: list[str]) -> None:
-    """Import ``modules``; one that fails is left for its worker to import (and report) itself."""
+    """Import ``modules``; one that fails is left for its worker to import (and report) itself.
+
+    Parameters
+    ----------
+    modules : list of str
+        Dotted module names.
+    """
     for m in modules:
         try:
             importlib.import_module(m)
@@ -216,7 +315,19 @@ def _threads() -> int:
 
 def serve(cmd_fd: int, st_fd: int) -> list[str] | None:
     """Fork a child per request until the launcher closes the pipe and every child has exited.
-    Returns, in a child only, the worker's command line; ``None`` in the zygote when it is done."""
+
+    Parameters
+    ----------
+    cmd_fd : int
+        The pipe the launcher's requests come from (one JSON line each).
+    st_fd : int
+        The pipe forks and exits are reported on (one JSON line each).
+
+    Returns
+    -------
+    list of str or None
+        In a child only, the worker's command line; None in the zygote when it is done.
+    """
     children: dict[int, str] = {}  # pid -> name, until reaped
     buf, eof = b"", False
 
@@ -251,7 +362,7 @@ def serve(cmd_fd: int, st_fd: int) -> list[str] | None:
 
 
 def _reap(children: dict[int, str]) -> list[tuple[int, int]]:
-    """(pid, exit status as ``Popen.returncode``) of every child that has exited, reaped."""
+    """Reap every child that has exited; return its (pid, exit status as ``Popen.returncode``)."""
     done = []
     while children:
         try:
@@ -274,8 +385,11 @@ def _become_child(cmd_fd: int, st_fd: int) -> None:
 
 
 def _set_cmdline(argv: list[str]) -> None:
-    """Rewrite this process's command line (``/proc/PID/cmdline``, what ``ps`` and ``pgrep -f``
-    show) in the memory the kernel reads it from; Linux only, a no-op elsewhere or if it does not fit."""
+    """Rewrite this process's command line in the memory the kernel reads it from.
+
+    That is ``/proc/PID/cmdline``, what ``ps`` and ``pgrep -f`` show; Linux only, a no-op
+    elsewhere or if it does not fit.
+    """
     import ctypes
 
     try:
@@ -291,6 +405,18 @@ def _set_cmdline(argv: list[str]) -> None:
 
 
 def main(argv: list[str]) -> int:
+    """Run the zygote: preload, then serve forks; in a forked child, run the worker.
+
+    Parameters
+    ----------
+    argv : list of str
+        ``CMD_FD STATUS_FD MODULES PAD`` (MODULES a JSON list; PAD only lengthens the command line).
+
+    Returns
+    -------
+    int
+        The exit status: 0 for the zygote, the worker's (``aosim.runtime.worker.main``) in a child.
+    """
     cmd_fd, st_fd, modules = int(argv[0]), int(argv[1]), json.loads(argv[2])
     preload(modules)
     threads = _threads()
