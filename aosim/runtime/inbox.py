@@ -19,7 +19,15 @@ from aosim.transport.lane import LaneReader, segment_name
 
 @dataclasses.dataclass
 class Held:
-    """A frame that arrived and waits for its consumers; ``lane``: (reader, slot, seq) when zero-copy."""
+    """A frame that arrived and waits for its consumers.
+
+    Parameters
+    ----------
+    frame : aosim.stage.InputFrame
+        The frame as a stage receives it.
+    lane : tuple or None, default None
+        ``(reader, slot, seq)`` when zero-copy (a read-only view of a lane slot), else None.
+    """
 
     frame: InputFrame
     lane: tuple | None = None
@@ -54,7 +62,13 @@ class Inbox:
         self.rejected_frames = 0
 
     def subscribe(self, bus) -> None:
-        """Declare a subscriber per source (and map its lane); call before the start barrier."""
+        """Declare a subscriber per source (and map its lane); call before the start barrier.
+
+        Parameters
+        ----------
+        bus : aosim.transport.bus.Bus
+            The process's bus session.
+        """
         for src in self.sources:
             if self.plan.channel_for(src[0], src[1], self.process) == "lane":
                 spec = self.plan.specs[src[0]][src[1]]
@@ -69,7 +83,7 @@ class Inbox:
             self.log(f"[{self.process}] rejected frame #{self.rejected_frames}: {why}")
 
     def _check(self, src: tuple[str, str], data: bytes, lane: bool):
-        """(header, array, lane hold) of a valid frame; raises FrameError."""
+        """Return (header, array, lane hold) of a valid frame; raise FrameError otherwise."""
         header, arr = frames.decode_frame(data)
         spec = self.plan.specs[src[0]][src[1]]
         if (header.run, header.producer, header.port) != (self.run_id, src[0], src[1]):
@@ -90,7 +104,20 @@ class Inbox:
         return header, arr, held_lane
 
     def on_frame(self, src: tuple[str, str], data: bytes, lane: bool) -> None:
-        """A sample of ``src`` (in Zenoh's thread): check it, hold it or reject it."""
+        """Check a sample of ``src`` (in Zenoh's thread), then hold it or reject it.
+
+        A malformed frame is rejected, logged and counted; one of the wrong iteration stops the
+        run with a SequenceError (through ``fail``).
+
+        Parameters
+        ----------
+        src : tuple of (str, str)
+            The source's ``(service, port)``.
+        data : bytes
+            The encoded frame (``aosim.transport.frames``).
+        lane : bool
+            True when it came on the lane key (a zero-copy descriptor).
+        """
         try:
             header, arr, held_lane = self._check(src, data, lane)
         except FrameError as exc:
@@ -124,7 +151,20 @@ class Inbox:
             self.cond.notify_all()
 
     def take(self, src: tuple[str, str], j: int) -> InputFrame:
-        """The held frame of ``src`` at iteration ``j`` (it must be there), its lane slot checked."""
+        """Return the held frame of ``src`` at iteration ``j`` (it must be there), its lane slot checked.
+
+        Parameters
+        ----------
+        src : tuple of (str, str)
+            The source's ``(service, port)``.
+        j : int
+            The frame's iteration.
+
+        Returns
+        -------
+        aosim.stage.InputFrame
+            The frame (for a lane, a read-only view of its slot).
+        """
         h = self.held[src][j]
         if h.lane is not None:
             reader, slot, seq = h.lane
@@ -132,7 +172,15 @@ class Inbox:
         return h.frame
 
     def release(self, src: tuple[str, str], through: int) -> None:
-        """Drop the frames of ``src`` up to iteration ``through``, checking their lane slots."""
+        """Drop the frames of ``src`` up to iteration ``through``, checking their lane slots.
+
+        Parameters
+        ----------
+        src : tuple of (str, str)
+            The source's ``(service, port)``.
+        through : int
+            The last iteration to drop (inclusive).
+        """
         held = self.held[src]
         with self.cond:
             for j in [j for j in held if j <= through]:
@@ -142,6 +190,7 @@ class Inbox:
                     reader.check(slot, seq)
 
     def close(self) -> None:
+        """Unmap the lanes and drop every held frame."""
         for reader in self._readers.values():
             reader.close()
         for held in self.held.values():

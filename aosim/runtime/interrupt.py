@@ -24,7 +24,13 @@ class Interrupted(BaseException):
     """Raised in the main thread by SIGINT/SIGTERM while :meth:`Interrupt.raising` is active.
 
     A BaseException, like KeyboardInterrupt: ``except Exception`` in a stage's set-up must not
-    swallow it."""
+    swallow it.
+
+    Parameters
+    ----------
+    signum : int
+        The signal number.
+    """
 
     def __init__(self, signum: int):
         super().__init__(f"interrupted by {signal.Signals(signum).name}")
@@ -32,9 +38,17 @@ class Interrupted(BaseException):
 
 
 class Interrupt:
-    """Context manager: SIGINT/SIGTERM set :attr:`event` (and call ``on_signal()``, if given);
-    the previous handlers come back on exit. Only the main thread installs handlers (Python's
-    rule); elsewhere the event exists but no signal sets it."""
+    """Turn SIGINT/SIGTERM into a stop request, as a context manager.
+
+    The signals set :attr:`event` (and call ``on_signal()``, if given); the previous handlers come
+    back on exit. Only the main thread installs handlers (Python's rule); elsewhere the event exists
+    but no signal sets it.
+
+    Parameters
+    ----------
+    on_signal : callable, optional
+        Called with no argument on each signal.
+    """
 
     _current: Interrupt | None = None
 
@@ -77,8 +91,20 @@ class Interrupt:
 
     @contextlib.contextmanager
     def raising(self):
-        """While inside, a signal raises :class:`Interrupted` here (in the main thread); a signal
-        that came before entering raises at once."""
+        """Make a signal raise :class:`Interrupted` here (in the main thread) while inside.
+
+        A signal that came before entering raises at once.
+
+        Yields
+        ------
+        None
+            Control passes to the ``with`` body.
+
+        Raises
+        ------
+        Interrupted
+            On SIGINT/SIGTERM, once.
+        """
         root = self._outer or self
         if self.event.is_set():
             raise Interrupted(root.signum or signal.SIGINT)
@@ -90,9 +116,22 @@ class Interrupt:
 
 
 def with_unfinished_setups(services: list[str], results: dict) -> dict:
-    """``results`` ({service: result}, ``ProcessRunner.finish``) plus a "stopped" entry for each of
-    ``services`` whose set-up the stop cut short (it has no figures, but the summary says what
-    happened to it rather than "missing")."""
+    """Add a "stopped" entry to ``results`` for each service whose set-up the stop cut short.
+
+    Such a service has no figures, but the summary says what happened to it rather than "missing".
+
+    Parameters
+    ----------
+    services : list of str
+        The services of this process.
+    results : dict
+        ``{service: result}`` (``ProcessRunner.finish``).
+
+    Returns
+    -------
+    dict
+        A copy of ``results`` with an entry for every service.
+    """
     out = dict(results)
     for name in services:
         out.setdefault(

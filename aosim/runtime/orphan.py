@@ -33,20 +33,49 @@ STATUS = "interrupted"
 
 
 def clear(out_dir: Path) -> None:
-    """Remove an earlier launcher-less ending's results from ``out_dir`` (a new or resumed run's
-    launcher is there again and writes the summary itself)."""
+    """Remove an earlier launcher-less ending's results from ``out_dir``.
+
+    A new or resumed run's launcher is there again and writes the summary itself.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        The run's output folder.
+    """
     import shutil
 
     shutil.rmtree(Path(out_dir) / PARTIAL_DIR, ignore_errors=True)
 
 
 def launcher_name(host: str) -> str:
-    """The participant name of ``host``'s launcher (session_plan.plan)."""
+    """Return the participant name of ``host``'s launcher (session_plan.plan).
+
+    Parameters
+    ----------
+    host : str
+        The host's name in the manifest.
+
+    Returns
+    -------
+    str
+        ``launcher-<host>``.
+    """
     return f"launcher-{host}"
 
 
 def placement(manifest) -> str:
-    """The summary's placement line, as the launcher writes it."""
+    """Return the summary's placement line, as the launcher writes it.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+
+    Returns
+    -------
+    str
+        ``process@host: service+service`` per process, joined by ``"; "``.
+    """
     return "; ".join(f"{p}@{manifest.process_host(p)}: {'+'.join(s)}" for p, s in manifest.processes.items())
 
 
@@ -61,13 +90,37 @@ def record(
     wall_s: float,
     error: str | None = None,
 ) -> Path | None:
-    """Write this process's ``results`` (``ProcessRunner.finish``) beside the outputs and, on the
-    primary host, the partial summary of every process that wrote its results so far; then remove
-    the run's registration (primary host) or this host's credential files. Returns the summary's
-    path (None on another host).
+    """Write this process's results and, on the primary host, the partial summary.
 
-    ``wall_s``: seconds since this worker started (the launcher's start time died with it);
-    ``error``: this process's own failure, if it failed while stopping."""
+    The results go beside the outputs; the summary holds every process that wrote its results so
+    far. Then the run's registration (primary host) or this host's credential files are removed.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+    plan : aosim.compose.plan.Plan
+        The run's plan.
+    run_id : str
+        The run's bus id.
+    out_dir : pathlib.Path
+        The run's output folder.
+    process : str
+        This worker's process.
+    host : str
+        This host's name.
+    results : dict
+        This process's results (``ProcessRunner.finish``).
+    wall_s : float
+        Seconds since this worker started (the launcher's start time died with it).
+    error : str, optional
+        This process's own failure, if it failed while stopping.
+
+    Returns
+    -------
+    pathlib.Path or None
+        The summary's path; None on another host.
+    """
     from aosim.runtime.summary import _plain, build_summary  # numpy: not on the worker's start-up path
     from aosim.runtime.timing import Durations
 
