@@ -1,5 +1,7 @@
-"""Progress for long work: the iteration line (rate, ETA), the start-up display, and the hook through
-which a stage says what its set-up is doing.
+"""Progress for long work: the iteration line, the start-up display, a stage's set-up phase.
+
+The iteration line shows rate and ETA; :func:`report_setup` is the hook through which a stage says
+what its set-up is doing.
 
 A stage with a long ``setup`` reports its phase with :func:`report_setup`::
 
@@ -27,30 +29,58 @@ _reporter_lock = threading.Lock()
 
 
 def report_setup(phase: str) -> None:
-    """Say what this stage's set-up is doing now ("measuring interaction matrix 120/400"); cheap
-    (no I/O: the heartbeat thread sends the latest phase), safe from any thread, a no-op where no
-    worker listens."""
+    """Say what this stage's set-up is doing now ("measuring interaction matrix 120/400").
+
+    Cheap (no I/O: the heartbeat thread sends the latest phase), safe from any thread, a no-op
+    where no worker listens.
+
+    Parameters
+    ----------
+    phase : str
+        The phase in words (cut to 200 characters).
+    """
     fn = _reporter
     if fn is not None:
         fn(str(phase)[:200])
 
 
 def set_setup_reporter(fn) -> None:
-    """Install (or with None remove) the process's receiver of :func:`report_setup` phases."""
+    """Install (or with None remove) the process's receiver of :func:`report_setup` phases.
+
+    Parameters
+    ----------
+    fn : callable or None
+        Takes the phase (str); None removes the receiver.
+    """
     global _reporter
     with _reporter_lock:
         _reporter = fn
 
 
 class Progress:
-    """The progress line of a run: the start-up display (:meth:`setup`), then the iterations, with
-    the calibration iterations (if any) as their own phase before the loop's.
+    """Show the progress line of a run: the start-up display, then the iterations.
 
-    ``total``: every iteration, calibration included; ``calibration``: how many of them come first.
-    :meth:`update` takes the count of iterations finished so far (calibration included) and shows
-    ``calibration 120/482`` then ``40/500`` loop iterations, each phase with its own rate and ETA
-    (``-- it/s`` until the phase has a rate). A terminal gets one line rewritten in place; other
-    output (a log, CI) a line when a phase starts, every PLAIN_EVERY_S while it runs, and at the end.
+    The start-up display is :meth:`setup`; the calibration iterations (if any) are their own phase
+    before the loop's. :meth:`update` takes the count of iterations finished so far (calibration
+    included) and shows ``calibration 120/482`` then ``40/500`` loop iterations, each phase with its
+    own rate and ETA (``-- it/s`` until the phase has a rate). A terminal gets one line rewritten in
+    place; other output (a log, CI) a line when a phase starts, every PLAIN_EVERY_S seconds while it
+    runs, and at the end.
+
+    Parameters
+    ----------
+    label : str
+        The run's name, shown as ``[label]``.
+    total : int
+        Every iteration, calibration included.
+    stream : file-like, default sys.stderr
+        Where the lines go (a terminal if its ``isatty()`` says so).
+    enabled : bool, default True
+        False shows nothing.
+    calibration : int, default 0
+        How many of the iterations are calibration (they come first).
+    clock : callable, default time.monotonic
+        Returns the time in seconds.
     """
 
     # when output is not a terminal, a start-up line at most this often (and at least as often)
@@ -81,10 +111,35 @@ class Progress:
         self._setup_width = 0
 
     def phase_of(self, done: int) -> str:
+        """Return the phase the run is in after ``done`` iterations.
+
+        Parameters
+        ----------
+        done : int
+            Iterations finished (calibration included).
+
+        Returns
+        -------
+        str
+            ``"calibration"`` or ``"loop"``.
+        """
         return "calibration" if done < self.calibration else "loop"
 
     def line(self, done: int, now: float) -> str:
-        """The progress text for ``done`` iterations finished at ``now`` (no I/O)."""
+        """Return the progress text for ``done`` iterations finished at ``now`` (no I/O).
+
+        Parameters
+        ----------
+        done : int
+            Iterations finished (calibration included).
+        now : float
+            The time, in seconds of ``clock``.
+
+        Returns
+        -------
+        str
+            ``[label] [calibration ]shown/of  R it/s  ETA T s``.
+        """
         phase = self.phase_of(done)
         if phase == "calibration":
             shown, of, what = done, self.calibration, "calibration "
@@ -99,7 +154,13 @@ class Progress:
         return f"[{self.label}] {what}{shown}/{of}  {figures}".rstrip()
 
     def update(self, done: int) -> None:
-        """``done`` iterations (calibration included) have finished."""
+        """Show that ``done`` iterations have finished.
+
+        Parameters
+        ----------
+        done : int
+            Iterations finished (calibration included).
+        """
         if not self.enabled or self.total <= 0:
             return
         now = self.clock()
@@ -130,7 +191,7 @@ class Progress:
             self._printed = (phase, done, now)
 
     def _calibration_done(self, now: float) -> None:
-        """The calibration's closing line (it stays on a terminal): ``calibration N/N  R it/s  done``."""
+        """Write the calibration's closing line (it stays on a terminal): ``calibration N/N  R it/s  done``."""
         t_mark, k_mark = self._mark
         rate = (self.calibration - k_mark) / (now - t_mark) if self.calibration > k_mark and now > t_mark else None
         line = (
@@ -143,8 +204,19 @@ class Progress:
         self._width = 0
 
     def setup(self, waiting: list[tuple[str, str]], ready: int, total: int) -> None:
-        """While the run starts: ``waiting`` = [(participant, latest phase)] of those not ready yet.
-        A terminal gets one line rewritten in place; a log a line every SETUP_PLAIN_EVERY_S."""
+        """Show the start-up display while the run starts.
+
+        A terminal gets one line rewritten in place; a log a line every SETUP_PLAIN_EVERY_S seconds.
+
+        Parameters
+        ----------
+        waiting : list of tuple of (str, str)
+            ``(participant, latest phase)`` of those not ready yet.
+        ready : int
+            Participants ready.
+        total : int
+            Participants of the run.
+        """
         if not self.enabled:
             return
         now = self.clock()
@@ -166,7 +238,13 @@ class Progress:
             self._setup_print = now
 
     def setup_done(self, total: int) -> None:
-        """Every participant is ready: say how long start-up took; the iteration clock starts now."""
+        """Say how long start-up took, every participant being ready; the iteration clock starts now.
+
+        Parameters
+        ----------
+        total : int
+            Participants of the run.
+        """
         now = self.clock()
         if self.enabled:
             end = "\r" + " " * self._setup_width + "\r" if self.tty and self._setup_width else ""
@@ -177,6 +255,7 @@ class Progress:
         self.t0 = now
 
     def close(self) -> None:
+        """End the line rewritten in place on a terminal."""
         if self.enabled and self.tty and (self._printed is not None or self._setup_width):
             self.stream.write("\n")
             self.stream.flush()

@@ -19,9 +19,19 @@ STAMP_INTERVAL_S = 0.1
 
 
 class StampBatch:
-    """Publisher side: finish times of consecutive iterations, sent every ``interval_s``.
+    """Batch the finish times of consecutive iterations and send them every ``interval_s`` (publisher side).
 
-    ``send(message)`` publishes a dict; iterations are counted from 0 in the order they finish."""
+    Iterations are counted from ``k0`` (0 unless resumed) in the order they finish.
+
+    Parameters
+    ----------
+    process : str
+        This process's name.
+    send : callable
+        ``send(message)`` publishes a dict ``{process, k0, t}``, ``t`` wall times in seconds.
+    interval_s : float, default STAMP_INTERVAL_S
+        Seconds between two batches.
+    """
 
     def __init__(self, process: str, send, interval_s: float = STAMP_INTERVAL_S):
         self.process, self.send, self.interval_s = process, send, float(interval_s)
@@ -30,12 +40,13 @@ class StampBatch:
         self.last_flush = time.monotonic()
 
     def finished(self) -> None:
-        """The process finished its next iteration (all its services)."""
+        """Note that the process finished its next iteration (all its services)."""
         self.times.append(time.time())
         if time.monotonic() - self.last_flush >= self.interval_s:
             self.flush()
 
     def flush(self) -> None:
+        """Send the finish times held so far (nothing if none)."""
         self.last_flush = time.monotonic()
         if not self.times:
             return
@@ -45,12 +56,21 @@ class StampBatch:
 
 
 class Completion:
-    """Launcher side: merges the stamp batches of ``processes``.
+    """Merge the stamp batches of ``processes`` (launcher side).
 
     ``last_k[p]``: the last iteration process p finished. An iteration is complete when every process
     has finished it, at the latest of their finish times; ``iteration_ms`` (``Durations``, ms) holds the
     times between consecutive complete iterations from ``first_timed`` on (the loop, not calibration).
     Only unfinished iterations are kept, so memory does not grow with the run.
+
+    Parameters
+    ----------
+    processes : list of str
+        The run's processes.
+    first_timed : int, default 0
+        The first iteration of the loop (after calibration).
+    total : int, optional
+        Iterations of the run: no batch may reach beyond them.
     """
 
     def __init__(self, processes: list[str], first_timed: int = 0, total: int | None = None):
@@ -65,7 +85,18 @@ class Completion:
         self.iteration_ms = Durations()
 
     def add(self, msg: dict) -> str | None:
-        """Merge one batch; returns its process (None if the message is not a valid batch)."""
+        """Merge one batch.
+
+        Parameters
+        ----------
+        msg : dict
+            ``{process, k0, t}``, ``t`` the wall times (seconds) at which it finished k0, k0 + 1, ...
+
+        Returns
+        -------
+        str or None
+            Its process; None if the message is not a valid batch (or out of bounds).
+        """
         p, k0, times = msg.get("process"), msg.get("k0"), msg.get("t")
         if p not in self.processes or not isinstance(k0, int) or not isinstance(times, list):
             return None
@@ -83,7 +114,13 @@ class Completion:
         return p
 
     def done_through(self) -> int:
-        """The last iteration every process has finished (−1: none yet)."""
+        """Return the last iteration every process has finished.
+
+        Returns
+        -------
+        int
+            That iteration; -1 when none yet.
+        """
         return min(self.last_k.get(p, -1) for p in self.processes)
 
     def _complete(self) -> None:

@@ -38,7 +38,20 @@ _STATES = {
 
 
 def describe(activity: tuple | None) -> str:
-    """What a loop does, from ``ProcessRunner.activity`` (a tuple, scheduler.py), in words."""
+    """Say in words what a loop does.
+
+    Parameters
+    ----------
+    activity : tuple or None
+        ``ProcessRunner.activity`` (scheduler.py): ``("step", service, k)``,
+        ``("frame", source, port, k)`` or ``("credits", service, k)``; None before the first
+        iteration.
+
+    Returns
+    -------
+    str
+        E.g. "iteration 120: in recon.step()".
+    """
     if not activity:
         return "running: before its first iteration"
     what = activity[0]
@@ -52,7 +65,18 @@ def describe(activity: tuple | None) -> str:
 
 
 def process_state(pid: int) -> str | None:
-    """The state of process ``pid`` on this host in words (from /proc), None if it is not there."""
+    """Return the state of process ``pid`` on this host in words (from /proc).
+
+    Parameters
+    ----------
+    pid : int
+        The process id.
+
+    Returns
+    -------
+    str or None
+        E.g. "running", "stopped (SIGSTOP)"; None if it is not there.
+    """
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
@@ -66,8 +90,22 @@ def _exit_text(rc: int) -> str:
 
 
 def lost_message(name: str, child, lease_ms: int) -> str:
-    """Why participant ``name`` left the bus before it was done; ``child``: its ``subprocess.Popen``
-    when it runs on this host (None elsewhere)."""
+    """Say why participant ``name`` left the bus before it was done.
+
+    Parameters
+    ----------
+    name : str
+        The participant's name.
+    child : subprocess.Popen or aosim.runtime.zygote.ZygoteChild or None
+        Its process when it runs on this host (None elsewhere).
+    lease_ms : int
+        The bus's lease (``bus.lease_ms``), in milliseconds.
+
+    Returns
+    -------
+    str
+        "gone: ..." or "not responding: ...".
+    """
     if child is None:
         return (
             f"gone: it left the bus before finishing (its process died, stopped responding for longer than "
@@ -84,8 +122,23 @@ def lost_message(name: str, child, lease_ms: int) -> str:
 
 
 class StallWatchdog:
-    """Checked by the launcher's watch loop once start-up is over; :meth:`check` returns the
-    [(process, what)] to report, once (the run then stops)."""
+    """Find the processes that finish no iteration for ``run.stall_timeout_s``, and say why.
+
+    Checked by the launcher's watch loop once start-up is over.
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest (``run.stall_timeout_s``, processes).
+    member : aosim.transport.member.Member
+        The launcher's bus membership (heartbeat phases, who is gone).
+    watcher : aosim.runtime.launcher.RunWatcher
+        Who is done.
+    progress : aosim.runtime.launcher.RunProgress
+        The processes' finished iterations and hold states.
+    children : dict
+        Process name -> its ``subprocess.Popen`` (or ``ZygoteChild``), for this host's processes.
+    """
 
     def __init__(self, manifest, member, watcher, progress, children: dict):
         self.timeout_s = float(manifest.run.stall_timeout_s)
@@ -103,6 +156,19 @@ class StallWatchdog:
         return last_k, held
 
     def check(self, now: float | None = None) -> list[tuple[str, str]]:
+        """Return the stalled processes to report, once (the run then stops).
+
+        Parameters
+        ----------
+        now : float, optional
+            The time, in seconds of ``time.monotonic``; default now.
+
+        Returns
+        -------
+        list of tuple of (str, str)
+            ``(process, what)``: the culprits ("gone", "not responding", "stuck in a step" or
+            "stalled") with the details; empty when nothing stalled or after it fired.
+        """
         if not self.timeout_s or self.fired:
             return []
         now = time.monotonic() if now is None else now
@@ -131,7 +197,7 @@ class StallWatchdog:
         return self._blame(stalled, now)
 
     def _quiet_s(self) -> float:
-        """Silence that makes a heartbeat "stopped" (and an idle process one of the stalled)."""
+        """Return the silence, in seconds, that makes a heartbeat "stopped" (and an idle process one of the stalled)."""
         return min(HEARTBEAT_SILENT_S, self.timeout_s / 2)
 
     def _blame(self, stalled: list[str], now: float) -> list[tuple[str, str]]:
