@@ -17,7 +17,7 @@ from aosim.transport.lane import LaneWriter, segment_name
 
 
 class Outbox:
-    """Publishers of the ``services`` of one process.
+    """Publish the outputs, progress reports and stamps of the services of one process.
 
     Parameters
     ----------
@@ -64,7 +64,25 @@ class Outbox:
             self.stamps = StampBatch(process, lambda msg: bus.publish_msg(stamp_pub, msg))
 
     def publish(self, name: str, port: str, k: int, t: float, arr: np.ndarray, meta: dict, units: str) -> None:
-        """Output ``port`` of ``name`` at iteration ``k`` (simulated time ``t`` s), if anyone remote reads it."""
+        """Publish output ``port`` of ``name`` at iteration ``k``, if anyone remote reads it.
+
+        Parameters
+        ----------
+        name : str
+            The producing service.
+        port : str
+            The output port.
+        k : int
+            The iteration.
+        t : float
+            Simulated time of the iteration, in seconds.
+        arr : ndarray
+            The output, of the port's declared shape and dtype (C-contiguous).
+        meta : dict
+            Per-frame metadata on top of the port's static meta.
+        units : str
+            The port's units (``PortSpec.units``).
+        """
         lane = self._lanes.get((name, port))
         if lane is not None:
             slot, seq, offset = lane.write(arr)
@@ -86,15 +104,24 @@ class Outbox:
             self.bus.put(pub, frames.encode_frame(header, arr), use_shm=self._use_shm[(name, port)])
 
     def report(self, name: str, k: int) -> None:
-        """``name`` finished iteration ``k`` (credits of its producers in other processes)."""
+        """Report that ``name`` finished iteration ``k`` (credits of its producers in other processes).
+
+        Parameters
+        ----------
+        name : str
+            The local service.
+        k : int
+            The iteration it finished.
+        """
         if self.progress:
             self.bus.publish_msg(self._progress_pubs[name], {"service": name, "k": k})
 
     def finished_iteration(self) -> None:
-        """Every local service finished the next iteration (a stamp)."""
+        """Note that every local service finished the next iteration (a stamp)."""
         if self.stamps is not None:
             self.stamps.finished()
 
     def close(self) -> None:
+        """Close the zero-copy lanes this process writes."""
         for lane in self._lanes.values():
             lane.close()

@@ -33,7 +33,7 @@ from aosim.errors import ServiceFailed
 class Result:
     """What a run produced, in memory.
 
-    Attributes
+    Parameters
     ----------
     summary : dict
         What ``summary.json`` holds (``run``, ``science`` by target, ``timing``, ``services``, ...).
@@ -68,6 +68,7 @@ class Result:
 
     @property
     def targets(self) -> list[str]:
+        """Names of the science targets whose PSF was read."""
         return list(self.psf)
 
     @property
@@ -77,7 +78,20 @@ class Result:
 
     @classmethod
     def read(cls, out_dir, summary: dict | None = None) -> "Result":
-        """The result of a finished run from its output folder (``aosim up --out DIR``)."""
+        """Read the result of a finished run from its output folder (``aosim up --out DIR``).
+
+        Parameters
+        ----------
+        out_dir : str or pathlib.Path
+            The run's output folder (``summary.json``, ``science_<target>.fits``).
+        summary : dict, optional
+            The summary, if already read; default read from ``summary.json``.
+
+        Returns
+        -------
+        Result
+            The result; a target whose FITS file is not here (written on another host) has no PSF.
+        """
         import json
 
         from astropy.io import fits

@@ -32,8 +32,35 @@ def build_summary(
     wall_s: float,
     error: str | None = None,
 ) -> dict:
-    """Merge per-service results ({service: {"sections", "timing", ...}}) into one summary;
-    ``plan``: the run's ``aosim.compose.plan.Plan``; ``iteration_ms``: the loop's iteration times."""
+    """Merge per-service results into one summary (what ``summary.json`` holds).
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+    plan : aosim.compose.plan.Plan
+        The run's plan (order, calibration length).
+    run_id : str
+        The run's bus id.
+    results : dict
+        ``{service: {"sections", "timing", ...}}`` (``ProcessRunner.finish``).
+    iteration_ms : aosim.runtime.timing.Durations
+        The loop's iteration times, in milliseconds.
+    status : str
+        The run's status.
+    placement : str
+        The placement line (``orphan.placement``) or ``"single-process"``.
+    wall_s : float
+        The run's wall time, in seconds.
+    error : str, optional
+        The run's error message.
+
+    Returns
+    -------
+    dict
+        ``run``, ``timing``, ``services`` and every section of the services' results, as plain
+        JSON values (numpy values become lists and scalars).
+    """
     summary: dict = {
         "run": {
             "name": manifest.run.name,

@@ -20,7 +20,7 @@ _N_BINS = int(math.ceil(math.log(_HI_MS / _LO_MS) / _LOG_RATIO)) + 1
 
 
 class Durations:
-    """Streaming statistics of durations in ms: ``add``, ``count``, ``mean``, ``last``, ``median``."""
+    """Keep streaming statistics of durations in ms: ``add``, ``count``, ``mean``, ``last``, ``median``."""
 
     def __init__(self):
         self.count = 0
@@ -29,6 +29,13 @@ class Durations:
         self._bins = np.zeros(_N_BINS, dtype=np.int64)  # ~37 KB
 
     def add(self, ms: float) -> None:
+        """Add one duration.
+
+        Parameters
+        ----------
+        ms : float
+            The duration, in milliseconds.
+        """
         self.count += 1
         self.total += ms
         self.last = ms
@@ -40,12 +47,16 @@ class Durations:
 
     @property
     def mean(self) -> float | None:
+        """Mean duration in milliseconds; None before the first."""
         return self.total / self.count if self.count else None
 
     @property
     def median(self) -> float | None:
-        """The middle value (mean of the two middle ones for an even count), to within 0.25 %:
-        the geometric centre of the bin that holds it."""
+        """Median duration in milliseconds, to within 0.25 %; None before the first.
+
+        The middle value (mean of the two middle ones for an even count), read as the geometric
+        centre of the bin that holds it.
+        """
         if not self.count:
             return None
         cum = np.cumsum(self._bins)

@@ -36,12 +36,14 @@ if TYPE_CHECKING:  # imported where they are used, after the heartbeat started (
 
 
 class SetupPhase:
-    """What this process is doing before the barrier, as the heartbeat says it.
+    """Say what this process is doing before the barrier, as the heartbeat says it.
 
     ``step`` is the runtime's own phase; while the stages set up, the service setting up now is the
     first of ``runner.local`` that ``runner.stages`` does not hold yet (ProcessRunner.setup adds each
     stage once its setup returned), and a stage's own :func:`~aosim.runtime.progress.report_setup`
-    text is shown while that same service is the one setting up."""
+    text is shown while that same service is the one setting up. Calling it returns the phase in
+    words.
+    """
 
     def __init__(self):
         self.step = "starting"
@@ -49,12 +51,26 @@ class SetupPhase:
         self._stage: tuple[str | None, str] = (None, "")  # (service, text) of the latest report_setup
 
     def current_service(self) -> str | None:
+        """Return the service setting up now.
+
+        Returns
+        -------
+        str or None
+            The first of ``runner.local`` not set up yet; None outside the set-up step.
+        """
         r = self.runner
         if r is None or self.step != "setup":
             return None
         return next((n for n in r.local if n not in r.stages), None)
 
     def report(self, text: str) -> None:
+        """Take a stage's :func:`~aosim.runtime.progress.report_setup` text.
+
+        Parameters
+        ----------
+        text : str
+            The phase in words, shown while the same service is the one setting up.
+        """
         self._stage = (self.current_service(), text)
 
     def __call__(self) -> str:
@@ -71,8 +87,11 @@ class SetupPhase:
 
 
 class _Worker:
-    """One worker process: joins the bus, builds its runner from the launcher's plan, waits at the
-    start barrier, runs, and reports its results or its failure as events."""
+    """Run one worker process: join the bus, build the runner, run, report.
+
+    The runner is built from the launcher's plan; the worker waits at the start barrier, runs, and
+    reports its results or its failure as events.
+    """
 
     def __init__(self, cfg: dict):
         self.t_start = time.monotonic()
@@ -165,7 +184,7 @@ class _Worker:
         self.member.start_heartbeat(self.phase, heartbeat_period(cfg.get("setup_silence_s", 60.0)))
 
     def build(self):
-        """The runner of this process's services, set up and attached to the bus."""
+        """Build the runner of this process's services, set up and attached to the bus."""
         cfg = self.cfg
         if self.manifest is None:  # the launcher's validated manifest, this process's stages only
             self.manifest = (
@@ -266,6 +285,19 @@ class _Worker:
 
 
 def main(argv: list[str]) -> int:
+    """Run a worker process (``python -m aosim.runtime.worker CONFIG``).
+
+    Parameters
+    ----------
+    argv : list of str
+        ``[CONFIG]``: the launcher's JSON config of this worker (``Workers.start``).
+
+    Returns
+    -------
+    int
+        The exit status: 0 when the results were reported, 1 after a failure (reported as an
+        error event).
+    """
     worker = _Worker(json.loads(argv[0]))
     with worker.interrupt:  # SIGTERM/SIGINT: stop (at the next iteration, or now if setting up)
         try:
