@@ -44,6 +44,23 @@ EXEC_WINDOW_S = 30.0
 
 
 def pack(obj) -> bytes:
+    """Encode a request or reply as msgpack, arrays as aosim frames.
+
+    Parameters
+    ----------
+    obj : object
+        Maps, lists, scalars, str, bytes, numpy scalars and arrays (any shape and dtype).
+
+    Returns
+    -------
+    bytes
+        The msgpack bytes; each array is ``{"__frame__": frame bytes}``.
+
+    Raises
+    ------
+    TypeError
+        For a value of another type.
+    """
     return msgpack.packb(obj, use_bin_type=True, default=_default)
 
 
@@ -56,13 +73,45 @@ def _default(obj):
 
 
 def array_frame(arr: np.ndarray, run="ctl", producer="ctl", port="value", iteration=0) -> bytes:
+    """Encode an array as an aosim frame (``aosim.transport.frames``).
+
+    Parameters
+    ----------
+    arr : ndarray
+        Any shape and dtype (made C-contiguous).
+    run : str, default "ctl"
+        The frame header's run.
+    producer : str, default "ctl"
+        The frame header's producer.
+    port : str, default "value"
+        The frame header's port.
+    iteration : int, default 0
+        The frame header's iteration (time 0.0 s).
+
+    Returns
+    -------
+    bytes
+        The encoded frame, header and data.
+    """
     arr = np.ascontiguousarray(arr)
     return frames.encode_frame(frames.make_header(run, producer, port, iteration, 0.0, arr), arr)
 
 
 def answer(payload: bytes, handle) -> bytes:
-    """The reply to a request (msgpack map with a ``verb``): {ok, result} from ``handle(request map)``,
-    or {ok: False, error}: every failure is a reply, never a dead queryable (``Bus.queryable``)."""
+    """Return the reply to a request: every failure is a reply, never a dead queryable (``Bus.queryable``).
+
+    Parameters
+    ----------
+    payload : bytes
+        The request: a msgpack map with a ``verb``.
+    handle : callable
+        Takes the request map, returns the result (anything :func:`pack` takes).
+
+    Returns
+    -------
+    bytes
+        Packed ``{ok: True, result}``, or ``{ok: False, error}`` with the error message.
+    """
     try:
         req = unpack(payload) if payload else {}
         if not isinstance(req, dict) or not isinstance(req.get("verb"), str):
@@ -74,6 +123,19 @@ def answer(payload: bytes, handle) -> bytes:
 
 
 def unpack(data: bytes):
+    """Decode what :func:`pack` encoded, frames back to arrays.
+
+    Parameters
+    ----------
+    data : bytes
+        The msgpack bytes.
+
+    Returns
+    -------
+    object
+        The maps, lists and scalars, each ``{"__frame__": ...}`` decoded to its ndarray.
+    """
+
     def hook(obj):
         if isinstance(obj, dict) and set(obj) == {"__frame__"}:
             return frames.decode_frame(obj["__frame__"])[1]
@@ -83,10 +145,44 @@ def unpack(data: bytes):
 
 
 def mac(secret: bytes, fields: list) -> str:
+    """Return the authenticator of an exec request.
+
+    Parameters
+    ----------
+    secret : bytes
+        The run's exec secret (AOSIM_EXEC_SECRET).
+    fields : list
+        The request fields (:func:`exec_fields`), msgpack-encoded before hashing.
+
+    Returns
+    -------
+    str
+        HMAC-SHA256 of the fields, in hex.
+    """
     return hmac.new(secret, msgpack.packb(fields, use_bin_type=True), hashlib.sha256).hexdigest()
 
 
 def exec_fields(run_id: str, service: str, code: str, nonce: str, ts: float) -> list:
+    """Return the fields of an exec request that its authenticator covers.
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus id.
+    service : str
+        The service the code runs in.
+    code : str
+        The Python source.
+    nonce : str
+        A random string used once.
+    ts : float
+        The request's time, in seconds since the epoch (rounded to microseconds).
+
+    Returns
+    -------
+    list
+        ``[run_id, service, "exec", code, nonce, ts]``.
+    """
     return [run_id, service, "exec", code, nonce, round(float(ts), 6)]
 
 
@@ -102,7 +198,7 @@ def _get_path(obj, path: list[str]):
 
 
 def _field_type(params, path: list[str]):
-    """(type, metadata) of a dotted parameter path (list indices allowed)."""
+    """Return (type, metadata) of a dotted parameter path (list indices allowed)."""
     obj, tp, meta = params, type(params), {}
     for part in path:
         if dataclasses.is_dataclass(obj):
@@ -123,16 +219,22 @@ def _field_type(params, path: list[str]):
 
 
 def _arrays_note(arrays) -> str:
-    """`` (arrays: a, b)`` after a parameter error, naming the control arrays a path may also be."""
+    """Return `` (arrays: a, b)`` for after a parameter error, naming the control arrays a path may also be."""
     return f" (arrays: {', '.join(sorted(arrays))})" if arrays else ""
 
 
 class ControlledLoop(typing.Protocol):
-    """What the control server needs of the loop it serves (``aosim.runtime.scheduler.ProcessRunner``).
+    """Declare what the control server needs of the loop it serves (``aosim.runtime.scheduler.ProcessRunner``).
 
     ``cond`` is the loop's condition: the server changes its hold state under it and notifies it; the
     loop waits on it. Everything else is read, or called, only from the loop's own thread between two
-    iterations (``before_iteration``), except ``request_stop`` and ``stopping``."""
+    iterations (``before_iteration``), except ``request_stop`` and ``stopping``.
+
+    Parameters
+    ----------
+    *args, **kwargs
+        None: a Protocol is a type, never instantiated.
+    """
 
     process: str  # this process's name
     local: list[str]  # its services, in execution order
@@ -141,19 +243,105 @@ class ControlledLoop(typing.Protocol):
     cond: threading.Condition
     stages: dict  # service -> its Stage (the exec namespace)
 
-    def stopping(self) -> bool: ...
-    def request_stop(self) -> None: ...
-    def stage(self, name: str): ...
-    def spec(self, name: str, port: str): ...
-    def step_ms_last(self, name: str) -> float: ...
-    def flush_stamps(self) -> None: ...
-    def add_observer(self, observer) -> None: ...
+    def stopping(self) -> bool:
+        """Tell whether a stop was requested.
+
+        Returns
+        -------
+        bool
+            True once the loop is stopping.
+        """
+        ...
+
+    def request_stop(self) -> None:
+        """Ask the loop to stop at the next iteration boundary."""
+        ...
+
+    def stage(self, name: str):
+        """Return a local stage.
+
+        Parameters
+        ----------
+        name : str
+            The service's name.
+
+        Returns
+        -------
+        aosim.Stage
+            Its stage object.
+        """
+        ...
+
+    def spec(self, name: str, port: str):
+        """Return an output port's spec.
+
+        Parameters
+        ----------
+        name : str
+            The service's name.
+        port : str
+            The output port.
+
+        Returns
+        -------
+        aosim.stage.PortSpec
+            Shape, dtype, units and static meta of the port.
+        """
+        ...
+
+    def step_ms_last(self, name: str) -> float:
+        """Return the duration of a service's last step.
+
+        Parameters
+        ----------
+        name : str
+            The service's name.
+
+        Returns
+        -------
+        float
+            Milliseconds.
+        """
+        ...
+
+    def flush_stamps(self) -> None:
+        """Send the iteration stamps held so far."""
+        ...
+
+    def add_observer(self, observer) -> None:
+        """Add an observer of the loop (``before_iteration``, ``outputs``).
+
+        Parameters
+        ----------
+        observer : aosim.runtime.scheduler.Observer
+            The observer.
+        """
+        ...
 
 
 class ControlServer:
-    """Serves the control plane of the stages in one process (see the module docstring); an observer
-    of the loop (``before_iteration``: apply requests, hold; ``outputs``: keep the latest for
-    snapshots)."""
+    """Serve the control plane of the stages in one process (see the module docstring).
+
+    It is an observer of the loop (``before_iteration``: apply requests, hold; ``outputs``: keep
+    the latest for snapshots).
+
+    Parameters
+    ----------
+    runner : ControlledLoop
+        The loop served (``aosim.runtime.scheduler.ProcessRunner``).
+    bus : aosim.transport.bus.Bus
+        The process's bus session (``trust`` says who may reach the queryables).
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+    out_dir : pathlib.Path
+        The run's output folder (``audit-<process>.jsonl``).
+    log : callable, default print
+        Takes one message (str).
+    exec_secret : bytes, optional
+        The exec secret; None: exec is refused.
+    serve_run_status : bool, default False
+        Answer ``ctl/_status`` too (when no launcher follows the run's progress).
+    """
 
     def __init__(
         self,
@@ -246,7 +434,7 @@ class ControlServer:
         raise AosimError(f"unknown verb {verb!r}: expected status, pause, hold, resume, stop")
 
     def _hold_changed(self) -> None:
-        """(Holding ``runner.cond``.) Wake the loop and tell the launcher the new hold point."""
+        """Wake the loop and tell the launcher the new hold point (call holding ``runner.cond``)."""
         self.runner.cond.notify_all()
         self._publish_state()
 
@@ -291,17 +479,39 @@ class ControlServer:
 
     # --------------------------------------------------------- in the loop
     def outputs(self, name: str, k: int, values: list) -> None:
-        """(Observer.) A snapshot, answered between iterations, builds its frame from these."""
+        """Keep the latest outputs: a snapshot, answered between iterations, builds its frame from these.
+
+        Parameters
+        ----------
+        name : str
+            The service that finished iteration ``k``.
+        k : int
+            The iteration.
+        values : list of tuple of (str, ndarray, dict)
+            ``(port, array, meta)`` per output (``Observer.outputs``).
+        """
         last = self.last_outputs
         for port, arr, meta in values:
             last[(name, port)] = (arr, k, meta)
 
     def before_iteration(self, k: int) -> None:
-        """(Observer.) Before iteration k: apply queued requests; hold while paused."""
+        """Apply queued requests and hold while paused, before iteration k (the observer hook).
+
+        Parameters
+        ----------
+        k : int
+            The iteration about to start.
+        """
         self.between(k)
 
     def between(self, k: int) -> None:
-        """Called by the loop before iteration k: apply queued requests; hold while paused."""
+        """Apply queued requests and hold while paused; called by the loop before iteration k.
+
+        Parameters
+        ----------
+        k : int
+            The iteration about to start.
+        """
         with self.runner.cond:
             self.next_k = k
             self.waiting = True
@@ -492,7 +702,18 @@ class ControlServer:
 
 
 def session_identity(trust) -> str:
-    """What Zenoh authenticated about whoever can reach this process's queryables."""
+    """Say what Zenoh authenticated about whoever can reach this process's queryables.
+
+    Parameters
+    ----------
+    trust : aosim.transport.trust.Trust or None
+        The bus session's trust settings (``.tls``); None on an unauthenticated bus.
+
+    Returns
+    -------
+    str
+        The identity recorded in the audit log.
+    """
     if trust is None:
         return "unauthenticated (bus.auth = false)"
     how = "Zenoh user/password" + (" over mutual TLS (certificate signed by the run's CA)" if trust.tls else "")
@@ -500,8 +721,36 @@ def session_identity(trust) -> str:
 
 
 def attach_control(runner, bus, manifest, out_dir, log=print, serve_run_status: bool = False):
-    """A control server for the stages of ``runner``; ``serve_run_status`` when no launcher follows the
-    run's progress (one process for the whole run): it then answers ``ctl/_status`` itself."""
+    """Start a control server for the stages of ``runner``.
+
+    Exec is enabled when ``AOSIM_ENABLE_EXEC=1`` and ``AOSIM_EXEC_SECRET`` is set.
+
+    Parameters
+    ----------
+    runner : ControlledLoop
+        The loop served (``aosim.runtime.scheduler.ProcessRunner``).
+    bus : aosim.transport.bus.Bus
+        The process's bus session.
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest.
+    out_dir : pathlib.Path
+        The run's output folder (the audit log).
+    log : callable, default print
+        Takes one message (str).
+    serve_run_status : bool, default False
+        True when no launcher follows the run's progress (one process for the whole run): the
+        server then answers ``ctl/_status`` itself.
+
+    Returns
+    -------
+    ControlServer
+        The server, already an observer of ``runner``.
+
+    Raises
+    ------
+    AosimError
+        When exec is enabled with a secret shorter than 16 characters.
+    """
     import os
 
     secret = os.environ.get("AOSIM_EXEC_SECRET") if os.environ.get("AOSIM_ENABLE_EXEC") == "1" else None

@@ -32,10 +32,37 @@ from aosim.transport.trust import (
 
 
 def runtime_dir() -> Path:
+    """Return the folder of the run registrations on this host.
+
+    Returns
+    -------
+    pathlib.Path
+        ``$AOSIM_RUNTIME_DIR``, default ``~/.cache/aosim/runs``.
+    """
     return Path(os.environ.get("AOSIM_RUNTIME_DIR") or Path.home() / ".cache" / "aosim" / "runs")
 
 
 def register(run_id: str, name: str, endpoints: list[str], out_dir, extra: dict | None = None) -> Path:
+    """Register a run on this host: ``<run_id>.json`` in :func:`runtime_dir`.
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus id.
+    name : str
+        The run's name (``run.name``).
+    endpoints : list of str
+        The run's bus endpoints (every participant listens on one).
+    out_dir : str or pathlib.Path
+        The run's output folder.
+    extra : dict, optional
+        More entries (placement, ``auth``, ``client_credential``).
+
+    Returns
+    -------
+    pathlib.Path
+        The registration file (it also records this process's pid and the start time).
+    """
     path = runtime_dir() / f"{run_id}.json"
     write_json_atomic(
         path,
@@ -53,6 +80,13 @@ def register(run_id: str, name: str, endpoints: list[str], out_dir, extra: dict 
 
 
 def unregister(run_id: str) -> None:
+    """Remove a run's registration and every host's credential files of it here.
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus id.
+    """
     (runtime_dir() / f"{run_id}.json").unlink(missing_ok=True)
     for suffix in TRUST_FILES:
         for f in runtime_dir().glob(f"{run_id}.*{suffix}"):
@@ -60,7 +94,15 @@ def unregister(run_id: str) -> None:
 
 
 def remove_trust(run_id: str, host: str) -> None:
-    """Remove one host's credential files of a run (a launcher that does not register the run)."""
+    """Remove one host's credential files of a run (a launcher that does not register the run).
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus id.
+    host : str
+        The host's name in the manifest.
+    """
     for suffix in TRUST_FILES:
         (runtime_dir() / f"{run_id}.{host}{suffix}").unlink(missing_ok=True)
 
@@ -69,9 +111,23 @@ TRUST_FILES = (".participant.json", ".client.json", ".users")
 
 
 def create_trust(run_id: str, host: str, given: str | Path | None = None) -> dict[str, str]:
-    """The run's credential files on this host (module doc): from ``given`` (a credential file the
-    user made, e.g. with ``aosim credential``, needed when a run spans hosts) or new. Returns
-    {participant, client, users: path}."""
+    """Write the run's credential files on this host (module doc).
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus id.
+    host : str
+        This host's name in the manifest.
+    given : str or pathlib.Path, optional
+        A credential file the user made (e.g. with ``aosim credential``, needed when a run spans
+        hosts); default a new credential.
+
+    Returns
+    -------
+    dict of str to str
+        ``{"participant": path, "client": path, "users": path}``.
+    """
     cred = load_credential(given) if given else Credential.new()
     d = runtime_dir()
     paths = {k: str(d / f"{run_id}.{host}{s}") for k, s in zip(("participant", "client", "users"), TRUST_FILES)}
@@ -82,16 +138,50 @@ def create_trust(run_id: str, host: str, given: str | Path | None = None) -> dic
 
 
 def participant_session_trust(files: dict | None, tls=None) -> Trust | None:
-    """A participant's Trust from the files of :func:`create_trust` (None: an unauthenticated bus)."""
+    """Return a participant's Trust from the files of :func:`create_trust`.
+
+    Parameters
+    ----------
+    files : dict or None
+        What :func:`create_trust` returned; None (or empty) for an unauthenticated bus.
+    tls : aosim.transport.trust.Tls, optional
+        The host's TLS files (``session_plan.host_tls``), None without TLS.
+
+    Returns
+    -------
+    aosim.transport.trust.Trust or None
+        None for an unauthenticated bus.
+    """
     if not files:
         return None
     return participant_trust(load_credential(files["participant"]), files["users"], tls)
 
 
 def client_session_trust(run: str, info: dict | None = None, credential: str | Path | None = None) -> Trust | None:
-    """A client's Trust: ``credential`` (a file), else the credential of the registered run ``info``,
-    else ``$AOSIM_CREDENTIAL``; None if there is none (the run's bus is then expected to be open).
-    TLS files for the client come from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``."""
+    """Return a client's Trust.
+
+    TLS files for the client come from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``.
+
+    Parameters
+    ----------
+    run : str
+        The run's id or name (in the error message).
+    info : dict, optional
+        The run's registration (:func:`find`), if it runs on this host.
+    credential : str or pathlib.Path, optional
+        A credential file; it comes first, then the credential of the registered run ``info``,
+        then ``$AOSIM_CREDENTIAL``.
+
+    Returns
+    -------
+    aosim.transport.trust.Trust or None
+        None if there is no credential (the run's bus is then expected to be open).
+
+    Raises
+    ------
+    AosimError
+        When the registered run authenticates but registered no credential.
+    """
     path = credential
     if not path and info is not None:
         if not info.get("auth"):
@@ -116,7 +206,13 @@ def _alive(pid: int) -> bool:
 
 
 def runs() -> list[dict]:
-    """Registered runs whose launcher is still alive (stale entries are removed)."""
+    """Return the registered runs whose launcher is still alive (stale entries are removed).
+
+    Returns
+    -------
+    list of dict
+        Their registrations (:func:`register`), by file name.
+    """
     out: list[dict] = []
     d = runtime_dir()
     if not d.exists():
@@ -136,8 +232,24 @@ def runs() -> list[dict]:
 
 
 def find(run: str) -> dict:
-    """The run whose id is ``run``, or the only live run named ``run``; several live runs of that
-    name are refused, listing their ids (a control verb must not pick one silently)."""
+    """Return the registration of the run whose id is ``run``, or of the only live run named ``run``.
+
+    Parameters
+    ----------
+    run : str
+        A run id or name.
+
+    Returns
+    -------
+    dict
+        The run's registration (:func:`register`).
+
+    Raises
+    ------
+    AosimError
+        When several live runs have that name (listing their ids: a control verb must not pick
+        one silently), or none matches.
+    """
     live = runs()
     for info in live:
         if info["run_id"] == run:

@@ -21,10 +21,16 @@ import time
 
 
 class RunStatus:
-    """Per-process status from finished iterations and hold states (no I/O; the launcher feeds it).
+    """Keep the per-process status from finished iterations and hold states (no I/O; the launcher feeds it).
 
-    ``processes``: {process: [service, ...]}; ``calibration``: iterations before the loop;
-    ``total``: calibration + loop iterations.
+    Parameters
+    ----------
+    processes : dict of str to list of str
+        ``{process: [service, ...]}``.
+    calibration : int
+        Iterations before the loop.
+    total : int
+        Calibration + loop iterations.
     """
 
     def __init__(self, processes: dict[str, list[str]], calibration: int, total: int):
@@ -34,7 +40,13 @@ class RunStatus:
         self.first: dict[str, tuple[int, float]] = {}  # process -> (k, wall s) of its first finished iteration
 
     def on_state(self, msg: dict) -> None:
-        """A hold state published by a process: {process, held, hold_at, iteration}."""
+        """Take a hold state published by a process.
+
+        Parameters
+        ----------
+        msg : dict
+            ``{process, held, hold_at, iteration}``; anything else is ignored.
+        """
         p = msg.get("process")
         if p in self.processes and isinstance(msg.get("held"), bool) and isinstance(msg.get("iteration"), int):
             hold_at = msg.get("hold_at")
@@ -45,15 +57,38 @@ class RunStatus:
             }
 
     def started(self, process: str, k: int, t_wall: float) -> None:
-        """``process`` finished iteration ``k`` at ``t_wall`` (s, its clock): the first starts its rate clock."""
+        """Note that ``process`` finished iteration ``k`` at ``t_wall``: the first starts its rate clock.
+
+        Parameters
+        ----------
+        process : str
+            The process.
+        k : int
+            The iteration it finished.
+        t_wall : float
+            When, in wall seconds of its clock.
+        """
         if process in self.processes and process not in self.first:
             self.first[process] = (int(k), float(t_wall))
 
     def snapshot(self, alive: list[str], last_k: dict[str, int], now: float | None = None) -> list[dict]:
-        """One status dict per process in ``alive`` (in manifest order), as ``ctl/_run`` answers it.
+        """Return one status dict per process in ``alive`` (in manifest order), as ``ctl/_run`` answers it.
 
-        ``last_k``: {process: last iteration it finished}; ``now``: wall s (default: this clock).
-        ``rate_hz``: iterations finished a second since the process's first one (falling while it holds).
+        Parameters
+        ----------
+        alive : list of str
+            The processes alive (ready, neither done nor lost).
+        last_k : dict of str to int
+            ``{process: last iteration it finished}``.
+        now : float, optional
+            Wall seconds; default this clock.
+
+        Returns
+        -------
+        list of dict
+            ``process``, ``services``, ``iteration``, ``loop_iteration``, ``iterations``, ``held``,
+            ``hold_at``, ``rate_hz`` (iterations finished a second since the process's first one,
+            falling while it holds).
         """
         now = time.time() if now is None else now
         out = []
