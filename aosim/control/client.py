@@ -37,7 +37,26 @@ STATUS_FRESH_S = 0.3  # a pushed status that surely arrived less than this long 
 
 
 class Simulation:
-    """A connection to one running simulation."""
+    """Connect to one running simulation.
+
+    Parameters
+    ----------
+    run_id : str
+        The run's bus id.
+    endpoints : list of str
+        Bus endpoints of the run's participants (``tcp/host:port``).
+    timeout_s : float, default 10.0
+        Seconds to wait for the session, and for each request's reply.
+    trust : aosim.transport.trust.Trust, optional
+        The client's credential (:func:`aosim.control.registry.client_session_trust`); None for
+        an open bus.
+
+    Raises
+    ------
+    AosimError
+        When no session opens within ``timeout_s`` (not running, unreachable, or the credential
+        is wrong or missing).
+    """
 
     def __init__(self, run_id: str, endpoints: list[str], timeout_s: float = 10.0, trust=None):
         self.run_id = run_id
@@ -65,7 +84,7 @@ class Simulation:
 
     # ------------------------------------------------------------ plumbing
     def _replies(self, key: str, request: dict) -> dict[str, dict]:
-        """{replying key (after ``ctl/``): decoded reply} of one query."""
+        """Return {replying key (after ``ctl/``): decoded reply} of one query."""
         request = {**request, "client": self.client}
         out = {}
         for replied, payload in self.bus.query(keys.ctl(key), pack(request), self.timeout_s):
@@ -81,11 +100,12 @@ class Simulation:
         return reply["result"]
 
     def _query(self, key: str, request: dict):
-        """The one reply to a request on ``ctl/<key>`` (a service, or ``_status``).
+        """Return the one reply to a request on ``ctl/<key>`` (a service, or ``_status``).
 
         No reply at all means no queryable matched: the request reached nobody, so it is sent again
         while the key's owner is alive but not yet known to this session (a client that has just
-        connected learns the queryables a moment after the links), until ``timeout_s``."""
+        connected learns the queryables a moment after the links), until ``timeout_s``.
+        """
         deadline = time.monotonic() + self.timeout_s
         while not (replies := self._replies(key, request)):
             if time.monotonic() > deadline or (key != keys.STATUS_TARGET and key not in self.services):
@@ -94,14 +114,36 @@ class Simulation:
         return self._result(next(iter(replies.values())))
 
     def request(self, service: str, verb: str, **args):
+        """Send one request to a service's control queryable and return its result.
+
+        Parameters
+        ----------
+        service : str
+            The service (or member of a sharded service, ``"wfs.0"``).
+        verb : str
+            ``status``, ``params``, ``get``, ``set``, ``snapshot`` or ``exec``.
+        **args
+            The verb's fields (``path``, ``value``, ``units``, ``port``, ``code``...).
+
+        Returns
+        -------
+        object
+            The reply's result (arrays as ndarray).
+
+        Raises
+        ------
+        AosimError
+            When the service refuses (the reply's error) or does not reply within ``timeout_s``.
+        """
         return self._query(service, {"verb": verb, **args})
 
     def _processes(self, verb: str, **args) -> list:
-        """The replies of every live process (the run's status lists them) to a run-level verb.
+        """Return the replies of every live process (the run's status lists them) to a run-level verb.
 
         A client that has just connected may see a process's queryable a moment after its link (Zenoh
         declarations follow the connection): processes that did not answer are asked again, each on its
-        own key, until ``timeout_s``. Every verb here may be repeated (pause, hold, resume, stop, status)."""
+        own key, until ``timeout_s``. Every verb here may be repeated (pause, hold, resume, stop, status).
+        """
         request = {"verb": verb, **args}
         expected = {st["process"] for st in self.status()}
         runs = keys.run_target("")
@@ -120,7 +162,7 @@ class Simulation:
     # ------------------------------------------------------------ run level
     @property
     def services(self) -> dict:
-        """{service: status} of every live service."""
+        """Status of every live service: ``{service: its process's status without "services"}``."""
         out = {}
         for st in self.status():
             for name in st["services"]:
@@ -128,24 +170,41 @@ class Simulation:
         return out
 
     def shard_members(self, service: str) -> list[str]:
-        """The live members ``service.0 … service.N-1`` of a sharded service, in order (empty if it is
-        not sharded)."""
+        """Return the live members ``service.0 … service.N-1`` of a sharded service.
+
+        Parameters
+        ----------
+        service : str
+            The service's name.
+
+        Returns
+        -------
+        list of str
+            The members in order; empty if it is not sharded.
+        """
         pattern = re.compile(re.escape(service) + r"\.(\d+)")
         found = [(int(m.group(1)), name) for name in self.services if (m := pattern.fullmatch(name))]
         return [name for _, name in sorted(found)]
 
     def status(self) -> list[dict]:
-        """One dict per live process: process, services, iteration (the next one it starts, or the one
-        it holds at), loop_iteration, iterations, held, hold_at, rate_hz. From the run's launcher,
-        however many processes it has; a running process's iteration may trail by up to one 0.1 s
-        batch of its iteration stamps (a held one's is exact).
+        """Return the status of every live process, from the run's launcher.
 
         The first call asks the run (one query) and starts following the status the launcher pushes
         every 0.1 s (with one process per service); later calls return the latest push when it surely
         arrived less than STATUS_FRESH_S ago and after this client's last other request (so a pause or
         a step is never answered by a status from before it), and ask the run otherwise. A client
         polling at 10 Hz thus costs the run one put per 0.1 s shared by all such clients, and wakes
-        no process of the run."""
+        no process of the run.
+
+        Returns
+        -------
+        list of dict
+            One dict per live process, however many processes the run has: process, services,
+            iteration (the next one it starts, or the one it holds at), loop_iteration,
+            iterations, held, hold_at, rate_hz (iterations per second). A running process's
+            iteration may trail by up to one 0.1 s batch of its iteration stamps (a held one's is
+            exact).
+        """
         pushed = self._pushed_status()
         if pushed is not None:
             return pushed
@@ -180,7 +239,13 @@ class Simulation:
         return None
 
     def pause(self) -> int:
-        """Hold every process at one iteration boundary; returns that iteration."""
+        """Hold every process at one iteration boundary.
+
+        Returns
+        -------
+        int
+            The iteration they hold at (the largest of the processes' next boundaries).
+        """
         held = [r["held_at"] for r in self._processes("pause")]
         at = max(held)
         self._processes("hold", at=at)
@@ -188,22 +253,53 @@ class Simulation:
         return at
 
     def step(self, n: int = 1) -> int:
-        """Advance ``n`` iterations from the pause point and hold again (pauses first if running)."""
+        """Advance ``n`` iterations from the pause point and hold again (pauses first if running).
+
+        Parameters
+        ----------
+        n : int, default 1
+            Iterations to run.
+
+        Returns
+        -------
+        int
+            The new hold point (iteration).
+        """
         at = self.pause() + int(n)
         self._processes("hold", at=at)
         self.hold_target = at
         return at
 
     def resume(self) -> None:
+        """Clear the hold point: every process runs on."""
         self._processes("resume")
         self.hold_target = None
 
     def stop(self) -> None:
+        """Ask every process to stop at its next iteration boundary (outputs are written)."""
         self._processes("stop")
 
     def wait_held(self, timeout_s: float = 30.0, at: int | None = None) -> int:
-        """Block until every process holds (at iteration ``at``, by default the hold point this client
-        set last with ``pause`` or ``step``); returns the iteration they hold at."""
+        """Block until every process holds.
+
+        Parameters
+        ----------
+        timeout_s : float, default 30.0
+            Seconds to wait at most.
+        at : int, optional
+            The iteration to hold at; default the hold point this client set last with ``pause``
+            or ``step`` (None: any).
+
+        Returns
+        -------
+        int
+            The iteration they hold at.
+
+        Raises
+        ------
+        AosimError
+            When they did not reach the hold point within ``timeout_s``.
+        """
         at = self.hold_target if at is None else at
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -220,6 +316,7 @@ class Simulation:
         return ServiceProxy(self, service, sub or None)
 
     def close(self) -> None:
+        """Close the session; the run is not disturbed."""
         self.bus.close()
 
     def __enter__(self):
@@ -230,7 +327,16 @@ class Simulation:
 
 
 class ParamsProxy:
-    """``sim["recon"].params.gain = 0.3``; reading gives the current value."""
+    """Read and set a service's parameters as attributes: ``sim["recon"].params.gain = 0.3``.
+
+    Reading an attribute gives the current value; its ``repr`` lists every parameter with its
+    units and whether it is live.
+
+    Parameters
+    ----------
+    svc : ServiceProxy
+        The service.
+    """
 
     def __init__(self, svc: "ServiceProxy"):
         object.__setattr__(self, "_svc", svc)
@@ -247,17 +353,53 @@ class ParamsProxy:
 
 
 class ServiceProxy:
+    """Control one service of a running simulation (``sim["recon"]``, ``sim["science.h"]``).
+
+    An attribute reads the latest frame of that output port (``sim["wfs"].slopes``); with ``sub``,
+    the slice along its first axis that the port's ``targets`` meta names ``sub``.
+
+    Parameters
+    ----------
+    sim : Simulation
+        The connection.
+    name : str
+        The service (or member of a sharded service, ``"wfs.0"``).
+    sub : str or None
+        An entry of a port with several targets (``"h"`` of ``science.h``), or None.
+    """
+
     def __init__(self, sim: Simulation, name: str, sub: str | None):
         self.sim, self.name, self.sub = sim, name, sub
 
     @property
     def params(self) -> ParamsProxy:
+        """The service's parameters as attributes (reading and setting them live)."""
         return ParamsProxy(self)
 
     def status(self) -> dict:
+        """Return the service's status.
+
+        Returns
+        -------
+        dict
+            Its process's status plus ``service``, ``impl``, ``step_ms_last`` (milliseconds) and
+            ``outputs``.
+        """
         return self.sim.request(self.name, "status")
 
     def get(self, path: str):
+        """Return a parameter's value or a control array of the stage.
+
+        Parameters
+        ----------
+        path : str
+            A dotted parameter path (list indices allowed) or a control array's name.
+
+        Returns
+        -------
+        object
+            The parameter as plain values, or the array (ndarray, the stage's shape and dtype).
+        """
         return self.sim.request(self.name, "get", path=path)
 
     def set(self, path: str, value, units: str | None = None) -> dict:
@@ -267,7 +409,29 @@ class ServiceProxy:
         member first (they compute the service's work) and then on the gather, each applying it at its
         next iteration boundary; the first refusal stops the fan-out before anything changed, since
         every member validates alike. Pause first for one common boundary. An array is one member's
-        part, so it is set per member (``sim["NAME.i"]``), never on the whole service."""
+        part, so it is set per member (``sim["NAME.i"]``), never on the whole service.
+
+        Parameters
+        ----------
+        path : str
+            A dotted parameter path, or a control array's name.
+        value : object
+            The new value (in the parameter's units); for an array, one of the same shape, finite.
+        units : str, optional
+            If given, must equal the parameter's units.
+
+        Returns
+        -------
+        dict
+            ``applied_at`` (the iteration it takes effect at) and, for a parameter, ``old`` and
+            ``new``; ``members`` for a sharded service.
+
+        Raises
+        ------
+        AosimError
+            When the change is refused (unknown or not live parameter, wrong units, shape or value),
+            or an array is set on a whole sharded service.
+        """
         members = self.sim.shard_members(self.name)
         if members and isinstance(self.sim.request(members[0], "get", path=path), np.ndarray):
             raise AosimError(
@@ -280,10 +444,36 @@ class ServiceProxy:
         return {**reply, "members": members} if members else reply
 
     def snapshot(self, port: str) -> dict:
+        """Return the latest frame of an output port.
+
+        Parameters
+        ----------
+        port : str
+            The output port.
+
+        Returns
+        -------
+        dict
+            ``iteration``, ``units``, ``array`` (ndarray, the port's shape and dtype) and ``meta``
+            (its plain entries).
+        """
         return self.sim.request(self.name, "snapshot", port=port)
 
     def exec(self, code: str, secret: str | None = None):
-        """Run Python inside the stage's process (only if the run enabled exec; needs its secret)."""
+        """Run Python inside the stage's process (only if the run enabled exec; needs its secret).
+
+        Parameters
+        ----------
+        code : str
+            The Python source; it sees ``np``, ``stage``, ``stages``, ``k`` and sets ``result``.
+        secret : str, optional
+            The run's exec secret; default ``$AOSIM_EXEC_SECRET``.
+
+        Returns
+        -------
+        dict
+            ``stdout`` (what the code printed) and ``result`` (its ``result``, or its repr).
+        """
         secret = secret or os.environ.get("AOSIM_EXEC_SECRET")
         req: dict[str, Any] = {"code": code}
         if secret:
@@ -311,8 +501,27 @@ def connect(
 ) -> Simulation:
     """Attach to a running simulation by name or run id (this host), or at ``endpoints``.
 
-    ``credential``: the run's credential file (a client needs its client password; default: the one
-    the run registered on this host, readable by its owner only, else ``$AOSIM_CREDENTIAL``).
+    Parameters
+    ----------
+    run : str
+        The run's name or id.
+    endpoints : list of str, optional
+        Its bus endpoints (a run on another host); default from its registration on this host.
+    timeout_s : float, default 10.0
+        Seconds to wait for the session, and for each request's reply.
+    credential : str, optional
+        The run's credential file (a client needs its client password; default: the one the run
+        registered on this host, readable by its owner only, else ``$AOSIM_CREDENTIAL``).
+
+    Returns
+    -------
+    Simulation
+        The connection.
+
+    Raises
+    ------
+    AosimError
+        When the run is not found here, its name is ambiguous, or no session opens.
     """
     info = None
     if endpoints is None:
