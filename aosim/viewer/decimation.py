@@ -13,14 +13,33 @@ from aosim.transport import keys
 
 
 class RateGate:
-    """At most one pass per key per ``1 / rate_hz`` seconds (``rate_hz`` 0: never)."""
+    """Let at most one pass per key per ``1 / rate_hz`` seconds through.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Passes per second per key; 0 (or less): never.
+    """
 
     def __init__(self, rate_hz: float):
         self.period = 1.0 / rate_hz if rate_hz > 0 else float("inf")
         self.last: dict[str, float] = {}
 
     def due(self, key: str, now: float) -> bool:
-        """Whether ``key`` may pass at ``now`` (monotonic s); if so, the next pass is a period later."""
+        """Tell whether ``key`` may pass at ``now``; if so, the next pass is a period later.
+
+        Parameters
+        ----------
+        key : str
+            The entity's key.
+        now : float
+            The time, in monotonic seconds.
+
+        Returns
+        -------
+        bool
+            True when a period has passed since its last pass.
+        """
         if now - self.last.get(key, -1e18) < self.period:
             return False
         self.last[key] = now
@@ -28,10 +47,18 @@ class RateGate:
 
 
 class Following:
-    """The viewer's subscriptions to the run's view keys.
+    """Hold the viewer's subscriptions to the run's view keys.
 
-    bus: the viewer's :class:`~aosim.transport.attach.Attachment`; intake: the subscriber callback
-    (``intake.Intake``); all_outputs: never narrow; log: ``log(text)``.
+    Parameters
+    ----------
+    bus : aosim.transport.attach.Attachment
+        The viewer's bus session.
+    intake : aosim.viewer.intake.Intake
+        The subscriber callback.
+    all_outputs : bool
+        Never narrow.
+    log : callable
+        ``log(text)``.
     """
 
     def __init__(self, bus, intake, all_outputs: bool, log):
@@ -42,7 +69,15 @@ class Following:
         self.paused = False
 
     def narrow_when_known(self, now: float, discovery_s: float) -> None:
-        """Once no new key appeared for ``discovery_s``: follow every output but the small vectors."""
+        """Follow every output but the small vectors, once no new key appeared for ``discovery_s``.
+
+        Parameters
+        ----------
+        now : float
+            The time, in monotonic seconds.
+        discovery_s : float
+            Seconds without a new key after which the run's outputs are known.
+        """
         if self.narrowed or self.intake.discovered_t is None or now - self.intake.discovered_t <= discovery_s:
             return
         self.narrowed = True
@@ -61,9 +96,16 @@ class Following:
         )
 
     def pause(self, paused: bool) -> None:
-        """Leave the bus (``paused``) or come back, keeping the recording. Zenoh stops delivering at
-        once; the run stops building the frames within 0.5 s (its subscriber check) and, on resume,
-        sends again within 0.5 s + bus.view_interval_s."""
+        """Leave the bus (``paused``) or come back, keeping the recording.
+
+        Zenoh stops delivering at once; the run stops building the frames within 0.5 s (its
+        subscriber check) and, on resume, sends again within 0.5 s + bus.view_interval_s.
+
+        Parameters
+        ----------
+        paused : bool
+            True leaves the bus, False comes back.
+        """
         if paused == self.paused:
             return
         self.paused = paused
@@ -71,8 +113,10 @@ class Following:
         self.log(f"aosim view: {'paused (SIGUSR2 resumes)' if paused else 'resumed'}")
 
     def _resubscribe(self, wanted: list[str]) -> None:
-        """Subscribe to each of ``wanted`` first, then undeclare the old subscribers (so no frame of a
-        key kept is missed in between)."""
+        """Subscribe to each of ``wanted`` first, then undeclare the old subscribers.
+
+        So no frame of a key kept is missed in between.
+        """
         new = [self.bus.subscribe(key, self.intake) for key in wanted]
         for sub in self.subscribers:
             sub.undeclare()

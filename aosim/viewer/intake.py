@@ -37,6 +37,14 @@ class Stats:
         self.first_error: str | None = None
 
     def report(self) -> str:
+        """Return the counts in words (reported when the viewer stops).
+
+        Returns
+        -------
+        str
+            Several lines: frames received, malformed, dropped, decimated, series overflow, logging
+            errors and the count logged per entity.
+        """
         lines = [
             f"frames received {self.received}, malformed {self.malformed}, images dropped (behind) "
             f"{sum(self.dropped.values())}, decimated (image_hz) {sum(self.decimated.values())}, "
@@ -52,11 +60,18 @@ class Stats:
 
 
 class Intake:
-    """Runs in Zenoh's thread: copy bytes out, decimate images, never decode more than a header once.
+    """Take the view frames in Zenoh's thread: copy bytes out, decimate images, decode a header once per key.
 
-    prefix: stripped from each key to name its output ("view/": keys are then "<svc>/<port>");
-    image_hz: at most this many images per key per second; stats: the viewer's :class:`Stats`.
     Called as ``intake(key, payload)`` (``payload.to_bytes()`` copies it out).
+
+    Parameters
+    ----------
+    prefix : str
+        Stripped from each key to name its output ("view/": keys are then "<svc>/<port>").
+    image_hz : float
+        At most this many images per key per second.
+    stats : Stats
+        The viewer's counts.
     """
 
     def __init__(self, prefix: str, image_hz: float, stats: Stats):
@@ -119,6 +134,15 @@ class Intake:
                 self.stats.malformed += 1
 
     def take(self) -> tuple[list, dict]:
+        """Take what waits to be decoded and logged (main thread).
+
+        Returns
+        -------
+        series : list of tuple of (str, bytes)
+            ``(output, frame bytes)`` of every series frame queued, in arrival order.
+        slots : dict of str to bytes
+            The latest image frame waiting per output.
+        """
         with self.lock:
             series = list(self.series)
             self.series.clear()

@@ -16,8 +16,18 @@ from aosim.errors import AosimError
 
 
 class Guard:
-    """While the viewer runs (main thread only): SIGINT/SIGTERM set ``stop``; SIGUSR1 sets ``pause``
-    and SIGUSR2 clears it (where the platform has them). The old handlers are restored after."""
+    """Route the viewer's signals to events while it runs (a context manager, main thread only).
+
+    SIGINT/SIGTERM set ``stop``; SIGUSR1 sets ``pause`` and SIGUSR2 clears it (where the platform
+    has them). The old handlers are restored after.
+
+    Parameters
+    ----------
+    stop : threading.Event
+        Set by SIGINT/SIGTERM.
+    pause : threading.Event
+        Set by SIGUSR1, cleared by SIGUSR2.
+    """
 
     def __init__(self, stop: threading.Event, pause: threading.Event):
         self.event, self.pause = stop, pause
@@ -43,7 +53,7 @@ class Guard:
 
 
 def _calling(action: Callable[[], object]) -> Callable[[int, FrameType | None], None]:
-    """A signal handler that calls ``action()`` (a pause event's set or clear)."""
+    """Return a signal handler that calls ``action()`` (a pause event's set or clear)."""
 
     def handler(signum: int, frame: FrameType | None) -> None:
         action()
@@ -56,15 +66,29 @@ LOW_NICENESS = 10
 
 
 def lower_priority(priority: str) -> str:
-    """Lower this process's CPU scheduling priority, for every thread it has and will create (the
-    Rerun and Zenoh threads, and the Rerun server a viewer starts, inherit it). ``aosim view`` calls
-    it before ``run_viewer``; the library function itself leaves its caller's priority alone.
+    """Lower this process's CPU scheduling priority, for every thread it has and will create.
 
-    priority: "idle" — Linux SCHED_IDLE, a class below every niceness: the scheduler gives the process
-        a CPU only when no normal task wants it, and a waking idle task never preempts one; "low" —
-        niceness +10 (about a tenth of a normal task's share of a contested CPU); "normal" — unchanged.
-    Returns the priority now in effect: "idle" falls back to "low" where SCHED_IDLE is not available
-    (not Linux), "low" to "normal" where the niceness cannot be changed.
+    The Rerun and Zenoh threads, and the Rerun server a viewer starts, inherit it. ``aosim view``
+    calls it before ``run_viewer``; the library function itself leaves its caller's priority alone.
+
+    Parameters
+    ----------
+    priority : str
+        "idle" — Linux SCHED_IDLE, a class below every niceness: the scheduler gives the process a
+        CPU only when no normal task wants it, and a waking idle task never preempts one; "low" —
+        niceness +10 (about a tenth of a normal task's share of a contested CPU); "normal" —
+        unchanged.
+
+    Returns
+    -------
+    str
+        The priority now in effect: "idle" falls back to "low" where SCHED_IDLE is not available
+        (not Linux), "low" to "normal" where the niceness cannot be changed.
+
+    Raises
+    ------
+    AosimError
+        For a priority not in PRIORITIES.
     """
     if priority not in PRIORITIES:
         raise AosimError(f"viewer priority {priority!r}: expected one of {', '.join(PRIORITIES)}")
