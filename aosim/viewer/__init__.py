@@ -9,7 +9,18 @@ from __future__ import annotations
 
 
 def run_viewer(*args, **kwargs) -> int:
-    """See :func:`aosim.viewer.rerun_bridge.run_viewer`."""
+    """Run a viewer: :func:`aosim.viewer.rerun_bridge.run_viewer`, imported when called.
+
+    Parameters
+    ----------
+    *args, **kwargs
+        The arguments of :func:`aosim.viewer.rerun_bridge.run_viewer`.
+
+    Returns
+    -------
+    int
+        0 after a clean stop.
+    """
     from aosim.viewer.rerun_bridge import run_viewer as _run_viewer
 
     return _run_viewer(*args, **kwargs)

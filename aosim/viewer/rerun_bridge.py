@@ -65,8 +65,7 @@ def _check_args(mode: str, target, duration_s, image_hz) -> None:
 
 
 def _resolve(run: str, endpoints) -> tuple[str, str, list[str], dict | None]:
-    """(run id, run name, endpoints, registry entry or None): from the registry, or as given (another
-    host's run)."""
+    """Return (run id, run name, endpoints, registry entry or None): from the registry, or as given (another host's run)."""
     if endpoints:
         try:
             info = find(run)
@@ -78,8 +77,11 @@ def _resolve(run: str, endpoints) -> tuple[str, str, list[str], dict | None]:
 
 
 class _RunEnd:
-    """Whether the run is still there: it has ended when every peer has been gone ENDED_AFTER_S; no
-    peer at all within ``connect_timeout_s`` is an error."""
+    """Tell whether the run is still there.
+
+    It has ended when every peer has been gone ENDED_AFTER_S seconds; no peer at all within
+    ``connect_timeout_s`` is an error.
+    """
 
     def __init__(self, bus: Attachment, run_id: str, connect_timeout_s: float, t0: float, log):
         self.bus, self.run_id, self.timeout_s, self.t0, self.log = bus, run_id, connect_timeout_s, t0, log
@@ -87,7 +89,7 @@ class _RunEnd:
         self.last_check, self.had_peers, self.gone_since, self.ended = 0.0, False, None, False
 
     def check(self, now: float) -> bool:
-        """True once (the check that finds the run ended); raises AosimError if it never came."""
+        """Return True once (the check that finds the run ended); raise AosimError if it never came."""
         if self.ended or now - self.last_check < PEER_CHECK_S:
             return False
         self.last_check = now
@@ -120,8 +122,10 @@ def _follow(
     keep_serving: bool,
     log,
 ) -> None:
-    """The main loop: log what arrived every LOOP_S until stopped, ``duration_s`` passed or the run
-    ended (unless ``keep_serving``)."""
+    """Run the main loop: log what arrived every LOOP_S seconds until stopped.
+
+    It also ends when ``duration_s`` passed or the run ended (unless ``keep_serving``).
+    """
     last_flush = time.monotonic()
     while not stop.is_set():
         now = time.monotonic()
@@ -162,25 +166,59 @@ def run_viewer(
 ) -> int:
     """Subscribe to a running simulation's view keys and log them to Rerun until stopped.
 
-    run: run id or name (registry), or the run id on another host when ``endpoints`` are given.
-    mode: "spawn" (start the native viewer on ``bind``:``grpc_port``, default a free port; it stays open
-        after this process ends), "connect" (``target`` = gRPC URL of a running viewer or server,
-        default rerun+http://127.0.0.1:9876/proxy), "serve-web" (a gRPC server and the web viewer, both
-        on ``bind``, ports ``grpc_port``/``web_port`` or free ones; prints the URL to open), "save"
-        (``target`` = the .rrd file).
-    duration_s: stop after this many seconds of wall time; otherwise on SIGINT/SIGTERM, or when the run
-        has ended (every peer gone for 2 s; serve-web keeps serving until stopped unless keep_serving
-        is False). SIGUSR1 pauses the viewer: it leaves the bus (undeclares its subscriptions, so the
-        run stops sending to it) but keeps its recording, server and connection; SIGUSR2 resumes it.
-        What the run published meanwhile is not seen (a gap in the time series).
-    image_hz: at most this many images per entity per second (0: none; scalars are never decimated).
-    all_outputs: keep following every output; by default, once the outputs are known (1 s after the
-        last new one), small vectors published every iteration that are not time series (DM state,
-        reconstructor commands) are dropped from the subscription, so the run stops sending them.
-    memory_limit: the Rerun server's buffer (serve-web) / the native viewer's memory limit (spawn).
-
     Prints to stderr what it connected to and, at the end, the counts (frames logged per entity,
-    dropped, malformed). Returns 0 (also after Ctrl-C: a clean stop); raises AosimError on bad input.
+    dropped, malformed). SIGUSR1 pauses the viewer: it leaves the bus (undeclares its subscriptions,
+    so the run stops sending to it) but keeps its recording, server and connection; SIGUSR2 resumes
+    it. What the run published meanwhile is not seen (a gap in the time series).
+
+    Parameters
+    ----------
+    run : str
+        Run id or name (registry), or the run id on another host when ``endpoints`` are given.
+    mode : str
+        "spawn" (start the native viewer on ``bind``:``grpc_port``, default a free port; it stays
+        open after this process ends), "connect" (``target`` = gRPC URL of a running viewer or
+        server, default rerun+http://127.0.0.1:9876/proxy), "serve-web" (a gRPC server and the web
+        viewer, both on ``bind``, ports ``grpc_port``/``web_port`` or free ones; prints the URL to
+        open), "save" (``target`` = the .rrd file).
+    target : str, optional
+        The .rrd file ("save") or the gRPC URL ("connect").
+    duration_s : float, optional
+        Stop after this many seconds of wall time; otherwise on SIGINT/SIGTERM, or when the run
+        has ended (every peer gone for 2 s; serve-web keeps serving until stopped unless
+        keep_serving is False).
+    image_hz : float, default 10.0
+        At most this many images per entity per second (0: none; scalars are never decimated).
+    endpoints : list of str, optional
+        The run's bus endpoints (a run on another host); default from the registry.
+    bind : str, default "127.0.0.1"
+        The address the Rerun servers bind to.
+    grpc_port : int, optional
+        The gRPC port ("spawn", "serve-web"); default a free one.
+    web_port : int, optional
+        The web viewer's port ("serve-web"); default a free one.
+    memory_limit : str, default "1GiB"
+        The Rerun server's buffer (serve-web) / the native viewer's memory limit (spawn).
+    keep_serving : bool, optional
+        Keep serving after the run ended; default True for "serve-web" only.
+    all_outputs : bool, default False
+        Keep following every output; by default, once the outputs are known (1 s after the last
+        new one), small vectors published every iteration that are not time series (DM state,
+        reconstructor commands) are dropped from the subscription, so the run stops sending them.
+    connect_timeout_s : float, default 20.0
+        Seconds to wait for a first participant of the run.
+    log : callable, optional
+        Takes one message (str); default prints to stderr.
+
+    Returns
+    -------
+    int
+        0 (also after Ctrl-C: a clean stop).
+
+    Raises
+    ------
+    AosimError
+        On bad input, a run not found or not reachable, or a Rerun server that cannot start.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     _check_args(mode, target, duration_s, image_hz)

@@ -25,6 +25,18 @@ DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 
 def import_rerun():
+    """Import the Rerun SDK (the optional ``viewer`` extra).
+
+    Returns
+    -------
+    module
+        The ``rerun`` module.
+
+    Raises
+    ------
+    AosimError
+        When rerun-sdk is not installed.
+    """
     try:
         import rerun as rr
     except ImportError as exc:  # the optional extra
@@ -33,7 +45,18 @@ def import_rerun():
 
 
 def rerun_executable() -> str:
-    """The ``rerun`` binary shipped in the rerun-sdk wheel (or on PATH)."""
+    """Return the path of the ``rerun`` binary shipped in the rerun-sdk wheel (or on PATH).
+
+    Returns
+    -------
+    str
+        The executable's path.
+
+    Raises
+    ------
+    AosimError
+        When there is none.
+    """
     try:
         import rerun_cli
 
@@ -49,6 +72,20 @@ def rerun_executable() -> str:
 
 
 def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Tell whether a TCP port can be bound.
+
+    Parameters
+    ----------
+    port : int
+        The port.
+    host : str, default "127.0.0.1"
+        The address to bind it on.
+
+    Returns
+    -------
+    bool
+        True when binding it succeeded (it is released at once).
+    """
     s = socket.socket()
     try:
         s.bind((host, int(port)))
@@ -60,6 +97,18 @@ def port_free(port: int, host: str = "127.0.0.1") -> bool:
 
 
 def free_port(host: str = "127.0.0.1") -> int:
+    """Return a TCP port free now, as the system picks one.
+
+    Parameters
+    ----------
+    host : str, default "127.0.0.1"
+        The address to bind it on.
+
+    Returns
+    -------
+    int
+        The port (released at once, so it may be taken again before use).
+    """
     s = socket.socket()
     try:
         s.bind((host, 0))
@@ -80,8 +129,20 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 
 def server_reason(proc: subprocess.Popen, limit: int = 800) -> str:
-    """What the ``rerun`` process ``proc`` said before it exited (its stderr, as
-    :func:`_start_rerun_server` keeps it): its error lines, else its last lines; "" if none."""
+    """Return what the ``rerun`` process ``proc`` said before it exited.
+
+    Parameters
+    ----------
+    proc : subprocess.Popen
+        The process, its stderr kept as :func:`_start_rerun_server` keeps it.
+    limit : int, default 800
+        At most this many characters (the end is kept).
+
+    Returns
+    -------
+    str
+        Its error lines, else its last lines, joined by " | "; "" if none.
+    """
     f = getattr(proc, "aosim_stderr", None)
     if f is None:
         return ""
@@ -97,8 +158,20 @@ def server_reason(proc: subprocess.Popen, limit: int = 800) -> str:
 
 
 def server_exited(proc: subprocess.Popen, what: str) -> AosimError:
-    """The error for a ``rerun`` process that exited ``what`` (e.g. "before listening on H:P"):
-    Rerun's own reason, and where the reason is a missing display, what to use instead."""
+    """Return the error for a ``rerun`` process that exited.
+
+    Parameters
+    ----------
+    proc : subprocess.Popen
+        The process that exited.
+    what : str
+        When it exited, e.g. "before listening on H:P".
+
+    Returns
+    -------
+    AosimError
+        With Rerun's own reason, and where the reason is a missing display, what to use instead.
+    """
     reason = server_reason(proc)
     msg = f"the rerun server exited ({proc.returncode}) {what}" + (f": {reason}" if reason else "")
     headless = sys.platform.startswith("linux") and not any(
@@ -123,6 +196,22 @@ def _wait_listening(port: int, host: str, proc: subprocess.Popen | None, timeout
 
 
 def web_viewer_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str:
+    """Return the URL that opens the web viewer on a gRPC server.
+
+    Parameters
+    ----------
+    web_port : int
+        The web viewer's port.
+    grpc_url : str
+        The gRPC server's URL (``rerun+http://host:port/proxy``).
+    host : str, default "127.0.0.1"
+        Where this host reaches the web viewer.
+
+    Returns
+    -------
+    str
+        ``http://host:web_port/?url=<grpc_url, quoted>``.
+    """
     return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
 
 
@@ -142,20 +231,50 @@ def _start_rerun_server(args: list[str], log) -> subprocess.Popen:
 
 
 def _local(bind: str) -> str:
-    """Where this host reaches a server bound to ``bind``."""
+    """Return where this host reaches a server bound to ``bind``."""
     return "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
 
 
 def open_sink(
     rec, mode: str, target: str | None, bind: str, grpc_port: int | None, web_port: int | None, memory_limit: str, log
 ) -> tuple[str, subprocess.Popen | None]:
-    """Point the recording ``rec`` at its sink; returns (what it goes to, in words; the server this
-    viewer owns and stops at the end, if any).
+    """Point the recording ``rec`` at its sink.
 
-    mode: "save" (``target`` = the .rrd file), "connect" (``target`` = gRPC URL, default
-    DEFAULT_CONNECT_URL), "serve-web" (a gRPC server and the web viewer on ``bind``, ports
-    ``grpc_port``/``web_port`` or free ones) or "spawn" (the native viewer on ``bind``:``grpc_port``,
-    detached: it stays open after the viewer ends)."""
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+        The recording.
+    mode : str
+        "save" (``target`` = the .rrd file), "connect" (``target`` = gRPC URL, default
+        DEFAULT_CONNECT_URL), "serve-web" (a gRPC server and the web viewer on ``bind``, ports
+        ``grpc_port``/``web_port`` or free ones) or "spawn" (the native viewer on
+        ``bind``:``grpc_port``, detached: it stays open after the viewer ends).
+    target : str or None
+        The .rrd file or the gRPC URL, as ``mode`` says.
+    bind : str
+        The address the servers bind to.
+    grpc_port : int or None
+        The gRPC port; None: a free one.
+    web_port : int or None
+        The web viewer's port ("serve-web"); None: a free one.
+    memory_limit : str
+        The server's buffer (serve-web) / the native viewer's memory limit (spawn), e.g. "1GiB".
+    log : callable
+        Takes one message (str).
+
+    Returns
+    -------
+    where : str
+        What the recording goes to, in words.
+    server : subprocess.Popen or None
+        The server this viewer owns and stops at the end, if any.
+
+    Raises
+    ------
+    AosimError
+        When the .rrd file's folder does not exist, a port is taken, or the server exits or does
+        not listen.
+    """
     if mode == "save":
         assert target is not None  # run_viewer's argument check refuses "save" without a file
         path = Path(target)
@@ -208,6 +327,13 @@ def open_sink(
 
 
 def stop_server(server: subprocess.Popen | None) -> None:
+    """Stop a server :func:`open_sink` started (SIGTERM, then SIGKILL after 5 s) and close its stderr file.
+
+    Parameters
+    ----------
+    server : subprocess.Popen or None
+        The server; None does nothing.
+    """
     if server is None:
         return
     server.terminate()
