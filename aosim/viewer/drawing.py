@@ -44,7 +44,7 @@ OPD_KINDS = {"atmosphere", "dm", "opd", "phase", "path", "path_opd", "residual",
 
 
 def _entity_part(s) -> str:
-    """A safe entity-path part (names come from manifests: keep them readable)."""
+    """Return a safe entity-path part (names come from manifests: keep them readable)."""
     out = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(s))
     return out or "_"
 
@@ -53,8 +53,11 @@ _LOG10_2 = np.float32(np.log10(2.0))
 
 
 def _log10_psf(psf: np.ndarray) -> np.ndarray:
-    """log10(max(psf, PSF_FLOOR)) of a (N, N) float PSF as a new float32 array: through log2, which
-    NumPy vectorises (0.3 ms for 256², against 0.7 ms for log10; relative difference ~1e-7)."""
+    """Return log10(max(psf, PSF_FLOOR)) of a (N, N) float PSF as a new float32 array.
+
+    Computed through log2, which NumPy vectorises (0.3 ms for 256², against 0.7 ms for log10;
+    relative difference ~1e-7).
+    """
     out = np.maximum(psf, np.float32(PSF_FLOOR), dtype=np.float32)
     np.log2(out, out=out)
     out *= _LOG10_2
@@ -62,9 +65,12 @@ def _log10_psf(psf: np.ndarray) -> np.ndarray:
 
 
 def _batch_index(header, arr: np.ndarray) -> tuple[list, list] | None:
-    """(iterations, simulated times s) of a batched view frame — the runtime batches small outputs,
-    one row of ``arr`` (n, *shape) per iteration, meta ``batch_iterations`` and ``batch_time_s`` —
-    checked against the rows; None for a frame of one iteration. Raises FrameError if they disagree."""
+    """Return (iterations, simulated times s) of a batched view frame, checked against the rows.
+
+    The runtime batches small outputs: one row of ``arr`` (n, *shape) per iteration, meta
+    ``batch_iterations`` and ``batch_time_s``. None for a frame of one iteration. Raises FrameError
+    if they disagree.
+    """
     iterations = header.meta.get("batch_iterations")
     if iterations is None:
         return None
@@ -84,7 +90,20 @@ class _Row:
 
 
 class Drawing:
-    """Turns decoded frames into Rerun entities (main thread only)."""
+    """Turn decoded frames into Rerun entities (main thread only).
+
+    Parameters
+    ----------
+    rr : module
+        The ``rerun`` module.
+    rec : rerun.RecordingStream
+        The recording the entities are logged to.
+    stats : aosim.viewer.intake.Stats
+        The viewer's counts (entities logged, errors).
+    image_hz : float
+        At most this many drawings of a slopes entity's latest row (arrows and maps) per second;
+        other images are decimated in the intake (``intake.Intake``).
+    """
 
     def __init__(self, rr, rec, stats: Stats, image_hz: float):
         self.rr = rr
@@ -110,8 +129,11 @@ class Drawing:
 
     # ---------------------------------------------------------------- layout
     def maybe_blueprint(self) -> None:
-        """A default layout (PSFs and Strehl first), sent once the entities are known and again
-        while new ones appear during the first 10 s (not later: it would undo the user's changes)."""
+        """Send a default layout (PSFs and Strehl first) once the entities are known.
+
+        It is sent again while new ones appear during the first 10 s (not later: it would undo the
+        user's changes).
+        """
         if self.blueprint_final or self.first_image_t is None:
             return
         age = time.monotonic() - self.first_image_t
@@ -199,10 +221,12 @@ class Drawing:
             self.first_image_t = time.monotonic()
 
     def _buffer(self, img: np.ndarray):
-        """The pixels of a C-contiguous image as Rerun's image-buffer component, wrapping the array's
-        memory: Rerun's own conversion of an ndarray copies it three times (~0.1 ms of 0.37 for 256²).
+        """Return the pixels of a C-contiguous image as Rerun's image-buffer component, wrapping its memory.
+
+        Rerun's own conversion of an ndarray copies it three times (~0.1 ms of 0.37 for 256²).
         The list array is built from its buffers (offsets cached per size): a log then costs ~75 µs
-        against ~110 µs with ``ListArray.from_arrays`` (warm, 256²; its Arrow export is slower)."""
+        against ~110 µs with ``ListArray.from_arrays`` (warm, 256²; its Arrow export is slower).
+        """
         import pyarrow as pa
 
         n = img.nbytes
@@ -219,6 +243,7 @@ class Drawing:
             self.rec.log(path, self.rr.TextDocument(text), static=True)
 
     def flush_scalars(self) -> None:
+        """Send the queued scalars of every entity in columns (``send_columns``), on both timelines."""
         rr = self.rr
         for path, (its, ts, vals) in self.columns.items():
             if not its:
@@ -240,8 +265,24 @@ class Drawing:
 
     # ---------------------------------------------------------------- frames
     def series(self, rel: str, data: bytes) -> None:
-        """A time-series frame: one iteration, or a batch of rows (meta ``batch_iterations`` and
-        ``batch_time_s``) handled as whole arrays — a viewer does no Python work per iteration."""
+        """Queue the scalars of a time-series frame.
+
+        One iteration, or a batch of rows (meta ``batch_iterations`` and ``batch_time_s``) handled
+        as whole arrays — a viewer does no Python work per iteration. Strehl per target, slopes as
+        their rms in mas (and their latest row kept for the arrows), other values one entity each.
+
+        Parameters
+        ----------
+        rel : str
+            The output, ``"<svc>/<port>"``.
+        data : bytes
+            The encoded view frame.
+
+        Raises
+        ------
+        aosim.transport.frames.FrameError
+            For a malformed frame, a lane frame, or a batch whose rows and meta disagree.
+        """
         header, arr = frames.decode_frame(data)
         if arr is None:
             raise frames.FrameError("lane frame on a view key")
@@ -288,6 +329,7 @@ class Drawing:
                 self._scalars(f"{base}/{i}", kind, its, ts, rows[:, i].real)
 
     def log_pending_series(self) -> None:
+        """Draw the latest slopes row of each slopes entity whose image rate allows it (arrows and maps)."""
         for base, (header, arr) in list(self.pending_series.items()):
             if header.meta.get("kind") == "slopes" and self._due(base):
                 del self.pending_series[base]
@@ -339,7 +381,20 @@ class Drawing:
         self._image(f"{base}_xy", maps, "spectral", float(s_mas.min()), float(s_mas.max()))
 
     def image(self, rel: str, data: bytes) -> None:
-        """The latest frame of an image-like output, drawn by its kind."""
+        """Draw the latest frame of an image-like output by its kind.
+
+        Parameters
+        ----------
+        rel : str
+            The output, ``"<svc>/<port>"``.
+        data : bytes
+            The encoded view frame (a batched frame's latest row stands for the whole).
+
+        Raises
+        ------
+        aosim.transport.frames.FrameError
+            For a malformed frame, a lane frame, or a batch whose rows and meta disagree.
+        """
         header: frames.FrameHeader | _Row  # a batched frame's latest row stands for the whole
         header, arr = frames.decode_frame(data)
         if arr is None:
@@ -365,7 +420,7 @@ class Drawing:
             self._other(base, arr)
 
     def _psf(self, base: str, header, arr: np.ndarray) -> None:
-        """A PSF cube (T, N, N): one log10 image per target, 6 decades below its peak."""
+        """Draw a PSF cube (T, N, N): one log10 image per target, 6 decades below its peak."""
         names = ImageMeta.from_meta(header.meta).targets or ()
         cube = arr.reshape((-1,) + arr.shape[-2:])
         for i in range(cube.shape[0]):
@@ -376,7 +431,7 @@ class Drawing:
             self._image(f"{base}/{name}", img, "inferno", max(hi - 6.0, np.log10(PSF_FLOOR)), hi)
 
     def _opd(self, base: str, kind: str, header, arr: np.ndarray) -> None:
-        """OPD in m drawn in nm: one image per layer (a flat stack with ``sizes_px``, or (L, M, M))."""
+        """Draw OPD in m as nm: one image per layer (a flat stack with ``sizes_px``, or (L, M, M))."""
         sizes = header.meta.get("sizes_px")
         cube = layer_windows(arr, sizes) if sizes else arr.reshape((-1,) + arr.shape[-2:])
         heights = header.meta.get("heights_m") or []
@@ -390,7 +445,7 @@ class Drawing:
             self._image(path, cube[i] * 1e9, "viridis")
 
     def _commands(self, base: str, kind: str, header, arr: np.ndarray) -> None:
-        """A DM state on a square actuator grid as a map in nm, else (commands) a bar chart."""
+        """Draw a DM state on a square actuator grid as a map in nm, else (commands) a bar chart."""
         n_act = DMStateMeta.from_meta(header.meta).n_actuators if kind == "dm_state" else None
         if isinstance(n_act, int) and n_act * n_act == arr.size:
             self._image(base, arr.reshape(n_act, n_act) * 1e9, "viridis")
@@ -399,7 +454,7 @@ class Drawing:
             self.layout[base] = "bars"
 
     def _other(self, base: str, arr: np.ndarray) -> None:
-        """An output of no known kind: 2-D/3-D arrays as images (moduli if complex), 1-D as bars."""
+        """Draw an output of no known kind: 2-D/3-D arrays as images (moduli if complex), 1-D as bars."""
         if arr.ndim == 2 and np.isrealobj(arr):
             self._image(base, arr, "viridis")
         elif arr.ndim == 3 and np.isrealobj(arr):
@@ -416,8 +471,10 @@ class Drawing:
             self.stats.errors[f"unsupported {arr.dtype}{list(arr.shape)}"] += 1
 
     def _learn_valid(self, svc: str, mosaic: np.ndarray) -> None:
-        """The mosaic has zeros outside valid sub-apertures: learn the slopes' grid from it (the view
-        frames' meta carries ``n_subaps`` and ``n_valid`` but not the ``valid`` list)."""
+        """Learn the slopes' grid from the spot mosaic, which has zeros outside valid sub-apertures.
+
+        The view frames' meta carries ``n_subaps`` and ``n_valid`` but not the ``valid`` list.
+        """
         if svc in self.valid or svc not in self.slopes_shape:
             return
         S, n_valid = self.slopes_shape[svc]
