@@ -44,7 +44,7 @@ class Simulation:
     run_id : str
         The run's bus id.
     endpoints : list of str
-        Bus endpoints of the run's participants (``tcp/host:port``).
+        Bus endpoints of the run's participants (e.g. ``tcp/host:port``).
     timeout_s : float, default 10.0
         Seconds to wait for the session, and for each request's reply.
     trust : aosim.transport.trust.Trust, optional

@@ -109,7 +109,8 @@ def launch(
     single_process : bool, default False
         Run every stage in this process instead of one worker process per manifest process.
     host : str, optional
-        This host's name in the manifest (``aosim.transport.session_plan.this_host``).
+        This host's name in the manifest (``aosim.transport.session_plan.this_host``); needed
+        (``--host``) when the services span hosts.
     run_id : str, optional
         The run's bus id; default `default_run_id`.
     progress : bool, default True

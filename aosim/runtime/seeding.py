@@ -15,7 +15,8 @@ def stage_rng(run_seed: int, service: str) -> np.random.Generator:
     run_seed : int
         The run's seed (``run.seed``).
     service : str
-        The service's seed name (its name unless the manifest gives another).
+        Whose random stream it draws: the service's name (a shard member: its sharded service's,
+        ``ServiceSpec.seed_name``).
 
     Returns
     -------

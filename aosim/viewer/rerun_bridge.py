@@ -65,7 +65,10 @@ def _check_args(mode: str, target, duration_s, image_hz) -> None:
 
 
 def _resolve(run: str, endpoints) -> tuple[str, str, list[str], dict | None]:
-    """Return (run id, run name, endpoints, registry entry or None): from the registry, or as given (another host's run)."""
+    """Return (run id, run name, endpoints, registry entry or None).
+
+    From the registry, or as given (another host's run).
+    """
     if endpoints:
         try:
             info = find(run)
