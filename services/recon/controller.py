@@ -40,21 +40,40 @@ __all__ = ["Integrator"]
 class Integrator:
     """Leaky integrator c_k = (1 − leak)·c_{k−1} − gain·Δ_{k−delay_frames}, clipped to ±stroke.
 
+    All buffers are allocated once. ``step`` returns a read-only view of the internal command vector
+    (it changes at the next step; copy it to keep it).
+
     Parameters
     ----------
-    n_commands : length of the command vector (all DMs concatenated).
-    gain : loop gain, scalar or (n_commands,), dimensionless (0 < gain < 2 for delay_frames = 0).
-    leak : leak per frame, scalar or (n_commands,), in [0, 1).
-    delay_frames : extra pure delay D ≥ 0 in frames inside the controller (FIFO), on top of the
-        loop's own one frame (see module docstring).
-    stroke : None or scalar / (n_commands,) half-range in m: commands are clipped to ±stroke.
-    saturate : optional hook ``f(c)`` that modifies c (n_commands,) in place after the clip.
-    reconstructor : optional R for :meth:`step_slopes`: an ndarray / sparse matrix (n_commands,
-        n_slopes) applied as R @ s, or a callable s -> Δ (e.g. ``SORReconstructor.reconstruct``).
+    n_commands : int
+        Length of the command vector (all DMs concatenated).
+    gain : float or array_like of float, shape (n_commands,)
+        Loop gain, dimensionless (0 < gain < 2 for delay_frames = 0).
+    leak : float or array_like of float, shape (n_commands,), default 0.0
+        Leak per frame, in [0, 1).
+    delay_frames : int, default 0
+        Extra pure delay D ≥ 0 in frames inside the controller (FIFO), on top of the loop's own one
+        frame (see module docstring).
+    stroke : float or array_like of float, shape (n_commands,), optional
+        Half-range in metres: commands are clipped to ±stroke (None: no clip).
+    saturate : callable, optional
+        Hook ``f(c)`` that modifies c (n_commands,) in place after the clip.
+    reconstructor : ndarray, sparse matrix or callable, optional
+        R for :meth:`step_slopes`: an ndarray / sparse matrix (n_commands, n_slopes) applied as
+        R @ s, or a callable s -> Δ (e.g. ``SORReconstructor.reconstruct``).
 
-    All buffers are allocated once. ``step`` returns a read-only view of the internal command vector
-    (it changes at the next step; copy it to keep it). ``n_saturated`` is the number of commands
-    clipped at the last step.
+    Attributes
+    ----------
+    n_saturated : int
+        Number of commands clipped at the last step.
+    frame : int
+        Number of steps since construction or the last :meth:`reset`.
+
+    Raises
+    ------
+    ValueError
+        If ``leak`` is outside [0, 1), ``delay_frames`` is not an integer ≥ 0, ``stroke`` < 0, or a
+        vector parameter does not have shape (n_commands,).
     """
 
     def __init__(
@@ -112,7 +131,23 @@ class Integrator:
         self.frame = 0
 
     def step(self, error) -> np.ndarray:
-        """One frame: push Δ_k (``error``, (n_commands,) m), update and return c_k (read-only view, m)."""
+        """Advance one frame: push Δ_k, update and return c_k.
+
+        Parameters
+        ----------
+        error : array_like of float, shape (n_commands,)
+            The error Δ_k in command units (metres of stroke).
+
+        Returns
+        -------
+        ndarray of float, shape (n_commands,)
+            The commands c_k in metres (a read-only view that the next step changes).
+
+        Raises
+        ------
+        ValueError
+            If ``error`` has the wrong shape.
+        """
         e = np.asarray(error, dtype=float)
         if e.shape != (self.n_commands,):
             raise ValueError(f"error must have shape ({self.n_commands},), got {e.shape}")
@@ -137,7 +172,23 @@ class Integrator:
         return self._view
 
     def step_slopes(self, slopes) -> np.ndarray:
-        """Reconstruct Δ_k = R·s_k with the configured ``reconstructor`` then :meth:`step`. Returns c_k (m)."""
+        """Reconstruct Δ_k = R·s_k with the configured ``reconstructor``, then :meth:`step`.
+
+        Parameters
+        ----------
+        slopes : array_like of float, shape (n_slopes,)
+            The slopes s_k in rad.
+
+        Returns
+        -------
+        ndarray of float, shape (n_commands,)
+            The commands c_k in metres (a read-only view that the next step changes).
+
+        Raises
+        ------
+        RuntimeError
+            If no reconstructor is configured.
+        """
         R = self.reconstructor
         if R is None:
             raise RuntimeError("no reconstructor configured")

@@ -103,7 +103,20 @@ def _is_smooth(n: int) -> bool:
 
 
 def fast_size(n_min: int, even: bool = True) -> int:
-    """Smallest 2^a 3^b 5^c 7^d ≥ n_min (even if ``even``): an FFT size FFTW handles at full speed."""
+    """Return the smallest 2^a 3^b 5^c 7^d ≥ n_min: an FFT size FFTW handles at full speed.
+
+    Parameters
+    ----------
+    n_min : int
+        Smallest acceptable size (grid points per axis).
+    even : bool, default True
+        Return an even size only.
+
+    Returns
+    -------
+    int
+        The FFT size, ≥ ``n_min`` (and even if ``even``).
+    """
     n = max(int(n_min), 2 if even else 1)
     while not (_is_smooth(n) and (n % 2 == 0 or not even)):
         n += 1
@@ -111,11 +124,27 @@ def fast_size(n_min: int, even: bool = True) -> int:
 
 
 def fried_filter(ny: int, nx: int, d: float):
-    """Fried least-squares filter on a periodic (ny, nx) corner grid, half spectrum (numpy rfft2 layout).
+    """Compute the Fried least-squares filter on a periodic (ny, nx) corner grid, half spectrum.
 
-    Returns (Hx, Hy), complex128 (ny, nx//2 + 1), in m per rad: Φ̂ = Hx Ŝx + Hy Ŝy with
-    Hx = conj(Gx)/(|Gx|² + |Gy|²), Hy = conj(Gy)/(|Gx|² + |Gy|²); 0 at piston and at the waffle
-    (ny/2, nx/2) when both are even. Gx, Gy as in the module docstring (1/m).
+    The layout is numpy's ``rfft2``: Φ̂ = Hx Ŝx + Hy Ŝy with Hx = conj(Gx)/(|Gx|² + |Gy|²),
+    Hy = conj(Gy)/(|Gx|² + |Gy|²); 0 at piston and at the waffle (ny/2, nx/2) when both are even.
+    Gx, Gy as in the module docstring (1/m).
+
+    Parameters
+    ----------
+    ny : int
+        Rows of the periodic grid.
+    nx : int
+        Columns of the periodic grid.
+    d : float
+        Sub-aperture pitch in metres.
+
+    Returns
+    -------
+    hx : ndarray of complex128, shape (ny, nx // 2 + 1)
+        Filter applied to the x-slope spectrum, m per rad.
+    hy : ndarray of complex128, shape (ny, nx // 2 + 1)
+        Filter applied to the y-slope spectrum, m per rad.
     """
     wy = np.exp(2j * np.pi * np.fft.fftfreq(ny))[:, None]
     wx = np.exp(2j * np.pi * np.fft.rfftfreq(nx))[None, :]
@@ -279,23 +308,47 @@ class _ZeroCurlHoles:
 class FTRReconstructor:
     """Fourier-transform Fried reconstructor with slope extension; see the module docstring.
 
-    Parameters
-    ----------
-    valid : bool (n_sub_y, n_sub_x) sub-aperture mask.
-    d : sub-aperture pitch, m.
-    pad : "fast" (default: smallest even 2-3-5-7 size ≥ n + 2), "double" (≥ 2n), or an int N ≥ n + 1
-        (the periodic grid, corners and cells, per axis).
-    n_refine : refinement steps φ ← φ + FTR(s − Gφ) per call (0 = plain FTR).
-    gaps : fill of enclosed holes (central obscuration): "zerocurl" (default, :class:`_ZeroCurlHoles`)
-        or "linear" (interpolation along each chord of the hole; for comparison only).
-    wisdom : optional FFTW wisdom (as from ``pyfftw.export_wisdom()``) imported before planning.
-
     ``reconstruct(s)``: slopes (2·n_valid,) rad → corner OPD (n_act,) m (active corners, row-major),
     null space removed; the result is written into ``out`` if given, else into an internal buffer
     that the next call overwrites. ``periodic_reconstruct(sx_grid, sy_grid)`` applies the bare
-    filter to full periodic (N_y, N_x) slope grids (no extension). Attributes: ``shape`` (N_y, N_x),
-    ``n_act``, ``n_valid``, ``build_seconds``, ``nbytes`` (work arrays).
+    filter to full periodic (N_y, N_x) slope grids (no extension).
     All buffers and FFT plans are made here, once.
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+    d : float
+        Sub-aperture pitch in metres.
+    pad : {"fast", "double"} or int, default "fast"
+        Periodic grid size per axis (corners and cells): "fast" takes the smallest even 2-3-5-7 size
+        ≥ n + 2, "double" the smallest ≥ 2n, an int gives N ≥ n + 1 directly.
+    n_refine : int, default 0
+        Refinement steps φ ← φ + FTR(s − Gφ) per call (0 = plain FTR).
+    gaps : {"zerocurl", "linear"}, default "zerocurl"
+        Fill of enclosed holes (central obscuration): "zerocurl" (:class:`_ZeroCurlHoles`) or
+        "linear" (interpolation along each chord of the hole; for comparison only).
+    wisdom : optional
+        FFTW wisdom (as from ``pyfftw.export_wisdom()``) imported before planning.
+
+    Attributes
+    ----------
+    shape : tuple of int
+        The periodic grid (N_y, N_x).
+    n_act : int
+        Number of active corners (actuators).
+    n_valid : int
+        Number of valid sub-apertures.
+    build_seconds : float
+        Set-up time in seconds.
+    nbytes : int
+        Bytes of the work arrays (all but the sparse matrices).
+
+    Raises
+    ------
+    ValueError
+        If ``d`` ≤ 0, no sub-aperture is valid, ``n_refine`` < 0, ``gaps`` or ``pad`` is not one of
+        the values above, or the periodic grid leaves no empty row and column for loop closure.
     """
 
     def __init__(self, valid, d: float, pad="fast", n_refine: int = 0, gaps: str = "zerocurl", wisdom=None):
@@ -388,8 +441,25 @@ class FTRReconstructor:
 
     # ------------------------------------------------------------------ steps
     def extend(self, slopes) -> np.ndarray:
-        """Fill and return the periodic slope grids (2, N_y, N_x) in rad (internal buffer): measured inside,
-        extended outside so that every row of x-slopes and column of y-slopes sums to zero."""
+        """Fill and return the periodic slope grids: measured inside, extended outside.
+
+        The extension makes every row of x-slopes and column of y-slopes sum to zero.
+
+        Parameters
+        ----------
+        slopes : array_like of float, shape (2 * n_valid,)
+            Slopes in rad, [sx of each valid sub-aperture row-major, then sy].
+
+        Returns
+        -------
+        ndarray of float64, shape (2, N_y, N_x)
+            The x- and y-slope grids in rad (an internal buffer, overwritten by the next call).
+
+        Raises
+        ------
+        ValueError
+            If ``slopes`` has the wrong shape.
+        """
         s = np.asarray(slopes, dtype=float)
         nv = self.n_valid
         if s.shape != (2 * nv,):
@@ -427,9 +497,22 @@ class FTRReconstructor:
         return self._phi
 
     def periodic_reconstruct(self, sx, sy) -> np.ndarray:
-        """Bare Fourier filter on full periodic slope grids sx, sy (N_y, N_x) rad → phase (N_y, N_x) m (copy).
+        """Apply the bare Fourier filter to full periodic slope grids (no extension).
 
-        Exact least squares on the periodic grid (piston and waffle set to 0)."""
+        Exact least squares on the periodic grid (piston and waffle set to 0).
+
+        Parameters
+        ----------
+        sx : array_like of float, shape (N_y, N_x)
+            Periodic x-slope grid in rad.
+        sy : array_like of float, shape (N_y, N_x)
+            Periodic y-slope grid in rad.
+
+        Returns
+        -------
+        ndarray of float64, shape (N_y, N_x)
+            Periodic phase grid, optical path in metres (a copy).
+        """
         self._S[0] = sx
         self._S[1] = sy
         return self._filter().copy()
@@ -441,7 +524,20 @@ class FTRReconstructor:
         return out
 
     def reconstruct(self, slopes, out=None) -> np.ndarray:
-        """Corner OPD (n_act,) m from slopes (2·n_valid,) rad, null space (piston, waffle, islands) removed."""
+        """Reconstruct the corner OPD from slopes, null space (piston, waffle, islands) removed.
+
+        Parameters
+        ----------
+        slopes : array_like of float, shape (2 * n_valid,)
+            Slopes in rad, [sx of each valid sub-aperture row-major, then sy].
+        out : ndarray of float64, shape (n_act,), optional
+            Where to write the result; by default an internal buffer that the next call overwrites.
+
+        Returns
+        -------
+        ndarray of float64, shape (n_act,)
+            OPD in metres on the active corners (row-major); ``out`` if given.
+        """
         o = self._out if out is None else out
         self._once(slopes, o)
         if self.n_refine:

@@ -59,7 +59,18 @@ def _valid(valid) -> np.ndarray:
 
 
 def active_corner_mask(valid) -> np.ndarray:
-    """Active corners: bool (n_sub_y + 1, n_sub_x + 1), True where a corner touches ≥ 1 valid sub-aperture."""
+    """Return the active corners: those that touch at least one valid sub-aperture.
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+
+    Returns
+    -------
+    ndarray of bool, shape (n_sub_y + 1, n_sub_x + 1)
+        True at the active corners.
+    """
     v = _valid(valid)
     m = np.zeros((v.shape[0] + 1, v.shape[1] + 1), dtype=bool)
     m[:-1, :-1] |= v
@@ -70,7 +81,18 @@ def active_corner_mask(valid) -> np.ndarray:
 
 
 def active_corner_index(valid) -> np.ndarray:
-    """int64 (n_sub_y + 1, n_sub_x + 1): index of each active corner in the corner vector (row-major), −1 if inactive."""
+    """Return the index of each corner in the corner vector (active corners, row-major).
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+
+    Returns
+    -------
+    ndarray of int64, shape (n_sub_y + 1, n_sub_x + 1)
+        Index of each active corner in the corner vector, −1 at inactive corners.
+    """
     m = active_corner_mask(valid)
     idx = np.full(m.shape, -1, dtype=np.int64)
     idx[m] = np.arange(int(m.sum()))
@@ -86,13 +108,28 @@ def _cell_corners(valid):
 
 
 def fried_gradient_operator(valid, d: float) -> sp.csr_matrix:
-    """Fried-geometry slope operator G: s = G φ.
+    """Build the Fried-geometry slope operator G: s = G φ.
 
-    ``valid``: bool (n_sub_y, n_sub_x); ``d``: sub-aperture pitch in m.
-    Returns csr_matrix of shape (2·n_valid, n_act), entries ±1/(2d) (1/m), 8 per cell: maps active-corner
-    OPD φ (m) to slopes (rad) in the shared ordering [sx..., sy...]. Exact for any phase that is
-    bilinear over each cell, in particular planes and quadratics x², y², xy (the mean gradient of a
-    quadratic over a square equals its central difference).
+    Exact for any phase that is bilinear over each cell, in particular planes and quadratics x², y²,
+    xy (the mean gradient of a quadratic over a square equals its central difference).
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+    d : float
+        Sub-aperture pitch in metres.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix, shape (2 * n_valid, n_act)
+        Entries ±1/(2d) (1/m), 8 per cell: maps active-corner OPD φ (m) to slopes (rad) in the
+        shared ordering [sx..., sy...].
+
+    Raises
+    ------
+    ValueError
+        If ``d`` ≤ 0 or ``valid`` is not 2-D.
     """
     import scipy.sparse as sp
 
@@ -111,11 +148,29 @@ def fried_gradient_operator(valid, d: float) -> sp.csr_matrix:
 
 
 def fried_slopes(phi_grid, valid, d: float, out=None) -> np.ndarray:
-    """Fried slopes straight from a corner-phase grid (no matrix), vectorised.
+    """Compute Fried slopes straight from a corner-phase grid (no matrix), vectorised.
 
-    ``phi_grid``: (n_sub_y + 1, n_sub_x + 1) corner OPD in m (inactive corners never enter a valid
-    sub-aperture, so their values, even NaN, are ignored); ``valid``: bool (n_sub_y, n_sub_x); ``d``: pitch in m.
-    Returns (2·n_valid,) slopes in rad, [sx..., sy...]; written into ``out`` if given.
+    Parameters
+    ----------
+    phi_grid : array_like of float, shape (n_sub_y + 1, n_sub_x + 1)
+        Corner OPD in metres (inactive corners never enter a valid sub-aperture, so their values,
+        even NaN, are ignored).
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+    d : float
+        Sub-aperture pitch in metres.
+    out : ndarray of float, shape (2 * n_valid,), optional
+        Where to write the slopes.
+
+    Returns
+    -------
+    ndarray of float, shape (2 * n_valid,)
+        Slopes in rad, [sx..., sy...]; ``out`` if given.
+
+    Raises
+    ------
+    ValueError
+        If ``phi_grid`` does not have the corner grid's shape.
     """
     v = _valid(valid)
     p = np.asarray(phi_grid, dtype=float)
@@ -131,22 +186,44 @@ def fried_slopes(phi_grid, valid, d: float, out=None) -> np.ndarray:
 
 
 def diagonal_edges(valid):
-    """The two measured diagonals of every valid cell, as corner-vector index pairs.
+    """Return the two measured diagonals of every valid cell, as corner-vector index pairs.
 
-    Returns (tail, head), each (2·n_valid,) int64: edges tl→br of the valid cells (row-major) followed
-    by bl→tr. The Fried slopes measure φ[head] − φ[tail] = d·(sx + sy) on the first set and
-    d·(sx − sy) on the second.
+    The Fried slopes measure φ[head] − φ[tail] = d·(sx + sy) on the first set and d·(sx − sy) on the
+    second.
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+
+    Returns
+    -------
+    tail : ndarray of int64, shape (2 * n_valid,)
+        Corner index of each edge's tail: tl of the valid cells (row-major), then bl.
+    head : ndarray of int64, shape (2 * n_valid,)
+        Corner index of each edge's head: br of the valid cells (row-major), then tr.
     """
     tl, tr, bl, br = _cell_corners(valid)
     return np.concatenate([tl, bl]), np.concatenate([br, tr])
 
 
 def null_space_labels(valid):
-    """Connected components of the Fried diagonal-edge graph = the null space of G.
+    """Label the connected components of the Fried diagonal-edge graph (the null space of G).
 
-    Returns (labels, n_components): labels (n_act,) int32 in [0, n_components). G φ = 0 exactly
-    when φ is constant on every component. For a connected pupil n_components = 2 (the even and odd
-    sub-lattices: piston and waffle).
+    G φ = 0 exactly when φ is constant on every component. For a connected pupil
+    n_components = 2 (the even and odd sub-lattices: piston and waffle).
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+
+    Returns
+    -------
+    labels : ndarray of int32, shape (n_act,)
+        Component of each active corner, in [0, n_components).
+    n_components : int
+        Number of components.
     """
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
@@ -159,7 +236,18 @@ def null_space_labels(valid):
 
 
 def null_space_basis(valid) -> np.ndarray:
-    """Orthonormal basis of the null space of G: float (n_act, n_components), column k = indicator of component k / √size."""
+    """Return an orthonormal basis of the null space of G.
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+
+    Returns
+    -------
+    ndarray of float, shape (n_act, n_components)
+        Column k is the indicator of component k divided by √(its size).
+    """
     labels, n = null_space_labels(valid)
     z = np.zeros((labels.size, n))
     z[np.arange(labels.size), labels] = 1.0
@@ -167,11 +255,25 @@ def null_space_basis(valid) -> np.ndarray:
 
 
 def remove_null_space(phi, labels, n_components: int, out=None) -> np.ndarray:
-    """Project out the Fried null space: subtract the mean of φ on every component (piston, waffle, islands).
+    """Project out the Fried null space: subtract the mean of φ on every component.
 
-    ``phi``: (n_act,) or (n_act, k) corner OPD in m; ``labels``/``n_components`` from
-    :func:`null_space_labels`. Returns the minimum-norm representative (same shape; ``out`` may be ``phi``).
-    This is the orthogonal projection onto range(Gᵀ).
+    The components are piston, waffle and islands. This is the orthogonal projection onto range(Gᵀ).
+
+    Parameters
+    ----------
+    phi : array_like of float, shape (n_act,) or (n_act, k)
+        Corner OPD in metres.
+    labels : ndarray of int, shape (n_act,)
+        Component labels, from :func:`null_space_labels`.
+    n_components : int
+        Number of components, from :func:`null_space_labels`.
+    out : ndarray of float, optional
+        Where to write the result, same shape as ``phi`` (may be ``phi``).
+
+    Returns
+    -------
+    ndarray of float, same shape as ``phi``
+        The minimum-norm representative, metres; ``out`` if given.
     """
     phi = np.asarray(phi, dtype=float)
     if out is None:
@@ -188,9 +290,21 @@ def remove_null_space(phi, labels, n_components: int, out=None) -> np.ndarray:
 
 
 def waffle_mode(valid, normalise: bool = False) -> np.ndarray:
-    """Global Fried waffle on the active corners: (n_act,) with values (−1)^(a+b) (m per unit amplitude).
+    """Return the global Fried waffle on the active corners.
 
-    With ``normalise=True`` the vector has unit Euclidean norm. G · waffle = 0 exactly, for any mask.
+    G · waffle = 0 exactly, for any mask.
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+    normalise : bool, default False
+        Scale the vector to unit Euclidean norm.
+
+    Returns
+    -------
+    ndarray of float, shape (n_act,)
+        Values (−1)^(a+b) at corner (a, b), metres per unit amplitude (or normalised).
     """
     m = active_corner_mask(valid)
     a, b = np.nonzero(m)
@@ -201,7 +315,24 @@ def waffle_mode(valid, normalise: bool = False) -> np.ndarray:
 
 
 def corners_to_grid(vec, valid, fill: float = 0.0, out=None) -> np.ndarray:
-    """Scatter a corner vector (n_act,) (m) onto the (n_sub_y + 1, n_sub_x + 1) grid, ``fill`` at inactive corners."""
+    """Scatter a corner vector onto the corner grid.
+
+    Parameters
+    ----------
+    vec : array_like of float, shape (n_act,)
+        Corner values (OPD in metres).
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+    fill : float, default 0.0
+        Value at the inactive corners.
+    out : ndarray of float, shape (n_sub_y + 1, n_sub_x + 1), optional
+        Where to write the grid.
+
+    Returns
+    -------
+    ndarray of float, shape (n_sub_y + 1, n_sub_x + 1)
+        The grid; ``out`` if given.
+    """
     m = active_corner_mask(valid)
     if out is None:
         out = np.empty(m.shape)
@@ -211,17 +342,45 @@ def corners_to_grid(vec, valid, fill: float = 0.0, out=None) -> np.ndarray:
 
 
 def grid_to_corners(grid, valid) -> np.ndarray:
-    """Gather the active corners of an (n_sub_y + 1, n_sub_x + 1) grid into a (n_act,) vector (row-major)."""
+    """Gather the active corners of a corner grid into a vector (row-major).
+
+    Parameters
+    ----------
+    grid : array_like, shape (n_sub_y + 1, n_sub_x + 1)
+        Corner grid (OPD in metres).
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+
+    Returns
+    -------
+    ndarray, shape (n_act,)
+        The active corners' values.
+    """
     return np.asarray(grid)[active_corner_mask(valid)]
 
 
 def circular_valid_mask(n_sub: int, obscuration: float = 0.0, min_fill: float = 0.5, oversample: int = 8) -> np.ndarray:
-    """Valid sub-apertures of a circular (annular) pupil inscribed in n_sub × n_sub sub-apertures.
+    """Return the valid sub-apertures of a circular (annular) pupil inscribed in n_sub × n_sub.
 
     A sub-aperture is valid when the fraction of its area inside the annulus obscuration·R ≤ r ≤ R
     (R = n_sub/2 sub-aperture pitches) is ≥ ``min_fill``, estimated on oversample² points per
-    sub-aperture. Returns bool (n_sub, n_sub). A convenience for tests and benches; the WFS owns the
-    authoritative mask.
+    sub-aperture. A convenience for tests and benches; the WFS owns the authoritative mask.
+
+    Parameters
+    ----------
+    n_sub : int
+        Sub-apertures across the pupil.
+    obscuration : float, default 0.0
+        Central obscuration as a fraction of the pupil diameter.
+    min_fill : float, default 0.5
+        Smallest illuminated fraction of a valid sub-aperture's area.
+    oversample : int, default 8
+        Sample points per sub-aperture and axis.
+
+    Returns
+    -------
+    ndarray of bool, shape (n_sub, n_sub)
+        The valid mask.
     """
     q = (np.arange(n_sub * oversample) + 0.5) / oversample - n_sub / 2.0
     r = np.hypot(q[:, None], q[None, :])

@@ -19,7 +19,27 @@ __all__ = ["svd_interaction_matrix", "control_matrix_tsvd", "control_matrix_tikh
 
 
 def svd_interaction_matrix(D):
-    """Thin SVD of D (n_slopes, n_commands): (U (n_slopes, k), sv (k,) descending, Vt (k, n_commands)), k = min(shape)."""
+    """Compute the thin SVD of an interaction matrix.
+
+    Parameters
+    ----------
+    D : array_like of float, shape (n_slopes, n_commands)
+        Interaction matrix, slopes (rad) per unit command (m).
+
+    Returns
+    -------
+    U : ndarray of float, shape (n_slopes, k)
+        Left singular vectors, k = min(n_slopes, n_commands).
+    sv : ndarray of float, shape (k,)
+        Singular values, descending (D's units).
+    Vt : ndarray of float, shape (k, n_commands)
+        Right singular vectors.
+
+    Raises
+    ------
+    ValueError
+        If ``D`` is not 2-D.
+    """
     D = np.asarray(D, dtype=float)
     if D.ndim != 2:
         raise ValueError("D must be 2-D (n_slopes, n_commands)")
@@ -31,14 +51,35 @@ def _svd(D, svd):
 
 
 def control_matrix_tsvd(D, n_truncate: int | None = None, rcond: float | None = None, svd=None):
-    """Truncated-SVD pseudo-inverse R = V_k diag(1/s_k) U_kᵀ.
+    """Compute the truncated-SVD pseudo-inverse R = V_k diag(1/s_k) U_kᵀ.
 
-    ``D``: (n_slopes, n_commands). ``n_truncate``: drop this many of the *smallest* singular values
-    (of the min(n_slopes, n_commands) there are). ``rcond``: also drop those with s < rcond·s_max.
-    Both given → both rules apply (the stricter wins). Neither → drop only s < max(D.shape)·eps·s_max
-    (numerical rank, as numpy.linalg.pinv). Returns ``(R, n_kept)``: R (n_commands, n_slopes) and the
-    number of singular values kept. On the kept subspace D·R·D = D (exactly, to rounding, when
-    nothing above the threshold is dropped) and R·D = V_k V_kᵀ, the projector onto the kept modes.
+    Both ``n_truncate`` and ``rcond`` given → both rules apply (the stricter wins). Neither → drop
+    only s < max(D.shape)·eps·s_max (numerical rank, as numpy.linalg.pinv). On the kept subspace
+    D·R·D = D (exactly, to rounding, when nothing above the threshold is dropped) and R·D = V_k V_kᵀ,
+    the projector onto the kept modes.
+
+    Parameters
+    ----------
+    D : array_like of float, shape (n_slopes, n_commands)
+        Interaction matrix, slopes (rad) per unit command (m).
+    n_truncate : int, optional
+        Drop this many of the *smallest* singular values (of the min(n_slopes, n_commands) there are).
+    rcond : float, optional
+        Also drop the singular values s < rcond·s_max (dimensionless, relative).
+    svd : tuple of ndarray, optional
+        Precomputed thin SVD ``(U, sv, Vt)`` of D, from :func:`svd_interaction_matrix`.
+
+    Returns
+    -------
+    R : ndarray of float, shape (n_commands, n_slopes)
+        Control matrix, m/rad.
+    n_kept : int
+        Number of singular values kept.
+
+    Raises
+    ------
+    ValueError
+        If ``n_truncate`` is outside [0, min(n_slopes, n_commands)].
     """
     U, sv, Vt = _svd(D, svd)
     k = sv.size
@@ -61,11 +102,30 @@ def control_matrix_tsvd(D, n_truncate: int | None = None, rcond: float | None = 
 
 
 def control_matrix_tikhonov(D, alpha: float, svd=None) -> np.ndarray:
-    """Tikhonov (ridge) control matrix R = (DᵀD + λ² I)⁻¹ Dᵀ with λ = alpha·s_max (alpha dimensionless, relative).
+    """Compute the Tikhonov (ridge) control matrix R = (DᵀD + λ² I)⁻¹ Dᵀ with λ = alpha·s_max.
 
-    ``D``: (n_slopes, n_commands). Computed from the SVD as V diag(s/(s² + λ²)) Uᵀ (numerically
-    stable; modes with s ≫ λ are inverted as 1/s, those with s ≪ λ are damped as s/λ²). Returns
-    R (n_commands, n_slopes). alpha = 0 gives the pseudo-inverse (zero singular values → 0).
+    Computed from the SVD as V diag(s/(s² + λ²)) Uᵀ (numerically stable; modes with s ≫ λ are
+    inverted as 1/s, those with s ≪ λ are damped as s/λ²).
+
+    Parameters
+    ----------
+    D : array_like of float, shape (n_slopes, n_commands)
+        Interaction matrix, slopes (rad) per unit command (m).
+    alpha : float
+        Regularisation, dimensionless, relative to s_max; 0 gives the pseudo-inverse (zero
+        singular values → 0).
+    svd : tuple of ndarray, optional
+        Precomputed thin SVD ``(U, sv, Vt)`` of D, from :func:`svd_interaction_matrix`.
+
+    Returns
+    -------
+    ndarray of float, shape (n_commands, n_slopes)
+        Control matrix R, m/rad.
+
+    Raises
+    ------
+    ValueError
+        If ``alpha`` < 0.
     """
     if alpha < 0:
         raise ValueError("alpha must be ≥ 0")
@@ -77,14 +137,30 @@ def control_matrix_tikhonov(D, alpha: float, svd=None) -> np.ndarray:
 
 
 def interaction_matrix_report(D, rconds=(1e-1, 1e-2, 1e-3, 1e-4, 1e-6), svd=None, weak_column=1e-3) -> dict:
-    """Cheap quality report of an interaction matrix D (n_slopes, n_commands).
+    """Make a cheap quality report of an interaction matrix.
 
-    Returns a dict: ``shape``; ``singular_values`` (k,) descending (D's units); ``s_max``, ``s_min``;
-    ``condition_number`` s_max/s_min (inf if s_min = 0); ``numerical_rank`` (s > max(shape)·eps·s_max);
-    ``rank_at_rcond`` {rcond: number of s ≥ rcond·s_max}; ``column_norms`` (n_commands,) (actuator
-    response, slope units per command unit) and ``weak_actuators`` (indices with column norm below
-    ``weak_column`` × median: dead / unseen actuators); ``dead_slopes`` (rows with zero response).
     Uses singular values only (no U, V) unless ``svd`` is given.
+
+    Parameters
+    ----------
+    D : array_like of float, shape (n_slopes, n_commands)
+        Interaction matrix, slopes (rad) per unit command (m).
+    rconds : sequence of float, default (1e-1, 1e-2, 1e-3, 1e-4, 1e-6)
+        Relative thresholds at which to count the singular values (``rank_at_rcond``).
+    svd : tuple of ndarray, optional
+        Precomputed thin SVD ``(U, sv, Vt)`` of D, from :func:`svd_interaction_matrix`.
+    weak_column : float, default 1e-3
+        A column whose norm is below ``weak_column`` × the median column norm is a weak actuator.
+
+    Returns
+    -------
+    dict
+        ``shape``; ``singular_values`` (k,) descending (D's units); ``s_max``, ``s_min``;
+        ``condition_number`` s_max/s_min (inf if s_min = 0); ``numerical_rank``
+        (s > max(shape)·eps·s_max); ``rank_at_rcond`` {rcond: number of s ≥ rcond·s_max};
+        ``column_norms`` (n_commands,) (actuator response, slope units per command unit) and
+        ``weak_actuators`` (indices with column norm below ``weak_column`` × median: dead / unseen
+        actuators); ``dead_slopes`` (rows with zero response).
     """
     D = np.asarray(D, dtype=float)
     sv = np.linalg.svd(D, compute_uv=False) if svd is None else svd[1]

@@ -62,9 +62,19 @@ __all__ = ["SORReconstructor", "default_omega"]
 
 
 def default_omega(n_sub: int) -> float:
-    """Default over-relaxation factor for n_sub sub-apertures across (dimensionless).
+    """Return the default over-relaxation factor for n_sub sub-apertures across.
 
     2/(1 + sin(π/(n_sub + 1))) clipped to [1.5, 1.99]: 1.69 at 16, 1.86 at 40, 1.95 at 128, 1.976 at 256.
+
+    Parameters
+    ----------
+    n_sub : int
+        Sub-apertures across the pupil.
+
+    Returns
+    -------
+    float
+        The over-relaxation factor ω (dimensionless).
     """
     return float(min(1.99, max(1.5, 2.0 / (1.0 + math.sin(math.pi / (n_sub + 1))))))
 
@@ -72,23 +82,43 @@ def default_omega(n_sub: int) -> float:
 class SORReconstructor:
     """Fried-geometry least-squares phase by red-black (row-parity) SOR with warm start.
 
+    ``reconstruct(s)`` maps slopes (2·n_valid,) in rad to corner OPD (n_act,) in m (active corners,
+    row-major), null space removed. All work arrays are allocated once here.
+
     Parameters
     ----------
-    valid : bool (n_sub_y, n_sub_x) sub-aperture mask.
-    d : sub-aperture pitch, m.
-    omega : over-relaxation factor in (0, 2); default :func:`default_omega` of max(n_sub_y, n_sub_x).
-    n_iter : sweeps per call in fixed-count mode (closed loop: a few, e.g. 5–20). ``None``: tolerance mode.
-    tol : tolerance mode stopping rule, relative normal-equation residual ‖b − Lφ‖/‖b‖ (checked every
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+    d : float
+        Sub-aperture pitch in metres.
+    omega : float, optional
+        Over-relaxation factor in (0, 2); default :func:`default_omega` of max(n_sub_y, n_sub_x).
+    n_iter : int, optional
+        Sweeps per call in fixed-count mode (closed loop: a few, e.g. 5–20). ``None``: tolerance mode.
+    tol : float, default 1e-6
+        Tolerance mode stopping rule, relative normal-equation residual ‖b − Lφ‖/‖b‖ (checked every
         ``check_every`` sweeps, costs ≈ one sweep). Ignored when ``n_iter`` is set.
-    max_iter : cap on sweeps in tolerance mode; default 20·n_sub + 200.
-    warm_start : start each call from the previous solution (True) or from zero.
-    warm_scale : the previous solution is multiplied by this before use (1: open loop; 1 − gain in a
-        closed loop with few sweeps per frame — see the module docstring).
+    max_iter : int, optional
+        Cap on sweeps in tolerance mode; default 20·n_sub + 200.
+    check_every : int, default 10
+        Sweeps between residual checks in tolerance mode (at least 1).
+    warm_start : bool, default True
+        Start each call from the previous solution (True) or from zero.
+    warm_scale : float, default 1.0
+        The previous solution is multiplied by this before use (1: open loop; 1 − gain in a closed
+        loop with few sweeps per frame — see the module docstring).
 
-    ``reconstruct(s)`` maps slopes (2·n_valid,) in rad to corner OPD (n_act,) in m (active corners,
-    row-major), null space removed. After a call ``last_iterations`` holds the sweeps done and
-    ``last_residual`` the relative residual (NaN in fixed-count mode, where it is not computed).
-    All work arrays are allocated once here.
+    Attributes
+    ----------
+    last_iterations : int
+        Sweeps done by the last call.
+    last_residual : float
+        Relative residual after the last call (NaN in fixed-count mode, where it is not computed).
+
+    Raises
+    ------
+    ValueError
+        If ``d`` ≤ 0 or ``omega`` is outside (0, 2).
     """
 
     def __init__(
@@ -174,7 +204,13 @@ class SORReconstructor:
         self._P.fill(0.0)
 
     def set_state(self, phi) -> None:
-        """Set the warm-start state from a corner vector (n_act,) in m."""
+        """Set the warm-start state from a corner vector.
+
+        Parameters
+        ----------
+        phi : array_like of float, shape (n_act,)
+            Corner OPD in metres.
+        """
         self._P.ravel()[self._flat] = phi
 
     @property
@@ -184,7 +220,23 @@ class SORReconstructor:
 
     # ------------------------------------------------------------------ maths
     def rhs(self, slopes) -> np.ndarray:
-        """Fill and return the right-hand side grid b = 2d²·Gᵀs, (n_sub_y + 1, n_sub_x + 1), m (internal buffer)."""
+        """Fill and return the right-hand side grid b = 2d²·Gᵀs.
+
+        Parameters
+        ----------
+        slopes : array_like of float, shape (2 * n_valid,)
+            Slopes in rad, [sx..., sy...].
+
+        Returns
+        -------
+        ndarray of float, shape (n_sub_y + 1, n_sub_x + 1)
+            b in metres (an internal buffer).
+
+        Raises
+        ------
+        ValueError
+            If ``slopes`` has the wrong shape.
+        """
         s = np.asarray(slopes, dtype=float)
         nv = self.n_valid
         if s.shape != (2 * nv,):
@@ -220,7 +272,13 @@ class SORReconstructor:
             c["centre"] += acc
 
     def residual_norm(self) -> float:
-        """Relative residual ‖b − Lφ‖/‖b‖ of the current state against the current rhs (dimensionless)."""
+        """Return the relative residual ‖b − Lφ‖/‖b‖ of the current state against the current rhs.
+
+        Returns
+        -------
+        float
+            The residual, dimensionless (0 when b = 0).
+        """
         P, R = self._P, self._R
         np.multiply(self._w_se, P[2:, 2:], out=R)
         T = self._R2
@@ -235,12 +293,28 @@ class SORReconstructor:
     def reconstruct(
         self, slopes, n_iter: int | None = None, tol: float | None = None, warm_start: bool | None = None, out=None
     ) -> np.ndarray:
-        """Least-squares Fried phase from slopes.
+        """Compute the least-squares Fried phase from slopes.
 
-        ``slopes``: (2·n_valid,) rad, [sx..., sy...]. ``n_iter``/``tol``/``warm_start`` override the
-        constructor's for this call (``n_iter`` set → exactly that many sweeps, no residual check).
-        Returns (n_act,) corner OPD in m with the null space (piston, waffle, islands) removed, in
-        ``out`` if given, else in an internal buffer that the next call overwrites (copy it to keep it).
+        ``n_iter``/``tol``/``warm_start`` override the constructor's for this call.
+
+        Parameters
+        ----------
+        slopes : array_like of float, shape (2 * n_valid,)
+            Slopes in rad, [sx..., sy...].
+        n_iter : int, optional
+            Exactly that many sweeps, no residual check.
+        tol : float, optional
+            Relative residual at which tolerance mode stops (dimensionless).
+        warm_start : bool, optional
+            Start from the previous solution.
+        out : ndarray of float, shape (n_act,), optional
+            Where to write the result; by default an internal buffer that the next call overwrites
+            (copy it to keep it).
+
+        Returns
+        -------
+        ndarray of float, shape (n_act,)
+            Corner OPD in metres with the null space (piston, waffle, islands) removed; ``out`` if given.
         """
         n_iter = self.n_iter if n_iter is None else n_iter
         tol = self.tol if tol is None else tol

@@ -59,10 +59,27 @@ __all__ = ["SparseLSReconstructor", "penalty_operator"]
 
 
 def penalty_operator(valid, d: float, kind: str) -> sp.csr_matrix:
-    """Regularisation operator L, csr (n_rows, n_act), rows in slope units (1/m acting on OPD in m).
+    """Build the regularisation operator L, rows in slope units (1/m acting on OPD in m).
 
-    ``kind="waffle"``: (n_valid, n_act), row = (φ_tl − φ_tr − φ_bl + φ_br)/(2d) per valid cell.
-    ``kind="laplacian"``: (n_interior, n_act), row = (Σ₄ φ_nb − 4 φ_c)/d per active corner with 4 active neighbours.
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+    d : float
+        Sub-aperture pitch in metres.
+    kind : {"waffle", "laplacian"}
+        ``"waffle"``: one row (φ_tl − φ_tr − φ_bl + φ_br)/(2d) per valid cell. ``"laplacian"``: one
+        row (Σ₄ φ_nb − 4 φ_c)/d per active corner with 4 active neighbours.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix, shape (n_rows, n_act)
+        L, with n_rows = n_valid ("waffle") or n_interior ("laplacian").
+
+    Raises
+    ------
+    ValueError
+        If ``kind`` is neither.
     """
     import scipy.sparse as sp
 
@@ -93,20 +110,54 @@ def penalty_operator(valid, d: float, kind: str) -> sp.csr_matrix:
 class SparseLSReconstructor:
     """Sparse (regularised) least-squares Fried reconstructor; see the module docstring.
 
-    Parameters
-    ----------
-    valid : bool (n_sub_y, n_sub_x); d : pitch, m.
-    penalty : None (exact min-norm LS, default), "waffle" or "laplacian".
-    eps : dimensionless penalty weight ε (ignored when penalty is None).
-    method : "splu" (default: factorise once, two triangular solves per frame) or "cg".
-    tol : CG relative residual tolerance; maxiter : CG cap (default 10·n_act).
-    warm_start : CG starts from the previous solution.
-    preconditioner : None or "jacobi" (CG only).
-
     ``reconstruct(s)``: slopes (2·n_valid,) rad, or (2·n_valid, k) for k frames at once (splu), →
     corner OPD (n_act,) / (n_act, k) in m, unseen modes removed (zero mean per component).
-    Attributes: ``G`` (csr), ``A`` (csr), ``n_act``, ``n_valid``, ``factor_nnz``, ``factor_bytes``
-    (splu), ``last_iterations`` (CG), ``build_seconds``.
+
+    Parameters
+    ----------
+    valid : array_like of bool, shape (n_sub_y, n_sub_x)
+        Sub-aperture mask.
+    d : float
+        Sub-aperture pitch in metres.
+    penalty : {None, "waffle", "laplacian"}, default None
+        None: exact min-norm LS.
+    eps : float, default 0.0
+        Dimensionless penalty weight ε (ignored when penalty is None).
+    method : {"splu", "cg"}, default "splu"
+        "splu": factorise once, two triangular solves per frame; "cg": conjugate gradients.
+    tol : float, default 1e-8
+        CG relative residual tolerance.
+    maxiter : int, optional
+        CG cap on iterations (default 10·n_act).
+    warm_start : bool, default True
+        CG starts from the previous solution.
+    preconditioner : {None, "jacobi"}, default None
+        CG only.
+
+    Attributes
+    ----------
+    G : scipy.sparse.csr_matrix, shape (2 * n_valid, n_act)
+        The Fried slope operator (1/m).
+    A : scipy.sparse.csr_matrix, shape (n_act, n_act)
+        The normal matrix GᵀG + ε LᵀL.
+    n_act : int
+        Number of active corners.
+    n_valid : int
+        Number of valid sub-apertures.
+    factor_nnz : int
+        Non-zeros of L + U (splu; 0 for CG).
+    factor_bytes : int
+        Memory of the factor in bytes (splu; 0 for CG).
+    last_iterations : int
+        CG iterations of the last call (1 for splu).
+    build_seconds : float
+        Set-up time in seconds.
+
+    Raises
+    ------
+    ValueError
+        If ``d`` ≤ 0, ``method``, ``penalty`` or ``preconditioner`` is not one of the values above,
+        or the penalty leaves more unseen modes than A has components on this pupil.
     """
 
     def __init__(
@@ -201,10 +252,25 @@ class SparseLSReconstructor:
         self._x.fill(0.0)
 
     def reconstruct(self, slopes, out=None) -> np.ndarray:
-        """Corner OPD (n_act,) m [or (n_act, k)] from slopes (2·n_valid,) rad [or (2·n_valid, k)]; unseen modes removed.
+        """Reconstruct corner OPD from slopes, unseen modes removed.
 
-        Returns ``out`` if given; else a new array for 2-D input, an internal buffer (overwritten next
-        call) for 1-D input.
+        Parameters
+        ----------
+        slopes : array_like of float, shape (2 * n_valid,) or (2 * n_valid, k)
+            Slopes in rad, [sx..., sy...], one column per frame for 2-D input.
+        out : ndarray of float, shape (n_act,) or (n_act, k), optional
+            Where to write the result.
+
+        Returns
+        -------
+        ndarray of float, shape (n_act,) or (n_act, k)
+            Corner OPD in metres; ``out`` if given, else a new array for 2-D input, an internal
+            buffer (overwritten next call) for 1-D input.
+
+        Raises
+        ------
+        ValueError
+            If ``slopes`` has the wrong shape.
         """
         import scipy.sparse.linalg as spla
 

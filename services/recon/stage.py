@@ -1,6 +1,7 @@
 """Reconstructor / controller service: slopes of any number of WFSs -> commands of any number of DMs.
 
-Methods
+The methods:
+
 - ``mvm``: an interaction matrix D (slopes per unit command, all WFSs × all DMs) measured by push-pull
   **through the running services** in a calibration phase before the loop (atmosphere off, noise off,
   the same WFS implementation the loop uses), cached on disk under a key of every parameter that affects
@@ -39,6 +40,47 @@ from aosim.services.recon.sparse_ls import SparseLSReconstructor
 
 @dataclasses.dataclass
 class ReconParams:
+    """Parameters of the reconstructor service (manifest keys).
+
+    Parameters
+    ----------
+    method : {"mvm", "sor", "sparse_ls", "ftr"}, default "mvm"
+        Reconstruction: measured interaction matrix, SOR, sparse least squares or Fourier transform.
+    inversion : {"tsvd", "tikhonov"}, default "tsvd"
+        mvm: how the control matrix is made.
+    rcond : float, default 0.05
+        tsvd: drop singular values below rcond × s_max (0.05 drops piston and the waffle-like modes a
+        Fried SH hardly sees); 0: plain least squares (the pseudo-inverse, only the numerically null
+        singular values dropped, as numpy.linalg.pinv). In [0, 1).
+    tikhonov_alpha : float, default 1e-2
+        tikhonov: α relative to s_max (dimensionless, > 0).
+    gain : float, default 0.5
+        Integrator gain in [0, 2), dimensionless; 0: open loop (commands stay 0).
+    leak : float, default 0.0
+        Integrator leak per frame, in [0, 1).
+    delay_frames : int, default 0
+        Extra pure delay in frames on top of the loop's one frame (0–100).
+    poke_amplitude : float, default 5e-8
+        Push-pull amplitude in command units (m; rad for tip-tilt).
+    poke_spacing : int, default 0
+        Zonal: 0 pokes one actuator at a time; N >= 4 pokes every N-th actuator at once and keeps
+        slopes within N/2 sub-apertures.
+    imat_cache : bool, default True
+        Reuse a measured interaction matrix when nothing that affects it changed.
+    cache_dir : str, default ""
+        Cache directory; empty: $AOSIM_CACHE or ~/.cache/aosim.
+    sor_iterations : int, default 10
+        sor: sweeps per frame (warm-started).
+    sor_omega : float, default 0.0
+        sor: over-relaxation factor in [0, 2); 0 = automatic.
+    sparse_penalty : {"none", "waffle", "laplacian"}, default "none"
+        sparse_ls: regularisation penalty.
+    sparse_eps : float, default 0.0
+        sparse_ls: dimensionless penalty weight (≥ 0).
+    ftr_refine : int, default 0
+        ftr: refinement steps φ += FTR(s − Gφ) per frame (0: plain Fourier filter; at most 50).
+    """
+
     method: str = param("mvm", choices=("mvm", "sor", "sparse_ls", "ftr"))
     inversion: str = param("tsvd", choices=("tsvd", "tikhonov"), doc="mvm: control matrix")
     rcond: float = param(
@@ -72,15 +114,50 @@ class ReconParams:
     )
 
     def validate(self):
+        """Check the combinations the field constraints cannot express.
+
+        Raises
+        ------
+        ParamError
+            If ``poke_spacing`` is 1, 2 or 3 (it would mix neighbouring responses).
+        """
         if self.poke_spacing and self.poke_spacing < 4:
             raise ParamError(f"poke_spacing: {self.poke_spacing} would mix neighbouring responses; use 0 or >= 4")
 
 
 def cache_dir(p: ReconParams) -> Path:
+    """Return the directory of the interaction-matrix cache.
+
+    Parameters
+    ----------
+    p : ReconParams
+        The service's parameters (``cache_dir``).
+
+    Returns
+    -------
+    Path
+        ``p.cache_dir``, else $AOSIM_CACHE, else ~/.cache/aosim.
+    """
     return Path(p.cache_dir or os.environ.get("AOSIM_CACHE") or Path.home() / ".cache" / "aosim")
 
 
 def calibration_key(p: ReconParams, slope_specs, dm_specs) -> str:
+    """Return the cache key of an interaction matrix: a hash of everything that affects it.
+
+    Parameters
+    ----------
+    p : ReconParams
+        The service's parameters (``poke_amplitude``, ``poke_spacing``).
+    slope_specs : list of PortSpec
+        Specs of the slope inputs, one per WFS.
+    dm_specs : list of PortSpec
+        Specs of the DM state inputs, one per DM.
+
+    Returns
+    -------
+    str
+        A 24-character content key.
+    """
     parts = [[SlopesMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in slope_specs]
     parts += [[DMStateMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in dm_specs]
     parts.append([p.poke_amplitude, p.poke_spacing, "push-pull-v1"])
@@ -88,7 +165,20 @@ def calibration_key(p: ReconParams, slope_specs, dm_specs) -> str:
 
 
 def poke_patterns(p: ReconParams, dm_specs) -> list[np.ndarray]:
-    """Lists of command indices poked together (over the concatenated command vector)."""
+    """Return the lists of command indices poked together (over the concatenated command vector).
+
+    Parameters
+    ----------
+    p : ReconParams
+        The service's parameters (``poke_spacing``).
+    dm_specs : list of PortSpec
+        Specs of the DM state inputs, one per DM, in command-vector order.
+
+    Returns
+    -------
+    list of ndarray of int
+        One array of command indices per push-pull pattern.
+    """
     patterns, offset = [], 0
     for spec in dm_specs:
         dm, n = DMStateMeta.from_meta(spec.meta), spec.shape[0]
@@ -107,7 +197,17 @@ def poke_patterns(p: ReconParams, dm_specs) -> list[np.ndarray]:
 
 
 class Reconstructor(Stage):
-    """Interaction-matrix (TSVD/Tikhonov), SOR or sparse least-squares reconstruction + integrator."""
+    """Interaction-matrix (TSVD/Tikhonov), SOR or sparse least-squares reconstruction + integrator.
+
+    Parameters
+    ----------
+    name : str
+        The service's name in the manifest.
+    params : ReconParams
+        The service's parameters.
+    run : RunInfo
+        Run-wide settings.
+    """
 
     inputs = {
         "slopes": In(many=True, default=("wfs.slopes",)),
@@ -299,7 +399,14 @@ class Reconstructor(Stage):
     live_params = ("gain", "leak")
 
     def control_arrays(self) -> dict:
-        """Arrays a control client may read and replace between iterations."""
+        """Return the arrays a control client may read and replace between iterations.
+
+        Returns
+        -------
+        dict of str to ndarray
+            ``commands`` (n_commands,) float32 in metres, and ``control_matrix`` R
+            (n_commands, n_slopes) float32 in m/rad once made (mvm).
+        """
         out = {"commands": self.commands}
         if self.R is not None:
             out["control_matrix"] = self.R
@@ -315,10 +422,17 @@ class Reconstructor(Stage):
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
-        """The commands (m), the integrator (commands, delay line, counters), the calibration as
-        far as it went (interaction matrix D, the last push's slopes, the control matrix R once
-        made, and what the summary reports of it) and a warm-started solver's last solution. The
-        calibration is restored, not measured again: a resume after it skips the SVD."""
+        """Return what a resumed run needs: commands, integrator, calibration, solver warm start.
+
+        The calibration is restored, not measured again: a resume after it skips the SVD.
+
+        Returns
+        -------
+        dict
+            The commands (m), the integrator (commands, delay line, counters), the calibration as
+            far as it went (interaction matrix D, the last push's slopes, the control matrix R once
+            made, and what the summary reports of it) and a warm-started solver's last solution.
+        """
         ig = self.integrator
         out = {
             "commands": self.commands,
@@ -343,8 +457,11 @@ class Reconstructor(Stage):
         return out
 
     def _solver_warm_state(self):
-        """The array a warm-started solver carries from frame to frame (SOR: its padded phase
-        grid; sparse least squares: its last solution), or None (FTR, MVM: nothing carried)."""
+        """Return the array a warm-started solver carries from frame to frame, or None.
+
+        SOR: its padded phase grid; sparse least squares: its last solution; None for FTR and MVM
+        (nothing carried).
+        """
         for attr in ("_P", "_x"):
             if self.solver is not None and isinstance(getattr(self.solver, attr, None), np.ndarray):
                 return getattr(self.solver, attr)
