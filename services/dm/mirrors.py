@@ -63,8 +63,23 @@ class _Stroke:
         self.saturated[:] = False
 
     def clip(self, cmd) -> np.ndarray:
-        """Commands clipped to ±stroke, float32 (n_commands,) (an internal buffer, valid until the
-        next call); updates ``saturated``, ``n_saturated`` and ``total_saturations``."""
+        """Clip commands to ±stroke; update ``saturated``, ``n_saturated`` and ``total_saturations``.
+
+        Parameters
+        ----------
+        cmd : array_like of float, n_commands values
+            Commands (metres; radians for the tip-tilt mirror); any shape with n_commands elements.
+
+        Returns
+        -------
+        ndarray of float32, shape (n_commands,)
+            The clipped commands (an internal buffer, valid until the next call).
+
+        Raises
+        ------
+        ValueError
+            If ``cmd`` has the wrong number of elements or a non-finite value.
+        """
         c = np.asarray(cmd)
         if c.shape != self._cmd.shape:
             c = c.reshape(-1)
@@ -104,9 +119,11 @@ def _fried_corners(cells: np.ndarray) -> np.ndarray:
 
 
 def _overlapping_cells(pos: np.ndarray, diameter_m: float, obstruction: float) -> np.ndarray:
-    """(N−1, N−1) bool: cells [pos_b, pos_b+1] × [pos_a, pos_a+1] (m) whose open square overlaps
-    the annulus ε·D/2 < r < D/2 (closest point inside the outer circle, farthest point outside
-    the obstruction)."""
+    """Return the (N−1, N−1) bool mask of cells whose open square overlaps the clear annulus.
+
+    Cell (a, b) is [pos_b, pos_b+1] × [pos_a, pos_a+1] (m); the annulus is ε·D/2 < r < D/2
+    (closest point inside the outer circle, farthest point outside the obstruction).
+    """
     lo, hi = pos[:-1], pos[1:]
     near = np.where((lo < 0) & (hi > 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))  # (N−1,)
     far = np.maximum(np.abs(lo), np.abs(hi))
@@ -121,15 +138,62 @@ def _overlapping_cells(pos: np.ndarray, diameter_m: float, obstruction: float) -
 class ZonalDM(_Stroke):
     """Zonal deformable mirror with Gaussian influence functions in Fried geometry.
 
-    Geometry
-    --------
-    ``n_actuators`` N across (N = n_sub + 1 for an n_sub × n_sub Shack-Hartmann, actuators at
+    Parameters
+    ----------
+    n_actuators : int
+        Actuators N across (N = n_sub + 1 for an n_sub × n_sub Shack-Hartmann).
+    pitch_m : float
+        Actuator pitch d in metres.
+    coupling : float, default 0.15
+        Influence of an actuator at its 4 nearest neighbours, 0 < coupling < 1.
+    grid_px : int
+        Window size M in pixels.
+    pixel_scale_m : float
+        Window pixel scale in metres per pixel.
+    active : array_like of bool, shape (N, N), optional
+        Active actuators (see Notes).
+    valid_subapertures : array_like of bool, shape (N − 1, N − 1), optional
+        Valid sub-apertures whose corners are the active actuators (see Notes).
+    pupil_diameter_m : float, optional
+        Pupil diameter D in metres, for the active actuators (see Notes).
+    obstruction : float, default 0.0
+        Central obstruction ε as a fraction of D.
+    stroke_m : float, default inf
+        ±limit on each command, metres.
+    influence : {"gaussian"}, default "gaussian"
+        Influence function (the only one implemented).
+    truncation : float, default 1e-10
+        1-D influence factors below this are set to 0.
+    method : {"auto", "dense", "banded"}, default "auto"
+        How ``surface`` evaluates S (see Notes).
+
+    Attributes
+    ----------
+    active : ndarray of bool, shape (N, N)
+        The active actuators (read-only).
+    n_commands : int
+        Number of active actuators.
+    actuator_indices : ndarray of int, shape (n_commands, 2)
+        (row a, column b) of each command's actuator.
+    actuator_positions_m : ndarray of float64, shape (n_commands, 2)
+        Actuator (x, y) in metres relative to the axis.
+    actuator_pixels : ndarray of float64, shape (n_commands, 2)
+        Actuator (column, row) in window pixel coordinates.
+
+    Raises
+    ------
+    ValueError
+        If N < 1, ``pitch_m`` or ``pixel_scale_m`` ≤ 0, ``coupling`` is outside (0, 1),
+        ``influence`` or ``method`` is unknown, or a mask has the wrong shape.
+
+    Notes
+    -----
+    Geometry: ``n_actuators`` N across (N = n_sub + 1 for an n_sub × n_sub Shack-Hartmann, actuators at
     the sub-aperture corners), pitch d = ``pitch_m``. Actuator (a, b) (a = row ↔ y, b = column ↔ x,
     0 … N−1) sits at x_b = (b − (N−1)/2)·d, y_a = (a − (N−1)/2)·d metres from the axis, i.e. at
     window pixel coordinate (column, row) = (c + x_b/px, c + y_a/px), c = (M−1)/2.
 
-    Influence function (``influence="gaussian"``, the only one implemented)
-    -----------------------------------------------------------------------
+    Influence function (``influence="gaussian"``, the only one implemented):
     IF(x, y) = exp(ln(coupling)·((x − x_b)² + (y − y_a)²)/d²): 1 at its own actuator,
     ``coupling`` at the 4 nearest neighbours (distance d), coupling² at the diagonal ones,
     1/e half-width d/√(−ln coupling) (0.72 d for coupling 0.15). It is separable,
@@ -146,9 +210,7 @@ class ZonalDM(_Stroke):
     ``"auto"`` picks banded for N > 48. No sparse M² × N influence matrix is needed for
     ``surface``; :meth:`influence_matrix` builds one (CSR) for fitting small systems.
 
-    Active actuators
-    ----------------
-    ``active`` (N, N) bool, if given; else, with ``valid_subapertures`` ((N−1, N−1) bool), the
+    Active actuators: ``active`` (N, N) bool, if given; else, with ``valid_subapertures`` ((N−1, N−1) bool), the
     corners of every valid sub-aperture; else, with ``pupil_diameter_m`` D, the corners of every
     actuator cell (d × d square between 4 actuators, i.e. a Fried sub-aperture) that overlaps the
     clear annulus ε·D/2 < r < D/2 at all (``obstruction`` ε); else all N².
@@ -158,11 +220,6 @@ class ZonalDM(_Stroke):
     Commands are the strokes of the active actuators in row-major (a, b) order: metres of OPD,
     float (n_commands,); the surface at an actuator is its command plus the neighbours'
     crosstalk (e.g. + coupling · Σ 4-neighbours + coupling² · Σ diagonals).
-
-    Parameters: n_actuators (int), pitch_m (m), coupling (0 < c < 1), grid_px M (int),
-    pixel_scale_m (m/pixel), active / valid_subapertures / pupil_diameter_m / obstruction as
-    above, stroke_m (m, ±limit on each command, default inf), influence ("gaussian"),
-    truncation (float), method ("auto" | "dense" | "banded").
     """
 
     def __init__(
@@ -272,20 +329,53 @@ class ZonalDM(_Stroke):
 
     # ------------------------------------------------------------------ commands
     def command_grid(self, cmd) -> np.ndarray:
-        """(N, N) float32 actuator grid (row a ↔ y, column b ↔ x) of a command vector, 0 at inactive."""
+        """Scatter a command vector onto the actuator grid (row a ↔ y, column b ↔ x).
+
+        Parameters
+        ----------
+        cmd : array_like of float, shape (n_commands,)
+            Commands in metres.
+
+        Returns
+        -------
+        ndarray of float32, shape (N, N)
+            The actuator grid, 0 at inactive actuators.
+        """
         grid = np.zeros((self.n_actuators, self.n_actuators), dtype=np.float32)
         grid.reshape(-1)[self._flat_active] = np.asarray(cmd, dtype=np.float32).reshape(-1)
         return grid
 
     def commands_from_grid(self, grid) -> np.ndarray:
-        """(n_commands,) float32 commands read from an (N, N) actuator grid (inactive ignored)."""
+        """Read the commands from an actuator grid (inactive actuators ignored).
+
+        Parameters
+        ----------
+        grid : array_like of float, shape (N, N)
+            Actuator grid in metres.
+
+        Returns
+        -------
+        ndarray of float32, shape (n_commands,)
+            The commands (a copy).
+        """
         return np.asarray(grid, dtype=np.float32).reshape(-1)[self._flat_active].copy()
 
     # ------------------------------------------------------------------ surface
     def surface(self, cmd, out: np.ndarray | None = None) -> np.ndarray:
-        """Mirror OPD Σ_i c_i IF_i, float32 (M, M), metres, for commands ``cmd`` (n_commands,)
-        in metres (clipped to ±stroke_m first). ``out``: optional C-contiguous float32 (M, M);
-        with it nothing of size M² is allocated."""
+        """Compute the mirror OPD Σ_i c_i IF_i.
+
+        Parameters
+        ----------
+        cmd : array_like of float, shape (n_commands,)
+            Commands in metres (clipped to ±stroke_m first).
+        out : ndarray of float32, shape (M, M), optional
+            C-contiguous; with it nothing of size M² is allocated.
+
+        Returns
+        -------
+        ndarray of float32, shape (M, M)
+            The surface, metres of OPD; ``out`` if given.
+        """
         out = self._check_out(out, self.grid_px)
         c = self.clip(cmd)
         self._C.reshape(-1)[self._flat_active] = c
@@ -302,15 +392,39 @@ class ZonalDM(_Stroke):
         return out
 
     def influence_function(self, i: int) -> np.ndarray:
-        """IF of command ``i`` on the window, float64 (M, M), dimensionless (1 at the actuator),
-        evaluated in closed form without truncation."""
+        """Evaluate the influence function of one command on the window, in closed form.
+
+        No truncation.
+
+        Parameters
+        ----------
+        i : int
+            Command index, in [0, n_commands).
+
+        Returns
+        -------
+        ndarray of float64, shape (M, M)
+            IF_i, dimensionless (1 at the actuator).
+        """
         x0, y0 = self.actuator_positions_m[int(i)]
         u = _window_coords(self.grid_px, self.pixel_scale_m)
         return np.exp(self._k * ((u[None, :] - x0) ** 2 + (u[:, None] - y0) ** 2))
 
     def surface_explicit(self, cmd) -> np.ndarray:
-        """Reference Σ_i c_i IF_i with each IF evaluated in full 2-D (float64 sums, no truncation,
-        no stroke clipping), returned as float32 (M, M) metres. Slow (n_commands·M²): tests only."""
+        """Compute the reference surface Σ_i c_i IF_i with each IF evaluated in full 2-D.
+
+        float64 sums, no truncation, no stroke clipping. Slow (n_commands·M²): tests only.
+
+        Parameters
+        ----------
+        cmd : array_like of float, shape (n_commands,)
+            Commands in metres.
+
+        Returns
+        -------
+        ndarray of float32, shape (M, M)
+            The surface, metres of OPD.
+        """
         cmd = np.asarray(cmd, dtype=np.float64).reshape(-1)
         acc = np.zeros((self.grid_px, self.grid_px))
         for i in np.flatnonzero(cmd):
@@ -318,10 +432,22 @@ class ZonalDM(_Stroke):
         return acc.astype(np.float32)
 
     def influence_matrix(self, dtype=np.float32) -> scipy.sparse.csr_matrix:
-        """Sparse influence matrix H, CSR (M², n_commands): column i is IF_i flattened row-major
-        (pixel index i_row·M + i_col), truncated like :meth:`surface`. H @ cmd = surface(cmd)
-        (flattened, stroke ignored). Memory ≈ 8·n_commands·(support)² bytes (support ≈ 7 d / px
-        pixels for coupling 0.15): fine for ≲ 100 × 100 actuators on ≲ 500 px, not for 257² on 4200²."""
+        """Build the sparse influence matrix H, truncated like :meth:`surface`.
+
+        H @ cmd = surface(cmd) (flattened, stroke ignored). Memory ≈ 8·n_commands·(support)² bytes
+        (support ≈ 7 d / px pixels for coupling 0.15): fine for ≲ 100 × 100 actuators on ≲ 500 px,
+        not for 257² on 4200².
+
+        Parameters
+        ----------
+        dtype : numpy dtype, default numpy.float32
+            dtype of the entries.
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix, shape (M * M, n_commands)
+            Column i is IF_i flattened row-major (pixel index i_row·M + i_col), dimensionless.
+        """
         import scipy.sparse
 
         m = self.grid_px
@@ -341,12 +467,31 @@ class ZonalDM(_Stroke):
 
     # ------------------------------------------------------------------ fitting
     def fitting_matrix(self, pupil, rcond: float = 1e-6) -> np.ndarray:
-        """Least-squares fitting operator R, float64 (n_commands, n_pupil_pixels): for an OPD
-        sampled on the pixels where ``pupil`` (M, M) > 0 (row-major order), c = R @ opd minimises
-        Σ_pupil (opd − surface(c))². Pseudo-inverse of the pupil-restricted influence matrix via
-        the eigendecomposition of HᵀH, eigenvalues below rcond·max discarded (rcond on HᵀH,
-        i.e. √rcond on the singular values: actuators that barely see the pupil get no command
-        rather than a huge one). Cached for the last (pupil, rcond)."""
+        """Build the least-squares fitting operator R: c = R @ opd minimises Σ_pupil (opd − surface(c))².
+
+        Pseudo-inverse of the pupil-restricted influence matrix via the eigendecomposition of HᵀH,
+        eigenvalues below rcond·max discarded (rcond on HᵀH, i.e. √rcond on the singular values:
+        actuators that barely see the pupil get no command rather than a huge one). Cached for the
+        last (pupil, rcond).
+
+        Parameters
+        ----------
+        pupil : array_like, shape (M, M)
+            The fit uses the pixels where ``pupil`` > 0.
+        rcond : float, default 1e-6
+            Relative eigenvalue cut-off on HᵀH.
+
+        Returns
+        -------
+        ndarray of float64, shape (n_commands, n_pupil_pixels)
+            R, metres of command per metre of OPD, for an OPD sampled on the pupil pixels
+            (row-major order).
+
+        Raises
+        ------
+        ValueError
+            If ``pupil`` is not (M, M).
+        """
         mask = np.asarray(pupil) > 0
         if mask.shape != (self.grid_px, self.grid_px):
             raise ValueError(f"pupil must be ({self.grid_px}, {self.grid_px}), got {mask.shape}")
@@ -363,10 +508,25 @@ class ZonalDM(_Stroke):
         return R
 
     def fit(self, opd_m, pupil, rcond: float = 1e-6) -> np.ndarray:
-        """Least-squares commands (m, float64 (n_commands,)) whose surface best matches ``opd_m``
-        ((M, M), metres) over the pixels where ``pupil`` > 0. Pure LS: the OPD's piston is fitted
-        too (a Gaussian-IF mirror makes piston only approximately: subtract the pupil mean first
-        when the OPD carries a large piston). Not clipped to the stroke."""
+        """Fit the commands whose surface best matches an OPD over a pupil (least squares).
+
+        Pure LS: the OPD's piston is fitted too (a Gaussian-IF mirror makes piston only
+        approximately: subtract the pupil mean first when the OPD carries a large piston).
+
+        Parameters
+        ----------
+        opd_m : array_like of float, shape (M, M)
+            The OPD to fit, metres.
+        pupil : array_like, shape (M, M)
+            The fit uses the pixels where ``pupil`` > 0.
+        rcond : float, default 1e-6
+            Relative eigenvalue cut-off, as in :meth:`fitting_matrix`.
+
+        Returns
+        -------
+        ndarray of float64, shape (n_commands,)
+            Commands in metres, not clipped to the stroke.
+        """
         mask = np.asarray(pupil) > 0
         R = self.fitting_matrix(mask, rcond)
         return R @ np.asarray(opd_m, dtype=np.float64)[mask]
@@ -374,15 +534,44 @@ class ZonalDM(_Stroke):
 
 # ============================================================================ modal
 class ModalDM(_Stroke):
-    """Modal mirror: Zernike modes j = first_mode … first_mode + n_modes − 1 (Noll order and
-    normalisation, :mod:`aosim.optics.zernike`) over a pupil of diameter ``diameter_m`` (m)
-    centred in the (M, M) window at pixel ((M−1)/2, (M−1)/2), zero outside ρ ≤ 1 (and inside
-    ρ < ``obstruction``).
+    """Modal mirror: Zernike modes j = first_mode … first_mode + n_modes − 1.
+
+    Noll order and normalisation (:mod:`aosim.optics.zernike`), over a pupil of diameter
+    ``diameter_m`` (m) centred in the (M, M) window at pixel ((M−1)/2, (M−1)/2), zero outside
+    ρ ≤ 1 (and inside ρ < ``obstruction``).
 
     Commands: mode coefficients, metres of rms OPD over the (continuous) pupil disc, float
-    (n_modes,); surface = Σ a_j Z_j, float32 (M, M) metres. Stroke: ±stroke_m on each
-    coefficient (default inf). The modes are stored only on the N_p pupil pixels
-    (n_modes·N_p float32 values: e.g. 100 modes on a 4200-px pupil would need 5.5 GB).
+    (n_modes,); surface = Σ a_j Z_j, float32 (M, M) metres. The modes are stored only on the N_p
+    pupil pixels (n_modes·N_p float32 values: e.g. 100 modes on a 4200-px pupil would need 5.5 GB).
+
+    Parameters
+    ----------
+    n_modes : int
+        Number of modes (≥ 1).
+    grid_px : int
+        Window size M in pixels.
+    pixel_scale_m : float
+        Window pixel scale in metres per pixel.
+    diameter_m : float
+        Pupil diameter in metres.
+    first_mode : int, default 1
+        Noll index of the first mode.
+    obstruction : float, default 0.0
+        Central obstruction as a fraction of the diameter.
+    stroke_m : float, default inf
+        ±limit on each coefficient, metres rms OPD.
+
+    Attributes
+    ----------
+    modes : ndarray of int, shape (n_modes,)
+        Noll indices of the commands.
+    mask : ndarray of bool, shape (M, M)
+        Pixels where the modes are defined.
+
+    Raises
+    ------
+    ValueError
+        If ``n_modes`` < 1 or the pupil covers no pixel of the window.
     """
 
     def __init__(
@@ -431,14 +620,32 @@ class ModalDM(_Stroke):
         return self._limit
 
     def basis(self) -> np.ndarray:
-        """The modes as float32 (n_modes, M, M), dimensionless, zero outside the pupil (allocates)."""
+        """Return the modes on the window (allocates).
+
+        Returns
+        -------
+        ndarray of float32, shape (n_modes, M, M)
+            The modes, dimensionless, zero outside the pupil.
+        """
         out = np.zeros((self.n_modes, self.grid_px * self.grid_px), dtype=np.float32)
         out[:, self._idx] = self._Z
         return out.reshape(self.n_modes, self.grid_px, self.grid_px)
 
     def surface(self, coeffs, out: np.ndarray | None = None) -> np.ndarray:
-        """Σ_j a_j Z_j, float32 (M, M), metres; ``coeffs`` (n_modes,) in metres rms OPD (clipped
-        to ±stroke_m). ``out``: optional C-contiguous float32 (M, M)."""
+        """Compute the mirror OPD Σ_j a_j Z_j.
+
+        Parameters
+        ----------
+        coeffs : array_like of float, shape (n_modes,)
+            Mode coefficients in metres rms OPD (clipped to ±stroke_m).
+        out : ndarray of float32, shape (M, M), optional
+            C-contiguous; with it nothing of size M² is allocated.
+
+        Returns
+        -------
+        ndarray of float32, shape (M, M)
+            The surface, metres of OPD; ``out`` if given.
+        """
         out = self._check_out(out, self.grid_px)
         c = self.clip(coeffs)
         np.dot(c, self._Z, out=self._vals)
@@ -447,11 +654,29 @@ class ModalDM(_Stroke):
         return out
 
     def project(self, opd_m, pupil=None) -> np.ndarray:
-        """Least-squares mode coefficients, float64 (n_modes,), metres rms, of ``opd_m`` ((M, M),
-        metres) over the pixels where ``pupil`` (M, M) > 0 (default: the modes' own disc). The
-        fit minimises Σ_pupil (opd − Σ a_j Z_j)² on the sampled pixels (the sampled modes are not
-        exactly orthonormal); pupil pixels outside the modes' disc, where every mode is 0, only
-        add to the residual. The pseudo-inverse is cached for the last pupil."""
+        """Fit the mode coefficients of an OPD over a pupil (least squares).
+
+        The fit minimises Σ_pupil (opd − Σ a_j Z_j)² on the sampled pixels (the sampled modes are
+        not exactly orthonormal); pupil pixels outside the modes' disc, where every mode is 0, only
+        add to the residual. The pseudo-inverse is cached for the last pupil.
+
+        Parameters
+        ----------
+        opd_m : array_like of float, shape (M, M)
+            The OPD to fit, metres.
+        pupil : array_like, shape (M, M), optional
+            The fit uses the pixels where ``pupil`` > 0 (default: the modes' own disc).
+
+        Returns
+        -------
+        ndarray of float64, shape (n_modes,)
+            Mode coefficients, metres rms OPD.
+
+        Raises
+        ------
+        ValueError
+            If ``pupil`` is not (M, M).
+        """
         mask = self.mask if pupil is None else (np.asarray(pupil) > 0)
         if mask.shape != (self.grid_px, self.grid_px):
             raise ValueError(f"pupil must be ({self.grid_px}, {self.grid_px}), got {mask.shape}")
@@ -468,13 +693,23 @@ class ModalDM(_Stroke):
 
 # ============================================================================ tip-tilt
 class TipTiltMirror(_Stroke):
-    """Flat steering mirror: commands [θx, θy] are OPD-gradient angles in **radians**
-    (wavefront tilt = angle the beam is steered by), float (2,).
+    """Flat steering mirror: commands [θx, θy], float (2,), are OPD-gradient angles in **radians**.
 
-    surface(x, y) = θx·x + θy·y metres over the whole (M, M) window (a plane, not masked to the
+    The wavefront tilt is the angle the beam is steered by. surface(x, y) = θx·x + θy·y metres over the whole (M, M) window (a plane, not masked to the
     pupil; zero at the window centre (M−1)/2), x, y in metres as in the module docstring.
     Equivalent Zernike coefficients over the pupil of diameter D = ``diameter_m``:
-    a_2 = θx·D/4, a_3 = θy·D/4 (m rms), since Z_2 = 4x/D. Stroke: ±stroke_rad on each axis.
+    a_2 = θx·D/4, a_3 = θy·D/4 (m rms), since Z_2 = 4x/D.
+
+    Parameters
+    ----------
+    grid_px : int
+        Window size M in pixels.
+    pixel_scale_m : float
+        Window pixel scale in metres per pixel.
+    diameter_m : float
+        Pupil diameter D in metres.
+    stroke_rad : float, default inf
+        ±limit on each axis, radians.
     """
 
     n_commands = 2
@@ -496,16 +731,52 @@ class TipTiltMirror(_Stroke):
     stroke_m = stroke_rad  # uniform attribute name across mirrors (value in radians here)
 
     def angles_from_zernike(self, a2_m: float, a3_m: float) -> np.ndarray:
-        """[θx, θy] (rad) of Zernike tip/tilt coefficients a_2, a_3 (m rms OPD): θ = 4a/D."""
+        """Convert Zernike tip/tilt coefficients to tilt angles: θ = 4a/D.
+
+        Parameters
+        ----------
+        a2_m : float
+            Zernike tip coefficient a_2, metres rms OPD.
+        a3_m : float
+            Zernike tilt coefficient a_3, metres rms OPD.
+
+        Returns
+        -------
+        ndarray of float64, shape (2,)
+            [θx, θy] in radians.
+        """
         return np.array([a2_m, a3_m], dtype=np.float64) * 4.0 / self.diameter_m
 
     def zernike_from_angles(self, theta_rad) -> np.ndarray:
-        """[a_2, a_3] (m rms OPD) of tilt angles [θx, θy] (rad): a = θ·D/4."""
+        """Convert tilt angles to Zernike tip/tilt coefficients: a = θ·D/4.
+
+        Parameters
+        ----------
+        theta_rad : array_like of float, shape (2,)
+            [θx, θy] in radians.
+
+        Returns
+        -------
+        ndarray of float64, shape (2,)
+            [a_2, a_3] in metres rms OPD.
+        """
         return np.asarray(theta_rad, dtype=np.float64).reshape(2) * self.diameter_m / 4.0
 
     def surface(self, theta_rad, out: np.ndarray | None = None) -> np.ndarray:
-        """θx·x + θy·y, float32 (M, M), metres, for ``theta_rad`` = [θx, θy] (rad, clipped to
-        ±stroke_rad). ``out``: optional C-contiguous float32 (M, M)."""
+        """Compute the mirror OPD θx·x + θy·y.
+
+        Parameters
+        ----------
+        theta_rad : array_like of float, shape (2,)
+            [θx, θy] in radians (clipped to ±stroke_rad).
+        out : ndarray of float32, shape (M, M), optional
+            C-contiguous; with it nothing of size M² is allocated.
+
+        Returns
+        -------
+        ndarray of float32, shape (M, M)
+            The surface, metres of OPD; ``out`` if given.
+        """
         out = self._check_out(out, self.grid_px)
         tx, ty = (float(v) for v in self.clip(theta_rad))
         np.multiply(self._u, np.float32(tx), out=self._ux)
@@ -514,8 +785,22 @@ class TipTiltMirror(_Stroke):
         return out
 
     def project(self, opd_m, pupil) -> np.ndarray:
-        """Least-squares [θx, θy] (rad) of ``opd_m`` ((M, M) metres) over pixels where ``pupil`` > 0,
-        fitting piston + θx·x + θy·y (piston discarded)."""
+        """Fit the tilt angles of an OPD over a pupil (least squares).
+
+        Fits piston + θx·x + θy·y; the piston is discarded.
+
+        Parameters
+        ----------
+        opd_m : array_like of float, shape (M, M)
+            The OPD to fit, metres.
+        pupil : array_like, shape (M, M)
+            The fit uses the pixels where ``pupil`` > 0.
+
+        Returns
+        -------
+        ndarray of float64, shape (2,)
+            [θx, θy] in radians.
+        """
         mask = np.asarray(pupil) > 0
         iy, ix = np.nonzero(mask)
         u = self._u.astype(np.float64)

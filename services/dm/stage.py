@@ -28,6 +28,36 @@ from aosim.services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
 
 @dataclasses.dataclass
 class DMParams:
+    """Parameters of the deformable-mirror service (manifest keys).
+
+    Parameters
+    ----------
+    telescope_diameter_m : float
+        Telescope diameter in metres (> 0).
+    pupil_pixels : int
+        Pupil sampling in pixels across (> 1).
+    kind : {"zonal", "modal", "tiptilt"}, default "zonal"
+        Mirror type.
+    altitude_m : float, default 0.0
+        Conjugate altitude in metres (≥ 0).
+    n_actuators : int, default 17
+        zonal: actuators across (Fried: sub-apertures + 1).
+    coupling : float, default 0.15
+        zonal: influence at the neighbouring actuator, in (0, 1).
+    active : {"valid_subaps", "pupil", "all"}, default "valid_subaps"
+        zonal: corners of valid sub-apertures, of cells touching the pupil, or all.
+    valid_threshold : float, default 0.5
+        zonal: as the WFS's, for 'valid_subaps'; in (0, 1].
+    n_modes : int, default 54
+        modal: Zernike modes.
+    first_mode : int, default 2
+        modal: first Noll index (2: skip piston).
+    stroke_m : float, default inf
+        Command limit ±stroke, metres (radians for tiptilt).
+    field_radius_arcsec : float, default 0.0
+        Field radius in arcsec the surface must cover at altitude.
+    """
+
     telescope_diameter_m: float = param(units="m", gt=0.0)
     pupil_pixels: int = param(units="px", gt=1)
     kind: str = param("zonal", choices=("zonal", "modal", "tiptilt"))
@@ -46,6 +76,14 @@ class DMParams:
     field_radius_arcsec: float = param(0.0, units="arcsec", ge=0.0, doc="field the surface must cover at altitude")
 
     def validate(self):
+        """Check the combinations the field constraints cannot express.
+
+        Raises
+        ------
+        ParamError
+            If a zonal mirror with ``active = "valid_subaps"`` has n_actuators − 1 sub-apertures that
+            do not tile the pupil's pixels.
+        """
         if self.kind == "zonal" and self.pupil_pixels % (self.n_actuators - 1) and self.active == "valid_subaps":
             raise ParamError(
                 f"n_actuators: {self.n_actuators - 1} sub-apertures (Fried geometry) do not tile "
@@ -53,6 +91,13 @@ class DMParams:
             )
 
     def window_pixels(self) -> int:
+        """Return the surface window's size: the pupil plus the field's shift at altitude and a margin.
+
+        Returns
+        -------
+        int
+            Window size M in pixels (the surface is (1, M, M)).
+        """
         pixel = self.telescope_diameter_m / self.pupil_pixels
         shift = self.altitude_m * self.field_radius_arcsec * ARCSEC / pixel
         return int(self.pupil_pixels + 2 * math.ceil(shift) + 4)
@@ -76,7 +121,17 @@ def _build(p: DMParams):
 
 
 class DeformableMirror(Stage):
-    """Zonal (Fried geometry, Gaussian influence functions), modal (Zernike) or tip-tilt mirror."""
+    """Zonal (Fried geometry, Gaussian influence functions), modal (Zernike) or tip-tilt mirror.
+
+    Parameters
+    ----------
+    name : str
+        The service's name in the manifest.
+    params : DMParams
+        The service's parameters.
+    run : RunInfo
+        Run-wide settings.
+    """
 
     inputs = {"commands": In(optional=True, default="recon.commands", needs_spec=False)}
     outputs = {"surface": Out(units="m"), "state": Out(units="m")}
@@ -165,7 +220,13 @@ class DeformableMirror(Stage):
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
-        """Applied commands, the live offset, the surface (m) and the saturation counters."""
+        """Return what a resumed run needs.
+
+        Returns
+        -------
+        dict
+            Applied commands, the live offset, the surface (m) and the saturation counters.
+        """
         return {
             "applied": self.applied,
             "offset": self.offset,

@@ -34,7 +34,17 @@ __all__ = ["ShackHartmannParams", "ShackHartmannWFS"]
 
 
 class ShackHartmannWFS(Stage):
-    """Shack-Hartmann sensor with diffraction spots on an exact detector grid."""
+    """Shack-Hartmann sensor with diffraction spots on an exact detector grid.
+
+    Parameters
+    ----------
+    name : str
+        The service's name in the manifest.
+    params : ShackHartmannParams
+        The service's parameters.
+    run : RunInfo
+        Run-wide settings.
+    """
 
     inputs = sh.INPUTS
     outputs = sh.OUTPUTS
@@ -97,9 +107,18 @@ class ShackHartmannWFS(Stage):
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
-        """The noise generators (one per row of sub-apertures) and the slope reference (rad, a
-        control client may have changed it); the optics, LGS elongation included, are rebuilt
-        identically by ``setup``, and every other buffer is rewritten by each ``step``."""
+        """Return what a resumed run needs: the noise generators and the slope reference.
+
+        The optics, LGS elongation included, are rebuilt identically by ``setup``, and every other
+        buffer is rewritten by each ``step``.
+
+        Returns
+        -------
+        dict
+            ``rng``: the states of the noise generators (one per row of sub-apertures);
+            ``reference``: the slope reference, float32 (2·n_valid,) rad (a control client may
+            have changed it).
+        """
         return {"rng": [g.bit_generator.state for g in self.rng], "reference": self.sensor.reference}
 
     def restore(self, state: dict) -> None:
