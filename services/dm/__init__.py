@@ -1,5 +1,5 @@
 """services/dm: deformable mirrors — zonal (Fried geometry), modal (Zernike), tip-tilt (stage: DeformableMirror)."""
 
-from aosim.services.dm.stage import DeformableMirror, DMParams
+from .stage import DeformableMirror, DMParams
 
 __all__ = ["DeformableMirror", "DMParams"]

@@ -294,7 +294,7 @@ class ZonalDM(_Stroke):
         self._T = np.empty((n, m), dtype=np.float32)  # C · B_xᵀ
         self._blocks = self._row_blocks() if self.method == "banded" else None
         self._init_stroke(self.n_commands, stroke_m)
-        self._fit_cache = None
+        self._fit_cache: tuple[tuple[bytes, float], np.ndarray] | None = None  # ((pupil, rcond), R)
 
     @property
     def stroke_m(self) -> float:
@@ -428,7 +428,7 @@ class ZonalDM(_Stroke):
         cmd = np.asarray(cmd, dtype=np.float64).reshape(-1)
         acc = np.zeros((self.grid_px, self.grid_px))
         for i in np.flatnonzero(cmd):
-            acc += cmd[i] * self.influence_function(i)
+            acc += cmd[i] * self.influence_function(int(i))
         return acc.astype(np.float32)
 
     def influence_matrix(self, dtype=np.float32) -> scipy.sparse.csr_matrix:
@@ -612,7 +612,7 @@ class ModalDM(_Stroke):
             self._Z[k] = zernike_polynomial(int(j), c[ix], c[iy])
         self._vals = np.empty(self._idx.size, dtype=np.float32)
         self._init_stroke(self.n_modes, stroke_m)
-        self._proj_cache = None
+        self._proj_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None  # (pupil, pinv, mask)
 
     @property
     def stroke_m(self) -> float:

@@ -22,8 +22,8 @@ from aosim.optics.subapertures import valid_subapertures
 from aosim.optics.units import ARCSEC
 from aosim.ports import CommandsMeta, DMStateMeta, InfluenceMeta, content_key
 from aosim.compose.params import param, to_plain
-from aosim.stage import In, Out, Output, PortSpec, Stage
-from aosim.services.dm.mirrors import ModalDM, TipTiltMirror, ZonalDM
+from aosim.stage import In, InputFrame, Out, Output, PortSpec, Stage
+from .mirrors import ModalDM, TipTiltMirror, ZonalDM
 
 
 @dataclasses.dataclass
@@ -192,7 +192,9 @@ class DeformableMirror(Stage):
             raise ParamError(f"dm {self.name}: {b - a} commands sent, the mirror has {self.dm.n_commands}")
         return slice(a, b)
 
-    def step(self, k, commands):
+    # the runtime calls step(k, **inputs) with one keyword per declared input port: naming them here
+    # narrows Stage.step's **inputs, which mypy reports as an override it cannot prove safe
+    def step(self, k: int, commands: InputFrame | None) -> dict[str, np.ndarray | Output]:  # type: ignore[override]
         if commands is None:
             self.applied[...] = 0.0
         else:

@@ -271,9 +271,13 @@ class _ZeroCurlHoles:
             h = hidx[ci, cj]
             m = midx[ci, cj]
             sel = h >= 0
-            rows_h.append(r[sel]), cols_h.append(h[sel] + comp * self.n_hole), vals_h.append(np.full(sel.sum(), w))
+            rows_h.append(r[sel])
+            cols_h.append(h[sel] + comp * self.n_hole)
+            vals_h.append(np.full(sel.sum(), w))
             sel = m >= 0
-            rows_m.append(r[sel]), cols_m.append(m[sel] + comp * nm), vals_m.append(np.full(sel.sum(), w))
+            rows_m.append(r[sel])
+            cols_m.append(m[sel] + comp * nm)
+            vals_m.append(np.full(sel.sum(), w))
         cat = np.concatenate
         Ch = sp.csr_matrix((cat(vals_h), (cat(rows_h), cat(cols_h))), shape=(bi.size, 2 * self.n_hole))
         self._Cm = sp.csr_matrix((cat(vals_m), (cat(rows_m), cat(cols_m))), shape=(bi.size, 2 * nm))

@@ -23,19 +23,29 @@ import dataclasses
 import os
 import tempfile
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 
 from aosim.errors import ParamError
 from aosim.ports import CommandsMeta, DMStateMeta, SlopesMeta, content_key
 from aosim.compose.params import param
-from aosim.stage import In, Out, Output, PortSpec, Stage
-from aosim.services.recon.controller import Integrator
-from aosim.services.recon.ftr import FTRReconstructor
-from aosim.services.recon.geometry import active_corner_mask
-from aosim.services.recon.matrices import control_matrix_tikhonov, control_matrix_tsvd
-from aosim.services.recon.sor import SORReconstructor
-from aosim.services.recon.sparse_ls import SparseLSReconstructor
+from aosim.stage import In, InputFrame, Out, Output, PortSpec, Stage
+from .controller import Integrator
+from .ftr import FTRReconstructor
+from .geometry import active_corner_mask
+from .matrices import control_matrix_tikhonov, control_matrix_tsvd
+from .sor import SORReconstructor
+from .sparse_ls import SparseLSReconstructor
+
+_T = TypeVar("_T")
+
+
+def _required(value: _T | None, port: str, field: str) -> _T:
+    """Return a metadata field the reconstructor needs, or raise naming the input and the field."""
+    if value is None:
+        raise ParamError(f"{port}: the input's metadata has no {field!r}")
+    return value
 
 
 @dataclasses.dataclass
@@ -158,7 +168,7 @@ def calibration_key(p: ReconParams, slope_specs, dm_specs) -> str:
     str
         A 24-character content key.
     """
-    parts = [[SlopesMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in slope_specs]
+    parts: list[list[Any]] = [[SlopesMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in slope_specs]
     parts += [[DMStateMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in dm_specs]
     parts.append([p.poke_amplitude, p.poke_spacing, "push-pull-v1"])
     return content_key(parts, length=24)
@@ -183,7 +193,7 @@ def poke_patterns(p: ReconParams, dm_specs) -> list[np.ndarray]:
     for spec in dm_specs:
         dm, n = DMStateMeta.from_meta(spec.meta), spec.shape[0]
         if p.poke_spacing and dm.dm_kind == "zonal":
-            rows, cols = np.nonzero(dm.active)
+            rows, cols = np.nonzero(_required(dm.active, "dm_state", "active"))
             s = p.poke_spacing
             for a in range(s):
                 for b in range(s):
@@ -231,13 +241,16 @@ class Reconstructor(Stage):
         slopes, dms = cls._specs(input_specs)
         slices, offset = {}, 0
         for s in dms:
-            slices[DMStateMeta.from_meta(s.meta).producer] = (offset, offset + s.shape[0])
+            slices[_required(DMStateMeta.from_meta(s.meta).producer, "dm_state", "producer")] = (
+                offset,
+                offset + s.shape[0],
+            )
             offset += s.shape[0]
         if params.method in ("sor", "sparse_ls", "ftr"):
             if len(slopes) != 1 or len(dms) != 1 or DMStateMeta.from_meta(dms[0].meta).dm_kind != "zonal":
                 raise ParamError(f"method: {params.method} reconstructs one WFS onto one zonal Fried DM")
-            corners = active_corner_mask(SlopesMeta.from_meta(slopes[0].meta).valid)
-            active = DMStateMeta.from_meta(dms[0].meta).active
+            corners = active_corner_mask(_required(SlopesMeta.from_meta(slopes[0].meta).valid, "slopes", "valid"))
+            active = _required(DMStateMeta.from_meta(dms[0].meta).active, "dm_state", "active")
             if corners.shape != active.shape or not np.array_equal(corners, active):
                 raise ParamError(
                     f"method: {params.method} needs the DM's active actuators at the corners of the "
@@ -267,7 +280,7 @@ class Reconstructor(Stage):
         self.cache_file = cache_dir(p) / f"imat-{self.key}.npz"
         self.report = {"method": p.method, "n_slopes": self.n_slopes, "n_commands": self.n_commands}
         self.R = None
-        self.solver = None
+        self.solver: SORReconstructor | FTRReconstructor | SparseLSReconstructor | None = None
         if p.method == "mvm":
             self.patterns = poke_patterns(p, self.dm_specs)
             if self.C == 0:
@@ -281,7 +294,7 @@ class Reconstructor(Stage):
                 self.report["interaction_matrix"] = f"measured in {self.C} iterations ({len(self.patterns)} patterns)"
         else:
             wfs = SlopesMeta.from_meta(self.slope_specs[0].meta)
-            valid, d = wfs.valid, wfs.subap_pitch_m
+            valid, d = _required(wfs.valid, "slopes", "valid"), wfs.subap_pitch_m
             if p.method == "sor":
                 # warm start scaled by (1 − gain): the next error is what the integrator left
                 # (stable from one sweep; derived for no extra delay, plain warm start otherwise)
@@ -300,7 +313,8 @@ class Reconstructor(Stage):
                 )
             # the solver estimates the phase at the actuators; a flat command c makes flat_gain · c
             # there (the DM's own influence description): divide so the loop gain is what was asked
-            self.phase_to_command = 1.0 / DMStateMeta.from_meta(self.dm_specs[0].meta).influence.flat_gain
+            influence = _required(DMStateMeta.from_meta(self.dm_specs[0].meta).influence, "dm_state", "influence")
+            self.phase_to_command = 1.0 / influence.flat_gain
         self.integrator = Integrator(self.n_commands, p.gain, p.leak, p.delay_frames)
 
     def _slope_windows(self):
@@ -308,7 +322,7 @@ class Reconstructor(Stage):
         owner = []
         offset_s = 0
         for s in self.slope_specs:
-            vi = np.argwhere(SlopesMeta.from_meta(s.meta).valid)  # (n_valid, 2) [i, j]
+            vi = np.argwhere(_required(SlopesMeta.from_meta(s.meta).valid, "slopes", "valid"))  # (n_valid, 2) [i, j]
             centres = vi + 0.5  # in sub-aperture units
             owner.append((offset_s, centres))
             offset_s += s.shape[0]
@@ -319,7 +333,9 @@ class Reconstructor(Stage):
         for spec in self.dm_specs:
             n = spec.shape[0]
             if index < offset + n:
-                a, b = np.argwhere(DMStateMeta.from_meta(spec.meta).active)[index - offset]
+                a, b = np.argwhere(_required(DMStateMeta.from_meta(spec.meta).active, "dm_state", "active"))[
+                    index - offset
+                ]
                 return np.array([a, b], dtype=float)  # corner (a, b) in sub-aperture units
             offset += n
         raise IndexError(index)
@@ -334,9 +350,11 @@ class Reconstructor(Stage):
             self.D[:, pattern[0]] = response
             return
         radius = self.params.poke_spacing / 2
+        windows = self._windows
+        assert windows is not None  # patterns of several actuators come only with poke_spacing, which set them
         for act in pattern:
             pos = self._actuator_position(act)
-            for offset_s, centres in self._windows:
+            for offset_s, centres in windows:
                 n = centres.shape[0]
                 near = np.max(np.abs(centres - pos), axis=1) <= radius
                 self.D[offset_s : offset_s + n, act] = np.where(near, response[offset_s : offset_s + n], 0.0)
@@ -373,10 +391,14 @@ class Reconstructor(Stage):
             offset += n
         return self.slopes
 
-    def _out(self):
+    def _out(self) -> dict[str, np.ndarray | Output]:
         return {"commands": Output(self.commands)}
 
-    def step(self, k, slopes, dm_state):
+    # the runtime calls step(k, **inputs) with one keyword per declared input port: naming them here
+    # narrows Stage.step's **inputs, which mypy reports as an override it cannot prove safe
+    def step(  # type: ignore[override]
+        self, k: int, slopes: list[InputFrame], dm_state: list[InputFrame]
+    ) -> dict[str, np.ndarray | Output]:
         s = self._gather(slopes)
         if k < self.C:  # calibration: push-pull pattern k, slopes of pattern k − 1
             if k >= 1:
@@ -392,6 +414,7 @@ class Reconstructor(Stage):
         if self.R is not None:
             delta = self.R @ s.astype(np.float32)
         else:
+            assert self.solver is not None  # R is None after calibration only for the solver methods
             delta = self.solver.reconstruct(s) * self.phase_to_command
         self.commands[...] = self.integrator.step(delta)
         return self._out()

@@ -1,5 +1,5 @@
 """services/wfs: Shack-Hartmann wavefront sensor (stage: ShackHartmannWFS)."""
 
-from aosim.services.wfs.stage import ShackHartmannParams, ShackHartmannWFS
+from .stage import ShackHartmannParams, ShackHartmannWFS
 
 __all__ = ["ShackHartmannParams", "ShackHartmannWFS"]

@@ -28,7 +28,7 @@ import numpy as np
 from aosim.optics import shack_hartmann_sensor as sh
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
 from aosim.ports import ImageMeta
-from aosim.stage import PortSpec, Stage
+from aosim.stage import InputFrame, Output, PortSpec, Stage
 
 __all__ = ["ShackHartmannParams", "ShackHartmannWFS"]
 
@@ -64,7 +64,9 @@ class ShackHartmannWFS(Stage):
     def shard_output_specs(cls, params, run, input_specs, shard):
         whole = cls.output_specs(params, run, input_specs)  # the footprint is checked as for the whole
         r0, r1 = sh.shard_rows(params, shard.count)[shard.index]
-        n_valid = int(sh.slopes_meta(params, "").valid[r0:r1].sum())
+        valid = sh.slopes_meta(params, "").valid
+        assert valid is not None  # the sensor's own metadata always carries its mask
+        n_valid = int(valid[r0:r1].sum())
         P, S = params.pixels_per_subap, params.n_subaps
         return {
             "slopes": PortSpec((2 * n_valid,), "float32", "rad", {"rows": [r0, r1], "n_valid": n_valid}),
@@ -89,18 +91,22 @@ class ShackHartmannWFS(Stage):
     def params_changed(self, path: str) -> None:
         self.parts.noise_changed()
 
-    def step(self, k, layers):
+    # the runtime calls step(k, **inputs) with one keyword per declared input port: naming them here
+    # narrows Stage.step's **inputs, which mypy reports as an override it cannot prove safe
+    def step(self, k: int, layers: list[InputFrame]) -> dict[str, np.ndarray | Output]:  # type: ignore[override]
         parts = self.parts
         opd = parts.path_opd(layers)
         noisy = self.params.noise and self.run.loop_index(k) >= 0
         parts.slopes[...] = self.sensor.measure(
             opd,
             detector=parts.detector if noisy else None,
-            rng=self.rng if noisy else None,
+            # a list of per-row Generators, which measure() accepts (ShackHartmann.expose) though
+            # aosim/optics/shack_hartmann.py annotates rng as one Generator: fix the annotation there
+            rng=self.rng if noisy else None,  # type: ignore[arg-type]
             flux=parts.flux,
             noise=noisy,
         )
-        out = {"slopes": parts.slopes}
+        out: dict[str, np.ndarray | Output] = {"slopes": parts.slopes}
         if k % self.outputs["spots"].every == 0:
             out["spots"] = self.sensor.mosaic(self.sensor.last_frame)
         return out
