@@ -1,6 +1,7 @@
 """Reconstructor / controller service: slopes of any number of WFSs -> commands of any number of DMs.
 
-Methods
+The methods:
+
 - ``mvm``: an interaction matrix D (slopes per unit command, all WFSs × all DMs) measured by push-pull
   **through the running services** in a calibration phase before the loop (atmosphere off, noise off,
   the same WFS implementation the loop uses), cached on disk under a key of every parameter that affects
@@ -22,23 +23,74 @@ import dataclasses
 import os
 import tempfile
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 
 from aosim.errors import ParamError
 from aosim.ports import CommandsMeta, DMStateMeta, SlopesMeta, content_key
 from aosim.compose.params import param
-from aosim.stage import In, Out, Output, PortSpec, Stage
-from aosim.services.recon.controller import Integrator
-from aosim.services.recon.ftr import FTRReconstructor
-from aosim.services.recon.geometry import active_corner_mask
-from aosim.services.recon.matrices import control_matrix_tikhonov, control_matrix_tsvd
-from aosim.services.recon.sor import SORReconstructor
-from aosim.services.recon.sparse_ls import SparseLSReconstructor
+from aosim.stage import In, InputFrame, Out, Output, PortSpec, Stage
+from .controller import Integrator
+from .ftr import FTRReconstructor
+from .geometry import active_corner_mask
+from .matrices import control_matrix_tikhonov, control_matrix_tsvd
+from .sor import SORReconstructor
+from .sparse_ls import SparseLSReconstructor
+
+_T = TypeVar("_T")
+
+
+def _required(value: _T | None, port: str, field: str) -> _T:
+    """Return a metadata field the reconstructor needs, or raise naming the input and the field."""
+    if value is None:
+        raise ParamError(f"{port}: the input's metadata has no {field!r}")
+    return value
 
 
 @dataclasses.dataclass
 class ReconParams:
+    """Parameters of the reconstructor service (manifest keys).
+
+    Parameters
+    ----------
+    method : {"mvm", "sor", "sparse_ls", "ftr"}, default "mvm"
+        Reconstruction: measured interaction matrix, SOR, sparse least squares or Fourier transform.
+    inversion : {"tsvd", "tikhonov"}, default "tsvd"
+        mvm: how the control matrix is made.
+    rcond : float, default 0.05
+        tsvd: drop singular values below rcond × s_max (0.05 drops piston and the waffle-like modes a
+        Fried SH hardly sees); 0: plain least squares (the pseudo-inverse, only the numerically null
+        singular values dropped, as numpy.linalg.pinv). In [0, 1).
+    tikhonov_alpha : float, default 1e-2
+        tikhonov: α relative to s_max (dimensionless, > 0).
+    gain : float, default 0.5
+        Integrator gain in [0, 2), dimensionless; 0: open loop (commands stay 0).
+    leak : float, default 0.0
+        Integrator leak per frame, in [0, 1).
+    delay_frames : int, default 0
+        Extra pure delay in frames on top of the loop's one frame (0–100).
+    poke_amplitude : float, default 5e-8
+        Push-pull amplitude in command units (m; rad for tip-tilt).
+    poke_spacing : int, default 0
+        Zonal: 0 pokes one actuator at a time; N >= 4 pokes every N-th actuator at once and keeps
+        slopes within N/2 sub-apertures.
+    imat_cache : bool, default True
+        Reuse a measured interaction matrix when nothing that affects it changed.
+    cache_dir : str, default ""
+        Cache directory; empty: $AOSIM_CACHE or ~/.cache/aosim.
+    sor_iterations : int, default 10
+        sor: sweeps per frame (warm-started).
+    sor_omega : float, default 0.0
+        sor: over-relaxation factor in [0, 2); 0 = automatic.
+    sparse_penalty : {"none", "waffle", "laplacian"}, default "none"
+        sparse_ls: regularisation penalty.
+    sparse_eps : float, default 0.0
+        sparse_ls: dimensionless penalty weight (≥ 0).
+    ftr_refine : int, default 0
+        ftr: refinement steps φ += FTR(s − Gφ) per frame (0: plain Fourier filter; at most 50).
+    """
+
     method: str = param("mvm", choices=("mvm", "sor", "sparse_ls", "ftr"))
     inversion: str = param("tsvd", choices=("tsvd", "tikhonov"), doc="mvm: control matrix")
     rcond: float = param(
@@ -72,28 +124,76 @@ class ReconParams:
     )
 
     def validate(self):
+        """Check the combinations the field constraints cannot express.
+
+        Raises
+        ------
+        ParamError
+            If ``poke_spacing`` is 1, 2 or 3 (it would mix neighbouring responses).
+        """
         if self.poke_spacing and self.poke_spacing < 4:
             raise ParamError(f"poke_spacing: {self.poke_spacing} would mix neighbouring responses; use 0 or >= 4")
 
 
 def cache_dir(p: ReconParams) -> Path:
+    """Return the directory of the interaction-matrix cache.
+
+    Parameters
+    ----------
+    p : ReconParams
+        The service's parameters (``cache_dir``).
+
+    Returns
+    -------
+    Path
+        ``p.cache_dir``, else $AOSIM_CACHE, else ~/.cache/aosim.
+    """
     return Path(p.cache_dir or os.environ.get("AOSIM_CACHE") or Path.home() / ".cache" / "aosim")
 
 
 def calibration_key(p: ReconParams, slope_specs, dm_specs) -> str:
-    parts = [[SlopesMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in slope_specs]
+    """Return the cache key of an interaction matrix: a hash of everything that affects it.
+
+    Parameters
+    ----------
+    p : ReconParams
+        The service's parameters (``poke_amplitude``, ``poke_spacing``).
+    slope_specs : list of PortSpec
+        Specs of the slope inputs, one per WFS.
+    dm_specs : list of PortSpec
+        Specs of the DM state inputs, one per DM.
+
+    Returns
+    -------
+    str
+        A 24-character content key.
+    """
+    parts: list[list[Any]] = [[SlopesMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in slope_specs]
     parts += [[DMStateMeta.from_meta(s.meta).calibration_key, list(s.shape)] for s in dm_specs]
     parts.append([p.poke_amplitude, p.poke_spacing, "push-pull-v1"])
     return content_key(parts, length=24)
 
 
 def poke_patterns(p: ReconParams, dm_specs) -> list[np.ndarray]:
-    """Lists of command indices poked together (over the concatenated command vector)."""
+    """Return the lists of command indices poked together (over the concatenated command vector).
+
+    Parameters
+    ----------
+    p : ReconParams
+        The service's parameters (``poke_spacing``).
+    dm_specs : list of PortSpec
+        Specs of the DM state inputs, one per DM, in command-vector order.
+
+    Returns
+    -------
+    list of ndarray of int
+        One array of command indices per push-pull pattern.
+    """
     patterns, offset = [], 0
     for spec in dm_specs:
         dm, n = DMStateMeta.from_meta(spec.meta), spec.shape[0]
         if p.poke_spacing and dm.dm_kind == "zonal":
-            rows, cols = np.nonzero(dm.active)
+            rows, cols = np.nonzero(_required(dm.active, "dm_state", "active"))
             s = p.poke_spacing
             for a in range(s):
                 for b in range(s):
@@ -107,7 +207,17 @@ def poke_patterns(p: ReconParams, dm_specs) -> list[np.ndarray]:
 
 
 class Reconstructor(Stage):
-    """Interaction-matrix (TSVD/Tikhonov), SOR or sparse least-squares reconstruction + integrator."""
+    """Interaction-matrix (TSVD/Tikhonov), SOR or sparse least-squares reconstruction + integrator.
+
+    Parameters
+    ----------
+    name : str
+        The service's name in the manifest.
+    params : ReconParams
+        The service's parameters.
+    run : RunInfo
+        Run-wide settings.
+    """
 
     inputs = {
         "slopes": In(many=True, default=("wfs.slopes",)),
@@ -131,13 +241,16 @@ class Reconstructor(Stage):
         slopes, dms = cls._specs(input_specs)
         slices, offset = {}, 0
         for s in dms:
-            slices[DMStateMeta.from_meta(s.meta).producer] = (offset, offset + s.shape[0])
+            slices[_required(DMStateMeta.from_meta(s.meta).producer, "dm_state", "producer")] = (
+                offset,
+                offset + s.shape[0],
+            )
             offset += s.shape[0]
         if params.method in ("sor", "sparse_ls", "ftr"):
             if len(slopes) != 1 or len(dms) != 1 or DMStateMeta.from_meta(dms[0].meta).dm_kind != "zonal":
                 raise ParamError(f"method: {params.method} reconstructs one WFS onto one zonal Fried DM")
-            corners = active_corner_mask(SlopesMeta.from_meta(slopes[0].meta).valid)
-            active = DMStateMeta.from_meta(dms[0].meta).active
+            corners = active_corner_mask(_required(SlopesMeta.from_meta(slopes[0].meta).valid, "slopes", "valid"))
+            active = _required(DMStateMeta.from_meta(dms[0].meta).active, "dm_state", "active")
             if corners.shape != active.shape or not np.array_equal(corners, active):
                 raise ParamError(
                     f"method: {params.method} needs the DM's active actuators at the corners of the "
@@ -167,7 +280,7 @@ class Reconstructor(Stage):
         self.cache_file = cache_dir(p) / f"imat-{self.key}.npz"
         self.report = {"method": p.method, "n_slopes": self.n_slopes, "n_commands": self.n_commands}
         self.R = None
-        self.solver = None
+        self.solver: SORReconstructor | FTRReconstructor | SparseLSReconstructor | None = None
         if p.method == "mvm":
             self.patterns = poke_patterns(p, self.dm_specs)
             if self.C == 0:
@@ -181,7 +294,7 @@ class Reconstructor(Stage):
                 self.report["interaction_matrix"] = f"measured in {self.C} iterations ({len(self.patterns)} patterns)"
         else:
             wfs = SlopesMeta.from_meta(self.slope_specs[0].meta)
-            valid, d = wfs.valid, wfs.subap_pitch_m
+            valid, d = _required(wfs.valid, "slopes", "valid"), wfs.subap_pitch_m
             if p.method == "sor":
                 # warm start scaled by (1 − gain): the next error is what the integrator left
                 # (stable from one sweep; derived for no extra delay, plain warm start otherwise)
@@ -200,7 +313,8 @@ class Reconstructor(Stage):
                 )
             # the solver estimates the phase at the actuators; a flat command c makes flat_gain · c
             # there (the DM's own influence description): divide so the loop gain is what was asked
-            self.phase_to_command = 1.0 / DMStateMeta.from_meta(self.dm_specs[0].meta).influence.flat_gain
+            influence = _required(DMStateMeta.from_meta(self.dm_specs[0].meta).influence, "dm_state", "influence")
+            self.phase_to_command = 1.0 / influence.flat_gain
         self.integrator = Integrator(self.n_commands, p.gain, p.leak, p.delay_frames)
 
     def _slope_windows(self):
@@ -208,7 +322,7 @@ class Reconstructor(Stage):
         owner = []
         offset_s = 0
         for s in self.slope_specs:
-            vi = np.argwhere(SlopesMeta.from_meta(s.meta).valid)  # (n_valid, 2) [i, j]
+            vi = np.argwhere(_required(SlopesMeta.from_meta(s.meta).valid, "slopes", "valid"))  # (n_valid, 2) [i, j]
             centres = vi + 0.5  # in sub-aperture units
             owner.append((offset_s, centres))
             offset_s += s.shape[0]
@@ -219,7 +333,9 @@ class Reconstructor(Stage):
         for spec in self.dm_specs:
             n = spec.shape[0]
             if index < offset + n:
-                a, b = np.argwhere(DMStateMeta.from_meta(spec.meta).active)[index - offset]
+                a, b = np.argwhere(_required(DMStateMeta.from_meta(spec.meta).active, "dm_state", "active"))[
+                    index - offset
+                ]
                 return np.array([a, b], dtype=float)  # corner (a, b) in sub-aperture units
             offset += n
         raise IndexError(index)
@@ -234,9 +350,11 @@ class Reconstructor(Stage):
             self.D[:, pattern[0]] = response
             return
         radius = self.params.poke_spacing / 2
+        windows = self._windows
+        assert windows is not None  # patterns of several actuators come only with poke_spacing, which set them
         for act in pattern:
             pos = self._actuator_position(act)
-            for offset_s, centres in self._windows:
+            for offset_s, centres in windows:
                 n = centres.shape[0]
                 near = np.max(np.abs(centres - pos), axis=1) <= radius
                 self.D[offset_s : offset_s + n, act] = np.where(near, response[offset_s : offset_s + n], 0.0)
@@ -273,10 +391,14 @@ class Reconstructor(Stage):
             offset += n
         return self.slopes
 
-    def _out(self):
+    def _out(self) -> dict[str, np.ndarray | Output]:
         return {"commands": Output(self.commands)}
 
-    def step(self, k, slopes, dm_state):
+    # the runtime calls step(k, **inputs) with one keyword per declared input port: naming them here
+    # narrows Stage.step's **inputs, which mypy reports as an override it cannot prove safe
+    def step(  # type: ignore[override]
+        self, k: int, slopes: list[InputFrame], dm_state: list[InputFrame]
+    ) -> dict[str, np.ndarray | Output]:
         s = self._gather(slopes)
         if k < self.C:  # calibration: push-pull pattern k, slopes of pattern k − 1
             if k >= 1:
@@ -292,6 +414,7 @@ class Reconstructor(Stage):
         if self.R is not None:
             delta = self.R @ s.astype(np.float32)
         else:
+            assert self.solver is not None  # R is None after calibration only for the solver methods
             delta = self.solver.reconstruct(s) * self.phase_to_command
         self.commands[...] = self.integrator.step(delta)
         return self._out()
@@ -299,7 +422,14 @@ class Reconstructor(Stage):
     live_params = ("gain", "leak")
 
     def control_arrays(self) -> dict:
-        """Arrays a control client may read and replace between iterations."""
+        """Return the arrays a control client may read and replace between iterations.
+
+        Returns
+        -------
+        dict of str to ndarray
+            ``commands`` (n_commands,) float32 in metres, and ``control_matrix`` R
+            (n_commands, n_slopes) float32 in m/rad once made (mvm).
+        """
         out = {"commands": self.commands}
         if self.R is not None:
             out["control_matrix"] = self.R
@@ -315,10 +445,17 @@ class Reconstructor(Stage):
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
-        """The commands (m), the integrator (commands, delay line, counters), the calibration as
-        far as it went (interaction matrix D, the last push's slopes, the control matrix R once
-        made, and what the summary reports of it) and a warm-started solver's last solution. The
-        calibration is restored, not measured again: a resume after it skips the SVD."""
+        """Return what a resumed run needs: commands, integrator, calibration, solver warm start.
+
+        The calibration is restored, not measured again: a resume after it skips the SVD.
+
+        Returns
+        -------
+        dict
+            The commands (m), the integrator (commands, delay line, counters), the calibration as
+            far as it went (interaction matrix D, the last push's slopes, the control matrix R once
+            made, and what the summary reports of it) and a warm-started solver's last solution.
+        """
         ig = self.integrator
         out = {
             "commands": self.commands,
@@ -343,8 +480,11 @@ class Reconstructor(Stage):
         return out
 
     def _solver_warm_state(self):
-        """The array a warm-started solver carries from frame to frame (SOR: its padded phase
-        grid; sparse least squares: its last solution), or None (FTR, MVM: nothing carried)."""
+        """Return the array a warm-started solver carries from frame to frame, or None.
+
+        SOR: its padded phase grid; sparse least squares: its last solution; None for FTR and MVM
+        (nothing carried).
+        """
         for attr in ("_P", "_x"):
             if self.solver is not None and isinstance(getattr(self.solver, attr, None), np.ndarray):
                 return getattr(self.solver, attr)

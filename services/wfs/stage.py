@@ -28,13 +28,23 @@ import numpy as np
 from aosim.optics import shack_hartmann_sensor as sh
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
 from aosim.ports import ImageMeta
-from aosim.stage import PortSpec, Stage
+from aosim.stage import InputFrame, Output, PortSpec, Stage
 
 __all__ = ["ShackHartmannParams", "ShackHartmannWFS"]
 
 
 class ShackHartmannWFS(Stage):
-    """Shack-Hartmann sensor with diffraction spots on an exact detector grid."""
+    """Shack-Hartmann sensor with diffraction spots on an exact detector grid.
+
+    Parameters
+    ----------
+    name : str
+        The service's name in the manifest.
+    params : ShackHartmannParams
+        The service's parameters.
+    run : RunInfo
+        Run-wide settings.
+    """
 
     inputs = sh.INPUTS
     outputs = sh.OUTPUTS
@@ -54,7 +64,9 @@ class ShackHartmannWFS(Stage):
     def shard_output_specs(cls, params, run, input_specs, shard):
         whole = cls.output_specs(params, run, input_specs)  # the footprint is checked as for the whole
         r0, r1 = sh.shard_rows(params, shard.count)[shard.index]
-        n_valid = int(sh.slopes_meta(params, "").valid[r0:r1].sum())
+        valid = sh.slopes_meta(params, "").valid
+        assert valid is not None  # the sensor's own metadata always carries its mask
+        n_valid = int(valid[r0:r1].sum())
         P, S = params.pixels_per_subap, params.n_subaps
         return {
             "slopes": PortSpec((2 * n_valid,), "float32", "rad", {"rows": [r0, r1], "n_valid": n_valid}),
@@ -79,27 +91,40 @@ class ShackHartmannWFS(Stage):
     def params_changed(self, path: str) -> None:
         self.parts.noise_changed()
 
-    def step(self, k, layers):
+    # the runtime calls step(k, **inputs) with one keyword per declared input port: naming them here
+    # narrows Stage.step's **inputs, which mypy reports as an override it cannot prove safe
+    def step(self, k: int, layers: list[InputFrame]) -> dict[str, np.ndarray | Output]:  # type: ignore[override]
         parts = self.parts
         opd = parts.path_opd(layers)
         noisy = self.params.noise and self.run.loop_index(k) >= 0
         parts.slopes[...] = self.sensor.measure(
             opd,
             detector=parts.detector if noisy else None,
-            rng=self.rng if noisy else None,
+            # a list of per-row Generators, which measure() accepts (ShackHartmann.expose) though
+            # aosim/optics/shack_hartmann.py annotates rng as one Generator: fix the annotation there
+            rng=self.rng if noisy else None,  # type: ignore[arg-type]
             flux=parts.flux,
             noise=noisy,
         )
-        out = {"slopes": parts.slopes}
+        out: dict[str, np.ndarray | Output] = {"slopes": parts.slopes}
         if k % self.outputs["spots"].every == 0:
             out["spots"] = self.sensor.mosaic(self.sensor.last_frame)
         return out
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
-        """The noise generators (one per row of sub-apertures) and the slope reference (rad, a
-        control client may have changed it); the optics, LGS elongation included, are rebuilt
-        identically by ``setup``, and every other buffer is rewritten by each ``step``."""
+        """Return what a resumed run needs: the noise generators and the slope reference.
+
+        The optics, LGS elongation included, are rebuilt identically by ``setup``, and every other
+        buffer is rewritten by each ``step``.
+
+        Returns
+        -------
+        dict
+            ``rng``: the states of the noise generators (one per row of sub-apertures);
+            ``reference``: the slope reference, float32 (2·n_valid,) rad (a control client may
+            have changed it).
+        """
         return {"rng": [g.bit_generator.state for g in self.rng], "reference": self.sensor.reference}
 
     def restore(self, state: dict) -> None:
