@@ -1,5 +1,8 @@
-"""services/fpga_bridge: Shack-Hartmann WFS with centroiding on a (emulated) fixed-point FPGA device
-in its own process, over the versioned protocol of PROTOCOL.md (stage: FPGABridgeWFS)."""
+"""services/fpga_bridge: Shack-Hartmann WFS with centroiding on a device process (stage: FPGABridgeWFS).
+
+The centroiding runs on an (emulated) fixed-point FPGA device in its own process, over the versioned
+protocol of PROTOCOL.md.
+"""
 
 from aosim.services.fpga_bridge.stage import FPGABridgeParams, FPGABridgeWFS
 

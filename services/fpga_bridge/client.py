@@ -31,7 +31,7 @@ class DeviceError(AosimError):
 
 
 def _kill(proc: subprocess.Popen, sock: socket.socket | None, tmpdir: str | None) -> None:
-    """Finalizer: close the connection and end the device process (never leaves an orphan)."""
+    """Close the connection and end the device process (the finalizer: never leaves an orphan)."""
     try:
         if sock is not None:
             sock.close()
@@ -79,10 +79,27 @@ DEVICE_PROGRAMS = {
 class DeviceClient:
     """A connection to one device process that this client spawned.
 
-    kind: "emulated" (services.fpga_bridge.device, spot images in, fixed-point slopes out), "gpu"
-    (services.fpga_bridge.gpu_device with CuPy: OPD in, centroids out) or "array-cpu" (the same
-    GPU program with NumPy). transport: "unix" or "tcp". device_args: extra command-line
-    arguments for the device (tests).
+    The constructor starts the device process, waits for its ``READY <address>`` line and connects;
+    :meth:`hello` then negotiates the protocol version.
+
+    Parameters
+    ----------
+    kind : str, default "emulated"
+        "emulated" (services.fpga_bridge.device, spot images in, fixed-point slopes out), "gpu"
+        (services.fpga_bridge.gpu_device with CuPy: OPD in, centroids out) or "array-cpu" (the
+        same GPU program with NumPy).
+    timeout_s : float, default 5.0
+        Longest wait for any reply, in seconds (CONFIGURE of a phase device waits at least
+        ``CONFIGURE_TIMEOUT_S``; start-up at least ``READY_GUARD_S``).
+    transport : str, default "unix"
+        "unix" (a Unix domain socket in a private temporary folder) or "tcp" (127.0.0.1, any port).
+    device_args : tuple of str, default ()
+        Extra command-line arguments for the device (tests).
+
+    Raises
+    ------
+    DeviceError
+        ``kind`` is unknown, or the device exits or does not become ready.
     """
 
     def __init__(
@@ -148,8 +165,28 @@ class DeviceClient:
 
     # -- request / reply ----------------------------------------------------------------------
     def request(self, msg: dict, expect: str, timeout_s: float | None = None) -> dict:
-        """Send ``msg``, wait for the reply of type ``expect`` (at most ``timeout_s``, default the
-        client's); raise DeviceError on ERROR, timeout, a closed connection or a wrong reply."""
+        """Send ``msg`` and wait for the reply of type ``expect``.
+
+        Parameters
+        ----------
+        msg : dict
+            The message map without ``seq`` (the client numbers it).
+        expect : str
+            Message type of the expected reply, e.g. "STATUS", "SLOPES", "HELLO".
+        timeout_s : float, optional
+            Longest wait for the reply, in seconds; None: the client's ``timeout_s``.
+
+        Returns
+        -------
+        dict
+            The reply map (type ``expect``, the same ``seq``).
+
+        Raises
+        ------
+        DeviceError
+            On an ERROR reply, a timeout, a closed connection or a wrong reply (all but ERROR
+            close the connection and end the device).
+        """
         if self.sock is None:
             raise DeviceError(f"{self.name}: connection is closed")
         self.seq += 1
@@ -183,6 +220,24 @@ class DeviceClient:
         return reply
 
     def hello(self, versions=pr.SUPPORTED_VERSIONS) -> dict:
+        """Negotiate the protocol version (HELLO) and take the device's name and capabilities.
+
+        Parameters
+        ----------
+        versions : sequence of int, default ``protocol.SUPPORTED_VERSIONS``
+            Protocol versions offered.
+
+        Returns
+        -------
+        dict
+            The device's HELLO reply (``version``, ``device``, ``capabilities``, ``pid``); also kept
+            in ``info``.
+
+        Raises
+        ------
+        DeviceError
+            The device refuses or chooses a version not offered.
+        """
         r = self.request({"type": "HELLO", "versions": list(versions), "client": "aosim-fpga-bridge"}, "HELLO")
         if r.get("version") not in versions:
             raise DeviceError(f"{self.name} chose protocol version {r.get('version')}, not one of {list(versions)}")
@@ -191,19 +246,61 @@ class DeviceClient:
         return r
 
     def configure(self, **design) -> dict:
+        """CONFIGURE the emulated fixed-point device (PROTOCOL.md §4).
+
+        Parameters
+        ----------
+        **design
+            The design fields, as :func:`services.fpga_bridge.fixedpoint.design_for_sensor` returns
+            them; ``reference_q`` (int (2·n_valid,), Q(frac_bits) pixels, or None) is sent as an
+            int64 array.
+
+        Returns
+        -------
+        dict
+            The STATUS reply (``state``, ``frames``, ``lsb_px``: the slope LSB in pixels).
+        """
         msg = {"type": "CONFIGURE", **{k: v for k, v in design.items() if k != "reference_q"}}
         if design.get("reference_q") is not None:
             msg["reference_q"] = pr.pack_array(np.asarray(design["reference_q"]), "int64")
         return self.request(msg, "STATUS")
 
     def frame(self, images: np.ndarray) -> tuple[np.ndarray, float, int]:
-        """Send spot images float32 (B, P, P) → (slope words int32 (2B,), LSB in pixels, flags)."""
+        """Send spot images to the emulated device; return its fixed-point slopes.
+
+        Parameters
+        ----------
+        images : ndarray of float32, shape (B, P, P)
+            Detector frames of the B valid sub-apertures, photons (e⁻).
+
+        Returns
+        -------
+        words : ndarray of int32, shape (2B,)
+            Slope words [dx…, dy…] (centroid − reference), in units of ``lsb_px``.
+        lsb_px : float
+            Value of one slope word's LSB in pixels.
+        flags : int
+            Status flags of the frame (``fixedpoint.PIX_SAT`` …).
+        """
         r = self.request({"type": "FRAME", "images": pr.pack_array(images, "float32")}, "SLOPES")
         return pr.unpack_array(r["slopes"], "int32"), float(r["lsb_px"]), int(r["flags"])
 
     def configure_phase(self, tables: dict, seed: int) -> dict:
-        """CONFIGURE a phase-input device (PROTOCOL.md §6) with ``tables`` from
-        phase_pipeline.tables_from_sensor; ``seed`` starts its noise generator."""
+        """CONFIGURE a phase-input device (PROTOCOL.md §6).
+
+        Parameters
+        ----------
+        tables : dict
+            The sensor tables from :func:`services.fpga_bridge.phase_pipeline.tables_from_sensor`
+            (arrays sent as array maps in their own dtype, scalars as they are).
+        seed : int
+            Seed of the device's noise generator, 0 ≤ seed < 2**32.
+
+        Returns
+        -------
+        dict
+            The STATUS reply (``state``, ``frames``).
+        """
         msg = {"type": "CONFIGURE", "input": "phase_f32", "seed": int(seed)}
         for k, v in tables.items():
             msg[k] = pr.pack_array(v, str(v.dtype)) if isinstance(v, np.ndarray) else v
@@ -213,8 +310,26 @@ class DeviceClient:
     def frame_phase(
         self, opd: np.ndarray, flux: float, noise: bool, want_images: bool = False
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Send a pupil OPD float32 (n, n) m → (centroids float32 (B, 2) px, images float32
-        (B, P, P) e⁻ or None)."""
+        """Send a pupil OPD to a phase-input device; return its centroids (and images).
+
+        Parameters
+        ----------
+        opd : ndarray of float32, shape (n, n)
+            Pupil optical path difference in metres.
+        flux : float
+            Photons per frame collected by a fully illuminated sub-aperture.
+        noise : bool
+            Apply the detector model (False: the noiseless spots).
+        want_images : bool, default False
+            Also return the spot images.
+
+        Returns
+        -------
+        centroids : ndarray of float32, shape (B, 2)
+            Raw centroids [cx, cy] in pixels from the detector centre (no reference subtracted).
+        images : ndarray of float32, shape (B, P, P), or None
+            The centroided frames (e⁻) if ``want_images``, else None.
+        """
         r = self.request(
             {
                 "type": "FRAME",

@@ -32,11 +32,35 @@ CAPABILITIES = {
 
 
 def error(seq, code, message):
+    """Build an ERROR message (PROTOCOL.md §3).
+
+    Parameters
+    ----------
+    seq : int
+        Sequence number of the request it answers.
+    code : str
+        Error code: "VERSION", "STATE", "CONFIG", "FRAME", "TYPE".
+    message : str
+        Human-readable reason.
+
+    Returns
+    -------
+    dict
+        The ERROR message map.
+    """
     return {"type": "ERROR", "seq": seq, "code": code, "message": message}
 
 
 class Refusal(Exception):
-    """A request the device refuses: answered as ERROR ``code`` with the message; the session goes on."""
+    """A request the device refuses: answered as ERROR ``code`` with the message; the session goes on.
+
+    Parameters
+    ----------
+    code : str
+        ERROR code of the reply, e.g. "CONFIG" or "FRAME".
+    message : str
+        The reason, sent as the ERROR's message.
+    """
 
     def __init__(self, code: str, message: str):
         super().__init__(message)
@@ -44,10 +68,30 @@ class Refusal(Exception):
 
 
 def run_session(conn: socket.socket, versions, hello: dict, configure, frame) -> None:
-    """The message loop every device program shares (PROTOCOL.md §3): HELLO and version negotiation,
-    state checks, STATUS, BYE and unknown types. ``hello``: the device's HELLO fields (device,
-    capabilities). ``configure(msg)`` → extra STATUS fields, ``frame(msg)`` → SLOPES fields; either
-    raises Refusal (or KeyError/ValueError/TypeError/ProtocolError: CONFIG or FRAME errors)."""
+    """Run the message loop every device program shares (PROTOCOL.md §3).
+
+    HELLO and version negotiation, state checks, STATUS, BYE and unknown types are handled here;
+    CONFIGURE and FRAME go to the device's handlers. Returns at BYE, at the end of the connection,
+    or after a failed version negotiation.
+
+    Parameters
+    ----------
+    conn : socket.socket
+        The accepted connection.
+    versions : sequence of int
+        Protocol versions this device speaks; the highest common one is chosen.
+    hello : dict
+        The device's HELLO fields (``device``, ``capabilities``).
+    configure : callable
+        ``configure(msg) -> dict``: handles CONFIGURE, returns extra STATUS fields.
+    frame : callable
+        ``frame(msg) -> dict``: handles FRAME, returns the SLOPES fields.
+
+    Notes
+    -----
+    Either handler may raise :class:`Refusal` (answered as ERROR with its code), or KeyError,
+    ValueError, TypeError or ProtocolError (answered as ERROR CONFIG or FRAME); the session goes on.
+    """
     version, configured, frames = None, False, 0
     while True:
         try:
@@ -102,7 +146,15 @@ def run_session(conn: socket.socket, versions, hello: dict, configure, frame) ->
 
 
 def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
-    """The emulated fixed-point device's handlers (PROTOCOL.md §3–§4) on the shared session loop."""
+    """Serve one connection as the emulated fixed-point device (PROTOCOL.md §3–§4).
+
+    Parameters
+    ----------
+    conn : socket.socket
+        The accepted connection.
+    argv_versions : sequence of int, default ``protocol.SUPPORTED_VERSIONS``
+        Protocol versions this device speaks (the ``--versions`` option).
+    """
     state = {"design": None}
 
     def configure(msg):
@@ -135,6 +187,18 @@ def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
 
 
 def main(argv=None) -> int:
+    """Run the emulated device program (command line in the module docstring).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Command-line arguments; None: ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        Exit status, 0.
+    """
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--socket", help="Unix domain socket path")
@@ -150,8 +214,22 @@ def main(argv=None) -> int:
 
 
 def listen(socket_path: str | None, port: int | None, serve_one) -> int:
-    """Listen on a Unix socket (``socket_path``) or TCP 127.0.0.1:``port``, print ``READY <address>``,
-    serve exactly one connection with ``serve_one(conn)``, clean up; returns the exit status 0."""
+    """Listen, print ``READY <address>``, serve exactly one connection, then clean up.
+
+    Parameters
+    ----------
+    socket_path : str or None
+        Unix domain socket path (an existing file there is replaced); None or empty: TCP.
+    port : int or None
+        TCP port on 127.0.0.1 when ``socket_path`` is not given (0: any free port, printed).
+    serve_one : callable
+        ``serve_one(conn)``: serves the accepted connection.
+
+    Returns
+    -------
+    int
+        The exit status, 0.
+    """
     if socket_path:
         srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         if os.path.exists(socket_path):

@@ -27,6 +27,21 @@ from aosim.services.fpga_bridge.phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARR
 
 
 def capabilities(backend: str, description: str) -> dict:
+    """Return the ``capabilities`` field of this device's HELLO (PROTOCOL.md §6).
+
+    Parameters
+    ----------
+    backend : str
+        "cupy" or "numpy".
+    description : str
+        What the accelerator is (GPU name, or the CPU note).
+
+    Returns
+    -------
+    dict
+        Inputs, centroiders, arithmetic, noise terms, where the reference is subtracted, backend
+        and accelerator.
+    """
     return {
         "inputs": ["phase_f32"],
         "centroiders": ["cog", "tcog", "wcog"],
@@ -51,8 +66,18 @@ def _tables(msg: dict) -> dict:
 
 
 def warm_up(pipeline: PhasePipeline, xp) -> None:
-    """Run one frame with and one without noise (from a throw-away generator), so kernel
-    compilation and FFT plans happen during CONFIGURE, not in the loop's first FRAME."""
+    """Run one frame with and one without noise, so kernel compilation happens during CONFIGURE.
+
+    The noise comes from a throw-away generator (the pipeline's own stream is untouched), so
+    kernel compilation and FFT plans happen during CONFIGURE, not in the loop's first FRAME.
+
+    Parameters
+    ----------
+    pipeline : PhasePipeline
+        The newly configured pipeline.
+    xp : module
+        Its array module (``cupy`` or ``numpy``).
+    """
     own = pipeline.random
     pipeline.random = xp.random.RandomState(0)
     try:
@@ -64,7 +89,19 @@ def warm_up(pipeline: PhasePipeline, xp) -> None:
 
 
 def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
-    """The phase device's handlers (PROTOCOL.md §6) on the shared session loop."""
+    """Serve one connection as the phase-input device (PROTOCOL.md §6).
+
+    Parameters
+    ----------
+    conn : socket.socket
+        The accepted connection.
+    xp : module
+        Array module the pipeline runs on (``cupy`` or ``numpy``).
+    backend : str
+        "cupy" or "numpy" (reported in HELLO).
+    description : str
+        What the accelerator is (reported in HELLO).
+    """
     state = {"pipeline": None}
 
     def configure(msg):
@@ -112,6 +149,18 @@ def _host(xp, a) -> np.ndarray:
 
 
 def main(argv=None) -> int:
+    """Run the GPU device program (command line in the module docstring).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Command-line arguments; None: ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        Exit status: 0, or 3 when the cupy backend finds no usable GPU (reason on stderr).
+    """
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--socket", help="Unix domain socket path")

@@ -36,9 +36,18 @@ OPTIONAL_ARRAYS = ("os_lo", "os_hi", "os_w", "weights")
 
 @functools.lru_cache(maxsize=1)
 def gpu_available() -> tuple[bool, str]:
-    """(True, device description) when CuPy is installed and can run this pipeline's operations on a
-    CUDA device (FFT, GEMM, random draws, a copy back: the pip wheels also need the CUDA libraries),
-    else (False, why). Probed once per process."""
+    """Say whether CuPy can run this pipeline on a CUDA device (probed once per process).
+
+    The probe runs this pipeline's operations (FFT, GEMM, random draws, a copy back): the pip
+    wheels also need the CUDA libraries.
+
+    Returns
+    -------
+    ok : bool
+        True when CuPy is installed and the probe ran on CUDA device 0.
+    description : str
+        The device description when ``ok``, else why not.
+    """
     try:
         import cupy
     except Exception as exc:  # ImportError, or a broken CUDA install raising at import
@@ -59,15 +68,26 @@ def gpu_available() -> tuple[bool, str]:
 
 
 def tables_from_sensor(sensor, detector=None) -> dict:
-    """Everything the device needs to reproduce ``sensor`` (a ShackHartmann) and ``detector``.
+    """Return everything the device needs to reproduce ``sensor`` and ``detector``.
 
-    Returns a dict of host NumPy arrays and plain scalars (msgpack-able with the protocol's array
-    maps): geometry (n, u, B, p′, N, P), ``gather`` int32 (B, p′, p′) flat indices into the
-    (n·u)² OPD grid, ``amplitude`` float32 (B, p′, p′), ``wavenumber`` 2π/λ (rad/m),
-    ``pixel_matrix_t`` float32 (N, P) = Wᵀ, ``moments`` float32 (P², 3) = [1, x, y], the
-    oversampling tables ``os_lo``/``os_hi`` int32 and ``os_w`` float32 (n·u,), the centroider
-    (method, threshold, threshold_mode, ``weights`` float32 (B, P, P) for "wcog"), the
-    illuminated ``fraction`` float32 (B,) and the detector model (e⁻).
+    Parameters
+    ----------
+    sensor : aosim.optics.shack_hartmann.ShackHartmann
+        The software sensor whose geometry, image tables and centroider are copied.
+    detector : aosim.optics.detector.Detector, optional
+        The detector noise model (e⁻); None: noiseless.
+
+    Returns
+    -------
+    dict
+        Host NumPy arrays and plain scalars (msgpack-able with the protocol's array maps):
+        geometry (n, u, B, p′, N, P), ``gather`` int32 (B, p′, p′) flat indices into the (n·u)²
+        OPD grid, ``amplitude`` float32 (B, p′, p′), ``wavenumber`` 2π/λ (rad/m),
+        ``pixel_matrix_t`` float32 (N, P) = Wᵀ, ``moments`` float32 (P², 3) = [1, x, y], the
+        oversampling tables ``os_lo``/``os_hi`` int32 and ``os_w`` float32 (n·u,) when u > 1,
+        the centroider (method, threshold, threshold_mode, ``weights`` float32 (B, P, P) for
+        "wcog"), the illuminated ``fraction`` float32 (B,) and the detector model (e⁻, a dict,
+        or None).
     """
     c = sensor.centroider
     img = sensor.image_tables()
@@ -111,6 +131,21 @@ class PhasePipeline:
 
     ``frame(opd, flux, noise)`` returns (centroids float32 (B, 2) [cx, cy] pixels from the detector
     centre, images float32 (B, P, P) e⁻ or photons), both device arrays of ``xp``.
+
+    Parameters
+    ----------
+    xp : module
+        Array module: ``cupy`` (the "gpu" device) or ``numpy`` (the "array-cpu" device).
+    tables : dict
+        The sensor tables of :func:`tables_from_sensor` (host arrays; copied to ``xp``).
+    seed : int, default 0
+        Seed of the noise generator, 0 ≤ seed < 2**32.
+
+    Raises
+    ------
+    ValueError
+        The tables' shapes do not agree with their geometry, an index table is out of range, the
+        centroider is unknown or the seed is out of range.
     """
 
     def __init__(self, xp, tables: dict, seed: int = 0):
@@ -166,7 +201,20 @@ class PhasePipeline:
         return out + (c - out) * w[:, None]
 
     def spots(self, opd, flux: float):
-        """Noiseless spot images float32 (B, P, P), photons, for ``opd`` float32 (n, n) metres."""
+        """Return the noiseless spot images of one OPD frame.
+
+        Parameters
+        ----------
+        opd : ndarray of float32, shape (n, n)
+            Pupil OPD in metres (host or ``xp`` array).
+        flux : float
+            Photons per frame collected by a fully illuminated sub-aperture.
+
+        Returns
+        -------
+        ndarray of float32, shape (B, P, P)
+            Spot images in photons (``xp`` array).
+        """
         xp = self.xp
         B, N, P = self.B, self.N, self.P
         opd = xp.asarray(opd, dtype=xp.float32)
@@ -184,7 +232,18 @@ class PhasePipeline:
         return xp.maximum(img, np.float32(0.0))
 
     def expose(self, spots):
-        """Detector frame float32 (B, P, P) e⁻: the model of aosim.optics.detector.Detector.expose."""
+        """Return the detector frame: the model of aosim.optics.detector.Detector.expose.
+
+        Parameters
+        ----------
+        spots : ndarray of float32, shape (B, P, P)
+            Noiseless spot images, photons (``xp`` array).
+
+        Returns
+        -------
+        ndarray of float32, shape (B, P, P)
+            Detector frame in e⁻; ``spots`` itself when there is no detector model.
+        """
         xp, d = self.xp, self.detector
         if d is None:
             return spots
@@ -205,7 +264,18 @@ class PhasePipeline:
         return out
 
     def centroids(self, images):
-        """Centroids float32 (B, 2) [cx, cy] pixels: the model of aosim.optics.centroiding.Centroider."""
+        """Return the centroids: the model of aosim.optics.centroiding.Centroider.
+
+        Parameters
+        ----------
+        images : ndarray of float32, shape (B, P, P)
+            Spot images or detector frames (``xp`` array).
+
+        Returns
+        -------
+        ndarray of float32, shape (B, 2)
+            Centroids [cx, cy] in pixels from the detector centre; 0 where a spot's sum is ≤ 0.
+        """
         xp = self.xp
         B, P = self.B, self.P
         if self.method == "tcog":
@@ -224,8 +294,25 @@ class PhasePipeline:
         return xp.where(ok, sums[:, 1:3] / xp.where(ok, s0, np.float32(1.0)), np.float32(0.0)).astype(xp.float32)
 
     def frame(self, opd, flux: float, noise: bool):
-        """(centroids float32 (B, 2) px, images float32 (B, P, P)) for one OPD frame; ``noise``: apply
-        the detector model (False: the noiseless spots, as the software WFS during calibration)."""
+        """Return the centroids and images of one OPD frame.
+
+        Parameters
+        ----------
+        opd : ndarray of float32, shape (n, n)
+            Pupil OPD in metres.
+        flux : float
+            Photons per frame collected by a fully illuminated sub-aperture.
+        noise : bool
+            Apply the detector model (False: the noiseless spots, as the software WFS during
+            calibration).
+
+        Returns
+        -------
+        centroids : ndarray of float32, shape (B, 2)
+            Centroids [cx, cy] in pixels from the detector centre (``xp`` array).
+        images : ndarray of float32, shape (B, P, P)
+            The centroided images, e⁻ (photons when ``noise`` is False) (``xp`` array).
+        """
         images = self.spots(opd, flux)
         if noise:
             images = self.expose(images)

@@ -34,7 +34,18 @@ from aosim.services.fpga_bridge.phase_pipeline import gpu_available, tables_from
 
 
 def resolve_device(device: str) -> str:
-    """The device kind "auto" stands for here: "gpu" where CuPy can run on a GPU, else "emulated"."""
+    """Return the device kind "auto" stands for here: "gpu" where CuPy can run on a GPU, else "emulated".
+
+    Parameters
+    ----------
+    device : str
+        The ``device`` parameter: "auto", "emulated", "gpu" or "array-cpu".
+
+    Returns
+    -------
+    str
+        ``device`` itself unless it is "auto".
+    """
     if device != "auto":
         return device
     return "gpu" if gpu_available()[0] else "emulated"
@@ -42,6 +53,91 @@ def resolve_device(device: str) -> str:
 
 @dataclasses.dataclass
 class FPGABridgeParams(ShackHartmannParams):
+    """Parameters of the FPGA bridge WFS: those of the software Shack-Hartmann WFS, plus the device's.
+
+    Parameters
+    ----------
+    telescope_diameter_m : float
+        Pupil diameter D, metres.
+    pupil_pixels : int
+        Phase pixels across D.
+    obstruction_ratio : float, default 0.0
+        Central obstruction, fraction of D (0 ≤ · < 1).
+    n_subaps : int, default 16
+        Sub-apertures across the pupil (must divide ``pupil_pixels``).
+    pixels_per_subap : int, default 8
+        Detector pixels P per sub-aperture side.
+    pixel_scale_arcsec : float, default 0.25
+        Detector pixel scale, arcsec per pixel.
+    wavelength_m : float, default 600e-9
+        WFS wavelength, metres.
+    valid_threshold : float, default 0.5
+        Illuminated fraction for a valid sub-aperture.
+    centroider : str, default "cog"
+        "cog", "tcog" or "wcog" ("wcog" needs the "gpu" or "array-cpu" device).
+    threshold : float, default 0.0
+        tcog: fraction of each spot's maximum.
+    weights_fwhm_px : float, default 0.0
+        wcog: Gaussian weight FWHM, detector pixels.
+    phase_oversampling : int, default 1
+        Phase samples per pupil pixel side (1 … 4); > 1 pushes the spot aliasing period out.
+    position_arcsec : list of float, default [0.0, 0.0]
+        Guide-star direction [x, y], arcsec.
+    lgs_altitude_m : float, default 0.0
+        Laser guide star altitude, metres; 0: natural guide star at infinity.
+    magnitude : float, default 8.0
+        Guide-star magnitude.
+    zero_point_ph_s_m2 : float, default 1e10
+        Magnitude-0 flux over the band, photons/s/m².
+    throughput : float, default 0.5
+        Optics and detector QE.
+    integration_time_s : float, default 0.0
+        Exposure time, seconds; 0: the run's time step.
+    read_noise_e : float, default 0.0
+        Read noise, e⁻ rms per pixel.
+    sky_ph_s_m2_arcsec2 : float, default 0.0
+        Sky background, photons/s/m²/arcsec².
+    gain_e_per_adu : float, default 0.0
+        ADC gain, e⁻/ADU; 0: no quantisation.
+    bits : int, default 0
+        ADC depth (0 … 32); 0: no upper clip.
+    noise : bool, default False
+        Photon, read and sky noise (never during calibration).
+    return_flux_ph_s_m2 : float, default 0.0
+        Laser guide star return flux at the entrance pupil (before throughput), photons/s/m²;
+        0: the flux of a star of ``magnitude``.
+    sodium_thickness_m : float, default 0.0
+        FWHM of a Gaussian sodium profile centred on ``lgs_altitude_m`` (spot elongation), metres;
+        0: a thin layer, no elongation.
+    sodium_heights_m : list of float, default []
+        Explicit sodium profile: heights above the telescope, metres (replaces
+        ``sodium_thickness_m``).
+    sodium_weights : list of float, default []
+        Relative weights of ``sodium_heights_m`` (default equal).
+    launch_position_m : list of float, default [0.0, 0.0]
+        Laser launch position [x, y] in the pupil from its centre, metres (elongation points away
+        from it).
+    remove_tip_tilt : bool, default False
+        Subtract the mean x and y slopes over the valid sub-apertures (LGS tip-tilt
+        indetermination; take tip-tilt from an NGS sensor). False: the LGS measures tip-tilt
+        (ideal case).
+    device : str, default "auto"
+        "auto", "emulated", "gpu" or "array-cpu"; auto: "gpu" where CuPy sees a GPU, else
+        "emulated" (fixed-point FPGA).
+    pixel_bits : int, default 16
+        Unsigned pixel word width of the emulated device.
+    pixel_gain : float, default 0.0
+        Quantiser gain, LSB per e⁻; 0: auto = (2^pixel_bits − 1) / photons of a full sub-aperture.
+    acc_bits : int, default 48
+        Accumulator width (Σ I unsigned, Σ x·I signed).
+    frac_bits : int, default 10
+        Fractional bits of the centroid output.
+    out_bits : int, default 24
+        Signed centroid / slope word width.
+    timeout_s : float, default 5.0
+        Longest wait for any device reply, seconds.
+    """
+
     device: str = param(
         "auto",
         choices=("auto", "emulated", "gpu", "array-cpu"),
@@ -57,6 +153,13 @@ class FPGABridgeParams(ShackHartmannParams):
     timeout_s: float = param(5.0, gt=0.0, units="s", doc="longest wait for any device reply")
 
     def validate(self):
+        """Check the parameters together (those of ShackHartmannParams, then the device's).
+
+        Raises
+        ------
+        ParamError
+            ``centroider`` is "wcog" with the "emulated" device, or a ShackHartmannParams check fails.
+        """
         super().validate()
         if self.centroider == "wcog" and self.device == "emulated":
             raise ParamError(
@@ -66,7 +169,17 @@ class FPGABridgeParams(ShackHartmannParams):
 
 
 class FPGABridgeWFS(Stage):
-    """Shack-Hartmann WFS whose centroids come from a fixed-point device over PROTOCOL.md v1."""
+    """Shack-Hartmann WFS whose centroids come from a fixed-point device over PROTOCOL.md v1.
+
+    Parameters
+    ----------
+    name : str
+        Service name (in messages and in summary.json's ``wfs_device``).
+    params : FPGABridgeParams
+        The stage's parameters.
+    run : aosim.stage.RunInfo
+        Run-wide settings (time step, iterations, calibration iterations).
+    """
 
     inputs = sh.INPUTS
     outputs = sh.OUTPUTS
@@ -171,10 +284,24 @@ class FPGABridgeWFS(Stage):
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
-        """Emulated device: the noise generator (the image and its noise are made here; the
-        fixed-point centroider keeps nothing between frames), the reference, the counters. The
-        "gpu" and "array-cpu" devices draw the noise in the device process, whose generator
-        PROTOCOL.md v1 cannot read back: with noise on they cannot be checkpointed (an error)."""
+        """Return what a checkpoint needs: the noise generator, the reference, the counters.
+
+        Emulated device: the image and its noise are made here; the fixed-point centroider keeps
+        nothing between frames. The "gpu" and "array-cpu" devices draw the noise in the device
+        process, whose generator PROTOCOL.md v1 cannot read back: with noise on they cannot be
+        checkpointed (an error).
+
+        Returns
+        -------
+        dict
+            ``rng`` (the generator's state), ``reference`` (float32 (2·n_valid,) slopes, rad),
+            ``frames`` and ``flags_seen`` (int).
+
+        Raises
+        ------
+        AosimError
+            The device is "gpu" or "array-cpu" and noise is on.
+        """
         if self.kind != "emulated" and self.params.noise:
             raise AosimError(
                 f"{self.name}: device {self.kind!r} with noise on cannot be checkpointed (its noise "
