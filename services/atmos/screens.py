@@ -84,9 +84,33 @@ _NEGLIGIBLE = 1e-10
 
 
 def stencil_distances(n_px: int, n_full: int = 2, growth: float = 2**0.5, far_edge: bool = True) -> tuple[int, ...]:
-    """Line distances d ≥ 1 the AR step conditions on: 1 … ``n_full``, then 2·n_full and each
-    next d = round(growth · d) while d < n_px, then d = n_px if ``far_edge``. Increasing, so the
-    stencil truncated to d ≤ t (used while the first window is built) is a prefix."""
+    """Return the line distances d ≥ 1 the AR step conditions on.
+
+    1 … ``n_full``, then 2·n_full and each next d = round(growth · d) while d < n_px, then d = n_px
+    if ``far_edge``. Increasing, so the stencil truncated to d ≤ t (used while the first window is
+    built) is a prefix.
+
+    Parameters
+    ----------
+    n_px : int
+        Window size in pixels (≥ 2).
+    n_full : int, default 2
+        Nearest lines always used (clipped to 1 … n_px).
+    growth : float, default √2
+        Ratio between successive far distances (> 1).
+    far_edge : bool, default True
+        Include the far window edge d = n_px.
+
+    Returns
+    -------
+    tuple of int
+        The distances in pixels, increasing.
+
+    Raises
+    ------
+    ValueError
+        ``n_px`` < 2 or ``growth`` ≤ 1.
+    """
     if n_px < 2:
         raise ValueError(f"n_px must be at least 2, got {n_px}")
     if not growth > 1:
@@ -103,8 +127,24 @@ def stencil_distances(n_px: int, n_full: int = 2, growth: float = 2**0.5, far_ed
 
 
 def move_offset(offset_px: float, shift_px: float) -> tuple[float, int]:
-    """Frozen-flow bookkeeping of one axis: (new offset in [0, 1), signed whole pixels crossed) after
-    the turbulence moves ``shift_px`` pixels (φ_new(x) = φ_old(x − d): the offset decreases)."""
+    """Do the frozen-flow bookkeeping of one axis after the turbulence moves ``shift_px`` pixels.
+
+    φ_new(x) = φ_old(x − d): the offset decreases.
+
+    Parameters
+    ----------
+    offset_px : float
+        Current sub-pixel offset, pixels, in [0, 1).
+    shift_px : float
+        Signed shift of the turbulence, pixels.
+
+    Returns
+    -------
+    offset_px : float
+        New offset in [0, 1), pixels.
+    crossed : int
+        Signed whole pixels crossed.
+    """
     o = offset_px - shift_px
     k = math.floor(o)
     o -= k
@@ -132,8 +172,31 @@ def _correlation_radius_m(L0_m: float, fraction: float) -> float:
 def period_pixels(
     n_px: int, pixel_scale_m: float, L0_m: float, alias_tolerance: float = 1e-4, max_period_px: int | None = None
 ) -> int:
-    """Period P (pixels) across the wind: the smallest FFT-friendly P with C((P − n)Δ) ≤
-    ``alias_tolerance`` · C(0), capped at ``max_period_px`` (default max(4096, 3 n))."""
+    """Return the period P across the wind: the smallest FFT-friendly P with C((P − n)Δ) ≤ tol · C(0).
+
+    Parameters
+    ----------
+    n_px : int
+        Window size n in pixels.
+    pixel_scale_m : float
+        Pixel scale Δ in metres.
+    L0_m : float
+        Von Kármán outer scale in metres.
+    alias_tolerance : float, default 1e-4
+        Largest alias covariance tol, as a fraction of the variance C(0).
+    max_period_px : int, optional
+        Cap on P in pixels; None: max(4096, 3 n).
+
+    Returns
+    -------
+    int
+        The period P in pixels.
+
+    Raises
+    ------
+    ValueError
+        The cap does not exceed the window.
+    """
     margin_m = _correlation_radius_m(L0_m, alias_tolerance)
     need = n_px + max(1, math.ceil(margin_m / pixel_scale_m))
     cap = max(4096, 3 * n_px) if max_period_px is None else int(max_period_px)
@@ -228,11 +291,13 @@ def _conditionals(cov: np.ndarray, lag_pos: dict[int, int], dists: tuple[int, ..
 
 @functools.lru_cache(maxsize=8)
 def _mode_model(n_px: int, P: int, pixel_scale_m: float, L0_m: float, dists: tuple[int, ...]):
-    """(steady, init, sigma0): the conditionals of the full stencil, of every truncated stencil
-    {d ≤ t} used while the first window is built (keyed by the number of distances), and the
-    per-mode standard deviation c_j(0)^½ of the first line. rad, r0 = 1 m; arrays read-only.
-    Conditionals are (alpha (k, 2H) float32, beta (2H,) float64), each mode's value repeated for
-    its real and imaginary part."""
+    """Return (steady, init, sigma0), the per-mode AR model of one screen geometry.
+
+    The conditionals of the full stencil, of every truncated stencil {d ≤ t} used while the first
+    window is built (keyed by the number of distances), and the per-mode standard deviation
+    c_j(0)^½ of the first line. rad, r0 = 1 m; arrays read-only. Conditionals are (alpha (k, 2H)
+    float32, beta (2H,) float64), each mode's value repeated for its real and imaginary part.
+    """
     lags = sorted({0} | set(dists) | {abs(a - b) for a in dists for b in dists})
     lag_pos = {s: i for i, s in enumerate(lags)}
     cov = _mode_covariances(np.asarray(lags, dtype=np.int64), P, pixel_scale_m, L0_m)
@@ -265,9 +330,9 @@ class InfinitePhaseScreen:
         Von Kármán outer scale in metres (finite).
     rng : numpy.random.Generator
         The only source of randomness (same seed → bit-identical windows).
-    r0_wavelength_m : float
+    r0_wavelength_m : float, default 500e-9
         Wavelength (m) at which ``r0_m`` is given; phase φ there is converted to OPD = φ λ/(2π).
-    wind_direction_deg : float
+    wind_direction_deg : float, default 0.0
         Direction the wind blows towards (degrees from +x towards +y). It only chooses the axis
         the strip grows along (the one with the larger wind component); any later motion, in
         any direction, is exact frozen flow.
@@ -276,8 +341,8 @@ class InfinitePhaseScreen:
         default True): the stencil, see :func:`stencil_distances`; ``alias_tolerance`` (default
         10⁻⁴) and ``max_period_px`` (default max(4096, 3 n)): the period, see :func:`period_pixels`.
 
-    Semantics
-    ---------
+    Notes
+    -----
     The continuous screen is φ(x, y). The value seen at continuous window coordinate (u, v)
     [pixels; u along columns = x, v along rows = y] is ``window`` sampled at (u + ox, v + oy)
     with bilinear interpolation, (ox, oy) = ``offset_px``. ``advance((dx, dy))`` moves the
@@ -369,8 +434,10 @@ class InfinitePhaseScreen:
     # ------------------------------------------------------------------ public API
     @property
     def window(self) -> np.ndarray:
-        """(n_px, n_px) float32 OPD in metres, row = y, column = x; read-only, valid until the
-        next :meth:`advance` (a view, or a copy when the window straddles the period)."""
+        """Window, float32 (n_px, n_px) OPD in metres, row = y, column = x; read-only.
+
+        Valid until the next :meth:`advance` (a view, or a copy when the window straddles the period).
+        """
         n, P, r, c = self.n_px, self.period_px, self._r, self._c
         if r + n <= P:
             w = self._buf[r : r + n, c : c + n] if self.grows_along == "x" else self._buf[c : c + n, r : r + n]
@@ -383,7 +450,18 @@ class InfinitePhaseScreen:
         return w
 
     def copy_window(self, out: np.ndarray) -> np.ndarray:
-        """Write the window into ``out`` (float32 (n_px, n_px)) without a temporary; returns ``out``."""
+        """Write the window into ``out`` without a temporary.
+
+        Parameters
+        ----------
+        out : ndarray of float32, shape (n_px, n_px)
+            Destination, OPD in metres (row = y, column = x).
+
+        Returns
+        -------
+        ndarray of float32, shape (n_px, n_px)
+            ``out``.
+        """
         n, P, r, c = self.n_px, self.period_px, self._r, self._c
         first = min(n, P - r)
         if self.grows_along == "x":
@@ -411,6 +489,11 @@ class InfinitePhaseScreen:
         φ_new(x) = φ_old(x − d). The offset decreases by d / pixel_scale (mod 1). Along the axis
         the strip grows, each pixel boundary crossed adds one AR line on the upwind side; across
         it the periodic strip is translated (an index shift, exact).
+
+        Parameters
+        ----------
+        shift_m : array_like of float, shape (2,)
+            Shift (dx, dy) of the turbulence in metres.
         """
         dx, dy = (float(v) for v in np.asarray(shift_m, dtype=float).reshape(2))
         along, across = (dx, dy) if self.grows_along == "x" else (dy, dx)
@@ -430,8 +513,10 @@ class InfinitePhaseScreen:
         return k
 
     def _unit_noise(self, count: int) -> np.ndarray:
-        """(count, 2H) float32: ξ_j of ``count`` lines as (re, im) pairs, E|ξ_j|² = 1, real for
-        j = 0 (and the Nyquist mode when P is even); P normal draws per line, line after line."""
+        """Return (count, 2H) float32: ξ_j of ``count`` lines as (re, im) pairs, E|ξ_j|² = 1.
+
+        Real for j = 0 (and the Nyquist mode when P is even); P normal draws per line, line after line.
+        """
         P, H = self.period_px, self._H
         g = self.rng.standard_normal((count, P), dtype=np.float32)
         xi = np.zeros((count, 2 * H), dtype=np.float32)
@@ -444,8 +529,10 @@ class InfinitePhaseScreen:
     def _predict(
         self, pos: int, sources: np.ndarray, alpha2: np.ndarray, beta2_scaled: np.ndarray, xi: np.ndarray
     ) -> None:
-        """Modes of the new line ``pos`` from the lines at buffer indices ``sources`` (k,):
-        Σ_d alpha[d] a_d + beta ξ, evaluated on (re, im) float32 pairs (alpha2 (k, 2H))."""
+        """Write the modes of the new line ``pos`` from the lines at buffer indices ``sources`` (k,).
+
+        Σ_d alpha[d] a_d + beta ξ, evaluated on (re, im) float32 pairs (alpha2 (k, 2H)).
+        """
         modes = self._modes_f
         a = beta2_scaled * xi
         for i, src in enumerate(sources):  # no gathered copy of the k source lines
@@ -472,9 +559,16 @@ class InfinitePhaseScreen:
 
     # ------------------------------------------------------------------ checkpoint
     def state(self) -> dict:
-        """What changes as the screen moves: the line buffers (float32 (P, W) or (W, P) OPD in
-        metres, complex64 (W, P/2 + 1) modes), the window position, the sub-pixel offsets and the
-        generator's state. The buffers are the screen's own (written before the next advance)."""
+        """Return what changes as the screen moves, for a checkpoint.
+
+        Returns
+        -------
+        dict
+            ``grows_along``; ``buf``: the line buffer, float32 (P, W) or (W, P), OPD in metres;
+            ``modes``: complex64 (W, P/2 + 1); ``c``, ``r``: the window position (int); ``off``:
+            the sub-pixel offsets, float64 (2,) pixels; ``rng``: the generator's state. The
+            buffers are the screen's own (written before the next advance).
+        """
         return {
             "grows_along": self.grows_along,
             "buf": self._buf,
@@ -486,7 +580,18 @@ class InfinitePhaseScreen:
         }
 
     def restore(self, state: dict) -> None:
-        """Continue from :meth:`state` of a screen built with the same arguments (bit-identical)."""
+        """Continue from :meth:`state` of a screen built with the same arguments (bit-identical).
+
+        Parameters
+        ----------
+        state : dict
+            What :meth:`state` returned.
+
+        Raises
+        ------
+        ValueError
+            The state is of a screen of another orientation or size.
+        """
         if state["grows_along"] != self.grows_along or state["buf"].shape != self._buf.shape:
             raise ValueError(
                 f"screen state grows along {state['grows_along']} with buffer {state['buf'].shape}, "

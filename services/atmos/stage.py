@@ -33,7 +33,19 @@ from aosim.services.atmos.stencil_screen import StencilPhaseScreen
 
 @dataclasses.dataclass
 class LayerParams:
-    """One turbulent layer. Wind direction: where the wind blows towards, degrees from +x towards +y."""
+    """One turbulent layer. Wind direction: where the wind blows towards, degrees from +x towards +y.
+
+    Parameters
+    ----------
+    height_m : float, default 0.0
+        Altitude above the telescope, metres.
+    cn2_fraction : float, default 1.0
+        Fraction of the integrated Cn² (0 < · ≤ 1; the layers' fractions sum to 1).
+    wind_speed_ms : float, default 0.0
+        Wind speed, m/s (0 … 200).
+    wind_direction_deg : float, default 0.0
+        Where the wind blows towards, degrees from +x towards +y.
+    """
 
     height_m: float = param(0.0, units="m", ge=0.0, doc="altitude above the telescope")
     cn2_fraction: float = param(1.0, units="", gt=0.0, le=1.0, doc="fraction of the integrated Cn²")
@@ -43,6 +55,29 @@ class LayerParams:
 
 @dataclasses.dataclass
 class AtmosphereParams:
+    """Parameters of the atmosphere stage: pupil sampling, turbulence strength, field and layers.
+
+    Parameters
+    ----------
+    telescope_diameter_m : float
+        Pupil diameter D, metres.
+    pupil_pixels : int
+        Phase pixels across D (sets the pixel scale).
+    r0_m : float, default 0.17
+        Fried parameter of the whole atmosphere at ``r0_wavelength_m``, metres.
+    r0_wavelength_m : float, default 500e-9
+        Wavelength at which ``r0_m`` is given, metres.
+    L0_m : float, default 25.0
+        Von Kármán outer scale, metres.
+    field_radius_arcsec : float, default 60.0
+        Largest off-axis angle a path may look at, arcsec (sets each layer's window size).
+    layers : list of LayerParams, default [LayerParams()]
+        The turbulent layers (1 … 64).
+    screen_method : str, default "fourier_ar"
+        Infinite-screen method: "fourier_ar" (scales to ELT size, services.atmos.screens) or
+        "stencil" (the dense 2-D AR reference, small windows).
+    """
+
     telescope_diameter_m: float = param(units="m", gt=0.0, doc="pupil diameter D")
     pupil_pixels: int = param(units="px", gt=1, doc="phase pixels across D (sets the pixel scale)")
     r0_m: float = param(0.17, units="m", gt=0.0, doc="Fried parameter at r0_wavelength_m, whole atmosphere")
@@ -58,23 +93,49 @@ class AtmosphereParams:
     )
 
     def validate(self) -> None:
+        """Check the parameters together.
+
+        Raises
+        ------
+        ParamError
+            The layers' ``cn2_fraction`` values do not sum to 1 (within 10⁻³).
+        """
         total = sum(layer.cn2_fraction for layer in self.layers)
         if abs(total - 1.0) > 1e-3:
             raise ParamError(f"layers: cn2_fraction values must sum to 1, they sum to {total:.6g}")
 
     @property
     def pixel_scale_m(self) -> float:
+        """Phase pixel scale D / pupil_pixels, in metres."""
         return self.telescope_diameter_m / self.pupil_pixels
 
     def window_pixels(self, height_m: float | None = None) -> int:
-        """M (px): pupil plus the largest off-axis shift at ``height_m`` (default: the highest
-        layer) on both sides plus interpolation margin."""
+        """Return the window size M of a layer: the pupil plus the largest off-axis shift on both sides.
+
+        Plus an interpolation margin of 4 pixels.
+
+        Parameters
+        ----------
+        height_m : float, optional
+            Layer altitude in metres; None: the highest layer.
+
+        Returns
+        -------
+        int
+            M in pixels.
+        """
         h = max(layer.height_m for layer in self.layers) if height_m is None else height_m
         shift = h * self.field_radius_arcsec * ARCSEC / self.pixel_scale_m
         return int(self.pupil_pixels + 2 * math.ceil(shift) + 4)
 
     def window_sizes(self) -> list[int]:
-        """M_ℓ (px) of every layer, in layer order."""
+        """Return the window size M_ℓ of every layer, in layer order.
+
+        Returns
+        -------
+        list of int
+            M_ℓ in pixels.
+        """
         return [self.window_pixels(layer.height_m) for layer in self.layers]
 
 
@@ -84,7 +145,17 @@ def _layer_range(n_layers: int, shard) -> tuple[int, int]:
 
 
 class Atmosphere(Stage):
-    """Frozen-flow multi-layer von Kármán atmosphere (infinite screens: services.atmos.screens)."""
+    """Frozen-flow multi-layer von Kármán atmosphere (infinite screens: services.atmos.screens).
+
+    Parameters
+    ----------
+    name : str
+        Service name.
+    params : AtmosphereParams
+        The stage's parameters.
+    run : aosim.stage.RunInfo
+        Run-wide settings (time step dt_s: the wind moves each layer by v·dt per frame).
+    """
 
     inputs = {}
     outputs = {"layers": Out(units="m", doc="(Σ M_ℓ²,) OPD windows, one per layer (meta sizes_px)")}
@@ -205,7 +276,14 @@ class Atmosphere(Stage):
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
-        """Every layer's screen (buffers, position, offsets, generator) and the offsets published."""
+        """Return every layer's screen state (buffers, position, offsets, generator) and the offsets published.
+
+        Returns
+        -------
+        dict
+            ``screens``: list of each screen's ``state()``, in layer order; ``offsets``: float64
+            (L, 2) [ox, oy] pixels.
+        """
         return {"screens": [screen.state() for screen in self.screens], "offsets": self.offsets}
 
     def restore(self, state: dict) -> None:

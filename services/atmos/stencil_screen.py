@@ -51,9 +51,16 @@ __all__ = ["StencilPhaseScreen", "StencilSpec"]
 class StencilSpec:
     """Geometry of the AR stencil, in pixels, relative to a new column at distance 0.
 
-    ``distances``: (k,) int, column distances d ≥ 1 of the stencil columns, increasing.
-    ``rows``: tuple of k int arrays, the row indices (0 … n_px−1) used at each distance.
     Points are ordered by distance, so the stencil restricted to d ≤ k is a prefix.
+
+    Parameters
+    ----------
+    n_px : int
+        Window size in pixels.
+    distances : tuple of int, length k
+        Column distances d ≥ 1 of the stencil columns, pixels, increasing.
+    rows : tuple of k tuples of int
+        The row indices (0 … n_px−1) used at each distance.
     """
 
     n_px: int
@@ -70,10 +77,37 @@ class StencilSpec:
         sparse: bool = True,
         growth: float = 2**0.5,
     ) -> "StencilSpec":
-        """Default stencil: ``n_full`` full columns, then sparse columns at d = 2 n_full, and
-        each next d = round(growth · d) while d < n_px (and d = n_px if ``far_edge``), sampled
-        every max(1, floor(sparse_step · d)) rows plus the last row.
-        ``sparse=False`` keeps only the full columns (the plain few-column stencil, for studies)."""
+        """Build the default stencil: ``n_full`` full columns, then sparse columns.
+
+        The sparse columns are at d = 2 n_full and each next d = round(growth · d) while d < n_px
+        (and d = n_px if ``far_edge``), sampled every max(1, floor(sparse_step · d)) rows plus the
+        last row.
+
+        Parameters
+        ----------
+        n_px : int
+            Window size in pixels (≥ 2).
+        n_full : int, default 2
+            Nearest columns used in full (clipped to 1 … n_px).
+        sparse_step : float, default 0.5
+            Row step of a sparse column at distance d is max(1, floor(sparse_step · d)).
+        far_edge : bool, default True
+            Include the far window edge d = n_px.
+        sparse : bool, default True
+            False keeps only the full columns (the plain few-column stencil, for studies).
+        growth : float, default √2
+            Ratio between successive sparse column distances.
+
+        Returns
+        -------
+        StencilSpec
+            The stencil.
+
+        Raises
+        ------
+        ValueError
+            ``n_px`` < 2.
+        """
         if n_px < 2:
             raise ValueError("n_px must be at least 2")
         n_full = max(1, min(int(n_full), n_px))
@@ -95,7 +129,15 @@ class StencilSpec:
         return cls(n_px=n_px, distances=tuple(dists), rows=tuple(rows))
 
     def points(self) -> tuple[np.ndarray, np.ndarray]:
-        """(D, R): two (m,) int arrays, column distance and row index of every stencil point."""
+        """Return the column distance and row index of every stencil point.
+
+        Returns
+        -------
+        D : ndarray of int64, shape (m,)
+            Column distance of each point, pixels.
+        R : ndarray of int64, shape (m,)
+            Row index of each point.
+        """
         D = np.concatenate([np.full(len(r), d, dtype=np.int64) for d, r in zip(self.distances, self.rows)])
         R = np.concatenate([np.asarray(r, dtype=np.int64) for r in self.rows])
         return D, R
@@ -107,7 +149,7 @@ class StencilSpec:
 
 
 def _psd_sqrt(C: np.ndarray) -> np.ndarray:
-    """A matrix S with S Sᵀ = C for a symmetric, possibly near-singular PSD matrix C (float64).
+    """Return a matrix S with S Sᵀ = C for a symmetric, possibly near-singular PSD matrix C (float64).
 
     Cholesky when C is numerically positive definite; otherwise (round-off of a near-singular
     conditional covariance) a symmetric eigendecomposition with negative eigenvalues clipped to 0.
@@ -123,9 +165,11 @@ def _psd_sqrt(C: np.ndarray) -> np.ndarray:
 
 
 def _lag_cov(T: np.ndarray, D1, R1, D2, R2) -> np.ndarray:
-    """Covariance matrix between point sets (D1, R1) and (D2, R2) (integer pixel coordinates:
-    column distance, row) from the lag table T[|Δd|, |Δr|]; built per column block so the
-    temporaries stay O(block²)."""
+    """Return the covariance matrix between point sets (D1, R1) and (D2, R2).
+
+    Integer pixel coordinates (column distance, row); looked up in the lag table T[|Δd|, |Δr|];
+    built per column block so the temporaries stay O(block²).
+    """
     out = np.empty((len(D1), len(D2)))
     b1 = np.flatnonzero(np.diff(D1, prepend=D1[0] - 1)).tolist() + [len(D1)]
     b2 = np.flatnonzero(np.diff(D2, prepend=D2[0] - 1)).tolist() + [len(D2)]
@@ -138,7 +182,7 @@ def _lag_cov(T: np.ndarray, D1, R1, D2, R2) -> np.ndarray:
 
 @functools.lru_cache(maxsize=16)
 def _ar_model(n_px: int, pixel_scale_m: float, L0_m: float, spec: StencilSpec):
-    """Precomputed AR matrices for r0 = 1 m (phase in rad): see module docstring.
+    """Return the precomputed AR matrices for r0 = 1 m (phase in rad): see module docstring.
 
     Returns (steady, init, first_sqrt, n_full):
       steady = (A (n×m), B (n×n)) for the full stencil;
@@ -206,14 +250,39 @@ def _ar_model(n_px: int, pixel_scale_m: float, L0_m: float, spec: StencilSpec):
 
 
 class StencilPhaseScreen:
-    """One turbulent layer by the dense 2-D stencil: the same constructor arguments, window,
-    offsets and frozen-flow semantics as :class:`services.atmos.screens.InfinitePhaseScreen`
-    (see there), without ``wind_direction_deg``; its options are the stencil's:
-    ``n_full`` (int, default 2): nearest columns used in full; ``sparse_step`` (float, default
-    0.5): row step of a sparse stencil column at distance d is floor(sparse_step·d); ``far_edge``
-    (bool, default True): include the far window edge d = n_px; ``sparse`` (bool, default True):
-    False keeps only the ``n_full`` nearest columns; ``growth`` (float, default √2): ratio between
-    successive sparse column distances. See :class:`StencilSpec`.
+    """One turbulent layer by the dense 2-D stencil: a square window of OPD (metres, float32).
+
+    The same constructor arguments, window, offsets and frozen-flow semantics as
+    :class:`services.atmos.screens.InfinitePhaseScreen` (see there), without
+    ``wind_direction_deg``; its options are the stencil's.
+
+    Parameters
+    ----------
+    n_px : int
+        Window size in pixels; the window is (n_px, n_px), row index = y, column index = x.
+    pixel_scale_m : float
+        Pixel pitch of the screen in metres.
+    r0_m : float
+        Fried parameter in metres at ``r0_wavelength_m``.
+    L0_m : float
+        Von Kármán outer scale in metres (finite).
+    rng : numpy.random.Generator
+        The only source of randomness (same seed → bit-identical windows).
+    r0_wavelength_m : float, default 500e-9
+        Wavelength (m) at which ``r0_m`` is given; phase φ there is converted to OPD = φ λ/(2π).
+    **stencil_options
+        ``n_full`` (int, default 2): nearest columns used in full; ``sparse_step`` (float, default
+        0.5): row step of a sparse stencil column at distance d is floor(sparse_step·d);
+        ``far_edge`` (bool, default True): include the far window edge d = n_px; ``sparse`` (bool,
+        default True): False keeps only the ``n_full`` nearest columns; ``growth`` (float, default
+        √2): ratio between successive sparse column distances. See :class:`StencilSpec`.
+
+    Raises
+    ------
+    ValueError
+        ``L0_m`` is not finite and positive.
+    TypeError
+        An unknown stencil option.
     """
 
     def __init__(
@@ -277,15 +346,28 @@ class StencilPhaseScreen:
     # ------------------------------------------------------------------ public API
     @property
     def window(self) -> np.ndarray:
-        """(n_px, n_px) float32 OPD in metres, row = y, column = x; read-only view valid until
-        the next :meth:`advance`."""
+        """Window, float32 (n_px, n_px) OPD in metres, row = y, column = x; read-only view.
+
+        Valid until the next :meth:`advance`.
+        """
         w = self._buf[self._r : self._r + self.n_px, self._c : self._c + self.n_px]
         w = w.view()
         w.flags.writeable = False
         return w
 
     def copy_window(self, out: np.ndarray) -> np.ndarray:
-        """Write the window into ``out`` (float32 (n_px, n_px)); returns ``out``."""
+        """Write the window into ``out``.
+
+        Parameters
+        ----------
+        out : ndarray of float32, shape (n_px, n_px)
+            Destination, OPD in metres (row = y, column = x).
+
+        Returns
+        -------
+        ndarray of float32, shape (n_px, n_px)
+            ``out``.
+        """
         out[...] = self.window
         return out
 
@@ -299,6 +381,11 @@ class StencilPhaseScreen:
 
         φ_new(x) = φ_old(x − d). The offset decreases by d / pixel_scale (mod 1); each pixel
         boundary crossed adds one AR column (x) or row (y) on the upwind side.
+
+        Parameters
+        ----------
+        shift_m : array_like of float, shape (2,)
+            Shift (dx, dy) of the turbulence in metres.
         """
         dx, dy = (float(v) for v in np.asarray(shift_m, dtype=float).reshape(2))
         steps = []
@@ -365,8 +452,15 @@ class StencilPhaseScreen:
 
     # ------------------------------------------------------------------ checkpoint
     def state(self) -> dict:
-        """What changes as the screen moves: the buffer (float32 (W, W) OPD in metres, the screen's
-        own), the window position, the sub-pixel offsets and the generator's state."""
+        """Return what changes as the screen moves, for a checkpoint.
+
+        Returns
+        -------
+        dict
+            ``buf``: the buffer, float32 (W, W) OPD in metres, the screen's own; ``r``, ``c``: the
+            window position (int); ``off``: the sub-pixel offsets, float64 (2,) pixels; ``rng``:
+            the generator's state.
+        """
         return {
             "buf": self._buf,
             "r": int(self._r),
@@ -376,7 +470,18 @@ class StencilPhaseScreen:
         }
 
     def restore(self, state: dict) -> None:
-        """Continue from :meth:`state` of a screen built with the same arguments (bit-identical)."""
+        """Continue from :meth:`state` of a screen built with the same arguments (bit-identical).
+
+        Parameters
+        ----------
+        state : dict
+            What :meth:`state` returned.
+
+        Raises
+        ------
+        ValueError
+            The saved buffer's shape is not this screen's.
+        """
         if state["buf"].shape != self._buf.shape:
             raise ValueError(f"screen state buffer {state['buf'].shape}, this screen {self._buf.shape}")
         self._buf[...] = state["buf"]  # in place: _flat is a view of it
