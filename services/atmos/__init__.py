@@ -1,5 +1,5 @@
 """services/atmos: von Kármán infinite phase screens blown by the wind (stage: Atmosphere)."""
 
-from aosim.services.atmos.stage import Atmosphere, AtmosphereParams, LayerParams
+from .stage import Atmosphere, AtmosphereParams, LayerParams
 
 __all__ = ["Atmosphere", "AtmosphereParams", "LayerParams"]

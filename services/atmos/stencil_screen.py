@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aosim.optics.turbulence import von_karman_covariance
-from aosim.services.atmos.screens import move_offset
+from .screens import move_offset
 
 __all__ = ["StencilPhaseScreen", "StencilSpec"]
 

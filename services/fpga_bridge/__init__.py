@@ -4,6 +4,6 @@ The centroiding runs on an (emulated) fixed-point FPGA device in its own process
 protocol of PROTOCOL.md.
 """
 
-from aosim.services.fpga_bridge.stage import FPGABridgeParams, FPGABridgeWFS
+from .stage import FPGABridgeParams, FPGABridgeWFS
 
 __all__ = ["FPGABridgeParams", "FPGABridgeWFS"]

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import AosimError
-from aosim.services.fpga_bridge import protocol as pr
+from . import protocol as pr
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 READY_GUARD_S = 120.0  # the longest a starting device may take to say READY (s): a hang guard
@@ -147,17 +147,19 @@ class DeviceClient:
         # a guard, not an expectation: the device says READY once its interpreter has started, which
         # on a loaded host takes what it takes; a device that exits first is reported at once below
         deadline = time.monotonic() + max(self.timeout_s, READY_GUARD_S)
+        stdout, stderr = self.proc.stdout, self.proc.stderr
+        assert stdout is not None and stderr is not None  # Popen(stdout=PIPE, stderr=PIPE) in __init__
         line = b""
         while time.monotonic() < deadline:
-            r, _, _ = select.select([self.proc.stdout], [], [], 0.1)
+            r, _, _ = select.select([stdout], [], [], 0.1)
             if r:
-                line += os.read(self.proc.stdout.fileno(), 4096)
+                line += os.read(stdout.fileno(), 4096)
                 if b"\n" in line:
                     text = line.split(b"\n", 1)[0].decode()
                     if text.startswith("READY "):
                         return text[6:].strip()
             if self.proc.poll() is not None:
-                err = self.proc.stderr.read().decode(errors="replace")[-2000:]
+                err = stderr.read().decode(errors="replace")[-2000:]
                 self.close()
                 raise DeviceError(f"{self.name} exited with status {self.proc.returncode} before it was ready:\n{err}")
         self.close()

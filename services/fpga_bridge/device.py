@@ -14,8 +14,8 @@ import os
 import socket
 import sys
 
-from aosim.services.fpga_bridge import fixedpoint as fx
-from aosim.services.fpga_bridge import protocol as pr
+from . import fixedpoint as fx
+from . import protocol as pr
 
 DEVICE_NAME = "aosim-emulated-fpga"
 CAPABILITIES = {
@@ -155,7 +155,7 @@ def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
     argv_versions : sequence of int, default ``protocol.SUPPORTED_VERSIONS``
         Protocol versions this device speaks (the ``--versions`` option).
     """
-    state = {"design": None}
+    state: dict[str, fx.Design | None] = {"design": None}
 
     def configure(msg):
         ref = msg.get("reference_q")
@@ -177,6 +177,8 @@ def serve(conn: socket.socket, argv_versions=pr.SUPPORTED_VERSIONS) -> None:
 
     def frame(msg):
         design = state["design"]
+        if design is None:  # run_session passes a FRAME on only after a CONFIGURE succeeded
+            raise Refusal("STATE", "FRAME before CONFIGURE")
         img = pr.unpack_array(msg["images"], "float32")
         if img.shape != (design.n_valid, design.P, design.P):
             raise ValueError(f"images shape {img.shape}, configured ({design.n_valid}, {design.P}, {design.P})")

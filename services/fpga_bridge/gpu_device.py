@@ -16,14 +16,15 @@ Serves one connection, then exits (also on EOF). Prints ``READY <address>`` once
 from __future__ import annotations
 
 import argparse
+import importlib
 import socket
 import sys
 
 import numpy as np
 
-from aosim.services.fpga_bridge import protocol as pr
-from aosim.services.fpga_bridge.device import Refusal, listen, run_session
-from aosim.services.fpga_bridge.phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARRAYS, PhasePipeline, gpu_available
+from . import protocol as pr
+from .device import Refusal, listen, run_session
+from .phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARRAYS, PhasePipeline, gpu_available
 
 
 def capabilities(backend: str, description: str) -> dict:
@@ -102,7 +103,7 @@ def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
     description : str
         What the accelerator is (reported in HELLO).
     """
-    state = {"pipeline": None}
+    state: dict[str, PhasePipeline | None] = {"pipeline": None}
 
     def configure(msg):
         if msg.get("input") != "phase_f32":
@@ -123,6 +124,8 @@ def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
 
     def frame(msg):
         pipeline = state["pipeline"]
+        if pipeline is None:  # run_session passes a FRAME on only after a CONFIGURE succeeded
+            raise Refusal("STATE", "FRAME before CONFIGURE")
         opd = pr.unpack_array(msg["opd"], "float32")
         if opd.shape != (pipeline.n, pipeline.n):
             raise ValueError(f"opd shape {opd.shape}, configured ({pipeline.n}, {pipeline.n})")
@@ -172,7 +175,7 @@ def main(argv=None) -> int:
         if not ok:
             print(f"gpu device: no GPU: {description}", file=sys.stderr, flush=True)
             return 3
-        import cupy as xp
+        xp = importlib.import_module("cupy")  # by name: the optional "gpu" extra, without type information
     else:
         xp, description = np, "CPU (NumPy; the GPU program without a GPU)"
     return listen(a.socket, a.port, lambda conn: serve(conn, xp, a.backend, description))

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib
 
 import numpy as np
 
@@ -49,7 +50,8 @@ def gpu_available() -> tuple[bool, str]:
         The device description when ``ok``, else why not.
     """
     try:
-        import cupy
+        # by name: CuPy is the optional "gpu" extra, absent (and without type information) where mypy runs
+        cupy = importlib.import_module("cupy")
     except Exception as exc:  # ImportError, or a broken CUDA install raising at import
         return False, f"CuPy is not importable ({type(exc).__name__}: {exc}); install aosim[gpu] on a GPU machine"
     try:

@@ -28,9 +28,9 @@ from aosim.optics import shack_hartmann_sensor as sh
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
 from aosim.compose.params import param
 from aosim.stage import Stage
-from aosim.services.fpga_bridge import fixedpoint as fx
-from aosim.services.fpga_bridge.client import DeviceClient
-from aosim.services.fpga_bridge.phase_pipeline import gpu_available, tables_from_sensor
+from . import fixedpoint as fx
+from .client import DeviceClient
+from .phase_pipeline import gpu_available, tables_from_sensor
 
 
 def resolve_device(device: str) -> str:
@@ -238,7 +238,9 @@ class FPGABridgeWFS(Stage):
         # emulated: the device's pixel gain stays as configured
 
     def step(self, k, layers):
-        parts, sensor = self.parts, self.sensor
+        parts, sensor, client = self.parts, self.sensor, self.client
+        if client is None:
+            raise AosimError(f"{self.name}: no device connection (step before setup, or after finish/close)")
         opd = parts.path_opd(layers)
         noisy = self.params.noise and self.run.loop_index(k) >= 0
         want_spots = k % self.outputs["spots"].every == 0
@@ -247,12 +249,12 @@ class FPGABridgeWFS(Stage):
             spots = sensor.spots(opd, flux=parts.flux)
             frame = sensor.expose(spots, parts.detector, self.rng, noise=True) if noisy else spots
             sensor.last_frame = frame
-            words, lsb_px, flags = self.client.frame(frame)
+            words, lsb_px, flags = client.frame(frame)
             self.flags_seen |= flags
             np.multiply(words, np.float32(sensor.pixel_scale_rad * lsb_px), out=parts.slopes, casting="unsafe")
         else:
             # the whole chain on the device; the reference is subtracted here
-            cents, images = self.client.frame_phase(opd, parts.flux, noisy, want_images=want_spots)
+            cents, images = client.frame_phase(opd, parts.flux, noisy, want_images=want_spots)
             if images is not None:
                 sensor.last_frame = images
             sensor.slopes_from_centroids(cents, out=parts.slopes)
