@@ -16,17 +16,33 @@ Serves one connection, then exits (also on EOF). Prints ``READY <address>`` once
 from __future__ import annotations
 
 import argparse
+import importlib
 import socket
 import sys
 
 import numpy as np
 
-from aosim.services.fpga_bridge import protocol as pr
-from aosim.services.fpga_bridge.device import Refusal, listen, run_session
-from aosim.services.fpga_bridge.phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARRAYS, PhasePipeline, gpu_available
+from . import protocol as pr
+from .device import Refusal, listen, run_session
+from .phase_pipeline import OPTIONAL_ARRAYS, TABLE_ARRAYS, PhasePipeline, gpu_available
 
 
 def capabilities(backend: str, description: str) -> dict:
+    """Return the ``capabilities`` field of this device's HELLO (PROTOCOL.md §6).
+
+    Parameters
+    ----------
+    backend : str
+        "cupy" or "numpy".
+    description : str
+        What the accelerator is (GPU name, or the CPU note).
+
+    Returns
+    -------
+    dict
+        Inputs, centroiders, arithmetic, noise terms, where the reference is subtracted, backend
+        and accelerator.
+    """
     return {
         "inputs": ["phase_f32"],
         "centroiders": ["cog", "tcog", "wcog"],
@@ -51,8 +67,18 @@ def _tables(msg: dict) -> dict:
 
 
 def warm_up(pipeline: PhasePipeline, xp) -> None:
-    """Run one frame with and one without noise (from a throw-away generator), so kernel
-    compilation and FFT plans happen during CONFIGURE, not in the loop's first FRAME."""
+    """Run one frame with and one without noise, so kernel compilation happens during CONFIGURE.
+
+    The noise comes from a throw-away generator (the pipeline's own stream is untouched), so
+    kernel compilation and FFT plans happen during CONFIGURE, not in the loop's first FRAME.
+
+    Parameters
+    ----------
+    pipeline : PhasePipeline
+        The newly configured pipeline.
+    xp : module
+        Its array module (``cupy`` or ``numpy``).
+    """
     own = pipeline.random
     pipeline.random = xp.random.RandomState(0)
     try:
@@ -64,8 +90,20 @@ def warm_up(pipeline: PhasePipeline, xp) -> None:
 
 
 def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
-    """The phase device's handlers (PROTOCOL.md §6) on the shared session loop."""
-    state = {"pipeline": None}
+    """Serve one connection as the phase-input device (PROTOCOL.md §6).
+
+    Parameters
+    ----------
+    conn : socket.socket
+        The accepted connection.
+    xp : module
+        Array module the pipeline runs on (``cupy`` or ``numpy``).
+    backend : str
+        "cupy" or "numpy" (reported in HELLO).
+    description : str
+        What the accelerator is (reported in HELLO).
+    """
+    state: dict[str, PhasePipeline | None] = {"pipeline": None}
 
     def configure(msg):
         if msg.get("input") != "phase_f32":
@@ -86,6 +124,8 @@ def serve(conn: socket.socket, xp, backend: str, description: str) -> None:
 
     def frame(msg):
         pipeline = state["pipeline"]
+        if pipeline is None:  # run_session passes a FRAME on only after a CONFIGURE succeeded
+            raise Refusal("STATE", "FRAME before CONFIGURE")
         opd = pr.unpack_array(msg["opd"], "float32")
         if opd.shape != (pipeline.n, pipeline.n):
             raise ValueError(f"opd shape {opd.shape}, configured ({pipeline.n}, {pipeline.n})")
@@ -112,6 +152,18 @@ def _host(xp, a) -> np.ndarray:
 
 
 def main(argv=None) -> int:
+    """Run the GPU device program (command line in the module docstring).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Command-line arguments; None: ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        Exit status: 0, or 3 when the cupy backend finds no usable GPU (reason on stderr).
+    """
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--socket", help="Unix domain socket path")
@@ -123,7 +175,7 @@ def main(argv=None) -> int:
         if not ok:
             print(f"gpu device: no GPU: {description}", file=sys.stderr, flush=True)
             return 3
-        import cupy as xp
+        xp = importlib.import_module("cupy")  # by name: the optional "gpu" extra, without type information
     else:
         xp, description = np, "CPU (NumPy; the GPU program without a GPU)"
     return listen(a.socket, a.port, lambda conn: serve(conn, xp, a.backend, description))
