@@ -357,7 +357,9 @@ class Stage:
             The stage's generator, input specs, output folder and run settings.
         """
 
-    def step(self, k: int, **inputs) -> dict[str, np.ndarray | Output]:
+    # `*args: Any, **inputs: Any` is mypy's "any signature": a stage names its own input ports as
+    # keyword parameters (step(self, k, slopes, dm_state)), which the runtime passes by name
+    def step(self, k: int, *args: Any, **inputs: Any) -> dict[str, np.ndarray | Output]:
         """Compute iteration k from its inputs.
 
         Parameters

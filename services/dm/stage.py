@@ -192,9 +192,7 @@ class DeformableMirror(Stage):
             raise ParamError(f"dm {self.name}: {b - a} commands sent, the mirror has {self.dm.n_commands}")
         return slice(a, b)
 
-    # the runtime calls step(k, **inputs) with one keyword per declared input port: naming them here
-    # narrows Stage.step's **inputs, which mypy reports as an override it cannot prove safe
-    def step(self, k: int, commands: InputFrame | None) -> dict[str, np.ndarray | Output]:  # type: ignore[override]
+    def step(self, k: int, commands: InputFrame | None) -> dict[str, np.ndarray | Output]:
         if commands is None:
             self.applied[...] = 0.0
         else:

@@ -394,11 +394,7 @@ class Reconstructor(Stage):
     def _out(self) -> dict[str, np.ndarray | Output]:
         return {"commands": Output(self.commands)}
 
-    # the runtime calls step(k, **inputs) with one keyword per declared input port: naming them here
-    # narrows Stage.step's **inputs, which mypy reports as an override it cannot prove safe
-    def step(  # type: ignore[override]
-        self, k: int, slopes: list[InputFrame], dm_state: list[InputFrame]
-    ) -> dict[str, np.ndarray | Output]:
+    def step(self, k: int, slopes: list[InputFrame], dm_state: list[InputFrame]) -> dict[str, np.ndarray | Output]:
         s = self._gather(slopes)
         if k < self.C:  # calibration: push-pull pattern k, slopes of pattern k − 1
             if k >= 1:

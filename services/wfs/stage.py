@@ -91,9 +91,7 @@ class ShackHartmannWFS(Stage):
     def params_changed(self, path: str) -> None:
         self.parts.noise_changed()
 
-    # the runtime calls step(k, **inputs) with one keyword per declared input port: naming them here
-    # narrows Stage.step's **inputs, which mypy reports as an override it cannot prove safe
-    def step(self, k: int, layers: list[InputFrame]) -> dict[str, np.ndarray | Output]:  # type: ignore[override]
+    def step(self, k: int, layers: list[InputFrame]) -> dict[str, np.ndarray | Output]:
         parts = self.parts
         opd = parts.path_opd(layers)
         noisy = self.params.noise and self.run.loop_index(k) >= 0
