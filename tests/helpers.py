@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,6 +34,52 @@ def run_cli(*args, timeout=180, cwd=ROOT, env=None, check=False):
     return proc
 
 
+def start_up(
+    manifest,
+    out,
+    *args,
+    env=None,
+    prefix=(),
+    log=None,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    cwd=ROOT,
+) -> subprocess.Popen:
+    """Start ``python -m aosim.cli up MANIFEST --out OUT *args`` in the background and return it.
+
+    ``env`` holds variables set over ``os.environ`` (as in ``run_cli``); ``prefix`` the words run
+    before the interpreter (``ip netns exec NS``). With ``log`` (a path), stdout and stderr both go
+    to that file, truncated first, and ``proc.log_path`` names it; the parent's handle is closed at
+    once (the child holds its own), so the file outlives the launcher as workers may. Otherwise
+    ``stdout``/``stderr`` are as given: text pipes by default.
+    """
+    cmd = [*prefix, sys.executable, "-m", "aosim.cli", "up", str(manifest), "--out", str(out), *map(str, args)]
+    full_env = {**os.environ, **(env or {})}
+    if log is None:
+        return subprocess.Popen(cmd, cwd=cwd, env=full_env, stdout=stdout, stderr=stderr, text=True)
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, cwd=cwd, env=full_env, stdout=f, stderr=subprocess.STDOUT, text=True)
+    proc.log_path = Path(log)
+    return proc
+
+
+def log_tail(proc, n: int = 3000) -> str:
+    """The last ``n`` characters of the log file of a run started with ``start_up(..., log=...)``;
+    empty if it has none (yet)."""
+    path = getattr(proc, "log_path", None)
+    try:
+        return Path(path).read_text()[-n:] if path else ""
+    except OSError:
+        return ""
+
+
+def kill_process(proc) -> None:
+    """SIGKILL ``proc`` if it still runs, and reap it (the clean-up after a test that stops it itself)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 def stop_process(proc, timeout_s: float = 60.0):
     """Ask a running `aosim up` to stop like Ctrl-C does; kill it if it does not; returns its code."""
     import signal
@@ -49,8 +98,6 @@ def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = 600.0
     """A client of ``run_id`` once all its ``n_services`` answer (the registry entry appears before
     the control plane does). ``timeout_s`` is a hang guard, not an expected start-up time: the wait
     also ends, failing, as soon as the run exits."""
-    import time
-
     import aosim
     from aosim.errors import AosimError
 
@@ -71,3 +118,49 @@ def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = 600.0
             sim.close()
         time.sleep(0.3)
     raise AssertionError(f"run {run_id} never answered with {n_services} services")
+
+
+@contextlib.contextmanager
+def connected(proc, run_id: str, n_services: int, timeout_s: float = 600.0):
+    """A client of the run ``proc`` (``connect_when_up``) for a ``with`` block; on leaving it the
+    client is closed and the run stopped like Ctrl-C does (``stop_process``), even on a failure."""
+    sim = None
+    try:
+        sim = connect_when_up(run_id, proc, n_services, timeout_s)
+        yield sim
+    finally:
+        if sim is not None:
+            sim.close()
+        stop_process(proc)
+
+
+def wait_iterations(run_id: str, proc, n_services: int, n: int, timeout_s: float = 600.0) -> None:
+    """Wait, on observed progress, until every process of the run has finished ``n`` iterations:
+    a client connects once all ``n_services`` answer, polls the run's status, and is closed again.
+    ``timeout_s`` guards each of the two waits against a hang; an early exit of the run fails at once."""
+    with connect_when_up(run_id, proc, n_services, timeout_s) as sim:
+        deadline = time.monotonic() + timeout_s
+        while min(st["iteration"] for st in sim.status()) < n:
+            if proc.poll() is not None:
+                raise AssertionError(f"the run ended ({proc.returncode}) before {n} iterations in every process")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"{n} iterations in every process: not seen within the {timeout_s:g} s guard")
+            time.sleep(0.05)
+
+
+def wait_registered(proc, runtime_dir, run_id: str, timeout_s: float = 600.0) -> dict:
+    """The registry entry of ``run_id`` (``RUNTIME_DIR/RUN_ID.json``, parsed) once the run has
+    written it (atomically: a reader never sees half a file); fails as soon as the run exits first.
+    ``timeout_s`` is a hang guard, not an expected start-up time."""
+    path = Path(runtime_dir) / f"{run_id}.json"
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            pass
+        if proc.poll() is not None:
+            raise AssertionError(f"the run exited early ({proc.returncode}): {log_tail(proc)}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the run {run_id} never registered")
+        time.sleep(0.1)

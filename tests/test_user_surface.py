@@ -8,15 +8,13 @@ import io
 import json
 import os
 import re
-import subprocess
-import sys
 
 import pytest
 
 from aosim.compose.manifest import load_manifest, override_parts
 from aosim.errors import ManifestError
 from aosim.runtime.progress import Progress
-from tests.helpers import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
+from tests.helpers import MANIFESTS, connected, run_cli, start_up
 
 
 # (a bad override in the short form, a good value for the same key)
@@ -146,30 +144,16 @@ def test_up_shows_calibration_then_loop_when_not_a_terminal(tmp_path):
 
 def test_ctl_status_prints_a_table_and_json(tmp_path):
     run_id = f"surface-status-{os.getpid()}"
-    env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "cache")}
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(MANIFESTS / "ctl.toml"),
-            "--out",
-            str(tmp_path / "out"),
-            "--quiet",
-            "--single-process",
-            "--run-id",
-            run_id,
-        ],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    proc = start_up(
+        MANIFESTS / "ctl.toml",
+        tmp_path / "out",
+        "--quiet",
+        "--single-process",
+        "--run-id",
+        run_id,
+        env={"AOSIM_CACHE": str(tmp_path / "cache")},
     )
-    sim = None
-    try:
-        sim = connect_when_up(run_id, proc, 5)
+    with connected(proc, run_id, 5) as sim:
         at = sim.pause()
         sim.wait_held()
         table = run_cli("ctl", run_id, "status", check=True).stdout.splitlines()
@@ -184,7 +168,3 @@ def test_ctl_status_prints_a_table_and_json(tmp_path):
             assert (phase, shown) == ("calibration", f"{at}/{calibration}")
         else:
             assert (phase, shown) == ("loop", f"{at - calibration}/{status[0]['iterations'] - calibration}")
-    finally:
-        if sim is not None:
-            sim.close()
-        stop_process(proc)

@@ -15,7 +15,7 @@ import pytest
 import aosim
 from aosim.errors import AosimError
 from aosim.control.queryables import exec_fields, mac
-from tests.helpers import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
+from tests.helpers import MANIFESTS, ROOT, connected, run_cli, start_up, stop_process, wait_registered
 
 CTL = MANIFESTS / "ctl.toml"
 SECRET = "correct horse battery staple 42"
@@ -25,29 +25,18 @@ pytestmark = pytest.mark.timeout(300)
 @pytest.fixture(params=["single", "multi"])
 def live_run(request, tmp_path):
     run_id = f"ctl-{request.param}-{os.getpid()}"
-    env = {**os.environ, "AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "cache")}
-    cmd = [
-        sys.executable,
-        "-m",
-        "aosim.cli",
-        "up",
-        str(CTL),
-        "--out",
-        str(tmp_path / "out"),
+    proc = start_up(
+        CTL,
+        tmp_path / "out",
         "--quiet",
         "--run-id",
         run_id,
         "--enable-exec",
-    ] + (["--single-process"] if request.param == "single" else [])
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sim = None
-    try:
-        sim = connect_when_up(run_id, proc, 5)
+        *(["--single-process"] if request.param == "single" else []),
+        env={"AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "cache")},
+    )
+    with connected(proc, run_id, 5) as sim:
         yield sim, proc, tmp_path / "out", run_id
-    finally:
-        if sim is not None:
-            sim.close()
-        stop_process(proc)
 
 
 def test_pause_step_set_snapshot_resume_stop(live_run):
@@ -210,37 +199,23 @@ def test_exec_needs_a_fresh_authenticator(live_run):
 
 def test_exec_is_off_unless_enabled(tmp_path):
     run_id = f"ctl-noexec-{os.getpid()}"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(CTL),
-            "--out",
-            str(tmp_path),
-            "--quiet",
-            "--single-process",
-            "--run-id",
-            run_id,
-        ],
-        cwd=ROOT,
-        env={**os.environ, "AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "c")},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    proc = start_up(
+        CTL,
+        tmp_path,
+        "--quiet",
+        "--single-process",
+        "--run-id",
+        run_id,
+        env={"AOSIM_EXEC_SECRET": SECRET, "AOSIM_CACHE": str(tmp_path / "c")},
     )
-    try:
-        with connect_when_up(run_id, proc, 5) as sim:
-            with pytest.raises(AosimError, match="not enabled"):
-                sim["recon"].exec("result = 1", secret=SECRET)
-            ps = run_cli("ps", check=True).stdout.splitlines()
-            assert ps[0].split()[:3] == ["RUN", "SERVICE", "ALIVE"]
-            assert any(line.startswith(run_id) for line in ps[1:])
-            sim.stop()
+    with connected(proc, run_id, 5) as sim:
+        with pytest.raises(AosimError, match="not enabled"):
+            sim["recon"].exec("result = 1", secret=SECRET)
+        ps = run_cli("ps", check=True).stdout.splitlines()
+        assert ps[0].split()[:3] == ["RUN", "SERVICE", "ALIVE"]
+        assert any(line.startswith(run_id) for line in ps[1:])
+        sim.stop()
         proc.wait(60)
-    finally:
-        stop_process(proc)
 
 
 @pytest.mark.netns
@@ -255,39 +230,21 @@ def test_client_on_another_host(tmp_path):
     run_id = f"ctl-2h-{os.getpid()}"
     env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "c"), "AOSIM_RUNTIME_DIR": str(tmp_path / "runs")}
     with netns.two_hosts("10.213.79") as ((ns_a, addr_a), (ns_b, addr_b)):
-        proc = subprocess.Popen(
-            [
-                "ip",
-                "netns",
-                "exec",
-                ns_a,
-                sys.executable,
-                "-m",
-                "aosim.cli",
-                "up",
-                str(CTL),
-                "--out",
-                str(tmp_path / "out"),
-                "--quiet",
-                "--single-process",
-                "--run-id",
-                run_id,
-                "--set",
-                f"bus.listen_address={addr_a}",
-            ],
-            cwd=ROOT,
+        proc = start_up(
+            CTL,
+            tmp_path / "out",
+            "--quiet",
+            "--single-process",
+            "--run-id",
+            run_id,
+            "--set",
+            f"bus.listen_address={addr_a}",
             env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
+            prefix=["ip", "netns", "exec", ns_a],
         )
         try:
-            deadline = time.monotonic() + 600  # a hang guard: the wait ends when the run registers
-            reg = tmp_path / "runs" / f"{run_id}.json"
-            while not reg.exists():
-                assert proc.poll() is None and time.monotonic() < deadline, "the run never registered"
-                time.sleep(0.2)
-            endpoints = json.loads(reg.read_text())["endpoints"]
+            # a hang guard: the wait ends when the run registers
+            endpoints = wait_registered(proc, tmp_path / "runs", run_id, timeout_s=600)["endpoints"]
             assert all(addr_a in e for e in endpoints)
             script = (
                 "import aosim, json, time\n"

@@ -23,7 +23,7 @@ import pytest
 import aosim
 from aosim.errors import AosimError
 from aosim.transport import frames
-from tests.helpers import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
+from tests.helpers import MANIFESTS, ROOT, connected, run_cli, start_up
 
 CTL = MANIFESTS / "ctl.toml"
 NOBODY = 65534
@@ -48,33 +48,11 @@ def live_multi(tmp_path, shared_runtime_dir):
     env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "cache"), "AOSIM_RUNTIME_DIR": str(shared_runtime_dir)}
     saved = os.environ.get("AOSIM_RUNTIME_DIR")
     os.environ["AOSIM_RUNTIME_DIR"] = str(shared_runtime_dir)
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(CTL),
-            "--out",
-            str(tmp_path / "out"),
-            "--quiet",
-            "--run-id",
-            run_id,
-        ],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    sim = None
     try:
-        sim = connect_when_up(run_id, proc, 5)
-        yield sim, proc, tmp_path / "out", run_id, env
+        proc = start_up(CTL, tmp_path / "out", "--quiet", "--run-id", run_id, env=env)
+        with connected(proc, run_id, 5) as sim:
+            yield sim, proc, tmp_path / "out", run_id, env
     finally:
-        if sim is not None:
-            sim.close()
-        stop_process(proc)
         if saved is None:
             os.environ.pop("AOSIM_RUNTIME_DIR", None)
         else:
