@@ -10,6 +10,8 @@ import os
 import shutil
 import subprocess
 
+from tests.helpers import kill_process, start_up
+
 
 def available() -> str | None:
     """None if namespaces can be made here, else the reason they cannot."""
@@ -64,41 +66,19 @@ def launch_on_hosts(
     """Run ``aosim up MANIFEST --out OUT_ROOT/HOST --host HOST *args`` in every network namespace
     (``{host: namespace}``) at once, wait for all, and assert each exited 0; returns {host: (stdout,
     stderr)}. ``timeout_s`` is a hang guard, not a speed limit."""
-    import sys
-
-    procs = {}
-    for host, ns in namespaces.items():
-        procs[host] = subprocess.Popen(
-            [
-                "ip",
-                "netns",
-                "exec",
-                ns,
-                sys.executable,
-                "-m",
-                "aosim.cli",
-                "up",
-                str(manifest),
-                "--out",
-                str(out_root / host),
-                "--host",
-                host,
-                *args,
-            ],
-            cwd=cwd,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, **(env or {})},
+    procs = {
+        host: start_up(
+            manifest, out_root / host, "--host", host, *args, env=env, prefix=["ip", "netns", "exec", ns], cwd=cwd
         )
+        for host, ns in namespaces.items()
+    }
     logs = {}
     try:
         for host, p in procs.items():
             logs[host] = p.communicate(timeout=timeout_s)
     finally:
         for p in procs.values():
-            if p.poll() is None:
-                p.kill()
+            kill_process(p)
     for host, p in procs.items():
         assert p.returncode == 0, f"host {host}: {logs[host]}"
     return logs

@@ -19,7 +19,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ from aosim.errors import AosimError
 from aosim.runtime import checkpoint
 from aosim.runtime.launcher import launch
 from aosim.runtime.scheduler import ProcessRunner
-from tests.helpers import COMPOSE, ROOT, run_cli
+from tests.helpers import COMPOSE, ROOT, log_tail, run_cli, start_up
 from tests.run_outputs import science_outputs
 
 pytestmark = pytest.mark.timeout(900)
@@ -59,18 +58,13 @@ def sets(overrides) -> list[str]:
     return [a for o in overrides for a in ("--set", o)]
 
 
+def up_options(iterations=LOOP, every=EVERY, extra=()):
+    """The options of these tests' `aosim up` after the manifest and ``--out``."""
+    return ["--iterations", iterations, "--quiet", *sets([*SMALL, f"run.checkpoint_every={every}"]), *extra]
+
+
 def up_args(out, iterations=LOOP, every=EVERY, extra=()):
-    return [
-        "up",
-        SCAO,
-        "--out",
-        out,
-        "--iterations",
-        iterations,
-        "--quiet",
-        *sets([*SMALL, f"run.checkpoint_every={every}"]),
-        *extra,
-    ]
+    return ["up", SCAO, "--out", out, *up_options(iterations, every, extra)]
 
 
 def wait_for(condition, what: str, proc=None, guard_s: float = GUARD_S):
@@ -81,24 +75,14 @@ def wait_for(condition, what: str, proc=None, guard_s: float = GUARD_S):
         if got:
             return got
         if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"the run ended ({proc.returncode}) before {what}:\n{tail(proc)}")
+            raise AssertionError(f"the run ended ({proc.returncode}) before {what}:\n{log_tail(proc)}")
         time.sleep(0.01)
     raise AssertionError(f"not within {guard_s:.0f} s: {what}")
 
 
-def tail(proc) -> str:
-    path = getattr(proc, "log_path", None)
-    return Path(path).read_text()[-3000:] if path and Path(path).exists() else ""
-
-
-def start(args, out: Path) -> subprocess.Popen:
-    log = out.parent / f"{out.name}.log"
-    f = open(log, "w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "aosim.cli", *map(str, args)], cwd=ROOT, stdout=f, stderr=subprocess.STDOUT
-    )
-    proc.log_path = log
-    return proc
+def start(out: Path, extra=()) -> subprocess.Popen:
+    """The run of ``up_args(out, extra=extra)`` in the background, its output in OUT.log beside OUT."""
+    return start_up(SCAO, out, *up_options(extra=extra), log=out.parent / f"{out.name}.log")
 
 
 def complete_loop_checkpoint(out: Path):
@@ -183,7 +167,7 @@ def resume(out: Path, *extra):
 # ------------------------------------------------------------------ killed and resumed
 def test_single_process_killed_then_resumed_is_bit_identical(reference, tmp_path):
     out = tmp_path / "run"
-    proc = start(up_args(out, extra=["--single-process"]), out)
+    proc = start(out, extra=["--single-process"])
     k = wait_for(lambda: complete_loop_checkpoint(out), "a checkpoint in the loop", proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -199,12 +183,12 @@ def test_single_process_killed_then_resumed_is_bit_identical(reference, tmp_path
 
 def test_default_placement_worker_killed_then_resumed_is_bit_identical(reference, tmp_path):
     out = tmp_path / "run"
-    proc = start(up_args(out), out)
+    proc = start(out)
     wait_for(lambda: complete_loop_checkpoint(out), "a checkpoint in the loop", proc)
     (pid,) = wait_for(lambda: workers_of(out, "wfs"), "the wfs worker")
     os.kill(pid, signal.SIGKILL)
     assert proc.wait(GUARD_S) == 1  # the launcher names the failure and ends the run
-    assert "wfs" in tail(proc)
+    assert "wfs" in log_tail(proc)
     wait_for(lambda: not workers_of(out), "every worker gone")
     r = resume(out)
     assert r.returncode == 0, r.stderr + r.stdout
@@ -214,7 +198,7 @@ def test_default_placement_worker_killed_then_resumed_is_bit_identical(reference
 @pytest.mark.slow
 def test_default_placement_launcher_killed_then_resumed_is_bit_identical(reference, tmp_path):
     out = tmp_path / "run"
-    proc = start(up_args(out), out)
+    proc = start(out)
     wait_for(lambda: complete_loop_checkpoint(out), "a checkpoint in the loop", proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait()

@@ -12,13 +12,12 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
 
 from aosim.control.registry import runtime_dir
-from tests.helpers import ROOT, connect_when_up
+from tests.helpers import kill_process, start_up, wait_iterations
 from tests.runtime.test_runtime_processes import LOOP, rid, worker_pids
 from tests.runtime.test_startup import Up, summary_of, write_manifest
 
@@ -84,31 +83,20 @@ def test_the_launcher_killed_leaves_outputs_a_partial_summary_and_no_registratio
     launcher's token is gone, stops, writes its outputs and its results; the last one leaves a
     summary of them all ("interrupted") and the run's registration is removed."""
     run_id, out = rid("flt-orphan"), tmp_path / "o"
-    log = open(tmp_path / "launcher.log", "w")  # a file, not a pipe: the workers outlive the launcher
-    launcher = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(LOOP),
-            "--out",
-            str(out),
-            "--quiet",
-            "--run-id",
-            run_id,
-            "--set",
-            "run.iterations=100000",
-            "--set",
-            "mix.sleep_s=0.005",
-        ],
-        cwd=ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
+    launcher = start_up(
+        LOOP,
+        out,
+        "--quiet",
+        "--run-id",
+        run_id,
+        "--set",
+        "run.iterations=100000",
+        "--set",
+        "mix.sleep_s=0.005",
+        log=tmp_path / "launcher.log",  # a file, not a pipe: the workers outlive the launcher
     )
     try:
-        with connect_when_up(run_id, launcher, LOOP_SERVICES, timeout_s=GUARD_S) as sim:
-            wait_until(lambda: min(st["iteration"] for st in sim.status()) >= 2, "iterations in every process")
+        wait_iterations(run_id, launcher, LOOP_SERVICES, 2, timeout_s=GUARD_S)
         workers = worker_pids(run_id)
         assert len(workers) == LOOP_SERVICES
         assert list(runtime_dir().glob(f"{run_id}*")), "the run registered itself"
@@ -116,11 +104,9 @@ def test_the_launcher_killed_leaves_outputs_a_partial_summary_and_no_registratio
         launcher.wait()
         wait_until(lambda: not any(pid_alive(p) for p in workers), "every worker exited after the launcher")
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
+        kill_process(launcher)
         for p in worker_pids(run_id):
             os.kill(p, signal.SIGKILL)
-        log.close()
     text = (tmp_path / "launcher.log").read_text()
     summary = summary_of(out)
     assert summary["run"]["status"] == "interrupted", summary["run"]
@@ -149,27 +135,8 @@ def _stalled_run(tmp_path, run_id, *sets):
     """A loop.toml run of 100000 iterations, one process per service; returns (launcher, client
     context) once every process has finished iterations."""
     args = [a for s in ("run.iterations=100000", "mix.sleep_s=0.005", *sets) for a in ("--set", s)]
-    launcher = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(LOOP),
-            "--out",
-            str(tmp_path / "o"),
-            "--quiet",
-            "--run-id",
-            run_id,
-            *args,
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    with connect_when_up(run_id, launcher, LOOP_SERVICES, timeout_s=GUARD_S) as sim:
-        wait_until(lambda: min(st["iteration"] for st in sim.status()) >= 2, "iterations in every process")
+    launcher = start_up(LOOP, tmp_path / "o", "--quiet", "--run-id", run_id, *args)
+    wait_iterations(run_id, launcher, LOOP_SERVICES, 2, timeout_s=GUARD_S)
     return launcher
 
 
@@ -179,8 +146,7 @@ def _finish(launcher, stopped_pid=None):
     finally:
         if stopped_pid is not None and pid_alive(stopped_pid):
             os.kill(stopped_pid, signal.SIGCONT)
-        if launcher.poll() is None:
-            launcher.kill()
+        kill_process(launcher)
     return stderr
 
 

@@ -6,7 +6,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 
@@ -16,7 +15,7 @@ import pytest
 
 from aosim.transport import frames
 from aosim.transport.bus import free_ports, zenoh_config
-from tests.helpers import MANIFESTS, ROOT, run_cli
+from tests.helpers import MANIFESTS, kill_process, run_cli, start_up, wait_iterations
 
 LOOP = MANIFESTS / "loop.toml"
 pytestmark = pytest.mark.timeout(300)
@@ -100,35 +99,20 @@ def test_failing_service_stops_the_run_and_names_itself(tmp_path):
 
 
 def test_killed_worker_is_reported(tmp_path):
-    launcher = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(LOOP),
-            "--out",
-            str(tmp_path),
-            "--quiet",
-            "--run-id",
-            rid("rt-kill"),
-            "--set",
-            "run.iterations=100000",
-            "--set",
-            "mix.sleep_s=0.01",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    launcher = start_up(
+        LOOP,
+        tmp_path,
+        "--quiet",
+        "--run-id",
+        rid("rt-kill"),
+        "--set",
+        "run.iterations=100000",
+        "--set",
+        "mix.sleep_s=0.01",
     )
-    from tests.helpers import connect_when_up
-
     try:
         # on observed progress: kill mix once every process has finished iterations
-        with connect_when_up(rid("rt-kill"), launcher, 5, timeout_s=600) as sim:
-            while min(st["iteration"] for st in sim.status()) < 2:
-                time.sleep(0.05)
+        wait_iterations(rid("rt-kill"), launcher, 5, 2, timeout_s=600)
         out = subprocess.run(
             ["pgrep", "-f", f'aosim.runtime.worker.*"process": "mix".*"run_id": "{rid("rt-kill")}"'],
             capture_output=True,
@@ -139,49 +123,32 @@ def test_killed_worker_is_reported(tmp_path):
         os.kill(victim, signal.SIGKILL)
         stdout, stderr = launcher.communicate(timeout=GUARD_S)
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
+        kill_process(launcher)
     assert launcher.returncode == 1
     assert "mix" in stderr and ("signal 9" in stderr or "vanished" in stderr), stderr
     assert worker_pids(rid("rt-kill")) == []
 
 
 def test_ctrl_c_leaves_valid_outputs(tmp_path):
-    from tests.helpers import connect_when_up
-
-    launcher = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(LOOP),
-            "--out",
-            str(tmp_path),
-            "--quiet",
-            "--run-id",
-            rid("rt-int"),
-            "--set",
-            "run.iterations=100000",
-            "--set",
-            "mix.sleep_s=0.005",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    launcher = start_up(
+        LOOP,
+        tmp_path,
+        "--quiet",
+        "--run-id",
+        rid("rt-int"),
+        "--set",
+        "run.iterations=100000",
+        "--set",
+        "mix.sleep_s=0.005",
     )
     try:
         # on observed progress (a loaded machine may take longer than any fixed wait to start):
         # Ctrl-C once every process has finished an iteration
-        with connect_when_up(rid("rt-int"), launcher, 5, timeout_s=600) as sim:
-            while min(st["iteration"] for st in sim.status()) < 2:
-                time.sleep(0.05)
+        wait_iterations(rid("rt-int"), launcher, 5, 2, timeout_s=600)
         launcher.send_signal(signal.SIGINT)
         stdout, stderr = launcher.communicate(timeout=GUARD_S)
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
+        kill_process(launcher)
     assert launcher.returncode == 130, stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["run"]["status"] == "stopped"

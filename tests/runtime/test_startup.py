@@ -12,8 +12,6 @@ import json
 import os
 import re
 import signal
-import subprocess
-import sys
 import threading
 
 import pytest
@@ -21,7 +19,7 @@ import pytest
 from aosim.errors import ManifestError
 from aosim.compose.manifest import load_manifest
 from aosim.runtime.progress import report_setup
-from tests.helpers import ROOT
+from tests.helpers import kill_process, start_up
 from tests.runtime.test_runtime_processes import worker_pids
 
 pytestmark = pytest.mark.timeout(180)
@@ -60,13 +58,7 @@ class Up:
     """`aosim up` in a subprocess whose output lines are collected as they come."""
 
     def __init__(self, manifest, out_dir, run_id, *extra):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "aosim.cli", "up", str(manifest), "--out", str(out_dir), "--run-id", run_id, *extra],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+        self.proc = start_up(manifest, out_dir, "--run-id", run_id, *extra)
         self.lines: list[str] = []
         self.cond = threading.Condition()
         self.readers = [
@@ -108,9 +100,7 @@ class Up:
         return rc
 
     def kill(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+        kill_process(self.proc)
 
 
 def resume(pid: int) -> None:

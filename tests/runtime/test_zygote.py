@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from tests.helpers import MANIFESTS, ROOT, run_cli
+from tests.helpers import MANIFESTS, ROOT, kill_process, run_cli, start_up, wait_iterations
 
 LOOP = MANIFESTS / "loop.toml"
 ON, OFF = {"AOSIM_PRELOAD": "1"}, {"AOSIM_PRELOAD": "0"}
@@ -88,28 +88,17 @@ def test_default_placement_preloaded_is_identical(tmp_path):
 def test_workers_are_forked_with_their_own_command_line(tmp_path):
     """With preload on, each worker is a child of the zygote (not of the launcher), in its own session,
     with the command line a Popen-started worker has; the zygote is gone when the launcher returns."""
-    launcher = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(LOOP),
-            "--out",
-            str(tmp_path),
-            "--quiet",
-            "--run-id",
-            rid("z-cmd"),
-            "--set",
-            "run.iterations=100000",
-            "--set",
-            "mix.sleep_s=0.01",
-        ],
-        cwd=ROOT,
-        env={**os.environ, **ON},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    launcher = start_up(
+        LOOP,
+        tmp_path,
+        "--quiet",
+        "--run-id",
+        rid("z-cmd"),
+        "--set",
+        "run.iterations=100000",
+        "--set",
+        "mix.sleep_s=0.01",
+        env=ON,
     )
     try:
         deadline = time.monotonic() + 300  # a guard, not an expectation: we wait on the workers appearing
@@ -131,8 +120,7 @@ def test_workers_are_forked_with_their_own_command_line(tmp_path):
         launcher.send_signal(signal.SIGTERM)
         launcher.communicate(timeout=120)
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
+        kill_process(launcher)
     assert launcher.returncode == 130
     assert worker_pids(rid("z-cmd")) == []
     assert not os.path.exists(f"/proc/{zyg}")
@@ -175,42 +163,26 @@ def test_failing_worker_reports_as_without_preload(tmp_path, where):
 
 
 def test_ctrl_c_stops_a_preloaded_run_cleanly(tmp_path):
-    from tests.helpers import connect_when_up
-
-    launcher = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(LOOP),
-            "--out",
-            str(tmp_path),
-            "--quiet",
-            "--run-id",
-            rid("z-int"),
-            "--set",
-            "run.iterations=100000",
-            "--set",
-            "mix.sleep_s=0.005",
-        ],
-        cwd=ROOT,
-        env={**os.environ, **ON},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    launcher = start_up(
+        LOOP,
+        tmp_path,
+        "--quiet",
+        "--run-id",
+        rid("z-int"),
+        "--set",
+        "run.iterations=100000",
+        "--set",
+        "mix.sleep_s=0.005",
+        env=ON,
     )
     try:
-        with connect_when_up(rid("z-int"), launcher, 5, timeout_s=600) as sim:  # observed progress
-            while min(st["iteration"] for st in sim.status()) < 2:
-                time.sleep(0.05)
+        wait_iterations(rid("z-int"), launcher, 5, 2, timeout_s=600)  # observed progress
         zygotes = {parent_of(p) for p in worker_pids(rid("z-int"))}
         assert len(zygotes) == 1 and launcher.pid not in zygotes  # the run is a preloaded one
         launcher.send_signal(signal.SIGINT)
         stdout, stderr = launcher.communicate(timeout=120)
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
+        kill_process(launcher)
     assert launcher.returncode == 130, stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["run"]["status"] == "stopped"

@@ -7,7 +7,6 @@ Needs rerun-sdk (the ``viewer`` extra; skipped with the reason printed if it is 
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -17,11 +16,10 @@ import threading
 import time
 import urllib.request
 import uuid
-from pathlib import Path
 
 import pytest
 
-from tests.helpers import MANIFESTS, ROOT, run_cli, stop_process
+from tests.helpers import MANIFESTS, ROOT, run_cli, start_up, stop_process, wait_registered
 
 pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
 
@@ -39,34 +37,20 @@ def run(tmp_path_factory):
         "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
     }
     run_id = f"viewcli-{uuid.uuid4().hex[:6]}"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(MANIFESTS / "loop.toml"),
-            "--out",
-            str(tmp / "out"),
-            "--single-process",
-            "--quiet",
-            "--iterations",
-            "100000000",
-            "--run-id",
-            run_id,
-        ],
-        cwd=ROOT,
+    proc = start_up(
+        MANIFESTS / "loop.toml",
+        tmp / "out",
+        "--single-process",
+        "--quiet",
+        "--iterations",
+        "100000000",
+        "--run-id",
+        run_id,
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    registered = Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json"
-    deadline = time.monotonic() + GUARD_S
-    while not registered.exists():
-        assert proc.poll() is None, f"the run exited early ({proc.returncode})"
-        assert time.monotonic() < deadline, "the run never registered"
-        time.sleep(0.1)
-    json.loads(registered.read_text())
+    wait_registered(proc, env["AOSIM_RUNTIME_DIR"], run_id, GUARD_S)
     try:
         yield env, run_id
     finally:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import COMPOSE, ROOT, stop_process
+from tests.helpers import COMPOSE, ROOT, start_up, stop_process, wait_registered
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
 
@@ -60,38 +60,23 @@ def _registered(env, run_id: str) -> dict | None:
 def live_run(env, out: Path, manifest: str = "scao-8m.toml", iterations: int = 20000):
     """A background `aosim up` run; yields (run_id, proc); SIGINT + wait afterwards (killed if stuck)."""
     run_id = f"viewtest-{uuid.uuid4().hex[:6]}"
-    log = open(out.parent / f"{run_id}.log", "w")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "aosim.cli",
-            "up",
-            str(COMPOSE / manifest),
-            "--out",
-            str(out),
-            "--single-process",
-            "--quiet",
-            "--iterations",
-            str(iterations),
-            "--run-id",
-            run_id,
-        ],
-        cwd=ROOT,
+    proc = start_up(
+        COMPOSE / manifest,
+        out,
+        "--single-process",
+        "--quiet",
+        "--iterations",
+        iterations,
+        "--run-id",
+        run_id,
         env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
+        log=out.parent / f"{run_id}.log",
     )
     try:
-        deadline = time.monotonic() + GUARD_S  # a hang guard: the wait ends when the run registers
-        while _registered(env, run_id) is None:
-            assert proc.poll() is None, f"the run exited early ({proc.returncode}): {_tail(log.name)}"
-            assert time.monotonic() < deadline, "the run never registered"
-            time.sleep(0.1)
+        wait_registered(proc, env["AOSIM_RUNTIME_DIR"], run_id, GUARD_S)  # a hang guard
         yield run_id, proc
     finally:
         stop_process(proc)
-        log.close()
 
 
 GUARD_S = 600.0  # hang guards only: waits here end on observed progress
