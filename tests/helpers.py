@@ -49,9 +49,10 @@ def start_up(
 
     ``env`` holds variables set over ``os.environ`` (as in ``run_cli``); ``prefix`` the words run
     before the interpreter (``ip netns exec NS``). With ``log`` (a path), stdout and stderr both go
-    to that file, truncated first, and ``proc.log_path`` names it; the parent's handle is closed at
-    once (the child holds its own), so the file outlives the launcher as workers may. Otherwise
-    ``stdout``/``stderr`` are as given: text pipes by default.
+    to that file, truncated first, and ``proc.log_path`` names it: a file, unlike a pipe, needs no
+    reader, so workers that outlive their launcher can go on writing. The parent's handle is closed
+    at once (the child holds its own). Otherwise ``stdout``/``stderr`` are as given: text pipes by
+    default.
     """
     cmd = [*prefix, sys.executable, "-m", "aosim.cli", "up", str(manifest), "--out", str(out), *map(str, args)]
     full_env = {**os.environ, **(env or {})}
