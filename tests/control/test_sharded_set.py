@@ -8,14 +8,11 @@ the WFS in two shards, a client attached to it.
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
 from aosim.errors import AosimError
-from tests.helpers import COMPOSE, ROOT, connect_when_up, stop_process
+from tests.helpers import COMPOSE, connected, start_up
 
 SCAO = COMPOSE / "scao-8m.toml"
 
@@ -23,18 +20,21 @@ SCAO = COMPOSE / "scao-8m.toml"
 @pytest.fixture
 def sharded_run(tmp_path):
     run_id = f"sharded-set-{tmp_path.name}"
-    cmd = [sys.executable, "-m", "aosim.cli", "up", str(SCAO), "--out", str(tmp_path / "out"), "--quiet"]
-    cmd += ["--single-process", "--run-id", run_id, "--iterations", "100000000", "--set", "wfs.shards=2"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sim = None
-    try:
-        # atmos, wfs.0, wfs.1, the gather wfs, recon, dm, science
-        sim = connect_when_up(run_id, proc, 7)
+    proc = start_up(
+        SCAO,
+        tmp_path / "out",
+        "--quiet",
+        "--single-process",
+        "--run-id",
+        run_id,
+        "--iterations",
+        "100000000",
+        "--set",
+        "wfs.shards=2",
+    )
+    # atmos, wfs.0, wfs.1, the gather wfs, recon, dm, science
+    with connected(proc, run_id, 7) as sim:
         yield sim
-    finally:
-        if sim is not None:
-            sim.close()
-        stop_process(proc)
 
 
 def test_a_parameter_set_on_a_sharded_service_reaches_every_member(sharded_run):
