@@ -132,8 +132,8 @@ def _process_pid(run_id: str, process: str) -> int:
 
 
 def _stalled_run(tmp_path, run_id, *sets):
-    """A loop.toml run of 100000 iterations, one process per service; returns (launcher, client
-    context) once every process has finished iterations."""
+    """A loop.toml run of 100000 iterations, one process per service; returns its launcher once
+    every process has finished iterations."""
     args = [a for s in ("run.iterations=100000", "mix.sleep_s=0.005", *sets) for a in ("--set", s)]
     launcher = start_up(LOOP, tmp_path / "o", "--quiet", "--run-id", run_id, *args)
     wait_iterations(run_id, launcher, LOOP_SERVICES, 2, timeout_s=GUARD_S)
