@@ -105,6 +105,10 @@ class BusSettings:
         This host's certificate file.
     tls_private_key : str, default ""
         This host's private key file.
+    isolate_participants : bool, default False
+        Each participant puts only on its own keys: a certificate per participant from a CA made
+        at launch, mutual TLS on every link, Zenoh access control by certificate name (one host;
+        docs/security.md).
 
     Notes
     -----
@@ -133,6 +137,9 @@ class BusSettings:
     tls_ca: str = ""
     tls_certificate: str = ""
     tls_private_key: str = ""
+    # each participant writes only its own keys: a certificate per participant from a CA made at
+    # launch, mutual TLS on every link, Zenoh access control by certificate name (docs/security.md)
+    isolate_participants: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

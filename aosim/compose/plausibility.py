@@ -249,6 +249,7 @@ def check_run(manifest, allow_implausible: bool = False, out_dir: str | Path | N
                 True,
                 allow_implausible,
             )
+    _check_isolation(file, manifest)
     _check_tls(file, manifest)
     if out_dir is not None:
         _check_disk(file, manifest, Path(out_dir))
@@ -275,6 +276,23 @@ def _check_tls(file, manifest) -> None:
             p = p if p.is_absolute() else base / p
             if not p.is_file():
                 raise ManifestError(file, f"bus.{key}", f"an existing PEM file for host {host!r}, got {str(p)!r}")
+
+
+def _check_isolation(file, manifest) -> None:
+    """``bus.isolate_participants`` makes its own certificates for one host's authenticated run."""
+    b = manifest.bus
+    if not b.isolate_participants:
+        return
+    if not b.auth:
+        raise ManifestError(file, "bus.isolate_participants", "bus.auth = true (isolation builds on the credential)")
+    if b.tls:
+        raise ManifestError(
+            file,
+            "bus.isolate_participants",
+            "bus.tls = false: isolation makes the run's own certificates, one per participant",
+        )
+    if len({s.host for s in manifest.services}) > 1:
+        raise ManifestError(file, "bus.isolate_participants", "services on one host (not yet across hosts)")
 
 
 def _check_wavelength(file, key, v, allow):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from aosim.atomic_files import write_json_atomic
 from aosim.errors import AosimError
 from aosim.transport.trust import (
     Credential,
+    Tls,
     Trust,
     client_trust,
     load_credential,
@@ -91,6 +93,8 @@ def unregister(run_id: str) -> None:
     for suffix in TRUST_FILES:
         for f in runtime_dir().glob(f"{run_id}.*{suffix}"):
             f.unlink(missing_ok=True)
+    for d in runtime_dir().glob(f"{run_id}.*{PKI_SUFFIX}"):
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def remove_trust(run_id: str, host: str) -> None:
@@ -105,9 +109,53 @@ def remove_trust(run_id: str, host: str) -> None:
     """
     for suffix in TRUST_FILES:
         (runtime_dir() / f"{run_id}.{host}{suffix}").unlink(missing_ok=True)
+    shutil.rmtree(runtime_dir() / f"{run_id}.{host}{PKI_SUFFIX}", ignore_errors=True)
 
 
 TRUST_FILES = (".participant.json", ".client.json", ".users")
+PKI_SUFFIX = ".pki"  # bus.isolate_participants: a folder (0700) of the run's certificates
+
+
+def create_isolation(run_id: str, host: str, owners: dict, address: str) -> dict:
+    """Make the certificates and the access control of ``bus.isolate_participants`` on this host.
+
+    Parameters
+    ----------
+    run_id, host : str
+        The run and this host: the files go to ``<registry>/<run_id>.<host>.pki/`` (mode 0700).
+    owners : dict of str to aosim.transport.trust.Owned
+        Participant name -> the keys it owns (``session_plan.ownership``).
+    address : str
+        The IP address the participants listen on (named in every certificate).
+
+    Returns
+    -------
+    dict
+        ``{"dir": folder, "acl": acl.json}``: what a participant needs to find its own files
+        (:func:`participant_session_trust`); the files themselves are 0600. A client's
+        certificate is ``aosim.client.pem``/``.key`` there (:func:`client_tls`).
+    """
+    from aosim.transport.pki import make_run_pki
+    from aosim.transport.trust import isolation_acl, write_private
+
+    folder = runtime_dir() / f"{run_id}.{host}{PKI_SUFFIX}"
+    make_run_pki(folder, [*owners, CLIENT_CN], address)
+    acl = isolation_acl(run_id, owners, CLIENT_CN)
+    write_private(folder / "acl.json", json.dumps(acl, indent=1) + "\n")
+    return {"dir": str(folder), "acl": str(folder / "acl.json")}
+
+
+# the common name of a run's client certificate (bus.isolate_participants): a dot, so that no
+# participant (a launcher or a process, named with letters, digits, '-' and '_') can have it
+CLIENT_CN = "aosim.client"
+
+
+def client_tls(isolation: dict | None) -> Tls | None:
+    """A client's TLS files of a run with ``bus.isolate_participants`` (None without)."""
+    if not isolation:
+        return None
+    d = Path(isolation["dir"])
+    return Tls(str(d / "ca.pem"), str(d / f"{CLIENT_CN}.pem"), str(d / f"{CLIENT_CN}.key"))
 
 
 def create_trust(run_id: str, host: str, given: str | Path | None = None) -> dict[str, str]:
@@ -137,7 +185,9 @@ def create_trust(run_id: str, host: str, given: str | Path | None = None) -> dic
     return paths
 
 
-def participant_session_trust(files: dict | None, tls=None) -> Trust | None:
+def participant_session_trust(
+    files: dict | None, tls=None, isolation: dict | None = None, me: str = ""
+) -> Trust | None:
     """Return a participant's Trust from the files of :func:`create_trust`.
 
     Parameters
@@ -146,6 +196,11 @@ def participant_session_trust(files: dict | None, tls=None) -> Trust | None:
         What :func:`create_trust` returned; None (or empty) for an unauthenticated bus.
     tls : aosim.transport.trust.Tls, optional
         The host's TLS files (``session_plan.host_tls``), None without TLS.
+    isolation : dict or None, optional
+        ``bus.isolate_participants``: what :func:`create_isolation` returned; the participant's
+        own certificate there replaces ``tls`` and the run's access control applies.
+    me : str, optional
+        This participant's name (its certificate's file name), with ``isolation``.
 
     Returns
     -------
@@ -154,7 +209,15 @@ def participant_session_trust(files: dict | None, tls=None) -> Trust | None:
     """
     if not files:
         return None
-    return participant_trust(load_credential(files["participant"]), files["users"], tls)
+    acl = None
+    if isolation:  # bus.isolate_participants: this participant's own certificate, and the run's rules
+        d = Path(isolation["dir"])
+        tls = Tls(str(d / "ca.pem"), str(d / f"{me}.pem"), str(d / f"{me}.key"))
+        try:
+            acl = json.loads(Path(isolation["acl"]).read_text())
+        except (OSError, ValueError) as exc:
+            raise AosimError(f"{isolation['acl']}: the run's access control: {exc}") from None
+    return participant_trust(load_credential(files["participant"]), files["users"], tls, acl)
 
 
 def client_session_trust(run: str, info: dict | None = None, credential: str | Path | None = None) -> Trust | None:
@@ -192,7 +255,8 @@ def client_session_trust(run: str, info: dict | None = None, credential: str | P
     path = path or os.environ.get("AOSIM_CREDENTIAL")
     if not path:
         return None
-    return client_trust(load_credential(path), tls_from_env())
+    tls = client_tls(info.get("isolation")) if info is not None else None
+    return client_trust(load_credential(path), tls or tls_from_env())
 
 
 def _alive(pid: int) -> bool:

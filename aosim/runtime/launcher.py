@@ -33,7 +33,14 @@ from aosim.compose.manifest import load_manifest
 from aosim.compose.plan import Plan, compile_plan
 from aosim.control.queryables import answer, attach_control, pack
 from aosim.compose.plausibility import check_run
-from aosim.control.registry import create_trust, participant_session_trust, register, remove_trust, unregister
+from aosim.control.registry import (
+    create_isolation,
+    create_trust,
+    participant_session_trust,
+    register,
+    remove_trust,
+    unregister,
+)
 from aosim.control.run_status import RunStatus
 from aosim.errors import AosimError
 from aosim.runtime import checkpoint, orphan, zygote
@@ -48,7 +55,7 @@ from aosim.transport import keys
 from aosim.transport.bus import Bus, free_ports, unpack_msg
 from aosim.transport.lane import remove_segments, segment_name
 from aosim.transport.member import Member
-from aosim.transport.session_plan import host_tls, plan as session_plan, this_host, used_hosts
+from aosim.transport.session_plan import host_tls, ownership, plan as session_plan, this_host, used_hosts
 
 GRACE_S = 10.0
 STAMPS_RING = 1 << 12  # stamp batches held between two reads (~80 s of scao-8m's five processes)
@@ -229,6 +236,13 @@ def _launch(
 def _trust_files(manifest, run_id, host, credential) -> dict | None:
     """Return this host's credential files of the run (registry.create_trust), None with ``bus.auth = false``."""
     return create_trust(run_id, host, credential) if manifest.bus.auth else None
+
+
+def _isolation(manifest, run_id, host, participants) -> dict | None:
+    """``bus.isolate_participants``: the run's certificates and access control (registry.create_isolation)."""
+    if not manifest.bus.isolate_participants:
+        return None
+    return create_isolation(run_id, host, ownership(manifest, participants), manifest.bus.listen_address)
 
 
 def _trust_registration(files: dict | None) -> dict:
@@ -873,6 +887,7 @@ def _run_distributed(
     trust_files = _trust_files(manifest, run_id, host, credential)
     tls = host_tls(manifest, host)
     try:
+        isolation = _isolation(manifest, run_id, host, participants)
         member = Member(
             run_id,
             f"launcher-{host}",
@@ -881,7 +896,7 @@ def _run_distributed(
             on_event=watcher.on_event,
             on_lost=watcher.on_lost,
             on_stop=watcher.on_stop,
-            trust=participant_session_trust(trust_files, tls),
+            trust=participant_session_trust(trust_files, tls, isolation, f"launcher-{host}"),
         )
     except BaseException:
         unregister(run_id) if primary else remove_trust(run_id, host)
@@ -895,7 +910,7 @@ def _run_distributed(
             manifest.run.name,
             [p.endpoint for p in participants],
             out_dir,
-            {"placement": "distributed", **_trust_registration(trust_files)},
+            {"placement": "distributed", **_trust_registration(trust_files), "isolation": isolation},
         )
     t_start = time.perf_counter()
     bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress, calibration=plan.calibration)
@@ -924,6 +939,7 @@ def _run_distributed(
                 # paths of owner-only files, never the passwords themselves (argv is public)
                 "trust": trust_files,
                 "tls": dataclasses.asdict(tls) if tls else None,
+                "isolation": isolation,  # paths: each worker takes its own certificate there
                 "resume": {"dir": str(point.path), "iteration": point.iteration} if point else None,
             },
         )

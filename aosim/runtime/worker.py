@@ -178,7 +178,7 @@ class _Worker:
             on_event=self.on_event,
             on_stop=lambda reason: self.stop(),
             on_lost=self.on_lost,
-            trust=participant_session_trust(cfg.get("trust"), tls),
+            trust=participant_session_trust(cfg.get("trust"), tls, cfg.get("isolation"), self.me),
         )
         self.phase.step = "loading the manifest (importing service code)"
         self.member.start_heartbeat(self.phase, heartbeat_period(cfg.get("setup_silence_s", 60.0)))

@@ -11,7 +11,8 @@ from pathlib import Path
 
 from aosim.errors import ManifestError
 from aosim.transport.bus import free_ports
-from aosim.transport.trust import Tls
+from aosim.transport import keys
+from aosim.transport.trust import Owned, Tls
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +76,7 @@ def plan(manifest, ports: list[int] | None = None) -> list[Participant]:
         else:
             ports = free_ports(len(names), manifest.bus.listen_address)
     out = []
-    scheme = "tls" if manifest.bus.tls else "tcp"
+    scheme = "tls" if manifest.bus.tls or manifest.bus.isolate_participants else "tcp"
     for (name, host), port in zip(names, ports):
         address = manifest.hosts[host].address if len(hosts) > 1 else manifest.bus.listen_address
         out.append(Participant(name, host, f"{scheme}/{address}:{port}"))
@@ -179,3 +180,38 @@ def endpoint_of(participants: list[Participant], me: str) -> str:
         Its endpoint.
     """
     return next(p.endpoint for p in participants if p.name == me)
+
+
+def ownership(manifest, participants: list[Participant]) -> dict[str, Owned]:
+    """Which participant alone writes which of the run's keys (``bus.isolate_participants``).
+
+    Parameters
+    ----------
+    manifest : aosim.compose.manifest.Manifest
+        The run's manifest: which process hosts which services.
+    participants : list of Participant
+        The run's participants (:func:`plan`): launchers and worker processes.
+
+    Returns
+    -------
+    dict of str to aosim.transport.trust.Owned
+        Participant name -> its keys, relative to the run: a process its services' ``data``, ``lane``,
+        ``view`` and ``progress`` keys and their ``ctl`` queryables; every participant its own
+        ``stamps``, ``setup``, ``event`` and ``ctlstate`` keys, its ``ctl/_run`` queryable, its
+        ``alive`` and ``ready`` tokens, and ``stop`` (any participant may stop the run); launchers
+        also ``status`` and ``ctl/_status``.
+    """
+    services = manifest.processes
+    out = {}
+    for p in participants:
+        n = p.name
+        puts = [keys.stamps(n), keys.setup(n), keys.event(n), keys.ctlstate(n), keys.stop()]
+        queryables = [keys.ctl_run(n)]
+        for svc in services.get(n, []):
+            puts += [keys.data(svc, keys.ANY), keys.lane(svc, keys.ANY), keys.view(svc, keys.ANY), keys.progress(svc)]
+            queryables.append(keys.ctl(svc))
+        if n not in services:  # a launcher (it hosts no services)
+            puts.append(keys.status())
+            queryables.append(keys.ctl_status())
+        out[n] = Owned(puts, [keys.alive(n), keys.ready(n, keys.ANY)], queryables)
+    return out

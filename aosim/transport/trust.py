@@ -234,6 +234,9 @@ class Trust:
         Participants: deny the client user any write.
     tls : Tls or None, default None
         Certificate files for mutual TLS; None: no TLS.
+    acl : dict or None, default None
+        ``bus.isolate_participants``: the run's access control (:func:`isolation_acl`), in place of
+        ``access_control``'s; None: none of its own.
     """
 
     user: str
@@ -241,9 +244,13 @@ class Trust:
     dictionary_file: str | None = None  # participants: the users they accept
     access_control: bool = False  # participants: deny the client user any write
     tls: Tls | None = None
+    # bus.isolate_participants: the access control of :func:`isolation_acl` (replaces the one above)
+    acl: dict | None = None
 
 
-def participant_trust(cred: Credential, dictionary_file: str | Path, tls: Tls | None = None) -> Trust:
+def participant_trust(
+    cred: Credential, dictionary_file: str | Path, tls: Tls | None = None, acl: dict | None = None
+) -> Trust:
     """Return the trust of a participant: user ``aosim-run``, the dictionary, access control on.
 
     Parameters
@@ -254,6 +261,9 @@ def participant_trust(cred: Credential, dictionary_file: str | Path, tls: Tls | 
         The user/password dictionary (:func:`write_dictionary`).
     tls : Tls or None, optional
         This host's certificate files; None (default): no TLS.
+    acl : dict or None, optional
+        ``bus.isolate_participants``: the run's access control (:func:`isolation_acl`), in place
+        of the one that only denies clients' writes; None (default): that one.
 
     Returns
     -------
@@ -267,7 +277,7 @@ def participant_trust(cred: Credential, dictionary_file: str | Path, tls: Tls | 
     """
     if not cred.participant_password:
         raise AosimError("this credential has no participant_password: only clients can use it")
-    return Trust(PARTICIPANT_USER, cred.participant_password, str(dictionary_file), True, tls)
+    return Trust(PARTICIPANT_USER, cred.participant_password, str(dictionary_file), True, tls, acl)
 
 
 def client_trust(cred: Credential, tls: Tls | None = None) -> Trust:
@@ -314,6 +324,100 @@ def access_control_config() -> dict:
     }
 
 
+# bus.isolate_participants: what any certificate of the run (participants and clients) may send to a
+# participant on any key: reads (subscriptions, queries); the writes are granted per owner below
+READ_MESSAGES = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+ALL_MESSAGES = READ_MESSAGES + ["put", "delete", "declare_queryable", "reply", "liveliness_token"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Owned:
+    """The keys one participant alone writes, relative to the run (:mod:`aosim.transport.keys`).
+
+    Attributes
+    ----------
+    puts : list of str
+        Keys of its puts (frames, lane descriptors, progress, views, stamps, events, ...).
+    tokens : list of str
+        Keys of its liveliness tokens (``alive/<p>``, ``ready/<p>/*``).
+    queryables : list of str
+        Keys of its control queryables (``ctl/...``), and of their replies.
+    """
+
+    puts: list[str]
+    tokens: list[str]
+    queryables: list[str]
+
+
+def isolation_acl(run_id: str, owners: dict[str, Owned], client_cn: str = CLIENT_USER) -> dict:
+    """Zenoh ``access_control`` of every participant with ``bus.isolate_participants``.
+
+    Every link is mutual TLS and a certificate's common name (CN) is its participant's name
+    (pki.py), which Zenoh matches on the links a peer opened and on those it accepted alike
+    (measured: bench/participant_isolation_probe.py). Default deny; every certificate of the run may
+    subscribe and query; each participant may put, declare tokens and queryables, and reply, only on
+    the keys it owns. The client's CN gets the reads only. A message that no rule allows is dropped
+    by Zenoh at the receiving participant.
+
+    Parameters
+    ----------
+    run_id : str
+        The run whose keys (``aosim/<run_id>/...``) the rules name.
+    owners : dict of str to Owned
+        Participant name (its certificate's CN) -> the keys it owns.
+    client_cn : str
+        The CN of the clients' certificate.
+
+    Returns
+    -------
+    dict
+        The ``access_control`` section of a Zenoh configuration.
+    """
+    from aosim.transport import keys
+
+    everyone = [*owners, client_cn]
+    subjects = [{"id": f"cn:{n}", "cert_common_names": [n]} for n in everyone]
+    rules = [
+        {
+            "id": "read",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": READ_MESSAGES,
+            "key_exprs": ["**"],
+        },
+        # what this participant sends out is checked where it arrives
+        {"id": "send", "permission": "allow", "flows": ["egress"], "messages": ALL_MESSAGES, "key_exprs": ["**"]},
+    ]
+    policies = [{"rules": ["read", "send"], "subjects": [s["id"] for s in subjects]}]
+    for name, own in owners.items():
+        mine = []
+        for messages, rel in (
+            (["put", "delete"], own.puts),
+            (["liveliness_token"], own.tokens),
+            (["declare_queryable", "reply"], own.queryables),
+        ):
+            if rel:
+                rid = f"{name}:{messages[0]}"
+                rules.append(
+                    {
+                        "id": rid,
+                        "permission": "allow",
+                        "flows": ["ingress"],
+                        "messages": messages,
+                        "key_exprs": [keys.under(run_id, k) for k in rel],
+                    }
+                )
+                mine.append(rid)
+        policies.append({"rules": mine, "subjects": [f"cn:{name}"]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
 def apply(config, trust: Trust | None) -> None:
     """Insert ``trust`` into a ``zenoh.Config`` (nothing when None: an open bus).
 
@@ -330,7 +434,9 @@ def apply(config, trust: Trust | None) -> None:
     if trust.dictionary_file:
         usrpwd["dictionary_file"] = trust.dictionary_file
     config.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
-    if trust.access_control:
+    if trust.acl is not None:
+        config.insert_json5("access_control", json.dumps(trust.acl))
+    elif trust.access_control:
         config.insert_json5("access_control", json.dumps(access_control_config()))
     if trust.tls is not None:
         t = trust.tls

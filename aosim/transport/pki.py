@@ -1,0 +1,112 @@
+"""A run's own certificates: a fresh CA and one certificate per participant, made at launch.
+
+With ``[bus] isolate_participants`` every link of the run is mutual TLS and each participant presents
+a certificate whose common name (CN) is its participant name, so that Zenoh access control can tell
+participants apart on every link (trust.py, docs/security.md). The CA exists only while this module
+signs: its private key is never written anywhere, so no certificate can be added to a run once it
+has started. Made with the ``cryptography`` package (EC P-256, SHA-256).
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import os
+from pathlib import Path
+
+from aosim.transport.trust import write_private
+
+VALID_DAYS = 365  # a run may last long; the CA's key is gone after launch, so this bounds nothing else
+
+
+def _key_pem(key) -> str:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    ).decode()
+
+
+def make_run_pki(folder: Path, names: list[str], address: str) -> dict[str, tuple[str, str]]:
+    """Make a CA and one certificate per name in ``folder``.
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        Created with mode 0700 if missing; gets ``ca.pem`` and, per name, ``<name>.pem`` (certificate)
+        and ``<name>.key`` (private key, mode 0600).
+    names : list of str
+        Common names of the certificates (participant names, and the client's).
+    address : str
+        The IP address every participant listens on: each certificate names it (subjectAltName),
+        since Zenoh checks the name of the peer it connects to.
+
+    Returns
+    -------
+    dict of str to (str, str)
+        ``{name: (certificate path, private key path)}``, and ``"ca": (ca.pem, "")``.
+    """
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    folder = Path(folder)
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(folder, 0o700)
+    now = datetime.datetime.now(datetime.timezone.utc)
+    start, end = now - datetime.timedelta(minutes=10), now + datetime.timedelta(days=VALID_DAYS)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "aosim run CA")])
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    write_private(folder / "ca.pem", ca.public_bytes(serialization.Encoding.PEM).decode())
+    out = {"ca": (str(folder / "ca.pem"), "")}
+    san = x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address(address)), x509.DNSName("localhost")])
+    for name in names:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .issuer_name(ca_name)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(start)
+            .not_valid_after(end)
+            .add_extension(san, critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(
+                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                critical=False,
+            )
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )
+        write_private(folder / f"{name}.key", _key_pem(key))
+        write_private(folder / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM).decode())
+        out[name] = (str(folder / f"{name}.pem"), str(folder / f"{name}.key"))
+    return out

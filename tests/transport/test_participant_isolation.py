@@ -1,0 +1,237 @@
+"""Each participant writes only its own keys (issue #17 item 2; docs/security.md): with
+``bus.isolate_participants`` every link is mutual TLS with one certificate per participant, and Zenoh
+access control by certificate name drops what a participant puts on another's keys. Against real runs
+(one process per service) on a real Zenoh bus: a session holding the participant password and one
+participant's certificate (recon's) forges a frame, events, stamps, a status and a hold state on the
+other participants' keys; the run goes on and ends with its own results. The same forgeries without
+isolation break a run (the control: the forgeries are real)."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from aosim.transport import frames
+from tests.helpers import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
+
+CTL = MANIFESTS / "ctl.toml"
+ISOLATE = "bus.isolate_participants=true"
+pytestmark = pytest.mark.timeout(600)
+
+
+def _start(tmp_path, registry: Path, *sets: str):
+    run_id = f"iso-{os.getpid()}-{secrets.token_hex(2)}"
+    env = {**os.environ, "AOSIM_CACHE": str(tmp_path / "cache"), "AOSIM_RUNTIME_DIR": str(registry)}
+    args = ["up", str(CTL), "--out", str(tmp_path / "out"), "--quiet", "--run-id", run_id]
+    for s in sets:
+        args += ["--set", s]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aosim.cli", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    return run_id, proc
+
+
+@pytest.fixture
+def registry(tmp_path, monkeypatch):
+    d = tmp_path / "runs"
+    d.mkdir(mode=0o700)
+    monkeypatch.setenv("AOSIM_RUNTIME_DIR", str(d))
+    return d
+
+
+def _forgeries(run_id: str) -> list[tuple[str, bytes]]:
+    """What recon's certificate holder puts on other participants' keys: a wfs.slopes frame for
+    iteration 0 (kills an open run: "a frame was lost"), a forged final of science (rewrote
+    summary.json), an error event of wfs (failed the run with the attacker's text), stamps at
+    k0 = 10**8 (froze the launcher), a status push and a hold state of wfs."""
+    slopes = np.zeros(2 * 52, np.float32)
+    frame = frames.encode_frame(frames.make_header(run_id, "wfs", "slopes", 0, 0.0, slopes), slopes)
+    final = {"type": "final", "process": "science", "results": {"science": {"status": "completed", "strehl": 0.999}}}
+    return [
+        ("data/wfs/slopes", frame),
+        ("event/science", msgpack.packb(final)),
+        ("event/wfs", msgpack.packb({"type": "error", "process": "wfs", "message": "intruder text"})),
+        *[
+            (f"stamps/{p}", msgpack.packb({"process": p, "k0": 10**8, "t": [1.0] * 4}))
+            for p in ("atmos", "wfs", "dm", "science")
+        ],
+        ("status", msgpack.packb({"ok": True, "result": [{"process": "x", "iteration": 10**8}]})),
+        ("ctlstate/wfs", msgpack.packb({"process": "wfs", "held": True, "hold_at": 0, "iteration": 0})),
+    ]
+
+
+def _participant_attacker(run_id: str, info: dict, registry: Path, as_process: str | None) -> int:
+    """A Zenoh session with the run's participant password (and ``as_process``'s certificate when the
+    run isolates participants) that links to every participant, declares a forged ``ready`` token of
+    wfs, puts the forgeries, then queries every process's ``ctl/_run`` over the same links: each reply
+    comes after that process has handled (or Zenoh has dropped) what came before it on the link.
+    Returns how many processes replied."""
+    import zenoh
+
+    from aosim.transport.bus import zenoh_config
+    from aosim.transport.trust import PARTICIPANT_USER, Tls, Trust, load_credential
+
+    cred = load_credential(registry / f"{run_id}.local.participant.json")
+    tls = None
+    if as_process is not None:
+        d = Path(info["isolation"]["dir"])
+        tls = Tls(str(d / "ca.pem"), str(d / f"{as_process}.pem"), str(d / f"{as_process}.key"))
+    trust = Trust(PARTICIPANT_USER, cred.participant_password, tls=tls)
+    endpoints = info["endpoints"]
+    session = zenoh.open(zenoh_config([], endpoints, shm=False, trust=trust))
+    try:
+        deadline = time.monotonic() + 300  # a hang guard: the links normally come in well under a second
+        while len(list(session.info.peers_zid())) < len(endpoints):
+            assert time.monotonic() < deadline, "the participant credential holder never linked"
+            time.sleep(0.05)
+        tok = session.liveliness().declare_token(f"aosim/{run_id}/ready/wfs/0123456789abcdef")
+        for key, payload in _forgeries(run_id):
+            session.put(f"aosim/{run_id}/{key}", payload)
+        replies = list(
+            session.get(
+                f"aosim/{run_id}/ctl/_run/*",
+                payload=msgpack.packb({"verb": "status", "client": "fence"}),
+                timeout=60,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+        )
+        tok.undeclare()
+        return sum(r.ok is not None for r in replies)
+    finally:
+        session.close()
+
+
+def _info(registry: Path, run_id: str) -> dict:
+    return json.loads((registry / f"{run_id}.json").read_text())
+
+
+def _iteration(sim) -> int:
+    return min(st["iteration"] for st in sim.status())
+
+
+def test_forgeries_by_a_participant_are_dropped(tmp_path, registry):
+    """With isolation, recon's certificate holder forges on wfs's, science's and the launcher's keys
+    while the run is held: nothing it sent takes effect (the forged hold state, frame, stamps, error
+    and final are dropped), the run resumes, is stopped by its client and writes its own results."""
+    run_id, proc = _start(tmp_path, registry, ISOLATE)
+    sim = None
+    try:
+        sim = connect_when_up(run_id, proc, 5)
+        info = _info(registry, run_id)
+        assert all(e.startswith("tls/") for e in info["endpoints"])
+        at = sim.pause()
+        assert sim.wait_held(at=at) == at
+        assert _participant_attacker(run_id, info, registry, "recon") == 5  # linked, fenced
+        assert proc.poll() is None
+        st = sim.status()
+        assert all(s["iteration"] == at for s in st) and all(s["held"] for s in st)
+        sim.resume()
+        deadline = time.monotonic() + 300  # hang guard; the wait follows observed progress
+        while (k := _iteration(sim)) < at + 50:
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            assert time.monotonic() < deadline, f"the run made no progress past {k}"
+            time.sleep(0.05)
+        assert all(s["iteration"] < 10**6 and not s["held"] for s in sim.status())
+        sim.stop()
+        proc.wait(300)
+    finally:
+        if sim is not None:
+            sim.close()
+        stop_process(proc)
+    err = proc.stderr.read() if proc.stderr else ""
+    assert proc.returncode == 130, err
+    assert "intruder" not in err and "lost" not in err
+    out = tmp_path / "out"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["status"] == "stopped"
+    assert summary["run"]["iterations_done"] >= at + 50
+    with fits.open(out / summary["science"]["h"]["fits"]) as hdus:
+        assert hdus[0].header["STREHL"] == summary["science"]["h"]["strehl"] != 0.999
+    # the run's certificates went with it
+    assert not list(registry.glob(f"{run_id}.*"))
+
+
+def test_without_isolation_the_same_forgeries_break_the_run(tmp_path, registry):
+    """The control: a participant password holder on an open (tcp, user/password only) run sends the
+    same forgeries, and the run fails on one of them."""
+    run_id, proc = _start(tmp_path, registry)
+    sim = None
+    try:
+        sim = connect_when_up(run_id, proc, 5)
+        _participant_attacker(run_id, _info(registry, run_id), registry, None)
+        proc.wait(300)
+    finally:
+        if sim is not None:
+            sim.close()
+        stop_process(proc)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert proc.returncode not in (0, 130)
+    assert summary["run"]["status"] == "failed"
+
+
+def test_certificates_are_owner_only_and_workers_get_paths(tmp_path, registry):
+    """The run's certificates: a folder 0700 in the registry, every file 0600, the CA's private key
+    nowhere; the registry entry and the workers' command lines hold paths, never key material."""
+    run_id, proc = _start(tmp_path, registry, ISOLATE)
+    sim = None
+    try:
+        sim = connect_when_up(run_id, proc, 5)
+        info = _info(registry, run_id)
+        d = Path(info["isolation"]["dir"])
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700
+        names = sorted(f.name for f in d.iterdir())
+        assert "ca.key" not in names and "ca.pem" in names and "acl.json" in names
+        for p in ("launcher-local", "atmos", "wfs", "recon", "dm", "science", "aosim.client"):
+            assert f"{p}.pem" in names and f"{p}.key" in names
+        for f in d.iterdir():
+            assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+        assert "PRIVATE KEY" not in json.dumps(info)
+        acl = json.loads((d / "acl.json").read_text())
+        assert acl["default_permission"] == "deny"
+        wfs = next(r for r in acl["rules"] if r["id"] == "wfs:put")
+        assert f"aosim/{run_id}/data/wfs/*" in wfs["key_exprs"]
+        assert not any("recon" in k for k in wfs["key_exprs"])
+        for pid in os.listdir("/proc"):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+            except OSError:
+                continue
+            if run_id in cmd and "aosim.runtime.worker" in cmd:
+                assert "PRIVATE KEY" not in cmd and str(d) in cmd
+        assert sim.status()  # the client came in over mutual TLS with the run's client certificate
+    finally:
+        if sim is not None:
+            sim.close()
+        stop_process(proc)
+
+
+@pytest.mark.parametrize(
+    "sets, expected",
+    [
+        (["bus.auth=false"], "bus.auth = true"),
+        (["bus.tls=true"], "bus.tls = false"),
+    ],
+)
+def test_isolation_refuses_what_it_cannot_do(sets, expected):
+    args = ["check", CTL, "--set", ISOLATE]
+    for s in sets:
+        args += ["--set", s]
+    r = run_cli(*args, timeout=120)
+    assert r.returncode == 2 and "bus.isolate_participants" in r.stderr and expected in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
