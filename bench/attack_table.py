@@ -212,6 +212,57 @@ def inputs() -> None:
             row(f"`--set {override}`", "refused", why[:160])
 
 
+def participant_forgeries(reg: Path, out: Path) -> None:
+    """Item 2: a holder of the participant password and recon's certificate forges on the other
+    participants' keys, on a run with ``bus.isolate_participants`` (held while the forgeries arrive)."""
+    from tests.helpers import connect_when_up, stop_process
+    from tests.transport.test_participant_isolation import _participant_attacker
+
+    run_id = f"attack-iso-{os.getpid()}"
+    env = {**os.environ, "AOSIM_RUNTIME_DIR": str(reg), "AOSIM_CACHE": str(out / "cache")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aosim.cli", "up", str(CTL), "--out", str(out / "iso"), "--quiet"]
+        + ["--run-id", run_id, "--set", "run.iterations=100000", "--set", "bus.isolate_participants=true"],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    what = "frames, events, stamps accepted only from the participant that owns the key"
+    try:
+        sim = connect_when_up(run_id, proc, 5, timeout_s=300)
+        info = json.loads((reg / f"{run_id}.json").read_text())
+        at = sim.pause()
+        sim.wait_held(at=at)
+        linked = _participant_attacker(run_id, info, reg, "recon")
+        st = sim.status()
+        unchanged = all(x["iteration"] == at and x["held"] for x in st)
+        sim.resume()
+        k = _advances(sim, at, 50)
+        sim.stop()
+        proc.wait(300)
+        sim.close()
+    finally:
+        stop_process(proc)
+    summary = json.loads((out / "iso" / "summary.json").read_text())
+    good = (
+        unchanged
+        and proc.returncode == 130
+        and summary["run"]["status"] == "stopped"
+        and summary["science"]["h"]["strehl"] != 0.999
+    )
+    row(
+        what,
+        "held" if good else "FAILED",
+        f"with bus.isolate_participants: recon's certificate + participant password, linked to {linked} "
+        f"processes; forged wfs.slopes frame, event/science final, event/wfs error, stamps k0 = 10⁸, "
+        f"status, ctlstate/wfs, ready/wfs token: run still held at {at}, then resumed to {k}, "
+        f"status {summary['run']['status']}, Strehl {summary['science']['h']['strehl']:.4f} "
+        "(dropped by Zenoh, silently: not counted)",
+    )
+
+
 def main() -> int:
     from tests.helpers import connect_when_up, stop_process
 
@@ -258,11 +309,7 @@ def main() -> int:
     ):
         row(what, "not yet", "item 4: in the runner being refactored (issue #18), left for it")
     row("resume a killed run (`aosim up --resume`)", "not yet", "item 5: left with item 4")
-    row(
-        "frames, events, stamps accepted only from the participant that owns the key",
-        "not yet",
-        "item 2: participants share one Zenoh user; see docs/security.md",
-    )
+    participant_forgeries(reg, out)
     print("\n| attack or fault | outcome | how |\n|---|---|---|")
     for attack, outcome, how in rows:
         print(f"| {attack} | {outcome} | {how.replace('|', '/')} |")

@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SCAO = ROOT / "compose" / "scao-8m.toml"
 
 
-def run(mode: str, auth: bool, iterations: int, cache: str) -> dict:
+def run(mode: str, auth: bool, iterations: int, cache: str, setting: str = "auth") -> dict:
     out = tempfile.mkdtemp(prefix="auth-bench-")
     cmd = [
         sys.executable,
@@ -48,7 +48,7 @@ def run(mode: str, auth: bool, iterations: int, cache: str) -> dict:
         "--set",
         f"recon.cache_dir={cache}",
         "--set",
-        f"bus.auth={'true' if auth else 'false'}",
+        f"bus.{setting}={'true' if auth else 'false'}",
     ]
     if mode == "single":
         cmd.append("--single-process")
@@ -56,7 +56,7 @@ def run(mode: str, auth: bool, iterations: int, cache: str) -> dict:
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env={**os.environ})
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
-        raise SystemExit(f"scao-8m {mode} auth={auth} failed:\n{proc.stderr[-2000:]}")
+        raise SystemExit(f"scao-8m {mode} {setting}={auth} failed:\n{proc.stderr[-2000:]}")
     s = json.loads((Path(out) / "summary.json").read_text())
     return {
         "mode": mode,
@@ -132,6 +132,12 @@ def main() -> int:
     ap.add_argument("--iterations", type=int, default=500)
     ap.add_argument("--modes", default="multi,single")
     ap.add_argument("--micro", action="store_true", help="per-message round trips instead of whole runs")
+    ap.add_argument(
+        "--setting",
+        default="auth",
+        choices=["auth", "isolate_participants"],
+        help="the bus setting switched on and off (isolate_participants: bus.auth stays on)",
+    )
     args = ap.parse_args()
     if args.micro:
         micro(max(args.rounds, 2))
@@ -143,14 +149,14 @@ def main() -> int:
     for r in range(args.rounds):
         for mode in args.modes.split(","):
             for auth in (True, False) if r % 2 == 0 else (False, True):
-                res = run(mode, auth, args.iterations, cache)
+                res = run(mode, auth, args.iterations, cache, args.setting)
                 results.append(res)
                 print(
-                    f"round {r} {mode:6s} auth={str(auth):5s} {res['iteration_ms']:.3f} ms/iteration "
+                    f"round {r} {mode:6s} {args.setting}={str(auth):5s} {res['iteration_ms']:.3f} ms/iteration "
                     f"(wall {res['wall_s']:.1f} s, Strehl {res['strehl']:.4f})",
                     flush=True,
                 )
-    print("\n| placement | bus.auth | runs | ms/iteration (median of runs) | min–max | wall s (median) |")
+    print(f"\n| placement | bus.{args.setting} | runs | ms/iteration (median of runs) | min–max | wall s (median) |")
     print("|---|---|---|---|---|---|")
     for mode in args.modes.split(","):
         med = {}

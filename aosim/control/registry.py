@@ -213,11 +213,15 @@ def participant_session_trust(
     if isolation:  # bus.isolate_participants: this participant's own certificate, and the run's rules
         d = Path(isolation["dir"])
         tls = Tls(str(d / "ca.pem"), str(d / f"{me}.pem"), str(d / f"{me}.key"))
-        try:
-            acl = json.loads(Path(isolation["acl"]).read_text())
-        except (OSError, ValueError) as exc:
-            raise AosimError(f"{isolation['acl']}: the run's access control: {exc}") from None
+        acl = _isolation_acl(isolation)
     return participant_trust(load_credential(files["participant"]), files["users"], tls, acl)
+
+
+def _isolation_acl(isolation: dict) -> dict:
+    try:
+        return json.loads(Path(isolation["acl"]).read_text())
+    except (OSError, ValueError) as exc:
+        raise AosimError(f"{isolation['acl']}: the run's access control: {exc}") from None
 
 
 def client_session_trust(run: str, info: dict | None = None, credential: str | Path | None = None) -> Trust | None:
@@ -255,8 +259,10 @@ def client_session_trust(run: str, info: dict | None = None, credential: str | P
     path = path or os.environ.get("AOSIM_CREDENTIAL")
     if not path:
         return None
-    tls = client_tls(info.get("isolation")) if info is not None else None
-    return client_trust(load_credential(path), tls or tls_from_env())
+    isolation = info.get("isolation") if info is not None else None
+    if isolation:  # the run's client certificate, and its rules: a client too believes only each key's owner
+        return client_trust(load_credential(path), client_tls(isolation), _isolation_acl(isolation))
+    return client_trust(load_credential(path), tls_from_env())
 
 
 def _alive(pid: int) -> bool:

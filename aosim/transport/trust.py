@@ -280,7 +280,7 @@ def participant_trust(
     return Trust(PARTICIPANT_USER, cred.participant_password, str(dictionary_file), True, tls, acl)
 
 
-def client_trust(cred: Credential, tls: Tls | None = None) -> Trust:
+def client_trust(cred: Credential, tls: Tls | None = None, acl: dict | None = None) -> Trust:
     """Return the trust of a client: user ``aosim-client`` and its password.
 
     Parameters
@@ -289,13 +289,16 @@ def client_trust(cred: Credential, tls: Tls | None = None) -> Trust:
         The run's credential (its client password).
     tls : Tls or None, optional
         The client's certificate files; None (default): no TLS.
+    acl : dict or None, optional
+        ``bus.isolate_participants``: the run's access control (:func:`isolation_acl`), so that the
+        client too takes each key only from its owner; None (default): none.
 
     Returns
     -------
     Trust
         What the client's session presents.
     """
-    return Trust(CLIENT_USER, cred.client_password, None, False, tls)
+    return Trust(CLIENT_USER, cred.client_password, None, False, tls, acl)
 
 
 def access_control_config() -> dict:
