@@ -38,8 +38,8 @@ def make_run_pki(folder: Path, names: list[str], address: str) -> dict[str, tupl
     names : list of str
         Common names of the certificates (participant names, and the client's).
     address : str
-        The IP address every participant listens on: each certificate names it (subjectAltName),
-        since Zenoh checks the name of the peer it connects to.
+        The IP address (or host name) every participant listens on: each certificate names it
+        (subjectAltName), since Zenoh checks the name of the peer it connects to.
 
     Returns
     -------
@@ -86,7 +86,11 @@ def make_run_pki(folder: Path, names: list[str], address: str) -> dict[str, tupl
     )
     write_private(folder / "ca.pem", ca.public_bytes(serialization.Encoding.PEM).decode())
     out = {"ca": (str(folder / "ca.pem"), "")}
-    san = x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address(address)), x509.DNSName("localhost")])
+    try:
+        named: x509.GeneralName = x509.IPAddress(ipaddress.ip_address(address))
+    except ValueError:  # a host name rather than an address
+        named = x509.DNSName(address)
+    san = x509.SubjectAlternativeName([named] + ([x509.DNSName("localhost")] if address != "localhost" else []))
     for name in names:
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (

@@ -202,18 +202,23 @@ def test_certificates_are_owner_only_and_workers_get_paths(tmp_path, registry):
         for f in d.iterdir():
             assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
         assert "PRIVATE KEY" not in json.dumps(info)
+        cred = json.loads((registry / f"{run_id}.local.participant.json").read_text())
         acl = json.loads((d / "acl.json").read_text())
         assert acl["default_permission"] == "deny"
         wfs = next(r for r in acl["rules"] if r["id"] == "wfs:put")
         assert f"aosim/{run_id}/data/wfs/*" in wfs["key_exprs"]
         assert not any("recon" in k for k in wfs["key_exprs"])
+        workers = 0
         for pid in os.listdir("/proc"):
             try:
                 cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
             except OSError:
                 continue
             if run_id in cmd and "aosim.runtime.worker" in cmd:
+                workers += 1
                 assert "PRIVATE KEY" not in cmd and str(d) in cmd
+                assert cred["participant_password"] not in cmd
+        assert workers >= 5  # every process of the run was looked at
         assert sim.status()  # the client came in over mutual TLS with the run's client certificate
     finally:
         if sim is not None:
@@ -235,3 +240,29 @@ def test_isolation_refuses_what_it_cannot_do(sets, expected):
     r = run_cli(*args, timeout=120)
     assert r.returncode == 2 and "bus.isolate_participants" in r.stderr and expected in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_run_pki_names_each_participant_and_keeps_no_ca_key(tmp_path):
+    """The run's certificates (no run, no bus): CN = the participant's name, the listen address in
+    subjectAltName, signed by the run's CA, keys 0600 in a 0700 folder, the CA's key written nowhere."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    from aosim.transport.pki import make_run_pki
+
+    folder = tmp_path / "pki"
+    made = make_run_pki(folder, ["launcher-local", "wfs"], "127.0.0.1")
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o700
+    assert sorted(f.name for f in folder.iterdir()) == sorted(
+        ["ca.pem", "launcher-local.pem", "launcher-local.key", "wfs.pem", "wfs.key"]
+    )
+    ca = x509.load_pem_x509_certificate(Path(made["ca"][0]).read_bytes())
+    for name in ("launcher-local", "wfs"):
+        cert = x509.load_pem_x509_certificate(Path(made[name][0]).read_bytes())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert "127.0.0.1" in [str(a) for a in san.get_values_for_type(x509.IPAddress)]
+        assert isinstance(ca.public_key(), ec.EllipticCurvePublicKey)
+        cert.verify_directly_issued_by(ca)  # raises if the run's CA did not sign it
+        assert stat.S_IMODE(Path(made[name][1]).stat().st_mode) == 0o600
