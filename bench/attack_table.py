@@ -255,8 +255,8 @@ def participant_forgeries(reg: Path, out: Path) -> None:
     row(
         what,
         "held" if good else "FAILED",
-        f"with bus.isolate_participants: recon's certificate + participant password, linked to {linked} "
-        f"processes; forged wfs.slopes frame, event/science final, event/wfs error, stamps k0 = 10⁸, "
+        f"with bus.isolate_participants: recon's certificate + participant password, linked to every participant "
+        f"({linked} processes answered the fence query); forged wfs.slopes frame, event/science final, event/wfs error, stamps k0 = 10⁸, "
         f"status, ctlstate/wfs, ready/wfs token: run still held at {at}, then resumed to {k}, "
         f"status {summary['run']['status']}, Strehl {summary['science']['h']['strehl']:.4f} "
         "(dropped by Zenoh, silently: not counted)",
