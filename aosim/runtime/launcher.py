@@ -398,12 +398,17 @@ class RunWatcher:
 
     Parameters
     ----------
-    processes : iterable of str
-        Names of the run's processes (manifest processes).
+    processes : dict of str to list of str, or iterable of str
+        The run's processes (``manifest.processes``: process -> its services); a final or error
+        event then carries results only for the services of the process that sent it. Given names
+        only, results are not checked.
     """
 
     def __init__(self, processes):
         self.processes = list(processes)
+        # process -> its services: a process reports results for its own services only
+        self.services = {p: set(s) for p, s in processes.items()} if isinstance(processes, dict) else None
+        self.rejected = 0  # results a process sent for services of another
         self.results: dict = {}
         self.errors: list[str] = []
         self.done: set[str] = set()
@@ -425,11 +430,29 @@ class RunWatcher:
         """
         with self.lock:
             if msg.get("type") in ("final", "error"):
-                self.results.update(msg.get("results") or {})
+                self.results.update(self._own_results(msg))
             if msg.get("type") == "error":
                 self.errors.append(f"{msg.get('process')}: {msg.get('message')}")
             if msg.get("type") == "done" and isinstance(msg.get("process"), str):  # (names are strings)
                 self.done.add(msg["process"])
+
+    def _own_results(self, msg: dict) -> dict:
+        results = msg.get("results") or {}
+        if not isinstance(results, dict):
+            return {}
+        if self.services is None:
+            return results
+        mine = self.services.get(str(msg.get("process")), set())
+        own = {k: v for k, v in results.items() if k in mine}
+        if len(own) < len(results):
+            self.rejected += 1
+            print(
+                f"[launcher] rejected results of {sorted(set(results) - mine)[:5]} sent by "
+                f"{str(msg.get('process'))[:64]!r} (not its services)",
+                file=sys.stderr,
+                flush=True,
+            )
+        return own
 
     def on_lost(self, name: str) -> None:
         """Record a participant that left the bus; an error unless it was done or had one already.
@@ -583,13 +606,15 @@ class RunProgress:
         self.run_status = RunStatus(manifest.processes, plan.calibration, plan.total_iterations)
         self.lock = threading.Lock()
         # each process sends its iterations' finish times every 0.1 s (stamps.py): read them every 50 ms
-        self._drain = member.bus.subscribe_polled(STAMPS_RING, keys.stamps(keys.ANY))
+        self._drain = member.bus.subscribe_polled_keyed(STAMPS_RING, keys.stamps(keys.ANY))
 
     def take(self) -> None:
         """Fold in the stamps that arrived."""
         with self.lock:
-            for data in self._drain():
+            for key, data in self._drain():
                 msg = unpack_msg(data) or {}
+                if not self.member.owned(key, msg):
+                    continue
                 p = self.completion.add(msg)
                 if p is not None and msg["t"] and isinstance(msg["t"][0], float):
                     self.run_status.started(p, msg["k0"], msg["t"][0])
@@ -605,16 +630,20 @@ class RunProgress:
         with self.lock:
             return self.completion.done_through()
 
-    def on_state(self, data: bytes) -> None:
+    def on_state(self, key: str, data: bytes) -> None:
         """Take a process's hold state (``ctlstate/<process>``).
 
         Parameters
         ----------
+        key : str
+            The key it came on, relative to the run: the message must name its process.
         data : bytes
             The packed message.
         """
-        with self.lock:
-            self.run_status.on_state(unpack_msg(data) or {})
+        msg = unpack_msg(data) or {}
+        if self.member.owned(key, msg):
+            with self.lock:
+                self.run_status.on_state(msg)
 
     def status(self) -> list[dict]:
         """Return one status for the whole run, from what this launcher follows anyway.
@@ -651,7 +680,7 @@ class StatusServer:
 
     def __init__(self, bus: Bus, progress: RunProgress, log):
         self.progress, self.log = progress, log
-        bus.subscribe(progress.on_state, keys.ctlstate(keys.ANY))
+        bus.subscribe_keyed(progress.on_state, keys.ctlstate(keys.ANY))
         bus.queryable(lambda data: answer(data, self._reply), keys.ctl_status())
         self._pub = bus.best_effort_publisher(keys.status())
         self._bus = bus

@@ -265,6 +265,31 @@ class Bus:
         self._closers.append(sub)
         return sub
 
+    def subscribe_keyed(self, callback: Callable[[str, bytes], None], *parts: str):
+        """Call ``callback(key, payload_bytes)`` for every sample on the key expression, ``key`` relative
+        to the run (in Zenoh's thread): for wildcard subscriptions whose handler checks that a message
+        names the participant that owns the key it came on."""
+
+        def on_sample(sample):
+            callback(keys.relative_to(self.run_id, str(sample.key_expr)), sample.payload.to_bytes())
+
+        sub = self.session.declare_subscriber(self.key(*parts), on_sample)
+        self._closers.append(sub)
+        return sub
+
+    def subscribe_polled_keyed(self, capacity: int, *parts: str) -> Callable[[], list[tuple[str, bytes]]]:
+        """:meth:`subscribe_polled` whose ``drain()`` gives (key relative to the run, payload) pairs."""
+        sub = self.session.declare_subscriber(self.key(*parts), zenoh.handlers.RingChannel(capacity))
+        self._closers.append(sub)
+
+        def drain() -> list[tuple[str, bytes]]:
+            out = []
+            while (sample := sub.try_recv()) is not None:
+                out.append((keys.relative_to(self.run_id, str(sample.key_expr)), sample.payload.to_bytes()))
+            return out
+
+        return drain
+
     def subscribe_polled(self, capacity: int, *parts: str) -> Callable[[], list[bytes]]:
         """Keep the key's samples in a ring until the returned ``drain()`` takes them.
 

@@ -109,16 +109,34 @@ class Member:
         self._beat_thread: threading.Thread | None = None
         self._event_pub = self.bus.publisher(keys.event(me))
         self._stop_pub = self.bus.publisher(keys.stop())
-        self.bus.subscribe(self._event, keys.event(keys.ANY))
+        self.rejected = 0  # messages naming another participant than the one owning their key
+        self.bus.subscribe_keyed(self._event, keys.event(keys.ANY))
         self.bus.subscribe(self._stop, keys.stop())
-        self.bus.subscribe(self._heartbeat, keys.setup(keys.ANY))
+        self.bus.subscribe_keyed(self._heartbeat, keys.setup(keys.ANY))
         self.bus.watch_liveliness(self._ready, keys.ready(keys.ANY, keys.ANY))
         self.bus.watch_liveliness(self._alive, keys.alive(keys.ANY))
         self.bus.token(keys.alive(me))
 
-    def _event(self, data: bytes) -> None:
+    def owned(self, key: str, msg: dict) -> bool:
+        """Whether ``msg`` (from ``<kind>/<process>``) names the process that owns its key: with
+        ``bus.isolate_participants`` only that process can put there, so a message claiming another
+        is a forgery; dropped, logged (the first 10, then every 1000th) and counted (``rejected``)."""
+        owner = keys.last_part(key)
+        if msg.get("process") == owner:
+            return True
+        self.rejected += 1
+        if self.rejected <= 10 or self.rejected % 1000 == 0:
+            print(
+                f"[{self.me}] rejected message #{self.rejected} on {key}: it names "
+                f"{str(msg.get('process'))[:64]!r}, not {owner!r}",
+                file=sys.stderr,
+                flush=True,
+            )
+        return False
+
+    def _event(self, key: str, data: bytes) -> None:
         msg = unpack_msg(data)
-        if not msg:
+        if not msg or not self.owned(key, msg):
             return
         if msg.get("type") == "done":
             with self.lock:
@@ -129,8 +147,10 @@ class Member:
         if self.on_event:
             self.on_event(msg)
 
-    def _heartbeat(self, data: bytes) -> None:
+    def _heartbeat(self, key: str, data: bytes) -> None:
         msg = unpack_msg(data) or {}
+        if not self.owned(key, msg):
+            return
         name, phase = msg.get("process"), msg.get("phase")
         if name in self._quiet and isinstance(phase, str):
             with self.lock:

@@ -3,7 +3,8 @@
 access control by certificate name drops what a participant puts on another's keys. Against real runs
 (one process per service) on a real Zenoh bus: a session holding the participant password and one
 participant's certificate (recon's) forges a frame, events, stamps, a status and a hold state on the
-other participants' keys; the run goes on and ends with its own results. The same forgeries without
+other participants' keys (dropped by Zenoh), and puts messages on recon's own keys that name other
+participants (dropped, logged and counted by aosim); the run goes on and ends with its own results. The same forgeries without
 isolation break a run (the control: the forgeries are real)."""
 
 from __future__ import annotations
@@ -76,6 +77,21 @@ def _forgeries(run_id: str) -> list[tuple[str, bytes]]:
     ]
 
 
+def _claims() -> list[tuple[str, bytes]]:
+    """What recon's certificate holder puts on recon's own keys (Zenoh lets these through) while naming
+    another participant, or results of another's service: aosim drops, logs and counts each."""
+    final = {"type": "final", "process": "science", "results": {"science": {"status": "completed", "strehl": 0.999}}}
+    own_final = {"type": "final", "process": "recon", "results": {"science": {"status": "completed", "strehl": 0.999}}}
+    return [
+        ("event/recon", msgpack.packb(final)),
+        ("event/recon", msgpack.packb(own_final)),
+        ("event/recon", msgpack.packb({"type": "error", "process": "wfs", "message": "intruder text"})),
+        ("stamps/recon", msgpack.packb({"process": "wfs", "k0": 10**8, "t": [1.0] * 4})),
+        ("ctlstate/recon", msgpack.packb({"process": "wfs", "held": True, "hold_at": 0, "iteration": 0})),
+        ("setup/recon", msgpack.packb({"process": "wfs", "seq": 0, "phase": "intruder", "period_s": 0.5})),
+    ]
+
+
 def _participant_attacker(run_id: str, info: dict, registry: Path, as_process: str | None) -> int:
     """A Zenoh session with the run's participant password (and ``as_process``'s certificate when the
     run isolates participants) that links to every participant, declares a forged ``ready`` token of
@@ -101,7 +117,7 @@ def _participant_attacker(run_id: str, info: dict, registry: Path, as_process: s
             assert time.monotonic() < deadline, "the participant credential holder never linked"
             time.sleep(0.05)
         tok = session.liveliness().declare_token(f"aosim/{run_id}/ready/wfs/0123456789abcdef")
-        for key, payload in _forgeries(run_id):
+        for key, payload in _forgeries(run_id) + (_claims() if as_process == "recon" else []):
             session.put(f"aosim/{run_id}/{key}", payload)
         replies = list(
             session.get(
@@ -157,6 +173,10 @@ def test_forgeries_by_a_participant_are_dropped(tmp_path, registry):
     err = proc.stderr.read() if proc.stderr else ""
     assert proc.returncode == 130, err
     assert "intruder" not in err and "lost" not in err
+    # what Zenoh let through (recon's own keys, naming others) was dropped by aosim, logged and counted
+    assert "rejected message #" in err and "on event/recon: it names 'science', not 'recon'" in err
+    assert "on stamps/recon: it names 'wfs'" in err and "on ctlstate/recon: it names 'wfs'" in err
+    assert "rejected results of ['science'] sent by 'recon'" in err
     out = tmp_path / "out"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run"]["status"] == "stopped"
