@@ -151,7 +151,18 @@ CLIENT_CN = "aosim.client"
 
 
 def client_tls(isolation: dict | None) -> Tls | None:
-    """A client's TLS files of a run with ``bus.isolate_participants`` (None without)."""
+    """A client's TLS files of a run with ``bus.isolate_participants``.
+
+    Parameters
+    ----------
+    isolation : dict or None
+        The registry entry's ``isolation`` (:func:`create_isolation`'s return value).
+
+    Returns
+    -------
+    aosim.transport.trust.Tls or None
+        The run's CA and the client certificate and key; None for a run without isolation.
+    """
     if not isolation:
         return None
     d = Path(isolation["dir"])

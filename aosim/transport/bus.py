@@ -266,9 +266,24 @@ class Bus:
         return sub
 
     def subscribe_keyed(self, callback: Callable[[str, bytes], None], *parts: str):
-        """Call ``callback(key, payload_bytes)`` for every sample on the key expression, ``key`` relative
-        to the run (in Zenoh's thread): for wildcard subscriptions whose handler checks that a message
-        names the participant that owns the key it came on."""
+        """Subscribe with a callback that is told each sample's key.
+
+        For wildcard subscriptions whose handler checks that a message names the participant that
+        owns the key it came on (``Member.owned``).
+
+        Parameters
+        ----------
+        callback : callable
+            ``callback(key, payload)``: the sample's key relative to the run (str) and its payload
+            (bytes), called in Zenoh's thread.
+        *parts : str
+            The key expression, relative to the run (:mod:`aosim.transport.keys`).
+
+        Returns
+        -------
+        zenoh.Subscriber
+            Undeclared by :meth:`close`.
+        """
 
         def on_sample(sample):
             callback(keys.relative_to(self.run_id, str(sample.key_expr)), sample.payload.to_bytes())
@@ -278,7 +293,21 @@ class Bus:
         return sub
 
     def subscribe_polled_keyed(self, capacity: int, *parts: str) -> Callable[[], list[tuple[str, bytes]]]:
-        """:meth:`subscribe_polled` whose ``drain()`` gives (key relative to the run, payload) pairs."""
+        """:meth:`subscribe_polled` that keeps each sample's key.
+
+        Parameters
+        ----------
+        capacity : int
+            Samples kept until drained (the oldest dropped when full).
+        *parts : str
+            The key expression, relative to the run.
+
+        Returns
+        -------
+        callable
+            ``drain()``: the samples that arrived, as (key relative to the run, payload bytes), in
+            arrival order.
+        """
         sub = self.session.declare_subscriber(self.key(*parts), zenoh.handlers.RingChannel(capacity))
         self._closers.append(sub)
 

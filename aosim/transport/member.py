@@ -118,9 +118,24 @@ class Member:
         self.bus.token(keys.alive(me))
 
     def owned(self, key: str, msg: dict) -> bool:
-        """Whether ``msg`` (from ``<kind>/<process>``) names the process that owns its key: with
-        ``bus.isolate_participants`` only that process can put there, so a message claiming another
-        is a forgery; dropped, logged (the first 10, then every 1000th) and counted (``rejected``)."""
+        """Whether a message names the process that owns the key it came on.
+
+        With ``bus.isolate_participants`` only ``<process>`` can put on ``<kind>/<process>``, so a
+        message there that names another process is a forgery: the caller drops it; it is logged
+        here (the first 10, then every 1000th, on stderr) and counted in ``rejected``.
+
+        Parameters
+        ----------
+        key : str
+            The key it came on, relative to the run (``event/<process>``, ``stamps/<process>``, ...).
+        msg : dict
+            The decoded message; its ``process`` is checked.
+
+        Returns
+        -------
+        bool
+            True if ``msg["process"]`` is the key's last part.
+        """
         owner = keys.last_part(key)
         if msg.get("process") == owner:
             return True

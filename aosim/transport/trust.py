@@ -337,7 +337,7 @@ ALL_MESSAGES = READ_MESSAGES + ["put", "delete", "declare_queryable", "reply", "
 class Owned:
     """The keys one participant alone writes, relative to the run (:mod:`aosim.transport.keys`).
 
-    Attributes
+    Parameters
     ----------
     puts : list of str
         Keys of its puts (frames, lane descriptors, progress, views, stamps, events, ...).
