@@ -246,8 +246,11 @@ def participant_forgeries(reg: Path, out: Path) -> None:
     finally:
         stop_process(proc)
     summary = json.loads((out / "iso" / "summary.json").read_text())
+    err = proc.stderr.read() if proc.stderr else ""
+    counted = err.count("rejected message #") + err.count("rejected results of")
     good = (
         unchanged
+        and counted > 0
         and proc.returncode == 130
         and summary["run"]["status"] == "stopped"
         and summary["science"]["h"]["strehl"] != 0.999
@@ -259,7 +262,8 @@ def participant_forgeries(reg: Path, out: Path) -> None:
         f"({linked} processes answered the fence query); forged wfs.slopes frame, event/science final, event/wfs error, stamps k0 = 10⁸, "
         f"status, ctlstate/wfs, ready/wfs token: run still held at {at}, then resumed to {k}, "
         f"status {summary['run']['status']}, Strehl {summary['science']['h']['strehl']:.4f} "
-        "(dropped by Zenoh, silently: not counted)",
+        "(dropped by Zenoh, silently: not counted); on recon's own keys, messages naming science or wfs and "
+        f"results for science: dropped, {counted} rejections logged",
     )
 
 

@@ -239,7 +239,13 @@ def test_certificates_are_owner_only_and_workers_get_paths(tmp_path, registry):
                 assert "PRIVATE KEY" not in cmd and str(d) in cmd
                 assert cred["participant_password"] not in cmd
         assert workers >= 5  # every process of the run was looked at
-        assert sim.status()  # the client came in over mutual TLS with the run's client certificate
+        # clients come in over mutual TLS with the run's client certificate and its access control
+        assert sim.status()
+        r = run_cli("ctl", run_id, "set", "recon.gain", "0.3", timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert sim["recon"].params.gain == 0.3
+        r = run_cli("ps", timeout=300)
+        assert r.returncode == 0 and run_id in r.stdout, r.stdout + r.stderr
     finally:
         if sim is not None:
             sim.close()
@@ -286,3 +292,17 @@ def test_run_pki_names_each_participant_and_keeps_no_ca_key(tmp_path):
         assert isinstance(ca.public_key(), ec.EllipticCurvePublicKey)
         cert.verify_directly_issued_by(ca)  # raises if the run's CA did not sign it
         assert stat.S_IMODE(Path(made[name][1]).stat().st_mode) == 0o600
+
+
+def test_a_process_reports_results_for_its_own_services_only():
+    """The launcher takes a final's results only for the services of the process that sent it (the
+    event's key names that process); the rest is dropped and counted."""
+    from aosim.runtime.launcher import RunWatcher
+
+    w = RunWatcher({"recon": ["wfs1", "recon"], "science": ["science"]})
+    w.on_event({"type": "final", "process": "recon", "results": {"recon": {"ok": 1}, "science": {"strehl": 0.999}}})
+    assert w.results == {"recon": {"ok": 1}} and w.rejected == 1
+    w.on_event({"type": "final", "process": "science", "results": {"science": {"strehl": 0.5}}})
+    assert w.results == {"recon": {"ok": 1}, "science": {"strehl": 0.5}} and w.rejected == 1
+    w.on_event({"type": "final", "process": "nobody", "results": "junk"})
+    assert w.rejected == 1 and len(w.results) == 2
