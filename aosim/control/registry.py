@@ -145,8 +145,9 @@ def create_isolation(run_id: str, host: str, owners: dict, address: str) -> dict
     return {"dir": str(folder), "acl": str(folder / "acl.json")}
 
 
-# the common name of a run's client certificate (bus.isolate_participants): a dot, so that no
-# participant (a launcher or a process, named with letters, digits, '-' and '_') can have it
+# the common name of a run's client certificate (bus.isolate_participants): no participant can have
+# it (launchers are "launcher-<host>", process names have letters, digits, '-', '_' and at most
+# ".<digits>" parts: compose/manifest.py _MEMBER_RE, shards.py _PROCESS_RE)
 CLIENT_CN = "aosim.client"
 
 
