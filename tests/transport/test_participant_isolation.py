@@ -306,3 +306,22 @@ def test_a_process_reports_results_for_its_own_services_only():
     assert w.results == {"recon": {"ok": 1}, "science": {"strehl": 0.5}} and w.rejected == 1
     w.on_event({"type": "final", "process": "nobody", "results": "junk"})
     assert w.rejected == 1 and len(w.results) == 2
+
+
+def test_an_isolated_run_gives_the_same_bits(tmp_path, registry):
+    """Mutual TLS, per-participant certificates and the access control change nothing in the
+    results: the same run (one process per service, fixed seed) with and without isolation writes
+    bit-identical FITS."""
+    out = {}
+    for iso in (False, True):
+        d = tmp_path / f"iso-{iso}"
+        args = ["up", CTL, "--out", d, "--quiet", "--iterations", "150", "--run-id", f"bits-{iso}-{os.getpid()}"]
+        r = run_cli(*args, "--set", f"bus.isolate_participants={str(iso).lower()}", timeout=600)
+        assert r.returncode == 0, r.stderr
+        summary = json.loads((d / "summary.json").read_text())
+        assert summary["run"]["status"] == "completed" and summary["run"]["iterations_done"] == 150
+        with fits.open(d / summary["science"]["h"]["fits"]) as hdus:
+            out[iso] = [h.data.copy() for h in hdus if h.data is not None]
+    assert len(out[True]) == len(out[False]) > 0
+    for a, b in zip(out[False], out[True]):
+        assert np.array_equal(a, b)
