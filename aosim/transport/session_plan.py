@@ -198,20 +198,20 @@ def ownership(manifest, participants: list[Participant]) -> dict[str, Owned]:
         Participant name -> its keys, relative to the run: a process its services' ``data``, ``lane``,
         ``view`` and ``progress`` keys and their ``ctl`` queryables; every participant its own
         ``stamps``, ``setup``, ``event`` and ``ctlstate`` keys, its ``ctl/_run`` queryable, its
-        ``alive`` and ``ready`` tokens, and ``stop`` (any participant may stop the run); launchers
-        also ``status`` and ``ctl/_status``.
+        ``alive`` and ``ready`` tokens; launchers also ``status``, ``stop`` (a worker stops itself,
+        and a client's stop is a query) and ``ctl/_status``.
     """
     services = manifest.processes
     out = {}
     for p in participants:
         n = p.name
-        puts = [keys.stamps(n), keys.setup(n), keys.event(n), keys.ctlstate(n), keys.stop()]
+        puts = [keys.stamps(n), keys.setup(n), keys.event(n), keys.ctlstate(n)]
         queryables = [keys.ctl_run(n)]
         for svc in services.get(n, []):
             puts += [keys.data(svc, keys.ANY), keys.lane(svc, keys.ANY), keys.view(svc, keys.ANY), keys.progress(svc)]
             queryables.append(keys.ctl(svc))
         if n not in services:  # a launcher (it hosts no services)
-            puts.append(keys.status())
+            puts += [keys.status(), keys.stop()]  # only a launcher stops the run over the bus
             queryables.append(keys.ctl_status())
         out[n] = Owned(puts, [keys.alive(n), keys.ready(n, keys.ANY)], queryables)
     return out

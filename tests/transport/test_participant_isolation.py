@@ -57,14 +57,15 @@ def registry(tmp_path, monkeypatch):
 
 
 def _forgeries(run_id: str) -> list[tuple[str, bytes]]:
-    """What recon's certificate holder puts on other participants' keys: a wfs.slopes frame for
-    iteration 0 (kills an open run: "a frame was lost"), a forged final of science (rewrote
+    """What recon's certificate holder puts on other participants' keys: a stop (the launcher's key),
+    a wfs.slopes frame for iteration 0 (kills an open run: "a frame was lost"), a forged final of science (rewrote
     summary.json), an error event of wfs (failed the run with the attacker's text), stamps at
     k0 = 10**8 (froze the launcher), a status push and a hold state of wfs."""
     slopes = np.zeros(2 * 52, np.float32)
     frame = frames.encode_frame(frames.make_header(run_id, "wfs", "slopes", 0, 0.0, slopes), slopes)
     final = {"type": "final", "process": "science", "results": {"science": {"status": "completed", "strehl": 0.999}}}
     return [
+        ("stop", msgpack.packb({"reason": "intruder", "by": "recon"})),
         ("data/wfs/slopes", frame),
         ("event/science", msgpack.packb(final)),
         ("event/wfs", msgpack.packb({"type": "error", "process": "wfs", "message": "intruder text"})),
@@ -189,7 +190,7 @@ def test_forgeries_by_a_participant_are_dropped(tmp_path, registry):
 
 def test_without_isolation_the_same_forgeries_break_the_run(tmp_path, registry):
     """The control: a participant password holder on an open (tcp, user/password only) run sends the
-    same forgeries, and the run fails on one of them."""
+    same forgeries, and the run ends on them."""
     run_id, proc = _start(tmp_path, registry)
     sim = None
     try:
@@ -200,9 +201,11 @@ def test_without_isolation_the_same_forgeries_break_the_run(tmp_path, registry):
         if sim is not None:
             sim.close()
         stop_process(proc)
+    # the run (100000 iterations) ended by itself, within proc.wait: failed by the forged frame or
+    # error event, or stopped by the forged stop, whichever its processes handled first
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert proc.returncode not in (0, 130)
-    assert summary["run"]["status"] == "failed"
+    assert summary["run"]["status"] in ("failed", "stopped")
+    assert summary["run"]["iterations_done"] < 100000
 
 
 def test_certificates_are_owner_only_and_workers_get_paths(tmp_path, registry):
