@@ -259,7 +259,7 @@ def participant_forgeries(reg: Path, out: Path) -> None:
         what,
         "held" if good else "FAILED",
         f"with bus.isolate_participants: recon's certificate + participant password, linked to every participant "
-        f"({linked} processes answered the fence query); forged wfs.slopes frame, event/science final, event/wfs error, stamps k0 = 10⁸, "
+        f"({linked} processes answered the fence query); forged stop, wfs.slopes frame, event/science final, event/wfs error, stamps k0 = 10⁸, "
         f"status, ctlstate/wfs, ready/wfs token: run still held at {at}, then resumed to {k}, "
         f"status {summary['run']['status']}, Strehl {summary['science']['h']['strehl']:.4f} "
         "(dropped by Zenoh, silently: not counted); on recon's own keys, messages naming science or wfs and "
