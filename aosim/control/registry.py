@@ -152,7 +152,7 @@ CLIENT_CN = "aosim.client"
 
 
 def client_tls(isolation: dict | None) -> Tls | None:
-    """A client's TLS files of a run with ``bus.isolate_participants``.
+    """Return a client's TLS files of a run with ``bus.isolate_participants``.
 
     Parameters
     ----------

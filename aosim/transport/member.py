@@ -118,7 +118,7 @@ class Member:
         self.bus.token(keys.alive(me))
 
     def owned(self, key: str, msg: dict) -> bool:
-        """Whether a message names the process that owns the key it came on.
+        """Check that a message names the process that owns the key it came on.
 
         With ``bus.isolate_participants`` only ``<process>`` can put on ``<kind>/<process>``, so a
         message there that names another process is a forgery: the caller drops it; it is logged

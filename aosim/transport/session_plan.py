@@ -183,7 +183,7 @@ def endpoint_of(participants: list[Participant], me: str) -> str:
 
 
 def ownership(manifest, participants: list[Participant]) -> dict[str, Owned]:
-    """Which participant alone writes which of the run's keys (``bus.isolate_participants``).
+    """Map each participant to the run's keys that it alone writes (``bus.isolate_participants``).
 
     Parameters
     ----------

@@ -353,7 +353,7 @@ class Owned:
 
 
 def isolation_acl(run_id: str, owners: dict[str, Owned], client_cn: str = CLIENT_USER) -> dict:
-    """Zenoh ``access_control`` of every participant with ``bus.isolate_participants``.
+    """Build the Zenoh ``access_control`` of every participant with ``bus.isolate_participants``.
 
     Every link is mutual TLS and a certificate's common name (CN) is its participant's name
     (pki.py), which Zenoh matches on the links a peer opened and on those it accepted alike
