@@ -46,7 +46,7 @@ class FootprintError(ParamError, ValueError):
 _scratch = threading.local()
 
 
-def _scratch_buffer(shape: tuple[int, int], name: str = "") -> np.ndarray:
+def _scratch_buffer(shape: tuple[int, ...], name: str = "") -> np.ndarray:
     """Return a float32 scratch array of ``shape``, allocated once per thread, ``name`` and shape."""
     store = getattr(_scratch, "buffers", None)
     if store is None:
@@ -417,6 +417,11 @@ def sum_stacks_many(
         k = 0
         while k < len(h) and h[k] == 0.0:
             k += 1
+        if math.isinf(float(source_altitude_m)) and rows is None and k < len(h):
+            # a star, whole pupil: each layer above the ground once for all directions (batched NumPy
+            # passes over (K, n, n)), the same float32 operations in the same order as the loop below
+            _stack_many(_checked_layers(layers), h, offsets, k, pixel_scale_m, directions, n_out, out)
+            continue
         base = None
         if k:  # the same for every direction: path_opd of the leading h = 0 layers, once
             base = path_opd(
@@ -462,6 +467,73 @@ def sum_stacks_many(
                 )
                 out[d] += scratch
     return out
+
+
+def _stack_many(layers, h, offsets, k, pixel_scale_m, directions, n, out) -> None:
+    """out (K, n, n) += each direction's sum of ``layers`` (a star): layers[:k] (h = 0) once, the others
+    by :func:`_add_shifted_many`; bit for bit the per-direction loop of :func:`sum_stacks_many`."""
+    K = len(directions)
+    acc = _scratch_buffer((K, n, n), "many-acc")
+    if k:
+        base = path_opd(
+            layers[:k], h[:k], offsets[:k], pixel_scale_m, [0.0, 0.0], n, out=_scratch_buffer((n, n), "many-base")
+        )
+        np.copyto(acc, base)
+    else:
+        acc[...] = 0.0
+    theta = [np.asarray(d, dtype=np.float64).reshape(2) for d in directions]
+    half_out = (n - 1) / 2.0
+    for ell in range(k, len(h)):
+        centre = (layers[ell].shape[0] - 1) / 2.0
+        hl = float(h[ell])
+        shifts = []
+        for t in theta:  # the same float64 expressions as path_opd's
+            ax = centre + offsets[ell, 0] + hl * t[0] / pixel_scale_m
+            ay = centre + offsets[ell, 1] + hl * t[1] / pixel_scale_m
+            shifts.append((ax - half_out, ay - half_out))
+        _add_shifted_many(layers[ell], shifts, n, acc, ell, hl)
+    out += acc  # as the loop's out[d] += scratch (0 + x turns a −0 into +0 there too)
+
+
+def _add_shifted_many(layer, shifts, n, out, ell, h) -> None:
+    """out[d] += bilinear(layer at (sx_d + p, sy_d + q)) for each direction d, shifts[d] = (sx_d, sy_d).
+
+    Bit for bit :func:`_add_shifted` on each out[d]: every direction's (n + 1)² support block is copied
+    into a (K, n + 1, n + 1) buffer, then the four weighted terms are added in the same order as float32
+    (K, n, n) passes. A direction with a zero weight (an integer coordinate) goes through
+    :func:`_add_shifted` itself: there the term is skipped, which keeps the sign of a zero sum.
+    """
+    m = layer.shape[0]
+    K = len(shifts)
+    blocks = _scratch_buffer((K, n + 1, n + 1), "many-blocks")
+    weights = np.empty((4, K, 1, 1), dtype=np.float32)
+    alone = []
+    for d, (sx, sy) in enumerate(shifts):
+        ix, fx = _split(sx)
+        iy, fy = _split(sy)
+        _check(ix, ix + n - 1 + (fx > 0), m, ell, h, "x", sx)
+        _check(iy, iy + n - 1 + (fy > 0), m, ell, h, "y", sy)
+        w = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
+        if 0.0 in w:
+            alone.append(d)
+            blocks[d] = 0.0
+            weights[:, d] = 0.0
+            continue
+        weights[:, d, 0, 0] = w
+        np.copyto(blocks[d], layer[iy : iy + n + 1, ix : ix + n + 1])
+    if len(alone) < K:
+        kept = [out[d].copy() for d in alone]  # the batched passes add 0·0 there; put back, then add alone
+        tmp = _scratch_buffer((K, n, n), "many-term")
+        for t, (dx, dy) in enumerate(((0, 0), (1, 0), (0, 1), (1, 1))):
+            np.multiply(blocks[:, dy : dy + n, dx : dx + n], weights[t], out=tmp)
+            out += tmp
+        for d, saved in zip(alone, kept):
+            out[d] = saved
+    if alone:
+        tmp2 = _scratch_buffer((n, n), "many-alone")
+        for d in alone:
+            sx, sy = shifts[d]
+            _add_shifted(layer, sx, sy, n, out[d], tmp2, ell, h)
 
 
 def stack_of(frame):

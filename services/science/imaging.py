@@ -176,3 +176,85 @@ class PSFImager:
     def field_of_view_rad(self) -> float:
         """Full field of view of the PSF array, N · pixel_scale_rad = λ/dx (radians)."""
         return self.fft_size * self.pixel_scale_rad
+
+
+class PSFBatch:
+    """The PSFs of several targets that share a pupil and an FFT size, from one FFT plan.
+
+    Each PSF is bit for bit what its own :class:`PSFImager` (``psf``) gives; what does not depend on
+    the target is done once for all of them: the phase, its cosine and sine as (T, n, n) passes, and
+    one plan and scratch set (cache-resident) instead of one per target.
+
+    Parameters
+    ----------
+    imagers : sequence of PSFImager
+        T ≥ 1 imagers of the same pupil (n, n) and FFT size N ≤ ``BLOCKED_FFT_ABOVE``; the
+        wavelengths may differ.
+    threads : int, optional
+        FFTW threads (1 by default; the result is the same either way).
+
+    Raises
+    ------
+    ValueError
+        If the imagers differ in pupil or FFT size, or use the blocked transform.
+    """
+
+    def __init__(self, imagers, threads: int = 1):
+        imagers = list(imagers)
+        if not imagers:
+            raise ValueError("PSFBatch needs at least one imager")
+        first = imagers[0]
+        n, N = first.n, first.fft_size
+        for im in imagers:
+            if im.fft_size != N or im.n != n or not np.array_equal(im.pupil, first.pupil):
+                raise ValueError("PSFBatch: every imager must have the same pupil and FFT size")
+            if im._blocked is not None:
+                raise ValueError(f"PSFBatch: FFT size {N} uses the blocked transform (> {BLOCKED_FFT_ABOVE})")
+        T = len(imagers)
+        self.n, self.fft_size, self.count = n, N, T
+        self._plan = FFT2((N, N), "forward", nonzero_rows=n, transposed_output=True, threads=threads)
+        sub = self._plan.input_array[:n, :n]
+        self._sub_re, self._sub_im = sub.real, sub.imag
+        self._pupil_t = first._pupil_t
+        self._ramp = first._ramp
+        self._k = np.array([im._k for im in imagers], dtype=np.float32).reshape(T, 1, 1)
+        self._norm = np.array([im._norm for im in imagers], dtype=np.float32).reshape(T, 1, 1)
+        self._phase = np.empty((T, n, n), dtype=np.float32)
+        self._cos = np.empty((T, n, n), dtype=np.float32)
+        self._sin = np.empty((T, n, n), dtype=np.float32)
+        self._tmp = np.empty((N, N), dtype=np.float32)
+
+    def psfs(self, opds_m: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """PSF of every target, each of sum 1, into ``out``.
+
+        Parameters
+        ----------
+        opds_m : ndarray of float32, shape (T, n, n)
+            Pupil OPD of each target (m), row = y.
+        out : ndarray of float32, shape (T, N, N)
+            Destination (C-contiguous), row = y, zero frequency at pixel (N//2, N//2).
+
+        Returns
+        -------
+        ndarray of float32, shape (T, N, N)
+            ``out``; ``out[t]`` equals ``imagers[t].psf(opds_m[t])`` bit for bit.
+        """
+        T, n = self.count, self.n
+        if opds_m.shape != (T, n, n):
+            raise ValueError(f"opds_m must be ({T}, {n}, {n}), got {opds_m.shape}")
+        ph = self._phase
+        np.multiply(opds_m.transpose(0, 2, 1), self._k, out=ph, casting="unsafe")
+        ph += self._ramp
+        np.cos(ph, out=self._cos)
+        np.sin(ph, out=self._sin)
+        tmp = self._tmp
+        for t in range(T):
+            np.multiply(self._cos[t], self._pupil_t, out=self._sub_re)
+            np.multiply(self._sin[t], self._pupil_t, out=self._sub_im)
+            spec = self._plan()
+            dst = out[t]
+            np.square(spec.real, out=dst)
+            np.square(spec.imag, out=tmp)
+            dst += tmp
+        out *= self._norm
+        return out

@@ -119,6 +119,36 @@ class PhaseVariance:
         np.multiply(self.w, phi, out=tmp)
         return float(tmp.sum() / self.sw)
 
+    def variances(self, opds_m: np.ndarray, wavelengths_m) -> np.ndarray:
+        """The variance of several OPD maps at once, each bit for bit ``self(opds_m[t], wavelengths_m[t])``.
+
+        Parameters
+        ----------
+        opds_m : ndarray of float32, shape (T, n, n)
+            OPD maps (m) over this pupil.
+        wavelengths_m : sequence of float, length T
+            Wavelength of each map (m).
+
+        Returns
+        -------
+        ndarray of float64, shape (T,)
+            Piston-removed phase variance of each map (rad²).
+        """
+        T = opds_m.shape[0]
+        phi = getattr(self, "_phis", None)
+        if phi is None or phi.shape[0] != T:
+            phi = self._phis = np.empty((T, *self.w.shape))
+            self._tmps = np.empty_like(phi)
+        tmp = self._tmps
+        phi[...] = opds_m  # float32 → float64, exact
+        phi *= np.array([2.0 * np.pi / wl for wl in wavelengths_m]).reshape(T, 1, 1)
+        np.multiply(self.w, phi, out=tmp)
+        mean = tmp.reshape(T, -1).sum(axis=1) / self.sw
+        phi -= mean.reshape(T, 1, 1)
+        np.square(phi, out=phi)
+        np.multiply(self.w, phi, out=tmp)
+        return tmp.reshape(T, -1).sum(axis=1) / self.sw
+
 
 class TipTilt:
     """Tip-tilt part of the piston-removed OPD variance over a pupil (least-squares plane), cheaply.
@@ -152,6 +182,34 @@ class TipTilt:
         s0 = col.sum()
         s = np.array([col @ self.c - self.xm * s0, row @ self.c - self.ym * s0]) / self.sw
         return float(max(s @ self.cinv @ s, 0.0))
+
+    def variances(self, opds_m: np.ndarray) -> np.ndarray:
+        """σ²_TT of several OPD maps at once, each bit for bit ``self.variance(opds_m[t])``.
+
+        Parameters
+        ----------
+        opds_m : ndarray of float32, shape (T, n, n)
+            OPD maps (m) over this pupil.
+
+        Returns
+        -------
+        ndarray of float64, shape (T,)
+            Tip-tilt variance of each map (m²), ≥ 0.
+        """
+        T = opds_m.shape[0]
+        u = getattr(self, "_us", None)
+        if u is None or u.shape[0] != T:
+            u = self._us = np.empty((T, *self._u.shape), dtype=np.float32)
+        np.multiply(opds_m, self.w32, out=u)
+        cols = u.sum(axis=1, dtype=np.float64)  # (T, n): each map's column sums, as variance's axis=0
+        rows = u.sum(axis=2, dtype=np.float64)
+        out = np.empty(T)
+        for t in range(T):  # the (n,) dot products one by one: a batched product would sum in another order
+            col, row = cols[t], rows[t]
+            s0 = col.sum()
+            s = np.array([col @ self.c - self.xm * s0, row @ self.c - self.ym * s0]) / self.sw
+            out[t] = max(s @ self.cinv @ s, 0.0)
+        return out
 
 
 def centroid(psf: np.ndarray) -> tuple[float, float]:

@@ -30,7 +30,7 @@ from aosim.compose.params import param
 from aosim.stage import In, Out, PortSpec, Stage
 from aosim.services.science import metrics
 from aosim.services.science.fits_output import write_psf_fits
-from aosim.services.science.imaging import PSFImager
+from aosim.services.science.imaging import BLOCKED_FFT_ABOVE, PSFBatch, PSFImager
 
 
 @dataclasses.dataclass
@@ -152,6 +152,11 @@ class ScienceCamera(Stage):
         N = p.fft_pixels()
         self.imagers = [PSFImager(self.pupil, self.pixel_m, t.wavelength_m, fft_size=N) for t in p.targets]
         self.directions = [np.array(t.position_arcsec, dtype=float) * ARCSEC for t in p.targets]
+        # one FFT plan and (T, n, n) passes for all targets (the blocked transform of a huge N: one by one)
+        self.batch = PSFBatch(self.imagers) if N <= BLOCKED_FFT_ABOVE else None
+        self.peaks = np.array([im.diffraction_peak for im in self.imagers], dtype=np.float32)  # as psf.max() / peak
+        self.wavelengths = [im.wavelength_m for im in self.imagers]
+        self.rad2_to_m2 = np.array([(wl / (2 * np.pi)) ** 2 for wl in self.wavelengths])  # phase → OPD variance
         T = len(p.targets)
         # every target's path OPD (m) of the current step, made in one call: the ground layer and a
         # ground-conjugate DM are the same for every direction and are interpolated once
@@ -182,7 +187,19 @@ class ScienceCamera(Stage):
         in_exposure = j >= self.params.exposure_start
         measure = j < 0 or j % self.params.metrics_every == 0
         opds = self._paths(layers)
-        for i, imager in enumerate(self.imagers):
+        if self.batch is not None:  # every target at once, bit for bit the loop below
+            self.batch.psfs(opds, self.psf)
+            if measure:
+                np.divide(self.psf.reshape(len(self.imagers), -1).max(axis=1), self.peaks, out=self.strehl)
+            if in_exposure:
+                self.long_exposure += self.psf
+                if measure:
+                    var_rad = self.variance.variances(opds, self.wavelengths)
+                    self.variance_sum += var_rad
+                    var_opd = var_rad * self.rad2_to_m2
+                    self.opd_variance_sum += var_opd
+                    self.opd_tt_variance_sum += np.maximum(var_opd - self.tip_tilt.variances(opds), 0.0)
+        for i, imager in enumerate(self.imagers if self.batch is None else ()):
             opd = opds[i]
             imager.psf(opd, out=self.psf[i])
             if measure:

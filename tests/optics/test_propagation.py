@@ -209,3 +209,23 @@ def test_many_directions_equal_one_at_a_time(H):
             stacks, PS, theta, n, np.empty((n, n), np.float32), np.empty((n, n), np.float32), source_altitude_m=H
         )
         np.testing.assert_array_equal(out[d].view(np.uint32), one.view(np.uint32))
+
+
+def test_many_directions_batched_edge_cases_equal_one_at_a_time():
+    # the star path of sum_stacks_many adds each layer for all directions in (K, n, n) passes; directions
+    # at an integer coordinate (a zero bilinear weight, skipped one at a time) and a stack with no h = 0
+    # layer must still give sum_stacks's bits, and a footprint off its window the same error
+    rng = np.random.default_rng(5)
+    sizes, heights = [60, 90], [500.0, 4000.0]
+    atmos = [rng.standard_normal((s, s)).astype(np.float32) for s in sizes]
+    offsets = np.array([[0.0, 0.25], [0.5, 0.0]])  # layer 0: integer x for θ = 0; layer 1: integer y
+    n = 24
+    stacks = [(atmos, heights, offsets), (rng.standard_normal((1, 32, 32)).astype(np.float32), [0.0], None)]
+    dirs = [np.array(d) * PS / 500.0 for d in ((0, 0), (2.0, 1.0), (0.3, -1.7), (-2.0, 0.0))]
+    out = sum_stacks_many(stacks, PS, dirs, n, np.full((4, n, n), np.nan, np.float32))
+    for d, theta in enumerate(dirs):
+        one = sum_stacks(stacks, PS, theta, n, np.empty((n, n), np.float32), np.empty((n, n), np.float32))
+        np.testing.assert_array_equal(out[d].view(np.uint32), one.view(np.uint32))
+    far = [*dirs, np.array([40.0, 0.0]) * PS / 500.0]  # 40 px at 500 m: beyond the 60-px window
+    with pytest.raises(FootprintError, match="layer 0"):
+        sum_stacks_many(stacks, PS, far, n, np.empty((5, n, n), np.float32))

@@ -13,7 +13,7 @@ import pytest
 from aosim.optics import long_exposure as le
 from aosim.optics.pupil import make_pupil, pupil_coordinates
 from aosim.services.science import metrics
-from aosim.services.science.imaging import PSFImager
+from aosim.services.science.imaging import PSFBatch, PSFImager
 
 D = 8.0
 LAM = 1.25e-6
@@ -256,7 +256,7 @@ def test_residual_phase_variance_removes_piston():
 _DET_SCRIPT = """
 import hashlib, numpy as np
 from aosim.optics.pupil import make_pupil
-from aosim.services.science.imaging import PSFImager
+from aosim.services.science.imaging import PSFBatch, PSFImager
 im = PSFImager(make_pupil(128, 8.0, 0.14), 8.0 / 128, 1.25e-6)
 opd = (np.random.default_rng(5).standard_normal((128, 128)) * 4e-7).astype(np.float32)
 print(hashlib.sha256(im.psf(opd).tobytes()).hexdigest())
@@ -399,3 +399,23 @@ def test_on_axis_strehl_of_finite_exposures_is_unbiased_and_the_peak_is_not():
     se_axis, se_peak = axis.std(ddof=1) / np.sqrt(M), peak.std(ddof=1) / np.sqrt(M)
     assert abs(axis.mean() - exact) <= 3 * se_axis, (axis.mean(), exact, se_axis)
     assert peak.mean() - exact > 2.5 * se_peak, (peak.mean(), exact, se_peak)
+
+
+def test_batch_of_targets_is_each_imager_bit_for_bit():
+    # the science camera images all targets with PSFBatch and the batched metrics: each PSF, residual
+    # variance and tip-tilt variance must be the bits its own PSFImager / one-map call gives
+    rng = np.random.default_rng(11)
+    n, N = 32, 64
+    pupil = make_pupil(n, 4.0, 0.2)
+    wavelengths = [1.25e-6, 1.65e-6, 0.9e-6]
+    imagers = [PSFImager(pupil, 4.0 / n, wl, fft_size=N) for wl in wavelengths]
+    opds = (rng.standard_normal((3, n, n)) * 2e-7).astype(np.float32)
+    out = PSFBatch(imagers).psfs(opds, np.full((3, N, N), np.nan, np.float32))
+    var = metrics.PhaseVariance(pupil.astype(np.float64))
+    tt = metrics.TipTilt(pupil)
+    got_var, got_tt = var.variances(opds, wavelengths), tt.variances(opds)
+    for t, im in enumerate(imagers):
+        np.testing.assert_array_equal(out[t].view(np.uint32), im.psf(opds[t]).view(np.uint32))
+        assert got_var[t] == var(opds[t], wavelengths[t]) and got_tt[t] == tt.variance(opds[t])
+    with pytest.raises(ValueError, match="same pupil"):
+        PSFBatch([imagers[0], PSFImager(pupil, 4.0 / n, 1e-6, fft_size=N + 2)])
