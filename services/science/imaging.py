@@ -256,5 +256,5 @@ class PSFBatch:
             np.square(spec.real, out=dst)
             np.square(spec.imag, out=tmp)
             dst += tmp
-        out *= self._norm
+            dst *= self._norm[t]  # here, while dst is in cache
         return out
