@@ -1,5 +1,5 @@
 """services/science: science camera (stage: ScienceCamera) — PSFs, Strehl, FWHM, encircled energy."""
 
-from aosim.services.science.stage import ScienceCamera, ScienceParams, TargetParams
+from .stage import ScienceCamera, ScienceParams, TargetParams
 
 __all__ = ["ScienceCamera", "ScienceParams", "TargetParams"]

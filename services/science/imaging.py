@@ -86,6 +86,8 @@ class PSFImager:
         # DFT, so the output is in the normal orientation (row = y) with no extra copy.
         # The input holds the field transposed (row = x) and the plan returns the transposed
         # DFT, so the output is in the normal orientation (row = y) with no extra copy.
+        self._plan: FFT2 | None
+        self._blocked: PaddedIntensityFFT | None
         if N > BLOCKED_FFT_ABOVE:
             self._plan = None
             self._blocked = PaddedIntensityFFT(n, N, threads=threads)
@@ -105,7 +107,7 @@ class PSFImager:
         self._phase = np.empty((n, n), dtype=np.float32)
         self._trig = np.empty((n, n), dtype=np.float32)
         # scratch (N, N) float32: the blocked transform needs none, so accumulate/strehl make theirs on first use
-        self._tmp = None if self._blocked is not None else np.empty((N, N), dtype=np.float32)
+        self._tmp: np.ndarray | None = None if self._blocked is not None else np.empty((N, N), dtype=np.float32)
         self._tmp2 = None if self._blocked is not None else np.empty((N, N), dtype=np.float32)
         self._norm = np.float32(1.0 / (float(N) * float(N) * energy))
         self.diffraction_psf = self.psf(np.zeros((n, n), dtype=np.float32))
@@ -142,7 +144,8 @@ class PSFImager:
 
     def _intensity_into(self, dst: np.ndarray) -> np.ndarray:
         """dst = |plan output|² (unnormalised), using the second scratch buffer."""
-        if self._blocked is not None:
+        if self._plan is None:  # N > BLOCKED_FFT_ABOVE: the blocked transform (exactly one of the two is set)
+            assert self._blocked is not None
             return self._blocked(dst, 1.0)
         spec = self._plan.output_array
         np.square(spec.real, out=dst)

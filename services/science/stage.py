@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,10 +28,12 @@ from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, StrehlMeta
 from aosim.compose.params import param
-from aosim.stage import In, Out, PortSpec, Stage
-from aosim.services.science import metrics
-from aosim.services.science.fits_output import write_psf_fits
-from aosim.services.science.imaging import BLOCKED_FFT_ABOVE, PSFBatch, PSFImager
+from aosim.stage import In, Out, Output, PortSpec, Stage
+
+# relative: installed as aosim.services.science, checked by mypy as services.science (no aosim/services folder)
+from . import metrics
+from .fits_output import write_psf_fits
+from .imaging import BLOCKED_FFT_ABOVE, PSFBatch, PSFImager
 
 
 @dataclasses.dataclass
@@ -182,7 +185,8 @@ class ScienceCamera(Stage):
             [stack_of(f) for f in layers], self.pixel_m, self.directions, self.params.pupil_pixels, self.opds
         )
 
-    def step(self, k, layers):
+    def step(self, k: int, **inputs: Any) -> dict[str, np.ndarray | Output]:
+        layers = inputs["layers"]  # (the only input; Stage.step's signature: inputs by keyword)
         j = self.run.loop_index(k)
         in_exposure = j >= self.params.exposure_start
         measure = j < 0 or j % self.params.metrics_every == 0
@@ -194,11 +198,11 @@ class ScienceCamera(Stage):
             if in_exposure:
                 self.long_exposure += self.psf
                 if measure:
-                    var_rad = self.variance.variances(opds, self.wavelengths)
-                    self.variance_sum += var_rad
-                    var_opd = var_rad * self.rad2_to_m2
-                    self.opd_variance_sum += var_opd
-                    self.opd_tt_variance_sum += np.maximum(var_opd - self.tip_tilt.variances(opds), 0.0)
+                    var_rads = self.variance.variances(opds, self.wavelengths)
+                    self.variance_sum += var_rads
+                    var_opds = var_rads * self.rad2_to_m2
+                    self.opd_variance_sum += var_opds
+                    self.opd_tt_variance_sum += np.maximum(var_opds - self.tip_tilt.variances(opds), 0.0)
         for i, imager in enumerate(self.imagers if self.batch is None else ()):
             opd = opds[i]
             imager.psf(opd, out=self.psf[i])
@@ -235,7 +239,7 @@ class ScienceCamera(Stage):
                 res = {
                     "strehl": metrics.strehl_on_axis(le, imager.diffraction_psf),
                     "strehl_peak": metrics.strehl_from_peak(le, imager.diffraction_psf),
-                    "strehl_phase": float(np.exp(-mean_var)) if measured else None,
+                    "strehl_phase": float(np.exp(-mean_var)) if mean_var is not None else None,
                     "fwhm_arcsec": metrics.fwhm(le, scale) if full else None,
                     "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
                     "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8) if full else None,
