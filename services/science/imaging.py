@@ -186,15 +186,14 @@ class PSFBatch:
 
     Each PSF is bit for bit what its own :class:`PSFImager` (``psf``) gives; what does not depend on
     the target is done once for all of them: the phase, its cosine and sine as (T, n, n) passes, and
-    one plan and scratch set (cache-resident) instead of one per target.
+    every transform through the first imager's plan and scratch (one set, cache-resident, instead of
+    cycling through each imager's own). Not thread-safe with that imager's own ``psf``.
 
     Parameters
     ----------
     imagers : sequence of PSFImager
         T ≥ 1 imagers of the same pupil (n, n) and FFT size N ≤ ``BLOCKED_FFT_ABOVE``; the
         wavelengths may differ.
-    threads : int, optional
-        FFTW threads (1 by default; the result is the same either way).
 
     Raises
     ------
@@ -202,7 +201,7 @@ class PSFBatch:
         If the imagers differ in pupil or FFT size, or use the blocked transform.
     """
 
-    def __init__(self, imagers, threads: int = 1):
+    def __init__(self, imagers):
         imagers = list(imagers)
         if not imagers:
             raise ValueError("PSFBatch needs at least one imager")
@@ -215,7 +214,10 @@ class PSFBatch:
                 raise ValueError(f"PSFBatch: FFT size {N} uses the blocked transform (> {BLOCKED_FFT_ABOVE})")
         T = len(imagers)
         self.n, self.fft_size, self.count = n, N, T
-        self._plan = FFT2((N, N), "forward", nonzero_rows=n, transposed_output=True, threads=threads)
+        # the first imager's own plan and scratch (the same shape, hence the same transform): no second
+        # set of four (N, N) complex buffers, which at N = 4096 would be 0.5 GB
+        assert first._plan is not None and first._tmp2 is not None
+        self._plan = first._plan
         sub = self._plan.input_array[:n, :n]
         self._sub_re, self._sub_im = sub.real, sub.imag
         self._pupil_t = first._pupil_t
@@ -225,7 +227,7 @@ class PSFBatch:
         self._phase = np.empty((T, n, n), dtype=np.float32)
         self._cos = np.empty((T, n, n), dtype=np.float32)
         self._sin = np.empty((T, n, n), dtype=np.float32)
-        self._tmp = np.empty((N, N), dtype=np.float32)
+        self._tmp = first._tmp2
 
     def psfs(self, opds_m: np.ndarray, out: np.ndarray) -> np.ndarray:
         """PSF of every target, each of sum 1, into ``out``.
