@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -28,7 +27,7 @@ from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, StrehlMeta
 from aosim.compose.params import param
-from aosim.stage import In, Out, Output, PortSpec, Stage
+from aosim.stage import In, InputFrame, Out, Output, PortSpec, Stage
 
 # relative: installed as aosim.services.science, checked by mypy as services.science (no aosim/services folder)
 from . import metrics
@@ -185,8 +184,7 @@ class ScienceCamera(Stage):
             [stack_of(f) for f in layers], self.pixel_m, self.directions, self.params.pupil_pixels, self.opds
         )
 
-    def step(self, k: int, **inputs: Any) -> dict[str, np.ndarray | Output]:
-        layers = inputs["layers"]  # (the only input; Stage.step's signature: inputs by keyword)
+    def step(self, k: int, layers: list[InputFrame]) -> dict[str, np.ndarray | Output]:
         j = self.run.loop_index(k)
         in_exposure = j >= self.params.exposure_start
         measure = j < 0 or j % self.params.metrics_every == 0
