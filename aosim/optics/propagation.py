@@ -417,9 +417,10 @@ def sum_stacks_many(
         k = 0
         while k < len(h) and h[k] == 0.0:
             k += 1
-        if math.isinf(float(source_altitude_m)) and rows is None and k < len(h):
-            # a star, whole pupil: each layer above the ground once for all directions (batched NumPy
-            # passes over (K, n, n)), the same float32 operations in the same order as the loop below
+        if K > 1 and math.isinf(float(source_altitude_m)) and rows is None and k < len(h):
+            # a star, whole pupil, several directions: each layer above the ground once for all of them
+            # (batched NumPy passes over (K, n, n)), the same float32 operations in the same order as the
+            # loop below (for one direction the loop is cheaper: no copy of the support blocks)
             _stack_many(_checked_layers(layers), h, offsets, k, pixel_scale_m, directions, n_out, out)
             continue
         base = None
