@@ -27,10 +27,12 @@ from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, StrehlMeta
 from aosim.compose.params import param
-from aosim.stage import In, Out, PortSpec, Stage
-from aosim.services.science import metrics
-from aosim.services.science.fits_output import write_psf_fits
-from aosim.services.science.imaging import PSFImager
+from aosim.stage import In, InputFrame, Out, Output, PortSpec, Stage
+
+# relative: installed as aosim.services.science, checked by mypy as services.science (no aosim/services folder)
+from . import metrics
+from .fits_output import write_psf_fits
+from .imaging import BLOCKED_FFT_ABOVE, PSFBatch, PSFImager
 
 
 @dataclasses.dataclass
@@ -152,6 +154,11 @@ class ScienceCamera(Stage):
         N = p.fft_pixels()
         self.imagers = [PSFImager(self.pupil, self.pixel_m, t.wavelength_m, fft_size=N) for t in p.targets]
         self.directions = [np.array(t.position_arcsec, dtype=float) * ARCSEC for t in p.targets]
+        # one FFT plan and (T, n, n) passes for all targets (the blocked transform of a huge N: one by one)
+        self.batch = PSFBatch(self.imagers) if N <= BLOCKED_FFT_ABOVE else None
+        self.peaks = np.array([im.diffraction_peak for im in self.imagers], dtype=np.float32)  # as psf.max() / peak
+        self.wavelengths = [im.wavelength_m for im in self.imagers]
+        self.rad2_to_m2 = np.array([(wl / (2 * np.pi)) ** 2 for wl in self.wavelengths])  # phase → OPD variance
         T = len(p.targets)
         # every target's path OPD (m) of the current step, made in one call: the ground layer and a
         # ground-conjugate DM are the same for every direction and are interpolated once
@@ -177,12 +184,24 @@ class ScienceCamera(Stage):
             [stack_of(f) for f in layers], self.pixel_m, self.directions, self.params.pupil_pixels, self.opds
         )
 
-    def step(self, k, layers):
+    def step(self, k: int, layers: list[InputFrame]) -> dict[str, np.ndarray | Output]:
         j = self.run.loop_index(k)
         in_exposure = j >= self.params.exposure_start
         measure = j < 0 or j % self.params.metrics_every == 0
         opds = self._paths(layers)
-        for i, imager in enumerate(self.imagers):
+        if self.batch is not None:  # every target at once, bit for bit the loop below
+            self.batch.psfs(opds, self.psf)
+            if measure:
+                np.divide(self.psf.reshape(len(self.imagers), -1).max(axis=1), self.peaks, out=self.strehl)
+            if in_exposure:
+                self.long_exposure += self.psf
+                if measure:
+                    var_rads = self.variance.variances(opds, self.wavelengths)
+                    self.variance_sum += var_rads
+                    var_opds = var_rads * self.rad2_to_m2
+                    self.opd_variance_sum += var_opds
+                    self.opd_tt_variance_sum += np.maximum(var_opds - self.tip_tilt.variances(opds), 0.0)
+        for i, imager in enumerate(self.imagers if self.batch is None else ()):
             opd = opds[i]
             imager.psf(opd, out=self.psf[i])
             if measure:
@@ -218,7 +237,7 @@ class ScienceCamera(Stage):
                 res = {
                     "strehl": metrics.strehl_on_axis(le, imager.diffraction_psf),
                     "strehl_peak": metrics.strehl_from_peak(le, imager.diffraction_psf),
-                    "strehl_phase": float(np.exp(-mean_var)) if measured else None,
+                    "strehl_phase": float(np.exp(-mean_var)) if mean_var is not None else None,
                     "fwhm_arcsec": metrics.fwhm(le, scale) if full else None,
                     "ee50_arcsec": metrics.encircled_energy_radius(le, scale, 0.5) if full else None,
                     "ee80_arcsec": metrics.encircled_energy_radius(le, scale, 0.8) if full else None,
