@@ -17,8 +17,29 @@ def write_psf_fits(
     cards: dict,
     strehl_series: np.ndarray | None = None,
 ) -> None:
-    """Primary HDU: long-exposure PSF (sum 1); extensions DIFFRACTION, INSTANT (last frame) and
-    STREHLTS (instantaneous Strehl of loop iterations 0, m, 2m, …, float32, m = card METEVERY, 1 by default)."""
+    """Write the science camera's PSFs to a FITS file, atomically.
+
+    The file is written to a temporary file in the same directory and renamed over ``path``, so an
+    interrupted run never leaves a torn file.
+
+    Parameters
+    ----------
+    path : Path
+        Destination FITS file; its directory must exist.
+    long_exposure : ndarray, shape (N, N)
+        Long-exposure PSF (sum 1), the primary HDU; stored as float32.
+    diffraction : ndarray, shape (N, N)
+        Diffraction-limited PSF, extension DIFFRACTION; stored as float32.
+    last : ndarray, shape (N, N)
+        Instantaneous PSF of the last frame, extension INSTANT; stored as float32.
+    cards : dict of str to tuple (value, comment)
+        Primary header cards. Must hold ``PIXSCALE`` (arcsec per pixel) and ``WAVELEN``
+        (wavelength, m), which are copied to the DIFFRACTION and INSTANT headers; ``METEVERY``
+        (metrics cadence m, 1 by default) labels the Strehl series.
+    strehl_series : ndarray, shape (K,), optional
+        Instantaneous Strehl (PSF peak) of loop iterations 0, m, 2m, …, extension STREHLTS;
+        stored as float32. Omitted from the file when None.
+    """
     from astropy.io import fits  # here: astropy only when a file is written (docs/startup.md)
 
     primary = fits.PrimaryHDU(np.asarray(long_exposure, dtype=np.float32))
