@@ -10,8 +10,8 @@ Sign convention: an OPD gradient dOPD/dx = α (m/m) moves the PSF by +α radians
 Hot path (``psf``/``accumulate``): phase = k·OPD + centring ramp (float32), cos and sin into
 preallocated buffers, written straight into the real/imaginary parts of the FFT input's
 pupil corner (the rest of the padded input stays zero, and the FFT skips its zero rows), one
-deterministic FFTW transform (:class:`aosim.optics.fft.FFT2`), |·|² into the destination. The centring is a phase ramp exp(2πi (N//2)(x + y)/N) folded into the phase,
-which shifts the zero frequency to N//2 without an fftshift copy. Normalisation uses
+deterministic FFTW transform (:class:`aosim.optics.fft.FFT2`), |·|² into the destination. The
+centring is a phase ramp exp(2πi (N//2)(x + y)/N) folded into the phase, which shifts the zero frequency to N//2 without an fftshift copy. Normalisation uses
 Parseval (Σ|FFT|² = N² Σ|P|², whatever the phase), so no per-call reduction is needed.
 """
 
@@ -31,20 +31,43 @@ class PSFImager:
 
     Parameters
     ----------
-    pupil : (n, n) pupil transmission (float32 amplitude, usually binary 0/1).
-    pupil_pixel_scale_m : pupil pixel scale dx (m/pixel).
-    wavelength_m : wavelength λ (m).
-    samples_per_lambda_over_d : requested PSF pixels per λ/D with D = n·dx (2 = Nyquist).
-    fft_size : FFT size N (pixels); default ``round(samples_per_lambda_over_d · n)``; must be ≥ n.
-    threads : FFTW threads (1 by default; the result is deterministic either way).
+    pupil : ndarray, shape (n, n)
+        Pupil transmission (amplitude, usually binary 0/1); stored as float32.
+    pupil_pixel_scale_m : float
+        Pupil pixel scale dx (m/pixel), > 0.
+    wavelength_m : float
+        Wavelength λ (m), > 0.
+    samples_per_lambda_over_d : float, default 2.0
+        Requested PSF pixels per λ/D with D = n·dx (2 = Nyquist), > 0; used only when
+        ``fft_size`` is None.
+    fft_size : int, optional
+        FFT size N (pixels); default ``round(samples_per_lambda_over_d · n)``; must be ≥ n.
+        Above ``BLOCKED_FFT_ABOVE`` the blocked transform is used.
+    threads : int, default 1
+        FFTW threads (the result is deterministic either way).
 
     Attributes
     ----------
-    n, fft_size : pupil and PSF sizes (pixels).
-    pixel_scale_rad : actual PSF pixel scale λ/(N·dx) (radians), after rounding N.
-    pixel_scale_arcsec : the same in arcseconds.
-    samples_per_lambda_over_d : actual N/n.
-    diffraction_psf : float32 (N, N) PSF for zero OPD, same sampling and normalisation.
+    n : int
+        Pupil size (pixels).
+    fft_size : int
+        PSF size N (pixels).
+    pixel_scale_rad : float
+        Actual PSF pixel scale λ/(N·dx) (radians), after rounding N.
+    pixel_scale_arcsec : float
+        The same in arcseconds.
+    samples_per_lambda_over_d : float
+        Actual N/n.
+    diffraction_psf : ndarray of float32, shape (N, N)
+        PSF for zero OPD, same sampling and normalisation.
+    diffraction_peak : float
+        Maximum of ``diffraction_psf``, the Strehl reference.
+
+    Raises
+    ------
+    ValueError
+        If the pupil is not square or has no transmitting pixel, if ``pupil_pixel_scale_m``,
+        ``wavelength_m`` or ``samples_per_lambda_over_d`` is not > 0, or if ``fft_size`` < n.
     """
 
     def __init__(
@@ -115,8 +138,11 @@ class PSFImager:
 
     # -- hot path ---------------------------------------------------------------------------
     def _field_spectrum(self, opd_m: np.ndarray) -> np.ndarray | None:
-        """FFT of the centred pupil field for ``opd_m`` (n, n) metres; returns the plan output
-        (None for the blocked transform, which runs in :meth:`_intensity_into`)."""
+        """Transform the centred pupil field for ``opd_m`` ((n, n), metres).
+
+        Returns the plan output (None for the blocked transform, which runs in
+        :meth:`_intensity_into`).
+        """
         if opd_m.shape != (self.n, self.n):
             raise ValueError(f"opd_m must be ({self.n}, {self.n}), got {opd_m.shape}")
         ph = self._phase
@@ -129,9 +155,24 @@ class PSFImager:
         return None if self._plan is None else self._plan()
 
     def psf(self, opd_m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """PSF for the pupil OPD ``opd_m`` (float32 (n, n), metres): float32 (N, N), sum 1.
+        """Return the PSF for a pupil OPD, normalised to sum 1.
 
-        Writes into ``out`` (float32 C-contiguous (N, N)) if given, else into a new array.
+        Parameters
+        ----------
+        opd_m : ndarray of float32, shape (n, n)
+            Pupil OPD (m), row = y.
+        out : ndarray of float32, shape (N, N), optional
+            C-contiguous destination; a new array if None.
+
+        Returns
+        -------
+        ndarray of float32, shape (N, N)
+            The PSF (sum 1), row = y, zero frequency at pixel (N//2, N//2); ``out`` if given.
+
+        Raises
+        ------
+        ValueError
+            If ``opd_m`` is not (n, n).
         """
         self._field_spectrum(opd_m)
         if out is None:
@@ -143,7 +184,7 @@ class PSFImager:
         return out
 
     def _intensity_into(self, dst: np.ndarray) -> np.ndarray:
-        """dst = |plan output|² (unnormalised), using the second scratch buffer."""
+        """Write |plan output|² (unnormalised) into ``dst``, using the second scratch buffer."""
         if self._plan is None:  # N > BLOCKED_FFT_ABOVE: the blocked transform (exactly one of the two is set)
             assert self._blocked is not None
             return self._blocked(dst, 1.0)
@@ -159,10 +200,29 @@ class PSFImager:
         return self._tmp
 
     def accumulate(self, opd_m: np.ndarray, acc: np.ndarray, weight: float = 1.0) -> np.ndarray:
-        """``acc += weight · psf(opd_m)`` in place (acc float32 or float64 (N, N)); returns acc.
+        """Add ``weight · psf(opd_m)`` to ``acc`` in place.
 
         For long exposures: the mean PSF of K frames is the accumulation with weight 1/K.
-        Allocates nothing.
+        Allocates nothing (with the blocked transform, a scratch array on first use).
+
+        Parameters
+        ----------
+        opd_m : ndarray of float32, shape (n, n)
+            Pupil OPD (m), row = y.
+        acc : ndarray of float32 or float64, shape (N, N)
+            Accumulator, updated in place.
+        weight : float, default 1.0
+            Weight of this frame's PSF (dimensionless).
+
+        Returns
+        -------
+        ndarray, shape (N, N)
+            ``acc``.
+
+        Raises
+        ------
+        ValueError
+            If ``opd_m`` is not (n, n).
         """
         self._field_spectrum(opd_m)
         tmp = self._intensity_into(self._scratch())
@@ -171,13 +231,35 @@ class PSFImager:
         return acc
 
     def strehl(self, opd_m: np.ndarray) -> float:
-        """Peak Strehl ratio for ``opd_m``: max(PSF)/max(diffraction PSF), same sampling."""
+        """Return the peak Strehl ratio for a pupil OPD.
+
+        Parameters
+        ----------
+        opd_m : ndarray of float32, shape (n, n)
+            Pupil OPD (m), row = y.
+
+        Returns
+        -------
+        float
+            max(PSF) / max(diffraction PSF), same sampling (dimensionless).
+
+        Raises
+        ------
+        ValueError
+            If ``opd_m`` is not (n, n).
+        """
         self._field_spectrum(opd_m)
         tmp = self._intensity_into(self._scratch())
         return float(tmp.max()) * float(self._norm) / self.diffraction_peak
 
     def field_of_view_rad(self) -> float:
-        """Full field of view of the PSF array, N · pixel_scale_rad = λ/dx (radians)."""
+        """Return the full field of view of the PSF array.
+
+        Returns
+        -------
+        float
+            N · pixel_scale_rad = λ/dx (radians).
+        """
         return self.fft_size * self.pixel_scale_rad
 
 
