@@ -14,8 +14,10 @@ so evaluating that sum off the grid (a matrix Fourier transform, MFT) reproduces
 PSF with no interpolation error. For a real detector image (not band-limited) it is the usual
 sinc interpolation.
 
-Definitions
------------
+Notes
+-----
+Definitions:
+
 * FWHM (``fwhm``): the continuous peak (x0, y0, I0) is found on the interpolant; along 360
   azimuths the first radius r(φ) where I drops to I0/2 is found (MFT-zoomed grid at 1/8 pixel,
   cubic spline, samples every 1/32 pixel along the ray, then 32 sub-steps in the bracket and
@@ -55,12 +57,29 @@ __all__ = [
 
 
 def strehl_from_peak(psf: np.ndarray, diffraction_psf: np.ndarray) -> float:
-    """Strehl ratio max(psf)/max(diffraction_psf) (dimensionless): the *peak* Strehl.
+    """Return the *peak* Strehl ratio max(psf)/max(diffraction_psf).
 
-    Both (N, N), same sampling and same normalisation (e.g. unit sum, as PSFImager makes them).
     The right figure for one short exposure (its peak wherever the image wandered); for a long
     exposure it is biased high: the largest pixel of a finite sum of frames picks the upward
     fluctuations of speckle and image wander (use :func:`strehl_on_axis`).
+
+    Parameters
+    ----------
+    psf : ndarray, shape (N, N)
+        The PSF.
+    diffraction_psf : ndarray, shape (N, N)
+        The diffraction-limited PSF, same sampling and same normalisation as ``psf`` (e.g. unit
+        sum, as PSFImager makes them).
+
+    Returns
+    -------
+    float
+        The peak Strehl ratio (dimensionless).
+
+    Raises
+    ------
+    ValueError
+        If the shapes differ.
     """
     if psf.shape != diffraction_psf.shape:
         raise ValueError(f"shapes differ: {psf.shape} vs {diffraction_psf.shape}")
@@ -68,14 +87,30 @@ def strehl_from_peak(psf: np.ndarray, diffraction_psf: np.ndarray) -> float:
 
 
 def strehl_on_axis(psf: np.ndarray, diffraction_psf: np.ndarray) -> float:
-    """Strehl ratio psf(0)/diffraction_psf(0) at the optical axis (dimensionless).
+    """Return the Strehl ratio psf(0)/diffraction_psf(0) at the optical axis.
 
-    Both (N, N), same sampling and normalisation, the axis (zero spatial frequency) at pixel
-    (N//2, N//2) as PSFImager makes them. psf(0) = Σ OTF / N² is linear in the frames, so the value
-    of a long exposure of K frames is an unbiased estimate of the long-exposure Strehl
-    ∫ OTF_LE / ∫ OTF_tel (the theory's definition, :mod:`aosim.optics.long_exposure`) for any K,
-    where the peak (:func:`strehl_from_peak`) is biased high by the exposure's residual
-    fluctuations (+20 % for single 10 s uncorrected glao-8m exposures, docs/studies.md).
+    psf(0) = Σ OTF / N² is linear in the frames, so the value of a long exposure of K frames is
+    an unbiased estimate of the long-exposure Strehl ∫ OTF_LE / ∫ OTF_tel (the theory's
+    definition, :mod:`aosim.optics.long_exposure`) for any K, where the peak
+    (:func:`strehl_from_peak`) is biased high by the exposure's residual fluctuations (+20 % for
+    single 10 s uncorrected glao-8m exposures, docs/studies.md).
+
+    Parameters
+    ----------
+    psf : ndarray, shape (N, N)
+        The PSF, the axis (zero spatial frequency) at pixel (N//2, N//2) as PSFImager makes it.
+    diffraction_psf : ndarray, shape (N, N)
+        The diffraction-limited PSF, same sampling, normalisation and axis as ``psf``.
+
+    Returns
+    -------
+    float
+        The on-axis Strehl ratio (dimensionless).
+
+    Raises
+    ------
+    ValueError
+        If the shapes differ.
     """
     if psf.shape != diffraction_psf.shape:
         raise ValueError(f"shapes differ: {psf.shape} vs {diffraction_psf.shape}")
@@ -84,10 +119,23 @@ def strehl_on_axis(psf: np.ndarray, diffraction_psf: np.ndarray) -> float:
 
 
 def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: float) -> float:
-    """Piston-removed phase variance over the pupil, rad² at ``wavelength_m`` (m).
+    """Return the piston-removed phase variance over the pupil.
 
-    ``opd_m``: (n, n) OPD in metres; ``pupil``: (n, n) transmission used as weight (usually 0/1).
     σ² = Σ w (φ − φ̄)² / Σ w with φ = 2π OPD/λ and φ̄ the weighted mean (float64 sums).
+
+    Parameters
+    ----------
+    opd_m : ndarray, shape (n, n)
+        OPD (m).
+    pupil : ndarray, shape (n, n)
+        Transmission w, used as weight (usually 0/1).
+    wavelength_m : float
+        Wavelength λ (m) at which the phase is taken.
+
+    Returns
+    -------
+    float
+        Phase variance σ² (rad²).
     """
     w = np.asarray(pupil, dtype=np.float64)
     phi = np.asarray(opd_m, dtype=np.float64) * (2.0 * np.pi / wavelength_m)
@@ -97,9 +145,15 @@ def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: 
 
 
 class PhaseVariance:
-    """:func:`residual_phase_variance` for a fixed pupil, bit for bit, with its float64 work arrays made once.
+    """Compute :func:`residual_phase_variance` for a fixed pupil, bit for bit, with work arrays made once.
 
-    ``pupil``: (n, n) weights w. Call with ``opd_m`` (n, n) metres and ``wavelength_m`` (m): rad².
+    Call with ``opd_m`` ((n, n), metres) and ``wavelength_m`` (m) for the variance in rad²; the
+    float64 work arrays are allocated once, here.
+
+    Parameters
+    ----------
+    pupil : ndarray, shape (n, n)
+        Transmission w, used as weight (usually 0/1).
     """
 
     def __init__(self, pupil: np.ndarray):
@@ -109,6 +163,20 @@ class PhaseVariance:
         self._tmp = np.empty_like(self.w)
 
     def __call__(self, opd_m: np.ndarray, wavelength_m: float) -> float:
+        """Return the piston-removed phase variance of one OPD map.
+
+        Parameters
+        ----------
+        opd_m : ndarray of float32, shape (n, n)
+            OPD (m) over this pupil.
+        wavelength_m : float
+            Wavelength λ (m).
+
+        Returns
+        -------
+        float
+            Phase variance (rad²), bit for bit :func:`residual_phase_variance`.
+        """
         phi, tmp = self._phi, self._tmp
         phi[...] = opd_m  # float32 → float64, exact
         phi *= 2.0 * np.pi / wavelength_m
@@ -120,7 +188,7 @@ class PhaseVariance:
         return float(tmp.sum() / self.sw)
 
     def variances(self, opds_m: np.ndarray, wavelengths_m) -> np.ndarray:
-        """The variance of several OPD maps at once, each bit for bit ``self(opds_m[t], wavelengths_m[t])``.
+        """Return the variance of several OPD maps, each bit for bit ``self(opds_m[t], wavelengths_m[t])``.
 
         Parameters
         ----------
@@ -151,13 +219,20 @@ class PhaseVariance:
 
 
 class TipTilt:
-    """Tip-tilt part of the piston-removed OPD variance over a pupil (least-squares plane), cheaply.
+    """Compute the tip-tilt part of the piston-removed OPD variance over a pupil, cheaply.
 
-    ``pupil``: (n, n) transmission w (weights). For an OPD φ (m) the best-fitting plane a·x + b·y + c
-    (w-weighted least squares, x = column, y = row in pixels) explains the variance
-    σ²_TT = sᵀ C⁻¹ s (m²), s = [cov_w(x, φ), cov_w(y, φ)], C the w-weighted covariance of (x, y); the
-    tip-tilt-removed variance is the piston-removed variance minus σ²_TT. Cost per call: one float32
-    product w·φ and its row and column sums (float64); memory O(n).
+    Parameters
+    ----------
+    pupil : ndarray, shape (n, n)
+        Transmission w, used as weights.
+
+    Notes
+    -----
+    For an OPD φ (m) the best-fitting plane a·x + b·y + c (w-weighted least squares, x = column,
+    y = row in pixels) explains the variance σ²_TT = sᵀ C⁻¹ s (m²), s = [cov_w(x, φ), cov_w(y, φ)],
+    C the w-weighted covariance of (x, y); the tip-tilt-removed variance is the piston-removed
+    variance minus σ²_TT. Cost per call: one float32 product w·φ and its row and column sums
+    (float64); memory O(n).
     """
 
     def __init__(self, pupil: np.ndarray):
@@ -175,7 +250,18 @@ class TipTilt:
         self._u = np.empty((n, n), dtype=np.float32)
 
     def variance(self, opd_m: np.ndarray) -> float:
-        """σ²_TT (m²) of ``opd_m`` (n, n) float32 m over the pupil (see class doc), ≥ 0."""
+        """Return the tip-tilt variance σ²_TT of one OPD map (see the class Notes).
+
+        Parameters
+        ----------
+        opd_m : ndarray of float32, shape (n, n)
+            OPD (m) over this pupil.
+
+        Returns
+        -------
+        float
+            σ²_TT (m²), ≥ 0.
+        """
         np.multiply(opd_m, self.w32, out=self._u)
         col = self._u.sum(axis=0, dtype=np.float64)
         row = self._u.sum(axis=1, dtype=np.float64)
@@ -184,7 +270,7 @@ class TipTilt:
         return float(max(s @ self.cinv @ s, 0.0))
 
     def variances(self, opds_m: np.ndarray) -> np.ndarray:
-        """σ²_TT of several OPD maps at once, each bit for bit ``self.variance(opds_m[t])``.
+        """Return σ²_TT of several OPD maps at once, each bit for bit ``self.variance(opds_m[t])``.
 
         Parameters
         ----------
@@ -213,7 +299,20 @@ class TipTilt:
 
 
 def centroid(psf: np.ndarray) -> tuple[float, float]:
-    """Intensity centroid (x, y) in pixels (x = column, y = row), float64 sums."""
+    """Return the intensity centroid of a PSF (float64 sums).
+
+    Parameters
+    ----------
+    psf : ndarray, shape (Ny, Nx)
+        The image, row = y.
+
+    Returns
+    -------
+    x : float
+        Centroid column (pixels).
+    y : float
+        Centroid row (pixels).
+    """
     p = np.asarray(psf, dtype=np.float64)
     s = p.sum()
     y = np.arange(p.shape[0], dtype=np.float64)
@@ -222,10 +321,31 @@ def centroid(psf: np.ndarray) -> tuple[float, float]:
 
 
 class BandLimitedPSF:
-    """Band-limited (trigonometric) interpolant of a sampled PSF (Ny, Nx); see module docstring.
+    """Band-limited (trigonometric) interpolant of a sampled PSF; see the module docstring.
 
-    ``grid(xs, ys)`` → (len(ys), len(xs)) values at pixel coordinates (an MFT: two small
-    matrix products); ``at(x, y)`` → one value; ``total`` = Σ psf.
+    ``grid(xs, ys)`` gives the values on a grid of pixel coordinates (an MFT: two small matrix
+    products); ``at(x, y)`` one value.
+
+    Parameters
+    ----------
+    psf : ndarray, shape (Ny, Nx)
+        The sampled PSF, row = y.
+
+    Attributes
+    ----------
+    shape : tuple of int
+        (Ny, Nx).
+    otf : ndarray of complex128, shape (Ny, Nx)
+        DFT of ``psf``.
+    fy, fx : ndarray of float64, shapes (Ny,) and (Nx,)
+        DFT frequencies (cycles per pixel).
+    total : float
+        Σ psf.
+
+    Raises
+    ------
+    ValueError
+        If ``psf`` is not 2-D.
     """
 
     def __init__(self, psf: np.ndarray):
@@ -240,6 +360,20 @@ class BandLimitedPSF:
         self._norm = 1.0 / (p.shape[0] * p.shape[1])
 
     def grid(self, xs, ys) -> np.ndarray:
+        """Evaluate the interpolant on the grid ``xs`` × ``ys``.
+
+        Parameters
+        ----------
+        xs : array_like of float, shape (Mx,)
+            Column coordinates x (pixels).
+        ys : array_like of float, shape (My,)
+            Row coordinates y (pixels).
+
+        Returns
+        -------
+        ndarray of float64, shape (My, Mx)
+            Interpolated PSF (same units as ``psf``), row = y.
+        """
         xs = np.asarray(xs, dtype=np.float64)
         ys = np.asarray(ys, dtype=np.float64)
         ey = np.exp(2j * np.pi * ys[:, None] * self.fy[None, :])
@@ -247,11 +381,42 @@ class BandLimitedPSF:
         return ((ey @ self.otf) @ ex).real * self._norm
 
     def at(self, x: float, y: float) -> float:
+        """Evaluate the interpolant at one point.
+
+        Parameters
+        ----------
+        x : float
+            Column coordinate (pixels).
+        y : float
+            Row coordinate (pixels).
+
+        Returns
+        -------
+        float
+            Interpolated PSF value (same units as ``psf``).
+        """
         return float(self.grid(np.array([x]), np.array([y]))[0, 0])
 
 
 def peak_position(psf: np.ndarray, interp: BandLimitedPSF | None = None) -> tuple[float, float, float]:
-    """Continuous peak of the band-limited PSF: (x, y, value), pixels and PSF units."""
+    """Return the continuous peak of the band-limited PSF.
+
+    Parameters
+    ----------
+    psf : ndarray, shape (Ny, Nx)
+        The PSF, row = y.
+    interp : BandLimitedPSF, optional
+        Interpolant of ``psf`` to reuse; built here if None.
+
+    Returns
+    -------
+    x : float
+        Peak column (pixels).
+    y : float
+        Peak row (pixels).
+    value : float
+        Peak value (same units as ``psf``).
+    """
     interp = interp or BandLimitedPSF(psf)
     iy, ix = np.unravel_index(int(np.argmax(psf)), psf.shape)
     xs = ix + np.linspace(-1.0, 1.0, 41)
@@ -290,10 +455,32 @@ def _ray_values(coeffs, m, step, radii, phis):
 
 
 def half_max_radii(psf: np.ndarray, n_azimuths: int = 360, zoom_step_px: float = 0.125):
-    """Half-maximum crossing radii r(φ) (pixels) of the PSF core, (n_azimuths,) float64.
+    """Return the half-maximum crossing radii r(φ) of the PSF core.
 
     r(φ) is the first radius, going out from the continuous peak, where the band-limited PSF
-    falls to half its peak value. Returns (radii, (x0, y0, peak)).
+    falls to half its peak value.
+
+    Parameters
+    ----------
+    psf : ndarray, shape (Ny, Nx)
+        The PSF, row = y.
+    n_azimuths : int, default 360
+        Number of azimuths φ = 2π k / n_azimuths, measured from +x towards +y.
+    zoom_step_px : float, default 0.125
+        Step of the MFT-zoomed grid (pixels); made coarser where needed to keep that grid at
+        most ~800 points across.
+
+    Returns
+    -------
+    radii : ndarray of float64, shape (n_azimuths,)
+        r(φ) (pixels).
+    peak : tuple of float
+        (x0, y0, peak value): the continuous peak (pixels, pixels, PSF units).
+
+    Raises
+    ------
+    ValueError
+        If the half maximum is not reached within half the array around the peak.
     """
     interp = BandLimitedPSF(psf)
     x0, y0, pk = peak_position(psf, interp)
@@ -336,11 +523,29 @@ def half_max_radii(psf: np.ndarray, n_azimuths: int = 360, zoom_step_px: float =
 
 
 def fwhm(psf: np.ndarray, pixel_scale: float = 1.0, method: str = "area") -> float:
-    """Full width at half maximum of a 2-D PSF, in the unit of ``pixel_scale``.
+    """Return the full width at half maximum of a 2-D PSF.
 
-    ``method="area"`` (default): diameter of the circle with the area of the half-maximum
-    region, 2 √⟨r(φ)²⟩; ``"mean"``: 2 ⟨r(φ)⟩, r(φ) from :func:`half_max_radii`.
     Accuracy on a Nyquist-sampled Airy pattern: better than 1e-4 relative.
+
+    Parameters
+    ----------
+    psf : ndarray, shape (Ny, Nx)
+        The PSF, row = y.
+    pixel_scale : float, default 1.0
+        Angular size of a pixel, in any unit (rad, arcsec, λ/D).
+    method : {"area", "mean"}, default "area"
+        ``"area"``: diameter of the circle with the area of the half-maximum region,
+        2 √⟨r(φ)²⟩; ``"mean"``: 2 ⟨r(φ)⟩, r(φ) from :func:`half_max_radii`.
+
+    Returns
+    -------
+    float
+        FWHM in the unit of ``pixel_scale``.
+
+    Raises
+    ------
+    ValueError
+        If ``method`` is unknown, or the half maximum is not reached (:func:`half_max_radii`).
     """
     r, _ = half_max_radii(psf)
     if method == "area":
@@ -372,11 +577,35 @@ def radial_profile(
     centre="peak",
     n_azimuths: int = 360,
 ):
-    """Azimuthally averaged band-limited profile: (r, profile), r in ``pixel_scale`` units.
+    """Return the azimuthally averaged profile of the band-limited PSF.
 
-    ``r_max`` and ``step`` in ``pixel_scale`` units (defaults: 8 pixels, 1/64 pixel); the
-    profile is in PSF units (same normalisation as ``psf``). Centre as in
-    :func:`encircled_energy` (default the continuous peak).
+    Parameters
+    ----------
+    psf : ndarray, shape (Ny, Nx)
+        The PSF, row = y.
+    pixel_scale : float, default 1.0
+        Angular size of a pixel, in any unit (rad, arcsec, λ/D).
+    r_max : float, optional
+        Largest radius, in ``pixel_scale`` units; default 8 pixels.
+    step : float, optional
+        Radius step, in ``pixel_scale`` units; default 1/64 pixel.
+    centre : {"peak", "centroid"} or tuple of float, default "peak"
+        As in :func:`encircled_energy`: the continuous peak, the intensity centroid, or (x, y)
+        in pixels.
+    n_azimuths : int, default 360
+        Number of azimuths averaged at each radius.
+
+    Returns
+    -------
+    r : ndarray of float64, shape (M,)
+        Radii 0, step, …, r_max, in ``pixel_scale`` units.
+    profile : ndarray of float64, shape (M,)
+        Mean PSF on each circle, in PSF units (same normalisation as ``psf``).
+
+    Raises
+    ------
+    ValueError
+        If ``centre`` is neither "centroid", "peak" nor (x, y).
     """
     interp = BandLimitedPSF(psf)
     x0, y0 = _centre(psf, centre, interp)
@@ -486,11 +715,33 @@ def _ee_of(psf, centre):
 
 
 def encircled_energy(psf: np.ndarray, radii, pixel_scale: float = 1.0, centre="centroid") -> np.ndarray:
-    """Fraction of Σ psf inside discs of ``radii`` (``pixel_scale`` units), float64 like radii.
+    """Return the fraction of Σ psf inside discs about a centre.
 
-    Exact for the band-limited continuous PSF (see module docstring). ``centre``: "centroid"
-    (default, intensity centroid), "peak" (continuous peak) or (x, y) pixels. Radii up to
-    min(N)/2 pixels.
+    Exact for the band-limited continuous PSF (see the module docstring). PSFs of more than
+    ``BINNED_EE_ABOVE`` pixels use the OTF binned in |f| (relative error below ~3·10⁻⁴ at
+    R = N/2, ~10⁻⁷ for R ≲ N/40).
+
+    Parameters
+    ----------
+    psf : ndarray, shape (Ny, Nx)
+        The PSF, row = y.
+    radii : float or array_like of float
+        Disc radii, in ``pixel_scale`` units, up to min(Ny, Nx)/2 pixels.
+    pixel_scale : float, default 1.0
+        Angular size of a pixel, in any unit (rad, arcsec, λ/D).
+    centre : {"centroid", "peak"} or tuple of float, default "centroid"
+        The intensity centroid, the continuous peak, or (x, y) in pixels.
+
+    Returns
+    -------
+    ndarray of float64
+        Encircled-energy fraction for each radius, the shape of ``radii`` (a scalar for a
+        scalar).
+
+    Raises
+    ------
+    ValueError
+        If a radius is beyond half the array, or ``centre`` is not understood.
     """
     ee = _ee_of(psf, centre)
     r = np.atleast_1d(np.asarray(radii, dtype=np.float64)) / pixel_scale
@@ -503,10 +754,32 @@ def encircled_energy(psf: np.ndarray, radii, pixel_scale: float = 1.0, centre="c
 def encircled_energy_radius(
     psf: np.ndarray, pixel_scale: float = 1.0, fraction: float = 0.5, centre="centroid"
 ) -> float:
-    """Radius (``pixel_scale`` units) of the disc holding ``fraction`` of Σ psf (0 < f < 1).
+    """Return the radius of the disc holding ``fraction`` of Σ psf.
 
     EE(R) as in :func:`encircled_energy` (exact band-limited), solved by Brent's method to
-    1e-6 pixel. Raises ValueError if the fraction is not reached within min(N)/2 pixels.
+    1e-6 pixel.
+
+    Parameters
+    ----------
+    psf : ndarray, shape (Ny, Nx)
+        The PSF, row = y.
+    pixel_scale : float, default 1.0
+        Angular size of a pixel, in any unit (rad, arcsec, λ/D).
+    fraction : float, default 0.5
+        Energy fraction, 0 < fraction < 1.
+    centre : {"centroid", "peak"} or tuple of float, default "centroid"
+        As in :func:`encircled_energy`.
+
+    Returns
+    -------
+    float
+        Radius in ``pixel_scale`` units.
+
+    Raises
+    ------
+    ValueError
+        If ``fraction`` is not in (0, 1), is not reached within min(Ny, Nx)/2 pixels, or
+        ``centre`` is not understood.
     """
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"fraction must be in (0, 1), got {fraction}")
