@@ -37,6 +37,18 @@ from .imaging import BLOCKED_FFT_ABOVE, PSFBatch, PSFImager
 
 @dataclasses.dataclass
 class TargetParams:
+    """One science target (an entry of the manifest key ``targets``).
+
+    Parameters
+    ----------
+    name : str
+        Target name: letters, digits, '-' or '_' (FITS file science_<name>.fits).
+    wavelength_m : float
+        Imaging wavelength in metres (> 0).
+    position_arcsec : list of float, default [0.0, 0.0]
+        [x, y] field position in arcsec (two values).
+    """
+
     name: str = param(doc="target name (FITS file science_<name>.fits)")
     wavelength_m: float = param(units="m", gt=0.0)
     position_arcsec: list[float] = param(
@@ -46,6 +58,38 @@ class TargetParams:
 
 @dataclasses.dataclass
 class ScienceParams:
+    """Parameters of the science camera service (manifest keys).
+
+    Parameters
+    ----------
+    telescope_diameter_m : float
+        Telescope diameter in metres (> 0).
+    pupil_pixels : int
+        Pupil sampling in pixels across (> 1).
+    obstruction_ratio : float, default 0.0
+        Central obstruction diameter / D (dimensionless, in [0, 1)).
+    n_spiders : int, default 0
+        Number of spider arms (0 to 16).
+    spider_width_m : float, default 0.0
+        Full width of each spider arm in metres (≥ 0).
+    spider_angle_deg : float, default 0.0
+        Angle of the first spider arm in degrees.
+    targets : list of TargetParams
+        The targets imaged (1 to 256, unique names).
+    samples_per_lambda_over_d : float, default 2.0
+        PSF pixels per λ/D (2 = Nyquist, > 0.5).
+    fft_size : int, default 0
+        FFT size N in pixels (≥ the pupil); 0: samples_per_lambda_over_d × pupil_pixels.
+    exposure_start : int, default 0
+        Loop iterations left out of the long exposure (after any calibration).
+    metrics_every : int, default 1
+        Instantaneous Strehl and residual variance every this many loop iterations (≥ 1; the PSF
+        is accumulated every iteration).
+    shape_metrics : bool, default True
+        FWHM and EE radii of the long exposure at the end (at 8192² they take minutes and
+        several GB: off for the ELT manifest).
+    """
+
     telescope_diameter_m: float = param(units="m", gt=0.0)
     pupil_pixels: int = param(units="px", gt=1)
     obstruction_ratio: float = param(0.0, units="", ge=0.0, lt=1.0, doc="central obstruction diameter / D")
@@ -72,6 +116,14 @@ class ScienceParams:
     )
 
     def validate(self):
+        """Check the target names, which the field constraints cannot express.
+
+        Raises
+        ------
+        ParamError
+            If two targets share a name, or a name has characters other than letters, digits,
+            '-' or '_'.
+        """
         names = [t.name for t in self.targets]
         if len(set(names)) != len(names):
             raise ParamError(f"targets: names must be unique, got {names}")
@@ -80,17 +132,35 @@ class ScienceParams:
                 raise ParamError(f"targets: name {t.name!r} must be letters, digits, '-' or '_'")
 
     def fft_pixels(self) -> int:
+        """Return the FFT size N of every target's PSF.
+
+        Returns
+        -------
+        int
+            ``fft_size``, or round(samples_per_lambda_over_d × pupil_pixels) if it is 0 (pixels;
+            the PSFs are (N, N)).
+        """
         return self.fft_size or int(round(self.samples_per_lambda_over_d * self.pupil_pixels))
 
 
 def _targets_of(params: ScienceParams, shard) -> ScienceParams:
-    """The parameters of one shard: contiguous targets, as equal in number as they divide."""
+    """Return the parameters of one shard: contiguous targets, as equal in number as they divide."""
     T, n, i = len(params.targets), shard.count, shard.index
     return dataclasses.replace(params, targets=params.targets[i * T // n : (i + 1) * T // n])
 
 
 class ScienceCamera(Stage):
-    """Imaging of point sources through all layers; long-exposure PSF metrics per target."""
+    """Imaging of point sources through all layers; long-exposure PSF metrics per target.
+
+    Parameters
+    ----------
+    name : str
+        The service's name in the manifest.
+    params : ScienceParams
+        The service's parameters.
+    run : RunInfo
+        Run-wide settings (calibration iterations: the loop index j = k − C).
+    """
 
     inputs = {
         "layers": In(
@@ -328,8 +398,17 @@ class ScienceCamera(Stage):
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:
-        """The long-exposure sums (float64 (T, N, N) PSF sum; residual variances in rad² and m²),
-        frame counters, the Strehl series so far and the last instantaneous PSFs and Strehls."""
+        """Return the long-exposure sums, frame counters, Strehl series and last PSFs.
+
+        Returns
+        -------
+        dict
+            ``long_exposure`` (float64 (T, N, N) PSF sum), ``variance_sum`` (rad²),
+            ``opd_variance_sum`` and ``opd_tt_variance_sum`` (m²), each (T,) residual-variance
+            sums; the frame counters ``frames``, ``measured_frames`` and ``iterations`` (int);
+            ``strehl_series`` (float32 (K, T), the Strehl series so far); the last instantaneous
+            ``psf`` (float32 (T, N, N)) and ``strehl`` (float32 (T,)).
+        """
         return {
             "long_exposure": self.long_exposure,
             "variance_sum": self.variance_sum,
