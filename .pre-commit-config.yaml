@@ -14,7 +14,7 @@ repos:
         language: system
         types: [python]
       - id: mypy
-        name: mypy (aosim/)
+        name: mypy (aosim/, services/)
         # the whole package every time ([tool.mypy] files): one changed file can break its importers
         entry: .venv/bin/mypy
         language: system

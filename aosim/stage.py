@@ -366,6 +366,9 @@ class Stage:
         ----------
         k : int
             Iteration, from 0 (calibration iterations first, see ``run.loop_index``).
+        *args : Any
+            None: the runtime passes the inputs by keyword only (``*args`` is there so that a stage
+            may name its ports as parameters, see the comment above).
         **inputs : InputFrame, list of InputFrame or None
             One keyword argument per input port: a frame, a list of frames if ``many``, None (or
             []) for an unwired optional input.

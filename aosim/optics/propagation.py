@@ -471,8 +471,11 @@ def sum_stacks_many(
 
 
 def _stack_many(layers, h, offsets, k, pixel_scale_m, directions, n, out) -> None:
-    """out (K, n, n) += each direction's sum of ``layers`` (a star): layers[:k] (h = 0) once, the others
-    by :func:`_add_shifted_many`; bit for bit the per-direction loop of :func:`sum_stacks_many`."""
+    """Add each direction's sum of ``layers`` (a star) into ``out`` (K, n, n), metres.
+
+    layers[:k] (h = 0) are summed once, the others by :func:`_add_shifted_many`; bit for bit the
+    per-direction loop of :func:`sum_stacks_many`.
+    """
     K = len(directions)
     acc = _scratch_buffer((K, n, n), "many-acc")
     if k:

@@ -404,7 +404,7 @@ class InfinitePhaseScreen:
         self._c = M
         self._r = 0  # first window row/column across the wind, in [0, P)
         self._off = np.zeros(2, dtype=np.float64)  # [along, across] sub-pixel offsets in [0, 1)
-        self._wrap = None  # (n, n) float32, allocated the first time the window straddles the period
+        self._wrap: np.ndarray | None = None  # (n, n) float32, allocated the first time the window straddles the period
 
         # First window: line 0 from its marginal, line t from the stencil truncated to d ≤ t; the
         # noise is drawn in blocks of lines (the same stream as line by line).
@@ -442,9 +442,10 @@ class InfinitePhaseScreen:
         if r + n <= P:
             w = self._buf[r : r + n, c : c + n] if self.grows_along == "x" else self._buf[c : c + n, r : r + n]
         else:
-            if self._wrap is None:
-                self._wrap = np.empty((n, n), dtype=np.float32)
-            w = self.copy_window(self._wrap)
+            wrap = self._wrap
+            if wrap is None:
+                wrap = self._wrap = np.empty((n, n), dtype=np.float32)
+            w = self.copy_window(wrap)
         w = w.view()
         w.flags.writeable = False
         return w

@@ -27,8 +27,8 @@ from aosim.optics.propagation import layer_windows
 from aosim.compose.params import param
 from aosim.optics.units import ARCSEC
 from aosim.stage import Out, Output, PortSpec, Stage
-from aosim.services.atmos.screens import InfinitePhaseScreen
-from aosim.services.atmos.stencil_screen import StencilPhaseScreen
+from .screens import InfinitePhaseScreen
+from .stencil_screen import StencilPhaseScreen
 
 
 @dataclasses.dataclass
