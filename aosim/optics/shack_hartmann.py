@@ -71,6 +71,9 @@ from aosim.optics.lgs import elongation_kernels, period_problem
 from aosim.optics.subapertures import valid_subapertures
 from aosim.optics.units import RAD_TO_ARCSEC
 
+#: the detector's random draws: one generator, one per row block of sub-apertures, or none
+_Generators = np.random.Generator | list[np.random.Generator] | tuple[np.random.Generator, ...] | None
+
 _FLAGS = ("FFTW_ESTIMATE",)
 
 
@@ -553,9 +556,7 @@ class ShackHartmann:
             out[B:] -= out[B:].mean(dtype=np.float64).astype(np.float32)
         return out
 
-    def expose(
-        self, spots: np.ndarray, detector, rng: np.random.Generator | None = None, noise: bool = True
-    ) -> np.ndarray:
+    def expose(self, spots: np.ndarray, detector, rng: _Generators = None, noise: bool = True) -> np.ndarray:
         """Expose noiseless ``spots`` through ``detector``.
 
         Each sub-aperture's sky is scaled by its illuminated fraction.
@@ -592,7 +593,7 @@ class ShackHartmann:
         self,
         opd_m: np.ndarray,
         detector=None,
-        rng: np.random.Generator | None = None,
+        rng: _Generators = None,
         flux: float | None = None,
         noise: bool = True,
     ) -> np.ndarray:
@@ -606,8 +607,9 @@ class ShackHartmann:
             Pupil OPD (m).
         detector : aosim.optics.detector.Detector, optional
             Noise model (e⁻); None → noiseless.
-        rng : numpy.random.Generator, optional
-            Generator of the detector's draws.
+        rng : numpy.random.Generator or list of numpy.random.Generator, optional
+            Generator of the detector's draws, or one per row block (``row_blocks``), as in
+            :meth:`expose`.
         flux : float, optional
             Photons per full sub-aperture (default ``self.flux``).
         noise : bool, default True

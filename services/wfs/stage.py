@@ -98,9 +98,7 @@ class ShackHartmannWFS(Stage):
         parts.slopes[...] = self.sensor.measure(
             opd,
             detector=parts.detector if noisy else None,
-            # a list of per-row Generators, which measure() accepts (ShackHartmann.expose) though
-            # aosim/optics/shack_hartmann.py annotates rng as one Generator: fix the annotation there
-            rng=self.rng if noisy else None,  # type: ignore[arg-type]
+            rng=self.rng if noisy else None,
             flux=parts.flux,
             noise=noisy,
         )
