@@ -42,8 +42,6 @@ Measured (2026-12-17, eclipse-zenoh 1.10.2, this 2-core machine shared with othe
 from __future__ import annotations
 
 import argparse
-import datetime
-import ipaddress
 import json
 import os
 import statistics
@@ -73,76 +71,12 @@ MESSAGES_NOT_PUT = [
 
 # --------------------------------------------------------------------------------------------- PKI
 def make_pki(folder: Path, names: list[str]) -> dict[str, tuple[str, str]]:
-    """A CA and one certificate per name (CN = name, subjectAltName IP 127.0.0.1), EC P-256, with the
-    ``cryptography`` package. Returns {name: (cert path, key path)} and 'ca' -> (ca.pem, ca.key)."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    """A CA and one certificate per name (CN = name, subjectAltName 127.0.0.1): aosim's own
+    :func:`aosim.transport.pki.make_run_pki`, so the probe checks the certificates a run uses.
+    Returns {name: (cert path, key path)} and 'ca' -> (ca.pem, "")."""
+    from aosim.transport.pki import make_run_pki
 
-    folder.mkdir(parents=True, exist_ok=True)
-    now = datetime.datetime.now(datetime.timezone.utc)
-
-    def write_key(path: Path, key) -> None:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "wb") as f:
-            f.write(
-                key.private_bytes(
-                    serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
-                )
-            )
-
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "aosim-probe-ca")])
-    ca = (
-        x509.CertificateBuilder()
-        .subject_name(ca_name)
-        .issuer_name(ca_name)
-        .public_key(ca_key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - datetime.timedelta(minutes=5))
-        .not_valid_after(now + datetime.timedelta(days=1))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(
-            x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True
-        )  # key_cert_sign, crl_sign
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
-        .sign(ca_key, hashes.SHA256())
-    )
-    (folder / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
-    write_key(folder / "ca.key", ca_key)
-    out = {"ca": (str(folder / "ca.pem"), str(folder / "ca.key"))}
-    for name in names:
-        key = ec.generate_private_key(ec.SECP256R1())
-        cert = (
-            x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
-            .issuer_name(ca_name)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=1))
-            .add_extension(
-                x509.SubjectAlternativeName(
-                    [x509.IPAddress(ipaddress.ip_address("127.0.0.1")), x509.DNSName("localhost")]
-                ),
-                critical=False,
-            )
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(
-                x509.KeyUsage(True, False, False, False, False, False, False, False, False), critical=True
-            )  # digital_signature
-            .add_extension(
-                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                critical=False,
-            )
-            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
-            .sign(ca_key, hashes.SHA256())
-        )
-        (folder / f"{name}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-        write_key(folder / f"{name}.key", key)
-        out[name] = (str(folder / f"{name}.pem"), str(folder / f"{name}.key"))
-    return out
+    return make_run_pki(folder, names, "127.0.0.1")
 
 
 # ------------------------------------------------------------------------------------------ config
