@@ -27,6 +27,7 @@ import threading
 import numpy as np
 
 from aosim.errors import ParamError
+from aosim.optics.footprint_kernels import add_scaled_bilinear, add_shifted_bilinear, add_shifted_bilinear_many
 from aosim.optics.units import ARCSEC
 
 
@@ -174,7 +175,6 @@ def path_opd(
 
     if not accumulate:
         out[...] = 0.0
-    tmp = None
     half_out = (n_out - 1) / 2.0
     a, b = (0, n_out) if rows is None else (max(0, int(rows[0])), min(n_out, int(rows[1])))
     for ell in range(n_layers):
@@ -188,9 +188,7 @@ def path_opd(
         ay = centre + offsets[ell, 1] + h * theta[1] / pixel_scale_m
         layer = layers[ell]
         if scale == 1.0:
-            if tmp is None:
-                tmp = _scratch_buffer((n_out, n_out))
-            _add_shifted(layer, ax - half_out, ay - half_out, n_out, out, tmp, ell, h, a, b)
+            _add_shifted(layer, ax - half_out, ay - half_out, n_out, out, ell, h, a, b)
         else:
             _add_scaled(layer, ax, ay, scale, n_out, out, ell, h, a, b)
     return out
@@ -218,29 +216,21 @@ def _check(lo: int, hi: int, m: int, ell: int, h: float, axis: str, coord: float
         )
 
 
-def _add_shifted(layer, sx, sy, n, out, tmp, ell, h, a=0, b=None):
-    """out[a:b] += bilinear(layer at (sx + p, sy + q)), uniform shift, four-slice weighted sum."""
+def _add_shifted(layer, sx, sy, n, out, ell, h, a=0, b=None):
+    """out[a:b] += bilinear(layer at (sx + p, sy + q)): uniform shift, the four weighted slices in one pass."""
     b = n if b is None else b
     m = layer.shape[0]
     ix, fx = _split(sx)
     iy, fy = _split(sy)
     _check(ix, ix + n - 1 + (fx > 0), m, ell, h, "x", sx)
     _check(iy, iy + n - 1 + (fy > 0), m, ell, h, "y", sy)
-    terms = (
-        ((1.0 - fx) * (1.0 - fy), 0, 0),
-        (fx * (1.0 - fy), 1, 0),
-        ((1.0 - fx) * fy, 0, 1),
-        (fx * fy, 1, 1),
-    )
-    for w, dx, dy in terms:
-        if w == 0.0:
-            continue
-        block = layer[iy + dy + a : iy + dy + b, ix + dx : ix + dx + n]
-        if w == 1.0:
-            out[a:b] += block
-        else:
-            np.multiply(block, np.float32(w), out=tmp[a:b])
-            out[a:b] += tmp[a:b]
+    if b > a:
+        add_shifted_bilinear(layer, ix, iy, _bilinear_weights(fx, fy), out, a, b)
+
+
+def _bilinear_weights(fx: float, fy: float) -> np.ndarray:
+    """(4,) float32 weights (1−fx)(1−fy), fx(1−fy), (1−fx)fy, fx·fy, each rounded from float64."""
+    return np.array([(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy], dtype=np.float32)
 
 
 def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None):
@@ -254,32 +244,12 @@ def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None):
     b = n if b is None else b
     m = layer.shape[0]
     p = _cone_offsets(n, scale)
-    cx = ax + p
-    cy = ay + p
-    ix = np.floor(cx).astype(np.intp)
-    iy = np.floor(cy).astype(np.intp)
-    fx = (cx - ix).astype(np.float32)
-    fy = (cy - iy).astype(np.float32)
-    _check(int(ix[0]), int(ix[-1]) + int(fx[-1] > 0), m, ell, h, "x", float(cx[0]))
-    _check(int(iy[0]), int(iy[-1]) + int(fy[-1] > 0), m, ell, h, "y", float(cy[0]))
-    if b <= a:
-        return
-    ix1 = np.minimum(ix + 1, m - 1)
-    iy1 = np.minimum(iy + 1, m - 1)
-    y0, y1 = int(iy[a]), int(iy1[b - 1]) + 1  # window rows touched by output rows a … b − 1
-    band = layer[y0:y1]
-    rows_x = band[:, ix]  # fancy indexing: faster than np.take(out=) here
-    rows_x *= 1 - fx  # (1 − fx) · layer[y, ix] …
-    tmp = band[:, ix1]
-    tmp *= fx  # … + fx · layer[y, ix + 1]
-    rows_x += tmp
-    gy = fy[a:b, None]
-    top = rows_x[iy[a:b] - y0]
-    top *= 1 - gy
-    bot = rows_x[iy1[a:b] - y0]
-    bot *= gy
-    top += bot
-    out[a:b] += top
+    x0, x1 = ax + p[0], ax + p[-1]  # the footprint's corners, as the kernel computes them
+    y0, y1 = ay + p[0], ay + p[-1]
+    _check(math.floor(x0), math.floor(x1) + (x1 - math.floor(x1) > 0), m, ell, h, "x", x0)
+    _check(math.floor(y0), math.floor(y1) + (y1 - math.floor(y1) > 0), m, ell, h, "y", y0)
+    if b > a:
+        add_scaled_bilinear(layer, ax, ay, p, out, a, b)
 
 
 _cone_cache: dict = {}
@@ -485,59 +455,34 @@ def _stack_many(layers, h, offsets, k, pixel_scale_m, directions, n, out) -> Non
         np.copyto(acc, base)
     else:
         acc[...] = 0.0
-    theta = [np.asarray(d, dtype=np.float64).reshape(2) for d in directions]
+    theta = np.array([np.asarray(d, dtype=np.float64).reshape(2) for d in directions])
     half_out = (n - 1) / 2.0
     for ell in range(k, len(h)):
         centre = (layers[ell].shape[0] - 1) / 2.0
         hl = float(h[ell])
-        shifts = []
-        for t in theta:  # the same float64 expressions as path_opd's
-            ax = centre + offsets[ell, 0] + hl * t[0] / pixel_scale_m
-            ay = centre + offsets[ell, 1] + hl * t[1] / pixel_scale_m
-            shifts.append((ax - half_out, ay - half_out))
-        _add_shifted_many(layers[ell], shifts, n, acc, ell, hl)
+        # the same float64 expressions as path_opd's, for all directions at once
+        sx = centre + offsets[ell, 0] + hl * theta[:, 0] / pixel_scale_m - half_out
+        sy = centre + offsets[ell, 1] + hl * theta[:, 1] / pixel_scale_m - half_out
+        _add_shifted_many(layers[ell], sx, sy, n, acc, ell, hl)
     out += acc  # as the loop's out[d] += scratch (0 + x turns a −0 into +0 there too)
 
 
-def _add_shifted_many(layer, shifts, n, out, ell, h) -> None:
-    """out[d] += bilinear(layer at (sx_d + p, sy_d + q)) for each direction d, shifts[d] = (sx_d, sy_d).
+def _add_shifted_many(layer, sx, sy, n, out, ell, h) -> None:
+    """out[d] += bilinear(layer at (sx[d] + p, sy[d] + q)) for each direction d; sx, sy (K,) float64 px.
 
-    Bit for bit :func:`_add_shifted` on each out[d]: every direction's (n + 1)² support block is copied
-    into a (K, n + 1, n + 1) buffer, then the four weighted terms are added in the same order as float32
-    (K, n, n) passes. A direction with a zero weight (an integer coordinate) goes through
-    :func:`_add_shifted` itself: there the term is skipped, which keeps the sign of a zero sum.
+    Bit for bit :func:`_add_shifted` on each out[d], in one compiled call for all directions.
     """
     m = layer.shape[0]
-    K = len(shifts)
-    blocks = _scratch_buffer((K, n + 1, n + 1), "many-blocks")
-    weights = np.empty((4, K, 1, 1), dtype=np.float32)
-    alone = []
-    for d, (sx, sy) in enumerate(shifts):
-        ix, fx = _split(sx)
-        iy, fy = _split(sy)
-        _check(ix, ix + n - 1 + (fx > 0), m, ell, h, "x", sx)
-        _check(iy, iy + n - 1 + (fy > 0), m, ell, h, "y", sy)
-        w = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
-        if 0.0 in w:
-            alone.append(d)
-            blocks[d] = 0.0
-            weights[:, d] = 0.0
-            continue
-        weights[:, d, 0, 0] = w
-        np.copyto(blocks[d], layer[iy : iy + n + 1, ix : ix + n + 1])
-    if len(alone) < K:
-        kept = [out[d].copy() for d in alone]  # the batched passes add 0·0 there; put back, then add alone
-        tmp = _scratch_buffer((K, n, n), "many-term")
-        for t, (dx, dy) in enumerate(((0, 0), (1, 0), (0, 1), (1, 1))):
-            np.multiply(blocks[:, dy : dy + n, dx : dx + n], weights[t], out=tmp)
-            out += tmp
-        for d, saved in zip(alone, kept):
-            out[d] = saved
-    if alone:
-        tmp2 = _scratch_buffer((n, n), "many-alone")
-        for d in alone:
-            sx, sy = shifts[d]
-            _add_shifted(layer, sx, sy, n, out[d], tmp2, ell, h)
+    ix, iy = np.floor(sx), np.floor(sy)
+    fx, fy = sx - ix, sy - iy
+    last_x = ix + (n - 1) + (fx > 0)
+    last_y = iy + (n - 1) + (fy > 0)
+    if ix.min() < 0 or iy.min() < 0 or last_x.max() > m - 1 or last_y.max() > m - 1:
+        for d in range(len(sx)):  # name the first direction that leaves the window
+            _check(int(ix[d]), int(last_x[d]), m, ell, h, "x", float(sx[d]))
+            _check(int(iy[d]), int(last_y[d]), m, ell, h, "y", float(sy[d]))
+    weights = np.stack([(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy], axis=1)
+    add_shifted_bilinear_many(layer, ix.astype(np.int64), iy.astype(np.int64), weights.astype(np.float32), out)
 
 
 def stack_of(frame):

@@ -192,6 +192,33 @@ def test_cone_footprint_is_every_pixel_interpolated_on_its_own():
         assert not rows[:5].any() and not rows[13:].any()
 
 
+def _four_slice_reference(layer, sx, sy, n):
+    """A star's bilinear footprint as four float32 NumPy passes: Σ_t float32(w_t) · slice_t, in order."""
+    ix, iy = int(np.floor(sx)), int(np.floor(sy))
+    fx, fy = sx - ix, sy - iy
+    out = np.zeros((n, n), np.float32)
+    for w, dx, dy in (((1 - fx) * (1 - fy), 0, 0), (fx * (1 - fy), 1, 0), ((1 - fx) * fy, 0, 1), (fx * fy, 1, 1)):
+        if w != 0.0:
+            out += np.float32(w) * layer[iy + dy : iy + dy + n, ix + dx : ix + dx + n]
+    return out
+
+
+@pytest.mark.parametrize("offset", [(0.37, 0.81), (0.0, 0.5), (0.25, 0.0), (0.0, 0.0)])
+def test_shifted_footprint_is_the_four_slice_float32_sum(offset):
+    # the compiled one-pass kernel (aosim.optics.footprint_kernels) gives, bit for bit, four float32 passes
+    # (each weight rounded to float32, the terms added in a fixed order, zero weights skipped); a change of
+    # operation order or a fused multiply-add (fastmath) would fail here
+    rng = np.random.default_rng(12)
+    m, n, h = 200, 40, 3000.0
+    layer = rng.standard_normal((m, m)).astype(np.float32)
+    for th in ((0.0, 0.0), (17.3, -9.6), (-30.0, 22.0)):
+        theta = np.array(th) * PS / h
+        got = path_opd(layer[None], [h], [offset], PS, theta, n)
+        sx = (m - 1) / 2 + offset[0] + h * theta[0] / PS - (n - 1) / 2
+        sy = (m - 1) / 2 + offset[1] + h * theta[1] / PS - (n - 1) / 2
+        np.testing.assert_array_equal(got.view(np.uint32), _four_slice_reference(layer, sx, sy, n).view(np.uint32))
+
+
 @pytest.mark.parametrize("H", [np.inf, 90e3])
 def test_many_directions_equal_one_at_a_time(H):
     # sum_stacks_many shares the h = 0 layers between directions; every direction's OPD is bit for bit
