@@ -18,7 +18,11 @@ Gaussian phase the frame's expected on-axis Strehl is Σ_Δ ACF_P(Δ) exp(−½ 
 (c_ℓ the Cn² fractions), averaged over the frames' actual offsets (the atmosphere's screens advanced
 by the manifest's winds at the run's dt).
 
+``--interpolation cubic`` runs and models the layers read with Keys' cubic convolution instead
+(``atmos.interpolation``; taps −1 … 2 in the sum above).
+
 Run: .venv/bin/python bench/glao_uncorrected.py [--seeds 10] [--iterations 1000] [--jobs 1] [--out DIR]
+     [--interpolation bilinear|cubic]
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import numpy as np
 from astropy.io import fits
 
 import aosim.optics.long_exposure as le
+from aosim.optics.footprint_kernels import keys_weights
 from aosim.optics.pupil import make_pupil
 from aosim.services.science import metrics
 from aosim.study.sweep import sweep
@@ -59,8 +64,15 @@ def jackknife(psfs: np.ndarray, fn) -> tuple[np.ndarray, np.ndarray]:
     return full, np.sqrt((B - 1) / B * ((loo - loo.mean(axis=0)) ** 2).sum(axis=0))
 
 
-def interpolated_model_strehl(frames: int, dt_s: float) -> float:
-    """Expected on-axis Strehl of glao-8m's sampled, bilinearly interpolated layers (see module doc)."""
+def tap_weights(f: float, interpolation: str) -> dict[int, float]:
+    """{tap offset: weight} along one axis for a fraction f: bilinear (taps 0, 1) or Keys cubic (−1 … 2)."""
+    if interpolation == "bilinear":
+        return {0: 1.0 - f, 1: f}
+    return dict(zip((-1, 0, 1, 2), (float(w) for w in keys_weights(f))))
+
+
+def interpolated_model_strehl(frames: int, dt_s: float, interpolation: str = "bilinear") -> float:
+    """Expected on-axis Strehl of glao-8m's sampled, interpolated layers (see module doc)."""
     import tomllib
     from aosim.optics.turbulence import r0_at_wavelength, von_karman_structure_function
     from aosim.services.atmos.screens import InfinitePhaseScreen
@@ -77,10 +89,11 @@ def interpolated_model_strehl(frames: int, dt_s: float) -> float:
     def vk(ax, ay):
         return von_karman_structure_function(np.hypot(ax, ay) * dx, r0, L0)
 
-    shifted = {(a, b): vk(LX + a, LY + b) for a in (-1, 0, 1) for b in (-1, 0, 1)}
+    shifted = {(a, b): vk(LX + a, LY + b) for a in range(-3, 4) for b in range(-3, 4)}
 
     def d_interp(fx, fy):
-        w = {(0, 0): (1 - fx) * (1 - fy), (1, 0): fx * (1 - fy), (0, 1): (1 - fx) * fy, (1, 1): fx * fy}
+        wx, wy = tap_weights(fx, interpolation), tap_weights(fy, interpolation)
+        w = {(i, j): wx[i] * wy[j] for i in wx for j in wy}
         out, c = np.zeros((FFT, FFT)), 0.0
         for k, wk in w.items():
             for m, wm in w.items():
@@ -111,6 +124,7 @@ def main():
     ap.add_argument("--iterations", type=int, default=1000)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--interpolation", choices=("bilinear", "cubic"), default="bilinear")
     args = ap.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix="glao-unc-"))
     t0, load = time.perf_counter(), os.getloadavg()
@@ -120,7 +134,7 @@ def main():
         args.seeds,
         out,
         jobs=args.jobs,
-        sets=UNCORRECTED,
+        sets=[*UNCORRECTED, f"atmos.interpolation={args.interpolation}"],
         iterations=args.iterations,
         progress=False,
     )
@@ -143,9 +157,9 @@ def main():
         f"theory: Strehl {th_s * 100:.4f} %, FWHM {th_f:.4f}″; sampled model: axis Strehl "
         f"{sampled[c, c] / diff[c, c] * 100:.4f} %, peak Strehl {sampled.max() / diff.max() * 100:.4f} %"
     )
-    interp = interpolated_model_strehl(args.iterations, 0.01)
+    interp = interpolated_model_strehl(args.iterations, 0.01, args.interpolation)
     print(
-        f"sampled model with the frames' bilinear interpolation: axis Strehl {interp * 100:.4f} % "
+        f"sampled model with the frames' {args.interpolation} interpolation: axis Strehl {interp * 100:.4f} % "
         f"({(interp / th_s - 1) * 100:+.1f} % vs theory)"
     )
     rows = {
@@ -178,6 +192,7 @@ def main():
                 "estimators": res,
                 "summary_strehl": [m, sem],
                 "interpolated_model_strehl": interp,
+                "interpolation": args.interpolation,
             },
             indent=1,
         )

@@ -145,3 +145,157 @@ def add_scaled_bilinear(layer, ax, ay, offsets, out, a, b):
         gy0 = one - gy
         for p in range(n):
             dst[p] += top[p] * gy0 + bot[p] * gy
+
+
+@_compiled
+def add_shifted_cubic(layer, ix, iy, wx, wy, out, a, b):
+    """Add a uniformly shifted layer, interpolated with Keys' cubic convolution, into ``out[a:b]``.
+
+    out[q, p] += Σ_i wx[i] · (Σ_j wy[j] · layer[iy − 1 + j + q, ix − 1 + i + p]): the y pass (j = 0 … 3
+    in order, as float32) over the n + 3 window columns, then the x pass (i = 0 … 3 in order). An axis
+    whose fraction is 0 reads one tap (weights (0, 1, 0, 0)): an integer shift is an exact copy and
+    needs no window pixel beyond the footprint.
+
+    Parameters
+    ----------
+    layer : ndarray of float32, shape (M, M)
+        OPD window (m), row = y, column = x.
+    ix, iy : int
+        Window column and row of the (0, 0) output pixel's interpolation point, rounded down.
+    wx, wy : ndarray of float32, shape (4,)
+        Keys weights of the taps −1, 0, 1, 2 along x and along y.
+    out : ndarray of float32, shape (n, n)
+        Accumulator (m), changed in place.
+    a, b : int
+        Output rows a … b − 1.
+    """
+    n = out.shape[1]
+    x_taps = 1 if wx[0] == 0.0 and wx[2] == 0.0 and wx[3] == 0.0 else 4
+    y_taps = 1 if wy[0] == 0.0 and wy[2] == 0.0 and wy[3] == 0.0 else 4
+    x_first = ix if x_taps == 1 else ix - 1
+    y_first = iy if y_taps == 1 else iy - 1
+    width = n + x_taps - 1
+    col = np.empty(width, dtype=np.float32)
+    for q in range(a, b):
+        if y_taps == 1:
+            col[:] = layer[iy + q, x_first : x_first + width]
+        else:
+            r0 = layer[y_first + q, x_first : x_first + width]
+            r1 = layer[y_first + q + 1, x_first : x_first + width]
+            r2 = layer[y_first + q + 2, x_first : x_first + width]
+            r3 = layer[y_first + q + 3, x_first : x_first + width]
+            w0, w1, w2, w3 = wy[0], wy[1], wy[2], wy[3]
+            for p in range(width):
+                col[p] = w0 * r0[p] + w1 * r1[p] + w2 * r2[p] + w3 * r3[p]
+        dst = out[q]
+        if x_taps == 1:
+            for p in range(n):
+                dst[p] += col[p]
+        else:
+            v0, v1, v2, v3 = wx[0], wx[1], wx[2], wx[3]
+            for p in range(n):
+                dst[p] += v0 * col[p] + v1 * col[p + 1] + v2 * col[p + 2] + v3 * col[p + 3]
+
+
+@_compiled
+def add_shifted_cubic_many(layer, ix, iy, wx, wy, out):
+    """Add one layer at K uniform shifts into ``out[d]``: :func:`add_shifted_cubic` per direction.
+
+    Parameters
+    ----------
+    layer : ndarray of float32, shape (M, M)
+        OPD window (m).
+    ix, iy : ndarray of int64, shape (K,)
+        Rounded-down window coordinates of each direction's (0, 0) output pixel.
+    wx, wy : ndarray of float32, shape (K, 4)
+        Each direction's Keys weights along x and y.
+    out : ndarray of float32, shape (K, n, n)
+        Accumulators (m), changed in place.
+    """
+    for d in range(out.shape[0]):
+        add_shifted_cubic(layer, ix[d], iy[d], wx[d], wy[d], out[d], 0, out.shape[1])
+
+
+@_compiled
+def keys_weights(f):
+    """Return Keys' cubic-convolution weights (a = −1/2) of the taps −1, 0, 1, 2 for a fraction ``f``.
+
+    Parameters
+    ----------
+    f : float
+        Fraction in [0, 1) of the interpolation point past tap 0 (pixels).
+
+    Returns
+    -------
+    ndarray of float32, shape (4,)
+        Weights, computed in float64 and rounded; they sum to 1 and are (0, 1, 0, 0) at f = 0.
+    """
+    w = np.empty(4, dtype=np.float32)
+    f2 = f * f
+    f3 = f2 * f
+    w[0] = 0.5 * (-f3 + 2.0 * f2 - f)
+    w[1] = 1.5 * f3 - 2.5 * f2 + 1.0
+    w[2] = -1.5 * f3 + 2.0 * f2 + 0.5 * f
+    w[3] = 0.5 * (f3 - f2)
+    return w
+
+
+@_compiled
+def add_scaled_cubic(layer, ax, ay, offsets, out, a, b):
+    """Add a footprint with per-pixel coordinates (the cone effect), Keys-cubic interpolated, into ``out[a:b]``.
+
+    Output pixel (q, p) reads the window at x = ax + offsets[p], y = ay + offsets[q] with the taps
+    ⌊x⌋ − 1 … ⌊x⌋ + 2 (and the same along y), clamped to the window (a clamped tap has weight 0 where
+    the caller's check allows it): the x pass once per window row the rows touch, then the y pass, as
+    float32, taps in increasing order.
+
+    Parameters
+    ----------
+    layer : ndarray of float32, shape (M, M)
+        OPD window (m).
+    ax, ay : float
+        Window coordinates (px) of the line of sight.
+    offsets : ndarray of float64, shape (n,)
+        Footprint offsets s·(p − (n − 1)/2) (px), increasing.
+    out : ndarray of float32, shape (n, n)
+        Accumulator (m), changed in place.
+    a, b : int
+        Output rows a … b − 1, a < b.
+    """
+    n = out.shape[1]
+    last = layer.shape[0] - 1
+    cols = np.empty((n, 4), dtype=np.uint64)
+    wx = np.empty((n, 4), dtype=np.float32)
+    for p in range(n):
+        c = ax + offsets[p]
+        i = np.floor(c)
+        wx[p] = keys_weights(c - i)
+        for t in range(4):
+            cols[p, t] = np.uint64(min(max(i - 1.0 + t, 0.0), last))
+    y_first = np.floor(ay + offsets[a]) - 1.0
+    y_end = np.floor(ay + offsets[b - 1]) + 3.0  # one past the last tap
+    y0 = np.uint64(max(y_first, 0.0))
+    y1 = np.uint64(min(y_end, last + 1.0))
+    rows_x = np.empty((int(y1 - y0), n), dtype=np.float32)
+    for r in range(rows_x.shape[0]):
+        src = layer[y0 + r]
+        dst = rows_x[r]
+        for p in range(n):
+            dst[p] = (
+                wx[p, 0] * src[cols[p, 0]]
+                + wx[p, 1] * src[cols[p, 1]]
+                + wx[p, 2] * src[cols[p, 2]]
+                + wx[p, 3] * src[cols[p, 3]]
+            )
+    for q in range(a, b):
+        c = ay + offsets[q]
+        i = np.floor(c)
+        wy = keys_weights(c - i)
+        rr = np.empty(4, dtype=np.uint64)
+        for t in range(4):
+            rr[t] = np.uint64(min(max(i - 1.0 + t, 0.0), last)) - y0
+        t0, t1, t2, t3 = rows_x[rr[0]], rows_x[rr[1]], rows_x[rr[2]], rows_x[rr[3]]
+        w0, w1, w2, w3 = wy[0], wy[1], wy[2], wy[3]
+        dst = out[q]
+        for p in range(n):
+            dst[p] += w0 * t0[p] + w1 * t1[p] + w2 * t2[p] + w3 * t3[p]

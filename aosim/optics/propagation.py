@@ -27,7 +27,19 @@ import threading
 import numpy as np
 
 from aosim.errors import ParamError
-from aosim.optics.footprint_kernels import add_scaled_bilinear, add_shifted_bilinear, add_shifted_bilinear_many
+from aosim.optics.footprint_kernels import (
+    add_scaled_bilinear,
+    add_scaled_cubic,
+    add_shifted_bilinear,
+    add_shifted_bilinear_many,
+    add_shifted_cubic,
+    add_shifted_cubic_many,
+    keys_weights,
+)
+
+#: How a layer is read between its pixels: ``"bilinear"`` (4 taps) or ``"cubic"`` (Keys' cubic
+#: convolution, a = −1/2, 16 taps; it keeps more of the phase's power near the pixel scale).
+INTERPOLATIONS = ("bilinear", "cubic")
 from aosim.optics.units import ARCSEC
 
 
@@ -105,6 +117,7 @@ def path_opd(
     source_altitude_m: float = math.inf,
     rows: tuple[int, int] | None = None,
     accumulate: bool = False,
+    interpolation: str = "bilinear",
 ) -> np.ndarray:
     """Sum the layers' OPD along one line of sight.
 
@@ -138,6 +151,9 @@ def path_opd(
         If True, add to what ``out`` holds instead of starting from 0 (the layers are added in
         the same order, so ``out`` holding the sum of layers 0 … k − 1 and ``layers[k:]`` given
         here is bit for bit the sum of all of them).
+    interpolation : {"bilinear", "cubic"}, default "bilinear"
+        How the layers are read between their pixels (:data:`INTERPOLATIONS`). Cubic needs one
+        window pixel more before the footprint and two after it.
 
     Returns
     -------
@@ -172,6 +188,7 @@ def path_opd(
     H = float(source_altitude_m)
     if not H > 0:
         raise ValueError(f"source_altitude_m must be > 0, got {H}")
+    cubic = _is_cubic(interpolation)
 
     if not accumulate:
         out[...] = 0.0
@@ -188,10 +205,16 @@ def path_opd(
         ay = centre + offsets[ell, 1] + h * theta[1] / pixel_scale_m
         layer = layers[ell]
         if scale == 1.0:
-            _add_shifted(layer, ax - half_out, ay - half_out, n_out, out, ell, h, a, b)
+            _add_shifted(layer, ax - half_out, ay - half_out, n_out, out, ell, h, a, b, cubic)
         else:
-            _add_scaled(layer, ax, ay, scale, n_out, out, ell, h, a, b)
+            _add_scaled(layer, ax, ay, scale, n_out, out, ell, h, a, b, cubic)
     return out
+
+
+def _is_cubic(interpolation: str) -> bool:
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+    return interpolation == "cubic"
 
 
 def _checked_layers(layers):
@@ -216,15 +239,20 @@ def _check(lo: int, hi: int, m: int, ell: int, h: float, axis: str, coord: float
         )
 
 
-def _add_shifted(layer, sx, sy, n, out, ell, h, a=0, b=None):
-    """out[a:b] += bilinear(layer at (sx + p, sy + q)): uniform shift, the four weighted slices in one pass."""
+def _add_shifted(layer, sx, sy, n, out, ell, h, a=0, b=None, cubic=False):
+    """out[a:b] += interpolated layer at (sx + p, sy + q): a uniform shift, one compiled pass."""
     b = n if b is None else b
     m = layer.shape[0]
     ix, fx = _split(sx)
     iy, fy = _split(sy)
-    _check(ix, ix + n - 1 + (fx > 0), m, ell, h, "x", sx)
-    _check(iy, iy + n - 1 + (fy > 0), m, ell, h, "y", sy)
-    if b > a:
+    before, after = (1, 2) if cubic else (0, 1)  # support pixels beyond the footprint, if a fraction
+    _check(ix - before * (fx > 0), ix + n - 1 + after * (fx > 0), m, ell, h, "x", sx)
+    _check(iy - before * (fy > 0), iy + n - 1 + after * (fy > 0), m, ell, h, "y", sy)
+    if b <= a:
+        return
+    if cubic:
+        add_shifted_cubic(layer, ix, iy, keys_weights(fx), keys_weights(fy), out, a, b)
+    else:
         add_shifted_bilinear(layer, ix, iy, _bilinear_weights(fx, fy), out, a, b)
 
 
@@ -233,7 +261,7 @@ def _bilinear_weights(fx: float, fy: float) -> np.ndarray:
     return np.array([(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy], dtype=np.float32)
 
 
-def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None):
+def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None, cubic=False):
     """out[a:b] += bilinear(layer at (ax + s(p − c), ay + s(q − c))): cone-effect footprint.
 
     Separable: the x interpolation is done once for each window row the footprint touches (about
@@ -246,10 +274,14 @@ def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None):
     p = _cone_offsets(n, scale)
     x0, x1 = ax + p[0], ax + p[-1]  # the footprint's corners, as the kernel computes them
     y0, y1 = ay + p[0], ay + p[-1]
-    _check(math.floor(x0), math.floor(x1) + (x1 - math.floor(x1) > 0), m, ell, h, "x", x0)
-    _check(math.floor(y0), math.floor(y1) + (y1 - math.floor(y1) > 0), m, ell, h, "y", y0)
+    if cubic:  # taps ⌊x⌋ − 1 … ⌊x⌋ + 2 of every pixel (not fewer at a whole-pixel corner: kept simple)
+        _check(math.floor(x0) - 1, math.floor(x1) + 2, m, ell, h, "x", x0)
+        _check(math.floor(y0) - 1, math.floor(y1) + 2, m, ell, h, "y", y0)
+    else:
+        _check(math.floor(x0), math.floor(x1) + (x1 - math.floor(x1) > 0), m, ell, h, "x", x0)
+        _check(math.floor(y0), math.floor(y1) + (y1 - math.floor(y1) > 0), m, ell, h, "y", y0)
     if b > a:
-        add_scaled_bilinear(layer, ax, ay, p, out, a, b)
+        (add_scaled_cubic if cubic else add_scaled_bilinear)(layer, ax, ay, p, out, a, b)
 
 
 _cone_cache: dict = {}
@@ -282,9 +314,9 @@ def sum_stacks(
     Parameters
     ----------
     stacks : iterable of tuple or None
-        (layers (L, M, M) float32, heights_m (L,), offsets_px (L, 2) or None) per stack, as
-        :func:`path_opd` takes them; None entries are skipped (e.g. a delayed DM surface before
-        its first frame).
+        (layers (L, M, M) float32, heights_m (L,), offsets_px (L, 2) or None[, interpolation])
+        per stack, as :func:`path_opd` takes them (interpolation "bilinear" when left out); None
+        entries are skipped (e.g. a delayed DM surface before its first frame).
     pixel_scale_m : float
         Layer and pupil pixel scale (m/pixel).
     direction_rad : array_like of float, shape (2,)
@@ -309,9 +341,7 @@ def sum_stacks(
     for stack in stacks:
         if stack is None:
             continue
-        layers, heights, offsets = stack
-        if offsets is None:
-            offsets = [[0.0, 0.0]] * len(heights)
+        layers, heights, offsets, interpolation = _unpacked(stack)
         path_opd(
             layers,
             heights,
@@ -322,9 +352,18 @@ def sum_stacks(
             out=scratch,
             source_altitude_m=source_altitude_m,
             rows=rows,
+            interpolation=interpolation,
         )
         out += scratch
     return out
+
+
+def _unpacked(stack):
+    """(layers, heights, offsets, interpolation) of a stack tuple; no offsets: zeros, no interpolation: bilinear."""
+    layers, heights, offsets = stack[:3]
+    if offsets is None:
+        offsets = [[0.0, 0.0]] * len(heights)
+    return layers, heights, offsets, stack[3] if len(stack) > 3 else "bilinear"
 
 
 def sum_stacks_many(
@@ -377,9 +416,8 @@ def sum_stacks_many(
     for stack in stacks:
         if stack is None:
             continue
-        layers, heights, offsets = stack
-        if offsets is None:
-            offsets = [[0.0, 0.0]] * len(heights)
+        layers, heights, offsets, interpolation = _unpacked(stack)
+        cubic = _is_cubic(interpolation)
         if isinstance(layers, np.ndarray) and layers.ndim == 2:
             layers = layers[None]
         h = np.asarray(heights, dtype=np.float64).reshape(-1)
@@ -391,7 +429,7 @@ def sum_stacks_many(
             # a star, whole pupil, several directions: each layer above the ground once for all of them
             # (batched NumPy passes over (K, n, n)), the same float32 operations in the same order as the
             # loop below (for one direction the loop is cheaper: no copy of the support blocks)
-            _stack_many(_checked_layers(layers), h, offsets, k, pixel_scale_m, directions, n_out, out)
+            _stack_many(_checked_layers(layers), h, offsets, k, pixel_scale_m, directions, n_out, out, cubic)
             continue
         base = None
         if k:  # the same for every direction: path_opd of the leading h = 0 layers, once
@@ -405,6 +443,7 @@ def sum_stacks_many(
                 out=_scratch_buffer((n_out, n_out), "many-base"),
                 source_altitude_m=source_altitude_m,
                 rows=rows,
+                interpolation=interpolation,
             )
         for d in range(K):
             if base is None:
@@ -418,6 +457,7 @@ def sum_stacks_many(
                     out=scratch,
                     source_altitude_m=source_altitude_m,
                     rows=rows,
+                    interpolation=interpolation,
                 )
                 out[d] += scratch
             elif k == len(h):
@@ -435,12 +475,13 @@ def sum_stacks_many(
                     source_altitude_m=source_altitude_m,
                     rows=rows,
                     accumulate=True,
+                    interpolation=interpolation,
                 )
                 out[d] += scratch
     return out
 
 
-def _stack_many(layers, h, offsets, k, pixel_scale_m, directions, n, out) -> None:
+def _stack_many(layers, h, offsets, k, pixel_scale_m, directions, n, out, cubic=False) -> None:
     """Add each direction's sum of ``layers`` (a star) into ``out`` (K, n, n), metres.
 
     layers[:k] (h = 0) are summed once, the others by :func:`_add_shifted_many`; bit for bit the
@@ -450,7 +491,14 @@ def _stack_many(layers, h, offsets, k, pixel_scale_m, directions, n, out) -> Non
     acc = _scratch_buffer((K, n, n), "many-acc")
     if k:
         base = path_opd(
-            layers[:k], h[:k], offsets[:k], pixel_scale_m, [0.0, 0.0], n, out=_scratch_buffer((n, n), "many-base")
+            layers[:k],
+            h[:k],
+            offsets[:k],
+            pixel_scale_m,
+            [0.0, 0.0],
+            n,
+            out=_scratch_buffer((n, n), "many-base"),
+            interpolation="cubic" if cubic else "bilinear",
         )
         np.copyto(acc, base)
     else:
@@ -463,11 +511,11 @@ def _stack_many(layers, h, offsets, k, pixel_scale_m, directions, n, out) -> Non
         # the same float64 expressions as path_opd's, for all directions at once
         sx = centre + offsets[ell, 0] + hl * theta[:, 0] / pixel_scale_m - half_out
         sy = centre + offsets[ell, 1] + hl * theta[:, 1] / pixel_scale_m - half_out
-        _add_shifted_many(layers[ell], sx, sy, n, acc, ell, hl)
+        _add_shifted_many(layers[ell], sx, sy, n, acc, ell, hl, cubic)
     out += acc  # as the loop's out[d] += scratch (0 + x turns a −0 into +0 there too)
 
 
-def _add_shifted_many(layer, sx, sy, n, out, ell, h) -> None:
+def _add_shifted_many(layer, sx, sy, n, out, ell, h, cubic=False) -> None:
     """out[d] += bilinear(layer at (sx[d] + p, sy[d] + q)) for each direction d; sx, sy (K,) float64 px.
 
     Bit for bit :func:`_add_shifted` on each out[d], in one compiled call for all directions.
@@ -475,12 +523,18 @@ def _add_shifted_many(layer, sx, sy, n, out, ell, h) -> None:
     m = layer.shape[0]
     ix, iy = np.floor(sx), np.floor(sy)
     fx, fy = sx - ix, sy - iy
-    last_x = ix + (n - 1) + (fx > 0)
-    last_y = iy + (n - 1) + (fy > 0)
-    if ix.min() < 0 or iy.min() < 0 or last_x.max() > m - 1 or last_y.max() > m - 1:
+    before, after = (1, 2) if cubic else (0, 1)
+    first_x, last_x = ix - before * (fx > 0), ix + (n - 1) + after * (fx > 0)
+    first_y, last_y = iy - before * (fy > 0), iy + (n - 1) + after * (fy > 0)
+    if first_x.min() < 0 or first_y.min() < 0 or last_x.max() > m - 1 or last_y.max() > m - 1:
         for d in range(len(sx)):  # name the first direction that leaves the window
-            _check(int(ix[d]), int(last_x[d]), m, ell, h, "x", float(sx[d]))
-            _check(int(iy[d]), int(last_y[d]), m, ell, h, "y", float(sy[d]))
+            _check(int(first_x[d]), int(last_x[d]), m, ell, h, "x", float(sx[d]))
+            _check(int(first_y[d]), int(last_y[d]), m, ell, h, "y", float(sy[d]))
+    if cubic:
+        wx = np.array([keys_weights(f) for f in fx])
+        wy = np.array([keys_weights(f) for f in fy])
+        add_shifted_cubic_many(layer, ix.astype(np.int64), iy.astype(np.int64), wx, wy, out)
+        return
     weights = np.stack([(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy], axis=1)
     add_shifted_bilinear_many(layer, ix.astype(np.int64), iy.astype(np.int64), weights.astype(np.float32), out)
 
@@ -497,16 +551,17 @@ def stack_of(frame):
     Returns
     -------
     tuple or None
-        (layers, heights_m (L,), offsets_px (L, 2) or None): layers is the frame's (L, M, M)
-        array, or the list of its windows when the frame is a flat stack with ``sizes_px`` in its
-        meta (see :func:`layer_windows`). None for a None frame.
+        (layers, heights_m (L,), offsets_px (L, 2) or None, interpolation): layers is the frame's
+        (L, M, M) array, or the list of its windows when the frame is a flat stack with
+        ``sizes_px`` in its meta (see :func:`layer_windows`); interpolation is the meta's
+        ``interpolation`` ("bilinear" when absent). None for a None frame.
     """
     if frame is None:
         return None
     meta = frame.meta
     sizes = meta.get("sizes_px")
     layers = layer_windows(frame.array, sizes) if sizes is not None else frame.array
-    return layers, meta["heights_m"], meta.get("offsets_px")
+    return layers, meta["heights_m"], meta.get("offsets_px"), meta.get("interpolation", "bilinear")
 
 
 def check_footprint(

@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from aosim.errors import ParamError
-from aosim.optics.propagation import layer_windows
+from aosim.optics.propagation import INTERPOLATIONS, layer_windows
 from aosim.compose.params import param
 from aosim.optics.units import ARCSEC
 from aosim.stage import Out, Output, PortSpec, Stage
@@ -76,6 +76,10 @@ class AtmosphereParams:
     screen_method : str, default "fourier_ar"
         Infinite-screen method: "fourier_ar" (scales to ELT size, services.atmos.screens) or
         "stencil" (the dense 2-D AR reference, small windows).
+    interpolation : str, default "bilinear"
+        How every path reads the layers between their pixels: "bilinear" (4 taps, as most
+        simulators) or "cubic" (Keys' cubic convolution, 16 taps), which keeps more of the phase's
+        power at the pixel scale (docs/physics.md, *Reading the layers between pixels*).
     """
 
     telescope_diameter_m: float = param(units="m", gt=0.0, doc="pupil diameter D")
@@ -90,6 +94,12 @@ class AtmosphereParams:
         choices=("fourier_ar", "stencil"),
         doc="infinite-screen method: fourier_ar (scales to ELT size, "
         "services.atmos.screens) or stencil (the dense 2-D AR reference, small windows)",
+    )
+    interpolation: str = param(
+        "bilinear",
+        choices=INTERPOLATIONS,
+        doc="how paths read the layers between pixels: bilinear (4 taps) or cubic (Keys, 16 taps: "
+        "less smoothing at the pixel scale)",
     )
 
     def validate(self) -> None:
@@ -169,6 +179,7 @@ class Atmosphere(Stage):
             "heights_m": [lay.height_m for lay in params.layers],
             "sizes_px": sizes,
             "pixel_scale_m": params.pixel_scale_m,
+            "interpolation": params.interpolation,
         }
         return {"layers": PortSpec((sum(m * m for m in sizes),), "float32", "m", meta)}
 

@@ -219,8 +219,9 @@ def test_shifted_footprint_is_the_four_slice_float32_sum(offset):
         np.testing.assert_array_equal(got.view(np.uint32), _four_slice_reference(layer, sx, sy, n).view(np.uint32))
 
 
+@pytest.mark.parametrize("interpolation", ["bilinear", "cubic"])
 @pytest.mark.parametrize("H", [np.inf, 90e3])
-def test_many_directions_equal_one_at_a_time(H):
+def test_many_directions_equal_one_at_a_time(H, interpolation):
     # sum_stacks_many shares the h = 0 layers between directions; every direction's OPD is bit for bit
     # sum_stacks for it alone (atmosphere with a ground layer, an absent stack, a ground-conjugate DM)
     rng = np.random.default_rng(3)
@@ -228,7 +229,7 @@ def test_many_directions_equal_one_at_a_time(H):
     atmos = [rng.standard_normal((s, s)).astype(np.float32) for s in sizes]
     dm = rng.standard_normal((1, 32, 32)).astype(np.float32)
     n = 24
-    stacks = [(atmos, heights, rng.random((3, 2))), None, (dm, [0.0], None)]
+    stacks = [(atmos, heights, rng.random((3, 2)), interpolation), None, (dm, [0.0], None)]
     dirs = [np.array(d) * 1e-4 for d in ((0, 0), (3.0, -1.5), (-2.2, 2.9))]
     out = sum_stacks_many(stacks, PS, dirs, n, np.empty((3, n, n), np.float32), source_altitude_m=H)
     for d, theta in enumerate(dirs):
@@ -256,3 +257,72 @@ def test_many_directions_batched_edge_cases_equal_one_at_a_time():
     far = [*dirs, np.array([40.0, 0.0]) * PS / 500.0]  # 40 px at 500 m: beyond the 60-px window
     with pytest.raises(FootprintError, match="layer 0"):
         sum_stacks_many(stacks, PS, far, n, np.empty((5, n, n), np.float32))
+
+
+def _keys_reference(layer, xs, ys):
+    """Keys' cubic convolution (a = −1/2) at the points (xs[p], ys[q]), in float64, pixel by pixel."""
+
+    def w(f):
+        return np.array(
+            [
+                (-(f**3) + 2 * f**2 - f) / 2,
+                1.5 * f**3 - 2.5 * f**2 + 1,
+                -1.5 * f**3 + 2 * f**2 + f / 2,
+                (f**3 - f**2) / 2,
+            ]
+        )
+
+    out = np.zeros((len(ys), len(xs)))
+    for q, y in enumerate(ys):
+        iy = int(np.floor(y))
+        for p, x in enumerate(xs):
+            ix = int(np.floor(x))
+            out[q, p] = w(y - iy) @ layer[iy - 1 : iy + 3, ix - 1 : ix + 3].astype(np.float64) @ w(x - ix)
+    return out
+
+
+@pytest.mark.parametrize("H", [np.inf, 90e3])
+def test_cubic_read_is_keys_cubic_convolution(H):
+    # star (uniform shift) and laser guide star (cone): each pixel Keys' 4 × 4 taps, to float32 rounding
+    # (values ~1, so 1e-6); a band of rows is bit for bit the same rows of the whole
+    rng = np.random.default_rng(13)
+    m, n, h = 120, 30, 3000.0
+    layer = rng.standard_normal((m, m)).astype(np.float32)
+    s = 1.0 if np.isinf(H) else 1 - h / H
+    for o, th in (((0.37, 0.81), (10.0, -7.0)), ((0.0, 0.5), (0.0, 0.0))):
+        theta = np.array(th) * PS / h
+        got = path_opd(layer[None], [h], [o], PS, theta, n, source_altitude_m=H, interpolation="cubic")
+        p = s * (np.arange(n) - (n - 1) / 2)
+        xs = (m - 1) / 2 + o[0] + h * theta[0] / PS + p
+        ys = (m - 1) / 2 + o[1] + h * theta[1] / PS + p
+        np.testing.assert_allclose(got, _keys_reference(layer, xs, ys), rtol=0, atol=1e-6)
+        rows = path_opd(layer[None], [h], [o], PS, theta, n, source_altitude_m=H, rows=(4, 11), interpolation="cubic")
+        np.testing.assert_array_equal(rows[4:11].view(np.uint32), got[4:11].view(np.uint32))
+        assert not rows[:4].any() and not rows[11:].any()
+
+
+def test_cubic_read_is_exact_for_a_ramp_and_an_integer_shift():
+    # Keys' kernel reproduces polynomials to degree 2: a ramp of small integers read at dyadic fractions
+    # is exact in float32; a whole-pixel offset reads one tap per axis, an exact slice copy
+    m, n = 64, 20
+    ramp = _ramp(m)
+    got = path_opd(ramp[None], [0.0], [(0.5, 0.25)], PS, [0.0, 0.0], n, interpolation="cubic")
+    first = (m - 1) / 2 - (n - 1) / 2
+    xs, ys = first + 0.5 + np.arange(n), first + 0.25 + np.arange(n)
+    np.testing.assert_array_equal(got, (3.0 * xs[None, :] + 5.0 * ys[:, None] + 7.0).astype(np.float32))
+    layer = np.random.default_rng(2).standard_normal((m, m)).astype(np.float32)
+    whole = path_opd(layer[None], [0.0], [(0.0, 0.0)], PS, [0.0, 0.0], n, interpolation="cubic")
+    c = int(first)  # (m − 1)/2 − (n − 1)/2 = 22: a whole pixel
+    np.testing.assert_array_equal(whole, layer[c : c + n, c : c + n])
+
+
+def test_cubic_read_needs_its_wider_support_and_names_it():
+    # a footprint whose first support pixel is 1 and last 39 (of 0 … 39) fits the bilinear read, and not
+    # the cubic one (support 0 … 40)
+    m, n = 40, 38
+    layer = np.zeros((m, m), np.float32)
+    path_opd(layer[None], [0.0], [(0.5, 0.5)], PS, [0.0, 0.0], n)
+    with pytest.raises(FootprintError, match="layer 0"):
+        path_opd(layer[None], [0.0], [(0.5, 0.5)], PS, [0.0, 0.0], n, interpolation="cubic")
+    with pytest.raises(ValueError, match="interpolation must be one of"):
+        path_opd(layer[None], [0.0], [(0.5, 0.5)], PS, [0.0, 0.0], n, interpolation="nearest")
