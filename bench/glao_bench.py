@@ -16,7 +16,7 @@ iteration 0), the top functions by own time.
 cancels in the difference); CPU time is what a loaded machine disturbs least. With --cases '' only that.
 
 Run: .venv/bin/python bench/glao_bench.py [--iterations 500] [--cases single,multi,uncorrected]
-     [--warm-cache] [--profile 200] [--cpu 100,400]
+     [--warm-cache] [--profile 200] [--cpu 100,400] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MANIFEST = ROOT / "compose" / "glao-8m.toml"
 
 
-def run_case(mode: str, iterations: int, cache: str) -> dict:
+def run_case(mode: str, iterations: int, cache: str, sets: list[str] | None = None) -> dict:
     out = tempfile.mkdtemp(prefix="glao-bench-")
     cmd = [
         sys.executable,
@@ -52,6 +52,8 @@ def run_case(mode: str, iterations: int, cache: str) -> dict:
         "--set",
         "science.shape_metrics=false",
     ]
+    for kv in sets or []:
+        cmd += ["--set", kv]
     if mode in ("single", "uncorrected"):
         cmd.append("--single-process")
     if mode == "uncorrected":
@@ -104,7 +106,7 @@ def profile(iterations: int, top: int = 25) -> None:
     pstats.Stats(prof).sort_stats("tottime").print_stats(top)
 
 
-def cpu_per_iteration(n1: int, n2: int) -> dict:
+def cpu_per_iteration(n1: int, n2: int, sets: list[str] | None = None) -> dict:
     """CPU ms per iteration of a single-process run, from two in-process runs of n1 and n2 iterations
     with a warm interaction-matrix cache: (CPU(n2) − CPU(n1)) / (n2 − n1), so set-up cancels. CPU time
     of this process (one thread: BLAS and FFTW use one), much less disturbed than the wall clock by
@@ -112,7 +114,7 @@ def cpu_per_iteration(n1: int, n2: int) -> dict:
     from aosim.runtime.launcher import launch
 
     cache = tempfile.mkdtemp(prefix="glao-cpu-cache-")
-    over = ["science.shape_metrics=false", f"recon.cache_dir={cache}", "science.exposure_start=0"]
+    over = ["science.shape_metrics=false", f"recon.cache_dir={cache}", "science.exposure_start=0", *(sets or [])]
     launch(
         MANIFEST,
         tempfile.mkdtemp(prefix="glao-cpu-"),
@@ -148,11 +150,12 @@ def main():
         metavar="N1,N2",
         help="also CPU ms per iteration in one process from runs of N1 and N2 iterations",
     )
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a manifest override (repeatable)")
     args = ap.parse_args()
     if args.cpu:
         n1, n2 = (int(v) for v in args.cpu.split(","))
         la = os.getloadavg()[0]
-        r = cpu_per_iteration(n1, n2)
+        r = cpu_per_iteration(n1, n2, args.set)
         print(
             f"CPU per iteration, one process: {r['cpu_ms_per_iteration']:.2f} ms "
             f"(runs of {n1} and {n2} iterations: {r['cpu_s'][n1]:.1f} s and {r['cpu_s'][n2]:.1f} s CPU; "
@@ -163,7 +166,8 @@ def main():
     shared = tempfile.mkdtemp(prefix="imat-")
     rows = []
     for mode in [c for c in args.cases.split(",") if c]:
-        rows.append(run_case(mode, args.iterations, shared if args.warm_cache else tempfile.mkdtemp(prefix="imat-")))
+        cache = shared if args.warm_cache else tempfile.mkdtemp(prefix="imat-")
+        rows.append(run_case(mode, args.iterations, cache, args.set))
     print(f"{'case':<24} {'ms/it':>7} {'set-up s':>9} {'calib it':>9} {'load':>9}  per stage (ms)")
     for r in rows:
         stages = " ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())

@@ -27,20 +27,22 @@ import threading
 import numpy as np
 
 from aosim.errors import ParamError
-from aosim.optics.footprint_kernels import (
-    add_scaled_bilinear,
-    add_scaled_cubic,
-    add_shifted_bilinear,
-    add_shifted_bilinear_many,
-    add_shifted_cubic,
-    add_shifted_cubic_many,
-    keys_weights,
-)
 
 #: How a layer is read between its pixels: ``"bilinear"`` (4 taps) or ``"cubic"`` (Keys' cubic
 #: convolution, a = −1/2, 16 taps; it keeps more of the phase's power near the pixel scale).
 INTERPOLATIONS = ("bilinear", "cubic")
 from aosim.optics.units import ARCSEC
+
+
+def _kernels():
+    """Return the compiled kernels (aosim.optics.footprint_kernels), imported on first use.
+
+    Not at import time: numba (and scipy, which it imports) would then load in every process that
+    only validates a manifest or imports a stage class.
+    """
+    from aosim.optics import footprint_kernels
+
+    return footprint_kernels
 
 
 class FootprintError(ParamError, ValueError):
@@ -250,10 +252,11 @@ def _add_shifted(layer, sx, sy, n, out, ell, h, a=0, b=None, cubic=False):
     _check(iy - before * (fy > 0), iy + n - 1 + after * (fy > 0), m, ell, h, "y", sy)
     if b <= a:
         return
+    kernels = _kernels()
     if cubic:
-        add_shifted_cubic(layer, ix, iy, keys_weights(fx), keys_weights(fy), out, a, b)
+        kernels.add_shifted_cubic(layer, ix, iy, kernels.keys_weights(fx), kernels.keys_weights(fy), out, a, b)
     else:
-        add_shifted_bilinear(layer, ix, iy, _bilinear_weights(fx, fy), out, a, b)
+        kernels.add_shifted_bilinear(layer, ix, iy, _bilinear_weights(fx, fy), out, a, b)
 
 
 def _bilinear_weights(fx: float, fy: float) -> np.ndarray:
@@ -281,7 +284,8 @@ def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None, cubic=False):
         _check(math.floor(x0), math.floor(x1) + (x1 - math.floor(x1) > 0), m, ell, h, "x", x0)
         _check(math.floor(y0), math.floor(y1) + (y1 - math.floor(y1) > 0), m, ell, h, "y", y0)
     if b > a:
-        (add_scaled_cubic if cubic else add_scaled_bilinear)(layer, ax, ay, p, out, a, b)
+        kernels = _kernels()
+        (kernels.add_scaled_cubic if cubic else kernels.add_scaled_bilinear)(layer, ax, ay, p, out, a, b)
 
 
 _cone_cache: dict = {}
@@ -530,13 +534,14 @@ def _add_shifted_many(layer, sx, sy, n, out, ell, h, cubic=False) -> None:
         for d in range(len(sx)):  # name the first direction that leaves the window
             _check(int(first_x[d]), int(last_x[d]), m, ell, h, "x", float(sx[d]))
             _check(int(first_y[d]), int(last_y[d]), m, ell, h, "y", float(sy[d]))
+    kernels = _kernels()
     if cubic:
-        wx = np.array([keys_weights(f) for f in fx])
-        wy = np.array([keys_weights(f) for f in fy])
-        add_shifted_cubic_many(layer, ix.astype(np.int64), iy.astype(np.int64), wx, wy, out)
+        wx = np.array([kernels.keys_weights(f) for f in fx])
+        wy = np.array([kernels.keys_weights(f) for f in fy])
+        kernels.add_shifted_cubic_many(layer, ix.astype(np.int64), iy.astype(np.int64), wx, wy, out)
         return
     weights = np.stack([(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy], axis=1)
-    add_shifted_bilinear_many(layer, ix.astype(np.int64), iy.astype(np.int64), weights.astype(np.float32), out)
+    kernels.add_shifted_bilinear_many(layer, ix.astype(np.int64), iy.astype(np.int64), weights.astype(np.float32), out)
 
 
 def stack_of(frame):

@@ -1,6 +1,6 @@
 """What a worker imports (issue #19 item 4, docs/startup.md): the launcher validates the manifest and
 hands each worker its process's part, so a worker imports its own stages' code only, and validating a
-shipped manifest imports none of scipy, astropy or pyfftw (the stages import them where they use them).
+shipped manifest imports none of scipy, astropy, pyfftw or numba (the stages import them where they use them).
 
 Each check runs in a fresh interpreter, since what a module imports shows only in a process that had
 not imported it yet.
@@ -17,7 +17,7 @@ import pytest
 from aosim.compose.handoff import part_file, process_part, read_part, write_parts
 from aosim.compose.manifest import load_manifest
 
-HEAVY = ("scipy", "astropy", "pyfftw", "matplotlib", "rerun")
+HEAVY = ("scipy", "astropy", "pyfftw", "matplotlib", "rerun", "numba")
 
 
 def fresh(code: str) -> dict:
