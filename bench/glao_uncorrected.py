@@ -10,16 +10,16 @@ for N seeds × I iterations, and compares with aosim.optics.long_exposure (Streh
 * the per-seed summaries' ``strehl`` (whatever the science stage reports), mean ± s.e.m. over seeds;
 
 and the expected Strehl of the simulator's own model, exactly: the layers are sampled on the pupil grid
-(aosim.optics.long_exposure.sampled_long_exposure_psf) *and* read with bilinear interpolation at each
-frame's sub-pixel offsets (ox, oy) of frozen flow (aosim.optics.propagation), which smooths the phase at
-the pixel scale. For a layer read at offsets f the interpolated field is Σ_k w_k(f) φ(x + k) (w the four
-bilinear weights), so its structure function is D_f(Δ) = Σ_kl w_k w_l [D(Δ + k − l) − D(k − l)]; with
+(aosim.optics.long_exposure.sampled_long_exposure_psf) *and* read between pixels (cubic or bilinear) at
+each frame's sub-pixel offsets (ox, oy) of frozen flow (aosim.optics.propagation), which smooths the phase
+at the pixel scale. For a layer read at offsets f the interpolated field is Σ_k w_k(f) φ(x + k) (w the
+tap weights: 16 cubic, 4 bilinear), so its structure function is D_f(Δ) = Σ_kl w_k w_l [D(Δ + k − l) − D(k − l)]; with
 Gaussian phase the frame's expected on-axis Strehl is Σ_Δ ACF_P(Δ) exp(−½ Σ_ℓ c_ℓ D_fℓ(Δ)) / Σ_Δ ACF_P(Δ)
 (c_ℓ the Cn² fractions), averaged over the frames' actual offsets (the atmosphere's screens advanced
 by the manifest's winds at the run's dt).
 
-``--interpolation cubic`` runs and models the layers read with Keys' cubic convolution instead
-(``atmos.interpolation``; taps −1 … 2 in the sum above).
+``--interpolation`` (default cubic, the simulator's default) runs and models the layers read with Keys'
+cubic convolution (taps −1 … 2 in the sum above) or bilinearly (``atmos.interpolation``).
 
 Run: .venv/bin/python bench/glao_uncorrected.py [--seeds 10] [--iterations 1000] [--jobs 1] [--out DIR]
      [--interpolation bilinear|cubic]
@@ -124,7 +124,7 @@ def main():
     ap.add_argument("--iterations", type=int, default=1000)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", default=None)
-    ap.add_argument("--interpolation", choices=("bilinear", "cubic"), default="bilinear")
+    ap.add_argument("--interpolation", choices=("bilinear", "cubic"), default="cubic")
     args = ap.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix="glao-unc-"))
     t0, load = time.perf_counter(), os.getloadavg()

@@ -76,10 +76,10 @@ class AtmosphereParams:
     screen_method : str, default "fourier_ar"
         Infinite-screen method: "fourier_ar" (scales to ELT size, services.atmos.screens) or
         "stencil" (the dense 2-D AR reference, small windows).
-    interpolation : str, default "bilinear"
-        How every path reads the layers between their pixels: "bilinear" (4 taps, as most
-        simulators) or "cubic" (Keys' cubic convolution, 16 taps), which keeps more of the phase's
-        power at the pixel scale (docs/physics.md, *Reading the layers between pixels*).
+    interpolation : str, default "cubic"
+        How every path reads the layers between their pixels: "cubic" (Keys' cubic convolution,
+        16 taps) or "bilinear" (4 taps, as most simulators), which smooths the phase more at the
+        pixel scale (docs/physics.md, *Reading the layers between pixels*).
     """
 
     telescope_diameter_m: float = param(units="m", gt=0.0, doc="pupil diameter D")
@@ -96,10 +96,10 @@ class AtmosphereParams:
         "services.atmos.screens) or stencil (the dense 2-D AR reference, small windows)",
     )
     interpolation: str = param(
-        "bilinear",
+        "cubic",
         choices=INTERPOLATIONS,
-        doc="how paths read the layers between pixels: bilinear (4 taps) or cubic (Keys, 16 taps: "
-        "less smoothing at the pixel scale)",
+        doc="how paths read the layers between pixels: cubic (Keys, 16 taps) or bilinear (4 taps: "
+        "more smoothing at the pixel scale, as most simulators)",
     )
 
     def validate(self) -> None:

@@ -15,8 +15,9 @@ in Strehl at 80 pupil pixels and a 160-pixel FFT). The 100 Hz frame rate (``run.
 the same exposure as 500 Hz would at a fifth of the cost: consecutive frames 10 ms apart are nearly
 identical (the fastest layer moves 0.18 m, 1.8 phase pixels).
 Figures: FWHM, the peak Strehl of the mean PSF and its on-axis Strehl (the summaries' ``strehl``). The
-bilinear interpolation of the layers at sub-pixel offsets raises the expected Strehl by +4.4 % over the
-theory (docs/studies.md, bench/glao_uncorrected.py); that is inside the 3σ tolerance at these lengths.
+cubic read of the layers at sub-pixel offsets (the default ``atmos.interpolation``) raises the expected
+Strehl by +1.4 % over the theory (bilinear: +4.4 %; docs/physics.md, bench/glao_uncorrected.py); either is
+inside the 3σ tolerance at these lengths.
 """
 
 from __future__ import annotations
