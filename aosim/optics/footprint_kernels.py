@@ -299,3 +299,25 @@ def add_scaled_cubic(layer, ax, ay, offsets, out, a, b):
         dst = out[q]
         for p in range(n):
             dst[p] += w0 * t0[p] + w1 * t1[p] + w2 * t2[p] + w3 * t3[p]
+
+
+def warm_up() -> None:
+    """Load every kernel (from numba's cache, or compile it) for the array types the propagation passes.
+
+    The first kernel a process calls also initialises numba's compiler (about a second); the zygote
+    (:mod:`aosim.runtime.zygote`) calls this once before it forks the workers, which then start with
+    the kernels loaded.
+    """
+    layer = np.zeros((8, 8), dtype=np.float32)
+    out = np.zeros((2, 2, 2), dtype=np.float32)
+    w4 = np.full(4, 0.25, dtype=np.float32)
+    w = np.full((2, 4), 0.25, dtype=np.float32)
+    at = np.full(2, 3, dtype=np.int64)
+    offsets = np.array([-0.5, 0.5])
+    add_shifted_bilinear(layer, 3, 3, w4, out[0], 0, 2)
+    add_shifted_bilinear_many(layer, at, at, w, out)
+    add_scaled_bilinear(layer, 3.5, 3.5, offsets, out[0], 0, 2)
+    add_shifted_cubic(layer, 3, 3, w4, w4, out[0], 0, 2)
+    add_shifted_cubic_many(layer, at, at, w, w, out)
+    add_scaled_cubic(layer, 3.5, 3.5, offsets, out[0], 0, 2)
+    keys_weights(0.5)

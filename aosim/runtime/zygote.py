@@ -52,7 +52,11 @@ PRELOAD = [
     "aosim.runtime.scheduler",
     "aosim.control.queryables",
     "aosim.compose.plan",
+    "aosim.optics.footprint_kernels",
 ]
+# after its import, a module's function that loads what its first call would (numba's compiler and the
+# compiled kernels: about a second per process otherwise)
+WARM_UP = {"aosim.optics.footprint_kernels": "warm_up"}
 POLL_S = 0.05  # how often the zygote looks for exited children when the launcher says nothing
 
 
@@ -292,7 +296,7 @@ def _cmdline(argv: list[str]) -> bytes:
 
 # ------------------------------------------------------------------- the zygote's side
 def preload(modules: list[str]) -> None:
-    """Import ``modules``; one that fails is left for its worker to import (and report) itself.
+    """Import ``modules`` (and warm up those in :data:`WARM_UP`); one that fails is left to its worker.
 
     Parameters
     ----------
@@ -301,7 +305,9 @@ def preload(modules: list[str]) -> None:
     """
     for m in modules:
         try:
-            importlib.import_module(m)
+            module = importlib.import_module(m)
+            if m in WARM_UP:
+                getattr(module, WARM_UP[m])()
         except Exception:  # e.g. pyfftw not installed: the worker's own import says so, as before
             pass
 
