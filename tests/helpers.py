@@ -13,9 +13,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 MANIFESTS = ROOT / "tests" / "manifests"
 COMPOSE = ROOT / "compose"
+# The one bound of every wait on a process, a subprocess or observed progress: a hang guard, never a
+# pace. CI shares its 2 cores with other work, where a test runs 5-10× slower than on a quiet machine,
+# so the guard lies far above any run that is still progressing (pytest's own per-test guard,
+# pyproject's `timeout`, lies above it in turn, so that a wait's own error and output come first).
+HANG_GUARD_S = 1200.0
 
 
-def run_cli(*args, timeout=180, cwd=ROOT, env=None, check=False):
+def run_cli(*args, timeout=HANG_GUARD_S, cwd=ROOT, env=None, check=False):
     """Run `python -m aosim.cli ...` in a subprocess; returns CompletedProcess (text)."""
     full_env = dict(os.environ)
     full_env.update(env or {})
@@ -81,7 +86,7 @@ def kill_process(proc) -> None:
         proc.wait()
 
 
-def stop_process(proc, timeout_s: float = 60.0):
+def stop_process(proc, timeout_s: float = HANG_GUARD_S):
     """Ask a running `aosim up` to stop like Ctrl-C does; kill it if it does not; returns its code."""
     import signal
 
@@ -95,7 +100,7 @@ def stop_process(proc, timeout_s: float = 60.0):
     return proc.returncode
 
 
-def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = 600.0):
+def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = HANG_GUARD_S):
     """A client of ``run_id`` once all its ``n_services`` answer (the registry entry appears before
     the control plane does). ``timeout_s`` is a hang guard, not an expected start-up time: the wait
     also ends, failing, as soon as the run exits."""
@@ -122,7 +127,7 @@ def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = 600.0
 
 
 @contextlib.contextmanager
-def connected(proc, run_id: str, n_services: int, timeout_s: float = 600.0):
+def connected(proc, run_id: str, n_services: int, timeout_s: float = HANG_GUARD_S):
     """A client of the run ``proc`` (``connect_when_up``) for a ``with`` block; on leaving it the
     client is closed and the run stopped like Ctrl-C does (``stop_process``), even on a failure."""
     sim = None
@@ -135,7 +140,7 @@ def connected(proc, run_id: str, n_services: int, timeout_s: float = 600.0):
         stop_process(proc)
 
 
-def wait_iterations(run_id: str, proc, n_services: int, n: int, timeout_s: float = 600.0) -> None:
+def wait_iterations(run_id: str, proc, n_services: int, n: int, timeout_s: float = HANG_GUARD_S) -> None:
     """Wait, on observed progress, until every process of the run has finished ``n`` iterations:
     a client connects once all ``n_services`` answer, polls the run's status, and is closed again.
     ``timeout_s`` guards each of the two waits against a hang; an early exit of the run fails at once."""
@@ -149,7 +154,7 @@ def wait_iterations(run_id: str, proc, n_services: int, n: int, timeout_s: float
             time.sleep(0.05)
 
 
-def wait_registered(proc, runtime_dir, run_id: str, timeout_s: float = 600.0) -> dict:
+def wait_registered(proc, runtime_dir, run_id: str, timeout_s: float = HANG_GUARD_S) -> dict:
     """The registry entry of ``run_id`` (``RUNTIME_DIR/RUN_ID.json``, parsed) once the run has
     written it (atomically: a reader never sees half a file); fails as soon as the run exits first.
     ``timeout_s`` is a hang guard, not an expected start-up time."""

@@ -15,7 +15,7 @@ from aosim.compose.document import ManifestDocument
 from aosim.compose.toml_text import dumps
 from aosim.errors import AosimError, ManifestError
 from aosim.runtime.simulate import Result
-from tests.helpers import COMPOSE, MANIFESTS, run_cli
+from tests.helpers import COMPOSE, HANG_GUARD_S, MANIFESTS, run_cli
 
 
 @pytest.mark.parametrize(
@@ -123,7 +123,7 @@ def test_simulate_is_bit_identical_to_up_single_process(tmp_path):
         "--set",
         "run.seed=4",
         check=True,
-        timeout=300,
+        timeout=HANG_GUARD_S,
     )
     m = aosim.load("scao-8m")
     m.services.atmos.params.r0_m = 0.12

@@ -72,7 +72,6 @@ def test_every_key_of_a_run_comes_from_one_scheme():
     assert keys.view("science", "psf").startswith(keys.view_prefix())
 
 
-@pytest.mark.timeout(120)
 def test_one_process_runs_without_a_bus(tmp_path, monkeypatch):
     """``launch(single_process=True, attach=False)``: no Zenoh session is opened, nothing is
     registered, and the results are those of a single-process run with its bus."""

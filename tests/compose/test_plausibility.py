@@ -15,7 +15,7 @@ import pytest
 
 from aosim.cli import check_manifest
 from aosim.errors import AosimError, ManifestError
-from tests.helpers import ROOT, run_cli
+from tests.helpers import HANG_GUARD_S, ROOT, run_cli
 
 SCAO = ROOT / "compose" / "scao-8m.toml"
 MANIFESTS = sorted((ROOT / "compose").glob("*.toml")) + sorted((ROOT / "tests" / "manifests").glob("*.toml"))
@@ -66,9 +66,9 @@ def test_implausible_values_run_when_allowed_but_impossible_ones_never():
 
 
 def test_check_and_up_refuse_with_exit_2_and_one_line(tmp_path):
-    r = run_cli("check", SCAO, "--set", "shared.pupil_pixels=100000", timeout=120)
+    r = run_cli("check", SCAO, "--set", "shared.pupil_pixels=100000", timeout=HANG_GUARD_S)
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    r = run_cli("up", SCAO, "--out", tmp_path / "o", "--set", "atmos.r0_m=16", "--quiet", timeout=120)
+    r = run_cli("up", SCAO, "--out", tmp_path / "o", "--set", "atmos.r0_m=16", "--quiet", timeout=HANG_GUARD_S)
     assert r.returncode == 2 and "--allow-implausible" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "o").exists()  # refused before the output folder was made
 
@@ -273,7 +273,7 @@ def test_aosim_check_cli_never_prints_a_traceback(tmp_path):
             cwd=ROOT,
             capture_output=True,
             text=True,
-            timeout=120,
+            timeout=HANG_GUARD_S,
         )
         assert r.returncode in (0, 2) and "Traceback" not in r.stderr, r.stderr
         if r.returncode == 2:

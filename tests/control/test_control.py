@@ -15,11 +15,10 @@ import pytest
 import aosim
 from aosim.errors import AosimError
 from aosim.control.queryables import exec_fields, mac
-from tests.helpers import MANIFESTS, ROOT, connected, run_cli, start_up, stop_process, wait_registered
+from tests.helpers import HANG_GUARD_S, MANIFESTS, ROOT, connected, run_cli, start_up, stop_process, wait_registered
 
 CTL = MANIFESTS / "ctl.toml"
 SECRET = "correct horse battery staple 42"
-pytestmark = pytest.mark.timeout(300)
 
 
 @pytest.fixture(params=["single", "multi"])
@@ -83,7 +82,7 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
         time.sleep(0.05)
     assert all(s["iteration"] > at + 5 and not s["held"] and s["hold_at"] is None for s in sim.status())
     sim.stop()
-    proc.wait(60)
+    proc.wait(HANG_GUARD_S)
     assert proc.returncode == 130
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run"]["status"] == "stopped"
@@ -190,7 +189,7 @@ def test_exec_needs_a_fresh_authenticator(live_run):
     with pytest.raises(AosimError, match="wrong authenticator"):
         sim.request("dm", "exec", code="result = 2", nonce="n-x", ts=ts, mac=tag)
     sim.stop()
-    proc.wait(60)
+    proc.wait(HANG_GUARD_S)
     audit = [json.loads(line) for f in sorted(out.glob("audit-*.jsonl")) for line in f.read_text().splitlines()]
     refused = [a["value"] for a in audit if a["verb"] == "exec-refused"]
     assert len(refused) >= 5
@@ -215,7 +214,7 @@ def test_exec_is_off_unless_enabled(tmp_path):
         assert ps[0].split()[:3] == ["RUN", "SERVICE", "ALIVE"]
         assert any(line.startswith(run_id) for line in ps[1:])
         sim.stop()
-        proc.wait(60)
+        proc.wait(HANG_GUARD_S)
 
 
 @pytest.mark.netns
@@ -244,7 +243,7 @@ def test_client_on_another_host(tmp_path):
         )
         try:
             # a hang guard: the wait ends when the run registers
-            endpoints = wait_registered(proc, tmp_path / "runs", run_id, timeout_s=600)["endpoints"]
+            endpoints = wait_registered(proc, tmp_path / "runs", run_id, timeout_s=HANG_GUARD_S)["endpoints"]
             assert all(addr_a in e for e in endpoints)
             script = (
                 "import aosim, json, time\n"
@@ -279,7 +278,7 @@ def test_client_on_another_host(tmp_path):
                 env=stranger_env,
                 capture_output=True,
                 text=True,
-                timeout=120,
+                timeout=HANG_GUARD_S,
             )
             assert r.returncode == 0, r.stderr
             assert r.stdout.splitlines()[0] == "0" and "refused: could not open a session" in r.stdout, r.stdout
@@ -289,12 +288,12 @@ def test_client_on_another_host(tmp_path):
                 env=env,
                 capture_output=True,
                 text=True,
-                timeout=120,
+                timeout=HANG_GUARD_S,
             )
             assert client.returncode == 0, client.stderr
             got = json.loads(client.stdout.strip().splitlines()[-1])
             assert got["at"] == got["held"] and got["gain"] == 0.25 and len(got["psf"]) == 2
-            proc.wait(60)
+            proc.wait(HANG_GUARD_S)
             assert proc.returncode == 130
         finally:
             stop_process(proc)

@@ -31,10 +31,9 @@ from aosim.errors import AosimError
 from aosim.runtime import checkpoint
 from aosim.runtime.launcher import launch
 from aosim.runtime.scheduler import ProcessRunner
-from tests.helpers import COMPOSE, ROOT, log_tail, run_cli, start_up
+from tests.helpers import COMPOSE, HANG_GUARD_S, ROOT, log_tail, run_cli, start_up
 from tests.run_outputs import science_outputs
 
-pytestmark = pytest.mark.timeout(900)
 
 SCAO = COMPOSE / "scao-8m.toml"
 SMALL = [
@@ -51,7 +50,7 @@ SMALL = [
 CALIBRATION = 33  # 2 × 16 poke patterns + 1 with these settings (checked in the record)
 LOOP = 300  # loop iterations of the killed runs: far more than what runs between a kill's two polls
 EVERY = 25
-GUARD_S = 300.0  # overall bound of every wait (a loaded machine), never a pace
+GUARD_S = HANG_GUARD_S  # overall bound of every wait (a loaded machine), never a pace
 
 
 def sets(overrides) -> list[str]:

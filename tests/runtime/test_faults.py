@@ -17,14 +17,13 @@ import time
 import pytest
 
 from aosim.control.registry import runtime_dir
-from tests.helpers import kill_process, start_up, wait_iterations
+from tests.helpers import HANG_GUARD_S, kill_process, start_up, wait_iterations
 from tests.runtime.test_runtime_processes import LOOP, rid, worker_pids
 from tests.runtime.test_startup import Up, summary_of, write_manifest
 
-pytestmark = pytest.mark.timeout(300)
 
 LOOP_SERVICES = 5  # tests/manifests/loop.toml, one process each by default
-GUARD_S = 120.0  # a hang guard, not an expectation: each wait below ends on an observed event
+GUARD_S = HANG_GUARD_S  # a hang guard, not an expectation: each wait below ends on an observed event
 
 
 def wait_until(pred, what: str, guard_s: float = GUARD_S, proc=None):
@@ -50,11 +49,11 @@ def pid_alive(pid: int) -> bool:
 @pytest.mark.parametrize("placement", ["single", "default"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_during_a_long_setup_stops_at_once(tmp_path, placement, sig):
-    """The set-up would hold for 10 minutes: the signal ends it now, "stopped", exit 130, outputs
+    """The set-up would hold for an hour (beyond the hang guard): the signal ends it now, "stopped", exit 130, outputs
     valid (the sink, which had set up, wrote its file), no process left behind."""
     pid_file = tmp_path / "slow.pid"
     manifest = write_manifest(
-        tmp_path, f'hold_file = "{tmp_path / "never"}", hold_max_s = 600.0, pid_file = "{pid_file}"'
+        tmp_path, f'hold_file = "{tmp_path / "never"}", hold_max_s = 3600.0, pid_file = "{pid_file}"'
     )
     run_id = rid(f"flt-sig-{placement}-{sig.name}")
     up = Up(manifest, tmp_path / "o", run_id, *(["--single-process"] if placement == "single" else []))

@@ -12,11 +12,10 @@ import pytest
 
 from tests import netns
 from tests.run_outputs import science_outputs
-from tests.helpers import COMPOSE, ROOT, run_cli
+from tests.helpers import COMPOSE, HANG_GUARD_S, ROOT, run_cli
 
 SEEING = COMPOSE / "seeing-8m.toml"
 SHORT = ["--iterations", "12", "--set", "run.checkpoint_every=0"]
-pytestmark = pytest.mark.timeout(400)
 
 
 def physics(out_dir):
@@ -37,7 +36,7 @@ def assert_same(a, b):
 @pytest.fixture(scope="module")
 def single(tmp_path_factory):
     out = tmp_path_factory.mktemp("single")
-    run_cli("up", SEEING, "--out", out, "--single-process", "--quiet", *SHORT, check=True, timeout=300)
+    run_cli("up", SEEING, "--out", out, "--single-process", "--quiet", *SHORT, check=True, timeout=HANG_GUARD_S)
     return physics(out)
 
 
@@ -52,7 +51,7 @@ def test_one_process_per_service_is_identical(single, tmp_path):
         f"seeing-mp-{os.getpid()}",
         *SHORT,
         check=True,
-        timeout=300,
+        timeout=HANG_GUARD_S,
     )
     assert_same(single, physics(tmp_path))
 
@@ -98,7 +97,7 @@ def test_two_hosts_over_tls_is_identical(single, tmp_path):
             "--set",
             f"bus.tls_private_key={certs}/{{host}}.key",
         ]
-        netns.launch_on_hosts({"a": ns_a, "b": ns_b}, SEEING, tmp_path, common, ROOT, timeout_s=300)
+        netns.launch_on_hosts({"a": ns_a, "b": ns_b}, SEEING, tmp_path, common, ROOT, timeout_s=HANG_GUARD_S)
     # summary.json is written by the first host's launcher, the science FITS where science ran
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert "atmos@a" in summary["run"]["placement"] and "science@b" in summary["run"]["placement"]

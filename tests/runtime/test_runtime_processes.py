@@ -11,15 +11,13 @@ import time
 
 import msgpack
 import numpy as np
-import pytest
 
 from aosim.transport import frames
 from aosim.transport.bus import free_ports, zenoh_config
-from tests.helpers import MANIFESTS, kill_process, run_cli, start_up, wait_iterations
+from tests.helpers import HANG_GUARD_S, MANIFESTS, kill_process, run_cli, start_up, wait_iterations
 
 LOOP = MANIFESTS / "loop.toml"
-pytestmark = pytest.mark.timeout(300)
-GUARD_S = 120.0  # hang guards only: every wait here ends on something observed
+GUARD_S = HANG_GUARD_S  # hang guards only: every wait here ends on something observed
 
 
 def sinks(out_dir):
@@ -89,7 +87,7 @@ def test_failing_service_stops_the_run_and_names_itself(tmp_path):
         "src.fail_at=10",
         "--set",
         "mix.sleep_s=0.01",
-        timeout=240,
+        timeout=HANG_GUARD_S,
     )
     assert proc.returncode == 1, proc.stderr
     assert "service src failed at iteration 10" in proc.stderr and "deliberate failure" in proc.stderr
@@ -112,7 +110,7 @@ def test_killed_worker_is_reported(tmp_path):
     )
     try:
         # on observed progress: kill mix once every process has finished iterations
-        wait_iterations(rid("rt-kill"), launcher, 5, 2, timeout_s=600)
+        wait_iterations(rid("rt-kill"), launcher, 5, 2, timeout_s=HANG_GUARD_S)
         out = subprocess.run(
             ["pgrep", "-f", f'aosim.runtime.worker.*"process": "mix".*"run_id": "{rid("rt-kill")}"'],
             capture_output=True,
@@ -144,7 +142,7 @@ def test_ctrl_c_leaves_valid_outputs(tmp_path):
     try:
         # on observed progress (a loaded machine may take longer than any fixed wait to start):
         # Ctrl-C once every process has finished an iteration
-        wait_iterations(rid("rt-int"), launcher, 5, 2, timeout_s=600)
+        wait_iterations(rid("rt-int"), launcher, 5, 2, timeout_s=HANG_GUARD_S)
         launcher.send_signal(signal.SIGINT)
         stdout, stderr = launcher.communicate(timeout=GUARD_S)
     finally:
@@ -231,7 +229,7 @@ def test_malformed_frames_are_rejected_and_counted(tmp_path):
             "big.sleep_s=0.02",
             "--set",
             "run.iterations=100",
-            timeout=120,
+            timeout=HANG_GUARD_S,
         )
     finally:
         stop.set()
@@ -284,7 +282,7 @@ def test_a_lost_or_repeated_frame_is_a_loud_error(tmp_path):
             "mix.sleep_s=0.02",
             "--set",
             "run.iterations=300",
-            timeout=120,
+            timeout=HANG_GUARD_S,
         )
     finally:
         stop.set()

@@ -22,7 +22,7 @@ from aosim.optics.shack_hartmann import ShackHartmann
 from aosim.optics.subapertures import row_shards, valid_subapertures
 from tests import netns
 from tests.run_outputs import science_outputs
-from tests.helpers import COMPOSE, MANIFESTS, ROOT, run_cli
+from tests.helpers import COMPOSE, HANG_GUARD_S, MANIFESTS, ROOT, run_cli
 
 PAPER = COMPOSE / "paper-scaling.toml"
 SMALL = [
@@ -47,7 +47,6 @@ for _w in ("wfs1", "wfs2", "wfs3"):
         f"{_w}.magnitude=11.0",
     ]
 SHORT = ["--iterations", "8", *SMALL]
-pytestmark = pytest.mark.timeout(600)
 
 
 def small_overrides() -> list[str]:
@@ -196,7 +195,9 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope="module")
 def unsharded(tmp_path_factory, cache):
     out = tmp_path_factory.mktemp("unsharded")
-    run_cli("up", PAPER, "--out", out, "--single-process", "--quiet", *SHORT, check=True, timeout=500, env=cache)
+    run_cli(
+        "up", PAPER, "--out", out, "--single-process", "--quiet", *SHORT, check=True, timeout=HANG_GUARD_S, env=cache
+    )
     return science_outputs(out)
 
 
@@ -216,7 +217,7 @@ def test_sharded_in_one_process_is_identical(unsharded, tmp_path, cache):
         "--set",
         "wfs3.shards=16",
         check=True,
-        timeout=500,
+        timeout=HANG_GUARD_S,
         env=cache,
     )
     assert_same(unsharded, science_outputs(tmp_path))
@@ -245,7 +246,7 @@ def test_sharded_one_process_per_member_is_identical(unsharded, tmp_path, cache)
         "--set",
         "wfs2.1.process=science",
         check=True,
-        timeout=500,
+        timeout=HANG_GUARD_S,
         env=cache,
     )
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -310,7 +311,18 @@ GLAO_SHORT = ["--iterations", "8", "--set", "science.exposure_start=0", "--set",
 @pytest.fixture(scope="module")
 def glao_unsharded(tmp_path_factory, cache):
     out = tmp_path_factory.mktemp("glao-unsharded")
-    run_cli("up", GLAO, "--out", out, "--single-process", "--quiet", *GLAO_SHORT, check=True, timeout=500, env=cache)
+    run_cli(
+        "up",
+        GLAO,
+        "--out",
+        out,
+        "--single-process",
+        "--quiet",
+        *GLAO_SHORT,
+        check=True,
+        timeout=HANG_GUARD_S,
+        env=cache,
+    )
     return science_outputs(out)
 
 
@@ -333,7 +345,7 @@ def test_atmosphere_by_layers_and_science_by_targets_are_identical(glao_unsharde
         "wfs1.shards=2",
         *(["--single-process"] if single else ["--run-id", f"shards-glao-{os.getpid()}"]),
         check=True,
-        timeout=500,
+        timeout=HANG_GUARD_S,
         env=cache,
     )
     m = load_manifest(GLAO, ["atmos.shards=2", "science.shards=2"])

@@ -11,7 +11,7 @@ import aosim
 from aosim.errors import ParamError
 from aosim.compose.params import build_params
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams
-from tests.helpers import MANIFESTS, run_cli
+from tests.helpers import HANG_GUARD_S, MANIFESTS, run_cli
 
 LOOP = MANIFESTS / "loop.toml"
 
@@ -28,7 +28,6 @@ def test_the_stage_contract_is_public_and_complete():
     assert stage.finish() == {}
 
 
-@pytest.mark.timeout(120)
 @pytest.mark.parametrize("placement", ["single", "processes", "failed"])
 def test_the_runtime_closes_every_stage(tmp_path, placement):
     """close() runs when a stage's process ends: one process, one per service, and after a failure."""
@@ -49,7 +48,7 @@ def test_the_runtime_closes_every_stage(tmp_path, placement):
         args.append("--single-process")
     if placement == "failed":
         args += ["--single-process", "--set", "src.fail_at=10"]
-    proc = run_cli(*args, timeout=100)
+    proc = run_cli(*args, timeout=HANG_GUARD_S)
     assert proc.returncode == (1 if placement == "failed" else 0), proc.stderr
     for sink in ("sink", "bigsink"):
         closed = json.loads((tmp_path / f"closed_{sink}.json").read_text())

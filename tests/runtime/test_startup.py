@@ -22,7 +22,6 @@ from aosim.runtime.progress import report_setup
 from tests.helpers import kill_process, start_up
 from tests.runtime.test_runtime_processes import worker_pids
 
-pytestmark = pytest.mark.timeout(180)
 
 SILENCE_S = 1.0  # short, so that a set-up of a few seconds lasts several silence intervals
 HELD = re.compile(r"slow: setting up slow \(1/1\): held ([0-9.]+) s")

@@ -12,11 +12,10 @@ import time
 
 import pytest
 
-from tests.helpers import MANIFESTS, ROOT, kill_process, run_cli, start_up, wait_iterations
+from tests.helpers import HANG_GUARD_S, MANIFESTS, ROOT, kill_process, run_cli, start_up, wait_iterations
 
 LOOP = MANIFESTS / "loop.toml"
 ON, OFF = {"AOSIM_PRELOAD": "1"}, {"AOSIM_PRELOAD": "0"}
-pytestmark = pytest.mark.timeout(400)
 DIE_IN_SETUP = """
 [run]
 name = "z-die"
@@ -67,9 +66,11 @@ def test_default_placement_preloaded_is_identical(tmp_path):
     """scao-8m, one process per service, with the zygote and without: summary.json and every FITS
     HDU bit-identical (bench/compare_runs.py); and one more run in one process, the same."""
     short = ["scao-8m", "--iterations", "8", "--set", "science.exposure_start=3", "--quiet"]
-    run_cli("up", *short, "--out", tmp_path / "on", "--run-id", rid("z-on"), env=ON, check=True, timeout=300)
-    run_cli("up", *short, "--out", tmp_path / "off", "--run-id", rid("z-off"), env=OFF, check=True, timeout=300)
-    run_cli("up", *short, "--out", tmp_path / "one", "--single-process", check=True, timeout=300)
+    run_cli("up", *short, "--out", tmp_path / "on", "--run-id", rid("z-on"), env=ON, check=True, timeout=HANG_GUARD_S)
+    run_cli(
+        "up", *short, "--out", tmp_path / "off", "--run-id", rid("z-off"), env=OFF, check=True, timeout=HANG_GUARD_S
+    )
+    run_cli("up", *short, "--out", tmp_path / "one", "--single-process", check=True, timeout=HANG_GUARD_S)
     assert list((tmp_path / "on").glob("*.fits")), "no FITS written: nothing compared"
     got = compare(tmp_path / "on", tmp_path / "off")
     assert got.returncode == 0, got.stdout
@@ -118,7 +119,7 @@ def test_workers_are_forked_with_their_own_command_line(tmp_path):
             assert json.loads(args[3])["run_id"] == rid("z-cmd")
             assert os.getsid(p) == p and os.getpgid(p) == p  # its own session, as start_new_session gave
         launcher.send_signal(signal.SIGTERM)
-        launcher.communicate(timeout=120)
+        launcher.communicate(timeout=HANG_GUARD_S)
     finally:
         kill_process(launcher)
     assert launcher.returncode == 130
@@ -147,7 +148,7 @@ def test_failing_worker_reports_as_without_preload(tmp_path, where):
             rid(f"z-fail-{where}-{name}"),
             *args,
             env=env,
-            timeout=300,
+            timeout=HANG_GUARD_S,
         )
         out[name] = (proc.returncode, proc.stderr, json.loads((tmp_path / name / "summary.json").read_text()))
         assert worker_pids(rid(f"z-fail-{where}-{name}")) == []
@@ -176,11 +177,11 @@ def test_ctrl_c_stops_a_preloaded_run_cleanly(tmp_path):
         env=ON,
     )
     try:
-        wait_iterations(rid("z-int"), launcher, 5, 2, timeout_s=600)  # observed progress
+        wait_iterations(rid("z-int"), launcher, 5, 2, timeout_s=HANG_GUARD_S)  # observed progress
         zygotes = {parent_of(p) for p in worker_pids(rid("z-int"))}
         assert len(zygotes) == 1 and launcher.pid not in zygotes  # the run is a preloaded one
         launcher.send_signal(signal.SIGINT)
-        stdout, stderr = launcher.communicate(timeout=120)
+        stdout, stderr = launcher.communicate(timeout=HANG_GUARD_S)
     finally:
         kill_process(launcher)
     assert launcher.returncode == 130, stderr

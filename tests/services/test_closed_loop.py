@@ -19,7 +19,6 @@ from aosim.compose.manifest import load_manifest
 from tests.helpers import COMPOSE, run_cli
 
 SCAO = COMPOSE / "scao-8m.toml"
-pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")

@@ -289,7 +289,6 @@ def test_tip_tilt_removed_residual():
 
 
 # --- the loop: tip-tilt from an NGS sensor -----------------------------------------------------
-@pytest.mark.timeout(600)
 def test_ngs_tip_tilt_sensor_replaces_the_lgs_tip_tilt(tmp_path):
     # One ground layer (no cone effect), an elongated LGS 10 × 10 (80 valid) with its tip-tilt removed and a 2 × 2
     # NGS on axis, least squares over both onto 20 Zernike modes. Same seed, same atmosphere in each

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import pytest
 
 from aosim.runtime.launcher import launch
 from tests.helpers import MANIFESTS
-
-pytestmark = pytest.mark.timeout(600)
 
 
 def run(tmp_path, name, *sets, tag):

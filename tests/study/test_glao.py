@@ -32,7 +32,6 @@ from aosim.study.sweep import sweep
 from aosim.services.science import metrics
 from tests.helpers import COMPOSE
 
-pytestmark = pytest.mark.timeout(1800)
 
 D, R0, L0, LAM, N_PUP, FFT = 8.0, 0.17, 25.0, 1.25e-6, 80, 160
 UNCORRECTED = [

@@ -14,9 +14,8 @@ import pytest
 from aosim.errors import ManifestError
 from aosim.study.plots import plot
 from aosim.study.sweep import parse_over, split_values, sweep
-from tests.helpers import MANIFESTS, run_cli
+from tests.helpers import HANG_GUARD_S, MANIFESTS, run_cli
 
-pytestmark = pytest.mark.timeout(900)
 
 TINY = MANIFESTS / "glao-tiny.toml"
 OVER = {"wfs.ring_radius_arcsec": [5.0, 20.0]}
@@ -47,7 +46,7 @@ def swept(tmp_path_factory):
         "--set",
         f"recon.cache_dir={tmp / 'cache'}",
     ]
-    first = run_cli(*args, timeout=900, check=True)
+    first = run_cli(*args, timeout=HANG_GUARD_S, check=True)
     return tmp, out, args, first
 
 
@@ -108,7 +107,7 @@ def test_rerunning_the_command_skips_finished_runs(swept):
     summaries = sorted(out.glob("runs/*/summary.json"))
     before = {p: p.stat().st_mtime_ns for p in summaries}
     doc_before = json.loads((out / "sweep.json").read_text())
-    again = run_cli(*args, timeout=900, check=True)
+    again = run_cli(*args, timeout=HANG_GUARD_S, check=True)
     assert "4/4 runs done (4 skipped, 0 failed)" in again.stderr
     assert {p: p.stat().st_mtime_ns for p in sorted(out.glob("runs/*/summary.json"))} == before
     doc = json.loads((out / "sweep.json").read_text())
@@ -125,7 +124,7 @@ def test_an_unfinished_run_is_run_again(swept, tmp_path):
     s = json.loads(victim.read_text())
     s["run"]["status"] = "stopped"  # as a Ctrl-C leaves it
     victim.write_text(json.dumps(s))
-    again = run_cli(*[copy if a == out else a for a in args], timeout=900, check=True)
+    again = run_cli(*[copy if a == out else a for a in args], timeout=HANG_GUARD_S, check=True)
     assert "4/4 runs done (3 skipped, 0 failed)" in again.stderr
     assert json.loads(victim.read_text())["run"]["status"] == "completed"
 

@@ -24,11 +24,10 @@ import pytest
 from astropy.io import fits
 
 from aosim.transport import frames
-from tests.helpers import MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
+from tests.helpers import HANG_GUARD_S, MANIFESTS, ROOT, connect_when_up, run_cli, stop_process
 
 CTL = MANIFESTS / "ctl.toml"
 ISOLATE = "bus.isolate_participants=true"
-pytestmark = pytest.mark.timeout(600)
 
 
 def _start(tmp_path, registry: Path, *sets: str):
@@ -124,7 +123,7 @@ def _participant_attacker(run_id: str, info: dict, registry: Path, as_process: s
             session.get(
                 f"aosim/{run_id}/ctl/_run/*",
                 payload=msgpack.packb({"verb": "status", "client": "fence"}),
-                timeout=60,
+                timeout=HANG_GUARD_S,
                 consolidation=zenoh.ConsolidationMode.NONE,
             )
         )
@@ -166,7 +165,7 @@ def test_forgeries_by_a_participant_are_dropped(tmp_path, registry):
             time.sleep(0.05)
         assert all(s["iteration"] < 10**6 and not s["held"] for s in sim.status())
         sim.stop()
-        proc.wait(300)
+        proc.wait(HANG_GUARD_S)
     finally:
         if sim is not None:
             sim.close()
@@ -196,7 +195,7 @@ def test_without_isolation_the_same_forgeries_break_the_run(tmp_path, registry):
     try:
         sim = connect_when_up(run_id, proc, 5)
         _participant_attacker(run_id, _info(registry, run_id), registry, None)
-        proc.wait(300)
+        proc.wait(HANG_GUARD_S)
     finally:
         if sim is not None:
             sim.close()
@@ -244,10 +243,10 @@ def test_certificates_are_owner_only_and_workers_get_paths(tmp_path, registry):
         assert workers >= 5  # every process of the run was looked at
         # clients come in over mutual TLS with the run's client certificate and its access control
         assert sim.status()
-        r = run_cli("ctl", run_id, "set", "recon.gain", "0.3", timeout=300)
+        r = run_cli("ctl", run_id, "set", "recon.gain", "0.3", timeout=HANG_GUARD_S)
         assert r.returncode == 0, r.stderr
         assert sim["recon"].params.gain == 0.3
-        r = run_cli("ps", timeout=300)
+        r = run_cli("ps", timeout=HANG_GUARD_S)
         assert r.returncode == 0 and run_id in r.stdout, r.stdout + r.stderr
     finally:
         if sim is not None:
@@ -266,7 +265,7 @@ def test_isolation_refuses_what_it_cannot_do(sets, expected):
     args = ["check", CTL, "--set", ISOLATE]
     for s in sets:
         args += ["--set", s]
-    r = run_cli(*args, timeout=120)
+    r = run_cli(*args, timeout=HANG_GUARD_S)
     assert r.returncode == 2 and "bus.isolate_participants" in r.stderr and expected in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
 
@@ -319,7 +318,7 @@ def test_an_isolated_run_gives_the_same_bits(tmp_path, registry):
     for iso in (False, True):
         d = tmp_path / f"iso-{iso}"
         args = ["up", CTL, "--out", d, "--quiet", "--iterations", "150", "--run-id", f"bits-{iso}-{os.getpid()}"]
-        r = run_cli(*args, "--set", f"bus.isolate_participants={str(iso).lower()}", timeout=600)
+        r = run_cli(*args, "--set", f"bus.isolate_participants={str(iso).lower()}", timeout=HANG_GUARD_S)
         assert r.returncode == 0, r.stderr
         summary = json.loads((d / "summary.json").read_text())
         assert summary["run"]["status"] == "completed" and summary["run"]["iterations_done"] == 150

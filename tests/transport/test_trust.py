@@ -23,11 +23,10 @@ import pytest
 import aosim
 from aosim.errors import AosimError
 from aosim.transport import frames
-from tests.helpers import MANIFESTS, ROOT, connected, run_cli, start_up
+from tests.helpers import HANG_GUARD_S, MANIFESTS, ROOT, connected, run_cli, start_up
 
 CTL = MANIFESTS / "ctl.toml"
 NOBODY = 65534
-pytestmark = pytest.mark.timeout(300)
 
 
 @pytest.fixture
@@ -185,7 +184,7 @@ def test_wrong_or_missing_password_cannot_connect(live_multi, tmp_path):
     endpoints = json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())["endpoints"]
     with pytest.raises(AosimError, match="credential is wrong"):
         aosim.connect(run_id, endpoints=endpoints, credential=str(wrong), timeout_s=3)
-    r = run_cli("ctl", run_id, "stop", "--credential", wrong, timeout=120)
+    r = run_cli("ctl", run_id, "stop", "--credential", wrong, timeout=HANG_GUARD_S)
     assert r.returncode == 2 and "could not open a session" in r.stderr and "Traceback" not in r.stderr
     from aosim.transport.trust import client_trust, load_credential
 
@@ -215,7 +214,7 @@ def test_a_client_with_the_credential_controls_but_cannot_forge(live_multi):
     at = sim.pause()
     assert sim.wait_held() == at
     sim.stop()
-    proc.wait(120)
+    proc.wait(HANG_GUARD_S)
     assert proc.returncode == 130
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run"]["status"] == "stopped"
@@ -238,7 +237,7 @@ def test_control_errors_are_one_line(live_multi):
         (["step", "0"], "got 0"),
         (["get", "recon.gian"], "unknown parameter 'gian'"),
     ):
-        r = run_cli("ctl", run_id, *args, timeout=120)
+        r = run_cli("ctl", run_id, *args, timeout=HANG_GUARD_S)
         assert r.returncode == 2 and match in r.stderr, r.stderr
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
@@ -259,7 +258,7 @@ def test_an_ambiguous_run_name_is_refused(tmp_path):
                 }
             )
         )
-    r = run_cli("ctl", "dup", "stop", env={"AOSIM_RUNTIME_DIR": str(reg)}, timeout=60)
+    r = run_cli("ctl", "dup", "stop", env={"AOSIM_RUNTIME_DIR": str(reg)}, timeout=HANG_GUARD_S)
     assert r.returncode == 2 and "ambiguous" in r.stderr
     assert "dup-aaaaaa" in r.stderr and "dup-bbbbbb" in r.stderr and "Traceback" not in r.stderr
 
@@ -272,13 +271,13 @@ def test_credential_files_are_made_owner_only_and_loose_ones_refused(tmp_path):
     path = tmp_path / "cred.json"
     old = os.umask(0o022)
     try:
-        r = run_cli("credential", path, timeout=60)
+        r = run_cli("credential", path, timeout=HANG_GUARD_S)
     finally:
         os.umask(old)
     assert r.returncode == 0 and stat.S_IMODE(path.stat().st_mode) == 0o600
     cred = load_credential(path)
     assert len(cred.participant_password) >= 16 and len(cred.client_password) >= 16
-    r = run_cli("credential", path, timeout=60)
+    r = run_cli("credential", path, timeout=HANG_GUARD_S)
     assert r.returncode == 2 and "never overwritten" in r.stderr
     path.chmod(0o644)
     with pytest.raises(AosimError, match="readable by other users"):

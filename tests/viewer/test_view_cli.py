@@ -19,11 +19,11 @@ import uuid
 
 import pytest
 
-from tests.helpers import MANIFESTS, ROOT, run_cli, start_up, stop_process, wait_registered
+from tests.helpers import HANG_GUARD_S, MANIFESTS, ROOT, run_cli, start_up, stop_process, wait_registered
 
 pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
 
-GUARD_S = 180.0  # an overall guard on waiting for what a process says, never a timing expectation
+GUARD_S = HANG_GUARD_S  # an overall guard on waiting for what a process says, never a timing expectation
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import COMPOSE, ROOT, start_up, stop_process, wait_registered
+from tests.helpers import COMPOSE, HANG_GUARD_S, ROOT, start_up, stop_process, wait_registered
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
 
@@ -79,7 +79,7 @@ def live_run(env, out: Path, manifest: str = "scao-8m.toml", iterations: int = 2
         stop_process(proc)
 
 
-GUARD_S = 600.0  # hang guards only: waits here end on observed progress
+GUARD_S = HANG_GUARD_S  # hang guards only: waits here end on observed progress
 
 
 def wait_loop_iterations(env, run_id: str, proc, n: int) -> int:
@@ -113,7 +113,7 @@ def wait_advance(env, run_id: str, proc, n: int) -> None:
 
 def stop_run(proc) -> int:
     proc.send_signal(signal.SIGINT)
-    return proc.wait(60)
+    return proc.wait(HANG_GUARD_S)
 
 
 def _tail(path, n=3000) -> str:
@@ -135,7 +135,7 @@ def viewer_proc(env, run_id: str, mode: str, target: str | None = None, duration
     )
 
 
-def finish(proc, timeout=90) -> tuple[int, str]:
+def finish(proc, timeout=HANG_GUARD_S) -> tuple[int, str]:
     try:
         _, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -459,7 +459,7 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
         lines.wait_for("aosim view: resumed")
         advance(300)  # long enough for PSF frames after the pause (2 Hz) to come
         v.send_signal(signal.SIGINT)
-        assert v.wait(60) == 0, lines.text()
+        assert v.wait(HANG_GUARD_S) == 0, lines.text()
         lines.thread.join(10)
         assert proc.poll() is None, "the run died"
     assert k_resumed - k_paused > 100, (k_paused, k_resumed)
@@ -798,7 +798,7 @@ def test_web_viewer_renders_in_headless_chromium(env, tmp_path):
                     browser.wait()
             if v.poll() is None:
                 v.send_signal(signal.SIGINT)
-            rc, err = finish(v, timeout=60)
+            rc, err = finish(v, timeout=HANG_GUARD_S)
         print(err, file=sys.stderr)
         assert rc == 0, err
     assert "rerun" in (title + html).lower(), title
