@@ -9,8 +9,9 @@ workers round by round (ABBA order) and prints, per group, the minimum and media
 shared machine the minimum is the closest to the code's own cost, the median says how steady it was.
 The same inputs every step: a figure of the steps' arithmetic, not of a run (no set-up, no runtime).
 
-Run: .venv/bin/python bench/glao_stage_ab.py OLD_ROOT NEW_ROOT [--rounds 12]
-     (e.g. /work/main and this checkout; each ROOT must have its .venv with aosim installed from it)
+Run: .venv/bin/python bench/glao_stage_ab.py OLD_ROOT NEW_ROOT [--rounds 12] [--old-set K=V] [--new-set K=V]
+     (e.g. /work/main and this checkout; each ROOT must have its .venv with aosim installed from it; the
+     same ROOT twice with different overrides compares two settings of one checkout)
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ GROUPS = {
 STEPS = 40
 
 
-def worker() -> None:
+def worker(sets: list[str]) -> None:
     from threadpoolctl import threadpool_limits
 
     from aosim.runtime import scheduler
@@ -49,7 +50,7 @@ def worker() -> None:
 
     scheduler.ProcessRunner._call_step = keep
     out = tempfile.mkdtemp(prefix="glao-ab-")
-    over = ["science.shape_metrics=false", f"recon.cache_dir={out}/cache", "science.exposure_start=0"]
+    over = ["science.shape_metrics=false", f"recon.cache_dir={out}/cache", "science.exposure_start=0", *sets]
     launch("compose/glao-8m.toml", out, overrides=over, iterations=130, single_process=True, progress=False)
     print("ready", flush=True)
     with threadpool_limits(1):
@@ -70,11 +71,13 @@ def main() -> None:
     ap.add_argument("old_root")
     ap.add_argument("new_root")
     ap.add_argument("--rounds", type=int, default=12)
+    ap.add_argument("--old-set", action="append", default=[], metavar="KEY=VALUE", help="an override for OLD")
+    ap.add_argument("--new-set", action="append", default=[], metavar="KEY=VALUE", help="an override for NEW")
     args = ap.parse_args()
     procs = {}
-    for side, root in (("old", args.old_root), ("new", args.new_root)):
+    for side, root, sets in (("old", args.old_root, args.old_set), ("new", args.new_root, args.new_set)):
         p = subprocess.Popen(
-            [os.path.join(root, ".venv", "bin", "python"), os.path.abspath(__file__), "--worker"],
+            [os.path.join(root, ".venv", "bin", "python"), os.path.abspath(__file__), "--worker", *sets],
             cwd=root,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
@@ -122,6 +125,6 @@ def main() -> None:
 
 if __name__ == "__main__":
     if "--worker" in sys.argv:
-        worker()
+        worker(sys.argv[sys.argv.index("--worker") + 1 :])
     else:
         main()

@@ -18,6 +18,7 @@ COMPOSE = ROOT / "compose"
 # so the guard lies far above any run that is still progressing (pytest's own per-test guard,
 # pyproject's `timeout`, lies above it in turn, so that a wait's own error and output come first).
 HANG_GUARD_S = 1200.0
+REPLY_GUARD_S = 120.0  # the same, for one control request to a service that is up (normally milliseconds)
 
 
 def run_cli(*args, timeout=HANG_GUARD_S, cwd=ROOT, env=None, check=False):
@@ -117,6 +118,9 @@ def connect_when_up(run_id: str, proc, n_services: int, timeout_s: float = HANG_
         try:
             sim = aosim.connect(run_id, timeout_s=5)
             if len(sim.services) == n_services:
+                # from here each request waits as long as a loaded machine needs (a service busy in
+                # a long set-up or calibration answers when it gets there), not 5 s
+                sim.timeout_s = REPLY_GUARD_S
                 return sim
         except AosimError:
             pass

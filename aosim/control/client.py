@@ -85,7 +85,10 @@ class Simulation:
     # ------------------------------------------------------------ plumbing
     def _replies(self, key: str, request: dict) -> dict[str, dict]:
         """Return {replying key (after ``ctl/``): decoded reply} of one query."""
-        request = {**request, "client": self.client}
+        # the service waits for an iteration boundary a little less long than this client waits for
+        # its reply, so that a loop busy for longer (a long set-up, a loaded machine) answers with an
+        # error before the query times out (the service's own default is 10 s)
+        request = {**request, "client": self.client, "timeout_s": 0.9 * self.timeout_s}
         out = {}
         for replied, payload in self.bus.query(keys.ctl(key), pack(request), self.timeout_s):
             out[replied.removeprefix(keys.ctl_prefix())] = unpack(payload)

@@ -114,15 +114,22 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
             time.sleep(0.1)
         return sim.status_queries - q0, got
 
+    # poll until what the statuses say has moved on through more than 10 iterations: on observed
+    # progress (a loaded machine may run the loop slower than any fixed number of polls shows)
     queries, got = poll(30)
+    deadline = time.monotonic() + HANG_GUARD_S
+    while len({max(st["iteration"] for st in st_list) for st_list in got}) <= 10:
+        assert time.monotonic() < deadline and proc.poll() is None, got[-1]
+        more_queries, more = poll(10)
+        queries, got = queries + more_queries, got + more
     assert all(sorted(st["process"] for st in st_list) == expected for st_list in got)
     its = [max(st["iteration"] for st in st_list) for st_list in got]
-    assert its[-1] > its[0] and len(set(its)) > 10, its  # the run moves on in what the pushes say
+    assert its[-1] > its[0], its  # the run moves on in what the pushes say
     if not multi:
-        assert queries == 30
+        assert queries == len(got)
         return
     # the subscription starts with the first call; pushes follow within ~0.1 s plus Zenoh's discovery
-    assert queries <= 5, f"{queries} of 30 polls were queries"
+    assert queries <= 5, f"{queries} of {len(got)} polls were queries"
     # a pause is never answered by a status from before it: the first call after it asks the run
     at = sim.pause()
     q0 = sim.status_queries

@@ -14,7 +14,16 @@ import numpy as np
 
 from aosim.transport import frames
 from aosim.transport.bus import free_ports, zenoh_config
-from tests.helpers import HANG_GUARD_S, MANIFESTS, kill_process, run_cli, start_up, wait_iterations
+from tests.helpers import (
+    HANG_GUARD_S,
+    MANIFESTS,
+    connect_when_up,
+    kill_process,
+    log_tail,
+    run_cli,
+    start_up,
+    wait_iterations,
+)
 
 LOOP = MANIFESTS / "loop.toml"
 GUARD_S = HANG_GUARD_S  # hang guards only: every wait here ends on something observed
@@ -188,11 +197,18 @@ def _inject(run_id, ports, stop, payloads, credential):
 
 
 def test_malformed_frames_are_rejected_and_counted(tmp_path):
+    """Junk on a data key and on a lane key is rejected and counted by every reader, and the run goes
+    on unharmed: the same sinks as a clean run of as many iterations.
+
+    On observed progress only (a loaded machine may take any time to start the run, to connect the
+    injector or to deliver its junk): the run is held while the junk arrives, until the log shows both
+    kinds rejected, then runs 100 iterations more and is stopped."""
     base = free_ports(1)[0] + 1000
     ports = list(range(base, base + 6))
-    junk_header = frames.make_header(rid("rt-junk"), "src", "out", 0, 0.0, np.zeros(4, np.float32))
+    run_id = rid("rt-junk")
+    junk_header = frames.make_header(run_id, "src", "out", 0, 0.0, np.zeros(4, np.float32))
     bad_lane = frames.make_header(
-        rid("rt-junk"),
+        run_id,
         "big",
         "out",
         0,
@@ -208,37 +224,48 @@ def test_malformed_frames_are_rejected_and_counted(tmp_path):
     ]
     stop = threading.Event()
     cred = _insider_credential(tmp_path)
-    injector = threading.Thread(target=_inject, args=(rid("rt-junk"), ports, stop, payloads, cred), daemon=True)
-    injector.start()
+    injector = threading.Thread(target=_inject, args=(run_id, ports, stop, payloads, cred), daemon=True)
+    launcher = start_up(
+        LOOP,
+        tmp_path / "out",
+        "--quiet",
+        "--run-id",
+        run_id,
+        "--credential",
+        cred,
+        "--set",
+        f"bus.port_base={base}",
+        "--set",
+        "mix.sleep_s=0.02",
+        "--set",
+        "big.sleep_s=0.02",
+        "--set",
+        "run.iterations=100000",
+        log=tmp_path / "up.log",
+    )
     try:
-        proc = run_cli(
-            "up",
-            LOOP,
-            "--out",
-            tmp_path,
-            "--quiet",
-            "--run-id",
-            rid("rt-junk"),
-            "--credential",
-            cred,
-            "--set",
-            f"bus.port_base={base}",
-            "--set",
-            "mix.sleep_s=0.02",
-            "--set",
-            "big.sleep_s=0.02",
-            "--set",
-            "run.iterations=100",
-            timeout=HANG_GUARD_S,
-        )
+        with connect_when_up(run_id, launcher, 5) as sim:
+            sim.pause()
+            sim.wait_held(HANG_GUARD_S)
+            injector.start()
+            deadline = time.monotonic() + HANG_GUARD_S
+            while not all(f"[{p}] rejected frame" in log_tail(launcher, 10**6) for p in ("mix", "bigsink")):
+                assert launcher.poll() is None and time.monotonic() < deadline, log_tail(launcher)
+                time.sleep(0.2)
+            stop.set()
+            injector.join(HANG_GUARD_S)
+            end = sim.step(100)  # the readers go on: 100 iterations more, then held again
+            sim.wait_held(HANG_GUARD_S, at=end)
+            sim.stop()
+        launcher.wait(HANG_GUARD_S)
     finally:
         stop.set()
-        injector.join(10)
-    assert proc.returncode == 0, proc.stderr
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["services"]["mix"].get("rejected_frames", 0) > 0, proc.stderr
-    assert summary["services"]["bigsink"].get("rejected_frames", 0) > 0, proc.stderr
-    assert "rejected frame" in proc.stderr
+        kill_process(launcher)
+    assert launcher.returncode == 130, log_tail(launcher)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["run"]["iterations_done"] == end
+    assert summary["services"]["mix"].get("rejected_frames", 0) > 0, log_tail(launcher)
+    assert summary["services"]["bigsink"].get("rejected_frames", 0) > 0, log_tail(launcher)
     clean = run_cli(
         "up",
         LOOP,
@@ -247,7 +274,7 @@ def test_malformed_frames_are_rejected_and_counted(tmp_path):
         "--single-process",
         "--quiet",
         "--set",
-        "run.iterations=100",
+        f"run.iterations={end}",
         check=True,
     )
     assert clean.returncode == 0
