@@ -13,10 +13,12 @@ Conventions
 
       c + o + h·θ/pixel_scale_m + s·(p − (n_out − 1)/2),   s = 1 − h/H (s = 1 for H = inf),
 
-  bilinearly interpolated; the output is the sum over layers (float32, metres).
-* For H = inf the shift is uniform over the footprint, so each layer is a weighted sum of four
+  interpolated bilinearly or with Keys' cubic convolution (``interpolation``); the output is the sum
+  over layers (float32, metres).
+* For H = inf the shift is uniform over the footprint, so a bilinear read is a weighted sum of four
   integer-shifted slices (weights (1−fx)(1−fy), fx(1−fy), (1−fx)fy, fx·fy, added in that fixed
-  order, zero weights skipped): deterministic and, for integer shifts, an exact slice copy.
+  order, zero weights skipped) and a cubic one a separable 4 × 4 sum: deterministic and, for integer
+  shifts, an exact slice copy. The loops are compiled (:mod:`aosim.optics.footprint_kernels`).
 """
 
 from __future__ import annotations
@@ -27,11 +29,11 @@ import threading
 import numpy as np
 
 from aosim.errors import ParamError
+from aosim.optics.units import ARCSEC
 
 #: How a layer is read between its pixels: ``"bilinear"`` (4 taps) or ``"cubic"`` (Keys' cubic
 #: convolution, a = −1/2, 16 taps; it keeps more of the phase's power near the pixel scale).
 INTERPOLATIONS = ("bilinear", "cubic")
-from aosim.optics.units import ARCSEC
 
 
 def _kernels():
@@ -265,7 +267,7 @@ def _bilinear_weights(fx: float, fy: float) -> np.ndarray:
 
 
 def _add_scaled(layer, ax, ay, scale, n, out, ell, h, a=0, b=None, cubic=False):
-    """out[a:b] += bilinear(layer at (ax + s(p − c), ay + s(q − c))): cone-effect footprint.
+    """out[a:b] += layer read at (ax + s(p − c), ay + s(q − c)), bilinear or cubic: the cone-effect footprint.
 
     Separable: the x interpolation is done once for each window row the footprint touches (about
     s·n + 2 rows, gathered from a view of those rows only, not the window's full width), then each
