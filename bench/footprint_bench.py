@@ -2,7 +2,8 @@
 
 glao-8m's geometry: 80-pixel pupil at 0.1 m, four layers (0, 300, 2000, 10000 m) in windows of 90, 200,
 700 and 1394 pixels (1350″ field), ten science directions on a line to 1350″ (``sum_stacks_many``) and
-five 90 km laser guide stars on a 250″ ring (``path_opd`` with the cone effect), bilinear and cubic.
+five 90 km laser guide stars on a 250″ ring (``path_opd`` with the cone effect), bilinear and cubic, with
+the NumPy twins (what a short run uses) and the compiled kernels (a long run's).
 Each figure is the best of 7 repeats of 100 calls, process CPU time (a shared machine disturbs CPU time
 less than the wall clock). The compile (first use after a change of the kernels' source) is done
 before timing.
@@ -17,7 +18,7 @@ import time
 
 import numpy as np
 
-from aosim.optics.propagation import path_opd, sum_stacks_many
+from aosim.optics.propagation import path_opd, sum_stacks_many, use_compiled_kernels
 from aosim.optics.units import ARCSEC
 
 N, PIXEL_M = 80, 0.1
@@ -45,7 +46,8 @@ def main() -> None:
     many = np.empty((10, N, N), np.float32)
     one = np.empty((N, N), np.float32)
     print(f"load {os.getloadavg()[0]:.1f}; CPU ms per iteration, best of 7 × 100 calls")
-    for interpolation in ("bilinear", "cubic"):
+    for compiled, interpolation in [(c, i) for c in (False, True) for i in ("bilinear", "cubic")]:
+        use_compiled_kernels(compiled)
         stack = [(layers, HEIGHTS, offsets, interpolation)]
         sci = cpu_ms(lambda: sum_stacks_many(stack, PIXEL_M, science, N, many))
         cone = cpu_ms(
@@ -53,7 +55,8 @@ def main() -> None:
                 path_opd(layers, HEIGHTS, offsets, PIXEL_M, d, N, one, 90e3, interpolation=interpolation) for d in lgs
             ]
         )
-        print(f"  {interpolation:<8}  10 science directions {sci:6.3f} ms   5 LGS cone paths {cone:6.3f} ms")
+        kind = "compiled" if compiled else "NumPy"
+        print(f"  {kind:<8} {interpolation:<8}  10 science directions {sci:6.3f} ms   5 LGS cone paths {cone:6.3f} ms")
 
 
 if __name__ == "__main__":

@@ -30,6 +30,9 @@ import tempfile
 import time
 from pathlib import Path
 
+# what a long run uses (aosim.optics.propagation.compiled_for): the compiled layer reads, also for these
+# short runs (AOSIM_COMPILED_KERNELS=0 in the environment measures the NumPy twins)
+os.environ.setdefault("AOSIM_COMPILED_KERNELS", "1")
 ROOT = Path(__file__).resolve().parent.parent
 MANIFEST = ROOT / "compose" / "glao-8m.toml"
 

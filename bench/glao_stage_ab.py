@@ -25,6 +25,9 @@ import sys
 import tempfile
 import time
 
+# what a long run uses (aosim.optics.propagation.compiled_for): the compiled layer reads, also for these
+# short runs (AOSIM_COMPILED_KERNELS=0 in the environment measures the NumPy twins)
+os.environ.setdefault("AOSIM_COMPILED_KERNELS", "1")
 GROUPS = {
     "science": ["science"],
     "lgs (5)": [f"lgs.{i}" for i in range(5)],

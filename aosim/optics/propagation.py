@@ -24,6 +24,7 @@ Conventions
 from __future__ import annotations
 
 import math
+import os
 import threading
 
 import numpy as np
@@ -36,15 +37,78 @@ from aosim.optics.units import ARCSEC
 INTERPOLATIONS = ("bilinear", "cubic")
 
 
-def _kernels():
-    """Return the compiled kernels (aosim.optics.footprint_kernels), imported on first use.
+#: Runs of at least this many loop iterations read their layers with the compiled kernels
+#: (:mod:`aosim.optics.footprint_kernels`, numba); shorter ones with the NumPy twins
+#: (:mod:`aosim.optics.footprint_numpy`), the same bits, which cost more per read and nothing to
+#: start: numba's import and compiler cost a process about a second before its first read (3 s at a
+#: load of 4 on 2 cores), which the compiled reads repay in 100-1500 iterations (glao-8m's cubic reads:
+#: 2.9 ms compiled against 16.7 ms NumPy per iteration; bench/footprint_bench.py).
+COMPILED_FROM_ITERATIONS = 500
+_compiled = False
 
-    Not at import time: numba (and scipy, which it imports) would then load in every process that
-    only validates a manifest or imports a stage class.
+
+def use_compiled_kernels(compiled: bool) -> None:
+    """Read layers with the compiled kernels (True) or their NumPy twins (False), in this process.
+
+    Both give the same bits; the choice is one of speed only.
+
+    Parameters
+    ----------
+    compiled : bool
+        True: :mod:`aosim.optics.footprint_kernels` (numba is imported on the next read).
     """
-    from aosim.optics import footprint_kernels
+    global _compiled
+    _compiled = bool(compiled)
 
-    return footprint_kernels
+
+def compiled_for(iterations: int) -> bool:
+    """Tell whether a run of ``iterations`` loop iterations reads its layers with the compiled kernels.
+
+    ``AOSIM_COMPILED_KERNELS`` = 1 or 0 in the environment decides for every run; otherwise runs of
+    at least :data:`COMPILED_FROM_ITERATIONS` iterations do.
+
+    Parameters
+    ----------
+    iterations : int
+        The run's loop iterations.
+
+    Returns
+    -------
+    bool
+        True for the compiled kernels.
+    """
+    forced = os.environ.get("AOSIM_COMPILED_KERNELS", "").strip().lower()
+    if forced in ("1", "true", "yes", "on"):
+        return True
+    if forced in ("0", "false", "no", "off"):
+        return False
+    return int(iterations) >= COMPILED_FROM_ITERATIONS
+
+
+def prefer_kernels_for(iterations: int) -> None:
+    """Choose this process's layer reads for a run of ``iterations`` (:func:`compiled_for`).
+
+    Parameters
+    ----------
+    iterations : int
+        The run's loop iterations.
+    """
+    use_compiled_kernels(compiled_for(iterations))
+
+
+def _kernels():
+    """Return the module whose loops read the layers: the compiled kernels or their NumPy twins.
+
+    Imported on first use: numba (and scipy, which it imports) would otherwise load in every process
+    that only validates a manifest or imports a stage class.
+    """
+    if _compiled:
+        from aosim.optics import footprint_kernels
+
+        return footprint_kernels
+    from aosim.optics import footprint_numpy
+
+    return footprint_numpy
 
 
 class FootprintError(ParamError, ValueError):

@@ -52,7 +52,6 @@ PRELOAD = [
     "aosim.runtime.scheduler",
     "aosim.control.queryables",
     "aosim.compose.plan",
-    "aosim.optics.footprint_kernels",
 ]
 # after its import, a module's function that loads what its first call would (numba's compiler and the
 # compiled kernels: about a second per process otherwise)
@@ -94,13 +93,18 @@ def modules_for(manifest, processes: list[str]) -> list[str]:
     Returns
     -------
     list of str
-        :data:`PRELOAD` and the modules of the shipped stages (``aosim.*``) of ``processes``.
+        :data:`PRELOAD`, the compiled kernels for a run that reads layers with them
+        (:func:`aosim.optics.propagation.compiled_for`), and the modules of the shipped stages
+        (``aosim.*``) of ``processes``.
     """
     local = {s for p in processes for s in manifest.processes[p]}
     stages = sorted(
         {s.cls.__module__ for s in manifest.services if s.name in local and s.cls.__module__.startswith("aosim.")}
     )
-    return PRELOAD + [m for m in stages if m not in PRELOAD]
+    from aosim.optics.propagation import compiled_for  # numpy only: the kernels are imported by the zygote
+
+    kernels = ["aosim.optics.footprint_kernels"] if compiled_for(manifest.run.iterations) else []
+    return PRELOAD + kernels + [m for m in stages if m not in PRELOAD]
 
 
 # ------------------------------------------------------------------ the launcher's side

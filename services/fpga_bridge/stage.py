@@ -25,6 +25,7 @@ import numpy as np
 
 from aosim.errors import AosimError, ParamError
 from aosim.optics import shack_hartmann_sensor as sh
+from aosim.optics.propagation import prefer_kernels_for
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
 from aosim.compose.params import param
 from aosim.stage import Stage
@@ -194,6 +195,7 @@ class FPGABridgeWFS(Stage):
         return sh.port_specs(params, input_specs, f"{cls.__module__}.{cls.__qualname__}", key_variant=variant)
 
     def setup(self, ctx):
+        prefer_kernels_for(self.run.iterations)  # compiled layer reads for a long run
         p = self.params
         self.client = None
         self.parts = ShackHartmannParts(p, self.run.dt_s)

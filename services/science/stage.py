@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from aosim.errors import ParamError
-from aosim.optics.propagation import check_footprint, stack_of, sum_stacks_many
+from aosim.optics.propagation import check_footprint, prefer_kernels_for, stack_of, sum_stacks_many
 from aosim.optics.pupil import make_pupil
 from aosim.optics.units import ARCSEC
 from aosim.ports import ImageMeta, StrehlMeta
@@ -207,6 +207,7 @@ class ScienceCamera(Stage):
         return np.concatenate([f.array for f in parts])  # (T, N, N) PSFs and (T,) Strehls, target order
 
     def setup(self, ctx):
+        prefer_kernels_for(self.run.iterations)  # compiled layer reads for a long run
         if self.shard is not None:  # this member's targets only: its PSFs, FITS files and summary entries
             self.params = _targets_of(self.params, self.shard)
         p = self.params

@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from aosim.optics import shack_hartmann_sensor as sh
+from aosim.optics.propagation import prefer_kernels_for
 from aosim.optics.shack_hartmann_sensor import ShackHartmannParams, ShackHartmannParts
 from aosim.ports import ImageMeta
 from aosim.stage import InputFrame, Output, PortSpec, Stage
@@ -79,6 +80,7 @@ class ShackHartmannWFS(Stage):
         return np.concatenate([h[0] for h in halves] + [h[1] for h in halves])
 
     def setup(self, ctx):
+        prefer_kernels_for(self.run.iterations)  # compiled layer reads for a long run
         rows = None if self.shard is None else sh.shard_rows(self.params, self.shard.count)[self.shard.index]
         self.parts = ShackHartmannParts(self.params, self.run.dt_s, rows=rows)
         self.sensor = self.parts.sensor

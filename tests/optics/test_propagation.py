@@ -7,9 +7,18 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from aosim.optics import propagation
 from aosim.optics.propagation import FootprintError, path_opd, sum_stacks, sum_stacks_many
 
 PS = 0.25  # m / pixel
+
+
+@pytest.fixture(autouse=True, params=["numpy", "compiled"])
+def kernels(request):
+    """Every test here runs with the NumPy twins and with the compiled kernels (the same bits)."""
+    propagation.use_compiled_kernels(request.param == "compiled")
+    yield request.param
+    propagation.use_compiled_kernels(False)
 
 
 def _ramp(m, a=3.0, b=5.0, c=7.0):
@@ -326,3 +335,33 @@ def test_cubic_read_needs_its_wider_support_and_names_it():
         path_opd(layer[None], [0.0], [(0.5, 0.5)], PS, [0.0, 0.0], n, interpolation="cubic")
     with pytest.raises(ValueError, match="interpolation must be one of"):
         path_opd(layer[None], [0.0], [(0.5, 0.5)], PS, [0.0, 0.0], n, interpolation="nearest")
+
+
+@pytest.mark.parametrize("interpolation", ["bilinear", "cubic"])
+def test_numpy_twins_give_the_compiled_kernels_bits(interpolation, kernels):
+    # a run reads its layers with either (aosim.optics.propagation.compiled_for): the same bits for
+    # stars, laser guide stars, bands of rows and many directions, whole-pixel and sub-pixel offsets
+    if kernels == "compiled":
+        pytest.skip("compares both: once is enough")
+    rng = np.random.default_rng(21)
+    for trial in range(40):
+        L, n = int(rng.integers(1, 4)), int(rng.integers(4, 30))
+        layers = [rng.standard_normal((n + 40, n + 40)).astype(np.float32) for _ in range(L)]
+        h = np.sort(rng.uniform(0, 12000, L))
+        offs = rng.random((L, 2))
+        if trial % 4 == 0:
+            offs[0] = [0.0, rng.random()]
+        H = np.inf if trial % 2 else 90e3
+        rows = None if trial % 3 else (int(rng.integers(0, n // 2)), int(rng.integers(n // 2, n + 1)))
+        theta = rng.uniform(-1.5, 1.5, 2) * PS / max(h[-1], 1.0)
+        dirs = [theta, -theta, np.zeros(2)]
+        got = {}
+        for mode in (False, True):
+            propagation.use_compiled_kernels(mode)
+            one = path_opd(layers, h, offs, PS, theta, n, source_altitude_m=H, rows=rows, interpolation=interpolation)
+            many = sum_stacks_many(
+                [(layers, h, offs, interpolation)], PS, dirs, n, np.empty((3, n, n), np.float32), source_altitude_m=H
+            )
+            got[mode] = (one.copy(), many.copy())
+        for a, b in zip(got[False], got[True]):
+            np.testing.assert_array_equal(a.view(np.uint32), b.view(np.uint32))
