@@ -47,7 +47,8 @@ class Interrupt:
     Parameters
     ----------
     on_signal : callable, optional
-        Called with no argument on each signal.
+        Called with no argument on each signal; an Interrupt nested in another has its on_signal
+        called by the outer one (which holds the signal handlers).
     """
 
     _current: Interrupt | None = None
@@ -59,12 +60,15 @@ class Interrupt:
         self._raise = False
         self._old: dict = {}
         self._outer: Interrupt | None = None
+        self._inner_calls: list = []  # on_signal of the Interrupts nested in this one
 
     def __enter__(self) -> Interrupt:
         outer = Interrupt._current
         if outer is not None:
             self._outer = outer
             self.event = outer.event  # one stop request per process
+            if self.on_signal is not None:
+                outer._inner_calls.append(self.on_signal)
             return self
         if threading.current_thread() is threading.main_thread():
             for sig in SIGNALS:
@@ -74,6 +78,8 @@ class Interrupt:
 
     def __exit__(self, *exc) -> None:
         if self._outer is not None:
+            if self.on_signal in self._outer._inner_calls:
+                self._outer._inner_calls.remove(self.on_signal)
             return
         for sig, old in self._old.items():
             signal.signal(sig, old)
@@ -85,6 +91,8 @@ class Interrupt:
         self.event.set()
         if self.on_signal is not None:
             self.on_signal()
+        for call in list(self._inner_calls):
+            call()
         if self._raise:
             self._raise = False  # once: the clean-up after it must not be cut short too
             raise Interrupted(signum)

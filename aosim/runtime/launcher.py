@@ -341,7 +341,9 @@ def _run_single(
     bar = Progress(manifest.run.name, plan.total_iterations, enabled=progress, calibration=plan.calibration)
     t_start = time.perf_counter()
     status, error, results = "completed", None, {}
-    with Interrupt() as intr:
+    # a signal asks the runner to stop at once, not only after the next iteration: a held (paused) run
+    # finishes no iteration, and must still stop on Ctrl-C
+    with Interrupt(on_signal=runner.request_stop) as intr:
         times = _LoopTimes(runner, plan, bar, intr.event)
         try:
             try:
