@@ -8,22 +8,9 @@ and never imports numba (:func:`aosim.optics.propagation.prefer_kernels_for`).
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 
-_scratch = threading.local()
-
-
-def _tmp(shape: tuple[int, ...]) -> np.ndarray:
-    """Return a float32 work array of ``shape``, allocated once per thread and shape."""
-    store = getattr(_scratch, "buffers", None)
-    if store is None:
-        store = _scratch.buffers = {}
-    buf = store.get(shape)
-    if buf is None:
-        buf = store[shape] = np.empty(shape, dtype=np.float32)
-    return buf
+from aosim.optics.propagation import _scratch_buffer  # the per-thread work arrays the propagation keeps
 
 
 def add_shifted_bilinear(layer, ix, iy, weights, out, a, b):
@@ -52,7 +39,7 @@ def add_shifted_bilinear(layer, ix, iy, weights, out, a, b):
         if w == 1.0:
             out[a:b] += block
         else:  # into a kept work array: a star's read allocates nothing per call
-            tmp = _tmp(block.shape)
+            tmp = _scratch_buffer(block.shape, "twin")
             np.multiply(block, w, out=tmp)
             out[a:b] += tmp
 
