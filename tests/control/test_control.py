@@ -128,8 +128,16 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
     if not multi:
         assert queries == len(got)
         return
-    # the subscription starts with the first call; pushes follow within ~0.1 s plus Zenoh's discovery
-    assert queries <= 5, f"{queries} of {len(got)} polls were queries"
+    # the subscription starts with the first call; pushes follow within ~0.1 s plus Zenoh's discovery.
+    # A push that a loaded machine delays past STATUS_FRESH_S makes that poll a query (by design), so
+    # poll on until 20 polls were answered by pushes, and ask that pushes answered most polls: a client
+    # that ignored the pushes would query every time and fail both
+    deadline = time.monotonic() + HANG_GUARD_S
+    while len(got) - queries < 20:
+        assert time.monotonic() < deadline and proc.poll() is None, f"{queries} of {len(got)} polls were queries"
+        more_queries, more = poll(10)
+        queries, got = queries + more_queries, got + more
+    assert queries <= len(got) // 2, f"{queries} of {len(got)} polls were queries"
     # a pause is never answered by a status from before it: the first call after it asks the run
     at = sim.pause()
     q0 = sim.status_queries
@@ -162,11 +170,15 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
             time.sleep(0.01)
             assert sorted(st["process"] for st in other.status()) == expected
         assert other.malformed_pushes >= 1
-        q0 = other.status_queries
-        for _ in range(10):
+        # pushes serve the client again once the junk stops: poll until five polls were not queries
+        q0, polls = other.status_queries, 0
+        deadline = time.monotonic() + HANG_GUARD_S
+        while polls - (other.status_queries - q0) < 5:
+            assert time.monotonic() < deadline and proc.poll() is None, "pushes never served the client again"
             other.status()
+            polls += 1
             time.sleep(0.1)
-        assert other.status_queries - q0 <= 3, "pushes serve the client again once the junk stops"
+        assert other.status_queries - q0 <= polls // 2, f"{other.status_queries - q0} of {polls} polls were queries"
 
 
 def test_exec_needs_a_fresh_authenticator(live_run):
