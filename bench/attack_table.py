@@ -7,8 +7,8 @@ final and error events, a well-formed slopes frame, five stamps at k0 = 10⁸, a
 hold state, and a forged ready token. After each, it checks on the run itself (iterations still
 advancing, nothing held, gain unchanged, final summary consistent with the FITS). Then the inputs
 of item 3 through `check_manifest` and the control answers of item 6, with the time an error reply
-takes against a success. Faults (item 4), resume (item 5) and tests under load (item 7) are listed as
-not done on this branch.
+takes against a success. Faults (item 4) and resume (item 5) are listed with the tests that exercise
+them with real processes (tests/runtime/test_faults.py, test_checkpoint.py).
 
 Run: .venv/bin/python bench/attack_table.py           (as root for the other-Unix-user rows)
 """
@@ -305,14 +305,21 @@ def main() -> int:
         stop_process(proc)
     ambiguous()
     inputs()
-    for what in (
-        "killing the launcher leaves no summary.json and a stale registration",
-        "a SIGSTOPped worker reported as vanished",
-        "SIGTERM ignored during a long set-up",
-        "Ctrl-C during start-up ends failed/1, not stopped/130",
+    # items 4 and 5 are faults of whole runs (kills, stops, resumes): their own tests exercise them with
+    # real processes, and this table names those tests rather than repeating them
+    for what, test in (
+        (
+            "killing the launcher (kill -9)",
+            "test_faults.py::test_the_launcher_killed_leaves_outputs_a_partial_summary_and_no_registration",
+        ),
+        ("a SIGSTOPped worker", "test_faults.py::test_a_stopped_worker_is_named_not_responding_by_the_stall_watchdog"),
+        ("SIGINT/SIGTERM during a long set-up", "test_faults.py::test_a_signal_during_a_long_setup_stops_at_once"),
+        (
+            "resume a killed run (`aosim up --resume`)",
+            "test_checkpoint.py::test_default_placement_launcher_killed_then_resumed_is_bit_identical",
+        ),
     ):
-        row(what, "not yet", "item 4: in the runner being refactored (issue #18), left for it")
-    row("resume a killed run (`aosim up --resume`)", "not yet", "item 5: left with item 4")
+        row(what, "tested", f"tests/runtime/{test} (and its neighbours)")
     participant_forgeries(reg, out)
     print("\n| attack or fault | outcome | how |\n|---|---|---|")
     for attack, outcome, how in rows:
