@@ -185,6 +185,30 @@ def _cmd_ps(args) -> int:
     return 0
 
 
+def _certificates_for(args, path):
+    """``aosim credential FILE --isolation MANIFEST``: a CA and every participant's certificate, beside FILE."""
+    from aosim.control.registry import CLIENT_CN, certificates_beside
+    from aosim.transport.pki import make_run_pki
+    from aosim.transport.session_plan import listen_address, participant_hosts
+
+    manifest = check_manifest(args.isolation, args.set, args.allow_implausible)
+    if not manifest.bus.isolate_participants:
+        raise AosimError(
+            f"{args.isolation}: bus.isolate_participants is false: these certificates are for a run "
+            f"that isolates its participants (add --set bus.isolate_participants=true)"
+        )
+    folder = certificates_beside(path)
+    if folder.exists():
+        raise AosimError(f"{folder}: exists already; a run's certificates are never overwritten")
+    members = participant_hosts(manifest)
+    addresses = {name: listen_address(manifest, host) for name, host in members}
+    make_run_pki(folder, [*addresses, CLIENT_CN], {**addresses, CLIENT_CN: next(iter(addresses.values()))})
+    hosts: dict[str, list[str]] = {}
+    for name, host in members:
+        hosts.setdefault(host, []).append(name)
+    return folder, hosts
+
+
 def _cmd_credential(args) -> int:
     from pathlib import Path
 
@@ -193,11 +217,19 @@ def _cmd_credential(args) -> int:
     path = Path(args.file)
     if path.exists():
         raise AosimError(f"{path}: exists already; a credential file is never overwritten")
+    made = _certificates_for(args, path) if args.isolation else None
     save_credential(path, Credential.new())
     print(
         f"new run credential in {path} (owner-only); give it to `aosim up --credential` on every host "
         f"and to remote clients (AOSIM_CREDENTIAL)"
     )
+    if made:
+        folder, hosts = made
+        print(
+            f"the run's certificates in {folder}/ (owner-only): copy it beside {path.name} to every host; "
+            f"a host needs ca.pem, aosim.client.pem/.key and its own participants' .pem/.key "
+            f"({'; '.join(h + ': ' + ', '.join(names) for h, names in hosts.items())})"
+        )
     return 0
 
 
@@ -518,6 +550,15 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.set_defaults(func=_cmd_ctl)
     cr = sub.add_parser("credential", help="make a new run credential file (owner-only) for `aosim up --credential`")
     cr.add_argument("file")
+    cr.add_argument(
+        "--isolation",
+        metavar="MANIFEST",
+        default=None,
+        help="also make the certificates of a run of MANIFEST with bus.isolate_participants across hosts "
+        "(a CA and one per participant, in FILE's name + .pki/)",
+    )
+    cr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="with --isolation: as for aosim up")
+    cr.add_argument("--allow-implausible", action="store_true", help="with --isolation: as for aosim check")
     cr.set_defaults(func=_cmd_credential)
     v = sub.add_parser(
         "view",

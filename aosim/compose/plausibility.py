@@ -279,7 +279,10 @@ def _check_tls(file, manifest) -> None:
 
 
 def _check_isolation(file, manifest) -> None:
-    """``bus.isolate_participants`` makes its own certificates for one host's authenticated run."""
+    """``bus.isolate_participants`` builds on the credential and brings its own certificates (not bus.tls's).
+
+    Across hosts the certificates come from ``aosim credential FILE --isolation``: the launcher checks them.
+    """
     b = manifest.bus
     if not b.isolate_participants:
         return
@@ -291,8 +294,6 @@ def _check_isolation(file, manifest) -> None:
             "bus.isolate_participants",
             "bus.tls = false: isolation makes the run's own certificates, one per participant",
         )
-    if len({s.host for s in manifest.services}) > 1:
-        raise ManifestError(file, "bus.isolate_participants", "services on one host (not yet across hosts)")
 
 
 def _check_wavelength(file, key, v, allow):

@@ -116,17 +116,20 @@ TRUST_FILES = (".participant.json", ".client.json", ".users")
 PKI_SUFFIX = ".pki"  # bus.isolate_participants: a folder (0700) of the run's certificates
 
 
-def create_isolation(run_id: str, host: str, owners: dict, address: str) -> dict:
-    """Make the certificates and the access control of ``bus.isolate_participants`` on this host.
+def create_isolation(run_id: str, host: str, owners: dict, local: dict[str, str], given: Path | None = None) -> dict:
+    """Make (or take) the certificates and the access control of ``bus.isolate_participants`` on this host.
 
     Parameters
     ----------
     run_id, host : str
         The run and this host: the files go to ``<registry>/<run_id>.<host>.pki/`` (mode 0700).
     owners : dict of str to aosim.transport.trust.Owned
-        Participant name -> the keys it owns (``session_plan.ownership``).
-    address : str
-        The IP address the participants listen on (named in every certificate).
+        Every participant's name (on every host) -> the keys it owns (``session_plan.ownership``).
+    local : dict of str to str
+        This host's participants -> the address each listens on (named in its certificate).
+    given : pathlib.Path or None, optional
+        Certificates made ahead of the run (:func:`given_certificates`): checked, and this host's
+        copied in. None: a new CA and certificates, made here (a run on one host).
 
     Returns
     -------
@@ -134,15 +137,65 @@ def create_isolation(run_id: str, host: str, owners: dict, address: str) -> dict
         ``{"dir": folder, "acl": acl.json}``: what a participant needs to find its own files
         (:func:`participant_session_trust`); the files themselves are 0600. A client's
         certificate is ``aosim.client.pem``/``.key`` there (:func:`client_tls`).
+
+    Raises
+    ------
+    AosimError
+        When a given certificate this host needs is missing or wrong (pki.check_certificates).
     """
-    from aosim.transport.pki import make_run_pki
+    from aosim.transport.pki import check_certificates, make_run_pki
     from aosim.transport.trust import isolation_acl, write_private
 
     folder = runtime_dir() / f"{run_id}.{host}{PKI_SUFFIX}"
-    make_run_pki(folder, [*owners, CLIENT_CN], address)
+    if given is None:
+        make_run_pki(folder, [*local, CLIENT_CN], {**local, CLIENT_CN: next(iter(local.values()))})
+    else:
+        check_certificates(given, {**local, CLIENT_CN: ""})
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(folder, 0o700)
+        names = ["ca.pem"] + [f"{n}.{ext}" for n in [*local, CLIENT_CN] for ext in ("pem", "key")]
+        for name in names:
+            write_private(folder / name, (given / name).read_text())
     acl = isolation_acl(run_id, owners, CLIENT_CN)
     write_private(folder / "acl.json", json.dumps(acl, indent=1) + "\n")
     return {"dir": str(folder), "acl": str(folder / "acl.json")}
+
+
+def given_certificates(credential: str | Path | None) -> Path | None:
+    """Return the folder of certificates made beside a credential file, if there is one.
+
+    Parameters
+    ----------
+    credential : str or pathlib.Path or None
+        A credential file (``aosim up --credential``).
+
+    Returns
+    -------
+    pathlib.Path or None
+        ``<credential without its suffix>.pki`` (``aosim credential FILE --isolation MANIFEST``
+        makes it) when that folder exists; None otherwise.
+    """
+    if not credential:
+        return None
+    folder = certificates_beside(credential)
+    return folder if folder.is_dir() else None
+
+
+def certificates_beside(credential: str | Path) -> Path:
+    """Return where ``aosim credential FILE --isolation`` puts the run's certificates.
+
+    Parameters
+    ----------
+    credential : str or pathlib.Path
+        The credential file.
+
+    Returns
+    -------
+    pathlib.Path
+        ``FILE`` without its suffix, + ``.pki`` (``cred.json`` -> ``cred.pki``), beside it.
+    """
+    path = Path(credential)
+    return path.with_name(path.stem + PKI_SUFFIX)
 
 
 # the common name of a run's client certificate (bus.isolate_participants): no participant can have
@@ -239,7 +292,9 @@ def _isolation_acl(isolation: dict) -> dict:
 def client_session_trust(run: str, info: dict | None = None, credential: str | Path | None = None) -> Trust | None:
     """Return a client's Trust.
 
-    TLS files for the client come from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``.
+    TLS files for the client come from the run's registration on this host (``bus.isolate_participants``),
+    else from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``, else from the certificates made
+    beside the credential file (``aosim credential FILE --isolation``: its client certificate).
 
     Parameters
     ----------
@@ -274,7 +329,11 @@ def client_session_trust(run: str, info: dict | None = None, credential: str | P
     isolation = info.get("isolation") if info is not None else None
     if isolation:  # the run's client certificate, and its rules: a client too believes only each key's owner
         return client_trust(load_credential(path), client_tls(isolation), _isolation_acl(isolation))
-    return client_trust(load_credential(path), tls_from_env())
+    tls = tls_from_env()
+    beside = given_certificates(path)
+    if tls is None and beside is not None:  # certificates made with the credential (aosim credential --isolation)
+        tls = Tls(str(beside / "ca.pem"), str(beside / f"{CLIENT_CN}.pem"), str(beside / f"{CLIENT_CN}.key"))
+    return client_trust(load_credential(path), tls)
 
 
 def _alive(pid: int) -> bool:

@@ -34,7 +34,9 @@ from aosim.compose.plan import Plan, compile_plan
 from aosim.control.queryables import answer, attach_control, pack
 from aosim.compose.plausibility import check_run
 from aosim.control.registry import (
+    certificates_beside,
     create_isolation,
+    given_certificates,
     create_trust,
     participant_session_trust,
     register,
@@ -55,7 +57,14 @@ from aosim.transport import keys
 from aosim.transport.bus import Bus, free_ports, unpack_msg
 from aosim.transport.lane import remove_segments, segment_name
 from aosim.transport.member import Member
-from aosim.transport.session_plan import host_tls, ownership, plan as session_plan, this_host, used_hosts
+from aosim.transport.session_plan import (
+    host_tls,
+    listen_address,
+    ownership,
+    plan as session_plan,
+    this_host,
+    used_hosts,
+)
 
 GRACE_S = 10.0
 STAMPS_RING = 1 << 12  # stamp batches held between two reads (~80 s of scao-8m's five processes)
@@ -224,6 +233,19 @@ def _launch(
             f"{manifest.path}: bus.auth: services span hosts, so every host's launcher needs the "
             f"same credential: pass --credential FILE (make one with `aosim credential FILE`)"
         )
+    if (
+        manifest.bus.isolate_participants
+        and credential is not None
+        and len(used_hosts(manifest)) > 1
+        and not single_process
+        and given_certificates(credential) is None
+    ):
+        raise AosimError(
+            f"{manifest.path}: bus.isolate_participants: services span hosts, so the run's certificates "
+            f"are made once for all hosts, beside the credential ({certificates_beside(credential)} is "
+            f"missing): make them with `aosim credential FILE --isolation MANIFEST` (the same --set as "
+            f"the run) and copy FILE and its .pki folder to every host"
+        )
     if single_process:
         return _run_single(manifest, plan, run_id, out_dir, progress, log, attach, credential, point)
     if not attach:
@@ -238,11 +260,17 @@ def _trust_files(manifest, run_id, host, credential) -> dict | None:
     return create_trust(run_id, host, credential) if manifest.bus.auth else None
 
 
-def _isolation(manifest, run_id, host, participants) -> dict | None:
-    """``bus.isolate_participants``: the run's certificates and access control (registry.create_isolation)."""
+def _isolation(manifest, run_id, host, participants, credential) -> dict | None:
+    """``bus.isolate_participants``: the run's certificates and access control (registry.create_isolation).
+
+    Certificates made beside the credential (``aosim credential FILE --isolation``) are used when
+    they are there (across hosts they must be: _launch checks); otherwise this launcher makes them.
+    """
     if not manifest.bus.isolate_participants:
         return None
-    return create_isolation(run_id, host, ownership(manifest, participants), manifest.bus.listen_address)
+    local = {p.name: listen_address(manifest, host) for p in participants if p.host == host}
+    given = given_certificates(credential)
+    return create_isolation(run_id, host, ownership(manifest, participants), local, given)
 
 
 def _trust_registration(files: dict | None) -> dict:
@@ -918,7 +946,7 @@ def _run_distributed(
     trust_files = _trust_files(manifest, run_id, host, credential)
     tls = host_tls(manifest, host)
     try:
-        isolation = _isolation(manifest, run_id, host, participants)
+        isolation = _isolation(manifest, run_id, host, participants, credential)
         member = Member(
             run_id,
             f"launcher-{host}",

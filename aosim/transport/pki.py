@@ -1,10 +1,12 @@
-"""A run's own certificates: a fresh CA and one certificate per participant, made at launch.
+"""A run's own certificates: a fresh CA and one certificate per participant.
 
 With ``[bus] isolate_participants`` every link of the run is mutual TLS and each participant presents
 a certificate whose common name (CN) is its participant name, so that Zenoh access control can tell
-participants apart on every link (trust.py, docs/security.md). The CA exists only while this module
-signs: its private key is never written anywhere, so no certificate can be added to a run once it
-has started. Made with the ``cryptography`` package (EC P-256, SHA-256).
+participants apart on every link (trust.py, docs/security.md). On one host they are made at launch;
+for a run across hosts ahead of it, beside the run's credential (``aosim credential FILE --isolation
+MANIFEST``), and every host's launcher checks the ones it needs (:func:`check_certificates`). The CA
+exists only while this module signs: its private key is never written anywhere, so no certificate
+can be added to a run once they are made. Made with the ``cryptography`` package (EC P-256, SHA-256).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import ipaddress
 import os
 from pathlib import Path
 
+from aosim.errors import AosimError
 from aosim.transport.trust import write_private
 
 VALID_DAYS = 365  # a run may last long; the CA's key is gone after launch, so this bounds nothing else
@@ -27,7 +30,7 @@ def _key_pem(key) -> str:
     ).decode()
 
 
-def make_run_pki(folder: Path, names: list[str], address: str) -> dict[str, tuple[str, str]]:
+def make_run_pki(folder: Path, names: list[str], address: str | dict[str, str]) -> dict[str, tuple[str, str]]:
     """Make a CA and one certificate per name in ``folder``.
 
     Parameters
@@ -37,9 +40,10 @@ def make_run_pki(folder: Path, names: list[str], address: str) -> dict[str, tupl
         and ``<name>.key`` (private key, mode 0600).
     names : list of str
         Common names of the certificates (participant names, and the client's).
-    address : str
-        The IP address (or host name) every participant listens on: each certificate names it
-        (subjectAltName), since Zenoh checks the name of the peer it connects to.
+    address : str or dict of str to str
+        The IP address (or host name) every participant listens on, or one per name (participants
+        on several hosts): each certificate names it (subjectAltName), since Zenoh checks the name of
+        the peer it connects to.
 
     Returns
     -------
@@ -86,12 +90,13 @@ def make_run_pki(folder: Path, names: list[str], address: str) -> dict[str, tupl
     )
     write_private(folder / "ca.pem", ca.public_bytes(serialization.Encoding.PEM).decode())
     out = {"ca": (str(folder / "ca.pem"), "")}
-    try:
-        named: x509.GeneralName = x509.IPAddress(ipaddress.ip_address(address))
-    except ValueError:  # a host name rather than an address
-        named = x509.DNSName(address)
-    san = x509.SubjectAlternativeName([named] + ([x509.DNSName("localhost")] if address != "localhost" else []))
     for name in names:
+        at = address if isinstance(address, str) else address[name]
+        try:
+            named: x509.GeneralName = x509.IPAddress(ipaddress.ip_address(at))
+        except ValueError:  # a host name rather than an address
+            named = x509.DNSName(at)
+        san = x509.SubjectAlternativeName([named] + ([x509.DNSName("localhost")] if at != "localhost" else []))
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (
             x509.CertificateBuilder()
@@ -114,3 +119,66 @@ def make_run_pki(folder: Path, names: list[str], address: str) -> dict[str, tupl
         write_private(folder / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM).decode())
         out[name] = (str(folder / f"{name}.pem"), str(folder / f"{name}.key"))
     return out
+
+
+def check_certificates(folder: Path, wanted: dict[str, str]) -> None:
+    """Check that ``folder`` holds a certificate of its ``ca.pem`` for each wanted name and address.
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        Certificates made by :func:`make_run_pki` (and copied to this host).
+    wanted : dict of str to str
+        Common name -> the address its certificate must name (subjectAltName); ``""``: any.
+
+    Raises
+    ------
+    AosimError
+        Naming the first file that is missing, unreadable, not signed by ``ca.pem``, of another
+        common name or not naming its address.
+    """
+    from cryptography import x509
+    from cryptography.exceptions import InvalidSignature
+
+    folder = Path(folder)
+
+    def read(path: Path) -> bytes:
+        try:
+            return path.read_bytes()
+        except OSError as exc:
+            raise AosimError(f"{path}: {exc.strerror or exc}: {HOW_TO_MAKE}") from None
+
+    try:
+        ca = x509.load_pem_x509_certificate(read(folder / "ca.pem"))
+    except ValueError:
+        raise AosimError(f"{folder / 'ca.pem'}: not a PEM certificate: {HOW_TO_MAKE}") from None
+    for name, at in wanted.items():
+        path = folder / f"{name}.pem"
+        read(folder / f"{name}.key")
+        pem = read(path)
+        try:
+            cert = x509.load_pem_x509_certificate(pem)
+            cert.verify_directly_issued_by(ca)
+        except (ValueError, TypeError, InvalidSignature) as exc:
+            why = "not signed by the CA in ca.pem" if isinstance(exc, InvalidSignature) else str(exc)
+            raise AosimError(f"{path}: {why}: {HOW_TO_MAKE}") from None
+        cn = [a.value for a in cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)]
+        if cn != [name]:
+            raise AosimError(f"{path}: a certificate for {name!r}, got one for {cn}: {HOW_TO_MAKE}")
+        if at:
+            try:
+                san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+            except x509.ExtensionNotFound:
+                san = x509.SubjectAlternativeName([])
+            names = [str(v) for v in san.get_values_for_type(x509.IPAddress)] + san.get_values_for_type(x509.DNSName)
+            if at not in names:
+                raise AosimError(
+                    f"{path}: a certificate naming {at} (where {name} listens), got one naming {names}: {HOW_TO_MAKE}"
+                )
+
+
+# what every refusal of check_certificates ends with
+HOW_TO_MAKE = (
+    "make the run's certificates with `aosim credential FILE --isolation MANIFEST` (the same --set as the "
+    "run) and copy FILE and its .pki folder to every host"
+)

@@ -67,9 +67,7 @@ def plan(manifest, ports: list[int] | None = None) -> list[Participant]:
     list of Participant
         One per used host's launcher and per process group; each connects to those before it.
     """
-    hosts = used_hosts(manifest)
-    names = [(f"launcher-{h}", h) for h in hosts]
-    names += [(p, manifest.process_host(p)) for p in manifest.processes]
+    names = participant_hosts(manifest)
     if ports is None:
         if manifest.bus.port_base:
             ports = [manifest.bus.port_base + i for i in range(len(names))]
@@ -78,9 +76,43 @@ def plan(manifest, ports: list[int] | None = None) -> list[Participant]:
     out = []
     scheme = "tls" if manifest.bus.tls or manifest.bus.isolate_participants else "tcp"
     for (name, host), port in zip(names, ports):
-        address = manifest.hosts[host].address if len(hosts) > 1 else manifest.bus.listen_address
-        out.append(Participant(name, host, f"{scheme}/{address}:{port}"))
+        out.append(Participant(name, host, f"{scheme}/{listen_address(manifest, host)}:{port}"))
     return out
+
+
+def participant_hosts(manifest) -> list[tuple[str, str]]:
+    """Return every participant's name and host, in connection order (no ports drawn).
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+
+    Returns
+    -------
+    list of (str, str)
+        ``(name, host)``: each used host's launcher, then each process group.
+    """
+    names = [(f"launcher-{h}", h) for h in used_hosts(manifest)]
+    return names + [(p, manifest.process_host(p)) for p in manifest.processes]
+
+
+def listen_address(manifest, host: str) -> str:
+    """Return the address the participants of ``host`` listen on.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        The validated manifest.
+    host : str
+        A used host.
+
+    Returns
+    -------
+    str
+        The host's ``address`` when services span hosts, else ``bus.listen_address``.
+    """
+    return manifest.hosts[host].address if len(used_hosts(manifest)) > 1 else manifest.bus.listen_address
 
 
 def host_tls(manifest, host: str) -> Tls | None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
 import stat
 import subprocess
 import sys
@@ -98,26 +99,35 @@ def _participant_attacker(run_id: str, info: dict, registry: Path, as_process: s
     wfs, puts the forgeries, then queries every process's ``ctl/_run`` over the same links: each reply
     comes after that process has handled (or Zenoh has dropped) what came before it on the link.
     Returns how many processes replied."""
-    import zenoh
-
-    from aosim.transport.bus import zenoh_config
-    from aosim.transport.trust import PARTICIPANT_USER, Tls, Trust, load_credential
+    from aosim.transport.trust import Tls, load_credential
 
     cred = load_credential(registry / f"{run_id}.local.participant.json")
     tls = None
     if as_process is not None:
         d = Path(info["isolation"]["dir"])
         tls = Tls(str(d / "ca.pem"), str(d / f"{as_process}.pem"), str(d / f"{as_process}.key"))
-    trust = Trust(PARTICIPANT_USER, cred.participant_password, tls=tls)
-    endpoints = info["endpoints"]
+    return forge_as_participant(run_id, info["endpoints"], cred.participant_password, tls, as_process == "recon")
+
+
+def forge_as_participant(run_id: str, endpoints: list[str], password: str, tls, claims: bool) -> int:
+    """The attack of :func:`_participant_attacker` from its parts (also run in a network namespace by
+    the two-host test): the participant ``password``, ``tls`` (a Tls of one participant's certificate,
+    or None), and with ``claims`` recon's claims on its own keys as well. Returns how many processes
+    replied to the fence."""
+    import zenoh
+
+    from aosim.transport.bus import zenoh_config
+    from aosim.transport.trust import PARTICIPANT_USER, Trust
+
+    trust = Trust(PARTICIPANT_USER, password, tls=tls)
     session = zenoh.open(zenoh_config([], endpoints, shm=False, trust=trust))
     try:
-        deadline = time.monotonic() + 300  # a hang guard: the links normally come in well under a second
+        deadline = time.monotonic() + HANG_GUARD_S  # a hang guard: the links normally come in well under a second
         while len(list(session.info.peers_zid())) < len(endpoints):
             assert time.monotonic() < deadline, "the participant credential holder never linked"
             time.sleep(0.05)
         tok = session.liveliness().declare_token(f"aosim/{run_id}/ready/wfs/0123456789abcdef")
-        for key, payload in _forgeries(run_id) + (_claims() if as_process == "recon" else []):
+        for key, payload in _forgeries(run_id) + (_claims() if claims else []):
             session.put(f"aosim/{run_id}/{key}", payload)
         replies = list(
             session.get(
@@ -252,6 +262,212 @@ def test_certificates_are_owner_only_and_workers_get_paths(tmp_path, registry):
         if sim is not None:
             sim.close()
         stop_process(proc)
+
+
+# a run of ctl.toml across two hosts: the sensing half on a, the rest on b
+TWO_HOSTS = {"atmos": "a", "wfs": "a", "recon": "b", "dm": "b", "science": "b"}
+HOST_PARTICIPANTS = {"a": ["launcher-a", "atmos", "wfs"], "b": ["launcher-b", "recon", "dm", "science"]}
+
+
+def _two_host_sets(addr_a: str, addr_b: str, port_base: int = 7641) -> list[str]:
+    sets = [f"hosts.a.address={addr_a}", f"hosts.b.address={addr_b}", ISOLATE, "bus.shm=false"]
+    sets += [f"bus.port_base={port_base}"]
+    return sets + [f"{svc}.host={host}" for svc, host in TWO_HOSTS.items()]
+
+
+def _as_args(sets: list[str]) -> list[str]:
+    return [word for s in sets for word in ("--set", s)]
+
+
+def _copy_for_host(tmp_path: Path, host: str) -> Path:
+    """What one host is given: a copy of the credential and, of its .pki folder, the CA's certificate,
+    the client's and this host's participants' certificates and keys (not the other host's)."""
+    d = tmp_path / host
+    (d / "cred.pki").mkdir(parents=True, mode=0o700)
+    shutil.copy(tmp_path / "cred.json", d / "cred.json")  # keeps its 0600
+    names = ["ca.pem", "aosim.client.pem", "aosim.client.key"]
+    names += [f"{n}.{ext}" for n in HOST_PARTICIPANTS[host] for ext in ("pem", "key")]
+    for name in names:
+        shutil.copy(tmp_path / "cred.pki" / name, d / "cred.pki" / name)
+    return d / "cred.json"
+
+
+# run in network namespace b (a client and an attacker there, with host b's copy of the credential):
+# pause the run, forge with recon's certificate on the keys of wfs (host a), science and the
+# launchers, fence, check the run is still held, resume, wait for 50 more iterations, stop
+_DRIVER = """
+import json, sys, time
+from pathlib import Path
+import aosim
+from aosim.errors import AosimError
+from aosim.transport.trust import Tls, load_credential
+from tests.helpers import HANG_GUARD_S
+from tests.transport.test_participant_isolation import forge_as_participant
+
+run_id, cred, endpoints = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+deadline = time.monotonic() + HANG_GUARD_S  # a hang guard: every wait below follows observed progress
+while True:
+    try:
+        sim = aosim.connect(run_id, endpoints=endpoints, credential=cred)
+        if len(sim.services) == 5:
+            break
+        sim.close()
+    except AosimError:
+        pass
+    assert time.monotonic() < deadline, "the run never came up"
+    time.sleep(0.3)
+at = sim.pause()
+held = sim.wait_held(at=at)
+d = Path(cred).with_name("cred.pki")
+recon = Tls(str(d / "ca.pem"), str(d / "recon.pem"), str(d / "recon.key"))
+fenced = forge_as_participant(run_id, endpoints, load_credential(cred).participant_password, recon, True)
+st = sim.status()
+still_held = all(s["iteration"] == at and s["held"] for s in st)
+sim.resume()
+while min(s["iteration"] for s in sim.status()) < at + 50:
+    assert time.monotonic() < deadline, "no progress after resume"
+    time.sleep(0.05)
+top = max(s["iteration"] for s in sim.status())
+sim.stop()
+sim.close()
+print(json.dumps({"at": at, "held": held, "fenced": fenced, "still_held": still_held, "top": top}))
+"""
+
+
+@pytest.mark.netns
+def test_across_hosts_a_participant_cannot_forge_on_another_participants_keys(tmp_path):
+    """``bus.isolate_participants`` across two hosts (network namespaces): the run's certificates are
+    made ahead of it beside the credential (``aosim credential FILE --isolation MANIFEST``), each host
+    is given its own; a client on host b drives the run with its copy; recon's certificate holder on
+    host b forges on wfs's keys (host a), science's and the launchers': Zenoh drops it all at every
+    participant, the run resumes, is stopped by its client, and writes its own results."""
+    from tests import netns
+    from tests.helpers import start_up
+
+    why = netns.available()
+    if why:
+        pytest.skip(f"two-host isolation test skipped: {why}")
+    from aosim.compose.manifest import load_manifest
+    from aosim.transport.session_plan import plan
+
+    run_id = f"iso-2h-{os.getpid()}"
+    with netns.two_hosts("10.213.81") as ((ns_a, addr_a), (ns_b, addr_b)):
+        sets = _two_host_sets(addr_a, addr_b, 7641)
+        r = run_cli("credential", tmp_path / "cred.json", "--isolation", CTL, *_as_args(sets), timeout=HANG_GUARD_S)
+        assert r.returncode == 0 and "cred.pki" in r.stdout, r.stdout + r.stderr
+        creds = {h: _copy_for_host(tmp_path, h) for h in ("a", "b")}
+        endpoints = [p.endpoint for p in plan(load_manifest(CTL, sets))]
+        assert all(e.startswith("tls/") for e in endpoints)
+        procs = {
+            h: start_up(
+                CTL,
+                tmp_path / h / "out",
+                "--host",
+                h,
+                "--quiet",
+                "--run-id",
+                run_id,
+                "--credential",
+                creds[h],
+                *_as_args(sets),
+                env={"AOSIM_RUNTIME_DIR": str(tmp_path / h / "runs"), "AOSIM_CACHE": str(tmp_path / "cache")},
+                prefix=["ip", "netns", "exec", ns],
+            )
+            for h, ns in (("a", ns_a), ("b", ns_b))
+        }
+        try:
+            driver = subprocess.run(
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    ns_b,
+                    sys.executable,
+                    "-c",
+                    _DRIVER,
+                    run_id,
+                    str(creds["b"]),
+                    json.dumps(endpoints),
+                ],
+                cwd=ROOT,
+                env={**os.environ, "AOSIM_RUNTIME_DIR": str(tmp_path / "client-runs")},
+                capture_output=True,
+                text=True,
+                timeout=HANG_GUARD_S,
+            )
+            errs = {}
+            for h, p in procs.items():
+                errs[h] = p.communicate(timeout=HANG_GUARD_S)[1]
+        finally:
+            for p in procs.values():
+                stop_process(p)
+    assert driver.returncode == 0, driver.stdout + driver.stderr + "".join(errs.values())
+    seen = json.loads(driver.stdout.strip().splitlines()[-1])
+    assert seen["held"] == seen["at"] and seen["still_held"], seen
+    assert seen["fenced"] == 5 and seen["top"] >= seen["at"] + 50, seen
+    for h, p in procs.items():
+        assert p.returncode == 130, f"host {h}: {errs[h]}"
+        assert "intruder" not in errs[h] and "lost" not in errs[h], errs[h]
+    # what Zenoh let through (recon's own keys, naming others) was dropped by aosim, logged and counted
+    assert "on event/recon: it names 'science', not 'recon'" in errs["a"] + errs["b"]
+    summary = json.loads((tmp_path / "a" / "out" / "summary.json").read_text())
+    assert summary["run"]["status"] == "stopped" and summary["run"]["iterations_done"] >= seen["at"] + 50
+    with fits.open(tmp_path / "b" / "out" / summary["science"]["h"]["fits"]) as hdus:
+        assert hdus[0].header["STREHL"] == summary["science"]["h"]["strehl"] != 0.999
+    for h in ("a", "b"):  # each launcher's copies of the certificates went with the run
+        assert not list((tmp_path / h / "runs").glob(f"{run_id}.*"))
+
+
+def test_across_hosts_isolation_needs_the_certificates_made_ahead(tmp_path):
+    """Without ``<credential>.pki`` beside the credential, a launcher of a run across hosts with
+    isolation refuses before it starts anything: exit 2, one line naming the folder and the command."""
+    r = run_cli("credential", tmp_path / "cred.json", timeout=HANG_GUARD_S)
+    assert r.returncode == 0, r.stderr
+    sets = _two_host_sets("127.0.0.1", "127.0.0.2")
+    args = ["up", CTL, "--host", "a", "--credential", tmp_path / "cred.json", "--out", tmp_path / "out"]
+    r = run_cli(*args, *_as_args(sets), timeout=HANG_GUARD_S)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"{tmp_path / 'cred.pki'} is missing" in r.stderr and "aosim credential FILE --isolation" in r.stderr
+    # the command refuses a manifest that does not isolate, and never overwrites certificates
+    r = run_cli("credential", tmp_path / "c2.json", "--isolation", CTL, timeout=HANG_GUARD_S)
+    assert r.returncode == 2 and "bus.isolate_participants is false" in r.stderr, r.stderr
+    assert not (tmp_path / "c2.json").exists()
+    (tmp_path / "c3.pki").mkdir()
+    r = run_cli("credential", tmp_path / "c3.json", "--isolation", CTL, *_as_args(sets), timeout=HANG_GUARD_S)
+    assert r.returncode == 2 and "never overwritten" in r.stderr, r.stderr
+
+
+def test_given_certificates_are_checked_before_use(tmp_path):
+    """A launcher checks the certificates it is given for its own participants: each must be there
+    with its key, be signed by the folder's CA, carry the participant's name and name the address it
+    listens on; each refusal names the file. Every host's certificate names that host's address."""
+    from cryptography import x509
+
+    from aosim.errors import AosimError
+    from aosim.transport.pki import check_certificates
+
+    sets = _two_host_sets("10.0.0.1", "10.0.0.2")
+    for name in ("cred", "other"):
+        r = run_cli("credential", tmp_path / f"{name}.json", "--isolation", CTL, *_as_args(sets), timeout=HANG_GUARD_S)
+        assert r.returncode == 0, r.stderr
+    d, other = tmp_path / "cred.pki", tmp_path / "other.pki"
+    for host, names in HOST_PARTICIPANTS.items():
+        address = {"a": "10.0.0.1", "b": "10.0.0.2"}[host]
+        check_certificates(d, {n: address for n in names})  # as made: accepted
+        cert = x509.load_pem_x509_certificate((d / f"{names[0]}.pem").read_bytes())
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert address in [str(a) for a in san.get_values_for_type(x509.IPAddress)]
+    with pytest.raises(AosimError, match=r"wfs\.pem: a certificate naming 10\.0\.0\.2"):
+        check_certificates(d, {"wfs": "10.0.0.2"})  # wfs runs on a
+    with pytest.raises(AosimError, match=r"wfs\.pem: a certificate for 'wfs', got one for \['atmos'\]"):
+        shutil.copy(d / "atmos.pem", d / "wfs.pem")
+        check_certificates(d, {"wfs": "10.0.0.1"})
+    shutil.copy(other / "wfs.pem", d / "wfs.pem")  # another run's CA signed it
+    with pytest.raises(AosimError, match=r"wfs\.pem: not signed by the CA in ca\.pem"):
+        check_certificates(d, {"wfs": "10.0.0.1"})
+    (d / "dm.key").unlink()
+    with pytest.raises(AosimError, match=r"dm\.key: No such file"):
+        check_certificates(d, {"dm": "10.0.0.2"})
 
 
 @pytest.mark.parametrize(
