@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 
 from aosim.errors import AosimError
-from aosim.transport.trust import write_private
+from aosim.transport.trust import mode_too_open, write_private
 
 VALID_DAYS = 365  # a run may last long; the CA's key is gone after launch, so this bounds nothing else
 
@@ -134,8 +134,8 @@ def check_certificates(folder: Path, wanted: dict[str, str]) -> None:
     Raises
     ------
     AosimError
-        Naming the first file that is missing, unreadable, not signed by ``ca.pem``, of another
-        common name or not naming its address.
+        Naming the first file that is missing, unreadable, a private key readable by other users,
+        not signed by ``ca.pem``, of another common name or not naming its address.
     """
     from cryptography import x509
     from cryptography.exceptions import InvalidSignature
@@ -153,8 +153,10 @@ def check_certificates(folder: Path, wanted: dict[str, str]) -> None:
     except ValueError:
         raise AosimError(f"{folder / 'ca.pem'}: not a PEM certificate: {HOW_TO_MAKE}") from None
     for name, at in wanted.items():
-        path = folder / f"{name}.pem"
-        read(folder / f"{name}.key")
+        path, key = folder / f"{name}.pem", folder / f"{name}.key"
+        read(key)
+        if mode_too_open(key):  # as a credential file: another user could take this participant's place
+            raise AosimError(f"{key}: readable by other users (mode {key.stat().st_mode & 0o777:o}); chmod 600 it")
         pem = read(path)
         try:
             cert = x509.load_pem_x509_certificate(pem)

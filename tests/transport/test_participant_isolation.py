@@ -468,6 +468,9 @@ def test_given_certificates_are_checked_before_use(tmp_path):
     (d / "dm.key").unlink()
     with pytest.raises(AosimError, match=r"dm\.key: No such file"):
         check_certificates(d, {"dm": "10.0.0.2"})
+    os.chmod(d / "science.key", 0o644)  # a key copied without its mode
+    with pytest.raises(AosimError, match=r"science\.key: readable by other users \(mode 644\); chmod 600 it"):
+        check_certificates(d, {"science": "10.0.0.2"})
 
 
 @pytest.mark.parametrize(
