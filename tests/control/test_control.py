@@ -77,7 +77,7 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
         assert other["recon"].params.gain == 0.3
     sim.resume()
     # on observed progress: the run moves on past the hold (a guard, not an expected time)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + HANG_GUARD_S
     while not all(s["iteration"] > at + 5 for s in sim.status()) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert all(s["iteration"] > at + 5 and not s["held"] and s["hold_at"] is None for s in sim.status())
@@ -266,12 +266,14 @@ def test_client_on_another_host(tmp_path):
             assert all(addr_a in e for e in endpoints)
             script = (
                 "import aosim, json, time\n"
-                "for _ in range(100):\n"
+                f"deadline = time.monotonic() + {HANG_GUARD_S}  # a guard: the wait follows the run coming up\n"
+                "while True:\n"
                 "    try:\n"
                 f"        sim = aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=5)\n"
                 "        if len(sim.services) == 5: break\n"
                 "        sim.close()\n"
-                "    except Exception: pass\n"
+                "    except aosim.errors.AosimError: pass\n"
+                "    assert time.monotonic() < deadline, 'the run never came up'\n"
                 "    time.sleep(0.3)\n"
                 "at = sim.pause(); held = sim.wait_held()\n"
                 "sim['recon'].params.gain = 0.25\n"

@@ -14,6 +14,7 @@ from aosim.transport import frames
 from aosim.transport.bus import Bus, free_ports, zenoh_config
 from aosim.stage import PortSpec
 from aosim.transport.views import ViewBatch, ViewPublisher
+from tests.helpers import HANG_GUARD_S
 
 STEP = 2.0**-10  # s of the stand-in monotonic clock per iteration
 
@@ -56,7 +57,7 @@ def _collect(peer, run_id):
 
 
 def _wait_matched(views, now_s):
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + HANG_GUARD_S  # a guard: the wait follows observed delivery
     while time.monotonic() < deadline:
         views._checked = -1e18  # ask Zenoh again now
         views.refresh(now_s)
@@ -93,7 +94,7 @@ def test_every_small_row_arrives_once_and_large_frames_are_decimated(pair):
         small[:] = -1
         large[:] = -1
     views.close()
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + HANG_GUARD_S  # a guard: the wait follows observed delivery
     while time.monotonic() < deadline:
         with lock:
             rows = sum(h.shape[0] for h, _ in got if h.port == "slopes")
@@ -156,7 +157,7 @@ def test_frames_go_out_on_a_grid_every_process_shares(pair):
             time.sleep(0.001)
     assert views.dropped == 0
     views.close()
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + HANG_GUARD_S  # a guard: the wait follows observed delivery
     while time.monotonic() < deadline:
         with lock:
             if any(h.port == "strehl" and h.iteration == 639 for h, _ in got):  # the last batch
