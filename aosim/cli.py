@@ -187,6 +187,8 @@ def _cmd_ps(args) -> int:
 
 def _certificates_for(args, path):
     """``aosim credential FILE --isolation MANIFEST``: a CA and every participant's certificate, beside FILE."""
+    import shutil
+
     from aosim.control.registry import CLIENT_CN, certificates_beside
     from aosim.transport.pki import make_run_pki
     from aosim.transport.session_plan import listen_address, participant_hosts
@@ -198,11 +200,17 @@ def _certificates_for(args, path):
             f"that isolates its participants (add --set bus.isolate_participants=true)"
         )
     folder = certificates_beside(path)
+    if folder == path:
+        raise AosimError(f"{path}: a credential file's name that does not end in {folder.suffix} (e.g. cred.json)")
     if folder.exists():
         raise AosimError(f"{folder}: exists already; a run's certificates are never overwritten")
     members = participant_hosts(manifest)
     addresses = {name: listen_address(manifest, host) for name, host in members}
-    make_run_pki(folder, [*addresses, CLIENT_CN], {**addresses, CLIENT_CN: next(iter(addresses.values()))})
+    try:
+        make_run_pki(folder, [*addresses, CLIENT_CN], {**addresses, CLIENT_CN: next(iter(addresses.values()))})
+    except BaseException:  # a half-made folder would block the next try
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
     hosts: dict[str, list[str]] = {}
     for name, host in members:
         hosts.setdefault(host, []).append(name)
@@ -217,6 +225,8 @@ def _cmd_credential(args) -> int:
     path = Path(args.file)
     if path.exists():
         raise AosimError(f"{path}: exists already; a credential file is never overwritten")
+    if not args.isolation and (args.set or args.allow_implausible):
+        raise AosimError("aosim credential: --set and --allow-implausible go with --isolation MANIFEST")
     made = _certificates_for(args, path) if args.isolation else None
     save_credential(path, Credential.new())
     print(

@@ -293,8 +293,8 @@ def client_session_trust(run: str, info: dict | None = None, credential: str | P
     """Return a client's Trust.
 
     TLS files for the client come from the run's registration on this host (``bus.isolate_participants``),
-    else from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``, else from the certificates made
-    beside the credential file (``aosim credential FILE --isolation``: its client certificate).
+    else from the certificates made beside the credential file (``aosim credential FILE --isolation``:
+    its client certificate, checked), else from ``$AOSIM_TLS_CA``, ``$AOSIM_TLS_CERT``, ``$AOSIM_TLS_KEY``.
 
     Parameters
     ----------
@@ -329,10 +329,16 @@ def client_session_trust(run: str, info: dict | None = None, credential: str | P
     isolation = info.get("isolation") if info is not None else None
     if isolation:  # the run's client certificate, and its rules: a client too believes only each key's owner
         return client_trust(load_credential(path), client_tls(isolation), _isolation_acl(isolation))
-    tls = tls_from_env()
     beside = given_certificates(path)
-    if tls is None and beside is not None:  # certificates made with the credential (aosim credential --isolation)
-        tls = Tls(str(beside / "ca.pem"), str(beside / f"{CLIENT_CN}.pem"), str(beside / f"{CLIENT_CN}.key"))
+    if beside is None:
+        return client_trust(load_credential(path), tls_from_env())
+    # certificates made with the credential (aosim credential --isolation): its client certificate,
+    # checked as a launcher checks its participants'; the run's access control needs the run's plan,
+    # which a client elsewhere does not have (docs/security.md)
+    from aosim.transport.pki import check_certificates
+
+    check_certificates(beside, {CLIENT_CN: ""})
+    tls = Tls(str(beside / "ca.pem"), str(beside / f"{CLIENT_CN}.pem"), str(beside / f"{CLIENT_CN}.key"))
     return client_trust(load_credential(path), tls)
 
 

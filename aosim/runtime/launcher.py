@@ -263,13 +263,13 @@ def _trust_files(manifest, run_id, host, credential) -> dict | None:
 def _isolation(manifest, run_id, host, participants, credential) -> dict | None:
     """``bus.isolate_participants``: the run's certificates and access control (registry.create_isolation).
 
-    Certificates made beside the credential (``aosim credential FILE --isolation``) are used when
-    they are there (across hosts they must be: _launch checks); otherwise this launcher makes them.
+    Across hosts the certificates made beside the credential (``aosim credential FILE --isolation``;
+    _launch checks they are there); on one host this launcher makes fresh ones.
     """
     if not manifest.bus.isolate_participants:
         return None
     local = {p.name: listen_address(manifest, host) for p in participants if p.host == host}
-    given = given_certificates(credential)
+    given = given_certificates(credential) if len(used_hosts(manifest)) > 1 else None
     return create_isolation(run_id, host, ownership(manifest, participants), local, given)
 
 

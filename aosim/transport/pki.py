@@ -134,11 +134,13 @@ def check_certificates(folder: Path, wanted: dict[str, str]) -> None:
     Raises
     ------
     AosimError
-        Naming the first file that is missing, unreadable, a private key readable by other users,
-        not signed by ``ca.pem``, of another common name or not naming its address.
+        Naming the first file that is missing, unreadable, a private key readable by other users or
+        not the certificate's, a certificate not signed by ``ca.pem``, out of its validity dates, of
+        another common name or not naming its address.
     """
     from cryptography import x509
     from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives import serialization
 
     folder = Path(folder)
 
@@ -152,11 +154,13 @@ def check_certificates(folder: Path, wanted: dict[str, str]) -> None:
         ca = x509.load_pem_x509_certificate(read(folder / "ca.pem"))
     except ValueError:
         raise AosimError(f"{folder / 'ca.pem'}: not a PEM certificate: {HOW_TO_MAKE}") from None
+    now = datetime.datetime.now(datetime.timezone.utc)
     for name, at in wanted.items():
-        path, key = folder / f"{name}.pem", folder / f"{name}.key"
-        read(key)
-        if mode_too_open(key):  # as a credential file: another user could take this participant's place
-            raise AosimError(f"{key}: readable by other users (mode {key.stat().st_mode & 0o777:o}); chmod 600 it")
+        path, key_path = folder / f"{name}.pem", folder / f"{name}.key"
+        key_pem = read(key_path)
+        if mode_too_open(key_path):  # as a credential file: another user could take this participant's place
+            mode = key_path.stat().st_mode & 0o777
+            raise AosimError(f"{key_path}: readable by other users (mode {mode:o}); chmod 600 it")
         pem = read(path)
         try:
             cert = x509.load_pem_x509_certificate(pem)
@@ -164,19 +168,45 @@ def check_certificates(folder: Path, wanted: dict[str, str]) -> None:
         except (ValueError, TypeError, InvalidSignature) as exc:
             why = "not signed by the CA in ca.pem" if isinstance(exc, InvalidSignature) else str(exc)
             raise AosimError(f"{path}: {why}: {HOW_TO_MAKE}") from None
+        try:
+            key = serialization.load_pem_private_key(key_pem, password=None)
+        except (ValueError, TypeError) as exc:
+            raise AosimError(f"{key_path}: not an unencrypted PEM private key ({exc}): {HOW_TO_MAKE}") from None
+        if key.public_key() != cert.public_key():
+            raise AosimError(f"{key_path}: not the private key of {path.name}: {HOW_TO_MAKE}")
+        if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
+            raise AosimError(
+                f"{path}: valid from {cert.not_valid_before_utc:%Y-%m-%d %H:%M} to "
+                f"{cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC, not now: {HOW_TO_MAKE}"
+            )
         cn = [a.value for a in cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)]
         if cn != [name]:
             raise AosimError(f"{path}: a certificate for {name!r}, got one for {cn}: {HOW_TO_MAKE}")
-        if at:
-            try:
-                san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-            except x509.ExtensionNotFound:
-                san = x509.SubjectAlternativeName([])
-            names = [str(v) for v in san.get_values_for_type(x509.IPAddress)] + san.get_values_for_type(x509.DNSName)
-            if at not in names:
-                raise AosimError(
-                    f"{path}: a certificate naming {at} (where {name} listens), got one naming {names}: {HOW_TO_MAKE}"
-                )
+        if at and not _names_address(cert, at):
+            raise AosimError(
+                f"{path}: a certificate naming {at} (where {name} listens), got one naming "
+                f"{_named(cert)}: {HOW_TO_MAKE}"
+            )
+
+
+def _named(cert) -> list:
+    """Return the IP addresses and DNS names in a certificate's subjectAltName ([] without one)."""
+    from cryptography import x509
+
+    try:
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except (x509.ExtensionNotFound, ValueError):
+        return []
+    return [*san.get_values_for_type(x509.IPAddress), *san.get_values_for_type(x509.DNSName)]
+
+
+def _names_address(cert, address: str) -> bool:
+    """Return whether ``cert`` names ``address`` (an IP address compared as an address: ::1 is 0:0:0:0:0:0:0:1)."""
+    try:
+        wanted: object = ipaddress.ip_address(address)
+    except ValueError:
+        wanted = address
+    return wanted in _named(cert)
 
 
 # what every refusal of check_certificates ends with

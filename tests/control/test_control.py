@@ -133,7 +133,7 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
     # poll on until 20 polls were answered by pushes, and ask that pushes answered most polls: a client
     # that ignored the pushes would query every time and fail both
     deadline = time.monotonic() + HANG_GUARD_S
-    while len(got) - queries < 20:
+    while len(got) - queries < 20 and len(got) < 300:  # 300 polls: the ratio below says if pushes never came
         assert time.monotonic() < deadline and proc.poll() is None, f"{queries} of {len(got)} polls were queries"
         more_queries, more = poll(10)
         queries, got = queries + more_queries, got + more
@@ -173,7 +173,7 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
         # pushes serve the client again once the junk stops: poll until five polls were not queries
         q0, polls = other.status_queries, 0
         deadline = time.monotonic() + HANG_GUARD_S
-        while polls - (other.status_queries - q0) < 5:
+        while polls - (other.status_queries - q0) < 5 and polls < 100:
             assert time.monotonic() < deadline and proc.poll() is None, "pushes never served the client again"
             other.status()
             polls += 1

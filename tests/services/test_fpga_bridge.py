@@ -140,7 +140,8 @@ def test_stopped_device_raises_within_timeout(sensor):
     t0 = time.monotonic()
     with pytest.raises(DeviceError, match=r"emulated device .*pid \d+.* did not answer FRAME .*timeout_s = 1.0"):
         dev.frame(spots)
-    assert time.monotonic() - t0 >= 1.0  # it waited its timeout (how much longer is the machine's load)
+    # it waited its timeout, not the set-up's patience (how much longer than 1 s is the machine's load)
+    assert 1.0 <= time.monotonic() - t0 < REPLY_GUARD_S
     assert proc.wait(HANG_GUARD_S) is not None  # killed, not orphaned
 
 

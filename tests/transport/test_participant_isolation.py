@@ -9,6 +9,7 @@ isolation break a run (the control: the forgeries are real)."""
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import secrets
@@ -17,6 +18,7 @@ import stat
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import msgpack
@@ -395,6 +397,9 @@ def test_across_hosts_a_participant_cannot_forge_on_another_participants_keys(tm
                 text=True,
                 timeout=HANG_GUARD_S,
             )
+            if driver.returncode != 0:  # the driver never stopped the run: stop it, and say what the driver saw
+                for p in procs.values():
+                    stop_process(p)
             errs = {}
             for h, p in procs.items():
                 errs[h] = p.communicate(timeout=HANG_GUARD_S)[1]
@@ -435,6 +440,11 @@ def test_across_hosts_isolation_needs_the_certificates_made_ahead(tmp_path):
     (tmp_path / "c3.pki").mkdir()
     r = run_cli("credential", tmp_path / "c3.json", "--isolation", CTL, *_as_args(sets), timeout=HANG_GUARD_S)
     assert r.returncode == 2 and "never overwritten" in r.stderr, r.stderr
+    r = run_cli("credential", tmp_path / "c4.pki", "--isolation", CTL, *_as_args(sets), timeout=HANG_GUARD_S)
+    assert r.returncode == 2 and "does not end in .pki" in r.stderr, r.stderr
+    r = run_cli("credential", tmp_path / "c5.json", *_as_args(sets), timeout=HANG_GUARD_S)
+    assert r.returncode == 2 and "go with --isolation" in r.stderr and not (tmp_path / "c5.json").exists()
+    assert "Traceback" not in r.stderr
 
 
 def test_given_certificates_are_checked_before_use(tmp_path):
@@ -460,7 +470,8 @@ def test_given_certificates_are_checked_before_use(tmp_path):
     with pytest.raises(AosimError, match=r"wfs\.pem: a certificate naming 10\.0\.0\.2"):
         check_certificates(d, {"wfs": "10.0.0.2"})  # wfs runs on a
     with pytest.raises(AosimError, match=r"wfs\.pem: a certificate for 'wfs', got one for \['atmos'\]"):
-        shutil.copy(d / "atmos.pem", d / "wfs.pem")
+        shutil.copy(d / "atmos.pem", d / "wfs.pem")  # atmos's certificate and key in wfs's place
+        shutil.copy(d / "atmos.key", d / "wfs.key")
         check_certificates(d, {"wfs": "10.0.0.1"})
     shutil.copy(other / "wfs.pem", d / "wfs.pem")  # another run's CA signed it
     with pytest.raises(AosimError, match=r"wfs\.pem: not signed by the CA in ca\.pem"):
@@ -471,6 +482,32 @@ def test_given_certificates_are_checked_before_use(tmp_path):
     os.chmod(d / "science.key", 0o644)  # a key copied without its mode
     with pytest.raises(AosimError, match=r"science\.key: readable by other users \(mode 644\); chmod 600 it"):
         check_certificates(d, {"science": "10.0.0.2"})
+    shutil.copy(d / "recon.key", d / "launcher-b.key")  # another participant's key
+    with pytest.raises(AosimError, match=r"launcher-b\.key: not the private key of launcher-b\.pem"):
+        check_certificates(d, {"launcher-b": "10.0.0.2"})
+    (d / "recon.key").write_bytes(b"\xff\xfe not a key")
+    os.chmod(d / "recon.key", 0o600)
+    with pytest.raises(AosimError, match=r"recon\.key: not an unencrypted PEM private key"):
+        check_certificates(d, {"recon": "10.0.0.2"})
+
+
+def test_expired_certificates_are_refused(tmp_path, monkeypatch):
+    """A run's certificates outlive no more than their validity dates: a launcher (or client) given
+    ones out of date refuses them, naming the file and the dates, rather than failing its handshakes."""
+    from aosim.errors import AosimError
+    from aosim.transport import pki
+
+    pki.make_run_pki(tmp_path / "old.pki", ["wfs"], "10.0.0.1")
+    pki.check_certificates(tmp_path / "old.pki", {"wfs": "10.0.0.1"})  # valid today
+
+    class Later(datetime.datetime):  # the clock as it reads a day after the certificates ran out
+        @classmethod
+        def now(cls, tz=None):
+            return datetime.datetime.now(tz) + datetime.timedelta(days=pki.VALID_DAYS + 1)
+
+    monkeypatch.setattr(pki, "datetime", types.SimpleNamespace(datetime=Later, timezone=datetime.timezone))
+    with pytest.raises(AosimError, match=r"wfs\.pem: valid from .* UTC, not now"):
+        pki.check_certificates(tmp_path / "old.pki", {"wfs": "10.0.0.1"})
 
 
 @pytest.mark.parametrize(
