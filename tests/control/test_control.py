@@ -15,7 +15,17 @@ import pytest
 import aosim
 from aosim.errors import AosimError
 from aosim.control.queryables import exec_fields, mac
-from tests.helpers import HANG_GUARD_S, MANIFESTS, ROOT, connected, run_cli, start_up, stop_process, wait_registered
+from tests.helpers import (
+    HANG_GUARD_S,
+    MANIFESTS,
+    REPLY_GUARD_S,
+    ROOT,
+    connected,
+    run_cli,
+    start_up,
+    stop_process,
+    wait_registered,
+)
 
 CTL = MANIFESTS / "ctl.toml"
 SECRET = "correct horse battery staple 42"
@@ -73,7 +83,7 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
     assert psf.ndim == 2 and abs(float(psf.sum()) - 1) < 1e-3
     assert sim["science"].psf.shape == (1,) + psf.shape
     # a second client sees the same thing; closing it does not disturb the first
-    with aosim.connect(run_id) as other:
+    with aosim.connect(run_id, timeout_s=REPLY_GUARD_S) as other:
         assert other["recon"].params.gain == 0.3
     sim.resume()
     # on observed progress: the run moves on past the hold (a guard, not an expected time)
@@ -159,7 +169,7 @@ def test_polled_status_comes_from_the_launchers_push(live_run, request):
     junk_trust = junk_peer_trust(find(run_id), out)
     with (
         zenoh.open(zenoh_config(listen=[junk_ep], connect=[], shm=False, trust=junk_trust)) as stranger,
-        aosim.connect(run_id, endpoints=list(find(run_id)["endpoints"]) + [junk_ep]) as other,
+        aosim.connect(run_id, endpoints=list(find(run_id)["endpoints"]) + [junk_ep], timeout_s=REPLY_GUARD_S) as other,
     ):
         junk = stranger.declare_publisher(f"aosim/{run_id}/status")
         for _ in range(10):
@@ -275,6 +285,7 @@ def test_client_on_another_host(tmp_path):
                 "    except aosim.errors.AosimError: pass\n"
                 "    assert time.monotonic() < deadline, 'the run never came up'\n"
                 "    time.sleep(0.3)\n"
+                f"sim.timeout_s = {REPLY_GUARD_S}  # once up, each request may wait as long as a loaded machine needs\n"
                 "at = sim.pause(); held = sim.wait_held()\n"
                 "sim['recon'].params.gain = 0.25\n"
                 "print(json.dumps({'at': at, 'held': held, 'gain': sim['recon'].params.gain,\n"

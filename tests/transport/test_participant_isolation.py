@@ -303,7 +303,7 @@ from pathlib import Path
 import aosim
 from aosim.errors import AosimError
 from aosim.transport.trust import Tls, load_credential
-from tests.helpers import HANG_GUARD_S
+from tests.helpers import HANG_GUARD_S, REPLY_GUARD_S
 from tests.transport.test_participant_isolation import forge_as_participant
 
 run_id, cred, endpoints = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
@@ -312,6 +312,7 @@ while True:
     try:
         sim = aosim.connect(run_id, endpoints=endpoints, credential=cred)
         if len(sim.services) == 5:
+            sim.timeout_s = REPLY_GUARD_S  # once up, each request may wait as long as a loaded machine needs
             break
         sim.close()
     except AosimError:

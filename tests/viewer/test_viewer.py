@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import COMPOSE, HANG_GUARD_S, ROOT, start_up, stop_process, wait_registered
+from tests.helpers import COMPOSE, HANG_GUARD_S, REPLY_GUARD_S, ROOT, start_up, stop_process, wait_registered
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
 
@@ -89,7 +89,9 @@ def wait_loop_iterations(env, run_id: str, proc, n: int) -> int:
 
     info = _registered(env, run_id)
     deadline = time.monotonic() + GUARD_S
-    with connect(run_id, endpoints=info["endpoints"], credential=info.get("client_credential")) as sim:
+    with connect(
+        run_id, endpoints=info["endpoints"], credential=info.get("client_credential"), timeout_s=REPLY_GUARD_S
+    ) as sim:
         while (st := min(sim.status(), key=lambda s: s["iteration"]))["loop_iteration"] < n:
             assert proc.poll() is None, f"the run exited early ({proc.returncode})"
             assert time.monotonic() < deadline, f"the run never reached loop iteration {n}"
@@ -103,7 +105,9 @@ def wait_advance(env, run_id: str, proc, n: int) -> None:
 
     info = _registered(env, run_id)
     deadline = time.monotonic() + GUARD_S
-    with connect(run_id, endpoints=info["endpoints"], credential=info.get("client_credential")) as sim:
+    with connect(
+        run_id, endpoints=info["endpoints"], credential=info.get("client_credential"), timeout_s=REPLY_GUARD_S
+    ) as sim:
         k0 = min(s["iteration"] for s in sim.status())
         while min(s["iteration"] for s in sim.status()) < k0 + n:
             assert proc.poll() is None, f"the run exited early ({proc.returncode})"
@@ -429,7 +433,7 @@ def test_paused_viewer_leaves_the_bus_and_resumes(env, tmp_path, monkeypatch):
     from aosim.control.client import connect
 
     rrd = tmp_path / "paused.rrd"
-    with live_run(env, tmp_path / "out") as (run_id, proc), connect(run_id) as sim:
+    with live_run(env, tmp_path / "out") as (run_id, proc), connect(run_id, timeout_s=REPLY_GUARD_S) as sim:
 
         def iteration() -> int:
             return max(s["iteration"] for s in sim.status())
