@@ -189,8 +189,7 @@ def _certificates_for(args, path):
     """``aosim credential FILE --isolation MANIFEST``: a CA and every participant's certificate, beside FILE."""
     import shutil
 
-    from aosim.control.registry import CLIENT_CN, certificates_beside
-    from aosim.transport.pki import make_run_pki
+    from aosim.control.registry import certificates_beside, make_certificates
     from aosim.transport.session_plan import listen_address, participant_hosts
 
     manifest = check_manifest(args.isolation, args.set, args.allow_implausible)
@@ -207,7 +206,7 @@ def _certificates_for(args, path):
     members = participant_hosts(manifest)
     addresses = {name: listen_address(manifest, host) for name, host in members}
     try:
-        make_run_pki(folder, [*addresses, CLIENT_CN], {**addresses, CLIENT_CN: next(iter(addresses.values()))})
+        make_certificates(folder, addresses)
     except BaseException:  # a half-made folder would block the next try
         shutil.rmtree(folder, ignore_errors=True)
         raise

@@ -143,12 +143,12 @@ def create_isolation(run_id: str, host: str, owners: dict, local: dict[str, str]
     AosimError
         When a given certificate this host needs is missing or wrong (pki.check_certificates).
     """
-    from aosim.transport.pki import check_certificates, make_run_pki
+    from aosim.transport.pki import check_certificates
     from aosim.transport.trust import isolation_acl, write_private
 
     folder = runtime_dir() / f"{run_id}.{host}{PKI_SUFFIX}"
     if given is None:
-        make_run_pki(folder, [*local, CLIENT_CN], {**local, CLIENT_CN: next(iter(local.values()))})
+        make_certificates(folder, local)
     else:
         check_certificates(given, {**local, CLIENT_CN: ""})
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -159,6 +159,22 @@ def create_isolation(run_id: str, host: str, owners: dict, local: dict[str, str]
     acl = isolation_acl(run_id, owners, CLIENT_CN)
     write_private(folder / "acl.json", json.dumps(acl, indent=1) + "\n")
     return {"dir": str(folder), "acl": str(folder / "acl.json")}
+
+
+def make_certificates(folder: Path, addresses: dict[str, str]) -> None:
+    """Make a run's CA, a certificate per participant and the client's in ``folder`` (pki.make_run_pki).
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        Created with mode 0700.
+    addresses : dict of str to str
+        Participant name -> the address it listens on (its certificate names it); the client's
+        certificate names the first.
+    """
+    from aosim.transport.pki import make_run_pki
+
+    make_run_pki(folder, [*addresses, CLIENT_CN], {**addresses, CLIENT_CN: next(iter(addresses.values()))})
 
 
 def given_certificates(credential: str | Path | None) -> Path | None:
@@ -219,8 +235,25 @@ def client_tls(isolation: dict | None) -> Tls | None:
     """
     if not isolation:
         return None
-    d = Path(isolation["dir"])
-    return Tls(str(d / "ca.pem"), str(d / f"{CLIENT_CN}.pem"), str(d / f"{CLIENT_CN}.key"))
+    return certificate_tls(Path(isolation["dir"]), CLIENT_CN)
+
+
+def certificate_tls(folder: Path, name: str) -> Tls:
+    """Return the TLS files of ``name`` in a folder of the run's certificates (pki.make_run_pki).
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        The folder: ``ca.pem``, ``<name>.pem``, ``<name>.key``.
+    name : str
+        A participant's name or :data:`CLIENT_CN`.
+
+    Returns
+    -------
+    aosim.transport.trust.Tls
+        The run's CA, ``name``'s certificate and its private key (paths).
+    """
+    return Tls(str(folder / "ca.pem"), str(folder / f"{name}.pem"), str(folder / f"{name}.key"))
 
 
 def create_trust(run_id: str, host: str, given: str | Path | None = None) -> dict[str, str]:
@@ -276,8 +309,7 @@ def participant_session_trust(
         return None
     acl = None
     if isolation:  # bus.isolate_participants: this participant's own certificate, and the run's rules
-        d = Path(isolation["dir"])
-        tls = Tls(str(d / "ca.pem"), str(d / f"{me}.pem"), str(d / f"{me}.key"))
+        tls = certificate_tls(Path(isolation["dir"]), me)
         acl = _isolation_acl(isolation)
     return participant_trust(load_credential(files["participant"]), files["users"], tls, acl)
 
@@ -338,8 +370,7 @@ def client_session_trust(run: str, info: dict | None = None, credential: str | P
     from aosim.transport.pki import check_certificates
 
     check_certificates(beside, {CLIENT_CN: ""})
-    tls = Tls(str(beside / "ca.pem"), str(beside / f"{CLIENT_CN}.pem"), str(beside / f"{CLIENT_CN}.key"))
-    return client_trust(load_credential(path), tls)
+    return client_trust(load_credential(path), certificate_tls(beside, CLIENT_CN))
 
 
 def _alive(pid: int) -> bool:
