@@ -171,6 +171,30 @@ def keys_weights(f):
     )
 
 
+def keys_weights_many(f: np.ndarray) -> np.ndarray:
+    """Return :func:`keys_weights` of each fraction in ``f``, bit for bit, in four vector passes.
+
+    Parameters
+    ----------
+    f : ndarray of float64, shape (K,)
+        Fractions in [0, 1) past tap 0 (pixels).
+
+    Returns
+    -------
+    ndarray of float32, shape (K, 4)
+        Row k: the weights of f[k] (the same float64 operations, then rounded).
+    """
+    f = np.asarray(f, dtype=np.float64)
+    f2 = f * f
+    f3 = f2 * f
+    w = np.empty((f.shape[0], 4), dtype=np.float32)
+    w[:, 0] = 0.5 * (-f3 + 2.0 * f2 - f)
+    w[:, 1] = 1.5 * f3 - 2.5 * f2 + 1.0
+    w[:, 2] = -1.5 * f3 + 2.0 * f2 + 0.5 * f
+    w[:, 3] = 0.5 * (f3 - f2)
+    return w
+
+
 def add_scaled_cubic(layer, ax, ay, offsets, out, a, b):
     """Add a Keys-cubic read cone footprint into ``out[a:b]`` (see the compiled twin).
 

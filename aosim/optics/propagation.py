@@ -61,6 +61,17 @@ def use_compiled_kernels(compiled: bool) -> None:
     _compiled = bool(compiled)
 
 
+def kernels_compiled() -> bool:
+    """Tell whether this process uses the compiled kernels (:func:`use_compiled_kernels`).
+
+    Returns
+    -------
+    bool
+        True for the compiled layer reads and imaging loops, False for their NumPy twins.
+    """
+    return _compiled
+
+
 def compiled_for(iterations: int) -> bool:
     """Tell whether a run of ``iterations`` loop iterations reads its layers with the compiled kernels.
 
@@ -602,8 +613,9 @@ def _add_shifted_many(layer, sx, sy, n, out, ell, h, cubic=False) -> None:
             _check(int(first_y[d]), int(last_y[d]), m, ell, h, "y", float(sy[d]))
     kernels = _kernels()
     if cubic:
-        wx = np.array([kernels.keys_weights(f) for f in fx])
-        wy = np.array([kernels.keys_weights(f) for f in fy])
+        from aosim.optics.footprint_numpy import keys_weights_many  # NumPy only, the same bits as the kernels'
+
+        wx, wy = keys_weights_many(fx), keys_weights_many(fy)
         kernels.add_shifted_cubic_many(layer, ix.astype(np.int64), iy.astype(np.int64), wx, wy, out)
         return
     weights = np.stack([(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy], axis=1)

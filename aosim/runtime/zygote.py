@@ -55,7 +55,7 @@ PRELOAD = [
 ]
 # after its import, a module's function that loads what its first call would (numba's compiler and the
 # compiled kernels: about a second per process otherwise)
-WARM_UP = {"aosim.optics.footprint_kernels": "warm_up"}
+WARM_UP = {"aosim.optics.footprint_kernels": "warm_up", "aosim.optics.intensity_kernels": "warm_up"}
 POLL_S = 0.05  # how often the zygote looks for exited children when the launcher says nothing
 
 
@@ -103,7 +103,8 @@ def modules_for(manifest, processes: list[str]) -> list[str]:
     )
     from aosim.optics.propagation import compiled_for  # numpy only: the kernels are imported by the zygote
 
-    kernels = ["aosim.optics.footprint_kernels"] if compiled_for(manifest.run.iterations) else []
+    compiled = ["aosim.optics.footprint_kernels", "aosim.optics.intensity_kernels"]
+    kernels = compiled if compiled_for(manifest.run.iterations) else []
     return PRELOAD + kernels + [m for m in stages if m not in PRELOAD]
 
 

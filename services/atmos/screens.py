@@ -403,6 +403,9 @@ class InfinitePhaseScreen:
         self._modes_f = self._modes.view(np.float32)  # (W, 2H): (re, im) pairs
         self._c = M
         self._r = 0  # first window row/column across the wind, in [0, P)
+        #: Counts the advances that changed the window's pixels (a whole pixel crossed) and the
+        #: restores: a copy of the window stays valid while it is unchanged (only the offsets move).
+        self.window_moves = 0
         self._off = np.zeros(2, dtype=np.float64)  # [along, across] sub-pixel offsets in [0, 1)
         self._wrap: np.ndarray | None = None  # (n, n) float32, allocated the first time the window straddles the period
 
@@ -499,7 +502,10 @@ class InfinitePhaseScreen:
         dx, dy = (float(v) for v in np.asarray(shift_m, dtype=float).reshape(2))
         along, across = (dx, dy) if self.grows_along == "x" else (dy, dx)
         k_along = self._move_offset(0, along)
-        self._r = (self._r + self._move_offset(1, across)) % self.period_px
+        k_across = self._move_offset(1, across)
+        self._r = (self._r + k_across) % self.period_px
+        if k_along or k_across:
+            self.window_moves += 1
         while k_along < 0:
             self._add_line(before=True)
             k_along += 1
@@ -603,3 +609,4 @@ class InfinitePhaseScreen:
         self._c, self._r = int(state["c"]), int(state["r"])
         self._off[...] = state["off"]
         self.rng.bit_generator.state = state["rng"]
+        self.window_moves += 1

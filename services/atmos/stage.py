@@ -222,6 +222,7 @@ class Atmosphere(Stage):
             for layer in p.layers
         ]
         self.offsets = np.zeros((len(p.layers), 2))
+        self._copied: list[int | None] = [None] * len(self.screens)  # window_moves of what self.out holds
 
     def _screen(self, layer: LayerParams, n_px: int, seed):
         """One layer's infinite screen, n_px across, drawn from its own seed sequence."""
@@ -261,6 +262,7 @@ class Atmosphere(Stage):
                 theta = math.radians(layer.wind_direction_deg)
                 axis = "x" if abs(math.cos(theta)) >= abs(math.sin(theta)) else "y"
                 if axis != screen.grows_along:
+                    self._copied[i] = None
                     self.screens[i] = InfinitePhaseScreen(
                         screen.n_px,
                         screen.pixel_scale_m,
@@ -277,11 +279,16 @@ class Atmosphere(Stage):
             # calibration (e.g. the interaction matrix): the atmosphere is off and does not move
             self.out[...] = 0.0
             self.offsets[...] = 0.0
+            self._copied = [None] * len(self.screens)
             return {"layers": Output(self.out, {"offsets_px": self.offsets.tolist()})}
         for i, screen in enumerate(self.screens):
             if j > 0:
                 screen.advance(self.shifts[i])
-            screen.copy_window(self.windows[i])
+            # between whole-pixel crossings only the offsets move: the window published last is still
+            # this one (the runtime copies the output, so nobody else writes into self.out)
+            if self._copied[i] != screen.window_moves:
+                screen.copy_window(self.windows[i])
+                self._copied[i] = screen.window_moves
             self.offsets[i] = screen.offset_px
         return {"layers": Output(self.out, {"offsets_px": self.offsets.tolist()})}
 
@@ -302,4 +309,5 @@ class Atmosphere(Stage):
             raise ValueError(f"{len(state['screens'])} saved layers, this atmosphere has {len(self.screens)}")
         for screen, saved in zip(self.screens, state["screens"]):
             screen.restore(saved)
+        self._copied = [None] * len(self.screens)
         self.offsets[...] = state["offsets"]

@@ -322,6 +322,8 @@ class StencilPhaseScreen:
         self._r = M
         self._c = M
         self._off = np.zeros(2, dtype=np.float64)  # [ox, oy] in [0, 1)
+        #: Counts the advances that changed the window's pixels and the restores (as the Fourier-AR screen's).
+        self.window_moves = 0
 
         D, R = self.stencil.points()
         self._base = {  # flat index of stencil points relative to the new line's anchor
@@ -393,6 +395,8 @@ class StencilPhaseScreen:
             self._off[axis], k = move_offset(self._off[axis], d / self.pixel_scale_m)
             steps.append(k)
         kx, ky = steps
+        if kx or ky:
+            self.window_moves += 1
         # Interleave column and row additions so that oblique multi-pixel moves stay balanced.
         while kx or ky:
             if kx:
@@ -488,3 +492,4 @@ class StencilPhaseScreen:
         self._r, self._c = int(state["r"]), int(state["c"])
         self._off[...] = state["off"]
         self._rng.bit_generator.state = state["rng"]
+        self.window_moves += 1

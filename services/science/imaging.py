@@ -302,6 +302,7 @@ class PSFBatch:
         self._plan = first._plan
         sub = self._plan.input_array[:n, :n]
         self._sub_re, self._sub_im = sub.real, sub.imag
+        self._sub_f = self._plan.input_array.view(np.float32)[:n, : 2 * n]  # (re, im) pairs of the corner
         self._pupil_t = first._pupil_t
         self._ramp = first._ramp
         self._k = np.array([im._k for im in imagers], dtype=np.float32).reshape(T, 1, 1)
@@ -311,8 +312,8 @@ class PSFBatch:
         self._sin = np.empty((T, n, n), dtype=np.float32)
         self._tmp = first._tmp2
 
-    def psfs(self, opds_m: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """PSF of every target, each of sum 1, into ``out``.
+    def psfs(self, opds_m: np.ndarray, out: np.ndarray, long_exposure: np.ndarray | None = None) -> np.ndarray:
+        """PSF of every target, each of sum 1, into ``out``; optionally added to a long exposure.
 
         Parameters
         ----------
@@ -320,11 +321,14 @@ class PSFBatch:
             Pupil OPD of each target (m), row = y.
         out : ndarray of float32, shape (T, N, N)
             Destination (C-contiguous), row = y, zero frequency at pixel (N//2, N//2).
+        long_exposure : ndarray of float64, shape (T, N, N), optional
+            C-contiguous running sum: ``long_exposure += out`` (each PSF while it is in cache).
 
         Returns
         -------
         ndarray of float32, shape (T, N, N)
-            ``out``; ``out[t]`` equals ``imagers[t].psf(opds_m[t])`` bit for bit.
+            ``out``; ``out[t]`` equals ``imagers[t].psf(opds_m[t])`` bit for bit, with the compiled
+            loops (:mod:`aosim.optics.intensity_kernels`) or their NumPy twins alike.
         """
         T, n = self.count, self.n
         if opds_m.shape != (T, n, n):
@@ -334,14 +338,35 @@ class PSFBatch:
         ph += self._ramp
         np.cos(ph, out=self._cos)
         np.sin(ph, out=self._sin)
-        tmp = self._tmp
+        kernels = _imaging_kernels()
         for t in range(T):
+            if kernels is not None:
+                kernels.fill_field(self._cos[t], self._sin[t], self._pupil_t, self._sub_f)
+                spec_f = self._plan().view(np.float32)
+                if long_exposure is None:
+                    kernels.intensity_into(spec_f, self._norm[t, 0, 0], out[t])
+                else:
+                    kernels.intensity_accumulate(spec_f, self._norm[t, 0, 0], out[t], long_exposure[t])
+                continue
             np.multiply(self._cos[t], self._pupil_t, out=self._sub_re)
             np.multiply(self._sin[t], self._pupil_t, out=self._sub_im)
             spec = self._plan()
             dst = out[t]
             np.square(spec.real, out=dst)
-            np.square(spec.imag, out=tmp)
-            dst += tmp
+            np.square(spec.imag, out=self._tmp)
+            dst += self._tmp
             dst *= self._norm[t]  # here, while dst is in cache
+            if long_exposure is not None:
+                long_exposure[t] += dst
         return out
+
+
+def _imaging_kernels():
+    """Return the compiled imaging loops when this process uses compiled kernels, else None (NumPy passes)."""
+    from aosim.optics.propagation import kernels_compiled
+
+    if not kernels_compiled():
+        return None
+    from aosim.optics import intensity_kernels
+
+    return intensity_kernels

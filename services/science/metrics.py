@@ -51,7 +51,7 @@ __all__ = [
     "residual_phase_variance",
     "strehl_from_peak",
     "strehl_on_axis",
-    "PhaseVariance",
+    "ResidualVariances",
     "TipTilt",
 ]
 
@@ -144,78 +144,66 @@ def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: 
     return float((w * (phi - mean) ** 2).sum() / sw)
 
 
-class PhaseVariance:
-    """Compute :func:`residual_phase_variance` for a fixed pupil, bit for bit, with work arrays made once.
+class ResidualVariances:
+    """Piston-removed and tip-tilt-removed OPD variances of several maps, from three weighted sums each.
 
-    Call with ``opd_m`` ((n, n), metres) and ``wavelength_m`` (m) for the variance in rad²; the
-    float64 work arrays are allocated once, here.
+    For each OPD map φ (m): with w the pupil weights, m = Σ w φ / Σ w, the piston-removed variance is
+    σ² = Σ w φ² / Σ w − m², and the tip-tilt part σ²_TT = sᵀ C⁻¹ s (s the weighted covariances of φ
+    with x = column and y = row, C that of (x, y)), as :class:`TipTilt`. The sums are float64
+    sums of products with the basis [w, w·(x − x̄), w·(y − ȳ)] (built here), map by map;
+    the rounding of Σ w φ² − m² Σ w is about 1e-16 · (1 + m²/σ²) relative, negligible even for a
+    piston 100 × the residual rms. Cost per call O(T n²), work arrays O(T n²) float64, made on the
+    first call of each T.
 
     Parameters
     ----------
     pupil : ndarray, shape (n, n)
-        Transmission w, used as weight (usually 0/1).
+        Transmission w, used as weight (usually 0/1), with at least one pixel > 0.
     """
 
     def __init__(self, pupil: np.ndarray):
-        self.w = np.array(pupil, dtype=np.float64)
-        self.sw = self.w.sum()
-        self._phi = np.empty_like(self.w)
-        self._tmp = np.empty_like(self.w)
+        w = np.asarray(pupil, dtype=np.float64)
+        rows, cols = np.indices(w.shape, dtype=np.float64)
+        self.sw = float(w.sum())
+        xm, ym = float((w * cols).sum()) / self.sw, float((w * rows).sum()) / self.sw
+        dx, dy = cols - xm, rows - ym
+        self._w = w.ravel()
+        self._basis = np.stack([self._w, (w * dx).ravel(), (w * dy).ravel()])  # (3, n²)
+        c = np.array([[(w * dx * dx).sum(), (w * dx * dy).sum()], [(w * dx * dy).sum(), (w * dy * dy).sum()]])
+        self._cinv = np.linalg.inv(c / self.sw)
+        self._phi: np.ndarray | None = None
 
-    def __call__(self, opd_m: np.ndarray, wavelength_m: float) -> float:
-        """Return the piston-removed phase variance of one OPD map.
-
-        Parameters
-        ----------
-        opd_m : ndarray of float32, shape (n, n)
-            OPD (m) over this pupil.
-        wavelength_m : float
-            Wavelength λ (m).
-
-        Returns
-        -------
-        float
-            Phase variance (rad²), bit for bit :func:`residual_phase_variance`.
-        """
-        phi, tmp = self._phi, self._tmp
-        phi[...] = opd_m  # float32 → float64, exact
-        phi *= 2.0 * np.pi / wavelength_m
-        np.multiply(self.w, phi, out=tmp)
-        mean = tmp.sum() / self.sw
-        phi -= mean
-        np.square(phi, out=phi)
-        np.multiply(self.w, phi, out=tmp)
-        return float(tmp.sum() / self.sw)
-
-    def variances(self, opds_m: np.ndarray, wavelengths_m) -> np.ndarray:
-        """Return the variance of several OPD maps, each bit for bit ``self(opds_m[t], wavelengths_m[t])``.
+    def __call__(self, opds_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return each map's piston-removed and tip-tilt-removed OPD variance.
 
         Parameters
         ----------
         opds_m : ndarray of float32, shape (T, n, n)
             OPD maps (m) over this pupil.
-        wavelengths_m : sequence of float, length T
-            Wavelength of each map (m).
 
         Returns
         -------
-        ndarray of float64, shape (T,)
-            Piston-removed phase variance of each map (rad²).
+        piston_removed : ndarray of float64, shape (T,)
+            σ² (m²), ≥ 0.
+        tip_tilt_removed : ndarray of float64, shape (T,)
+            σ² − σ²_TT (m²), ≥ 0.
         """
         T = opds_m.shape[0]
-        phi = getattr(self, "_phis", None)
-        if phi is None or phi.shape[0] != T:
-            phi = self._phis = np.empty((T, *self.w.shape))
-            self._tmps = np.empty_like(phi)
-        tmp = self._tmps
-        phi[...] = opds_m  # float32 → float64, exact
-        phi *= np.array([2.0 * np.pi / wl for wl in wavelengths_m]).reshape(T, 1, 1)
-        np.multiply(self.w, phi, out=tmp)
-        mean = tmp.reshape(T, -1).sum(axis=1) / self.sw
-        phi -= mean.reshape(T, 1, 1)
-        np.square(phi, out=phi)
-        np.multiply(self.w, phi, out=tmp)
-        return tmp.reshape(T, -1).sum(axis=1) / self.sw
+        if self._phi is None or self._phi.shape[0] != T:
+            self._phi = np.empty((T, self._w.size))
+        phi = self._phi
+        phi[...] = opds_m.reshape(T, -1)  # float32 → float64, exact
+        # einsum's own loops, not a BLAS product: each map's sums are then the same bits whatever the
+        # other maps are (a science camera split by targets gives the figures of the whole)
+        sums = np.empty((T, 4))
+        sums[:, :3] = np.einsum("tp,rp->tr", phi, self._basis)  # Σ w φ, Σ w (x − x̄) φ, Σ w (y − ȳ) φ
+        sums[:, 3] = np.einsum("tp,tp,p->t", phi, phi, self._w)  # Σ w φ²
+        sums /= self.sw
+        mean = sums[:, 0]
+        piston_removed = np.maximum(sums[:, 3] - mean * mean, 0.0)
+        s = sums[:, 1:3]
+        tip_tilt = np.einsum("ti,ij,tj->t", s, self._cinv, s)
+        return piston_removed, np.maximum(piston_removed - tip_tilt, 0.0)
 
 
 class TipTilt:
@@ -268,34 +256,6 @@ class TipTilt:
         s0 = col.sum()
         s = np.array([col @ self.c - self.xm * s0, row @ self.c - self.ym * s0]) / self.sw
         return float(max(s @ self.cinv @ s, 0.0))
-
-    def variances(self, opds_m: np.ndarray) -> np.ndarray:
-        """Return σ²_TT of several OPD maps at once, each bit for bit ``self.variance(opds_m[t])``.
-
-        Parameters
-        ----------
-        opds_m : ndarray of float32, shape (T, n, n)
-            OPD maps (m) over this pupil.
-
-        Returns
-        -------
-        ndarray of float64, shape (T,)
-            Tip-tilt variance of each map (m²), ≥ 0.
-        """
-        T = opds_m.shape[0]
-        u = getattr(self, "_us", None)
-        if u is None or u.shape[0] != T:
-            u = self._us = np.empty((T, *self._u.shape), dtype=np.float32)
-        np.multiply(opds_m, self.w32, out=u)
-        cols = u.sum(axis=1, dtype=np.float64)  # (T, n): each map's column sums, as variance's axis=0
-        rows = u.sum(axis=2, dtype=np.float64)
-        out = np.empty(T)
-        for t in range(T):  # the (n,) dot products one by one: a batched product would sum in another order
-            col, row = cols[t], rows[t]
-            s0 = col.sum()
-            s = np.array([col @ self.c - self.xm * s0, row @ self.c - self.ym * s0]) / self.sw
-            out[t] = max(s @ self.cinv @ s, 0.0)
-        return out
 
 
 def centroid(psf: np.ndarray) -> tuple[float, float]:

@@ -221,7 +221,6 @@ class ScienceCamera(Stage):
             p.spider_width_m,
             p.spider_angle_deg,
         )
-        self.pupil_weights = self.pupil.astype(np.float64)  # cast once: the variance sums in float64
         N = p.fft_pixels()
         self.imagers = [PSFImager(self.pupil, self.pixel_m, t.wavelength_m, fft_size=N) for t in p.targets]
         self.directions = [np.array(t.position_arcsec, dtype=float) * ARCSEC for t in p.targets]
@@ -234,14 +233,13 @@ class ScienceCamera(Stage):
         # every target's path OPD (m) of the current step, made in one call: the ground layer and a
         # ground-conjugate DM are the same for every direction and are interpolated once
         self.opds = np.zeros((T, p.pupil_pixels, p.pupil_pixels), dtype=np.float32)
-        self.variance = metrics.PhaseVariance(self.pupil_weights)
+        self.residuals = metrics.ResidualVariances(self.pupil)  # piston- and tip-tilt-removed, all targets
         self.psf = np.zeros((T, N, N), dtype=np.float32)
         self.strehl = np.zeros(T, dtype=np.float32)
         self.long_exposure = np.zeros((T, N, N), dtype=np.float64)
         self.variance_sum = np.zeros(T)  # Σ residual phase variance (rad²) over the exposure
         self.opd_variance_sum = np.zeros(T)  # Σ residual OPD variance (m²)
         self.opd_tt_variance_sum = np.zeros(T)  # Σ tip-tilt-removed residual OPD variance (m²)
-        self.tip_tilt = metrics.TipTilt(self.pupil)
         self.frames = 0
         self.measured_frames = 0  # frames of the exposure whose residual variance was measured
         self.iterations = 0
@@ -261,30 +259,20 @@ class ScienceCamera(Stage):
         measure = j < 0 or j % self.params.metrics_every == 0
         opds = self._paths(layers)
         if self.batch is not None:  # every target at once, bit for bit the loop below
-            self.batch.psfs(opds, self.psf)
+            self.batch.psfs(opds, self.psf, self.long_exposure if in_exposure else None)
             if measure:
                 np.divide(self.psf.reshape(len(self.imagers), -1).max(axis=1), self.peaks, out=self.strehl)
-            if in_exposure:
-                self.long_exposure += self.psf
-                if measure:
-                    var_rads = self.variance.variances(opds, self.wavelengths)
-                    self.variance_sum += var_rads
-                    var_opds = var_rads * self.rad2_to_m2
-                    self.opd_variance_sum += var_opds
-                    self.opd_tt_variance_sum += np.maximum(var_opds - self.tip_tilt.variances(opds), 0.0)
         for i, imager in enumerate(self.imagers if self.batch is None else ()):
-            opd = opds[i]
-            imager.psf(opd, out=self.psf[i])
+            imager.psf(opds[i], out=self.psf[i])
             if measure:
                 self.strehl[i] = self.psf[i].max() / imager.diffraction_peak
             if in_exposure:
                 self.long_exposure[i] += self.psf[i]
-                if measure:
-                    var_rad = self.variance(opd, imager.wavelength_m)
-                    self.variance_sum[i] += var_rad
-                    var_opd = var_rad * (imager.wavelength_m / (2 * np.pi)) ** 2
-                    self.opd_variance_sum[i] += var_opd
-                    self.opd_tt_variance_sum[i] += max(var_opd - self.tip_tilt.variance(opd), 0.0)
+        if in_exposure and measure:
+            var_m2, tt_removed_m2 = self.residuals(opds)
+            self.variance_sum += var_m2 / self.rad2_to_m2
+            self.opd_variance_sum += var_m2
+            self.opd_tt_variance_sum += tt_removed_m2
         if in_exposure:
             self.frames += 1
             self.measured_frames += int(measure)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from aosim.optics import long_exposure as le
+from aosim.optics import propagation
 from aosim.optics.pupil import make_pupil, pupil_coordinates
 from aosim.services.science import metrics
 from aosim.services.science.imaging import PSFBatch, PSFImager
@@ -401,21 +402,51 @@ def test_on_axis_strehl_of_finite_exposures_is_unbiased_and_the_peak_is_not():
     assert peak.mean() - exact > 2.5 * se_peak, (peak.mean(), exact, se_peak)
 
 
-def test_batch_of_targets_is_each_imager_bit_for_bit():
-    # the science camera images all targets with PSFBatch and the batched metrics: each PSF, residual
-    # variance and tip-tilt variance must be the bits its own PSFImager / one-map call gives
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_batch_of_targets_is_each_imager_bit_for_bit(compiled):
+    # the science camera images all targets with PSFBatch (NumPy passes or the compiled loops, the
+    # same bits): each PSF, and the long exposure it adds to, must be the bits its own PSFImager gives
     rng = np.random.default_rng(11)
     n, N = 32, 64
     pupil = make_pupil(n, 4.0, 0.2)
     wavelengths = [1.25e-6, 1.65e-6, 0.9e-6]
     imagers = [PSFImager(pupil, 4.0 / n, wl, fft_size=N) for wl in wavelengths]
     opds = (rng.standard_normal((3, n, n)) * 2e-7).astype(np.float32)
-    out = PSFBatch(imagers).psfs(opds, np.full((3, N, N), np.nan, np.float32))
-    var = metrics.PhaseVariance(pupil.astype(np.float64))
-    tt = metrics.TipTilt(pupil)
-    got_var, got_tt = var.variances(opds, wavelengths), tt.variances(opds)
+    long_exposure = np.ones((3, N, N))
+    propagation.use_compiled_kernels(compiled)
+    try:
+        out = PSFBatch(imagers).psfs(opds, np.full((3, N, N), np.nan, np.float32), long_exposure)
+    finally:
+        propagation.use_compiled_kernels(False)
     for t, im in enumerate(imagers):
-        np.testing.assert_array_equal(out[t].view(np.uint32), im.psf(opds[t]).view(np.uint32))
-        assert got_var[t] == var(opds[t], wavelengths[t]) and got_tt[t] == tt.variance(opds[t])
+        own = im.psf(opds[t])
+        np.testing.assert_array_equal(out[t].view(np.uint32), own.view(np.uint32))
+        np.testing.assert_array_equal(long_exposure[t], 1.0 + own.astype(np.float64))
     with pytest.raises(ValueError, match="same pupil"):
         PSFBatch([imagers[0], PSFImager(pupil, 4.0 / n, 1e-6, fft_size=N + 2)])
+
+
+def test_residual_variances_match_the_one_map_references():
+    # the camera's batched residuals: piston-removed as residual_phase_variance (converted to m²) and
+    # tip-tilt-removed as that minus TipTilt.variance, for maps with a large piston and tilt (the
+    # one-pass Σwφ² − m² form must not lose them): float64 rounding only, so 1e-9 relative
+    rng = np.random.default_rng(12)
+    n = 40
+    pupil = make_pupil(n, 8.0, 0.14)
+    y, x = np.indices((n, n))
+    opds = (rng.standard_normal((4, n, n)) * 1e-7).astype(np.float32)
+    opds[1] += np.float32(3e-6)  # piston 30 × the rms
+    opds[2] += (2e-8 * x - 1e-8 * y).astype(np.float32)  # tip-tilt
+    opds[3] = (3e-8 * y + 1e-6).astype(np.float32)  # a pure plane: nothing left once tip-tilt is removed
+    var, tt_removed = metrics.ResidualVariances(pupil)(opds)
+    tt = metrics.TipTilt(pupil)
+    k2 = (1e-6 / (2 * np.pi)) ** 2
+    for t in range(4):
+        ref = metrics.residual_phase_variance(opds[t], pupil, 1e-6) * k2
+        assert var[t] == pytest.approx(ref, rel=1e-9)
+        if t < 3:
+            assert tt_removed[t] == pytest.approx(ref - tt.variance(opds[t]), rel=1e-9)
+    assert tt_removed[3] <= 1e-9 * var[3]
+    # a map's figures do not depend on the other maps (a camera split by targets gives the whole's bits)
+    alone = metrics.ResidualVariances(pupil)(opds[2:3].copy())
+    assert alone[0][0] == var[2] and alone[1][0] == tt_removed[2]
