@@ -370,3 +370,33 @@ def test_stencil_reference_still_matches_theory():
     _check(per, _theory(), ["sfx", "sfy", "pr", "tilt"], [])
     out = np.empty((N_PX, N_PX), dtype=np.float32)
     assert np.array_equal(s.copy_window(out), s.window)
+
+
+@pytest.mark.parametrize("method", ["fourier_ar", "stencil"])
+def test_stage_publishes_each_window_as_the_screen_holds_it(method, tmp_path):
+    # the stage copies a layer's window into its output only when the screen crossed a whole pixel
+    # (window_moves): after every step, and after the calibration's zeros, the output must still be
+    # every screen's window, bit for bit, with a slow layer (many steps between copies) and a fast one
+    from aosim.services.atmos import Atmosphere
+    from aosim.services.atmos.stage import LayerParams
+    from aosim.stage import RunInfo, StageContext
+
+    layers = [
+        LayerParams(height_m=0.0, cn2_fraction=0.6, wind_speed_ms=3.0, wind_direction_deg=10.0),
+        LayerParams(height_m=5000.0, cn2_fraction=0.4, wind_speed_ms=40.0, wind_direction_deg=100.0),
+    ]
+    params = Atmosphere.Params(telescope_diameter_m=2.0, pupil_pixels=32, layers=layers, screen_method=method)
+    run = RunInfo(name="t", run_id="t", seed=3, dt_s=0.002, iterations=40, calibration_iterations=2)
+    st = Atmosphere("atmos", params, run)
+    st.setup(StageContext(name="atmos", run=run, rng=np.random.default_rng(3), input_specs={}, out_dir=tmp_path))
+    copies = []
+    for k in range(42):
+        out = st.step(k)["layers"].array
+        if run.loop_index(k) < 0:
+            assert not out.any()
+            continue
+        for window, screen in zip(st.windows, st.screens):
+            np.testing.assert_array_equal(window, screen.window)
+        copies.append([screen.window_moves for screen in st.screens])
+    moves = np.array(copies)
+    assert moves[-1, 0] < 20 < moves[-1, 1]  # the slow layer was left alone on most steps, the fast one not
