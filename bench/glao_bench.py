@@ -2,7 +2,10 @@
 
 Cases (each a fresh `aosim up` child process): one process (`single`), the default placement, one
 process per service (`multi`), and the uncorrected variant (`dm.enabled=false`) in one process.
-Set-up = wall time of the child − iterations × median iteration; FWHM/EE at the end are switched off
+Set-up = wall time of the child − iterations × mean iteration (start-up, calibration and the end's
+files: what the loop's own iterations do not explain; until 2026-12-18 the median was used, which
+counted the iterations' slow tail as set-up, ~1 s per 1000 iterations in the default placement; both
+are printed); FWHM/EE at the end are switched off
 (`science.shape_metrics=false`) so they do not count as set-up; the interaction matrix is measured
 (cold cache, 109 calibration iterations) unless --warm-cache. Targets (#16): ≤ 10 ms single process,
 ≤ 15 ms default placement, set-up ≤ 10 s. The load average is printed: the machine is shared, and a
@@ -73,7 +76,8 @@ def run_case(mode: str, iterations: int, cache: str, sets: list[str] | None = No
         "case": f"glao-8m ({mode})",
         "iteration_ms": t["iteration_ms_median"],
         "wall_s": wall,
-        "setup_s": wall - t["iteration_ms_median"] * iterations / 1e3,
+        "setup_s": wall - t["iteration_ms_mean"] * iterations / 1e3,
+        "setup_median_s": wall - t["iteration_ms_median"] * iterations / 1e3,
         "calibration_iterations": s["run"]["calibration_iterations"],
         "stages": {k: v["step_ms_median"] for k, v in t["stages"].items()},
         "load_before": load,
@@ -171,12 +175,12 @@ def main():
     for mode in [c for c in args.cases.split(",") if c]:
         cache = shared if args.warm_cache else tempfile.mkdtemp(prefix="imat-")
         rows.append(run_case(mode, args.iterations, cache, args.set))
-    print(f"{'case':<24} {'ms/it':>7} {'set-up s':>9} {'calib it':>9} {'load':>9}  per stage (ms)")
+    print(f"{'case':<24} {'ms/it':>7} {'set-up s':>9} {'(median)':>9} {'calib it':>9} {'load':>9}  per stage (ms)")
     for r in rows:
         stages = " ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())
         print(
-            f"{r['case']:<24} {r['iteration_ms']:7.2f} {r['setup_s']:9.2f} {r['calibration_iterations']:9d} "
-            f"{r['load_before']:4.1f}-{r['load_after']:<4.1f}  {stages}"
+            f"{r['case']:<24} {r['iteration_ms']:7.2f} {r['setup_s']:9.2f} {r['setup_median_s']:9.2f} "
+            f"{r['calibration_iterations']:9d} {r['load_before']:4.1f}-{r['load_after']:<4.1f}  {stages}"
         )
     print(f"(targets: ≤ 10 ms single process, ≤ 15 ms default placement, set-up ≤ 10 s; {os.cpu_count()} cores)")
     if args.profile:
