@@ -241,6 +241,19 @@ def keys_weights(f):
 
 
 @_compiled
+def _keys4(f):
+    """Return :func:`keys_weights` of ``f`` as four float32 scalars (the same float64 arithmetic, rounded)."""
+    f2 = f * f
+    f3 = f2 * f
+    return (
+        np.float32(0.5 * (-f3 + 2.0 * f2 - f)),
+        np.float32(1.5 * f3 - 2.5 * f2 + 1.0),
+        np.float32(-1.5 * f3 + 2.0 * f2 + 0.5 * f),
+        np.float32(0.5 * (f3 - f2)),
+    )
+
+
+@_compiled
 def add_scaled_cubic(layer, ax, ay, offsets, out, a, b):
     """Add a footprint with per-pixel coordinates (the cone effect), Keys-cubic interpolated, into ``out[a:b]``.
 
@@ -269,7 +282,7 @@ def add_scaled_cubic(layer, ax, ay, offsets, out, a, b):
     for p in range(n):
         c = ax + offsets[p]
         i = np.floor(c)
-        wx[p] = keys_weights(c - i)
+        wx[p, 0], wx[p, 1], wx[p, 2], wx[p, 3] = _keys4(c - i)  # no (4,) array per pixel
         for t in range(4):
             cols[p, t] = np.uint64(min(max(i - 1.0 + t, 0.0), last))
     y_first = np.floor(ay + offsets[a]) - 1.0
@@ -290,12 +303,11 @@ def add_scaled_cubic(layer, ax, ay, offsets, out, a, b):
     for q in range(a, b):
         c = ay + offsets[q]
         i = np.floor(c)
-        wy = keys_weights(c - i)
-        rr = np.empty(4, dtype=np.uint64)
-        for t in range(4):
-            rr[t] = np.uint64(min(max(i - 1.0 + t, 0.0), last)) - y0
-        t0, t1, t2, t3 = rows_x[rr[0]], rows_x[rr[1]], rows_x[rr[2]], rows_x[rr[3]]
-        w0, w1, w2, w3 = wy[0], wy[1], wy[2], wy[3]
+        w0, w1, w2, w3 = _keys4(c - i)
+        t0 = rows_x[np.uint64(min(max(i - 1.0, 0.0), last)) - y0]
+        t1 = rows_x[np.uint64(min(max(i, 0.0), last)) - y0]
+        t2 = rows_x[np.uint64(min(max(i + 1.0, 0.0), last)) - y0]
+        t3 = rows_x[np.uint64(min(max(i + 2.0, 0.0), last)) - y0]
         dst = out[q]
         for p in range(n):
             dst[p] += w0 * t0[p] + w1 * t1[p] + w2 * t2[p] + w3 * t3[p]

@@ -115,6 +115,9 @@ def pixel_integration_matrix(P: int, pixel_scale_rad: float, period_rad: float, 
     return W / (N * lam)
 
 
+_ONE = np.float32(1.0)  # the spots' |X|² is not scaled here (the pixel integration normalises)
+
+
 class _BatchedFFT2:
     """Forward 2-D DFT of a stack (B, N, N) complex64 whose rows ≥ m and columns ≥ m are zero.
 
@@ -475,9 +478,17 @@ class ShackHartmann:
         np.multiply(tr, self._amp, out=self._im)
         spec = self._fft()
         I = self._I
-        np.square(spec.real, out=I)
-        np.square(spec.imag, out=self._I2)
-        I += self._I2
+        from aosim.optics.propagation import kernels_compiled
+
+        if kernels_compiled():  # one pass (the same bits: |X|² · 1.0), for a long run
+            from aosim.optics import intensity_kernels
+
+            B, N = I.shape[0], I.shape[1]
+            intensity_kernels.intensity_into(spec.view(np.float32).reshape(B * N, 2 * N), _ONE, I.reshape(B * N, N))
+        else:
+            np.square(spec.real, out=I)
+            np.square(spec.imag, out=self._I2)
+            I += self._I2
         if self.elongated:
             self._elongate()
         dst = self.last_spots if out is None else out
