@@ -367,3 +367,23 @@ def test_sign_convention_matches_psf_imager(pupil):
     cols = spots.sum(axis=1) @ (np.arange(8) - 3.5)
     rows = spots.sum(axis=2) @ (np.arange(8) - 3.5)
     assert np.all(cols > 0) and np.all(rows < 0)
+
+
+@pytest.mark.parametrize("oversampling", [1, 2])
+def test_spots_with_the_compiled_intensity_are_the_numpy_bits(oversampling):
+    # a long run forms the spots' |X|² in one compiled pass (aosim.optics.intensity_kernels): the same
+    # float32 operations as the NumPy passes of a short run, so every spot must be the same bits
+    from aosim.optics import propagation
+
+    sh = ShackHartmann(
+        make_pupil(64, 8.0, 0.14), 8.0 / 64, 8, 589e-9, 0.5 / RAD_TO_ARCSEC, 8, phase_oversampling=oversampling
+    )
+    opd = (np.random.default_rng(4).standard_normal((64, 64)) * 3e-7).astype(np.float32)
+    numpy_spots = sh.spots(opd).copy()
+    propagation.use_compiled_kernels(True)
+    try:
+        compiled_spots = sh.spots(opd).copy()
+    finally:
+        propagation.use_compiled_kernels(False)
+    assert numpy_spots.sum() > 0
+    np.testing.assert_array_equal(compiled_spots.view(np.uint32), numpy_spots.view(np.uint32))
