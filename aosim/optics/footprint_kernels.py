@@ -326,6 +326,7 @@ def warm_up() -> None:
     w = np.full((2, 4), 0.25, dtype=np.float32)
     at = np.full(2, 3, dtype=np.int64)
     offsets = np.array([-0.5, 0.5])
+    offsets.setflags(write=False)  # as propagation's cached cone offsets: numba compiles read-only arrays apart
     add_shifted_bilinear(layer, 3, 3, w4, out[0], 0, 2)
     add_shifted_bilinear_many(layer, at, at, w, out)
     add_scaled_bilinear(layer, 3.5, 3.5, offsets, out[0], 0, 2)

@@ -21,6 +21,9 @@ _compiled = njit(cache=True, nogil=True, boundscheck=False)
 def fill_field(cos_t, sin_t, pupil_t, sub_f):
     """Write the pupil field P·cos φ + i P·sin φ into the FFT input's pupil corner.
 
+    Compiled for C-contiguous (n, n) inputs and a strided corner, as the camera passes them
+    (:func:`warm_up` loads that signature).
+
     Parameters
     ----------
     cos_t, sin_t : ndarray of float32, shape (n, n)
@@ -92,7 +95,8 @@ def warm_up() -> None:
     """Load every kernel (from numba's cache, or compile it) for the array types the imaging passes."""
     f = np.zeros((4, 8), dtype=np.float32)
     q = np.zeros((4, 4), dtype=np.float32)
-    fill_field(q[:2, :2], q[:2, :2], q[:2, :2], f[:2, :4])  # a pupil corner of a padded input
+    q2 = np.zeros((2, 2), dtype=np.float32)
+    fill_field(q2, q2, q2, f[:2, :4])  # what the camera passes: the pupil corner of a padded input
     fill_field(q, q, q, f)  # the whole input (n = N)
     intensity_into(f, np.float32(1.0), q)
     intensity_accumulate(f, np.float32(1.0), q, np.zeros((4, 4)))

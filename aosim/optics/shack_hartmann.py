@@ -484,7 +484,9 @@ class ShackHartmann:
             from aosim.optics import intensity_kernels
 
             B, N = I.shape[0], I.shape[1]
-            intensity_kernels.intensity_into(spec.view(np.float32).reshape(B * N, 2 * N), _ONE, I.reshape(B * N, N))
+            flat = I.view()
+            flat.shape = (B * N, N)  # raises, where reshape would copy, if I were not contiguous
+            intensity_kernels.intensity_into(spec.view(np.float32).reshape(B * N, 2 * N), _ONE, flat)
         else:
             np.square(spec.real, out=I)
             np.square(spec.imag, out=self._I2)

@@ -209,6 +209,8 @@ class Atmosphere(Stage):
         sizes = p.window_sizes()
         self.out = np.empty(sum(m * m for m in sizes), dtype=np.float32)
         self.windows = layer_windows(self.out, sizes)
+        self.published = self.out.view()  # what consumers get: read-only, as inputs are (aosim.stage)
+        self.published.flags.writeable = False
         self.screens = []
         for i, (layer, M, seed) in enumerate(zip(p.layers, sizes, seeds)):
             ctx.report_setup(f"building layer {i + 1}/{len(sizes)} ({M} px)")
@@ -280,17 +282,17 @@ class Atmosphere(Stage):
             self.out[...] = 0.0
             self.offsets[...] = 0.0
             self._copied = [None] * len(self.screens)
-            return {"layers": Output(self.out, {"offsets_px": self.offsets.tolist()})}
+            return {"layers": Output(self.published, {"offsets_px": self.offsets.tolist()})}
         for i, screen in enumerate(self.screens):
             if j > 0:
                 screen.advance(self.shifts[i])
             # between whole-pixel crossings only the offsets move: the window published last is still
-            # this one (the runtime copies the output, so nobody else writes into self.out)
+            # this one (published read-only, so no consumer in this process can have written into it)
             if self._copied[i] != screen.window_moves:
                 screen.copy_window(self.windows[i])
                 self._copied[i] = screen.window_moves
             self.offsets[i] = screen.offset_px
-        return {"layers": Output(self.out, {"offsets_px": self.offsets.tolist()})}
+        return {"layers": Output(self.published, {"offsets_px": self.offsets.tolist()})}
 
     # -- checkpoint and resume (aosim.Stage.state / restore) -----------------------------------
     def state(self) -> dict:

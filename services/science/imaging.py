@@ -330,9 +330,21 @@ class PSFBatch:
             ``out``; ``out[t]`` equals ``imagers[t].psf(opds_m[t])`` bit for bit, with the compiled
             loops (:mod:`aosim.optics.intensity_kernels`) or their NumPy twins alike.
         """
-        T, n = self.count, self.n
+        T, n, N = self.count, self.n, self.fft_size
         if opds_m.shape != (T, n, n):
             raise ValueError(f"opds_m must be ({T}, {n}, {n}), got {opds_m.shape}")
+        # the compiled loops do not check bounds: every destination is checked here, for both paths
+        if out.shape != (T, N, N) or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be C-contiguous float32 ({T}, {N}, {N}), got {out.dtype} {out.shape}")
+        if long_exposure is not None and (
+            long_exposure.shape != (T, N, N)
+            or long_exposure.dtype != np.float64
+            or not long_exposure.flags.c_contiguous
+        ):
+            raise ValueError(
+                f"long_exposure must be C-contiguous float64 ({T}, {N}, {N}), "
+                f"got {long_exposure.dtype} {long_exposure.shape}"
+            )
         ph = self._phase
         np.multiply(opds_m.transpose(0, 2, 1), self._k, out=ph, casting="unsafe")
         ph += self._ramp

@@ -145,14 +145,15 @@ def residual_phase_variance(opd_m: np.ndarray, pupil: np.ndarray, wavelength_m: 
 
 
 class ResidualVariances:
-    """Piston-removed and tip-tilt-removed OPD variances of several maps, from three weighted sums each.
+    """Piston-removed and tip-tilt-removed OPD variances of several maps, from four weighted sums each.
 
     For each OPD map φ (m): with w the pupil weights, m = Σ w φ / Σ w, the piston-removed variance is
     σ² = Σ w φ² / Σ w − m², and the tip-tilt part σ²_TT = sᵀ C⁻¹ s (s the weighted covariances of φ
     with x = column and y = row, C that of (x, y)), as :class:`TipTilt`. The sums are float64
     sums of products with the basis [w, w·(x − x̄), w·(y − ȳ)] (built here), map by map;
-    the rounding of Σ w φ² − m² Σ w is about 1e-16 · (1 + m²/σ²) relative, negligible even for a
-    piston 100 × the residual rms. Cost per call O(T n²), work arrays O(T n²) float64, made on the
+    the rounding of Σ w φ² − m² Σ w is about n² · 1e-16 · (1 + m²/σ²) relative at worst (sums of n²
+    terms), below 1e-8 even for n = 128 and a piston 100 × the residual rms (tested to 1e-9 for a
+    piston 30 × the rms). Cost per call O(T n²), work arrays O(T n²) float64, made on the
     first call of each T.
 
     Parameters

@@ -326,3 +326,30 @@ def test_ngs_tip_tilt_sensor_replaces_the_lgs_tip_tilt(tmp_path):
     with fits.open(tmp_path / "ngs" / "science_j.fits") as f:
         assert f[0].header["RESRMS"] == pytest.approx(j["ngs"]["residual_rms_nm"])
         assert f[0].header["RESTTRMS"] == pytest.approx(j["ngs"]["residual_tt_removed_rms_nm"])
+
+
+def test_a_glao_run_with_the_compiled_kernels_is_the_numpy_run_bit_for_bit(tmp_path, monkeypatch):
+    # a long run reads its layers and forms its PSFs and spots with the compiled loops, a short one with
+    # the NumPy passes (aosim.optics.propagation.compiled_for): the same run both ways must give the same
+    # bits end to end — LGS cone paths and spots, the science camera's ten targets in one batch, the long
+    # exposure from its first frame on, the residuals, and the calibration that made the interaction matrix
+    import aosim
+    from aosim.optics import propagation
+
+    sets = {"shared.pupil_pixels": 50, "science.exposure_start": 3, "science.shape_metrics": False}
+    before = propagation.kernels_compiled()
+    results = {}
+    try:
+        for compiled in ("0", "1"):
+            monkeypatch.setenv("AOSIM_COMPILED_KERNELS", compiled)
+            run_sets = {**sets, "recon.cache_dir": str(tmp_path / f"cache{compiled}")}
+            results[compiled] = aosim.simulate("glao-8m", iterations=12, set=run_sets, out_dir=tmp_path / compiled)
+    finally:
+        propagation.use_compiled_kernels(before)
+    numpy_run, compiled_run = results["0"], results["1"]
+    assert set(numpy_run.psf) == set(compiled_run.psf) and len(numpy_run.psf) == 10
+    for name, psf in numpy_run.psf.items():
+        assert psf.any()
+        np.testing.assert_array_equal(compiled_run.psf[name].view(np.uint32), psf.view(np.uint32))
+        np.testing.assert_array_equal(compiled_run.strehl_series[name], numpy_run.strehl_series[name])
+    assert compiled_run.summary["science"] == numpy_run.summary["science"]

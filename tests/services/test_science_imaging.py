@@ -413,11 +413,16 @@ def test_batch_of_targets_is_each_imager_bit_for_bit(compiled):
     imagers = [PSFImager(pupil, 4.0 / n, wl, fft_size=N) for wl in wavelengths]
     opds = (rng.standard_normal((3, n, n)) * 2e-7).astype(np.float32)
     long_exposure = np.ones((3, N, N))
+    before = propagation.kernels_compiled()
     propagation.use_compiled_kernels(compiled)
     try:
         out = PSFBatch(imagers).psfs(opds, np.full((3, N, N), np.nan, np.float32), long_exposure)
+        with pytest.raises(ValueError, match="out must be"):  # the compiled loops check no bounds
+            PSFBatch(imagers).psfs(opds, np.zeros((3, N, N + 8), np.float32))
+        with pytest.raises(ValueError, match="long_exposure must be"):
+            PSFBatch(imagers).psfs(opds, np.zeros((3, N, N), np.float32), np.zeros((3, N, N), np.float32))
     finally:
-        propagation.use_compiled_kernels(False)
+        propagation.use_compiled_kernels(before)
     for t, im in enumerate(imagers):
         own = im.psf(opds[t])
         np.testing.assert_array_equal(out[t].view(np.uint32), own.view(np.uint32))

@@ -379,11 +379,13 @@ def test_spots_with_the_compiled_intensity_are_the_numpy_bits(oversampling):
         make_pupil(64, 8.0, 0.14), 8.0 / 64, 8, 589e-9, 0.5 / RAD_TO_ARCSEC, 8, phase_oversampling=oversampling
     )
     opd = (np.random.default_rng(4).standard_normal((64, 64)) * 3e-7).astype(np.float32)
-    numpy_spots = sh.spots(opd).copy()
-    propagation.use_compiled_kernels(True)
+    before = propagation.kernels_compiled()
+    propagation.use_compiled_kernels(False)
     try:
+        numpy_spots = sh.spots(opd).copy()
+        propagation.use_compiled_kernels(True)
         compiled_spots = sh.spots(opd).copy()
     finally:
-        propagation.use_compiled_kernels(False)
+        propagation.use_compiled_kernels(before)
     assert numpy_spots.sum() > 0
     np.testing.assert_array_equal(compiled_spots.view(np.uint32), numpy_spots.view(np.uint32))
