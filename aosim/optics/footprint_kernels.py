@@ -217,6 +217,19 @@ def add_shifted_cubic_many(layer, ix, iy, wx, wy, out):
 
 
 @_compiled
+def _keys4(f):
+    """Return :func:`keys_weights` of ``f`` as four float32 scalars (the same float64 arithmetic, rounded)."""
+    f2 = f * f
+    f3 = f2 * f
+    return (
+        np.float32(0.5 * (-f3 + 2.0 * f2 - f)),
+        np.float32(1.5 * f3 - 2.5 * f2 + 1.0),
+        np.float32(-1.5 * f3 + 2.0 * f2 + 0.5 * f),
+        np.float32(0.5 * (f3 - f2)),
+    )
+
+
+@_compiled
 def keys_weights(f):
     """Return Keys' cubic-convolution weights (a = −1/2) of the taps −1, 0, 1, 2 for a fraction ``f``.
 
@@ -231,26 +244,8 @@ def keys_weights(f):
         Weights, computed in float64 and rounded; they sum to 1 and are (0, 1, 0, 0) at f = 0.
     """
     w = np.empty(4, dtype=np.float32)
-    f2 = f * f
-    f3 = f2 * f
-    w[0] = 0.5 * (-f3 + 2.0 * f2 - f)
-    w[1] = 1.5 * f3 - 2.5 * f2 + 1.0
-    w[2] = -1.5 * f3 + 2.0 * f2 + 0.5 * f
-    w[3] = 0.5 * (f3 - f2)
+    w[0], w[1], w[2], w[3] = _keys4(f)
     return w
-
-
-@_compiled
-def _keys4(f):
-    """Return :func:`keys_weights` of ``f`` as four float32 scalars (the same float64 arithmetic, rounded)."""
-    f2 = f * f
-    f3 = f2 * f
-    return (
-        np.float32(0.5 * (-f3 + 2.0 * f2 - f)),
-        np.float32(1.5 * f3 - 2.5 * f2 + 1.0),
-        np.float32(-1.5 * f3 + 2.0 * f2 + 0.5 * f),
-        np.float32(0.5 * (f3 - f2)),
-    )
 
 
 @_compiled

@@ -162,13 +162,7 @@ def keys_weights(f):
     ndarray of float32, shape (4,)
         Weights, computed in float64 and rounded.
     """
-    f = float(f)
-    f2 = f * f
-    f3 = f2 * f
-    return np.array(
-        [0.5 * (-f3 + 2.0 * f2 - f), 1.5 * f3 - 2.5 * f2 + 1.0, -1.5 * f3 + 2.0 * f2 + 0.5 * f, 0.5 * (f3 - f2)],
-        dtype=np.float32,
-    )
+    return keys_weights_many(np.array([float(f)]))[0]
 
 
 def keys_weights_many(f: np.ndarray) -> np.ndarray:
@@ -214,8 +208,8 @@ def add_scaled_cubic(layer, ax, ay, offsets, out, a, b):
     last = layer.shape[0] - 1
     cols, fx = _cone_taps(ax + offsets, last, (-1, 0, 1, 2))
     rows, fy = _cone_taps(ay + offsets[a:b], last, (-1, 0, 1, 2))
-    wx = np.array([keys_weights(f) for f in (ax + offsets - np.floor(ax + offsets))])
-    wy = np.array([keys_weights(f) for f in (ay + offsets[a:b] - np.floor(ay + offsets[a:b]))])
+    wx = keys_weights_many(ax + offsets - np.floor(ax + offsets))
+    wy = keys_weights_many(ay + offsets[a:b] - np.floor(ay + offsets[a:b]))
     y0 = rows[0, 0]
     band = layer[y0 : rows[-1, 3] + 1]
     rows_x = wx[:, 0] * band[:, cols[:, 0]] + wx[:, 1] * band[:, cols[:, 1]]

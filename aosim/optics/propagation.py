@@ -122,6 +122,24 @@ def _kernels():
     return footprint_numpy
 
 
+def imaging_kernels():
+    """Return the compiled imaging loops when this process uses compiled kernels, else None.
+
+    The loops are :mod:`aosim.optics.intensity_kernels`; None means the caller's NumPy passes (the
+    same bits).
+
+    Returns
+    -------
+    module or None
+        The kernels module, imported on first use (numba), or None.
+    """
+    if not _compiled:
+        return None
+    from aosim.optics import intensity_kernels
+
+    return intensity_kernels
+
+
 class FootprintError(ParamError, ValueError):
     """A pupil footprint leaves its layer's window (a ValueError and an aosim ParamError).
 

@@ -68,6 +68,7 @@ import numpy as np
 
 from aosim.optics.centroiding import Centroider
 from aosim.optics.lgs import elongation_kernels, period_problem
+from aosim.optics.propagation import imaging_kernels
 from aosim.optics.subapertures import valid_subapertures
 from aosim.optics.units import RAD_TO_ARCSEC
 
@@ -478,15 +479,12 @@ class ShackHartmann:
         np.multiply(tr, self._amp, out=self._im)
         spec = self._fft()
         I = self._I
-        from aosim.optics.propagation import kernels_compiled
-
-        if kernels_compiled():  # one pass (the same bits: |X|² · 1.0), for a long run
-            from aosim.optics import intensity_kernels
-
+        kernels = imaging_kernels()
+        if kernels is not None:  # one pass (the same bits: |X|² · 1.0), for a long run
             B, N = I.shape[0], I.shape[1]
             flat = I.view()
             flat.shape = (B * N, N)  # raises, where reshape would copy, if I were not contiguous
-            intensity_kernels.intensity_into(spec.view(np.float32).reshape(B * N, 2 * N), _ONE, flat)
+            kernels.intensity_into(spec.view(np.float32).reshape(B * N, 2 * N), _ONE, flat)
         else:
             np.square(spec.real, out=I)
             np.square(spec.imag, out=self._I2)

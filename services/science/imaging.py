@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from aosim.optics.fft import FFT2, PaddedIntensityFFT
+from aosim.optics.propagation import imaging_kernels
 from aosim.optics.units import RAD_TO_ARCSEC
 
 #: FFT sizes above this use the blocked transform (PaddedIntensityFFT): ~0.3 GB instead of 32 N² bytes.
@@ -350,7 +351,7 @@ class PSFBatch:
         ph += self._ramp
         np.cos(ph, out=self._cos)
         np.sin(ph, out=self._sin)
-        kernels = _imaging_kernels()
+        kernels = imaging_kernels()
         for t in range(T):
             if kernels is not None:
                 kernels.fill_field(self._cos[t], self._sin[t], self._pupil_t, self._sub_f)
@@ -371,14 +372,3 @@ class PSFBatch:
             if long_exposure is not None:
                 long_exposure[t] += dst
         return out
-
-
-def _imaging_kernels():
-    """Return the compiled imaging loops when this process uses compiled kernels, else None (NumPy passes)."""
-    from aosim.optics.propagation import kernels_compiled
-
-    if not kernels_compiled():
-        return None
-    from aosim.optics import intensity_kernels
-
-    return intensity_kernels
