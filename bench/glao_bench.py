@@ -1,7 +1,9 @@
 """GLAO speed (issue #16 item 6): compose/glao-8m.toml, ms per iteration and set-up time.
 
-Cases (each a fresh `aosim up` child process): one process (`single`), the default placement, one
-process per service (`multi`), and the uncorrected variant (`dm.enabled=false`) in one process.
+Cases (each a fresh `aosim up` child process): one process (`single`), the manifest's default placement
+(`default`: since 2026-12-18 two processes, the loop and the science camera), one process per service
+and array member (`per-service`: the manifest without its `process` keys, the default until then), and
+the uncorrected variant (`dm.enabled=false`) in one process.
 Set-up = wall time of the child − iterations × mean iteration (start-up, calibration and the end's
 files: what the loop's own iterations do not explain; until 2026-12-18 the median was used, which
 counted the iterations' slow tail as set-up, ~1 s per 1000 iterations in the default placement; both
@@ -18,7 +20,7 @@ iteration 0), the top functions by own time.
 --cpu N1,N2: CPU ms per iteration in one process, from in-process runs of N1 and N2 iterations (set-up
 cancels in the difference); CPU time is what a loaded machine disturbs least. With --cases '' only that.
 
-Run: .venv/bin/python bench/glao_bench.py [--iterations 500] [--cases single,multi,uncorrected]
+Run: .venv/bin/python bench/glao_bench.py [--iterations 500] [--cases single,default,per-service,uncorrected]
      [--warm-cache] [--profile 200] [--cpu 100,400] [--set KEY=VALUE ...]
 """
 
@@ -42,12 +44,17 @@ MANIFEST = ROOT / "compose" / "glao-8m.toml"
 
 def run_case(mode: str, iterations: int, cache: str, sets: list[str] | None = None) -> dict:
     out = tempfile.mkdtemp(prefix="glao-bench-")
+    manifest = MANIFEST
+    if mode == "per-service":  # every service and array member its own process: drop the groups
+        manifest = Path(out) / "glao-8m-per-service.toml"
+        lines = MANIFEST.read_text().splitlines(keepends=True)
+        manifest.write_text("".join(ln for ln in lines if not ln.startswith("process = ")))
     cmd = [
         sys.executable,
         "-m",
         "aosim.cli",
         "up",
-        str(MANIFEST),
+        str(manifest),
         "--out",
         out,
         "--iterations",
@@ -148,7 +155,7 @@ def cpu_per_iteration(n1: int, n2: int, sets: list[str] | None = None) -> dict:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--iterations", type=int, default=500)
-    ap.add_argument("--cases", default="single,multi,uncorrected")
+    ap.add_argument("--cases", default="single,default,uncorrected")
     ap.add_argument("--warm-cache", action="store_true", help="reuse one cache (set-up without calibration)")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="also profile N iterations")
     ap.add_argument(

@@ -256,13 +256,13 @@ def expand_services(services_raw: list, file: str) -> tuple[list, dict[str, list
         where = f"services.{name}" if isinstance(name, str) else f"services[{i}]"
         points = field_points(sraw["array"], file, f"{where}.array")
         pname = _position_param(sraw["array"], file, f"{where}.array")
+        if not isinstance(sraw.get("params", {}), dict):
+            raise ManifestError(file, f"{where}.params", "a table of parameters")
         members = []
         for m, (x, y) in enumerate(points):
             member = copy.deepcopy({k: v for k, v in sraw.items() if k != "array"})
             member["name"] = f"{name}.{m}"
             member["params"] = {**(member.get("params") or {}), pname: [x, y]}
-            if "process" in sraw:
-                member["process"] = f"{sraw['process']}.{m}" if isinstance(sraw["process"], str) else sraw["process"]
             members.append(member)
         if isinstance(name, str):  # always: the manifest checks every service name before expanding
             arrays[name] = [mm["name"] for mm in members]

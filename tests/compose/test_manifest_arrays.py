@@ -32,8 +32,19 @@ def test_ring_array_expands_to_named_members_wired_as_a_list():
         assert math.degrees(math.atan2(y, x)) % 360 == pytest.approx((90 + 72 * i) % 360, abs=1e-6)
     recon = m.service("recon")
     assert [str(e) for e in recon.inputs["slopes"]] == [f"lgs.{i}.slopes" for i in range(5)]
-    assert m.processes["lgs.3"] == ["lgs.3"]  # each member is its own process by default
+    # glao-8m places the whole array, with the rest of the loop, in one process; the camera in another
+    assert m.processes == {"loop": ["atmos", *pos, "recon", "dm"], "science": ["science"]}
     assert all(s.params.lgs_altitude_m == 90e3 for s in m.services if s.name in pos)  # shared table
+
+
+def test_array_members_are_a_process_each_unless_the_array_names_one():
+    # without `process`, each member is its own process (one process per service); with it, all the
+    # members are in that process (a process group, as for any service), and `--set` moves them all
+    m = load_manifest(MANIFESTS / "glao-2wfs-array.toml")
+    assert m.processes["wfs.0"] == ["wfs.0"] and m.processes["wfs.1"] == ["wfs.1"]
+    m = load_manifest(MANIFESTS / "glao-2wfs-array.toml", ["wfs.process=sensors", "recon.process=sensors"])
+    assert m.processes["sensors"] == ["wfs.0", "wfs.1", "recon"]
+    assert load_manifest(GLAO, ["lgs.process=wfs"]).processes["wfs"] == [f"lgs.{i}" for i in range(5)]
 
 
 def test_one_override_moves_every_member():
@@ -90,6 +101,8 @@ def test_science_targets_from_line_grid_and_list():
             "the ring radius",
         ),
         (["dm.enabled=2"], "services.dm.enabled", "true or false"),
+        (["lgs.params=1.5"], "services.lgs.params", "a table of parameters"),  # was a TypeError
+        (["lgs.process=1"], "services.lgs.0.process", "a process group name"),
     ],
 )
 def test_errors_in_arrays_name_the_member_or_key(override, key, expected):
@@ -143,20 +156,29 @@ def test_check_expanded_prints_every_effective_value_and_what_set_changed():
 def test_array_manifest_runs_as_the_hand_written_one_in_any_placement(tmp_path):
     # glao-2wfs-array.toml declares glao-2wfs.toml's two WFSs as a ring of 2: same positions, same
     # seeds (the WFSs are noiseless, so only the atmosphere draws), hence the same bits; and the same
-    # again with one process per service (processes "wfs.0", "wfs.1") over the Zenoh bus.
+    # again with one process per service (processes "wfs.0", "wfs.1") over the Zenoh bus, and with the
+    # array grouped in one process with the reconstructor (glao-8m's placement).
     sets = [f"recon.cache_dir={tmp_path / 'cache'}", "run.iterations=40", "science.exposure_start=10"]
+    grouped = ["wfs.process=loop", "recon.process=loop"]
     runs = {}
-    for tag, name, single in (
-        ("hand", "glao-2wfs", True),
-        ("array", "glao-2wfs-array", True),
-        ("array-procs", "glao-2wfs-array", False),
+    for tag, name, single, more in (
+        ("hand", "glao-2wfs", True, []),
+        ("array", "glao-2wfs-array", True, []),
+        ("array-procs", "glao-2wfs-array", False, []),
+        ("array-grouped", "glao-2wfs-array", False, grouped),
     ):
-        res = launch(MANIFESTS / f"{name}.toml", tmp_path / tag, overrides=sets, single_process=single, progress=False)
+        res = launch(
+            MANIFESTS / f"{name}.toml", tmp_path / tag, overrides=sets + more, single_process=single, progress=False
+        )
         assert res.status == "completed", res.error
         runs[tag] = res
     assert runs["array"].summary["run"]["placement"] != runs["array-procs"].summary["run"]["placement"]
+    assert runs["array-grouped"].summary["run"]["placement"] not in (
+        runs["array"].summary["run"]["placement"],
+        runs["array-procs"].summary["run"]["placement"],
+    )
     for target in ("h", "off"):
         ref = fits.getdata(tmp_path / "hand" / f"science_{target}.fits")
-        for tag in ("array", "array-procs"):
+        for tag in ("array", "array-procs", "array-grouped"):
             np.testing.assert_array_equal(fits.getdata(tmp_path / tag / f"science_{target}.fits"), ref)
             assert runs[tag].summary["science"][target]["strehl"] == runs["hand"].summary["science"][target]["strehl"]
