@@ -27,7 +27,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tests.transport.test_trust import _advances, _as_nobody, _attacker, _forgeries, _iteration  # noqa: E402
+from tests.transport.test_trust import (  # noqa: E402
+    _advances,
+    _as_nobody,
+    _attacker,
+    _forgeries,
+    _iteration,
+    _refusal_wait_s,
+)
 
 CTL = ROOT / "tests" / "manifests" / "ctl.toml"
 rows: list[tuple[str, str, str]] = []
@@ -59,6 +66,7 @@ def attacks(sim, proc, out, run_id, env) -> None:
     reg = Path(env["AOSIM_RUNTIME_DIR"])
     info = json.loads((reg / f"{run_id}.json").read_text())
     endpoints = info["endpoints"]
+    wait_s = _refusal_wait_s(endpoints, info["client_credential"])  # for links that must not come
     if os.geteuid() == 0:
         for verb in (["stop"], ["pause"], ["set", "recon.gain", "1.9"]):
             r = _cli("ctl", run_id, *verb, env=env, user=True)
@@ -69,7 +77,7 @@ def attacks(sim, proc, out, run_id, env) -> None:
             )
         r = _as_nobody(
             f"info = json.load(open({str(reg / (run_id + '.json'))!r}))\n"
-            f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r})))\n",
+            f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r}), refusal_wait_s={wait_s}))\n",
             env,
         )
         k0 = _iteration(sim)
@@ -84,7 +92,7 @@ def attacks(sim, proc, out, run_id, env) -> None:
     else:
         row("another Unix user", "not run", "needs root to switch users (tests/transport/test_trust.py does it)")
     k0 = _iteration(sim)
-    n = _attacker(run_id, endpoints, None, _forgeries(run_id))
+    n = _attacker(run_id, endpoints, None, _forgeries(run_id), refusal_wait_s=wait_s)
     _advances(sim, k0)
     row(
         "no password (same user, ports from /proc/net/tcp): the same puts",
@@ -93,7 +101,7 @@ def attacks(sim, proc, out, run_id, env) -> None:
     )
     wrong = Path(tempfile.mkdtemp()) / "wrong.json"
     save_credential(wrong, Credential.new())
-    n = _attacker(run_id, endpoints, client_trust(load_credential(wrong)), _forgeries(run_id))
+    n = _attacker(run_id, endpoints, client_trust(load_credential(wrong)), _forgeries(run_id), refusal_wait_s=wait_s)
     try:
         aosim.connect(run_id, endpoints=endpoints, credential=str(wrong), timeout_s=3).stop()
         refused = False

@@ -17,8 +17,10 @@ Certificates are made with the ``cryptography`` package.
           payload is an SHM buffer (``ZBytes.as_shm()``).
 ``log``   (question c) what a denied put leaves behind: runs one denied put with RUST_LOG=debug in a
           subprocess and prints the zenoh log lines that mention it.
+``metrics`` (question c, again) Zenoh's own metrics in the admin space (``@/<zid>/peer/metrics``)
+          after seven puts that access control denies.
 
-Run: .venv/bin/python bench/participant_isolation_probe.py acl|shm|log|all [--n 500]
+Run: .venv/bin/python bench/participant_isolation_probe.py acl|shm|log|metrics|all [--n 500]
 
 Measured (2026-12-17, eclipse-zenoh 1.10.2, this 2-core machine shared with other sessions, load 4-7):
 
@@ -36,6 +38,11 @@ Measured (2026-12-17, eclipse-zenoh 1.10.2, this 2-core machine shared with othe
   ``zenoh::net::routing::interceptor::access_control`` ("... CertCommonName(B) ... is unauthorized to
   Put (ingress) on probe/A/forged"), which is also written, one line per message, for every allowed
   message: not usable to count in a run. Nothing at DEBUG.
+* c, again (2026-12-18, ``metrics``): the admin space has a metrics key, ``@/<zid>/peer/metrics``
+  (gzip, Prometheus text), where Zenoh counts dropped messages by reason, access control among them,
+  when it is built with its ``stats`` feature. The PyPI wheel of eclipse-zenoh 1.10.2 is not: after 7
+  denied puts (0 delivered) the text holds only ``zenoh_build_info``. A count of what access control
+  drops needs a Zenoh built with ``stats`` (not something aosim can switch on).
 * d: the ``cryptography`` package makes the CA and 6 certificates (EC P-256) in 0.3-0.4 s.
 """
 
@@ -414,9 +421,51 @@ def probe_log(folder: Path) -> list[str]:
     return [ln for ln in lines[start:] if "forged" in ln or "PROBE" in ln or "Denied" in ln or "deny" in ln.lower()]
 
 
+def probe_metrics(n: int = 7) -> str:
+    """Zenoh's own metrics after ``n`` puts that access control denies: the admin space's
+    ``@/<zid>/<mode>/metrics`` (gzip, Prometheus text). Zenoh counts drops per reason there
+    (access control among them) only when built with its ``stats`` feature."""
+    import gzip
+
+    from aosim.transport.bus import free_ports
+
+    port = free_ports(1)[0]
+    deny = {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [
+            {"id": "r", "permission": "deny", "flows": ["ingress"], "messages": ["put"], "key_exprs": ["probe/**"]}
+        ],
+        "subjects": [{"id": "all"}],
+        "policies": [{"rules": ["r"], "subjects": ["all"]}],
+    }
+    a_cfg = config([f"tcp/127.0.0.1:{port}"], [], False, None, deny)
+    a_cfg.insert_json5("adminspace", json.dumps({"enabled": True, "permissions": {"read": True, "write": False}}))
+    a = zenoh.open(a_cfg)
+    b = zenoh.open(config([], [f"tcp/127.0.0.1:{port}"], False, None, None))
+    got: list[str] = []
+    sub = a.declare_subscriber("probe/**", lambda sample: got.append(str(sample.key_expr)))
+    try:
+        while not list(b.info.peers_zid()):
+            time.sleep(0.02)
+        for _ in range(n):
+            b.put("probe/forged", b"x")
+        time.sleep(0.5)  # what a delivered put would need here; the point is the metrics text below
+        texts = []
+        for reply in a.get(f"@/{a.info.zid()}/**", timeout=5):
+            if reply.ok is not None and str(reply.ok.key_expr).endswith("/metrics"):
+                raw = bytes(reply.ok.payload.to_bytes())
+                texts.append(gzip.decompress(raw).decode() if raw[:2] == b"\x1f\x8b" else raw.decode())
+        return f"delivered {len(got)} of {n} denied puts; metrics:\n" + "\n".join(texts)
+    finally:
+        sub.undeclare()
+        b.close()
+        a.close()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["acl", "shm", "log", "all"])
+    ap.add_argument("what", choices=["acl", "shm", "log", "metrics", "all"])
     ap.add_argument("--n", type=int, default=500, help="round trips per block (shm)")
     args = ap.parse_args()
     folder = Path(tempfile.mkdtemp(prefix="isolation-probe-"))
@@ -432,6 +481,8 @@ def main() -> int:
             print(json.dumps(row))
     if args.what in ("log", "all"):
         print("\n".join(probe_log(folder)))
+    if args.what in ("metrics", "all"):
+        print(probe_metrics())
     print(f"load average at the end {os.getloadavg()}")
     return 0
 

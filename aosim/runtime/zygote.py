@@ -303,6 +303,10 @@ def _cmdline(argv: list[str]) -> bytes:
 def preload(modules: list[str]) -> None:
     """Import ``modules`` (and warm up those in :data:`WARM_UP`); one that fails is left to its worker.
 
+    A module that fails to import is skipped silently: the worker's own import raises and names it. A
+    warm-up that fails is said on stderr (one line): the run goes on, but each worker then compiles
+    the kernels on its first step, which a silent failure would hide (a stale numba cache did).
+
     Parameters
     ----------
     modules : list of str
@@ -311,10 +315,18 @@ def preload(modules: list[str]) -> None:
     for m in modules:
         try:
             module = importlib.import_module(m)
-            if m in WARM_UP:
-                getattr(module, WARM_UP[m])()
         except Exception:  # e.g. pyfftw not installed: the worker's own import says so, as before
-            pass
+            continue
+        if m in WARM_UP:
+            try:
+                getattr(module, WARM_UP[m])()
+            except Exception as exc:
+                print(
+                    f"aosim: warm-up of {m}.{WARM_UP[m]} failed in the zygote ({type(exc).__name__}: {exc}); "
+                    "each worker compiles its kernels on its first step instead",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
 
 def _threads() -> int:

@@ -272,7 +272,8 @@ def test_client_on_another_host(tmp_path):
         )
         try:
             # a hang guard: the wait ends when the run registers
-            endpoints = wait_registered(proc, tmp_path / "runs", run_id, timeout_s=HANG_GUARD_S)["endpoints"]
+            registered = wait_registered(proc, tmp_path / "runs", run_id, timeout_s=HANG_GUARD_S)
+            endpoints = registered["endpoints"]
             assert all(addr_a in e for e in endpoints)
             script = (
                 "import aosim, json, time\n"
@@ -296,9 +297,11 @@ def test_client_on_another_host(tmp_path):
             # it can neither stop nor forge; the run goes on and the client below still drives it
             stranger_env = {**env, "AOSIM_RUNTIME_DIR": str(tmp_path / "stranger-runs")}
             stranger = (
-                "import sys\nfrom tests.transport.test_trust import _attacker, _forgeries\n"
+                "import sys\nfrom tests.transport.test_trust import _attacker, _forgeries, _refusal_wait_s\n"
                 "import aosim\n"
-                f"print(_attacker({run_id!r}, {endpoints!r}, None, _forgeries({run_id!r})))\n"
+                # how long to wait for links that must not come: from a session with the credential, on host b
+                f"wait_s = _refusal_wait_s({endpoints!r}, {registered['client_credential']!r})\n"
+                f"print(_attacker({run_id!r}, {endpoints!r}, None, _forgeries({run_id!r}), refusal_wait_s=wait_s))\n"
                 "try:\n"
                 f"    aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=3).stop()\n"
                 "except aosim.errors.AosimError as exc:\n"

@@ -220,3 +220,16 @@ def test_a_zygote_with_threads_execs_plain_workers(tmp_path):
     )
     sinks = [json.loads((tmp_path / d / "summary.json").read_text())["sinks"] for d in ("on", "off")]
     assert sinks[0] == sinks[1] and sinks[0]["sink"]["count"] == 50
+
+
+def test_a_failing_warm_up_is_said_and_a_missing_module_left_to_its_worker(monkeypatch, capsys):
+    # json.loads() without an argument raises: a stand-in for a kernel warm-up that fails (a stale
+    # numba cache did, silently, before this was said)
+    from aosim.runtime import zygote
+
+    monkeypatch.setattr(zygote, "WARM_UP", {"json": "loads"})
+    zygote.preload(["json", "aosim_no_such_module"])
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert "warm-up of json.loads failed in the zygote (TypeError" in err
+    assert "aosim_no_such_module" not in err  # its worker's own import names it

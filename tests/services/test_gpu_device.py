@@ -73,7 +73,8 @@ def turbulent_opd(n, seed=3, rms_m=3e-7):
 
 
 def device(kind, sensor, detector=None, seed=1, **kw):
-    dev = DeviceClient(kind, **kw)
+    # each reply may take as long as a loaded machine needs (the client's own default is 5 s)
+    dev = DeviceClient(kind, **{"timeout_s": REPLY_GUARD_S, **kw})
     dev.hello()
     dev.configure_phase(tables_from_sensor(sensor, detector), seed)
     return dev
@@ -82,7 +83,7 @@ def device(kind, sensor, detector=None, seed=1, **kw):
 @pytest.mark.parametrize("kind", KINDS)
 def test_handshake_and_refusals(kind):
     sensor = make_sensor()
-    with DeviceClient(kind) as dev:
+    with DeviceClient(kind, timeout_s=REPLY_GUARD_S) as dev:
         r = dev.hello()
         caps = r["capabilities"]
         assert r["version"] == 1 and caps["inputs"] == ["phase_f32"] and caps["arithmetic"] == "float32"
@@ -193,7 +194,7 @@ def test_stopped_device_raises_within_timeout(kind):
 @pytest.mark.skipif(GPU_OK, reason="a GPU is present: the no-GPU refusal cannot be provoked")
 def test_gpu_device_without_gpu_says_why():
     with pytest.raises(DeviceError, match=r"(?s)gpu device .*exited with status 3.*no GPU"):
-        DeviceClient("gpu")
+        DeviceClient("gpu", timeout_s=REPLY_GUARD_S)
 
 
 def test_auto_picks_what_the_machine_has(tmp_path):

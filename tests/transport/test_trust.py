@@ -97,18 +97,41 @@ def _advances(sim, beyond: int, n: int = 20) -> int:
     return k
 
 
-def _attacker(run_id, endpoints, trust, puts, admitted=False) -> int:
+def _refusal_wait_s(endpoints: list[str], client_credential: str) -> float:
+    """How long a refused session waits for the links that must not come: 4 × what a session with the
+    run's client credential took, just now, to link to every participant (at least 2 s). A refusal can
+    only be seen as links that never come; a fixed wait would pass vacuously on a machine so loaded
+    that even an admitted session had not linked yet. Both grow with the load."""
+    import zenoh
+
+    from aosim.transport.bus import zenoh_config
+    from aosim.transport.trust import client_trust, load_credential
+
+    trust = client_trust(load_credential(client_credential))
+    t0 = time.monotonic()
+    session = zenoh.open(zenoh_config([], endpoints, shm=False, trust=trust))
+    try:
+        while len(list(session.info.peers_zid())) < len(endpoints):
+            time.sleep(0.02)
+        return max(2.0, 4.0 * (time.monotonic() - t0))
+    finally:
+        session.close()
+
+
+def _attacker(run_id, endpoints, trust, puts, admitted=False, refusal_wait_s: float | None = None) -> int:
     """Open a plain Zenoh session with ``trust`` (None: none), put each (key, payload) and declare a
     forged ready token; returns how many peers it reached. An ``admitted`` session waits until it has
-    linked to every endpoint; a refusal can only be seen as links that never come (5 s here, while
-    the run goes on)."""
+    linked to every endpoint; any other waits ``refusal_wait_s`` (:func:`_refusal_wait_s`) for links
+    that should not come, while the run goes on."""
     import zenoh
 
     from aosim.transport.bus import zenoh_config
 
+    if not admitted and refusal_wait_s is None:
+        raise TypeError("a session that should be refused needs refusal_wait_s (see _refusal_wait_s)")
     session = zenoh.open(zenoh_config([], endpoints, shm=False, trust=trust))
     try:
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + (refusal_wait_s or 0.0)
         while len(list(session.info.peers_zid())) < len(endpoints) if admitted else time.monotonic() < deadline:
             time.sleep(0.05)
         peers = len(list(session.info.peers_zid()))
@@ -157,6 +180,8 @@ def test_another_unix_user_cannot_drive_the_run(live_multi):
     raw Zenoh session without it reaches no participant; the run goes on."""
     sim, proc, out, run_id, env = live_multi
     k0 = _iteration(sim)
+    info = json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())
+    wait_s = _refusal_wait_s(info["endpoints"], info["client_credential"])
     for verb in (["stop"], ["pause"], ["set", "recon.gain", "1.9"]):
         r = _as_nobody(f"sys.exit(aosim.cli.main(['ctl', {run_id!r}, *{verb!r}]))", env)
         assert r.returncode == 2, r.stderr
@@ -164,7 +189,7 @@ def test_another_unix_user_cannot_drive_the_run(live_multi):
         assert len(r.stderr.strip().splitlines()) == 1
     r = _as_nobody(
         f"info = json.load(open({str(Path(env['AOSIM_RUNTIME_DIR']) / (run_id + '.json'))!r}))\n"
-        f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r})))\n",
+        f"print(_attacker({run_id!r}, info['endpoints'], None, _forgeries({run_id!r}), refusal_wait_s={wait_s}))\n",
         env,
     )
     assert r.returncode == 0, r.stderr
@@ -189,8 +214,11 @@ def test_wrong_or_missing_password_cannot_connect(live_multi, tmp_path):
     from aosim.transport.trust import client_trust, load_credential
 
     k0 = _iteration(sim)
-    assert _attacker(run_id, endpoints, None, _forgeries(run_id)) == 0
-    assert _attacker(run_id, endpoints, client_trust(load_credential(wrong)), _forgeries(run_id)) == 0
+    info = json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())
+    wait_s = _refusal_wait_s(endpoints, info["client_credential"])
+    assert _attacker(run_id, endpoints, None, _forgeries(run_id), refusal_wait_s=wait_s) == 0
+    wrong_trust = client_trust(load_credential(wrong))
+    assert _attacker(run_id, endpoints, wrong_trust, _forgeries(run_id), refusal_wait_s=wait_s) == 0
     _advances(sim, k0)
     assert proc.poll() is None
 
