@@ -248,6 +248,11 @@ def finished(task: Task) -> dict | None:
 def run_task(task: Task) -> dict:
     """Run one task (in a pool or Dask worker).
 
+    A run that an earlier invocation left unfinished (killed, stopped, failed) continues from its
+    newest complete checkpoint when it has one (``--set run.checkpoint_every=N``; docs/checkpoint.md):
+    the same bits as a run never interrupted. Without a usable checkpoint (none written yet, another
+    code version) it runs again from the start, and ``log.txt`` says why.
+
     Parameters
     ----------
     task : Task
@@ -277,8 +282,9 @@ def run_task(task: Task) -> dict:
         },
     )
     with open(out / "log.txt", "a") as log:
-        try:
-            res = launch(
+
+        def run(resume: bool):
+            return launch(
                 manifest,
                 out,
                 overrides=list(task.overrides),
@@ -286,7 +292,18 @@ def run_task(task: Task) -> dict:
                 single_process=True,
                 progress=False,
                 log=lambda m: print(m, file=log, flush=True),
+                resume=resume,
             )
+
+        try:
+            res = None
+            if (out / "checkpoints" / "run.json").is_file():
+                try:
+                    res = run(resume=True)
+                except AosimError as exc:  # no complete checkpoint, another code: from the start
+                    print(f"cannot resume ({exc}); running from the start", file=log, flush=True)
+            if res is None:
+                res = run(resume=False)
             return {"key": task.key, "status": res.status, "error": res.error, "summary": res.summary}
         except AosimError as exc:
             print(f"error: {exc}", file=log)

@@ -129,6 +129,49 @@ def test_an_unfinished_run_is_run_again(swept, tmp_path):
     assert json.loads(victim.read_text())["run"]["status"] == "completed"
 
 
+def test_an_interrupted_run_resumes_from_its_checkpoint_with_the_same_bits(tmp_path):
+    # One run checkpointed every 10 iterations. Its copy is marked unfinished, as a kill leaves it,
+    # twice: with its checkpoints (the re-run resumes at the newest) and without a complete one (it
+    # runs from the start, and says why). Both end with the first run's bits.
+    import shutil
+
+    from astropy.io import fits
+
+    args = ["sweep", TINY, "--seeds", "1", "--jobs", "1", "--set", "run.checkpoint_every=10"]
+    args += ["--set", f"recon.cache_dir={tmp_path / 'cache'}"]
+    run_cli(*args, "--out", tmp_path / "a", timeout=HANG_GUARD_S, check=True)
+    (ref,) = (tmp_path / "a").glob("runs/*/")
+    ref_summary = json.loads((ref / "summary.json").read_text())
+    assert ref_summary["run"]["status"] == "completed" and "resumed_from_iteration" not in ref_summary["run"]
+    newest = max(int(d.name) for d in (ref / "checkpoints").iterdir() if d.name.isdigit())
+    assert newest >= 10
+    for tag, resumed_at in (("b", newest), ("c", None)):
+        shutil.copytree(tmp_path / "a", tmp_path / tag)
+        (run,) = (tmp_path / tag).glob("runs/*/")
+        s = json.loads((run / "summary.json").read_text())
+        s["run"]["status"] = "interrupted"
+        (run / "summary.json").write_text(json.dumps(s))
+        for f in run.glob("science_*.fits"):
+            f.unlink()  # the resumed (or repeated) run writes them again
+        if resumed_at is None:
+            for p in (run / "checkpoints").glob("0*/*.json"):
+                p.unlink()  # no checkpoint is complete any more
+        again = run_cli(*args, "--out", tmp_path / tag, timeout=HANG_GUARD_S, check=True)
+        assert "1/1 runs done (0 skipped, 0 failed)" in again.stderr
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["run"]["status"] == "completed"
+        assert summary["run"].get("resumed_from_iteration") == resumed_at
+        log = (run / "log.txt").read_text()
+        assert ("no complete checkpoint" in log and "running from the start" in log) == (resumed_at is None), log
+        for f in sorted(ref.glob("science_*.fits")):
+            with fits.open(f) as a, fits.open(run / f.name) as b:
+                assert len(a) == len(b)
+                for ha, hb in zip(a, b):
+                    np.testing.assert_array_equal(ha.data, hb.data)
+        for target, figures in ref_summary["science"].items():
+            assert summary["science"][target]["strehl"] == figures["strehl"], target
+
+
 def test_dask_cluster_gives_the_same_runs(swept, tmp_path):
     distributed = pytest.importorskip("distributed", reason="Dask distributed is the optional extra aosim[dask]")
     tmp, out, _, _ = swept
