@@ -147,6 +147,7 @@ class ViewPublisher:
         self._closed = False
         self.dropped = 0  # frames refused by a full queue
         self.failed = 0  # frames that could not be built or sent
+        self.sent = 0  # frames handed to Zenoh (which may still drop one under congestion)
 
     # ------------------------------------------------------------ loop thread
     def refresh(self, now: float) -> None:
@@ -263,6 +264,7 @@ class ViewPublisher:
                     self.run_id, name, port, k, t, arr, units=units, meta={**static, **meta} if meta else static
                 )
                 self._pubs[(name, port)].put(frames.encode_frame(header, arr))
+                self.sent += 1
             except Exception as exc:  # a view frame is never worth a failed run
                 self.failed += 1
                 if self.failed <= 3:

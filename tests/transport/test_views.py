@@ -156,13 +156,31 @@ def test_frames_go_out_on_a_grid_every_process_shares(pair):
         while not views._queue.empty():
             time.sleep(0.001)
     assert views.dropped == 0
+    sent = views.sent
     views.close()
+    deadline = time.monotonic() + HANG_GUARD_S  # closing hands the partial batches to Zenoh (its thread)
+    while views.sent == sent and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert views.sent > sent
+    # Views go out with congestion control DROP (a viewer never slows a run): on a loaded machine
+    # Zenoh may drop one. So the wait ends on a marker sent after close, reliably and at the views'
+    # priority (one queue: it arrives after everything Zenoh kept), and the checks below hold for
+    # what arrived; a frame dropped only thins the periods checked, which have slack.
+    marker = bus.session.declare_publisher(
+        "aosim/views-test/view/marker/end",
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        priority=zenoh.Priority.BACKGROUND,
+    )
+    end = np.zeros(1, np.float32)
+    marker.put(frames.encode_frame(frames.make_header("views-test", "marker", "end", 0, 0.0, end), end))
     deadline = time.monotonic() + HANG_GUARD_S  # a guard: the wait follows observed delivery
     while time.monotonic() < deadline:
         with lock:
-            if any(h.port == "strehl" and h.iteration == 639 for h, _ in got):  # the last batch
+            if any(h.port == "end" for h, _ in got):
                 break
         time.sleep(0.05)
+    marker.undeclare()
     sub.undeclare()
     with lock:
         psf_periods = [sent_at[h.iteration] // interval for h, _ in got if h.port == "psf"]
@@ -176,7 +194,7 @@ def test_frames_go_out_on_a_grid_every_process_shares(pair):
     # b's batches go out at its first offer of each period (the very first offer sends at once, and
     # closing sends the rest)
     inner = batch_ends[1:-1]
-    assert len(inner) >= 8 and batch_ends[0] == 0 and batch_ends[-1] == 639
+    assert len(inner) >= 8 and batch_ends[0] == 0 and batch_ends[-1] <= 639
     for k in inner:
         # a batch goes out with the first offer of a new period, which is its last row
         assert (1.0 + 7 * STEP + STEP * k) // interval != (1.0 + 7 * STEP + STEP * (k - 1)) // interval
