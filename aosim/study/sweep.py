@@ -192,7 +192,8 @@ def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=N
     Returns
     -------
     list of Task
-        One task per point × seed, points in order, seeds within each.
+        One task per point × seed, seeds slowest: every point of the first seed, then of the
+        next, so that an interrupted sweep leaves whole seeds (points are in order within each).
 
     Raises
     ------
@@ -208,18 +209,22 @@ def plan(manifest_path, over: dict[str, list], seeds: int, sets=(), iterations=N
     base = load_manifest(manifest_path, list(sets))
     text = Path(manifest_path).read_text()
     keys = list(over)
-    tasks = []
-    for p, combo in enumerate(itertools.product(*(over[k] for k in keys))):
+    points = []
+    for combo in itertools.product(*(over[k] for k in keys)):
         values = dict(zip(keys, combo))
         point_sets = [*sets, *(f"{k}={_toml(v)}" for k, v in values.items())]
-        for s in range(seeds):
-            seed = base.run.seed + s
+        load_manifest(  # each point validated once, before any run starts
+            manifest_path,
+            [*point_sets, *([f"run.iterations={int(iterations)}"] if iterations is not None else [])],
+        )
+        points.append((values, point_sets))
+    tasks = []
+    # Seeds slowest: a sweep stopped part-way leaves whole seeds, every point of each, which is what
+    # paired comparisons between points need (the same turbulence at every point).
+    for s in range(seeds):
+        seed = base.run.seed + s
+        for p, (values, point_sets) in enumerate(points):
             overrides = tuple([*point_sets, f"run.seed={seed}"])
-            if s == 0:
-                load_manifest(
-                    manifest_path,
-                    list(overrides) + ([f"run.iterations={int(iterations)}"] if iterations is not None else []),
-                )
             h = hashlib.sha256(json.dumps([text, overrides, iterations]).encode()).hexdigest()[:12]
             tasks.append(Task(h, p, values, s, seed, overrides, iterations, str(Path(out_dir) / "runs" / h), text))
     return tasks
@@ -515,7 +520,7 @@ def collect(manifest_path, over, seeds, sets, iterations, tasks: list[Task], res
     """
     runs: list[dict] = []
     points: dict[int, dict] = {}
-    for t in tasks:
+    for t in sorted(tasks, key=lambda t: (t.point, t.seed_index)):
         r = results.get(t.key, {"status": "not run", "error": None, "summary": None})
         runs.append(
             {

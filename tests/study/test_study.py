@@ -13,7 +13,7 @@ import pytest
 
 from aosim.errors import ManifestError
 from aosim.study.plots import plot
-from aosim.study.sweep import parse_over, split_values, sweep
+from aosim.study.sweep import parse_over, plan, split_values, sweep
 from tests.helpers import HANG_GUARD_S, MANIFESTS, run_cli
 
 
@@ -55,6 +55,13 @@ def test_values_split_outside_brackets():
     assert parse_over(["a.b=1,[2,3]", "c.d=true"], "m") == {"a.b": [1, [2, 3]], "c.d": [True]}
     with pytest.raises(ManifestError, match="--over KEY=V1,V2"):
         parse_over(["nothing"], "m")
+
+
+def test_seeds_are_the_slowest_order(tmp_path):
+    """A sweep cut short leaves whole seeds: every point of seed 0 runs before any point of seed 1."""
+    tasks = plan(TINY, {"wfs.ring_radius_arcsec": [5.0, 10.0, 20.0]}, 2, _sets(tmp_path), 20, tmp_path / "sw")
+    assert [(t.seed_index, t.point) for t in tasks] == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
+    assert len({t.key for t in tasks}) == 6
 
 
 def test_a_bad_value_fails_before_any_run(tmp_path):
