@@ -142,11 +142,15 @@ def _cmd_sweep(args) -> int:
         scheduler=args.scheduler,
         progress=not args.quiet,
     )
-    failed = [r for r in doc["runs"] if r["status"] != "completed"]
+    failed = [r for r in doc["runs"] if r["status"] not in ("completed", "not run", "stopped")]
     print(f"sweep: {doc['n_completed']}/{doc['n_runs']} runs completed; results in {args.out}/sweep.csv, sweep.json")
     for r in failed:
         print(f"  {r['status']}: {r['values']} seed {r['seed']} ({r['dir']}): {r['error']}", file=sys.stderr)
-    return 1 if failed else 0
+    if doc["stopped"]:
+        print("sweep stopped: the same command continues it (finished runs are kept)", file=sys.stderr)
+        return 130
+    unfinished = [r for r in doc["runs"] if r["status"] != "completed"]
+    return 1 if unfinished else 0
 
 
 def _cmd_plot(args) -> int:

@@ -31,7 +31,9 @@ import itertools
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -39,6 +41,7 @@ from typing import Callable
 from aosim.atomic_files import write_json_atomic
 from aosim.compose.manifest import load_manifest, parse_value
 from aosim.errors import AosimError, ManifestError
+from aosim.runtime.interrupt import Interrupt
 
 #: figures of each science target that are averaged over seeds
 FIGURES = (
@@ -337,7 +340,7 @@ class SweepProgress:
 
     def __init__(self, total: int, skipped: int, jobs: int, stream=sys.stderr, enabled: bool = True):
         self.total, self.skipped, self.jobs, self.stream, self.enabled = total, skipped, jobs, stream, enabled
-        self.done = self.failed = 0
+        self.done = self.failed = self.stopped = 0
         self.t0 = time.monotonic()
         self.tty = getattr(stream, "isatty", lambda: False)()
 
@@ -350,14 +353,15 @@ class SweepProgress:
             Runs done (skipped, failed), running, elapsed and ETA.
         """
         elapsed = time.monotonic() - self.t0
-        todo = self.total - self.skipped - self.done - self.failed
-        ran = self.done + self.failed
+        todo = self.total - self.skipped - self.done - self.failed - self.stopped
+        ran = self.done + self.failed + self.stopped
         # the first results of a pool arrive together: until `jobs` runs are back, each took ~elapsed
         per_slot = elapsed / ran * min(ran, self.jobs) if ran else None
         eta = "?" if per_slot is None else _hms(per_slot * todo / self.jobs)
         return (
             f"[sweep] {self.skipped + self.done}/{self.total} runs done ({self.skipped} skipped, "
-            f"{self.failed} failed), {min(todo, self.jobs)} running, {_hms(elapsed)} elapsed, ETA {eta}"
+            f"{self.failed} failed{f', {self.stopped} stopped' if self.stopped else ''}), "
+            f"{min(todo, self.jobs)} running, {_hms(elapsed)} elapsed, ETA {eta}"
         )
 
     def update(self, status: str | None = None) -> None:
@@ -370,6 +374,8 @@ class SweepProgress:
         """
         if status == "completed":
             self.done += 1
+        elif status == "stopped":  # by a signal: the same command continues it
+            self.stopped += 1
         elif status is not None:
             self.failed += 1
         if self.enabled:
@@ -388,30 +394,81 @@ def _hms(s: float) -> str:
     return f"{s // 3600}h{s // 60 % 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
-def _execute_local(tasks: list[Task], jobs: int, on_result: Callable[[dict], None]) -> None:
+def _ignore_stop_signals() -> None:
+    """Pool worker initializer: SIGINT/SIGTERM do nothing between runs.
+
+    During a run, the run's own handler (aosim.runtime.interrupt) stops it at an iteration boundary
+    and writes its files; an idle worker that died of the signal would break the pool, and the
+    executor would then kill the workers still running.
+    """
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+
+
+def _execute_local(tasks: list[Task], jobs: int, on_result: Callable[[dict], None], stop: threading.Event) -> None:
+    """Run the tasks here (``jobs`` = 1) or on a pool of ``jobs`` processes, until done or ``stop``.
+
+    A stop request (SIGINT/SIGTERM to this process) starts no further run and stops the running
+    ones, which keep their files and checkpoints: the same command continues the sweep.
+    """
     if jobs == 1:
         for t in tasks:
-            on_result(run_task(t))
+            if stop.is_set():
+                return
+            on_result(run_task(t))  # the run's handler shares `stop`: a signal stops the run too
         return
     import concurrent.futures as cf
     import multiprocessing
 
     # spawn: every run starts in a fresh interpreter (no inherited Zenoh session or threads)
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(run_task, t) for t in tasks]
-        for f in cf.as_completed(futures):
-            on_result(f.result())
+    ctx = multiprocessing.get_context("spawn")
+    queue = list(reversed(tasks))
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_ignore_stop_signals) as pool:
+        # `jobs` runs submitted at a time: the executor hands a submitted task to a worker's queue at
+        # once, past cancelling, so a stop could not keep queued runs from starting
+        running = {pool.submit(run_task, queue.pop()) for _ in range(min(jobs, len(queue)))}
+        forwarded = False
+        while running:
+            done, running = cf.wait(running, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+            for f in done:
+                on_result(f.result())
+                if queue and not stop.is_set():
+                    running.add(pool.submit(run_task, queue.pop()))
+            if stop.is_set() and not forwarded:
+                # a signal sent to this process alone (kill, a scheduler) reaches the running runs
+                # here; a terminal's Ctrl-C reached them already, and a second one does no harm
+                for child in multiprocessing.active_children():
+                    if child.pid is not None:
+                        os.kill(child.pid, signal.SIGINT)
+                forwarded = True
 
 
-def _execute_dask(tasks: list[Task], scheduler: str, on_result: Callable[[dict], None]) -> None:
+def _execute_dask(tasks: list[Task], scheduler: str, on_result: Callable[[dict], None], stop: threading.Event) -> None:
+    """Run the tasks on a Dask distributed cluster until done or ``stop``.
+
+    A stop cancels the runs not started; Dask cannot interrupt a run in progress on a worker, which
+    finishes there (its result is not collected: the next invocation finds it finished and skips it).
+    """
     try:
-        from distributed import Client, as_completed
+        from distributed import Client
     except ImportError:
         raise AosimError("--scheduler needs Dask distributed: pip install 'aosim[dask]'") from None
     with Client(scheduler) as client:
         futures = client.map(run_task, tasks, pure=False, key=[f"aosim-run-{t.key}" for t in tasks])
-        for f in as_completed(futures):
-            on_result(f.result())
+        pending = list(futures)
+        while pending:
+            if stop.is_set():
+                client.cancel(pending)
+                return
+            still = []
+            for f in pending:
+                if f.done():
+                    on_result(f.result())
+                else:
+                    still.append(f)
+            pending = still
+            if pending:
+                time.sleep(0.5)
 
 
 def sweep(
@@ -469,14 +526,17 @@ def sweep(
         results[r["key"]] = r
         bar.update(r["status"])
 
+    intr = Interrupt()
     try:
-        if scheduler:
-            _execute_dask(todo, scheduler, on_result)
-        else:
-            _execute_local(todo, max(1, jobs), on_result)
+        with intr:
+            if scheduler:
+                _execute_dask(todo, scheduler, on_result, intr.event)
+            else:
+                _execute_local(todo, max(1, jobs), on_result, intr.event)
     finally:
         bar.close()
         doc = collect(manifest_path, over, seeds, sets, iterations, tasks, results)
+        doc["stopped"] = intr.event.is_set()
         write_outputs(out_dir, doc)
     return doc
 

@@ -14,7 +14,7 @@ import pytest
 from aosim.errors import ManifestError
 from aosim.study.plots import plot
 from aosim.study.sweep import parse_over, plan, split_values, sweep
-from tests.helpers import HANG_GUARD_S, MANIFESTS, run_cli
+from tests.helpers import HANG_GUARD_S, MANIFESTS, ROOT, run_cli
 
 
 TINY = MANIFESTS / "glao-tiny.toml"
@@ -177,6 +177,51 @@ def test_an_interrupted_run_resumes_from_its_checkpoint_with_the_same_bits(tmp_p
                     np.testing.assert_array_equal(ha.data, hb.data)
         for target, figures in ref_summary["science"].items():
             assert summary["science"][target]["strehl"] == figures["strehl"], target
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_signal_stops_the_sweep_and_starts_no_further_run(tmp_path, jobs):
+    # One more point than jobs, runs far too long to finish: SIGINT to the sweep's process alone
+    # (as `kill` or a batch scheduler sends it; a terminal's Ctrl-C reaches the pool's workers as
+    # well) once every running run has written a checkpoint, i.e. is in its loop. The running runs
+    # stop and keep their files, the last point never starts, and the exit status says "stopped".
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sw"
+    values = ",".join(["5.0", "10.0", "20.0"][: jobs + 1])
+    cmd = [sys.executable, "-m", "aosim.cli", "sweep", str(TINY), "--over", f"wfs.ring_radius_arcsec={values}"]
+    cmd += ["--seeds", "1", "--jobs", str(jobs), "--iterations", "100000000", "--out", str(out)]
+    cmd += ["--set", "run.checkpoint_every=10", "--set", f"recon.cache_dir={tmp_path / 'cache'}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        guard = time.monotonic() + HANG_GUARD_S
+        while len(list(out.glob("runs/*/checkpoints/0*/*.json"))) < jobs:
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < guard, "the runs never reached a checkpoint"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        while proc.poll() is None:  # until it exits, or a run starts after the stop
+            assert len(list(out.glob("runs/*/"))) == jobs, "a run started after the stop"
+            assert time.monotonic() < guard, "the sweep did not stop"
+            time.sleep(0.2)
+        _, err = proc.communicate()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "sweep stopped: the same command continues it" in err
+    runs = sorted(out.glob("runs/*/"))
+    assert len(runs) == jobs, "a run started after the stop"
+    for run in runs:
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["run"]["status"] == "stopped"
+        assert summary["run"]["iterations_done"] < 100000000  # stopped, not finished
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["stopped"] is True
+    assert sorted(r["status"] for r in doc["runs"]) == ["not run"] + ["stopped"] * jobs
 
 
 def test_dask_cluster_gives_the_same_runs(swept, tmp_path):
