@@ -303,7 +303,7 @@ def test_client_on_another_host(tmp_path):
                 f"wait_s = _refusal_wait_s({endpoints!r}, {registered['client_credential']!r})\n"
                 f"print(_attacker({run_id!r}, {endpoints!r}, None, _forgeries({run_id!r}), refusal_wait_s=wait_s))\n"
                 "try:\n"
-                f"    aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=3).stop()\n"
+                f"    aosim.connect({run_id!r}, endpoints={endpoints!r}, timeout_s=wait_s).stop()\n"
                 "except aosim.errors.AosimError as exc:\n"
                 "    print('refused:', exc)\n"
             )

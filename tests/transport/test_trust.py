@@ -206,16 +206,17 @@ def test_wrong_or_missing_password_cannot_connect(live_multi, tmp_path):
 
     wrong = tmp_path / "wrong.json"
     save_credential(wrong, Credential.new())
-    endpoints = json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())["endpoints"]
+    info = json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())
+    endpoints = info["endpoints"]
+    # as long as an admitted session takes to link, ×4: a fixed wait passes vacuously when even that is slower
+    wait_s = _refusal_wait_s(endpoints, info["client_credential"])
     with pytest.raises(AosimError, match="credential is wrong"):
-        aosim.connect(run_id, endpoints=endpoints, credential=str(wrong), timeout_s=3)
+        aosim.connect(run_id, endpoints=endpoints, credential=str(wrong), timeout_s=wait_s)
     r = run_cli("ctl", run_id, "stop", "--credential", wrong, timeout=HANG_GUARD_S)
     assert r.returncode == 2 and "could not open a session" in r.stderr and "Traceback" not in r.stderr
     from aosim.transport.trust import client_trust, load_credential
 
     k0 = _iteration(sim)
-    info = json.loads((Path(env["AOSIM_RUNTIME_DIR"]) / f"{run_id}.json").read_text())
-    wait_s = _refusal_wait_s(endpoints, info["client_credential"])
     assert _attacker(run_id, endpoints, None, _forgeries(run_id), refusal_wait_s=wait_s) == 0
     wrong_trust = client_trust(load_credential(wrong))
     assert _attacker(run_id, endpoints, wrong_trust, _forgeries(run_id), refusal_wait_s=wait_s) == 0
