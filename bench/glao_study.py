@@ -8,7 +8,12 @@ for every radius, so differences between radii are taken seed by seed):
 1. correction inside the ring: on-axis Strehl against the uncorrected long-exposure theory (0.712 %);
 2. a smaller ring corrects better near the axis: Strehl(0″, smallest R) − Strehl(0″, largest R);
 3. and falls off faster: [S(0″) − S(edge)] of the smallest R minus that of the largest R, the edge
-   being the last field point.
+   being the last field point;
+4. correction falling beyond the ring, per radius: the mean Strehl of the three innermost targets minus
+   that of the three outermost.
+
+Only seeds that every radius completed enter the paired statistics (a sweep cut short runs seeds
+slowest, so it leaves whole seeds).
 
 Each as mean ± s.e.m. (paired differences over seeds, ddof = 1) and z = mean / s.e.m.
 
@@ -52,7 +57,13 @@ def trends(doc: dict) -> dict:
     inside = stats([v - UNCORRECTED_STREHL for v in s[lo][on]])
     near = stats([a - b for a, b in zip(s[lo][on], s[hi][on])])
     fall = stats([(a0 - a1) - (b0 - b1) for a0, a1, b0, b1 in zip(s[lo][on], s[lo][edge], s[hi][on], s[hi][edge])])
+    inner, outer = names[:3], names[-3:]
+    falling = {
+        R: stats([sum(s[R][n][i] for n in inner) / 3 - sum(s[R][n][i] for n in outer) / 3 for i in range(len(seeds))])
+        for R in radii
+    }
     return {
+        "inner_minus_outer": falling,
         "radii": radii,
         "seeds": seeds,
         "targets": names,
@@ -86,6 +97,9 @@ def main():
         ("smaller_ring_falls_faster", "[S(0″) − S(edge)] smallest R − largest R"),
     ):
         m, sem = t[key]
+        print(f"  {label:<45} {m * 100:+7.3f} ± {sem * 100:5.3f} %   z = {m / sem:+5.1f}")
+    for R, (m, sem) in t["inner_minus_outer"].items():
+        label = f"R = {R}″: inner three − outer three targets"
         print(f"  {label:<45} {m * 100:+7.3f} ± {sem * 100:5.3f} %   z = {m / sem:+5.1f}")
 
 
