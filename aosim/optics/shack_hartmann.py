@@ -354,7 +354,7 @@ class ShackHartmann:
 
         # pixel-integration matrices, normalised so that Σ(image) over a period = flux_fraction
         W = pixel_integration_matrix(P, self.pixel_scale_rad, self.alias_period_rad, pu) / pu
-        # separable pixel integration: image_b = W · I_b · Wᵀ as two GEMMs over all sub-apertures
+        # separable pixel integration: image_b = W · I_b · Wᵀ as two stacked GEMMs (one per sub-aperture)
         self._WT = np.ascontiguousarray(W.T, dtype=np.float32)  # (N, P)
         self._U = np.empty((B * N, P), dtype=np.float32)
         self._Ut = np.empty((B, P, N), dtype=np.float32)
@@ -493,9 +493,12 @@ class ShackHartmann:
             self._elongate()
         dst = self.last_spots if out is None else out
         B, N, P = self.n_valid, self.fft_size, self.P
-        np.matmul(I.reshape(B * N, N), self._WT, out=self._U)  # (b, ny, jx): x integrated
+        # one product per sub-aperture (a stack), not one over all of them: BLAS kernels round a row
+        # according to where it falls in the call (OpenBLAS's Haswell sgemm does), so a (B·N, N)
+        # product would give a band of rows (a shard) other bits than the whole sensor
+        np.matmul(I, self._WT, out=self._U.reshape(B, N, P))  # (b, ny, jx): x integrated
         np.copyto(self._Ut, self._U.reshape(B, N, P).transpose(0, 2, 1))  # (b, jx, ny)
-        np.matmul(self._Ut.reshape(B * P, N), self._WT, out=self._V)  # (b, jx, jy): y integrated
+        np.matmul(self._Ut, self._WT, out=self._V.reshape(B, P, P))  # (b, jx, jy): y integrated
         np.copyto(dst, self._V.reshape(B, P, P).transpose(0, 2, 1))
         f = self.flux if flux is None else float(flux)
         dst *= np.float32(f)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from aosim.compose.manifest import load_manifest
 from tests.helpers import COMPOSE, HANG_GUARD_S, REPLY_GUARD_S, ROOT, start_up, stop_process, wait_registered
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk (the 'viewer' extra) is not installed")
@@ -355,7 +356,14 @@ def test_two_viewers_at_once(env, tmp_path):
         la, lb = _StderrLines(a), _StderrLines(b)
         la.wait_for("aosim view: following")
         lb.wait_for(f"aosim view: run {run_id}")  # all outputs: subscribed from the start, never narrows
+        following = time.monotonic()
         wait_advance(env, run_id, proc, 400)
+        # views are batched on the clock (one burst per bus.view_interval_s): on a fast machine 400
+        # iterations can take fewer than the periods the bar-chart check needs, so the run also goes
+        # on for at least six periods (a lower bound, not a delivery deadline)
+        interval_s = load_manifest(COMPOSE / "scao-8m.toml").bus.view_interval_s
+        while time.monotonic() - following < 6 * interval_s:
+            wait_advance(env, run_id, proc, 10)
         for v in (a, b):
             v.send_signal(signal.SIGINT)
         ra, rb_ = a.wait(GUARD_S), b.wait(GUARD_S)
