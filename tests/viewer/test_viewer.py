@@ -116,6 +116,22 @@ def wait_advance(env, run_id: str, proc, n: int) -> None:
             time.sleep(0.05)
 
 
+def run_on(env, run_id: str, proc, n: int, since: float, at_least_s: float) -> None:
+    """Wait until every process is ``n`` iterations further and ``at_least_s`` have passed since ``since``.
+
+    Views are batched and images decimated on the wall clock (``bus.view_interval_s``, the viewer's
+    ``image_hz``): on a fast machine ``n`` iterations can take fewer periods than a count of batches or
+    images needs, so the run also goes on for a lower bound of time (not a delivery deadline).
+    """
+    wait_advance(env, run_id, proc, n)
+    while time.monotonic() - since < at_least_s:
+        wait_advance(env, run_id, proc, 10)
+
+
+#: six view periods of scao-8m (views go out once per bus.view_interval_s): room for >= 5 batches
+SIX_VIEW_PERIODS_S = 6 * load_manifest(COMPOSE / "scao-8m.toml").bus.view_interval_s
+
+
 def stop_run(proc) -> int:
     proc.send_signal(signal.SIGINT)
     return proc.wait(HANG_GUARD_S)
@@ -202,14 +218,17 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
     with live_run(env, out) as (run_id, proc):
         wait_loop_iterations(env, run_id, proc, 100)  # late join: the run is well under way
         assert proc.poll() is None
+        viewer_started = time.monotonic()
         v = viewer_proc(env, run_id, "save", str(rrd), duration_s=GUARD_S)
         # on observed progress, not a fixed recording time: once it follows, the run does 400
-        # iterations more (> 200 Strehl values even with best-effort drops), then the viewer stops
+        # iterations more (> 200 Strehl values even with best-effort drops) and at least six view
+        # periods (>= 5 PSFs and slope maps on a fast machine too), then the viewer stops
         lv = _StderrLines(v)
         lv.wait_for("aosim view: following")
-        wait_advance(env, run_id, proc, 400)
+        run_on(env, run_id, proc, 400, time.monotonic(), SIX_VIEW_PERIODS_S)
         v.send_signal(signal.SIGINT)
         rc = v.wait(GUARD_S)
+        recorded_s = time.monotonic() - viewer_started  # the viewer's whole life, an upper bound
         lv.thread.join(GUARD_S)
         err = lv.text()
         print(err, file=sys.stderr)
@@ -281,8 +300,8 @@ def test_saved_rrd_matches_the_run(env, tmp_path):
     for k, img in matched:
         assert 10.0 ** float(img.max()) / diffraction_peak == pytest.approx(s[k], rel=1e-4)
 
-    # images are decimated to <= image_hz (10 Hz) per entity over the ~6 s the viewer ran
-    assert len(psfs) <= 6.0 * 10 + 3
+    # images are decimated to <= image_hz (10 Hz) per entity over the time the viewer ran
+    assert len(psfs) <= 10 * (recorded_s + 1.0) + 3, (len(psfs), recorded_s)
     layers = depth_images(ents["/atmos/layers/0"])
     assert layers and all(np.isfinite(img).all() for _, img in layers)
 
@@ -356,14 +375,7 @@ def test_two_viewers_at_once(env, tmp_path):
         la, lb = _StderrLines(a), _StderrLines(b)
         la.wait_for("aosim view: following")
         lb.wait_for(f"aosim view: run {run_id}")  # all outputs: subscribed from the start, never narrows
-        following = time.monotonic()
-        wait_advance(env, run_id, proc, 400)
-        # views are batched on the clock (one burst per bus.view_interval_s): on a fast machine 400
-        # iterations can take fewer than the periods the bar-chart check needs, so the run also goes
-        # on for at least six periods (a lower bound, not a delivery deadline)
-        interval_s = load_manifest(COMPOSE / "scao-8m.toml").bus.view_interval_s
-        while time.monotonic() - following < 6 * interval_s:
-            wait_advance(env, run_id, proc, 10)
+        run_on(env, run_id, proc, 400, time.monotonic(), SIX_VIEW_PERIODS_S)  # >= 5 bar-chart batches
         for v in (a, b):
             v.send_signal(signal.SIGINT)
         ra, rb_ = a.wait(GUARD_S), b.wait(GUARD_S)
