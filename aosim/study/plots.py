@@ -128,7 +128,9 @@ def plot_sweep(doc: dict, out: Path) -> list[Path]:
         The two PNG paths.
     """
     written = []
-    n = doc.get("seeds", 1)
+    # seeds per point as run (a sweep cut short has fewer than it asked for, not the same at every point)
+    counts = sorted({p.get("n_seeds", 0) for p in doc["points"] if p.get("n_seeds")}) or [0]
+    n = str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
     for fig_name, key, ylabel, scale in (
         ("sweep_strehl", "strehl", "long-exposure Strehl ratio (%)", 100.0),
         ("sweep_fwhm", "fwhm_arcsec", "FWHM (arcsec)", 1.0),
@@ -143,7 +145,8 @@ def plot_sweep(doc: dict, out: Path) -> list[Path]:
             x = [t["field_angle_arcsec"] for t in targets]
             y = [None if t[key]["mean"] is None else t[key]["mean"] * scale for t in targets]
             e = [None if t[key]["sem"] is None else t[key]["sem"] * scale for t in targets]
-            c = _curve(ax, x, y, e, _point_label(p["values"]))
+            label = _point_label(p["values"]) + (f" (n = {p.get('n_seeds')})" if len(counts) > 1 else "")
+            c = _curve(ax, x, y, e, label)
             c["point"] = p["point"]
             curves.append(c)
         lam = {t["wavelength_m"] for p in doc["points"] for t in p["science"].values()}
@@ -154,8 +157,8 @@ def plot_sweep(doc: dict, out: Path) -> list[Path]:
             f"{', '.join(f'{v * 1e6:g} µm' for v in sorted(lam))}; mean ± s.e.m. of {n} seed(s)"
         )
         ax.grid(True, alpha=0.3)
-        if curves:
-            ax.legend(fontsize=8)
+        if curves:  # in the sweep's order (matplotlib would list plain lines before error-bar ones)
+            ax.legend([c["line"] for c in curves], [c["label"] for c in curves], fontsize=8)
         written.append(_save(fig, out / f"{fig_name}.png", [(ax, curves)]))
     return written
 

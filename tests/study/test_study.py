@@ -295,6 +295,27 @@ def test_plot_sweep_draws_the_sweep_numbers(swept, tmp_path):
         _check_curves(png, side, expected)
 
 
+def test_plot_of_a_sweep_cut_short_says_the_seeds_each_point_has(swept, tmp_path):
+    # one run of the second point missing, as a stopped sweep leaves it: the title gives the range
+    # of seeds, each curve its own n, and the legend keeps the sweep's order
+    _, out, _, _ = swept
+    doc = json.loads((out / "sweep.json").read_text())
+    point = doc["points"][1]["point"]
+    runs = [r for r in doc["runs"] if not (r["point"] == point and r["seed_index"] == 1)]
+    doc["points"][1]["n_seeds"] = 1
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "sweep.json").write_text(json.dumps({**doc, "runs": runs}))
+    written = plot(tmp_path / "cut", tmp_path / "png")
+    ax = json.loads(written[0].with_suffix(".json").read_text())["axes"][0]
+    assert ax["title"].endswith("mean ± s.e.m. of 1-2 seed(s)"), ax["title"]
+    assert [c["label"] for c in ax["curves"]] == [
+        "ring_radius_arcsec = 5.0 (n = 2)",
+        "ring_radius_arcsec = 20.0 (n = 1)",
+    ]
+    full = json.loads(plot(out, tmp_path / "full")[0].with_suffix(".json").read_text())["axes"][0]
+    assert full["title"].endswith("of 2 seed(s)") and "(n = " not in full["curves"][0]["label"]
+
+
 def test_plot_run_shows_psfs_strehl_series_and_field_figures(swept, tmp_path):
     _, out, _, _ = swept
     run_dir = sorted(out.glob("runs/*"))[0]
