@@ -67,6 +67,34 @@ def _wait_matched(views, now_s):
     raise AssertionError("the subscriber never matched the view publishers")
 
 
+def _wait_for_what_zenoh_kept(bus, views, sent_before, got, lock):
+    """After ``views.close()``: wait until everything Zenoh kept of the views has arrived.
+
+    Views go out with congestion control DROP (a viewer never slows a run): on a loaded machine
+    Zenoh may drop one, so waiting for a count of frames could wait forever. Instead the wait ends
+    on a marker sent after close, reliably and at the views' priority (one queue: it arrives after
+    everything Zenoh kept)."""
+    deadline = time.monotonic() + HANG_GUARD_S  # closing hands the partial batches to Zenoh (its thread)
+    while views.sent == sent_before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert views.sent > sent_before
+    marker = bus.session.declare_publisher(
+        "aosim/views-test/view/marker/end",
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        priority=zenoh.Priority.BACKGROUND,
+    )
+    end = np.zeros(1, np.float32)
+    marker.put(frames.encode_frame(frames.make_header("views-test", "marker", "end", 0, 0.0, end), end))
+    deadline = time.monotonic() + HANG_GUARD_S  # a guard: the wait follows observed delivery
+    while time.monotonic() < deadline:
+        with lock:
+            if any(h.port == "end" for h, _ in got):
+                break
+        time.sleep(0.05)
+    marker.undeclare()
+
+
 def test_every_small_row_arrives_once_and_large_frames_are_decimated(pair):
     """2 000 iterations of a small output and a large one, with a stand-in monotonic clock advancing
     2^-10 s per iteration (exact in binary) and an interval of 100 such steps: the small one arrives as batches holding every iteration
@@ -93,29 +121,38 @@ def test_every_small_row_arrives_once_and_large_frames_are_decimated(pair):
         views.offer(("science", "psf"), k, 0.002 * k, large, {}, now)
         small[:] = -1
         large[:] = -1
+        # the clock here is synthetic: let the sender thread keep up (on a loaded machine its
+        # bounded queue would otherwise drop frames, which is its job, but not this test's subject)
+        while not views._queue.empty():
+            time.sleep(0.001)
+    assert views.dropped == 0
+    sent = views.sent
     views.close()
-    deadline = time.monotonic() + HANG_GUARD_S  # a guard: the wait follows observed delivery
-    while time.monotonic() < deadline:
-        with lock:
-            rows = sum(h.shape[0] for h, _ in got if h.port == "slopes")
-        if rows >= n:
-            break
-        time.sleep(0.05)
+    _wait_for_what_zenoh_kept(bus, views, sent, got, lock)
     sub.undeclare()
     with lock:
         slopes = [(h, a) for h, a in got if h.port == "slopes"]
         psfs = [(h, a) for h, a in got if h.port == "psf"]
+    # every row that arrived arrived once, in order, with its own values and time; all of them
+    # unless Zenoh dropped a frame (then only whole batches are missing, and most arrived)
     iterations = [i for h, _ in slopes for i in h.meta["batch_iterations"]]
-    assert iterations == list(range(n))
-    values = np.concatenate([a for _, a in slopes])
-    np.testing.assert_array_equal(values, np.repeat(np.arange(n, dtype=np.float32)[:, None], 4, axis=1))
-    times = [t for h, _ in slopes for t in h.meta["batch_time_s"]]
-    np.testing.assert_allclose(times, 0.002 * np.arange(n))
+    zenoh_dropped = views.sent - len(slopes) - len(psfs)
+    if zenoh_dropped == 0:
+        assert iterations == list(range(n))
+        assert len(psfs) == 20
+    else:
+        assert iterations == sorted(set(iterations)) and len(iterations) >= 0.8 * n, zenoh_dropped
+        assert len(psfs) >= 16, zenoh_dropped
+    for h, a in slopes:
+        ks = h.meta["batch_iterations"]
+        assert ks == list(range(ks[0], ks[0] + len(ks)))  # a batch is consecutive iterations
+        np.testing.assert_array_equal(a, np.repeat(np.asarray(ks, dtype=np.float32)[:, None], 4, axis=1))
+        np.testing.assert_allclose(h.meta["batch_time_s"], 0.002 * np.asarray(ks))
     assert all(h.meta["kind"] == "slopes" and "valid" not in h.meta for h, _ in slopes)  # long lists stay off
-    assert len(psfs) == 20
+    assert len({h.iteration for h, _ in psfs}) == len(psfs)
     for h, a in psfs:
         assert h.iteration % 100 == 0 and (a == h.iteration).all()
-    assert views.dropped == 0 and views.failed == 0
+    assert views.failed == 0
 
 
 def test_nothing_is_sent_or_kept_without_subscribers(pair):
@@ -158,29 +195,9 @@ def test_frames_go_out_on_a_grid_every_process_shares(pair):
     assert views.dropped == 0
     sent = views.sent
     views.close()
-    deadline = time.monotonic() + HANG_GUARD_S  # closing hands the partial batches to Zenoh (its thread)
-    while views.sent == sent and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert views.sent > sent
-    # Views go out with congestion control DROP (a viewer never slows a run): on a loaded machine
-    # Zenoh may drop one. So the wait ends on a marker sent after close, reliably and at the views'
-    # priority (one queue: it arrives after everything Zenoh kept), and the checks below hold for
-    # what arrived; a frame dropped only thins the periods checked, which have slack.
-    marker = bus.session.declare_publisher(
-        "aosim/views-test/view/marker/end",
-        congestion_control=zenoh.CongestionControl.BLOCK,
-        reliability=zenoh.Reliability.RELIABLE,
-        priority=zenoh.Priority.BACKGROUND,
-    )
-    end = np.zeros(1, np.float32)
-    marker.put(frames.encode_frame(frames.make_header("views-test", "marker", "end", 0, 0.0, end), end))
-    deadline = time.monotonic() + HANG_GUARD_S  # a guard: the wait follows observed delivery
-    while time.monotonic() < deadline:
-        with lock:
-            if any(h.port == "end" for h, _ in got):
-                break
-        time.sleep(0.05)
-    marker.undeclare()
+    # the checks below hold for what arrived; a frame Zenoh dropped only thins the periods checked,
+    # which have slack
+    _wait_for_what_zenoh_kept(bus, views, sent, got, lock)
     sub.undeclare()
     with lock:
         psf_periods = [sent_at[h.iteration] // interval for h, _ in got if h.port == "psf"]
