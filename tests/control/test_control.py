@@ -86,11 +86,18 @@ def test_pause_step_set_snapshot_resume_stop(live_run):
     with aosim.connect(run_id, timeout_s=REPLY_GUARD_S) as other:
         assert other["recon"].params.gain == 0.3
     sim.resume()
-    # on observed progress: the run moves on past the hold (a guard, not an expected time)
+
+    # on observed progress: the run moves on past the hold (a guard, not an expected time). With
+    # several processes the launcher's status joins two streams, the iterations and each process's
+    # hold state, which arrive separately: the iterations may pass the hold before the state saying
+    # "released" arrives, so the wait is for all of it
+    def released(states):
+        return all(s["iteration"] > at + 5 and not s["held"] and s["hold_at"] is None for s in states)
+
     deadline = time.monotonic() + HANG_GUARD_S
-    while not all(s["iteration"] > at + 5 for s in sim.status()) and time.monotonic() < deadline:
+    while not released(sim.status()) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert all(s["iteration"] > at + 5 and not s["held"] and s["hold_at"] is None for s in sim.status())
+    assert released(sim.status())
     sim.stop()
     proc.wait(HANG_GUARD_S)
     assert proc.returncode == 130
