@@ -422,18 +422,18 @@ def _execute_local(tasks: list[Task], jobs: int, on_result: Callable[[dict], Non
 
     # spawn: every run starts in a fresh interpreter (no inherited Zenoh session or threads)
     ctx = multiprocessing.get_context("spawn")
-    queue = list(reversed(tasks))
+    todo = iter(tasks)
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_ignore_stop_signals) as pool:
         # `jobs` runs submitted at a time: the executor hands a submitted task to a worker's queue at
         # once, past cancelling, so a stop could not keep queued runs from starting
-        running = {pool.submit(run_task, queue.pop()) for _ in range(min(jobs, len(queue)))}
+        running = {pool.submit(run_task, t) for t in itertools.islice(todo, jobs)}
         forwarded = False
         while running:
             done, running = cf.wait(running, timeout=0.5, return_when=cf.FIRST_COMPLETED)
             for f in done:
                 on_result(f.result())
-                if queue and not stop.is_set():
-                    running.add(pool.submit(run_task, queue.pop()))
+                if not stop.is_set() and (following := next(todo, None)) is not None:
+                    running.add(pool.submit(run_task, following))
             if stop.is_set() and not forwarded:
                 # a signal sent to this process alone (kill, a scheduler) reaches the running runs
                 # here; a terminal's Ctrl-C reached them already, and a second one does no harm
